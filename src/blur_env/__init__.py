@@ -1,0 +1,50 @@
+"""blur-env: a fast-rate tip-tilt mirror seen by a slow, integrating, motion-blurring camera.
+
+Modules, one concept each:
+
+- :mod:`~blur_env.plant`: the continuous LTI plant per axis and its ZOH discretization.
+- :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
+- :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
+- :mod:`~blur_env.render`: the discretized camera (eq. 10) and its Jacobian.
+- :mod:`~blur_env.moments`: image, path and kernel moments (eq. 12-14).
+- :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
+- :mod:`~blur_env.disturbance`: process disturbances through Bw.
+- :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from .camera import Camera
+from .disturbance import BandLimited, Vibration, White
+from .env import TipTiltMirrorEnv
+from .kernel import GaussianKernel, StrayLight
+from .moments import combined_moment, image_moment, image_moments, path_moment
+from .plant import DiscretePlant, Plant, discretize
+from .render import render, render_dense
+from .timing import Timing
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BandLimited",
+    "Camera",
+    "DiscretePlant",
+    "GaussianKernel",
+    "Plant",
+    "StrayLight",
+    "Timing",
+    "TipTiltMirrorEnv",
+    "Vibration",
+    "White",
+    "combined_moment",
+    "discretize",
+    "image_moment",
+    "image_moments",
+    "path_moment",
+    "render",
+    "render_dense",
+]
+
+if "TipTiltMirror-v0" not in registry:
+    # the 30-frame limit (the paper's J) is the env's own max_frames: it follows the timing
+    register(id="TipTiltMirror-v0", entry_point="blur_env.env:TipTiltMirrorEnv")

@@ -1,0 +1,127 @@
+"""Process disturbances w(k), entering the plant through Bw.
+
+Each disturbance is a small frozen dataclass with two pure functions:
+``init(rng, axes, tf) -> state`` draws what is random per episode (phases,
+filter state) and ``sample(state, rng, steps) -> (w, state)`` returns the next
+``steps`` values, shape (steps, axes), in input units. The env draws one frame
+period at a time from its own ``np_random``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import lfilter
+
+__all__ = ["White", "Vibration", "BandLimited", "Disturbance", "make_disturbance"]
+
+
+def _float(owner: str, value, positive: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{owner} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0 or (positive and v == 0):
+        raise ValueError(f"{owner} must be {'> 0' if positive else '>= 0'} and finite, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class White:
+    """White Gaussian disturbance, ``w(k) ~ N(0, std^2)`` per axis."""
+
+    std: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "std", _float("White.std", self.std))
+
+    def init(self, rng: np.random.Generator, axes: int, tf: float):
+        return axes
+
+    def sample(self, state, rng: np.random.Generator, steps: int):
+        return rng.normal(0.0, self.std, size=(steps, state)), state
+
+
+@dataclass(frozen=True)
+class Vibration:
+    """Sum of sinusoids ``w(k) = sum_m a_m sin(2 pi f_m k Tf + phi_m)``, phases drawn per episode and axis.
+
+    Args:
+        frequencies: f_m in Hz (may lie above the camera's Nyquist rate 1 / (2 Ts)).
+        amplitudes: a_m in input units (one per frequency).
+    """
+
+    frequencies: tuple = (5.0,)
+    amplitudes: tuple = (20.0,)
+
+    def __post_init__(self) -> None:
+        f = np.atleast_1d(np.asarray(self.frequencies, dtype=float))
+        a = np.atleast_1d(np.asarray(self.amplitudes, dtype=float))
+        if f.ndim != 1 or a.shape != f.shape:
+            raise ValueError(
+                f"Vibration.amplitudes must match frequencies: got {a.shape} and {f.shape}"
+            )
+        if not (np.all(np.isfinite(f)) and np.all(f >= 0)):
+            raise ValueError(f"Vibration.frequencies must be finite and >= 0, got {f.tolist()}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"Vibration.amplitudes must be finite, got {a.tolist()}")
+        object.__setattr__(self, "frequencies", tuple(f.tolist()))
+        object.__setattr__(self, "amplitudes", tuple(a.tolist()))
+
+    def init(self, rng: np.random.Generator, axes: int, tf: float):
+        phases = rng.uniform(0.0, 2 * np.pi, size=(len(self.frequencies), axes))
+        return {"k": 0, "phases": phases, "tf": tf}
+
+    def sample(self, state, rng: np.random.Generator, steps: int):
+        k = state["k"] + np.arange(steps)
+        omega = 2 * np.pi * np.asarray(self.frequencies) * state["tf"]
+        arg = omega[None, :, None] * k[:, None, None] + state["phases"][None]
+        w = np.einsum("m,kma->ka", np.asarray(self.amplitudes), np.sin(arg))
+        return w, {**state, "k": state["k"] + steps}
+
+
+@dataclass(frozen=True)
+class BandLimited:
+    """First-order low-pass filtered white noise with stationary standard deviation ``std``.
+
+    ``w(k+1) = alpha w(k) + sqrt(1 - alpha^2) std e(k)``, ``alpha = exp(-2 pi f_c Tf)``,
+    started from its stationary distribution.
+    """
+
+    std: float = 1.0
+    cutoff: float = 10.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "std", _float("BandLimited.std", self.std))
+        object.__setattr__(self, "cutoff", _float("BandLimited.cutoff", self.cutoff, True))
+
+    def init(self, rng: np.random.Generator, axes: int, tf: float):
+        alpha = float(np.exp(-2 * np.pi * self.cutoff * tf))
+        return {"alpha": alpha, "w": rng.normal(0.0, self.std, size=axes)}
+
+    def sample(self, state, rng: np.random.Generator, steps: int):
+        a = state["alpha"]
+        e = rng.normal(0.0, self.std * np.sqrt(1 - a * a), size=(steps, state["w"].shape[0]))
+        # w(k) = a w(k-1) + e(k), with w(-1) the carried state
+        w, _ = lfilter([1.0], [1.0, -a], e, axis=0, zi=(a * state["w"])[None, :])
+        return w, {**state, "w": w[-1].copy()}
+
+
+Disturbance = White | Vibration | BandLimited
+
+
+def make_disturbance(spec) -> Disturbance | None:
+    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited", ...}``."""
+    if spec is None or isinstance(spec, (White, Vibration, BandLimited)):
+        return spec
+    if isinstance(spec, dict):
+        kinds = {"white": White, "vibration": Vibration, "band_limited": BandLimited}
+        params = dict(spec)
+        kind = params.pop("kind", None)
+        if kind not in kinds:
+            raise ValueError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}")
+        return kinds[kind](**params)
+    raise TypeError(
+        f"disturbance must be None, White, Vibration, BandLimited or a dict, got {spec!r}"
+    )

@@ -1,0 +1,461 @@
+"""Gymnasium environment: a fast-rate tip-tilt mirror seen by a slow integrating camera."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections import deque
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy.linalg import block_diag
+
+from .camera import Camera
+from .disturbance import make_disturbance
+from .noise import apply_noise
+from .picture import frame_picture
+from .plant import Plant, discretize
+from .timing import Timing
+
+__all__ = ["TipTiltMirrorEnv"]
+
+_SPOT_MARGIN_SIGMAS = 3.0  # the actuator limit keeps the spot this many sigmas inside the edge
+
+
+class TipTiltMirrorEnv(gym.Env):
+    """
+    ## Description
+
+    A laser spot steered by a tip-tilt fast steering mirror onto a camera. The mirror is
+    an LTI plant per axis that moves at the fast rate ``Tf`` (1 ms); the camera integrates
+    the light over ``Ne`` fast steps and delivers a motion-blurred frame once every ``N``
+    steps, after a read-out delay, with read noise, shot noise, background, ADC and stray
+    light. The agent acts at the fast rate but sees only the slow, blurred frames: a
+    partially observed control problem. The true state is in ``info`` for evaluation.
+
+    Each ``step(a)`` applies ``u(k)`` for fast step ``k``: the output
+    ``y(k) = C x(k) + D u(k)`` is integrated if ``k`` is exposed, then
+    ``x(k+1) = A x(k) + B u(k) + Bw w(k)`` (zero-order hold of the continuous plant).
+    Frame ``j`` exposes ``k = s0 + j N + i, i < Ne`` and is delivered in the observation
+    of step ``s0 + j N + Ne - 1 + readout_steps``, never earlier.
+
+    ## Action Space
+
+    ``Box(-1, 1, (axes,), float32)``, normalized. The physical input is
+    ``u = a * action_scale`` per axis; by default ``action_scale`` is the constant input
+    whose steady-state output puts the spot 3 kernel sigmas inside the nearest sensor edge
+    (``|dc_gain| * action_scale = distance``; 1.0 when the DC gain is zero or infinite).
+    Out-of-range actions are clipped; non-finite or wrongly shaped ones raise ValueError.
+
+    ## Observation Space
+
+    ``Dict``:
+
+    | key         | space                                  | meaning                                   |
+    |-------------|----------------------------------------|-------------------------------------------|
+    | `image`     | `Box(lo, hi, (H, W), float32)`         | latest delivered frame (zeros before one) |
+    | `new_frame` | `Discrete(2)`                          | 1 on the step that delivered a new frame  |
+
+    ``lo, hi`` are ``0, 2^bits - 1`` with an ADC, unbounded without one. Counts.
+
+    ## Rewards
+
+    ``r = -||y(k) - y_ref||^2 / reward_scale^2 - action_penalty * ||a||^2``, with ``y`` the
+    spot displacement per axis in pixels, ``y_ref`` the reference (default 0: the rest
+    position) and ``reward_scale`` the kernel's sigma along ``eta_x`` by default (so -1
+    means one spot radius of pointing error).
+
+    ## Starting State
+
+    ``options={"state": x0}`` sets ``x(0)`` (shape ``(axes * n,)``, axis-major). Otherwise
+    ``x(0) ~ N(0, s^2 W_N)`` per axis, with ``W_N = sum_{k<N} A^k B B^T A^kT`` the state
+    covariance one frame period of white input produces, ``s`` chosen so that the output
+    standard deviation is ``init_spread`` times the distance to the sensor edge (less 3
+    sigma), and the draw scaled down if its free response over the episode would leave
+    90 % of that distance. The spot starts on the sensor.
+
+    ## Episode End
+
+    Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor. Truncated after
+    ``s0 + max_frames * N`` fast steps (30 frames, the paper's J, by default).
+
+    ## Arguments
+
+    - `plant`: a :class:`Plant` (used on every axis) or one per axis (same order n);
+      default ``Plant.fsm()``.
+    - `timing`: :class:`Timing` (default: the paper's 1 ms, N = 400, Ne = 100).
+    - `camera`: :class:`Camera` (default: the paper's 1 x 1600 row sensor).
+    - `axes`: 1 (motion along ``eta_x``) or 2 (tip and tilt; needs a 2-D sensor).
+    - `disturbance`: None, a ``White``/``Vibration``/``BandLimited`` or a dict spec.
+    - `render_mode`: ``"rgb_array"`` or ``"human"``.
+    - `max_frames`: frames per episode (None: no truncation).
+    - `reference`, `reward_scale`, `action_penalty`, `action_scale`, `init_spread`: above.
+
+    ## Version History
+
+    - v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
+
+    def __init__(
+        self,
+        plant: Plant | Sequence[Plant] | None = None,
+        timing: Timing | None = None,
+        camera: Camera | None = None,
+        axes: int = 1,
+        disturbance=None,
+        render_mode: str | None = None,
+        max_frames: int | None = 30,
+        reference=None,
+        reward_scale: float | None = None,
+        action_penalty: float = 0.0,
+        action_scale=None,
+        init_spread: float = 0.25,
+    ):
+        if isinstance(axes, bool) or not isinstance(axes, numbers.Integral) or axes not in (1, 2):
+            raise ValueError(f"axes must be 1 or 2, got {axes!r}")
+        self.axes = int(axes)
+        self.timing = Timing() if timing is None else timing
+        if not isinstance(self.timing, Timing):
+            raise TypeError(f"timing must be a Timing, got {timing!r}")
+        self.camera = Camera() if camera is None else camera
+        if not isinstance(self.camera, Camera):
+            raise TypeError(f"camera must be a Camera, got {camera!r}")
+        H, W = self.camera.shape
+        if self.axes == 2 and H < 2:
+            raise ValueError(
+                f"axes=2 needs a 2-D sensor, got camera.shape={self.camera.shape} (a row sensor)"
+            )
+        self.plants = self._plants(plant)
+        self.n = self.plants[0].n
+        self.disturbance = make_disturbance(disturbance)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        if max_frames is not None and (
+            isinstance(max_frames, bool) or not isinstance(max_frames, numbers.Integral)
+            or max_frames < 1
+        ):
+            raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
+        self.max_frames = None if max_frames is None else int(max_frames)
+        self.reference = self._vector("reference", reference, 0.0)
+        sx = float(self.camera.kernel.std[0])
+        self.reward_scale = self._positive("reward_scale", reward_scale, sx)
+        self.action_penalty = self._positive("action_penalty", action_penalty, 0.0, zero=True)
+        self.init_spread = self._positive("init_spread", init_spread, 0.25, zero=True)
+
+        tf = self.timing.tf
+        self.discrete = [discretize(p, tf) for p in self.plants]
+        # one block-diagonal system over the axis-major state: one dot per matrix per step
+        self._A = block_diag(*[d.A for d in self.discrete])
+        self._B = block_diag(*[d.B for d in self.discrete])
+        self._Bw = block_diag(*[d.Bw for d in self.discrete])
+        self._C = block_diag(*[d.C for d in self.discrete])
+        self._D = np.array([d.D[0, 0] for d in self.discrete])
+        self._half_range = self._edge_distances()
+        self.action_scale = self._action_scale(action_scale)
+        nx = self.axes * self.n
+        self._nx = nx
+        # rows: [x(k+1); 0 (room for u(k+1)); 0 (room for w(k+1)); y(k)], so the leading part of
+        # each product is the next step's z without a copy
+        zeros = np.zeros((self.axes, self.axes))
+        zeros_x = np.zeros((self.axes, nx + 2 * self.axes))
+        self._M = np.block(
+            [
+                [self._A, self._B, self._Bw],
+                [zeros_x],
+                [zeros_x],
+                [self._C, np.diag(self._D), zeros],
+            ]
+        )
+        self._nz = nx + 2 * self.axes
+        self._z = np.zeros(nx + 2 * self.axes)  # [x(k); u(k); w(k)]
+        self._action_shape = (self.axes,) if self.axes > 1 else ()
+        self._action_scale_list = self.action_scale.tolist()
+        self._reference_list = self.reference.tolist()
+        self._reward_weight = 1.0 / self.reward_scale**2
+        self._center = self.camera.kernel.center.tolist()
+        self._bounds = ((-0.5, W - 0.5), (-0.5, H - 0.5))
+        self._last_step = (
+            math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
+        )
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
+        lo, hi = (0.0, self.camera.saturation) if self.camera.bits is not None else (-np.inf, np.inf)
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(lo, hi, shape=(H, W), dtype=np.float32),
+                "new_frame": spaces.Discrete(2),
+            }
+        )
+        self._init_cov, self._free_response = self._initial_distribution()
+        self._k = 0
+        self._fig = None
+
+    # construction helpers -------------------------------------------------------------
+    def _plants(self, plant) -> list[Plant]:
+        if plant is None:
+            plants = [Plant.fsm()] * self.axes
+        elif isinstance(plant, Plant):
+            plants = [plant] * self.axes
+        elif isinstance(plant, Sequence) and all(isinstance(p, Plant) for p in plant):
+            plants = list(plant)
+            if len(plants) != self.axes:
+                raise ValueError(f"plant: got {len(plants)} plants for axes={self.axes}")
+        else:
+            raise TypeError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
+        orders = [p.n for p in plants]
+        if len(set(orders)) != 1:
+            raise ValueError(f"plant: every axis needs the same order n, got {orders}")
+        return plants
+
+    def _vector(self, name: str, value, default: float) -> np.ndarray:
+        if value is None:
+            return np.full(self.axes, default)
+        v = np.asarray(value, dtype=float).reshape(-1)
+        if v.size == 1:
+            v = np.repeat(v, self.axes)
+        if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}")
+        return v
+
+    @staticmethod
+    def _positive(name: str, value, default: float, zero: bool = False) -> float:
+        if value is None:
+            return default
+        try:
+            v = float(value)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be a number, got {value!r}") from exc
+        if not np.isfinite(v) or v < 0 or (v == 0 and not zero):
+            raise ValueError(f"{name} must be {'>= 0' if zero else '> 0'} and finite, got {value!r}")
+        return v
+
+    def _edge_distances(self) -> np.ndarray:
+        """Per axis: how far the spot may move from rest and keep 3 sigma inside the sensor."""
+        H, W = self.camera.shape
+        cx, cy = self.camera.kernel.center
+        sx, sy = self.camera.kernel.std
+        d = [min(cx + 0.5, W - 0.5 - cx) - _SPOT_MARGIN_SIGMAS * sx]
+        if self.axes == 2:
+            d.append(min(cy + 0.5, H - 0.5 - cy) - _SPOT_MARGIN_SIGMAS * sy)
+        full = [min(cx + 0.5, W - 0.5 - cx), min(cy + 0.5, H - 0.5 - cy)][: self.axes]
+        # a sensor narrower than the margin still needs a usable range
+        return np.array([di if di > 0 else max(f, 0.5) for di, f in zip(d, full)])
+
+    def _action_scale(self, action_scale) -> np.ndarray:
+        if action_scale is not None:
+            v = self._vector("action_scale", action_scale, 1.0)
+            if np.any(v <= 0):
+                raise ValueError(f"action_scale must be > 0, got {action_scale!r}")
+            return v
+        scale = []
+        for plant, dist in zip(self.plants, self._half_range):
+            g = abs(plant.dc_gain())
+            scale.append(dist / g if np.isfinite(g) and g > 0 else 1.0)
+        return np.array(scale)
+
+    def _initial_distribution(self):
+        N = self.timing.frame_steps
+        covs = []
+        for d, dist in zip(self.discrete, self._half_range):
+            # finite-horizon controllability Gramian W_N by doubling: W_{2k} = W_k + A^k W_k A^kT
+            Wk, Ak, k = d.B @ d.B.T, d.A.copy(), 1
+            while 2 * k <= N:
+                Wk, Ak, k = Wk + Ak @ Wk @ Ak.T, Ak @ Ak, 2 * k
+            while k < N:
+                Wk, k = d.A @ Wk @ d.A.T + d.B @ d.B.T, k + 1
+            var_y = float((d.C @ Wk @ d.C.T)[0, 0])
+            s2 = (self.init_spread * dist) ** 2 / var_y if var_y > 0 else 0.0
+            covs.append(s2 * Wk)
+        horizon = self.timing.start_step + N * (self.max_frames or 30)
+        horizon = min(horizon, 20000)
+        # free output response y(k) = C A^k x0 of each axis over the episode, (axes, K, n)
+        O = np.empty((self.axes, horizon, self.n))
+        for a, d in enumerate(self.discrete):
+            row = d.C[0].copy()
+            for k in range(horizon):
+                O[a, k] = row
+                row = row @ d.A
+                if not np.all(np.isfinite(row)):
+                    O = O[:, :k + 1]
+                    break
+        return covs, O
+
+    # gymnasium API ----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options and options["state"] is not None:
+            x0 = np.asarray(options["state"], dtype=float)
+            if x0.size != self.axes * self.n:
+                raise ValueError(
+                    f"options['state'] must have shape ({self.axes * self.n},), got {x0.shape}"
+                )
+            x0 = x0.reshape(-1)
+            if not np.all(np.isfinite(x0)):
+                raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
+        else:
+            x0 = self._draw_state()
+        self._z = np.zeros(self._nz)
+        self._z[: self._nx] = x0
+        self._k = 0
+        self._frame = np.zeros(self.camera.shape, dtype=np.float32)
+        self._frame_index = -1
+        self._frame_path = None
+        self._pending: deque = deque()
+        self._exposure = np.zeros((self.timing.exposure_steps, self.axes))
+        self._dist_state = (
+            None
+            if self.disturbance is None
+            else self.disturbance.init(self.np_random, self.axes, self.timing.tf)
+        )
+        self._w_block = np.zeros((0, self.axes))
+        self._w_pos = 0
+        info = {
+            "state": x0.copy(),
+            "output": self._C @ x0,
+            "input": np.zeros(self.axes),
+            "frame_index": -1,
+            "frame_ready": False,
+            "step": 0,
+        }
+        if self.render_mode == "human":
+            self.render()
+        return {"image": self._frame.copy(), "new_frame": 0}, info
+
+    def _draw_state(self) -> np.ndarray:
+        parts = []
+        for a, cov in enumerate(self._init_cov):
+            x = self.np_random.multivariate_normal(np.zeros(self.n), cov, method="eigh")
+            peak = np.max(np.abs(self._free_response[a] @ x)) if x.any() else 0.0
+            limit = 0.9 * self._half_range[a]
+            if peak > limit:
+                x *= limit / peak
+            parts.append(x)
+        return np.concatenate(parts)
+
+    def step(self, action):
+        # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python floats
+        a = action if type(action) is np.ndarray else np.asarray(action, dtype=np.float64)
+        if a.shape != self._action_shape and a.shape != (self.axes,):
+            raise ValueError(f"action must have shape ({self.axes},), got {a.shape}")
+        try:
+            vals = [float(v) for v in a.reshape(-1).tolist()]
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be numeric, got {action!r}") from exc
+        for v in vals:
+            if not math.isfinite(v):
+                raise ValueError(f"action must be finite, got {vals}")
+        a_clipped = [(1.0 if v > 1.0 else -1.0 if v < -1.0 else v) for v in vals]
+        u = [v * s for v, s in zip(a_clipped, self._action_scale_list)]
+        z = self._z
+        nx = self._nx
+        for m, um in enumerate(u):
+            z[nx + m] = um
+        if self.disturbance is not None:
+            z[nx + self.axes :] = self._next_w()
+        out = np.dot(self._M, z)
+        y = out[self._nz :]
+        k = self._k
+        t = self.timing
+        i = k - t.start_step
+        if i >= 0:
+            j, i = divmod(i, t.frame_steps)
+            if i < t.exposure_steps:
+                self._exposure[i] = y
+                if i == t.exposure_steps - 1:
+                    self._expose(j, k)
+        self._z = out[: self._nz]
+        new_frame = False
+        while self._pending and self._pending[0][0] <= k:
+            _, self._frame_index, self._frame, self._frame_path = self._pending.popleft()
+            new_frame = True
+        self._k = k + 1
+        yl = y.tolist()
+        err2 = 0.0
+        for yi, ri in zip(yl, self._reference_list):
+            err2 += (yi - ri) * (yi - ri)
+        reward = -err2 * self._reward_weight
+        if self.action_penalty:
+            reward -= self.action_penalty * sum(v * v for v in a_clipped)
+        px = self._center[0] + yl[0]
+        py = self._center[1] + (yl[1] if self.axes == 2 else 0.0)
+        (x_lo, x_hi), (y_lo, y_hi) = self._bounds
+        terminated = not (x_lo <= px <= x_hi and y_lo <= py <= y_hi)
+        truncated = self._k >= self._last_step
+        if self.render_mode == "human" and new_frame:
+            self.render()
+        obs = {"image": self._frame.copy(), "new_frame": int(new_frame)}
+        info = {
+            "state": out[: self._nx].copy(),
+            "output": y,
+            "input": z[nx : nx + self.axes].copy(),
+            "frame_index": self._frame_index,
+            "frame_ready": new_frame,
+            "step": self._k,
+        }
+        return obs, float(reward), terminated, truncated, info
+
+    @property
+    def frame_path(self) -> np.ndarray | None:
+        """Spot centres (Ne, 2) of the latest delivered frame's exposure (ground truth)."""
+        return None if self._frame_path is None else self._frame_path.copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """The true state x(k), axis-major (a copy)."""
+        return self._z[: self._nx].copy()
+
+    def _expose(self, j: int, k: int) -> None:
+        expected = self.camera.expected(self._exposure, self.timing.tf)
+        cam = self.camera
+        img = apply_noise(
+            expected, self.np_random, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits
+        )
+        path = cam.positions(self._exposure)
+        self._pending.append((k + self.timing.readout_steps, j, img.astype(np.float32), path))
+
+    def _next_w(self) -> np.ndarray:
+        if self._w_pos >= len(self._w_block):
+            self._w_block, self._dist_state = self.disturbance.sample(
+                self._dist_state, self.np_random, self.timing.frame_steps
+            )
+            self._w_pos = 0
+        w = self._w_block[self._w_pos]
+        self._w_pos += 1
+        return w
+
+    # rendering -----------------------------------------------------------------------------
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode (rgb_array or human)")
+            return None
+        picture = frame_picture(self._frame, self._frame_path, self.camera.saturation)
+        if self.render_mode == "rgb_array":
+            return picture
+        import matplotlib.pyplot as plt
+
+        if self._fig is None:
+            plt.ion()
+            self._fig, ax = plt.subplots(figsize=(8, 3))
+            self._artist = ax.imshow(picture, aspect="auto")
+            ax.set_xlabel("eta_x (pixel)")
+            self._title = ax.set_title("")
+        self._artist.set_data(picture)
+        self._title.set_text(f"frame {self._frame_index}, fast step {self._k}")
+        self._fig.canvas.draw_idle()
+        plt.pause(0.001)
+        return None
+
+    def close(self):
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = None

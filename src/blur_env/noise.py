@@ -1,0 +1,42 @@
+"""Sensor noise: shot noise, read noise, background, ADC quantization and saturation.
+
+Applied to the expected image ``E = background + Tf sum Psi + Y_d`` (counts)::
+
+    Y = clip(round(Poisson(gain E) / gain + N(0, read_noise^2)), 0, 2^bits - 1)
+
+each stage optional. All randomness comes from the ``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["apply_noise"]
+
+
+def apply_noise(
+    expected,
+    rng: np.random.Generator,
+    *,
+    read_noise: float = 0.0,
+    gain: float | None = None,
+    bits: int | None = None,
+) -> np.ndarray:
+    """One noisy realisation of the expected image (counts, float64).
+
+    Args:
+        expected: (..., H, W) expected counts, background and stray light included.
+        rng: the random generator.
+        read_noise: Gaussian read-noise standard deviation in counts (0: off).
+        gain: photo-electrons per count for Poisson shot noise (None: off).
+        bits: ADC resolution: round to integer counts and saturate at ``2^bits - 1`` (None: off).
+    """
+    Y = np.asarray(expected, dtype=float)
+    if gain is not None:
+        electrons = rng.poisson(np.maximum(Y, 0.0) * gain)
+        Y = electrons / gain
+    if read_noise > 0:
+        Y = Y + rng.normal(0.0, read_noise, size=Y.shape)
+    if bits is not None:
+        Y = np.clip(np.rint(Y), 0.0, float(2**bits - 1))
+    return Y

@@ -1,0 +1,36 @@
+"""Pictures of frames with the true path overlaid, drawn with numpy alone (uint8 RGB)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["frame_picture"]
+
+_MIN_ROWS = 64
+
+
+def frame_picture(frame, positions=None, saturation: float | None = None) -> np.ndarray:
+    """An (h, w, 3) uint8 picture of ``frame`` (H, W), the path ``positions`` (Ne, 2) in red.
+
+    A row sensor is stretched to 64 rows and its path drawn with time running down the
+    picture, so the streak's history reads at a glance; a 2-D frame gets the path points.
+    """
+    Y = np.asarray(frame, dtype=float)
+    H, W = Y.shape
+    lo = float(np.min(Y))
+    hi = float(np.max(Y)) if saturation is None else float(min(np.max(Y), saturation))
+    grey = np.clip((Y - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(Y)
+    reps = max(1, -(-_MIN_ROWS // H))
+    grey = np.repeat(grey, reps, axis=0)
+    rgb = np.repeat((grey * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    if positions is None or len(positions) == 0:
+        return rgb
+    pos = np.asarray(positions, dtype=float)
+    cols = np.rint(pos[:, 0]).astype(np.int64)
+    if H == 1:
+        rows = (np.arange(len(pos)) * rgb.shape[0]) // len(pos)
+    else:
+        rows = np.rint(pos[:, 1]).astype(np.int64) * reps + reps // 2
+    keep = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < rgb.shape[0])
+    rgb[rows[keep], cols[keep]] = (255, 40, 40)
+    return rgb

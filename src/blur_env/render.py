@@ -1,0 +1,253 @@
+"""The discretized camera, eq. 10: the streak of a path, and its Jacobian.
+
+::
+
+    Y(eta) = Tf * sum_{i=0}^{Ne-1} Psi(eta - y_i)
+
+point-sampled at pixel centres (``mode="point"``), or integrated over each unit
+pixel (``mode="integrated"``, erf differences; diagonal covariance only).
+``positions`` are the spot centres ``eta0 + y_i`` in pixel coordinates
+``(eta_x, eta_y)`` (column, row).
+
+Exact but cheap: the kernel is evaluated only within ``radius`` standard
+deviations of each spot, where ``radius`` makes the dropped tail smaller than
+``tol * a * Tf`` per pixel; a diagonal covariance is separable, so a frame is
+``Tf a Ey^T Ex`` with ``Ex`` (Ne, W) and ``Ey`` (Ne, H) one-dimensional profiles
+(Ne (H + W) exponentials instead of Ne H W). A full covariance is evaluated on
+one small patch per step and scattered with ``bincount``.
+
+Every function takes a leading batch shape ``...`` on ``positions``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.special import ndtr
+
+from .kernel import GaussianKernel
+
+__all__ = ["render", "render_dense", "truncation_radius"]
+
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+_INV_SQRT_2PI = 1.0 / _SQRT_2PI
+
+
+def truncation_radius(exposure_steps: int, tol: float) -> float:
+    """Radius r (in standard deviations) with ``Ne exp(-r^2 / 2) <= tol``: the dropped tail per pixel."""
+    return math.sqrt(2.0 * math.log(max(exposure_steps, 1) / tol))
+
+
+def _check_positions(positions) -> np.ndarray:
+    p = np.asarray(positions, dtype=float)
+    if p.ndim < 2 or p.shape[-1] != 2:
+        raise ValueError(f"positions must have shape (..., Ne, 2), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("positions must be finite (a NaN or inf spot position was given)")
+    return p
+
+
+def _check_shape(shape) -> tuple[int, int]:
+    try:
+        H, W = (int(s) for s in shape)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"shape must be a pair (H, W), got {shape!r}") from exc
+    if H < 1 or W < 1:
+        raise ValueError(f"shape must be a non-empty sensor (H, W >= 1), got {shape!r}")
+    return H, W
+
+
+def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
+    """Pixel indices (..., Ne, w) of each step's window along one axis, and the buffer padding.
+
+    Windows start inside the padded range [-w, size + w) so that far-off spots stay
+    representable (their values are ~0 there); a window wider than the sensor is the sensor.
+    """
+    half = int(math.ceil(radius * s)) + 1
+    width = 2 * half + 1
+    if width >= size:
+        return np.broadcast_to(np.arange(size), p.shape + (size,)), 0
+    start = np.floor(p).astype(np.int64) - half
+    np.clip(start, -width, size, out=start)
+    return start[..., None] + np.arange(width), width
+
+
+def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool):
+    """1-D profile at offsets ``d = c - p`` from the spot, and its derivative with respect to ``p``."""
+    if mode == "point":
+        v = np.exp((d * d) * (-0.5 / (s * s)))
+        return v, (v * d * (1.0 / (s * s)) if grad else None)
+    # integrated over [c - 1/2, c + 1/2] and scaled so that a wide kernel keeps peak a;
+    # mirrored to the negative side, where ndtr differences keep their precision
+    a = np.abs(d) * (1.0 / s)
+    h = 0.5 / s
+    v = (s * _SQRT_2PI) * (ndtr(h - a) - ndtr(-h - a))
+    if not grad:
+        return v, None
+    k = -0.5 / (s * s)
+    return v, np.exp((d - 0.5) ** 2 * k) - np.exp((d + 0.5) ** 2 * k)
+
+
+def render(
+    positions,
+    kernel: GaussianKernel,
+    shape: tuple[int, int],
+    tf: float = 1.0,
+    *,
+    tangents=None,
+    path_jacobian: bool = False,
+    mode: str = "point",
+    tol: float = 1e-11,
+):
+    """Render the streak of a path, eq. 10, optionally with its Jacobian.
+
+    Args:
+        positions: (..., Ne, 2) spot centres (eta_x, eta_y) at the exposed fast steps.
+        kernel: the Gaussian kernel; its ``peak`` and covariance are used (not its centre:
+            ``positions`` are absolute).
+        shape: sensor (H, W).
+        tf: the fast period Tf that weights each step.
+        tangents: optional (..., Ne, 2, P) derivatives of the positions with respect to P
+            parameters; returns ``(image, J)`` with ``J`` (..., P, H, W) = d image / d theta.
+        path_jacobian: return ``(image, J)`` with ``J`` (..., Ne, 2, H, W), the derivative with
+            respect to every position (large: prefer ``tangents``).
+        mode: ``"point"`` (sample at pixel centres) or ``"integrated"`` (over each pixel).
+        tol: dropped kernel tail per pixel, relative to ``peak * tf``.
+
+    Returns:
+        image (..., H, W), or ``(image, J)`` when ``tangents`` or ``path_jacobian`` is given.
+    """
+    p = _check_positions(positions)
+    H, W = _check_shape(shape)
+    if mode not in ("point", "integrated"):
+        raise ValueError(f"mode must be 'point' or 'integrated', got {mode!r}")
+    if mode == "integrated" and not kernel.is_diagonal:
+        raise ValueError(
+            "mode='integrated' needs a diagonal kernel covariance (pixel integrals of a "
+            "correlated Gaussian do not separate)"
+        )
+    if tangents is not None and path_jacobian:
+        raise ValueError("give either tangents or path_jacobian, not both")
+    T = None
+    if tangents is not None:
+        T = np.asarray(tangents, dtype=float)
+        if T.ndim != p.ndim + 1 or T.shape[:-1] != p.shape:
+            raise ValueError(
+                f"tangents must have shape positions.shape + (P,) = {p.shape + ('P',)}, "
+                f"got {T.shape}"
+            )
+    grad = T is not None or path_jacobian
+    scale = kernel.peak * float(tf)
+    radius = truncation_radius(p.shape[-2], tol)
+    sx, sy = kernel.std
+    cols, padx = _axis_window(p[..., 0], sx, W, radius)
+    rows, pady = _axis_window(p[..., 1], sy, H, radius)
+    dx = cols - p[..., 0:1]
+    dy = rows - p[..., 1:2]
+    if kernel.is_diagonal:
+        ex, dex = _profile_values(dx, sx, mode, grad)
+        ey, dey = _profile_values(dy, sy, mode, grad)
+        # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
+        if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 4 > H * W:
+            return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
+        vals = ey[..., :, None] * ex[..., None, :]
+        if grad:
+            gx = ey[..., :, None] * dex[..., None, :]  # d Psi / d p_x
+            gy = dey[..., :, None] * ex[..., None, :]
+    else:
+        P = kernel.cov_inv
+        ddx = dx[..., None, :]
+        ddy = dy[..., :, None]
+        q = P[0, 0] * ddx * ddx + 2.0 * P[0, 1] * ddx * ddy + P[1, 1] * ddy * ddy
+        vals = np.exp(-0.5 * q)
+        if grad:
+            gx = vals * (P[0, 0] * ddx + P[0, 1] * ddy)
+            gy = vals * (P[0, 1] * ddx + P[1, 1] * ddy)
+    scatter = _Scatter(cols, rows, padx, pady, (H, W))
+    image = scale * scatter(vals)
+    if not grad:
+        return image
+    if path_jacobian:
+        jx = scatter(gx, per_step=True)
+        jy = scatter(gy, per_step=True)
+        return image, scale * np.stack([jx, jy], axis=-3)
+    nP = T.shape[-1]
+    J = np.stack(
+        [
+            scatter(gx * T[..., 0, k, None, None] + gy * T[..., 1, k, None, None])
+            for k in range(nP)  # P is the small parameter count, not pixels or steps
+        ],
+        axis=-3,
+    )
+    return image, scale * J
+
+
+class _Scatter:
+    """Sums per-step patches (..., Ne, wy, wx) into images with one ``bincount``."""
+
+    def __init__(self, cols, rows, padx, pady, shape):
+        H, W = shape
+        self.batch = cols.shape[:-2]
+        self.Ne = cols.shape[-2]
+        self.B = int(np.prod(self.batch, dtype=np.int64))
+        self.Hp, self.Wp = H + 2 * pady, W + 2 * padx
+        self.crop = (slice(pady, pady + H), slice(padx, padx + W))
+        if H == 1:  # row sensor: the pixel index is the column index
+            pix = cols + padx
+        else:
+            pix = (rows + pady)[..., :, None] * self.Wp + (cols + padx)[..., None, :]
+        self.pix = pix.reshape(self.B, self.Ne, -1)
+        self.shape = shape
+
+    def __call__(self, weights: np.ndarray, per_step: bool = False) -> np.ndarray:
+        groups = self.B * self.Ne if per_step else self.B
+        size = self.Hp * self.Wp
+        if groups == 1:
+            index = self.pix
+        else:
+            offset = np.arange(groups) * size
+            shape = (self.B, self.Ne, 1) if per_step else (self.B, 1, 1)
+            index = self.pix + offset.reshape(shape)
+        flat = np.bincount(index.ravel(), weights.reshape(-1), minlength=groups * size)
+        out = flat.reshape(groups, self.Hp, self.Wp)[(slice(None),) + self.crop]
+        tail = (self.Ne,) if per_step else ()
+        return out.reshape(self.batch + tail + self.shape)
+
+
+def _dense_profile(v, idx, pad, size):
+    if pad == 0:
+        return v
+    out = np.zeros(v.shape[:-1] + (size + 2 * pad,))
+    np.put_along_axis(out, idx + pad, v, axis=-1)
+    return out[..., pad : pad + size]
+
+
+def _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T):
+    """Separable frame ``Tf a Ey^T Ex`` and ``J_k = Ey^T (dEx Tx_k) + (dEy Ty_k)^T Ex``."""
+    H, W = shape
+    Ex = _dense_profile(ex, cols, padx, W)
+    EyT = np.swapaxes(_dense_profile(ey, rows, pady, H), -1, -2)
+    image = scale * (EyT @ Ex)
+    if T is None:
+        return image
+    dEx = _dense_profile(dex, cols, padx, W)
+    dEy = _dense_profile(dey, rows, pady, H)
+    Tx = np.moveaxis(T[..., 0, :], -1, -2)[..., :, :, None]  # (..., P, Ne, 1)
+    Ty = np.moveaxis(T[..., 1, :], -1, -2)[..., :, :, None]
+    J = EyT[..., None, :, :] @ (dEx[..., None, :, :] * Tx)
+    J += np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
+    return image, scale * J
+
+
+def render_dense(positions, kernel: GaussianKernel, shape: tuple[int, int], tf: float = 1.0):
+    """Reference eq. 10: every kernel at every pixel (Ne H W exponentials). For tests and baselines."""
+    p = _check_positions(positions)
+    H, W = _check_shape(shape)
+    rr, cc = np.meshgrid(np.arange(H, dtype=float), np.arange(W, dtype=float), indexing="ij")
+    eta = np.stack([cc, rr], axis=-1)  # (H, W, 2)
+    d = eta[None, :, :, :] - p.reshape(-1, 2)[:, None, None, :]
+    q = np.einsum("...i,ij,...j->...", d, kernel.cov_inv, d)
+    vals = kernel.peak * np.exp(-0.5 * q)
+    img = float(tf) * vals.reshape(p.shape[:-2] + (p.shape[-2], H, W)).sum(axis=-3)
+    return img

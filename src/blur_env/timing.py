@@ -1,0 +1,95 @@
+"""Multi-rate timing (paper eq. 5): fast period, frame period, exposure, start and read-out.
+
+Frame ``j`` exposes the fast steps ``k = s0 + j N + i``, ``i = 0 .. Ne-1``; its
+image is delivered in the observation of step ``s0 + j N + Ne - 1 + r`` (``r`` the
+read-out delay), never earlier.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+__all__ = ["Timing"]
+
+
+def _int_field(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"Timing.{name} must be an integer, got {value!r}")
+    value = int(value)
+    if value < minimum:
+        raise ValueError(f"Timing.{name} must be >= {minimum}, got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Timing of the fast plant and the slow camera, in fast steps.
+
+    Args:
+        tf: fast period Tf in seconds (paper: 1 ms).
+        frame_steps: N, fast steps per frame period (paper: 400, Ts = 400 ms).
+        exposure_steps: Ne, exposed fast steps per frame (paper: 100, Te = 100 ms); N > Ne >= 1.
+        start_step: s0, the fast step at which frame 0's exposure starts (the paper's
+            Ta = 1 s is ``start_step=1000``).
+        readout_steps: read-out delay r in fast steps between the last exposed step
+            and the step whose observation carries the frame.
+    """
+
+    tf: float = 1e-3
+    frame_steps: int = 400
+    exposure_steps: int = 100
+    start_step: int = 0
+    readout_steps: int = 0
+
+    def __post_init__(self) -> None:
+        try:
+            tf = float(self.tf)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"Timing.tf must be a number, got {self.tf!r}") from exc
+        if not (math.isfinite(tf) and tf > 0):
+            raise ValueError(f"Timing.tf must be positive and finite, got {self.tf!r}")
+        object.__setattr__(self, "tf", tf)
+        N = _int_field("frame_steps", self.frame_steps, 2)
+        Ne = _int_field("exposure_steps", self.exposure_steps, 1)
+        if Ne >= N:
+            raise ValueError(
+                f"Timing.exposure_steps must be < frame_steps (N > Ne >= 1), got "
+                f"exposure_steps={Ne}, frame_steps={N}"
+            )
+        object.__setattr__(self, "frame_steps", N)
+        object.__setattr__(self, "exposure_steps", Ne)
+        object.__setattr__(self, "start_step", _int_field("start_step", self.start_step, 0))
+        object.__setattr__(
+            self, "readout_steps", _int_field("readout_steps", self.readout_steps, 0)
+        )
+
+    @property
+    def frame_period(self) -> float:
+        """Ts = N Tf in seconds."""
+        return self.frame_steps * self.tf
+
+    @property
+    def exposure_time(self) -> float:
+        """Te = Ne Tf in seconds."""
+        return self.exposure_steps * self.tf
+
+    def frame_start(self, j: int) -> int:
+        """First exposed fast step of frame ``j``: ``s0 + j N``."""
+        return self.start_step + j * self.frame_steps
+
+    def delivery_step(self, j: int) -> int:
+        """Fast step whose observation first carries frame ``j``."""
+        return self.frame_start(j) + self.exposure_steps - 1 + self.readout_steps
+
+    def locate(self, k: int) -> tuple[int, int]:
+        """``(j, i)`` of fast step ``k``: frame period ``j`` and offset ``i`` in it (``j = -1`` before s0)."""
+        if k < self.start_step:
+            return -1, k - self.start_step
+        j, i = divmod(k - self.start_step, self.frame_steps)
+        return j, i
+
+    def is_exposed(self, k: int) -> bool:
+        j, i = self.locate(k)
+        return j >= 0 and i < self.exposure_steps
