@@ -1,0 +1,30 @@
+"""Estimators of the fast-rate state from slow, motion-blurred frames.
+
+- :mod:`~estimators.lifting`: multi-rate lifting (eq. 7-9, 23-24).
+- :mod:`~estimators.observability`: Propositions 1 and 2.
+- :mod:`~estimators.base`: the interface every estimator shares.
+- :mod:`~estimators.mbe`: MBE1, the Luenberger observer on the first moment (eq. 21).
+- :mod:`~estimators.ekf`: MomentEKF, an extended Kalman filter on moments 1..p (filterpy).
+- :mod:`~estimators.streak`: the image predictor over a horizon, its Jacobian, the CRLB.
+- :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32).
+- :mod:`~estimators.calibration`: the kernel from still frames.
+- :mod:`~estimators.wrappers`: FastStateObservation, the Gymnasium wrapper.
+"""
+
+from .base import Diagnostics, Estimator
+from .ibe import IBE
+from .lifting import Lifted, fast_trajectory, lift
+from .streak import cramer_rao_bound, window_model
+from .wrappers import FastStateObservation
+
+__all__ = [
+    "IBE",
+    "FastStateObservation",
+    "Diagnostics",
+    "Estimator",
+    "Lifted",
+    "cramer_rao_bound",
+    "fast_trajectory",
+    "lift",
+    "window_model",
+]

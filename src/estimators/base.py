@@ -1,0 +1,258 @@
+"""The interface every estimator shares, and input validation.
+
+An estimator runs at the frame rate on arrays, with or without the env::
+
+    est = IBE(plant=Plant.fsm(), timing=Timing(), camera=Camera())   # or IBE.from_env(env)
+    est.reset(x0=guess)                  # a priori x(0,0); None: the estimator's own start-up
+    x_post = est.update(image, inputs)   # frame j and the N physical inputs of period j
+    est.x_prior                          # a priori x(j+1, 0) = As x_post + Bs us(j)
+    est.trajectory()                     # a posteriori x(j, k), k = 0..N
+    est.propagate(inputs_next)           # causal x(j+1, k) from the inputs applied so far
+
+States are axis-major, the layout of the env's ``info["state"]``; inputs are (N, axes).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from blur_env.camera import Camera
+from blur_env.plant import Plant
+from blur_env.timing import Timing
+
+from .lifting import Lifted, fast_trajectory, lift
+
+__all__ = ["Estimator", "Diagnostics"]
+
+
+@dataclass
+class Diagnostics:
+    """What one update did."""
+
+    iterations: int = 0
+    cost: float = float("nan")
+    converged: bool = False
+    seconds: float = 0.0
+    skipped: bool = False
+    reason: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {
+            "iterations": self.iterations,
+            "cost": self.cost,
+            "converged": self.converged,
+            "seconds": self.seconds,
+            "skipped": self.skipped,
+            "reason": self.reason,
+        }
+        d.update(self.extra)
+        return d
+
+
+class Estimator:
+    """Base class: model parts, lifting, state bookkeeping and validation.
+
+    Subclasses implement :meth:`_correct` (the a posteriori x(j, 0) from the a priori one
+    and frame j) and may override :meth:`_start` (a cold start without a prior).
+    """
+
+    def __init__(
+        self,
+        plant: Plant | list | None = None,
+        timing: Timing | None = None,
+        camera: Camera | None = None,
+        axes: int = 1,
+    ):
+        if axes not in (1, 2):
+            raise ValueError(f"axes must be 1 or 2, got {axes!r}")
+        self.axes = int(axes)
+        self.timing = Timing() if timing is None else timing
+        if not isinstance(self.timing, Timing):
+            raise TypeError(f"timing must be a Timing, got {timing!r}")
+        self.camera = Camera() if camera is None else camera
+        if not isinstance(self.camera, Camera):
+            raise TypeError(f"camera must be a Camera, got {camera!r}")
+        if plant is None:
+            plant = Plant.fsm()
+        plants = list(plant) if isinstance(plant, (list, tuple)) else [plant] * self.axes
+        if not all(isinstance(p, Plant) for p in plants):
+            raise TypeError(f"plant must be a Plant or one per axis, got {plant!r}")
+        self.plants = plants
+        self.lifted: Lifted = lift(plants, self.timing, self.axes)
+        self.nx = self.lifted.nx
+        self.x_prior: np.ndarray | None = None
+        self.x_post: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.frame = -1
+        self.diagnostics = Diagnostics()
+        self._last_inputs: np.ndarray | None = None
+
+    @classmethod
+    def from_env(cls, env, **kwargs):
+        """Build from a ``TipTiltMirrorEnv`` (or a wrapper of one): its plant, timing, camera, axes."""
+        base = env.unwrapped
+        return cls(
+            plant=list(base.plants), timing=base.timing, camera=base.camera, axes=base.axes,
+            **kwargs,
+        )
+
+    # state ---------------------------------------------------------------------------------
+    def reset(self, x0=None, P0=None) -> None:
+        """Set the a priori x(0, 0) (None: the estimator's start-up decides) and covariance."""
+        self.x_prior = None if x0 is None else self._state("x0", x0)
+        self.x_post = None
+        self.P = None if P0 is None else self._cov("P0", P0)
+        self.frame = -1
+        self.diagnostics = Diagnostics()
+        self._last_inputs = None
+
+    def update(self, image, inputs) -> np.ndarray:
+        """Use frame j; return the a posteriori x(j, 0) and keep the a priori x(j+1, 0)."""
+        Y = self._image(image)
+        us = self._inputs(inputs)
+        t0 = time.perf_counter()
+        signal = self._has_spot(Y)
+        if self.x_prior is None:
+            self.x_prior = self._start(Y, us) if signal else np.zeros(self.nx)
+        if signal:
+            x_post, diag = self._correct(Y, us)
+        else:
+            x_post, diag = self.x_prior.copy(), Diagnostics(skipped=True, reason="no spot in frame")
+            self._skip(us)
+        if not np.all(np.isfinite(x_post)):  # never let a failed solve poison the state
+            x_post = self.x_prior.copy()
+            diag.converged = False
+            diag.reason = (diag.reason + "; " if diag.reason else "") + "non-finite estimate"
+        diag.seconds = time.perf_counter() - t0
+        self.x_post = x_post
+        self.x_prior = self.lifted.next_start(x_post, us)
+        self._after(us)
+        self._last_inputs = us
+        self.frame += 1
+        self.diagnostics = diag
+        return x_post.copy()
+
+    def commit_inputs(self, inputs) -> np.ndarray:
+        """Replace the inputs of the last updated period by the complete ones; returns x(j+1, 0).
+
+        A frame can arrive before its period ends (``Ne + readout < N``): a causal user
+        updates with the inputs known so far (zeros after them) and commits the full N once
+        the period is over. Only the a priori state moves: the correction used the exposed
+        inputs, which were all known.
+        """
+        if self.x_post is None:
+            raise RuntimeError("commit_inputs() needs an update() first")
+        us = self._inputs(inputs)
+        self._last_inputs = us
+        self.x_prior = self.lifted.next_start(self.x_post, us)
+        self._commit(us)
+        return self.x_prior.copy()
+
+    def predict(self, inputs) -> np.ndarray:
+        """Propagate the a priori x(j+1, 0) without a frame (a frame missed): returns it anew."""
+        us = self._inputs(inputs)
+        if self.x_prior is None:
+            raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
+        self.x_post = None
+        self.x_prior = self.lifted.next_start(self.x_prior, us)
+        self._skip(us)
+        self._after(us)
+        self.frame += 1
+        return self.x_prior.copy()
+
+    def trajectory(self) -> np.ndarray:
+        """A posteriori fast-rate states x(j, k), k = 0..N, of the last updated period: (N+1, nx)."""
+        if self.x_post is None or self._last_inputs is None:
+            raise RuntimeError("trajectory() needs an update() first")
+        return fast_trajectory(self.lifted, self.x_post, self._last_inputs)
+
+    def propagate(self, inputs) -> np.ndarray:
+        """Causal estimate x(j+1, k) from the a priori x(j+1, 0) and the k inputs applied since."""
+        if self.x_prior is None:
+            raise RuntimeError("propagate() needs a prior: call reset(x0=...) or update() first")
+        u = np.asarray(inputs, dtype=float).reshape(-1, self.axes)
+        if not np.all(np.isfinite(u)):
+            raise ValueError("inputs must be finite")
+        return fast_trajectory(self.lifted, self.x_prior, u)[-1]
+
+    # subclass hooks --------------------------------------------------------------------------
+    def _start(self, Y: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """A priori x(0, 0) without a prior: the rest state unless a subclass knows better."""
+        return np.zeros(self.nx)
+
+    def _correct(self, Y: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+        raise NotImplementedError
+
+    def _skip(self, us: np.ndarray) -> None:
+        """A frame brought no information (covariance-carrying estimators propagate P here)."""
+
+    def _after(self, us: np.ndarray) -> None:
+        """After every update (covariance propagation, horizon bookkeeping)."""
+
+    def _commit(self, us: np.ndarray) -> None:
+        """The last period's inputs were completed (see :meth:`commit_inputs`)."""
+
+    # model helpers ---------------------------------------------------------------------------
+    def signal(self, Y: np.ndarray) -> np.ndarray:
+        """Background-subtracted frame, NaN pixels set to zero (the spot's light)."""
+        S = Y - self.camera.background
+        return np.where(np.isfinite(S), S, 0.0)
+
+    def noise_std(self) -> float:
+        """Per-pixel noise standard deviation at the background level (counts)."""
+        cam = self.camera
+        var = cam.read_noise**2 + (cam.background / cam.gain if cam.gain else 0.0)
+        if cam.bits is not None:
+            var += 1.0 / 12.0
+        return float(np.sqrt(max(var, 1e-12)))
+
+    def _has_spot(self, Y: np.ndarray) -> bool:
+        """Whether the frame holds a spot: its brightest pixels stand out of the noise."""
+        S = self.signal(Y)
+        sigma = self.noise_std()
+        # a spot at rest peaks at a Ne Tf; a streak spreads it, but never below one step's worth
+        one_step = self.camera.kernel.peak * self.timing.tf
+        threshold = max(6.0 * sigma, 0.5 * one_step)
+        return bool(np.max(S) > threshold)
+
+    # validation ------------------------------------------------------------------------------
+    def _image(self, image) -> np.ndarray:
+        Y = np.asarray(image)
+        if Y.dtype.kind not in "fiu" or Y.dtype == bool:
+            raise TypeError(f"image must be a real numeric array, got dtype {Y.dtype}")
+        if Y.shape != self.camera.shape:
+            raise ValueError(f"image must have shape {self.camera.shape}, got {Y.shape}")
+        return Y.astype(float)
+
+    def _inputs(self, inputs) -> np.ndarray:
+        u = np.asarray(inputs, dtype=float)
+        N = self.timing.frame_steps
+        if u.ndim == 1 and self.axes == 1:
+            u = u[:, None]
+        if u.shape != (N, self.axes):
+            raise ValueError(
+                f"inputs must have shape (N, axes) = ({N}, {self.axes}) for one frame period, "
+                f"got {u.shape}"
+            )
+        if not np.all(np.isfinite(u)):
+            raise ValueError("inputs must be finite (got NaN or inf)")
+        return u
+
+    def _state(self, name: str, x) -> np.ndarray:
+        v = np.asarray(x, dtype=float).reshape(-1)
+        if v.shape != (self.nx,):
+            raise ValueError(f"{name} must have shape ({self.nx},), got {np.shape(x)}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be finite, got {v.tolist()}")
+        return v
+
+    def _cov(self, name: str, P) -> np.ndarray:
+        M = np.asarray(P, dtype=float)
+        if M.shape != (self.nx, self.nx) or not np.all(np.isfinite(M)):
+            raise ValueError(f"{name} must be a finite ({self.nx}, {self.nx}) matrix, got {M.shape}")
+        return M

@@ -1,0 +1,352 @@
+"""Image-blur-based estimator (IBE, eq. 32): fit the whole predicted streak to the frame.
+
+::
+
+    theta_opt = argmin_theta  sum_m || W_m^(1/2) (Y_m - C_hat_m(theta) - Phi_b c) ||^2
+
+over the last ``horizon`` frames (the moving-horizon IBE that the paper names as
+future work; ``horizon=1`` is the paper's single-frame IBE), ``theta = x(j-K+1, 0)``.
+Gauss-Newton with a backtracking line search (Sec. IX-A), analytic Jacobian through
+the renderer, warm start from the prior. Options:
+
+- ``weighting="poisson"``: weights ``1 / (read_noise^2 + C_hat / gain)`` for shot noise;
+- ``loss="huber"``: a robust loss (iteratively reweighted), threshold in noise sigmas;
+- ``background_degree=d``: a smooth additive background ``Phi_b c`` (Legendre polynomials
+  up to degree d over the sensor), solved jointly, for stray light over the streak.
+
+Saturated pixels (at the ADC's full scale) and NaN pixels are left out of the cost.
+A cold start (no prior) scores candidate states by the streak's path moments, refines
+the best few with Gauss-Newton and keeps them as hypotheses until the next frame's
+dynamics choose one (a single frame cannot tell a path from the same path reversed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.polynomial import legendre
+
+from blur_env.camera import Camera
+from blur_env.plant import Plant
+from blur_env.timing import Timing
+
+from .base import Diagnostics, Estimator
+from .streak import window_model
+
+__all__ = ["IBE"]
+
+
+class IBE(Estimator):
+    """Image-blur-based estimator.
+
+    Args:
+        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        horizon: K >= 1 frames in the cost (default 2).
+        weighting: ``"uniform"`` (read-noise ML) or ``"poisson"`` (shot noise).
+        loss: ``"l2"`` or ``"huber"``; ``huber_delta`` in noise standard deviations.
+        background_degree: None, or the degree of the background polynomial.
+        max_iter: Gauss-Newton iterations per update; ``xtol``: relative step to stop.
+        hypotheses: start-up hypotheses kept for the second frame.
+        candidates: states scored in a cold start.
+    """
+
+    def __init__(
+        self,
+        plant: Plant | list | None = None,
+        timing: Timing | None = None,
+        camera: Camera | None = None,
+        axes: int = 1,
+        *,
+        horizon: int = 2,
+        weighting: str = "uniform",
+        loss: str = "l2",
+        huber_delta: float = 3.0,
+        background_degree: int | None = None,
+        max_iter: int = 30,
+        xtol: float = 1e-12,
+        hypotheses: int = 4,
+        candidates: int = 3000,
+    ):
+        super().__init__(plant, timing, camera, axes)
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if weighting not in ("uniform", "poisson"):
+            raise ValueError(f"weighting must be 'uniform' or 'poisson', got {weighting!r}")
+        if weighting == "poisson" and not self.camera.gain:
+            raise ValueError("weighting='poisson' needs a camera with gain (shot noise)")
+        if loss not in ("l2", "huber"):
+            raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
+        if not (np.isfinite(huber_delta) and huber_delta > 0):
+            raise ValueError(f"huber_delta must be > 0, got {huber_delta!r}")
+        if background_degree is not None and (
+            not isinstance(background_degree, int) or background_degree < 0
+        ):
+            raise ValueError(f"background_degree must be None or >= 0, got {background_degree!r}")
+        if not isinstance(max_iter, int) or max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        self.horizon = horizon
+        self.weighting = weighting
+        self.loss = loss
+        self.huber_delta = float(huber_delta)
+        self.background_degree = background_degree
+        self.max_iter = max_iter
+        self.xtol = float(xtol)
+        self.n_hypotheses = int(hypotheses)
+        self.n_candidates = int(candidates)
+        self._basis = None if background_degree is None else _background_basis(
+            self.camera.shape, background_degree
+        )
+        self.reset()
+
+    def reset(self, x0=None, P0=None) -> None:
+        super().reset(x0, P0)
+        self._frames: list[np.ndarray] = []
+        self._window_inputs: list[np.ndarray] = []
+        self._theta: np.ndarray | None = None  # estimate of the window's first frame start
+        self._hyps: list[np.ndarray] = []
+        self._c: np.ndarray | None = None
+
+    # the solve -----------------------------------------------------------------------------
+    def _correct(self, Y, us):
+        self._frames.append(Y)
+        self._window_inputs.append(us)
+        horizon = max(self.horizon, 2) if self._hyps else self.horizon
+        while len(self._frames) > horizon:
+            # slide: the new first frame starts where the old one's estimate propagates to
+            self._theta = self.lifted.next_start(self._theta, self._window_inputs[0])
+            self._frames.pop(0)
+            self._window_inputs.pop(0)
+        if self._theta is None:
+            self._theta = self.x_prior.copy()
+        frames = np.stack(self._frames)
+        inputs = np.stack(self._window_inputs)
+        starts = self._hyps if self._hyps else [self._theta]
+        results = [self._solve(frames, inputs, t0, self._c) for t0 in starts]
+        results.sort(key=lambda res: res[2].cost)
+        theta, c, diag = results[0]
+        # start-up: one frame cannot tell a path from its reversal; the next frame decides
+        self._hyps = [res[0] for res in results] if self._hyps and len(frames) == 1 else []
+        self._theta, self._c = theta, c
+        diag.extra["horizon"] = len(self._frames)
+        diag.extra["hypotheses"] = len(starts)
+        x = theta
+        for m in range(len(self._frames) - 1):
+            x = self.lifted.next_start(x, inputs[m])
+        return x, diag
+
+    def _skip(self, us) -> None:
+        # a frame without a spot breaks the window: it restarts at the propagated prior
+        self._frames, self._window_inputs, self._theta, self._hyps = [], [], None, []
+
+    def _commit(self, us) -> None:
+        if self._window_inputs:
+            self._window_inputs[-1] = us
+
+    def _valid(self, frames: np.ndarray) -> np.ndarray:
+        ok = np.isfinite(frames)
+        if self.camera.bits is not None:
+            ok &= frames < self.camera.saturation
+        return ok
+
+    def _solve(self, frames, inputs, theta0, c0):
+        """Gauss-Newton with backtracking over the window; returns (theta, c, Diagnostics)."""
+        valid = self._valid(frames)
+        Y = np.where(valid, frames, 0.0)
+        nb = 0 if self._basis is None else self._basis.shape[0]
+        theta = np.asarray(theta0, dtype=float).copy()
+        c = np.zeros(nb) if (c0 is None or nb == 0) else c0.copy()
+        sigma = self.noise_std()
+
+        def residual_and_model(th, cc, jac):
+            out = window_model(self.lifted, self.camera, th, inputs, jacobian=jac)
+            pred, J = out if jac else (out, None)
+            if nb:
+                pred = pred + np.tensordot(cc, self._basis, axes=1)[None]
+            return np.where(valid, Y - pred, 0.0), pred, J
+
+        def weights(r, pred):
+            if self.weighting == "poisson":
+                var = self.camera.read_noise**2 + np.maximum(pred, 0.0) / self.camera.gain + 1.0 / 12
+                w = 1.0 / var
+            else:
+                w = np.full(r.shape, 1.0 / sigma**2)
+            if self.loss == "huber":
+                z = np.abs(r) * np.sqrt(w)
+                w = w * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
+            return np.where(valid, w, 0.0)
+
+        def cost_of(r, w):
+            if self.loss == "huber":
+                z = np.abs(r) * np.sqrt(np.where(valid, w, 0.0))
+                d = self.huber_delta
+                return float(np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d)))
+            return float(0.5 * np.sum(w * r * r))
+
+        r, pred, J = residual_and_model(theta, c, True)
+        w = weights(r, pred)
+        cost = cost_of(r, w)
+        converged = False
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            sw = np.sqrt(w).reshape(-1)
+            Jx = np.moveaxis(J, 1, -1).reshape(-1, self.nx)
+            A = Jx if not nb else np.hstack([Jx, np.tile(self._basis.reshape(nb, -1).T, (len(Y), 1))])
+            A = A * sw[:, None]
+            b = r.reshape(-1) * sw
+            # column scaling: states differ by orders of magnitude in their image effect
+            scale = np.linalg.norm(A, axis=0)
+            scale[scale == 0] = 1.0
+            step, *_ = np.linalg.lstsq(A / scale, b, rcond=None)
+            step /= scale
+            alpha = 1.0
+            accepted = False
+            for _ in range(12):
+                th_new = theta + alpha * step[: self.nx]
+                c_new = c + alpha * step[self.nx :]
+                r_new, pred_new, _ = residual_and_model(th_new, c_new, False)
+                w_new = weights(r_new, pred_new) if self.loss == "huber" or self.weighting == "poisson" else w
+                cost_new = cost_of(r_new, w_new)
+                if cost_new <= cost:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                converged = True  # no descent direction left: a (local) minimum
+                break
+            small = np.linalg.norm(alpha * step[: self.nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
+            flat = cost - cost_new <= 1e-15 * max(cost, 1e-300)
+            theta, c = th_new, c_new
+            cost = cost_new
+            if small or flat or cost == 0.0:
+                converged = True
+                break
+            r, pred, J = residual_and_model(theta, c, True)
+            w = weights(r, pred)
+        diag = Diagnostics(iterations=it, cost=cost, converged=converged)
+        if nb:
+            diag.extra["background"] = c.copy()
+        return theta, c, diag
+
+    # cold start ----------------------------------------------------------------------------
+    def _start(self, Y, us):
+        """Candidates from path moments, refined on the frame; hypotheses kept for frame 1."""
+        S = self.signal(Y)
+        per_axis = []
+        for a in range(self.axes):
+            profile = S.sum(axis=0) if a == 0 else S.sum(axis=1)
+            per_axis.append(self._axis_candidates(a, profile, us))
+        # joint candidates: every combination of the axes' few best
+        if self.axes == 1:
+            joint = [c for c in per_axis[0]]
+        else:
+            n = self.lifted.n
+            joint = []
+            for ca in per_axis[0][:3]:
+                for cb in per_axis[1][:3]:
+                    x = ca.copy()
+                    x[n:] = cb[n:]
+                    joint.append(x)
+        frames = Y[None]
+        inputs = us[None]
+        refined = []
+        for x in joint:
+            theta, _, diag = self._solve(frames, inputs, x, None)
+            if self._on_sensor(theta, us):
+                refined.append((diag.cost, theta))
+        if not refined:
+            refined = [(np.inf, joint[0])]
+        refined.sort(key=lambda t: t[0])
+        keep: list[np.ndarray] = []
+        for _, th in refined:
+            if all(np.linalg.norm(th - k) > 1e-6 * (np.linalg.norm(k) + 1e-12) for k in keep):
+                keep.append(th)
+            if len(keep) >= self.n_hypotheses:
+                break
+        self._hyps = keep if len(keep) > 1 else []
+        return keep[0]
+
+    def _on_sensor(self, theta, us) -> bool:
+        y = self.lifted.exposure_outputs(theta, us)
+        return bool(np.all(self.camera.on_sensor(y)))
+
+    def _axis_candidates(self, a: int, profile: np.ndarray, us) -> list[np.ndarray]:
+        """States of axis ``a`` whose exposure path matches the profile's moments (best first)."""
+        L = self.lifted
+        n = L.n
+        sl = slice(a * n, (a + 1) * n)
+        O = L.O[a][:, sl]  # (Ne, n)
+        c = np.einsum("im,m->i", L.G[a], np.swapaxes(us, 0, 1).reshape(-1))  # input part of y
+        eta0 = self.camera.kernel.center[a]
+        coords = np.arange(profile.size, dtype=float) - eta0
+        # keep the pixels near the light: noise far out swamps the higher moments
+        sigma_k = float(self.camera.kernel.std[a])
+        thresh = 5.0 * self.noise_std() * np.sqrt(profile.size / max(profile.size, 1))
+        bright = profile > max(thresh, 0.05 * profile.max())
+        if not bright.any():
+            bright = profile >= profile.max()
+        idx = np.flatnonzero(bright)
+        lo, hi = idx.min() - 4 * sigma_k, idx.max() + 4 * sigma_k
+        wprof = np.where((coords + eta0 >= lo) & (coords + eta0 <= hi), np.maximum(profile, 0), 0.0)
+        total = wprof.sum()
+        mC = np.array([np.sum(wprof * coords**p) / total for p in range(5)])
+        var_k = sigma_k**2 + (1.0 / 12.0 if self.camera.mode == "integrated" else 0.0)
+        kc = [1.0, 0.0, var_k, 0.0, 3.0 * var_k**2]  # central moments of the 1-D kernel
+        # invert eq. 14 (1-D): m^d_p = m^C_p - sum_{r<p} C(p, r) k_{p-r} m^d_r
+        from math import comb
+
+        md = np.zeros(5)
+        md[0] = 1.0
+        for p in range(1, 5):
+            md[p] = mC[p] - sum(comb(p, r) * kc[p - r] * md[r] for r in range(p))
+        mean = md[1]
+        var = max(md[2] - mean**2, 0.0)
+        # candidates: x with the right mean path (one linear constraint), spread by a path metric
+        gram = O.T @ O / len(O)
+        Rm = np.linalg.cholesky(gram + 1e-12 * np.trace(gram) * np.eye(n))
+        rng = np.random.default_rng(12345)  # a fixed design of candidates, not a random draw
+        z = rng.normal(size=(self.n_candidates, n))
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+        radius = np.sqrt(var + mean**2) * np.sqrt(rng.uniform(0.0, 4.0, size=(self.n_candidates, 1)))
+        X = np.linalg.solve(Rm, (z * radius).T).T
+        cs = O.mean(axis=0)
+        X += np.outer((mean - c.mean() - X @ cs) / (cs @ cs), cs)
+        paths = X @ O.T + c  # (M, Ne)
+        mu = paths.mean(axis=1, keepdims=True)
+        d = paths - mu
+        s2 = (d**2).mean(axis=1)
+        obs_c = [var, md[3] - 3 * mean * md[2] + 2 * mean**3,
+                 md[4] - 4 * mean * md[3] + 6 * mean**2 * md[2] - 3 * mean**4]
+        scale = max(var, sigma_k**2)
+        score = ((s2 - obs_c[0]) / scale) ** 2
+        score += (((d**3).mean(axis=1) - obs_c[1]) / scale**1.5) ** 2
+        score += (((d**4).mean(axis=1) - obs_c[2]) / scale**2) ** 2
+        order = np.argsort(score)
+        picked: list[np.ndarray] = []
+        min_sep = 0.05 * np.sqrt(scale)
+        for i in order:
+            yi = paths[i]
+            if all(np.sqrt(np.mean((yi - (p @ O.T + c)) ** 2)) > min_sep for p in picked):
+                picked.append(X[i])
+            if len(picked) >= 6:
+                break
+        out = []
+        for p in picked:
+            x = np.zeros(self.nx)
+            x[sl] = p
+            out.append(x)
+        return out
+
+
+def _background_basis(shape: tuple[int, int], degree: int) -> np.ndarray:
+    """Legendre polynomials over the sensor up to total ``degree``: (nb, H, W)."""
+    H, W = shape
+    u = np.linspace(-1.0, 1.0, W)
+    v = np.linspace(-1.0, 1.0, H) if H > 1 else np.zeros(1)
+    basis = []
+    for dx in range(degree + 1):
+        for dy in range(degree + 1 - dx):
+            if H == 1 and dy > 0:
+                continue
+            px = legendre.legval(u, [0] * dx + [1])
+            py = legendre.legval(v, [0] * dy + [1])
+            basis.append(np.outer(py, px))
+    return np.stack(basis)

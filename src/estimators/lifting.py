@@ -1,0 +1,138 @@
+"""Multi-rate lifting, eq. 7-9 and 23-24, for the axis-major state of one or two axes.
+
+With ``x = x(j, 0)`` the state at the start of frame period ``j`` and ``us`` its ``N``
+inputs per axis (shape (N, axes))::
+
+    x(j, k)    = A^k x + sum_{m<k} A^(k-1-m) B u(m)                 (eq. 7,  As,k Bs,k)
+    x(j+1, 0)  = As x + Bs vec(us),   As = A^N                      (S.S.)
+    y(j, i)    = O[i] x + G[i] vec(us)     i < Ne, exposed outputs
+    m1(j)      = Psi1 + Cs x + Ds vec(us),  Cs = mean_i O[i], Ds = mean_i G[i]   (eq. 23-24)
+
+``vec(us)`` stacks the inputs axis-major (all N inputs of axis 0, then axis 1). The
+read-out delay does not enter: it only decides when a frame can be used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import block_diag
+
+from blur_env.plant import DiscretePlant, Plant, discretize
+from blur_env.timing import Timing
+
+__all__ = ["Lifted", "lift", "fast_trajectory"]
+
+
+@dataclass(frozen=True)
+class Lifted:
+    """Lifted matrices of the axis-major system (block diagonal over axes).
+
+    Attributes:
+        A, B, C, D: the fast block-diagonal model, (nx, nx), (nx, axes), (axes, nx), (axes,).
+        As: (nx, nx) = A^N.
+        Bs: (nx, axes*N) input-to-next-frame-start map.
+        O: (axes, Ne, nx) exposed outputs from x(j,0): O[a, i] = C_a A_a^i in axis a's block.
+        G: (axes, Ne, axes*N) exposed outputs from the inputs (lower-triangular Toeplitz, D on
+           the diagonal).
+        Cs: (axes, nx) = mean over the exposure of O; Ds: (axes, axes*N) likewise of G.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    As: np.ndarray
+    Bs: np.ndarray
+    O: np.ndarray
+    G: np.ndarray
+    Cs: np.ndarray
+    Ds: np.ndarray
+    timing: Timing
+    axes: int
+    n: int
+
+    @property
+    def nx(self) -> int:
+        return self.axes * self.n
+
+    def next_start(self, x, inputs) -> np.ndarray:
+        """x(j+1, 0) = As x + Bs vec(us); ``x`` (..., nx), ``inputs`` (..., N, axes)."""
+        return x @ self.As.T + vec_inputs(inputs) @ self.Bs.T
+
+    def exposure_outputs(self, x, inputs) -> np.ndarray:
+        """y(j, i) for i < Ne, shape (..., Ne, axes)."""
+        v = vec_inputs(inputs)
+        y = np.einsum("ain,...n->...ia", self.O, x) + np.einsum("aim,...m->...ia", self.G, v)
+        return y
+
+
+def vec_inputs(inputs) -> np.ndarray:
+    """(..., N, axes) -> (..., axes*N), axis-major."""
+    u = np.asarray(inputs, dtype=float)
+    return np.swapaxes(u, -1, -2).reshape(u.shape[:-2] + (-1,))
+
+
+def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) -> Lifted:
+    """Lift continuous or discrete plants (one, or one per axis) over ``timing``."""
+    if not isinstance(plants, (list, tuple)):
+        plants = [plants] * axes
+    if len(plants) != axes:
+        raise ValueError(f"plants: got {len(plants)} for axes={axes}")
+    disc = [p if isinstance(p, DiscretePlant) else discretize(p, timing.tf) for p in plants]
+    n = disc[0].n
+    if any(d.n != n for d in disc):
+        raise ValueError(f"plants: every axis needs the same order, got {[d.n for d in disc]}")
+    N, Ne = timing.frame_steps, timing.exposure_steps
+    nx = axes * n
+    O = np.zeros((axes, Ne, nx))
+    G = np.zeros((axes, Ne, axes * N))
+    As_blocks, Bs_blocks = [], []
+    for a, d in enumerate(disc):
+        # powers A^k for k = 0..N, C A^k and the impulse response h(k) = C A^(k-1) B
+        Ak = np.empty((N + 1, n, n))
+        Ak[0] = np.eye(n)
+        for k in range(N):
+            Ak[k + 1] = d.A @ Ak[k]
+        CA = np.einsum("j,kji->ki", d.C[0], Ak[:Ne])
+        O[a, :, a * n : (a + 1) * n] = CA
+        h = np.concatenate([[d.D[0, 0]], np.einsum("j,kji,i->k", d.C[0], Ak[: Ne - 1], d.B[:, 0])])
+        # G[i, m] = h(i - m) for m <= i (h(0) = D): a Toeplitz block
+        i_idx = np.arange(Ne)[:, None]
+        m_idx = np.arange(N)[None, :]
+        lag = i_idx - m_idx
+        block = np.where(lag >= 0, h[np.clip(lag, 0, Ne - 1)], 0.0)
+        G[a, :, a * N : (a + 1) * N] = block
+        As_blocks.append(Ak[N])
+        # Bs = [A^(N-1) B ... B]
+        Bs_blocks.append(np.einsum("kij,j->ik", Ak[N - 1 :: -1], d.B[:, 0]))
+    As = block_diag(*As_blocks)
+    Bs = block_diag(*Bs_blocks)
+    out = Lifted(
+        A=block_diag(*[d.A for d in disc]),
+        B=block_diag(*[d.B for d in disc]),
+        C=block_diag(*[d.C for d in disc]),
+        D=np.array([d.D[0, 0] for d in disc]),
+        As=As,
+        Bs=Bs,
+        O=O,
+        G=G,
+        Cs=O.mean(axis=1),
+        Ds=G.mean(axis=1),
+        timing=timing,
+        axes=axes,
+        n=n,
+    )
+    return out
+
+
+def fast_trajectory(lifted: Lifted, x0, inputs) -> np.ndarray:
+    """x(j, k) for k = 0..len(inputs): (K+1, nx), by the fast recursion (causal propagation)."""
+    u = np.asarray(inputs, dtype=float).reshape(-1, lifted.axes)
+    x = np.empty((len(u) + 1, lifted.nx))
+    x[0] = x0
+    # a short recursion over at most N steps of an nx-state: lifting it costs more than it saves
+    for k in range(len(u)):
+        x[k + 1] = lifted.A @ x[k] + lifted.B @ u[k]
+    return x

@@ -1,0 +1,87 @@
+"""The image predictor C_hat (eq. 11) over a horizon of frames, with its Jacobian, and the CRLB.
+
+For a window of K frames starting at ``theta = x(j0, 0)``::
+
+    x(j0 + m, 0) = Phi_m theta + psi_m           Phi_m = As^m, psi_m from the inputs
+    y(j0 + m, i) = O[i] x(j0 + m, 0) + G[i] vec(us(j0 + m))
+    C_hat_m      = background + Tf sum_i Psi(eta - eta0 - y(j0 + m, i))           (eq. 10)
+
+``window_model`` returns C_hat (K, H, W) and d C_hat / d theta (K, nx, H, W), rendered in
+one batched call. With Gaussian read noise only, the least-squares IBE is the maximum
+likelihood estimator and ``cramer_rao_bound`` is its covariance bound.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from blur_env.camera import Camera
+from blur_env.render import render
+
+from .lifting import Lifted, vec_inputs
+
+__all__ = ["window_model", "window_states", "cramer_rao_bound"]
+
+
+def window_states(lifted: Lifted, theta, inputs) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-start states x(j0+m, 0) (K, nx) and their sensitivities Phi_m (K, nx, nx).
+
+    ``inputs`` (K, N, axes): the inputs of each frame period in the window.
+    """
+    K = len(inputs)
+    x = np.empty((K, lifted.nx))
+    Phi = np.empty((K, lifted.nx, lifted.nx))
+    x[0] = theta
+    Phi[0] = np.eye(lifted.nx)
+    for m in range(1, K):  # K is the (small) horizon, not steps or pixels
+        x[m] = lifted.next_start(x[m - 1], inputs[m - 1])
+        Phi[m] = lifted.As @ Phi[m - 1]
+    return x, Phi
+
+
+def window_model(
+    lifted: Lifted, camera: Camera, theta, inputs, *, jacobian: bool = True, tol: float = 1e-9
+):
+    """Predicted frames (K, H, W) of the window starting at ``theta``, and d/d theta (K, nx, H, W)."""
+    inputs = np.asarray(inputs, dtype=float)
+    x, Phi = window_states(lifted, theta, inputs)
+    v = vec_inputs(inputs)  # (K, axes*N)
+    y = np.einsum("ain,kn->kia", lifted.O, x) + np.einsum("aim,km->kia", lifted.G, v)
+    pos = camera.positions(y)  # (K, Ne, 2)
+    bg = camera.background
+    if not jacobian:
+        return render(pos, camera.kernel, camera.shape, lifted.timing.tf, mode=camera.mode, tol=tol) + bg
+    # d pos / d theta: (K, Ne, 2, nx); the second coordinate moves only with two axes
+    T = np.zeros(pos.shape + (lifted.nx,))
+    dy = np.einsum("ain,knp->kiap", lifted.O, Phi)
+    T[..., : lifted.axes, :] = dy
+    img, J = render(
+        pos, camera.kernel, camera.shape, lifted.timing.tf, tangents=T, mode=camera.mode, tol=tol
+    )
+    return img + bg, J
+
+
+def cramer_rao_bound(
+    lifted: Lifted, camera: Camera, theta, inputs, noise_std: float | None = None
+) -> np.ndarray:
+    """Cramer-Rao bound (nx, nx) of x(j0, 0) from the K frames of ``inputs`` (K, N, axes).
+
+    ``inv(J^T R^-1 J)`` with J the stacked image Jacobian and R the per-pixel noise variance:
+    ``noise_std^2`` (Gaussian read noise only), or by default the camera's read noise plus
+    the shot noise of the predicted image (``E / gain``).
+    """
+    inputs = np.asarray(inputs, dtype=float)
+    if inputs.ndim == 2:
+        inputs = inputs[None]
+    img, J = window_model(lifted, camera, theta, inputs)
+    if noise_std is not None:
+        var = np.full(img.shape, float(noise_std) ** 2)
+    else:
+        var = np.full(img.shape, camera.read_noise**2)
+        if camera.gain:
+            var = var + np.maximum(img, 0.0) / camera.gain
+    if np.any(var <= 0):
+        raise ValueError("cramer_rao_bound needs a positive noise variance (noise_std or camera)")
+    Jf = np.moveaxis(J, 1, -1).reshape(-1, lifted.nx)
+    F = Jf.T @ (Jf / var.reshape(-1, 1))
+    return np.linalg.inv(F)
