@@ -12,6 +12,7 @@
 """
 
 from .base import Diagnostics, Estimator
+from .calibration import calibrate_kernel
 from .ibe import IBE
 from .lifting import Lifted, fast_trajectory, lift
 from .streak import cramer_rao_bound, window_model
@@ -23,6 +24,7 @@ __all__ = [
     "Diagnostics",
     "Estimator",
     "Lifted",
+    "calibrate_kernel",
     "cramer_rao_bound",
     "fast_trajectory",
     "lift",

@@ -34,7 +34,7 @@ class Diagnostics:
     """What one update did."""
 
     iterations: int = 0
-    cost: float = float("nan")
+    cost: float | None = None  # None before any update
     converged: bool = False
     seconds: float = 0.0
     skipped: bool = False

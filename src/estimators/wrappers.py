@@ -23,7 +23,9 @@ class FastStateObservation(gym.Wrapper):
 
     Observation: ``Box(-inf, inf, (axes * n,), float32)``, the layout of ``info["state"]``.
     ``info`` keeps the env's keys and adds ``"estimator"`` (the last update's diagnostics)
-    and ``"estimate_frame"`` (the last frame used, -1 before one).
+    and ``"estimate_frame"`` (the last frame used, -1 before one); the update's wall time
+    is left out of ``info`` (it would break determinism) and kept in
+    ``wrapper.estimator.diagnostics``.
     ``reset(options={"estimate": x0})`` sets the initial guess of x(0) (default: the
     prior mean, zero); without it the estimator's own start-up (``reset(x0=None)``) runs
     on the first frame.
@@ -130,6 +132,8 @@ class FastStateObservation(gym.Wrapper):
 
     def _info(self, info: dict) -> dict:
         out = dict(info)
-        out["estimator"] = self.estimator.diagnostics.as_dict()
+        diag = self.estimator.diagnostics.as_dict()
+        diag.pop("seconds")  # wall time would make info non-deterministic; see .estimator
+        out["estimator"] = diag
         out["estimate_frame"] = self.estimator.frame
         return out

@@ -1,0 +1,319 @@
+"""Higher-moment based estimator MBEp (paper Sec. V-C): an extended Kalman filter on moments.
+
+State ``x(j, 0)`` at the frame rate, transition ``x(j+1, 0) = As x(j, 0) + Bs vec(us(j))``
+(filterpy's ``F = As``, ``B = Bs``). Measurement: the image moments of orders 1..p of the
+background-subtracted frame (eq. 12; one axis ``m_1..m_p``, two axes every ``m_pq`` with
+``1 <= p + q <= order``, in the order of :func:`blur_env.moments.moment_orders`).
+``order=2`` is the paper's MBE2.
+
+Prediction, eq. 13-14 and 20, with the exposed outputs ``y(j, i) = O[i] x + G[i] vec(us)``::
+
+    h_pq(x) = sum_r sum_s C(p, r) C(q, s) mPsi_{p-r, q-s} mdelta_rs(x)
+    mdelta_rs(x) = 1/Ne sum_i yu(j, i)^r yv(j, i)^s
+
+and its analytic Jacobian (eq. 39-41 combined with eq. 14)::
+
+    d mdelta_rs / dx = 1/Ne sum_i (r yu^(r-1) yv^s O[0, i] + s yu^r yv^(s-1) O[1, i])
+
+Conditioning: moments of order p about the pixel origin are ~eta^p (800^2 ~ 6e5 for the
+paper's sensor). Every moment here is taken about the kernel centre ``eta0``
+(coordinates ``eta - eta0``), so that ``mPsi`` are the kernel's central moments (eq. 15
+shifted) and ``h`` tracks the path itself; internally the filter further divides moment
+``pq`` by ``lx^p ly^q`` (per-axis length scales, the prior spread of the spot) so that the
+innovation covariance ``S`` that filterpy inverts is well conditioned. ``measure``, ``h``,
+``jacobian``, ``R`` and the diagnostics are in pixel units about ``eta0``.
+
+Measurement noise (default ``R=None``): per-pixel noise variance
+``sigma_pix^2 = read_noise^2 + E / gain (+ 1/12 with an ADC)`` with ``E`` the expected
+frame (background and stray light included) rendered at the a priori state, plus a tiny
+floor ``(1e-6 a Tf)^2`` that keeps ``S`` invertible for a noiseless camera. A moment is a
+ratio ``m = sum w S / sum S``; to first order ``dm = sum (w - m) dS / sum S``, so::
+
+    R_ab = sum_eta (w_a - m_a)(w_b - m_b) sigma_pix^2 / (sum S)^2
+
+(the full covariance, ``w_a = (eta_x - eta_x0)^p (eta_y - eta_y0)^q``, ``m_a`` the moments
+of the predicted frame). Stray light biases the moments; it is not part of ``R`` (the
+paper's point: moment estimators degrade under stray light).
+
+Defaults of the covariances (``P0=None``, ``Q=None``), per axis: ``W = Bs_a Bs_a^T``, the
+state covariance one frame period of unit white input produces, scaled so that the output
+spread over the exposure ``sqrt(mean_i O_i W O_i^T)`` is a third of the room the spot has
+(distance from ``eta0`` to the nearest sensor edge less 3 kernel sigmas, at least one
+sigma); ``P0`` is that matrix (plus 1e-9 of its largest eigenvalue on the diagonal), and
+``Q = 1e-4 P0`` (one percent of the prior standard deviation per frame: keeps the gain
+alive against unmodelled disturbances without making a noiseless filter lazy).
+"""
+
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from blur_env.kernel import gaussian_central_moment
+from blur_env.moments import moment_orders
+
+from .base import Diagnostics, Estimator
+from .lifting import vec_inputs
+
+__all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
+
+#: Default process noise as a fraction of the default (or given) P0.
+DEFAULT_Q_FRACTION = 1e-4
+#: Per-pixel noise floor in the default R, relative to one fast step's peak ``a Tf``.
+R_FLOOR = 1e-6
+
+
+class MomentEKF(Estimator):
+    """MBEp: an extended Kalman filter (``filterpy``) on the image moments of orders 1..p.
+
+    Args:
+        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        order: p, the highest moment order (2: the paper's MBE2).
+        Q: (nx, nx) process noise of the frame-rate state (default: ``1e-4 P0``).
+        R: measurement noise of the moments in pixel units about eta0: (M, M), (M,) a
+            diagonal, or a scalar; None: derived from the camera's noise model every frame.
+        P0: (nx, nx) default a priori covariance of ``reset`` (see the module docstring).
+
+    Attributes:
+        ekf: the ``filterpy.kalman.ExtendedKalmanFilter``; ``P`` the covariance of the
+            latest a posteriori estimate (after ``predict`` without a frame, of the a priori
+            one); ``P_prior`` the covariance of ``x_prior``; ``orders`` the (p, q) measured.
+    """
+
+    def __init__(
+        self, plant=None, timing=None, camera=None, axes=1, *, order=2, Q=None, R=None,
+        P0=None,
+    ):
+        super().__init__(plant, timing, camera, axes)
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
+            raise TypeError(f"order must be an integer >= 1, got {order!r}")
+        if order < 1:
+            raise ValueError(f"order must be >= 1, got {order}")
+        self.order = int(order)
+        self.orders = moment_orders(self.order, self.axes)
+        self.dim_z = len(self.orders)
+        lf = self.lifted
+        cam = self.camera
+        kern = cam.kernel
+        self.center = np.asarray(kern.center, dtype=float)
+
+        # eq. 14 as a constant matrix: h = K vec(mdelta), mdelta[r, s] for r, s <= order
+        K1 = self.order + 1
+        self._K = np.zeros((self.dim_z, K1 * K1))
+        for m, (p, q) in enumerate(self.orders):
+            for r in range(p + 1):
+                for s in range(q + 1):
+                    self._K[m, r * K1 + s] = (
+                        comb(p, r) * comb(q, s) * gaussian_central_moment(kern.cov, p - r, q - s)
+                    )
+        self._pp = np.array([p for p, _ in self.orders])
+        self._qq = np.array([q for _, q in self.orders])
+
+        # pixel coordinates about eta0 and their powers, for the measured moments
+        H, W = cam.shape
+        dx = np.arange(W, dtype=float) - self.center[0]
+        dy = np.arange(H, dtype=float) - self.center[1]
+        self._wx = dx[None, :] ** np.arange(K1)[:, None]  # (K1, W)
+        self._wy = dy[None, :] ** np.arange(K1)[:, None]  # (K1, H)
+
+        self._P0 = self._default_P0() if P0 is None else self._cov("P0", P0)
+        self._P0 = 0.5 * (self._P0 + self._P0.T)
+        if Q is None:
+            self.Q = DEFAULT_Q_FRACTION * self._P0
+        else:
+            self.Q = self._cov("Q", Q)
+        self.R = None if R is None else self._fixed_R(R)
+
+        # per-axis length scales of the internal moment scaling (prior spread of the spot)
+        spread = np.sqrt(np.einsum("ain,nm,aim->a", lf.O, self._P0, lf.O) / lf.O.shape[1])
+        ell = np.maximum(spread, kern.std[: self.axes])
+        lx = ell[0]
+        ly = ell[1] if self.axes == 2 else 1.0
+        self._scale = lx**self._pp * ly**self._qq  # z_scaled = z / scale
+
+        self.ekf = ExtendedKalmanFilter(dim_x=self.nx, dim_z=self.dim_z)
+        self.ekf.F = lf.As.copy()
+        self.ekf.B = lf.Bs.copy()
+        self.ekf.Q = self.Q.copy()
+        self.P_prior: np.ndarray | None = None
+        self.reset()
+
+    # defaults ----------------------------------------------------------------------------
+    def _default_P0(self) -> np.ndarray:
+        lf = self.lifted
+        cam = self.camera
+        n = lf.n
+        H, W = cam.shape
+        extent = np.array([W, H], dtype=float)
+        std = cam.kernel.std
+        P0 = np.zeros((self.nx, self.nx))
+        BB = lf.Bs @ lf.Bs.T
+        for a in range(self.axes):
+            blk = slice(a * n, (a + 1) * n)
+            Wa = BB[blk, blk]
+            c = self.center[a]
+            room = min(c, extent[a] - 1.0 - c) - 3.0 * std[a]
+            target = max(room / 3.0, std[a])
+            Oa = lf.O[a][:, blk]
+            out_var = float(np.mean(np.einsum("in,nm,im->i", Oa, Wa, Oa)))
+            if not (np.isfinite(out_var) and out_var > 0):
+                Wa = np.eye(n)
+                out_var = float(np.mean(np.sum(Oa**2, axis=1)))
+                out_var = out_var if out_var > 0 else 1.0
+            Pa = Wa * (target**2 / out_var)
+            lam = float(np.max(np.linalg.eigvalsh(0.5 * (Pa + Pa.T))))
+            P0[blk, blk] = Pa + 1e-9 * max(lam, 1e-300) * np.eye(n)
+        return P0
+
+    def _fixed_R(self, R) -> np.ndarray:
+        M = self.dim_z
+        Rm = np.asarray(R, dtype=float)
+        if Rm.ndim == 0:
+            Rm = np.eye(M) * float(Rm)
+        elif Rm.shape == (M,):
+            Rm = np.diag(Rm)
+        if Rm.shape != (M, M) or not np.all(np.isfinite(Rm)):
+            raise ValueError(
+                f"R must be a scalar, ({M},) or a finite ({M}, {M}) matrix, got {np.shape(R)}"
+            )
+        if np.any(np.linalg.eigvalsh(0.5 * (Rm + Rm.T)) <= 0):
+            raise ValueError("R must be positive definite")
+        return 0.5 * (Rm + Rm.T)
+
+    # state ---------------------------------------------------------------------------------
+    def reset(self, x0=None, P0=None) -> None:
+        """A priori x(0, 0) and its covariance (default: the constructor's P0)."""
+        super().reset(x0, P0)
+        self.P_prior = self._P0.copy() if self.P is None else 0.5 * (self.P + self.P.T)
+        self.P = self.P_prior.copy()
+        self._P_post: np.ndarray | None = None
+        self._x_post_ekf: np.ndarray | None = None
+        self.ekf.x = np.zeros(self.nx) if self.x_prior is None else self.x_prior.copy()
+        self.ekf.P = self.P_prior.copy()
+
+    # model ---------------------------------------------------------------------------------
+    def measure(self, Y) -> np.ndarray:
+        """Moments (M,) of the background-subtracted frame about eta0 (pixel units), eq. 12."""
+        S = self.signal(np.asarray(Y, dtype=float))
+        T = self._wy @ S @ self._wx.T  # T[q, p] = sum wy^q S wx^p
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return T[self._qq, self._pp] / T[0, 0]
+
+    def outputs(self, x, us) -> np.ndarray:
+        """Predicted exposed outputs y(j, i) = O x + G vec(us): (Ne, axes)."""
+        return self.lifted.exposure_outputs(np.asarray(x, dtype=float), us)
+
+    def _path(self, x, v, jac: bool):
+        lf = self.lifted
+        y = np.einsum("ain,n->ia", lf.O, x) + np.einsum("aim,m->ia", lf.G, v)  # (Ne, axes)
+        K1 = self.order + 1
+        k = np.arange(K1)
+        yu = y[:, 0]
+        yv = y[:, 1] if self.axes == 2 else np.zeros_like(yu)
+        Pu = yu[None, :] ** k[:, None]  # (K1, Ne), Pu[r] = yu^r
+        Pv = yv[None, :] ** k[:, None]
+        md = np.einsum("ri,si->rs", Pu, Pv) / y.shape[0]  # mdelta[r, s]
+        if not jac:
+            return md, None
+        # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
+        dPu = np.zeros_like(Pu)
+        dPu[1:] = k[1:, None] * Pu[:-1]
+        dPv = np.zeros_like(Pv)
+        dPv[1:] = k[1:, None] * Pv[:-1]
+        Ne = y.shape[0]
+        d = np.einsum("ri,si,in->rsn", dPu, Pv, lf.O[0]) / Ne
+        if self.axes == 2:
+            d = d + np.einsum("ri,si,in->rsn", Pu, dPv, lf.O[1]) / Ne
+        return md, d
+
+    def h(self, x, us) -> np.ndarray:
+        """Predicted moments (M,) about eta0 from the a priori x(j, 0), eq. 13-14."""
+        md, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us), False)
+        return self._K @ md.reshape(-1)
+
+    def jacobian(self, x, us) -> np.ndarray:
+        """dh/dx (M, nx), analytic (eq. 39-41 with eq. 14)."""
+        _, d = self._path(np.asarray(x, dtype=float), vec_inputs(us), True)
+        return self._K @ d.reshape(-1, self.nx)
+
+    def noise_cov(self, x, us) -> np.ndarray:
+        """R (M, M) of the moments (pixel units about eta0) for the frame predicted at x."""
+        if self.R is not None:
+            return self.R.copy()
+        cam = self.camera
+        E = cam.expected(self.outputs(x, us), self.timing.tf)
+        S = E - cam.background
+        var = cam.read_noise**2 + (np.maximum(E, 0.0) / cam.gain if cam.gain else 0.0)
+        if cam.bits is not None:
+            var = var + 1.0 / 12.0
+        var = var + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2
+        var = np.broadcast_to(var, S.shape)
+        T = self._wy @ S @ self._wx.T
+        total = T[0, 0]
+        m = T[self._qq, self._pp] / total
+        # Wt[a, h, w] = w_a(eta) - m_a; R = sum Wt_a Wt_b var / total^2
+        Wt = self._wy[self._qq][:, :, None] * self._wx[self._pp][:, None, :] - m[:, None, None]
+        Wf = Wt.reshape(len(m), -1)
+        Rm = (Wf * var.reshape(-1)) @ Wf.T / total**2
+        return 0.5 * (Rm + Rm.T)
+
+    # filter hooks ------------------------------------------------------------------------------
+    def _correct(self, Y, us):
+        v = vec_inputs(us)
+        scale = self._scale
+        ekf = self.ekf
+        ekf.x = self.x_prior.copy()
+        ekf.P = self.P_prior.copy()
+        z = self.measure(Y) / scale
+        Rs = self.noise_cov(self.x_prior, us) / np.outer(scale, scale)
+
+        def hx(x, v):
+            md, _ = self._path(x, v, False)
+            return (self._K @ md.reshape(-1)) / scale
+
+        def HJ(x, v):
+            _, d = self._path(x, v, True)
+            return (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
+
+        if not np.all(np.isfinite(z)):
+            self._P_post = None
+            return self.x_prior.copy(), Diagnostics(
+                converged=False, reason="moments undefined (empty frame)"
+            )
+        ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
+        innov = np.asarray(ekf.y, dtype=float).reshape(-1)
+        nis = float(innov @ ekf.SI @ innov)
+        x_post = np.asarray(ekf.x, dtype=float).reshape(-1).copy()
+        self._P_post = 0.5 * (ekf.P + ekf.P.T)
+        self._x_post_ekf = x_post.copy()
+        ok = bool(np.isfinite(nis) and np.all(np.isfinite(x_post)))
+        return x_post, Diagnostics(
+            iterations=0, cost=nis, converged=ok,
+            extra={
+                "innovation": innov * scale,
+                "S": ekf.S * np.outer(scale, scale),
+            },
+        )
+
+    def _after(self, us) -> None:
+        ekf = self.ekf
+        accepted = (
+            self._P_post is not None
+            and self.x_post is not None
+            and self._x_post_ekf is not None
+            and np.array_equal(self.x_post, self._x_post_ekf)
+        )
+        P_post = self._P_post if accepted else self.P_prior
+        if self.x_post is not None:  # update(): the covariance of the a posteriori estimate
+            self.P = P_post.copy()
+            ekf.x = self.x_post.copy()
+        ekf.P = P_post.copy()
+        ekf.predict(u=vec_inputs(us))
+        ekf.x = self.x_prior.copy()  # the base's propagation (the same As x + Bs u)
+        self.P_prior = 0.5 * (ekf.P + ekf.P.T)
+        if self.x_post is None:
+            self.P = self.P_prior.copy()
+        self._P_post = None
+        self._x_post_ekf = None

@@ -1,0 +1,215 @@
+"""First-moment based estimator MBE1 (paper Sec. V-B, eq. 21-25).
+
+A Luenberger observer at the slow rate on the first image moment. With ``x(j, 0)`` the
+a priori state of frame period ``j`` and ``us(j)`` its inputs, the predicted first moment
+is (eq. 22-24, per axis)::
+
+    m1hat(j) = Psi1 + Cs x(j, 0) + Ds vec(us(j))        Psi1 = (eta_x0[, eta_y0])
+
+``Psi1`` is the kernel's first moment (its centre), ``Cs = mean_i C A^i``. The measured
+``m1(j)`` is ``m10`` (and ``m01`` for two axes) of the background-subtracted frame (eq. 12).
+The paper's update, eq. 21::
+
+    x(j+1, 0) = x(j, N) + L (m1(j) - m1hat(j)),       x(j, N) = As x(j, 0) + Bs vec(us(j))
+
+so that the a priori error obeys ``e(j+1) = (As - L Cs) e(j)`` (eq. 25). On the shared
+interface the a posteriori estimate of period ``j`` is ``x(j, 0) + Lpost (m1 - m1hat)``
+with ``As Lpost = L``: propagating it gives eq. 21 exactly. (``As`` of a zero-order-hold
+plant, ``expm(A Tf)^N``, is always invertible; for an ill-conditioned ``As`` the minimum-norm
+``Lpost`` is used and the a priori state is still set to eq. 21 exactly.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import place_poles
+
+from blur_env.moments import image_moment
+
+from .base import Diagnostics, Estimator
+
+__all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
+
+#: Default pole of every mode of the error dynamics ``As - L Cs``: the error shrinks by about
+#: half per frame. Deadbeat (0) reacts fully to every noisy moment; 0.5 is a moderate,
+#: noise-tolerant transient (the paper's MBEs also show a transient over several frames).
+DEFAULT_POLE = 0.5
+
+
+def _as_poles(poles, axes: int, n: int) -> np.ndarray:
+    """Poles as an (axes, n) complex array: (n,) is used for every axis."""
+    try:
+        P = np.asarray(poles, dtype=complex)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"poles must be numbers, got {poles!r}") from exc
+    if P.ndim == 0:
+        P = P.reshape(1)
+    if P.ndim == 1:
+        if P.shape[0] != n:
+            raise ValueError(
+                f"poles: need {n} per axis (the plant order), got {P.shape[0]}: {poles!r}"
+            )
+        P = np.broadcast_to(P, (axes, n))
+    elif P.shape != (axes, n):
+        raise ValueError(f"poles must have shape ({n},) or ({axes}, {n}), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError(f"poles must be finite, got {np.asarray(poles).tolist()}")
+    for a in range(axes):
+        row = P[a]
+        if not np.allclose(np.sort_complex(row), np.sort_complex(row.conj()), rtol=0, atol=1e-12):
+            raise ValueError(
+                f"poles of axis {a} must be real or come in complex-conjugate pairs, got "
+                f"{row.tolist()}"
+            )
+    return P
+
+
+def _ackermann(A: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Observer gain l (n,) with eig(A - l c) = poles, Ackermann's formula (repeated poles)."""
+    n = A.shape[0]
+    O = np.vstack([c @ np.linalg.matrix_power(A, k) for k in range(n)])
+    coeffs = np.real(np.poly(poles))  # characteristic polynomial, leading 1
+    phi = np.zeros_like(A)
+    for a_k in coeffs:  # Horner: phi(A) = (..((A + a1) A + a2) A ..) + an
+        phi = phi @ A + a_k * np.eye(n)
+    e_n = np.zeros(n)
+    e_n[-1] = 1.0
+    return phi @ np.linalg.solve(O, e_n)
+
+
+def mbe1_gain(As, Cs, poles) -> np.ndarray:
+    """MBE1 gain L (nx, axes) placing the eigenvalues of ``As - L Cs`` at ``poles``.
+
+    Args:
+        As: (nx, nx) lifted transition, block diagonal over the axes (``Lifted.As``).
+        Cs: (axes, nx) lifted first-moment output (``Lifted.Cs``), axis ``a`` reading block ``a``.
+        poles: n = nx / axes poles used for every axis, or (axes, n), one row per axis.
+            Real, or complex in conjugate pairs.
+
+    Each axis block is designed on the dual pair ``(As_a^T, Cs_a^T)`` with
+    ``scipy.signal.place_poles``; a set with a repeated pole (which ``place_poles`` cannot
+    place with one output) uses Ackermann's formula instead. Raises ValueError if a pair
+    ``(As_a, Cs_a)`` is not observable or the poles are malformed.
+    """
+    As = np.asarray(As, dtype=float)
+    Cs = np.atleast_2d(np.asarray(Cs, dtype=float))
+    if As.ndim != 2 or As.shape[0] != As.shape[1]:
+        raise ValueError(f"As must be square, got shape {As.shape}")
+    axes, nx = Cs.shape
+    if nx != As.shape[0] or nx % axes:
+        raise ValueError(f"Cs must have shape (axes, {As.shape[0]}), got {Cs.shape}")
+    n = nx // axes
+    P = _as_poles(poles, axes, n)
+    L = np.zeros((nx, axes))
+    for a in range(axes):
+        blk = slice(a * n, (a + 1) * n)
+        A_a = As[blk, blk]
+        c_a = Cs[a, blk]
+        O = np.vstack([c_a @ np.linalg.matrix_power(A_a, k) for k in range(n)])
+        s = np.linalg.svd(O, compute_uv=False)
+        if s[-1] <= 1e-12 * max(s[0], 1e-300):
+            raise ValueError(
+                f"(As, Cs) of axis {a} is not observable: its poles cannot be placed"
+            )
+        p_a = P[a]
+        if np.all(np.abs(p_a.imag) == 0):
+            p_a = p_a.real
+        gaps = np.abs(p_a[:, None] - p_a[None, :])[~np.eye(n, dtype=bool)]
+        repeated = gaps.size > 0 and float(np.min(gaps)) < 1e-9 * max(
+            1.0, float(np.max(np.abs(p_a)))
+        )
+        if repeated:
+            l_a = _ackermann(A_a, c_a, p_a)
+        else:
+            res = place_poles(A_a.T, c_a[:, None], p_a)
+            l_a = res.gain_matrix[0]
+        L[blk, a] = l_a
+    return L
+
+
+class MBE1(Estimator):
+    """First-moment Luenberger observer at the frame rate, eq. 21-25.
+
+    Args:
+        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        poles: eigenvalues of the error dynamics ``As - L Cs``; n per axis (used for every
+            axis) or (axes, n). Default: every pole at :data:`DEFAULT_POLE` (0.5).
+        L: the gain (nx, axes) of eq. 21 directly (overrides ``poles``).
+
+    Attributes:
+        L: the a priori gain of eq. 21; ``Lpost`` its a posteriori form (``As Lpost = L``).
+        Psi1: (axes,) kernel first moments (eta_x0[, eta_y0]).
+    """
+
+    def __init__(self, plant=None, timing=None, camera=None, axes=1, *, poles=None, L=None):
+        super().__init__(plant, timing, camera, axes)
+        lf = self.lifted
+        if L is not None:
+            if poles is not None:
+                raise ValueError("give either L or poles, not both")
+            G = np.asarray(L, dtype=float)
+            if G.ndim == 1 and self.axes == 1:
+                G = G[:, None]
+            if G.shape != (self.nx, self.axes):
+                raise ValueError(
+                    f"L must have shape (nx, axes) = ({self.nx}, {self.axes}), got {np.shape(L)}"
+                )
+            if not np.all(np.isfinite(G)):
+                raise ValueError("L must be finite")
+            self.L = G.copy()
+            self.poles = np.linalg.eigvals(lf.As - self.L @ lf.Cs)
+        else:
+            if poles is None:
+                poles = np.full(lf.n, DEFAULT_POLE)
+            self.L = mbe1_gain(lf.As, lf.Cs, poles)
+            self.poles = _as_poles(poles, self.axes, lf.n)
+        if np.linalg.cond(lf.As) < 1e8:
+            self.Lpost = np.linalg.solve(lf.As, self.L)
+        else:
+            self.Lpost = np.linalg.lstsq(lf.As, self.L, rcond=None)[0]
+        kern = self.camera.kernel
+        self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def error_matrix(self) -> np.ndarray:
+        """As - L Cs: the a priori error e(j+1) = (As - L Cs) e(j), eq. 25."""
+        return self.lifted.As - self.L @ self.lifted.Cs
+
+    def measure(self, Y) -> np.ndarray:
+        """m1 (axes,): m10 (and m01) of the background-subtracted frame, eq. 12."""
+        S = self.signal(np.asarray(Y, dtype=float))
+        orders = [(1, 0), (0, 1)][: self.axes]
+        return np.array([image_moment(S, p, q) for p, q in orders])
+
+    def predict_moment(self, x, us) -> np.ndarray:
+        """m1hat (axes,) = Psi1 + Cs x + Ds vec(us), eq. 23."""
+        v = np.swapaxes(np.asarray(us, dtype=float).reshape(-1, self.axes), 0, 1).reshape(-1)
+        return self.Psi1 + self.lifted.Cs @ np.asarray(x, dtype=float) + self.lifted.Ds @ v
+
+    def reset(self, x0=None, P0=None) -> None:
+        super().reset(x0, P0)
+        self._pending = None
+
+    def _correct(self, Y, us):
+        m1 = self.measure(Y)
+        resid = m1 - self.predict_moment(self.x_prior, us)
+        x_post = self.x_prior + self.Lpost @ resid
+        # eq. 21 itself, set as the a priori state in _after (exact even for a poor As)
+        x_next = self.lifted.next_start(self.x_prior, us) + self.L @ resid
+        self._pending = (x_post.copy(), x_next)
+        cost = float(resid @ resid)
+        ok = bool(np.all(np.isfinite(resid)))
+        return x_post, Diagnostics(
+            iterations=0, cost=cost, converged=ok,
+            reason="" if ok else "moment undefined (empty frame)",
+            extra={"moment_residual": resid.copy()},
+        )
+
+    def _after(self, us) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        x_post, x_next = pending
+        if np.array_equal(self.x_post, x_post) and np.all(np.isfinite(x_next)):
+            self.x_prior = x_next

@@ -1,0 +1,240 @@
+"""Local observability of the moment-based estimators, Propositions 1 and 2 (eq. 26-31).
+
+Ideal (delta) kernel, no input, one output per fast step, discrete ``(A, C)``. Frame ``j``
+of a sequence starts at ``x(j, 0) = A^(jN) x0`` and exposes ``y(j, i) = C A^i x(j, 0)``,
+``i < Ne``. Its moments are the path moments (eq. 13, 35-36)::
+
+    m_r(j) = 1/Ne sum_i y(j, i)^r                                  r = 1..p
+
+and their gradient with respect to ``x0`` (eq. 39-41)::
+
+    d m_r(j) / d x0 = (r/Ne) sum_i y(j, i)^(r-1) C A^i A^(jN)
+                    = (r/Ne) [y(j,0)^(r-1) ... y(j,Ne-1)^(r-1)] O_Ne A^(jN)
+
+``O_Ne = [C; C A; ...; C A^(Ne-1)]`` (eq. 26). Stacking r = 1..p is the paper's
+``bar-C bar-A^(r-1) O_Ne`` (eq. 26-28): the rows of a Vandermonde matrix in the exposed
+outputs times ``O_Ne``; stacking frames is eq. 29-31. The row factors ``r/Ne`` do not
+change the rank.
+
+Conditions:
+
+- N.1.1 / N.2.1 (necessary, and sufficient for local observability): the stacked
+  moment Jacobian has rank ``>= n``.
+- S.1.1 / S.2.1: ``(A, C)`` is observable.
+- S.1.2: ``min(p, q) >= n``; S.2.2: ``sum_j min(p, q_j) >= n``, with ``q_j`` the number of
+  distinct values among ``y(j, 0..Ne-1)`` (the distinct eigenvalues of the paper's
+  diagonal ``bar-A_j``; repeated outputs give equal Vandermonde columns).
+
+Ranks are computed after scaling every row and column of the matrix to unit norm
+(an invertible scaling: the rank is unchanged, but moments of different orders and
+states of different units no longer swamp one another), with numpy's default tolerance
+unless ``tol`` (relative to the largest singular value) is given.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+__all__ = [
+    "distinct_count",
+    "extended_observability",
+    "is_observable",
+    "mbep_locally_observable",
+    "mbep_sequence_locally_observable",
+    "mbep_sequence_sufficient",
+    "mbep_sufficient",
+    "moment_jacobian",
+    "numerical_rank",
+    "sequence_moment_jacobian",
+]
+
+
+# validation ----------------------------------------------------------------------------------
+def _square(A) -> np.ndarray:
+    M = np.atleast_2d(np.asarray(A, dtype=float))
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise ValueError(f"A must be a square matrix, got shape {np.shape(A)}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError("A must be finite")
+    return M
+
+
+def _output(C, n: int, single: bool = True) -> np.ndarray:
+    M = np.asarray(C, dtype=float)
+    if M.ndim == 1:
+        M = M[None, :]
+    if M.ndim != 2 or M.shape[1] != n:
+        raise ValueError(f"C must have shape (1, {n}) (or (m, {n})), got {np.shape(C)}")
+    if single and M.shape[0] != 1:
+        raise ValueError(f"C must be a single output row (1, {n}) for moments, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError("C must be finite")
+    return M
+
+
+def _state(x0, n: int) -> np.ndarray:
+    v = np.asarray(x0, dtype=float).reshape(-1)
+    if v.shape != (n,):
+        raise ValueError(f"x0 must have shape ({n},), got {np.shape(x0)}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("x0 must be finite")
+    return v
+
+
+def _count(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+# building blocks ------------------------------------------------------------------------------
+def _powers(A: np.ndarray, K: int) -> np.ndarray:
+    """A^k for k = 0..K-1, shape (K, n, n), by repeated squaring of the block (log K products)."""
+    n = A.shape[0]
+    out = np.empty((K, n, n))
+    out[0] = np.eye(n)
+    filled = 1
+    step = A.copy()  # A^filled
+    while filled < K:
+        m = min(filled, K - filled)
+        out[filled : filled + m] = out[:m] @ step
+        filled += m
+        step = out[filled - 1] @ A if filled < K else step
+    return out
+
+
+def extended_observability(A, C, Ne: int) -> np.ndarray:
+    """O_Ne = [C; C A; ...; C A^(Ne-1)], eq. 26: (Ne * m, n) for C of m rows."""
+    A = _square(A)
+    C = _output(C, A.shape[0], single=False)
+    Ne = _count("Ne", Ne, 1)
+    return np.einsum("mj,kji->kmi", C, _powers(A, Ne)).reshape(Ne * C.shape[0], A.shape[0])
+
+
+def moment_jacobian(A, C, x0, Ne: int, p: int) -> np.ndarray:
+    """d[m_1 .. m_p]/d x0 of one frame exposing y(i) = C A^i x0, i < Ne: (p, n), eq. 39-41.
+
+    Row r (1-based) is ``(r/Ne) [y(0)^(r-1) ... y(Ne-1)^(r-1)] O_Ne`` (eq. 41 with eq. 28).
+    """
+    A = _square(A)
+    n = A.shape[0]
+    C = _output(C, n)
+    x0 = _state(x0, n)
+    p = _count("p", p, 1)
+    O = extended_observability(A, C, Ne)
+    y = O @ x0
+    r = np.arange(1, p + 1)
+    V = y[None, :] ** (r - 1)[:, None]  # Vandermonde rows y^(r-1); 0^0 = 1
+    return (r[:, None] / Ne) * (V @ O)
+
+
+def sequence_moment_jacobian(A, C, x0, Ne: int, N: int, p: int, J: int) -> np.ndarray:
+    """The moment Jacobians of J frames with respect to x0, stacked: (J p, n), eq. 29-31.
+
+    Frame j starts at x(j, 0) = A^(jN) x0; its block is ``moment_jacobian(x(j, 0)) A^(jN)``.
+    """
+    A = _square(A)
+    n = A.shape[0]
+    x0 = _state(x0, n)
+    N = _count("N", N, 1)
+    J = _count("J", J, 1)
+    AN = np.linalg.matrix_power(A, N)
+    blocks = []
+    T = np.eye(n)  # A^(jN)
+    for _ in range(J):  # J frames: a handful of small matrix products
+        blocks.append(moment_jacobian(A, C, T @ x0, Ne, p) @ T)
+        T = AN @ T
+    return np.vstack(blocks)
+
+
+def numerical_rank(M, tol: float | None = None) -> int:
+    """Rank after scaling rows and columns to unit norm (zero rows/columns left as they are).
+
+    ``tol``: singular values below ``tol * s_max`` count as zero (None: numpy's default).
+    """
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    if M.size == 0:
+        return 0
+    if not np.all(np.isfinite(M)):
+        raise ValueError("matrix must be finite to take its rank")
+    rn = np.linalg.norm(M, axis=1)
+    M = M / np.where(rn > 0, rn, 1.0)[:, None]
+    cn = np.linalg.norm(M, axis=0)
+    M = M / np.where(cn > 0, cn, 1.0)[None, :]
+    if tol is None:
+        return int(np.linalg.matrix_rank(M))
+    s = np.linalg.svd(M, compute_uv=False)
+    if s.size == 0 or s[0] == 0:
+        return 0
+    return int(np.sum(s > tol * s[0]))
+
+
+def distinct_count(values, rtol: float = 1e-9) -> int:
+    """Number of distinct values: sorted neighbours closer than ``rtol * max|v|`` are equal."""
+    v = np.sort(np.asarray(values, dtype=float).reshape(-1))
+    if v.size == 0:
+        return 0
+    scale = float(np.max(np.abs(v)))
+    gap = rtol * scale if scale > 0 else 0.0
+    return int(1 + np.sum(np.diff(v) > gap))
+
+
+# conditions -----------------------------------------------------------------------------------
+def is_observable(A, C, tol: float | None = None) -> bool:
+    """Kalman rank test: rank [C; C A; ...; C A^(n-1)] = n."""
+    A = _square(A)
+    n = A.shape[0]
+    return numerical_rank(extended_observability(A, C, n), tol) == n
+
+
+def mbep_locally_observable(A, C, x0, Ne: int, p: int, tol: float | None = None) -> bool:
+    """N.1.1 of Proposition 1: rank(bar-O O_Ne) = rank(moment_jacobian) >= n (one image)."""
+    J = moment_jacobian(A, C, x0, Ne, p)
+    return numerical_rank(J, tol) >= J.shape[1]
+
+
+def mbep_sufficient(A, C, x0, Ne: int, p: int, rtol: float = 1e-9) -> bool:
+    """S.1.1 and S.1.2 of Proposition 1: (A, C) observable and min(p, q) >= n.
+
+    ``q``: the number of distinct values among the exposed outputs y(0..Ne-1).
+    """
+    A = _square(A)
+    n = A.shape[0]
+    p = _count("p", p, 1)
+    y = extended_observability(A, C, Ne) @ _state(x0, n)
+    return is_observable(A, C) and min(p, distinct_count(y, rtol)) >= n
+
+
+def mbep_sequence_locally_observable(
+    A, C, x0, Ne: int, N: int, p: int, J: int, tol: float | None = None
+) -> bool:
+    """N.2.1 of Proposition 2: the J stacked moment Jacobians (eq. 30-31) have rank >= n."""
+    M = sequence_moment_jacobian(A, C, x0, Ne, N, p, J)
+    return numerical_rank(M, tol) >= M.shape[1]
+
+
+def mbep_sequence_sufficient(
+    A, C, x0, Ne: int, N: int, p: int, J: int, rtol: float = 1e-9
+) -> bool:
+    """S.2.1 and S.2.2 of Proposition 2: (A, C) observable and sum_j min(p, q_j) >= n.
+
+    ``q_j``: the number of distinct values among y(j, 0..Ne-1), frame j starting at A^(jN) x0.
+    """
+    A = _square(A)
+    n = A.shape[0]
+    x0 = _state(x0, n)
+    p = _count("p", p, 1)
+    N = _count("N", N, 1)
+    J = _count("J", J, 1)
+    O = extended_observability(A, C, Ne)
+    AN = np.linalg.matrix_power(A, N)
+    total = 0
+    x = x0
+    for _ in range(J):
+        total += min(p, distinct_count(O @ x, rtol))
+        x = AN @ x
+    return is_observable(A, C) and total >= n

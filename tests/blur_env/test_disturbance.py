@@ -1,0 +1,162 @@
+"""Process disturbances: shapes, determinism, chunked sampling continuity, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from blur_env import BandLimited, Vibration, White
+from blur_env.disturbance import make_disturbance
+
+TF = 1e-3
+ALL = [
+    White(std=2.0),
+    Vibration(frequencies=(5.0, 37.0), amplitudes=(20.0, 3.0)),
+    BandLimited(std=1.5, cutoff=10.0),
+]
+
+
+def _draw(dist, seed: int, axes: int, chunks) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    state = dist.init(rng, axes, TF)
+    out = []
+    for n in chunks:
+        w, state = dist.sample(state, rng, n)
+        out.append(w)
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("dist", ALL, ids=lambda d: type(d).__name__)
+@pytest.mark.parametrize("axes", [1, 2])
+@pytest.mark.parametrize("steps", [1, 400])
+def test_shapes(dist, axes, steps):
+    rng = np.random.default_rng(0)
+    state = dist.init(rng, axes, TF)
+    w, _ = dist.sample(state, rng, steps)
+    assert w.shape == (steps, axes)
+    assert np.all(np.isfinite(w))
+
+
+@pytest.mark.parametrize("dist", ALL, ids=lambda d: type(d).__name__)
+def test_deterministic_with_seeded_generator(dist):
+    a = _draw(dist, 7, 2, [400, 400])
+    b = _draw(dist, 7, 2, [400, 400])
+    c = _draw(dist, 8, 2, [400, 400])
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("chunks", [[400, 400, 400], [1, 399, 250, 550], [7] * 50 + [850]])
+@pytest.mark.parametrize(
+    "dist",
+    [BandLimited(std=1.5, cutoff=10.0), BandLimited(std=0.3, cutoff=300.0),
+     Vibration(frequencies=(5.0, 37.0, 260.0), amplitudes=(20.0, 3.0, 1.0)), White(std=2.0)],
+    ids=["band_slow", "band_fast", "vibration", "white"],
+)
+def test_chunked_sampling_equals_one_long_draw(dist, chunks):
+    total = sum(chunks)
+    long = _draw(dist, 3, 2, [total])
+    pieces = _draw(dist, 3, 2, chunks)
+    assert pieces.shape == long.shape == (total, 2)
+    np.testing.assert_allclose(pieces, long, rtol=1e-10, atol=1e-12)
+
+
+def test_sample_does_not_mutate_state():
+    for dist in ALL:
+        rng = np.random.default_rng(0)
+        state = dist.init(rng, 2, TF)
+        snapshot = {k: np.copy(v) for k, v in state.items()} if isinstance(state, dict) else state
+        dist.sample(state, rng, 100)
+        if isinstance(state, dict):
+            for k, v in snapshot.items():
+                np.testing.assert_array_equal(state[k], v)
+        else:
+            assert state == snapshot
+
+
+def test_vibration_formula():
+    dist = Vibration(frequencies=(5.0, 37.0), amplitudes=(20.0, 3.0))
+    rng = np.random.default_rng(1)
+    state = dist.init(rng, 2, TF)
+    phases = state["phases"]
+    assert phases.shape == (2, 2)
+    w, _ = dist.sample(state, rng, 500)
+    k = np.arange(500)[:, None]
+    want = 20.0 * np.sin(2 * np.pi * 5.0 * k * TF + phases[0]) + 3.0 * np.sin(
+        2 * np.pi * 37.0 * k * TF + phases[1]
+    )
+    np.testing.assert_allclose(w, want, rtol=1e-12, atol=1e-10)
+
+
+def test_band_limited_statistics():
+    dist = BandLimited(std=2.0, cutoff=10.0)
+    w = _draw(dist, 0, 4, [100_000])
+    alpha = np.exp(-2 * np.pi * 10.0 * TF)
+    assert w.std() == pytest.approx(2.0, rel=0.05)
+    lag1 = np.mean(w[1:] * w[:-1]) / np.mean(w * w)
+    assert lag1 == pytest.approx(alpha, abs=0.01)
+
+
+def test_band_limited_starts_stationary():
+    dist = BandLimited(std=2.0, cutoff=10.0)
+    starts = np.array([_draw(dist, s, 1, [1])[0, 0] for s in range(2000)])
+    assert starts.std() == pytest.approx(2.0, rel=0.06)
+
+
+def test_white_statistics():
+    w = _draw(White(std=3.0), 0, 2, [50_000])
+    assert w.mean() == pytest.approx(0.0, abs=0.05)
+    assert w.std() == pytest.approx(3.0, rel=0.02)
+
+
+def test_zero_std_is_silent():
+    np.testing.assert_array_equal(_draw(White(std=0.0), 0, 2, [10]), 0.0)
+    np.testing.assert_array_equal(_draw(BandLimited(std=0.0), 0, 2, [10]), 0.0)
+
+
+@pytest.mark.parametrize(
+    ("factory", "field"),
+    [
+        (lambda: White(std=-1.0), "White.std"),
+        (lambda: White(std=float("nan")), "White.std"),
+        (lambda: BandLimited(std=-0.1), "BandLimited.std"),
+        (lambda: BandLimited(cutoff=0.0), "BandLimited.cutoff"),
+        (lambda: BandLimited(cutoff=-5.0), "BandLimited.cutoff"),
+        (lambda: BandLimited(cutoff=float("inf")), "BandLimited.cutoff"),
+        (lambda: Vibration(frequencies=(1.0, 2.0), amplitudes=(1.0,)), "Vibration.amplitudes"),
+        (lambda: Vibration(frequencies=(-1.0,), amplitudes=(1.0,)), "Vibration.frequencies"),
+        (lambda: Vibration(frequencies=(np.nan,), amplitudes=(1.0,)), "Vibration.frequencies"),
+        (lambda: Vibration(frequencies=(1.0,), amplitudes=(np.inf,)), "Vibration.amplitudes"),
+    ],
+)
+def test_bad_parameters_raise(factory, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        factory()
+
+
+def test_non_numeric_parameters_raise():
+    with pytest.raises(TypeError, match=r"White\.std"):
+        White(std="loud")
+    with pytest.raises((TypeError, ValueError)):
+        Vibration(frequencies=("a",), amplitudes=(1.0,))
+
+
+def test_make_disturbance():
+    assert make_disturbance(None) is None
+    d = White(std=1.0)
+    assert make_disturbance(d) is d
+    assert make_disturbance({"kind": "white", "std": 2.0}) == White(std=2.0)
+    assert make_disturbance({"kind": "band_limited", "std": 1.0, "cutoff": 5.0}) == BandLimited(
+        std=1.0, cutoff=5.0
+    )
+    v = make_disturbance({"kind": "vibration", "frequencies": [3.0], "amplitudes": [1.0]})
+    assert v == Vibration(frequencies=(3.0,), amplitudes=(1.0,))
+    spec = {"kind": "white", "std": 2.0}
+    make_disturbance(spec)
+    assert spec == {"kind": "white", "std": 2.0}  # the spec is not consumed
+    with pytest.raises(ValueError, match="kind"):
+        make_disturbance({"kind": "pink"})
+    with pytest.raises(ValueError, match="kind"):
+        make_disturbance({"std": 1.0})
+    with pytest.raises(TypeError, match="disturbance"):
+        make_disturbance(3.0)

@@ -1,0 +1,724 @@
+"""The Gymnasium environment TipTiltMirror-v0: API conformance, timing, dynamics, frames, errors."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from scipy.linalg import block_diag
+
+import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
+from blur_env import (
+    BandLimited,
+    Camera,
+    GaussianKernel,
+    Plant,
+    Timing,
+    Vibration,
+    White,
+    discretize,
+)
+
+SMALL = Timing(frame_steps=10, exposure_steps=4, start_step=3, readout_steps=2)
+
+
+def make(plant=None, timing=None, camera=None, axes=1, disturbance=None, **kw):
+    return gymnasium.make(
+        "TipTiltMirror-v0",
+        plant=plant,
+        timing=timing,
+        camera=camera,
+        axes=axes,
+        disturbance=disturbance,
+        **kw,
+    )
+
+
+def noiseless(shape=(1, 1600), kernel=None) -> Camera:
+    kernel = GaussianKernel() if kernel is None else kernel
+    return Camera(shape=shape, kernel=kernel, read_noise=0.0, gain=None, bits=None, background=0.0)
+
+
+def camera_2d(size=64, sigma=3.0, **kw) -> Camera:
+    return Camera(shape=(size, size), kernel=GaussianKernel(sigma, 30000.0, (size / 2, size / 2)),
+                  **kw)
+
+
+def fsm_with_lag(pole: float = 50.0) -> Plant:
+    """The paper's FSM driven through a first-order lag pole / (s + pole): order 3."""
+    A = np.array([[0.0, -400.0, 1.0], [1.0, -0.6, 0.0], [0.0, 0.0, -pole]])
+    return Plant(A=A, B=[[0.0], [0.0], [pole]], C=[[0.0, 900.0, 0.0]])
+
+
+def second_order(wn: float, zeta: float, gain: float) -> Plant:
+    return Plant(A=[[0.0, -wn * wn], [1.0, -2 * zeta * wn]], B=[[1.0], [0.0]],
+                 C=[[0.0, gain * wn * wn]])
+
+
+def run(env, actions, seed=None, options=None):
+    """Reset, then step through ``actions``; returns the reset pair and per-step records."""
+    obs0, info0 = env.reset(seed=seed, options=options)
+    steps = []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        steps.append((obs, r, term, trunc, info))
+        if term or trunc:
+            break
+    return (obs0, info0), steps
+
+
+# --- API conformance -----------------------------------------------------------------------------
+
+
+def _check_strict(env):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+
+
+def test_check_env_default():
+    env = make()
+    _check_strict(env)
+    env.close()
+
+
+def test_check_env_two_axes_with_disturbance():
+    env = make(camera=camera_2d(64), axes=2,
+               disturbance=Vibration(frequencies=(5.0, 40.0), amplitudes=(20.0, 5.0)))
+    _check_strict(env)
+    env.close()
+
+
+def test_check_env_band_limited_dict_disturbance():
+    env = make(camera=camera_2d(64), axes=2,
+               disturbance={"kind": "band_limited", "std": 2.0, "cutoff": 10.0})
+    _check_strict(env)
+
+
+def test_check_env_readout_delay():
+    env = make(timing=Timing(frame_steps=20, exposure_steps=5, start_step=2, readout_steps=3))
+    _check_strict(env)
+
+
+def test_check_env_rgb_array():
+    env = make(timing=SMALL, render_mode="rgb_array")
+    _check_strict(env)
+
+
+def test_check_env_without_adc():
+    """Without an ADC the image Box is unbounded: gymnasium only warns about that."""
+    env = make(timing=SMALL, camera=noiseless())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message=".*infinity.*")
+        gym_check_env(env.unwrapped)
+
+
+def test_stable_baselines3_check_env():
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sb3_checker.check_env(make().unwrapped)
+        sb3_checker.check_env(make(camera=camera_2d(64), axes=2,
+                                   disturbance=BandLimited()).unwrapped)
+
+
+def test_spaces():
+    env = make()
+    assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    img_space = env.observation_space["image"]
+    assert img_space.shape == (1, 1600) and img_space.dtype == np.float32
+    assert img_space.low.min() == 0.0 and img_space.high.max() == 4095.0
+    assert env.observation_space["new_frame"] == gymnasium.spaces.Discrete(2)
+    env2 = make(camera=noiseless(), axes=1)
+    assert np.all(np.isinf(env2.observation_space["image"].high))
+    env3 = make(camera=camera_2d(32), axes=2)
+    assert env3.action_space.shape == (2,)
+    assert env3.observation_space["image"].shape == (32, 32)
+
+
+# --- timing --------------------------------------------------------------------------------------
+
+TIMINGS = [
+    Timing(frame_steps=10, exposure_steps=4, start_step=3, readout_steps=2),
+    Timing(frame_steps=10, exposure_steps=4),
+    Timing(frame_steps=7, exposure_steps=6, start_step=5),
+    Timing(frame_steps=5, exposure_steps=1, start_step=2, readout_steps=9),
+    Timing(frame_steps=2, exposure_steps=1),
+    Timing(frame_steps=40, exposure_steps=10, start_step=13, readout_steps=30),
+]
+
+
+def _frame_records(env, timing, frames, seed=0, axes=1):
+    rng = np.random.default_rng(seed)
+    total = timing.delivery_step(frames - 1) + timing.frame_steps + 1
+    actions = rng.uniform(-0.3, 0.3, size=(total, axes)).astype(np.float32)
+    x0 = np.zeros(axes * env.unwrapped.n)
+    return run(env, actions, seed=seed, options={"state": x0})
+
+
+@pytest.mark.parametrize("timing", TIMINGS, ids=str)
+@pytest.mark.parametrize("axes", [1, 2])
+def test_frame_arrives_exactly_on_delivery_step(timing, axes):
+    camera = noiseless() if axes == 1 else noiseless((40, 40), GaussianKernel(2.0, 3e4, (20, 20)))
+    env = make(timing=timing, camera=camera, axes=axes, max_frames=None)
+    frames = 4
+    _, steps = _frame_records(env, timing, frames, axes=axes)
+    deliveries = {timing.delivery_step(j): j for j in range(frames + 2)}
+    last_index = -1
+    for k, (obs, _, term, trunc, info) in enumerate(steps):
+        assert not term and not trunc
+        assert info["step"] == k + 1
+        if k in deliveries:
+            j = deliveries[k]
+            assert info["frame_ready"] is True
+            assert info["frame_index"] == j
+            assert obs["new_frame"] == 1
+            assert np.any(obs["image"] != 0)
+            last_index = j
+        else:
+            assert info["frame_ready"] is False
+            assert obs["new_frame"] == 0
+            assert info["frame_index"] == last_index  # never earlier
+            if last_index == -1:
+                np.testing.assert_array_equal(obs["image"], 0.0)
+    assert last_index >= frames - 1
+
+
+@pytest.mark.parametrize("timing", TIMINGS, ids=str)
+@pytest.mark.parametrize("axes", [1, 2])
+def test_noiseless_frame_equals_camera_expected_of_exposed_outputs(timing, axes):
+    camera = noiseless() if axes == 1 else noiseless((40, 40), GaussianKernel(2.0, 3e4, (20, 20)))
+    env = make(timing=timing, camera=camera, axes=axes, max_frames=None)
+    frames = 3
+    _, steps = _frame_records(env, timing, frames, seed=1, axes=axes)
+    outputs = np.array([info["output"] for *_, info in steps])
+    assert outputs.shape == (len(steps), axes)
+    for j in range(frames):
+        k_deliver = timing.delivery_step(j)
+        obs, *_, info = steps[k_deliver]
+        assert info["frame_index"] == j
+        exposed = [timing.frame_start(j) + i for i in range(timing.exposure_steps)]
+        assert all(timing.is_exposed(k) for k in exposed)
+        want = camera.expected(outputs[exposed], timing.tf)
+        assert obs["image"].dtype == np.float32
+        np.testing.assert_allclose(obs["image"], want, rtol=1e-6, atol=1e-6 * want.max())
+        # the frame persists until the next one
+        if k_deliver + 1 < len(steps) and k_deliver + 1 != timing.delivery_step(j + 1):
+            np.testing.assert_array_equal(steps[k_deliver + 1][0]["image"], obs["image"])
+
+
+def test_frame_path_is_the_exposed_positions():
+    camera = noiseless()
+    env = make(timing=SMALL, camera=camera, max_frames=None)
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": [0.05, 0.01]})
+    assert base.frame_path is None  # no frame after reset
+    rng = np.random.default_rng(0)
+    outputs = []
+    for k in range(SMALL.delivery_step(2) + 1):
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, size=1).astype(np.float32))
+        outputs.append(info["output"].copy())
+        if info["frame_ready"]:
+            j = info["frame_index"]
+            exposed = [SMALL.frame_start(j) + i for i in range(SMALL.exposure_steps)]
+            np.testing.assert_allclose(
+                base.frame_path, camera.positions(np.array(outputs)[exposed]), rtol=1e-12
+            )
+        elif k < SMALL.delivery_step(0):
+            assert base.frame_path is None
+
+
+# --- dynamics ------------------------------------------------------------------------------------
+
+
+def _check_dynamics(env, plants, actions, x0):
+    base = env.unwrapped
+    d = [discretize(p, base.timing.tf) for p in plants]
+    Ad = block_diag(*[q.A for q in d])
+    Bd = block_diag(*[q.B for q in d])
+    C = block_diag(*[q.C for q in d])
+    D = np.array([q.D[0, 0] for q in d])
+    _, info = env.reset(seed=0, options={"state": x0})
+    np.testing.assert_array_equal(info["state"], x0)
+    x = np.asarray(x0, dtype=float)
+    for a in actions:
+        _, _, term, trunc, info = env.step(a)
+        u = np.clip(a, -1, 1) * base.action_scale
+        np.testing.assert_allclose(info["input"], u, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(info["output"], C @ x + D * u, rtol=1e-10, atol=1e-10)
+        x = Ad @ x + Bd @ u
+        np.testing.assert_allclose(info["state"], x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(base.state, x, rtol=1e-10, atol=1e-12)
+        assert not term
+
+
+def test_state_follows_discretized_dynamics_fsm():
+    rng = np.random.default_rng(0)
+    env = make(timing=SMALL)
+    actions = rng.uniform(-1, 1, size=(200, 1)).astype(np.float32)
+    _check_dynamics(env, [Plant.fsm()], actions, np.array([0.3, -0.05]))
+
+
+def test_actions_are_clipped():
+    env = make(timing=SMALL, max_frames=None)
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    _, _, _, _, info = env.step(np.array([5.0]))
+    np.testing.assert_allclose(info["input"], base.action_scale)
+    _, _, _, _, info = env.step(np.array([-5.0]))
+    np.testing.assert_allclose(info["input"], -base.action_scale)
+
+
+def test_default_action_scale_reaches_three_sigma_from_edge():
+    env = make()
+    base = env.unwrapped
+    dist = 799.5 - 3 * 15.0  # nearest edge from eta0 = 800, less 3 sigma
+    assert abs(Plant.fsm().dc_gain()) * base.action_scale[0] == pytest.approx(dist)
+
+
+def test_scalar_action_accepted_for_one_axis():
+    env = make(timing=SMALL)
+    env.reset(seed=0)
+    env.step(np.float32(0.1))
+    env.step(np.array(0.1))
+    env.step([0.1])
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_higher_order_plant(axes):
+    plant = fsm_with_lag()
+    cam = camera_2d(64) if axes == 2 else None
+    env = make(plant=plant, timing=SMALL, camera=cam, axes=axes)
+    assert env.unwrapped.n == 3
+    obs, info = env.reset(seed=0)
+    assert info["state"].shape == (3 * axes,)
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-0.3, 0.3, size=(150, axes))
+    x0 = rng.normal(scale=0.003, size=3 * axes)
+    _check_dynamics(env, [plant] * axes, actions, x0)
+    _check_strict(env)
+
+
+def test_two_axes_with_different_plants_of_the_same_order():
+    plants = [fsm_with_lag(50.0), fsm_with_lag(200.0)]
+    env = make(plant=plants, timing=SMALL, camera=camera_2d(64), axes=2)
+    rng = np.random.default_rng(2)
+    _check_dynamics(env, plants, rng.uniform(-0.3, 0.3, size=(150, 2)),
+                    rng.normal(scale=0.01, size=6))
+    plants2 = [Plant.fsm(), second_order(35.0, 0.05, 2.0)]
+    env2 = make(plant=plants2, timing=SMALL, camera=camera_2d(64), axes=2)
+    _check_dynamics(env2, plants2, rng.uniform(-0.3, 0.3, size=(150, 2)), np.zeros(4))
+    # the axes really differ
+    s = env2.unwrapped.action_scale
+    assert s[0] != pytest.approx(s[1])
+
+
+def test_feedthrough_plant():
+    plant = Plant(A=[[-30.0]], B=[[30.0]], C=[[100.0]], D=[[50.0]])
+    env = make(plant=plant, timing=SMALL)
+    rng = np.random.default_rng(4)
+    _check_dynamics(env, [plant], rng.uniform(-0.5, 0.5, size=(60, 1)), np.array([0.1]))
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_disturbance_enters_through_bw(axes):
+    """x(k+1) = Ad x + Bd u + Bwd w, with w replayed from the env's seeded generator."""
+    from gymnasium.utils.seeding import np_random
+
+    plant = Plant(A=[[0.0, -400.0], [1.0, -0.6]], B=[[1.0], [0.0]], C=[[0.0, 900.0]],
+                  Bw=[[0.3], [2.0]])
+    dist = White(std=0.5)
+    timing = Timing(frame_steps=10, exposure_steps=4, start_step=3)
+    cam = noiseless() if axes == 1 else noiseless((40, 40), GaussianKernel(2.0, 3e4, (20, 20)))
+    env = make(plant=plant, timing=timing, camera=cam, axes=axes, disturbance=dist)
+    base = env.unwrapped
+    d = discretize(plant, timing.tf)
+    Ad = block_diag(*[d.A] * axes)
+    Bd = block_diag(*[d.B] * axes)
+    Bwd = block_diag(*[d.Bw] * axes)
+    assert not np.allclose(d.Bw, d.B)
+    x = np.zeros(2 * axes)
+    env.reset(seed=11, options={"state": x})
+    rng, _ = np_random(11)
+    state = dist.init(rng, axes, timing.tf)
+    rng2 = np.random.default_rng(5)
+    for _block in range(4):
+        w_block, state = dist.sample(state, rng, timing.frame_steps)
+        for w in w_block:
+            a = rng2.uniform(-0.2, 0.2, size=axes)
+            _, _, term, _, info = env.step(a)
+            u = a * base.action_scale
+            x = Ad @ x + Bd @ u + Bwd @ w
+            np.testing.assert_allclose(info["state"], x, rtol=1e-9, atol=1e-12)
+            assert not term
+
+
+def test_reset_state_option_sets_state():
+    env = make(camera=camera_2d(32), axes=2)
+    x0 = np.array([0.1, 0.002, -0.2, 0.001])
+    _, info = env.reset(seed=3, options={"state": x0})
+    np.testing.assert_array_equal(info["state"], x0)
+    np.testing.assert_allclose(info["output"], [900 * 0.002, 900 * 0.001])
+    np.testing.assert_array_equal(env.unwrapped.state, x0)
+    assert info["frame_index"] == -1 and info["frame_ready"] is False and info["step"] == 0
+    # None means: draw
+    _, info = env.reset(seed=3, options={"state": None})
+    assert not np.array_equal(info["state"], x0)
+
+
+def test_disturbance_enters_the_dynamics():
+    dist = BandLimited(std=50.0, cutoff=20.0)
+    env_d = make(timing=SMALL, disturbance=dist)
+    env_0 = make(timing=SMALL)
+    acts = np.zeros((50, 1), dtype=np.float32)
+    _, sd = run(env_d, acts, seed=0, options={"state": [0.0, 0.0]})
+    _, s0 = run(env_0, acts, seed=0, options={"state": [0.0, 0.0]})
+    np.testing.assert_array_equal(s0[-1][4]["state"], 0.0)
+    assert np.abs(sd[-1][4]["state"]).max() > 0
+    # the input reported is the control input only
+    np.testing.assert_array_equal(sd[-1][4]["input"], 0.0)
+
+
+# --- reproducibility -----------------------------------------------------------------------------
+
+
+def _episode(env, seed, n):
+    rng = np.random.default_rng(100)
+    acts = rng.uniform(-1, 1, size=(n, env.unwrapped.axes)).astype(np.float32)
+    return run(env, acts, seed=seed)
+
+
+def _assert_same(ep1, ep2):
+    (o1, i1), s1 = ep1
+    (o2, i2), s2 = ep2
+    np.testing.assert_array_equal(o1["image"], o2["image"])
+    np.testing.assert_array_equal(i1["state"], i2["state"])
+    assert len(s1) == len(s2)
+    for a, b in zip(s1, s2, strict=True):
+        np.testing.assert_array_equal(a[0]["image"], b[0]["image"])
+        assert a[0]["new_frame"] == b[0]["new_frame"]
+        assert a[1:4] == b[1:4]
+        assert a[4].keys() == b[4].keys()
+        for key in a[4]:
+            np.testing.assert_array_equal(a[4][key], b[4][key])
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"timing": SMALL},
+        {"timing": SMALL, "camera": camera_2d(32), "axes": 2, "disturbance": BandLimited()},
+        {"timing": Timing(frame_steps=50, exposure_steps=20, start_step=5),
+         "disturbance": {"kind": "white", "std": 1.0}},
+    ],
+    ids=["default_camera", "two_axes_band_limited", "white"],
+)
+def test_same_seed_same_episode_different_seed_different(kwargs):
+    env1, env2 = make(**kwargs), make(**kwargs)
+    e1 = _episode(env1, 42, 120)
+    e2 = _episode(env2, 42, 120)
+    _assert_same(e1, e2)
+    # and again on the same env instance
+    _assert_same(_episode(env1, 42, 120), e1)
+    e3 = _episode(env2, 43, 120)
+    assert not np.array_equal(e1[0][1]["state"], e3[0][1]["state"])
+    frames1 = [s[0]["image"] for s in e1[1] if s[4]["frame_ready"]]
+    frames3 = [s[0]["image"] for s in e3[1] if s[4]["frame_ready"]]
+    assert frames1 and frames3
+    assert not np.array_equal(frames1[0], frames3[0])
+
+
+def test_same_state_and_seed_same_noise():
+    env = make(timing=SMALL)
+    x0 = {"state": [0.1, 0.01]}
+    acts = np.zeros((30, 1), dtype=np.float32)
+    _, s1 = run(env, acts, seed=5, options=x0)
+    _, s2 = run(env, acts, seed=5, options=x0)
+    _, s3 = run(env, acts, seed=6, options=x0)
+    k = SMALL.delivery_step(0)
+    np.testing.assert_array_equal(s1[k][0]["image"], s2[k][0]["image"])
+    assert not np.array_equal(s1[k][0]["image"], s3[k][0]["image"])  # read/shot noise differs
+
+
+# --- episode end ---------------------------------------------------------------------------------
+
+
+def test_terminates_when_spot_leaves_sensor_under_large_constant_action():
+    env = make(max_frames=None)
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    for k in range(2000):  # noqa: B007  (k is checked after the loop)
+        _, _, term, trunc, info = env.step(np.array([1.0], dtype=np.float32))
+        on = bool(base.camera.on_sensor(info["output"]))
+        assert term == (not on)
+        assert not trunc
+        if term:
+            break
+    assert term, "a resonant mirror overshoots off the sensor under a full constant input"
+    assert k > 10
+
+
+def test_terminates_immediately_with_large_initial_state():
+    env = make()
+    env.reset(seed=0, options={"state": [0.0, 1.0]})  # y = 900 px: 1700 > 1599.5
+    _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+    assert term and not trunc
+    assert info["output"][0] == pytest.approx(900.0)
+
+
+def test_terminates_on_second_axis():
+    env = make(camera=camera_2d(32), axes=2)
+    env.reset(seed=0, options={"state": [0.0, 0.0, 0.0, 0.02]})  # y_v = 18 px > 15.5
+    _, _, term, _, _ = env.step(np.zeros(2, dtype=np.float32))
+    assert term
+
+
+@pytest.mark.parametrize("max_frames", [1, 3])
+def test_truncation_at_max_frames(max_frames):
+    env = make(timing=SMALL, max_frames=max_frames)
+    last = SMALL.start_step + max_frames * SMALL.frame_steps
+    env.unwrapped.reset(seed=0, options={"state": [0.0, 0.0]})
+    for k in range(1, last + 1):
+        _, _, term, trunc, info = env.unwrapped.step(np.zeros(1, dtype=np.float32))
+        assert not term
+        assert info["step"] == k
+        assert trunc == (k == last)
+
+
+def test_no_truncation_without_max_frames():
+    env = make(timing=SMALL, max_frames=None)
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    for _ in range(500):
+        _, _, _, trunc, _ = env.step(np.zeros(1, dtype=np.float32))
+        assert not trunc
+
+
+def test_default_episode_is_thirty_frames():
+    env = make()
+    base = env.unwrapped
+    assert base.max_frames == 30
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    n = 0
+    frames = 0
+    while True:
+        _, _, term, trunc, info = base.step(np.zeros(1, dtype=np.float32))
+        n += 1
+        frames += info["frame_ready"]
+        if term or trunc:
+            break
+    assert trunc and not term
+    assert n == 30 * 400
+    assert frames == 30
+
+
+# --- starting state ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"camera": camera_2d(64), "axes": 2}, {"plant": fsm_with_lag(), "timing": SMALL}],
+    ids=["default", "two_axes", "third_order"],
+)
+def test_default_reset_keeps_spot_on_sensor(kwargs):
+    env = make(**kwargs)
+    base = env.unwrapped
+    d = [discretize(p, base.timing.tf) for p in base.plants]
+    horizon = base.timing.start_step + base.timing.frame_steps * base.max_frames
+    states = []
+    for seed in range(200):
+        _, info = env.reset(seed=seed)
+        assert bool(base.camera.on_sensor(info["output"])), seed
+        states.append(info["state"])
+    states = np.array(states).reshape(200, base.axes, base.n)
+    assert np.std(states[:, 0, -1]) > 0  # the draws are random
+    # and the free response stays within 90 % of the range over the whole episode
+    for a in range(base.axes):
+        x = states[:, a, :].T.copy()
+        peak = np.zeros(200)
+        for _ in range(horizon):
+            peak = np.maximum(peak, np.abs(d[a].C @ x)[0])
+            x = d[a].A @ x
+        assert np.all(peak <= 0.9 * base._half_range[a] * (1 + 1e-9) + 1e-9)
+
+
+def test_reset_info_and_observation():
+    env = make()
+    obs, info = env.reset(seed=0)
+    assert obs["new_frame"] == 0
+    assert obs["image"].dtype == np.float32
+    np.testing.assert_array_equal(obs["image"], 0.0)
+    assert env.observation_space.contains(obs)
+    assert set(info) >= {"state", "output", "input", "frame_index", "frame_ready", "step"}
+    np.testing.assert_allclose(info["output"], Plant.fsm().C @ info["state"])
+
+
+# --- objects and rendering -----------------------------------------------------------------------
+
+
+def test_each_step_returns_new_objects():
+    env = make(timing=SMALL)
+    obs0, info0 = env.reset(seed=0)
+    seen_images = [obs0["image"]]
+    seen_states = [info0["state"]]
+    for _ in range(30):
+        obs, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+        assert all(obs["image"] is not im for im in seen_images)
+        assert all(info["state"] is not s for s in seen_states)
+        assert not np.shares_memory(obs["image"], seen_images[-1])
+        assert not np.shares_memory(info["state"], seen_states[-1])
+        seen_images.append(obs["image"])
+        seen_states.append(info["state"])
+    # mutating what was returned does not change the env
+    before = env.unwrapped.state
+    img = obs["image"].copy()
+    obs["image"][...] = -1.0
+    info["state"][...] = 1e9
+    info["input"][...] = 1e9
+    np.testing.assert_array_equal(env.unwrapped.state, before)
+    obs, *_ = env.step(np.zeros(1, dtype=np.float32))
+    np.testing.assert_array_equal(obs["image"], img)
+
+
+def test_earlier_outputs_not_overwritten():
+    env = make(timing=SMALL)
+    env.reset(seed=0)
+    records = []
+    for _ in range(40):
+        _, _, _, _, info = env.step(np.array([0.5], dtype=np.float32))
+        records.append((info["output"], info["output"].copy()))
+    for live, frozen in records:
+        np.testing.assert_array_equal(live, frozen)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"camera": camera_2d(32), "axes": 2}], ids=["row", "two_axes"]
+)
+def test_rgb_array_render(kwargs):
+    env = make(timing=SMALL, render_mode="rgb_array", **kwargs)
+    env.reset(seed=0)
+    pic = env.render()
+    assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[2] == 3
+    for _ in range(SMALL.delivery_step(0) + 1):
+        env.step(env.action_space.sample() * 0)
+    pic = env.render()
+    assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[2] == 3
+    H, W = env.unwrapped.camera.shape
+    assert pic.shape[1] == W and pic.shape[0] >= H
+    assert pic.max() > 0
+    env.close()
+
+
+def test_render_without_mode_warns_and_returns_none():
+    env = make(timing=SMALL)
+    env.unwrapped.reset(seed=0)
+    with pytest.warns(UserWarning):
+        assert env.unwrapped.render() is None
+
+
+# --- bad input -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_raises(bad):
+    env = make(timing=SMALL)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(np.array([bad], dtype=np.float32))
+    env2 = make(timing=SMALL, camera=camera_2d(32), axes=2)
+    env2.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env2.unwrapped.step(np.array([0.0, bad]))
+
+
+@pytest.mark.parametrize(
+    ("axes", "action"),
+    [(1, np.zeros(2)), (1, np.zeros((1, 1))), (2, np.zeros(1)), (2, np.zeros(3)), (2, 0.0),
+     (1, np.array(["a"]))],
+)
+def test_wrong_action_shape_raises(axes, action):
+    cam = camera_2d(32) if axes == 2 else None
+    env = make(timing=SMALL, camera=cam, axes=axes)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(action)
+
+
+@pytest.mark.parametrize("axes", [0, 3, -1, 1.5, True])
+def test_bad_axes_raises(axes):
+    with pytest.raises(ValueError, match="axes"):
+        make(axes=axes)
+
+
+def test_two_axes_with_row_sensor_raises():
+    with pytest.raises(ValueError, match="axes=2"):
+        make(axes=2)
+
+
+def test_plants_with_different_orders_raise():
+    with pytest.raises(ValueError, match="order"):
+        make(plant=[Plant.fsm(), fsm_with_lag()], camera=camera_2d(32), axes=2)
+
+
+def test_wrong_number_of_plants_raises():
+    with pytest.raises(ValueError, match="plant"):
+        make(plant=[Plant.fsm()], camera=camera_2d(32), axes=2)
+    with pytest.raises(TypeError, match="plant"):
+        make(plant="fsm")
+
+
+@pytest.mark.parametrize("state", [[0.0], [0.0, 0.0, 0.0], np.zeros((2, 2)), []])
+def test_bad_state_option_shape_raises(state):
+    env = make()
+    with pytest.raises(ValueError, match=r"options\['state'\]"):
+        env.reset(seed=0, options={"state": state})
+
+
+def test_non_finite_state_option_raises():
+    env = make()
+    with pytest.raises(ValueError, match=r"options\['state'\]"):
+        env.reset(seed=0, options={"state": [0.0, np.nan]})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"max_frames": 0}, "max_frames"),
+        ({"max_frames": 2.5}, "max_frames"),
+        ({"render_mode": "ansi"}, "render_mode"),
+        ({"reward_scale": 0.0}, "reward_scale"),
+        ({"action_penalty": -1.0}, "action_penalty"),
+        ({"action_scale": 0.0}, "action_scale"),
+        ({"action_scale": [1.0, 2.0]}, "action_scale"),
+        ({"reference": [np.nan]}, "reference"),
+        ({"init_spread": -0.1}, "init_spread"),
+        ({"disturbance": {"kind": "pink"}}, "kind"),
+    ],
+)
+def test_bad_constructor_arguments_raise(kwargs, field):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's own note about an unknown render_mode
+        with pytest.raises(ValueError, match=field):
+            make(**kwargs)
+
+
+def test_bad_component_types_raise():
+    with pytest.raises(TypeError, match="timing"):
+        make(timing=400)
+    with pytest.raises(TypeError, match="camera"):
+        make(camera=(1, 1600))
+
+
+# --- reward --------------------------------------------------------------------------------------
+
+
+def test_reward_is_scaled_pointing_error():
+    env = make(timing=SMALL, action_penalty=0.5, reference=3.0)
+    env.reset(seed=0, options={"state": [0.0, 0.01]})  # y = 9 px
+    _, r, _, _, info = env.step(np.array([0.4], dtype=np.float32))
+    y = info["output"][0]
+    assert y == pytest.approx(9.0)
+    assert r == pytest.approx(-((y - 3.0) ** 2) / 15.0**2 - 0.5 * 0.4**2, rel=1e-6)

@@ -1,0 +1,193 @@
+"""Moments: eq. 12 of rendered streaks against eq. 14 (kernel moments with path moments)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from blur_env import (
+    GaussianKernel,
+    combined_moment,
+    image_moment,
+    image_moments,
+    path_moment,
+    render,
+)
+from blur_env.kernel import gaussian_central_moment
+from blur_env.moments import moment_orders
+
+SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
+
+ORDERS_2D = [(p, q) for p in range(4) for q in range(4) if 1 <= p + q <= 3]
+
+
+def _path(rng: np.random.Generator, Ne: int, axes: int, amplitude: float) -> np.ndarray:
+    t = np.arange(Ne)[:, None] / max(Ne, 1)
+    freq = rng.uniform(0.5, 8.0, size=axes)
+    phase = rng.uniform(0, 2 * np.pi, size=axes)
+    y = amplitude * np.sin(2 * np.pi * freq * t + phase) * np.exp(-rng.uniform(0, 2) * t)
+    return y + rng.normal(scale=0.3, size=(Ne, axes))
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    Ne=st.integers(1, 50),
+    kind=st.sampled_from(["scalar", "pair", "full"]),
+)
+def test_eq14_identity_2d(seed, Ne, kind):
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(1.5, 4.0, size=2)
+    if kind == "scalar":
+        sigma = float(s[0])
+    elif kind == "pair":
+        sigma = (float(s[0]), float(s[1]))
+    else:
+        rho = rng.uniform(-0.7, 0.7)
+        sigma = np.array([[s[0] ** 2, rho * s[0] * s[1]], [rho * s[0] * s[1], s[1] ** 2]])
+    center = rng.uniform(44.0, 52.0, size=2)
+    kernel = GaussianKernel(sigma=sigma, peak=rng.uniform(10.0, 1e4), center=center)
+    y = _path(rng, Ne, 2, amplitude=10.0)
+    img = render(kernel.center + y, kernel, (96, 96), 1e-3)
+    for p, q in ORDERS_2D:
+        np.testing.assert_allclose(
+            image_moment(img, p, q), combined_moment(kernel, y, p, q), rtol=1e-7,
+            err_msg=f"m_{p}{q}",
+        )
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), Ne=st.integers(1, 100), sigma=st.floats(1.5, 20.0))
+def test_eq14_identity_row_sensor(seed, Ne, sigma):
+    rng = np.random.default_rng(seed)
+    kernel = GaussianKernel(sigma=sigma, peak=3e4, center=(400.0 + rng.uniform(-5, 5), 0.0))
+    y = _path(rng, Ne, 1, amplitude=100.0)
+    pos = np.zeros((Ne, 2))
+    pos[:, 0] = kernel.center[0] + y[:, 0]
+    img = render(pos, kernel, (1, 800), 1e-3)
+    for p in (1, 2, 3):
+        np.testing.assert_allclose(
+            image_moment(img, p), combined_moment(kernel, y, p), rtol=1e-7, err_msg=f"m_{p}0"
+        )
+
+
+def test_kernel_moments_are_gaussian_moments():
+    k = GaussianKernel(sigma=[[4.0, 1.0], [1.0, 9.0]], center=(3.0, -2.0))
+    assert k.moment(0, 0) == pytest.approx(1.0)
+    assert k.moment(1, 0) == pytest.approx(3.0)
+    assert k.moment(0, 1) == pytest.approx(-2.0)
+    assert k.moment(2, 0) == pytest.approx(9.0 + 4.0)
+    assert k.moment(1, 1) == pytest.approx(3.0 * -2.0 + 1.0)
+    assert k.moment(0, 2) == pytest.approx(4.0 + 9.0)
+    assert k.moment(3, 0) == pytest.approx(27.0 + 3 * 3.0 * 4.0)
+    cov = np.array([[4.0, 1.0], [1.0, 9.0]])
+    assert gaussian_central_moment(cov, 4, 0) == pytest.approx(3 * 16.0)
+    assert gaussian_central_moment(cov, 2, 2) == pytest.approx(4.0 * 9.0 + 2 * 1.0)
+    assert gaussian_central_moment(cov, 1, 0) == 0.0
+    assert gaussian_central_moment(cov, 2, 1) == 0.0
+
+
+def test_kernel_moments_match_monte_carlo():
+    rng = np.random.default_rng(0)
+    cov = np.array([[2.0, -0.8], [-0.8, 1.5]])
+    k = GaussianKernel(sigma=cov, center=(1.0, 0.5))
+    x = rng.multivariate_normal(k.center, cov, size=400_000)
+    for p, q in ORDERS_2D:
+        mc = np.mean(x[:, 0] ** p * x[:, 1] ** q)
+        assert k.moment(p, q) == pytest.approx(mc, rel=0.03, abs=0.03)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), Ne=st.integers(1, 40), axes=st.sampled_from([1, 2]))
+def test_path_moment_is_time_average_of_powers(seed, Ne, axes):
+    rng = np.random.default_rng(seed)
+    y = rng.normal(scale=5.0, size=(Ne, axes))
+    yu = y[:, 0]
+    yv = y[:, 1] if axes == 2 else np.zeros(Ne)
+    for p in range(4):
+        for q in range(4):
+            np.testing.assert_allclose(
+                path_moment(y, p, q), np.mean(yu**p * yv**q), rtol=1e-12, atol=1e-300
+            )
+
+
+def test_delta_kernel_limit_combined_moment_is_path_moment():
+    """With a (near) delta kernel at the origin eq. 14 reduces to eq. 13."""
+    rng = np.random.default_rng(2)
+    y = rng.normal(scale=3.0, size=(20, 2))
+    k = GaussianKernel(sigma=1e-6, center=(0.0, 0.0))
+    for p, q in ORDERS_2D:
+        np.testing.assert_allclose(
+            combined_moment(k, y, p, q), path_moment(y, p, q), rtol=1e-9, atol=1e-9
+        )
+
+
+def test_delta_kernel_limit_image_moments_are_path_moments():
+    """A very narrow spot at integer pixels: the image moments are time averages of powers."""
+    rng = np.random.default_rng(5)
+    y = rng.integers(0, 30, size=(25, 2)).astype(float)
+    k = GaussianKernel(sigma=0.05, center=(0.0, 0.0))
+    img = render(y, k, (30, 30))
+    for p, q in ORDERS_2D:
+        np.testing.assert_allclose(image_moment(img, p, q), path_moment(y, p, q), rtol=1e-12)
+
+
+def test_batched_path_and_combined_moments():
+    rng = np.random.default_rng(3)
+    y = rng.normal(size=(4, 3, 10, 2))
+    k = GaussianKernel(sigma=(2.0, 3.0), center=(10.0, 20.0))
+    pm = path_moment(y, 2, 1)
+    cm = combined_moment(k, y, 2, 1)
+    assert pm.shape == cm.shape == (4, 3)
+    for idx in np.ndindex(4, 3):
+        assert pm[idx] == pytest.approx(path_moment(y[idx], 2, 1), rel=1e-12)
+        assert cm[idx] == pytest.approx(combined_moment(k, y[idx], 2, 1), rel=1e-12)
+
+
+@pytest.mark.parametrize(("order", "axes"), [(1, 1), (3, 1), (1, 2), (2, 2), (3, 2)])
+def test_image_moments_matches_individual_calls(order, axes):
+    rng = np.random.default_rng(order * 10 + axes)
+    shape = (1, 50) if axes == 1 else (20, 30)
+    img = rng.uniform(0.0, 10.0, size=(3,) + shape)
+    m = image_moments(img, order, axes)
+    orders = moment_orders(order, axes)
+    assert m.shape == (3, len(orders))
+    for b in range(3):
+        for col, (p, q) in enumerate(orders):
+            np.testing.assert_allclose(m[b, col], image_moment(img[b], p, q), rtol=1e-12)
+    np.testing.assert_allclose(image_moments(img[0], order, axes), m[0], rtol=1e-12)
+
+
+def test_moment_orders():
+    assert moment_orders(1, 1) == [(1, 0)]
+    assert moment_orders(3, 1) == [(1, 0), (2, 0), (3, 0)]
+    assert moment_orders(1, 2) == [(1, 0), (0, 1)]
+    assert moment_orders(2, 2) == [(1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    o3 = moment_orders(3, 2)
+    assert len(o3) == 9
+    assert set(o3) == set(ORDERS_2D)
+    with pytest.raises(ValueError, match="order"):
+        moment_orders(0, 1)
+
+
+def test_image_moment_definition_and_pixel_convention():
+    img = np.zeros((4, 6))
+    img[1, 4] = 2.0  # row 1 (eta_y), column 4 (eta_x)
+    img[3, 2] = 1.0
+    assert image_moment(img, 1, 0) == pytest.approx((2 * 4 + 1 * 2) / 3)
+    assert image_moment(img, 0, 1) == pytest.approx((2 * 1 + 1 * 3) / 3)
+    assert image_moment(img, 1, 1) == pytest.approx((2 * 4 * 1 + 1 * 2 * 3) / 3)
+    assert image_moment(img, 0, 0) == pytest.approx(1.0)
+
+
+def test_image_moment_of_empty_image_is_nan():
+    with np.errstate(all="raise"):
+        assert np.isnan(image_moment(np.zeros((1, 10)), 1))
+        assert np.all(np.isnan(image_moments(np.zeros((2, 1, 10)), 2)))
+
+
+def test_image_moment_bad_shape_raises():
+    with pytest.raises(ValueError, match="image"):
+        image_moment(np.ones(10), 1)

@@ -1,0 +1,122 @@
+"""Timing (eq. 5): validation, delivery step, locate and is_exposed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from blur_env import Timing
+
+
+def test_defaults_are_the_papers():
+    t = Timing()
+    assert (t.tf, t.frame_steps, t.exposure_steps, t.start_step, t.readout_steps) == (
+        1e-3,
+        400,
+        100,
+        0,
+        0,
+    )
+    assert t.frame_period == pytest.approx(0.4)
+    assert t.exposure_time == pytest.approx(0.1)
+
+
+def test_numpy_integers_are_accepted_and_normalized():
+    t = Timing(tf=np.float64(1e-3), frame_steps=np.int64(10), exposure_steps=np.int32(3))
+    assert type(t.frame_steps) is int and type(t.exposure_steps) is int
+    assert type(t.tf) is float
+
+
+@pytest.mark.parametrize(("N", "Ne"), [(400, 400), (400, 401), (2, 2), (10, 50)])
+def test_exposure_not_shorter_than_frame_raises(N, Ne):
+    with pytest.raises(ValueError, match="exposure_steps"):
+        Timing(frame_steps=N, exposure_steps=Ne)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("frame_steps", 400.0),
+        ("frame_steps", 10.5),
+        ("frame_steps", "400"),
+        ("frame_steps", True),
+        ("exposure_steps", 2.5),
+        ("exposure_steps", None),
+        ("start_step", 1.5),
+        ("readout_steps", 0.5),
+        ("readout_steps", False),
+    ],
+)
+def test_non_integer_fields_raise(field, value):
+    with pytest.raises((TypeError, ValueError), match=field):
+        Timing(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("frame_steps", 1),
+        ("frame_steps", -400),
+        ("exposure_steps", 0),
+        ("exposure_steps", -1),
+        ("start_step", -1),
+        ("readout_steps", -1),
+    ],
+)
+def test_negative_or_too_small_fields_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        Timing(**{field: value})
+
+
+@pytest.mark.parametrize("tf", [0.0, -1e-3, float("nan"), float("inf")])
+def test_bad_tf_raises(tf):
+    with pytest.raises(ValueError, match="tf"):
+        Timing(tf=tf)
+
+
+def test_non_numeric_tf_raises():
+    with pytest.raises((TypeError, ValueError), match="tf"):
+        Timing(tf="fast")
+
+
+def test_smallest_valid_timing():
+    t = Timing(frame_steps=2, exposure_steps=1)
+    assert t.delivery_step(0) == 0
+    assert t.delivery_step(3) == 6
+
+
+@pytest.mark.parametrize(
+    ("N", "Ne", "s0", "r"), [(10, 4, 3, 2), (400, 100, 0, 0), (400, 100, 1000, 7), (5, 1, 0, 12)]
+)
+def test_delivery_step(N, Ne, s0, r):
+    t = Timing(frame_steps=N, exposure_steps=Ne, start_step=s0, readout_steps=r)
+    for j in range(5):
+        assert t.frame_start(j) == s0 + j * N
+        assert t.delivery_step(j) == s0 + j * N + Ne - 1 + r
+        # never before the last exposed step (causality)
+        assert t.delivery_step(j) >= t.frame_start(j) + Ne - 1
+
+
+@pytest.mark.parametrize(("N", "Ne", "s0"), [(10, 4, 3), (7, 6, 0), (400, 100, 1000)])
+def test_locate_and_is_exposed(N, Ne, s0):
+    t = Timing(frame_steps=N, exposure_steps=Ne, start_step=s0)
+    for k in range(s0 + 3 * N + 1):
+        j, i = t.locate(k)
+        if k < s0:
+            assert j == -1
+            assert i == k - s0
+            assert not t.is_exposed(k)
+        else:
+            assert 0 <= i < N
+            assert k == s0 + j * N + i
+            assert t.is_exposed(k) == (i < Ne)
+    # exactly Ne exposed steps per frame period
+    exposed = [k for k in range(s0, s0 + 3 * N) if t.is_exposed(k)]
+    assert len(exposed) == 3 * Ne
+    assert exposed[:Ne] == list(range(s0, s0 + Ne))
+
+
+def test_frozen():
+    t = Timing()
+    with pytest.raises(AttributeError):
+        t.frame_steps = 10

@@ -1,0 +1,238 @@
+"""MomentEKF (MBEp, Sec. V-C): filterpy's EKF on moments 1..p, eq. 13-14 and 39-41."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from blur_env import Camera, GaussianKernel, Plant, combined_moment
+from blur_env.noise import apply_noise
+from estimators.ekf import MomentEKF
+
+SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
+X0 = np.array([1.2, 0.25])
+X0_2D = np.array([0.12, 0.025, -0.1, 0.02])
+
+
+def _noiseless(shape=(1, 1600), kernel=None) -> Camera:
+    kernel = GaussianKernel() if kernel is None else kernel
+    return Camera(shape=shape, kernel=kernel, read_noise=0, gain=None, bits=None, background=0)
+
+
+def _camera_2d(**noise) -> Camera:
+    kw = {"read_noise": 0, "gain": None, "bits": None, "background": 0} | noise
+    return Camera(
+        shape=(120, 160), kernel=GaussianKernel(sigma=3.0, peak=30000.0, center=(80.0, 60.0)),
+        **kw,
+    )
+
+
+def _frames(est, x0, J, cam, rng, noisy=False, input_scale=20.0):
+    lf, tf = est.lifted, est.timing.tf
+    x = np.asarray(x0, dtype=float).copy()
+    for _ in range(J):
+        us = rng.normal(scale=input_scale, size=(est.timing.frame_steps, est.axes))
+        y = lf.exposure_outputs(x, us)
+        Y = cam.capture(y, tf, rng) if noisy else cam.expected(y, tf)
+        yield x.copy(), Y, us
+        x = lf.next_start(x, us)
+
+
+def _run(est, x0, guess, J, cam, seed, **kw):
+    """Relative a priori errors ||x - x_prior|| / ||x0|| before each of J frames, and the last."""
+    est.reset(x0=guess)
+    errs = []
+    for x_true, Y, us in _frames(est, x0, J, cam, np.random.default_rng(seed), **kw):
+        errs.append(np.linalg.norm(x_true - est.x_prior) / np.linalg.norm(x0))
+        est.update(Y, us)
+    return np.array(errs)
+
+
+def test_filterpy_is_used_and_predict_update_is_not(monkeypatch):
+    est = MomentEKF(camera=_noiseless())
+    assert isinstance(est.ekf, ExtendedKalmanFilter)
+    assert est.ekf.dim_x == 2 and est.ekf.dim_z == 2
+    np.testing.assert_array_equal(est.ekf.F, est.lifted.As)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("predict_update stores the wrong prior")
+
+    monkeypatch.setattr(est.ekf, "predict_update", forbidden)
+    errs = _run(est, X0, X0 * [1.3, 0.7], 3, _noiseless(), 0)
+    assert errs[-1] < errs[0]
+    assert est.ekf.x.shape == (2,) and np.asarray(est.ekf.y).shape == (2,)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("factor", [[1.3, 0.7], [0.7, 1.3], [1.3, 1.3]])
+def test_noiseless_converges(order, factor):
+    cam = _noiseless()
+    est = MomentEKF(camera=cam, order=order)
+    errs = _run(est, X0, X0 * factor, 30, cam, 1)
+    assert errs[0] > 0.2
+    assert errs[-1] < 1e-3
+    assert np.all(errs[-5:] < 1e-3)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_noisy_error_decreases(order):
+    cam = Camera()  # read noise, shot noise, background, 12-bit ADC
+    est = MomentEKF(camera=cam, order=order)
+    errs = _run(est, X0, X0 * [1.3, 0.7], 30, cam, 2, noisy=True)
+    assert errs[0] > 0.2
+    assert np.mean(errs[-10:]) < 0.1 * errs[0]
+    P = est.P
+    np.testing.assert_allclose(P, P.T, rtol=0, atol=1e-12 * np.abs(P).max())
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+    assert np.trace(P) < 1e-2 * np.trace(MomentEKF(camera=cam, order=order).P)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_two_axes_noiseless_converges(order):
+    cam = _camera_2d()
+    est = MomentEKF(camera=cam, axes=2, order=order)
+    assert est.dim_z == (order + 1) * (order + 2) // 2 - 1
+    errs = _run(est, X0_2D, X0_2D * [1.3, 0.7, 0.8, 1.2], 30, cam, 3, input_scale=2.0)
+    assert errs[-1] < 1e-3
+
+
+def test_two_axes_noisy_error_decreases():
+    cam = _camera_2d(read_noise=5.0, gain=4.0, background=100.0, bits=12)
+    est = MomentEKF(camera=cam, axes=2, order=2)
+    errs = _run(est, X0_2D, X0_2D * [1.3, 0.7, 0.8, 1.2], 20, cam, 4, noisy=True,
+                input_scale=2.0)
+    assert np.mean(errs[-5:]) < 0.2 * errs[0]
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    order=st.integers(1, 4),
+    axes=st.sampled_from([1, 2]),
+    spread=st.floats(0.1, 2.0),
+)
+def test_analytic_jacobian_matches_finite_differences(seed, order, axes, spread):
+    rng = np.random.default_rng(seed)
+    cam = _noiseless() if axes == 1 else _camera_2d()
+    est = MomentEKF(camera=cam, axes=axes, order=order)
+    base = X0 if axes == 1 else X0_2D
+    x = base * rng.uniform(-spread, spread, size=base.shape)
+    us = rng.normal(scale=5.0, size=(est.timing.frame_steps, axes))
+    H = est.jacobian(x, us)
+    assert H.shape == (est.dim_z, est.nx)
+    Hfd = np.empty_like(H)
+    for k in range(est.nx):
+        h = 1e-5 * max(np.abs(base[k]), 1e-12)
+        dx = np.zeros(est.nx)
+        dx[k] = h
+        Hfd[:, k] = (est.h(x + dx, us) - est.h(x - dx, us)) / (2 * h)
+    scale = np.abs(Hfd).max(axis=1, keepdims=True) + 1e-300
+    np.testing.assert_allclose(H / scale, Hfd / scale, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_h_is_eq14_and_matches_the_noiseless_frame(axes):
+    rng = np.random.default_rng(5)
+    cam = _noiseless() if axes == 1 else _camera_2d()
+    est = MomentEKF(camera=cam, axes=axes, order=3)
+    x = (X0 if axes == 1 else X0_2D) * 0.8
+    us = rng.normal(scale=5.0 if axes == 1 else 1.0, size=(est.timing.frame_steps, axes))
+    y = est.outputs(x, us)
+    h = est.h(x, us)
+    # eq. 14 about the kernel centre: blur_env's combined moment of a kernel centred at 0
+    k0 = GaussianKernel(sigma=cam.kernel.sigma, peak=cam.kernel.peak, center=(0.0, 0.0))
+    want = [combined_moment(k0, y, p, q) for p, q in est.orders]
+    np.testing.assert_allclose(h, want, rtol=1e-12, atol=1e-9)
+    z = est.measure(cam.expected(y, est.timing.tf))
+    np.testing.assert_allclose(z, h, rtol=1e-8, atol=1e-6)
+
+
+def test_default_R_matches_monte_carlo_moment_noise():
+    cam = Camera(read_noise=5.0, gain=None, bits=None, background=100.0)
+    est = MomentEKF(camera=cam, order=2)
+    rng = np.random.default_rng(6)
+    us = rng.normal(scale=20.0, size=(est.timing.frame_steps, 1))
+    E = cam.expected(est.outputs(X0, us), est.timing.tf)
+    R = est.noise_cov(X0, us)
+    np.testing.assert_allclose(R, R.T)
+    assert np.all(np.linalg.eigvalsh(R) > 0)
+    Z = np.array([est.measure(apply_noise(E, rng, read_noise=5.0)) for _ in range(400)])
+    C = np.cov(Z.T)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), np.sqrt(np.diag(R)), rtol=0.12)
+    corr = R[0, 1] / np.sqrt(R[0, 0] * R[1, 1])
+    assert corr == pytest.approx(C[0, 1] / np.sqrt(C[0, 0] * C[1, 1]), abs=0.15)
+
+
+def test_diagnostics_and_covariance_bookkeeping():
+    cam = Camera()
+    est = MomentEKF(camera=cam, order=2)
+    est.reset(x0=X0 * 1.2)
+    P_prior = est.P_prior.copy()
+    np.testing.assert_array_equal(est.P, P_prior)
+    rng = np.random.default_rng(7)
+    (x_true, Y, us), = list(_frames(est, X0, 1, cam, rng, noisy=True))
+    est.update(Y, us)
+    d = est.diagnostics
+    assert d.extra["innovation"].shape == (2,) and d.extra["S"].shape == (2, 2)
+    innov, S = d.extra["innovation"], d.extra["S"]
+    assert d.cost == pytest.approx(float(innov @ np.linalg.solve(S, innov)), rel=1e-9)
+    assert d.cost >= 0 and d.converged and d.iterations == 0
+    assert np.trace(est.P) < np.trace(P_prior)
+    np.testing.assert_allclose(est.P, est.ekf.P_post, atol=1e-12 * np.abs(est.P).max())
+    As = est.lifted.As
+    np.testing.assert_allclose(est.P_prior, As @ est.P @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(est.ekf.x, est.x_prior)
+    # a frame missed: the covariance propagates through As, Q
+    before = est.P_prior.copy()
+    est.predict(np.zeros((est.timing.frame_steps, 1)))
+    np.testing.assert_allclose(est.P_prior, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(est.P, est.P_prior)
+    # a frame without a spot: skipped, no information
+    before = est.P_prior.copy()
+    est.update(np.full(cam.shape, cam.background), np.zeros((est.timing.frame_steps, 1)))
+    assert est.diagnostics.skipped
+    np.testing.assert_allclose(est.P, before)
+    np.testing.assert_allclose(est.P_prior, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+
+
+def test_given_Q_R_P0_are_used():
+    cam = _noiseless()
+    P0 = np.diag([0.1, 0.01])
+    est = MomentEKF(camera=cam, order=2, Q=np.eye(2) * 1e-9, R=[1e-2, 1e-1], P0=P0)
+    np.testing.assert_array_equal(est.P_prior, P0)
+    np.testing.assert_array_equal(est.R, np.diag([1e-2, 1e-1]))
+    np.testing.assert_array_equal(est.noise_cov(X0, np.zeros((400, 1))), est.R)
+    errs = _run(est, X0, X0 * [1.1, 0.9], 10, cam, 8)
+    assert errs[-1] < 0.1 * errs[0]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "err", "match"),
+    [
+        ({"order": 0}, ValueError, "order"),
+        ({"order": 1.5}, TypeError, "order"),
+        ({"R": np.eye(3)}, ValueError, "R"),
+        ({"R": -1.0}, ValueError, "R"),
+        ({"Q": np.eye(3)}, ValueError, "Q"),
+        ({"P0": np.full((2, 2), np.nan)}, ValueError, "P0"),
+    ],
+)
+def test_bad_arguments_raise(kwargs, err, match):
+    with pytest.raises(err, match=match):
+        MomentEKF(camera=_noiseless(), **kwargs)
+
+
+def test_other_plant_order():
+    plant = Plant(
+        A=[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-8000.0, -1200.0, -30.0]],
+        B=[[0.0], [0.0], [8000.0]],
+        C=[[200.0, 0.0, 0.0]],
+    )
+    cam = _noiseless()
+    est = MomentEKF(plant=plant, camera=cam, order=3)
+    x0 = np.array([0.5, 2.0, -5.0])
+    errs = _run(est, x0, x0 * [1.1, 0.9, 1.1], 30, cam, 9, input_scale=0.5)
+    assert errs[-1] < 0.05 * errs[0]

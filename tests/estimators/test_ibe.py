@@ -1,0 +1,220 @@
+"""IBE: deadbeat on ideal frames, efficiency against the Cramer-Rao bound, stray light, start-up."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
+from estimators import IBE, cramer_rao_bound, fast_trajectory, lift
+
+VECTORS = "../shared/vectors/paper_scene_frame0.npz"
+
+
+def ideal(shape=(1, 1600), kernel=None):
+    return Camera(shape=shape, kernel=kernel or GaussianKernel(), read_noise=0.0, gain=None,
+                  background=0.0, bits=None)
+
+
+@pytest.fixture(scope="module")
+def vec(shared_dir):
+    return np.load(shared_dir / "vectors" / "paper_scene_frame0.npz")
+
+
+def test_reproduces_vector_solution(vec):
+    cam = ideal(kernel=GaussianKernel(float(vec["sigma"]), float(vec["peak"]), vec["center"]))
+    est = IBE(camera=cam, horizon=1)
+    est.reset(x0=vec["ibe_guess"])
+    x = est.update(vec["image"], vec["inputs"][:, None])
+    np.testing.assert_allclose(x, vec["ibe_solution"], rtol=1e-8)
+    assert est.diagnostics.converged and est.diagnostics.iterations <= 12
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_deadbeat_within_50_percent_prior(seed):
+    rng = np.random.default_rng(seed)
+    est = IBE(camera=ideal(), horizon=1)
+    x_true = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-0.3, 0.3)])
+    us = rng.normal(0, 30, size=(400, 1))
+    y = est.lifted.exposure_outputs(x_true, us)
+    img = est.camera.expected(y, est.timing.tf)
+    est.reset(x0=x_true * (1 + rng.uniform(-0.5, 0.5, size=2)))
+    x = est.update(img, us)
+    assert np.linalg.norm(x - x_true) <= 1e-8 * np.linalg.norm(x_true)
+
+
+def test_deadbeat_two_axes_third_order():
+    lag = Plant(A=[[0, -400, 0], [1, -0.6, 0], [0, 50, -50]], B=[1, 0, 0], C=[[0, 0, 900]])
+    cam = ideal((64, 64), GaussianKernel((2.5, 2.0), 20000.0, (32, 30)))
+    est = IBE(plant=lag, camera=cam, axes=2, timing=Timing(frame_steps=100, exposure_steps=40))
+    rng = np.random.default_rng(0)
+    x_true = rng.normal(0, [0.3, 0.01, 0.01, 0.3, 0.01, 0.01])
+    us = rng.normal(0, 5, size=(100, 2))
+    img = cam.expected(est.lifted.exposure_outputs(x_true, us), est.timing.tf)
+    est.reset(x0=x_true * 1.3)
+    x = est.update(img, us)
+    assert np.linalg.norm(x - x_true) <= 1e-8 * np.linalg.norm(x_true)
+
+
+def test_crlb_reproduces_vector(vec):
+    cam = ideal(kernel=GaussianKernel(float(vec["sigma"]), float(vec["peak"]), vec["center"]))
+    L = lift(Plant.fsm(), Timing())
+    bound = cramer_rao_bound(L, cam, vec["x0"], vec["inputs"][:, None],
+                             noise_std=float(vec["read_noise"]))
+    np.testing.assert_allclose(bound, vec["crlb"], rtol=1e-6)
+
+
+def test_error_covariance_near_cramer_rao_bound(vec):
+    """Read noise only: IBE is the ML estimator, its error covariance sits on the bound."""
+    sigma = float(vec["read_noise"])
+    cam = Camera(kernel=GaussianKernel(float(vec["sigma"]), float(vec["peak"]), vec["center"]),
+                 read_noise=sigma, gain=None, background=0.0, bits=None)
+    est = IBE(camera=cam, horizon=1)
+    us = vec["inputs"][:, None]
+    clean = vec["image"]
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(500):
+        est.reset(x0=vec["x0"])
+        errors.append(est.update(clean + rng.normal(0, sigma, clean.shape), us) - vec["x0"])
+    cov = np.cov(np.array(errors).T)
+    bound = vec["crlb"]
+    ratio = np.diag(cov) / np.diag(bound)
+    assert np.all(np.abs(ratio - 1) < 0.2), ratio
+
+
+def _run_frames(est, cam, x0, frames, rng, stray=None):
+    L = est.lifted
+    us = np.zeros((est.timing.frame_steps, 1))
+    x = x0.copy()
+    errs = []
+    for _ in range(frames):
+        img = cam.capture(L.exposure_outputs(x, us), est.timing.tf, rng)
+        if stray is not None:
+            img = img + stray
+        errs.append(np.linalg.norm(est.update(img, us) - x) / np.linalg.norm(x0))
+        x = L.next_start(x, us)
+    return np.array(errs)
+
+
+def test_stray_light_away_from_the_streak_leaves_ibe_unchanged():
+    cam = Camera()
+    x0 = np.array([1.2, 0.25])
+    stray = StrayLight(peak=500.0, center=(0.0, 0.0), sigma=100.0).image(cam.shape)
+    est = IBE(camera=cam)
+    est.reset(x0=x0 * 0.8)
+    clean = _run_frames(est, cam, x0, 12, np.random.default_rng(3))
+    est.reset(x0=x0 * 0.8)
+    dirty = _run_frames(est, cam, x0, 12, np.random.default_rng(3), stray)
+    assert abs(dirty[2:].mean() / clean[2:].mean() - 1) < 0.1
+
+
+def test_background_term_handles_overlapping_stray_light():
+    cam = Camera()
+    x0 = np.array([1.2, 0.25])
+    stray = StrayLight(peak=500.0, center=(0.0, 0.0), sigma=850.0).image(cam.shape)
+    plain, robust = IBE(camera=cam), IBE(camera=cam, background_degree=3)
+    for est in (plain, robust):
+        est.reset(x0=x0 * 0.8)
+    e_plain = _run_frames(plain, cam, x0, 8, np.random.default_rng(5), stray)
+    e_bg = _run_frames(robust, cam, x0, 8, np.random.default_rng(5), stray)
+    assert e_bg[2:].mean() < 0.5 * e_plain[2:].mean()
+
+
+def test_cold_start_two_frames_within_one_percent():
+    """Default reset distribution, no prior: e_i(1) of eq. 33 <= 1 % for >= 99 % of starts."""
+    import gymnasium as gym
+
+    env = gym.make("TipTiltMirror-v0").unwrapped
+    est = IBE.from_env(env)
+    L, cam, tf = est.lifted, env.camera, env.timing.tf
+    us = np.zeros((env.timing.frame_steps, 1))
+    rng = np.random.default_rng(1)
+    trials, ok = 120, 0
+    for seed in range(trials):
+        _, info = env.reset(seed=seed)
+        x = x0 = info["state"]
+        est.reset()
+        for _ in range(2):
+            xe = est.update(cam.capture(L.exposure_outputs(x, us), tf, rng), us)
+            assert cam.on_sensor(L.exposure_outputs(xe, us)).all()
+            x_last, x = x, L.next_start(x, us)
+        e = np.linalg.norm(fast_trajectory(L, x_last, us) - est.trajectory(), axis=0)
+        e /= np.linalg.norm(fast_trajectory(L, x0, us), axis=0)
+        ok += bool(np.all(e <= 0.01))
+    assert ok >= 0.99 * trials
+
+
+def test_time_reversal_resolved_by_second_frame(vec):
+    """The mirrored state fits one frame almost as well; the second frame rejects it."""
+    cam = Camera()
+    est = IBE(camera=cam)
+    us = np.zeros((400, 1))
+    x0 = vec["x0"]
+    rng = np.random.default_rng(0)
+    est.reset()
+    x = x0
+    for _ in range(2):
+        est.update(cam.capture(est.lifted.exposure_outputs(x, us), 1e-3, rng), us)
+        x_last, x = x, est.lifted.next_start(x, us)
+    assert np.linalg.norm(est.x_post - x_last) < 0.01 * np.linalg.norm(x_last)
+
+
+def test_no_spot_frame_keeps_prior_and_flags():
+    cam = Camera()
+    est = IBE(camera=cam)
+    est.reset(x0=[1.0, 0.2])
+    prior = est.x_prior.copy()
+    x = est.update(np.full(cam.shape, cam.background), np.zeros((400, 1)))
+    np.testing.assert_array_equal(x, prior)
+    assert est.diagnostics.skipped and "no spot" in est.diagnostics.reason
+
+
+def test_nan_and_saturated_pixels_are_excluded(vec):
+    cam = Camera(read_noise=0.0, gain=None, background=0.0, bits=10)
+    est = IBE(camera=cam, horizon=1)
+    us = vec["inputs"][:, None]
+    img = np.minimum(np.rint(cam.expected(est.lifted.exposure_outputs(vec["x0"], us), 1e-3)),
+                     cam.saturation)
+    assert (img == cam.saturation).sum() > 0  # the streak peak saturates a 10-bit ADC
+    img[0, 700:705] = np.nan
+    est.reset(x0=vec["x0"] * 1.1)
+    x = est.update(img, us)
+    assert np.all(np.isfinite(x))
+    assert np.linalg.norm(x - vec["x0"]) < 1e-3 * np.linalg.norm(vec["x0"])
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"horizon": 0}, {"weighting": "cauchy"}, {"loss": "l1"}, {"huber_delta": -1.0},
+     {"background_degree": -1}, {"max_iter": 0}],
+)
+def test_bad_options_raise(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        IBE(**kwargs)
+
+
+def test_bad_update_input_raises():
+    est = IBE()
+    est.reset(x0=[0.0, 0.0])
+    with pytest.raises(ValueError, match="image"):
+        est.update(np.zeros((1, 10)), np.zeros((400, 1)))
+    with pytest.raises(TypeError, match="image"):
+        est.update(np.zeros((1, 1600), dtype=complex), np.zeros((400, 1)))
+    with pytest.raises(ValueError, match="inputs"):
+        est.update(np.zeros((1, 1600)), np.full((400, 1), np.nan))
+    with pytest.raises(ValueError, match="inputs"):
+        est.update(np.zeros((1, 1600)), np.zeros((100, 1)))
+    with pytest.raises(ValueError, match="x0"):
+        est.reset(x0=[np.nan, 0.0])
+
+
+def test_robust_options_run_on_noisy_frames(vec):
+    cam = Camera()
+    us = vec["inputs"][:, None]
+    rng = np.random.default_rng(2)
+    img = cam.capture(lift(Plant.fsm(), Timing()).exposure_outputs(vec["x0"], us), 1e-3, rng)
+    for est in (IBE(camera=cam, weighting="poisson"), IBE(camera=cam, loss="huber")):
+        est.reset(x0=vec["x0"] * 0.7)
+        x = est.update(img, us)
+        assert np.linalg.norm(x - vec["x0"]) < 0.02 * np.linalg.norm(vec["x0"])

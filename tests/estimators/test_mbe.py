@@ -1,0 +1,179 @@
+"""MBE1 (eq. 21-25): exact error dynamics on noiseless frames, pole placement, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from blur_env import Camera, GaussianKernel, Plant, Timing
+from estimators.mbe import DEFAULT_POLE, MBE1, mbe1_gain
+
+SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
+X0 = np.array([1.2, 0.25])  # the paper scene's x(0, 0): a streak of ~250 px
+
+
+def _noiseless(shape=(1, 1600), kernel=None) -> Camera:
+    kernel = GaussianKernel() if kernel is None else kernel
+    return Camera(shape=shape, kernel=kernel, read_noise=0, gain=None, bits=None, background=0)
+
+
+def _camera_2d() -> Camera:
+    return _noiseless((120, 160), GaussianKernel(sigma=3.0, peak=30000.0, center=(80.0, 60.0)))
+
+
+def _frames(est, x0, J, cam, rng, input_scale=20.0):
+    """(true x(j,0), noiseless frame j, inputs of period j) for j < J."""
+    lf, tf = est.lifted, est.timing.tf
+    x = np.asarray(x0, dtype=float).copy()
+    for _ in range(J):
+        us = rng.normal(scale=input_scale, size=(est.timing.frame_steps, est.axes))
+        yield x.copy(), cam.expected(lf.exposure_outputs(x, us), tf), us
+        x = lf.next_start(x, us)
+
+
+def _check_error_sequence(est, x0, guess, J, cam, rng, **kw):
+    est.reset(x0=guess)
+    E = est.lifted.As - est.L @ est.lifted.Cs
+    e0 = x0 - est.x_prior
+    for j, (x_true, Y, us) in enumerate(_frames(est, x0, J, cam, rng, **kw)):
+        e = x_true - est.x_prior
+        want = np.linalg.matrix_power(E, j) @ e0
+        np.testing.assert_allclose(e, want, rtol=0, atol=1e-6 * np.abs(e0).max())
+        est.update(Y, us)
+
+
+def test_default_poles_error_follows_eq25():
+    cam = _noiseless()
+    est = MBE1(camera=cam)
+    np.testing.assert_allclose(np.linalg.eigvals(est.error_matrix), [DEFAULT_POLE] * 2, atol=1e-6)
+    _check_error_sequence(est, X0, X0 * [1.3, 0.7], 12, cam, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("poles", [[0.2, 0.6], [0.4 + 0.3j, 0.4 - 0.3j], [0.0, 0.0], [-0.5, 0.8]])
+def test_error_follows_eq25_for_poles(poles):
+    cam = _noiseless()
+    est = MBE1(camera=cam, poles=poles)
+    _check_error_sequence(est, X0, X0 * [0.7, 1.3], 10, cam, np.random.default_rng(1))
+
+
+def test_deadbeat_converges_in_n_frames():
+    cam = _noiseless()
+    est = MBE1(camera=cam, poles=[0.0, 0.0])
+    est.reset(x0=X0 * [1.3, 0.7])
+    errs = []
+    for x_true, Y, us in _frames(est, X0, 4, cam, np.random.default_rng(2)):
+        errs.append(np.linalg.norm(x_true - est.x_prior) / np.linalg.norm(X0))
+        est.update(Y, us)
+    assert errs[0] > 0.1 and errs[2] < 1e-6 and errs[3] < 1e-6
+
+
+def test_given_gain_and_interface_bookkeeping():
+    cam = _noiseless()
+    ref = MBE1(camera=cam, poles=[0.3, 0.5])
+    est = MBE1(camera=cam, L=ref.L)
+    np.testing.assert_array_equal(est.L, ref.L)
+    np.testing.assert_allclose(est.lifted.As @ est.Lpost, est.L, atol=1e-12)
+    est.reset(x0=X0 * 1.2)
+    rng = np.random.default_rng(4)
+    (x_true, Y, us), = list(_frames(est, X0, 1, cam, rng))
+    prior = est.x_prior.copy()
+    x_post = est.update(Y, us)
+    resid = est.diagnostics.extra["moment_residual"]
+    m1 = est.measure(Y)
+    np.testing.assert_allclose(resid, m1 - est.predict_moment(prior, us), atol=1e-9)
+    np.testing.assert_allclose(x_post, prior + est.Lpost @ resid, atol=1e-12)
+    # eq. 21, and the base's propagation of the a posteriori estimate agree
+    eq21 = est.lifted.next_start(prior, us) + est.L @ resid
+    np.testing.assert_allclose(est.x_prior, eq21, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(est.lifted.next_start(x_post, us), eq21, rtol=1e-9, atol=1e-9)
+    d = est.diagnostics
+    assert d.iterations == 0 and d.converged and not d.skipped
+    assert d.cost == pytest.approx(float(resid @ resid))
+    # the measured first moment is the model's m1 of the true state (noiseless)
+    np.testing.assert_allclose(m1, est.predict_moment(x_true, us), atol=1e-8)
+
+
+def test_two_axes():
+    cam = _camera_2d()
+    est = MBE1(camera=cam, axes=2, poles=[[0.5, 0.5], [0.3, 0.6]])
+    ev = np.sort_complex(np.linalg.eigvals(est.error_matrix))
+    np.testing.assert_allclose(ev, np.sort_complex(np.array([0.5, 0.5, 0.3, 0.6])), atol=1e-6)
+    x0 = np.array([0.12, 0.025, -0.1, 0.02])
+    _check_error_sequence(
+        est, x0, x0 * [1.3, 0.7, 0.8, 1.2], 10, cam, np.random.default_rng(5), input_scale=2.0
+    )
+    assert est.diagnostics.extra["moment_residual"].shape == (2,)
+
+
+def test_two_axes_different_plants():
+    cam = _camera_2d()
+    p1 = Plant(A=[[0.0, -100.0], [1.0, -2.0]], B=[[1.0], [0.0]], C=[[0.0, 500.0]])
+    est = MBE1(plant=[Plant.fsm(), p1], camera=cam, axes=2)
+    x0 = np.array([0.12, 0.025, 0.0, 0.02])
+    _check_error_sequence(
+        est, x0, np.zeros(4), 8, cam, np.random.default_rng(6), input_scale=2.0
+    )
+
+
+def test_first_order_plant():
+    plant = Plant(A=[[-5.0]], B=[[1.0]], C=[[100.0]])
+    timing = Timing(frame_steps=40, exposure_steps=10)
+    cam = _noiseless()
+    est = MBE1(plant=plant, timing=timing, camera=cam, poles=[0.25])
+    np.testing.assert_allclose(np.linalg.eigvals(est.error_matrix), [0.25], atol=1e-12)
+    _check_error_sequence(est, np.array([2.0]), np.array([0.0]), 6, cam,
+                          np.random.default_rng(7), input_scale=5.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"poles": [0.5]}, "poles"),
+        ({"poles": [0.5, 0.5, 0.5]}, "poles"),
+        ({"poles": [0.5, np.nan]}, "poles"),
+        ({"poles": [0.5, np.inf]}, "poles"),
+        ({"poles": [0.5 + 0.2j, 0.5]}, "poles"),
+        ({"poles": [[0.5, 0.5]] * 3}, "poles"),
+        ({"L": np.zeros((3, 1))}, "L"),
+        ({"L": np.zeros((2, 2))}, "L"),
+        ({"L": [[np.nan], [0.0]]}, "L"),
+        ({"L": np.zeros((2, 1)), "poles": [0.5, 0.5]}, "L"),
+    ],
+)
+def test_bad_poles_or_gain_raise(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        MBE1(**kwargs)
+
+
+def test_unobservable_pair_raises():
+    As = np.diag([0.9, 0.5])
+    with pytest.raises(ValueError, match="observable"):
+        mbe1_gain(As, np.array([[1.0, 0.0]]), [0.1, 0.2])
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    kind=st.sampled_from(["real", "complex", "repeated"]),
+    a=st.floats(-0.9, 0.9),
+    b=st.floats(-0.9, 0.9),
+)
+def test_gain_places_the_characteristic_polynomial(seed, kind, a, b):
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(2, 2))
+    As = 0.9 * M / max(np.abs(np.linalg.eigvals(M)).max(), 1e-6)
+    Cs = rng.normal(size=(1, 2))
+    if kind == "real":
+        poles = [a, b if abs(b - a) > 1e-3 else a + 0.05]
+    elif kind == "complex":
+        poles = [complex(a, abs(b) + 0.01), complex(a, -abs(b) - 0.01)]
+    else:
+        poles = [a, a]
+    O = np.vstack([Cs, Cs @ As])
+    if np.linalg.cond(O) > 1e6:  # a nearly unobservable draw: placement is ill-posed
+        return
+    L = mbe1_gain(As, Cs, poles)
+    assert L.shape == (2, 1)
+    np.testing.assert_allclose(np.poly(As - L @ Cs), np.real(np.poly(poles)), atol=1e-8)

@@ -1,0 +1,119 @@
+"""FastStateObservation: causal, equal to the array interface, checker-clean."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+from gymnasium.utils.env_checker import check_env
+import numpy as np
+import pytest
+
+import blur_env  # noqa: F401
+from blur_env import Timing
+from estimators import IBE, FastStateObservation
+
+
+class SpyIBE(IBE):
+    """Records every image it is given, and the env step at which it got it."""
+
+    def __init__(self, *args, clock=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.seen = []
+        self.clock = clock
+
+    def update(self, image, inputs):
+        self.seen.append((self.clock(), np.array(image), np.array(inputs)))
+        return super().update(image, inputs)
+
+
+@pytest.mark.parametrize(
+    "timing", [Timing(), Timing(start_step=150, readout_steps=120), Timing(readout_steps=450)]
+)
+def test_causal_and_equal_to_array_interface(timing):
+    env = gym.make("TipTiltMirror-v0", timing=timing, max_frames=6)
+    base = env.unwrapped
+    est = SpyIBE.from_env(env, clock=lambda: base._k - 1)
+    wrapped = FastStateObservation(env, est)
+    obs, info = wrapped.reset(seed=4)
+    delivered = {}
+    rng = np.random.default_rng(0)
+    done = False
+    while not done:
+        obs, _, term, trunc, info = wrapped.step(rng.uniform(-0.05, 0.05, size=1).astype(np.float32))
+        done = term or trunc
+        assert obs.dtype == np.float32 and obs.shape == (2,)
+        if info["frame_ready"]:
+            delivered[info["frame_index"]] = info["step"] - 1
+    # every update used a frame no earlier than the env delivered it, and in order
+    assert len(est.seen) == len(delivered) > 0
+    for j, (step, _, _) in enumerate(est.seen):
+        assert step == delivered[j] == timing.delivery_step(j)
+    # the inputs handed over are never from after the delivery step (zeros there)
+    for j, (step, _, us) in enumerate(est.seen):
+        offset = step - timing.frame_start(j)
+        if offset < timing.frame_steps - 1:
+            assert np.all(us[offset + 1 :] == 0.0)
+
+
+def test_estimate_tracks_truth_after_two_frames():
+    env = gym.make("TipTiltMirror-v0", max_frames=5)
+    wrapped = FastStateObservation(env, IBE.from_env(env))
+    obs, info = wrapped.reset(seed=11)
+    errors = []
+    done = False
+    while not done:
+        obs, _, term, trunc, info = wrapped.step(np.zeros(1, np.float32))
+        done = term or trunc
+        if info["frame_index"] >= 1:
+            errors.append(np.abs(obs - info["state"]).max() / np.abs(info["state"]).max())
+        assert set(info) >= {"state", "output", "input", "frame_index", "frame_ready", "estimator"}
+    assert np.median(errors) < 0.02
+
+
+def test_matches_array_interface_exactly():
+    """Same frames, same inputs: the wrapper's a posteriori states are the array estimator's."""
+    env = gym.make("TipTiltMirror-v0", max_frames=4)
+    est = IBE.from_env(env)
+    wrapped = FastStateObservation(env, est)
+    wrapped.reset(seed=2, options={"estimate": [0.0, 0.0]})
+    images, posts, inputs = [], [], []
+    period = []
+    done = False
+    while not done:
+        obs, _, term, trunc, info = wrapped.step(np.full(1, 0.01, np.float32))
+        period.append(info["input"])
+        done = term or trunc
+        if info["frame_ready"]:
+            images.append(wrapped.env.unwrapped._frame.copy())
+            posts.append(est.x_post.copy())
+        if len(period) == 400:
+            inputs.append(np.array(period))
+            period = []
+    ref = IBE.from_env(env)
+    ref.reset(x0=[0.0, 0.0])
+    for img, us, post in zip(images, inputs, posts):
+        np.testing.assert_allclose(ref.update(img, us), post, rtol=1e-10, atol=1e-12)
+
+
+def test_checkers_pass():
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gym.make("TipTiltMirror-v0", max_frames=3)
+    wrapped = FastStateObservation(env, IBE.from_env(env))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(wrapped, skip_render_check=True)
+    # check_env always says a wrapper differs from its unwrapped env; nothing else may warn
+    other = [w for w in caught if "different from the unwrapped" not in str(w.message)]
+    assert not other, [str(w.message) for w in other]
+    sb3_check(FastStateObservation(gym.make("TipTiltMirror-v0", max_frames=3),
+                                   IBE.from_env(gym.make("TipTiltMirror-v0"))))
+
+
+def test_mismatched_estimator_raises():
+    env = gym.make("TipTiltMirror-v0")
+    with pytest.raises(ValueError, match="timing"):
+        FastStateObservation(env, IBE(timing=Timing(frame_steps=200)))
+    with pytest.raises(TypeError, match="estimator"):
+        FastStateObservation(env, object())
