@@ -58,7 +58,7 @@ class TipTiltMirrorEnv(gym.Env):
     | `image`     | `Box(lo, hi, (H, W), float32)`         | latest delivered frame (zeros before one) |
     | `new_frame` | `Discrete(2)`                          | 1 on the step that delivered a new frame  |
 
-    ``lo, hi`` are ``0, 2^bits - 1`` with an ADC, unbounded without one. Counts.
+    ``lo, hi`` are ``0, 2^bits - 1`` with an ADC, the float32 range without one. Counts.
 
     ## Rewards
 
@@ -186,7 +186,8 @@ class TipTiltMirrorEnv(gym.Env):
         )
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
-        lo, hi = (0.0, self.camera.saturation) if self.camera.bits is not None else (-np.inf, np.inf)
+        big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
+        lo, hi = (0.0, self.camera.saturation) if self.camera.bits is not None else (-big, big)
         self.observation_space = spaces.Dict(
             {
                 "image": spaces.Box(lo, hi, shape=(H, W), dtype=np.float32),
@@ -293,7 +294,7 @@ class TipTiltMirrorEnv(gym.Env):
         options = options or {}
         if "state" in options and options["state"] is not None:
             x0 = np.asarray(options["state"], dtype=float)
-            if x0.size != self.axes * self.n:
+            if x0.shape not in ((self.axes * self.n,), (self.axes, self.n)):
                 raise ValueError(
                     f"options['state'] must have shape ({self.axes * self.n},), got {x0.shape}"
                 )

@@ -68,7 +68,8 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
     width = 2 * half + 1
     if width >= size:
         return np.broadcast_to(np.arange(size), p.shape + (size,)), 0
-    start = np.floor(p).astype(np.int64) - half
+    # clip before the cast: a finite but huge position must not overflow int64
+    start = np.floor(np.clip(p, -2.0 * width, size + 2.0 * width)).astype(np.int64) - half
     np.clip(start, -width, size, out=start)
     return start[..., None] + np.arange(width), width
 
@@ -149,7 +150,7 @@ def render(
         ex, dex = _profile_values(dx, sx, mode, grad)
         ey, dey = _profile_values(dy, sy, mode, grad)
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
-        if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 4 > H * W:
+        if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
             return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
         vals = ey[..., :, None] * ex[..., None, :]
         if grad:

@@ -75,6 +75,8 @@ class MomentEKF(Estimator):
         R: measurement noise of the moments in pixel units about eta0: (M, M), (M,) a
             diagonal, or a scalar; None: derived from the camera's noise model every frame.
         P0: (nx, nx) default a priori covariance of ``reset`` (see the module docstring).
+        second_order: add :meth:`linearization_cov` to R in every update (default True):
+            keeps a poor prior from an overconfident, overshooting first update.
 
     Attributes:
         ekf: the ``filterpy.kalman.ExtendedKalmanFilter``; ``P`` the covariance of the
@@ -84,9 +86,10 @@ class MomentEKF(Estimator):
 
     def __init__(
         self, plant=None, timing=None, camera=None, axes=1, *, order=2, Q=None, R=None,
-        P0=None,
+        P0=None, second_order=True,
     ):
         super().__init__(plant, timing, camera, axes)
+        self.second_order = bool(second_order)
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
             raise TypeError(f"order must be an integer >= 1, got {order!r}")
         if order < 1:
@@ -195,56 +198,93 @@ class MomentEKF(Estimator):
 
     # model ---------------------------------------------------------------------------------
     def measure(self, Y) -> np.ndarray:
-        """Moments (M,) of the background-subtracted frame about eta0 (pixel units), eq. 12."""
+        """Moments (..., M) of background-subtracted frames (..., H, W) about eta0, eq. 12.
+
+        Pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``); NaN for an empty frame.
+        """
         S = self.signal(np.asarray(Y, dtype=float))
-        T = self._wy @ S @ self._wx.T  # T[q, p] = sum wy^q S wx^p
+        T = self._wy @ S @ self._wx.T  # T[..., q, p] = sum wy^q S wx^p
         with np.errstate(invalid="ignore", divide="ignore"):
-            return T[self._qq, self._pp] / T[0, 0]
+            return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
 
     def outputs(self, x, us) -> np.ndarray:
         """Predicted exposed outputs y(j, i) = O x + G vec(us): (Ne, axes)."""
         return self.lifted.exposure_outputs(np.asarray(x, dtype=float), us)
 
-    def _path(self, x, v, jac: bool):
+    def _path(self, x, v, deriv: int = 0):
+        """Path moments mdelta[r, s] (K1, K1) and, up to ``deriv``, their x-derivatives.
+
+        Returns ``(md, d, dd)``: ``d`` (K1, K1, nx) and ``dd`` (K1, K1, nx, nx) or None.
+        """
         lf = self.lifted
         y = np.einsum("ain,n->ia", lf.O, x) + np.einsum("aim,m->ia", lf.G, v)  # (Ne, axes)
+        Ne = y.shape[0]
         K1 = self.order + 1
         k = np.arange(K1)
         yu = y[:, 0]
         yv = y[:, 1] if self.axes == 2 else np.zeros_like(yu)
         Pu = yu[None, :] ** k[:, None]  # (K1, Ne), Pu[r] = yu^r
         Pv = yv[None, :] ** k[:, None]
-        md = np.einsum("ri,si->rs", Pu, Pv) / y.shape[0]  # mdelta[r, s]
-        if not jac:
-            return md, None
+        md = np.einsum("ri,si->rs", Pu, Pv) / Ne  # mdelta[r, s]
+        if deriv < 1:
+            return md, None, None
+
+        def lower(P):  # d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1
+            out = np.zeros_like(P)
+            out[1:] = k[1:, None] * P[:-1]
+            return out
+
+        dPu, dPv = lower(Pu), lower(Pv)
+        Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
-        dPu = np.zeros_like(Pu)
-        dPu[1:] = k[1:, None] * Pu[:-1]
-        dPv = np.zeros_like(Pv)
-        dPv[1:] = k[1:, None] * Pv[:-1]
-        Ne = y.shape[0]
-        d = np.einsum("ri,si,in->rsn", dPu, Pv, lf.O[0]) / Ne
+        d = np.einsum("ri,si,in->rsn", dPu, Pv, Ou) / Ne
         if self.axes == 2:
-            d = d + np.einsum("ri,si,in->rsn", Pu, dPv, lf.O[1]) / Ne
-        return md, d
+            Ov = lf.O[1]
+            d = d + np.einsum("ri,si,in->rsn", Pu, dPv, Ov) / Ne
+        if deriv < 2:
+            return md, d, None
+        ddPu = lower(dPu)
+        dd = np.einsum("ri,si,in,im->rsnm", ddPu, Pv, Ou, Ou) / Ne
+        if self.axes == 2:
+            ddPv = lower(dPv)
+            cross = np.einsum("ri,si,in,im->rsnm", dPu, dPv, Ou, Ov) / Ne
+            dd = dd + cross + np.swapaxes(cross, -1, -2)
+            dd = dd + np.einsum("ri,si,in,im->rsnm", Pu, ddPv, Ov, Ov) / Ne
+        return md, d, dd
 
     def h(self, x, us) -> np.ndarray:
         """Predicted moments (M,) about eta0 from the a priori x(j, 0), eq. 13-14."""
-        md, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us), False)
+        md, _, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us))
         return self._K @ md.reshape(-1)
 
     def jacobian(self, x, us) -> np.ndarray:
         """dh/dx (M, nx), analytic (eq. 39-41 with eq. 14)."""
-        _, d = self._path(np.asarray(x, dtype=float), vec_inputs(us), True)
+        _, d, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us), 1)
         return self._K @ d.reshape(-1, self.nx)
 
-    def noise_cov(self, x, us) -> np.ndarray:
-        """R (M, M) of the moments (pixel units about eta0) for the frame predicted at x."""
+    def hessian(self, x, us) -> np.ndarray:
+        """d^2 h / dx^2 (M, nx, nx), analytic (the moments are polynomials in x)."""
+        _, _, dd = self._path(np.asarray(x, dtype=float), vec_inputs(us), 2)
+        return np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
+
+    def noise_cov(self, x, us, Y=None) -> np.ndarray:
+        """R (M, M) of the moments (pixel units about eta0) for the frame predicted at x.
+
+        The fixed ``R`` if one was given. Otherwise the first-order moment covariance of the
+        module docstring on the expected frame at ``x``; when the measured frame ``Y`` is
+        given and the prediction holds less than half of its light (a prior that puts the
+        spot off the sensor or far off the streak), the measured frame stands in for it.
+        """
         if self.R is not None:
             return self.R.copy()
         cam = self.camera
         E = cam.expected(self.outputs(x, us), self.timing.tf)
         S = E - cam.background
+        if Y is not None:
+            Sm = self.signal(np.asarray(Y, dtype=float))
+            if not S.sum() > 0.5 * Sm.sum():
+                E = np.where(np.isfinite(Y), Y, cam.background)
+                S = Sm
         var = cam.read_noise**2 + (np.maximum(E, 0.0) / cam.gain if cam.gain else 0.0)
         if cam.bits is not None:
             var = var + 1.0 / 12.0
@@ -252,12 +292,26 @@ class MomentEKF(Estimator):
         var = np.broadcast_to(var, S.shape)
         T = self._wy @ S @ self._wx.T
         total = T[0, 0]
+        if not total > 0:
+            raise ValueError("noise_cov: the frame holds no light; R is undefined")
         m = T[self._qq, self._pp] / total
         # Wt[a, h, w] = w_a(eta) - m_a; R = sum Wt_a Wt_b var / total^2
         Wt = self._wy[self._qq][:, :, None] * self._wx[self._pp][:, None, :] - m[:, None, None]
         Wf = Wt.reshape(len(m), -1)
         Rm = (Wf * var.reshape(-1)) @ Wf.T / total**2
         return 0.5 * (Rm + Rm.T)
+
+    def linearization_cov(self, x, us, P) -> np.ndarray:
+        """Covariance (M, M) of the quadratic Taylor term of h under x ~ N(x, P).
+
+        ``1/2 tr(Hess_a P Hess_b P)``: the measurement-noise term of the Gaussian
+        second-order filter. Large while the prior is poor (the moments of order >= 2 are
+        strongly nonlinear on the scale of P), negligible once P has converged.
+        """
+        Hs = self.hessian(x, us)
+        HP = np.einsum("anm,mk->ank", Hs, np.asarray(P, dtype=float))
+        L = 0.5 * np.einsum("ank,bkn->ab", HP, HP)
+        return 0.5 * (L + L.T)
 
     # filter hooks ------------------------------------------------------------------------------
     def _correct(self, Y, us):
@@ -267,22 +321,30 @@ class MomentEKF(Estimator):
         ekf.x = self.x_prior.copy()
         ekf.P = self.P_prior.copy()
         z = self.measure(Y) / scale
-        Rs = self.noise_cov(self.x_prior, us) / np.outer(scale, scale)
 
         def hx(x, v):
-            md, _ = self._path(x, v, False)
+            md, _, _ = self._path(x, v)
             return (self._K @ md.reshape(-1)) / scale
 
         def HJ(x, v):
-            _, d = self._path(x, v, True)
+            _, d, _ = self._path(x, v, 1)
             return (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
 
+        self._P_post = None
         if not np.all(np.isfinite(z)):
-            self._P_post = None
             return self.x_prior.copy(), Diagnostics(
                 converged=False, reason="moments undefined (empty frame)"
             )
-        ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
+        try:
+            R = self.noise_cov(self.x_prior, us, Y)
+            if self.second_order:
+                R = R + self.linearization_cov(self.x_prior, us, self.P_prior)
+            Rs = R / np.outer(scale, scale)
+            ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
+        except (ValueError, np.linalg.LinAlgError) as exc:  # singular S or a non-finite R
+            ekf.x = self.x_prior.copy()
+            ekf.P = self.P_prior.copy()
+            return self.x_prior.copy(), Diagnostics(converged=False, reason=f"update failed: {exc}")
         innov = np.asarray(ekf.y, dtype=float).reshape(-1)
         nis = float(innov @ ekf.SI @ innov)
         x_post = np.asarray(ekf.x, dtype=float).reshape(-1).copy()

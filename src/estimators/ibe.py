@@ -44,7 +44,8 @@ class IBE(Estimator):
         weighting: ``"uniform"`` (read-noise ML) or ``"poisson"`` (shot noise).
         loss: ``"l2"`` or ``"huber"``; ``huber_delta`` in noise standard deviations.
         background_degree: None, or the degree of the background polynomial.
-        max_iter: Gauss-Newton iterations per update; ``xtol``: relative step to stop.
+        max_iter: Gauss-Newton iterations per update; stop when the relative step is below
+            ``xtol`` or the relative cost decrease below ``ftol``.
         hypotheses: start-up hypotheses kept for the second frame.
         candidates: states scored in a cold start.
     """
@@ -62,7 +63,8 @@ class IBE(Estimator):
         huber_delta: float = 3.0,
         background_degree: int | None = None,
         max_iter: int = 30,
-        xtol: float = 1e-12,
+        xtol: float = 1e-10,
+        ftol: float = 1e-9,
         hypotheses: int = 4,
         candidates: int = 3000,
     ):
@@ -90,6 +92,7 @@ class IBE(Estimator):
         self.background_degree = background_degree
         self.max_iter = max_iter
         self.xtol = float(xtol)
+        self.ftol = float(ftol)
         self.n_hypotheses = int(hypotheses)
         self.n_candidates = int(candidates)
         self._basis = None if background_degree is None else _background_basis(
@@ -186,7 +189,7 @@ class IBE(Estimator):
         cost = cost_of(r, w)
         converged = False
         it = 0
-        for it in range(1, self.max_iter + 1):
+        for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
             sw = np.sqrt(w).reshape(-1)
             Jx = np.moveaxis(J, 1, -1).reshape(-1, self.nx)
             A = Jx if not nb else np.hstack([Jx, np.tile(self._basis.reshape(nb, -1).T, (len(Y), 1))])
@@ -213,7 +216,8 @@ class IBE(Estimator):
                 converged = True  # no descent direction left: a (local) minimum
                 break
             small = np.linalg.norm(alpha * step[: self.nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
-            flat = cost - cost_new <= 1e-15 * max(cost, 1e-300)
+            # relative cost decrease below ftol: noise-limited, further steps are below the noise
+            flat = cost - cost_new <= self.ftol * max(cost, 1e-300)
             theta, c = th_new, c_new
             cost = cost_new
             if small or flat or cost == 0.0:

@@ -11,7 +11,7 @@ from .base import Estimator
 __all__ = ["FastStateObservation"]
 
 
-class FastStateObservation(gym.Wrapper):
+class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Replace the observation by the estimator's fast-rate state estimate x_hat(k+1).
 
     Every fast step propagates the estimate with the applied input,
@@ -21,7 +21,7 @@ class FastStateObservation(gym.Wrapper):
     re-propagated from the a posteriori x(j, 0) through every input applied since. Once
     period j is over its full inputs are committed (:meth:`Estimator.commit_inputs`).
 
-    Observation: ``Box(-inf, inf, (axes * n,), float32)``, the layout of ``info["state"]``.
+    Observation: ``Box(-f32max, f32max, (axes * n,), float32)``, the layout of ``info["state"]``.
     ``info`` keeps the env's keys and adds ``"estimator"`` (the last update's diagnostics)
     and ``"estimate_frame"`` (the last frame used, -1 before one); the update's wall time
     is left out of ``info`` (it would break determinism) and kept in
@@ -32,7 +32,8 @@ class FastStateObservation(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, estimator: Estimator):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, estimator=estimator)
+        gym.Wrapper.__init__(self, env)
         if not isinstance(estimator, Estimator):
             raise TypeError(f"estimator must be an estimators.Estimator, got {estimator!r}")
         base = env.unwrapped
@@ -54,7 +55,8 @@ class FastStateObservation(gym.Wrapper):
                 f"{base.camera.shape}"
             )
         self.estimator = estimator
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(estimator.nx,), dtype=np.float32)
+        big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
+        self.observation_space = spaces.Box(-big, big, shape=(estimator.nx,), dtype=np.float32)
         self._A = estimator.lifted.A
         self._B = estimator.lifted.B
 

@@ -109,7 +109,7 @@ def test_check_env_rgb_array():
 
 
 def test_check_env_without_adc():
-    """Without an ADC the image Box is unbounded: gymnasium only warns about that."""
+    """Without an ADC the image Box is (nearly) unbounded; gymnasium only warns on infinite ones."""
     env = make(timing=SMALL, camera=noiseless())
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -134,7 +134,9 @@ def test_spaces():
     assert img_space.low.min() == 0.0 and img_space.high.max() == 4095.0
     assert env.observation_space["new_frame"] == gymnasium.spaces.Discrete(2)
     env2 = make(camera=noiseless(), axes=1)
-    assert np.all(np.isinf(env2.observation_space["image"].high))
+    big = np.finfo(np.float32).max  # without an ADC: unbounded (or the whole float32 range)
+    assert np.all(env2.observation_space["image"].high >= big)
+    assert np.all(env2.observation_space["image"].low <= -big)
     env3 = make(camera=camera_2d(32), axes=2)
     assert env3.action_space.shape == (2,)
     assert env3.observation_space["image"].shape == (32, 32)
@@ -487,6 +489,27 @@ def test_truncation_at_max_frames(max_frames):
         assert not term
         assert info["step"] == k
         assert trunc == (k == last)
+
+
+@pytest.mark.parametrize(
+    "timing",
+    [SMALL, Timing(frame_steps=10, exposure_steps=4, readout_steps=6),
+     Timing(frame_steps=7, exposure_steps=6, start_step=5, readout_steps=1)],
+    ids=str,
+)
+def test_every_frame_of_an_episode_is_delivered(timing):
+    """With readout_steps <= N - Ne the last frame arrives at or before truncation."""
+    assert timing.readout_steps <= timing.frame_steps - timing.exposure_steps
+    env = make(timing=timing, max_frames=4)
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    got = []
+    while True:
+        _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+        if info["frame_ready"]:
+            got.append(info["frame_index"])
+        if term or trunc:
+            break
+    assert got == [0, 1, 2, 3]
 
 
 def test_no_truncation_without_max_frames():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -76,6 +78,15 @@ def test_render_far_off_sensor_is_zero(sigma, shape):
     kernel = GaussianKernel(sigma=sigma, peak=1000.0)
     pos = np.array([[-1e4, 5.0], [1e4, -3e3], [20.0, 1e5]])
     np.testing.assert_array_equal(render(pos, kernel, shape), np.zeros(shape))
+
+
+def test_render_huge_finite_positions_without_warnings():
+    kernel = GaussianKernel(sigma=(1.0, 2.0), peak=1.0)
+    pos = np.array([[1e30, 3.0], [5.0, -1e30], [4.0, 4.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        img = render(pos, kernel, (20, 30))
+    np.testing.assert_allclose(img, render_dense(pos, kernel, (20, 30)), rtol=0, atol=1e-12)
 
 
 def _fd_jacobian(pos0, T, theta, kernel, shape, mode, h=1e-4):
@@ -225,6 +236,23 @@ def test_integrated_total_flux_matches_point_mode(sigma):
     np.testing.assert_allclose(point.sum(), flux, rtol=1e-6)
     # and the integrated image is a blurred (lower peak) version of the point image
     assert integ.max() <= point.max() * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("sigma", [(0.7, 1.3), 2.0])
+def test_integrated_mode_is_pixel_average(sigma):
+    """Integrated mode = the kernel averaged over each unit pixel (midpoint rule, 40 x 40)."""
+    kernel = GaussianKernel(sigma=sigma, peak=1.0)
+    shape = (12, 20)
+    pos = np.array([[7.3, 5.6], [10.2, 4.1], [-0.4, 11.8]])
+    integ = render(pos, kernel, shape, mode="integrated")
+    n = 40
+    offsets = (np.arange(n) + 0.5) / n - 0.5
+    acc = np.zeros(shape)
+    for ox in offsets:
+        for oy in offsets:
+            acc += render_dense(pos - np.array([ox, oy]), kernel, shape)
+    acc /= n * n
+    np.testing.assert_allclose(integ, acc, rtol=0, atol=2e-4 * integ.max())
 
 
 def test_integrated_row_sensor_flux():

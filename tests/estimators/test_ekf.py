@@ -159,11 +159,12 @@ def test_default_R_matches_monte_carlo_moment_noise():
     R = est.noise_cov(X0, us)
     np.testing.assert_allclose(R, R.T)
     assert np.all(np.linalg.eigvalsh(R) > 0)
-    Z = np.array([est.measure(apply_noise(E, rng, read_noise=5.0)) for _ in range(400)])
+    Z = est.measure(apply_noise(np.broadcast_to(E, (3000,) + E.shape), rng, read_noise=5.0))
+    assert Z.shape == (3000, 2)
     C = np.cov(Z.T)
-    np.testing.assert_allclose(np.sqrt(np.diag(C)), np.sqrt(np.diag(R)), rtol=0.12)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), np.sqrt(np.diag(R)), rtol=0.05)
     corr = R[0, 1] / np.sqrt(R[0, 0] * R[1, 1])
-    assert corr == pytest.approx(C[0, 1] / np.sqrt(C[0, 0] * C[1, 1]), abs=0.15)
+    assert corr == pytest.approx(C[0, 1] / np.sqrt(C[0, 0] * C[1, 1]), abs=0.06)
 
 
 def test_diagnostics_and_covariance_bookkeeping():
@@ -226,13 +227,14 @@ def test_bad_arguments_raise(kwargs, err, match):
 
 
 def test_other_plant_order():
+    # n = 3, poles -1 and -3 +- 30j rad/s: (s + 1)(s^2 + 6 s + 909), DC gain 200 px
     plant = Plant(
-        A=[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-8000.0, -1200.0, -30.0]],
-        B=[[0.0], [0.0], [8000.0]],
+        A=[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-909.0, -915.0, -7.0]],
+        B=[[0.0], [0.0], [909.0]],
         C=[[200.0, 0.0, 0.0]],
     )
     cam = _noiseless()
     est = MomentEKF(plant=plant, camera=cam, order=3)
-    x0 = np.array([0.5, 2.0, -5.0])
-    errs = _run(est, x0, x0 * [1.1, 0.9, 1.1], 30, cam, 9, input_scale=0.5)
-    assert errs[-1] < 0.05 * errs[0]
+    x0 = np.array([1.0, -20.0, 100.0])
+    errs = _run(est, x0, x0 * [1.2, 0.8, 1.2], 30, cam, 9, input_scale=0.5)
+    assert errs[0] > 0.1 and errs[-1] < 1e-3

@@ -5,9 +5,9 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
-from gymnasium.utils.env_checker import check_env
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 import blur_env  # noqa: F401
 from blur_env import Timing
