@@ -13,13 +13,30 @@
 
 from .base import Diagnostics, Estimator
 from .calibration import calibrate_kernel
+from .ekf import MomentEKF
 from .ibe import IBE
 from .lifting import Lifted, fast_trajectory, lift
+from .mbe import MBE1, mbe1_gain
+from .observability import (
+    is_observable,
+    mbep_locally_observable,
+    mbep_sequence_locally_observable,
+    mbep_sequence_sufficient,
+    mbep_sufficient,
+)
 from .streak import cramer_rao_bound, window_model
 from .wrappers import FastStateObservation
 
 __all__ = [
     "IBE",
+    "MBE1",
+    "MomentEKF",
+    "is_observable",
+    "mbe1_gain",
+    "mbep_locally_observable",
+    "mbep_sequence_locally_observable",
+    "mbep_sequence_sufficient",
+    "mbep_sufficient",
     "FastStateObservation",
     "Diagnostics",
     "Estimator",

@@ -33,7 +33,13 @@ ratio ``m = sum w S / sum S``; to first order ``dm = sum (w - m) dS / sum S``, s
 
 (the full covariance, ``w_a = (eta_x - eta_x0)^p (eta_y - eta_y0)^q``, ``m_a`` the moments
 of the predicted frame). Stray light biases the moments; it is not part of ``R`` (the
-paper's point: moment estimators degrade under stray light).
+paper's point: moment estimators degrade under stray light). With ``second_order=True``
+(default) every update adds ``1/2 tr(Hess_a P Hess_b P)`` (the Gaussian second-order
+filter's term for the neglected curvature of ``h`` under the prior) to ``R``: without it a
+noiseless camera makes the filter trust a linearization that is poor far from the truth,
+and orders >= 2 overshoot and diverge from priors that are tens of percent off. It fades as
+``P`` converges. (An order-4 or higher filter on a noiseless camera can still diverge from
+a far prior: one linearization per frame is all an EKF does.)
 
 Defaults of the covariances (``P0=None``, ``Q=None``), per axis: ``W = Bs_a Bs_a^T``, the
 state covariance one frame period of unit white input produces, scaled so that the output

@@ -205,7 +205,8 @@ class IBE(Estimator):
             for _ in range(12):
                 th_new = theta + alpha * step[: self.nx]
                 c_new = c + alpha * step[self.nx :]
-                r_new, pred_new, _ = residual_and_model(th_new, c_new, False)
+                # the Jacobian comes with the trial: a full step is accepted almost always
+                r_new, pred_new, J_new = residual_and_model(th_new, c_new, alpha == 1.0)
                 w_new = weights(r_new, pred_new) if self.loss == "huber" or self.weighting == "poisson" else w
                 cost_new = cost_of(r_new, w_new)
                 if cost_new <= cost:
@@ -223,7 +224,9 @@ class IBE(Estimator):
             if small or flat or cost == 0.0:
                 converged = True
                 break
-            r, pred, J = residual_and_model(theta, c, True)
+            r, pred, J = (r_new, pred_new, J_new) if J_new is not None else residual_and_model(
+                theta, c, True
+            )
             w = weights(r, pred)
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
         if nb:

@@ -25,10 +25,19 @@ Conditions:
   distinct values among ``y(j, 0..Ne-1)`` (the distinct eigenvalues of the paper's
   diagonal ``bar-A_j``; repeated outputs give equal Vandermonde columns).
 
-Ranks are computed after scaling every row and column of the matrix to unit norm
-(an invertible scaling: the rank is unchanged, but moments of different orders and
-states of different units no longer swamp one another), with numpy's default tolerance
-unless ``tol`` (relative to the largest singular value) is given.
+Ranks are computed after scaling every row and column to unit norm (an invertible
+scaling: the rank is unchanged, but moments of different orders and states of different
+units no longer swamp one another). The norms are those of the matching sums of absolute
+values, so a row that cancels exactly (e.g. ``A = -1``, ``Ne = 2``: ``m_1 = 0`` for every
+``x0``) is recognised as zero rather than blown up to unit size; singular values below
+``tol`` (default :data:`RANK_TOL` = 1e-10) of that scale count as zero.
+
+Note on the sufficient conditions: they are implemented as the paper states them, but the
+paper's proof multiplies a full-row-rank by a full-column-rank matrix and concludes full
+rank, which does not hold in general. ``A = -1, C = 1, Ne = 2, p = 1`` (n = 1) meets S.1.1
+and S.1.2 (``q = 2``) yet ``m_1 = (y0 - y0)/2 = 0`` carries no information: N.1.1 fails.
+:func:`mbep_locally_observable` is the exact local test; the sufficient conditions are a
+quick screen on the output's diversity, not a guarantee.
 """
 
 from __future__ import annotations
@@ -47,6 +56,7 @@ __all__ = [
     "mbep_sufficient",
     "moment_jacobian",
     "numerical_rank",
+    "scaled_singular_values",
     "sequence_moment_jacobian",
 ]
 
@@ -115,10 +125,13 @@ def extended_observability(A, C, Ne: int) -> np.ndarray:
     return np.einsum("mj,kji->kmi", C, _powers(A, Ne)).reshape(Ne * C.shape[0], A.shape[0])
 
 
-def moment_jacobian(A, C, x0, Ne: int, p: int) -> np.ndarray:
+def moment_jacobian(A, C, x0, Ne: int, p: int, *, return_magnitude: bool = False):
     """d[m_1 .. m_p]/d x0 of one frame exposing y(i) = C A^i x0, i < Ne: (p, n), eq. 39-41.
 
     Row r (1-based) is ``(r/Ne) [y(0)^(r-1) ... y(Ne-1)^(r-1)] O_Ne`` (eq. 41 with eq. 28).
+    With ``return_magnitude``, also the same sum of absolute values,
+    ``(r/Ne) |y|^(r-1) |O_Ne|``: the scale against which cancellation is judged in
+    :func:`numerical_rank` (a row that sums to rounding noise is zero, not small).
     """
     A = _square(A)
     n = A.shape[0]
@@ -129,13 +142,20 @@ def moment_jacobian(A, C, x0, Ne: int, p: int) -> np.ndarray:
     y = O @ x0
     r = np.arange(1, p + 1)
     V = y[None, :] ** (r - 1)[:, None]  # Vandermonde rows y^(r-1); 0^0 = 1
-    return (r[:, None] / Ne) * (V @ O)
+    J = (r[:, None] / Ne) * (V @ O)
+    if not return_magnitude:
+        return J
+    return J, (r[:, None] / Ne) * (np.abs(V) @ np.abs(O))
 
 
-def sequence_moment_jacobian(A, C, x0, Ne: int, N: int, p: int, J: int) -> np.ndarray:
+def sequence_moment_jacobian(
+    A, C, x0, Ne: int, N: int, p: int, J: int, *, return_magnitude: bool = False
+):
     """The moment Jacobians of J frames with respect to x0, stacked: (J p, n), eq. 29-31.
 
     Frame j starts at x(j, 0) = A^(jN) x0; its block is ``moment_jacobian(x(j, 0)) A^(jN)``.
+    ``return_magnitude``: also the matching sums of absolute values (see
+    :func:`moment_jacobian`).
     """
     A = _square(A)
     n = A.shape[0]
@@ -143,34 +163,56 @@ def sequence_moment_jacobian(A, C, x0, Ne: int, N: int, p: int, J: int) -> np.nd
     N = _count("N", N, 1)
     J = _count("J", J, 1)
     AN = np.linalg.matrix_power(A, N)
-    blocks = []
+    blocks, mags = [], []
     T = np.eye(n)  # A^(jN)
     for _ in range(J):  # J frames: a handful of small matrix products
-        blocks.append(moment_jacobian(A, C, T @ x0, Ne, p) @ T)
+        Jj, Mj = moment_jacobian(A, C, T @ x0, Ne, p, return_magnitude=True)
+        blocks.append(Jj @ T)
+        mags.append(Mj @ np.abs(T))
         T = AN @ T
-    return np.vstack(blocks)
+    out = np.vstack(blocks)
+    return (out, np.vstack(mags)) if return_magnitude else out
 
 
-def numerical_rank(M, tol: float | None = None) -> int:
-    """Rank after scaling rows and columns to unit norm (zero rows/columns left as they are).
+#: Default rank tolerance of :func:`numerical_rank`, relative to the scaled magnitude.
+RANK_TOL = 1e-10
 
-    ``tol``: singular values below ``tol * s_max`` count as zero (None: numpy's default).
+
+def scaled_singular_values(M, magnitude=None) -> np.ndarray:
+    """Singular values of M after equilibration, relative to the scaled magnitude's norm.
+
+    Rows, then columns, are divided by the norms of ``magnitude`` (default ``|M|``), a
+    nonnegative matrix bounding the terms that were summed into M; the result is divided by
+    the largest singular value of the scaled magnitude (>= 1 unless M is all zero). A
+    rank-preserving rescaling: moments of different orders and states of different units no
+    longer swamp one another, and an entry that cancelled to rounding noise stays tiny.
     """
     M = np.atleast_2d(np.asarray(M, dtype=float))
     if M.size == 0:
-        return 0
+        return np.zeros(0)
     if not np.all(np.isfinite(M)):
         raise ValueError("matrix must be finite to take its rank")
-    rn = np.linalg.norm(M, axis=1)
-    M = M / np.where(rn > 0, rn, 1.0)[:, None]
-    cn = np.linalg.norm(M, axis=0)
-    M = M / np.where(cn > 0, cn, 1.0)[None, :]
-    if tol is None:
-        return int(np.linalg.matrix_rank(M))
+    G = np.abs(M) if magnitude is None else np.abs(np.asarray(magnitude, dtype=float))
+    if G.shape != M.shape:
+        raise ValueError(f"magnitude must have the shape of M {M.shape}, got {G.shape}")
+    rn = np.linalg.norm(G, axis=1)
+    rn = np.where(rn > 0, rn, 1.0)[:, None]
+    M, G = M / rn, G / rn
+    cn = np.linalg.norm(G, axis=0)
+    cn = np.where(cn > 0, cn, 1.0)[None, :]
+    M, G = M / cn, G / cn
+    ref = np.linalg.norm(G, 2)
     s = np.linalg.svd(M, compute_uv=False)
-    if s.size == 0 or s[0] == 0:
-        return 0
-    return int(np.sum(s > tol * s[0]))
+    return s / ref if ref > 0 else s
+
+
+def numerical_rank(M, tol: float | None = None, magnitude=None) -> int:
+    """Rank of M: scaled singular values (:func:`scaled_singular_values`) above ``tol``.
+
+    ``tol`` defaults to :data:`RANK_TOL`; ``magnitude`` to ``|M|``.
+    """
+    s = scaled_singular_values(M, magnitude)
+    return int(np.sum(s > (RANK_TOL if tol is None else tol)))
 
 
 def distinct_count(values, rtol: float = 1e-9) -> int:
@@ -185,16 +227,19 @@ def distinct_count(values, rtol: float = 1e-9) -> int:
 
 # conditions -----------------------------------------------------------------------------------
 def is_observable(A, C, tol: float | None = None) -> bool:
-    """Kalman rank test: rank [C; C A; ...; C A^(n-1)] = n."""
+    """Kalman rank test: rank [C; C A; ...; C A^(n-1)] = n (``tol`` as in numerical_rank)."""
     A = _square(A)
     n = A.shape[0]
-    return numerical_rank(extended_observability(A, C, n), tol) == n
+    C = _output(C, n, single=False)
+    O = extended_observability(A, C, n)
+    mag = extended_observability(np.abs(A), np.abs(C), n)  # |C| |A|^k bounds C A^k
+    return numerical_rank(O, 1e-9 if tol is None else tol, mag) == n
 
 
 def mbep_locally_observable(A, C, x0, Ne: int, p: int, tol: float | None = None) -> bool:
     """N.1.1 of Proposition 1: rank(bar-O O_Ne) = rank(moment_jacobian) >= n (one image)."""
-    J = moment_jacobian(A, C, x0, Ne, p)
-    return numerical_rank(J, tol) >= J.shape[1]
+    J, mag = moment_jacobian(A, C, x0, Ne, p, return_magnitude=True)
+    return numerical_rank(J, tol, mag) >= J.shape[1]
 
 
 def mbep_sufficient(A, C, x0, Ne: int, p: int, rtol: float = 1e-9) -> bool:
@@ -213,8 +258,8 @@ def mbep_sequence_locally_observable(
     A, C, x0, Ne: int, N: int, p: int, J: int, tol: float | None = None
 ) -> bool:
     """N.2.1 of Proposition 2: the J stacked moment Jacobians (eq. 30-31) have rank >= n."""
-    M = sequence_moment_jacobian(A, C, x0, Ne, N, p, J)
-    return numerical_rank(M, tol) >= M.shape[1]
+    M, mag = sequence_moment_jacobian(A, C, x0, Ne, N, p, J, return_magnitude=True)
+    return numerical_rank(M, tol, mag) >= M.shape[1]
 
 
 def mbep_sequence_sufficient(

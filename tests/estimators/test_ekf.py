@@ -131,6 +131,18 @@ def test_analytic_jacobian_matches_finite_differences(seed, order, axes, spread)
         Hfd[:, k] = (est.h(x + dx, us) - est.h(x - dx, us)) / (2 * h)
     scale = np.abs(Hfd).max(axis=1, keepdims=True) + 1e-300
     np.testing.assert_allclose(H / scale, Hfd / scale, rtol=0, atol=1e-6)
+    # and the Hessian of the second-order term: finite differences of the Jacobian
+    Hs = est.hessian(x, us)
+    assert Hs.shape == (est.dim_z, est.nx, est.nx)
+    np.testing.assert_allclose(Hs, np.swapaxes(Hs, 1, 2), rtol=0, atol=1e-9 * np.abs(Hs).max())
+    Hsfd = np.empty_like(Hs)
+    for k in range(est.nx):
+        h = 1e-5 * max(np.abs(base[k]), 1e-12)
+        dx = np.zeros(est.nx)
+        dx[k] = h
+        Hsfd[:, :, k] = (est.jacobian(x + dx, us) - est.jacobian(x - dx, us)) / (2 * h)
+    hscale = np.abs(Hsfd).max(axis=(1, 2), keepdims=True) + 1e-300
+    np.testing.assert_allclose(Hs / hscale, Hsfd / hscale, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("axes", [1, 2])
@@ -197,6 +209,23 @@ def test_diagnostics_and_covariance_bookkeeping():
     assert est.diagnostics.skipped
     np.testing.assert_allclose(est.P, before)
     np.testing.assert_allclose(est.P_prior, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")  # the plain EKF's blow-up
+def test_second_order_term_keeps_a_poor_prior_from_diverging():
+    cam = _noiseless()
+    guess = X0 * [1.5, 0.5]  # 50 % off: the plain EKF's first update overshoots
+    plain = _run(MomentEKF(camera=cam, order=2, second_order=False), X0, guess, 30, cam, 1)
+    assert not plain[-1] < 1e-3
+    robust = _run(MomentEKF(camera=cam, order=2), X0, guess, 30, cam, 1)
+    assert robust[-1] < 1e-9
+    # it fades once P has converged: the linearization covariance is then negligible
+    est = MomentEKF(camera=cam, order=2)
+    _run(est, X0, X0 * [1.3, 0.7], 10, cam, 1)
+    us = np.zeros((est.timing.frame_steps, 1))
+    lin = est.linearization_cov(est.x_prior, us, est.P_prior)
+    first = est.linearization_cov(est.x_prior, us, est._P0)
+    assert np.trace(lin) < 1e-6 * np.trace(first)
 
 
 def test_given_Q_R_P0_are_used():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
-from estimators import IBE, cramer_rao_bound, fast_trajectory, lift
+from estimators import IBE, MBE1, MomentEKF, cramer_rao_bound, fast_trajectory, lift
 
 VECTORS = "../shared/vectors/paper_scene_frame0.npz"
 
@@ -107,6 +107,20 @@ def test_stray_light_away_from_the_streak_leaves_ibe_unchanged():
     est.reset(x0=x0 * 0.8)
     dirty = _run_frames(est, cam, x0, 12, np.random.default_rng(3), stray)
     assert abs(dirty[2:].mean() / clean[2:].mean() - 1) < 0.1
+
+
+def test_stray_light_away_from_the_streak_degrades_moment_estimators():
+    """Fig. 12-14: a dim source at eta_x = 0 biases the moments, not the IBE."""
+    cam = Camera()
+    x0 = np.array([1.2, 0.25])
+    stray = StrayLight(peak=50.0, center=(0.0, 0.0), sigma=100.0).image(cam.shape)
+    for make in (lambda: MBE1(camera=cam), lambda: MomentEKF(camera=cam, order=2)):
+        clean_est, dirty_est = make(), make()
+        clean_est.reset(x0=x0 * 0.8)
+        dirty_est.reset(x0=x0 * 0.8)
+        clean = _run_frames(clean_est, cam, x0, 12, np.random.default_rng(3))
+        dirty = _run_frames(dirty_est, cam, x0, 12, np.random.default_rng(3), stray)
+        assert dirty[2:].mean() > 1.5 * clean[2:].mean(), (type(clean_est).__name__, clean, dirty)
 
 
 def test_background_term_handles_overlapping_stray_light():
