@@ -89,6 +89,9 @@ def _plot(result: dict, env: gym.Env, path: str) -> None:
     tmp.close()
     try:
         fig.savefig(tmp.name, dpi=110)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp.name, 0o666 & ~umask)  # a temporary file is private; the picture is not
         os.replace(tmp.name, path)  # never leave a half-written picture behind
     finally:
         if os.path.exists(tmp.name):
