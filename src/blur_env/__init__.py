@@ -5,7 +5,7 @@ Modules, one concept each:
 - :mod:`~blur_env.plant`: the continuous LTI plant per axis and its ZOH discretization.
 - :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
 - :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
-- :mod:`~blur_env.render`: the discretized camera (eq. 10) and its Jacobian.
+- :mod:`~blur_env.rendering`: the discretized camera (eq. 10) and its Jacobian.
 - :mod:`~blur_env.moments`: image, path and kernel moments (eq. 12-14).
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
 - :mod:`~blur_env.disturbance`: process disturbances through Bw.
@@ -20,7 +20,7 @@ from .env import TipTiltMirrorEnv
 from .kernel import GaussianKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, discretize
-from .render import render, render_dense
+from .rendering import render, render_dense
 from .timing import Timing
 
 __version__ = "0.1.0"

@@ -14,7 +14,7 @@ import numpy as np
 
 from .kernel import GaussianKernel, StrayLight
 from .noise import apply_noise
-from .render import render
+from .rendering import render
 
 __all__ = ["Camera"]
 

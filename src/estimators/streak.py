@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from blur_env.camera import Camera
-from blur_env.render import render
+from blur_env.rendering import render
 
 from .lifting import Lifted, vec_inputs
 
