@@ -105,6 +105,35 @@ def bench_ibe(repeats: int) -> None:
               f"least_squares+dense {t_base * 1e3:8.1f} ms   speed-up {t_base / t_ours:.0f}x")
 
 
+def bench_ibe_online(frames: int) -> None:
+    """Online IBE: each update warm-starts from the previous frame's propagated estimate."""
+    rng = np.random.default_rng(4)
+    for name, cam, axes in [
+        ("1x1600", Camera(), 1),
+        ("128x128 2-axis", Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64))), 2),
+    ]:
+        for horizon in (1, 2):
+            est = IBE(camera=cam, axes=axes, horizon=horizon)
+            L = est.lifted
+            x = np.tile([1.2, 0.25], axes) * (1 if axes == 1 else 0.08)
+            seq = []
+            for _ in range(frames):
+                us = rng.normal(0, 20, size=(400, axes))
+                seq.append((cam.capture(L.exposure_outputs(x, us), 1e-3, rng), us))
+                x = L.next_start(x, us)
+            times, iters = [], []
+            for _ in range(3):
+                est.reset()
+                for j, (img, us) in enumerate(seq):
+                    t = time.perf_counter()
+                    est.update(img, us)
+                    if j >= 2:  # past the cold start
+                        times.append(time.perf_counter() - t)
+                        iters.append(est.diagnostics.iterations)
+            print(f"IBE online {name:15s} horizon {horizon}: update {np.median(times) * 1e3:6.2f} ms "
+                  f"(median of {len(times)}, {np.median(iters):.0f} GN it.)")
+
+
 def bench_ekf(repeats: int) -> None:
     try:
         from estimators import MomentEKF
@@ -135,6 +164,7 @@ def main() -> None:
     bench_env(3 if args.quick else 5, 20000 if args.quick else 50000)
     bench_render(r)
     bench_ibe(max(10, r // 4))
+    bench_ibe_online(10 if args.quick else 30)
     bench_ekf(r)
 
 

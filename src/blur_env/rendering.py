@@ -74,11 +74,21 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
     return start[..., None] + np.arange(width), width
 
 
-def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool):
-    """1-D profile at offsets ``d = c - p`` from the spot, and its derivative with respect to ``p``."""
+def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool, inplace: bool = False):
+    """1-D profile at offsets ``d = c - p`` from the spot, and its derivative with respect to ``p``.
+
+    ``inplace`` lets the derivative overwrite ``d`` (one large temporary fewer).
+    """
     if mode == "point":
-        v = np.exp((d * d) * (-0.5 / (s * s)))
-        return v, (v * d * (1.0 / (s * s)) if grad else None)
+        v = d * d
+        v *= -0.5 / (s * s)
+        np.exp(v, out=v)
+        if not grad:
+            return v, None
+        dv = d if inplace else d.copy()
+        dv *= 1.0 / (s * s)
+        dv *= v
+        return v, dv
     # integrated over [c - 1/2, c + 1/2] and scaled so that a wide kernel keeps peak a;
     # mirrored to the negative side, where ndtr differences keep their precision
     a = np.abs(d) * (1.0 / s)
@@ -147,15 +157,13 @@ def render(
     dx = cols - p[..., 0:1]
     dy = rows - p[..., 1:2]
     if kernel.is_diagonal:
-        ex, dex = _profile_values(dx, sx, mode, grad)
-        ey, dey = _profile_values(dy, sy, mode, grad)
+        ex, dex = _profile_values(dx, sx, mode, grad, inplace=True)
+        ey, dey = _profile_values(dy, sy, mode, grad, inplace=True)
+        if H == 1 and not path_jacobian:
+            return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
         if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
             return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
-        vals = ey[..., :, None] * ex[..., None, :]
-        if grad:
-            gx = ey[..., :, None] * dex[..., None, :]  # d Psi / d p_x
-            gy = dey[..., :, None] * ex[..., None, :]
     else:
         P = kernel.cov_inv
         ddx = dx[..., None, :]
@@ -163,25 +171,74 @@ def render(
         q = P[0, 0] * ddx * ddx + 2.0 * P[0, 1] * ddx * ddy + P[1, 1] * ddy * ddy
         vals = np.exp(-0.5 * q)
         if grad:
-            gx = vals * (P[0, 0] * ddx + P[0, 1] * ddy)
+            gx = vals * (P[0, 0] * ddx + P[0, 1] * ddy)  # d Psi / d p_x
             gy = vals * (P[0, 1] * ddx + P[1, 1] * ddy)
     scatter = _Scatter(cols, rows, padx, pady, (H, W))
+    if kernel.is_diagonal:
+        vals = _outer(ey, ex)
     image = scale * scatter(vals)
     if not grad:
         return image
     if path_jacobian:
+        if kernel.is_diagonal:
+            gx, gy = _outer(ey, dex), _outer(dey, ex)
         jx = scatter(gx, per_step=True)
         jy = scatter(gy, per_step=True)
         return image, scale * np.stack([jx, jy], axis=-3)
+    Tx = np.moveaxis(T[..., 0, :], -1, -2)[..., :, :, None]  # (..., P, Ne, 1)
+    Ty = np.moveaxis(T[..., 1, :], -1, -2)[..., :, :, None]
+    moving_y = bool(np.any(Ty))  # with one axis the spot never moves along eta_y
+    if kernel.is_diagonal:
+        # J_k = sum_i ey_i (x) (dex_i Tx_ik) + dey_i (x) (ex_i Ty_ik): outer products per step
+        w = _outer(ey[..., None, :, :], dex[..., None, :, :] * Tx)
+        if moving_y:
+            w += _outer(dey[..., None, :, :] * Ty, ex[..., None, :, :])
+    else:
+        w = gx[..., None, :, :, :] * Tx[..., None]
+        if moving_y:
+            w += gy[..., None, :, :, :] * Ty[..., None]
+    return image, scale * scatter.many(w)
+
+
+def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
+    """Row sensor (H = 1): each step lights a run of columns, its row profile is one weight.
+
+    The separable patches reduce to ``bincount`` over the column windows; the Jacobian's
+    P images reuse one weight buffer. Few large temporaries: they dominate at this size.
+    """
+    batch = ex.shape[:-2]
+    B = int(np.prod(batch, dtype=np.int64))
+    size = W + 2 * pad
+    idx = cols + pad if pad == 0 else np.add(cols, pad, out=cols)
+    if B > 1:
+        idx = idx + (np.arange(B) * size).reshape(batch + (1, 1))
+    idx = idx.reshape(-1)
+    cy = ey[..., 0]  # (..., Ne): the row profile at the sensor's one row
+
+    def accumulate(weights):
+        flat = np.bincount(idx, weights.reshape(-1), minlength=B * size)
+        return flat.reshape(batch + (1, size))[..., pad : pad + W]
+
+    buf = ex * cy[..., None]
+    image = scale * accumulate(buf)
+    if T is None:
+        return image
     nP = T.shape[-1]
-    J = np.stack(
-        [
-            scatter(gx * T[..., 0, k, None, None] + gy * T[..., 1, k, None, None])
-            for k in range(nP)  # P is the small parameter count, not pixels or steps
-        ],
-        axis=-3,
-    )
-    return image, scale * J
+    Ty = T[..., 1, :]
+    moving_y = bool(np.any(Ty))
+    J = np.empty(batch + (nP, 1, W))
+    for k in range(nP):  # P is the small parameter count, not pixels or steps
+        np.multiply(dex, (T[..., 0, k] * cy)[..., None], out=buf)
+        if moving_y:
+            buf += ex * (Ty[..., k] * dey[..., 0])[..., None]
+        J[..., k, :, :] = accumulate(buf)
+    J *= scale
+    return image, J
+
+
+def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-step outer product of a row profile (..., Ne, wy) and a column one (..., Ne, wx)."""
+    return a[..., :, None] * b[..., None, :]
 
 
 class _Scatter:
@@ -214,6 +271,16 @@ class _Scatter:
         out = flat.reshape(groups, self.Hp, self.Wp)[(slice(None),) + self.crop]
         tail = (self.Ne,) if per_step else ()
         return out.reshape(self.batch + tail + self.shape)
+
+    def many(self, weights: np.ndarray) -> np.ndarray:
+        """P images at once from weights (..., P, Ne, wy, wx): one ``bincount`` for all."""
+        nP = weights.shape[-4]
+        size = self.Hp * self.Wp
+        offset = (np.arange(self.B * nP) * size).reshape(self.B, nP, 1, 1)
+        index = self.pix[:, None, :, :] + offset
+        flat = np.bincount(index.ravel(), weights.reshape(-1), minlength=self.B * nP * size)
+        out = flat.reshape(self.B * nP, self.Hp, self.Wp)[(slice(None),) + self.crop]
+        return out.reshape(self.batch + (nP,) + self.shape)
 
 
 def _dense_profile(v, idx, pad, size):

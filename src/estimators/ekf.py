@@ -24,15 +24,15 @@ innovation covariance ``S`` that filterpy inverts is well conditioned. ``measure
 ``jacobian``, ``R`` and the diagnostics are in pixel units about ``eta0``.
 
 Measurement noise (default ``R=None``): per-pixel noise variance
-``sigma_pix^2 = read_noise^2 + E / gain (+ 1/12 with an ADC)`` with ``E`` the expected
-frame (background and stray light included) rendered at the a priori state, plus a tiny
+``sigma_pix^2 = read_noise^2 + E / gain (+ 1/12 with an ADC)`` with ``E`` estimated by the
+measured frame (its own unbiased estimate; no rendering in the update), plus a tiny
 floor ``(1e-6 a Tf)^2`` that keeps ``S`` invertible for a noiseless camera. A moment is a
 ratio ``m = sum w S / sum S``; to first order ``dm = sum (w - m) dS / sum S``, so::
 
     R_ab = sum_eta (w_a - m_a)(w_b - m_b) sigma_pix^2 / (sum S)^2
 
 (the full covariance, ``w_a = (eta_x - eta_x0)^p (eta_y - eta_y0)^q``, ``m_a`` the moments
-of the predicted frame). Stray light biases the moments; it is not part of ``R`` (the
+of the frame). Stray light biases the moments; it is not part of ``R`` (the
 paper's point: moment estimators degrade under stray light). With ``second_order=True``
 (default) every update adds ``1/2 tr(Hess_a P Hess_b P)`` (the Gaussian second-order
 filter's term for the neglected curvature of ``h`` under the prior) to ``R``: without it a
@@ -117,6 +117,11 @@ class MomentEKF(Estimator):
                     self._K[m, r * K1 + s] = (
                         comb(p, r) * comb(q, s) * gaussian_central_moment(kern.cov, p - r, q - s)
                     )
+        # constant pieces of the path moments: yv^s of a motionless second axis, and
+        # the outer products O_a[i]^T O_b[i] of the output sensitivities
+        self._Pv0 = np.zeros((K1, lf.O.shape[1]))
+        self._Pv0[0] = 1.0
+        self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
         self._pp = np.array([p for p, _ in self.orders])
         self._qq = np.array([q for _, q in self.orders])
 
@@ -126,6 +131,8 @@ class MomentEKF(Estimator):
         dy = np.arange(H, dtype=float) - self.center[1]
         self._wx = dx[None, :] ** np.arange(K1)[:, None]  # (K1, W)
         self._wy = dy[None, :] ** np.arange(K1)[:, None]  # (K1, H)
+        self._wx2 = dx[None, :] ** np.arange(2 * self.order + 1)[:, None]  # powers for R
+        self._wy2 = dy[None, :] ** np.arange(2 * self.order + 1)[:, None]
 
         self._P0 = self._default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
@@ -209,7 +216,7 @@ class MomentEKF(Estimator):
         Pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``); NaN for an empty frame.
         """
         S = self.signal(np.asarray(Y, dtype=float))
-        T = self._wy @ S @ self._wx.T  # T[..., q, p] = sum wy^q S wx^p
+        T = self._wy @ (S @ self._wx.T)  # T[..., q, p] = sum wy^q S wx^p
         with np.errstate(invalid="ignore", divide="ignore"):
             return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
 
@@ -223,15 +230,13 @@ class MomentEKF(Estimator):
         Returns ``(md, d, dd)``: ``d`` (K1, K1, nx) and ``dd`` (K1, K1, nx, nx) or None.
         """
         lf = self.lifted
-        y = np.einsum("ain,n->ia", lf.O, x) + np.einsum("aim,m->ia", lf.G, v)  # (Ne, axes)
+        y = (lf.O @ x + lf.G @ v).T  # (Ne, axes): the exposed outputs
         Ne = y.shape[0]
         K1 = self.order + 1
         k = np.arange(K1)
-        yu = y[:, 0]
-        yv = y[:, 1] if self.axes == 2 else np.zeros_like(yu)
-        Pu = yu[None, :] ** k[:, None]  # (K1, Ne), Pu[r] = yu^r
-        Pv = yv[None, :] ** k[:, None]
-        md = np.einsum("ri,si->rs", Pu, Pv) / Ne  # mdelta[r, s]
+        Pu = np.vander(y[:, 0], K1, increasing=True).T  # (K1, Ne), Pu[r] = yu^r
+        Pv = np.vander(y[:, 1], K1, increasing=True).T if self.axes == 2 else self._Pv0
+        md = (Pu @ Pv.T) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
 
@@ -240,22 +245,24 @@ class MomentEKF(Estimator):
             out[1:] = k[1:, None] * P[:-1]
             return out
 
-        dPu, dPv = lower(Pu), lower(Pv)
+        def pair(A, B, M):  # sum_i A[r, i] B[s, i] M[i, ...] / Ne as one matrix product
+            AB = (A[:, None, :] * B[None, :, :]).reshape(K1 * K1, Ne)
+            return (AB @ M.reshape(Ne, -1)).reshape((K1, K1) + M.shape[1:]) / Ne
+
+        dPu = lower(Pu)
         Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
-        d = np.einsum("ri,si,in->rsn", dPu, Pv, Ou) / Ne
+        d = pair(dPu, Pv, Ou)
         if self.axes == 2:
-            Ov = lf.O[1]
-            d = d + np.einsum("ri,si,in->rsn", Pu, dPv, Ov) / Ne
+            dPv = lower(Pv)
+            d = d + pair(Pu, dPv, lf.O[1])
         if deriv < 2:
             return md, d, None
-        ddPu = lower(dPu)
-        dd = np.einsum("ri,si,in,im->rsnm", ddPu, Pv, Ou, Ou) / Ne
+        dd = pair(lower(dPu), Pv, self._OO[0, 0])
         if self.axes == 2:
-            ddPv = lower(dPv)
-            cross = np.einsum("ri,si,in,im->rsnm", dPu, dPv, Ou, Ov) / Ne
+            cross = pair(dPu, dPv, self._OO[0, 1])
             dd = dd + cross + np.swapaxes(cross, -1, -2)
-            dd = dd + np.einsum("ri,si,in,im->rsnm", Pu, ddPv, Ov, Ov) / Ne
+            dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
         return md, d, dd
 
     def h(self, x, us) -> np.ndarray:
@@ -273,38 +280,37 @@ class MomentEKF(Estimator):
         _, _, dd = self._path(np.asarray(x, dtype=float), vec_inputs(us), 2)
         return np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
 
-    def noise_cov(self, x, us, Y=None) -> np.ndarray:
-        """R (M, M) of the moments (pixel units about eta0) for the frame predicted at x.
+    def noise_cov(self, Y) -> np.ndarray:
+        """R (M, M) of the moments (pixel units about eta0) of the measured frame ``Y``.
 
         The fixed ``R`` if one was given. Otherwise the first-order moment covariance of the
-        module docstring on the expected frame at ``x``; when the measured frame ``Y`` is
-        given and the prediction holds less than half of its light (a prior that puts the
-        spot off the sensor or far off the streak), the measured frame stands in for it.
+        module docstring, with the per-pixel variance taken from the measured frame (an
+        unbiased estimate of the expected one: no rendering in the filter's hot path). The
+        sum ``sum_eta (w_a - m_a)(w_b - m_b) var`` expands into power sums of ``var`` up to
+        twice the order, one small matrix product.
         """
         if self.R is not None:
             return self.R.copy()
         cam = self.camera
-        E = cam.expected(self.outputs(x, us), self.timing.tf)
-        S = E - cam.background
-        if Y is not None:
-            Sm = self.signal(np.asarray(Y, dtype=float))
-            if not S.sum() > 0.5 * Sm.sum():
-                E = np.where(np.isfinite(Y), Y, cam.background)
-                S = Sm
-        var = cam.read_noise**2 + (np.maximum(E, 0.0) / cam.gain if cam.gain else 0.0)
-        if cam.bits is not None:
-            var = var + 1.0 / 12.0
+        Yf = np.asarray(Y, dtype=float)
+        finite = np.isfinite(Yf)
+        if not finite.all():
+            Yf = np.where(finite, Yf, cam.background)
+        S = Yf - cam.background
+        var = cam.read_noise**2 + (np.maximum(Yf, 0.0) / cam.gain if cam.gain else 0.0)
+        var = var + ((1.0 / 12.0) if cam.bits is not None else 0.0)
         var = var + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2
-        var = np.broadcast_to(var, S.shape)
-        T = self._wy @ S @ self._wx.T
+        T = self._wy @ (S @ self._wx.T)
         total = T[0, 0]
         if not total > 0:
             raise ValueError("noise_cov: the frame holds no light; R is undefined")
         m = T[self._qq, self._pp] / total
-        # Wt[a, h, w] = w_a(eta) - m_a; R = sum Wt_a Wt_b var / total^2
-        Wt = self._wy[self._qq][:, :, None] * self._wx[self._pp][:, None, :] - m[:, None, None]
-        Wf = Wt.reshape(len(m), -1)
-        Rm = (Wf * var.reshape(-1)) @ Wf.T / total**2
+        V = self._wy2 @ (np.broadcast_to(var, S.shape) @ self._wx2.T)  # V[q, p] = sum ey^q ex^p var
+        pa, qa = self._pp, self._qq
+        Vab = V[qa[:, None] + qa[None, :], pa[:, None] + pa[None, :]]
+        Va = V[qa, pa]
+        Rm = Vab - np.outer(m, Va) - np.outer(Va, m) + np.outer(m, m) * V[0, 0]
+        Rm /= total**2
         return 0.5 * (Rm + Rm.T)
 
     def linearization_cov(self, x, us, P) -> np.ndarray:
@@ -314,10 +320,7 @@ class MomentEKF(Estimator):
         second-order filter. Large while the prior is poor (the moments of order >= 2 are
         strongly nonlinear on the scale of P), negligible once P has converged.
         """
-        Hs = self.hessian(x, us)
-        HP = np.einsum("anm,mk->ank", Hs, np.asarray(P, dtype=float))
-        L = 0.5 * np.einsum("ank,bkn->ab", HP, HP)
-        return 0.5 * (L + L.T)
+        return _quadratic_term_cov(self.hessian(x, us), np.asarray(P, dtype=float))
 
     # filter hooks ------------------------------------------------------------------------------
     def _correct(self, Y, us):
@@ -328,13 +331,21 @@ class MomentEKF(Estimator):
         ekf.P = self.P_prior.copy()
         z = self.measure(Y) / scale
 
+        # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
+        # both, and the Hessian of the second-order term
+        md, d, dd = self._path(self.x_prior, v, 2 if self.second_order else 1)
+        h0 = (self._K @ md.reshape(-1)) / scale
+        H0 = (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
+
         def hx(x, v):
-            md, _, _ = self._path(x, v)
-            return (self._K @ md.reshape(-1)) / scale
+            return h0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
+                self._K @ self._path(x, v)[0].reshape(-1)
+            ) / scale
 
         def HJ(x, v):
-            _, d, _ = self._path(x, v, 1)
-            return (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
+            return H0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
+                self._K @ self._path(x, v, 1)[1].reshape(-1, self.nx)
+            ) / scale[:, None]
 
         self._P_post = None
         if not np.all(np.isfinite(z)):
@@ -342,9 +353,10 @@ class MomentEKF(Estimator):
                 converged=False, reason="moments undefined (empty frame)"
             )
         try:
-            R = self.noise_cov(self.x_prior, us, Y)
+            R = self.noise_cov(Y)
             if self.second_order:
-                R = R + self.linearization_cov(self.x_prior, us, self.P_prior)
+                Hs = np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
+                R = R + _quadratic_term_cov(Hs, self.P_prior)
             Rs = R / np.outer(scale, scale)
             ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
         except (ValueError, np.linalg.LinAlgError) as exc:  # singular S or a non-finite R
@@ -385,3 +397,10 @@ class MomentEKF(Estimator):
             self.P = self.P_prior.copy()
         self._P_post = None
         self._x_post_ekf = None
+
+
+def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``1/2 tr(Hess_a P Hess_b P)`` (M, M) from Hessians (M, nx, nx)."""
+    HP = Hs @ P
+    L = 0.5 * np.einsum("ank,bkn->ab", HP, HP)
+    return 0.5 * (L + L.T)

@@ -30,7 +30,7 @@ from blur_env.plant import Plant
 from blur_env.timing import Timing
 
 from .base import Diagnostics, Estimator
-from .streak import window_model
+from .streak import predict_frames, window_affine
 
 __all__ = ["IBE"]
 
@@ -40,12 +40,14 @@ class IBE(Estimator):
 
     Args:
         plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
-        horizon: K >= 1 frames in the cost (default 2).
+        horizon: K >= 1 frames in the cost (default 1, the paper's single-frame IBE; the
+            start-up always fits two frames to choose between its hypotheses).
         weighting: ``"uniform"`` (read-noise ML) or ``"poisson"`` (shot noise).
         loss: ``"l2"`` or ``"huber"``; ``huber_delta`` in noise standard deviations.
         background_degree: None, or the degree of the background polynomial.
-        max_iter: Gauss-Newton iterations per update; stop when the relative step is below
-            ``xtol`` or the relative cost decrease below ``ftol``.
+        max_iter: Gauss-Newton iterations per update; stop when the step is below ``stat_tol``
+            standard deviations of the estimate, below ``xtol`` relative, or the relative
+            cost decrease below ``ftol``.
         hypotheses: start-up hypotheses kept for the second frame.
         candidates: states scored in a cold start.
     """
@@ -57,7 +59,7 @@ class IBE(Estimator):
         camera: Camera | None = None,
         axes: int = 1,
         *,
-        horizon: int = 2,
+        horizon: int = 1,
         weighting: str = "uniform",
         loss: str = "l2",
         huber_delta: float = 3.0,
@@ -65,6 +67,7 @@ class IBE(Estimator):
         max_iter: int = 30,
         xtol: float = 1e-10,
         ftol: float = 1e-9,
+        stat_tol: float = 0.1,
         hypotheses: int = 4,
         candidates: int = 3000,
     ):
@@ -93,6 +96,9 @@ class IBE(Estimator):
         self.max_iter = max_iter
         self.xtol = float(xtol)
         self.ftol = float(ftol)
+        if not (np.isfinite(stat_tol) and stat_tol >= 0):
+            raise ValueError(f"stat_tol must be >= 0, got {stat_tol!r}")
+        self.stat_tol = float(stat_tol)
         self.n_hypotheses = int(hypotheses)
         self.n_candidates = int(candidates)
         self._basis = None if background_degree is None else _background_basis(
@@ -151,27 +157,47 @@ class IBE(Estimator):
         return ok
 
     def _solve(self, frames, inputs, theta0, c0):
-        """Gauss-Newton with backtracking over the window; returns (theta, c, Diagnostics)."""
+        """Gauss-Newton with backtracking over the window; returns (theta, c, Diagnostics).
+
+        Normal equations ``(J^T W J) d = J^T W r`` with Jacobi scaling. Stops when the step
+        is below ``stat_tol`` standard deviations of the estimate (its Mahalanobis length in
+        the Fisher metric ``J^T W J``: further steps would move it by less than the noise
+        can tell), when it is below ``xtol`` relative, when the cost stops falling by
+        ``ftol`` relative, or when no step along the Gauss-Newton direction lowers it.
+        """
         valid = self._valid(frames)
-        Y = np.where(valid, frames, 0.0)
+        all_valid = bool(valid.all())
+        Y = frames if all_valid else np.where(valid, frames, 0.0)
         nb = 0 if self._basis is None else self._basis.shape[0]
+        nx = self.nx
         theta = np.asarray(theta0, dtype=float).copy()
         c = np.zeros(nb) if (c0 is None or nb == 0) else c0.copy()
-        sigma = self.noise_std()
+        inv_var = 1.0 / self.noise_std() ** 2
+        # uniform read-noise weights need no per-pixel array at all
+        scalar_w = self.weighting == "uniform" and self.loss == "l2" and all_valid
+        K = len(Y)
+        basis = None if not nb else np.tile(self._basis.reshape(nb, -1), (1, K))
+        M, c_out = window_affine(self.lifted, inputs)  # outputs y = M theta + c_out, fixed here
+        tf = self.timing.tf
 
-        def residual_and_model(th, cc, jac):
-            out = window_model(self.lifted, self.camera, th, inputs, jacobian=jac)
+        def evaluate(th, cc, jac):
+            out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac)
             pred, J = out if jac else (out, None)
             if nb:
                 pred = pred + np.tensordot(cc, self._basis, axes=1)[None]
-            return np.where(valid, Y - pred, 0.0), pred, J
+            r = Y - pred
+            if not all_valid:
+                r[~valid] = 0.0
+            return r, pred, J
 
         def weights(r, pred):
+            if scalar_w:
+                return inv_var
             if self.weighting == "poisson":
                 var = self.camera.read_noise**2 + np.maximum(pred, 0.0) / self.camera.gain + 1.0 / 12
                 w = 1.0 / var
             else:
-                w = np.full(r.shape, 1.0 / sigma**2)
+                w = np.full(r.shape, inv_var)
             if self.loss == "huber":
                 z = np.abs(r) * np.sqrt(w)
                 w = w * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
@@ -179,54 +205,73 @@ class IBE(Estimator):
 
         def cost_of(r, w):
             if self.loss == "huber":
-                z = np.abs(r) * np.sqrt(np.where(valid, w, 0.0))
+                z = np.abs(r) * np.sqrt(w)
                 d = self.huber_delta
                 return float(np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d)))
+            if scalar_w:
+                rf = r.reshape(-1)
+                return 0.5 * w * float(rf @ rf)
             return float(0.5 * np.sum(w * r * r))
 
-        r, pred, J = residual_and_model(theta, c, True)
+        def gauss_newton_step(r, w, J):
+            Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
+            if nb:
+                Jm = np.vstack([Jm, basis])
+            rf = r.reshape(-1)
+            if scalar_w:
+                H, g = (Jm @ Jm.T) * w, (Jm @ rf) * w
+            else:
+                Jw = Jm * w.reshape(-1)
+                H, g = Jw @ Jm.T, Jw @ rf
+            # Jacobi scaling: states differ by orders of magnitude in their image effect
+            D = np.sqrt(np.diag(H))
+            D[D == 0] = 1.0
+            Hs = H / np.outer(D, D)
+            try:
+                step = np.linalg.solve(Hs, g / D) / D
+            except np.linalg.LinAlgError:
+                step = np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
+            return step, float(step @ H @ step)
+
+        r, pred, J = evaluate(theta, c, True)
         w = weights(r, pred)
         cost = cost_of(r, w)
         converged = False
         it = 0
         for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
-            sw = np.sqrt(w).reshape(-1)
-            Jx = np.moveaxis(J, 1, -1).reshape(-1, self.nx)
-            A = Jx if not nb else np.hstack([Jx, np.tile(self._basis.reshape(nb, -1).T, (len(Y), 1))])
-            A = A * sw[:, None]
-            b = r.reshape(-1) * sw
-            # column scaling: states differ by orders of magnitude in their image effect
-            scale = np.linalg.norm(A, axis=0)
-            scale[scale == 0] = 1.0
-            step, *_ = np.linalg.lstsq(A / scale, b, rcond=None)
-            step /= scale
+            step, mahalanobis2 = gauss_newton_step(r, w, J)
+            if mahalanobis2 <= self.stat_tol**2:
+                theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
+                converged = True
+                break
             alpha = 1.0
             accepted = False
             for _ in range(12):
-                th_new = theta + alpha * step[: self.nx]
-                c_new = c + alpha * step[self.nx :]
+                th_new = theta + alpha * step[:nx]
+                c_new = c + alpha * step[nx:]
                 # the Jacobian comes with the trial: a full step is accepted almost always
-                r_new, pred_new, J_new = residual_and_model(th_new, c_new, alpha == 1.0)
-                w_new = weights(r_new, pred_new) if self.loss == "huber" or self.weighting == "poisson" else w
+                r_new, pred_new, J_new = evaluate(th_new, c_new, alpha == 1.0)
+                w_new = w if scalar_w or self.loss == "l2" and self.weighting == "uniform" else (
+                    weights(r_new, pred_new)
+                )
                 cost_new = cost_of(r_new, w_new)
                 if cost_new <= cost:
                     accepted = True
                     break
                 alpha *= 0.5
             if not accepted:
-                converged = True  # no descent direction left: a (local) minimum
+                converged = True  # no descent along the Gauss-Newton direction: a minimum
                 break
-            small = np.linalg.norm(alpha * step[: self.nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
+            small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
             # relative cost decrease below ftol: noise-limited, further steps are below the noise
             flat = cost - cost_new <= self.ftol * max(cost, 1e-300)
-            theta, c = th_new, c_new
-            cost = cost_new
+            theta, c, cost = th_new, c_new, cost_new
             if small or flat or cost == 0.0:
                 converged = True
                 break
-            r, pred, J = (r_new, pred_new, J_new) if J_new is not None else residual_and_model(
-                theta, c, True
-            )
+            if J_new is None:
+                r_new, pred_new, J_new = evaluate(theta, c, True)
+            r, pred, J = r_new, pred_new, J_new
             w = weights(r, pred)
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
         if nb:

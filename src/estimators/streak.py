@@ -20,7 +20,7 @@ from blur_env.rendering import render
 
 from .lifting import Lifted, vec_inputs
 
-__all__ = ["window_model", "window_states", "cramer_rao_bound"]
+__all__ = ["window_affine", "predict_frames", "window_model", "window_states", "cramer_rao_bound"]
 
 
 def window_states(lifted: Lifted, theta, inputs) -> tuple[np.ndarray, np.ndarray]:
@@ -39,26 +39,43 @@ def window_states(lifted: Lifted, theta, inputs) -> tuple[np.ndarray, np.ndarray
     return x, Phi
 
 
+def window_affine(lifted: Lifted, inputs) -> tuple[np.ndarray, np.ndarray]:
+    """The exposed outputs of the window as an affine map of theta: ``y = M theta + c``.
+
+    ``M`` (K, Ne, axes, nx) = O Phi_m and ``c`` (K, Ne, axes) = O psi_m + G vec(us(j0 + m)):
+    fixed by the inputs, so a solve computes them once; ``M`` is also d y / d theta.
+    """
+    inputs = np.asarray(inputs, dtype=float)
+    zero = np.zeros(lifted.nx)
+    psi, Phi = window_states(lifted, zero, inputs)
+    v = vec_inputs(inputs)  # (K, axes*N)
+    M = np.einsum("ain,knp->kiap", lifted.O, Phi)
+    c = np.einsum("ain,kn->kia", lifted.O, psi) + np.einsum("aim,km->kia", lifted.G, v)
+    return M, c
+
+
+def predict_frames(camera: Camera, tf: float, M, c, theta, *, jacobian: bool = True, tol: float = 1e-9):
+    """Frames (K, H, W) predicted from the affine outputs ``M theta + c``, and d/d theta (K, nx, H, W)."""
+    y = M @ theta + c
+    pos = camera.positions(y)  # (K, Ne, 2)
+    bg = camera.background
+    if not jacobian:
+        return render(pos, camera.kernel, camera.shape, tf, mode=camera.mode, tol=tol) + bg
+    # d pos / d theta: (K, Ne, 2, nx); the second coordinate moves only with two axes
+    axes = M.shape[2]
+    T = M if axes == 2 else np.concatenate([M, np.zeros_like(M)], axis=2)
+    img, J = render(pos, camera.kernel, camera.shape, tf, tangents=T, mode=camera.mode, tol=tol)
+    return img + bg, J
+
+
 def window_model(
     lifted: Lifted, camera: Camera, theta, inputs, *, jacobian: bool = True, tol: float = 1e-9
 ):
     """Predicted frames (K, H, W) of the window starting at ``theta``, and d/d theta (K, nx, H, W)."""
-    inputs = np.asarray(inputs, dtype=float)
-    x, Phi = window_states(lifted, theta, inputs)
-    v = vec_inputs(inputs)  # (K, axes*N)
-    y = np.einsum("ain,kn->kia", lifted.O, x) + np.einsum("aim,km->kia", lifted.G, v)
-    pos = camera.positions(y)  # (K, Ne, 2)
-    bg = camera.background
-    if not jacobian:
-        return render(pos, camera.kernel, camera.shape, lifted.timing.tf, mode=camera.mode, tol=tol) + bg
-    # d pos / d theta: (K, Ne, 2, nx); the second coordinate moves only with two axes
-    T = np.zeros(pos.shape + (lifted.nx,))
-    dy = np.einsum("ain,knp->kiap", lifted.O, Phi)
-    T[..., : lifted.axes, :] = dy
-    img, J = render(
-        pos, camera.kernel, camera.shape, lifted.timing.tf, tangents=T, mode=camera.mode, tol=tol
+    M, c = window_affine(lifted, inputs)
+    return predict_frames(
+        camera, lifted.timing.tf, M, c, np.asarray(theta, dtype=float), jacobian=jacobian, tol=tol
     )
-    return img + bg, J
 
 
 def cramer_rao_bound(

@@ -168,7 +168,7 @@ def test_default_R_matches_monte_carlo_moment_noise():
     rng = np.random.default_rng(6)
     us = rng.normal(scale=20.0, size=(est.timing.frame_steps, 1))
     E = cam.expected(est.outputs(X0, us), est.timing.tf)
-    R = est.noise_cov(X0, us)
+    R = est.noise_cov(E)  # the expected frame stands for the measured one here
     np.testing.assert_allclose(R, R.T)
     assert np.all(np.linalg.eigvalsh(R) > 0)
     Z = est.measure(apply_noise(np.broadcast_to(E, (3000,) + E.shape), rng, read_noise=5.0))
@@ -234,7 +234,7 @@ def test_given_Q_R_P0_are_used():
     est = MomentEKF(camera=cam, order=2, Q=np.eye(2) * 1e-9, R=[1e-2, 1e-1], P0=P0)
     np.testing.assert_array_equal(est.P_prior, P0)
     np.testing.assert_array_equal(est.R, np.diag([1e-2, 1e-1]))
-    np.testing.assert_array_equal(est.noise_cov(X0, np.zeros((400, 1))), est.R)
+    np.testing.assert_array_equal(est.noise_cov(np.zeros(cam.shape)), est.R)
     errs = _run(est, X0, X0 * [1.1, 0.9], 10, cam, 8)
     assert errs[-1] < 0.1 * errs[0]
 

@@ -232,3 +232,28 @@ def test_robust_options_run_on_noisy_frames(vec):
         est.reset(x0=vec["x0"] * 0.7)
         x = est.update(img, us)
         assert np.linalg.norm(x - vec["x0"]) < 0.02 * np.linalg.norm(vec["x0"])
+
+
+def test_moving_horizon_lowers_the_error_under_noise():
+    """More frames in the cost average more noise away (the paper's future-work MHE)."""
+    cam = Camera()
+    x0 = np.array([1.2, 0.25])
+    errs = {}
+    for horizon in (1, 3):
+        est = IBE(camera=cam, horizon=horizon)
+        est.reset(x0=x0 * 0.9)
+        errs[horizon] = _run_frames(est, cam, x0, 16, np.random.default_rng(9))[4:].mean()
+        assert est.diagnostics.extra["horizon"] == horizon
+    assert errs[3] < 0.8 * errs[1]
+
+
+def test_moving_horizon_is_deadbeat_on_ideal_frames(vec):
+    est = IBE(camera=ideal(), horizon=3)
+    us = vec["inputs"][:, None]
+    x = vec["x0"]
+    est.reset(x0=x * 1.3)
+    for _ in range(4):
+        img = est.camera.expected(est.lifted.exposure_outputs(x, us), 1e-3)
+        post = est.update(img, us)
+        assert np.linalg.norm(post - x) <= 1e-8 * np.linalg.norm(x)
+        x = est.lifted.next_start(x, us)
