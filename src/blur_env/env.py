@@ -176,13 +176,12 @@ class TipTiltMirrorEnv(gym.Env):
         self._nz = nx + 2 * self.axes
         self._z = np.zeros(nx + 2 * self.axes)  # [x(k); u(k); w(k)]
         self._action_shape = (self.axes,) if self.axes > 1 else ()
-        self._action_scale_list = self.action_scale.tolist()
-        self._reference_list = self.reference.tolist()
-        self._reward_weight = 1.0 / self.reward_scale**2
-        self._center = self.camera.kernel.center.tolist()
-        self._bounds = ((-0.5, W - 0.5), (-0.5, H - 0.5))
-        self._last_step = (
-            math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
+        last_step = math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
+        t = self.timing
+        self._consts = (
+            nx, self._nz, self.axes, t.start_step, t.frame_steps, t.exposure_steps, last_step,
+            self.action_scale.tolist(), self.reference.tolist(), 1.0 / self.reward_scale**2,
+            self.camera.kernel.center.tolist(), (-0.5, W - 0.5, -0.5, H - 0.5),
         )
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
@@ -342,66 +341,71 @@ class TipTiltMirrorEnv(gym.Env):
         return np.concatenate(parts)
 
     def step(self, action):
-        # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python floats
+        # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
+        # floats, the constants unpacked once (attribute lookups cost as much as the math)
+        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, center, bounds = self._consts
         a = action if type(action) is np.ndarray else np.asarray(action, dtype=np.float64)
-        if a.shape != self._action_shape and a.shape != (self.axes,):
-            raise ValueError(f"action must have shape ({self.axes},), got {a.shape}")
-        try:
-            vals = [float(v) for v in a.reshape(-1).tolist()]
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be numeric, got {action!r}") from exc
-        for v in vals:
-            if not math.isfinite(v):
-                raise ValueError(f"action must be finite, got {vals}")
-        a_clipped = [(1.0 if v > 1.0 else -1.0 if v < -1.0 else v) for v in vals]
-        u = [v * s for v, s in zip(a_clipped, self._action_scale_list)]
+        if a.shape != self._action_shape and a.shape != (axes,):
+            raise ValueError(f"action must have shape ({axes},), got {a.shape}")
+        vals = a.tolist()
+        if type(vals) is not list:
+            vals = [vals]
         z = self._z
-        nx = self._nx
-        for m, um in enumerate(u):
-            z[nx + m] = um
+        a_clipped = []
+        for m in range(axes):
+            v = vals[m]
+            try:
+                finite = -math.inf < v < math.inf  # False for NaN too
+            except TypeError:
+                raise ValueError(f"action must be numeric, got {action!r}") from None
+            if not finite:
+                raise ValueError(f"action must be finite, got {vals}")
+            v = 1.0 if v > 1.0 else -1.0 if v < -1.0 else float(v)
+            a_clipped.append(v)
+            z[nx + m] = v * scales[m]
         if self.disturbance is not None:
-            z[nx + self.axes :] = self._next_w()
+            z[nx + axes :] = self._next_w()
         out = np.dot(self._M, z)
-        y = out[self._nz :]
+        y = out[nz:]
         k = self._k
-        t = self.timing
-        i = k - t.start_step
+        i = k - s0
         if i >= 0:
-            j, i = divmod(i, t.frame_steps)
-            if i < t.exposure_steps:
+            j, i = divmod(i, N)
+            if i < Ne:
                 self._exposure[i] = y
-                if i == t.exposure_steps - 1:
+                if i == Ne - 1:
                     self._expose(j, k)
-        self._z = out[: self._nz]
+        self._z = out[:nz]
         new_frame = False
-        while self._pending and self._pending[0][0] <= k:
-            _, self._frame_index, self._frame, self._frame_path = self._pending.popleft()
+        pending = self._pending
+        while pending and pending[0][0] <= k:
+            _, self._frame_index, self._frame, self._frame_path = pending.popleft()
             new_frame = True
-        self._k = k + 1
+        self._k = k = k + 1
         yl = y.tolist()
-        err2 = 0.0
-        for yi, ri in zip(yl, self._reference_list):
-            err2 += (yi - ri) * (yi - ri)
-        reward = -err2 * self._reward_weight
+        e = yl[0] - ref[0]
+        err2 = e * e
+        if axes == 2:
+            e = yl[1] - ref[1]
+            err2 += e * e
+        reward = -err2 * weight
         if self.action_penalty:
             reward -= self.action_penalty * sum(v * v for v in a_clipped)
-        px = self._center[0] + yl[0]
-        py = self._center[1] + (yl[1] if self.axes == 2 else 0.0)
-        (x_lo, x_hi), (y_lo, y_hi) = self._bounds
-        terminated = not (x_lo <= px <= x_hi and y_lo <= py <= y_hi)
-        truncated = self._k >= self._last_step
-        if self.render_mode == "human" and new_frame:
+        px = center[0] + yl[0]
+        py = center[1] + yl[1] if axes == 2 else center[1]
+        terminated = not (bounds[0] <= px <= bounds[1] and bounds[2] <= py <= bounds[3])
+        if new_frame and self.render_mode == "human":
             self.render()
         obs = {"image": self._frame.copy(), "new_frame": int(new_frame)}
         info = {
-            "state": out[: self._nx].copy(),
+            "state": out[:nx].copy(),
             "output": y,
-            "input": z[nx : nx + self.axes].copy(),
+            "input": z[nx : nx + axes].copy(),  # u(k), after clipping and scaling
             "frame_index": self._frame_index,
             "frame_ready": new_frame,
-            "step": self._k,
+            "step": k,
         }
-        return obs, float(reward), terminated, truncated, info
+        return obs, reward, terminated, k >= last, info
 
     @property
     def frame_path(self) -> np.ndarray | None:
