@@ -159,8 +159,8 @@ class Estimator:
         if self.x_prior is None:
             raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
         self.x_post = None
+        self._skip(us)  # as in update(): before the prior moves on
         self.x_prior = self.lifted.next_start(self.x_prior, us)
-        self._skip(us)
         self._after(us)
         self.frame += 1
         return self.x_prior.copy()

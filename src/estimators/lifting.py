@@ -128,11 +128,26 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
 
 
 def fast_trajectory(lifted: Lifted, x0, inputs) -> np.ndarray:
-    """x(j, k) for k = 0..len(inputs): (K+1, nx), by the fast recursion (causal propagation)."""
+    """x(j, k) for k = 0..len(inputs): (K+1, nx), the fast recursion without a Python loop per step.
+
+    ``x(k+1) = A x(k) + B u(k)`` is an affine scan: with ``s_k = x(k+1)`` and
+    ``b_0 = A x0 + B u(0)``, ``b_k = B u(k)``, doubling ``s_k += A^d s_(k-d)`` for
+    d = 1, 2, 4, ... gives every state in log2(K) matrix products.
+    """
     u = np.asarray(inputs, dtype=float).reshape(-1, lifted.axes)
-    x = np.empty((len(u) + 1, lifted.nx))
-    x[0] = x0
-    # a short recursion over at most N steps of an nx-state: lifting it costs more than it saves
-    for k in range(len(u)):
-        x[k + 1] = lifted.A @ x[k] + lifted.B @ u[k]
-    return x
+    x0 = np.asarray(x0, dtype=float)
+    K = len(u)
+    out = np.empty((K + 1, lifted.nx))
+    out[0] = x0
+    if K == 0:
+        return out
+    s = u @ lifted.B.T
+    s[0] += lifted.A @ x0
+    Ad = lifted.A
+    d = 1
+    while d < K:
+        s[d:] = s[d:] + s[:-d] @ Ad.T
+        Ad = Ad @ Ad
+        d *= 2
+    out[1:] = s
+    return out

@@ -7,6 +7,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .base import Estimator
+from .lifting import fast_trajectory
 
 __all__ = ["FastStateObservation"]
 
@@ -116,12 +117,13 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not complete:
             self._pending_commit.add(j)
         # re-propagate from x(j, 0) through every input applied since the frame period began
-        x = x_post
         start = t.frame_start(j)
-        for step in range(start, self._k):  # at most a frame period or two of small dots
-            jj, ii = t.locate(step)
-            x = self._A @ x + self._B @ self._inputs[jj][ii]
-        self._xhat = x
+        applied = [
+            self._inputs[jj][: self._period_len[jj]]
+            for jj in range(j, t.locate(self._k - 1)[0] + 1)
+        ]
+        u = np.concatenate(applied)[: self._k - start]
+        self._xhat = fast_trajectory(est.lifted, x_post, u)[-1]
 
     def _drop_old(self) -> None:
         # periods before the next frame's are no longer needed for re-propagation

@@ -142,3 +142,17 @@ def test_first_moment_equals_image_moment_of_render(seed, n, sigma, amplitude):
     image = cam.expected(lf.exposure_outputs(x, u), timing.tf)
     m1 = cam.kernel.moment(1, 0) + lf.Cs @ x + lf.Ds @ u[:, 0]
     np.testing.assert_allclose(image_moment(image, 1), m1[0], rtol=0, atol=1e-8)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, database=None)
+@given(K=st.integers(0, 70), seed=st.integers(0, 2**31 - 1), axes=st.sampled_from([1, 2]))
+def test_fast_trajectory_scan_equals_the_recursion(K, seed, axes):
+    """The log-depth affine scan reproduces x(k+1) = A x(k) + B u(k) step by step."""
+    rng = np.random.default_rng(seed)
+    L = lift(Plant.fsm(), Timing(frame_steps=80, exposure_steps=20), axes)
+    x0 = rng.normal(size=L.nx)
+    u = rng.normal(0, 30, size=(K, axes))
+    want = [x0]
+    for k in range(K):
+        want.append(L.A @ want[-1] + L.B @ u[k])
+    np.testing.assert_allclose(fast_trajectory(L, x0, u), np.array(want), rtol=1e-9, atol=1e-9)
