@@ -15,6 +15,10 @@ the renderer, warm start from the prior. Options:
   up to degree d over the sensor), solved jointly, for stray light over the streak.
 
 Saturated pixels (at the ADC's full scale) and NaN pixels are left out of the cost.
+After each update ``P`` (and ``diagnostics.extra["covariance"]``) is the inverse Fisher
+information ``(J^T W J)^-1`` at the solution, carried to x_post: the Cramer-Rao
+covariance under the weighting's noise model (exact for read noise with ``"uniform"``,
+for shot noise with ``"poisson"``).
 A cold start (no prior) scores candidate states by the streak's path moments, refines
 the best few with Gauss-Newton and keeps them as hypotheses until the next frame's
 dynamics choose one (a single frame cannot tell a path from the same path reversed).
@@ -137,10 +141,31 @@ class IBE(Estimator):
         self._theta, self._c = theta, c
         diag.extra["horizon"] = len(self._frames)
         diag.extra["hypotheses"] = len(starts)
-        x = theta
+        x, Phi = theta, np.eye(self.nx)
         for m in range(len(self._frames) - 1):
             x = self.lifted.next_start(x, inputs[m])
+            Phi = self.lifted.As @ Phi
+        self.P = self._covariance(diag.extra.pop("fisher"), Phi)
+        if self.P is not None:
+            diag.extra["covariance"] = self.P.copy()
         return x, diag
+
+    def _covariance(self, fisher, Phi) -> np.ndarray | None:
+        """Covariance of x_post: the inverse Fisher information of the window's start
+        (background coefficients marginalized, a Schur complement), carried to its end."""
+        if fisher is None:
+            return None
+        nx = self.nx
+        Hxx, Hxc, Hcc = fisher[:nx, :nx], fisher[:nx, nx:], fisher[nx:, nx:]
+        try:
+            info = Hxx - Hxc @ np.linalg.solve(Hcc, Hxc.T) if Hcc.size else Hxx
+            P = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(P)):
+            return None
+        P = Phi @ P @ Phi.T
+        return 0.5 * (P + P.T)
 
     def _skip(self, us) -> None:
         # a frame without a spot breaks the window: it restarts at the propagated prior
@@ -231,8 +256,10 @@ class IBE(Estimator):
                 step = np.linalg.solve(Hs, g / D) / D
             except np.linalg.LinAlgError:
                 step = np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
+            fisher[0] = H
             return step, float(step @ H @ step)
 
+        fisher = [None]  # J^T W J at the last linearization: the estimate's information
         r, pred, J = evaluate(theta, c, True)
         w = weights(r, pred)
         cost = cost_of(r, w)
@@ -274,6 +301,7 @@ class IBE(Estimator):
             r, pred, J = r_new, pred_new, J_new
             w = weights(r, pred)
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
+        diag.extra["fisher"] = fisher[0]
         if nb:
             diag.extra["background"] = c.copy()
         return theta, c, diag

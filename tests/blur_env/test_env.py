@@ -635,6 +635,23 @@ def test_rgb_array_render(kwargs):
     env.close()
 
 
+def test_human_render_draws_with_matplotlib():
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display here: the figure is drawn, not shown
+    env = make(timing=SMALL, render_mode="human")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # Agg cannot show a window
+        env.reset(seed=0)
+        for _ in range(SMALL.delivery_step(1) + 1):
+            env.step(np.zeros(1, dtype=np.float32))
+    fig = env.unwrapped._fig
+    assert fig is not None
+    assert "frame 1" in fig.axes[0].get_title()
+    env.close()
+    assert env.unwrapped._fig is None
+
+
 def test_render_without_mode_warns_and_returns_none():
     env = make(timing=SMALL)
     env.unwrapped.reset(seed=0)

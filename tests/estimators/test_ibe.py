@@ -79,6 +79,8 @@ def test_error_covariance_near_cramer_rao_bound(vec):
         errors.append(est.update(clean + rng.normal(0, sigma, clean.shape), us) - vec["x0"])
     cov = np.cov(np.array(errors).T)
     bound = vec["crlb"]
+    # the covariance the estimator reports is the bound at its solution
+    np.testing.assert_allclose(est.P, bound, rtol=0.05)
     ratio = np.diag(cov) / np.diag(bound)
     assert np.all(np.abs(ratio - 1) < 0.2), ratio
 
