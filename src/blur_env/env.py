@@ -14,7 +14,7 @@ from scipy.linalg import block_diag
 
 from .camera import Camera
 from .disturbance import make_disturbance
-from .noise import apply_noise
+from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, discretize
 from .timing import Timing
@@ -115,21 +115,10 @@ class TipTiltMirrorEnv(gym.Env):
         action_scale=None,
         init_spread: float = 0.25,
     ):
-        if isinstance(axes, bool) or not isinstance(axes, numbers.Integral) or axes not in (1, 2):
-            raise ValueError(f"axes must be 1 or 2, got {axes!r}")
-        self.axes = int(axes)
-        self.timing = Timing() if timing is None else timing
-        if not isinstance(self.timing, Timing):
-            raise TypeError(f"timing must be a Timing, got {timing!r}")
-        self.camera = Camera() if camera is None else camera
-        if not isinstance(self.camera, Camera):
-            raise TypeError(f"camera must be a Camera, got {camera!r}")
+        self.plants, self.timing, self.camera, self.axes = resolve_model(
+            plant, timing, camera, axes
+        )
         H, W = self.camera.shape
-        if self.axes == 2 and H < 2:
-            raise ValueError(
-                f"axes=2 needs a 2-D sensor, got camera.shape={self.camera.shape} (a row sensor)"
-            )
-        self.plants = self._plants(plant)
         self.n = self.plants[0].n
         self.disturbance = make_disturbance(disturbance)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -198,22 +187,6 @@ class TipTiltMirrorEnv(gym.Env):
         self._fig = None
 
     # construction helpers -------------------------------------------------------------
-    def _plants(self, plant) -> list[Plant]:
-        if plant is None:
-            plants = [Plant.fsm()] * self.axes
-        elif isinstance(plant, Plant):
-            plants = [plant] * self.axes
-        elif isinstance(plant, Sequence) and all(isinstance(p, Plant) for p in plant):
-            plants = list(plant)
-            if len(plants) != self.axes:
-                raise ValueError(f"plant: got {len(plants)} plants for axes={self.axes}")
-        else:
-            raise TypeError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
-        orders = [p.n for p in plants]
-        if len(set(orders)) != 1:
-            raise ValueError(f"plant: every axis needs the same order n, got {orders}")
-        return plants
-
     def _vector(self, name: str, value, default: float) -> np.ndarray:
         if value is None:
             return np.full(self.axes, default)
@@ -418,12 +391,8 @@ class TipTiltMirrorEnv(gym.Env):
         return self._z[: self._nx].copy()
 
     def _expose(self, j: int, k: int) -> None:
-        expected = self.camera.expected(self._exposure, self.timing.tf)
-        cam = self.camera
-        img = apply_noise(
-            expected, self.np_random, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits
-        )
-        path = cam.positions(self._exposure)
+        img = self.camera.capture(self._exposure, self.timing.tf, self.np_random)
+        path = self.camera.positions(self._exposure)
         self._pending.append((k + self.timing.readout_steps, j, img.astype(np.float32), path))
 
     def _next_w(self) -> np.ndarray:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from blur_env.camera import Camera
+from blur_env.model import resolve_model
 from blur_env.plant import Plant
 from blur_env.timing import Timing
 
@@ -68,21 +69,10 @@ class Estimator:
         camera: Camera | None = None,
         axes: int = 1,
     ):
-        if axes not in (1, 2):
-            raise ValueError(f"axes must be 1 or 2, got {axes!r}")
-        self.axes = int(axes)
-        self.timing = Timing() if timing is None else timing
-        if not isinstance(self.timing, Timing):
-            raise TypeError(f"timing must be a Timing, got {timing!r}")
-        self.camera = Camera() if camera is None else camera
-        if not isinstance(self.camera, Camera):
-            raise TypeError(f"camera must be a Camera, got {camera!r}")
-        if plant is None:
-            plant = Plant.fsm()
-        plants = list(plant) if isinstance(plant, (list, tuple)) else [plant] * self.axes
-        if not all(isinstance(p, Plant) for p in plants):
-            raise TypeError(f"plant must be a Plant or one per axis, got {plant!r}")
-        self.plants = plants
+        self.plants, self.timing, self.camera, self.axes = resolve_model(
+            plant, timing, camera, axes
+        )
+        plants = self.plants
         self.lifted: Lifted = lift(plants, self.timing, self.axes)
         self.nx = self.lifted.nx
         self.x_prior: np.ndarray | None = None

@@ -1,0 +1,47 @@
+"""The model parts every consumer shares (env, estimators), validated in one place."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+
+from .camera import Camera
+from .plant import Plant
+from .timing import Timing
+
+__all__ = ["resolve_model"]
+
+
+def resolve_model(
+    plant: Plant | Sequence[Plant] | None, timing: Timing | None, camera: Camera | None, axes: int
+) -> tuple[list[Plant], Timing, Camera, int]:
+    """Defaults filled in and checked: ``(plants per axis, timing, camera, axes)``.
+
+    ``plant`` is one :class:`Plant` for every axis or one per axis, all of the same order
+    (default ``Plant.fsm()``); ``axes`` is 1 (motion along eta_x) or 2 (needs a 2-D sensor).
+    """
+    if isinstance(axes, bool) or not isinstance(axes, numbers.Integral) or axes not in (1, 2):
+        raise ValueError(f"axes must be 1 or 2, got {axes!r}")
+    axes = int(axes)
+    timing = Timing() if timing is None else timing
+    if not isinstance(timing, Timing):
+        raise TypeError(f"timing must be a Timing, got {timing!r}")
+    camera = Camera() if camera is None else camera
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a Camera, got {camera!r}")
+    if axes == 2 and camera.shape[0] < 2:
+        raise ValueError(f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor)")
+    if plant is None:
+        plants = [Plant.fsm()] * axes
+    elif isinstance(plant, Plant):
+        plants = [plant] * axes
+    elif isinstance(plant, Sequence) and all(isinstance(p, Plant) for p in plant):
+        plants = list(plant)
+        if len(plants) != axes:
+            raise ValueError(f"plant: got {len(plants)} plants for axes={axes}")
+    else:
+        raise TypeError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
+    orders = [p.n for p in plants]
+    if len(set(orders)) != 1:
+        raise ValueError(f"plant: every axis needs the same order n, got {orders}")
+    return plants, timing, camera, axes
