@@ -203,12 +203,12 @@ class Estimator:
 
     def _has_spot(self, Y: np.ndarray) -> bool:
         """Whether the frame holds a spot: its brightest pixels stand out of the noise."""
-        S = self.signal(Y)
         sigma = self.noise_std()
         # a spot at rest peaks at a Ne Tf; a streak spreads it, but never below one step's worth
         one_step = self.camera.kernel.peak * self.timing.tf
         threshold = max(6.0 * sigma, 0.5 * one_step)
-        return bool(np.max(S) > threshold)
+        brightest = np.fmax.reduce(Y, axis=None)  # NaN pixels ignored (NaN only if all are)
+        return bool(brightest - self.camera.background > threshold)
 
     # validation ------------------------------------------------------------------------------
     def _image(self, image) -> np.ndarray:

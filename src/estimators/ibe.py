@@ -26,6 +26,8 @@ dynamics choose one (a single frame cannot tell a path from the same path revers
 
 from __future__ import annotations
 
+from math import comb
+
 import numpy as np
 from numpy.polynomial import legendre
 
@@ -34,7 +36,7 @@ from blur_env.plant import Plant
 from blur_env.timing import Timing
 
 from .base import Diagnostics, Estimator
-from .streak import predict_frames, window_affine
+from .streak import position_tangents, predict_frames, window_affine
 
 __all__ = ["IBE"]
 
@@ -103,8 +105,11 @@ class IBE(Estimator):
         if not (np.isfinite(stat_tol) and stat_tol >= 0):
             raise ValueError(f"stat_tol must be >= 0, got {stat_tol!r}")
         self.stat_tol = float(stat_tol)
-        self.n_hypotheses = int(hypotheses)
-        self.n_candidates = int(candidates)
+        for name, value in (("hypotheses", hypotheses), ("candidates", candidates)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.n_hypotheses = hypotheses
+        self.n_candidates = candidates
         self._basis = None if background_degree is None else _background_basis(
             self.camera.shape, background_degree
         )
@@ -130,8 +135,10 @@ class IBE(Estimator):
             self._window_inputs.pop(0)
         if self._theta is None:
             self._theta = self.x_prior.copy()
-        frames = np.stack(self._frames)
-        inputs = np.stack(self._window_inputs)
+        if len(self._frames) == 1:
+            frames, inputs = self._frames[0][None], self._window_inputs[0][None]
+        else:
+            frames, inputs = np.stack(self._frames), np.stack(self._window_inputs)
         starts = self._hyps if self._hyps else [self._theta]
         results = [self._solve(frames, inputs, t0, self._c) for t0 in starts]
         results.sort(key=lambda res: res[2].cost)
@@ -176,10 +183,10 @@ class IBE(Estimator):
             self._window_inputs[-1] = us
 
     def _valid(self, frames: np.ndarray) -> np.ndarray:
-        ok = np.isfinite(frames)
+        """Pixels in the cost: finite and below the ADC's full scale (NaN compares False)."""
         if self.camera.bits is not None:
-            ok &= frames < self.camera.saturation
-        return ok
+            return frames < self.camera.saturation
+        return np.isfinite(frames)
 
     def _solve(self, frames, inputs, theta0, c0):
         """Gauss-Newton with backtracking over the window; returns (theta, c, Diagnostics).
@@ -203,10 +210,11 @@ class IBE(Estimator):
         K = len(Y)
         basis = None if not nb else np.tile(self._basis.reshape(nb, -1), (1, K))
         M, c_out = window_affine(self.lifted, inputs)  # outputs y = M theta + c_out, fixed here
+        T = position_tangents(M)
         tf = self.timing.tf
 
         def evaluate(th, cc, jac):
-            out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac)
+            out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac, T=T)
             pred, J = out if jac else (out, None)
             if nb:
                 pred = pred + np.tensordot(cc, self._basis, axes=1)[None]
@@ -311,9 +319,11 @@ class IBE(Estimator):
         """Candidates from path moments, refined on the frame; hypotheses kept for frame 1."""
         S = self.signal(Y)
         per_axis = []
+        H, W = S.shape
         for a in range(self.axes):
-            profile = S.sum(axis=0) if a == 0 else S.sum(axis=1)
-            per_axis.append(self._axis_candidates(a, profile, us))
+            # the marginal profile along the axis is the 1-D streak of that axis's path
+            profile, summed = (S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W)
+            per_axis.append(self._axis_candidates(a, profile, summed, us))
         # joint candidates: every combination of the axes' few best
         if self.axes == 1:
             joint = [c for c in per_axis[0]]
@@ -348,8 +358,11 @@ class IBE(Estimator):
         y = self.lifted.exposure_outputs(theta, us)
         return bool(np.all(self.camera.on_sensor(y)))
 
-    def _axis_candidates(self, a: int, profile: np.ndarray, us) -> list[np.ndarray]:
-        """States of axis ``a`` whose exposure path matches the profile's moments (best first)."""
+    def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us) -> list[np.ndarray]:
+        """States of axis ``a`` whose exposure path matches the profile's moments (best first).
+
+        ``profile`` is the frame summed over ``summed`` pixels across the axis.
+        """
         L = self.lifted
         n = L.n
         sl = slice(a * n, (a + 1) * n)
@@ -359,7 +372,7 @@ class IBE(Estimator):
         coords = np.arange(profile.size, dtype=float) - eta0
         # keep the pixels near the light: noise far out swamps the higher moments
         sigma_k = float(self.camera.kernel.std[a])
-        thresh = 5.0 * self.noise_std() * np.sqrt(profile.size / max(profile.size, 1))
+        thresh = 5.0 * self.noise_std() * np.sqrt(summed)  # five noise sigmas of a profile pixel
         bright = profile > max(thresh, 0.05 * profile.max())
         if not bright.any():
             bright = profile >= profile.max()
@@ -371,8 +384,6 @@ class IBE(Estimator):
         var_k = sigma_k**2 + (1.0 / 12.0 if self.camera.mode == "integrated" else 0.0)
         kc = [1.0, 0.0, var_k, 0.0, 3.0 * var_k**2]  # central moments of the 1-D kernel
         # invert eq. 14 (1-D): m^d_p = m^C_p - sum_{r<p} C(p, r) k_{p-r} m^d_r
-        from math import comb
-
         md = np.zeros(5)
         md[0] = 1.0
         for p in range(1, 5):
@@ -399,15 +410,15 @@ class IBE(Estimator):
         score = ((s2 - obs_c[0]) / scale) ** 2
         score += (((d**3).mean(axis=1) - obs_c[1]) / scale**1.5) ** 2
         score += (((d**4).mean(axis=1) - obs_c[2]) / scale**2) ** 2
-        order = np.argsort(score)
-        picked: list[np.ndarray] = []
+        # the best few whose paths differ by more than a twentieth of the streak's spread
+        picked: list[int] = []
         min_sep = 0.05 * np.sqrt(scale)
-        for i in order:
-            yi = paths[i]
-            if all(np.sqrt(np.mean((yi - (p @ O.T + c)) ** 2)) > min_sep for p in picked):
-                picked.append(X[i])
-            if len(picked) >= 6:
-                break
+        for i in np.argsort(score):
+            if all(np.sqrt(np.mean((paths[i] - paths[k]) ** 2)) > min_sep for k in picked):
+                picked.append(i)
+                if len(picked) >= 6:
+                    break
+        picked = [X[i] for i in picked]
         out = []
         for p in picked:
             x = np.zeros(self.nx)

@@ -20,7 +20,7 @@ from blur_env.rendering import render
 
 from .lifting import Lifted, vec_inputs
 
-__all__ = ["window_affine", "predict_frames", "window_model", "window_states", "cramer_rao_bound"]
+__all__ = ["window_affine", "position_tangents", "predict_frames", "window_model", "window_states", "cramer_rao_bound"]
 
 
 def window_states(lifted: Lifted, theta, inputs) -> tuple[np.ndarray, np.ndarray]:
@@ -54,18 +54,27 @@ def window_affine(lifted: Lifted, inputs) -> tuple[np.ndarray, np.ndarray]:
     return M, c
 
 
-def predict_frames(camera: Camera, tf: float, M, c, theta, *, jacobian: bool = True, tol: float = 1e-9):
-    """Frames (K, H, W) predicted from the affine outputs ``M theta + c``, and d/d theta (K, nx, H, W)."""
+def position_tangents(M: np.ndarray) -> np.ndarray:
+    """d pos / d theta (K, Ne, 2, nx) from ``M``: the second coordinate moves only with two axes."""
+    return M if M.shape[2] == 2 else np.concatenate([M, np.zeros_like(M)], axis=2)
+
+
+def predict_frames(
+    camera: Camera, tf: float, M, c, theta, *, jacobian: bool = True, tol: float = 1e-9, T=None
+):
+    """Frames (K, H, W) predicted from the affine outputs ``M theta + c``, and d/d theta (K, nx, H, W).
+
+    ``T``: :func:`position_tangents` of ``M``, when the caller keeps it across calls.
+    """
     y = M @ theta + c
     pos = camera.positions(y)  # (K, Ne, 2)
     bg = camera.background
     if not jacobian:
         return render(pos, camera.kernel, camera.shape, tf, mode=camera.mode, tol=tol) + bg
-    # d pos / d theta: (K, Ne, 2, nx); the second coordinate moves only with two axes
-    axes = M.shape[2]
-    T = M if axes == 2 else np.concatenate([M, np.zeros_like(M)], axis=2)
+    T = position_tangents(M) if T is None else T
     img, J = render(pos, camera.kernel, camera.shape, tf, tangents=T, mode=camera.mode, tol=tol)
-    return img + bg, J
+    img += bg
+    return img, J
 
 
 def window_model(
