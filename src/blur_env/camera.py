@@ -58,9 +58,12 @@ class Camera:
 
     def __post_init__(self) -> None:
         try:
-            H, W = (int(s) for s in self.shape)
+            H, W = self.shape
         except (TypeError, ValueError) as exc:
             raise ValueError(f"Camera.shape must be a pair (H, W), got {self.shape!r}") from exc
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in (H, W)):
+            raise ValueError(f"Camera.shape must be a pair of integers, got {self.shape!r}")
+        H, W = int(H), int(W)
         if H < 1 or W < 1:
             raise ValueError(f"Camera.shape must be a non-empty sensor, got {self.shape!r}")
         object.__setattr__(self, "shape", (H, W))
@@ -107,6 +110,11 @@ class Camera:
         """Y_d at every pixel (zeros without stray light)."""
         return self._stray
 
+    @property
+    def baseline(self) -> np.ndarray | float:
+        """The expected frame without a spot: the background, plus the stray light if any."""
+        return self.background if self.stray_light is None else self.background + self._stray
+
     def positions(self, outputs) -> np.ndarray:
         """Spot centres (..., Ne, 2) ``eta0 + y`` from outputs (..., Ne, axes)."""
         y = np.asarray(outputs, dtype=float)
@@ -117,7 +125,7 @@ class Camera:
     def expected(self, outputs, tf: float) -> np.ndarray:
         """Noise-free frame (counts): background + eq. 10 of the exposed outputs + stray light."""
         streak = render(self.positions(outputs), self.kernel, self.shape, tf, mode=self.mode)
-        return streak + (self.background + self._stray)
+        return streak + self.baseline
 
     def capture(self, outputs, tf: float, rng: np.random.Generator) -> np.ndarray:
         """A noisy frame of the exposed outputs (..., Ne, axes)."""

@@ -184,13 +184,18 @@ class TipTiltMirrorEnv(gym.Env):
         )
         self._init_cov, self._free_response = self._initial_distribution()
         self._k = 0
+        self._pending: deque | None = None  # the episode's state exists after reset()
+        self._frame_path = None
         self._fig = None
 
     # construction helpers -------------------------------------------------------------
     def _vector(self, name: str, value, default: float) -> np.ndarray:
         if value is None:
             return np.full(self.axes, default)
-        v = np.asarray(value, dtype=float).reshape(-1)
+        try:
+            v = np.asarray(value, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be numeric, got {value!r}") from exc
         if v.size == 1:
             v = np.repeat(v, self.axes)
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
@@ -248,24 +253,33 @@ class TipTiltMirrorEnv(gym.Env):
             covs.append(s2 * Wk)
         horizon = self.timing.start_step + N * (self.max_frames or 30)
         horizon = min(horizon, 20000)
-        # free output response y(k) = C A^k x0 of each axis over the episode, (axes, K, n)
-        O = np.empty((self.axes, horizon, self.n))
-        for a, d in enumerate(self.discrete):
+        # free output response y(k) = C A^k x0 of each axis over the episode, (K, n) per axis,
+        # cut where it overflows (a fast-diverging plant): the draw is scaled on what is finite
+        O = []
+        for d in self.discrete:
+            rows = np.empty((horizon, self.n))
             row = d.C[0].copy()
-            for k in range(horizon):
-                O[a, k] = row
+            for k in range(horizon):  # once, at construction
+                rows[k] = row
                 row = row @ d.A
-                if not np.all(np.isfinite(row)):
-                    O = O[:, :k + 1]
+                if not np.all(np.isfinite(row)) or np.abs(row).max() > 1e150:
+                    rows = rows[: k + 1]
                     break
+            O.append(rows)
         return covs, O
 
     # gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         options = options or {}
-        if "state" in options and options["state"] is not None:
-            x0 = np.asarray(options["state"], dtype=float)
+        unknown = set(options) - {"state"}
+        if unknown:
+            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: ['state']")
+        if options.get("state") is not None:
+            try:
+                x0 = np.asarray(options["state"], dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise TypeError(f"options['state'] must be numeric, got {options['state']!r}") from exc
             if x0.shape not in ((self.axes * self.n,), (self.axes, self.n)):
                 raise ValueError(
                     f"options['state'] must have shape ({self.axes * self.n},), got {x0.shape}"
@@ -273,6 +287,10 @@ class TipTiltMirrorEnv(gym.Env):
             x0 = x0.reshape(-1)
             if not np.all(np.isfinite(x0)):
                 raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
+            with np.errstate(over="ignore", invalid="ignore"):
+                first = self._M[:, : self._nx] @ x0
+            if not np.all(np.isfinite(first)):
+                raise ValueError(f"options['state'] overflows the first step: {x0.tolist()}")
         else:
             x0 = self._draw_state()
         self._z = np.zeros(self._nz)
@@ -281,7 +299,7 @@ class TipTiltMirrorEnv(gym.Env):
         self._frame = np.zeros(self.camera.shape, dtype=np.float32)
         self._frame_index = -1
         self._frame_path = None
-        self._pending: deque = deque()
+        self._pending = deque()
         self._exposure = np.zeros((self.timing.exposure_steps, self.axes))
         self._dist_state = (
             None
@@ -317,7 +335,17 @@ class TipTiltMirrorEnv(gym.Env):
         # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
         # floats, the constants unpacked once (attribute lookups cost as much as the math)
         nx, nz, axes, s0, N, Ne, last, scales, ref, weight, center, bounds = self._consts
-        a = action if type(action) is np.ndarray else np.asarray(action, dtype=np.float64)
+        pending = self._pending
+        if pending is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        if type(action) is not np.ndarray:
+            if action is None:
+                raise ValueError(f"action must be an array of shape ({self.axes},), got None")
+            try:
+                action = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"action must be numeric, got {action!r}") from exc
+        a = action
         if a.shape != self._action_shape and a.shape != (axes,):
             raise ValueError(f"action must have shape ({axes},), got {a.shape}")
         vals = a.tolist()
@@ -350,7 +378,6 @@ class TipTiltMirrorEnv(gym.Env):
                     self._expose(j, k)
         self._z = out[:nz]
         new_frame = False
-        pending = self._pending
         while pending and pending[0][0] <= k:
             _, self._frame_index, self._frame, self._frame_path = pending.popleft()
             new_frame = True

@@ -43,7 +43,11 @@ def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.nda
     return arr
 
 
-@dataclass(frozen=True)
+def _same_matrices(a, b, names) -> bool:
+    return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in names)
+
+
+@dataclass(frozen=True, eq=False)
 class Plant:
     """Continuous-time single-input single-output LTI model of one axis, any order ``n``.
 
@@ -79,6 +83,13 @@ class Plant:
         """State dimension."""
         return self.A.shape[0]
 
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Plant):
+            return NotImplemented
+        return _same_matrices(self, other, ("A", "B", "C", "D", "Bw"))
+
+    __hash__ = None  # like the arrays it holds: equal plants need not share an identity
+
     @classmethod
     def fsm(cls) -> Plant:
         """The paper's fast steering mirror (Sec. IX-B), one axis.
@@ -102,7 +113,7 @@ class Plant:
         return discretize(self, tf)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DiscretePlant:
     """Zero-order-hold discretization of a :class:`Plant` at ``tf`` (matrices named as in eq. F.S.)."""
 
@@ -116,6 +127,13 @@ class DiscretePlant:
     @property
     def n(self) -> int:
         return self.A.shape[0]
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, DiscretePlant):
+            return NotImplemented
+        return self.tf == other.tf and _same_matrices(self, other, ("A", "B", "C", "D", "Bw"))
+
+    __hash__ = None
 
 
 def discretize(plant: Plant, tf: float) -> DiscretePlant:

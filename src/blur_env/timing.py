@@ -44,6 +44,8 @@ class Timing:
     readout_steps: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.tf, bool):
+            raise TypeError(f"Timing.tf must be a number, got {self.tf!r}")
         try:
             tf = float(self.tf)
         except (TypeError, ValueError) as exc:

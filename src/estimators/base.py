@@ -108,7 +108,17 @@ class Estimator:
         t0 = time.perf_counter()
         signal = self._has_spot(Y)
         if self.x_prior is None:
-            self.x_prior = self._start(Y, us) if signal else np.zeros(self.nx)
+            if not signal:
+                # no prior and nothing to see: the start-up waits for a frame with a spot
+                # (it estimates that frame's own x(j, 0), so nothing needs propagating)
+                self.x_post = None
+                self.frame += 1
+                self.diagnostics = Diagnostics(
+                    skipped=True, reason="no spot in frame; start-up waits for one",
+                    seconds=time.perf_counter() - t0,
+                )
+                return np.zeros(self.nx)  # the prior mean
+            self.x_prior = self._start(Y, us)
         if signal:
             x_post, diag = self._correct(Y, us)
         else:
@@ -162,12 +172,20 @@ class Estimator:
         return fast_trajectory(self.lifted, self.x_post, self._last_inputs)
 
     def propagate(self, inputs) -> np.ndarray:
-        """Causal estimate x(j+1, k) from the a priori x(j+1, 0) and the k inputs applied since."""
+        """Causal estimate x(j+1, k) from the a priori x(j+1, 0) and the k inputs applied since.
+
+        ``inputs`` (k, axes) (or (k,) with one axis), any k >= 0: past the period's end the
+        estimate runs on through the next periods.
+        """
         if self.x_prior is None:
             raise RuntimeError("propagate() needs a prior: call reset(x0=...) or update() first")
-        u = np.asarray(inputs, dtype=float).reshape(-1, self.axes)
+        u = _float_array("inputs", inputs)
+        if u.ndim == 1 and self.axes == 1:
+            u = u[:, None]
+        if u.ndim != 2 or u.shape[1] != self.axes:
+            raise ValueError(f"inputs must have shape (k, axes={self.axes}), got {u.shape}")
         if not np.all(np.isfinite(u)):
-            raise ValueError("inputs must be finite")
+            raise ValueError("inputs must be finite (got NaN or inf)")
         return fast_trajectory(self.lifted, self.x_prior, u)[-1]
 
     # subclass hooks --------------------------------------------------------------------------
@@ -189,8 +207,9 @@ class Estimator:
 
     # model helpers ---------------------------------------------------------------------------
     def signal(self, Y: np.ndarray) -> np.ndarray:
-        """Background-subtracted frame, NaN pixels set to zero (the spot's light)."""
-        S = Y - self.camera.background
+        """The spot's light: the frame less the known background (and the camera model's stray
+        light, if it has one: known stray light is background), NaN pixels set to zero."""
+        S = Y - self.camera.baseline
         return np.where(np.isfinite(S), S, 0.0)
 
     def noise_std(self) -> float:
@@ -207,8 +226,10 @@ class Estimator:
         # a spot at rest peaks at a Ne Tf; a streak spreads it, but never below one step's worth
         one_step = self.camera.kernel.peak * self.timing.tf
         threshold = max(6.0 * sigma, 0.5 * one_step)
-        brightest = np.fmax.reduce(Y, axis=None)  # NaN pixels ignored (NaN only if all are)
-        return bool(brightest - self.camera.background > threshold)
+        base = self.camera.baseline
+        excess = Y - base if np.ndim(base) else Y  # a scalar background comes off the max
+        brightest = np.fmax.reduce(excess, axis=None)  # NaN pixels ignored (NaN only if all are)
+        return bool(brightest - (0.0 if np.ndim(base) else base) > threshold)
 
     # validation ------------------------------------------------------------------------------
     def _image(self, image) -> np.ndarray:
@@ -220,7 +241,7 @@ class Estimator:
         return Y.astype(float)
 
     def _inputs(self, inputs) -> np.ndarray:
-        u = np.asarray(inputs, dtype=float)
+        u = _float_array("inputs", inputs)
         N = self.timing.frame_steps
         if u.ndim == 1 and self.axes == 1:
             u = u[:, None]
@@ -234,7 +255,7 @@ class Estimator:
         return u
 
     def _state(self, name: str, x) -> np.ndarray:
-        v = np.asarray(x, dtype=float).reshape(-1)
+        v = _float_array(name, x).reshape(-1)
         if v.shape != (self.nx,):
             raise ValueError(f"{name} must have shape ({self.nx},), got {np.shape(x)}")
         if not np.all(np.isfinite(v)):
@@ -242,7 +263,20 @@ class Estimator:
         return v
 
     def _cov(self, name: str, P) -> np.ndarray:
-        M = np.asarray(P, dtype=float)
+        M = _float_array(name, P)
         if M.shape != (self.nx, self.nx) or not np.all(np.isfinite(M)):
             raise ValueError(f"{name} must be a finite ({self.nx}, {self.nx}) matrix, got {M.shape}")
-        return M
+        scale = max(float(np.abs(M).max()), 1e-300)
+        if not np.allclose(M, M.T, rtol=1e-9, atol=1e-12 * scale):
+            raise ValueError(f"{name} must be symmetric, got {M.tolist()}")
+        if np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-9 * scale:
+            raise ValueError(f"{name} must be positive semi-definite, got {M.tolist()}")
+        return 0.5 * (M + M.T)
+
+
+def _float_array(name: str, value) -> np.ndarray:
+    """``value`` as a float array, or a TypeError naming ``name``."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be numeric, got {value!r}") from exc

@@ -295,8 +295,8 @@ class MomentEKF(Estimator):
         Yf = np.asarray(Y, dtype=float)
         finite = np.isfinite(Yf)
         if not finite.all():
-            Yf = np.where(finite, Yf, cam.background)
-        S = Yf - cam.background
+            Yf = np.where(finite, Yf, cam.baseline)
+        S = Yf - cam.baseline
         var = cam.read_noise**2 + (np.maximum(Yf, 0.0) / cam.gain if cam.gain else 0.0)
         var = var + ((1.0 / 12.0) if cam.bits is not None else 0.0)
         var = var + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2

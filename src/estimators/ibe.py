@@ -9,7 +9,8 @@ future work; ``horizon=1`` is the paper's single-frame IBE), ``theta = x(j-K+1, 
 Gauss-Newton with a backtracking line search (Sec. IX-A), analytic Jacobian through
 the renderer, warm start from the prior. Options:
 
-- ``weighting="poisson"``: weights ``1 / (read_noise^2 + C_hat / gain)`` for shot noise;
+- ``weighting="poisson"``: weights ``1 / (read_noise^2 + C_hat / gain (+ 1/12 with an ADC))``
+  for shot noise;
 - ``loss="huber"``: a robust loss (iteratively reweighted), threshold in noise sigmas;
 - ``background_degree=d``: a smooth additive background ``Phi_b c`` (Legendre polynomials
   up to degree d over the sensor), solved jointly, for stray light over the streak.
@@ -26,6 +27,7 @@ dynamics choose one (a single frame cannot tell a path from the same path revers
 
 from __future__ import annotations
 
+import numbers
 from math import comb
 
 import numpy as np
@@ -78,22 +80,22 @@ class IBE(Estimator):
         candidates: int = 3000,
     ):
         super().__init__(plant, timing, camera, axes)
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        horizon = _positive_int("horizon", horizon)
         if weighting not in ("uniform", "poisson"):
             raise ValueError(f"weighting must be 'uniform' or 'poisson', got {weighting!r}")
         if weighting == "poisson" and not self.camera.gain:
             raise ValueError("weighting='poisson' needs a camera with gain (shot noise)")
         if loss not in ("l2", "huber"):
             raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
-        if not (np.isfinite(huber_delta) and huber_delta > 0):
-            raise ValueError(f"huber_delta must be > 0, got {huber_delta!r}")
-        if background_degree is not None and (
-            not isinstance(background_degree, int) or background_degree < 0
-        ):
-            raise ValueError(f"background_degree must be None or >= 0, got {background_degree!r}")
-        if not isinstance(max_iter, int) or max_iter < 1:
-            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        huber_delta = _positive_float("huber_delta", huber_delta)
+        if background_degree is not None:
+            background_degree = _positive_int("background_degree", background_degree, minimum=0)
+        max_iter = _positive_int("max_iter", max_iter)
+        xtol = _positive_float("xtol", xtol, zero=True)
+        ftol = _positive_float("ftol", ftol, zero=True)
+        stat_tol = _positive_float("stat_tol", stat_tol, zero=True)
+        hypotheses = _positive_int("hypotheses", hypotheses)
+        candidates = _positive_int("candidates", candidates)
         self.horizon = horizon
         self.weighting = weighting
         self.loss = loss
@@ -102,12 +104,7 @@ class IBE(Estimator):
         self.max_iter = max_iter
         self.xtol = float(xtol)
         self.ftol = float(ftol)
-        if not (np.isfinite(stat_tol) and stat_tol >= 0):
-            raise ValueError(f"stat_tol must be >= 0, got {stat_tol!r}")
         self.stat_tol = float(stat_tol)
-        for name, value in (("hypotheses", hypotheses), ("candidates", candidates)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self.n_hypotheses = hypotheses
         self.n_candidates = candidates
         self._basis = None if background_degree is None else _background_basis(
@@ -152,6 +149,9 @@ class IBE(Estimator):
         for m in range(len(self._frames) - 1):
             x = self.lifted.next_start(x, inputs[m])
             Phi = self.lifted.As @ Phi
+        if not self._on_sensor(x, inputs[-1]):
+            diag.converged = False
+            diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
         self.P = self._covariance(diag.extra.pop("fisher"), Phi)
         if self.P is not None:
             diag.extra["covariance"] = self.P.copy()
@@ -223,28 +223,35 @@ class IBE(Estimator):
                 r[~valid] = 0.0
             return r, pred, J
 
-        def weights(r, pred):
+        def base_weights(pred):
+            """Inverse noise variance per pixel (the noise model), zero off the valid pixels."""
             if scalar_w:
                 return inv_var
             if self.weighting == "poisson":
-                var = self.camera.read_noise**2 + np.maximum(pred, 0.0) / self.camera.gain + 1.0 / 12
+                var = self.camera.read_noise**2 + np.maximum(pred, 0.0) / self.camera.gain
+                if self.camera.bits is not None:
+                    var = var + 1.0 / 12.0  # quantization
                 w = 1.0 / var
             else:
-                w = np.full(r.shape, inv_var)
-            if self.loss == "huber":
-                z = np.abs(r) * np.sqrt(w)
-                w = w * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
+                w = np.full(pred.shape, inv_var)
             return np.where(valid, w, 0.0)
 
-        def cost_of(r, w):
+        def irls(r, wb):
+            """Huber's reweighting of the base weights (the l2 loss keeps them)."""
+            if self.loss != "huber":
+                return wb
+            z = np.abs(r) * np.sqrt(wb)
+            return wb * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
+
+        def cost_of(r, wb):
             if self.loss == "huber":
-                z = np.abs(r) * np.sqrt(w)
+                z = np.abs(r) * np.sqrt(wb)
                 d = self.huber_delta
                 return float(np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d)))
             if scalar_w:
                 rf = r.reshape(-1)
-                return 0.5 * w * float(rf @ rf)
-            return float(0.5 * np.sum(w * r * r))
+                return 0.5 * wb * float(rf @ rf)
+            return float(0.5 * np.sum(wb * r * r))
 
         def gauss_newton_step(r, w, J):
             Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
@@ -269,8 +276,9 @@ class IBE(Estimator):
 
         fisher = [None]  # J^T W J at the last linearization: the estimate's information
         r, pred, J = evaluate(theta, c, True)
-        w = weights(r, pred)
-        cost = cost_of(r, w)
+        wb = base_weights(pred)
+        w = irls(r, wb)
+        cost = cost_of(r, wb)
         converged = False
         it = 0
         for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
@@ -286,10 +294,8 @@ class IBE(Estimator):
                 c_new = c + alpha * step[nx:]
                 # the Jacobian comes with the trial: a full step is accepted almost always
                 r_new, pred_new, J_new = evaluate(th_new, c_new, alpha == 1.0)
-                w_new = w if scalar_w or self.loss == "l2" and self.weighting == "uniform" else (
-                    weights(r_new, pred_new)
-                )
-                cost_new = cost_of(r_new, w_new)
+                wb_new = base_weights(pred_new) if self.weighting == "poisson" else wb
+                cost_new = cost_of(r_new, wb_new)
                 if cost_new <= cost:
                     accepted = True
                     break
@@ -306,8 +312,8 @@ class IBE(Estimator):
                 break
             if J_new is None:
                 r_new, pred_new, J_new = evaluate(theta, c, True)
-            r, pred, J = r_new, pred_new, J_new
-            w = weights(r, pred)
+            r, pred, J, wb = r_new, pred_new, J_new, wb_new
+            w = irls(r, wb)
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
         diag.extra["fisher"] = fisher[0]
         if nb:
@@ -441,3 +447,21 @@ def _background_basis(shape: tuple[int, int], degree: int) -> np.ndarray:
             py = legendre.legval(v, [0] * dy + [1])
             basis.append(np.outer(py, px))
     return np.stack(basis)
+
+
+def _positive_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _positive_float(name: str, value, zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0 or (v == 0 and not zero):
+        raise ValueError(f"{name} must be {'>= 0' if zero else '> 0'} and finite, got {value!r}")
+    return v

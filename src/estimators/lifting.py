@@ -25,7 +25,7 @@ from blur_env.timing import Timing
 __all__ = ["Lifted", "lift", "fast_trajectory"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Lifted:
     """Lifted matrices of the axis-major system (block diagonal over axes).
 

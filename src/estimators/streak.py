@@ -68,7 +68,7 @@ def predict_frames(
     """
     y = M @ theta + c
     pos = camera.positions(y)  # (K, Ne, 2)
-    bg = camera.background
+    bg = camera.baseline
     if not jacobian:
         return render(pos, camera.kernel, camera.shape, tf, mode=camera.mode, tol=tol) + bg
     T = position_tangents(M) if T is None else T

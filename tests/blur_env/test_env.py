@@ -762,3 +762,35 @@ def test_reward_is_scaled_pointing_error():
     y = info["output"][0]
     assert y == pytest.approx(9.0)
     assert r == pytest.approx(-((y - 3.0) ** 2) / 15.0**2 - 0.5 * 0.4**2, rel=1e-6)
+
+
+def test_step_before_reset_raises():
+    env = blur_env.TipTiltMirrorEnv()
+    with pytest.raises(gymnasium.error.ResetNeeded):
+        env.step(np.zeros(1, dtype=np.float32))
+
+
+@pytest.mark.parametrize("state", ["ab", [1j, 1.0], {}])
+def test_non_numeric_reset_state_raises(state):
+    env = make()
+    with pytest.raises(TypeError, match="state"):
+        env.reset(options={"state": state})
+
+
+def test_overflowing_reset_state_and_unknown_options_raise():
+    env = make()
+    with pytest.raises(ValueError, match="state"):
+        env.reset(options={"state": [1e308, 1e308]})
+    with pytest.raises(ValueError, match="State"):
+        env.reset(options={"State": [0.0, 0.0]})
+
+
+def test_fast_diverging_axis_still_constructs():
+    env = blur_env.TipTiltMirrorEnv(
+        plant=[Plant(A=[[100.0]], B=[1.0], C=[1.0]), Plant(A=[[-1.0]], B=[1.0], C=[1.0])],
+        camera=camera_2d(64),
+        axes=2,
+    )
+    _, info = env.reset(seed=0)
+    assert np.all(np.isfinite(info["state"]))
+    assert env.camera.on_sensor(info["output"]).all()

@@ -193,3 +193,10 @@ def test_non_numeric_matrix_raises_type_error():
 def test_dc_gain_singular_a_is_infinite():
     p = Plant(A=[[0.0, 1.0], [0.0, 0.0]], B=[[0.0], [1.0]], C=[[1.0, 0.0]])
     assert p.dc_gain() == float("inf")
+
+
+def test_plants_compare_by_value():
+    assert Plant.fsm() == Plant.fsm()
+    assert Plant.fsm() != Plant(A=[[0, -100], [1, -5]], B=[1, 0], C=[0, 50])
+    assert discretize(Plant.fsm(), 1e-3) == discretize(Plant.fsm(), 1e-3)
+    assert discretize(Plant.fsm(), 1e-3) != discretize(Plant.fsm(), 2e-3)

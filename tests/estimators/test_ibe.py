@@ -8,8 +8,6 @@ import pytest
 from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
 from estimators import IBE, MBE1, MomentEKF, cramer_rao_bound, fast_trajectory, lift
 
-VECTORS = "../shared/vectors/paper_scene_frame0.npz"
-
 
 def ideal(shape=(1, 1600), kernel=None):
     return Camera(shape=shape, kernel=kernel or GaussianKernel(), read_noise=0.0, gain=None,

@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 from blur_env import Camera, GaussianKernel, Plant, Timing, discretize, image_moment
 from estimators.lifting import fast_trajectory, lift
 
-VECTORS = Path("/work/shared/vectors/paper_scene_frame0.npz")
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
 
@@ -19,8 +18,8 @@ def _noiseless(shape, kernel) -> Camera:
     return Camera(shape=shape, kernel=kernel, read_noise=0, gain=None, bits=None, background=0)
 
 
-def _scene():
-    d = np.load(VECTORS)
+def _scene(shared_dir: Path):
+    d = np.load(shared_dir / "vectors" / "paper_scene_frame0.npz")
     plant = Plant(A=d["Ac"], B=d["Bc"], C=d["C"])
     timing = Timing(
         tf=float(d["tf"]),
@@ -43,8 +42,8 @@ def _random_stable(rng: np.random.Generator, n: int) -> Plant:
     )
 
 
-def test_paper_scene_states_and_outputs():
-    d, plant, timing, _ = _scene()
+def test_paper_scene_states_and_outputs(shared_dir):
+    d, plant, timing, _ = _scene(shared_dir)
     lf = lift(plant, timing)
     np.testing.assert_allclose(lf.A, d["Ad"], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(lf.B, d["Bd"], rtol=1e-12, atol=1e-18)
@@ -57,8 +56,8 @@ def test_paper_scene_states_and_outputs():
     np.testing.assert_allclose(y[:, 0], d["outputs"][: timing.exposure_steps], rtol=0, atol=1e-9)
 
 
-def test_paper_scene_first_moment_and_image():
-    d, plant, timing, cam = _scene()
+def test_paper_scene_first_moment_and_image(shared_dir):
+    d, plant, timing, cam = _scene(shared_dir)
     lf = lift(plant, timing)
     x0, u = d["x0"], d["inputs"]
     m1 = cam.kernel.moment(1, 0) + lf.Cs @ x0 + lf.Ds @ u
