@@ -149,7 +149,7 @@ class IBE(Estimator):
         for m in range(len(self._frames) - 1):
             x = self.lifted.next_start(x, inputs[m])
             Phi = self.lifted.As @ Phi
-        if not self._on_sensor(x, inputs[-1]):
+        if not self._path_on_sensor(diag.extra.pop("last_path")):
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
         self.P = self._covariance(diag.extra.pop("fisher"), Phi)
@@ -292,8 +292,11 @@ class IBE(Estimator):
             for _ in range(12):
                 th_new = theta + alpha * step[:nx]
                 c_new = c + alpha * step[nx:]
-                # the Jacobian comes with the trial: a full step is accepted almost always
-                r_new, pred_new, J_new = evaluate(th_new, c_new, alpha == 1.0)
+                # far from the minimum the Jacobian comes with the trial (a full step is accepted
+                # almost always and another one follows); near it, the next step is checked
+                # with the old Jacobian first and is usually below the noise
+                with_jac = alpha == 1.0 and mahalanobis2 > _NEAR**2
+                r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
                 wb_new = base_weights(pred_new) if self.weighting == "poisson" else wb
                 cost_new = cost_of(r_new, wb_new)
                 if cost_new <= cost:
@@ -311,11 +314,18 @@ class IBE(Estimator):
                 converged = True
                 break
             if J_new is None:
+                # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
+                step_q, m2q = gauss_newton_step(r_new, irls(r_new, wb_new), J)
+                if m2q <= self.stat_tol**2:
+                    theta, c = theta + step_q[:nx], c + step_q[nx:]
+                    converged = True
+                    break
                 r_new, pred_new, J_new = evaluate(theta, c, True)
             r, pred, J, wb = r_new, pred_new, J_new, wb_new
             w = irls(r, wb)
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
         diag.extra["fisher"] = fisher[0]
+        diag.extra["last_path"] = M[-1] @ theta + c_out[-1]  # exposed outputs of the newest frame
         if nb:
             diag.extra["background"] = c.copy()
         return theta, c, diag
@@ -361,8 +371,14 @@ class IBE(Estimator):
         return keep[0]
 
     def _on_sensor(self, theta, us) -> bool:
-        y = self.lifted.exposure_outputs(theta, us)
-        return bool(np.all(self.camera.on_sensor(y)))
+        return self._path_on_sensor(self.lifted.exposure_outputs(theta, us))
+
+    def _path_on_sensor(self, y: np.ndarray) -> bool:
+        """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
+        H, W = self.camera.shape
+        lo = np.array([-0.5, -0.5])[: self.axes] - self.camera.kernel.center[: self.axes]
+        hi = np.array([W - 0.5, H - 0.5])[: self.axes] - self.camera.kernel.center[: self.axes]
+        return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
 
     def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path matches the profile's moments (best first).
@@ -447,6 +463,9 @@ def _background_basis(shape: tuple[int, int], degree: int) -> np.ndarray:
             py = legendre.legval(v, [0] * dy + [1])
             basis.append(np.outer(py, px))
     return np.stack(basis)
+
+
+_NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
 
 
 def _positive_int(name: str, value, minimum: int = 1) -> int:
