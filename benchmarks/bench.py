@@ -46,12 +46,15 @@ def steps_per_second(env, steps: int) -> float:
 
 
 def bench_env(rounds: int, steps: int) -> None:
+    # interleaved rounds, the ratio taken per round: a shared machine drifts between rounds
     ours, cart = [], []
     for _ in range(rounds):
         cart.append(steps_per_second(gym.make("CartPole-v1"), steps))
         ours.append(steps_per_second(gym.make("TipTiltMirror-v0"), steps))
     o, c = np.median(ours), np.median(cart)
-    print(f"env steps/s        TipTiltMirror-v0 {o:9.0f}   CartPole-v1 {c:9.0f}   ratio {o / c:.2f}")
+    ratio = np.median(np.array(ours) / np.array(cart))
+    print(f"env steps/s        TipTiltMirror-v0 {o:9.0f}   CartPole-v1 {c:9.0f}   "
+          f"ratio {ratio:.2f} (median of {rounds} rounds)")
 
 
 def bench_render(repeats: int) -> None:
@@ -161,7 +164,7 @@ def main() -> None:
     args = parser.parse_args()
     r = 20 if args.quick else 100
     print(f"blur-env {blur_env.__version__}, numpy {np.__version__}; medians")
-    bench_env(3 if args.quick else 5, 20000 if args.quick else 50000)
+    bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)
     bench_render(r)
     bench_ibe(max(10, r // 4))
     bench_ibe_online(10 if args.quick else 30)

@@ -60,6 +60,19 @@ class TipTiltMirrorEnv(gym.Env):
 
     ``lo, hi`` are ``0, 2^bits - 1`` with an ADC, the float32 range without one. Counts.
 
+    ``info`` of ``step(a)`` at fast step k (ground truth, for evaluation):
+
+    | key           | meaning                                                           |
+    |---------------|-------------------------------------------------------------------|
+    | `state`       | x(k+1), the state after the step, shape (axes * n,), axis-major    |
+    | `output`      | y(k) = C x(k) + D u(k), the spot displacement during the step (px) |
+    | `input`       | u(k), the physical input applied (after clipping and scaling)     |
+    | `frame_index` | the latest delivered frame j (-1 before the first)                |
+    | `frame_ready` | True exactly on the step that delivers a new frame                |
+    | `step`        | k + 1, the fast steps taken                                       |
+
+    ``reset`` returns x(0) as ``state`` and y(0) = C x(0) as ``output``.
+
     ## Rewards
 
     ``r = -||y(k) - y_ref||^2 / reward_scale^2 - action_penalty * ||a||^2``, with ``y`` the
