@@ -18,6 +18,7 @@ from gymnasium.envs.registration import register, registry
 from .camera import Camera
 from .disturbance import BandLimited, Vibration, White
 from .env import TipTiltMirrorEnv
+from .errors import InvalidInputError
 from .kernel import GaussianKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, discretize
@@ -31,6 +32,7 @@ __all__ = [
     "Camera",
     "DiscretePlant",
     "GaussianKernel",
+    "InvalidInputError",
     "Plant",
     "StrayLight",
     "Timing",

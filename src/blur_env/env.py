@@ -14,6 +14,7 @@ from scipy.linalg import block_diag
 
 from .camera import Camera
 from .disturbance import make_disturbance
+from .errors import InvalidInputError
 from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, discretize
@@ -208,7 +209,7 @@ class TipTiltMirrorEnv(gym.Env):
         try:
             v = np.asarray(value, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
-            raise TypeError(f"{name} must be numeric, got {value!r}") from exc
+            raise InvalidInputError(f"{name} must be numeric, got {value!r}") from exc
         if v.size == 1:
             v = np.repeat(v, self.axes)
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
@@ -292,7 +293,9 @@ class TipTiltMirrorEnv(gym.Env):
             try:
                 x0 = np.asarray(options["state"], dtype=float)
             except (TypeError, ValueError) as exc:
-                raise TypeError(f"options['state'] must be numeric, got {options['state']!r}") from exc
+                raise InvalidInputError(
+                    f"options['state'] must be numeric, got {options['state']!r}"
+                ) from exc
             if x0.shape not in ((self.axes * self.n,), (self.axes, self.n)):
                 raise ValueError(
                     f"options['state'] must have shape ({self.axes * self.n},), got {x0.shape}"

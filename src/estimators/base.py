@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from blur_env.camera import Camera
+from blur_env.errors import InvalidInputError
 from blur_env.model import resolve_model
 from blur_env.plant import Plant
 from blur_env.timing import Timing
@@ -235,7 +236,7 @@ class Estimator:
     def _image(self, image) -> np.ndarray:
         Y = np.asarray(image)
         if Y.dtype.kind not in "fiu" or Y.dtype == bool:
-            raise TypeError(f"image must be a real numeric array, got dtype {Y.dtype}")
+            raise InvalidInputError(f"image must be a real numeric array, got dtype {Y.dtype}")
         if Y.shape != self.camera.shape:
             raise ValueError(f"image must have shape {self.camera.shape}, got {Y.shape}")
         return Y.astype(float)
@@ -279,4 +280,4 @@ def _float_array(name: str, value) -> np.ndarray:
     try:
         return np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be numeric, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be numeric, got {value!r}") from exc

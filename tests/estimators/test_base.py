@@ -114,3 +114,17 @@ def test_bad_ibe_options_raise(kwargs, error):
 
 def test_numpy_integer_options_are_accepted():
     assert IBE(horizon=np.int64(2)).horizon == 2
+
+
+def test_wrong_kind_of_input_is_both_value_and_type_error():
+    from blur_env import InvalidInputError
+
+    est = IBE()
+    est.reset(x0=[0.0, 0.0])
+    for bad in (np.zeros((1, 1600), dtype=complex), np.zeros((1, 1600), dtype=bool)):
+        with pytest.raises(ValueError, match="image"):
+            est.update(bad, U)
+        with pytest.raises(TypeError, match="image"):
+            est.update(bad, U)
+    with pytest.raises(InvalidInputError, match="inputs"):
+        est.update(np.zeros((1, 1600)), [["a"]] * 400)
