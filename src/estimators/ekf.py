@@ -117,10 +117,8 @@ class MomentEKF(Estimator):
                     self._K[m, r * K1 + s] = (
                         comb(p, r) * comb(q, s) * gaussian_central_moment(kern.cov, p - r, q - s)
                     )
-        # constant pieces of the path moments: yv^s of a motionless second axis, and
-        # the outer products O_a[i]^T O_b[i] of the output sensitivities
-        self._Pv0 = np.zeros((K1, lf.O.shape[1]))
-        self._Pv0[0] = 1.0
+        # a constant piece of the path moments: the outer products O_a[i]^T O_b[i] of the
+        # output sensitivities
         self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
         self._pp = np.array([p for p, _ in self.orders])
         self._qq = np.array([q for _, q in self.orders])
@@ -133,6 +131,9 @@ class MomentEKF(Estimator):
         self._wy = dy[None, :] ** np.arange(K1)[:, None]  # (K1, H)
         self._wx2 = dx[None, :] ** np.arange(2 * self.order + 1)[:, None]  # powers for R
         self._wy2 = dy[None, :] ** np.arange(2 * self.order + 1)[:, None]
+        # the same tables transposed and contiguous, as the hot path's matrix products want them
+        self._wxT = np.ascontiguousarray(self._wx.T)
+        self._wx2T = np.ascontiguousarray(self._wx2.T)
 
         self._P0 = self._default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
@@ -216,7 +217,7 @@ class MomentEKF(Estimator):
         Pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``); NaN for an empty frame.
         """
         S = self.signal(np.asarray(Y, dtype=float))
-        T = self._wy @ (S @ self._wx.T)  # T[..., q, p] = sum wy^q S wx^p
+        T = self._wy @ (S @ self._wxT)  # T[..., q, p] = sum wy^q S wx^p
         with np.errstate(invalid="ignore", divide="ignore"):
             return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
 
@@ -234,35 +235,45 @@ class MomentEKF(Estimator):
         Ne = y.shape[0]
         K1 = self.order + 1
         k = np.arange(K1)
-        Pu = np.vander(y[:, 0], K1, increasing=True).T  # (K1, Ne), Pu[r] = yu^r
-        Pv = np.vander(y[:, 1], K1, increasing=True).T if self.axes == 2 else self._Pv0
-        md = (Pu @ Pv.T) / Ne  # mdelta[r, s]
-        if deriv < 1:
-            return md, None, None
+        Pu = _powers(y[:, 0], K1)  # (K1, Ne), Pu[r] = yu^r
 
         def lower(P):  # d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1
             out = np.zeros_like(P)
             out[1:] = k[1:, None] * P[:-1]
             return out
 
+        Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
+        if self.axes == 1:
+            # yv = 0: only s = 0 survives, mdelta[r, 0] = mean_i yu^r and its derivatives
+            md = np.zeros((K1, K1))
+            md[:, 0] = Pu.sum(axis=1) / Ne
+            if deriv < 1:
+                return md, None, None
+            dPu = lower(Pu)
+            d = np.zeros((K1, K1, self.nx))
+            d[:, 0] = dPu @ Ou / Ne
+            if deriv < 2:
+                return md, d, None
+            dd = np.zeros((K1, K1, self.nx, self.nx))
+            dd[:, 0] = (lower(dPu) @ self._OO[0, 0].reshape(Ne, -1)).reshape(K1, self.nx, self.nx) / Ne
+            return md, d, dd
+        Pv = _powers(y[:, 1], K1)
+        md = (Pu @ Pv.T) / Ne  # mdelta[r, s]
+        if deriv < 1:
+            return md, None, None
+
         def pair(A, B, M):  # sum_i A[r, i] B[s, i] M[i, ...] / Ne as one matrix product
             AB = (A[:, None, :] * B[None, :, :]).reshape(K1 * K1, Ne)
             return (AB @ M.reshape(Ne, -1)).reshape((K1, K1) + M.shape[1:]) / Ne
 
-        dPu = lower(Pu)
-        Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
+        dPu, dPv = lower(Pu), lower(Pv)
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
-        d = pair(dPu, Pv, Ou)
-        if self.axes == 2:
-            dPv = lower(Pv)
-            d = d + pair(Pu, dPv, lf.O[1])
+        d = pair(dPu, Pv, Ou) + pair(Pu, dPv, lf.O[1])
         if deriv < 2:
             return md, d, None
-        dd = pair(lower(dPu), Pv, self._OO[0, 0])
-        if self.axes == 2:
-            cross = pair(dPu, dPv, self._OO[0, 1])
-            dd = dd + cross + np.swapaxes(cross, -1, -2)
-            dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
+        cross = pair(dPu, dPv, self._OO[0, 1])
+        dd = pair(lower(dPu), Pv, self._OO[0, 0]) + cross + np.swapaxes(cross, -1, -2)
+        dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
         return md, d, dd
 
     def h(self, x, us) -> np.ndarray:
@@ -291,27 +302,34 @@ class MomentEKF(Estimator):
         """
         if self.R is not None:
             return self.R.copy()
+        return self._moments_and_noise(np.asarray(Y, dtype=float))[1]
+
+    def _moments_and_noise(self, Y: np.ndarray, with_R: bool = True):
+        """The moments z (M,) of ``Y`` and, unless R is fixed, their covariance R (M, M):
+        one pass over the pixels serves both (the update's hot path)."""
         cam = self.camera
-        Yf = np.asarray(Y, dtype=float)
-        finite = np.isfinite(Yf)
+        finite = np.isfinite(Y)
         if not finite.all():
-            Yf = np.where(finite, Yf, cam.baseline)
-        S = Yf - cam.baseline
-        var = cam.read_noise**2 + (np.maximum(Yf, 0.0) / cam.gain if cam.gain else 0.0)
-        var = var + ((1.0 / 12.0) if cam.bits is not None else 0.0)
-        var = var + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2
-        T = self._wy @ (S @ self._wx.T)
+            Y = np.where(finite, Y, cam.baseline)
+        S = Y - cam.baseline
+        T = self._wy @ (S @ self._wxT)  # T[q, p] = sum wy^q S wx^p
         total = T[0, 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            m = T[self._qq, self._pp] / total
+        if not with_R:
+            return m, None
         if not total > 0:
             raise ValueError("noise_cov: the frame holds no light; R is undefined")
-        m = T[self._qq, self._pp] / total
-        V = self._wy2 @ (np.broadcast_to(var, S.shape) @ self._wx2.T)  # V[q, p] = sum ey^q ex^p var
+        floor = cam.read_noise**2 + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2
+        floor += (1.0 / 12.0) if cam.bits is not None else 0.0
+        var = np.maximum(Y, 0.0) * (1.0 / cam.gain) + floor if cam.gain else np.full(S.shape, floor)
+        V = self._wy2 @ (var @ self._wx2T)  # V[q, p] = sum ey^q ex^p var
         pa, qa = self._pp, self._qq
         Vab = V[qa[:, None] + qa[None, :], pa[:, None] + pa[None, :]]
         Va = V[qa, pa]
         Rm = Vab - np.outer(m, Va) - np.outer(Va, m) + np.outer(m, m) * V[0, 0]
         Rm /= total**2
-        return 0.5 * (Rm + Rm.T)
+        return m, 0.5 * (Rm + Rm.T)
 
     def linearization_cov(self, x, us, P) -> np.ndarray:
         """Covariance (M, M) of the quadratic Taylor term of h under x ~ N(x, P).
@@ -329,7 +347,8 @@ class MomentEKF(Estimator):
         ekf = self.ekf
         ekf.x = self.x_prior.copy()
         ekf.P = self.P_prior.copy()
-        z = self.measure(Y) / scale
+        m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
+        z = m / scale
 
         # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
         # both, and the Hessian of the second-order term
@@ -353,7 +372,7 @@ class MomentEKF(Estimator):
                 converged=False, reason="moments undefined (empty frame)"
             )
         try:
-            R = self.noise_cov(Y)
+            R = self.R.copy() if R_measured is None else R_measured
             if self.second_order:
                 Hs = np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
                 R = R + _quadratic_term_cov(Hs, self.P_prior)
@@ -397,6 +416,15 @@ class MomentEKF(Estimator):
             self.P = self.P_prior.copy()
         self._P_post = None
         self._x_post_ekf = None
+
+
+def _powers(y: np.ndarray, K1: int) -> np.ndarray:
+    """Rows y^0 .. y^(K1-1), (K1, Ne), by repeated products."""
+    P = np.empty((K1, y.shape[0]))
+    P[0] = 1.0
+    for r in range(1, K1):  # K1 is the moment order plus one
+        np.multiply(P[r - 1], y, out=P[r])
+    return P
 
 
 def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
