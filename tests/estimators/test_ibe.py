@@ -257,3 +257,24 @@ def test_moving_horizon_is_deadbeat_on_ideal_frames(vec):
         post = est.update(img, us)
         assert np.linalg.norm(post - x) <= 1e-8 * np.linalg.norm(x)
         x = est.lifted.next_start(x, us)
+
+
+def test_cold_start_two_axes():
+    """Tip and tilt: per-axis candidates from the marginal profiles, joined on the 2-D frame."""
+    import gymnasium as gym
+
+    cam = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
+    env = gym.make("TipTiltMirror-v0", axes=2, camera=cam).unwrapped
+    est = IBE.from_env(env)
+    L = est.lifted
+    us = np.zeros((400, 2))
+    rng = np.random.default_rng(1)
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        x = x0 = info["state"]
+        est.reset()
+        for _ in range(2):
+            est.update(cam.capture(L.exposure_outputs(x, us), 1e-3, rng), us)
+            x_last, x = x, L.next_start(x, us)
+        e = np.linalg.norm(fast_trajectory(L, x_last, us) - est.trajectory(), axis=0)
+        assert np.all(e <= 0.01 * np.linalg.norm(fast_trajectory(L, x0, us), axis=0)), seed
