@@ -117,3 +117,26 @@ def test_mismatched_estimator_raises():
         FastStateObservation(env, IBE(timing=Timing(frame_steps=200)))
     with pytest.raises(TypeError, match="estimator"):
         FastStateObservation(env, object())
+
+
+@pytest.mark.parametrize("name", ["MBE1", "MomentEKF"])
+def test_moment_estimators_run_in_the_wrapper(name):
+    import estimators
+
+    env = gym.make("TipTiltMirror-v0", timing=Timing(readout_steps=30), max_frames=6)
+    est = getattr(estimators, name).from_env(env)
+    wrapped = FastStateObservation(env, est)
+    obs, info = wrapped.reset(seed=5, options={"estimate": [0.0, 0.0]})
+    done, frames = False, 0
+    while not done:
+        obs, _, term, trunc, info = wrapped.step(np.zeros(1, np.float32))
+        done = term or trunc
+        frames += info["frame_ready"]
+        assert np.all(np.isfinite(obs))
+    assert frames == est.frame + 1 == 6
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        small = gym.make("TipTiltMirror-v0", max_frames=3)
+        check_env(FastStateObservation(small, getattr(estimators, name).from_env(small)),
+                  skip_render_check=True)
+    assert not [w for w in caught if "different from the unwrapped" not in str(w.message)]
