@@ -374,7 +374,7 @@ class MomentEKF(Estimator):
         try:
             R = self.R.copy() if R_measured is None else R_measured
             if self.second_order:
-                Hs = np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
+                Hs = (self._K @ dd.reshape(len(self._K[0]), -1)).reshape(-1, self.nx, self.nx)
                 R = R + _quadratic_term_cov(Hs, self.P_prior)
             Rs = R / np.outer(scale, scale)
             ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
@@ -430,5 +430,7 @@ def _powers(y: np.ndarray, K1: int) -> np.ndarray:
 def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
     """``1/2 tr(Hess_a P Hess_b P)`` (M, M) from Hessians (M, nx, nx)."""
     HP = Hs @ P
-    L = 0.5 * np.einsum("ank,bkn->ab", HP, HP)
+    M = len(HP)
+    # tr(A B) = sum of A * B^T: one product of the flattened matrices
+    L = 0.5 * (HP.reshape(M, -1) @ np.swapaxes(HP, 1, 2).reshape(M, -1).T)
     return 0.5 * (L + L.T)
