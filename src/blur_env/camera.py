@@ -15,18 +15,9 @@ import numpy as np
 from .kernel import GaussianKernel, StrayLight
 from .noise import apply_noise
 from .rendering import render
+from .validation import integer, number
 
 __all__ = ["Camera"]
-
-
-def _nonneg(owner: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"Camera.{owner} must be a number, got {value!r}") from exc
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"Camera.{owner} must be finite and >= 0, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,17 +66,12 @@ class Camera:
                 f"Camera.kernel.center {tuple(self.kernel.center.tolist())} is off the sensor "
                 f"of shape (H, W) = {(H, W)}"
             )
-        object.__setattr__(self, "read_noise", _nonneg("read_noise", self.read_noise))
-        object.__setattr__(self, "background", _nonneg("background", self.background))
+        object.__setattr__(self, "read_noise", number("Camera.read_noise", self.read_noise, nonnegative=True))
+        object.__setattr__(self, "background", number("Camera.background", self.background, nonnegative=True))
         if self.gain is not None:
-            g = _nonneg("gain", self.gain)
-            if g == 0:
-                raise ValueError("Camera.gain must be > 0 (or None to turn shot noise off), got 0")
-            object.__setattr__(self, "gain", g)
+            object.__setattr__(self, "gain", number("Camera.gain (None: no shot noise)", self.gain, positive=True))
         if self.bits is not None:
-            if isinstance(self.bits, bool) or not isinstance(self.bits, numbers.Integral):
-                raise TypeError(f"Camera.bits must be an integer or None, got {self.bits!r}")
-            if not 1 <= int(self.bits) <= 32:
+            if not 1 <= integer("Camera.bits", self.bits) <= 32:
                 raise ValueError(f"Camera.bits must be in 1..32, got {self.bits}")
             object.__setattr__(self, "bits", int(self.bits))
         if self.stray_light is not None and not isinstance(self.stray_light, StrayLight):

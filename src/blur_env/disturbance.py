@@ -14,17 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
+from .validation import number
+
 __all__ = ["White", "Vibration", "BandLimited", "Disturbance", "make_disturbance"]
-
-
-def _float(owner: str, value, positive: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{owner} must be a number, got {value!r}") from exc
-    if not np.isfinite(v) or v < 0 or (positive and v == 0):
-        raise ValueError(f"{owner} must be {'> 0' if positive else '>= 0'} and finite, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -34,7 +26,7 @@ class White:
     std: float = 1.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "std", _float("White.std", self.std))
+        object.__setattr__(self, "std", number("White.std", self.std, nonnegative=True))
 
     def init(self, rng: np.random.Generator, axes: int, tf: float):
         return axes
@@ -93,8 +85,8 @@ class BandLimited:
     cutoff: float = 10.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "std", _float("BandLimited.std", self.std))
-        object.__setattr__(self, "cutoff", _float("BandLimited.cutoff", self.cutoff, True))
+        object.__setattr__(self, "std", number("BandLimited.std", self.std, nonnegative=True))
+        object.__setattr__(self, "cutoff", number("BandLimited.cutoff", self.cutoff, positive=True))
 
     def init(self, rng: np.random.Generator, axes: int, tf: float):
         alpha = float(np.exp(-2 * np.pi * self.cutoff * tf))

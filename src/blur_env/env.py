@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import numbers
 from collections import deque
 from collections.abc import Sequence
 
@@ -19,6 +18,7 @@ from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, discretize
 from .timing import Timing
+from .validation import integer, number
 
 __all__ = ["TipTiltMirrorEnv"]
 
@@ -140,17 +140,14 @@ class TipTiltMirrorEnv(gym.Env):
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
         self.render_mode = render_mode
-        if max_frames is not None and (
-            isinstance(max_frames, bool) or not isinstance(max_frames, numbers.Integral)
-            or max_frames < 1
-        ):
-            raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
-        self.max_frames = None if max_frames is None else int(max_frames)
+        self.max_frames = None if max_frames is None else integer("max_frames", max_frames, 1)
         self.reference = self._vector("reference", reference, 0.0)
         sx = float(self.camera.kernel.std[0])
-        self.reward_scale = self._positive("reward_scale", reward_scale, sx)
-        self.action_penalty = self._positive("action_penalty", action_penalty, 0.0, zero=True)
-        self.init_spread = self._positive("init_spread", init_spread, 0.25, zero=True)
+        self.reward_scale = sx if reward_scale is None else number(
+            "reward_scale", reward_scale, positive=True
+        )
+        self.action_penalty = number("action_penalty", action_penalty, nonnegative=True)
+        self.init_spread = number("init_spread", init_spread, nonnegative=True)
 
         tf = self.timing.tf
         self.discrete = [discretize(p, tf) for p in self.plants]
@@ -214,18 +211,6 @@ class TipTiltMirrorEnv(gym.Env):
             v = np.repeat(v, self.axes)
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}")
-        return v
-
-    @staticmethod
-    def _positive(name: str, value, default: float, zero: bool = False) -> float:
-        if value is None:
-            return default
-        try:
-            v = float(value)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"{name} must be a number, got {value!r}") from exc
-        if not np.isfinite(v) or v < 0 or (v == 0 and not zero):
-            raise ValueError(f"{name} must be {'>= 0' if zero else '> 0'} and finite, got {value!r}")
         return v
 
     def _edge_distances(self) -> np.ndarray:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .validation import number
+
 __all__ = ["GaussianKernel", "StrayLight", "covariance", "gaussian_central_moment"]
 
 
@@ -57,16 +59,6 @@ def _center(value, owner: str) -> np.ndarray:
     return c
 
 
-def _positive(value, owner: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{owner} must be a number, got {value!r}") from exc
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{owner} must be positive and finite, got {value!r}")
-    return v
-
-
 class _Gaussian:
     """Shared covariance helpers of the two Gaussian intensity profiles."""
 
@@ -103,7 +95,7 @@ class GaussianKernel(_Gaussian):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cov", covariance(self.sigma, "GaussianKernel.sigma"))
-        object.__setattr__(self, "peak", _positive(self.peak, "GaussianKernel.peak"))
+        object.__setattr__(self, "peak", number("GaussianKernel.peak", self.peak, positive=True))
         object.__setattr__(self, "center", _center(self.center, "GaussianKernel.center"))
 
     def moment(self, p: int, q: int = 0) -> float:
@@ -127,7 +119,7 @@ class StrayLight(_Gaussian):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cov", covariance(self.sigma, "StrayLight.sigma"))
-        object.__setattr__(self, "peak", _positive(self.peak, "StrayLight.peak"))
+        object.__setattr__(self, "peak", number("StrayLight.peak", self.peak, positive=True))
         object.__setattr__(self, "center", _center(self.center, "StrayLight.center"))
 
     def image(self, shape: tuple[int, int]) -> np.ndarray:

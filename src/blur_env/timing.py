@@ -7,20 +7,11 @@ read-out delay), never earlier.
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass
 
+from .validation import integer, number
+
 __all__ = ["Timing"]
-
-
-def _int_field(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"Timing.{name} must be an integer, got {value!r}")
-    value = int(value)
-    if value < minimum:
-        raise ValueError(f"Timing.{name} must be >= {minimum}, got {value}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -44,17 +35,9 @@ class Timing:
     readout_steps: int = 0
 
     def __post_init__(self) -> None:
-        if isinstance(self.tf, bool):
-            raise TypeError(f"Timing.tf must be a number, got {self.tf!r}")
-        try:
-            tf = float(self.tf)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"Timing.tf must be a number, got {self.tf!r}") from exc
-        if not (math.isfinite(tf) and tf > 0):
-            raise ValueError(f"Timing.tf must be positive and finite, got {self.tf!r}")
-        object.__setattr__(self, "tf", tf)
-        N = _int_field("frame_steps", self.frame_steps, 2)
-        Ne = _int_field("exposure_steps", self.exposure_steps, 1)
+        object.__setattr__(self, "tf", number("Timing.tf", self.tf, positive=True))
+        N = integer("Timing.frame_steps", self.frame_steps, 2)
+        Ne = integer("Timing.exposure_steps", self.exposure_steps, 1)
         if Ne >= N:
             raise ValueError(
                 f"Timing.exposure_steps must be < frame_steps (N > Ne >= 1), got "
@@ -62,9 +45,9 @@ class Timing:
             )
         object.__setattr__(self, "frame_steps", N)
         object.__setattr__(self, "exposure_steps", Ne)
-        object.__setattr__(self, "start_step", _int_field("start_step", self.start_step, 0))
+        object.__setattr__(self, "start_step", integer("Timing.start_step", self.start_step, 0))
         object.__setattr__(
-            self, "readout_steps", _int_field("readout_steps", self.readout_steps, 0)
+            self, "readout_steps", integer("Timing.readout_steps", self.readout_steps, 0)
         )
 
     @property

@@ -27,7 +27,6 @@ dynamics choose one (a single frame cannot tell a path from the same path revers
 
 from __future__ import annotations
 
-import numbers
 from math import comb
 
 import numpy as np
@@ -36,6 +35,7 @@ from numpy.polynomial import legendre
 from blur_env.camera import Camera
 from blur_env.plant import Plant
 from blur_env.timing import Timing
+from blur_env.validation import integer, number
 
 from .base import Diagnostics, Estimator
 from .streak import position_tangents, predict_frames, window_affine
@@ -80,22 +80,22 @@ class IBE(Estimator):
         candidates: int = 3000,
     ):
         super().__init__(plant, timing, camera, axes)
-        horizon = _positive_int("horizon", horizon)
+        horizon = integer("horizon", horizon, 1)
         if weighting not in ("uniform", "poisson"):
             raise ValueError(f"weighting must be 'uniform' or 'poisson', got {weighting!r}")
         if weighting == "poisson" and not self.camera.gain:
             raise ValueError("weighting='poisson' needs a camera with gain (shot noise)")
         if loss not in ("l2", "huber"):
             raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
-        huber_delta = _positive_float("huber_delta", huber_delta)
+        huber_delta = number("huber_delta", huber_delta, positive=True)
         if background_degree is not None:
-            background_degree = _positive_int("background_degree", background_degree, minimum=0)
-        max_iter = _positive_int("max_iter", max_iter)
-        xtol = _positive_float("xtol", xtol, zero=True)
-        ftol = _positive_float("ftol", ftol, zero=True)
-        stat_tol = _positive_float("stat_tol", stat_tol, zero=True)
-        hypotheses = _positive_int("hypotheses", hypotheses)
-        candidates = _positive_int("candidates", candidates)
+            background_degree = integer("background_degree", background_degree, 0)
+        max_iter = integer("max_iter", max_iter, 1)
+        xtol = number("xtol", xtol, nonnegative=True)
+        ftol = number("ftol", ftol, nonnegative=True)
+        stat_tol = number("stat_tol", stat_tol, nonnegative=True)
+        hypotheses = integer("hypotheses", hypotheses, 1)
+        candidates = integer("candidates", candidates, 1)
         self.horizon = horizon
         self.weighting = weighting
         self.loss = loss
@@ -468,19 +468,3 @@ def _background_basis(shape: tuple[int, int], degree: int) -> np.ndarray:
 _NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
 
 
-def _positive_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
-
-
-def _positive_float(name: str, value, zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be a number, got {value!r}") from exc
-    if not np.isfinite(v) or v < 0 or (v == 0 and not zero):
-        raise ValueError(f"{name} must be {'>= 0' if zero else '> 0'} and finite, got {value!r}")
-    return v
