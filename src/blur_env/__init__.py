@@ -10,6 +10,7 @@ Modules, one concept each:
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
 - :mod:`~blur_env.disturbance`: process disturbances through Bw.
 - :mod:`~blur_env.model`: the shared, validated model parts (plants, timing, camera, axes).
+- :mod:`~blur_env.validation`, :mod:`~blur_env.errors`: argument checks, ``InvalidInputError``.
 - :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
 """
 
