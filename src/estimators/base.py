@@ -14,6 +14,7 @@ States are axis-major, the layout of the env's ``info["state"]``; inputs are (N,
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -84,12 +85,20 @@ class Estimator:
         self._last_inputs: np.ndarray | None = None
 
     @classmethod
-    def from_env(cls, env, **kwargs):
-        """Build from a ``TipTiltMirrorEnv`` (or a wrapper of one): its plant, timing, camera, axes."""
+    def from_env(cls, env, *, stray_light_known: bool = False, **kwargs):
+        """Build from a ``TipTiltMirrorEnv`` (or a wrapper of one): its plant, timing, camera, axes.
+
+        The env's stray light is part of the world, not of the estimator's model: by default
+        the estimator's camera has none (the paper's robustness setting, where stray light is
+        an unknown disturbance). ``stray_light_known=True`` hands it over as calibrated
+        background.
+        """
         base = env.unwrapped
+        camera = base.camera
+        if not stray_light_known and camera.stray_light is not None:
+            camera = dataclasses.replace(camera, stray_light=None)
         return cls(
-            plant=list(base.plants), timing=base.timing, camera=base.camera, axes=base.axes,
-            **kwargs,
+            plant=list(base.plants), timing=base.timing, camera=camera, axes=base.axes, **kwargs
         )
 
     # state ---------------------------------------------------------------------------------
@@ -129,6 +138,11 @@ class Estimator:
             x_post = self.x_prior.copy()
             diag.converged = False
             diag.reason = (diag.reason + "; " if diag.reason else "") + "non-finite estimate"
+        if signal and diag.converged and not self._stays_on_sensor(x_post, us):
+            diag.converged = False
+            diag.reason = (diag.reason + "; " if diag.reason else "") + (
+                "the estimate puts the spot off the sensor"
+            )
         diag.seconds = time.perf_counter() - t0
         self.x_post = x_post
         self.x_prior = self.lifted.next_start(x_post, us)
@@ -207,6 +221,19 @@ class Estimator:
         """The last period's inputs were completed (see :meth:`commit_inputs`)."""
 
     # model helpers ---------------------------------------------------------------------------
+    def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:
+        """Whether the spot of x(j, 0) stays on the sensor over the exposure (a sanity check:
+        a frame with a spot cannot come from a state that puts it elsewhere)."""
+        return self._path_on_sensor(self.lifted.exposure_outputs(x, us))
+
+    def _path_on_sensor(self, y: np.ndarray) -> bool:
+        """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
+        H, W = self.camera.shape
+        c = self.camera.kernel.center[: self.axes]
+        lo = np.array([-0.5, -0.5])[: self.axes] - c
+        hi = np.array([W - 0.5, H - 0.5])[: self.axes] - c
+        return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
+
     def signal(self, Y: np.ndarray) -> np.ndarray:
         """The spot's light: the frame less the known background (and the camera model's stray
         light, if it has one: known stray light is background), NaN pixels set to zero."""

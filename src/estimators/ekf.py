@@ -38,8 +38,10 @@ paper's point: moment estimators degrade under stray light). With ``second_order
 filter's term for the neglected curvature of ``h`` under the prior) to ``R``: without it a
 noiseless camera makes the filter trust a linearization that is poor far from the truth,
 and orders >= 2 overshoot and diverge from priors that are tens of percent off. It fades as
-``P`` converges. (An order-4 or higher filter on a noiseless camera can still diverge from
-a far prior: one linearization per frame is all an EKF does.)
+``P`` converges. (Filters of order >= 3 on a noiseless camera with a short exposure, and of order >= 4
+generally, can still diverge from a far prior: one linearization per frame is all an EKF
+does; an estimate that leaves the sensor is then reported as not converged.) With
+``Camera(mode="integrated")`` the kernel moments include the pixel box (variance + 1/12).
 
 Defaults of the covariances (``P0=None``, ``Q=None``), per axis: ``W = Bs_a Bs_a^T``, the
 state covariance one frame period of unit white input produces, scaled so that the output
@@ -115,7 +117,7 @@ class MomentEKF(Estimator):
             for r in range(p + 1):
                 for s in range(q + 1):
                     self._K[m, r * K1 + s] = (
-                        comb(p, r) * comb(q, s) * gaussian_central_moment(kern.cov, p - r, q - s)
+                        comb(p, r) * comb(q, s) * self._kernel_moment(p - r, q - s)
                     )
         # a constant piece of the path moments: the outer products O_a[i]^T O_b[i] of the
         # output sensitivities
@@ -156,6 +158,22 @@ class MomentEKF(Estimator):
         self.ekf.Q = self.Q.copy()
         self.P_prior: np.ndarray | None = None
         self.reset()
+
+    def _kernel_moment(self, r: int, s: int) -> float:
+        """Central moment E[X^r Y^s] of the kernel as the camera samples it: the Gaussian, and
+        with pixel integration the Gaussian plus a uniform pixel box (independent)."""
+        cov = self.camera.kernel.cov
+        if self.camera.mode != "integrated":
+            return gaussian_central_moment(cov, r, s)
+
+        def box(k: int) -> float:  # E[U^k], U uniform on [-1/2, 1/2]
+            return 0.0 if k % 2 else 1.0 / ((k + 1) * 2**k)
+
+        return sum(
+            comb(r, a) * comb(s, b) * gaussian_central_moment(cov, a, b) * box(r - a) * box(s - b)
+            for a in range(r + 1)
+            for b in range(s + 1)
+        )
 
     # defaults ----------------------------------------------------------------------------
     def _default_P0(self) -> np.ndarray:

@@ -58,6 +58,9 @@ class IBE(Estimator):
             cost decrease below ``ftol``.
         hypotheses: start-up hypotheses kept for the second frame.
         candidates: states scored in a cold start.
+        reacquire: start up again when a tracked fit loses the streak: when its estimate
+            leaves the sensor or its cost exceeds this many times the cost the noise model
+            expects (half a unit per pixel); None: never.
     """
 
     def __init__(
@@ -78,6 +81,7 @@ class IBE(Estimator):
         stat_tol: float = 0.1,
         hypotheses: int = 4,
         candidates: int = 3000,
+        reacquire: float | None = 10.0,
     ):
         super().__init__(plant, timing, camera, axes)
         horizon = integer("horizon", horizon, 1)
@@ -95,6 +99,7 @@ class IBE(Estimator):
         ftol = number("ftol", ftol, nonnegative=True)
         stat_tol = number("stat_tol", stat_tol, nonnegative=True)
         hypotheses = integer("hypotheses", hypotheses, 1)
+        self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True)
         candidates = integer("candidates", candidates, 1)
         self.horizon = horizon
         self.weighting = weighting
@@ -119,6 +124,7 @@ class IBE(Estimator):
         self._theta: np.ndarray | None = None  # estimate of the window's first frame start
         self._hyps: list[np.ndarray] = []
         self._c: np.ndarray | None = None
+        self._just_started = False  # this frame's prior came from the start-up
 
     # the solve -----------------------------------------------------------------------------
     def _correct(self, Y, us):
@@ -149,13 +155,48 @@ class IBE(Estimator):
         for m in range(len(self._frames) - 1):
             x = self.lifted.next_start(x, inputs[m])
             Phi = self.lifted.As @ Phi
-        if not self._path_on_sensor(diag.extra.pop("last_path")):
+        lost = not self._path_on_sensor(diag.extra.pop("last_path"))
+        just_started, self._just_started = self._just_started, False
+        high = diag.cost > (self.reacquire or np.inf) * diag.extra["expected_cost"]
+        if self.reacquire and not just_started and (lost or high):
+            why = "off the sensor" if lost else f"cost {diag.cost:.3g} far above the noise's"
+            fresh = self._reacquire(Y, us, x)
+            if fresh is not None:
+                x, diag, Phi = fresh[0], fresh[1], np.eye(self.nx)
+                diag.reason = f"re-acquired: the tracked fit was {why}"
+            else:
+                diag.converged = False
+                diag.reason = f"fit lost ({why}); a new start-up fitted no better"
+        elif lost:
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
         self.P = self._covariance(diag.extra.pop("fisher"), Phi)
         if self.P is not None:
             diag.extra["covariance"] = self.P.copy()
         return x, diag
+
+    def _reacquire(self, Y, us, x_tracked):
+        """The tracked fit has lost the streak: start up again on this frame.
+
+        The start-up's best state competes with the tracked one, each refined on this frame
+        alone; a new start wins only if it fits better. Then the window restarts here, with
+        the start-up's hypotheses for the next frame to choose from (as after a cold start).
+        Returns ``(x, diagnostics)`` or None.
+        """
+        hyps_before = self._hyps
+        x_new = self._start(Y, us)
+        hyps_new, self._hyps = self._hyps, hyps_before
+        self._just_started = False
+        frame, inputs = Y[None], us[None]
+        theta, c, fresh = self._solve(frame, inputs, x_new, None)
+        _, _, tracked = self._solve(frame, inputs, x_tracked, None)
+        if not fresh.cost < tracked.cost:
+            return None
+        self._frames, self._window_inputs = [Y], [us]
+        self._theta, self._c, self._hyps = theta, c, hyps_new
+        fresh.extra.pop("last_path", None)
+        fresh.extra.update(horizon=1, hypotheses=len(hyps_new), reacquired=True)
+        return theta, fresh
 
     def _covariance(self, fisher, Phi) -> np.ndarray | None:
         """Covariance of x_post: the inverse Fisher information of the window's start
@@ -326,6 +367,9 @@ class IBE(Estimator):
         diag = Diagnostics(iterations=it, cost=cost, converged=converged)
         diag.extra["fisher"] = fisher[0]
         diag.extra["last_path"] = M[-1] @ theta + c_out[-1]  # exposed outputs of the newest frame
+        # what the cost is at the truth, on average, if the noise model holds (one half per pixel
+        # for the l2 loss; a bound for Huber's)
+        diag.extra["expected_cost"] = 0.5 * (float(valid.sum()) if not all_valid else valid.size)
         if nb:
             diag.extra["background"] = c.copy()
         return theta, c, diag
@@ -356,29 +400,26 @@ class IBE(Estimator):
         refined = []
         for x in joint:
             theta, _, diag = self._solve(frames, inputs, x, None)
-            if self._on_sensor(theta, us):
+            if self._stays_on_sensor(theta, us):
                 refined.append((diag.cost, theta))
         if not refined:
             refined = [(np.inf, joint[0])]
         refined.sort(key=lambda t: t[0])
+        # distinct minima: exposure paths apart by more than a twentieth of the spot size (runs
+        # from different candidates stop a noise-level distance from the same minimum)
+        sep = 0.05 * float(np.min(self.camera.kernel.std))
         keep: list[np.ndarray] = []
+        paths: list[np.ndarray] = []
         for _, th in refined:
-            if all(np.linalg.norm(th - k) > 1e-6 * (np.linalg.norm(k) + 1e-12) for k in keep):
+            y = self.lifted.exposure_outputs(th, us)
+            if all(np.sqrt(np.mean((y - q) ** 2)) > sep for q in paths):
                 keep.append(th)
+                paths.append(y)
             if len(keep) >= self.n_hypotheses:
                 break
         self._hyps = keep if len(keep) > 1 else []
+        self._just_started = True
         return keep[0]
-
-    def _on_sensor(self, theta, us) -> bool:
-        return self._path_on_sensor(self.lifted.exposure_outputs(theta, us))
-
-    def _path_on_sensor(self, y: np.ndarray) -> bool:
-        """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
-        H, W = self.camera.shape
-        lo = np.array([-0.5, -0.5])[: self.axes] - self.camera.kernel.center[: self.axes]
-        hi = np.array([W - 0.5, H - 0.5])[: self.axes] - self.camera.kernel.center[: self.axes]
-        return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
 
     def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path matches the profile's moments (best first).

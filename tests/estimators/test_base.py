@@ -64,13 +64,19 @@ def test_huber_cost_is_the_huber_loss_of_the_residual():
     assert np.linalg.norm(x - X0) < 0.01 * np.linalg.norm(X0)
 
 
-def test_off_sensor_estimate_is_flagged():
+def test_off_sensor_estimate_is_flagged_or_reacquired():
     cam = Camera()
-    est = IBE(camera=cam, max_iter=5)
+    img = frame(cam, X0, np.random.default_rng(4))
+    est = IBE(camera=cam, max_iter=5, reacquire=None)
     est.reset(x0=[0.0, 4.5])  # a prior 4000 px off the sensor: no light, no gradient
-    est.update(frame(cam, X0, np.random.default_rng(4)), U)
+    est.update(img, U)
     assert not est.diagnostics.converged
     assert "off the sensor" in est.diagnostics.reason
+    est = IBE(camera=cam, max_iter=5)  # by default the start-up runs again on the frame
+    est.reset(x0=[0.0, 4.5])
+    x = est.update(img, U)
+    assert est.diagnostics.extra["reacquired"] and "re-acquired" in est.diagnostics.reason
+    assert np.linalg.norm(x - X0) < 0.01 * np.linalg.norm(X0)
 
 
 def test_propagate_checks_shape_and_runs_past_the_period():
@@ -128,3 +134,72 @@ def test_wrong_kind_of_input_is_both_value_and_type_error():
             est.update(bad, U)
     with pytest.raises(InvalidInputError, match="inputs"):
         est.update(np.zeros((1, 1600)), [["a"]] * 400)
+
+
+def test_from_env_leaves_the_worlds_stray_light_out_of_the_model():
+    import gymnasium as gym
+
+    stray = StrayLight(peak=500.0, center=(0.0, 0.0), sigma=300.0)
+    env = gym.make("TipTiltMirror-v0", camera=Camera(stray_light=stray))
+    assert MBE1.from_env(env).camera.stray_light is None
+    assert MBE1.from_env(env, stray_light_known=True).camera.stray_light is stray
+    # unknown, it biases the moments (the paper's Fig. 13); known, it is background
+    rng = np.random.default_rng(6)
+    cam = env.unwrapped.camera
+    errors = {}
+    for known in (False, True):
+        est = MBE1.from_env(env, stray_light_known=known)
+        est.reset(x0=X0 * 0.9)
+        x = X0.copy()
+        for _ in range(8):
+            est.update(cam.capture(est.lifted.exposure_outputs(x, U), 1e-3, rng), U)
+            x = est.lifted.next_start(x, U)
+        errors[known] = np.linalg.norm(est.x_prior - x) / np.linalg.norm(X0)
+    assert errors[False] > 5 * errors[True]
+
+
+class _Lost(IBE):
+    def _correct(self, Y, us):  # a solve that claims success far off the sensor
+        x, diag = super()._correct(Y, us)
+        return x + np.array([0.0, 10.0]), diag
+
+
+def test_an_estimate_off_the_sensor_is_never_reported_converged():
+    cam = Camera()
+    est = _Lost(camera=cam, reacquire=None)
+    est.reset(x0=X0)
+    est.update(frame(cam, X0, np.random.default_rng(7)), U)
+    assert not est.diagnostics.converged and "off the sensor" in est.diagnostics.reason
+
+
+def test_ekf_models_pixel_integration():
+    cam = Camera(read_noise=0.0, gain=None, bits=None, background=0.0, mode="integrated")
+    est = MomentEKF(camera=cam, order=3)
+    y = est.lifted.exposure_outputs(X0, U)
+    np.testing.assert_allclose(est.measure(cam.expected(y, 1e-3)), est.h(X0, U), rtol=1e-7)
+
+
+def test_ibe_keeps_tracking_small_2d_streaks():
+    """Short exposures on a small 2-D sensor: distinct start-up minima, re-acquisition."""
+    import gymnasium as gym
+
+    from blur_env import GaussianKernel, Timing
+
+    cam = Camera(shape=(40, 100), kernel=GaussianKernel(sigma=3, center=(50, 20)), mode="integrated")
+    env = gym.make("TipTiltMirror-v0", axes=2, camera=cam, max_frames=None,
+                   timing=Timing(frame_steps=50, exposure_steps=10))
+    N, zeros = 50, np.zeros((50, 2))
+    for seed in range(12):
+        est = IBE.from_env(env)
+        est.reset()
+        _, info = env.reset(seed=seed)
+        states, errors = [info["state"]], []
+        for _ in range(8 * N):
+            obs, _, _, _, info = env.step(np.zeros(2, np.float32))
+            states.append(info["state"])
+            if info["frame_ready"]:
+                j = info["frame_index"]
+                x = est.update(obs["image"], zeros)
+                y_true = est.lifted.exposure_outputs(states[j * N], zeros)
+                errors.append(np.abs(est.lifted.exposure_outputs(x, zeros) - y_true).max())
+        assert max(errors[1:]) < 3.0, (seed, np.round(errors, 2))
