@@ -76,6 +76,12 @@ class Estimator:
         )
         plants = self.plants
         self.lifted: Lifted = lift(plants, self.timing, self.axes)
+        H, W = self.camera.shape
+        c = self.camera.kernel.center[: self.axes]
+        # the outputs that keep the spot centre on the sensor, per axis
+        self._output_range = (
+            np.array([-0.5, -0.5])[: self.axes] - c, np.array([W - 0.5, H - 0.5])[: self.axes] - c
+        )
         self.nx = self.lifted.nx
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
@@ -228,10 +234,7 @@ class Estimator:
 
     def _path_on_sensor(self, y: np.ndarray) -> bool:
         """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
-        H, W = self.camera.shape
-        c = self.camera.kernel.center[: self.axes]
-        lo = np.array([-0.5, -0.5])[: self.axes] - c
-        hi = np.array([W - 0.5, H - 0.5])[: self.axes] - c
+        lo, hi = self._output_range
         return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
 
     def signal(self, Y: np.ndarray) -> np.ndarray:

@@ -243,13 +243,15 @@ class MomentEKF(Estimator):
         """Predicted exposed outputs y(j, i) = O x + G vec(us): (Ne, axes)."""
         return self.lifted.exposure_outputs(np.asarray(x, dtype=float), us)
 
-    def _path(self, x, v, deriv: int = 0):
+    def _path(self, x, c, deriv: int = 0):
         """Path moments mdelta[r, s] (K1, K1) and, up to ``deriv``, their x-derivatives.
 
-        Returns ``(md, d, dd)``: ``d`` (K1, K1, nx) and ``dd`` (K1, K1, nx, nx) or None.
+        ``c`` (Ne, axes) is the inputs' part of the exposed outputs
+        (:meth:`Lifted.input_outputs`). Returns ``(md, d, dd)``: ``d`` (K1, K1, nx) and ``dd``
+        (K1, K1, nx, nx) or None.
         """
         lf = self.lifted
-        y = (lf.O @ x + lf.G @ v).T  # (Ne, axes): the exposed outputs
+        y = (lf.O @ x).T + c  # (Ne, axes): the exposed outputs
         Ne = y.shape[0]
         K1 = self.order + 1
         k = np.arange(K1)
@@ -296,17 +298,17 @@ class MomentEKF(Estimator):
 
     def h(self, x, us) -> np.ndarray:
         """Predicted moments (M,) about eta0 from the a priori x(j, 0), eq. 13-14."""
-        md, _, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us))
+        md, _, _ = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us))
         return self._K @ md.reshape(-1)
 
     def jacobian(self, x, us) -> np.ndarray:
         """dh/dx (M, nx), analytic (eq. 39-41 with eq. 14)."""
-        _, d, _ = self._path(np.asarray(x, dtype=float), vec_inputs(us), 1)
+        _, d, _ = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 1)
         return self._K @ d.reshape(-1, self.nx)
 
     def hessian(self, x, us) -> np.ndarray:
         """d^2 h / dx^2 (M, nx, nx), analytic (the moments are polynomials in x)."""
-        _, _, dd = self._path(np.asarray(x, dtype=float), vec_inputs(us), 2)
+        _, _, dd = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 2)
         return np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
 
     def noise_cov(self, Y) -> np.ndarray:
@@ -370,18 +372,19 @@ class MomentEKF(Estimator):
 
         # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
         # both, and the Hessian of the second-order term
-        md, d, dd = self._path(self.x_prior, v, 2 if self.second_order else 1)
+        c = self.lifted.input_outputs(us)
+        md, d, dd = self._path(self.x_prior, c, 2 if self.second_order else 1)
         h0 = (self._K @ md.reshape(-1)) / scale
         H0 = (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
 
         def hx(x, v):
             return h0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
-                self._K @ self._path(x, v)[0].reshape(-1)
+                self._K @ self._path(x, c)[0].reshape(-1)
             ) / scale
 
         def HJ(x, v):
             return H0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
-                self._K @ self._path(x, v, 1)[1].reshape(-1, self.nx)
+                self._K @ self._path(x, c, 1)[1].reshape(-1, self.nx)
             ) / scale[:, None]
 
         self._P_post = None

@@ -430,7 +430,7 @@ class IBE(Estimator):
         n = L.n
         sl = slice(a * n, (a + 1) * n)
         O = L.O[a][:, sl]  # (Ne, n)
-        c = np.einsum("im,m->i", L.G[a], np.swapaxes(us, 0, 1).reshape(-1))  # input part of y
+        c = L.input_outputs(us)[:, a]  # the inputs' part of the path
         eta0 = self.camera.kernel.center[a]
         coords = np.arange(profile.size, dtype=float) - eta0
         # keep the pixels near the light: noise far out swamps the higher moments

@@ -37,6 +37,8 @@ class Lifted:
         G: (axes, Ne, axes*N) exposed outputs from the inputs (lower-triangular Toeplitz, D on
            the diagonal).
         Cs: (axes, nx) = mean over the exposure of O; Ds: (axes, axes*N) likewise of G.
+        Gc: (axes, Ne, Ne) the nonzero block of G per axis (only the first Ne inputs of a
+           period reach its exposure).
     """
 
     A: np.ndarray
@@ -49,6 +51,7 @@ class Lifted:
     G: np.ndarray
     Cs: np.ndarray
     Ds: np.ndarray
+    Gc: np.ndarray
     timing: Timing
     axes: int
     n: int
@@ -63,9 +66,20 @@ class Lifted:
 
     def exposure_outputs(self, x, inputs) -> np.ndarray:
         """y(j, i) for i < Ne, shape (..., Ne, axes)."""
-        v = vec_inputs(inputs)
-        y = np.einsum("ain,...n->...ia", self.O, x) + np.einsum("aim,...m->...ia", self.G, v)
-        return y
+        x = np.asarray(x, dtype=float)
+        state_part = (self.O @ x).T if x.ndim == 1 else np.einsum("ain,...n->...ia", self.O, x)
+        return state_part + self.input_outputs(inputs)
+
+    def input_outputs(self, inputs) -> np.ndarray:
+        """The inputs' part of the exposed outputs, ``G vec(us)``: (..., Ne, axes).
+
+        G is block diagonal over axes and causal: only the first Ne inputs of each axis reach
+        the exposure, so this is a (Ne x Ne) Toeplitz product per axis.
+        """
+        u = np.asarray(inputs, dtype=float)[..., : self.Gc.shape[-1], :]
+        if u.ndim == 2:  # one period: a batched matrix product over axes
+            return (self.Gc @ u.T[:, :, None])[:, :, 0].T
+        return np.einsum("aim,...ma->...ia", self.Gc, u)
 
 
 def vec_inputs(inputs) -> np.ndarray:
@@ -120,6 +134,7 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
         G=G,
         Cs=O.mean(axis=1),
         Ds=G.mean(axis=1),
+        Gc=np.stack([G[a, :, a * N : a * N + Ne] for a in range(axes)]),
         timing=timing,
         axes=axes,
         n=n,

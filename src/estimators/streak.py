@@ -18,7 +18,7 @@ import numpy as np
 from blur_env.camera import Camera
 from blur_env.rendering import render
 
-from .lifting import Lifted, vec_inputs
+from .lifting import Lifted
 
 __all__ = ["window_affine", "position_tangents", "predict_frames", "window_model", "window_states", "cramer_rao_bound"]
 
@@ -48,9 +48,8 @@ def window_affine(lifted: Lifted, inputs) -> tuple[np.ndarray, np.ndarray]:
     inputs = np.asarray(inputs, dtype=float)
     zero = np.zeros(lifted.nx)
     psi, Phi = window_states(lifted, zero, inputs)
-    v = vec_inputs(inputs)  # (K, axes*N)
     M = np.einsum("ain,knp->kiap", lifted.O, Phi)
-    c = np.einsum("ain,kn->kia", lifted.O, psi) + np.einsum("aim,km->kia", lifted.G, v)
+    c = np.einsum("ain,kn->kia", lifted.O, psi) + lifted.input_outputs(inputs)
     return M, c
 
 
