@@ -120,11 +120,19 @@ class Camera:
             bits=self.bits,
         )
 
+    def output_bounds(self, axes: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (axes,): the outputs y that keep the spot centre eta0 + y on the
+        sensor (pixel edges at -1/2 and W - 1/2, H - 1/2)."""
+        H, W = self.shape
+        c = self.kernel.center[:axes]
+        return np.array([-0.5, -0.5])[:axes] - c, np.array([W - 0.5, H - 0.5])[:axes] - c
+
     def on_sensor(self, outputs) -> np.ndarray:
         """Whether the spot centre of each output (..., axes) lies on the sensor."""
-        pos = self.positions(np.asarray(outputs, dtype=float)[..., None, :])[..., 0, :]
-        H, W = self.shape
-        return (
-            (pos[..., 0] >= -0.5) & (pos[..., 0] <= W - 0.5)
-            & (pos[..., 1] >= -0.5) & (pos[..., 1] <= H - 0.5)
-        )
+        y = np.asarray(outputs, dtype=float)
+        axes = y.shape[-1]
+        lo, hi = self.output_bounds(axes)
+        inside = np.all((y >= lo) & (y <= hi), axis=-1)
+        if axes == 1:  # the row through eta_y0 must be on the sensor too
+            inside &= -0.5 <= self.kernel.center[1] <= self.shape[0] - 0.5
+        return inside

@@ -181,7 +181,7 @@ class TipTiltMirrorEnv(gym.Env):
         self._consts = (
             nx, self._nz, self.axes, t.start_step, t.frame_steps, t.exposure_steps, last_step,
             self.action_scale.tolist(), self.reference.tolist(), 1.0 / self.reward_scale**2,
-            self.camera.kernel.center.tolist(), (-0.5, W - 0.5, -0.5, H - 0.5),
+            self._output_bounds_flat(),
         )
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
@@ -212,6 +212,11 @@ class TipTiltMirrorEnv(gym.Env):
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}")
         return v
+
+    def _output_bounds_flat(self) -> tuple[float, ...]:
+        """(lo_u, hi_u[, lo_v, hi_v]) of the camera's output bounds, as Python floats."""
+        lo, hi = self.camera.output_bounds(self.axes)
+        return tuple(v for pair in zip(lo.tolist(), hi.tolist()) for v in pair)
 
     def _edge_distances(self) -> np.ndarray:
         """Per axis: how far the spot may move from rest and keep 3 sigma inside the sensor."""
@@ -335,7 +340,7 @@ class TipTiltMirrorEnv(gym.Env):
     def step(self, action):
         # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
         # floats, the constants unpacked once (attribute lookups cost as much as the math)
-        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, center, bounds = self._consts
+        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, bounds = self._consts
         pending = self._pending
         if pending is None:
             raise gym.error.ResetNeeded("call reset() before step()")
@@ -392,9 +397,9 @@ class TipTiltMirrorEnv(gym.Env):
         reward = -err2 * weight
         if self.action_penalty:
             reward -= self.action_penalty * sum(v * v for v in a_clipped)
-        px = center[0] + yl[0]
-        py = center[1] + yl[1] if axes == 2 else center[1]
-        terminated = not (bounds[0] <= px <= bounds[1] and bounds[2] <= py <= bounds[3])
+        terminated = not (bounds[0] <= yl[0] <= bounds[1])
+        if axes == 2:
+            terminated = terminated or not (bounds[2] <= yl[1] <= bounds[3])
         if new_frame and self.render_mode == "human":
             self.render()
         obs = {"image": self._frame.copy(), "new_frame": int(new_frame)}

@@ -76,12 +76,7 @@ class Estimator:
         )
         plants = self.plants
         self.lifted: Lifted = lift(plants, self.timing, self.axes)
-        H, W = self.camera.shape
-        c = self.camera.kernel.center[: self.axes]
-        # the outputs that keep the spot centre on the sensor, per axis
-        self._output_range = (
-            np.array([-0.5, -0.5])[: self.axes] - c, np.array([W - 0.5, H - 0.5])[: self.axes] - c
-        )
+        self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
