@@ -322,13 +322,21 @@ class IBE(Estimator):
         cost = cost_of(r, wb)
         converged = False
         it = 0
+        prev_step = None
         for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
             step, mahalanobis2 = gauss_newton_step(r, w, J)
             if mahalanobis2 <= self.stat_tol**2:
                 theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
                 converged = True
                 break
+            # a step that turns back on the last one (a curved valley): start the search at half
             alpha = 1.0
+            if prev_step is not None and fisher[0] is not None:
+                H = fisher[0]
+                back = float(step @ H @ prev_step)
+                if back < -0.5 * np.sqrt(mahalanobis2 * float(prev_step @ H @ prev_step)):
+                    alpha = 0.5
+            prev_step = step
             accepted = False
             for _ in range(12):
                 th_new = theta + alpha * step[:nx]
@@ -336,7 +344,7 @@ class IBE(Estimator):
                 # far from the minimum the Jacobian comes with the trial (a full step is accepted
                 # almost always and another one follows); near it, the next step is checked
                 # with the old Jacobian first and is usually below the noise
-                with_jac = alpha == 1.0 and mahalanobis2 > _NEAR**2
+                with_jac = alpha >= 0.5 and mahalanobis2 > _NEAR**2
                 r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
                 wb_new = base_weights(pred_new) if self.weighting == "poisson" else wb
                 cost_new = cost_of(r_new, wb_new)
@@ -348,8 +356,9 @@ class IBE(Estimator):
                 converged = True  # no descent along the Gauss-Newton direction: a minimum
                 break
             small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
-            # relative cost decrease below ftol: noise-limited, further steps are below the noise
-            flat = cost - cost_new <= self.ftol * max(cost, 1e-300)
+            # the cost falls by less than ftol relative, or by less than the noise can tell
+            # (half of stat_tol^2 in chi-square units: a likelihood change below 0.1 sigma's)
+            flat = cost - cost_new <= max(self.ftol * cost, 0.5 * self.stat_tol**2)
             theta, c, cost = th_new, c_new, cost_new
             if small or flat or cost == 0.0:
                 converged = True
