@@ -278,3 +278,21 @@ def test_cold_start_two_axes():
             x_last, x = x, L.next_start(x, us)
         e = np.linalg.norm(fast_trajectory(L, x_last, us) - est.trajectory(), axis=0)
         assert np.all(e <= 0.01 * np.linalg.norm(fast_trajectory(L, x0, us), axis=0)), seed
+
+
+def test_online_updates_converge_in_a_few_iterations():
+    """Warm starts from the last frame: no zig-zag to max_iter in curved cost valleys."""
+    cam = Camera()
+    est = IBE(camera=cam)
+    L = est.lifted
+    rng = np.random.default_rng(4)
+    x = np.array([1.2, 0.25])
+    est.reset()
+    iterations = []
+    for _ in range(40):
+        us = rng.normal(0, 20, (400, 1))
+        est.update(cam.capture(L.exposure_outputs(x, us), 1e-3, rng), us)
+        iterations.append(est.diagnostics.iterations)
+        assert est.diagnostics.converged
+        x = L.next_start(x, us)
+    assert max(iterations[2:]) <= 6, iterations
