@@ -16,7 +16,7 @@ from .disturbance import make_disturbance
 from .errors import InvalidInputError
 from .model import resolve_model
 from .picture import frame_picture
-from .plant import Plant, discretize
+from .plant import Plant, discretize, matrix_powers
 from .timing import Timing
 from .validation import integer, number
 
@@ -261,15 +261,10 @@ class TipTiltMirrorEnv(gym.Env):
         # cut where it overflows (a fast-diverging plant): the draw is scaled on what is finite
         O = []
         for d in self.discrete:
-            rows = np.empty((horizon, self.n))
-            row = d.C[0].copy()
-            for k in range(horizon):  # once, at construction
-                rows[k] = row
-                row = row @ d.A
-                if not np.all(np.isfinite(row)) or np.abs(row).max() > 1e150:
-                    rows = rows[: k + 1]
-                    break
-            O.append(rows)
+            with np.errstate(over="ignore", invalid="ignore"):
+                rows = np.einsum("j,kji->ki", d.C[0], matrix_powers(d.A, horizon))
+            bad = ~np.all(np.isfinite(rows) & (np.abs(rows) <= 1e150), axis=1)
+            O.append(rows[: int(np.argmax(bad))] if bad.any() else rows)
         return covs, O
 
     # gymnasium API ----------------------------------------------------------------------

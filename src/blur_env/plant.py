@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["Plant", "DiscretePlant", "discretize"]
+__all__ = ["Plant", "DiscretePlant", "discretize", "matrix_powers"]
 
 
 def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -157,4 +157,19 @@ def discretize(plant: Plant, tf: float) -> DiscretePlant:
     )
     for arr in (out.A, out.B, out.C, out.D, out.Bw):
         arr.setflags(write=False)
+    return out
+
+
+def matrix_powers(A: np.ndarray, K: int) -> np.ndarray:
+    """A^k for k = 0..K-1, shape (K, n, n), by repeated squaring of the block (log K products)."""
+    n = A.shape[0]
+    out = np.empty((K, n, n))
+    out[0] = np.eye(n)
+    filled = 1
+    step = A.copy()  # A^filled
+    while filled < K:
+        m = min(filled, K - filled)
+        out[filled : filled + m] = out[:m] @ step
+        filled += m
+        step = out[filled - 1] @ A if filled < K else step
     return out

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag
 
-from blur_env.plant import DiscretePlant, Plant, discretize
+from blur_env.plant import DiscretePlant, Plant, discretize, matrix_powers
 from blur_env.timing import Timing
 
 __all__ = ["Lifted", "lift", "fast_trajectory"]
@@ -105,10 +105,7 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
     As_blocks, Bs_blocks = [], []
     for a, d in enumerate(disc):
         # powers A^k for k = 0..N, C A^k and the impulse response h(k) = C A^(k-1) B
-        Ak = np.empty((N + 1, n, n))
-        Ak[0] = np.eye(n)
-        for k in range(N):
-            Ak[k + 1] = d.A @ Ak[k]
+        Ak = matrix_powers(d.A, N + 1)
         CA = np.einsum("j,kji->ki", d.C[0], Ak[:Ne])
         O[a, :, a * n : (a + 1) * n] = CA
         h = np.concatenate([[d.D[0, 0]], np.einsum("j,kji,i->k", d.C[0], Ak[: Ne - 1], d.B[:, 0])])

@@ -46,6 +46,8 @@ import numbers
 
 import numpy as np
 
+from blur_env.plant import matrix_powers
+
 __all__ = [
     "distinct_count",
     "extended_observability",
@@ -102,27 +104,12 @@ def _count(name: str, value, minimum: int) -> int:
 
 
 # building blocks ------------------------------------------------------------------------------
-def _powers(A: np.ndarray, K: int) -> np.ndarray:
-    """A^k for k = 0..K-1, shape (K, n, n), by repeated squaring of the block (log K products)."""
-    n = A.shape[0]
-    out = np.empty((K, n, n))
-    out[0] = np.eye(n)
-    filled = 1
-    step = A.copy()  # A^filled
-    while filled < K:
-        m = min(filled, K - filled)
-        out[filled : filled + m] = out[:m] @ step
-        filled += m
-        step = out[filled - 1] @ A if filled < K else step
-    return out
-
-
 def extended_observability(A, C, Ne: int) -> np.ndarray:
     """O_Ne = [C; C A; ...; C A^(Ne-1)], eq. 26: (Ne * m, n) for C of m rows."""
     A = _square(A)
     C = _output(C, A.shape[0], single=False)
     Ne = _count("Ne", Ne, 1)
-    return np.einsum("mj,kji->kmi", C, _powers(A, Ne)).reshape(Ne * C.shape[0], A.shape[0])
+    return np.einsum("mj,kji->kmi", C, matrix_powers(A, Ne)).reshape(Ne * C.shape[0], A.shape[0])
 
 
 def moment_jacobian(A, C, x0, Ne: int, p: int, *, return_magnitude: bool = False):
