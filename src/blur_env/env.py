@@ -220,15 +220,11 @@ class TipTiltMirrorEnv(gym.Env):
 
     def _edge_distances(self) -> np.ndarray:
         """Per axis: how far the spot may move from rest and keep 3 sigma inside the sensor."""
-        H, W = self.camera.shape
-        cx, cy = self.camera.kernel.center
-        sx, sy = self.camera.kernel.std
-        d = [min(cx + 0.5, W - 0.5 - cx) - _SPOT_MARGIN_SIGMAS * sx]
-        if self.axes == 2:
-            d.append(min(cy + 0.5, H - 0.5 - cy) - _SPOT_MARGIN_SIGMAS * sy)
-        full = [min(cx + 0.5, W - 0.5 - cx), min(cy + 0.5, H - 0.5 - cy)][: self.axes]
+        lo, hi = self.camera.output_bounds(self.axes)
+        full = np.minimum(-lo, hi)  # distance from eta0 to the nearest edge
+        d = full - _SPOT_MARGIN_SIGMAS * self.camera.kernel.std[: self.axes]
         # a sensor narrower than the margin still needs a usable range
-        return np.array([di if di > 0 else max(f, 0.5) for di, f in zip(d, full)])
+        return np.where(d > 0, d, np.maximum(full, 0.5))
 
     def _action_scale(self, action_scale) -> np.ndarray:
         if action_scale is not None:
