@@ -139,7 +139,12 @@ class Estimator:
             x_post = self.x_prior.copy()
             diag.converged = False
             diag.reason = (diag.reason + "; " if diag.reason else "") + "non-finite estimate"
-        if signal and diag.converged and not self._stays_on_sensor(x_post, us):
+        # a subclass that checked its estimate leaves (x, verdict); trusted for that x only
+        checked = diag.extra.pop("on_sensor", None)
+        on_sensor = checked[1] if checked is not None and np.array_equal(checked[0], x_post) else None
+        if on_sensor is None and signal and diag.converged:
+            on_sensor = self._stays_on_sensor(x_post, us)
+        if signal and diag.converged and on_sensor is False:
             diag.converged = False
             diag.reason = (diag.reason + "; " if diag.reason else "") + (
                 "the estimate puts the spot off the sensor"

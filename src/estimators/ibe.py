@@ -170,6 +170,7 @@ class IBE(Estimator):
         elif lost:
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
+        diag.extra.setdefault("on_sensor", (x, not lost))
         self.P = self._covariance(diag.extra.pop("fisher"), Phi)
         if self.P is not None:
             diag.extra["covariance"] = self.P.copy()
@@ -194,7 +195,7 @@ class IBE(Estimator):
             return None
         self._frames, self._window_inputs = [Y], [us]
         self._theta, self._c, self._hyps = theta, c, hyps_new
-        fresh.extra.pop("last_path", None)
+        fresh.extra["on_sensor"] = (theta, self._path_on_sensor(fresh.extra.pop("last_path")))
         fresh.extra.update(horizon=1, hypotheses=len(hyps_new), reacquired=True)
         return theta, fresh
 
