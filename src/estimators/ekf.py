@@ -234,8 +234,14 @@ class MomentEKF(Estimator):
 
         Pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``); NaN for an empty frame.
         """
-        S = self.signal(np.asarray(Y, dtype=float))
-        T = self._wy @ (S @ self._wxT)  # T[..., q, p] = sum wy^q S wx^p
+        return self._moments(self._power_sums(self.signal(np.asarray(Y, dtype=float))))
+
+    def _power_sums(self, S: np.ndarray) -> np.ndarray:
+        """T[..., q, p] = sum (eta_y - eta_y0)^q (eta_x - eta_x0)^p S over the pixels."""
+        return self._wy @ (S @ self._wxT)
+
+    def _moments(self, T: np.ndarray) -> np.ndarray:
+        """The measured moments (..., M) from power sums: each over the total light."""
         with np.errstate(invalid="ignore", divide="ignore"):
             return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
 
@@ -332,10 +338,9 @@ class MomentEKF(Estimator):
         if not finite.all():
             Y = np.where(finite, Y, cam.baseline)
         S = Y - cam.baseline
-        T = self._wy @ (S @ self._wxT)  # T[q, p] = sum wy^q S wx^p
+        T = self._power_sums(S)
         total = T[0, 0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            m = T[self._qq, self._pp] / total
+        m = self._moments(T)
         if not with_R:
             return m, None
         if not total > 0:
