@@ -10,6 +10,7 @@ image array is indexed ``[row, column]``, shape ``(H, W)``::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import comb
 
 import numpy as np
 
@@ -157,8 +158,6 @@ def gaussian_central_moment(cov: np.ndarray, r: int, s: int) -> float:
 
 def gaussian_raw_moment(mean, cov: np.ndarray, p: int, q: int) -> float:
     """E[(mx + X)^p (my + Y)^q] of a bivariate normal, by the binomial sums of eq. 14."""
-    from math import comb
-
     mx, my = float(mean[0]), float(mean[1])
     total = 0.0
     for r in range(p + 1):
