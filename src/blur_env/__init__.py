@@ -5,6 +5,7 @@ Modules, one concept each:
 - :mod:`~blur_env.plant`: the continuous LTI plant per axis and its ZOH discretization.
 - :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
 - :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
+- :mod:`~blur_env.stray`: non-Gaussian stray-light images (ramps, rings) for ``Camera``.
 - :mod:`~blur_env.rendering`: the discretized camera (eq. 10) and its Jacobian.
 - :mod:`~blur_env.moments`: image, path and kernel moments (eq. 12-14).
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
@@ -24,6 +25,7 @@ from .kernel import GaussianKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, discretize
 from .rendering import render, render_dense
+from .stray import ramp, ring
 from .timing import Timing
 
 __version__ = "0.1.0"
@@ -45,8 +47,10 @@ __all__ = [
     "image_moment",
     "image_moments",
     "path_moment",
+    "ramp",
     "render",
     "render_dense",
+    "ring",
 ]
 
 if "TipTiltMirror-v0" not in registry:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from blur_env import Camera, GaussianKernel, StrayLight, render
+from blur_env import Camera, GaussianKernel, InvalidInputError, StrayLight, ramp, render, ring
 
 
 def _noiseless(**kw) -> Camera:
@@ -217,3 +221,143 @@ def test_stray_light_defaults_and_validation():
         StrayLight(center=(0.0, np.nan))
     with pytest.raises(ValueError, match=r"StrayLight\.center"):
         StrayLight(center=(0.0, 1.0, 2.0))
+
+
+# stray light that is not one Gaussian: several StrayLight, a static (H, W) array -----------------
+
+
+@pytest.mark.parametrize("container", [list, tuple])
+def test_two_stray_lights_add_their_images(container):
+    a = StrayLight(peak=40.0, center=(0.0, 5.0), sigma=(25.0, 10.0))
+    b = StrayLight(peak=15.0, center=(60.0, 20.0), sigma=[[30.0, 4.0], [4.0, 9.0]])
+    cam = _noiseless(shape=(24, 64), kernel=GaussianKernel(2.0, 2e4, (30.0, 12.0)), background=7.0,
+                     stray_light=container([a, b]))
+    assert cam.stray_light == (a, b)
+    assert isinstance(cam.stray_light, tuple)
+    want = a.image((24, 64)) + b.image((24, 64))
+    np.testing.assert_allclose(cam.stray_image, want, rtol=1e-14)
+    np.testing.assert_allclose(cam.baseline, 7.0 + want, rtol=1e-14)
+    assert not cam.stray_image.flags.writeable
+
+
+def test_one_element_sequence_equals_the_stray_light_itself():
+    s = StrayLight(peak=80.0, center=(10.0, 0.0), sigma=50.0)
+    np.testing.assert_array_equal(Camera(stray_light=[s]).stray_image, Camera(stray_light=s).stray_image)
+    assert Camera(stray_light=s).stray_light is s  # a single StrayLight is kept as is
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_stray_light_array_is_added_to_expected(mode):
+    kernel = GaussianKernel(sigma=(3.0, 2.0), peak=2e4, center=(30.0, 12.0))
+    Yd = ramp((24, 64), 5.0, 60.0) + ring((24, 64), (20.0, 10.0), 8.0, 2.0, 30.0)
+    cam = Camera(shape=(24, 64), kernel=kernel, background=17.0, stray_light=Yd, mode=mode)
+    y = np.random.default_rng(3).normal(scale=4.0, size=(30, 2))
+    want = render(kernel.center + y, kernel, (24, 64), 1e-3, mode=mode) + 17.0 + Yd
+    np.testing.assert_allclose(cam.expected(y, 1e-3), want, rtol=1e-14, atol=1e-12)
+    np.testing.assert_array_equal(cam.stray_image, Yd)
+    np.testing.assert_array_equal(cam.baseline, 17.0 + Yd)
+
+
+def test_stray_light_array_is_a_read_only_float_copy():
+    Yd = np.arange(20, dtype=np.int64).reshape(4, 5)
+    cam = Camera(shape=(4, 5), kernel=GaussianKernel(1.0, center=(2.0, 2.0)), stray_light=Yd)
+    assert cam.stray_light.dtype == np.float64
+    assert not cam.stray_light.flags.writeable
+    assert not cam.stray_image.flags.writeable
+    assert not np.shares_memory(cam.stray_light, Yd)
+    Yd[0, 0] = 1000  # the caller's array changes, the camera's does not
+    assert cam.stray_light[0, 0] == 0.0 == cam.stray_image[0, 0]
+    with pytest.raises(ValueError):
+        cam.stray_light[0, 0] = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cam.stray_light = None
+    # a read-only float input is copied too
+    ro = np.ones((4, 5))
+    ro.setflags(write=False)
+    assert not np.shares_memory(Camera(shape=(4, 5), kernel=cam.kernel, stray_light=ro).stray_light, ro)
+
+
+def test_stray_light_nested_list_is_an_array():
+    rows = [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+    cam = Camera(shape=(2, 3), kernel=GaussianKernel(1.0, center=(1.0, 1.0)), stray_light=rows)
+    np.testing.assert_array_equal(cam.stray_image, rows)
+
+
+def test_all_zero_stray_light_array_is_allowed():
+    cam = Camera(stray_light=np.zeros((1, 1600)))
+    np.testing.assert_array_equal(cam.baseline, np.full((1, 1600), cam.background))
+
+
+def test_replace_keeps_or_drops_the_stray_light():
+    Yd = ramp((1, 1600), 0.0, 100.0)
+    cam = Camera(stray_light=Yd)
+    bright = dataclasses.replace(cam, background=200.0)
+    np.testing.assert_array_equal(bright.stray_image, Yd)
+    assert not bright.stray_light.flags.writeable
+    dark = dataclasses.replace(cam, stray_light=None)
+    assert dark.stray_light is None
+    assert dark.baseline == cam.background
+    seq = Camera(stray_light=[StrayLight(), StrayLight(center=(1500.0, 0.0))])
+    assert dataclasses.replace(seq, read_noise=1.0).stray_light == seq.stray_light
+
+
+def _bad(shape=(1, 1600)):
+    nan = np.zeros(shape)
+    nan[0, 7] = np.nan
+    inf = np.zeros(shape)
+    inf[0, 3] = np.inf
+    neg = np.zeros(shape)
+    neg[0, 11] = -0.5
+    return {
+        "wrong-shape": (np.zeros((2, 1600)), ValueError, r"\(1, 1600\).*\(2, 1600\)"),
+        "transposed": (np.zeros((1600, 1)), ValueError, r"\(1600, 1\)"),
+        "flat": (np.zeros(1600), ValueError, r"\(1600,\)"),
+        "3-d": (np.zeros((1, 1, 1600)), ValueError, r"\(1, 1, 1600\)"),
+        "nan": (nan, ValueError, r"finite.*nan.*column 7"),
+        "inf": (inf, ValueError, r"finite.*inf.*column 3"),
+        "negative": (neg, ValueError, r">= 0.*-0\.5.*column 11"),
+        "empty-list": ([], ValueError, r"empty"),
+        "empty-tuple": ((), ValueError, r"empty"),
+        "mixed-sequence": ([StrayLight(), 5.0], TypeError, r"stray_light\[1\].*5\.0"),
+        "mixed-none": ((None, StrayLight()), TypeError, r"stray_light\[0\].*None"),
+        "list-of-numbers": ([5.0, 6.0], ValueError, r"shape \(2,\)"),
+        "scalar": (50.0, TypeError, r"50\.0.*Camera\.background"),
+        "string": ("gauss", TypeError, r"'gauss'"),
+        "dict": ({"peak": 50.0}, TypeError, r"peak"),
+        "complex": (np.zeros(shape, complex), TypeError, r"complex128"),
+        "bool": (np.zeros(shape, bool), TypeError, r"bool"),
+        "object": (object(), TypeError, r"object"),
+        "ragged": ([[1.0, 2.0], [3.0]], TypeError, r"\[\[1\.0, 2\.0\], \[3\.0\]\]"),
+        "kernel": (GaussianKernel(), TypeError, r"GaussianKernel"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad()))
+def test_bad_stray_light_raises_naming_the_field(case):
+    value, exc, detail = _bad()[case]
+    with pytest.raises(exc, match=r"Camera\.stray_light") as info:
+        Camera(stray_light=value)
+    assert info.match(detail)
+    if exc is TypeError:
+        assert isinstance(info.value, InvalidInputError)
+
+
+_STRAYS = st.builds(
+    StrayLight,
+    peak=st.floats(1e-3, 1e4),
+    center=st.tuples(st.floats(-50.0, 90.0), st.floats(-20.0, 30.0)),
+    sigma=st.one_of(st.floats(0.5, 200.0), st.tuples(st.floats(0.5, 200.0), st.floats(0.5, 200.0))),
+)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
+@given(strays=st.lists(_STRAYS, min_size=1, max_size=3), as_tuple=st.booleans())
+def test_stray_image_is_the_sum_of_the_images(strays, as_tuple):
+    shape = (6, 40)
+    cam = Camera(shape=shape, kernel=GaussianKernel(2.0, center=(20.0, 3.0)),
+                 stray_light=tuple(strays) if as_tuple else strays)
+    want = np.sum([s.image(shape) for s in strays], axis=0)
+    np.testing.assert_allclose(cam.stray_image, want, rtol=1e-12, atol=1e-300)
+    assert cam.stray_image.shape == shape
+    assert not cam.stray_image.flags.writeable
+    assert cam.stray_light == tuple(strays)

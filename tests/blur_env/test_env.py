@@ -794,3 +794,26 @@ def test_fast_diverging_axis_still_constructs():
     _, info = env.reset(seed=0)
     assert np.all(np.isfinite(info["state"]))
     assert env.camera.on_sensor(info["output"]).all()
+
+
+def test_static_stray_light_array_raises_the_delivered_frame_by_its_mean():
+    Yd = blur_env.ramp((1, 1600), 0.0, 200.0)  # mean 100 counts per frame
+
+    def frames(camera):
+        env = gymnasium.make("TipTiltMirror-v0", camera=camera)
+        env.reset(seed=4)
+        got = []
+        for _ in range(300):
+            obs, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+            assert not term and not trunc
+            if info["frame_ready"]:
+                got.append(obs["image"].astype(float))
+        return got
+
+    dark, lit = frames(Camera()), frames(Camera(stray_light=Yd))
+    assert len(dark) == len(lit) == 1  # the frame delivered at step 99
+    rise = lit[0] - dark[0]  # same seed: same path, independent noise draws
+    assert rise.mean() == pytest.approx(Yd.mean(), abs=2.0)
+    # and it has the ramp's shape: the right half gains three times the left half
+    assert rise[0, :800].mean() == pytest.approx(Yd[0, :800].mean(), abs=2.0)
+    assert rise[0, 800:].mean() == pytest.approx(Yd[0, 800:].mean(), abs=2.0)

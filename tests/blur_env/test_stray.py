@@ -1,0 +1,143 @@
+"""Stray-light helpers (blur_env.stray): ramp and ring against their formulas, validation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import blur_env
+from blur_env import Camera, GaussianKernel, InvalidInputError, StrayLight, ramp, ring
+
+
+def test_helpers_are_exported():
+    assert blur_env.ramp is blur_env.stray.ramp
+    assert blur_env.ring is blur_env.stray.ring
+    assert {"ramp", "ring"} <= set(blur_env.__all__)
+
+
+@pytest.mark.parametrize("low, high", [(0.0, 100.0), (80.0, 10.0), (25.0, 25.0)])
+def test_ramp_along_columns_matches_the_formula(low, high):
+    H, W = 3, 9
+    img = ramp((H, W), low, high)
+    assert img.shape == (H, W) and img.dtype == np.float64
+    for r in range(H):
+        for c in range(W):
+            assert img[r, c] == pytest.approx(low + (high - low) * c / (W - 1), rel=1e-14, abs=1e-12)
+    assert img[0, 0] == low and img[0, -1] == pytest.approx(high, rel=1e-14)
+
+
+def test_ramp_along_rows_matches_the_formula():
+    H, W = 6, 4
+    img = ramp((H, W), 10.0, 40.0, axis=0)
+    want = 10.0 + 30.0 * np.arange(H)[:, None] / (H - 1) * np.ones((1, W))
+    np.testing.assert_allclose(img, want, rtol=1e-14)
+
+
+def test_ramp_of_one_pixel_along_the_axis_is_low():
+    np.testing.assert_array_equal(ramp((1, 5), 7.0, 9.0, axis=0), np.full((1, 5), 7.0))
+    np.testing.assert_array_equal(ramp((4, 1), 7.0, 9.0), np.full((4, 1), 7.0))
+
+
+def test_ramp_mean_is_the_midpoint_and_the_array_is_fresh():
+    a = ramp((1, 1600), 0.0, 200.0)
+    assert a.mean() == pytest.approx(100.0, rel=1e-12)
+    assert a.flags.writeable and a.flags.c_contiguous
+    a[0, 0] = 5.0
+    assert ramp((1, 1600), 0.0, 200.0)[0, 0] == 0.0
+
+
+@pytest.mark.parametrize(
+    "center, radius, width, peak",
+    [((20.0, 4.0), 6.0, 1.5, 30.0), ((-3.0, 10.0), 12.0, 4.0, 5.0), ((7.3, 2.2), 0.0, 2.0, 1.0)],
+)
+def test_ring_matches_the_formula(center, radius, width, peak):
+    H, W = 9, 30
+    img = ring((H, W), center, radius, width, peak)
+    assert img.shape == (H, W) and img.dtype == np.float64
+    for r in range(H):
+        for c in range(W):
+            dist = math.hypot(c - center[0], r - center[1])
+            want = peak * math.exp(-0.5 * ((dist - radius) / width) ** 2)
+            assert img[r, c] == pytest.approx(want, rel=1e-12, abs=1e-300)
+
+
+def test_ring_on_a_row_sensor_is_two_bumps():
+    img = ring((1, 200), (100.0, 0.0), 40.0, 3.0, 50.0)[0]
+    assert img[60] == pytest.approx(50.0) and img[140] == pytest.approx(50.0)
+    assert img[100] < 1e-30  # the centre is dark
+    peaks = [i for i in range(1, 199) if img[i] > img[i - 1] and img[i] > img[i + 1]]
+    assert peaks == [60, 140]
+
+
+def test_ring_of_radius_zero_is_a_round_stray_light():
+    shape = (12, 25)
+    np.testing.assert_allclose(
+        ring(shape, (10.0, 5.0), 0.0, 4.0, 60.0),
+        StrayLight(peak=60.0, center=(10.0, 5.0), sigma=4.0).image(shape),
+        rtol=1e-12,
+    )
+
+
+def test_helpers_feed_the_camera():
+    shape = (16, 32)
+    Yd = ramp(shape, 0.0, 20.0) + ring(shape, (16.0, 8.0), 5.0, 1.0, 40.0)
+    cam = Camera(shape=shape, kernel=GaussianKernel(2.0, center=(16.0, 8.0)), stray_light=Yd)
+    np.testing.assert_array_equal(cam.stray_image, Yd)
+
+
+@pytest.mark.parametrize("shape", [(0, 5), (3, -1)])
+def test_empty_shape_raises(shape):
+    with pytest.raises(ValueError, match="ramp: shape"):
+        ramp(shape, 0.0, 1.0)
+    with pytest.raises(ValueError, match="ring: shape"):
+        ring(shape, (0.0, 0.0), 1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("shape", [(5,), (1, 2, 3), "ab", None, (1.0, 5), (True, 5)])
+def test_malformed_shape_raises(shape):
+    with pytest.raises(InvalidInputError, match="ramp: shape"):
+        ramp(shape, 0.0, 1.0)
+    with pytest.raises(InvalidInputError, match="ring: shape"):
+        ring(shape, (0.0, 0.0), 1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"low": -1.0}, "low"),
+        ({"high": -1.0}, "high"),
+        ({"low": math.nan}, "low"),
+        ({"high": math.inf}, "high"),
+        ({"low": "a"}, "low"),
+        ({"axis": 2}, "axis"),
+        ({"axis": -1}, "axis"),
+        ({"axis": 1.0}, "axis"),
+        ({"axis": True}, "axis"),
+    ],
+)
+def test_bad_ramp_arguments_raise_naming_them(kwargs, field):
+    args = {"low": 0.0, "high": 1.0, **kwargs}
+    with pytest.raises(ValueError, match=f"ramp: {field}"):
+        ramp((2, 3), **args)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"center": (1.0,)}, "center"),
+        ({"center": (1.0, math.nan)}, "center"),
+        ({"center": "ab"}, "center"),
+        ({"radius": -1.0}, "radius"),
+        ({"radius": math.inf}, "radius"),
+        ({"width": 0.0}, "width"),
+        ({"width": -2.0}, "width"),
+        ({"peak": 0.0}, "peak"),
+        ({"peak": math.nan}, "peak"),
+    ],
+)
+def test_bad_ring_arguments_raise_naming_them(kwargs, field):
+    args = {"center": (1.0, 1.0), "radius": 2.0, "width": 1.0, "peak": 5.0, **kwargs}
+    with pytest.raises((ValueError, TypeError), match=f"ring: {field}"):
+        ring((4, 4), **args)
