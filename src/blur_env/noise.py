@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["apply_noise"]
+__all__ = ["apply_noise", "pixel_variance"]
 
 
 def apply_noise(
@@ -40,3 +40,20 @@ def apply_noise(
     if bits is not None:
         Y = np.clip(np.rint(Y), 0.0, float(2**bits - 1))
     return Y
+
+
+def pixel_variance(
+    expected, *, read_noise: float = 0.0, gain: float | None = None, bits: int | None = None,
+    floor: float = 0.0,
+) -> np.ndarray:
+    """Variance (counts^2) of each pixel of a frame whose expectation is ``expected``.
+
+    ``read_noise^2 + E / gain + 1/12``: read noise, shot noise (Poisson electrons over the
+    gain) and uniform quantization with an ADC, the stages of :func:`apply_noise`, at
+    least ``floor`` (keeps weights finite for a noise-free camera).
+    """
+    E = np.asarray(expected, dtype=float)
+    var = np.full(E.shape, float(read_noise) ** 2 + (1.0 / 12.0 if bits is not None else 0.0))
+    if gain is not None:
+        var += np.maximum(E, 0.0) / gain
+    return np.maximum(var, floor)

@@ -29,7 +29,11 @@ from blur_env.timing import Timing
 
 from .lifting import Lifted, fast_trajectory, lift
 
-__all__ = ["Estimator", "Diagnostics"]
+__all__ = ["Estimator", "Diagnostics", "DEFAULT_Q_FRACTION"]
+
+#: Default process noise of the frame-rate state, as a fraction of the default (or given) P0:
+#: one percent of the prior standard deviation per frame period.
+DEFAULT_Q_FRACTION = 1e-4
 
 
 @dataclass
@@ -225,6 +229,42 @@ class Estimator:
 
     def _commit(self, us: np.ndarray) -> None:
         """The last period's inputs were completed (see :meth:`commit_inputs`)."""
+
+    # default covariances ---------------------------------------------------------------------
+    def default_P0(self) -> np.ndarray:
+        """The default a priori covariance of x(0, 0), per axis (block diagonal).
+
+        ``W = Bs_a Bs_a^T``, the state covariance one frame period of unit white input
+        produces, scaled so that the output spread over the exposure
+        ``sqrt(mean_i O_i W O_i^T)`` is a third of the room the spot has (distance from eta0
+        to the nearest sensor edge less 3 kernel sigmas, at least one sigma); plus 1e-9 of
+        its largest eigenvalue on the diagonal.
+        """
+        lf = self.lifted
+        cam = self.camera
+        n = lf.n
+        H, W = cam.shape
+        extent = np.array([W, H], dtype=float)
+        std = cam.kernel.std
+        center = cam.kernel.center
+        P0 = np.zeros((self.nx, self.nx))
+        BB = lf.Bs @ lf.Bs.T
+        for a in range(self.axes):
+            blk = slice(a * n, (a + 1) * n)
+            Wa = BB[blk, blk]
+            c = center[a]
+            room = min(c, extent[a] - 1.0 - c) - 3.0 * std[a]
+            target = max(room / 3.0, std[a])
+            Oa = lf.O[a][:, blk]
+            out_var = float(np.mean(np.einsum("in,nm,im->i", Oa, Wa, Oa)))
+            if not (np.isfinite(out_var) and out_var > 0):
+                Wa = np.eye(n)
+                out_var = float(np.mean(np.sum(Oa**2, axis=1)))
+                out_var = out_var if out_var > 0 else 1.0
+            Pa = Wa * (target**2 / out_var)
+            lam = float(np.max(np.linalg.eigvalsh(0.5 * (Pa + Pa.T))))
+            P0[blk, blk] = Pa + 1e-9 * max(lam, 1e-300) * np.eye(n)
+        return P0
 
     # model helpers ---------------------------------------------------------------------------
     def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:

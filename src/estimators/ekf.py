@@ -62,13 +62,11 @@ from filterpy.kalman import ExtendedKalmanFilter
 from blur_env.kernel import gaussian_central_moment
 from blur_env.moments import moment_orders
 
-from .base import Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Diagnostics, Estimator
 from .lifting import vec_inputs
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
-#: Default process noise as a fraction of the default (or given) P0.
-DEFAULT_Q_FRACTION = 1e-4
 #: Per-pixel noise floor in the default R, relative to one fast step's peak ``a Tf``.
 R_FLOOR = 1e-6
 
@@ -137,7 +135,7 @@ class MomentEKF(Estimator):
         self._wxT = np.ascontiguousarray(self._wx.T)
         self._wx2T = np.ascontiguousarray(self._wx2.T)
 
-        self._P0 = self._default_P0() if P0 is None else self._cov("P0", P0)
+        self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
         if Q is None:
             self.Q = DEFAULT_Q_FRACTION * self._P0
@@ -174,33 +172,6 @@ class MomentEKF(Estimator):
             for a in range(r + 1)
             for b in range(s + 1)
         )
-
-    # defaults ----------------------------------------------------------------------------
-    def _default_P0(self) -> np.ndarray:
-        lf = self.lifted
-        cam = self.camera
-        n = lf.n
-        H, W = cam.shape
-        extent = np.array([W, H], dtype=float)
-        std = cam.kernel.std
-        P0 = np.zeros((self.nx, self.nx))
-        BB = lf.Bs @ lf.Bs.T
-        for a in range(self.axes):
-            blk = slice(a * n, (a + 1) * n)
-            Wa = BB[blk, blk]
-            c = self.center[a]
-            room = min(c, extent[a] - 1.0 - c) - 3.0 * std[a]
-            target = max(room / 3.0, std[a])
-            Oa = lf.O[a][:, blk]
-            out_var = float(np.mean(np.einsum("in,nm,im->i", Oa, Wa, Oa)))
-            if not (np.isfinite(out_var) and out_var > 0):
-                Wa = np.eye(n)
-                out_var = float(np.mean(np.sum(Oa**2, axis=1)))
-                out_var = out_var if out_var > 0 else 1.0
-            Pa = Wa * (target**2 / out_var)
-            lam = float(np.max(np.linalg.eigvalsh(0.5 * (Pa + Pa.T))))
-            P0[blk, blk] = Pa + 1e-9 * max(lam, 1e-300) * np.eye(n)
-        return P0
 
     def _fixed_R(self, R) -> np.ndarray:
         M = self.dim_z

@@ -1,66 +1,153 @@
 """Image-blur-based estimator (IBE, eq. 32): fit the whole predicted streak to the frame.
 
-::
+The paper's IBE minimizes ``||Y_j - C_hat(x(j, 0))||^2`` over one frame. This one is a
+maximum a posteriori (iterated Kalman) update whose measurement is the whole image, over
+the joint state ``z = [theta, c]`` of the mirror and an unknown static background::
 
-    theta_opt = argmin_theta  sum_m || W_m^(1/2) (Y_m - C_hat_m(theta) - Phi_b c) ||^2
+    z_opt = argmin_z  1/2 (z - z_prior)^T P_prior^-1 (z - z_prior)
+                      + sum_m sum_eta rho( (Y_m - C_hat_m(theta) - b(c)) / sigma_m )
 
-over the last ``horizon`` frames (the moving-horizon IBE that the paper names as
-future work; ``horizon=1`` is the paper's single-frame IBE), ``theta = x(j-K+1, 0)``.
-Gauss-Newton with a backtracking line search (Sec. IX-A), analytic Jacobian through
-the renderer, warm start from the prior. Options:
+- ``theta = x(j-K+1, 0)``, the start of the oldest of the last ``horizon = K`` frames (the
+  moving-horizon IBE the paper names as future work; ``K = 1``: one frame, the paper's);
+- ``C_hat_m`` renders the predicted streak (eq. 10) plus the camera's known background;
+- ``b(c)`` is the unknown background (stray light of any shape, a wrong dark level): a
+  smooth spline (:mod:`estimators.background`) on by default whenever the camera model has
+  no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
+  frame to frame (constant, with a small random-walk ``background_drift``) and identified
+  across frames;
+- ``sigma_m^2`` the camera's full pixel variance at the predicted image (read, shot and
+  quantization noise, :func:`blur_env.noise.pixel_variance`): ``weighting="camera"``;
+- ``rho`` the l2 loss or Huber's (``loss="huber"``: outlier pixels such as hot pixels and
+  cosmic-ray hits);
+- the prior ``(z_prior, P_prior)`` propagates the last a posteriori estimate:
+  ``x_prior = As x_post + Bs us``, ``P_prior = F P_post F^T + Q`` (``use_prior=False``:
+  the state part is dropped, the frame alone decides, as in the paper).
 
-- ``weighting="poisson"``: weights ``1 / (read_noise^2 + C_hat / gain (+ 1/12 with an ADC))``
-  for shot noise;
-- ``loss="huber"``: a robust loss (iteratively reweighted), threshold in noise sigmas;
-- ``background_degree=d``: a smooth additive background ``Phi_b c`` (Legendre polynomials
-  up to degree d over the sensor), solved jointly, for stray light over the streak.
+Gauss-Newton with a backtracking line search (Sec. IX-A), analytic Jacobian through the
+renderer; it stops once a step is below ``stat_tol`` standard deviations of the estimate.
+``P_post`` is the inverse of the Gauss-Newton Hessian at the solution (the Laplace
+approximation of the posterior), so with ``weighting="camera"`` it is the Cramer-Rao
+covariance under the camera's real noise. Saturated and NaN pixels are left out.
 
-Saturated pixels (at the ADC's full scale) and NaN pixels are left out of the cost.
-After each update ``P`` (and ``diagnostics.extra["covariance"]``) is the inverse Fisher
-information ``(J^T W J)^-1`` at the solution, carried to x_post: the Cramer-Rao
-covariance under the weighting's noise model (exact for read noise with ``"uniform"``,
-for shot noise with ``"poisson"``).
-A cold start (no prior) scores candidate states by the streak's path moments, refines
-the best few with Gauss-Newton and keeps them as hypotheses until the next frame's
-dynamics choose one (a single frame cannot tell a path from the same path reversed).
+Cold start (no prior): the background under the frame's light is fitted first
+(:func:`~estimators.background.robust_baseline`), candidate states whose path moments
+match the remaining streak are refined, and the distinct minima are kept as hypotheses
+until a two-frame fit picks one (a single frame cannot tell a path from its reversal).
+A tracked fit is re-examined only when it is really lost: when its estimate leaves the
+sensor, or when its cost exceeds ``reacquire`` times the track's own recent cost on two
+frames in a row; then the tracked state and fresh start-up hypotheses compete on a
+two-frame fit, and a candidate replaces the track only if it fits both frames better.
 """
 
 from __future__ import annotations
 
-from math import comb
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
-from numpy.polynomial import legendre
+from scipy.linalg import block_diag
 
 from blur_env.camera import Camera
+from blur_env.noise import pixel_variance
 from blur_env.plant import Plant
 from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
-from .base import Diagnostics, Estimator
+from .background import SplineBackground, robust_baseline
+from .base import DEFAULT_Q_FRACTION, Diagnostics, Estimator
+from .startup import BinnedProfile, bright_regions, distinct, mean_matched_states, path_design, region_moments
 from .streak import position_tangents, predict_frames, window_affine
 
 __all__ = ["IBE"]
 
+#: Background knot spacing in kernel standard deviations (the largest of the two axes), and
+#: the most functions per axis on a 2-D sensor.
+BACKGROUND_SPACING_SIGMAS = 4.0
+BACKGROUND_MAX_PER_AXIS_2D = 10
+#: Cold-start prior of the background: std of its level and of its second differences, in
+#: units of one fast step's peak ``a Tf`` (weak: the start-up fit is rough under the streak).
+BACKGROUND_LEVEL_STD = 10.0
+BACKGROUND_ROUGHNESS_STD = 1.0
+#: Stiffness of the start-up's first guess of the background under the streak, in pixels'
+#: worth of data per unit second difference (:func:`~estimators.background.robust_baseline`).
+BASELINE_STIFFNESS = 100.0
+#: Default background random walk per frame, in noise standard deviations.
+BACKGROUND_DRIFT = 0.05
+#: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
+VARIANCE_FLOOR = 1e-12
+#: Start-up: candidate states refined on the first frame (the best by the binned profile),
+#: candidates kept per axis, and lit regions of a profile that seed candidates.
+STARTUP_REFINED = 3
+STARTUP_PER_AXIS = 4
+STARTUP_REGIONS = 6
+STARTUP_LEVELS = (0.05, 0.3, 0.6)
+STARTUP_MEANS = 5
+#: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
+REACQUIRE_MARGIN = 0.02
+#: Recent frames whose median cost is the track's reference.
+COST_HISTORY = 8
+
+
+@dataclass
+class _Fit:
+    """One Gauss-Newton solve over a window: its minimizer, Hessian and costs."""
+
+    theta: np.ndarray  # x at the window's first frame start
+    c: np.ndarray  # background coefficients
+    hessian: np.ndarray | None  # Gauss-Newton Hessian (data + prior) over z = [theta, c]
+    data_cost: float
+    cost: float  # data + prior
+    expected: float  # what the data cost is at the truth on average (half a unit per pixel)
+    iterations: int
+    converged: bool
+    last_path: np.ndarray  # exposed outputs of the window's newest frame
+
+    @property
+    def z(self) -> np.ndarray:
+        return np.concatenate([self.theta, self.c])
+
+
+@dataclass
+class _Entry:
+    """A frame in the window, with the prior the filter had when it arrived (arrival cost)."""
+
+    Y: np.ndarray
+    us: np.ndarray
+    zbar: np.ndarray | None
+    info: np.ndarray | None  # prior information (nz, nz); None: no prior at all
+
 
 class IBE(Estimator):
-    """Image-blur-based estimator.
+    """Image-blur-based estimator (see the module docstring).
 
     Args:
         plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
-        horizon: K >= 1 frames in the cost (default 1, the paper's single-frame IBE; the
-            start-up always fits two frames to choose between its hypotheses).
-        weighting: ``"uniform"`` (read-noise ML) or ``"poisson"`` (shot noise).
-        loss: ``"l2"`` or ``"huber"``; ``huber_delta`` in noise standard deviations.
-        background_degree: None, or the degree of the background polynomial.
-        max_iter: Gauss-Newton iterations per update; stop when the step is below ``stat_tol``
-            standard deviations of the estimate, below ``xtol`` relative, or the relative
-            cost decrease below ``ftol``.
+        horizon: K >= 1 frames in the cost (default 1; the start-up always fits two).
+        weighting: ``"camera"`` (default: each pixel's variance under the camera's noise
+            model at the predicted image; ``"poisson"`` is the same), or ``"uniform"`` (one
+            variance, the camera's at the background level).
+        loss: ``"l2"`` or ``"huber"`` (outlier pixels); ``huber_delta`` in noise sigmas.
+        background: ``"auto"`` (default: the spline background when the camera model has no
+            stray light), ``"spline"``, or None (the camera's background is exact).
+        background_spacing: knot spacing of the background in pixels (default four kernel
+            sigmas); ``background_drift``: its random walk per frame in counts (default a
+            twentieth of the noise sigma at the background level).
+        Q: (nx, nx) process noise per frame period (default ``1e-4 P0``, as MomentEKF's).
+        P0: (nx, nx) covariance of ``reset(x0=...)`` without one (default
+            :meth:`~estimators.base.Estimator.default_P0`).
+        use_prior: combine each frame with the propagated prior (default); False: the frame
+            alone (the paper's IBE; the background is still carried).
+        max_iter, xtol, ftol, stat_tol: Gauss-Newton stopping (iterations; relative step;
+            relative cost decrease; step in standard deviations of the estimate).
         hypotheses: start-up hypotheses kept for the second frame.
-        candidates: states scored in a cold start.
-        reacquire: start up again when a tracked fit loses the streak: when its estimate
-            leaves the sensor or its cost exceeds this many times the cost the noise model
-            expects (half a unit per pixel); None: never.
+        candidates: states scored by moments in a cold start.
+        reacquire: the factor over the track's recent cost that, on two frames in a row,
+            makes a re-acquisition contest (None: never; an estimate off the sensor always).
+
+    Attributes:
+        x_prior, P_prior: a priori x(j+1, 0) and its covariance; x_post, P_post: a
+            posteriori x(j, 0) and its covariance (``P`` is ``P_post``).
+        background_image: the current estimate of the unknown background (H, W), or None.
     """
 
     def __init__(
@@ -71,158 +158,340 @@ class IBE(Estimator):
         axes: int = 1,
         *,
         horizon: int = 1,
-        weighting: str = "uniform",
+        weighting: str = "camera",
         loss: str = "l2",
         huber_delta: float = 3.0,
-        background_degree: int | None = None,
+        background: str | None = "auto",
+        background_spacing: float | None = None,
+        background_drift: float | None = None,
+        Q=None,
+        P0=None,
+        use_prior: bool = True,
         max_iter: int = 30,
         xtol: float = 1e-10,
         ftol: float = 1e-9,
         stat_tol: float = 0.1,
         hypotheses: int = 4,
         candidates: int = 3000,
-        reacquire: float | None = 10.0,
+        reacquire: float | None = 5.0,
     ):
         super().__init__(plant, timing, camera, axes)
-        horizon = integer("horizon", horizon, 1)
-        if weighting not in ("uniform", "poisson"):
-            raise ValueError(f"weighting must be 'uniform' or 'poisson', got {weighting!r}")
-        if weighting == "poisson" and not self.camera.gain:
-            raise ValueError("weighting='poisson' needs a camera with gain (shot noise)")
+        self.horizon = integer("horizon", horizon, 1)
+        if weighting == "poisson":
+            weighting = "camera"
+        if weighting not in ("camera", "uniform"):
+            raise ValueError(f"weighting must be 'camera' (or 'poisson') or 'uniform', got {weighting!r}")
         if loss not in ("l2", "huber"):
             raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
-        huber_delta = number("huber_delta", huber_delta, positive=True)
-        if background_degree is not None:
-            background_degree = integer("background_degree", background_degree, 0)
-        max_iter = integer("max_iter", max_iter, 1)
-        xtol = number("xtol", xtol, nonnegative=True)
-        ftol = number("ftol", ftol, nonnegative=True)
-        stat_tol = number("stat_tol", stat_tol, nonnegative=True)
-        hypotheses = integer("hypotheses", hypotheses, 1)
-        self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True)
-        candidates = integer("candidates", candidates, 1)
-        self.horizon = horizon
+        if background not in ("auto", "spline", None):
+            raise ValueError(f"background must be 'auto', 'spline' or None, got {background!r}")
+        if not isinstance(use_prior, (bool, np.bool_)):
+            raise TypeError(f"use_prior must be True or False, got {use_prior!r}")
         self.weighting = weighting
         self.loss = loss
-        self.huber_delta = float(huber_delta)
-        self.background_degree = background_degree
-        self.max_iter = max_iter
-        self.xtol = float(xtol)
-        self.ftol = float(ftol)
-        self.stat_tol = float(stat_tol)
-        self.n_hypotheses = hypotheses
-        self.n_candidates = candidates
-        self._basis = None if background_degree is None else _background_basis(
-            self.camera.shape, background_degree
+        self.huber_delta = number("huber_delta", huber_delta, positive=True)
+        self.max_iter = integer("max_iter", max_iter, 1)
+        self.xtol = number("xtol", xtol, nonnegative=True)
+        self.ftol = number("ftol", ftol, nonnegative=True)
+        self.stat_tol = number("stat_tol", stat_tol, nonnegative=True)
+        self.n_hypotheses = integer("hypotheses", hypotheses, 1)
+        self.n_candidates = integer("candidates", candidates, 1)
+        self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True)
+        self.use_prior = bool(use_prior)
+        sigma0 = self.noise_std()
+        self._step_peak = step_peak = self.camera.kernel.peak * self.timing.tf
+        self._var_floor = VARIANCE_FLOOR * step_peak**2
+        if background == "auto":
+            background = "spline" if self.camera.stray_light is None else None
+        self.background = background
+        if background is None:
+            self._bg = None
+            if background_spacing is not None:
+                raise ValueError("background_spacing needs background='spline' or 'auto'")
+        else:
+            default = BACKGROUND_SPACING_SIGMAS * float(np.max(self.camera.kernel.std))
+            spacing = default if background_spacing is None else number(
+                "background_spacing", background_spacing, positive=True
+            )
+            # a 2-D sensor's tensor-product background: at most 10 x 10 functions (its cost)
+            per_axis = 40 if min(self.camera.shape) == 1 else BACKGROUND_MAX_PER_AXIS_2D
+            self._bg = SplineBackground(self.camera.shape, spacing, max_per_axis=per_axis)
+        self.nb = 0 if self._bg is None else self._bg.nb
+        drift = BACKGROUND_DRIFT * sigma0 if background_drift is None else number(
+            "background_drift", background_drift, nonnegative=True
         )
+        self.background_drift = float(drift)
+        self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
+        self.Q = DEFAULT_Q_FRACTION * self._P0 if Q is None else self._cov("Q", Q)
+        nz = self.nx + self.nb
+        self._Qz = block_diag(self.Q, self.background_drift**2 * np.eye(self.nb)) if self.nb else self.Q
+        self._F = block_diag(self.lifted.As, np.eye(self.nb)) if self.nb else self.lifted.As
+        self._nz = nz
+        # the background's cold-start prior information
+        self._c_info0 = None if self._bg is None else self._bg.prior_information(
+            BACKGROUND_LEVEL_STD * step_peak, BACKGROUND_ROUGHNESS_STD * step_peak
+        )
+        # the start-up's fixed candidate design and binned profile model, per axis
+        self._design = [path_design(self.lifted.O[a][:, a * self.lifted.n : (a + 1) * self.lifted.n],
+                                    self.n_candidates) for a in range(self.axes)]
+        one = self.camera.expected(np.zeros((1, self.axes)), self.timing.tf) - self.camera.baseline
+        light = float(np.sum(one))  # one step's light at rest
+        self._binned = [
+            BinnedProfile(self.camera.shape[1 - a], 2.0 * self.camera.kernel.std[a], self.camera.kernel.std[a], light)
+            for a in range(self.axes)
+        ]
         self.reset()
 
+    # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:
         super().reset(x0, P0)
-        self._frames: list[np.ndarray] = []
-        self._window_inputs: list[np.ndarray] = []
+        self.P_prior = None if self.x_prior is None else (self._P0.copy() if self.P is None else self.P)
+        self.P_post: np.ndarray | None = None
+        self.P = None
+        self._c_prior: np.ndarray | None = None  # background prior mean (None: not yet seen)
+        self._Pz_prior: np.ndarray | None = None  # joint prior covariance once c exists
+        self._Pz_post: np.ndarray | None = None
+        self._c_post: np.ndarray | None = None
+        self._window: list[_Entry] = []
         self._theta: np.ndarray | None = None  # estimate of the window's first frame start
-        self._hyps: list[np.ndarray] = []
-        self._c: np.ndarray | None = None
-        self._just_started = False  # this frame's prior came from the start-up
+        self._hyps: list[_Fit] = []  # competing fits of the window's first frame
+        self._contest: str | None = None  # "start-up" or "re-acquisition" while _hyps decide
+        self._startup_fit: _Fit | None = None  # the fit _start made of this very frame
+        self._costs: deque[float] = deque(maxlen=COST_HISTORY)
+        self._high = 0  # frames in a row with a cost far above the track's
 
-    # the solve -----------------------------------------------------------------------------
+    @property
+    def background_image(self) -> np.ndarray | None:
+        """The estimated unknown background (H, W) in counts, beyond the camera's own."""
+        c = self._c_post if self._c_post is not None else self._c_prior
+        if self._bg is None or c is None:
+            return None
+        return self._bg.image(c)
+
+    def _prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint prior (mean, information) for the next frame."""
+        nx = self.nx
+        if self._Pz_prior is None:  # background not seen yet: the state prior, c's cold prior
+            P = self.P_prior
+            info_x = _inv_spd(P) if (self.use_prior and P is not None) else np.zeros((nx, nx))
+            if not self.nb:
+                return self.x_prior.copy(), info_x
+            c0 = self._c_prior
+            return np.concatenate([self.x_prior, c0]), block_diag(info_x, self._c_info0)
+        zbar = np.concatenate([self.x_prior, self._c_prior]) if self.nb else self.x_prior.copy()
+        P = self._Pz_prior
+        if self.use_prior:
+            return zbar, _inv_spd(P)
+        info = np.zeros_like(P)
+        if self.nb:
+            info[nx:, nx:] = _inv_spd(P[nx:, nx:])
+        return zbar, info
+
     def _correct(self, Y, us):
-        self._frames.append(Y)
-        self._window_inputs.append(us)
-        horizon = max(self.horizon, 2) if self._hyps else self.horizon
-        while len(self._frames) > horizon:
-            # slide: the new first frame starts where the old one's estimate propagates to
-            self._theta = self.lifted.next_start(self._theta, self._window_inputs[0])
-            self._frames.pop(0)
-            self._window_inputs.pop(0)
-        if self._theta is None:
-            self._theta = self.x_prior.copy()
-        if len(self._frames) == 1:
-            frames, inputs = self._frames[0][None], self._window_inputs[0][None]
+        if self._startup_fit is not None:
+            # _start fitted this very frame: its best hypothesis is the estimate
+            fit, self._startup_fit = self._startup_fit, None
+            entry = _Entry(Y, us, zbar=np.concatenate([np.zeros(self.nx), self._c_prior]) if self.nb
+                           else None, info=self._cold_info())
+            self._window = [entry]
+            diag = self._diag(fit, "start-up")
+            return self._finish(fit, diag, [entry])
+        if self.nb and self._c_prior is None:
+            self._c_prior = self._baseline_fit(Y)
+        zbar, info = self._prior()
+        entry = _Entry(Y, us, zbar, info)
+        if self._hyps:
+            return self._decide(entry)
+        self._window.append(entry)
+        while len(self._window) > self.horizon:
+            self._theta = self.lifted.next_start(self._theta, self._window[0].us)
+            self._window.pop(0)
+        first = self._window[0]
+        if len(self._window) == 1:
+            theta0, c0 = zbar[: self.nx], zbar[self.nx :]
         else:
-            frames, inputs = np.stack(self._frames), np.stack(self._window_inputs)
-        starts = self._hyps if self._hyps else [self._theta]
-        results = [self._solve(frames, inputs, t0, self._c) for t0 in starts]
-        results.sort(key=lambda res: res[2].cost)
-        theta, c, diag = results[0]
-        # start-up: one frame cannot tell a path from its reversal; the next frame decides
-        self._hyps = [res[0] for res in results] if self._hyps and len(frames) == 1 else []
-        self._theta, self._c = theta, c
-        diag.extra["horizon"] = len(self._frames)
-        diag.extra["hypotheses"] = len(starts)
-        x, Phi = theta, np.eye(self.nx)
-        for m in range(len(self._frames) - 1):
-            x = self.lifted.next_start(x, inputs[m])
-            Phi = self.lifted.As @ Phi
-        lost = not self._path_on_sensor(diag.extra.pop("last_path"))
-        just_started, self._just_started = self._just_started, False
-        high = diag.cost > (self.reacquire or np.inf) * diag.extra["expected_cost"]
-        if self.reacquire and not just_started and (lost or high):
-            why = "off the sensor" if lost else f"cost {diag.cost:.3g} far above the noise's"
-            fresh = self._reacquire(Y, us, x)
-            if fresh is not None:
-                x, diag, Phi = fresh[0], fresh[1], np.eye(self.nx)
-                diag.reason = f"re-acquired: the tracked fit was {why}"
-            else:
-                diag.converged = False
-                diag.reason = f"fit lost ({why}); a new start-up fitted no better"
+            theta0, c0 = self._theta, self._c_post
+        fit = self._solve(self._window, theta0, c0, first.zbar, first.info)
+        diag = self._diag(fit, "")
+        lost = not self._path_on_sensor(fit.last_path)
+        q = fit.data_cost / fit.expected
+        # the track's reference cost: what the noise explains, until a contest the track won
+        # set it to the track's own (light the model lacks then raises it for good)
+        ref = max(float(np.median(self._costs)), 1.0) if self._costs else 1.0
+        high = self.reacquire is not None and q > self.reacquire * ref
+        self._high = self._high + 1 if high else 0
+        if self._costs and not high:
+            self._costs.append(q)
+        if self.reacquire is not None and (lost or self._high >= 2):
+            why = "off the sensor" if lost else f"cost {q:.3g} x the noise's, {q / ref:.3g} x the track's"
+            fit = self._open_contest(entry, fit, why, diag, lost)
         elif lost:
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
-        diag.extra.setdefault("on_sensor", (x, not lost))
-        self.P = self._covariance(diag.extra.pop("fisher"), Phi)
-        if self.P is not None:
-            diag.extra["covariance"] = self.P.copy()
+        return self._finish(fit, diag, self._window)
+
+    def _cold_info(self) -> np.ndarray:
+        """Prior information with nothing known of the state: the background's cold prior."""
+        if not self.nb:
+            return np.zeros((self.nx, self.nx))
+        return block_diag(np.zeros((self.nx, self.nx)), self._c_info0)
+
+    def _open_contest(self, entry: _Entry, tracked: _Fit, why: str, diag: Diagnostics, lost: bool) -> _Fit:
+        """The track may be lost: it and fresh start-up fits compete on this and the next frame.
+
+        A track whose spot is off the sensor has no light to fit: the best fresh fit replaces
+        it at once (the others still compete on the next frame). Returns the fit to report.
+        """
+        x_now = self._window_end(tracked)
+        # the tracked fit's background may have soaked up the streak: a fresh guess of it
+        fresh = self._startup_fits(entry.Y, entry.us, self._baseline_fit(entry.Y) if self.nb else None)
+        fresh = [f for f in fresh if self._path_on_sensor(f.last_path)]
+        hyps = [] if lost else [_Fit(**{**tracked.__dict__, "theta": x_now})]
+        sep = self._separation()
+        for f in fresh:
+            y = self.lifted.exposure_outputs(f.theta, entry.us)
+            if all(self._path_distance(y, h.theta, entry.us) > sep for h in hyps):
+                hyps.append(f)
+        self._high = 0
+        self._costs.clear()
+        self._window = [_Entry(entry.Y, entry.us, None, self._c_only(entry))]
+        report = tracked
+        if lost:
+            if not hyps:
+                diag.converged = False
+                diag.reason = f"fit lost ({why}); no start-up fit on the sensor"
+                return tracked
+            report = hyps[0]
+            diag.iterations, diag.cost, diag.converged = report.iterations, report.data_cost, report.converged
+            diag.reason = f"re-acquired: the tracked fit was {why}"
+            diag.extra["reacquired"] = True
+            self._theta = report.theta
+        if len(hyps) <= 1 and not lost:
+            diag.reason = f"track questioned ({why}); no other start-up fit"
+            return report
+        self._hyps = hyps[: self.n_hypotheses + 1] if len(hyps) > 1 else []
+        self._contest = ("start-up" if lost else "re-acquisition") if self._hyps else None
+        if not lost:
+            diag.reason = f"track questioned ({why}); {len(self._hyps) - 1} start-up fits compete on the next frame"
+        diag.extra["contest"] = True
+        return report
+
+    def _c_only(self, entry: _Entry) -> np.ndarray | None:
+        """The entry's prior information with the state part marginalized out."""
+        if entry.info is None or not self.nb:
+            return self._cold_info()
+        nx = self.nx
+        info = entry.info
+        Ixx, Ixc, Icc = info[:nx, :nx], info[:nx, nx:], info[nx:, nx:]
+        out = np.zeros_like(info)
+        try:
+            out[nx:, nx:] = Icc - Ixc.T @ np.linalg.solve(Ixx, Ixc) if np.any(Ixx) else Icc
+        except np.linalg.LinAlgError:
+            out[nx:, nx:] = Icc
+        return out
+
+    def _decide(self, entry: _Entry):
+        """The second frame of a contest: every hypothesis refitted on both frames."""
+        first = self._window[0]
+        c_mean = entry.zbar[self.nx :] if self.nb else np.zeros(0)
+        zbar = np.concatenate([np.zeros(self.nx), c_mean]) if first.zbar is None else first.zbar
+        if first.zbar is None:
+            first.zbar = zbar
+        window = [first, entry]
+        fits = [self._solve(window, h.theta, h.c, zbar, first.info) for h in self._hyps]
+        # a fit that leaves the sensor on either frame explains no light there
+        off = [not (self._path_on_sensor(M_first) and self._path_on_sensor(f.last_path))
+               for f in fits for M_first in [self.lifted.exposure_outputs(f.theta, first.us)]]
+        costs = np.array([np.inf if o and not all(off) else f.cost for f, o in zip(fits, off)])
+        if self._contest == "re-acquisition":
+            costs[0] -= REACQUIRE_MARGIN * abs(costs[0])  # the track keeps a tie
+        best = int(np.argmin(costs))
+        fit = fits[best]
+        kind, self._contest = self._contest, None
+        diag = self._diag(fit, "")
+        diag.extra["hypotheses"] = len(self._hyps)
+        if kind == "re-acquisition":
+            diag.extra["reacquired"] = best != 0
+            diag.reason = "re-acquired: a start-up fit beat the track on two frames" if best else (
+                "the track held against the start-up fits on two frames"
+            )
+            self._costs.clear()
+            if best == 0:
+                self._costs.append(fit.data_cost / fit.expected)
+        # the arrival prior of the second frame: the winner's first-frame fit, propagated
+        win = self._hyps[best]
+        self._hyps = []
+        if win.hessian is not None:
+            P1 = self._F @ _inv_spd(win.hessian) @ self._F.T + self._Qz
+            entry.zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
+            entry.info = _inv_spd(P1) if self.use_prior else self._c_only(_Entry(None, None, None, _inv_spd(P1)))
+        self._window = window
+        out = self._finish(fit, diag, window)
+        while len(self._window) > self.horizon:
+            self._theta = self.lifted.next_start(self._theta, self._window[0].us)
+            self._window.pop(0)
+        return out
+
+    def _window_end(self, fit: _Fit) -> np.ndarray:
+        x = fit.theta
+        for e in self._window[:-1]:
+            x = self.lifted.next_start(x, e.us)
+        return x
+
+    def _finish(self, fit: _Fit, diag: Diagnostics, window: list[_Entry]):
+        """Store the fit: the window start, background and a posteriori covariance."""
+        self._theta = fit.theta
+        K = len(window)
+        x = fit.theta
+        Phi = np.eye(self.nx)
+        for e in window[:-1]:
+            x = self.lifted.next_start(x, e.us)
+            Phi = self.lifted.As @ Phi
+        Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
+        if Pz is not None and np.all(np.isfinite(Pz)):
+            if K > 1:
+                Fw = block_diag(Phi, np.eye(self.nb)) if self.nb else Phi
+                Pz = Fw @ Pz @ Fw.T
+            self._Pz_post = 0.5 * (Pz + Pz.T)
+        else:
+            self._Pz_post = None
+        self._c_post = fit.c.copy() if self.nb else None
+        self.P_post = None if self._Pz_post is None else self._Pz_post[: self.nx, : self.nx].copy()
+        self.P = self.P_post
+        diag.extra["horizon"] = K
+        diag.extra.setdefault("hypotheses", 1)
+        diag.extra["on_sensor"] = (x, self._path_on_sensor(fit.last_path))
+        if self.P_post is not None:
+            diag.extra["covariance"] = self.P_post.copy()
         return x, diag
 
-    def _reacquire(self, Y, us, x_tracked):
-        """The tracked fit has lost the streak: start up again on this frame.
-
-        The start-up's best state competes with the tracked one, each refined on this frame
-        alone; a new start wins only if it fits better. Then the window restarts here, with
-        the start-up's hypotheses for the next frame to choose from (as after a cold start).
-        Returns ``(x, diagnostics)`` or None.
-        """
-        hyps_before = self._hyps
-        x_new = self._start(Y, us)
-        hyps_new, self._hyps = self._hyps, hyps_before
-        self._just_started = False
-        frame, inputs = Y[None], us[None]
-        theta, c, fresh = self._solve(frame, inputs, x_new, None)
-        _, _, tracked = self._solve(frame, inputs, x_tracked, None)
-        if not fresh.cost < tracked.cost:
-            return None
-        self._frames, self._window_inputs = [Y], [us]
-        self._theta, self._c, self._hyps = theta, c, hyps_new
-        fresh.extra["on_sensor"] = (theta, self._path_on_sensor(fresh.extra.pop("last_path")))
-        fresh.extra.update(horizon=1, hypotheses=len(hyps_new), reacquired=True)
-        return theta, fresh
-
-    def _covariance(self, fisher, Phi) -> np.ndarray | None:
-        """Covariance of x_post: the inverse Fisher information of the window's start
-        (background coefficients marginalized, a Schur complement), carried to its end."""
-        if fisher is None:
-            return None
-        nx = self.nx
-        Hxx, Hxc, Hcc = fisher[:nx, :nx], fisher[:nx, nx:], fisher[nx:, nx:]
-        try:
-            info = Hxx - Hxc @ np.linalg.solve(Hcc, Hxc.T) if Hcc.size else Hxx
-            P = np.linalg.inv(info)
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(P)):
-            return None
-        P = Phi @ P @ Phi.T
-        return 0.5 * (P + P.T)
+    def _diag(self, fit: _Fit, reason: str) -> Diagnostics:
+        d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason)
+        d.extra["expected_cost"] = fit.expected
+        d.extra["prior_cost"] = fit.cost - fit.data_cost
+        return d
 
     def _skip(self, us) -> None:
-        # a frame without a spot breaks the window: it restarts at the propagated prior
-        self._frames, self._window_inputs, self._theta, self._hyps = [], [], None, []
+        # a frame without a spot: no information, the prior carries on; the window breaks
+        self._window, self._hyps, self._contest, self._startup_fit = [], [], None, None
+        self._Pz_post = self._Pz_prior
+        self._c_post = self._c_prior
+        self.P_post = self.P_prior
+
+    def _after(self, us) -> None:
+        """Propagate the a posteriori covariance (and background) to the next frame's prior."""
+        if self._Pz_post is not None and self._c_post is not None or (self._Pz_post is not None and not self.nb):
+            P = self._F @ self._Pz_post @ self._F.T + self._Qz
+            self._Pz_prior = 0.5 * (P + P.T)
+            self._c_prior = None if not self.nb else self._c_post.copy()
+            self.P_prior = self._Pz_prior[: self.nx, : self.nx].copy()
+        elif self.P_prior is not None:
+            A = self.lifted.As
+            self.P_prior = A @ self.P_prior @ A.T + self.Q
 
     def _commit(self, us) -> None:
-        if self._window_inputs:
-            self._window_inputs[-1] = us
+        if self._window:
+            self._window[-1].us = us
 
     def _valid(self, frames: np.ndarray) -> np.ndarray:
         """Pixels in the cost: finite and below the ADC's full scale (NaN compares False)."""
@@ -230,62 +499,61 @@ class IBE(Estimator):
             return frames < self.camera.saturation
         return np.isfinite(frames)
 
-    def _solve(self, frames, inputs, theta0, c0):
-        """Gauss-Newton with backtracking over the window; returns (theta, c, Diagnostics).
+    def _variance(self, expected) -> np.ndarray:
+        cam = self.camera
+        return pixel_variance(expected, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits,
+                              floor=self._var_floor)
 
-        Normal equations ``(J^T W J) d = J^T W r`` with Jacobi scaling. Stops when the step
-        is below ``stat_tol`` standard deviations of the estimate (its Mahalanobis length in
-        the Fisher metric ``J^T W J``: further steps would move it by less than the noise
-        can tell), when it is below ``xtol`` relative, when the cost stops falling by
-        ``ftol`` relative, or when no step along the Gauss-Newton direction lowers it.
+    # the solve -----------------------------------------------------------------------------
+    def _solve(self, window: list[_Entry], theta0, c0, zbar, info) -> _Fit:
+        """Gauss-Newton with backtracking on the MAP cost over the window (module docstring).
+
+        Normal equations ``(J^T W J + Lambda) d = J^T W r - Lambda (z - zbar)`` with Jacobi
+        scaling; stops when the step is below ``stat_tol`` standard deviations of the
+        estimate (its length in the metric of that Hessian), below ``xtol`` relative, when
+        the cost stops falling by ``ftol`` relative or by less than the noise can tell, or
+        when no step along the Gauss-Newton direction lowers it.
         """
+        frames = np.stack([e.Y for e in window])
+        inputs = np.stack([e.us for e in window])
         valid = self._valid(frames)
         all_valid = bool(valid.all())
         Y = frames if all_valid else np.where(valid, frames, 0.0)
-        nb = 0 if self._basis is None else self._basis.shape[0]
-        nx = self.nx
-        theta = np.asarray(theta0, dtype=float).copy()
-        c = np.zeros(nb) if (c0 is None or nb == 0) else c0.copy()
-        inv_var = 1.0 / self.noise_std() ** 2
-        # uniform read-noise weights need no per-pixel array at all
-        scalar_w = self.weighting == "uniform" and self.loss == "l2" and all_valid
+        nx, nb = self.nx, self.nb
+        bg = self._bg
         K = len(Y)
-        basis = None if not nb else np.tile(self._basis.reshape(nb, -1), (1, K))
+        theta = np.asarray(theta0, dtype=float).copy()
+        c = np.zeros(nb) if nb == 0 else np.asarray(c0, dtype=float).copy()
+        scalar_w = self.weighting == "uniform" and self.loss == "l2" and all_valid
+        w_uniform = 1.0 / max(self.noise_std() ** 2, self._var_floor)
         M, c_out = window_affine(self.lifted, inputs)  # outputs y = M theta + c_out, fixed here
         T = position_tangents(M)
         tf = self.timing.tf
+        has_prior = info is not None and np.any(info)
 
         def evaluate(th, cc, jac):
             out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac, T=T)
             pred, J = out if jac else (out, None)
             if nb:
-                pred = pred + np.tensordot(cc, self._basis, axes=1)[None]
+                pred = pred + bg.image(cc)[None]
             r = Y - pred
             if not all_valid:
                 r[~valid] = 0.0
             return r, pred, J
 
         def base_weights(pred):
-            """Inverse noise variance per pixel (the noise model), zero off the valid pixels."""
             if scalar_w:
-                return inv_var
-            if self.weighting == "poisson":
-                var = self.camera.read_noise**2 + np.maximum(pred, 0.0) / self.camera.gain
-                if self.camera.bits is not None:
-                    var = var + 1.0 / 12.0  # quantization
-                w = 1.0 / var
-            else:
-                w = np.full(pred.shape, inv_var)
-            return np.where(valid, w, 0.0)
+                return w_uniform
+            w = np.full(pred.shape, w_uniform) if self.weighting == "uniform" else 1.0 / self._variance(pred)
+            return w if all_valid else np.where(valid, w, 0.0)
 
         def irls(r, wb):
-            """Huber's reweighting of the base weights (the l2 loss keeps them)."""
             if self.loss != "huber":
                 return wb
             z = np.abs(r) * np.sqrt(wb)
             return wb * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
 
-        def cost_of(r, wb):
+        def data_cost(r, wb):
             if self.loss == "huber":
                 z = np.abs(r) * np.sqrt(wb)
                 d = self.huber_delta
@@ -295,17 +563,37 @@ class IBE(Estimator):
                 return 0.5 * wb * float(rf @ rf)
             return float(0.5 * np.sum(wb * r * r))
 
-        def gauss_newton_step(r, w, J):
+        def prior_cost(th, cc):
+            if not has_prior:
+                return 0.0
+            d = np.concatenate([th, cc]) - zbar
+            return 0.5 * float(d @ info @ d)
+
+        def normal_equations(r, w, J, th, cc, joint=True):
             Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
-            if nb:
-                Jm = np.vstack([Jm, basis])
             rf = r.reshape(-1)
             if scalar_w:
-                H, g = (Jm @ Jm.T) * w, (Jm @ rf) * w
+                Hxx, gx = (Jm @ Jm.T) * w, (Jm @ rf) * w
             else:
                 Jw = Jm * w.reshape(-1)
-                H, g = Jw @ Jm.T, Jw @ rf
-            # Jacobi scaling: states differ by orders of magnitude in their image effect
+                Hxx, gx = Jw @ Jm.T, Jw @ rf
+            if not nb or not joint:
+                H, g = Hxx, gx
+            else:
+                if scalar_w:
+                    Hxc = w * bg.project(J.sum(axis=0))
+                    Hcc = (w * K) * bg._gram_unit
+                    gc = w * bg.project(r.sum(axis=0))
+                else:
+                    Hxc = bg.project((J * w[:, None]).sum(axis=0))
+                    Hcc = bg.gram(w.sum(axis=0))
+                    gc = bg.project((w * r).sum(axis=0))
+                H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
+                g = np.concatenate([gx, gc])
+            if has_prior:
+                k = len(g)
+                H = H + info[:k, :k]
+                g = g - (info @ (np.concatenate([th, cc]) - zbar))[:k]
             D = np.sqrt(np.diag(H))
             D[D == 0] = 1.0
             Hs = H / np.outer(D, D)
@@ -313,42 +601,46 @@ class IBE(Estimator):
                 step = np.linalg.solve(Hs, g / D) / D
             except np.linalg.LinAlgError:
                 step = np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
-            fisher[0] = H
-            return step, float(step @ H @ step)
+            return step, float(step @ H @ step), H
 
-        fisher = [None]  # J^T W J at the last linearization: the estimate's information
         r, pred, J = evaluate(theta, c, True)
         wb = base_weights(pred)
         w = irls(r, wb)
-        cost = cost_of(r, wb)
+        dcost = data_cost(r, wb)
+        cost = dcost + prior_cost(theta, c)
+        hessian = None
         converged = False
         it = 0
         prev_step = None
-        for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
-            step, mahalanobis2 = gauss_newton_step(r, w, J)
-            if mahalanobis2 <= self.stat_tol**2:
+        joint = False  # far from the minimum the background would soak up the misfit:
+        for it in range(1, self.max_iter + 1):  # noqa: B007  the state moves alone until near
+            if not joint:
+                step, m2, hessian = normal_equations(r, w, J, theta, c, joint=False)
+                joint = m2 <= _NEAR**2 or not nb
+                if not joint:
+                    step = np.concatenate([step, np.zeros(nb)])
+            if joint:
+                step, m2, hessian = normal_equations(r, w, J, theta, c)
+            if m2 <= self.stat_tol**2:
                 theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
                 converged = True
                 break
-            # a step that turns back on the last one (a curved valley): start the search at half
             alpha = 1.0
-            if prev_step is not None and fisher[0] is not None:
-                H = fisher[0]
-                back = float(step @ H @ prev_step)
-                if back < -0.5 * np.sqrt(mahalanobis2 * float(prev_step @ H @ prev_step)):
+            # a step that turns back on the last one (a curved valley): start the search at half
+            if prev_step is not None:
+                k = len(hessian)
+                back = float(step[:k] @ hessian @ prev_step[:k])
+                if back < -0.5 * np.sqrt(m2 * float(prev_step[:k] @ hessian @ prev_step[:k])):
                     alpha = 0.5
             prev_step = step
             accepted = False
             for _ in range(12):
-                th_new = theta + alpha * step[:nx]
-                c_new = c + alpha * step[nx:]
-                # far from the minimum the Jacobian comes with the trial (a full step is accepted
-                # almost always and another one follows); near it, the next step is checked
-                # with the old Jacobian first and is usually below the noise
-                with_jac = alpha >= 0.5 and mahalanobis2 > _NEAR**2
+                th_new, c_new = theta + alpha * step[:nx], c + alpha * step[nx:]
+                with_jac = alpha >= 0.5 and m2 > _NEAR**2
                 r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
-                wb_new = base_weights(pred_new) if self.weighting == "poisson" else wb
-                cost_new = cost_of(r_new, wb_new)
+                wb_new = base_weights(pred_new) if self.weighting == "camera" else wb
+                dcost_new = data_cost(r_new, wb_new)
+                cost_new = dcost_new + prior_cost(th_new, c_new)
                 if cost_new <= cost:
                     accepted = True
                     break
@@ -358,15 +650,15 @@ class IBE(Estimator):
                 break
             small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
             # the cost falls by less than ftol relative, or by less than the noise can tell
-            # (half of stat_tol^2 in chi-square units: a likelihood change below 0.1 sigma's)
             flat = cost - cost_new <= max(self.ftol * cost, 0.5 * self.stat_tol**2)
-            theta, c, cost = th_new, c_new, cost_new
+            theta, c, cost, dcost = th_new, c_new, cost_new, dcost_new
             if small or flat or cost == 0.0:
                 converged = True
                 break
             if J_new is None:
                 # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
-                step_q, m2q = gauss_newton_step(r_new, irls(r_new, wb_new), J)
+                step_q, m2q, _ = normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint)
+                step_q = np.concatenate([step_q, np.zeros(len(step) - len(step_q))])
                 if m2q <= self.stat_tol**2:
                     theta, c = theta + step_q[:nx], c + step_q[nx:]
                     converged = True
@@ -374,29 +666,61 @@ class IBE(Estimator):
                 r_new, pred_new, J_new = evaluate(theta, c, True)
             r, pred, J, wb = r_new, pred_new, J_new, wb_new
             w = irls(r, wb)
-        diag = Diagnostics(iterations=it, cost=cost, converged=converged)
-        diag.extra["fisher"] = fisher[0]
-        diag.extra["last_path"] = M[-1] @ theta + c_out[-1]  # exposed outputs of the newest frame
-        # what the cost is at the truth, on average, if the noise model holds (one half per pixel
-        # for the l2 loss; a bound for Huber's)
-        diag.extra["expected_cost"] = 0.5 * (float(valid.sum()) if not all_valid else valid.size)
-        if nb:
-            diag.extra["background"] = c.copy()
-        return theta, c, diag
+        if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
+            hessian = normal_equations(r, w, J, theta, c)[2]
+        n_valid = float(valid.size if all_valid else valid.sum())
+        return _Fit(
+            theta=theta, c=c, hessian=hessian, data_cost=dcost, cost=cost, expected=0.5 * max(n_valid, 1.0),
+            iterations=it, converged=converged, last_path=M[-1] @ theta + c_out[-1],
+        )
 
     # cold start ----------------------------------------------------------------------------
-    def _start(self, Y, us):
-        """Candidates from path moments, refined on the frame; hypotheses kept for frame 1."""
+    def _baseline_fit(self, Y) -> np.ndarray:
+        """The unknown background under a frame's light (the start-up's first guess of c)."""
         S = self.signal(Y)
+        valid = self._valid(Y)
+        var = self._variance(np.where(np.isfinite(Y), Y, 0.0))
+        return robust_baseline(self._bg, S, var, valid, stiffness=BASELINE_STIFFNESS, min_std=1e-2 * self._step_peak)
+
+    def _start(self, Y, us):
+        """Cold start: the background, candidates from path moments, refined hypotheses."""
+        c0 = None
+        if self.nb:
+            self._c_prior = c0 = self._baseline_fit(Y)
+        fits = self._startup_fits(Y, us, c0)
+        sep = self._separation()
+        keep: list[_Fit] = []
+        for f in fits:
+            if all(self._path_distance(self.lifted.exposure_outputs(f.theta, us), k.theta, us) > sep for k in keep):
+                keep.append(f)
+            if len(keep) >= self.n_hypotheses:
+                break
+        self._hyps = keep if len(keep) > 1 else []
+        self._contest = "start-up" if self._hyps else None
+        self._startup_fit = keep[0]
+        return keep[0].theta.copy()
+
+    def _separation(self) -> float:
+        # distinct minima: exposure paths apart by more than a twentieth of the spot size (runs
+        # from different candidates stop a noise-level distance from the same minimum)
+        return 0.05 * float(np.min(self.camera.kernel.std))
+
+    def _path_distance(self, y, theta, us) -> float:
+        return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
+
+    def _startup_fits(self, Y, us, c0) -> list[_Fit]:
+        """Single-frame fits from moment-matched candidates, best first (on the sensor only)."""
+        S = self.signal(Y)
+        if self.nb:
+            S = S - self._bg.image(c0)
         per_axis = []
         H, W = S.shape
         for a in range(self.axes):
             # the marginal profile along the axis is the 1-D streak of that axis's path
             profile, summed = (S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W)
             per_axis.append(self._axis_candidates(a, profile, summed, us))
-        # joint candidates: every combination of the axes' few best
         if self.axes == 1:
-            joint = [c for c in per_axis[0]]
+            joint = list(per_axis[0])
         else:
             n = self.lifted.n
             joint = []
@@ -405,117 +729,93 @@ class IBE(Estimator):
                     x = ca.copy()
                     x[n:] = cb[n:]
                     joint.append(x)
-        frames = Y[None]
-        inputs = us[None]
-        refined = []
-        for x in joint:
-            theta, _, diag = self._solve(frames, inputs, x, None)
-            if self._stays_on_sensor(theta, us):
-                refined.append((diag.cost, theta))
-        if not refined:
-            refined = [(np.inf, joint[0])]
-        refined.sort(key=lambda t: t[0])
-        # distinct minima: exposure paths apart by more than a twentieth of the spot size (runs
-        # from different candidates stop a noise-level distance from the same minimum)
-        sep = 0.05 * float(np.min(self.camera.kernel.std))
-        keep: list[np.ndarray] = []
-        paths: list[np.ndarray] = []
-        for _, th in refined:
-            y = self.lifted.exposure_outputs(th, us)
-            if all(np.sqrt(np.mean((y - q) ** 2)) > sep for q in paths):
-                keep.append(th)
-                paths.append(y)
-            if len(keep) >= self.n_hypotheses:
+        window = [_Entry(Y, us, None, None)]
+        cc = np.zeros(0) if not self.nb else c0
+        zbar = None if not self.nb else np.concatenate([np.zeros(self.nx), c0])
+        info = self._cold_info() if self.nb else None
+        # screen by one render each, refine the best few (more if those leave the sensor)
+        if len(joint) > STARTUP_REFINED:
+            joint = self._screen(joint, Y, us, cc)
+        fits, first = [], None
+        for k, x in enumerate(joint):
+            f = self._solve(window, x, cc, zbar, info)
+            first = first or f
+            if self._path_on_sensor(f.last_path):
+                fits.append(f)
+            if len(fits) >= STARTUP_REFINED or k + 1 >= 2 * STARTUP_REFINED:
                 break
-        self._hyps = keep if len(keep) > 1 else []
-        self._just_started = True
-        return keep[0]
+        fits = fits or [first]
+        fits.sort(key=lambda f: f.cost)
+        return fits
+
+    def _screen(self, joint, Y, us, cc) -> list[np.ndarray]:
+        """Candidates ordered by their frame residual (one render for all of them)."""
+        X = np.stack(joint)
+        y = self.lifted.exposure_outputs(X, us)  # (C, Ne, axes)
+        pred = self.camera.expected(y, self.timing.tf)
+        if self.nb:
+            pred = pred + self._bg.image(cc)
+        valid = self._valid(Y)
+        r = np.where(valid, Y - pred, 0.0)
+        w = 1.0 / self._variance(pred)
+        score = 0.5 * np.sum(w * r * r, axis=(-2, -1))
+        return [joint[i] for i in np.argsort(score)]
 
     def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us) -> list[np.ndarray]:
-        """States of axis ``a`` whose exposure path matches the profile's moments (best first).
+        """States of axis ``a`` whose exposure path could have made the profile, best first.
 
-        ``profile`` is the frame summed over ``summed`` pixels across the axis.
+        ``profile`` is the frame (background removed) summed over ``summed`` pixels across
+        the axis; candidates from each lit region and their union (:mod:`estimators.startup`).
         """
         L = self.lifted
         n = L.n
         sl = slice(a * n, (a + 1) * n)
         O = L.O[a][:, sl]  # (Ne, n)
         c = L.input_outputs(us)[:, a]  # the inputs' part of the path
-        eta0 = self.camera.kernel.center[a]
-        coords = np.arange(profile.size, dtype=float) - eta0
-        # keep the pixels near the light: noise far out swamps the higher moments
+        eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
-        thresh = 5.0 * self.noise_std() * np.sqrt(summed)  # five noise sigmas of a profile pixel
-        bright = profile > max(thresh, 0.05 * profile.max())
-        if not bright.any():
-            bright = profile >= profile.max()
-        idx = np.flatnonzero(bright)
-        lo, hi = idx.min() - 4 * sigma_k, idx.max() + 4 * sigma_k
-        wprof = np.where((coords + eta0 >= lo) & (coords + eta0 <= hi), np.maximum(profile, 0), 0.0)
-        total = wprof.sum()
-        mC = np.array([np.sum(wprof * coords**p) / total for p in range(5)])
         var_k = sigma_k**2 + (1.0 / 12.0 if self.camera.mode == "integrated" else 0.0)
-        kc = [1.0, 0.0, var_k, 0.0, 3.0 * var_k**2]  # central moments of the 1-D kernel
-        # invert eq. 14 (1-D): m^d_p = m^C_p - sum_{r<p} C(p, r) k_{p-r} m^d_r
-        md = np.zeros(5)
-        md[0] = 1.0
-        for p in range(1, 5):
-            md[p] = mC[p] - sum(comb(p, r) * kc[p - r] * md[r] for r in range(p))
-        mean = md[1]
-        var = max(md[2] - mean**2, 0.0)
-        # candidates: x with the right mean path (one linear constraint), spread by a path metric
-        gram = O.T @ O / len(O)
-        Rm = np.linalg.cholesky(gram + 1e-12 * np.trace(gram) * np.eye(n))
-        rng = np.random.default_rng(12345)  # a fixed design of candidates, not a random draw
-        z = rng.normal(size=(self.n_candidates, n))
-        z /= np.linalg.norm(z, axis=1, keepdims=True)
-        radius = np.sqrt(var + mean**2) * np.sqrt(rng.uniform(0.0, 4.0, size=(self.n_candidates, 1)))
-        X = np.linalg.solve(Rm, (z * radius).T).T
-        cs = O.mean(axis=0)
-        X += np.outer((mean - c.mean() - X @ cs) / (cs @ cs), cs)
+        floor = 5.0 * self.noise_std() * np.sqrt(summed)
+        regions: list[tuple[int, int]] = []
+        # lit regions at rising thresholds: light the background guess missed merges with the
+        # streak at a low one; the streak's bright turning points stand alone at a high one
+        for level in STARTUP_LEVELS:
+            for r in bright_regions(profile, max(floor, level * float(profile.max())), gap=4.0 * sigma_k):
+                if r not in regions and len(regions) < STARTUP_REGIONS:
+                    regions.append(r)
+        # each region seeds states with its light's mean path and, in case other light biases
+        # that mean, with means spread across the region
+        seeds = []
+        for lo, hi in regions:
+            mean, var = region_moments(profile, lo - 4 * sigma_k, hi + 4 * sigma_k, eta0, var_k)
+            spread = np.sqrt(var + mean**2) + sigma_k
+            seeds.append((mean, spread))
+            for m in np.linspace(lo, hi, STARTUP_MEANS) - eta0:
+                seeds.append((float(m), spread))
+        design = self._design[a]
+        per = max(len(design) // len(seeds), 1)
+        X = np.concatenate([
+            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per]) for k, (m, sp) in enumerate(seeds)
+        ])
         paths = X @ O.T + c  # (M, Ne)
-        mu = paths.mean(axis=1, keepdims=True)
-        d = paths - mu
-        s2 = (d**2).mean(axis=1)
-        obs_c = [var, md[3] - 3 * mean * md[2] + 2 * mean**3,
-                 md[4] - 4 * mean * md[3] + 6 * mean**2 * md[2] - 3 * mean**4]
-        scale = max(var, sigma_k**2)
-        score = ((s2 - obs_c[0]) / scale) ** 2
-        score += (((d**3).mean(axis=1) - obs_c[1]) / scale**1.5) ** 2
-        score += (((d**4).mean(axis=1) - obs_c[2]) / scale**2) ** 2
-        # the best few whose paths differ by more than a twentieth of the streak's spread
-        picked: list[int] = []
-        min_sep = 0.05 * np.sqrt(scale)
-        for i in np.argsort(score):
-            if all(np.sqrt(np.mean((paths[i] - paths[k]) ** 2)) > min_sep for k in picked):
-                picked.append(i)
-                if len(picked) >= 6:
-                    break
-        picked = [X[i] for i in picked]
+        binned = self._binned[a]
+        score = binned.scores(paths + eta0, binned.bin(profile))
+        picked = distinct(paths, np.argsort(score), 0.25 * sigma_k, STARTUP_PER_AXIS)
         out = []
-        for p in picked:
+        for i in picked:
             x = np.zeros(self.nx)
-            x[sl] = p
+            x[sl] = X[i]
             out.append(x)
         return out
 
 
-def _background_basis(shape: tuple[int, int], degree: int) -> np.ndarray:
-    """Legendre polynomials over the sensor up to total ``degree``: (nb, H, W)."""
-    H, W = shape
-    u = np.linspace(-1.0, 1.0, W)
-    v = np.linspace(-1.0, 1.0, H) if H > 1 else np.zeros(1)
-    basis = []
-    for dx in range(degree + 1):
-        for dy in range(degree + 1 - dx):
-            if H == 1 and dy > 0:
-                continue
-            px = legendre.legval(u, [0] * dx + [1])
-            py = legendre.legval(v, [0] * dy + [1])
-            basis.append(np.outer(py, px))
-    return np.stack(basis)
+def _inv_spd(M: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive (semi-)definite matrix, symmetric (pinv if singular)."""
+    try:
+        inv = np.linalg.inv(M)
+    except np.linalg.LinAlgError:
+        inv = np.linalg.pinv(M)
+    return 0.5 * (inv + inv.T)
 
 
 _NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
-
-

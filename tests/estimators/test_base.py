@@ -51,7 +51,7 @@ def test_ibe_with_known_stray_light_fits_the_streak():
 
 def test_huber_cost_is_the_huber_loss_of_the_residual():
     cam = Camera(read_noise=5.0, gain=None, bits=None, background=100.0)
-    est = IBE(camera=cam, loss="huber", huber_delta=3.0)
+    est = IBE(camera=cam, loss="huber", huber_delta=3.0, background=None)
     rng = np.random.default_rng(3)
     img = frame(cam, X0, rng)
     img[0, 100:110] += 2000.0  # outliers

@@ -1,0 +1,176 @@
+"""Unknown static background (stray light of any shape) as a smooth tensor-product spline.
+
+The background image is ``b(eta) = sum_ab C[a, b] By_a(eta_y) Bx_b(eta_x)``: uniform cubic
+B-splines along each sensor axis (one constant function along an axis of one pixel, so a
+row sensor has a 1-D spline), with knot spacing ``spacing`` pixels, i.e.
+``b = By C Bx^T`` for the (H, W) image and ``c = vec(C)`` row-major. A cubic B-spline
+basis reproduces constants, ramps and parabolas exactly and anything smooth on the scale
+of the spacing closely; it cannot follow features much sharper than the spacing, so with a
+spacing of several kernel widths it cannot mimic the spot. It is a P-spline prior (Eilers
+and Marx): the prior information on ``c`` is
+
+    Lambda_c = lam_r (D_x^T D_x (x) I + I (x) D_y^T D_y) + lam_0 I
+
+with ``D`` second differences of the coefficient grid (roughness) and a weak ridge
+``lam_0`` on the level. A single frame identifies the background only where the streak is
+not; the streak moves from frame to frame while stray light stays, so an estimator that
+carries the posterior of ``c`` across frames identifies it everywhere.
+
+The products an estimator needs keep the separable structure (no (H W) x nb dense basis):
+:meth:`SplineBackground.image`, :meth:`project` (``Phi^T X`` = ``By^T X Bx``) and
+:meth:`gram` (``Phi^T diag(w) Phi``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["SplineBackground", "bspline_basis", "robust_baseline"]
+
+
+def _cubic_bspline(t: np.ndarray) -> np.ndarray:
+    """The centred uniform cubic B-spline of unit knot spacing (support |t| < 2)."""
+    a = np.abs(t)
+    return np.where(a < 1.0, 2.0 / 3.0 - a * a + 0.5 * a**3, np.where(a < 2.0, (2.0 - a) ** 3 / 6.0, 0.0))
+
+
+def bspline_basis(size: int, spacing: float) -> np.ndarray:
+    """Uniform cubic B-splines over pixel centres 0..size-1: (size, nb), rows summing to 1.
+
+    The knots span the sensor's edges [-1/2, size - 1/2] in ``m = ceil(size / spacing)``
+    equal intervals (so the spacing is at most ``spacing``); ``nb = m + 3``. An axis of one
+    pixel gets the single constant function.
+    """
+    if size <= 1:
+        return np.ones((max(size, 1), 1))
+    m = max(1, math.ceil(size / float(spacing)))
+    h = size / m
+    centres = -0.5 + h * (np.arange(m + 3) - 1.0)
+    t = (np.arange(size, dtype=float)[:, None] - centres[None, :]) / h
+    return _cubic_bspline(t)
+
+
+def _second_difference(n: int) -> np.ndarray:
+    """(n, n) roughness D^T D of the second differences of n coefficients (zero if n < 3)."""
+    if n < 3:
+        return np.zeros((n, n))
+    D = np.diff(np.eye(n), n=2, axis=0)
+    return D.T @ D
+
+
+class SplineBackground:
+    """A smooth background on a sensor of ``shape``: basis, products and prior.
+
+    Args:
+        shape: (H, W) of the sensor.
+        spacing: knot spacing in pixels (smoothness scale of what it can represent).
+        max_per_axis: at most this many functions per axis (bounds the cost on large sensors).
+    """
+
+    def __init__(self, shape: tuple[int, int], spacing: float, max_per_axis: int = 40):
+        H, W = shape
+        self.shape = (int(H), int(W))
+        sx = max(float(spacing), W / max(max_per_axis - 3, 1))
+        sy = max(float(spacing), H / max(max_per_axis - 3, 1))
+        self.Bx = bspline_basis(W, sx)  # (W, nbx)
+        self.By = bspline_basis(H, sy)  # (H, nby)
+        self.nbx, self.nby = self.Bx.shape[1], self.By.shape[1]
+        self.nb = self.nbx * self.nby
+        self._BxT = np.ascontiguousarray(self.Bx.T)
+        # each column lies under at most four B-splines: their indices and values (W, 4)
+        k = min(4, self.nbx)
+        first = np.clip(np.argmax(self.Bx > 0, axis=1), 0, self.nbx - k)
+        self._ix = first[:, None] + np.arange(k)
+        self._vx = np.take_along_axis(self.Bx, self._ix, axis=1)
+        pairs = (self._ix[:, :, None] * self.nbx + self._ix[:, None, :]).reshape(W, -1)  # (W, k*k)
+        self._pair_idx = pairs
+        self._pair_val = (self._vx[:, :, None] * self._vx[:, None, :]).reshape(W, -1)
+        # products of basis pairs along y, for the separable Gram: (H, nby * nby)
+        self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
+        self._gram_unit = self.gram(np.ones(self.shape))
+        self.roughness = np.kron(np.eye(self.nby), _second_difference(self.nbx)) + np.kron(
+            _second_difference(self.nby), np.eye(self.nbx)
+        )
+
+    def image(self, c: np.ndarray) -> np.ndarray:
+        """b = By C Bx^T: (H, W)."""
+        C = np.asarray(c, dtype=float).reshape(self.nby, self.nbx)
+        return self.By @ C @ self._BxT
+
+    def _columns(self, X: np.ndarray) -> np.ndarray:
+        """X (..., W) @ Bx by the banded structure: (..., nbx)."""
+        lead = X.shape[:-1]
+        Xf = X.reshape(-1, X.shape[-1])
+        B = len(Xf)
+        idx = self._ix[None] + (np.arange(B) * self.nbx)[:, None, None]
+        out = np.bincount(idx.ravel(), (Xf[:, :, None] * self._vx[None]).ravel(), minlength=B * self.nbx)
+        return out.reshape(lead + (self.nbx,))
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """Phi^T vec(X) = vec(By^T X Bx) for X (..., H, W): (..., nb)."""
+        X = np.asarray(X, dtype=float)
+        if self.nby == 1:
+            return self._columns(X.sum(axis=-2) if X.shape[-2] > 1 else X[..., 0, :])
+        out = self._columns(self.By.T @ X)  # (..., nby, nbx)
+        return out.reshape(X.shape[:-2] + (self.nb,))
+
+    def gram(self, w) -> np.ndarray:
+        """Phi^T diag(w) Phi (nb, nb) for pixel weights w (H, W) (or a scalar)."""
+        if np.ndim(w) == 0:
+            return float(w) * self._gram_unit
+        w = np.asarray(w, dtype=float)
+        nbx2 = self.nbx * self.nbx
+        if self.nby == 1:
+            wr = w.sum(axis=0) if w.shape[0] > 1 else w[0]
+            G = np.bincount(self._pair_idx.ravel(), (wr[:, None] * self._pair_val).ravel(), minlength=nbx2)
+            return G.reshape(self.nbx, self.nbx)
+        # T[r] = Bx^T diag(w[r]) Bx (banded), then sum_r By[r, a] By[r, a'] T[r]
+        H = self.shape[0]
+        idx = self._pair_idx[None] + (np.arange(H) * nbx2)[:, None, None]
+        T = np.bincount(idx.ravel(), (w[:, :, None] * self._pair_val[None]).ravel(), minlength=H * nbx2)
+        G = self._yy.T @ T.reshape(H, nbx2)  # (nby*nby, nbx*nbx)
+        G = G.reshape(self.nby, self.nby, self.nbx, self.nbx).transpose(0, 2, 1, 3)
+        return G.reshape(self.nb, self.nb)
+
+    def prior_information(self, level_std: float, roughness_std: float) -> np.ndarray:
+        """Lambda_c = roughness / roughness_std^2 + I / level_std^2 (see the module docstring)."""
+        return self.roughness / roughness_std**2 + np.eye(self.nb) / level_std**2
+
+
+def robust_baseline(
+    background: SplineBackground,
+    S: np.ndarray,
+    var: np.ndarray,
+    valid: np.ndarray,
+    *,
+    stiffness: float = 100.0,
+    iterations: int = 8,
+    k: float = 2.5,
+    min_std: float = 0.0,
+) -> np.ndarray:
+    """Background coefficients under a frame's light: asymmetric penalized least squares.
+
+    The spot only adds light, so the background is the smooth surface the frame's signal
+    ``S`` lies on where it is not lit: a weighted spline fit in which pixels more than
+    ``k`` noise sigmas above the current fit get no weight (Eilers' asymmetric least
+    squares, weights re-derived ``iterations`` times), with the roughness penalty
+    ``stiffness * ||D c||^2`` in units of the mean pixel weight (a streak's body is smooth
+    too: a flexible envelope would climb into it). The noise sigma is taken as at least
+    ``min_std`` (a noise-free frame). Returns ``c`` (nb,).
+    """
+    sd = np.maximum(np.sqrt(var), min_std)
+    w0 = np.where(valid, 1.0 / (sd * sd), 0.0)
+    scale = float(w0.mean()) if np.any(w0) else 1.0
+    w0 = w0 / scale
+    penalty = stiffness * background.roughness + 1e-6 * np.eye(background.nb)
+    v = w0
+    c = np.zeros(background.nb)
+    for _ in range(iterations):
+        H = background.gram(v) + penalty
+        g = background.project(v * S)
+        D = np.sqrt(np.diag(H))  # Jacobi scaling: unlit coefficients have only the penalty
+        c = np.linalg.solve(H / np.outer(D, D), g / D) / D
+        v = np.where(S - background.image(c) > k * sd, 0.0, w0)
+    return c

@@ -1,0 +1,124 @@
+"""Cold-start candidates for the IBE: states whose exposure path could have made a streak.
+
+Per axis, from the frame's marginal profile ``p`` along it (background removed):
+
+1. the lit regions of ``p`` (runs above a threshold, gaps shorter than a few kernel widths
+   closed), and their union: stray light the background guess missed is a region of its
+   own rather than a bias of every moment;
+2. for each region, states whose path has that region's mean (eq. 14 inverted for the
+   kernel: ``m_delta_1 = m_1``, ``m_delta_2 = m_2 - sigma^2``), spread over a fixed design
+   scaled by the region's extent (:func:`mean_matched_states`);
+3. every candidate scored at once against the profile, binned at two kernel widths: the
+   path's occupancy histogram blurred by the kernel (:class:`BinnedProfile`), a cheap
+   stand-in for rendering each one.
+
+The best few distinct candidates go on to Gauss-Newton.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import ndtr
+
+__all__ = ["bright_regions", "region_moments", "mean_matched_states", "BinnedProfile", "distinct"]
+
+
+def bright_regions(profile: np.ndarray, threshold: float, gap: float) -> list[tuple[int, int]]:
+    """Runs ``[lo, hi]`` (inclusive pixel indices) where ``profile > threshold``, runs closer
+    than ``gap`` pixels merged; the brightest-first order of their total light."""
+    lit = np.flatnonzero(profile > threshold)
+    if lit.size == 0:
+        lit = np.array([int(np.argmax(profile))])
+    breaks = np.flatnonzero(np.diff(lit) > gap)
+    starts = np.concatenate([[lit[0]], lit[breaks + 1]])
+    ends = np.concatenate([lit[breaks], [lit[-1]]])
+    light = [float(np.sum(np.maximum(profile[s : e + 1], 0.0))) for s, e in zip(starts, ends)]
+    order = np.argsort(light)[::-1]
+    return [(int(starts[i]), int(ends[i])) for i in order]
+
+
+def region_moments(profile: np.ndarray, lo: float, hi: float, origin: float, kernel_var: float):
+    """Mean and variance of the path (pixels about ``origin``) from the profile on [lo, hi]:
+    the light's moments less the kernel's (eq. 14 in one dimension)."""
+    x = np.arange(profile.size, dtype=float)
+    w = np.where((x >= lo) & (x <= hi), np.maximum(profile, 0.0), 0.0)
+    total = float(w.sum())
+    if total <= 0:
+        return 0.5 * (lo + hi) - origin, 0.0
+    mean = float(w @ x) / total
+    var = float(w @ (x - mean) ** 2) / total - kernel_var
+    return mean - origin, max(var, 0.0)
+
+
+def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float, design: np.ndarray):
+    """States x (M, n) whose exposed path ``O x + c`` averages ``mean``, spread by ``design``.
+
+    ``design`` (M, n) is a fixed cloud in the path metric (unit RMS path); it is scaled by
+    ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint.
+    """
+    X = design * spread
+    cs = O.mean(axis=0)
+    X = X + np.outer((mean - c.mean() - X @ cs) / (cs @ cs), cs)
+    return X
+
+
+def path_design(O: np.ndarray, count: int, seed: int = 12345) -> np.ndarray:
+    """A fixed design of ``count`` states whose paths have RMS 0.025 to 2 (in units of the scale)."""
+    n = O.shape[1]
+    gram = O.T @ O / len(O)
+    R = np.linalg.cholesky(gram + 1e-12 * np.trace(gram) * np.eye(n))
+    rng = np.random.default_rng(seed)  # a fixed design, not a random draw at run time
+    z = rng.normal(size=(count, n))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    # path scales log-uniform from a fortieth to twice the scale: a region's extent bounds
+    # the path's, the kernel width and background errors blur it, so small paths are as likely
+    radius = np.exp(rng.uniform(np.log(0.025), np.log(2.0), size=(count, 1)))
+    return np.linalg.solve(R, (z * radius).T).T
+
+
+class BinnedProfile:
+    """Predicted marginal profiles of many paths at once, binned at ``width`` pixels.
+
+    A path of spot centres ``p_i`` lights bin ``b`` with ``L sum_i K[b_i, b]``, ``K`` the
+    kernel's mass from each bin centre into each bin and ``L`` one step's total light.
+    """
+
+    def __init__(self, size: int, width: float, sigma: float, step_light: float):
+        self.size = size
+        self.width = max(1.0, float(width))
+        self.nbins = int(np.ceil(size / self.width))
+        edges = -0.5 + self.width * np.arange(self.nbins + 1)
+        centres = 0.5 * (edges[:-1] + edges[1:])
+        cdf = ndtr((edges[None, :] - centres[:, None]) / sigma)
+        self.K = step_light * np.diff(cdf, axis=1)  # (nbins, nbins)
+        self._edges0 = edges[0]
+
+    def bin(self, profile: np.ndarray) -> np.ndarray:
+        idx = np.minimum((np.arange(self.size) - self._edges0) // self.width, self.nbins - 1).astype(int)
+        return np.bincount(idx, profile, minlength=self.nbins)
+
+    def predict(self, positions: np.ndarray) -> np.ndarray:
+        """Binned profiles (M, nbins) of paths ``positions`` (M, Ne) in pixel coordinates."""
+        M, Ne = positions.shape
+        b = np.floor((positions - self._edges0) / self.width).astype(np.int64)
+        inside = (b >= 0) & (b < self.nbins)
+        flat = (np.arange(M)[:, None] * self.nbins + np.clip(b, 0, self.nbins - 1))[inside]
+        hist = np.bincount(flat, minlength=M * self.nbins).reshape(M, self.nbins)
+        return hist @ self.K
+
+    def scores(self, positions: np.ndarray, measured_bins: np.ndarray) -> np.ndarray:
+        """Sum of squared binned residuals of each path (lower is better)."""
+        r = self.predict(positions) - measured_bins[None, :]
+        return np.einsum("mb,mb->m", r, r)
+
+
+def distinct(paths: np.ndarray, order: np.ndarray, separation: float, count: int) -> list[int]:
+    """The first ``count`` indices in ``order`` whose paths (M, Ne) are more than
+    ``separation`` apart (RMS) from every one picked before."""
+    picked: list[int] = []
+    for i in order[: max(50 * count, 200)]:  # the best few hundred hold the distinct best
+        if all(np.sqrt(np.mean((paths[i] - paths[k]) ** 2)) > separation for k in picked):
+            picked.append(int(i))
+            if len(picked) >= count:
+                break
+    return picked
