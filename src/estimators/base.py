@@ -170,9 +170,12 @@ class Estimator:
         the period is over. Only the a priori state moves: the correction used the exposed
         inputs, which were all known.
         """
-        if self.x_post is None:
-            raise RuntimeError("commit_inputs() needs an update() first")
         us = self._inputs(inputs)
+        if self.x_post is None:
+            if self.frame < 0:
+                raise RuntimeError("commit_inputs() needs an update() first")
+            # the start-up is still waiting for a spot: there is no estimate to move
+            return None if self.x_prior is None else self.x_prior.copy()
         self._last_inputs = us
         self.x_prior = self.lifted.next_start(self.x_post, us)
         self._commit(us)
