@@ -6,21 +6,46 @@ Every figure is a median over repeats, with its baseline measured in the same ru
 - one 1 x 1600 frame (Ne = 100) vs the dense eq. 10; a 128 x 128 two-axis frame;
 - IBE warm-start update (row sensor; 128 x 128 two axes) vs scipy least_squares with a
   numerical Jacobian on the dense renderer;
+- IBE cold start (``reset()`` then one ``update``) on default-env frames vs the warm online
+  update on the same episodes;
+- IBE online update with a noise-free camera;
+- IBE online update with the robust background (stray light in the world, not in the
+  model) vs ``background=None, use_prior=False`` (the paper's IBE) on the same frames;
 - MomentEKF update (if present).
+
+``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
+a loaded 2-core machine OpenBLAS's default threads can make small products 100x slower.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
-import gymnasium as gym
-import numpy as np
-from scipy.optimize import least_squares
 
-import blur_env
-from blur_env import Camera, GaussianKernel, render, render_dense
-from estimators import IBE
+def _threads_arg(argv: list[str]) -> str | None:
+    """``--threads N`` / ``--threads=N`` from the command line (read before numpy is imported)."""
+    for i, a in enumerate(argv):
+        if a.startswith("--threads="):
+            return a.split("=", 1)[1]
+        if a == "--threads" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+if __name__ == "__main__" and _threads_arg(sys.argv[1:]) is not None:
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_var] = _threads_arg(sys.argv[1:])
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+
+import blur_env  # noqa: E402
+from blur_env import Camera, GaussianKernel, StrayLight, render, render_dense  # noqa: E402
+from estimators import IBE  # noqa: E402
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -137,6 +162,131 @@ def bench_ibe_online(frames: int) -> None:
                   f"(median of {len(times)}, {np.median(iters):.0f} GN it.)")
 
 
+# --- default-env frames and the online loop ------------------------------------------------
+
+ACTION_STD = 0.06  # normalized actions, about the physical N(0, 20) inputs used above
+STRAY = StrayLight(peak=333.0, center=(0.0, 0.0), sigma=600.0)  # a third of the streak's peak
+SQUARE = dict(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
+
+
+def env_frames(env, seed: int, frames: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``frames`` (image, the period's N inputs) pairs of an episode from ``env.reset(seed=seed)``.
+
+    Small random actions; the episode's own frames (its camera, noise and stray light).
+    """
+    rng = np.random.default_rng(1000 + seed)
+    base = env.unwrapped
+    N, axes = base.timing.frame_steps, base.axes
+    env.reset(seed=seed)
+    seq, us, img = [], [], None
+    while len(seq) < frames:
+        a = np.clip(rng.normal(0.0, ACTION_STD, axes), -1.0, 1.0).astype(np.float32)
+        obs, _, term, trunc, info = env.step(a)
+        us.append(np.asarray(info["input"], dtype=float))
+        if info["frame_ready"]:
+            img = np.asarray(obs["image"], dtype=float)
+        if len(us) == N:
+            if img is not None:
+                seq.append((img, np.array(us)))
+            us, img = [], None
+        if term or trunc:
+            break
+    return seq
+
+
+def _contest(est) -> bool:
+    """The update opened or decided a start-up / re-acquisition contest."""
+    d = est.diagnostics
+    return bool(d.extra.get("contest")) or d.extra.get("hypotheses", 1) > 1
+
+
+class Online:
+    """Timings of one estimator run online over episodes: each update warm from the last."""
+
+    def __init__(self, est, skip: int = 2):
+        self.est, self.skip = est, skip  # skip: the cold start and the start-up's second frame
+        self.times: list[float] = []
+        self.iters: list[int] = []
+        self.contests = 0
+
+    def run(self, seq) -> None:
+        est = self.est
+        est.reset()
+        for j, (img, us) in enumerate(seq):
+            t = time.perf_counter()
+            est.update(img, us)
+            dt = time.perf_counter() - t
+            if j >= self.skip:
+                self.times.append(dt)
+                self.iters.append(est.diagnostics.iterations)
+                self.contests += _contest(est)
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.times))
+
+    def summary(self) -> str:
+        return (f"{self.median * 1e3:6.2f} ms (median of {len(self.times)}, {np.median(self.iters):.0f} GN it., "
+                f"{self.contests} in contests)")
+
+
+def _verdict(t: float, target: float) -> str:
+    return f"target <= {target * 1e3:g} ms {'met' if t <= target else 'NOT met'}"
+
+
+def bench_cold_start(seeds: int, frames: int, repeats: int = 3) -> None:
+    """First update after ``reset()`` on the paper's row vs the warm online update, same episodes."""
+    env = gym.make("TipTiltMirror-v0")
+    est = IBE.from_env(env)
+    seqs = [env_frames(env, s, frames) for s in range(seeds)]
+    cold, iters = [], []
+    warm = Online(est)
+    for seq in seqs:  # interleaved: the machine drifts
+        img, us = seq[0]
+        for _ in range(repeats):
+            est.reset()
+            t = time.perf_counter()
+            est.update(img, us)
+            cold.append(time.perf_counter() - t)
+        iters.append(est.diagnostics.iterations)
+        warm.run(seq)
+    c = float(np.median(cold))
+    print(f"IBE cold start 1x1600 first update {c * 1e3:6.2f} ms (median of {seeds} frames x {repeats}; "
+          f"{np.median(iters):.0f} GN it. on the best)   "
+          f"warm online {warm.median * 1e3:5.2f} ms   cold/warm {c / warm.median:.1f}x   {_verdict(c, 5e-3)}")
+
+
+def bench_noise_free(seeds: int, frames: int) -> None:
+    """Online update on the row with a camera without read, shot or quantization noise."""
+    cam = Camera(read_noise=0.0, gain=None, background=0.0, bits=None)
+    env = gym.make("TipTiltMirror-v0", camera=cam)
+    on = Online(IBE.from_env(env))
+    for s in range(seeds):
+        on.run(env_frames(env, s, frames))
+    print(f"IBE noise-free camera 1x1600 online update {on.summary()}   {_verdict(on.median, 2e-3)}")
+
+
+def bench_robust_background(seeds: int, frames: int) -> None:
+    """Online update with the spline background, stray light in the world but not in the model.
+
+    Baseline on the same frames: the paper's IBE, ``background=None, use_prior=False``.
+    """
+    for name, cam, axes, target in [
+        ("1x1600", Camera(stray_light=STRAY), 1, 1.5e-3),
+        ("128x128 2-axis", Camera(**SQUARE, stray_light=STRAY), 2, 5e-3),
+    ]:
+        env = gym.make("TipTiltMirror-v0", camera=cam, axes=axes)
+        ours = Online(IBE.from_env(env))  # the model has no stray light: background "auto" -> spline
+        paper = Online(IBE.from_env(env, background=None, use_prior=False))
+        for s in range(seeds):
+            seq = env_frames(env, s, frames)
+            ours.run(seq)
+            paper.run(seq)
+        print(f"IBE stray light {name:15s} online update {ours.summary()}   "
+              f"background=None,use_prior=False {paper.summary()}   ratio {ours.median / paper.median:.2f}   "
+              f"{_verdict(ours.median, target)}")
+
+
 def bench_ekf(repeats: int) -> None:
     try:
         from estimators import MomentEKF
@@ -161,13 +311,21 @@ def bench_ekf(repeats: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="BLAS threads (set before numpy loads; default: the library's)")
     args = parser.parse_args()
     r = 20 if args.quick else 100
-    print(f"blur-env {blur_env.__version__}, numpy {np.__version__}; medians")
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "default")
+    print(f"blur-env {blur_env.__version__}, numpy {np.__version__}, BLAS threads {threads}, "
+          f"{os.cpu_count()} CPUs; medians")
     bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)
     bench_render(r)
     bench_ibe(max(10, r // 4))
     bench_ibe_online(10 if args.quick else 30)
+    seeds, frames = (5, 6) if args.quick else (20, 10)
+    bench_cold_start(seeds, frames)
+    bench_noise_free(seeds, frames)
+    bench_robust_background(seeds, frames)
     bench_ekf(r)
 
 

@@ -89,6 +89,7 @@ class SplineBackground:
         self._pair_val = (self._vx[:, :, None] * self._vx[:, None, :]).reshape(W, -1)
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
+        self._xx = None  # column pair products (W, nbx^2), made on the first 2-D gram
         self._gram_unit = self.gram(np.ones(self.shape))
         self.roughness = np.kron(np.eye(self.nby), _second_difference(self.nbx)) + np.kron(
             _second_difference(self.nby), np.eye(self.nbx)
@@ -126,11 +127,10 @@ class SplineBackground:
             wr = w.sum(axis=0) if w.shape[0] > 1 else w[0]
             G = np.bincount(self._pair_idx.ravel(), (wr[:, None] * self._pair_val).ravel(), minlength=nbx2)
             return G.reshape(self.nbx, self.nbx)
-        # T[r] = Bx^T diag(w[r]) Bx (banded), then sum_r By[r, a] By[r, a'] T[r]
-        H = self.shape[0]
-        idx = self._pair_idx[None] + (np.arange(H) * nbx2)[:, None, None]
-        T = np.bincount(idx.ravel(), (w[:, :, None] * self._pair_val[None]).ravel(), minlength=H * nbx2)
-        G = self._yy.T @ T.reshape(H, nbx2)  # (nby*nby, nbx*nbx)
+        # T[r] = Bx^T diag(w[r]) Bx = w[r] @ (Bx (x) Bx), then sum_r By[r, a] By[r, a'] T[r]
+        if self._xx is None:
+            self._xx = (self.Bx[:, :, None] * self.Bx[:, None, :]).reshape(self.shape[1], -1)
+        G = self._yy.T @ (w @ self._xx)  # (nby*nby, nbx*nbx)
         G = G.reshape(self.nby, self.nby, self.nbx, self.nbx).transpose(0, 2, 1, 3)
         return G.reshape(self.nb, self.nb)
 

@@ -172,7 +172,7 @@ class IBE(Estimator):
         ftol: float = 1e-9,
         stat_tol: float = 0.1,
         hypotheses: int = 4,
-        candidates: int = 3000,
+        candidates: int = 1000,
         reacquire: float | None = 5.0,
     ):
         super().__init__(plant, timing, camera, axes)
