@@ -82,6 +82,9 @@ STARTUP_PER_AXIS = 4
 STARTUP_REGIONS = 6
 STARTUP_LEVELS = (0.05, 0.3, 0.6)
 STARTUP_MEANS = 5
+#: The finer candidate searches: about this many of the best, at these fractions of the spread.
+STARTUP_REFINE_SEEDS = 8
+STARTUP_REFINE_SCALES = (0.15, 0.05)
 #: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
 REACQUIRE_MARGIN = 0.02
 #: Recent frames whose median cost is the track's reference.
@@ -236,8 +239,10 @@ class IBE(Estimator):
                                     self.n_candidates) for a in range(self.axes)]
         one = self.camera.expected(np.zeros((1, self.axes)), self.timing.tf) - self.camera.baseline
         light = float(np.sum(one))  # one step's light at rest
+        basis = [None, None] if self._bg is None else [self._bg.Bx, self._bg.By]
         self._binned = [
-            BinnedProfile(self.camera.shape[1 - a], 2.0 * self.camera.kernel.std[a], self.camera.kernel.std[a], light)
+            BinnedProfile(self.camera.shape[1 - a], 2.0 * self.camera.kernel.std[a], self.camera.kernel.std[a], light,
+                          background=basis[a])
             for a in range(self.axes)
         ]
         self.reset()
@@ -343,8 +348,10 @@ class IBE(Estimator):
         it at once (the others still compete on the next frame). Returns the fit to report.
         """
         x_now = self._window_end(tracked)
-        # the tracked fit's background may have soaked up the streak: a fresh guess of it
-        fresh = self._startup_fits(entry.Y, entry.us, self._baseline_fit(entry.Y) if self.nb else None)
+        # the tracked fit's background may have soaked up the streak: a fresh guess of it, and
+        # the contest (and whatever wins it) starts from the background's cold prior
+        c0 = self._baseline_fit(entry.Y) if self.nb else None
+        fresh = self._startup_fits(entry.Y, entry.us, c0)
         fresh = [f for f in fresh if self._path_on_sensor(f.last_path)]
         hyps = [] if lost else [_Fit(**{**tracked.__dict__, "theta": x_now})]
         sep = self._separation()
@@ -354,7 +361,8 @@ class IBE(Estimator):
                 hyps.append(f)
         self._high = 0
         self._costs.clear()
-        self._window = [_Entry(entry.Y, entry.us, None, self._c_only(entry))]
+        cold = None if c0 is None else np.concatenate([np.zeros(self.nx), c0])
+        self._window = [_Entry(entry.Y, entry.us, cold, self._cold_info())]
         report = tracked
         if lost:
             if not hyps:
@@ -710,15 +718,16 @@ class IBE(Estimator):
 
     def _startup_fits(self, Y, us, c0) -> list[_Fit]:
         """Single-frame fits from moment-matched candidates, best first (on the sensor only)."""
-        S = self.signal(Y)
-        if self.nb:
-            S = S - self._bg.image(c0)
+        raw = self.signal(Y)
+        S = raw - self._bg.image(c0) if self.nb else raw
         per_axis = []
         H, W = S.shape
         for a in range(self.axes):
-            # the marginal profile along the axis is the 1-D streak of that axis's path
+            # the marginal profile along the axis is the 1-D streak of that axis's path; the
+            # lit regions come from it less the background guess, the scores from it as it is
             profile, summed = (S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W)
-            per_axis.append(self._axis_candidates(a, profile, summed, us))
+            measured = raw.sum(axis=0) if a == 0 else raw.sum(axis=1)
+            per_axis.append(self._axis_candidates(a, profile, summed, us, measured))
         if self.axes == 1:
             joint = list(per_axis[0])
         else:
@@ -761,11 +770,12 @@ class IBE(Estimator):
         score = 0.5 * np.sum(w * r * r, axis=(-2, -1))
         return [joint[i] for i in np.argsort(score)]
 
-    def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us) -> list[np.ndarray]:
+    def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path could have made the profile, best first.
 
-        ``profile`` is the frame (background removed) summed over ``summed`` pixels across
-        the axis; candidates from each lit region and their union (:mod:`estimators.startup`).
+        ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
+        across the axis, ``measured`` the same without the guess (what candidates are scored
+        against); candidates from each lit region (:mod:`estimators.startup`).
         """
         L = self.lifted
         n = L.n
@@ -797,9 +807,20 @@ class IBE(Estimator):
         X = np.concatenate([
             mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per]) for k, (m, sp) in enumerate(seeds)
         ])
-        paths = X @ O.T + c  # (M, Ne)
         binned = self._binned[a]
-        score = binned.scores(paths + eta0, binned.bin(profile))
+        target = binned.bin(profile if measured is None else measured)
+        paths = X @ O.T + c  # (M, Ne)
+        score = binned.scores(paths + eta0, target)
+        # finer searches around the best few: the design's cloud shrunk about each of them
+        for frac in STARTUP_REFINE_SCALES:
+            best = distinct(paths, np.argsort(score), 0.25 * sigma_k, STARTUP_REFINE_SEEDS)
+            scale = frac * max(sp for _, sp in seeds)
+            per = max(len(design) // (2 * max(len(best), 1)), 1)
+            local = np.concatenate([X[i] + design[k * per % len(design):][:per] * scale for k, i in enumerate(best)])
+            local_paths = local @ O.T + c
+            X = np.concatenate([X, local])
+            paths = np.concatenate([paths, local_paths])
+            score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
         picked = distinct(paths, np.argsort(score), 0.25 * sigma_k, STARTUP_PER_AXIS)
         out = []
         for i in picked:

@@ -10,7 +10,9 @@ Per axis, from the frame's marginal profile ``p`` along it (background removed):
    scaled by the region's extent (:func:`mean_matched_states`);
 3. every candidate scored at once against the profile, binned at two kernel widths: the
    path's occupancy histogram blurred by the kernel (:class:`BinnedProfile`), a cheap
-   stand-in for rendering each one.
+   stand-in for rendering each one; the residual is scored after what a stiff smooth
+   background could explain is removed from it, so neither stray light nor an error of
+   the background guess under a long, dim streak decides the ranking.
 
 The best few distinct candidates go on to Gauss-Newton.
 """
@@ -54,11 +56,15 @@ def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float
     """States x (M, n) whose exposed path ``O x + c`` averages ``mean``, spread by ``design``.
 
     ``design`` (M, n) is a fixed cloud in the path metric (unit RMS path); it is scaled by
-    ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint.
+    ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint. Where the mean
+    hardly depends on the state (an exposure over a whole oscillation period averages it
+    away) the move is damped (a ridge of a tenth of the path metric's largest eigenvalue),
+    not blown up.
     """
     X = design * spread
     cs = O.mean(axis=0)
-    X = X + np.outer((mean - c.mean() - X @ cs) / (cs @ cs), cs)
+    ridge = 0.1 * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
+    X = X + np.outer((mean - c.mean() - X @ cs) / (cs @ cs + ridge), cs)
     return X
 
 
@@ -83,7 +89,7 @@ class BinnedProfile:
     kernel's mass from each bin centre into each bin and ``L`` one step's total light.
     """
 
-    def __init__(self, size: int, width: float, sigma: float, step_light: float):
+    def __init__(self, size: int, width: float, sigma: float, step_light: float, background=None):
         self.size = size
         self.width = max(1.0, float(width))
         self.nbins = int(np.ceil(size / self.width))
@@ -92,23 +98,44 @@ class BinnedProfile:
         cdf = ndtr((edges[None, :] - centres[:, None]) / sigma)
         self.K = step_light * np.diff(cdf, axis=1)  # (nbins, nbins)
         self._edges0 = edges[0]
+        # residuals are scored after removing what a smooth background could explain:
+        # (I - S) r with S the stiff penalized smoother of the background basis ``(size, nb)``
+        # binned (a guess of the background under a streak errs, a smoother of it does not)
+        self.keep = None
+        self._KP = None
+        if background is not None and background.shape[1] > 1:
+            Bb = np.stack([self.bin(col) for col in np.asarray(background, dtype=float).T], axis=1)
+            G = Bb.T @ Bb
+            n = G.shape[0]
+            D = np.diff(np.eye(n), n=2, axis=0) if n >= 3 else np.zeros((0, n))
+            lam = np.trace(G) / n  # one unit of second difference weighs like one function's data
+            S = Bb @ np.linalg.solve(G + lam * (D.T @ D) + 1e-9 * lam * np.eye(n), Bb.T)
+            self.keep = np.eye(self.nbins) - S
 
     def bin(self, profile: np.ndarray) -> np.ndarray:
         idx = np.minimum((np.arange(self.size) - self._edges0) // self.width, self.nbins - 1).astype(int)
         return np.bincount(idx, profile, minlength=self.nbins)
 
+    def _histogram(self, positions: np.ndarray) -> np.ndarray:
+        """Steps per bin (M, nbins + 2), the first and last columns off the sensor."""
+        M, Ne = positions.shape
+        nb2 = self.nbins + 2
+        b = np.floor((np.clip(positions, -2.0 * self.width, self.size + self.width) - self._edges0) / self.width)
+        b = np.clip(b.astype(np.int64) + 1, 0, nb2 - 1)
+        b += (np.arange(M) * nb2)[:, None]
+        return np.bincount(b.ravel(), minlength=M * nb2).reshape(M, nb2).astype(float)
+
     def predict(self, positions: np.ndarray) -> np.ndarray:
         """Binned profiles (M, nbins) of paths ``positions`` (M, Ne) in pixel coordinates."""
-        M, Ne = positions.shape
-        b = np.floor((positions - self._edges0) / self.width).astype(np.int64)
-        inside = (b >= 0) & (b < self.nbins)
-        flat = (np.arange(M)[:, None] * self.nbins + np.clip(b, 0, self.nbins - 1))[inside]
-        hist = np.bincount(flat, minlength=M * self.nbins).reshape(M, self.nbins)
-        return hist @ self.K
+        return self._histogram(positions)[:, 1:-1] @ self.K
 
     def scores(self, positions: np.ndarray, measured_bins: np.ndarray) -> np.ndarray:
         """Sum of squared binned residuals of each path (lower is better)."""
-        r = self.predict(positions) - measured_bins[None, :]
+        if self._KP is None:
+            KP = self.K if self.keep is None else self.K @ self.keep.T
+            self._KP = np.vstack([np.zeros(self.nbins), KP, np.zeros(self.nbins)])  # off-sensor rows
+        t = measured_bins if self.keep is None else self.keep @ measured_bins
+        r = self._histogram(positions) @ self._KP - t[None, :]
         return np.einsum("mb,mb->m", r, r)
 
 
