@@ -755,7 +755,25 @@ class IBE(Estimator):
                 break
         fits = fits or [first]
         fits.sort(key=lambda f: f.cost)
+        # the best fit's reversal (every axis's path run backwards) is always refined too:
+        # one frame cannot tell them apart, the next frame must be given the choice
+        rev = self._reversed(fits[0].theta, us)
+        if self._path_distance(self.lifted.exposure_outputs(rev, us), fits[0].theta, us) > self._separation():
+            f = self._solve(window, rev, cc, zbar, info)
+            if self._path_on_sensor(f.last_path):
+                fits.append(f)
+                fits.sort(key=lambda f: f.cost)
         return fits
+
+    def _reversed(self, x: np.ndarray, us) -> np.ndarray:
+        """The state whose exposed path best runs that of ``x`` backwards (least squares)."""
+        L = self.lifted
+        y = L.exposure_outputs(x, us)[::-1] - L.input_outputs(us)  # (Ne, axes)
+        out = np.zeros(self.nx)
+        for a in range(self.axes):
+            sl = slice(a * L.n, (a + 1) * L.n)
+            out[sl] = np.linalg.lstsq(L.O[a][:, sl], y[:, a], rcond=None)[0]
+        return out
 
     def _screen(self, joint, Y, us, cc) -> list[np.ndarray]:
         """Candidates ordered by their frame residual (one render for all of them)."""
@@ -821,11 +839,16 @@ class IBE(Estimator):
             X = np.concatenate([X, local])
             paths = np.concatenate([paths, local_paths])
             score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
-        picked = distinct(paths, np.argsort(score), 0.25 * sigma_k, STARTUP_PER_AXIS)
+        picked = distinct(paths, np.argsort(score), 0.5 * sigma_k, STARTUP_PER_AXIS)
+        states = [X[i] for i in picked]
+        # the known trap: a path and its reversal blur alike, so the best one's reversal is
+        # always a candidate (the state whose path runs the best path backwards, least squares)
+        if picked:
+            states.insert(1, np.linalg.lstsq(O, paths[picked[0]][::-1] - c, rcond=None)[0])
         out = []
-        for i in picked:
+        for xa in states:
             x = np.zeros(self.nx)
-            x[sl] = X[i]
+            x[sl] = xa
             out.append(x)
         return out
 
