@@ -17,8 +17,8 @@ the joint state ``z = [theta, c]`` of the mirror and an unknown static backgroun
   across frames;
 - ``sigma_m^2`` the camera's full pixel variance at the predicted image (read, shot and
   quantization noise, :func:`blur_env.noise.pixel_variance`): ``weighting="camera"``;
-- ``rho`` the l2 loss or Huber's (``loss="huber"``: outlier pixels such as hot pixels and
-  cosmic-ray hits);
+- ``rho`` Huber's loss (default on a camera with noise: outlier pixels such as hot pixels
+  and cosmic-ray hits count linearly, not squared) or the l2 loss;
 - the prior ``(z_prior, P_prior)`` propagates the last a posteriori estimate:
   ``x_prior = As x_post + Bs us``, ``P_prior = F P_post F^T + Q`` (``use_prior=False``:
   the state part is dropped, the frame alone decides, as in the paper).
@@ -129,7 +129,10 @@ class IBE(Estimator):
         weighting: ``"camera"`` (default: each pixel's variance under the camera's noise
             model at the predicted image; ``"poisson"`` is the same), or ``"uniform"`` (one
             variance, the camera's at the background level).
-        loss: ``"l2"`` or ``"huber"`` (outlier pixels); ``huber_delta`` in noise sigmas.
+        loss: ``"auto"`` (default: Huber's on a camera with noise, l2 on a noise-free one),
+            ``"l2"`` or ``"huber"``; ``huber_delta`` in noise sigmas (default 3: pixels within
+            three sigmas, nearly all of them on clean frames, count as in least squares, so
+            it costs no efficiency there, and hot pixels or cosmic-ray hits count linearly).
         background: ``"auto"`` (default: the spline background when the camera model has no
             stray light), ``"spline"``, or None (the camera's background is exact).
         background_spacing: knot spacing of the background in pixels (default four kernel
@@ -162,7 +165,7 @@ class IBE(Estimator):
         *,
         horizon: int = 1,
         weighting: str = "camera",
-        loss: str = "l2",
+        loss: str = "auto",
         huber_delta: float = 3.0,
         background: str | None = "auto",
         background_spacing: float | None = None,
@@ -184,8 +187,11 @@ class IBE(Estimator):
             weighting = "camera"
         if weighting not in ("camera", "uniform"):
             raise ValueError(f"weighting must be 'camera' (or 'poisson') or 'uniform', got {weighting!r}")
-        if loss not in ("l2", "huber"):
-            raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
+        if loss not in ("auto", "l2", "huber"):
+            raise ValueError(f"loss must be 'auto', 'l2' or 'huber', got {loss!r}")
+        if loss == "auto":  # Huber's threshold is in noise sigmas: a noise-free camera has none
+            noisy = self.camera.read_noise > 0 or self.camera.gain is not None
+            loss = "huber" if noisy else "l2"
         if background not in ("auto", "spline", None):
             raise ValueError(f"background must be 'auto', 'spline' or None, got {background!r}")
         if not isinstance(use_prior, (bool, np.bool_)):
