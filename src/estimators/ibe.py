@@ -417,8 +417,9 @@ class IBE(Estimator):
         off = [not (self._path_on_sensor(M_first) and self._path_on_sensor(f.last_path))
                for f in fits for M_first in [self.lifted.exposure_outputs(f.theta, first.us)]]
         costs = np.array([np.inf if o and not all(off) else f.cost for f, o in zip(fits, off)])
-        if self._contest == "re-acquisition":
+        if self._contest == "re-acquisition" and np.isfinite(costs[0]):
             costs[0] -= REACQUIRE_MARGIN * abs(costs[0])  # the track keeps a tie
+        costs = np.where(np.isnan(costs), np.inf, costs)
         best = int(np.argmin(costs))
         fit = fits[best]
         kind, self._contest = self._contest, None
