@@ -85,6 +85,10 @@ STARTUP_MEANS = 5
 #: The finer candidate searches: about this many of the best, at these fractions of the spread.
 STARTUP_REFINE_SEEDS = 8
 STARTUP_REFINE_SCALES = (0.15, 0.05)
+#: Huber's loss: residuals beyond this many thresholds of a converged fit are gross outliers,
+#: dropped when they are at most this fraction of the pixels.
+HUBER_REJECT = 10.0
+HUBER_REJECT_MAX = 0.01
 #: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
 REACQUIRE_MARGIN = 0.02
 #: Recent frames whose median cost is the track's reference.
@@ -618,71 +622,88 @@ class IBE(Estimator):
                 step = np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
             return step, float(step @ H @ step), H
 
-        r, pred, J = evaluate(theta, c, True)
-        wb = base_weights(pred)
-        w = irls(r, wb)
-        dcost = data_cost(r, wb)
-        cost = dcost + prior_cost(theta, c)
-        hessian = None
-        converged = False
-        it = 0
-        prev_step = None
-        joint = False  # far from the minimum the background would soak up the misfit:
-        for it in range(1, self.max_iter + 1):  # noqa: B007  the state moves alone until near
-            if not joint:
-                step, m2, hessian = normal_equations(r, w, J, theta, c, joint=False)
-                joint = m2 <= _NEAR**2 or not nb
+        total_it = 0
+        for attempt in range(2):  # noqa: B007  a second pass only without gross outliers
+            r, pred, J = evaluate(theta, c, True)
+            wb = base_weights(pred)
+            w = irls(r, wb)
+            dcost = data_cost(r, wb)
+            cost = dcost + prior_cost(theta, c)
+            hessian = None
+            converged = False
+            it = 0
+            prev_step = None
+            joint = False  # far from the minimum the background would soak up the misfit:
+            for it in range(1, self.max_iter + 1):  # noqa: B007  the state moves alone until near
                 if not joint:
-                    step = np.concatenate([step, np.zeros(nb)])
-            if joint:
-                step, m2, hessian = normal_equations(r, w, J, theta, c)
-            if m2 <= self.stat_tol**2:
-                theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
-                converged = True
-                break
-            alpha = 1.0
-            # a step that turns back on the last one (a curved valley): start the search at half
-            if prev_step is not None:
-                k = len(hessian)
-                back = float(step[:k] @ hessian @ prev_step[:k])
-                if back < -0.5 * np.sqrt(m2 * float(prev_step[:k] @ hessian @ prev_step[:k])):
-                    alpha = 0.5
-            prev_step = step
-            accepted = False
-            for _ in range(12):
-                th_new, c_new = theta + alpha * step[:nx], c + alpha * step[nx:]
-                with_jac = alpha >= 0.5 and m2 > _NEAR**2
-                r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
-                wb_new = base_weights(pred_new) if self.weighting == "camera" else wb
-                dcost_new = data_cost(r_new, wb_new)
-                cost_new = dcost_new + prior_cost(th_new, c_new)
-                if cost_new <= cost:
-                    accepted = True
-                    break
-                alpha *= 0.5
-            if not accepted:
-                converged = True  # no descent along the Gauss-Newton direction: a minimum
-                break
-            small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
-            # the cost falls by less than ftol relative, or by less than the noise can tell
-            flat = cost - cost_new <= max(self.ftol * cost, 0.5 * self.stat_tol**2)
-            theta, c, cost, dcost = th_new, c_new, cost_new, dcost_new
-            if small or flat or cost == 0.0:
-                converged = True
-                break
-            if J_new is None:
-                # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
-                step_q, m2q, _ = normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint)
-                step_q = np.concatenate([step_q, np.zeros(len(step) - len(step_q))])
-                if m2q <= self.stat_tol**2:
-                    theta, c = theta + step_q[:nx], c + step_q[nx:]
+                    step, m2, hessian = normal_equations(r, w, J, theta, c, joint=False)
+                    joint = m2 <= _NEAR**2 or not nb
+                    if not joint:
+                        step = np.concatenate([step, np.zeros(nb)])
+                if joint:
+                    step, m2, hessian = normal_equations(r, w, J, theta, c)
+                if m2 <= self.stat_tol**2:
+                    theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
                     converged = True
                     break
-                r_new, pred_new, J_new = evaluate(theta, c, True)
-            r, pred, J, wb = r_new, pred_new, J_new, wb_new
-            w = irls(r, wb)
-        if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
-            hessian = normal_equations(r, w, J, theta, c)[2]
+                alpha = 1.0
+                # a step that turns back on the last one (a curved valley): start the search at half
+                if prev_step is not None:
+                    k = len(hessian)
+                    back = float(step[:k] @ hessian @ prev_step[:k])
+                    if back < -0.5 * np.sqrt(m2 * float(prev_step[:k] @ hessian @ prev_step[:k])):
+                        alpha = 0.5
+                prev_step = step
+                accepted = False
+                for _ in range(12):
+                    th_new, c_new = theta + alpha * step[:nx], c + alpha * step[nx:]
+                    with_jac = alpha >= 0.5 and m2 > _NEAR**2
+                    r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
+                    wb_new = base_weights(pred_new) if self.weighting == "camera" else wb
+                    dcost_new = data_cost(r_new, wb_new)
+                    cost_new = dcost_new + prior_cost(th_new, c_new)
+                    if cost_new <= cost:
+                        accepted = True
+                        break
+                    alpha *= 0.5
+                if not accepted:
+                    converged = True  # no descent along the Gauss-Newton direction: a minimum
+                    break
+                small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
+                # the cost falls by less than ftol relative, or by less than the noise can tell
+                flat = cost - cost_new <= max(self.ftol * cost, 0.5 * self.stat_tol**2)
+                theta, c, cost, dcost = th_new, c_new, cost_new, dcost_new
+                if small or flat or cost == 0.0:
+                    converged = True
+                    break
+                if J_new is None:
+                    # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
+                    step_q, m2q, _ = normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint)
+                    step_q = np.concatenate([step_q, np.zeros(len(step) - len(step_q))])
+                    if m2q <= self.stat_tol**2:
+                        theta, c = theta + step_q[:nx], c + step_q[nx:]
+                        converged = True
+                        break
+                    r_new, pred_new, J_new = evaluate(theta, c, True)
+                r, pred, J, wb = r_new, pred_new, J_new, wb_new
+                w = irls(r, wb)
+            if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
+                hessian = normal_equations(r, w, J, theta, c)[2]
+            total_it += it
+            if self.loss != "huber" or attempt or not converged:
+                break
+            # Huber bounds an outlier's pull but does not remove it: pixels beyond
+            # HUBER_REJECT thresholds of a converged fit (no Gaussian noise gets there) are
+            # gross outliers (hot pixels, cosmic rays); a few of them are dropped and the fit
+            # polished. Many of them would mean a wrong fit, not outliers: nothing is dropped.
+            gross = (np.abs(r) * np.sqrt(wb) > HUBER_REJECT * self.huber_delta) & valid
+            count = int(gross.sum())
+            if count == 0 or count > HUBER_REJECT_MAX * valid.sum():
+                break
+            valid = valid & ~gross
+            all_valid, scalar_w = False, False
+            Y = np.where(valid, frames, 0.0)
+        it = total_it
         n_valid = float(valid.size if all_valid else valid.sum())
         return _Fit(
             theta=theta, c=c, hessian=hessian, data_cost=dcost, cost=cost, expected=0.5 * max(n_valid, 1.0),

@@ -410,8 +410,6 @@ def outlier_rms(loss: str, outliers: bool) -> float:
     return float(np.sqrt(np.mean(sq)))
 
 
-@pytest.mark.xfail(strict=False, reason="measured: Huber 0.176 px with outliers vs 0.106 px clean (x1.67); "
-                                        "Huber's bounded (not redescending) influence biases the fit")
 def test_huber_on_outlier_frames_stays_near_its_clean_error():
     """Cosmic-ray hits and hot pixels on the streak: IBE(loss="huber")'s error from frame 3
     on within 1.3x its error on the same frames without them."""
