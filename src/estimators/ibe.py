@@ -77,7 +77,7 @@ BACKGROUND_DRIFT = 0.05
 VARIANCE_FLOOR = 1e-12
 #: Start-up: candidate states refined on the first frame (the best by the binned profile),
 #: candidates kept per axis, and lit regions of a profile that seed candidates.
-STARTUP_REFINED = 3
+STARTUP_REFINED = 2
 STARTUP_PER_AXIS = 4
 STARTUP_REGIONS = 6
 STARTUP_LEVELS = (0.05, 0.3, 0.6)
@@ -108,6 +108,7 @@ class _Fit:
     iterations: int
     converged: bool
     last_path: np.ndarray  # exposed outputs of the window's newest frame
+    outliers: int = 0  # gross outlier pixels left out (Huber's loss)
 
     @property
     def z(self) -> np.ndarray:
@@ -182,7 +183,7 @@ class IBE(Estimator):
         ftol: float = 1e-9,
         stat_tol: float = 0.1,
         hypotheses: int = 4,
-        candidates: int = 1000,
+        candidates: int = 500,
         reacquire: float | None = 5.0,
     ):
         super().__init__(plant, timing, camera, axes)
@@ -488,6 +489,7 @@ class IBE(Estimator):
         d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason)
         d.extra["expected_cost"] = fit.expected
         d.extra["prior_cost"] = fit.cost - fit.data_cost
+        d.extra["outliers"] = fit.outliers
         return d
 
     def _skip(self, us) -> None:
@@ -588,7 +590,7 @@ class IBE(Estimator):
             d = np.concatenate([th, cc]) - zbar
             return 0.5 * float(d @ info @ d)
 
-        def normal_equations(r, w, J, th, cc, joint=True):
+        def normal_equations(r, w, J, th, cc):
             Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
             rf = r.reshape(-1)
             if scalar_w:
@@ -596,33 +598,40 @@ class IBE(Estimator):
             else:
                 Jw = Jm * w.reshape(-1)
                 Hxx, gx = Jw @ Jm.T, Jw @ rf
-            if not nb or not joint:
+            if not nb:
                 H, g = Hxx, gx
             else:
+                # one projection for the state columns and the residual: Phi^T [W J; W r]
                 if scalar_w:
-                    Hxc = w * bg.project(J.sum(axis=0))
+                    both = w * bg.project(np.concatenate([J.sum(axis=0), r.sum(axis=0)[None]]))
                     Hcc = (w * K) * bg._gram_unit
-                    gc = w * bg.project(r.sum(axis=0))
                 else:
-                    Hxc = bg.project((J * w[:, None]).sum(axis=0))
+                    both = bg.project(np.concatenate([(J * w[:, None]).sum(axis=0), (w * r).sum(axis=0)[None]]))
                     Hcc = bg.gram(w.sum(axis=0))
-                    gc = bg.project((w * r).sum(axis=0))
+                Hxc, gc = both[:nx], both[nx]
                 H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
                 g = np.concatenate([gx, gc])
             if has_prior:
-                k = len(g)
-                H = H + info[:k, :k]
-                g = g - (info @ (np.concatenate([th, cc]) - zbar))[:k]
-            D = np.sqrt(np.diag(H))
+                H = H + info
+                g = g - info @ (np.concatenate([th, cc]) - zbar)
+            return H, g
+
+        def gauss_newton_step(H, g, joint):
+            """The step (nx + nb,) of the joint system, or of the state alone (c held)."""
+            k = len(g) if joint else nx
+            Hk, gk = H[:k, :k], g[:k]
+            D = np.sqrt(np.diag(Hk))
             D[D == 0] = 1.0
-            Hs = H / np.outer(D, D)
+            Hs = Hk / np.outer(D, D)
             try:
-                step = np.linalg.solve(Hs, g / D) / D
+                step = np.linalg.solve(Hs, gk / D) / D
             except np.linalg.LinAlgError:
-                step = np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
-            return step, float(step @ H @ step), H
+                step = np.linalg.lstsq(Hs, gk / D, rcond=None)[0] / D
+            m2 = float(step @ Hk @ step)
+            return np.concatenate([step, np.zeros(len(g) - k)]), m2
 
         total_it = 0
+        dropped = 0
         for attempt in range(2):  # noqa: B007  a second pass only without gross outliers
             r, pred, J = evaluate(theta, c, True)
             wb = base_weights(pred)
@@ -633,25 +642,28 @@ class IBE(Estimator):
             converged = False
             it = 0
             prev_step = None
-            joint = False  # far from the minimum the background would soak up the misfit:
-            for it in range(1, self.max_iter + 1):  # noqa: B007  the state moves alone until near
+            # far from the minimum the background would soak up the misfit: the state moves
+            # alone until near (a prior can be far off)
+            joint = False
+            for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
+                hessian, grad = normal_equations(r, w, J, theta, c)
                 if not joint:
-                    step, m2, hessian = normal_equations(r, w, J, theta, c, joint=False)
+                    step, m2 = gauss_newton_step(hessian, grad, False)
                     joint = m2 <= _NEAR**2 or not nb
-                    if not joint:
-                        step = np.concatenate([step, np.zeros(nb)])
                 if joint:
-                    step, m2, hessian = normal_equations(r, w, J, theta, c)
-                if m2 <= self.stat_tol**2:
-                    theta, c = theta + step[:nx], c + step[nx:]  # below the noise: take it and stop
+                    step, m2 = gauss_newton_step(hessian, grad, True)
+                if m2 <= self.stat_tol**2 or (joint and m2 <= _TRUSTED**2):
+                    # below the noise: take it and stop; or within a few standard deviations,
+                    # where the streak is linear in the state to (sigma / kernel width)^2 and the
+                    # step lands closer than the noise can tell (its cost is not checked)
+                    theta, c = theta + step[:nx], c + step[nx:]
                     converged = True
                     break
                 alpha = 1.0
                 # a step that turns back on the last one (a curved valley): start the search at half
                 if prev_step is not None:
-                    k = len(hessian)
-                    back = float(step[:k] @ hessian @ prev_step[:k])
-                    if back < -0.5 * np.sqrt(m2 * float(prev_step[:k] @ hessian @ prev_step[:k])):
+                    back = float(step @ hessian @ prev_step)
+                    if back < -0.5 * np.sqrt(float(step @ hessian @ step) * float(prev_step @ hessian @ prev_step)):
                         alpha = 0.5
                 prev_step = step
                 accepted = False
@@ -678,8 +690,7 @@ class IBE(Estimator):
                     break
                 if J_new is None:
                     # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
-                    step_q, m2q, _ = normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint)
-                    step_q = np.concatenate([step_q, np.zeros(len(step) - len(step_q))])
+                    step_q, m2q = gauss_newton_step(*normal_equations(r_new, irls(r_new, wb_new), J, theta, c), joint)
                     if m2q <= self.stat_tol**2:
                         theta, c = theta + step_q[:nx], c + step_q[nx:]
                         converged = True
@@ -687,8 +698,8 @@ class IBE(Estimator):
                     r_new, pred_new, J_new = evaluate(theta, c, True)
                 r, pred, J, wb = r_new, pred_new, J_new, wb_new
                 w = irls(r, wb)
-            if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
-                hessian = normal_equations(r, w, J, theta, c)[2]
+            if hessian is None:
+                hessian = normal_equations(r, w, J, theta, c)[0]
             total_it += it
             if self.loss != "huber" or attempt or not converged:
                 break
@@ -701,13 +712,14 @@ class IBE(Estimator):
             if count == 0 or count > HUBER_REJECT_MAX * valid.sum():
                 break
             valid = valid & ~gross
+            dropped = count
             all_valid, scalar_w = False, False
             Y = np.where(valid, frames, 0.0)
         it = total_it
         n_valid = float(valid.size if all_valid else valid.sum())
         return _Fit(
             theta=theta, c=c, hessian=hessian, data_cost=dcost, cost=cost, expected=0.5 * max(n_valid, 1.0),
-            iterations=it, converged=converged, last_path=M[-1] @ theta + c_out[-1],
+            iterations=it, converged=converged, last_path=M[-1] @ theta + c_out[-1], outliers=dropped,
         )
 
     # cold start ----------------------------------------------------------------------------
@@ -891,3 +903,4 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 
 _NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
+_TRUSTED = 3.0  # a Gauss-Newton step this short (in standard deviations) is taken as it is

@@ -59,8 +59,10 @@ def test_huber_cost_is_the_huber_loss_of_the_residual():
     x = est.update(img, U)
     r = (img - cam.expected(est.lifted.exposure_outputs(x, U), 1e-3)) / est.noise_std()
     z = np.abs(r)
-    want = np.sum(np.where(z <= 3.0, 0.5 * z * z, 3.0 * z - 4.5))
+    kept = z <= 30.0  # gross outliers (beyond ten thresholds) are left out of a converged fit
+    want = np.sum(np.where(z <= 3.0, 0.5 * z * z, 3.0 * z - 4.5)[kept])
     assert est.diagnostics.cost == pytest.approx(want, rel=1e-3)
+    assert est.diagnostics.extra["outliers"] == 10
     assert np.linalg.norm(x - X0) < 0.01 * np.linalg.norm(X0)
 
 
