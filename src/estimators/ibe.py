@@ -55,7 +55,15 @@ from blur_env.validation import integer, number
 
 from .background import SplineBackground, robust_baseline
 from .base import DEFAULT_Q_FRACTION, Diagnostics, Estimator
-from .startup import BinnedProfile, bright_regions, distinct, mean_matched_states, path_design, region_moments
+from .startup import (
+    BinnedProfile,
+    bright_regions,
+    distinct,
+    mean_matched_states,
+    mean_ridge,
+    path_design,
+    region_moments,
+)
 from .streak import position_tangents, predict_frames, window_affine
 
 __all__ = ["IBE"]
@@ -246,6 +254,8 @@ class IBE(Estimator):
             BACKGROUND_LEVEL_STD * step_peak, BACKGROUND_ROUGHNESS_STD * step_peak
         )
         # the start-up's fixed candidate design and binned profile model, per axis
+        self._ridge = [mean_ridge(self.lifted.O[a][:, a * self.lifted.n : (a + 1) * self.lifted.n])
+                       for a in range(self.axes)]
         self._design = [path_design(self.lifted.O[a][:, a * self.lifted.n : (a + 1) * self.lifted.n],
                                     self.n_candidates) for a in range(self.axes)]
         one = self.camera.expected(np.zeros((1, self.axes)), self.timing.tf) - self.camera.baseline
@@ -526,14 +536,15 @@ class IBE(Estimator):
                               floor=self._var_floor)
 
     # the solve -----------------------------------------------------------------------------
-    def _solve(self, window: list[_Entry], theta0, c0, zbar, info) -> _Fit:
+    def _solve(self, window: list[_Entry], theta0, c0, zbar, info, coarse: bool = False) -> _Fit:
         """Gauss-Newton with backtracking on the MAP cost over the window (module docstring).
 
         Normal equations ``(J^T W J + Lambda) d = J^T W r - Lambda (z - zbar)`` with Jacobi
         scaling; stops when the step is below ``stat_tol`` standard deviations of the
         estimate (its length in the metric of that Hessian), below ``xtol`` relative, when
         the cost stops falling by ``ftol`` relative or by less than the noise can tell, or
-        when no step along the Gauss-Newton direction lowers it.
+        when no step along the Gauss-Newton direction lowers it. ``coarse``: stop as soon as
+        the state alone is within ``_NEAR`` standard deviations (the start-up's ranking).
         """
         frames = np.stack([e.Y for e in window])
         inputs = np.stack([e.us for e in window])
@@ -650,6 +661,9 @@ class IBE(Estimator):
                 if not joint:
                     step, m2 = gauss_newton_step(hessian, grad, False)
                     joint = m2 <= _NEAR**2 or not nb
+                    if joint and coarse:  # near the minimum: enough to rank and seed from
+                        converged = True
+                        break
                 if joint:
                     step, m2 = gauss_newton_step(hessian, grad, True)
                 if m2 <= self.stat_tol**2 or (joint and m2 <= _TRUSTED**2):
@@ -783,11 +797,11 @@ class IBE(Estimator):
         zbar = None if not self.nb else np.concatenate([np.zeros(self.nx), c0])
         info = self._cold_info() if self.nb else None
         # screen by one render each, refine the best few (more if those leave the sensor)
-        if len(joint) > STARTUP_REFINED:
+        if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
             joint = self._screen(joint, Y, us, cc)
         fits, first = [], None
         for k, x in enumerate(joint):
-            f = self._solve(window, x, cc, zbar, info)
+            f = self._solve(window, x, cc, zbar, info, coarse=True)
             first = first or f
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
@@ -795,14 +809,19 @@ class IBE(Estimator):
                 break
         fits = fits or [first]
         fits.sort(key=lambda f: f.cost)
-        # the best fit's reversal (every axis's path run backwards) is always refined too:
-        # one frame cannot tell them apart, the next frame must be given the choice
+        # the best fit's reversal (every axis's path run backwards) is always a hypothesis
+        # too: one frame cannot tell them apart, the next frame must be given the choice
         rev = self._reversed(fits[0].theta, us)
         if self._path_distance(self.lifted.exposure_outputs(rev, us), fits[0].theta, us) > self._separation():
-            f = self._solve(window, rev, cc, zbar, info)
+            f = self._solve(window, rev, cc, zbar, info, coarse=True)
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
                 fits.sort(key=lambda f: f.cost)
+        # the coarse fits ranked; the best is solved to the end (the frame's estimate), the
+        # others are refined by the next frame's two-frame fit
+        best = self._solve(window, fits[0].theta, fits[0].c, zbar, info)
+        if self._path_on_sensor(best.last_path) or not self._path_on_sensor(fits[0].last_path):
+            fits[0] = best
         return fits
 
     def _reversed(self, x: np.ndarray, us) -> np.ndarray:
@@ -863,7 +882,8 @@ class IBE(Estimator):
         design = self._design[a]
         per = max(len(design) // len(seeds), 1)
         X = np.concatenate([
-            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per]) for k, (m, sp) in enumerate(seeds)
+            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], self._ridge[a])
+            for k, (m, sp) in enumerate(seeds)
         ])
         binned = self._binned[a]
         target = binned.bin(profile if measured is None else measured)
@@ -880,13 +900,8 @@ class IBE(Estimator):
             paths = np.concatenate([paths, local_paths])
             score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
         picked = distinct(paths, np.argsort(score), 0.5 * sigma_k, STARTUP_PER_AXIS)
-        states = [X[i] for i in picked]
-        # the known trap: a path and its reversal blur alike, so the best one's reversal is
-        # always a candidate (the state whose path runs the best path backwards, least squares)
-        if picked:
-            states.insert(1, np.linalg.lstsq(O, paths[picked[0]][::-1] - c, rcond=None)[0])
         out = []
-        for xa in states:
+        for xa in (X[i] for i in picked):
             x = np.zeros(self.nx)
             x[sl] = xa
             out.append(x)

@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["bright_regions", "region_moments", "mean_matched_states", "BinnedProfile", "distinct"]
+__all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
+           "distinct"]
 
 
 def bright_regions(profile: np.ndarray, threshold: float, gap: float) -> list[tuple[int, int]]:
@@ -52,20 +53,26 @@ def region_moments(profile: np.ndarray, lo: float, hi: float, origin: float, ker
     return mean - origin, max(var, 0.0)
 
 
-def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float, design: np.ndarray):
+def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float, design: np.ndarray,
+                        ridge: float | None = None):
     """States x (M, n) whose exposed path ``O x + c`` averages ``mean``, spread by ``design``.
 
     ``design`` (M, n) is a fixed cloud in the path metric (unit RMS path); it is scaled by
     ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint. Where the mean
     hardly depends on the state (an exposure over a whole oscillation period averages it
-    away) the move is damped (a ridge of a tenth of the path metric's largest eigenvalue),
-    not blown up.
+    away) the move is damped (``ridge``, default :func:`mean_ridge`), not blown up.
     """
     X = design * spread
     cs = O.mean(axis=0)
-    ridge = 0.1 * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
+    if ridge is None:
+        ridge = mean_ridge(O)
     X = X + np.outer((mean - c.mean() - X @ cs) / (cs @ cs + ridge), cs)
     return X
+
+
+def mean_ridge(O: np.ndarray) -> float:
+    """A tenth of the path metric's largest eigenvalue: the damping of the mean constraint."""
+    return 0.1 * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
 
 
 def path_design(O: np.ndarray, count: int, seed: int = 12345) -> np.ndarray:
