@@ -9,7 +9,7 @@ of the spacing closely; it cannot follow features much sharper than the spacing,
 spacing of several kernel widths it cannot mimic the spot. It is a P-spline prior (Eilers
 and Marx): the prior information on ``c`` is
 
-    Lambda_c = lam_r (D_x^T D_x (x) I + I (x) D_y^T D_y) + lam_0 I
+    Lambda_c = lam_r (I (x) D_x^T D_x + D_y^T D_y (x) I) + lam_0 I      (c = vec(C), row-major)
 
 with ``D`` second differences of the coefficient grid (roughness) and a weak ridge
 ``lam_0`` on the level. A single frame identifies the background only where the streak is
@@ -89,7 +89,7 @@ class SplineBackground:
         self._pair_val = (self._vx[:, :, None] * self._vx[:, None, :]).reshape(W, -1)
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
-        self._xx = None  # column pair products (W, nbx^2), made on the first 2-D gram
+        self._xx = None  # column pair products (W, nbx^2) for the 2-D Gram, made once
         self._gram_unit = self.gram(np.ones(self.shape))
         self.roughness = np.kron(np.eye(self.nby), _second_difference(self.nbx)) + np.kron(
             _second_difference(self.nby), np.eye(self.nbx)

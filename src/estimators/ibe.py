@@ -29,14 +29,17 @@ renderer; it stops once a step is below ``stat_tol`` standard deviations of the 
 approximation of the posterior), so with ``weighting="camera"`` it is the Cramer-Rao
 covariance under the camera's real noise. Saturated and NaN pixels are left out.
 
-Cold start (no prior): the background under the frame's light is fitted first
-(:func:`~estimators.background.robust_baseline`), candidate states whose path moments
-match the remaining streak are refined, and the distinct minima are kept as hypotheses
-until a two-frame fit picks one (a single frame cannot tell a path from its reversal).
-A tracked fit is re-examined only when it is really lost: when its estimate leaves the
-sensor, or when its cost exceeds ``reacquire`` times the track's own recent cost on two
-frames in a row; then the tracked state and fresh start-up hypotheses compete on a
-two-frame fit, and a candidate replaces the track only if it fits both frames better.
+Cold start (no prior): the background under the frame's light is guessed first
+(:func:`~estimators.background.robust_baseline`); candidate states seeded from the lit
+regions (:mod:`estimators.startup`) are ranked against the binned profile, the best few
+and the best one's time reversal are refined coarsely, the best to the end, and the
+distinct ones are kept as hypotheses until a two-frame fit picks one (a single frame
+cannot tell a path from its reversal). A tracked fit is re-examined only when it is really
+lost: when its estimate leaves the sensor (the start-up replaces it at once), or when its
+cost exceeds ``reacquire`` times the track's reference on two frames in a row (the
+reference is what the noise explains until a contest the track won makes it the track's
+own cost); then the tracked state and fresh start-up fits compete on a two-frame fit, and
+a candidate replaces the track only if it fits both frames better.
 """
 
 from __future__ import annotations
@@ -118,10 +121,6 @@ class _Fit:
     last_path: np.ndarray  # exposed outputs of the window's newest frame
     outliers: int = 0  # gross outlier pixels left out (Huber's loss)
 
-    @property
-    def z(self) -> np.ndarray:
-        return np.concatenate([self.theta, self.c])
-
 
 @dataclass
 class _Entry:
@@ -159,9 +158,10 @@ class IBE(Estimator):
         max_iter, xtol, ftol, stat_tol: Gauss-Newton stopping (iterations; relative step;
             relative cost decrease; step in standard deviations of the estimate).
         hypotheses: start-up hypotheses kept for the second frame.
-        candidates: states scored by moments in a cold start.
-        reacquire: the factor over the track's recent cost that, on two frames in a row,
-            makes a re-acquisition contest (None: never; an estimate off the sensor always).
+        candidates: states scored against the binned profile in a cold start.
+        reacquire: the factor over the track's reference cost that, on two frames in a row,
+            opens a re-acquisition contest (None: never, and an estimate off the sensor is
+            only flagged).
 
     Attributes:
         x_prior, P_prior: a priori x(j+1, 0) and its covariance; x_post, P_post: a
@@ -285,6 +285,7 @@ class IBE(Estimator):
         self._startup_fit: _Fit | None = None  # the fit _start made of this very frame
         self._costs: deque[float] = deque(maxlen=COST_HISTORY)
         self._high = 0  # frames in a row with a cost far above the track's
+        self._contest_q = 1.0  # the track's cost on the frame its contest opened on
 
     @property
     def background_image(self) -> np.ndarray | None:
@@ -368,42 +369,55 @@ class IBE(Estimator):
         A track whose spot is off the sensor has no light to fit: the best fresh fit replaces
         it at once (the others still compete on the next frame). Returns the fit to report.
         """
-        x_now = self._window_end(tracked)
         # the tracked fit's background may have soaked up the streak: a fresh guess of it, and
         # the contest (and whatever wins it) starts from the background's cold prior
         c0 = self._baseline_fit(entry.Y) if self.nb else None
-        fresh = self._startup_fits(entry.Y, entry.us, c0)
-        fresh = [f for f in fresh if self._path_on_sensor(f.last_path)]
-        hyps = [] if lost else [_Fit(**{**tracked.__dict__, "theta": x_now})]
+        fresh = [f for f in self._startup_fits(entry.Y, entry.us, c0) if self._path_on_sensor(f.last_path)]
+        now = self._at_window_end(tracked)  # the contest's window is this frame alone
+        hyps = [] if lost else [now]
         sep = self._separation()
         for f in fresh:
             y = self.lifted.exposure_outputs(f.theta, entry.us)
             if all(self._path_distance(y, h.theta, entry.us) > sep for h in hyps):
                 hyps.append(f)
         self._high = 0
+        if not lost and len(hyps) <= 1:  # nothing to compete with: the track and its window go on
+            diag.reason = f"track questioned ({why}); no other start-up fit"
+            return tracked
+        if lost and not hyps:
+            diag.converged = False
+            diag.reason = f"fit lost ({why}); no start-up fit on the sensor"
+            return tracked
         self._costs.clear()
+        self._contest_q = tracked.data_cost / tracked.expected
         cold = None if c0 is None else np.concatenate([np.zeros(self.nx), c0])
         self._window = [_Entry(entry.Y, entry.us, cold, self._cold_info())]
-        report = tracked
+        report = hyps[0]
         if lost:
-            if not hyps:
-                diag.converged = False
-                diag.reason = f"fit lost ({why}); no start-up fit on the sensor"
-                return tracked
-            report = hyps[0]
             diag.iterations, diag.cost, diag.converged = report.iterations, report.data_cost, report.converged
             diag.reason = f"re-acquired: the tracked fit was {why}"
             diag.extra["reacquired"] = True
-            self._theta = report.theta
-        if len(hyps) <= 1 and not lost:
-            diag.reason = f"track questioned ({why}); no other start-up fit"
-            return report
         self._hyps = hyps[: self.n_hypotheses + 1] if len(hyps) > 1 else []
         self._contest = ("start-up" if lost else "re-acquisition") if self._hyps else None
         if not lost:
             diag.reason = f"track questioned ({why}); {len(self._hyps) - 1} start-up fits compete on the next frame"
         diag.extra["contest"] = True
         return report
+
+    def _at_window_end(self, fit: _Fit) -> _Fit:
+        """The fit of the window's first frame start moved to its newest frame's start."""
+        if len(self._window) <= 1:
+            return fit
+        x = fit.theta
+        Phi = np.eye(self.nx)
+        for e in self._window[:-1]:
+            x = self.lifted.next_start(x, e.us)
+            Phi = self.lifted.As @ Phi
+        hessian = fit.hessian
+        if hessian is not None:
+            Fw = block_diag(Phi, np.eye(self.nb)) if self.nb else Phi
+            hessian = _inv_spd(Fw @ _inv_spd(hessian) @ Fw.T)
+        return _Fit(**{**fit.__dict__, "theta": x, "hessian": hessian})
 
     def _c_only(self, entry: _Entry) -> np.ndarray | None:
         """The entry's prior information with the state part marginalized out."""
@@ -446,8 +460,8 @@ class IBE(Estimator):
                 "the track held against the start-up fits on two frames"
             )
             self._costs.clear()
-            if best == 0:
-                self._costs.append(fit.data_cost / fit.expected)
+            if best == 0:  # the track's own cost: the lower of the contest's two fits of it
+                self._costs.append(min(self._contest_q, fit.data_cost / fit.expected))
         # the arrival prior of the second frame: the winner's first-frame fit, propagated
         win = self._hyps[best]
         self._hyps = []
@@ -461,12 +475,6 @@ class IBE(Estimator):
             self._theta = self.lifted.next_start(self._theta, self._window[0].us)
             self._window.pop(0)
         return out
-
-    def _window_end(self, fit: _Fit) -> np.ndarray:
-        x = fit.theta
-        for e in self._window[:-1]:
-            x = self.lifted.next_start(x, e.us)
-        return x
 
     def _finish(self, fit: _Fit, diag: Diagnostics, window: list[_Entry]):
         """Store the fit: the window start, background and a posteriori covariance."""
@@ -504,19 +512,21 @@ class IBE(Estimator):
 
     def _skip(self, us) -> None:
         # a frame without a spot: no information, the prior carries on; the window breaks
-        self._window, self._hyps, self._contest, self._startup_fit = [], [], None, None
+        self._window, self._hyps, self._contest = [], [], None
         self._Pz_post = self._Pz_prior
         self._c_post = self._c_prior
         self.P_post = self.P_prior
+        self.P = self.P_post
 
     def _after(self, us) -> None:
         """Propagate the a posteriori covariance (and background) to the next frame's prior."""
-        if self._Pz_post is not None and self._c_post is not None or (self._Pz_post is not None and not self.nb):
+        if self._Pz_post is not None:
             P = self._F @ self._Pz_post @ self._F.T + self._Qz
             self._Pz_prior = 0.5 * (P + P.T)
             self._c_prior = None if not self.nb else self._c_post.copy()
             self.P_prior = self._Pz_prior[: self.nx, : self.nx].copy()
-        elif self.P_prior is not None:
+        elif self.P_prior is not None:  # the background not seen yet: the state alone
+            self._Pz_prior = None
             A = self.lifted.As
             self.P_prior = A @ self.P_prior @ A.T + self.Q
 
@@ -543,8 +553,11 @@ class IBE(Estimator):
         scaling; stops when the step is below ``stat_tol`` standard deviations of the
         estimate (its length in the metric of that Hessian), below ``xtol`` relative, when
         the cost stops falling by ``ftol`` relative or by less than the noise can tell, or
-        when no step along the Gauss-Newton direction lowers it. ``coarse``: stop as soon as
-        the state alone is within ``_NEAR`` standard deviations (the start-up's ranking).
+        when no step along the Gauss-Newton direction lowers it. A step within ``_TRUSTED``
+        standard deviations is taken without a line search and ends the solve (the cost
+        reported is that before it); near the minimum a trial point is checked without a
+        new Jacobian and followed by a chord step. ``coarse``: stop as soon as the state is
+        within ``_NEAR`` standard deviations (enough for the start-up to rank and seed).
         """
         frames = np.stack([e.Y for e in window])
         inputs = np.stack([e.us for e in window])
@@ -658,14 +671,15 @@ class IBE(Estimator):
             joint = False
             for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
                 hessian, grad = normal_equations(r, w, J, theta, c)
+                # the state alone first (or, without a background, the whole step)
+                step, m2 = gauss_newton_step(hessian, grad, joint or not nb)
+                if coarse and m2 <= _NEAR**2:  # near the minimum: enough to rank and seed from
+                    converged = True
+                    break
                 if not joint:
-                    step, m2 = gauss_newton_step(hessian, grad, False)
                     joint = m2 <= _NEAR**2 or not nb
-                    if joint and coarse:  # near the minimum: enough to rank and seed from
-                        converged = True
-                        break
-                if joint:
-                    step, m2 = gauss_newton_step(hessian, grad, True)
+                    if joint and nb:
+                        step, m2 = gauss_newton_step(hessian, grad, True)
                 if m2 <= self.stat_tol**2 or (joint and m2 <= _TRUSTED**2):
                     # below the noise: take it and stop; or within a few standard deviations,
                     # where the streak is linear in the state to (sigma / kernel width)^2 and the

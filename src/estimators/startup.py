@@ -2,9 +2,10 @@
 
 Per axis, from the frame's marginal profile ``p`` along it (background removed):
 
-1. the lit regions of ``p`` (runs above a threshold, gaps shorter than a few kernel widths
-   closed), and their union: stray light the background guess missed is a region of its
-   own rather than a bias of every moment;
+1. the lit regions of ``p`` at rising thresholds (runs above each, gaps shorter than a few
+   kernel widths closed): stray light the background guess missed is a region of its own
+   rather than a bias of every moment, and the streak's bright turning points stand alone
+   at a high threshold;
 2. for each region, states whose path has that region's mean (eq. 14 inverted for the
    kernel: ``m_delta_1 = m_1``, ``m_delta_2 = m_2 - sigma^2``), spread over a fixed design
    scaled by the region's extent (:func:`mean_matched_states`);

@@ -303,3 +303,68 @@ def test_online_updates_converge_in_a_few_iterations():
         assert est.diagnostics.converged
         x = L.next_start(x, us)
     assert max(iterations[2:]) <= 6, iterations
+
+
+def _frames(est, n, seed, u_std=30.0):
+    rng = np.random.default_rng(seed)
+    L, x, out = est.lifted, np.zeros(est.nx), []
+    for _ in range(n):
+        us = rng.normal(0, u_std, (est.timing.frame_steps, est.axes))
+        out.append((est.camera.capture(L.exposure_outputs(x, us), est.timing.tf, rng), us, x.copy()))
+        x = L.next_start(x, us)
+    return out
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_contest_reports_the_newest_frame_state(horizon):
+    """A compact flash the model lacks on two frames opens a contest; whatever the horizon, the
+    estimate reported is x(j, 0) of the newest frame (not of the window's first)."""
+    est = IBE(horizon=horizon)
+    data = _frames(est, 10, seed=1)
+    blob = StrayLight(peak=3000.0, center=(200.0, 0.0), sigma=15.0).image(est.camera.shape)
+    est.reset(x0=np.zeros(est.nx))
+    contested = False
+    for j, (Y, us, x) in enumerate(data):
+        if j in (5, 6):
+            Y = np.minimum(Y + blob, est.camera.saturation)
+        xe = est.update(Y, us)
+        contested |= bool(est.diagnostics.extra.get("contest"))
+        L = est.lifted
+        path_error = np.abs(L.exposure_outputs(xe, us) - L.exposure_outputs(x, us)).max()
+        assert path_error < 0.2, (j, path_error)  # px, against a 15 px spot
+    assert contested
+
+
+def test_covariance_after_a_frame_without_a_spot_is_the_prior():
+    est = IBE()
+    data = _frames(est, 6, seed=2)
+    est.reset(x0=np.zeros(est.nx))
+    for j, (Y, us, _) in enumerate(data):
+        est.update(np.full(est.camera.shape, est.camera.background) if j == 4 else Y, us)
+        if j == 4:
+            assert est.diagnostics.skipped
+            np.testing.assert_array_equal(est.P, est.P_post)
+            assert np.all(np.isfinite(est.P_post)) and np.all(np.diag(est.P_post) > 0)
+
+
+def test_cold_start_fit_reaches_the_minimum_near_the_truth():
+    """Without a background model the start-up's coarse refinements still step (they stop
+    near a minimum, not at the candidate): the first-frame fit is as good as a fit started
+    at the truth. (With the background, one frame can leave a nearby minimum that trades
+    light with the background: the second frame decides, see the cold-start tests.)"""
+    background = None
+    bad = 0
+    for seed in range(12):
+        est = IBE(background=background)
+        rng = np.random.default_rng(100 + seed)
+        x = np.linalg.cholesky(est.default_P0()) @ rng.normal(size=est.nx)  # the prior's spread
+        us = np.zeros((est.timing.frame_steps, 1))
+        Y = est.camera.capture(est.lifted.exposure_outputs(x, us), est.timing.tf, rng)
+        est.reset()
+        est.update(Y, us)
+        got = est.diagnostics.cost
+        ref = IBE(background=background)
+        ref.reset(x0=x)
+        ref.update(Y, us)
+        bad += got > ref.diagnostics.cost + 20.0
+    assert bad <= 1, bad
