@@ -575,6 +575,7 @@ class IBE(Estimator):
         T = position_tangents(M)
         tf = self.timing.tf
         has_prior = info is not None and np.any(info)
+        tracked = bool(has_prior and np.any(info[:nx, :nx]))
 
         def evaluate(th, cc, jac):
             out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac, T=T)
@@ -614,7 +615,8 @@ class IBE(Estimator):
             d = np.concatenate([th, cc]) - zbar
             return 0.5 * float(d @ info @ d)
 
-        def normal_equations(r, w, J, th, cc):
+        def normal_equations(r, w, J, th, cc, joint=True):
+            """The Gauss-Newton system over [theta, c] (only theta's block unless ``joint``)."""
             Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
             rf = r.reshape(-1)
             if scalar_w:
@@ -622,7 +624,7 @@ class IBE(Estimator):
             else:
                 Jw = Jm * w.reshape(-1)
                 Hxx, gx = Jw @ Jm.T, Jw @ rf
-            if not nb:
+            if not nb or not joint:
                 H, g = Hxx, gx
             else:
                 # one projection for the state columns and the residual: Phi^T [W J; W r]
@@ -636,13 +638,15 @@ class IBE(Estimator):
                 H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
                 g = np.concatenate([gx, gc])
             if has_prior:
-                H = H + info
-                g = g - info @ (np.concatenate([th, cc]) - zbar)
+                k = len(g)
+                H = H + info[:k, :k]
+                g = g - (info @ (np.concatenate([th, cc]) - zbar))[:k]
             return H, g
 
         def gauss_newton_step(H, g, joint):
             """The step (nx + nb,) of the joint system, or of the state alone (c held)."""
             k = len(g) if joint else nx
+            pad = nx + nb - k
             Hk, gk = H[:k, :k], g[:k]
             D = np.sqrt(np.diag(Hk))
             D[D == 0] = 1.0
@@ -652,7 +656,7 @@ class IBE(Estimator):
             except np.linalg.LinAlgError:
                 step = np.linalg.lstsq(Hs, gk / D, rcond=None)[0] / D
             m2 = float(step @ Hk @ step)
-            return np.concatenate([step, np.zeros(len(g) - k)]), m2
+            return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
 
         total_it = 0
         dropped = 0
@@ -670,8 +674,9 @@ class IBE(Estimator):
             # alone until near (a prior can be far off)
             joint = False
             for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
-                hessian, grad = normal_equations(r, w, J, theta, c)
-                # the state alone first (or, without a background, the whole step)
+                # the state alone first (or, without a background, the whole step); a tracked
+                # solve builds the joint system at once (it is near: it will need it)
+                hessian, grad = normal_equations(r, w, J, theta, c, joint or tracked)
                 step, m2 = gauss_newton_step(hessian, grad, joint or not nb)
                 if coarse and m2 <= _NEAR**2:  # near the minimum: enough to rank and seed from
                     converged = True
@@ -679,6 +684,8 @@ class IBE(Estimator):
                 if not joint:
                     joint = m2 <= _NEAR**2 or not nb
                     if joint and nb:
+                        if len(hessian) != nx + nb:
+                            hessian, grad = normal_equations(r, w, J, theta, c)
                         step, m2 = gauss_newton_step(hessian, grad, True)
                 if m2 <= self.stat_tol**2 or (joint and m2 <= _TRUSTED**2):
                     # below the noise: take it and stop; or within a few standard deviations,
@@ -690,8 +697,9 @@ class IBE(Estimator):
                 alpha = 1.0
                 # a step that turns back on the last one (a curved valley): start the search at half
                 if prev_step is not None:
-                    back = float(step @ hessian @ prev_step)
-                    if back < -0.5 * np.sqrt(float(step @ hessian @ step) * float(prev_step @ hessian @ prev_step)):
+                    k = len(hessian)
+                    s_, p_ = step[:k], prev_step[:k]
+                    if float(s_ @ hessian @ p_) < -0.5 * np.sqrt(float(s_ @ hessian @ s_) * float(p_ @ hessian @ p_)):
                         alpha = 0.5
                 prev_step = step
                 accepted = False
@@ -718,7 +726,9 @@ class IBE(Estimator):
                     break
                 if J_new is None:
                     # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
-                    step_q, m2q = gauss_newton_step(*normal_equations(r_new, irls(r_new, wb_new), J, theta, c), joint)
+                    step_q, m2q = gauss_newton_step(
+                        *normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint), joint
+                    )
                     if m2q <= self.stat_tol**2:
                         theta, c = theta + step_q[:nx], c + step_q[nx:]
                         converged = True
@@ -726,7 +736,7 @@ class IBE(Estimator):
                     r_new, pred_new, J_new = evaluate(theta, c, True)
                 r, pred, J, wb = r_new, pred_new, J_new, wb_new
                 w = irls(r, wb)
-            if hessian is None:
+            if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
                 hessian = normal_equations(r, w, J, theta, c)[0]
             total_it += it
             if self.loss != "huber" or attempt or not converged:
