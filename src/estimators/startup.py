@@ -149,11 +149,19 @@ class BinnedProfile:
 
 def distinct(paths: np.ndarray, order: np.ndarray, separation: float, count: int) -> list[int]:
     """The first ``count`` indices in ``order`` whose paths (M, Ne) are more than
-    ``separation`` apart (RMS) from every one picked before."""
+    ``separation`` apart (RMS) from every one picked before (greedy, one vector pass a pick)."""
+    top = np.asarray(order[: max(50 * count, 200)])  # the best few hundred hold the distinct best
+    cand = paths[top]
+    nearest = np.full(len(top), np.inf)  # RMS distance to the closest pick so far
     picked: list[int] = []
-    for i in order[: max(50 * count, 200)]:  # the best few hundred hold the distinct best
-        if all(np.sqrt(np.mean((paths[i] - paths[k]) ** 2)) > separation for k in picked):
-            picked.append(int(i))
-            if len(picked) >= count:
-                break
+    free = np.ones(len(top), dtype=bool)
+    while len(picked) < count:
+        ok = np.flatnonzero(free & (nearest > separation))
+        if ok.size == 0:
+            break
+        k = int(ok[0])
+        picked.append(int(top[k]))
+        free[k] = False
+        d = np.sqrt(np.mean((cand - cand[k]) ** 2, axis=1))
+        np.minimum(nearest, d, out=nearest)
     return picked
