@@ -79,7 +79,8 @@ class SplineBackground:
         self.nbx, self.nby = self.Bx.shape[1], self.By.shape[1]
         self.nb = self.nbx * self.nby
         self._BxT = np.ascontiguousarray(self.Bx.T)
-        # each column lies under at most four B-splines: their indices and values (W, 4)
+        # each column lies under at most four B-splines: their indices and values (W, 4), for the
+        # banded Gram of a row
         k = min(4, self.nbx)
         first = np.clip(np.argmax(self.Bx > 0, axis=1), 0, self.nbx - k)
         self._ix = first[:, None] + np.arange(k)
@@ -100,21 +101,12 @@ class SplineBackground:
         C = np.asarray(c, dtype=float).reshape(self.nby, self.nbx)
         return self.By @ C @ self._BxT
 
-    def _columns(self, X: np.ndarray) -> np.ndarray:
-        """X (..., W) @ Bx by the banded structure: (..., nbx)."""
-        lead = X.shape[:-1]
-        Xf = X.reshape(-1, X.shape[-1])
-        B = len(Xf)
-        idx = self._ix[None] + (np.arange(B) * self.nbx)[:, None, None]
-        out = np.bincount(idx.ravel(), (Xf[:, :, None] * self._vx[None]).ravel(), minlength=B * self.nbx)
-        return out.reshape(lead + (self.nbx,))
-
     def project(self, X: np.ndarray) -> np.ndarray:
         """Phi^T vec(X) = vec(By^T X Bx) for X (..., H, W): (..., nb)."""
         X = np.asarray(X, dtype=float)
         if self.nby == 1:
-            return self._columns(X.sum(axis=-2) if X.shape[-2] > 1 else X[..., 0, :])
-        out = self._columns(self.By.T @ X)  # (..., nby, nbx)
+            return (X.sum(axis=-2) if X.shape[-2] > 1 else X[..., 0, :]) @ self.Bx
+        out = (self.By.T @ X) @ self.Bx  # (..., nby, nbx)
         return out.reshape(X.shape[:-2] + (self.nb,))
 
     def gram(self, w) -> np.ndarray:
