@@ -573,6 +573,7 @@ class IBE(Estimator):
         w_uniform = 1.0 / max(self.noise_std() ** 2, self._var_floor)
         M, c_out = window_affine(self.lifted, inputs)  # outputs y = M theta + c_out, fixed here
         T = position_tangents(M)
+        shift_ok = _TRUSTED_SHIFT * float(np.min(self.camera.kernel.std))
         tf = self.timing.tf
         has_prior = info is not None and np.any(info)
         tracked = bool(has_prior and np.any(info[:nx, :nx]))
@@ -687,10 +688,13 @@ class IBE(Estimator):
                         if len(hessian) != nx + nb:
                             hessian, grad = normal_equations(r, w, J, theta, c)
                         step, m2 = gauss_newton_step(hessian, grad, True)
-                if m2 <= self.stat_tol**2 or (joint and m2 <= _TRUSTED**2):
+                if m2 <= self.stat_tol**2 or (joint and (m2 <= _TRUSTED**2 or (
+                    m2 <= _NEAR**2 and float(np.abs(M @ step[:nx]).max()) <= shift_ok
+                ))):
                     # below the noise: take it and stop; or within a few standard deviations,
-                    # where the streak is linear in the state to (sigma / kernel width)^2 and the
-                    # step lands closer than the noise can tell (its cost is not checked)
+                    # or moving the path by at most a hundredth of the spot's width: the streak is
+                    # linear in the state to (shift / width)^2 there, and the step lands closer
+                    # than the noise can tell (its cost is not checked)
                     theta, c = theta + step[:nx], c + step[nx:]
                     converged = True
                     break
@@ -943,3 +947,4 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 _NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
 _TRUSTED = 3.0  # a Gauss-Newton step this short (in standard deviations) is taken as it is
+_TRUSTED_SHIFT = 0.01  # ... and so is one within _NEAR that moves the path by this many spot widths
