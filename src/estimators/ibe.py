@@ -306,13 +306,31 @@ class IBE(Estimator):
             c0 = self._c_prior
             return np.concatenate([self.x_prior, c0]), block_diag(info_x, self._c_info0)
         zbar = np.concatenate([self.x_prior, self._c_prior]) if self.nb else self.x_prior.copy()
-        P = self._Pz_prior
+        return zbar, self._information(self._Pz_prior)
+
+    def _information(self, P: np.ndarray) -> np.ndarray:
+        """Prior information from a joint covariance; without ``use_prior`` the background's
+        marginal alone (the state is left to the frame)."""
         if self.use_prior:
-            return zbar, _inv_spd(P)
+            return _inv_spd(P)
         info = np.zeros_like(P)
         if self.nb:
-            info[nx:, nx:] = _inv_spd(P[nx:, nx:])
-        return zbar, info
+            info[self.nx :, self.nx :] = _inv_spd(P[self.nx :, self.nx :])
+        return info
+
+    def _trim_window(self) -> None:
+        """Drop the oldest frames beyond the horizon; the window's start moves on with them."""
+        while len(self._window) > self.horizon:
+            self._theta = self.lifted.next_start(self._theta, self._window[0].us)
+            self._window.pop(0)
+
+    def _window_map(self, theta: np.ndarray, window: list[_Entry]) -> tuple[np.ndarray, np.ndarray]:
+        """The newest frame's start from the window's first, and the joint map ``Fw`` of [x, c]."""
+        x, Phi = theta, np.eye(self.nx)
+        for e in window[:-1]:
+            x = self.lifted.next_start(x, e.us)
+            Phi = self.lifted.As @ Phi
+        return x, (block_diag(Phi, np.eye(self.nb)) if self.nb else Phi)
 
     def _correct(self, Y, us):
         if self._startup_fit is not None:
@@ -330,9 +348,7 @@ class IBE(Estimator):
         if self._hyps:
             return self._decide(entry)
         self._window.append(entry)
-        while len(self._window) > self.horizon:
-            self._theta = self.lifted.next_start(self._theta, self._window[0].us)
-            self._window.pop(0)
+        self._trim_window()
         first = self._window[0]
         if len(self._window) == 1:
             theta0, c0 = zbar[: self.nx], zbar[self.nx :]
@@ -408,30 +424,11 @@ class IBE(Estimator):
         """The fit of the window's first frame start moved to its newest frame's start."""
         if len(self._window) <= 1:
             return fit
-        x = fit.theta
-        Phi = np.eye(self.nx)
-        for e in self._window[:-1]:
-            x = self.lifted.next_start(x, e.us)
-            Phi = self.lifted.As @ Phi
+        x, Fw = self._window_map(fit.theta, self._window)
         hessian = fit.hessian
         if hessian is not None:
-            Fw = block_diag(Phi, np.eye(self.nb)) if self.nb else Phi
             hessian = _inv_spd(Fw @ _inv_spd(hessian) @ Fw.T)
         return _Fit(**{**fit.__dict__, "theta": x, "hessian": hessian})
-
-    def _c_only(self, entry: _Entry) -> np.ndarray | None:
-        """The entry's prior information with the state part marginalized out."""
-        if entry.info is None or not self.nb:
-            return self._cold_info()
-        nx = self.nx
-        info = entry.info
-        Ixx, Ixc, Icc = info[:nx, :nx], info[:nx, nx:], info[nx:, nx:]
-        out = np.zeros_like(info)
-        try:
-            out[nx:, nx:] = Icc - Ixc.T @ np.linalg.solve(Ixx, Ixc) if np.any(Ixx) else Icc
-        except np.linalg.LinAlgError:
-            out[nx:, nx:] = Icc
-        return out
 
     def _decide(self, entry: _Entry):
         """The second frame of a contest: every hypothesis refitted on both frames."""
@@ -443,8 +440,11 @@ class IBE(Estimator):
         window = [first, entry]
         fits = [self._solve(window, h.theta, h.c, zbar, first.info) for h in self._hyps]
         # a fit that leaves the sensor on either frame explains no light there
-        off = [not (self._path_on_sensor(M_first) and self._path_on_sensor(f.last_path))
-               for f in fits for M_first in [self.lifted.exposure_outputs(f.theta, first.us)]]
+        off = [
+            not (self._path_on_sensor(self.lifted.exposure_outputs(f.theta, first.us))
+                 and self._path_on_sensor(f.last_path))
+            for f in fits
+        ]
         costs = np.array([np.inf if o and not all(off) else f.cost for f, o in zip(fits, off)])
         if self._contest == "re-acquisition" and np.isfinite(costs[0]):
             costs[0] -= REACQUIRE_MARGIN * abs(costs[0])  # the track keeps a tie
@@ -468,27 +468,20 @@ class IBE(Estimator):
         if win.hessian is not None:
             P1 = self._F @ _inv_spd(win.hessian) @ self._F.T + self._Qz
             entry.zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
-            entry.info = _inv_spd(P1) if self.use_prior else self._c_only(_Entry(None, None, None, _inv_spd(P1)))
+            entry.info = self._information(P1)
         self._window = window
         out = self._finish(fit, diag, window)
-        while len(self._window) > self.horizon:
-            self._theta = self.lifted.next_start(self._theta, self._window[0].us)
-            self._window.pop(0)
+        self._trim_window()
         return out
 
     def _finish(self, fit: _Fit, diag: Diagnostics, window: list[_Entry]):
         """Store the fit: the window start, background and a posteriori covariance."""
         self._theta = fit.theta
         K = len(window)
-        x = fit.theta
-        Phi = np.eye(self.nx)
-        for e in window[:-1]:
-            x = self.lifted.next_start(x, e.us)
-            Phi = self.lifted.As @ Phi
+        x, Fw = self._window_map(fit.theta, window)
         Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
         if Pz is not None and np.all(np.isfinite(Pz)):
             if K > 1:
-                Fw = block_diag(Phi, np.eye(self.nb)) if self.nb else Phi
                 Pz = Fw @ Pz @ Fw.T
             self._Pz_post = 0.5 * (Pz + Pz.T)
         else:

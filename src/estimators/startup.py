@@ -106,6 +106,7 @@ class BinnedProfile:
         cdf = ndtr((edges[None, :] - centres[:, None]) / sigma)
         self.K = step_light * np.diff(cdf, axis=1)  # (nbins, nbins)
         self._edges0 = edges[0]
+        self._pixel_bin = np.minimum((np.arange(size) - edges[0]) // self.width, self.nbins - 1).astype(int)
         # residuals are scored after removing what a smooth background could explain:
         # (I - S) r with S the stiff penalized smoother of the background basis ``(size, nb)``
         # binned (a guess of the background under a streak errs, a smoother of it does not)
@@ -121,8 +122,8 @@ class BinnedProfile:
             self.keep = np.eye(self.nbins) - S
 
     def bin(self, profile: np.ndarray) -> np.ndarray:
-        idx = np.minimum((np.arange(self.size) - self._edges0) // self.width, self.nbins - 1).astype(int)
-        return np.bincount(idx, profile, minlength=self.nbins)
+        """A profile (size,) summed into the bins."""
+        return np.bincount(self._pixel_bin, profile, minlength=self.nbins)
 
     def _histogram(self, positions: np.ndarray) -> np.ndarray:
         """Steps per bin (M, nbins + 2), the first and last columns off the sensor."""
