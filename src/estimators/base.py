@@ -24,21 +24,54 @@ import numpy as np
 from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError
 from blur_env.model import resolve_model
+from blur_env.noise import pixel_variance
 from blur_env.plant import Plant
 from blur_env.timing import Timing
 
 from .lifting import Lifted, fast_trajectory, lift
 
-__all__ = ["Estimator", "Diagnostics", "DEFAULT_Q_FRACTION"]
+__all__ = ["Estimator", "Diagnostics", "Correction", "RunResult", "DEFAULT_Q_FRACTION"]
 
 #: Default process noise of the frame-rate state, as a fraction of the default (or given) P0:
 #: one percent of the prior standard deviation per frame period.
 DEFAULT_Q_FRACTION = 1e-4
+#: Without an ADC, a pixel further from the modelled background than this many times the
+#: brightest light the spot can put on one pixel (plus 20 noise sigmas) is impossible: a
+#: defective pixel or a corrupted value. With an ADC the range is the ADC's own, 0..2^bits-1.
+IMPOSSIBLE_PIXEL_FACTOR = 1e3
+#: A frame whose informative pixels are more than this fraction saturated carries no position.
+SATURATED_FRACTION = 0.5
+#: Frames in a row whose estimate puts the spot off the sensor (while the frame shows one)
+#: before the estimator declares divergence and starts again from its start-up.
+DIVERGED_FRAMES = 2
 
 
 @dataclass
 class Diagnostics:
-    """What one update did."""
+    """What one update did.
+
+    Fields every estimator fills: ``iterations`` (solver iterations; 0 for the closed-form
+    updates), ``cost`` (the estimator's objective at its estimate, see below), ``converged``,
+    ``seconds`` (wall time of the update), ``skipped`` (the frame brought no information and
+    only the prediction ran) with ``reason``, ``pixels`` (pixels the update used: finite,
+    possible values; saturated ones count for the moment estimators, not for IBE),
+    ``masked`` (pixels left out as impossible or non-finite), ``reinitialized`` (divergence
+    was detected and the estimator restarted from its start-up on this frame).
+
+    Named per estimator (None where it does not apply):
+
+    - ``moment_residual`` (MBE1, MomentEKF): measured minus predicted moments about the
+      kernel centre eta0, pixel units (``px^p``). MBE1's ``cost`` is its squared norm.
+    - ``nis`` (MomentEKF): the normalized innovation squared ``y^T S^-1 y``, chi-square with
+      ``M`` degrees of freedom when the filter is consistent; MomentEKF's ``cost``.
+      ``innovation_cov`` is ``S`` in pixel units.
+    - ``chi_square`` (IBE): the weighted sum of squared pixel residuals of the newest frames
+      (Huber's rho in place of the squares under ``loss="huber"``), and
+      ``expected_chi_square`` its mean at the truth (about the number of pixels). IBE's
+      ``cost`` is half of ``chi_square``.
+
+    ``extra`` holds what is particular to one estimator (IBE: horizon, hypotheses, contest).
+    """
 
     iterations: int = 0
     cost: float | None = None  # None before any update
@@ -46,26 +79,100 @@ class Diagnostics:
     seconds: float = 0.0
     skipped: bool = False
     reason: str = ""
+    pixels: int = 0
+    masked: int = 0
+    reinitialized: bool = False
+    moment_residual: np.ndarray | None = None
+    nis: float | None = None
+    innovation_cov: np.ndarray | None = None
+    chi_square: float | None = None
+    expected_chi_square: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def note(self, why: str) -> None:
+        """Append ``why`` to ``reason``."""
+        self.reason = f"{self.reason}; {why}" if self.reason else why
+
     def as_dict(self) -> dict:
-        d = {
-            "iterations": self.iterations,
-            "cost": self.cost,
-            "converged": self.converged,
-            "seconds": self.seconds,
-            "skipped": self.skipped,
-            "reason": self.reason,
-        }
+        """The fields as a flat dict (``extra`` merged in); arrays are copied."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        for k, v in d.items():
+            if isinstance(v, np.ndarray):
+                d[k] = v.copy()
         d.update(self.extra)
         return d
 
 
-class Estimator:
-    """Base class: model parts, lifting, state bookkeeping and validation.
+@dataclass
+class Correction:
+    """What a subclass's correction step hands back to :meth:`Estimator.update`.
 
-    Subclasses implement :meth:`_correct` (the a posteriori x(j, 0) from the a priori one
-    and frame j) and may override :meth:`_start` (a cold start without a prior).
+    Attributes:
+        x_post: the a posteriori x(j, 0) (nx,).
+        P_post: its covariance (nx, nx), or None for an estimator without one.
+        diagnostics: the update's :class:`Diagnostics` (``skipped=True``: the frame turned out
+            to hold no information; the base then predicts only).
+        x_prior: the a priori x(j+1, 0) when it is not ``As x_post + Bs vec(us)`` (MBE1 sets
+            eq. 21 exactly); None: the base propagates.
+        on_sensor: the subclass's verdict on whether x_post keeps the spot on the sensor
+            over the exposure (None: the base checks).
+    """
+
+    x_post: np.ndarray
+    P_post: np.ndarray | None
+    diagnostics: Diagnostics
+    x_prior: np.ndarray | None = None
+    on_sensor: bool | None = None
+
+
+@dataclass
+class RunResult:
+    """An estimator run over a recording (:meth:`Estimator.run`), J frames.
+
+    Attributes:
+        x_prior: (J, nx) the a priori x(j, 0) each frame was fused with.
+        P_prior: (J, nx, nx) its covariance (None for an estimator without one).
+        x_post: (J, nx) the a posteriori x(j, 0) (the a priori one for a skipped frame).
+        P_post: (J, nx, nx) its covariance (None likewise).
+        trajectory: (J * N + 1, nx) the fast-rate states x(j, k), every period's from its
+            a posteriori start; the last row is the a priori x(J, 0).
+        diagnostics: the J updates' :class:`Diagnostics`.
+    """
+
+    x_prior: np.ndarray
+    P_prior: np.ndarray | None
+    x_post: np.ndarray
+    P_post: np.ndarray | None
+    trajectory: np.ndarray
+    diagnostics: list[Diagnostics]
+
+
+class Estimator:
+    """Base class: model parts, lifting, state bookkeeping, frame checks and validation.
+
+    Attributes (the names of filterpy's filters):
+        x_prior, P_prior: the a priori x(j+1, 0) for the next frame and its covariance.
+        x_post, P_post: the a posteriori x(j, 0) of the last frame (None after a
+            :meth:`predict` or before any update) and its covariance.
+        P: the current covariance: ``P_post`` after an update, ``P_prior`` otherwise.
+        frame: index of the last frame used (-1 before one); diagnostics: the last update's.
+
+    An estimator without a covariance of its own (MBE1 propagates one, see there) leaves
+    ``P_prior`` and ``P_post`` None. Subclasses implement :meth:`_correct` and may override
+    :meth:`_start` (a cold start without a prior) and the covariance hooks.
+
+    Every frame is checked before it reaches the subclass: non-finite pixels and values no
+    camera of the model can produce are masked (set to NaN, counted in
+    ``diagnostics.masked``); a frame with no informative pixel, one more than half
+    saturated, or one without a spot brings no information, and only the prediction runs
+    (``diagnostics.skipped`` with its ``reason``). An estimate that is not finite, or that
+    puts the spot off the sensor on :data:`DIVERGED_FRAMES` frames in a row, is treated as
+    divergence: the estimator restarts from its start-up on the frame at hand
+    (``diagnostics.reinitialized``).
+
+    Errors: a value of the wrong kind raises :class:`~blur_env.errors.InvalidInputError`
+    (both a ``TypeError`` and a ``ValueError``); one out of range or of the wrong shape a
+    ``ValueError``; both name the argument.
     """
 
     def __init__(
@@ -78,16 +185,31 @@ class Estimator:
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
         )
-        plants = self.plants
-        self.lifted: Lifted = lift(plants, self.timing, self.axes)
+        self.lifted: Lifted = lift(self.plants, self.timing, self.axes)
         self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
+        self._pixel_range = self._possible_range()
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        self.P_prior: np.ndarray | None = None
+        self.P_post: np.ndarray | None = None
         self.frame = -1
         self.diagnostics = Diagnostics()
         self._last_inputs: np.ndarray | None = None
+        self._off_sensor = 0
+
+    def __repr__(self) -> str:
+        t, c = self.timing, self.camera
+        return (
+            f"{type(self).__name__}(axes={self.axes}, nx={self.nx}, "
+            f"timing=Timing(tf={t.tf:g}, N={t.frame_steps}, Ne={t.exposure_steps}), "
+            f"camera shape={c.shape}, frame={self.frame})"
+        )
+
+    @property
+    def P(self) -> np.ndarray | None:
+        """The current covariance: ``P_post`` after an update, ``P_prior`` otherwise."""
+        return self.P_post if self.x_post is not None and self.P_post is not None else self.P_prior
 
     @classmethod
     def from_env(cls, env, *, stray_light_known: bool = False, **kwargs):
@@ -97,8 +219,17 @@ class Estimator:
         the estimator's camera has none (the paper's robustness setting, where stray light is
         an unknown disturbance). ``stray_light_known=True`` hands it over as calibrated
         background.
+
+        Raises:
+            InvalidInputError: ``env`` is not a TipTiltMirrorEnv or a wrapper of one.
         """
-        base = env.unwrapped
+        base = getattr(env, "unwrapped", env)
+        missing = [a for a in ("plants", "timing", "camera", "axes") if not hasattr(base, a)]
+        if missing:
+            raise InvalidInputError(
+                f"env must be a TipTiltMirrorEnv (or a wrapper of one), got {env!r} "
+                f"(it has no {', '.join(missing)})"
+            )
         camera = base.camera
         if not stray_light_known and camera.stray_light is not None:
             camera = dataclasses.replace(camera, stray_light=None)
@@ -108,20 +239,46 @@ class Estimator:
 
     # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:
-        """Set the a priori x(0, 0) (None: the estimator's start-up decides) and covariance."""
-        self.x_prior = None if x0 is None else self._state("x0", x0)
+        """Set the a priori x(0, 0) (None: the estimator's start-up decides) and covariance.
+
+        Raises:
+            ValueError: ``x0`` is not a finite (nx,) state or ``P0`` not a finite symmetric
+                positive semi-definite (nx, nx) matrix.
+        """
+        self.x_prior = None if x0 is None else self.check_state("x0", x0)
         self.x_post = None
-        self.P = None if P0 is None else self._cov("P0", P0)
+        self.P_prior = None if P0 is None else self._cov("P0", P0)
+        if self.x_prior is not None and self.P_prior is None:
+            self.P_prior = self._initial_cov()
+        self.P_post = None
         self.frame = -1
         self.diagnostics = Diagnostics()
         self._last_inputs = None
+        self._off_sensor = 0
 
     def update(self, image, inputs) -> np.ndarray:
-        """Use frame j; return the a posteriori x(j, 0) and keep the a priori x(j+1, 0)."""
+        """Use frame j; return the a posteriori x(j, 0) and keep the a priori x(j+1, 0).
+
+        Args:
+            image: frame j, (H, W) counts of the camera's shape; NaN marks a pixel without
+                information (as do infinite and impossible values).
+            inputs: the N physical inputs of period j, (N, axes) (or (N,) with one axis).
+
+        Returns:
+            The a posteriori x(j, 0) (nx,): the a priori one when the frame is skipped (the
+            prior mean, zero, while a cold start still waits for a spot).
+
+        Raises:
+            ValueError: the image's shape or the inputs' shape is wrong, or inputs not finite.
+            InvalidInputError: the image is not a real numeric array.
+        """
         Y = self._image(image)
         us = self._inputs(inputs)
         t0 = time.perf_counter()
-        signal = self._has_spot(Y)
+        Y, masked = self._mask(Y)
+        empty = self._no_information(Y)
+        signal = empty is None and self._has_spot(Y)
+        pixels = int(np.count_nonzero(np.isfinite(Y)))
         if self.x_prior is None:
             if not signal:
                 # no prior and nothing to see: the start-up waits for a frame with a spot
@@ -129,52 +286,90 @@ class Estimator:
                 self.x_post = None
                 self.frame += 1
                 self.diagnostics = Diagnostics(
-                    skipped=True, reason="no spot in frame; start-up waits for one",
-                    seconds=time.perf_counter() - t0,
+                    skipped=True, reason=f"{empty or 'no spot in frame'}; start-up waits for one",
+                    seconds=time.perf_counter() - t0, pixels=pixels, masked=masked,
                 )
                 return np.zeros(self.nx)  # the prior mean
             self.x_prior = self._start(Y, us)
+            self.P_prior = self._initial_cov()
         if signal:
-            x_post, diag = self._correct(Y, us)
+            corr = self._correct(Y, us)
+            corr = self._check_divergence(corr, Y, us)
         else:
-            x_post, diag = self.x_prior.copy(), Diagnostics(skipped=True, reason="no spot in frame")
+            diag = Diagnostics(skipped=True, reason=empty or "no spot in frame")
+            corr = Correction(self.x_prior.copy(), None, diag)
+        diag = corr.diagnostics
+        diag.pixels, diag.masked = pixels, masked
+        if diag.skipped:
             self._skip(us)
-        if not np.all(np.isfinite(x_post)):  # never let a failed solve poison the state
-            x_post = self.x_prior.copy()
-            diag.converged = False
-            diag.reason = (diag.reason + "; " if diag.reason else "") + "non-finite estimate"
-        # a subclass that checked its estimate leaves (x, verdict); trusted for that x only
-        checked = diag.extra.pop("on_sensor", None)
-        on_sensor = checked[1] if checked is not None and np.array_equal(checked[0], x_post) else None
-        if on_sensor is None and signal and diag.converged:
-            on_sensor = self._stays_on_sensor(x_post, us)
-        if signal and diag.converged and on_sensor is False:
-            diag.converged = False
-            diag.reason = (diag.reason + "; " if diag.reason else "") + (
-                "the estimate puts the spot off the sensor"
-            )
-        diag.seconds = time.perf_counter() - t0
+            x_post, P_post, x_next = self.x_prior.copy(), self.P_prior, None
+        else:
+            x_post, P_post, x_next = corr.x_post, corr.P_post, corr.x_prior
         self.x_post = x_post
-        self.x_prior = self.lifted.next_start(x_post, us)
+        self.P_post = None if P_post is None else 0.5 * (P_post + P_post.T)
+        self.x_prior = self.lifted.next_start(x_post, us) if x_next is None else x_next
+        self.P_prior = self._propagate_cov(self.P_post if self.P_post is not None else self.P_prior, us)
         self._after(us)
         self._last_inputs = us
         self.frame += 1
+        diag.seconds = time.perf_counter() - t0
         self.diagnostics = diag
         return x_post.copy()
 
-    def commit_inputs(self, inputs) -> np.ndarray:
+    def _check_divergence(self, corr: Correction, Y: np.ndarray, us: np.ndarray) -> Correction:
+        """Accept a correction, or flag it and restart from the start-up on this frame."""
+        diag = corr.diagnostics
+        if diag.skipped:
+            return corr
+        finite = bool(np.all(np.isfinite(corr.x_post))) and (
+            corr.P_post is None or bool(np.all(np.isfinite(corr.P_post)))
+        )
+        on_sensor = corr.on_sensor
+        if finite and on_sensor is None and diag.converged:
+            on_sensor = self._stays_on_sensor(corr.x_post, us)
+        if finite and on_sensor is not False:
+            self._off_sensor = 0
+            return corr
+        self._off_sensor = self._off_sensor + 1 if finite else DIVERGED_FRAMES
+        if self._off_sensor < DIVERGED_FRAMES:
+            diag.converged = False
+            diag.note("the estimate puts the spot off the sensor")
+            return corr
+        # diverged: the estimate cannot be where the frame shows a spot; start again
+        why = "non-finite estimate" if not finite else (
+            f"the spot off the sensor on {self._off_sensor} frames in a row"
+        )
+        self._off_sensor = 0
+        self._reinitialize()
+        self.x_prior = self._start(Y, us)
+        self.P_prior = self._initial_cov()
+        fresh = self._correct(Y, us)
+        d = fresh.diagnostics
+        if not (np.all(np.isfinite(fresh.x_post)) and (
+            fresh.P_post is None or np.all(np.isfinite(fresh.P_post))
+        )):
+            d = Diagnostics(converged=False)
+            fresh = Correction(self.x_prior.copy(), self.P_prior, d)
+        d.reinitialized = True
+        d.note(f"diverged ({why}): restarted from the start-up")
+        return fresh
+
+    def commit_inputs(self, inputs) -> np.ndarray | None:
         """Replace the inputs of the last updated period by the complete ones; returns x(j+1, 0).
 
         A frame can arrive before its period ends (``Ne + readout < N``): a causal user
         updates with the inputs known so far (zeros after them) and commits the full N once
         the period is over. Only the a priori state moves: the correction used the exposed
-        inputs, which were all known.
+        inputs, which were all known. While a cold start still waits for a spot there is no
+        estimate to move: returns None.
+
+        Raises:
+            RuntimeError: no update came before.
         """
         us = self._inputs(inputs)
         if self.x_post is None:
             if self.frame < 0:
                 raise RuntimeError("commit_inputs() needs an update() first")
-            # the start-up is still waiting for a spot: there is no estimate to move
             return None if self.x_prior is None else self.x_prior.copy()
         self._last_inputs = us
         self.x_prior = self.lifted.next_start(self.x_post, us)
@@ -182,19 +377,90 @@ class Estimator:
         return self.x_prior.copy()
 
     def predict(self, inputs) -> np.ndarray:
-        """Propagate the a priori x(j+1, 0) without a frame (a frame missed): returns it anew."""
+        """Propagate the a priori x(j+1, 0) without a frame (a frame missed): returns it anew.
+
+        Raises:
+            RuntimeError: there is no prior yet (no ``reset(x0=...)`` and no update).
+        """
         us = self._inputs(inputs)
         if self.x_prior is None:
             raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
         self.x_post = None
+        self.P_post = None
         self._skip(us)  # as in update(): before the prior moves on
         self.x_prior = self.lifted.next_start(self.x_prior, us)
+        self.P_prior = self._propagate_cov(self.P_prior, us)
         self._after(us)
         self.frame += 1
         return self.x_prior.copy()
 
+    def run(self, frames, inputs, *, x0=None, P0=None) -> RunResult:
+        """Run over a recording from a reset, in the spirit of filterpy's ``batch_filter``.
+
+        Args:
+            frames: J frames (J, H, W); a frame that is all NaN (or a None in a list)
+                counts as missed: the estimator predicts through it.
+            inputs: (J, N, axes) (or (J, N) with one axis): each period's inputs.
+            x0, P0: passed to :meth:`reset` (None: the estimator's start-up).
+
+        Returns:
+            A :class:`RunResult` with the a priori and a posteriori states and covariances,
+            the fast-rate trajectory and the diagnostics of every frame.
+
+        Raises:
+            ValueError: the frames and inputs do not have J entries each or the wrong shapes.
+        """
+        if isinstance(frames, np.ndarray):
+            seq = list(frames) if frames.ndim == 3 else None
+        else:
+            seq = list(frames) if isinstance(frames, (list, tuple)) else None
+        if seq is None:
+            raise ValueError(f"frames must be (J, H, W) or a list of J frames, got {np.shape(frames)}")
+        U = _float_array("inputs", inputs)
+        if U.ndim == 2 and self.axes == 1:
+            U = U[..., None]
+        if U.ndim != 3 or len(U) != len(seq):
+            raise ValueError(
+                f"inputs must have shape (J, N, axes) with J = {len(seq)} frames, got {U.shape}"
+            )
+        self.reset(x0, P0)
+        J, nx = len(seq), self.nx
+        xa, xp = np.zeros((J, nx)), np.zeros((J, nx))
+        Pa, Pp = np.full((J, nx, nx), np.nan), np.full((J, nx, nx), np.nan)
+        traj = []
+        diags = []
+        for j, (Y, us) in enumerate(zip(seq, U)):
+            xa[j] = np.zeros(nx) if self.x_prior is None else self.x_prior
+            if self.P_prior is not None:
+                Pa[j] = self.P_prior
+            if Y is None or (self.x_prior is not None and not np.any(np.isfinite(Y))):
+                if self.x_prior is None:  # nothing known and nothing seen: the rest state
+                    self.reset(np.zeros(nx))
+                    xa[j] = self.x_prior
+                xp[j] = self.x_prior
+                if self.P_prior is not None:
+                    Pp[j] = self.P_prior
+                traj.append(fast_trajectory(self.lifted, self.x_prior, self._inputs(us))[:-1])
+                self.predict(us)
+                diags.append(Diagnostics(skipped=True, reason="frame missed"))
+                continue
+            xp[j] = self.update(Y, us)
+            if self.P is not None:
+                Pp[j] = self.P
+            traj.append(fast_trajectory(self.lifted, xp[j], self._last_inputs if
+                                        self._last_inputs is not None else self._inputs(us))[:-1])
+            diags.append(self.diagnostics)
+        last = np.zeros(nx) if self.x_prior is None else self.x_prior
+        trajectory = np.concatenate(traj + [last[None]]) if traj else last[None]
+        has_cov = not np.all(np.isnan(Pp))
+        return RunResult(xa, Pa if has_cov else None, xp, Pp if has_cov else None, trajectory, diags)
+
     def trajectory(self) -> np.ndarray:
-        """A posteriori fast-rate states x(j, k), k = 0..N, of the last updated period: (N+1, nx)."""
+        """A posteriori fast-rate states x(j, k), k = 0..N, of the last updated period: (N+1, nx).
+
+        Raises:
+            RuntimeError: no update came before.
+        """
         if self.x_post is None or self._last_inputs is None:
             raise RuntimeError("trajectory() needs an update() first")
         return fast_trajectory(self.lifted, self.x_post, self._last_inputs)
@@ -204,6 +470,9 @@ class Estimator:
 
         ``inputs`` (k, axes) (or (k,) with one axis), any k >= 0: past the period's end the
         estimate runs on through the next periods.
+
+        Raises:
+            RuntimeError: there is no prior yet; ValueError: the inputs' shape or values.
         """
         if self.x_prior is None:
             raise RuntimeError("propagate() needs a prior: call reset(x0=...) or update() first")
@@ -216,22 +485,58 @@ class Estimator:
             raise ValueError("inputs must be finite (got NaN or inf)")
         return fast_trajectory(self.lifted, self.x_prior, u)[-1]
 
+    def measure(self, Y) -> np.ndarray:
+        """First moments (axes,) of the spot's light in frame ``Y`` about the kernel centre eta0.
+
+        ``m10 - eta_x0`` (and ``m01 - eta_y0``) of :meth:`signal` (eq. 12), pixel units: the
+        mean exposed output of a noise-free frame (MomentEKF's ``measure`` returns these
+        first, then its higher orders). NaN when the frame holds no net light.
+        """
+        S = self.signal(np.asarray(Y, dtype=float))
+        total = S.sum()
+        H, W = S.shape
+        c = self.camera.kernel.center
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mx = (S.sum(axis=0) @ (np.arange(W) - c[0])) / total
+            if self.axes == 1:
+                return np.array([mx if total > 0 else np.nan])
+            my = (S.sum(axis=1) @ (np.arange(H) - c[1])) / total
+        return np.array([mx, my]) if total > 0 else np.full(2, np.nan)
+
     # subclass hooks --------------------------------------------------------------------------
     def _start(self, Y: np.ndarray, us: np.ndarray) -> np.ndarray:
         """A priori x(0, 0) without a prior: the rest state unless a subclass knows better."""
         return np.zeros(self.nx)
 
-    def _correct(self, Y: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+    def _correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
+        """The correction step: frame j (masked pixels NaN) against ``x_prior``/``P_prior``."""
         raise NotImplementedError
 
+    def _initial_cov(self) -> np.ndarray | None:
+        """Covariance of a prior set without one (``reset(x0=...)``, a start-up)."""
+        P0 = getattr(self, "_P0", None)
+        return None if P0 is None else P0.copy()
+
+    def _propagate_cov(self, P: np.ndarray | None, us: np.ndarray) -> np.ndarray | None:
+        """``P_prior = As P As^T + Q`` (None stays None)."""
+        if P is None:
+            return None
+        As = self.lifted.As
+        Q = getattr(self, "Q", None)
+        Pn = As @ P @ As.T + (0.0 if Q is None else Q)
+        return 0.5 * (Pn + Pn.T)
+
     def _skip(self, us: np.ndarray) -> None:
-        """A frame brought no information (covariance-carrying estimators propagate P here)."""
+        """A frame brought no information (before the prior moves on)."""
 
     def _after(self, us: np.ndarray) -> None:
-        """After every update (covariance propagation, horizon bookkeeping)."""
+        """After every update and prediction, once ``x_prior``/``P_prior`` moved on."""
 
     def _commit(self, us: np.ndarray) -> None:
         """The last period's inputs were completed (see :meth:`commit_inputs`)."""
+
+    def _reinitialize(self) -> None:
+        """Divergence: forget what the estimate was built on (the start-up runs next)."""
 
     # default covariances ---------------------------------------------------------------------
     def default_P0(self) -> np.ndarray:
@@ -242,6 +547,9 @@ class Estimator:
         ``sqrt(mean_i O_i W O_i^T)`` is a third of the room the spot has (distance from eta0
         to the nearest sensor edge less 3 kernel sigmas, at least one sigma); plus 1e-9 of
         its largest eigenvalue on the diagonal.
+
+        Returns:
+            (nx, nx) symmetric positive definite.
         """
         lf = self.lifted
         cam = self.camera
@@ -269,7 +577,7 @@ class Estimator:
             P0[blk, blk] = Pa + 1e-9 * max(lam, 1e-300) * np.eye(n)
         return P0
 
-    # model helpers ---------------------------------------------------------------------------
+    # frames --------------------------------------------------------------------------------
     def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:
         """Whether the spot of x(j, 0) stays on the sensor over the exposure (a sanity check:
         a frame with a spot cannot come from a state that puts it elsewhere)."""
@@ -280,19 +588,63 @@ class Estimator:
         lo, hi = self._output_range
         return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
 
+    @property
+    def _baseline(self) -> np.ndarray | float:
+        """The camera model's frame without a spot as the ADC delivers it (clipped at full
+        scale: a pixel the known light saturates reads full scale, and holds no spot)."""
+        base = self.camera.baseline
+        sat = self.camera.saturation
+        return np.minimum(base, sat) if np.ndim(base) else min(base, sat)
+
+    def _possible_range(self) -> tuple[float, float]:
+        """The pixel values a camera of the model can deliver (see IMPOSSIBLE_PIXEL_FACTOR)."""
+        cam = self.camera
+        if cam.bits is not None:
+            return 0.0, cam.saturation
+        base = np.asarray(cam.baseline, dtype=float)
+        spot = cam.kernel.peak * self.timing.tf * self.timing.exposure_steps
+        top = float(base.max()) + spot
+        sigma = float(np.sqrt(pixel_variance(top, read_noise=cam.read_noise, gain=cam.gain)))
+        reach = IMPOSSIBLE_PIXEL_FACTOR * (spot + 20.0 * sigma + 1.0)
+        return float(base.min()) - reach, float(base.max()) + reach
+
+    def _mask(self, Y: np.ndarray) -> tuple[np.ndarray, int]:
+        """Non-finite and impossible pixels set to NaN, and how many there were."""
+        lo, hi = self._pixel_range
+        bad = ~((Y >= lo) & (Y <= hi))  # NaN compares False
+        n = int(np.count_nonzero(bad))
+        if n:
+            Y = np.where(bad, np.nan, Y)
+        return Y, n
+
+    def _no_information(self, Y: np.ndarray) -> str | None:
+        """Why frame ``Y`` (masked) carries no position, or None when it may."""
+        informative = np.isfinite(Y)
+        sat = self.camera.saturation
+        if np.isfinite(sat) and np.ndim(self.camera.baseline):
+            informative &= self._baseline < sat  # known light saturates these pixels
+        count = int(np.count_nonzero(informative))
+        if count == 0:
+            return "no informative pixel (all NaN, impossible or saturated by known light)"
+        if np.isfinite(sat):
+            full = int(np.count_nonzero(informative & (Y >= sat)))
+            if full > SATURATED_FRACTION * count:
+                return f"frame saturated ({full} of {count} informative pixels at full scale)"
+        return None
+
     def signal(self, Y: np.ndarray) -> np.ndarray:
         """The spot's light: the frame less the known background (and the camera model's stray
-        light, if it has one: known stray light is background), NaN pixels set to zero."""
-        S = Y - self.camera.baseline
+        light, if it has one: known stray light is background, clipped at the ADC's full
+        scale), NaN pixels set to zero."""
+        S = np.asarray(Y, dtype=float) - self._baseline
         return np.where(np.isfinite(S), S, 0.0)
 
     def noise_std(self) -> float:
-        """Per-pixel noise standard deviation at the background level (counts)."""
+        """Per-pixel noise standard deviation at the background level (counts):
+        :func:`blur_env.noise.pixel_variance` of the camera's background."""
         cam = self.camera
-        var = cam.read_noise**2 + (cam.background / cam.gain if cam.gain else 0.0)
-        if cam.bits is not None:
-            var += 1.0 / 12.0
-        return float(np.sqrt(max(var, 1e-12)))
+        var = pixel_variance(cam.background, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits)
+        return float(np.sqrt(max(float(var), 1e-12)))
 
     def _has_spot(self, Y: np.ndarray) -> bool:
         """Whether the frame holds a spot: its brightest pixels stand out of the noise."""
@@ -300,10 +652,9 @@ class Estimator:
         # a spot at rest peaks at a Ne Tf; a streak spreads it, but never below one step's worth
         one_step = self.camera.kernel.peak * self.timing.tf
         threshold = max(6.0 * sigma, 0.5 * one_step)
-        base = self.camera.baseline
-        excess = Y - base if np.ndim(base) else Y  # a scalar background comes off the max
-        brightest = np.fmax.reduce(excess, axis=None)  # NaN pixels ignored (NaN only if all are)
-        return bool(brightest - (0.0 if np.ndim(base) else base) > threshold)
+        with np.errstate(invalid="ignore"):
+            brightest = np.fmax.reduce(Y - self._baseline, axis=None)  # NaN pixels ignored
+        return bool(brightest > threshold)
 
     # validation ------------------------------------------------------------------------------
     def _image(self, image) -> np.ndarray:
@@ -328,13 +679,28 @@ class Estimator:
             raise ValueError("inputs must be finite (got NaN or inf)")
         return u
 
-    def _state(self, name: str, x) -> np.ndarray:
+    def check_state(self, name: str, x) -> np.ndarray:
+        """``x`` as a finite (nx,) state whose outputs stay within float range, or an error
+        naming ``name``.
+
+        Raises:
+            InvalidInputError: not real numbers; ValueError: the wrong shape or not finite.
+        """
         v = _float_array(name, x).reshape(-1)
         if v.shape != (self.nx,):
             raise ValueError(f"{name} must have shape ({self.nx},), got {np.shape(x)}")
         if not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be finite, got {v.tolist()}")
+        with np.errstate(all="ignore"):
+            y = self.lifted.O @ v
+        if not np.all(np.abs(y) < 1e15):
+            raise ValueError(
+                f"{name} puts the spot at outputs of order {float(np.max(np.abs(y))):.3g} px: "
+                f"not a state of this sensor, got {v.tolist()}"
+            )
         return v
+
+    _state = check_state
 
     def _cov(self, name: str, P) -> np.ndarray:
         M = _float_array(name, P)
@@ -349,8 +715,12 @@ class Estimator:
 
 
 def _float_array(name: str, value) -> np.ndarray:
-    """``value`` as a float array, or a TypeError naming ``name``."""
+    """``value`` as a float array of real numbers, or an InvalidInputError naming ``name``
+    (a complex or bool value is refused, not cast)."""
     try:
-        return np.asarray(value, dtype=float)
+        a = np.asarray(value)
     except (TypeError, ValueError) as exc:
         raise InvalidInputError(f"{name} must be numeric, got {value!r}") from exc
+    if a.dtype.kind not in "fiu":
+        raise InvalidInputError(f"{name} must be real numbers, got {value!r} (dtype {a.dtype})")
+    return a.astype(float)

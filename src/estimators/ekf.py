@@ -59,10 +59,12 @@ from math import comb
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from blur_env.errors import InvalidInputError
 from blur_env.kernel import gaussian_central_moment
 from blur_env.moments import moment_orders
+from blur_env.noise import pixel_variance
 
-from .base import DEFAULT_Q_FRACTION, Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
 from .lifting import vec_inputs
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
@@ -95,9 +97,11 @@ class MomentEKF(Estimator):
         P0=None, second_order=True,
     ):
         super().__init__(plant, timing, camera, axes)
+        if not isinstance(second_order, (bool, np.bool_)):
+            raise InvalidInputError(f"second_order must be True or False, got {second_order!r}")
         self.second_order = bool(second_order)
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
-            raise TypeError(f"order must be an integer >= 1, got {order!r}")
+            raise InvalidInputError(f"order must be an integer >= 1, got {order!r}")
         if order < 1:
             raise ValueError(f"order must be >= 1, got {order}")
         self.order = int(order)
@@ -122,6 +126,9 @@ class MomentEKF(Estimator):
         self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
         self._pp = np.array([p for p, _ in self.orders])
         self._qq = np.array([q for _, q in self.orders])
+        self._pab = self._pp[:, None] + self._pp[None, :]
+        self._qab = self._qq[:, None] + self._qq[None, :]
+        self._var_floor = (R_FLOOR * kern.peak * self.timing.tf) ** 2
 
         # pixel coordinates about eta0 and their powers, for the measured moments
         H, W = cam.shape
@@ -154,7 +161,6 @@ class MomentEKF(Estimator):
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
         self.ekf.Q = self.Q.copy()
-        self.P_prior: np.ndarray | None = None
         self.reset()
 
     def _kernel_moment(self, r: int, s: int) -> float:
@@ -184,18 +190,19 @@ class MomentEKF(Estimator):
             raise ValueError(
                 f"R must be a scalar, ({M},) or a finite ({M}, {M}) matrix, got {np.shape(R)}"
             )
+        scale = max(float(np.abs(Rm).max()), 1e-300)
+        if not np.allclose(Rm, Rm.T, rtol=1e-9, atol=1e-12 * scale):
+            raise ValueError(f"R must be symmetric, got {Rm.tolist()}")
         if np.any(np.linalg.eigvalsh(0.5 * (Rm + Rm.T)) <= 0):
-            raise ValueError("R must be positive definite")
+            raise ValueError(f"R must be positive definite, got {Rm.tolist()}")
         return 0.5 * (Rm + Rm.T)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:
         """A priori x(0, 0) and its covariance (default: the constructor's P0)."""
         super().reset(x0, P0)
-        self.P_prior = self._P0.copy() if self.P is None else 0.5 * (self.P + self.P.T)
-        self.P = self.P_prior.copy()
-        self._P_post: np.ndarray | None = None
-        self._x_post_ekf: np.ndarray | None = None
+        if self.P_prior is None:
+            self.P_prior = self._P0.copy()
         self.ekf.x = np.zeros(self.nx) if self.x_prior is None else self.x_prior.copy()
         self.ekf.P = self.P_prior.copy()
 
@@ -299,30 +306,34 @@ class MomentEKF(Estimator):
         """
         if self.R is not None:
             return self.R.copy()
-        return self._moments_and_noise(np.asarray(Y, dtype=float))[1]
+        R = self._moments_and_noise(np.asarray(Y, dtype=float))[1]
+        if R is None:
+            raise ValueError("noise_cov: the frame holds no net light; R is undefined")
+        return R
 
     def _moments_and_noise(self, Y: np.ndarray, with_R: bool = True):
         """The moments z (M,) of ``Y`` and, unless R is fixed, their covariance R (M, M):
-        one pass over the pixels serves both (the update's hot path)."""
+        one pass over the pixels serves both (the update's hot path). NaN pixels (masked)
+        hold no light and no variance; without net light z is NaN and R None."""
         cam = self.camera
         finite = np.isfinite(Y)
-        if not finite.all():
-            Y = np.where(finite, Y, cam.baseline)
-        S = Y - cam.baseline
+        clean = finite.all()
+        Yc = Y if clean else np.where(finite, Y, 0.0)
+        S = Yc - self._baseline
+        if not clean:
+            S[~finite] = 0.0
         T = self._power_sums(S)
         total = T[0, 0]
         m = self._moments(T)
-        if not with_R:
+        if not with_R or not total > 0:
             return m, None
-        if not total > 0:
-            raise ValueError("noise_cov: the frame holds no light; R is undefined")
-        floor = cam.read_noise**2 + (R_FLOOR * cam.kernel.peak * self.timing.tf) ** 2
-        floor += (1.0 / 12.0) if cam.bits is not None else 0.0
-        var = np.maximum(Y, 0.0) * (1.0 / cam.gain) + floor if cam.gain else np.full(S.shape, floor)
+        var = pixel_variance(Yc, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits,
+                             floor=self._var_floor)
+        if not clean:
+            var[~finite] = 0.0
         V = self._wy2 @ (var @ self._wx2T)  # V[q, p] = sum ey^q ex^p var
-        pa, qa = self._pp, self._qq
-        Vab = V[qa[:, None] + qa[None, :], pa[:, None] + pa[None, :]]
-        Va = V[qa, pa]
+        Vab = V[self._qab, self._pab]
+        Va = V[self._qq, self._pp]
         Rm = Vab - np.outer(m, Va) - np.outer(Va, m) + np.outer(m, m) * V[0, 0]
         Rm /= total**2
         return m, 0.5 * (Rm + Rm.T)
@@ -337,13 +348,17 @@ class MomentEKF(Estimator):
         return _quadratic_term_cov(self.hessian(x, us), np.asarray(P, dtype=float))
 
     # filter hooks ------------------------------------------------------------------------------
-    def _correct(self, Y, us):
+    def _correct(self, Y, us) -> Correction:
         v = vec_inputs(us)
         scale = self._scale
         ekf = self.ekf
         ekf.x = self.x_prior.copy()
         ekf.P = self.P_prior.copy()
         m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
+        if not np.all(np.isfinite(m)):
+            return Correction(self.x_prior.copy(), None, Diagnostics(
+                skipped=True, reason="no net light above the modelled background (moments undefined)"
+            ))
         z = m / scale
 
         # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
@@ -363,56 +378,34 @@ class MomentEKF(Estimator):
                 self._K @ self._path(x, c, 1)[1].reshape(-1, self.nx)
             ) / scale[:, None]
 
-        self._P_post = None
-        if not np.all(np.isfinite(z)):
-            return self.x_prior.copy(), Diagnostics(
-                converged=False, reason="moments undefined (empty frame)"
-            )
+        R = self.R.copy() if R_measured is None else R_measured
+        if self.second_order:
+            Hs = (self._K @ dd.reshape(len(self._K[0]), -1)).reshape(-1, self.nx, self.nx)
+            R = R + _quadratic_term_cov(Hs, self.P_prior)
+        Rs = R / np.outer(scale, scale)
         try:
-            R = self.R.copy() if R_measured is None else R_measured
-            if self.second_order:
-                Hs = (self._K @ dd.reshape(len(self._K[0]), -1)).reshape(-1, self.nx, self.nx)
-                R = R + _quadratic_term_cov(Hs, self.P_prior)
-            Rs = R / np.outer(scale, scale)
             ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
-        except (ValueError, np.linalg.LinAlgError) as exc:  # singular S or a non-finite R
-            ekf.x = self.x_prior.copy()
-            ekf.P = self.P_prior.copy()
-            return self.x_prior.copy(), Diagnostics(converged=False, reason=f"update failed: {exc}")
+        except (ValueError, np.linalg.LinAlgError) as exc:  # a singular S
+            return Correction(self.x_prior.copy(), None, Diagnostics(
+                skipped=True, reason=f"update failed: {exc}"
+            ))
         innov = np.asarray(ekf.y, dtype=float).reshape(-1)
         nis = float(innov @ ekf.SI @ innov)
         x_post = np.asarray(ekf.x, dtype=float).reshape(-1).copy()
-        self._P_post = 0.5 * (ekf.P + ekf.P.T)
-        self._x_post_ekf = x_post.copy()
         ok = bool(np.isfinite(nis) and np.all(np.isfinite(x_post)))
-        return x_post, Diagnostics(
-            iterations=0, cost=nis, converged=ok,
-            extra={
-                "innovation": innov * scale,
-                "S": ekf.S * np.outer(scale, scale),
-            },
-        )
+        return Correction(x_post, np.array(ekf.P, dtype=float), Diagnostics(
+            iterations=0, cost=nis, converged=ok, nis=nis, moment_residual=innov * scale,
+            innovation_cov=ekf.S * np.outer(scale, scale),
+        ))
 
-    def _after(self, us) -> None:
+    def _propagate_cov(self, P, us):
+        """filterpy's ``predict``: ``P_prior = F P F^T + Q`` with ``F = As``."""
         ekf = self.ekf
-        accepted = (
-            self._P_post is not None
-            and self.x_post is not None
-            and self._x_post_ekf is not None
-            and np.array_equal(self.x_post, self._x_post_ekf)
-        )
-        P_post = self._P_post if accepted else self.P_prior
-        if self.x_post is not None:  # update(): the covariance of the a posteriori estimate
-            self.P = P_post.copy()
-            ekf.x = self.x_post.copy()
-        ekf.P = P_post.copy()
+        ekf.x = np.zeros(self.nx) if self.x_post is None else self.x_post.copy()
+        ekf.P = P.copy()
         ekf.predict(u=vec_inputs(us))
         ekf.x = self.x_prior.copy()  # the base's propagation (the same As x + Bs u)
-        self.P_prior = 0.5 * (ekf.P + ekf.P.T)
-        if self.x_post is None:
-            self.P = self.P_prior.copy()
-        self._P_post = None
-        self._x_post_ekf = None
+        return 0.5 * (ekf.P + ekf.P.T)
 
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:

@@ -57,7 +57,7 @@ from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
 from .background import SplineBackground, robust_baseline
-from .base import DEFAULT_Q_FRACTION, Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
 from .startup import (
     BinnedProfile,
     bright_regions,
@@ -271,9 +271,6 @@ class IBE(Estimator):
     # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:
         super().reset(x0, P0)
-        self.P_prior = None if self.x_prior is None else (self._P0.copy() if self.P is None else self.P)
-        self.P_post: np.ndarray | None = None
-        self.P = None
         self._c_prior: np.ndarray | None = None  # background prior mean (None: not yet seen)
         self._Pz_prior: np.ndarray | None = None  # joint prior covariance once c exists
         self._Pz_post: np.ndarray | None = None
@@ -411,6 +408,7 @@ class IBE(Estimator):
         report = hyps[0]
         if lost:
             diag.iterations, diag.cost, diag.converged = report.iterations, report.data_cost, report.converged
+            diag.chi_square, diag.expected_chi_square = 2.0 * report.data_cost, 2.0 * report.expected
             diag.reason = f"re-acquired: the tracked fit was {why}"
             diag.extra["reacquired"] = True
         self._hyps = hyps[: self.n_hypotheses + 1] if len(hyps) > 1 else []
@@ -487,18 +485,14 @@ class IBE(Estimator):
         else:
             self._Pz_post = None
         self._c_post = fit.c.copy() if self.nb else None
-        self.P_post = None if self._Pz_post is None else self._Pz_post[: self.nx, : self.nx].copy()
-        self.P = self.P_post
+        P_post = None if self._Pz_post is None else self._Pz_post[: self.nx, : self.nx].copy()
         diag.extra["horizon"] = K
         diag.extra.setdefault("hypotheses", 1)
-        diag.extra["on_sensor"] = (x, self._path_on_sensor(fit.last_path))
-        if self.P_post is not None:
-            diag.extra["covariance"] = self.P_post.copy()
-        return x, diag
+        return Correction(x, P_post, diag, on_sensor=self._path_on_sensor(fit.last_path))
 
     def _diag(self, fit: _Fit, reason: str) -> Diagnostics:
-        d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason)
-        d.extra["expected_cost"] = fit.expected
+        d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason,
+                        chi_square=2.0 * fit.data_cost, expected_chi_square=2.0 * fit.expected)
         d.extra["prior_cost"] = fit.cost - fit.data_cost
         d.extra["outliers"] = fit.outliers
         return d
@@ -508,20 +502,22 @@ class IBE(Estimator):
         self._window, self._hyps, self._contest = [], [], None
         self._Pz_post = self._Pz_prior
         self._c_post = self._c_prior
-        self.P_post = self.P_prior
-        self.P = self.P_post
 
-    def _after(self, us) -> None:
+    def _propagate_cov(self, P, us):
         """Propagate the a posteriori covariance (and background) to the next frame's prior."""
         if self._Pz_post is not None:
-            P = self._F @ self._Pz_post @ self._F.T + self._Qz
-            self._Pz_prior = 0.5 * (P + P.T)
+            Pz = self._F @ self._Pz_post @ self._F.T + self._Qz
+            self._Pz_prior = 0.5 * (Pz + Pz.T)
             self._c_prior = None if not self.nb else self._c_post.copy()
-            self.P_prior = self._Pz_prior[: self.nx, : self.nx].copy()
-        elif self.P_prior is not None:  # the background not seen yet: the state alone
-            self._Pz_prior = None
-            A = self.lifted.As
-            self.P_prior = A @ self.P_prior @ A.T + self.Q
+            return self._Pz_prior[: self.nx, : self.nx].copy()
+        self._Pz_prior = None  # the background not seen yet: the state alone
+        return super()._propagate_cov(P, us)
+
+    def _reinitialize(self) -> None:
+        self._window, self._hyps, self._contest = [], [], None
+        self._Pz_prior = self._Pz_post = None
+        self._costs.clear()
+        self._high = 0
 
     def _commit(self, us) -> None:
         if self._window:

@@ -8,6 +8,8 @@ is (eq. 22-24, per axis)::
 
 ``Psi1`` is the kernel's first moment (its centre), ``Cs = mean_i C A^i``. The measured
 ``m1(j)`` is ``m10`` (and ``m01`` for two axes) of the background-subtracted frame (eq. 12).
+Like every estimator's, ``measure`` and ``predict_moment`` work about the kernel centre
+(``m1 - Psi1``), so the residual is the same either way.
 The paper's update, eq. 21::
 
     x(j+1, 0) = x(j, N) + L (m1(j) - m1hat(j)),       x(j, N) = As x(j, 0) + Bs vec(us(j))
@@ -17,6 +19,16 @@ interface the a posteriori estimate of period ``j`` is ``x(j, 0) + Lpost (m1 - m
 with ``As Lpost = L``: propagating it gives eq. 21 exactly. (``As`` of a zero-order-hold
 plant, ``expm(A Tf)^N``, is always invertible; for an ill-conditioned ``As`` the minimum-norm
 ``Lpost`` is used and the a priori state is still set to eq. 21 exactly.)
+
+Covariance: a fixed gain is not optimal, but its error covariance is still exact to first
+order. With ``R`` the first moment's noise covariance under the camera's pixel variance
+(:func:`blur_env.noise.pixel_variance` of the measured frame, ``R_ab = sum (w_a - m_a)
+(w_b - m_b) var / (sum S)^2``), the Joseph form for any gain::
+
+    P_post  = (I - Lpost Cs) P_prior (I - Lpost Cs)^T + Lpost R Lpost^T
+    P_prior = As P_post As^T + Q                               (Q = 1e-4 P0, P0 default_P0)
+
+so ``P_prior``/``P_post`` say how far to trust MBE1, as MomentEKF's and IBE's do.
 """
 
 from __future__ import annotations
@@ -24,9 +36,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import place_poles
 
-from blur_env.moments import image_moment
+from blur_env.noise import pixel_variance
 
-from .base import Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
 
@@ -141,7 +153,9 @@ class MBE1(Estimator):
         Psi1: (axes,) kernel first moments (eta_x0[, eta_y0]).
     """
 
-    def __init__(self, plant=None, timing=None, camera=None, axes=1, *, poles=None, L=None):
+    def __init__(
+        self, plant=None, timing=None, camera=None, axes=1, *, poles=None, L=None, P0=None, Q=None
+    ):
         super().__init__(plant, timing, camera, axes)
         lf = self.lifted
         if L is not None:
@@ -167,49 +181,67 @@ class MBE1(Estimator):
             self.Lpost = np.linalg.solve(lf.As, self.L)
         else:
             self.Lpost = np.linalg.lstsq(lf.As, self.L, rcond=None)[0]
+        if not np.all(np.isfinite(self.L)) or not np.all(np.isfinite(self.Lpost)):
+            raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
         kern = self.camera.kernel
         self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
-        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
+        self.Q = DEFAULT_Q_FRACTION * self._P0 if Q is None else self._cov("Q", Q)
+        H, W = self.camera.shape
+        center = self.camera.kernel.center
+        self._dx = np.arange(W, dtype=float) - center[0]
+        self._dy = np.arange(H, dtype=float) - center[1]
 
     @property
     def error_matrix(self) -> np.ndarray:
         """As - L Cs: the a priori error e(j+1) = (As - L Cs) e(j), eq. 25."""
         return self.lifted.As - self.L @ self.lifted.Cs
 
-    def measure(self, Y) -> np.ndarray:
-        """m1 (axes,): m10 (and m01) of the background-subtracted frame, eq. 12."""
-        S = self.signal(np.asarray(Y, dtype=float))
-        orders = [(1, 0), (0, 1)][: self.axes]
-        return np.array([image_moment(S, p, q) for p, q in orders])
-
     def predict_moment(self, x, us) -> np.ndarray:
-        """m1hat (axes,) = Psi1 + Cs x + Ds vec(us), eq. 23."""
+        """m1hat - Psi1 (axes,) = Cs x + Ds vec(us), eq. 23, about the kernel centre."""
         v = np.swapaxes(np.asarray(us, dtype=float).reshape(-1, self.axes), 0, 1).reshape(-1)
-        return self.Psi1 + self.lifted.Cs @ np.asarray(x, dtype=float) + self.lifted.Ds @ v
+        return self.lifted.Cs @ np.asarray(x, dtype=float) + self.lifted.Ds @ v
 
-    def reset(self, x0=None, P0=None) -> None:
-        super().reset(x0, P0)
-        self._pending = None
+    def noise_cov(self, Y) -> np.ndarray:
+        """R (axes, axes): covariance of the measured first moments of frame ``Y`` (module
+        docstring), or NaN when the frame holds no net light."""
+        Y = np.asarray(Y, dtype=float)
+        S = self.signal(Y)
+        total = S.sum()
+        cam = self.camera
+        finite = np.isfinite(Y)
+        var = np.where(finite, pixel_variance(np.where(finite, Y, 0.0), read_noise=cam.read_noise,
+                                              gain=cam.gain, bits=cam.bits), 0.0)
+        if not total > 0:
+            return np.full((self.axes, self.axes), np.nan)
+        m = self.measure(Y)
+        ex = self._dx - m[0]
+        if self.axes == 1:
+            return np.array([[float(var.sum(axis=0) @ ex**2) / total**2]])
+        ey = self._dy - m[1]
+        vx, vy = var.sum(axis=0), var.sum(axis=1)
+        Rxx = float(vx @ ex**2)
+        Ryy = float(vy @ ey**2)
+        Rxy = float(ey @ var @ ex)
+        return np.array([[Rxx, Rxy], [Rxy, Ryy]]) / total**2
 
-    def _correct(self, Y, us):
+    def _correct(self, Y, us) -> Correction:
         m1 = self.measure(Y)
+        if not np.all(np.isfinite(m1)):
+            return Correction(self.x_prior.copy(), None, Diagnostics(
+                skipped=True, reason="no net light above the modelled background (moment undefined)"
+            ))
         resid = m1 - self.predict_moment(self.x_prior, us)
         x_post = self.x_prior + self.Lpost @ resid
-        # eq. 21 itself, set as the a priori state in _after (exact even for a poor As)
+        # eq. 21 itself as the a priori state (exact even for a poorly conditioned As)
         x_next = self.lifted.next_start(self.x_prior, us) + self.L @ resid
-        self._pending = (x_post.copy(), x_next)
-        cost = float(resid @ resid)
-        ok = bool(np.all(np.isfinite(resid)))
-        return x_post, Diagnostics(
-            iterations=0, cost=cost, converged=ok,
-            reason="" if ok else "moment undefined (empty frame)",
-            extra={"moment_residual": resid.copy()},
+        P_post = None
+        if self.P_prior is not None:
+            IKC = np.eye(self.nx) - self.Lpost @ self.lifted.Cs
+            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self.noise_cov(Y) @ self.Lpost.T
+        return Correction(
+            x_post, P_post,
+            Diagnostics(iterations=0, cost=float(resid @ resid), converged=True,
+                        moment_residual=resid.copy()),
+            x_prior=x_next,
         )
-
-    def _after(self, us) -> None:
-        pending, self._pending = self._pending, None
-        if pending is None:
-            return
-        x_post, x_next = pending
-        if np.array_equal(self.x_post, x_post) and np.all(np.isfinite(x_next)):
-            self.x_prior = x_next

@@ -162,8 +162,10 @@ def test_from_env_leaves_the_worlds_stray_light_out_of_the_model():
 
 class _Lost(IBE):
     def _correct(self, Y, us):  # a solve that claims success far off the sensor
-        x, diag = super()._correct(Y, us)
-        return x + np.array([0.0, 10.0]), diag
+        corr = super()._correct(Y, us)
+        corr.x_post = corr.x_post + np.array([0.0, 10.0])
+        corr.on_sensor = None  # the base checks the moved estimate
+        return corr
 
 
 def test_an_estimate_off_the_sensor_is_never_reported_converged():

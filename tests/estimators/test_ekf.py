@@ -189,9 +189,10 @@ def test_diagnostics_and_covariance_bookkeeping():
     (x_true, Y, us), = list(_frames(est, X0, 1, cam, rng, noisy=True))
     est.update(Y, us)
     d = est.diagnostics
-    assert d.extra["innovation"].shape == (2,) and d.extra["S"].shape == (2, 2)
-    innov, S = d.extra["innovation"], d.extra["S"]
+    assert d.moment_residual.shape == (2,) and d.innovation_cov.shape == (2, 2)
+    innov, S = d.moment_residual, d.innovation_cov
     assert d.cost == pytest.approx(float(innov @ np.linalg.solve(S, innov)), rel=1e-9)
+    assert d.nis == d.cost
     assert d.cost >= 0 and d.converged and d.iterations == 0
     assert np.trace(est.P) < np.trace(P_prior)
     np.testing.assert_allclose(est.P, est.ekf.P_post, atol=1e-12 * np.abs(est.P).max())

@@ -80,7 +80,7 @@ def test_given_gain_and_interface_bookkeeping():
     (x_true, Y, us), = list(_frames(est, X0, 1, cam, rng))
     prior = est.x_prior.copy()
     x_post = est.update(Y, us)
-    resid = est.diagnostics.extra["moment_residual"]
+    resid = est.diagnostics.moment_residual
     m1 = est.measure(Y)
     np.testing.assert_allclose(resid, m1 - est.predict_moment(prior, us), atol=1e-9)
     np.testing.assert_allclose(x_post, prior + est.Lpost @ resid, atol=1e-12)
@@ -104,7 +104,7 @@ def test_two_axes():
     _check_error_sequence(
         est, x0, x0 * [1.3, 0.7, 0.8, 1.2], 10, cam, np.random.default_rng(5), input_scale=2.0
     )
-    assert est.diagnostics.extra["moment_residual"].shape == (2,)
+    assert est.diagnostics.moment_residual.shape == (2,)
 
 
 def test_two_axes_different_plants():
