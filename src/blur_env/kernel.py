@@ -1,14 +1,27 @@
-"""Gaussian image kernel (paper eq. 3) and stray light (eq. 34).
+"""Gaussian image kernel (paper eq. 3), stray light (eq. 34) and the kernel's moments (eq. 15).
 
 Pixel (row r, column c) has coordinate ``eta = (eta_x, eta_y) = (c, r)``; an
 image array is indexed ``[row, column]``, shape ``(H, W)``::
 
     Psi(eta)  = a exp(-1/2 (eta - eta0)^T Sigma^-1 (eta - eta0))     spot at rest, eta0 its centre
     Y_d(eta)  = d exp(-1/2 (eta - eta_d)^T Sigma_d^-1 (eta - eta_d))  stray light, counts per frame
+
+Kernel moments as the camera samples them (the ``mPsi`` of eq. 14-15). With
+``(X, Y) ~ N(0, Sigma)`` and, for a pixel-integrating camera, ``(U, V)`` independent and
+uniform on ``[-1/2, 1/2]^2`` (the unit pixel box the kernel is convolved with)::
+
+    point:       E[X^r Y^s]                    sampled_central_moment(kernel, r, s, "point")
+    integrated:  E[(X + U)^r (Y + V)^s]        sampled_central_moment(kernel, r, s, "integrated")
+    about the pixel origin: the same with eta0 added, sampled_moment / GaussianKernel.moment
+
+A rendered frame's pixel sums ``sum_c c^k Y(c)`` equal these continuous moments up to
+aliasing, which falls as ``exp(-2 pi^2 sigma^2)``: for orders up to 4, a relative error of
+about 2e-6 at sigma = 1 px, 1e-9 at 1.2 px, rounding from 1.5 px on.
 """
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from math import comb
 
@@ -16,11 +29,38 @@ import numpy as np
 
 from .validation import number
 
-__all__ = ["GaussianKernel", "StrayLight", "covariance", "gaussian_central_moment"]
+__all__ = [
+    "GaussianKernel",
+    "SAMPLING_MODES",
+    "StrayLight",
+    "covariance",
+    "gaussian_central_moment",
+    "gaussian_raw_moment",
+    "sampled_central_moment",
+    "sampled_moment",
+    "uniform_moment",
+]
+
+#: The camera's sampling modes (``Camera.mode``): pixel centres, or integrals over pixels.
+SAMPLING_MODES = ("point", "integrated")
 
 
 def covariance(sigma, owner: str = "sigma") -> np.ndarray:
-    """A 2x2 covariance from a scalar sigma, a pair (sx, sy) or a 2x2 matrix."""
+    """A 2x2 covariance from a scalar sigma, a pair (sx, sy) or a 2x2 matrix.
+
+    Args:
+        sigma: a standard deviation (pixels) for both axes, a pair (sx, sy) for a diagonal
+            covariance, or a symmetric positive definite 2x2 covariance.
+        owner: the name used in error messages.
+
+    Returns:
+        The read-only (2, 2) covariance Sigma in pixels^2.
+
+    Raises:
+        TypeError: ``sigma`` is not numeric.
+        ValueError: it is not finite, not positive, not symmetric positive definite, or of
+            another shape.
+    """
     try:
         s = np.array(sigma, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -88,6 +128,11 @@ class GaussianKernel(_Gaussian):
         peak: a, the intensity at the spot centre in counts per second of exposure
             (a frame of a spot at rest has peak ``a * Ne * Tf``).
         center: eta0 = (eta_x0, eta_y0), the rest position in pixel coordinates.
+
+    Raises:
+        TypeError: ``sigma`` or ``center`` is not numeric.
+        ValueError: ``sigma`` is not a valid size (see :func:`covariance`), ``peak`` is not
+            finite and positive, or ``center`` is not a finite pair.
     """
 
     sigma: object = 15.0
@@ -99,9 +144,17 @@ class GaussianKernel(_Gaussian):
         object.__setattr__(self, "peak", number("GaussianKernel.peak", self.peak, positive=True))
         object.__setattr__(self, "center", _center(self.center, "GaussianKernel.center"))
 
-    def moment(self, p: int, q: int = 0) -> float:
-        """Kernel moment m^Psi_pq (eq. 15) of the continuous Gaussian about the pixel origin."""
-        return gaussian_raw_moment(self.center, self.cov, p, q)
+    def moment(self, p: int, q: int = 0, mode: str = "point") -> float:
+        """Kernel moment m^Psi_pq (eq. 15) about the pixel origin, as ``mode`` samples it.
+
+        Returns:
+            ``sampled_moment(self, p, q, mode)``: the Gaussian's raw moment for ``"point"``,
+            that of the Gaussian convolved with the unit pixel box for ``"integrated"``.
+
+        Raises:
+            TypeError, ValueError: see :func:`sampled_moment`.
+        """
+        return sampled_moment(self, p, q, mode)
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +165,10 @@ class StrayLight(_Gaussian):
         peak: d, the peak in counts per frame.
         center: eta_d = (eta_x, eta_y); the paper puts it at eta_x = 0 on the spot's row.
         sigma: its size: a scalar, a pair or a 2x2 covariance Sigma_d.
+
+    Raises:
+        TypeError: ``sigma`` or ``center`` is not numeric.
+        ValueError: as :class:`GaussianKernel`.
     """
 
     peak: float = 50.0
@@ -124,7 +181,11 @@ class StrayLight(_Gaussian):
         object.__setattr__(self, "center", _center(self.center, "StrayLight.center"))
 
     def image(self, shape: tuple[int, int]) -> np.ndarray:
-        """Y_d evaluated at the pixel centres of a sensor of ``shape`` (counts)."""
+        """Y_d evaluated at the pixel centres of a sensor of ``shape`` (H, W).
+
+        Returns:
+            The (H, W) stray-light image in counts per frame.
+        """
         H, W = shape
         dx = np.arange(W, dtype=float) - self.center[0]
         dy = np.arange(H, dtype=float) - self.center[1]
@@ -134,8 +195,32 @@ class StrayLight(_Gaussian):
         return self.peak * np.exp(-0.5 * q)
 
 
+def _order(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer moment order, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return int(value)
+
+
+def _mode(mode) -> str:
+    if mode not in SAMPLING_MODES:
+        raise ValueError(f"mode must be 'point' or 'integrated', got {mode!r}")
+    return mode
+
+
+def _kernel(kernel) -> GaussianKernel:
+    if not isinstance(kernel, GaussianKernel):
+        raise TypeError(f"kernel must be a GaussianKernel, got {kernel!r}")
+    return kernel
+
+
 def gaussian_central_moment(cov: np.ndarray, r: int, s: int) -> float:
-    """E[X^r Y^s] of a zero-mean bivariate normal with covariance ``cov`` (Isserlis recursion)."""
+    """E[X^r Y^s] of a zero-mean bivariate normal with covariance ``cov`` (Isserlis recursion).
+
+    Returns:
+        The moment (0 when ``r + s`` is odd); 1 for ``r = s = 0``, 0 for a negative order.
+    """
     memo: dict[tuple[int, int], float] = {}
 
     def m(r: int, s: int) -> float:
@@ -157,16 +242,92 @@ def gaussian_central_moment(cov: np.ndarray, r: int, s: int) -> float:
 
 
 def gaussian_raw_moment(mean, cov: np.ndarray, p: int, q: int) -> float:
-    """E[(mx + X)^p (my + Y)^q] of a bivariate normal, by the binomial sums of eq. 14."""
+    """E[(mx + X)^p (my + Y)^q] of a bivariate normal, by the binomial sums of eq. 14.
+
+    Returns:
+        The raw moment of N(mean, cov) of order (p, q).
+    """
+    return _shifted(mean, lambda r, s: gaussian_central_moment(cov, r, s), p, q)
+
+
+def uniform_moment(k: int) -> float:
+    """E[U^k] of U uniform on [-1/2, 1/2], the unit pixel box.
+
+    Returns:
+        ``1 / ((k + 1) 2^k)`` for even ``k`` (1, 1/12, 1/80, ...), 0 for odd ``k``.
+
+    Raises:
+        TypeError: ``k`` is not an integer.
+        ValueError: ``k < 0``.
+    """
+    k = _order("k", k)
+    return 0.0 if k % 2 else 1.0 / ((k + 1) * 2.0**k)
+
+
+def sampled_central_moment(kernel: GaussianKernel, r: int, s: int = 0, mode: str = "point") -> float:
+    """Central moment of order (r, s) of the kernel as the camera samples it (eq. 15 about eta0).
+
+    ``"point"`` (pixel centres): ``E[X^r Y^s]`` with ``(X, Y) ~ N(0, Sigma)``, the Gaussian's
+    own central moments. ``"integrated"`` (each pixel integrates the light over its unit
+    square): the kernel convolved with the pixel box, exactly::
+
+        E[(X + U)^r (Y + V)^s] = sum_a sum_b C(r,a) C(s,b) E[X^a Y^b] E[U^(r-a)] E[V^(s-b)]
+
+    ``U, V`` independent and uniform on ``[-1/2, 1/2]``: the variance is ``Sigma_xx + 1/12``,
+    the fourth moment ``3 Sigma_xx^2 + Sigma_xx / 2 + 1/80``. The formula holds for any
+    covariance, not only the diagonal one that ``Camera(mode="integrated")`` renders.
+
+    Args:
+        kernel: the Gaussian kernel (its covariance; the centre and peak do not enter).
+        r, s: the orders along ``eta_x`` and ``eta_y``.
+        mode: ``"point"`` or ``"integrated"``, as ``Camera.mode``.
+
+    Returns:
+        The moment in pixels^(r + s): 1 for ``r = s = 0``, 0 when ``r + s`` is odd.
+
+    Raises:
+        TypeError: ``kernel`` is not a GaussianKernel, or an order is not an integer.
+        ValueError: an order is negative, or ``mode`` is unknown.
+    """
+    cov = _kernel(kernel).cov
+    r, s = _order("r", r), _order("s", s)
+    if _mode(mode) == "point":
+        return gaussian_central_moment(cov, r, s)
+    total = 0.0
+    for a in range(r + 1):
+        ua = uniform_moment(r - a)
+        if ua == 0.0:
+            continue
+        for b in range(s + 1):
+            vb = uniform_moment(s - b)
+            if vb:
+                total += comb(r, a) * comb(s, b) * gaussian_central_moment(cov, a, b) * ua * vb
+    return total
+
+
+def sampled_moment(kernel: GaussianKernel, p: int, q: int = 0, mode: str = "point") -> float:
+    """Moment m^Psi_pq of the kernel about the pixel origin as the camera samples it (eq. 15).
+
+    The central moments of :func:`sampled_central_moment` shifted to the kernel centre
+    ``eta0 = (mx, my)``: ``sum_r sum_s C(p,r) C(q,s) mx^(p-r) my^(q-s) m_rs``.
+
+    Returns:
+        The moment in pixels^(p + q) (1 for ``p = q = 0``).
+
+    Raises:
+        TypeError, ValueError: as :func:`sampled_central_moment`.
+    """
+    kernel = _kernel(kernel)
+    p, q = _order("p", p), _order("q", q)
+    _mode(mode)
+    return _shifted(kernel.center, lambda r, s: sampled_central_moment(kernel, r, s, mode), p, q)
+
+
+def _shifted(mean, central, p: int, q: int) -> float:
+    """E[(mx + X)^p (my + Y)^q] from the central moments ``central(r, s)`` (binomial sums)."""
     mx, my = float(mean[0]), float(mean[1])
     total = 0.0
     for r in range(p + 1):
         for s in range(q + 1):
-            total += (
-                comb(p, r)
-                * comb(q, s)
-                * mx ** (p - r)
-                * my ** (q - s)
-                * gaussian_central_moment(cov, r, s)
-            )
+            total += comb(p, r) * comb(q, s) * mx ** (p - r) * my ** (q - s) * central(r, s)
     return total

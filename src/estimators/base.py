@@ -714,6 +714,24 @@ class Estimator:
         return 0.5 * (M + M.T)
 
 
+def choice(name: str, value, options: tuple) -> Any:
+    """``value`` if it is one of ``options``: InvalidInputError for a value of another type
+    than the options', ValueError for one of the right type not among them."""
+    wanted = " or ".join(repr(o) for o in options)
+    if type(value) not in {type(o) for o in options}:
+        raise InvalidInputError(f"{name} must be {wanted}, got {value!r}")
+    if value in options:
+        return value
+    raise ValueError(f"{name} must be {wanted}, got {value!r}")
+
+
+def flag(name: str, value) -> bool:
+    """``value`` as a bool: only True or False (numpy's too) are accepted."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def _float_array(name: str, value) -> np.ndarray:
     """``value`` as a float array of real numbers, or an InvalidInputError naming ``name``
     (a complex or bool value is refused, not cast)."""

@@ -11,7 +11,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
+from blur_env.errors import InvalidInputError
 from blur_env.kernel import GaussianKernel
+from blur_env.validation import number
+
+from .base import _float_array
 
 __all__ = ["calibrate_kernel"]
 
@@ -26,14 +30,23 @@ def calibrate_kernel(
         exposure_time: Te in seconds (``Ne * Tf``): the kernel peak is per second.
         background: the sensor's background level (counts), subtracted first.
         diagonal: fit a diagonal covariance only.
+
+    Returns:
+        The fitted kernel: centre, covariance and peak (counts per second).
+
+    Raises:
+        InvalidInputError: frames not real numbers, or a number argument of the wrong kind.
+        ValueError: frames of the wrong shape, a non-positive exposure time, or no light.
     """
-    F = np.asarray(frames, dtype=float)
+    F = _float_array("frames", frames)
     if F.ndim == 2:
         F = F[None]
     if F.ndim != 3 or F.shape[0] < 1:
         raise ValueError(f"frames must have shape (F, H, W) or (H, W), got {np.shape(frames)}")
-    if not (np.isfinite(exposure_time) and exposure_time > 0):
-        raise ValueError(f"exposure_time must be > 0, got {exposure_time!r}")
+    exposure_time = number("exposure_time", exposure_time, positive=True)
+    background = number("background", background)
+    if not isinstance(diagonal, (bool, np.bool_)):
+        raise InvalidInputError(f"diagonal must be True or False, got {diagonal!r}")
     mean = np.nanmean(F, axis=0) - background
     psi = mean / exposure_time
     H, W = psi.shape

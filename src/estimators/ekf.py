@@ -54,17 +54,15 @@ alive against unmodelled disturbances without making a noiseless filter lazy).
 
 from __future__ import annotations
 
-from math import comb
-
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from blur_env.errors import InvalidInputError
-from blur_env.kernel import gaussian_central_moment
-from blur_env.moments import moment_orders
+from blur_env.kernel import sampled_central_moment
+from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, flag
 from .lifting import vec_inputs
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
@@ -97,9 +95,7 @@ class MomentEKF(Estimator):
         P0=None, second_order=True,
     ):
         super().__init__(plant, timing, camera, axes)
-        if not isinstance(second_order, (bool, np.bool_)):
-            raise InvalidInputError(f"second_order must be True or False, got {second_order!r}")
-        self.second_order = bool(second_order)
+        self.second_order = flag("second_order", second_order)
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
             raise InvalidInputError(f"order must be an integer >= 1, got {order!r}")
         if order < 1:
@@ -114,13 +110,9 @@ class MomentEKF(Estimator):
 
         # eq. 14 as a constant matrix: h = K vec(mdelta), mdelta[r, s] for r, s <= order
         K1 = self.order + 1
-        self._K = np.zeros((self.dim_z, K1 * K1))
-        for m, (p, q) in enumerate(self.orders):
-            for r in range(p + 1):
-                for s in range(q + 1):
-                    self._K[m, r * K1 + s] = (
-                        comb(p, r) * comb(q, s) * self._kernel_moment(p - r, q - s)
-                    )
+        self._K = moment_composition_matrix(
+            self.orders, kernel_moment_function(kern, cam.mode, about="center"), self.order
+        )
         # a constant piece of the path moments: the outer products O_a[i]^T O_b[i] of the
         # output sensitivities
         self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
@@ -164,20 +156,9 @@ class MomentEKF(Estimator):
         self.reset()
 
     def _kernel_moment(self, r: int, s: int) -> float:
-        """Central moment E[X^r Y^s] of the kernel as the camera samples it: the Gaussian, and
-        with pixel integration the Gaussian plus a uniform pixel box (independent)."""
-        cov = self.camera.kernel.cov
-        if self.camera.mode != "integrated":
-            return gaussian_central_moment(cov, r, s)
-
-        def box(k: int) -> float:  # E[U^k], U uniform on [-1/2, 1/2]
-            return 0.0 if k % 2 else 1.0 / ((k + 1) * 2**k)
-
-        return sum(
-            comb(r, a) * comb(s, b) * gaussian_central_moment(cov, a, b) * box(r - a) * box(s - b)
-            for a in range(r + 1)
-            for b in range(s + 1)
-        )
+        """Central moment E[X^r Y^s] of the kernel as the camera samples it
+        (:func:`blur_env.kernel.sampled_central_moment`)."""
+        return sampled_central_moment(self.camera.kernel, r, s, self.camera.mode)
 
     def _fixed_R(self, R) -> np.ndarray:
         M = self.dim_z
@@ -324,8 +305,10 @@ class MomentEKF(Estimator):
             S[~finite] = 0.0
         T = self._power_sums(S)
         total = T[0, 0]
+        if not total > 0:  # no net light: the moments are undefined
+            return np.full(self.dim_z, np.nan), None
         m = self._moments(T)
-        if not with_R or not total > 0:
+        if not with_R:
             return m, None
         var = pixel_variance(Yc, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits,
                              floor=self._var_floor)

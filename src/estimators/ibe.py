@@ -57,7 +57,7 @@ from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
 from .background import SplineBackground, robust_baseline
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, choice, flag
 from .startup import (
     BinnedProfile,
     bright_regions,
@@ -196,19 +196,14 @@ class IBE(Estimator):
     ):
         super().__init__(plant, timing, camera, axes)
         self.horizon = integer("horizon", horizon, 1)
-        if weighting == "poisson":
-            weighting = "camera"
-        if weighting not in ("camera", "uniform"):
-            raise ValueError(f"weighting must be 'camera' (or 'poisson') or 'uniform', got {weighting!r}")
-        if loss not in ("auto", "l2", "huber"):
-            raise ValueError(f"loss must be 'auto', 'l2' or 'huber', got {loss!r}")
+        weighting = choice("weighting", weighting, ("camera", "poisson", "uniform"))
+        weighting = "camera" if weighting == "poisson" else weighting
+        loss = choice("loss", loss, ("auto", "l2", "huber"))
         if loss == "auto":  # Huber's threshold is in noise sigmas: a noise-free camera has none
             noisy = self.camera.read_noise > 0 or self.camera.gain is not None
             loss = "huber" if noisy else "l2"
-        if background not in ("auto", "spline", None):
-            raise ValueError(f"background must be 'auto', 'spline' or None, got {background!r}")
-        if not isinstance(use_prior, (bool, np.bool_)):
-            raise TypeError(f"use_prior must be True or False, got {use_prior!r}")
+        background = choice("background", background, ("auto", "spline", None))
+        flag("use_prior", use_prior)
         self.weighting = weighting
         self.loss = loss
         self.huber_delta = number("huber_delta", huber_delta, positive=True)

@@ -14,11 +14,13 @@ read-out delay does not enter: it only decides when a frame can be used.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import block_diag
 
+from blur_env.errors import InvalidInputError
 from blur_env.plant import DiscretePlant, Plant, discretize, matrix_powers
 from blur_env.timing import Timing
 
@@ -89,11 +91,29 @@ def vec_inputs(inputs) -> np.ndarray:
 
 
 def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) -> Lifted:
-    """Lift continuous or discrete plants (one, or one per axis) over ``timing``."""
+    """Lift continuous or discrete plants (one, or one per axis) over ``timing``.
+
+    Returns:
+        The :class:`Lifted` matrices of the axis-major system.
+
+    Raises:
+        InvalidInputError: a plant that is not a Plant or DiscretePlant, a timing that is
+            not a Timing, or axes not an integer; ValueError: axes not 1 or 2, or the plants
+            not one per axis of one order.
+    """
+    if isinstance(axes, bool) or not isinstance(axes, numbers.Integral):
+        raise InvalidInputError(f"axes must be 1 or 2, got {axes!r}")
+    if axes not in (1, 2):
+        raise ValueError(f"axes must be 1 or 2, got {axes!r}")
+    if not isinstance(timing, Timing):
+        raise InvalidInputError(f"timing must be a Timing, got {timing!r}")
     if not isinstance(plants, (list, tuple)):
         plants = [plants] * axes
     if len(plants) != axes:
         raise ValueError(f"plants: got {len(plants)} for axes={axes}")
+    for p in plants:
+        if not isinstance(p, (Plant, DiscretePlant)):
+            raise InvalidInputError(f"plants must be Plant or DiscretePlant objects, got {p!r}")
     disc = [p if isinstance(p, DiscretePlant) else discretize(p, timing.tf) for p in plants]
     n = disc[0].n
     if any(d.n != n for d in disc):

@@ -36,9 +36,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import place_poles
 
+from blur_env.errors import InvalidInputError
 from blur_env.noise import pixel_variance
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
 
@@ -53,7 +54,7 @@ def _as_poles(poles, axes: int, n: int) -> np.ndarray:
     try:
         P = np.asarray(poles, dtype=complex)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"poles must be numbers, got {poles!r}") from exc
+        raise InvalidInputError(f"poles must be numbers, got {poles!r}") from exc
     if P.ndim == 0:
         P = P.reshape(1)
     if P.ndim == 1:
@@ -130,11 +131,14 @@ def mbe1_gain(As, Cs, poles) -> np.ndarray:
         repeated = gaps.size > 0 and float(np.min(gaps)) < 1e-9 * max(
             1.0, float(np.max(np.abs(p_a)))
         )
-        if repeated:
-            l_a = _ackermann(A_a, c_a, p_a)
-        else:
-            res = place_poles(A_a.T, c_a[:, None], p_a)
-            l_a = res.gain_matrix[0]
+        with np.errstate(all="ignore"):  # absurd poles overflow: caught as a non-finite gain
+            if repeated:
+                l_a = _ackermann(A_a, c_a, p_a)
+            else:
+                res = place_poles(A_a.T, c_a[:, None], p_a)
+                l_a = res.gain_matrix[0]
+        if not np.all(np.isfinite(l_a)):
+            raise ValueError(f"poles {P[a].tolist()} of axis {a} give a non-finite gain L")
         L[blk, a] = l_a
     return L
 
@@ -161,7 +165,7 @@ class MBE1(Estimator):
         if L is not None:
             if poles is not None:
                 raise ValueError("give either L or poles, not both")
-            G = np.asarray(L, dtype=float)
+            G = _float_array("L", L)
             if G.ndim == 1 and self.axes == 1:
                 G = G[:, None]
             if G.shape != (self.nx, self.axes):

@@ -16,6 +16,13 @@ and their gradient with respect to ``x0`` (eq. 39-41)::
 outputs times ``O_Ne``; stacking frames is eq. 29-31. The row factors ``r/Ne`` do not
 change the rank.
 
+A Gaussian kernel changes nothing here: by eq. 14 (one axis, moments about ``eta0``) its
+moments are ``m^C_p = sum_r C(p, r) mPsi_{p-r} m_r`` with ``mPsi_0 = 1``, i.e.
+``m^C = K vec(m^delta)`` (:func:`blur_env.moments.moment_composition_matrix`) whose block on
+``m_1..m_p`` is unit lower triangular (the ``m_0 = 1`` column is constant), so the moment
+Jacobian of a Gaussian kernel, point-sampled or pixel-integrated, is that block times
+:func:`moment_jacobian`, of the same rank.
+
 Conditions:
 
 - N.1.1 / N.2.1 (necessary, and sufficient for local observability): the stacked
@@ -105,7 +112,16 @@ def _count(name: str, value, minimum: int) -> int:
 
 # building blocks ------------------------------------------------------------------------------
 def extended_observability(A, C, Ne: int) -> np.ndarray:
-    """O_Ne = [C; C A; ...; C A^(Ne-1)], eq. 26: (Ne * m, n) for C of m rows."""
+    """O_Ne = [C; C A; ...; C A^(Ne-1)], eq. 26: (Ne * m, n) for C of m rows.
+
+    Returns:
+        The (Ne * m, n) extended observability matrix, block ``i`` is ``C A^i``.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not finite (m, n), or
+            ``Ne < 1``.
+        TypeError: ``Ne`` is not an integer.
+    """
     A = _square(A)
     C = _output(C, A.shape[0], single=False)
     Ne = _count("Ne", Ne, 1)
@@ -119,6 +135,14 @@ def moment_jacobian(A, C, x0, Ne: int, p: int, *, return_magnitude: bool = False
     With ``return_magnitude``, also the same sum of absolute values,
     ``(r/Ne) |y|^(r-1) |O_Ne|``: the scale against which cancellation is judged in
     :func:`numerical_rank` (a row that sums to rounding noise is zero, not small).
+
+    Returns:
+        The (p, n) Jacobian, or ``(J, magnitude)`` with ``return_magnitude``.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
     """
     A = _square(A)
     n = A.shape[0]
@@ -143,6 +167,14 @@ def sequence_moment_jacobian(
     Frame j starts at x(j, 0) = A^(jN) x0; its block is ``moment_jacobian(x(j, 0)) A^(jN)``.
     ``return_magnitude``: also the matching sums of absolute values (see
     :func:`moment_jacobian`).
+
+    Returns:
+        The (J p, n) stacked Jacobian, or ``(stacked, magnitude)`` with ``return_magnitude``.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
     """
     A = _square(A)
     n = A.shape[0]
@@ -173,6 +205,12 @@ def scaled_singular_values(M, magnitude=None) -> np.ndarray:
     the largest singular value of the scaled magnitude (>= 1 unless M is all zero). A
     rank-preserving rescaling: moments of different orders and states of different units no
     longer swamp one another, and an entry that cancelled to rounding noise stays tiny.
+
+    Returns:
+        The singular values (min(rows, cols),), descending; empty for an empty M.
+
+    Raises:
+        ValueError: M is not finite, or ``magnitude`` has another shape.
     """
     M = np.atleast_2d(np.asarray(M, dtype=float))
     if M.size == 0:
@@ -197,13 +235,23 @@ def numerical_rank(M, tol: float | None = None, magnitude=None) -> int:
     """Rank of M: scaled singular values (:func:`scaled_singular_values`) above ``tol``.
 
     ``tol`` defaults to :data:`RANK_TOL`; ``magnitude`` to ``|M|``.
+
+    Returns:
+        The numerical rank, an int.
+
+    Raises:
+        ValueError: as :func:`scaled_singular_values`.
     """
     s = scaled_singular_values(M, magnitude)
     return int(np.sum(s > (RANK_TOL if tol is None else tol)))
 
 
 def distinct_count(values, rtol: float = 1e-9) -> int:
-    """Number of distinct values: sorted neighbours closer than ``rtol * max|v|`` are equal."""
+    """Number of distinct values: sorted neighbours closer than ``rtol * max|v|`` are equal.
+
+    Returns:
+        The count, an int (0 for no values).
+    """
     v = np.sort(np.asarray(values, dtype=float).reshape(-1))
     if v.size == 0:
         return 0
@@ -214,7 +262,14 @@ def distinct_count(values, rtol: float = 1e-9) -> int:
 
 # conditions -----------------------------------------------------------------------------------
 def is_observable(A, C, tol: float | None = None) -> bool:
-    """Kalman rank test: rank [C; C A; ...; C A^(n-1)] = n (``tol`` as in numerical_rank)."""
+    """Kalman rank test: rank [C; C A; ...; C A^(n-1)] = n (``tol`` as in numerical_rank).
+
+    Returns:
+        Whether (A, C) is observable.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix or ``C`` not finite (m, n).
+    """
     A = _square(A)
     n = A.shape[0]
     C = _output(C, n, single=False)
@@ -224,7 +279,16 @@ def is_observable(A, C, tol: float | None = None) -> bool:
 
 
 def mbep_locally_observable(A, C, x0, Ne: int, p: int, tol: float | None = None) -> bool:
-    """N.1.1 of Proposition 1: rank(bar-O O_Ne) = rank(moment_jacobian) >= n (one image)."""
+    """N.1.1 of Proposition 1: rank(bar-O O_Ne) = rank(moment_jacobian) >= n (one image).
+
+    Returns:
+        Whether MBEp on one image is locally observable at ``x0``.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
+    """
     J, mag = moment_jacobian(A, C, x0, Ne, p, return_magnitude=True)
     return numerical_rank(J, tol, mag) >= J.shape[1]
 
@@ -233,6 +297,14 @@ def mbep_sufficient(A, C, x0, Ne: int, p: int, rtol: float = 1e-9) -> bool:
     """S.1.1 and S.1.2 of Proposition 1: (A, C) observable and min(p, q) >= n.
 
     ``q``: the number of distinct values among the exposed outputs y(0..Ne-1).
+
+    Returns:
+        Whether both sufficient conditions hold (a screen, not a guarantee: see the module).
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
     """
     A = _square(A)
     n = A.shape[0]
@@ -244,7 +316,16 @@ def mbep_sufficient(A, C, x0, Ne: int, p: int, rtol: float = 1e-9) -> bool:
 def mbep_sequence_locally_observable(
     A, C, x0, Ne: int, N: int, p: int, J: int, tol: float | None = None
 ) -> bool:
-    """N.2.1 of Proposition 2: the J stacked moment Jacobians (eq. 30-31) have rank >= n."""
+    """N.2.1 of Proposition 2: the J stacked moment Jacobians (eq. 30-31) have rank >= n.
+
+    Returns:
+        Whether MBEp on the J images is locally observable at ``x0``.
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
+    """
     M, mag = sequence_moment_jacobian(A, C, x0, Ne, N, p, J, return_magnitude=True)
     return numerical_rank(M, tol, mag) >= M.shape[1]
 
@@ -255,6 +336,14 @@ def mbep_sequence_sufficient(
     """S.2.1 and S.2.2 of Proposition 2: (A, C) observable and sum_j min(p, q_j) >= n.
 
     ``q_j``: the number of distinct values among y(j, 0..Ne-1), frame j starting at A^(jN) x0.
+
+    Returns:
+        Whether both sufficient conditions hold (a screen, not a guarantee: see the module).
+
+    Raises:
+        ValueError: ``A`` is not a finite square matrix, ``C`` not a finite single row
+            (1, n), ``x0`` not a finite (n,) vector, or a count below 1.
+        TypeError: a count is not an integer.
     """
     A = _square(A)
     n = A.shape[0]

@@ -6,6 +6,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from blur_env.errors import InvalidInputError
+
 from .base import Estimator
 from .lifting import fast_trajectory
 
@@ -36,11 +38,11 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, estimator=estimator)
         gym.Wrapper.__init__(self, env)
         if not isinstance(estimator, Estimator):
-            raise TypeError(f"estimator must be an estimators.Estimator, got {estimator!r}")
+            raise InvalidInputError(f"estimator must be an estimators.Estimator, got {estimator!r}")
         base = env.unwrapped
         for name in ("timing", "camera", "axes"):
             if getattr(base, name, None) is None:
-                raise TypeError(f"FastStateObservation needs a TipTiltMirrorEnv, got {env!r}")
+                raise InvalidInputError(f"FastStateObservation needs a TipTiltMirrorEnv, got {env!r}")
         if estimator.timing != base.timing:
             raise ValueError(
                 f"estimator timing {estimator.timing} does not match the env's {base.timing}"
@@ -58,86 +60,132 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.estimator = estimator
         big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
         self.observation_space = spaces.Box(-big, big, shape=(estimator.nx,), dtype=np.float32)
-        self._A = estimator.lifted.A
-        self._B = estimator.lifted.B
+        self._nx = estimator.nx
+        self._AB = np.hstack([estimator.lifted.A, estimator.lifted.B])
+        self._timing = estimator.timing
+        self._N = estimator.timing.frame_steps
+        self._start_step = estimator.timing.start_step if estimator.timing.start_step > 0 else -1
+        self._limit = big / 1e3  # room for the next steps' propagation in float32
+        self._commit_step = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if options is not None and not isinstance(options, dict):
+            raise InvalidInputError(f"options must be a dict or None, got {options!r}")
         options = dict(options or {})
         guess = options.pop("estimate", None)
-        obs, info = self.env.reset(seed=seed, options=options)
         est = self.estimator
+        xhat = np.zeros(est.nx) if guess is None else est.check_state("estimate", guess)
+        obs, info = self.env.reset(seed=seed, options=options)
         t = est.timing
-        self._xhat = np.zeros(est.nx) if guess is None else est._state("estimate", guess)
+        self._xhat = xhat
+        self._z = np.concatenate([xhat, np.zeros(est.axes)])
         self._given_guess = guess is not None
         self._k = 0
-        N = t.frame_steps
-        self._inputs: dict[int, np.ndarray] = {}  # period j -> its (N, axes) inputs so far
-        self._period_len: dict[int, int] = {}
-        self._pending_commit: set[int] = set()
+        # every input since the first step still needed (the start of the oldest period
+        # whose frame or commit is pending): u(k) is _log[k - _log_start]
+        self._log: list[np.ndarray] = []
+        self._log_start = 0
         self._next_frame = 0
-        self._N = N
-        est.reset(x0=self._xhat if (self._given_guess and t.start_step == 0) else None)
+        self._commit_step: int | None = None  # the step after which a pending period is complete
+        self._commit_period = -1
+        est.reset(x0=xhat if (self._given_guess and t.start_step == 0) else None)
+        self._diag = self._diag_dict()
         return self._observation(), self._info(info)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        est = self.estimator
-        t = est.timing
-        k = self._k
-        u = np.asarray(info["input"], dtype=float)
-        # record u(k) in its frame period
-        j, i = t.locate(k)
-        if j >= 0:
-            buf = self._inputs.setdefault(j, np.zeros((self._N, est.axes)))
-            buf[i] = u
-            self._period_len[j] = i + 1
-        self._xhat = self._A @ self._xhat + self._B @ u
-        self._k = k + 1
-        if self._k == t.start_step and self._given_guess and t.start_step > 0:
-            est.reset(x0=self._xhat)
+        u = info["input"]
+        self._log.append(u)
+        z = self._z  # [x_hat(k); u(k)]: one product with [A B] propagates
+        z[self._nx :] = u
+        self._xhat = xhat = self._AB.dot(z)
+        z[: self._nx] = xhat
+        self._k = k = self._k + 1
+        if k == self._start_step and self._given_guess:
+            self.estimator.reset(x0=self._xhat)
         if info["frame_ready"]:
             self._use_frame(int(info["frame_index"]), obs["image"])
-        if j >= 0 and i == self._N - 1 and j in self._pending_commit:
-            est.commit_inputs(self._inputs[j])
-            self._pending_commit.discard(j)
-        if j >= 0 and i == self._N - 1:
-            self._drop_old()
-        return self._observation(), reward, terminated, truncated, self._info(info)
+        if k == self._commit_step:
+            self._commit()
+        if self._xhat is not xhat:  # a frame or commit moved the estimate
+            self._z[: self._nx] = self._xhat
+        return self._xhat.astype(np.float32), reward, terminated, truncated, self._info(info)
+
+    def _period_inputs(self, j: int) -> np.ndarray:
+        """The (N, axes) inputs of period j applied so far (zeros after them)."""
+        start = self._timing.frame_start(j) - self._log_start
+        rows = self._log[max(start, 0) : start + self._N]
+        out = np.zeros((self._N, self.estimator.axes))
+        if rows:
+            out[: len(rows)] = rows
+        return out
 
     def _use_frame(self, j: int, image) -> None:
         est = self.estimator
-        t = est.timing
+        t = self._timing
         while self._next_frame < j:  # a frame the env never delivered: propagate blind
-            est.predict(self._inputs.get(self._next_frame, np.zeros((self._N, est.axes))))
+            if est.x_prior is None:  # nothing to propagate: the start-up is still waiting
+                self._next_frame = j
+                break
+            est.predict(self._period_inputs(self._next_frame))
             self._next_frame += 1
-        us = self._inputs.get(j, np.zeros((self._N, est.axes))).copy()
-        x_post = est.update(image, us)
+        x_post = est.update(image, self._period_inputs(j))
         self._next_frame = j + 1
-        complete = self._period_len.get(j, 0) == self._N
-        if not complete:
-            self._pending_commit.add(j)
-        # re-propagate from x(j, 0) through every input applied since the frame period began
         start = t.frame_start(j)
-        applied = [
-            self._inputs[jj][: self._period_len[jj]]
-            for jj in range(j, t.locate(self._k - 1)[0] + 1)
-        ]
-        u = np.concatenate(applied)[: self._k - start]
-        self._xhat = fast_trajectory(est.lifted, x_post, u)[-1]
+        if self._k < start + self._N:  # the period runs on: commit its inputs once complete
+            self._commit_step, self._commit_period = start + self._N, j
+        else:
+            self._commit_step = None
+        if est.x_post is not None:
+            # re-propagate from x(j, 0) through every input applied since the period began
+            u = np.asarray(self._log[start - self._log_start :])
+            xhat = fast_trajectory(est.lifted, x_post, u.reshape(-1, est.axes))[-1]
+        else:  # the start-up waits for a spot: the open-loop propagation goes on
+            xhat = self._xhat
+        self._xhat = self._guard(xhat)
+        self._diag = self._diag_dict()
+        self._drop_old()
+
+    def _commit(self) -> None:
+        est = self.estimator
+        x_next = est.commit_inputs(self._period_inputs(self._commit_period))
+        self._commit_step = None
+        if x_next is not None:
+            start = self._timing.frame_start(self._commit_period + 1) - self._log_start
+            u = np.asarray(self._log[start:]).reshape(-1, est.axes)
+            self._xhat = self._guard(fast_trajectory(est.lifted, x_next, u)[-1])
+        self._drop_old()
+
+    def _guard(self, xhat: np.ndarray) -> np.ndarray:
+        """Never hand out a non-finite estimate or one outside the observation space: restart
+        the estimator (its start-up runs on the next frame) and say so."""
+        if np.all(np.abs(xhat) <= self._limit):
+            return xhat
+        est = self.estimator
+        est.reset()
+        est.diagnostics.converged = False
+        est.diagnostics.reinitialized = True
+        est.diagnostics.reason = "estimate left the observation space: estimator restarted"
+        return np.zeros(est.nx)
 
     def _drop_old(self) -> None:
-        # periods before the next frame's are no longer needed for re-propagation
-        for old in [p for p in self._inputs if p < self._next_frame and p not in self._pending_commit]:
-            del self._inputs[old]
-            self._period_len.pop(old, None)
+        # inputs before the period of the next frame (or of a pending commit) are done with
+        keep = self._next_frame if self._commit_step is None else self._commit_period
+        first = self._timing.frame_start(keep) - self._log_start
+        if first > 0:
+            del self._log[:first]
+            self._log_start += first
 
     def _observation(self) -> np.ndarray:
         return self._xhat.astype(np.float32)
 
-    def _info(self, info: dict) -> dict:
-        out = dict(info)
+    def _diag_dict(self) -> dict:
         diag = self.estimator.diagnostics.as_dict()
         diag.pop("seconds")  # wall time would make info non-deterministic; see .estimator
-        out["estimator"] = diag
-        out["estimate_frame"] = self.estimator.frame
-        return out
+        return diag
+
+    def _info(self, info: dict) -> dict:
+        # the env's info is a new dict every step: extended in place
+        info["estimator"] = dict(self._diag)
+        info["estimate_frame"] = self.estimator.frame
+        return info

@@ -15,8 +15,13 @@ from blur_env import (
     path_moment,
     render,
 )
-from blur_env.kernel import gaussian_central_moment
-from blur_env.moments import moment_orders
+from blur_env.kernel import gaussian_central_moment, sampled_central_moment, sampled_moment
+from blur_env.moments import (
+    kernel_moment_function,
+    moment_composition_matrix,
+    moment_orders,
+    path_moment_vector,
+)
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -191,3 +196,153 @@ def test_image_moment_of_empty_image_is_nan():
 def test_image_moment_bad_shape_raises():
     with pytest.raises(ValueError, match="image"):
         image_moment(np.ones(10), 1)
+
+
+# eq. 14 as a matrix -----------------------------------------------------------------------------
+def _centered_moments(img: np.ndarray, center, orders) -> np.ndarray:
+    """Eq. 12 in coordinates eta - eta0: sum (eta_x - x0)^p (eta_y - y0)^q Y / sum Y."""
+    H, W = img.shape
+    ex = np.arange(W) - center[0]
+    ey = np.arange(H) - center[1]
+    return np.array([(ey**q) @ img @ (ex**p) for p, q in orders]) / img.sum()
+
+
+def _random_kernel(rng: np.random.Generator, mode: str, center) -> GaussianKernel:
+    s = rng.uniform(1.5, 4.0, size=2)
+    if mode == "integrated" or rng.random() < 0.5:  # the pixel-integrated renderer is diagonal
+        sigma = (float(s[0]), float(s[1]))
+    else:
+        rho = rng.uniform(-0.7, 0.7)
+        sigma = np.array([[s[0] ** 2, rho * s[0] * s[1]], [rho * s[0] * s[1], s[1] ** 2]])
+    return GaussianKernel(sigma=sigma, peak=rng.uniform(10.0, 1e4), center=center)
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    Ne=st.integers(1, 50),
+    mode=st.sampled_from(["point", "integrated"]),
+    order=st.integers(1, 4),
+)
+def test_composition_matrix_predicts_rendered_moments_2d(seed, Ne, mode, order):
+    """K vec(mdelta) equals eq. 12 of the noise-free rendered frame, both sampling modes,
+    about the pixel origin (raw kernel moments) and about eta0 (central ones)."""
+    rng = np.random.default_rng(seed)
+    kernel = _random_kernel(rng, mode, rng.uniform(44.0, 52.0, size=2))
+    y = _path(rng, Ne, 2, amplitude=10.0)
+    img = render(kernel.center + y, kernel, (96, 96), 1e-3, mode=mode, tol=1e-13)
+    orders = moment_orders(order, 2)
+    pm = path_moment_vector(y, order)
+
+    K = moment_composition_matrix(orders, kernel_moment_function(kernel, mode))
+    assert K.shape == (len(orders), (order + 1) ** 2)
+    np.testing.assert_allclose(K @ pm, image_moments(img, order, 2), rtol=1e-8)
+
+    Kc = moment_composition_matrix(orders, kernel_moment_function(kernel, mode, about="center"))
+    want = _centered_moments(img, kernel.center, orders)
+    scale = np.array([16.0 ** (p + q) for p, q in orders])  # the streak's reach about eta0
+    np.testing.assert_allclose(Kc @ pm / scale, want / scale, rtol=1e-8, atol=1e-12)
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    Ne=st.integers(1, 100),
+    sigma=st.floats(1.5, 20.0),
+    mode=st.sampled_from(["point", "integrated"]),
+)
+def test_composition_matrix_predicts_rendered_moments_row_sensor(seed, Ne, sigma, mode):
+    rng = np.random.default_rng(seed)
+    kernel = GaussianKernel(sigma=sigma, peak=3e4, center=(400.0 + rng.uniform(-5, 5), 0.0))
+    y = _path(rng, Ne, 1, amplitude=100.0)
+    img = render(kernel.center + np.pad(y, ((0, 0), (0, 1))), kernel, (1, 800), 1e-3, mode=mode)
+    orders = moment_orders(4, 1)
+    K = moment_composition_matrix(orders, kernel_moment_function(kernel, mode, about="center"))
+    want = _centered_moments(img, kernel.center, orders)
+    scale = np.array([(150.0 + 3 * sigma) ** p for p, _ in orders])  # the streak's reach
+    np.testing.assert_allclose(K @ path_moment_vector(y, 4) / scale, want / scale, rtol=1e-7,
+                               atol=1e-12)
+    for p, q in orders:
+        np.testing.assert_allclose(
+            combined_moment(kernel, y, p, q, mode=mode), image_moment(img, p, q), rtol=1e-7
+        )
+
+
+def test_integrated_mode_moments_differ_from_point_mode():
+    """The pixel box matters: the point-mode prediction misses 1/12 in the variance."""
+    kernel = GaussianKernel(sigma=(2.0, 2.0), center=(40.0, 40.0))
+    y = np.array([[0.3, -0.2], [1.7, 0.9], [3.1, 2.2]])
+    img = render(kernel.center + y, kernel, (80, 80), mode="integrated")
+    orders = [(2, 0), (0, 2)]
+    got = _centered_moments(img, kernel.center, orders)
+    pm = path_moment_vector(y, 2)
+    point = moment_composition_matrix(orders, kernel_moment_function(kernel, "point", "center"))
+    box = moment_composition_matrix(orders, kernel_moment_function(kernel, "integrated", "center"))
+    np.testing.assert_allclose(box @ pm, got, rtol=1e-10)
+    np.testing.assert_allclose(got - point @ pm, [1.0 / 12.0] * 2, rtol=1e-8)
+
+
+def test_composition_matrix_entries():
+    km = {(a, b): 10.0 * a + b + 1.0 for a in range(4) for b in range(4)}
+    K = moment_composition_matrix([(1, 0), (2, 1)], lambda a, b: km[(a, b)])
+    assert K.shape == (2, 16)  # order 3: mdelta[r, s], r, s <= 3
+    want = np.zeros((2, 16))
+    want[0, 0 * 4 + 0] = km[(1, 0)]  # C(1,0) mPsi_10 md_00
+    want[0, 1 * 4 + 0] = km[(0, 0)]  # C(1,1) mPsi_00 md_10
+    for r in range(3):
+        for s in range(2):
+            want[1, r * 4 + s] = [1, 2, 1][r] * km[(2 - r, 1 - s)]
+    np.testing.assert_array_equal(K, want)
+    assert moment_composition_matrix([(1, 0)], lambda a, b: 1.0, order=2).shape == (1, 9)
+
+
+def test_composition_matrix_with_delta_kernel_selects_path_moments():
+    delta = lambda a, b: 1.0 if a == b == 0 else 0.0  # noqa: E731
+    orders = moment_orders(3, 2)
+    K = moment_composition_matrix(orders, delta)
+    y = np.random.default_rng(4).normal(size=(7, 2))
+    np.testing.assert_allclose(K @ path_moment_vector(y, 3), [path_moment(y, p, q) for p, q in orders])
+
+
+def test_kernel_moment_function_is_the_sampled_moment():
+    k = GaussianKernel(sigma=(2.0, 3.0), center=(5.0, 7.0))
+    for mode in ("point", "integrated"):
+        f, g = kernel_moment_function(k, mode), kernel_moment_function(k, mode, about="center")
+        for r, s in [(0, 0), (2, 0), (1, 1), (2, 2), (3, 1)]:
+            assert f(r, s) == sampled_moment(k, r, s, mode)
+            assert g(r, s) == sampled_central_moment(k, r, s, mode)
+    assert combined_moment(k, np.zeros((3, 2)), 2, 0) == pytest.approx(25.0 + 4.0)
+    assert combined_moment(k, np.zeros((3, 2)), 2, 0, mode="integrated") == pytest.approx(
+        25.0 + 4.0 + 1.0 / 12.0
+    )
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), Ne=st.integers(1, 30), axes=st.sampled_from([1, 2]))
+def test_path_moment_vector_layout(seed, Ne, axes):
+    rng = np.random.default_rng(seed)
+    y = rng.normal(scale=4.0, size=(3, Ne, axes))
+    v = path_moment_vector(y, 3)
+    assert v.shape == (3, 16)
+    for r in range(4):
+        for s in range(4):
+            np.testing.assert_allclose(v[:, r * 4 + s], path_moment(y, r, s), rtol=1e-12, atol=1e-300)
+
+
+def test_composition_validation():
+    with pytest.raises(ValueError, match="at least one"):
+        moment_composition_matrix([], lambda a, b: 1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        moment_composition_matrix([(-1, 0)], lambda a, b: 1.0)
+    with pytest.raises(ValueError, match="below"):
+        moment_composition_matrix([(3, 0)], lambda a, b: 1.0, order=2)
+    with pytest.raises(ValueError, match="about"):
+        kernel_moment_function(GaussianKernel(), about="centre")
+    with pytest.raises(ValueError, match="mode"):
+        kernel_moment_function(GaussianKernel(), mode="area")
+    with pytest.raises(TypeError, match="GaussianKernel"):
+        kernel_moment_function(np.eye(2))
+    with pytest.raises(ValueError, match="outputs"):
+        path_moment_vector(np.zeros(5), 2)
+    with pytest.raises(ValueError, match="image"):
+        image_moments(np.ones(4), 1)

@@ -14,10 +14,9 @@ SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=N
 
 
 @pytest.fixture(scope="module")
-def vectors(shared_dir):
-    """The test vector of /work/shared/vectors/README.md (one frame of the paper's scene)."""
-    with np.load(shared_dir / "vectors" / "paper_scene_frame0.npz") as f:
-        return {k: f[k] for k in f.files}
+def vectors(paper_vector):
+    """The test vector of tests/data/README.md (one frame of the paper's scene)."""
+    return paper_vector
 
 
 def _zoh(plant: Plant, tf: float):

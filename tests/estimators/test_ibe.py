@@ -15,8 +15,9 @@ def ideal(shape=(1, 1600), kernel=None):
 
 
 @pytest.fixture(scope="module")
-def vec(shared_dir):
-    return np.load(shared_dir / "vectors" / "paper_scene_frame0.npz")
+def vec(paper_vector):
+    """The test vector of tests/data/README.md (one frame of the paper's scene)."""
+    return paper_vector
 
 
 def test_reproduces_vector_solution(vec):

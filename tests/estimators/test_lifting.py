@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -18,8 +16,8 @@ def _noiseless(shape, kernel) -> Camera:
     return Camera(shape=shape, kernel=kernel, read_noise=0, gain=None, bits=None, background=0)
 
 
-def _scene(shared_dir: Path):
-    d = np.load(shared_dir / "vectors" / "paper_scene_frame0.npz")
+def _scene(d: dict):
+    """The model of the test vector of tests/data/README.md."""
     plant = Plant(A=d["Ac"], B=d["Bc"], C=d["C"])
     timing = Timing(
         tf=float(d["tf"]),
@@ -42,8 +40,8 @@ def _random_stable(rng: np.random.Generator, n: int) -> Plant:
     )
 
 
-def test_paper_scene_states_and_outputs(shared_dir):
-    d, plant, timing, _ = _scene(shared_dir)
+def test_paper_scene_states_and_outputs(paper_vector):
+    d, plant, timing, _ = _scene(paper_vector)
     lf = lift(plant, timing)
     np.testing.assert_allclose(lf.A, d["Ad"], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(lf.B, d["Bd"], rtol=1e-12, atol=1e-18)
@@ -56,8 +54,8 @@ def test_paper_scene_states_and_outputs(shared_dir):
     np.testing.assert_allclose(y[:, 0], d["outputs"][: timing.exposure_steps], rtol=0, atol=1e-9)
 
 
-def test_paper_scene_first_moment_and_image(shared_dir):
-    d, plant, timing, cam = _scene(shared_dir)
+def test_paper_scene_first_moment_and_image(paper_vector):
+    d, plant, timing, cam = _scene(paper_vector)
     lf = lift(plant, timing)
     x0, u = d["x0"], d["inputs"]
     m1 = cam.kernel.moment(1, 0) + lf.Cs @ x0 + lf.Ds @ u

@@ -7,7 +7,13 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from blur_env import Plant, Timing, discretize
+from blur_env import GaussianKernel, Plant, Timing, discretize
+from blur_env.moments import (
+    kernel_moment_function,
+    moment_composition_matrix,
+    moment_orders,
+    path_moment_vector,
+)
 from estimators.lifting import lift
 from estimators.observability import (
     distinct_count,
@@ -215,3 +221,26 @@ def test_sequence_jacobian_matches_finite_differences(seed, n, Ne, p, J):
         Mfd[:, k] = (stacked(x0 + dx) - stacked(x0 - dx)) / (2 * h)
     scale = max(np.abs(M).max(), 1e-12)
     np.testing.assert_allclose(M / scale, Mfd / scale, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_gaussian_kernel_jacobian_is_triangular_times_delta_jacobian(mode):
+    """Eq. 14: the Gaussian kernel's moment Jacobian is a unit lower-triangular block of the
+    composition matrix times the delta-kernel one, so Propositions 1-2 carry over."""
+    p, Ne = 4, 20
+    kernel = GaussianKernel(sigma=15.0, center=(800.0, 0.0))
+    K = moment_composition_matrix(moment_orders(p, 1), kernel_moment_function(kernel, mode, "center"))
+    cols = [r * (p + 1) for r in range(1, p + 1)]  # m^delta_r0, r = 1..p
+    T = K[:, cols]
+    np.testing.assert_array_equal(np.diag(T), np.ones(p))
+    np.testing.assert_array_equal(np.triu(T, 1), np.zeros((p, p)))
+    O = extended_observability(FSM.A, FSM.C, Ne)
+
+    def h(x):
+        return K @ path_moment_vector((O @ x)[:, None], p)
+
+    J = T @ moment_jacobian(FSM.A, FSM.C, X0, Ne, p)
+    step = 1e-6 * np.abs(X0)
+    fd = np.stack([(h(X0 + e) - h(X0 - e)) / (2 * e[i]) for i, e in enumerate(np.diag(step))], axis=1)
+    np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-9 * np.abs(J).max())
+    assert numerical_rank(J) == numerical_rank(moment_jacobian(FSM.A, FSM.C, X0, Ne, p)) == 2

@@ -1,0 +1,198 @@
+"""Scenes and inputs that once killed an episode or corrupted an estimate: each a regression test.
+
+Frames without information mean "predict only"; impossible pixels are masked; divergence is
+noticed and the estimator restarts; bad arguments get an error naming them.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from blur_env import Camera, GaussianKernel, StrayLight, Timing
+from blur_env.errors import InvalidInputError
+from estimators import IBE, MBE1, FastStateObservation, MomentEKF, calibrate_kernel, lift
+
+ESTIMATORS = [MBE1, MomentEKF, IBE]
+Z = np.zeros(1, np.float32)
+U = np.zeros((400, 1))
+X0 = np.array([0.12, 0.03])
+
+
+def _frame(cam: Camera, x, rng, est) -> np.ndarray:
+    return cam.capture(est.lifted.exposure_outputs(x, U), 1e-3, rng)
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+def test_wrapper_survives_a_first_frame_without_spot(cls):
+    env = gym.make("TipTiltMirror-v0", camera=Camera(kernel=GaussianKernel(peak=300.0)))
+    w = FastStateObservation(env, cls.from_env(env))
+    w.reset(seed=0)
+    for _ in range(900):
+        obs, *_, info = w.step(Z)
+        assert np.all(np.isfinite(obs))
+    assert info["estimator"]["skipped"] and "no spot" in info["estimator"]["reason"]
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda env: MomentEKF.from_env(env, stray_light_known=True),
+        lambda env: MomentEKF(camera=Camera(background=250.0)),
+        lambda env: MBE1(camera=Camera(background=250.0)),
+    ],
+    ids=["ekf-known-saturating-stray", "ekf-background-too-high", "mbe1-background-too-high"],
+)
+def test_no_net_light_means_predict_only(make):
+    cam = Camera(stray_light=StrayLight(peak=1e5, center=(800, 0), sigma=200))
+    env = gym.make("TipTiltMirror-v0", camera=cam, max_frames=12)
+    w = FastStateObservation(env, make(env))
+    w.reset(seed=0)
+    reasons = set()
+    done = False
+    while not done:
+        obs, _, term, trunc, info = w.step(Z)
+        assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
+        reasons.add(info["estimator"]["reason"])
+        done = term or trunc
+    assert w.estimator.frame >= 1
+
+
+def test_moment_ekf_under_unknown_saturating_stray_light_stays_finite():
+    cam = Camera(stray_light=StrayLight(peak=1e5, center=(800, 0), sigma=200))
+    env = gym.make("TipTiltMirror-v0", camera=cam, max_frames=None)
+    w = FastStateObservation(env, MomentEKF.from_env(env))
+    rng = np.random.default_rng(0)
+    w.reset(seed=0)
+    for _ in range(16_000):
+        obs, _, term, trunc, info = w.step(rng.uniform(-1, 1, 1).astype(np.float32))
+        assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
+        if term or trunc:
+            w.reset(seed=int(rng.integers(1000)))
+    assert np.all(np.isfinite(w.estimator.P))
+
+
+class _Diverging(MomentEKF):
+    """A correction that throws the estimate far off the sensor, as a diverged filter does."""
+
+    def _correct(self, Y, us):
+        corr = super()._correct(Y, us)
+        if not self.restarts:
+            corr.x_post = corr.x_post + np.array([1e3, 1e5])
+        return corr
+
+    restarts = 0
+
+    def _reinitialize(self):
+        type(self).restarts += 1
+
+
+def test_divergence_is_noticed_and_the_estimator_restarts():
+    cam = Camera()
+    est = _Diverging(camera=cam)
+    est.reset(x0=X0)
+    rng = np.random.default_rng(1)
+    x = X0.copy()
+    seen = []
+    for _ in range(4):
+        est.update(_frame(cam, x, rng, est), U)
+        seen.append((est.diagnostics.converged, est.diagnostics.reinitialized, est.diagnostics.reason))
+        x = est.lifted.next_start(x, U)
+    # the first bad frame is flagged, the second restarts from the start-up (P back to P0)
+    assert seen[0][:2] == (False, False) and "off the sensor" in seen[0][2]
+    assert seen[1][1] and "diverged" in seen[1][2] and seen[1][0]
+    assert _Diverging.restarts == 1 and not seen[2][1]
+    assert np.all(np.isfinite(est.x_prior)) and np.all(np.abs(est.x_prior) < 10)
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("value", [4095.0, np.nan])
+def test_saturated_or_empty_frames_carry_no_position(cls, value):
+    est = cls()
+    est.reset(x0=X0)
+    prior, P_prior = est.x_prior.copy(), None if est.P_prior is None else est.P_prior.copy()
+    x = est.update(np.full((1, 1600), value), U)
+    d = est.diagnostics
+    assert d.skipped and not d.converged and d.reason
+    np.testing.assert_array_equal(x, prior)
+    if P_prior is not None:  # a skipped frame is a prediction: no information comes in
+        As = est.lifted.As
+        np.testing.assert_allclose(est.P_prior, As @ P_prior @ As.T + est.Q, rtol=1e-9)
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("bad", [1e300, -1e300, -1e6, np.inf, -np.inf, np.nan])
+def test_one_impossible_pixel_is_masked(cls, bad):
+    cam = Camera()
+    ref, est = cls(camera=cam), cls(camera=cam)
+    rng = np.random.default_rng(3)
+    x = X0.copy()
+    for e in (ref, est):
+        e.reset(x0=X0 * 1.1)
+    for _ in range(3):
+        Y = _frame(cam, x, rng, est)
+        Yb = Y.copy()
+        Yb[0, 300] = bad
+        xr = ref.update(np.where(np.arange(1600) == 300, np.nan, Y), U)
+        xb = est.update(Yb, U)
+        assert est.diagnostics.masked == 1 and est.diagnostics.pixels == 1599
+        np.testing.assert_allclose(xb, xr, rtol=1e-9, atol=1e-12)
+        x = est.lifted.next_start(x, U)
+
+
+def test_ibe_with_minus_inf_pixel_on_a_cold_start():
+    env = gym.make("TipTiltMirror-v0")
+    est = IBE.from_env(env)
+    obs, info = env.reset(seed=0)
+    for _ in range(400):
+        obs, *_, info = env.step(Z)
+    Y = obs["image"].astype(float)
+    Y[0, 10] = -np.inf
+    est.update(Y, U)
+    assert est.diagnostics.masked == 1 and np.all(np.isfinite(est.x_prior))
+
+
+# bad arguments: an error naming the field ---------------------------------------------------
+BAD = [
+    (lambda: MBE1(poles=[1e200, 1e200]), ValueError, "poles"),
+    (lambda: MBE1(L="ab"), InvalidInputError, "L"),
+    (lambda: MomentEKF(second_order="no"), InvalidInputError, "second_order"),
+    (lambda: MomentEKF(R=[[1.0, 0.5], [0.0, 1.0]]), ValueError, "R must be symmetric"),
+    (lambda: MomentEKF(order=1.5), InvalidInputError, "order"),
+    (lambda: MomentEKF(P0="x"), InvalidInputError, "P0"),
+    (lambda: MBE1().reset(x0=[1j, 0]), InvalidInputError, "x0"),
+    (lambda: MBE1().reset(x0=[1e300, 0]), ValueError, "x0"),
+    (lambda: IBE(weighting=3), InvalidInputError, "weighting"),
+    (lambda: IBE(loss="x"), ValueError, "loss"),
+    (lambda: IBE(background=1), InvalidInputError, "background"),
+    (lambda: IBE(use_prior=1), InvalidInputError, "use_prior"),
+    (lambda: IBE.from_env(gym.make("CartPole-v1")), InvalidInputError, "env"),
+    (lambda: lift("a", Timing()), InvalidInputError, "plants"),
+    (lambda: calibrate_kernel(np.full((2, 1, 50), 5.0), "x"), InvalidInputError, "exposure_time"),
+    (lambda: calibrate_kernel(np.full((2, 1, 50), 5.0), 0.1, "x"), InvalidInputError, "background"),
+    (lambda: MBE1().update(np.zeros((1, 1600), complex), U), InvalidInputError, "image"),
+    (lambda: MBE1().update(np.zeros((1, 1600)), np.zeros(400, bool)), InvalidInputError, "inputs"),
+    (lambda: MBE1().run(np.zeros((3, 1, 1600)), np.zeros((2, 400))), ValueError, "inputs"),
+]
+
+
+@pytest.mark.parametrize("make, exc, field", BAD, ids=[b[2] + str(i) for i, b in enumerate(BAD)])
+def test_bad_arguments_name_the_field(make, exc, field):
+    with pytest.raises(exc, match=field):
+        make()
+
+
+def test_wrapper_reset_options_are_checked():
+    env = gym.make("TipTiltMirror-v0")
+    w = FastStateObservation(env, MBE1.from_env(env))
+    with pytest.raises(InvalidInputError, match="options"):
+        w.reset(options="abc")
+    with pytest.raises(ValueError, match="estimate"):
+        w.reset(options={"estimate": [1e300, 0.0]})
+    with pytest.raises(ValueError, match="estimate"):
+        w.reset(options={"estimate": [1.0, 0.0, 0.0]})
+    with pytest.raises(InvalidInputError, match="estimate"):
+        w.reset(options={"estimate": [1j, 0.0]})
+    with pytest.raises(InvalidInputError, match="estimator"):
+        FastStateObservation(env, "ibe")
