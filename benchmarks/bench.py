@@ -82,6 +82,35 @@ def bench_env(rounds: int, steps: int) -> None:
           f"ratio {ratio:.2f} (median of {rounds} rounds)")
 
 
+def _episode_rate(env, seed: int) -> float:
+    """Fast steps per second over one whole default episode (30 frames), zero actions."""
+    env.reset(seed=seed)
+    a = np.zeros(env.action_space.shape, np.float32)
+    n, done = 0, False
+    t = time.perf_counter()
+    while not done:
+        _, _, term, trunc, _ = env.step(a)
+        n += 1
+        done = term or trunc
+    return n / (time.perf_counter() - t)
+
+
+def bench_wrapper(rounds: int) -> None:
+    # the raw env and the IBE wrapper on the same seeds, interleaved; the ratio per round
+    from estimators import MBE1, FastStateObservation, MomentEKF
+
+    for cls in (IBE, MomentEKF, MBE1):
+        raw, wrapped = [], []
+        for seed in range(rounds):
+            raw.append(_episode_rate(gym.make("TipTiltMirror-v0"), seed))
+            env = gym.make("TipTiltMirror-v0")
+            wrapped.append(_episode_rate(FastStateObservation(env, cls.from_env(env)), seed))
+        ratio = np.median(np.array(wrapped) / np.array(raw))
+        print(f"wrapper {cls.__name__:10s} fast steps/s {np.median(wrapped):9.0f}   raw env "
+              f"{np.median(raw):9.0f}   ratio {ratio:.2f} (median of {rounds} episodes)   "
+              f"target >= 0.6x {'met' if ratio >= 0.6 else 'NOT met'}")
+
+
 def bench_render(repeats: int) -> None:
     k = GaussianKernel()
     rng = np.random.default_rng(0)
@@ -305,7 +334,8 @@ def bench_ekf(repeats: int) -> None:
         est.update(img, us)
 
     t = median_time(upd, repeats)
-    print(f"MomentEKF order 2  update {t * 1e6:8.0f} us")
+    print(f"MomentEKF order 2  update {t * 1e6:8.0f} us   target <= 100 us "
+          f"{'met' if t <= 100e-6 else 'NOT met'}")
 
 
 def main() -> None:
@@ -319,6 +349,7 @@ def main() -> None:
     print(f"blur-env {blur_env.__version__}, numpy {np.__version__}, BLAS threads {threads}, "
           f"{os.cpu_count()} CPUs; medians")
     bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)
+    bench_wrapper(3 if args.quick else 7)
     bench_render(r)
     bench_ibe(max(10, r // 4))
     bench_ibe_online(10 if args.quick else 30)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["apply_noise", "pixel_variance"]
+__all__ = ["variance_coefficients", "apply_noise", "pixel_variance"]
 
 
 def apply_noise(
@@ -53,7 +53,26 @@ def pixel_variance(
     least ``floor`` (keeps weights finite for a noise-free camera).
     """
     E = np.asarray(expected, dtype=float)
-    var = np.full(E.shape, float(read_noise) ** 2 + (1.0 / 12.0 if bits is not None else 0.0))
-    if gain is not None:
-        var += np.maximum(E, 0.0) / gain
-    return np.maximum(var, floor)
+    const, slope = variance_coefficients(read_noise=read_noise, gain=gain, bits=bits)
+    if gain is None:
+        var = np.full(E.shape, const)
+    else:  # in place: this is on every estimator's hot path
+        var = np.maximum(E, 0.0)
+        var *= slope
+        var += const
+    if floor > const:
+        np.maximum(var, floor, out=var)
+    return var
+
+
+def variance_coefficients(
+    *, read_noise: float = 0.0, gain: float | None = None, bits: int | None = None
+) -> tuple[float, float]:
+    """``(c0, c1)`` with ``pixel_variance(E) = c0 + c1 max(E, 0)`` (before the floor).
+
+    ``c0 = read_noise^2 (+ 1/12 with an ADC)``, ``c1 = 1 / gain`` (0 without shot noise):
+    affine in the expectation, so sums of the variance against any weights are the same
+    sums of the frame, which estimators use to avoid a pass over the pixels.
+    """
+    const = float(read_noise) ** 2 + (1.0 / 12.0 if bits is not None else 0.0)
+    return const, (0.0 if gain is None else 1.0 / gain)

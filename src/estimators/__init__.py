@@ -11,7 +11,7 @@
 - :mod:`~estimators.wrappers`: FastStateObservation, the Gymnasium wrapper.
 """
 
-from .base import Diagnostics, Estimator
+from .base import Correction, Diagnostics, Estimator, RunResult
 from .calibration import calibrate_kernel
 from .ekf import MomentEKF
 from .ibe import IBE
@@ -38,7 +38,9 @@ __all__ = [
     "mbep_sequence_sufficient",
     "mbep_sufficient",
     "FastStateObservation",
+    "Correction",
     "Diagnostics",
+    "RunResult",
     "Estimator",
     "Lifted",
     "calibrate_kernel",

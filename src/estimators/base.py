@@ -189,6 +189,13 @@ class Estimator:
         self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
         self._pixel_range = self._possible_range()
+        # frame screening constants: full scale, pixels the known light saturates, spot level
+        sat = self.camera.saturation
+        self._saturation = sat if np.isfinite(sat) else None
+        dead = np.asarray(self.camera.baseline) >= sat
+        self._dead = dead if np.ndim(dead) and dead.any() else None
+        one_step = self.camera.kernel.peak * self.timing.tf
+        self._spot_threshold = max(6.0 * self.noise_std(), 0.5 * one_step)
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
         self.P_prior: np.ndarray | None = None
@@ -275,10 +282,8 @@ class Estimator:
         Y = self._image(image)
         us = self._inputs(inputs)
         t0 = time.perf_counter()
-        Y, masked = self._mask(Y)
-        empty = self._no_information(Y)
-        signal = empty is None and self._has_spot(Y)
-        pixels = int(np.count_nonzero(np.isfinite(Y)))
+        Y, masked, empty, signal = self._inspect_frame(Y)
+        pixels = Y.size - masked
         if self.x_prior is None:
             if not signal:
                 # no prior and nothing to see: the start-up waits for a frame with a spot
@@ -586,15 +591,19 @@ class Estimator:
     def _path_on_sensor(self, y: np.ndarray) -> bool:
         """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
         lo, hi = self._output_range
-        return bool(np.all(y.min(axis=0) >= lo) and np.all(y.max(axis=0) <= hi))
+        return bool((y.min(axis=0) >= lo).all() and (y.max(axis=0) <= hi).all())
 
     @property
     def _baseline(self) -> np.ndarray | float:
         """The camera model's frame without a spot as the ADC delivers it (clipped at full
         scale: a pixel the known light saturates reads full scale, and holds no spot)."""
-        base = self.camera.baseline
-        sat = self.camera.saturation
-        return np.minimum(base, sat) if np.ndim(base) else min(base, sat)
+        base = self.__dict__.get("_baseline_cache")
+        if base is None:
+            base = self.camera.baseline
+            sat = self.camera.saturation
+            base = np.minimum(base, sat) if np.ndim(base) else min(base, sat)
+            self.__dict__["_baseline_cache"] = base
+        return base
 
     def _possible_range(self) -> tuple[float, float]:
         """The pixel values a camera of the model can deliver (see IMPOSSIBLE_PIXEL_FACTOR)."""
@@ -608,29 +617,43 @@ class Estimator:
         reach = IMPOSSIBLE_PIXEL_FACTOR * (spot + 20.0 * sigma + 1.0)
         return float(base.min()) - reach, float(base.max()) + reach
 
-    def _mask(self, Y: np.ndarray) -> tuple[np.ndarray, int]:
-        """Non-finite and impossible pixels set to NaN, and how many there were."""
-        lo, hi = self._pixel_range
-        bad = ~((Y >= lo) & (Y <= hi))  # NaN compares False
-        n = int(np.count_nonzero(bad))
-        if n:
-            Y = np.where(bad, np.nan, Y)
-        return Y, n
+    def _inspect_frame(self, Y: np.ndarray) -> tuple[np.ndarray, int, str | None, bool]:
+        """One pass over a frame: ``(Y, masked, empty, spot)``.
 
-    def _no_information(self, Y: np.ndarray) -> str | None:
-        """Why frame ``Y`` (masked) carries no position, or None when it may."""
-        informative = np.isfinite(Y)
-        sat = self.camera.saturation
-        if np.isfinite(sat) and np.ndim(self.camera.baseline):
-            informative &= self._baseline < sat  # known light saturates these pixels
-        count = int(np.count_nonzero(informative))
-        if count == 0:
-            return "no informative pixel (all NaN, impossible or saturated by known light)"
-        if np.isfinite(sat):
-            full = int(np.count_nonzero(informative & (Y >= sat)))
-            if full > SATURATED_FRACTION * count:
-                return f"frame saturated ({full} of {count} informative pixels at full scale)"
-        return None
+        Non-finite and impossible pixels set to NaN and counted (``masked``); ``empty`` says
+        why the frame carries no position (None when it may); ``spot``: its brightest pixel
+        stands out of the noise (a spot at rest peaks at ``a Ne Tf``; a streak spreads it,
+        never below half of one step's worth ``a Tf``, nor within six noise sigmas).
+        """
+        lo, hi = self._pixel_range
+        sat = self._saturation
+        mx = Y.max()
+        if lo <= Y.min() and mx <= hi and self._dead is None:  # the common case: two reductions
+            if sat is not None and mx >= sat:
+                full = int(np.count_nonzero(Y >= sat))
+                if full > SATURATED_FRACTION * Y.size:
+                    return Y, 0, f"frame saturated ({full} of {Y.size} informative pixels at full scale)", False
+            brightest = mx - self._baseline if not np.ndim(self._baseline) else (Y - self._baseline).max()
+            return Y, 0, None, bool(brightest > self._spot_threshold)
+        ok = (Y >= lo) & (Y <= hi)  # NaN compares False
+        masked = Y.size - int(np.count_nonzero(ok))
+        if masked:
+            Y = np.where(ok, Y, np.nan)
+        informative = Y.size - masked
+        if self._dead is not None:  # pixels the known light saturates hold nothing
+            informative = int(np.count_nonzero(ok & ~self._dead))
+        if informative == 0:
+            return Y, masked, "no informative pixel (all NaN, impossible or saturated by known light)", False
+        if sat is not None:
+            full = int(np.count_nonzero(Y >= sat))
+            if self._dead is not None:
+                full = int(np.count_nonzero((Y >= sat) & ~self._dead))
+            if full > SATURATED_FRACTION * informative:
+                return Y, masked, f"frame saturated ({full} of {informative} informative pixels at full scale)", False
+        with np.errstate(invalid="ignore"):
+            excess = Y - self._baseline
+            brightest = np.fmax.reduce(excess, axis=None) if masked else excess.max()
+        return Y, masked, None, bool(brightest > self._spot_threshold)
 
     def signal(self, Y: np.ndarray) -> np.ndarray:
         """The spot's light: the frame less the known background (and the camera model's stray
@@ -647,14 +670,9 @@ class Estimator:
         return float(np.sqrt(max(float(var), 1e-12)))
 
     def _has_spot(self, Y: np.ndarray) -> bool:
-        """Whether the frame holds a spot: its brightest pixels stand out of the noise."""
-        sigma = self.noise_std()
-        # a spot at rest peaks at a Ne Tf; a streak spreads it, but never below one step's worth
-        one_step = self.camera.kernel.peak * self.timing.tf
-        threshold = max(6.0 * sigma, 0.5 * one_step)
-        with np.errstate(invalid="ignore"):
-            brightest = np.fmax.reduce(Y - self._baseline, axis=None)  # NaN pixels ignored
-        return bool(brightest > threshold)
+        """Whether the frame holds a spot and carries a position (see :meth:`_inspect_frame`)."""
+        _, _, empty, spot = self._inspect_frame(np.asarray(Y, dtype=float))
+        return empty is None and spot
 
     # validation ------------------------------------------------------------------------------
     def _image(self, image) -> np.ndarray:

@@ -60,10 +60,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 from blur_env.errors import InvalidInputError
 from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
-from blur_env.noise import pixel_variance
+from blur_env.noise import pixel_variance, variance_coefficients
 
 from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, flag
-from .lifting import vec_inputs
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -116,6 +115,16 @@ class MomentEKF(Estimator):
         # a constant piece of the path moments: the outer products O_a[i]^T O_b[i] of the
         # output sensitivities
         self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
+        self._k1 = np.arange(1, K1, dtype=float)[:, None]
+        if self.axes == 1:  # only the s = 0 columns of K matter (see _predict)
+            K0 = self._K[:, ::K1]
+            r = np.arange(K1, dtype=float)
+            Ne = lf.O.shape[1]
+            self._K1h = K0 / Ne
+            self._K1d = K0[:, 1:] * r[1:] / Ne
+            self._K1dd = K0[:, 2:] * (r[2:] * (r[2:] - 1.0)) / Ne
+            self._O0 = np.ascontiguousarray(lf.O[0])
+            self._W1 = np.hstack([np.ones((Ne, 1)), self._O0, self._OO[0, 0].reshape(Ne, -1)])
         self._pp = np.array([p for p, _ in self.orders])
         self._qq = np.array([q for _, q in self.orders])
         self._pab = self._pp[:, None] + self._pp[None, :]
@@ -133,6 +142,15 @@ class MomentEKF(Estimator):
         # the same tables transposed and contiguous, as the hot path's matrix products want them
         self._wxT = np.ascontiguousarray(self._wx.T)
         self._wx2T = np.ascontiguousarray(self._wx2.T)
+        # the variance is affine in the frame (blur_env.noise.variance_coefficients): power
+        # sums of the baseline and of ones, once, let one pass over a frame serve z and R
+        self._var_c0, self._var_c1 = variance_coefficients(
+            read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits
+        )
+        self._affine_var = self._var_floor <= self._var_c0
+        base = np.broadcast_to(self._baseline, cam.shape)
+        self._base_sums = self._wy2 @ (base @ self._wx2T)
+        self._ones_sums = self._wy2 @ (np.ones(cam.shape) @ self._wx2T)
 
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
@@ -148,11 +166,13 @@ class MomentEKF(Estimator):
         lx = ell[0]
         ly = ell[1] if self.axes == 2 else 1.0
         self._scale = lx**self._pp * ly**self._qq  # z_scaled = z / scale
+        self._scale2 = np.outer(self._scale, self._scale)
 
         self.ekf = ExtendedKalmanFilter(dim_x=self.nx, dim_z=self.dim_z)
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
         self.ekf.Q = self.Q.copy()
+        self._no_input = np.zeros(lf.Bs.shape[1])
         self.reset()
 
     def _kernel_moment(self, r: int, s: int) -> float:
@@ -261,20 +281,51 @@ class MomentEKF(Estimator):
         dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
         return md, d, dd
 
+    def _predict(self, x, c, deriv: int = 0):
+        """``(h, dh/dx, d2h/dx2)`` at x, eq. 14 applied to :meth:`_path` (None beyond ``deriv``).
+
+        With one axis only the ``s = 0`` path moments are non-zero, so eq. 14 reduces to
+        the matching columns of K, applied to the power sums directly.
+        """
+        if self.axes == 2:
+            md, d, dd = self._path(x, c, deriv)
+            K = self._K
+            return (
+                K @ md.reshape(-1),
+                None if d is None else K @ d.reshape(-1, self.nx),
+                None if dd is None else (K @ dd.reshape(K.shape[1], -1)).reshape(-1, self.nx, self.nx),
+            )
+        y = self._O0 @ x + c[:, 0]  # (Ne,) the exposed outputs
+        # one product gives sum_i y^r, sum_i y^r O[i] and sum_i y^r O[i]^T O[i] for every r;
+        # the derivatives r y^(r-1), r (r-1) y^(r-2) and 1/Ne are folded into K
+        Q = _powers(y, self.order + 1) @ self._W1
+        nx = self.nx
+        h = self._K1h @ Q[:, 0]
+        if deriv < 1:
+            return h, None, None
+        J = self._K1d @ Q[:-1, 1 : 1 + nx]
+        if deriv < 2:
+            return h, J, None
+        return h, J, (self._K1dd @ Q[:-2, 1 + nx :]).reshape(-1, nx, nx)
+
+    def _lower(self, P: np.ndarray) -> np.ndarray:
+        """d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1 of powers P (K1, Ne)."""
+        out = np.empty_like(P)
+        out[0] = 0.0
+        out[1:] = self._k1 * P[:-1]
+        return out
+
     def h(self, x, us) -> np.ndarray:
         """Predicted moments (M,) about eta0 from the a priori x(j, 0), eq. 13-14."""
-        md, _, _ = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us))
-        return self._K @ md.reshape(-1)
+        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us))[0]
 
     def jacobian(self, x, us) -> np.ndarray:
         """dh/dx (M, nx), analytic (eq. 39-41 with eq. 14)."""
-        _, d, _ = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 1)
-        return self._K @ d.reshape(-1, self.nx)
+        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 1)[1]
 
     def hessian(self, x, us) -> np.ndarray:
         """d^2 h / dx^2 (M, nx, nx), analytic (the moments are polynomials in x)."""
-        _, _, dd = self._path(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 2)
-        return np.einsum("ak,knm->anm", self._K, dd.reshape(-1, self.nx, self.nx))
+        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 2)[2]
 
     def noise_cov(self, Y) -> np.ndarray:
         """R (M, M) of the moments (pixel units about eta0) of the measured frame ``Y``.
@@ -297,8 +348,20 @@ class MomentEKF(Estimator):
         one pass over the pixels serves both (the update's hot path). NaN pixels (masked)
         hold no light and no variance; without net light z is NaN and R None."""
         cam = self.camera
+        if self._affine_var and Y.min() >= 0.0:  # also False for NaN: no pixel masked
+            # one pass: power sums of the frame give the light's (less the baseline's) and,
+            # the variance being affine in the frame, the variance's too
+            PY = self._wy2 @ (Y @ self._wx2T)
+            T = PY - self._base_sums
+            total = T[0, 0]
+            if not total > 0:
+                return np.full(self.dim_z, np.nan), None
+            m = self._moments(T)
+            if not with_R:
+                return m, None
+            return m, self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total)
         finite = np.isfinite(Y)
-        clean = finite.all()
+        clean = bool(finite.all())
         Yc = Y if clean else np.where(finite, Y, 0.0)
         S = Yc - self._baseline
         if not clean:
@@ -314,12 +377,17 @@ class MomentEKF(Estimator):
                              floor=self._var_floor)
         if not clean:
             var[~finite] = 0.0
-        V = self._wy2 @ (var @ self._wx2T)  # V[q, p] = sum ey^q ex^p var
+        return m, self._moment_cov(m, self._wy2 @ (var @ self._wx2T), total)
+
+    def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
+        """R from the moments, the variance's power sums ``V[q, p] = sum ey^q ex^p var`` and
+        the total light (module docstring)."""
         Vab = V[self._qab, self._pab]
         Va = V[self._qq, self._pp]
-        Rm = Vab - np.outer(m, Va) - np.outer(Va, m) + np.outer(m, m) * V[0, 0]
+        mVa = m[:, None] * Va[None, :]
+        Rm = Vab - mVa - mVa.T + (m[:, None] * m[None, :]) * V[0, 0]
         Rm /= total**2
-        return m, 0.5 * (Rm + Rm.T)
+        return Rm
 
     def linearization_cov(self, x, us, P) -> np.ndarray:
         """Covariance (M, M) of the quadratic Taylor term of h under x ~ N(x, P).
@@ -332,14 +400,14 @@ class MomentEKF(Estimator):
 
     # filter hooks ------------------------------------------------------------------------------
     def _correct(self, Y, us) -> Correction:
-        v = vec_inputs(us)
         scale = self._scale
         ekf = self.ekf
-        ekf.x = self.x_prior.copy()
+        x_prior = self.x_prior
+        ekf.x = x_prior.copy()
         ekf.P = self.P_prior.copy()
         m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
-        if not np.all(np.isfinite(m)):
-            return Correction(self.x_prior.copy(), None, Diagnostics(
+        if not np.isfinite(m).all():
+            return Correction(x_prior.copy(), None, Diagnostics(
                 skipped=True, reason="no net light above the modelled background (moments undefined)"
             ))
         z = m / scale
@@ -347,47 +415,45 @@ class MomentEKF(Estimator):
         # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
         # both, and the Hessian of the second-order term
         c = self.lifted.input_outputs(us)
-        md, d, dd = self._path(self.x_prior, c, 2 if self.second_order else 1)
-        h0 = (self._K @ md.reshape(-1)) / scale
-        H0 = (self._K @ d.reshape(-1, self.nx)) / scale[:, None]
+        h0, H0, Hs = self._predict(x_prior, c, 2 if self.second_order else 1)
+        h0 = h0 / scale
+        H0 = H0 / scale[:, None]
 
-        def hx(x, v):
-            return h0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
-                self._K @ self._path(x, c)[0].reshape(-1)
-            ) / scale
+        def hx(x):
+            return h0 if x is ekf.x or np.array_equal(x, x_prior) else self._predict(x, c)[0] / scale
 
-        def HJ(x, v):
-            return H0 if x is ekf.x or np.array_equal(x, self.x_prior) else (
-                self._K @ self._path(x, c, 1)[1].reshape(-1, self.nx)
-            ) / scale[:, None]
+        def HJ(x):
+            return H0 if x is ekf.x or np.array_equal(x, x_prior) else (
+                self._predict(x, c, 1)[1] / scale[:, None]
+            )
 
-        R = self.R.copy() if R_measured is None else R_measured
+        R = self.R if R_measured is None else R_measured
         if self.second_order:
-            Hs = (self._K @ dd.reshape(len(self._K[0]), -1)).reshape(-1, self.nx, self.nx)
             R = R + _quadratic_term_cov(Hs, self.P_prior)
-        Rs = R / np.outer(scale, scale)
         try:
-            ekf.update(z, HJ, hx, R=Rs, args=(v,), hx_args=(v,))
+            ekf.update(z, HJ, hx, R=R / self._scale2)
         except (ValueError, np.linalg.LinAlgError) as exc:  # a singular S
-            return Correction(self.x_prior.copy(), None, Diagnostics(
+            return Correction(x_prior.copy(), None, Diagnostics(
                 skipped=True, reason=f"update failed: {exc}"
             ))
-        innov = np.asarray(ekf.y, dtype=float).reshape(-1)
+        innov = ekf.y
         nis = float(innov @ ekf.SI @ innov)
-        x_post = np.asarray(ekf.x, dtype=float).reshape(-1).copy()
-        ok = bool(np.isfinite(nis) and np.all(np.isfinite(x_post)))
-        return Correction(x_post, np.array(ekf.P, dtype=float), Diagnostics(
+        x_post = ekf.x.copy()
+        ok = bool(np.isfinite(nis) and np.isfinite(x_post).all())
+        # the posterior's exposed outputs share the inputs' part c with the prior's
+        y = (self.lifted.O @ x_post).T + c
+        return Correction(x_post, ekf.P.copy(), Diagnostics(
             iterations=0, cost=nis, converged=ok, nis=nis, moment_residual=innov * scale,
-            innovation_cov=ekf.S * np.outer(scale, scale),
-        ))
+            innovation_cov=ekf.S * self._scale2,
+        ), on_sensor=self._path_on_sensor(y) if ok else None)
 
     def _propagate_cov(self, P, us):
         """filterpy's ``predict``: ``P_prior = F P F^T + Q`` with ``F = As``."""
         ekf = self.ekf
         ekf.x = np.zeros(self.nx) if self.x_post is None else self.x_post.copy()
         ekf.P = P.copy()
-        ekf.predict(u=vec_inputs(us))
-        ekf.x = self.x_prior.copy()  # the base's propagation (the same As x + Bs u)
+        ekf.predict(u=self._no_input)  # the covariance; the mean is the base's As x + Bs vec(us)
+        ekf.x = self.x_prior.copy()
         return 0.5 * (ekf.P + ekf.P.T)
 
 

@@ -80,6 +80,7 @@ class _Diverging(MomentEKF):
         corr = super()._correct(Y, us)
         if not self.restarts:
             corr.x_post = corr.x_post + np.array([1e3, 1e5])
+            corr.on_sensor = None  # the base checks the moved estimate
         return corr
 
     restarts = 0
