@@ -131,6 +131,12 @@ class SplineBackground:
         return self.roughness / roughness_std**2 + np.eye(self.nb) / level_std**2
 
 
+#: The ridge of :func:`robust_baseline`'s system, in units of the mean pixel weight: the
+#: roughness penalty leaves a straight line free, and a line under a frame all lit (no pixel
+#: below the fit) would be undetermined.
+BASELINE_RIDGE = 1e-6
+
+
 def robust_baseline(
     background: SplineBackground,
     S: np.ndarray,
@@ -156,7 +162,7 @@ def robust_baseline(
     w0 = np.where(valid, 1.0 / (sd * sd), 0.0)
     scale = float(w0.mean()) if np.any(w0) else 1.0
     w0 = w0 / scale
-    penalty = stiffness * background.roughness + 1e-6 * np.eye(background.nb)
+    penalty = stiffness * background.roughness + BASELINE_RIDGE * np.eye(background.nb)
     v = w0
     c = np.zeros(background.nb)
     for _ in range(iterations):

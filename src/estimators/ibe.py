@@ -46,11 +46,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import block_diag
 
 from blur_env.camera import Camera
+from blur_env.kernel import sampled_central_moment
 from blur_env.noise import pixel_variance
 from blur_env.plant import Plant
 from blur_env.timing import Timing
@@ -72,8 +74,10 @@ from .streak import position_tangents, predict_frames, window_affine
 __all__ = ["IBE"]
 
 #: Background knot spacing in kernel standard deviations (the largest of the two axes), and
-#: the most functions per axis on a 2-D sensor.
+#: the most functions per axis on a row sensor and on a 2-D one (whose tensor-product
+#: background has the square of it: at most 10 x 10 functions, the solve's cost).
 BACKGROUND_SPACING_SIGMAS = 4.0
+BACKGROUND_MAX_PER_AXIS_1D = 40
 BACKGROUND_MAX_PER_AXIS_2D = 10
 #: Cold-start prior of the background: std of its level and of its second differences, in
 #: units of one fast step's peak ``a Tf`` (weak: the start-up fit is rough under the streak).
@@ -82,20 +86,55 @@ BACKGROUND_ROUGHNESS_STD = 1.0
 #: Stiffness of the start-up's first guess of the background under the streak, in pixels'
 #: worth of data per unit second difference (:func:`~estimators.background.robust_baseline`).
 BASELINE_STIFFNESS = 100.0
+#: The noise sigma that guess assumes at least, in units of one fast step's peak ``a Tf``: a
+#: noise-free camera's frame still has pixels "above the fit" (a hundredth of a step's light).
+BASELINE_MIN_STD = 1e-2
 #: Default background random walk per frame, in noise standard deviations.
 BACKGROUND_DRIFT = 0.05
 #: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
 VARIANCE_FLOOR = 1e-12
-#: Start-up: candidate states refined on the first frame (the best by the binned profile),
-#: candidates kept per axis, and lit regions of a profile that seed candidates.
+#: Start-up: candidate states refined on the first frame (the best by the binned profile) and
+#: the most Gauss-Newton tries to get them with the spot on the sensor; candidates kept per
+#: axis, and, on a 2-D sensor, the best of each axis whose combinations are tried (3 x 3).
 STARTUP_REFINED = 2
+STARTUP_TRIES = 2 * STARTUP_REFINED
 STARTUP_PER_AXIS = 4
+STARTUP_JOINT_PER_AXIS = 3
+#: Lit regions of a profile that seed candidates, found at these thresholds (fractions of
+#: the profile's peak: light the background guess missed merges with the streak at a low one,
+#: the streak's bright turning points stand alone at a high one), and the means spread
+#: evenly across each region that seed candidates besides the region's own mean.
 STARTUP_REGIONS = 6
 STARTUP_LEVELS = (0.05, 0.3, 0.6)
 STARTUP_MEANS = 5
-#: The finer candidate searches: about this many of the best, at these fractions of the spread.
+#: A lit region is above this many noise sigmas of the profile (the frame's noise summed
+#: across the axis): the noise alone makes no region.
+STARTUP_FLOOR_SIGMAS = 5.0
+#: Runs of lit pixels closer than this many kernel sigmas are one region (light that close
+#: overlaps under the kernel: one source), and a region's moments take in this many kernel
+#: sigmas beyond its ends (the kernel's tails of its light: all but 3e-5 of it on each side).
+STARTUP_REGION_GAP = 4.0
+STARTUP_REGION_MARGIN = 4.0
+#: A region's candidates spread about its mean over its RMS extent plus this many kernel
+#: sigmas (a short path's extent is lost under the kernel's width: the spread never collapses).
+STARTUP_SPREAD_PAD = 1.0
+#: The profile model's bin width in kernel sigmas (:class:`~estimators.startup.BinnedProfile`):
+#: about a spot width; coarser bins are cheaper and average more noise, finer ones resolve
+#: little the kernel has not blurred away.
+STARTUP_BIN_SIGMAS = 2.0
+#: The finer candidate searches: about this many of the best, at these fractions of the
+#: spread, each with 1 / ``STARTUP_REFINE_SPLIT`` of the design's states shared among them.
 STARTUP_REFINE_SEEDS = 8
 STARTUP_REFINE_SCALES = (0.15, 0.05)
+STARTUP_REFINE_SPLIT = 2
+#: Distinct candidates, paths apart by more than this many kernel sigmas (RMS): the seeds of
+#: the finer searches, and the candidates kept per axis.
+STARTUP_SEED_SEPARATION = 0.25
+STARTUP_PICK_SEPARATION = 0.5
+#: Distinct hypotheses: exposure paths apart by more than this fraction of the spot size (the
+#: smaller kernel sigma; runs from different candidates stop a noise-level distance from the
+#: same minimum).
+HYPOTHESIS_SEPARATION = 0.05
 #: Huber's loss: residuals beyond this many thresholds of a converged fit are gross outliers,
 #: dropped when they are at most this fraction of the pixels.
 HUBER_REJECT = 10.0
@@ -104,6 +143,25 @@ HUBER_REJECT_MAX = 0.01
 REACQUIRE_MARGIN = 0.02
 #: Recent frames whose median cost is the track's reference.
 COST_HISTORY = 8
+#: Gauss-Newton (:class:`_GaussNewton`), step lengths in standard deviations of the estimate
+#: (``sqrt(d^T H d)``): a step shorter than ``_NEAR`` ends near the minimum (the joint step
+#: starts there; a coarse solve stops); one shorter than ``_TRUSTED`` is taken as it is, and so
+#: is one within ``_NEAR`` that moves the path by at most ``_TRUSTED_SHIFT`` spot widths (the
+#: streak is linear in the state to (shift / width)^2: the step lands closer than the noise
+#: can tell).
+_NEAR = 10.0
+_TRUSTED = 3.0
+_TRUSTED_SHIFT = 0.01
+#: Line search: at most this many trial points, halving the step each time (down to 2^-11 of
+#: a Gauss-Newton step), before the direction is given up (no descent along it: a minimum).
+_BACKTRACKS = 12
+#: A step turning back on the last one (cosine in the Hessian's metric below minus this: more
+#: than 120 degrees, a curved valley) starts the line search at ``_TURN_BACK_ALPHA``.
+_TURN_BACK_COS = 0.5
+_TURN_BACK_ALPHA = 0.5
+#: A line-search trial of a long step (beyond ``_NEAR``) at least this fraction of it is
+#: rendered with its Jacobian (it is most likely kept: no second render).
+_TRIAL_JACOBIAN = 0.5
 
 
 @dataclass
@@ -167,6 +225,18 @@ class IBE(Estimator):
         x_prior, P_prior: a priori x(j+1, 0) and its covariance; x_post, P_post: a
             posteriori x(j, 0) and its covariance (``P`` is ``P_post``).
         background_image: the current estimate of the unknown background (H, W), or None.
+
+    Raises:
+        InvalidInputError: an option of the wrong type (a non-integer ``horizon``,
+            ``max_iter``, ``hypotheses`` or ``candidates``, a non-real number, a ``use_prior``
+            that is not a bool, a choice that is not a string), or a model that is not one
+            (see :class:`~estimators.base.Estimator`).
+        ValueError: an option out of range (``horizon``, ``max_iter``, ``hypotheses`` or
+            ``candidates`` below 1, a ``huber_delta``, ``background_spacing`` or
+            ``reacquire`` not positive, a tolerance or ``background_drift`` negative), an
+            unknown ``weighting``, ``loss`` or ``background``, ``background_spacing`` without a
+            background, or ``Q`` / ``P0`` not a finite symmetric positive semi-definite
+            (nx, nx) matrix.
     """
 
     def __init__(
@@ -230,8 +300,8 @@ class IBE(Estimator):
             spacing = default if background_spacing is None else number(
                 "background_spacing", background_spacing, positive=True
             )
-            # a 2-D sensor's tensor-product background: at most 10 x 10 functions (its cost)
-            per_axis = 40 if min(self.camera.shape) == 1 else BACKGROUND_MAX_PER_AXIS_2D
+            row = min(self.camera.shape) == 1
+            per_axis = BACKGROUND_MAX_PER_AXIS_1D if row else BACKGROUND_MAX_PER_AXIS_2D
             self._bg = SplineBackground(self.camera.shape, spacing, max_per_axis=per_axis)
         self.nb = 0 if self._bg is None else self._bg.nb
         drift = BACKGROUND_DRIFT * sigma0 if background_drift is None else number(
@@ -257,8 +327,8 @@ class IBE(Estimator):
         light = float(np.sum(one))  # one step's light at rest
         basis = [None, None] if self._bg is None else [self._bg.Bx, self._bg.By]
         self._binned = [
-            BinnedProfile(self.camera.shape[1 - a], 2.0 * self.camera.kernel.std[a], self.camera.kernel.std[a], light,
-                          background=basis[a])
+            BinnedProfile(self.camera.shape[1 - a], STARTUP_BIN_SIGMAS * self.camera.kernel.std[a],
+                          self.camera.kernel.std[a], light, background=basis[a])
             for a in range(self.axes)
         ]
         self.reset()
@@ -531,222 +601,16 @@ class IBE(Estimator):
 
     # the solve -----------------------------------------------------------------------------
     def _solve(self, window: list[_Entry], theta0, c0, zbar, info, coarse: bool = False) -> _Fit:
-        """Gauss-Newton with backtracking on the MAP cost over the window (module docstring).
+        """Gauss-Newton on the MAP cost over the window (module docstring; :class:`_GaussNewton`).
 
-        Normal equations ``(J^T W J + Lambda) d = J^T W r - Lambda (z - zbar)`` with Jacobi
-        scaling; stops when the step is below ``stat_tol`` standard deviations of the
-        estimate (its length in the metric of that Hessian), below ``xtol`` relative, when
-        the cost stops falling by ``ftol`` relative or by less than the noise can tell, or
-        when no step along the Gauss-Newton direction lowers it. A step within ``_TRUSTED``
-        standard deviations is taken without a line search and ends the solve (the cost
-        reported is that before it); near the minimum a trial point is checked without a
-        new Jacobian and followed by a chord step. ``coarse``: stop as soon as the state is
-        within ``_NEAR`` standard deviations (enough for the start-up to rank and seed).
+        ``(zbar, info)``: the prior on ``z = [theta, c]`` (None or zero: none). ``coarse``:
+        stop as soon as the state is within ``_NEAR`` standard deviations of the minimum
+        (enough for the start-up to rank and seed from).
         """
-        frames = np.stack([e.Y for e in window])
-        inputs = np.stack([e.us for e in window])
-        valid = self._valid(frames)
-        all_valid = bool(valid.all())
-        Y = frames if all_valid else np.where(valid, frames, 0.0)
-        nx, nb = self.nx, self.nb
-        bg = self._bg
-        K = len(Y)
-        theta = np.asarray(theta0, dtype=float).copy()
-        c = np.zeros(nb) if nb == 0 else np.asarray(c0, dtype=float).copy()
-        scalar_w = self.weighting == "uniform" and self.loss == "l2" and all_valid
-        w_uniform = 1.0 / max(self.noise_std() ** 2, self._var_floor)
-        M, c_out = window_affine(self.lifted, inputs)  # outputs y = M theta + c_out, fixed here
-        T = position_tangents(M)
-        shift_ok = _TRUSTED_SHIFT * float(np.min(self.camera.kernel.std))
-        tf = self.timing.tf
-        has_prior = info is not None and np.any(info)
-        tracked = bool(has_prior and np.any(info[:nx, :nx]))
-
-        def evaluate(th, cc, jac):
-            out = predict_frames(self.camera, tf, M, c_out, th, jacobian=jac, T=T)
-            pred, J = out if jac else (out, None)
-            if nb:
-                pred = pred + bg.image(cc)[None]
-            r = Y - pred
-            if not all_valid:
-                r[~valid] = 0.0
-            return r, pred, J
-
-        def base_weights(pred):
-            if scalar_w:
-                return w_uniform
-            w = np.full(pred.shape, w_uniform) if self.weighting == "uniform" else 1.0 / self._variance(pred)
-            return w if all_valid else np.where(valid, w, 0.0)
-
-        def irls(r, wb):
-            if self.loss != "huber":
-                return wb
-            z = np.abs(r) * np.sqrt(wb)
-            return wb * np.where(z > self.huber_delta, self.huber_delta / np.maximum(z, 1e-300), 1.0)
-
-        def data_cost(r, wb):
-            if self.loss == "huber":
-                z = np.abs(r) * np.sqrt(wb)
-                d = self.huber_delta
-                return float(np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d)))
-            if scalar_w:
-                rf = r.reshape(-1)
-                return 0.5 * wb * float(rf @ rf)
-            return float(0.5 * np.sum(wb * r * r))
-
-        def prior_cost(th, cc):
-            if not has_prior:
-                return 0.0
-            d = np.concatenate([th, cc]) - zbar
-            return 0.5 * float(d @ info @ d)
-
-        def normal_equations(r, w, J, th, cc, joint=True):
-            """The Gauss-Newton system over [theta, c] (only theta's block unless ``joint``)."""
-            Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
-            rf = r.reshape(-1)
-            if scalar_w:
-                Hxx, gx = (Jm @ Jm.T) * w, (Jm @ rf) * w
-            else:
-                Jw = Jm * w.reshape(-1)
-                Hxx, gx = Jw @ Jm.T, Jw @ rf
-            if not nb or not joint:
-                H, g = Hxx, gx
-            else:
-                # one projection for the state columns and the residual: Phi^T [W J; W r]
-                if scalar_w:
-                    both = w * bg.project(np.concatenate([J.sum(axis=0), r.sum(axis=0)[None]]))
-                    Hcc = (w * K) * bg._gram_unit
-                else:
-                    both = bg.project(np.concatenate([(J * w[:, None]).sum(axis=0), (w * r).sum(axis=0)[None]]))
-                    Hcc = bg.gram(w.sum(axis=0))
-                Hxc, gc = both[:nx], both[nx]
-                H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
-                g = np.concatenate([gx, gc])
-            if has_prior:
-                k = len(g)
-                H = H + info[:k, :k]
-                g = g - (info @ (np.concatenate([th, cc]) - zbar))[:k]
-            return H, g
-
-        def gauss_newton_step(H, g, joint):
-            """The step (nx + nb,) of the joint system, or of the state alone (c held)."""
-            k = len(g) if joint else nx
-            pad = nx + nb - k
-            Hk, gk = H[:k, :k], g[:k]
-            D = np.sqrt(np.diag(Hk))
-            D[D == 0] = 1.0
-            Hs = Hk / np.outer(D, D)
-            try:
-                step = np.linalg.solve(Hs, gk / D) / D
-            except np.linalg.LinAlgError:
-                step = np.linalg.lstsq(Hs, gk / D, rcond=None)[0] / D
-            m2 = float(step @ Hk @ step)
-            return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
-
-        total_it = 0
-        dropped = 0
-        for attempt in range(2):  # noqa: B007  a second pass only without gross outliers
-            r, pred, J = evaluate(theta, c, True)
-            wb = base_weights(pred)
-            w = irls(r, wb)
-            dcost = data_cost(r, wb)
-            cost = dcost + prior_cost(theta, c)
-            hessian = None
-            converged = False
-            it = 0
-            prev_step = None
-            # far from the minimum the background would soak up the misfit: the state moves
-            # alone until near (a prior can be far off)
-            joint = False
-            for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
-                # the state alone first (or, without a background, the whole step); a tracked
-                # solve builds the joint system at once (it is near: it will need it)
-                hessian, grad = normal_equations(r, w, J, theta, c, joint or tracked)
-                step, m2 = gauss_newton_step(hessian, grad, joint or not nb)
-                if coarse and m2 <= _NEAR**2:  # near the minimum: enough to rank and seed from
-                    converged = True
-                    break
-                if not joint:
-                    joint = m2 <= _NEAR**2 or not nb
-                    if joint and nb:
-                        if len(hessian) != nx + nb:
-                            hessian, grad = normal_equations(r, w, J, theta, c)
-                        step, m2 = gauss_newton_step(hessian, grad, True)
-                if m2 <= self.stat_tol**2 or (joint and (m2 <= _TRUSTED**2 or (
-                    m2 <= _NEAR**2 and float(np.abs(M @ step[:nx]).max()) <= shift_ok
-                ))):
-                    # below the noise: take it and stop; or within a few standard deviations,
-                    # or moving the path by at most a hundredth of the spot's width: the streak is
-                    # linear in the state to (shift / width)^2 there, and the step lands closer
-                    # than the noise can tell (its cost is not checked)
-                    theta, c = theta + step[:nx], c + step[nx:]
-                    converged = True
-                    break
-                alpha = 1.0
-                # a step that turns back on the last one (a curved valley): start the search at half
-                if prev_step is not None:
-                    k = len(hessian)
-                    s_, p_ = step[:k], prev_step[:k]
-                    if float(s_ @ hessian @ p_) < -0.5 * np.sqrt(float(s_ @ hessian @ s_) * float(p_ @ hessian @ p_)):
-                        alpha = 0.5
-                prev_step = step
-                accepted = False
-                for _ in range(12):
-                    th_new, c_new = theta + alpha * step[:nx], c + alpha * step[nx:]
-                    with_jac = alpha >= 0.5 and m2 > _NEAR**2
-                    r_new, pred_new, J_new = evaluate(th_new, c_new, with_jac)
-                    wb_new = base_weights(pred_new) if self.weighting == "camera" else wb
-                    dcost_new = data_cost(r_new, wb_new)
-                    cost_new = dcost_new + prior_cost(th_new, c_new)
-                    if cost_new <= cost:
-                        accepted = True
-                        break
-                    alpha *= 0.5
-                if not accepted:
-                    converged = True  # no descent along the Gauss-Newton direction: a minimum
-                    break
-                small = np.linalg.norm(alpha * step[:nx]) <= self.xtol * (np.linalg.norm(theta) + 1e-300)
-                # the cost falls by less than ftol relative, or by less than the noise can tell
-                flat = cost - cost_new <= max(self.ftol * cost, 0.5 * self.stat_tol**2)
-                theta, c, cost, dcost = th_new, c_new, cost_new, dcost_new
-                if small or flat or cost == 0.0:
-                    converged = True
-                    break
-                if J_new is None:
-                    # chord step: the old Jacobian with the new residual (Gauss-Newton to first order)
-                    step_q, m2q = gauss_newton_step(
-                        *normal_equations(r_new, irls(r_new, wb_new), J, theta, c, joint), joint
-                    )
-                    if m2q <= self.stat_tol**2:
-                        theta, c = theta + step_q[:nx], c + step_q[nx:]
-                        converged = True
-                        break
-                    r_new, pred_new, J_new = evaluate(theta, c, True)
-                r, pred, J, wb = r_new, pred_new, J_new, wb_new
-                w = irls(r, wb)
-            if hessian is None or len(hessian) != nx + nb:  # the covariance needs the joint one
-                hessian = normal_equations(r, w, J, theta, c)[0]
-            total_it += it
-            if self.loss != "huber" or attempt or not converged:
-                break
-            # Huber bounds an outlier's pull but does not remove it: pixels beyond
-            # HUBER_REJECT thresholds of a converged fit (no Gaussian noise gets there) are
-            # gross outliers (hot pixels, cosmic rays); a few of them are dropped and the fit
-            # polished. Many of them would mean a wrong fit, not outliers: nothing is dropped.
-            gross = (np.abs(r) * np.sqrt(wb) > HUBER_REJECT * self.huber_delta) & valid
-            count = int(gross.sum())
-            if count == 0 or count > HUBER_REJECT_MAX * valid.sum():
-                break
-            valid = valid & ~gross
-            dropped = count
-            all_valid, scalar_w = False, False
-            Y = np.where(valid, frames, 0.0)
-        it = total_it
-        n_valid = float(valid.size if all_valid else valid.sum())
-        return _Fit(
-            theta=theta, c=c, hessian=hessian, data_cost=dcost, cost=cost, expected=0.5 * max(n_valid, 1.0),
-            iterations=it, converged=converged, last_path=M[-1] @ theta + c_out[-1], outliers=dropped,
-        )
+        problem = _MapProblem(self, window, zbar, info)
+        solver = _GaussNewton(problem, theta0, c0, max_iter=self.max_iter, xtol=self.xtol, ftol=self.ftol,
+                              stat_tol=self.stat_tol, coarse=coarse)
+        return solver.run()
 
     # cold start ----------------------------------------------------------------------------
     def _baseline_fit(self, Y) -> np.ndarray:
@@ -754,7 +618,8 @@ class IBE(Estimator):
         S = self.signal(Y)
         valid = self._valid(Y)
         var = self._variance(np.where(np.isfinite(Y), Y, 0.0))
-        return robust_baseline(self._bg, S, var, valid, stiffness=BASELINE_STIFFNESS, min_std=1e-2 * self._step_peak)
+        return robust_baseline(self._bg, S, var, valid, stiffness=BASELINE_STIFFNESS,
+                               min_std=BASELINE_MIN_STD * self._step_peak)
 
     def _start(self, Y, us):
         """Cold start: the background, candidates from path moments, refined hypotheses."""
@@ -775,11 +640,12 @@ class IBE(Estimator):
         return keep[0].theta.copy()
 
     def _separation(self) -> float:
-        # distinct minima: exposure paths apart by more than a twentieth of the spot size (runs
-        # from different candidates stop a noise-level distance from the same minimum)
-        return 0.05 * float(np.min(self.camera.kernel.std))
+        """The RMS distance (pixels) beyond which two exposure paths are distinct minima
+        (``HYPOTHESIS_SEPARATION`` of the spot size)."""
+        return HYPOTHESIS_SEPARATION * float(np.min(self.camera.kernel.std))
 
     def _path_distance(self, y, theta, us) -> float:
+        """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
     def _startup_fits(self, Y, us, c0) -> list[_Fit]:
@@ -799,8 +665,8 @@ class IBE(Estimator):
         else:
             n = self.lifted.n
             joint = []
-            for ca in per_axis[0][:3]:
-                for cb in per_axis[1][:3]:
+            for ca in per_axis[0][:STARTUP_JOINT_PER_AXIS]:
+                for cb in per_axis[1][:STARTUP_JOINT_PER_AXIS]:
                     x = ca.copy()
                     x[n:] = cb[n:]
                     joint.append(x)
@@ -810,14 +676,14 @@ class IBE(Estimator):
         info = self._cold_info() if self.nb else None
         # screen by one render each, refine the best few (more if those leave the sensor)
         if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
-            joint = self._screen(joint, Y, us, cc)
+            joint = self._rank_by_frame(joint, Y, us, cc)
         fits, first = [], None
         for k, x in enumerate(joint):
             f = self._solve(window, x, cc, zbar, info, coarse=True)
             first = first or f
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
-            if len(fits) >= STARTUP_REFINED or k + 1 >= 2 * STARTUP_REFINED:
+            if len(fits) >= STARTUP_REFINED or k + 1 >= STARTUP_TRIES:
                 break
         fits = fits or [first]
         fits.sort(key=lambda f: f.cost)
@@ -846,7 +712,7 @@ class IBE(Estimator):
             out[sl] = np.linalg.lstsq(L.O[a][:, sl], y[:, a], rcond=None)[0]
         return out
 
-    def _screen(self, joint, Y, us, cc) -> list[np.ndarray]:
+    def _rank_by_frame(self, joint, Y, us, cc) -> list[np.ndarray]:
         """Candidates ordered by their frame residual (one render for all of them)."""
         X = np.stack(joint)
         y = self.lifted.exposure_outputs(X, us)  # (C, Ne, axes)
@@ -873,21 +739,26 @@ class IBE(Estimator):
         c = L.input_outputs(us)[:, a]  # the inputs' part of the path
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
-        var_k = sigma_k**2 + (1.0 / 12.0 if self.camera.mode == "integrated" else 0.0)
-        floor = 5.0 * self.noise_std() * np.sqrt(summed)
+        # the kernel's variance along the axis as the camera samples it (integrated pixels add
+        # the unit box's 1/12)
+        order = (2, 0) if a == 0 else (0, 2)
+        var_k = sampled_central_moment(self.camera.kernel, *order, mode=self.camera.mode)
+        floor = STARTUP_FLOOR_SIGMAS * self.noise_std() * np.sqrt(summed)
         regions: list[tuple[int, int]] = []
         # lit regions at rising thresholds: light the background guess missed merges with the
         # streak at a low one; the streak's bright turning points stand alone at a high one
         for level in STARTUP_LEVELS:
-            for r in bright_regions(profile, max(floor, level * float(profile.max())), gap=4.0 * sigma_k):
+            threshold = max(floor, level * float(profile.max()))
+            for r in bright_regions(profile, threshold, gap=STARTUP_REGION_GAP * sigma_k):
                 if r not in regions and len(regions) < STARTUP_REGIONS:
                     regions.append(r)
         # each region seeds states with its light's mean path and, in case other light biases
         # that mean, with means spread across the region
         seeds = []
         for lo, hi in regions:
-            mean, var = region_moments(profile, lo - 4 * sigma_k, hi + 4 * sigma_k, eta0, var_k)
-            spread = np.sqrt(var + mean**2) + sigma_k
+            margin = STARTUP_REGION_MARGIN * sigma_k
+            mean, var = region_moments(profile, lo - margin, hi + margin, eta0, var_k)
+            spread = np.sqrt(var + mean**2) + STARTUP_SPREAD_PAD * sigma_k
             seeds.append((mean, spread))
             for m in np.linspace(lo, hi, STARTUP_MEANS) - eta0:
                 seeds.append((float(m), spread))
@@ -903,21 +774,411 @@ class IBE(Estimator):
         score = binned.scores(paths + eta0, target)
         # finer searches around the best few: the design's cloud shrunk about each of them
         for frac in STARTUP_REFINE_SCALES:
-            best = distinct(paths, np.argsort(score), 0.25 * sigma_k, STARTUP_REFINE_SEEDS)
+            best = distinct(paths, np.argsort(score), STARTUP_SEED_SEPARATION * sigma_k, STARTUP_REFINE_SEEDS)
             scale = frac * max(sp for _, sp in seeds)
-            per = max(len(design) // (2 * max(len(best), 1)), 1)
+            per = max(len(design) // (STARTUP_REFINE_SPLIT * max(len(best), 1)), 1)
             local = np.concatenate([X[i] + design[k * per % len(design):][:per] * scale for k, i in enumerate(best)])
             local_paths = local @ O.T + c
             X = np.concatenate([X, local])
             paths = np.concatenate([paths, local_paths])
             score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
-        picked = distinct(paths, np.argsort(score), 0.5 * sigma_k, STARTUP_PER_AXIS)
+        picked = distinct(paths, np.argsort(score), STARTUP_PICK_SEPARATION * sigma_k, STARTUP_PER_AXIS)
         out = []
         for xa in (X[i] for i in picked):
             x = np.zeros(self.nx)
             x[sl] = xa
             out.append(x)
         return out
+
+
+class _MapProblem:
+    """The MAP cost of one window and its Gauss-Newton pieces (the module docstring's cost).
+
+    Fixed over a solve: the window's frames ``Y`` (K, H, W) with their valid pixels (finite,
+    below full scale; left-out pixels count zero), the affine map of the exposed outputs
+    ``y = M theta + c_out`` (:func:`~estimators.streak.window_affine`) and its position
+    tangents, the background basis ``b(c)``, and the prior ``(zbar, Lambda)`` on
+    ``z = [theta, c]``. Huber's outlier rejection narrows the valid pixels (:meth:`drop`).
+    """
+
+    def __init__(self, est: IBE, window: list[_Entry], zbar, info):
+        self.camera, self.tf = est.camera, est.timing.tf
+        self.nx, self.nb, self.bg = est.nx, est.nb, est._bg
+        self.weighting, self.loss, self.delta = est.weighting, est.loss, est.huber_delta
+        self._variance = est._variance
+        self.frames = np.stack([e.Y for e in window])
+        self.valid = est._valid(self.frames)
+        self.all_valid = bool(self.valid.all())
+        self.Y = self.frames if self.all_valid else np.where(self.valid, self.frames, 0.0)
+        self.K = len(self.Y)
+        # one weight for every pixel: W is a scalar and the normal equations are plain products
+        self.scalar_w = self.weighting == "uniform" and self.loss == "l2" and self.all_valid
+        self.w_uniform = 1.0 / max(est.noise_std() ** 2, est._var_floor)
+        self.M, self.c_out = window_affine(est.lifted, np.stack([e.us for e in window]))
+        self.T = position_tangents(self.M)
+        self.zbar, self.info = zbar, info
+        self.has_prior = info is not None and np.any(info)
+        # a prior on the state (not only on the background): the solve starts near
+        self.tracked = bool(self.has_prior and np.any(info[: self.nx, : self.nx]))
+
+    def evaluate(self, theta, c, jacobian: bool):
+        """Residual ``r = Y - C_hat(theta) - b(c)`` (zero on left-out pixels), the prediction
+        ``C_hat + b`` and, with ``jacobian``, ``J = d C_hat / d theta`` (K, nx, H, W) (else None)."""
+        out = predict_frames(self.camera, self.tf, self.M, self.c_out, theta, jacobian=jacobian, T=self.T)
+        pred, J = out if jacobian else (out, None)
+        if self.nb:
+            pred = pred + self.bg.image(c)[None]
+        r = self.Y - pred
+        if not self.all_valid:
+            r[~self.valid] = 0.0
+        return r, pred, J
+
+    def base_weights(self, pred):
+        """The pixels' inverse variances ``W0 = 1 / sigma^2``: the camera's noise at the
+        prediction (``weighting="camera"``) or one for all (``"uniform"``, a scalar when
+        every pixel is valid under the l2 loss); zero on left-out pixels."""
+        if self.scalar_w:
+            return self.w_uniform
+        w = np.full(pred.shape, self.w_uniform) if self.weighting == "uniform" else 1.0 / self._variance(pred)
+        return w if self.all_valid else np.where(self.valid, w, 0.0)
+
+    def irls_weights(self, r, wb):
+        """Iteratively reweighted least squares: ``W = W0 rho'(s) / s`` at the standardized
+        residual ``s = |r| sqrt(W0)``: ``W0`` for l2; for Huber's loss ``W0`` within ``delta``
+        and ``W0 delta / s`` beyond (an outlier's pull is bounded)."""
+        if self.loss != "huber":
+            return wb
+        z = np.abs(r) * np.sqrt(wb)
+        return wb * np.where(z > self.delta, self.delta / np.maximum(z, 1e-300), 1.0)
+
+    def data_cost(self, r, wb) -> float:
+        """``sum rho(s)``: ``s^2 / 2`` (l2), or Huber's ``s^2 / 2`` within ``delta`` and
+        ``delta s - delta^2 / 2`` beyond; ``s = |r| sqrt(W0)``."""
+        if self.loss == "huber":
+            z = np.abs(r) * np.sqrt(wb)
+            d = self.delta
+            return float(np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d)))
+        if self.scalar_w:
+            rf = r.reshape(-1)
+            return 0.5 * wb * float(rf @ rf)
+        return float(0.5 * np.sum(wb * r * r))
+
+    def prior_cost(self, theta, c) -> float:
+        """``(z - zbar)^T Lambda (z - zbar) / 2`` (zero without a prior)."""
+        if not self.has_prior:
+            return 0.0
+        d = np.concatenate([theta, c]) - self.zbar
+        return 0.5 * float(d @ self.info @ d)
+
+    def normal_equations(self, r, w, J, theta, c, joint: bool = True):
+        """The Gauss-Newton system ``H d = g`` over ``z = [theta, c]``::
+
+            H = J_z^T W J_z + Lambda,   g = J_z^T W r - Lambda (z - zbar)
+
+        ``J_z = [J, Phi]`` (``Phi`` the background basis, ``d b / d c``); only theta's block
+        (c held) unless ``joint`` or without a background.
+        """
+        nx, nb, K, bg = self.nx, self.nb, self.K, self.bg
+        Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
+        rf = r.reshape(-1)
+        if self.scalar_w:
+            Hxx, gx = (Jm @ Jm.T) * w, (Jm @ rf) * w
+        else:
+            Jw = Jm * w.reshape(-1)
+            Hxx, gx = Jw @ Jm.T, Jw @ rf
+        if not nb or not joint:
+            H, g = Hxx, gx
+        else:
+            # one projection for the state columns and the residual: Phi^T [W J; W r]
+            if self.scalar_w:
+                both = w * bg.project(np.concatenate([J.sum(axis=0), r.sum(axis=0)[None]]))
+                Hcc = (w * K) * bg._gram_unit
+            else:
+                both = bg.project(np.concatenate([(J * w[:, None]).sum(axis=0), (w * r).sum(axis=0)[None]]))
+                Hcc = bg.gram(w.sum(axis=0))
+            Hxc, gc = both[:nx], both[nx]
+            H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
+            g = np.concatenate([gx, gc])
+        if self.has_prior:
+            k = len(g)
+            H = H + self.info[:k, :k]
+            g = g - (self.info @ (np.concatenate([theta, c]) - self.zbar))[:k]
+        return H, g
+
+    def path_shift(self, step) -> float:
+        """The largest move of the exposed path (pixels) a step of the state makes."""
+        return float(np.abs(self.M @ step[: self.nx]).max())
+
+    def last_path(self, theta) -> np.ndarray:
+        """The exposed outputs (Ne, axes) of the window's newest frame."""
+        return self.M[-1] @ theta + self.c_out[-1]
+
+    def gross_outliers(self, r, wb, threshold: float) -> np.ndarray:
+        """Valid pixels whose standardized residual ``|r| sqrt(W0)`` exceeds ``threshold``."""
+        return (np.abs(r) * np.sqrt(wb) > threshold) & self.valid
+
+    def drop(self, pixels) -> None:
+        """Leave ``pixels`` out of the cost from now on."""
+        self.valid = self.valid & ~pixels
+        self.all_valid, self.scalar_w = False, False
+        self.Y = np.where(self.valid, self.frames, 0.0)
+
+    @property
+    def expected(self) -> float:
+        """The data cost at the truth on average: half a unit per valid pixel."""
+        n_valid = float(self.valid.size if self.all_valid else self.valid.sum())
+        return 0.5 * max(n_valid, 1.0)
+
+
+def _scaled_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``H^-1 g`` with Jacobi scaling ``D = sqrt(diag H)`` (least squares if singular)."""
+    D = np.sqrt(np.diag(H))
+    D[D == 0] = 1.0
+    Hs = H / np.outer(D, D)
+    try:
+        return np.linalg.solve(Hs, g / D) / D
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
+
+
+class _Trial(NamedTuple):
+    """A point of the line search: the iterate, its residual, prediction, Jacobian (or
+    None), base weights and costs."""
+
+    theta: np.ndarray
+    c: np.ndarray
+    r: np.ndarray
+    pred: np.ndarray
+    J: np.ndarray | None
+    wb: np.ndarray | float
+    dcost: float
+    cost: float
+
+
+class _GaussNewton:
+    """Gauss-Newton with a backtracking line search on a :class:`_MapProblem` (Sec. IX-A).
+
+    Each iteration solves the normal equations ``(J^T W J + Lambda) d = J^T W r - Lambda
+    (z - zbar)`` (:meth:`_MapProblem.normal_equations`) at the current linearization, the
+    state alone while far from the minimum (the background would soak up the misfit), and
+    measures the step in standard deviations of the estimate, ``m = sqrt(d^T H d)``. It
+    stops when
+
+    - ``m <= stat_tol``: the step is below the noise; it is taken and the solve ends;
+    - ``m <= _TRUSTED``, or ``m <= _NEAR`` with a path move of at most ``_TRUSTED_SHIFT``
+      spot widths (joint steps only): the streak is linear in the state to
+      ``(shift / width)^2`` there, so the step is taken as it is (its cost not checked; the
+      cost reported is that before it);
+    - the line search (:meth:`_line_search`) finds no lower cost along ``d``: a minimum;
+    - the accepted step is below ``xtol`` relative, the cost falls by less than ``ftol``
+      relative or than the noise can tell (``stat_tol^2 / 2``), or the cost is zero;
+    - near the minimum, a chord step (:meth:`_chord`) is below ``stat_tol``;
+    - after ``max_iter`` iterations (not converged).
+
+    Under Huber's loss a converged fit is searched for gross outliers once
+    (:meth:`_reject_outliers`) and, when a few are dropped, polished by a second descent.
+    ``coarse``: stop as soon as a step is within ``_NEAR`` standard deviations.
+    """
+
+    def __init__(self, problem: _MapProblem, theta0, c0, *, max_iter: int, xtol: float, ftol: float,
+                 stat_tol: float, coarse: bool = False):
+        self.p = problem
+        self.max_iter, self.xtol, self.ftol, self.stat_tol = max_iter, xtol, ftol, stat_tol
+        self.coarse = coarse
+        self.shift_ok = _TRUSTED_SHIFT * float(np.min(problem.camera.kernel.std))
+        nb = problem.nb
+        # the iterate and its costs
+        self.theta = np.asarray(theta0, dtype=float).copy()
+        self.c = np.zeros(nb) if nb == 0 else np.asarray(c0, dtype=float).copy()
+        self.dcost = self.cost = np.inf
+        # the linearization: residual, prediction, Jacobian and weights where J was taken (the
+        # iterate's own, but for the step that ends a solve: the last accepted one or one taken
+        # unchecked; the covariance and the outlier test use the linearization)
+        self.r = self.pred = self.J = self.wb = self.w = None
+        self.hessian: np.ndarray | None = None  # of the last system solved
+        self._prev_step: np.ndarray | None = None
+
+    def run(self) -> _Fit:
+        """Descend; under Huber's loss reject gross outliers once and polish.
+
+        Returns:
+            The fit: minimizer, joint Gauss-Newton Hessian, costs and iterations.
+        """
+        total_it, dropped = 0, 0
+        for attempt in range(2):  # the second: the polish once gross outliers are dropped
+            converged, it = self._descend()
+            total_it += it
+            if self.p.loss != "huber" or attempt or not converged:
+                break
+            dropped = self._reject_outliers()
+            if not dropped:
+                break
+        p = self.p
+        return _Fit(
+            theta=self.theta, c=self.c, hessian=self.hessian, data_cost=self.dcost, cost=self.cost,
+            expected=p.expected, iterations=total_it, converged=converged, last_path=p.last_path(self.theta),
+            outliers=dropped,
+        )
+
+    def _descend(self) -> tuple[bool, int]:
+        """One Gauss-Newton descent from the iterate (the stopping rules in the class
+        docstring); leaves the joint Hessian at the end. Returns (converged, iterations)."""
+        self._linearize_here()
+        self.hessian = None
+        self._prev_step = None
+        converged, it = False, 0
+        joint = False  # far from the minimum the state moves alone (a prior can be far off)
+        for it in range(1, self.max_iter + 1):  # noqa: B007 (the count is reported)
+            joint, converged = self._iteration(joint)
+            if converged:
+                break
+        if self.hessian is None or len(self.hessian) != self.p.nx + self.p.nb:  # the covariance's
+            self.hessian = self.p.normal_equations(self.r, self.w, self.J, self.theta, self.c)[0]
+        return converged, it
+
+    def _iteration(self, joint: bool) -> tuple[bool, bool]:
+        """One Gauss-Newton iteration: ``(joint, whether the solve has converged)``."""
+        step, m2, joint, near = self._direction(joint)
+        if self.coarse and near:  # near the minimum: enough to rank and seed from
+            return joint, True
+        if self._take_as_is(m2, step, joint):
+            self._move(step)
+            return joint, True
+        trial, alpha = self._line_search(step, m2, self._first_alpha(step))
+        if trial is None:  # no descent along the Gauss-Newton direction: a minimum
+            return joint, True
+        if self._accept(trial, alpha * step):
+            return joint, True
+        return joint, trial.J is None and self._chord(trial, joint)
+
+    def _linearize_here(self) -> None:
+        """Residual, Jacobian, weights and costs at the iterate."""
+        p = self.p
+        self.r, self.pred, self.J = p.evaluate(self.theta, self.c, True)
+        self.wb = p.base_weights(self.pred)
+        self.w = p.irls_weights(self.r, self.wb)
+        self.dcost = p.data_cost(self.r, self.wb)
+        self.cost = self.dcost + p.prior_cost(self.theta, self.c)
+
+    def _step(self, H, g, joint: bool) -> tuple[np.ndarray, float]:
+        """The step (nx + nb,) of the joint system, or of the state alone (c held, zero
+        padded), and its squared length ``d^T H d`` in standard deviations."""
+        nx, nb = self.p.nx, self.p.nb
+        k = len(g) if joint else nx
+        Hk = H[:k, :k]
+        step = _scaled_solve(Hk, g[:k])
+        m2 = float(step @ Hk @ step)
+        pad = nx + nb - k
+        return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
+
+    def _direction(self, joint: bool) -> tuple[np.ndarray, float, bool, bool]:
+        """The Gauss-Newton step at the linearization: ``(step, m^2, joint, near)``.
+
+        Until ``joint``, the state's step first (a tracked solve builds the joint system at
+        once: it is near and will need it); once that step is within ``_NEAR`` standard
+        deviations (``near``), the joint step (and ``joint`` from then on).
+        """
+        p = self.p
+        nb = p.nb
+        H, g = p.normal_equations(self.r, self.w, self.J, self.theta, self.c, joint or p.tracked)
+        step, m2 = self._step(H, g, joint or not nb)
+        near = m2 <= _NEAR**2
+        if not (self.coarse and near) and not joint:
+            joint = near or not nb
+            if joint and nb:
+                if len(H) != p.nx + nb:
+                    H, g = p.normal_equations(self.r, self.w, self.J, self.theta, self.c)
+                step, m2 = self._step(H, g, True)
+        self.hessian = H
+        return step, m2, joint, near
+
+    def _take_as_is(self, m2: float, step, joint: bool) -> bool:
+        """Whether the step is taken without a line search, ending the solve: below
+        ``stat_tol`` standard deviations, or (joint) within ``_TRUSTED``, or within ``_NEAR``
+        moving the path by at most ``_TRUSTED_SHIFT`` spot widths."""
+        if m2 <= self.stat_tol**2:
+            return True
+        return joint and (m2 <= _TRUSTED**2 or (m2 <= _NEAR**2 and self.p.path_shift(step) <= self.shift_ok))
+
+    def _move(self, step) -> None:
+        """Take ``step`` whole (the linearization stays where it was)."""
+        self.theta, self.c = self.theta + step[: self.p.nx], self.c + step[self.p.nx :]
+
+    def _first_alpha(self, step) -> float:
+        """The line search's first step length: 1, or ``_TURN_BACK_ALPHA`` for a step that
+        turns back on the last one (a curved valley: cosine in the Hessian's metric below
+        ``-_TURN_BACK_COS``)."""
+        alpha = 1.0
+        prev, H = self._prev_step, self.hessian
+        if prev is not None:
+            k = len(H)
+            s_, p_ = step[:k], prev[:k]
+            if float(s_ @ H @ p_) < -_TURN_BACK_COS * np.sqrt(float(s_ @ H @ s_) * float(p_ @ H @ p_)):
+                alpha = _TURN_BACK_ALPHA
+        self._prev_step = step
+        return alpha
+
+    def _line_search(self, step, m2: float, alpha: float):
+        """Backtracking: ``z + alpha d`` for ``alpha`` halved up to ``_BACKTRACKS`` times until
+        the cost does not rise. Returns ``(trial, alpha)`` of the first such point (its ``J``
+        only for a long step at ``alpha >= _TRIAL_JACOBIAN``, else None), or ``(None, alpha)``."""
+        p = self.p
+        nx = p.nx
+        for _ in range(_BACKTRACKS):
+            theta, c = self.theta + alpha * step[:nx], self.c + alpha * step[nx:]
+            # a long step taken whole or halved will most likely be kept: its Jacobian along
+            r, pred, J = p.evaluate(theta, c, alpha >= _TRIAL_JACOBIAN and m2 > _NEAR**2)
+            wb = p.base_weights(pred) if p.weighting == "camera" else self.wb
+            dcost = p.data_cost(r, wb)
+            cost = dcost + p.prior_cost(theta, c)
+            if cost <= self.cost:
+                return _Trial(theta, c, r, pred, J, wb, dcost, cost), alpha
+            alpha *= 0.5
+        return None, alpha
+
+    def _accept(self, trial: _Trial, taken) -> bool:
+        """Move the iterate to the trial point; whether the solve ends there: the step
+        ``taken`` below ``xtol`` relative, or the cost falling by less than ``ftol``
+        relative or than the noise can tell, or a zero cost. The linearization moves along
+        only when it goes on (with a Jacobian of the trial's; else :meth:`_chord`)."""
+        small = np.linalg.norm(taken[: self.p.nx]) <= self.xtol * (np.linalg.norm(self.theta) + 1e-300)
+        flat = self.cost - trial.cost <= max(self.ftol * self.cost, 0.5 * self.stat_tol**2)
+        self.theta, self.c, self.cost, self.dcost = trial.theta, trial.c, trial.cost, trial.dcost
+        if small or flat or trial.cost == 0.0:
+            return True
+        if trial.J is not None:
+            self.r, self.pred, self.J, self.wb = trial.r, trial.pred, trial.J, trial.wb
+            self.w = self.p.irls_weights(trial.r, trial.wb)
+        return False
+
+    def _chord(self, trial: _Trial, joint: bool) -> bool:
+        """Near the minimum: a chord step, the old Jacobian with the trial's residual
+        (Gauss-Newton to first order). Below ``stat_tol`` it is taken and the solve ends
+        (True); else the iterate is linearized afresh."""
+        p = self.p
+        r, wb = trial.r, trial.wb
+        step, m2 = self._step(*p.normal_equations(r, p.irls_weights(r, wb), self.J, self.theta, self.c, joint),
+                              joint)
+        if m2 <= self.stat_tol**2:
+            self._move(step)
+            return True
+        self.r, self.pred, self.J = p.evaluate(self.theta, self.c, True)
+        self.wb = wb
+        self.w = p.irls_weights(self.r, wb)
+        return False
+
+    def _reject_outliers(self) -> int:
+        """Huber's loss bounds an outlier's pull but does not remove it: pixels beyond
+        ``HUBER_REJECT`` thresholds of a converged fit (no Gaussian noise gets there) are
+        gross outliers (hot pixels, cosmic rays); at most ``HUBER_REJECT_MAX`` of the pixels
+        are dropped (many would mean a wrong fit, not outliers: then none). Returns how many."""
+        p = self.p
+        gross = p.gross_outliers(self.r, self.wb, HUBER_REJECT * p.delta)
+        count = int(gross.sum())
+        if count == 0 or count > HUBER_REJECT_MAX * p.valid.sum():
+            return 0
+        p.drop(gross)
+        return count
 
 
 def _inv_spd(M: np.ndarray) -> np.ndarray:
@@ -928,7 +1189,3 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
         inv = np.linalg.pinv(M)
     return 0.5 * (inv + inv.T)
 
-
-_NEAR = 10.0  # steps shorter than this many standard deviations end near the minimum
-_TRUSTED = 3.0  # a Gauss-Newton step this short (in standard deviations) is taken as it is
-_TRUSTED_SHIFT = 0.01  # ... and so is one within _NEAR that moves the path by this many spot widths

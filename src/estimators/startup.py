@@ -26,6 +26,32 @@ from scipy.special import ndtr
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
            "distinct"]
 
+#: Damping of the mean constraint (:func:`mean_matched_states`) as a fraction of the path
+#: metric's largest eigenvalue: the mean is matched to ``|Cs|^2 / (|Cs|^2 + ridge)`` of the
+#: way, half where its sensitivity ``|Cs|`` is sqrt(0.1), about a third, of the path's
+#: largest (an exposure over a whole oscillation period averages the mean away; an undamped
+#: move would blow up there).
+MEAN_RIDGE_FRACTION = 0.1
+#: The fixed design's generator seed (the design is part of the method, not a random draw).
+DESIGN_SEED = 12345
+#: The design's scales (``|v|``, :func:`path_design`), log-uniform between these multiples of
+#: the spread: a region's extent bounds the path's, the kernel width and background errors
+#: blur it, so paths a fortieth of it are as likely as paths twice it.
+DESIGN_MIN_SCALE = 0.025
+DESIGN_MAX_SCALE = 2.0
+#: Relative ridge of the path metric before its Cholesky factor (a state direction that no
+#: exposed output sees is kept finite, not singular).
+DESIGN_JITTER = 1e-12
+#: Bins at least a pixel wide (a narrower kernel would bin finer than the data).
+MIN_BIN_WIDTH = 1.0
+#: Relative ridge of the binned background smoother's system: it stays solvable when the
+#: basis has more functions than there are bins.
+SMOOTHER_JITTER = 1e-9
+#: :func:`distinct` picks among the best ``max(DISTINCT_POOL * count, DISTINCT_POOL_MIN)``
+#: of the order (the distinct best lie among the best few hundred; the rest is not scanned).
+DISTINCT_POOL = 50
+DISTINCT_POOL_MIN = 200
+
 
 def bright_regions(profile: np.ndarray, threshold: float, gap: float) -> list[tuple[int, int]]:
     """Runs ``[lo, hi]`` (inclusive pixel indices) where ``profile > threshold``, runs closer
@@ -72,21 +98,35 @@ def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float
 
 
 def mean_ridge(O: np.ndarray) -> float:
-    """A tenth of the path metric's largest eigenvalue: the damping of the mean constraint."""
-    return 0.1 * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
+    """The damping of the mean constraint: ``MEAN_RIDGE_FRACTION`` (a tenth) of the path
+    metric's largest eigenvalue.
+
+    Returns:
+        The ridge (path units squared).
+    """
+    return MEAN_RIDGE_FRACTION * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
 
 
-def path_design(O: np.ndarray, count: int, seed: int = 12345) -> np.ndarray:
-    """A fixed design of ``count`` states whose paths have RMS 0.025 to 2 (in units of the scale)."""
+def path_design(O: np.ndarray, count: int, seed: int = DESIGN_SEED) -> np.ndarray:
+    """A fixed design of ``count`` states ``x = R^-1 v`` about the path scale.
+
+    ``R`` is the Cholesky factor of the path metric (``R R^T = O^T O / Ne``), ``v`` random in
+    direction with ``|v|`` log-uniform from ``DESIGN_MIN_SCALE`` (0.025) to
+    ``DESIGN_MAX_SCALE`` (2). (The paths' RMS is ``|R^T R^-1 v|``: ``|v|`` only up to the
+    metric's anisotropy, a factor of up to about 7 either way on the paper's FSM; ``R^-T v``
+    would make it ``|v|``. The start-up is tuned with this design.)
+
+    Returns:
+        The design (count, n).
+    """
     n = O.shape[1]
     gram = O.T @ O / len(O)
-    R = np.linalg.cholesky(gram + 1e-12 * np.trace(gram) * np.eye(n))
+    R = np.linalg.cholesky(gram + DESIGN_JITTER * np.trace(gram) * np.eye(n))
     rng = np.random.default_rng(seed)  # a fixed design, not a random draw at run time
     z = rng.normal(size=(count, n))
     z /= np.linalg.norm(z, axis=1, keepdims=True)
-    # path scales log-uniform from a fortieth to twice the scale: a region's extent bounds
-    # the path's, the kernel width and background errors blur it, so small paths are as likely
-    radius = np.exp(rng.uniform(np.log(0.025), np.log(2.0), size=(count, 1)))
+    # path scales log-uniform from a fortieth to twice the scale (see DESIGN_MIN_SCALE)
+    radius = np.exp(rng.uniform(np.log(DESIGN_MIN_SCALE), np.log(DESIGN_MAX_SCALE), size=(count, 1)))
     return np.linalg.solve(R, (z * radius).T).T
 
 
@@ -99,7 +139,7 @@ class BinnedProfile:
 
     def __init__(self, size: int, width: float, sigma: float, step_light: float, background=None):
         self.size = size
-        self.width = max(1.0, float(width))
+        self.width = max(MIN_BIN_WIDTH, float(width))
         self.nbins = int(np.ceil(size / self.width))
         edges = -0.5 + self.width * np.arange(self.nbins + 1)
         centres = 0.5 * (edges[:-1] + edges[1:])
@@ -118,7 +158,7 @@ class BinnedProfile:
             n = G.shape[0]
             D = np.diff(np.eye(n), n=2, axis=0) if n >= 3 else np.zeros((0, n))
             lam = np.trace(G) / n  # one unit of second difference weighs like one function's data
-            S = Bb @ np.linalg.solve(G + lam * (D.T @ D) + 1e-9 * lam * np.eye(n), Bb.T)
+            S = Bb @ np.linalg.solve(G + lam * (D.T @ D) + SMOOTHER_JITTER * lam * np.eye(n), Bb.T)
             self.keep = np.eye(self.nbins) - S
 
     def bin(self, profile: np.ndarray) -> np.ndarray:
@@ -129,6 +169,7 @@ class BinnedProfile:
         """Steps per bin (M, nbins + 2), the first and last columns off the sensor."""
         M, Ne = positions.shape
         nb2 = self.nbins + 2
+        # positions beyond the sensor clipped to a bin's width or two off it: the edge columns
         b = np.floor((np.clip(positions, -2.0 * self.width, self.size + self.width) - self._edges0) / self.width)
         b = np.clip(b.astype(np.int64) + 1, 0, nb2 - 1)
         b += (np.arange(M) * nb2)[:, None]
@@ -151,7 +192,7 @@ class BinnedProfile:
 def distinct(paths: np.ndarray, order: np.ndarray, separation: float, count: int) -> list[int]:
     """The first ``count`` indices in ``order`` whose paths (M, Ne) are more than
     ``separation`` apart (RMS) from every one picked before (greedy, one vector pass a pick)."""
-    top = np.asarray(order[: max(50 * count, 200)])  # the best few hundred hold the distinct best
+    top = np.asarray(order[: max(DISTINCT_POOL * count, DISTINCT_POOL_MIN)])
     cand = paths[top]
     nearest = np.full(len(top), np.inf)  # RMS distance to the closest pick so far
     picked: list[int] = []

@@ -369,3 +369,116 @@ def test_cold_start_fit_reaches_the_minimum_near_the_truth():
         ref.update(Y, us)
         bad += got > ref.diagnostics.cost + 20.0
     assert bad <= 1, bad
+
+
+# the Gauss-Newton helper (estimators.ibe._MapProblem / _GaussNewton) ----------------------------
+def _problem(loss: str, with_prior: bool, seed: int = 0):
+    """A one-frame MAP problem on the default camera (uniform weights: exact gradients)."""
+    from estimators.ibe import _Entry, _MapProblem
+
+    rng = np.random.default_rng(seed)
+    est = IBE(camera=Camera(), weighting="uniform", loss=loss, huber_delta=1.0)
+    us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
+    x_true = np.array([0.3, -0.05])
+    frame = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
+    nz = est.nx + est.nb
+    if with_prior:
+        A = rng.normal(size=(nz, nz))
+        info, zbar = A @ A.T / nz + np.eye(nz), rng.normal(0.0, 0.1, nz)
+    else:
+        info, zbar = None, None
+    problem = _MapProblem(est, [_Entry(frame, us, zbar, info)], zbar, info)
+    theta, c = x_true + np.array([0.02, 0.004]), rng.normal(0.0, 1.0, est.nb)
+    return est, problem, theta, c
+
+
+@pytest.mark.parametrize("loss", ["l2", "huber"])
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior):
+    """``g = J^T W r - Lambda (z - zbar)`` is minus the gradient of the MAP cost (exact with
+    uniform weights, for Huber's loss too: ``W`` holds ``rho'(s) / s``)."""
+    est, p, theta, c = _problem(loss, with_prior)
+    nx = est.nx
+
+    def cost(z):
+        r, pred, _ = p.evaluate(z[:nx], z[nx:], False)
+        return p.data_cost(r, p.base_weights(pred)) + p.prior_cost(z[:nx], z[nx:])
+
+    r, pred, J = p.evaluate(theta, c, True)
+    wb = p.base_weights(pred)
+    H, g = p.normal_equations(r, p.irls_weights(r, wb), J, theta, c)
+    assert H.shape == (nx + est.nb,) * 2 and np.allclose(H, H.T)
+    z = np.concatenate([theta, c])
+    h = np.concatenate([1e-7 * np.ones(nx), 1e-4 * np.ones(est.nb)])
+    numeric = np.array([(cost(z + h[i] * e) - cost(z - h[i] * e)) / (2 * h[i]) for i, e in enumerate(np.eye(len(z)))])
+    np.testing.assert_allclose(-g, numeric, rtol=2e-4, atol=1e-6 * np.abs(numeric).max())
+    # the state's block alone is the joint system's leading block
+    Hx, gx = p.normal_equations(r, p.irls_weights(r, wb), J, theta, c, joint=False)
+    np.testing.assert_allclose(Hx, H[:nx, :nx], rtol=1e-12)
+    np.testing.assert_allclose(gx, g[:nx], rtol=1e-12)
+
+
+def test_gauss_newton_reaches_the_minimum_and_reports_the_hessian():
+    """From a start a few percent off, the solve converges where the gradient vanishes (to
+    the noise: a step below stat_tol standard deviations) and returns the joint Hessian."""
+    from estimators.ibe import _GaussNewton
+
+    est, p, theta, c = _problem("l2", True)
+    fit = _GaussNewton(p, theta, c, max_iter=30, xtol=0.0, ftol=0.0, stat_tol=1e-6).run()
+    assert fit.converged and fit.iterations <= 30 and fit.outliers == 0
+    r, pred, J = p.evaluate(fit.theta, fit.c, True)
+    H, g = p.normal_equations(r, p.irls_weights(r, p.base_weights(pred)), J, fit.theta, fit.c)
+    step = np.linalg.solve(H, g)
+    assert float(step @ H @ step) <= 1e-6  # within a thousandth of a standard deviation
+    assert fit.hessian.shape == H.shape
+    np.testing.assert_allclose(fit.hessian, H, rtol=1e-3)
+    assert fit.expected == 0.5 * est.camera.shape[1]
+
+
+def test_huber_drops_gross_outliers_and_polishes():
+    """Hot pixels far beyond HUBER_REJECT thresholds of a converged fit are left out (counted
+    in ``outliers``); the polished fit is the one without them."""
+    from estimators.ibe import _Entry, _GaussNewton, _MapProblem
+
+    rng = np.random.default_rng(3)
+    est = IBE(camera=Camera(), background=None)
+    us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
+    x_true = np.array([0.2, 0.03])
+    clean = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
+    dirty = clean.copy()
+    hot = np.array([780, 795, 810])
+    dirty[0, hot] += 1500.0  # below full scale (a saturated pixel is left out anyway)
+
+    def solve(frame):
+        p = _MapProblem(est, [_Entry(frame, us, None, None)], None, None)
+        return p, _GaussNewton(p, x_true * 1.02, None, max_iter=30, xtol=1e-10, ftol=1e-9, stat_tol=0.1).run()
+
+    p, fit = solve(dirty)
+    assert fit.converged and fit.outliers == len(hot)
+    assert not p.valid[0, 0, hot].any() and p.valid.sum() == p.valid.size - len(hot)  # (K, H, W)
+    _, ref = solve(np.where(np.isin(np.arange(clean.shape[1]), hot)[None], np.nan, dirty))
+    np.testing.assert_allclose(fit.theta, ref.theta, atol=0.05 * np.sqrt(np.diag(np.linalg.inv(ref.hessian))).max())
+
+
+def test_start_up_uses_the_sampled_kernel_variance(monkeypatch):
+    """The start-up's region moments take the kernel's variance as the camera samples it
+    (``blur_env.kernel.sampled_central_moment``: ``sigma^2 + 1/12`` for integrating pixels),
+    the second moment along each axis."""
+    import estimators.ibe as ibe
+    from blur_env.kernel import sampled_central_moment
+
+    calls = []
+
+    def spy(kernel, r, s=0, mode="point"):
+        calls.append((r, s, mode))
+        return sampled_central_moment(kernel, r, s, mode)
+
+    monkeypatch.setattr(ibe, "sampled_central_moment", spy)
+    k = GaussianKernel((2.0, 3.0), 20000.0, (32.0, 30.0))
+    cam = Camera(shape=(64, 64), kernel=k, mode="integrated")
+    est = IBE(camera=cam, axes=2, timing=Timing(frame_steps=100, exposure_steps=40))
+    us = np.random.default_rng(0).normal(0, 5, size=(100, 2))
+    est.update(cam.expected(est.lifted.exposure_outputs(np.array([0.2, 0.0, -0.1, 0.0]), us), est.timing.tf), us)
+    assert set(calls) == {(2, 0, "integrated"), (0, 2, "integrated")}
+    assert sampled_central_moment(k, 2, 0, "integrated") == pytest.approx(4.0 + 1.0 / 12.0, rel=1e-12)
+    assert sampled_central_moment(k, 0, 2, "point") == pytest.approx(9.0, rel=1e-12)
