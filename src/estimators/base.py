@@ -729,6 +729,13 @@ class Estimator:
             raise ValueError(f"{name} must be symmetric, got {M.tolist()}")
         if np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-9 * scale:
             raise ValueError(f"{name} must be positive semi-definite, got {M.tolist()}")
+        with np.errstate(all="ignore"):
+            spread = np.einsum("ain,nm,aim->ai", self.lifted.O, M, self.lifted.O)
+        if not np.all(spread < 1e24):  # an output spread of 1e12 px: no sensor's covariance
+            raise ValueError(
+                f"{name} spreads the spot over {float(np.sqrt(np.max(spread))):.3g} px: not a "
+                f"covariance of this sensor, got {M.tolist()}"
+            )
         return 0.5 * (M + M.T)
 
 

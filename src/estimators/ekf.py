@@ -62,7 +62,7 @@ from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, flag
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -182,7 +182,7 @@ class MomentEKF(Estimator):
 
     def _fixed_R(self, R) -> np.ndarray:
         M = self.dim_z
-        Rm = np.asarray(R, dtype=float)
+        Rm = _float_array("R", R)
         if Rm.ndim == 0:
             Rm = np.eye(M) * float(Rm)
         elif Rm.shape == (M,):

@@ -164,6 +164,14 @@ _TURN_BACK_ALPHA = 0.5
 _TRIAL_JACOBIAN = 0.5
 
 
+#: Largest accepted values of the tuning arguments (sigmas, ratios, counts): far beyond any
+#: use, and below where their squares overflow.
+_ARGUMENT_LIMITS = {
+    "huber_delta": 1e6, "xtol": 1.0, "ftol": 1.0, "stat_tol": 1e6, "reacquire": 1e12,
+    "background_drift": 1e12,
+}
+
+
 @dataclass
 class _Fit:
     """One Gauss-Newton solve over a window: its minimizer, Hessian and costs."""
@@ -284,6 +292,10 @@ class IBE(Estimator):
         self.n_hypotheses = integer("hypotheses", hypotheses, 1)
         self.n_candidates = integer("candidates", candidates, 1)
         self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True)
+        for name, limit in _ARGUMENT_LIMITS.items():  # beyond these the arithmetic overflows
+            v = getattr(self, name, None)
+            if v is not None and v > limit:
+                raise ValueError(f"{name} must be <= {limit:g}, got {v!r}")
         self.use_prior = bool(use_prior)
         sigma0 = self.noise_std()
         self._step_peak = step_peak = self.camera.kernel.peak * self.timing.tf
@@ -307,6 +319,8 @@ class IBE(Estimator):
         drift = BACKGROUND_DRIFT * sigma0 if background_drift is None else number(
             "background_drift", background_drift, nonnegative=True
         )
+        if drift > _ARGUMENT_LIMITS["background_drift"]:
+            raise ValueError(f"background_drift must be <= {_ARGUMENT_LIMITS['background_drift']:g}, got {drift!r}")
         self.background_drift = float(drift)
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.Q = DEFAULT_Q_FRACTION * self._P0 if Q is None else self._cov("Q", Q)

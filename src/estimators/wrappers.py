@@ -90,6 +90,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._commit_period = -1
         est.reset(x0=xhat if (self._given_guess and t.start_step == 0) else None)
         self._diag = self._diag_dict()
+        self._frame = est.frame
         return self._observation(), self._info(info)
 
     def step(self, action):
@@ -97,19 +98,22 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         u = info["input"]
         self._log.append(u)
         z = self._z  # [x_hat(k); u(k)]: one product with [A B] propagates
-        z[self._nx :] = u
+        nx = self._nx
+        z[nx:] = u
         self._xhat = xhat = self._AB.dot(z)
-        z[: self._nx] = xhat
+        z[:nx] = xhat
         self._k = k = self._k + 1
         if k == self._start_step and self._given_guess:
-            self.estimator.reset(x0=self._xhat)
+            self.estimator.reset(x0=xhat)
         if info["frame_ready"]:
             self._use_frame(int(info["frame_index"]), obs["image"])
-        if k == self._commit_step:
+            z[:nx] = self._xhat
+        elif k == self._commit_step:
             self._commit()
-        if self._xhat is not xhat:  # a frame or commit moved the estimate
-            self._z[: self._nx] = self._xhat
-        return self._xhat.astype(np.float32), reward, terminated, truncated, self._info(info)
+            z[:nx] = self._xhat
+        info["estimator"] = self._diag.copy()  # the env's info is new every step: extended
+        info["estimate_frame"] = self._frame
+        return self._xhat.astype(np.float32), reward, terminated, truncated, info
 
     def _period_inputs(self, j: int) -> np.ndarray:
         """The (N, axes) inputs of period j applied so far (zeros after them)."""
@@ -144,6 +148,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             xhat = self._xhat
         self._xhat = self._guard(xhat)
         self._diag = self._diag_dict()
+        self._frame = est.frame
         self._drop_old()
 
     def _commit(self) -> None:
@@ -163,9 +168,12 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return xhat
         est = self.estimator
         est.reset()
+        self._commit_step = None  # nothing left to commit to
         est.diagnostics.converged = False
         est.diagnostics.reinitialized = True
         est.diagnostics.reason = "estimate left the observation space: estimator restarted"
+        self._diag = self._diag_dict()
+        self._frame = est.frame
         return np.zeros(est.nx)
 
     def _drop_old(self) -> None:
@@ -186,6 +194,6 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _info(self, info: dict) -> dict:
         # the env's info is a new dict every step: extended in place
-        info["estimator"] = dict(self._diag)
-        info["estimate_frame"] = self.estimator.frame
+        info["estimator"] = self._diag.copy()
+        info["estimate_frame"] = self._frame
         return info

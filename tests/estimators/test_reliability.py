@@ -197,3 +197,24 @@ def test_wrapper_reset_options_are_checked():
         w.reset(options={"estimate": [1j, 0.0]})
     with pytest.raises(InvalidInputError, match="estimator"):
         FastStateObservation(env, "ibe")
+
+
+class _Runaway(MBE1):
+    """An estimator that hands the wrapper an estimate far outside float32's range."""
+
+    def update(self, image, inputs):
+        super().update(image, inputs)
+        self.x_post = np.array([1e36, 0.0])
+        return self.x_post.copy()
+
+
+def test_wrapper_never_hands_out_an_estimate_outside_its_space():
+    env = gym.make("TipTiltMirror-v0", max_frames=3)
+    w = FastStateObservation(env, _Runaway.from_env(env))
+    w.reset(seed=0)
+    restarted = False
+    for _ in range(3 * 400):
+        obs, *_, info = w.step(Z)
+        assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
+        restarted |= "observation space" in info["estimator"]["reason"]
+    assert restarted
