@@ -209,9 +209,11 @@ class MomentEKF(Estimator):
 
     # model ---------------------------------------------------------------------------------
     def measure(self, Y) -> np.ndarray:
-        """Moments (..., M) of background-subtracted frames (..., H, W) about eta0, eq. 12.
+        """Moments of background-subtracted frames (..., H, W) about eta0, eq. 12.
 
-        Pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``); NaN for an empty frame.
+        Returns:
+            (..., M) in pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``), in the order
+            of :attr:`orders` (the first moments first); NaN for a frame without light.
         """
         return self._moments(self._power_sums(self.signal(np.asarray(Y, dtype=float))))
 
@@ -225,7 +227,11 @@ class MomentEKF(Estimator):
             return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
 
     def outputs(self, x, us) -> np.ndarray:
-        """Predicted exposed outputs y(j, i) = O x + G vec(us): (Ne, axes)."""
+        """Predicted exposed outputs.
+
+        Returns:
+            y(j, i) = O[i] x + G[i] vec(us), (Ne, axes).
+        """
         return self.lifted.exposure_outputs(np.asarray(x, dtype=float), us)
 
     def _path(self, x, c, deriv: int = 0):
@@ -316,15 +322,27 @@ class MomentEKF(Estimator):
         return out
 
     def h(self, x, us) -> np.ndarray:
-        """Predicted moments (M,) about eta0 from the a priori x(j, 0), eq. 13-14."""
+        """Predicted moments about eta0 from the a priori x(j, 0), eq. 13-14.
+
+        Returns:
+            h(x) (M,), pixel units, in the order of :attr:`orders`.
+        """
         return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us))[0]
 
     def jacobian(self, x, us) -> np.ndarray:
-        """dh/dx (M, nx), analytic (eq. 39-41 with eq. 14)."""
+        """The analytic Jacobian of :meth:`h` (eq. 39-41 with eq. 14).
+
+        Returns:
+            dh/dx (M, nx).
+        """
         return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 1)[1]
 
     def hessian(self, x, us) -> np.ndarray:
-        """d^2 h / dx^2 (M, nx, nx), analytic (the moments are polynomials in x)."""
+        """The analytic Hessians of :meth:`h` (the moments are polynomials in x).
+
+        Returns:
+            d^2 h / dx^2 (M, nx, nx).
+        """
         return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 2)[2]
 
     def noise_cov(self, Y) -> np.ndarray:
@@ -335,6 +353,12 @@ class MomentEKF(Estimator):
         unbiased estimate of the expected one: no rendering in the filter's hot path). The
         sum ``sum_eta (w_a - m_a)(w_b - m_b) var`` expands into power sums of ``var`` up to
         twice the order, one small matrix product.
+
+        Returns:
+            R (M, M), pixel units about eta0.
+
+        Raises:
+            ValueError: the frame holds no net light (the moments are undefined).
         """
         if self.R is not None:
             return self.R.copy()
@@ -395,6 +419,9 @@ class MomentEKF(Estimator):
         ``1/2 tr(Hess_a P Hess_b P)``: the measurement-noise term of the Gaussian
         second-order filter. Large while the prior is poor (the moments of order >= 2 are
         strongly nonlinear on the scale of P), negligible once P has converged.
+
+        Returns:
+            (M, M), pixel units about eta0.
         """
         return _quadratic_term_cov(self.hessian(x, us), np.asarray(P, dtype=float))
 

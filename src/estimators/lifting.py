@@ -63,11 +63,20 @@ class Lifted:
         return self.axes * self.n
 
     def next_start(self, x, inputs) -> np.ndarray:
-        """x(j+1, 0) = As x + Bs vec(us); ``x`` (..., nx), ``inputs`` (..., N, axes)."""
+        """The next frame's start.
+
+        Returns:
+            x(j+1, 0) = As x + Bs vec(us), (..., nx) for ``x`` (..., nx) and ``inputs``
+            (..., N, axes).
+        """
         return x @ self.As.T + vec_inputs(inputs) @ self.Bs.T
 
     def exposure_outputs(self, x, inputs) -> np.ndarray:
-        """y(j, i) for i < Ne, shape (..., Ne, axes)."""
+        """The exposed outputs of a period.
+
+        Returns:
+            y(j, i) = O[i] x + G[i] vec(us) for i < Ne, (..., Ne, axes).
+        """
         x = np.asarray(x, dtype=float)
         state_part = (self.O @ x).T if x.ndim == 1 else np.einsum("ain,...n->...ia", self.O, x)
         return state_part + self.input_outputs(inputs)
@@ -85,7 +94,11 @@ class Lifted:
 
 
 def vec_inputs(inputs) -> np.ndarray:
-    """(..., N, axes) -> (..., axes*N), axis-major."""
+    """Stack a period's inputs axis-major.
+
+    Returns:
+        (..., axes * N) from (..., N, axes): all N inputs of axis 0, then those of axis 1.
+    """
     u = np.asarray(inputs, dtype=float)
     return np.swapaxes(u, -1, -2).reshape(u.shape[:-2] + (-1,))
 
@@ -165,6 +178,9 @@ def fast_trajectory(lifted: Lifted, x0, inputs) -> np.ndarray:
     ``x(k+1) = A x(k) + B u(k)`` is an affine scan: with ``s_k = x(k+1)`` and
     ``b_0 = A x0 + B u(0)``, ``b_k = B u(k)``, doubling ``s_k += A^d s_(k-d)`` for
     d = 1, 2, 4, ... gives every state in log2(K) matrix products.
+
+    Returns:
+        (K + 1, nx): x0 and the K states after it.
     """
     u = np.asarray(inputs, dtype=float).reshape(-1, lifted.axes)
     x0 = np.asarray(x0, dtype=float)

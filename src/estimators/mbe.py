@@ -202,13 +202,20 @@ class MBE1(Estimator):
         return self.lifted.As - self.L @ self.lifted.Cs
 
     def predict_moment(self, x, us) -> np.ndarray:
-        """m1hat - Psi1 (axes,) = Cs x + Ds vec(us), eq. 23, about the kernel centre."""
+        """The predicted first moment about the kernel centre, eq. 23.
+
+        Returns:
+            ``m1hat - Psi1 = Cs x + Ds vec(us)``, (axes,) pixels.
+        """
         v = np.swapaxes(np.asarray(us, dtype=float).reshape(-1, self.axes), 0, 1).reshape(-1)
         return self.lifted.Cs @ np.asarray(x, dtype=float) + self.lifted.Ds @ v
 
     def noise_cov(self, Y) -> np.ndarray:
-        """R (axes, axes): covariance of the measured first moments of frame ``Y`` (module
-        docstring), or NaN when the frame holds no net light."""
+        """Covariance of the measured first moments of frame ``Y`` (module docstring).
+
+        Returns:
+            R (axes, axes) in pixels^2; NaN when the frame holds no net light.
+        """
         Y = np.asarray(Y, dtype=float)
         S = self.signal(Y)
         total = S.sum()

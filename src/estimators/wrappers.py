@@ -69,6 +69,16 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._commit_step = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset the env and the estimator; ``options["estimate"]``: the initial guess of x(0).
+
+        Returns:
+            ``(x_hat, info)``: the estimate (float32, the prior mean zero or the guess) and the
+            env's info with ``"estimator"`` and ``"estimate_frame"``.
+
+        Raises:
+            InvalidInputError: ``options`` is not a dict, or the guess not real numbers.
+            ValueError: the guess has the wrong shape or is not a state of this sensor.
+        """
         if options is not None and not isinstance(options, dict):
             raise InvalidInputError(f"options must be a dict or None, got {options!r}")
         options = dict(options or {})
@@ -94,6 +104,12 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._observation(), self._info(info)
 
     def step(self, action):
+        """Step the env, propagate the estimate, and update the estimator when a frame arrives.
+
+        Returns:
+            ``(x_hat(k+1), reward, terminated, truncated, info)``: the env's, with the
+            fast-rate estimate (float32, always finite and inside the space) as the observation.
+        """
         obs, reward, terminated, truncated, info = self.env.step(action)
         u = info["input"]
         self._log.append(u)
