@@ -2,7 +2,8 @@
 
 Modules, one concept each:
 
-- :mod:`~blur_env.plant`: the continuous LTI plant per axis and its ZOH discretization.
+- :mod:`~blur_env.plant`: the continuous LTI plant per axis, its ZOH discretization, the
+  axes stacked into one block-diagonal model, the controllability Gramian.
 - :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
 - :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
 - :mod:`~blur_env.stray`: non-Gaussian stray-light images (ramps, rings) for ``Camera``.
@@ -11,7 +12,9 @@ Modules, one concept each:
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
 - :mod:`~blur_env.disturbance`: process disturbances through Bw.
 - :mod:`~blur_env.model`: the shared, validated model parts (plants, timing, camera, axes).
-- :mod:`~blur_env.validation`, :mod:`~blur_env.errors`: argument checks, ``InvalidInputError``.
+- :mod:`~blur_env.validation`, :mod:`~blur_env.errors`: argument checks, ``InvalidInputError``:
+  a value of the wrong kind raises it (a ValueError and a TypeError), one out of range
+  ValueError, each naming the field.
 - :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
 """
 
@@ -23,7 +26,7 @@ from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError
 from .kernel import GaussianKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
-from .plant import DiscretePlant, Plant, discretize
+from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, discretize, stack_axes
 from .rendering import render, render_dense
 from .stray import ramp, ring
 from .timing import Timing
@@ -37,12 +40,14 @@ __all__ = [
     "GaussianKernel",
     "InvalidInputError",
     "Plant",
+    "StackedPlant",
     "StrayLight",
     "Timing",
     "TipTiltMirrorEnv",
     "Vibration",
     "White",
     "combined_moment",
+    "controllability_gramian",
     "discretize",
     "image_moment",
     "image_moments",
@@ -51,6 +56,7 @@ __all__ = [
     "render",
     "render_dense",
     "ring",
+    "stack_axes",
 ]
 
 if "TipTiltMirror-v0" not in registry:

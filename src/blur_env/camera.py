@@ -19,9 +19,15 @@ from .errors import InvalidInputError
 from .kernel import GaussianKernel, StrayLight
 from .noise import apply_noise
 from .rendering import render
-from .validation import integer, number
+from .validation import MAX_PIXELS, integer, number, real_array
 
 __all__ = ["Camera"]
+
+# Limits that keep every frame finite, and numpy's Poisson draw (lam < ~1e19) possible:
+_MAX_COUNTS = 1e15  # expected counts of a pixel (background + stray light + spot), read-noise std
+_MAX_ELECTRONS = 1e15  # expected photo-electrons of a pixel (counts * gain)
+_GAIN_RANGE = (1e-12, 1e12)  # electrons per count: one electron stays a finite count
+_SIGMA_RANGE = (1e-3, 1e6)  # pixels: the spot's (and a stray light's) standard deviations
 
 _STRAY_KINDS = (
     "None, a StrayLight, a non-empty list/tuple of StrayLight or an (H, W) array of counts per frame"
@@ -35,17 +41,19 @@ def _stray_light(value, shape: tuple[int, int]):
     if value is None:
         image = np.zeros(shape)
     elif isinstance(value, StrayLight):
-        image = value.image(shape)
+        _check_stray(value, "Camera.stray_light")
+        image = _stray_image(value, shape)
     elif isinstance(value, (list, tuple)) and any(isinstance(v, StrayLight) for v in value):
         for i, v in enumerate(value):
             if not isinstance(v, StrayLight):
                 raise InvalidInputError(
                     f"Camera.stray_light[{i}] must be a StrayLight like the other elements, got {v!r}"
                 )
+            _check_stray(v, f"Camera.stray_light[{i}]")
         value = tuple(value)
-        image = value[0].image(shape)
+        image = _stray_image(value[0], shape)
         for v in value[1:]:
-            image += v.image(shape)
+            image += _stray_image(v, shape)
     elif isinstance(value, (list, tuple)) and len(value) == 0:
         raise ValueError(f"Camera.stray_light must not be an empty sequence (None: no stray light), got {value!r}")
     else:
@@ -53,6 +61,35 @@ def _stray_light(value, shape: tuple[int, int]):
         return value, value
     image.setflags(write=False)
     return value, image
+
+
+def _check_sigma(g, owner: str) -> None:
+    """A Gaussian's covariance must be finite and positive definite with standard deviations
+    in ``_SIGMA_RANGE``: GaussianKernel and StrayLight accept a sigma whose square over- or
+    underflows (1e200, 1e-200), which would render nothing or fail to invert."""
+    lo, hi = _SIGMA_RANGE
+    cov = g.cov
+    ok = bool(np.all(np.isfinite(cov)))
+    if ok:
+        eig = np.linalg.eigvalsh(cov)
+        ok = bool(eig[0] > 0 and lo <= np.sqrt(eig[0]) and np.sqrt(eig[-1]) <= hi)
+    if not ok:
+        raise ValueError(
+            f"{owner}.sigma must give a finite, positive definite covariance whose standard "
+            f"deviations lie in [{lo:g}, {hi:g}] pixels, got sigma={g.sigma!r}"
+        )
+
+
+def _stray_image(v: StrayLight, shape: tuple[int, int]) -> np.ndarray:
+    # a stray light centred far off the sensor squares huge offsets: exactly 0 there, no warning
+    with np.errstate(over="ignore", under="ignore"):
+        return v.image(shape)
+
+
+def _check_stray(v: StrayLight, owner: str) -> None:
+    _check_sigma(v, owner)
+    if v.peak > _MAX_COUNTS:
+        raise ValueError(f"{owner}.peak must be at most {_MAX_COUNTS:g} counts per frame, got {v.peak!r}")
 
 
 def _stray_array(value, shape: tuple[int, int]) -> np.ndarray:
@@ -77,7 +114,11 @@ def _stray_array(value, shape: tuple[int, int]) -> np.ndarray:
             + (nested if isinstance(value, (list, tuple)) else "")
         )
     out = np.array(arr, dtype=float)  # always a copy, never a view of the caller's array
-    for bad, what in ((~np.isfinite(out), "finite"), (out < 0, ">= 0 (counts per frame)")):
+    for bad, what in (
+        (~np.isfinite(out), "finite"),
+        (out < 0, ">= 0 (counts per frame)"),
+        (out > _MAX_COUNTS, f"<= {_MAX_COUNTS:g} (counts per frame)"),
+    ):
         if bad.any():
             r, c = np.argwhere(bad)[0]
             raise ValueError(
@@ -108,6 +149,21 @@ class Camera:
             and rings.
         mode: ``"point"`` (eq. 10 sampled at pixel centres) or ``"integrated"`` (over pixels).
 
+    Limits (so that every frame stays finite and its Poisson draw possible): at most 2^26
+    pixels; the kernel's (and each stray light's) standard deviations within [1e-3, 1e6]
+    pixels; ``read_noise`` at most 1e15 counts; ``gain`` within [1e-12, 1e12]; a pixel's
+    expected counts ``background + max(Y_d)`` -- plus the spot's ``a Te``, checked by
+    :meth:`check_exposure`, which the env calls -- at most 1e15, and times ``gain`` at most
+    1e15 photo-electrons.
+
+    Cameras compare by value (the kernel's and stray lights' fields, the stray-light array
+    elementwise) and are unhashable, like :class:`~blur_env.plant.Plant`.
+
+    Raises:
+        InvalidInputError: a field of the wrong kind (a string for a number, a float for
+            ``shape`` or ``bits``, a non-kernel ``kernel``, a non-string ``mode``).
+        ValueError: a field out of range, or a limit above exceeded.
+
     The defaults give a frame of the paper's moving streak a peak of about 10^3 counts
     (10^3 more for the spot at rest), 12-bit, with realistic read and shot noise.
     """
@@ -125,29 +181,44 @@ class Camera:
         try:
             H, W = self.shape
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"Camera.shape must be a pair (H, W), got {self.shape!r}") from exc
-        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in (H, W)):
-            raise ValueError(f"Camera.shape must be a pair of integers, got {self.shape!r}")
+            raise InvalidInputError(f"Camera.shape must be a pair (H, W), got {self.shape!r}") from exc
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) for v in (H, W)):
+            raise InvalidInputError(f"Camera.shape must be a pair of integers, got {self.shape!r}")
         H, W = int(H), int(W)
         if H < 1 or W < 1:
             raise ValueError(f"Camera.shape must be a non-empty sensor, got {self.shape!r}")
+        if H * W > MAX_PIXELS:
+            raise ValueError(f"Camera.shape must have at most 2^26 = {MAX_PIXELS} pixels, got {self.shape!r}")
         object.__setattr__(self, "shape", (H, W))
         if not isinstance(self.kernel, GaussianKernel):
-            raise TypeError(f"Camera.kernel must be a GaussianKernel, got {self.kernel!r}")
+            raise InvalidInputError(f"Camera.kernel must be a GaussianKernel, got {self.kernel!r}")
+        _check_sigma(self.kernel, "Camera.kernel")
         cx, cy = self.kernel.center
         if not (-0.5 <= cx <= W - 0.5 and -0.5 <= cy <= H - 0.5):
             raise ValueError(
                 f"Camera.kernel.center {tuple(self.kernel.center.tolist())} is off the sensor "
                 f"of shape (H, W) = {(H, W)}"
             )
-        object.__setattr__(self, "read_noise", number("Camera.read_noise", self.read_noise, nonnegative=True))
-        object.__setattr__(self, "background", number("Camera.background", self.background, nonnegative=True))
+        object.__setattr__(
+            self, "read_noise",
+            number("Camera.read_noise", self.read_noise, nonnegative=True, limit=_MAX_COUNTS),
+        )
+        object.__setattr__(
+            self, "background",
+            number("Camera.background", self.background, nonnegative=True, limit=_MAX_COUNTS),
+        )
         if self.gain is not None:
-            object.__setattr__(self, "gain", number("Camera.gain (None: no shot noise)", self.gain, positive=True))
+            gain = number("Camera.gain (None: no shot noise)", self.gain, positive=True)
+            if not _GAIN_RANGE[0] <= gain <= _GAIN_RANGE[1]:
+                raise ValueError(
+                    f"Camera.gain must lie in [{_GAIN_RANGE[0]:g}, {_GAIN_RANGE[1]:g}] electrons per "
+                    f"count (None: no shot noise), got {self.gain!r}"
+                )
+            object.__setattr__(self, "gain", gain)
         if self.bits is not None:
-            if not 1 <= integer("Camera.bits", self.bits) <= 32:
-                raise ValueError(f"Camera.bits must be in 1..32, got {self.bits}")
-            object.__setattr__(self, "bits", int(self.bits))
+            object.__setattr__(self, "bits", integer("Camera.bits", self.bits, 1, 32))
+        if not isinstance(self.mode, str):
+            raise InvalidInputError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}")
         if self.mode not in ("point", "integrated"):
             raise ValueError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}")
         if self.mode == "integrated" and not self.kernel.is_diagonal:
@@ -155,6 +226,45 @@ class Camera:
         stray_light, stray = _stray_light(self.stray_light, (H, W))
         object.__setattr__(self, "stray_light", stray_light)
         object.__setattr__(self, "_stray", stray)
+        self.check_exposure(0.0)  # the baseline alone
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Camera):
+            return NotImplemented
+        return (
+            self.shape == other.shape
+            and _same_gaussian(self.kernel, other.kernel)
+            and (self.read_noise, self.gain, self.background, self.bits, self.mode)
+            == (other.read_noise, other.gain, other.background, other.bits, other.mode)
+            and _same_stray(self.stray_light, other.stray_light)
+        )
+
+    __hash__ = None  # compared by value, and it holds arrays: like Plant, no hash
+
+    def check_exposure(self, exposure_time: float) -> None:
+        """Check that a frame of exposure ``Te`` stays within the count limits.
+
+        The brightest expected pixel is at most ``background + max(Y_d) + a Te`` (the spot
+        at rest on it the whole exposure); it must be at most 1e15 counts and, with shot
+        noise, ``gain`` times it at most 1e15 electrons (numpy's Poisson draw fails near
+        1e19, and the frame must stay finite in float32).
+
+        Raises:
+            ValueError: a limit is exceeded, naming the fields that make up the pixel.
+        """
+        te = number("exposure_time", exposure_time, nonnegative=True)
+        base = self.background + float(np.max(self._stray))
+        top = base + self.kernel.peak * te
+        parts = f"Camera.background + max(stray light) = {base:g}"
+        if te > 0:
+            parts += f" plus Camera.kernel.peak * Te = {self.kernel.peak:g} * {te:g}"
+        if not top <= _MAX_COUNTS:
+            raise ValueError(f"a pixel's expected counts must be at most {_MAX_COUNTS:g}, got {top:g} = {parts}")
+        if self.gain is not None and not top * self.gain <= _MAX_ELECTRONS:
+            raise ValueError(
+                f"a pixel's expected photo-electrons must be at most {_MAX_ELECTRONS:g}, got "
+                f"{top * self.gain:g} = Camera.gain {self.gain:g} times ({parts})"
+            )
 
     @property
     def saturation(self) -> float:
@@ -172,20 +282,51 @@ class Camera:
         """The expected frame without a spot: the background, plus the stray light if any."""
         return self.background if self.stray_light is None else self.background + self._stray
 
+    def _outputs(self, outputs) -> np.ndarray:
+        """``outputs`` (..., axes) as floats, axes 1 or 2, or an error naming them."""
+        y = real_array("Camera: outputs", outputs, finite=False)
+        if y.ndim < 1 or y.shape[-1] not in (1, 2):
+            raise ValueError(f"Camera: outputs must have shape (..., axes) with axes 1 or 2, got {y.shape}")
+        return y
+
     def positions(self, outputs) -> np.ndarray:
-        """Spot centres (..., Ne, 2) ``eta0 + y`` from outputs (..., Ne, axes)."""
-        y = np.asarray(outputs, dtype=float)
+        """Spot centres (..., Ne, 2) ``eta0 + y`` from outputs (..., Ne, axes).
+
+        Raises:
+            InvalidInputError: ``outputs`` not real numbers.
+            ValueError: a last axis other than 1 or 2.
+        """
+        y = self._outputs(outputs)
         pos = np.broadcast_to(self.kernel.center, y.shape[:-1] + (2,)).copy()
         pos[..., : y.shape[-1]] += y
         return pos
 
     def expected(self, outputs, tf: float) -> np.ndarray:
-        """Noise-free frame (counts): background + eq. 10 of the exposed outputs + stray light."""
+        """Noise-free frame (counts): background + eq. 10 of the exposed outputs + stray light.
+
+        Returns:
+            (..., H, W) counts.
+
+        Raises:
+            InvalidInputError: ``outputs`` or ``tf`` not real numbers.
+            ValueError: outputs of the wrong shape or not finite, ``tf`` not positive.
+        """
+        tf = number("Camera: tf", tf, positive=True)
         streak = render(self.positions(outputs), self.kernel, self.shape, tf, mode=self.mode)
         return streak + self.baseline
 
     def capture(self, outputs, tf: float, rng: np.random.Generator) -> np.ndarray:
-        """A noisy frame of the exposed outputs (..., Ne, axes)."""
+        """A noisy frame of the exposed outputs (..., Ne, axes).
+
+        Returns:
+            (..., H, W) counts (float64).
+
+        Raises:
+            InvalidInputError: ``rng`` not a ``numpy.random.Generator``, or as :meth:`expected`.
+            ValueError: as :meth:`expected`.
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise InvalidInputError(f"Camera.capture: rng must be a numpy.random.Generator, got {rng!r}")
         return apply_noise(
             self.expected(outputs, tf), rng, read_noise=self.read_noise, gain=self.gain,
             bits=self.bits,
@@ -193,17 +334,71 @@ class Camera:
 
     def output_bounds(self, axes: int) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi), each (axes,): the outputs y that keep the spot centre eta0 + y on the
-        sensor (pixel edges at -1/2 and W - 1/2, H - 1/2)."""
+        sensor (pixel edges at -1/2 and W - 1/2, H - 1/2).
+
+        Raises:
+            InvalidInputError: ``axes`` not an integer.
+            ValueError: ``axes`` not 1 or 2.
+        """
+        axes = integer("axes", axes, 1, 2)
         H, W = self.shape
         c = self.kernel.center[:axes]
         return np.array([-0.5, -0.5])[:axes] - c, np.array([W - 0.5, H - 0.5])[:axes] - c
 
     def on_sensor(self, outputs) -> np.ndarray:
-        """Whether the spot centre of each output (..., axes) lies on the sensor."""
-        y = np.asarray(outputs, dtype=float)
+        """Whether the spot centre of each output (..., axes) lies on the sensor (NaN: no).
+
+        Raises:
+            InvalidInputError: ``outputs`` not real numbers.
+            ValueError: a last axis other than 1 or 2.
+        """
+        y = self._outputs(outputs)
         axes = y.shape[-1]
         lo, hi = self.output_bounds(axes)
         inside = np.all((y >= lo) & (y <= hi), axis=-1)
         if axes == 1:  # the row through eta_y0 must be on the sensor too
             inside &= -0.5 <= self.kernel.center[1] <= self.shape[0] - 0.5
         return inside
+
+    def room(self, axes: int, margin: float = 3.0) -> np.ndarray:
+        """How far the spot may move from rest along each axis and stay ``margin`` sigmas inside.
+
+        Per axis ``a`` (``eta_x``, then ``eta_y``), with ``extent = (W, H)`` and the pixel
+        edges at -1/2 and ``extent - 1/2``::
+
+            room_a = min(eta0_a + 1/2, extent_a - 1/2 - eta0_a) - margin * sigma_a
+
+        Returns:
+            (axes,) pixels; negative where the sensor is narrower than the margin.
+
+        Raises:
+            InvalidInputError: ``axes`` not an integer or ``margin`` not a real number.
+            ValueError: ``axes`` not 1 or 2, or ``margin`` negative.
+        """
+        axes = integer("axes", axes, 1, 2)
+        margin = number("margin", margin, nonnegative=True)
+        lo, hi = self.output_bounds(axes)
+        return np.minimum(-lo, hi) - margin * self.kernel.std[:axes]
+
+
+def _same_gaussian(a, b) -> bool:
+    """Kernels (or stray lights) with the same fields: GaussianKernel compares by identity."""
+    return (
+        type(a) is type(b)
+        and a.peak == b.peak
+        and np.array_equal(a.cov, b.cov)
+        and np.array_equal(a.center, b.center)
+    )
+
+
+def _same_stray(a, b) -> bool:
+    if a is None or b is None:
+        return a is b
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    if isinstance(a, tuple) or isinstance(b, tuple):
+        return (
+            isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b)
+            and all(_same_gaussian(x, y) for x, y in zip(a, b))
+        )
+    return _same_gaussian(a, b)

@@ -13,6 +13,7 @@ import numpy as np
 
 from .camera import Camera
 from .kernel import GaussianKernel
+from .validation import integer, number, real_array
 
 __all__ = ["main", "excitation", "run_episode"]
 
@@ -22,15 +23,32 @@ def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
 
     ``a(k) = 0.3 sin(2 pi 1 Hz t) + 0.2 sin(2 pi 7 Hz t)`` on the first axis (t = k Tf), a
     quarter period later on the second: below and above the mirror's 3.2 Hz resonance.
+
+    Returns:
+        float32 actions of shape ``k.shape + (axes,)``.
+
+    Raises:
+        InvalidInputError: ``k``, ``tf`` or ``axes`` of the wrong kind.
+        ValueError: ``tf`` not positive and finite, ``axes`` not 1 or 2.
     """
-    t = np.asarray(k, dtype=float) * tf
+    tf = number("excitation: tf", tf, positive=True)
+    axes = integer("excitation: axes", axes, 1, 2)
+    t = real_array("excitation: k", k) * tf
     a = 0.3 * np.sin(2 * np.pi * 1.0 * t) + 0.2 * np.sin(2 * np.pi * 7.0 * t)
     b = 0.3 * np.cos(2 * np.pi * 1.0 * t) + 0.2 * np.cos(2 * np.pi * 7.0 * t)
     return np.stack([a, b][:axes], axis=-1).astype(np.float32)
 
 
 def run_episode(env: gym.Env, seed: int) -> dict:
-    """One episode under :func:`excitation`; returns frames, their paths and timing."""
+    """One episode under :func:`excitation`.
+
+    Returns:
+        ``frames`` (J, H, W), their exposure ``paths``, the ``outputs`` (steps, axes), the
+        fast ``steps``, the ``seconds`` they took and whether the episode ``terminated``.
+
+    Raises:
+        InvalidInputError, ValueError: a bad ``seed`` (as ``env.reset``).
+    """
     _, info = env.reset(seed=seed)
     base = env.unwrapped
     frames, paths, outputs = [], [], []
@@ -55,18 +73,59 @@ def run_episode(env: gym.Env, seed: int) -> dict:
     }
 
 
-def _plot(result: dict, env: gym.Env, path: str) -> None:
-    try:
-        import matplotlib
+# picture formats by suffix: matplotlib's, less pgf (it needs LaTeX) and the raw buffers
+_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "gif", "avif")
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise SystemExit("blur-env simulate needs matplotlib: pip install 'blur-env[plot]'") from exc
+
+def _picture_formats() -> list[str]:
+    """The suffixes ``--out`` accepts here: ``_FORMATS`` that this matplotlib can write."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    supported = Figure().canvas.get_supported_filetypes()
+    return [f for f in _FORMATS if f in supported]
+
+
+def _check_out(parser: argparse.ArgumentParser, out: str) -> str | None:
+    """The picture format of ``--out`` (None for no picture), or an argparse error (exit 2)
+    before the run: an unknown suffix, a missing or unwritable directory, a directory."""
+    if not out:
+        return None
+    try:
+        formats = _picture_formats()
+    except ImportError:  # pragma: no cover - depends on the install
+        parser.error("--out needs matplotlib: pip install 'blur-env[plot]', or pass --out ''")
+    path = os.path.abspath(out)
+    if os.path.isdir(path):
+        parser.error(f"--out {out!r} is an existing directory, not a picture file")
+    fmt = os.path.splitext(out)[1].lower().lstrip(".")
+    if fmt not in formats:
+        got = f"suffix '.{fmt}'" if fmt else "no suffix"
+        parser.error(f"--out {out!r}: the suffix names the picture's format, one of {', '.join(formats)}; got {got}")
+    folder = os.path.dirname(path)
+    if not os.path.isdir(folder):
+        parser.error(f"--out {out!r}: the directory {folder!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        parser.error(f"--out {out!r}: the directory {folder!r} is not writable")
+    return fmt
+
+
+def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
+    """Draw the episode's frames and write them to ``path`` in format ``fmt``, atomically:
+    a temporary file in the same directory, renamed over ``path`` once complete."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     frames = result["frames"]
     base = env.unwrapped
     fig, ax = plt.subplots(figsize=(10, 6))
-    if base.camera.shape[0] == 1:
+    if len(frames) == 0:
+        ax.text(0.5, 0.5, "no frame delivered (the spot left the sensor)", ha="center", va="center")
+    elif base.camera.shape[0] == 1:
         strip = frames[:, 0, :]
         ax.imshow(strip, aspect="auto", cmap="gray", interpolation="nearest",
                   extent=(-0.5, strip.shape[1] - 0.5, len(strip) - 0.5, -0.5))
@@ -83,12 +142,11 @@ def _plot(result: dict, env: gym.Env, path: str) -> None:
         ax.set_xlabel("frames side by side")
     ax.set_title("blur-env simulate: blurred frames, true exposure paths in red")
     fig.tight_layout()
-    tmp = tempfile.NamedTemporaryFile(
-        dir=os.path.dirname(os.path.abspath(path)) or ".", suffix=".png", delete=False
-    )
+    folder, name = os.path.split(os.path.abspath(path))
+    tmp = tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.", suffix=f".{fmt}", delete=False)
     tmp.close()
     try:
-        fig.savefig(tmp.name, dpi=110)
+        fig.savefig(tmp.name, dpi=110, format=fmt)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp.name, 0o666 & ~umask)  # a temporary file is private; the picture is not
@@ -99,39 +157,70 @@ def _plot(result: dict, env: gym.Env, path: str) -> None:
         plt.close(fig)
 
 
-def _simulate(args: argparse.Namespace) -> int:
+def _simulate(args: argparse.Namespace, fmt: str | None) -> int:
     kwargs: dict = {"axes": args.axes, "max_frames": args.frames}
     if args.axes == 2:
         kwargs["camera"] = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
     env = gym.make("TipTiltMirror-v0", **kwargs)
     result = run_episode(env, args.seed)
-    if args.out:
-        _plot(result, env, args.out)
+    if fmt is not None:
+        try:
+            _plot(result, env, args.out, fmt)
+        except OSError as exc:  # the disk filled up, the directory went away during the run
+            print(f"blur-env simulate: cannot write the picture {args.out!r}: {exc}", file=sys.stderr)
+            return 1
     y = result["outputs"]
     print(f"frames delivered : {len(result['frames'])}")
     print(f"fast steps       : {result['steps']} ({'terminated' if result['terminated'] else 'truncated'})")
     print(f"fast steps / s   : {result['steps'] / result['seconds']:.0f}")
     print(f"output range (px): {y.min():.1f} .. {y.max():.1f}")
-    if args.out:
+    if fmt is not None:
         print(f"picture          : {args.out}")
     env.close()
     return 0
 
 
+def _count(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (argparse names the option on error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
 def main(argv: list[str] | None = None) -> int:
+    """``blur-env simulate [--seed S] [--frames J] [--axes 1|2] [--out PICTURE]``.
+
+    Returns:
+        The exit status: 0, or 1 when the picture cannot be written after the run.
+
+    Raises:
+        SystemExit: status 2 on a bad argument, before anything runs: a seed below 0,
+            fewer than 1 frame, an ``--out`` whose suffix is no picture format or whose
+            directory is missing or unwritable, or that is a directory.
+    """
     import blur_env  # noqa: F401  (registers the env)
 
     parser = argparse.ArgumentParser(prog="blur-env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
-    sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")
+    sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
+    sim.add_argument("--frames", type=_count(1), default=30, help="frames per episode (default 30)")
     sim.add_argument("--axes", type=int, choices=(1, 2), default=1)
-    sim.add_argument("--out", default="simulate.png", help="picture path ('' for none)")
+    sim.add_argument(
+        "--out", default="simulate.png",
+        help="picture path; its suffix picks the format (png, pdf, svg, ...); '' for none",
+    )
     args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error(f"--frames must be >= 1, got {args.frames}")
-    return _simulate(args)
+    fmt = _check_out(sim, args.out)
+    return _simulate(args, fmt)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,19 +4,25 @@ Each disturbance is a small frozen dataclass with two pure functions:
 ``init(rng, axes, tf) -> state`` draws what is random per episode (phases,
 filter state) and ``sample(state, rng, steps) -> (w, state)`` returns the next
 ``steps`` values, shape (steps, axes), in input units. The env draws one frame
-period at a time from its own ``np_random``.
+period at a time from its own ``np_random``. ``bound`` is what ``|w(k)|`` stays below
+(the env checks that the plant's response to it keeps the outputs, and the reward, finite).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import lfilter
 
-from .validation import number
+from .errors import InvalidInputError
+from .validation import number, real_array
 
 __all__ = ["White", "Vibration", "BandLimited", "Disturbance", "make_disturbance"]
+
+_LIMIT = 1e100  # largest std, amplitude or frequency: far beyond any mirror, still finite when squared
+_GAUSS_SIGMAS = 10.0  # a normal draw beyond 10 std has probability 1.5e-23: the bound of |w|
 
 
 @dataclass(frozen=True)
@@ -26,7 +32,12 @@ class White:
     std: float = 1.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "std", number("White.std", self.std, nonnegative=True))
+        object.__setattr__(self, "std", number("White.std", self.std, nonnegative=True, limit=_LIMIT))
+
+    @property
+    def bound(self) -> float:
+        """What ``|w(k)|`` stays below: 10 standard deviations."""
+        return _GAUSS_SIGMAS * self.std
 
     def init(self, rng: np.random.Generator, axes: int, tf: float):
         return axes
@@ -48,18 +59,31 @@ class Vibration:
     amplitudes: tuple = (20.0,)
 
     def __post_init__(self) -> None:
-        f = np.atleast_1d(np.asarray(self.frequencies, dtype=float))
-        a = np.atleast_1d(np.asarray(self.amplitudes, dtype=float))
-        if f.ndim != 1 or a.shape != f.shape:
+        f = np.atleast_1d(real_array("Vibration.frequencies", self.frequencies, finite=False))
+        a = np.atleast_1d(real_array("Vibration.amplitudes", self.amplitudes, finite=False))
+        if f.ndim != 1:
+            raise ValueError(
+                f"Vibration.frequencies must be a number or a 1-D sequence, got {self.frequencies!r}"
+            )
+        if a.shape != f.shape:
             raise ValueError(
                 f"Vibration.amplitudes must match frequencies: got {a.shape} and {f.shape}"
             )
-        if not (np.all(np.isfinite(f)) and np.all(f >= 0)):
-            raise ValueError(f"Vibration.frequencies must be finite and >= 0, got {f.tolist()}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"Vibration.amplitudes must be finite, got {a.tolist()}")
+        if not (np.all(np.isfinite(f)) and np.all(f >= 0) and np.all(f <= _LIMIT)):
+            raise ValueError(
+                f"Vibration.frequencies must be finite, >= 0 and <= {_LIMIT:g}, got {f.tolist()}"
+            )
+        if not (np.all(np.isfinite(a)) and np.all(np.abs(a) <= _LIMIT)):
+            raise ValueError(
+                f"Vibration.amplitudes must be finite and at most {_LIMIT:g} in magnitude, got {a.tolist()}"
+            )
         object.__setattr__(self, "frequencies", tuple(f.tolist()))
         object.__setattr__(self, "amplitudes", tuple(a.tolist()))
+
+    @property
+    def bound(self) -> float:
+        """What ``|w(k)|`` stays below: the sum of the amplitudes' magnitudes."""
+        return float(sum(abs(a) for a in self.amplitudes))
 
     def init(self, rng: np.random.Generator, axes: int, tf: float):
         phases = rng.uniform(0.0, 2 * np.pi, size=(len(self.frequencies), axes))
@@ -85,8 +109,15 @@ class BandLimited:
     cutoff: float = 10.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "std", number("BandLimited.std", self.std, nonnegative=True))
-        object.__setattr__(self, "cutoff", number("BandLimited.cutoff", self.cutoff, positive=True))
+        object.__setattr__(self, "std", number("BandLimited.std", self.std, nonnegative=True, limit=_LIMIT))
+        object.__setattr__(
+            self, "cutoff", number("BandLimited.cutoff", self.cutoff, positive=True, limit=_LIMIT)
+        )
+
+    @property
+    def bound(self) -> float:
+        """What ``|w(k)|`` stays below: 10 stationary standard deviations."""
+        return _GAUSS_SIGMAS * self.std
 
     def init(self, rng: np.random.Generator, axes: int, tf: float):
         alpha = float(np.exp(-2 * np.pi * self.cutoff * tf))
@@ -104,16 +135,35 @@ Disturbance = White | Vibration | BandLimited
 
 
 def make_disturbance(spec) -> Disturbance | None:
-    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited", ...}``."""
+    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited", ...}``.
+
+    The dict's other keys are the fields of the kind's class (``std``; ``frequencies``,
+    ``amplitudes``; ``std``, ``cutoff``); the dict is not changed.
+
+    Returns:
+        The disturbance, or None.
+
+    Raises:
+        InvalidInputError: ``spec`` is none of these, or its ``kind`` is not a string.
+        ValueError: an unknown ``kind`` or key, or a field out of range.
+    """
     if spec is None or isinstance(spec, (White, Vibration, BandLimited)):
         return spec
     if isinstance(spec, dict):
         kinds = {"white": White, "vibration": Vibration, "band_limited": BandLimited}
         params = dict(spec)
         kind = params.pop("kind", None)
+        if kind is not None and not isinstance(kind, str):
+            raise InvalidInputError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}")
         if kind not in kinds:
             raise ValueError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}")
+        known = [f.name for f in dataclasses.fields(kinds[kind])]
+        unknown = [k for k in params if k not in known]
+        if unknown:
+            raise ValueError(
+                f"disturbance {kind!r}: unknown key(s) {unknown!r}; known: {known} (and 'kind')"
+            )
         return kinds[kind](**params)
-    raise TypeError(
+    raise InvalidInputError(
         f"disturbance must be None, White, Vibration, BandLimited or a dict, got {spec!r}"
     )

@@ -4,25 +4,37 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from scipy.linalg import block_diag
 
 from .camera import Camera
 from .disturbance import make_disturbance
 from .errors import InvalidInputError
 from .model import resolve_model
 from .picture import frame_picture
-from .plant import Plant, discretize, matrix_powers
+from .plant import Plant, controllability_gramian, discretize, matrix_powers, stack_axes
 from .timing import Timing
-from .validation import integer, number
+from .validation import integer, is_real, number, real_array
 
 __all__ = ["TipTiltMirrorEnv"]
 
 _SPOT_MARGIN_SIGMAS = 3.0  # the actuator limit keeps the spot this many sigmas inside the edge
+# Magnitudes that keep every reward finite: over the checked horizon each of the free
+# response of x(0), the response to full-scale input and that to the disturbance's bound
+# stays within _OUTPUT_LIMIT px, |reference| too, so |y - y_ref| <= 4e100 and
+# (y - y_ref)^2 / reward_scale^2 <= 1.6e301 with reward_scale >= 1e-50. The horizon is the
+# first frame period, cut where a diverging plant's free response C A^k has grown
+# _GROWTH_LIMIT-fold (its spot leaves the sensor long before; a frame period of it would
+# reject any input).
+_OUTPUT_LIMIT = 1e100  # px
+_GROWTH_LIMIT = 1e50
+_STATE_LIMIT = 1e100  # |x_i(0)|
+_REWARD_SCALE_RANGE = (1e-50, 1e50)  # px
+_PENALTY_LIMIT = 1e100
+_SPREAD_LIMIT = 1e6  # init_spread: the draw is scaled to 0.9 of the room anyway
 
 
 class TipTiltMirrorEnv(gym.Env):
@@ -48,7 +60,12 @@ class TipTiltMirrorEnv(gym.Env):
     ``u = a * action_scale`` per axis; by default ``action_scale`` is the constant input
     whose steady-state output puts the spot 3 kernel sigmas inside the nearest sensor edge
     (``|dc_gain| * action_scale = distance``; 1.0 when the DC gain is zero or infinite).
-    Out-of-range actions are clipped; non-finite or wrongly shaped ones raise ValueError.
+    Where the DC gain is so far below the transient gain that this input's response could
+    leave 1e100 px within the first frame period, it is the input whose worst-case response
+    ``(|D| + sum_k |C A^k B|) * action_scale`` over that period is the distance instead.
+    Out-of-range actions are clipped; non-finite or wrongly shaped ones raise ValueError,
+    ones of the wrong kind (a bool -- ``True`` is no full-scale 1.0 --, complex numbers,
+    strings) ``InvalidInputError``.
 
     ## Observation Space
 
@@ -83,7 +100,10 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Starting State
 
-    ``options={"state": x0}`` sets ``x(0)`` (shape ``(axes * n,)``, axis-major). Otherwise
+    ``options={"state": x0}`` sets ``x(0)`` (shape ``(axes * n,)``, axis-major): real,
+    finite, every ``|x_i(0)| <= 1e100``, and its free output ``C A^k x(0)`` within 1e100 px
+    over the first frame period (so that every reward stays finite; for a diverging plant,
+    until ``C A^k`` has grown 1e50-fold). Otherwise
     ``x(0) ~ N(0, s^2 W_N)`` per axis, with ``W_N = sum_{k<N} A^k B B^T A^kT`` the state
     covariance one frame period of white input produces, ``s`` chosen so that the output
     standard deviation is ``init_spread`` times the distance to the sensor edge (less 3
@@ -97,15 +117,44 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Arguments
 
-    - `plant`: a :class:`Plant` (used on every axis) or one per axis (same order n);
-      default ``Plant.fsm()``.
-    - `timing`: :class:`Timing` (default: the paper's 1 ms, N = 400, Ne = 100).
-    - `camera`: :class:`Camera` (default: the paper's 1 x 1600 row sensor).
-    - `axes`: 1 (motion along ``eta_x``) or 2 (tip and tilt; needs a 2-D sensor).
-    - `disturbance`: None, a ``White``/``Vibration``/``BandLimited`` or a dict spec.
-    - `render_mode`: ``"rgb_array"`` or ``"human"``.
-    - `max_frames`: frames per episode (None: no truncation).
-    - `reference`, `reward_scale`, `action_penalty`, `action_scale`, `init_spread`: above.
+    | argument         | type                                       | default          | meaning                     |
+    |------------------|--------------------------------------------|------------------|-----------------------------|
+    | `plant`          | `Plant`, a sequence of them, None          | `Plant.fsm()`    | every axis, or one per axis |
+    | `timing`         | `Timing`, None                             | `Timing()`       | 1 ms, N = 400, Ne = 100     |
+    | `camera`         | `Camera`, None                             | `Camera()`       | the 1 x 1600 row sensor     |
+    | `axes`           | int: 1 or 2                                | 1                | 2 needs a 2-D sensor        |
+    | `disturbance`    | None, `White`/`Vibration`/`BandLimited`, dict | None          | enters through Bw           |
+    | `render_mode`    | None, `"rgb_array"`, `"human"`             | None             | what `render()` does        |
+    | `max_frames`     | int >= 1, None                             | 30               | None: no truncation         |
+    | `reference`      | float or (axes,) floats, at most 1e100     | 0.0              | y_ref of the reward (px)    |
+    | `reward_scale`   | float in [1e-50, 1e50], None               | kernel sigma_x   | px of error for reward -1   |
+    | `action_penalty` | float in [0, 1e100]                        | 0.0              | weight of ``||a||^2``       |
+    | `action_scale`   | float > 0 or (axes,) of them, None         | see Action Space | input u per unit action     |
+    | `init_spread`    | float in [0, 1e6]                          | 0.25             | see Starting State          |
+
+    The response to full-scale input (``action_scale``) and to the disturbance's bound
+    (10 std of ``White``/``BandLimited``, the summed amplitudes of ``Vibration``) must each
+    keep the outputs within 1e100 px over the horizon of ``options["state"]``'s check, and
+    a frame of the exposure within the camera's limits (:meth:`Camera.check_exposure`).
+    Errors follow :mod:`blur_env.errors`: ``InvalidInputError`` (a ``ValueError`` and a
+    ``TypeError``) for a value of the wrong kind, ``ValueError`` for one out of range, each
+    naming the field.
+
+    ## Example
+
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import blur_env  # registers TipTiltMirror-v0
+    >>> env = gym.make("TipTiltMirror-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> sorted(obs)
+    ['image', 'new_frame']
+    >>> obs["image"].shape, info["state"].shape
+    ((1, 1600), (2,))
+    >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
+    >>> info["state"].shape, info["step"], obs["new_frame"], terminated, truncated
+    ((2,), 1, 0, False, False)
+    >>> env.close()
 
     ## Version History
 
@@ -135,30 +184,33 @@ class TipTiltMirrorEnv(gym.Env):
         H, W = self.camera.shape
         self.n = self.plants[0].n
         self.disturbance = make_disturbance(disturbance)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
-            )
+        modes = self.metadata["render_modes"]
+        if render_mode is not None and not isinstance(render_mode, str):
+            raise InvalidInputError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
         self.render_mode = render_mode
         self.max_frames = None if max_frames is None else integer("max_frames", max_frames, 1)
-        self.reference = self._vector("reference", reference, 0.0)
+        self.reference = self._vector("reference", reference, 0.0, _OUTPUT_LIMIT)
         sx = float(self.camera.kernel.std[0])
         self.reward_scale = sx if reward_scale is None else number(
             "reward_scale", reward_scale, positive=True
         )
-        self.action_penalty = number("action_penalty", action_penalty, nonnegative=True)
-        self.init_spread = number("init_spread", init_spread, nonnegative=True)
+        lo, hi = _REWARD_SCALE_RANGE
+        if not lo <= self.reward_scale <= hi:  # 1 / scale^2 must be a finite, non-zero weight
+            raise ValueError(f"reward_scale must lie in [{lo:g}, {hi:g}] px, got {self.reward_scale!r}")
+        self.action_penalty = number("action_penalty", action_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
+        self.init_spread = number("init_spread", init_spread, nonnegative=True, limit=_SPREAD_LIMIT)
 
-        tf = self.timing.tf
-        self.discrete = [discretize(p, tf) for p in self.plants]
+        self.discrete = [discretize(p, self.timing.tf) for p in self.plants]
         # one block-diagonal system over the axis-major state: one dot per matrix per step
-        self._A = block_diag(*[d.A for d in self.discrete])
-        self._B = block_diag(*[d.B for d in self.discrete])
-        self._Bw = block_diag(*[d.Bw for d in self.discrete])
-        self._C = block_diag(*[d.C for d in self.discrete])
-        self._D = np.array([d.D[0, 0] for d in self.discrete])
+        self.stacked = stack_axes(self.discrete)
+        st = self.stacked
+        self._A, self._B, self._Bw, self._C, self._D = st.A, st.B, st.Bw, st.C, st.D
         self._half_range = self._edge_distances()
+        self._init_cov, self._free_response, self._checked = self._initial_distribution()
         self.action_scale = self._action_scale(action_scale)
+        self._check_input_responses(action_scale is None)
         nx = self.axes * self.n
         self._nx = nx
         # rows: [x(k+1); 0 (room for u(k+1)); 0 (room for w(k+1)); y(k)], so the leading part of
@@ -193,24 +245,22 @@ class TipTiltMirrorEnv(gym.Env):
                 "new_frame": spaces.Discrete(2),
             }
         )
-        self._init_cov, self._free_response = self._initial_distribution()
         self._k = 0
         self._pending: deque | None = None  # the episode's state exists after reset()
         self._frame_path = None
         self._fig = None
 
     # construction helpers -------------------------------------------------------------
-    def _vector(self, name: str, value, default: float) -> np.ndarray:
+    def _vector(self, name: str, value, default: float, limit: float) -> np.ndarray:
         if value is None:
             return np.full(self.axes, default)
-        try:
-            v = np.asarray(value, dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"{name} must be numeric, got {value!r}") from exc
+        v = real_array(name, value, finite=False).reshape(-1)
         if v.size == 1:
             v = np.repeat(v, self.axes)
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}")
+        if np.any(np.abs(v) > limit):
+            raise ValueError(f"{name} must be at most {limit:g} in magnitude, got {value!r}")
         return v
 
     def _output_bounds_flat(self) -> tuple[float, ...]:
@@ -220,74 +270,136 @@ class TipTiltMirrorEnv(gym.Env):
 
     def _edge_distances(self) -> np.ndarray:
         """Per axis: how far the spot may move from rest and keep 3 sigma inside the sensor."""
-        lo, hi = self.camera.output_bounds(self.axes)
-        full = np.minimum(-lo, hi)  # distance from eta0 to the nearest edge
-        d = full - _SPOT_MARGIN_SIGMAS * self.camera.kernel.std[: self.axes]
+        full = self.camera.room(self.axes, 0.0)  # distance from eta0 to the nearest edge
+        d = self.camera.room(self.axes, _SPOT_MARGIN_SIGMAS)
         # a sensor narrower than the margin still needs a usable range
         return np.where(d > 0, d, np.maximum(full, 0.5))
 
     def _action_scale(self, action_scale) -> np.ndarray:
         if action_scale is not None:
-            v = self._vector("action_scale", action_scale, 1.0)
+            v = self._vector("action_scale", action_scale, 1.0, math.inf)
             if np.any(v <= 0):
                 raise ValueError(f"action_scale must be > 0, got {action_scale!r}")
             return v
         scale = []
         for plant, dist in zip(self.plants, self._half_range):
             g = abs(plant.dc_gain())
-            scale.append(dist / g if np.isfinite(g) and g > 0 else 1.0)
+            with np.errstate(over="ignore"):  # a denormal gain
+                s = dist / g if np.isfinite(g) and g > 0 else 1.0
+            scale.append(s if np.isfinite(s) else 1.0)
         return np.array(scale)
 
     def _initial_distribution(self):
+        """Per axis: the covariance of the random x(0), the free output rows C A^k over the
+        episode that scale the draw, and those over the checked horizon (``_checked_rows``)."""
         N = self.timing.frame_steps
-        covs = []
-        for d, dist in zip(self.discrete, self._half_range):
-            # finite-horizon controllability Gramian W_N by doubling: W_{2k} = W_k + A^k W_k A^kT
-            Wk, Ak, k = d.B @ d.B.T, d.A.copy(), 1
-            while 2 * k <= N:
-                Wk, Ak, k = Wk + Ak @ Wk @ Ak.T, Ak @ Ak, 2 * k
-            while k < N:
-                Wk, k = d.A @ Wk @ d.A.T + d.B @ d.B.T, k + 1
-            var_y = float((d.C @ Wk @ d.C.T)[0, 0])
-            s2 = (self.init_spread * dist) ** 2 / var_y if var_y > 0 else 0.0
-            covs.append(s2 * Wk)
         horizon = self.timing.start_step + N * (self.max_frames or 30)
         horizon = min(horizon, 20000)
-        # free output response y(k) = C A^k x0 of each axis over the episode, (K, n) per axis,
-        # cut where it overflows (a fast-diverging plant): the draw is scaled on what is finite
-        O = []
-        for d in self.discrete:
-            with np.errstate(over="ignore", invalid="ignore"):
+        covs, O, checked = [], [], []
+        # a fast-diverging or lopsided plant overflows somewhere: kept finite below, not warned
+        with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+            for d, dist in zip(self.discrete, self._half_range):
+                # W_N, over fewer steps where one frame period of a diverging axis overflows
+                steps = N
+                Wk = controllability_gramian(d.A, d.B, steps)
+                while steps > 1 and not np.all(np.isfinite(Wk)):
+                    steps //= 2
+                    Wk = controllability_gramian(d.A, d.B, steps)
+                var_y = float((d.C @ Wk @ d.C.T)[0, 0]) if np.all(np.isfinite(Wk)) else math.nan
+                cov = np.zeros((self.n, self.n))  # at rest, where no spread can be scaled
+                if math.isfinite(var_y) and var_y > 0:
+                    cov = (self.init_spread * dist) ** 2 / var_y * Wk
+                    if not np.all(np.isfinite(cov)):  # too lopsided to scale: W's shape, drawn
+                        big = np.max(np.abs(Wk))  # at the state limit and scaled down on draw
+                        cov = Wk * (_STATE_LIMIT / big) ** 2
+                        cov = cov if np.all(np.isfinite(cov)) else np.zeros((self.n, self.n))
+                covs.append(cov)
+                # free output response y(k) = C A^k x0 over the episode, (K, n), cut where it
+                # overflows (a fast-diverging plant): the draw is scaled on what is finite
                 rows = np.einsum("j,kji->ki", d.C[0], matrix_powers(d.A, horizon))
-            bad = ~np.all(np.isfinite(rows) & (np.abs(rows) <= 1e150), axis=1)
-            O.append(rows[: int(np.argmax(bad))] if bad.any() else rows)
-        return covs, O
+                finite = np.all(np.isfinite(rows), axis=1)
+                bad = ~(finite & np.all(np.abs(rows) <= 1e150, axis=1))
+                O.append(rows[: int(np.argmax(bad))] if bad.any() else rows)
+                checked.append(self._checked_rows(rows[: int(np.argmin(finite))] if not finite.all() else rows))
+        return covs, O, checked
+
+    def _checked_rows(self, rows: np.ndarray) -> np.ndarray:
+        """C A^k over the checked horizon: k < N, and before C A^k has grown 1e50-fold."""
+        rows = rows[: self.timing.frame_steps]
+        scale = np.max(np.abs(rows[0])) if len(rows) else 0.0
+        if scale > 0:
+            grown = np.max(np.abs(rows), axis=1) > _GROWTH_LIMIT * scale
+            if grown.any():
+                rows = rows[: int(np.argmax(grown))]
+        return rows
+
+    def _check_input_responses(self, default_scale: bool) -> None:
+        """Reject an action scale or disturbance that could drive the outputs beyond
+        _OUTPUT_LIMIT within the first frame period (the reward would overflow).
+
+        Worst case over the checked horizon K: ``|y| <= s (|D| + sum_{k<K-1} |C A^k B|)`` for
+        inputs ``|u| <= s``, ``|y| <= b sum_{k<K-1} |C A^k Bw|`` for a disturbance bound ``b``.
+        """
+        bound = 0.0 if self.disturbance is None else self.disturbance.bound
+        with np.errstate(over="ignore", invalid="ignore"):
+            for a, (d, rows) in enumerate(zip(self.discrete, self._checked)):
+                rows = rows[:-1]
+                gain_u = abs(float(d.D[0, 0])) + float(np.sum(np.abs(rows @ d.B[:, 0])))
+                reach = self.action_scale[a] * gain_u
+                if default_scale and not reach <= _OUTPUT_LIMIT:
+                    # a DC gain far below the transient gain: the input whose worst-case
+                    # response over the horizon just reaches the room instead
+                    s = self._half_range[a] / gain_u
+                    self.action_scale[a] = s if np.isfinite(s) and s > 0 else 1.0
+                    reach = self.action_scale[a] * gain_u
+                if not reach <= _OUTPUT_LIMIT:
+                    which = (
+                        "the default action_scale (from the plant's gains; pass a smaller one)"
+                        if default_scale else "action_scale"
+                    )
+                    raise ValueError(
+                        f"{which} {float(self.action_scale[a])!r} of axis {a}: full-scale input moves the "
+                        f"plant's output by up to {reach:.3g} px within the first frame period; at most "
+                        f"{_OUTPUT_LIMIT:g} keeps the reward finite"
+                    )
+                if bound > 0:
+                    reach = bound * float(np.sum(np.abs(rows @ d.Bw[:, 0])))
+                    if not reach <= _OUTPUT_LIMIT:
+                        raise ValueError(
+                            f"disturbance {self.disturbance!r} moves the plant's output of axis {a} by up to "
+                            f"{reach:.3g} px within the first frame period (|w| up to {bound:.3g}); at most "
+                            f"{_OUTPUT_LIMIT:g} keeps the reward finite"
+                        )
 
     # gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode.
+
+        Args:
+            seed: a non-negative integer seeds ``np_random`` (None: keep its stream).
+            options: None or a dict; its one key ``"state"`` sets x(0) (see Starting State).
+
+        Returns:
+            ``(observation, info)``; ``info["state"]`` is x(0), ``info["output"]`` y(0).
+
+        Raises:
+            InvalidInputError: ``seed`` not an integer, ``options`` not a dict, or a state
+                of the wrong kind (strings, bools, complex numbers).
+            ValueError: a negative seed, an unknown option, or a state of the wrong shape,
+                not finite or too large (see Starting State).
+        """
+        if seed is not None:
+            seed = integer("seed", seed, 0)  # gymnasium's own check raises a bare Error
         super().reset(seed=seed)
-        options = options or {}
-        unknown = set(options) - {"state"}
+        if options is None:
+            options = {}
+        elif not isinstance(options, Mapping):
+            raise InvalidInputError(f"options must be None or a dict such as {{'state': x0}}, got {options!r}")
+        unknown = [k for k in options if k != "state"]
         if unknown:
-            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: ['state']")
+            raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
         if options.get("state") is not None:
-            try:
-                x0 = np.asarray(options["state"], dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise InvalidInputError(
-                    f"options['state'] must be numeric, got {options['state']!r}"
-                ) from exc
-            if x0.shape not in ((self.axes * self.n,), (self.axes, self.n)):
-                raise ValueError(
-                    f"options['state'] must have shape ({self.axes * self.n},), got {x0.shape}"
-                )
-            x0 = x0.reshape(-1)
-            if not np.all(np.isfinite(x0)):
-                raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
-            with np.errstate(over="ignore", invalid="ignore"):
-                first = self._M[:, : self._nx] @ x0
-            if not np.all(np.isfinite(first)):
-                raise ValueError(f"options['state'] overflows the first step: {x0.tolist()}")
+            x0 = self._check_state(options["state"])
         else:
             x0 = self._draw_state()
         self._z = np.zeros(self._nz)
@@ -317,18 +429,60 @@ class TipTiltMirrorEnv(gym.Env):
             self.render()
         return {"image": self._frame.copy(), "new_frame": 0}, info
 
+    def _check_state(self, value) -> np.ndarray:
+        """``options['state']`` as a flat float copy, or an error naming it."""
+        nx = self.axes * self.n
+        x0 = real_array("options['state']", value, finite=False)
+        if x0.shape not in ((nx,), (self.axes, self.n)):
+            raise ValueError(f"options['state'] must have shape ({nx},), got {x0.shape}")
+        x0 = x0.reshape(-1)
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
+        if np.max(np.abs(x0)) > _STATE_LIMIT:
+            raise ValueError(f"options['state'] must be at most {_STATE_LIMIT:g} in magnitude, got {x0.tolist()}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            first = self._M[:, : self._nx] @ x0
+            peak = max(
+                float(np.max(np.abs(rows @ x0[a * self.n : (a + 1) * self.n]), initial=0.0))
+                for a, rows in enumerate(self._checked)
+            )
+        if not (np.all(np.isfinite(first)) and peak <= _OUTPUT_LIMIT):
+            raise ValueError(
+                f"options['state'] {x0.tolist()} drives the plant's free output C A^k x(0) to "
+                f"{peak:.3g} px within the first frame period; at most {_OUTPUT_LIMIT:g} keeps the reward finite"
+            )
+        return x0
+
     def _draw_state(self) -> np.ndarray:
         parts = []
         for a, cov in enumerate(self._init_cov):
             x = self.np_random.multivariate_normal(np.zeros(self.n), cov, method="eigh")
-            peak = np.max(np.abs(self._free_response[a] @ x)) if x.any() else 0.0
+            with np.errstate(over="ignore", invalid="ignore"):  # inf: start at rest
+                peak = max(np.max(np.abs(rows @ x), initial=0.0) if x.any() else 0.0
+                           for rows in (self._free_response[a], self._checked[a]))
             limit = 0.9 * self._half_range[a]
             if peak > limit:
-                x *= limit / peak
+                x *= limit / peak if math.isfinite(peak) else 0.0
+            big = np.max(np.abs(x))
+            if big > _STATE_LIMIT:  # the bound a given state must keep, for the draw too
+                x *= _STATE_LIMIT / big
             parts.append(x)
         return np.concatenate(parts)
 
     def step(self, action):
+        """Apply u(k) = clip(action) * action_scale for fast step k.
+
+        Args:
+            action: (axes,) real numbers (a scalar too, for one axis), float32 or float64.
+
+        Returns:
+            ``(observation, reward, terminated, truncated, info)`` (see the class docstring).
+
+        Raises:
+            gymnasium.error.ResetNeeded: before the first ``reset()``.
+            InvalidInputError: an action of the wrong kind (bool, complex, string, None).
+            ValueError: an action of the wrong shape or not finite.
+        """
         # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
         # floats, the constants unpacked once (attribute lookups cost as much as the math)
         nx, nz, axes, s0, N, Ne, last, scales, ref, weight, bounds = self._consts
@@ -336,12 +490,19 @@ class TipTiltMirrorEnv(gym.Env):
         if pending is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         if type(action) is not np.ndarray:
-            if action is None:
-                raise ValueError(f"action must be an array of shape ({self.axes},), got None")
+            # is_real: numpy would read True as full-scale 1.0 and "0.5" as 0.5
+            if not is_real(action):
+                raise InvalidInputError(
+                    f"action must be real numbers, an array of shape ({axes},), got {action!r}"
+                )
             try:
                 action = np.asarray(action, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"action must be numeric, got {action!r}") from exc
+            except (TypeError, ValueError) as exc:  # ragged nesting
+                raise InvalidInputError(f"action must be an array of shape ({axes},), got {action!r}") from exc
+        elif action.dtype.kind not in "fiu":  # bool, complex, strings, objects
+            raise InvalidInputError(
+                f"action must be real numbers, got {action!r} of dtype {action.dtype}"
+            )
         a = action
         if a.shape != self._action_shape and a.shape != (axes,):
             raise ValueError(f"action must have shape ({axes},), got {a.shape}")
@@ -352,12 +513,8 @@ class TipTiltMirrorEnv(gym.Env):
         a_clipped = []
         for m in range(axes):
             v = vals[m]
-            try:
-                finite = -math.inf < v < math.inf  # False for NaN too
-            except TypeError:
-                raise ValueError(f"action must be numeric, got {action!r}") from None
-            if not finite:
-                raise ValueError(f"action must be finite, got {vals}")
+            if not -math.inf < v < math.inf:  # False for NaN too
+                raise ValueError(f"action must be finite, got {action!r}")
             v = 1.0 if v > 1.0 else -1.0 if v < -1.0 else float(v)
             a_clipped.append(v)
             z[nx + m] = v * scales[m]
@@ -431,9 +588,17 @@ class TipTiltMirrorEnv(gym.Env):
 
     # rendering -----------------------------------------------------------------------------
     def render(self):
+        """The latest frame with its exposure path: an (h, w, 3) uint8 picture for
+        ``"rgb_array"``, drawn with matplotlib for ``"human"`` (None without a render mode).
+
+        Raises:
+            gymnasium.error.ResetNeeded: before the first ``reset()``.
+        """
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode (rgb_array or human)")
             return None
+        if self._pending is None:
+            raise gym.error.ResetNeeded("call reset() before render()")
         picture = frame_picture(self._frame, self._frame_path, self.camera.saturation)
         if self.render_mode == "rgb_array":
             return picture

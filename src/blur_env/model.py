@@ -6,6 +6,7 @@ import numbers
 from collections.abc import Sequence
 
 from .camera import Camera
+from .errors import InvalidInputError
 from .plant import Plant
 from .timing import Timing
 
@@ -19,18 +20,35 @@ def resolve_model(
 
     ``plant`` is one :class:`Plant` for every axis or one per axis, all of the same order
     (default ``Plant.fsm()``); ``axes`` is 1 (motion along eta_x) or 2 (needs a 2-D sensor).
+
+    Returns:
+        ``(plants, timing, camera, axes)``, ``plants`` a list of ``axes`` Plants.
+
+    Raises:
+        InvalidInputError: a part of the wrong kind (``axes`` not an integer, ``timing`` not a
+            Timing, ``camera`` not a Camera, ``plant`` neither a Plant nor Plants).
+        ValueError: ``axes`` not 1 or 2, a row sensor for two axes, the wrong number of
+            plants or different orders, or a frame of the timing's exposure too bright for
+            the camera's limits (:meth:`Camera.check_exposure`).
     """
-    if isinstance(axes, bool) or not isinstance(axes, numbers.Integral) or axes not in (1, 2):
+    if isinstance(axes, bool) or not isinstance(axes, numbers.Integral):
+        raise InvalidInputError(f"axes must be 1 or 2, got {axes!r}")
+    if axes not in (1, 2):
         raise ValueError(f"axes must be 1 or 2, got {axes!r}")
     axes = int(axes)
     timing = Timing() if timing is None else timing
     if not isinstance(timing, Timing):
-        raise TypeError(f"timing must be a Timing, got {timing!r}")
+        raise InvalidInputError(f"timing must be a Timing, got {timing!r}")
     camera = Camera() if camera is None else camera
     if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be a Camera, got {camera!r}")
+        raise InvalidInputError(f"camera must be a Camera, got {camera!r}")
     if axes == 2 and camera.shape[0] < 2:
         raise ValueError(f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor)")
+    try:
+        camera.check_exposure(timing.exposure_time)
+    except ValueError as exc:
+        te = timing.exposure_time
+        raise ValueError(f"camera with timing (Te = Timing.exposure_time = {te!r} s): {exc}") from None
     if plant is None:
         plants = [Plant.fsm()] * axes
     elif isinstance(plant, Plant):
@@ -40,7 +58,7 @@ def resolve_model(
         if len(plants) != axes:
             raise ValueError(f"plant: got {len(plants)} plants for axes={axes}")
     else:
-        raise TypeError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
+        raise InvalidInputError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
     orders = [p.n for p in plants]
     if len(set(orders)) != 1:
         raise ValueError(f"plant: every axis needs the same order n, got {orders}")

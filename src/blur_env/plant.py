@@ -16,16 +16,25 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
+from scipy.linalg import block_diag, expm
 
-__all__ = ["Plant", "DiscretePlant", "discretize", "matrix_powers"]
+from .errors import InvalidInputError
+from .validation import integer, number, real_array
+
+__all__ = [
+    "Plant",
+    "DiscretePlant",
+    "StackedPlant",
+    "controllability_gramian",
+    "discretize",
+    "matrix_powers",
+    "stack_axes",
+]
 
 
 def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"Plant.{name} must be a numeric matrix, got {value!r}") from exc
+    # real_array rejects what numpy would quietly coerce: "1.5", True, the real part of 1j
+    arr = real_array(f"Plant.{name}", value, finite=False)
     if arr.ndim == 0:
         arr = arr.reshape(1, 1)
     elif arr.ndim == 1:
@@ -57,6 +66,11 @@ class Plant:
         C: (1, n) output matrix: output in pixels.
         D: (1, 1) feedthrough (default 0).
         Bw: (n, 1) disturbance input matrix (default ``B``).
+
+    Raises:
+        InvalidInputError: a matrix holds something that is not a real number (a string,
+            a bool, a complex number) or is ragged.
+        ValueError: a matrix is not finite or has the wrong shape (``A`` square, n >= 1).
     """
 
     A: np.ndarray
@@ -68,8 +82,8 @@ class Plant:
     def __post_init__(self) -> None:
         A = _as_matrix("A", self.A, (None, None))
         n = A.shape[0]
-        if A.shape != (n, n):
-            raise ValueError(f"Plant.A must be square, got shape {A.shape}")
+        if A.shape != (n, n) or n == 0:
+            raise ValueError(f"Plant.A must be square and at least 1 x 1, got shape {A.shape}")
         B = _as_matrix("B", self.B, (n, 1))
         C = _as_matrix("C", self.C, (1, n))
         D = _as_matrix("D", self.D, (1, 1))
@@ -101,12 +115,14 @@ class Plant:
         return cls(A=[[0.0, -400.0], [1.0, -0.6]], B=[[1.0], [0.0]], C=[[0.0, 900.0]])
 
     def dc_gain(self) -> float:
-        """Steady-state output per unit constant input, ``D - C A^-1 B`` (inf if A is singular)."""
+        """Steady-state output per unit constant input, ``D - C A^-1 B`` (inf if A is singular,
+        or so nearly singular that it overflows)."""
         try:
-            g = self.D - self.C @ np.linalg.solve(self.A, self.B)
+            with np.errstate(over="ignore", invalid="ignore"):
+                g = float((self.D - self.C @ np.linalg.solve(self.A, self.B))[0, 0])
         except np.linalg.LinAlgError:
             return float("inf")
-        return float(g[0, 0])
+        return g if np.isfinite(g) else float("inf")
 
     def discretize(self, tf: float) -> DiscretePlant:
         """Zero-order-hold discretization at the fast period ``tf``."""
@@ -137,16 +153,34 @@ class DiscretePlant:
 
 
 def discretize(plant: Plant, tf: float) -> DiscretePlant:
-    """ZOH discretization: ``[[Ad, Bd, Bwd], [0, I, 0], [0, 0, I]] = expm([[A, B, Bw], [0, 0, 0]] tf)``."""
-    tf = float(tf)
-    if not (np.isfinite(tf) and tf > 0):
-        raise ValueError(f"tf must be a positive finite period, got {tf}")
+    """Zero-order-hold discretization at the fast period ``tf``::
+
+        [[Ad, Bd, Bwd], [0, I, 0], [0, 0, I]] = expm([[A, B, Bw], [0, 0, 0], [0, 0, 0]] tf)
+
+    Returns:
+        The :class:`DiscretePlant` (read-only matrices; ``C``, ``D`` unchanged).
+
+    Raises:
+        InvalidInputError: ``plant`` is not a :class:`Plant` or ``tf`` not a real number.
+        ValueError: ``tf`` is not positive and finite, or the discrete model is not finite
+            (a mode of A grows by more than the float range within one period ``tf``).
+    """
+    if not isinstance(plant, Plant):
+        raise InvalidInputError(f"discretize: plant must be a Plant, got {plant!r}")
+    tf = number("discretize: tf", tf, positive=True)
     n = plant.n
     M = np.zeros((n + 2, n + 2))
     M[:n, :n] = plant.A
     M[:n, n : n + 1] = plant.B
     M[:n, n + 1 : n + 2] = plant.Bw
-    E = expm(M * tf)
+    with np.errstate(over="ignore", invalid="ignore"):
+        E = expm(M * tf)
+    if not np.all(np.isfinite(E[:n])):
+        raise ValueError(
+            f"discretize: the plant (A={plant.A.tolist()}, B={plant.B[:, 0].tolist()}, "
+            f"Bw={plant.Bw[:, 0].tolist()}) overflows at Tf={tf!r}: its zero-order-hold model "
+            f"exp([[A, B, Bw], [0, 0, 0]] Tf) is not finite (the matrices times Tf are far too large)"
+        )
     out = DiscretePlant(
         A=E[:n, :n].copy(),
         B=E[:n, n : n + 1].copy(),
@@ -161,7 +195,19 @@ def discretize(plant: Plant, tf: float) -> DiscretePlant:
 
 
 def matrix_powers(A: np.ndarray, K: int) -> np.ndarray:
-    """A^k for k = 0..K-1, shape (K, n, n), by repeated squaring of the block (log K products)."""
+    """A^k for k = 0..K-1, shape (K, n, n), by repeated squaring of the block (log K products).
+
+    Returns:
+        (K, n, n) float array (inf where a power overflows).
+
+    Raises:
+        InvalidInputError: ``A`` not real numbers or ``K`` not an integer.
+        ValueError: ``A`` not square or not finite, or ``K < 1``.
+    """
+    A = real_array("matrix_powers: A", A)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"matrix_powers: A must be square (n, n), got shape {A.shape}")
+    K = integer("matrix_powers: K", K, 1)
     n = A.shape[0]
     out = np.empty((K, n, n))
     out[0] = np.eye(n)
@@ -172,4 +218,118 @@ def matrix_powers(A: np.ndarray, K: int) -> np.ndarray:
         out[filled : filled + m] = out[:m] @ step
         filled += m
         step = out[filled - 1] @ A if filled < K else step
+    return out
+
+
+def controllability_gramian(A, B, steps: int) -> np.ndarray:
+    """The finite-horizon controllability Gramian ``W = sum_{k<steps} A^k B B^T A^kT``.
+
+    The state covariance that ``steps`` steps of unit white input through ``B`` produce
+    from rest. Computed by doubling over the binary digits of ``steps`` (log2(steps)
+    products), from ``W_{a+b} = W_a + A^a W_b A^aT``.
+
+    Args:
+        A: (n, n) discrete state matrix.
+        B: (n, m) input matrix (a 1-D B is a column).
+        steps: the horizon, >= 0 (0: the zero matrix).
+
+    Returns:
+        (n, n) symmetric positive semi-definite (inf entries if it overflows).
+
+    Raises:
+        InvalidInputError: a matrix holds something not real, or ``steps`` is not an integer.
+        ValueError: a matrix is not finite, the shapes do not match, or ``steps < 0``.
+    """
+    A = real_array("controllability_gramian: A", A)
+    B = real_array("controllability_gramian: B", B)
+    if B.ndim == 1:
+        B = B[:, None]
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(
+            f"controllability_gramian: A must be (n, n) and B (n, m), got {A.shape} and {B.shape}"
+        )
+    steps = integer("controllability_gramian: steps", steps, 0)
+    n = A.shape[0]
+    W, Ar = np.zeros((n, n)), np.eye(n)  # W_r and A^r of the digits taken so far
+    Wp, Ap = B @ B.T, A.copy()  # W_p and A^p, p = 2^bit
+    while steps:
+        if steps & 1:
+            W, Ar = W + Ar @ Wp @ Ar.T, Ar @ Ap
+        steps >>= 1
+        if steps:
+            Wp, Ap = Wp + Ap @ Wp @ Ap.T, Ap @ Ap
+    return 0.5 * (W + W.T)
+
+
+@dataclass(frozen=True, eq=False)
+class StackedPlant:
+    """The axes' discrete plants as one block-diagonal system over the axis-major state::
+
+        x(k+1) = A x(k) + B u(k) + Bw w(k)        y(k) = C x(k) + D * u(k)
+
+    ``x`` stacks the axes' states (axis 0 first), ``u``, ``w``, ``y`` have one entry per
+    axis; ``D`` is the vector of the axes' feedthroughs (``D * u`` elementwise).
+
+    Attributes:
+        A: (axes n, axes n); B, Bw: (axes n, axes); C: (axes, axes n); D: (axes,).
+        tf: the fast period shared by the axes.
+        orders: each axis' state dimension.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    Bw: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    tf: float
+    orders: tuple[int, ...]
+
+    @property
+    def axes(self) -> int:
+        return len(self.orders)
+
+    @property
+    def nx(self) -> int:
+        """The stacked state dimension."""
+        return int(sum(self.orders))
+
+
+def stack_axes(discrete_plants) -> StackedPlant:
+    """One block-diagonal :class:`StackedPlant` of the axes' :class:`DiscretePlant` s.
+
+    ``A = blkdiag(A_0, A_1, ...)``, likewise ``B``, ``Bw``, ``C``; ``D = (D_0, D_1, ...)``.
+
+    Returns:
+        The stacked model (read-only arrays).
+
+    Raises:
+        InvalidInputError: ``discrete_plants`` is not a sequence of DiscretePlant.
+        ValueError: it is empty or the plants were discretized at different periods.
+    """
+    if isinstance(discrete_plants, DiscretePlant):
+        discrete_plants = [discrete_plants]
+    try:
+        parts = list(discrete_plants)
+    except TypeError:
+        parts = None
+    if parts is None or not all(isinstance(d, DiscretePlant) for d in parts):
+        raise InvalidInputError(
+            f"stack_axes: discrete_plants must be a sequence of DiscretePlant, got {discrete_plants!r}"
+        )
+    if not parts:
+        raise ValueError("stack_axes: discrete_plants must not be empty")
+    periods = sorted({d.tf for d in parts})
+    if len(periods) != 1:
+        raise ValueError(f"stack_axes: every axis needs the same period tf, got {periods}")
+    out = StackedPlant(
+        A=block_diag(*[d.A for d in parts]),
+        B=block_diag(*[d.B for d in parts]),
+        Bw=block_diag(*[d.Bw for d in parts]),
+        C=block_diag(*[d.C for d in parts]),
+        D=np.array([d.D[0, 0] for d in parts]),
+        tf=periods[0],
+        orders=tuple(d.n for d in parts),
+    )
+    for arr in (out.A, out.B, out.Bw, out.C, out.D):
+        arr.setflags(write=False)
     return out

@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .kernel import _center
-from .validation import number
+from .validation import MAX_PIXELS, number, real_array
 
 __all__ = ["ramp", "ring"]
 
@@ -35,6 +35,8 @@ def _shape(owner: str, shape) -> tuple[int, int]:
         raise InvalidInputError(f"{owner}: shape must be a pair of integers (H, W), got {shape!r}")
     if H < 1 or W < 1:
         raise ValueError(f"{owner}: shape must be a non-empty sensor (H, W >= 1), got {shape!r}")
+    if H * W > MAX_PIXELS:
+        raise ValueError(f"{owner}: shape must have at most 2^26 = {MAX_PIXELS} pixels, got {shape!r}")
     return int(H), int(W)
 
 
@@ -55,6 +57,11 @@ def ramp(shape: tuple[int, int], low: float, high: float, axis: int = 1) -> np.n
 
     Returns:
         (H, W) float array.
+
+    Raises:
+        InvalidInputError: an argument of the wrong kind (a string, a bool, a float axis).
+        ValueError: an empty or too large shape (at most 2^26 pixels), a negative or
+            non-finite level, an axis other than 0 or 1.
     """
     H, W = _shape("ramp", shape)
     lo = number("ramp: low", low, nonnegative=True)
@@ -86,13 +93,19 @@ def ring(shape: tuple[int, int], center, radius: float, width: float, peak: floa
 
     Returns:
         (H, W) float array.
+
+    Raises:
+        InvalidInputError: an argument of the wrong kind (a string, a bool, a complex number).
+        ValueError: an empty or too large shape (at most 2^26 pixels), a non-finite centre,
+            a negative radius, a width or peak that is not positive and finite.
     """
     H, W = _shape("ring", shape)
-    c = _center(center, "ring: center")
+    c = _center(real_array("ring: center", center, finite=False), "ring: center")
     R = number("ring: radius", radius, nonnegative=True)
     w = number("ring: width", width, positive=True)
     d = number("ring: peak", peak, positive=True)
     dx = np.arange(W, dtype=float) - c[0]
     dy = np.arange(H, dtype=float) - c[1]
     dist = np.hypot(dx[None, :], dy[:, None])
-    return d * np.exp(-0.5 * ((dist - R) / w) ** 2)
+    with np.errstate(over="ignore", under="ignore"):  # a pixel far off the crest is exactly 0
+        return d * np.exp(-0.5 * ((dist - R) / w) ** 2)

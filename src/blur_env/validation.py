@@ -1,7 +1,10 @@
-"""Checks of scalar arguments, shared by every constructor: one wording, one behaviour.
+"""Checks of arguments, shared by every constructor: one wording, one behaviour.
 
-Each raises :class:`~blur_env.errors.InvalidInputError` (a ValueError and a TypeError)
-for a value of the wrong kind and ``ValueError`` for one out of range, naming the field.
+The rule (see :mod:`blur_env.errors`): a value of the wrong *kind* (a string or bytes for
+a number, a bool, a complex number, ``None`` in an array, a ragged nesting) raises
+:class:`~blur_env.errors.InvalidInputError`, both a ``ValueError`` and a ``TypeError``; a
+value of the right kind that is out of range (negative, zero, NaN, inf, too large, the
+wrong shape) raises ``ValueError``. Every message names the field and the value.
 """
 
 from __future__ import annotations
@@ -9,32 +12,115 @@ from __future__ import annotations
 import math
 import numbers
 
+import numpy as np
+
 from .errors import InvalidInputError
 
-__all__ = ["number", "integer"]
+__all__ = ["MAX_PIXELS", "number", "integer", "real_array", "is_real"]
+
+MAX_PIXELS = 2**26  # H W of a sensor or stray-light image: a float64 frame of 512 MiB
 
 
-def number(name: str, value, *, positive: bool = False, nonnegative: bool = False) -> float:
-    """``value`` as a finite float; ``> 0`` with ``positive``, ``>= 0`` with ``nonnegative``."""
-    if isinstance(value, bool):
-        raise InvalidInputError(f"{name} must be a number, got {value!r}")
+def is_real(value) -> bool:
+    """Whether ``value`` is a real number or a (nested) array of them.
+
+    Real numbers are ints and floats of Python or numpy (and other ``numbers.Real``);
+    bools, complex numbers, strings, bytes, ``None`` and other objects are not, at any
+    depth of a list or tuple (``numpy`` would silently read ``[0.5, True]`` as
+    ``[0.5, 1.0]`` and ``"1.5"`` as ``1.5``).
+    """
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        return False
+    if isinstance(value, numbers.Real):
+        return True
+    if isinstance(value, (list, tuple)):
+        return all(is_real(v) for v in value)
+    if isinstance(value, np.ndarray) and value.dtype.kind == "O":
+        return all(is_real(v) for v in value.flat)
+    try:  # other array-likes (0-d and n-d arrays, memoryviews) by their dtype
+        return np.asarray(value).dtype.kind in "iuf"
+    except Exception:  # anything numpy cannot read is not a real array
+        return False
+
+
+def number(
+    name: str, value, *, positive: bool = False, nonnegative: bool = False, limit: float | None = None
+) -> float:
+    """``value`` as a finite float.
+
+    Args:
+        name: the field, as the message names it.
+        value: a real scalar (int or float of Python or numpy; not a bool, string or array).
+        positive: require ``> 0``.
+        nonnegative: require ``>= 0``.
+        limit: require ``|value| <= limit``.
+
+    Returns:
+        The float.
+
+    Raises:
+        InvalidInputError: ``value`` is not a real scalar.
+        ValueError: it is NaN, infinite or out of range.
+    """
+    if isinstance(value, (list, tuple)) or not is_real(value) or np.ndim(value) != 0:
+        raise InvalidInputError(f"{name} must be a real number, got {value!r}")
     try:
         v = float(value)
+    except OverflowError:  # an int beyond the float range
+        v = math.inf
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be a real number, got {value!r}") from exc
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
+    v += 0.0  # -0.0 is 0.0: numpy's samplers reject a scale of -0.0
     if positive and not v > 0:
         raise ValueError(f"{name} must be > 0 and finite, got {value!r}")
     if nonnegative and v < 0:
         raise ValueError(f"{name} must be >= 0 and finite, got {value!r}")
+    if limit is not None and abs(v) > limit:
+        what = f"<= {limit:g}" if positive or nonnegative else f"at most {limit:g} in magnitude"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
     return v
 
 
-def integer(name: str, value, minimum: int | None = None) -> int:
-    """``value`` as an int (any integral type, not bool), at least ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+def integer(name: str, value, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an int.
+
+    Returns:
+        The int (any integral type is accepted, not a bool).
+
+    Raises:
+        InvalidInputError: ``value`` is not an integer (a float, a bool, a string).
+        ValueError: it is below ``minimum`` or above ``maximum``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
         raise InvalidInputError(f"{name} must be an integer, got {value!r}")
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {value}")
     return int(value)
+
+
+def real_array(name: str, value, *, finite: bool = True) -> np.ndarray:
+    """``value`` as a new float array (never a view of the caller's).
+
+    Returns:
+        The float64 array, of ``value``'s shape.
+
+    Raises:
+        InvalidInputError: ``value`` holds something that is not a real number (a bool,
+            a complex number, a string, ``None``) or is ragged.
+        ValueError: ``finite`` and an element is NaN or infinite.
+    """
+    if not is_real(value):
+        raise InvalidInputError(f"{name} must hold real numbers only, got {value!r}")
+    try:
+        arr = np.array(value, dtype=float)
+    except OverflowError:  # ints beyond the float range
+        raise ValueError(f"{name} must be finite, got {value!r}") from None
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise InvalidInputError(f"{name} must be a regular array of real numbers, got {value!r}") from exc
+    if finite and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return arr

@@ -361,3 +361,138 @@ def test_stray_image_is_the_sum_of_the_images(strays, as_tuple):
     assert cam.stray_image.shape == shape
     assert not cam.stray_image.flags.writeable
     assert cam.stray_light == tuple(strays)
+
+
+# --- the exception rule and the limits that keep frames finite ---------------------------------
+
+
+@pytest.mark.parametrize("shape", ["ab", None, (5,), (1.5, 2), (True, 3), ("1", "2"), (np.float64(2.0), 3)])
+def test_shape_of_the_wrong_kind_raises_invalid_input(shape):
+    with pytest.raises(InvalidInputError, match=r"Camera\.shape"):
+        Camera(shape=shape)
+
+
+def test_too_many_pixels_raise_before_allocating():
+    with pytest.raises(ValueError, match=r"Camera\.shape must have at most 2\^26"):
+        Camera(shape=(10**6, 10**6), kernel=GaussianKernel(center=(0.0, 0.0)))
+
+
+@pytest.mark.parametrize("mode", [1, None, ["point"], b"point"])
+def test_mode_of_the_wrong_kind_raises_invalid_input(mode):
+    with pytest.raises(InvalidInputError, match=r"Camera\.mode"):
+        Camera(mode=mode)
+
+
+def test_kernel_of_the_wrong_kind_raises_invalid_input():
+    with pytest.raises(InvalidInputError, match=r"Camera\.kernel"):
+        Camera(kernel=StrayLight())
+
+
+@pytest.mark.parametrize("sigma", [1e-200, 1e-4, 1e100, (15.0, 1e-200), (1e7, 15.0), [[1e200, 0.0], [0.0, 1.0]]])
+def test_kernel_sigma_beyond_the_pixel_range_raises(sigma):
+    kernel = GaussianKernel(sigma=sigma)  # accepted by the kernel: its square over- or underflows
+    with pytest.raises(ValueError, match=r"Camera\.kernel\.sigma must give a finite, positive definite"):
+        Camera(kernel=kernel)
+
+
+@pytest.mark.parametrize("stray", [StrayLight(sigma=1e-200), StrayLight(sigma=1e100)])
+def test_stray_light_sigma_beyond_the_pixel_range_raises(stray):
+    with pytest.raises(ValueError, match=r"Camera\.stray_light\.sigma"):
+        Camera(stray_light=stray)
+    with pytest.raises(ValueError, match=r"Camera\.stray_light\[1\]\.sigma"):
+        Camera(stray_light=[StrayLight(), stray])
+
+
+def test_stray_light_peak_and_array_limits():
+    with pytest.raises(ValueError, match=r"Camera\.stray_light\.peak must be at most 1e\+15"):
+        Camera(stray_light=StrayLight(peak=1e16))
+    with pytest.raises(ValueError, match=r"Camera\.stray_light array must be <= 1e\+15"):
+        Camera(stray_light=np.full((1, 1600), 1e300))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"read_noise": 1e308, "gain": None, "bits": None}, r"Camera\.read_noise must be <= 1e\+15"),
+        ({"background": 1e39, "bits": None}, r"Camera\.background must be <= 1e\+15"),
+        ({"background": 1e20}, r"Camera\.background must be <= 1e\+15"),
+        ({"gain": 1e300}, r"Camera\.gain must lie in \[1e-12, 1e\+12\]"),
+        ({"gain": 1e-300}, r"Camera\.gain must lie in"),
+        ({"background": 1e14, "gain": 100.0}, r"photo-electrons .* Camera\.gain 100 times .*Camera\.background"),
+    ],
+)
+def test_levels_beyond_the_count_limits_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match) as info:
+        Camera(**kwargs)
+    assert not isinstance(info.value, InvalidInputError)
+
+
+def test_check_exposure_bounds_the_spot():
+    cam = Camera(kernel=GaussianKernel(peak=1e22))  # counts per second: fine until exposed
+    with pytest.raises(ValueError, match=r"expected counts .*Camera\.kernel\.peak \* Te = 1e\+22 \* 0\.1"):
+        cam.check_exposure(0.1)
+    cam.check_exposure(1e-8)
+    with pytest.raises(ValueError, match="exposure_time"):
+        cam.check_exposure(-1.0)
+
+
+def test_frames_at_the_limits_stay_finite():
+    kernel = GaussianKernel(sigma=2.0, peak=9e14 / 0.1, center=(20.0, 0.0))
+    cam = Camera(shape=(1, 40), kernel=kernel, background=5e13, gain=1.0, bits=None, read_noise=1e13)
+    cam.check_exposure(0.1)
+    y = np.zeros((100, 1))
+    frame = cam.capture(y, 1e-3, np.random.default_rng(0))
+    assert np.all(np.isfinite(frame)) and np.all(np.isfinite(frame.astype(np.float32)))
+    assert frame.max() == pytest.approx(9.5e14, rel=0.1)
+
+
+# --- compare by value, room ----------------------------------------------------------------------
+
+
+def test_cameras_compare_by_value():
+    Yd = ramp((1, 1600), 0.0, 50.0)
+    assert Camera() == Camera()
+    assert Camera(stray_light=Yd) == Camera(stray_light=Yd.copy())
+    assert Camera(stray_light=StrayLight(peak=9.0)) == Camera(stray_light=StrayLight(peak=9.0))
+    pair = [StrayLight(), StrayLight(center=(1500.0, 0.0))]
+    assert Camera(stray_light=pair) == Camera(stray_light=tuple(StrayLight(**{
+        "peak": s.peak, "center": tuple(s.center), "sigma": s.sigma}) for s in pair))
+    assert Camera(kernel=GaussianKernel(sigma=15.0)) == Camera(kernel=GaussianKernel(sigma=(15.0, 15.0)))
+    for other in [
+        Camera(shape=(1, 1601)),
+        Camera(kernel=GaussianKernel(peak=1.0)),
+        Camera(kernel=GaussianKernel(center=(801.0, 0.0))),
+        Camera(read_noise=4.0),
+        Camera(gain=None),
+        Camera(background=0.0),
+        Camera(bits=16),
+        Camera(mode="integrated"),
+        Camera(stray_light=Yd),
+        Camera(stray_light=StrayLight()),
+        Camera(stray_light=pair),
+    ]:
+        assert other != Camera()
+    assert Camera(stray_light=Yd) != Camera(stray_light=2 * Yd)
+    assert Camera(stray_light=pair) != Camera(stray_light=pair[:1] * 2)
+    assert Camera(stray_light=StrayLight()) != Camera(stray_light=[StrayLight()])
+    assert Camera() != "camera"
+    assert dataclasses.replace(Camera(), read_noise=5.0) == Camera()
+
+
+def test_cameras_are_unhashable_like_plants():
+    with pytest.raises(TypeError):
+        hash(Camera())
+    assert Camera.__hash__ is None
+
+
+def test_room_is_the_distance_to_the_nearest_edge_less_the_margin():
+    cam = Camera(shape=(50, 200), kernel=GaussianKernel(sigma=(4.0, 2.0), center=(60.0, 30.0)))
+    # eta_x: min(60.5, 139.5) = 60.5; eta_y: min(30.5, 19.5) = 19.5
+    np.testing.assert_allclose(cam.room(2), [60.5 - 12.0, 19.5 - 6.0])
+    np.testing.assert_allclose(cam.room(1), [60.5 - 12.0])
+    np.testing.assert_allclose(cam.room(2, margin=0.0), [60.5, 19.5])
+    assert Camera(shape=(1, 40), kernel=GaussianKernel(sigma=15.0, center=(20.0, 0.0))).room(1)[0] < 0
+    with pytest.raises(ValueError, match="axes"):
+        cam.room(3)
+    with pytest.raises(InvalidInputError, match="margin"):
+        cam.room(1, margin="3")

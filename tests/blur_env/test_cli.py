@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -53,3 +55,102 @@ def test_excitation():
     assert np.abs(a).max() <= 0.5 + 1e-6
     assert a[0, 0] == 0.0 and a[0, 1] == pytest.approx(0.5)
     assert cli.excitation(5, 1e-3, 1).shape == (1,)
+
+
+# --- arguments checked before the run ------------------------------------------------------------
+
+
+def _fails_before_the_run(argv, capsys, monkeypatch, match):
+    ran = []
+    monkeypatch.setattr(cli, "run_episode", lambda *a, **k: ran.append(1))
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert match in err, err
+    assert ran == []  # nothing ran
+    return err
+
+
+@pytest.mark.parametrize(("value", "match"), [("-1", "must be >= 0, got -1"), ("x", "must be an integer")])
+def test_bad_seed_is_an_argument_error(value, match, capsys, monkeypatch):
+    err = _fails_before_the_run(["simulate", "--seed", value], capsys, monkeypatch, "argument --seed")
+    assert match in err
+
+
+def test_out_into_a_missing_directory_fails_before_the_run(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "missing" / "s.png"
+    err = _fails_before_the_run(["simulate", "--out", str(out)], capsys, monkeypatch, "--out")
+    assert "does not exist" in err
+    assert not (tmp_path / "missing").exists()
+
+
+def test_out_onto_a_directory_fails_before_the_run(tmp_path, capsys, monkeypatch):
+    (tmp_path / "pics.png").mkdir()
+    for out in (tmp_path, tmp_path / "pics.png"):
+        err = _fails_before_the_run(["simulate", "--out", str(out)], capsys, monkeypatch, "--out")
+        assert "is an existing directory" in err
+    assert [p.name for p in tmp_path.iterdir()] == ["pics.png"]
+
+
+@pytest.mark.parametrize("name", ["s.xyz", "s", "s.pgf"])
+def test_out_with_an_unknown_suffix_fails_before_the_run(name, tmp_path, capsys, monkeypatch):
+    err = _fails_before_the_run(["simulate", "--out", str(tmp_path / name)], capsys, monkeypatch, "--out")
+    assert "the suffix names the picture's format" in err and "png" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_out_into_an_unwritable_directory_fails_before_the_run(tmp_path, capsys, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real = os.access
+    # the permission itself, as the OS reports it (root may write anywhere: ask, don't chmod)
+    monkeypatch.setattr(cli.os, "access", lambda p, mode: False if str(p) == str(locked) else real(p, mode))
+    err = _fails_before_the_run(["simulate", "--out", str(locked / "s.png")], capsys, monkeypatch, "--out")
+    assert "not writable" in err
+    assert list(locked.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("suffix", "magic"), [(".pdf", b"%PDF"), (".svg", b"<?xml"), (".PNG", PNG_MAGIC), (".eps", b"%!PS")]
+)
+def test_out_is_written_in_the_format_its_suffix_names(suffix, magic, tmp_path, capsys):
+    out = tmp_path / f"s{suffix}"
+    assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 0
+    assert out.read_bytes()[: len(magic)] == magic
+    assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
+
+
+def test_existing_picture_is_replaced_atomically(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "s.png"
+    out.write_bytes(b"old")
+    replaced = []
+    real_replace = os.replace
+
+    def spy(src, dst):
+        assert os.path.dirname(src) == str(tmp_path)  # the temporary file lies beside the target
+        assert out.read_bytes() == b"old"  # untouched until the complete picture is renamed
+        replaced.append((src, dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(cli.os, "replace", spy)
+    assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 0
+    assert len(replaced) == 1 and replaced[0][1] == str(out)
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    assert list(tmp_path.iterdir()) == [out]
+
+
+def test_failed_write_leaves_the_old_picture_and_no_temporary_file(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "s.png"
+    out.write_bytes(b"old")
+    import matplotlib.figure
+
+    def broken(self, *a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", broken)
+    assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 1
+    assert "cannot write the picture" in capsys.readouterr().err
+    assert out.read_bytes() == b"old"
+    assert list(tmp_path.iterdir()) == [out]

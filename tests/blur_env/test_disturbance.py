@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blur_env import BandLimited, Vibration, White
+from blur_env import BandLimited, InvalidInputError, Vibration, White
 from blur_env.disturbance import make_disturbance
 
 TF = 1e-3
@@ -160,3 +160,60 @@ def test_make_disturbance():
         make_disturbance({"std": 1.0})
     with pytest.raises(TypeError, match="disturbance"):
         make_disturbance(3.0)
+
+
+# --- the exception rule, bounds --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("factory", "field"),
+    [
+        (lambda: Vibration(frequencies="abc"), "Vibration.frequencies"),
+        (lambda: Vibration(frequencies=[1j]), "Vibration.frequencies"),
+        (lambda: Vibration(frequencies=np.array([1.0 + 0j])), "Vibration.frequencies"),
+        (lambda: Vibration(frequencies=[True]), "Vibration.frequencies"),
+        (lambda: Vibration(amplitudes=[None]), "Vibration.amplitudes"),
+        (lambda: Vibration(frequencies=[[1.0], [2.0, 3.0]]), "Vibration.frequencies"),
+        (lambda: White(std=True), "White.std"),
+        (lambda: White(std="1.5"), "White.std"),
+        (lambda: BandLimited(cutoff=1j), "BandLimited.cutoff"),
+        (lambda: make_disturbance({"kind": 3}), "kind"),
+        (lambda: make_disturbance([("kind", "white")]), "disturbance"),
+        (lambda: make_disturbance("white"), "disturbance"),
+    ],
+)
+def test_wrong_kind_raises_invalid_input(factory, field):
+    with pytest.raises(InvalidInputError, match=field.replace(".", r"\.")):
+        factory()
+
+
+@pytest.mark.parametrize(
+    ("factory", "match"),
+    [
+        (lambda: White(std=1e300), r"White\.std must be <= 1e\+100"),
+        (lambda: BandLimited(std=1e101), r"BandLimited\.std must be <= 1e\+100"),
+        (lambda: BandLimited(cutoff=1e300), r"BandLimited\.cutoff must be <= 1e\+100"),
+        (lambda: Vibration(amplitudes=(-1e300,)), r"Vibration\.amplitudes must be finite and at most 1e\+100"),
+        (lambda: Vibration(frequencies=(1e300,)), r"Vibration\.frequencies must be finite, >= 0 and <= 1e\+100"),
+        (lambda: Vibration(frequencies=[[1.0]], amplitudes=[[1.0]]), r"Vibration\.frequencies must be .* 1-D"),
+        (lambda: make_disturbance({"kind": "white", "foo": 1}),
+         r"'white': unknown key\(s\) \['foo'\]; known: \['std'\]"),
+    ],
+)
+def test_out_of_range_raises_value_error(factory, match):
+    with pytest.raises(ValueError, match=match) as info:
+        factory()
+    assert not isinstance(info.value, InvalidInputError)
+
+
+def test_bounds():
+    assert White(std=2.0).bound == 20.0
+    assert BandLimited(std=0.5).bound == 5.0
+    assert Vibration(frequencies=(1.0, 2.0), amplitudes=(3.0, -4.0)).bound == 7.0
+    for dist in ALL:
+        assert np.max(np.abs(_draw(dist, 0, 2, [5000]))) < dist.bound
+
+
+def test_negative_zero_std_is_silent():
+    np.testing.assert_array_equal(_draw(White(std=-0.0), 0, 1, [5]), 0.0)
+    np.testing.assert_array_equal(_draw(BandLimited(std=-0.0), 0, 1, [5]), 0.0)

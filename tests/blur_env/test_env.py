@@ -15,6 +15,7 @@ from blur_env import (
     BandLimited,
     Camera,
     GaussianKernel,
+    InvalidInputError,
     Plant,
     Timing,
     Vibration,
@@ -817,3 +818,220 @@ def test_static_stray_light_array_raises_the_delivered_frame_by_its_mean():
     # and it has the ramp's shape: the right half gains three times the left half
     assert rise[0, :800].mean() == pytest.approx(Yd[0, :800].mean(), abs=2.0)
     assert rise[0, 800:].mean() == pytest.approx(Yd[0, 800:].mean(), abs=2.0)
+
+
+# --- docstring -----------------------------------------------------------------------------------
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import blur_env.env
+
+    result = doctest.testmod(blur_env.env, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 5
+    assert result.failed == 0
+
+
+def test_docstring_has_an_arguments_table_of_every_constructor_argument():
+    import inspect
+
+    doc = blur_env.TipTiltMirrorEnv.__doc__
+    table = doc[doc.index("## Arguments") :]
+    for name in inspect.signature(blur_env.TipTiltMirrorEnv).parameters:
+        assert f"| `{name}`" in table, name
+
+
+# --- the exception rule, values that stayed finite only on paper ---------------------------------
+
+
+@pytest.mark.parametrize("scale", [1e-200, 1e200, 1e-51, 1e51])
+def test_reward_scale_out_of_range_raises_naming_it(scale):
+    with pytest.raises(ValueError, match=r"reward_scale must lie in \[1e-50, 1e\+50\]"):
+        blur_env.TipTiltMirrorEnv(reward_scale=scale)
+
+
+@pytest.mark.parametrize("scale", [1e-50, 1e50])
+def test_reward_scale_at_the_limits_gives_finite_rewards(scale):
+    env = blur_env.TipTiltMirrorEnv(timing=SMALL, reward_scale=scale)
+    env.reset(seed=0, options={"state": [0.0, 0.5]})  # y = 450 px
+    _, r, _, _, _ = env.step(np.zeros(1))
+    assert np.isfinite(r) and r < 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "field"),
+    [
+        ({"axes": "1"}, InvalidInputError, "axes"),
+        ({"axes": 1.0}, InvalidInputError, "axes"),
+        ({"axes": 3}, ValueError, "axes"),
+        ({"timing": "t"}, InvalidInputError, "timing"),
+        ({"camera": (1, 1600)}, InvalidInputError, "camera"),
+        ({"plant": "fsm"}, InvalidInputError, "plant"),
+        ({"render_mode": 1}, InvalidInputError, "render_mode"),
+        ({"reference": "a"}, InvalidInputError, "reference"),
+        ({"reference": True}, InvalidInputError, "reference"),
+        ({"reference": 1j}, InvalidInputError, "reference"),
+        ({"reference": 1e300}, ValueError, "reference"),
+        ({"action_scale": True}, InvalidInputError, "action_scale"),
+        ({"action_scale": np.array([1.0 + 0j])}, InvalidInputError, "action_scale"),
+        ({"action_scale": 1e300}, ValueError, "action_scale"),
+        ({"action_penalty": 1e300}, ValueError, "action_penalty"),
+        ({"action_penalty": "0"}, InvalidInputError, "action_penalty"),
+        ({"init_spread": 1e300}, ValueError, "init_spread"),
+        ({"init_spread": np.True_}, InvalidInputError, "init_spread"),
+        ({"max_frames": True}, InvalidInputError, "max_frames"),
+        ({"disturbance": "white"}, InvalidInputError, "disturbance"),
+        ({"disturbance": {"kind": "white", "sigma": 1.0}}, ValueError, "sigma"),
+        ({"disturbance": White(std=1e99)}, ValueError, "disturbance"),
+        ({"disturbance": Vibration(frequencies=(3.2,), amplitudes=(1e100,))}, ValueError, "disturbance"),
+        ({"camera": Camera(kernel=GaussianKernel(peak=1e22))}, ValueError, r"Camera\.kernel\.peak"),
+    ],
+)
+def test_constructor_follows_the_exception_rule(kwargs, exc, field):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(exc, match=field) as info:
+            blur_env.TipTiltMirrorEnv(**kwargs)
+    if exc is ValueError:
+        assert not isinstance(info.value, InvalidInputError)
+
+
+def test_huge_action_scale_is_rejected_before_the_reward_overflows():
+    with pytest.raises(ValueError, match=r"action_scale 1e\+300 of axis 0: full-scale input moves the plant.s output"):
+        blur_env.TipTiltMirrorEnv(action_scale=1e300)
+    env = blur_env.TipTiltMirrorEnv(action_scale=1e90)  # the largest it lets in still rewards finitely
+    env.reset(seed=0)
+    for _ in range(400):
+        _, r, term, _, info = env.step(np.ones(1))
+        assert np.isfinite(r) and np.all(np.isfinite(info["state"]))
+        if term:
+            break
+    assert term
+
+
+def test_large_disturbance_that_is_let_in_rewards_finitely():
+    env = blur_env.TipTiltMirrorEnv(disturbance=White(std=1e90))
+    env.reset(seed=0)
+    _, r, term, _, info = env.step(np.zeros(1))
+    for _ in range(50):
+        _, r, term, _, info = env.step(np.zeros(1))
+        assert np.isfinite(r) and np.all(np.isfinite(info["state"]))
+        if term:
+            break
+
+
+def test_init_spread_at_its_limit_starts_finite_on_the_sensor():
+    env = blur_env.TipTiltMirrorEnv(init_spread=1e6)
+    _, info = env.reset(seed=0)
+    assert np.all(np.isfinite(info["state"]))
+    assert env.camera.on_sensor(info["output"]).all()
+
+
+@pytest.mark.parametrize("options", [[("state", [0.0, 0.0])], "state", ("state",), 5])
+def test_options_that_are_no_dict_raise_invalid_input(options):
+    env = blur_env.TipTiltMirrorEnv()
+    with pytest.raises(InvalidInputError, match="options must be None or a dict"):
+        env.reset(options=options)
+
+
+@pytest.mark.parametrize(
+    "state",
+    [np.array([1j, 0.0]), np.array([1.0 + 0j, 0.0]), [0.0, 1j], np.array([True, False]), [0.0, True], ["0", "1"]],
+)
+def test_reset_state_of_the_wrong_kind_raises_invalid_input(state):
+    env = blur_env.TipTiltMirrorEnv()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no ComplexWarning: nothing is cast quietly
+        with pytest.raises(InvalidInputError, match=r"options\['state'\]"):
+            env.reset(options={"state": state})
+
+
+@pytest.mark.parametrize("state", [[0.0, 1e160], [1e160, 0.0], [0.0, 1e99], [1e101, 0.0]])
+def test_reset_state_beyond_the_bounds_raises(state):
+    env = blur_env.TipTiltMirrorEnv()
+    with pytest.raises(ValueError, match=r"options\['state'\]") as info:
+        env.reset(options={"state": state})
+    assert not isinstance(info.value, InvalidInputError)
+
+
+def test_large_reset_state_that_is_let_in_rewards_finitely():
+    env = blur_env.TipTiltMirrorEnv()
+    _, info = env.reset(options={"state": [1e90, -1e90]})
+    _, r, term, _, info = env.step(np.zeros(1))
+    assert np.isfinite(r) and term and np.all(np.isfinite(info["state"]))
+
+
+@pytest.mark.parametrize(
+    "action", [True, np.True_, np.array([True]), [True], np.array([1j]), [0.5 + 0j], "0.5", [None], None]
+)
+def test_action_of_the_wrong_kind_raises_invalid_input(action):
+    env = blur_env.TipTiltMirrorEnv(timing=SMALL)
+    env.reset(seed=0)
+    with pytest.raises(InvalidInputError, match="action"):
+        env.step(action)
+
+
+def test_integer_actions_are_numbers():
+    env = blur_env.TipTiltMirrorEnv(timing=SMALL)
+    env.reset(seed=0, options={"state": [0.0, 0.0]})
+    _, _, _, _, info = env.step(np.array([1]))
+    assert info["input"][0] == env.action_scale[0]
+
+
+@pytest.mark.parametrize(("seed", "exc"), [(-1, ValueError), ("0", InvalidInputError), (1.0, InvalidInputError),
+                                           (True, InvalidInputError)])
+def test_bad_seed_raises_naming_it(seed, exc):
+    env = blur_env.TipTiltMirrorEnv()
+    with pytest.raises(exc, match="seed"):
+        env.reset(seed=seed)
+
+
+def test_numpy_integer_seed_is_the_same_seed():
+    a, b = blur_env.TipTiltMirrorEnv(), blur_env.TipTiltMirrorEnv()
+    np.testing.assert_array_equal(a.reset(seed=np.int64(5))[1]["state"], b.reset(seed=5)[1]["state"])
+
+
+def test_render_before_reset_raises_reset_needed():
+    env = blur_env.TipTiltMirrorEnv(render_mode="rgb_array")
+    with pytest.raises(gymnasium.error.ResetNeeded):
+        env.render()
+
+
+def test_gramian_overflowing_over_a_frame_period_still_constructs():
+    # e-fold per fast step: W_N of N = 400 steps overflows, the check horizon is cut
+    env = blur_env.TipTiltMirrorEnv(plant=Plant(A=[[1000.0]], B=[1.0], C=[1.0]))
+    _, info = env.reset(seed=0)
+    assert np.all(np.isfinite(info["state"])) and np.all(np.isfinite(env._init_cov[0]))
+    for _ in range(50):
+        _, r, term, _, info = env.step(np.ones(1))
+        assert np.isfinite(r)
+        if term:
+            break
+    assert term
+
+
+# --- the shared helpers the env uses -------------------------------------------------------------
+
+
+def test_env_uses_the_shared_helpers():
+    from blur_env.plant import controllability_gramian, stack_axes
+
+    cam = camera_2d(64)
+    plants = [Plant.fsm(), second_order(30.0, 0.1, 0.5)]
+    env = blur_env.TipTiltMirrorEnv(plant=plants, camera=cam, axes=2, timing=SMALL)
+    st = stack_axes([discretize(p, SMALL.tf) for p in plants])
+    for name in ("A", "B", "Bw", "C", "D"):
+        np.testing.assert_array_equal(getattr(env.stacked, name), getattr(st, name))
+        np.testing.assert_array_equal(getattr(env, "_" + name), getattr(st, name))
+    d = env.discrete[1]
+    W = controllability_gramian(d.A, d.B, SMALL.frame_steps)
+    s2 = (env.init_spread * env._half_range[1]) ** 2 / float((d.C @ W @ d.C.T)[0, 0])
+    np.testing.assert_allclose(env._init_cov[1], s2 * W, rtol=1e-12)
+    np.testing.assert_allclose(env._half_range, cam.room(2))
+
+
+def test_half_range_on_a_sensor_narrower_than_the_margin():
+    cam = noiseless((1, 40), GaussianKernel(sigma=15.0, center=(20.0, 0.0)))
+    env = blur_env.TipTiltMirrorEnv(camera=cam)
+    np.testing.assert_allclose(env._half_range, cam.room(1, 0.0))  # 20.5 px: the whole room

@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.signal import cont2discrete
 
-from blur_env import DiscretePlant, Plant, discretize
+from blur_env import DiscretePlant, InvalidInputError, Plant, Timing, TipTiltMirrorEnv, discretize
+from blur_env.plant import StackedPlant, controllability_gramian, stack_axes
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -199,3 +200,134 @@ def test_plants_compare_by_value():
     assert Plant.fsm() != Plant(A=[[0, -100], [1, -5]], B=[1, 0], C=[0, 50])
     assert discretize(Plant.fsm(), 1e-3) == discretize(Plant.fsm(), 1e-3)
     assert discretize(Plant.fsm(), 1e-3) != discretize(Plant.fsm(), 2e-3)
+
+
+# --- the exception rule, overflow -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("A", "abc"),
+        ("A", [[True]]),
+        ("A", np.array([[1j]])),
+        ("A", np.array([[1.0 + 0j]])),  # complex even with a zero imaginary part: never cast quietly
+        ("A", [[1, 2], [3]]),
+        ("B", [["1"]]),
+        ("C", [[None]]),
+        ("D", [[False]]),
+        ("Bw", "x"),
+    ],
+)
+def test_matrix_of_the_wrong_kind_raises_invalid_input(field, value):
+    base = {"A": [[-1.0]], "B": [[1.0]], "C": [[1.0]]}
+    base[field] = value
+    with pytest.raises(InvalidInputError, match=rf"Plant\.{field}\b"):
+        Plant(**base)
+
+
+def test_empty_plant_raises():
+    with pytest.raises(ValueError, match=r"Plant\.A"):
+        Plant(A=np.zeros((0, 0)), B=np.zeros((0, 1)), C=np.zeros((1, 0)))
+
+
+@pytest.mark.parametrize(("plant", "tf"), [("a", 1e-3), (None, 1e-3), (Plant.fsm(), "a"), (Plant.fsm(), True)])
+def test_discretize_wrong_kind_raises_invalid_input(plant, tf):
+    with pytest.raises(InvalidInputError, match=r"discretize: (plant|tf)"):
+        discretize(plant, tf)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "tf"),
+    [
+        ({"A": [[1e6]], "B": [[1.0]], "C": [[1.0]]}, 1e-3),
+        ({"A": [[0.0, -1e300], [1.0, 0.0]], "B": [[1.0], [0.0]], "C": [[0.0, 1.0]]}, 1e-3),
+        ({"A": [[-1.0]], "B": [[1e308]], "C": [[1.0]], "Bw": [[1.0]]}, 1e3),
+    ],
+)
+def test_discretization_that_overflows_raises_naming_plant_and_tf(kwargs, tf):
+    with pytest.raises(ValueError, match=rf"plant \(A=.*overflows at Tf={tf!r}: .* not finite") as info:
+        discretize(Plant(**kwargs), tf)
+    assert not isinstance(info.value, InvalidInputError)
+    # and so does the env that would step it
+    with pytest.raises(ValueError, match="overflows at Tf"):
+        TipTiltMirrorEnv(plant=Plant(**kwargs), timing=Timing(tf=tf))
+
+
+# --- controllability_gramian, stack_axes -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("steps", [0, 1, 2, 3, 7, 8, 100, 401])
+def test_controllability_gramian_is_the_sum(steps):
+    d = discretize(Plant.fsm(), 1e-3)
+    powers = [np.linalg.matrix_power(d.A, k) for k in range(steps)]
+    want = sum((P @ d.B @ d.B.T @ P.T for P in powers), np.zeros((2, 2)))
+    got = controllability_gramian(d.A, d.B, steps)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+    np.testing.assert_array_equal(got, got.T)
+
+
+def test_controllability_gramian_several_inputs_and_1d_b():
+    rng = np.random.default_rng(1)
+    A = 0.5 * rng.normal(size=(3, 3))
+    B = rng.normal(size=(3, 2))
+    want = sum(np.linalg.matrix_power(A, k) @ B @ B.T @ np.linalg.matrix_power(A, k).T for k in range(9))
+    np.testing.assert_allclose(controllability_gramian(A, B, 9), want, rtol=1e-12)
+    np.testing.assert_allclose(
+        controllability_gramian(A, B[:, 0], 9), controllability_gramian(A, B[:, :1], 9), rtol=0
+    )
+
+
+def test_controllability_gramian_is_fast_for_long_horizons():
+    d = discretize(Plant.fsm(), 1e-3)
+    W = controllability_gramian(d.A, d.B, 10**6)  # log2 products, not a million
+    assert np.all(np.isfinite(W))
+
+
+@pytest.mark.parametrize(
+    ("args", "exc", "match"),
+    [
+        (([[1.0]], [[1.0]], -1), ValueError, "steps"),
+        (([[1.0]], [[1.0]], 2.0), InvalidInputError, "steps"),
+        (([[1.0, 0.0]], [[1.0]], 2), ValueError, "A must be"),
+        (([[1.0]], [[1.0], [2.0]], 2), ValueError, "B"),
+        (([["a"]], [[1.0]], 2), InvalidInputError, "A"),
+        (([[np.nan]], [[1.0]], 2), ValueError, "A"),
+    ],
+)
+def test_controllability_gramian_bad_input(args, exc, match):
+    with pytest.raises(exc, match=match):
+        controllability_gramian(*args)
+
+
+def test_stack_axes_is_block_diagonal():
+    a = discretize(Plant.fsm(), 1e-3)
+    b = discretize(Plant(A=[[0.0, -100.0], [1.0, -5.0]], B=[1.0, 0.0], C=[0.0, 50.0], D=[[0.5]],
+                         Bw=[0.0, 2.0]), 1e-3)
+    s = stack_axes([a, b])
+    assert isinstance(s, StackedPlant)
+    assert s.axes == 2 and s.nx == 4 and s.orders == (2, 2) and s.tf == 1e-3
+    np.testing.assert_array_equal(s.A[:2, :2], a.A)
+    np.testing.assert_array_equal(s.A[2:, 2:], b.A)
+    np.testing.assert_array_equal(s.A[:2, 2:], 0.0)
+    np.testing.assert_array_equal(s.B, [[a.B[0, 0], 0], [a.B[1, 0], 0], [0, b.B[0, 0]], [0, b.B[1, 0]]])
+    np.testing.assert_array_equal(s.Bw[2:, 1], b.Bw[:, 0])
+    np.testing.assert_array_equal(s.C, [[0.0, 900.0, 0.0, 0.0], [0.0, 0.0, 0.0, 50.0]])
+    np.testing.assert_array_equal(s.D, [0.0, 0.5])
+    for arr in (s.A, s.B, s.Bw, s.C, s.D):
+        assert not arr.flags.writeable
+    one = stack_axes(a)
+    np.testing.assert_array_equal(one.A, a.A)
+    assert one.D.shape == (1,)
+
+
+def test_stack_axes_bad_input():
+    d = discretize(Plant.fsm(), 1e-3)
+    with pytest.raises(InvalidInputError, match="stack_axes"):
+        stack_axes([d, Plant.fsm()])
+    with pytest.raises(InvalidInputError, match="stack_axes"):
+        stack_axes(3)
+    with pytest.raises(ValueError, match="empty"):
+        stack_axes([])
+    with pytest.raises(ValueError, match="same period"):
+        stack_axes([d, discretize(Plant.fsm(), 2e-3)])

@@ -141,3 +141,25 @@ def test_bad_ring_arguments_raise_naming_them(kwargs, field):
     args = {"center": (1.0, 1.0), "radius": 2.0, "width": 1.0, "peak": 5.0, **kwargs}
     with pytest.raises((ValueError, TypeError), match=f"ring: {field}"):
         ring((4, 4), **args)
+
+
+def test_ring_centre_of_the_wrong_kind_raises_invalid_input():
+    for center in ["ab", ("1", 2), (True, 0.0), (1j, 0.0)]:
+        with pytest.raises(InvalidInputError, match="ring: center"):
+            ring((1, 10), center, 1.0, 1.0, 1.0)
+
+
+def test_too_many_pixels_raise_before_allocating():
+    with pytest.raises(ValueError, match=r"ramp: shape must have at most 2\^26"):
+        ramp((10**6, 10**6), 0.0, 1.0)
+    with pytest.raises(ValueError, match=r"ring: shape must have at most 2\^26"):
+        ring((10**6, 10**6), (0.0, 0.0), 1.0, 1.0, 1.0)
+
+
+def test_narrow_ring_is_exactly_zero_off_its_crest_without_warnings():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        img = ring((1, 10), (0.0, 0.0), 3.0, 1e-300, 5.0)
+    np.testing.assert_array_equal(img[0], [0, 0, 0, 5.0, 0, 0, 0, 0, 0, 0])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blur_env import Timing
+from blur_env import InvalidInputError, Timing
 
 
 def test_defaults_are_the_papers():
@@ -120,3 +120,21 @@ def test_frozen():
     t = Timing()
     with pytest.raises(AttributeError):
         t.frame_steps = 10
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("tf", True), ("tf", "1e-3"), ("tf", 1j), ("frame_steps", 400.0), ("exposure_steps", np.True_)],
+)
+def test_wrong_kind_raises_invalid_input(field, value):
+    with pytest.raises(InvalidInputError, match=rf"Timing\.{field}"):
+        Timing(**{field: value})
+
+
+def test_limits():
+    with pytest.raises(ValueError, match=r"Timing\.tf must be <= 1e\+06"):
+        Timing(tf=1e300)
+    with pytest.raises(ValueError, match=r"Timing\.frame_steps must be <= 1000000"):
+        Timing(frame_steps=10**9, exposure_steps=1)
+    t = Timing(frame_steps=10**6, exposure_steps=1, start_step=10**30, readout_steps=10**20)
+    assert t.delivery_step(0) == 10**30 + 10**20

@@ -1,0 +1,95 @@
+"""The exception rule: a value of the wrong kind raises InvalidInputError, one out of range ValueError."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from blur_env.errors import InvalidInputError
+from blur_env.validation import integer, is_real, number, real_array
+
+WRONG_KIND = ["1.5", b"1", True, np.True_, 1j, np.complex128(1.0), None, {}, [1.0], np.array([1.0]), object()]
+
+
+def test_invalid_input_error_is_both_value_and_type_error():
+    assert issubclass(InvalidInputError, ValueError)
+    assert issubclass(InvalidInputError, TypeError)
+
+
+@pytest.mark.parametrize("value", WRONG_KIND)
+def test_number_rejects_the_wrong_kind(value):
+    with pytest.raises(InvalidInputError, match=r"Foo\.bar must be a real number, got"):
+        number("Foo.bar", value)
+
+
+@pytest.mark.parametrize(
+    ("value", "kw", "match"),
+    [
+        (float("nan"), {}, "finite"),
+        (float("inf"), {}, "finite"),
+        (10**400, {}, "finite"),
+        (0.0, {"positive": True}, "> 0"),
+        (-1.0, {"nonnegative": True}, ">= 0"),
+        (2.0, {"limit": 1.0}, "at most 1 in magnitude"),
+        (-2.0, {"limit": 1.0}, "at most 1 in magnitude"),
+        (2.0, {"positive": True, "limit": 1.0}, "<= 1"),
+    ],
+)
+def test_number_out_of_range_is_a_plain_value_error(value, kw, match):
+    with pytest.raises(ValueError, match=match) as info:
+        number("Foo.bar", value, **kw)
+    assert not isinstance(info.value, InvalidInputError)
+    assert "Foo.bar" in str(info.value)
+
+
+@pytest.mark.parametrize("value", [1, 2.5, np.float32(2.5), np.int64(3), np.array(4.0), Fraction(1, 2)])
+def test_number_accepts_real_scalars(value):
+    assert number("x", value) == float(value)
+
+
+@pytest.mark.parametrize("value", [1.0, True, np.bool_(False), "3", None])
+def test_integer_rejects_the_wrong_kind(value):
+    with pytest.raises(InvalidInputError, match="n must be an integer"):
+        integer("n", value)
+
+
+def test_integer_range():
+    assert integer("n", np.int32(5), 1, 9) == 5
+    with pytest.raises(ValueError, match=">= 1, got 0"):
+        integer("n", 0, 1)
+    with pytest.raises(ValueError, match="<= 9, got 10"):
+        integer("n", 10, 1, 9)
+
+
+@pytest.mark.parametrize(
+    "value",
+    [[0.5, True], np.array([True]), np.array([1j]), [1, None], ["1", "2"], "abc", [[1, 2], [3]], {"a": 1}],
+)
+def test_real_array_rejects_the_wrong_kind(value):
+    with pytest.raises(InvalidInputError, match="state"):
+        real_array("state", value)
+
+
+def test_real_array_is_a_float_copy_and_checks_finiteness():
+    src = np.arange(3)
+    out = real_array("x", src)
+    assert out.dtype == np.float64 and not np.shares_memory(out, src)
+    np.testing.assert_array_equal(real_array("x", [[1, 2], [3, 4]]), [[1.0, 2.0], [3.0, 4.0]])
+    with pytest.raises(ValueError, match="x must be finite"):
+        real_array("x", [1.0, np.nan])
+    assert np.isnan(real_array("x", [np.nan], finite=False)[0])
+
+
+def test_is_real():
+    assert is_real(1) and is_real(np.float16(1)) and is_real([[1, 2.0]]) and is_real(np.zeros(3))
+    assert is_real(np.array([1.0, 2.0], dtype=object))
+    assert not is_real(np.array([True, 1.0], dtype=object))
+    assert not is_real([1, [2, "3"]])
+
+
+def test_negative_zero_is_zero():
+    v = number("std", -0.0, nonnegative=True)
+    assert v == 0.0 and np.copysign(1.0, v) == 1.0
+    np.random.default_rng(0).normal(0.0, v)  # numpy rejects a scale of -0.0
