@@ -27,7 +27,13 @@ from math import comb
 
 import numpy as np
 
-from .validation import number
+from .errors import InvalidInputError
+from .validation import is_real, number, real_array
+
+#: The spot sizes (pixels, per axis) a kernel or stray light may have: beyond them the
+#: covariance cannot be squared and inverted safely in floats (a Camera images a narrower
+#: range, 1e-3 to 1e6 pixels).
+SIGMA_LIMITS = (1e-9, 1e9)
 
 __all__ = [
     "GaussianKernel",
@@ -61,12 +67,17 @@ def covariance(sigma, owner: str = "sigma") -> np.ndarray:
         ValueError: it is not finite, not positive, not symmetric positive definite, or of
             another shape.
     """
-    try:
-        s = np.array(sigma, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{owner} must be a number, a pair or a 2x2 matrix, got {sigma!r}") from exc
+    if not is_real(sigma):
+        raise InvalidInputError(f"{owner} must be a number, a pair or a 2x2 matrix, got {sigma!r}")
+    s = real_array(owner, sigma, finite=False)
     if not np.all(np.isfinite(s)):
         raise ValueError(f"{owner} must be finite, got {s.tolist()}")
+    # a spot size beyond these cannot be squared and inverted in floats (nor imaged)
+    scale = np.sqrt(np.abs(np.diagonal(s))) if s.shape == (2, 2) else np.abs(s)
+    if np.any(scale > SIGMA_LIMITS[1]) or np.any((scale < SIGMA_LIMITS[0]) & (scale > 0)):
+        raise ValueError(
+            f"{owner} must be between {SIGMA_LIMITS[0]:g} and {SIGMA_LIMITS[1]:g} pixels, got {s.tolist()}"
+        )
     if s.ndim == 0:
         if s <= 0:
             raise ValueError(f"{owner} must be > 0, got {float(s)}")
@@ -90,10 +101,9 @@ def covariance(sigma, owner: str = "sigma") -> np.ndarray:
 
 
 def _center(value, owner: str) -> np.ndarray:
-    try:
-        c = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{owner} must be a pair (eta_x, eta_y), got {value!r}") from exc
+    if not is_real(value):
+        raise InvalidInputError(f"{owner} must be a pair (eta_x, eta_y) of real numbers, got {value!r}")
+    c = real_array(owner, value, finite=False).reshape(-1)
     if c.shape != (2,) or not np.all(np.isfinite(c)):
         raise ValueError(f"{owner} must be a finite pair (eta_x, eta_y), got {value!r}")
     c.setflags(write=False)

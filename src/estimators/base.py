@@ -25,7 +25,7 @@ from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError
 from blur_env.model import resolve_model
 from blur_env.noise import pixel_variance
-from blur_env.plant import Plant
+from blur_env.plant import Plant, controllability_gramian, discretize
 from blur_env.timing import Timing
 
 from .lifting import Lifted, fast_trajectory, lift
@@ -185,7 +185,8 @@ class Estimator:
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
         )
-        self.lifted: Lifted = lift(self.plants, self.timing, self.axes)
+        self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
+        self.lifted: Lifted = lift(self._discrete, self.timing, self.axes)
         self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
         self._pixel_range = self._possible_range()
@@ -548,29 +549,26 @@ class Estimator:
         """The default a priori covariance of x(0, 0), per axis (block diagonal).
 
         ``W = Bs_a Bs_a^T``, the state covariance one frame period of unit white input
-        produces, scaled so that the output spread over the exposure
-        ``sqrt(mean_i O_i W O_i^T)`` is a third of the room the spot has (distance from eta0
-        to the nearest sensor edge less 3 kernel sigmas, at least one sigma); plus 1e-9 of
-        its largest eigenvalue on the diagonal.
+        produces (:func:`blur_env.plant.controllability_gramian` over N steps), scaled so
+        that the output spread over the exposure ``sqrt(mean_i O_i W O_i^T)`` is a third of
+        the room the spot has (:meth:`blur_env.camera.Camera.room`: from eta0 to the nearest
+        pixel edge less 3 kernel sigmas, at least one sigma); plus 1e-9 of its largest
+        eigenvalue on the diagonal.
 
         Returns:
             (nx, nx) symmetric positive definite.
         """
         lf = self.lifted
-        cam = self.camera
         n = lf.n
-        H, W = cam.shape
-        extent = np.array([W, H], dtype=float)
-        std = cam.kernel.std
-        center = cam.kernel.center
+        # the spot's room from rest, one helper for env and estimators (to the pixel edges)
+        room = self.camera.room(self.axes, margin=3.0)
+        std = self.camera.kernel.std
         P0 = np.zeros((self.nx, self.nx))
-        BB = lf.Bs @ lf.Bs.T
-        for a in range(self.axes):
+        for a, d in enumerate(self._discrete):
             blk = slice(a * n, (a + 1) * n)
-            Wa = BB[blk, blk]
-            c = center[a]
-            room = min(c, extent[a] - 1.0 - c) - 3.0 * std[a]
-            target = max(room / 3.0, std[a])
+            # one frame period of unit white input: Bs_a Bs_a^T, the N-step Gramian
+            Wa = controllability_gramian(d.A, d.B, self.timing.frame_steps)
+            target = max(room[a] / 3.0, std[a])
             Oa = lf.O[a][:, blk]
             out_var = float(np.mean(np.einsum("in,nm,im->i", Oa, Wa, Oa)))
             if not (np.isfinite(out_var) and out_var > 0):

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.linalg import block_diag
 
 from blur_env.errors import InvalidInputError
-from blur_env.plant import DiscretePlant, Plant, discretize, matrix_powers
+from blur_env.plant import DiscretePlant, Plant, discretize, matrix_powers, stack_axes
 from blur_env.timing import Timing
 
 __all__ = ["Lifted", "lift", "fast_trajectory"]
@@ -153,11 +153,12 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
         Bs_blocks.append(np.einsum("kij,j->ik", Ak[N - 1 :: -1], d.B[:, 0]))
     As = block_diag(*As_blocks)
     Bs = block_diag(*Bs_blocks)
+    fast = stack_axes(disc)  # the block-diagonal fast model, as the env builds it
     out = Lifted(
-        A=block_diag(*[d.A for d in disc]),
-        B=block_diag(*[d.B for d in disc]),
-        C=block_diag(*[d.C for d in disc]),
-        D=np.array([d.D[0, 0] for d in disc]),
+        A=np.array(fast.A),
+        B=np.array(fast.B),
+        C=np.array(fast.C),
+        D=np.array(fast.D),
         As=As,
         Bs=Bs,
         O=O,

@@ -388,19 +388,23 @@ def test_kernel_of_the_wrong_kind_raises_invalid_input():
         Camera(kernel=StrayLight())
 
 
-@pytest.mark.parametrize("sigma", [1e-200, 1e-4, 1e100, (15.0, 1e-200), (1e7, 15.0), [[1e200, 0.0], [0.0, 1.0]]])
+@pytest.mark.parametrize("sigma", [1e-200, 1e100, 1e200, (15.0, 1e-200), [[1e200, 0.0], [0.0, 1.0]]])
+def test_kernel_sigma_beyond_float_range_raises(sigma):
+    with pytest.raises(ValueError, match=r"GaussianKernel\.sigma must be between 1e-09 and 1e\+09 pixels"):
+        GaussianKernel(sigma=sigma)
+
+
+@pytest.mark.parametrize("sigma", [1e-4, (1e7, 15.0)])
 def test_kernel_sigma_beyond_the_pixel_range_raises(sigma):
-    kernel = GaussianKernel(sigma=sigma)  # accepted by the kernel: its square over- or underflows
-    with pytest.raises(ValueError, match=r"Camera\.kernel\.sigma must give a finite, positive definite"):
+    kernel = GaussianKernel(sigma=sigma)
+    with pytest.raises(ValueError, match=r"Camera\.kernel\.sigma"):
         Camera(kernel=kernel)
 
 
-@pytest.mark.parametrize("stray", [StrayLight(sigma=1e-200), StrayLight(sigma=1e100)])
-def test_stray_light_sigma_beyond_the_pixel_range_raises(stray):
-    with pytest.raises(ValueError, match=r"Camera\.stray_light\.sigma"):
-        Camera(stray_light=stray)
-    with pytest.raises(ValueError, match=r"Camera\.stray_light\[1\]\.sigma"):
-        Camera(stray_light=[StrayLight(), stray])
+@pytest.mark.parametrize("sigma", [1e-200, 1e100])
+def test_stray_light_sigma_beyond_the_pixel_range_raises(sigma):
+    with pytest.raises(ValueError, match=r"StrayLight\.sigma must be between"):
+        StrayLight(sigma=sigma)
 
 
 def test_stray_light_peak_and_array_limits():

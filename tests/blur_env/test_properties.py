@@ -37,12 +37,8 @@ WILD = st.one_of(
                      [1.0], {}, (), [[1.0, 2.0], [3.0]]]),
     st.integers(-(10**6), 10**6),
 )
-# kernel.py (not this suite's) squares a scalar sigma as a Python float, which raises
-# OverflowError beyond 1.3e154, and casts complex sigmas and centres with a ComplexWarning:
-# such values are left out of the kernel's and stray light's wild draws
-WILD_KERNEL = WILD.filter(
-    lambda v: not (isinstance(v, float) and abs(v) > 1e150) and not isinstance(v, (complex, np.complexfloating))
-)
+# the kernel and stray light take every wild value (kernel.py bounds sigma itself)
+WILD_KERNEL = WILD
 WILD_INT = st.one_of(
     st.sampled_from([-1, 0, 10**9, 10**30, 1.5, 2.0, True, "3", None, np.int64(3), float("nan")]),
     WILD,
