@@ -327,8 +327,8 @@ class Estimator:
         diag = corr.diagnostics
         if diag.skipped:
             return corr
-        finite = bool(np.all(np.isfinite(corr.x_post))) and (
-            corr.P_post is None or bool(np.all(np.isfinite(corr.P_post)))
+        finite = bool(np.isfinite(corr.x_post).all()) and (
+            corr.P_post is None or bool(np.isfinite(corr.P_post).all())
         )
         on_sensor = corr.on_sensor
         if finite and on_sensor is None and diag.converged:
@@ -691,7 +691,7 @@ class Estimator:
                 f"inputs must have shape (N, axes) = ({N}, {self.axes}) for one frame period, "
                 f"got {u.shape}"
             )
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise ValueError("inputs must be finite (got NaN or inf)")
         return u
 

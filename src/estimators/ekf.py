@@ -380,7 +380,7 @@ class MomentEKF(Estimator):
             total = T[0, 0]
             if not total > 0:
                 return np.full(self.dim_z, np.nan), None
-            m = self._moments(T)
+            m = T[self._qq, self._pp] / total
             if not with_R:
                 return m, None
             return m, self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total)
