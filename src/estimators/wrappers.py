@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from blur_env.errors import InvalidInputError
 
-from .base import Estimator
+from .base import Estimator, flag
 from .lifting import fast_trajectory
 
 __all__ = ["FastStateObservation"]
@@ -32,10 +34,24 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``reset(options={"estimate": x0})`` sets the initial guess of x(0) (default: the
     prior mean, zero); without it the estimator's own start-up (``reset(x0=None)``) runs
     on the first frame.
+
+    Args:
+        env: a ``TipTiltMirror-v0`` env (or a wrapper of one).
+        estimator: any :class:`~estimators.base.Estimator` with the env's timing, axes,
+            state size and sensor shape.
+        strict: also require the estimator's camera model to equal the env's (cameras
+            compare by value; stray light, which ``from_env`` leaves out on purpose, is not
+            compared). Default False: a wrong noise or background model is allowed, for
+            mismatch studies; :attr:`camera_matches` says whether it is one.
+
+    Raises:
+        InvalidInputError: ``estimator`` is not an Estimator or ``env`` not a TipTiltMirrorEnv.
+        ValueError: timing, axes, state size or sensor shape differ (with ``strict``, any
+            part of the camera model but its stray light).
     """
 
-    def __init__(self, env: gym.Env, estimator: Estimator):
-        gym.utils.RecordConstructorArgs.__init__(self, estimator=estimator)
+    def __init__(self, env: gym.Env, estimator: Estimator, *, strict: bool = False):
+        gym.utils.RecordConstructorArgs.__init__(self, estimator=estimator, strict=strict)
         gym.Wrapper.__init__(self, env)
         if not isinstance(estimator, Estimator):
             raise InvalidInputError(f"estimator must be an estimators.Estimator, got {estimator!r}")
@@ -56,6 +72,16 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(
                 f"estimator camera shape {estimator.camera.shape} does not match the env's "
                 f"{base.camera.shape}"
+            )
+        unlit = dict(stray_light=None)
+        #: whether the estimator's camera model is the env's, stray light aside
+        self.camera_matches = bool(
+            dataclasses.replace(estimator.camera, **unlit) == dataclasses.replace(base.camera, **unlit)
+        )
+        if flag("strict", strict) and not self.camera_matches:
+            raise ValueError(
+                f"strict: the estimator's camera model {estimator.camera} differs from the env's "
+                f"{base.camera} (stray light aside)"
             )
         self.estimator = estimator
         big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones

@@ -10,8 +10,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import blur_env  # noqa: F401
-from blur_env import Timing
-from estimators import IBE, FastStateObservation
+from blur_env import Camera, StrayLight, Timing
+from estimators import IBE, MBE1, FastStateObservation
 
 
 class SpyIBE(IBE):
@@ -140,3 +140,13 @@ def test_moment_estimators_run_in_the_wrapper(name):
         check_env(FastStateObservation(small, getattr(estimators, name).from_env(small)),
                   skip_render_check=True)
     assert not [w for w in caught if "different from the unwrapped" not in str(w.message)]
+
+
+def test_camera_models_compare_by_value():
+    env = gym.make("TipTiltMirror-v0", camera=Camera(stray_light=StrayLight(peak=40.0)))
+    assert FastStateObservation(env, IBE.from_env(env), strict=True).camera_matches
+    wrong = MBE1(camera=Camera(background=250.0))
+    w = FastStateObservation(env, wrong)  # a mismatch study: allowed, and said
+    assert not w.camera_matches
+    with pytest.raises(ValueError, match="strict"):
+        FastStateObservation(env, wrong, strict=True)
