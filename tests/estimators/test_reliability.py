@@ -65,7 +65,7 @@ def test_moment_ekf_under_unknown_saturating_stray_light_stays_finite():
     w = FastStateObservation(env, MomentEKF.from_env(env))
     rng = np.random.default_rng(0)
     w.reset(seed=0)
-    for _ in range(16_000):
+    for _ in range(30_000):  # the issue saw -inf after about 21 000 steps
         obs, _, term, trunc, info = w.step(rng.uniform(-1, 1, 1).astype(np.float32))
         assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
         if term or trunc:
