@@ -39,6 +39,14 @@ DEFAULT_Q_FRACTION = 1e-4
 #: brightest light the spot can put on one pixel (plus 20 noise sigmas) is impossible: a
 #: defective pixel or a corrupted value. With an ADC the range is the ADC's own, 0..2^bits-1.
 IMPOSSIBLE_PIXEL_FACTOR = 1e3
+#: Largest physical input accepted (beyond it the lifted states overflow).
+MAX_INPUT = 1e100
+#: The range of output gains |C A^i| an estimator works with: beyond it the states of a
+#: spot on the sensor (or their squares) leave float range. Rescale the plant's state.
+OUTPUT_GAIN_RANGE = (1e-30, 1e30)
+#: A pixel above all its neighbours by this many noise sigmas (of a difference) more than the
+#: optics allow is a spike (a hot pixel, a cosmic-ray hit), masked like an impossible value.
+SPIKE_NOISE_SIGMAS = 10.0
 #: A frame whose informative pixels are more than this fraction saturated carries no position.
 SATURATED_FRACTION = 0.5
 #: Frames in a row whose estimate puts the spot off the sensor (while the frame shows one)
@@ -161,8 +169,9 @@ class Estimator:
     ``P_prior`` and ``P_post`` None. Subclasses implement :meth:`_correct` and may override
     :meth:`_start` (a cold start without a prior) and the covariance hooks.
 
-    Every frame is checked before it reaches the subclass: non-finite pixels and values no
-    camera of the model can produce are masked (set to NaN, counted in
+    Every frame is checked before it reaches the subclass: non-finite pixels, values no
+    camera of the model can produce, and spikes no optics can (a pixel far above all its
+    neighbours: a hot pixel, a cosmic-ray hit) are masked (set to NaN, counted in
     ``diagnostics.masked``); a frame with no informative pixel, one more than half
     saturated, or one without a spot brings no information, and only the prediction runs
     (``diagnostics.skipped`` with its ``reason``). An estimate that is not finite, or that
@@ -187,6 +196,15 @@ class Estimator:
         )
         self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
         self.lifted: Lifted = lift(self._discrete, self.timing, self.axes)
+        lo_gain, hi_gain = OUTPUT_GAIN_RANGE
+        for a in range(self.axes):
+            gain = float(np.abs(self.lifted.O[a]).max())
+            if not lo_gain <= gain <= hi_gain:
+                raise ValueError(
+                    f"plant (axis {a}): the exposed outputs' gain |C A^i| is {gain:.3g}, outside "
+                    f"{lo_gain:g}..{hi_gain:g}: the frames would not depend on the state in float "
+                    f"arithmetic (rescale the plant's state), C={self.plants[a].C.tolist()}"
+                )
         self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
         self._pixel_range = self._possible_range()
@@ -197,6 +215,12 @@ class Estimator:
         self._dead = dead if np.ndim(dead) and dead.any() else None
         one_step = self.camera.kernel.peak * self.timing.tf
         self._spot_threshold = max(6.0 * self.noise_std(), 0.5 * one_step)
+        cam = self.camera
+        at_rest = cam.kernel.peak * self.timing.tf * self.timing.exposure_steps
+        top = min(float(np.max(cam.baseline)) + at_rest, sat)
+        sigma_top = float(np.sqrt(pixel_variance(top, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits)))
+        s = float(np.min(cam.kernel.std))
+        self._spike_bound = at_rest * -np.expm1(-0.5 / s**2) + SPIKE_NOISE_SIGMAS * np.sqrt(2.0) * sigma_top
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
         self.P_prior: np.ndarray | None = None
@@ -208,11 +232,16 @@ class Estimator:
 
     def __repr__(self) -> str:
         t, c = self.timing, self.camera
+        own = "".join(f", {k}={v}" for k, v in self._repr_args().items())
         return (
-            f"{type(self).__name__}(axes={self.axes}, nx={self.nx}, "
+            f"{type(self).__name__}(axes={self.axes}, nx={self.nx}{own}, "
             f"timing=Timing(tf={t.tf:g}, N={t.frame_steps}, Ne={t.exposure_steps}), "
             f"camera shape={c.shape}, frame={self.frame})"
         )
+
+    def _repr_args(self) -> dict:
+        """The estimator's own settings for its repr."""
+        return {}
 
     @property
     def P(self) -> np.ndarray | None:
@@ -239,7 +268,7 @@ class Estimator:
                 f"(it has no {', '.join(missing)})"
             )
         camera = base.camera
-        if not stray_light_known and camera.stray_light is not None:
+        if not flag("stray_light_known", stray_light_known) and camera.stray_light is not None:
             camera = dataclasses.replace(camera, stray_light=None)
         return cls(
             plant=list(base.plants), timing=base.timing, camera=camera, axes=base.axes, **kwargs
@@ -249,13 +278,17 @@ class Estimator:
     def reset(self, x0=None, P0=None) -> None:
         """Set the a priori x(0, 0) (None: the estimator's start-up decides) and covariance.
 
+        ``P0`` without ``x0`` is the covariance the moment estimators start from when their
+        start-up sets the state; IBE's start-up fits the first frame alone and uses its fit's.
+
         Raises:
             ValueError: ``x0`` is not a finite (nx,) state or ``P0`` not a finite symmetric
                 positive semi-definite (nx, nx) matrix.
         """
         self.x_prior = None if x0 is None else self.check_state("x0", x0)
         self.x_post = None
-        self.P_prior = None if P0 is None else self._cov("P0", P0)
+        self._reset_P0 = None if P0 is None else self._cov("P0", P0)
+        self.P_prior = self._reset_P0
         if self.x_prior is not None and self.P_prior is None:
             self.P_prior = self._initial_cov()
         self.P_post = None
@@ -487,8 +520,8 @@ class Estimator:
             u = u[:, None]
         if u.ndim != 2 or u.shape[1] != self.axes:
             raise ValueError(f"inputs must have shape (k, axes={self.axes}), got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            raise ValueError("inputs must be finite (got NaN or inf)")
+        if not np.all(np.isfinite(u)) or np.abs(u).max(initial=0.0) > MAX_INPUT:
+            raise ValueError(f"inputs must be finite and at most {MAX_INPUT:g} in magnitude")
         return fast_trajectory(self.lifted, self.x_prior, u)[-1]
 
     def measure(self, Y) -> np.ndarray:
@@ -519,8 +552,11 @@ class Estimator:
         raise NotImplementedError
 
     def _initial_cov(self) -> np.ndarray | None:
-        """Covariance of a prior set without one (``reset(x0=...)``, a start-up)."""
-        P0 = getattr(self, "_P0", None)
+        """Covariance of a prior set without one (``reset(x0=...)``, a start-up): the
+        ``P0`` given to ``reset``, else the constructor's."""
+        P0 = getattr(self, "_reset_P0", None)
+        if P0 is None:
+            P0 = getattr(self, "_P0", None)
         return None if P0 is None else P0.copy()
 
     def _propagate_cov(self, P: np.ndarray | None, us: np.ndarray) -> np.ndarray | None:
@@ -625,8 +661,10 @@ class Estimator:
         """
         lo, hi = self._pixel_range
         sat = self._saturation
-        mx = Y.max()
-        if lo <= Y.min() and mx <= hi and self._dead is None:  # the common case: two reductions
+        mx, mn = Y.max(), Y.min()
+        # a frame whose range is below the spike bound has no spike (NaN: the slow path)
+        spikes = self._spikes(Y) if not mx - mn <= self._spike_bound else None
+        if lo <= mn and mx <= hi and self._dead is None and spikes is None:  # the common case
             if sat is not None and mx >= sat:
                 full = int(np.count_nonzero(Y >= sat))
                 if full > SATURATED_FRACTION * Y.size:
@@ -634,6 +672,8 @@ class Estimator:
             brightest = mx - self._baseline if not np.ndim(self._baseline) else (Y - self._baseline).max()
             return Y, 0, None, bool(brightest > self._spot_threshold)
         ok = (Y >= lo) & (Y <= hi)  # NaN compares False
+        if spikes is not None:
+            ok &= ~spikes
         masked = Y.size - int(np.count_nonzero(ok))
         if masked:
             Y = np.where(ok, Y, np.nan)
@@ -652,6 +692,26 @@ class Estimator:
             excess = Y - self._baseline
             brightest = np.fmax.reduce(excess, axis=None) if masked else excess.max()
         return Y, masked, None, bool(brightest > self._spot_threshold)
+
+    def _spikes(self, Y: np.ndarray) -> np.ndarray | None:
+        """Pixels that stand above every neighbour by more than any light the optics can
+        put there (hot pixels, cosmic-ray hits), or None when there are none.
+
+        A spot of width sigma peaks above its neighbours by at most
+        ``a Ne Tf (1 - exp(-1 / (2 sigma^2)))`` (a streak, a sum of such spots, by less); the
+        bound adds ten noise sigmas of a pixel difference (:data:`SPIKE_NOISE_SIGMAS`).
+        """
+        H, W = Y.shape
+        nb = np.full(Y.shape, -np.inf)
+        if W > 1:
+            nb[:, 1:] = Y[:, :-1]
+            np.maximum(nb[:, :-1], Y[:, 1:], out=nb[:, :-1])
+        if H > 1:
+            np.maximum(nb[1:], Y[:-1], out=nb[1:])
+            np.maximum(nb[:-1], Y[1:], out=nb[:-1])
+        with np.errstate(invalid="ignore"):
+            spike = (Y - nb) > self._spike_bound  # NaN: not a spike (it is masked anyway)
+        return spike if spike.any() else None
 
     def signal(self, Y: np.ndarray) -> np.ndarray:
         """The spot's light: the frame less the known background (and the camera model's stray
@@ -693,6 +753,8 @@ class Estimator:
             )
         if not np.isfinite(u).all():
             raise ValueError("inputs must be finite (got NaN or inf)")
+        if np.abs(u).max(initial=0.0) > MAX_INPUT:
+            raise ValueError(f"inputs must be at most {MAX_INPUT:g} in magnitude, got {np.abs(u).max():.3g}")
         return u
 
     def check_state(self, name: str, x) -> np.ndarray:
@@ -702,7 +764,7 @@ class Estimator:
         Raises:
             InvalidInputError: not real numbers; ValueError: the wrong shape or not finite.
         """
-        v = _float_array(name, x).reshape(-1)
+        v = _float_array(name, x)
         if v.shape != (self.nx,):
             raise ValueError(f"{name} must have shape ({self.nx},), got {np.shape(x)}")
         if not np.all(np.isfinite(v)):
@@ -720,8 +782,10 @@ class Estimator:
 
     def _cov(self, name: str, P) -> np.ndarray:
         M = _float_array(name, P)
-        if M.shape != (self.nx, self.nx) or not np.all(np.isfinite(M)):
-            raise ValueError(f"{name} must be a finite ({self.nx}, {self.nx}) matrix, got {M.shape}")
+        if M.shape != (self.nx, self.nx):
+            raise ValueError(f"{name} must be a ({self.nx}, {self.nx}) matrix, got shape {M.shape}: {_brief(P)}")
+        if not np.all(np.isfinite(M)):
+            raise ValueError(f"{name} must be finite, got {_brief(P)}")
         scale = max(float(np.abs(M).max()), 1e-300)
         if not np.allclose(M, M.T, rtol=1e-9, atol=1e-12 * scale):
             raise ValueError(f"{name} must be symmetric, got {M.tolist()}")
@@ -755,13 +819,21 @@ def flag(name: str, value) -> bool:
     return bool(value)
 
 
+def _brief(value) -> str:
+    """A value for an error message: arrays by shape and a few entries."""
+    if isinstance(value, np.ndarray) and value.size > 6:
+        return f"array of shape {value.shape}, dtype {value.dtype}: {np.array2string(value.ravel()[:4])[:-1]} ...]"
+    text = repr(value)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
 def _float_array(name: str, value) -> np.ndarray:
     """``value`` as a float array of real numbers, or an InvalidInputError naming ``name``
-    (a complex or bool value is refused, not cast)."""
+    (a complex, bool or string value is refused, not cast)."""
     try:
         a = np.asarray(value)
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be numeric, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be numeric, got {_brief(value)}") from exc
     if a.dtype.kind not in "fiu":
-        raise InvalidInputError(f"{name} must be real numbers, got {value!r} (dtype {a.dtype})")
+        raise InvalidInputError(f"{name} must be real numbers, got {_brief(value)} (dtype {a.dtype})")
     return a.astype(float)

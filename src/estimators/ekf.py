@@ -66,6 +66,9 @@ from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
+#: The highest moment order: a moment of order p sums (distance to eta0)^p over the pixels,
+#: and beyond about this the filter's linear algebra loses the precision to use them.
+MAX_ORDER = 8
 #: Per-pixel noise floor in the default R, relative to one fast step's peak ``a Tf``.
 R_FLOOR = 1e-6
 
@@ -97,8 +100,10 @@ class MomentEKF(Estimator):
         self.second_order = flag("second_order", second_order)
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
             raise InvalidInputError(f"order must be an integer >= 1, got {order!r}")
-        if order < 1:
-            raise ValueError(f"order must be >= 1, got {order}")
+        if not 1 <= order <= MAX_ORDER:
+            raise ValueError(
+                f"order must be in 1..{MAX_ORDER} (moments beyond lose all precision in floats), got {order}"
+            )
         self.order = int(order)
         self.orders = moment_orders(self.order, self.axes)
         self.dim_z = len(self.orders)
@@ -174,6 +179,9 @@ class MomentEKF(Estimator):
         self.ekf.Q = self.Q.copy()
         self._no_input = np.zeros(lf.Bs.shape[1])
         self.reset()
+
+    def _repr_args(self) -> dict:
+        return {"order": self.order, "second_order": self.second_order, "R": "camera" if self.R is None else "fixed"}
 
     def _kernel_moment(self, r: int, s: int) -> float:
         """Central moment E[X^r Y^s] of the kernel as the camera samples it

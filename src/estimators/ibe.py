@@ -164,6 +164,10 @@ _TURN_BACK_ALPHA = 0.5
 _TRIAL_JACOBIAN = 0.5
 
 
+#: Largest window, start-up hypotheses and candidates (each costs memory and time linearly).
+MAX_HORIZON = 100
+MAX_HYPOTHESES = 100
+MAX_CANDIDATES = 100_000
 #: Largest accepted values of the tuning arguments (sigmas, ratios, counts): far beyond any
 #: use, and below where their squares overflow.
 _ARGUMENT_LIMITS = {
@@ -274,6 +278,8 @@ class IBE(Estimator):
     ):
         super().__init__(plant, timing, camera, axes)
         self.horizon = integer("horizon", horizon, 1)
+        if self.horizon > MAX_HORIZON:
+            raise ValueError(f"horizon must be <= {MAX_HORIZON}, got {horizon}")
         weighting = choice("weighting", weighting, ("camera", "poisson", "uniform"))
         weighting = "camera" if weighting == "poisson" else weighting
         loss = choice("loss", loss, ("auto", "l2", "huber"))
@@ -291,6 +297,10 @@ class IBE(Estimator):
         self.stat_tol = number("stat_tol", stat_tol, nonnegative=True)
         self.n_hypotheses = integer("hypotheses", hypotheses, 1)
         self.n_candidates = integer("candidates", candidates, 1)
+        for name, v, top in (("hypotheses", self.n_hypotheses, MAX_HYPOTHESES),
+                             ("candidates", self.n_candidates, MAX_CANDIDATES)):
+            if v > top:
+                raise ValueError(f"{name} must be <= {top}, got {v}")
         self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True)
         for name, limit in _ARGUMENT_LIMITS.items():  # beyond these the arithmetic overflows
             v = getattr(self, name, None)
@@ -346,6 +356,10 @@ class IBE(Estimator):
             for a in range(self.axes)
         ]
         self.reset()
+
+    def _repr_args(self) -> dict:
+        return {"horizon": self.horizon, "background": self.background, "loss": self.loss,
+                "use_prior": self.use_prior}
 
     # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:

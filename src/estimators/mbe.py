@@ -51,6 +51,9 @@ DEFAULT_POLE = 0.5
 
 def _as_poles(poles, axes: int, n: int) -> np.ndarray:
     """Poles as an (axes, n) complex array: (n,) is used for every axis."""
+    raw = np.asarray(poles, dtype=object) if not isinstance(poles, np.ndarray) else poles
+    if raw.dtype == bool or any(isinstance(v, (bool, np.bool_, str, bytes)) for v in np.ravel(raw)):
+        raise InvalidInputError(f"poles must be numbers, got {poles!r}")
     try:
         P = np.asarray(poles, dtype=complex)
     except (TypeError, ValueError) as exc:
@@ -175,12 +178,23 @@ class MBE1(Estimator):
             if not np.all(np.isfinite(G)):
                 raise ValueError("L must be finite")
             self.L = G.copy()
-            self.poles = np.linalg.eigvals(lf.As - self.L @ lf.Cs)
+            with np.errstate(all="ignore"):
+                self.poles = np.linalg.eigvals(lf.As - self.L @ lf.Cs)
+                if not np.all(np.abs(self.poles) < 1.0):
+                    raise ValueError(
+                        f"L gives error dynamics As - L Cs with poles {self.poles.tolist()}: they "
+                        f"must lie inside the unit circle"
+                    )
         else:
             if poles is None:
                 poles = np.full(lf.n, DEFAULT_POLE)
+            P = _as_poles(poles, self.axes, lf.n)
+            if np.any(np.abs(P) >= 1.0):  # the observer's error must shrink
+                raise ValueError(
+                    f"poles must lie inside the unit circle (|p| < 1), got {np.asarray(poles).tolist()}"
+                )
             self.L = mbe1_gain(lf.As, lf.Cs, poles)
-            self.poles = _as_poles(poles, self.axes, lf.n)
+            self.poles = P
         if np.linalg.cond(lf.As) < 1e8:
             self.Lpost = np.linalg.solve(lf.As, self.L)
         else:
@@ -195,6 +209,10 @@ class MBE1(Estimator):
         center = self.camera.kernel.center
         self._dx = np.arange(W, dtype=float) - center[0]
         self._dy = np.arange(H, dtype=float) - center[1]
+
+    def _repr_args(self) -> dict:
+        poles = np.real_if_close(np.asarray(self.poles))
+        return {"poles": np.round(poles, 6).tolist()}
 
     @property
     def error_matrix(self) -> np.ndarray:

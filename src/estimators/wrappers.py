@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -92,6 +93,14 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._N = estimator.timing.frame_steps
         self._start_step = estimator.timing.start_step if estimator.timing.start_step > 0 else -1
         self._limit = big / 1e3  # room for the next steps' propagation in float32
+        # the plant's states must fit the float32 observation: its default prior says how big
+        # they get (a third of the spot's room on the sensor)
+        scale = float(np.sqrt(np.max(np.diag(estimator.default_P0()))))
+        if not scale * 1e6 <= self._limit:
+            raise ValueError(
+                f"the plant's states (about {scale:.3g} for a spot a third of the way to the "
+                f"sensor's edge) do not fit a float32 observation: rescale the plant's state"
+            )
         self._commit_step = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -105,12 +114,16 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             InvalidInputError: ``options`` is not a dict, or the guess not real numbers.
             ValueError: the guess has the wrong shape or is not a state of this sensor.
         """
-        if options is not None and not isinstance(options, dict):
+        if options is not None and not isinstance(options, Mapping):
             raise InvalidInputError(f"options must be a dict or None, got {options!r}")
         options = dict(options or {})
         guess = options.pop("estimate", None)
         est = self.estimator
         xhat = np.zeros(est.nx) if guess is None else est.check_state("estimate", guess)
+        if not np.all(np.abs(xhat) <= self._limit):
+            raise ValueError(
+                f"estimate must fit the float32 observation (|x| <= {self._limit:.3g}), got {xhat.tolist()}"
+            )
         obs, info = self.env.reset(seed=seed, options=options)
         t = est.timing
         self._xhat = xhat

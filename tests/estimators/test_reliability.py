@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from blur_env import Camera, GaussianKernel, StrayLight, Timing
+from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
 from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, FastStateObservation, MomentEKF, calibrate_kernel, lift
 
@@ -89,6 +89,9 @@ class _Diverging(MomentEKF):
         type(self).restarts += 1
 
 
+# the correction from the diverged prior itself is ill-conditioned (filterpy says so): the
+# point is what comes after it
+@pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")
 def test_divergence_is_noticed_and_the_estimator_restarts():
     cam = Camera()
     est = _Diverging(camera=cam)
@@ -123,7 +126,7 @@ def test_saturated_or_empty_frames_carry_no_position(cls, value):
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
-@pytest.mark.parametrize("bad", [1e300, -1e300, -1e6, np.inf, -np.inf, np.nan])
+@pytest.mark.parametrize("bad", [1e300, -1e300, -1e6, np.inf, -np.inf, np.nan, 4095.0, 2500.0])
 def test_one_impossible_pixel_is_masked(cls, bad):
     cam = Camera()
     ref, est = cls(camera=cam), cls(camera=cam)
@@ -175,7 +178,56 @@ BAD = [
     (lambda: MBE1().update(np.zeros((1, 1600), complex), U), InvalidInputError, "image"),
     (lambda: MBE1().update(np.zeros((1, 1600)), np.zeros(400, bool)), InvalidInputError, "inputs"),
     (lambda: MBE1().run(np.zeros((3, 1, 1600)), np.zeros((2, 400))), ValueError, "inputs"),
+    (lambda: MBE1(poles=[2.0, 3.0]), ValueError, "unit circle"),
+    (lambda: MBE1(poles=[True, False]), InvalidInputError, "poles"),
+    (lambda: MBE1(L=[1e300, 1e300]), ValueError, "unit circle"),
+    (lambda: MomentEKF(order=55), ValueError, "order"),
+    (lambda: IBE(candidates=10**9), ValueError, "candidates"),
+    (lambda: IBE(hypotheses=10**4), ValueError, "hypotheses"),
+    (lambda: IBE(horizon=10**4), ValueError, "horizon"),
+    (lambda: MBE1.from_env(gym.make("TipTiltMirror-v0"), stray_light_known="no"), InvalidInputError,
+     "stray_light_known"),
+    (lambda: MBE1().reset(x0=[[0.0, 0.0]]), ValueError, "x0"),
+    (lambda: MomentEKF(Q=-1.0), ValueError, "Q"),
+    (lambda: IBE(plant=Plant(A=[[-1.0]], B=[[1.0]], C=[[0.0]])), ValueError, "plant"),
+    (lambda: IBE(plant=Plant(A=[[-1.0]], B=[[1.0]], C=[[1e300]])), ValueError, "plant"),
 ]
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+def test_inputs_beyond_the_limit_are_refused(cls):
+    est = cls()
+    est.reset(x0=[0.0, 0.0])
+    with pytest.raises(ValueError, match="inputs"):
+        est.predict(np.full((400, 1), 1.7e308))
+    with pytest.raises(ValueError, match="inputs"):
+        est.update(np.full((1, 1600), 100.0), np.full((400, 1), 1e307))
+
+
+@pytest.mark.parametrize("cls", [MBE1, MomentEKF], ids=lambda c: c.__name__)
+def test_a_reset_covariance_without_a_state_is_the_start_ups(cls):
+    cam = Camera()
+    Y = _frame(cam, X0, np.random.default_rng(5), MBE1())
+    runs = []
+    for P0 in (None, 7.0 * MBE1().default_P0()):
+        est = cls(camera=cam)
+        est.reset(P0=P0)
+        est.update(Y, U)
+        runs.append(est.P_prior.copy())
+    assert not np.allclose(runs[0], runs[1])
+
+
+def test_plant_states_must_fit_the_float32_observation():
+    env = gym.make("TipTiltMirror-v0", plant=Plant(A=[[-1.0]], B=[[1.0]], C=[[1e-28]]))
+    with pytest.raises(ValueError, match="float32"):
+        FastStateObservation(env, MBE1.from_env(env))
+    env = gym.make("TipTiltMirror-v0", plant=Plant(A=[[-1.0]], B=[[1.0]], C=[[1e-25]]))
+    w = FastStateObservation(env, MBE1.from_env(env))
+    with pytest.raises(ValueError, match="float32"):
+        w.reset(options={"estimate": [1e36]})
+    from types import MappingProxyType
+
+    w.reset(seed=0, options=MappingProxyType({"estimate": [1e20]}))  # any mapping
 
 
 @pytest.mark.parametrize("make, exc, field", BAD, ids=[b[2] + str(i) for i, b in enumerate(BAD)])
@@ -218,3 +270,22 @@ def test_wrapper_never_hands_out_an_estimate_outside_its_space():
         assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
         restarted |= "observation space" in info["estimator"]["reason"]
     assert restarted
+
+
+@pytest.mark.parametrize("sigma", [0.7, 1.0, 2.0, 15.0])
+@pytest.mark.parametrize("shape", [(1, 200), (30, 40)])
+def test_the_spot_itself_is_never_a_spike(sigma, shape):
+    """Frames of the brightest spot the model allows, at rest or streaking, mask nothing."""
+    H, W = shape
+    axes = 2 if H > 1 else 1
+    cam = Camera(shape=shape, kernel=GaussianKernel(sigma=sigma, peak=3.5e4, center=(W / 2, (H - 1) / 2)),
+                 mode="integrated" if sigma < 1 else "point")
+    est = MBE1(camera=cam, axes=axes)
+    rng = np.random.default_rng(int(sigma * 10) + H)
+    for scale in (0.0, 0.3, 3.0):  # at rest, a short and a long streak
+        x = rng.normal(0.0, scale, est.nx)
+        y = est.lifted.exposure_outputs(x, np.zeros((400, axes)))
+        for Y in (cam.expected(y, 1e-3), cam.capture(y, 1e-3, rng)):
+            est.reset(x0=np.zeros(est.nx))
+            est.update(Y, np.zeros((400, axes)))
+            assert est.diagnostics.masked == 0, (sigma, shape, scale)
