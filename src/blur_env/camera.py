@@ -28,6 +28,7 @@ _MAX_COUNTS = 1e15  # expected counts of a pixel (background + stray light + spo
 _MAX_ELECTRONS = 1e15  # expected photo-electrons of a pixel (counts * gain)
 _GAIN_RANGE = (1e-12, 1e12)  # electrons per count: one electron stays a finite count
 _SIGMA_RANGE = (1e-3, 1e6)  # pixels: the spot's (and a stray light's) standard deviations
+_MAX_MARGIN = 1e6  # kernel sigmas: Camera.room's margin (beyond it no sensor has room)
 
 _STRAY_KINDS = (
     "None, a StrayLight, a non-empty list/tuple of StrayLight or an (H, W) array of counts per frame"
@@ -309,11 +310,45 @@ class Camera:
 
         Raises:
             InvalidInputError: ``outputs`` or ``tf`` not real numbers.
-            ValueError: outputs of the wrong shape or not finite, ``tf`` not positive.
+            ValueError: outputs of the wrong shape or not finite, ``tf`` not positive, or so
+                long that a pixel's expected counts ``background + max(Y_d) + a tf Ne`` pass
+                1e15 (or, with shot noise, ``gain`` times them 1e15 electrons).
         """
         tf = number("Camera: tf", tf, positive=True)
-        streak = render(self.positions(outputs), self.kernel, self.shape, tf, mode=self.mode)
+        y = self._outputs(outputs)
+        if y.ndim < 2:
+            raise ValueError(f"Camera: outputs must have shape (..., Ne, axes) with axes 1 or 2, got {y.shape}")
+        if not np.all(np.isfinite(y)):
+            bad = np.argwhere(~np.isfinite(y))[0]
+            raise ValueError(
+                f"Camera: outputs must be finite: {int(np.sum(~np.isfinite(y)))} are not, the first "
+                f"{float(y[tuple(bad)])!r} at index {tuple(int(i) for i in bad)}"
+            )
+        self._check_tf(tf, y.shape[-2])
+        pos = np.broadcast_to(self.kernel.center, y.shape[:-1] + (2,)).copy()
+        pos[..., : y.shape[-1]] += y
+        streak = render(pos, self.kernel, self.shape, tf, mode=self.mode)
         return streak + self.baseline
+
+    def _check_tf(self, tf: float, steps: int) -> None:
+        """A frame of ``steps`` fast periods ``tf`` must keep a pixel within the count limits."""
+        te = tf * steps
+        base = self.background + float(np.max(self._stray))
+        top = base + self.kernel.peak * te
+        parts = (
+            f"Camera.background + max(stray light) = {base:g} plus Camera.kernel.peak * tf * Ne = "
+            f"{self.kernel.peak:g} * {tf:g} * {steps}"
+        )
+        if not top <= _MAX_COUNTS:
+            raise ValueError(
+                f"Camera: tf={tf!r} is too long: a pixel's expected counts must be at most "
+                f"{_MAX_COUNTS:g}, got {top:g} = {parts}"
+            )
+        if self.gain is not None and not top * self.gain <= _MAX_ELECTRONS:
+            raise ValueError(
+                f"Camera: tf={tf!r} is too long: a pixel's expected photo-electrons must be at most "
+                f"{_MAX_ELECTRONS:g}, got {top * self.gain:g} = Camera.gain {self.gain:g} times ({parts})"
+            )
 
     def capture(self, outputs, tf: float, rng: np.random.Generator) -> np.ndarray:
         """A noisy frame of the exposed outputs (..., Ne, axes).
@@ -373,10 +408,10 @@ class Camera:
 
         Raises:
             InvalidInputError: ``axes`` not an integer or ``margin`` not a real number.
-            ValueError: ``axes`` not 1 or 2, or ``margin`` negative.
+            ValueError: ``axes`` not 1 or 2, or ``margin`` negative or above 1e6 sigmas.
         """
         axes = integer("axes", axes, 1, 2)
-        margin = number("margin", margin, nonnegative=True)
+        margin = number("margin", margin, nonnegative=True, limit=_MAX_MARGIN)
         lo, hi = self.output_bounds(axes)
         return np.minimum(-lo, hi) - margin * self.kernel.std[:axes]
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import sys
 import tempfile
@@ -16,6 +17,8 @@ from .kernel import GaussianKernel
 from .validation import integer, number, real_array
 
 __all__ = ["main", "excitation", "run_episode"]
+
+MAX_FRAMES = 100_000  # --frames: 4e7 fast steps on defaults, minutes of simulation
 
 
 def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
@@ -104,17 +107,38 @@ def _check_out(parser: argparse.ArgumentParser, out: str) -> str | None:
     if fmt not in formats:
         got = f"suffix '.{fmt}'" if fmt else "no suffix"
         parser.error(f"--out {out!r}: the suffix names the picture's format, one of {', '.join(formats)}; got {got}")
-    folder = os.path.dirname(path)
+    target = _target(out)  # a symlink is followed: the picture replaces what it points to
+    folder = os.path.dirname(target)
     if not os.path.isdir(folder):
         parser.error(f"--out {out!r}: the directory {folder!r} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         parser.error(f"--out {out!r}: the directory {folder!r} is not writable")
+    if os.path.lexists(target):
+        if os.path.isdir(target):
+            parser.error(f"--out {out!r} points to an existing directory {target!r}, not a picture file")
+        if not os.path.isfile(target):
+            parser.error(f"--out {out!r}: {target!r} exists and is not a regular file")
+        if not os.access(target, os.W_OK):
+            parser.error(f"--out {out!r}: the existing file {target!r} is not writable")
     return fmt
+
+
+def _target(out: str) -> str:
+    """The file ``--out`` writes: its absolute path with every symlink resolved."""
+    return os.path.realpath(os.path.abspath(out))
 
 
 def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
     """Draw the episode's frames and write them to ``path`` in format ``fmt``, atomically:
-    a temporary file in the same directory, renamed over ``path`` once complete."""
+    the picture is drawn into memory under ``path``'s name (an .svgz's gzip header names
+    the file), written to a temporary file in the target's directory and renamed over the
+    target once complete. A symlink ``path`` is followed (its target is replaced, not the
+    link).
+
+    Raises:
+        OSError: the picture cannot be written; its filename is ``path``, never the
+            temporary file's.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,18 +166,27 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
         ax.set_xlabel("frames side by side")
     ax.set_title("blur-env simulate: blurred frames, true exposure paths in red")
     fig.tight_layout()
-    folder, name = os.path.split(os.path.abspath(path))
-    tmp = tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.", suffix=f".{fmt}", delete=False)
-    tmp.close()
+    target = _target(path)
+    folder, name = os.path.split(target)
+    tmp_name = None
     try:
-        fig.savefig(tmp.name, dpi=110, format=fmt)
+        buf = io.BytesIO()
+        buf.name = name  # what a gzip (.svgz) header records: the picture's own name
+        fig.savefig(buf, dpi=110, format=fmt)
+        with tempfile.NamedTemporaryFile(
+            dir=folder, prefix=f".{name}.", suffix=f".{fmt}", delete=False
+        ) as tmp:
+            tmp_name = tmp.name
+            tmp.write(buf.getbuffer())
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp.name, 0o666 & ~umask)  # a temporary file is private; the picture is not
-        os.replace(tmp.name, path)  # never leave a half-written picture behind
+        os.chmod(tmp_name, 0o666 & ~umask)  # a temporary file is private; the picture is not
+        os.replace(tmp_name, target)  # never leave a half-written picture behind
+    except OSError as exc:  # name the picture, not the temporary file
+        raise OSError(exc.errno, exc.strerror or str(exc), path) from None
     finally:
-        if os.path.exists(tmp.name):
-            os.unlink(tmp.name)
+        if tmp_name is not None and os.path.exists(tmp_name):
+            os.unlink(tmp_name)
         plt.close(fig)
 
 
@@ -167,7 +200,8 @@ def _simulate(args: argparse.Namespace, fmt: str | None) -> int:
         try:
             _plot(result, env, args.out, fmt)
         except OSError as exc:  # the disk filled up, the directory went away during the run
-            print(f"blur-env simulate: cannot write the picture {args.out!r}: {exc}", file=sys.stderr)
+            reason = exc.strerror or str(exc)
+            print(f"blur-env simulate: cannot write the picture {args.out!r}: {reason}", file=sys.stderr)
             return 1
     y = result["outputs"]
     print(f"frames delivered : {len(result['frames'])}")
@@ -180,8 +214,8 @@ def _simulate(args: argparse.Namespace, fmt: str | None) -> int:
     return 0
 
 
-def _count(minimum: int):
-    """An argparse type: an integer >= ``minimum`` (argparse names the option on error)."""
+def _count(minimum: int, maximum: int | None = None):
+    """An argparse type: an integer in ``minimum .. maximum`` (argparse names the option on error)."""
 
     def parse(text: str) -> int:
         try:
@@ -190,6 +224,8 @@ def _count(minimum: int):
             raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {value}")
         return value
 
     return parse
@@ -203,8 +239,9 @@ def main(argv: list[str] | None = None) -> int:
 
     Raises:
         SystemExit: status 2 on a bad argument, before anything runs: a seed below 0,
-            fewer than 1 frame, an ``--out`` whose suffix is no picture format or whose
-            directory is missing or unwritable, or that is a directory.
+            fewer than 1 frame or more than ``MAX_FRAMES``, an ``--out`` whose suffix is no
+            picture format or whose directory is missing or unwritable, that is a directory,
+            or that exists (after following symlinks) and is not a writable regular file.
     """
     import blur_env  # noqa: F401  (registers the env)
 
@@ -212,7 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
     sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
-    sim.add_argument("--frames", type=_count(1), default=30, help="frames per episode (default 30)")
+    sim.add_argument(
+        "--frames", type=_count(1, MAX_FRAMES), default=30,
+        help=f"frames per episode, 1 .. {MAX_FRAMES} (default 30)",
+    )
     sim.add_argument("--axes", type=int, choices=(1, 2), default=1)
     sim.add_argument(
         "--out", default="simulate.png",

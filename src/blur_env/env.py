@@ -433,9 +433,11 @@ class TipTiltMirrorEnv(gym.Env):
         """``options['state']`` as a flat float copy, or an error naming it."""
         nx = self.axes * self.n
         x0 = real_array("options['state']", value, finite=False)
-        if x0.shape not in ((nx,), (self.axes, self.n)):
-            raise ValueError(f"options['state'] must have shape ({nx},), got {x0.shape}")
-        x0 = x0.reshape(-1)
+        if x0.shape != (nx,):  # exactly: a (1, nx) or (axes, n) array is not silently flattened
+            raise ValueError(
+                f"options['state'] must have shape ({nx},) (axes * n, axis-major), got shape "
+                f"{x0.shape}: {x0.tolist()}"
+            )
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
         if np.max(np.abs(x0)) > _STATE_LIMIT:

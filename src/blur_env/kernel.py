@@ -35,8 +35,14 @@ from .validation import is_real, number, real_array
 #: range, 1e-3 to 1e6 pixels).
 SIGMA_LIMITS = (1e-9, 1e9)
 
+#: The highest moment order: every order ``p``, ``q`` (and their total ``p + q``) of a kernel,
+#: image or path moment lies in ``0 .. MAX_MOMENT_ORDER``. Moments beyond lose all precision
+#: in floats (and pixel coordinates of 10^3 raised to them leave the float range).
+MAX_MOMENT_ORDER = 16
+
 __all__ = [
     "GaussianKernel",
+    "MAX_MOMENT_ORDER",
     "SAMPLING_MODES",
     "StrayLight",
     "covariance",
@@ -206,11 +212,26 @@ class StrayLight(_Gaussian):
 
 
 def _order(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer moment order, got {value!r}")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise InvalidInputError(f"{name} must be an integer moment order, got {value!r}")
     if value < 0:
         raise ValueError(f"{name} must be >= 0, got {value}")
+    if value > MAX_MOMENT_ORDER:
+        raise ValueError(f"{name} must be <= MAX_MOMENT_ORDER = {MAX_MOMENT_ORDER}, got {value}")
     return int(value)
+
+
+def _total(p: int, q: int, names: str) -> None:
+    if p + q > MAX_MOMENT_ORDER:
+        raise ValueError(
+            f"the total moment order {names} must be <= MAX_MOMENT_ORDER = {MAX_MOMENT_ORDER}, got {p} + {q}"
+        )
+
+
+def _finite_moment(value: float, what: str) -> float:
+    if not np.isfinite(value):
+        raise ValueError(f"{what} overflows the float range")
+    return value
 
 
 def _mode(mode) -> str:
@@ -267,8 +288,8 @@ def uniform_moment(k: int) -> float:
         ``1 / ((k + 1) 2^k)`` for even ``k`` (1, 1/12, 1/80, ...), 0 for odd ``k``.
 
     Raises:
-        TypeError: ``k`` is not an integer.
-        ValueError: ``k < 0``.
+        InvalidInputError: ``k`` is not an integer (a TypeError too).
+        ValueError: ``k < 0`` or ``k > MAX_MOMENT_ORDER``.
     """
     k = _order("k", k)
     return 0.0 if k % 2 else 1.0 / ((k + 1) * 2.0**k)
@@ -296,13 +317,18 @@ def sampled_central_moment(kernel: GaussianKernel, r: int, s: int = 0, mode: str
         The moment in pixels^(r + s): 1 for ``r = s = 0``, 0 when ``r + s`` is odd.
 
     Raises:
-        TypeError: ``kernel`` is not a GaussianKernel, or an order is not an integer.
-        ValueError: an order is negative, or ``mode`` is unknown.
+        TypeError: ``kernel`` is not a GaussianKernel, or an order is not an integer
+            (:class:`~blur_env.errors.InvalidInputError`).
+        ValueError: an order is negative or above ``MAX_MOMENT_ORDER`` (also ``r + s``),
+            ``mode`` is unknown, or the moment overflows the float range.
     """
     cov = _kernel(kernel).cov
     r, s = _order("r", r), _order("s", s)
+    _total(r, s, "r + s")
+    what = f"the kernel's central moment of order (r, s) = ({r}, {s})"
     if _mode(mode) == "point":
-        return gaussian_central_moment(cov, r, s)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return _finite_moment(gaussian_central_moment(cov, r, s), what)
     total = 0.0
     for a in range(r + 1):
         ua = uniform_moment(r - a)
@@ -311,8 +337,9 @@ def sampled_central_moment(kernel: GaussianKernel, r: int, s: int = 0, mode: str
         for b in range(s + 1):
             vb = uniform_moment(s - b)
             if vb:
-                total += comb(r, a) * comb(s, b) * gaussian_central_moment(cov, a, b) * ua * vb
-    return total
+                with np.errstate(over="ignore", invalid="ignore"):
+                    total += comb(r, a) * comb(s, b) * gaussian_central_moment(cov, a, b) * ua * vb
+    return _finite_moment(total, what)
 
 
 def sampled_moment(kernel: GaussianKernel, p: int, q: int = 0, mode: str = "point") -> float:
@@ -325,12 +352,19 @@ def sampled_moment(kernel: GaussianKernel, p: int, q: int = 0, mode: str = "poin
         The moment in pixels^(p + q) (1 for ``p = q = 0``).
 
     Raises:
-        TypeError, ValueError: as :func:`sampled_central_moment`.
+        TypeError, ValueError: as :func:`sampled_central_moment`; ValueError also when the
+            moment overflows the float range (a far-off centre raised to the order).
     """
     kernel = _kernel(kernel)
     p, q = _order("p", p), _order("q", q)
+    _total(p, q, "p + q")
     _mode(mode)
-    return _shifted(kernel.center, lambda r, s: sampled_central_moment(kernel, r, s, mode), p, q)
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            m = _shifted(kernel.center, lambda r, s: sampled_central_moment(kernel, r, s, mode), p, q)
+    except OverflowError:  # a float power beyond the range
+        m = float("inf")
+    return _finite_moment(m, f"the kernel's moment of order (p, q) = ({p}, {q}) about the pixel origin")
 
 
 def _shifted(mean, central, p: int, q: int) -> float:

@@ -16,6 +16,12 @@ constant matrix ``K`` with ``m^C = K vec(m^d)``, ``vec(m^d)`` from
 paper's form) or, for moments taken about the kernel centre ``eta0`` (coordinates
 ``eta - eta0``, path moments of ``y`` unchanged), :func:`blur_env.kernel.sampled_central_moment`;
 both follow the camera's sampling mode.
+
+Orders are integers in ``0 .. MAX_MOMENT_ORDER`` (16; also their total ``p + q``): beyond, a
+moment loses all precision in floats. Images and outputs must be real and finite
+(:class:`~blur_env.errors.InvalidInputError` for a string, bool or complex array,
+``ValueError`` for NaN or inf); a moment that overflows the float range raises
+``ValueError`` naming its order rather than returning inf or NaN.
 """
 
 from __future__ import annotations
@@ -24,9 +30,12 @@ from math import comb
 
 import numpy as np
 
-from .kernel import GaussianKernel, sampled_central_moment, sampled_moment
+from .errors import InvalidInputError
+from .kernel import MAX_MOMENT_ORDER, GaussianKernel, sampled_central_moment, sampled_moment
+from .validation import integer, real_array
 
 __all__ = [
+    "MAX_MOMENT_ORDER",
     "combined_moment",
     "image_moment",
     "image_moments",
@@ -46,13 +55,34 @@ def moment_orders(order: int, axes: int) -> list[tuple[int, int]]:
         (``(1, 0), (0, 1), (2, 0), (1, 1), (0, 2), ...``).
 
     Raises:
-        ValueError: ``order < 1``.
+        InvalidInputError: ``order`` or ``axes`` is not an integer.
+        ValueError: ``order`` not in ``1 .. MAX_MOMENT_ORDER``, ``axes`` not 1 or 2.
     """
-    if order < 1:
-        raise ValueError(f"order must be >= 1, got {order}")
+    order = integer("order", order, 1, MAX_MOMENT_ORDER)
+    axes = integer("axes", axes, 1, 2)
     if axes == 1:
         return [(p, 0) for p in range(1, order + 1)]
     return [(p, t - p) for t in range(1, order + 1) for p in range(t, -1, -1)]
+
+
+def _image(image) -> np.ndarray:
+    """``image`` as a finite float array (..., H, W), or an error naming it."""
+    Y = real_array("image", image, finite=False)
+    if Y.ndim < 2:
+        raise ValueError(f"image must have shape (..., H, W), got {Y.shape}")
+    if not np.all(np.isfinite(Y)):
+        raise ValueError(f"image must be finite (a NaN or inf pixel), got {_brief(Y)}")
+    return Y
+
+
+def _ratio(num: np.ndarray, total: np.ndarray, what: str) -> np.ndarray:
+    """``num / total``, NaN where the image sums to zero, ValueError where it overflows."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        out = num / total
+    bad = ~np.isfinite(out) & (total != 0)
+    if not np.all(np.isfinite(total)) or np.any(bad):
+        raise ValueError(f"{what} overflows the float range (the image is too bright or too large)")
+    return out
 
 
 def image_moment(image, p: int, q: int = 0) -> np.ndarray:
@@ -62,17 +92,21 @@ def image_moment(image, p: int, q: int = 0) -> np.ndarray:
         The moment, shape ``...``: NaN where the image sums to zero.
 
     Raises:
-        ValueError: the image has fewer than two dimensions.
+        InvalidInputError: the image holds something not real (a string, a bool, a
+            complex number), or an order is not an integer.
+        ValueError: the image has fewer than two dimensions or is not finite, an order is
+            not in ``0 .. MAX_MOMENT_ORDER`` (nor ``p + q``), or the moment overflows.
     """
-    Y = np.asarray(image, dtype=float)
-    if Y.ndim < 2:
-        raise ValueError(f"image must have shape (..., H, W), got {Y.shape}")
+    p, q = _order("p", p), _order("q", q)
+    _total(p, q)
+    Y = _image(image)
     H, W = Y.shape[-2:]
-    wx = np.arange(W, dtype=float) ** p
-    wy = np.arange(H, dtype=float) ** q
-    total = Y.sum(axis=(-2, -1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return (wy @ Y @ wx) / total
+    with np.errstate(over="ignore", invalid="ignore"):
+        wx = np.arange(W, dtype=float) ** p
+        wy = np.arange(H, dtype=float) ** q
+        num = wy @ Y @ wx
+        total = Y.sum(axis=(-2, -1))
+    return _ratio(num, total, f"the image moment of order (p, q) = ({p}, {q})")
 
 
 def image_moments(image, order: int, axes: int = 1) -> np.ndarray:
@@ -82,20 +116,31 @@ def image_moments(image, order: int, axes: int = 1) -> np.ndarray:
         (..., M) moments of eq. 12 about the pixel origin, NaN where the image sums to zero.
 
     Raises:
-        ValueError: the image has fewer than two dimensions, or ``order < 1``.
+        InvalidInputError: as :func:`image_moment`, or ``axes`` not an integer.
+        ValueError: as :func:`image_moment`; ``order`` not in ``1 .. MAX_MOMENT_ORDER``,
+            ``axes`` not 1 or 2.
     """
-    Y = np.asarray(image, dtype=float)
-    if Y.ndim < 2:
-        raise ValueError(f"image must have shape (..., H, W), got {Y.shape}")
-    H, W = Y.shape[-2:]
     orders = moment_orders(order, axes)
-    total = Y.sum(axis=(-2, -1))
+    Y = _image(image)
+    H, W = Y.shape[-2:]
     # marginal-free form: one (H, W) weight per moment, a single contraction
     wx = np.arange(W, dtype=float)
     wy = np.arange(H, dtype=float)
-    weights = np.stack([np.outer(wy**q, wx**p) for p, q in orders])  # (M, H, W)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.einsum("...hw,mhw->...m", Y, weights) / total[..., None]
+    with np.errstate(over="ignore", invalid="ignore"):
+        weights = np.stack([np.outer(wy**q, wx**p) for p, q in orders])  # (M, H, W)
+        total = Y.sum(axis=(-2, -1))
+        num = np.einsum("...hw,mhw->...m", Y, weights)
+    return _ratio(num, total[..., None], f"an image moment of order up to {order}")
+
+
+def _outputs(outputs) -> np.ndarray:
+    """``outputs`` as a finite float array (..., Ne, axes), or an error naming it."""
+    y = real_array("outputs", outputs, finite=False)
+    if y.ndim < 2 or y.shape[-2] < 1 or y.shape[-1] not in (1, 2):
+        raise ValueError(f"outputs must have shape (..., Ne, axes), Ne >= 1, axes 1 or 2, got {y.shape}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError(f"outputs must be finite (a NaN or inf output), got {_brief(y)}")
+    return y
 
 
 def path_moment(outputs, p: int, q: int = 0) -> np.ndarray:
@@ -105,11 +150,21 @@ def path_moment(outputs, p: int, q: int = 0) -> np.ndarray:
 
     Returns:
         The moment, shape ``...`` (``0^0 = 1``: ``m^delta_00 = 1``).
+
+    Raises:
+        InvalidInputError: ``outputs`` holds something not real, or an order is not an integer.
+        ValueError: ``outputs`` not (..., Ne, axes) with ``Ne >= 1`` and axes 1 or 2, or not
+            finite; an order not in ``0 .. MAX_MOMENT_ORDER`` (nor ``p + q``); or the moment
+            overflows the float range.
     """
-    y = np.asarray(outputs, dtype=float)
+    p, q = _order("p", p), _order("q", q)
+    _total(p, q)
+    y = _outputs(outputs)
     yu = y[..., 0]
     yv = y[..., 1] if y.shape[-1] > 1 else np.zeros_like(yu)
-    return np.mean(yu**p * yv**q, axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.mean(yu**p * yv**q, axis=-1)
+    return _finite(out, f"the path moment of order (p, q) = ({p}, {q})")
 
 
 def path_moment_vector(outputs, order: int) -> np.ndarray:
@@ -122,16 +177,18 @@ def path_moment_vector(outputs, order: int) -> np.ndarray:
         ``mdelta[r, s]``), the layout :func:`moment_composition_matrix` multiplies.
 
     Raises:
-        ValueError: ``order < 0``, or ``outputs`` is not (..., Ne, axes) with ``Ne >= 1``.
+        InvalidInputError: as :func:`path_moment`.
+        ValueError: ``order`` not in ``0 .. MAX_MOMENT_ORDER``, ``outputs`` as
+            :func:`path_moment`, or a moment overflows the float range.
     """
-    order = _nonnegative("order", order)
-    y = np.asarray(outputs, dtype=float)
-    if y.ndim < 2 or y.shape[-2] < 1 or y.shape[-1] not in (1, 2):
-        raise ValueError(f"outputs must have shape (..., Ne, axes), axes 1 or 2, got {y.shape}")
+    order = _order("order", order)
+    y = _outputs(outputs)
     k = np.arange(order + 1)
-    pu = y[..., 0, None] ** k  # (..., Ne, order+1); 0^0 = 1
-    pv = y[..., 1, None] ** k if y.shape[-1] > 1 else np.broadcast_to((k == 0) * 1.0, pu.shape)
-    table = np.einsum("...ir,...is->...rs", pu, pv) / y.shape[-2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        pu = y[..., 0, None] ** k  # (..., Ne, order+1); 0^0 = 1
+        pv = y[..., 1, None] ** k if y.shape[-1] > 1 else np.broadcast_to((k == 0) * 1.0, pu.shape)
+        table = np.einsum("...ir,...is->...rs", pu, pv) / y.shape[-2]
+    table = _finite(table, f"a path moment of order up to {order} per axis")
     return table.reshape(table.shape[:-2] + ((order + 1) ** 2,))
 
 
@@ -149,11 +206,16 @@ def kernel_moment_function(kernel: GaussianKernel, mode: str = "point", about: s
         A function ``f(r, s) -> float``, to pass to :func:`moment_composition_matrix`.
 
     Raises:
-        TypeError: ``kernel`` is not a GaussianKernel.
+        TypeError: ``kernel`` is not a GaussianKernel, or ``mode`` or ``about`` not a string
+            (:class:`~blur_env.errors.InvalidInputError`).
         ValueError: ``mode`` or ``about`` is unknown.
     """
     if not isinstance(kernel, GaussianKernel):
-        raise TypeError(f"kernel must be a GaussianKernel, got {kernel!r}")
+        raise InvalidInputError(f"kernel must be a GaussianKernel, got {kernel!r}")
+    if not isinstance(mode, str):
+        raise InvalidInputError(f"mode must be 'point' or 'integrated', got {mode!r}")
+    if not isinstance(about, str):
+        raise InvalidInputError(f"about must be 'origin' or 'center', got {about!r}")
     sampled_moment(kernel, 0, 0, mode)  # validates the mode
     if about == "origin":
         return lambda r, s: sampled_moment(kernel, r, s, mode)
@@ -181,13 +243,24 @@ def moment_composition_matrix(orders, kernel_moment, order: int | None = None) -
         :func:`path_moment_vector` ``(outputs, order)`` by ``K.T`` for the moments.
 
     Raises:
-        ValueError: ``orders`` is empty or holds a negative or non-integer order, or
-            ``order`` is smaller than one of its ``p`` or ``q``.
+        InvalidInputError: ``orders`` is not a sequence of (p, q) pairs, or holds a
+            non-integer order.
+        ValueError: ``orders`` is empty or holds an order outside ``0 .. MAX_MOMENT_ORDER``
+            (also ``p + q``), ``order`` is smaller than one of its ``p`` or ``q`` or above
+            ``MAX_MOMENT_ORDER``, or a kernel moment is not finite.
     """
-    pairs = [(_nonnegative("p", p), _nonnegative("q", q)) for p, q in orders]
+    try:
+        raw = [tuple(pq) for pq in orders]
+    except TypeError as exc:
+        raise InvalidInputError(f"orders must be a sequence of (p, q) pairs, got {orders!r}") from exc
+    if any(len(pq) != 2 for pq in raw):
+        raise InvalidInputError(f"orders must be a sequence of (p, q) pairs, got {orders!r}")
+    pairs = [(_order("p", p), _order("q", q)) for p, q in raw]
+    for p, q in pairs:
+        _total(p, q)
     if not pairs:
         raise ValueError("orders must hold at least one (p, q) pair")
-    top = max(p + q for p, q in pairs) if order is None else _nonnegative("order", order)
+    top = max(p + q for p, q in pairs) if order is None else _order("order", order)
     if any(p > top or q > top for p, q in pairs):
         raise ValueError(f"order {top} is below an order in {pairs}")
     K1 = top + 1
@@ -198,7 +271,10 @@ def moment_composition_matrix(orders, kernel_moment, order: int | None = None) -
             for s in range(q + 1):
                 key = (p - r, q - s)
                 if key not in cache:
-                    cache[key] = float(kernel_moment(*key))
+                    value = float(kernel_moment(*key))
+                    if not np.isfinite(value):
+                        raise ValueError(f"the kernel moment of order {key} is not finite, got {value!r}")
+                    cache[key] = value
                 K[m, r * K1 + s] = comb(p, r) * comb(q, s) * cache[key]
     return K
 
@@ -215,16 +291,37 @@ def combined_moment(
         The predicted image moment, shape ``...``.
 
     Raises:
-        TypeError, ValueError: as :func:`moment_composition_matrix` and
-            :func:`kernel_moment_function`.
+        TypeError, ValueError: as :func:`moment_composition_matrix`,
+            :func:`kernel_moment_function` and :func:`path_moment_vector` (``outputs`` real and
+            finite); ValueError also when the moment overflows the float range.
     """
+    p, q = _order("p", p), _order("q", q)
+    _total(p, q)
     K = moment_composition_matrix([(p, q)], kernel_moment_function(kernel, mode))
-    return path_moment_vector(outputs, p + q) @ K[0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = path_moment_vector(outputs, p + q) @ K[0]
+    return _finite(out, f"the combined moment of order (p, q) = ({p}, {q})")
 
 
-def _nonnegative(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    if value < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {value}")
-    return int(value)
+def _order(name: str, value) -> int:
+    return integer(name, value, 0, MAX_MOMENT_ORDER)
+
+
+def _total(p: int, q: int) -> None:
+    if p + q > MAX_MOMENT_ORDER:
+        raise ValueError(f"the total order p + q must be <= MAX_MOMENT_ORDER = {MAX_MOMENT_ORDER}, got {p} + {q}")
+
+
+def _finite(value: np.ndarray, what: str) -> np.ndarray:
+    if not np.all(np.isfinite(value)):
+        raise ValueError(f"{what} overflows the float range")
+    return value
+
+
+def _brief(arr: np.ndarray) -> str:
+    """An array for a message: in full when small, else its shape and first bad element."""
+    if arr.size <= 20:
+        return repr(arr.tolist())
+    bad = np.argwhere(~np.isfinite(arr))
+    where = f", the first at {tuple(int(i) for i in bad[0])}: {float(arr[tuple(bad[0])])!r}" if len(bad) else ""
+    return f"an array of shape {arr.shape}{where}"

@@ -234,7 +234,12 @@ def controllability_gramian(A, B, steps: int) -> np.ndarray:
         steps: the horizon, >= 0 (0: the zero matrix).
 
     Returns:
-        (n, n) symmetric positive semi-definite (inf entries if it overflows).
+        (n, n) symmetric positive semi-definite. Where the sum leaves the float range (a
+        mode of ``A`` that grows by more than ~1e154 over the horizon), the entries that
+        overflow, and those the doubling can no longer form once a power of ``A`` has
+        overflowed (possibly every entry), are ``+inf`` -- never NaN, which inf - inf would
+        give; the finite entries are exact. A caller tests
+        ``np.all(np.isfinite(W))`` and shortens the horizon, or falls back, where it fails.
 
     Raises:
         InvalidInputError: a matrix holds something not real, or ``steps`` is not an integer.
@@ -251,14 +256,18 @@ def controllability_gramian(A, B, steps: int) -> np.ndarray:
     steps = integer("controllability_gramian: steps", steps, 0)
     n = A.shape[0]
     W, Ar = np.zeros((n, n)), np.eye(n)  # W_r and A^r of the digits taken so far
-    Wp, Ap = B @ B.T, A.copy()  # W_p and A^p, p = 2^bit
-    while steps:
-        if steps & 1:
-            W, Ar = W + Ar @ Wp @ Ar.T, Ar @ Ap
-        steps >>= 1
-        if steps:
-            Wp, Ap = Wp + Ap @ Wp @ Ap.T, Ap @ Ap
-    return 0.5 * (W + W.T)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported as inf below
+        Wp, Ap = B @ B.T, A.copy()  # W_p and A^p, p = 2^bit
+        while steps:
+            if steps & 1:
+                W, Ar = W + Ar @ Wp @ Ar.T, Ar @ Ap
+            steps >>= 1
+            if steps:
+                Wp, Ap = Wp + Ap @ Wp @ Ap.T, Ap @ Ap
+        W = 0.5 * (W + W.T)
+    # an overflowed power makes inf - inf = NaN in the sums: those entries are out of range
+    W[np.isnan(W) | np.isinf(W)] = np.inf
+    return W
 
 
 @dataclass(frozen=True, eq=False)

@@ -22,11 +22,14 @@ Every function takes a leading batch shape ``...`` on ``positions``.
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 from scipy.special import ndtr
 
+from .errors import InvalidInputError
 from .kernel import GaussianKernel
+from .validation import MAX_PIXELS, is_real, number
 
 __all__ = ["render", "render_dense", "truncation_radius"]
 
@@ -35,12 +38,46 @@ _INV_SQRT_2PI = 1.0 / _SQRT_2PI
 
 
 def truncation_radius(exposure_steps: int, tol: float) -> float:
-    """Radius r (in standard deviations) with ``Ne exp(-r^2 / 2) <= tol``: the dropped tail per pixel."""
+    """Radius r (in standard deviations) with ``Ne exp(-r^2 / 2) <= tol``: the dropped tail per pixel.
+
+    Raises:
+        InvalidInputError: ``tol`` is not a real number.
+        ValueError: ``tol`` is not in (0, 1).
+    """
+    tol = _check_tol(tol)
     return math.sqrt(2.0 * math.log(max(exposure_steps, 1) / tol))
 
 
+def _scalar(name: str, value) -> float:
+    """A finite float; Python floats take a fast path (the hot path passes them)."""
+    if type(value) is float and math.isfinite(value):
+        return value + 0.0
+    return number(name, value)
+
+
+def _check_tol(tol) -> float:
+    t = _scalar("tol", tol)
+    if not 0.0 < t < 1.0:
+        raise ValueError(f"tol must be in (0, 1) (the dropped kernel tail per pixel), got {tol!r}")
+    return t
+
+
+def _real_array(name: str, value) -> np.ndarray:
+    """``value`` as a float array (a view where it already is one), or InvalidInputError naming it."""
+    if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":  # the fast path: no copy
+        return value.astype(float, copy=False)
+    if not is_real(value):
+        raise InvalidInputError(f"{name} must hold real numbers only, got {value!r}")
+    try:
+        return np.asarray(value, dtype=float)
+    except OverflowError:  # ints beyond the float range
+        raise ValueError(f"{name} must be finite, got {value!r}") from None
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise InvalidInputError(f"{name} must be a regular array of real numbers, got {value!r}") from exc
+
+
 def _check_positions(positions) -> np.ndarray:
-    p = np.asarray(positions, dtype=float)
+    p = _real_array("positions", positions)
     if p.ndim < 2 or p.shape[-1] != 2:
         raise ValueError(f"positions must have shape (..., Ne, 2), got {p.shape}")
     if not np.all(np.isfinite(p)):
@@ -48,14 +85,43 @@ def _check_positions(positions) -> np.ndarray:
     return p
 
 
+def _check_kernel(kernel) -> GaussianKernel:
+    if not isinstance(kernel, GaussianKernel):
+        raise InvalidInputError(f"kernel must be a GaussianKernel, got {kernel!r}")
+    return kernel
+
+
 def _check_shape(shape) -> tuple[int, int]:
-    try:
-        H, W = (int(s) for s in shape)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"shape must be a pair (H, W), got {shape!r}") from exc
+    if type(shape) is tuple and len(shape) == 2 and type(shape[0]) is int and type(shape[1]) is int:
+        H, W = shape  # the fast path: a Camera's shape
+        if 1 <= H and 1 <= W and H * W <= MAX_PIXELS:
+            return H, W
+    if isinstance(shape, (str, bytes)) or not isinstance(shape, (tuple, list, np.ndarray)):
+        raise InvalidInputError(f"shape must be a pair (H, W) of integers, got {shape!r}")
+    if len(shape) != 2:
+        raise ValueError(f"shape must be a pair (H, W), got {shape!r}")
+    if not all(isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) for v in shape):
+        raise InvalidInputError(f"shape must be a pair (H, W) of integers, got {shape!r}")
+    H, W = int(shape[0]), int(shape[1])
     if H < 1 or W < 1:
         raise ValueError(f"shape must be a non-empty sensor (H, W >= 1), got {shape!r}")
+    if H * W > MAX_PIXELS:
+        raise ValueError(f"shape must have at most 2^26 = {MAX_PIXELS} pixels, got {shape!r}")
     return H, W
+
+
+def _check_scale(kernel: GaussianKernel, tf, steps: int) -> float:
+    """``peak * tf``, with ``tf`` positive and a frame (at most ``steps`` times it) finite."""
+    tf = _scalar("tf", tf)
+    if not tf > 0:
+        raise ValueError(f"tf must be > 0 and finite, got {tf!r}")
+    scale = kernel.peak * tf
+    if not math.isfinite(scale * max(steps, 1)):
+        raise ValueError(
+            f"tf={tf!r} overflows the frame: kernel.peak * tf * Ne = {kernel.peak:g} * {tf:g} * "
+            f"{steps} is beyond the float range"
+        )
+    return scale
 
 
 def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
@@ -124,13 +190,26 @@ def render(
         path_jacobian: return ``(image, J)`` with ``J`` (..., Ne, 2, H, W), the derivative with
             respect to every position (large: prefer ``tangents``).
         mode: ``"point"`` (sample at pixel centres) or ``"integrated"`` (over each pixel).
-        tol: dropped kernel tail per pixel, relative to ``peak * tf``.
+        tol: dropped kernel tail per pixel, relative to ``peak * tf``; in (0, 1).
 
     Returns:
         image (..., H, W), or ``(image, J)`` when ``tangents`` or ``path_jacobian`` is given.
+
+    Raises:
+        InvalidInputError: an argument of the wrong kind (``positions`` or ``tangents`` not
+            real numbers, ``kernel`` not a GaussianKernel, ``shape`` not a pair of integers,
+            ``tf`` or ``tol`` not a real number, ``mode`` not a string, ``path_jacobian``
+            not a bool).
+        ValueError: an argument out of range: ``positions`` or ``tangents`` of the wrong
+            shape or not finite, an empty ``shape`` or one of more than 2^26 pixels, ``tf``
+            not positive, ``tol`` not in (0, 1), an unknown ``mode``, or a frame (or its
+            Jacobian) that would overflow the float range.
     """
     p = _check_positions(positions)
+    kernel = _check_kernel(kernel)
     H, W = _check_shape(shape)
+    if not isinstance(mode, str):
+        raise InvalidInputError(f"mode must be 'point' or 'integrated', got {mode!r}")
     if mode not in ("point", "integrated"):
         raise ValueError(f"mode must be 'point' or 'integrated', got {mode!r}")
     if mode == "integrated" and not kernel.is_diagonal:
@@ -138,20 +217,35 @@ def render(
             "mode='integrated' needs a diagonal kernel covariance (pixel integrals of a "
             "correlated Gaussian do not separate)"
         )
+    if not isinstance(path_jacobian, (bool, np.bool_)):
+        raise InvalidInputError(f"path_jacobian must be True or False, got {path_jacobian!r}")
     if tangents is not None and path_jacobian:
         raise ValueError("give either tangents or path_jacobian, not both")
+    scale = _check_scale(kernel, tf, p.shape[-2])
+    radius = truncation_radius(p.shape[-2], tol)
+    sx, sy = kernel.std
     T = None
     if tangents is not None:
-        T = np.asarray(tangents, dtype=float)
+        T = _real_array("tangents", tangents)
         if T.ndim != p.ndim + 1 or T.shape[:-1] != p.shape:
             raise ValueError(
                 f"tangents must have shape positions.shape + (P,) = {p.shape + ('P',)}, "
                 f"got {T.shape}"
             )
+        if T.size:
+            top = float(np.max(np.abs(T)))
+            if not math.isfinite(top):
+                raise ValueError("tangents must be finite (a NaN or inf derivative was given)")
+            # |d Psi / d p| <= 1 / sigma per step (<= 1 integrated): J's entries stay below this
+            bound = scale * p.shape[-2] * 2.0 * top * max(1.0, 1.0 / min(sx, sy))
+            if not math.isfinite(bound):
+                raise ValueError(
+                    f"tangents up to {top:g} in magnitude overflow the Jacobian (with "
+                    f"kernel.peak * tf = {scale:g} over Ne = {p.shape[-2]} steps)"
+                )
+    elif path_jacobian and not math.isfinite(scale * 2.0 * max(1.0, 1.0 / min(sx, sy))):
+        raise ValueError(f"tf={tf!r} overflows the path Jacobian (kernel.peak * tf = {scale:g})")
     grad = T is not None or path_jacobian
-    scale = kernel.peak * float(tf)
-    radius = truncation_radius(p.shape[-2], tol)
-    sx, sy = kernel.std
     cols, padx = _axis_window(p[..., 0], sx, W, radius)
     rows, pady = _axis_window(p[..., 1], sy, H, radius)
     dx = cols - p[..., 0:1]
@@ -309,13 +403,19 @@ def _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T):
 
 
 def render_dense(positions, kernel: GaussianKernel, shape: tuple[int, int], tf: float = 1.0):
-    """Reference eq. 10: every kernel at every pixel (Ne H W exponentials). For tests and baselines."""
+    """Reference eq. 10: every kernel at every pixel (Ne H W exponentials). For tests and baselines.
+
+    Raises:
+        InvalidInputError, ValueError: as :func:`render`.
+    """
     p = _check_positions(positions)
+    kernel = _check_kernel(kernel)
     H, W = _check_shape(shape)
+    scale = _check_scale(kernel, tf, p.shape[-2])
     rr, cc = np.meshgrid(np.arange(H, dtype=float), np.arange(W, dtype=float), indexing="ij")
     eta = np.stack([cc, rr], axis=-1)  # (H, W, 2)
     d = eta[None, :, :, :] - p.reshape(-1, 2)[:, None, None, :]
     q = np.einsum("...i,ij,...j->...", d, kernel.cov_inv, d)
-    vals = kernel.peak * np.exp(-0.5 * q)
-    img = float(tf) * vals.reshape(p.shape[:-2] + (p.shape[-2], H, W)).sum(axis=-3)
+    vals = np.exp(-0.5 * q)
+    img = scale * vals.reshape(p.shape[:-2] + (p.shape[-2], H, W)).sum(axis=-3)
     return img

@@ -81,14 +81,19 @@ class Timing:
 
         Raises:
             InvalidInputError: ``k`` is not an integer.
+            ValueError: ``k < 0`` (fast steps count from 0).
         """
-        k = integer("fast step k", k)
+        k = integer("fast step k", k, 0)
         if k < self.start_step:
             return -1, k - self.start_step
         j, i = divmod(k - self.start_step, self.frame_steps)
         return j, i
 
     def is_exposed(self, k: int) -> bool:
-        """Whether fast step ``k`` lies in a frame's exposure (``0 <= i < Ne``, ``j >= 0``)."""
+        """Whether fast step ``k`` lies in a frame's exposure (``0 <= i < Ne``, ``j >= 0``).
+
+        Raises:
+            InvalidInputError, ValueError: as :meth:`locate`.
+        """
         j, i = self.locate(k)
         return j >= 0 and i < self.exposure_steps

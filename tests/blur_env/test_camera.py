@@ -500,3 +500,60 @@ def test_room_is_the_distance_to_the_nearest_edge_less_the_margin():
         cam.room(3)
     with pytest.raises(InvalidInputError, match="margin"):
         cam.room(1, margin="3")
+
+
+# --- room's margin, capture's tf and outputs: named, bounded ----------------------------------------
+
+
+@pytest.mark.parametrize("margin", [1e300, 1e6 * (1 + 1e-9), float("inf")])
+def test_room_margin_is_bounded(margin):
+    with pytest.raises(ValueError, match="margin"):
+        Camera().room(1, margin=margin)
+
+
+def test_room_largest_margin_is_finite():
+    assert np.all(np.isfinite(Camera().room(2, margin=1e6)))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "tf", "match"),
+    [
+        ({}, 1e300, "tf=1e\\+300 is too long.*1e\\+15"),  # numpy's Poisson would say "lam value too large"
+        ({}, 1e8, "tf=100000000.0 is too long: a pixel's expected photo-electrons"),  # 3e14 counts, x4
+        ({"gain": None}, 1e12, "tf=1000000000000.0 is too long: a pixel's expected counts"),
+        ({}, -1.0, "tf must be > 0"),
+        ({}, 0.0, "tf must be > 0"),
+        ({}, float("nan"), "tf must be finite"),
+    ],
+)
+def test_capture_checks_tf_against_the_count_limits(kwargs, tf, match):
+    cam = Camera(**kwargs)
+    with pytest.raises(ValueError, match=match):
+        cam.capture(np.zeros((100, 1)), tf, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=match):
+        cam.expected(np.zeros((100, 1)), tf)
+
+
+def test_capture_longest_tf_within_the_limits_is_finite():
+    cam = Camera(gain=None, bits=None)
+    tf = (1e15 - cam.background) / cam.kernel.peak / 100 * (1 - 1e-9)
+    img = cam.capture(np.zeros((100, 1)), tf, np.random.default_rng(0))
+    assert np.all(np.isfinite(img))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_outputs_are_named(bad):
+    y = np.zeros((100, 1))
+    y[7, 0] = bad
+    with pytest.raises(ValueError, match="outputs must be finite.*index \\(7, 0\\)"):
+        Camera().capture(y, 1e-3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="outputs"):
+        Camera().expected(y, 1e-3)
+
+
+@pytest.mark.parametrize(
+    ("y", "exc"), [(np.zeros(1), ValueError), ("x", InvalidInputError), (np.zeros((3, 3)), ValueError)]
+)
+def test_expected_outputs_shape_and_kind_are_named(y, exc):
+    with pytest.raises(exc, match="outputs"):
+        Camera().expected(y, 1e-3)

@@ -154,3 +154,91 @@ def test_failed_write_leaves_the_old_picture_and_no_temporary_file(tmp_path, cap
     assert "cannot write the picture" in capsys.readouterr().err
     assert out.read_bytes() == b"old"
     assert list(tmp_path.iterdir()) == [out]
+
+
+# --- --frames bounded, --out's existing target, symlinks, temporary names -------------------------
+
+
+@pytest.mark.parametrize("value", ["1000000000000", str(cli.MAX_FRAMES + 1)])
+def test_too_many_frames_is_an_argument_error(value, capsys, monkeypatch):
+    err = _fails_before_the_run(["simulate", "--frames", value], capsys, monkeypatch, "argument --frames")
+    assert f"must be <= {cli.MAX_FRAMES}" in err
+
+
+def test_read_only_existing_picture_is_refused_before_the_run(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "ro.png"
+    out.write_bytes(b"old")
+    out.chmod(0o444)
+    real = os.access
+    # root may write a 0444 file: ask the OS's answer for others (os.access), don't rely on chmod
+    monkeypatch.setattr(cli.os, "access", lambda p, mode: False if str(p) == str(out) else real(p, mode))
+    err = _fails_before_the_run(["simulate", "--out", str(out)], capsys, monkeypatch, "--out")
+    assert "is not writable" in err
+    assert out.read_bytes() == b"old"
+    assert list(tmp_path.iterdir()) == [out]
+
+
+def test_out_that_is_not_a_regular_file_is_refused(tmp_path, capsys, monkeypatch):
+    link = tmp_path / "null.png"
+    link.symlink_to(os.devnull)
+    err = _fails_before_the_run(["simulate", "--out", str(link)], capsys, monkeypatch, "--out")
+    assert "is not a regular file" in err
+    assert link.is_symlink()
+
+
+def test_symlink_out_writes_through_to_its_target(tmp_path, capsys):
+    target = tmp_path / "real" / "target.png"
+    target.parent.mkdir()
+    target.write_bytes(b"old")
+    link = tmp_path / "link.png"
+    link.symlink_to(target)
+    assert cli.main(["simulate", "--frames", "1", "--out", str(link)]) == 0
+    assert link.is_symlink() and os.readlink(link) == str(target)  # the link stays a link
+    assert target.read_bytes()[:8] == PNG_MAGIC
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.png", "real"]
+    assert list(target.parent.iterdir()) == [target]  # no temporary file left beside the target
+
+
+def test_svgz_gzip_header_names_the_picture_not_a_temporary_file(tmp_path, capsys):
+    out = tmp_path / "pic.svgz"
+    assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 0
+    data = out.read_bytes()
+    assert data[:2] == b"\x1f\x8b" and data[3] & 0x08  # gzip, with a file name field
+    name = data[10 : data.index(b"\x00", 10)]
+    assert name == b"pic.svgz"
+    import gzip
+
+    assert gzip.decompress(data)[:5] == b"<?xml"
+
+
+def test_failed_write_names_the_out_path_not_the_temporary_file(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "s.png"
+    tempfile_factory = cli.tempfile.NamedTemporaryFile
+
+    def failing(*a, **k):  # as /proc refuses new files, even to root
+        f = tempfile_factory(*a, **k)
+        name = f.name
+        f.close()
+        os.unlink(name)
+        raise FileNotFoundError(2, "No such file or directory", name)
+
+    monkeypatch.setattr(cli.tempfile, "NamedTemporaryFile", failing)
+    assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert f"cannot write the picture {str(out)!r}: No such file or directory" in err
+    assert ".s.png." not in err  # the temporary file's name
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+def test_out_under_proc_fails_cleanly_naming_the_path(capsys):
+    # root passes the directory check (os.access says /proc is writable) and fails on writing
+    try:
+        code = cli.main(["simulate", "--frames", "1", "--out", "/proc/x.png"])
+    except SystemExit as exc:  # not root: refused before the run
+        code = exc.code
+    assert code == (1 if os.access("/proc", os.W_OK) else 2)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "'/proc/x.png'" in err
+    assert "/proc/.x.png." not in err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import gymnasium
@@ -1035,3 +1036,25 @@ def test_half_range_on_a_sensor_narrower_than_the_margin():
     cam = noiseless((1, 40), GaussianKernel(sigma=15.0, center=(20.0, 0.0)))
     env = blur_env.TipTiltMirrorEnv(camera=cam)
     np.testing.assert_allclose(env._half_range, cam.room(1, 0.0))  # 20.5 px: the whole room
+
+
+@pytest.mark.parametrize(
+    ("axes", "state"),
+    [(1, [[0.0, 0.0]]), (1, [[0.0], [0.0]]), (2, np.zeros((2, 2))), (2, np.zeros((1, 4))), (1, np.zeros((1, 1, 2)))],
+)
+def test_state_option_of_another_shape_is_not_flattened(axes, state):
+    cam = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64))) if axes == 2 else None
+    env = make(axes=axes, camera=cam)
+    nx = 2 * axes
+    shape = re.escape(str(np.shape(state)))
+    with pytest.raises(ValueError, match=rf"options\['state'\] must have shape \({nx},\).*got shape {shape}"):
+        env.reset(seed=0, options={"state": state})
+    _, info = env.reset(seed=0, options={"state": np.zeros(nx)})  # the flat state still works
+    assert info["state"].shape == (nx,)
+
+
+def test_constructor_refuses_a_non_string_render_mode():
+    # gymnasium.make reads render_mode (str methods) before our constructor runs: its
+    # AttributeError, not ours; the constructor itself refuses it by the project's rule
+    with pytest.raises(InvalidInputError, match="render_mode"):
+        blur_env.TipTiltMirrorEnv(render_mode=1)

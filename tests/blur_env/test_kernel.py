@@ -195,3 +195,42 @@ def test_covariance_forms_and_errors():
     for bad in (0.0, (1.0, -1.0), [[1.0, 2.0], [2.0, 1.0]], [[1.0, 0.5], [0.0, 1.0]], np.ones(3)):
         with pytest.raises(ValueError):
             covariance(bad)
+
+
+# --- the order bound, and moments that would overflow ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda k: k.moment(500), "p must be <= MAX_MOMENT_ORDER = 16"),
+        (lambda k: k.moment(0, 17, mode="integrated"), "q must be <= MAX_MOMENT_ORDER"),
+        (lambda k: k.moment(9, 8), "total moment order p \\+ q"),
+        (lambda k: sampled_central_moment(k, 2000, 0), "r must be <= MAX_MOMENT_ORDER"),
+        (lambda k: sampled_central_moment(k, 10, 10, mode="integrated"), "r \\+ s"),
+        (lambda k: uniform_moment(2000), "k must be <= MAX_MOMENT_ORDER"),
+    ],
+)
+def test_kernel_moment_orders_are_bounded(call, match):
+    with pytest.raises(ValueError, match=match):
+        call(GaussianKernel())
+
+
+def test_kernel_moment_that_overflows_raises_naming_the_order():
+    far = GaussianKernel(sigma=1e9, center=(1e300, 0.0))
+    with pytest.raises(ValueError, match="order \\(p, q\\) = \\(2, 0\\).*overflows"):
+        far.moment(2)
+    with pytest.raises(ValueError, match="overflows"):
+        sampled_moment(far, 2, 0, mode="integrated")
+    assert np.isfinite(far.moment(1))
+    k = GaussianKernel()
+    assert np.isfinite(k.moment(16)) and np.isfinite(k.moment(8, 8, mode="integrated"))
+    assert np.isfinite(sampled_central_moment(k, 16, 0, mode="integrated"))
+
+
+def test_kernel_moment_order_of_the_wrong_kind_is_invalid_input():
+    from blur_env.errors import InvalidInputError
+
+    for bad in (1.5, True, np.bool_(False), "2", None):
+        with pytest.raises(InvalidInputError, match="integer"):
+            GaussianKernel().moment(bad)

@@ -15,6 +15,7 @@ from blur_env import (
     path_moment,
     render,
 )
+from blur_env.errors import InvalidInputError
 from blur_env.kernel import gaussian_central_moment, sampled_central_moment, sampled_moment
 from blur_env.moments import (
     kernel_moment_function,
@@ -346,3 +347,73 @@ def test_composition_validation():
         path_moment_vector(np.zeros(5), 2)
     with pytest.raises(ValueError, match="image"):
         image_moments(np.ones(4), 1)
+
+
+# --- orders bounded, images and outputs real and finite, no silent inf/NaN ------------------------
+
+K_DEFAULT = GaussianKernel()
+IMG = np.ones((1, 20))
+
+
+@pytest.mark.parametrize(
+    ("call", "exc", "match"),
+    [
+        (lambda: GaussianKernel().moment(500), ValueError, "MAX_MOMENT_ORDER"),
+        (lambda: combined_moment(K_DEFAULT, np.zeros((100, 1)), 300), ValueError, "p must be <= 16"),
+        (lambda: image_moment(IMG, -1), ValueError, "p must be >= 0"),
+        (lambda: image_moment(np.ones((1, 1600)), 400), ValueError, "p must be <= 16"),
+        (lambda: image_moment(IMG, 9, 8), ValueError, "p \\+ q"),
+        (lambda: path_moment([[100.0]], 1000), ValueError, "p must be <= 16"),
+        (lambda: path_moment_vector(np.zeros((3, 1)), 17), ValueError, "order must be <= 16"),
+        (lambda: image_moment(IMG, 1.5), InvalidInputError, "p must be an integer"),
+        (lambda: image_moment(IMG, True), InvalidInputError, "p must be an integer"),
+        (lambda: image_moment(IMG, 1, np.bool_(True)), InvalidInputError, "q must be an integer"),
+        (lambda: image_moments(IMG, 2, axes=3), ValueError, "axes"),
+        (lambda: image_moments(IMG, 2, axes=1.0), InvalidInputError, "axes"),
+        (lambda: image_moments(IMG, 17), ValueError, "order"),
+        (lambda: moment_orders(0, 1), ValueError, "order"),
+        (lambda: moment_orders(2.0, 1), InvalidInputError, "order"),
+        (lambda: image_moment("x", 1), InvalidInputError, "image"),
+        (lambda: image_moments("x", 1), InvalidInputError, "image"),
+        (lambda: combined_moment(K_DEFAULT, "x", 1), InvalidInputError, "outputs"),
+        (lambda: path_moment("x", 1), InvalidInputError, "outputs"),
+        (lambda: image_moment(np.full((1, 5), 1j), 1), InvalidInputError, "image"),
+        (lambda: image_moment(np.ones((1, 5), dtype=bool), 1), InvalidInputError, "image"),
+        (lambda: image_moment(np.full((1, 5), np.nan), 1), ValueError, "image must be finite"),
+        (lambda: image_moment(np.array([[1.0, np.inf]]), 1), ValueError, "image must be finite"),
+        (lambda: combined_moment(K_DEFAULT, np.full((100, 1), np.nan), 1), ValueError, "outputs must be finite"),
+        (lambda: path_moment(np.full((3, 2), np.inf), 1), ValueError, "outputs must be finite"),
+        (lambda: path_moment(np.zeros((0, 1)), 1), ValueError, "outputs"),
+        # finite input whose moment leaves the float range: ValueError naming the order
+        (lambda: path_moment([[1e300]], 2), ValueError, "order \\(p, q\\) = \\(2, 0\\)"),
+        (lambda: path_moment_vector([[1e300]], 2), ValueError, "overflows"),
+        (lambda: combined_moment(K_DEFAULT, [[1e300]], 2), ValueError, "overflows"),
+        (lambda: image_moment(np.full((1, 1600), 1e306), 0), ValueError, "order \\(p, q\\) = \\(0, 0\\)"),
+        (lambda: image_moments(np.full((1, 1600), 1e306), 2), ValueError, "overflows"),
+        (lambda: kernel_moment_function(K_DEFAULT, mode=1), InvalidInputError, "mode"),
+        (lambda: kernel_moment_function(K_DEFAULT, about=np.zeros(2)), InvalidInputError, "about"),
+        (lambda: kernel_moment_function("k"), InvalidInputError, "kernel"),
+        (lambda: moment_composition_matrix(5, lambda a, b: 1.0), InvalidInputError, "orders"),
+        (lambda: moment_composition_matrix([(1, 0, 0)], lambda a, b: 1.0), InvalidInputError, "orders"),
+        (lambda: moment_composition_matrix([(1.0, 0)], lambda a, b: 1.0), InvalidInputError, "p"),
+        (lambda: moment_composition_matrix([(1, 0)], lambda a, b: float("inf")), ValueError, "not finite"),
+    ],
+)
+def test_moment_functions_refuse_bad_input_naming_it(call, exc, match):
+    with np.errstate(all="raise"):  # no numpy overflow on the way either
+        with pytest.raises(exc, match=match):
+            call()
+
+
+def test_highest_orders_stay_finite_and_zero_sum_is_nan():
+    y = np.random.default_rng(0).normal(0.0, 3.0, (100, 2))
+    assert np.isfinite(image_moment(np.ones((1, 1600)), 16))
+    assert np.isfinite(image_moment(np.ones((30, 40)), 8, 8))
+    assert np.isfinite(path_moment(y, 16))
+    assert np.isfinite(combined_moment(K_DEFAULT, y[:, :1], 16))
+    assert np.all(np.isfinite(image_moments(np.ones((30, 40)), 16, axes=2)))
+    assert np.isnan(image_moment(np.zeros((1, 5)), 1))  # documented: the image sums to zero
+    assert np.all(np.isnan(image_moments(np.zeros((2, 1, 5)), 2)))
+    from blur_env.moments import MAX_MOMENT_ORDER
+
+    assert MAX_MOMENT_ORDER == 16

@@ -331,3 +331,34 @@ def test_stack_axes_bad_input():
         stack_axes([])
     with pytest.raises(ValueError, match="same period"):
         stack_axes([d, discretize(Plant.fsm(), 2e-3)])
+
+
+@pytest.mark.parametrize(
+    ("A", "steps"),
+    [(2 * np.eye(2), 2000), (np.diag([2.0, 0.5]), 2000), ([[1e200]], 3), (np.array([[3.0, 1.0], [0.0, -3.0]]), 1000)],
+)
+def test_controllability_gramian_overflow_is_inf_never_nan(A, steps):
+    n = np.shape(A)[0]
+    with np.errstate(over="raise", invalid="raise"):  # no overflow warning escapes either
+        W = controllability_gramian(A, np.ones((n, 1)), steps)
+    assert not np.any(np.isnan(W))
+    assert np.any(np.isposinf(W))
+    assert np.all(np.isfinite(W) | np.isposinf(W))  # +inf where out of range, never -inf
+    np.testing.assert_array_equal(W, W.T)
+
+
+def test_controllability_gramian_near_the_float_limit_stays_exact():
+    W = controllability_gramian([[2.0]], [[1.0]], 510)  # sum 4^k = (4^510 - 1) / 3 ~ 1.5e307
+    np.testing.assert_allclose(W, [[(4.0**510 - 1) / 3]], rtol=1e-12)
+    assert np.isposinf(controllability_gramian([[2.0]], [[1.0]], 513)[0, 0])
+
+
+def test_env_halves_the_gramian_horizon_of_a_plant_that_overflows_in_one_frame():
+    # 400 steps of e^1 growth: the one-frame Gramian overflows, the env draws x(0) anyway
+    plant = Plant(A=[[1000.0, 0.0], [0.0, -5.0]], B=[[1.0], [1.0]], C=[[1e-300, 1.0]])
+    d = discretize(plant, 1e-3)
+    assert not np.all(np.isfinite(controllability_gramian(d.A, d.B, 400)))
+    env = TipTiltMirrorEnv(plant=plant, max_frames=2)
+    _, info = env.reset(seed=0)
+    assert np.all(np.isfinite(info["state"]))
+    assert all(np.all(np.isfinite(c)) for c in env._init_cov)

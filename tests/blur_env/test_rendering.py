@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blur_env import GaussianKernel, image_moment, render, render_dense
+from blur_env.errors import InvalidInputError
 
 SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None)
 
@@ -340,3 +341,77 @@ def test_reproduces_test_vector(vectors):
     np.testing.assert_allclose(dense, v["image"], rtol=0, atol=1e-9 * v["image"].max())
     np.testing.assert_allclose(image_moment(v["image"], 1), v["first_moment"], rtol=1e-12)
     np.testing.assert_allclose(image_moment(img, 1), v["first_moment"], rtol=1e-10)
+
+
+# --- argument checks: the project's rule (wrong kind: InvalidInputError, out of range: ValueError) -
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        ({"kernel": "k"}, InvalidInputError, "kernel"),
+        ({"kernel": None}, InvalidInputError, "kernel"),
+        ({"tol": 0}, ValueError, "tol"),
+        ({"tol": -1}, ValueError, "tol"),
+        ({"tol": 1.0}, ValueError, "tol"),
+        ({"tol": float("nan")}, ValueError, "tol"),
+        ({"tol": "x"}, InvalidInputError, "tol"),
+        ({"tangents": "x"}, InvalidInputError, "tangents"),
+        ({"tangents": np.full((3, 2, 1), 1j)}, InvalidInputError, "tangents"),
+        ({"tangents": np.full((3, 2, 1), np.nan)}, ValueError, "tangents"),
+        ({"tangents": np.full((3, 2, 1), 1e306)}, ValueError, "tangents"),
+        ({"tf": -1}, ValueError, "tf"),
+        ({"tf": 0}, ValueError, "tf"),
+        ({"tf": float("inf")}, ValueError, "tf"),
+        ({"tf": 1e305}, ValueError, "tf"),
+        ({"tf": "1"}, InvalidInputError, "tf"),
+        ({"tf": True}, InvalidInputError, "tf"),
+        ({"shape": (1.5, 10)}, InvalidInputError, "shape"),
+        ({"shape": (True, 10)}, InvalidInputError, "shape"),
+        ({"shape": "ab"}, InvalidInputError, "shape"),
+        ({"shape": 10}, InvalidInputError, "shape"),
+        ({"shape": (10, 10, 1)}, ValueError, "shape"),
+        ({"shape": (-1, 10)}, ValueError, "shape"),
+        ({"shape": (2**14, 2**13)}, ValueError, "shape"),
+        ({"mode": 1}, InvalidInputError, "mode"),
+        ({"mode": ["point"]}, InvalidInputError, "mode"),
+        ({"mode": "area"}, ValueError, "mode"),
+        ({"path_jacobian": "yes"}, InvalidInputError, "path_jacobian"),
+        ({"positions": "x"}, InvalidInputError, "positions"),
+        ({"positions": np.full((3, 2), 1j)}, InvalidInputError, "positions"),
+        ({"positions": [[0.0, True]] * 3}, InvalidInputError, "positions"),
+    ],
+)
+def test_render_rejects_bad_arguments_naming_them(kwargs, exc, match):
+    args = {"positions": np.zeros((3, 2)), "kernel": GaussianKernel(sigma=2.0), "shape": (10, 10)}
+    args.update(kwargs)
+    positions, kernel, shape = args.pop("positions"), args.pop("kernel"), args.pop("shape")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy warning on the way either
+        with pytest.raises(exc, match=match):
+            render(positions, kernel, shape, **args)
+
+
+def test_render_row_sensor_with_a_string_kernel_is_invalid_input():
+    with pytest.raises(InvalidInputError, match="kernel"):
+        render(np.zeros((3, 2)), "k", (1, 1600))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"kernel": "k"}, "kernel"), ({"tf": -1.0}, "tf"), ({"shape": (0, 3)}, "shape"), ({"tf": 1e305}, "tf")],
+)
+def test_render_dense_checks_like_render(kwargs, match):
+    args = {"kernel": GaussianKernel(sigma=2.0), "shape": (10, 10), "tf": 1.0}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        render_dense(np.zeros((3, 2)), args["kernel"], args["shape"], args["tf"])
+
+
+def test_render_accepts_numpy_scalars_and_list_shapes():
+    k = GaussianKernel(sigma=2.0)
+    pos = np.full((3, 2), 4.0)
+    want = render(pos, k, (10, 10), 1e-3)
+    got = render(pos.tolist(), k, [np.int64(10), 10], np.float32(1e-3), tol=np.float64(1e-11))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert np.all(np.isfinite(render(pos, k, (10, 10), 1e300 / k.peak / 10)))  # large but finite

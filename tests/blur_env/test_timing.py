@@ -138,3 +138,13 @@ def test_limits():
         Timing(frame_steps=10**9, exposure_steps=1)
     t = Timing(frame_steps=10**6, exposure_steps=1, start_step=10**30, readout_steps=10**20)
     assert t.delivery_step(0) == 10**30 + 10**20
+
+
+@pytest.mark.parametrize("k", [-1, -400, np.int64(-5)])
+def test_negative_steps_are_no_steps(k):
+    t = Timing(start_step=10)
+    with pytest.raises(ValueError, match="k must be >= 0"):
+        t.locate(k)
+    with pytest.raises(ValueError, match="k must be >= 0"):
+        t.is_exposed(k)
+    assert t.locate(0) == (-1, -10)  # a step before s0 is still a step
