@@ -702,6 +702,13 @@ class Estimator:
         bound adds ten noise sigmas of a pixel difference (:data:`SPIKE_NOISE_SIGMAS`).
         """
         H, W = Y.shape
+        if H == 1 and W > 2:  # the row sensor: inner pixels against both neighbours, cheaply
+            r = Y[0]
+            inner = r[1:-1] - np.maximum(r[:-2], r[2:])
+            if not inner.max() > self._spike_bound and not (
+                r[0] - r[1] > self._spike_bound or r[-1] - r[-2] > self._spike_bound
+            ):
+                return None
         nb = np.full(Y.shape, -np.inf)
         if W > 1:
             nb[:, 1:] = Y[:, :-1]
@@ -751,9 +758,9 @@ class Estimator:
                 f"inputs must have shape (N, axes) = ({N}, {self.axes}) for one frame period, "
                 f"got {u.shape}"
             )
-        if not np.isfinite(u).all():
-            raise ValueError("inputs must be finite (got NaN or inf)")
-        if np.abs(u).max(initial=0.0) > MAX_INPUT:
+        if not np.abs(u).max(initial=0.0) <= MAX_INPUT:  # also False for NaN
+            if not np.isfinite(u).all():
+                raise ValueError("inputs must be finite (got NaN or inf)")
             raise ValueError(f"inputs must be at most {MAX_INPUT:g} in magnitude, got {np.abs(u).max():.3g}")
         return u
 
