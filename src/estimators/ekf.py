@@ -1,7 +1,10 @@
 """Higher-moment based estimator MBEp (paper Sec. V-C): an extended Kalman filter on moments.
 
 State ``x(j, 0)`` at the frame rate, transition ``x(j+1, 0) = As x(j, 0) + Bs vec(us(j))``
-(filterpy's ``F = As``, ``B = Bs``). Measurement: the image moments of orders 1..p of the
+(filterpy's ``F = As``, ``B = Bs``): the correction is filterpy's ``update`` with the
+analytic Jacobian below; the covariance prediction ``P_prior = F P F^T + Q`` is the same
+equation as filterpy's ``predict``, evaluated by the estimator without its copies (the
+update's hot path), and the filter is left at the prior. Measurement: the image moments of orders 1..p of the
 background-subtracted frame (eq. 12; one axis ``m_1..m_p``, two axes every ``m_pq`` with
 ``1 <= p + q <= order``, in the order of :func:`blur_env.moments.moment_orders`).
 ``order=2`` is the paper's MBE2.
@@ -87,7 +90,8 @@ class MomentEKF(Estimator):
             keeps a poor prior from an overconfident, overshooting first update.
 
     Attributes:
-        ekf: the ``filterpy.kalman.ExtendedKalmanFilter``; ``P`` the covariance of the
+        ekf: the ``filterpy.kalman.ExtendedKalmanFilter`` (its ``x``, ``P`` the a priori
+            state and covariance between frames; read them, do not write them in place); ``P`` the covariance of the
             latest a posteriori estimate (after ``predict`` without a frame, of the a priori
             one); ``P_prior`` the covariance of ``x_prior``; ``orders`` the (p, q) measured.
     """
@@ -154,8 +158,10 @@ class MomentEKF(Estimator):
         )
         self._affine_var = self._var_floor <= self._var_c0
         base = np.broadcast_to(self._baseline, cam.shape)
-        self._base_sums = self._wy2 @ (base @ self._wx2T)
-        self._ones_sums = self._wy2 @ (np.ones(cam.shape) @ self._wx2T)
+        self._row = cam.shape[0] == 1 and self.center[1] == 0.0  # wy2 = (1, 0, 0, ..)^T
+        wy = (lambda S: S) if self._row else (lambda S: self._wy2 @ S)
+        self._base_sums = wy(base @ self._wx2T)
+        self._ones_sums = wy(np.ones(cam.shape) @ self._wx2T)
 
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
@@ -177,7 +183,6 @@ class MomentEKF(Estimator):
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
         self.ekf.Q = self.Q.copy()
-        self._no_input = np.zeros(lf.Bs.shape[1])
         self.reset()
 
     def _repr_args(self) -> dict:
@@ -383,7 +388,8 @@ class MomentEKF(Estimator):
         if self._affine_var and Y.min() >= 0.0:  # also False for NaN: no pixel masked
             # one pass: power sums of the frame give the light's (less the baseline's) and,
             # the variance being affine in the frame, the variance's too
-            PY = self._wy2 @ (Y @ self._wx2T)
+            PY = Y @ self._wx2T  # (H, 2p+1)
+            PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
             T = PY - self._base_sums
             total = T[0, 0]
             if not total > 0:
@@ -438,10 +444,11 @@ class MomentEKF(Estimator):
         scale = self._scale
         ekf = self.ekf
         x_prior = self.x_prior
-        ekf.x = x_prior.copy()
-        ekf.P = self.P_prior.copy()
+        # filterpy's update assigns new arrays, never writes into these: no copies needed
+        ekf.x = x_prior
+        ekf.P = self.P_prior
         m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
-        if not np.isfinite(m).all():
+        if not np.isfinite(m[0]):  # NaN throughout: the frame holds no net light
             return Correction(x_prior.copy(), None, Diagnostics(
                 skipped=True, reason="no net light above the modelled background (moments undefined)"
             ))
@@ -473,23 +480,31 @@ class MomentEKF(Estimator):
             ))
         innov = ekf.y
         nis = float(innov @ ekf.SI @ innov)
-        x_post = ekf.x.copy()
+        x_post = ekf.x  # a new array of filterpy's, not kept by it
         ok = bool(np.isfinite(nis) and np.isfinite(x_post).all())
         # the posterior's exposed outputs share the inputs' part c with the prior's
-        y = (self.lifted.O @ x_post).T + c
+        if not ok:
+            on_sensor = None
+        elif self.axes == 1:
+            y = self._O0 @ x_post + c[:, 0]
+            lo, hi = self._output_range
+            on_sensor = bool(lo[0] <= y.min() and y.max() <= hi[0])
+        else:
+            on_sensor = self._path_on_sensor((self.lifted.O @ x_post).T + c)
         return Correction(x_post, ekf.P.copy(), Diagnostics(
             iterations=0, cost=nis, converged=ok, nis=nis, moment_residual=innov * scale,
             innovation_cov=ekf.S * self._scale2,
-        ), on_sensor=self._path_on_sensor(y) if ok else None)
+        ), on_sensor=on_sensor)
 
     def _propagate_cov(self, P, us):
-        """filterpy's ``predict``: ``P_prior = F P F^T + Q`` with ``F = As``."""
-        ekf = self.ekf
-        ekf.x = np.zeros(self.nx) if self.x_post is None else self.x_post.copy()
-        ekf.P = P.copy()
-        ekf.predict(u=self._no_input)  # the covariance; the mean is the base's As x + Bs vec(us)
-        ekf.x = self.x_prior.copy()
-        return 0.5 * (ekf.P + ekf.P.T)
+        """``P_prior = F P F^T + Q`` with ``F = As`` (filterpy's predict step; done here in one
+        product chain, as filterpy does it, without its copies of the state), and the filter
+        left at the prior."""
+        As = self.lifted.As
+        Pn = As @ P @ As.T + self.Q
+        Pn = 0.5 * (Pn + Pn.T)
+        self.ekf.x, self.ekf.P = self.x_prior, Pn
+        return Pn
 
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:
@@ -505,6 +520,6 @@ def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
     """``1/2 tr(Hess_a P Hess_b P)`` (M, M) from Hessians (M, nx, nx)."""
     HP = Hs @ P
     M = len(HP)
-    # tr(A B) = sum of A * B^T: one product of the flattened matrices
-    L = 0.5 * (HP.reshape(M, -1) @ np.swapaxes(HP, 1, 2).reshape(M, -1).T)
-    return 0.5 * (L + L.T)
+    # tr(A B) = sum of A * B^T: one product of the flattened matrices (symmetric: the
+    # Hessians are, and so is P)
+    return 0.5 * (HP.reshape(M, -1) @ HP.transpose(0, 2, 1).reshape(M, -1).T)
