@@ -362,3 +362,9 @@ def test_env_halves_the_gramian_horizon_of_a_plant_that_overflows_in_one_frame()
     _, info = env.reset(seed=0)
     assert np.all(np.isfinite(info["state"]))
     assert all(np.all(np.isfinite(c)) for c in env._init_cov)
+
+
+@pytest.mark.parametrize(("args", "field"), [(("a", 1e-3), "plant"), ((Plant.fsm(), "a"), "tf")])
+def test_discretize_names_a_bad_argument(args, field):
+    with pytest.raises(InvalidInputError, match=field):
+        discretize(*args)
