@@ -1141,7 +1141,8 @@ class _GaussNewton:
         if prev is not None:
             k = len(H)
             s_, p_ = step[:k], prev[:k]
-            if float(s_ @ H @ p_) < -_TURN_BACK_COS * np.sqrt(float(s_ @ H @ s_) * float(p_ @ H @ p_)):
+            norms = float(s_ @ H @ s_) * float(p_ @ H @ p_)  # < 0 only for a numerically indefinite H
+            if norms >= 0.0 and float(s_ @ H @ p_) < -_TURN_BACK_COS * np.sqrt(norms):
                 alpha = _TURN_BACK_ALPHA
         self._prev_step = step
         return alpha
