@@ -39,6 +39,9 @@ DEFAULT_Q_FRACTION = 1e-4
 #: brightest light the spot can put on one pixel (plus 20 noise sigmas) is impossible: a
 #: defective pixel or a corrupted value. With an ADC the range is the ADC's own, 0..2^bits-1.
 IMPOSSIBLE_PIXEL_FACTOR = 1e3
+#: What a correction or a start-up may raise from its numerics (its arguments were checked
+#: before): the frame then only predicts, and says why.
+_NUMERICAL_FAILURES = (ValueError, ArithmeticError, np.linalg.LinAlgError)
 #: Largest physical input accepted (beyond it the lifted states overflow).
 MAX_INPUT = 1e100
 #: The range of output gains |C A^i| an estimator works with: beyond it the states of a
@@ -138,10 +141,12 @@ class RunResult:
     """An estimator run over a recording (:meth:`Estimator.run`), J frames.
 
     Attributes:
-        x_prior: (J, nx) the a priori x(j, 0) each frame was fused with.
-        P_prior: (J, nx, nx) its covariance (None for an estimator without one).
+        x_prior: (J, nx) the a priori x(j, 0) each frame was fused with (zeros, the prior
+            mean, while a cold start has no prior yet).
+        P_prior: (J, nx, nx) its covariance (None for an estimator without one; NaN while a
+            cold start has no prior: the start-up fits its first frame alone).
         x_post: (J, nx) the a posteriori x(j, 0) (the a priori one for a skipped frame).
-        P_post: (J, nx, nx) its covariance (None likewise).
+        P_post: (J, nx, nx) its covariance (None likewise; NaN before the first spot).
         trajectory: (J * N + 1, nx) the fast-rate states x(j, k), every period's from its
             a posteriori start; the last row is the a priori x(J, 0).
         diagnostics: the J updates' :class:`Diagnostics`.
@@ -318,6 +323,14 @@ class Estimator:
         t0 = time.perf_counter()
         Y, masked, empty, signal = self._inspect_frame(Y)
         pixels = Y.size - masked
+        if self.x_prior is None and signal:
+            try:
+                start = self._start(Y, us)
+            except _NUMERICAL_FAILURES as exc:  # the start-up waits for the next frame
+                signal, empty = False, f"start-up failed ({type(exc).__name__}: {exc})"
+            else:
+                self.x_prior = start
+                self.P_prior = self._initial_cov()
         if self.x_prior is None:
             if not signal:
                 # no prior and nothing to see: the start-up waits for a frame with a spot
@@ -329,10 +342,8 @@ class Estimator:
                     seconds=time.perf_counter() - t0, pixels=pixels, masked=masked,
                 )
                 return np.zeros(self.nx)  # the prior mean
-            self.x_prior = self._start(Y, us)
-            self.P_prior = self._initial_cov()
         if signal:
-            corr = self._correct(Y, us)
+            corr = self._safe_correct(Y, us)
             corr = self._check_divergence(corr, Y, us)
         else:
             diag = Diagnostics(skipped=True, reason=empty or "no spot in frame")
@@ -354,6 +365,16 @@ class Estimator:
         diag.seconds = time.perf_counter() - t0
         self.diagnostics = diag
         return x_post.copy()
+
+    def _safe_correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
+        """The subclass's correction; a numerical failure inside it (the arguments were
+        checked before) makes the frame a prediction, with the failure as the reason."""
+        try:
+            return self._correct(Y, us)
+        except _NUMERICAL_FAILURES as exc:
+            return Correction(self.x_prior.copy(), None, Diagnostics(
+                skipped=True, reason=f"update failed ({type(exc).__name__}: {exc}); predicted only"
+            ))
 
     def _check_divergence(self, corr: Correction, Y: np.ndarray, us: np.ndarray) -> Correction:
         """Accept a correction, or flag it and restart from the start-up on this frame."""
@@ -380,9 +401,15 @@ class Estimator:
         )
         self._off_sensor = 0
         self._reinitialize()
-        self.x_prior = self._start(Y, us)
+        try:
+            self.x_prior = self._start(Y, us)
+        except _NUMERICAL_FAILURES as exc:
+            diag = Diagnostics(skipped=True, reinitialized=True, reason=(
+                f"diverged ({why}); the start-up failed ({type(exc).__name__}: {exc}): predicted only"
+            ))
+            return Correction(self.x_prior.copy(), None, diag)
         self.P_prior = self._initial_cov()
-        fresh = self._correct(Y, us)
+        fresh = self._safe_correct(Y, us)
         d = fresh.diagnostics
         if not (np.all(np.isfinite(fresh.x_post)) and (
             fresh.P_post is None or np.all(np.isfinite(fresh.P_post))
@@ -437,8 +464,9 @@ class Estimator:
         """Run over a recording from a reset, in the spirit of filterpy's ``batch_filter``.
 
         Args:
-            frames: J frames (J, H, W); a frame that is all NaN (or a None in a list)
-                counts as missed: the estimator predicts through it.
+            frames: J frames, (J, H, W) or any sequence of J (H, W) frames; ``None`` (or a
+                frame all NaN) is a missed frame: the estimator predicts through it (a cold
+                start goes on waiting for a spot).
             inputs: (J, N, axes) (or (J, N) with one axis): each period's inputs.
             x0, P0: passed to :meth:`reset` (None: the estimator's start-up).
 
@@ -447,14 +475,18 @@ class Estimator:
             the fast-rate trajectory and the diagnostics of every frame.
 
         Raises:
-            ValueError: the frames and inputs do not have J entries each or the wrong shapes.
+            InvalidInputError: ``frames`` is not a sequence of frames; a frame is not real.
+            ValueError: the frames and inputs do not have J entries each or the wrong shapes
+                (the message names the frame).
         """
-        if isinstance(frames, np.ndarray):
-            seq = list(frames) if frames.ndim == 3 else None
+        if isinstance(frames, np.ndarray) and frames.dtype != object:
+            if frames.ndim != 3:
+                raise ValueError(f"frames must be (J, H, W) or a sequence of J frames, got shape {frames.shape}")
+            seq = list(frames)
+        elif isinstance(frames, (list, tuple, np.ndarray)):
+            seq = list(frames)
         else:
-            seq = list(frames) if isinstance(frames, (list, tuple)) else None
-        if seq is None:
-            raise ValueError(f"frames must be (J, H, W) or a list of J frames, got {np.shape(frames)}")
+            raise InvalidInputError(f"frames must be (J, H, W) or a sequence of J frames, got {_brief(frames)}")
         U = _float_array("inputs", inputs)
         if U.ndim == 2 and self.axes == 1:
             U = U[..., None]
@@ -462,32 +494,29 @@ class Estimator:
             raise ValueError(
                 f"inputs must have shape (J, N, axes) with J = {len(seq)} frames, got {U.shape}"
             )
+        missed = np.full(self.camera.shape, np.nan)
+        images = []
+        for j, Y in enumerate(seq):
+            try:
+                images.append(missed if Y is None else self._image(Y))
+            except ValueError as exc:  # InvalidInputError too
+                raise type(exc)(f"frames[{j}]: {exc}") from exc
         self.reset(x0, P0)
         J, nx = len(seq), self.nx
         xa, xp = np.zeros((J, nx)), np.zeros((J, nx))
         Pa, Pp = np.full((J, nx, nx), np.nan), np.full((J, nx, nx), np.nan)
-        traj = []
-        diags = []
-        for j, (Y, us) in enumerate(zip(seq, U)):
-            xa[j] = np.zeros(nx) if self.x_prior is None else self.x_prior
+        traj, diags = [], []
+        for j, (Y, us) in enumerate(zip(images, U)):
+            if self.x_prior is not None:
+                xa[j] = self.x_prior
             if self.P_prior is not None:
                 Pa[j] = self.P_prior
-            if Y is None or (self.x_prior is not None and not np.any(np.isfinite(Y))):
-                if self.x_prior is None:  # nothing known and nothing seen: the rest state
-                    self.reset(np.zeros(nx))
-                    xa[j] = self.x_prior
-                xp[j] = self.x_prior
-                if self.P_prior is not None:
-                    Pp[j] = self.P_prior
-                traj.append(fast_trajectory(self.lifted, self.x_prior, self._inputs(us))[:-1])
-                self.predict(us)
-                diags.append(Diagnostics(skipped=True, reason="frame missed"))
-                continue
             xp[j] = self.update(Y, us)
-            if self.P is not None:
+            if seq[j] is None:
+                self.diagnostics.reason = "frame missed; " + self.diagnostics.reason
+            if self.P is not None and self.x_prior is not None:
                 Pp[j] = self.P
-            traj.append(fast_trajectory(self.lifted, xp[j], self._last_inputs if
-                                        self._last_inputs is not None else self._inputs(us))[:-1])
+            traj.append(fast_trajectory(self.lifted, xp[j], self._inputs(us))[:-1])
             diags.append(self.diagnostics)
         last = np.zeros(nx) if self.x_prior is None else self.x_prior
         trajectory = np.concatenate(traj + [last[None]]) if traj else last[None]
@@ -529,9 +558,13 @@ class Estimator:
 
         ``m10 - eta_x0`` (and ``m01 - eta_y0``) of :meth:`signal` (eq. 12), pixel units: the
         mean exposed output of a noise-free frame (MomentEKF's ``measure`` returns these
-        first, then its higher orders). NaN when the frame holds no net light.
+        first, then its higher orders). NaN when the frame holds no net light. The frame is
+        checked and masked as :meth:`update` does (impossible values and spikes hold no light).
+
+        Raises:
+            InvalidInputError: the image is not a real numeric array; ValueError: its shape.
         """
-        S = self.signal(np.asarray(Y, dtype=float))
+        S = self.signal(self._inspect_frame(self._image(Y))[0])
         total = S.sum()
         H, W = S.shape
         c = self.camera.kernel.center
@@ -663,7 +696,7 @@ class Estimator:
         sat = self._saturation
         mx, mn = Y.max(), Y.min()
         # a frame whose range is below the spike bound has no spike (NaN: the slow path)
-        spikes = self._spikes(Y) if not mx - mn <= self._spike_bound else None
+        spikes = self._spikes(Y) if not float(mx) - float(mn) <= self._spike_bound else None
         if lo <= mn and mx <= hi and self._dead is None and spikes is None:  # the common case
             if sat is not None and mx >= sat:
                 full = int(np.count_nonzero(Y >= sat))

@@ -228,7 +228,16 @@ class MomentEKF(Estimator):
             (..., M) in pixel units (``(eta_x - eta_x0)^p (eta_y - eta_y0)^q``), in the order
             of :attr:`orders` (the first moments first); NaN for a frame without light.
         """
-        return self._moments(self._power_sums(self.signal(np.asarray(Y, dtype=float))))
+        Y = np.asarray(Y)
+        if Y.dtype.kind not in "fiu" or Y.dtype == bool:
+            raise InvalidInputError(f"image must be a real numeric array, got dtype {Y.dtype}")
+        if Y.ndim < 2 or Y.shape[-2:] != self.camera.shape:
+            H, W = self.camera.shape
+            raise ValueError(f"image must have shape (..., {H}, {W}), got {Y.shape}")
+        Y = Y.astype(float)
+        if Y.ndim == 2:  # one frame: checked and masked as update() does
+            Y = self._inspect_frame(Y)[0]
+        return self._moments(self._power_sums(self.signal(Y)))
 
     def _power_sums(self, S: np.ndarray) -> np.ndarray:
         """T[..., q, p] = sum (eta_y - eta_y0)^q (eta_x - eta_x0)^p S over the pixels."""
@@ -236,8 +245,9 @@ class MomentEKF(Estimator):
 
     def _moments(self, T: np.ndarray) -> np.ndarray:
         """The measured moments (..., M) from power sums: each over the total light."""
+        total = T[..., 0, 0][..., None]
         with np.errstate(invalid="ignore", divide="ignore"):
-            return T[..., self._qq, self._pp] / T[..., 0, 0][..., None]
+            return np.where(total > 0, T[..., self._qq, self._pp] / total, np.nan)
 
     def outputs(self, x, us) -> np.ndarray:
         """Predicted exposed outputs.

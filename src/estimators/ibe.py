@@ -69,7 +69,7 @@ from .startup import (
     path_design,
     region_moments,
 )
-from .streak import position_tangents, predict_frames, window_affine
+from .streak import FAR_OFF_SENSOR, position_tangents, predict_frames, window_affine
 
 __all__ = ["IBE"]
 
@@ -1094,8 +1094,11 @@ class _GaussNewton:
         nx, nb = self.p.nx, self.p.nb
         k = len(g) if joint else nx
         Hk = H[:k, :k]
-        step = _scaled_solve(Hk, g[:k])
-        m2 = float(step @ Hk @ step)
+        with np.errstate(over="ignore", invalid="ignore"):  # a degenerate system is caught below
+            step = _scaled_solve(Hk, g[:k])
+            m2 = float(step @ Hk @ step)
+        if not (np.isfinite(step).all() and np.isfinite(m2)):  # a degenerate system: stay put
+            step, m2 = np.zeros(k), 0.0
         pad = nx + nb - k
         return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
 
@@ -1155,6 +1158,13 @@ class _GaussNewton:
         nx = p.nx
         for _ in range(_BACKTRACKS):
             theta, c = self.theta + alpha * step[:nx], self.c + alpha * step[nx:]
+            # a trial that overflows, or takes the spot beyond where it images to zero (a flat
+            # cost, where "no rise" means nothing), is shortened
+            if not (np.isfinite(theta).all() and np.isfinite(c).all()) or not (
+                np.abs(p.M @ theta + p.c_out).max() < FAR_OFF_SENSOR
+            ):
+                alpha *= 0.5
+                continue
             # a long step taken whole or halved will most likely be kept: its Jacobian along
             r, pred, J = p.evaluate(theta, c, alpha >= _TRIAL_JACOBIAN and m2 > _NEAR**2)
             wb = p.base_weights(pred) if p.weighting == "camera" else self.wb
@@ -1211,10 +1221,14 @@ class _GaussNewton:
 
 
 def _inv_spd(M: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive (semi-)definite matrix, symmetric (pinv if singular)."""
-    try:
-        inv = np.linalg.inv(M)
-    except np.linalg.LinAlgError:
-        inv = np.linalg.pinv(M)
-    return 0.5 * (inv + inv.T)
+    """Inverse of a symmetric positive (semi-)definite matrix, symmetric (pinv if singular;
+    NaN for a matrix that is not finite, which the callers treat as no covariance)."""
+    if not np.isfinite(M).all():
+        return np.full(M.shape, np.nan)
+    with np.errstate(all="ignore"):  # a nearly singular M overflows: NaN, as above
+        try:
+            inv = np.linalg.inv(M)
+        except np.linalg.LinAlgError:
+            inv = np.linalg.pinv(M)
+        return 0.5 * (inv + inv.T)
 

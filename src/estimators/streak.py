@@ -24,6 +24,10 @@ from .lifting import Lifted
 __all__ = ["window_affine", "position_tangents", "predict_frames", "window_model", "window_states", "cramer_rao_bound"]
 
 
+#: Spot positions are clipped this many pixels beyond the sensor before rendering.
+FAR_OFF_SENSOR = 1e6
+
+
 def window_states(lifted: Lifted, theta, inputs) -> tuple[np.ndarray, np.ndarray]:
     """Frame-start states x(j0+m, 0) (K, nx) and their sensitivities Phi_m (K, nx, nx).
 
@@ -92,7 +96,10 @@ def predict_frames(
             (see :func:`blur_env.rendering.render`).
     """
     y = M @ theta + c
-    pos = camera.positions(y)  # (K, Ne, 2)
+    # a spot this far off the sensor images to exactly zero in floats, with a zero Jacobian:
+    # clipping it there changes nothing and keeps a wild iterate from overflowing the renderer
+    H, W = camera.shape
+    pos = np.clip(camera.positions(y), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)  # (K, Ne, 2)
     bg = camera.baseline
     if not jacobian:
         return render(pos, camera.kernel, camera.shape, tf, mode=camera.mode, tol=tol) + bg

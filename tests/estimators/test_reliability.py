@@ -289,3 +289,48 @@ def test_the_spot_itself_is_never_a_spike(sigma, shape):
             est.reset(x0=np.zeros(est.nx))
             est.update(Y, np.zeros((400, axes)))
             assert est.diagnostics.masked == 0, (sigma, shape, scale)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_wrong_kernel_model_never_raises_from_the_wrapper(seed):
+    """IBE told the spot is 8 px wide when it is 3: its fits go astray, the episode goes on."""
+    timing = Timing(frame_steps=50, exposure_steps=10)
+    env = gym.make("TipTiltMirror-v0", axes=2, timing=timing, max_frames=15,
+                   camera=Camera(shape=(64, 96), kernel=GaussianKernel(sigma=3, center=(48, 32))))
+    est = IBE(plant=list(env.unwrapped.plants), timing=timing, axes=2,
+              camera=Camera(shape=(64, 96), kernel=GaussianKernel(sigma=8, center=(48, 32))))
+    w = FastStateObservation(env, est)
+    w.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    done = False
+    while not done:
+        obs, _, term, trunc, _ = w.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        assert np.all(np.isfinite(obs)) and w.observation_space.contains(obs)
+        done = term or trunc
+
+
+def test_run_takes_missed_frames_and_names_a_bad_one():
+    est = MBE1()
+    rng = np.random.default_rng(0)
+    Y = _frame(est.camera, X0, rng, est)
+    # a missed first frame keeps the cold start waiting: the second frame starts it
+    res = est.run([None, Y], np.zeros((2, 400, 1)))
+    assert "frame missed" in res.diagnostics[0].reason and res.diagnostics[0].skipped
+    assert not res.diagnostics[1].skipped and np.any(res.x_post[1] != 0)
+    assert np.all(np.isnan(res.P_prior[0]))  # no prior yet: documented as NaN
+    with pytest.raises(InvalidInputError, match="frames"):
+        est.run((f for f in [Y]), np.zeros((1, 400, 1)))
+    with pytest.raises(ValueError, match=r"frames\[1\]"):
+        est.run([Y, np.zeros((1, 5))], np.zeros((2, 400, 1)))
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+def test_measure_checks_its_frame(cls):
+    est = cls()
+    with pytest.raises(InvalidInputError, match="image"):
+        est.measure("abc")
+    with pytest.raises(ValueError, match="image"):
+        est.measure(np.full((2, 2), 500.0))
+    Y = np.full((1, 1600), 100.0)
+    Y[0, 500] = 4095.0  # a hot pixel: no light of the spot's
+    assert np.all(np.isnan(est.measure(Y)))
