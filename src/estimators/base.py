@@ -564,7 +564,11 @@ class Estimator:
         Raises:
             InvalidInputError: the image is not a real numeric array; ValueError: its shape.
         """
-        S = self.signal(self._inspect_frame(self._image(Y))[0])
+        return self._first_moments(self._inspect_frame(self._image(Y))[0])
+
+    def _first_moments(self, Y: np.ndarray) -> np.ndarray:
+        """:meth:`measure` of a frame already checked and masked."""
+        S = self.signal(Y)
         total = S.sum()
         H, W = S.shape
         c = self.camera.kernel.center

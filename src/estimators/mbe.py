@@ -233,8 +233,14 @@ class MBE1(Estimator):
 
         Returns:
             R (axes, axes) in pixels^2; NaN when the frame holds no net light.
+
+        Raises:
+            InvalidInputError: the image is not a real numeric array; ValueError: its shape.
         """
-        Y = np.asarray(Y, dtype=float)
+        return self._noise_cov(self._inspect_frame(self._image(Y))[0])
+
+    def _noise_cov(self, Y: np.ndarray) -> np.ndarray:
+        """:meth:`noise_cov` of a frame already checked and masked."""
         S = self.signal(Y)
         total = S.sum()
         cam = self.camera
@@ -243,7 +249,7 @@ class MBE1(Estimator):
                                               gain=cam.gain, bits=cam.bits), 0.0)
         if not total > 0:
             return np.full((self.axes, self.axes), np.nan)
-        m = self.measure(Y)
+        m = self._first_moments(Y)
         ex = self._dx - m[0]
         if self.axes == 1:
             return np.array([[float(var.sum(axis=0) @ ex**2) / total**2]])
@@ -255,7 +261,7 @@ class MBE1(Estimator):
         return np.array([[Rxx, Rxy], [Rxy, Ryy]]) / total**2
 
     def _correct(self, Y, us) -> Correction:
-        m1 = self.measure(Y)
+        m1 = self._first_moments(Y)
         if not np.all(np.isfinite(m1)):
             return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason="no net light above the modelled background (moment undefined)"
@@ -267,7 +273,7 @@ class MBE1(Estimator):
         P_post = None
         if self.P_prior is not None:
             IKC = np.eye(self.nx) - self.Lpost @ self.lifted.Cs
-            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self.noise_cov(Y) @ self.Lpost.T
+            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self._noise_cov(Y) @ self.Lpost.T
         return Correction(
             x_post, P_post,
             Diagnostics(iterations=0, cost=float(resid @ resid), converged=True,
