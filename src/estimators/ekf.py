@@ -205,11 +205,14 @@ class MomentEKF(Estimator):
                 f"R must be a scalar, ({M},) or a finite ({M}, {M}) matrix, got {np.shape(R)}"
             )
         scale = max(float(np.abs(Rm).max()), 1e-300)
+        if scale > 1e200:  # its products with the filter's matrices would overflow
+            raise ValueError(f"R must be at most 1e+200 in magnitude, got {Rm.tolist()}")
         if not np.allclose(Rm, Rm.T, rtol=1e-9, atol=1e-12 * scale):
             raise ValueError(f"R must be symmetric, got {Rm.tolist()}")
-        if np.any(np.linalg.eigvalsh(0.5 * (Rm + Rm.T)) <= 0):
+        Rm = 0.5 * Rm + 0.5 * Rm.T
+        if np.any(np.linalg.eigvalsh(Rm) <= 0):
             raise ValueError(f"R must be positive definite, got {Rm.tolist()}")
-        return 0.5 * (Rm + Rm.T)
+        return Rm
 
     # state ---------------------------------------------------------------------------------
     def reset(self, x0=None, P0=None) -> None:

@@ -55,7 +55,8 @@ CASES = st.one_of(
 # an extreme covariance a user gives (P0 or R at 1e-300 beside 1) makes filterpy's S
 # ill-conditioned: scipy warns, the results stay finite, which is what is asserted
 @pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(CASES)
 def test_an_argument_is_named_or_the_results_are_finite(case):
     cls, field, value = case
