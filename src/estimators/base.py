@@ -771,11 +771,6 @@ class Estimator:
         var = pixel_variance(cam.background, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits)
         return float(np.sqrt(max(float(var), 1e-12)))
 
-    def _has_spot(self, Y: np.ndarray) -> bool:
-        """Whether the frame holds a spot and carries a position (see :meth:`_inspect_frame`)."""
-        _, _, empty, spot = self._inspect_frame(np.asarray(Y, dtype=float))
-        return empty is None and spot
-
     # validation ------------------------------------------------------------------------------
     def _image(self, image) -> np.ndarray:
         Y = np.asarray(image)
@@ -821,8 +816,6 @@ class Estimator:
                 f"not a state of this sensor, got {v.tolist()}"
             )
         return v
-
-    _state = check_state
 
     def _cov(self, name: str, P) -> np.ndarray:
         M = _float_array(name, P)

@@ -340,13 +340,6 @@ class MomentEKF(Estimator):
             return h, J, None
         return h, J, (self._K1dd @ Q[:-2, 1 + nx :]).reshape(-1, nx, nx)
 
-    def _lower(self, P: np.ndarray) -> np.ndarray:
-        """d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1 of powers P (K1, Ne)."""
-        out = np.empty_like(P)
-        out[0] = 0.0
-        out[1:] = self._k1 * P[:-1]
-        return out
-
     def h(self, x, us) -> np.ndarray:
         """Predicted moments about eta0 from the a priori x(j, 0), eq. 13-14.
 
