@@ -662,6 +662,8 @@ class Estimator:
     def _path_on_sensor(self, y: np.ndarray) -> bool:
         """Whether the spot stays on the sensor along exposed outputs y (Ne, axes)."""
         lo, hi = self._output_range
+        if y.shape[-1] == 1:  # one axis: scalar bounds (this runs on every update)
+            return bool(lo[0] <= y.min() and y.max() <= hi[0])
         return bool((y.min(axis=0) >= lo).all() and (y.max(axis=0) <= hi).all())
 
     @property

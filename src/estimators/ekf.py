@@ -491,12 +491,9 @@ class MomentEKF(Estimator):
         # the posterior's exposed outputs share the inputs' part c with the prior's
         if not ok:
             on_sensor = None
-        elif self.axes == 1:
-            y = self._O0 @ x_post + c[:, 0]
-            lo, hi = self._output_range
-            on_sensor = bool(lo[0] <= y.min() and y.max() <= hi[0])
         else:
-            on_sensor = self._path_on_sensor((self.lifted.O @ x_post).T + c)
+            y = (self._O0 @ x_post)[:, None] + c if self.axes == 1 else (self.lifted.O @ x_post).T + c
+            on_sensor = self._path_on_sensor(y)
         return Correction(x_post, ekf.P.copy(), Diagnostics(
             iterations=0, cost=nis, converged=ok, nis=nis, moment_residual=innov * scale,
             innovation_cov=ekf.S * self._scale2,

@@ -239,17 +239,17 @@ class MBE1(Estimator):
         """
         return self._noise_cov(self._inspect_frame(self._image(Y))[0])
 
-    def _noise_cov(self, Y: np.ndarray) -> np.ndarray:
-        """:meth:`noise_cov` of a frame already checked and masked."""
-        S = self.signal(Y)
-        total = S.sum()
+    def _noise_cov(self, Y: np.ndarray, m: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`noise_cov` of a frame already checked and masked (``m``: its first moments,
+        when the caller has them)."""
+        m = self._first_moments(Y) if m is None else m
+        if not np.all(np.isfinite(m)):  # no net light
+            return np.full((self.axes, self.axes), np.nan)
+        total = self.signal(Y).sum()
         cam = self.camera
         finite = np.isfinite(Y)
         var = np.where(finite, pixel_variance(np.where(finite, Y, 0.0), read_noise=cam.read_noise,
                                               gain=cam.gain, bits=cam.bits), 0.0)
-        if not total > 0:
-            return np.full((self.axes, self.axes), np.nan)
-        m = self._first_moments(Y)
         ex = self._dx - m[0]
         if self.axes == 1:
             return np.array([[float(var.sum(axis=0) @ ex**2) / total**2]])
@@ -273,7 +273,7 @@ class MBE1(Estimator):
         P_post = None
         if self.P_prior is not None:
             IKC = np.eye(self.nx) - self.Lpost @ self.lifted.Cs
-            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self._noise_cov(Y) @ self.Lpost.T
+            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self._noise_cov(Y, m1) @ self.Lpost.T
         return Correction(
             x_post, P_post,
             Diagnostics(iterations=0, cost=float(resid @ resid), converged=True,
