@@ -16,6 +16,8 @@ Modules, one concept each:
   a value of the wrong kind raises it (a ValueError and a TypeError), one out of range
   ValueError, each naming the field.
 - :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
+- :mod:`~blur_env.config`: hardware configs in TOML (the env's keyword arguments);
+  :mod:`~blur_env.files`: atomic writes.
 """
 
 from gymnasium.envs.registration import register, registry

@@ -6,17 +6,17 @@ import argparse
 import io
 import os
 import sys
-import tempfile
 import time
 
 import gymnasium as gym
 import numpy as np
 
 from .camera import Camera
+from .files import atomic_write_bytes
 from .kernel import GaussianKernel
 from .validation import integer, number, real_array
 
-__all__ = ["main", "excitation", "run_episode"]
+__all__ = ["add_simulate_arguments", "excitation", "main", "run_episode", "simulate_command"]
 
 MAX_FRAMES = 100_000  # --frames: 4e7 fast steps on defaults, minutes of simulation
 
@@ -129,11 +129,10 @@ def _target(out: str) -> str:
 
 
 def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
-    """Draw the episode's frames and write them to ``path`` in format ``fmt``, atomically:
-    the picture is drawn into memory under ``path``'s name (an .svgz's gzip header names
-    the file), written to a temporary file in the target's directory and renamed over the
-    target once complete. A symlink ``path`` is followed (its target is replaced, not the
-    link).
+    """Draw the episode's frames and write them to ``path`` in format ``fmt``, atomically
+    (:func:`blur_env.files.atomic_write_bytes`): the picture is drawn into memory under
+    ``path``'s name (an .svgz's gzip header names the file), then replaces the target once
+    complete. A symlink ``path`` is followed (its target is replaced, not the link).
 
     Raises:
         OSError: the picture cannot be written; its filename is ``path``, never the
@@ -166,34 +165,22 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
         ax.set_xlabel("frames side by side")
     ax.set_title("blur-env simulate: blurred frames, true exposure paths in red")
     fig.tight_layout()
-    target = _target(path)
-    folder, name = os.path.split(target)
-    tmp_name = None
     try:
         buf = io.BytesIO()
-        buf.name = name  # what a gzip (.svgz) header records: the picture's own name
+        buf.name = os.path.basename(_target(path))  # what a gzip (.svgz) header records: the picture's own name
         fig.savefig(buf, dpi=110, format=fmt)
-        with tempfile.NamedTemporaryFile(
-            dir=folder, prefix=f".{name}.", suffix=f".{fmt}", delete=False
-        ) as tmp:
-            tmp_name = tmp.name
-            tmp.write(buf.getbuffer())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_name, 0o666 & ~umask)  # a temporary file is private; the picture is not
-        os.replace(tmp_name, target)  # never leave a half-written picture behind
-    except OSError as exc:  # name the picture, not the temporary file
-        raise OSError(exc.errno, exc.strerror or str(exc), path) from None
+        atomic_write_bytes(path, buf.getvalue())  # never leave a half-written picture behind
     finally:
-        if tmp_name is not None and os.path.exists(tmp_name):
-            os.unlink(tmp_name)
         plt.close(fig)
 
 
-def _simulate(args: argparse.Namespace, fmt: str | None) -> int:
-    kwargs: dict = {"axes": args.axes, "max_frames": args.frames}
-    if args.axes == 2:
-        kwargs["camera"] = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
+def _simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | None = None) -> int:
+    if env_kwargs is None:
+        kwargs: dict = {"axes": args.axes, "max_frames": args.frames}
+        if args.axes == 2:
+            kwargs["camera"] = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
+    else:
+        kwargs = {**env_kwargs, "max_frames": args.frames}
     env = gym.make("TipTiltMirror-v0", **kwargs)
     result = run_episode(env, args.seed)
     if fmt is not None:
@@ -231,8 +218,32 @@ def _count(minimum: int, maximum: int | None = None):
     return parse
 
 
+def add_simulate_arguments(sim: argparse.ArgumentParser) -> None:
+    """The options of ``blur-env simulate`` (``--config`` is the caller's)."""
+    sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
+    sim.add_argument(
+        "--frames", type=_count(1, MAX_FRAMES), default=30,
+        help=f"frames per episode, 1 .. {MAX_FRAMES} (default 30)",
+    )
+    sim.add_argument("--axes", type=int, choices=(1, 2), default=1)
+    sim.add_argument(
+        "--out", default="simulate.png",
+        help="picture path; its suffix picks the format (png, pdf, svg, ...); '' for none",
+    )
+
+
+def simulate_command(args: argparse.Namespace, parser: argparse.ArgumentParser, env_kwargs: dict | None = None) -> int:
+    """Run ``blur-env simulate`` with parsed ``args`` (``env_kwargs``: a loaded config, whose
+    setup replaces ``--axes``); errors in ``--out`` exit through ``parser`` (status 2)."""
+    fmt = _check_out(parser, args.out)
+    return _simulate(args, fmt, env_kwargs)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``blur-env simulate [--seed S] [--frames J] [--axes 1|2] [--out PICTURE]``.
+
+    The ``blur-env`` command itself is :func:`estimators.cli.main`, which adds the
+    experiments; this entry runs the simulator alone.
 
     Returns:
         The exit status: 0, or 1 when the picture cannot be written after the run.
@@ -248,19 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="blur-env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
-    sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
-    sim.add_argument(
-        "--frames", type=_count(1, MAX_FRAMES), default=30,
-        help=f"frames per episode, 1 .. {MAX_FRAMES} (default 30)",
-    )
-    sim.add_argument("--axes", type=int, choices=(1, 2), default=1)
-    sim.add_argument(
-        "--out", default="simulate.png",
-        help="picture path; its suffix picks the format (png, pdf, svg, ...); '' for none",
-    )
+    add_simulate_arguments(sim)
     args = parser.parse_args(argv)
-    fmt = _check_out(sim, args.out)
-    return _simulate(args, fmt)
+    return simulate_command(args, sim)
 
 
 if __name__ == "__main__":  # pragma: no cover

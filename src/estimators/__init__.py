@@ -9,6 +9,10 @@
 - :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32).
 - :mod:`~estimators.calibration`: the kernel from still frames.
 - :mod:`~estimators.wrappers`: FastStateObservation, the Gymnasium wrapper.
+- :mod:`~estimators.recording`: Recording, camera logs on disk (docs/recording.md).
+- :mod:`~estimators.experiments`: the paper's experiments (compare, sweeps, recordings),
+  above the simulator and the estimators; :mod:`~estimators.cli`: the ``blur-env`` command.
+  Neither is imported here.
 """
 
 from .base import Correction, Diagnostics, Estimator, RunResult
@@ -24,6 +28,7 @@ from .observability import (
     mbep_sequence_sufficient,
     mbep_sufficient,
 )
+from .recording import Recording, RecordingError
 from .streak import cramer_rao_bound, window_model
 from .wrappers import FastStateObservation
 
@@ -38,6 +43,8 @@ __all__ = [
     "mbep_sequence_sufficient",
     "mbep_sufficient",
     "FastStateObservation",
+    "Recording",
+    "RecordingError",
     "Correction",
     "Diagnostics",
     "RunResult",

@@ -213,7 +213,9 @@ def test_svgz_gzip_header_names_the_picture_not_a_temporary_file(tmp_path, capsy
 
 def test_failed_write_names_the_out_path_not_the_temporary_file(tmp_path, capsys, monkeypatch):
     out = tmp_path / "s.png"
-    tempfile_factory = cli.tempfile.NamedTemporaryFile
+    import blur_env.files as files
+
+    tempfile_factory = files.tempfile.NamedTemporaryFile
 
     def failing(*a, **k):  # as /proc refuses new files, even to root
         f = tempfile_factory(*a, **k)
@@ -222,7 +224,7 @@ def test_failed_write_names_the_out_path_not_the_temporary_file(tmp_path, capsys
         os.unlink(name)
         raise FileNotFoundError(2, "No such file or directory", name)
 
-    monkeypatch.setattr(cli.tempfile, "NamedTemporaryFile", failing)
+    monkeypatch.setattr(files.tempfile, "NamedTemporaryFile", failing)
     assert cli.main(["simulate", "--frames", "1", "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err

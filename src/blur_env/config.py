@@ -1,0 +1,642 @@
+"""Hardware configs in TOML: one documented file describes a setup (docs/config.md).
+
+::
+
+    kwargs = load_config("examples/configs/paper.toml")   # the keyword arguments of TipTiltMirrorEnv
+    env = gym.make("TipTiltMirror-v0", **kwargs)
+    text = dumps_toml(config_to_dict(**kwargs))            # the config it ran with, as TOML
+
+Sections ``[plant]`` (or ``[[plant.axis]]``), ``[timing]``, ``[camera]`` (with
+``[camera.kernel]``, ``[camera.stray_light]`` / ``[[camera.stray_light]]`` or
+``[camera.stray_light_pattern]``), ``[disturbance]`` and ``[env]``, each optional; the
+env's defaults fill in what is left out. TOML has no null: ``false`` stands for None where
+None means "off" (``camera.gain``, ``camera.bits``, ``env.max_frames``); elsewhere None is
+the default and the key is left out.
+
+Every problem is a :class:`ConfigError` whose message names the file (or the ``source``
+given) and the full key path, e.g. ``paper.toml: camera.kernel.sigma must be > 0, got -3.0``.
+A value of the wrong kind (a string where a number is meant) raises a ConfigError that is
+also a :class:`~blur_env.errors.InvalidInputError` (so a ``TypeError`` too), the project's
+rule. The whole model is checked at load (the env is constructed once), so errors come at
+load, not at run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import numbers
+import os
+import re
+import weakref
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python < 3.11
+    import tomli as tomllib
+
+from .camera import Camera
+from .disturbance import BandLimited, Vibration, White, make_disturbance
+from .env import TipTiltMirrorEnv
+from .errors import InvalidInputError
+from .kernel import GaussianKernel, StrayLight
+from .model import resolve_model
+from .plant import Plant
+from .stray import ramp, ring
+from .timing import Timing
+
+__all__ = [
+    "SCHEMA",
+    "VERSION",
+    "ConfigError",
+    "ConfigKindError",
+    "config_from_dict",
+    "config_to_dict",
+    "dumps_toml",
+    "load_config",
+]
+
+#: The value of the optional top-level ``schema`` key.
+SCHEMA = "blur-env-config"
+#: The schema version this module reads and writes (the optional top-level ``version``).
+VERSION = 1
+
+_PRESETS: dict[str, Callable[[], Plant]] = {"fsm": Plant.fsm}
+_MATRICES = ("A", "B", "C", "D", "Bw")
+_DISTURBANCES = {"white": White, "vibration": Vibration, "band_limited": BandLimited}
+_PATTERNS = {"ramp": ("low", "high", "axis"), "ring": ("center", "radius", "width", "peak")}
+_PATTERN_REQUIRED = {"ramp": ("low", "high"), "ring": ("center", "radius", "width", "peak")}
+_TOP = ("schema", "version", "plant", "timing", "camera", "disturbance", "env")
+_CAMERA = ("shape", "read_noise", "gain", "background", "bits", "mode", "kernel", "stray_light",
+           "stray_light_pattern")
+_GAUSSIAN = ("sigma", "peak", "center")
+_TIMING = tuple(f.name for f in dataclasses.fields(Timing))
+# the env's own keywords and defaults: render_mode is a run-time choice, not part of a setup
+_ENV_DEFAULTS = {
+    name: p.default
+    for name, p in inspect.signature(TipTiltMirrorEnv.__init__).parameters.items()
+    if name not in ("self", "plant", "timing", "camera", "disturbance", "render_mode")
+}
+_ENV = tuple(_ENV_DEFAULTS)
+_KWARGS = ("plant", "timing", "camera", "disturbance", *_ENV)
+
+# (H, W) arrays this module built from a [camera.stray_light_pattern], by id, so that
+# config_to_dict can write a loaded camera back; the entry goes when the array does
+_PATTERN_OF: dict[int, tuple[weakref.ref, dict]] = {}
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used: unreadable, not TOML, an unknown key or a bad value.
+
+    The message names the file (or source) and the key path. A value of the wrong kind
+    raises a ConfigError that is also an :class:`~blur_env.errors.InvalidInputError`.
+    """
+
+
+class ConfigKindError(ConfigError, InvalidInputError):
+    """A config value of the wrong kind (a string where a number is meant, a value where a
+    table is): a :class:`ConfigError`, and an InvalidInputError (so a TypeError) by the
+    project's rule."""
+
+
+# reading ---------------------------------------------------------------------------------
+
+
+def load_config(path: str | os.PathLike) -> dict:
+    """Read a TOML config and return the keyword arguments of ``TipTiltMirrorEnv``.
+
+    Args:
+        path: the ``.toml`` file (docs/config.md describes its keys).
+
+    Returns:
+        As :func:`config_from_dict`: ``gym.make("TipTiltMirror-v0", **load_config(path))``.
+
+    Raises:
+        ConfigError: the file is missing or unreadable, not UTF-8 TOML (the message names
+            the line and column), or holds an unknown key or a bad value (the key path).
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        raise InvalidInputError(f"load_config: path must be a str or a path, got {path!r}")
+    src = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"{src}: cannot read the config: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:  # its message names the line and column
+        raise ConfigError(f"{src}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{src}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return config_from_dict(data, src)
+
+
+def config_from_dict(data: Mapping, source: str = "<dict>") -> dict:
+    """Check a parsed config (as ``tomllib`` gives it) and build the env's keyword arguments.
+
+    Args:
+        data: the config as nested mappings and lists (the TOML document).
+        source: what messages name as the origin (a file name).
+
+    Returns:
+        Every keyword of ``TipTiltMirrorEnv`` but ``render_mode``: ``plant`` (a Plant, or a
+        list of them from ``[[plant.axis]]``; default ``Plant.fsm()``), ``timing`` (Timing),
+        ``camera`` (Camera), ``axes``, ``disturbance`` (None or White/Vibration/BandLimited),
+        ``max_frames``, ``reference``, ``reward_scale``, ``action_penalty``, ``action_scale``
+        and ``init_spread`` (the env's defaults where the config is silent).
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong kind (then also an
+            InvalidInputError) or out of range, another schema or version, or a model the
+            env rejects; the message names ``source`` and the key path.
+    """
+    if not isinstance(source, str):
+        raise InvalidInputError(f"config_from_dict: source must be a str, got {source!r}")
+    top = _table(source, data, "")
+    _known(source, top, "", _TOP)
+    _header(source, top)
+    plant = _plant(source, top["plant"]) if "plant" in top else Plant.fsm()
+    timing = _timing(source, top["timing"]) if "timing" in top else Timing()
+    camera = _camera(source, top["camera"]) if "camera" in top else Camera()
+    disturbance = _disturbance(source, top["disturbance"]) if "disturbance" in top else None
+    env = _env(source, top.get("env", {}))
+    kwargs = {"plant": plant, "timing": timing, "camera": camera, **env, "disturbance": disturbance}
+    _check_model(source, kwargs)
+    order = ("plant", "timing", "camera", "axes", "disturbance", *(k for k in _ENV if k != "axes"))
+    return {k: kwargs[k] for k in order}
+
+
+def _fail(source: str, message: str, kind: bool = False) -> ConfigError:
+    return (ConfigKindError if kind else ConfigError)(f"{source}: {message}")
+
+
+def _table(source: str, value, path: str) -> Mapping:
+    if not isinstance(value, Mapping):
+        what = f"{path} must be a table [{path}]" if path else "the config must be a table of sections"
+        raise _fail(source, f"{what}, got {_show(value)}", kind=True)
+    return value
+
+
+def _show(value) -> str:
+    """A TOML-ish rendering of a value for messages: true/false, not True/False."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _known(source: str, table: Mapping, path: str, known: Sequence[str]) -> None:
+    for key in table:
+        if key not in known:
+            where = f"in [{path}]" if path else "at the top level"
+            raise _fail(source, f"unknown key '{_join(path, str(key))}'; known {where}: {', '.join(known)}")
+
+
+def _header(source: str, top: Mapping) -> None:
+    if "schema" in top and top["schema"] != SCHEMA:
+        kind = not isinstance(top["schema"], str)
+        raise _fail(source, f"schema must be {SCHEMA!r}, got {_show(top['schema'])}", kind=kind)
+    if "version" in top:
+        v = top["version"]
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+            raise _fail(source, f"version must be an integer ({VERSION}), got {_show(v)}", kind=True)
+        if v != VERSION:
+            raise _fail(source, f"version {v} is not supported: this blur-env reads config version {VERSION}")
+
+
+def _build(source: str, where: str, renames: Sequence[tuple[str, str]], make: Callable, *args, **kwargs):
+    """``make(*args, **kwargs)``, its errors re-raised as ConfigError naming ``source`` and the
+    key path: the class's field names (``GaussianKernel.sigma``) become the config's
+    (``camera.kernel.sigma``); a message naming none is prefixed with ``where``."""
+    try:
+        return make(*args, **kwargs)
+    except (ValueError, TypeError) as exc:
+        message = str(exc)
+        renamed = message
+        for owner, path in renames:
+            renamed = renamed.replace(owner, path)
+        if renamed == message:
+            renamed = f"{where}: {message}"
+        raise _fail(source, renamed, kind=isinstance(exc, TypeError)) from None
+
+
+def _plant(source: str, value) -> Plant | list[Plant]:
+    t = _table(source, value, "plant")
+    if "axis" not in t:
+        return _one_plant(source, t, "plant")
+    others = [k for k in t if k != "axis"]
+    if others:
+        raise _fail(source, f"plant.{others[0]}: with [[plant.axis]] tables every axis' preset or matrices go "
+                    "inside its own table; give either [plant] keys or [[plant.axis]] tables")
+    axes = t["axis"]
+    if isinstance(axes, list) and not axes:
+        raise _fail(source, "plant.axis must not be empty: one [[plant.axis]] table per axis")
+    if not isinstance(axes, list) or not all(isinstance(a, Mapping) for a in axes):
+        raise _fail(source, f"plant.axis must be an array of tables [[plant.axis]], one per axis, got "
+                    f"{_show(axes)}", kind=True)
+    return [_one_plant(source, a, f"plant.axis[{i}]") for i, a in enumerate(axes)]
+
+
+def _one_plant(source: str, t: Mapping, path: str) -> Plant:
+    _known(source, t, path, ("preset", *_MATRICES))
+    given = [m for m in _MATRICES if m in t]
+    if "preset" in t:
+        preset = t["preset"]
+        if not isinstance(preset, str):
+            raise _fail(source, f"{path}.preset must be a string, one of {sorted(_PRESETS)}, got {_show(preset)}",
+                        kind=True)
+        if preset not in _PRESETS:
+            raise _fail(source, f"{path}.preset must be one of {sorted(_PRESETS)}, got {preset!r}")
+        if given:
+            raise _fail(source, f"{path}: give either preset or the matrices A, B, C (D, Bw optional), not both; "
+                        f"got preset = {preset!r} and {', '.join(given)}")
+        return _PRESETS[preset]()
+    missing = [m for m in ("A", "B", "C") if m not in t]
+    if missing:
+        raise _fail(source, f"{path} needs preset = 'fsm' or the matrices A, B and C (D, Bw optional); "
+                    f"missing {', '.join(missing)}")
+    return _build(source, path, [("Plant.", f"{path}.")], Plant, **{m: t[m] for m in given})
+
+
+def _timing(source: str, value) -> Timing:
+    t = _table(source, value, "timing")
+    _known(source, t, "timing", _TIMING)
+    return _build(source, "timing", [("Timing.", "timing.")], Timing, **t)
+
+
+def _off(source: str, t: Mapping, path: str, key: str, what: str):
+    """``t[key]`` with ``false`` read as None (TOML has no null); ``true`` is no value."""
+    v = t[key]
+    if v is False:
+        return None
+    if v is True:
+        raise _fail(source, f"{path}.{key} must be {what}, got true", kind=True)
+    return v
+
+
+def _gaussian(source: str, value, path: str, cls):
+    t = _table(source, value, path)
+    _known(source, t, path, _GAUSSIAN)
+    return _build(source, path, [(f"{cls.__name__}.", f"{path}.")], cls, **t)
+
+
+def _camera(source: str, value) -> Camera:
+    t = _table(source, value, "camera")
+    _known(source, t, "camera", _CAMERA)
+    fields = {k: t[k] for k in ("read_noise", "background", "mode") if k in t}
+    if "shape" in t:
+        fields["shape"] = tuple(t["shape"]) if isinstance(t["shape"], list) else t["shape"]
+    if "gain" in t:
+        what = "a number (photo-electrons per count) or false (no shot noise)"
+        fields["gain"] = _off(source, t, "camera", "gain", what)
+    if "bits" in t:
+        fields["bits"] = _off(source, t, "camera", "bits", "an integer (ADC bits) or false (no ADC)")
+    if "kernel" in t:
+        fields["kernel"] = _gaussian(source, t["kernel"], "camera.kernel", GaussianKernel)
+    if "stray_light" in t and "stray_light_pattern" in t:
+        raise _fail(source, "camera: give either stray_light (Gaussians) or stray_light_pattern, not both")
+    if "stray_light" in t:
+        fields["stray_light"] = _stray(source, t["stray_light"])
+    renames = [("Camera.kernel.", "camera.kernel."), ("Camera.", "camera.")]
+    camera = _build(source, "camera", renames, Camera, **fields)
+    if "stray_light_pattern" in t:
+        spec = _pattern_spec(source, t["stray_light_pattern"])
+        image = _pattern(source, spec, camera.shape)
+        camera = _build(source, "camera.stray_light_pattern", renames, dataclasses.replace, camera, stray_light=image)
+        _remember(camera.stray_light, spec)
+    return camera
+
+
+def _stray(source: str, value):
+    """``[camera.stray_light]`` (one table: a StrayLight) or ``[[camera.stray_light]]`` (a list)."""
+    if isinstance(value, Mapping):
+        return _gaussian(source, value, "camera.stray_light", StrayLight)
+    if isinstance(value, list) and all(isinstance(v, Mapping) for v in value):
+        if not value:
+            raise _fail(source, "camera.stray_light must not be empty (leave it out for no stray light)")
+        return [_gaussian(source, v, f"camera.stray_light[{i}]", StrayLight) for i, v in enumerate(value)]
+    raise _fail(source, "camera.stray_light must be a table [camera.stray_light] or an array of tables "
+                f"[[camera.stray_light]], got {_show(value)} (array stray light is Python-only)", kind=True)
+
+
+def _kind(source: str, t: Mapping, path: str, kinds: Mapping) -> str:
+    """The table's required ``kind``, one of ``kinds``."""
+    if "kind" not in t:
+        raise _fail(source, f"{path}.kind is required, one of {sorted(kinds)}")
+    kind = t["kind"]
+    if not isinstance(kind, str) or kind not in kinds:
+        raise _fail(source, f"{path}.kind must be one of {sorted(kinds)}, got {_show(kind)}",
+                    kind=not isinstance(kind, str))
+    return kind
+
+
+def _pattern_spec(source: str, value) -> dict:
+    path = "camera.stray_light_pattern"
+    t = _table(source, value, path)
+    kind = _kind(source, t, path, _PATTERNS)
+    _known(source, t, path, ("kind", *_PATTERNS[kind]))
+    missing = [k for k in _PATTERN_REQUIRED[kind] if k not in t]
+    if missing:
+        need = " and ".join(_PATTERN_REQUIRED[kind])
+        raise _fail(source, f"{path} of kind {kind!r} needs {need}; missing {', '.join(missing)}")
+    return dict(t)
+
+
+def _pattern(source: str, spec: Mapping, shape: tuple[int, int]) -> np.ndarray:
+    params = {k: v for k, v in spec.items() if k != "kind"}
+    make = ramp if spec["kind"] == "ramp" else ring
+    where = "camera.stray_light_pattern"
+    return _build(source, where, [(f"{spec['kind']}: ", f"{where}.")], make, shape, **params)
+
+
+def _remember(image: np.ndarray, spec: dict) -> None:
+    key = id(image)
+    _PATTERN_OF[key] = (weakref.ref(image, lambda _ref, key=key: _PATTERN_OF.pop(key, None)), dict(spec))
+
+
+def _disturbance(source: str, value):
+    t = _table(source, value, "disturbance")
+    kind = _kind(source, t, "disturbance", _DISTURBANCES)
+    cls = _DISTURBANCES[kind]
+    _known(source, t, "disturbance", ("kind", *(f.name for f in dataclasses.fields(cls))))
+    return _build(source, "disturbance", [(f"{cls.__name__}.", "disturbance.")], make_disturbance, dict(t))
+
+
+def _env(source: str, value) -> dict:
+    t = _table(source, value, "env")
+    _known(source, t, "env", _ENV)
+    out = dict(_ENV_DEFAULTS)
+    out.update(t)
+    if "max_frames" in t:
+        out["max_frames"] = _off(source, t, "env", "max_frames", "an integer or false (no truncation)")
+    return out
+
+
+def _check_model(source: str, kwargs: dict) -> None:
+    """The parts together: the axes against the sensor and the plants, then the env itself."""
+    plant, axes = kwargs["plant"], kwargs["axes"]
+    if isinstance(plant, list) and isinstance(axes, int) and not isinstance(axes, bool) and len(plant) != axes:
+        raise _fail(source, f"plant.axis: got {len(plant)} [[plant.axis]] table(s) for env.axes = {axes}")
+    try:
+        resolve_model(plant, kwargs["timing"], kwargs["camera"], axes)
+    except ValueError as exc:  # InvalidInputError too
+        message = str(exc)
+        for owner, path in (("Camera.kernel.", "camera.kernel."), ("Camera.", "camera."), ("Timing.", "timing.")):
+            message = message.replace(owner, path)
+        if message.startswith("axes"):
+            message = f"env.{message}"
+        raise _fail(source, message, kind=isinstance(exc, TypeError)) from None
+    try:
+        TipTiltMirrorEnv(**kwargs)
+    except ValueError as exc:
+        message = str(exc)
+        first = re.match(r"(?:the default )?(\w+)", message)
+        if first and first.group(1) in _ENV:
+            message = message.replace(first.group(1), f"env.{first.group(1)}", 1)
+        elif not (first and first.group(1) == "disturbance"):
+            message = f"env: {message}"
+        raise _fail(source, message, kind=isinstance(exc, TypeError)) from None
+
+
+# writing ---------------------------------------------------------------------------------
+
+
+def config_to_dict(**env_kwargs) -> dict:
+    """The config of the env's keyword arguments, in plain TOML-able types (the inverse of
+    :func:`config_from_dict`).
+
+    ``config_from_dict(config_to_dict(**kw))`` gives objects equal to ``kw``'s (Plant,
+    Timing, Camera and the disturbances compare by value; arrays come back as lists).
+    Keys left out, or None where None is the default, are not written; ``max_frames=None``
+    (no truncation) is written ``false``, as are a Camera's ``gain=None`` and ``bits=None``.
+    Plants are written as matrices (``[plant]`` for one Plant, ``[[plant.axis]]`` for a
+    sequence), a Camera with every field.
+
+    Args:
+        **env_kwargs: keywords of ``TipTiltMirrorEnv`` (all but ``render_mode``).
+
+    Returns:
+        A dict of dicts, lists, numbers, strings and bools, ``schema`` and ``version`` first;
+        :func:`dumps_toml` writes it.
+
+    Raises:
+        TypeError: an unknown keyword, or ``render_mode`` (a run-time choice, not a setup).
+        InvalidInputError: a value of the wrong kind (a ``plant`` that is no Plant).
+        ValueError: a Camera whose stray light is an (H, W) array built in Python (arrays
+            are Python-only: TOML describes Gaussians and the patterns of
+            ``[camera.stray_light_pattern]``); ConfigError (a ValueError) when the result does
+            not load back, naming the key.
+    """
+    for key in env_kwargs:
+        if key == "render_mode":
+            raise TypeError(
+                "config_to_dict: render_mode is a run-time choice, not part of a config; pass it to gym.make"
+            )
+        if key not in _KWARGS:
+            raise TypeError(f"config_to_dict: unexpected keyword {key!r}; known: {', '.join(_KWARGS)}")
+    out: dict = {"schema": SCHEMA, "version": VERSION}
+    kw = env_kwargs
+    if kw.get("plant") is not None:
+        out["plant"] = _plant_dict(kw["plant"])
+    if kw.get("timing") is not None:
+        out["timing"] = _timing_dict(kw["timing"])
+    if kw.get("camera") is not None:
+        out["camera"] = _camera_dict(kw["camera"])
+    if kw.get("disturbance") is not None:
+        out["disturbance"] = _disturbance_dict(kw["disturbance"])
+    env = {}
+    for key in _ENV:
+        if key not in kw:
+            continue
+        if key == "max_frames" and kw[key] is None:
+            env[key] = False
+        elif kw[key] is not None:
+            env[key] = _plain(kw[key])
+    if env:
+        out["env"] = env
+    config_from_dict(out, "<config_to_dict>")  # what is written must load back
+    return out
+
+
+def _plain(value):
+    """numpy scalars and arrays, tuples: as Python numbers and (nested) lists."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _matrix(arr: np.ndarray) -> list:
+    return [[float(v) for v in row] for row in np.asarray(arr, dtype=float)]
+
+
+def _plant_dict(plant) -> dict:
+    if isinstance(plant, Plant):
+        return {m: _matrix(getattr(plant, m)) for m in _MATRICES}
+    if isinstance(plant, Sequence) and plant and all(isinstance(p, Plant) for p in plant):
+        return {"axis": [_plant_dict(p) for p in plant]}
+    raise InvalidInputError(f"config_to_dict: plant must be a Plant or a non-empty sequence of Plants, got {plant!r}")
+
+
+def _timing_dict(timing) -> dict:
+    if not isinstance(timing, Timing):
+        raise InvalidInputError(f"config_to_dict: timing must be a Timing, got {timing!r}")
+    return {f: getattr(timing, f) for f in _TIMING}
+
+
+def _gaussian_dict(g) -> dict:
+    values = {
+        "sigma": np.asarray(g.sigma, dtype=float).tolist(),  # as given: a scalar, a pair or a 2x2 covariance
+        "peak": float(g.peak),
+        "center": [float(c) for c in g.center],
+    }
+    return {f.name: values[f.name] for f in dataclasses.fields(g)}  # the class's own order
+
+
+def _camera_dict(camera) -> dict:
+    if not isinstance(camera, Camera):
+        raise InvalidInputError(f"config_to_dict: camera must be a Camera, got {camera!r}")
+    out = {
+        "shape": list(camera.shape),
+        "read_noise": camera.read_noise,
+        "gain": False if camera.gain is None else camera.gain,
+        "background": camera.background,
+        "bits": False if camera.bits is None else camera.bits,
+        "mode": camera.mode,
+        "kernel": _gaussian_dict(camera.kernel),
+    }
+    stray = camera.stray_light
+    if isinstance(stray, StrayLight):
+        out["stray_light"] = _gaussian_dict(stray)
+    elif isinstance(stray, tuple):
+        out["stray_light"] = [_gaussian_dict(s) for s in stray]
+    elif isinstance(stray, np.ndarray):
+        out["stray_light_pattern"] = _pattern_of(stray)
+    return out
+
+
+def _pattern_of(image: np.ndarray) -> dict:
+    entry = _PATTERN_OF.get(id(image))
+    if entry is not None and entry[0]() is image:
+        return dict(entry[1])
+    raise ValueError(
+        "config_to_dict: camera.stray_light is an (H, W) array, which has no TOML form (array stray light "
+        "is Python-only): describe it with [[camera.stray_light]] Gaussians or [camera.stray_light_pattern] "
+        "(ramp, ring), or keep the array in Python (a Recording stores it as stray_light_image)"
+    )
+
+
+def _disturbance_dict(spec) -> dict:
+    d = make_disturbance(spec)
+    kind = next(k for k, cls in _DISTURBANCES.items() if isinstance(d, cls))
+    return {"kind": kind, **{f.name: _plain(getattr(d, f.name)) for f in dataclasses.fields(d)}}
+
+
+# a tiny TOML writer for this schema --------------------------------------------------------
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def dumps_toml(data: Mapping) -> str:
+    """Write a config dict as TOML: tables, arrays of tables, numbers, strings, bools and
+    (nested) arrays of them; enough for :func:`config_to_dict`'s output, no more.
+
+    Floats are written with Python's shortest round-trip ``repr`` (``tomllib`` reads back
+    the same float; ``inf``, ``nan`` as TOML spells them); a table's plain keys come before
+    its sub-tables, in the dict's order.
+
+    Args:
+        data: a mapping of str keys; values: mappings (tables), non-empty lists of mappings
+            (arrays of tables), bools, ints (64-bit), floats, strings, lists of these.
+
+    Returns:
+        The TOML text, ending with a newline.
+
+    Raises:
+        InvalidInputError: a value TOML cannot hold here (None -- TOML has no null --, a
+            date, an object; a list mixing tables and values; a key that is not a str).
+        ValueError: an integer beyond 64 bits.
+    """
+    if not isinstance(data, Mapping):
+        raise InvalidInputError(f"dumps_toml: data must be a mapping, got {data!r}")
+    lines: list[str] = []
+    _emit(data, [], lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _is_table_array(value) -> bool:
+    return isinstance(value, (list, tuple)) and bool(value) and all(isinstance(v, Mapping) for v in value)
+
+
+def _emit(table: Mapping, path: list[str], lines: list[str]) -> None:
+    subtables = []
+    for key, value in table.items():
+        if not isinstance(key, str):
+            raise InvalidInputError(f"dumps_toml: keys must be strings, got {key!r} in {'.'.join(path) or 'the top'}")
+        if isinstance(value, Mapping) or _is_table_array(value):
+            subtables.append((key, value))
+        else:
+            lines.append(f"{_key(key)} = {_value(value, [*path, key])}")
+    for key, value in subtables:
+        sub = [*path, key]
+        header = ".".join(_key(k) for k in sub)
+        if not isinstance(value, Mapping):  # an array of tables: one [[header]] per element
+            for item in value:
+                lines.extend(["", f"[[{header}]]"])
+                _emit(item, sub, lines)
+            continue
+        if not _only_tables(value):  # a table of tables alone needs no header of its own
+            lines.extend(["", f"[{header}]"])
+        _emit(value, sub, lines)
+
+
+def _only_tables(table: Mapping) -> bool:
+    return bool(table) and all(isinstance(v, Mapping) or _is_table_array(v) for v in table.values())
+
+
+def _key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _string(key)
+
+
+def _string(text: str) -> str:
+    out = []
+    for ch in text:
+        if ch in _ESCAPES:
+            out.append(_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _value(value, path: list[str]) -> str:
+    where = ".".join(path)
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, numbers.Integral):
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise ValueError(f"dumps_toml: {where} = {value} is beyond TOML's 64-bit integers")
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))  # shortest round trip; inf, -inf and nan are TOML's spellings too
+    if isinstance(value, str):
+        return _string(value)
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        if any(isinstance(v, Mapping) for v in value):
+            raise InvalidInputError(f"dumps_toml: {where} mixes tables and values in one array")
+        return "[" + ", ".join(_value(v, path) for v in value) + "]"
+    hint = ""
+    if value is None:
+        hint = " (TOML has no null: leave the key out, or write false where docs/config.md says so)"
+    raise InvalidInputError(f"dumps_toml: {where} = {value!r} has no TOML form{hint}")

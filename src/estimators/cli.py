@@ -1,0 +1,349 @@
+"""The ``blur-env`` command: the simulator and the paper's experiments.
+
+::
+
+    blur-env compare                      # the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds
+    blur-env sweep stray-far|stray-overlap|noise [--quick] [--scheduler tcp://host:8786]
+    blur-env simulate                     # one episode, its frames as a picture
+    blur-env record --out run.npz         # a recording from the simulator
+    blur-env estimate run.npz --estimator ibe --out est.npz
+
+Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
+arguments and unusable files exit with status 2 and a message naming them, before
+anything runs; a write that fails after the run exits with 1. Files are written
+atomically. This module sits above :mod:`blur_env` and :mod:`estimators`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from blur_env import cli as simulator_cli
+from blur_env.config import ConfigError, config_to_dict, dumps_toml, load_config
+from blur_env.files import atomic_write_text
+
+from .experiments.comparison import COMPARED, compare, compare_table
+from .experiments.episode import paper_setup
+from .experiments.figures import compare_figures, estimate_figure, have_matplotlib, sweep_figure
+from .experiments.logs import estimate, record, save_estimate
+from .experiments.runner import ESTIMATORS
+from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
+from .recording import Recording, RecordingError
+
+__all__ = ["main"]
+
+MAX_SEEDS = 10_000
+MAX_FRAMES = 10_000
+_count = simulator_cli._count
+
+
+def _names(choices) -> callable:
+    """An argparse type: a comma-separated list of names, each one of ``choices``."""
+
+    def parse(text: str) -> list[str]:
+        names = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [n for n in names if n not in choices]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(choices)}, got {text!r}")
+        return names
+
+    return parse
+
+
+def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_frames: int | None = None) -> dict:
+    """The world: ``--config`` (or the paper's setup), ``--frames`` and ``--axes`` applied."""
+    if getattr(args, "config", None):
+        try:
+            kwargs = load_config(args.config)
+        except ConfigError as exc:
+            parser.error(f"--config: {exc}")
+        if getattr(args, "axes", None) is not None and args.axes != kwargs.get("axes", 1):
+            parser.error(f"--axes {args.axes} contradicts the config's env.axes = {kwargs.get('axes', 1)}")
+    else:
+        kwargs = paper_setup(axes=getattr(args, "axes", None) or 1)
+    frames = args.frames if args.frames is not None else default_frames
+    if frames is not None:
+        kwargs["max_frames"] = frames
+    return kwargs
+
+
+def _out_dir(parser: argparse.ArgumentParser, out: str) -> str | None:
+    """``--out DIR``: created if missing (its parent must exist); None for ``''``."""
+    if not out:
+        return None
+    path = os.path.abspath(out)
+    if os.path.exists(path) and not os.path.isdir(path):
+        parser.error(f"--out {out!r} exists and is not a directory")
+    parent = os.path.dirname(path)
+    if not os.path.isdir(parent):
+        parser.error(f"--out {out!r}: the directory {parent!r} does not exist")
+    if not os.path.isdir(path):
+        try:
+            os.mkdir(path)
+        except OSError as exc:
+            parser.error(f"--out {out!r}: cannot create the directory: {exc.strerror or exc}")
+    if not os.access(path, os.W_OK | os.X_OK):
+        parser.error(f"--out {out!r} is not writable")
+    return path
+
+
+def _out_file(parser: argparse.ArgumentParser, out: str, suffix: str, option: str = "--out") -> str:
+    path = os.path.realpath(os.path.abspath(out))
+    if not out.endswith(suffix):
+        parser.error(f"{option} {out!r}: the file must end in {suffix}")
+    if os.path.isdir(path):
+        parser.error(f"{option} {out!r} is a directory")
+    folder = os.path.dirname(path)
+    if not os.path.isdir(folder):
+        parser.error(f"{option} {out!r}: the directory {folder!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        parser.error(f"{option} {out!r}: the directory {folder!r} is not writable")
+    return out
+
+
+def _seeds(args) -> list[int]:
+    return list(range(args.seed, args.seed + args.seeds))
+
+
+def _json(data) -> str:
+    return json.dumps(data, indent=2, default=_plain)
+
+
+def _plain(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)
+
+
+def _write_fail(command: str, what: str, exc: OSError) -> int:
+    print(f"blur-env {command}: cannot write {what}: {exc.strerror or exc}", file=sys.stderr)
+    return 1
+
+
+# compare -----------------------------------------------------------------------------------
+def _compare(args, parser) -> int:
+    kwargs = _setup(parser, args)
+    out = _out_dir(parser, args.out)
+    t0 = time.perf_counter()
+    try:
+        comparison = compare(kwargs, _seeds(args), args.estimators, progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"blur-env compare: {exc}", file=sys.stderr)
+        return 1
+    results = comparison.results
+    results["config"]["seconds"] = round(time.perf_counter() - t0, 3)
+    text = compare_table(results, per_frame=not args.brief)
+    print(text, file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(_json(results))
+    if out is not None:
+        try:
+            atomic_write_text(os.path.join(out, "results.json"), _json(results) + "\n")
+            written = [os.path.join(out, "results.json")]
+            if have_matplotlib():
+                written += compare_figures(comparison, out)
+            else:
+                print("blur-env compare: no figures: matplotlib is missing (pip install 'blur-env[plot]')",
+                      file=sys.stderr)
+        except OSError as exc:
+            return _write_fail("compare", f"into {args.out!r}", exc)
+        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+# sweep -------------------------------------------------------------------------------------
+def _sweep(args, parser) -> int:
+    kwargs = _setup(parser, args, QUICK_FRAMES if args.quick and args.frames is None and not args.config else None)
+    out = _out_dir(parser, args.out)
+    try:
+        result = sweep(
+            args.name, kwargs, _seeds(args), quick=args.quick, estimators=args.estimators,
+            n_jobs=args.jobs, scheduler=args.scheduler, progress=not args.no_progress,
+        )
+    except OSError as exc:  # the scheduler cannot be reached
+        print(f"blur-env sweep: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"blur-env sweep: {exc}", file=sys.stderr)
+        return 1
+    print(sweep_table(result), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(_json({"config": result.config, "rows": result.rows}))
+    if out is not None:
+        try:
+            atomic_write_text(os.path.join(out, "results.csv"), result.csv())
+            atomic_write_text(os.path.join(out, "config.json"), _json(result.config) + "\n")
+            written = [os.path.join(out, "results.csv"), os.path.join(out, "config.json")]
+            if have_matplotlib():
+                written.append(sweep_figure(result, out))
+        except OSError as exc:
+            return _write_fail("sweep", f"into {args.out!r}", exc)
+        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+# record, estimate --------------------------------------------------------------------------
+def _record(args, parser) -> int:
+    _out_file(parser, args.out, ".npz")
+    kwargs = _setup(parser, args)
+    try:
+        rec = record(kwargs, args.seed, config=_config_or_note(kwargs))
+    except ValueError as exc:
+        print(f"blur-env record: {exc}", file=sys.stderr)
+        return 1
+    try:
+        rec.save(args.out)
+    except OSError as exc:
+        return _write_fail("record", repr(args.out), exc)
+    print(f"wrote {args.out}: {rec.n_frames} frames of {rec.camera.shape[0]} x {rec.camera.shape[1]} px, "
+          f"{rec.inputs.shape[1]} inputs per frame, truth included")
+    return 0
+
+
+def _config_or_note(kwargs: dict) -> dict:
+    try:
+        return config_to_dict(**kwargs)
+    except (ValueError, TypeError) as exc:
+        return {"note": f"not expressible as a config: {exc}"}
+
+
+def _estimate(args, parser) -> int:
+    _out_file(parser, args.out, ".npz")
+    figure = args.figure if args.figure is not None else os.path.splitext(args.out)[0] + ".png"
+    if figure:
+        _out_file(parser, figure, ".png", "--figure")
+    try:
+        rec = Recording.load(args.file)
+    except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
+        print(f"blur-env estimate: {exc}", file=sys.stderr)
+        return 2
+    result = estimate(rec, args.estimator, source=args.file)
+    try:
+        save_estimate(args.out, result)
+        if figure and have_matplotlib():
+            estimate_figure(figure, rec, result)
+    except OSError as exc:
+        return _write_fail("estimate", f"{args.out!r}", exc)
+    skipped = int(np.sum(result["skipped"]))
+    print(f"{args.estimator} on {args.file}: {rec.n_frames} frames ({skipped} without an update), "
+          f"trajectory of {len(result['trajectory'])} fast steps -> {args.out}")
+    if "steady_state" in result:
+        ss = result["steady_state"]
+        print("RMS error against the truth, frames 3 .. J - 1: states "
+              + ", ".join(f"{v:.4g}" for v in ss["rms"]) + "; output (px) "
+              + ", ".join(f"{v:.4g}" for v in ss["rms_output"]))
+    if figure and have_matplotlib():
+        print(f"figure: {figure}")
+    return 0
+
+
+def _config_command(args, parser) -> int:
+    kwargs = _setup(parser, args)
+    text = dumps_toml({"schema": "blur-env-config", "version": 1, **config_to_dict(**kwargs)})
+    if args.out:
+        try:
+            atomic_write_text(args.out, text)
+        except OSError as exc:
+            return _write_fail("config", repr(args.out), exc)
+    else:
+        print(text, end="")
+    return 0
+
+
+# the parser --------------------------------------------------------------------------------
+def _common(p: argparse.ArgumentParser, frames_help: str) -> None:
+    p.add_argument("--config", metavar="FILE.toml",
+                   help="a hardware config (docs/config.md); default: the paper's setup")
+    p.add_argument("--frames", type=_count(1, MAX_FRAMES), default=None, help=frames_help)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="blur-env", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    cmp = sub.add_parser("compare", help="the paper's comparison (Fig. 9-11): MBE1, MBE2, IBE a priori/a posteriori")
+    _common(cmp, "frames per episode (default 30, the paper's J)")
+    cmp.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5, help="episodes (default 5)")
+    cmp.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
+    cmp.add_argument("--axes", type=int, choices=(1, 2), default=None, help="1 (the row sensor) or 2 (128 x 128)")
+    cmp.add_argument("--estimators", type=_names(list(COMPARED)), default=list(COMPARED),
+                     help=f"comma-separated, of {','.join(COMPARED)} (default all)")
+    cmp.add_argument("--out", default="compare", help="directory for results.json and the figures ('' for none)")
+    cmp.add_argument("--json", action="store_true", help="print results.json on stdout (the table goes to stderr)")
+    cmp.add_argument("--brief", action="store_true", help="the steady-state table only")
+    cmp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    sw = sub.add_parser("sweep", help="steady-state errors over stray light or noise, many seeds, in parallel")
+    sw.add_argument("name", choices=list(SWEEPS), help="the sweep")
+    _common(sw, f"frames per episode (default 30; {QUICK_FRAMES} with --quick)")
+    sw.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=10, help="episodes per value (default 10)")
+    sw.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
+    sw.add_argument("--quick", action="store_true", help="a small grid: well under a minute")
+    sw.add_argument("--estimators", type=_names(list(SWEEP_ESTIMATORS)), default=None,
+                    help=f"comma-separated, of {','.join(SWEEP_ESTIMATORS)} "
+                         "(default: all but ibe_frame; all for noise)")
+    sw.add_argument("--jobs", type=_count(1, 4096), default=None, help="joblib workers (default: every core)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run on an existing Dask cluster, e.g. tcp://host:8786 (pip install 'blur-env[dask]')")
+    sw.add_argument("--out", default="", help="directory for results.csv, config.json and the figure")
+    sw.add_argument("--json", action="store_true", help="print the rows as JSON on stdout")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
+    sim.add_argument("--config", metavar="FILE.toml", help="a hardware config (docs/config.md); replaces --axes")
+    simulator_cli.add_simulate_arguments(sim)
+
+    rec = sub.add_parser("record", help="a recording (.npz, docs/recording.md) from the simulator, truth included")
+    _common(rec, "frames (default 30)")
+    rec.add_argument("--seed", type=_count(0), default=0, help="episode seed (default 0)")
+    rec.add_argument("--axes", type=int, choices=(1, 2), default=None, help="1 (the row sensor) or 2 (128 x 128)")
+    rec.add_argument("--out", required=True, metavar="FILE.npz", help="the recording to write")
+
+    est = sub.add_parser("estimate", help="run an estimator on a recording: the fast-rate trajectory and covariances")
+    est.add_argument("file", metavar="RECORDING.npz")
+    est.add_argument("--estimator", choices=[n for n in ESTIMATORS], default="ibe")
+    est.add_argument("--out", required=True, metavar="FILE.npz", help="the estimate to write")
+    est.add_argument("--figure", default=None, metavar="FILE.png", help="default: --out with .png; '' for none")
+
+    cfg = sub.add_parser("config", help="print (or --out) the setup as a TOML config to edit")
+    _common(cfg, "frames per episode")
+    cfg.add_argument("--axes", type=int, choices=(1, 2), default=None)
+    cfg.add_argument("--out", default="", metavar="FILE.toml")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``blur-env``.
+
+    Returns:
+        The exit status: 0; 1 when the run fails or its files cannot be written.
+
+    Raises:
+        SystemExit: status 2 on a bad argument, config or recording, before anything runs.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sub = parser._subparsers._group_actions[0].choices[args.command]
+    if args.command == "simulate":
+        kwargs = None
+        if args.config:
+            try:
+                kwargs = load_config(args.config)
+            except ConfigError as exc:
+                sub.error(f"--config: {exc}")
+        return simulator_cli.simulate_command(args, sub, kwargs)
+    commands = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
+                "config": _config_command}
+    return commands[args.command](args, sub)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""The paper's figures of merit: normalized state errors (eq. 33) and the cost per frame.
+
+Notation: J frames of N fast steps, n states per axis, ``axes`` axes, states axis-major
+(state i of axis a at index ``a n + i``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from blur_env import Camera
+
+from ..lifting import Lifted, fast_trajectory
+
+__all__ = ["STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "steady_state"]
+
+STEADY_FROM = 3  # the paper's steady state: frames j = 3 .. J - 1
+
+
+def period_trajectories(lifted: Lifted, starts: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Fast-rate states of every period from its start: (J N, nx) of x(j, k), k < N.
+
+    ``starts`` (J, nx) are each period's x(j, 0) (a priori or a posteriori), ``inputs``
+    (J, N, axes) the periods' inputs.
+    """
+    return np.concatenate([fast_trajectory(lifted, x, u)[:-1] for x, u in zip(starts, inputs)])
+
+
+def normalized_errors(true: np.ndarray, estimate: np.ndarray, guess: np.ndarray, N: int, n: int) -> np.ndarray:
+    """Eq. 33: ``e_i(j) = ||x_i,true(j, .) - x_i,est(j, .)|| / ||x_i,true(0, .) - x_i,guess(0, .)||``.
+
+    The norm runs over the N fast steps of period j (and over the axes: state i of every
+    axis). The denominator is the error of the common initial guess over period 0, so every
+    estimator is normalized alike and e_i(0) of the guess itself is 1.
+
+    Args:
+        true, estimate: (J N, nx) fast-rate states (further rows are ignored).
+        guess: (N, nx) the initial guess's fast-rate states over period 0 (or more rows).
+        N: fast steps per frame period.
+        n: states per axis.
+
+    Returns:
+        (n, J) normalized errors.
+
+    Raises:
+        ValueError: shapes that disagree, or an initial guess without error on some state
+            (nothing to normalize by).
+    """
+    true, estimate, guess = (np.asarray(a, dtype=float) for a in (true, estimate, guess))
+    rows = min(len(true), len(estimate)) // N * N
+    if rows == 0 or len(guess) < N or true.shape[1] != estimate.shape[1] or true.shape[1] != guess.shape[1]:
+        raise ValueError(
+            f"normalized_errors: need (J N, nx) states with J >= 1, got {true.shape}, {estimate.shape}, {guess.shape}"
+        )
+    axes = true.shape[1] // n
+
+    def per_state(d: np.ndarray) -> np.ndarray:  # (periods, n): the norm over steps and axes
+        d = d.reshape(-1, N, axes, n)
+        return np.sqrt(np.sum(d**2, axis=(1, 2)))
+
+    denominator = per_state(true[:N] - guess[:N])[0]
+    if not np.all(denominator > 0):
+        raise ValueError(f"normalized_errors: the initial guess has no error on some state: {denominator}")
+    return (per_state(true[:rows] - estimate[:rows]) / denominator).T
+
+
+def frame_costs(
+    lifted: Lifted, camera: Camera, starts: np.ndarray, frames: np.ndarray, inputs: np.ndarray
+) -> np.ndarray:
+    """The cost per frame of Fig. 10: ``J(j) = ||Y_j - C_hat(x(j, 0))||^2`` over the valid pixels.
+
+    ``C_hat`` is ``camera``'s noise-free frame (background included) of the exposure that
+    ``starts[j]`` and the period's inputs predict; the moment estimators do not minimize it,
+    it is evaluated after their update for comparison only (as in the paper).
+
+    Returns:
+        (J,) costs in counts^2; NaN for a frame without a valid pixel.
+    """
+    outputs = lifted.exposure_outputs(np.asarray(starts, float), np.asarray(inputs, float))
+    predicted = camera.expected(outputs, lifted.timing.tf)
+    r = np.asarray(frames, float) - predicted
+    valid = np.isfinite(r)
+    cost = np.where(valid, r, 0.0) ** 2
+    out = cost.reshape(len(cost), -1).sum(axis=1)
+    out[~valid.reshape(len(cost), -1).any(axis=1)] = np.nan
+    return out
+
+
+def steady_state(e: np.ndarray, first: int = STEADY_FROM) -> np.ndarray:
+    """The steady-state mean of per-frame errors (..., J) over frames ``first .. J - 1``
+    (all frames when there are no more than ``first``)."""
+    e = np.asarray(e, dtype=float)
+    tail = e[..., first:] if e.shape[-1] > first else e
+    return np.nanmean(tail, axis=-1)

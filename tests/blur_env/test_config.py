@@ -1,0 +1,512 @@
+"""Hardware configs in TOML: blur_env.config."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
+from blur_env import (
+    BandLimited,
+    Camera,
+    GaussianKernel,
+    InvalidInputError,
+    Plant,
+    StrayLight,
+    Timing,
+    TipTiltMirrorEnv,
+    Vibration,
+    White,
+    ramp,
+    ring,
+)
+from blur_env.config import (
+    SCHEMA,
+    VERSION,
+    ConfigError,
+    ConfigKindError,
+    config_from_dict,
+    config_to_dict,
+    dumps_toml,
+    load_config,
+)
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES = sorted((ROOT / "examples" / "configs").glob("*.toml"))
+STIFF = Plant(A=[[0.0, -3600.0], [1.0, -1.8]], B=[[1.0], [0.0]], C=[[0.0, 900.0]])
+SMALL = Camera(shape=(32, 32), kernel=GaussianKernel(3.0, 30000.0, (16, 16)))
+
+
+def _through_toml(kwargs: dict) -> dict:
+    """config_to_dict, written as TOML, read by tomllib, loaded: the full round trip."""
+    return config_from_dict(tomllib.loads(dumps_toml(config_to_dict(**kwargs))), "roundtrip.toml")
+
+
+def _assert_same(kwargs: dict, loaded: dict) -> None:
+    for key, value in kwargs.items():
+        got = loaded[key]
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(got, value)
+        else:
+            assert got == value, key
+
+
+# loading -------------------------------------------------------------------------------
+
+
+def test_examples_exist():
+    assert {p.name for p in EXAMPLES} >= {"paper.toml", "two_axis.toml"}
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_examples_load_and_step(path):
+    kwargs = load_config(path)
+    env = gym.make("TipTiltMirror-v0", **kwargs)
+    obs, info = env.reset(seed=0)
+    u = env.unwrapped.timing
+    frames = 0
+    for _ in range(u.start_step + u.exposure_steps + u.readout_steps):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(kwargs["axes"], np.float32))
+        frames += info["frame_ready"]
+    assert frames == 1 and obs["image"].shape == kwargs["camera"].shape and np.isfinite(reward)
+    env.close()
+    _assert_same(kwargs, _through_toml(kwargs))  # what ran can be written back
+
+
+def test_paper_example_is_the_env_default_from_ta():
+    """The paper's setup: the env's defaults with the acquisition from Ta = 1 s."""
+    kwargs = load_config(ROOT / "examples" / "configs" / "paper.toml")
+    assert kwargs == config_from_dict({"timing": {"start_step": 1000}})
+    env = TipTiltMirrorEnv()
+    assert kwargs["plant"] == Plant.fsm() and kwargs["camera"] == env.camera
+    assert kwargs["timing"] == Timing(start_step=1000)
+
+
+def test_two_axis_example():
+    kwargs = load_config(str(ROOT / "examples" / "configs" / "two_axis.toml"))
+    assert kwargs["axes"] == 2 and kwargs["plant"] == [Plant.fsm(), STIFF]
+    assert kwargs["camera"] == Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64.0, 64.0)),
+                                      stray_light=[StrayLight(peak=20.0, center=(0.0, 0.0), sigma=40.0)])
+    assert kwargs["disturbance"] == BandLimited(std=0.5, cutoff=5.0)
+    assert kwargs["timing"].readout_steps == 20 and kwargs["max_frames"] == 10
+
+
+def test_defaults_are_the_envs():
+    kwargs = config_from_dict({})
+    assert list(kwargs) == ["plant", "timing", "camera", "axes", "disturbance", "max_frames", "reference",
+                            "reward_scale", "action_penalty", "action_scale", "init_spread"]
+    assert kwargs["plant"] == Plant.fsm() and kwargs["timing"] == Timing() and kwargs["camera"] == Camera()
+    assert kwargs["axes"] == 1 and kwargs["disturbance"] is None and kwargs["max_frames"] == 30
+    assert kwargs["reference"] is None and kwargs["reward_scale"] is None and kwargs["action_scale"] is None
+    assert kwargs["action_penalty"] == 0.0 and kwargs["init_spread"] == 0.25
+
+
+def test_false_is_none_where_none_means_off():
+    kwargs = config_from_dict({"camera": {"gain": False, "bits": False}, "env": {"max_frames": False}})
+    assert kwargs["camera"].gain is None and kwargs["camera"].bits is None and kwargs["max_frames"] is None
+
+
+def test_one_or_several_stray_lights():
+    one = {"peak": 50, "center": [0, 0], "sigma": 100}
+    cam = config_from_dict({"camera": {"stray_light": [one, {**one, "peak": 20}]}})["camera"]
+    assert cam == Camera(stray_light=[StrayLight(50, (0, 0), 100), StrayLight(20, (0, 0), 100)])
+    single = config_from_dict({"camera": {"stray_light": one}})["camera"]
+    assert isinstance(single.stray_light, StrayLight)  # a table: one StrayLight; an array of tables: a tuple
+    assert single == Camera(stray_light=StrayLight(50, (0, 0), 100)) != cam
+
+
+@pytest.mark.parametrize(
+    ("spec", "image"),
+    [
+        ({"kind": "ramp", "low": 10.0, "high": 50.0}, ramp((1, 1600), 10.0, 50.0)),
+        ({"kind": "ramp", "low": 5, "high": 0, "axis": 1}, ramp((1, 1600), 5, 0)),
+        ({"kind": "ring", "center": [800, 0], "radius": 200.0, "width": 30.0, "peak": 40.0},
+         ring((1, 1600), (800, 0), 200.0, 30.0, 40.0)),
+    ],
+)
+def test_stray_light_patterns(spec, image):
+    kwargs = config_from_dict({"camera": {"stray_light_pattern": spec}})
+    np.testing.assert_array_equal(kwargs["camera"].stray_light, image)
+    assert config_to_dict(camera=kwargs["camera"])["camera"]["stray_light_pattern"] == spec  # written back
+    _assert_same(kwargs, _through_toml(kwargs))
+
+
+def test_array_stray_light_is_python_only():
+    cam = Camera(stray_light=np.full((1, 1600), 3.0))
+    with pytest.raises(ValueError, match="array stray light is Python-only"):
+        config_to_dict(camera=cam)
+
+
+def test_the_loaded_objects_are_those_the_env_takes():
+    kwargs = config_from_dict({
+        "plant": {"axis": [{"preset": "fsm"}, {"A": STIFF.A.tolist(), "B": [1, 0], "C": [0, 900]}]},
+        "camera": {"shape": [32, 32], "kernel": {"sigma": [3, 4], "center": [16, 16]}},
+        "disturbance": {"kind": "vibration", "frequencies": [5, 50], "amplitudes": [1, 2]},
+        "env": {"axes": 2, "reference": [1.0, -1.0], "action_scale": [10, 20], "reward_scale": 2.5},
+    })
+    assert kwargs["plant"] == [Plant.fsm(), STIFF]
+    assert np.array_equal(kwargs["camera"].kernel.cov, np.diag([9.0, 16.0]))
+    assert kwargs["disturbance"] == Vibration(frequencies=(5.0, 50.0), amplitudes=(1.0, 2.0))
+    env = gym.make("TipTiltMirror-v0", **kwargs)
+    np.testing.assert_array_equal(env.unwrapped.action_scale, [10.0, 20.0])
+    env.reset(seed=1)
+    env.step(np.zeros(2, np.float32))
+
+
+# writing and round trips -----------------------------------------------------------------
+
+ROUND_TRIPS = {
+    "defaults": {},
+    "objects": {"plant": Plant.fsm(), "timing": Timing(), "camera": Camera(), "axes": 1},
+    "two axes": {
+        "plant": [Plant.fsm(), STIFF], "camera": SMALL, "axes": 2, "reference": [0.5, -0.25],
+        "action_scale": [3.0, 4.0], "disturbance": White(std=0.5),
+    },
+    "one plant for two axes": {"plant": STIFF, "camera": SMALL, "axes": 2},
+    "plant with D and Bw": {"plant": Plant(A=[[-5.0]], B=[[2.0]], C=[[3.0]], D=[[0.5]], Bw=[[0.25]])},
+    "third order": {"plant": Plant(A=[[-1, 0, 0], [1, -2, 0], [0, 1, -3]], B=[1, 0, 0], C=[0, 0, 50])},
+    "camera without noise": {
+        "camera": Camera(read_noise=0.0, gain=None, bits=None, background=0.0, mode="integrated"),
+        "max_frames": None,
+    },
+    "kernel covariance": {"camera": Camera(shape=(16, 64), kernel=GaussianKernel([[4.0, 1.0], [1.0, 9.0]], 1e4,
+                                                                                (30.5, 8.0))), "axes": 2},
+    "stray lights": {"camera": Camera(stray_light=[StrayLight(50, (0, 0), 100), StrayLight(5, (900, 0), [20, 1])])},
+    "one stray light": {"camera": Camera(stray_light=StrayLight(peak=1.5, center=(1599.0, 0.0), sigma=1e3))},
+    "timing": {"timing": Timing(tf=2.5e-4, frame_steps=40, exposure_steps=7, start_step=13, readout_steps=50)},
+    "vibration": {"disturbance": Vibration(frequencies=(1.0, 2.5), amplitudes=(3.0, -1.0))},
+    "band limited": {"disturbance": BandLimited(std=0.1, cutoff=100.0), "init_spread": 0.0},
+    "disturbance dict": {"disturbance": {"kind": "white", "std": 2}},
+    "env numbers": {"reward_scale": 7.0, "action_penalty": 1e-3, "reference": 12.0, "max_frames": 5},
+}
+
+
+@pytest.mark.parametrize("kwargs", ROUND_TRIPS.values(), ids=ROUND_TRIPS.keys())
+def test_round_trip(kwargs):
+    loaded = _through_toml(kwargs)
+    expected = dict(kwargs)
+    if isinstance(expected.get("disturbance"), dict):
+        expected["disturbance"] = White(std=2.0)
+    _assert_same(expected, loaded)
+    assert config_from_dict(config_to_dict(**kwargs)) == config_from_dict(config_to_dict(**loaded))
+    gym.make("TipTiltMirror-v0", **loaded).reset(seed=0)
+
+
+def test_config_to_dict_is_plain_and_toml_able():
+    d = config_to_dict(plant=[Plant.fsm(), STIFF], camera=SMALL, axes=2, reference=np.array([1.0, 2.0]),
+                       max_frames=None, disturbance=Vibration())
+    assert d["schema"] == SCHEMA and d["version"] == VERSION
+    assert d["env"] == {"axes": 2, "max_frames": False, "reference": [1.0, 2.0]}
+    assert d["plant"]["axis"][1]["A"] == [[0.0, -3600.0], [1.0, -1.8]]
+    assert d["disturbance"] == {"kind": "vibration", "frequencies": [5.0], "amplitudes": [20.0]}
+
+    def plain(v):
+        if isinstance(v, dict):
+            return all(isinstance(k, str) and plain(x) for k, x in v.items())
+        if isinstance(v, list):
+            return all(plain(x) for x in v)
+        return type(v) in (int, float, str, bool)
+
+    assert plain(d)
+    assert tomllib.loads(dumps_toml(d)) == d
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    tf=st.floats(1e-5, 1.0),
+    exposure=st.integers(1, 50),
+    extra=st.integers(1, 200),
+    read_noise=st.floats(0.0, 50.0),
+    background=st.floats(0.0, 1e4),
+    sigma=st.floats(0.5, 40.0),
+    peak=st.floats(1.0, 1e5),
+    cx=st.floats(0.0, 1599.0),
+    std=st.floats(0.0, 10.0),
+    spread=st.floats(0.0, 1.0),
+)
+def test_round_trip_property(tf, exposure, extra, read_noise, background, sigma, peak, cx, std, spread):
+    kwargs = {
+        "timing": Timing(tf=tf, frame_steps=exposure + extra, exposure_steps=exposure),
+        "camera": Camera(read_noise=read_noise, background=background,
+                         kernel=GaussianKernel(sigma, peak, (cx, 0.0))),
+        "disturbance": BandLimited(std=std, cutoff=10.0),
+        "init_spread": spread,
+    }
+    _assert_same(kwargs, _through_toml(kwargs))
+
+
+def test_config_to_dict_refuses_what_is_no_config():
+    with pytest.raises(TypeError, match="render_mode is a run-time choice"):
+        config_to_dict(render_mode="rgb_array")
+    with pytest.raises(TypeError, match="unexpected keyword 'cam'"):
+        config_to_dict(cam=Camera())
+    with pytest.raises(InvalidInputError, match="plant must be a Plant"):
+        config_to_dict(plant="fsm")
+    with pytest.raises(InvalidInputError, match="camera must be a Camera"):
+        config_to_dict(camera={"shape": [1, 10]})
+    with pytest.raises(ConfigError, match=r"<config_to_dict>: env.axes=2 needs a 2-D sensor"):
+        config_to_dict(axes=2)
+
+
+# the TOML writer -----------------------------------------------------------------------
+
+
+def test_dumps_toml_values():
+    data = {
+        "title": 'quote " backslash \\ tab \t newline \n del \x7f \u00e9',
+        "i": -(2**63), "f": 1e-300, "g": -0.0, "h": float("inf"), "flag": True,
+        "nested": [[1, 2.5], []], "np": np.float32(0.5), "ni": np.int64(3), "arr": np.arange(3),
+        "weird key": 1,
+        "t": {"a": 1, "sub": {"b": [{"c": 1}, {"c": 2, "deep": {"d": "x"}}]}},
+        "rows": [{"x": 1}, {"x": 2}],
+        "empty": {},
+    }
+    back = tomllib.loads(dumps_toml(data))
+    assert back["title"] == data["title"] and back["i"] == -(2**63) and back["f"] == 1e-300
+    assert str(back["g"]) == "-0.0" and back["h"] == float("inf") and back["flag"] is True
+    assert back["nested"] == [[1, 2.5], []] and back["np"] == 0.5 and back["ni"] == 3 and back["arr"] == [0, 1, 2]
+    assert back["weird key"] == 1 and back["empty"] == {}
+    assert back["t"] == {"a": 1, "sub": {"b": [{"c": 1}, {"c": 2, "deep": {"d": "x"}}]}}
+    assert back["rows"] == [{"x": 1}, {"x": 2}]
+    assert np.isnan(tomllib.loads(dumps_toml({"n": float("nan")}))["n"])
+
+
+@pytest.mark.parametrize("x", [0.1, 1 / 3, 1e16, 5e-324, 1.7976931348623157e308, 123456789.125])
+def test_dumps_toml_floats_round_trip_exactly(x):
+    assert tomllib.loads(dumps_toml({"x": x}))["x"] == x
+
+
+def test_dumps_toml_refuses_what_toml_cannot_hold():
+    with pytest.raises(InvalidInputError, match=r"camera.gain = None has no TOML form \(TOML has no null"):
+        dumps_toml({"camera": {"gain": None}})
+    with pytest.raises(ValueError, match="beyond TOML's 64-bit integers"):
+        dumps_toml({"big": 2**63})
+    with pytest.raises(InvalidInputError, match="mixes tables and values"):
+        dumps_toml({"a": [{"x": 1}, 2]})
+    with pytest.raises(InvalidInputError, match="keys must be strings"):
+        dumps_toml({1: 2})
+    with pytest.raises(InvalidInputError, match="data must be a mapping"):
+        dumps_toml([1])
+
+
+# errors ----------------------------------------------------------------------------------
+
+
+def _error(data, source="setup.toml", match=None, kind=False) -> str:
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(data, source)
+    message = str(info.value)
+    assert message.startswith(f"{source}: "), message
+    if match is not None:
+        assert re.search(match, message), message
+    assert isinstance(info.value, ConfigKindError) == kind, message
+    if kind:
+        assert isinstance(info.value, InvalidInputError) and isinstance(info.value, TypeError)
+    return message
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"camra": {}}, "camra"),
+        ({"plant": {"presett": "fsm"}}, "plant.presett"),
+        ({"plant": {"axis": [{"preset": "fsm"}, {"preset": "fsm", "E": 1}]}}, r"plant.axis\[1\].E"),
+        ({"timing": {"N": 400}}, "timing.N"),
+        ({"camera": {"kernal": {}}}, "camera.kernal"),
+        ({"camera": {"kernel": {"sigma": 3, "mean": 1}}}, "camera.kernel.mean"),
+        ({"camera": {"stray_light": {"peak": 1, "radius": 3}}}, "camera.stray_light.radius"),
+        ({"camera": {"stray_light": [{"peak": 1}, {"width": 3}]}}, r"camera.stray_light\[1\].width"),
+        ({"camera": {"stray_light_pattern": {"kind": "ramp", "low": 1, "high": 2, "radius": 3}}},
+         "camera.stray_light_pattern.radius"),
+        ({"disturbance": {"kind": "white", "cutoff": 3}}, "disturbance.cutoff"),
+        ({"env": {"render_mode": "human"}}, "env.render_mode"),
+    ],
+)
+def test_unknown_keys_at_every_level(data, key):
+    message = _error(data, match=rf"unknown key '{key}'; known ")
+    assert "known" in message
+
+
+def test_unknown_key_lists_the_known_ones():
+    message = _error({"camera": {"kernal": {}}})
+    assert message == (
+        "setup.toml: unknown key 'camera.kernal'; known in [camera]: shape, read_noise, gain, background, bits, "
+        "mode, kernel, stray_light, stray_light_pattern"
+    )
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"camera": {"read_noise": "5"}}, r"camera.read_noise must be a real number, got '5'"),
+        ({"camera": {"kernel": {"peak": "bright"}}}, r"camera.kernel.peak must be a real number"),
+        ({"camera": {"kernel": {"sigma": [3, "4"]}}}, r"camera.kernel.sigma must be a number, a pair or a 2x2"),
+        ({"camera": {"shape": [1.0, 1600.0]}}, r"camera.shape must be a pair of integers"),
+        ({"camera": {"shape": "1x1600"}}, r"camera.shape must be a pair"),
+        ({"camera": {"gain": True}}, r"camera.gain must be a number \(photo-electrons per count\) or false"),
+        ({"camera": {"bits": True}}, r"camera.bits must be an integer \(ADC bits\) or false"),
+        ({"camera": {"bits": 12.0}}, r"camera.bits must be an integer, got 12.0"),
+        ({"camera": {"mode": 1}}, r"camera.mode must be 'point' or 'integrated'"),
+        ({"camera": 5}, r"camera must be a table \[camera\], got 5"),
+        ({"camera": {"kernel": 15}}, r"camera.kernel must be a table \[camera.kernel\], got 15"),
+        ({"camera": {"stray_light": [1, 2]}}, r"camera.stray_light must be a table .*Python-only"),
+        ({"timing": {"frame_steps": 400.5}}, r"timing.frame_steps must be an integer, got 400.5"),
+        ({"timing": {"tf": True}}, r"timing.tf must be a real number, got True"),
+        ({"timing": []}, r"timing must be a table \[timing\]"),
+        ({"plant": {"preset": 1}}, r"plant.preset must be a string"),
+        ({"plant": {"A": [["a"]], "B": [1], "C": [1]}}, r"plant.A must hold real numbers only"),
+        ({"plant": {"A": [[1, 2], [3]], "B": [1, 0], "C": [1, 0]}}, r"plant.A must be a regular array"),
+        ({"plant": {"axis": {"preset": "fsm"}}}, r"plant.axis must be an array of tables \[\[plant.axis\]\]"),
+        ({"disturbance": {"kind": 1}}, r"disturbance.kind must be one of \['band_limited', 'vibration', 'white'\]"),
+        ({"disturbance": {"kind": "white", "std": "1"}}, r"disturbance.std must be a real number"),
+        ({"env": {"axes": "2"}}, r"env.axes must be 1 or 2, got '2'"),
+        ({"env": {"axes": True}}, r"env.axes must be 1 or 2, got True"),
+        ({"env": {"max_frames": True}}, r"env.max_frames must be an integer or false \(no truncation\), got true"),
+        ({"env": {"max_frames": 3.0}}, r"env.max_frames must be an integer, got 3.0"),
+        ({"env": {"reference": "a"}}, r"env.reference must hold real numbers only"),
+        ({"env": {"init_spread": [1]}}, r"env.init_spread must be a real number"),
+        ({"schema": 1}, r"schema must be 'blur-env-config', got 1"),
+        ({"version": "1"}, r"version must be an integer \(1\), got '1'"),
+        ({"version": True}, r"version must be an integer \(1\), got true"),
+    ],
+)
+def test_wrong_kinds(data, match):
+    _error(data, match=match, kind=True)
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"camera": {"kernel": {"sigma": -3}}}, r"^setup.toml: camera.kernel.sigma must be > 0, got -3.0$"),
+        ({"camera": {"kernel": {"center": [2000, 0]}}}, r"camera.kernel.center \(2000.0, 0.0\) is off the sensor"),
+        ({"camera": {"kernel": {"peak": 0}}}, r"camera.kernel.peak must be > 0"),
+        ({"camera": {"read_noise": -1}}, r"camera.read_noise must be >= 0"),
+        ({"camera": {"gain": 1e20}}, r"camera.gain must lie in"),
+        ({"camera": {"bits": 40}}, r"camera.bits must be <= 32, got 40"),
+        ({"camera": {"mode": "area"}}, r"camera.mode must be 'point' or 'integrated', got 'area'"),
+        ({"camera": {"shape": [0, 10]}}, r"camera.shape must be a non-empty sensor"),
+        ({"camera": {"stray_light": {"peak": -1}}}, r"camera.stray_light.peak must be > 0"),
+        ({"camera": {"stray_light": [{"peak": 1}, {"sigma": 0}]}}, r"camera.stray_light\[1\].sigma must be > 0"),
+        ({"camera": {"stray_light": []}}, r"camera.stray_light must not be empty"),
+        ({"camera": {"stray_light_pattern": {"kind": "ramp", "low": -1, "high": 3}}},
+         r"camera.stray_light_pattern.low must be >= 0"),
+        ({"camera": {"stray_light_pattern": {"kind": "ramp", "low": 1}}},
+         r"camera.stray_light_pattern of kind 'ramp' needs low and high; missing high"),
+        ({"camera": {"stray_light_pattern": {"kind": "ring", "center": [0, 0], "radius": 1, "width": 0, "peak": 1}}},
+         r"camera.stray_light_pattern.width must be > 0"),
+        ({"camera": {"stray_light_pattern": {"low": 1}}}, r"camera.stray_light_pattern.kind is required"),
+        ({"camera": {"stray_light_pattern": {"kind": "blob"}}}, r"camera.stray_light_pattern.kind must be one of"),
+        ({"camera": {"stray_light": {"peak": 1}, "stray_light_pattern": {"kind": "ramp", "low": 1, "high": 2}}},
+         r"camera: give either stray_light \(Gaussians\) or stray_light_pattern, not both"),
+        ({"camera": {"background": 1e14, "kernel": {"peak": 1e17}}},
+         r"camera with timing \(Te = timing.exposure_time = 0.1 s\): .* camera.kernel.peak"),
+        ({"timing": {"exposure_steps": 400}}, r"timing.exposure_steps must be < frame_steps"),
+        ({"timing": {"tf": 0}}, r"timing.tf must be > 0"),
+        ({"timing": {"start_step": -1}}, r"timing.start_step must be >= 0, got -1"),
+        ({"plant": {"preset": "mirror"}}, r"plant.preset must be one of \['fsm'\], got 'mirror'"),
+        ({"plant": {"preset": "fsm", "Bw": [1, 0]}}, r"plant: give either preset or the matrices .*not both"),
+        ({"plant": {"A": [[1.0]], "B": [[1.0]]}}, r"plant needs preset = 'fsm' or the matrices A, B and C .*missing C"),
+        ({"plant": {"A": [[1.0]], "B": [[1.0], [2.0]], "C": [[1.0]]}}, r"plant.B has shape \(2, 1\), expected"),
+        ({"plant": {"axis": []}}, r"plant.axis must not be empty: one \[\[plant.axis\]\] table per axis"),
+        ({"plant": {"axis": [{"preset": "fsm"}], "preset": "fsm"}}, r"plant.preset: with \[\[plant.axis\]\] tables"),
+        ({"plant": {"axis": [{"preset": "fsm"}, {"A": [[1.0, 0.0], [0.0, 1.0]], "B": [1, 0], "C": [1, 0]}]},
+          "env": {"axes": 1}},
+         r"plant.axis: got 2 \[\[plant.axis\]\] table\(s\) for env.axes = 1"),
+        ({"plant": {"axis": [{"preset": "fsm"}, {"A": [[-1.0]], "B": [1], "C": [1]}]},
+          "camera": {"shape": [32, 32], "kernel": {"center": [16, 16], "sigma": 3}}, "env": {"axes": 2}},
+         r"plant: every axis needs the same order n, got \[2, 1\]"),
+        ({"disturbance": {"std": 1}}, r"disturbance.kind is required, one of"),
+        ({"disturbance": {"kind": "pink"}}, r"disturbance.kind must be one of .*got 'pink'"),
+        ({"disturbance": {"kind": "white", "std": -1}}, r"disturbance.std must be >= 0"),
+        ({"disturbance": {"kind": "vibration", "frequencies": [1, 2], "amplitudes": [1]}},
+         r"disturbance.amplitudes must match frequencies"),
+        ({"disturbance": {"kind": "white", "std": 1e99}}, r"^setup.toml: disturbance White\(std=1e\+99\) moves"),
+        ({"env": {"axes": 2}}, r"env.axes=2 needs a 2-D sensor, got camera.shape=\(1, 1600\)"),
+        ({"env": {"axes": 3}}, r"env.axes must be 1 or 2, got 3"),
+        ({"env": {"max_frames": 0}}, r"env.max_frames must be >= 1, got 0"),
+        ({"env": {"reward_scale": -1}}, r"env.reward_scale must be > 0"),
+        ({"env": {"action_scale": 1e200}}, r"env.action_scale 1e\+200 of axis 0"),
+        ({"env": {"reference": [1, 2]}}, r"env.reference must be finite with 1 value\(s\)"),
+        ({"env": {"init_spread": -1}}, r"env.init_spread must be >= 0"),
+        ({"version": 2}, r"version 2 is not supported: this blur-env reads config version 1"),
+        ({"schema": "blur-env-recording"}, r"schema must be 'blur-env-config', got 'blur-env-recording'"),
+    ],
+)
+def test_values_out_of_range(data, match):
+    _error(data, match=match)
+
+
+def test_the_whole_config_must_be_a_table():
+    _error([1, 2], match="the config must be a table of sections", kind=True)
+    with pytest.raises(InvalidInputError, match="source must be a str"):
+        config_from_dict({}, source=1)
+
+
+# files -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[camera.kernel]\nsigma = -3\n", "camera.kernel.sigma must be > 0, got -3.0$"),
+    ("version = 2\n", "version 2 is not supported"),
+])
+def test_load_config_names_the_file(tmp_path, text, message):
+    path = tmp_path / "setup.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: {message}"):
+        load_config(path)
+
+
+def test_a_missing_file(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: cannot read the config: No such file"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="cannot read the config"):
+        load_config(tmp_path)  # a directory
+
+
+def test_bad_toml_syntax_names_the_line(tmp_path):
+    path = tmp_path / "broken.toml"
+    path.write_text('schema = "blur-env-config"\n\n[camera]\nread_noise = = 5\n')
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: not valid TOML: .*line 4"):
+        load_config(str(path))
+    path.write_text("[camera]\n[camera]\n")  # a table defined twice
+    with pytest.raises(ConfigError, match=r"not valid TOML: .*line 2"):
+        load_config(path)
+
+
+def test_not_utf8(tmp_path):
+    path = tmp_path / "latin.toml"
+    path.write_bytes(b'name = "\xe9"\n')
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: not valid TOML"):
+        load_config(path)
+
+
+def test_unknown_key_in_a_file(tmp_path):
+    path = tmp_path / "setup.toml"
+    path.write_text("[camera.kernal]\nsigma = 3\n")
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: unknown key 'camera.kernal'; known in"):
+        load_config(path)
+
+
+def test_load_config_path_kind():
+    with pytest.raises(InvalidInputError, match="path must be a str or a path"):
+        load_config(3)  # never a file descriptor
+
+
+def test_written_config_loads(tmp_path):
+    kwargs = {"plant": [Plant.fsm(), STIFF], "camera": SMALL, "axes": 2, "disturbance": Vibration(),
+              "max_frames": None}
+    path = tmp_path / "ran.toml"
+    path.write_text(dumps_toml(config_to_dict(**kwargs)))
+    _assert_same(kwargs, load_config(path))
