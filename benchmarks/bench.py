@@ -338,6 +338,20 @@ def bench_ekf(repeats: int) -> None:
           f"{'met' if t <= 100e-6 else 'NOT met'}")
 
 
+def bench_compare(rounds: int) -> None:
+    """``blur-env compare`` on its defaults (5 seeds x 30 frames, 4 estimator runs each), in process."""
+    from estimators.experiments import compare
+
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        compare()
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times))
+    verdict = "met" if t <= 30 else "NOT met"
+    print(f"blur-env compare defaults  {t:6.2f} s (median of {rounds})   target <= 30 s {verdict}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
@@ -358,6 +372,7 @@ def main() -> None:
     bench_noise_free(seeds, frames)
     bench_robust_background(seeds, frames)
     bench_ekf(r)
+    bench_compare(1 if args.quick else 3)
 
 
 if __name__ == "__main__":

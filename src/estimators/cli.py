@@ -23,13 +23,14 @@ import sys
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from blur_env import cli as simulator_cli
 from blur_env.config import ConfigError, config_to_dict, dumps_toml, load_config
 from blur_env.files import atomic_write_text
 
 from .experiments.comparison import COMPARED, compare, compare_table
-from .experiments.episode import paper_setup
+from .experiments.episode import paper_setup, setup_dict
 from .experiments.figures import compare_figures, estimate_figure, have_matplotlib, sweep_figure
 from .experiments.logs import estimate, record, save_estimate
 from .experiments.runner import ESTIMATORS
@@ -39,19 +40,23 @@ from .recording import Recording, RecordingError
 __all__ = ["main"]
 
 MAX_SEEDS = 10_000
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 MAX_FRAMES = 10_000
 _count = simulator_cli._count
 
 
-def _names(choices) -> callable:
-    """An argparse type: a comma-separated list of names, each one of ``choices``."""
+def _names(choices, aliases: dict | None = None) -> callable:
+    """An argparse type: a comma-separated list of names, each one of ``choices`` (or an
+    alias for several)."""
+    aliases = aliases or {}
 
     def parse(text: str) -> list[str]:
         names = [t.strip() for t in text.split(",") if t.strip()]
-        bad = [n for n in names if n not in choices]
+        bad = [n for n in names if n not in choices and n not in aliases]
         if bad or not names:
             raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(choices)}, got {text!r}")
-        return names
+        out = [m for n in names for m in aliases.get(n, [n])]
+        return list(dict.fromkeys(out))
 
     return parse
 
@@ -74,32 +79,37 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
 
 
 def _out_dir(parser: argparse.ArgumentParser, out: str) -> str | None:
-    """``--out DIR``: created if missing (its parent must exist); None for ``''``."""
+    """``--out DIR``, checked before the run: an existing writable directory, or one whose
+    parent is (it is made when the results are written); None for ``''``."""
     if not out:
         return None
-    path = os.path.abspath(out)
+    path = os.path.realpath(os.path.abspath(out))
     if os.path.exists(path) and not os.path.isdir(path):
         parser.error(f"--out {out!r} exists and is not a directory")
-    parent = os.path.dirname(path)
-    if not os.path.isdir(parent):
-        parser.error(f"--out {out!r}: the directory {parent!r} does not exist")
-    if not os.path.isdir(path):
-        try:
-            os.mkdir(path)
-        except OSError as exc:
-            parser.error(f"--out {out!r}: cannot create the directory: {exc.strerror or exc}")
-    if not os.access(path, os.W_OK | os.X_OK):
-        parser.error(f"--out {out!r} is not writable")
+    folder = path if os.path.isdir(path) else os.path.dirname(path)
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        parser.error(f"--out {out!r}: {folder!r} is a file, not a directory")
+    if not os.path.isdir(folder):
+        parser.error(f"--out {out!r}: the directory {folder!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        parser.error(f"--out {out!r}: {folder!r} is not writable")
     return path
 
 
-def _out_file(parser: argparse.ArgumentParser, out: str, suffix: str, option: str = "--out") -> str:
+def _make_dir(path: str) -> None:
+    os.makedirs(path, exist_ok=True)
+
+
+def _out_file(parser: argparse.ArgumentParser, out: str, suffix: str | tuple, option: str = "--out") -> str:
     path = os.path.realpath(os.path.abspath(out))
-    if not out.endswith(suffix):
-        parser.error(f"{option} {out!r}: the file must end in {suffix}")
+    suffixes = (suffix,) if isinstance(suffix, str) else suffix
+    if not out.lower().endswith(suffixes):
+        parser.error(f"{option} {out!r}: the file must end in {' or '.join(suffixes)}")
     if os.path.isdir(path):
         parser.error(f"{option} {out!r} is a directory")
     folder = os.path.dirname(path)
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        parser.error(f"{option} {out!r}: {folder!r} is a file, not a directory")
     if not os.path.isdir(folder):
         parser.error(f"{option} {out!r}: the directory {folder!r} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
@@ -146,6 +156,7 @@ def _compare(args, parser) -> int:
         print(_json(results))
     if out is not None:
         try:
+            _make_dir(out)
             atomic_write_text(os.path.join(out, "results.json"), _json(results) + "\n")
             written = [os.path.join(out, "results.json")]
             if have_matplotlib():
@@ -160,7 +171,23 @@ def _compare(args, parser) -> int:
 
 
 # sweep -------------------------------------------------------------------------------------
+def _check_scheduler(parser: argparse.ArgumentParser, address: str) -> None:
+    """``--scheduler``: Dask installed and an address it can parse, before the run."""
+    try:
+        from distributed.comm import parse_address, parse_host_port
+    except ImportError:
+        parser.error("--scheduler needs Dask: pip install 'blur-env[dask]' (or leave it out to run on joblib)")
+    try:
+        scheme, location = parse_address(address)
+        if scheme in ("tcp", "tls", "ucx", "ws", "wss"):
+            parse_host_port(location)
+    except (ValueError, TypeError) as exc:
+        parser.error(f"--scheduler {address!r} is not a scheduler address such as tcp://host:8786: {exc}")
+
+
 def _sweep(args, parser) -> int:
+    if args.scheduler is not None:
+        _check_scheduler(parser, args.scheduler)
     kwargs = _setup(parser, args, QUICK_FRAMES if args.quick and args.frames is None and not args.config else None)
     out = _out_dir(parser, args.out)
     try:
@@ -179,6 +206,7 @@ def _sweep(args, parser) -> int:
         print(_json({"config": result.config, "rows": result.rows}))
     if out is not None:
         try:
+            _make_dir(out)
             atomic_write_text(os.path.join(out, "results.csv"), result.csv())
             atomic_write_text(os.path.join(out, "config.json"), _json(result.config) + "\n")
             written = [os.path.join(out, "results.csv"), os.path.join(out, "config.json")]
@@ -195,7 +223,7 @@ def _record(args, parser) -> int:
     _out_file(parser, args.out, ".npz")
     kwargs = _setup(parser, args)
     try:
-        rec = record(kwargs, args.seed, config=_config_or_note(kwargs))
+        rec = record(kwargs, args.seed, config=setup_dict(kwargs))
     except ValueError as exc:
         print(f"blur-env record: {exc}", file=sys.stderr)
         return 1
@@ -208,18 +236,13 @@ def _record(args, parser) -> int:
     return 0
 
 
-def _config_or_note(kwargs: dict) -> dict:
-    try:
-        return config_to_dict(**kwargs)
-    except (ValueError, TypeError) as exc:
-        return {"note": f"not expressible as a config: {exc}"}
-
-
 def _estimate(args, parser) -> int:
     _out_file(parser, args.out, ".npz")
+    if os.path.exists(args.file) and os.path.exists(args.out) and os.path.samefile(args.file, args.out):
+        parser.error(f"--out {args.out!r} is the recording itself: it would be replaced by the estimate")
     figure = args.figure if args.figure is not None else os.path.splitext(args.out)[0] + ".png"
     if figure:
-        _out_file(parser, figure, ".png", "--figure")
+        _out_file(parser, figure, FIGURE_SUFFIXES, "--figure")
     try:
         rec = Recording.load(args.file)
     except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
@@ -246,6 +269,8 @@ def _estimate(args, parser) -> int:
 
 
 def _config_command(args, parser) -> int:
+    if args.out:
+        _out_file(parser, args.out, ".toml")
     kwargs = _setup(parser, args)
     text = dumps_toml({"schema": "blur-env-config", "version": 1, **config_to_dict(**kwargs)})
     if args.out:
@@ -253,6 +278,7 @@ def _config_command(args, parser) -> int:
             atomic_write_text(args.out, text)
         except OSError as exc:
             return _write_fail("config", repr(args.out), exc)
+        print(f"wrote {args.out}")
     else:
         print(text, end="")
     return 0
@@ -274,8 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5, help="episodes (default 5)")
     cmp.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
     cmp.add_argument("--axes", type=int, choices=(1, 2), default=None, help="1 (the row sensor) or 2 (128 x 128)")
-    cmp.add_argument("--estimators", type=_names(list(COMPARED)), default=list(COMPARED),
-                     help=f"comma-separated, of {','.join(COMPARED)} (default all)")
+    cmp.add_argument("--estimators", type=_names(list(COMPARED), {"ibe": ["ibe_prior", "ibe_post"]}),
+                     default=list(COMPARED),
+                     help=f"comma-separated, of {','.join(COMPARED)}; ibe: both IBE estimates (default all)")
     cmp.add_argument("--out", default="compare", help="directory for results.json and the figures ('' for none)")
     cmp.add_argument("--json", action="store_true", help="print results.json on stdout (the table goes to stderr)")
     cmp.add_argument("--brief", action="store_true", help="the steady-state table only")
@@ -309,9 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     est = sub.add_parser("estimate", help="run an estimator on a recording: the fast-rate trajectory and covariances")
     est.add_argument("file", metavar="RECORDING.npz")
-    est.add_argument("--estimator", choices=[n for n in ESTIMATORS], default="ibe")
+    est.add_argument("--estimator", choices=list(ESTIMATORS), default="ibe", help="default ibe")
     est.add_argument("--out", required=True, metavar="FILE.npz", help="the estimate to write")
-    est.add_argument("--figure", default=None, metavar="FILE.png", help="default: --out with .png; '' for none")
+    est.add_argument("--figure", default=None, metavar="FILE.png",
+                     help="png, pdf or svg; default: --out with .png; '' for none")
 
     cfg = sub.add_parser("config", help="print (or --out) the setup as a TOML config to edit")
     _common(cfg, "frames per episode")
@@ -323,8 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run ``blur-env``.
 
+    BLAS runs on one thread (the products are small; a sweep's parallelism is its workers).
+
     Returns:
-        The exit status: 0; 1 when the run fails or its files cannot be written.
+        The exit status: 0; 1 when the run fails or its files cannot be written; 130 when
+        interrupted (Ctrl-C); 141 when the reader of stdout went away (``| head``).
 
     Raises:
         SystemExit: status 2 on a bad argument, config or recording, before anything runs.
@@ -332,6 +363,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     sub = parser._subparsers._group_actions[0].choices[args.command]
+    try:
+        with threadpool_limits(1):  # small products: one BLAS thread is 10-50x faster on a busy machine
+            return _dispatch(args, sub)
+    except KeyboardInterrupt:
+        print(f"blur-env {args.command}: interrupted; no partial file was written", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the reader (| head) went away: not an error of ours
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+
+
+def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:
     if args.command == "simulate":
         kwargs = None
         if args.config:

@@ -334,7 +334,7 @@ def _read_archive(src: str) -> dict[str, np.ndarray]:
         raise RecordingError(f"{src}: cannot read the recording: {exc.strerror or exc}") from None
     except _DECODE_ERRORS as exc:  # random bytes: numpy refuses to unpickle them
         raise RecordingError(
-            f"{src}: not a readable .npz archive (truncated, corrupted or another format): {exc}"
+            f"{src}: not a readable .npz archive (truncated, corrupted or another format): {_reason(exc)}"
         ) from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise RecordingError(f"{src}: not a recording: a single .npy array, not an .npz archive")
@@ -355,11 +355,19 @@ def _read_archive(src: str) -> dict[str, np.ndarray]:
     return out
 
 
+def _reason(exc: BaseException) -> str:
+    """numpy's message, less its advice to load pickles: a recording never holds one."""
+    text = str(exc)
+    if "allow_pickle" in text:
+        return "it holds a Python pickle, which a recording never does (and blur-env never loads)"
+    return text
+
+
 def _member(archive, key: str) -> np.ndarray:
     try:
         value = archive[key]
     except _DECODE_ERRORS as exc:  # a truncated member, a bad CRC, a broken npy header
-        raise RecordingError(f"field {key!r} is corrupted or truncated: {exc}") from None
+        raise RecordingError(f"field {key!r} is corrupted or truncated: {_reason(exc)}") from None
     if not isinstance(value, np.ndarray):  # a zip member that is no .npy array: numpy hands out its bytes
         raise RecordingKindError(f"field {key!r} is not a NumPy .npy array")
     return value

@@ -95,7 +95,8 @@ def test_paper_example_is_the_env_default_from_ta():
 
 def test_two_axis_example():
     kwargs = load_config(str(ROOT / "examples" / "configs" / "two_axis.toml"))
-    assert kwargs["axes"] == 2 and kwargs["plant"] == [Plant.fsm(), STIFF]
+    second = Plant(A=[[0.0, -900.0], [1.0, -0.9]], B=[[1.0], [0.0]], C=[[0.0, 900.0]])  # 30 rad/s
+    assert kwargs["axes"] == 2 and kwargs["plant"] == [Plant.fsm(), second]
     assert kwargs["camera"] == Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64.0, 64.0)),
                                       stray_light=[StrayLight(peak=20.0, center=(0.0, 0.0), sigma=40.0)])
     assert kwargs["disturbance"] == BandLimited(std=0.5, cutoff=5.0)

@@ -155,7 +155,7 @@ def test_record_then_estimate(recording, estimator, tmp_path, capsys):
     assert rms_output[3:].mean() < limit
 
 
-@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "missing"])
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "missing", "pickle"])
 def test_a_damaged_recording_exits_2_without_a_traceback(recording, damage, tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     data = recording.read_bytes()
@@ -165,8 +165,14 @@ def test_a_damaged_recording_exits_2_without_a_traceback(recording, damage, tmp_
         bad.write_bytes(np.random.default_rng(0).bytes(4096))
     elif damage == "empty":
         bad.write_bytes(b"")
+    elif damage == "pickle":  # an object array: numpy would only load it as a pickle
+        with np.load(recording, allow_pickle=False) as f:
+            parts = {k: f[k] for k in f.files}
+        parts["frames"] = np.array([{"not": "an array"}], dtype=object)
+        np.savez(bad, **parts)
     code, stdout, err = run(["estimate", str(bad), "--out", str(tmp_path / "e.npz")], capsys)
     assert code == 2 and "bad.npz" in err and "Traceback" not in err
+    assert "allow_pickle" not in err  # numpy's advice to unpickle: never for a recording
     assert not (tmp_path / "e.npz").exists()
 
 
@@ -205,3 +211,76 @@ def test_the_module_runs_as_a_script():
     proc = subprocess.run([sys.executable, "-m", "estimators.cli", "sweep", "--help"], capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0 and "--scheduler" in proc.stdout
+
+
+TWO_AXIS_TOML = os.path.join(ROOT, "examples", "configs", "two_axis.toml")
+
+
+def test_the_two_axis_example_runs_through_every_command(tmp_path, capsys):
+    code, stdout, _ = run(["compare", "--config", TWO_AXIS_TOML, "--frames", "4", "--seeds", "2", "--out", "",
+                           "--brief", "--no-progress"], capsys)
+    assert code == 0 and "IBE a posteriori" in stdout
+    rec = tmp_path / "two.npz"
+    assert run(["record", "--config", TWO_AXIS_TOML, "--frames", "3", "--out", str(rec)], capsys)[0] == 0
+    assert Recording.load(rec).axes == 2
+    assert run(["estimate", str(rec), "--out", str(tmp_path / "e.npz"), "--figure", str(tmp_path / "e.svg")],
+               capsys)[0] == 0
+    assert (tmp_path / "e.svg").read_text().lstrip().startswith("<?xml")
+    code, stdout, _ = run(["simulate", "--config", TWO_AXIS_TOML, "--frames", "3", "--out", ""], capsys)
+    assert code == 0 and "frames delivered : 3" in stdout
+
+
+def test_estimate_refuses_to_overwrite_its_recording(recording, tmp_path, capsys):
+    own = tmp_path / "own.npz"
+    own.write_bytes(recording.read_bytes())
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["estimate", str(own), "--out", str(own)])
+    assert exc.value.code == 2 and "is the recording itself" in capsys.readouterr().err
+    assert Recording.load(own) == Recording.load(recording)
+
+
+def test_config_out_must_be_toml_and_says_what_it_wrote(tmp_path, capsys):
+    keep = tmp_path / "notes.txt"
+    keep.write_text("mine")
+    with pytest.raises(SystemExit):
+        cli.main(["config", "--out", str(keep)])
+    assert keep.read_text() == "mine" and "must end in .toml" in capsys.readouterr().err
+    code, stdout, _ = run(["config", "--out", str(tmp_path / "s.toml")], capsys)
+    assert code == 0 and "wrote" in stdout
+
+
+def test_scheduler_needs_dask_and_a_valid_address(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "never"
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["sweep", "noise", "--quick", "--scheduler", "not an address", "--out", str(out)])
+    assert exc.value.code == 2 and "--scheduler 'not an address'" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "distributed.comm", None)  # as if Dask were not installed
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["sweep", "noise", "--quick", "--scheduler", "tcp://127.0.0.1:8786", "--out", str(out)])
+    assert exc.value.code == 2 and "pip install 'blur-env[dask]'" in capsys.readouterr().err
+    assert not out.exists()  # nothing made before the run
+
+
+def test_few_frames_say_which_frames_the_steady_state_is(capsys):
+    code, stdout, _ = run(["compare", "--frames", "2", "--seeds", "1", "--out", "", "--brief", "--no-progress",
+                           "--estimators", "ibe"], capsys)
+    assert code == 0 and "mean over frames 0 .. 1" in stdout
+    assert "IBE a priori" in stdout and "IBE a posteriori" in stdout and "MBE1" not in stdout
+
+
+def test_an_out_under_a_file_is_named_as_such(recording, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["compare", "--out", str(recording / "sub")])
+    assert "is a file, not a directory" in capsys.readouterr().err
+
+
+def test_a_closed_pipe_and_ctrl_c_are_no_traceback():
+    """``blur-env compare | head`` closes stdout early; Ctrl-C interrupts: both exit quietly."""
+    for error, status in (("BrokenPipeError", 141), ("KeyboardInterrupt", 130)):
+        code = (
+            "import sys\nfrom estimators import cli\n"
+            f"def fail(args, sub):\n    raise {error}()\n"
+            "cli._dispatch = fail\nsys.exit(cli.main(['config']))\n"
+        )
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == status and "Traceback" not in proc.stderr

@@ -25,8 +25,8 @@ from tqdm.auto import tqdm
 
 import blur_env
 
-from .episode import START_FRACTION, Episode, paper_setup, simulate
-from .metrics import STEADY_FROM, steady_state
+from .episode import START_FRACTION, Episode, paper_setup, setup_dict, simulate
+from .metrics import steady_frames, steady_state
 from .runner import ESTIMATORS, check_names, evaluate
 
 __all__ = ["COMPARED", "Comparison", "compare", "compare_table", "describe_config"]
@@ -66,22 +66,15 @@ class Comparison:
 
 def describe_config(env_kwargs: dict, seeds: Sequence[int], extra: dict | None = None) -> dict:
     """The JSON ``config`` block: the setup as a hardware config, the seeds, the protocol."""
-    try:
-        from blur_env.config import config_to_dict
-
-        setup = config_to_dict(**env_kwargs)
-    except (ValueError, TypeError) as exc:  # e.g. an array of stray light: Python-only
-        setup = {"note": f"not expressible as a config: {exc}"}
     out = {
         "blur_env_version": blur_env.__version__,
-        "setup": setup,
+        "setup": setup_dict(env_kwargs),
         "seeds": [int(s) for s in seeds],
         "excitation": EXCITATION,
         "start": (
             f"x(0): the env's seeded draw scaled to a free output peak of {START_FRACTION} of the room "
             "to the sensor edge; initial guess x_hat(0, 0): at rest at t = 0, moved by the known inputs"
         ),
-        "steady_state_frames": f"{STEADY_FROM} .. J - 1",
         "estimators": {k: v.description for k, v in ESTIMATORS.items()},
     }
     out.update(extra or {})
@@ -136,9 +129,10 @@ def compare(
         entry["per_frame"]["cost"] = np.nanmean(cost, axis=0).tolist()
         entry["steady_state"]["cost"] = float(np.nanmean(steady_state(cost)))
         table[name] = entry
-    config = describe_config(env_kwargs, seed_list, {"frames": J, "terminated_seeds": [
-        ep.seed for ep in episodes if ep.terminated
-    ]})
+    config = describe_config(env_kwargs, seed_list, {
+        "frames": J, "steady_state_frames": list(steady_frames(J)),
+        "terminated_seeds": [ep.seed for ep in episodes if ep.terminated],
+    })
     return Comparison({"config": config, "estimators": table}, episodes, runs)
 
 
@@ -148,8 +142,9 @@ def compare_table(results: dict, per_frame: bool = True) -> str:
     names = list(est)
     states = [k for k in next(iter(est.values()))["steady_state"] if k != "cost"]
     seeds = len(results["config"]["seeds"])
+    first, last = results["config"]["steady_state_frames"]
     head = f"{'estimator':20s}" + "".join(f"{s + ' ss':>18s}" for s in states) + f"{'cost ss':>12s}{'ms/update':>11s}"
-    lines = [f"eq. 33 normalized errors, steady state = mean over frames {STEADY_FROM} .. J - 1 "
+    lines = [f"eq. 33 normalized errors, steady state = mean over frames {first} .. {last} "
              f"(mean +- std over {seeds} seeds)", head]
     for n in names:
         row = est[n]

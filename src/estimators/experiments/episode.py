@@ -25,11 +25,12 @@ import numpy as np
 import blur_env  # noqa: F401  (registers the env)
 from blur_env import Camera, GaussianKernel, Plant, Timing
 from blur_env.cli import excitation
+from blur_env.config import config_to_dict
 from blur_env.plant import discretize, matrix_powers
 
 from ..lifting import fast_trajectory, lift
 
-__all__ = ["Episode", "START_FRACTION", "paper_setup", "simulate", "estimator_model"]
+__all__ = ["Episode", "START_FRACTION", "estimator_model", "paper_setup", "setup_dict", "simulate"]
 
 START_FRACTION = 0.25  # the initial ringing's peak output, as a fraction of the room to the edge
 PAPER_START_STEP = 1000  # Ta = 1 s at Tf = 1 ms
@@ -154,6 +155,15 @@ def simulate(env_kwargs: dict, seed: int) -> Episode:
 
 def _lifted(base):
     return lift([discretize(p, base.timing.tf) for p in base.plants], base.timing, base.axes)
+
+
+def setup_dict(env_kwargs: dict) -> dict:
+    """The setup as a hardware config (:func:`blur_env.config.config_to_dict`), or a note
+    saying why it has none (an array of stray light is Python-only)."""
+    try:
+        return config_to_dict(**env_kwargs)
+    except (ValueError, TypeError) as exc:
+        return {"note": f"not expressible as a config: {exc}"}
 
 
 def estimator_model(env_kwargs: dict, stray_light_known: bool = False) -> dict:

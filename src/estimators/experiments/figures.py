@@ -38,7 +38,8 @@ def _pyplot():
 
 def _save(fig, path: str) -> str:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fmt = os.path.splitext(path)[1].lstrip(".").lower() or "png"
+    fig.savefig(buf, format=fmt, dpi=100)
     _pyplot().close(fig)
     atomic_write_bytes(path, buf.getvalue())
     return path
@@ -80,7 +81,8 @@ def compare_figures(comparison, out_dir: str) -> list[str]:
         for j in range(a // N, (b + N - 1) // N):
             ax.axvspan(j * N * tf, (j * N + Ne) * tf, color="gold", alpha=0.15, lw=0)
         ax.set_ylabel("output y (px)")
-    top.set_title(f"Fig. 9: true and estimated output, seed {ep.seed} (exposures shaded)")
+    top.set_title(f"Fig. 9: true and estimated output, seed {ep.seed}, the first {periods} frame periods "
+                  "(exposures shaded)")
     zoom.set_title("the second frame period (j = 1): the first correction")
     zoom.set_xlabel("time from Ta (s)")
     top.legend(ncol=3, fontsize=8)

@@ -18,7 +18,7 @@ from blur_env.plant import matrix_powers
 
 from ..recording import Recording
 from .episode import estimator_model, simulate
-from .metrics import STEADY_FROM
+from .metrics import steady_frames
 from .runner import ESTIMATORS, check_names
 
 __all__ = ["ESTIMATE_KEYS", "estimate", "record", "save_estimate"]
@@ -81,7 +81,7 @@ def estimate(recording: Recording, name: str = "ibe", source: str = "") -> dict:
         y = np.einsum("an,jkn->jka", lifted.C, d)
         out["rms"] = rms
         out["rms_output"] = np.sqrt(np.mean(y**2, axis=1))
-        first = STEADY_FROM if J > STEADY_FROM else 0
+        first = steady_frames(J)[0]
         out["steady_state"] = {
             "rms": np.mean(rms[first:], axis=0).tolist(),
             "rms_output": np.mean(out["rms_output"][first:], axis=0).tolist(),

@@ -12,7 +12,7 @@ from blur_env import Camera
 
 from ..lifting import Lifted, fast_trajectory
 
-__all__ = ["STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "steady_state"]
+__all__ = ["STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "steady_frames", "steady_state"]
 
 STEADY_FROM = 3  # the paper's steady state: frames j = 3 .. J - 1
 
@@ -84,6 +84,11 @@ def frame_costs(
     out = cost.reshape(len(cost), -1).sum(axis=1)
     out[~valid.reshape(len(cost), -1).any(axis=1)] = np.nan
     return out
+
+
+def steady_frames(J: int, first: int = STEADY_FROM) -> tuple[int, int]:
+    """The first and last frame :func:`steady_state` averages over J frames."""
+    return (first if J > first else 0), J - 1
 
 
 def steady_state(e: np.ndarray, first: int = STEADY_FROM) -> np.ndarray:

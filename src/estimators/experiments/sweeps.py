@@ -40,7 +40,7 @@ from ..lifting import lift
 from ..streak import cramer_rao_bound
 from .comparison import describe_config
 from .episode import estimator_model, paper_setup, simulate
-from .metrics import STEADY_FROM, steady_state
+from .metrics import steady_frames, steady_state
 from .runner import check_names, evaluate
 
 __all__ = ["SWEEPS", "SWEEP_ESTIMATORS", "Sweep", "SweepResult", "sweep", "sweep_table", "CSV_COLUMNS"]
@@ -137,7 +137,8 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
     runs = evaluate(episode, estimators, model)
     out = {}
     N, J = episode.inputs.shape[1], episode.n_frames
-    steady = range(STEADY_FROM if J > STEADY_FROM else 0, J)
+    first, last = steady_frames(J)
+    steady = range(first, last + 1)
     truth = episode.states[::N][:J]
     bound = None
     if name == "noise":
@@ -159,7 +160,11 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
 
 
 def _task(args: tuple) -> dict:
-    return run_task(*args)
+    # one BLAS thread per task: the products are small, and the workers already fill the cores
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return run_task(*args)
 
 
 def _execute(tasks: list[tuple], n_jobs: int | None, scheduler: str | None, progress: bool) -> list[dict]:
@@ -263,6 +268,7 @@ def sweep(
     config = describe_config(env_kwargs, seed_list, {
         "sweep": name, "values": [str(v) for v in grid], "value": spec.label, "quick": bool(quick),
         "backend": "dask" if scheduler else ("serial" if n_jobs == 1 else "joblib"),
+        "steady_state_frames": list(steady_frames(env_kwargs.get("max_frames") or 30)),
     })
     config["estimators"] = {k: v for k, v in config["estimators"].items() if k in names}
     return SweepResult(name, rows, config)
@@ -277,8 +283,9 @@ def sweep_table(result: SweepResult) -> str:
     if noise:
         head += "".join(f"{f'rmse{k + 1}':>10s}{f'crlb{k + 1}':>10s}{f'eff{k + 1}':>7s}" for k in range(len(states)))
     head += f"{'ms/update':>11s}"
+    first, last = result.config["steady_state_frames"]
     lines = [f"sweep {result.name}: {result.config['value']}, {rows[0]['seeds']} seeds, "
-             f"steady state = frames {STEADY_FROM} .. J - 1", head]
+             f"steady state = frames {first} .. {last}", head]
     for r in rows:
         line = f"{r['value']!s:>8s} {r['estimator']:10s}" + "".join(
             f"{r[s + '_mean']:>12.4f} +-{r[s + '_std']:<8.4f}" for s in states
