@@ -78,6 +78,16 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
     return kwargs
 
 
+def _writable_folder(parser: argparse.ArgumentParser, option: str, out: str, folder: str) -> None:
+    """``folder``, where ``option``'s ``out`` goes, exists as a writable directory (or exit 2)."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        parser.error(f"{option} {out!r}: {folder!r} is a file, not a directory")
+    if not os.path.isdir(folder):
+        parser.error(f"{option} {out!r}: the directory {folder!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        parser.error(f"{option} {out!r}: the directory {folder!r} is not writable")
+
+
 def _out_dir(parser: argparse.ArgumentParser, out: str) -> str | None:
     """``--out DIR``, checked before the run: an existing writable directory, or one whose
     parent is (it is made when the results are written); None for ``''``."""
@@ -86,13 +96,7 @@ def _out_dir(parser: argparse.ArgumentParser, out: str) -> str | None:
     path = os.path.realpath(os.path.abspath(out))
     if os.path.exists(path) and not os.path.isdir(path):
         parser.error(f"--out {out!r} exists and is not a directory")
-    folder = path if os.path.isdir(path) else os.path.dirname(path)
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        parser.error(f"--out {out!r}: {folder!r} is a file, not a directory")
-    if not os.path.isdir(folder):
-        parser.error(f"--out {out!r}: the directory {folder!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        parser.error(f"--out {out!r}: {folder!r} is not writable")
+    _writable_folder(parser, "--out", out, path if os.path.isdir(path) else os.path.dirname(path))
     return path
 
 
@@ -101,19 +105,14 @@ def _make_dir(path: str) -> None:
 
 
 def _out_file(parser: argparse.ArgumentParser, out: str, suffix: str | tuple, option: str = "--out") -> str:
+    """A file ``option`` writes, checked before the run: its suffix, a writable directory."""
     path = os.path.realpath(os.path.abspath(out))
     suffixes = (suffix,) if isinstance(suffix, str) else suffix
     if not out.lower().endswith(suffixes):
         parser.error(f"{option} {out!r}: the file must end in {' or '.join(suffixes)}")
     if os.path.isdir(path):
         parser.error(f"{option} {out!r} is a directory")
-    folder = os.path.dirname(path)
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        parser.error(f"{option} {out!r}: {folder!r} is a file, not a directory")
-    if not os.path.isdir(folder):
-        parser.error(f"{option} {out!r}: the directory {folder!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        parser.error(f"{option} {out!r}: the directory {folder!r} is not writable")
+    _writable_folder(parser, option, out, os.path.dirname(path))
     return out
 
 
