@@ -23,7 +23,7 @@ Modules, one concept each:
 from gymnasium.envs.registration import register, registry
 
 from .camera import Camera
-from .disturbance import BandLimited, Vibration, White
+from .disturbance import BandLimited, Drift, Vibration, White
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError
 from .kernel import GaussianKernel, StrayLight
@@ -39,6 +39,7 @@ __all__ = [
     "BandLimited",
     "Camera",
     "DiscretePlant",
+    "Drift",
     "GaussianKernel",
     "InvalidInputError",
     "Plant",
@@ -61,6 +62,23 @@ __all__ = [
     "stack_axes",
 ]
 
-if "TipTiltMirror-v0" not in registry:
-    # the 30-frame limit (the paper's J) is the env's own max_frames: it follows the timing
-    register(id="TipTiltMirror-v0", entry_point="blur_env.env:TipTiltMirrorEnv")
+#: The registered tasks: the configurable one and two fixed variants with disturbances, so
+#: that RL results compare across papers (the README's "The task").
+TASKS = {
+    "TipTiltMirror-v0": {},
+    # tones above the camera's Nyquist rate (1.25 Hz): 5 Hz (about 40 px) and 12 Hz (about 20 px)
+    "TipTiltMirrorVibration-v0": {"disturbance": Vibration(frequencies=(5.0, 12.0), amplitudes=(26.0, 117.0))},
+    # a DC offset of about 50 px plus a 0.2 Hz swing of about 100 px
+    "TipTiltMirrorDrift-v0": {"disturbance": Drift(offset=22.0, amplitude=44.0, frequency=0.2)},
+}
+REWARD_THRESHOLD = -12000.0  # an RMS pointing error of one spot radius over the 12 000-step episode
+EPISODE_STEPS = 12000  # the default episode: 30 frames of N = 400
+
+for _id, _kwargs in TASKS.items():
+    if _id not in registry:
+        # TipTiltMirror-v0 takes any setup: its episode length (s0 + max_frames N) follows the
+        # timing, so the env truncates itself; the fixed variants register their length
+        register(
+            id=_id, entry_point="blur_env.env:TipTiltMirrorEnv", kwargs=_kwargs, reward_threshold=REWARD_THRESHOLD,
+            max_episode_steps=None if _id == "TipTiltMirror-v0" else EPISODE_STEPS,
+        )

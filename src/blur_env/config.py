@@ -39,7 +39,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python < 3.11
     import tomli as tomllib
 
 from .camera import Camera
-from .disturbance import BandLimited, Vibration, White, make_disturbance
+from .disturbance import BandLimited, Drift, Vibration, White, make_disturbance
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError
 from .kernel import GaussianKernel, StrayLight
@@ -66,7 +66,7 @@ VERSION = 1
 
 _PRESETS: dict[str, Callable[[], Plant]] = {"fsm": Plant.fsm}
 _MATRICES = ("A", "B", "C", "D", "Bw")
-_DISTURBANCES = {"white": White, "vibration": Vibration, "band_limited": BandLimited}
+_DISTURBANCES = {"white": White, "vibration": Vibration, "band_limited": BandLimited, "drift": Drift}
 _PATTERNS = {"ramp": ("low", "high", "axis"), "ring": ("center", "radius", "width", "peak")}
 _PATTERN_REQUIRED = {"ramp": ("low", "high"), "ring": ("center", "radius", "width", "peak")}
 _TOP = ("schema", "version", "plant", "timing", "camera", "disturbance", "env")

@@ -19,7 +19,7 @@ from scipy.signal import lfilter
 from .errors import InvalidInputError
 from .validation import number, real_array
 
-__all__ = ["White", "Vibration", "BandLimited", "Disturbance", "make_disturbance"]
+__all__ = ["White", "Vibration", "BandLimited", "Drift", "Disturbance", "make_disturbance"]
 
 _LIMIT = 1e100  # largest std, amplitude or frequency: far beyond any mirror, still finite when squared
 _GAUSS_SIGMAS = 10.0  # a normal draw beyond 10 std has probability 1.5e-23: the bound of |w|
@@ -131,14 +131,54 @@ class BandLimited:
         return w, {**state, "w": w[-1].copy()}
 
 
-Disturbance = White | Vibration | BandLimited
+@dataclass(frozen=True)
+class Drift:
+    """A DC offset plus a slow swing, ``w(k) = offset + amplitude sin(2 pi f k Tf + phi)``,
+    the phase drawn per episode and axis: thermal drift, a misaligned mount, gravity sag.
+
+    Args:
+        offset: the constant part, in input units.
+        amplitude: the swing's amplitude, in input units.
+        frequency: the swing's frequency f in Hz (slow: below the camera's frame rate).
+    """
+
+    offset: float = 1.0
+    amplitude: float = 1.0
+    frequency: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("offset", "amplitude"):
+            v = number(f"Drift.{name}", getattr(self, name))
+            if not abs(v) <= _LIMIT:
+                raise ValueError(f"Drift.{name} must be at most {_LIMIT:g} in magnitude, got {v!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(
+            self, "frequency", number("Drift.frequency", self.frequency, nonnegative=True, limit=_LIMIT)
+        )
+
+    @property
+    def bound(self) -> float:
+        """What ``|w(k)|`` stays below: ``|offset| + |amplitude|``."""
+        return abs(self.offset) + abs(self.amplitude)
+
+    def init(self, rng: np.random.Generator, axes: int, tf: float):
+        return {"k": 0, "phases": rng.uniform(0.0, 2 * np.pi, size=axes), "tf": tf}
+
+    def sample(self, state, rng: np.random.Generator, steps: int):
+        k = state["k"] + np.arange(steps)
+        arg = 2 * np.pi * self.frequency * state["tf"] * k[:, None] + state["phases"][None]
+        return self.offset + self.amplitude * np.sin(arg), {**state, "k": state["k"] + steps}
+
+
+Disturbance = White | Vibration | BandLimited | Drift
 
 
 def make_disturbance(spec) -> Disturbance | None:
-    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited", ...}``.
+    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited"|"drift", ...}``.
 
     The dict's other keys are the fields of the kind's class (``std``; ``frequencies``,
-    ``amplitudes``; ``std``, ``cutoff``); the dict is not changed.
+    ``amplitudes``; ``std``, ``cutoff``; ``offset``, ``amplitude``, ``frequency``); the dict
+    is not changed.
 
     Returns:
         The disturbance, or None.
@@ -147,10 +187,10 @@ def make_disturbance(spec) -> Disturbance | None:
         InvalidInputError: ``spec`` is none of these, or its ``kind`` is not a string.
         ValueError: an unknown ``kind`` or key, or a field out of range.
     """
-    if spec is None or isinstance(spec, (White, Vibration, BandLimited)):
+    if spec is None or isinstance(spec, (White, Vibration, BandLimited, Drift)):
         return spec
     if isinstance(spec, dict):
-        kinds = {"white": White, "vibration": Vibration, "band_limited": BandLimited}
+        kinds = {"white": White, "vibration": Vibration, "band_limited": BandLimited, "drift": Drift}
         params = dict(spec)
         kind = params.pop("kind", None)
         if kind is not None and not isinstance(kind, str):
@@ -165,5 +205,5 @@ def make_disturbance(spec) -> Disturbance | None:
             )
         return kinds[kind](**params)
     raise InvalidInputError(
-        f"disturbance must be None, White, Vibration, BandLimited or a dict, got {spec!r}"
+        f"disturbance must be None, White, Vibration, BandLimited, Drift or a dict, got {spec!r}"
     )

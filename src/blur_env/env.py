@@ -75,6 +75,12 @@ class TipTiltMirrorEnv(gym.Env):
     |-------------|----------------------------------------|-------------------------------------------|
     | `image`     | `Box(lo, hi, (H, W), float32)`         | latest delivered frame (zeros before one) |
     | `new_frame` | `Discrete(2)`                          | 1 on the step that delivered a new frame  |
+    | `frame_age` | `Box(0, N + r + 1, (1,), float32)`     | fast steps since the shown frame's last   |
+    |             |                                        | exposed step (0 on delivery without       |
+    |             |                                        | read-out delay); before the first frame,  |
+    |             |                                        | the steps since reset                     |
+    | `exposing`  | `Discrete(2)`                          | 1 if the next fast step is exposed: the   |
+    |             |                                        | next action shows in a frame              |
 
     ``lo, hi`` are ``0, 2^bits - 1`` with an ADC, the float32 range without one. Counts.
 
@@ -96,7 +102,15 @@ class TipTiltMirrorEnv(gym.Env):
     ``r = -||y(k) - y_ref||^2 / reward_scale^2 - action_penalty * ||a||^2``, with ``y`` the
     spot displacement per axis in pixels, ``y_ref`` the reference (default 0: the rest
     position) and ``reward_scale`` the kernel's sigma along ``eta_x`` by default (so -1
-    means one spot radius of pointing error).
+    means one spot radius of pointing error). With ``control_steps = M`` an action holds
+    for M fast steps and ``step`` returns the sum of their rewards.
+
+    Range: every step on the sensor earns between ``worst_step_reward`` (the spot on the
+    sensor corner farthest from ``y_ref``, at full action) and 0. Leaving the sensor costs
+    ``exit_penalty`` (default: ``-worst_step_reward``) for every fast step left until the
+    truncation (the default episode's length when there is none), so leaving never returns
+    more than any way of staying. ``reward_threshold`` of the registration: ``-12000``, an
+    RMS error of one spot radius over the default 12 000-step episode.
 
     ## Starting State
 
@@ -112,8 +126,11 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Episode End
 
-    Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor. Truncated after
-    ``s0 + max_frames * N`` fast steps (30 frames, the paper's J, by default).
+    Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor (with the exit
+    penalty above). Truncated after ``s0 + max_frames * N`` fast steps (30 frames, the
+    paper's J, by default; 12 000 steps). ``TipTiltMirror-v0`` takes any setup, so its
+    registration leaves ``max_episode_steps`` to the env; the fixed task variants
+    (``TipTiltMirrorVibration-v0``, ``TipTiltMirrorDrift-v0``) register it.
 
     ## Arguments
 
@@ -131,6 +148,8 @@ class TipTiltMirrorEnv(gym.Env):
     | `action_penalty` | float in [0, 1e100]                        | 0.0              | weight of ``||a||^2``       |
     | `action_scale`   | float > 0 or (axes,) of them, None         | see Action Space | input u per unit action     |
     | `init_spread`    | float in [0, 1e6]                          | 0.25             | see Starting State          |
+    | `control_steps`  | int in [1, N]                              | 1                | fast steps an action holds  |
+    | `exit_penalty`   | `"auto"`, float in [0, 1e100]              | `"auto"`         | see Rewards                 |
 
     The response to full-scale input (``action_scale``) and to the disturbance's bound
     (10 std of ``White``/``BandLimited``, the summed amplitudes of ``Vibration``) must each
@@ -148,7 +167,7 @@ class TipTiltMirrorEnv(gym.Env):
     >>> env = gym.make("TipTiltMirror-v0")
     >>> obs, info = env.reset(seed=0)
     >>> sorted(obs)
-    ['image', 'new_frame']
+    ['exposing', 'frame_age', 'image', 'new_frame']
     >>> obs["image"].shape, info["state"].shape
     ((1, 1600), (2,))
     >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
@@ -158,7 +177,8 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Version History
 
-    - v0: initial release.
+    - v0: initial release; the exit penalty, ``frame_age``, ``exposing`` and
+      ``control_steps`` came before the first published results.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
@@ -177,6 +197,8 @@ class TipTiltMirrorEnv(gym.Env):
         action_penalty: float = 0.0,
         action_scale=None,
         init_spread: float = 0.25,
+        control_steps: int = 1,
+        exit_penalty: float | str = "auto",
     ):
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
@@ -201,6 +223,15 @@ class TipTiltMirrorEnv(gym.Env):
             raise ValueError(f"reward_scale must lie in [{lo:g}, {hi:g}] px, got {self.reward_scale!r}")
         self.action_penalty = number("action_penalty", action_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
         self.init_spread = number("init_spread", init_spread, nonnegative=True, limit=_SPREAD_LIMIT)
+        self.control_steps = integer("control_steps", control_steps, 1, self.timing.frame_steps)
+        if isinstance(exit_penalty, str) and exit_penalty == "auto":
+            self._exit_auto = True
+            self.exit_penalty = 0.0  # set once the reward's worst step is known, below
+        elif isinstance(exit_penalty, str):
+            raise ValueError(f"exit_penalty must be 'auto' or a number >= 0, got {exit_penalty!r}")
+        else:
+            self._exit_auto = False
+            self.exit_penalty = number("exit_penalty", exit_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
 
         self.discrete = [discretize(p, self.timing.tf) for p in self.plants]
         # one block-diagonal system over the axis-major state: one dot per matrix per step
@@ -230,10 +261,20 @@ class TipTiltMirrorEnv(gym.Env):
         self._action_shape = (self.axes,) if self.axes > 1 else ()
         last_step = math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
         t = self.timing
+        # leaving the sensor must never pay: the exit costs the worst on-sensor reward for
+        # every step left (the default episode's length when there is no truncation)
+        self._horizon = last_step if self.max_frames is not None else t.frame_start(30)
+        lo_b, hi_b = self.camera.output_bounds(self.axes)
+        far = np.maximum(np.abs(lo_b - self.reference), np.abs(hi_b - self.reference))
+        self.worst_step_reward = -(float(np.sum(far**2)) / self.reward_scale**2 + self.action_penalty * self.axes)
+        if self._exit_auto:
+            self.exit_penalty = -self.worst_step_reward
         self._consts = (
             nx, self._nz, self.axes, t.start_step, t.frame_steps, t.exposure_steps, last_step,
             self.action_scale.tolist(), self.reference.tolist(), 1.0 / self.reward_scale**2,
             self._output_bounds_flat(),
+            (self.control_steps, self.exit_penalty, self._horizon, t.start_step + t.exposure_steps - 1,
+             t.readout_steps),
         )
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
@@ -243,14 +284,30 @@ class TipTiltMirrorEnv(gym.Env):
             {
                 "image": spaces.Box(lo, hi, shape=(H, W), dtype=np.float32),
                 "new_frame": spaces.Discrete(2),
+                "frame_age": spaces.Box(0.0, float(self._max_age()), shape=(1,), dtype=np.float32),
+                "exposing": spaces.Discrete(2),
             }
         )
         self._k = 0
+        self._age_box = np.zeros(1, dtype=np.float32)  # frame_age's template: each step hands out a copy
         self._pending: deque | None = None  # the episode's state exists after reset()
         self._frame_path = None
         self._fig = None
 
     # construction helpers -------------------------------------------------------------
+    def _max_age(self) -> int:
+        """The largest ``frame_age``: before the first frame, or between two deliveries."""
+        t = self.timing
+        return max(t.start_step + t.exposure_steps + t.readout_steps, t.frame_steps + t.readout_steps) + 1
+
+    def _phase(self, k: int) -> tuple[float, int]:
+        """``frame_age`` and ``exposing`` for the observation after ``k`` fast steps."""
+        t = self.timing
+        f = self._frame_index
+        age = k - 1 - (t.start_step + f * t.frame_steps + t.exposure_steps - 1) if f >= 0 else k
+        i = k - t.start_step
+        return float(age), int(i >= 0 and i % t.frame_steps < t.exposure_steps)
+
     def _vector(self, name: str, value, default: float, limit: float) -> np.ndarray:
         if value is None:
             return np.full(self.axes, default)
@@ -427,7 +484,16 @@ class TipTiltMirrorEnv(gym.Env):
         }
         if self.render_mode == "human":
             self.render()
-        return {"image": self._frame.copy(), "new_frame": 0}, info
+        return self._observation(False), info
+
+    def _observation(self, new_frame: bool) -> dict:
+        age, exposing = self._phase(self._k)
+        return {
+            "image": self._frame.copy(),
+            "new_frame": int(new_frame),
+            "frame_age": np.array([age], dtype=np.float32),
+            "exposing": exposing,
+        }
 
     def _check_state(self, value) -> np.ndarray:
         """``options['state']`` as a flat float copy, or an error naming it."""
@@ -487,7 +553,7 @@ class TipTiltMirrorEnv(gym.Env):
         """
         # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
         # floats, the constants unpacked once (attribute lookups cost as much as the math)
-        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, bounds = self._consts
+        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, bounds, (M, exit_cost, horizon, lag, _) = self._consts
         pending = self._pending
         if pending is None:
             raise gym.error.ResetNeeded("call reset() before step()")
@@ -520,39 +586,59 @@ class TipTiltMirrorEnv(gym.Env):
             v = 1.0 if v > 1.0 else -1.0 if v < -1.0 else float(v)
             a_clipped.append(v)
             z[nx + m] = v * scales[m]
-        if self.disturbance is not None:
-            z[nx + axes :] = self._next_w()
-        out = np.dot(self._M, z)
-        y = out[nz:]
-        k = self._k
-        i = k - s0
-        if i >= 0:
-            j, i = divmod(i, N)
-            if i < Ne:
-                self._exposure[i] = y
-                if i == Ne - 1:
-                    self._expose(j, k)
-        self._z = out[:nz]
-        new_frame = False
-        while pending and pending[0][0] <= k:
-            _, self._frame_index, self._frame, self._frame_path = pending.popleft()
-            new_frame = True
-        self._k = k = k + 1
-        yl = y.tolist()
-        e = yl[0] - ref[0]
-        err2 = e * e
-        if axes == 2:
-            e = yl[1] - ref[1]
-            err2 += e * e
-        reward = -err2 * weight
-        if self.action_penalty:
-            reward -= self.action_penalty * sum(v * v for v in a_clipped)
-        terminated = not (bounds[0] <= yl[0] <= bounds[1])
-        if axes == 2:
-            terminated = terminated or not (bounds[2] <= yl[1] <= bounds[3])
+        penalty = self.action_penalty * sum(v * v for v in a_clipped) if self.action_penalty else 0.0
+        reward, new_frame, terminated = 0.0, False, False
+        disturbed = self.disturbance is not None
+        A_, out = self._M, z
+        for s in range(M):  # the action holds for control_steps fast steps
+            if disturbed:
+                z[nx + axes :] = self._next_w()
+            if s:  # the next substep starts from the new state, with the same input
+                z[:nx] = out[:nx]
+            out = np.dot(A_, z)
+            y = out[nz:]
+            k = self._k
+            i = k - s0
+            if i >= 0:
+                j, i = divmod(i, N)
+                if i < Ne:
+                    self._exposure[i] = y
+                    if i == Ne - 1:
+                        self._expose(j, k)
+            while pending and pending[0][0] <= k:
+                _, self._frame_index, self._frame, self._frame_path = pending.popleft()
+                new_frame = True
+            self._k = k = k + 1
+            yl = y.tolist()
+            e = yl[0] - ref[0]
+            err2 = e * e
+            if axes == 2:
+                e = yl[1] - ref[1]
+                err2 += e * e
+            reward -= err2 * weight + penalty
+            terminated = not (bounds[0] <= yl[0] <= bounds[1])
+            if axes == 2:
+                terminated = terminated or not (bounds[2] <= yl[1] <= bounds[3])
+            if terminated:  # leaving never pays: the worst step's reward for every step left
+                reward -= exit_cost * max(horizon - k, 0)
+                break
+            if k >= last:
+                break
+        self._z = out[:nz]  # [x(k+1); zeros]: the next step writes its u and w there
         if new_frame and self.render_mode == "human":
             self.render()
-        obs = {"image": self._frame.copy(), "new_frame": int(new_frame)}
+        # the frame cycle's phase, inline (as _phase): the age of the shown frame, and whether
+        # the next step is exposed
+        f = self._frame_index
+        i = k - s0
+        age_box = self._age_box
+        age_box[0] = k - f * N - lag - 1 if f >= 0 else k
+        obs = {
+            "image": self._frame.copy(),
+            "new_frame": int(new_frame),
+            "frame_age": age_box.copy(),
+            "exposing": int(i >= 0 and i % N < Ne),
+        }
         info = {
             "state": out[:nx].copy(),
             "output": y,

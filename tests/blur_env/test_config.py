@@ -106,7 +106,8 @@ def test_two_axis_example():
 def test_defaults_are_the_envs():
     kwargs = config_from_dict({})
     assert list(kwargs) == ["plant", "timing", "camera", "axes", "disturbance", "max_frames", "reference",
-                            "reward_scale", "action_penalty", "action_scale", "init_spread"]
+                            "reward_scale", "action_penalty", "action_scale", "init_spread", "control_steps",
+                            "exit_penalty"]
     assert kwargs["plant"] == Plant.fsm() and kwargs["timing"] == Timing() and kwargs["camera"] == Camera()
     assert kwargs["axes"] == 1 and kwargs["disturbance"] is None and kwargs["max_frames"] == 30
     assert kwargs["reference"] is None and kwargs["reward_scale"] is None and kwargs["action_scale"] is None
@@ -369,7 +370,8 @@ def test_unknown_key_lists_the_known_ones():
         ({"plant": {"A": [["a"]], "B": [1], "C": [1]}}, r"plant.A must hold real numbers only"),
         ({"plant": {"A": [[1, 2], [3]], "B": [1, 0], "C": [1, 0]}}, r"plant.A must be a regular array"),
         ({"plant": {"axis": {"preset": "fsm"}}}, r"plant.axis must be an array of tables \[\[plant.axis\]\]"),
-        ({"disturbance": {"kind": 1}}, r"disturbance.kind must be one of \['band_limited', 'vibration', 'white'\]"),
+        ({"disturbance": {"kind": 1}},
+         r"disturbance.kind must be one of \['band_limited', 'drift', 'vibration', 'white'\]"),
         ({"disturbance": {"kind": "white", "std": "1"}}, r"disturbance.std must be a real number"),
         ({"env": {"axes": "2"}}, r"env.axes must be 1 or 2, got '2'"),
         ({"env": {"axes": True}}, r"env.axes must be 1 or 2, got True"),

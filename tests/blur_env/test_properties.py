@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from blur_env import (
     BandLimited,
     Camera,
+    Drift,
     GaussianKernel,
     Plant,
     StrayLight,
@@ -119,7 +120,7 @@ def scenarios(draw):
         )
 
     def disturbance():
-        kind = draw(st.sampled_from(["none", "white", "vibration", "band_limited"]))
+        kind = draw(st.sampled_from(["none", "white", "vibration", "band_limited", "drift"]))
         if kind == "white":
             return White(std=d("White.std", pos(0.0, 50.0), names=("disturbance",)))
         if kind == "vibration":
@@ -132,6 +133,10 @@ def scenarios(draw):
         if kind == "band_limited":
             return BandLimited(std=d("BandLimited.std", pos(0.0, 50.0), names=("disturbance",)),
                                cutoff=d("BandLimited.cutoff", pos(0.1, 100.0)))
+        if kind == "drift":
+            return Drift(offset=d("Drift.offset", pos(-50.0, 50.0), names=("disturbance",)),
+                         amplitude=d("Drift.amplitude", pos(-50.0, 50.0), names=("disturbance",)),
+                         frequency=d("Drift.frequency", pos(0.0, 10.0)))
         return None
 
     def default():
