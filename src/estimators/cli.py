@@ -7,6 +7,7 @@
     blur-env simulate                     # one episode, its frames as a picture
     blur-env record --out run.npz         # a recording from the simulator
     blur-env estimate run.npz --estimator ibe --out est.npz
+    blur-env control                      # closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
 
 Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
 arguments and unusable files exit with status 2 and a message naming them, before
@@ -29,9 +30,10 @@ from blur_env import cli as simulator_cli
 from blur_env.config import ConfigError, config_to_dict, dumps_toml, load_config
 from blur_env.files import atomic_write_text
 
+from .experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table
 from .experiments.comparison import COMPARED, compare, compare_table
 from .experiments.episode import paper_setup, setup_dict
-from .experiments.figures import compare_figures, estimate_figure, have_matplotlib, sweep_figure
+from .experiments.figures import compare_figures, control_figure, estimate_figure, have_matplotlib, sweep_figure
 from .experiments.logs import estimate, record, save_estimate
 from .experiments.runner import ESTIMATORS
 from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
@@ -267,6 +269,38 @@ def _estimate(args, parser) -> int:
     return 0
 
 
+def _control(args, parser) -> int:
+    if args.scheduler is not None:
+        _check_scheduler(parser, args.scheduler)
+    kwargs = {} if not args.config else _setup(parser, args)
+    if args.frames is not None:
+        kwargs["max_frames"] = args.frames
+    out = _out_dir(parser, args.out)
+    try:
+        result = control_benchmark(args.scenarios, args.controllers, _seeds(args), kwargs, n_jobs=args.jobs,
+                                   scheduler=args.scheduler, progress=not args.no_progress)
+    except OSError as exc:
+        print(f"blur-env control: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"blur-env control: {exc}", file=sys.stderr)
+        return 1
+    print(control_table(result), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(_json(result))
+    if out is not None:
+        try:
+            _make_dir(out)
+            atomic_write_text(os.path.join(out, "results.json"), _json(result) + "\n")
+            written = [os.path.join(out, "results.json")]
+            if have_matplotlib():
+                written.append(control_figure(result, out))
+        except OSError as exc:
+            return _write_fail("control", f"into {args.out!r}", exc)
+        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
 def _config_command(args, parser) -> int:
     if args.out:
         _out_file(parser, args.out, ".toml")
@@ -322,6 +356,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="", help="directory for results.csv, config.json and the figure")
     sw.add_argument("--json", action="store_true", help="print the rows as JSON on stdout")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ctl = sub.add_parser("control", help="closed-loop pointing per controller and disturbance scenario")
+    _common(ctl, "frames per episode (default 30)")
+    ctl.add_argument("--scenarios", type=_names(list(SCENARIOS)), default=list(SCENARIOS),
+                     help=f"comma-separated, of {','.join(SCENARIOS)} (default all)")
+    ctl.add_argument("--controllers", type=_names(list(CONTROLLERS)), default=list(CONTROLLERS),
+                     help=f"comma-separated, of {','.join(CONTROLLERS)} (default all)")
+    ctl.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=3, help="episodes per pair (default 3)")
+    ctl.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
+    ctl.add_argument("--jobs", type=_count(1, 4096), default=None, help="joblib workers (default: every core)")
+    ctl.add_argument("--scheduler", metavar="ADDRESS", default=None, help="run on an existing Dask cluster")
+    ctl.add_argument("--out", default="", help="directory for results.json and the figure")
+    ctl.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+    ctl.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
     sim.add_argument("--config", metavar="FILE.toml", help="a hardware config (docs/config.md); replaces --axes")
@@ -384,7 +432,7 @@ def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:
                 sub.error(f"--config: {exc}")
         return simulator_cli.simulate_command(args, sub, kwargs)
     commands = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-                "config": _config_command}
+                "config": _config_command, "control": _control}
     return commands[args.command](args, sub)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from estimators import cli
-from estimators.experiments import sweeps as sweep_module
+from estimators.experiments import parallel as parallel_module
 from estimators.recording import Recording
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -123,7 +123,7 @@ def test_sweep_on_a_dask_cluster_matches_joblib(tmp_path, capsys):
 
 def test_an_unreachable_scheduler_fails_cleanly(capsys, monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr(sweep_module, "SCHEDULER_TIMEOUT", 1)
+    monkeypatch.setattr(parallel_module, "SCHEDULER_TIMEOUT", 1)
     code, _, err = run(["sweep", "noise", "--quick", "--seeds", "1", "--frames", "4", "--no-progress",
                         "--scheduler", "tcp://127.0.0.1:9"], capsys)
     assert code == 1 and "--scheduler 'tcp://127.0.0.1:9'" in err
@@ -284,3 +284,21 @@ def test_a_closed_pipe_and_ctrl_c_are_no_traceback():
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
         assert proc.returncode == status and "Traceback" not in proc.stderr
+
+
+def test_control_writes_json_and_a_figure(tmp_path, capsys):
+    out = tmp_path / "ctl"
+    code, stdout, err = run(["control", "--frames", "4", "--seeds", "1", "--scenarios", "none,drift",
+                             "--controllers", "zero,oracle_lqr,ibe_lqr,frame_rate", "--jobs", "1", "--json",
+                             "--out", str(out), "--no-progress"], capsys)
+    assert code == 0
+    data = json.loads(stdout)
+    assert set(data["scenarios"]) == {"none", "drift"}
+    assert set(data["scenarios"]["drift"]) == {"zero", "oracle_lqr", "ibe_lqr", "frame_rate"}
+    assert {"rms_px", "effort"} <= set(data["scenarios"]["none"]["ibe_lqr"])
+    assert "oracle_lqr" in err  # the table
+    assert json.loads((out / "results.json").read_text()) == data
+    assert (out / "control.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["control", "--controllers", "pid"])
+    assert exc.value.code == 2 and "--controllers" in capsys.readouterr().err

@@ -13,7 +13,7 @@ import numpy as np
 
 from blur_env.files import atomic_write_bytes
 
-__all__ = ["compare_figures", "sweep_figure", "estimate_figure", "have_matplotlib"]
+__all__ = ["compare_figures", "control_figure", "estimate_figure", "have_matplotlib", "sweep_figure"]
 
 COLORS = {"mbe1": "tab:orange", "mbe2": "tab:green", "ibe_prior": "tab:purple", "ibe_post": "tab:blue",
           "ibe_plain": "tab:gray", "ibe": "tab:blue", "ibe_frame": "tab:cyan", "true": "black"}
@@ -194,3 +194,24 @@ def estimate_figure(path: str, recording, estimate: dict) -> str:
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def control_figure(result: dict, out_dir: str) -> str:
+    """RMS pointing error per controller, one group of bars per scenario (log scale)."""
+    plt = _pyplot()
+    scenarios = list(result["scenarios"])
+    controllers = list(next(iter(result["scenarios"].values())))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    width = 0.8 / len(controllers)
+    x = np.arange(len(scenarios))
+    for i, c in enumerate(controllers):
+        m = [result["scenarios"][sc][c]["rms_px"] for sc in scenarios]
+        s = [result["scenarios"][sc][c]["rms_px_std"] for sc in scenarios]
+        ax.bar(x + (i - (len(controllers) - 1) / 2) * width, m, width, yerr=s, capsize=2, label=c)
+    ax.set_yscale("log")
+    ax.set_xticks(x, scenarios)
+    ax.set_ylabel("RMS pointing error (px)")
+    ax.set_title(f"blur-env control: {len(result['config']['seeds'])} seeds per bar")
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    return _save(fig, os.path.join(out_dir, "control.png"))

@@ -70,17 +70,19 @@ ESTIMATORS: dict[str, EstimatorSpec] = {
 }
 
 
-def check_names(names: Iterable[str], known: Iterable[str], field: str = "estimators") -> list[str]:
+def check_names(
+    names: Iterable[str], known: Iterable[str], field: str = "estimators", kind: str = "estimator"
+) -> list[str]:
     """``names`` as a list, each one of ``known``; ValueError naming the first unknown one."""
     known = list(known)
     out = []
     for name in names:
         if name not in known:
-            raise ValueError(f"{field}: unknown estimator {name!r}; known: {', '.join(known)}")
+            raise ValueError(f"{field}: unknown {kind} {name!r}; known: {', '.join(known)}")
         if name not in out:
             out.append(name)
     if not out:
-        raise ValueError(f"{field}: name at least one estimator of {', '.join(known)}")
+        raise ValueError(f"{field}: name at least one {kind} of {', '.join(known)}")
     return out
 
 

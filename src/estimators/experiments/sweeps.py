@@ -32,7 +32,6 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from blur_env import StrayLight
 
@@ -41,6 +40,7 @@ from ..streak import cramer_rao_bound
 from .comparison import describe_config
 from .episode import estimator_model, paper_setup, simulate
 from .metrics import steady_frames, steady_state
+from .parallel import run_tasks
 from .runner import check_names, evaluate
 
 __all__ = ["SWEEPS", "SWEEP_ESTIMATORS", "Sweep", "SweepResult", "sweep", "sweep_table", "CSV_COLUMNS"]
@@ -51,7 +51,6 @@ BASIC_ESTIMATORS = SWEEP_ESTIMATORS[:4]
 CSV_COLUMNS = ("sweep", "estimator", "value", "seeds", "e1_mean", "e1_std", "e2_mean", "e2_std", "seconds_per_update")
 NOISE_COLUMNS = ("rmse1", "rmse2", "crlb1", "crlb2", "efficiency1", "efficiency2")
 QUICK_FRAMES = 12
-SCHEDULER_TIMEOUT = 30  # s to reach the scheduler: an unreachable address fails with OSError
 
 
 def _far(camera, d):
@@ -159,46 +158,6 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
     return out
 
 
-def _task(args: tuple) -> dict:
-    # one BLAS thread per task: the products are small, and the workers already fill the cores
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1):
-        return run_task(*args)
-
-
-def _execute(tasks: list[tuple], n_jobs: int | None, scheduler: str | None, progress: bool) -> list[dict]:
-    """Run the tasks on Dask (``scheduler``), joblib (``n_jobs`` != 1) or here; results in task order."""
-    bar = tqdm(total=len(tasks), desc="sweep", unit="task", disable=not progress, leave=False)
-    try:
-        if scheduler is not None:
-            from distributed import Client, as_completed
-
-            with Client(scheduler, timeout=SCHEDULER_TIMEOUT) as client:
-                futures = client.map(_task, tasks, pure=False)
-                order = {f.key: i for i, f in enumerate(futures)}
-                results: list = [None] * len(tasks)
-                for fut in as_completed(futures):
-                    results[order[fut.key]] = fut.result()
-                    bar.update()
-            return results
-        if n_jobs == 1:
-            results = []
-            for t in tasks:
-                results.append(_task(t))
-                bar.update()
-            return results
-        from joblib import Parallel, delayed
-
-        results = []
-        for r in Parallel(n_jobs=n_jobs or -1, return_as="generator")(delayed(_task)(t) for t in tasks):
-            results.append(r)
-            bar.update()
-        return results
-    finally:
-        bar.close()
-
-
 def sweep(
     name: str,
     env_kwargs: dict | None = None,
@@ -244,7 +203,7 @@ def sweep(
         raise ValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}")
     grid = list(values) if values is not None else list(spec.quick if quick else spec.values)
     tasks = [(name, v, s, env_kwargs, names) for v in grid for s in seed_list]
-    results = _execute(tasks, n_jobs, scheduler, progress)
+    results = run_tasks(run_task, tasks, n_jobs, scheduler, progress, desc="sweep")
     rows = []
     for i, v in enumerate(grid):
         per_seed = results[i * len(seed_list):(i + 1) * len(seed_list)]

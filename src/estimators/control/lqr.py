@@ -1,0 +1,107 @@
+"""Fast-rate discrete LQR on an estimate of the state, and on the true state (the oracle).
+
+For the fast model ``x(k+1) = A x(k) + B u(k)`` (block diagonal over the axes, ZOH at Tf)
+the gain minimizes ``sum_k x^T Q x + u^T R u``:
+
+    P = A^T P A - A^T P B (R + B^T P B)^-1 B^T P A + Q      (the discrete Riccati equation)
+    K = (R + B^T P B)^-1 B^T P A,        u(k) = -K x(k)
+
+``P`` from ``scipy.linalg.solve_discrete_are``. The weights follow the env's reward:
+``Q = C^T C / sigma^2`` (pointing error in spot radii) and ``R = rho / action_scale^2`` per
+axis (``rho`` per unit of normalized action squared).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy.linalg import solve_discrete_are
+
+from blur_env.plant import discretize, stack_axes
+
+from ..base import Estimator
+from ..wrappers import FastStateObservation
+from .policy import Policy
+
+__all__ = ["LQRPolicy", "OracleLQR", "TrueStateObservation", "dlqr", "pointing_weights"]
+
+DEFAULT_RHO = 1e-4  # normalized action^2 per (spot radius)^2 of error: a fast, not bang-bang, loop
+
+
+def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The discrete LQR gain ``K = (R + B^T P B)^-1 B^T P A`` (``u = -K x``).
+
+    Raises:
+        ValueError: no stabilizing solution (an uncontrollable unstable mode, Q or R not
+            positive (semi)definite).
+    """
+    try:
+        P = solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(f"dlqr: the Riccati equation has no stabilizing solution: {exc}") from None
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def pointing_weights(env: gym.Env, rho: float = DEFAULT_RHO) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, Q, R)`` of the env's fast model with the reward's weights (module docstring)."""
+    base = env.unwrapped
+    st = stack_axes([discretize(p, base.timing.tf) for p in base.plants])
+    A, B, C = np.asarray(st.A), np.asarray(st.B), np.asarray(st.C)
+    Q = C.T @ C / base.reward_scale**2
+    R = np.diag(rho / np.asarray(base.action_scale, float) ** 2)
+    return A, B, Q, R
+
+
+class _LQR(Policy):
+    """``a = -K x / action_scale`` on the state the wrapped env observes."""
+
+    def __init__(self, env: gym.Env, rho: float = DEFAULT_RHO):
+        A, B, Q, R = pointing_weights(env, rho)
+        self.K = dlqr(A, B, Q, R)
+        self.nx = A.shape[0]
+        self._scale = np.asarray(env.unwrapped.action_scale, float)
+
+    def act(self, obs) -> np.ndarray:
+        x = np.asarray(obs, dtype=float)[: self.nx]  # the plant's states (a disturbance estimate follows)
+        return -(self.K @ x) / self._scale
+
+
+class LQRPolicy(_LQR):
+    """LQR on an estimator's fast-rate state: the observation of ``FastStateObservation``.
+
+    Args:
+        env: the env (for its model and action scale).
+        estimator: builds the wrapper's estimator (e.g. ``IBE.from_env(env)``).
+        rho: the action weight (module docstring).
+    """
+
+    def __init__(self, env: gym.Env, estimator: Estimator, rho: float = DEFAULT_RHO, name: str = "lqr"):
+        super().__init__(env, rho)
+        self.estimator = estimator
+        self.name = name
+
+    def wrap(self, env: gym.Env) -> gym.Env:
+        return FastStateObservation(env, self.estimator)
+
+
+class TrueStateObservation(gym.ObservationWrapper):
+    """The true state x(k) as the observation (for the oracle; a real loop never has it)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        nx = env.unwrapped.axes * env.unwrapped.n
+        big = float(np.finfo(np.float32).max)
+        self.observation_space = spaces.Box(-big, big, shape=(nx,), dtype=np.float32)
+
+    def observation(self, observation):
+        return self.env.unwrapped.state.astype(np.float32)
+
+
+class OracleLQR(_LQR):
+    """LQR on the true state: the bound no estimator-based loop beats (without preview)."""
+
+    name = "oracle_lqr"
+
+    def wrap(self, env: gym.Env) -> gym.Env:
+        return TrueStateObservation(env)

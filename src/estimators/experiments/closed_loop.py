@@ -1,0 +1,178 @@
+"""``blur-env control``: closed-loop pointing per controller and disturbance scenario.
+
+| scenario       | disturbance through the plant's input (``blur_env.TASKS`` where registered)      |
+|----------------|-----------------------------------------------------------------------------------|
+| `none`         | none: damping the initial ringing                                                 |
+| `vibration`    | tones at 5 and 12 Hz, above the camera's 1.25 Hz Nyquist rate (about 40, 20 px)   |
+| `drift`        | a DC offset (about 50 px) plus a 0.2 Hz swing (about 100 px)                      |
+| `band_limited` | low-pass noise, std 10 input units (about 20 px), cut-off 5 Hz                    |
+
+| controller   | what                                                                               |
+|--------------|------------------------------------------------------------------------------------|
+| `zero`       | no control                                                                         |
+| `oracle_lqr` | the fast-rate LQR on the true state (no real loop has it: a bound)                 |
+| `ibe_lqr`    | the LQR on ``FastStateObservation(env, IBE.from_env(env))``                        |
+| `ekf_lqr`    | the LQR on the moment EKF's (MBE2's) fast-rate state                               |
+| `mbe1_lqr`   | the LQR on MBE1's                                                                  |
+| `frame_rate` | an integrator on the frame centroid, updated at the camera rate                    |
+
+Each (scenario, controller, seed) is one episode of ``TipTiltMirror-v0`` (30 frames, the
+seed's initial ringing): its RMS pointing error ``sqrt(mean ||y - y_ref||^2)`` in px over
+the whole episode and from frame 3 on, its RMS normalized action (the effort), and whether
+the spot left the sensor. The estimators have no disturbance model yet: between frames
+they predict the mirror undisturbed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+import blur_env
+from blur_env import BandLimited
+
+from ..control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy
+from ..ekf import MomentEKF
+from ..ibe import IBE
+from ..mbe import MBE1
+from .episode import setup_dict
+from .parallel import run_tasks
+from .runner import check_names
+
+__all__ = ["CONTROLLERS", "SCENARIOS", "control_benchmark", "control_table", "make_policy", "run_loop"]
+
+SCENARIOS: dict[str, object] = {
+    "none": None,
+    "vibration": blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"],
+    "drift": blur_env.TASKS["TipTiltMirrorDrift-v0"]["disturbance"],
+    "band_limited": BandLimited(std=10.0, cutoff=5.0),
+}
+CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate")
+STEADY_FROM_FRAME = 3
+
+
+def make_policy(name: str, env: gym.Env):
+    """The controller ``name`` (a key of :data:`CONTROLLERS`) for ``env``."""
+    if name == "zero":
+        return ZeroPolicy(env)
+    if name == "oracle_lqr":
+        return OracleLQR(env)
+    if name == "frame_rate":
+        return FrameRatePolicy(env)
+    estimators = {
+        "ibe_lqr": lambda: IBE.from_env(env),
+        "ekf_lqr": lambda: MomentEKF.from_env(env, order=2),
+        "mbe1_lqr": lambda: MBE1.from_env(env),
+    }
+    if name in estimators:
+        return LQRPolicy(env, estimators[name](), name=name)
+    raise ValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+
+
+def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict) -> dict:
+    """One closed-loop episode.
+
+    Returns:
+        ``rms_px`` (whole episode), ``rms_px_steady`` (from frame 3 on; None if the episode
+        ended before), ``effort`` (RMS normalized action), ``left_sensor`` and ``steps``.
+    """
+    env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": SCENARIOS[scenario]})
+    policy = make_policy(controller, env)
+    loop = policy.wrap(env)
+    policy.reset()
+    obs, info = loop.reset(seed=seed)
+    base = env.unwrapped
+    ref = np.asarray(base.reference, float)
+    errors, actions = [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action, _ = policy.predict(obs)
+        obs, _, terminated, truncated, info = loop.step(action)
+        errors.append(float(np.sum((np.asarray(info["output"], float) - ref) ** 2)))
+        actions.append(float(np.sum(np.asarray(action, float) ** 2)))
+    loop.close()
+    start = base.timing.frame_start(STEADY_FROM_FRAME)
+    e = np.asarray(errors)
+    return {
+        "rms_px": float(np.sqrt(e.mean())),
+        "rms_px_steady": float(np.sqrt(e[start:].mean())) if len(e) > start else None,
+        "effort": float(np.sqrt(np.mean(actions))),
+        "left_sensor": bool(terminated),
+        "steps": len(e),
+    }
+
+
+def control_benchmark(
+    scenarios: Iterable[str] = tuple(SCENARIOS),
+    controllers: Iterable[str] = CONTROLLERS,
+    seeds: int | Sequence[int] = 3,
+    env_kwargs: dict | None = None,
+    *,
+    n_jobs: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = False,
+) -> dict:
+    """Every (scenario, controller, seed) episode; the means over seeds.
+
+    Returns:
+        ``{"config": {...}, "scenarios": {scenario: {controller: {"rms_px", "rms_px_std",
+        "rms_px_steady", "effort", "left_sensor" (episodes that left), "seeds"}}}}``.
+
+    Raises:
+        ValueError: an unknown scenario or controller, no seed or a negative one.
+    """
+    scenarios = check_names(scenarios, SCENARIOS, "scenarios", "scenario")
+    controllers = check_names(controllers, CONTROLLERS, "controllers", "controller")
+    seed_list = list(range(int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
+    if not seed_list or min(seed_list) < 0:
+        raise ValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}")
+    env_kwargs = {} if env_kwargs is None else dict(env_kwargs)
+    tasks = [(c, sc, s, env_kwargs) for sc in scenarios for c in controllers for s in seed_list]
+    results = run_tasks(run_loop, tasks, n_jobs, scheduler, progress, desc="control")
+    table: dict = {}
+    it = iter(results)
+    for sc in scenarios:
+        table[sc] = {}
+        for c in controllers:
+            runs = [next(it) for _ in seed_list]
+            rms = np.array([r["rms_px"] for r in runs])
+            table[sc][c] = {
+                "rms_px": float(rms.mean()),
+                "rms_px_std": float(rms.std()),
+                "rms_px_steady": _mean_or_none([r["rms_px_steady"] for r in runs]),
+                "effort": float(np.mean([r["effort"] for r in runs])),
+                "left_sensor": int(sum(r["left_sensor"] for r in runs)),
+                "seeds": len(runs),
+            }
+    config = {
+        "blur_env_version": blur_env.__version__,
+        "setup": setup_dict(env_kwargs),
+        "seeds": seed_list,
+        "scenarios": {sc: repr(SCENARIOS[sc]) for sc in scenarios},
+        "controllers": list(controllers),
+        "steady_state_from_frame": STEADY_FROM_FRAME,
+    }
+    return {"config": config, "scenarios": table}
+
+
+def _mean_or_none(values: list[float]) -> float | None:
+    """The mean of the finite values; None (JSON null) when no episode reached frame 3."""
+    v = np.array([np.nan if x is None else x for x in values], dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else None
+
+
+def control_table(result: dict) -> str:
+    """The printed table: RMS pointing error (whole episode, from frame 3) and effort."""
+    lines = [f"closed loop: RMS pointing error (px) and RMS normalized action, mean over "
+             f"{len(result['config']['seeds'])} seeds; 'left': episodes whose spot left the sensor"]
+    lines.append(f"{'scenario':14s}{'controller':12s}{'rms px':>10s}{'+- std':>9s}{'from f3':>10s}"
+                 f"{'effort':>9s}{'left':>6s}")
+    for sc, rows in result["scenarios"].items():
+        for c, r in rows.items():
+            steady = "-" if r["rms_px_steady"] is None else f"{r['rms_px_steady']:.2f}"
+            lines.append(f"{sc:14s}{c:12s}{r['rms_px']:>10.2f}{r['rms_px_std']:>9.2f}{steady:>10s}"
+                         f"{r['effort']:>9.3f}{r['left_sensor']:>6d}")
+    return "\n".join(lines)

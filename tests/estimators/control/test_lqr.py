@@ -1,0 +1,68 @@
+"""The LQR gain, the policies' interface, and the baselines on their own."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import blur_env  # noqa: F401
+from estimators import IBE
+from estimators.control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy, dlqr, pointing_weights
+
+
+def riccati_by_iteration(A, B, Q, R, steps=20000):
+    P = Q.copy()
+    for _ in range(steps):
+        P = A.T @ P @ A - A.T @ P @ B @ np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) + Q
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def test_dlqr_is_the_riccati_gain_and_stabilizes():
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])  # a double integrator
+    B = np.array([[0.005], [0.1]])
+    Q, R = np.eye(2), np.array([[0.1]])
+    K = dlqr(A, B, Q, R)
+    np.testing.assert_allclose(K, riccati_by_iteration(A, B, Q, R), rtol=1e-8)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1
+    with pytest.raises(ValueError, match="no stabilizing solution"):
+        dlqr(np.array([[2.0]]), np.array([[0.0]]), np.eye(1), np.eye(1))  # unstable, uncontrollable
+
+
+def test_the_mirror_loop_is_stable_and_the_weights_follow_the_reward():
+    env = gym.make("TipTiltMirror-v0")
+    A, B, Q, R = pointing_weights(env)
+    assert Q[1, 1] == pytest.approx(900.0**2 / 15.0**2)
+    K = dlqr(A, B, Q, R)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1
+
+
+@pytest.mark.parametrize(
+    "make", [ZeroPolicy, OracleLQR, FrameRatePolicy, lambda env: LQRPolicy(env, IBE.from_env(env))],
+    ids=["zero", "oracle", "frame_rate", "ibe_lqr"],
+)
+def test_every_policy_speaks_sb3s_predict(make):
+    env = gym.make("TipTiltMirror-v0", max_frames=2)
+    policy = make(env)
+    loop = policy.wrap(env)
+    policy.reset()
+    obs, _ = loop.reset(seed=0)
+    for _ in range(500):
+        action, state = policy.predict(obs)
+        assert state is None and action.dtype == np.float32 and env.action_space.contains(action)
+        obs, *_ = loop.step(action)
+
+
+def test_the_frame_rate_loop_measures_the_centroid_and_integrates_it():
+    env = gym.make("TipTiltMirror-v0")
+    policy = FrameRatePolicy(env, gain=0.5)
+    cam = env.unwrapped.camera
+    y = np.full((100, 1), 40.0)  # the spot 40 px right of eta0 during the exposure
+    image = cam.expected(y, 1e-3)
+    np.testing.assert_allclose(policy.centroid(image), [40.0], atol=1e-6)
+    a1 = policy.act({"image": image, "new_frame": 1})
+    a2 = policy.act({"image": image, "new_frame": 0})  # held between frames
+    np.testing.assert_allclose(a1, a2)
+    u = a1 * env.unwrapped.action_scale
+    np.testing.assert_allclose(u * env.unwrapped.plants[0].dc_gain(), [-20.0])  # half the offset, back
+    assert policy.centroid(np.full(cam.shape, cam.background)) is None
+    policy.reset()
+    np.testing.assert_allclose(policy.u, 0.0)

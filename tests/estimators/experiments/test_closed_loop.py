@@ -1,0 +1,40 @@
+"""``blur-env control``: the closed-loop benchmark on small episodes."""
+
+import json
+
+import pytest
+
+from estimators.experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table, run_loop
+
+SMALL = {"max_frames": 6}
+
+
+def test_every_controller_closes_the_loop_on_every_scenario():
+    result = control_benchmark(seeds=1, env_kwargs=SMALL, n_jobs=2)
+    assert set(result["scenarios"]) == set(SCENARIOS)
+    for rows in result["scenarios"].values():
+        assert list(rows) == list(CONTROLLERS)
+        for r in rows.values():
+            assert r["rms_px"] > 0 and r["effort"] >= 0 and r["seeds"] == 1
+    json.dumps(result, allow_nan=False)  # strict JSON: no NaN
+    none = result["scenarios"]["none"]
+    assert none["oracle_lqr"]["rms_px"] < 0.5 * none["zero"]["rms_px"]
+    assert none["ibe_lqr"]["rms_px_steady"] < 0.1 * none["zero"]["rms_px_steady"]
+    assert "oracle_lqr" in control_table(result)
+
+
+def test_an_episode_is_deterministic_and_reports_its_parts():
+    a = run_loop("ibe_lqr", "vibration", 4, SMALL)
+    b = run_loop("ibe_lqr", "vibration", 4, SMALL)
+    assert a == b
+    assert a["steps"] == 2400 and not a["left_sensor"] and a["rms_px_steady"] is not None
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"scenarios": ["storm"]}, "scenarios: unknown scenario 'storm'"),
+    ({"controllers": ["pid"]}, "controllers: unknown controller 'pid'"),
+    ({"seeds": 0}, "at least one seed"),
+])
+def test_bad_arguments(bad, match):
+    with pytest.raises(ValueError, match=match):
+        control_benchmark(env_kwargs=SMALL, **bad)
