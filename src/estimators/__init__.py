@@ -9,6 +9,8 @@
 - :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32).
 - :mod:`~estimators.calibration`: the kernel from still frames.
 - :mod:`~estimators.wrappers`: FastStateObservation, the Gymnasium wrapper.
+- :mod:`~estimators.disturbance_model`: DisturbanceModel, disturbance states that augment
+  any estimator's (tones, a bias, a band-limited term).
 - :mod:`~estimators.recording`: Recording, camera logs on disk (docs/recording.md).
 - :mod:`~estimators.experiments`: the paper's experiments (compare, sweeps, recordings),
   above the simulator and the estimators; :mod:`~estimators.cli`: the ``blur-env`` command.
@@ -17,6 +19,7 @@
 
 from .base import Correction, Diagnostics, Estimator, RunResult
 from .calibration import calibrate_kernel
+from .disturbance_model import DisturbanceModel
 from .ekf import MomentEKF
 from .ibe import IBE
 from .lifting import Lifted, fast_trajectory, lift
@@ -42,6 +45,7 @@ __all__ = [
     "mbep_sequence_locally_observable",
     "mbep_sequence_sufficient",
     "mbep_sufficient",
+    "DisturbanceModel",
     "FastStateObservation",
     "Recording",
     "RecordingError",

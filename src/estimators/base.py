@@ -28,6 +28,7 @@ from blur_env.noise import pixel_variance
 from blur_env.plant import Plant, controllability_gramian, discretize
 from blur_env.timing import Timing
 
+from .disturbance_model import DisturbanceModel
 from .lifting import Lifted, fast_trajectory, lift
 
 __all__ = ["Estimator", "Diagnostics", "Correction", "RunResult", "DEFAULT_Q_FRACTION"]
@@ -195,10 +196,20 @@ class Estimator:
         timing: Timing | None = None,
         camera: Camera | None = None,
         axes: int = 1,
+        *,
+        disturbance=None,
     ):
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
         )
+        # a disturbance model appends its states to every axis' plant (disturbance_model.py)
+        if disturbance is not None and not isinstance(disturbance, DisturbanceModel):
+            raise InvalidInputError(f"disturbance must be None or a DisturbanceModel, got {disturbance!r}")
+        self.disturbance_model = disturbance
+        self.plant_order = self.plants[0].n
+        self._plain_plants = list(self.plants)
+        if disturbance is not None:
+            self.plants = [disturbance.augment(p) for p in self.plants]
         self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
         self.lifted: Lifted = lift(self._discrete, self.timing, self.axes)
         lo_gain, hi_gain = OUTPUT_GAIN_RANGE
@@ -651,7 +662,49 @@ class Estimator:
             Pa = Wa * (target**2 / out_var)
             lam = float(np.max(np.linalg.eigvalsh(0.5 * (Pa + Pa.T))))
             P0[blk, blk] = Pa + 1e-9 * max(lam, 1e-300) * np.eye(n)
+            model = self.disturbance_model
+            if model is not None:  # the input cannot excite these: their own prior
+                p = self.plant_order
+                d = slice(a * n + p, (a + 1) * n)
+                P0[a * n:a * n + p, d] = 0.0
+                P0[d, a * n:a * n + p] = 0.0
+                gain = abs(self._plain_plants[a].dc_gain())
+                std = model.std if model.std is not None else (target / gain if 0 < gain < np.inf else 1.0)
+                P0[d, d] = std**2 * np.eye(n - p)
         return P0
+
+    def default_Q(self, P0: np.ndarray) -> np.ndarray:
+        """The default process noise per frame period: ``1e-4 P0``, and a disturbance
+        model's ``(rate Ts)^2`` on its states when it gives a ``rate``."""
+        Q = DEFAULT_Q_FRACTION * np.asarray(P0, dtype=float)
+        model = self.disturbance_model
+        if model is not None and model.rate is not None:
+            d = self.disturbance_index
+            Ts = self.timing.tf * self.timing.frame_steps
+            Q[np.ix_(d, d)] = (model.rate * Ts) ** 2 * np.eye(len(d))
+        return Q
+
+    @property
+    def plant_index(self) -> np.ndarray:
+        """Indices of the plant's states in the (axis-major) state; with a disturbance model
+        the other indices are its states (:attr:`disturbance_index`)."""
+        n, p = self.lifted.n, self.plant_order
+        return np.array([a * n + i for a in range(self.axes) for i in range(p)])
+
+    @property
+    def disturbance_index(self) -> np.ndarray:
+        """Indices of the disturbance model's states (empty without one)."""
+        n, p = self.lifted.n, self.plant_order
+        return np.array([a * n + i for a in range(self.axes) for i in range(p, n)], dtype=int)
+
+    def disturbance_input(self, x) -> np.ndarray:
+        """The disturbance input ``w = h^T d`` per axis that state ``x`` holds: (axes,) zeros
+        without a disturbance model."""
+        model = self.disturbance_model
+        if model is None:
+            return np.zeros(self.axes)
+        d = np.asarray(x, float)[self.disturbance_index].reshape(self.axes, -1)
+        return d @ model.h
 
     # frames --------------------------------------------------------------------------------
     def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:

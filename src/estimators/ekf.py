@@ -99,8 +99,9 @@ class MomentEKF(Estimator):
     def __init__(
         self, plant=None, timing=None, camera=None, axes=1, *, order=2, Q=None, R=None,
         P0=None, second_order=True,
+        disturbance=None,
     ):
-        super().__init__(plant, timing, camera, axes)
+        super().__init__(plant, timing, camera, axes, disturbance=disturbance)
         self.second_order = flag("second_order", second_order)
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
             raise InvalidInputError(f"order must be an integer >= 1, got {order!r}")
@@ -166,7 +167,7 @@ class MomentEKF(Estimator):
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self._P0 = 0.5 * (self._P0 + self._P0.T)
         if Q is None:
-            self.Q = DEFAULT_Q_FRACTION * self._P0
+            self.Q = self.default_Q(self._P0)
         else:
             self.Q = self._cov("Q", Q)
         self.R = None if R is None else self._fixed_R(R)

@@ -59,7 +59,7 @@ from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
 from .background import SplineBackground, robust_baseline
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, choice, flag
+from .base import Correction, Diagnostics, Estimator, choice, flag
 from .startup import (
     BinnedProfile,
     bright_regions,
@@ -275,8 +275,9 @@ class IBE(Estimator):
         hypotheses: int = 4,
         candidates: int = 500,
         reacquire: float | None = 5.0,
+        disturbance=None,
     ):
-        super().__init__(plant, timing, camera, axes)
+        super().__init__(plant, timing, camera, axes, disturbance=disturbance)
         self.horizon = integer("horizon", horizon, 1)
         if self.horizon > MAX_HORIZON:
             raise ValueError(f"horizon must be <= {MAX_HORIZON}, got {horizon}")
@@ -333,7 +334,7 @@ class IBE(Estimator):
             raise ValueError(f"background_drift must be <= {_ARGUMENT_LIMITS['background_drift']:g}, got {drift!r}")
         self.background_drift = float(drift)
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
-        self.Q = DEFAULT_Q_FRACTION * self._P0 if Q is None else self._cov("Q", Q)
+        self.Q = self.default_Q(self._P0) if Q is None else self._cov("Q", Q)
         nz = self.nx + self.nb
         self._Qz = block_diag(self.Q, self.background_drift**2 * np.eye(self.nb)) if self.nb else self.Q
         self._F = block_diag(self.lifted.As, np.eye(self.nb)) if self.nb else self.lifted.As
@@ -426,8 +427,8 @@ class IBE(Estimator):
         if self._startup_fit is not None:
             # _start fitted this very frame: its best hypothesis is the estimate
             fit, self._startup_fit = self._startup_fit, None
-            entry = _Entry(Y, us, zbar=np.concatenate([np.zeros(self.nx), self._c_prior]) if self.nb
-                           else None, info=self._cold_info())
+            zbar, info = self._cold_prior(self._c_prior)
+            entry = _Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info())
             self._window = [entry]
             diag = self._diag(fit, "start-up")
             return self._finish(fit, diag, [entry])
@@ -464,10 +465,25 @@ class IBE(Estimator):
         return self._finish(fit, diag, self._window)
 
     def _cold_info(self) -> np.ndarray:
-        """Prior information with nothing known of the state: the background's cold prior."""
+        """Prior information with nothing known of the plant's state: the background's cold
+        prior, and a disturbance model's prior (one frame cannot tell a bias or a slow tone
+        from the mirror's own motion: the prior keeps them from absorbing it)."""
+        state = np.zeros((self.nx, self.nx))
+        if self.disturbance_model is not None:
+            d = self.disturbance_index
+            P0 = self._reset_P0 if self._reset_P0 is not None else self.default_P0()
+            state[np.ix_(d, d)] = np.linalg.inv(P0[np.ix_(d, d)])
         if not self.nb:
-            return np.zeros((self.nx, self.nx))
-        return block_diag(np.zeros((self.nx, self.nx)), self._c_info0)
+            return state
+        return block_diag(state, self._c_info0)
+
+    def _cold_prior(self, c0) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """``(zbar, info)`` of a start-up fit: the prior mean zero with :meth:`_cold_info`
+        (None, None: no prior at all, without a background or disturbance model)."""
+        if not self.nb and self.disturbance_model is None:
+            return None, None
+        zbar = np.zeros(self.nx) if not self.nb else np.concatenate([np.zeros(self.nx), c0])
+        return zbar, self._cold_info()
 
     def _open_contest(self, entry: _Entry, tracked: _Fit, why: str, diag: Diagnostics, lost: bool) -> _Fit:
         """The track may be lost: it and fresh start-up fits compete on this and the next frame.
@@ -700,8 +716,7 @@ class IBE(Estimator):
                     joint.append(x)
         window = [_Entry(Y, us, None, None)]
         cc = np.zeros(0) if not self.nb else c0
-        zbar = None if not self.nb else np.concatenate([np.zeros(self.nx), c0])
-        info = self._cold_info() if self.nb else None
+        zbar, info = self._cold_prior(c0)
         # screen by one render each, refine the best few (more if those leave the sensor)
         if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
             joint = self._rank_by_frame(joint, Y, us, cc)

@@ -39,7 +39,7 @@ from scipy.signal import place_poles
 from blur_env.errors import InvalidInputError
 from blur_env.noise import pixel_variance
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array
+from .base import Correction, Diagnostics, Estimator, _float_array
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
 
@@ -161,9 +161,10 @@ class MBE1(Estimator):
     """
 
     def __init__(
-        self, plant=None, timing=None, camera=None, axes=1, *, poles=None, L=None, P0=None, Q=None
+        self, plant=None, timing=None, camera=None, axes=1, *, poles=None, L=None, P0=None, Q=None,
+        disturbance=None,
     ):
-        super().__init__(plant, timing, camera, axes)
+        super().__init__(plant, timing, camera, axes, disturbance=disturbance)
         lf = self.lifted
         if L is not None:
             if poles is not None:
@@ -204,7 +205,7 @@ class MBE1(Estimator):
         kern = self.camera.kernel
         self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
         self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
-        self.Q = DEFAULT_Q_FRACTION * self._P0 if Q is None else self._cov("Q", Q)
+        self.Q = self.default_Q(self._P0) if Q is None else self._cov("Q", Q)
         H, W = self.camera.shape
         center = self.camera.kernel.center
         self._dx = np.arange(W, dtype=float) - center[0]

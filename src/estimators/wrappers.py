@@ -27,7 +27,9 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     re-propagated from the a posteriori x(j, 0) through every input applied since. Once
     period j is over its full inputs are committed (:meth:`Estimator.commit_inputs`).
 
-    Observation: ``Box(-f32max, f32max, (axes * n,), float32)``, the layout of ``info["state"]``.
+    Observation: ``Box(-f32max, f32max, (axes * n,), float32)``, the layout of ``info["state"]``;
+    for an estimator with a :class:`~estimators.DisturbanceModel`, ``Dict(plant=that Box,
+    disturbance=Box((axes * m,)))``: the plant's states and the disturbance model's (axis-major).
     ``info`` keeps the env's keys and adds ``"estimator"`` (the last update's diagnostics)
     and ``"estimate_frame"`` (the last frame used, -1 before one); the update's wall time
     is left out of ``info`` (it would break determinism) and kept in
@@ -47,8 +49,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Raises:
         InvalidInputError: ``estimator`` is not an Estimator or ``env`` not a TipTiltMirrorEnv.
-        ValueError: timing, axes, state size or sensor shape differ (with ``strict``, any
-            part of the camera model but its stray light).
+        ValueError: timing, axes, the plant's order or sensor shape differ (with ``strict``,
+            any part of the camera model but its stray light).
     """
 
     def __init__(self, env: gym.Env, estimator: Estimator, *, strict: bool = False):
@@ -64,10 +66,11 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(
                 f"estimator timing {estimator.timing} does not match the env's {base.timing}"
             )
-        if estimator.axes != base.axes or estimator.nx != base.axes * base.n:
+        if estimator.axes != base.axes or estimator.plant_order != base.n:
             raise ValueError(
-                f"estimator state (axes={estimator.axes}, nx={estimator.nx}) does not match the "
-                f"env's (axes={base.axes}, nx={base.axes * base.n})"
+                f"estimator state (axes={estimator.axes}, plant order {estimator.plant_order}) does not match "
+                f"the env's (axes={base.axes}, n={base.n}); a larger state needs a disturbance model "
+                f"(estimators.DisturbanceModel)"
             )
         if estimator.camera.shape != base.camera.shape:
             raise ValueError(
@@ -86,7 +89,17 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         self.estimator = estimator
         big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
-        self.observation_space = spaces.Box(-big, big, shape=(estimator.nx,), dtype=np.float32)
+        plant_box = spaces.Box(-big, big, shape=(base.axes * base.n,), dtype=np.float32)
+        if estimator.disturbance_model is None:
+            self.observation_space = plant_box
+        else:  # which is which: the plant's states, and the disturbance model's
+            m = len(estimator.disturbance_index)
+            self.observation_space = spaces.Dict(
+                {"plant": plant_box, "disturbance": spaces.Box(-big, big, shape=(m,), dtype=np.float32)}
+            )
+        self._plain = estimator.disturbance_model is None
+        self._plant_index = estimator.plant_index
+        self._dist_index = estimator.disturbance_index
         self._nx = estimator.nx
         self._AB = np.hstack([estimator.lifted.A, estimator.lifted.B])
         self._timing = estimator.timing
@@ -168,7 +181,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             z[:nx] = self._xhat
         info["estimator"] = self._diag.copy()  # the env's info is new every step: extended
         info["estimate_frame"] = self._frame
-        return self._xhat.astype(np.float32), reward, terminated, truncated, info
+        obs = self._xhat.astype(np.float32) if self._plain else self._observation()
+        return obs, reward, terminated, truncated, info
 
     def _period_inputs(self, j: int) -> np.ndarray:
         """The (N, axes) inputs of period j applied so far (zeros after them)."""
@@ -239,8 +253,11 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             del self._log[:first]
             self._log_start += first
 
-    def _observation(self) -> np.ndarray:
-        return self._xhat.astype(np.float32)
+    def _observation(self):
+        if self.estimator.disturbance_model is None:
+            return self._xhat.astype(np.float32)
+        x = self._xhat.astype(np.float32)
+        return {"plant": x[self._plant_index], "disturbance": x[self._dist_index]}
 
     def _diag_dict(self) -> dict:
         diag = self.estimator.diagnostics.as_dict()

@@ -26,7 +26,9 @@ from .policy import Policy
 
 __all__ = ["LQRPolicy", "OracleLQR", "TrueStateObservation", "dlqr", "pointing_weights"]
 
-DEFAULT_RHO = 1e-4  # normalized action^2 per (spot radius)^2 of error: a fast, not bang-bang, loop
+# normalized action^2 per (spot radius)^2 of error: at 1e-4 the loop saturates the actuator
+# most of the time under the vibration task (and cancels nothing); 1e-2 leaves it room
+DEFAULT_RHO = 1e-2
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -54,17 +56,31 @@ def pointing_weights(env: gym.Env, rho: float = DEFAULT_RHO) -> tuple[np.ndarray
 
 
 class _LQR(Policy):
-    """``a = -K x / action_scale`` on the state the wrapped env observes."""
+    """``a = (-K x - G w_hat) / action_scale`` on the state the wrapped env observes.
+
+    With a disturbance estimate (``FastStateObservation`` of an estimator with a
+    :class:`~estimators.DisturbanceModel`: the observation ``{"plant": x, "disturbance": d}``)
+    the estimated disturbance input ``w_hat = h^T d`` per axis is cancelled through the
+    input: ``G = (B^T B)^-1 B^T Bw`` per axis (1 when it enters where the input does).
+    """
 
     def __init__(self, env: gym.Env, rho: float = DEFAULT_RHO):
         A, B, Q, R = pointing_weights(env, rho)
         self.K = dlqr(A, B, Q, R)
         self.nx = A.shape[0]
-        self._scale = np.asarray(env.unwrapped.action_scale, float)
+        base = env.unwrapped
+        self._scale = np.asarray(base.action_scale, float)
+        self._G = np.array([float(np.linalg.lstsq(np.asarray(p.B, float), np.asarray(p.Bw, float), rcond=None)[0][0, 0])
+                            for p in base.plants])
+        self._h = None
 
     def act(self, obs) -> np.ndarray:
-        x = np.asarray(obs, dtype=float)[: self.nx]  # the plant's states (a disturbance estimate follows)
-        return -(self.K @ x) / self._scale
+        if isinstance(obs, dict):
+            x = np.asarray(obs["plant"], dtype=float)
+            d = np.asarray(obs["disturbance"], dtype=float).reshape(len(self._scale), -1)
+            w = d @ self._h
+            return (-(self.K @ x) - self._G * w) / self._scale
+        return -(self.K @ np.asarray(obs, dtype=float)) / self._scale
 
 
 class LQRPolicy(_LQR):
@@ -80,6 +96,8 @@ class LQRPolicy(_LQR):
         super().__init__(env, rho)
         self.estimator = estimator
         self.name = name
+        if estimator.disturbance_model is not None:
+            self._h = estimator.disturbance_model.h
 
     def wrap(self, env: gym.Env) -> gym.Env:
         return FastStateObservation(env, self.estimator)

@@ -14,13 +14,17 @@
 | `ibe_lqr`    | the LQR on ``FastStateObservation(env, IBE.from_env(env))``                        |
 | `ekf_lqr`    | the LQR on the moment EKF's (MBE2's) fast-rate state                               |
 | `mbe1_lqr`   | the LQR on MBE1's                                                                  |
+| `ibe_lqr_d`  | the LQR on the IBE given the scenario's disturbance model (:data:`MODELS`), which  |
+|              | cancels the estimated disturbance                                                  |
+| `ekf_lqr_d`  | the same on the moment EKF                                                         |
 | `frame_rate` | an integrator on the frame centroid, updated at the camera rate                    |
 
 Each (scenario, controller, seed) is one episode of ``TipTiltMirror-v0`` (30 frames, the
 seed's initial ringing): its RMS pointing error ``sqrt(mean ||y - y_ref||^2)`` in px over
 the whole episode and from frame 3 on, its RMS normalized action (the effort), and whether
-the spot left the sensor. The estimators have no disturbance model yet: between frames
-they predict the mirror undisturbed.
+the spot left the sensor. The plain estimators predict the mirror undisturbed between
+frames; the ``_d`` ones know the disturbance's structure (the tones' frequencies, a bias,
+a band), not its amplitudes or phases, and estimate it with the state.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import blur_env
 from blur_env import BandLimited
 
 from ..control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy
+from ..disturbance_model import DisturbanceModel
 from ..ekf import MomentEKF
 from ..ibe import IBE
 from ..mbe import MBE1
@@ -49,12 +54,25 @@ SCENARIOS: dict[str, object] = {
     "drift": blur_env.TASKS["TipTiltMirrorDrift-v0"]["disturbance"],
     "band_limited": BandLimited(std=10.0, cutoff=5.0),
 }
-CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate")
+CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
+#: The disturbance model the ``_d`` controllers' estimators get per scenario (None: none).
+MODELS: dict[str, DisturbanceModel | None] = {
+    "none": None,
+    "vibration": DisturbanceModel(frequencies=(5.0, 12.0)),
+    # a bias that wanders (60 input units/s: the swing's fastest is 55); modelling the 0.2 Hz
+    # swing as a tone too leaves one frame unable to tell bias, tone and rate apart, and the
+    # IBE's start-up fits go astray (the moment EKF, from its guess, copes)
+    "drift": DisturbanceModel(bias=True, rate=60.0),
+    # none: 5 Hz noise forgets itself in 32 ms, far less than a 400 ms frame period, so no
+    # estimate from the frames predicts it between them
+    "band_limited": None,
+}
 STEADY_FROM_FRAME = 3
 
 
-def make_policy(name: str, env: gym.Env):
-    """The controller ``name`` (a key of :data:`CONTROLLERS`) for ``env``."""
+def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None):
+    """The controller ``name`` (a key of :data:`CONTROLLERS`) for ``env``; the ``_d`` ones'
+    estimators get the disturbance ``model``."""
     if name == "zero":
         return ZeroPolicy(env)
     if name == "oracle_lqr":
@@ -65,6 +83,8 @@ def make_policy(name: str, env: gym.Env):
         "ibe_lqr": lambda: IBE.from_env(env),
         "ekf_lqr": lambda: MomentEKF.from_env(env, order=2),
         "mbe1_lqr": lambda: MBE1.from_env(env),
+        "ibe_lqr_d": lambda: IBE.from_env(env, disturbance=model),
+        "ekf_lqr_d": lambda: MomentEKF.from_env(env, order=2, disturbance=model),
     }
     if name in estimators:
         return LQRPolicy(env, estimators[name](), name=name)
@@ -79,7 +99,7 @@ def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict) -> dic
         ended before), ``effort`` (RMS normalized action), ``left_sensor`` and ``steps``.
     """
     env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": SCENARIOS[scenario]})
-    policy = make_policy(controller, env)
+    policy = make_policy(controller, env, MODELS[scenario])
     loop = policy.wrap(env)
     policy.reset()
     obs, info = loop.reset(seed=seed)
@@ -152,6 +172,7 @@ def control_benchmark(
         "seeds": seed_list,
         "scenarios": {sc: repr(SCENARIOS[sc]) for sc in scenarios},
         "controllers": list(controllers),
+        "disturbance_models": {sc: repr(MODELS[sc]) for sc in scenarios},
         "steady_state_from_frame": STEADY_FROM_FRAME,
     }
     return {"config": config, "scenarios": table}
