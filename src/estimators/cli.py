@@ -8,6 +8,7 @@
     blur-env record --out run.npz         # a recording from the simulator
     blur-env estimate run.npz --estimator ibe --out est.npz
     blur-env control                      # closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
+    blur-env train --steps 20000          # PPO on the IBE's fast-rate state; control --policy evaluates it
 
 Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
 arguments and unusable files exit with status 2 and a message naming them, before
@@ -37,6 +38,7 @@ from .experiments.figures import compare_figures, control_figure, estimate_figur
 from .experiments.logs import estimate, record, save_estimate
 from .experiments.runner import ESTIMATORS
 from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
+from .experiments.training import ALGOS, DEFAULT_CONTROL_STEPS, DEFAULT_STEPS, TRAIN_ESTIMATORS, train
 from .recording import Recording, RecordingError
 
 __all__ = ["main"]
@@ -278,7 +280,7 @@ def _control(args, parser) -> int:
     out = _out_dir(parser, args.out)
     try:
         result = control_benchmark(args.scenarios, args.controllers, _seeds(args), kwargs, n_jobs=args.jobs,
-                                   scheduler=args.scheduler, progress=not args.no_progress)
+                                   scheduler=args.scheduler, progress=not args.no_progress, policy=args.policy)
     except OSError as exc:
         print(f"blur-env control: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
         return 1
@@ -298,6 +300,23 @@ def _control(args, parser) -> int:
         except OSError as exc:
             return _write_fail("control", f"into {args.out!r}", exc)
         print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+def _train(args, parser) -> int:
+    out = _out_dir(parser, args.out)
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    _make_dir(out)
+    config = train(args.algo, args.steps, out, scenario=args.scenario, estimator=args.estimator, n_envs=args.n_envs,
+                   control_steps=args.control_steps, seed=args.seed, progress=not args.no_progress,
+                   max_frames=args.frames)
+    print(f"trained {args.algo} for {args.steps} agent steps in {config['seconds']:.1f} s ({config['fps']:.0f} "
+          f"steps/s) on {args.scenario} through {args.estimator}; wrote {os.path.relpath(out)}/model.zip, "
+          f"vecnormalize.pkl, config.json, tb/")
+    print(f"evaluate it: blur-env control --scenarios {args.scenario} --policy {os.path.relpath(out)}")
     return 0
 
 
@@ -367,7 +386,23 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
     ctl.add_argument("--jobs", type=_count(1, 4096), default=None, help="joblib workers (default: every core)")
     ctl.add_argument("--scheduler", metavar="ADDRESS", default=None, help="run on an existing Dask cluster")
+    ctl.add_argument("--policy", metavar="DIR", default=None,
+                     help="a trained agent (blur-env train's --out, or its model.zip) to evaluate beside the others")
     ctl.add_argument("--out", default="", help="directory for results.json and the figure")
+
+    trn = sub.add_parser("train", help="train a stable-baselines3 agent on an estimator's fast-rate state")
+    trn.add_argument("--algo", choices=list(ALGOS), default="ppo")
+    trn.add_argument("--steps", type=_count(1, 10**9), default=DEFAULT_STEPS,
+                     help=f"agent steps (default {DEFAULT_STEPS}: a few minutes here)")
+    trn.add_argument("--scenario", choices=list(SCENARIOS), default="vibration")
+    trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default="ibe")
+    trn.add_argument("--n-envs", type=_count(1, 256), default=4, help="parallel envs (default 4)")
+    trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,
+                     help=f"fast steps per agent action (default {DEFAULT_CONTROL_STEPS})")
+    trn.add_argument("--seed", type=_count(0), default=0)
+    trn.add_argument("--frames", type=_count(1, MAX_FRAMES), default=30, help="frames per training episode")
+    trn.add_argument("--out", default="train", help="run directory: model.zip, vecnormalize.pkl, config.json, tb/")
+    trn.add_argument("--no-progress", action="store_true", help="no progress bar")
     ctl.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     ctl.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -432,7 +467,7 @@ def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:
                 sub.error(f"--config: {exc}")
         return simulator_cli.simulate_command(args, sub, kwargs)
     commands = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-                "config": _config_command, "control": _control}
+                "config": _config_command, "control": _control, "train": _train}
     return commands[args.command](args, sub)
 
 

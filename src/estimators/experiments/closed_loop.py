@@ -29,6 +29,7 @@ a band), not its amplitudes or phases, and estimate it with the state.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Sequence
 
 import gymnasium as gym
@@ -70,9 +71,14 @@ MODELS: dict[str, DisturbanceModel | None] = {
 STEADY_FROM_FRAME = 3
 
 
-def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None):
-    """The controller ``name`` (a key of :data:`CONTROLLERS`) for ``env``; the ``_d`` ones'
-    estimators get the disturbance ``model``."""
+def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, policy_dir: str | None = None):
+    """The controller ``name`` (a key of :data:`CONTROLLERS`, or ``"policy"``: the agent saved
+    in ``policy_dir`` by ``blur-env train``) for ``env``; the ``_d`` ones' estimators get the
+    disturbance ``model``."""
+    if name == "policy":
+        from .training import TrainedPolicy
+
+        return TrainedPolicy(env, policy_dir)
     if name == "zero":
         return ZeroPolicy(env)
     if name == "oracle_lqr":
@@ -91,7 +97,7 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None):
     raise ValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 
-def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict) -> dict:
+def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict, policy_dir: str | None = None) -> dict:
     """One closed-loop episode.
 
     Returns:
@@ -99,7 +105,7 @@ def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict) -> dic
         ended before), ``effort`` (RMS normalized action), ``left_sensor`` and ``steps``.
     """
     env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": SCENARIOS[scenario]})
-    policy = make_policy(controller, env, MODELS[scenario])
+    policy = make_policy(controller, env, MODELS[scenario], policy_dir)
     loop = policy.wrap(env)
     policy.reset()
     obs, info = loop.reset(seed=seed)
@@ -133,8 +139,10 @@ def control_benchmark(
     n_jobs: int | None = None,
     scheduler: str | None = None,
     progress: bool = False,
+    policy: str | None = None,
 ) -> dict:
-    """Every (scenario, controller, seed) episode; the means over seeds.
+    """Every (scenario, controller, seed) episode; the means over seeds. ``policy``: a
+    ``blur-env train`` directory, evaluated as the controller ``"policy"`` beside the others.
 
     Returns:
         ``{"config": {...}, "scenarios": {scenario: {controller: {"rms_px", "rms_px_std",
@@ -145,11 +153,16 @@ def control_benchmark(
     """
     scenarios = check_names(scenarios, SCENARIOS, "scenarios", "scenario")
     controllers = check_names(controllers, CONTROLLERS, "controllers", "controller")
+    if policy is not None:
+        if not os.path.isfile(os.path.join(policy if os.path.isdir(policy) else os.path.dirname(policy),
+                                           "config.json")):
+            raise ValueError(f"policy: {policy!r} is not a blur-env train directory (no config.json beside model.zip)")
+        controllers = [*controllers, "policy"]
     seed_list = list(range(int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
     if not seed_list or min(seed_list) < 0:
         raise ValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}")
     env_kwargs = {} if env_kwargs is None else dict(env_kwargs)
-    tasks = [(c, sc, s, env_kwargs) for sc in scenarios for c in controllers for s in seed_list]
+    tasks = [(c, sc, s, env_kwargs, policy) for sc in scenarios for c in controllers for s in seed_list]
     results = run_tasks(run_loop, tasks, n_jobs, scheduler, progress, desc="control")
     table: dict = {}
     it = iter(results)

@@ -1,0 +1,68 @@
+"""``blur-env train`` on a tiny budget, and the saved agent evaluated beside the baselines."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from estimators import cli  # noqa: E402
+from estimators.experiments.closed_loop import control_benchmark  # noqa: E402
+from estimators.experiments.training import TrainedPolicy, make_training_env, train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    config = train("ppo", 256, str(out), scenario="vibration", n_envs=2, max_frames=2)
+    assert config["policy"] == "MultiInputPolicy" and config["fps"] > 0
+    return out
+
+
+def test_a_run_directory_holds_the_model_its_statistics_and_logs(run_dir):
+    assert {p.name for p in run_dir.iterdir()} >= {"model.zip", "vecnormalize.pkl", "config.json", "tb"}
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["scenario"] == "vibration" and config["control_steps"] == 10 and config["gamma"] == 0.99
+    assert any((run_dir / "tb").iterdir())  # TensorBoard's event files
+
+
+def test_the_agent_speaks_the_policy_interface(run_dir):
+    env = gym.make("TipTiltMirror-v0", max_frames=2)
+    policy = TrainedPolicy(env, str(run_dir))
+    loop = policy.wrap(env)
+    policy.reset()
+    obs, _ = loop.reset(seed=0)
+    actions = []
+    for _ in range(30):
+        action, state = policy.predict(obs)
+        assert state is None and env.action_space.contains(action)
+        actions.append(action.copy())
+        obs, *_ = loop.step(action)
+    assert all(np.array_equal(actions[0], a) for a in actions[:10])  # held for control_steps fast steps
+
+
+def test_the_agent_is_benchmarked_beside_the_baselines(run_dir, tmp_path):
+    result = control_benchmark(["vibration"], ["zero"], seeds=1, env_kwargs={"max_frames": 2}, n_jobs=1,
+                               policy=str(run_dir / "model.zip"))
+    assert set(result["scenarios"]["vibration"]) == {"zero", "policy"}
+    with pytest.raises(ValueError, match="not a blur-env train directory"):
+        control_benchmark(["none"], ["zero"], seeds=1, policy=str(tmp_path / "nowhere"))
+
+
+def test_the_training_env_passes_sb3s_checker():
+    from stable_baselines3.common.env_checker import check_env
+
+    check_env(make_training_env("drift", "ekf", max_frames=2), warn=True)
+
+
+def test_train_and_control_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "agent"
+    assert cli.main(["train", "--steps", "128", "--n-envs", "1", "--frames", "2", "--scenario", "none",
+                     "--out", str(out), "--no-progress"]) == 0
+    assert "blur-env control --scenarios none --policy" in capsys.readouterr().out
+    assert cli.main(["control", "--scenarios", "none", "--controllers", "zero", "--frames", "2", "--seeds", "1",
+                     "--jobs", "1", "--policy", str(out), "--json", "--no-progress"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert "policy" in data["scenarios"]["none"]
