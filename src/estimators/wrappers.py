@@ -192,7 +192,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _steps(self, count: int, info: dict, obs) -> None:
         """``count`` fast steps under one held input, each as :meth:`step` does one: the
-        guess at the start step, the commit at a period's end, the frame on its delivery step."""
+        guess at the start step, the commit at a period's end, the frame on its delivery step.
+        (:meth:`step` keeps its own copy of one such step: the wrapper's hot path.)"""
         u, z, nx = info["input"], self._z, self._nx
         delivered = self._timing.delivery_step(int(info["frame_index"])) if info["frame_ready"] else None
         for _ in range(count):
