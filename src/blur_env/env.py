@@ -175,13 +175,20 @@ class TipTiltMirrorEnv(gym.Env):
     ((2,), 1, 0, False, False)
     >>> env.close()
 
+    ## Rendering
+
+    ``render()`` returns the latest delivered frame with its true exposure path (red), a
+    uint8 RGB picture; ``metadata["render_fps"]`` is ``1 / (Tf control_steps)``, so a video
+    of one picture per step (Gymnasium's ``RecordVideo``) plays in real time. For one video
+    frame per camera frame, with the estimated path too, use ``blur-env simulate --video``.
+
     ## Version History
 
     - v0: initial release; the exit penalty, ``frame_age``, ``exposing`` and
       ``control_steps`` came before the first published results.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 1000}  # per instance: 1 / (Tf M)
 
     def __init__(
         self,
@@ -224,6 +231,9 @@ class TipTiltMirrorEnv(gym.Env):
         self.action_penalty = number("action_penalty", action_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
         self.init_spread = number("init_spread", init_spread, nonnegative=True, limit=_SPREAD_LIMIT)
         self.control_steps = integer("control_steps", control_steps, 1, self.timing.frame_steps)
+        # render() shows the env after each step: a video of one picture per step plays in
+        # real time at 1 / (Tf M) pictures per second (Gymnasium's RecordVideo reads this)
+        self.metadata = {**self.metadata, "render_fps": 1.0 / (self.timing.tf * self.control_steps)}
         if isinstance(exit_penalty, str) and exit_penalty == "auto":
             self._exit_auto = True
             self.exit_penalty = 0.0  # set once the reward's worst step is known, below

@@ -11,8 +11,9 @@ __all__ = ["frame_picture"]
 _MIN_ROWS = 64
 
 
-def frame_picture(frame, positions=None, saturation: float | None = None) -> np.ndarray:
-    """An (h, w, 3) uint8 picture of ``frame`` (H, W), the path ``positions`` (Ne, 2) in red.
+def frame_picture(frame, positions=None, saturation: float | None = None, estimated=None) -> np.ndarray:
+    """An (h, w, 3) uint8 picture of ``frame`` (H, W), the path ``positions`` (Ne, 2) in red
+    and an ``estimated`` path (Ne, 2) in cyan.
 
     A row sensor is stretched to 64 rows and its path drawn with time running down the
     picture, so the streak's history reads at a glance; a 2-D frame gets the path points.
@@ -34,11 +35,18 @@ def frame_picture(frame, positions=None, saturation: float | None = None) -> np.
     reps = max(1, -(-_MIN_ROWS // H))
     grey = np.repeat(grey, reps, axis=0)
     rgb = np.repeat((grey * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    _draw(rgb, estimated, "estimated", (40, 220, 255), H, W, reps)
+    _draw(rgb, positions, "positions", (255, 40, 40), H, W, reps)
+    return rgb
+
+
+def _draw(rgb: np.ndarray, positions, name: str, color: tuple, H: int, W: int, reps: int) -> None:
+    """Paint the path ``positions`` (Ne, 2) into ``rgb`` in ``color`` (nothing for None)."""
     if positions is None or len(positions) == 0:
-        return rgb
-    pos = real_array("frame_picture: positions", positions)
+        return
+    pos = real_array(f"frame_picture: {name}", positions)
     if pos.ndim != 2 or pos.shape[1] != 2:
-        raise ValueError(f"frame_picture: positions must be (Ne, 2), got shape {pos.shape}")
+        raise ValueError(f"frame_picture: {name} must be (Ne, 2), got shape {pos.shape}")
     # clipped before the cast: a far-off point must not overflow int64 (it is dropped below)
     cols = np.rint(np.clip(pos[:, 0], -1, W)).astype(np.int64)
     if H == 1:
@@ -46,5 +54,4 @@ def frame_picture(frame, positions=None, saturation: float | None = None) -> np.
     else:
         rows = np.rint(np.clip(pos[:, 1], -1, H)).astype(np.int64) * reps + reps // 2
     keep = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < rgb.shape[0])
-    rgb[rows[keep], cols[keep]] = (255, 40, 40)
-    return rgb
+    rgb[rows[keep], cols[keep]] = color

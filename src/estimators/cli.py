@@ -27,6 +27,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from blur_env import Timing
 from blur_env import cli as simulator_cli
 from blur_env.config import ConfigError, config_to_dict, dumps_toml, load_config
 from blur_env.files import atomic_write_text
@@ -39,6 +40,7 @@ from .experiments.logs import estimate, record, save_estimate
 from .experiments.runner import ESTIMATORS
 from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
 from .experiments.training import ALGOS, DEFAULT_CONTROL_STEPS, DEFAULT_STEPS, TRAIN_ESTIMATORS, train
+from .experiments.video import VIDEO_SUFFIXES, episode_video
 from .recording import Recording, RecordingError
 
 __all__ = ["main"]
@@ -409,6 +411,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
     sim.add_argument("--config", metavar="FILE.toml", help="a hardware config (docs/config.md); replaces --axes")
     simulator_cli.add_simulate_arguments(sim)
+    sim.add_argument("--video", metavar="FILE.gif", default=None,
+                     help="also a video, one video frame per camera frame: true path red, estimate cyan (.gif; .mp4 "
+                          "with imageio-ffmpeg)")
+    sim.add_argument("--estimator", choices=list(ESTIMATORS), default="ibe", help="the video's estimate (default ibe)")
 
     rec = sub.add_parser("record", help="a recording (.npz, docs/recording.md) from the simulator, truth included")
     _common(rec, "frames (default 30)")
@@ -465,7 +471,27 @@ def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:
                 kwargs = load_config(args.config)
             except ConfigError as exc:
                 sub.error(f"--config: {exc}")
-        return simulator_cli.simulate_command(args, sub, kwargs)
+        if args.video:
+            _out_file(sub, args.video, VIDEO_SUFFIXES, "--video")
+            if args.video.lower().endswith(".mp4"):
+                try:
+                    import imageio.v3  # noqa: F401
+                except ImportError:
+                    sub.error("--video: an .mp4 needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg);"
+                              " a .gif needs nothing more")
+        code = simulator_cli.simulate_command(args, sub, kwargs)
+        if code == 0 and args.video:
+            world = dict(kwargs) if kwargs is not None else paper_setup(axes=args.axes, timing=Timing())  # as simulate
+            world["max_frames"] = args.frames
+            try:
+                frames = episode_video(args.video, world, args.seed, args.estimator)
+            except OSError as exc:
+                return _write_fail("simulate", repr(args.video), exc)
+            except ValueError as exc:
+                print(f"blur-env simulate: --video: {exc}", file=sys.stderr)
+                return 1
+            print(f"video            : {args.video} ({frames} frames; true path red, {args.estimator} cyan)")
+        return code
     commands = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
                 "config": _config_command, "control": _control, "train": _train}
     return commands[args.command](args, sub)
