@@ -143,6 +143,27 @@ def _write_fail(command: str, what: str, exc: OSError) -> int:
     return 1
 
 
+def _write_results(command: str, args, out: str, texts: dict, figures) -> int:
+    """Write ``texts`` (file name -> text) into ``out`` (made if missing), then the figures
+    ``figures(out) -> paths`` when matplotlib is there; say what was written (on stderr
+    with ``--json``, whose stdout is the JSON). Returns the exit status."""
+    try:
+        _make_dir(out)
+        written = []
+        for name, text in texts.items():
+            atomic_write_text(os.path.join(out, name), text)
+            written.append(os.path.join(out, name))
+        if have_matplotlib():
+            written += figures(out)
+        else:
+            print(f"blur-env {command}: no figures: matplotlib is missing (pip install 'blur-env[plot]')",
+                  file=sys.stderr)
+    except OSError as exc:
+        return _write_fail(command, f"into {args.out!r}", exc)
+    print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
 # compare -----------------------------------------------------------------------------------
 def _compare(args, parser) -> int:
     kwargs = _setup(parser, args)
@@ -159,20 +180,10 @@ def _compare(args, parser) -> int:
     print(text, file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(_json(results))
-    if out is not None:
-        try:
-            _make_dir(out)
-            atomic_write_text(os.path.join(out, "results.json"), _json(results) + "\n")
-            written = [os.path.join(out, "results.json")]
-            if have_matplotlib():
-                written += compare_figures(comparison, out)
-            else:
-                print("blur-env compare: no figures: matplotlib is missing (pip install 'blur-env[plot]')",
-                      file=sys.stderr)
-        except OSError as exc:
-            return _write_fail("compare", f"into {args.out!r}", exc)
-        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
-    return 0
+    if out is None:
+        return 0
+    return _write_results("compare", args, out, {"results.json": _json(results) + "\n"},
+                          lambda d: compare_figures(comparison, d))
 
 
 # sweep -------------------------------------------------------------------------------------
@@ -209,18 +220,11 @@ def _sweep(args, parser) -> int:
     print(sweep_table(result), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(_json({"config": result.config, "rows": result.rows}))
-    if out is not None:
-        try:
-            _make_dir(out)
-            atomic_write_text(os.path.join(out, "results.csv"), result.csv())
-            atomic_write_text(os.path.join(out, "config.json"), _json(result.config) + "\n")
-            written = [os.path.join(out, "results.csv"), os.path.join(out, "config.json")]
-            if have_matplotlib():
-                written.append(sweep_figure(result, out))
-        except OSError as exc:
-            return _write_fail("sweep", f"into {args.out!r}", exc)
-        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
-    return 0
+    if out is None:
+        return 0
+    return _write_results("sweep", args, out,
+                          {"results.csv": result.csv(), "config.json": _json(result.config) + "\n"},
+                          lambda d: [sweep_figure(result, d)])
 
 
 # record, estimate --------------------------------------------------------------------------
@@ -292,17 +296,10 @@ def _control(args, parser) -> int:
     print(control_table(result), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(_json(result))
-    if out is not None:
-        try:
-            _make_dir(out)
-            atomic_write_text(os.path.join(out, "results.json"), _json(result) + "\n")
-            written = [os.path.join(out, "results.json")]
-            if have_matplotlib():
-                written.append(control_figure(result, out))
-        except OSError as exc:
-            return _write_fail("control", f"into {args.out!r}", exc)
-        print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
-    return 0
+    if out is None:
+        return 0
+    return _write_results("control", args, out, {"results.json": _json(result) + "\n"},
+                          lambda d: [control_figure(result, d)])
 
 
 def _train(args, parser) -> int:

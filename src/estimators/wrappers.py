@@ -163,37 +163,16 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             fast-rate estimate (float32, always finite and inside the space) as the observation.
         """
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if info["step"] - self._k != 1:  # control_steps > 1: the action held for several fast steps
-            self._steps(info["step"] - self._k, info, obs)
-            info["estimator"] = self._diag.copy()
-            info["estimate_frame"] = self._frame
-            obs = self._xhat.astype(np.float32) if self._plain else self._observation()
-            return obs, reward, terminated, truncated, info
-        u = info["input"]
-        self._log.append(u)
-        z = self._z  # [x_hat(k); u(k)]: one product with [A B] propagates
-        nx = self._nx
-        z[nx:] = u
-        self._xhat = xhat = self._AB.dot(z)
-        z[:nx] = xhat
-        self._k = k = self._k + 1
-        if k == self._start_step and self._given_guess:
-            self.estimator.reset(x0=xhat)
-        if info["frame_ready"]:
-            self._use_frame(int(info["frame_index"]), obs["image"])
-            z[:nx] = self._xhat
-        elif k == self._commit_step:
-            self._commit()
-            z[:nx] = self._xhat
+        self._steps(info["step"] - self._k, info, obs)  # more than one with control_steps > 1
         info["estimator"] = self._diag.copy()  # the env's info is new every step: extended
         info["estimate_frame"] = self._frame
         obs = self._xhat.astype(np.float32) if self._plain else self._observation()
         return obs, reward, terminated, truncated, info
 
     def _steps(self, count: int, info: dict, obs) -> None:
-        """``count`` fast steps under one held input, each as :meth:`step` does one: the
-        guess at the start step, the commit at a period's end, the frame on its delivery step.
-        (:meth:`step` keeps its own copy of one such step: the wrapper's hot path.)"""
+        """``count`` fast steps under one held input: each propagates the estimate with one
+        product ``[A B] [x_hat(k); u(k)]``; the guess is set at the start step, a period's
+        inputs committed at its end, the frame used on its delivery step."""
         u, z, nx = info["input"], self._z, self._nx
         delivered = self._timing.delivery_step(int(info["frame_index"])) if info["frame_ready"] else None
         for _ in range(count):
