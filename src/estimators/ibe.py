@@ -139,6 +139,10 @@ HYPOTHESIS_SEPARATION = 0.05
 #: dropped when they are at most this fraction of the pixels.
 HUBER_REJECT = 10.0
 HUBER_REJECT_MAX = 0.01
+#: A start-up fit holds tones that turn by less than ``SLOW_TONE`` radians over an exposure
+#: to this fraction of their prior standard deviation.
+HELD_FRACTION = 1e-3
+SLOW_TONE = 1.0
 #: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
 REACQUIRE_MARGIN = 0.02
 #: Recent frames whose median cost is the track's reference.
@@ -200,6 +204,7 @@ class _Entry:
     us: np.ndarray
     zbar: np.ndarray | None
     info: np.ndarray | None  # prior information (nz, nz); None: no prior at all
+    cold: bool = False  # its prior is the start-up's (:meth:`IBE._cold_info`)
 
 
 class IBE(Estimator):
@@ -344,10 +349,16 @@ class IBE(Estimator):
             BACKGROUND_LEVEL_STD * step_peak, BACKGROUND_ROUGHNESS_STD * step_peak
         )
         # the start-up's fixed candidate design and binned profile model, per axis
-        self._ridge = [mean_ridge(self.lifted.O[a][:, a * self.lifted.n : (a + 1) * self.lifted.n])
-                       for a in range(self.axes)]
-        self._design = [path_design(self.lifted.O[a][:, a * self.lifted.n : (a + 1) * self.lifted.n],
-                                    self.n_candidates) for a in range(self.axes)]
+        # (over the states a start-up fit leaves free: the held ones stay zero)
+        n = self.lifted.n
+        self._free = np.setdiff1d(np.arange(n), self._held[: len(self._held) // self.axes] % n)
+        self._ridge, self._design = [], []
+        for a in range(self.axes):
+            O = self.lifted.O[a][:, a * n : (a + 1) * n][:, self._free]
+            self._ridge.append(mean_ridge(O))
+            design = np.zeros((self.n_candidates, n))
+            design[:, self._free] = path_design(O, self.n_candidates)
+            self._design.append(design)
         one = self.camera.expected(np.zeros((1, self.axes)), self.timing.tf) - self.camera.baseline
         light = float(np.sum(one))  # one step's light at rest
         basis = [None, None] if self._bg is None else [self._bg.Bx, self._bg.By]
@@ -428,7 +439,7 @@ class IBE(Estimator):
             # _start fitted this very frame: its best hypothesis is the estimate
             fit, self._startup_fit = self._startup_fit, None
             zbar, info = self._cold_prior(self._c_prior)
-            entry = _Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info())
+            entry = _Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info(), cold=True)
             self._window = [entry]
             diag = self._diag(fit, "start-up")
             return self._finish(fit, diag, [entry])
@@ -467,15 +478,45 @@ class IBE(Estimator):
     def _cold_info(self) -> np.ndarray:
         """Prior information with nothing known of the plant's state: the background's cold
         prior, and a disturbance model's prior (one frame cannot tell a bias or a slow tone
-        from the mirror's own motion: the prior keeps them from absorbing it)."""
+        from the mirror's own motion: the prior keeps them from absorbing it). Slow tones are
+        held at zero (:attr:`_held`): over one exposure they and a bias are one constant
+        input, and free they let a start-up fit trade the mirror's state for wild values."""
         state = np.zeros((self.nx, self.nx))
         if self.disturbance_model is not None:
             d = self.disturbance_index
             P0 = self._reset_P0 if self._reset_P0 is not None else self.default_P0()
             state[np.ix_(d, d)] = np.linalg.inv(P0[np.ix_(d, d)])
+            h = self._held
+            if len(h):
+                state[h, :] = state[:, h] = 0.0
+                state[h, h] = 1.0 / (HELD_FRACTION**2 * np.diag(P0)[h])
         if not self.nb:
             return state
         return block_diag(state, self._c_info0)
+
+    @property
+    def _held(self) -> np.ndarray:
+        """States a start-up fit holds at their prior mean: the tones too slow to turn by
+        ``SLOW_TONE`` radians over an exposure (on one frame they are a bias), per axis."""
+        model = self.disturbance_model
+        if model is None:
+            return np.zeros(0, dtype=int)
+        exposure = self.timing.exposure_steps * self.timing.tf
+        held = [2 * i + q for i, f in enumerate(model.frequencies)
+                if 2 * np.pi * f * exposure < SLOW_TONE for q in (0, 1)]
+        return self.disturbance_index.reshape(self.axes, -1)[:, held].ravel()
+
+    def _release(self, Pz: np.ndarray) -> np.ndarray:
+        """``Pz`` of a fit that held :attr:`_held`: those states get their prior variance
+        back, uncorrelated (the fit learnt nothing of them; the next frames do)."""
+        h = self._held
+        if not len(h):
+            return Pz
+        P0 = self._reset_P0 if self._reset_P0 is not None else self.default_P0()
+        Pz = Pz.copy()
+        Pz[h, :] = Pz[:, h] = 0.0
+        Pz[h, h] = np.diag(P0)[h]
+        return Pz
 
     def _cold_prior(self, c0) -> tuple[np.ndarray | None, np.ndarray | None]:
         """``(zbar, info)`` of a start-up fit: the prior mean zero with :meth:`_cold_info`
@@ -513,7 +554,7 @@ class IBE(Estimator):
         self._costs.clear()
         self._contest_q = tracked.data_cost / tracked.expected
         cold = None if c0 is None else np.concatenate([np.zeros(self.nx), c0])
-        self._window = [_Entry(entry.Y, entry.us, cold, self._cold_info())]
+        self._window = [_Entry(entry.Y, entry.us, cold, self._cold_info(), cold=True)]
         report = hyps[0]
         if lost:
             diag.iterations, diag.cost, diag.converged = report.iterations, report.data_cost, report.converged
@@ -573,7 +614,7 @@ class IBE(Estimator):
         win = self._hyps[best]
         self._hyps = []
         if win.hessian is not None:
-            P1 = self._F @ _inv_spd(win.hessian) @ self._F.T + self._Qz
+            P1 = self._F @ self._release(_inv_spd(win.hessian)) @ self._F.T + self._Qz
             entry.zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
             entry.info = self._information(P1)
         self._window = window
@@ -588,6 +629,8 @@ class IBE(Estimator):
         x, Fw = self._window_map(fit.theta, window)
         Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
         if Pz is not None and np.all(np.isfinite(Pz)):
+            if window[0].cold:
+                Pz = self._release(Pz)
             if K > 1:
                 Pz = Fw @ Pz @ Fw.T
             self._Pz_post = 0.5 * (Pz + Pz.T)
@@ -778,7 +821,8 @@ class IBE(Estimator):
         L = self.lifted
         n = L.n
         sl = slice(a * n, (a + 1) * n)
-        O = L.O[a][:, sl]  # (Ne, n)
+        O = L.O[a][:, sl].copy()  # (Ne, n)
+        O[:, np.setdiff1d(np.arange(n), self._free)] = 0.0  # held: zero in every candidate
         c = L.input_outputs(us)[:, a]  # the inputs' part of the path
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])

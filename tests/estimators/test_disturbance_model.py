@@ -109,3 +109,29 @@ def test_the_lqr_cancels_the_estimated_disturbance():
     plain = policy.act(x)
     with_w = policy.act({"plant": x, "disturbance": np.array([5.0])})
     np.testing.assert_allclose((with_w - plain) * scale, [-5.0])  # Bw = B: u cancels w one for one
+
+
+def test_a_slow_tone_and_a_bias_start_from_one_frame_and_separate_later():
+    """The drift (a DC offset plus a 0.2 Hz swing): over one exposure the tone is a constant
+    input like the bias. The start-up holds the tone at zero (the bias takes the offset) and
+    gives it back its prior variance; the frames that follow tell the two apart, and the
+    fast-rate output between frames follows the swing, which a bias alone cannot."""
+    env, images, inputs, states = _frames("TipTiltMirrorDrift-v0", 16)
+    model = DisturbanceModel(frequencies=(0.2,), bias=True)
+    est = IBE.from_env(env, disturbance=model)
+    assert list(est._held) == [2, 3]  # the tone's two states: 2 pi 0.2 Hz 0.1 s < 1 rad
+    est.reset()
+    est.update(images[0], inputs[0])
+    d = est.diagnostics
+    assert d.reason == "start-up" and d.chi_square < 1.5 * d.expected_chi_square
+    prior = np.diag(est.default_P0())[2:4]
+    assert np.all(np.abs(est.x_post[2:4]) < 1e-2 * np.sqrt(prior))
+    np.testing.assert_allclose(np.diag(est.P_post)[2:4], prior)
+    assert np.all(est.P_post[2:4, [0, 1, 4]] == 0)
+    C = np.array([0.0, 900.0])
+    errors = {}
+    for label, m in (("tone and bias", model), ("bias", DisturbanceModel(bias=True, rate=60.0))):
+        res = IBE.from_env(env, disturbance=m).run(images, inputs)
+        err = (res.trajectory[: 16 * 400, :2] - states[: 16 * 400]) @ C
+        errors[label] = float(np.sqrt(np.mean(err[8 * 400:] ** 2)))  # 0.9 and 25 px
+    assert errors["tone and bias"] < 3.0 and errors["tone and bias"] < 0.2 * errors["bias"]

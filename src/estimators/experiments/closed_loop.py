@@ -60,10 +60,10 @@ CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_ra
 MODELS: dict[str, DisturbanceModel | None] = {
     "none": None,
     "vibration": DisturbanceModel(frequencies=(5.0, 12.0)),
-    # a bias that wanders (60 input units/s: the swing's fastest is 55); modelling the 0.2 Hz
-    # swing as a tone too leaves one frame unable to tell bias, tone and rate apart, and the
-    # IBE's start-up fits go astray (the moment EKF, from its guess, copes)
-    "drift": DisturbanceModel(bias=True, rate=60.0),
+    # the swing's tone and the offset's bias: one frame cannot tell them apart (the IBE's
+    # start-up holds the slow tone and lets the bias take the constant input), the frames
+    # that follow can (the tone turns by 29 degrees a frame period)
+    "drift": DisturbanceModel(frequencies=(0.2,), bias=True),
     # none: 5 Hz noise forgets itself in 32 ms, far less than a 400 ms frame period, so no
     # estimate from the frames predicts it between them
     "band_limited": None,

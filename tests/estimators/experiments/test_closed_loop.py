@@ -42,7 +42,8 @@ def test_bad_arguments(bad, match):
 
 def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
     """5 and 12 Hz tones, frames every 400 ms: the disturbance-aware IBE loop holds the spot
-    to about a pixel, a camera-rate loop cannot follow at all."""
+    to about a pixel, a camera-rate loop cannot follow at all; on the drift (DC plus a
+    0.2 Hz swing) the loop modelling a tone and a bias beats the camera loop twice over."""
     result = control_benchmark(["vibration", "drift"], ["zero", "frame_rate", "ibe_lqr", "ibe_lqr_d"], seeds=2,
                                env_kwargs={"max_frames": 8}, n_jobs=2)
     vib, drift = result["scenarios"]["vibration"], result["scenarios"]["drift"]
@@ -50,4 +51,5 @@ def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
     assert vib["ibe_lqr_d"]["rms_px_steady"] < 0.2 * vib["frame_rate"]["rms_px_steady"]
     assert vib["ibe_lqr"]["rms_px_steady"] > 10 * vib["ibe_lqr_d"]["rms_px_steady"]
     assert drift["ibe_lqr_d"]["rms_px_steady"] < drift["zero"]["rms_px_steady"]
+    assert drift["ibe_lqr_d"]["rms_px_steady"] < 0.5 * drift["frame_rate"]["rms_px_steady"]
     assert not any(r["left_sensor"] for rows in result["scenarios"].values() for r in rows.values())
