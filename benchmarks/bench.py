@@ -11,7 +11,9 @@ Every figure is a median over repeats, with its baseline measured in the same ru
 - IBE online update with a noise-free camera;
 - IBE online update with the robust background (stray light in the world, not in the
   model) vs ``background=None, use_prior=False`` (the paper's IBE) on the same frames;
-- MomentEKF update (if present).
+- MomentEKF update (if present);
+- ``--sb3`` (alone): SB3 PPO training steps per second on ``blur-env train``'s env vs
+  PPO on Pendulum-v1, interleaved.
 
 ``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
 a loaded 2-core machine OpenBLAS's default threads can make small products 100x slower.
@@ -352,9 +354,56 @@ def bench_compare(rounds: int) -> None:
     print(f"blur-env compare defaults  {t:6.2f} s (median of {rounds})   target <= 30 s {verdict}")
 
 
+def _sb3_fps(make, steps: int, n_envs: int = 4) -> float:
+    """SB3 PPO agent steps per second, set up as ``blur-env train`` does (4 envs, VecNormalize)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from estimators.experiments.training import DEFAULT_GAMMA, algo_settings
+
+    venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=0), gamma=DEFAULT_GAMMA)
+    model = PPO("MlpPolicy", venv, gamma=DEFAULT_GAMMA, seed=0, verbose=0, device="cpu",
+                **algo_settings("ppo", n_envs, steps))
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    return steps / (time.perf_counter() - t)
+
+
+def bench_sb3(rounds: int, steps: int) -> None:
+    """SB3 PPO training on the wrapped task (``blur-env train``'s env: vibration, 10 fast
+    steps per action, through the IBE or the moment EKF) against PPO on Pendulum-v1, in
+    interleaved rounds; the ratio per round."""
+    try:
+        import torch
+    except ImportError:
+        print("sb3: skipped (no torch; pip install -e '.[rl]')")
+        return
+    from estimators.experiments.training import make_training_env
+
+    torch.set_num_threads(1)
+    rows = {"ibe": [], "ekf": []}
+    pend = []
+    for _ in range(rounds):
+        pend.append(_sb3_fps(lambda: gym.make("Pendulum-v1"), steps))
+        for est in rows:
+            rows[est].append(_sb3_fps(lambda est=est: make_training_env("vibration", est), steps))
+    for est, fps in rows.items():
+        ratio = float(np.median(np.array(fps) / np.array(pend)))
+        print(f"SB3 PPO on the task through {est:3s}  {np.median(fps):6.0f} steps/s   Pendulum-v1 "
+              f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   "
+              f"{_verdict_ratio(ratio, 0.8)}")
+
+
+def _verdict_ratio(ratio: float, target: float) -> str:
+    return f"target >= {target}x {'met' if ratio >= target else 'NOT met'}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    parser.add_argument("--sb3", action="store_true",
+                        help="only SB3 PPO training speed on the task vs Pendulum-v1 (needs the [rl] extra)")
     parser.add_argument("--threads", type=int, default=None,
                         help="BLAS threads (set before numpy loads; default: the library's)")
     args = parser.parse_args()
@@ -362,6 +411,9 @@ def main() -> None:
     threads = os.environ.get("OPENBLAS_NUM_THREADS", "default")
     print(f"blur-env {blur_env.__version__}, numpy {np.__version__}, BLAS threads {threads}, "
           f"{os.cpu_count()} CPUs; medians")
+    if args.sb3:
+        bench_sb3(2 if args.quick else 3, 4096 if args.quick else 8192)
+        return
     bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)
     bench_wrapper(3 if args.quick else 7)
     bench_render(r)

@@ -1,9 +1,10 @@
 """Train PPO on the IBE's fast-rate state (the vibration task), then compare it with the baselines.
 
-Needs the RL extra: ``pip install "torch==2.13.0" -e ".[rl]"``. The default budget takes a
-few minutes here and is far from converged; ``blur-env train`` is the same with options.
+Needs the RL extra: ``pip install "torch==2.13.0" -e ".[rl]"``. The default budget takes about
+a minute here and beats no control and the camera loop (README, "The task");
+``blur-env train`` is the same with options.
 
-    python examples/train_ppo.py [--steps 20000] [--out ppo-run]
+    python examples/train_ppo.py [--steps 40000] [--out ppo-run]
 """
 
 import argparse
@@ -14,11 +15,11 @@ from estimators.experiments.training import train
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--steps", type=int, default=40_000)
     parser.add_argument("--out", default="ppo-run")
     parser.add_argument("--frames", type=int, default=30, help="frames per episode")
     args = parser.parse_args()
-    config = train("ppo", args.steps, args.out, scenario="vibration", max_frames=args.frames, n_envs=2)
+    config = train("ppo", args.steps, args.out, scenario="vibration", max_frames=args.frames)
     print(f"trained {config['steps']} steps in {config['seconds']} s")
     result = control_benchmark(["vibration"], ["zero", "frame_rate", "ibe_lqr_d"], seeds=1,
                                env_kwargs={"max_frames": args.frames}, policy=args.out, n_jobs=1)

@@ -8,7 +8,7 @@
     blur-env record --out run.npz         # a recording from the simulator
     blur-env estimate run.npz --estimator ibe --out est.npz
     blur-env control                      # closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
-    blur-env train --steps 20000          # PPO on the IBE's fast-rate state; control --policy evaluates it
+    blur-env train --steps 40000          # PPO on the IBE's fast-rate state; control --policy evaluates it
 
 Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
 arguments and unusable files exit with status 2 and a message naming them, before

@@ -102,6 +102,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._dist_index = estimator.disturbance_index
         self._nx = estimator.nx
         self._AB = np.hstack([estimator.lifted.A, estimator.lifted.B])
+        self._held_maps: dict[int, np.ndarray] = {}
         self._timing = estimator.timing
         self._N = estimator.timing.frame_steps
         self._start_step = estimator.timing.start_step if estimator.timing.start_step > 0 else -1
@@ -175,6 +176,16 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         inputs committed at its end, the frame used on its delivery step."""
         u, z, nx = info["input"], self._z, self._nx
         delivered = self._timing.delivery_step(int(info["frame_index"])) if info["frame_ready"] else None
+        k0, k1 = self._k, self._k + count
+        if count > 1 and delivered is None and not (self._commit_step is not None and k0 < self._commit_step <= k1) \
+                and not (self._given_guess and k0 < self._start_step <= k1):
+            # nothing happens inside: one product [A^M G_M] [x_hat; u] for the M held steps
+            self._log.extend([u] * count)
+            z[nx:] = u
+            self._xhat = xhat = self._held_map(count).dot(z)
+            z[:nx] = xhat
+            self._k = k1
+            return
         for _ in range(count):
             self._log.append(u)
             z[nx:] = u
@@ -189,6 +200,19 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             elif k == self._commit_step:
                 self._commit()
                 z[:nx] = self._xhat
+
+    def _held_map(self, count: int) -> np.ndarray:
+        """``[A^M, sum_{i<M} A^i B]``: M fast steps under one held input (cached per M)."""
+        M = self._held_maps.get(count)
+        if M is None:
+            nx = self._nx
+            A, B = self._AB[:, :nx], self._AB[:, nx:]
+            Ak, G = np.eye(nx), np.zeros_like(B)
+            for _ in range(count):
+                G = A @ G + B
+                Ak = A @ Ak
+            M = self._held_maps[count] = np.hstack([Ak, G])
+        return M
 
     def _period_inputs(self, j: int) -> np.ndarray:
         """The (N, axes) inputs of period j applied so far (zeros after them)."""

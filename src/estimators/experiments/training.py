@@ -5,9 +5,12 @@ with a disturbance model for the scenario, its disturbance estimate too), acts e
 ``control_steps`` fast steps (default 10: 1200 decisions per 12 s episode), on
 ``n_envs`` copies in SB3's ``DummyVecEnv`` with ``VecNormalize`` (observations and
 rewards). ``gamma = 0.99`` at 10 ms per decision looks 1 s ahead, three of the mirror's
-0.31 s oscillations. The run directory holds ``model.zip``, ``vecnormalize.pkl`` (the
-normalization statistics), ``config.json`` (what :class:`TrainedPolicy` needs to rebuild
-the observation) and TensorBoard logs under ``tb/``.
+0.31 s oscillations. PPO's settings are :func:`algo_settings`: above all a small initial
+action spread, without which the default budget learns nothing. A ``{"plant",
+"disturbance"}`` observation is flattened for SB3's plain MLP policy. The run directory
+holds ``model.zip``, ``vecnormalize.pkl`` (the normalization statistics), ``config.json``
+(what :class:`TrainedPolicy` needs to rebuild the observation) and TensorBoard logs under
+``tb/``.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from ..wrappers import FastStateObservation
 from .closed_loop import MODELS, SCENARIOS
 from .runner import check_names
 
-__all__ = ["ALGOS", "TrainedPolicy", "estimator_observation", "make_training_env", "train"]
+__all__ = ["ALGOS", "TrainedPolicy", "algo_settings", "estimator_observation", "make_training_env", "train"]
 
 ALGOS = ("ppo", "sac")
 TRAIN_ESTIMATORS = {"ibe": IBE, "ekf": MomentEKF, "mbe1": MBE1}
@@ -40,10 +43,15 @@ DEFAULT_GAMMA = 0.99
 
 def make_training_env(scenario: str = "vibration", estimator: str = "ibe", control_steps: int = DEFAULT_CONTROL_STEPS,
                       max_frames: int = 30) -> gym.Env:
-    """One env as the agent sees it: the scenario's disturbance, the estimator's state."""
+    """One env as the agent sees it: the scenario's disturbance, the estimator's state (with a
+    disturbance estimate, ``{"plant", "disturbance"}`` flattened into one vector, so SB3 runs
+    its plain MLP policy rather than the slower multi-input one)."""
     env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS[scenario], control_steps=control_steps,
                    max_frames=max_frames)
-    return estimator_observation(env, scenario, estimator)
+    wrapped = estimator_observation(env, scenario, estimator)
+    if isinstance(wrapped.observation_space, gym.spaces.Dict):
+        return gym.wrappers.FlattenObservation(wrapped)
+    return wrapped
 
 
 def estimator_observation(env: gym.Env, scenario: str, estimator: str) -> FastStateObservation:
@@ -54,7 +62,30 @@ def estimator_observation(env: gym.Env, scenario: str, estimator: str) -> FastSt
     return FastStateObservation(env, TRAIN_ESTIMATORS[estimator].from_env(env, disturbance=model, **kwargs))
 
 
-DEFAULT_STEPS = 20_000  # agent steps: a few minutes on 2 cores (the README gives the measured time)
+def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
+    """The SB3 hyperparameters ``train`` uses (beside ``gamma`` and the seed): for PPO,
+    rollouts of 1024 agent steps over the envs, a learning rate falling linearly from 1e-3
+    to zero over the run (a constant 1e-3 unlearns over longer runs), and an initial
+    action spread of ``exp(-2) = 0.14`` of full scale (SB3's 1.0 shakes the mirror harder
+    than the disturbance does and buries the signal); for SAC, a buffer of the whole run."""
+    if algo == "ppo":
+        return {"n_steps": max(64, 1024 // n_envs), "batch_size": 256, "learning_rate": 1e-3,
+                "policy_kwargs": {"log_std_init": -2.0}}
+    return {"buffer_size": min(steps, 200_000), "learning_starts": min(1000, steps // 2)}
+
+
+class _linear:
+    """SB3's schedule of ``progress_remaining`` (1 at the start, 0 at the end): ``start p``.
+    A class rather than a closure, so a saved model loads anywhere."""
+
+    def __init__(self, start: float):
+        self.start = start
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.start * progress_remaining
+
+
+DEFAULT_STEPS = 40_000  # agent steps: about a minute on 2 cores (the README gives the measured time)
 
 
 def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, scenario: str = "vibration",
@@ -72,21 +103,21 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
     (algo,) = check_names([algo], ALGOS, "algo", "algorithm")
     (scenario,) = check_names([scenario], SCENARIOS, "scenario", "scenario")
     (estimator,) = check_names([estimator], TRAIN_ESTIMATORS, "estimator")
+    import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
+    torch.set_num_threads(1)  # a tiny network: more threads only contend with the envs
     def make():
         return make_training_env(scenario, estimator, control_steps, max_frames)
 
     venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=seed), gamma=DEFAULT_GAMMA)
-    policy = "MultiInputPolicy" if isinstance(venv.observation_space, gym.spaces.Dict) else "MlpPolicy"
+    policy = "MlpPolicy"
     os.makedirs(out, exist_ok=True)
     common = {"gamma": DEFAULT_GAMMA, "seed": seed, "verbose": 0, "tensorboard_log": os.path.join(out, "tb")}
-    if algo == "ppo":
-        model = PPO(policy, venv, n_steps=max(64, 1024 // n_envs), batch_size=256, **common)
-    else:
-        model = SAC(policy, venv, buffer_size=min(steps, 200_000), learning_starts=min(1000, steps // 2), **common)
+    cls = PPO if algo == "ppo" else SAC
+    model = cls(policy, venv, **algo_settings(algo, n_envs, steps), **common)
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, progress_bar=progress)
     seconds = time.perf_counter() - t0
@@ -129,16 +160,21 @@ class TrainedPolicy(Policy):
         self._scenario = self.config["scenario"]
         self._every = int(self.config["control_steps"])
         self._k, self._last = 0, None
+        self._space = None
 
     def wrap(self, env: gym.Env) -> gym.Env:
-        return estimator_observation(env, self._scenario, self._estimator_name)
+        wrapped = estimator_observation(env, self._scenario, self._estimator_name)
+        self._space = wrapped.observation_space
+        return wrapped
 
     def reset(self) -> None:
         self._k, self._last = 0, None
 
     def act(self, obs) -> np.ndarray:
         if self._last is None or self._k % self._every == 0:
-            batch = {k: np.asarray(v)[None] for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[None]
+            if isinstance(obs, dict):  # flattened as in training (make_training_env)
+                obs = gym.spaces.flatten(self._space, obs)
+            batch = np.asarray(obs, dtype=np.float32)[None]
             action, _ = self.model.predict(self.norm.normalize_obs(batch), deterministic=True)
             self._last = np.asarray(action[0], dtype=np.float32)
         self._k += 1

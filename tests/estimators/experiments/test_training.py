@@ -17,7 +17,7 @@ from estimators.experiments.training import TrainedPolicy, make_training_env, tr
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
     config = train("ppo", 256, str(out), scenario="vibration", n_envs=2, max_frames=2)
-    assert config["policy"] == "MultiInputPolicy" and config["fps"] > 0
+    assert config["policy"] == "MlpPolicy" and config["fps"] > 0
     return out
 
 
@@ -66,3 +66,18 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys):
                      "--jobs", "1", "--policy", str(out), "--json", "--no-progress"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert "policy" in data["scenarios"]["none"]
+
+
+def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
+    """PPO on ``blur-env train``'s defaults (40 000 agent steps, seed 0), evaluated on the
+    vibration task: it holds the spot better than no control and than the camera loop,
+    and never leaves the sensor (about a minute)."""
+    from estimators.experiments.closed_loop import run_loop
+    from estimators.experiments.training import DEFAULT_STEPS
+
+    train("ppo", DEFAULT_STEPS, str(tmp_path))
+    agent = run_loop("policy", "vibration", 0, {}, str(tmp_path))
+    zero = run_loop("zero", "vibration", 0, {})
+    camera = run_loop("frame_rate", "vibration", 0, {})
+    assert not agent["left_sensor"]
+    assert agent["rms_px_steady"] < 0.8 * min(zero["rms_px_steady"], camera["rms_px_steady"])
