@@ -13,7 +13,10 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   model) vs ``background=None, use_prior=False`` (the paper's IBE) on the same frames;
 - MomentEKF update (if present);
 - ``--sb3`` (alone): SB3 PPO training steps per second on ``blur-env train``'s env vs
-  PPO on Pendulum-v1, interleaved.
+  PPO on Pendulum-v1, interleaved;
+- ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
+  Gymnasium's batched CartPole, and SB3 PPO on ``SB3VecEnvAdapter`` (16 envs) vs a
+  ``DummyVecEnv`` of 16 single envs.
 
 ``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
 a loaded 2-core machine OpenBLAS's default threads can make small products 100x slower.
@@ -47,6 +50,7 @@ from scipy.optimize import least_squares  # noqa: E402
 
 import blur_env  # noqa: E402
 from blur_env import Camera, GaussianKernel, StrayLight, render, render_dense  # noqa: E402
+from blur_env.vector import TipTiltMirrorVectorEnv  # noqa: E402
 from estimators import IBE  # noqa: E402
 
 
@@ -355,14 +359,22 @@ def bench_compare(rounds: int) -> None:
 
 
 def _sb3_fps(make, steps: int, n_envs: int = 4) -> float:
-    """SB3 PPO agent steps per second, set up as ``blur-env train`` does (4 envs, VecNormalize)."""
+    """SB3 PPO agent steps per second, set up as ``blur-env train`` does (4 envs, VecNormalize):
+    ``make`` gives one env (run in SB3's DummyVecEnv), or the string ``"ibe"``/``"ekf"``: the
+    training batch through the adapter, as ``blur-env train`` runs it."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from estimators.experiments.training import DEFAULT_GAMMA, algo_settings
+    from blur_env.vector import SB3VecEnvAdapter
+    from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_vec_env
 
-    venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=0), gamma=DEFAULT_GAMMA)
+    if isinstance(make, str):
+        batch = SB3VecEnvAdapter(make_training_vec_env("vibration", make, n_envs))
+        batch.seed(0)
+        venv = VecNormalize(batch, gamma=DEFAULT_GAMMA)
+    else:
+        venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=0), gamma=DEFAULT_GAMMA)
     model = PPO("MlpPolicy", venv, gamma=DEFAULT_GAMMA, seed=0, verbose=0, device="cpu",
                 **algo_settings("ppo", n_envs, steps))
     t = time.perf_counter()
@@ -379,20 +391,106 @@ def bench_sb3(rounds: int, steps: int) -> None:
     except ImportError:
         print("sb3: skipped (no torch; pip install -e '.[rl]')")
         return
-    from estimators.experiments.training import make_training_env
-
     torch.set_num_threads(1)
     rows = {"ibe": [], "ekf": []}
     pend = []
     for _ in range(rounds):
         pend.append(_sb3_fps(lambda: gym.make("Pendulum-v1"), steps))
         for est in rows:
-            rows[est].append(_sb3_fps(lambda est=est: make_training_env("vibration", est), steps))
+            rows[est].append(_sb3_fps(est, steps))
     for est, fps in rows.items():
         ratio = float(np.median(np.array(fps) / np.array(pend)))
         print(f"SB3 PPO on the task through {est:3s}  {np.median(fps):6.0f} steps/s   Pendulum-v1 "
               f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   "
               f"{_verdict_ratio(ratio, 0.8)}")
+
+
+def _vector_rate(vec, steps: int) -> float:
+    """Env fast steps per second of a vector env (all its envs), zero actions."""
+    vec.reset(seed=0)
+    a = np.zeros(vec.action_space.shape, vec.action_space.dtype)
+    for _ in range(20):
+        vec.step(a)
+    t = time.perf_counter()
+    for _ in range(steps):
+        vec.step(a)
+    return steps * vec.num_envs / (time.perf_counter() - t)
+
+
+def bench_vector(rounds: int, steps: int) -> None:
+    """The batched env (row sensor, image observations, frames rendered and delivered) against
+    Gymnasium's own batched CartPole, both through ``make_vec(..., "vector_entry_point")``."""
+    for n in (64, 256):
+        ours, cart = [], []
+        for _ in range(rounds):
+            cart.append(_vector_rate(gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point"),
+                                     steps))
+            ours.append(_vector_rate(gym.make_vec("TipTiltMirror-v0", num_envs=n,
+                                                  vectorization_mode="vector_entry_point"), steps))
+        ratio = float(np.median(np.array(ours) / np.array(cart)))
+        target = "   target >= 2e6 steps/s and >= 0.35x: " + (
+            "met" if np.median(ours) >= 2e6 and ratio >= 0.35 else "NOT met") if n == 256 else ""
+        print(f"vector env {n:3d} envs  fast steps/s {np.median(ours):9.0f}   CartPole-v1 vector "
+              f"{np.median(cart):9.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps}){target}")
+
+
+def bench_vector_wrapper(n_envs: int = 256, periods: int = 3) -> None:
+    """The batched estimator wrapper over the batched env (row sensor, zero actions): fast
+    steps per second of the whole batch over ``periods`` frame periods, after two (the
+    estimators' start-ups) left out."""
+    from estimators import MBE1, MomentEKF
+    from estimators.vector_wrapper import VectorFastStateObservation
+
+    for name, make in (("MBE1", MBE1.from_env), ("MomentEKF", lambda e: MomentEKF.from_env(e, order=2)),
+                       ("IBE", IBE.from_env)):
+        vec = TipTiltMirrorVectorEnv(n_envs)
+        wrapped = VectorFastStateObservation(vec, lambda make=make, vec=vec: make(vec.env))
+        wrapped.reset(seed=0)
+        a = np.zeros((n_envs, 1))
+        N = vec.env.timing.frame_steps
+        for _ in range(2 * N):
+            wrapped.step(a)
+        t = time.perf_counter()
+        for _ in range(periods * N):
+            wrapped.step(a)
+        rate = periods * N * n_envs / (time.perf_counter() - t)
+        target = f"   target >= 2e5: {'met' if rate >= 2e5 else 'NOT met'}" if name == "IBE" else ""
+        print(f"vector wrapper {name:9s} {n_envs} envs  fast steps/s {rate:9.0f} (frames 2..{2 + periods}){target}")
+
+
+def bench_sb3_vector(rounds: int, steps: int, n_envs: int = 16) -> None:
+    """SB3 PPO as ``blur-env train --n-envs 16`` runs it (the batched env and wrapper through
+    ``SB3VecEnvAdapter``) against PPO on SB3's ``DummyVecEnv`` of 16 single wrapped envs
+    (the same estimator, task and settings), interleaved."""
+    try:
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.vec_env import VecNormalize
+    except ImportError:
+        print("sb3 vector: skipped (no stable-baselines3; pip install -e '.[rl]')")
+        return
+    from blur_env.vector import SB3VecEnvAdapter
+    from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_env, make_training_vec_env
+
+    torch.set_num_threads(1)
+
+    def fps(venv):
+        model = PPO("MlpPolicy", VecNormalize(venv, gamma=DEFAULT_GAMMA), gamma=DEFAULT_GAMMA, seed=0, verbose=0,
+                    device="cpu", **algo_settings("ppo", n_envs, steps))
+        t = time.perf_counter()
+        model.learn(total_timesteps=steps)
+        return steps / (time.perf_counter() - t)
+
+    for est in ("ibe", "ekf"):
+        adapter, dummy = [], []
+        for _ in range(rounds):
+            dummy.append(fps(make_vec_env(lambda est=est: make_training_env("vibration", est), n_envs=n_envs, seed=0)))
+            adapter.append(fps(SB3VecEnvAdapter(make_training_vec_env("vibration", est, n_envs))))
+        ratio = float(np.median(np.array(adapter) / np.array(dummy)))
+        print(f"SB3 PPO {n_envs} envs through {est:3s}  adapter {np.median(adapter):6.0f} steps/s   DummyVecEnv "
+              f"{np.median(dummy):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   "
+              f"{_verdict_ratio(ratio, 2.0)}")
 
 
 def _verdict_ratio(ratio: float, target: float) -> str:
@@ -404,6 +502,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--sb3", action="store_true",
                         help="only SB3 PPO training speed on the task vs Pendulum-v1 (needs the [rl] extra)")
+    parser.add_argument("--vector", action="store_true",
+                        help="only the batched env vs CartPole's, and SB3 on its adapter vs a DummyVecEnv")
     parser.add_argument("--threads", type=int, default=None,
                         help="BLAS threads (set before numpy loads; default: the library's)")
     args = parser.parse_args()
@@ -413,6 +513,11 @@ def main() -> None:
           f"{os.cpu_count()} CPUs; medians")
     if args.sb3:
         bench_sb3(2 if args.quick else 3, 4096 if args.quick else 8192)
+        return
+    if args.vector:
+        bench_vector(3 if args.quick else 7, 1000 if args.quick else 3000)
+        bench_vector_wrapper(256, 1 if args.quick else 3)
+        bench_sb3_vector(2 if args.quick else 3, 8192 if args.quick else 16384)
         return
     bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)
     bench_wrapper(3 if args.quick else 7)

@@ -14,6 +14,7 @@ RUNS = {
     "custom_estimator.py": ["--frames", "4"],
     "estimate_recording.py": ["--frames", "4"],
     "train_ppo.py": ["--steps", "128", "--frames", "2"],
+    "batched_envs.py": ["--envs", "8", "--frames", "4"],
 }
 
 

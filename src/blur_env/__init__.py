@@ -79,6 +79,8 @@ for _id, _kwargs in TASKS.items():
         # TipTiltMirror-v0 takes any setup: its episode length (s0 + max_frames N) follows the
         # timing, so the env truncates itself; the fixed variants register their length
         register(
-            id=_id, entry_point="blur_env.env:TipTiltMirrorEnv", kwargs=_kwargs, reward_threshold=REWARD_THRESHOLD,
+            id=_id, entry_point="blur_env.env:TipTiltMirrorEnv",
+            vector_entry_point="blur_env.vector:TipTiltMirrorVectorEnv", kwargs=_kwargs,
+            reward_threshold=REWARD_THRESHOLD,
             max_episode_steps=None if _id == "TipTiltMirror-v0" else EPISODE_STEPS,
         )

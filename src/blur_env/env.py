@@ -531,10 +531,13 @@ class TipTiltMirrorEnv(gym.Env):
             )
         return x0
 
-    def _draw_state(self) -> np.ndarray:
+    def _draw_state(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        """A random x(0) from ``rng`` (the env's ``np_random`` by default; the vector env
+        passes each sub-env's own)."""
+        rng = self.np_random if rng is None else rng
         parts = []
         for a, cov in enumerate(self._init_cov):
-            x = self.np_random.multivariate_normal(np.zeros(self.n), cov, method="eigh")
+            x = rng.multivariate_normal(np.zeros(self.n), cov, method="eigh")
             with np.errstate(over="ignore", invalid="ignore"):  # inf: start at rest
                 peak = max(np.max(np.abs(rows @ x), initial=0.0) if x.any() else 0.0
                            for rows in (self._free_response[a], self._checked[a]))

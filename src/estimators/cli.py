@@ -39,7 +39,14 @@ from .experiments.figures import compare_figures, control_figure, estimate_figur
 from .experiments.logs import estimate, record, save_estimate
 from .experiments.runner import ESTIMATORS
 from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
-from .experiments.training import ALGOS, DEFAULT_CONTROL_STEPS, DEFAULT_STEPS, TRAIN_ESTIMATORS, train
+from .experiments.training import (
+    ALGOS,
+    DEFAULT_CONTROL_STEPS,
+    DEFAULT_EVAL_EVERY,
+    DEFAULT_STEPS,
+    TRAIN_ESTIMATORS,
+    train,
+)
 from .experiments.video import VIDEO_SUFFIXES, episode_video
 from .recording import Recording, RecordingError
 
@@ -311,10 +318,14 @@ def _train(args, parser) -> int:
     _make_dir(out)
     config = train(args.algo, args.steps, out, scenario=args.scenario, estimator=args.estimator, n_envs=args.n_envs,
                    control_steps=args.control_steps, seed=args.seed, progress=not args.no_progress,
-                   max_frames=args.frames)
+                   max_frames=args.frames, eval_every=args.eval_every)
     print(f"trained {args.algo} for {args.steps} agent steps in {config['seconds']:.1f} s ({config['fps']:.0f} "
           f"steps/s) on {args.scenario} through {args.estimator}; wrote {os.path.relpath(out)}/model.zip, "
           f"vecnormalize.pkl, config.json, tb/")
+    if config.get("evaluations"):
+        best = max(r for _, r in config["evaluations"])
+        print(f"kept the agent of step {config['kept_step']} (mean return {best:.4g} over "
+              f"{len(config['evaluations'])} evaluations, {config['eval_seconds']:.1f} s)")
     print(f"evaluate it: blur-env control --scenarios {args.scenario} --policy {os.path.relpath(out)}")
     return 0
 
@@ -401,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--seed", type=_count(0), default=0)
     trn.add_argument("--frames", type=_count(1, MAX_FRAMES), default=30, help="frames per training episode")
     trn.add_argument("--out", default="train", help="run directory: model.zip, vecnormalize.pkl, config.json, tb/")
+    trn.add_argument("--eval-every", type=_count(0, 10**9), default=DEFAULT_EVAL_EVERY,
+                     help=f"agent steps between evaluations; the best agent is kept (default {DEFAULT_EVAL_EVERY}; "
+                          "0: keep the last)")
     trn.add_argument("--no-progress", action="store_true", help="no progress bar")
     ctl.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     ctl.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -24,7 +24,7 @@ from blur_env.errors import InvalidInputError
 from blur_env.plant import DiscretePlant, Plant, discretize, matrix_powers, stack_axes
 from blur_env.timing import Timing
 
-__all__ = ["Lifted", "lift", "fast_trajectory"]
+__all__ = ["Lifted", "lift", "fast_trajectory", "held_input_map"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,3 +200,18 @@ def fast_trajectory(lifted: Lifted, x0, inputs) -> np.ndarray:
         d *= 2
     out[1:] = s
     return out
+
+
+def held_input_map(A: np.ndarray, B: np.ndarray, steps: int) -> np.ndarray:
+    """``[A^M, G_M]`` with ``G_M = sum_{i<M} A^i B``: M fast steps under one held input,
+    ``x(k+M) = A^M x(k) + G_M u``.
+
+    Returns:
+        (nx, nx + m).
+    """
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    Ak, G = np.eye(A.shape[0]), np.zeros_like(B)
+    for _ in range(int(steps)):
+        G = A @ G + B
+        Ak = A @ Ak
+    return np.hstack([Ak, G])

@@ -12,7 +12,7 @@ from gymnasium import spaces
 from blur_env.errors import InvalidInputError
 
 from .base import Estimator, flag
-from .lifting import fast_trajectory
+from .lifting import fast_trajectory, held_input_map
 
 __all__ = ["FastStateObservation"]
 
@@ -205,13 +205,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """``[A^M, sum_{i<M} A^i B]``: M fast steps under one held input (cached per M)."""
         M = self._held_maps.get(count)
         if M is None:
-            nx = self._nx
-            A, B = self._AB[:, :nx], self._AB[:, nx:]
-            Ak, G = np.eye(nx), np.zeros_like(B)
-            for _ in range(count):
-                G = A @ G + B
-                Ak = A @ Ak
-            M = self._held_maps[count] = np.hstack([Ak, G])
+            M = self._held_maps[count] = held_input_map(self._AB[:, : self._nx], self._AB[:, self._nx :], count)
         return M
 
     def _period_inputs(self, j: int) -> np.ndarray:

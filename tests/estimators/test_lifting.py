@@ -153,3 +153,21 @@ def test_fast_trajectory_scan_equals_the_recursion(K, seed, axes):
     for k in range(K):
         want.append(L.A @ want[-1] + L.B @ u[k])
     np.testing.assert_allclose(fast_trajectory(L, x0, u), np.array(want), rtol=1e-9, atol=1e-9)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), m=st.integers(1, 2), steps=st.integers(0, 60))
+def test_held_input_map_equals_stepping_one_by_one(seed, n, m, steps):
+    """x(k+M) = A^M x + G_M u is M steps of x <- A x + B u under the same u."""
+    from estimators.lifting import held_input_map
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    A *= 0.99 / max(1.0, float(np.max(np.abs(np.linalg.eigvals(A)))))  # stable: no overflow over 60 steps
+    B = rng.normal(size=(n, m))
+    x, u = rng.normal(size=n), rng.normal(size=m)
+    H = held_input_map(A, B, steps)
+    expected = x.copy()
+    for _ in range(steps):
+        expected = A @ expected + B @ u
+    np.testing.assert_allclose(H @ np.concatenate([x, u]), expected, rtol=1e-9, atol=1e-9)

@@ -3,9 +3,11 @@
 The agent sees ``FastStateObservation(env, IBE.from_env(env))`` (the IBE's fast-rate state;
 with a disturbance model for the scenario, its disturbance estimate too), acts every
 ``control_steps`` fast steps (default 10: 1200 decisions per 12 s episode), on
-``n_envs`` copies in SB3's ``DummyVecEnv`` with ``VecNormalize`` (observations and
-rewards). ``gamma = 0.99`` at 10 ms per decision looks 1 s ahead, three of the mirror's
-0.31 s oscillations. PPO's settings are :func:`algo_settings`: above all a small initial
+``n_envs`` copies with ``VecNormalize`` (observations and rewards): for ``n_envs > 1`` one
+batch (:func:`make_training_vec_env`, the batched env and wrapper through
+:class:`blur_env.vector.SB3VecEnvAdapter`), for one env SB3's ``DummyVecEnv``.
+``gamma = 0.99`` at 10 ms per decision looks 1 s ahead, three of the mirror's 0.31 s
+oscillations. PPO's settings are :func:`algo_settings`: above all a small initial
 action spread, without which the default budget learns nothing. A ``{"plant",
 "disturbance"}`` observation is flattened for SB3's plain MLP policy. The run directory
 holds ``model.zip``, ``vecnormalize.pkl`` (the normalization statistics), ``config.json``
@@ -29,11 +31,13 @@ from ..control.policy import Policy
 from ..ekf import MomentEKF
 from ..ibe import IBE
 from ..mbe import MBE1
+from ..vector_wrapper import VectorFastStateObservation
 from ..wrappers import FastStateObservation
 from .closed_loop import MODELS, SCENARIOS
 from .runner import check_names
 
-__all__ = ["ALGOS", "TrainedPolicy", "algo_settings", "estimator_observation", "make_training_env", "train"]
+__all__ = ["ALGOS", "TrainedPolicy", "algo_settings", "estimator_observation", "make_estimator", "make_training_env",
+           "make_training_vec_env", "train"]
 
 ALGOS = ("ppo", "sac")
 TRAIN_ESTIMATORS = {"ibe": IBE, "ekf": MomentEKF, "mbe1": MBE1}
@@ -54,12 +58,30 @@ def make_training_env(scenario: str = "vibration", estimator: str = "ibe", contr
     return wrapped
 
 
-def estimator_observation(env: gym.Env, scenario: str, estimator: str) -> FastStateObservation:
-    """``env`` seen through ``estimator`` (a key of ``TRAIN_ESTIMATORS``), with the scenario's
-    disturbance model where the estimator takes one (MBE1 does not)."""
+def make_estimator(env: gym.Env, scenario: str, estimator: str):
+    """The training estimator for ``env``: ``estimator`` (a key of ``TRAIN_ESTIMATORS``)
+    with the scenario's disturbance model where it takes one (MBE1 does not)."""
     model = MODELS[scenario] if estimator in ("ibe", "ekf") else None
     kwargs = {"order": 2} if estimator == "ekf" else {}
-    return FastStateObservation(env, TRAIN_ESTIMATORS[estimator].from_env(env, disturbance=model, **kwargs))
+    return TRAIN_ESTIMATORS[estimator].from_env(env, disturbance=model, **kwargs)
+
+
+def estimator_observation(env: gym.Env, scenario: str, estimator: str) -> FastStateObservation:
+    """``env`` seen through the training estimator (:func:`make_estimator`)."""
+    return FastStateObservation(env, make_estimator(env, scenario, estimator))
+
+
+def make_training_vec_env(scenario: str = "vibration", estimator: str = "ibe", n_envs: int = 4,
+                          control_steps: int = DEFAULT_CONTROL_STEPS, max_frames: int = 30):
+    """``n_envs`` training envs as one batch: :class:`blur_env.vector.TipTiltMirrorVectorEnv`
+    (restarting an ended env within the step, as SB3 wants) seen through
+    :class:`~estimators.vector_wrapper.VectorFastStateObservation`, flattened like
+    :func:`make_training_env`'s."""
+    from blur_env.vector import TipTiltMirrorVectorEnv
+
+    vec = TipTiltMirrorVectorEnv(n_envs, autoreset_mode="SameStep", disturbance=SCENARIOS[scenario],
+                                 control_steps=control_steps, max_frames=max_frames)
+    return VectorFastStateObservation(vec, lambda: make_estimator(vec.env, scenario, estimator), flatten=True)
 
 
 def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
@@ -88,13 +110,75 @@ class _linear:
 DEFAULT_STEPS = 40_000  # agent steps: about a minute on 2 cores (the README gives the measured time)
 
 
+DEFAULT_EVAL_EVERY = 10_000  # agent steps between evaluations of the agent being trained
+EVAL_EPISODES = 2
+EVAL_SEED = 1000  # evaluation episodes' seeds: apart from the benchmark's (0, 1, 2, ...)
+
+
+def _episode_return(model, norm, env: gym.Env, seed: int) -> float:
+    """One deterministic episode of ``model`` on ``env``, observations normalized by ``norm``."""
+    obs, _ = env.reset(seed=seed)
+    total, done = 0.0, False
+    while not done:
+        action, _ = model.predict(norm.normalize_obs(np.asarray(obs, dtype=np.float32)[None]), deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(action[0])
+        total += float(reward)
+        done = terminated or truncated
+    return total
+
+
+def _keep_best_callback(out: str, every: int, make_env):
+    """An SB3 callback that evaluates the agent every ``every`` agent steps and at the end
+    (``EVAL_EPISODES`` episodes, seeds from ``EVAL_SEED``) and keeps the best one's model
+    and normalization statistics in ``out``: PPO can drift away from a controller it found."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class KeepBest(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.env = make_env()
+            self.best, self.best_step, self.history, self._last, self.seconds = -np.inf, 0, [], 0, 0.0
+
+        def _on_step(self) -> bool:
+            if every and self.num_timesteps - self._last >= every:
+                self._last = self.num_timesteps
+                self._evaluate()
+            return True
+
+        def _on_training_end(self) -> None:
+            if self.num_timesteps != self._last:  # the final agent competes too
+                self._evaluate()
+
+        def _evaluate(self) -> None:
+            t0 = time.perf_counter()
+            norm = self.model.get_vec_normalize_env()
+            score = float(np.mean([_episode_return(self.model, norm, self.env, EVAL_SEED + e)
+                                   for e in range(EVAL_EPISODES)]))
+            self.logger.record("eval/mean_return", score)
+            self.history.append([int(self.num_timesteps), round(score, 1)])
+            if score > self.best:
+                self.best, self.best_step = score, int(self.num_timesteps)
+                self.model.save(os.path.join(out, "model.zip"))
+                norm.save(os.path.join(out, "vecnormalize.pkl"))
+            self.seconds += time.perf_counter() - t0
+
+    return KeepBest()
+
+
 def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, scenario: str = "vibration",
           estimator: str = "ibe", n_envs: int = 4, control_steps: int = DEFAULT_CONTROL_STEPS,
-          seed: int = 0, progress: bool = False, max_frames: int = 30) -> dict:
+          seed: int = 0, progress: bool = False, max_frames: int = 30,
+          eval_every: int | None = DEFAULT_EVAL_EVERY) -> dict:
     """Train and save an agent (module docstring).
 
+    With ``eval_every`` (agent steps; None or 0: off) the run directory keeps the agent
+    that did best in evaluations every ``eval_every`` steps and at the end (the mean return
+    of ``EVAL_EPISODES`` episodes on seeds from ``EVAL_SEED``, apart from the benchmark's),
+    not simply the last one; ``config.json`` records them (``evaluations``, ``kept_step``).
+
     Returns:
-        The run's configuration and ``seconds`` and ``fps`` (agent steps per second).
+        The run's configuration and ``seconds`` and ``fps`` (agent steps per second), the
+        evaluations' time left out (``eval_seconds``).
 
     Raises:
         ValueError: an unknown algorithm, scenario or estimator.
@@ -112,23 +196,38 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
     def make():
         return make_training_env(scenario, estimator, control_steps, max_frames)
 
-    venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=seed), gamma=DEFAULT_GAMMA)
+    if n_envs > 1:  # the batched env and wrapper, through the SB3 adapter
+        from stable_baselines3.common.vec_env import VecMonitor
+
+        from blur_env.vector import SB3VecEnvAdapter
+
+        batch = SB3VecEnvAdapter(make_training_vec_env(scenario, estimator, n_envs, control_steps, max_frames))
+        batch.seed(seed)
+        batch.action_space.seed(seed)
+        venv = VecNormalize(VecMonitor(batch), gamma=DEFAULT_GAMMA)
+    else:
+        venv = VecNormalize(make_vec_env(make, n_envs=n_envs, seed=seed), gamma=DEFAULT_GAMMA)
     policy = "MlpPolicy"
     os.makedirs(out, exist_ok=True)
     common = {"gamma": DEFAULT_GAMMA, "seed": seed, "verbose": 0, "tensorboard_log": os.path.join(out, "tb")}
     cls = PPO if algo == "ppo" else SAC
     model = cls(policy, venv, **algo_settings(algo, n_envs, steps), **common)
+    keep = _keep_best_callback(out, int(eval_every), make) if eval_every else None
     t0 = time.perf_counter()
-    model.learn(total_timesteps=steps, progress_bar=progress)
-    seconds = time.perf_counter() - t0
-    model.save(os.path.join(out, "model.zip"))
-    venv.save(os.path.join(out, "vecnormalize.pkl"))
+    model.learn(total_timesteps=steps, progress_bar=progress, callback=keep)
+    seconds = time.perf_counter() - t0 - (keep.seconds if keep is not None else 0.0)
+    if keep is None:
+        model.save(os.path.join(out, "model.zip"))
+        venv.save(os.path.join(out, "vecnormalize.pkl"))
     config = {
         "blur_env_version": blur_env.__version__, "algo": algo, "steps": int(steps), "scenario": scenario,
         "estimator": estimator, "n_envs": int(n_envs), "control_steps": int(control_steps), "seed": int(seed),
         "gamma": DEFAULT_GAMMA, "max_frames": int(max_frames), "policy": policy,
         "seconds": round(seconds, 2), "fps": round(steps / seconds, 1),
     }
+    if keep is not None:
+        config.update(eval_every=int(eval_every), evaluations=keep.history, kept_step=keep.best_step,
+                      eval_seconds=round(keep.seconds, 2))
     atomic_write_text(os.path.join(out, "config.json"), json.dumps(config, indent=2) + "\n")
     venv.close()
     return config

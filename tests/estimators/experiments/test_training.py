@@ -28,6 +28,17 @@ def test_a_run_directory_holds_the_model_its_statistics_and_logs(run_dir):
     assert any((run_dir / "tb").iterdir())  # TensorBoard's event files
 
 
+def test_the_best_evaluated_agent_is_kept(tmp_path):
+    config = train("ppo", 512, str(tmp_path), scenario="none", n_envs=2, max_frames=1, eval_every=128)
+    steps = [step for step, _ in config["evaluations"]]
+    assert steps == sorted(steps) and len(steps) >= 4 and steps[-1] >= 512  # every 128 steps and at the end
+    best = max(config["evaluations"], key=lambda e: e[1])
+    assert config["kept_step"] == best[0] and config["eval_seconds"] > 0
+    assert (tmp_path / "model.zip").is_file() and (tmp_path / "vecnormalize.pkl").is_file()
+    plain = train("ppo", 128, str(tmp_path / "last"), scenario="none", n_envs=1, max_frames=1, eval_every=0)
+    assert "evaluations" not in plain and (tmp_path / "last" / "model.zip").is_file()
+
+
 def test_the_agent_speaks_the_policy_interface(run_dir):
     env = gym.make("TipTiltMirror-v0", max_frames=2)
     policy = TrainedPolicy(env, str(run_dir))

@@ -1,0 +1,221 @@
+"""The batched env: the single env's trajectories, frames and rewards, env by env."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import blur_env
+from blur_env import Camera, Drift, GaussianKernel, InvalidInputError, Timing
+from blur_env.vector import TipTiltMirrorVectorEnv
+
+VIBRATION = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
+SQUARE = Camera(shape=(48, 48), kernel=GaussianKernel(3.0, 30000.0, (24.0, 24.0)))
+
+SETUPS = {
+    "row sensor": {},
+    "vibration, held actions, restarts": {"disturbance": VIBRATION, "control_steps": 7, "max_frames": 3},
+    "two axes, read-out longer than a period": {
+        "axes": 2, "camera": SQUARE, "max_frames": 4, "disturbance": Drift(offset=2.0, amplitude=3.0),
+        "timing": Timing(frame_steps=40, exposure_steps=10, start_step=5, readout_steps=50),
+    },
+}
+
+
+def _run_both(kwargs, steps, num_envs=3, seed=10, scale=0.3, action_seed=1, bias=0.0):
+    """Step the batch and num_envs single envs (autoresetting them as the batch does) with
+    the same actions; every compared quantity, per step."""
+    vec = TipTiltMirrorVectorEnv(num_envs=num_envs, **kwargs)
+    singles = [gym.make("TipTiltMirror-v0", **kwargs) for _ in range(num_envs)]
+    obs, info = vec.reset(seed=seed)
+    for i, env in enumerate(singles):
+        o, inf = env.reset(seed=seed + i)
+        np.testing.assert_array_equal(inf["state"], info["state"][i])
+    assert vec.observation_space.contains(obs)
+    rng = np.random.default_rng(action_seed)
+    pending = [False] * num_envs
+    counts = {"frames": 0, "restarts": 0, "ends": 0}
+    for _ in range(steps):
+        actions = (bias + scale * rng.uniform(-1, 1, size=(num_envs, vec.env.axes))).astype(np.float32)
+        obs, reward, terminated, truncated, info = vec.step(actions)
+        assert vec.observation_space.contains(obs)
+        assert reward.dtype == np.float64 and terminated.dtype == bool and truncated.dtype == bool
+        for i, env in enumerate(singles):
+            if pending[i]:
+                o, inf = env.reset()
+                r, te, tr = 0.0, False, False
+                counts["restarts"] += 1
+            else:
+                o, r, te, tr, inf = env.step(actions[i])
+            pending[i] = te or tr
+            counts["ends"] += int(te or tr)
+            assert (te, tr) == (terminated[i], truncated[i])
+            assert r == pytest.approx(reward[i], rel=1e-9, abs=1e-9)
+            np.testing.assert_allclose(info["state"][i], inf["state"], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(info["output"][i], inf["output"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_array_equal(info["input"][i], inf["input"])
+            assert info["frame_index"][i] == inf["frame_index"] and info["step"][i] == inf["step"]
+            assert obs["new_frame"][i] == o["new_frame"] and obs["exposing"][i] == o["exposing"]
+            assert obs["frame_age"][i, 0] == o["frame_age"][0]
+            np.testing.assert_allclose(obs["image"][i], o["image"], atol=1e-3)
+            counts["frames"] += int(o["new_frame"])
+    return counts
+
+
+@pytest.mark.parametrize("name", list(SETUPS))
+def test_the_batch_equals_the_single_env(name):
+    counts = _run_both(SETUPS[name], 1500 if name == "row sensor" else 700)
+    assert counts["frames"] > 0
+    if name != "row sensor":  # episodes ended and restarted on the next step
+        assert counts["restarts"] > 0
+
+
+@pytest.mark.parametrize("control_steps", [1, 10])
+def test_leaving_the_sensor_ends_one_env_and_restarts_it_next_step(control_steps):
+    # pushed off the sensor; with held actions the exit falls inside a block of 10 steps
+    counts = _run_both({"disturbance": VIBRATION, "control_steps": control_steps}, 400 // control_steps + 20,
+                       scale=0.2, bias=0.8)
+    assert counts["ends"] > 0 and counts["restarts"] > 0
+
+
+def test_make_vec_uses_the_vector_entry_point():
+    vec = gym.make_vec("TipTiltMirrorVibration-v0", num_envs=8, vectorization_mode="vector_entry_point")
+    assert isinstance(vec, TipTiltMirrorVectorEnv) and vec.num_envs == 8
+    assert vec.max_episode_steps == blur_env.EPISODE_STEPS and vec.env.disturbance == VIBRATION
+    assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    assert vec.single_action_space == gym.make("TipTiltMirror-v0").action_space
+    obs, _ = vec.reset(seed=0)
+    assert obs["image"].shape == (8, 1, 1600) and obs["image"].dtype == np.float32
+    obs, *_ = vec.step(vec.action_space.sample())
+    assert vec.observation_space.contains(obs)
+    vec.close()
+
+
+def test_seeds_fix_every_env_and_none_keeps_the_streams():
+    def run(seed):
+        vec = TipTiltMirrorVectorEnv(num_envs=3, disturbance=VIBRATION)
+        _, info = vec.reset(seed=seed)
+        out = [info["state"]]
+        for _ in range(450):
+            obs, r, *_ = vec.step(np.full((3, 1), 0.1))
+        out += [r, obs["image"].copy()]
+        _, info = vec.reset()  # no seed: the streams go on
+        return out + [info["state"]]
+
+    a, b, c = run(5), run(5), run([5, 6, 7])
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(a, c):  # an integer seed s seeds env i with s + i
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], a[-1])
+    assert not np.array_equal(run(6)[0], a[0])
+
+
+def test_the_image_is_a_read_only_view_of_one_buffer():
+    vec = TipTiltMirrorVectorEnv(num_envs=4)
+    obs0, _ = vec.reset(seed=0)
+    obs1, *_ = vec.step(np.zeros((4, 1)))
+    assert np.shares_memory(obs0["image"], obs1["image"])  # no copy of the batch per step
+    with pytest.raises(ValueError, match="read-only"):
+        obs1["image"][0, 0, 0] = 1.0
+    assert obs0["frame_age"] is not obs1["frame_age"]
+
+
+def test_a_batch_of_256_row_sensors_holds_well_under_100_mb():
+    vec = TipTiltMirrorVectorEnv(num_envs=256)
+    held = sum(v.nbytes for v in vars(vec).values() if isinstance(v, np.ndarray))
+    assert held < 20e6
+
+
+def test_render_gives_one_picture_per_env():
+    vec = TipTiltMirrorVectorEnv(num_envs=2, render_mode="rgb_array", max_frames=2)
+    vec.reset(seed=0)
+    for _ in range(450):
+        vec.step(np.zeros((2, 1)))
+    pictures = vec.render()
+    assert len(pictures) == 2 and all(p.dtype == np.uint8 and p.ndim == 3 for p in pictures)
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"num_envs": 0}, ValueError, "num_envs"),
+    ({"num_envs": 2.5}, InvalidInputError, "num_envs"),
+    ({"render_mode": "human"}, ValueError, "render_mode"),
+    ({"max_episode_steps": 0}, ValueError, "max_episode_steps"),
+    ({"control_steps": 0}, ValueError, "control_steps"),
+])
+def test_bad_construction(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        TipTiltMirrorVectorEnv(**kwargs)
+
+
+def test_bad_steps_and_resets():
+    vec = TipTiltMirrorVectorEnv(num_envs=2)
+    with pytest.raises(gym.error.ResetNeeded):
+        vec.step(np.zeros((2, 1)))
+    with pytest.raises(ValueError, match="2 seeds"):
+        vec.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="seed"):
+        vec.reset(seed=-1)
+    with pytest.raises(ValueError, match="unknown key"):
+        vec.reset(options={"speed": 1})
+    with pytest.raises(ValueError, match="options\\['state'\\] must have shape"):
+        vec.reset(options={"state": np.zeros(2)})
+    vec.reset(seed=0, options={"state": np.zeros((2, 2))})
+    with pytest.raises(ValueError, match=r"shape \(2, 1\)"):
+        vec.step(np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="finite"):
+        vec.step(np.array([[0.0], [np.nan]]))
+    with pytest.raises(InvalidInputError, match="real numbers"):
+        vec.step(np.array([[True], [False]]))
+    with pytest.raises(InvalidInputError, match="real numbers"):
+        vec.step([["a"], ["b"]])
+    obs, r, *_ = vec.step(np.zeros(2))  # one axis: (num_envs,) is accepted
+    assert np.all(np.isfinite(r))
+
+
+def test_same_step_autoreset_restarts_at_once_and_keeps_the_last_observation():
+    vec = TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep", max_frames=1, control_steps=50)
+    vec.reset(seed=0)
+    steps = 0
+    while True:
+        obs, reward, terminated, truncated, info = vec.step(np.zeros((3, 1)))
+        steps += 1
+        if truncated.any():
+            break
+    assert truncated.all() and steps == 8  # max_frames=1: 400 fast steps, 50 per action
+    assert np.all(info["step"] == 0) and np.all(info["final_info"]["step"] == 400)
+    assert np.all(obs["frame_age"] == 0) and np.all(info["final_obs"]["frame_age"] > 0)
+    assert info["_final_obs"].all()
+    obs, reward, *_ = vec.step(np.zeros((3, 1)))  # the new episodes run: no step of reward 0
+    assert np.all(reward < 0) and np.all(obs["frame_age"] == 50)
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        TipTiltMirrorVectorEnv(autoreset_mode="Disabled")
+
+
+def test_sb3_trains_on_the_adapter():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from blur_env.vector import SB3VecEnvAdapter
+
+    vec = TipTiltMirrorVectorEnv(num_envs=4, autoreset_mode="SameStep", max_frames=1, control_steps=20)
+    env = SB3VecEnvAdapter(vec)
+    assert isinstance(env, VecEnv) and env.num_envs == 4
+    env.seed(3)
+    obs = env.reset()
+    assert obs["image"].shape == (4, 1, 1600) and obs["image"].flags.writeable
+    obs, rewards, dones, infos = env.step(np.zeros((4, 1), np.float32))
+    assert rewards.dtype == np.float32 and dones.dtype == bool and len(infos) == 4
+    for _ in range(30):
+        obs, rewards, dones, infos = env.step(np.zeros((4, 1), np.float32))
+        if dones.any():
+            break
+    assert dones.all()  # the 1-frame episodes end together (20 fast steps an action)
+    assert all(i["TimeLimit.truncated"] and i["terminal_observation"]["frame_age"][0] > 0 for i in infos)
+    model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=64, n_epochs=1, seed=0, verbose=0)
+    model.learn(256)
+    assert model.num_timesteps >= 256
+    with pytest.raises(ValueError, match="SameStep"):
+        SB3VecEnvAdapter(TipTiltMirrorVectorEnv(num_envs=2))
+    with pytest.raises(InvalidInputError, match="VectorEnv"):
+        SB3VecEnvAdapter(gym.make("TipTiltMirror-v0"))

@@ -1,0 +1,100 @@
+"""The batched estimator wrapper: every env's estimate equals the single wrapper's."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import blur_env
+from blur_env import InvalidInputError, Timing
+from blur_env.vector import TipTiltMirrorVectorEnv
+from estimators import IBE, MBE1, DisturbanceModel, FastStateObservation, MomentEKF
+from estimators.vector_wrapper import VectorFastStateObservation
+
+VIBRATION = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
+
+CASES = {
+    "MBE1": (lambda e: MBE1.from_env(e), {}, 1300),
+    "moment EKF, tones, held actions, restarts": (
+        lambda e: MomentEKF.from_env(e, order=2, disturbance=DisturbanceModel(frequencies=(5.0, 12.0))),
+        {"disturbance": VIBRATION, "control_steps": 7, "max_frames": 2}, 400),
+    "IBE, read-out delay, late start": (
+        lambda e: IBE.from_env(e), {"max_frames": 3, "timing": Timing(start_step=30, readout_steps=20)}, 1300),
+}
+
+
+def _flat(obs):
+    return np.concatenate([obs["plant"], obs["disturbance"]], axis=-1) if isinstance(obs, dict) else obs
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+@pytest.mark.parametrize("name", list(CASES))
+def test_every_env_gets_the_single_wrappers_estimate(name, mode):
+    make, kwargs, steps = CASES[name]
+    B = 3
+    vec = TipTiltMirrorVectorEnv(num_envs=B, autoreset_mode=mode, **kwargs)
+    wrapped = VectorFastStateObservation(vec, lambda: make(vec.env))
+    singles = []
+    for _ in range(B):
+        env = gym.make("TipTiltMirror-v0", **kwargs)
+        singles.append(FastStateObservation(env, make(env)))
+    obs, info = wrapped.reset(seed=7)
+    assert wrapped.observation_space.contains(obs)
+    for i, w in enumerate(singles):
+        o, _ = w.reset(seed=7 + i)
+        np.testing.assert_array_equal(_flat(obs)[i], _flat(o))
+    rng = np.random.default_rng(0)
+    pending = [False] * B
+    used = ends = 0
+    for _ in range(steps):
+        a = (0.3 * rng.uniform(-1, 1, size=(B, 1))).astype(np.float32)
+        obs, reward, terminated, truncated, info = wrapped.step(a)
+        assert wrapped.observation_space.contains(obs)
+        for i, w in enumerate(singles):
+            if pending[i]:  # the single env restarts as the batch does
+                o, inf = w.reset()
+                pending[i] = False
+                if mode == "SameStep":  # the batch restarted it on the step it ended
+                    continue
+            else:
+                o, r, te, tr, inf = w.step(a[i])
+                pending[i] = te or tr
+                ends += int(te or tr)
+                if mode == "SameStep" and (te or tr):
+                    np.testing.assert_allclose(_flat(info["final_obs"])[i], _flat(o), rtol=1e-5, atol=1e-5)
+                    o, inf = w.reset()
+                    pending[i] = False
+            np.testing.assert_allclose(_flat(obs)[i], _flat(o), rtol=1e-5, atol=1e-5)
+            assert info["estimate_frame"][i] == inf["estimate_frame"]
+            used = max(used, inf["estimate_frame"])
+    assert used >= 1
+    if kwargs.get("max_frames", 30) <= 2:
+        assert ends > 0
+
+
+def test_the_batched_wrapper_trains_with_sb3():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from blur_env.vector import SB3VecEnvAdapter
+
+    vec = TipTiltMirrorVectorEnv(num_envs=4, autoreset_mode="SameStep", max_frames=2, control_steps=10)
+    env = SB3VecEnvAdapter(VectorFastStateObservation(vec, MBE1.from_env(vec.env)))
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, seed=0, verbose=0)
+    model.learn(512)
+    assert model.num_timesteps >= 512
+
+
+def test_bad_wrappers():
+    vec = TipTiltMirrorVectorEnv(num_envs=2)
+    with pytest.raises(InvalidInputError, match="TipTiltMirrorVectorEnv"):
+        VectorFastStateObservation(gym.make_vec("CartPole-v1", num_envs=2), MBE1.from_env(vec.env))
+    with pytest.raises(InvalidInputError, match="Estimator"):
+        VectorFastStateObservation(vec, lambda: "ibe")
+    other = gym.make("TipTiltMirror-v0", timing=Timing(frame_steps=200, exposure_steps=50))
+    with pytest.raises(ValueError, match="timing"):
+        VectorFastStateObservation(vec, MBE1.from_env(other))
+    wrapped = VectorFastStateObservation(vec, MBE1.from_env(vec.env))
+    with pytest.raises(ValueError, match="estimate"):
+        wrapped.reset(options={"estimate": np.zeros(3)})
+    obs, _ = wrapped.reset(seed=0, options={"estimate": np.full((2, 2), 0.01)})
+    np.testing.assert_allclose(obs, 0.01)
