@@ -28,6 +28,8 @@ it to keep a frame.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
@@ -71,12 +73,16 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, render_mode: str | None = None, max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, **kwargs):
         self.num_envs = integer("num_envs", num_envs, 1, MAX_ENVS)
+        if not isinstance(autoreset_mode, (str, AutoresetMode)):
+            raise InvalidInputError(f"autoreset_mode must be 'NextStep' or 'SameStep', got {autoreset_mode!r}")
         try:
             mode = AutoresetMode(autoreset_mode)
         except ValueError:
             mode = None
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
             raise ValueError(f"autoreset_mode must be 'NextStep' or 'SameStep', got {autoreset_mode!r}")
+        if render_mode is not None and not isinstance(render_mode, str):
+            raise InvalidInputError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -154,16 +160,16 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             seeds = [s0 + i for i in range(B)]
         if options is None:
             options = {}
-        elif not isinstance(options, dict):
+        elif not isinstance(options, Mapping):
             raise InvalidInputError(f"options must be None or a dict such as {{'state': X0}}, got {options!r}")
         unknown = [k for k in options if k != "state"]
         if unknown:
             raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
         states = options.get("state")
-        if states is not None:
-            states = np.asarray(states)
-            if states.ndim != 2 or states.shape[0] != B:
-                raise ValueError(f"options['state'] must have shape ({B}, {self._nx}), got {states.shape}")
+        if states is not None:  # every row checked before anything changes
+            if isinstance(states, (str, bytes, Mapping)) or not hasattr(states, "__len__") or len(states) != B:
+                raise ValueError(f"options['state'] must hold one state per env, ({B}, {self._nx}), got {states!r}")
+            states = np.stack([self.env._check_state(row) for row in states])
         for i in range(B):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
@@ -263,9 +269,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         info = self._info(y, np.where(live[:, None], u, 0.0), new_frame)
         if self.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP and done.any():
             # the ended envs restart now: their last observation and info go in the info
-            info["final_obs"] = {key: np.array(v) for key, v in obs.items()}
             info["final_info"] = {key: np.array(v) for key, v in info.items()}
-            info["_final_obs"] = info["_final_info"] = done
+            info["final_obs"] = {key: np.array(v) for key, v in obs.items()}
+            info["_final_obs"], info["_final_info"] = done, done.copy()
             idx = np.flatnonzero(done)
             self._reset_envs(idx, None)
             obs = self._observation(new_frame & ~done)
@@ -317,7 +323,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         env, dist = self.env, self.env.disturbance
         for i in idx:
             rng = self._rngs[i]
-            x0 = env._check_state(states[i]) if states is not None else env._draw_state(rng)
+            x0 = states[i] if states is not None else env._draw_state(rng)
             self._Z[i] = 0.0
             self._Z[i, : self._nx] = x0
             self._dist_state[i] = None if dist is None else dist.init(rng, self._axes, env.timing.tf)
@@ -552,10 +558,13 @@ def _sb3_adapter_class():
             return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
 
         def set_attr(self, attr_name: str, value, indices=None) -> None:
+            # one batch holds every env: an attribute is the batch's, whichever envs are named
             setattr(self.venv, attr_name, value)
 
         def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list:
-            return [getattr(self.venv, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+            # called once on the batch (it acts on every env), its result repeated per index
+            result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+            return [result for _ in self._get_indices(indices)]
 
         def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
             return [False for _ in self._get_indices(indices)]

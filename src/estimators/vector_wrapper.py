@@ -109,6 +109,8 @@ class VectorFastStateObservation(VectorWrapper):
             self.single_observation_space = spaces.Dict(
                 {"plant": plant_box, "disturbance": spaces.Box(-big, big, shape=(m,), dtype=np.float32)})
         # flattened as gymnasium.spaces.flatten does the single Dict (its keys' order)
+        if not isinstance(flatten, (bool, np.bool_)):
+            raise InvalidInputError(f"flatten must be True or False, got {flatten!r}")
         self._flatten = bool(flatten) and isinstance(self.single_observation_space, spaces.Dict)
         if self._flatten:
             order = {"plant": est.plant_index, "disturbance": est.disturbance_index}
@@ -143,10 +145,12 @@ class VectorFastStateObservation(VectorWrapper):
         options = dict(options or {})
         guess = options.pop("estimate", None)
         B = self.num_envs
-        if guess is not None:
-            guess = np.asarray(guess, dtype=float)
-            if guess.shape != (B, self._nx) or not np.all(np.abs(guess) <= self._limit):
-                raise ValueError(f"estimate must be finite, shape ({B}, {self._nx}), got {guess.shape}")
+        if guess is not None:  # every env's guess checked before anything is reset
+            if isinstance(guess, (str, bytes, Mapping)) or np.ndim(guess) < 1 or len(guess) != B:
+                raise ValueError(f"estimate must be one state per env, ({B}, {self._nx}), got {guess!r}")
+            guess = np.stack([tr.est.check_state("estimate", row) for tr, row in zip(self._tracks, guess)])
+            if not np.all(np.abs(guess) <= self._limit):
+                raise ValueError(f"estimate must fit the float32 observation (|x| <= {self._limit:.3g})")
         obs, info = self.env.reset(seed=seed, options=options or None)
         self._X = np.zeros((B, self._nx)) if guess is None else guess.copy()
         self._k[:] = 0

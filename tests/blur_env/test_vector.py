@@ -219,3 +219,28 @@ def test_sb3_trains_on_the_adapter():
         SB3VecEnvAdapter(TipTiltMirrorVectorEnv(num_envs=2))
     with pytest.raises(InvalidInputError, match="VectorEnv"):
         SB3VecEnvAdapter(gym.make("TipTiltMirror-v0"))
+
+
+def test_a_bad_state_row_changes_nothing():
+    vec = TipTiltMirrorVectorEnv(num_envs=3, disturbance=VIBRATION)
+    vec.reset(seed=0)
+    for _ in range(450):
+        vec.step(np.zeros((3, 1)))
+    before = (vec._Z.copy(), vec._k.copy(), vec._frame_index.copy())
+    with pytest.raises(ValueError, match="options\\['state'\\]"):
+        vec.reset(options={"state": [[1e-3, 0.0], [np.nan, 0.0], [0.0, 0.0]]})
+    with pytest.raises(ValueError, match="options\\['state'\\]"):
+        vec.reset(options={"state": [[1e-3, 0.0], [0.0], [0.0, 0.0]]})  # ragged
+    for a, b in zip(before, (vec._Z, vec._k, vec._frame_index)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(InvalidInputError, match="autoreset_mode"):
+        TipTiltMirrorVectorEnv(autoreset_mode=3)
+
+
+def test_final_info_holds_the_envs_info_only():
+    vec = TipTiltMirrorVectorEnv(num_envs=2, autoreset_mode="SameStep", max_frames=1, control_steps=400)
+    vec.reset(seed=0)
+    _, _, _, truncated, info = vec.step(np.zeros((2, 1)))
+    assert truncated.all() and set(info["final_info"]) == {"state", "output", "input", "frame_index",
+                                                           "frame_ready", "step"}
+    assert info["_final_obs"] is not info["_final_info"]

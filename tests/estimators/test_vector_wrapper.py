@@ -98,3 +98,18 @@ def test_bad_wrappers():
         wrapped.reset(options={"estimate": np.zeros(3)})
     obs, _ = wrapped.reset(seed=0, options={"estimate": np.full((2, 2), 0.01)})
     np.testing.assert_allclose(obs, 0.01)
+
+
+def test_a_bad_guess_is_refused_before_the_env_resets():
+    vec = TipTiltMirrorVectorEnv(num_envs=2)
+    wrapped = VectorFastStateObservation(vec, MBE1.from_env(vec.env))
+    wrapped.reset(seed=0)
+    for _ in range(10):
+        wrapped.step(np.zeros((2, 1)))
+    with pytest.raises(ValueError, match="estimate"):
+        wrapped.reset(options={"estimate": [[0.0, 0.0], [1e30, 0.0]]})
+    with pytest.raises(InvalidInputError, match="estimate"):
+        wrapped.reset(options={"estimate": [["0.5", 0.0], [0.0, 0.0]]})
+    assert np.all(vec._k == 10)  # the env was not reset
+    with pytest.raises(InvalidInputError, match="flatten"):
+        VectorFastStateObservation(vec, MBE1.from_env(vec.env), flatten="yes")
