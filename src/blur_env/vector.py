@@ -28,6 +28,7 @@ it to keep a frame.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import gymnasium as gym
@@ -103,7 +104,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         self._C = env._C
         self._N, self._Ne, self._s0, self._r = t.frame_steps, t.exposure_steps, t.start_step, t.readout_steps
         self._lag = t.start_step + t.exposure_steps - 1
-        self._last = env._consts[6]
+        self._last = math.inf if env.max_frames is None else t.frame_start(env.max_frames)  # truncation step
         self._scale = np.asarray(env.action_scale, float)
         self._ref = np.asarray(env.reference, float)
         self._weight = 1.0 / env.reward_scale**2

@@ -86,8 +86,9 @@ def make_training_vec_env(scenario: str = "vibration", estimator: str = "ibe", n
 
 def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
     """The SB3 hyperparameters ``train`` uses (beside ``gamma`` and the seed): for PPO,
-    rollouts of 1024 agent steps over the envs, a learning rate falling linearly from 1e-3
-    to zero over the run (a constant 1e-3 unlearns over longer runs), and an initial
+    rollouts of 1024 agent steps over the envs, a constant learning rate of 1e-3 (one
+    falling linearly to zero spoiled the default budget; that longer runs drift away from
+    what they found is met by keeping the best evaluated agent, :func:`train`), and an initial
     action spread of ``exp(-2) = 0.14`` of full scale (SB3's 1.0 shakes the mirror harder
     than the disturbance does and buries the signal); for SAC, a buffer of the whole run."""
     if algo == "ppo":
@@ -96,20 +97,7 @@ def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
     return {"buffer_size": min(steps, 200_000), "learning_starts": min(1000, steps // 2)}
 
 
-class _linear:
-    """SB3's schedule of ``progress_remaining`` (1 at the start, 0 at the end): ``start p``.
-    A class rather than a closure, so a saved model loads anywhere."""
-
-    def __init__(self, start: float):
-        self.start = start
-
-    def __call__(self, progress_remaining: float) -> float:
-        return self.start * progress_remaining
-
-
 DEFAULT_STEPS = 40_000  # agent steps: about a minute on 2 cores (the README gives the measured time)
-
-
 DEFAULT_EVAL_EVERY = 10_000  # agent steps between evaluations of the agent being trained
 EVAL_EPISODES = 2
 EVAL_SEED = 1000  # evaluation episodes' seeds: apart from the benchmark's (0, 1, 2, ...)
