@@ -140,6 +140,57 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
     return start[..., None] + np.arange(width), width
 
 
+#: Block length of the factorized Gaussian profile (:func:`_gaussian_window`).
+_BLOCK = 16
+
+
+def _axis_profile(idx: np.ndarray, pad: int, p: np.ndarray, s: float, mode: str, grad: bool):
+    """The 1-D profile (and its derivative) of each step on its window ``idx`` along one axis
+    (:func:`_axis_window`): point-sampled windows by :func:`_gaussian_window`, the rest
+    (a window that is the whole sensor, pixel integrals) from the offsets directly."""
+    if mode == "point" and pad:
+        return _gaussian_window(idx, p, s, grad)
+    return _profile_values(idx - p[..., None], s, mode, grad, inplace=True)
+
+
+def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool):
+    """``exp(-d^2 / 2 s^2)`` at ``d = idx - p`` on windows of consecutive pixels, with few
+    exponentials.
+
+    With ``d = m + e`` (``m`` the offset from the window's middle, ``e`` the step's own
+    shift, within a pixel unless a far-off spot was clipped)::
+
+        exp(-d^2 / 2 s^2) = exp(-m^2 / 2 s^2) exp(-m e / s^2) exp(-e^2 / 2 s^2)
+
+    and ``exp(-m e / s^2)`` over ``m = B a + b - half`` is a product of two short tables,
+    so a step costs about ``w / B + B`` exponentials instead of ``w``; every factor keeps
+    its relative precision (each exponent is formed alone). Steps whose ``e`` is more than
+    a pixel (far-off spots) are evaluated directly.
+    """
+    width = idx.shape[-1]
+    half = width // 2
+    c = 1.0 / (s * s)
+    e = idx[..., 0] + half - p  # (..., Ne)
+    far = np.abs(e) > 1.0
+    any_far = bool(far.any())
+    n_hi = -(-width // _BLOCK)
+    m = np.arange(width) - half
+    t = -c * (np.clip(e, -1.0, 1.0) if any_far else e)  # far steps are redone below
+    hi = np.multiply.outer(t, _BLOCK * np.arange(n_hi) - half)
+    hi -= (0.5 * c) * (e * e)[..., None]
+    np.exp(hi, out=hi)
+    lo = np.exp(np.multiply.outer(t, np.arange(_BLOCK)))
+    v = (hi[..., :, None] * lo[..., None, :]).reshape(e.shape + (n_hi * _BLOCK,))[..., :width]
+    v = v * np.exp((-0.5 * c) * (m * m))
+    if any_far:
+        v[far] = np.exp((-0.5 * c) * (idx[far] - p[far][:, None]) ** 2)
+    if not grad:
+        return v, None
+    dv = (m + e[..., None]) * c
+    dv *= v
+    return v, dv
+
+
 def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool, inplace: bool = False):
     """1-D profile at offsets ``d = c - p`` from the spot, and its derivative with respect to ``p``.
 
@@ -248,11 +299,9 @@ def render(
     grad = T is not None or path_jacobian
     cols, padx = _axis_window(p[..., 0], sx, W, radius)
     rows, pady = _axis_window(p[..., 1], sy, H, radius)
-    dx = cols - p[..., 0:1]
-    dy = rows - p[..., 1:2]
     if kernel.is_diagonal:
-        ex, dex = _profile_values(dx, sx, mode, grad, inplace=True)
-        ey, dey = _profile_values(dy, sy, mode, grad, inplace=True)
+        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad)
+        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad)
         if H == 1 and not path_jacobian:
             return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
@@ -260,8 +309,8 @@ def render(
             return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
     else:
         P = kernel.cov_inv
-        ddx = dx[..., None, :]
-        ddy = dy[..., :, None]
+        ddx = (cols - p[..., 0:1])[..., None, :]
+        ddy = (rows - p[..., 1:2])[..., :, None]
         q = P[0, 0] * ddx * ddx + 2.0 * P[0, 1] * ddx * ddy + P[1, 1] * ddy * ddy
         vals = np.exp(-0.5 * q)
         if grad:

@@ -79,15 +79,13 @@ class SplineBackground:
         self.nbx, self.nby = self.Bx.shape[1], self.By.shape[1]
         self.nb = self.nbx * self.nby
         self._BxT = np.ascontiguousarray(self.Bx.T)
-        # each column lies under at most four B-splines: their indices and values (W, 4), for the
-        # banded Gram of a row
-        k = min(4, self.nbx)
-        first = np.clip(np.argmax(self.Bx > 0, axis=1), 0, self.nbx - k)
-        self._ix = first[:, None] + np.arange(k)
-        self._vx = np.take_along_axis(self.Bx, self._ix, axis=1)
-        pairs = (self._ix[:, :, None] * self.nbx + self._ix[:, None, :]).reshape(W, -1)  # (W, k*k)
-        self._pair_idx = pairs
-        self._pair_val = (self._vx[:, :, None] * self._vx[:, None, :]).reshape(W, -1)
+        # each column lies under at most four B-splines, so the Gram of a row is banded
+        # (|a - b| < 4): its distinct entries a <= b are one product of the weights with the
+        # basis pairs' products (W, P), BLAS at any batch size
+        a, b = np.triu_indices(self.nbx)
+        band = b - a < 4
+        self._band_a, self._band_b = a[band], b[band]
+        self._band_pairs = self.Bx[:, self._band_a] * self.Bx[:, self._band_b]  # (W, P)
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
         self._xx = None  # column pair products (W, nbx^2) for the 2-D Gram, made once
@@ -114,17 +112,22 @@ class SplineBackground:
         if np.ndim(w) == 0:
             return float(w) * self._gram_unit
         w = np.asarray(w, dtype=float)
-        nbx2 = self.nbx * self.nbx
         if self.nby == 1:
-            wr = w.sum(axis=0) if w.shape[0] > 1 else w[0]
-            G = np.bincount(self._pair_idx.ravel(), (wr[:, None] * self._pair_val).ravel(), minlength=nbx2)
-            return G.reshape(self.nbx, self.nbx)
+            return self.row_grams(w.sum(axis=0) if w.shape[0] > 1 else w[0])
         # T[r] = Bx^T diag(w[r]) Bx = w[r] @ (Bx (x) Bx), then sum_r By[r, a] By[r, a'] T[r]
         if self._xx is None:
             self._xx = (self.Bx[:, :, None] * self.Bx[:, None, :]).reshape(self.shape[1], -1)
         G = self._yy.T @ (w @ self._xx)  # (nby*nby, nbx*nbx)
         G = G.reshape(self.nby, self.nby, self.nbx, self.nbx).transpose(0, 2, 1, 3)
         return G.reshape(self.nb, self.nb)
+
+    def row_grams(self, w: np.ndarray) -> np.ndarray:
+        """``Bx^T diag(w) Bx`` for column weights w (..., W): (..., nbx, nbx), banded."""
+        vals = w @ self._band_pairs
+        G = np.zeros(w.shape[:-1] + (self.nbx, self.nbx))
+        G[..., self._band_a, self._band_b] = vals
+        G[..., self._band_b, self._band_a] = vals
+        return G
 
     def prior_information(self, level_std: float, roughness_std: float) -> np.ndarray:
         """Lambda_c = roughness / roughness_std^2 + I / level_std^2 (see the module docstring)."""

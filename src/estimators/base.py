@@ -329,6 +329,13 @@ class Estimator:
             ValueError: the image's shape or the inputs' shape is wrong, or inputs not finite.
             InvalidInputError: the image is not a real numeric array.
         """
+        return drive(self._update_steps(image, inputs))
+
+    def _update_steps(self, image, inputs):
+        """:meth:`update` as a generator: it yields the solves its correction asks for
+        (:meth:`_correct_steps`) and returns the a posteriori x(j, 0). :meth:`update` serves
+        each solve at once (:func:`drive`); :func:`estimators.batch.update_many` serves many
+        estimators' solves in one batch."""
         Y = self._image(image)
         us = self._inputs(inputs)
         t0 = time.perf_counter()
@@ -354,7 +361,7 @@ class Estimator:
                 )
                 return np.zeros(self.nx)  # the prior mean
         if signal:
-            corr = self._safe_correct(Y, us)
+            corr = yield from self._safe_correct_steps(Y, us)
             corr = self._check_divergence(corr, Y, us)
         else:
             diag = Diagnostics(skipped=True, reason=empty or "no spot in frame")
@@ -380,8 +387,12 @@ class Estimator:
     def _safe_correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
         """The subclass's correction; a numerical failure inside it (the arguments were
         checked before) makes the frame a prediction, with the failure as the reason."""
+        return drive(self._safe_correct_steps(Y, us))
+
+    def _safe_correct_steps(self, Y: np.ndarray, us: np.ndarray):
+        """:meth:`_safe_correct` as a generator of the correction's solves."""
         try:
-            return self._correct(Y, us)
+            return (yield from self._correct_steps(Y, us))
         except _NUMERICAL_FAILURES as exc:
             return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason=f"update failed ({type(exc).__name__}: {exc}); predicted only"
@@ -598,6 +609,13 @@ class Estimator:
     def _correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
         """The correction step: frame j (masked pixels NaN) against ``x_prior``/``P_prior``."""
         raise NotImplementedError
+
+    def _correct_steps(self, Y: np.ndarray, us: np.ndarray):
+        """:meth:`_correct` as a generator that yields the solves it needs (objects with a
+        ``solve()`` method, whose result is sent back): none here; an estimator whose
+        solves can run batched across estimators overrides it."""
+        yield from ()
+        return self._correct(Y, us)
 
     def _initial_cov(self) -> np.ndarray | None:
         """Covariance of a prior set without one (``reset(x0=...)``, a start-up): the
@@ -929,3 +947,20 @@ def _float_array(name: str, value) -> np.ndarray:
     if a.dtype.kind not in "fiu":
         raise InvalidInputError(f"{name} must be real numbers, got {_brief(value)} (dtype {a.dtype})")
     return a.astype(float)
+
+
+def drive(steps):
+    """Run an update generator (:meth:`Estimator._update_steps`), serving each solve it
+    yields with its own ``solve()``; an exception from a solve is raised inside the
+    generator, where the correction's own handling sees it. Returns the generator's value."""
+    try:
+        request = next(steps)
+        while True:
+            try:
+                result = request.solve()
+            except BaseException as exc:  # noqa: BLE001 (re-raised inside the generator)
+                request = steps.throw(exc)
+            else:
+                request = steps.send(result)
+    except StopIteration as done:
+        return done.value

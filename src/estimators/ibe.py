@@ -59,7 +59,7 @@ from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
 from .background import SplineBackground, robust_baseline
-from .base import Correction, Diagnostics, Estimator, choice, flag
+from .base import Correction, Diagnostics, Estimator, choice, drive, flag
 from .startup import (
     BinnedProfile,
     bright_regions,
@@ -194,6 +194,21 @@ class _Fit:
     converged: bool
     last_path: np.ndarray  # exposed outputs of the window's newest frame
     outliers: int = 0  # gross outlier pixels left out (Huber's loss)
+
+
+class _SolveRequest(NamedTuple):
+    """A tracked fit an update asks for: :meth:`IBE._solve` of ``window`` from
+    ``(theta0, c0)`` under the prior ``(zbar, info)`` of its first frame."""
+
+    est: IBE
+    window: list
+    theta0: np.ndarray
+    c0: np.ndarray
+    zbar: np.ndarray | None
+    info: np.ndarray | None
+
+    def solve(self) -> _Fit:
+        return self.est._solve(self.window, self.theta0, self.c0, self.zbar, self.info)
 
 
 @dataclass
@@ -435,6 +450,16 @@ class IBE(Estimator):
         return x, (block_diag(Phi, np.eye(self.nb)) if self.nb else Phi)
 
     def _correct(self, Y, us):
+        return drive(self._correction_steps(Y, us))
+
+    def _correct_steps(self, Y, us):
+        if type(self)._correct is not IBE._correct:  # a subclass's own correction runs as it is
+            return self._correct(Y, us)
+        return (yield from self._correction_steps(Y, us))
+
+    def _correction_steps(self, Y, us):
+        """The correction; the tracked fit's solve is yielded (:class:`_SolveRequest`), so
+        many estimators' tracked fits can run as one batch (:mod:`estimators.batch`)."""
         if self._startup_fit is not None:
             # _start fitted this very frame: its best hypothesis is the estimate
             fit, self._startup_fit = self._startup_fit, None
@@ -456,7 +481,7 @@ class IBE(Estimator):
             theta0, c0 = zbar[: self.nx], zbar[self.nx :]
         else:
             theta0, c0 = self._theta, self._c_post
-        fit = self._solve(self._window, theta0, c0, first.zbar, first.info)
+        fit = yield _SolveRequest(self, list(self._window), theta0, c0, first.zbar, first.info)
         diag = self._diag(fit, "")
         lost = not self._path_on_sensor(fit.last_path)
         q = fit.data_cost / fit.expected

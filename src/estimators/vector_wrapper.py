@@ -8,9 +8,10 @@ inputs committed once it is over, the initial guess set at the start step, a res
 the estimate leaves the float32 range). What every env does on every step, propagating
 ``x_hat <- A^M x_hat + G_M u`` under the held input and logging the input, is one product
 and one write for the whole batch; only envs with an event in the step (a frame, a commit,
-the start step) take the single wrapper's step-by-step path, and each estimator updates on
-its own frames (the estimators themselves are not batched yet: an update costs what it
-costs in the single wrapper).
+the start step) take the single wrapper's step-by-step path. The estimators of the envs
+whose frames arrive in the same step update together (:func:`estimators.batch.update_many`:
+the IBEs' tracked fits run as one vectorized Gauss-Newton solve); start-ups, contests and
+the moment estimators update one by one.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from gymnasium.vector.utils import batch_space
 from blur_env.errors import InvalidInputError
 
 from .base import Estimator
+from .batch import update_many
 from .lifting import fast_trajectory, held_input_map
 
 __all__ = ["VectorFastStateObservation"]
@@ -79,7 +81,9 @@ class VectorFastStateObservation(VectorWrapper):
         if not (hasattr(base, "_MT") and single is not None and getattr(single, "timing", None) is not None):
             raise InvalidInputError(f"VectorFastStateObservation needs a TipTiltMirrorVectorEnv, got {env!r}")
         self._base = base
-        make = (lambda: copy.deepcopy(estimator)) if isinstance(estimator, Estimator) else estimator
+        # copies share the (frozen) camera: estimators of one camera batch their solves
+        make = (lambda: copy.deepcopy(estimator, {id(estimator.camera): estimator.camera})) if isinstance(
+            estimator, Estimator) else estimator
         if not callable(make):
             raise InvalidInputError(f"estimator must be an Estimator or a callable returning one, got {estimator!r}")
         tracks = []
@@ -229,13 +233,36 @@ class VectorFastStateObservation(VectorWrapper):
                 sel = plain & (count == c)
                 z = np.hstack([self._X[sel], u[sel]])
                 self._X[sel] = z @ self._held_map(int(c))
+        updated = self._batched_updates(event & frame_ready, k0, count, frame_index, images)
         for i in np.flatnonzero(event):
             self._event_steps(i, int(k0[i]), int(count[i]), u[i], bool(frame_ready[i]), int(frame_index[i]),
-                              images[i])
+                              images[i], updated.get(i))
         self._k = np.where(rows, k_new, k0)
 
-    def _event_steps(self, i: int, k0: int, count: int, u, frame_ready: bool, frame_index: int, image) -> None:
-        """The single wrapper's step-by-step path for env ``i``."""
+    def _batched_updates(self, ready: np.ndarray, k0, count, frame_index, images) -> dict[int, np.ndarray]:
+        """The estimators of envs whose frame arrives in this step, updated together
+        (:func:`~estimators.batch.update_many`: the IBEs' tracked fits as one batch) before
+        their step-by-step paths run; their a posteriori x(j, 0) by env. An env whose step
+        also holds a commit or its initial guess keeps the order of the single wrapper's
+        path (its update runs there)."""
+        inside = (self._commit > k0) & (self._commit <= k0 + count)
+        if self._start_step > 0:
+            inside |= self._guess & (self._start_step > k0) & (self._start_step <= k0 + count)
+        idx = [int(i) for i in np.flatnonzero(ready & ~inside)]
+        k_use = {i: self._timing.delivery_step(int(frame_index[i])) + 1 for i in idx}
+        idx = [i for i in idx if k0[i] < k_use[i] <= k0[i] + count[i]]
+        if len(idx) < 2:
+            return {}
+        for i in idx:
+            self._catch_up(i, int(frame_index[i]), k_use[i])
+        x_post = update_many([self._tracks[i].est for i in idx], [np.array(images[i]) for i in idx],
+                             [self._period_inputs(i, int(frame_index[i]), k_use[i]) for i in idx])
+        return dict(zip(idx, x_post))
+
+    def _event_steps(self, i: int, k0: int, count: int, u, frame_ready: bool, frame_index: int, image,
+                     x_post=None) -> None:
+        """The single wrapper's step-by-step path for env ``i`` (``x_post``: its estimator
+        already updated with this step's frame, :meth:`_batched_updates`)."""
         tr, t = self._tracks[i], self._timing
         delivered = t.delivery_step(frame_index) if frame_ready else None
         z = np.concatenate([self._X[i], u])
@@ -247,7 +274,7 @@ class VectorFastStateObservation(VectorWrapper):
             if k == self._start_step and self._guess[i]:
                 tr.est.reset(x0=x)
             if delivered is not None and k == delivered + 1:
-                z[:nx] = self._use_frame(i, frame_index, np.array(image), k, x)
+                z[:nx] = self._use_frame(i, frame_index, image, k, x, x_post)
             elif k == self._commit[i]:
                 z[:nx] = self._commit_inputs(i, k, x)
         self._X[i] = z[:nx]
@@ -264,16 +291,23 @@ class VectorFastStateObservation(VectorWrapper):
             out[:n] = self._inputs(i, start, start + n)
         return out
 
-    def _use_frame(self, i: int, j: int, image, k: int, x) -> np.ndarray:
-        tr, t = self._tracks[i], self._timing
+    def _catch_up(self, i: int, j: int, k: int) -> None:
+        """Env ``i``'s estimator propagated blind over frames the env never delivered, up to j."""
+        tr = self._tracks[i]
         est = tr.est
-        while tr.next_frame < j:  # a frame the env never delivered: propagate blind
+        while tr.next_frame < j:
             if est.x_prior is None:
                 tr.next_frame = j
                 break
             est.predict(self._period_inputs(i, tr.next_frame, k))
             tr.next_frame += 1
-        x_post = est.update(image, self._period_inputs(i, j, k))
+
+    def _use_frame(self, i: int, j: int, image, k: int, x, x_post=None) -> np.ndarray:
+        tr, t = self._tracks[i], self._timing
+        est = tr.est
+        if x_post is None:
+            self._catch_up(i, j, k)
+            x_post = est.update(np.array(image), self._period_inputs(i, j, k))
         tr.next_frame = j + 1
         start = t.frame_start(j)
         if k < start + self._N:  # the period runs on: commit its inputs once complete

@@ -1,0 +1,170 @@
+"""Batched updates (:mod:`estimators.batch`): ``update_many`` gives every estimator what its
+own ``update`` gives, with the IBE's tracked fits solved as one batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import estimators.batch as batch
+from blur_env import Camera, GaussianKernel, Plant, Timing
+from blur_env.env import TipTiltMirrorEnv
+from estimators import IBE, MBE1, DisturbanceModel, MomentEKF
+from estimators.batch import BatchGaussNewton, update_many
+
+N_ENVS = 5
+
+
+def _frames(frames: int, **env_kwargs) -> tuple[TipTiltMirrorEnv, list[list[np.ndarray]], np.ndarray]:
+    """``N_ENVS`` seeds' frames of one env (zero inputs), frame by frame."""
+    env = TipTiltMirrorEnv(**env_kwargs)
+    out: list[list[np.ndarray]] = [[] for _ in range(frames)]
+    a = np.zeros(env.action_space.shape, np.float32)
+    for i in range(N_ENVS):
+        env.reset(seed=10 + i)
+        j = 0
+        while j < frames:
+            obs, _, _, _, info = env.step(a)
+            if info["frame_ready"]:
+                out[j].append(np.array(obs["image"], dtype=float))
+                j += 1
+    return env, out, np.zeros((env.timing.frame_steps, env.axes))
+
+
+def _compare(make, frames, us, spy=None):
+    """Run per-env updates and ``update_many`` side by side; the largest difference of the
+    estimates in posterior sigmas, and the batched fits counted by ``spy``."""
+    own = [make() for _ in range(N_ENVS)]
+    batched = [make() for _ in range(N_ENVS)]
+    worst = 0.0
+    for Ys in frames:
+        x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
+        x_batch = update_many(batched, Ys, [us] * N_ENVS)
+        for e, b, xo, xb in zip(own, batched, x_own, x_batch):
+            assert e.diagnostics.iterations == b.diagnostics.iterations
+            assert e.diagnostics.reason == b.diagnostics.reason
+            if e.P_post is None:
+                np.testing.assert_allclose(xb, xo, rtol=1e-9, atol=1e-12)
+                continue
+            sigma = np.sqrt(np.diag(e.P_post))
+            worst = max(worst, float(np.max(np.abs(xb - xo) / sigma)))
+            np.testing.assert_allclose(b.P_post, e.P_post, rtol=1e-6, atol=1e-12 * np.abs(e.P_post).max())
+            np.testing.assert_allclose(b.x_prior, e.x_prior, rtol=1e-8, atol=1e-6 * float(sigma.max()))
+    return worst
+
+
+@pytest.fixture
+def count_batched(monkeypatch):
+    """How many fits the batched solver delivered (None ones went to the per-env solver)."""
+    counts = {"fits": 0, "declined": 0}
+    run = BatchGaussNewton.run
+
+    def spy(self):
+        fits = run(self)
+        counts["fits"] += sum(f is not None for f in fits)
+        counts["declined"] += sum(f is None for f in fits)
+        return fits
+
+    monkeypatch.setattr(BatchGaussNewton, "run", spy)
+    return counts
+
+
+def test_the_default_ibe_batched_equals_its_own_updates(count_batched):
+    env, frames, us = _frames(6)
+    worst = _compare(lambda: IBE.from_env(env), frames, us)
+    assert worst < 1e-6
+    assert count_batched["fits"] >= 3 * N_ENVS  # the tracked frames ran batched
+
+
+def test_a_disturbance_model_and_held_actions_batched(count_batched):
+    from estimators.experiments.closed_loop import MODELS, SCENARIOS
+
+    env, frames, us = _frames(5, disturbance=SCENARIOS["vibration"])
+    worst = _compare(lambda: IBE.from_env(env, disturbance=MODELS["vibration"]), frames, us)
+    assert worst < 1e-6
+    assert count_batched["fits"] > 0
+
+
+@pytest.mark.parametrize("options", [{"loss": "l2"}, {"weighting": "uniform", "loss": "l2"},
+                                     {"background": None}, {"horizon": 2}])
+def test_other_ibe_options_batched_or_not_equal_their_own_updates(options, count_batched):
+    env, frames, us = _frames(5)
+    worst = _compare(lambda: IBE.from_env(env, **options), frames, us)
+    assert worst < 1e-6
+    if options.get("horizon", 1) == 1:
+        assert count_batched["fits"] > 0
+    else:  # a window of two frames is solved per env
+        assert count_batched["fits"] == 0
+
+
+def test_left_out_pixels_and_gross_outliers(count_batched):
+    env, frames, us = _frames(5)
+    sat = env.camera.saturation
+    for j in (2, 3):
+        frames[j][0] = frames[j][0].copy()
+        frames[j][0][0, 700:705] = sat  # full scale: left out of the cost
+        frames[j][1] = frames[j][1].copy()
+        frames[j][1][0, 800] = np.nan  # no information
+        frames[j][2] = frames[j][2].copy()
+        # pairs of hot pixels (not lone spikes, which every estimator masks): gross outliers
+        # that Huber's loss drops, on the per-env solver
+        frames[j][2][0, [300, 301, 900, 901]] += 400.0
+    worst = _compare(lambda: IBE.from_env(env), frames, us)
+    assert worst < 1e-6
+    assert count_batched["declined"] >= 1  # the frames with gross outliers went to the per-env solver
+
+
+def test_a_two_axis_sensor_batched(count_batched):
+    cam = Camera(shape=(48, 48), kernel=GaussianKernel(sigma=2.5, peak=20000.0, center=(24.0, 24.0)),
+                 background=20.0, read_noise=2.0, gain=4.0, bits=12)
+    plant = Plant(A=[[0.0, -400.0], [1.0, -4.0]], B=[[1.0], [0.0]], C=[[0.0, 40.0]])
+    timing = Timing(frame_steps=40, exposure_steps=20)
+    env, frames, us = _frames(5, camera=cam, axes=2, plant=plant, timing=timing)
+    worst = _compare(lambda: IBE.from_env(env), frames, us)
+    assert worst < 1e-6
+    assert count_batched["fits"] > 0
+
+
+def test_mixed_estimators_and_the_argument_checks():
+    env, frames, us = _frames(3)
+    makers = [lambda: IBE.from_env(env), lambda: MBE1.from_env(env), lambda: MomentEKF.from_env(env, order=2),
+              lambda: IBE.from_env(env), lambda: IBE.from_env(env, disturbance=DisturbanceModel(bias=True))]
+    own = [m() for m in makers]
+    batched = [m() for m in makers]
+    for Ys in frames:
+        x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
+        x_batch = update_many(batched, Ys, [us] * N_ENVS)
+        for xo, xb in zip(x_own, x_batch):
+            np.testing.assert_allclose(xb, xo, rtol=1e-7, atol=1e-9)
+    with pytest.raises(ValueError, match="one of each"):
+        update_many(batched, frames[0][:2], [us] * N_ENVS)
+    with pytest.raises(ValueError, match="twice"):
+        update_many([batched[0], batched[0]], frames[0][:2], [us, us])
+
+
+def test_a_bad_frame_raises_after_the_others_are_updated():
+    env, frames, us = _frames(3)
+    own = [IBE.from_env(env) for _ in range(N_ENVS)]
+    batched = [IBE.from_env(env) for _ in range(N_ENVS)]
+    for Ys in frames[:2]:
+        for e, Y in zip(own, Ys):
+            e.update(Y, us)
+        update_many(batched, Ys, [us] * N_ENVS)
+    Ys = list(frames[2])
+    Ys[1] = np.zeros((3, 3))  # the wrong shape
+    with pytest.raises(ValueError):
+        update_many(batched, Ys, [us] * N_ENVS)
+    assert batched[1].frame == 1  # it did not update
+    for i in (0, 2, 3, 4):  # the others did, as their own updates do
+        np.testing.assert_allclose(batched[i].x_post, own[i].update(Ys[i], us), rtol=1e-7, atol=1e-9)
+
+
+def test_a_failing_batch_falls_back_to_the_per_env_solver(monkeypatch):
+    env, frames, us = _frames(4)
+
+    def broken(self):
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(BatchGaussNewton, "run", broken)
+    assert _compare(lambda: IBE.from_env(env), frames, us) == 0.0
+    assert batch.MIN_BATCH >= 2
