@@ -501,8 +501,10 @@ def _sb3_adapter_class():
         estimator wrapper over one): SB3 wants an ended env restarted in the same step, its
         last observation in ``infos[i]["terminal_observation"]`` and
         ``infos[i]["TimeLimit.truncated"]`` when time, not failure, ended it. Rewards are
-        float32, ``dones`` bool; ``seed()`` applies at the next ``reset()``, as in SB3; a
-        read-only observation (the raw env's frame view) is copied for torch.
+        float32, ``dones`` bool; ``seed()`` and ``set_options()`` apply at the next
+        ``reset()``, as in SB3 (each option's per-env values are stacked into the batch's,
+        e.g. ``set_options({"state": x0})`` starts every env at x0); a read-only observation
+        (the raw env's frame view) is copied for torch.
 
         Raises:
             InvalidInputError: ``vec_env`` is not a Gymnasium vector env.
@@ -521,11 +523,24 @@ def _sb3_adapter_class():
 
         def reset(self):
             seeds = list(self._seeds)
-            obs, info = self.venv.reset(seed=None if all(s is None for s in seeds) else seeds)
+            obs, info = self.venv.reset(seed=None if all(s is None for s in seeds) else seeds,
+                                        options=self._batched_options())
             self._reset_seeds()
             self._reset_options()
             self.reset_infos = [{} for _ in range(self.num_envs)]
             return self._obs(obs)
+
+        def _batched_options(self) -> dict | None:
+            """SB3's per-env reset options (``set_options``) as the batch's: each key's values
+            stacked over the envs (``{"state": x0}`` per env: ``{"state": (num_envs, nx)}``)."""
+            opts = [dict(o or {}) for o in self._options]
+            if not any(opts):
+                return None
+            keys = set(opts[0])
+            if any(set(o) != keys for o in opts):
+                raise ValueError("SB3VecEnvAdapter: set_options must give every env the same keys (the batch "
+                                 f"resets together), got {[sorted(o) for o in opts]}")
+            return {key: np.stack([np.asarray(o[key]) for o in opts]) for key in sorted(keys)}
 
         def step_async(self, actions: np.ndarray) -> None:
             self._actions = actions

@@ -30,6 +30,7 @@ from blur_env.errors import InvalidInputError
 from .base import Estimator
 from .batch import update_many
 from .lifting import fast_trajectory, held_input_map
+from .wrappers import check_camera
 
 __all__ = ["VectorFastStateObservation"]
 
@@ -61,7 +62,8 @@ class VectorFastStateObservation(VectorWrapper):
 
     Observation: per env what ``FastStateObservation`` gives (a float32 ``Box`` of the state,
     or ``Dict(plant, disturbance)`` with a disturbance model; ``flatten=True``: that Dict
-    as ``gymnasium.spaces.flatten`` makes it one vector), batched. ``info`` keeps the
+    as ``gymnasium.spaces.flatten`` makes it one vector), batched. ``strict`` and
+    :attr:`camera_matches` as the single wrapper's (every env's estimator). ``info`` keeps the
     env's keys and adds ``"estimate_frame"`` (num_envs,): the last frame each estimator
     used (-1 before one). ``reset(options={"estimate": X0})`` sets every env's initial guess
     (num_envs, nx); the other options go to the env.
@@ -74,7 +76,7 @@ class VectorFastStateObservation(VectorWrapper):
     """
 
     def __init__(self, env: gym.vector.VectorEnv, estimator: Estimator | Callable[[], Estimator], *,
-                 flatten: bool = False):
+                 flatten: bool = False, strict: bool = False):
         super().__init__(env)
         base = env.unwrapped
         single = getattr(base, "env", None)
@@ -103,6 +105,8 @@ class VectorFastStateObservation(VectorWrapper):
         if est.camera.shape != single.camera.shape:
             raise ValueError(f"estimator camera shape {est.camera.shape} does not match the env's "
                              f"{single.camera.shape}")
+        #: whether every estimator's camera model is the env's, stray light aside
+        self.camera_matches = all([check_camera(tr.est.camera, single.camera, strict) for tr in tracks])
         self._tracks = tracks
         big = float(np.finfo(np.float32).max)
         plant_box = spaces.Box(-big, big, shape=(single.axes * single.n,), dtype=np.float32)

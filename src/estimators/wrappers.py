@@ -77,16 +77,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"estimator camera shape {estimator.camera.shape} does not match the env's "
                 f"{base.camera.shape}"
             )
-        unlit = dict(stray_light=None)
         #: whether the estimator's camera model is the env's, stray light aside
-        self.camera_matches = bool(
-            dataclasses.replace(estimator.camera, **unlit) == dataclasses.replace(base.camera, **unlit)
-        )
-        if flag("strict", strict) and not self.camera_matches:
-            raise ValueError(
-                f"strict: the estimator's camera model {estimator.camera} differs from the env's "
-                f"{base.camera} (stray light aside)"
-            )
+        self.camera_matches = check_camera(estimator.camera, base.camera, strict)
         self.estimator = estimator
         big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
         plant_box = spaces.Box(-big, big, shape=(base.axes * base.n,), dtype=np.float32)
@@ -293,3 +285,19 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["estimator"] = self._diag.copy()
         info["estimate_frame"] = self._frame
         return info
+
+
+def check_camera(model, env_camera, strict: bool) -> bool:
+    """Whether an estimator's camera ``model`` is the env's, stray light aside (cameras compare
+    by value); with ``strict``, a mismatch is an error.
+
+    Raises:
+        InvalidInputError: ``strict`` is not a bool.
+        ValueError: ``strict`` and the cameras differ.
+    """
+    unlit = dict(stray_light=None)
+    matches = bool(dataclasses.replace(model, **unlit) == dataclasses.replace(env_camera, **unlit))
+    if flag("strict", strict) and not matches:
+        raise ValueError(f"strict: the estimator's camera model {model} differs from the env's {env_camera} "
+                         "(stray light aside)")
+    return matches

@@ -221,6 +221,26 @@ def test_sb3_trains_on_the_adapter():
         SB3VecEnvAdapter(gym.make("TipTiltMirror-v0"))
 
 
+def test_the_adapter_passes_sb3_reset_options_to_the_batch():
+    pytest.importorskip("stable_baselines3")
+    from blur_env.vector import SB3VecEnvAdapter
+
+    vec = TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep")
+    env = SB3VecEnvAdapter(vec)
+    x0 = np.array([0.5, -0.2])
+    env.set_options({"state": x0})  # one dict for all envs, as SB3 allows
+    env.reset()
+    np.testing.assert_array_equal(vec._Z[:, :2], np.tile(x0, (3, 1)))
+    env.reset()  # options apply to one reset, as in SB3
+    assert not np.allclose(vec._Z[:, :2], np.tile(x0, (3, 1)))
+    env.set_options([{"state": x0}, {"state": -x0}, {"state": 2 * x0}])
+    env.reset()
+    np.testing.assert_array_equal(vec._Z[:, :2], [x0, -x0, 2 * x0])
+    env.set_options([{"state": x0}, {}, {"state": x0}])
+    with pytest.raises(ValueError, match="same keys"):
+        env.reset()
+
+
 def test_a_bad_state_row_changes_nothing():
     vec = TipTiltMirrorVectorEnv(num_envs=3, disturbance=VIBRATION)
     vec.reset(seed=0)

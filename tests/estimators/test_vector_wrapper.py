@@ -100,6 +100,19 @@ def test_bad_wrappers():
     np.testing.assert_allclose(obs, 0.01)
 
 
+def test_camera_models_compare_by_value_as_in_the_single_wrapper():
+    from blur_env import Camera
+
+    vec = TipTiltMirrorVectorEnv(num_envs=2)
+    assert VectorFastStateObservation(vec, lambda: IBE.from_env(vec.env), strict=True).camera_matches
+    wrong = MBE1(camera=Camera(background=250.0))
+    assert not VectorFastStateObservation(vec, wrong).camera_matches  # a mismatch study: allowed, and said
+    with pytest.raises(ValueError, match="strict"):
+        VectorFastStateObservation(vec, wrong, strict=True)
+    with pytest.raises(InvalidInputError, match="strict"):
+        VectorFastStateObservation(vec, wrong, strict="yes")
+
+
 def test_a_bad_guess_is_refused_before_the_env_resets():
     vec = TipTiltMirrorVectorEnv(num_envs=2)
     wrapped = VectorFastStateObservation(vec, MBE1.from_env(vec.env))
