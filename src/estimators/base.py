@@ -343,7 +343,7 @@ class Estimator:
         pixels = Y.size - masked
         if self.x_prior is None and signal:
             try:
-                start = self._start(Y, us)
+                start = yield from self._start_steps(Y, us)
             except _NUMERICAL_FAILURES as exc:  # the start-up waits for the next frame
                 signal, empty = False, f"start-up failed ({type(exc).__name__}: {exc})"
             else:
@@ -606,14 +606,19 @@ class Estimator:
         """A priori x(0, 0) without a prior: the rest state unless a subclass knows better."""
         return np.zeros(self.nx)
 
+    def _start_steps(self, Y: np.ndarray, us: np.ndarray):
+        """:meth:`_start` as a generator of its solves (see :meth:`_correct_steps`)."""
+        yield from ()
+        return self._start(Y, us)
+
     def _correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
         """The correction step: frame j (masked pixels NaN) against ``x_prior``/``P_prior``."""
         raise NotImplementedError
 
     def _correct_steps(self, Y: np.ndarray, us: np.ndarray):
         """:meth:`_correct` as a generator that yields the solves it needs (objects with a
-        ``solve()`` method, whose result is sent back): none here; an estimator whose
-        solves can run batched across estimators overrides it."""
+        ``solve()`` method, or lists of them, whose results are sent back): none here; an
+        estimator whose solves can run batched across estimators overrides it."""
         yield from ()
         return self._correct(Y, us)
 
@@ -951,13 +956,14 @@ def _float_array(name: str, value) -> np.ndarray:
 
 def drive(steps):
     """Run an update generator (:meth:`Estimator._update_steps`), serving each solve it
-    yields with its own ``solve()``; an exception from a solve is raised inside the
-    generator, where the correction's own handling sees it. Returns the generator's value."""
+    yields (or each of a list, in order) with its own ``solve()``; an exception from a solve
+    is raised inside the generator, where the correction's own handling sees it. Returns
+    the generator's value."""
     try:
         request = next(steps)
         while True:
             try:
-                result = request.solve()
+                result = [r.solve() for r in request] if isinstance(request, list) else request.solve()
             except BaseException as exc:  # noqa: BLE001 (re-raised inside the generator)
                 request = steps.throw(exc)
             else:

@@ -1,10 +1,11 @@
 """Batched updates: many estimators' frames at once, the IBE's Gauss-Newton across envs.
 
 ``update_many(estimators, images, inputs)`` is ``[e.update(Y, u) for ...]`` with the same
-results, but the IBE's tracked fits (a window of one frame under a prior: every frame of
-a track but its start-up and contests) of estimators that share a model run as one
-vectorized Gauss-Newton solve, :class:`BatchGaussNewton`: the streaks and Jacobians of all
-envs rendered in one call, the normal equations ``H = J^T W J + Lambda``,
+results, but the IBE's fits (the tracked fit of each frame, the start-up's candidate fits,
+a contest's two-frame fits) of estimators that share a model run as vectorized
+Gauss-Newton solves, :class:`BatchGaussNewton`, in rounds: each round takes every
+estimator's next solve, and solves of one kind (window length, coarse or not) run as one
+batch: the streaks and Jacobians of all envs rendered together, the normal equations ``H = J^T W J + Lambda``,
 ``g = J^T W r - Lambda (z - zbar)`` formed and solved as stacked arrays, the line search
 run in rounds over the envs still searching. It makes the per-env solver's decisions
 (:class:`estimators.ibe._GaussNewton`: the state-only step far from the minimum, steps
@@ -12,9 +13,9 @@ taken as they are, backtracking, chord steps, the stopping rules) env by env wit
 so each env's fit is the per-env fit up to rounding. A fit the batch does not cover (gross
 outliers to drop under Huber's loss, a singular system) is solved by the per-env solver.
 
-Everything else an update does (frame checks, start-ups, contests, covariances) is each
+Everything else an update does (frame checks, candidates, contests, covariances) is each
 estimator's own code: :meth:`~estimators.base.Estimator._update_steps` yields the solves
-it needs and this module serves them.
+it needs (one, or a list of independent ones) and this module serves them.
 """
 
 from __future__ import annotations
@@ -40,11 +41,11 @@ from .ibe import (
     _Fit,
     _SolveRequest,
 )
-from .streak import FAR_OFF_SENSOR, position_tangents, window_affine
+from .streak import FAR_OFF_SENSOR, window_affine
 
 __all__ = ["update_many", "BatchGaussNewton"]
 
-#: Envs rendered per call: larger batches spill the renderer's temporaries out of the cache.
+#: Frames rendered per call: larger batches spill the renderer's temporaries out of the cache.
 RENDER_CHUNK = 8
 #: The fewest tracked fits of one model worth a batch (one alone takes the per-env solver),
 #: and the most in one (more only add memory traffic: the arrays outgrow the cache).
@@ -55,8 +56,8 @@ MAX_BATCH = 32
 def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndarray]:
     """Update every estimator with its frame: ``[e.update(Y, u) for e, Y, u in ...]``.
 
-    The IBEs' tracked fits are solved together (module docstring); other estimators and
-    the other solves run as in :meth:`~estimators.base.Estimator.update`.
+    The IBEs' fits are solved together (module docstring); other estimators run as in
+    :meth:`~estimators.base.Estimator.update`.
 
     Args:
         estimators: the estimators (distinct objects).
@@ -96,43 +97,43 @@ def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndar
         advance(i)
     while pending:
         requests, pending = pending, {}
-        fits = _solve_batched(requests)
+        # every solve of the round, keyed (estimator, position in its list or None)
+        flat = {(i, None): r for i, r in requests.items() if not isinstance(r, list)}
+        flat.update({(i, j): r for i, rs in requests.items() if isinstance(rs, list) for j, r in enumerate(rs)})
+        fits = _solve_batched(flat)
         for i, request in requests.items():
-            fit = fits.get(i)
-            if fit is None:
-                try:
-                    fit = request.solve()
-                except BaseException as exc:  # noqa: BLE001 (raised inside its update)
-                    advance(i, exc=exc)
-                    continue
-            advance(i, fit)
+            keys = [(i, None)] if not isinstance(request, list) else [(i, j) for j in range(len(request))]
+            try:  # in order, as drive() would: the first failure is raised inside the update
+                got = [fits[k] if fits.get(k) is not None else flat[k].solve() for k in keys]
+            except BaseException as exc:  # noqa: BLE001 (raised inside its update)
+                advance(i, exc=exc)
+                continue
+            advance(i, got if isinstance(request, list) else got[0])
     if error is not None:
         raise error
     return results
 
 
 def _batch_key(request) -> tuple | None:
-    """Requests with equal keys share a model and can be solved as one batch (None: never)."""
-    if not isinstance(request, _SolveRequest) or len(request.window) != 1:
+    """Requests with equal keys share a model and a kind of solve and can run as one batch
+    (None: never)."""
+    if not isinstance(request, _SolveRequest):
         return None
     est = request.est
-    info = request.info
-    if info is None or not np.any(info[: est.nx, : est.nx]):  # a tracked fit: a prior on the state
-        return None
     bg = est._bg
     return (id(est.camera), est.timing.tf, est.nx, est.nb, est.weighting, est.loss, est.huber_delta,
             est.max_iter, est.xtol, est.ftol, est.stat_tol, est._var_floor,
-            None if bg is None else (bg.shape, bg.nbx, bg.nby))
+            None if bg is None else (bg.shape, bg.nbx, bg.nby), len(request.window), bool(request.coarse))
 
 
-def _solve_batched(requests: dict) -> dict[int, _Fit]:
-    """Fits of the batchable requests, by index (the others are left to the caller)."""
-    groups: dict[tuple, list[int]] = {}
+def _solve_batched(requests: dict) -> dict:
+    """Fits of the batchable requests, by key (the others are left to the caller)."""
+    groups: dict[tuple, list] = {}
     for i, request in requests.items():
         key = _batch_key(request)
         if key is not None:
             groups.setdefault(key, []).append(i)
-    fits: dict[int, _Fit] = {}
+    fits: dict = {}
     for group in groups.values():
         for lo in range(0, len(group), MAX_BATCH):
             idx = group[lo : lo + MAX_BATCH]
@@ -149,12 +150,14 @@ def _solve_batched(requests: dict) -> dict[int, _Fit]:
 
 
 class BatchGaussNewton:
-    """The per-env Gauss-Newton (:class:`estimators.ibe._GaussNewton`) of B tracked fits of
-    one frame each, vectorized over the envs (module docstring).
+    """The per-env Gauss-Newton (:class:`estimators.ibe._GaussNewton`) of B fits, vectorized
+    over the envs (module docstring): windows of K frames each (the same K and ``coarse``
+    for all), each env with its own prior (or none) and start.
 
-    Arrays carry a leading env axis: frames ``Y`` (B, H, W), the affine exposed outputs
-    ``M`` (B, Ne, axes, nx) and ``c_out`` (B, Ne, axes), the iterate ``z = [theta, c]``,
-    residuals, weights and Jacobians ``J`` (B, nx, H, W), systems ``H`` (B, nz, nz).
+    Arrays carry a leading env axis: frames ``Y`` (B, K, H, W), the affine exposed outputs
+    ``M`` (B, K, Ne, axes, nx) and ``c_out`` (B, K, Ne, axes), the iterate ``z = [theta, c]``,
+    residuals and weights (B, K, H, W), Jacobians ``J`` (B, K, nx, H, W), systems
+    ``H`` (B, nz, nz).
     """
 
     def __init__(self, requests: Sequence[_SolveRequest]):
@@ -164,39 +167,47 @@ class BatchGaussNewton:
         self.nx, self.nb, self.bg = est.nx, est.nb, est._bg
         self.loss, self.delta, self.weighting = est.loss, est.huber_delta, est.weighting
         self.max_iter, self.xtol, self.ftol, self.stat_tol = est.max_iter, est.xtol, est.ftol, est.stat_tol
+        self.coarse = bool(requests[0].coarse)
         self.shift_ok = _TRUSTED_SHIFT * float(np.min(self.camera.kernel.std))
         self.B = B = len(requests)
-        frames = np.stack([r.window[0].Y for r in requests])
+        nz = self.nx + self.nb
+        frames = np.stack([np.stack([e.Y for e in r.window]) for r in requests])
         self.valid = est._valid(frames)
         self.Y = np.where(self.valid, frames, 0.0)
-        affine = [window_affine(r.est.lifted, r.window[0].us[None]) for r in requests]
-        self.M = np.stack([m[0] for m, _ in affine])  # (B, Ne, axes, nx)
-        self.c_out = np.stack([c[0] for _, c in affine])
-        self.T = position_tangents(self.M)
-        self.zbar = np.stack([r.zbar for r in requests])
-        self.info = np.stack([r.info for r in requests])
+        affine = [window_affine(r.est.lifted, np.stack([e.us for e in r.window])) for r in requests]
+        self.M = np.stack([m for m, _ in affine])  # (B, K, Ne, axes, nx)
+        self.c_out = np.stack([c for _, c in affine])
+        self.T = self.M if self.M.shape[3] == 2 else np.concatenate([self.M, np.zeros_like(self.M)], axis=3)
+        self.zbar = np.stack([np.zeros(nz) if r.zbar is None else np.asarray(r.zbar, float) for r in requests])
+        self.info = np.stack([np.zeros((nz, nz)) if r.info is None else np.asarray(r.info, float) for r in requests])
+        # a prior on the state (not only on the background): the solve builds the joint
+        # system at once (the per-env solver's "tracked")
+        self.tracked = np.any(self.info[:, : self.nx, : self.nx] != 0, axis=(1, 2))
         self.theta = np.stack([np.asarray(r.theta0, dtype=float) for r in requests])
         self.c = np.stack([np.asarray(r.c0, dtype=float) for r in requests]) if self.nb else np.zeros((B, 0))
-        n_valid = self.valid.reshape(B, -1).sum(axis=1)
-        self.expected = 0.5 * np.maximum(n_valid, 1.0)
-        self.n_valid = n_valid
+        self.n_valid = self.valid.reshape(B, -1).sum(axis=1)
+        self.expected = 0.5 * np.maximum(self.n_valid, 1.0)
         self.w_uniform = 1.0 / max(est.noise_std() ** 2, est._var_floor)
         self._variance = lambda pred: pixel_variance(
             pred, read_noise=self.camera.read_noise, gain=self.camera.gain, bits=self.camera.bits,
             floor=est._var_floor)
 
     # the problem's pieces, for envs ``e`` ------------------------------------------------------
+    def outputs(self, e, theta) -> np.ndarray:
+        """The exposed outputs (n, K, Ne, axes) of ``theta``."""
+        return np.einsum("bkian,bn->bkia", self.M[e], theta) + self.c_out[e]
+
     def evaluate(self, e, theta, c, jacobian: bool):
-        """Residuals (n, H, W), predictions and, with ``jacobian``, J (n, nx, H, W)."""
-        y = np.einsum("bian,bn->bia", self.M[e], theta) + self.c_out[e]
-        H, W = self.camera.shape
-        pos = np.clip(self.camera.positions(y), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)
+        """Residuals (n, K, H, W), predictions and, with ``jacobian``, J (n, K, nx, H, W)."""
         cam = self.camera
-        n = len(e)
-        pred = np.empty((n, H, W))
-        J = np.empty((n, self.nx, H, W)) if jacobian else None
-        for lo in range(0, n, RENDER_CHUNK):  # chunks whose temporaries stay in the cache
-            sl = slice(lo, lo + RENDER_CHUNK)
+        H, W = cam.shape
+        pos = np.clip(cam.positions(self.outputs(e, theta)), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)
+        n, K = len(e), self.M.shape[1]
+        pred = np.empty((n, K, H, W))
+        J = np.empty((n, K, self.nx, H, W)) if jacobian else None
+        chunk = max(1, RENDER_CHUNK // K)  # frames whose temporaries stay in the cache
+        for lo in range(0, n, chunk):
+            sl = slice(lo, lo + chunk)
             if jacobian:
                 pred[sl], J[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, tangents=self.T[e[sl]],
                                          mode=cam.mode, tol=1e-9)
@@ -204,8 +215,8 @@ class BatchGaussNewton:
                 pred[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, mode=cam.mode, tol=1e-9)
         pred += cam.baseline
         if self.nb:
-            C = c.reshape(len(c), self.bg.nby, self.bg.nbx)
-            pred = pred + self.bg.By @ C @ self.bg._BxT
+            C = c.reshape(n, self.bg.nby, self.bg.nbx)
+            pred += (self.bg.By @ C @ self.bg._BxT)[:, None]
         r = np.where(self.valid[e], self.Y[e] - pred, 0.0)
         return r, pred, J
 
@@ -220,11 +231,12 @@ class BatchGaussNewton:
         return wb * np.where(z > self.delta, self.delta / np.maximum(z, 1e-300), 1.0)
 
     def data_cost(self, r, wb) -> np.ndarray:
+        n = len(r)
         if self.loss == "huber":
             z = np.abs(r) * np.sqrt(wb)
             d = self.delta
-            return np.sum(np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d), axis=(-2, -1))
-        return 0.5 * np.sum(wb * r * r, axis=(-2, -1))
+            return np.where(z <= d, 0.5 * z * z, d * z - 0.5 * d * d).reshape(n, -1).sum(axis=1)
+        return 0.5 * (wb * r * r).reshape(n, -1).sum(axis=1)
 
     def prior_cost(self, e, theta, c) -> np.ndarray:
         d = np.concatenate([theta, c], axis=1) - self.zbar[e]
@@ -232,16 +244,17 @@ class BatchGaussNewton:
 
     def normal_equations(self, e, r, w, J, theta, c, joint: bool):
         """``H = J_z^T W J_z + Lambda``, ``g = J_z^T W r - Lambda (z - zbar)`` (joint), or
-        theta's block alone (c held)."""
+        theta's block alone (c held); the K frames' pixels together."""
         n, nx, nb = len(e), self.nx, self.nb
-        Jm = J.reshape(n, nx, -1)
+        Jm = np.moveaxis(J, 2, 1).reshape(n, nx, -1)
         Jw = Jm * w.reshape(n, 1, -1)
         Hxx = Jw @ np.swapaxes(Jm, 1, 2)
         gx = np.einsum("bip,bp->bi", Jw, r.reshape(n, -1))
         if nb and joint:
-            both = self.bg.project(np.concatenate([J * w[:, None], (w * r)[:, None]], axis=1))  # (n, nx+1, nb)
+            both = self.bg.project(np.concatenate([(J * w[:, :, None]).sum(axis=1), (w * r).sum(axis=1)[:, None]],
+                                                  axis=1))  # (n, nx + 1, nb)
             Hxc, gc = both[:, :nx], both[:, nx]
-            Hcc = self._gram(w)
+            Hcc = self._gram(w.sum(axis=1))
             H = np.concatenate([np.concatenate([Hxx, Hxc], axis=2),
                                 np.concatenate([np.swapaxes(Hxc, 1, 2), Hcc], axis=2)], axis=1)
             g = np.concatenate([gx, gc], axis=1)
@@ -255,7 +268,7 @@ class BatchGaussNewton:
         return H, g
 
     def _gram(self, w) -> np.ndarray:
-        """``Phi^T diag(w) Phi`` per env (n, nb, nb)."""
+        """``Phi^T diag(w) Phi`` per env (n, nb, nb) for weights (n, H, W)."""
         bg = self.bg
         if bg.nby == 1:
             return bg.row_grams(w.sum(axis=1) if w.shape[1] > 1 else w[:, 0])
@@ -301,33 +314,36 @@ class BatchGaussNewton:
             if not len(e):
                 break
             iterations[e] += 1
-            # the direction: the joint system (a tracked fit builds it at once), the state's
-            # step until it is within _NEAR, then the joint step
+            # the direction (from the joint system: its theta block is the state's system): the
+            # state's step until it is within _NEAR, then the joint step
             H, g = self.normal_equations(e, r[e], w[e], J[e], theta[e], c[e], True)
             je = joint[e] | (nb == 0)
             step, m2 = self._step(H, g, nx)
             if nb:
                 if je.any():
-                    sj, mj = self._step(H[je], g[je], nz)
-                    step[je], m2[je] = sj, mj
+                    step[je], m2[je] = self._step(H[je], g[je], nz)
                 near = m2 <= _NEAR**2
-                now = ~je & near
+                now = ~je & near & (not self.coarse)  # a coarse solve stops there instead
                 if now.any():
-                    sj, mj = self._step(H[now], g[now], nz)
-                    step[now], m2[now] = sj, mj
-                je = je | near
+                    step[now], m2[now] = self._step(H[now], g[now], nz)
+                je = je | now
+            near = m2 <= _NEAR**2 if not nb else near
             joint[e] = je
             hessian[e] = H
+            if self.coarse and near.any():  # near the minimum: enough to rank and seed from
+                a = e[near]
+                done[a] = converged[a] = True
+            keep = ~near if self.coarse else np.ones(len(e), dtype=bool)
             # steps taken as they are: below stat_tol, or (joint) trusted
-            shift = np.abs(np.einsum("bian,bn->bia", self.M[e], step[:, :nx])).max(axis=(1, 2))
+            shift = np.abs(self.outputs(e, step[:, :nx]) - self.c_out[e]).max(axis=(1, 2, 3))
             trusted = (m2 <= _TRUSTED**2) | ((m2 <= _NEAR**2) & (shift <= self.shift_ok))
-            as_is = (m2 <= self.stat_tol**2) | (je & trusted)
+            as_is = keep & ((m2 <= self.stat_tol**2) | (je & trusted))
             if as_is.any():
                 a = e[as_is]
                 theta[a] += step[as_is, :nx]
                 c[a] += step[as_is, nx:]
                 done[a] = converged[a] = True
-            s = ~as_is
+            s = keep & ~as_is
             if not s.any():
                 continue
             es, step_s, m2_s = e[s], step[s], m2[s]
@@ -355,7 +371,11 @@ class BatchGaussNewton:
             chord = go & ~with_j
             if chord.any():
                 self._chord(ef[chord], t_r[chord], t_wb[chord], theta, c, J, r, pred, wb, w, joint, done, converged)
-        # the covariance: the joint Hessian of the last system solved (a tracked fit's always is)
+        # the covariance: the joint Hessian at the linearization (the per-env solver builds it
+        # anew where its last system was the state's alone)
+        redo = np.flatnonzero(~self.tracked & ~joint) if nb else np.zeros(0, dtype=int)
+        if len(redo):
+            hessian[redo] = self.normal_equations(redo, r[redo], w[redo], J[redo], theta[redo], c[redo], True)[0]
         fits: list[_Fit | None] = []
         gross_limit = HUBER_REJECT * self.delta
         for b in range(B):
@@ -368,7 +388,7 @@ class BatchGaussNewton:
             fits.append(_Fit(
                 theta=theta[b].copy(), c=c[b].copy(), hessian=hessian[b].copy(), data_cost=float(dcost[b]),
                 cost=float(cost[b]), expected=float(self.expected[b]), iterations=int(iterations[b]),
-                converged=bool(converged[b]), last_path=self.M[b] @ theta[b] + self.c_out[b], outliers=0,
+                converged=bool(converged[b]), last_path=self.M[b, -1] @ theta[b] + self.c_out[b, -1], outliers=0,
             ))
         return fits
 
@@ -389,16 +409,15 @@ class BatchGaussNewton:
         """Backtracking in rounds over the envs still searching; per env the first trial
         whose cost does not rise (``found``), with its pieces (``has_j``: its Jacobian rendered)."""
         n, nx = len(e), self.nx
-        H, W = self.camera.shape
+        shape = self.Y.shape[1:]
         found = np.zeros(n, dtype=bool)
         alpha = alpha.copy()
-        out_theta, out_c = np.zeros_like(theta), np.zeros_like(c)
-        out_r = np.zeros((n, H, W))
-        out_pred = np.zeros((n, H, W))
-        out_J = np.zeros((n, nx, H, W))
+        # filled where found (the rest is never read)
+        out_theta, out_c = np.empty_like(theta), np.empty_like(c)
+        out_r, out_pred, out_wb = np.empty((n,) + shape), np.empty((n,) + shape), np.empty((n,) + shape)
+        out_J = np.empty((n, shape[0], nx) + shape[1:])
         out_has_j = np.zeros(n, dtype=bool)
-        out_wb = np.zeros((n, H, W))
-        out_dcost, out_cost, out_alpha = np.zeros(n), np.zeros(n), np.zeros(n)
+        out_dcost, out_cost, out_alpha = np.empty(n), np.empty(n), np.empty(n)
         searching = np.ones(n, dtype=bool)
         for _ in range(_BACKTRACKS):
             s = np.flatnonzero(searching)
@@ -406,11 +425,11 @@ class BatchGaussNewton:
                 break
             t_theta = theta[s] + alpha[s, None] * step[s, :nx]
             t_c = c[s] + alpha[s, None] * step[s, nx:]
+            # a trial that overflows, or takes the spot beyond where it images to zero, is shortened
             with np.errstate(over="ignore", invalid="ignore"):
-                y = np.einsum("bian,bn->bia", self.M[e[s]], np.where(np.isfinite(t_theta), t_theta, 0.0)) + \
-                    self.c_out[e[s]]
+                y = self.outputs(e[s], np.where(np.isfinite(t_theta), t_theta, 0.0))
                 ok = np.isfinite(t_theta).all(axis=1) & np.isfinite(t_c).all(axis=1) & (
-                    np.abs(y).max(axis=(1, 2)) < FAR_OFF_SENSOR)
+                    np.abs(y).max(axis=(1, 2, 3)) < FAR_OFF_SENSOR)
             alpha[s[~ok]] *= 0.5
             s, t_theta, t_c = s[ok], t_theta[ok], t_c[ok]
             if not len(s):
@@ -453,8 +472,7 @@ class BatchGaussNewton:
             q = e[sel]
             H, g = self.normal_equations(q, t_r[sel], self.irls_weights(t_r[sel], t_wb[sel]), J[q], theta[q], c[q],
                                          jflag)
-            st, mm = self._step(H, g, nz if (jflag or not nb) else nx)
-            step[sel], m2[sel] = st, mm
+            step[sel], m2[sel] = self._step(H, g, nz if (jflag or not nb) else nx)
         end = m2 <= self.stat_tol**2
         if end.any():
             q = e[end]

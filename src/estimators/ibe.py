@@ -197,8 +197,10 @@ class _Fit:
 
 
 class _SolveRequest(NamedTuple):
-    """A tracked fit an update asks for: :meth:`IBE._solve` of ``window`` from
-    ``(theta0, c0)`` under the prior ``(zbar, info)`` of its first frame."""
+    """A fit an update asks for: :meth:`IBE._solve` of ``window`` from ``(theta0, c0)`` under
+    the prior ``(zbar, info)`` of its first frame (an update's generator yields it, or a list
+    of them, and is sent the fits: :func:`~estimators.base.drive`, or many estimators' at
+    once, :func:`estimators.batch.update_many`)."""
 
     est: IBE
     window: list
@@ -206,9 +208,10 @@ class _SolveRequest(NamedTuple):
     c0: np.ndarray
     zbar: np.ndarray | None
     info: np.ndarray | None
+    coarse: bool = False
 
     def solve(self) -> _Fit:
-        return self.est._solve(self.window, self.theta0, self.c0, self.zbar, self.info)
+        return self.est._solve(self.window, self.theta0, self.c0, self.zbar, self.info, coarse=self.coarse)
 
 
 @dataclass
@@ -458,8 +461,8 @@ class IBE(Estimator):
         return (yield from self._correction_steps(Y, us))
 
     def _correction_steps(self, Y, us):
-        """The correction; the tracked fit's solve is yielded (:class:`_SolveRequest`), so
-        many estimators' tracked fits can run as one batch (:mod:`estimators.batch`)."""
+        """The correction, a generator of its solves (:class:`_SolveRequest`), so many
+        estimators' fits can run as one batch (:mod:`estimators.batch`)."""
         if self._startup_fit is not None:
             # _start fitted this very frame: its best hypothesis is the estimate
             fit, self._startup_fit = self._startup_fit, None
@@ -473,7 +476,7 @@ class IBE(Estimator):
         zbar, info = self._prior()
         entry = _Entry(Y, us, zbar, info)
         if self._hyps:
-            return self._decide(entry)
+            return (yield from self._decide(entry))
         self._window.append(entry)
         self._trim_window()
         first = self._window[0]
@@ -494,7 +497,7 @@ class IBE(Estimator):
             self._costs.append(q)
         if self.reacquire is not None and (lost or self._high >= 2):
             why = "off the sensor" if lost else f"cost {q:.3g} x the noise's, {q / ref:.3g} x the track's"
-            fit = self._open_contest(entry, fit, why, diag, lost)
+            fit = yield from self._open_contest(entry, fit, why, diag, lost)
         elif lost:
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
@@ -555,12 +558,14 @@ class IBE(Estimator):
         """The track may be lost: it and fresh start-up fits compete on this and the next frame.
 
         A track whose spot is off the sensor has no light to fit: the best fresh fit replaces
-        it at once (the others still compete on the next frame). Returns the fit to report.
+        it at once (the others still compete on the next frame). A generator of its solves;
+        returns the fit to report.
         """
         # the tracked fit's background may have soaked up the streak: a fresh guess of it, and
         # the contest (and whatever wins it) starts from the background's cold prior
         c0 = self._baseline_fit(entry.Y) if self.nb else None
-        fresh = [f for f in self._startup_fits(entry.Y, entry.us, c0) if self._path_on_sensor(f.last_path)]
+        fresh = [f for f in (yield from self._startup_fits(entry.Y, entry.us, c0))
+                 if self._path_on_sensor(f.last_path)]
         now = self._at_window_end(tracked)  # the contest's window is this frame alone
         hyps = [] if lost else [now]
         sep = self._separation()
@@ -604,14 +609,15 @@ class IBE(Estimator):
         return _Fit(**{**fit.__dict__, "theta": x, "hessian": hessian})
 
     def _decide(self, entry: _Entry):
-        """The second frame of a contest: every hypothesis refitted on both frames."""
+        """The second frame of a contest: every hypothesis refitted on both frames (a
+        generator of the solves)."""
         first = self._window[0]
         c_mean = entry.zbar[self.nx :] if self.nb else np.zeros(0)
         zbar = np.concatenate([np.zeros(self.nx), c_mean]) if first.zbar is None else first.zbar
         if first.zbar is None:
             first.zbar = zbar
         window = [first, entry]
-        fits = [self._solve(window, h.theta, h.c, zbar, first.info) for h in self._hyps]
+        fits = yield [_SolveRequest(self, window, h.theta, h.c, zbar, first.info) for h in self._hyps]
         # a fit that leaves the sensor on either frame explains no light there
         off = [
             not (self._path_on_sensor(self.lifted.exposure_outputs(f.theta, first.us))
@@ -734,11 +740,20 @@ class IBE(Estimator):
                                min_std=BASELINE_MIN_STD * self._step_peak)
 
     def _start(self, Y, us):
-        """Cold start: the background, candidates from path moments, refined hypotheses."""
+        return drive(self._startup_steps(Y, us))
+
+    def _start_steps(self, Y, us):
+        if type(self)._start is not IBE._start:  # a subclass's own start-up runs as it is
+            return self._start(Y, us)
+        return (yield from self._startup_steps(Y, us))
+
+    def _startup_steps(self, Y, us):
+        """Cold start: the background, candidates from path moments, refined hypotheses (a
+        generator of its solves)."""
         c0 = None
         if self.nb:
             self._c_prior = c0 = self._baseline_fit(Y)
-        fits = self._startup_fits(Y, us, c0)
+        fits = yield from self._startup_fits(Y, us, c0)
         sep = self._separation()
         keep: list[_Fit] = []
         for f in fits:
@@ -760,8 +775,9 @@ class IBE(Estimator):
         """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
-    def _startup_fits(self, Y, us, c0) -> list[_Fit]:
-        """Single-frame fits from moment-matched candidates, best first (on the sensor only)."""
+    def _startup_fits(self, Y, us, c0):
+        """Single-frame fits from moment-matched candidates, best first (on the sensor only);
+        a generator of its solves."""
         raw = self.signal(Y)
         S = raw - self._bg.image(c0) if self.nb else raw
         per_axis = []
@@ -789,8 +805,10 @@ class IBE(Estimator):
         if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
             joint = self._rank_by_frame(joint, Y, us, cc)
         fits, first = [], None
+        # the first STARTUP_REFINED candidates are always refined: asked for at once
+        solved = yield [_SolveRequest(self, window, x, cc, zbar, info, coarse=True) for x in joint[:STARTUP_REFINED]]
         for k, x in enumerate(joint):
-            f = self._solve(window, x, cc, zbar, info, coarse=True)
+            f = solved[k] if k < len(solved) else (yield _SolveRequest(self, window, x, cc, zbar, info, coarse=True))
             first = first or f
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
@@ -802,13 +820,13 @@ class IBE(Estimator):
         # too: one frame cannot tell them apart, the next frame must be given the choice
         rev = self._reversed(fits[0].theta, us)
         if self._path_distance(self.lifted.exposure_outputs(rev, us), fits[0].theta, us) > self._separation():
-            f = self._solve(window, rev, cc, zbar, info, coarse=True)
+            f = yield _SolveRequest(self, window, rev, cc, zbar, info, coarse=True)
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
                 fits.sort(key=lambda f: f.cost)
         # the coarse fits ranked; the best is solved to the end (the frame's estimate), the
         # others are refined by the next frame's two-frame fit
-        best = self._solve(window, fits[0].theta, fits[0].c, zbar, info)
+        best = yield _SolveRequest(self, window, fits[0].theta, fits[0].c, zbar, info)
         if self._path_on_sensor(best.last_path) or not self._path_on_sensor(fits[0].last_path):
             fits[0] = best
         return fits

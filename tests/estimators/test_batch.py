@@ -56,13 +56,14 @@ def _compare(make, frames, us, spy=None):
 @pytest.fixture
 def count_batched(monkeypatch):
     """How many fits the batched solver delivered (None ones went to the per-env solver)."""
-    counts = {"fits": 0, "declined": 0}
+    counts = {"fits": 0, "declined": 0, "kinds": set()}
     run = BatchGaussNewton.run
 
     def spy(self):
         fits = run(self)
         counts["fits"] += sum(f is not None for f in fits)
         counts["declined"] += sum(f is None for f in fits)
+        counts["kinds"].add((self.M.shape[1], self.coarse, bool(self.tracked.all())))
         return fits
 
     monkeypatch.setattr(BatchGaussNewton, "run", spy)
@@ -73,7 +74,10 @@ def test_the_default_ibe_batched_equals_its_own_updates(count_batched):
     env, frames, us = _frames(6)
     worst = _compare(lambda: IBE.from_env(env), frames, us)
     assert worst < 1e-6
-    assert count_batched["fits"] >= 3 * N_ENVS  # the tracked frames ran batched
+    assert count_batched["fits"] >= 3 * N_ENVS
+    # (frames, coarse, tracked): the start-up's coarse candidate fits and its full one on the
+    # first frame, the contest's two-frame fits on the second, the tracked fits after
+    assert {(1, True, False), (1, False, False), (2, False, False), (1, False, True)} <= count_batched["kinds"]
 
 
 def test_a_disturbance_model_and_held_actions_batched(count_batched):
@@ -87,14 +91,11 @@ def test_a_disturbance_model_and_held_actions_batched(count_batched):
 
 @pytest.mark.parametrize("options", [{"loss": "l2"}, {"weighting": "uniform", "loss": "l2"},
                                      {"background": None}, {"horizon": 2}])
-def test_other_ibe_options_batched_or_not_equal_their_own_updates(options, count_batched):
+def test_other_ibe_options_batched_equal_their_own_updates(options, count_batched):
     env, frames, us = _frames(5)
     worst = _compare(lambda: IBE.from_env(env, **options), frames, us)
     assert worst < 1e-6
-    if options.get("horizon", 1) == 1:
-        assert count_batched["fits"] > 0
-    else:  # a window of two frames is solved per env
-        assert count_batched["fits"] == 0
+    assert count_batched["fits"] > 0
 
 
 def test_left_out_pixels_and_gross_outliers(count_batched):
