@@ -432,8 +432,8 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         """The exposures of ``envs`` just ended: their noisy frames, read out r steps later.
 
         Each env's frame is its own render and its own noise draw, exactly the single env's
-        (one batched render of many streaks is slower than one per streak: its windows
-        span them all).
+        (a batched render of many streaks costs the same per streak: the exponentials and
+        the scatter are per streak).
         """
         cam, tf = self.env.camera, self.env.timing.tf
         paths = cam.positions(self._exposure[envs])

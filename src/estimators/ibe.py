@@ -450,7 +450,11 @@ class IBE(Estimator):
         for e in window[:-1]:
             x = self.lifted.next_start(x, e.us)
             Phi = self.lifted.As @ Phi
-        return x, (block_diag(Phi, np.eye(self.nb)) if self.nb else Phi)
+        if not self.nb:
+            return x, Phi
+        Fw = np.eye(self.nx + self.nb)
+        Fw[: self.nx, : self.nx] = Phi
+        return x, Fw
 
     def _correct(self, Y, us):
         return drive(self._correction_steps(Y, us))
@@ -657,7 +661,7 @@ class IBE(Estimator):
         """Store the fit: the window start, background and a posteriori covariance."""
         self._theta = fit.theta
         K = len(window)
-        x, Fw = self._window_map(fit.theta, window)
+        x, Fw = self._window_map(fit.theta, window) if K > 1 else (fit.theta, None)
         Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
         if Pz is not None and np.all(np.isfinite(Pz)):
             if window[0].cold:

@@ -415,3 +415,31 @@ def test_render_accepts_numpy_scalars_and_list_shapes():
     got = render(pos.tolist(), k, [np.int64(10), 10], np.float32(1e-3), tol=np.float64(1e-11))
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert np.all(np.isfinite(render(pos, k, (10, 10), 1e300 / k.peak / 10)))  # large but finite
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    sigma=st.floats(0.3, 60.0),
+    width=st.integers(1, 4000),
+    far=st.booleans(),
+)
+def test_the_factorized_gaussian_window_equals_the_direct_exponentials(seed, sigma, width, far):
+    """A point-sampled window's profile from two short tables of exponentials: each value as
+    precise as exp(-d^2 / 2 s^2) itself (whose argument's rounding gives a relative error of
+    about |argument| ulps), far-off (clipped) spots included."""
+    from blur_env.rendering import _axis_window, _gaussian_window, truncation_radius
+
+    rng = np.random.default_rng(seed)
+    span = 1e7 if far else 2.0 * width
+    p = rng.uniform(-span, width + span, size=(3, 17))
+    idx, pad = _axis_window(p, sigma, width, truncation_radius(17, 1e-11))
+    if not pad:  # the window is the whole sensor: the direct path
+        return
+    d = idx - p[..., None]
+    v, dv = _gaussian_window(idx, p, sigma, True)
+    x = 0.5 * d * d / sigma**2
+    ref = np.exp(-x)
+    tol = 1e-15 * (4.0 + x)  # relative
+    assert np.all(np.abs(v - ref) <= tol * ref + 1e-300)
+    assert np.all(np.abs(dv - d / sigma**2 * ref) <= 2 * tol * np.abs(d / sigma**2 * ref) + 1e-300)
