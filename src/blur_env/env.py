@@ -458,13 +458,7 @@ class TipTiltMirrorEnv(gym.Env):
         if seed is not None:
             seed = integer("seed", seed, 0)  # gymnasium's own check raises a bare Error
         super().reset(seed=seed)
-        if options is None:
-            options = {}
-        elif not isinstance(options, Mapping):
-            raise InvalidInputError(f"options must be None or a dict such as {{'state': x0}}, got {options!r}")
-        unknown = [k for k in options if k != "state"]
-        if unknown:
-            raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
+        options = reset_options(options, "x0")
         if options.get("state") is not None:
             x0 = self._check_state(options["state"])
         else:
@@ -723,3 +717,21 @@ class TipTiltMirrorEnv(gym.Env):
 
             plt.close(self._fig)
             self._fig = None
+
+
+def reset_options(options, state: str) -> Mapping:
+    """``reset``'s options checked: None or a dict whose only key is ``"state"`` (``state``
+    names its value in the message).
+
+    Raises:
+        InvalidInputError: ``options`` is not a dict.
+        ValueError: an unknown key.
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise InvalidInputError(f"options must be None or a dict such as {{'state': {state}}}, got {options!r}")
+    unknown = [k for k in options if k != "state"]
+    if unknown:
+        raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
+    return options

@@ -37,7 +37,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .env import TipTiltMirrorEnv
+from .env import TipTiltMirrorEnv, reset_options
 from .errors import InvalidInputError
 from .picture import frame_picture
 from .validation import integer
@@ -159,13 +159,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         else:
             s0 = integer("seed", seed, 0)
             seeds = [s0 + i for i in range(B)]
-        if options is None:
-            options = {}
-        elif not isinstance(options, Mapping):
-            raise InvalidInputError(f"options must be None or a dict such as {{'state': X0}}, got {options!r}")
-        unknown = [k for k in options if k != "state"]
-        if unknown:
-            raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
+        options = reset_options(options, "X0")
         states = options.get("state")
         if states is not None:  # every row checked before anything changes
             if isinstance(states, (str, bytes, Mapping)) or not hasattr(states, "__len__") or len(states) != B:
