@@ -387,11 +387,10 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             r, c = np.nonzero(exposing)
             self._exposure[q[r], i[r, c] % self._N] = Y[r, c]
         err2 = np.sum((Y - self._ref) ** 2, axis=2)
-        pen = penalty[q] if np.ndim(penalty) else penalty
-        total = np.zeros(len(q))
-        for s in range(M):  # in the single env's order, for the same rounding
-            total -= err2[:, s] * self._weight + pen
-        reward[q] = total
+        pen = penalty[q, None] if np.ndim(penalty) else penalty
+        # the single env's running sum, step by step (a cumulative sum keeps its order and
+        # so its rounding; negating it is exact)
+        reward[q] = -np.add.accumulate(err2 * self._weight + pen, axis=1)[:, -1]
         self._Z[q] = 0.0
         self._Z[q, :nx] = X
         self._k[q] = k + M

@@ -233,10 +233,15 @@ class VectorFastStateObservation(VectorWrapper):
             event |= rows & self._guess & (self._start_step > k0) & (self._start_step <= k0 + count)
         plain = rows & ~event & (count > 0)
         if plain.any():
-            for c in np.unique(count[plain]):
-                sel = plain & (count == c)
-                z = np.hstack([self._X[sel], u[sel]])
-                self._X[sel] = z @ self._held_map(int(c))
+            counts = count[plain]
+            if counts.min() == counts.max():  # the usual step: one held map for all of them
+                z = np.hstack([self._X[plain], u[plain]])
+                self._X[plain] = z @ self._held_map(int(counts[0]))
+            else:
+                for c in np.unique(counts):
+                    sel = plain & (count == c)
+                    z = np.hstack([self._X[sel], u[sel]])
+                    self._X[sel] = z @ self._held_map(int(c))
         updated = self._batched_updates(event & frame_ready, k0, count, frame_index, images)
         for i in np.flatnonzero(event):
             self._event_steps(i, int(k0[i]), int(count[i]), u[i], bool(frame_ready[i]), int(frame_index[i]),
@@ -249,6 +254,8 @@ class VectorFastStateObservation(VectorWrapper):
         their step-by-step paths run; their a posteriori x(j, 0) by env. An env whose step
         also holds a commit or its initial guess keeps the order of the single wrapper's
         path (its update runs there)."""
+        if not ready.any():  # most steps
+            return {}
         inside = (self._commit > k0) & (self._commit <= k0 + count)
         if self._start_step > 0:
             inside |= self._guess & (self._start_step > k0) & (self._start_step <= k0 + count)
