@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from blur_env.errors import InvalidInputError
@@ -65,7 +65,11 @@ class VectorFastStateObservation(VectorWrapper):
     as ``gymnasium.spaces.flatten`` makes it one vector), batched. ``strict`` and
     :attr:`camera_matches` as the single wrapper's (every env's estimator). ``info`` keeps the
     env's keys and adds ``"estimate_frame"`` (num_envs,): the last frame each estimator
-    used (-1 before one). ``reset(options={"estimate": X0})`` sets every env's initial guess
+    used (-1 before one), and on a step where some env's estimator updated or restarted
+    ``"estimator"``: the single wrapper's ``info["estimator"]`` (its last update's
+    diagnostics) of those envs, batched the way Gymnasium's vector envs batch infos (a key's
+    array with its ``"_key"`` mask; ``info["_estimator"]`` says which envs).
+    ``reset(options={"estimate": X0})`` sets every env's initial guess
     (num_envs, nx); the other options go to the env.
 
     Raises:
@@ -143,6 +147,7 @@ class VectorFastStateObservation(VectorWrapper):
         self._commit = np.full(self.num_envs, -1, dtype=np.int64)  # the step a period's inputs commit on
         self._guess = np.zeros(self.num_envs, dtype=bool)  # an initial guess to set at the start step
         self._used = np.full(self.num_envs, -1, dtype=np.int64)  # the last frame each estimator used
+        self._touched = np.zeros(self.num_envs, dtype=bool)  # estimators changed since the last info
         self._held: dict[int, np.ndarray] = {}
         self._same_step = base.metadata.get("autoreset_mode") is AutoresetMode.SAME_STEP
 
@@ -169,7 +174,7 @@ class VectorFastStateObservation(VectorWrapper):
         for i, tr in enumerate(self._tracks):
             tr.reset()
             tr.est.reset(x0=self._X[i].copy() if (guess is not None and s0 == 0) else None)
-            self._used[i] = tr.est.frame
+            self._mark(i)
         return self._observation(), self._info(info)
 
     def step(self, actions):
@@ -198,7 +203,7 @@ class VectorFastStateObservation(VectorWrapper):
             tr = self._tracks[i]
             tr.reset()
             tr.est.reset()
-            self._used[i] = tr.est.frame
+            self._mark(i)
         self._X[idx] = 0.0
         self._k[idx] = 0
         self._commit[idx] = -1
@@ -326,7 +331,7 @@ class VectorFastStateObservation(VectorWrapper):
         else:
             self._commit[i] = -1
         xhat = fast_trajectory(self._lifted, x_post, self._inputs(i, start, k))[-1] if est.x_post is not None else x
-        self._used[i] = est.frame
+        self._mark(i)
         return self._guard(i, xhat)
 
     def _commit_inputs(self, i: int, k: int, x) -> np.ndarray:
@@ -349,7 +354,7 @@ class VectorFastStateObservation(VectorWrapper):
         tr.est.diagnostics.converged = False
         tr.est.diagnostics.reinitialized = True
         tr.est.diagnostics.reason = "estimate left the observation space: estimator restarted"
-        self._used[i] = tr.est.frame
+        self._mark(i)
         return np.zeros(self._nx)
 
     def _observation(self, rows: np.ndarray | None = None):
@@ -360,8 +365,21 @@ class VectorFastStateObservation(VectorWrapper):
             return X[:, self._order]
         return {"plant": X[:, self._plant_index], "disturbance": X[:, self._dist_index]}
 
+    def _mark(self, i: int) -> None:
+        """Env ``i``'s estimator changed (an update, a restart): its frame and diagnostics."""
+        self._used[i] = self._tracks[i].est.frame
+        self._touched[i] = True
+
     def _info(self, info: dict) -> dict:
         info["estimate_frame"] = self._used.copy()
+        if self._touched.any():  # the single wrapper's info["estimator"], where it changed
+            diags: dict = {}
+            for i in np.flatnonzero(self._touched):
+                diag = self._tracks[i].est.diagnostics.as_dict()
+                diag.pop("seconds")  # wall time would make info non-deterministic
+                diags = VectorEnv._add_info(self, diags, diag, int(i))
+            info["estimator"], info["_estimator"] = diags, self._touched.copy()
+            self._touched[:] = False
         return info
 
     @property

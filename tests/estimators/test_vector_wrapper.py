@@ -44,7 +44,7 @@ def test_every_env_gets_the_single_wrappers_estimate(name, mode):
         np.testing.assert_array_equal(_flat(obs)[i], _flat(o))
     rng = np.random.default_rng(0)
     pending = [False] * B
-    used = ends = 0
+    used = ends = diagnosed = 0
     for _ in range(steps):
         a = (0.3 * rng.uniform(-1, 1, size=(B, 1))).astype(np.float32)
         obs, reward, terminated, truncated, info = wrapped.step(a)
@@ -66,7 +66,12 @@ def test_every_env_gets_the_single_wrappers_estimate(name, mode):
             np.testing.assert_allclose(_flat(obs)[i], _flat(o), rtol=1e-5, atol=1e-5)
             assert info["estimate_frame"][i] == inf["estimate_frame"]
             used = max(used, inf["estimate_frame"])
-    assert used >= 1
+            if "estimator" in info and info["_estimator"][i]:  # the single wrapper's diagnostics
+                diag, own = info["estimator"], inf["estimator"]
+                for key in ("iterations", "converged", "skipped", "reinitialized", "reason", "pixels"):
+                    assert diag[key][i] == own[key], key
+                diagnosed += 1
+    assert used >= 1 and diagnosed >= B
     if kwargs.get("max_frames", 30) <= 2:
         assert ends > 0
 
