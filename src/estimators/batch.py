@@ -162,7 +162,6 @@ class BatchGaussNewton:
 
     def __init__(self, requests: Sequence[_SolveRequest]):
         est = requests[0].est
-        self.est = est
         self.camera, self.tf = est.camera, est.timing.tf
         self.nx, self.nb, self.bg = est.nx, est.nb, est._bg
         self.loss, self.delta, self.weighting = est.loss, est.huber_delta, est.weighting
@@ -319,15 +318,14 @@ class BatchGaussNewton:
             H, g = self.normal_equations(e, r[e], w[e], J[e], theta[e], c[e], True)
             je = joint[e] | (nb == 0)
             step, m2 = self._step(H, g, nx)
+            if nb and je.any():
+                step[je], m2[je] = self._step(H[je], g[je], nz)
+            near = m2 <= _NEAR**2
             if nb:
-                if je.any():
-                    step[je], m2[je] = self._step(H[je], g[je], nz)
-                near = m2 <= _NEAR**2
                 now = ~je & near & (not self.coarse)  # a coarse solve stops there instead
                 if now.any():
                     step[now], m2[now] = self._step(H[now], g[now], nz)
                 je = je | now
-            near = m2 <= _NEAR**2 if not nb else near
             joint[e] = je
             hessian[e] = H
             if self.coarse and near.any():  # near the minimum: enough to rank and seed from
