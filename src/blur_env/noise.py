@@ -16,7 +16,7 @@ __all__ = ["variance_coefficients", "apply_noise", "pixel_variance"]
 
 def apply_noise(
     expected,
-    rng: np.random.Generator,
+    rng,
     *,
     read_noise: float = 0.0,
     gain: float | None = None,
@@ -26,17 +26,42 @@ def apply_noise(
 
     Args:
         expected: (..., H, W) expected counts, background and stray light included.
-        rng: the random generator.
+        rng: the random generator; or a sequence of them, one per frame along the leading
+            axis, each frame's noise drawn from its own generator exactly as if alone (a
+            batch of envs: only the draws run frame by frame).
         read_noise: Gaussian read-noise standard deviation in counts (0: off).
         gain: photo-electrons per count for Poisson shot noise (None: off).
         bits: ADC resolution: round to integer counts and saturate at ``2^bits - 1`` (None: off).
+
+    Raises:
+        ValueError: a sequence of generators whose length is not the frames'.
     """
     Y = np.asarray(expected, dtype=float)
+    if isinstance(rng, np.random.Generator):
+        streams = None
+    else:
+        streams = list(rng) if isinstance(rng, (list, tuple)) else None
+        if streams is None or not all(isinstance(g, np.random.Generator) for g in streams):
+            raise TypeError(f"apply_noise: rng must be a numpy.random.Generator or a list of them, got {rng!r}")
+        if Y.ndim < 3 or len(streams) != Y.shape[0]:
+            raise ValueError(f"apply_noise: {len(streams)} generators for expected of shape {Y.shape}: "
+                             f"give one per frame along the leading axis")
+
+    def draw(method, dtype, *args) -> np.ndarray:
+        # every generator draws its frame's stage in turn (the stages' order per generator
+        # is the single frame's: shot noise, then read noise)
+        if streams is None:
+            return getattr(rng, method)(*args, size=Y.shape)
+        out = np.empty(Y.shape, dtype)
+        for n, g in enumerate(streams):
+            out[n] = getattr(g, method)(*(a[n] if isinstance(a, np.ndarray) else a for a in args), size=Y.shape[1:])
+        return out
+
     if gain is not None:
-        electrons = rng.poisson(np.maximum(Y, 0.0) * gain)
+        electrons = draw("poisson", np.int64, np.maximum(Y, 0.0) * gain)
         Y = electrons / gain
     if read_noise > 0:
-        Y = Y + rng.normal(0.0, read_noise, size=Y.shape)
+        Y = Y + draw("normal", float, 0.0, read_noise)
     if bits is not None:
         Y = np.clip(np.rint(Y), 0.0, float(2**bits - 1))
     return Y

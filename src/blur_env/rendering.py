@@ -362,10 +362,11 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
         flat = np.bincount(idx, weights.reshape(-1), minlength=B * size)
         return flat.reshape(batch + (1, size))[..., pad : pad + W]
 
+    if T is None:
+        # a spot centred on the row (the usual row sensor) has cy = 1: skip the product
+        return scale * accumulate(ex if bool(np.all(cy == 1.0)) else ex * cy[..., None])
     buf = ex * cy[..., None]
     image = scale * accumulate(buf)
-    if T is None:
-        return image
     nP = T.shape[-1]
     Ty = T[..., 1, :]
     moving_y = bool(np.any(Ty))

@@ -39,6 +39,7 @@ from gymnasium.vector.utils import batch_space
 
 from .env import TipTiltMirrorEnv, reset_options
 from .errors import InvalidInputError
+from .noise import apply_noise
 from .picture import frame_picture
 from .validation import integer
 
@@ -47,6 +48,11 @@ __all__ = ["MAX_ENVS", "TipTiltMirrorVectorEnv"]
 
 #: The largest batch (memory grows linearly: two frames per env, ~13 kB on the row sensor).
 MAX_ENVS = 1_000_000
+#: Frames rendered per call in :meth:`TipTiltMirrorVectorEnv._capture`: a few streaks per
+#: call share its overhead (about 0.7x the time of one call each); with more, temporaries
+#: of over a megabyte are mapped afresh by the allocator (page faults) and spill out of
+#: the cache, and 8 take twice the time of 4.
+CAPTURE_CHUNK = 4
 _NEVER = np.iinfo(np.int64).max
 
 
@@ -200,8 +206,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             self._reset_envs(np.flatnonzero(restart), None)
         live = ~restart
         env = self.env
-        u = np.clip(a, -1.0, 1.0) * self._scale
-        penalty = env.action_penalty * np.sum(np.clip(a, -1.0, 1.0) ** 2, axis=1) if env.action_penalty else 0.0
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's result, without its overhead
+        u = a * self._scale
+        penalty = env.action_penalty * np.sum(a**2, axis=1) if env.action_penalty else 0.0
         reward = np.zeros(B)
         terminated = np.zeros(B, dtype=bool)
         truncated = np.zeros(B, dtype=bool)
@@ -238,9 +245,15 @@ class TipTiltMirrorVectorEnv(VectorEnv):
                 if delivered.any():
                     new_frame |= self._deliver(delivered)
                 self._next_delivery = int(self._pend_step.min())
-            err2 = np.sum((y_s - self._ref) ** 2, axis=1)
+            # per axis, as the single env sums them (and cheaper than reductions over a short axis)
+            e = y_s[:, 0] - self._ref[0]
+            err2 = e * e
+            off = (y_s[:, 0] < self._lo[0]) | (y_s[:, 0] > self._hi[0])
+            if axes == 2:
+                e = y_s[:, 1] - self._ref[1]
+                err2 += e * e
+                off |= (y_s[:, 1] < self._lo[1]) | (y_s[:, 1] > self._hi[1])
             cost = err2 * self._weight + penalty
-            off = np.any((y_s < self._lo) | (y_s > self._hi), axis=1)
             if all_active:
                 k += 1
                 reward -= cost
@@ -424,19 +437,22 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     def _capture(self, envs: np.ndarray, frame: np.ndarray) -> None:
         """The exposures of ``envs`` just ended: their noisy frames, read out r steps later.
 
-        Each env's frame is its own render and its own noise draw, exactly the single env's
-        (a batched render of many streaks costs the same per streak: the exponentials and
-        the scatter are per streak).
+        Each env's frame is the single env's (``Camera.capture``): its streak rendered with
+        a few others' in one call (:data:`CAPTURE_CHUNK`; the values are the same, each
+        streak's are computed alone), then its own noise drawn from its own stream.
         """
         cam, tf = self.env.camera, self.env.timing.tf
-        paths = cam.positions(self._exposure[envs])
-        for n, i in enumerate(envs):
-            img = cam.capture(self._exposure[i], tf, self._rngs[i])
-            slot = int(np.argmax(self._pend_step[i] == _NEVER))
-            self._pend_step[i, slot] = self._k[i] + self._r
-            self._pend_index[i, slot] = frame[n]
-            self._pend_img[i, slot] = img
-            self._pend_path[i, slot] = paths[n]
+        exposure = self._exposure[envs]
+        paths = cam.positions(exposure)
+        expected = np.concatenate([cam.expected(exposure[lo : lo + CAPTURE_CHUNK], tf)
+                                   for lo in range(0, len(envs), CAPTURE_CHUNK)])
+        images = apply_noise(expected, [self._rngs[i] for i in envs], read_noise=cam.read_noise, gain=cam.gain,
+                             bits=cam.bits)
+        slot = np.argmax(self._pend_step[envs] == _NEVER, axis=1)
+        self._pend_step[envs, slot] = self._k[envs] + self._r
+        self._pend_index[envs, slot] = frame
+        self._pend_img[envs, slot] = images
+        self._pend_path[envs, slot] = paths
         self._next_delivery = int(self._pend_step.min())
 
     def _deliver(self, ready: np.ndarray) -> np.ndarray:

@@ -45,8 +45,10 @@ from .streak import FAR_OFF_SENSOR, window_affine
 
 __all__ = ["update_many", "BatchGaussNewton"]
 
-#: Frames rendered per call: larger batches spill the renderer's temporaries out of the cache.
-RENDER_CHUNK = 8
+#: Frames rendered per call: a few share a call's overhead; more make temporaries of over a
+#: megabyte, which the allocator maps afresh (page faults) and which spill out of the cache
+#: (measured at 256 envs: 4 gives about 1.2x the wrapper's rate of 8).
+RENDER_CHUNK = 4
 #: The fewest tracked fits of one model worth a batch (one alone takes the per-env solver),
 #: and the most in one (more only add memory traffic: the arrays outgrow the cache).
 MIN_BATCH = 2

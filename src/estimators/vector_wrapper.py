@@ -141,6 +141,7 @@ class VectorFastStateObservation(VectorWrapper):
         # a pending frame or commit), a ring indexed by the step
         self._L = t.frame_steps * (t.readout_steps // t.frame_steps + 3) + single.control_steps
         self._log = np.zeros((self.num_envs, self._L, self._axes))
+        self._envs = np.arange(self.num_envs)
         self._X = np.zeros((self.num_envs, self._nx))
         self._k = np.zeros(self.num_envs, dtype=np.int64)
         self._ended = np.zeros(self.num_envs, dtype=bool)
@@ -148,7 +149,7 @@ class VectorFastStateObservation(VectorWrapper):
         self._guess = np.zeros(self.num_envs, dtype=bool)  # an initial guess to set at the start step
         self._used = np.full(self.num_envs, -1, dtype=np.int64)  # the last frame each estimator used
         self._touched = np.zeros(self.num_envs, dtype=bool)  # estimators changed since the last info
-        self._held: dict[int, np.ndarray] = {}
+        self._held: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._same_step = base.metadata.get("autoreset_mode") is AutoresetMode.SAME_STEP
 
     # gymnasium API ----------------------------------------------------------------------
@@ -209,25 +210,29 @@ class VectorFastStateObservation(VectorWrapper):
         self._commit[idx] = -1
         self._guess[idx] = False
 
-    def _held_map(self, count: int) -> np.ndarray:
-        """``[A^M, sum_{i<M} A^i B]^T``: M fast steps under one held input (cached per M)."""
+    def _held_map(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``A^M`` and ``sum_{i<M} A^i B``, transposed: M fast steps under one held input
+        (cached per M)."""
         H = self._held.get(count)
         if H is None:
             nx = self._nx
-            H = self._held[count] = np.ascontiguousarray(held_input_map(self._AB[:, :nx], self._AB[:, nx:], count).T)
+            T = held_input_map(self._AB[:, :nx], self._AB[:, nx:], count).T
+            H = self._held[count] = (np.ascontiguousarray(T[:nx]), np.ascontiguousarray(T[nx:]))
         return H
 
     def _advance(self, k_new, u, frame_ready, frame_index, images, rows: np.ndarray) -> None:
         """Envs ``rows`` stepped from ``self._k`` to ``k_new`` under inputs ``u``."""
         k0 = self._k
         count = np.where(rows, k_new - k0, 0)
-        if not count.any():
+        M, least = int(count.max()), int(count.min())
+        if M == 0:
             return
         L = self._L
-        M = int(count.max())
-        on = np.flatnonzero(count)
-        if np.all(count[on] == M):  # the usual step: every env stepped M times, one write
-            self._log[on[:, None], (k0[on, None] + np.arange(M)) % L] = u[on, None, :]
+        if least == M:  # the usual step: every env stepped M times, one write
+            if M == 1:
+                self._log[self._envs, k0 % L] = u
+            else:
+                self._log[self._envs[:, None], (k0[:, None] + np.arange(M)) % L] = u[:, None, :]
         else:
             for s in range(M):  # log the held input of every step (a loop over time, not envs)
                 sel = count > s
@@ -236,21 +241,21 @@ class VectorFastStateObservation(VectorWrapper):
         event |= rows & (self._commit > k0) & (self._commit <= k0 + count)
         if self._start_step > 0:
             event |= rows & self._guess & (self._start_step > k0) & (self._start_step <= k0 + count)
-        plain = rows & ~event & (count > 0)
-        if plain.any():
-            counts = count[plain]
-            if counts.min() == counts.max():  # the usual step: one held map for all of them
-                z = np.hstack([self._X[plain], u[plain]])
-                self._X[plain] = z @ self._held_map(int(counts[0]))
-            else:
-                for c in np.unique(counts):
-                    sel = plain & (count == c)
-                    z = np.hstack([self._X[sel], u[sel]])
-                    self._X[sel] = z @ self._held_map(int(c))
-        updated = self._batched_updates(event & frame_ready, k0, count, frame_index, images)
-        for i in np.flatnonzero(event):
-            self._event_steps(i, int(k0[i]), int(count[i]), u[i], bool(frame_ready[i]), int(frame_index[i]),
-                              images[i], updated.get(i))
+        any_event = bool(event.any())
+        if least == M and not any_event:  # the usual step: one held map for all envs
+            Ax, Bu = self._held_map(M)
+            self._X = self._X @ Ax + u @ Bu
+        else:
+            plain = rows & ~event & (count > 0)
+            for c in np.unique(count[plain]):
+                sel = plain & (count == c)
+                Ax, Bu = self._held_map(int(c))
+                self._X[sel] = self._X[sel] @ Ax + u[sel] @ Bu
+        if any_event:
+            updated = self._batched_updates(event & frame_ready, k0, count, frame_index, images)
+            for i in np.flatnonzero(event):
+                self._event_steps(i, int(k0[i]), int(count[i]), u[i], bool(frame_ready[i]), int(frame_index[i]),
+                                  images[i], updated.get(i))
         self._k = np.where(rows, k_new, k0)
 
     def _batched_updates(self, ready: np.ndarray, k0, count, frame_index, images) -> dict[int, np.ndarray]:

@@ -86,3 +86,24 @@ def test_input_is_not_modified():
     before = E.copy()
     apply_noise(E, np.random.default_rng(0), read_noise=1.0, gain=1.0, bits=8)
     np.testing.assert_array_equal(E, before)
+
+
+@pytest.mark.parametrize("stages", [{"gain": 4.0, "read_noise": 5.0, "bits": 12}, {"gain": 2.0}, {"read_noise": 3.0}])
+def test_one_generator_per_frame_draws_each_frame_as_if_alone(stages):
+    E = np.random.default_rng(0).uniform(0.0, 3000.0, size=(5, 2, 30))
+    batch = [np.random.default_rng(s) for s in range(5)]
+    alone = [np.random.default_rng(s) for s in range(5)]
+    Y = apply_noise(E, batch, **stages)
+    for n in range(5):
+        np.testing.assert_array_equal(Y[n], apply_noise(E[n], alone[n], **stages))
+        assert batch[n].bit_generator.state == alone[n].bit_generator.state
+
+
+def test_bad_generators():
+    E = np.ones((2, 1, 4))
+    with pytest.raises(ValueError, match="2 generators|3 generators"):
+        apply_noise(E, [np.random.default_rng(0)] * 3, gain=1.0)
+    with pytest.raises(TypeError, match="rng"):
+        apply_noise(E, 7, gain=1.0)
+    with pytest.raises(TypeError, match="rng"):
+        apply_noise(E, [np.random.default_rng(0), None], gain=1.0)

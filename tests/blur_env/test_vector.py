@@ -110,6 +110,30 @@ def test_seeds_fix_every_env_and_none_keeps_the_streams():
     assert not np.array_equal(run(6)[0], a[0])
 
 
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"axes": 2, "camera": SQUARE, "timing": Timing(frame_steps=40, exposure_steps=10)}],
+    ids=["row sensor", "two axes"],
+)
+def test_frames_rendered_in_chunks_equal_each_env_captured_alone(kwargs):
+    import copy
+
+    from blur_env.vector import CAPTURE_CHUNK
+
+    n = 2 * CAPTURE_CHUNK + 3  # two full chunks and a partial one
+    vec = TipTiltMirrorVectorEnv(num_envs=n, **kwargs)
+    vec.reset(seed=3)
+    rng = np.random.default_rng(0)
+    exposure = rng.normal(0.0, 30.0, vec._exposure.shape) + np.cumsum(rng.normal(0, 2, vec._exposure.shape), axis=1)
+    exposure[1] += 1e4  # a spot far off the sensor shares a chunk with spots on it
+    vec._exposure[:] = exposure
+    streams = copy.deepcopy(vec._rngs)
+    vec._capture(np.arange(n), np.zeros(n, dtype=np.int64))
+    cam, tf = vec.env.camera, vec.env.timing.tf
+    for i in range(n):
+        np.testing.assert_array_equal(vec._pend_img[i, 0], cam.capture(exposure[i], tf, streams[i]))
+        assert vec._rngs[i].bit_generator.state == streams[i].bit_generator.state
+
+
 def test_the_image_is_a_read_only_view_of_one_buffer():
     vec = TipTiltMirrorVectorEnv(num_envs=4)
     obs0, _ = vec.reset(seed=0)
