@@ -140,8 +140,10 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
     return start[..., None] + np.arange(width), width
 
 
-#: Block length of the factorized Gaussian profile (:func:`_gaussian_window`).
+#: Block length of the factorized Gaussian profile (:func:`_gaussian_window`), and the
+#: shortest window it factorizes (sigma of about 4 pixels and more).
 _BLOCK = 16
+_FACTORIZED_MIN = 4 * _BLOCK
 
 
 def _axis_profile(idx: np.ndarray, pad: int, p: np.ndarray, s: float, mode: str, grad: bool):
@@ -163,11 +165,16 @@ def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool):
         exp(-d^2 / 2 s^2) = exp(-m^2 / 2 s^2) exp(-m e / s^2) exp(-e^2 / 2 s^2)
 
     and ``exp(-m e / s^2)`` over ``m = B a + b - half`` is a product of two short tables,
-    so a step costs about ``w / B + B`` exponentials instead of ``w``; every factor keeps
-    its relative precision (each exponent is formed alone). Steps whose ``e`` is more than
-    a pixel (far-off spots) are evaluated directly.
+    so a step costs about ``w / B + B`` exponentials instead of ``w``. Each factor keeps its
+    relative precision (each exponent is formed alone), and the product's error is within a
+    few ulps of ``exp(-d^2 / 2 s^2)``'s own while the factors' exponents stay small beside
+    ``d^2 / 2 s^2``: windows of :data:`_FACTORIZED_MIN` pixels and more. Narrower windows
+    and steps whose ``e`` is more than a pixel (far-off spots) are evaluated directly.
     """
     width = idx.shape[-1]
+    if width < _FACTORIZED_MIN:  # a narrow kernel: few exponentials to save, and the factors'
+        # exponents (up to half / s^2 per pixel of shift) would cost precision
+        return _profile_values(idx - p[..., None], s, "point", grad, inplace=True)
     half = width // 2
     c = 1.0 / (s * s)
     e = idx[..., 0] + half - p  # (..., Ne)

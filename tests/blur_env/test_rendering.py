@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from blur_env import GaussianKernel, image_moment, render, render_dense
@@ -424,6 +424,7 @@ def test_render_accepts_numpy_scalars_and_list_shapes():
     width=st.integers(1, 4000),
     far=st.booleans(),
 )
+@example(seed=2, sigma=0.375, width=10, far=False)  # a narrow kernel (once factorized: 70 ulps off)
 def test_the_factorized_gaussian_window_equals_the_direct_exponentials(seed, sigma, width, far):
     """A point-sampled window's profile from two short tables of exponentials: each value as
     precise as exp(-d^2 / 2 s^2) itself (whose argument's rounding gives a relative error of
