@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -135,6 +135,19 @@ class Correction:
     diagnostics: Diagnostics
     x_prior: np.ndarray | None = None
     on_sensor: bool | None = None
+
+
+class _CorrectRequest(NamedTuple):
+    """A correction an update asks for, ``est._correct(Y, us)`` (``Y`` checked and masked):
+    the moment estimators yield it, so :func:`estimators.batch.update_many` can run many
+    estimators' corrections at once (their class's ``_correct_many``)."""
+
+    est: Estimator
+    Y: np.ndarray
+    us: np.ndarray
+
+    def solve(self) -> Correction:
+        return self.est._correct(self.Y, self.us)
 
 
 @dataclass
@@ -617,10 +630,23 @@ class Estimator:
 
     def _correct_steps(self, Y: np.ndarray, us: np.ndarray):
         """:meth:`_correct` as a generator that yields the solves it needs (objects with a
-        ``solve()`` method, or lists of them, whose results are sent back): none here; an
-        estimator whose solves can run batched across estimators overrides it."""
+        ``solve()`` method, or lists of them, whose results are sent back): none here. An
+        estimator whose corrections (or solves) can run batched across estimators yields
+        them (:class:`_CorrectRequest`, served by its class's ``_correct_many``)."""
         yield from ()
         return self._correct(Y, us)
+
+    def _batch_model(self) -> tuple | None:
+        """What the batched correction assumes equal across a batch (its constants), or None
+        when this estimator's corrections are never batched. Fixed at construction:
+        computed once."""
+        return None
+
+    def _batch_fingerprint(self) -> tuple | None:
+        key = self.__dict__.get("_fingerprint", False)
+        if key is False:
+            key = self.__dict__["_fingerprint"] = self._batch_model()
+        return key
 
     def _initial_cov(self) -> np.ndarray | None:
         """Covariance of a prior set without one (``reset(x0=...)``, a start-up): the

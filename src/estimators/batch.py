@@ -1,9 +1,11 @@
 """Batched updates: many estimators' frames at once, the IBE's Gauss-Newton across envs.
 
 ``update_many(estimators, images, inputs)`` is ``[e.update(Y, u) for ...]`` with the same
-results, but the IBE's fits (the tracked fit of each frame, the start-up's candidate fits,
-a contest's two-frame fits) of estimators that share a model run as vectorized
-Gauss-Newton solves, :class:`BatchGaussNewton`, in rounds: each round takes every
+results, but the corrections of estimators that share a model run as one batch: MBE1's
+and the one-axis moment EKF's as stacked arrays (their classes' ``_correct_many``: the
+frames' moments and noise, the gain or filterpy's update equations), and the IBE's fits
+(the tracked fit of each frame, the start-up's candidate fits, a contest's two-frame fits)
+as vectorized Gauss-Newton solves, :class:`BatchGaussNewton`, in rounds: each round takes every
 estimator's next solve, and solves of one kind (window length, coarse or not) run as one
 batch: the streaks and Jacobians of all envs rendered together, the normal equations ``H = J^T W J + Lambda``,
 ``g = J^T W r - Lambda (z - zbar)`` formed and solved as stacked arrays, the line search
@@ -27,7 +29,7 @@ import numpy as np
 from blur_env.noise import pixel_variance
 from blur_env.rendering import render
 
-from .base import Estimator
+from .base import Estimator, _CorrectRequest
 from .ibe import (
     _BACKTRACKS,
     _NEAR,
@@ -119,6 +121,9 @@ def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndar
 def _batch_key(request) -> tuple | None:
     """Requests with equal keys share a model and a kind of solve and can run as one batch
     (None: never)."""
+    if isinstance(request, _CorrectRequest):  # a moment estimator's correction
+        model = request.est._batch_fingerprint()
+        return None if model is None else ("correct",) + model
     if not isinstance(request, _SolveRequest):
         return None
     est = request.est
@@ -141,8 +146,12 @@ def _solve_batched(requests: dict) -> dict:
             idx = group[lo : lo + MAX_BATCH]
             if len(idx) < MIN_BATCH:
                 continue
+            batch = [requests[i] for i in idx]
             try:
-                solved = BatchGaussNewton([requests[i] for i in idx]).run()
+                if isinstance(batch[0], _CorrectRequest):
+                    solved = type(batch[0].est)._correct_many(batch)
+                else:
+                    solved = BatchGaussNewton(batch).run()
             except (ValueError, ArithmeticError, np.linalg.LinAlgError):
                 continue  # the per-env solver takes them, and reports what failed
             for i, fit in zip(idx, solved):

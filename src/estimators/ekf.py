@@ -65,7 +65,7 @@ from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _CorrectRequest, _float_array, flag
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -328,18 +328,19 @@ class MomentEKF(Estimator):
                 None if d is None else K @ d.reshape(-1, self.nx),
                 None if dd is None else (K @ dd.reshape(K.shape[1], -1)).reshape(-1, self.nx, self.nx),
             )
-        y = self._O0 @ x + c[:, 0]  # (Ne,) the exposed outputs
+        # (..., Ne) the exposed outputs (x (..., nx) and c (..., Ne, 1): many envs at once)
+        y = self._O0 @ x + c[:, 0] if x.ndim == 1 else x @ self._O0.T + c[..., 0]
         # one product gives sum_i y^r, sum_i y^r O[i] and sum_i y^r O[i]^T O[i] for every r;
         # the derivatives r y^(r-1), r (r-1) y^(r-2) and 1/Ne are folded into K
         Q = _powers(y, self.order + 1) @ self._W1
         nx = self.nx
-        h = self._K1h @ Q[:, 0]
+        h = Q[..., 0] @ self._K1h.T
         if deriv < 1:
             return h, None, None
-        J = self._K1d @ Q[:-1, 1 : 1 + nx]
+        J = self._K1d @ Q[..., :-1, 1 : 1 + nx]
         if deriv < 2:
             return h, J, None
-        return h, J, (self._K1dd @ Q[:-2, 1 + nx :]).reshape(-1, nx, nx)
+        return h, J, (self._K1dd @ Q[..., :-2, 1 + nx :]).reshape(h.shape + (nx, nx))
 
     def h(self, x, us) -> np.ndarray:
         """Predicted moments about eta0 from the a priori x(j, 0), eq. 13-14.
@@ -427,11 +428,11 @@ class MomentEKF(Estimator):
     def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
         """R from the moments, the variance's power sums ``V[q, p] = sum ey^q ex^p var`` and
         the total light (module docstring)."""
-        Vab = V[self._qab, self._pab]
-        Va = V[self._qq, self._pp]
-        mVa = m[:, None] * Va[None, :]
-        Rm = Vab - mVa - mVa.T + (m[:, None] * m[None, :]) * V[0, 0]
-        Rm /= total**2
+        Vab = V[..., self._qab, self._pab]
+        Va = V[..., self._qq, self._pp]
+        mVa = m[..., :, None] * Va[..., None, :]
+        Rm = Vab - mVa - np.swapaxes(mVa, -1, -2) + (m[..., :, None] * m[..., None, :]) * V[..., 0, 0, None, None]
+        Rm /= np.asarray(total**2)[..., None, None]
         return Rm
 
     def linearization_cov(self, x, us, P) -> np.ndarray:
@@ -510,20 +511,98 @@ class MomentEKF(Estimator):
         self.ekf.x, self.ekf.P = self.x_prior, Pn
         return Pn
 
+    # batched corrections (estimators.batch.update_many) ---------------------------------------
+    def _correct_steps(self, Y, us):
+        if type(self)._correct is not MomentEKF._correct or self.axes != 1:  # as it is
+            return (yield from super()._correct_steps(Y, us))
+        return (yield _CorrectRequest(self, Y, us))
+
+    def _batch_model(self) -> tuple | None:
+        if self.axes != 1:
+            return None
+        lf = self.lifted
+        return (MomentEKF, id(self.camera), self.nx, self.order, self.second_order, self._var_floor) + tuple(
+            None if a is None else np.ascontiguousarray(a).tobytes()
+            for a in (lf.O, lf.Gc, self._K, self._scale, self.R))
+
+    @staticmethod
+    def _correct_many(requests) -> list[Correction | None]:
+        """:meth:`_correct` of many one-axis filters of one model (:meth:`_batch_model`) at
+        once: filterpy's ``update`` equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
+        ``x = x + K y``, ``P = (I - K H) P (I - K H)^T + K R K^T``) on stacked arrays, each
+        filter's ``ekf`` left as its own update leaves it. None where the frame is off the
+        one-pass path (masked or negative pixels) or holds no net light: its own ``_correct``
+        runs."""
+        e = requests[0].est
+        n, nx = len(requests), e.nx
+        Y = np.stack([r.Y for r in requests])
+        with np.errstate(invalid="ignore"):
+            fast = (Y.min(axis=(1, 2)) >= 0.0) if e._affine_var else np.zeros(n, dtype=bool)  # NaN: False
+        PY = Y @ e._wx2T
+        PY = PY if e._row else e._wy2 @ PY
+        T = PY - e._base_sums
+        total = T[:, 0, 0]
+        idx = np.flatnonzero(fast & (total > 0))
+        out: list[Correction | None] = [None] * n
+        if not len(idx):
+            return out
+        PY, T, total = PY[idx], T[idx], total[idx]
+        m = T[:, e._qq, e._pp] / total[:, None]
+        scale, scale2 = e._scale, e._scale2
+        R = e.R if e.R is not None else e._moment_cov(m, e._var_c1 * PY + e._var_c0 * e._ones_sums, total)
+        X = np.stack([requests[i].est.x_prior for i in idx])
+        P = np.stack([requests[i].est.P_prior for i in idx])
+        c = e.lifted.input_outputs(np.stack([requests[i].us for i in idx]))
+        h, H, Hs = e._predict(X, c, 2 if e.second_order else 1)
+        h = h / scale
+        H = H / scale[:, None]
+        if e.second_order:
+            R = R + _quadratic_term_cov(Hs, P)
+        R = R / scale2
+        PHT = P @ np.swapaxes(H, -1, -2)
+        S = H @ PHT + R
+        SI = np.linalg.inv(S)
+        K = PHT @ SI
+        z = m / scale
+        innov = z - h
+        x_post = X + (K @ innov[..., None])[..., 0]
+        I_KH = np.eye(nx) - K @ H
+        P_post = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+        nis = np.einsum("bi,bij,bj->b", innov, SI, innov)
+        good = np.isfinite(nis) & np.isfinite(x_post).all(axis=1)
+        y = x_post @ e._O0.T + c[..., 0]
+        lo, hi = e._output_range
+        inside = (y.min(axis=1) >= lo[0]) & (y.max(axis=1) <= hi[0])
+        for b, i in enumerate(idx):
+            est = requests[i].est
+            ekf = est.ekf
+            # the filter as filterpy's update leaves it
+            ekf.x, ekf.P, ekf.y, ekf.S, ekf.SI, ekf.K = x_post[b], P_post[b], innov[b], S[b], SI[b], K[b]
+            ekf.z, ekf.x_post, ekf.P_post = z[b].copy(), x_post[b].copy(), P_post[b].copy()
+            ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
+            ok = bool(good[b])
+            out[i] = Correction(x_post[b], P_post[b].copy(), Diagnostics(
+                iterations=0, cost=float(nis[b]), converged=ok, nis=float(nis[b]), moment_residual=innov[b] * scale,
+                innovation_cov=S[b] * scale2,
+            ), on_sensor=bool(inside[b]) if ok else None)
+        return out
+
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:
-    """Rows y^0 .. y^(K1-1), (K1, Ne), by repeated products."""
-    P = np.empty((K1, y.shape[0]))
-    P[0] = 1.0
+    """Rows y^0 .. y^(K1-1), (..., K1, Ne) from y (..., Ne), by repeated products."""
+    P = np.empty(y.shape[:-1] + (K1, y.shape[-1]))
+    P[..., 0, :] = 1.0
     for r in range(1, K1):  # K1 is the moment order plus one
-        np.multiply(P[r - 1], y, out=P[r])
+        np.multiply(P[..., r - 1, :], y, out=P[..., r, :])
     return P
 
 
 def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """``1/2 tr(Hess_a P Hess_b P)`` (M, M) from Hessians (M, nx, nx)."""
-    HP = Hs @ P
-    M = len(HP)
+    """``1/2 tr(Hess_a P Hess_b P)`` (..., M, M) from Hessians (..., M, nx, nx) and P
+    (..., nx, nx)."""
+    HP = Hs @ P[..., None, :, :]
+    lead, M = HP.shape[:-3], HP.shape[-3]
     # tr(A B) = sum of A * B^T: one product of the flattened matrices (symmetric: the
     # Hessians are, and so is P)
-    return 0.5 * (HP.reshape(M, -1) @ HP.transpose(0, 2, 1).reshape(M, -1).T)
+    A = HP.reshape(lead + (M, -1))
+    return 0.5 * (A @ np.swapaxes(np.swapaxes(HP, -1, -2).reshape(lead + (M, -1)), -1, -2))

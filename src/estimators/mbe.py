@@ -39,7 +39,8 @@ from scipy.signal import place_poles
 from blur_env.errors import InvalidInputError
 from blur_env.noise import pixel_variance
 
-from .base import Correction, Diagnostics, Estimator, _float_array
+from .base import Correction, Diagnostics, Estimator, _CorrectRequest, _float_array
+from .lifting import vec_inputs
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
 
@@ -281,3 +282,63 @@ class MBE1(Estimator):
                         moment_residual=resid.copy()),
             x_prior=x_next,
         )
+
+    # batched corrections (estimators.batch.update_many) ---------------------------------------
+    def _correct_steps(self, Y, us):
+        if type(self)._correct is not MBE1._correct:  # a subclass's own correction runs as it is
+            return (yield from super()._correct_steps(Y, us))
+        return (yield _CorrectRequest(self, Y, us))
+
+    def _batch_model(self) -> tuple:
+        lf = self.lifted
+        return (MBE1, id(self.camera), self.axes, self.nx) + tuple(
+            np.ascontiguousarray(a).tobytes() for a in (self.L, self.Lpost, lf.As, lf.Bs, lf.Cs, lf.Ds))
+
+    @staticmethod
+    def _correct_many(requests) -> list[Correction | None]:
+        """:meth:`_correct` of many estimators of one model (:meth:`_batch_model`) at once,
+        the frames' moments and noise stacked; None where the frame holds no net light or the
+        estimator has no covariance (its own ``_correct`` reports it)."""
+        e = requests[0].est
+        lf = e.lifted
+        Y = np.stack([r.Y for r in requests])  # (B, H, W), masked pixels NaN
+        X = np.stack([r.est.x_prior for r in requests])
+        v = vec_inputs(np.stack([r.us for r in requests]))
+        S = Y - e._baseline
+        finite = np.isfinite(S)
+        S = np.where(finite, S, 0.0)
+        total = S.sum(axis=(1, 2))
+        lit = total > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cols = S.sum(axis=1)  # (B, W)
+            m1 = (cols @ e._dx / total)[:, None]
+            if e.axes == 2:
+                m1 = np.hstack([m1, (S.sum(axis=2) @ e._dy / total)[:, None]])
+        resid = m1 - (X @ lf.Cs.T + v @ lf.Ds.T)
+        x_post = X + resid @ e.Lpost.T
+        x_next = X @ lf.As.T + v @ lf.Bs.T + resid @ e.L.T
+        cam = e.camera
+        var = np.where(finite, pixel_variance(np.where(finite, Y, 0.0), read_noise=cam.read_noise, gain=cam.gain,
+                                              bits=cam.bits), 0.0)
+        ex = e._dx - m1[:, :1]  # (B, W)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            vx = var.sum(axis=1)
+            if e.axes == 1:
+                R = (np.einsum("bw,bw->b", vx, ex**2) / total**2)[:, None, None]
+            else:
+                ey = e._dy - m1[:, 1:]
+                vy = var.sum(axis=2)
+                Rxy = np.einsum("bh,bhw,bw->b", ey, var, ex)
+                R = np.stack([np.einsum("bw,bw->b", vx, ex**2), Rxy, Rxy, np.einsum("bh,bh->b", vy, ey**2)],
+                             axis=1).reshape(-1, 2, 2) / (total**2)[:, None, None]
+        if any(r.est.P_prior is None for r in requests):
+            return [None] * len(requests)
+        IKC = np.eye(e.nx) - e.Lpost @ lf.Cs
+        P_post = IKC @ np.stack([r.est.P_prior for r in requests]) @ IKC.T + e.Lpost @ R @ e.Lpost.T
+        cost = np.einsum("ba,ba->b", resid, resid)
+        return [
+            Correction(x_post[b], P_post[b], Diagnostics(
+                iterations=0, cost=float(cost[b]), converged=True, moment_residual=resid[b].copy(),
+            ), x_prior=x_next[b]) if lit[b] else None
+            for b in range(len(requests))
+        ]

@@ -169,3 +169,88 @@ def test_a_failing_batch_falls_back_to_the_per_env_solver(monkeypatch):
     monkeypatch.setattr(BatchGaussNewton, "run", broken)
     assert _compare(lambda: IBE.from_env(env), frames, us) == 0.0
     assert batch.MIN_BATCH >= 2
+
+
+@pytest.fixture
+def count_corrections(monkeypatch):
+    """How many moment corrections the batched path delivered, by class."""
+    counts = {"MBE1": 0, "MomentEKF": 0}
+    for cls in (MBE1, MomentEKF):
+        many = cls._correct_many
+
+        def spy(requests, many=many, name=cls.__name__):
+            out = many(requests)
+            counts[name] += sum(c is not None for c in out)
+            return out
+
+        monkeypatch.setattr(cls, "_correct_many", staticmethod(spy))
+    return counts
+
+
+TWO_AXES = {
+    "camera": Camera(shape=(48, 48), kernel=GaussianKernel(sigma=2.5, peak=20000.0, center=(24.0, 24.0)),
+                     background=20.0, read_noise=2.0, gain=4.0, bits=12),
+    "axes": 2, "plant": Plant(A=[[0.0, -400.0], [1.0, -4.0]], B=[[1.0], [0.0]], C=[[0.0, 40.0]]),
+    "timing": Timing(frame_steps=40, exposure_steps=20),
+}
+
+
+@pytest.mark.parametrize("name, make, env_kwargs, batched", [
+    ("MBE1", lambda env: MBE1.from_env(env), {}, True),
+    ("MBE1", lambda env: MBE1.from_env(env, poles=[0.2, 0.3]), TWO_AXES, True),
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=2), {}, True),
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=3, second_order=False), {}, True),
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=1, R=0.05), {}, True),
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=2), TWO_AXES, False),  # two axes: its own
+], ids=["mbe1", "mbe1 two axes", "ekf2", "ekf3 first order", "ekf1 fixed R", "ekf2 two axes"])
+def test_moment_estimators_batched_equal_their_own_updates(name, make, env_kwargs, batched, count_corrections):
+    env, frames, us = _frames(5, **env_kwargs)
+    worst = _compare(lambda: make(env), frames, us)
+    assert worst < 1e-6
+    assert count_corrections[name] == (5 * N_ENVS if batched else 0)
+
+
+def test_batched_filters_are_left_as_their_own_updates_leave_them(count_corrections):
+    env, frames, us = _frames(4)
+    own = [MomentEKF.from_env(env, order=2) for _ in range(N_ENVS)]
+    batched = [MomentEKF.from_env(env, order=2) for _ in range(N_ENVS)]
+    for Ys in frames:
+        for e, Y in zip(own, Ys):
+            e.update(Y, us)
+        update_many(batched, Ys, [us] * N_ENVS)
+        for e, b in zip(own, batched):
+            for attr in ("x", "P", "y", "S", "SI", "K", "z", "x_post", "P_post"):
+                np.testing.assert_allclose(getattr(b.ekf, attr), getattr(e.ekf, attr), rtol=1e-7, atol=1e-12,
+                                           err_msg=attr)
+            d, db = e.diagnostics, b.diagnostics
+            assert (db.converged, db.skipped) == (d.converged, d.skipped)
+            np.testing.assert_allclose(db.nis, d.nis, rtol=1e-7)
+            np.testing.assert_allclose(db.innovation_cov, d.innovation_cov, rtol=1e-7)
+    assert count_corrections["MomentEKF"] == 4 * N_ENVS
+
+
+def test_frames_off_the_batched_path_and_subclasses_take_their_own_correction(count_corrections):
+    env, frames, us = _frames(4)
+    base = np.asarray(env.camera.baseline, dtype=float) * np.ones(env.camera.shape)
+    for j in (1, 2):
+        frames[j][0] = frames[j][0].copy()
+        frames[j][0][0, 800] = np.nan  # a masked pixel: the filter's slow path
+        frames[j][1] = base.copy()  # no spot: skipped
+    for make in (lambda: MomentEKF.from_env(env, order=2), lambda: MBE1.from_env(env)):
+        assert _compare(make, frames, us) < 1e-6
+    assert count_corrections["MomentEKF"] == 4 * N_ENVS - 4  # two frames on the slow path, two skipped
+    assert count_corrections["MBE1"] == 4 * N_ENVS - 2  # the masked pixel is fine, the empty frames skipped
+
+    class Damped(MBE1):
+        def _correct(self, Y, us):
+            corr = super()._correct(Y, us)
+            corr.x_post = 0.5 * corr.x_post
+            return corr
+
+    counted = count_corrections["MBE1"]
+    own = [Damped.from_env(env) for _ in range(N_ENVS)]
+    batched = [Damped.from_env(env) for _ in range(N_ENVS)]
+    for Ys in frames:
+        x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
+        np.testing.assert_allclose(update_many(batched, Ys, [us] * N_ENVS), x_own, rtol=1e-9, atol=1e-12)
+    assert count_corrections["MBE1"] == counted
