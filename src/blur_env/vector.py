@@ -390,7 +390,10 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         out = V @ self._TT
         X = out[:, M * nx - nx : M * nx]
         Y = out[:, M * nx :].reshape(len(q), M, axes)
-        ok = ~np.any((Y < self._lo) | (Y > self._hi), axis=(1, 2))
+        if axes == 1:  # (a reduction over one axis costs less than over two)
+            ok = ~((Y[..., 0] < self._lo[0]) | (Y[..., 0] > self._hi[0])).any(axis=1)
+        else:
+            ok = ~np.any((Y < self._lo) | (Y > self._hi), axis=(1, 2))
         if not ok.all():
             q, X, Y = q[ok], X[ok], Y[ok]
         k = self._k[q]
@@ -399,7 +402,11 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         if exposing.any():
             r, c = np.nonzero(exposing)
             self._exposure[q[r], i[r, c] % self._N] = Y[r, c]
-        err2 = np.sum((Y - self._ref) ** 2, axis=2)
+        e = Y[..., 0] - self._ref[0]  # per axis, as the single env sums them
+        err2 = e * e
+        if axes == 2:
+            e = Y[..., 1] - self._ref[1]
+            err2 += e * e
         pen = penalty[q, None] if np.ndim(penalty) else penalty
         # the single env's running sum, step by step (a cumulative sum keeps its order and
         # so its rounding; negating it is exact)
