@@ -13,11 +13,12 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   model) vs ``background=None, use_prior=False`` (the paper's IBE) on the same frames;
 - MomentEKF update (if present);
 - ``--sb3`` (alone): SB3 PPO training steps per second on ``blur-env train``'s env vs
-  PPO on Pendulum-v1, interleaved;
+  PPO on Pendulum-v1, interleaved, at 4 envs (``blur-env train``'s) and 16, with PPO's
+  own rate on an idle VecEnv (the bound on any env's);
 - ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
   Gymnasium's batched CartPole, the IBE's batched update (``estimators.batch``) vs its
   own, the batched wrapper's fast steps per second, and SB3 PPO on ``SB3VecEnvAdapter``
-  (16 envs) vs a ``DummyVecEnv`` of 16 single envs.
+  (16 envs) vs a ``DummyVecEnv`` of 16 single envs (with the ratio a free env would give).
 
 ``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
 a loaded 2-core machine OpenBLAS's default threads can make small products 100x slower.
@@ -383,27 +384,81 @@ def _sb3_fps(make, steps: int, n_envs: int = 4) -> float:
     return steps / (time.perf_counter() - t)
 
 
+def _ppo_floor_fps(steps: int, n_envs: int) -> float:
+    """PPO's own agent steps per second with ``blur-env train``'s settings on a VecEnv that
+    does nothing (the task's spaces, 1200-step episodes): what no env can beat."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_env
+
+    single = make_training_env("vibration", "ekf")
+
+    class Idle(VecEnv):
+        def __init__(self):
+            super().__init__(n_envs, single.observation_space, single.action_space)
+            self.t = 0
+
+        def reset(self):
+            return np.zeros((n_envs,) + single.observation_space.shape, np.float32)
+
+        def step_async(self, actions):
+            pass
+
+        def step_wait(self):
+            self.t += 1
+            done = np.full(n_envs, self.t % 1200 == 0)
+            return self.reset(), np.zeros(n_envs, np.float32), done, [{} for _ in range(n_envs)]
+
+        def close(self):
+            pass
+
+        def get_attr(self, name, indices=None):
+            return [None] * n_envs
+
+        def set_attr(self, name, value, indices=None):
+            pass
+
+        def env_method(self, name, *args, indices=None, **kwargs):
+            return [None] * n_envs
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * n_envs
+
+    model = PPO("MlpPolicy", VecNormalize(Idle(), gamma=DEFAULT_GAMMA), gamma=DEFAULT_GAMMA, seed=0, verbose=0,
+                device="cpu", **algo_settings("ppo", n_envs, steps))
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    return steps / (time.perf_counter() - t)
+
+
 def bench_sb3(rounds: int, steps: int) -> None:
     """SB3 PPO training on the wrapped task (``blur-env train``'s env: vibration, 10 fast
     steps per action, through the IBE or the moment EKF) against PPO on Pendulum-v1, in
-    interleaved rounds; the ratio per round."""
+    interleaved rounds; the ratio per round. At ``blur-env train``'s 4 envs (the target's
+    measure) and, for comparison, at 16 envs for both; with PPO's own rate on an idle
+    VecEnv, the bound on any env's."""
     try:
         import torch
     except ImportError:
         print("sb3: skipped (no torch; pip install -e '.[rl]')")
         return
     torch.set_num_threads(1)
-    rows = {"ibe": [], "ekf": []}
-    pend = []
-    for _ in range(rounds):
-        pend.append(_sb3_fps(lambda: gym.make("Pendulum-v1"), steps))
-        for est in rows:
-            rows[est].append(_sb3_fps(est, steps))
-    for est, fps in rows.items():
-        ratio = float(np.median(np.array(fps) / np.array(pend)))
-        print(f"SB3 PPO on the task through {est:3s}  {np.median(fps):6.0f} steps/s   Pendulum-v1 "
-              f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   "
-              f"{_verdict_ratio(ratio, 0.8)}")
+    for n_envs in (4, 16):
+        rows = {"ibe": [], "ekf": []}
+        pend, idle = [], []
+        for _ in range(rounds):
+            pend.append(_sb3_fps(lambda: gym.make("Pendulum-v1"), steps, n_envs))
+            idle.append(_ppo_floor_fps(steps, n_envs))
+            for est in rows:
+                rows[est].append(_sb3_fps(est, steps, n_envs))
+        for est, fps in rows.items():
+            ratio = float(np.median(np.array(fps) / np.array(pend)))
+            verdict = _verdict_ratio(ratio, 0.8) if n_envs == 4 else "(16 envs for both: for comparison)"
+            print(f"SB3 PPO {n_envs:2d} envs on the task through {est:3s}  {np.median(fps):6.0f} steps/s   Pendulum-v1 "
+                  f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   {verdict}")
+        print(f"SB3 PPO {n_envs:2d} envs on an idle VecEnv (PPO alone)  {np.median(idle):6.0f} steps/s   Pendulum-v1 "
+              f"at {np.median(np.array(pend) / np.array(idle)):.2f}x of it")
 
 
 def _vector_rate(vec, steps: int) -> float:
@@ -516,15 +571,18 @@ def bench_sb3_vector(rounds: int, steps: int, n_envs: int = 16) -> None:
         model.learn(total_timesteps=steps)
         return steps / (time.perf_counter() - t)
 
+    idle = [_ppo_floor_fps(steps, n_envs) for _ in range(rounds)]
     for est in ("ibe", "ekf"):
         adapter, dummy = [], []
         for _ in range(rounds):
             dummy.append(fps(make_vec_env(lambda est=est: make_training_env("vibration", est), n_envs=n_envs, seed=0)))
             adapter.append(fps(SB3VecEnvAdapter(make_training_vec_env("vibration", est, n_envs))))
         ratio = float(np.median(np.array(adapter) / np.array(dummy)))
+        bound = float(np.median(idle) / np.median(dummy))
         print(f"SB3 PPO {n_envs} envs through {est:3s}  adapter {np.median(adapter):6.0f} steps/s   DummyVecEnv "
               f"{np.median(dummy):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps})   "
-              f"{_verdict_ratio(ratio, 2.0)}")
+              f"{_verdict_ratio(ratio, 2.0)}   (a free env: {bound:.2f}x)")
+    print(f"SB3 PPO {n_envs} envs on an idle VecEnv (PPO alone)  {np.median(idle):6.0f} steps/s (median of {rounds})")
 
 
 def _verdict_ratio(ratio: float, target: float) -> str:
