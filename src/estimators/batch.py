@@ -2,7 +2,7 @@
 
 ``update_many(estimators, images, inputs)`` is ``[e.update(Y, u) for ...]`` with the same
 results, but the corrections of estimators that share a model run as one batch: MBE1's
-and the one-axis moment EKF's as stacked arrays (their classes' ``_correct_many``: the
+and the moment EKF's as stacked arrays (their classes' ``_correct_many``: the
 frames' moments and noise, the gain or filterpy's update equations), and the IBE's fits
 (the tracked fit of each frame, the start-up's candidate fits, a contest's two-frame fits)
 as vectorized Gauss-Newton solves, :class:`BatchGaussNewton`, in rounds: each round takes every

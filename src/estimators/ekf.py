@@ -269,15 +269,16 @@ class MomentEKF(Estimator):
         (K1, K1, nx, nx) or None.
         """
         lf = self.lifted
-        y = (lf.O @ x).T + c  # (Ne, axes): the exposed outputs
-        Ne = y.shape[0]
+        # (..., Ne, axes): the exposed outputs (x (..., nx): many envs at once with two axes)
+        y = ((lf.O @ x).T if x.ndim == 1 else np.einsum("ain,...n->...ia", lf.O, x)) + c
+        lead, Ne = y.shape[:-2], y.shape[-2]
         K1 = self.order + 1
         k = np.arange(K1)
-        Pu = _powers(y[:, 0], K1)  # (K1, Ne), Pu[r] = yu^r
+        Pu = _powers(y[..., 0], K1)  # (..., K1, Ne), Pu[r] = yu^r
 
         def lower(P):  # d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1
             out = np.zeros_like(P)
-            out[1:] = k[1:, None] * P[:-1]
+            out[..., 1:, :] = k[1:, None] * P[..., :-1, :]
             return out
 
         Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
@@ -295,14 +296,14 @@ class MomentEKF(Estimator):
             dd = np.zeros((K1, K1, self.nx, self.nx))
             dd[:, 0] = (lower(dPu) @ self._OO[0, 0].reshape(Ne, -1)).reshape(K1, self.nx, self.nx) / Ne
             return md, d, dd
-        Pv = _powers(y[:, 1], K1)
-        md = (Pu @ Pv.T) / Ne  # mdelta[r, s]
+        Pv = _powers(y[..., 1], K1)
+        md = (Pu @ np.swapaxes(Pv, -1, -2)) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
 
         def pair(A, B, M):  # sum_i A[r, i] B[s, i] M[i, ...] / Ne as one matrix product
-            AB = (A[:, None, :] * B[None, :, :]).reshape(K1 * K1, Ne)
-            return (AB @ M.reshape(Ne, -1)).reshape((K1, K1) + M.shape[1:]) / Ne
+            AB = (A[..., :, None, :] * B[..., None, :, :]).reshape(lead + (K1 * K1, Ne))
+            return (AB @ M.reshape(Ne, -1)).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
 
         dPu, dPv = lower(Pu), lower(Pv)
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
@@ -322,11 +323,12 @@ class MomentEKF(Estimator):
         """
         if self.axes == 2:
             md, d, dd = self._path(x, c, deriv)
-            K = self._K
+            K, nx = self._K, self.nx
+            lead = md.shape[:-2]
             return (
-                K @ md.reshape(-1),
-                None if d is None else K @ d.reshape(-1, self.nx),
-                None if dd is None else (K @ dd.reshape(K.shape[1], -1)).reshape(-1, self.nx, self.nx),
+                K @ md.reshape(-1) if not lead else md.reshape(lead + (-1,)) @ K.T,
+                None if d is None else K @ d.reshape(lead + (-1, nx)),
+                None if dd is None else (K @ dd.reshape(lead + (K.shape[1], -1))).reshape(lead + (-1, nx, nx)),
             )
         # (..., Ne) the exposed outputs (x (..., nx) and c (..., Ne, 1): many envs at once)
         y = self._O0 @ x + c[:, 0] if x.ndim == 1 else x @ self._O0.T + c[..., 0]
@@ -513,22 +515,20 @@ class MomentEKF(Estimator):
 
     # batched corrections (estimators.batch.update_many) ---------------------------------------
     def _correct_steps(self, Y, us):
-        if type(self)._correct is not MomentEKF._correct or self.axes != 1:  # as it is
+        if type(self)._correct is not MomentEKF._correct:  # a subclass's own correction runs as it is
             return (yield from super()._correct_steps(Y, us))
         return (yield _CorrectRequest(self, Y, us))
 
-    def _batch_model(self) -> tuple | None:
-        if self.axes != 1:
-            return None
+    def _batch_model(self) -> tuple:
         lf = self.lifted
-        return (MomentEKF, id(self.camera), self.nx, self.order, self.second_order, self._var_floor) + tuple(
+        return (MomentEKF, id(self.camera), self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(
             None if a is None else np.ascontiguousarray(a).tobytes()
             for a in (lf.O, lf.Gc, self._K, self._scale, self.R))
 
     @staticmethod
     def _correct_many(requests) -> list[Correction | None]:
-        """:meth:`_correct` of many one-axis filters of one model (:meth:`_batch_model`) at
-        once: filterpy's ``update`` equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
+        """:meth:`_correct` of many filters of one model (:meth:`_batch_model`) at once:
+        filterpy's ``update`` equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
         ``x = x + K y``, ``P = (I - K H) P (I - K H)^T + K R K^T``) on stacked arrays, each
         filter's ``ekf`` left as its own update leaves it. None where the frame is off the
         one-pass path (masked or negative pixels) or holds no net light: its own ``_correct``
@@ -570,9 +570,9 @@ class MomentEKF(Estimator):
         P_post = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
         nis = np.einsum("bi,bij,bj->b", innov, SI, innov)
         good = np.isfinite(nis) & np.isfinite(x_post).all(axis=1)
-        y = x_post @ e._O0.T + c[..., 0]
+        y = np.einsum("ain,bn->bia", e.lifted.O, x_post) + c  # (B, Ne, axes): the posteriors' paths
         lo, hi = e._output_range
-        inside = (y.min(axis=1) >= lo[0]) & (y.max(axis=1) <= hi[0])
+        inside = np.all((y.min(axis=1) >= lo) & (y.max(axis=1) <= hi), axis=1)
         for b, i in enumerate(idx):
             est = requests[i].est
             ekf = est.ekf

@@ -201,8 +201,9 @@ TWO_AXES = {
     ("MomentEKF", lambda env: MomentEKF.from_env(env, order=2), {}, True),
     ("MomentEKF", lambda env: MomentEKF.from_env(env, order=3, second_order=False), {}, True),
     ("MomentEKF", lambda env: MomentEKF.from_env(env, order=1, R=0.05), {}, True),
-    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=2), TWO_AXES, False),  # two axes: its own
-], ids=["mbe1", "mbe1 two axes", "ekf2", "ekf3 first order", "ekf1 fixed R", "ekf2 two axes"])
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=2), TWO_AXES, True),
+    ("MomentEKF", lambda env: MomentEKF.from_env(env, order=3, second_order=False), TWO_AXES, True),
+], ids=["mbe1", "mbe1 two axes", "ekf2", "ekf3 first order", "ekf1 fixed R", "ekf2 two axes", "ekf3 two axes"])
 def test_moment_estimators_batched_equal_their_own_updates(name, make, env_kwargs, batched, count_corrections):
     env, frames, us = _frames(5, **env_kwargs)
     worst = _compare(lambda: make(env), frames, us)
