@@ -16,8 +16,8 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   PPO on Pendulum-v1, interleaved, at 4 envs (``blur-env train``'s) and 16, with PPO's
   own rate on an idle VecEnv (the bound on any env's);
 - ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
-  Gymnasium's batched CartPole, the IBE's batched update (``estimators.batch``) vs its
-  own, the batched wrapper's fast steps per second, and SB3 PPO on ``SB3VecEnvAdapter``
+  Gymnasium's batched CartPole, the batched updates (``estimators.batch``: IBE, MBE1,
+  moment EKF) vs their own, the batched wrapper's fast steps per second, and SB3 PPO on ``SB3VecEnvAdapter``
   (16 envs) vs a ``DummyVecEnv`` of 16 single envs (with the ratio a free env would give).
 
 ``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
@@ -514,37 +514,40 @@ def bench_vector_wrapper(n_envs: int = 256, periods: int = 3) -> None:
         print(f"vector wrapper {name:9s} {n_envs} envs  fast steps/s {rate:9.0f} (frames 2..{2 + periods}){target}")
 
 
-def bench_batched_ibe(rounds: int, n_envs: int = 32, frames: int = 8) -> None:
-    """``estimators.batch.update_many`` (the IBEs' tracked fits as one batched Gauss-Newton)
-    against each IBE's own ``update``, on the same default-env frames (one seed per env),
-    interleaved; the time of frames 2.. (after the start-ups) per update and the ratio per
-    round."""
+def bench_batched(rounds: int, n_envs: int = 32, frames: int = 8) -> None:
+    """``estimators.batch.update_many`` (the IBEs' tracked fits as one batched Gauss-Newton,
+    MBE1's and the moment EKF's corrections as stacked arrays) against each estimator's own
+    ``update``, on the same default-env frames (one seed per env), interleaved; the time of
+    frames 2.. (after the start-ups) per update and the ratio per round."""
+    from estimators import MBE1, MomentEKF
     from estimators.batch import update_many
 
     env = gym.make("TipTiltMirror-v0")
     seq = [env_frames(env, seed, frames) for seed in range(n_envs)]
     frames = min(len(s) for s in seq)
-    own, batched = [], []
-    for _ in range(rounds):
-        a = [IBE.from_env(env) for _ in range(n_envs)]
-        b = [IBE.from_env(env) for _ in range(n_envs)]
-        ta = tb = 0.0
-        for j in range(frames):
-            t = time.perf_counter()
-            for i, est in enumerate(a):
-                est.update(*seq[i][j])
-            dt_a = time.perf_counter() - t
-            t = time.perf_counter()
-            update_many(b, [seq[i][j][0] for i in range(n_envs)], [seq[i][j][1] for i in range(n_envs)])
-            dt_b = time.perf_counter() - t
-            if j >= 2:
-                ta, tb = ta + dt_a, tb + dt_b
-        n = n_envs * (frames - 2)
-        own.append(ta / n)
-        batched.append(tb / n)
-    ratio = float(np.median(np.array(batched) / np.array(own)))
-    print(f"IBE tracked update, {n_envs} envs  batched {np.median(batched) * 1e3:5.2f} ms/env   own "
-          f"{np.median(own) * 1e3:5.2f} ms/env   time ratio {ratio:.2f} (median of {rounds} rounds)")
+    for name, make in (("IBE", IBE.from_env), ("MBE1", MBE1.from_env),
+                       ("MomentEKF", lambda e: MomentEKF.from_env(e, order=2))):
+        own, batched = [], []
+        for _ in range(rounds):
+            a = [make(env) for _ in range(n_envs)]
+            b = [make(env) for _ in range(n_envs)]
+            ta = tb = 0.0
+            for j in range(frames):
+                t = time.perf_counter()
+                for i, est in enumerate(a):
+                    est.update(*seq[i][j])
+                dt_a = time.perf_counter() - t
+                t = time.perf_counter()
+                update_many(b, [seq[i][j][0] for i in range(n_envs)], [seq[i][j][1] for i in range(n_envs)])
+                dt_b = time.perf_counter() - t
+                if j >= 2:
+                    ta, tb = ta + dt_a, tb + dt_b
+            n = n_envs * (frames - 2)
+            own.append(ta / n)
+            batched.append(tb / n)
+        ratio = float(np.median(np.array(batched) / np.array(own)))
+        print(f"{name:9s} tracked update, {n_envs} envs  batched {np.median(batched) * 1e3:5.2f} ms/env   own "
+              f"{np.median(own) * 1e3:5.2f} ms/env   time ratio {ratio:.2f} (median of {rounds} rounds)")
 
 
 def bench_sb3_vector(rounds: int, steps: int, n_envs: int = 16) -> None:
@@ -608,7 +611,7 @@ def main() -> None:
         return
     if args.vector:
         bench_vector(3 if args.quick else 7, 1000 if args.quick else 3000)
-        bench_batched_ibe(3 if args.quick else 7)
+        bench_batched(3 if args.quick else 7)
         bench_vector_wrapper(256, 1 if args.quick else 3)
         bench_sb3_vector(2 if args.quick else 3, 8192 if args.quick else 16384)
         return
