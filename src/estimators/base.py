@@ -630,11 +630,16 @@ class Estimator:
 
     def _correct_steps(self, Y: np.ndarray, us: np.ndarray):
         """:meth:`_correct` as a generator that yields the solves it needs (objects with a
-        ``solve()`` method, or lists of them, whose results are sent back): none here. An
-        estimator whose corrections (or solves) can run batched across estimators yields
-        them (:class:`_CorrectRequest`, served by its class's ``_correct_many``)."""
-        yield from ()
-        return self._correct(Y, us)
+        ``solve()`` method, or lists of them, whose results are sent back). A class with a
+        batched correction (a static ``_correct_many(requests)``: the corrections of many
+        estimators of one :meth:`_batch_model` at once, None for one it leaves to its own
+        ``_correct``) yields its correction, :class:`_CorrectRequest`, unless a subclass
+        overrides ``_correct``; an estimator whose solves batch (the IBE) overrides this."""
+        owner = next((c for c in type(self).__mro__ if "_correct_many" in c.__dict__), None)
+        if owner is None or type(self)._correct is not owner._correct:
+            yield from ()
+            return self._correct(Y, us)
+        return (yield _CorrectRequest(self, Y, us))
 
     def _batch_model(self) -> tuple | None:
         """What the batched correction assumes equal across a batch (its constants), or None

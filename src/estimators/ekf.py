@@ -65,7 +65,7 @@ from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _CorrectRequest, _float_array, flag
+from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -514,11 +514,6 @@ class MomentEKF(Estimator):
         return Pn
 
     # batched corrections (estimators.batch.update_many) ---------------------------------------
-    def _correct_steps(self, Y, us):
-        if type(self)._correct is not MomentEKF._correct:  # a subclass's own correction runs as it is
-            return (yield from super()._correct_steps(Y, us))
-        return (yield _CorrectRequest(self, Y, us))
-
     def _batch_model(self) -> tuple:
         lf = self.lifted
         return (MomentEKF, id(self.camera), self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(

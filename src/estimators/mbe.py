@@ -39,7 +39,7 @@ from scipy.signal import place_poles
 from blur_env.errors import InvalidInputError
 from blur_env.noise import pixel_variance
 
-from .base import Correction, Diagnostics, Estimator, _CorrectRequest, _float_array
+from .base import Correction, Diagnostics, Estimator, _float_array
 from .lifting import vec_inputs
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
@@ -284,11 +284,6 @@ class MBE1(Estimator):
         )
 
     # batched corrections (estimators.batch.update_many) ---------------------------------------
-    def _correct_steps(self, Y, us):
-        if type(self)._correct is not MBE1._correct:  # a subclass's own correction runs as it is
-            return (yield from super()._correct_steps(Y, us))
-        return (yield _CorrectRequest(self, Y, us))
-
     def _batch_model(self) -> tuple:
         lf = self.lifted
         return (MBE1, id(self.camera), self.axes, self.nx) + tuple(
