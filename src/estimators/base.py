@@ -642,16 +642,18 @@ class Estimator:
         return (yield _CorrectRequest(self, Y, us))
 
     def _batch_model(self) -> tuple | None:
-        """What the batched correction assumes equal across a batch (its constants), or None
-        when this estimator's corrections are never batched. Fixed at construction:
-        computed once."""
+        """What the batched correction assumes equal across a batch beside the camera (its
+        model's constants), or None when this estimator's corrections are never batched.
+        Fixed at construction: computed once."""
         return None
 
     def _batch_fingerprint(self) -> tuple | None:
-        key = self.__dict__.get("_fingerprint", False)
-        if key is False:
-            key = self.__dict__["_fingerprint"] = self._batch_model()
-        return key
+        """:meth:`_batch_model` with the class and the camera (the same object: the frames'
+        geometry, noise and known light)."""
+        model = self.__dict__.get("_model_constants", False)
+        if model is False:
+            model = self.__dict__["_model_constants"] = self._batch_model()
+        return None if model is None else (type(self), id(self.camera)) + model
 
     def _initial_cov(self) -> np.ndarray | None:
         """Covariance of a prior set without one (``reset(x0=...)``, a start-up): the

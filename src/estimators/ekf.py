@@ -516,7 +516,7 @@ class MomentEKF(Estimator):
     # batched corrections (estimators.batch.update_many) ---------------------------------------
     def _batch_model(self) -> tuple:
         lf = self.lifted
-        return (MomentEKF, id(self.camera), self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(
+        return (self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(
             None if a is None else np.ascontiguousarray(a).tobytes()
             for a in (lf.O, lf.Gc, self._K, self._scale, self.R))
 

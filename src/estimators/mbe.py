@@ -286,7 +286,7 @@ class MBE1(Estimator):
     # batched corrections (estimators.batch.update_many) ---------------------------------------
     def _batch_model(self) -> tuple:
         lf = self.lifted
-        return (MBE1, id(self.camera), self.axes, self.nx) + tuple(
+        return (self.axes, self.nx) + tuple(
             np.ascontiguousarray(a).tobytes() for a in (self.L, self.Lpost, lf.As, lf.Bs, lf.Cs, lf.Ds))
 
     @staticmethod

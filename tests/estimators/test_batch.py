@@ -255,3 +255,26 @@ def test_frames_off_the_batched_path_and_subclasses_take_their_own_correction(co
         x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
         np.testing.assert_allclose(update_many(batched, Ys, [us] * N_ENVS), x_own, rtol=1e-9, atol=1e-12)
     assert count_corrections["MBE1"] == counted
+
+
+def test_only_estimators_of_one_model_batch_together(count_corrections, monkeypatch):
+    env, frames, us = _frames(3)
+    other = TipTiltMirrorEnv()  # an equal camera, but another object: its own batches
+    makers = [lambda: MBE1.from_env(env), lambda: MBE1.from_env(env, poles=[0.2, 0.3]),
+              lambda: MBE1.from_env(env), lambda: MBE1.from_env(env, poles=[0.2, 0.3]), lambda: MBE1.from_env(other)]
+    sizes = []
+    many = MBE1._correct_many
+
+    def spy(requests):
+        ests = [r.est for r in requests]
+        sizes.append((len(ests), len({id(e.camera) for e in ests}), len({e.L.tobytes() for e in ests})))
+        return many(requests)
+
+    monkeypatch.setattr(MBE1, "_correct_many", staticmethod(spy))
+    own = [m() for m in makers]
+    batched = [m() for m in makers]
+    for Ys in frames:
+        x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
+        np.testing.assert_allclose(update_many(batched, Ys, [us] * N_ENVS), x_own, rtol=1e-9, atol=1e-9)
+    # per frame the two pairs, each of one camera and one gain; the lone camera's estimator alone
+    assert sizes == [(2, 1, 1)] * (2 * len(frames))
