@@ -602,17 +602,16 @@ class Estimator:
         return self._first_moments(self._inspect_frame(self._image(Y))[0])
 
     def _first_moments(self, Y: np.ndarray) -> np.ndarray:
-        """:meth:`measure` of a frame already checked and masked."""
+        """:meth:`measure` of frames (..., H, W) already checked and masked: (..., axes)."""
         S = self.signal(Y)
-        total = S.sum()
-        H, W = S.shape
+        total = S.sum(axis=(-2, -1))
+        H, W = S.shape[-2:]
         c = self.camera.kernel.center
         with np.errstate(invalid="ignore", divide="ignore"):
-            mx = (S.sum(axis=0) @ (np.arange(W) - c[0])) / total
-            if self.axes == 1:
-                return np.array([mx if total > 0 else np.nan])
-            my = (S.sum(axis=1) @ (np.arange(H) - c[1])) / total
-        return np.array([mx, my]) if total > 0 else np.full(2, np.nan)
+            m = [(S.sum(axis=-2) @ (np.arange(W) - c[0])) / total]
+            if self.axes == 2:
+                m.append((S.sum(axis=-1) @ (np.arange(H) - c[1])) / total)
+        return np.where((total > 0)[..., None], np.stack(m, axis=-1), np.nan)
 
     # subclass hooks --------------------------------------------------------------------------
     def _start(self, Y: np.ndarray, us: np.ndarray) -> np.ndarray:

@@ -396,18 +396,10 @@ class MomentEKF(Estimator):
         hold no light and no variance; without net light z is NaN and R None."""
         cam = self.camera
         if self._affine_var and Y.min() >= 0.0:  # also False for NaN: no pixel masked
-            # one pass: power sums of the frame give the light's (less the baseline's) and,
-            # the variance being affine in the frame, the variance's too
-            PY = Y @ self._wx2T  # (H, 2p+1)
-            PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
-            T = PY - self._base_sums
-            total = T[0, 0]
+            total, m, R = self._one_pass(Y, with_R)
             if not total > 0:
                 return np.full(self.dim_z, np.nan), None
-            m = T[self._qq, self._pp] / total
-            if not with_R:
-                return m, None
-            return m, self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total)
+            return m, R
         finite = np.isfinite(Y)
         clean = bool(finite.all())
         Yc = Y if clean else np.where(finite, Y, 0.0)
@@ -426,6 +418,20 @@ class MomentEKF(Estimator):
         if not clean:
             var[~finite] = 0.0
         return m, self._moment_cov(m, self._wy2 @ (var @ self._wx2T), total)
+
+    def _one_pass(self, Y: np.ndarray, with_R: bool = True):
+        """``(total, z, R)`` of frames (..., H, W) without masked or negative pixels, in one
+        pass: power sums of the frame give the light's (less the baseline's) and, the
+        variance being affine in the frame, the variance's too (R None unless ``with_R``;
+        z and R meaningless where the total light is not positive)."""
+        PY = Y @ self._wx2T  # (..., H, 2p+1)
+        PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
+        T = PY - self._base_sums
+        total = T[..., 0, 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            m = T[..., self._qq, self._pp] / np.asarray(total)[..., None]
+            R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
+        return total, m, R
 
     def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
         """R from the moments, the variance's power sums ``V[q, p] = sum ey^q ex^p var`` and
@@ -531,20 +537,17 @@ class MomentEKF(Estimator):
         e = requests[0].est
         n, nx = len(requests), e.nx
         Y = np.stack([r.Y for r in requests])
-        with np.errstate(invalid="ignore"):
-            fast = (Y.min(axis=(1, 2)) >= 0.0) if e._affine_var else np.zeros(n, dtype=bool)  # NaN: False
-        PY = Y @ e._wx2T
-        PY = PY if e._row else e._wy2 @ PY
-        T = PY - e._base_sums
-        total = T[:, 0, 0]
-        idx = np.flatnonzero(fast & (total > 0))
         out: list[Correction | None] = [None] * n
+        if not e._affine_var:
+            return out
+        with np.errstate(invalid="ignore"):
+            idx = np.flatnonzero(Y.min(axis=(1, 2)) >= 0.0)  # NaN: False
+        total, m, R = e._one_pass(Y[idx], with_R=e.R is None)
+        idx, m = idx[total > 0], m[total > 0]
         if not len(idx):
             return out
-        PY, T, total = PY[idx], T[idx], total[idx]
-        m = T[:, e._qq, e._pp] / total[:, None]
         scale, scale2 = e._scale, e._scale2
-        R = e.R if e.R is not None else e._moment_cov(m, e._var_c1 * PY + e._var_c0 * e._ones_sums, total)
+        R = e.R if R is None else R[total > 0]
         X = np.stack([requests[i].est.x_prior for i in idx])
         P = np.stack([requests[i].est.P_prior for i in idx])
         c = e.lifted.input_outputs(np.stack([requests[i].us for i in idx]))

@@ -242,25 +242,26 @@ class MBE1(Estimator):
         return self._noise_cov(self._inspect_frame(self._image(Y))[0])
 
     def _noise_cov(self, Y: np.ndarray, m: np.ndarray | None = None) -> np.ndarray:
-        """:meth:`noise_cov` of a frame already checked and masked (``m``: its first moments,
-        when the caller has them)."""
+        """:meth:`noise_cov` of frames (..., H, W) already checked and masked (``m``: their
+        first moments (..., axes), when the caller has them): (..., axes, axes)."""
         m = self._first_moments(Y) if m is None else m
-        if not np.all(np.isfinite(m)):  # no net light
-            return np.full((self.axes, self.axes), np.nan)
-        total = self.signal(Y).sum()
+        total = self.signal(Y).sum(axis=(-2, -1))
         cam = self.camera
         finite = np.isfinite(Y)
         var = np.where(finite, pixel_variance(np.where(finite, Y, 0.0), read_noise=cam.read_noise,
                                               gain=cam.gain, bits=cam.bits), 0.0)
-        ex = self._dx - m[0]
-        if self.axes == 1:
-            return np.array([[float(var.sum(axis=0) @ ex**2) / total**2]])
-        ey = self._dy - m[1]
-        vx, vy = var.sum(axis=0), var.sum(axis=1)
-        Rxx = float(vx @ ex**2)
-        Ryy = float(vy @ ey**2)
-        Rxy = float(ey @ var @ ex)
-        return np.array([[Rxx, Rxy], [Rxy, Ryy]]) / total**2
+        ex = self._dx - m[..., :1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            Rxx = np.einsum("...w,...w->...", var.sum(axis=-2), ex**2)
+            if self.axes == 1:
+                R = Rxx[..., None, None]
+            else:
+                ey = self._dy - m[..., 1:]
+                Ryy = np.einsum("...h,...h->...", var.sum(axis=-1), ey**2)
+                Rxy = np.einsum("...h,...hw,...w->...", ey, var, ex)
+                R = np.stack([Rxx, Rxy, Rxy, Ryy], axis=-1).reshape(Rxx.shape + (2, 2))
+            R = R / (total**2)[..., None, None]
+        return np.where(np.isfinite(m).all(axis=-1)[..., None, None], R, np.nan)  # NaN: no net light
 
     def _correct(self, Y, us) -> Correction:
         m1 = self._first_moments(Y)
@@ -294,40 +295,19 @@ class MBE1(Estimator):
         """:meth:`_correct` of many estimators of one model (:meth:`_batch_model`) at once,
         the frames' moments and noise stacked; None where the frame holds no net light or the
         estimator has no covariance (its own ``_correct`` reports it)."""
+        if any(r.est.P_prior is None for r in requests):
+            return [None] * len(requests)
         e = requests[0].est
         lf = e.lifted
         Y = np.stack([r.Y for r in requests])  # (B, H, W), masked pixels NaN
         X = np.stack([r.est.x_prior for r in requests])
         v = vec_inputs(np.stack([r.us for r in requests]))
-        S = Y - e._baseline
-        finite = np.isfinite(S)
-        S = np.where(finite, S, 0.0)
-        total = S.sum(axis=(1, 2))
-        lit = total > 0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cols = S.sum(axis=1)  # (B, W)
-            m1 = (cols @ e._dx / total)[:, None]
-            if e.axes == 2:
-                m1 = np.hstack([m1, (S.sum(axis=2) @ e._dy / total)[:, None]])
+        m1 = e._first_moments(Y)
+        lit = np.isfinite(m1).all(axis=1)
         resid = m1 - (X @ lf.Cs.T + v @ lf.Ds.T)
         x_post = X + resid @ e.Lpost.T
         x_next = X @ lf.As.T + v @ lf.Bs.T + resid @ e.L.T
-        cam = e.camera
-        var = np.where(finite, pixel_variance(np.where(finite, Y, 0.0), read_noise=cam.read_noise, gain=cam.gain,
-                                              bits=cam.bits), 0.0)
-        ex = e._dx - m1[:, :1]  # (B, W)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            vx = var.sum(axis=1)
-            if e.axes == 1:
-                R = (np.einsum("bw,bw->b", vx, ex**2) / total**2)[:, None, None]
-            else:
-                ey = e._dy - m1[:, 1:]
-                vy = var.sum(axis=2)
-                Rxy = np.einsum("bh,bhw,bw->b", ey, var, ex)
-                R = np.stack([np.einsum("bw,bw->b", vx, ex**2), Rxy, Rxy, np.einsum("bh,bh->b", vy, ey**2)],
-                             axis=1).reshape(-1, 2, 2) / (total**2)[:, None, None]
-        if any(r.est.P_prior is None for r in requests):
-            return [None] * len(requests)
+        R = e._noise_cov(Y, m1)
         IKC = np.eye(e.nx) - e.Lpost @ lf.Cs
         P_post = IKC @ np.stack([r.est.P_prior for r in requests]) @ IKC.T + e.Lpost @ R @ e.Lpost.T
         cost = np.einsum("ba,ba->b", resid, resid)
