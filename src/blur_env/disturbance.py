@@ -4,7 +4,9 @@ Each disturbance is a small frozen dataclass with two pure functions:
 ``init(rng, axes, tf) -> state`` draws what is random per episode (phases,
 filter state) and ``sample(state, rng, steps) -> (w, state)`` returns the next
 ``steps`` values, shape (steps, axes), in input units. The env draws one frame
-period at a time from its own ``np_random``. ``bound`` is what ``|w(k)|`` stays below
+period at a time from its own ``np_random``. The deterministic ones (no draw after ``init``)
+also have ``sample_many(states, steps)``, many episodes' blocks at once, which the batched
+env uses. ``bound`` is what ``|w(k)|`` stays below
 (the env checks that the plant's response to it keeps the outputs, and the reward, finite).
 """
 
@@ -90,11 +92,17 @@ class Vibration:
         return {"k": 0, "phases": phases, "tf": tf}
 
     def sample(self, state, rng: np.random.Generator, steps: int):
-        k = state["k"] + np.arange(steps)
-        omega = 2 * np.pi * np.asarray(self.frequencies) * state["tf"]
-        arg = omega[None, :, None] * k[:, None, None] + state["phases"][None]
-        w = np.einsum("m,kma->ka", np.asarray(self.amplitudes), np.sin(arg))
-        return w, {**state, "k": state["k"] + steps}
+        w, (state,) = self.sample_many([state], steps)
+        return w[0], state
+
+    def sample_many(self, states: list, steps: int):
+        """:meth:`sample` of many episodes at once, (n, steps, axes) (it draws nothing)."""
+        k = np.array([s["k"] for s in states])[:, None] + np.arange(steps)  # (n, steps)
+        omega = 2 * np.pi * np.asarray(self.frequencies) * np.array([s["tf"] for s in states])[:, None]  # (n, m)
+        phases = np.stack([s["phases"] for s in states])  # (n, m, axes)
+        arg = omega[:, None, :, None] * k[:, :, None, None] + phases[:, None]
+        w = np.einsum("m,nkma->nka", np.asarray(self.amplitudes), np.sin(arg))
+        return w, [{**s, "k": s["k"] + steps} for s in states]
 
 
 @dataclass(frozen=True)
@@ -165,9 +173,15 @@ class Drift:
         return {"k": 0, "phases": rng.uniform(0.0, 2 * np.pi, size=axes), "tf": tf}
 
     def sample(self, state, rng: np.random.Generator, steps: int):
-        k = state["k"] + np.arange(steps)
-        arg = 2 * np.pi * self.frequency * state["tf"] * k[:, None] + state["phases"][None]
-        return self.offset + self.amplitude * np.sin(arg), {**state, "k": state["k"] + steps}
+        w, (state,) = self.sample_many([state], steps)
+        return w[0], state
+
+    def sample_many(self, states: list, steps: int):
+        """:meth:`sample` of many episodes at once, (n, steps, axes) (it draws nothing)."""
+        k = np.array([s["k"] for s in states])[:, None] + np.arange(steps)  # (n, steps)
+        rate = 2 * np.pi * self.frequency * np.array([s["tf"] for s in states])[:, None, None]
+        arg = rate * k[:, :, None] + np.stack([s["phases"] for s in states])[:, None]
+        return self.offset + self.amplitude * np.sin(arg), [{**s, "k": s["k"] + steps} for s in states]
 
 
 Disturbance = White | Vibration | BandLimited | Drift

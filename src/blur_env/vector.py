@@ -373,8 +373,8 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         M, N, first = self.env.control_steps, self._N, self._s0 + self._Ne - 1
         next_end = first + N * np.maximum(0, -((first - k) // N))  # the next step whose exposure ends
         quiet = (next_end >= k + M) & (self._pend_step.min(axis=1) >= k + M) & (k + M <= self._last)
-        if self.env.disturbance is not None:
-            quiet &= self._w_pos + M <= N
+        if self.env.disturbance is not None:  # inside one block, or (w_pos = N) a fresh one drawn first
+            quiet &= self._w_pos % N + M <= N
         return quiet
 
     def _block(self, q: np.ndarray, u, penalty, reward, truncated, y) -> np.ndarray:
@@ -385,7 +385,13 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         V[:, :nx] = self._Z[q, :nx]
         V[:, nx : nx + axes] = u[q]
         if self.env.disturbance is not None:
-            steps = self._w_pos[q][:, None] + np.arange(M)
+            # a block that starts a disturbance period draws it first, as its first step would
+            # (nothing else draws inside a quiet block: no exposure ends there)
+            wq = self._w_pos[q]
+            if wq.max() >= self._N:
+                self._refill(q[wq >= self._N])
+                wq = self._w_pos[q]
+            steps = wq[:, None] + np.arange(M)
             V[:, nx + axes :] = self._w[q[:, None], steps].reshape(len(q), -1)
         out = V @ self._TT
         X = out[:, M * nx - nx : M * nx]
@@ -427,10 +433,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         N, nx, axes = self._N, self._nx, self._axes
         empty = (self._w_pos >= N) & active
         if empty.any():
-            dist = self.env.disturbance
-            for i in np.flatnonzero(empty):
-                self._w[i], self._dist_state[i] = dist.sample(self._dist_state[i], self._rngs[i], N)
-            self._w_pos[empty] = 0
+            self._refill(np.flatnonzero(empty))
         rows = np.arange(self.num_envs)
         pos = np.minimum(self._w_pos, N - 1)
         w = self._w[rows, pos]
@@ -440,6 +443,18 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         else:
             self._Z[active, nx + axes :] = w[active]
             self._w_pos[active] += 1
+
+    def _refill(self, idx: np.ndarray) -> None:
+        """Envs ``idx`` draw their next disturbance block (a frame period) from their own streams."""
+        dist, N = self.env.disturbance, self._N
+        if hasattr(dist, "sample_many"):  # deterministic: every env's block in one call
+            self._w[idx], states = dist.sample_many([self._dist_state[i] for i in idx], N)
+            for i, st in zip(idx, states):
+                self._dist_state[i] = st
+        else:
+            for i in idx:
+                self._w[i], self._dist_state[i] = dist.sample(self._dist_state[i], self._rngs[i], N)
+        self._w_pos[idx] = 0
 
     def _capture(self, envs: np.ndarray, frame: np.ndarray) -> None:
         """The exposures of ``envs`` just ended: their noisy frames, read out r steps later.

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blur_env import BandLimited, InvalidInputError, Vibration, White
+from blur_env import BandLimited, Drift, InvalidInputError, Vibration, White
 from blur_env.disturbance import make_disturbance
 
 TF = 1e-3
@@ -72,6 +72,24 @@ def test_sample_does_not_mutate_state():
                 np.testing.assert_array_equal(state[k], v)
         else:
             assert state == snapshot
+
+
+@pytest.mark.parametrize("dist", [Vibration(frequencies=(5.0, 37.0, 120.0), amplitudes=(20.0, 3.0, 0.5)),
+                                  Drift(offset=2.0, amplitude=3.0, frequency=0.2)], ids=lambda d: type(d).__name__)
+@pytest.mark.parametrize("axes", [1, 2])
+def test_sample_many_is_each_episode_sampled_alone(dist, axes):
+    """The batched env's call: many episodes' blocks at once, each bitwise its own sample."""
+    rng = np.random.default_rng(4)
+    states = [dist.init(rng, axes, TF) for _ in range(5)]
+    for i, s in enumerate(states):
+        s["k"] = 400 * i + 7  # episodes at different points
+    snapshot = [dict(s) for s in states]
+    many, after = dist.sample_many(states, 400)
+    assert many.shape == (5, 400, axes)
+    for s, w, a, snap in zip(states, many, after, snapshot):
+        alone, a_alone = dist.sample(s, rng, 400)
+        np.testing.assert_array_equal(w, alone)
+        assert a["k"] == a_alone["k"] == snap["k"] + 400 and s["k"] == snap["k"]  # states not changed
 
 
 def test_vibration_formula():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import blur_env
-from blur_env import Camera, Drift, GaussianKernel, InvalidInputError, Timing
+from blur_env import BandLimited, Camera, Drift, GaussianKernel, InvalidInputError, Timing
 from blur_env.vector import TipTiltMirrorVectorEnv
 
 VIBRATION = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
@@ -14,6 +14,9 @@ SQUARE = Camera(shape=(48, 48), kernel=GaussianKernel(3.0, 30000.0, (24.0, 24.0)
 SETUPS = {
     "row sensor": {},
     "vibration, held actions, restarts": {"disturbance": VIBRATION, "control_steps": 7, "max_frames": 3},
+    # random disturbance blocks drawn inside held blocks (N = 40 M): the streams' order kept
+    "band-limited noise, held blocks at period starts": {
+        "disturbance": BandLimited(std=5.0, cutoff=3.0), "control_steps": 10, "max_frames": 3},
     "two axes, read-out longer than a period": {
         "axes": 2, "camera": SQUARE, "max_frames": 4, "disturbance": Drift(offset=2.0, amplitude=3.0),
         "timing": Timing(frame_steps=40, exposure_steps=10, start_step=5, readout_steps=50),
