@@ -354,12 +354,14 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
     """Row sensor (H = 1): each step lights a run of columns, its row profile is one weight.
 
     The separable patches reduce to ``bincount`` over the column windows; the Jacobian's
-    P images reuse one weight buffer. Few large temporaries: they dominate at this size.
+    P images are one product per frame with the band of columns the path covers
+    (:func:`_banded_sum`). Few large temporaries: they dominate at this size.
     """
     batch = ex.shape[:-2]
     B = int(np.prod(batch, dtype=np.int64))
     size = W + 2 * pad
     idx = cols + pad if pad == 0 else np.add(cols, pad, out=cols)
+    starts = idx[..., 0]  # each step's first padded column
     if B > 1:
         idx = idx + (np.arange(B) * size).reshape(batch + (1, 1))
     idx = idx.reshape(-1)
@@ -375,16 +377,42 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
     buf = ex * cy[..., None]
     image = scale * accumulate(buf)
     nP = T.shape[-1]
+    Ne, w = ex.shape[-2:]
     Ty = T[..., 1, :]
-    moving_y = bool(np.any(Ty))
+    terms = [(T[..., 0, :] * cy[..., None], dex)]  # d/d theta_k = sum_i T_ik d profile_i / d p_i
+    if bool(np.any(Ty)):
+        terms.append((Ty * dey[..., 0][..., None], ex))
     J = np.empty(batch + (nP, 1, W))
-    for k in range(nP):  # P is the small parameter count, not pixels or steps
-        np.multiply(dex, (T[..., 0, k] * cy)[..., None], out=buf)
-        if moving_y:
-            buf += ex * (Ty[..., k] * dey[..., 0])[..., None]
-        J[..., k, :, :] = accumulate(buf)
+    _banded_sum(J.reshape(B, nP, W), [(a.reshape(B, Ne, nP), v.reshape(B, Ne, w)) for a, v in terms],
+                starts.reshape(B, Ne), pad)
     J *= scale
     return image, J
+
+
+def _banded_sum(out: np.ndarray, terms, starts: np.ndarray, pad: int) -> None:
+    """``out[b] (P, W) = sum over terms and steps i of A[b, i]^T V[b, i]``, each step's row
+    ``V[b, i]`` (w,) lying at padded columns ``starts[b, i] ..`` (``pad`` of them left of the
+    sensor): per frame, the windows written into the dense band of columns the path covers
+    and one product ``A^T D`` (BLAS) in place of a scatter per parameter."""
+    B, Ne = starts.shape
+    W = out.shape[-1]
+    w = terms[0][1].shape[-1]
+    steps, cols = np.arange(Ne)[:, None], np.arange(w)
+    for b in range(B):  # frames, not steps or pixels
+        s = starts[b]
+        lo = int(s.min())
+        span = int(s.max()) - lo + w
+        where = (steps * span + (s - lo)[:, None] + cols).reshape(-1)  # flat: a 2-D index costs 5x
+        band = None
+        for A, V in terms:
+            D = np.zeros(Ne * span)
+            D[where] = V[b].reshape(-1)
+            D = D.reshape(Ne, span)
+            band = A[b].T @ D if band is None else band + A[b].T @ D
+        a, z = max(lo, pad), min(lo + span, pad + W)  # the band's part on the sensor
+        out[b] = 0.0
+        if z > a:
+            out[b, :, a - pad : z - pad] = band[:, a - lo : z - lo]
 
 
 def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:

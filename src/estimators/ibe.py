@@ -370,13 +370,21 @@ class IBE(Estimator):
         # (over the states a start-up fit leaves free: the held ones stay zero)
         n = self.lifted.n
         self._free = np.setdiff1d(np.arange(n), self._held[: len(self._held) // self.axes] % n)
-        self._ridge, self._design = [], []
-        for a in range(self.axes):
-            O = self.lifted.O[a][:, a * n : (a + 1) * n][:, self._free]
-            self._ridge.append(mean_ridge(O))
-            design = np.zeros((self.n_candidates, n))
-            design[:, self._free] = path_design(O, self.n_candidates)
-            self._design.append(design)
+        # with free disturbance states a second family: the mirror's state alone (the
+        # disturbance at its prior mean, zero). A streak the mirror's own ringing draws over
+        # much of the sensor is near it, and the cloud over all the free states is too thin
+        # there to seed the basin (the start-up then settles on wild tones)
+        self._families = [self._free]
+        if np.any(self._free >= self.plant_order):
+            self._families.append(self._free[self._free < self.plant_order])
+        self._ridge, self._design = [[] for _ in self._families], [[] for _ in self._families]
+        for f, free in enumerate(self._families):
+            for a in range(self.axes):
+                O = self.lifted.O[a][:, a * n : (a + 1) * n][:, free]
+                self._ridge[f].append(mean_ridge(O))
+                design = np.zeros((self.n_candidates, n))
+                design[:, free] = path_design(O, self.n_candidates)
+                self._design[f].append(design)
         one = self.camera.expected(np.zeros((1, self.axes)), self.timing.tf) - self.camera.baseline
         light = float(np.sum(one))  # one step's light at rest
         basis = [None, None] if self._bg is None else [self._bg.Bx, self._bg.By]
@@ -784,24 +792,17 @@ class IBE(Estimator):
         a generator of its solves."""
         raw = self.signal(Y)
         S = raw - self._bg.image(c0) if self.nb else raw
-        per_axis = []
         H, W = S.shape
-        for a in range(self.axes):
-            # the marginal profile along the axis is the 1-D streak of that axis's path; the
-            # lit regions come from it less the background guess, the scores from it as it is
-            profile, summed = (S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W)
-            measured = raw.sum(axis=0) if a == 0 else raw.sum(axis=1)
-            per_axis.append(self._axis_candidates(a, profile, summed, us, measured))
-        if self.axes == 1:
-            joint = list(per_axis[0])
-        else:
-            n = self.lifted.n
-            joint = []
-            for ca in per_axis[0][:STARTUP_JOINT_PER_AXIS]:
-                for cb in per_axis[1][:STARTUP_JOINT_PER_AXIS]:
-                    x = ca.copy()
-                    x[n:] = cb[n:]
-                    joint.append(x)
+        # the marginal profile along each axis is the 1-D streak of that axis's path; the lit
+        # regions come from it less the background guess, the scores from it as it is
+        profiles = [((S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W),
+                     raw.sum(axis=0) if a == 0 else raw.sum(axis=1)) for a in range(self.axes)]
+        families = []
+        for f in range(len(self._families)):
+            per_axis = [self._axis_candidates(a, prof, summed, us, measured, family=f)
+                        for a, ((prof, summed), measured) in enumerate(profiles)]
+            families.append(self._joint(per_axis))
+        joint = families[0]
         window = [_Entry(Y, us, None, None)]
         cc = np.zeros(0) if not self.nb else c0
         zbar, info = self._cold_prior(c0)
@@ -809,8 +810,12 @@ class IBE(Estimator):
         if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
             joint = self._rank_by_frame(joint, Y, us, cc)
         fits, first = [], None
-        # the first STARTUP_REFINED candidates are always refined: asked for at once
-        solved = yield [_SolveRequest(self, window, x, cc, zbar, info, coarse=True) for x in joint[:STARTUP_REFINED]]
+        # the first STARTUP_REFINED candidates are always refined, and the other family's best
+        # (the mirror's state alone): asked for at once
+        extra = [fam[0] for fam in families[1:] if fam]
+        asked = [_SolveRequest(self, window, x, cc, zbar, info, coarse=True) for x in joint[:STARTUP_REFINED] + extra]
+        solved = yield asked
+        solved, alone = solved[: len(solved) - len(extra)], solved[len(solved) - len(extra) :]
         for k, x in enumerate(joint):
             f = solved[k] if k < len(solved) else (yield _SolveRequest(self, window, x, cc, zbar, info, coarse=True))
             first = first or f
@@ -818,6 +823,7 @@ class IBE(Estimator):
                 fits.append(f)
             if len(fits) >= STARTUP_REFINED or k + 1 >= STARTUP_TRIES:
                 break
+        fits += [f for f in alone if self._path_on_sensor(f.last_path)]
         fits = fits or [first]
         fits.sort(key=lambda f: f.cost)
         # the best fit's reversal (every axis's path run backwards) is always a hypothesis
@@ -834,6 +840,20 @@ class IBE(Estimator):
         if self._path_on_sensor(best.last_path) or not self._path_on_sensor(fits[0].last_path):
             fits[0] = best
         return fits
+
+    def _joint(self, per_axis: list[list[np.ndarray]]) -> list[np.ndarray]:
+        """Whole-state candidates from each axis's: one axis's as they are; two axes' combined
+        (the best ``STARTUP_JOINT_PER_AXIS`` of each)."""
+        if self.axes == 1:
+            return list(per_axis[0])
+        n = self.lifted.n
+        joint = []
+        for ca in per_axis[0][:STARTUP_JOINT_PER_AXIS]:
+            for cb in per_axis[1][:STARTUP_JOINT_PER_AXIS]:
+                x = ca.copy()
+                x[n:] = cb[n:]
+                joint.append(x)
+        return joint
 
     def _reversed(self, x: np.ndarray, us) -> np.ndarray:
         """The state whose exposed path best runs that of ``x`` backwards (least squares)."""
@@ -858,18 +878,20 @@ class IBE(Estimator):
         score = 0.5 * np.sum(w * r * r, axis=(-2, -1))
         return [joint[i] for i in np.argsort(score)]
 
-    def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None) -> list[np.ndarray]:
+    def _axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None,
+                         family: int = 0) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path could have made the profile, best first.
 
         ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
         across the axis, ``measured`` the same without the guess (what candidates are scored
-        against); candidates from each lit region (:mod:`estimators.startup`).
+        against); candidates from each lit region (:mod:`estimators.startup`), over the free
+        states of ``family`` (``_families``: 0 all, 1 the mirror's alone).
         """
         L = self.lifted
         n = L.n
         sl = slice(a * n, (a + 1) * n)
         O = L.O[a][:, sl].copy()  # (Ne, n)
-        O[:, np.setdiff1d(np.arange(n), self._free)] = 0.0  # held: zero in every candidate
+        O[:, np.setdiff1d(np.arange(n), self._families[family])] = 0.0  # held: zero in every candidate
         c = L.input_outputs(us)[:, a]  # the inputs' part of the path
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
@@ -896,10 +918,10 @@ class IBE(Estimator):
             seeds.append((mean, spread))
             for m in np.linspace(lo, hi, STARTUP_MEANS) - eta0:
                 seeds.append((float(m), spread))
-        design = self._design[a]
+        design = self._design[family][a]
         per = max(len(design) // len(seeds), 1)
         X = np.concatenate([
-            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], self._ridge[a])
+            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], self._ridge[family][a])
             for k, (m, sp) in enumerate(seeds)
         ])
         binned = self._binned[a]
@@ -1023,16 +1045,22 @@ class _MapProblem:
         if not nb or not joint:
             H, g = Hxx, gx
         else:
-            # one projection for the state columns and the residual: Phi^T [W J; W r]
+            # one projection for the state columns and the residual: Phi^T [W J; W r], the
+            # frames' pixels summed (the background is the same in every frame)
+            HW = r[0].size
+            both = np.empty((nx + 1, K, HW))
+            both[:nx] = (Jm if self.scalar_w else Jw).reshape(nx, K, HW)
+            both[nx] = r.reshape(K, HW) if self.scalar_w else (w * r).reshape(K, HW)
+            summed = both[:, 0] if K == 1 else both.sum(axis=1)
+            both = bg.project(summed.reshape((nx + 1,) + r.shape[1:]))
             if self.scalar_w:
-                both = w * bg.project(np.concatenate([J.sum(axis=0), r.sum(axis=0)[None]]))
+                both *= w
                 Hcc = (w * K) * bg._gram_unit
             else:
-                both = bg.project(np.concatenate([(J * w[:, None]).sum(axis=0), (w * r).sum(axis=0)[None]]))
-                Hcc = bg.gram(w.sum(axis=0))
-            Hxc, gc = both[:nx], both[nx]
-            H = np.block([[Hxx, Hxc], [Hxc.T, Hcc]])
-            g = np.concatenate([gx, gc])
+                Hcc = bg.gram(w[0] if K == 1 else w.sum(axis=0))
+            H = np.empty((nx + nb, nx + nb))
+            H[:nx, :nx], H[:nx, nx:], H[nx:, :nx], H[nx:, nx:] = Hxx, both[:nx], both[:nx].T, Hcc
+            g = np.concatenate([gx, both[nx]])
         if self.has_prior:
             k = len(g)
             H = H + self.info[:k, :k]

@@ -179,6 +179,28 @@ def test_path_jacobian_matches_finite_differences(mode, sigma, shape):
             np.testing.assert_allclose(J[n, c], fd, rtol=1e-5, atol=1e-6 * np.abs(J).max())
 
 
+@pytest.mark.parametrize("moving_y", [False, True])
+def test_row_jacobian_bands_on_and_off_the_sensor(moving_y):
+    """The row sensor's tangent Jacobian (one product per frame with the band of columns its
+    path covers) equals the contracted path Jacobian (a scatter): frames on the sensor,
+    across either edge, wholly beyond it, and a long path whose band spans the sensor."""
+    rng = np.random.default_rng(11)
+    kernel = GaussianKernel(sigma=5.0, peak=30.0)
+    W, Ne, P = 400, 40, 4
+    ramp = np.linspace(0.0, 1.0, Ne)
+    paths = [200 + 30 * np.sin(6 * ramp), -20 + 40 * ramp, 390 + 25 * ramp, W + 60 + 5 * ramp, -300 + 1000 * ramp]
+    pos = np.stack([np.stack([x, 0.3 * np.sin(5 * ramp)], axis=-1) for x in paths])  # (5, Ne, 2)
+    T = rng.normal(size=(5, Ne, 2, P))
+    if not moving_y:
+        T[..., 1, :] = 0.0
+    img, J = render(pos, kernel, (1, W), 1e-3, tangents=T)
+    _, Jp = render(pos, kernel, (1, W), 1e-3, path_jacobian=True)
+    want = np.einsum("bnchw,bncp->bphw", Jp, T)
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(J, want, rtol=1e-12, atol=1e-14 * scale)
+    assert not J[3].any() and np.abs(J[[0, 1, 2, 4]]).max(axis=(1, 2, 3)).min() > 0
+
+
 @pytest.mark.parametrize("mode", ["point", "integrated"])
 @pytest.mark.parametrize(
     ("sigma", "shape"),

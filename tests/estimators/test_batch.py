@@ -48,7 +48,9 @@ def _compare(make, frames, us, spy=None):
                 continue
             sigma = np.sqrt(np.diag(e.P_post))
             worst = max(worst, float(np.max(np.abs(xb - xo) / sigma)))
-            np.testing.assert_allclose(b.P_post, e.P_post, rtol=1e-6, atol=1e-12 * np.abs(e.P_post).max())
+            # in units of the standard deviations (a weakly seen state's block is ill-conditioned:
+            # its entries carry the rounding of the two solvers' sums, amplified)
+            assert float(np.max(np.abs(b.P_post - e.P_post) / np.outer(sigma, sigma))) < 1e-7
             np.testing.assert_allclose(b.x_prior, e.x_prior, rtol=1e-8, atol=1e-6 * float(sigma.max()))
     return worst
 

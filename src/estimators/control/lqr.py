@@ -19,6 +19,7 @@ from gymnasium import spaces
 from scipy.linalg import solve_discrete_are
 
 from blur_env.plant import discretize, stack_axes
+from blur_env.validation import integer, number
 
 from ..base import Estimator
 from ..wrappers import FastStateObservation
@@ -83,24 +84,67 @@ class _LQR(Policy):
         return -(self.K @ np.asarray(obs, dtype=float)) / self._scale
 
 
+#: The trust gate's defaults: frames before the loop closes (a start-up's hypotheses are
+#: decided on its second frame), and the largest misfit (chi-square over its expectation)
+#: of an update the loop acts on.
+SETTLE_FRAMES = 2
+MAX_MISFIT = 3.0
+
+
 class LQRPolicy(_LQR):
     """LQR on an estimator's fast-rate state: the observation of ``FastStateObservation``.
+
+    The loop acts only on an estimate it can trust, else it holds the actuator at zero (the
+    mirror rings as without control rather than being driven by a wrong estimate): once
+    the estimator has used ``settle_frames`` frames, and while its last update converged
+    with a misfit ``chi_square / expected_chi_square`` (where the estimator reports one) of
+    at most ``max_misfit`` and opened no start-up contest. A one-frame start-up with a
+    disturbance model can settle on wild tones that fit its frame (the disturbance states
+    are weakly seen in one exposure) and look confident; acting on them at once drove the
+    spot off the sensor in 13 of 30 vibration episodes (README, "Closing the loop").
 
     Args:
         env: the env (for its model and action scale).
         estimator: builds the wrapper's estimator (e.g. ``IBE.from_env(env)``).
         rho: the action weight (module docstring).
+        settle_frames: frames the estimator uses before the loop closes (0: at once).
+        max_misfit: the largest misfit acted on (a huge value: any).
+
+    Raises:
+        ValueError: ``settle_frames`` negative, or ``max_misfit`` not positive.
     """
 
-    def __init__(self, env: gym.Env, estimator: Estimator, rho: float = DEFAULT_RHO, name: str = "lqr"):
+    def __init__(self, env: gym.Env, estimator: Estimator, rho: float = DEFAULT_RHO, name: str = "lqr", *,
+                 settle_frames: int = SETTLE_FRAMES, max_misfit: float = MAX_MISFIT):
         super().__init__(env, rho)
         self.estimator = estimator
         self.name = name
+        self.settle_frames = integer("settle_frames", settle_frames, 0)
+        self.max_misfit = number("max_misfit", max_misfit, positive=True)
         if estimator.disturbance_model is not None:
             self._h = estimator.disturbance_model.h
 
     def wrap(self, env: gym.Env) -> gym.Env:
         return FastStateObservation(env, self.estimator)
+
+    def trusted(self) -> bool:
+        """Whether the estimator's last update is one to act on (the class docstring)."""
+        est = self.estimator
+        if est.frame < 0:
+            return self.settle_frames == 0  # no frame yet: the prior, where asked for
+        if est.frame + 1 < self.settle_frames:
+            return False
+        d = est.diagnostics
+        if not d.converged or d.extra.get("contest"):
+            return False
+        if d.chi_square is not None and d.expected_chi_square:
+            return d.chi_square <= self.max_misfit * d.expected_chi_square
+        return True
+
+    def act(self, obs) -> np.ndarray:
+        if not self.trusted():
+            return np.zeros(len(self._scale))
+        return super().act(obs)
 
 
 class TrueStateObservation(gym.ObservationWrapper):

@@ -66,3 +66,56 @@ def test_the_frame_rate_loop_measures_the_centroid_and_integrates_it():
     assert policy.centroid(np.full(cam.shape, cam.background)) is None
     policy.reset()
     np.testing.assert_allclose(policy.u, 0.0)
+
+
+def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
+    """LQRPolicy holds the actuator at zero until its estimator has used ``settle_frames``
+    frames, and after an update that did not converge, misfits its frame by more than
+    ``max_misfit`` or opened a start-up contest; it acts on the others."""
+    env = gym.make("TipTiltMirror-v0")
+    est = IBE.from_env(env)
+    policy = LQRPolicy(env, est)
+    assert (policy.settle_frames, policy.max_misfit) == (2, 3.0)
+    x = np.array([0.0, 0.05], np.float32)  # the spot 45 px off: the LQR would push back
+    acting = -(policy.K @ x) / policy._scale
+    assert np.all(np.abs(acting) > 0)
+
+    def update(frame, **diag):
+        est.frame = frame
+        d = est.diagnostics
+        d.converged, d.chi_square, d.expected_chi_square = True, 1600.0, 1600.0
+        d.extra = {}
+        for key, value in diag.items():
+            if key == "extra":
+                d.extra = value
+            else:
+                setattr(d, key, value)
+
+    assert est.frame == -1 and not policy.trusted()  # no frame yet
+    np.testing.assert_array_equal(policy.act(x), 0.0)
+    update(0)
+    assert not policy.trusted()  # one frame: its start-up's hypotheses are not decided
+    update(1)
+    assert policy.trusted()
+    np.testing.assert_allclose(policy.act(x), acting)
+    for bad in ({"converged": False}, {"chi_square": 3.01 * 1600.0}, {"extra": {"contest": True}}):
+        update(5, **bad)
+        assert not policy.trusted(), bad
+        np.testing.assert_array_equal(policy.act(x), 0.0)
+    update(5, chi_square=2.99 * 1600.0, extra={"hypotheses": 3})  # a contest decided: acted on
+    assert policy.trusted()
+    update(5, chi_square=None, expected_chi_square=None)  # an estimator without a misfit
+    assert policy.trusted()
+    eager = LQRPolicy(env, IBE.from_env(env), settle_frames=0)
+    assert eager.trusted()  # asked to act on the prior before any frame
+    np.testing.assert_allclose(eager.act(x), acting)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [({"settle_frames": -1}, "settle_frames"),
+                                               ({"settle_frames": 1.5}, "settle_frames"),
+                                               ({"max_misfit": 0.0}, "max_misfit"),
+                                               ({"max_misfit": float("nan")}, "max_misfit")])
+def test_bad_trust_settings_raise_naming_them(kwargs, match):
+    env = gym.make("TipTiltMirror-v0")
+    with pytest.raises((ValueError, TypeError), match=match):
+        LQRPolicy(env, IBE.from_env(env), **kwargs)

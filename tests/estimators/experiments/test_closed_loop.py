@@ -53,3 +53,15 @@ def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
     assert drift["ibe_lqr_d"]["rms_px_steady"] < drift["zero"]["rms_px_steady"]
     assert drift["ibe_lqr_d"]["rms_px_steady"] < 0.5 * drift["frame_rate"]["rms_px_steady"]
     assert not any(r["left_sensor"] for rows in result["scenarios"].values() for r in rows.values())
+
+
+@pytest.mark.parametrize("seed", [3, 5, 8, 9])
+def test_the_disturbance_aware_loop_holds_the_spot_where_a_start_up_misleads(seed):
+    """Vibration episodes whose mirror rings across much of the sensor in the first exposure:
+    acting on the one-frame start-up (wild tones fitted to that frame) drove the spot off the
+    sensor on each of these seeds. The start-up's mirror-only candidates and the loop's trust
+    gate (it closes on the second frame, on converged fits) hold it within a few pixels."""
+    loop = run_loop("ibe_lqr_d", "vibration", seed, {"max_frames": 8})
+    camera = run_loop("frame_rate", "vibration", seed, {"max_frames": 8})
+    assert not loop["left_sensor"] and loop["steps"] == 8 * 400
+    assert loop["rms_px_steady"] < min(5.0, 0.2 * camera["rms_px_steady"])
