@@ -104,8 +104,7 @@ def test_the_wrapper_says_which_state_is_which():
 def test_the_lqr_cancels_the_estimated_disturbance():
     env = gym.make("TipTiltMirrorDrift-v0")
     # the cancellation's arithmetic: the trust gate off (it waits for frames)
-    policy = LQRPolicy(env, MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(bias=True)),
-                       settle_frames=0)
+    policy = LQRPolicy(env, MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(bias=True)), gate=False)
     scale = env.unwrapped.action_scale
     x = np.array([0.01, 0.02])
     plain = policy.act(x)

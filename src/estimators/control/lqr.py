@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from scipy.linalg import solve_discrete_are
 
+from blur_env.errors import InvalidInputError
 from blur_env.plant import discretize, stack_axes
 from blur_env.validation import integer, number
 
@@ -94,31 +95,41 @@ MAX_MISFIT = 3.0
 class LQRPolicy(_LQR):
     """LQR on an estimator's fast-rate state: the observation of ``FastStateObservation``.
 
-    The loop acts only on an estimate it can trust, else it holds the actuator at zero (the
-    mirror rings as without control rather than being driven by a wrong estimate): once
-    the estimator has used ``settle_frames`` frames, and while its last update converged
-    with a misfit ``chi_square / expected_chi_square`` (where the estimator reports one) of
-    at most ``max_misfit`` and opened no start-up contest. A one-frame start-up with a
-    disturbance model can settle on wild tones that fit its frame (the disturbance states
-    are weakly seen in one exposure) and look confident; acting on them at once drove the
-    spot off the sensor in 13 of 30 vibration episodes (README, "Closing the loop").
+    With the trust gate (``gate``; by default on for an estimator with a disturbance
+    model) the loop acts only on an estimate it can trust and else holds the actuator at
+    zero (the mirror rings as without control rather than being driven by a wrong
+    estimate): once the estimator has used ``settle_frames`` frames, and while its last
+    update converged with a misfit ``chi_square / expected_chi_square`` (where the
+    estimator reports one) of at most ``max_misfit`` and opened no contest. A one-frame
+    start-up with a disturbance model can settle on wild tones that fit its frame (the
+    disturbance states are weakly seen in one exposure) and look confident, and a lost
+    track misfits its frame; acting on them drove the spot off the sensor in 12 of 30
+    vibration episodes (README, "Controllers"). Without a disturbance model the start-up
+    is well posed and the gate would only cost: the loop acts at once, on every update.
 
     Args:
         env: the env (for its model and action scale).
         estimator: builds the wrapper's estimator (e.g. ``IBE.from_env(env)``).
         rho: the action weight (module docstring).
-        settle_frames: frames the estimator uses before the loop closes (0: at once).
-        max_misfit: the largest misfit acted on (a huge value: any).
+        gate: the trust gate on or off (None: on with a disturbance model).
+        settle_frames: with the gate, frames the estimator uses before the loop closes.
+        max_misfit: with the gate, the largest misfit acted on.
 
     Raises:
         ValueError: ``settle_frames`` negative, or ``max_misfit`` not positive.
+        InvalidInputError: ``gate`` not a bool or None.
     """
 
     def __init__(self, env: gym.Env, estimator: Estimator, rho: float = DEFAULT_RHO, name: str = "lqr", *,
-                 settle_frames: int = SETTLE_FRAMES, max_misfit: float = MAX_MISFIT):
+                 gate: bool | None = None, settle_frames: int = SETTLE_FRAMES, max_misfit: float = MAX_MISFIT):
         super().__init__(env, rho)
         self.estimator = estimator
         self.name = name
+        if gate is None:
+            gate = estimator.disturbance_model is not None
+        if not isinstance(gate, (bool, np.bool_)):
+            raise InvalidInputError(f"gate must be True, False or None, got {gate!r}")
+        self.gate = bool(gate)
         self.settle_frames = integer("settle_frames", settle_frames, 0)
         self.max_misfit = number("max_misfit", max_misfit, positive=True)
         if estimator.disturbance_model is not None:
@@ -128,7 +139,9 @@ class LQRPolicy(_LQR):
         return FastStateObservation(env, self.estimator)
 
     def trusted(self) -> bool:
-        """Whether the estimator's last update is one to act on (the class docstring)."""
+        """Whether the loop acts on the estimator's last update (the class docstring)."""
+        if not self.gate:
+            return True
         est = self.estimator
         if est.frame < 0:
             return self.settle_frames == 0  # no frame yet: the prior, where asked for

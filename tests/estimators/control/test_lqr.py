@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import blur_env  # noqa: F401
-from estimators import IBE
+from estimators import IBE, DisturbanceModel
 from estimators.control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy, dlqr, pointing_weights
 
 
@@ -73,11 +73,13 @@ def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
     frames, and after an update that did not converge, misfits its frame by more than
     ``max_misfit`` or opened a start-up contest; it acts on the others."""
     env = gym.make("TipTiltMirror-v0")
-    est = IBE.from_env(env)
+    plain = LQRPolicy(env, IBE.from_env(env))  # a plant-only start-up is well posed: no gate
+    assert not plain.gate and plain.trusted()
+    est = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=(5.0, 12.0)))
     policy = LQRPolicy(env, est)
-    assert (policy.settle_frames, policy.max_misfit) == (2, 3.0)
-    x = np.array([0.0, 0.05], np.float32)  # the spot 45 px off: the LQR would push back
-    acting = -(policy.K @ x) / policy._scale
+    assert policy.gate and (policy.settle_frames, policy.max_misfit) == (2, 3.0)
+    x = {"plant": np.array([0.0, 0.05], np.float32), "disturbance": np.zeros(4, np.float32)}
+    acting = -(policy.K @ x["plant"]) / policy._scale  # the spot 45 px off: the LQR pushes back
     assert np.all(np.abs(acting) > 0)
 
     def update(frame, **diag):
@@ -106,7 +108,7 @@ def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
     assert policy.trusted()
     update(5, chi_square=None, expected_chi_square=None)  # an estimator without a misfit
     assert policy.trusted()
-    eager = LQRPolicy(env, IBE.from_env(env), settle_frames=0)
+    eager = LQRPolicy(env, IBE.from_env(env, disturbance=est.disturbance_model), settle_frames=0)
     assert eager.trusted()  # asked to act on the prior before any frame
     np.testing.assert_allclose(eager.act(x), acting)
 
@@ -114,7 +116,8 @@ def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
 @pytest.mark.parametrize(("kwargs", "match"), [({"settle_frames": -1}, "settle_frames"),
                                                ({"settle_frames": 1.5}, "settle_frames"),
                                                ({"max_misfit": 0.0}, "max_misfit"),
-                                               ({"max_misfit": float("nan")}, "max_misfit")])
+                                               ({"max_misfit": float("nan")}, "max_misfit"),
+                                               ({"gate": "yes"}, "gate")])
 def test_bad_trust_settings_raise_naming_them(kwargs, match):
     env = gym.make("TipTiltMirror-v0")
     with pytest.raises((ValueError, TypeError), match=match):

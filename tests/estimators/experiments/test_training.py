@@ -79,27 +79,17 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys):
     assert "policy" in data["scenarios"]["none"]
 
 
-def test_the_default_budget_trains_an_agent_better_than_no_control(tmp_path):
-    """PPO on ``blur-env train``'s defaults (40 000 agent steps, seed 0, about a minute): the
-    agent it keeps costs at most 0.8x of no control on the evaluation episodes it was
-    chosen on, and holds the spot on the sensor through ``blur-env control``'s loop on the
-    benchmark's first seed. That it beats no control and the camera loop on every
-    benchmark episode is not met (README, "The default budget"): training seeds and the
-    rounding of the estimates move the kept agent."""
+def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
+    """PPO on ``blur-env train``'s defaults (40 000 agent steps, seed 0, about a minute),
+    evaluated as ``blur-env control`` does (the vibration task, seeds 0 to 2): it never
+    leaves the sensor and its mean RMS from frame 3 is below 0.8x no control's and the
+    camera loop's (README: 21.8 px against 42.6 and 57.7)."""
     from estimators.experiments.closed_loop import run_loop
-    from estimators.experiments.training import DEFAULT_STEPS, EVAL_EPISODES, EVAL_SEED
+    from estimators.experiments.training import DEFAULT_STEPS
 
-    config = train("ppo", DEFAULT_STEPS, str(tmp_path))
-    env = make_training_env()
-    zero = []
-    for e in range(EVAL_EPISODES):  # no control on the same evaluation episodes
-        env.reset(seed=EVAL_SEED + e)
-        total, done = 0.0, False
-        while not done:
-            _, reward, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape, np.float32))
-            total, done = total + float(reward), terminated or truncated
-        zero.append(total)
-    best = max(score for _, score in config["evaluations"])
-    assert best > 0.8 * float(np.mean(zero))  # returns are negative: 0.8x the cost
-    agent = run_loop("policy", "vibration", 1, {}, str(tmp_path))
-    assert not agent["left_sensor"] and agent["steps"] == 12000
+    train("ppo", DEFAULT_STEPS, str(tmp_path))
+    runs = {c: [run_loop(c, "vibration", s, {}, str(tmp_path) if c == "policy" else None) for s in range(3)]
+            for c in ("policy", "zero", "frame_rate")}
+    assert not any(r["left_sensor"] for rs in runs.values() for r in rs)
+    rms = {c: float(np.mean([r["rms_px_steady"] for r in rs])) for c, rs in runs.items()}
+    assert rms["policy"] < 0.8 * min(rms["zero"], rms["frame_rate"]), rms
