@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import threading
 
 import numpy as np
 from scipy.special import ndtr
@@ -124,11 +125,34 @@ def _check_scale(kernel: GaussianKernel, tf, steps: int) -> float:
     return scale
 
 
-def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
+#: Largest temporary (elements) kept in a per-thread scratch buffer (:func:`_scratch`).
+_SCRATCH_MAX = 1 << 20
+_SCRATCH = threading.local()
+
+
+def _scratch(name: str | None, shape: tuple, dtype=float) -> np.ndarray:
+    """An uninitialized (shape) array for a temporary that lives within one call.
+
+    With a ``name``, the memory is kept per thread and reused by the next call: a frame's
+    temporaries are hundreds of kilobytes, which the C allocator maps afresh from the system
+    on every call (page faults cost more than the arithmetic, up to 3x a chunk's render).
+    Callers write every element before reading and never return the buffer.
+    """
+    n = math.prod(shape)
+    if name is None or n > _SCRATCH_MAX:
+        return np.empty(shape, dtype)
+    buf = _SCRATCH.__dict__.get(name)
+    if buf is None or buf.dtype != dtype or buf.size < n:
+        buf = _SCRATCH.__dict__[name] = np.empty(n, dtype)
+    return buf[:n].reshape(shape)
+
+
+def _axis_window(p: np.ndarray, s: float, size: int, radius: float, key: str | None = None):
     """Pixel indices (..., Ne, w) of each step's window along one axis, and the buffer padding.
 
     Windows start inside the padded range [-w, size + w) so that far-off spots stay
     representable (their values are ~0 there); a window wider than the sensor is the sensor.
+    ``key`` names the scratch buffer the indices go to (:func:`_scratch`; None: a new array).
     """
     half = int(math.ceil(radius * s)) + 1
     width = 2 * half + 1
@@ -137,7 +161,8 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float):
     # clip before the cast: a finite but huge position must not overflow int64
     start = np.floor(np.clip(p, -2.0 * width, size + 2.0 * width)).astype(np.int64) - half
     np.clip(start, -width, size, out=start)
-    return start[..., None] + np.arange(width), width
+    idx = _scratch(key and key + "idx", p.shape + (width,), np.int64)
+    return np.add(start[..., None], np.arange(width), out=idx), width
 
 
 #: Block length of the factorized Gaussian profile (:func:`_gaussian_window`), and the
@@ -146,16 +171,18 @@ _BLOCK = 16
 _FACTORIZED_MIN = 4 * _BLOCK
 
 
-def _axis_profile(idx: np.ndarray, pad: int, p: np.ndarray, s: float, mode: str, grad: bool):
+def _axis_profile(idx: np.ndarray, pad: int, p: np.ndarray, s: float, mode: str, grad: bool,
+                  key: str | None = None):
     """The 1-D profile (and its derivative) of each step on its window ``idx`` along one axis
-    (:func:`_axis_window`): point-sampled windows by :func:`_gaussian_window`, the rest
-    (a window that is the whole sensor, pixel integrals) from the offsets directly."""
+    (:func:`_axis_window`): point-sampled windows by :func:`_gaussian_window` (into the
+    scratch buffers ``key`` names), the rest (a window that is the whole sensor, pixel
+    integrals) from the offsets directly."""
     if mode == "point" and pad:
-        return _gaussian_window(idx, p, s, grad)
+        return _gaussian_window(idx, p, s, grad, key)
     return _profile_values(idx - p[..., None], s, mode, grad, inplace=True)
 
 
-def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool):
+def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool, key: str | None = None):
     """``exp(-d^2 / 2 s^2)`` at ``d = idx - p`` on windows of consecutive pixels, with few
     exponentials.
 
@@ -187,13 +214,16 @@ def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool):
     hi -= (0.5 * c) * (e * e)[..., None]
     np.exp(hi, out=hi)
     lo = np.exp(np.multiply.outer(t, np.arange(_BLOCK)))
-    v = (hi[..., :, None] * lo[..., None, :]).reshape(e.shape + (n_hi * _BLOCK,))[..., :width]
-    v = v * np.exp((-0.5 * c) * (m * m))
+    name = key and key + "v"
+    full = np.multiply(hi[..., :, None], lo[..., None, :], out=_scratch(name and name + "4", e.shape + (n_hi, _BLOCK)))
+    v = np.multiply(full.reshape(e.shape + (n_hi * _BLOCK,))[..., :width], np.exp((-0.5 * c) * (m * m)),
+                    out=_scratch(name, e.shape + (width,)))
     if any_far:
         v[far] = np.exp((-0.5 * c) * (idx[far] - p[far][:, None]) ** 2)
     if not grad:
         return v, None
-    dv = (m + e[..., None]) * c
+    dv = np.add(m, e[..., None], out=_scratch(name and name + "d", e.shape + (width,)))
+    dv *= c
     dv *= v
     return v, dv
 
@@ -304,11 +334,13 @@ def render(
     elif path_jacobian and not math.isfinite(scale * 2.0 * max(1.0, 1.0 / min(sx, sy))):
         raise ValueError(f"tf={tf!r} overflows the path Jacobian (kernel.peak * tf = {scale:g})")
     grad = T is not None or path_jacobian
-    cols, padx = _axis_window(p[..., 0], sx, W, radius)
-    rows, pady = _axis_window(p[..., 1], sy, H, radius)
+    # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
+    # nothing returned below is a view of them
+    cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
+    rows, pady = _axis_window(p[..., 1], sy, H, radius, "y")
     if kernel.is_diagonal:
-        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad)
-        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad)
+        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad, "x")
+        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad, "y")
         if H == 1 and not path_jacobian:
             return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
@@ -361,9 +393,9 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
     B = int(np.prod(batch, dtype=np.int64))
     size = W + 2 * pad
     idx = cols + pad if pad == 0 else np.add(cols, pad, out=cols)
-    starts = idx[..., 0]  # each step's first padded column
+    starts = idx[..., 0].copy()  # each step's first padded column
     if B > 1:
-        idx = idx + (np.arange(B) * size).reshape(batch + (1, 1))
+        idx = np.add(idx, (np.arange(B) * size).reshape(batch + (1, 1)), out=_scratch("rowidx", idx.shape, np.int64))
     idx = idx.reshape(-1)
     cy = ey[..., 0]  # (..., Ne): the row profile at the sensor's one row
 
@@ -371,11 +403,11 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
         flat = np.bincount(idx, weights.reshape(-1), minlength=B * size)
         return flat.reshape(batch + (1, size))[..., pad : pad + W]
 
+    weighted = ex if bool(np.all(cy == 1.0)) else np.multiply(ex, cy[..., None], out=_scratch("rowbuf", ex.shape))
     if T is None:
         # a spot centred on the row (the usual row sensor) has cy = 1: skip the product
-        return scale * accumulate(ex if bool(np.all(cy == 1.0)) else ex * cy[..., None])
-    buf = ex * cy[..., None]
-    image = scale * accumulate(buf)
+        return scale * accumulate(weighted)
+    image = scale * accumulate(weighted)
     nP = T.shape[-1]
     Ne, w = ex.shape[-2:]
     Ty = T[..., 1, :]
@@ -402,13 +434,14 @@ def _banded_sum(out: np.ndarray, terms, starts: np.ndarray, pad: int) -> None:
         s = starts[b]
         lo = int(s.min())
         span = int(s.max()) - lo + w
-        where = (steps * span + (s - lo)[:, None] + cols).reshape(-1)  # flat: a 2-D index costs 5x
+        where = np.add(steps * span + (s - lo)[:, None], cols, out=_scratch("bandidx", (Ne, w), np.int64)).reshape(-1)
+        # flat (a 2-D index costs 5x); the terms fill the same entries, so one zeroing serves all
+        D = _scratch("band", (Ne * span,))
+        D.fill(0.0)
         band = None
         for A, V in terms:
-            D = np.zeros(Ne * span)
             D[where] = V[b].reshape(-1)
-            D = D.reshape(Ne, span)
-            band = A[b].T @ D if band is None else band + A[b].T @ D
+            band = A[b].T @ D.reshape(Ne, span) if band is None else band + A[b].T @ D.reshape(Ne, span)
         a, z = max(lo, pad), min(lo + span, pad + W)  # the band's part on the sensor
         out[b] = 0.0
         if z > a:

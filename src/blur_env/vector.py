@@ -214,7 +214,8 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         truncated = np.zeros(B, dtype=bool)
         new_frame = np.zeros(B, dtype=bool)
         Z, k = self._Z, self._k
-        y = Z[:, :nx] @ self._C.T  # restarted envs report y(0)
+        # restarted envs report y(0); every other env's output is written below
+        y = Z[:, :nx] @ self._C.T if any_restart else np.empty((B, axes))
         disturbed = env.disturbance is not None
         N, Ne, s0 = self._N, self._Ne, self._s0
         stepping = live
@@ -311,6 +312,10 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     # the batch's parts --------------------------------------------------------------------
     def _check_actions(self, actions) -> np.ndarray:
         B, axes = self.num_envs, self._axes
+        if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == (B, axes):
+            a = actions.astype(np.float64, copy=False)  # the usual call: only the finite check left
+            if math.isfinite(a.sum()) or np.all(np.isfinite(a)):  # (a sum overflows only past 1e307)
+                return a
         try:
             a = np.asarray(actions)
         except (TypeError, ValueError) as exc:  # ragged nesting
@@ -396,11 +401,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         out = V @ self._TT
         X = out[:, M * nx - nx : M * nx]
         Y = out[:, M * nx :].reshape(len(q), M, axes)
-        if axes == 1:  # (a reduction over one axis costs less than over two)
-            ok = ~((Y[..., 0] < self._lo[0]) | (Y[..., 0] > self._hi[0])).any(axis=1)
-        else:
+        lo, hi = Y.min(axis=(0, 1)), Y.max(axis=(0, 1))
+        if np.any(lo < self._lo) or np.any(hi > self._hi):  # some spot leaves inside (rare)
             ok = ~np.any((Y < self._lo) | (Y > self._hi), axis=(1, 2))
-        if not ok.all():
             q, X, Y = q[ok], X[ok], Y[ok]
         k = self._k[q]
         i = k[:, None] + np.arange(M) - self._s0

@@ -8,7 +8,7 @@
     blur-env record --out run.npz         # a recording from the simulator
     blur-env estimate run.npz --estimator ibe --out est.npz
     blur-env control                      # closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
-    blur-env train --steps 40000          # PPO on the IBE's fast-rate state; control --policy evaluates it
+    blur-env train --steps 40000          # PPO on the moment EKF's fast-rate state; control --policy evaluates it
 
 Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
 arguments and unusable files exit with status 2 and a message naming them, before
@@ -42,7 +42,9 @@ from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, s
 from .experiments.training import (
     ALGOS,
     DEFAULT_CONTROL_STEPS,
+    DEFAULT_ESTIMATOR,
     DEFAULT_EVAL_EVERY,
+    DEFAULT_N_ENVS,
     DEFAULT_STEPS,
     TRAIN_ESTIMATORS,
     train,
@@ -405,8 +407,10 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--steps", type=_count(1, 10**9), default=DEFAULT_STEPS,
                      help=f"agent steps (default {DEFAULT_STEPS}: a few minutes here)")
     trn.add_argument("--scenario", choices=list(SCENARIOS), default="vibration")
-    trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default="ibe")
-    trn.add_argument("--n-envs", type=_count(1, 256), default=4, help="parallel envs (default 4)")
+    trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default=DEFAULT_ESTIMATOR,
+                     help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF)")
+    trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS,
+                     help=f"parallel envs, batched (default {DEFAULT_N_ENVS})")
     trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,
                      help=f"fast steps per agent action (default {DEFAULT_CONTROL_STEPS})")
     trn.add_argument("--seed", type=_count(0), default=0)

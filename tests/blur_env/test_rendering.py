@@ -466,3 +466,48 @@ def test_the_factorized_gaussian_window_equals_the_direct_exponentials(seed, sig
     tol = 1e-15 * (4.0 + x)  # relative
     assert np.all(np.abs(v - ref) <= tol * ref + 1e-300)
     assert np.all(np.abs(dv - d / sigma**2 * ref) <= 2 * tol * np.abs(d / sigma**2 * ref) + 1e-300)
+
+
+@pytest.mark.parametrize("shape", [(1, 400), (40, 48)])
+def test_scratch_buffers_never_leak_into_results(shape):
+    """The renderer keeps its large temporaries in per-thread scratch buffers: what it
+    returns owns its memory (a later call, of another size or from another thread, leaves
+    earlier results as they were), and threads rendering at once give the serial results."""
+    import threading
+
+    from blur_env.rendering import _scratch
+
+    rng = np.random.default_rng(3)
+    k = GaussianKernel(sigma=6.0, peak=1000.0, center=np.zeros(2))
+    H, W = shape
+
+    def scene(B, Ne):
+        p = np.stack([rng.uniform(0, W, (B, 1)) + np.cumsum(rng.normal(0, 2, (B, Ne)), 1),
+                      rng.uniform(0, H, (B, 1)) + np.cumsum(rng.normal(0, 1, (B, Ne)), 1) * (H > 1)], -1)
+        return p, rng.normal(size=(B, Ne, 2, 3))
+
+    scenes = [scene(B, Ne) for B, Ne in [(3, 40), (1, 90), (4, 25), (2, 60)]]
+    first = [render(p, k, shape, 0.01, tangents=T) for p, T in scenes]
+    keep = [(im.copy(), J.copy()) for im, J in first]
+    again = [render(p, k, shape, 0.01, tangents=T) for p, T in reversed(scenes)][::-1]
+    for (im, J), (im0, J0), (im2, J2) in zip(first, keep, again):
+        assert not any(np.shares_memory(a, b) for a in (im, J) for b in (im2, J2))
+        np.testing.assert_array_equal(im, im0)
+        np.testing.assert_array_equal(J, J0)
+        np.testing.assert_array_equal(im2, im0)
+        np.testing.assert_array_equal(J2, J0)
+    results = {}
+
+    def work(i):
+        results[i] = [render(p, k, shape, 0.01, tangents=T) for p, T in scenes * 5]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(3):
+        for (im, J), (im0, J0) in zip(results[i], keep * 5):
+            np.testing.assert_array_equal(im, im0)
+            np.testing.assert_array_equal(J, J0)
+    assert _scratch("test", (10**7,)).size == 10**7  # beyond the cap: a fresh array, not kept

@@ -1,9 +1,10 @@
 """``blur-env train``: a stable-baselines3 agent on an estimator's fast-rate state.
 
-The agent sees ``FastStateObservation(env, IBE.from_env(env))`` (the IBE's fast-rate state;
-with a disturbance model for the scenario, its disturbance estimate too), acts every
+The agent sees ``FastStateObservation(env, MomentEKF.from_env(env, order=2))`` by default
+(the estimator's fast-rate state; with a disturbance model for the scenario, its
+disturbance estimate too; ``estimator="ibe"`` or ``"mbe1"`` for the others), acts every
 ``control_steps`` fast steps (default 10: 1200 decisions per 12 s episode), on
-``n_envs`` copies with ``VecNormalize`` (observations and rewards): for ``n_envs > 1`` one
+``n_envs`` copies (default 16) with ``VecNormalize`` (observations and rewards): for ``n_envs > 1`` one
 batch (:func:`make_training_vec_env`, the batched env and wrapper through
 :class:`blur_env.vector.SB3VecEnvAdapter`), for one env SB3's ``DummyVecEnv``.
 ``gamma = 0.99`` at 10 ms per decision looks 1 s ahead, three of the mirror's 0.31 s
@@ -36,17 +37,23 @@ from ..wrappers import FastStateObservation
 from .closed_loop import MODELS, SCENARIOS
 from .runner import check_names
 
-__all__ = ["ALGOS", "TrainedPolicy", "algo_settings", "estimator_observation", "make_estimator", "make_training_env",
+__all__ = ["ALGOS", "DEFAULT_ESTIMATOR", "DEFAULT_N_ENVS", "TrainedPolicy",
+           "algo_settings", "estimator_observation", "make_estimator", "make_training_env",
            "make_training_vec_env", "train"]
 
 ALGOS = ("ppo", "sac")
 TRAIN_ESTIMATORS = {"ibe": IBE, "ekf": MomentEKF, "mbe1": MBE1}
 DEFAULT_CONTROL_STEPS = 10
 DEFAULT_GAMMA = 0.99
+#: The training estimator and batch: the moment EKF trains 3.4x faster than the IBE here and
+#: its agents beat the baselines as the IBE's do (README, "The task"); 16 batched envs cost
+#: little more than 4 (one batched step) and give PPO 1.9x the agent steps per second.
+DEFAULT_ESTIMATOR = "ekf"
+DEFAULT_N_ENVS = 16
 
 
-def make_training_env(scenario: str = "vibration", estimator: str = "ibe", control_steps: int = DEFAULT_CONTROL_STEPS,
-                      max_frames: int = 30) -> gym.Env:
+def make_training_env(scenario: str = "vibration", estimator: str = DEFAULT_ESTIMATOR,
+                      control_steps: int = DEFAULT_CONTROL_STEPS, max_frames: int = 30) -> gym.Env:
     """One env as the agent sees it: the scenario's disturbance, the estimator's state (with a
     disturbance estimate, ``{"plant", "disturbance"}`` flattened into one vector, so SB3 runs
     its plain MLP policy rather than the slower multi-input one)."""
@@ -71,7 +78,7 @@ def estimator_observation(env: gym.Env, scenario: str, estimator: str) -> FastSt
     return FastStateObservation(env, make_estimator(env, scenario, estimator))
 
 
-def make_training_vec_env(scenario: str = "vibration", estimator: str = "ibe", n_envs: int = 4,
+def make_training_vec_env(scenario: str = "vibration", estimator: str = DEFAULT_ESTIMATOR, n_envs: int = DEFAULT_N_ENVS,
                           control_steps: int = DEFAULT_CONTROL_STEPS, max_frames: int = 30):
     """``n_envs`` training envs as one batch: :class:`blur_env.vector.TipTiltMirrorVectorEnv`
     (restarting an ended env within the step, as SB3 wants) seen through
@@ -154,7 +161,7 @@ def _keep_best_callback(out: str, every: int, make_env):
 
 
 def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, scenario: str = "vibration",
-          estimator: str = "ibe", n_envs: int = 4, control_steps: int = DEFAULT_CONTROL_STEPS,
+          estimator: str = DEFAULT_ESTIMATOR, n_envs: int = DEFAULT_N_ENVS, control_steps: int = DEFAULT_CONTROL_STEPS,
           seed: int = 0, progress: bool = False, max_frames: int = 30,
           eval_every: int | None = DEFAULT_EVAL_EVERY) -> dict:
     """Train and save an agent (module docstring).

@@ -16,8 +16,9 @@ from estimators.experiments.training import TrainedPolicy, make_training_env, tr
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
-    config = train("ppo", 256, str(out), scenario="vibration", n_envs=2, max_frames=2)
-    assert config["policy"] == "MlpPolicy" and config["fps"] > 0
+    # the IBE's state here (the default-budget test below trains on the default, the EKF's)
+    config = train("ppo", 256, str(out), scenario="vibration", estimator="ibe", n_envs=2, max_frames=2)
+    assert config["policy"] == "MlpPolicy" and config["fps"] > 0 and config["estimator"] == "ibe"
     return out
 
 
@@ -80,14 +81,15 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys):
 
 
 def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
-    """PPO on ``blur-env train``'s defaults (40 000 agent steps, seed 0, about a minute),
-    evaluated as ``blur-env control`` does (the vibration task, seeds 0 to 2): it never
-    leaves the sensor and its mean RMS from frame 3 is below 0.8x no control's and the
-    camera loop's (README: 21.8 px against 42.6 and 57.7)."""
+    """PPO on ``blur-env train``'s defaults (40 000 agent steps through the moment EKF, 16
+    envs, seed 0, about 20 s), evaluated as ``blur-env control`` does (the vibration task,
+    seeds 0 to 2): it never leaves the sensor and its mean RMS from frame 3 is below 0.8x no
+    control's and the camera loop's (README: 26.7 px against 42.6 and 57.7)."""
     from estimators.experiments.closed_loop import run_loop
     from estimators.experiments.training import DEFAULT_STEPS
 
-    train("ppo", DEFAULT_STEPS, str(tmp_path))
+    config = train("ppo", DEFAULT_STEPS, str(tmp_path))
+    assert (config["estimator"], config["n_envs"]) == ("ekf", 16)
     runs = {c: [run_loop(c, "vibration", s, {}, str(tmp_path) if c == "policy" else None) for s in range(3)]
             for c in ("policy", "zero", "frame_rate")}
     assert not any(r["left_sensor"] for rs in runs.values() for r in rs)
