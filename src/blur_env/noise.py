@@ -57,13 +57,20 @@ def apply_noise(
             out[n] = getattr(g, method)(*(a[n] if isinstance(a, np.ndarray) else a for a in args), size=Y.shape[1:])
         return out
 
+    # in place after the first stage that makes a new array (a batch's frames are megabytes)
+    fresh = False
     if gain is not None:
-        electrons = draw("poisson", np.int64, np.maximum(Y, 0.0) * gain)
-        Y = electrons / gain
+        lam = np.maximum(Y, 0.0)
+        lam *= gain
+        Y = np.divide(draw("poisson", np.int64, lam), gain, out=lam)
+        fresh = True
     if read_noise > 0:
-        Y = Y + draw("normal", float, 0.0, read_noise)
+        read = draw("normal", float, 0.0, read_noise)
+        Y = np.add(Y, read, out=Y if fresh else read)
+        fresh = True
     if bits is not None:
-        Y = np.clip(np.rint(Y), 0.0, float(2**bits - 1))
+        Y = np.rint(Y, out=Y) if fresh else np.rint(Y)
+        np.clip(Y, 0.0, float(2**bits - 1), out=Y)
     return Y
 
 
