@@ -403,11 +403,11 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
         flat = np.bincount(idx, weights.reshape(-1), minlength=B * size)
         return flat.reshape(batch + (1, size))[..., pad : pad + W]
 
+    # a spot centred on the row (the usual row sensor) has cy = 1: skip the product
     weighted = ex if bool(np.all(cy == 1.0)) else np.multiply(ex, cy[..., None], out=_scratch("rowbuf", ex.shape))
-    if T is None:
-        # a spot centred on the row (the usual row sensor) has cy = 1: skip the product
-        return scale * accumulate(weighted)
     image = scale * accumulate(weighted)
+    if T is None:
+        return image
     nP = T.shape[-1]
     Ne, w = ex.shape[-2:]
     Ty = T[..., 1, :]
