@@ -434,23 +434,22 @@ def _ppo_floor_fps(steps: int, n_envs: int) -> float:
 
 def bench_sb3(rounds: int, steps: int) -> None:
     """SB3 PPO training on the wrapped task (``blur-env train``'s env: vibration, 10 fast
-    steps per action, through the moment EKF, its default, or the IBE) against PPO on
-    Pendulum-v1 with as many envs, in interleaved rounds; the ratio per round. At ``blur-env
-    train``'s batch (the target's measure) and, for comparison, at 4 envs for both; with
-    PPO's own rate on an idle VecEnv, the bound on any env's. ``steps`` is for 4 envs; a
-    larger batch runs proportionally more, so every env sees as many frames (start-ups
-    amortize alike)."""
+    steps per action, through the IBE, its default, or the moment EKF) against PPO on
+    Pendulum-v1 with as many envs, in interleaved rounds; the ratio per round. At 4 envs
+    (``blur-env train``'s default) and 16; with PPO's own rate on an idle VecEnv, the bound
+    on any env's. ``steps`` is for 4 envs; a larger batch runs proportionally more, so
+    every env sees as many frames (start-ups amortize alike)."""
     try:
         import torch
     except ImportError:
         print("sb3: skipped (no torch; pip install -e '.[rl]')")
         return
-    from estimators.experiments.training import DEFAULT_N_ENVS
+    from estimators.experiments.training import DEFAULT_ESTIMATOR, DEFAULT_N_ENVS
 
     torch.set_num_threads(1)
-    for n_envs in (DEFAULT_N_ENVS, 4):
+    for n_envs in (4, 16):
         n_steps = steps * n_envs // 4
-        rows = {"ekf": [], "ibe": []}
+        rows = {"ibe": [], "ekf": []}
         pend, idle = [], []
         for _ in range(rounds):
             pend.append(_sb3_fps(lambda: gym.make("Pendulum-v1"), n_steps, n_envs))
@@ -459,10 +458,10 @@ def bench_sb3(rounds: int, steps: int) -> None:
                 rows[est].append(_sb3_fps(est, n_steps, n_envs))
         for est, fps in rows.items():
             ratio = float(np.median(np.array(fps) / np.array(pend)))
-            verdict = (_verdict_ratio(ratio, 0.8) + (" (blur-env train's default)" if est == "ekf" else "")
-                       if n_envs == DEFAULT_N_ENVS else "(for comparison)")
+            default = "  (blur-env train's default)" if (est, n_envs) == (DEFAULT_ESTIMATOR, DEFAULT_N_ENVS) else ""
             print(f"SB3 PPO {n_envs:2d} envs on the task through {est:3s}  {np.median(fps):6.0f} steps/s   Pendulum-v1 "
-                  f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {n_steps})   {verdict}")
+                  f"{np.median(pend):6.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {n_steps})   "
+                  f"{_verdict_ratio(ratio, 0.8)}{default}")
         print(f"SB3 PPO {n_envs:2d} envs on an idle VecEnv (PPO alone)  {np.median(idle):6.0f} steps/s   Pendulum-v1 "
               f"at {np.median(np.array(pend) / np.array(idle)):.2f}x of it")
 

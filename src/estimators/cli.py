@@ -408,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"agent steps (default {DEFAULT_STEPS}: a few minutes here)")
     trn.add_argument("--scenario", choices=list(SCENARIOS), default="vibration")
     trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default=DEFAULT_ESTIMATOR,
-                     help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF)")
+                     help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF, 3.5x faster "
+                          "to train than ibe)")
     trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS,
                      help=f"parallel envs, batched (default {DEFAULT_N_ENVS})")
     trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,

@@ -45,9 +45,10 @@ ALGOS = ("ppo", "sac")
 TRAIN_ESTIMATORS = {"ibe": IBE, "ekf": MomentEKF, "mbe1": MBE1}
 DEFAULT_CONTROL_STEPS = 10
 DEFAULT_GAMMA = 0.99
-#: The training estimator and batch: the moment EKF trains 3.4x faster than the IBE here and
-#: its agents beat the baselines as the IBE's do (README, "The task"); 16 batched envs cost
-#: little more than 4 (one batched step) and give PPO 1.9x the agent steps per second.
+#: The training estimator and batch: the moment EKF on 16 envs trains 3.5x faster than the
+#: IBE on 4, its agents beat the baselines on the task as the IBE's do, and under stray light
+#: the model lacks they lose to no control where the IBE's at times leave the sensor (README,
+#: "The task"); 16 batched envs cost little more than 4 (one batched step each).
 DEFAULT_ESTIMATOR = "ekf"
 DEFAULT_N_ENVS = 16
 
