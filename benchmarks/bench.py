@@ -13,7 +13,7 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   model) vs ``background=None, use_prior=False`` (the paper's IBE) on the same frames;
 - MomentEKF update (if present);
 - ``--sb3`` (alone): SB3 PPO training steps per second on ``blur-env train``'s env vs
-  PPO on Pendulum-v1, interleaved, at 4 envs (``blur-env train``'s) and 16, with PPO's
+  PPO on Pendulum-v1, interleaved, at 4 envs and 16 (``blur-env train``'s), with PPO's
   own rate on an idle VecEnv (the bound on any env's);
 - ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
   Gymnasium's batched CartPole, the batched updates (``estimators.batch``: IBE, MBE1,
@@ -434,9 +434,9 @@ def _ppo_floor_fps(steps: int, n_envs: int) -> float:
 
 def bench_sb3(rounds: int, steps: int) -> None:
     """SB3 PPO training on the wrapped task (``blur-env train``'s env: vibration, 10 fast
-    steps per action, through the IBE, its default, or the moment EKF) against PPO on
+    steps per action, through the moment EKF, its default, or the IBE) against PPO on
     Pendulum-v1 with as many envs, in interleaved rounds; the ratio per round. At 4 envs
-    (``blur-env train``'s default) and 16; with PPO's own rate on an idle VecEnv, the bound
+    and 16 (``blur-env train``'s default); with PPO's own rate on an idle VecEnv, the bound
     on any env's. ``steps`` is for 4 envs; a larger batch runs proportionally more, so
     every env sees as many frames (start-ups amortize alike)."""
     try:

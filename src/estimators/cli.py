@@ -405,11 +405,11 @@ def build_parser() -> argparse.ArgumentParser:
     trn = sub.add_parser("train", help="train a stable-baselines3 agent on an estimator's fast-rate state")
     trn.add_argument("--algo", choices=list(ALGOS), default="ppo")
     trn.add_argument("--steps", type=_count(1, 10**9), default=DEFAULT_STEPS,
-                     help=f"agent steps (default {DEFAULT_STEPS}: a few minutes here)")
+                     help=f"agent steps (default {DEFAULT_STEPS}: about 20 s here)")
     trn.add_argument("--scenario", choices=list(SCENARIOS), default="vibration")
     trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default=DEFAULT_ESTIMATOR,
-                     help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF, 3.5x faster "
-                          "to train than ibe)")
+                     help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF on 16 envs trains "
+                          "3.6x faster than ibe on 4)")
     trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS,
                      help=f"parallel envs, batched (default {DEFAULT_N_ENVS})")
     trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,

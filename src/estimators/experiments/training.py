@@ -45,7 +45,7 @@ ALGOS = ("ppo", "sac")
 TRAIN_ESTIMATORS = {"ibe": IBE, "ekf": MomentEKF, "mbe1": MBE1}
 DEFAULT_CONTROL_STEPS = 10
 DEFAULT_GAMMA = 0.99
-#: The training estimator and batch: the moment EKF on 16 envs trains 3.5x faster than the
+#: The training estimator and batch: the moment EKF on 16 envs trains 3.6x faster than the
 #: IBE on 4, its agents beat the baselines on the task as the IBE's do, and under stray light
 #: the model lacks they lose to no control where the IBE's at times leave the sensor (README,
 #: "The task"); 16 batched envs cost little more than 4 (one batched step each).
@@ -105,7 +105,7 @@ def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
     return {"buffer_size": min(steps, 200_000), "learning_starts": min(1000, steps // 2)}
 
 
-DEFAULT_STEPS = 40_000  # agent steps: about a minute on 2 cores (the README gives the measured time)
+DEFAULT_STEPS = 40_000  # agent steps: about 20 s on 2 cores (the README gives the measured time)
 DEFAULT_EVAL_EVERY = 10_000  # agent steps between evaluations of the agent being trained
 EVAL_EPISODES = 2
 EVAL_SEED = 1000  # evaluation episodes' seeds: apart from the benchmark's (0, 1, 2, ...)
