@@ -480,17 +480,25 @@ def _vector_rate(vec, steps: int) -> float:
 
 def bench_vector(rounds: int, steps: int) -> None:
     """The batched env (row sensor, image observations, frames rendered and delivered) against
-    Gymnasium's own batched CartPole, both through ``make_vec(..., "vector_entry_point")``."""
+    Gymnasium's own batched CartPole, both through ``make_vec(..., "vector_entry_point")``;
+    on its defaults (``capture_threads="auto"``) and, for comparison, on one thread."""
+    from blur_env.vector import TipTiltMirrorVectorEnv
+
     for n in (64, 256):
-        ours, cart = [], []
+        ours, cart, one = [], [], []
         for _ in range(rounds):
             cart.append(_vector_rate(gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point"),
                                      steps))
             ours.append(_vector_rate(gym.make_vec("TipTiltMirror-v0", num_envs=n,
                                                   vectorization_mode="vector_entry_point"), steps))
+            one.append(_vector_rate(gym.make_vec("TipTiltMirror-v0", num_envs=n,
+                                                 vectorization_mode="vector_entry_point", capture_threads=1), steps))
+        threads = TipTiltMirrorVectorEnv(1).capture_threads
+        print(f"vector env {n:3d} envs  capture_threads=1   fast steps/s {np.median(one):9.0f}   "
+              f"ratio {float(np.median(np.array(one) / np.array(cart))):.2f}   (the default below: {threads} threads)")
         ratio = float(np.median(np.array(ours) / np.array(cart)))
-        target = "   target >= 2e6 steps/s and >= 0.35x: " + (
-            "met" if np.median(ours) >= 2e6 and ratio >= 0.35 else "NOT met") if n == 256 else ""
+        target = ("   target >= 0.35x: " + ("met" if ratio >= 0.35 else "NOT met") + ", >= 2e6 steps/s: "
+                  + ("met" if np.median(ours) >= 2e6 else "NOT met") if n == 256 else "")
         print(f"vector env {n:3d} envs  fast steps/s {np.median(ours):9.0f}   CartPole-v1 vector "
               f"{np.median(cart):9.0f}   ratio {ratio:.2f} (median of {rounds} rounds of {steps}){target}")
 

@@ -29,7 +29,10 @@ it to keep a frame.
 from __future__ import annotations
 
 import math
+import os
+import threading
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
 import numpy as np
@@ -49,11 +52,29 @@ __all__ = ["MAX_ENVS", "TipTiltMirrorVectorEnv"]
 #: The largest batch (memory grows linearly: two frames per env, ~13 kB on the row sensor).
 MAX_ENVS = 1_000_000
 #: Frames rendered per call in :meth:`TipTiltMirrorVectorEnv._capture`: a few streaks per
-#: call share its overhead (about 0.7x the time of one call each); with more, temporaries
-#: of over a megabyte are mapped afresh by the allocator (page faults) and spill out of
-#: the cache, and 8 take twice the time of 4.
+#: call share its overhead (four take about 0.65x the time of one call each; their
+#: temporaries, in the renderer's scratch buffers, stay within the cache).
 CAPTURE_CHUNK = 4
+#: Fewest frames a capture splits across threads (below this the pool's overhead wins).
+THREADED_CAPTURE_MIN = 4 * CAPTURE_CHUNK
 _NEVER = np.iinfo(np.int64).max
+_POOLS: dict[int, ThreadPoolExecutor] = {}  # shared by every batch in the process, made on first use
+_POOLS_LOCK = threading.Lock()
+
+
+def _available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    with _POOLS_LOCK:
+        pool = _POOLS.get(threads)
+        if pool is None:
+            pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="blur-env-capture")
+        return pool
 
 
 class TipTiltMirrorVectorEnv(VectorEnv):
@@ -67,19 +88,29 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             own truncation at ``max_frames``).
         autoreset_mode: ``"NextStep"`` (Gymnasium's default) or ``"SameStep"`` (module
             docstring; what :class:`SB3VecEnvAdapter` uses).
+        capture_threads: threads that render and draw the frames of a step on which many
+            exposures end (at least :data:`THREADED_CAPTURE_MIN`), each env's frame from
+            its own stream as before, so the frames are the same whatever the count.
+            ``"auto"`` (default): the cores this process may use, at most 4; 1: none.
         **kwargs: the single env's arguments (``plant``, ``timing``, ``camera``, ``axes``,
             ``disturbance``, ``max_frames``, ``control_steps``, ...), validated by it.
 
     Raises:
         InvalidInputError, ValueError: as the single env, and for ``num_envs``,
-            ``render_mode`` or ``max_episode_steps``.
+            ``render_mode``, ``max_episode_steps`` or ``capture_threads``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None, max_episode_steps: int | None = None,
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, **kwargs):
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, capture_threads: int | str = "auto",
+                 **kwargs):
         self.num_envs = integer("num_envs", num_envs, 1, MAX_ENVS)
+        if isinstance(capture_threads, str) and capture_threads == "auto":
+            capture_threads = min(4, _available_cores())
+        elif isinstance(capture_threads, (str, bytes)):
+            raise InvalidInputError(f"capture_threads must be 'auto' or an integer >= 1, got {capture_threads!r}")
+        self.capture_threads = integer("capture_threads", capture_threads, 1, 64)
         if not isinstance(autoreset_mode, (str, AutoresetMode)):
             raise InvalidInputError(f"autoreset_mode must be 'NextStep' or 'SameStep', got {autoreset_mode!r}")
         try:
@@ -469,10 +500,22 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         cam, tf = self.env.camera, self.env.timing.tf
         exposure = self._exposure[envs]
         paths = cam.positions(exposure)
-        expected = np.concatenate([cam.expected(exposure[lo : lo + CAPTURE_CHUNK], tf)
-                                   for lo in range(0, len(envs), CAPTURE_CHUNK)])
-        images = apply_noise(expected, [self._rngs[i] for i in envs], read_noise=cam.read_noise, gain=cam.gain,
-                             bits=cam.bits)
+
+        def frames(lo: int, hi: int) -> np.ndarray:
+            expected = np.concatenate([cam.expected(exposure[a : min(a + CAPTURE_CHUNK, hi)], tf)
+                                       for a in range(lo, hi, CAPTURE_CHUNK)])
+            return apply_noise(expected, [self._rngs[i] for i in envs[lo:hi]], read_noise=cam.read_noise,
+                               gain=cam.gain, bits=cam.bits)
+
+        n, T = len(envs), self.capture_threads
+        if T > 1 and n >= THREADED_CAPTURE_MIN:
+            # contiguous parts of whole chunks: numpy's kernels and draws release the GIL
+            cuts = [min(n, CAPTURE_CHUNK * round(n * t / T / CAPTURE_CHUNK)) for t in range(T + 1)]
+            cuts[-1] = n
+            parts = [(a, b) for a, b in zip(cuts, cuts[1:]) if b > a]
+            images = np.concatenate(list(_pool(T).map(lambda ab: frames(*ab), parts)))
+        else:
+            images = frames(0, n)
         slot = np.argmax(self._pend_step[envs] == _NEVER, axis=1)
         self._pend_step[envs, slot] = self._k[envs] + self._r
         self._pend_index[envs, slot] = frame

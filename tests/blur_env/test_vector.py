@@ -117,13 +117,17 @@ def test_seeds_fix_every_env_and_none_keeps_the_streams():
     "kwargs", [{}, {"axes": 2, "camera": SQUARE, "timing": Timing(frame_steps=40, exposure_steps=10)}],
     ids=["row sensor", "two axes"],
 )
-def test_frames_rendered_in_chunks_equal_each_env_captured_alone(kwargs):
+@pytest.mark.parametrize("threads", [1, 3])
+def test_frames_rendered_in_chunks_equal_each_env_captured_alone(kwargs, threads):
+    """Chunks of frames per render call, and (3 threads) the batch split across threads in
+    parts of whole chunks and a partial one: every frame and stream is the env's alone."""
     import copy
 
-    from blur_env.vector import CAPTURE_CHUNK
+    from blur_env.vector import CAPTURE_CHUNK, THREADED_CAPTURE_MIN
 
-    n = 2 * CAPTURE_CHUNK + 3  # two full chunks and a partial one
-    vec = TipTiltMirrorVectorEnv(num_envs=n, **kwargs)
+    n = THREADED_CAPTURE_MIN + 3  # full chunks and a partial one, enough to split
+    vec = TipTiltMirrorVectorEnv(num_envs=n, capture_threads=threads, **kwargs)
+    assert vec.capture_threads == threads and n % CAPTURE_CHUNK
     vec.reset(seed=3)
     rng = np.random.default_rng(0)
     exposure = rng.normal(0.0, 30.0, vec._exposure.shape) + np.cumsum(rng.normal(0, 2, vec._exposure.shape), axis=1)
@@ -168,10 +172,14 @@ def test_render_gives_one_picture_per_env():
     ({"render_mode": "human"}, ValueError, "render_mode"),
     ({"max_episode_steps": 0}, ValueError, "max_episode_steps"),
     ({"control_steps": 0}, ValueError, "control_steps"),
+    ({"capture_threads": 0}, ValueError, "capture_threads"),
+    ({"capture_threads": "many"}, InvalidInputError, "capture_threads"),
+    ({"capture_threads": 1.5}, InvalidInputError, "capture_threads"),
 ])
 def test_bad_construction(kwargs, error, match):
     with pytest.raises(error, match=match):
         TipTiltMirrorVectorEnv(**kwargs)
+    assert 1 <= TipTiltMirrorVectorEnv().capture_threads <= 4  # "auto": the cores at hand, at most 4
 
 
 def test_bad_steps_and_resets():
