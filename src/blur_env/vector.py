@@ -69,6 +69,18 @@ def _available_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _forget_pools() -> None:
+    """In a forked child: the parent's pools have no threads there (work sent to them would
+    wait forever), and their lock may have been held."""
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
+
+
 def _pool(threads: int) -> ThreadPoolExecutor:
     with _POOLS_LOCK:
         pool = _POOLS.get(threads)

@@ -299,3 +299,26 @@ def test_final_info_holds_the_envs_info_only():
     assert truncated.all() and set(info["final_info"]) == {"state", "output", "input", "frame_index",
                                                            "frame_ready", "step"}
     assert info["_final_obs"] is not info["_final_info"]
+
+
+def _threaded_frames(seed: int) -> np.ndarray:
+    from blur_env.vector import THREADED_CAPTURE_MIN
+
+    vec = TipTiltMirrorVectorEnv(num_envs=THREADED_CAPTURE_MIN, capture_threads=2)
+    vec.reset(seed=seed)
+    n = vec.num_envs
+    vec._exposure[:] = np.random.default_rng(seed).normal(0.0, 30.0, vec._exposure.shape)
+    vec._capture(np.arange(n), np.zeros(n, dtype=np.int64))
+    return vec._pend_img[:, 0].copy()
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_a_forked_child_captures_on_threads_of_its_own():
+    """A process forked after a threaded capture (multiprocessing's default on Linux) has none
+    of the parent's pool threads: its captures make their own pool instead of waiting forever."""
+    import multiprocessing
+
+    here = _threaded_frames(5)  # the parent's pool exists now
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        there = pool.apply_async(_threaded_frames, (5,)).get(timeout=120)
+    np.testing.assert_array_equal(here, there)
