@@ -8,7 +8,9 @@ operations; a held action of ``control_steps = M`` fast steps in which nothing h
 (no exposure ends, no frame arrives, no disturbance block is drawn) is one product with
 the M-step map. Per-env Python work happens only where each env's own random stream is
 drawn (an exposure's noise, a disturbance block every frame period, a reset), so the same
-seeds give the same trajectories, frames and rewards as the single env, env by env.
+seeds give the same flags and frames as the single env, env by env (with an ADC, count for
+count), and its trajectories and rewards to rounding (one product for the batch, not one
+per env).
 
 Sub-env ``i`` seeded ``s`` (``reset(seed=s0)`` seeds env ``i`` with ``s0 + i``, as
 Gymnasium's sync vector env does) draws exactly what ``TipTiltMirror-v0`` reset with seed
