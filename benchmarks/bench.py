@@ -17,8 +17,10 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   own rate on an idle VecEnv (the bound on any env's);
 - ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
   Gymnasium's batched CartPole, the batched updates (``estimators.batch``: IBE, MBE1,
-  moment EKF) vs their own, the batched wrapper's fast steps per second, and SB3 PPO on ``SB3VecEnvAdapter``
-  (16 envs) vs a ``DummyVecEnv`` of 16 single envs (with the ratio a free env would give).
+  moment EKF) vs their own, the batched wrapper's fast steps per second (the IBE's on its
+  default solve threads and on one), the memory a 256-env batch holds (bare and with the
+  IBE wrapper), and SB3 PPO on ``SB3VecEnvAdapter`` (16 envs) vs a ``DummyVecEnv`` of 16
+  single envs (with the ratio a free env would give).
 
 ``--threads N`` sets the BLAS threads (OPENBLAS/OMP/MKL_NUM_THREADS) before numpy loads: on
 a loaded 2-core machine OpenBLAS's default threads can make small products 100x slower.
@@ -506,14 +508,15 @@ def bench_vector(rounds: int, steps: int) -> None:
 def bench_vector_wrapper(n_envs: int = 256, periods: int = 3) -> None:
     """The batched estimator wrapper over the batched env (row sensor, zero actions): fast
     steps per second of the whole batch over ``periods`` frame periods, after two (the
-    estimators' start-ups) left out."""
+    estimators' start-ups) left out; the IBE also with its fits on one thread."""
     from estimators import MBE1, MomentEKF
     from estimators.vector_wrapper import VectorFastStateObservation
 
-    for name, make in (("MBE1", MBE1.from_env), ("MomentEKF", lambda e: MomentEKF.from_env(e, order=2)),
-                       ("IBE", IBE.from_env)):
+    for name, make, threads in (("MBE1", MBE1.from_env, "auto"),
+                                ("MomentEKF", lambda e: MomentEKF.from_env(e, order=2), "auto"),
+                                ("IBE", IBE.from_env, "auto"), ("IBE", IBE.from_env, 1)):
         vec = TipTiltMirrorVectorEnv(n_envs)
-        wrapped = VectorFastStateObservation(vec, lambda make=make, vec=vec: make(vec.env))
+        wrapped = VectorFastStateObservation(vec, lambda make=make, vec=vec: make(vec.env), solve_threads=threads)
         wrapped.reset(seed=0)
         a = np.zeros((n_envs, 1))
         N = vec.env.timing.frame_steps
@@ -524,7 +527,32 @@ def bench_vector_wrapper(n_envs: int = 256, periods: int = 3) -> None:
             wrapped.step(a)
         rate = periods * N * n_envs / (time.perf_counter() - t)
         target = f"   target >= 2e5: {'met' if rate >= 2e5 else 'NOT met'}" if name == "IBE" else ""
-        print(f"vector wrapper {name:9s} {n_envs} envs  fast steps/s {rate:9.0f} (frames 2..{2 + periods}){target}")
+        print(f"vector wrapper {name:9s} {n_envs} envs  solve_threads={wrapped.solve_threads}  fast steps/s "
+              f"{rate:9.0f} (frames 2..{2 + periods}){target}")
+
+
+def bench_vector_memory(n_envs: int = 256, steps: int = 1300) -> None:
+    """What a batch of row sensors holds (tracemalloc, after ``steps`` zero-action steps: three
+    frames each), bare and with every env's IBE (the target: the bare batch well under 100 MB)."""
+    import tracemalloc
+
+    from estimators.vector_wrapper import VectorFastStateObservation
+
+    for name in ("bare batch", "with the IBE wrapper"):
+        tracemalloc.start()
+        base = tracemalloc.get_traced_memory()[0]
+        vec = TipTiltMirrorVectorEnv(n_envs)
+        env = vec if name == "bare batch" else VectorFastStateObservation(vec, lambda vec=vec: IBE.from_env(vec.env))
+        env.reset(seed=0)
+        a = np.zeros((n_envs, 1))
+        for _ in range(steps):
+            env.step(a)
+        held, peak = (v - base for v in tracemalloc.get_traced_memory())
+        tracemalloc.stop()
+        target = f"   target well under 100 MB: {'met' if held < 50e6 else 'NOT met'}" if name == "bare batch" else ""
+        print(f"vector memory {n_envs} envs {name:20s} {held / 1e6:6.1f} MB held, peak {peak / 1e6:6.1f} MB "
+              f"(after {steps} steps){target}")
+        del env, vec
 
 
 def bench_batched(rounds: int, n_envs: int = 32, frames: int = 8) -> None:
@@ -626,6 +654,7 @@ def main() -> None:
         bench_vector(3 if args.quick else 7, 1000 if args.quick else 3000)
         bench_batched(3 if args.quick else 7)
         bench_vector_wrapper(256, 1 if args.quick else 3)
+        bench_vector_memory(256)
         bench_sb3_vector(2 if args.quick else 3, 8192 if args.quick else 16384)
         return
     bench_env(5 if args.quick else 11, 20000 if args.quick else 30000)

@@ -18,11 +18,14 @@ Gymnasium's sync vector env does) draws exactly what ``TipTiltMirror-v0`` reset 
 next-step autoreset): that step returns its reset observation, reward 0 and no flags, and
 ignores its action. With ``autoreset_mode="SameStep"`` an env that ends restarts within
 that step instead: the step returns its reset observation, and its last observation and
-info in ``info["final_obs"]`` and ``info["final_info"]`` (batched; ``info["_final_obs"]``
-says which envs ended).
+info in ``info["final_obs"]`` and ``info["final_info"]``, laid out as Gymnasium's sync
+vector env lays them out: the observations an object array with one per ended env (None
+for the others), the infos batched with each key's mask (the ended envs);
+``info["_final_obs"]`` says which envs ended. Every info key has its ``"_key"`` mask.
 
 The observation's ``"image"`` is a read-only view of the batch's frame buffer (no copy of
-the whole batch per step): it changes in place when an env's next frame arrives, so copy
+the whole batch per step): it changes in place when an env's next frame arrives or the env
+restarts (its frame cleared, the next-step autoreset's step included), so copy
 it to keep a frame.
 
 ``SB3VecEnvAdapter`` hands the batch to stable-baselines3 as its ``VecEnv``.
@@ -31,21 +34,19 @@ it to keep a frame.
 from __future__ import annotations
 
 import math
-import os
-import threading
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from .env import TipTiltMirrorEnv, reset_options
 from .errors import InvalidInputError
 from .noise import apply_noise
 from .picture import frame_picture
+from .threads import shared_pool, thread_count
 from .validation import integer
 
 # and SB3VecEnvAdapter, built on first access (stable-baselines3 is optional): module __getattr__
@@ -60,35 +61,7 @@ CAPTURE_CHUNK = 4
 #: Fewest frames a capture splits across threads (below this the pool's overhead wins).
 THREADED_CAPTURE_MIN = 4 * CAPTURE_CHUNK
 _NEVER = np.iinfo(np.int64).max
-_POOLS: dict[int, ThreadPoolExecutor] = {}  # shared by every batch in the process, made on first use
-_POOLS_LOCK = threading.Lock()
-
-
-def _available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not on Linux
-        return os.cpu_count() or 1
-
-
-def _forget_pools() -> None:
-    """In a forked child: the parent's pools have no threads there (work sent to them would
-    wait forever), and their lock may have been held."""
-    global _POOLS_LOCK
-    _POOLS.clear()
-    _POOLS_LOCK = threading.Lock()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pools)
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    with _POOLS_LOCK:
-        pool = _POOLS.get(threads)
-        if pool is None:
-            pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="blur-env-capture")
-        return pool
+_INFO_KEYS = ("state", "output", "input", "frame_index", "frame_ready", "step")
 
 
 class TipTiltMirrorVectorEnv(VectorEnv):
@@ -120,11 +93,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, capture_threads: int | str = "auto",
                  **kwargs):
         self.num_envs = integer("num_envs", num_envs, 1, MAX_ENVS)
-        if isinstance(capture_threads, str) and capture_threads == "auto":
-            capture_threads = min(4, _available_cores())
-        elif isinstance(capture_threads, (str, bytes)):
-            raise InvalidInputError(f"capture_threads must be 'auto' or an integer >= 1, got {capture_threads!r}")
-        self.capture_threads = integer("capture_threads", capture_threads, 1, 64)
+        self.capture_threads = thread_count("capture_threads", capture_threads)
         if not isinstance(autoreset_mode, (str, AutoresetMode)):
             raise InvalidInputError(f"autoreset_mode must be 'NextStep' or 'SameStep', got {autoreset_mode!r}")
         try:
@@ -189,7 +158,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
 
         Args:
             seed: None (each env keeps its stream), an integer ``s`` (env ``i`` gets
-                ``s + i``) or a list of ``num_envs`` integers or Nones.
+                ``s + i``) or a list (tuple, 1-D array) of ``num_envs`` integers or Nones.
             options: None or a dict; ``"state"``: x(0) for every env, (num_envs, nx).
 
         Returns:
@@ -203,7 +172,8 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         B = self.num_envs
         if seed is None:
             seeds = [None] * B
-        elif isinstance(seed, (list, tuple)):
+        elif isinstance(seed, (list, tuple)) or (isinstance(seed, np.ndarray) and seed.ndim == 1):
+            seed = list(seed)
             if len(seed) != B:
                 raise ValueError(f"seed: a list needs {B} seeds (one per env), got {len(seed)}")
             seeds = [None if s is None else integer("seed", s, 0) for s in seed]
@@ -323,10 +293,18 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         info = self._info(y, np.where(live[:, None], u, 0.0), new_frame)
         if self.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP and done.any():
             # the ended envs restart now: their last observation and info go in the info
-            info["final_info"] = {key: np.array(v) for key, v in info.items()}
-            info["final_obs"] = {key: np.array(v) for key, v in obs.items()}
-            info["_final_obs"], info["_final_info"] = done, done.copy()
+            # Gymnasium's layout: the final infos batched (the ended envs' entries, each key's
+            # mask saying which), the final observations one object per env (None for the others)
             idx = np.flatnonzero(done)
+            final = {key: np.zeros_like(v) for key, v in info.items() if key[0] != "_"}
+            for key, v in final.items():  # the ended envs' entries (zeros for the others)
+                v[idx] = info[key][idx]
+            final.update({"_" + key: done.copy() for key in list(final)})
+            info["final_info"] = final
+            info["final_obs"] = np.full(B, None, dtype=object)
+            for i in idx:  # ended envs only
+                info["final_obs"][i] = {key: v[i].item() if v.ndim == 1 else v[i].copy() for key, v in obs.items()}
+            info["_final_obs"], info["_final_info"] = done, done.copy()
             self._reset_envs(idx, None)
             obs = self._observation(new_frame & ~done)
             info["state"][idx] = self._Z[idx, : self._nx]
@@ -359,8 +337,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         B, axes = self.num_envs, self._axes
         if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == (B, axes):
             a = actions.astype(np.float64, copy=False)  # the usual call: only the finite check left
-            if math.isfinite(a.sum()) or np.all(np.isfinite(a)):  # (a sum overflows only past 1e307)
-                return a
+            with np.errstate(over="ignore", invalid="ignore"):  # a sum of huge finite actions overflows
+                if math.isfinite(a.sum()) or np.all(np.isfinite(a)):
+                    return a
         try:
             a = np.asarray(actions)
         except (TypeError, ValueError) as exc:  # ragged nesting
@@ -527,7 +506,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             cuts = [min(n, CAPTURE_CHUNK * round(n * t / T / CAPTURE_CHUNK)) for t in range(T + 1)]
             cuts[-1] = n
             parts = [(a, b) for a, b in zip(cuts, cuts[1:]) if b > a]
-            images = np.concatenate(list(_pool(T).map(lambda ab: frames(*ab), parts)))
+            images = np.concatenate(list(shared_pool(T).map(lambda ab: frames(*ab), parts)))
         else:
             images = frames(0, n)
         slot = np.argmax(self._pend_step[envs] == _NEVER, axis=1)
@@ -567,7 +546,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         }
 
     def _info(self, y: np.ndarray, u: np.ndarray, new_frame: np.ndarray) -> dict:
-        return {
+        info = {
             "state": self._Z[:, : self._nx].copy(),
             "output": np.array(y, dtype=float),
             "input": np.array(u, dtype=float),
@@ -575,6 +554,10 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             "frame_ready": new_frame.copy(),
             "step": self._k.copy(),
         }
+        # each key's mask, as Gymnasium's vector envs give it: every env has every key
+        every = np.ones(self.num_envs, dtype=bool)
+        info.update({"_" + key: every.copy() for key in _INFO_KEYS})
+        return info
 
 
 def _sb3_adapter_class():
@@ -595,7 +578,11 @@ def _sb3_adapter_class():
         float32, ``dones`` bool; ``seed()`` and ``set_options()`` apply at the next
         ``reset()``, as in SB3 (each option's per-env values are stacked into the batch's,
         e.g. ``set_options({"state": x0})`` starts every env at x0); a read-only observation
-        (the raw env's frame view) is copied for torch.
+        (the raw env's frame view) is copied for torch. ``infos[i]`` holds only those two
+        keys: the batch's info (``state``, ``output``, ...) is not split into a dict per env
+        on every step (``venv`` has the batch, and its estimators' diagnostics, at any time).
+        The batch acts on all its envs at once: ``env_method`` and ``set_attr`` take
+        ``indices`` that name every env (or None), and raise ``ValueError`` for some.
 
         Raises:
             InvalidInputError: ``vec_env`` is not a Gymnasium vector env.
@@ -641,12 +628,11 @@ def _sb3_adapter_class():
             dones = terminated | truncated
             infos = [{} for _ in range(self.num_envs)]
             if dones.any():
-                final = info["final_obs"]
+                final = info["final_obs"]  # Gymnasium's layout: one object per env
                 for i in np.flatnonzero(dones):
-                    if isinstance(final, dict):
-                        infos[i]["terminal_observation"] = {key: np.array(v[i]) for key, v in final.items()}
-                    else:
-                        infos[i]["terminal_observation"] = np.array(final[i])
+                    last = final[i]
+                    infos[i]["terminal_observation"] = (
+                        {key: np.array(v) for key, v in last.items()} if isinstance(last, Mapping) else np.array(last))
                     infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
             return self._obs(obs), reward.astype(np.float32), dones, infos
 
@@ -665,16 +651,37 @@ def _sb3_adapter_class():
             return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
 
         def set_attr(self, attr_name: str, value, indices=None) -> None:
-            # one batch holds every env: an attribute is the batch's, whichever envs are named
+            """Set the batch's attribute (one batch holds every env: it cannot differ per env).
+
+            Raises:
+                ValueError: ``indices`` name some envs but not all.
+            """
+            self._whole_batch("set_attr", indices)
             setattr(self.venv, attr_name, value)
 
         def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list:
-            # called once on the batch (it acts on every env), its result repeated per index
+            """Call the batch's method once (it acts on every env), its result repeated per env.
+
+            Raises:
+                ValueError: ``indices`` name some envs but not all.
+            """
+            self._whole_batch("env_method", indices)
             result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
             return [result for _ in self._get_indices(indices)]
 
         def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-            return [False for _ in self._get_indices(indices)]
+            """Whether the batch is wrapped in ``wrapper_class`` (a Gymnasium vector wrapper)."""
+            env, wrapped = self.venv, False
+            while not wrapped and env is not None:
+                wrapped = isinstance(env, wrapper_class)
+                env = env.env if isinstance(env, VectorWrapper) else None
+            return [wrapped for _ in self._get_indices(indices)]
+
+        def _whole_batch(self, name: str, indices) -> None:
+            chosen = sorted({int(i) for i in self._get_indices(indices)})
+            if chosen != list(range(self.num_envs)):
+                raise ValueError(f"SB3VecEnvAdapter.{name}: indices={indices!r} name some envs, but the batch "
+                                 f"acts on all {self.num_envs} at once (give indices=None)")
 
         def get_images(self):
             return list(self.venv.render() or [])

@@ -23,6 +23,7 @@ The products an estimator needs keep the separable structure (no (H W) x nb dens
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -94,6 +95,21 @@ class SplineBackground:
             _second_difference(self.nby), np.eye(self.nbx)
         )
 
+        for v in vars(self).values():  # shared by estimators (:meth:`shared`): never written
+            if isinstance(v, np.ndarray):
+                v.setflags(write=False)
+
+    @classmethod
+    @functools.lru_cache(maxsize=16)
+    def shared(cls, shape: tuple[int, int], spacing: float, max_per_axis: int = 40) -> SplineBackground:
+        """The one instance of these arguments: its arrays are a few megabytes on a long row
+        (the Gram's band of basis products), which a batch of hundreds of IBEs would
+        otherwise hold once each."""
+        return cls(shape, spacing, max_per_axis)
+
+    def __deepcopy__(self, memo) -> SplineBackground:
+        return self  # immutable: a copied estimator shares it
+
     def image(self, c: np.ndarray) -> np.ndarray:
         """b = By C Bx^T: (H, W)."""
         C = np.asarray(c, dtype=float).reshape(self.nby, self.nbx)
@@ -115,8 +131,10 @@ class SplineBackground:
         if self.nby == 1:
             return self.row_grams(w.sum(axis=0) if w.shape[0] > 1 else w[0])
         # T[r] = Bx^T diag(w[r]) Bx = w[r] @ (Bx (x) Bx), then sum_r By[r, a] By[r, a'] T[r]
-        if self._xx is None:
-            self._xx = (self.Bx[:, :, None] * self.Bx[:, None, :]).reshape(self.shape[1], -1)
+        if self._xx is None:  # two threads may both make it: the same values
+            xx = (self.Bx[:, :, None] * self.Bx[:, None, :]).reshape(self.shape[1], -1)
+            xx.setflags(write=False)
+            self._xx = xx
         G = self._yy.T @ (w @ self._xx)  # (nby*nby, nbx*nbx)
         G = G.reshape(self.nby, self.nby, self.nbx, self.nbx).transpose(0, 2, 1, 3)
         return G.reshape(self.nb, self.nb)

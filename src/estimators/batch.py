@@ -9,7 +9,8 @@ as vectorized Gauss-Newton solves, :class:`BatchGaussNewton`, in rounds: each ro
 estimator's next solve, and solves of one kind (window length, coarse or not) run as one
 batch: the streaks and Jacobians of all envs rendered together, the normal equations ``H = J^T W J + Lambda``,
 ``g = J^T W r - Lambda (z - zbar)`` formed and solved as stacked arrays, the line search
-run in rounds over the envs still searching. It makes the per-env solver's decisions
+run in rounds over the envs still searching (a round's batches on ``threads`` threads).
+It makes the per-env solver's decisions
 (:class:`estimators.ibe._GaussNewton`: the state-only step far from the minimum, steps
 taken as they are, backtracking, chord steps, the stopping rules) env by env with masks,
 so each env's fit is the per-env fit up to rounding. A fit the batch does not cover (gross
@@ -28,6 +29,7 @@ import numpy as np
 
 from blur_env.noise import pixel_variance
 from blur_env.rendering import render
+from blur_env.threads import shared_pool, thread_count
 
 from .base import Estimator, _CorrectRequest
 from .ibe import (
@@ -57,7 +59,7 @@ MIN_BATCH = 2
 MAX_BATCH = 32
 
 
-def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndarray]:
+def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int | str = 1) -> list[np.ndarray]:
     """Update every estimator with its frame: ``[e.update(Y, u) for e, Y, u in ...]``.
 
     The IBEs' fits are solved together (module docstring); other estimators run as in
@@ -67,14 +69,18 @@ def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndar
         estimators: the estimators (distinct objects).
         images: one frame per estimator, (H, W) each.
         inputs: one period's inputs per estimator, (N, axes) each.
+        threads: threads the batches of a round run on (1: none; ``"auto"``: the cores at
+            hand, at most 4). The results are the same for any count.
 
     Returns:
         Each estimator's a posteriori x(j, 0), as ``update`` returns it.
 
     Raises:
         ValueError, InvalidInputError: as ``update``, for the first estimator whose frame or
-            inputs are bad; the others are updated all the same.
+            inputs are bad; the others are updated all the same. Also for ``threads`` not
+            ``"auto"`` or an integer in [1, 64] (before any update).
     """
+    threads = thread_count("threads", threads)
     if not (len(estimators) == len(images) == len(inputs)):
         raise ValueError(f"update_many: {len(estimators)} estimators, {len(images)} images and "
                          f"{len(inputs)} inputs: one of each per estimator")
@@ -104,7 +110,7 @@ def update_many(estimators: Sequence[Estimator], images, inputs) -> list[np.ndar
         # every solve of the round, keyed (estimator, position in its list or None)
         flat = {(i, None): r for i, r in requests.items() if not isinstance(r, list)}
         flat.update({(i, j): r for i, rs in requests.items() if isinstance(rs, list) for j, r in enumerate(rs)})
-        fits = _solve_batched(flat)
+        fits = _solve_batched(flat, threads)
         for i, request in requests.items():
             keys = [(i, None)] if not isinstance(request, list) else [(i, j) for j in range(len(request))]
             try:  # in order, as drive() would: the first failure is raised inside the update
@@ -133,31 +139,39 @@ def _batch_key(request) -> tuple | None:
             None if bg is None else (bg.shape, bg.nbx, bg.nby), len(request.window), bool(request.coarse))
 
 
-def _solve_batched(requests: dict) -> dict:
-    """Fits of the batchable requests, by key (the others are left to the caller)."""
+def _solve_batched(requests: dict, threads: int = 1) -> dict:
+    """Fits of the batchable requests, by key (the others are left to the caller). A group
+    of like solves is cut into even batches of at most :data:`MAX_BATCH`, which run on
+    ``threads`` threads (numpy's kernels release the GIL). The cuts do not depend on the
+    thread count, so neither do the fits (the rounding of a batched sum can depend on the
+    batch an env is in)."""
     groups: dict[tuple, list] = {}
     for i, request in requests.items():
         key = _batch_key(request)
         if key is not None:
             groups.setdefault(key, []).append(i)
-    fits: dict = {}
+    jobs = []
     for group in groups.values():
-        for lo in range(0, len(group), MAX_BATCH):
-            idx = group[lo : lo + MAX_BATCH]
-            if len(idx) < MIN_BATCH:
-                continue
-            batch = [requests[i] for i in idx]
-            try:
-                if isinstance(batch[0], _CorrectRequest):
-                    solved = type(batch[0].est)._correct_many(batch)
-                else:
-                    solved = BatchGaussNewton(batch).run()
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
-                continue  # the per-env solver takes them, and reports what failed
-            for i, fit in zip(idx, solved):
-                if fit is not None:
-                    fits[i] = fit
-    return fits
+        n = len(group)
+        parts = -(-n // MAX_BATCH)
+        cuts = [round(n * t / parts) for t in range(parts + 1)]
+        jobs += [group[a:b] for a, b in zip(cuts, cuts[1:]) if b - a >= MIN_BATCH]
+
+    def solve(idx: list) -> list:
+        batch = [requests[i] for i in idx]
+        try:
+            if isinstance(batch[0], _CorrectRequest):
+                return type(batch[0].est)._correct_many(batch)
+            return BatchGaussNewton(batch).run()
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            return [None] * len(idx)  # the per-env solver takes them, and reports what failed
+
+    if threads > 1 and len(jobs) > 1:
+        jobs.sort(key=len, reverse=True)  # the largest first, so that none is left to run alone
+        solved = list(shared_pool(threads).map(solve, jobs))
+    else:
+        solved = [solve(idx) for idx in jobs]
+    return {i: fit for idx, fits in zip(jobs, solved) for i, fit in zip(idx, fits) if fit is not None}
 
 
 class BatchGaussNewton:

@@ -348,7 +348,7 @@ class IBE(Estimator):
             )
             row = min(self.camera.shape) == 1
             per_axis = BACKGROUND_MAX_PER_AXIS_1D if row else BACKGROUND_MAX_PER_AXIS_2D
-            self._bg = SplineBackground(self.camera.shape, spacing, max_per_axis=per_axis)
+            self._bg = SplineBackground.shared(self.camera.shape, float(spacing), per_axis)
         self.nb = 0 if self._bg is None else self._bg.nb
         drift = BACKGROUND_DRIFT * sigma0 if background_drift is None else number(
             "background_drift", background_drift, nonnegative=True

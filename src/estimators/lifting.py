@@ -62,6 +62,9 @@ class Lifted:
     def nx(self) -> int:
         return self.axes * self.n
 
+    def __deepcopy__(self, memo) -> Lifted:
+        return self  # read-only (:func:`lift`): a copied estimator shares it
+
     def next_start(self, x, inputs) -> np.ndarray:
         """The next frame's start.
 
@@ -107,7 +110,8 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
     """Lift continuous or discrete plants (one, or one per axis) over ``timing``.
 
     Returns:
-        The :class:`Lifted` matrices of the axis-major system.
+        The :class:`Lifted` matrices of the axis-major system: read-only arrays, one object
+        per model (callers with equal plants, timing and axes share it).
 
     Raises:
         InvalidInputError: a plant that is not a Plant or DiscretePlant, a timing that is
@@ -131,6 +135,24 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
     n = disc[0].n
     if any(d.n != n for d in disc):
         raise ValueError(f"plants: every axis needs the same order, got {[d.n for d in disc]}")
+    key = (timing, axes, tuple((m.shape, m.tobytes()) for d in disc for m in map(np.asarray, (d.A, d.B, d.C, d.D))))
+    out = _LIFTED.get(key)
+    if out is None:
+        out = _lift(disc, timing, axes)
+        if len(_LIFTED) >= _LIFTED_MAX:
+            _LIFTED.pop(next(iter(_LIFTED)))
+        _LIFTED[key] = out
+    return out
+
+
+#: Lifts already made, by model: a batch's estimators share theirs (read-only arrays of a
+#: few hundred kB at the default frame period), the oldest dropped past the bound.
+_LIFTED: dict[tuple, Lifted] = {}
+_LIFTED_MAX = 32
+
+
+def _lift(disc: list[DiscretePlant], timing: Timing, axes: int) -> Lifted:
+    n = disc[0].n
     N, Ne = timing.frame_steps, timing.exposure_steps
     nx = axes * n
     O = np.zeros((axes, Ne, nx))
@@ -170,6 +192,9 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
         axes=axes,
         n=n,
     )
+    for v in vars(out).values():
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
     return out
 
 

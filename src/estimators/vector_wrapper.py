@@ -10,8 +10,8 @@ the estimate leaves the float32 range). What every env does on every step, propa
 and one write for the whole batch; only envs with an event in the step (a frame, a commit,
 the start step) take the single wrapper's step-by-step path. The estimators of the envs
 whose frames arrive in the same step update together (:func:`estimators.batch.update_many`:
-the IBEs' tracked fits run as one vectorized Gauss-Newton solve); start-ups, contests and
-the moment estimators update one by one.
+the moment estimators' corrections as stacked arrays, the IBEs' fits, tracked, start-up and
+contest, as vectorized Gauss-Newton solves, on ``solve_threads`` threads).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from blur_env.errors import InvalidInputError
+from blur_env.threads import thread_count
 
 from .base import Estimator
 from .batch import update_many
@@ -59,6 +60,9 @@ class VectorFastStateObservation(VectorWrapper):
             vectorization_mode="vector_entry_point")``), either autoreset mode.
         estimator: an :class:`~estimators.base.Estimator` (copied for every env) or a
             callable returning a new one per env (e.g. ``lambda: IBE.from_env(env.env)``).
+        solve_threads: threads the envs' batched fits run on (:func:`~estimators.batch.update_many`),
+            the estimates the same whatever the count. ``"auto"`` (default): the cores this
+            process may use, at most 4; 1: none.
 
     Observation: per env what ``FastStateObservation`` gives (a float32 ``Box`` of the state,
     or ``Dict(plant, disturbance)`` with a disturbance model; ``flatten=True``: that Dict
@@ -73,15 +77,16 @@ class VectorFastStateObservation(VectorWrapper):
     (num_envs, nx); the other options go to the env.
 
     Raises:
-        InvalidInputError: ``env`` is not a TipTiltMirrorVectorEnv, or ``estimator`` gives no
-            Estimator.
-        ValueError: the estimator's timing, axes, plant order or sensor shape differ from
-            the env's.
+        InvalidInputError: ``env`` is not a TipTiltMirrorVectorEnv, ``estimator`` gives no
+            Estimator, or ``solve_threads`` is not ``"auto"`` or an integer.
+        ValueError: ``solve_threads`` is outside [1, 64]; the estimator's timing, axes, plant
+            order or sensor shape differ from the env's.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, estimator: Estimator | Callable[[], Estimator], *,
-                 flatten: bool = False, strict: bool = False):
+                 flatten: bool = False, strict: bool = False, solve_threads: int | str = "auto"):
         super().__init__(env)
+        self.solve_threads = thread_count("solve_threads", solve_threads)
         base = env.unwrapped
         single = getattr(base, "env", None)
         if not (hasattr(base, "_MT") and single is not None and getattr(single, "timing", None) is not None):
@@ -157,6 +162,9 @@ class VectorFastStateObservation(VectorWrapper):
         if options is not None and not isinstance(options, Mapping):
             raise InvalidInputError(f"options must be a dict or None, got {options!r}")
         options = dict(options or {})
+        unknown = sorted(str(k) for k in options if k not in ("estimate", "state"))
+        if unknown:  # named here: the env knows only its own
+            raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['estimate', 'state']")
         guess = options.pop("estimate", None)
         B = self.num_envs
         if guess is not None:  # every env's guess checked before anything is reset
@@ -183,10 +191,16 @@ class VectorFastStateObservation(VectorWrapper):
         done = terminated | truncated
         if self._same_step and done.any():
             # the ended envs' last block is the old episode's: estimated from the final info
-            final = info["final_info"]
-            self._advance(final["step"], final["input"], final["frame_ready"], final["frame_index"],
-                          info["final_obs"]["image"], done)
-            info["final_obs"] = self._observation(rows=done)
+            final, idx = info["final_info"], np.flatnonzero(done)
+            images = np.zeros(obs["image"].shape)
+            for i in idx:  # the ended envs' last frames (the others are not read)
+                images[i] = info["final_obs"][i]["image"]
+            self._advance(final["step"], final["input"], final["frame_ready"], final["frame_index"], images, done)
+            X = self._observation(rows=done)
+            info["final_obs"] = np.full(self.num_envs, None, dtype=object)
+            for i in idx:
+                info["final_obs"][i] = {key: v[i].copy() for key, v in X.items()} if isinstance(X, dict) else (
+                    X[i].copy())
             self._restart(np.flatnonzero(done))
             self._advance(info["step"], info["input"], info["frame_ready"], info["frame_index"], obs["image"], ~done)
         else:
@@ -277,7 +291,8 @@ class VectorFastStateObservation(VectorWrapper):
         for i in idx:
             self._catch_up(i, int(frame_index[i]), k_use[i])
         x_post = update_many([self._tracks[i].est for i in idx], [np.array(images[i]) for i in idx],
-                             [self._period_inputs(i, int(frame_index[i]), k_use[i]) for i in idx])
+                             [self._period_inputs(i, int(frame_index[i]), k_use[i]) for i in idx],
+                             threads=self.solve_threads)
         return dict(zip(idx, x_post))
 
     def _event_steps(self, i: int, k0: int, count: int, u, frame_ready: bool, frame_index: int, image,
@@ -376,7 +391,7 @@ class VectorFastStateObservation(VectorWrapper):
         self._touched[i] = True
 
     def _info(self, info: dict) -> dict:
-        info["estimate_frame"] = self._used.copy()
+        info["estimate_frame"], info["_estimate_frame"] = self._used.copy(), np.ones(self.num_envs, dtype=bool)
         if self._touched.any():  # the single wrapper's info["estimator"], where it changed
             diags: dict = {}
             for i in np.flatnonzero(self._touched):

@@ -218,7 +218,7 @@ def test_same_step_autoreset_restarts_at_once_and_keeps_the_last_observation():
             break
     assert truncated.all() and steps == 8  # max_frames=1: 400 fast steps, 50 per action
     assert np.all(info["step"] == 0) and np.all(info["final_info"]["step"] == 400)
-    assert np.all(obs["frame_age"] == 0) and np.all(info["final_obs"]["frame_age"] > 0)
+    assert np.all(obs["frame_age"] == 0) and all(final["frame_age"] > 0 for final in info["final_obs"])
     assert info["_final_obs"].all()
     obs, reward, *_ = vec.step(np.zeros((3, 1)))  # the new episodes run: no step of reward 0
     assert np.all(reward < 0) and np.all(obs["frame_age"] == 50)
@@ -296,9 +296,38 @@ def test_final_info_holds_the_envs_info_only():
     vec = TipTiltMirrorVectorEnv(num_envs=2, autoreset_mode="SameStep", max_frames=1, control_steps=400)
     vec.reset(seed=0)
     _, _, _, truncated, info = vec.step(np.zeros((2, 1)))
-    assert truncated.all() and set(info["final_info"]) == {"state", "output", "input", "frame_index",
-                                                           "frame_ready", "step"}
+    keys = {"state", "output", "input", "frame_index", "frame_ready", "step"}
+    assert truncated.all() and set(info["final_info"]) == keys | {"_" + key for key in keys}
     assert info["_final_obs"] is not info["_final_info"]
+
+
+def test_infos_are_laid_out_as_gymnasiums_sync_vector_env_lays_them_out():
+    """The same keys, masks and final observations (one object per ended env) as
+    ``SyncVectorEnv`` over single envs, after a reset and on the step where the envs end."""
+    from gymnasium.vector import AutoresetMode
+
+    kwargs = {"max_frames": 1, "control_steps": 100}
+    ours = TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep", **kwargs)
+    sync = gym.make_vec("TipTiltMirror-v0", num_envs=3, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}, **kwargs)
+    infos = []
+    for vec in (ours, sync):
+        _, reset_info = vec.reset(seed=0)
+        vec.step(np.zeros((3, 1), np.float32))
+        got = [vec.step(np.zeros((3, 1), np.float32)) for _ in range(3)]
+        infos.append((reset_info, got[-1][4], got[-1][3]))
+    (r_ours, i_ours, t_ours), (r_sync, i_sync, t_sync) = infos
+    assert set(r_ours) == set(r_sync) and set(i_ours) == set(i_sync)
+    np.testing.assert_array_equal(t_ours, t_sync)
+    assert t_ours.all() and i_ours["final_obs"].dtype == object and len(i_ours["final_obs"]) == 3
+    for key in r_sync:
+        if key.startswith("_"):
+            np.testing.assert_array_equal(r_ours[key], r_sync[key])
+    assert set(i_ours["final_info"]) == set(i_sync["final_info"])
+    for a, b in zip(i_ours["final_obs"], i_sync["final_obs"]):
+        assert set(a) == set(b)
+        np.testing.assert_array_equal(a["image"], b["image"])
+        assert not np.shares_memory(a["image"], ours._frames)  # a copy: the batch's buffer moves on
 
 
 def _threaded_frames(seed: int) -> np.ndarray:
@@ -322,3 +351,80 @@ def test_a_forked_child_captures_on_threads_of_its_own():
     with multiprocessing.get_context("fork").Pool(1) as pool:
         there = pool.apply_async(_threaded_frames, (5,)).get(timeout=120)
     np.testing.assert_array_equal(here, there)
+
+
+def test_the_adapter_acts_on_the_whole_batch_or_says_it_cannot():
+    """SB3's per-env calls on one batch: for every env, or a clear error (never a silent reset
+    of all envs for ``indices=[0]``); ``env_is_wrapped`` sees the batch's vector wrappers;
+    a Dict-observation Gymnasium vector env's final observations reach SB3 as dicts."""
+    pytest.importorskip("stable_baselines3")
+    from gymnasium.vector import AutoresetMode
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    from blur_env.vector import SB3VecEnvAdapter
+
+    env = SB3VecEnvAdapter(RecordEpisodeStatistics(TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep")))
+    env.reset()
+    assert env.env_is_wrapped(RecordEpisodeStatistics) == [True] * 3
+    assert env.env_is_wrapped(TipTiltMirrorVectorEnv) == [True] * 3 and env.env_is_wrapped(gym.Wrapper) == [False] * 3
+    names = env.env_method("__str__", indices=[2, 0, 1])  # every env named: one call, its result for each
+    assert len(names) == 3 and len(set(names)) == 1
+    with pytest.raises(ValueError, match=r"env_method: indices=\[0\]"):
+        env.env_method("reset", indices=[0])
+    with pytest.raises(ValueError, match="set_attr"):
+        env.set_attr("foo", 1, indices=1)
+    env.set_attr("foo", 1)
+    assert env.get_attr("foo", indices=[1]) == [1]
+    sync = SB3VecEnvAdapter(gym.make_vec("TipTiltMirror-v0", num_envs=2, vectorization_mode="sync",
+                                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+                                         max_frames=1, control_steps=200))
+    sync.reset()
+    sync.step(np.zeros((2, 1), np.float32))
+    _, _, dones, infos = sync.step(np.zeros((2, 1), np.float32))
+    assert dones.all() and all(isinstance(i["terminal_observation"], dict) for i in infos)
+    assert infos[0]["terminal_observation"]["image"].shape == (1, 1600)
+
+
+def test_seed_arrays_and_huge_finite_actions():
+    import warnings
+
+    a, b = TipTiltMirrorVectorEnv(num_envs=3), TipTiltMirrorVectorEnv(num_envs=3)
+    a.reset(seed=np.array([4, 9, 2]))
+    b.reset(seed=[4, 9, 2])
+    np.testing.assert_array_equal(a._Z, b._Z)
+    with pytest.raises(ValueError, match="3 seeds"):
+        a.reset(seed=np.array([1, 2]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # clipped as the single env clips them, without a warning
+        _, r, *_ = a.step(np.array([[1e308], [1e308], [-1e308]]))
+    assert np.all(np.isfinite(r))
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_the_batch_matches_gymnasiums_sync_vector_env_step_for_step(mode):
+    """Gymnasium's own check of two envs (``utils.env_match``, which takes single envs), step
+    for step through the batch against ``SyncVectorEnv`` of single envs on the same seed:
+    spaces, observations, rewards, flags and infos (masks and final observations included)
+    equivalent by Gymnasium's ``data_equivalence``, through restarts."""
+    from gymnasium.utils.env_checker import data_equivalence
+    from gymnasium.vector import AutoresetMode
+
+    kwargs = {"max_frames": 2, "control_steps": 20, "disturbance": VIBRATION}
+    ours = gym.make_vec("TipTiltMirror-v0", num_envs=3, vectorization_mode="vector_entry_point",
+                        autoreset_mode=mode, **kwargs)
+    sync = gym.make_vec("TipTiltMirror-v0", num_envs=3, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": AutoresetMode(mode)}, **kwargs)
+    assert isinstance(ours, TipTiltMirrorVectorEnv)
+    assert ours.metadata["autoreset_mode"] == sync.metadata["autoreset_mode"]
+    assert ours.action_space == sync.action_space and ours.observation_space == sync.observation_space
+    ours.action_space.seed(3)
+    assert data_equivalence(ours.reset(seed=3), sync.reset(seed=3))
+    ends = 0
+    for _ in range(130):
+        action = ours.action_space.sample()
+        got, want = ours.step(action), sync.step(action)
+        assert ours.observation_space.contains(got[0])
+        for name, a, b in zip(("obs", "reward", "terminated", "truncated", "info"), got, want):
+            assert data_equivalence(a, b), name
+        ends += int((got[2] | got[3]).sum())
+    assert ends >= 6  # the envs' 2-frame episodes ended (or left the sensor) at least twice each

@@ -9,6 +9,7 @@ import pytest
 import estimators.batch as batch
 from blur_env import Camera, GaussianKernel, Plant, Timing
 from blur_env.env import TipTiltMirrorEnv
+from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, DisturbanceModel, MomentEKF
 from estimators.batch import BatchGaussNewton, update_many
 
@@ -280,3 +281,40 @@ def test_only_estimators_of_one_model_batch_together(count_corrections, monkeypa
         np.testing.assert_allclose(update_many(batched, Ys, [us] * N_ENVS), x_own, rtol=1e-9, atol=1e-9)
     # per frame the two pairs, each of one camera and one gain; the lone camera's estimator alone
     assert sizes == [(2, 1, 1)] * (2 * len(frames))
+
+
+def test_the_batches_on_threads_give_the_same_estimates(count_batched, monkeypatch):
+    """Solved on 3 threads, a round's batches (here of at most 2 fits: 5 envs make batches of
+    2 and 2, and one fit for the per-env solver) give the estimates and covariances of one
+    thread, bit for bit, frame by frame: start-up, contest and tracked fits alike."""
+    monkeypatch.setattr(batch, "MAX_BATCH", 2)
+    env, frames, us = _frames(5)
+    threads_used = set()
+    submit = batch.shared_pool
+
+    def pool(threads):
+        threads_used.add(threads)
+        return submit(threads)
+
+    monkeypatch.setattr(batch, "shared_pool", pool)
+    serial = [IBE.from_env(env) for _ in range(N_ENVS)]
+    threaded = [IBE.from_env(env) for _ in range(N_ENVS)]
+    for Ys in frames:
+        x1 = update_many(serial, Ys, [us] * N_ENVS)
+        x3 = update_many(threaded, Ys, [us] * N_ENVS, threads=3)
+        for a, b, xa, xb in zip(serial, threaded, x1, x3):
+            np.testing.assert_array_equal(xa, xb)
+            np.testing.assert_array_equal(a.P_post, b.P_post)
+            assert a.diagnostics.iterations == b.diagnostics.iterations
+    assert threads_used == {3}  # the pool ran the threaded rounds, never the serial ones
+    assert {(1, True, False), (2, False, False), (1, False, True)} <= count_batched["kinds"]
+
+
+@pytest.mark.parametrize("threads, error", [(0, ValueError), (65, ValueError), ("many", InvalidInputError),
+                                            (2.0, InvalidInputError), (True, InvalidInputError)])
+def test_bad_thread_counts_are_refused_before_any_update(threads, error):
+    env, frames, us = _frames(1)
+    ests = [IBE.from_env(env) for _ in range(N_ENVS)]
+    with pytest.raises(error, match="threads"):
+        update_many(ests, frames[0], [us] * N_ENVS, threads=threads)
+    assert all(e.frame == -1 for e in ests)

@@ -60,7 +60,7 @@ def test_every_env_gets_the_single_wrappers_estimate(name, mode):
                 pending[i] = te or tr
                 ends += int(te or tr)
                 if mode == "SameStep" and (te or tr):
-                    np.testing.assert_allclose(_flat(info["final_obs"])[i], _flat(o), rtol=1e-5, atol=1e-5)
+                    np.testing.assert_allclose(_flat(info["final_obs"][i]), _flat(o), rtol=1e-5, atol=1e-5)
                     o, inf = w.reset()
                     pending[i] = False
             np.testing.assert_allclose(_flat(obs)[i], _flat(o), rtol=1e-5, atol=1e-5)
@@ -89,8 +89,42 @@ def test_the_batched_wrapper_trains_with_sb3():
     assert model.num_timesteps >= 512
 
 
+def test_solve_threads_change_no_estimate(monkeypatch):
+    """The IBEs' batched fits on 2 threads (batches of at most 2 fits, so a round of 5 envs has
+    several) give every env the estimates and diagnostics of one thread, bit for bit, through
+    start-ups, contests and restarts."""
+    import estimators.batch as batch
+
+    monkeypatch.setattr(batch, "MAX_BATCH", 2)
+    pooled = []
+    pool = batch.shared_pool
+    monkeypatch.setattr(batch, "shared_pool", lambda threads: pooled.append(threads) or pool(threads))
+    runs = []
+    for threads in (1, 2):
+        vec = TipTiltMirrorVectorEnv(num_envs=5, max_frames=3, disturbance=VIBRATION)
+        wrapped = VectorFastStateObservation(vec, lambda vec=vec: IBE.from_env(vec.env), solve_threads=threads)
+        assert wrapped.solve_threads == threads
+        obs, _ = wrapped.reset(seed=3)
+        rng = np.random.default_rng(0)
+        seen, iterations = [obs], []
+        for _ in range(1700):
+            obs, _, _, _, info = wrapped.step((0.2 * rng.uniform(-1, 1, size=(5, 1))).astype(np.float32))
+            seen.append(obs)
+            if "estimator" in info:
+                iterations.append(np.where(info["_estimator"], info["estimator"]["iterations"], -1))
+        runs.append((np.array(seen), np.array(iterations)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert len(runs[0][1]) >= 4  # frames of two episodes of every env
+    assert len(pooled) >= 4 and set(pooled) == {2}  # rounds of several batches ran on the pool
+
+
 def test_bad_wrappers():
     vec = TipTiltMirrorVectorEnv(num_envs=2)
+    assert 1 <= VectorFastStateObservation(vec, MBE1.from_env(vec.env)).solve_threads <= 4  # "auto"
+    for bad, error in ((0, ValueError), ("all", InvalidInputError), (1.5, InvalidInputError)):
+        with pytest.raises(error, match="solve_threads"):
+            VectorFastStateObservation(vec, MBE1.from_env(vec.env), solve_threads=bad)
     with pytest.raises(InvalidInputError, match="TipTiltMirrorVectorEnv"):
         VectorFastStateObservation(gym.make_vec("CartPole-v1", num_envs=2), MBE1.from_env(vec.env))
     with pytest.raises(InvalidInputError, match="Estimator"):
@@ -101,6 +135,8 @@ def test_bad_wrappers():
     wrapped = VectorFastStateObservation(vec, MBE1.from_env(vec.env))
     with pytest.raises(ValueError, match="estimate"):
         wrapped.reset(options={"estimate": np.zeros(3)})
+    with pytest.raises(ValueError, match=r"\['estimat'\]; known: \['estimate', 'state'\]"):
+        wrapped.reset(options={"estimat": 1})
     obs, _ = wrapped.reset(seed=0, options={"estimate": np.full((2, 2), 0.01)})
     np.testing.assert_allclose(obs, 0.01)
 
@@ -131,3 +167,16 @@ def test_a_bad_guess_is_refused_before_the_env_resets():
     assert np.all(vec._k == 10)  # the env was not reset
     with pytest.raises(InvalidInputError, match="flatten"):
         VectorFastStateObservation(vec, MBE1.from_env(vec.env), flatten="yes")
+
+
+def test_a_batchs_estimators_share_their_model_arrays():
+    """Hundreds of IBEs hold one lifted model and one background basis (together about 2 MB on
+    the row sensor), whether the wrapper copies an estimator or a factory makes them; the
+    shared arrays are read-only."""
+    vec = TipTiltMirrorVectorEnv(num_envs=3)
+    for estimator in (lambda: IBE.from_env(vec.env), IBE.from_env(vec.env)):
+        a, b = VectorFastStateObservation(vec, estimator).estimators[:2]
+        assert a is not b and a.lifted is b.lifted and a._bg is b._bg
+        assert not (a.lifted.G.flags.writeable or a._bg.Bx.flags.writeable or a._bg._band_pairs.flags.writeable)
+    other = IBE.from_env(TipTiltMirrorVectorEnv(num_envs=1, timing=Timing(frame_steps=200, exposure_steps=50)).env)
+    assert other.lifted is not a.lifted and other.lifted.G.shape != a.lifted.G.shape
