@@ -61,7 +61,7 @@ CAPTURE_CHUNK = 4
 #: Fewest frames a capture splits across threads (below this the pool's overhead wins).
 THREADED_CAPTURE_MIN = 4 * CAPTURE_CHUNK
 _NEVER = np.iinfo(np.int64).max
-_INFO_KEYS = ("state", "output", "input", "frame_index", "frame_ready", "step")
+_INFO_MASKS = ("_state", "_output", "_input", "_frame_index", "_frame_ready", "_step")
 
 
 class TipTiltMirrorVectorEnv(VectorEnv):
@@ -94,6 +94,11 @@ class TipTiltMirrorVectorEnv(VectorEnv):
                  **kwargs):
         self.num_envs = integer("num_envs", num_envs, 1, MAX_ENVS)
         self.capture_threads = thread_count("capture_threads", capture_threads)
+        # each info key's mask, as Gymnasium's vector envs give it: every env has every key on
+        # every step, so one read-only set serves all steps (none is a new array per step)
+        every = np.ones(self.num_envs, dtype=bool)
+        every.flags.writeable = False
+        self._masks = dict.fromkeys(_INFO_MASKS, every)
         if not isinstance(autoreset_mode, (str, AutoresetMode)):
             raise InvalidInputError(f"autoreset_mode must be 'NextStep' or 'SameStep', got {autoreset_mode!r}")
         try:
@@ -337,9 +342,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         B, axes = self.num_envs, self._axes
         if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == (B, axes):
             a = actions.astype(np.float64, copy=False)  # the usual call: only the finite check left
-            with np.errstate(over="ignore", invalid="ignore"):  # a sum of huge finite actions overflows
-                if math.isfinite(a.sum()) or np.all(np.isfinite(a)):
-                    return a
+            # (Python floats: a range past the float range is inf without numpy's overflow warning)
+            if math.isfinite(float(a.max()) - float(a.min())) or np.all(np.isfinite(a)):
+                return a
         try:
             a = np.asarray(actions)
         except (TypeError, ValueError) as exc:  # ragged nesting
@@ -554,9 +559,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             "frame_ready": new_frame.copy(),
             "step": self._k.copy(),
         }
-        # each key's mask, as Gymnasium's vector envs give it: every env has every key
-        every = np.ones(self.num_envs, dtype=bool)
-        info.update({"_" + key: every.copy() for key in _INFO_KEYS})
+        info.update(self._masks)
         return info
 
 
