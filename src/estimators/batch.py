@@ -77,7 +77,8 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
 
     Raises:
         ValueError, InvalidInputError: as ``update``, for the first estimator whose frame or
-            inputs are bad; the others are updated all the same. Also for ``threads`` not
+            inputs are bad (the message starts with its place, ``update_many: estimator i:``);
+            the others are updated all the same. Also for ``threads`` not
             ``"auto"`` or an integer in [1, 64] (before any update).
     """
     threads = thread_count("threads", threads)
@@ -99,7 +100,12 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
         except StopIteration as done:
             results[i] = done.value
         except (ValueError, TypeError) as bad:  # a bad frame: the rest go on, then it is raised
-            error = error or bad
+            if error is None:  # named by its place in the batch (the message names the field)
+                try:
+                    error = type(bad)(f"update_many: estimator {i}: {bad}")
+                    error.__cause__ = bad
+                except Exception:  # noqa: BLE001 (a class that takes other arguments: as it is)
+                    error = bad
         else:
             pending[i] = request
 

@@ -156,7 +156,7 @@ def test_a_bad_frame_raises_after_the_others_are_updated():
         update_many(batched, Ys, [us] * N_ENVS)
     Ys = list(frames[2])
     Ys[1] = np.zeros((3, 3))  # the wrong shape
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="update_many: estimator 1: .*shape"):
         update_many(batched, Ys, [us] * N_ENVS)
     assert batched[1].frame == 1  # it did not update
     for i in (0, 2, 3, 4):  # the others did, as their own updates do
@@ -318,3 +318,14 @@ def test_bad_thread_counts_are_refused_before_any_update(threads, error):
     with pytest.raises(error, match="threads"):
         update_many(ests, frames[0], [us] * N_ENVS, threads=threads)
     assert all(e.frame == -1 for e in ests)
+
+
+def test_a_frame_of_the_wrong_kind_is_named_by_its_estimator():
+    env, frames, us = _frames(1)
+    ests = [IBE.from_env(env) for _ in range(N_ENVS)]
+    Ys = list(frames[0])
+    Ys[2] = Ys[2].astype(complex)
+    with pytest.raises(InvalidInputError, match="update_many: estimator 2: ") as raised:
+        update_many(ests, Ys, [us] * N_ENVS)
+    assert isinstance(raised.value, TypeError) and isinstance(raised.value.__cause__, InvalidInputError)
+    assert ests[2].frame == -1 and all(e.frame == 0 for i, e in enumerate(ests) if i != 2)
