@@ -156,6 +156,8 @@ class VectorFastStateObservation(VectorWrapper):
         self._touched = np.zeros(self.num_envs, dtype=bool)  # estimators changed since the last info
         self._held: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._same_step = base.metadata.get("autoreset_mode") is AutoresetMode.SAME_STEP
+        self._every = np.ones(self.num_envs, dtype=bool)  # the estimate's info mask, read-only as the env's
+        self._every.flags.writeable = False
 
     # gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed=None, options: dict | None = None):
@@ -391,7 +393,7 @@ class VectorFastStateObservation(VectorWrapper):
         self._touched[i] = True
 
     def _info(self, info: dict) -> dict:
-        info["estimate_frame"], info["_estimate_frame"] = self._used.copy(), np.ones(self.num_envs, dtype=bool)
+        info["estimate_frame"], info["_estimate_frame"] = self._used.copy(), self._every
         if self._touched.any():  # the single wrapper's info["estimator"], where it changed
             diags: dict = {}
             for i in np.flatnonzero(self._touched):
