@@ -16,6 +16,8 @@ Modules, one concept each:
   a value of the wrong kind raises it (a ValueError and a TypeError), one out of range
   ValueError, each naming the field.
 - :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
+- :mod:`~blur_env.video`: ``RecordCameraVideo``, one video frame per camera frame (needs
+  moviepy: ``pip install "gymnasium[other]"``), and ``video_frame``, its legend-bearing picture.
 - :mod:`~blur_env.config`: hardware configs in TOML (the env's keyword arguments);
   :mod:`~blur_env.files`: atomic writes.
 """
@@ -32,6 +34,7 @@ from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, 
 from .rendering import render, render_dense
 from .stray import ramp, ring
 from .timing import Timing
+from .video import RecordCameraVideo, video_frame
 
 __version__ = "0.1.0"
 
@@ -43,6 +46,7 @@ __all__ = [
     "GaussianKernel",
     "InvalidInputError",
     "Plant",
+    "RecordCameraVideo",
     "StackedPlant",
     "StrayLight",
     "Timing",
@@ -60,6 +64,7 @@ __all__ = [
     "render_dense",
     "ring",
     "stack_axes",
+    "video_frame",
 ]
 
 #: The registered tasks: the configurable one and two fixed variants with disturbances, so
@@ -72,15 +77,17 @@ TASKS = {
     "TipTiltMirrorDrift-v0": {"disturbance": Drift(offset=22.0, amplitude=44.0, frequency=0.2)},
 }
 REWARD_THRESHOLD = -12000.0  # an RMS pointing error of one spot radius over the 12 000-step episode
-EPISODE_STEPS = 12000  # the default episode: 30 frames of N = 400
+EPISODE_STEPS = 12000  # the default episode: 30 frames of N = 400, in fast steps
 
 for _id, _kwargs in TASKS.items():
     if _id not in registry:
-        # TipTiltMirror-v0 takes any setup: its episode length (s0 + max_frames N) follows the
-        # timing, so the env truncates itself; the fixed variants register their length
+        # no registered time limit: gym.make would wrap it in a TimeLimit that overrides the
+        # env's own arguments (max_frames=60 stopped at frame 29). The env truncates itself
+        # after s0 + max_frames N fast steps (30 frames, 12 000 steps, by default: the fixed
+        # variants' comparable length) and its spec reports that, in agent steps
+        # (TipTiltMirrorEnv.spec); gym.make(..., max_episode_steps=K) still applies K
         register(
             id=_id, entry_point="blur_env.env:TipTiltMirrorEnv",
             vector_entry_point="blur_env.vector:TipTiltMirrorVectorEnv", kwargs=_kwargs,
-            reward_threshold=REWARD_THRESHOLD,
-            max_episode_steps=None if _id == "TipTiltMirror-v0" else EPISODE_STEPS,
+            reward_threshold=REWARD_THRESHOLD, max_episode_steps=None,
         )

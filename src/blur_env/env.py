@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -9,6 +10,7 @@ from collections.abc import Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 
 from .camera import Camera
 from .disturbance import make_disturbance
@@ -128,9 +130,14 @@ class TipTiltMirrorEnv(gym.Env):
 
     Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor (with the exit
     penalty above). Truncated after ``s0 + max_frames * N`` fast steps (30 frames, the
-    paper's J, by default; 12 000 steps). ``TipTiltMirror-v0`` takes any setup, so its
-    registration leaves ``max_episode_steps`` to the env; the fixed task variants
-    (``TipTiltMirrorVibration-v0``, ``TipTiltMirrorDrift-v0``) register it.
+    paper's J, by default; 12 000 steps), which is ``episode_steps =
+    ceil((s0 + max_frames N) / control_steps)`` agent steps (1200 with ``control_steps=10``).
+    The env's own arguments decide the episode: no registered id has a time limit
+    (``max_episode_steps=None``, so ``gym.make`` adds no ``TimeLimit`` that would override
+    ``max_frames``), and ``env.spec.max_episode_steps`` reports ``episode_steps`` (None
+    with ``max_frames=None``). The fixed variants keep their 30 frames by default, for
+    comparability; ``gym.make(id, max_episode_steps=K)`` still truncates after K agent
+    steps where that comes first (its ``TimeLimit``'s spec says K).
 
     ## Arguments
 
@@ -177,10 +184,15 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Rendering
 
-    ``render()`` returns the latest delivered frame with its true exposure path (red), a
-    uint8 RGB picture; ``metadata["render_fps"]`` is ``1 / (Tf control_steps)``, so a video
-    of one picture per step (Gymnasium's ``RecordVideo``) plays in real time. For one video
-    frame per camera frame, with the estimated path too, use ``blur-env simulate --video``.
+    ``render()`` returns the latest delivered frame with its true exposure path (red
+    points), a uint8 RGB picture drawn with numpy alone; ``metadata["render_fps"]`` is
+    ``1 / (Tf control_steps)``, so a video of one picture per step plays in real time.
+    Gymnasium's ``RecordVideo`` takes such a picture on every step (it needs moviepy:
+    ``pip install "gymnasium[other]"``): with ``control_steps=1``, 1000 video frames per
+    second of simulated time, 400 identical ones per camera frame. For one video frame per
+    camera frame, with a legend and the frame's times, wrap the env in
+    :class:`blur_env.video.RecordCameraVideo` (about 0.1 MB per 30-frame episode); for an
+    estimator's path drawn with the truth, ``blur-env simulate --video``.
 
     ## Version History
 
@@ -270,6 +282,10 @@ class TipTiltMirrorEnv(gym.Env):
         self._z = np.zeros(nx + 2 * self.axes)  # [x(k); u(k); w(k)]
         self._action_shape = (self.axes,) if self.axes > 1 else ()
         last_step = math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
+        #: agent steps (``step`` calls) per episode, ``ceil((s0 + max_frames N) / control_steps)``:
+        #: the env truncates itself there (None: ``max_frames=None``, no truncation); ``spec``
+        #: reports it as ``max_episode_steps``
+        self.episode_steps = None if self.max_frames is None else -(-last_step // self.control_steps)
         t = self.timing
         # leaving the sensor must never pay: the exit costs the worst on-sensor reward for
         # every step left (the default episode's length when there is no truncation)
@@ -665,6 +681,45 @@ class TipTiltMirrorEnv(gym.Env):
     def state(self) -> np.ndarray:
         """The true state x(k), axis-major (a copy)."""
         return self._z[: self._nx].copy()
+
+    @property
+    def frame(self) -> np.ndarray | None:
+        """The latest delivered frame (H, W), float32 counts, a copy: what the observation's
+        ``image`` shows (zeros before the first frame; None before ``reset()``)."""
+        return None if self._pending is None else self._frame.copy()
+
+    @property
+    def frame_index(self) -> int:
+        """The latest delivered frame's index j (-1 before the first, and before ``reset()``)."""
+        return self._frame_index if self._pending is not None else -1
+
+    @property
+    def fast_steps(self) -> int:
+        """The fast steps taken since ``reset()`` (``info["step"]``; 0 before it)."""
+        return self._k
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The env's ``EnvSpec`` (``gymnasium.make`` sets it), whose ``max_episode_steps`` is
+        the env's own episode length :attr:`episode_steps`, in agent steps.
+
+        ``gymnasium.make`` sets ``max_episode_steps=None`` on the env it built and applies a
+        time limit in a ``TimeLimit`` wrapper above it: none for the registered ids (their
+        episode is the env's own, ``s0 + max_frames N`` fast steps, which follows
+        ``max_frames``, the timing and ``control_steps``), or the user's
+        ``gym.make(..., max_episode_steps=K)``, which that wrapper's spec reports. So the
+        env's spec says how long the episode really is, and ``gym.make(env.spec)`` builds the
+        same env (its ``TimeLimit`` then ends the episode on the step the env ends it).
+        """
+        return self.__dict__.get("_spec")
+
+    @spec.setter
+    def spec(self, value: EnvSpec | None) -> None:
+        steps = getattr(self, "episode_steps", None)
+        if value is not None and value.max_episode_steps != steps:
+            value = copy.copy(value)  # the caller's spec (the registry's, say) stays as it was
+            value.max_episode_steps = steps
+        self.__dict__["_spec"] = value
 
     def _expose(self, j: int, k: int) -> None:
         img = self.camera.capture(self._exposure, self.timing.tf, self.np_random)

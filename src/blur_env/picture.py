@@ -11,9 +11,10 @@ __all__ = ["frame_picture"]
 _MIN_ROWS = 64
 
 
-def frame_picture(frame, positions=None, saturation: float | None = None, estimated=None) -> np.ndarray:
-    """An (h, w, 3) uint8 picture of ``frame`` (H, W), the path ``positions`` (Ne, 2) in red
-    and an ``estimated`` path (Ne, 2) in cyan.
+def frame_picture(frame, positions=None, saturation: float | None = None) -> np.ndarray:
+    """An (h, w, 3) uint8 picture of ``frame`` (H, W) with the path ``positions`` (Ne, 2) in red:
+    the env's ``render()``. A picture with an estimate beside the truth, a legend and a
+    caption is :func:`blur_env.video.video_frame`'s.
 
     A row sensor is stretched to 64 rows and its path drawn with time running down the
     picture, so the streak's history reads at a glance; a 2-D frame gets the path points.
@@ -35,7 +36,6 @@ def frame_picture(frame, positions=None, saturation: float | None = None, estima
     reps = max(1, -(-_MIN_ROWS // H))
     grey = np.repeat(grey, reps, axis=0)
     rgb = np.repeat((grey * 255).astype(np.uint8)[:, :, None], 3, axis=2)
-    _draw(rgb, estimated, "estimated", (40, 220, 255), H, W, reps)
     _draw(rgb, positions, "positions", (255, 40, 40), H, W, reps)
     return rgb
 

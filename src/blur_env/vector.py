@@ -33,11 +33,13 @@ it to keep a frame.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
@@ -117,6 +119,10 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         # the single env validates and builds the model, its matrices and constants; it is
         # never stepped
         self.env = env = TipTiltMirrorEnv(**kwargs)
+        #: agent steps per episode, each env's: the single env's own length (``max_frames``)
+        #: or ``max_episode_steps`` where that is shorter (None: neither); ``spec`` reports it
+        self.episode_steps = min((s for s in (env.episode_steps, self.max_episode_steps) if s is not None),
+                                 default=None)
         self.metadata = {**self.metadata, "render_fps": env.metadata["render_fps"], "autoreset_mode": mode}
         self.single_observation_space = env.observation_space
         self.single_action_space = env.action_space
@@ -156,6 +162,21 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         self._autoreset = np.zeros(B, dtype=bool)
         self._started = False
         self._TT = self._block_map()
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The batch's ``EnvSpec`` (``gymnasium.make_vec`` sets it), whose
+        ``max_episode_steps`` is :attr:`episode_steps`, each env's real episode length in
+        agent steps (as :attr:`TipTiltMirrorEnv.spec <blur_env.env.TipTiltMirrorEnv.spec>`)."""
+        return self.__dict__.get("_spec")
+
+    @spec.setter
+    def spec(self, value: EnvSpec | None) -> None:
+        steps = getattr(self, "episode_steps", None)
+        if value is not None and value.max_episode_steps != steps:
+            value = copy.copy(value)
+            value.max_episode_steps = steps
+        self.__dict__["_spec"] = value
 
     # gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):

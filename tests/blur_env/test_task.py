@@ -101,8 +101,10 @@ def test_control_steps_hold_the_action_and_sum_the_rewards():
 def test_registered_tasks(task):
     env = gym.make(task)
     assert env.spec.reward_threshold == blur_env.REWARD_THRESHOLD
+    # every id: the env's own 30 frames (the variants' comparable length), no TimeLimit
+    assert env.spec.max_episode_steps == blur_env.EPISODE_STEPS == env.unwrapped.episode_steps
+    assert gym.spec(task).max_episode_steps is None
     if task != "TipTiltMirror-v0":
-        assert env.spec.max_episode_steps == blur_env.EPISODE_STEPS
         assert env.unwrapped.disturbance is not None
     check_env(env.unwrapped)
     env.reset(seed=0)
@@ -110,3 +112,114 @@ def test_registered_tasks(task):
         obs, r, terminated, truncated, info = env.step(env.action_space.sample())
     assert isinstance(r, float) and not terminated
     env.close()
+
+
+# --- the env's own arguments decide the episode; the spec tells its length ------------------------
+
+
+def _run_out(env, seed=0):
+    """Step with zero action until the episode ends: (agent steps, frames delivered, last info, flags)."""
+    env.reset(seed=seed)
+    steps = frames = 0
+    zero = np.zeros(env.action_space.shape, np.float32)
+    while True:
+        obs, _, terminated, truncated, info = env.step(zero)
+        steps += 1
+        frames += int(obs["new_frame"])
+        if terminated or truncated:
+            return steps, frames, info, (terminated, truncated)
+
+
+@pytest.mark.parametrize("task", list(blur_env.TASKS))
+def test_max_frames_decides_the_episode_on_every_registered_id(task):
+    # the registered time limit (12 000 steps) used to stop this at frame 29
+    env = gym.make(task, max_frames=60)
+    assert env.spec.max_episode_steps == env.unwrapped.spec.max_episode_steps == 24000
+    steps, frames, info, (terminated, truncated) = _run_out(env)
+    assert (steps, frames, info["frame_index"], info["step"]) == (24000, 60, 59, 24000)
+    assert truncated and not terminated
+    assert gym.spec(task).max_episode_steps is None  # make() did not change the registry's spec
+    env.close()
+
+
+@pytest.mark.parametrize(("control_steps", "agent_steps"), [(10, 1200), (7, 1715), (400, 30)])
+def test_the_spec_counts_agent_steps_and_the_episode_ends_there(control_steps, agent_steps):
+    env = gym.make("TipTiltMirrorVibration-v0", control_steps=control_steps)
+    assert env.unwrapped.episode_steps == env.spec.max_episode_steps == agent_steps  # ceil(12000 / M)
+    steps, frames, info, (terminated, truncated) = _run_out(env)
+    assert (steps, frames, info["step"]) == (agent_steps, 30, 12000) and truncated and not terminated
+    env.close()
+
+
+def test_the_spec_follows_the_timing_and_no_truncation_says_none():
+    timing = blur_env.Timing(frame_steps=50, exposure_steps=10, start_step=30)
+    env = gym.make("TipTiltMirror-v0", timing=timing, max_frames=4, control_steps=3)
+    assert env.spec.max_episode_steps == 77  # ceil((30 + 4 * 50) / 3)
+    assert _run_out(env)[0] == 77
+    assert gym.make("TipTiltMirror-v0", max_frames=None).spec.max_episode_steps is None
+    assert TipTiltMirrorEnv(control_steps=10).spec is None  # built without make: no spec, as gymnasium's
+
+
+def test_an_explicit_max_episode_steps_still_truncates_first():
+    env = gym.make("TipTiltMirrorDrift-v0", control_steps=10, max_episode_steps=50)
+    assert env.spec.max_episode_steps == 50  # the TimeLimit's spec
+    assert env.unwrapped.spec.max_episode_steps == 1200  # the env's own length
+    steps, _, info, (terminated, truncated) = _run_out(env)
+    assert (steps, info["step"]) == (50, 500) and truncated and not terminated
+    # a longer limit never outlasts the env's own end
+    env = gym.make("TipTiltMirror-v0", max_frames=2, max_episode_steps=10**6)
+    assert _run_out(env)[0] == 800
+    # -1: no TimeLimit at all, the env still ends itself
+    env = gym.make("TipTiltMirror-v0", max_frames=2, max_episode_steps=-1)
+    assert not isinstance(env, gym.wrappers.TimeLimit) and _run_out(env)[0] == 800
+
+
+@pytest.mark.parametrize("kwargs", [{"max_frames": 3, "control_steps": 10}, {"max_frames": 2}])
+def test_make_from_the_spec_recreates_the_same_env(kwargs):
+    env = gym.make("TipTiltMirrorVibration-v0", **kwargs)
+    again = gym.make(env.spec)
+    assert again.spec == env.spec
+    assert again.unwrapped.spec.kwargs == env.unwrapped.spec.kwargs
+    a, b = _run_out(env, seed=4), _run_out(again, seed=4)
+    assert a[:2] == b[:2] and a[3] == b[3]
+    for key in ("state", "output", "frame_index", "step"):
+        np.testing.assert_array_equal(a[2][key], b[2][key])
+    assert a[0] == env.spec.max_episode_steps
+
+
+@pytest.mark.parametrize("task", list(blur_env.TASKS))
+def test_the_checkers_pass_with_the_env_deciding_its_length(task):
+    import warnings
+
+    from gymnasium.utils import env_checker
+
+    for kwargs in ({"max_frames": 60}, {"control_steps": 10}):
+        env = gym.make(task, **kwargs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            env_checker.check_env(env.unwrapped)
+        env.close()
+
+
+def test_make_vec_reports_and_keeps_the_env_length():
+    vec = gym.make_vec("TipTiltMirrorVibration-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                       max_frames=60, control_steps=10)
+    assert vec.max_episode_steps is None and vec.spec.max_episode_steps == vec.episode_steps == 2400
+    vec.reset(seed=0)
+    zero = np.zeros((2, 1))
+    steps, terminated, truncated = 0, np.zeros(2, bool), np.zeros(2, bool)
+    while not (truncated.any() or terminated.any()) and steps < 3000:
+        _, _, terminated, truncated, info = vec.step(zero)
+        steps += 1
+    assert steps == 2400 and truncated.all() and not terminated.any()
+    np.testing.assert_array_equal(info["step"], 24000)
+    vec.close()
+    # an explicit limit: the shorter one, reported
+    vec = gym.make_vec("TipTiltMirror-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                       control_steps=10, max_episode_steps=30)
+    assert vec.spec.max_episode_steps == vec.episode_steps == 30
+    vec.close()
+    # synchronous: each sub-env is gym.make's, with the real length
+    vec = gym.make_vec("TipTiltMirrorDrift-v0", num_envs=2, vectorization_mode="sync", max_frames=60)
+    assert [e.spec.max_episode_steps for e in vec.envs] == [24000, 24000]
+    vec.close()

@@ -83,7 +83,9 @@ def test_leaving_the_sensor_ends_one_env_and_restarts_it_next_step(control_steps
 def test_make_vec_uses_the_vector_entry_point():
     vec = gym.make_vec("TipTiltMirrorVibration-v0", num_envs=8, vectorization_mode="vector_entry_point")
     assert isinstance(vec, TipTiltMirrorVectorEnv) and vec.num_envs == 8
-    assert vec.max_episode_steps == blur_env.EPISODE_STEPS and vec.env.disturbance == VIBRATION
+    # no registered time limit: the env's own episode, which the spec reports
+    assert vec.max_episode_steps is None and vec.env.disturbance == VIBRATION
+    assert vec.episode_steps == vec.spec.max_episode_steps == blur_env.EPISODE_STEPS
     assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
     assert vec.single_action_space == gym.make("TipTiltMirror-v0").action_space
     obs, _ = vec.reset(seed=0)

@@ -9,28 +9,66 @@ import blur_env
 from blur_env.picture import frame_picture
 from estimators import cli
 from estimators.experiments import paper_setup
-from estimators.experiments.video import episode_video
+from estimators.experiments.episode import simulate
+from estimators.experiments.video import episode_pictures, episode_video
 
 Image = pytest.importorskip("PIL.Image")
 
 
-def test_the_picture_draws_both_paths():
+def test_the_env_picture_draws_the_true_path():
     frame = np.zeros((1, 50))
     true = np.column_stack([np.full(10, 10.0), np.zeros(10)])
-    est = np.column_stack([np.full(10, 30.0), np.zeros(10)])
-    pic = frame_picture(frame, true, estimated=est)
+    pic = frame_picture(frame, true)
     assert pic.shape == (64, 50, 3)
-    assert tuple(pic[0, 10]) == (255, 40, 40) and tuple(pic[0, 30]) == (40, 220, 255)
-    with pytest.raises(ValueError, match="estimated must be"):
-        frame_picture(frame, true, estimated=np.zeros(3))
+    assert tuple(pic[0, 10]) == (255, 40, 40) and tuple(pic[0, 30]) == (0, 0, 0)
+    with pytest.raises(ValueError, match="positions must be"):
+        frame_picture(frame, np.zeros(3))
 
 
 def test_a_gif_has_one_video_frame_per_camera_frame(tmp_path):
     path = tmp_path / "episode.gif"
     assert episode_video(str(path), paper_setup(frames=3), seed=1) == 3
     with Image.open(path) as im:
-        assert im.n_frames == 3 and im.size == (1600, 64)
+        assert im.n_frames == 3 and im.size == (1600, 128)  # the frame's 64 rows, legend and scale
         assert im.info["duration"] == 400  # the camera's real rate, 2.5 frames/s
+
+
+def test_the_frame_rate_follows_the_timing(tmp_path):
+    path = tmp_path / "fast.gif"
+    world = paper_setup(frames=2, timing=blur_env.Timing(frame_steps=200, exposure_steps=50))
+    assert episode_video(str(path), world, seed=1) == 2
+    with Image.open(path) as im:
+        assert im.info["duration"] == 200  # 5 camera frames per second, not the default's 2.5
+    assert episode_video(str(path), world, seed=1, fps=10) == 2
+    with Image.open(path) as im:
+        assert im.info["duration"] == 100
+    with pytest.raises(ValueError, match="fps"):
+        episode_video(str(path), world, fps=0)
+
+
+def _rows(pic, colour):
+    return np.flatnonzero(np.all(pic == colour, axis=2).any(axis=1))
+
+
+@pytest.mark.parametrize("estimator", ["ibe", "mbe2"])
+def test_every_video_frame_shows_the_estimate_and_a_legend(estimator):
+    """The estimate was drawn under the truth and vanished (issue 21); now it is a dashed
+    line drawn last, and a legend in every video frame says which line is which."""
+    from blur_env.video import ESTIMATE_COLOUR, TRUE_COLOUR
+
+    episode = simulate(paper_setup(frames=4), seed=1)
+    pictures = episode_pictures(episode, estimator)
+    assert len(pictures) == 4
+    for pic in pictures:
+        top = 36  # caption and legend lines above the frame's 64 rows
+        for colour in (TRUE_COLOUR, ESTIMATE_COLOUR):
+            rows = _rows(pic, colour)
+            assert (rows < top).any()  # its sample in the legend
+            assert ((rows >= top) & (rows < top + 64)).sum() > 10  # its line over the frame
+    # the estimate lies on the truth for the IBE: still visible, over it
+    if estimator == "ibe":
+        region = pictures[-1][36:100]
+        assert np.all(region == ESTIMATE_COLOUR, axis=2).sum() > 50
 
 
 def test_an_mp4_without_its_encoder_says_what_to_install(tmp_path, monkeypatch):
