@@ -146,7 +146,10 @@ def control_benchmark(
 
     Returns:
         ``{"config": {...}, "scenarios": {scenario: {controller: {"rms_px", "rms_px_std",
-        "rms_px_steady", "effort", "left_sensor" (episodes that left), "seeds"}}}}``.
+        "rms_px_steady", "rms_px_steady_std", "effort", "left_sensor" (episodes that left),
+        "seeds", and per seed, in the order of ``config["seeds"]``: "rms_px_seeds",
+        "rms_px_steady_seeds" (None: the episode ended before frame 3),
+        "left_sensor_seeds"}}}}`` (the per-seed values are for the figure).
 
     Raises:
         ValueError: an unknown scenario or controller, no seed or a negative one.
@@ -175,9 +178,13 @@ def control_benchmark(
                 "rms_px": float(rms.mean()),
                 "rms_px_std": float(rms.std()),
                 "rms_px_steady": _mean_or_none([r["rms_px_steady"] for r in runs]),
+                "rms_px_steady_std": _std_or_none([r["rms_px_steady"] for r in runs]),
                 "effort": float(np.mean([r["effort"] for r in runs])),
                 "left_sensor": int(sum(r["left_sensor"] for r in runs)),
                 "seeds": len(runs),
+                "rms_px_seeds": rms.tolist(),
+                "rms_px_steady_seeds": [r["rms_px_steady"] for r in runs],
+                "left_sensor_seeds": [bool(r["left_sensor"]) for r in runs],
             }
     config = {
         "blur_env_version": blur_env.__version__,
@@ -191,11 +198,21 @@ def control_benchmark(
     return {"config": config, "scenarios": table}
 
 
-def _mean_or_none(values: list[float]) -> float | None:
-    """The mean of the finite values; None (JSON null) when no episode reached frame 3."""
+def _finite(values: list[float | None]) -> np.ndarray:
     v = np.array([np.nan if x is None else x for x in values], dtype=float)
-    v = v[np.isfinite(v)]
+    return v[np.isfinite(v)]
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    """The mean of the finite values; None (JSON null) when no episode reached frame 3."""
+    v = _finite(values)
     return float(v.mean()) if len(v) else None
+
+
+def _std_or_none(values: list[float | None]) -> float | None:
+    """The standard deviation of the finite values; None when no episode reached frame 3."""
+    v = _finite(values)
+    return float(v.std()) if len(v) else None
 
 
 def control_table(result: dict) -> str:

@@ -10,9 +10,12 @@ Five estimates, from four estimator runs per episode (:mod:`.runner`):
 | `ibe_post`  | the default IBE, a posteriori: period j with frame j                  |
 | `ibe_plain` | the paper's IBE (one frame, least squares, no background), a posteriori |
 
-For each: eq. 33's normalized errors e_i(j) per frame (the mean over seeds), their
-steady-state mean over frames 3 .. J - 1 (the mean and standard deviation over seeds), the
-cost per frame ``||Y_j - C_hat(x(j, 0))||^2`` and the wall time per update.
+For each: eq. 33's normalized errors e_i(j) per frame (the mean over seeds, and each
+seed's in ``per_seed``, for the figures' spread), their steady-state mean over frames
+3 .. J - 1 (the mean and standard deviation over seeds), the cost per frame
+``||Y_j - C_hat(x(j, 0))||^2`` and the wall time per update. ``config["states"]`` says what
+each state is (:func:`.metrics.state_names`: on the paper's mirror e1 is the rate's error,
+e2 the output's).
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from tqdm.auto import tqdm
 
 import blur_env
 
-from .episode import START_FRACTION, Episode, paper_setup, setup_dict, simulate
-from .metrics import steady_frames, steady_state
+from .episode import START_FRACTION, Episode, estimator_model, paper_setup, setup_dict, simulate
+from .metrics import state_names, steady_frames, steady_state
 from .runner import ESTIMATORS, check_names, evaluate
 
 __all__ = ["COMPARED", "Comparison", "compare", "compare_table", "describe_config"]
@@ -128,12 +131,22 @@ def compare(
         }
         entry["per_frame"]["cost"] = np.nanmean(cost, axis=0).tolist()
         entry["steady_state"]["cost"] = float(np.nanmean(steady_state(cost)))
+        entry["per_seed"] = _per_seed(e, cost)
         table[name] = entry
     config = describe_config(env_kwargs, seed_list, {
         "frames": J, "steady_state_frames": list(steady_frames(J)),
         "terminated_seeds": [ep.seed for ep in episodes if ep.terminated],
+        "states": state_names(estimator_model(env_kwargs)["plant"]),
     })
     return Comparison({"config": config, "estimators": table}, episodes, runs)
+
+
+def _per_seed(e: np.ndarray, cost: np.ndarray) -> dict:
+    """Each seed's per-frame values, ``{"e1": [[e1(0) .. e1(J-1)] per seed], ..., "cost": ...}``
+    (strict JSON: a cost without a valid pixel, NaN, becomes null)."""
+    out = {f"e{i + 1}": e[:, i].tolist() for i in range(e.shape[1])}
+    out["cost"] = [[float(c) if np.isfinite(c) else None for c in row] for row in cost]
+    return out
 
 
 def compare_table(results: dict, per_frame: bool = True) -> str:

@@ -12,7 +12,10 @@ from blur_env import Camera
 
 from ..lifting import Lifted, fast_trajectory
 
-__all__ = ["STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "steady_frames", "steady_state"]
+__all__ = [
+    "STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "state_names", "steady_frames",
+    "steady_state",
+]
 
 STEADY_FROM = 3  # the paper's steady state: frames j = 3 .. J - 1
 
@@ -97,3 +100,49 @@ def steady_state(e: np.ndarray, first: int = STEADY_FROM) -> np.ndarray:
     e = np.asarray(e, dtype=float)
     tail = e[..., first:] if e.shape[-1] > first else e
     return np.nanmean(tail, axis=-1)
+
+
+def state_names(plants) -> list[str]:
+    """What each state of the plants is, for axis labels: ``e_i`` of eq. 33 is state i's error.
+
+    A state that alone carries the output (``C`` nonzero there only) is "the output's
+    state", with its gain in px; with two states, the other one is named by the output
+    state's equation (the paper's mirror: ``x2`` the output's state, ``y = 900 x2``, and
+    ``x1`` the rate, ``dx2/dt = x1 - 0.6 x2``). Several plants (one per axis) that disagree
+    get plain ``x1 .. xn``.
+
+    Args:
+        plants: a :class:`blur_env.Plant` or a sequence of them (continuous time).
+
+    Returns:
+        One name per state.
+    """
+    plants = list(plants) if isinstance(plants, (list, tuple)) else [plants]
+    names = [_plant_state_names(p) for p in plants]
+    if any(nm != names[0] for nm in names[1:]):
+        return [f"x{i + 1}" for i in range(plants[0].n)]
+    return names[0]
+
+
+def _term(coef: float, var: str, first: bool) -> str:
+    """``coef var`` as a term of a sum (``x1``, ``- 0.6 x2``, ``+ 2 x1``)."""
+    mag = "" if abs(coef) == 1 else f"{abs(coef):g} "
+    if first:
+        return ("-" if coef < 0 else "") + mag + var
+    return ("- " if coef < 0 else "+ ") + mag + var
+
+
+def _plant_state_names(plant) -> list[str]:
+    A, C = np.asarray(plant.A, float), np.asarray(plant.C, float)[0]
+    n = len(C)
+    names = [f"x{i + 1}" for i in range(n)]
+    carrying = np.flatnonzero(C)
+    if len(carrying) != 1:
+        return names
+    k = int(carrying[0])
+    names[k] = f"x{k + 1}, the output's state (y = {C[k]:g} x{k + 1} px)"
+    j = 1 - k
+    if n == 2 and A[k, j] != 0:
+        rhs = _term(A[k, j], f"x{j + 1}", True) + ("" if A[k, k] == 0 else " " + _term(A[k, k], f"x{k + 1}", False))
+        names[j] = f"x{j + 1}, the rate (dx{k + 1}/dt = {rhs})"
+    return names

@@ -39,7 +39,7 @@ from ..lifting import lift
 from ..streak import cramer_rao_bound
 from .comparison import describe_config
 from .episode import estimator_model, paper_setup, simulate
-from .metrics import steady_frames, steady_state
+from .metrics import state_names, steady_frames, steady_state
 from .parallel import run_tasks
 from .runner import check_names, evaluate
 
@@ -71,17 +71,20 @@ def _noise(camera, v):
 
 @dataclass(frozen=True)
 class Sweep:
-    """One sweep: its values (``quick``: the small grid), what a value changes, the axis label."""
+    """One sweep: its values (``quick``: the small grid), what a value changes, the axis label,
+    and what each non-numeric value (a case, such as ``blob``) is, for the figure's legend."""
 
     values: tuple
     quick: tuple
     camera: Callable
     label: str
+    cases: tuple[tuple[str, str], ...] = ()
 
 
 SWEEPS: dict[str, Sweep] = {
     "stray-far": Sweep((0, 5, 10, 15, 25, 50, 150, 500, 1500), (0, 50, 1500), _far, "stray-light peak d (counts)"),
-    "stray-overlap": Sweep((0, 100, 350, 600, 850, "blob"), (0, 350, "blob"), _overlap, "stray-light sigma_d (px)"),
+    "stray-overlap": Sweep((0, 100, 350, 600, 850, "blob"), (0, 350, "blob"), _overlap, "stray-light sigma_d (px)",
+                           (("blob", "peak 333 at (850, 0) px, sigma 200 px: on the streak's path"),)),
     "noise": Sweep((1, 2, 5, 10, 20), (2, 20), _noise, "read noise (counts)"),
 }
 
@@ -228,6 +231,7 @@ def sweep(
         "sweep": name, "values": [str(v) for v in grid], "value": spec.label, "quick": bool(quick),
         "backend": "dask" if scheduler else ("serial" if n_jobs == 1 else "joblib"),
         "steady_state_frames": list(steady_frames(env_kwargs.get("max_frames") or 30)),
+        "states": state_names(estimator_model(env_kwargs)["plant"]),
     })
     config["estimators"] = {k: v for k, v in config["estimators"].items() if k in names}
     return SweepResult(name, rows, config)

@@ -16,6 +16,9 @@ def test_every_controller_closes_the_loop_on_every_scenario():
         assert list(rows) == list(CONTROLLERS)
         for r in rows.values():
             assert r["rms_px"] > 0 and r["effort"] >= 0 and r["seeds"] == 1
+            assert r["rms_px_seeds"] == [r["rms_px"]] and r["rms_px_steady_seeds"] == [r["rms_px_steady"]]
+            assert r["left_sensor_seeds"] == [bool(r["left_sensor"])]
+            assert r["rms_px_steady_std"] == (None if r["rms_px_steady"] is None else 0.0)
     json.dumps(result, allow_nan=False)  # strict JSON: no NaN
     none = result["scenarios"]["none"]
     assert none["oracle_lqr"]["rms_px"] < 0.5 * none["zero"]["rms_px"]

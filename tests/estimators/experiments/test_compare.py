@@ -23,9 +23,13 @@ def test_layout(defaults):
         assert set(entry["steady_state"]) == {"e1", "e2", "cost"}
         assert {"e1", "e2", "cost"} <= set(entry["per_frame"])
         assert all(len(v) == 30 for v in entry["per_frame"].values())
+        assert set(entry["per_seed"]) == {"e1", "e2", "cost"}  # each seed's, for the figures' spread
+        assert all(np.shape(v) == (5, 30) for v in entry["per_seed"].values())
         assert entry["seconds_per_update"] > 0
     assert r["config"]["seeds"] == [0, 1, 2, 3, 4]
     assert r["config"]["setup"]["timing"]["start_step"] == 1000
+    assert [s.split(",")[0] for s in r["config"]["states"]] == ["x1", "x2"]
+    assert "rate" in r["config"]["states"][0] and "output" in r["config"]["states"][1]
     json.dumps(r)  # plain JSON
 
 

@@ -1,5 +1,7 @@
 """Eq. 33's normalized errors, the cost per frame, the steady state."""
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -8,7 +10,13 @@ from hypothesis.extra.numpy import arrays
 
 from blur_env import Camera, Plant, Timing
 from estimators import lift
-from estimators.experiments.metrics import frame_costs, normalized_errors, period_trajectories, steady_state
+from estimators.experiments.metrics import (
+    frame_costs,
+    normalized_errors,
+    period_trajectories,
+    state_names,
+    steady_state,
+)
 
 N, n = 8, 2
 finite = st.floats(-1e3, 1e3, allow_nan=False)
@@ -78,3 +86,37 @@ def test_steady_state_from_frame_3():
     e = np.arange(10.0)[None].repeat(2, 0)
     np.testing.assert_allclose(steady_state(e), np.mean(np.arange(3.0, 10.0)))
     np.testing.assert_allclose(steady_state(np.array([1.0, 2.0])), 1.5)  # too short: all frames
+
+
+def test_state_names_of_the_papers_mirror():
+    """docs/conventions.md: A = [[0, -400], [1, -0.6]], C = [0, 900]: x2 carries the output,
+    x1 is its rate (dx2/dt = x1 - 0.6 x2); one name per state, the same for two equal axes."""
+    rate, output = state_names(Plant.fsm())
+    assert rate == "x1, the rate (dx2/dt = x1 - 0.6 x2)"
+    assert output == "x2, the output's state (y = 900 x2 px)"
+    assert state_names([Plant.fsm(), Plant.fsm()]) == [rate, output]
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=st.floats(-1e3, 1e3).filter(lambda v: v != 0), d=st.floats(-1e3, 1e3), c=st.floats(-1e3, 1e3).filter(
+    lambda v: v != 0), k=st.sampled_from([0, 1]))
+def test_state_names_read_the_output_state_and_its_rate_off_the_matrices(a, d, c, k):
+    """Whichever state carries the output, the other is named by that state's equation."""
+    A = np.zeros((2, 2))
+    A[k, 1 - k], A[k, k] = a, d
+    C = np.zeros((1, 2))
+    C[0, k] = c
+    with warnings.catch_warnings():  # an unstable or uncontrollable plant is legal: only its names matter
+        warnings.simplefilter("ignore")
+        names = state_names(Plant(A=A, B=[[1.0], [0.0]], C=C))
+    assert names[k] == f"x{k + 1}, the output's state (y = {c:g} x{k + 1} px)"
+    assert names[1 - k].startswith(f"x{2 - k}, the rate (dx{k + 1}/dt = ")
+    assert f"x{2 - k}" in names[1 - k].split("=")[1]
+
+
+def test_state_names_fall_back_to_plain_names():
+    both = Plant(A=[[0.0, 1.0], [-1.0, 0.0]], B=[[0.0], [1.0]], C=[[1.0, 1.0]])  # no single output state
+    assert state_names(both) == ["x1", "x2"]
+    other = Plant(A=[[0.0, 1.0], [-4.0, -1.0]], B=[[0.0], [1.0]], C=[[2.0, 0.0]])
+    assert state_names([Plant.fsm(), other]) == ["x1", "x2"]  # axes that disagree
+    assert state_names(Plant(A=[[-1.0]], B=[[1.0]], C=[[3.0]])) == ["x1, the output's state (y = 3 x1 px)"]

@@ -27,6 +27,7 @@ def test_every_sweep_runs_and_writes_its_columns(serial):
         assert len(result.csv().splitlines()) == 1 + len(result.rows)
         assert all(r["seeds"] == 3 and r["seconds_per_update"] > 0 for r in result.rows)
         assert name in sweep_table(result)
+        assert result.config["states"][1].startswith("x2, the output's state")  # for the figure's titles
     assert {r["estimator"] for r in serial["stray-far"].rows} == {"mbe1", "mbe2", "ibe", "ibe_plain"}
     noise = serial["noise"].rows
     assert "ibe_frame" in {r["estimator"] for r in noise}
