@@ -1,3 +1,6 @@
+import errno
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -26,3 +29,24 @@ def paper_vector() -> dict[str, np.ndarray]:
     for v in vector.values():
         v.setflags(write=False)
     return vector
+
+
+@pytest.fixture
+def device_node(tmp_path):
+    """``device_node(name, major=1, minor=3)``: a character device node made in ``tmp_path``
+    (1, 3 are /dev/null's numbers, 1, 7 /dev/full's). Tests of refused targets use such a node
+    and never a link to a real device: a regression would then replace the node in
+    ``tmp_path``, not the machine's /dev/full. Skips where this process may not make nodes
+    (it needs CAP_MKNOD: root, outside a user namespace)."""
+
+    def make(name: str = "device", major: int = 1, minor: int = 3) -> Path:
+        path = tmp_path / name
+        try:
+            os.mknod(path, stat.S_IFCHR | 0o600, os.makedev(major, minor))
+        except OSError as exc:
+            if exc.errno in (errno.EPERM, errno.EACCES):
+                pytest.skip(f"cannot make a device node here: {exc.strerror}")
+            raise
+        return path
+
+    return make

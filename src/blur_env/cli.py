@@ -1,4 +1,16 @@
-"""Command line: ``blur-env simulate``."""
+"""Command line: blur-env simulate, and the output checks every blur-env command shares.
+
+simulate runs one episode under a documented excitation and writes its frames as a picture
+into the results directory --out DIR (default ./simulate, made with its parents): the
+picture DIR/simulate.png (--picture NAME: its suffix picks the format) and, last,
+DIR/manifest.json (blur_env.files: the files, their sizes and sha256, the command line,
+the version). --out '' writes nothing. The run ends with "wrote PATH, ...".
+
+The checks (check_out_dir, check_out_file, check_distinct) run before anything else and
+exit with status 2 naming the option: a target that exists and is not a regular file
+(also through a symlink: a link to /dev/full), an output that is an input or another
+output, a parent that is a file or not writable.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +19,32 @@ import io
 import os
 import sys
 import time
+from collections.abc import Iterable, Sequence
 
 import gymnasium as gym
 import numpy as np
 
 from .camera import Camera
-from .files import atomic_write_bytes
+from .files import MANIFEST, atomic_write_bytes, existing_kind, start_results, write_manifest
 from .kernel import GaussianKernel
 from .validation import integer, number, real_array
 
-__all__ = ["add_simulate_arguments", "excitation", "main", "run_episode", "simulate_command"]
+__all__ = [
+    "PICTURE",
+    "add_simulate_arguments",
+    "check_distinct",
+    "check_out_dir",
+    "check_out_file",
+    "excitation",
+    "finish_outputs",
+    "main",
+    "run_episode",
+    "simulate_command",
+]
 
 MAX_FRAMES = 100_000  # --frames: 4e7 fast steps on defaults, minutes of simulation
+PICTURE = "simulate.png"  # the picture's default name inside --out
+_MAX_TILES = 24  # 2-D frames drawn side by side in the picture; more are summarized
 
 
 def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
@@ -43,45 +69,164 @@ def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
 
 
 def run_episode(env: gym.Env, seed: int) -> dict:
-    """One episode under :func:`excitation`.
+    """One episode under :func:`excitation`, computed one frame period at a time (one
+    vectorized call per N steps: called per step, it cost more than the step itself).
 
     Returns:
         ``frames`` (J, H, W), their exposure ``paths``, the ``outputs`` (steps, axes), the
-        fast ``steps``, the ``seconds`` they took and whether the episode ``terminated``.
+        fast ``steps``, ``seconds``: the time spent in ``env.step`` alone (the env's own
+        rate is ``steps / seconds``), ``loop_seconds``: the whole loop's (the excitation
+        and the bookkeeping too), and whether the episode ``terminated``.
 
     Raises:
         InvalidInputError, ValueError: a bad ``seed`` (as ``env.reset``).
     """
     _, info = env.reset(seed=seed)
     base = env.unwrapped
+    block = int(base.timing.frame_steps)
     frames, paths, outputs = [], [], []
-    steps, done = 0, False
+    steps, done, terminated, in_step = 0, False, False, 0.0
     t0 = time.perf_counter()
     while not done:
-        obs, _, terminated, truncated, info = env.step(excitation(steps, base.timing.tf, base.axes))
-        steps += 1
-        outputs.append(info["output"])
-        if info["frame_ready"]:
-            frames.append(obs["image"])
-            paths.append(base.frame_path)
-        done = terminated or truncated
-    elapsed = time.perf_counter() - t0
+        for action in excitation(np.arange(steps, steps + block), base.timing.tf, base.axes):
+            t = time.perf_counter()
+            obs, _, terminated, truncated, info = env.step(action)
+            in_step += time.perf_counter() - t
+            steps += 1
+            outputs.append(info["output"])
+            if info["frame_ready"]:
+                frames.append(obs["image"])
+                paths.append(base.frame_path)
+            done = terminated or truncated
+            if done:
+                break
     return {
         "frames": np.array(frames),
         "paths": paths,
         "outputs": np.array(outputs),
         "steps": steps,
-        "seconds": elapsed,
+        "seconds": in_step,
+        "loop_seconds": time.perf_counter() - t0,
         "terminated": bool(terminated),
     }
 
 
+# the output checks of every blur-env command ---------------------------------------------------
+def _folder_problem(folder: str) -> str | None:
+    """Why files cannot be made in ``folder`` (made with its parents if missing), or None."""
+    probe = folder
+    while not os.path.lexists(probe):  # the nearest existing ancestor decides
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            return f"no part of {folder!r} exists"
+        probe = parent
+    if not os.path.isdir(probe):
+        return f"{probe!r} is a file, not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"the directory {probe!r} is not writable"
+    return None
+
+
+def check_out_dir(parser: argparse.ArgumentParser, option: str, out: str, names: Iterable[str] = ()) -> str | None:
+    """A results directory ``option`` = ``out``, checked before the run (exit 2 naming
+    ``option``): an existing writable directory or one that can be made with its parents,
+    in which none of the files ``names`` (and ``manifest.json``) exists as something other
+    than a regular file. None for ``''`` (write nothing).
+
+    Returns:
+        The directory's absolute path, symlinks resolved.
+    """
+    if not out:
+        return None
+    path = os.path.realpath(os.path.abspath(out))
+    if os.path.lexists(path) and not os.path.isdir(path):
+        parser.error(f"{option} {out!r} exists and is not a directory")
+    problem = _folder_problem(path)
+    if problem:
+        parser.error(f"{option} {out!r}: {problem}")
+    for name in (*names, MANIFEST):
+        kind = existing_kind(os.path.join(path, name))
+        if kind is not None:
+            parser.error(f"{option} {out!r}: {os.path.join(out, name)!r} exists and is {kind}, not a regular file")
+    return path
+
+
+def check_out_file(parser: argparse.ArgumentParser, option: str, out: str, suffixes: Sequence[str] = ()) -> str:
+    """A file ``option`` = ``out`` writes, checked before the run (exit 2 naming ``option``):
+    one of ``suffixes`` (case-insensitive; none: any); not an existing directory, FIFO,
+    socket or device, also through symlinks; writable if it exists; in a directory that
+    exists and is writable, or can be made with its parents.
+
+    Returns:
+        The file's absolute path, symlinks resolved (what the write replaces).
+    """
+    if suffixes and not out.lower().endswith(tuple(s.lower() for s in suffixes)):
+        parser.error(f"{option} {out!r}: the file must end in {' or '.join(suffixes)}")
+    path = os.path.realpath(os.path.abspath(out))
+    kind = existing_kind(path)
+    if kind == "a directory":
+        parser.error(f"{option} {out!r} is an existing directory, not a file")
+    if kind is not None:
+        parser.error(f"{option} {out!r}: {path!r} exists and is {kind}, not a regular file")
+    if os.path.isfile(path) and not os.access(path, os.W_OK):
+        parser.error(f"{option} {out!r}: the existing file {path!r} is not writable")
+    problem = _folder_problem(os.path.dirname(path))
+    if problem:
+        parser.error(f"{option} {out!r}: {problem}")
+    return path
+
+
+def _same(a: str, b: str) -> bool:
+    """Whether paths ``a`` and ``b`` are one file: the same resolved path, or hard links."""
+    if os.path.realpath(os.path.abspath(a)) == os.path.realpath(os.path.abspath(b)):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): not the same file
+        return False
+
+
+def check_distinct(parser: argparse.ArgumentParser, outputs: Sequence[tuple[str, str]],
+                   inputs: Sequence[tuple[str, str]] = ()) -> None:
+    """No output is an input or another output (exit 2 naming both): ``outputs`` and
+    ``inputs`` are ``(what, path)`` pairs, ``what`` the option or the file's role;
+    compared by resolved path and, for hard links, by :func:`os.path.samefile`."""
+    for i, (what, path) in enumerate(outputs):
+        for source, given in inputs:
+            if _same(path, given):
+                parser.error(f"{what} {path!r} is {source} {given!r}, an input: it would be overwritten")
+        for other, earlier in outputs[:i]:
+            if _same(path, earlier):
+                parser.error(f"{what} {path!r} and {other} {earlier!r} are the same file: one would replace the other")
+
+
+def finish_outputs(out: str | None, written: Sequence[str], command: Sequence[str], stream=None) -> list[str]:
+    """End a run: ``out``'s manifest (written last, listing ``written``) when ``out`` is a
+    results directory, then "wrote PATH, ..." (every path written) or "wrote nothing
+    (--out '')" on ``stream`` (default stdout).
+
+    Returns:
+        Every path written, the manifest last.
+
+    Raises:
+        OSError: the manifest cannot be written.
+    """
+    paths = list(written)
+    if out and paths:
+        manifest = write_manifest(out, [os.path.abspath(p) for p in paths], command)
+        paths.append(os.path.join(out, os.path.basename(manifest)))
+    stream = sys.stdout if stream is None else stream
+    print("wrote " + ", ".join(paths) if paths else "wrote nothing (--out '')", file=stream)
+    return paths
+
+
+# simulate --------------------------------------------------------------------------------------
 # picture formats by suffix: matplotlib's, less pgf (it needs LaTeX) and the raw buffers
 _FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "gif", "avif")
 
 
 def _picture_formats() -> list[str]:
-    """The suffixes ``--out`` accepts here: ``_FORMATS`` that this matplotlib can write."""
+    """The suffixes ``--picture`` accepts here: ``_FORMATS`` that this matplotlib can write."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -91,44 +236,90 @@ def _picture_formats() -> list[str]:
     return [f for f in _FORMATS if f in supported]
 
 
-def _check_out(parser: argparse.ArgumentParser, out: str) -> str | None:
-    """The picture format of ``--out`` (None for no picture), or an argparse error (exit 2)
-    before the run: an unknown suffix, a missing or unwritable directory, a directory."""
-    if not out:
+def picture_path(args: argparse.Namespace) -> str | None:
+    """Where ``simulate`` writes its picture: ``--out``/``--picture`` (None for ``--out ''``)."""
+    return os.path.join(args.out, args.picture) if args.out else None
+
+
+def _check_out(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """The picture format (None for no picture), or an argparse error (exit 2) before the
+    run: a ``--picture`` that is no plain file name or whose suffix is no picture format,
+    an ``--out`` that cannot be a results directory, a picture target that is not a
+    writable regular file."""
+    if not args.out:
         return None
+    name = args.picture
+    if not name or name in (".", "..") or os.sep in name or (os.altsep and os.altsep in name):
+        parser.error(f"--picture {name!r}: a file name inside --out, without a directory")
     try:
         formats = _picture_formats()
     except ImportError:  # pragma: no cover - depends on the install
-        parser.error("--out needs matplotlib: pip install 'blur-env[plot]', or pass --out ''")
-    path = os.path.abspath(out)
-    if os.path.isdir(path):
-        parser.error(f"--out {out!r} is an existing directory, not a picture file")
-    fmt = os.path.splitext(out)[1].lower().lstrip(".")
+        parser.error("--out needs matplotlib for the picture: pip install 'blur-env[plot]', or pass --out ''")
+    fmt = os.path.splitext(name)[1].lower().lstrip(".")
     if fmt not in formats:
         got = f"suffix '.{fmt}'" if fmt else "no suffix"
-        parser.error(f"--out {out!r}: the suffix names the picture's format, one of {', '.join(formats)}; got {got}")
-    target = _target(out)  # a symlink is followed: the picture replaces what it points to
-    folder = os.path.dirname(target)
-    if not os.path.isdir(folder):
-        parser.error(f"--out {out!r}: the directory {folder!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        parser.error(f"--out {out!r}: the directory {folder!r} is not writable")
-    if os.path.lexists(target):
-        if os.path.isdir(target):
-            parser.error(f"--out {out!r} points to an existing directory {target!r}, not a picture file")
-        if not os.path.isfile(target):
-            parser.error(f"--out {out!r}: {target!r} exists and is not a regular file")
-        if not os.access(target, os.W_OK):
-            parser.error(f"--out {out!r}: the existing file {target!r} is not writable")
+        parser.error(f"--picture {name!r}: the suffix names the picture's format, one of {', '.join(formats)}; "
+                     f"got {got}")
+    check_out_dir(parser, "--out", args.out)
+    check_out_file(parser, "--out", picture_path(args))
     return fmt
 
 
 def _target(out: str) -> str:
-    """The file ``--out`` writes: its absolute path with every symlink resolved."""
+    """The file ``out`` writes: its absolute path with every symlink resolved."""
     return os.path.realpath(os.path.abspath(out))
 
 
-def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
+def _line(color: str, label: str):
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], color=color, lw=1.5, label=label)
+
+
+def _plot_rows(plt, frames: np.ndarray, paths: list, title: str):
+    """A row sensor: one picture row per frame, the true path drawn through it."""
+    fig, ax = plt.subplots(figsize=(10, 6), layout="constrained")
+    strip = frames[:, 0, :]
+    image = ax.imshow(strip, aspect="auto", cmap="gray", interpolation="nearest",
+                      extent=(-0.5, strip.shape[1] - 0.5, len(strip) - 0.5, -0.5))
+    xs, ys = [], []
+    for j, p in enumerate(paths):  # one line with gaps, not one plot call per frame
+        xs += [p[:, 0], [np.nan]]
+        ys += [j - 0.5 + (np.arange(len(p)) + 0.5) / len(p), [np.nan]]
+    ax.plot(np.concatenate(xs), np.concatenate(ys), color="tab:red", lw=0.8)
+    ax.set_xlabel(r"spot position $\eta_x$ (pixel)")
+    ax.set_ylabel("frame j (within a frame's row, the exposure time runs down)")
+    fig.colorbar(image, ax=ax, label="pixel value (counts)")
+    fig.legend(handles=[_line("tab:red", "true spot path during the exposure")], loc="outside lower right")
+    ax.set_title(title)
+    return fig
+
+
+def _plot_tiles(plt, frames: np.ndarray, paths: list, title: str):
+    """A 2-D camera: the first ``_MAX_TILES`` frames in a grid, each with its true path."""
+    shown = min(len(frames), _MAX_TILES)
+    cols = min(shown, 6)
+    rows = -(-shown // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.3 * cols + 1.6, 2.3 * rows + 1.0), squeeze=False,
+                             sharex=True, sharey=True, layout="constrained")
+    lo, hi = float(frames[:shown].min()), float(frames[:shown].max())
+    for j, ax in enumerate(axes.flat):
+        if j >= shown:
+            ax.set_visible(False)
+            continue
+        image = ax.imshow(frames[j], cmap="gray", interpolation="nearest", vmin=lo, vmax=hi)
+        ax.plot(paths[j][:, 0], paths[j][:, 1], color="tab:red", lw=0.8)
+        ax.set_title(f"frame {j}", fontsize=9)
+    fig.supxlabel(r"$\eta_x$ (pixel)")
+    fig.supylabel(r"$\eta_y$ (pixel)")
+    fig.colorbar(image, ax=axes, label="pixel value (counts)", shrink=0.8)
+    fig.legend(handles=[_line("tab:red", "true spot path during the exposure")], loc="outside lower right")
+    more = f" (frames 0 .. {shown - 1} shown)" if shown < len(frames) else ""
+    fig.suptitle(title + more)
+    return fig
+
+
+def _plot(result: dict, env: gym.Env, path: str, fmt: str, seed: int = 0) -> None:
     """Draw the episode's frames and write them to ``path`` in format ``fmt``, atomically
     (:func:`blur_env.files.atomic_write_bytes`): the picture is drawn into memory under
     ``path``'s name (an .svgz's gzip header names the file), then replaces the target once
@@ -144,27 +335,16 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
     import matplotlib.pyplot as plt
 
     frames = result["frames"]
-    base = env.unwrapped
-    fig, ax = plt.subplots(figsize=(10, 6))
+    H, W = env.unwrapped.camera.shape
+    title = f"blur-env simulate, seed {seed}: {len(frames)} blurred frames of the {H} x {W} camera"
     if len(frames) == 0:
+        fig, ax = plt.subplots(figsize=(10, 6))
         ax.text(0.5, 0.5, "no frame delivered (the spot left the sensor)", ha="center", va="center")
-    elif base.camera.shape[0] == 1:
-        strip = frames[:, 0, :]
-        ax.imshow(strip, aspect="auto", cmap="gray", interpolation="nearest",
-                  extent=(-0.5, strip.shape[1] - 0.5, len(strip) - 0.5, -0.5))
-        for j, p in enumerate(result["paths"]):
-            ax.plot(p[:, 0], j - 0.5 + (np.arange(len(p)) + 0.5) / len(p), color="tab:red", lw=0.8)
-        ax.set_xlabel(r"$\eta_x$ (pixel)")
-        ax.set_ylabel("frame j (time runs down within each frame)")
+        ax.set_title(title)
+    elif H == 1:
+        fig = _plot_rows(plt, frames, result["paths"], title)
     else:
-        strip = np.concatenate(list(frames), axis=1)
-        ax.imshow(strip, cmap="gray", interpolation="nearest")
-        W = base.camera.shape[1]
-        for j, p in enumerate(result["paths"]):
-            ax.plot(p[:, 0] + j * W, p[:, 1], color="tab:red", lw=0.8)
-        ax.set_xlabel("frames side by side")
-    ax.set_title("blur-env simulate: blurred frames, true exposure paths in red")
-    fig.tight_layout()
+        fig = _plot_tiles(plt, frames, result["paths"], title)
     try:
         buf = io.BytesIO()
         buf.name = os.path.basename(_target(path))  # what a gzip (.svgz) header records: the picture's own name
@@ -174,31 +354,45 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str) -> None:
         plt.close(fig)
 
 
-def _simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | None = None) -> int:
+def _make_env(args: argparse.Namespace, env_kwargs: dict | None) -> gym.Env:
     if env_kwargs is None:
         kwargs: dict = {"axes": args.axes, "max_frames": args.frames}
         if args.axes == 2:
             kwargs["camera"] = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
     else:
         kwargs = {**env_kwargs, "max_frames": args.frames}
-    env = gym.make("TipTiltMirror-v0", **kwargs)
+    return gym.make("TipTiltMirror-v0", **kwargs)
+
+
+def run_simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | None = None) -> tuple[int, list[str]]:
+    """Run ``simulate``'s episode, write its picture (format ``fmt``; None: no picture)
+    into ``--out`` (made, its old manifest removed) and print the summary.
+
+    Returns:
+        The exit status (0, or 1 when the picture cannot be written) and the paths written.
+    """
+    env = _make_env(args, env_kwargs)
     result = run_episode(env, args.seed)
+    written = []
     if fmt is not None:
+        picture = picture_path(args)
         try:
-            _plot(result, env, args.out, fmt)
+            start_results(args.out)
+            _plot(result, env, picture, fmt, args.seed)
         except OSError as exc:  # the disk filled up, the directory went away during the run
             reason = exc.strerror or str(exc)
-            print(f"blur-env simulate: cannot write the picture {args.out!r}: {reason}", file=sys.stderr)
-            return 1
+            print(f"blur-env simulate: cannot write the picture {picture!r}: {reason}", file=sys.stderr)
+            return 1, written
+        written.append(picture)
     y = result["outputs"]
     print(f"frames delivered : {len(result['frames'])}")
     print(f"fast steps       : {result['steps']} ({'terminated' if result['terminated'] else 'truncated'})")
-    print(f"fast steps / s   : {result['steps'] / result['seconds']:.0f}")
+    print(f"env.step rate    : {result['steps'] / result['seconds']:.0f} fast steps/s (env.step alone: "
+          f"{result['seconds']:.3f} s; the loop with the excitation, one call per frame: "
+          f"{result['loop_seconds']:.3f} s)")
     print(f"output range (px): {y.min():.1f} .. {y.max():.1f}")
-    if fmt is not None:
-        print(f"picture          : {args.out}")
     env.close()
-    return 0
+    return 0, written
 
 
 def _count(minimum: int, maximum: int | None = None):
@@ -219,49 +413,67 @@ def _count(minimum: int, maximum: int | None = None):
 
 
 def add_simulate_arguments(sim: argparse.ArgumentParser) -> None:
-    """The options of ``blur-env simulate`` (``--config`` is the caller's)."""
+    """The options of ``blur-env simulate`` (``--config`` is the caller's). The
+    ``blur-env`` command (:mod:`estimators.cli`) declares the same ones without importing
+    this module (its help must not load the simulator); a test holds them equal."""
     sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
-    sim.add_argument(
-        "--frames", type=_count(1, MAX_FRAMES), default=30,
-        help=f"frames per episode, 1 .. {MAX_FRAMES} (default 30)",
-    )
-    sim.add_argument("--axes", type=int, choices=(1, 2), default=1)
-    sim.add_argument(
-        "--out", default="simulate.png",
-        help="picture path; its suffix picks the format (png, pdf, svg, ...); '' for none",
-    )
+    sim.add_argument("--frames", type=_count(1, MAX_FRAMES), default=30,
+                     help=f"frames per episode, 1 .. {MAX_FRAMES} (default 30)")
+    sim.add_argument("--axes", type=int, choices=(1, 2), default=1,
+                     help="1 (the 1 x 1600 row sensor) or 2 (a 128 x 128 camera) (default 1)")
+    sim.add_argument("--out", default="simulate", metavar="DIR",
+                     help="results directory, made with its parents: the picture and manifest.json; '' writes "
+                          "nothing (default simulate)")
+    sim.add_argument("--picture", default=PICTURE, metavar="NAME",
+                     help=f"the picture's file name in --out; its suffix picks the format (png, pdf, svg, ...) "
+                          f"(default {PICTURE})")
 
 
-def simulate_command(args: argparse.Namespace, parser: argparse.ArgumentParser, env_kwargs: dict | None = None) -> int:
+def simulate_command(args: argparse.Namespace, parser: argparse.ArgumentParser, env_kwargs: dict | None = None,
+                     command: Sequence[str] = ()) -> int:
     """Run ``blur-env simulate`` with parsed ``args`` (``env_kwargs``: a loaded config, whose
-    setup replaces ``--axes``); errors in ``--out`` exit through ``parser`` (status 2)."""
-    fmt = _check_out(parser, args.out)
-    return _simulate(args, fmt, env_kwargs)
+    setup replaces ``--axes``): the checks (errors exit through ``parser``, status 2), the
+    run, the manifest (``command``: the command line it records) and "wrote ...".
+
+    Returns:
+        The exit status: 0, or 1 when a file cannot be written after the run.
+    """
+    fmt = _check_out(parser, args)
+    code, written = run_simulate(args, fmt, env_kwargs)
+    if code != 0:
+        return code
+    try:
+        finish_outputs(args.out, written, command)
+    except OSError as exc:
+        print(f"blur-env simulate: cannot write {exc.filename!r}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``blur-env simulate [--seed S] [--frames J] [--axes 1|2] [--out PICTURE]``.
+    """``blur-env simulate [--seed S] [--frames J] [--axes 1|2] [--out DIR] [--picture NAME]``.
 
     The ``blur-env`` command itself is :func:`estimators.cli.main`, which adds the
     experiments; this entry runs the simulator alone.
 
     Returns:
-        The exit status: 0, or 1 when the picture cannot be written after the run.
+        The exit status: 0, or 1 when a file cannot be written after the run.
 
     Raises:
         SystemExit: status 2 on a bad argument, before anything runs: a seed below 0,
-            fewer than 1 frame or more than ``MAX_FRAMES``, an ``--out`` whose suffix is no
-            picture format or whose directory is missing or unwritable, that is a directory,
-            or that exists (after following symlinks) and is not a writable regular file.
+            fewer than 1 frame or more than ``MAX_FRAMES``, a ``--picture`` whose suffix is
+            no picture format, an ``--out`` that is a file or under one, or in which the
+            picture exists (after following symlinks) and is not a writable regular file.
     """
     import blur_env  # noqa: F401  (registers the env)
 
-    parser = argparse.ArgumentParser(prog="blur-env", description=__doc__)
+    parser = argparse.ArgumentParser(prog="blur-env", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
     add_simulate_arguments(sim)
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
-    return simulate_command(args, sim)
+    return simulate_command(args, sim, command=["blur-env", *argv])
 
 
 if __name__ == "__main__":  # pragma: no cover

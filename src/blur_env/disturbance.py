@@ -16,7 +16,6 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from .errors import InvalidInputError
 from .validation import number, real_array
@@ -134,6 +133,8 @@ class BandLimited:
     def sample(self, state, rng: np.random.Generator, steps: int):
         a = state["alpha"]
         e = rng.normal(0.0, self.std * np.sqrt(1 - a * a), size=(steps, state["w"].shape[0]))
+        from scipy.signal import lfilter  # here, not at import: scipy.signal costs 0.75 s of start-up
+
         # w(k) = a w(k-1) + e(k), with w(-1) the carried state
         w, _ = lfilter([1.0], [1.0, -a], e, axis=0, zi=(a * state["w"])[None, :])
         return w, {**state, "w": w[-1].copy()}

@@ -1,23 +1,77 @@
-"""Atomic file writes: a reader sees the old file or the complete new one, never a part.
+"""Atomic file writes that cannot hurt, and the manifest that marks a complete run.
 
-The new content goes to a temporary file in the target's own directory (a rename is only
-atomic within one file system), is flushed and fsynced, gets the permissions a plain
-``open()`` would give (``0o666 & ~umask``; a temporary file is private, 0600) and is then
-renamed over the target with :func:`os.replace`. A symlink is followed: the file it points
-to is replaced, the link stays. On any failure the temporary file is removed and the
-target is untouched; an ``OSError`` names the target, never the temporary file.
+Atomic: a reader sees the old file or the complete new one, never a part. The new content
+goes to a temporary file in the target's own directory (a rename is only atomic within one
+file system), is flushed and fsynced, gets the permissions a plain ``open()`` would give
+(``0o666 & ~umask``; a temporary file is private, 0600) and is then renamed over the target
+with :func:`os.replace`. A symlink is followed: the file it points to is replaced, the link
+stays. On any failure the temporary file is removed and the target is untouched; an
+``OSError`` names the target, never the temporary file.
+
+Cannot hurt: a target that exists and is not a regular file -- a directory, a FIFO, a
+socket, a device node, also through a symlink (a link to ``/dev/full``) -- is refused with
+an ``OSError`` naming it, before anything is written: a rename would replace the node with
+a regular file.
+
+Temporaries: ``.<name>.<pid>-<random>.tmp`` beside the target, ``pid`` the writer's process
+id. A process killed with ``kill -9`` leaves its temporary behind; the next write of the
+same target removes it: a temporary whose process is gone, or whose process id now
+belongs to a process started after the temporary was last written (a reused id), or one
+of the older naming ``.<name>.<random>.tmp`` (no process id) older than
+``TEMPORARY_MAX_AGE``. A live process's temporary is never removed.
+
+Manifest: a command that writes a directory of results writes ``manifest.json`` into it
+last (:func:`write_manifest`) and removes an older one first (:func:`start_results`), so
+that a directory without a manifest, or whose files differ from it, is a cut run. It holds
+``schema`` ("blur-env-manifest"), ``version`` (1), ``blur_env`` (the package version),
+``command`` (the command line, a list), ``created`` (UTC, ISO 8601) and ``files``: one
+``{"path", "bytes", "sha256"}`` per file written, ``path`` relative to the directory with
+``/`` separators. :func:`read_manifest` checks a directory against its manifest.
 """
 
 from __future__ import annotations
 
+import datetime
+import errno
+import hashlib
+import json
 import os
+import re
+import stat
 import tempfile
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterable
 from typing import BinaryIO
 
 from .errors import InvalidInputError
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text"]
+__all__ = [
+    "MANIFEST",
+    "TEMPORARY_MAX_AGE",
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "existing_kind",
+    "read_manifest",
+    "remove_stale_temporaries",
+    "start_results",
+    "write_manifest",
+]
+
+MANIFEST = "manifest.json"
+TEMPORARY_MAX_AGE = 86400.0  # s: a temporary without a process id is stale after a day
+_RANDOM = r"[a-z0-9_]{8}"  # tempfile's random part: 8 of these characters
+# a file name may hold any character but "/" and NUL: newlines too (DOTALL, \Z)
+_OURS = re.compile(rf"\.(?P<target>.+)\.(?P<pid>[0-9]+)-{_RANDOM}\.tmp\Z", re.DOTALL)
+_OLDER = re.compile(rf"\.(?P<target>.+)\.{_RANDOM}\.tmp\Z", re.DOTALL)
+_IMPORTED = time.time()  # every temporary this process writes is newer than this
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
 
 
 def _umask() -> int:
@@ -41,6 +95,32 @@ def _target(path: str | os.PathLike) -> str:
     return os.path.realpath(os.path.abspath(os.fspath(path)))
 
 
+def existing_kind(path: str | os.PathLike) -> str | None:
+    """What ``path`` is when a write must not replace it, symlinks followed: "a directory",
+    "a FIFO", "a socket", "a character device", "a block device" (or "not a regular
+    file"); None when it is a regular file or does not exist (a dangling link included).
+
+    Checking never opens the path: opening a FIFO would block.
+    """
+    try:
+        mode = os.stat(_target(path)).st_mode
+    except OSError:  # absent, or a component is not a directory: the write itself fails then
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+
+
+def _refuse_non_regular(path: str | os.PathLike) -> None:
+    """Raise an ``OSError`` naming ``path`` when it exists and is not a regular file."""
+    kind = existing_kind(path)
+    if kind == "a directory":
+        raise IsADirectoryError(errno.EISDIR, "is a directory, not a file", os.fspath(path))
+    if kind is not None:
+        raise FileExistsError(errno.EEXIST, f"exists and is {kind}, not a regular file: it is not replaced",
+                              os.fspath(path))
+
+
 def _fsync_directory(folder: str) -> None:
     """Make the rename itself durable; best effort (not every OS or file system lets a
     directory be opened or synced, and the data is already safe in the file)."""
@@ -56,6 +136,73 @@ def _fsync_directory(folder: str) -> None:
         os.close(fd)
 
 
+def _started(pid: int) -> float | None:
+    """When process ``pid`` started (s since the epoch), from Linux's /proc; None where
+    that cannot be read. This process: at the latest when this module was imported."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, after the command's name
+        with open("/proc/stat", encoding="ascii") as f:
+            boot = next(int(line.split()[1]) for line in f if line.startswith("btime "))
+        return boot + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, StopIteration):
+        return _IMPORTED if pid == os.getpid() else None
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (signal 0 checks without sending anything)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, OverflowError):  # none, or an id no process can have
+        return False
+    except OSError:  # another user's process (EPERM), or no way to tell: kept as alive
+        return True
+    return True
+
+
+def _stale(name: str, target: str, mtime: float, now: float) -> bool:
+    """Whether the file ``name`` is a temporary of ``target`` that no live writer owns."""
+    ours = _OURS.match(name)  # match: anchored at the start
+    if ours is not None and ours["target"] == target:
+        pid = int(ours["pid"])
+        if not _alive(pid):
+            return True
+        started = _started(pid)
+        # a live process started after the temporary was last written is not its writer (a
+        # reused id); 1 s of margin for coarse file-system clocks
+        return started is not None and mtime < started - 1.0
+    older = _OLDER.match(name)
+    return older is not None and older["target"] == target and now - mtime > TEMPORARY_MAX_AGE
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[str]:
+    """Remove the temporaries that writes of ``path`` left behind when killed (see the
+    module's docstring for which); called by :func:`atomic_write` before each write.
+
+    Returns:
+        The paths removed. Nothing is raised: a temporary that cannot be removed stays.
+    """
+    folder, name = os.path.split(_target(path))
+    removed, now = [], time.time()
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not (entry.name.startswith(f".{name}.") and entry.name.endswith(".tmp")):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if stat.S_ISREG(st.st_mode) and _stale(entry.name, name, st.st_mtime, now):
+                os.unlink(entry.path)
+                removed.append(entry.path)
+        except OSError:
+            continue
+    return removed
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> None:
     """Write a file atomically: ``write(f)`` fills a temporary binary file that then replaces ``path``.
 
@@ -67,27 +214,33 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
 
     Raises:
         OSError: the file cannot be written (a missing or read-only directory, a full
-            disk, ``path`` an existing directory); its ``filename`` is ``path``, never the
-            temporary file's. The target is then unchanged.
+            disk); ``path`` (or the file a symlink ``path`` points to) exists and is not a
+            regular file: ``IsADirectoryError`` for a directory, ``FileExistsError`` for a
+            FIFO, socket or device, raised before ``write`` is called. Its ``filename`` is
+            ``path``, never the temporary file's. The target is then unchanged.
         Exception: whatever ``write`` raises, unchanged; the target is then unchanged and
             no temporary file is left behind.
     """
     shown = os.fspath(path)
+    _refuse_non_regular(path)
     target = _target(path)
     folder, name = os.path.split(target)
+    remove_stale_temporaries(target)
     tmp_name = None
     try:
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.", suffix=".tmp", delete=False) as tmp:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.{os.getpid()}-", suffix=".tmp",
+                                         delete=False) as tmp:
             tmp_name = tmp.name
             write(tmp)
             tmp.flush()
             os.fsync(tmp.fileno())  # the data is on disk before the rename makes it visible
         os.chmod(tmp_name, 0o666 & ~_umask())  # the mode open() would give, not the private 0600
+        _refuse_non_regular(path)  # again: the node may have appeared while the content was written
         os.replace(tmp_name, target)
         tmp_name = None
     except OSError as exc:
         # name the target, not the temporary file (an error about another file is kept)
-        if exc.filename is None or exc.filename in (tmp_name, target, folder) or (
+        if exc.filename is None or exc.filename in (tmp_name, target, folder, shown) or (
             isinstance(exc.filename, str) and os.path.dirname(exc.filename) == folder
         ):
             raise OSError(exc.errno, exc.strerror or str(exc), shown) from None
@@ -126,3 +279,116 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     if not isinstance(text, str):
         raise InvalidInputError(f"atomic_write_text: text must be a str, got {type(text).__name__}")
     atomic_write_bytes(path, text.encode(encoding))
+
+
+# the manifest of a results directory -----------------------------------------------------------
+def _version() -> str:
+    """The installed package's version (its metadata), else the source's ``__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("blur-env")
+    except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
+        from . import __version__
+
+        return __version__
+
+
+def start_results(folder: str | os.PathLike) -> None:
+    """Make ``folder`` (with its parents) for a run's results and remove its manifest, so
+    that the directory reads as incomplete until :func:`write_manifest` ends the run.
+
+    Raises:
+        OSError: ``folder`` cannot be made, or its manifest cannot be removed or is not a
+            regular file (named in the error).
+    """
+    os.makedirs(folder, exist_ok=True)
+    manifest = os.path.join(os.fspath(folder), MANIFEST)
+    _refuse_non_regular(manifest)
+    try:
+        os.unlink(manifest)  # a link is removed, never what it points to
+    except FileNotFoundError:
+        pass
+
+
+def _sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _entry(folder: str, path: str) -> dict:
+    """One file's manifest entry; ``path`` relative to ``folder`` unless absolute."""
+    full = path if os.path.isabs(path) else os.path.join(folder, path)
+    name = os.path.relpath(os.path.abspath(full), os.path.abspath(folder)).replace(os.sep, "/")
+    return {"path": name, "bytes": os.path.getsize(full), "sha256": _sha256(full)}
+
+
+def _expand(folder: str, paths: Iterable[str | os.PathLike]) -> list[str]:
+    """``paths``, each directory among them replaced by the regular files under it (sorted)."""
+    files: list[str] = []
+    for p in map(os.fspath, paths):
+        full = p if os.path.isabs(p) else os.path.join(folder, p)
+        if os.path.isdir(full):
+            files += sorted(os.path.join(root, f) for root, _, names in os.walk(full) for f in names)
+        else:
+            files.append(full)
+    return files
+
+
+def write_manifest(folder: str | os.PathLike, paths: Iterable[str | os.PathLike], command: Iterable[str]) -> str:
+    """Write ``folder``'s ``manifest.json`` (atomically), the last file of a run.
+
+    Args:
+        folder: the results directory.
+        paths: the files the run wrote, relative to ``folder`` or absolute; a directory
+            stands for every file under it.
+        command: the command line that made them (``["blur-env", "compare", ...]``).
+
+    Returns:
+        The manifest's path.
+
+    Raises:
+        OSError: a listed file cannot be read, or the manifest cannot be written.
+    """
+    folder = os.fspath(folder)
+    manifest = {
+        "schema": "blur-env-manifest",
+        "version": 1,
+        "blur_env": _version(),
+        "command": [str(c) for c in command],
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "files": [_entry(folder, p) for p in _expand(folder, paths)],
+    }
+    path = os.path.join(folder, MANIFEST)
+    atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def read_manifest(folder: str | os.PathLike) -> dict:
+    """``folder``'s manifest, checked against the files: a complete run's.
+
+    Raises:
+        ValueError: no manifest (a run cut before its end, or not a blur-env run), or a
+            listed file that is missing or whose size or sha256 differs (named).
+    """
+    folder = os.fspath(folder)
+    path = os.path.join(folder, MANIFEST)
+    try:
+        with open(path, encoding="utf-8") as f:
+            manifest = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{folder!r} has no {MANIFEST}: an incomplete run, or none of blur-env's") from None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path!r} cannot be read as a manifest: {exc}") from None
+    for entry in manifest.get("files", []):
+        full = os.path.join(folder, *entry["path"].split("/"))
+        try:
+            same = _entry(folder, full) == entry
+        except OSError:
+            raise ValueError(f"{folder!r}: {entry['path']!r}, listed in {MANIFEST}, is missing") from None
+        if not same:
+            raise ValueError(f"{folder!r}: {entry['path']!r} differs from {MANIFEST} (size or sha256)")
+    return manifest

@@ -17,23 +17,28 @@
   Neither is imported here.
 """
 
-from .base import Correction, Diagnostics, Estimator, RunResult
-from .calibration import calibrate_kernel
-from .disturbance_model import DisturbanceModel
-from .ekf import MomentEKF
-from .ibe import IBE
-from .lifting import Lifted, fast_trajectory, lift
-from .mbe import MBE1, mbe1_gain
-from .observability import (
-    is_observable,
-    mbep_locally_observable,
-    mbep_sequence_locally_observable,
-    mbep_sequence_sufficient,
-    mbep_sufficient,
-)
-from .recording import Recording, RecordingError
-from .streak import cramer_rao_bound, window_model
-from .wrappers import FastStateObservation
+from __future__ import annotations
+
+import importlib
+
+# Each public name and the module that defines it, imported on first use (PEP 562): the
+# ``blur-env`` command imports :mod:`estimators.cli` for ``--help`` without the estimators,
+# the simulator or SciPy behind them.
+_HOMES = {
+    "Correction": "base", "Diagnostics": "base", "Estimator": "base", "RunResult": "base",
+    "calibrate_kernel": "calibration",
+    "DisturbanceModel": "disturbance_model",
+    "MomentEKF": "ekf",
+    "IBE": "ibe",
+    "Lifted": "lifting", "fast_trajectory": "lifting", "lift": "lifting",
+    "MBE1": "mbe", "mbe1_gain": "mbe",
+    "is_observable": "observability", "mbep_locally_observable": "observability",
+    "mbep_sequence_locally_observable": "observability", "mbep_sequence_sufficient": "observability",
+    "mbep_sufficient": "observability",
+    "Recording": "recording", "RecordingError": "recording",
+    "cramer_rao_bound": "streak", "window_model": "streak",
+    "FastStateObservation": "wrappers",
+}
 
 __all__ = [
     "IBE",
@@ -60,3 +65,17 @@ __all__ = [
     "lift",
     "window_model",
 ]
+
+
+def __getattr__(name: str):
+    """A public name, imported from its module on first use (then cached here)."""
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'estimators' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{home}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -1,19 +1,32 @@
-"""The ``blur-env`` command: the simulator and the paper's experiments.
+"""blur-env: the tip-tilt mirror simulator and the paper's experiments.
 
-::
+  blur-env compare                  the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds (Fig. 9-11)
+  blur-env sweep NAME [--quick]     stray-far, stray-overlap or noise; joblib here or --scheduler tcp://HOST:8786
+  blur-env control                  closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
+  blur-env train --steps 40000      PPO on the moment EKF's fast-rate state; control --policy evaluates it
+  blur-env simulate                 one episode, its frames as a picture
+  blur-env record --out run.npz     a recording from the simulator, truth included
+  blur-env estimate run.npz --out est.npz
+  blur-env config [--out rig.toml]  the setup as a TOML config to edit
 
-    blur-env compare                      # the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds
-    blur-env sweep stray-far|stray-overlap|noise [--quick] [--scheduler tcp://host:8786]
-    blur-env simulate                     # one episode, its frames as a picture
-    blur-env record --out run.npz         # a recording from the simulator
-    blur-env estimate run.npz --estimator ibe --out est.npz
-    blur-env control                      # closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
-    blur-env train --steps 40000          # PPO on the moment EKF's fast-rate state; control --policy evaluates it
+Every command that builds a world takes --config FILE.toml (docs/config.md).
 
-Every subcommand that builds a world takes ``--config FILE.toml`` (docs/config.md). Bad
-arguments and unusable files exit with status 2 and a message naming them, before
-anything runs; a write that fails after the run exits with 1. Files are written
-atomically. This module sits above :mod:`blur_env` and :mod:`estimators`.
+Outputs, one rule for every command:
+  compare, sweep, control, train and simulate write their results into the directory
+  --out DIR (default ./COMMAND; sweep: ./sweep-NAME), made with its parents. --out ''
+  writes nothing (train needs a directory). DIR/manifest.json is written last: the
+  files with their sizes and sha256, the command line and the blur-env version; a
+  directory without it, or whose files differ from it, is a cut run.
+  record and estimate write --out FILE (and estimate its --figure), config prints to
+  stdout unless --out FILE; parent directories are made.
+  Every command ends with "wrote PATH, ..." (on stderr with --json: stdout is the JSON).
+  Files are written atomically. A target that exists and is not a regular file (a FIFO,
+  a device, a directory, also behind a symlink), an output that is one of the inputs
+  (the recording, --config, --policy) or another output: exit 2 before the run.
+
+Exit status: 0; 2 for bad arguments or files, before anything runs (also when a Dask
+scheduler goes away mid-run: nothing is written then); 1 when the run fails or a file
+cannot be written after it; 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -23,44 +36,79 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 
-import numpy as np
-from threadpoolctl import threadpool_limits
+__all__ = ["build_parser", "main", "subparsers"]
 
-from blur_env import Timing
-from blur_env import cli as simulator_cli
-from blur_env.config import ConfigError, config_to_dict, dumps_toml, load_config
-from blur_env.files import atomic_write_text
+# The registries' names and defaults, written down once here so that building the parser
+# (and --help) imports none of the modules that define them (the estimators, the
+# simulator, SciPy, matplotlib, torch); tests/estimators/test_cli_help.py holds them equal
+# to the real ones.
+COMPARED = ("mbe1", "mbe2", "ibe_prior", "ibe_post", "ibe_plain")  # experiments.comparison.COMPARED
+ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame")  # experiments.runner.ESTIMATORS
+SWEEPS = ("stray-far", "stray-overlap", "noise")  # experiments.sweeps.SWEEPS
+SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame")  # experiments.sweeps
+QUICK_FRAMES = 12  # experiments.sweeps.QUICK_FRAMES
+SCENARIOS = ("none", "vibration", "drift", "band_limited")  # experiments.closed_loop.SCENARIOS
+CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
+ALGOS = ("ppo", "sac")  # experiments.training
+TRAIN_ESTIMATORS = ("ibe", "ekf", "mbe1")
+DEFAULT_STEPS = 40_000
+DEFAULT_EVAL_EVERY = 10_000
+DEFAULT_N_ENVS = 16
+DEFAULT_CONTROL_STEPS = 10
+DEFAULT_ESTIMATOR = "ekf"
+VIDEO_SUFFIXES = (".gif", ".mp4")  # experiments.video.VIDEO_SUFFIXES
+SIMULATE_MAX_FRAMES = 100_000  # blur_env.cli.MAX_FRAMES
+PICTURE = "simulate.png"  # blur_env.cli.PICTURE
 
-from .experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table
-from .experiments.comparison import COMPARED, compare, compare_table
-from .experiments.episode import paper_setup, setup_dict
-from .experiments.figures import compare_figures, control_figure, estimate_figure, have_matplotlib, sweep_figure
-from .experiments.logs import estimate, record, save_estimate
-from .experiments.runner import ESTIMATORS
-from .experiments.sweeps import QUICK_FRAMES, SWEEP_ESTIMATORS, SWEEPS, sweep, sweep_table
-from .experiments.training import (
-    ALGOS,
-    DEFAULT_CONTROL_STEPS,
-    DEFAULT_ESTIMATOR,
-    DEFAULT_EVAL_EVERY,
-    DEFAULT_N_ENVS,
-    DEFAULT_STEPS,
-    TRAIN_ESTIMATORS,
-    train,
-)
-from .experiments.video import VIDEO_SUFFIXES, episode_video
-from .recording import Recording, RecordingError
-
-__all__ = ["main"]
+# The files each results directory gets (besides manifest.json), checked before the run:
+# none may exist as something other than a regular file. The test of each command holds
+# them equal to what it writes.
+OUTPUT_NAMES = {
+    "compare": ("results.json", "fig9_output.png", "fig10_cost.png", "fig11_errors.png"),
+    "sweep": ("results.csv", "config.json", "sweep_{name}.png"),
+    "control": ("results.json", "control.png"),
+    "train": ("model.zip", "vecnormalize.pkl", "config.json"),  # and the directory tb/
+}
+POLICY_FILES = ("model.zip", "vecnormalize.pkl", "config.json")  # what control --policy reads
 
 MAX_SEEDS = 10_000
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 MAX_FRAMES = 10_000
-_count = simulator_cli._count
 
 
-def _names(choices, aliases: dict | None = None) -> callable:
+def _version() -> str:
+    """The installed package's version (its metadata), else the source's."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("blur-env")
+    except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
+        from blur_env import __version__
+
+        return __version__
+
+
+def _count(minimum: int, maximum: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer in ``minimum .. maximum`` (argparse names the option on
+    error). The same as ``blur_env.cli._count``, which this module does not import."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {value}")
+        return value
+
+    return parse
+
+
+def _names(choices, aliases: dict | None = None) -> Callable[[str], list[str]]:
     """An argparse type: a comma-separated list of names, each one of ``choices`` (or an
     alias for several)."""
     aliases = aliases or {}
@@ -76,9 +124,60 @@ def _names(choices, aliases: dict | None = None) -> callable:
     return parse
 
 
+# checks before the run ---------------------------------------------------------------------
+def _check_input(parser: argparse.ArgumentParser, option: str, path: str | None, directory: bool = False,
+                 must_exist: bool = True) -> None:
+    """An input file (or directory) exists and is one: a FIFO would block its reader.
+    ``must_exist=False``: a missing file is left to its reader's own message."""
+    if path is None:
+        return
+    from blur_env.files import existing_kind
+
+    kind = existing_kind(path)
+    if must_exist and not os.path.exists(path):
+        parser.error(f"{option} {path!r} does not exist")
+    if directory and kind == "a directory":
+        return
+    if kind is not None:
+        parser.error(f"{option} {path!r} is {kind}, not a file")
+
+
+def _inputs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The files a command reads, as ``(option, path)``: outputs must be none of them."""
+    inputs = []
+    if getattr(args, "config", None):
+        inputs.append(("--config", args.config))
+    if getattr(args, "file", None):
+        inputs.append(("the recording", args.file))
+    policy = getattr(args, "policy", None)
+    if policy:
+        folder = policy if os.path.isdir(policy) else os.path.dirname(policy) or "."
+        inputs += [("--policy", policy), ("--policy's directory", folder)]
+        inputs += [("--policy", os.path.join(folder, name)) for name in POLICY_FILES]
+    return inputs
+
+
+def _results_dir(parser: argparse.ArgumentParser, args: argparse.Namespace, names: tuple[str, ...]) -> str | None:
+    """``--out DIR`` checked before the run (exit 2): a directory that is or can be made,
+    none of its ``names`` or its manifest a non-regular file, an input or another output.
+    Returns ``args.out`` (None for ``''``)."""
+    from blur_env.cli import check_distinct, check_out_dir
+
+    if check_out_dir(parser, "--out", args.out, names) is None:
+        return None
+    outputs = [("--out", args.out)] + [(f"--out's {n}", os.path.join(args.out, n)) for n in (*names, "manifest.json")]
+    check_distinct(parser, outputs, _inputs(args))
+    return args.out
+
+
 def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_frames: int | None = None) -> dict:
     """The world: ``--config`` (or the paper's setup), ``--frames`` and ``--axes`` applied."""
+    from blur_env.config import ConfigError, load_config
+
+    from .experiments.episode import paper_setup
+
     if getattr(args, "config", None):
+        _check_input(parser, "--config", args.config)
         try:
             kwargs = load_config(args.config)
         except ConfigError as exc:
@@ -93,42 +192,9 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
     return kwargs
 
 
-def _writable_folder(parser: argparse.ArgumentParser, option: str, out: str, folder: str) -> None:
-    """``folder``, where ``option``'s ``out`` goes, exists as a writable directory (or exit 2)."""
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        parser.error(f"{option} {out!r}: {folder!r} is a file, not a directory")
-    if not os.path.isdir(folder):
-        parser.error(f"{option} {out!r}: the directory {folder!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        parser.error(f"{option} {out!r}: the directory {folder!r} is not writable")
-
-
-def _out_dir(parser: argparse.ArgumentParser, out: str) -> str | None:
-    """``--out DIR``, checked before the run: an existing writable directory, or one whose
-    parent is (it is made when the results are written); None for ``''``."""
-    if not out:
-        return None
-    path = os.path.realpath(os.path.abspath(out))
-    if os.path.exists(path) and not os.path.isdir(path):
-        parser.error(f"--out {out!r} exists and is not a directory")
-    _writable_folder(parser, "--out", out, path if os.path.isdir(path) else os.path.dirname(path))
-    return path
-
-
-def _make_dir(path: str) -> None:
-    os.makedirs(path, exist_ok=True)
-
-
-def _out_file(parser: argparse.ArgumentParser, out: str, suffix: str | tuple, option: str = "--out") -> str:
-    """A file ``option`` writes, checked before the run: its suffix, a writable directory."""
-    path = os.path.realpath(os.path.abspath(out))
-    suffixes = (suffix,) if isinstance(suffix, str) else suffix
-    if not out.lower().endswith(suffixes):
-        parser.error(f"{option} {out!r}: the file must end in {' or '.join(suffixes)}")
-    if os.path.isdir(path):
-        parser.error(f"{option} {out!r} is a directory")
-    _writable_folder(parser, option, out, os.path.dirname(path))
-    return out
+def _make_parent(path: str) -> None:
+    """Make the directory a file goes into, with its parents."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
 
 def _seeds(args) -> list[int]:
@@ -140,6 +206,8 @@ def _json(data) -> str:
 
 
 def _plain(v):
+    import numpy as np
+
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, np.generic):
@@ -147,17 +215,43 @@ def _plain(v):
     return str(v)
 
 
+def _report(args) -> object:
+    """Where the summary and "wrote ..." go: stderr with ``--json`` (stdout is the JSON)."""
+    return sys.stderr if getattr(args, "json", False) else sys.stdout
+
+
 def _write_fail(command: str, what: str, exc: OSError) -> int:
     print(f"blur-env {command}: cannot write {what}: {exc.strerror or exc}", file=sys.stderr)
     return 1
 
 
-def _write_results(command: str, args, out: str, texts: dict, figures) -> int:
-    """Write ``texts`` (file name -> text) into ``out`` (made if missing), then the figures
-    ``figures(out) -> paths`` when matplotlib is there; say what was written (on stderr
-    with ``--json``, whose stdout is the JSON). Returns the exit status."""
+def _run_failed(command: str, args, exc: Exception) -> int:
+    """The exit status of a run that raised ``exc``: 2 when the scheduler went away (a
+    clear message, nothing written), 1 when it could not be reached or the run failed."""
+    from .experiments.parallel import SchedulerLost
+
+    if isinstance(exc, SchedulerLost):
+        print(f"blur-env {command}: {exc}; nothing was written", file=sys.stderr)
+        return 2
+    if isinstance(exc, OSError):  # the scheduler cannot be reached
+        print(f"blur-env {command}: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
+        return 1
+    print(f"blur-env {command}: {exc}", file=sys.stderr)
+    return 1
+
+
+def _write_results(command: str, args, texts: dict, figures) -> int:
+    """Write ``texts`` (file name -> text) into ``--out`` (made if missing, its old
+    manifest removed first), then the figures ``figures(out) -> paths`` when matplotlib is
+    there, then the manifest; say what was written. Returns the exit status."""
+    from blur_env.cli import finish_outputs
+    from blur_env.files import atomic_write_text, start_results
+
+    from .experiments.figures import have_matplotlib
+
+    out = args.out
     try:
-        _make_dir(out)
+        start_results(out)
         written = []
         for name, text in texts.items():
             atomic_write_text(os.path.join(out, name), text)
@@ -167,16 +261,24 @@ def _write_results(command: str, args, out: str, texts: dict, figures) -> int:
         else:
             print(f"blur-env {command}: no figures: matplotlib is missing (pip install 'blur-env[plot]')",
                   file=sys.stderr)
+        finish_outputs(out, written, args.command_line, _report(args))
     except OSError as exc:
-        return _write_fail(command, f"into {args.out!r}", exc)
-    print("wrote " + ", ".join(os.path.relpath(p) for p in written), file=sys.stderr if args.json else sys.stdout)
+        return _write_fail(command, f"into {out!r}", exc)
+    return 0
+
+
+def _nothing_written(args) -> int:
+    print("wrote nothing (--out '')", file=_report(args))
     return 0
 
 
 # compare -----------------------------------------------------------------------------------
 def _compare(args, parser) -> int:
     kwargs = _setup(parser, args)
-    out = _out_dir(parser, args.out)
+    out = _results_dir(parser, args, OUTPUT_NAMES["compare"])
+    from .experiments.comparison import compare, compare_table
+    from .experiments.figures import compare_figures
+
     t0 = time.perf_counter()
     try:
         comparison = compare(kwargs, _seeds(args), args.estimators, progress=not args.no_progress)
@@ -185,271 +287,517 @@ def _compare(args, parser) -> int:
         return 1
     results = comparison.results
     results["config"]["seconds"] = round(time.perf_counter() - t0, 3)
-    text = compare_table(results, per_frame=not args.brief)
-    print(text, file=sys.stderr if args.json else sys.stdout)
+    print(compare_table(results, per_frame=not args.brief), file=_report(args))
     if args.json:
         print(_json(results))
     if out is None:
-        return 0
-    return _write_results("compare", args, out, {"results.json": _json(results) + "\n"},
+        return _nothing_written(args)
+    return _write_results("compare", args, {"results.json": _json(results) + "\n"},
                           lambda d: compare_figures(comparison, d))
 
 
-# sweep -------------------------------------------------------------------------------------
-def _check_scheduler(parser: argparse.ArgumentParser, address: str) -> None:
-    """``--scheduler``: Dask installed and an address it can parse, before the run."""
+# sweep, control ----------------------------------------------------------------------------
+def _schemes() -> list[str]:
+    """The schemes of a remote Dask scheduler's address: distributed's, less inproc."""
+    try:
+        from distributed.comm.registry import backends
+    except ImportError:  # pragma: no cover - checked before
+        return ["tcp", "tls"]
+    return sorted(set(backends) - {"inproc"})
+
+
+def _check_scheduler(parser: argparse.ArgumentParser, address: str | None) -> None:
+    """``--scheduler``: Dask installed and the address of a remote scheduler, refused
+    before the run otherwise (exit 2) with the schemes accepted."""
+    if address is None:
+        return
     try:
         from distributed.comm import parse_address, parse_host_port
     except ImportError:
         parser.error("--scheduler needs Dask: pip install 'blur-env[dask]' (or leave it out to run on joblib)")
+    schemes = _schemes()
+    accepted = f"a scheduler address such as tcp://HOST:8786 (schemes: {', '.join(schemes)})"
     try:
         scheme, location = parse_address(address)
-        if scheme in ("tcp", "tls", "ucx", "ws", "wss"):
-            parse_host_port(location)
     except (ValueError, TypeError) as exc:
-        parser.error(f"--scheduler {address!r} is not a scheduler address such as tcp://host:8786: {exc}")
+        parser.error(f"--scheduler {address!r} is not {accepted}: {exc}")
+    if scheme == "inproc":
+        parser.error(f"--scheduler {address!r}: inproc:// names a scheduler inside one Python process, and blur-env "
+                     f"starts none; give {accepted}")
+    if scheme not in schemes:
+        hint = " (http:// is the dashboard's address, not the scheduler's)" if scheme in ("http", "https") else ""
+        parser.error(f"--scheduler {address!r}: unknown scheme {scheme + '://'!r}{hint}; give {accepted}")
+    try:
+        host, port = parse_host_port(location)
+    except (ValueError, TypeError) as exc:
+        parser.error(f"--scheduler {address!r} is not {accepted}: {exc}")
+    if not host or not 0 < int(port) < 65536:
+        parser.error(f"--scheduler {address!r}: needs a host and a port in 1 .. 65535, as in {accepted}")
 
 
 def _sweep(args, parser) -> int:
-    if args.scheduler is not None:
-        _check_scheduler(parser, args.scheduler)
+    _check_scheduler(parser, args.scheduler)
+    if args.out is None:
+        args.out = f"sweep-{args.name}"
     kwargs = _setup(parser, args, QUICK_FRAMES if args.quick and args.frames is None and not args.config else None)
-    out = _out_dir(parser, args.out)
+    names = tuple(n.format(name=args.name) for n in OUTPUT_NAMES["sweep"])
+    out = _results_dir(parser, args, names)
+    from .experiments.figures import sweep_figure
+    from .experiments.parallel import SchedulerLost
+    from .experiments.sweeps import sweep, sweep_table
+
     try:
         result = sweep(
             args.name, kwargs, _seeds(args), quick=args.quick, estimators=args.estimators,
             n_jobs=args.jobs, scheduler=args.scheduler, progress=not args.no_progress,
         )
-    except OSError as exc:  # the scheduler cannot be reached
-        print(f"blur-env sweep: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:
-        print(f"blur-env sweep: {exc}", file=sys.stderr)
-        return 1
-    print(sweep_table(result), file=sys.stderr if args.json else sys.stdout)
+    except (OSError, ValueError, SchedulerLost) as exc:
+        return _run_failed("sweep", args, exc)
+    print(sweep_table(result), file=_report(args))
     if args.json:
         print(_json({"config": result.config, "rows": result.rows}))
     if out is None:
-        return 0
-    return _write_results("sweep", args, out,
-                          {"results.csv": result.csv(), "config.json": _json(result.config) + "\n"},
+        return _nothing_written(args)
+    return _write_results("sweep", args, {"results.csv": result.csv(), "config.json": _json(result.config) + "\n"},
                           lambda d: [sweep_figure(result, d)])
 
 
-# record, estimate --------------------------------------------------------------------------
+def _check_policy(parser: argparse.ArgumentParser, policy: str | None) -> None:
+    """``--policy``: a ``blur-env train`` directory (or its model.zip), before the run."""
+    if policy is None:
+        return
+    _check_input(parser, "--policy", policy, directory=True)
+    folder = policy if os.path.isdir(policy) else os.path.dirname(policy) or "."
+    for name in POLICY_FILES:
+        if not os.path.isfile(os.path.join(folder, name)):
+            parser.error(f"--policy {policy!r} is not a blur-env train directory: {name} is missing in {folder!r}")
+
+
+def _control(args, parser) -> int:
+    _check_scheduler(parser, args.scheduler)
+    _check_policy(parser, args.policy)
+    kwargs = {} if not args.config else _setup(parser, args)
+    if args.frames is not None:
+        kwargs["max_frames"] = args.frames
+    out = _results_dir(parser, args, OUTPUT_NAMES["control"])
+    from .experiments.closed_loop import control_benchmark, control_table
+    from .experiments.figures import control_figure
+    from .experiments.parallel import SchedulerLost
+
+    try:
+        result = control_benchmark(args.scenarios, args.controllers, _seeds(args), kwargs, n_jobs=args.jobs,
+                                   scheduler=args.scheduler, progress=not args.no_progress, policy=args.policy)
+    except (OSError, ValueError, SchedulerLost) as exc:
+        return _run_failed("control", args, exc)
+    print(control_table(result), file=_report(args))
+    if args.json:
+        print(_json(result))
+    if out is None:
+        return _nothing_written(args)
+    return _write_results("control", args, {"results.json": _json(result) + "\n"},
+                          lambda d: [control_figure(result, d)])
+
+
+# train -------------------------------------------------------------------------------------
+def _train(args, parser) -> int:
+    if not args.out:
+        parser.error("--out '': train needs a directory for its agent (model.zip, vecnormalize.pkl, config.json)")
+    _results_dir(parser, args, OUTPUT_NAMES["train"])
+    from blur_env.files import existing_kind
+
+    tb = existing_kind(os.path.join(args.out, "tb"))
+    if tb not in (None, "a directory"):  # TensorBoard's log directory
+        parser.error(f"--out {args.out!r}: {os.path.join(args.out, 'tb')!r} exists and is {tb}, not a directory")
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    from blur_env.cli import finish_outputs
+    from blur_env.files import start_results
+
+    from .experiments.training import train
+
+    try:
+        start_results(args.out)
+    except OSError as exc:
+        return _write_fail("train", repr(args.out), exc)
+    config = train(args.algo, args.steps, args.out, scenario=args.scenario, estimator=args.estimator,
+                   n_envs=args.n_envs, control_steps=args.control_steps, seed=args.seed,
+                   progress=not args.no_progress, max_frames=args.frames, eval_every=args.eval_every)
+    print(f"trained {args.algo} for {args.steps} agent steps in {config['seconds']:.1f} s ({config['fps']:.0f} "
+          f"steps/s) on {args.scenario} through {args.estimator}")
+    if config.get("evaluations"):
+        best = max(r for _, r in config["evaluations"])
+        print(f"kept the agent of step {config['kept_step']} (mean return {best:.4g} over "
+              f"{len(config['evaluations'])} evaluations, {config['eval_seconds']:.1f} s)")
+    print(f"evaluate it: blur-env control --scenarios {args.scenario} --policy {args.out}")
+    names = [*OUTPUT_NAMES["train"], "tb"]
+    written = [os.path.join(args.out, n) for n in names if os.path.exists(os.path.join(args.out, n))]
+    try:
+        finish_outputs(args.out, written, args.command_line)
+    except OSError as exc:
+        return _write_fail("train", f"into {args.out!r}", exc)
+    return 0
+
+
+# record, estimate, config ------------------------------------------------------------------
+def _out_file(parser, args, option: str, path: str, suffixes: tuple[str, ...], others=()) -> None:
+    """A file output checked before the run (exit 2): its suffix, its target, not an input
+    nor one of the ``others`` outputs (``(option, path)`` pairs)."""
+    from blur_env.cli import check_distinct, check_out_file
+
+    check_out_file(parser, option, path, suffixes)
+    check_distinct(parser, [*others, (option, path)], _inputs(args))
+
+
 def _record(args, parser) -> int:
-    _out_file(parser, args.out, ".npz")
+    _out_file(parser, args, "--out", args.out, (".npz",))
     kwargs = _setup(parser, args)
+    from .experiments.episode import setup_dict
+    from .experiments.logs import record
+
     try:
         rec = record(kwargs, args.seed, config=setup_dict(kwargs))
     except ValueError as exc:
         print(f"blur-env record: {exc}", file=sys.stderr)
         return 1
     try:
+        _make_parent(args.out)
         rec.save(args.out)
     except OSError as exc:
         return _write_fail("record", repr(args.out), exc)
-    print(f"wrote {args.out}: {rec.n_frames} frames of {rec.camera.shape[0]} x {rec.camera.shape[1]} px, "
+    print(f"recorded {rec.n_frames} frames of {rec.camera.shape[0]} x {rec.camera.shape[1]} px, "
           f"{rec.inputs.shape[1]} inputs per frame, truth included")
+    print(f"wrote {args.out}")
     return 0
 
 
-def _estimate(args, parser) -> int:
-    _out_file(parser, args.out, ".npz")
-    if os.path.exists(args.file) and os.path.exists(args.out) and os.path.samefile(args.file, args.out):
-        parser.error(f"--out {args.out!r} is the recording itself: it would be replaced by the estimate")
+def _estimate_outputs(args, parser) -> str | None:
+    """Check ``estimate``'s inputs and outputs before the run; returns the figure's path
+    (None for none)."""
+    _check_input(parser, "the recording", args.file, must_exist=False)  # Recording.load names a missing one
+    _out_file(parser, args, "--out", args.out, (".npz",))
     figure = args.figure if args.figure is not None else os.path.splitext(args.out)[0] + ".png"
     if figure:
-        _out_file(parser, figure, FIGURE_SUFFIXES, "--figure")
+        _out_file(parser, args, "--figure", figure, FIGURE_SUFFIXES, others=[("--out", args.out)])
+    return figure or None
+
+
+def _estimate(args, parser) -> int:
+    figure = _estimate_outputs(args, parser)
+    import numpy as np
+
+    from .experiments.figures import estimate_figure, have_matplotlib
+    from .experiments.logs import estimate, save_estimate
+    from .recording import Recording, RecordingError
+
     try:
         rec = Recording.load(args.file)
     except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
         print(f"blur-env estimate: {exc}", file=sys.stderr)
         return 2
     result = estimate(rec, args.estimator, source=args.file)
+    written = [args.out]
     try:
+        _make_parent(args.out)
         save_estimate(args.out, result)
         if figure and have_matplotlib():
+            _make_parent(figure)
             estimate_figure(figure, rec, result)
+            written.append(figure)
     except OSError as exc:
-        return _write_fail("estimate", f"{args.out!r}", exc)
+        return _write_fail("estimate", f"{exc.filename or args.out!r}", exc)
     skipped = int(np.sum(result["skipped"]))
     print(f"{args.estimator} on {args.file}: {rec.n_frames} frames ({skipped} without an update), "
-          f"trajectory of {len(result['trajectory'])} fast steps -> {args.out}")
+          f"trajectory of {len(result['trajectory'])} fast steps")
     if "steady_state" in result:
         ss = result["steady_state"]
         print("RMS error against the truth, frames 3 .. J - 1: states "
               + ", ".join(f"{v:.4g}" for v in ss["rms"]) + "; output (px) "
               + ", ".join(f"{v:.4g}" for v in ss["rms_output"]))
-    if figure and have_matplotlib():
-        print(f"figure: {figure}")
-    return 0
-
-
-def _control(args, parser) -> int:
-    if args.scheduler is not None:
-        _check_scheduler(parser, args.scheduler)
-    kwargs = {} if not args.config else _setup(parser, args)
-    if args.frames is not None:
-        kwargs["max_frames"] = args.frames
-    out = _out_dir(parser, args.out)
-    try:
-        result = control_benchmark(args.scenarios, args.controllers, _seeds(args), kwargs, n_jobs=args.jobs,
-                                   scheduler=args.scheduler, progress=not args.no_progress, policy=args.policy)
-    except OSError as exc:
-        print(f"blur-env control: --scheduler {args.scheduler!r}: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:
-        print(f"blur-env control: {exc}", file=sys.stderr)
-        return 1
-    print(control_table(result), file=sys.stderr if args.json else sys.stdout)
-    if args.json:
-        print(_json(result))
-    if out is None:
-        return 0
-    return _write_results("control", args, out, {"results.json": _json(result) + "\n"},
-                          lambda d: [control_figure(result, d)])
-
-
-def _train(args, parser) -> int:
-    out = _out_dir(parser, args.out)
-    try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
-    _make_dir(out)
-    config = train(args.algo, args.steps, out, scenario=args.scenario, estimator=args.estimator, n_envs=args.n_envs,
-                   control_steps=args.control_steps, seed=args.seed, progress=not args.no_progress,
-                   max_frames=args.frames, eval_every=args.eval_every)
-    print(f"trained {args.algo} for {args.steps} agent steps in {config['seconds']:.1f} s ({config['fps']:.0f} "
-          f"steps/s) on {args.scenario} through {args.estimator}; wrote {os.path.relpath(out)}/model.zip, "
-          f"vecnormalize.pkl, config.json, tb/")
-    if config.get("evaluations"):
-        best = max(r for _, r in config["evaluations"])
-        print(f"kept the agent of step {config['kept_step']} (mean return {best:.4g} over "
-              f"{len(config['evaluations'])} evaluations, {config['eval_seconds']:.1f} s)")
-    print(f"evaluate it: blur-env control --scenarios {args.scenario} --policy {os.path.relpath(out)}")
+    print("wrote " + ", ".join(written))
     return 0
 
 
 def _config_command(args, parser) -> int:
     if args.out:
-        _out_file(parser, args.out, ".toml")
+        _out_file(parser, args, "--out", args.out, (".toml",))
     kwargs = _setup(parser, args)
+    from blur_env.config import config_to_dict, dumps_toml
+    from blur_env.files import atomic_write_text
+
     text = dumps_toml({"schema": "blur-env-config", "version": 1, **config_to_dict(**kwargs)})
+    if not args.out:
+        print(text, end="")  # stdout is the config: nothing else goes there
+        return 0
+    try:
+        _make_parent(args.out)
+        atomic_write_text(args.out, text)
+    except OSError as exc:
+        return _write_fail("config", repr(args.out), exc)
+    print(f"wrote {args.out}")
+    return 0
+
+
+# simulate ----------------------------------------------------------------------------------
+def _simulate_outputs(args, sub) -> str | None:
+    """Check ``simulate``'s outputs before the run; returns the picture's format."""
+    from blur_env import cli as simulator_cli
+
+    fmt = simulator_cli._check_out(sub, args)
+    outputs = []
     if args.out:
+        outputs = [("--out", args.out), ("--picture", simulator_cli.picture_path(args)),
+                   ("--out's manifest.json", os.path.join(args.out, "manifest.json"))]
+    if args.video:
+        outputs.append(("--video", args.video))
+        simulator_cli.check_out_file(sub, "--video", args.video, VIDEO_SUFFIXES)
+        if args.video.lower().endswith(".mp4"):
+            try:
+                import imageio.v3  # noqa: F401
+            except ImportError:
+                sub.error("--video: an .mp4 needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg);"
+                          " a .gif needs nothing more")
+    simulator_cli.check_distinct(sub, outputs, _inputs(args))
+    return fmt
+
+
+def _simulate(args, sub) -> int:
+    kwargs = None
+    if args.config:
+        from blur_env.config import ConfigError, load_config
+
+        _check_input(sub, "--config", args.config)
         try:
-            atomic_write_text(args.out, text)
+            kwargs = load_config(args.config)
+        except ConfigError as exc:
+            sub.error(f"--config: {exc}")
+    fmt = _simulate_outputs(args, sub)
+    from blur_env import Timing
+    from blur_env import cli as simulator_cli
+
+    code, written = simulator_cli.run_simulate(args, fmt, kwargs)
+    if code != 0:
+        return code
+    if args.video:
+        from .experiments.episode import paper_setup
+        from .experiments.video import episode_video
+
+        world = dict(kwargs) if kwargs is not None else paper_setup(axes=args.axes, timing=Timing())  # as simulate
+        world["max_frames"] = args.frames
+        try:
+            _make_parent(args.video)
+            frames = episode_video(args.video, world, args.seed, args.estimator)
         except OSError as exc:
-            return _write_fail("config", repr(args.out), exc)
-        print(f"wrote {args.out}")
-    else:
-        print(text, end="")
+            return _write_fail("simulate", repr(args.video), exc)
+        except ValueError as exc:
+            print(f"blur-env simulate: --video: {exc}", file=sys.stderr)
+            return 1
+        print(f"video            : {args.video} ({frames} frames; true path red, {args.estimator} cyan)")
+        written.append(args.video)
+    try:
+        simulator_cli.finish_outputs(args.out, written, args.command_line)
+    except OSError as exc:
+        return _write_fail("simulate", f"into {args.out!r}", exc)
     return 0
 
 
 # the parser --------------------------------------------------------------------------------
-def _common(p: argparse.ArgumentParser, frames_help: str) -> None:
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written (plain text); every option's help ends with its default,
+    unless the help states it already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or not action.option_strings or action.default in (None, argparse.SUPPRESS):
+            return text
+        if action.default is False and action.nargs == 0:
+            return f"{text} (default: off)"
+        return f"{text} (default: %(default)s)"
+
+
+def _sub(sub, name: str, text: str) -> argparse.ArgumentParser:
+    """A command's parser: ``text`` is its line in ``blur-env --help`` and its description."""
+    return sub.add_parser(name, help=text, description=text, formatter_class=_HelpFormatter)
+
+
+def _config_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE.toml",
-                   help="a hardware config (docs/config.md); default: the paper's setup")
+                   help="a hardware config (docs/config.md) (default: the paper's setup)")
+
+
+def _common(p: argparse.ArgumentParser, frames_help: str) -> None:
+    _config_option(p)
     p.add_argument("--frames", type=_count(1, MAX_FRAMES), default=None, help=frames_help)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="blur-env", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def _seed_options(p: argparse.ArgumentParser, seeds: int, what: str) -> None:
+    p.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=seeds, help=f"{what}, 1 .. {MAX_SEEDS}")
+    p.add_argument("--seed", type=_count(0), default=0, help="the first seed, >= 0")
 
-    cmp = sub.add_parser("compare", help="the paper's comparison (Fig. 9-11): MBE1, MBE2, IBE a priori/a posteriori")
-    _common(cmp, "frames per episode (default 30, the paper's J)")
-    cmp.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5, help="episodes (default 5)")
-    cmp.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
-    cmp.add_argument("--axes", type=int, choices=(1, 2), default=None, help="1 (the row sensor) or 2 (128 x 128)")
-    cmp.add_argument("--estimators", type=_names(list(COMPARED), {"ibe": ["ibe_prior", "ibe_post"]}),
+
+def _axes_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--axes", type=int, choices=(1, 2), default=None,
+                   help="1 (the 1 x 1600 row sensor) or 2 (a 128 x 128 camera) (default: the config's, else 1)")
+
+
+def _parallel_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=_count(1, 4096), default=None,
+                   help="joblib workers, at most one per task and per core (default: every core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run on a running Dask scheduler, tcp://HOST:PORT or tls://HOST:PORT (pip install "
+                        "'blur-env[dask]') (default: none, joblib here)")
+
+
+def _output_options(p: argparse.ArgumentParser, out: str, what: str) -> None:
+    p.add_argument("--out", default=out, metavar="DIR",
+                   help=f"results directory, made with its parents: {what} and manifest.json; '' writes nothing")
+    p.add_argument("--json", action="store_true", help="print the results as JSON on stdout (the table on stderr)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_compare(sub) -> None:
+    cmp = _sub(sub, "compare", "the paper's comparison (Fig. 9-11): MBE1, MBE2, IBE a priori/a posteriori")
+    _common(cmp, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30, the paper's J)")
+    _seed_options(cmp, 5, "episodes")
+    _axes_option(cmp)
+    cmp.add_argument("--estimators", type=_names(COMPARED, {"ibe": ["ibe_prior", "ibe_post"]}),
                      default=list(COMPARED),
-                     help=f"comma-separated, of {','.join(COMPARED)}; ibe: both IBE estimates (default all)")
-    cmp.add_argument("--out", default="compare", help="directory for results.json and the figures ('' for none)")
-    cmp.add_argument("--json", action="store_true", help="print results.json on stdout (the table goes to stderr)")
+                     help=f"comma-separated, of {','.join(COMPARED)}; ibe: both IBE estimates (default: all)")
+    _output_options(cmp, "compare", "results.json, the figures")
     cmp.add_argument("--brief", action="store_true", help="the steady-state table only")
-    cmp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    sw = sub.add_parser("sweep", help="steady-state errors over stray light or noise, many seeds, in parallel")
-    sw.add_argument("name", choices=list(SWEEPS), help="the sweep")
-    _common(sw, f"frames per episode (default 30; {QUICK_FRAMES} with --quick)")
-    sw.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=10, help="episodes per value (default 10)")
-    sw.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
+
+def _add_sweep(sub) -> None:
+    sw = _sub(sub, "sweep", "steady-state errors over stray light or noise, many seeds, in parallel")
+    sw.add_argument("name", choices=SWEEPS, help="the sweep: " + ", ".join(SWEEPS))
+    _common(sw, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30; {QUICK_FRAMES} "
+                "with --quick)")
+    _seed_options(sw, 10, "episodes per value")
     sw.add_argument("--quick", action="store_true", help="a small grid: well under a minute")
-    sw.add_argument("--estimators", type=_names(list(SWEEP_ESTIMATORS)), default=None,
+    sw.add_argument("--estimators", type=_names(SWEEP_ESTIMATORS), default=None,
                     help=f"comma-separated, of {','.join(SWEEP_ESTIMATORS)} "
                          "(default: all but ibe_frame; all for noise)")
-    sw.add_argument("--jobs", type=_count(1, 4096), default=None, help="joblib workers (default: every core)")
-    sw.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="run on an existing Dask cluster, e.g. tcp://host:8786 (pip install 'blur-env[dask]')")
-    sw.add_argument("--out", default="", help="directory for results.csv, config.json and the figure")
-    sw.add_argument("--json", action="store_true", help="print the rows as JSON on stdout")
+    _parallel_options(sw)
+    sw.add_argument("--out", default=None, metavar="DIR",
+                    help="results directory, made with its parents: results.csv, config.json, the figure and "
+                         "manifest.json; '' writes nothing (default: sweep-NAME)")
+    sw.add_argument("--json", action="store_true", help="print the rows as JSON on stdout (the table on stderr)")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    ctl = sub.add_parser("control", help="closed-loop pointing per controller and disturbance scenario")
-    _common(ctl, "frames per episode (default 30)")
-    ctl.add_argument("--scenarios", type=_names(list(SCENARIOS)), default=list(SCENARIOS),
-                     help=f"comma-separated, of {','.join(SCENARIOS)} (default all)")
-    ctl.add_argument("--controllers", type=_names(list(CONTROLLERS)), default=list(CONTROLLERS),
-                     help=f"comma-separated, of {','.join(CONTROLLERS)} (default all)")
-    ctl.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=3, help="episodes per pair (default 3)")
-    ctl.add_argument("--seed", type=_count(0), default=0, help="the first seed (default 0)")
-    ctl.add_argument("--jobs", type=_count(1, 4096), default=None, help="joblib workers (default: every core)")
-    ctl.add_argument("--scheduler", metavar="ADDRESS", default=None, help="run on an existing Dask cluster")
-    ctl.add_argument("--policy", metavar="DIR", default=None,
-                     help="a trained agent (blur-env train's --out, or its model.zip) to evaluate beside the others")
-    ctl.add_argument("--out", default="", help="directory for results.json and the figure")
 
-    trn = sub.add_parser("train", help="train a stable-baselines3 agent on an estimator's fast-rate state")
-    trn.add_argument("--algo", choices=list(ALGOS), default="ppo")
+def _add_control(sub) -> None:
+    ctl = _sub(sub, "control", "closed-loop pointing per controller and disturbance scenario")
+    _common(ctl, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30)")
+    ctl.add_argument("--scenarios", type=_names(SCENARIOS), default=list(SCENARIOS),
+                     help=f"comma-separated, of {','.join(SCENARIOS)} (default: all)")
+    ctl.add_argument("--controllers", type=_names(CONTROLLERS), default=list(CONTROLLERS),
+                     help=f"comma-separated, of {','.join(CONTROLLERS)} (default: all)")
+    _seed_options(ctl, 3, "episodes per pair")
+    _parallel_options(ctl)
+    ctl.add_argument("--policy", metavar="DIR", default=None,
+                     help="a trained agent (blur-env train's --out, or its model.zip) to evaluate beside the others "
+                          "(default: none)")
+    _output_options(ctl, "control", "results.json, the figure")
+
+
+def _add_train(sub) -> None:
+    trn = _sub(sub, "train", "train a stable-baselines3 agent on an estimator's fast-rate state")
+    trn.add_argument("--algo", choices=ALGOS, default="ppo", help="the algorithm: " + ", ".join(ALGOS))
     trn.add_argument("--steps", type=_count(1, 10**9), default=DEFAULT_STEPS,
-                     help=f"agent steps (default {DEFAULT_STEPS}: about 20 s here)")
-    trn.add_argument("--scenario", choices=list(SCENARIOS), default="vibration")
-    trn.add_argument("--estimator", choices=list(TRAIN_ESTIMATORS), default=DEFAULT_ESTIMATOR,
+                     help=f"agent steps (default {DEFAULT_STEPS}: about 20 s on 2 cores)")
+    trn.add_argument("--scenario", choices=SCENARIOS, default="vibration",
+                     help="the disturbance trained on: " + ", ".join(SCENARIOS))
+    trn.add_argument("--estimator", choices=TRAIN_ESTIMATORS, default=DEFAULT_ESTIMATOR,
                      help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF on 16 envs trains "
                           "3.6x faster than ibe on 4)")
-    trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS,
-                     help=f"parallel envs, batched (default {DEFAULT_N_ENVS})")
+    trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS, help="parallel envs, batched")
     trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,
-                     help=f"fast steps per agent action (default {DEFAULT_CONTROL_STEPS})")
-    trn.add_argument("--seed", type=_count(0), default=0)
+                     help="fast steps per agent action")
+    trn.add_argument("--seed", type=_count(0), default=0, help="the training seed, >= 0")
     trn.add_argument("--frames", type=_count(1, MAX_FRAMES), default=30, help="frames per training episode")
-    trn.add_argument("--out", default="train", help="run directory: model.zip, vecnormalize.pkl, config.json, tb/")
+    trn.add_argument("--out", default="train", metavar="DIR",
+                     help="run directory, made with its parents: model.zip, vecnormalize.pkl, config.json, tb/ "
+                          "and manifest.json")
     trn.add_argument("--eval-every", type=_count(0, 10**9), default=DEFAULT_EVAL_EVERY,
                      help=f"agent steps between evaluations; the best agent is kept (default {DEFAULT_EVAL_EVERY}; "
                           "0: keep the last)")
     trn.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ctl.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
-    ctl.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    sim = sub.add_parser("simulate", help="one episode on defaults under a documented excitation")
-    sim.add_argument("--config", metavar="FILE.toml", help="a hardware config (docs/config.md); replaces --axes")
-    simulator_cli.add_simulate_arguments(sim)
+
+def _add_simulate(sub) -> None:
+    sim = _sub(sub, "simulate", "one episode on defaults under a documented excitation")
+    sim.add_argument("--config", metavar="FILE.toml",
+                     help="a hardware config (docs/config.md); replaces --axes (default: the paper's setup)")
+    # the options of blur_env.cli.add_simulate_arguments, declared here without importing
+    # the simulator (test_cli_help holds them equal)
+    sim.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0 (default 0)")
+    sim.add_argument("--frames", type=_count(1, SIMULATE_MAX_FRAMES), default=30,
+                     help=f"frames per episode, 1 .. {SIMULATE_MAX_FRAMES} (default 30)")
+    sim.add_argument("--axes", type=int, choices=(1, 2), default=1,
+                     help="1 (the 1 x 1600 row sensor) or 2 (a 128 x 128 camera) (default 1)")
+    sim.add_argument("--out", default="simulate", metavar="DIR",
+                     help="results directory, made with its parents: the picture and manifest.json; '' writes "
+                          "nothing (default simulate)")
+    sim.add_argument("--picture", default=PICTURE, metavar="NAME",
+                     help=f"the picture's file name in --out; its suffix picks the format (png, pdf, svg, ...) "
+                          f"(default {PICTURE})")
     sim.add_argument("--video", metavar="FILE.gif", default=None,
-                     help="also a video, one video frame per camera frame: true path red, estimate cyan (.gif; .mp4 "
-                          "with imageio-ffmpeg)")
-    sim.add_argument("--estimator", choices=list(ESTIMATORS), default="ibe", help="the video's estimate (default ibe)")
+                     help="also a video at FILE (a path of its own, not inside --out), one video frame per camera "
+                          "frame: true path red, estimate cyan (.gif; .mp4 with imageio-ffmpeg) (default: none)")
+    sim.add_argument("--estimator", choices=ESTIMATORS, default="ibe", help="the video's estimate")
 
-    rec = sub.add_parser("record", help="a recording (.npz, docs/recording.md) from the simulator, truth included")
-    _common(rec, "frames (default 30)")
-    rec.add_argument("--seed", type=_count(0), default=0, help="episode seed (default 0)")
-    rec.add_argument("--axes", type=int, choices=(1, 2), default=None, help="1 (the row sensor) or 2 (128 x 128)")
-    rec.add_argument("--out", required=True, metavar="FILE.npz", help="the recording to write")
 
-    est = sub.add_parser("estimate", help="run an estimator on a recording: the fast-rate trajectory and covariances")
-    est.add_argument("file", metavar="RECORDING.npz")
-    est.add_argument("--estimator", choices=list(ESTIMATORS), default="ibe", help="default ibe")
-    est.add_argument("--out", required=True, metavar="FILE.npz", help="the estimate to write")
+def _add_files(sub) -> None:
+    rec = _sub(sub, "record", "a recording (.npz, docs/recording.md) from the simulator, truth included")
+    _common(rec, f"frames, 1 .. {MAX_FRAMES} (default: the config's, else 30)")
+    rec.add_argument("--seed", type=_count(0), default=0, help="episode seed, >= 0")
+    _axes_option(rec)
+    rec.add_argument("--out", required=True, metavar="FILE.npz",
+                     help="the recording to write (required; its directory is made)")
+
+    est = _sub(sub, "estimate", "run an estimator on a recording: the fast-rate trajectory and covariances")
+    est.add_argument("file", metavar="RECORDING.npz", help="the recording (docs/recording.md)")
+    est.add_argument("--estimator", choices=ESTIMATORS, default="ibe", help="the estimator: " + ", ".join(ESTIMATORS))
+    est.add_argument("--out", required=True, metavar="FILE.npz",
+                     help="the estimate to write (required; its directory is made)")
     est.add_argument("--figure", default=None, metavar="FILE.png",
-                     help="png, pdf or svg; default: --out with .png; '' for none")
+                     help="png, pdf or svg; '' for none (default: --out with .png)")
 
-    cfg = sub.add_parser("config", help="print (or --out) the setup as a TOML config to edit")
-    _common(cfg, "frames per episode")
-    cfg.add_argument("--axes", type=int, choices=(1, 2), default=None)
-    cfg.add_argument("--out", default="", metavar="FILE.toml")
+    cfg = _sub(sub, "config", "print (or --out) the setup as a TOML config to edit")
+    _common(cfg, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30)")
+    _axes_option(cfg)
+    cfg.add_argument("--out", default="", metavar="FILE.toml",
+                     help="the config to write, its directory made (default: print it on stdout)")
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: "blur-env X.Y.Z", the version read only when asked for (reading the
+    package metadata costs 40 ms of every start-up otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser._print_message(f"blur-env {_version()}\n", sys.stdout)
+        parser.exit()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``blur-env`` parser, built from this module alone (no estimator, simulator or
+    plotting module is imported: ``--help`` answers at once)."""
+    parser = argparse.ArgumentParser(prog="blur-env", description=__doc__, formatter_class=_HelpFormatter)
+    parser.add_argument("--version", action=_VersionAction, help="print blur-env's version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_compare, _add_sweep, _add_control, _add_train, _add_simulate, _add_files):
+        add(sub)
     return parser
+
+
+def subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The command name -> subparser map of a :func:`build_parser` parser."""
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -458,15 +806,25 @@ def main(argv: list[str] | None = None) -> int:
     BLAS runs on one thread (the products are small; a sweep's parallelism is its workers).
 
     Returns:
-        The exit status: 0; 1 when the run fails or its files cannot be written; 130 when
-        interrupted (Ctrl-C); 141 when the reader of stdout went away (``| head``).
+        The exit status: 0; 1 when the run fails or its files cannot be written; 2 when a
+        Dask scheduler went away mid-run; 130 when interrupted (Ctrl-C); 141 when the
+        reader of stdout went away (``| head``).
 
     Raises:
-        SystemExit: status 2 on a bad argument, config or recording, before anything runs.
+        SystemExit: status 2 on a bad argument, config or recording, or a deleted working
+            directory, before anything runs.
     """
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    sub = parser._subparsers._group_actions[0].choices[args.command]
+    args.command_line = ["blur-env", *argv]
+    sub = subparsers(parser)[args.command]
+    try:
+        os.getcwd()
+    except FileNotFoundError:  # every relative path (and the default --out) would fail later
+        sub.error("the working directory no longer exists (it was deleted): cd into an existing directory")
+    from threadpoolctl import threadpool_limits
+
     try:
         with threadpool_limits(1):  # small products: one BLAS thread is 10-50x faster on a busy machine
             return _dispatch(args, sub)
@@ -479,38 +837,12 @@ def main(argv: list[str] | None = None) -> int:
         return 141
 
 
+_COMMANDS = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
+             "config": _config_command, "control": _control, "train": _train, "simulate": _simulate}
+
+
 def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:
-    if args.command == "simulate":
-        kwargs = None
-        if args.config:
-            try:
-                kwargs = load_config(args.config)
-            except ConfigError as exc:
-                sub.error(f"--config: {exc}")
-        if args.video:
-            _out_file(sub, args.video, VIDEO_SUFFIXES, "--video")
-            if args.video.lower().endswith(".mp4"):
-                try:
-                    import imageio.v3  # noqa: F401
-                except ImportError:
-                    sub.error("--video: an .mp4 needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg);"
-                              " a .gif needs nothing more")
-        code = simulator_cli.simulate_command(args, sub, kwargs)
-        if code == 0 and args.video:
-            world = dict(kwargs) if kwargs is not None else paper_setup(axes=args.axes, timing=Timing())  # as simulate
-            world["max_frames"] = args.frames
-            try:
-                frames = episode_video(args.video, world, args.seed, args.estimator)
-            except OSError as exc:
-                return _write_fail("simulate", repr(args.video), exc)
-            except ValueError as exc:
-                print(f"blur-env simulate: --video: {exc}", file=sys.stderr)
-                return 1
-            print(f"video            : {args.video} ({frames} frames; true path red, {args.estimator} cyan)")
-        return code
-    commands = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-                "config": _config_command, "control": _control, "train": _train}
-    return commands[args.command](args, sub)
+    return _COMMANDS[args.command](args, sub)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -109,7 +109,8 @@ def test_each_quick_sweep_writes_csv_config_and_figure(name, tmp_path, capsys):
 
 def test_sweep_on_a_dask_cluster_matches_joblib(tmp_path, capsys):
     distributed = pytest.importorskip("distributed")
-    argv = ["sweep", "stray-overlap", "--quick", "--seeds", "2", "--frames", "6", "--json", "--no-progress"]
+    argv = ["sweep", "stray-overlap", "--quick", "--seeds", "2", "--frames", "6", "--json", "--no-progress",
+            "--out", ""]
     code, stdout, _ = run(argv + ["--jobs", "2"], capsys)
     assert code == 0
     local = json.loads(stdout)["rows"]
@@ -124,7 +125,7 @@ def test_sweep_on_a_dask_cluster_matches_joblib(tmp_path, capsys):
 def test_an_unreachable_scheduler_fails_cleanly(capsys, monkeypatch):
     pytest.importorskip("distributed")
     monkeypatch.setattr(parallel_module, "SCHEDULER_TIMEOUT", 1)
-    code, _, err = run(["sweep", "noise", "--quick", "--seeds", "1", "--frames", "4", "--no-progress",
+    code, _, err = run(["sweep", "noise", "--quick", "--seeds", "1", "--frames", "4", "--no-progress", "--out", "",
                         "--scheduler", "tcp://127.0.0.1:9"], capsys)
     assert code == 1 and "--scheduler 'tcp://127.0.0.1:9'" in err
 
@@ -235,7 +236,7 @@ def test_estimate_refuses_to_overwrite_its_recording(recording, tmp_path, capsys
     own.write_bytes(recording.read_bytes())
     with pytest.raises(SystemExit) as exc:
         cli.main(["estimate", str(own), "--out", str(own)])
-    assert exc.value.code == 2 and "is the recording itself" in capsys.readouterr().err
+    assert exc.value.code == 2 and "--out" in (err := capsys.readouterr().err) and "is the recording" in err
     assert Recording.load(own) == Recording.load(recording)
 
 

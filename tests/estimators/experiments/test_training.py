@@ -69,7 +69,8 @@ def test_the_training_env_passes_sb3s_checker():
     check_env(make_training_env("drift", "ekf", max_frames=2), warn=True)
 
 
-def test_train_and_control_from_the_command_line(tmp_path, capsys):
+def test_train_and_control_from_the_command_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # control writes ./control by default
     out = tmp_path / "agent"
     assert cli.main(["train", "--steps", "128", "--n-envs", "1", "--frames", "2", "--scenario", "none",
                      "--out", str(out), "--no-progress"]) == 0
@@ -78,6 +79,7 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys):
                      "--jobs", "1", "--policy", str(out), "--json", "--no-progress"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert "policy" in data["scenarios"]["none"]
+    assert (tmp_path / "control" / "manifest.json").is_file()
 
 
 def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
