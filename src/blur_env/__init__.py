@@ -34,6 +34,7 @@ from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, 
 from .rendering import render, render_dense
 from .stray import ramp, ring
 from .timing import Timing
+from .validation import ModelWarning
 from .video import RecordCameraVideo, video_frame
 
 __version__ = "0.1.0"
@@ -45,6 +46,7 @@ __all__ = [
     "Drift",
     "GaussianKernel",
     "InvalidInputError",
+    "ModelWarning",
     "Plant",
     "RecordCameraVideo",
     "StackedPlant",

@@ -38,10 +38,10 @@ _STRAY_KINDS = (
 def _stray_light(value, shape: tuple[int, int]):
     """``(stored, image)`` of a ``Camera.stray_light`` value: a StrayLight kept as is, a
     sequence of them as a tuple, an array as a read-only float copy; ``image`` is the
-    read-only (H, W) Y_d (zeros for None)."""
-    if value is None:
-        image = np.zeros(shape)
-    elif isinstance(value, StrayLight):
+    read-only (H, W) Y_d (for None, zeros that take no memory: a broadcast view)."""
+    if value is None:  # zeros that take no memory: a 2^26-pixel sensor would otherwise hold 512 MiB of them
+        return value, np.broadcast_to(np.zeros(()), shape)
+    if isinstance(value, StrayLight):
         _check_stray(value, "Camera.stray_light")
         image = _stray_image(value, shape)
     elif isinstance(value, (list, tuple)) and any(isinstance(v, StrayLight) for v in value):

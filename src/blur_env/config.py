@@ -25,9 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import numbers
 import os
 import re
+import stat
 import weakref
 from collections.abc import Callable, Mapping, Sequence
 
@@ -47,8 +49,12 @@ from .model import resolve_model
 from .plant import Plant
 from .stray import ramp, ring
 from .timing import Timing
+from .validation import model_context
 
 __all__ = [
+    "MAX_CONFIG_BYTES",
+    "MAX_CONFIG_PIXELS",
+    "MAX_DEPTH",
     "SCHEMA",
     "VERSION",
     "ConfigError",
@@ -63,6 +69,15 @@ __all__ = [
 SCHEMA = "blur-env-config"
 #: The schema version this module reads and writes (the optional top-level ``version``).
 VERSION = 1
+#: The largest config file :func:`load_config` reads, in bytes (1 MiB: a config is a few kB).
+MAX_CONFIG_BYTES = 2**20
+#: The largest sensor a config may describe, in pixels (2^24: 4096 x 4096). A Camera takes
+#: up to 2^26 in Python; a config is a file from anywhere, and checking it builds the env,
+#: whose observation space holds ~10 bytes a pixel: at 2^26 a 70-byte file took 770 MB.
+MAX_CONFIG_PIXELS = 2**24
+#: The deepest nesting of tables and arrays a config may have (the deepest of the schema,
+#: a kernel's 2 x 2 covariance in ``[camera.kernel]``, is 5).
+MAX_DEPTH = 32
 
 _PRESETS: dict[str, Callable[[], Plant]] = {"fsm": Plant.fsm}
 _MATRICES = ("A", "B", "C", "D", "Bw")
@@ -115,30 +130,80 @@ def load_config(path: str | os.PathLike) -> dict:
         As :func:`config_from_dict`: ``gym.make("TipTiltMirror-v0", **load_config(path))``.
 
     Raises:
-        ConfigError: the file is missing or unreadable, not UTF-8 TOML (the message names
-            the line and column), or holds an unknown key or a bad value (the key path).
+        ConfigError: the file is missing or unreadable, not a regular file (a FIFO, a
+            device, a directory: refused before it is opened for reading), larger than
+            :data:`MAX_CONFIG_BYTES`, not UTF-8 TOML (the message names the line and
+            column), nested deeper than :data:`MAX_DEPTH` levels, or holds an unknown key
+            or a bad value (the key path).
     """
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError(f"load_config: path must be a str or a path, got {path!r}")
     src = os.fspath(path)
     try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
+        data = tomllib.loads(_read_config(src).decode("utf-8"))
     except OSError as exc:
         raise ConfigError(f"{src}: cannot read the config: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:  # its message names the line and column
         raise ConfigError(f"{src}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib recurses into nested arrays and inline tables
+        raise ConfigError(
+            f"{src}: not a usable config: arrays or inline tables nested too deeply for the TOML reader "
+            f"(a config nests at most {MAX_DEPTH} levels)"
+        ) from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{src}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     return config_from_dict(data, src)
 
 
-def config_from_dict(data: Mapping, source: str = "<dict>") -> dict:
+def _read_config(src: str) -> bytes:
+    """The bytes of the config file ``src``, which must be a regular file (following symlinks)
+    of at most :data:`MAX_CONFIG_BYTES`: a FIFO would block the read forever and a device
+    could have effects, so the kind is checked on the path before it is opened, and again
+    on the descriptor (opened non-blocking, so that a FIFO swapped in cannot block).
+
+    Raises:
+        OSError: the file cannot be read (its strerror is the reason).
+        ConfigError: it is not a regular file or too large.
+    """
+    try:
+        info = os.stat(src)
+    except ValueError as exc:  # a NUL in the name
+        raise OSError(0, str(exc)) from None
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
+    fd = os.open(src, flags) if stat.S_ISREG(info.st_mode) else None
+    try:
+        if fd is not None:
+            info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise ConfigError(f"{src}: not a config: {_file_kind(info.st_mode)}, not a regular file (nothing is "
+                              "read from a FIFO, socket, device or directory)")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+    finally:
+        if fd is not None:
+            os.close(fd)
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{src}: not a config: more than MAX_CONFIG_BYTES = {MAX_CONFIG_BYTES} bytes "
+                          "(a config is a few kB of TOML)")
+    return data
+
+
+def _file_kind(mode: int) -> str:
+    kinds = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"))
+    return next((what for test, what in kinds if test(mode)), "something else")
+
+
+def config_from_dict(data: Mapping, source: str = "<dict>", *, check_env: bool = True) -> dict:
     """Check a parsed config (as ``tomllib`` gives it) and build the env's keyword arguments.
 
     Args:
         data: the config as nested mappings and lists (the TOML document).
         source: what messages name as the origin (a file name).
+        check_env: construct the env once, so that a config that loads also runs (its
+            action scale, disturbance responses and reward settings); False checks the
+            model's parts and their fit only (what a recording's model, which runs no env,
+            needs).
 
     Returns:
         Every keyword of ``TipTiltMirrorEnv`` but ``render_mode``: ``plant`` (a Plant, or a
@@ -148,13 +213,19 @@ def config_from_dict(data: Mapping, source: str = "<dict>") -> dict:
         and ``init_spread`` (the env's defaults where the config is silent).
 
     Raises:
-        ConfigError: an unknown key, a value of the wrong kind (then also an
-            InvalidInputError) or out of range, another schema or version, or a model the
-            env rejects; the message names ``source`` and the key path.
+        ConfigError: tables or arrays nested deeper than :data:`MAX_DEPTH` levels, an
+            unknown key, a value of the wrong kind (then also an InvalidInputError) or out
+            of range, another schema or version, or a model the env rejects; the message
+            names ``source`` and the key path.
+
+    Warns:
+        ModelWarning: a plant that is legal but useless (``C = 0``, ``B = 0``, unstable),
+            the message naming ``source`` and the key path (``plant.C``).
     """
     if not isinstance(source, str):
         raise InvalidInputError(f"config_from_dict: source must be a str, got {source!r}")
     top = _table(source, data, "")
+    _check_depth(source, top)
     _known(source, top, "", _TOP)
     _header(source, top)
     plant = _plant(source, top["plant"]) if "plant" in top else Plant.fsm()
@@ -163,9 +234,25 @@ def config_from_dict(data: Mapping, source: str = "<dict>") -> dict:
     disturbance = _disturbance(source, top["disturbance"]) if "disturbance" in top else None
     env = _env(source, top.get("env", {}))
     kwargs = {"plant": plant, "timing": timing, "camera": camera, **env, "disturbance": disturbance}
-    _check_model(source, kwargs)
+    _check_model(source, kwargs, check_env)
     order = ("plant", "timing", "camera", "axes", "disturbance", *(k for k in _ENV if k != "axes"))
     return {k: kwargs[k] for k in order}
+
+
+def _check_depth(source: str, top: Mapping) -> None:
+    """Tables and arrays nest at most :data:`MAX_DEPTH` levels: the checks below recurse
+    into values (a matrix's rows), which a hostile nesting would exhaust (RecursionError)."""
+    stack: list = [(top, "", None, 1)]  # (value, its parent's path, its key or index, depth)
+    while stack:
+        value, parent, key, depth = stack.pop()
+        if not isinstance(value, (Mapping, list, tuple)):
+            continue
+        path = parent if key is None else f"{parent}[{key}]" if isinstance(key, int) else _join(parent, str(key))
+        if depth > MAX_DEPTH:
+            raise _fail(source, f"{path} is nested deeper than {MAX_DEPTH} levels (tables and arrays; "
+                        "a config needs at most 5)")
+        items = value.items() if isinstance(value, Mapping) else enumerate(value)
+        stack.extend((v, path, k, depth + 1) for k, v in items)
 
 
 def _fail(source: str, message: str, kind: bool = False) -> ConfigError:
@@ -212,9 +299,11 @@ def _header(source: str, top: Mapping) -> None:
 def _build(source: str, where: str, renames: Sequence[tuple[str, str]], make: Callable, *args, **kwargs):
     """``make(*args, **kwargs)``, its errors re-raised as ConfigError naming ``source`` and the
     key path: the class's field names (``GaussianKernel.sigma``) become the config's
-    (``camera.kernel.sigma``); a message naming none is prefixed with ``where``."""
+    (``camera.kernel.sigma``); a message naming none is prefixed with ``where``. A
+    :class:`~blur_env.validation.ModelWarning` of the part is renamed the same way."""
     try:
-        return make(*args, **kwargs)
+        with model_context(source, renames):  # a ModelWarning names the file and the key path too
+            return make(*args, **kwargs)
     except (ValueError, TypeError) as exc:
         message = str(exc)
         renamed = message
@@ -291,6 +380,7 @@ def _camera(source: str, value) -> Camera:
     fields = {k: t[k] for k in ("read_noise", "background", "mode") if k in t}
     if "shape" in t:
         fields["shape"] = tuple(t["shape"]) if isinstance(t["shape"], list) else t["shape"]
+        _check_pixels(source, fields["shape"])
     if "gain" in t:
         what = "a number (photo-electrons per count) or false (no shot noise)"
         fields["gain"] = _off(source, t, "camera", "gain", what)
@@ -310,6 +400,17 @@ def _camera(source: str, value) -> Camera:
         camera = _build(source, "camera.stray_light_pattern", renames, dataclasses.replace, camera, stray_light=image)
         _remember(camera.stray_light, spec)
     return camera
+
+
+def _check_pixels(source: str, shape) -> None:
+    """A config's sensor has at most MAX_CONFIG_PIXELS: the env that load checks holds about
+    10 bytes a pixel in its observation space alone, so a 70-byte file must not ask for 2^26."""
+    if not isinstance(shape, tuple) or not all(isinstance(v, numbers.Integral) and v > 0 for v in shape):
+        return  # not a pair of sizes: Camera says so
+    if math.prod(int(v) for v in shape) > MAX_CONFIG_PIXELS:
+        raise _fail(source, f"camera.shape must have at most 2^24 = {MAX_CONFIG_PIXELS} pixels in a config (e.g. "
+                    f"4096 x 4096), got {list(shape)!r}: the env the config is checked with would hold ~10 bytes a "
+                    "pixel; build a larger sensor in Python (Camera(shape=...))")
 
 
 def _stray(source: str, value):
@@ -377,8 +478,9 @@ def _env(source: str, value) -> dict:
     return out
 
 
-def _check_model(source: str, kwargs: dict) -> None:
-    """The parts together: the axes against the sensor and the plants, then the env itself."""
+def _check_model(source: str, kwargs: dict, check_env: bool = True) -> None:
+    """The parts together: the axes against the sensor and the plants, then (``check_env``)
+    the env itself."""
     plant, axes = kwargs["plant"], kwargs["axes"]
     if isinstance(plant, list) and isinstance(axes, int) and not isinstance(axes, bool) and len(plant) != axes:
         raise _fail(source, f"plant.axis: got {len(plant)} [[plant.axis]] table(s) for env.axes = {axes}")
@@ -391,6 +493,8 @@ def _check_model(source: str, kwargs: dict) -> None:
         if message.startswith("axes"):
             message = f"env.{message}"
         raise _fail(source, message, kind=isinstance(exc, TypeError)) from None
+    if not check_env:
+        return
     try:
         TipTiltMirrorEnv(**kwargs)
     except ValueError as exc:

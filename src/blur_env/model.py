@@ -12,6 +12,15 @@ from .timing import Timing
 
 __all__ = ["resolve_model"]
 
+# How to get a two-axis setup, for the error on a row sensor: the camera blur-env itself
+# uses for two axes (cli.py, examples/configs/two_axis.toml), a 128 x 128 sensor with the
+# spot at rest in its middle
+_TWO_AXES = (
+    "a two-axis mirror moves the spot along eta_x and eta_y, so give a 2-D camera, e.g. "
+    "camera=Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64))), or start from the "
+    "two-axis config: `blur-env config --axes 2` or examples/configs/two_axis.toml"
+)
+
 
 def resolve_model(
     plant: Plant | Sequence[Plant] | None, timing: Timing | None, camera: Camera | None, axes: int
@@ -27,7 +36,8 @@ def resolve_model(
     Raises:
         InvalidInputError: a part of the wrong kind (``axes`` not an integer, ``timing`` not a
             Timing, ``camera`` not a Camera, ``plant`` neither a Plant nor Plants).
-        ValueError: ``axes`` not 1 or 2, a row sensor for two axes, the wrong number of
+        ValueError: ``axes`` not 1 or 2, a row sensor for two axes (the message says which
+            2-D camera or config to use instead), the wrong number of
             plants or different orders, or a frame of the timing's exposure too bright for
             the camera's limits (:meth:`Camera.check_exposure`).
     """
@@ -43,7 +53,7 @@ def resolve_model(
     if not isinstance(camera, Camera):
         raise InvalidInputError(f"camera must be a Camera, got {camera!r}")
     if axes == 2 and camera.shape[0] < 2:
-        raise ValueError(f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor)")
+        raise ValueError(f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor): {_TWO_AXES}")
     try:
         camera.check_exposure(timing.exposure_time)
     except ValueError as exc:

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.linalg import block_diag, expm
 
 from .errors import InvalidInputError
-from .validation import integer, number, real_array
+from .validation import integer, number, real_array, warn_model
 
 __all__ = [
     "Plant",
@@ -52,6 +52,35 @@ def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.nda
     return arr
 
 
+# An eigenvalue of A counts as unstable when its real part exceeds this fraction of
+# n max|a_ij| (a bound on |A| that cannot overflow): rounding puts a marginal mode (an
+# integrator, an undamped oscillator of a disturbance model) up to ~sqrt(eps) |A| off the
+# imaginary axis, never 1e-6 |A|.
+_UNSTABLE_TOLERANCE = 1e-6
+
+
+def _warn_useless(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> None:
+    """Warn (:class:`~blur_env.validation.ModelWarning`) about a plant that is legal but does
+    not work as a mirror: one that nothing moves, that moves nothing, or that runs away."""
+    feedthrough = bool(D.any())
+    if not C.any():
+        how = "only the feedthrough D u moves it" if feedthrough else "every frame shows the spot at rest"
+        warn_model(f"Plant.C is zero, got C={C.tolist()}: the state never reaches the output, so the spot "
+                   f"never moves with the mirror ({how}) and there is nothing to estimate", stacklevel=4)
+    if not B.any():
+        how = "only the feedthrough D u responds to them" if feedthrough else "they do nothing at all"
+        warn_model(f"Plant.B is zero, got B={B.tolist()}: the inputs (the actions) never move the mirror's "
+                   f"state ({how})", stacklevel=4)
+    eig = np.linalg.eigvals(A)
+    worst = eig[int(np.argmax(eig.real))]
+    if worst.real > _UNSTABLE_TOLERANCE * A.shape[0] * float(np.abs(A).max()):  # n max|a_ij| >= |A|, no overflow
+        value = f"{worst.real:.6g}" if worst.imag == 0 else f"{worst.real:.6g}{worst.imag:+.6g}j"
+        warn_model(f"Plant.A is unstable: its eigenvalue {value} has a positive real part (a mode that grows "
+                   f"e-fold every {1.0 / worst.real:.3g} s): an uncontrolled episode leaves "
+                   "the sensor and the estimators' covariances grow without bound; "
+                   f"A={A.tolist()}", stacklevel=4)
+
+
 def _same_matrices(a, b, names) -> bool:
     return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in names)
 
@@ -71,6 +100,13 @@ class Plant:
         InvalidInputError: a matrix holds something that is not a real number (a string,
             a bool, a complex number) or is ragged.
         ValueError: a matrix is not finite or has the wrong shape (``A`` square, n >= 1).
+
+    Warns:
+        ModelWarning (:class:`blur_env.validation.ModelWarning`): a plant that is legal but
+        useless as a mirror: ``C = 0`` (the spot never moves), ``B = 0`` (the inputs never
+        move the state), or an unstable ``A`` (an eigenvalue whose real part exceeds
+        1e-6 n max|a_ij|: marginal modes such as integrators and undamped oscillators are
+        not warned about). The message names the matrix and the value.
     """
 
     A: np.ndarray
@@ -88,6 +124,7 @@ class Plant:
         C = _as_matrix("C", self.C, (1, n))
         D = _as_matrix("D", self.D, (1, 1))
         Bw = B.copy() if self.Bw is None else _as_matrix("Bw", self.Bw, (n, 1))
+        _warn_useless(A, B, C, D)
         for name, arr in (("A", A), ("B", B), ("C", C), ("D", D), ("Bw", Bw)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

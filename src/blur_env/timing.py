@@ -13,8 +13,28 @@ from .validation import integer, number
 
 __all__ = ["Timing"]
 
-_MAX_TF = 1e6  # s: a fast period of 11 days is already no fast period
+# The fast period's physical range, s. Below 1 ns no actuator, ADC or control loop runs a
+# step (a 1 GHz loop), and A Tf of any mirror is so small that the zero-order hold loses
+# the plant to rounding (Tf = 1e-300 made LAPACK's scaling fail and every cost NaN);
+# above 1e3 s (17 minutes) a step is no fast period of a mirror.
+_TF_RANGE = (1e-9, 1e3)
 _MAX_FRAME_STEPS = 10**6  # a frame's buffers (exposure, disturbance) are N or Ne long
+# The read-out delay, in frame periods N: a frame may arrive during a later period (a
+# camera's pipeline holds a few frames), but one delivered 100 periods after its exposure
+# is of no use to a controller, and the env and the wrappers keep every frame in flight
+# (r / N + 1 of them) and r steps of history: 1e10 steps would never deliver a frame.
+_MAX_READOUT_PERIODS = 100
+
+
+def _fast_period(value) -> float:
+    """``Timing.tf`` as a float within :data:`_TF_RANGE`, or an error naming it."""
+    tf = number("Timing.tf", value, positive=True)
+    lo, hi = _TF_RANGE
+    if not lo <= tf <= hi:
+        raise ValueError(
+            f"Timing.tf must lie in [{lo:g}, {hi:g}] s (a fast period of 1 ns to 17 minutes), got {value!r}"
+        )
+    return tf
 
 
 @dataclass(frozen=True)
@@ -22,18 +42,20 @@ class Timing:
     """Timing of the fast plant and the slow camera, in fast steps.
 
     Args:
-        tf: fast period Tf in seconds (paper: 1 ms), at most 1e6.
+        tf: fast period Tf in seconds (paper: 1 ms), within [1e-9, 1e3] s: 1 ns (a 1 GHz
+            loop, faster than any actuator) to 17 minutes.
         frame_steps: N, fast steps per frame period (paper: 400, Ts = 400 ms), at most 10^6.
         exposure_steps: Ne, exposed fast steps per frame (paper: 100, Te = 100 ms); N > Ne >= 1.
         start_step: s0, the fast step at which frame 0's exposure starts (the paper's
             Ta = 1 s is ``start_step=1000``).
         readout_steps: read-out delay r in fast steps between the last exposed step
-            and the step whose observation carries the frame.
+            and the step whose observation carries the frame, at most 100 N (a frame may
+            arrive in a later frame period, docs/conventions.md, but not 100 periods late).
 
     Raises:
         InvalidInputError: a field of the wrong kind (a float or bool step count, a string).
-        ValueError: a field out of range (``N > Ne >= 1``, steps >= 0, ``0 < tf <= 1e6``,
-            ``N <= 10^6``).
+        ValueError: a field out of range (``N > Ne >= 1``, steps >= 0, ``1e-9 <= tf <= 1e3``,
+            ``N <= 10^6``, ``r <= 100 N``).
     """
 
     tf: float = 1e-3
@@ -43,7 +65,7 @@ class Timing:
     readout_steps: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "tf", number("Timing.tf", self.tf, positive=True, limit=_MAX_TF))
+        object.__setattr__(self, "tf", _fast_period(self.tf))
         N = integer("Timing.frame_steps", self.frame_steps, 2, _MAX_FRAME_STEPS)
         Ne = integer("Timing.exposure_steps", self.exposure_steps, 1)
         if Ne >= N:
@@ -54,9 +76,13 @@ class Timing:
         object.__setattr__(self, "frame_steps", N)
         object.__setattr__(self, "exposure_steps", Ne)
         object.__setattr__(self, "start_step", integer("Timing.start_step", self.start_step, 0))
-        object.__setattr__(
-            self, "readout_steps", integer("Timing.readout_steps", self.readout_steps, 0)
-        )
+        r = integer("Timing.readout_steps", self.readout_steps, 0)
+        if r > _MAX_READOUT_PERIODS * N:
+            raise ValueError(
+                f"Timing.readout_steps must be at most {_MAX_READOUT_PERIODS} frame periods "
+                f"({_MAX_READOUT_PERIODS} * frame_steps = {_MAX_READOUT_PERIODS * N} fast steps), got {r}"
+            )
+        object.__setattr__(self, "readout_steps", r)
 
     @property
     def frame_period(self) -> float:

@@ -5,20 +5,85 @@ a number, a bool, a complex number, ``None`` in an array, a ragged nesting) rais
 :class:`~blur_env.errors.InvalidInputError`, both a ``ValueError`` and a ``TypeError``; a
 value of the right kind that is out of range (negative, zero, NaN, inf, too large, the
 wrong shape) raises ``ValueError``. Every message names the field and the value.
+
+A model that is legal but cannot work as meant (an output matrix ``C = 0``: the spot never
+moves; ``B = 0``: the actions do nothing; an unstable plant) is not refused but warned
+about, with one category, :class:`ModelWarning`, so that a user can filter it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 import numbers
+import warnings
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
 from .errors import InvalidInputError
 
-__all__ = ["MAX_PIXELS", "number", "integer", "real_array", "is_real"]
+__all__ = ["MAX_PIXELS", "ModelWarning", "model_context", "number", "integer", "real_array", "is_real", "warn_model"]
 
 MAX_PIXELS = 2**26  # H W of a sensor or stray-light image: a float64 frame of 512 MiB
+
+
+class ModelWarning(RuntimeWarning):
+    """A model that is legal but useless as given: ``Plant.C = 0`` (the spot never moves),
+    ``Plant.B = 0`` (the actions never move the mirror), an unstable ``Plant.A`` (an
+    uncontrolled episode and the estimators' covariances grow without bound).
+
+    One category for all of them, so that a user who means it can say so once::
+
+        warnings.simplefilter("ignore", ModelWarning)
+
+    The message names the field and the value, as errors do.
+    """
+
+
+# (prefixes, renames) of the models being read (a config file, a recording): per thread
+# and task, unlike warnings.catch_warnings, so concurrent loads do not see each other's
+_CONTEXT: contextvars.ContextVar[tuple[tuple[str, ...], tuple[tuple[str, str], ...]]] = contextvars.ContextVar(
+    "blur_env_model_context", default=((), ())
+)
+
+
+@contextlib.contextmanager
+def model_context(prefix: str, renames: Sequence[tuple[str, str]] = ()) -> Iterator[None]:
+    """Within the block, :func:`warn_model` names where the model comes from, as errors do.
+
+    A reader of files (a config, a recording) wraps the construction of the model's parts:
+    a :class:`ModelWarning` then reads ``paper.toml: plant.C is zero, ...`` rather than
+    ``Plant.C is zero, ...``. Blocks nest (a recording's model is a config): the outer
+    prefix comes first, the inner renames apply first.
+
+    Args:
+        prefix: what the message starts with (a file name, a key path).
+        renames: ``(class field, key path)`` pairs replaced in the message, e.g.
+            ``("Plant.", "plant.axis[1].")``.
+    """
+    prefixes, outer = _CONTEXT.get()
+    token = _CONTEXT.set(((*prefixes, prefix), (*renames, *outer)))
+    try:
+        yield
+    finally:
+        _CONTEXT.reset(token)
+
+
+def warn_model(message: str, stacklevel: int = 2) -> None:
+    """Issue a :class:`ModelWarning` with ``message`` (renamed and prefixed by the
+    enclosing :func:`model_context` blocks, if any).
+
+    Args:
+        message: what is useless and why, naming the field and the value.
+        stacklevel: as :func:`warnings.warn`, counted from the caller of this function
+            (2: the caller's caller, the code that built the model).
+    """
+    prefixes, renames = _CONTEXT.get()
+    for owner, path in renames:
+        message = message.replace(owner, path)
+    warnings.warn(": ".join((*prefixes, message)), ModelWarning, stacklevel=stacklevel + 1)
 
 
 def is_real(value) -> bool:

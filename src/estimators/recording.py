@@ -12,14 +12,20 @@ The file is a NumPy ``.npz`` archive with a versioned schema (docs/recording.md)
 with ``np.load(path, allow_pickle=False)`` alone, its model in the TOML config's schema
 (:mod:`blur_env.config`) as JSON. Every problem with a recording -- in memory or on disk --
 raises :class:`RecordingError` naming the file (on load) and the field; a value of the wrong
-kind raises one that is also an :class:`~blur_env.errors.InvalidInputError`.
+kind raises one that is also an :class:`~blur_env.errors.InvalidInputError`. A hostile file
+cannot hang the reader, exhaust its memory or run code (docs/recording.md, "Files that
+cannot hurt": regular files only, sizes checked before and while inflating, no duplicate
+members or JSON keys, bounded JSON).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import math
 import os
+import stat
 import struct
 import tokenize
 import zipfile
@@ -34,16 +40,37 @@ from blur_env.config import ConfigError, ConfigKindError, config_from_dict, conf
 from blur_env.errors import InvalidInputError
 from blur_env.files import atomic_write
 from blur_env.model import resolve_model
-from blur_env.plant import Plant
+from blur_env.plant import Plant, discretize, matrix_powers
 from blur_env.timing import Timing
-from blur_env.validation import is_real
+from blur_env.validation import integer, is_real, model_context
 
-__all__ = ["SCHEMA", "VERSION", "Recording", "RecordingError", "RecordingKindError"]
+from .base import MAX_INPUT, OUTPUT_GAIN_RANGE
+
+__all__ = [
+    "MAX_JSON_CHARS", "MAX_JSON_DEPTH", "MAX_RECORDING_BYTES", "MAX_STATE", "SCHEMA", "VERSION", "Recording",
+    "RecordingError", "RecordingKindError",
+]
 
 #: The ``schema`` entry of every recording file.
 SCHEMA = "blur-env-recording"
 #: The format version this module writes and reads.
 VERSION = 1
+#: The most data :meth:`Recording.load` reads by default: the arrays' bytes as float64 (and
+#: any other member's as stored), 128 MiB, checked on the zip directory's declared sizes
+#: and the npy headers before anything is inflated, and enforced while inflating. The
+#: Recording keeps the arrays the loader read (no second copy), so a hostile file at the
+#: limit peaks near it plus the interpreter (224 MB measured), well under 500 MB; an honest
+#: recording is far smaller (the paper's 30 frames of 1600 pixels: 0.4 MB; 1000 frames of
+#: 128 x 128: 131 MB, to split, or to load with a larger ``max_bytes``).
+MAX_RECORDING_BYTES = 2**27
+#: The longest JSON text of the ``model`` and ``metadata`` fields, in characters (1 Mi).
+MAX_JSON_CHARS = 2**20
+#: The deepest nesting of JSON arrays and objects in ``model`` and ``metadata`` (a config
+#: nests 5 levels; json itself would raise RecursionError near 1000).
+MAX_JSON_DEPTH = 64
+#: The largest magnitude of a true state: the env's own bound (|x_i(0)| <= 1e100); the
+#: error metrics square differences of states, which must stay finite.
+MAX_STATE = 1e100
 
 _REQUIRED = ("schema", "version", "frames", "inputs", "model", "metadata")
 _OPTIONAL = ("states", "stray_light_image")
@@ -54,8 +81,15 @@ _MODEL_KEYS = ("schema", "version", "plant", "timing", "camera", "env")
 # npy header's parser (it tokenizes and literal-evaluates the header text)
 _DECODE_ERRORS = (
     OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, zlib.error, struct.error,
-    tokenize.TokenError, SyntaxError, NotImplementedError, MemoryError, OverflowError,
+    tokenize.TokenError, SyntaxError, NotImplementedError, MemoryError, OverflowError, RecursionError,
 )
+_MAX_MEMBERS = 16  # a recording has 8 fields at most
+_MAX_DIRECTORY_BYTES = 2**16  # its zip directory: 16 entries of short names take ~1 kB
+_MAX_JSON_BYTES = 4 * MAX_JSON_CHARS  # a 0-d unicode array stores 4 bytes a character
+_DEFLATE_RATIO = 1032  # deflate's largest expansion (258-byte matches of 2 bits each)
+_CHUNK = 2**20  # bytes read from a member at a time
+_MAX_HEADER_TEXT = 10_000  # an npy header's text (numpy's own default limit)
+_MAX_HEADER = _MAX_HEADER_TEXT + 12  # ... with the magic, version and length before it
 
 
 class RecordingError(ValueError):
@@ -68,12 +102,13 @@ class RecordingKindError(RecordingError, InvalidInputError):
     :class:`RecordingError`, and an InvalidInputError (so a TypeError) by the project's rule."""
 
 
-def _real(name: str, value) -> np.ndarray:
-    """``value`` as a new float64 array; complex, bool, string or ragged values are refused."""
+def _real(name: str, value, adopt: bool = False) -> np.ndarray:
+    """``value`` as a new float64 array (``adopt``: a float64 array that is the loader's own
+    is kept, not copied); complex, bool, string or ragged values are refused."""
     if isinstance(value, np.ndarray):
         if value.dtype.kind not in "fiu":
             raise RecordingKindError(f"{name} must hold real numbers, got dtype {value.dtype} of shape {value.shape}")
-        return np.array(value, dtype=np.float64)
+        return value.astype(np.float64, copy=False) if adopt else np.array(value, dtype=np.float64)
     if not is_real(value):
         raise RecordingKindError(f"{name} must be an array of real numbers, got {type(value).__name__}")
     try:
@@ -98,13 +133,45 @@ def _json_metadata(value) -> dict:
         raise RecordingError(f"metadata must be JSON-able (strict JSON: no NaN or inf): {exc}") from None
 
 
+def _check_estimable(plants: tuple[Plant, ...], timing: Timing) -> None:
+    """The check every estimator makes of its model (estimators.base.Estimator): each axis'
+    exposed outputs ``C A^i`` (i < Ne) within OUTPUT_GAIN_RANGE, else the frames do not depend
+    on the state in float arithmetic; a recording no estimator can use is refused at load."""
+    lo, hi = OUTPUT_GAIN_RANGE
+    for a, plant in enumerate(plants):
+        try:
+            d = discretize(plant, timing.tf)
+        except ValueError as exc:
+            raise RecordingError(f"model: {exc}") from None
+        gain = _output_gain(d.A, d.C[0], timing.exposure_steps)
+        if not lo <= gain <= hi:
+            raise RecordingError(
+                f"model: plant (axis {a}): the exposed outputs' gain |C A^i| is {gain:.3g}, outside {lo:g}..{hi:g}: "
+                f"no estimator can use it (the frames would not depend on the state in float arithmetic), "
+                f"C={plant.C.tolist()}"
+            )
+
+
+def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
+    """``max_i |C A^i|`` over ``i < steps`` (inf where it overflows), in blocks of powers so
+    that a long exposure of a high-order plant needs little memory."""
+    block = matrix_powers(A, min(steps, 4096))
+    gain, done = 0.0, 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        while done < steps:
+            rows = np.einsum("j,kji->ki", c, block[: min(len(block), steps - done)])
+            gain = max(gain, float(np.nan_to_num(np.abs(rows), nan=np.inf).max()))
+            c, done = rows[-1] @ A, done + len(rows)
+    return gain
+
+
 def _axes(n: int) -> str:
     return f"{n} axis" if n == 1 else f"{n} axes"
 
 
 def _first_bad(bad: np.ndarray, values: np.ndarray) -> str:
     idx = tuple(int(i) for i in np.argwhere(bad)[0])
-    return f"{int(bad.sum())} value(s), the first {values[idx]!r} at index {idx}"
+    return f"{int(bad.sum())} value(s), the first {values[idx].item()!r} at index {idx}"
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,21 +181,28 @@ class Recording:
     Args:
         frames: (J, H, W) counts, one frame per period j (frame j exposes the fast steps
             ``s0 + jN + i``, ``i < Ne``). NaN pixels are left out by the estimators; an
-            all-NaN frame is a missed one. Stored as a read-only float64 copy.
+            all-NaN frame is a missed one. With an ADC (``camera.bits``) within
+            ``0 .. 2^bits - 1``: nothing else can come from the camera. Stored as a
+            read-only float64 copy.
         inputs: (J, N, axes) the physical inputs u(k) of each frame period, fast steps
-            ``s0 + jN + i``, ``i < N`` (the env's ``info["input"]``), finite.
+            ``s0 + jN + i``, ``i < N`` (the env's ``info["input"]``), finite and at most
+            ``MAX_INPUT`` = 1e100 in magnitude (the estimators' limit).
         timing: the :class:`~blur_env.timing.Timing` (N, Ne, tf, s0, read-out delay).
         camera: the camera model the estimators should assume (its ``shape`` is the frames').
         plants: one :class:`~blur_env.plant.Plant` per axis, all of the same order n.
         states: optional truth, (J N + 1, axes n): the true states x(j, k) at fast steps
-            ``s0 + jN + k``, axis-major, the last row x(J, 0); finite.
+            ``s0 + jN + k``, axis-major, the last row x(J, 0); finite, at most
+            :data:`MAX_STATE` = 1e100 in magnitude.
         metadata: a JSON object (source, seed, the config a simulation ran with, ...),
             kept as its JSON round trip (tuples become lists).
 
     Raises:
         RecordingKindError: a field of the wrong kind (also an InvalidInputError).
-        RecordingError: the fields do not fit together (shapes, counts, the model), or a
-            value is out of range (infinite frames, non-finite inputs or states).
+        RecordingError: the fields do not fit together (shapes, counts, the model), a
+            value is out of range (infinite frames or frames outside the ADC's range,
+            non-finite inputs or states or beyond their limits), or no estimator can use
+            the model (an output gain ``|C A^i|`` outside the estimators'
+            ``OUTPUT_GAIN_RANGE``, e.g. ``C = 0``).
     """
 
     frames: np.ndarray
@@ -140,6 +214,21 @@ class Recording:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self._validate(adopt=False)
+
+    @classmethod
+    def _adopt(cls, **fields) -> Recording:
+        """A Recording of arrays that :meth:`load` made, validated as the constructor does
+        but not copied (a hostile file at the size limit would otherwise need twice the
+        memory)."""
+        rec = object.__new__(cls)
+        for name, value in fields.items():
+            object.__setattr__(rec, name, value)
+        rec._validate(adopt=True)
+        return rec
+
+    def _validate(self, adopt: bool) -> None:
+        """Check and normalize the fields (see the class); ``adopt``: keep the loader's arrays."""
         if not isinstance(self.timing, Timing):
             raise RecordingKindError(f"timing must be a Timing, got {self.timing!r}")
         if not isinstance(self.camera, Camera):
@@ -151,8 +240,8 @@ class Recording:
             raise RecordingKindError(
                 f"plants must be a sequence of Plant, one per axis (e.g. (plant,) * axes), got {plants!r}"
             )
-        frames = self._frames(self.frames)
-        inputs = self._inputs(inputs=self.inputs, n_frames=len(frames))
+        frames = self._frames(self.frames, adopt)
+        inputs = self._inputs(self.inputs, len(frames), adopt)
         axes = inputs.shape[2]
         plants = tuple(plants)
         if len(plants) != axes:
@@ -161,7 +250,8 @@ class Recording:
             resolve_model(list(plants), self.timing, self.camera, axes)
         except ValueError as exc:  # a row sensor for two axes, mixed orders, too bright a frame
             raise (RecordingKindError if isinstance(exc, TypeError) else RecordingError)(f"model: {exc}") from None
-        states = None if self.states is None else self._states(self.states, len(frames), axes * plants[0].n)
+        _check_estimable(plants, self.timing)
+        states = None if self.states is None else self._states(self.states, len(frames), axes * plants[0].n, adopt)
         for arr in (frames, inputs, states):
             if arr is not None:
                 arr.setflags(write=False)
@@ -171,8 +261,8 @@ class Recording:
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "metadata", _json_metadata(self.metadata))
 
-    def _frames(self, value) -> np.ndarray:
-        frames = _real("frames", value)
+    def _frames(self, value, adopt: bool) -> np.ndarray:
+        frames = _real("frames", value, adopt)
         if frames.ndim != 3:
             raise RecordingError(f"frames must be (J, H, W), got shape {frames.shape}")
         if len(frames) < 1:
@@ -183,10 +273,21 @@ class Recording:
         if np.isinf(frames).any():  # NaN marks a missing pixel or frame; inf is no count
             bad = _first_bad(np.isinf(frames), frames)
             raise RecordingError(f"frames must be finite or NaN (missing): infinite are {bad}")
+        if self.camera.bits is not None:  # an ADC delivers 0 .. 2^bits - 1 and nothing else
+            full = self.camera.saturation
+            with np.errstate(invalid="ignore"):
+                out = (frames < 0) | (frames > full)
+            if out.any():
+                raise RecordingError(
+                    f"frames must lie within the camera's ADC range 0 .. 2^bits - 1 = {full:g} (camera.bits = "
+                    f"{self.camera.bits}), or be NaN: outside are {_first_bad(out, frames)}; frames that exceed "
+                    "full scale cannot come from this camera (a wrong camera.bits, or scaled frames: with no ADC "
+                    "say bits = None)"
+                )
         return frames
 
-    def _inputs(self, inputs, n_frames: int) -> np.ndarray:
-        U = _real("inputs", inputs)
+    def _inputs(self, inputs, n_frames: int, adopt: bool) -> np.ndarray:
+        U = _real("inputs", inputs, adopt)
         N = self.timing.frame_steps
         if U.ndim != 3:
             raise RecordingError(f"inputs must be (J, N, axes) = ({n_frames}, {N}, axes), got shape {U.shape}")
@@ -198,10 +299,14 @@ class Recording:
             raise RecordingError(f"inputs must have 1 or 2 axes (its last dimension), got shape {U.shape}")
         if not np.isfinite(U).all():
             raise RecordingError(f"inputs must be finite: not finite are {_first_bad(~np.isfinite(U), U)}")
+        if np.abs(U).max(initial=0.0) > MAX_INPUT:  # the estimators' limit (estimators.base.MAX_INPUT)
+            bad = _first_bad(np.abs(U) > MAX_INPUT, U)
+            raise RecordingError(f"inputs must be at most {MAX_INPUT:g} in magnitude (the estimators' limit, "
+                                 f"beyond which the lifted states overflow): beyond are {bad}")
         return U
 
-    def _states(self, value, n_frames: int, nx: int) -> np.ndarray:
-        X = _real("states", value)
+    def _states(self, value, n_frames: int, nx: int, adopt: bool) -> np.ndarray:
+        X = _real("states", value, adopt)
         N = self.timing.frame_steps
         want = (n_frames * N + 1, nx)
         if X.shape != want:
@@ -211,6 +316,10 @@ class Recording:
             )
         if not np.isfinite(X).all():
             raise RecordingError(f"states must be finite: not finite are {_first_bad(~np.isfinite(X), X)}")
+        if np.abs(X).max(initial=0.0) > MAX_STATE:  # the errors against them are squared
+            bad = _first_bad(np.abs(X) > MAX_STATE, X)
+            raise RecordingError(f"states must be at most {MAX_STATE:g} in magnitude (the env's bound on a state; "
+                                 f"an estimate's squared error must stay finite): beyond are {bad}")
         return X
 
     # properties ---------------------------------------------------------------------------
@@ -299,60 +408,277 @@ class Recording:
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Recording:
+    def load(cls, path: str | os.PathLike, *, max_bytes: int = MAX_RECORDING_BYTES) -> Recording:
         """Read a recording written by :meth:`save` (or by any tool following docs/recording.md).
 
         Integer and float arrays of any width are read as float64; ``allow_pickle`` is never
-        on, so a file cannot run code.
+        on, so a file cannot run code. A hostile file cannot hang or exhaust the reader
+        (docs/recording.md, "Files that cannot hurt"): anything but a regular file (a FIFO,
+        a socket, a device, a directory, also behind a symlink) is refused before it is
+        opened for reading; the zip directory's declared sizes are checked against
+        ``max_bytes`` before anything is inflated, and enforced while inflating; duplicate
+        members, duplicate JSON keys and deep JSON nesting are refused.
+
+        Args:
+            path: the ``.npz`` file.
+            max_bytes: the most data the recording may hold, in bytes of its arrays as
+                float64 (and of its other members as stored): :data:`MAX_RECORDING_BYTES`
+                (128 MiB) by default; raise it for a longer log you trust.
 
         Returns:
             The validated Recording.
 
         Raises:
-            RecordingError: the file is missing or unreadable, no zip archive, truncated or
-                corrupted, of another schema or version, lacks a field or has an unknown
-                one, or holds values that do not fit together; the message names the file
-                and the field. RecordingKindError (also an InvalidInputError): a field of
-                the wrong kind (complex frames, a number where a string is meant).
+            RecordingError: the file is missing or unreadable, not a regular file, no zip
+                archive, truncated or corrupted, larger than ``max_bytes``, of another
+                schema or version, lacks a field or has an unknown or duplicate one, or
+                holds values that do not fit together or that the estimators cannot use;
+                the message names the file and the field. RecordingKindError (also an
+                InvalidInputError): a field of the wrong kind (complex frames, a number
+                where a string is meant).
+
+        Warns:
+            ModelWarning (:class:`blur_env.validation.ModelWarning`): the model's plant is
+                legal but useless (unstable, ``C = 0``, ``B = 0``); the message names the
+                file and the key.
         """
         if not isinstance(path, (str, os.PathLike)):
             raise InvalidInputError(f"Recording.load: path must be a str or a path, got {path!r}")
+        max_bytes = integer("Recording.load: max_bytes", max_bytes, 1)
         src = os.fspath(path)
-        fields = _read_archive(src)
         try:
-            return _from_fields(fields)
+            with model_context(src):
+                return _from_fields(_read_archive(src, max_bytes))
         except RecordingError as exc:
             raise type(exc)(f"{src}: {exc}") from None
 
 
-def _read_archive(src: str) -> dict[str, np.ndarray]:
-    """Every array of the archive, decoded; the schema and version are checked first (they
-    decide what the rest means), then the field names."""
+# reading an archive ----------------------------------------------------------------------
+_FILE_KINDS = (
+    (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"),
+)
+
+
+def _file_kind(mode: int) -> str:
+    return next((what for test, what in _FILE_KINDS if test(mode)), "not a regular file")
+
+
+def _open_regular(src: str, max_bytes: int):
+    """``src`` opened for reading, binary, once it is known to be a regular file of a possible
+    size: a FIFO would block the open (and a device could have effects), so the kind is
+    checked on the path first (following symlinks), then again on the open descriptor (the
+    path could have been swapped in between; O_NONBLOCK keeps that open from blocking)."""
     try:
-        archive = np.load(src, allow_pickle=False)
+        info = os.stat(src)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the name
+        raise RecordingError(f"cannot read the recording: {getattr(exc, 'strerror', None) or exc}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise RecordingError(f"not a recording: {_file_kind(info.st_mode)}, not a regular file (nothing is read "
+                             "from a FIFO, socket, device or directory)")
+    _check_file_size(info.st_size, max_bytes)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd = os.open(src, flags)
     except OSError as exc:
-        raise RecordingError(f"{src}: cannot read the recording: {exc.strerror or exc}") from None
-    except _DECODE_ERRORS as exc:  # random bytes: numpy refuses to unpickle them
-        raise RecordingError(
-            f"{src}: not a readable .npz archive (truncated, corrupted or another format): {_reason(exc)}"
-        ) from None
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise RecordingError(f"{src}: not a recording: a single .npy array, not an .npz archive")
-    with archive:
-        names = list(archive.files)
-        out: dict[str, np.ndarray] = {}
-        try:
+        raise RecordingError(f"cannot read the recording: {exc.strerror or exc}") from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        raise RecordingError(f"not a recording: {_file_kind(info.st_mode)}, not a regular file (it was "
+                             "replaced while being opened)")
+    return os.fdopen(fd, "rb")
+
+
+def _check_file_size(size: int, max_bytes: int) -> None:
+    # an array's bytes are at most what it costs (max_bytes), stored as is or deflated (at most
+    # 0.1 % more); the rest is npy and zip headers (1 MiB allows for extra fields)
+    most = max_bytes + max_bytes // 512 + _MAX_MEMBERS * _MAX_HEADER + _MAX_DIRECTORY_BYTES * 2 + 2**20
+    if size > most:
+        raise RecordingError(f"the file is {size} bytes, more than a recording of at most max_bytes = {max_bytes} "
+                             f"bytes can be ({most}); pass a larger max_bytes to Recording.load for a log you trust")
+
+
+def _read_archive(src: str, max_bytes: int) -> dict[str, np.ndarray]:
+    """Every array of the archive, decoded; the schema and version are checked first (they
+    decide what the rest means), then the field names, then the rest is read."""
+    with _open_regular(src, max_bytes) as f:
+        zf = _zip(f)
+        with zf:
+            members = _members(zf, max_bytes)
+            budget = {"left": max_bytes, "max": max_bytes}  # what the arrays read so far leave
+            out: dict[str, np.ndarray] = {}
             for key in ("schema", "version"):
-                if key in names:
-                    out[key] = _member(archive, key)
+                if key in members:
+                    out[key] = _member(zf, key, members[key], budget)
             _check_header(out)
-            _check_keys(dict.fromkeys(names))
-            for key in names:
+            _check_keys(members)
+            for key, info in members.items():
                 if key not in out:
-                    out[key] = _member(archive, key)
-        except RecordingError as exc:
-            raise type(exc)(f"{src}: {exc}") from None
+                    out[key] = _member(zf, key, info, budget)
     return out
+
+
+def _zip(f) -> zipfile.ZipFile:
+    """The zip archive of the open file ``f``, its central directory of a possible size."""
+    head = f.read(6)
+    if not head:
+        raise RecordingError("not a readable .npz archive (truncated, corrupted or another format): "
+                             "No data left in file (an empty file)")
+    if head == b"\x93NUMPY":
+        raise RecordingError("not a recording: a single .npy array, not an .npz archive")
+    try:
+        # zipfile reads the whole central directory into ZipInfo objects: its size comes first
+        end = zipfile._EndRecData(f)
+        if end and end[zipfile._ECD_SIZE] > _MAX_DIRECTORY_BYTES:
+            raise RecordingError(f"the zip directory is {end[zipfile._ECD_SIZE]} bytes, more than the "
+                                 f"{_MAX_DIRECTORY_BYTES} a recording's at most {_MAX_MEMBERS} members take")
+        f.seek(0)
+        return zipfile.ZipFile(f)
+    except RecordingError:
+        raise
+    except _DECODE_ERRORS as exc:
+        raise RecordingError(
+            f"not a readable .npz archive (truncated, corrupted or another format): {_reason(exc)}"
+        ) from None
+
+
+def _key(name: str) -> str:
+    """The field a member stands for, as numpy names it (``frames.npy`` -> ``frames``)."""
+    return name[:-4] if name.endswith(".npy") else name
+
+
+def _members(zf: zipfile.ZipFile, max_bytes: int) -> dict[str, zipfile.ZipInfo]:
+    """The members by field, each once, with sizes the limits allow; nothing inflated yet."""
+    infos = zf.infolist()
+    if len(infos) > _MAX_MEMBERS:
+        raise RecordingError(f"the archive has {len(infos)} members; a recording has at most {_MAX_MEMBERS}")
+    by_key: dict[str, list[str]] = {}
+    for info in infos:
+        by_key.setdefault(_key(info.filename), []).append(info.filename)
+    for key, names in by_key.items():
+        if len(names) > 1:  # zipfile (and np.load) would silently take the last
+            shown = ", ".join(repr(n) for n in names)
+            raise RecordingError(f"field {key!r} is stored {len(names)} times in the archive (members {shown}): "
+                                 "a recording holds each field once")
+    total = 0
+    for info in infos:
+        _check_member(info, max_bytes)
+        total += info.file_size
+    if total > max_bytes + len(infos) * _MAX_HEADER:
+        raise RecordingError(f"the members would inflate to {total} bytes in all, more than max_bytes = {max_bytes} "
+                             f"(and their npy headers)")
+    return {_key(info.filename): info for info in infos}
+
+
+def _check_member(info: zipfile.ZipInfo, max_bytes: int) -> None:
+    """One member's method, flags and declared sizes, from the central directory."""
+    field_ = f"field {_key(info.filename)!r}"
+    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+        raise RecordingError(f"{field_} is compressed with zip method {info.compress_type}; a recording's members "
+                             "are stored or deflated (what numpy writes)")
+    if info.flag_bits & 0x1:
+        raise RecordingError(f"{field_} is encrypted")
+    if info.file_size > max_bytes + _MAX_HEADER:  # the data's bytes are at most what they cost as float64
+        raise RecordingError(f"{field_} declares {info.file_size} bytes, more than max_bytes = {max_bytes}")
+    limit = info.compress_size if info.compress_type == zipfile.ZIP_STORED else _DEFLATE_RATIO * info.compress_size
+    if info.file_size > limit + 64:
+        raise RecordingError(f"{field_} declares {info.file_size} bytes from {info.compress_size} stored ones, more "
+                             f"than its method can give (deflate expands at most {_DEFLATE_RATIO}-fold)")
+
+
+class _Capped(io.RawIOBase):
+    """A member's stream that never yields more than ``cap`` bytes: zipfile stops at the
+    declared size, and this makes sure of it whatever the decompressor does."""
+
+    def __init__(self, raw, cap: int, key: str):
+        super().__init__()
+        self.raw, self.cap, self.key, self.count = raw, cap, key, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def read(self, n: int = -1) -> bytes:
+        want = self.cap - self.count + 1 if n is None or n < 0 else min(n, self.cap - self.count + 1)
+        data = self.raw.read(want)
+        self.count += len(data)
+        if self.count > self.cap:
+            raise RecordingError(f"field {self.key!r} inflates beyond its declared {self.cap} bytes")
+        return data
+
+
+def _member(zf: zipfile.ZipFile, key: str, info: zipfile.ZipInfo, budget: dict) -> np.ndarray:
+    """The array of one member: its npy header checked against the declared size and the
+    budget before its data are read, through a size-capped stream."""
+    try:
+        with zf.open(info) as raw:
+            stream = _Capped(raw, info.file_size, key)
+            shape, fortran, dtype = _npy_header(stream, key)
+            count = math.prod(shape)
+            nbytes = count * dtype.itemsize
+            if nbytes != info.file_size - stream.count:
+                raise RecordingError(
+                    f"field {key!r}: its npy header declares {shape} of {dtype} ({nbytes} bytes of data) but the "
+                    f"member holds {info.file_size - stream.count}"
+                )
+            _spend(key, count, dtype, budget)
+            flat = _read_data(stream, count, dtype, key)
+    except RecordingError:
+        raise
+    except _DECODE_ERRORS as exc:  # a truncated member, a bad CRC, a broken npy header
+        raise RecordingError(f"field {key!r} is corrupted or truncated: {_reason(exc)}") from None
+    flat.setflags(write=False)  # the loader's own: adopted by the Recording, never written
+    return flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
+
+
+def _npy_header(stream, key: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    if stream.read(6) != b"\x93NUMPY":  # a zip member that is no .npy array
+        raise RecordingKindError(f"field {key!r} is not a NumPy .npy array")
+    version = tuple(stream.read(2))
+    readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    if version not in readers:
+        raise RecordingError(f"field {key!r} is an .npy array of format version {version}; this reader reads 1.0 "
+                             "and 2.0 (what numpy writes for a recording's arrays)")
+    shape, fortran, dtype = readers[version](stream, max_header_size=_MAX_HEADER_TEXT)
+    if dtype.hasobject:
+        raise RecordingError(f"field {key!r} holds Python objects (a pickle), which a recording never does "
+                             "(and blur-env never loads)")
+    if any(d < 0 for d in shape):
+        raise RecordingError(f"field {key!r}: its npy header declares a negative dimension, shape {shape}")
+    return shape, fortran, dtype
+
+
+def _spend(key: str, count: int, dtype: np.dtype, budget: dict) -> None:
+    """Charge the array to ``budget`` (``{"left": bytes, "max": max_bytes}``) before it is
+    read: numbers as the float64 copy they become, anything else as stored (at least 8
+    bytes a value: an empty dtype still makes ``count`` of them); a JSON field holds at
+    most MAX_JSON_CHARS characters."""
+    if key in ("model", "metadata") and dtype.kind == "U" and count * dtype.itemsize > _MAX_JSON_BYTES:
+        raise RecordingError(f"field {key!r} holds {count * dtype.itemsize // 4} characters, more than "
+                             f"MAX_JSON_CHARS = {MAX_JSON_CHARS}")
+    cost = count * max(dtype.itemsize, 8)
+    if cost > budget["left"]:
+        raise RecordingError(f"field {key!r} holds {count} values of {dtype} ({cost} bytes as float64), more than "
+                             f"the {budget['left']} bytes that max_bytes = {budget['max']} leaves")
+    budget["left"] -= cost
+
+
+def _read_data(stream, count: int, dtype: np.dtype, key: str) -> np.ndarray:
+    """``count`` values of ``dtype`` read in chunks into one new array (no second copy)."""
+    flat = np.empty(count, dtype=dtype)
+    if flat.nbytes:
+        view = memoryview(flat.view(np.uint8))
+        pos = 0
+        while pos < flat.nbytes:
+            chunk = stream.read(min(_CHUNK, flat.nbytes - pos))
+            if not chunk:
+                raise RecordingError(f"field {key!r} is corrupted or truncated: it ends after {pos} of "
+                                     f"{flat.nbytes} bytes of data")
+            view[pos : pos + len(chunk)] = chunk
+            pos += len(chunk)
+    if stream.read(1):  # also makes zipfile check the CRC at the member's end
+        raise RecordingError(f"field {key!r} holds more bytes than its npy header declares")
+    return flat
 
 
 def _reason(exc: BaseException) -> str:
@@ -361,16 +687,6 @@ def _reason(exc: BaseException) -> str:
     if "allow_pickle" in text:
         return "it holds a Python pickle, which a recording never does (and blur-env never loads)"
     return text
-
-
-def _member(archive, key: str) -> np.ndarray:
-    try:
-        value = archive[key]
-    except _DECODE_ERRORS as exc:  # a truncated member, a bad CRC, a broken npy header
-        raise RecordingError(f"field {key!r} is corrupted or truncated: {_reason(exc)}") from None
-    if not isinstance(value, np.ndarray):  # a zip member that is no .npy array: numpy hands out its bytes
-        raise RecordingKindError(f"field {key!r} is not a NumPy .npy array")
-    return value
 
 
 def _check_keys(out: dict) -> None:
@@ -390,6 +706,13 @@ def _string(key: str, arr: np.ndarray) -> str:
         raise RecordingKindError(
             f"field {key!r} must be a string (a 0-d unicode array), got dtype {arr.dtype} of shape {arr.shape}"
         )
+    if arr.dtype.itemsize == 0:
+        return ""
+    # numpy turns a code point beyond U+10FFFF into a broken str (SystemError on use): check first
+    codes = arr.reshape(1).view(np.dtype("u4").newbyteorder(arr.dtype.byteorder))
+    if codes.size and int(codes.max()) > 0x10FFFF:
+        raise RecordingError(f"field {key!r} is no unicode text: it holds the code point {int(codes.max()):#x}, "
+                             "beyond U+10FFFF")
     return str(arr[()])
 
 
@@ -412,10 +735,61 @@ def _check_header(out: dict) -> None:
         )
 
 
+def _json_depth(text: str) -> int:
+    """The deepest nesting of arrays and objects in ``text``, without parsing it (json.loads
+    would recurse): brackets outside strings, by vectorized running sums, linear in the
+    length whatever the text (a regular expression for strings backtracks quadratically on
+    runs of escaped quotes). A quote is a string's boundary unless an odd number of
+    backslashes precedes it; for text that is no valid JSON the count is only a guess, and
+    json.loads refuses the text anyway."""
+    codes = np.frombuffer(text.encode("utf-32-le", "surrogatepass"), dtype="<u4")
+    if not len(codes):
+        return 0
+    pos = np.arange(len(codes), dtype=np.int64)
+    last_other = np.maximum.accumulate(np.where(codes == ord("\\"), -1, pos))  # the last non-backslash so far
+    escapes = np.zeros(len(codes), dtype=np.int64)
+    escapes[1:] = pos[:-1] - last_other[:-1]  # backslashes right before each character
+    quotes = (codes == ord('"')) & (escapes % 2 == 0)
+    outside = np.cumsum(quotes) % 2 == 0  # not within a string (a closing quote counts as outside)
+    step = np.zeros(len(codes), dtype=np.int32)
+    step[((codes == ord("[")) | (codes == ord("{"))) & outside] = 1
+    step[((codes == ord("]")) | (codes == ord("}"))) & outside] = -1
+    return int(np.cumsum(step).max(initial=0))
+
+
 def _json(key: str, text: str):
+    """``text`` parsed as strict JSON: no duplicate keys, no NaN or infinity, not too long
+    or too deep; every refusal names the field."""
+    if len(text) > MAX_JSON_CHARS:
+        raise RecordingError(f"field {key!r} holds {len(text)} characters, more than MAX_JSON_CHARS = {MAX_JSON_CHARS}")
+    if _json_depth(text) > MAX_JSON_DEPTH:
+        raise RecordingError(f"field {key!r} is nested deeper than {MAX_JSON_DEPTH} levels (JSON arrays and objects; "
+                             "a model nests 5)")
+
+    def unique(pairs: list) -> dict:
+        out = {}
+        for k, v in pairs:
+            if k in out:  # json.loads would keep the last one silently
+                raise RecordingError(f"field {key!r} has the JSON key {k!r} twice in one object")
+            out[k] = v
+        return out
+
+    def constant(name: str):
+        raise RecordingError(f"field {key!r} holds {name}, which strict JSON has not (no NaN or infinity)")
+
+    def finite(literal: str) -> float:
+        value = float(literal)
+        if not math.isfinite(value):
+            raise RecordingError(f"field {key!r} holds the number {literal}, beyond the float range")
+        return value
+
     try:
-        return json.loads(text)
-    except ValueError as exc:  # JSONDecodeError
+        return json.loads(text, object_pairs_hook=unique, parse_constant=constant, parse_float=finite)
+    except RecordingError:
+        raise
+    except RecursionError:  # not reached below MAX_JSON_DEPTH; kept as the last guard
+        raise RecordingError(f"field {key!r} is nested too deeply to parse") from None
+    except ValueError as exc:  # JSONDecodeError, an integer of too many digits
         raise RecordingError(f"field {key!r} is not valid JSON: {exc}") from None
 
 
@@ -434,12 +808,15 @@ def _model(text: str) -> dict:
     if missing:  # a recording's model is explicit: no defaults assumed for a real setup
         raise RecordingError(f"field 'model' lacks {', '.join(missing)}")
     try:
-        return config_from_dict(model, "model")
+        return config_from_dict(model, "model", check_env=False)  # a recording runs no env
     except ConfigError as exc:
         raise (RecordingKindError if isinstance(exc, ConfigKindError) else RecordingError)(str(exc)) from None
 
 
 def _from_fields(out: dict) -> Recording:
+    for key in ("frames", "inputs", "states"):  # float64 one at a time: each original goes at once
+        if key in out and out[key].dtype.kind in "fiu" and out[key].dtype != np.float64:
+            out[key] = out[key].astype(np.float64)
     cfg = _model(_string("model", out["model"]))
     metadata = _json("metadata", _string("metadata", out["metadata"]))
     if not isinstance(metadata, dict):
@@ -458,7 +835,7 @@ def _from_fields(out: dict) -> Recording:
     axes = out["inputs"].shape[-1] if out["inputs"].ndim == 3 else None
     if axes is not None and axes != cfg["axes"]:
         raise RecordingError(f"the model's env.axes = {cfg['axes']} but inputs has {_axes(axes)}")
-    return Recording(
+    return Recording._adopt(
         frames=out["frames"], inputs=out["inputs"], timing=cfg["timing"], camera=camera, plants=plants,
         states=out.get("states"), metadata=metadata,
     )

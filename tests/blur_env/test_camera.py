@@ -557,3 +557,58 @@ def test_non_finite_outputs_are_named(bad):
 def test_expected_outputs_shape_and_kind_are_named(y, exc):
     with pytest.raises(exc, match="outputs"):
         Camera().expected(y, 1e-3)
+
+
+# the axes=2 trap: a row sensor cannot see two axes, and the error says what to use --------
+
+
+def test_two_axes_on_the_row_sensor_say_how_to_fix_it():
+    import gymnasium as gym
+
+    import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
+
+    fix = (r"^axes=2 needs a 2-D sensor, got camera.shape=\(1, 1600\) \(a row sensor\): a two-axis mirror moves "
+           r"the spot along eta_x and eta_y, so give a 2-D camera, e.g. camera=Camera\(shape=\(128, 128\), "
+           r"kernel=GaussianKernel\(3.0, 30000.0, \(64, 64\)\)\), or start from the two-axis config: "
+           r"`blur-env config --axes 2` or examples/configs/two_axis.toml$")
+    with pytest.raises(ValueError, match=fix):
+        gym.make("TipTiltMirror-v0", axes=2)
+
+
+def test_the_suggested_two_axis_camera_works():
+    """What the message suggests, built and run as written: two axes, a spot on the sensor."""
+    import gymnasium as gym
+
+    import blur_env  # noqa: F401
+
+    env = gym.make("TipTiltMirror-v0", axes=2, max_frames=2,
+                   camera=Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64))))
+    obs, _ = env.reset(seed=0)
+    frames = 0
+    while frames < 2:
+        obs, _, terminated, truncated, info = env.step(np.zeros(2, np.float32))
+        frames += bool(info["frame_ready"])
+        assert not terminated
+    assert obs["image"].shape == (128, 128) and obs["image"].max() > 1000  # the spot is seen
+    from pathlib import Path
+
+    from blur_env.config import load_config
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "configs" / "two_axis.toml"
+    assert load_config(example)["axes"] == 2
+
+
+def test_a_large_sensor_without_stray_light_holds_no_image():
+    """Its stray-light image is zeros that take no memory (a 2^26-pixel sensor held 512 MiB
+    of them): read-only, of the sensor's shape, as before."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        cam = Camera(shape=(8192, 8192), kernel=GaussianKernel(center=(4096.0, 4096.0)))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 10e6, peak
+    assert cam.stray_image.shape == (8192, 8192) and not cam.stray_image.flags.writeable
+    assert cam.stray_image[4095, 17] == 0.0 and cam.baseline == cam.background

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import re
+import threading
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from hostile_files import special_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,6 +31,9 @@ from blur_env import (
     ring,
 )
 from blur_env.config import (
+    MAX_CONFIG_BYTES,
+    MAX_CONFIG_PIXELS,
+    MAX_DEPTH,
     SCHEMA,
     VERSION,
     ConfigError,
@@ -36,6 +43,7 @@ from blur_env.config import (
     dumps_toml,
     load_config,
 )
+from blur_env.validation import ModelWarning
 
 try:
     import tomllib
@@ -416,6 +424,10 @@ def test_wrong_kinds(data, match):
          r"camera with timing \(Te = timing.exposure_time = 0.1 s\): .* camera.kernel.peak"),
         ({"timing": {"exposure_steps": 400}}, r"timing.exposure_steps must be < frame_steps"),
         ({"timing": {"tf": 0}}, r"timing.tf must be > 0"),
+        ({"timing": {"tf": 1e-300}}, r"^setup.toml: timing.tf must lie in \[1e-09, 1000\] s \(a fast period of 1 ns "
+                                     r"to 17 minutes\), got 1e-300$"),
+        ({"timing": {"readout_steps": 10**10}}, r"^setup.toml: timing.readout_steps must be at most 100 frame periods "
+                                                r"\(100 \* frame_steps = 40000 fast steps\), got 10000000000$"),
         ({"timing": {"start_step": -1}}, r"timing.start_step must be >= 0, got -1"),
         ({"plant": {"preset": "mirror"}}, r"plant.preset must be one of \['fsm'\], got 'mirror'"),
         ({"plant": {"preset": "fsm", "Bw": [1, 0]}}, r"plant: give either preset or the matrices .*not both"),
@@ -446,6 +458,7 @@ def test_wrong_kinds(data, match):
         ({"schema": "blur-env-recording"}, r"schema must be 'blur-env-config', got 'blur-env-recording'"),
     ],
 )
+@pytest.mark.filterwarnings("ignore::blur_env.validation.ModelWarning")  # an unstable axis on the way
 def test_values_out_of_range(data, match):
     _error(data, match=match)
 
@@ -474,7 +487,7 @@ def test_a_missing_file(tmp_path):
     path = tmp_path / "nope.toml"
     with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: cannot read the config: No such file"):
         load_config(path)
-    with pytest.raises(ConfigError, match="cannot read the config"):
+    with pytest.raises(ConfigError, match="not a config: a directory, not a regular file"):
         load_config(tmp_path)  # a directory
 
 
@@ -513,3 +526,143 @@ def test_written_config_loads(tmp_path):
     path = tmp_path / "ran.toml"
     path.write_text(dumps_toml(config_to_dict(**kwargs)))
     _assert_same(kwargs, load_config(path))
+
+
+# files and configs that cannot hurt (issue 21) ---------------------------------------------
+
+
+def _load_within(path, timeout: float = 10.0):
+    """load_config(path) in a thread: what it raised, or a failure after ``timeout`` s (a FIFO's
+    writing end is then opened and closed, which unblocks a stuck reader)."""
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = load_config(path)
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            out["value"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        os.close(os.open(os.path.realpath(path), os.O_WRONLY | os.O_NONBLOCK))
+        pytest.fail(f"load_config({path}) blocked for {timeout} s")
+    return out["value"]
+
+
+@pytest.mark.parametrize(
+    ("kind", "what"),
+    [("fifo", "a FIFO"), ("fifo-link", "a FIFO"), ("socket", "a socket"), ("device", "a character device"),
+     ("directory", "a directory")],
+)
+def test_a_special_file_as_the_config_is_refused_unopened(tmp_path, kind, what):
+    try:
+        path = special_file(kind, tmp_path / "setup.toml")
+    except PermissionError:
+        pytest.skip(f"cannot make {what} here")
+    exc = _load_within(path)
+    assert isinstance(exc, ConfigError), exc
+    assert str(exc).startswith(f"{path}: not a config: {what}") and "not a regular file" in str(exc), exc
+
+
+def test_a_config_larger_than_the_limit_is_refused(tmp_path):
+    path = tmp_path / "setup.toml"
+    path.write_bytes(b"# " + b"x" * MAX_CONFIG_BYTES + b"\n")
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: not a config: more than MAX_CONFIG_BYTES = "
+                                          rf"{MAX_CONFIG_BYTES} bytes"):
+        load_config(path)
+    path.write_bytes(b"# " + b"x" * (MAX_CONFIG_BYTES - 3) + b"\n")
+    assert load_config(path)["timing"] == Timing()
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["a = " + "[" * 3000 + "]" * 3000, "a = " + "{b = " * 3000 + "1" + "}" * 3000,
+     "[plant]\nA = " + "[" * 100_000 + "]" * 100_000],
+    ids=["arrays", "inline tables", "100 000 levels"],
+)
+def test_toml_nested_thousands_of_levels_is_a_config_error(tmp_path, text):
+    """tomllib raises RecursionError on them: a ConfigError naming the file instead."""
+    path = tmp_path / "setup.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: not a usable config: arrays or inline tables "
+                                          rf"nested too deeply for the TOML reader \(a config nests at most "
+                                          rf"{MAX_DEPTH} levels\)$"):
+        load_config(path)
+
+
+def test_nesting_beyond_max_depth_names_the_key_path(tmp_path):
+    deep = 1.0
+    for _ in range(MAX_DEPTH):
+        deep = [deep]
+    _error({"plant": {"A": deep, "B": [1.0], "C": [1.0]}},
+           match=rf"^setup.toml: plant.A(\[0\]){{{MAX_DEPTH - 2}}} is nested deeper than {MAX_DEPTH} levels")
+    path = tmp_path / "setup.toml"
+    path.write_text("A = " + "[" * 40 + "]" * 40)  # within what tomllib parses, beyond MAX_DEPTH
+    with pytest.raises(ConfigError, match=r"A(\[0\])+ is nested deeper than 32 levels"):
+        load_config(path)
+
+
+def test_the_deepest_part_of_the_schema_is_within_max_depth():
+    kernel = {"sigma": [[9.0, 1.0], [1.0, 4.0]], "peak": 30000.0, "center": [800.0, 0.0]}
+    assert config_from_dict({"camera": {"kernel": kernel}})["camera"].kernel.cov.tolist() == [[9.0, 1.0], [1.0, 4.0]]
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[plant]\nA = [[-1.0]]\nB = [[1.0]]\nC = [[0.0]]\n", r"plant.C is zero, got C=\[\[0.0\]\]: the state never "
+                                                          r"reaches the output, so the spot never moves"),
+        ("[plant]\nA = [[-1.0]]\nB = [[0.0]]\nC = [[1.0]]\n", r"plant.B is zero, got B=\[\[0.0\]\]: the inputs "
+                                                          r"\(the actions\) never move the mirror's state"),
+        ("[[plant.axis]]\npreset = 'fsm'\n[[plant.axis]]\nA = [[0.0, -900.0], [1.0, 0.9]]\nB = [[1.0], [0.0]]\n"
+         "C = [[0.0, 900.0]]\n[camera]\nshape = [32, 32]\n[camera.kernel]\ncenter = [16.0, 16.0]\nsigma = 3.0\n"
+         "[env]\naxes = 2\n", r"plant.axis\[1\].A is unstable: its eigenvalue 0.45\+29.9966j has a positive real "
+                              r"part"),
+    ],
+    ids=["C = 0", "B = 0", "unstable axis 1"],
+)
+def test_a_legal_but_useless_plant_is_warned_about_naming_the_file_and_key(tmp_path, text, match):
+    path = tmp_path / "setup.toml"
+    path.write_text(text)
+    with pytest.warns(ModelWarning, match=rf"^{re.escape(str(path))}: {match}"):
+        kwargs = load_config(path)
+    assert kwargs["plant"] is not None  # legal: loaded
+
+
+def test_the_paper_config_warns_about_nothing():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelWarning)
+        for path in EXAMPLES:
+            load_config(path)
+
+
+def test_a_config_sensor_beyond_max_config_pixels_is_refused(tmp_path):
+    """A 70-byte file asking for 2^26 pixels made the load take 770 MB (the env it is checked
+    with): a config's sensor has at most 2^24 pixels; Python may build larger ones."""
+    path = tmp_path / "setup.toml"
+    path.write_text("[camera]\nshape = [8192, 8192]\n[camera.kernel]\ncenter = [4096.0, 4096.0]\n")
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: camera.shape must have at most 2\^24 = "
+                                          rf"{MAX_CONFIG_PIXELS} pixels in a config \(e.g. 4096 x 4096\), got "
+                                          r"\[8192, 8192\]"):
+        load_config(path)
+    assert Camera(shape=(8192, 8192), kernel=GaussianKernel(center=(4096.0, 4096.0))).shape == (8192, 8192)
+    kw = config_from_dict({"camera": {"shape": [4096, 4096], "kernel": {"center": [2048.0, 2048.0]}}}, check_env=False)
+    assert kw["camera"].shape == (4096, 4096)
+
+
+def test_check_env_false_checks_the_model_but_builds_no_env(monkeypatch):
+    """What a recording's model needs: the parts and their fit, no env (it runs none)."""
+    import blur_env.config as config
+
+    def no_env(**kwargs):
+        raise AssertionError("the env was built")
+
+    monkeypatch.setattr(config, "TipTiltMirrorEnv", no_env)
+    assert config_from_dict({"timing": {"frame_steps": 50, "exposure_steps": 10}}, check_env=False)["timing"] == \
+        Timing(frame_steps=50, exposure_steps=10)
+    with pytest.raises(ConfigError, match=r"env.axes=2 needs a 2-D sensor"):
+        config_from_dict({"env": {"axes": 2}}, check_env=False)
+    with pytest.raises(AssertionError, match="the env was built"):
+        config_from_dict({})

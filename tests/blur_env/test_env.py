@@ -788,11 +788,9 @@ def test_overflowing_reset_state_and_unknown_options_raise():
 
 
 def test_fast_diverging_axis_still_constructs():
-    env = blur_env.TipTiltMirrorEnv(
-        plant=[Plant(A=[[100.0]], B=[1.0], C=[1.0]), Plant(A=[[-1.0]], B=[1.0], C=[1.0])],
-        camera=camera_2d(64),
-        axes=2,
-    )
+    with pytest.warns(blur_env.ModelWarning, match="unstable"):  # legal, and the user is told
+        plants = [Plant(A=[[100.0]], B=[1.0], C=[1.0]), Plant(A=[[-1.0]], B=[1.0], C=[1.0])]
+    env = blur_env.TipTiltMirrorEnv(plant=plants, camera=camera_2d(64), axes=2)
     _, info = env.reset(seed=0)
     assert np.all(np.isfinite(info["state"]))
     assert env.camera.on_sensor(info["output"]).all()
@@ -1001,7 +999,9 @@ def test_render_before_reset_raises_reset_needed():
 
 def test_gramian_overflowing_over_a_frame_period_still_constructs():
     # e-fold per fast step: W_N of N = 400 steps overflows, the check horizon is cut
-    env = blur_env.TipTiltMirrorEnv(plant=Plant(A=[[1000.0]], B=[1.0], C=[1.0]))
+    with pytest.warns(blur_env.ModelWarning, match="unstable"):
+        plant = Plant(A=[[1000.0]], B=[1.0], C=[1.0])
+    env = blur_env.TipTiltMirrorEnv(plant=plant)
     _, info = env.reset(seed=0)
     assert np.all(np.isfinite(info["state"])) and np.all(np.isfinite(env._init_cov[0]))
     for _ in range(50):

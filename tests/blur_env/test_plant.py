@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,6 +13,7 @@ from scipy.signal import cont2discrete
 
 from blur_env import DiscretePlant, InvalidInputError, Plant, Timing, TipTiltMirrorEnv, discretize
 from blur_env.plant import StackedPlant, controllability_gramian, stack_axes
+from blur_env.validation import ModelWarning
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -237,6 +241,7 @@ def test_discretize_wrong_kind_raises_invalid_input(plant, tf):
         discretize(plant, tf)
 
 
+@pytest.mark.filterwarnings("ignore::blur_env.validation.ModelWarning")  # unstable on purpose
 @pytest.mark.parametrize(
     ("kwargs", "tf"),
     [
@@ -353,6 +358,7 @@ def test_controllability_gramian_near_the_float_limit_stays_exact():
     assert np.isposinf(controllability_gramian([[2.0]], [[1.0]], 513)[0, 0])
 
 
+@pytest.mark.filterwarnings("ignore::blur_env.validation.ModelWarning")  # unstable on purpose
 def test_env_halves_the_gramian_horizon_of_a_plant_that_overflows_in_one_frame():
     # 400 steps of e^1 growth: the one-frame Gramian overflows, the env draws x(0) anyway
     plant = Plant(A=[[1000.0, 0.0], [0.0, -5.0]], B=[[1.0], [1.0]], C=[[1e-300, 1.0]])
@@ -368,3 +374,72 @@ def test_env_halves_the_gramian_horizon_of_a_plant_that_overflows_in_one_frame()
 def test_discretize_names_a_bad_argument(args, field):
     with pytest.raises(InvalidInputError, match=field):
         discretize(*args)
+
+
+# legal but useless plants: a ModelWarning naming the matrix --------------------------------
+
+
+def _no_model_warning(make):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelWarning)
+        return make()
+
+
+def test_the_paper_mirror_and_marginal_modes_are_not_warned_about():
+    """Integrators and undamped oscillators (a disturbance model's) sit on the imaginary axis:
+    rounding must not make them 'unstable'."""
+    w = 2 * np.pi * 50.0
+    lag = [[0.0, -400.0, 0.0, 0.0], [1.0, -0.6, 0.0, 0.0], [0.0, 0.0, 0.0, w], [0.0, 0.0, -w, 0.0]]
+    for make in (Plant.fsm, lambda: Plant(A=[[0.0, 1.0], [0.0, 0.0]], B=[0.0, 1.0], C=[1.0, 0.0]),
+                 lambda: Plant(A=lag, B=[1.0, 0, 0, 0], C=[0, 900.0, 0, 0]),
+                 lambda: Plant(A=[[0.0]], B=[1.0], C=[1.0]), lambda: Plant(A=[[-1e-12]], B=[1.0], C=[1.0])):
+        _no_model_warning(make)
+
+
+@pytest.mark.parametrize(
+    ("A", "shown"),
+    [([[0.0, -400.0], [1.0, 5.0]], "2.5+19.8431j"), ([[100.0]], "100"), ([[1e-3]], "0.001"),
+     ([[1e200, 0.0], [0.0, -1.0]], "1e+200")],
+)
+def test_an_unstable_plant_is_warned_about_naming_the_eigenvalue(A, shown):
+    n = len(A)
+    with pytest.warns(ModelWarning, match=rf"^Plant.A is unstable: its eigenvalue {re.escape(shown)} has a positive "
+                                          r"real part \(a mode that grows e-fold every [\d.e+-]+ s\)"):
+        p = Plant(A=A, B=[1.0] + [0.0] * (n - 1), C=[0.0] * (n - 1) + [1.0])
+    assert p.A.tolist() == A  # legal: built
+
+
+def test_a_zero_output_matrix_is_warned_about():
+    with pytest.warns(ModelWarning, match=r"^Plant.C is zero, got C=\[\[0.0, 0.0\]\]: the state never reaches the "
+                                          r"output, so the spot never moves with the mirror \(every frame shows"):
+        Plant(A=[[0.0, -400.0], [1.0, -0.6]], B=[1.0, 0.0], C=[0.0, 0.0])
+    with pytest.warns(ModelWarning, match=r"only the feedthrough D u moves it"):
+        Plant(A=[[-1.0]], B=[1.0], C=[0.0], D=[[2.0]])
+
+
+def test_a_zero_input_matrix_is_warned_about():
+    with pytest.warns(ModelWarning, match=r"^Plant.B is zero, got B=\[\[0.0\], \[0.0\]\]: the inputs \(the actions\) "
+                                          r"never move the mirror's state \(they do nothing at all\)"):
+        Plant(A=[[0.0, -400.0], [1.0, -0.6]], B=[0.0, 0.0], C=[0.0, 900.0])
+
+
+def test_the_warning_points_at_the_code_that_built_the_plant():
+    with pytest.warns(ModelWarning) as record:
+        Plant(A=[[1.0]], B=[1.0], C=[1.0])
+    assert record[0].filename == __file__
+
+
+def test_model_warnings_can_be_silenced_as_one_category():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", ModelWarning)
+        Plant(A=[[1.0]], B=[0.0], C=[0.0])
+    assert issubclass(ModelWarning, RuntimeWarning)
+
+
+def test_an_unstable_plant_still_runs_in_the_env():
+    """Legal (a controller may be meant to stabilize it): the env is built, with the warning."""
+    with pytest.warns(ModelWarning, match="unstable"):
+        env = TipTiltMirrorEnv(plant=Plant(A=[[0.0, -400.0], [1.0, 0.5]], B=[1.0, 0.0], C=[0.0, 900.0]), max_frames=1)
+    env.reset(seed=0)
+    env.step(np.zeros(1, np.float32))

@@ -26,6 +26,7 @@ from blur_env import (
     Vibration,
     White,
 )
+from blur_env.validation import ModelWarning
 
 WILD_FLOATS = st.one_of(
     st.sampled_from([0.0, -0.0, -1.0, 1e-300, -1e-300, 1e300, -1e300, 1e-200, 1e200, 1e39, 1e20, 1e308,
@@ -145,6 +146,7 @@ def scenarios(draw):
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no numpy overflow or complex-cast warning (nor in reset below)
+        warnings.filterwarnings("ignore", category=ModelWarning)  # drawn plants may be unstable on purpose
         try:
             out["kwargs"] = {
                 "plant": plant() if draw(st.booleans()) else None,
@@ -189,6 +191,7 @@ def test_bad_arguments_raise_naming_the_field_or_the_env_runs_finitely(case):
         return
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no numpy overflow or complex-cast warning either
+        warnings.filterwarnings("ignore", category=ModelWarning)
         try:
             env = TipTiltMirrorEnv(**case["kwargs"])
             obs, info = env.reset(seed=0, options=case["options"])

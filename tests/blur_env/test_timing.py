@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -132,12 +134,38 @@ def test_wrong_kind_raises_invalid_input(field, value):
 
 
 def test_limits():
-    with pytest.raises(ValueError, match=r"Timing\.tf must be <= 1e\+06"):
-        Timing(tf=1e300)
     with pytest.raises(ValueError, match=r"Timing\.frame_steps must be <= 1000000"):
         Timing(frame_steps=10**9, exposure_steps=1)
-    t = Timing(frame_steps=10**6, exposure_steps=1, start_step=10**30, readout_steps=10**20)
-    assert t.delivery_step(0) == 10**30 + 10**20
+    t = Timing(frame_steps=10**6, exposure_steps=1, start_step=10**30, readout_steps=100 * 10**6)
+    assert t.delivery_step(0) == 10**30 + 10**8
+
+
+@pytest.mark.parametrize("tf", [1e-300, 1e-10, 9.99e-10, 1000.0001, 1e4, 1e300])
+def test_tf_outside_the_physical_range_raises(tf):
+    """1 ns .. 17 min: tf = 1e-300 made LAPACK's scaling fail and every estimator cost NaN."""
+    with pytest.raises(ValueError, match=r"^Timing\.tf must lie in \[1e-09, 1000\] s \(a fast period of 1 ns to "
+                       rf"17 minutes\), got {re.escape(repr(tf))}$") as info:
+        Timing(tf=tf)
+    assert not isinstance(info.value, InvalidInputError)
+
+
+@pytest.mark.parametrize("tf", [1e-9, 2.5e-4, 1e-3, 1.0, 1e3])
+def test_tf_within_the_physical_range(tf):
+    assert Timing(tf=tf).tf == tf
+
+
+@pytest.mark.parametrize(("N", "r"), [(400, 40001), (400, 10**10), (2, 201), (10**6, 10**8 + 1)])
+def test_a_readout_beyond_100_frame_periods_raises(N, r):
+    with pytest.raises(ValueError, match=rf"^Timing\.readout_steps must be at most 100 frame periods "
+                       rf"\(100 \* frame_steps = {100 * N} fast steps\), got {r}$"):
+        Timing(frame_steps=N, exposure_steps=1, readout_steps=r)
+
+
+@pytest.mark.parametrize(("N", "Ne", "r"), [(400, 100, 40000), (400, 100, 450), (2, 1, 200), (5, 1, 12)])
+def test_a_readout_of_a_few_frame_periods_is_legal(N, Ne, r):
+    """A delay above N - Ne delivers the frame in a later period (docs/conventions.md)."""
+    t = Timing(frame_steps=N, exposure_steps=Ne, readout_steps=r)
+    assert t.readout_steps == r and t.delivery_step(0) == Ne - 1 + r
 
 
 @pytest.mark.parametrize("k", [-1, -400, np.int64(-5)])

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
 from fractions import Fraction
 
 import numpy as np
 import pytest
 
 from blur_env.errors import InvalidInputError
-from blur_env.validation import integer, is_real, number, real_array
+from blur_env.validation import ModelWarning, integer, is_real, model_context, number, real_array, warn_model
 
 WRONG_KIND = ["1.5", b"1", True, np.True_, 1j, np.complex128(1.0), None, {}, [1.0], np.array([1.0]), object()]
 
@@ -93,3 +94,54 @@ def test_negative_zero_is_zero():
     v = number("std", -0.0, nonnegative=True)
     assert v == 0.0 and np.copysign(1.0, v) == 1.0
     np.random.default_rng(0).normal(0.0, v)  # numpy rejects a scale of -0.0
+
+
+# ModelWarning and the context that names where a model comes from ---------------------------
+
+
+def _a_constructor():
+    warn_model("Plant.C is zero")  # stacklevel 2: the line that called the constructor
+
+
+def test_warn_model_issues_one_filterable_category():
+    assert issubclass(ModelWarning, RuntimeWarning)
+    with pytest.warns(ModelWarning, match=r"^Plant.C is zero$") as record:
+        _a_constructor()
+    assert record[0].filename == __file__ and record[0].lineno != _a_constructor.__code__.co_firstlineno + 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", ModelWarning)
+        _a_constructor()
+
+
+def test_model_context_renames_and_prefixes_and_nests():
+    with model_context("rec.npz"):
+        with model_context("model", [("Plant.", "plant.axis[1].")]):
+            with pytest.warns(ModelWarning, match=r"^rec.npz: model: plant.axis\[1\].A is unstable$"):
+                warn_model("Plant.A is unstable")
+        with pytest.warns(ModelWarning, match=r"^rec.npz: Plant.B is zero$"):
+            warn_model("Plant.B is zero")
+    with pytest.warns(ModelWarning, match=r"^Plant.B is zero$"):
+        warn_model("Plant.B is zero")  # the context is gone
+
+
+def test_model_context_is_per_thread():
+    """Two loads at once (threads of a sweep) do not name each other's files."""
+    import threading
+
+    seen = {}
+
+    def run(name):
+        with model_context(name), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            barrier.wait()
+            warn_model("Plant.C is zero")
+        seen[name] = str(caught[0].message)
+
+    barrier = threading.Barrier(2)
+    threads = [threading.Thread(target=run, args=(n,)) for n in ("a.toml", "b.toml")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert seen == {"a.toml": "a.toml: Plant.C is zero", "b.toml": "b.toml: Plant.C is zero"}

@@ -119,6 +119,13 @@ def test_metadata_is_kept_as_its_json_round_trip():
     assert r.plants == (Plant.fsm(),) and not r.has_truth
 
 
+def test_frames_beyond_full_scale_are_fine_without_an_adc():
+    cam = Camera(bits=None)
+    r = Recording(frames=np.full((1, 1, 1600), 1e6), inputs=np.zeros((1, 400, 1)), timing=Timing(), camera=cam,
+                  plants=(Plant.fsm(),))
+    assert r.frames.max() == 1e6
+
+
 def test_nan_frames_are_allowed():
     frames = np.zeros((2, 1, 1600))
     frames[0] = np.nan  # a missed frame
@@ -155,6 +162,15 @@ def _kw(**changes):
         ({"states": np.zeros((801, 3))}, r"states must be .* = \(801, 2\)"),
         ({"states": np.full((801, 2), np.nan)}, r"states must be finite"),
         ({"metadata": {"x": float("nan")}}, r"metadata must be JSON-able"),
+        ({"inputs": np.full((2, 400, 1), 1e300)}, r"^inputs must be at most 1e\+100 in magnitude \(the estimators'"),
+        ({"states": np.full((801, 2), -1e300)}, r"^states must be at most 1e\+100 in magnitude"),
+        ({"frames": np.full((2, 1, 1600), 4096.0)},
+         r"^frames must lie within the camera's ADC range 0 .. 2\^bits - 1 = 4095 \(camera.bits = 12\), or be NaN: "
+         r"outside are 3200"),
+        ({"frames": np.full((2, 1, 1600), -0.5)}, r"^frames must lie within the camera's ADC range"),
+        ({"plants": (Plant(A=[[-1.0]], B=[1.0], C=[1e-35]),)},
+         r"^model: plant \(axis 0\): the exposed outputs' gain \|C A\^i\| is 1e-35, outside 1e-30..1e\+30: no "
+         r"estimator can use it"),
         ({"metadata": {"x": object()}}, r"metadata must be JSON-able"),
     ],
 )
@@ -417,7 +433,7 @@ def test_load_path_kind():
 
 
 def test_a_directory(tmp_path):
-    _load_error(tmp_path, r"cannot read the recording")
+    _load_error(tmp_path, r"not a recording: a directory, not a regular file")
 
 
 # estimators on a recording -----------------------------------------------------------------

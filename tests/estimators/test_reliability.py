@@ -57,6 +57,7 @@ def test_no_net_light_means_predict_only(make):
         reasons.add(info["estimator"]["reason"])
         done = term or trunc
     assert w.estimator.frame >= 1
+@pytest.mark.slow
 
 
 def test_moment_ekf_under_unknown_saturating_stray_light_stays_finite():
@@ -230,6 +231,7 @@ def test_plant_states_must_fit_the_float32_observation():
     w.reset(seed=0, options=MappingProxyType({"estimate": [1e20]}))  # any mapping
 
 
+@pytest.mark.filterwarnings("ignore::blur_env.ModelWarning")  # C = 0 is refused by the IBE, after the plant's warning
 @pytest.mark.parametrize("make, exc, field", BAD, ids=[b[2] + str(i) for i, b in enumerate(BAD)])
 def test_bad_arguments_name_the_field(make, exc, field):
     with pytest.raises(exc, match=field):
@@ -291,6 +293,7 @@ def test_the_spot_itself_is_never_a_spike(sigma, shape):
             assert est.diagnostics.masked == 0, (sigma, shape, scale)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_a_wrong_kernel_model_never_raises_from_the_wrapper(seed):
     """IBE told the spot is 8 px wide when it is 3: its fits go astray, the episode goes on."""
