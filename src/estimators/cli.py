@@ -61,6 +61,7 @@ DEFAULT_ESTIMATOR = "ekf"
 VIDEO_SUFFIXES = (".gif", ".mp4")  # experiments.video.VIDEO_SUFFIXES
 SIMULATE_MAX_FRAMES = 100_000  # blur_env.cli.MAX_FRAMES
 PICTURE = "simulate.png"  # blur_env.cli.PICTURE
+MAX_RECORDING_MIB = 128  # estimators.recording.MAX_RECORDING_BYTES / 2**20
 
 # The files each results directory gets (besides manifest.json), checked before the run:
 # none may exist as something other than a regular file. The test of each command holds
@@ -492,7 +493,7 @@ def _estimate(args, parser) -> int:
     from .recording import Recording, RecordingError
 
     try:
-        rec = Recording.load(args.file)
+        rec = Recording.load(args.file, max_bytes=args.max_mib * 2**20)
     except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
         print(f"blur-env estimate: {exc}", file=sys.stderr)
         return 2
@@ -763,6 +764,9 @@ def _add_files(sub) -> None:
                      help="the estimate to write (required; its directory is made)")
     est.add_argument("--figure", default=None, metavar="FILE.png",
                      help="png, pdf or svg; '' for none (default: --out with .png)")
+    est.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
+                     help="the largest recording to read, MiB of its arrays as float64, checked before "
+                          f"reading (docs/recording.md) (default: {MAX_RECORDING_MIB})")
 
     cfg = _sub(sub, "config", "print (or --out) the setup as a TOML config to edit")
     _common(cfg, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30)")
@@ -823,10 +827,13 @@ def main(argv: list[str] | None = None) -> int:
         os.getcwd()
     except FileNotFoundError:  # every relative path (and the default --out) would fail later
         sub.error("the working directory no longer exists (it was deleted): cd into an existing directory")
+    import warnings
+
     from threadpoolctl import threadpool_limits
 
     try:
-        with threadpool_limits(1):  # small products: one BLAS thread is 10-50x faster on a busy machine
+        with threadpool_limits(1), warnings.catch_warnings():  # one BLAS thread: 10-50x faster on a busy machine
+            warnings.showwarning = _warning_printer(args.command, warnings.showwarning)
             return _dispatch(args, sub)
     except KeyboardInterrupt:
         print(f"blur-env {args.command}: interrupted; no partial file was written", file=sys.stderr)
@@ -835,6 +842,22 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
+
+
+def _warning_printer(command: str, default: Callable) -> Callable:
+    """``warnings.showwarning`` for a command: a model that is legal but useless (a
+    :class:`blur_env.ModelWarning`: an unstable plant, C = 0, B = 0) is one line on stderr,
+    ``blur-env COMMAND: warning: ...``, not Python's file, line and source; other warnings
+    as ``default`` shows them."""
+    from blur_env.validation import ModelWarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, ModelWarning):
+            print(f"blur-env {command}: warning: {message}", file=sys.stderr)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    return show
 
 
 _COMMANDS = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,

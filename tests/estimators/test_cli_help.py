@@ -122,6 +122,9 @@ def test_the_names_written_down_are_the_registries():
                                        training.DEFAULT_CONTROL_STEPS, training.DEFAULT_ESTIMATOR)
     assert cli.VIDEO_SUFFIXES == tuple(video.VIDEO_SUFFIXES)
     assert (cli.SIMULATE_MAX_FRAMES, cli.PICTURE) == (simulator_cli.MAX_FRAMES, simulator_cli.PICTURE)
+    from estimators import recording
+
+    assert cli.MAX_RECORDING_MIB * 2**20 == recording.MAX_RECORDING_BYTES
 
 
 def _options(parser: argparse.ArgumentParser) -> dict:

@@ -73,6 +73,7 @@ def _refused(argv, capsys, *matches) -> str:
 # --- results directories ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", list(FAST))
 def test_each_results_command_writes_its_default_directory_with_a_manifest_last(command, tmp_path, capsys,
                                                                                  monkeypatch):
@@ -97,6 +98,7 @@ def test_out_nothing_writes_nothing_and_says_so(command, tmp_path, capsys, monke
     assert _last_line(capsys.readouterr().out) == "wrote nothing (--out '')"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["compare", "sweep", "control"])
 def test_with_json_stdout_is_the_json_and_wrote_goes_to_stderr(command, tmp_path, capsys):
     out = tmp_path / "a" / "b"  # a is missing: made with its parents
@@ -314,3 +316,26 @@ def test_simulate_lists_its_video_in_the_manifest(tmp_path, capsys):
                      "mbe1"]) == 0
     assert [f["path"] for f in read_manifest(out)["files"]] == ["simulate.png", "../clips/v.gif"]
     assert _last_line(capsys.readouterr().out) == f"wrote {out / 'simulate.png'}, {video}, {out / 'manifest.json'}"
+
+
+def test_estimate_max_mib_refuses_a_recording_beyond_it_before_reading(recording, tmp_path, capsys):
+    out = tmp_path / "e.npz"
+    assert cli.main(["estimate", str(recording), "--out", str(out), "--figure", "", "--max-mib", "1"]) == 0
+    with pytest.raises(SystemExit) as exc:  # argparse: a count of at least 1 MiB
+        cli.main(["estimate", str(recording), "--out", str(out), "--max-mib", "0"])
+    assert exc.value.code == 2
+
+
+def test_a_model_warning_is_one_line_naming_the_command(tmp_path, capsys):
+    """A config with C = 0 (the spot never moves) is legal but useless: one line on stderr."""
+    cfg = tmp_path / "still.toml"
+    assert cli.main(["config", "--out", str(cfg)]) == 0
+    text = cfg.read_text()
+    assert "C = [[0.0, 900.0]]" in text
+    cfg.write_text(text.replace("C = [[0.0, 900.0]]", "C = [[0.0, 0.0]]"))
+    capsys.readouterr()
+    assert cli.main(["config", "--config", str(cfg)]) == 0
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "warning" in line]
+    assert lines and all(line.startswith("blur-env config: warning: ") for line in lines), err
+    assert "ModelWarning" not in err and ".py:" not in err
