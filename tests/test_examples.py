@@ -22,6 +22,7 @@ def test_every_example_is_run_here():
     assert {p.name for p in EXAMPLES.glob("*.py")} == set(RUNS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", sorted(RUNS))
 def test_example_runs(script, tmp_path):
     if script == "train_ppo.py":

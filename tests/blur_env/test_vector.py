@@ -64,6 +64,7 @@ def _run_both(kwargs, steps, num_envs=3, seed=10, scale=0.3, action_seed=1, bias
     return counts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(SETUPS))
 def test_the_batch_equals_the_single_env(name):
     counts = _run_both(SETUPS[name], 1500 if name == "row sensor" else 700)
@@ -226,6 +227,7 @@ def test_same_step_autoreset_restarts_at_once_and_keeps_the_last_observation():
     assert np.all(reward < 0) and np.all(obs["frame_age"] == 50)
     with pytest.raises(ValueError, match="autoreset_mode"):
         TipTiltMirrorVectorEnv(autoreset_mode="Disabled")
+@pytest.mark.slow
 
 
 def test_sb3_trains_on_the_adapter():

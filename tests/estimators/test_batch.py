@@ -81,6 +81,7 @@ def test_the_default_ibe_batched_equals_its_own_updates(count_batched):
     # (frames, coarse, tracked): the start-up's coarse candidate fits and its full one on the
     # first frame, the contest's two-frame fits on the second, the tracked fits after
     assert {(1, True, False), (1, False, False), (2, False, False), (1, False, True)} <= count_batched["kinds"]
+@pytest.mark.slow
 
 
 def test_a_disturbance_model_and_held_actions_batched(count_batched):
@@ -94,6 +95,7 @@ def test_a_disturbance_model_and_held_actions_batched(count_batched):
 
 @pytest.mark.parametrize("options", [{"loss": "l2"}, {"weighting": "uniform", "loss": "l2"},
                                      {"background": None}, {"horizon": 2}])
+@pytest.mark.slow
 def test_other_ibe_options_batched_equal_their_own_updates(options, count_batched):
     env, frames, us = _frames(5)
     worst = _compare(lambda: IBE.from_env(env, **options), frames, us)

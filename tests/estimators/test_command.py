@@ -22,6 +22,7 @@ def run(argv, capsys):
     code = cli.main(argv)
     out, err = capsys.readouterr()
     return code, out, err
+@pytest.mark.slow
 
 
 def test_compare_writes_json_and_figures(tmp_path, capsys):
@@ -88,6 +89,7 @@ def test_a_bad_config_names_the_file_and_the_key(tmp_path, capsys):
     assert not (tmp_path / "r.npz").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["stray-far", "stray-overlap", "noise"])
 def test_each_quick_sweep_writes_csv_config_and_figure(name, tmp_path, capsys):
     out = tmp_path / name
@@ -105,6 +107,7 @@ def test_each_quick_sweep_writes_csv_config_and_figure(name, tmp_path, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["sweep"] == name and config["quick"] is True
     assert (out / f"sweep_{name}.png").read_bytes()[:4] == b"\x89PNG"
+@pytest.mark.slow
 
 
 def test_sweep_on_a_dask_cluster_matches_joblib(tmp_path, capsys):
@@ -215,6 +218,7 @@ def test_the_module_runs_as_a_script():
 
 
 TWO_AXIS_TOML = os.path.join(ROOT, "examples", "configs", "two_axis.toml")
+@pytest.mark.slow
 
 
 def test_the_two_axis_example_runs_through_every_command(tmp_path, capsys):
@@ -285,6 +289,7 @@ def test_a_closed_pipe_and_ctrl_c_are_no_traceback():
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
         assert proc.returncode == status and "Traceback" not in proc.stderr
+@pytest.mark.slow
 
 
 def test_control_writes_json_and_a_figure(tmp_path, capsys):

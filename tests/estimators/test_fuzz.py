@@ -36,6 +36,7 @@ def _scene(rng: np.random.Generator) -> tuple[dict, dict]:
     return env_kwargs, {"camera": est_camera if rng.random() < 0.4 else None}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", [MBE1, MomentEKF, IBE], ids=lambda c: c.__name__)
 def test_wrapper_fuzz(cls):
     rng = np.random.default_rng(2026)

@@ -134,6 +134,7 @@ def test_background_term_handles_overlapping_stray_light():
     e_plain = _run_frames(plain, cam, x0, 8, np.random.default_rng(5), stray)
     e_bg = _run_frames(robust, cam, x0, 8, np.random.default_rng(5), stray)
     assert e_bg[2:].mean() < 0.5 * e_plain[2:].mean()
+@pytest.mark.slow
 
 
 def test_cold_start_within_one_percent_by_the_third_frame():

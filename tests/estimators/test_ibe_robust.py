@@ -152,6 +152,7 @@ OVERLAP_FAILING: dict = {}  # all within 2x when written (the largest: stiff FSM
 
 
 # criterion 1 ----------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize(("plant", "scene"), _params(FAR, {}))
 def test_far_stray_light_keeps_the_clean_error(plant, scene):
     """Far stray light (10 % and 20 % of the streak's peak at the sensor's edge, sigma 90):
@@ -174,6 +175,7 @@ def test_far_stray_light_keeps_the_clean_error(plant, scene):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("plant", "scene"), _params(FAR, {}))
 def test_far_stray_light_costs_no_extra_work(plant, scene):
     """Far stray light: median Gauss-Newton iterations per update <= 2x the clean scene's + 1
@@ -193,6 +195,7 @@ def test_far_stray_light_costs_no_extra_work(plant, scene):
 
 
 # criterion 2 ----------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize(("plant", "scene"), _params(OVERLAPPING, OVERLAP_FAILING))
 def test_overlapping_stray_light_within_twice_the_clean_error(plant, scene):
     """Stray light overlapping the streak, peak a third of the streak's: from the sensor's
@@ -271,6 +274,7 @@ HONEST_CAMERAS = {  # (the world's camera, the estimator's model)
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cameras", HONEST_CAMERAS.values(), ids=HONEST_CAMERAS.keys())
 def test_reported_covariance_is_honest(cameras):
     """IBE (defaults) on the paper FSM, warm-started at the truth: over 3 seeds x 200 noisy
@@ -348,6 +352,7 @@ def test_third_order_filters_share_the_default_model():
 
 
 # criterion 5 ----------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_frame_alone_is_cramer_rao_efficient_with_the_background_model():
     """Read noise only (background 100), the default background model on, ``use_prior=False``
     (the frame alone): over 4 seeds x 200 frames (10 frames of burn-in for the background

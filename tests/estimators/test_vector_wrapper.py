@@ -26,6 +26,7 @@ def _flat(obs):
     return np.concatenate([obs["plant"], obs["disturbance"]], axis=-1) if isinstance(obs, dict) else obs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
 @pytest.mark.parametrize("name", list(CASES))
 def test_every_env_gets_the_single_wrappers_estimate(name, mode):
@@ -87,6 +88,7 @@ def test_the_batched_wrapper_trains_with_sb3():
     model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, seed=0, verbose=0)
     model.learn(512)
     assert model.num_timesteps >= 512
+@pytest.mark.slow
 
 
 def test_solve_threads_change_no_estimate(monkeypatch):

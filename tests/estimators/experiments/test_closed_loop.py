@@ -7,6 +7,7 @@ import pytest
 from estimators.experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table, run_loop
 
 SMALL = {"max_frames": 6}
+@pytest.mark.slow
 
 
 def test_every_controller_closes_the_loop_on_every_scenario():
@@ -41,6 +42,7 @@ def test_an_episode_is_deterministic_and_reports_its_parts():
 def test_bad_arguments(bad, match):
     with pytest.raises(ValueError, match=match):
         control_benchmark(env_kwargs=SMALL, **bad)
+@pytest.mark.slow
 
 
 def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
@@ -58,6 +60,7 @@ def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
     assert not any(r["left_sensor"] for rows in result["scenarios"].values() for r in rows.values())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [3, 5, 8, 9])
 def test_the_disturbance_aware_loop_holds_the_spot_where_a_start_up_misleads(seed):
     """Vibration episodes whose mirror rings across much of the sensor in the first exposure:

@@ -124,6 +124,7 @@ def test_fig11_says_which_state_is_the_rate_and_which_the_output(comparison):
     e1, e2 = fig.axes[:2]
     assert "$e_1$" in e1.get_title() and "the rate" in e1.get_title()
     assert "$e_2$" in e2.get_title() and "the output's state" in e2.get_title()
+@pytest.mark.slow
 
 
 def test_compare_figures_writes_three_pngs(comparison, tmp_path):
@@ -136,6 +137,7 @@ def test_compare_figures_writes_three_pngs(comparison, tmp_path):
 
 
 # sweeps ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_noise_sweep_plots_the_tables_efficiency_with_the_bound_at_one(sweeps):
     result = sweeps["noise"]
     fig = figures._build_sweep_figure(result)

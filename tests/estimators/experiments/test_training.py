@@ -20,6 +20,7 @@ def run_dir(tmp_path_factory):
     config = train("ppo", 256, str(out), scenario="vibration", estimator="ibe", n_envs=2, max_frames=2)
     assert config["policy"] == "MlpPolicy" and config["fps"] > 0 and config["estimator"] == "ibe"
     return out
+@pytest.mark.slow
 
 
 def test_a_run_directory_holds_the_model_its_statistics_and_logs(run_dir):
@@ -27,6 +28,7 @@ def test_a_run_directory_holds_the_model_its_statistics_and_logs(run_dir):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["scenario"] == "vibration" and config["control_steps"] == 10 and config["gamma"] == 0.99
     assert any((run_dir / "tb").iterdir())  # TensorBoard's event files
+@pytest.mark.slow
 
 
 def test_the_best_evaluated_agent_is_kept(tmp_path):
@@ -67,6 +69,7 @@ def test_the_training_env_passes_sb3s_checker():
     from stable_baselines3.common.env_checker import check_env
 
     check_env(make_training_env("drift", "ekf", max_frames=2), warn=True)
+@pytest.mark.slow
 
 
 def test_train_and_control_from_the_command_line(tmp_path, capsys, monkeypatch):
@@ -80,6 +83,7 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys, monkeypatch):
     data = json.loads(capsys.readouterr().out)
     assert "policy" in data["scenarios"]["none"]
     assert (tmp_path / "control" / "manifest.json").is_file()
+@pytest.mark.slow
 
 
 def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
