@@ -70,29 +70,33 @@ def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
 
 def run_episode(env: gym.Env, seed: int) -> dict:
     """One episode under :func:`excitation`, computed one frame period at a time (one
-    vectorized call per N steps: called per step, it cost more than the step itself).
+    vectorized call per N fast steps: called per step, it cost more than the step itself).
+    With ``control_steps = M`` an agent step holds its action for M fast steps: action i is
+    the excitation at its first fast step, ``k = i M``.
 
     Returns:
-        ``frames`` (J, H, W), their exposure ``paths``, the ``outputs`` (steps, axes), the
-        fast ``steps``, ``seconds``: the time spent in ``env.step`` alone (the env's own
-        rate is ``steps / seconds``), ``loop_seconds``: the whole loop's (the excitation
-        and the bookkeeping too), and whether the episode ``terminated``.
+        ``frames`` (J, H, W), their exposure ``paths``, the ``outputs`` (one per agent step,
+        axes), ``steps``: the fast steps taken, ``agent_steps``: the ``env.step`` calls,
+        ``seconds``: the time spent in ``env.step`` alone (the env's own rate is
+        ``steps / seconds`` fast steps per second), ``loop_seconds``: the whole loop's (the
+        excitation and the bookkeeping too), and whether the episode ``terminated``.
 
     Raises:
         InvalidInputError, ValueError: a bad ``seed`` (as ``env.reset``).
     """
     _, info = env.reset(seed=seed)
     base = env.unwrapped
-    block = int(base.timing.frame_steps)
+    M = int(base.control_steps)
+    block = max(1, int(base.timing.frame_steps) // M)  # agent steps per excitation call
     frames, paths, outputs = [], [], []
-    steps, done, terminated, in_step = 0, False, False, 0.0
+    agent_steps, done, terminated, in_step = 0, False, False, 0.0
     t0 = time.perf_counter()
     while not done:
-        for action in excitation(np.arange(steps, steps + block), base.timing.tf, base.axes):
+        for action in excitation(M * np.arange(agent_steps, agent_steps + block), base.timing.tf, base.axes):
             t = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
             in_step += time.perf_counter() - t
-            steps += 1
+            agent_steps += 1
             outputs.append(info["output"])
             if info["frame_ready"]:
                 frames.append(obs["image"])
@@ -104,7 +108,8 @@ def run_episode(env: gym.Env, seed: int) -> dict:
         "frames": np.array(frames),
         "paths": paths,
         "outputs": np.array(outputs),
-        "steps": steps,
+        "steps": int(base.fast_steps),
+        "agent_steps": agent_steps,
         "seconds": in_step,
         "loop_seconds": time.perf_counter() - t0,
         "terminated": bool(terminated),
@@ -386,7 +391,8 @@ def run_simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | N
         written.append(picture)
     y = result["outputs"]
     print(f"frames delivered : {len(result['frames'])}")
-    print(f"fast steps       : {result['steps']} ({'terminated' if result['terminated'] else 'truncated'})")
+    held = "" if result["agent_steps"] == result["steps"] else f"{result['agent_steps']} agent steps, "
+    print(f"fast steps       : {result['steps']} ({held}{'terminated' if result['terminated'] else 'truncated'})")
     print(f"env.step rate    : {result['steps'] / result['seconds']:.0f} fast steps/s (env.step alone: "
           f"{result['seconds']:.3f} s; the loop with the excitation, one call per frame: "
           f"{result['loop_seconds']:.3f} s)")

@@ -29,7 +29,7 @@ import math
 import numbers
 import os
 import re
-import stat
+import warnings
 import weakref
 from collections.abc import Callable, Mapping, Sequence
 
@@ -44,12 +44,13 @@ from .camera import Camera
 from .disturbance import BandLimited, Drift, Vibration, White, make_disturbance
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError
+from .files import NotRegularFileError, open_regular
 from .kernel import GaussianKernel, StrayLight
 from .model import resolve_model
 from .plant import Plant
 from .stray import ramp, ring
 from .timing import Timing
-from .validation import model_context
+from .validation import ModelWarning, model_context
 
 __all__ = [
     "MAX_CONFIG_BYTES",
@@ -156,42 +157,24 @@ def load_config(path: str | os.PathLike) -> dict:
 
 
 def _read_config(src: str) -> bytes:
-    """The bytes of the config file ``src``, which must be a regular file (following symlinks)
-    of at most :data:`MAX_CONFIG_BYTES`: a FIFO would block the read forever and a device
-    could have effects, so the kind is checked on the path before it is opened, and again
-    on the descriptor (opened non-blocking, so that a FIFO swapped in cannot block).
+    """The bytes of the config file ``src``, which must be a regular file (following symlinks;
+    :func:`blur_env.files.open_regular`: a FIFO would block the read forever) of at most
+    :data:`MAX_CONFIG_BYTES`.
 
     Raises:
         OSError: the file cannot be read (its strerror is the reason).
         ConfigError: it is not a regular file or too large.
     """
     try:
-        info = os.stat(src)
-    except ValueError as exc:  # a NUL in the name
-        raise OSError(0, str(exc)) from None
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
-    fd = os.open(src, flags) if stat.S_ISREG(info.st_mode) else None
-    try:
-        if fd is not None:
-            info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise ConfigError(f"{src}: not a config: {_file_kind(info.st_mode)}, not a regular file (nothing is "
-                              "read from a FIFO, socket, device or directory)")
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(MAX_CONFIG_BYTES + 1)
-    finally:
-        if fd is not None:
-            os.close(fd)
+        f = open_regular(src)
+    except NotRegularFileError as exc:
+        raise ConfigError(f"{src}: not a config: {exc.reason()}") from None
+    with f:
+        data = f.read(MAX_CONFIG_BYTES + 1)
     if len(data) > MAX_CONFIG_BYTES:
         raise ConfigError(f"{src}: not a config: more than MAX_CONFIG_BYTES = {MAX_CONFIG_BYTES} bytes "
                           "(a config is a few kB of TOML)")
     return data
-
-
-def _file_kind(mode: int) -> str:
-    kinds = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-             (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"))
-    return next((what for test, what in kinds if test(mode)), "something else")
 
 
 def config_from_dict(data: Mapping, source: str = "<dict>", *, check_env: bool = True) -> dict:
@@ -563,7 +546,9 @@ def config_to_dict(**env_kwargs) -> dict:
             env[key] = _plain(kw[key])
     if env:
         out["env"] = env
-    config_from_dict(out, "<config_to_dict>")  # what is written must load back
+    with warnings.catch_warnings():  # the parts warned when they were made: not twice
+        warnings.simplefilter("ignore", ModelWarning)
+        config_from_dict(out, "<config_to_dict>")  # what is written must load back
     return out
 
 

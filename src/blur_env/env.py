@@ -39,6 +39,16 @@ _PENALTY_LIMIT = 1e100
 _SPREAD_LIMIT = 1e6  # init_spread: the draw is scaled to 0.9 of the room anyway
 
 
+
+def spec_with_length(spec: EnvSpec | None, steps: int | None) -> EnvSpec | None:
+    """``spec`` with ``max_episode_steps = steps`` (the episode's real length in agent
+    steps), a copy where that changes it: the caller's spec (the registry's) stays as it was."""
+    if spec is None or spec.max_episode_steps == steps:
+        return spec
+    spec = copy.copy(spec)
+    spec.max_episode_steps = steps
+    return spec
+
 class TipTiltMirrorEnv(gym.Env):
     """
     ## Description
@@ -715,11 +725,7 @@ class TipTiltMirrorEnv(gym.Env):
 
     @spec.setter
     def spec(self, value: EnvSpec | None) -> None:
-        steps = getattr(self, "episode_steps", None)
-        if value is not None and value.max_episode_steps != steps:
-            value = copy.copy(value)  # the caller's spec (the registry's, say) stays as it was
-            value.max_episode_steps = steps
-        self.__dict__["_spec"] = value
+        self.__dict__["_spec"] = spec_with_length(value, getattr(self, "episode_steps", None))
 
     def _expose(self, j: int, k: int) -> None:
         img = self.camera.capture(self._exposure, self.timing.tf, self.np_random)

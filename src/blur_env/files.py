@@ -51,7 +51,12 @@ __all__ = [
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_text",
+    "commit_temporary",
+    "NotRegularFileError",
     "existing_kind",
+    "file_kind",
+    "new_temporary",
+    "open_regular",
     "read_manifest",
     "remove_stale_temporaries",
     "start_results",
@@ -95,20 +100,69 @@ def _target(path: str | os.PathLike) -> str:
     return os.path.realpath(os.path.abspath(os.fspath(path)))
 
 
-def existing_kind(path: str | os.PathLike) -> str | None:
-    """What ``path`` is when a write must not replace it, symlinks followed: "a directory",
+def file_kind(mode: int) -> str | None:
+    """What a file of ``st_mode`` ``mode`` is, when not a regular file: "a directory",
     "a FIFO", "a socket", "a character device", "a block device" (or "not a regular
-    file"); None when it is a regular file or does not exist (a dangling link included).
+    file"); None for a regular file."""
+    if stat.S_ISREG(mode):
+        return None
+    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+
+
+def existing_kind(path: str | os.PathLike) -> str | None:
+    """What ``path`` is when a write must not replace it, symlinks followed (see
+    :func:`file_kind`); None when it is a regular file or does not exist (a dangling link
+    included).
 
     Checking never opens the path: opening a FIFO would block.
     """
     try:
         mode = os.stat(_target(path)).st_mode
-    except OSError:  # absent, or a component is not a directory: the write itself fails then
+    except (OSError, ValueError):  # absent, a component no directory, a NUL: the write fails on its own
         return None
-    if stat.S_ISREG(mode):
-        return None
-    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+    return file_kind(mode)
+
+
+class NotRegularFileError(OSError):
+    """:func:`open_regular`'s refusal of a path that is not a regular file; ``kind`` says
+    what it is (:func:`file_kind`), ``replaced`` whether it was swapped in while opened."""
+
+    def __init__(self, path: str, kind: str, replaced: bool = False):
+        when = " (it was replaced while being opened)" if replaced else ""
+        super().__init__(errno.EINVAL, f"is {kind}, not a regular file{when}", path)
+        self.kind, self.replaced = kind, replaced
+
+    def reason(self) -> str:
+        """``"KIND, not a regular file (...)"``: what a loader's message says."""
+        why = "it was replaced while being opened" if self.replaced else (
+            "nothing is read from a FIFO, socket, device or directory")
+        return f"{self.kind}, not a regular file ({why})"
+
+
+def open_regular(path: str | os.PathLike) -> BinaryIO:
+    """``path`` opened for binary reading, once it is known to be a regular file (symlinks
+    followed). A FIFO would block the open and a device could have effects, so the kind is
+    checked on the path first, without opening it, then again on the descriptor, opened
+    non-blocking (the path could have been swapped in between).
+
+    Raises:
+        NotRegularFileError: ``path`` is a directory, FIFO, socket or device (its ``kind``).
+        OSError: ``path`` cannot be opened (missing, unreadable, a NUL in the name).
+    """
+    shown = os.fspath(path)
+    try:
+        mode = os.stat(shown).st_mode
+    except ValueError as exc:  # a NUL in the name
+        raise OSError(errno.EINVAL, str(exc), shown) from None
+    if file_kind(mode) is not None:
+        raise NotRegularFileError(shown, file_kind(mode))
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
+    fd = os.open(shown, flags)
+    kind = file_kind(os.fstat(fd).st_mode)
+    if kind is not None:
+        os.close(fd)
+        raise NotRegularFileError(shown, kind, replaced=True)
+    return os.fdopen(fd, "rb")
 
 
 def _refuse_non_regular(path: str | os.PathLike) -> None:
@@ -203,6 +257,47 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[str]:
     return removed
 
 
+def new_temporary(path: str | os.PathLike) -> str:
+    """A new, empty temporary file for a write of ``path``, in its target's directory and
+    named as this module names its temporaries (``.<name>.<pid>-<random>.tmp``), so that a
+    later write of ``path`` removes it once this process is gone. Stale temporaries of
+    ``path`` are removed first. For writers that need a path rather than a file object
+    (an encoder writing a video); :func:`commit_temporary` then puts it in place.
+
+    Returns:
+        The temporary's path (private, mode 0600, until committed).
+
+    Raises:
+        OSError: ``path`` (or what a symlink ``path`` points to) exists and is not a
+            regular file (``IsADirectoryError``, ``FileExistsError``), or the directory
+            cannot hold a new file; its ``filename`` is ``path``.
+    """
+    _refuse_non_regular(path)
+    folder, name = os.path.split(_target(path))
+    remove_stale_temporaries(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{os.getpid()}-", suffix=".tmp")
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), os.fspath(path)) from None
+    os.close(fd)
+    return tmp
+
+
+def commit_temporary(tmp: str, path: str | os.PathLike) -> None:
+    """Put the complete temporary ``tmp`` (from :func:`new_temporary`) in place of ``path``:
+    the mode a plain ``open()`` would give, the node checked once more (one may have
+    appeared while the content was written), an atomic rename, the directory synced.
+
+    Raises:
+        OSError: ``path`` is now not a regular file, or the rename fails; ``tmp`` is then
+            left for the caller to remove.
+    """
+    os.chmod(tmp, 0o666 & ~_umask())  # the mode open() would give, not the private 0600
+    _refuse_non_regular(path)
+    os.replace(tmp, _target(path))
+    _fsync_directory(os.path.dirname(_target(path)))
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> None:
     """Write a file atomically: ``write(f)`` fills a temporary binary file that then replaces ``path``.
 
@@ -222,25 +317,18 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
             no temporary file is left behind.
     """
     shown = os.fspath(path)
-    _refuse_non_regular(path)
-    target = _target(path)
-    folder, name = os.path.split(target)
-    remove_stale_temporaries(target)
-    tmp_name = None
+    folder = os.path.dirname(_target(path))
+    tmp_name = new_temporary(path)
     try:
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.{os.getpid()}-", suffix=".tmp",
-                                         delete=False) as tmp:
-            tmp_name = tmp.name
+        with open(tmp_name, "wb") as tmp:
             write(tmp)
             tmp.flush()
             os.fsync(tmp.fileno())  # the data is on disk before the rename makes it visible
-        os.chmod(tmp_name, 0o666 & ~_umask())  # the mode open() would give, not the private 0600
-        _refuse_non_regular(path)  # again: the node may have appeared while the content was written
-        os.replace(tmp_name, target)
+        commit_temporary(tmp_name, path)
         tmp_name = None
     except OSError as exc:
         # name the target, not the temporary file (an error about another file is kept)
-        if exc.filename is None or exc.filename in (tmp_name, target, folder, shown) or (
+        if exc.filename is None or exc.filename in (tmp_name, _target(path), folder, shown) or (
             isinstance(exc.filename, str) and os.path.dirname(exc.filename) == folder
         ):
             raise OSError(exc.errno, exc.strerror or str(exc), shown) from None
@@ -251,7 +339,6 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
                 os.unlink(tmp_name)
             except FileNotFoundError:
                 pass
-    _fsync_directory(folder)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -319,22 +406,32 @@ def _sha256(path: str) -> str:
     return digest.hexdigest()
 
 
-def _entry(folder: str, path: str) -> dict:
-    """One file's manifest entry; ``path`` relative to ``folder`` unless absolute."""
-    full = path if os.path.isabs(path) else os.path.join(folder, path)
+def _entry(folder: str, full: str) -> dict:
+    """The manifest entry of the file ``full`` (a path as given, not joined again), named
+    relative to ``folder``."""
     name = os.path.relpath(os.path.abspath(full), os.path.abspath(folder)).replace(os.sep, "/")
     return {"path": name, "bytes": os.path.getsize(full), "sha256": _sha256(full)}
 
 
+def _regular_files_under(top: str) -> list[str]:
+    """The regular files under the directory ``top``, sorted; links, FIFOs, sockets and
+    devices are left out (hashing a FIFO would block, a link to /dev/zero never end)."""
+    found = []
+    for root, _, names in os.walk(top):  # os.walk does not descend into linked directories
+        for f in names:
+            full = os.path.join(root, f)
+            if stat.S_ISREG(os.lstat(full).st_mode):
+                found.append(full)
+    return sorted(found)
+
+
 def _expand(folder: str, paths: Iterable[str | os.PathLike]) -> list[str]:
-    """``paths``, each directory among them replaced by the regular files under it (sorted)."""
+    """``paths`` joined onto ``folder`` (unless absolute), each directory among them replaced
+    by the regular files under it."""
     files: list[str] = []
     for p in map(os.fspath, paths):
         full = p if os.path.isabs(p) else os.path.join(folder, p)
-        if os.path.isdir(full):
-            files += sorted(os.path.join(root, f) for root, _, names in os.walk(full) for f in names)
-        else:
-            files.append(full)
+        files += _regular_files_under(full) if os.path.isdir(full) else [full]
     return files
 
 

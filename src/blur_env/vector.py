@@ -33,7 +33,6 @@ it to keep a frame.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping
 
@@ -44,7 +43,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
-from .env import TipTiltMirrorEnv, reset_options
+from .env import TipTiltMirrorEnv, reset_options, spec_with_length
 from .errors import InvalidInputError
 from .noise import apply_noise
 from .picture import frame_picture
@@ -172,11 +171,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
 
     @spec.setter
     def spec(self, value: EnvSpec | None) -> None:
-        steps = getattr(self, "episode_steps", None)
-        if value is not None and value.max_episode_steps != steps:
-            value = copy.copy(value)
-            value.max_episode_steps = steps
-        self.__dict__["_spec"] = value
+        self.__dict__["_spec"] = spec_with_length(value, getattr(self, "episode_steps", None))
 
     # gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):

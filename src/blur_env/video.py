@@ -30,11 +30,8 @@ fast step would be 12 000 pictures, 400 times as many.
 
 from __future__ import annotations
 
-import errno
 import math
 import os
-import re
-import tempfile
 from collections.abc import Callable
 from functools import lru_cache
 
@@ -43,6 +40,7 @@ import numpy as np
 
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError
+from .files import commit_temporary, new_temporary
 from .picture import frame_picture
 from .validation import integer, number, real_array
 
@@ -323,10 +321,11 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
     when the episode ends (terminated or truncated), at the next ``reset()`` or at
     ``close()`` for one cut short. Pictures stream into ffmpeg as they are drawn (no
     episode is held in memory); the file is written under a temporary name in
-    ``video_folder`` and renamed into place, so a reader never sees half a video (the
-    temporaries a killed run left, hidden ``.<name_prefix>-episode-<i>.mp4.*.tmp.mp4``, are
-    removed when the next wrapper on that folder and prefix starts). A target that exists
-    and is not a regular file (after following symlinks) is refused, never replaced.
+    ``video_folder`` and renamed into place, so a reader never sees half a video. The
+    temporaries are :mod:`blur_env.files`' (``.<name>.<pid>-<random>.tmp``): one a killed run
+    left is removed when that video is next written, one a live process is writing never.
+    A target that exists and is not a regular file (after following symlinks) is refused
+    when its episode starts, never replaced.
     :attr:`videos` lists the files written.
 
     Size (H.264, 1600 x 128 pictures, measured on the default row sensor): 15 kB for 2
@@ -377,7 +376,6 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.frames_per_sec = real_time if fps is None else number("RecordCameraVideo: fps", fps, positive=True)
         self.video_folder = _folder(video_folder)
         os.makedirs(self.video_folder, exist_ok=True)
-        _remove_stale(self.video_folder, self.name_prefix)
         self.episode_id = -1
         #: the videos written, in order (absolute paths)
         self.videos: list[str] = []
@@ -438,8 +436,11 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # recording ------------------------------------------------------------------------------
     def _start(self) -> None:
-        name = f"{self.name_prefix}-episode-{self.episode_id}.mp4"
-        self._target = _checked_target(os.path.join(self.video_folder, name))
+        # the temporary of blur_env.files (named with this process's id, so that a later write
+        # of the same video removes it once this process is gone, never while it writes); the
+        # target is refused here if it exists and is not a regular file
+        self._target = os.path.join(self.video_folder, f"{self.name_prefix}-episode-{self.episode_id}.mp4")
+        self._tmp = new_temporary(self._target)
         self._recording, self._count = True, 0
 
     def _caption(self, base: TipTiltMirrorEnv) -> str:
@@ -456,11 +457,10 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
         picture = video_frame(base.frame, base.frame_path if j >= 0 else None, saturation=base.camera.saturation,
                               caption=self._caption(base))
         if self._writer is None:
-            fd, self._tmp = tempfile.mkstemp(dir=self.video_folder, prefix=f".{os.path.basename(self._target)}.",
-                                             suffix=".tmp.mp4")
-            os.close(fd)
             h, w = picture.shape[:2]
-            self._writer = self._writer_class(self._tmp, (w, h), self.frames_per_sec, codec="libx264")
+            # the temporary's name ends in .tmp: the container is named, not guessed from it
+            self._writer = self._writer_class(self._tmp, (w, h), self.frames_per_sec, codec="libx264",
+                                              ffmpeg_params=["-f", "mp4"])
         try:
             self._writer.write_frame(picture)
         except OSError:
@@ -476,16 +476,16 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._recording = False
         if self._writer is None:
             gym.logger.warn(f"RecordCameraVideo: episode {self.episode_id} gave no picture; no video written")
+            self._abandon()
             return
         try:
             self._writer.close()
             self._writer = None
-            target = _checked_target(self._target)
-            os.replace(self._tmp, target)
+            commit_temporary(self._tmp, self._target)
             self._tmp = None
         finally:
             self._abandon()
-        self.videos.append(target)
+        self.videos.append(os.path.realpath(self._target))
 
     def _abandon(self) -> None:
         """Stop the writer and remove its temporary file (after a failure, or when done)."""
@@ -503,24 +503,3 @@ class RecordCameraVideo(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._tmp = None
         self._recording = False
 
-
-def _remove_stale(folder: str, prefix: str) -> None:
-    """Remove the temporaries a killed run of this wrapper left in ``folder`` (its own
-    naming only: ``.<prefix>-episode-<i>.mp4.<random>.tmp.mp4``, regular files)."""
-    pattern = re.compile(rf"\.{re.escape(prefix)}-episode-\d+\.mp4\..+\.tmp\.mp4")
-    for name in os.listdir(folder):
-        path = os.path.join(folder, name)
-        if pattern.fullmatch(name) and os.path.isfile(path) and not os.path.islink(path):
-            try:
-                os.unlink(path)
-            except OSError:
-                pass
-
-
-def _checked_target(path: str) -> str:
-    """The file ``path`` names (symlinks followed); FileExistsError where it exists and is
-    not a regular file (a device, a FIFO, a directory): it would be replaced, not written."""
-    target = os.path.realpath(path)
-    if os.path.lexists(target) and not os.path.isfile(target):
-        raise FileExistsError(errno.EEXIST, "exists and is not a regular file; refusing to replace it", path)
-    return target

@@ -137,6 +137,23 @@ class Correction:
     on_sensor: bool | None = None
 
 
+def check_output_gain(axis: int, gain: float, C) -> None:
+    """The check every estimator makes of its model, and a recording of the model it holds:
+    an axis' exposed outputs ``max_i |C A^i|`` (i < Ne) within :data:`OUTPUT_GAIN_RANGE`,
+    else the frames do not depend on the state in float arithmetic.
+
+    Raises:
+        ValueError: ``gain`` (of axis ``axis``, output matrix ``C``) outside the range.
+    """
+    lo, hi = OUTPUT_GAIN_RANGE
+    if not lo <= gain <= hi:
+        raise ValueError(
+            f"plant (axis {axis}): the exposed outputs' gain |C A^i| is {gain:.3g}, outside {lo:g}..{hi:g}: no "
+            f"estimator can use it (the frames would not depend on the state in float arithmetic; rescale the "
+            f"plant's state), C={np.asarray(C).tolist()}"
+        )
+
+
 class _CorrectRequest(NamedTuple):
     """A correction an update asks for, ``est._correct(Y, us)`` (``Y`` checked and masked):
     the moment estimators yield it, so :func:`estimators.batch.update_many` can run many
@@ -225,15 +242,8 @@ class Estimator:
             self.plants = [disturbance.augment(p) for p in self.plants]
         self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
         self.lifted: Lifted = lift(self._discrete, self.timing, self.axes)
-        lo_gain, hi_gain = OUTPUT_GAIN_RANGE
         for a in range(self.axes):
-            gain = float(np.abs(self.lifted.O[a]).max())
-            if not lo_gain <= gain <= hi_gain:
-                raise ValueError(
-                    f"plant (axis {a}): the exposed outputs' gain |C A^i| is {gain:.3g}, outside "
-                    f"{lo_gain:g}..{hi_gain:g}: the frames would not depend on the state in float "
-                    f"arithmetic (rescale the plant's state), C={self.plants[a].C.tolist()}"
-                )
+            check_output_gain(a, float(np.abs(self.lifted.O[a]).max()), self.plants[a].C)
         self._output_range = self.camera.output_bounds(self.axes)
         self.nx = self.lifted.nx
         self._pixel_range = self._possible_range()

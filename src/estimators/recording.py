@@ -25,7 +25,6 @@ import io
 import json
 import math
 import os
-import stat
 import struct
 import tokenize
 import zipfile
@@ -38,13 +37,13 @@ import numpy as np
 from blur_env.camera import Camera
 from blur_env.config import ConfigError, ConfigKindError, config_from_dict, config_to_dict
 from blur_env.errors import InvalidInputError
-from blur_env.files import atomic_write
+from blur_env.files import NotRegularFileError, atomic_write, open_regular
 from blur_env.model import resolve_model
 from blur_env.plant import Plant, discretize, matrix_powers
 from blur_env.timing import Timing
 from blur_env.validation import integer, is_real, model_context
 
-from .base import MAX_INPUT, OUTPUT_GAIN_RANGE
+from .base import MAX_INPUT, check_output_gain
 
 __all__ = [
     "MAX_JSON_CHARS", "MAX_JSON_DEPTH", "MAX_RECORDING_BYTES", "MAX_STATE", "SCHEMA", "VERSION", "Recording",
@@ -134,22 +133,15 @@ def _json_metadata(value) -> dict:
 
 
 def _check_estimable(plants: tuple[Plant, ...], timing: Timing) -> None:
-    """The check every estimator makes of its model (estimators.base.Estimator): each axis'
-    exposed outputs ``C A^i`` (i < Ne) within OUTPUT_GAIN_RANGE, else the frames do not depend
-    on the state in float arithmetic; a recording no estimator can use is refused at load."""
-    lo, hi = OUTPUT_GAIN_RANGE
+    """Each axis' exposed outputs as every estimator checks them
+    (:func:`estimators.base.check_output_gain`), their gain found without the lifted model
+    (which a long exposure makes large): a recording no estimator can use is refused at load."""
     for a, plant in enumerate(plants):
         try:
             d = discretize(plant, timing.tf)
+            check_output_gain(a, _output_gain(d.A, d.C[0], timing.exposure_steps), plant.C)
         except ValueError as exc:
             raise RecordingError(f"model: {exc}") from None
-        gain = _output_gain(d.A, d.C[0], timing.exposure_steps)
-        if not lo <= gain <= hi:
-            raise RecordingError(
-                f"model: plant (axis {a}): the exposed outputs' gain |C A^i| is {gain:.3g}, outside {lo:g}..{hi:g}: "
-                f"no estimator can use it (the frames would not depend on the state in float arithmetic), "
-                f"C={plant.C.tolist()}"
-            )
 
 
 def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
@@ -439,8 +431,9 @@ class Recording:
 
         Warns:
             ModelWarning (:class:`blur_env.validation.ModelWarning`): the model's plant is
-                legal but useless (unstable, ``C = 0``, ``B = 0``); the message names the
-                file and the key.
+                legal but useless (unstable, ``B = 0``); the message names the file and the
+                key. (A plant whose output never moves, ``C = 0``, is refused: the
+                estimators cannot use it.)
         """
         if not isinstance(path, (str, os.PathLike)):
             raise InvalidInputError(f"Recording.load: path must be a str or a path, got {path!r}")
@@ -454,40 +447,21 @@ class Recording:
 
 
 # reading an archive ----------------------------------------------------------------------
-_FILE_KINDS = (
-    (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"),
-)
-
-
-def _file_kind(mode: int) -> str:
-    return next((what for test, what in _FILE_KINDS if test(mode)), "not a regular file")
-
-
 def _open_regular(src: str, max_bytes: int):
-    """``src`` opened for reading, binary, once it is known to be a regular file of a possible
-    size: a FIFO would block the open (and a device could have effects), so the kind is
-    checked on the path first (following symlinks), then again on the open descriptor (the
-    path could have been swapped in between; O_NONBLOCK keeps that open from blocking)."""
+    """``src`` opened for reading, binary, once it is known to be a regular file
+    (:func:`blur_env.files.open_regular`: a FIFO would block the open) of a possible size."""
     try:
-        info = os.stat(src)
-    except (OSError, ValueError) as exc:  # ValueError: a NUL in the name
-        raise RecordingError(f"cannot read the recording: {getattr(exc, 'strerror', None) or exc}") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise RecordingError(f"not a recording: {_file_kind(info.st_mode)}, not a regular file (nothing is read "
-                             "from a FIFO, socket, device or directory)")
-    _check_file_size(info.st_size, max_bytes)
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
-    try:
-        fd = os.open(src, flags)
+        f = open_regular(src)
+    except NotRegularFileError as exc:
+        raise RecordingError(f"not a recording: {exc.reason()}") from None
     except OSError as exc:
         raise RecordingError(f"cannot read the recording: {exc.strerror or exc}") from None
-    info = os.fstat(fd)
-    if not stat.S_ISREG(info.st_mode):
-        os.close(fd)
-        raise RecordingError(f"not a recording: {_file_kind(info.st_mode)}, not a regular file (it was "
-                             "replaced while being opened)")
-    return os.fdopen(fd, "rb")
+    try:
+        _check_file_size(os.fstat(f.fileno()).st_size, max_bytes)
+    except RecordingError:
+        f.close()
+        raise
+    return f
 
 
 def _check_file_size(size: int, max_bytes: int) -> None:

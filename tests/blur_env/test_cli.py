@@ -56,6 +56,17 @@ def test_the_excitation_per_frame_is_the_excitation_per_step():
         _, _, _, _, info = env.step(cli.excitation(k, base.timing.tf, base.axes))
         outputs.append(info["output"])
     np.testing.assert_array_equal(result["outputs"], np.array(outputs))
+    assert result["agent_steps"] == result["steps"] == 800
+
+
+def test_with_control_steps_the_counts_are_fast_steps_and_the_excitation_keeps_its_time():
+    """An agent step of M fast steps holds the excitation at its first fast step: the same
+    path as the per-step excitation sampled every M steps, and the fast steps counted."""
+    held = cli.run_episode(gym.make("TipTiltMirror-v0", max_frames=3, control_steps=10), 2)
+    assert held["steps"] == 1200 and held["agent_steps"] == 120
+    fine = cli.run_episode(gym.make("TipTiltMirror-v0", max_frames=3), 2)
+    # the same swing (a zero-order hold of 10 ms on 1 and 7 Hz changes it by a few percent)
+    assert np.ptp(held["outputs"]) == pytest.approx(np.ptp(fine["outputs"]), rel=0.1)
 
 
 def test_simulate_two_axes(tmp_path, capsys):
@@ -315,16 +326,15 @@ def test_svgz_gzip_header_names_the_picture_not_a_temporary_file(tmp_path, capsy
 def test_failed_write_names_the_picture_not_the_temporary_file(tmp_path, capsys, monkeypatch):
     import blur_env.files as files
 
-    tempfile_factory = files.tempfile.NamedTemporaryFile
+    make_temporary = files.tempfile.mkstemp
 
     def failing(*a, **k):  # as /proc refuses new files, even to root
-        f = tempfile_factory(*a, **k)
-        name = f.name
-        f.close()
+        fd, name = make_temporary(*a, **k)
+        os.close(fd)
         os.unlink(name)
         raise FileNotFoundError(2, "No such file or directory", name)
 
-    monkeypatch.setattr(files.tempfile, "NamedTemporaryFile", failing)
+    monkeypatch.setattr(files.tempfile, "mkstemp", failing)
     assert cli.main(["simulate", "--frames", "1", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err

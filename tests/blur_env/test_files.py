@@ -122,7 +122,7 @@ def test_a_refused_temporary_file_names_the_path(tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", os.path.join(kwargs["dir"], ".x.txt.tmp"))
 
-    monkeypatch.setattr(files.tempfile, "NamedTemporaryFile", refuse)
+    monkeypatch.setattr(files.tempfile, "mkstemp", refuse)
     with pytest.raises(PermissionError) as info:
         atomic_write_text(tmp_path / "x.txt", "x")
     assert info.value.filename == str(tmp_path / "x.txt")

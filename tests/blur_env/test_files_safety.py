@@ -10,7 +10,9 @@ import socket
 import stat
 import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -168,14 +170,14 @@ def test_only_regular_files_are_ever_removed(tmp_path):
 
 def test_the_writers_temporary_carries_its_pid(tmp_path, monkeypatch):
     seen = []
-    real = files.tempfile.NamedTemporaryFile
+    real = files.tempfile.mkstemp
 
     def spy(*a, **k):
-        f = real(*a, **k)
-        seen.append(os.path.basename(f.name))
-        return f
+        fd, name = real(*a, **k)
+        seen.append(os.path.basename(name))
+        return fd, name
 
-    monkeypatch.setattr(files.tempfile, "NamedTemporaryFile", spy)
+    monkeypatch.setattr(files.tempfile, "mkstemp", spy)
     atomic_write_text(tmp_path / "rec.npz", "x")
     match = files._OURS.match(seen[0])
     assert match and match["target"] == "rec.npz" and int(match["pid"]) == os.getpid()
@@ -213,6 +215,37 @@ def test_the_manifest_is_written_last_and_checks_the_files(tmp_path):
     (out / "tb" / "events.1").unlink()
     with pytest.raises(ValueError, match="'tb/events.1', listed in manifest.json, is missing"):
         read_manifest(out)
+
+
+def test_the_manifest_works_on_a_relative_folder(tmp_path, monkeypatch):
+    """A folder named relative to the working directory (``--out compare``), its files
+    relative to it or not: each is joined once."""
+    monkeypatch.chdir(tmp_path)
+    start_results("run")
+    Path("run/a.txt").write_text("abc")
+    Path("run/sub").mkdir()
+    Path("run/sub/b.txt").write_text("de")
+    write_manifest("run", ["a.txt", "sub"], ["blur-env"])
+    manifest = read_manifest("run")
+    assert [(f["path"], f["bytes"]) for f in manifest["files"]] == [("a.txt", 3), ("sub/b.txt", 2)]
+    assert read_manifest(tmp_path / "run") == manifest
+
+
+def test_the_manifest_lists_only_regular_files_under_a_directory(tmp_path):
+    """A FIFO, a socket or a link (here to a FIFO) under a listed directory (train's tb/) is
+    left out, never opened: hashing a FIFO would block."""
+    (tmp_path / "tb").mkdir()
+    (tmp_path / "tb" / "events").write_bytes(b"x")
+    fifo = _fifo(tmp_path / "tb", "pipe")
+    (tmp_path / "tb" / "link").symlink_to(fifo)
+    _socket(tmp_path / "tb")
+    outcome = []
+    worker = threading.Thread(target=lambda: outcome.append(write_manifest(tmp_path, ["tb"], ["blur-env"])),
+                              daemon=True)
+    worker.start()
+    worker.join(10)
+    assert outcome, "write_manifest blocked on a FIFO"
+    assert [f["path"] for f in read_manifest(tmp_path)["files"]] == ["tb/events"]
 
 
 def test_a_new_run_removes_the_old_manifest_first(tmp_path):

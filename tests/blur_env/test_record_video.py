@@ -184,7 +184,7 @@ def test_episodes_cut_short_or_left_open_are_written(tmp_path):
     assert [os.path.basename(p) for p in env.videos] == ["camera-episode-0.mp4", "camera-episode-2.mp4",
                                                          "camera-episode-3.mp4"]
     assert [_video(p)[0] for p in env.videos[1:]] == [5, 2]
-    assert not any(name.endswith(".tmp.mp4") for name in os.listdir(tmp_path))
+    assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path))
 
 
 def test_an_episode_without_a_frame_writes_no_video(tmp_path):
@@ -268,15 +268,36 @@ def test_the_wrapper_is_exported_and_keeps_the_spec(tmp_path):
     assert env.spec.additional_wrappers[-1].name == "RecordCameraVideo"
 
 
-def test_stale_temporaries_of_its_own_naming_are_removed(tmp_path):
-    stale = tmp_path / ".camera-episode-3.mp4.k2j4_x.tmp.mp4"
+@pytest.mark.filterwarnings("ignore:.*gave no picture")  # the second and third stop before their first frame
+def test_a_killed_runs_temporary_is_removed_and_a_live_writers_kept(tmp_path):
+    """A temporary of a process that is gone is removed when that video is next written; a
+    second wrapper on the same folder leaves the first one's recording alone."""
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    stale = tmp_path / f".camera-episode-0.mp4.{int(dead.stdout)}-k2j4_xab.tmp"
     stale.write_bytes(b"cut")
-    keep = [tmp_path / ".other-episode-3.mp4.k2j4_x.tmp.mp4", tmp_path / "camera-episode-3.mp4",
-            tmp_path / ".camera-episode-3.mp4.tmp"]
-    for path in keep:
-        path.write_bytes(b"mine")
-    RecordCameraVideo(gym.make("TipTiltMirror-v0"), tmp_path)
-    assert not stale.exists() and all(p.read_bytes() == b"mine" for p in keep)
+    other = tmp_path / "camera-episode-0.mp4.notes"
+    other.write_bytes(b"mine")
+    timing = Timing(frame_steps=20, exposure_steps=5)
+    first = RecordCameraVideo(gym.make("TipTiltMirror-v0", timing=timing, max_frames=4), tmp_path)
+    first.reset(seed=0)
+    for _ in range(30):
+        first.step(np.zeros(1, np.float32))
+    assert not stale.exists() and other.read_bytes() == b"mine"
+    second = RecordCameraVideo(gym.make("TipTiltMirror-v0", timing=timing, max_frames=4), tmp_path,
+                               name_prefix="second")
+    second.reset(seed=1)
+    second.step(np.zeros(1, np.float32))
+    again = RecordCameraVideo(gym.make("TipTiltMirror-v0", timing=timing, max_frames=4), tmp_path)
+    again.reset(seed=2)  # the same video name as the first's: its live temporary stays
+    for env in (first, second, again):
+        env.close()
+    assert [os.path.basename(p) for p in first.videos] == ["camera-episode-0.mp4"]
+    assert _video(first.videos[0])[0] >= 1
+    assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path))
 
 
 def test_a_wrapper_dropped_mid_episode_leaves_no_temporary(tmp_path):

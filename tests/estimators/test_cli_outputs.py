@@ -318,11 +318,21 @@ def test_simulate_lists_its_video_in_the_manifest(tmp_path, capsys):
     assert _last_line(capsys.readouterr().out) == f"wrote {out / 'simulate.png'}, {video}, {out / 'manifest.json'}"
 
 
-def test_estimate_max_mib_refuses_a_recording_beyond_it_before_reading(recording, tmp_path, capsys):
-    out = tmp_path / "e.npz"
-    assert cli.main(["estimate", str(recording), "--out", str(out), "--figure", "", "--max-mib", "1"]) == 0
+def test_estimate_max_mib_refuses_a_recording_beyond_it_before_reading(tmp_path, capsys):
+    """100 frames of 1600 px are 1.2 MiB as float64 (2.1 MiB with the inputs and the truth):
+    beyond --max-mib 1, within 3."""
+    rec, out = tmp_path / "long.npz", tmp_path / "e.npz"
+    assert cli.main(["record", "--out", str(rec), "--frames", "100"]) == 0
+    capsys.readouterr()
+    assert cli.main(["estimate", str(rec), "--out", str(out), "--figure", "", "--estimator", "mbe1",
+                     "--max-mib", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "1048576" in err and "max_bytes" in err, err
+    assert not out.exists()
+    assert cli.main(["estimate", str(rec), "--out", str(out), "--figure", "", "--estimator", "mbe1",
+                     "--max-mib", "3"]) == 0
     with pytest.raises(SystemExit) as exc:  # argparse: a count of at least 1 MiB
-        cli.main(["estimate", str(recording), "--out", str(out), "--max-mib", "0"])
+        cli.main(["estimate", str(rec), "--out", str(out), "--max-mib", "0"])
     assert exc.value.code == 2
 
 
@@ -337,5 +347,5 @@ def test_a_model_warning_is_one_line_naming_the_command(tmp_path, capsys):
     assert cli.main(["config", "--config", str(cfg)]) == 0
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if "warning" in line]
-    assert lines and all(line.startswith("blur-env config: warning: ") for line in lines), err
+    assert len(lines) == 1 and lines[0].startswith(f"blur-env config: warning: {cfg}: plant.C is zero"), err
     assert "ModelWarning" not in err and ".py:" not in err

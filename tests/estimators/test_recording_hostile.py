@@ -131,7 +131,7 @@ def test_a_path_swapped_for_a_fifo_while_it_is_opened_is_refused(tmp_path, monke
     real_stat = os.stat
     monkeypatch.setattr(os, "stat", lambda p, *a, **k: real_stat(regular if str(p) == str(fifo) else p, *a, **k))
     exc = _load_with_timeout(fifo)
-    assert isinstance(exc, RecordingError) and "a FIFO (named pipe), not a regular file (it was replaced" in str(exc)
+    assert isinstance(exc, RecordingError) and "a FIFO, not a regular file (it was replaced" in str(exc)
 
 
 def test_a_dangling_symlink_is_a_missing_file(tmp_path):
