@@ -40,11 +40,13 @@ __all__ = [
     "main",
     "run_episode",
     "simulate_command",
+    "simulate_kwargs",
 ]
 
-MAX_FRAMES = 100_000  # --frames: 4e7 fast steps on defaults, minutes of simulation
+MAX_FRAMES = 10_000  # --frames: 4e6 fast steps on defaults, a minute of simulation, under 200 MB
 PICTURE = "simulate.png"  # the picture's default name inside --out
 _MAX_TILES = 24  # 2-D frames drawn side by side in the picture; more are summarized
+_MAX_ROWS = 200  # row-sensor frames drawn, one picture row each (a figure shows a few hundred rows)
 
 
 def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
@@ -68,18 +70,25 @@ def excitation(k: np.ndarray | int, tf: float, axes: int) -> np.ndarray:
     return np.stack([a, b][:axes], axis=-1).astype(np.float32)
 
 
-def run_episode(env: gym.Env, seed: int) -> dict:
+def run_episode(env: gym.Env, seed: int, keep_frames: int | None = None) -> dict:
     """One episode under :func:`excitation`, computed one frame period at a time (one
     vectorized call per N fast steps: called per step, it cost more than the step itself).
     With ``control_steps = M`` an agent step holds its action for M fast steps: action i is
     the excitation at its first fast step, ``k = i M``.
 
+    Args:
+        env: the env (its ``max_frames`` decides the episode's length).
+        seed: the episode's seed.
+        keep_frames: keep only the first ``keep_frames`` frames and paths (None: all):
+            a picture of a 2-D camera shows a few, and 10 000 frames of 128 x 128 are 650 MB.
+
     Returns:
-        ``frames`` (J, H, W), their exposure ``paths``, the ``outputs`` (one per agent step,
-        axes), ``steps``: the fast steps taken, ``agent_steps``: the ``env.step`` calls,
-        ``seconds``: the time spent in ``env.step`` alone (the env's own rate is
-        ``steps / seconds`` fast steps per second), ``loop_seconds``: the whole loop's (the
-        excitation and the bookkeeping too), and whether the episode ``terminated``.
+        ``frames`` (kept, H, W), their exposure ``paths``, ``n_frames``: the frames
+        delivered, the ``outputs`` (one per agent step, axes), ``steps``: the fast steps
+        taken, ``agent_steps``: the ``env.step`` calls, ``seconds``: the time spent in
+        ``env.step`` alone (the env's own rate is ``steps / seconds`` fast steps per
+        second), ``loop_seconds``: the whole loop's (the excitation and the bookkeeping
+        too), and whether the episode ``terminated``.
 
     Raises:
         InvalidInputError, ValueError: a bad ``seed`` (as ``env.reset``).
@@ -88,7 +97,9 @@ def run_episode(env: gym.Env, seed: int) -> dict:
     base = env.unwrapped
     M = int(base.control_steps)
     block = max(1, int(base.timing.frame_steps) // M)  # agent steps per excitation call
-    frames, paths, outputs = [], [], []
+    frames, paths, n_frames = [], [], 0
+    # one row per agent step, allocated once: a list of 4 million small arrays took GBs
+    outputs = np.empty((base.episode_steps or block, base.axes))
     agent_steps, done, terminated, in_step = 0, False, False, 0.0
     t0 = time.perf_counter()
     while not done:
@@ -96,18 +107,23 @@ def run_episode(env: gym.Env, seed: int) -> dict:
             t = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
             in_step += time.perf_counter() - t
+            if agent_steps == len(outputs):  # no truncation (max_frames=None): grow
+                outputs = np.concatenate([outputs, np.empty_like(outputs)])
+            outputs[agent_steps] = info["output"]
             agent_steps += 1
-            outputs.append(info["output"])
             if info["frame_ready"]:
-                frames.append(obs["image"])
-                paths.append(base.frame_path)
+                n_frames += 1
+                if keep_frames is None or len(frames) < keep_frames:
+                    frames.append(obs["image"])
+                    paths.append(base.frame_path)
             done = terminated or truncated
             if done:
                 break
     return {
         "frames": np.array(frames),
         "paths": paths,
-        "outputs": np.array(outputs),
+        "n_frames": n_frames,
+        "outputs": outputs[:agent_steps],
         "steps": int(base.fast_steps),
         "agent_steps": agent_steps,
         "seconds": in_step,
@@ -281,8 +297,9 @@ def _line(color: str, label: str):
     return Line2D([], [], color=color, lw=1.5, label=label)
 
 
-def _plot_rows(plt, frames: np.ndarray, paths: list, title: str):
-    """A row sensor: one picture row per frame, the true path drawn through it."""
+def _plot_rows(plt, frames: np.ndarray, paths: list, title: str, total: int):
+    """A row sensor: one picture row per frame (the first ``_MAX_ROWS``), the true path drawn
+    through it."""
     fig, ax = plt.subplots(figsize=(10, 6), layout="constrained")
     strip = frames[:, 0, :]
     image = ax.imshow(strip, aspect="auto", cmap="gray", interpolation="nearest",
@@ -296,11 +313,11 @@ def _plot_rows(plt, frames: np.ndarray, paths: list, title: str):
     ax.set_ylabel("frame j (within a frame's row, the exposure time runs down)")
     fig.colorbar(image, ax=ax, label="pixel value (counts)")
     fig.legend(handles=[_line("tab:red", "true spot path during the exposure")], loc="outside lower right")
-    ax.set_title(title)
+    ax.set_title(title + (f" (frames 0 .. {len(frames) - 1} shown)" if len(frames) < total else ""))
     return fig
 
 
-def _plot_tiles(plt, frames: np.ndarray, paths: list, title: str):
+def _plot_tiles(plt, frames: np.ndarray, paths: list, title: str, total: int):
     """A 2-D camera: the first ``_MAX_TILES`` frames in a grid, each with its true path."""
     shown = min(len(frames), _MAX_TILES)
     cols = min(shown, 6)
@@ -319,7 +336,7 @@ def _plot_tiles(plt, frames: np.ndarray, paths: list, title: str):
     fig.supylabel(r"$\eta_y$ (pixel)")
     fig.colorbar(image, ax=axes, label="pixel value (counts)", shrink=0.8)
     fig.legend(handles=[_line("tab:red", "true spot path during the exposure")], loc="outside lower right")
-    more = f" (frames 0 .. {shown - 1} shown)" if shown < len(frames) else ""
+    more = f" (frames 0 .. {shown - 1} shown)" if shown < total else ""
     fig.suptitle(title + more)
     return fig
 
@@ -341,15 +358,15 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str, seed: int = 0) -> Non
 
     frames = result["frames"]
     H, W = env.unwrapped.camera.shape
-    title = f"blur-env simulate, seed {seed}: {len(frames)} blurred frames of the {H} x {W} camera"
+    title = f"blur-env simulate, seed {seed}: {result['n_frames']} blurred frames of the {H} x {W} camera"
     if len(frames) == 0:
         fig, ax = plt.subplots(figsize=(10, 6))
         ax.text(0.5, 0.5, "no frame delivered (the spot left the sensor)", ha="center", va="center")
         ax.set_title(title)
     elif H == 1:
-        fig = _plot_rows(plt, frames, result["paths"], title)
+        fig = _plot_rows(plt, frames, result["paths"], title, result["n_frames"])
     else:
-        fig = _plot_tiles(plt, frames, result["paths"], title)
+        fig = _plot_tiles(plt, frames, result["paths"], title, result["n_frames"])
     try:
         buf = io.BytesIO()
         buf.name = os.path.basename(_target(path))  # what a gzip (.svgz) header records: the picture's own name
@@ -359,14 +376,19 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str, seed: int = 0) -> Non
         plt.close(fig)
 
 
-def _make_env(args: argparse.Namespace, env_kwargs: dict | None) -> gym.Env:
+def simulate_kwargs(args: argparse.Namespace, env_kwargs: dict | None) -> dict:
+    """The env arguments of ``simulate``'s episode: the config's (``env_kwargs``), else the
+    defaults with ``--axes`` (a 128 x 128 camera for two), and ``--frames``."""
     if env_kwargs is None:
         kwargs: dict = {"axes": args.axes, "max_frames": args.frames}
         if args.axes == 2:
             kwargs["camera"] = Camera(shape=(128, 128), kernel=GaussianKernel(3.0, 30000.0, (64, 64)))
-    else:
-        kwargs = {**env_kwargs, "max_frames": args.frames}
-    return gym.make("TipTiltMirror-v0", **kwargs)
+        return kwargs
+    return {**env_kwargs, "max_frames": args.frames}
+
+
+def _make_env(args: argparse.Namespace, env_kwargs: dict | None) -> gym.Env:
+    return gym.make("TipTiltMirror-v0", **simulate_kwargs(args, env_kwargs))
 
 
 def run_simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | None = None) -> tuple[int, list[str]]:
@@ -377,7 +399,8 @@ def run_simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | N
         The exit status (0, or 1 when the picture cannot be written) and the paths written.
     """
     env = _make_env(args, env_kwargs)
-    result = run_episode(env, args.seed)
+    # only the frames the picture draws are kept: 10 000 frames of 128 x 128 are 650 MB
+    result = run_episode(env, args.seed, keep_frames=_MAX_ROWS if env.unwrapped.camera.shape[0] == 1 else _MAX_TILES)
     written = []
     if fmt is not None:
         picture = picture_path(args)
@@ -390,7 +413,7 @@ def run_simulate(args: argparse.Namespace, fmt: str | None, env_kwargs: dict | N
             return 1, written
         written.append(picture)
     y = result["outputs"]
-    print(f"frames delivered : {len(result['frames'])}")
+    print(f"frames delivered : {result['n_frames']}")
     held = "" if result["agent_steps"] == result["steps"] else f"{result['agent_steps']} agent steps, "
     print(f"fast steps       : {result['steps']} ({held}{'terminated' if result['terminated'] else 'truncated'})")
     print(f"env.step rate    : {result['steps'] / result['seconds']:.0f} fast steps/s (env.step alone: "

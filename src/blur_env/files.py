@@ -118,7 +118,11 @@ def existing_kind(path: str | os.PathLike) -> str | None:
     """
     try:
         mode = os.stat(_target(path)).st_mode
-    except (OSError, ValueError):  # absent, a component no directory, a NUL: the write fails on its own
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:  # a write would replace the looping link itself
+            return "a symbolic link loop"
+        return None  # absent, or a component is not a directory: the write fails on its own
+    except ValueError:  # a NUL in the name: the write fails on its own
         return None
     return file_kind(mode)
 

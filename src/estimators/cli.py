@@ -32,6 +32,7 @@ cannot be written after it; 130 on Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -59,7 +60,7 @@ DEFAULT_N_ENVS = 16
 DEFAULT_CONTROL_STEPS = 10
 DEFAULT_ESTIMATOR = "ekf"
 VIDEO_SUFFIXES = (".gif", ".mp4")  # experiments.video.VIDEO_SUFFIXES
-SIMULATE_MAX_FRAMES = 100_000  # blur_env.cli.MAX_FRAMES
+SIMULATE_MAX_FRAMES = 10_000  # blur_env.cli.MAX_FRAMES
 PICTURE = "simulate.png"  # blur_env.cli.PICTURE
 MAX_RECORDING_MIB = 128  # estimators.recording.MAX_RECORDING_BYTES / 2**20
 
@@ -135,7 +136,7 @@ def _check_input(parser: argparse.ArgumentParser, option: str, path: str | None,
     from blur_env.files import existing_kind
 
     kind = existing_kind(path)
-    if must_exist and not os.path.exists(path):
+    if must_exist and kind is None and not os.path.exists(path):
         parser.error(f"{option} {path!r} does not exist")
     if directory and kind == "a directory":
         return
@@ -194,8 +195,9 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
 
 
 def _make_parent(path: str) -> None:
-    """Make the directory a file goes into, with its parents."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    """Make the directory a file goes into, with its parents: the directory of what ``path``
+    resolves to (a dangling symlink's target is the file written)."""
+    os.makedirs(os.path.dirname(os.path.realpath(os.path.abspath(path))), exist_ok=True)
 
 
 def _seeds(args) -> list[int]:
@@ -451,9 +453,26 @@ def _out_file(parser, args, option: str, path: str, suffixes: tuple[str, ...], o
     check_distinct(parser, [*others, (option, path)], _inputs(args))
 
 
+def _recording_bytes(kwargs: dict) -> int:
+    """The arrays of ``record``'s recording of the world ``kwargs``, as float64, in bytes:
+    what ``estimate --max-mib`` counts (frames J H W, inputs J N axes, truth (J N + 1) axes n)."""
+    import gymnasium as gym
+
+    env = gym.make("TipTiltMirror-v0", **{**kwargs, "max_frames": 1})
+    base = env.unwrapped
+    J, N, (H, W) = kwargs.get("max_frames") or 30, base.timing.frame_steps, base.camera.shape
+    env.close()
+    return 8 * (J * H * W + J * N * base.axes + (J * N + 1) * base.axes * base.n)
+
+
 def _record(args, parser) -> int:
     _out_file(parser, args, "--out", args.out, (".npz",))
     kwargs = _setup(parser, args)
+    size = _recording_bytes(kwargs)
+    if size > args.max_mib * 2**20:  # estimate would refuse it: say so before the run
+        parser.error(f"the recording would hold {size / 2**20:.0f} MiB of arrays, more than --max-mib {args.max_mib}"
+                     f" (what estimate reads by default): record fewer --frames, or pass --max-mib "
+                     f"{-(-size // 2**20)} here and to estimate")
     from .experiments.episode import setup_dict
     from .experiments.logs import record
 
@@ -495,7 +514,9 @@ def _estimate(args, parser) -> int:
     try:
         rec = Recording.load(args.file, max_bytes=args.max_mib * 2**20)
     except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
-        print(f"blur-env estimate: {exc}", file=sys.stderr)
+        hint = (f" (--max-mib {args.max_mib}: raise it to read a larger recording you trust)"
+                if "more than max_bytes" in str(exc) else "")
+        print(f"blur-env estimate: {exc}{hint}", file=sys.stderr)
         return 2
     result = estimate(rec, args.estimator, source=args.file)
     written = [args.out]
@@ -513,7 +534,7 @@ def _estimate(args, parser) -> int:
           f"trajectory of {len(result['trajectory'])} fast steps")
     if "steady_state" in result:
         ss = result["steady_state"]
-        print("RMS error against the truth, frames 3 .. J - 1: states "
+        print("RMS error against the truth, frames {} .. {}: states ".format(*ss["frames"])
               + ", ".join(f"{v:.4g}" for v in ss["rms"]) + "; output (px) "
               + ", ".join(f"{v:.4g}" for v in ss["rms_output"]))
     print("wrote " + ", ".join(written))
@@ -574,21 +595,21 @@ def _simulate(args, sub) -> int:
         except ConfigError as exc:
             sub.error(f"--config: {exc}")
     fmt = _simulate_outputs(args, sub)
-    from blur_env import Timing
     from blur_env import cli as simulator_cli
 
+    world = simulator_cli.simulate_kwargs(args, kwargs)  # the picture's episode is the video's
+    if args.video and world.get("control_steps", 1) != 1:
+        sub.error(f"--video draws every fast step's estimate: it needs the config's env.control_steps = 1, "
+                  f"got {world['control_steps']}")
     code, written = simulator_cli.run_simulate(args, fmt, kwargs)
     if code != 0:
         return code
     if args.video:
-        from .experiments.episode import paper_setup
         from .experiments.video import episode_video
 
-        world = dict(kwargs) if kwargs is not None else paper_setup(axes=args.axes, timing=Timing())  # as simulate
-        world["max_frames"] = args.frames
         try:
             _make_parent(args.video)
-            frames = episode_video(args.video, world, args.seed, args.estimator)
+            frames = episode_video(args.video, world, args.seed, args.estimator, start="env")
         except OSError as exc:
             return _write_fail("simulate", repr(args.video), exc)
         except ValueError as exc:
@@ -756,6 +777,9 @@ def _add_files(sub) -> None:
     _axes_option(rec)
     rec.add_argument("--out", required=True, metavar="FILE.npz",
                      help="the recording to write (required; its directory is made)")
+    rec.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
+                     help="the largest recording to make, MiB of its arrays as float64, checked before the run: "
+                          f"what estimate reads by default (default: {MAX_RECORDING_MIB})")
 
     est = _sub(sub, "estimate", "run an estimator on a recording: the fast-rate trajectory and covariances")
     est.add_argument("file", metavar="RECORDING.npz", help="the recording (docs/recording.md)")
@@ -832,16 +856,53 @@ def main(argv: list[str] | None = None) -> int:
     from threadpoolctl import threadpool_limits
 
     try:
-        with threadpool_limits(1), warnings.catch_warnings():  # one BLAS thread: 10-50x faster on a busy machine
-            warnings.showwarning = _warning_printer(args.command, warnings.showwarning)
+        with threadpool_limits(1), warnings.catch_warnings(), _stopped_by_signals():  # one BLAS thread: 10-50x
+            warnings.showwarning = _warning_printer(args.command, warnings.showwarning)  # faster on a busy machine
             return _dispatch(args, sub)
     except KeyboardInterrupt:
         print(f"blur-env {args.command}: interrupted; no partial file was written", file=sys.stderr)
         return 130
+    except _Stopped as stop:
+        print(f"blur-env {args.command}: stopped by signal {stop.signum}; no partial file was written",
+              file=sys.stderr)
+        return 128 + stop.signum
     except BrokenPipeError:  # the reader (| head) went away: not an error of ours
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
+
+
+class _Stopped(BaseException):
+    """SIGTERM or SIGHUP: raised in the main thread, so that every ``finally`` runs (an atomic
+    write removes its temporary) before the command exits with 128 + the signal's number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _stopped_by_signals():
+    """While a command runs: SIGTERM (``kill``, ``timeout``) and SIGHUP (a closed terminal)
+    stop it as Ctrl-C does, leaving no temporary file behind (their default ends the
+    process at once). Off the main thread (a test calling ``main``) nothing changes."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise _Stopped(signum)
+
+    names = [s for s in ("SIGTERM", "SIGHUP") if hasattr(signal, s)]
+    before = {name: signal.signal(getattr(signal, name), stop) for name in names}
+    try:
+        yield
+    finally:
+        for name, handler in before.items():
+            signal.signal(getattr(signal, name), handler)
 
 
 def _warning_printer(command: str, default: Callable) -> Callable:

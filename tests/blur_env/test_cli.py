@@ -388,9 +388,23 @@ def _figure(frames: int, axes: int):
     kwargs = {"max_frames": frames, "axes": axes}
     if axes == 2:
         kwargs["camera"] = cli.Camera(shape=(128, 128), kernel=cli.GaussianKernel(3.0, 30000.0, (64, 64)))
-    result = cli.run_episode(gym.make("TipTiltMirror-v0", **kwargs), 0)
-    draw = cli._plot_rows if axes == 1 else cli._plot_tiles
-    return plt, draw(plt, result["frames"], result["paths"], "t")
+    result = cli.run_episode(gym.make("TipTiltMirror-v0", **kwargs), 0, keep_frames=200 if axes == 1 else 24)
+    if axes == 1:
+        return plt, cli._plot_rows(plt, result["frames"], result["paths"], "t", result["n_frames"])
+    assert len(result["frames"]) == 24 and result["n_frames"] == frames  # only what the picture draws is kept
+    return plt, cli._plot_tiles(plt, result["frames"], result["paths"], "t", result["n_frames"])
+
+
+def test_a_long_row_episode_draws_its_first_frames_and_says_so(tmp_path, capsys):
+    """250 frames: the first 200 drawn (a figure shows a few hundred rows), the title says so."""
+    assert cli.main(["simulate", "--frames", "250", "--out", str(tmp_path)]) == 0
+    assert "frames delivered : 250" in capsys.readouterr().out
+    plt, fig = _figure(250, 1)
+    try:
+        assert "(frames 0 .. 199 shown)" in fig.axes[0].get_title()
+        assert fig.axes[0].images[0].get_array().shape == (200, 1600)
+    finally:
+        plt.close(fig)
 
 
 @pytest.mark.parametrize("axes", [1, 2])

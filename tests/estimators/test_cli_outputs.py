@@ -327,7 +327,7 @@ def test_estimate_max_mib_refuses_a_recording_beyond_it_before_reading(tmp_path,
     assert cli.main(["estimate", str(rec), "--out", str(out), "--figure", "", "--estimator", "mbe1",
                      "--max-mib", "1"]) == 2
     err = capsys.readouterr().err
-    assert "1048576" in err and "max_bytes" in err, err
+    assert "1048576" in err and "(--max-mib 1: raise it to read a larger recording you trust)" in err, err
     assert not out.exists()
     assert cli.main(["estimate", str(rec), "--out", str(out), "--figure", "", "--estimator", "mbe1",
                      "--max-mib", "3"]) == 0
@@ -349,3 +349,53 @@ def test_a_model_warning_is_one_line_naming_the_command(tmp_path, capsys):
     lines = [line for line in err.splitlines() if "warning" in line]
     assert len(lines) == 1 and lines[0].startswith(f"blur-env config: warning: {cfg}: plant.C is zero"), err
     assert "ModelWarning" not in err and ".py:" not in err
+
+
+def test_record_refuses_before_the_run_what_estimate_would_refuse(tmp_path, capsys, no_run):
+    """1000 two-axis frames of 128 x 128, their inputs and truth are 143 MiB: beyond estimate's default."""
+    out = tmp_path / "big.npz"
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["record", "--axes", "2", "--frames", "1000", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "more than --max-mib 128" in err and "pass --max-mib 144" in err, err
+    assert not out.exists()
+
+
+def test_sigterm_mid_write_leaves_no_temporary_and_exits_143(tmp_path, capsys, monkeypatch):
+    """``kill`` (SIGTERM) while the recording is being written: the temporary is removed,
+    the old file stays, the exit status is 128 + 15 (without the handler the process would
+    end at once and leave the temporary behind)."""
+    import signal
+    import time
+
+    import blur_env.files as files
+
+    out = tmp_path / "run.npz"
+    out.write_bytes(b"old")
+
+    def killed(tmp, path):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises here
+
+    monkeypatch.setattr(files, "commit_temporary", killed)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(["record", "--out", str(out), "--frames", "1"]) == 143
+    assert "stopped by signal 15; no partial file was written" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == ["run.npz"] and out.read_bytes() == b"old"
+    assert signal.getsignal(signal.SIGTERM) is before  # restored after the command
+
+
+def test_a_symlink_loop_is_refused_as_an_output_and_as_an_input(tmp_path, capsys):
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    _refused(["config", "--out", str(a)], capsys, "is a symbolic link loop, not a regular file")
+    assert a.is_symlink() and os.readlink(a) == str(b)  # the link was not replaced
+    _refused(["config", "--config", str(a)], capsys, "is a symbolic link loop, not a file")
+
+
+def test_a_dangling_link_is_written_through_into_its_missing_directory(tmp_path, capsys):
+    link, target = tmp_path / "rec.npz", tmp_path / "new" / "sub" / "x.npz"
+    link.symlink_to(target)
+    assert cli.main(["record", "--out", str(link), "--frames", "1"]) == 0
+    assert link.is_symlink() and target.is_file()

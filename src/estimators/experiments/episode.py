@@ -103,22 +103,38 @@ def _start_state(env: gym.Env, seed: int) -> np.ndarray:
     return scaled
 
 
-def simulate(env_kwargs: dict, seed: int) -> Episode:
+START = ("paper", "env")
+
+
+def simulate(env_kwargs: dict, seed: int, start: str = "paper") -> Episode:
     """Run one episode of ``env_kwargs`` under the documented excitation and start.
+
+    Args:
+        env_kwargs: the env's arguments (the world); ``control_steps`` must be 1 (the
+            episode keeps the state of every fast step).
+        seed: the episode's seed.
+        start: ``"paper"``, the experiments' start (the env's seeded draw rescaled to a free
+            output of a quarter of the room, :data:`START_FRACTION`), or ``"env"``, the env's
+            own seeded start (``env.reset(seed=seed)``, as ``blur-env simulate`` runs it).
 
     Returns:
         The :class:`Episode`; the frames whose period the episode completed (all J unless
         the spot left the sensor).
 
     Raises:
-        ValueError: no frame was delivered (the spot left the sensor first), or a bad
-            argument of the env (its own message).
+        ValueError: no frame was delivered (the spot left the sensor first), ``control_steps``
+            not 1, an unknown ``start``, or a bad argument of the env (its own message).
     """
+    if start not in START:
+        raise ValueError(f"simulate: start must be one of {', '.join(START)}, got {start!r}")
     env = gym.make("TipTiltMirror-v0", **env_kwargs)
     try:
         base = env.unwrapped
-        x0 = _start_state(env, seed)
-        _, info = env.reset(seed=seed, options={"state": x0})
+        if base.control_steps != 1:
+            raise ValueError(f"simulate: the episode keeps every fast step's state, so control_steps must be 1, "
+                             f"got {base.control_steps}")
+        options = {"state": _start_state(env, seed)} if start == "paper" else None
+        _, info = env.reset(seed=seed, options=options)
         tf, axes = base.timing.tf, base.axes
         total = base.timing.start_step + (base.max_frames or PAPER_FRAMES) * base.timing.frame_steps
         actions = excitation(np.arange(total), tf, axes)

@@ -369,15 +369,30 @@ def _sweep_layout(fig, nrows: int, ncols: int, cases: list):
 EFFICIENCY = r"$\sqrt{\mathrm{mean}_j\, err(j)^2 / CRB(j)}$"
 
 
+NEAR_THE_BOUND = 3.0  # the noise sweep's last row: the estimators within this many times the bound
+
+
 def _sweep_panels(result) -> list[list[tuple[str, str | None, str]]]:
-    """Per row of panels: (key, error key, y label), one per state."""
+    """Per row of panels: (key, error key, y label), one per state. The noise sweep's last
+    row repeats the efficiency on a linear axis for the estimators near the bound, which the
+    log axis (up to MBE1's hundreds) squeezes onto the line at 1."""
     rows, states = result.rows, [k[:-5] for k in result.rows[0] if k.endswith("_mean")]
     if "rmse1" not in rows[0]:
         return [[(f"{s}_mean", f"{s}_std", f"steady-state ${s[0]}_{s[1:]}$ (eq. 33)") for s in states]]
     return [
         [(f"rmse{k + 1}", None, f"RMS error of x{k + 1}(j, 0) (state units)") for k in range(len(states))],
         [(f"efficiency{k + 1}", None, f"efficiency of x{k + 1}: " + EFFICIENCY) for k in range(len(states))],
+        [(f"efficiency{k + 1}", "near", f"efficiency of x{k + 1}, linear:\nthe estimators within "
+          f"{NEAR_THE_BOUND:g}x the bound") for k in range(len(states))],
     ]
+
+
+def _near(rows: list[dict], key: str) -> list[dict]:
+    """The rows of the estimators whose ``key`` stays below NEAR_THE_BOUND at every value."""
+    worst: dict = {}
+    for r in rows:
+        worst[r["estimator"]] = max(worst.get(r["estimator"], 0.0), r[key])
+    return [r for r in rows if worst[r["estimator"]] < NEAR_THE_BOUND]
 
 
 def _build_sweep_figure(result):
@@ -388,11 +403,15 @@ def _build_sweep_figure(result):
     split = _split_values(list(dict.fromkeys(r["value"] for r in rows)))
     panels = _sweep_panels(result)
     names = result.config.get("states") or [f"x{i + 1}" for i in range(len(panels[0]))]
-    fig = _figure((6.5 * len(panels[0]), 4.8 * len(panels) + 0.6))
+    fig = _figure((6.5 * len(panels[0]), (4.8 if len(panels) < 3 else 3.9) * len(panels) + 0.6))
     grid = _sweep_layout(fig, len(panels), len(panels[0]), split[1])
     for r, (panel_row, axes_row) in enumerate(zip(panels, grid)):
         for k, ((key, err_key, ylabel), (ax, side)) in enumerate(zip(panel_row, axes_row)):
-            note = _sweep_panel(fig, ax, side, rows, key, err_key, split)
+            near = err_key == "near"
+            note = _sweep_panel(fig, ax, side, _near(rows, key) if near else rows, key, None if near else err_key,
+                                split)
+            if near:
+                ax.set_yscale("linear")
             ax.set_ylabel(ylabel)
             ax.set_xlabel(result.config["value"] + note)
             if r == 0:

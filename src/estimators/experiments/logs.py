@@ -50,7 +50,7 @@ def estimate(recording: Recording, name: str = "ibe", source: str = "") -> dict:
         for an estimator without one), ``x_prior``, ``P_prior``, ``x_post``, ``P_post`` per
         frame, ``cost`` and ``skipped`` per frame, and with the truth ``rms`` (J, nx) the RMS
         error of each state over each period and ``rms_output`` (J, axes), with their
-        steady-state means over frames 3 .. J - 1.
+        steady-state means over frames 3 .. J - 1 (all of them for J <= 3; ``frames`` says which).
 
     Raises:
         ValueError: an unknown estimator.
@@ -81,8 +81,9 @@ def estimate(recording: Recording, name: str = "ibe", source: str = "") -> dict:
         y = np.einsum("an,jkn->jka", lifted.C, d)
         out["rms"] = rms
         out["rms_output"] = np.sqrt(np.mean(y**2, axis=1))
-        first = steady_frames(J)[0]
+        first, last = steady_frames(J)
         out["steady_state"] = {
+            "frames": [first, last],
             "rms": np.mean(rms[first:], axis=0).tolist(),
             "rms_output": np.mean(out["rms_output"][first:], axis=0).tolist(),
         }

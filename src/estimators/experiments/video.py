@@ -75,13 +75,15 @@ def _encode(pictures: list[np.ndarray], suffix: str, fps: float) -> bytes:
 
 
 def episode_video(path: str, env_kwargs: dict, seed: int = 0, estimator: str = "ibe",
-                  fps: float | None = None) -> int:
+                  fps: float | None = None, start: str = "paper") -> int:
     """Simulate one episode and write its video to ``path`` (``.gif`` or ``.mp4``).
 
     Args:
         path: the video file; its suffix picks the format.
         env_kwargs: the env's arguments (the world), as for :func:`.episode.simulate`.
         seed: the episode's seed.
+        start: the episode's start, as for :func:`.episode.simulate` (``"env"``: the
+            episode ``blur-env simulate`` draws for the same world and seed).
         estimator: a key of :data:`~.runner.ESTIMATORS`, whose path is drawn.
         fps: video frames per second (None: the camera's real rate ``1 / (N Tf)``, 2.5
             for N = 400 at 1 ms).
@@ -99,7 +101,7 @@ def episode_video(path: str, env_kwargs: dict, seed: int = 0, estimator: str = "
         raise ValueError(f"video {path!r}: the suffix must be one of {', '.join(VIDEO_SUFFIXES)}")
     if fps is not None:
         fps = number("episode_video: fps", fps, positive=True)
-    pictures, t = _pictures(simulate(env_kwargs, seed), estimator)
+    pictures, t = _pictures(simulate(env_kwargs, seed, start=start), estimator)
     if fps is None:
         fps = 1.0 / (t.frame_steps * t.tf)
     atomic_write_bytes(path, _encode(pictures, suffix, fps))

@@ -45,7 +45,15 @@ def control():
 
 
 def _labelled(ax) -> dict:
-    return {line.get_label(): line for line in ax.get_lines() if not line.get_label().startswith("_")}
+    """The labelled lines of ``ax`` by label, an error-bar series' data line under its
+    container's label (matplotlib labels the container, not the line)."""
+    from matplotlib.container import ErrorbarContainer
+
+    out = {line.get_label(): line for line in ax.get_lines() if not line.get_label().startswith("_")}
+    for c in ax.containers:
+        if isinstance(c, ErrorbarContainer) and not str(c.get_label()).startswith("_"):
+            out[c.get_label()] = c.lines[0]
+    return out
 
 
 # Fig. 9 ------------------------------------------------------------------------------------
@@ -142,16 +150,23 @@ def test_the_noise_sweep_plots_the_tables_efficiency_with_the_bound_at_one(sweep
     result = sweeps["noise"]
     fig = figures._build_sweep_figure(result)
     eff = [ax for ax in fig.axes if "efficiency" in ax.get_ylabel()]
-    assert len(eff) == 2
-    for k, ax in enumerate(eff, start=1):
+    assert len(eff) == 4  # the log row, then the linear row of those near the bound
+    for k, ax in enumerate(eff[:2], start=1):
         bound = [line for line in ax.get_lines() if "Cramer-Rao" in line.get_label()]
         assert len(bound) == 1 and np.all(np.asarray(bound[0].get_ydata()) == 1.0)
+        assert len(_labelled(ax)) == 1 + len({r["estimator"] for r in result.rows})  # every estimator checked
         for name, line in _labelled(ax).items():
             if line in bound:
                 continue
             est = name.split("(")[-1].rstrip(")")
             rows = [r for r in result.rows if r["estimator"] == est]
-            np.testing.assert_allclose(line.get_ydata(), [r[f"efficiency{k}"] for r in rows])
+            np.testing.assert_allclose(np.asarray(line.get_ydata(), float), [r[f"efficiency{k}"] for r in rows])
+    for k, ax in enumerate(eff[2:], start=1):  # linear, only the estimators within 3x the bound
+        assert ax.get_yscale() == "linear"
+        near = {r["estimator"] for r in result.rows} - {
+            r["estimator"] for r in result.rows if r[f"efficiency{k}"] >= figures.NEAR_THE_BOUND}
+        shown = {name.split("(")[-1].rstrip(")") for name in _labelled(ax) if "Cramer-Rao" not in name}
+        assert shown == near and "mbe1" not in shown
     # the old figure's "bound", the root of the mean bound, is not drawn as one anywhere
     crlb = {r["crlb1"] for r in result.rows} | {r["crlb2"] for r in result.rows}
     assert not any(set(np.asarray(line.get_ydata(), float)) & crlb for ax in fig.axes for line in ax.get_lines())

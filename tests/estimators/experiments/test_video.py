@@ -94,3 +94,32 @@ def test_render_fps_is_one_picture_per_step_in_real_time():
     assert blur_env.TipTiltMirrorEnv().metadata["render_fps"] == pytest.approx(1000.0)
     assert blur_env.TipTiltMirrorEnv(control_steps=40).metadata["render_fps"] == pytest.approx(25.0)
     assert blur_env.TipTiltMirrorEnv.metadata["render_fps"] == 1000  # the class's stays put
+
+
+def test_simulates_video_is_the_episode_of_its_picture():
+    """``simulate --video`` draws the episode the picture shows: the same world, seed,
+    excitation and start (the env's own), frame for frame."""
+    import argparse
+
+    import gymnasium as gym
+
+    from blur_env import cli as simulator_cli
+
+    for axes in (1, 2):
+        world = simulator_cli.simulate_kwargs(argparse.Namespace(axes=axes, frames=3), None)
+        picture = simulator_cli.run_episode(gym.make("TipTiltMirror-v0", **world), 4)
+        episode = simulate(world, 4, start="env")
+        assert picture["n_frames"] == episode.n_frames == 3
+        np.testing.assert_array_equal(episode.frames, picture["frames"])
+
+
+def test_the_video_refuses_held_actions_before_the_run(tmp_path, capsys):
+    cfg = tmp_path / "held.toml"
+    cfg.write_text("[env]\ncontrol_steps = 10\n")
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["simulate", "--config", str(cfg), "--out", "", "--video", str(tmp_path / "v.gif")])
+    assert exc.value.code == 2 and "control_steps = 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="control_steps must be 1"):
+        simulate({"control_steps": 10, "max_frames": 1}, 0)
+    with pytest.raises(ValueError, match="start must be one of paper, env"):
+        simulate({"max_frames": 1}, 0, start="lab")
