@@ -25,7 +25,7 @@ from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError
 from blur_env.model import resolve_model
 from blur_env.noise import pixel_variance
-from blur_env.plant import Plant, controllability_gramian, discretize
+from blur_env.plant import Plant, controllability_gramian, discretize, matrix_powers
 from blur_env.timing import Timing
 
 from .disturbance_model import DisturbanceModel
@@ -152,6 +152,32 @@ def check_output_gain(axis: int, gain: float, C) -> None:
             f"estimator can use it (the frames would not depend on the state in float arithmetic; rescale the "
             f"plant's state), C={np.asarray(C).tolist()}"
         )
+
+
+def check_estimable(plants, timing) -> None:
+    """The model check every estimator makes (:func:`check_output_gain` on each axis), made
+    without building the lifted model (which a long exposure makes large): for a recording
+    at load, or a command's world before its run.
+
+    Raises:
+        ValueError: a plant no estimator can use (its message names the axis and ``C``).
+    """
+    for a, plant in enumerate(plants):
+        d = discretize(plant, timing.tf)
+        check_output_gain(a, _output_gain(d.A, d.C[0], timing.exposure_steps), plant.C)
+
+
+def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
+    """``max_i |C A^i|`` over ``i < steps`` (inf where it overflows), in blocks of powers so
+    that a long exposure of a high-order plant needs little memory."""
+    block = matrix_powers(A, min(steps, 4096))
+    gain, done = 0.0, 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        while done < steps:
+            rows = np.einsum("j,kji->ki", c, block[: min(len(block), steps - done)])
+            gain = max(gain, float(np.nan_to_num(np.abs(rows), nan=np.inf).max()))
+            c, done = rows[-1] @ A, done + len(rows)
+    return gain
 
 
 class _CorrectRequest(NamedTuple):

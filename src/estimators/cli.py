@@ -194,6 +194,27 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
     return kwargs
 
 
+def _check_world(parser: argparse.ArgumentParser, kwargs: dict, moved: bool = False) -> None:
+    """Before the run: the estimators can use the world's model (a plant whose exposed
+    outputs do not depend on its state, ``C = 0``, cannot be estimated), and with ``moved``
+    the inputs move the mirror (with ``B = 0`` every episode starts at rest, where the
+    estimators' initial guess is, so eq. 33's normalized error is undefined)."""
+    import gymnasium as gym
+
+    from .base import check_estimable
+
+    env = gym.make("TipTiltMirror-v0", **{**kwargs, "max_frames": 1})
+    base = env.unwrapped
+    env.close()
+    try:
+        check_estimable(base.plants, base.timing)
+    except ValueError as exc:
+        parser.error(f"the world's model: {exc}")
+    if moved and not any(p.B.any() for p in base.plants):
+        parser.error("the world's plant has B = 0: the inputs never move the mirror, every episode starts at rest "
+                     "where the estimators' guess is, and eq. 33 normalizes by that guess's (zero) error")
+
+
 def _make_parent(path: str) -> None:
     """Make the directory a file goes into, with its parents: the directory of what ``path``
     resolves to (a dangling symlink's target is the file written)."""
@@ -278,6 +299,7 @@ def _nothing_written(args) -> int:
 # compare -----------------------------------------------------------------------------------
 def _compare(args, parser) -> int:
     kwargs = _setup(parser, args)
+    _check_world(parser, kwargs, moved=True)
     out = _results_dir(parser, args, OUTPUT_NAMES["compare"])
     from .experiments.comparison import compare, compare_table
     from .experiments.figures import compare_figures
@@ -343,6 +365,7 @@ def _sweep(args, parser) -> int:
     if args.out is None:
         args.out = f"sweep-{args.name}"
     kwargs = _setup(parser, args, QUICK_FRAMES if args.quick and args.frames is None and not args.config else None)
+    _check_world(parser, kwargs, moved=True)
     names = tuple(n.format(name=args.name) for n in OUTPUT_NAMES["sweep"])
     out = _results_dir(parser, args, names)
     from .experiments.figures import sweep_figure
@@ -380,6 +403,8 @@ def _control(args, parser) -> int:
     _check_scheduler(parser, args.scheduler)
     _check_policy(parser, args.policy)
     kwargs = {} if not args.config else _setup(parser, args)
+    if kwargs:
+        _check_world(parser, kwargs)
     if args.frames is not None:
         kwargs["max_frames"] = args.frames
     out = _results_dir(parser, args, OUTPUT_NAMES["control"])
@@ -468,6 +493,7 @@ def _recording_bytes(kwargs: dict) -> int:
 def _record(args, parser) -> int:
     _out_file(parser, args, "--out", args.out, (".npz",))
     kwargs = _setup(parser, args)
+    _check_world(parser, kwargs)
     size = _recording_bytes(kwargs)
     if size > args.max_mib * 2**20:  # estimate would refuse it: say so before the run
         parser.error(f"the recording would hold {size / 2**20:.0f} MiB of arrays, more than --max-mib {args.max_mib}"

@@ -39,11 +39,11 @@ from blur_env.config import ConfigError, ConfigKindError, config_from_dict, conf
 from blur_env.errors import InvalidInputError
 from blur_env.files import NotRegularFileError, atomic_write, open_regular
 from blur_env.model import resolve_model
-from blur_env.plant import Plant, discretize, matrix_powers
+from blur_env.plant import Plant
 from blur_env.timing import Timing
 from blur_env.validation import integer, is_real, model_context
 
-from .base import MAX_INPUT, check_output_gain
+from .base import MAX_INPUT, check_estimable
 
 __all__ = [
     "MAX_JSON_CHARS", "MAX_JSON_DEPTH", "MAX_RECORDING_BYTES", "MAX_STATE", "SCHEMA", "VERSION", "Recording",
@@ -132,31 +132,6 @@ def _json_metadata(value) -> dict:
         raise RecordingError(f"metadata must be JSON-able (strict JSON: no NaN or inf): {exc}") from None
 
 
-def _check_estimable(plants: tuple[Plant, ...], timing: Timing) -> None:
-    """Each axis' exposed outputs as every estimator checks them
-    (:func:`estimators.base.check_output_gain`), their gain found without the lifted model
-    (which a long exposure makes large): a recording no estimator can use is refused at load."""
-    for a, plant in enumerate(plants):
-        try:
-            d = discretize(plant, timing.tf)
-            check_output_gain(a, _output_gain(d.A, d.C[0], timing.exposure_steps), plant.C)
-        except ValueError as exc:
-            raise RecordingError(f"model: {exc}") from None
-
-
-def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
-    """``max_i |C A^i|`` over ``i < steps`` (inf where it overflows), in blocks of powers so
-    that a long exposure of a high-order plant needs little memory."""
-    block = matrix_powers(A, min(steps, 4096))
-    gain, done = 0.0, 0
-    with np.errstate(over="ignore", invalid="ignore"):
-        while done < steps:
-            rows = np.einsum("j,kji->ki", c, block[: min(len(block), steps - done)])
-            gain = max(gain, float(np.nan_to_num(np.abs(rows), nan=np.inf).max()))
-            c, done = rows[-1] @ A, done + len(rows)
-    return gain
-
-
 def _axes(n: int) -> str:
     return f"{n} axis" if n == 1 else f"{n} axes"
 
@@ -242,7 +217,10 @@ class Recording:
             resolve_model(list(plants), self.timing, self.camera, axes)
         except ValueError as exc:  # a row sensor for two axes, mixed orders, too bright a frame
             raise (RecordingKindError if isinstance(exc, TypeError) else RecordingError)(f"model: {exc}") from None
-        _check_estimable(plants, self.timing)
+        try:
+            check_estimable(plants, self.timing)
+        except ValueError as exc:
+            raise RecordingError(f"model: {exc}") from None
         states = None if self.states is None else self._states(self.states, len(frames), axes * plants[0].n, adopt)
         for arr in (frames, inputs, states):
             if arr is not None:

@@ -399,3 +399,25 @@ def test_a_dangling_link_is_written_through_into_its_missing_directory(tmp_path,
     link.symlink_to(target)
     assert cli.main(["record", "--out", str(link), "--frames", "1"]) == 0
     assert link.is_symlink() and target.is_file()
+
+
+@pytest.mark.parametrize("command", [["compare"], ["sweep", "noise"], ["control"], ["record", "--out", "{tmp}/r.npz"]])
+def test_a_world_no_estimator_can_use_is_refused_before_the_run(command, tmp_path, capsys, no_run):
+    """C = 0 (the spot never moves): a ModelWarning at load, then exit 2 before any episode."""
+    cfg = tmp_path / "still.toml"
+    assert cli.main(["config", "--out", str(cfg)]) == 0
+    cfg.write_text(cfg.read_text().replace("C = [[0.0, 900.0]]", "C = [[0.0, 0.0]]"))
+    argv = [a.format(tmp=tmp_path) for a in command] + ["--config", str(cfg), "--out", str(tmp_path / "o")]
+    if command[0] == "record":
+        argv = argv[:-2]
+    _refused(argv, capsys, "the world's model: plant (axis 0): the exposed outputs' gain |C A^i| is 0")
+
+
+@pytest.mark.parametrize("command", [["compare"], ["sweep", "noise"]])
+def test_a_world_the_inputs_cannot_move_has_no_eq_33(command, tmp_path, capsys, no_run):
+    cfg = tmp_path / "stuck.toml"
+    assert cli.main(["config", "--out", str(cfg)]) == 0
+    text = cfg.read_text()
+    assert "B = [[1.0], [0.0]]" in text
+    cfg.write_text(text.replace("B = [[1.0], [0.0]]", "B = [[0.0], [0.0]]"))
+    _refused([*command, "--config", str(cfg), "--out", ""], capsys, "the world's plant has B = 0")

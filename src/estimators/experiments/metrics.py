@@ -63,7 +63,9 @@ def normalized_errors(true: np.ndarray, estimate: np.ndarray, guess: np.ndarray,
 
     denominator = per_state(true[:N] - guess[:N])[0]
     if not np.all(denominator > 0):
-        raise ValueError(f"normalized_errors: the initial guess has no error on some state: {denominator}")
+        raise ValueError(f"normalized_errors: eq. 33 divides by the initial guess's error over frame period 0, "
+                         f"which is zero on some state ({denominator}): the episode started at the guess "
+                         "(a mirror its inputs cannot move, B = 0, starts at rest)")
     return (per_state(true[:rows] - estimate[:rows]) / denominator).T
 
 
