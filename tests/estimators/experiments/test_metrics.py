@@ -29,7 +29,7 @@ def test_normalized_errors_identities(true, guess, scale):
     """The guess itself scores 1 on period 0, the truth 0 everywhere, errors scale linearly."""
     d0 = true[:N] - guess
     if np.any(np.sqrt((d0.reshape(N, 2, n) ** 2).sum(axis=(0, 1))) == 0):
-        with pytest.raises(ValueError, match="no error"):
+        with pytest.raises(ValueError, match="which is zero on some state"):
             normalized_errors(true, true, guess, N, n)
         return
     e = normalized_errors(true, np.concatenate([guess, true[N:]]), guess, N, n)
