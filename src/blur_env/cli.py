@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 from .camera import Camera
-from .files import MANIFEST, atomic_write_bytes, existing_kind, start_results, write_manifest
+from .files import MANIFEST, atomic_write_bytes, existing_kind, resolved, start_results, write_manifest
 from .kernel import GaussianKernel
 from .validation import integer, number, real_array
 
@@ -159,7 +159,7 @@ def check_out_dir(parser: argparse.ArgumentParser, option: str, out: str, names:
     """
     if not out:
         return None
-    path = os.path.realpath(os.path.abspath(out))
+    path = resolved(out)
     if os.path.lexists(path) and not os.path.isdir(path):
         parser.error(f"{option} {out!r} exists and is not a directory")
     problem = _folder_problem(path)
@@ -183,7 +183,7 @@ def check_out_file(parser: argparse.ArgumentParser, option: str, out: str, suffi
     """
     if suffixes and not out.lower().endswith(tuple(s.lower() for s in suffixes)):
         parser.error(f"{option} {out!r}: the file must end in {' or '.join(suffixes)}")
-    path = os.path.realpath(os.path.abspath(out))
+    path = resolved(out)
     kind = existing_kind(path)
     if kind == "a directory":
         parser.error(f"{option} {out!r} is an existing directory, not a file")
@@ -199,7 +199,7 @@ def check_out_file(parser: argparse.ArgumentParser, option: str, out: str, suffi
 
 def _same(a: str, b: str) -> bool:
     """Whether paths ``a`` and ``b`` are one file: the same resolved path, or hard links."""
-    if os.path.realpath(os.path.abspath(a)) == os.path.realpath(os.path.abspath(b)):
+    if resolved(a) == resolved(b):
         return True
     try:
         return os.path.samefile(a, b)
@@ -286,11 +286,6 @@ def _check_out(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str
     return fmt
 
 
-def _target(out: str) -> str:
-    """The file ``out`` writes: its absolute path with every symlink resolved."""
-    return os.path.realpath(os.path.abspath(out))
-
-
 def _line(color: str, label: str):
     from matplotlib.lines import Line2D
 
@@ -369,7 +364,7 @@ def _plot(result: dict, env: gym.Env, path: str, fmt: str, seed: int = 0) -> Non
         fig = _plot_tiles(plt, frames, result["paths"], title, result["n_frames"])
     try:
         buf = io.BytesIO()
-        buf.name = os.path.basename(_target(path))  # what a gzip (.svgz) header records: the picture's own name
+        buf.name = os.path.basename(resolved(path))  # what a gzip (.svgz) header records: the picture's own name
         fig.savefig(buf, dpi=110, format=fmt)
         atomic_write_bytes(path, buf.getvalue())  # never leave a half-written picture behind
     finally:

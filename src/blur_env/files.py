@@ -59,6 +59,7 @@ __all__ = [
     "open_regular",
     "read_manifest",
     "remove_stale_temporaries",
+    "resolved",
     "start_results",
     "write_manifest",
 ]
@@ -95,7 +96,7 @@ def _umask() -> int:
     return mask
 
 
-def _target(path: str | os.PathLike) -> str:
+def resolved(path: str | os.PathLike) -> str:
     """The file a write to ``path`` replaces: its absolute path, every symlink resolved."""
     return os.path.realpath(os.path.abspath(os.fspath(path)))
 
@@ -117,7 +118,7 @@ def existing_kind(path: str | os.PathLike) -> str | None:
     Checking never opens the path: opening a FIFO would block.
     """
     try:
-        mode = os.stat(_target(path)).st_mode
+        mode = os.stat(resolved(path)).st_mode
     except OSError as exc:
         if exc.errno == errno.ELOOP:  # a write would replace the looping link itself
             return "a symbolic link loop"
@@ -242,7 +243,7 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[str]:
     Returns:
         The paths removed. Nothing is raised: a temporary that cannot be removed stays.
     """
-    folder, name = os.path.split(_target(path))
+    folder, name = os.path.split(resolved(path))
     removed, now = [], time.time()
     try:
         entries = list(os.scandir(folder))
@@ -277,7 +278,7 @@ def new_temporary(path: str | os.PathLike) -> str:
             cannot hold a new file; its ``filename`` is ``path``.
     """
     _refuse_non_regular(path)
-    folder, name = os.path.split(_target(path))
+    folder, name = os.path.split(resolved(path))
     remove_stale_temporaries(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{os.getpid()}-", suffix=".tmp")
@@ -298,8 +299,8 @@ def commit_temporary(tmp: str, path: str | os.PathLike) -> None:
     """
     os.chmod(tmp, 0o666 & ~_umask())  # the mode open() would give, not the private 0600
     _refuse_non_regular(path)
-    os.replace(tmp, _target(path))
-    _fsync_directory(os.path.dirname(_target(path)))
+    os.replace(tmp, resolved(path))
+    _fsync_directory(os.path.dirname(resolved(path)))
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> None:
@@ -321,7 +322,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
             no temporary file is left behind.
     """
     shown = os.fspath(path)
-    folder = os.path.dirname(_target(path))
+    folder = os.path.dirname(resolved(path))
     tmp_name = new_temporary(path)
     try:
         with open(tmp_name, "wb") as tmp:
@@ -332,7 +333,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
         tmp_name = None
     except OSError as exc:
         # name the target, not the temporary file (an error about another file is kept)
-        if exc.filename is None or exc.filename in (tmp_name, _target(path), folder, shown) or (
+        if exc.filename is None or exc.filename in (tmp_name, resolved(path), folder, shown) or (
             isinstance(exc.filename, str) and os.path.dirname(exc.filename) == folder
         ):
             raise OSError(exc.errno, exc.strerror or str(exc), shown) from None

@@ -194,23 +194,27 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
     return kwargs
 
 
+def _model_of(kwargs: dict) -> tuple:
+    """The world's ``(plants, timing, camera, axes)``, its defaults filled in (the env's own
+    :func:`blur_env.model.resolve_model`, without building an env)."""
+    from blur_env.model import resolve_model
+
+    return resolve_model(kwargs.get("plant"), kwargs.get("timing"), kwargs.get("camera"), kwargs.get("axes", 1))
+
+
 def _check_world(parser: argparse.ArgumentParser, kwargs: dict, moved: bool = False) -> None:
     """Before the run: the estimators can use the world's model (a plant whose exposed
     outputs do not depend on its state, ``C = 0``, cannot be estimated), and with ``moved``
     the inputs move the mirror (with ``B = 0`` every episode starts at rest, where the
     estimators' initial guess is, so eq. 33's normalized error is undefined)."""
-    import gymnasium as gym
-
     from .base import check_estimable
 
-    env = gym.make("TipTiltMirror-v0", **{**kwargs, "max_frames": 1})
-    base = env.unwrapped
-    env.close()
+    plants, timing, _, _ = _model_of(kwargs)
     try:
-        check_estimable(base.plants, base.timing)
+        check_estimable(plants, timing)
     except ValueError as exc:
         parser.error(f"the world's model: {exc}")
-    if moved and not any(p.B.any() for p in base.plants):
+    if moved and not any(p.B.any() for p in plants):
         parser.error("the world's plant has B = 0: the inputs never move the mirror, every episode starts at rest "
                      "where the estimators' guess is, and eq. 33 normalizes by that guess's (zero) error")
 
@@ -218,7 +222,9 @@ def _check_world(parser: argparse.ArgumentParser, kwargs: dict, moved: bool = Fa
 def _make_parent(path: str) -> None:
     """Make the directory a file goes into, with its parents: the directory of what ``path``
     resolves to (a dangling symlink's target is the file written)."""
-    os.makedirs(os.path.dirname(os.path.realpath(os.path.abspath(path))), exist_ok=True)
+    from blur_env.files import resolved
+
+    os.makedirs(os.path.dirname(resolved(path)), exist_ok=True)
 
 
 def _seeds(args) -> list[int]:
@@ -481,13 +487,9 @@ def _out_file(parser, args, option: str, path: str, suffixes: tuple[str, ...], o
 def _recording_bytes(kwargs: dict) -> int:
     """The arrays of ``record``'s recording of the world ``kwargs``, as float64, in bytes:
     what ``estimate --max-mib`` counts (frames J H W, inputs J N axes, truth (J N + 1) axes n)."""
-    import gymnasium as gym
-
-    env = gym.make("TipTiltMirror-v0", **{**kwargs, "max_frames": 1})
-    base = env.unwrapped
-    J, N, (H, W) = kwargs.get("max_frames") or 30, base.timing.frame_steps, base.camera.shape
-    env.close()
-    return 8 * (J * H * W + J * N * base.axes + (J * N + 1) * base.axes * base.n)
+    plants, timing, camera, axes = _model_of(kwargs)
+    J, N, (H, W) = kwargs.get("max_frames") or 30, timing.frame_steps, camera.shape
+    return 8 * (J * H * W + J * N * axes + (J * N + 1) * axes * plants[0].n)
 
 
 def _record(args, parser) -> int:
