@@ -760,8 +760,9 @@ class Estimator:
                 P0[a * n:a * n + p, d] = 0.0
                 P0[d, a * n:a * n + p] = 0.0
                 gain = abs(self._plain_plants[a].dc_gain())
-                std = model.std if model.std is not None else (target / gain if 0 < gain < np.inf else 1.0)
-                P0[d, d] = std**2 * np.eye(n - p)
+                # not ``std``: that name holds the kernel's widths for the next axis
+                d_std = model.std if model.std is not None else (target / gain if 0 < gain < np.inf else 1.0)
+                P0[d, d] = d_std**2 * np.eye(n - p)
         return P0
 
     def default_Q(self, P0: np.ndarray) -> np.ndarray:

@@ -136,3 +136,20 @@ def test_a_slow_tone_and_a_bias_start_from_one_frame_and_separate_later():
         err = (res.trajectory[: 16 * 400, :2] - states[: 16 * 400]) @ C
         errors[label] = float(np.sqrt(np.mean(err[8 * 400:] ** 2)))  # 0.9 and 25 px
     assert errors["tone and bias"] < 3.0 and errors["tone and bias"] < 0.2 * errors["bias"]
+
+
+def test_two_axes_with_a_disturbance_model_build_and_run():
+    # the second axis' prior once read the first axis' disturbance std as the kernel's widths
+    import gymnasium as gym
+
+    from blur_env import Camera, GaussianKernel
+    from estimators import IBE, MomentEKF
+
+    env = gym.make("TipTiltMirror-v0", axes=2,
+                   camera=Camera(shape=(96, 96), kernel=GaussianKernel((2.5, 3.0), 30000.0, (48, 48))))
+    model = DisturbanceModel(frequencies=(5.0,))
+    for cls in (IBE, MomentEKF):
+        est = cls.from_env(env, disturbance=model)
+        P0 = est.default_P0()
+        assert P0.shape == (est.nx, est.nx) and np.all(np.isfinite(P0))
+        assert np.all(np.linalg.eigvalsh(P0) > 0)
