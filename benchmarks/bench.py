@@ -16,7 +16,7 @@ Every figure is a median over repeats, with its baseline measured in the same ru
   PPO on Pendulum-v1, interleaved, at 4 envs and 16 (``blur-env train``'s), with PPO's
   own rate on an idle VecEnv (the bound on any env's);
 - ``--vector`` (alone): the batched env's fast steps per second at 64 and 256 envs vs
-  Gymnasium's batched CartPole, the batched updates (``estimators.batch``: IBE, MBE1,
+  Gymnasium's batched CartPole, the batched updates (``estimators.core.batch``: IBE, MBE1,
   moment EKF) vs their own, the batched wrapper's fast steps per second (the IBE's on its
   default solve threads and on one), the memory a 256-env batch holds (bare and with the
   IBE wrapper), and SB3 PPO on ``SB3VecEnvAdapter`` (16 envs) vs a ``DummyVecEnv`` of 16
@@ -510,7 +510,7 @@ def bench_vector_wrapper(n_envs: int = 256, periods: int = 3) -> None:
     steps per second of the whole batch over ``periods`` frame periods, after two (the
     estimators' start-ups) left out; the IBE also with its fits on one thread."""
     from estimators import MBE1, MomentEKF
-    from estimators.vector_wrapper import VectorFastStateObservation
+    from estimators.wrappers.vector import VectorFastStateObservation
 
     for name, make, threads in (("MBE1", MBE1.from_env, "auto"),
                                 ("MomentEKF", lambda e: MomentEKF.from_env(e, order=2), "auto"),
@@ -536,7 +536,7 @@ def bench_vector_memory(n_envs: int = 256, steps: int = 1300) -> None:
     frames each), bare and with every env's IBE (the target: the bare batch well under 100 MB)."""
     import tracemalloc
 
-    from estimators.vector_wrapper import VectorFastStateObservation
+    from estimators.wrappers.vector import VectorFastStateObservation
 
     for name in ("bare batch", "with the IBE wrapper"):
         tracemalloc.start()
@@ -556,12 +556,12 @@ def bench_vector_memory(n_envs: int = 256, steps: int = 1300) -> None:
 
 
 def bench_batched(rounds: int, n_envs: int = 32, frames: int = 8) -> None:
-    """``estimators.batch.update_many`` (the IBEs' tracked fits as one batched Gauss-Newton,
+    """``estimators.core.batch.update_many`` (the IBEs' tracked fits as one batched Gauss-Newton,
     MBE1's and the moment EKF's corrections as stacked arrays) against each estimator's own
     ``update``, on the same default-env frames (one seed per env), interleaved; the time of
     frames 2.. (after the start-ups) per update and the ratio per round."""
     from estimators import MBE1, MomentEKF
-    from estimators.batch import update_many
+    from estimators.core.batch import update_many
 
     env = gym.make("TipTiltMirror-v0")
     seq = [env_frames(env, seed, frames) for seed in range(n_envs)]

@@ -44,9 +44,9 @@ def _import(name: str, *modules: str):
 
 
 VectorFastStateObservation = _import(
-    "VectorFastStateObservation", "estimators.wrappers", "estimators.vector_wrapper"
+    "VectorFastStateObservation", "estimators.wrappers.single", "estimators.wrappers.vector"
 )
-update_many = _import("update_many", "estimators.core.batch", "estimators.batch", "estimators")
+update_many = _import("update_many", "estimators.core.batch", "estimators.core.batch", "estimators")
 
 
 def digest(*arrays) -> str:

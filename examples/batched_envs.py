@@ -15,7 +15,7 @@ import numpy as np
 
 import blur_env  # noqa: F401  (registers the ids)
 from estimators import MBE1, MomentEKF
-from estimators.vector_wrapper import VectorFastStateObservation
+from estimators.wrappers.vector import VectorFastStateObservation
 
 
 def main():

@@ -15,7 +15,7 @@ import numpy as np
 
 import blur_env  # noqa: F401
 from estimators import IBE, Correction, Diagnostics, Estimator, FastStateObservation
-from estimators.lifting import vec_inputs
+from estimators.core.lifting import vec_inputs
 
 
 class CentroidKalman(Estimator):

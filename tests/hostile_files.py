@@ -214,7 +214,7 @@ _LOADER = textwrap.dedent("""
     warnings.simplefilter("ignore")
     kind, path = sys.argv[1], sys.argv[2]
     if kind == "recording":
-        from estimators.recording import Recording as R, RecordingError as E
+        from estimators.recording.archive import Recording as R, RecordingError as E
         load = R.load
     else:
         from blur_env.config import ConfigError as E, load_config as load

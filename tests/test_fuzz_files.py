@@ -43,7 +43,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from blur_env.config import ConfigError, load_config
-from estimators.recording import Recording, RecordingError
+from estimators.recording.archive import Recording, RecordingError
 
 LIMIT_S = 10.0
 LIMIT_BYTES = 500e6

@@ -1,17 +1,17 @@
 """Estimators of the fast-rate state from slow, motion-blurred frames.
 
-- :mod:`~estimators.lifting`: multi-rate lifting (eq. 7-9, 23-24).
-- :mod:`~estimators.observability`: Propositions 1 and 2.
-- :mod:`~estimators.base`: the interface every estimator shares.
-- :mod:`~estimators.mbe`: MBE1, the Luenberger observer on the first moment (eq. 21).
-- :mod:`~estimators.ekf`: MomentEKF, an extended Kalman filter on moments 1..p (filterpy).
-- :mod:`~estimators.streak`: the image predictor over a horizon, its Jacobian, the CRLB.
-- :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32).
-- :mod:`~estimators.calibration`: the kernel from still frames.
-- :mod:`~estimators.wrappers`: FastStateObservation, the Gymnasium wrapper.
-- :mod:`~estimators.disturbance_model`: DisturbanceModel, disturbance states that augment
+- :mod:`~estimators.core.lifting`: multi-rate lifting (eq. 7-9, 23-24).
+- :mod:`~estimators.core.observability`: Propositions 1 and 2.
+- :mod:`~estimators.core.base`: the interface every estimator shares.
+- :mod:`~estimators.moments.mbe`: MBE1, the Luenberger observer on the first moment (eq. 21).
+- :mod:`~estimators.moments.ekf`: MomentEKF, an extended Kalman filter on moments 1..p (filterpy).
+- :mod:`~estimators.core.streak`: the image predictor over a horizon, its Jacobian, the CRLB.
+- :mod:`~estimators.ibe.estimator`: IBE, Gauss-Newton on the whole streak (eq. 32).
+- :mod:`~estimators.core.calibration`: the kernel from still frames.
+- :mod:`~estimators.wrappers.single`: FastStateObservation, the Gymnasium wrapper.
+- :mod:`~estimators.core.disturbance_model`: DisturbanceModel, disturbance states that augment
   any estimator's (tones, a bias, a band-limited term).
-- :mod:`~estimators.recording`: Recording, camera logs on disk (docs/recording.md).
+- :mod:`~estimators.recording.archive`: Recording, camera logs on disk (docs/recording.md).
 - :mod:`~estimators.experiments`: the paper's experiments (compare, sweeps, recordings),
   above the simulator and the estimators; :mod:`~estimators.cli`: the ``blur-env`` command.
   Neither is imported here.
@@ -25,18 +25,18 @@ import importlib
 # ``blur-env`` command imports :mod:`estimators.cli` for ``--help`` without the estimators,
 # the simulator or SciPy behind them.
 _HOMES = {
-    "Correction": "base", "Diagnostics": "base", "Estimator": "base", "RunResult": "base",
-    "calibrate_kernel": "calibration",
-    "DisturbanceModel": "disturbance_model",
-    "MomentEKF": "ekf",
+    "Correction": "core.base", "Diagnostics": "core.base", "Estimator": "core.base", "RunResult": "core.base",
+    "calibrate_kernel": "core.calibration",
+    "DisturbanceModel": "core.disturbance_model",
+    "MomentEKF": "moments.ekf",
     "IBE": "ibe",
-    "Lifted": "lifting", "fast_trajectory": "lifting", "lift": "lifting",
-    "MBE1": "mbe", "mbe1_gain": "mbe",
-    "is_observable": "observability", "mbep_locally_observable": "observability",
-    "mbep_sequence_locally_observable": "observability", "mbep_sequence_sufficient": "observability",
-    "mbep_sufficient": "observability",
+    "Lifted": "core.lifting", "fast_trajectory": "core.lifting", "lift": "core.lifting",
+    "MBE1": "moments.mbe", "mbe1_gain": "moments.mbe",
+    "is_observable": "core.observability", "mbep_locally_observable": "core.observability",
+    "mbep_sequence_locally_observable": "core.observability", "mbep_sequence_sufficient": "core.observability",
+    "mbep_sufficient": "core.observability",
     "Recording": "recording", "RecordingError": "recording",
-    "cramer_rao_bound": "streak", "window_model": "streak",
+    "cramer_rao_bound": "core.streak", "window_model": "core.streak",
     "FastStateObservation": "wrappers",
 }
 

@@ -62,7 +62,7 @@ DEFAULT_ESTIMATOR = "ekf"
 VIDEO_SUFFIXES = (".gif", ".mp4")  # experiments.video.VIDEO_SUFFIXES
 SIMULATE_MAX_FRAMES = 10_000  # blur_env.cli.MAX_FRAMES
 PICTURE = "simulate.png"  # blur_env.cli.PICTURE
-MAX_RECORDING_MIB = 128  # estimators.recording.MAX_RECORDING_BYTES / 2**20
+MAX_RECORDING_MIB = 128  # estimators.recording.archive.MAX_RECORDING_BYTES / 2**20
 
 # The files each results directory gets (besides manifest.json), checked before the run:
 # none may exist as something other than a regular file. The test of each command holds
@@ -207,7 +207,7 @@ def _check_world(parser: argparse.ArgumentParser, kwargs: dict, moved: bool = Fa
     outputs do not depend on its state, ``C = 0``, cannot be estimated), and with ``moved``
     the inputs move the mirror (with ``B = 0`` every episode starts at rest, where the
     estimators' initial guess is, so eq. 33's normalized error is undefined)."""
-    from .base import check_estimable
+    from .core.base import check_estimable
 
     plants, timing, _, _ = _model_of(kwargs)
     try:
@@ -537,7 +537,7 @@ def _estimate(args, parser) -> int:
 
     from .experiments.figures import estimate_figure, have_matplotlib
     from .experiments.logs import estimate, save_estimate
-    from .recording import Recording, RecordingError
+    from .recording.archive import Recording, RecordingError
 
     try:
         rec = Recording.load(args.file, max_bytes=args.max_mib * 2**20)

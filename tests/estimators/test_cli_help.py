@@ -13,7 +13,7 @@ import pytest
 
 from estimators import cli
 
-HEAVY = ("scipy.signal", "estimators.ibe", "matplotlib", "torch", "stable_baselines3")
+HEAVY = ("scipy.signal", "estimators.ibe.estimator", "matplotlib", "torch", "stable_baselines3")
 # and more than the issue names: nothing of the simulator or the estimators either
 NOT_FOR_HELP = (*HEAVY, "blur_env", "gymnasium", "scipy", "numpy", "estimators.experiments", "distributed")
 
@@ -155,10 +155,10 @@ def test_the_package_imports_its_names_on_first_use():
     code = (
         "import importlib, sys\n"
         "import estimators\n"
-        "assert 'blur_env' not in sys.modules and 'estimators.ibe' not in sys.modules\n"
+        "assert 'blur_env' not in sys.modules and 'estimators.ibe.estimator' not in sys.modules\n"
         "assert set(estimators.__all__) == set(estimators._HOMES) <= set(dir(estimators))\n"
         "from estimators import IBE\n"
-        "assert IBE is importlib.import_module('estimators.ibe').IBE\n"
+        "assert IBE is importlib.import_module('estimators.ibe.estimator').IBE\n"
         "for name, home in estimators._HOMES.items():\n"
         "    assert getattr(estimators, name) is getattr(importlib.import_module('estimators.' + home), name)\n"
         "ns = {}\n"

@@ -12,7 +12,7 @@ import pytest
 
 from estimators import cli
 from estimators.experiments import parallel as parallel_module
-from estimators.recording import Recording
+from estimators.recording.archive import Recording
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PAPER_TOML = os.path.join(ROOT, "examples", "configs", "paper.toml")

@@ -22,8 +22,8 @@ from blur_env.errors import InvalidInputError
 from blur_env.plant import discretize, stack_axes
 from blur_env.validation import integer, number
 
-from ..base import Estimator
-from ..wrappers import FastStateObservation
+from ..core.base import Estimator
+from ..wrappers.single import FastStateObservation
 from .policy import Policy
 
 __all__ = ["LQRPolicy", "OracleLQR", "TrueStateObservation", "dlqr", "pointing_weights"]

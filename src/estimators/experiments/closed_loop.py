@@ -39,10 +39,10 @@ import blur_env
 from blur_env import BandLimited
 
 from ..control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy
-from ..disturbance_model import DisturbanceModel
-from ..ekf import MomentEKF
-from ..ibe import IBE
-from ..mbe import MBE1
+from ..core.disturbance_model import DisturbanceModel
+from ..ibe.estimator import IBE
+from ..moments.ekf import MomentEKF
+from ..moments.mbe import MBE1
 from .episode import setup_dict
 from .parallel import run_tasks
 from .runner import check_names

@@ -28,7 +28,7 @@ from blur_env.cli import excitation
 from blur_env.config import config_to_dict
 from blur_env.plant import discretize, matrix_powers
 
-from ..lifting import fast_trajectory, lift
+from ..core.lifting import fast_trajectory, lift
 
 __all__ = ["Episode", "START_FRACTION", "estimator_model", "paper_setup", "setup_dict", "simulate"]
 

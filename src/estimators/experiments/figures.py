@@ -116,7 +116,7 @@ def compare_figures(comparison, out_dir: str) -> list[str]:
 def _lifted_of(episode):
     import gymnasium as gym
 
-    from ..lifting import lift
+    from ..core.lifting import lift
 
     env = gym.make("TipTiltMirror-v0", **episode.env_kwargs)
     base = env.unwrapped
@@ -450,7 +450,7 @@ def estimate_figure(path: str, recording, estimate: dict) -> str:
 
 
 def _build_estimate_figure(recording, estimate: dict):
-    from ..lifting import lift
+    from ..core.lifting import lift
 
     lifted = lift(list(recording.plants), recording.timing, recording.axes)
     timing = recording.timing

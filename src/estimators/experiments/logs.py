@@ -1,7 +1,7 @@
 """``blur-env record`` and ``blur-env estimate``: recordings from the simulator, estimators on recordings.
 
 :func:`record` turns a simulated episode (:func:`.episode.simulate`) into a
-:class:`~estimators.recording.Recording` (frames, inputs, the estimators' model, the truth);
+:class:`~estimators.recording.archive.Recording` (frames, inputs, the estimators' model, the truth);
 :func:`estimate` runs any compared estimator on a recording, from the simulator or from
 your own camera, and returns the fast-rate trajectory with its covariance (and the errors
 when the recording holds the truth); :func:`save_estimate` writes it atomically as ``.npz``.
@@ -16,7 +16,7 @@ import numpy as np
 from blur_env.files import atomic_write_bytes
 from blur_env.plant import matrix_powers
 
-from ..recording import Recording
+from ..recording.archive import Recording
 from .episode import estimator_model, simulate
 from .metrics import steady_frames
 from .runner import ESTIMATORS, check_names

@@ -10,7 +10,7 @@ import numpy as np
 
 from blur_env import Camera
 
-from ..lifting import Lifted, fast_trajectory
+from ..core.lifting import Lifted, fast_trajectory
 
 __all__ = [
     "STEADY_FROM", "frame_costs", "normalized_errors", "period_trajectories", "state_names", "steady_frames",

@@ -29,10 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..base import Estimator
-from ..ekf import MomentEKF
-from ..ibe import IBE
-from ..mbe import MBE1
+from ..core.base import Estimator
+from ..ibe.estimator import IBE
+from ..moments.ekf import MomentEKF
+from ..moments.mbe import MBE1
 from .episode import Episode, estimator_model
 from .metrics import frame_costs, normalized_errors, period_trajectories
 

@@ -35,8 +35,8 @@ import numpy as np
 
 from blur_env import StrayLight
 
-from ..lifting import lift
-from ..streak import cramer_rao_bound
+from ..core.lifting import lift
+from ..core.streak import cramer_rao_bound
 from .comparison import describe_config
 from .episode import estimator_model, paper_setup, simulate
 from .metrics import state_names, steady_frames, steady_state

@@ -29,11 +29,11 @@ import blur_env
 from blur_env.files import atomic_write_text
 
 from ..control.policy import Policy
-from ..ekf import MomentEKF
-from ..ibe import IBE
-from ..mbe import MBE1
-from ..vector_wrapper import VectorFastStateObservation
-from ..wrappers import FastStateObservation
+from ..ibe.estimator import IBE
+from ..moments.ekf import MomentEKF
+from ..moments.mbe import MBE1
+from ..wrappers.single import FastStateObservation
+from ..wrappers.vector import VectorFastStateObservation
 from .closed_loop import MODELS, SCENARIOS
 from .runner import check_names
 
@@ -83,7 +83,7 @@ def make_training_vec_env(scenario: str = "vibration", estimator: str = DEFAULT_
                           control_steps: int = DEFAULT_CONTROL_STEPS, max_frames: int = 30):
     """``n_envs`` training envs as one batch: :class:`blur_env.vector.TipTiltMirrorVectorEnv`
     (restarting an ended env within the step, as SB3 wants) seen through
-    :class:`~estimators.vector_wrapper.VectorFastStateObservation`, flattened like
+    :class:`~estimators.wrappers.vector.VectorFastStateObservation`, flattened like
     :func:`make_training_env`'s."""
     from blur_env.vector import TipTiltMirrorVectorEnv
 

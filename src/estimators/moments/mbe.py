@@ -39,8 +39,8 @@ from scipy.signal import place_poles
 from blur_env.errors import InvalidInputError
 from blur_env.noise import pixel_variance
 
-from .base import Correction, Diagnostics, Estimator, _float_array
-from .lifting import vec_inputs
+from ..core.base import Correction, Diagnostics, Estimator, _float_array
+from ..core.lifting import vec_inputs
 
 __all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
 
@@ -151,7 +151,7 @@ class MBE1(Estimator):
     """First-moment Luenberger observer at the frame rate, eq. 21-25.
 
     Args:
-        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        plant, timing, camera, axes: the model (see :class:`~estimators.core.base.Estimator`).
         poles: eigenvalues of the error dynamics ``As - L Cs``; n per axis (used for every
             axis) or (axes, n). Default: every pole at :data:`DEFAULT_POLE` (0.5).
         L: the gain (nx, axes) of eq. 21 directly (overrides ``poles``).
@@ -284,7 +284,7 @@ class MBE1(Estimator):
             x_prior=x_next,
         )
 
-    # batched corrections (estimators.batch.update_many) ---------------------------------------
+    # batched corrections (estimators.core.batch.update_many) ---------------------------------------
     def _batch_model(self) -> tuple:
         lf = self.lifted
         return (self.axes, self.nx) + tuple(

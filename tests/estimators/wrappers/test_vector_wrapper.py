@@ -8,7 +8,7 @@ import blur_env
 from blur_env import InvalidInputError, Timing
 from blur_env.vector import TipTiltMirrorVectorEnv
 from estimators import IBE, MBE1, DisturbanceModel, FastStateObservation, MomentEKF
-from estimators.vector_wrapper import VectorFastStateObservation
+from estimators.wrappers.vector import VectorFastStateObservation
 
 VIBRATION = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
 
@@ -95,7 +95,7 @@ def test_solve_threads_change_no_estimate(monkeypatch):
     """The IBEs' batched fits on 2 threads (batches of at most 2 fits, so a round of 5 envs has
     several) give every env the estimates and diagnostics of one thread, bit for bit, through
     start-ups, contests and restarts."""
-    import estimators.batch as batch
+    import estimators.core.batch as batch
 
     monkeypatch.setattr(batch, "MAX_BATCH", 2)
     pooled = []

@@ -11,13 +11,13 @@ batch: the streaks and Jacobians of all envs rendered together, the normal equat
 ``g = J^T W r - Lambda (z - zbar)`` formed and solved as stacked arrays, the line search
 run in rounds over the envs still searching (a round's batches on ``threads`` threads).
 It makes the per-env solver's decisions
-(:class:`estimators.ibe._GaussNewton`: the state-only step far from the minimum, steps
+(:class:`estimators.ibe.estimator._GaussNewton`: the state-only step far from the minimum, steps
 taken as they are, backtracking, chord steps, the stopping rules) env by env with masks,
 so each env's fit is the per-env fit up to rounding. A fit the batch does not cover (gross
 outliers to drop under Huber's loss, a singular system) is solved by the per-env solver.
 
 Everything else an update does (frame checks, candidates, contests, covariances) is each
-estimator's own code: :meth:`~estimators.base.Estimator._update_steps` yields the solves
+estimator's own code: :meth:`~estimators.core.base.Estimator._update_steps` yields the solves
 it needs (one, or a list of independent ones) and this module serves them.
 """
 
@@ -31,8 +31,7 @@ from blur_env.noise import pixel_variance
 from blur_env.rendering import render
 from blur_env.threads import shared_pool, thread_count
 
-from .base import Estimator, _CorrectRequest
-from .ibe import (
+from ..ibe.estimator import (
     _BACKTRACKS,
     _NEAR,
     _TRIAL_JACOBIAN,
@@ -45,6 +44,7 @@ from .ibe import (
     _Fit,
     _SolveRequest,
 )
+from .base import Estimator, _CorrectRequest
 from .streak import FAR_OFF_SENSOR, window_affine
 
 __all__ = ["update_many", "BatchGaussNewton"]
@@ -63,7 +63,7 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
     """Update every estimator with its frame: ``[e.update(Y, u) for e, Y, u in ...]``.
 
     The IBEs' fits are solved together (module docstring); other estimators run as in
-    :meth:`~estimators.base.Estimator.update`.
+    :meth:`~estimators.core.base.Estimator.update`.
 
     Args:
         estimators: the estimators (distinct objects).
@@ -181,7 +181,7 @@ def _solve_batched(requests: dict, threads: int = 1) -> dict:
 
 
 class BatchGaussNewton:
-    """The per-env Gauss-Newton (:class:`estimators.ibe._GaussNewton`) of B fits, vectorized
+    """The per-env Gauss-Newton (:class:`estimators.ibe.estimator._GaussNewton`) of B fits, vectorized
     over the envs (module docstring): windows of K frames each (the same K and ``coarse``
     for all), each env with its own prior (or none) and start.
 

@@ -1,4 +1,4 @@
-"""Batched updates (:mod:`estimators.batch`): ``update_many`` gives every estimator what its
+"""Batched updates (:mod:`estimators.core.batch`): ``update_many`` gives every estimator what its
 own ``update`` gives, with the IBE's tracked fits solved as one batch."""
 
 from __future__ import annotations
@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import estimators.batch as batch
+import estimators.core.batch as batch
 from blur_env import Camera, GaussianKernel, Plant, Timing
 from blur_env.env import TipTiltMirrorEnv
 from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, DisturbanceModel, MomentEKF
-from estimators.batch import BatchGaussNewton, update_many
+from estimators.core.batch import BatchGaussNewton, update_many
 
 N_ENVS = 5
 

@@ -65,7 +65,7 @@ from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 
-from .base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
+from ..core.base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -80,7 +80,7 @@ class MomentEKF(Estimator):
     """MBEp: an extended Kalman filter (``filterpy``) on the image moments of orders 1..p.
 
     Args:
-        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        plant, timing, camera, axes: the model (see :class:`~estimators.core.base.Estimator`).
         order: p, the highest moment order (2: the paper's MBE2).
         Q: (nx, nx) process noise of the frame-rate state (default: ``1e-4 P0``).
         R: measurement noise of the moments in pixel units about eta0: (M, M), (M,) a
@@ -519,7 +519,7 @@ class MomentEKF(Estimator):
         self.ekf.x, self.ekf.P = self.x_prior, Pn
         return Pn
 
-    # batched corrections (estimators.batch.update_many) ---------------------------------------
+    # batched corrections (estimators.core.batch.update_many) ---------------------------------------
     def _batch_model(self) -> tuple:
         lf = self.lifted
         return (self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(

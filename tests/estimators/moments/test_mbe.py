@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blur_env import Camera, GaussianKernel, Plant, Timing
-from estimators.mbe import DEFAULT_POLE, MBE1, mbe1_gain
+from estimators.moments.mbe import DEFAULT_POLE, MBE1, mbe1_gain
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 X0 = np.array([1.2, 0.25])  # the paper scene's x(0, 0): a streak of ~250 px

@@ -1,6 +1,6 @@
 """``VectorFastStateObservation``: the fast-rate state estimate of every env of a batch.
 
-The batched counterpart of :class:`~estimators.wrappers.FastStateObservation` over
+The batched counterpart of :class:`~estimators.wrappers.single.FastStateObservation` over
 :class:`blur_env.vector.TipTiltMirrorVectorEnv`: each env has its own estimator and the
 same bookkeeping as the single wrapper (frames used on the step that delivers them, the
 estimate re-propagated from the a posteriori x(j, 0) through the inputs since, a period's
@@ -9,7 +9,7 @@ the estimate leaves the float32 range). What every env does on every step, propa
 ``x_hat <- A^M x_hat + G_M u`` under the held input and logging the input, is one product
 and one write for the whole batch; only envs with an event in the step (a frame, a commit,
 the start step) take the single wrapper's step-by-step path. The estimators of the envs
-whose frames arrive in the same step update together (:func:`estimators.batch.update_many`:
+whose frames arrive in the same step update together (:func:`estimators.core.batch.update_many`:
 the moment estimators' corrections as stacked arrays, the IBEs' fits, tracked, start-up and
 contest, as vectorized Gauss-Newton solves, on ``solve_threads`` threads).
 """
@@ -28,10 +28,10 @@ from gymnasium.vector.utils import batch_space
 from blur_env.errors import InvalidInputError
 from blur_env.threads import thread_count
 
-from .base import Estimator
-from .batch import update_many
-from .lifting import fast_trajectory, held_input_map
-from .wrappers import check_camera
+from ..core.base import Estimator
+from ..core.batch import update_many
+from ..core.lifting import fast_trajectory, held_input_map
+from .single import check_camera
 
 __all__ = ["VectorFastStateObservation"]
 
@@ -58,9 +58,9 @@ class VectorFastStateObservation(VectorWrapper):
     Args:
         env: a :class:`blur_env.vector.TipTiltMirrorVectorEnv` (``gymnasium.make_vec(...,
             vectorization_mode="vector_entry_point")``), either autoreset mode.
-        estimator: an :class:`~estimators.base.Estimator` (copied for every env) or a
+        estimator: an :class:`~estimators.core.base.Estimator` (copied for every env) or a
             callable returning a new one per env (e.g. ``lambda: IBE.from_env(env.env)``).
-        solve_threads: threads the envs' batched fits run on (:func:`~estimators.batch.update_many`),
+        solve_threads: threads the envs' batched fits run on (:func:`~estimators.core.batch.update_many`),
             the estimates the same whatever the count. ``"auto"`` (default): the cores this
             process may use, at most 4; 1: none.
 
@@ -276,7 +276,7 @@ class VectorFastStateObservation(VectorWrapper):
 
     def _batched_updates(self, ready: np.ndarray, k0, count, frame_index, images) -> dict[int, np.ndarray]:
         """The estimators of envs whose frame arrives in this step, updated together
-        (:func:`~estimators.batch.update_many`: the IBEs' tracked fits as one batch) before
+        (:func:`~estimators.core.batch.update_many`: the IBEs' tracked fits as one batch) before
         their step-by-step paths run; their a posteriori x(j, 0) by env. An env whose step
         also holds a commit or its initial guess keeps the order of the single wrapper's
         path (its update runs there)."""

@@ -11,8 +11,8 @@ from gymnasium import spaces
 
 from blur_env.errors import InvalidInputError
 
-from .base import Estimator, flag
-from .lifting import fast_trajectory, held_input_map
+from ..core.base import Estimator, flag
+from ..core.lifting import fast_trajectory, held_input_map
 
 __all__ = ["FastStateObservation"]
 
@@ -40,7 +40,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Args:
         env: a ``TipTiltMirror-v0`` env (or a wrapper of one).
-        estimator: any :class:`~estimators.base.Estimator` with the env's timing, axes,
+        estimator: any :class:`~estimators.core.base.Estimator` with the env's timing, axes,
             state size and sensor shape.
         strict: also require the estimator's camera model to equal the env's (cameras
             compare by value; stray light, which ``from_env`` leaves out on purpose, is not

@@ -1,5 +1,5 @@
 """IBE acceptance tests of the robustness issue (criteria 1-6), and unit tests of the
-unknown-background (:mod:`estimators.background`) and start-up (:mod:`estimators.startup`)
+unknown-background (:mod:`estimators.ibe.background`) and start-up (:mod:`estimators.ibe.startup`)
 modules.
 
 Criteria 1 and 2 run the scenes of ``benchmarks/robustness.py`` with a compact runner of
@@ -34,8 +34,8 @@ from hypothesis import strategies as st
 import blur_env  # noqa: F401  (registers the env)
 from blur_env import Camera, Plant, StrayLight, Timing, ramp, render, ring
 from estimators import IBE, FastStateObservation, MomentEKF, cramer_rao_bound, lift
-from estimators.background import SplineBackground, bspline_basis, robust_baseline
-from estimators.startup import BinnedProfile, bright_regions, distinct, mean_matched_states, region_moments
+from estimators.ibe.background import SplineBackground, bspline_basis, robust_baseline
+from estimators.ibe.startup import BinnedProfile, bright_regions, distinct, mean_matched_states, region_moments
 
 # ---------------------------------------------------------------------------------------------
 # the scene runner (criteria 1 and 2)
@@ -429,7 +429,7 @@ def test_huber_beats_l2_on_outlier_frames():
 
 
 # ---------------------------------------------------------------------------------------------
-# estimators.background
+# estimators.ibe.background
 # ---------------------------------------------------------------------------------------------
 BG_SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None)
 
@@ -511,7 +511,7 @@ def test_robust_baseline_recovers_a_ramp_under_a_streak(seed):
 
 
 # ---------------------------------------------------------------------------------------------
-# estimators.startup
+# estimators.ibe.startup
 # ---------------------------------------------------------------------------------------------
 
 

@@ -1,4 +1,4 @@
-"""Recordings: estimators.recording (the .npz format of docs/recording.md)."""
+"""Recordings: estimators.recording.archive (the .npz format of docs/recording.md)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
 from blur_env import Camera, GaussianKernel, InvalidInputError, Plant, StrayLight, Timing, ramp
 from blur_env.config import config_from_dict, config_to_dict
 from estimators import IBE, MBE1, MomentEKF
-from estimators.recording import SCHEMA, VERSION, Recording, RecordingError, RecordingKindError
+from estimators.recording.archive import SCHEMA, VERSION, Recording, RecordingError, RecordingKindError
 
 SMALL = Camera(shape=(32, 32), kernel=GaussianKernel(3.0, 30000.0, (16, 16)))
 STIFF = Plant(A=[[0.0, -3600.0], [1.0, -1.8]], B=[[1.0], [0.0]], C=[[0.0, 900.0]])

@@ -182,7 +182,7 @@ def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
 
 class _CorrectRequest(NamedTuple):
     """A correction an update asks for, ``est._correct(Y, us)`` (``Y`` checked and masked):
-    the moment estimators yield it, so :func:`estimators.batch.update_many` can run many
+    the moment estimators yield it, so :func:`estimators.core.batch.update_many` can run many
     estimators' corrections at once (their class's ``_correct_many``)."""
 
     est: Estimator
@@ -383,7 +383,7 @@ class Estimator:
     def _update_steps(self, image, inputs):
         """:meth:`update` as a generator: it yields the solves its correction asks for
         (:meth:`_correct_steps`) and returns the a posteriori x(j, 0). :meth:`update` serves
-        each solve at once (:func:`drive`); :func:`estimators.batch.update_many` serves many
+        each solve at once (:func:`drive`); :func:`estimators.core.batch.update_many` serves many
         estimators' solves in one batch."""
         Y = self._image(image)
         us = self._inputs(inputs)

@@ -11,7 +11,7 @@ the joint state ``z = [theta, c]`` of the mirror and an unknown static backgroun
   moving-horizon IBE the paper names as future work; ``K = 1``: one frame, the paper's);
 - ``C_hat_m`` renders the predicted streak (eq. 10) plus the camera's known background;
 - ``b(c)`` is the unknown background (stray light of any shape, a wrong dark level): a
-  smooth spline (:mod:`estimators.background`) on by default whenever the camera model has
+  smooth spline (:mod:`estimators.ibe.background`) on by default whenever the camera model has
   no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
   frame to frame (constant, with a small random-walk ``background_drift``) and identified
   across frames;
@@ -30,8 +30,8 @@ approximation of the posterior), so with ``weighting="camera"`` it is the Cramer
 covariance under the camera's real noise. Saturated and NaN pixels are left out.
 
 Cold start (no prior): the background under the frame's light is guessed first
-(:func:`~estimators.background.robust_baseline`); candidate states seeded from the lit
-regions (:mod:`estimators.startup`) are ranked against the binned profile, the best few
+(:func:`~estimators.ibe.background.robust_baseline`); candidate states seeded from the lit
+regions (:mod:`estimators.ibe.startup`) are ranked against the binned profile, the best few
 and the best one's time reversal are refined coarsely, the best to the end, and the
 distinct ones are kept as hypotheses until a two-frame fit picks one (a single frame
 cannot tell a path from its reversal). A tracked fit is re-examined only when it is really
@@ -58,8 +58,9 @@ from blur_env.plant import Plant
 from blur_env.timing import Timing
 from blur_env.validation import integer, number
 
+from ..core.base import Correction, Diagnostics, Estimator, choice, drive, flag
+from ..core.streak import FAR_OFF_SENSOR, position_tangents, predict_frames, window_affine
 from .background import SplineBackground, robust_baseline
-from .base import Correction, Diagnostics, Estimator, choice, drive, flag
 from .startup import (
     BinnedProfile,
     bright_regions,
@@ -69,7 +70,6 @@ from .startup import (
     path_design,
     region_moments,
 )
-from .streak import FAR_OFF_SENSOR, position_tangents, predict_frames, window_affine
 
 __all__ = ["IBE"]
 
@@ -84,7 +84,7 @@ BACKGROUND_MAX_PER_AXIS_2D = 10
 BACKGROUND_LEVEL_STD = 10.0
 BACKGROUND_ROUGHNESS_STD = 1.0
 #: Stiffness of the start-up's first guess of the background under the streak, in pixels'
-#: worth of data per unit second difference (:func:`~estimators.background.robust_baseline`).
+#: worth of data per unit second difference (:func:`~estimators.ibe.background.robust_baseline`).
 BASELINE_STIFFNESS = 100.0
 #: The noise sigma that guess assumes at least, in units of one fast step's peak ``a Tf``: a
 #: noise-free camera's frame still has pixels "above the fit" (a hundredth of a step's light).
@@ -118,7 +118,7 @@ STARTUP_REGION_MARGIN = 4.0
 #: A region's candidates spread about its mean over its RMS extent plus this many kernel
 #: sigmas (a short path's extent is lost under the kernel's width: the spread never collapses).
 STARTUP_SPREAD_PAD = 1.0
-#: The profile model's bin width in kernel sigmas (:class:`~estimators.startup.BinnedProfile`):
+#: The profile model's bin width in kernel sigmas (:class:`~estimators.ibe.startup.BinnedProfile`):
 #: about a spot width; coarser bins are cheaper and average more noise, finer ones resolve
 #: little the kernel has not blurred away.
 STARTUP_BIN_SIGMAS = 2.0
@@ -199,8 +199,8 @@ class _Fit:
 class _SolveRequest(NamedTuple):
     """A fit an update asks for: :meth:`IBE._solve` of ``window`` from ``(theta0, c0)`` under
     the prior ``(zbar, info)`` of its first frame (an update's generator yields it, or a list
-    of them, and is sent the fits: :func:`~estimators.base.drive`, or many estimators' at
-    once, :func:`estimators.batch.update_many`)."""
+    of them, and is sent the fits: :func:`~estimators.core.base.drive`, or many estimators' at
+    once, :func:`estimators.core.batch.update_many`)."""
 
     est: IBE
     window: list
@@ -229,7 +229,7 @@ class IBE(Estimator):
     """Image-blur-based estimator (see the module docstring).
 
     Args:
-        plant, timing, camera, axes: the model (see :class:`~estimators.base.Estimator`).
+        plant, timing, camera, axes: the model (see :class:`~estimators.core.base.Estimator`).
         horizon: K >= 1 frames in the cost (default 1; the start-up always fits two).
         weighting: ``"camera"`` (default: each pixel's variance under the camera's noise
             model at the predicted image; ``"poisson"`` is the same), or ``"uniform"`` (one
@@ -245,7 +245,7 @@ class IBE(Estimator):
             twentieth of the noise sigma at the background level).
         Q: (nx, nx) process noise per frame period (default ``1e-4 P0``, as MomentEKF's).
         P0: (nx, nx) covariance of ``reset(x0=...)`` without one (default
-            :meth:`~estimators.base.Estimator.default_P0`).
+            :meth:`~estimators.core.base.Estimator.default_P0`).
         use_prior: combine each frame with the propagated prior (default); False: the frame
             alone (the paper's IBE; the background is still carried).
         max_iter, xtol, ftol, stat_tol: Gauss-Newton stopping (iterations; relative step;
@@ -265,7 +265,7 @@ class IBE(Estimator):
         InvalidInputError: an option of the wrong type (a non-integer ``horizon``,
             ``max_iter``, ``hypotheses`` or ``candidates``, a non-real number, a ``use_prior``
             that is not a bool, a choice that is not a string), or a model that is not one
-            (see :class:`~estimators.base.Estimator`).
+            (see :class:`~estimators.core.base.Estimator`).
         ValueError: an option out of range (``horizon``, ``max_iter``, ``hypotheses`` or
             ``candidates`` below 1, a ``huber_delta``, ``background_spacing`` or
             ``reacquire`` not positive, a tolerance or ``background_drift`` negative), an
@@ -474,7 +474,7 @@ class IBE(Estimator):
 
     def _correction_steps(self, Y, us):
         """The correction, a generator of its solves (:class:`_SolveRequest`), so many
-        estimators' fits can run as one batch (:mod:`estimators.batch`)."""
+        estimators' fits can run as one batch (:mod:`estimators.core.batch`)."""
         if self._startup_fit is not None:
             # _start fitted this very frame: its best hypothesis is the estimate
             fit, self._startup_fit = self._startup_fit, None
@@ -884,7 +884,7 @@ class IBE(Estimator):
 
         ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
         across the axis, ``measured`` the same without the guess (what candidates are scored
-        against); candidates from each lit region (:mod:`estimators.startup`), over the free
+        against); candidates from each lit region (:mod:`estimators.ibe.startup`), over the free
         states of ``family`` (``_families``: 0 all, 1 the mirror's alone).
         """
         L = self.lifted
@@ -952,7 +952,7 @@ class _MapProblem:
 
     Fixed over a solve: the window's frames ``Y`` (K, H, W) with their valid pixels (finite,
     below full scale; left-out pixels count zero), the affine map of the exposed outputs
-    ``y = M theta + c_out`` (:func:`~estimators.streak.window_affine`) and its position
+    ``y = M theta + c_out`` (:func:`~estimators.core.streak.window_affine`) and its position
     tangents, the background basis ``b(c)``, and the prior ``(zbar, Lambda)`` on
     ``z = [theta, c]``. Huber's outlier rejection narrows the valid pixels (:meth:`drop`).
     """

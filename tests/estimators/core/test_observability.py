@@ -14,8 +14,8 @@ from blur_env.moments import (
     moment_orders,
     path_moment_vector,
 )
-from estimators.lifting import lift
-from estimators.observability import (
+from estimators.core.lifting import lift
+from estimators.core.observability import (
     distinct_count,
     extended_observability,
     is_observable,

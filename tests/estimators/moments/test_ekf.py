@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from blur_env import Camera, GaussianKernel, Plant, combined_moment
 from blur_env.noise import apply_noise
-from estimators.ekf import MomentEKF
+from estimators.moments.ekf import MomentEKF
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 X0 = np.array([1.2, 0.25])

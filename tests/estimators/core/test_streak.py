@@ -7,8 +7,8 @@ import pytest
 
 from blur_env import Camera, GaussianKernel, Plant, Timing
 from blur_env.noise import pixel_variance
-from estimators.lifting import lift
-from estimators.streak import cramer_rao_bound, window_model
+from estimators.core.lifting import lift
+from estimators.core.streak import cramer_rao_bound, window_model
 
 TIMING = Timing(frame_steps=40, exposure_steps=10)
 KERNEL = GaussianKernel(sigma=3.0, peak=3e4, center=(100.0, 0.0))

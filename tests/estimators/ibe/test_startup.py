@@ -1,4 +1,4 @@
-"""estimators.startup: the named constants of the cold-start candidates do what they say."""
+"""estimators.ibe.startup: the named constants of the cold-start candidates do what they say."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from blur_env import Plant, Timing
 from estimators import lift
-from estimators import startup as su
+from estimators.ibe import startup as su
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,7 @@ from blur_env.plant import Plant
 from blur_env.timing import Timing
 from blur_env.validation import integer, is_real, model_context
 
-from .base import MAX_INPUT, check_estimable
+from ..core.base import MAX_INPUT, check_estimable
 
 __all__ = [
     "MAX_JSON_CHARS", "MAX_JSON_DEPTH", "MAX_RECORDING_BYTES", "MAX_STATE", "SCHEMA", "VERSION", "Recording",
@@ -269,7 +269,7 @@ class Recording:
             raise RecordingError(f"inputs must have 1 or 2 axes (its last dimension), got shape {U.shape}")
         if not np.isfinite(U).all():
             raise RecordingError(f"inputs must be finite: not finite are {_first_bad(~np.isfinite(U), U)}")
-        if np.abs(U).max(initial=0.0) > MAX_INPUT:  # the estimators' limit (estimators.base.MAX_INPUT)
+        if np.abs(U).max(initial=0.0) > MAX_INPUT:  # the estimators' limit (estimators.core.base.MAX_INPUT)
             bad = _first_bad(np.abs(U) > MAX_INPUT, U)
             raise RecordingError(f"inputs must be at most {MAX_INPUT:g} in magnitude (the estimators' limit, "
                                  f"beyond which the lifted states overflow): beyond are {bad}")

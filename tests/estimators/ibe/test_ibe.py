@@ -372,10 +372,10 @@ def test_cold_start_fit_reaches_the_minimum_near_the_truth():
     assert bad <= 1, bad
 
 
-# the Gauss-Newton helper (estimators.ibe._MapProblem / _GaussNewton) ----------------------------
+# the Gauss-Newton helper (estimators.ibe.estimator._MapProblem / _GaussNewton) ----------------------------
 def _problem(loss: str, with_prior: bool, seed: int = 0):
     """A one-frame MAP problem on the default camera (uniform weights: exact gradients)."""
-    from estimators.ibe import _Entry, _MapProblem
+    from estimators.ibe.estimator import _Entry, _MapProblem
 
     rng = np.random.default_rng(seed)
     est = IBE(camera=Camera(), weighting="uniform", loss=loss, huber_delta=1.0)
@@ -422,7 +422,7 @@ def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior):
 def test_gauss_newton_reaches_the_minimum_and_reports_the_hessian():
     """From a start a few percent off, the solve converges where the gradient vanishes (to
     the noise: a step below stat_tol standard deviations) and returns the joint Hessian."""
-    from estimators.ibe import _GaussNewton
+    from estimators.ibe.estimator import _GaussNewton
 
     est, p, theta, c = _problem("l2", True)
     fit = _GaussNewton(p, theta, c, max_iter=30, xtol=0.0, ftol=0.0, stat_tol=1e-6).run()
@@ -439,7 +439,7 @@ def test_gauss_newton_reaches_the_minimum_and_reports_the_hessian():
 def test_huber_drops_gross_outliers_and_polishes():
     """Hot pixels far beyond HUBER_REJECT thresholds of a converged fit are left out (counted
     in ``outliers``); the polished fit is the one without them."""
-    from estimators.ibe import _Entry, _GaussNewton, _MapProblem
+    from estimators.ibe.estimator import _Entry, _GaussNewton, _MapProblem
 
     rng = np.random.default_rng(3)
     est = IBE(camera=Camera(), background=None)
@@ -465,7 +465,7 @@ def test_start_up_uses_the_sampled_kernel_variance(monkeypatch):
     """The start-up's region moments take the kernel's variance as the camera samples it
     (``blur_env.kernel.sampled_central_moment``: ``sigma^2 + 1/12`` for integrating pixels),
     the second moment along each axis."""
-    import estimators.ibe as ibe
+    import estimators.ibe.estimator as ibe
     from blur_env.kernel import sampled_central_moment
 
     calls = []

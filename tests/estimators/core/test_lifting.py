@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blur_env import Camera, GaussianKernel, Plant, Timing, discretize, image_moment
-from estimators.lifting import fast_trajectory, lift
+from estimators.core.lifting import fast_trajectory, lift
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -159,7 +159,7 @@ def test_fast_trajectory_scan_equals_the_recursion(K, seed, axes):
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), m=st.integers(1, 2), steps=st.integers(0, 60))
 def test_held_input_map_equals_stepping_one_by_one(seed, n, m, steps):
     """x(k+M) = A^M x + G_M u is M steps of x <- A x + B u under the same u."""
-    from estimators.lifting import held_input_map
+    from estimators.core.lifting import held_input_map
 
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(n, n))

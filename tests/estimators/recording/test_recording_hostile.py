@@ -37,8 +37,8 @@ from hypothesis import strategies as st
 
 from blur_env import InvalidInputError
 from blur_env.validation import ModelWarning
-from estimators.base import MAX_INPUT
-from estimators.recording import (
+from estimators.core.base import MAX_INPUT
+from estimators.recording.archive import (
     MAX_JSON_CHARS,
     MAX_JSON_DEPTH,
     MAX_RECORDING_BYTES,
