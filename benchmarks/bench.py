@@ -370,7 +370,7 @@ def _sb3_fps(make, steps: int, n_envs: int = 4) -> float:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from blur_env.vector import SB3VecEnvAdapter
+    from blur_env.sb3 import SB3VecEnvAdapter
     from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_vec_env
 
     if isinstance(make, str):
@@ -603,7 +603,7 @@ def bench_sb3_vector(rounds: int, steps: int, n_envs: int = 16) -> None:
     except ImportError:
         print("sb3 vector: skipped (no stable-baselines3; pip install -e '.[rl]')")
         return
-    from blur_env.vector import SB3VecEnvAdapter
+    from blur_env.sb3 import SB3VecEnvAdapter
     from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_env, make_training_vec_env
 
     torch.set_num_threads(1)

@@ -44,7 +44,8 @@ def main():
     except ImportError:
         print("stable-baselines3 is not installed: pip install 'blur-env[rl]' to train on the batch")
         return
-    from blur_env.vector import SB3VecEnvAdapter, TipTiltMirrorVectorEnv
+    from blur_env.sb3 import SB3VecEnvAdapter
+    from blur_env.vector import TipTiltMirrorVectorEnv
 
     batch = TipTiltMirrorVectorEnv(8, autoreset_mode="SameStep", control_steps=10, max_frames=2)
     model = PPO("MlpPolicy", SB3VecEnvAdapter(VectorFastStateObservation(batch, MBE1.from_env(batch.env))),

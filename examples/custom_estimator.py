@@ -1,9 +1,11 @@
 """Plug in your own estimator: a linear Kalman filter on the frame's first moment.
 
-Subclass ``estimators.Estimator`` and implement ``_correct``: the base class checks each
-frame (masks hot pixels, skips frames without light), propagates the prior between frames,
-restarts on divergence and gives your estimator ``run``, ``trajectory`` and the
-``FastStateObservation`` wrapper for free.
+Subclass ``estimators.Estimator``, implement ``_correct`` (frame j against ``x_prior`` and
+``P_prior``, the prior it is fused with) and declare the covariance the base starts a prior
+from (``P0``) and its process noise (``Q``): the base class checks each frame (masks hot
+pixels, skips frames without light), propagates the prior between frames (``x_next``,
+``P_next``), restarts on divergence and gives your estimator ``run``, ``trajectory`` and
+the ``FastStateObservation`` wrapper for free.
 
     python examples/custom_estimator.py [--frames 12]
 """
@@ -24,14 +26,8 @@ class CentroidKalman(Estimator):
     def __init__(self, *args, r: float = 1.0, **kwargs):
         super().__init__(*args, **kwargs)
         self.R = r * np.eye(self.axes)  # the first moment's noise, px^2
-        self.Q = 1e-4 * self.default_P0()
-
-    def _initial_cov(self):
-        return self.default_P0()
-
-    def _propagate_cov(self, P, us):
-        As = self.lifted.As
-        return None if P is None else As @ P @ As.T + self.Q
+        self.P0 = self.default_P0()  # a prior set without a covariance starts from it
+        self.Q = 1e-4 * self.P0  # the base's prediction: P_next = As P_post As^T + Q
 
     def _correct(self, Y, us) -> Correction:
         m1 = self.measure(Y)[: self.axes]

@@ -1,7 +1,7 @@
 """Train PPO on the moment EKF's fast-rate state (the vibration task), then compare it with the baselines.
 
 Needs the RL extra: ``pip install "torch==2.13.0" -e ".[rl]"``. The default budget takes about
-20 s here and beats no control and the camera loop (README, "The task");
+20 s here and beats no control and the camera loop (docs/control.md);
 ``blur-env train`` is the same with options (``--estimator ibe`` for the IBE's state).
 
     python examples/train_ppo.py [--steps 40000] [--out ppo-run]

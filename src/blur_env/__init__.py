@@ -6,7 +6,8 @@ Modules, one concept each:
   axes stacked into one block-diagonal model, the controllability Gramian.
 - :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
 - :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
-- :mod:`~blur_env.stray`: non-Gaussian stray-light images (ramps, rings) for ``Camera``.
+- :mod:`~blur_env.stray`: non-Gaussian stray-light patterns (``Ramp``, ``Ring``: values that
+  build their image) for ``Camera``.
 - :mod:`~blur_env.rendering`: the discretized camera (eq. 10) and its Jacobian.
 - :mod:`~blur_env.moments`: image, path and kernel moments (eq. 12-14).
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
@@ -14,8 +15,12 @@ Modules, one concept each:
 - :mod:`~blur_env.model`: the shared, validated model parts (plants, timing, camera, axes).
 - :mod:`~blur_env.validation`, :mod:`~blur_env.errors`: argument checks, ``InvalidInputError``:
   a value of the wrong kind raises it (a ValueError and a TypeError), one out of range
-  ValueError, each naming the field.
-- :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``.
+  ``InvalidValueError`` (a ValueError); both carry the field they name as ``.field``.
+- :mod:`~blur_env.step_model`: ``StepModel``, the frozen fast-step model (matrices, bounds,
+  reward weights, horizon) both envs step with, and its decisions.
+- :mod:`~blur_env.env`: the Gymnasium environment ``TipTiltMirror-v0``;
+  :mod:`~blur_env.vector`: ``TipTiltMirrorVectorEnv``, a batch of them;
+  :mod:`~blur_env.sb3`: ``SB3VecEnvAdapter``, the batch for stable-baselines3 (the ``[rl]`` extra).
 - :mod:`~blur_env.video`: ``RecordCameraVideo``, one video frame per camera frame (needs
   moviepy: ``pip install "gymnasium[other]"``), and ``video_frame``, its legend-bearing picture.
 - :mod:`~blur_env.config`: hardware configs in TOML (the env's keyword arguments);
@@ -27,17 +32,17 @@ from gymnasium.envs.registration import register, registry
 from .camera import Camera
 from .disturbance import BandLimited, Drift, Vibration, White
 from .env import TipTiltMirrorEnv
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .kernel import GaussianKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, discretize, stack_axes
 from .rendering import render, render_dense
-from .stray import ramp, ring
+from .step_model import StepModel
+from .stray import Ramp, Ring, StrayPattern, ramp, ring
 from .timing import Timing
 from .validation import ModelWarning
+from .version import __version__ as __version__
 from .video import RecordCameraVideo, video_frame
-
-__version__ = "0.1.0"
 
 __all__ = [
     "BandLimited",
@@ -46,11 +51,16 @@ __all__ = [
     "Drift",
     "GaussianKernel",
     "InvalidInputError",
+    "InvalidValueError",
     "ModelWarning",
     "Plant",
+    "Ramp",
     "RecordCameraVideo",
+    "Ring",
     "StackedPlant",
+    "StepModel",
     "StrayLight",
+    "StrayPattern",
     "Timing",
     "TipTiltMirrorEnv",
     "Vibration",
@@ -70,7 +80,7 @@ __all__ = [
 ]
 
 #: The registered tasks: the configurable one and two fixed variants with disturbances, so
-#: that RL results compare across papers (the README's "The task").
+#: that RL results compare across papers (docs/task.md).
 TASKS = {
     "TipTiltMirror-v0": {},
     # tones above the camera's Nyquist rate (1.25 Hz): 5 Hz (about 40 px) and 12 Hz (about 20 px)

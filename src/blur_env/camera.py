@@ -2,8 +2,9 @@
 
 A frame is the expected image (eq. 10 plus background plus stray light, eq. 34)
 with the noise of :mod:`blur_env.noise` applied. The stray light ``Y_d`` is one Gaussian
-:class:`StrayLight`, several (their images add) or any static (H, W) array of counts per
-frame (:mod:`blur_env.stray` builds ramps and rings). The spot of output ``y`` (pixels,
+:class:`StrayLight`, several (their images add), a pattern of :mod:`blur_env.stray` (a
+:class:`~blur_env.stray.Ramp`, a :class:`~blur_env.stray.Ring`) or any static (H, W) array
+of counts per frame. The spot of output ``y`` (pixels,
 one value per axis) sits at ``eta0 + y``; with one axis the motion is along ``eta_x``.
 """
 
@@ -15,10 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .kernel import GaussianKernel, StrayLight
 from .noise import apply_noise
 from .rendering import render
+from .stray import StrayPattern
 from .validation import MAX_PIXELS, integer, number, real_array
 
 __all__ = ["Camera"]
@@ -31,16 +33,19 @@ _SIGMA_RANGE = (1e-3, 1e6)  # pixels: the spot's (and a stray light's) standard 
 _MAX_MARGIN = 1e6  # kernel sigmas: Camera.room's margin (beyond it no sensor has room)
 
 _STRAY_KINDS = (
-    "None, a StrayLight, a non-empty list/tuple of StrayLight or an (H, W) array of counts per frame"
+    "None, a StrayLight, a non-empty list/tuple of StrayLight, a stray-light pattern (blur_env.stray.Ramp, "
+    "Ring) or an (H, W) array of counts per frame"
 )
 
 
 def _stray_light(value, shape: tuple[int, int]):
-    """``(stored, image)`` of a ``Camera.stray_light`` value: a StrayLight kept as is, a
-    sequence of them as a tuple, an array as a read-only float copy; ``image`` is the
-    read-only (H, W) Y_d (for None, zeros that take no memory: a broadcast view)."""
+    """``(stored, image)`` of a ``Camera.stray_light`` value: a StrayLight or a pattern kept
+    as is, a sequence of StrayLights as a tuple, an array as a read-only float copy; ``image``
+    is the read-only (H, W) Y_d (for None, zeros that take no memory: a broadcast view)."""
     if value is None:  # zeros that take no memory: a 2^26-pixel sensor would otherwise hold 512 MiB of them
         return value, np.broadcast_to(np.zeros(()), shape)
+    if isinstance(value, StrayPattern):  # the value is kept (a config writes it back); its image checked as an array's
+        return value, _stray_array(value.image(shape), shape)
     if isinstance(value, StrayLight):
         _check_stray(value, "Camera.stray_light")
         image = _stray_image(value, shape)
@@ -48,7 +53,8 @@ def _stray_light(value, shape: tuple[int, int]):
         for i, v in enumerate(value):
             if not isinstance(v, StrayLight):
                 raise InvalidInputError(
-                    f"Camera.stray_light[{i}] must be a StrayLight like the other elements, got {v!r}"
+                    f"Camera.stray_light[{i}] must be a StrayLight like the other elements, got {v!r}",
+                    f"Camera.stray_light[{i}]",
                 )
             _check_stray(v, f"Camera.stray_light[{i}]")
         value = tuple(value)
@@ -56,7 +62,10 @@ def _stray_light(value, shape: tuple[int, int]):
         for v in value[1:]:
             image += _stray_image(v, shape)
     elif isinstance(value, (list, tuple)) and len(value) == 0:
-        raise ValueError(f"Camera.stray_light must not be an empty sequence (None: no stray light), got {value!r}")
+        raise InvalidValueError(
+            f"Camera.stray_light must not be an empty sequence (None: no stray light), got {value!r}",
+            "Camera.stray_light",
+        )
     else:
         value = _stray_array(value, shape)
         return value, value
@@ -75,9 +84,10 @@ def _check_sigma(g, owner: str) -> None:
         eig = np.linalg.eigvalsh(cov)
         ok = bool(eig[0] > 0 and lo <= np.sqrt(eig[0]) and np.sqrt(eig[-1]) <= hi)
     if not ok:
-        raise ValueError(
+        raise InvalidValueError(
             f"{owner}.sigma must give a finite, positive definite covariance whose standard "
-            f"deviations lie in [{lo:g}, {hi:g}] pixels, got sigma={g.sigma!r}"
+            f"deviations lie in [{lo:g}, {hi:g}] pixels, got sigma={g.sigma!r}",
+            f"{owner}.sigma",
         )
 
 
@@ -90,29 +100,37 @@ def _stray_image(v: StrayLight, shape: tuple[int, int]) -> np.ndarray:
 def _check_stray(v: StrayLight, owner: str) -> None:
     _check_sigma(v, owner)
     if v.peak > _MAX_COUNTS:
-        raise ValueError(f"{owner}.peak must be at most {_MAX_COUNTS:g} counts per frame, got {v.peak!r}")
+        raise InvalidValueError(
+            f"{owner}.peak must be at most {_MAX_COUNTS:g} counts per frame, got {v.peak!r}",
+            f"{owner}.peak",
+        )
 
 
 def _stray_array(value, shape: tuple[int, int]) -> np.ndarray:
     """A static stray-light image: a read-only float copy of shape ``shape``, finite and >= 0."""
     if isinstance(value, (str, bytes, dict, set)):
-        raise InvalidInputError(f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}")
+        raise InvalidInputError(f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}", "Camera.stray_light")
     try:
         arr = np.asarray(value)
     except (TypeError, ValueError) as exc:  # ragged nesting, unconvertible objects
-        raise InvalidInputError(f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}") from exc
+        raise InvalidInputError(
+            f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}",
+            "Camera.stray_light",
+        ) from exc
     if arr.ndim == 0:
         hint = " (a uniform level is Camera.background)" if arr.dtype.kind in "fiu" else ""
-        raise InvalidInputError(f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}{hint}")
+        raise InvalidInputError(f"Camera.stray_light must be {_STRAY_KINDS}, got {value!r}{hint}", "Camera.stray_light")
     if arr.dtype.kind not in "fiu":
         raise InvalidInputError(
-            f"Camera.stray_light must be {_STRAY_KINDS}, got an array of dtype {arr.dtype} and shape {arr.shape}"
+            f"Camera.stray_light must be {_STRAY_KINDS}, got an array of dtype {arr.dtype} and shape {arr.shape}",
+            "Camera.stray_light",
         )
     if arr.shape != shape:
         nested = " (a list/tuple is read as the rows of an array when it holds no StrayLight)"
-        raise ValueError(
+        raise InvalidValueError(
             f"Camera.stray_light array must have the sensor's shape (H, W) = {shape}, got shape {arr.shape}"
-            + (nested if isinstance(value, (list, tuple)) else "")
+            + (nested if isinstance(value, (list, tuple)) else ""),
+            "Camera.stray_light",
         )
     out = np.array(arr, dtype=float)  # always a copy, never a view of the caller's array
     for bad, what in (
@@ -122,9 +140,10 @@ def _stray_array(value, shape: tuple[int, int]) -> np.ndarray:
     ):
         if bad.any():
             r, c = np.argwhere(bad)[0]
-            raise ValueError(
+            raise InvalidValueError(
                 f"Camera.stray_light array must be {what}: {int(bad.sum())} pixel(s) are not, "
-                f"the first {out[r, c]} at [row {r}, column {c}]"
+                f"the first {out[r, c]} at [row {r}, column {c}]",
+                "Camera.stray_light",
             )
     out.setflags(write=False)
     return out
@@ -143,11 +162,13 @@ class Camera:
         bits: ADC resolution (None: no quantization or saturation).
         stray_light: Y_d of eq. 34, added to every frame (None: off). One of: a
             :class:`StrayLight`; a non-empty list or tuple of them, whose images add (stored
-            as a tuple); or a static array of shape exactly ``shape`` (H, W) of finite,
-            non-negative counts per frame -- the unit of ``StrayLight.peak``: the value at
-            ``[r, c]`` is added to pixel (row r, column c) of every frame, whatever the
-            exposure (stored as a read-only float copy). :mod:`blur_env.stray` builds ramps
-            and rings.
+            as a tuple); a pattern of :mod:`blur_env.stray` (:class:`~blur_env.stray.Ramp`,
+            :class:`~blur_env.stray.Ring`: stored as given, rendered on ``shape``); or a
+            static array of shape exactly ``shape`` (H, W) of finite, non-negative counts per
+            frame -- the unit of ``StrayLight.peak``: the value at ``[r, c]`` is added to
+            pixel (row r, column c) of every frame, whatever the exposure (stored as a
+            read-only float copy; :func:`~blur_env.stray.ramp` and
+            :func:`~blur_env.stray.ring` build such arrays).
         mode: ``"point"`` (eq. 10 sampled at pixel centres) or ``"integrated"`` (over pixels).
 
     Limits (so that every frame stays finite and its Poisson draw possible): at most 2^26
@@ -157,8 +178,8 @@ class Camera:
     :meth:`check_exposure`, which the env calls -- at most 1e15, and times ``gain`` at most
     1e15 photo-electrons.
 
-    Cameras compare by value (the kernel's and stray lights' fields, the stray-light array
-    elementwise) and are unhashable, like :class:`~blur_env.plant.Plant`.
+    Cameras compare by value (the kernel's and stray lights' fields, a pattern's
+    parameters, the stray-light array elementwise) and are unhashable, like :class:`~blur_env.plant.Plant`.
 
     Raises:
         InvalidInputError: a field of the wrong kind (a string for a number, a float for
@@ -175,30 +196,34 @@ class Camera:
     gain: float | None = 4.0
     background: float = 100.0
     bits: int | None = 12
-    stray_light: StrayLight | Sequence[StrayLight] | np.ndarray | None = None
+    stray_light: StrayLight | Sequence[StrayLight] | StrayPattern | np.ndarray | None = None
     mode: str = "point"
 
     def __post_init__(self) -> None:
         try:
             H, W = self.shape
         except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"Camera.shape must be a pair (H, W), got {self.shape!r}") from exc
+            raise InvalidInputError(f"Camera.shape must be a pair (H, W), got {self.shape!r}", "Camera.shape") from exc
         if not all(isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) for v in (H, W)):
-            raise InvalidInputError(f"Camera.shape must be a pair of integers, got {self.shape!r}")
+            raise InvalidInputError(f"Camera.shape must be a pair of integers, got {self.shape!r}", "Camera.shape")
         H, W = int(H), int(W)
         if H < 1 or W < 1:
-            raise ValueError(f"Camera.shape must be a non-empty sensor, got {self.shape!r}")
+            raise InvalidValueError(f"Camera.shape must be a non-empty sensor, got {self.shape!r}", "Camera.shape")
         if H * W > MAX_PIXELS:
-            raise ValueError(f"Camera.shape must have at most 2^26 = {MAX_PIXELS} pixels, got {self.shape!r}")
+            raise InvalidValueError(
+                f"Camera.shape must have at most 2^26 = {MAX_PIXELS} pixels, got {self.shape!r}",
+                "Camera.shape",
+            )
         object.__setattr__(self, "shape", (H, W))
         if not isinstance(self.kernel, GaussianKernel):
-            raise InvalidInputError(f"Camera.kernel must be a GaussianKernel, got {self.kernel!r}")
+            raise InvalidInputError(f"Camera.kernel must be a GaussianKernel, got {self.kernel!r}", "Camera.kernel")
         _check_sigma(self.kernel, "Camera.kernel")
         cx, cy = self.kernel.center
         if not (-0.5 <= cx <= W - 0.5 and -0.5 <= cy <= H - 0.5):
-            raise ValueError(
+            raise InvalidValueError(
                 f"Camera.kernel.center {tuple(self.kernel.center.tolist())} is off the sensor "
-                f"of shape (H, W) = {(H, W)}"
+                f"of shape (H, W) = {(H, W)}",
+                "Camera.kernel.center",
             )
         object.__setattr__(
             self, "read_noise",
@@ -211,19 +236,20 @@ class Camera:
         if self.gain is not None:
             gain = number("Camera.gain (None: no shot noise)", self.gain, positive=True)
             if not _GAIN_RANGE[0] <= gain <= _GAIN_RANGE[1]:
-                raise ValueError(
+                raise InvalidValueError(
                     f"Camera.gain must lie in [{_GAIN_RANGE[0]:g}, {_GAIN_RANGE[1]:g}] electrons per "
-                    f"count (None: no shot noise), got {self.gain!r}"
+                    f"count (None: no shot noise), got {self.gain!r}",
+                    "Camera.gain",
                 )
             object.__setattr__(self, "gain", gain)
         if self.bits is not None:
             object.__setattr__(self, "bits", integer("Camera.bits", self.bits, 1, 32))
         if not isinstance(self.mode, str):
-            raise InvalidInputError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}")
+            raise InvalidInputError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}", "Camera.mode")
         if self.mode not in ("point", "integrated"):
-            raise ValueError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}")
+            raise InvalidValueError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}", "Camera.mode")
         if self.mode == "integrated" and not self.kernel.is_diagonal:
-            raise ValueError("Camera.mode='integrated' needs a diagonal kernel covariance")
+            raise InvalidValueError("Camera.mode='integrated' needs a diagonal kernel covariance", "Camera.mode")
         stray_light, stray = _stray_light(self.stray_light, (H, W))
         object.__setattr__(self, "stray_light", stray_light)
         object.__setattr__(self, "_stray", stray)
@@ -287,7 +313,10 @@ class Camera:
         """``outputs`` (..., axes) as floats, axes 1 or 2, or an error naming them."""
         y = real_array("Camera: outputs", outputs, finite=False)
         if y.ndim < 1 or y.shape[-1] not in (1, 2):
-            raise ValueError(f"Camera: outputs must have shape (..., axes) with axes 1 or 2, got {y.shape}")
+            raise InvalidValueError(
+                f"Camera: outputs must have shape (..., axes) with axes 1 or 2, got {y.shape}",
+                "Camera: outputs",
+            )
         return y
 
     def positions(self, outputs) -> np.ndarray:
@@ -317,12 +346,16 @@ class Camera:
         tf = number("Camera: tf", tf, positive=True)
         y = self._outputs(outputs)
         if y.ndim < 2:
-            raise ValueError(f"Camera: outputs must have shape (..., Ne, axes) with axes 1 or 2, got {y.shape}")
+            raise InvalidValueError(
+                f"Camera: outputs must have shape (..., Ne, axes) with axes 1 or 2, got {y.shape}",
+                "Camera: outputs",
+            )
         if not np.all(np.isfinite(y)):
             bad = np.argwhere(~np.isfinite(y))[0]
-            raise ValueError(
+            raise InvalidValueError(
                 f"Camera: outputs must be finite: {int(np.sum(~np.isfinite(y)))} are not, the first "
-                f"{float(y[tuple(bad)])!r} at index {tuple(int(i) for i in bad)}"
+                f"{float(y[tuple(bad)])!r} at index {tuple(int(i) for i in bad)}",
+                "Camera: outputs",
             )
         self._check_tf(tf, y.shape[-2])
         pos = np.broadcast_to(self.kernel.center, y.shape[:-1] + (2,)).copy()
@@ -340,14 +373,16 @@ class Camera:
             f"{self.kernel.peak:g} * {tf:g} * {steps}"
         )
         if not top <= _MAX_COUNTS:
-            raise ValueError(
+            raise InvalidValueError(
                 f"Camera: tf={tf!r} is too long: a pixel's expected counts must be at most "
-                f"{_MAX_COUNTS:g}, got {top:g} = {parts}"
+                f"{_MAX_COUNTS:g}, got {top:g} = {parts}",
+                "Camera: tf",
             )
         if self.gain is not None and not top * self.gain <= _MAX_ELECTRONS:
-            raise ValueError(
+            raise InvalidValueError(
                 f"Camera: tf={tf!r} is too long: a pixel's expected photo-electrons must be at most "
-                f"{_MAX_ELECTRONS:g}, got {top * self.gain:g} = Camera.gain {self.gain:g} times ({parts})"
+                f"{_MAX_ELECTRONS:g}, got {top * self.gain:g} = Camera.gain {self.gain:g} times ({parts})",
+                "Camera: tf",
             )
 
     def capture(self, outputs, tf: float, rng: np.random.Generator) -> np.ndarray:
@@ -361,7 +396,10 @@ class Camera:
             ValueError: as :meth:`expected`.
         """
         if not isinstance(rng, np.random.Generator):
-            raise InvalidInputError(f"Camera.capture: rng must be a numpy.random.Generator, got {rng!r}")
+            raise InvalidInputError(
+                f"Camera.capture: rng must be a numpy.random.Generator, got {rng!r}",
+                "Camera.capture: rng",
+            )
         return apply_noise(
             self.expected(outputs, tf), rng, read_noise=self.read_noise, gain=self.gain,
             bits=self.bits,
@@ -429,6 +467,9 @@ def _same_gaussian(a, b) -> bool:
 def _same_stray(a, b) -> bool:
     if a is None or b is None:
         return a is b
+    if isinstance(a, StrayPattern) or isinstance(b, StrayPattern):
+        # patterns compare by their parameters (a Ramp is never its image array)
+        return isinstance(a, StrayPattern) and isinstance(b, StrayPattern) and a == b
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
     if isinstance(a, tuple) or isinstance(b, tuple):

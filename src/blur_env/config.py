@@ -14,11 +14,15 @@ None means "off" (``camera.gain``, ``camera.bits``, ``env.max_frames``); elsewhe
 the default and the key is left out.
 
 Every problem is a :class:`ConfigError` whose message names the file (or the ``source``
-given) and the full key path, e.g. ``paper.toml: camera.kernel.sigma must be > 0, got -3.0``.
-A value of the wrong kind (a string where a number is meant) raises a ConfigError that is
-also a :class:`~blur_env.errors.InvalidInputError` (so a ``TypeError`` too), the project's
-rule. The whole model is checked at load (the env is constructed once), so errors come at
-load, not at run.
+given) and the full key path, e.g. ``paper.toml: camera.kernel.sigma must be > 0, got -3.0``;
+the error carries both as attributes (``source``, ``field``). The key path comes from the
+``field`` of the part's own error (:class:`~blur_env.errors.InvalidValueError`:
+``GaussianKernel.sigma`` built from ``[camera.kernel]`` is ``camera.kernel.sigma``); an error
+that names no field is prefixed with the table it came from. A value of the wrong kind (a
+string where a number is meant) raises a ConfigError that is also a
+:class:`~blur_env.errors.InvalidInputError` (so a ``TypeError`` too), the project's rule. The
+whole model is checked at load (the env is constructed once), so errors come at load, not at
+run.
 """
 
 from __future__ import annotations
@@ -30,7 +34,6 @@ import numbers
 import os
 import re
 import warnings
-import weakref
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -43,12 +46,12 @@ except ModuleNotFoundError:  # pragma: no cover - Python < 3.11
 from .camera import Camera
 from .disturbance import BandLimited, Drift, Vibration, White, make_disturbance
 from .env import TipTiltMirrorEnv
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError, field_of
 from .files import NotRegularFileError, open_regular
 from .kernel import GaussianKernel, StrayLight
 from .model import resolve_model
 from .plant import Plant
-from .stray import ramp, ring
+from .stray import PATTERNS, StrayPattern
 from .timing import Timing
 from .validation import ModelWarning, model_context
 
@@ -83,8 +86,12 @@ MAX_DEPTH = 32
 _PRESETS: dict[str, Callable[[], Plant]] = {"fsm": Plant.fsm}
 _MATRICES = ("A", "B", "C", "D", "Bw")
 _DISTURBANCES = {"white": White, "vibration": Vibration, "band_limited": BandLimited, "drift": Drift}
-_PATTERNS = {"ramp": ("low", "high", "axis"), "ring": ("center", "radius", "width", "peak")}
-_PATTERN_REQUIRED = {"ramp": ("low", "high"), "ring": ("center", "radius", "width", "peak")}
+# a pattern's keys: its class's parameters, all of them and those without a default
+_PATTERNS = {kind: tuple(f.name for f in dataclasses.fields(cls)) for kind, cls in PATTERNS.items()}
+_PATTERN_REQUIRED = {
+    kind: tuple(f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING)
+    for kind, cls in PATTERNS.items()
+}
 _TOP = ("schema", "version", "plant", "timing", "camera", "disturbance", "env")
 _CAMERA = ("shape", "read_noise", "gain", "background", "bits", "mode", "kernel", "stray_light",
            "stray_light_pattern")
@@ -98,18 +105,33 @@ _ENV_DEFAULTS = {
 }
 _ENV = tuple(_ENV_DEFAULTS)
 _KWARGS = ("plant", "timing", "camera", "disturbance", *_ENV)
+# the fields of the env's own errors as key paths: its keywords, and the disturbance's section
+_ENV_FIELDS = (*((k, f"env.{k}") for k in _ENV), ("disturbance", "disturbance"))
+# the fields of resolve_model's errors (the parts together) as key paths
+_MODEL_FIELDS = (("Camera", "camera"), ("Timing", "timing"), ("axes", "env.axes"), ("camera", "camera"),
+                 ("timing", "timing"), ("plant", "plant"))
 
-# (H, W) arrays this module built from a [camera.stray_light_pattern], by id, so that
-# config_to_dict can write a loaded camera back; the entry goes when the array does
-_PATTERN_OF: dict[int, tuple[weakref.ref, dict]] = {}
 
-
-class ConfigError(ValueError):
+class ConfigError(InvalidValueError):
     """A config that cannot be used: unreadable, not TOML, an unknown key or a bad value.
 
     The message names the file (or source) and the key path. A value of the wrong kind
     raises a ConfigError that is also an :class:`~blur_env.errors.InvalidInputError`.
+
+    Args:
+        message: the whole message, ``source`` first.
+        field: the key path it is about (``"camera.kernel.sigma"``), None for the file as
+            a whole (unreadable, not TOML).
+        source: the file (or the ``source`` given to :func:`config_from_dict`).
+
+    Attributes:
+        field: as given.
+        source: as given.
     """
+
+    def __init__(self, message: str, field: str | None = None, source: str | None = None) -> None:
+        super().__init__(message, field)
+        self.source = source
 
 
 class ConfigKindError(ConfigError, InvalidInputError):
@@ -233,19 +255,21 @@ def _check_depth(source: str, top: Mapping) -> None:
         path = parent if key is None else f"{parent}[{key}]" if isinstance(key, int) else _join(parent, str(key))
         if depth > MAX_DEPTH:
             raise _fail(source, f"{path} is nested deeper than {MAX_DEPTH} levels (tables and arrays; "
-                        "a config needs at most 5)")
+                        "a config needs at most 5)", field=path)
         items = value.items() if isinstance(value, Mapping) else enumerate(value)
         stack.extend((v, path, k, depth + 1) for k, v in items)
 
 
-def _fail(source: str, message: str, kind: bool = False) -> ConfigError:
-    return (ConfigKindError if kind else ConfigError)(f"{source}: {message}")
+def _fail(source: str, message: str, kind: bool = False, field: str | None = None) -> ConfigError:
+    """The error ``source: message`` about the key path ``field``; a ConfigKindError for a
+    value of the wrong ``kind``."""
+    return (ConfigKindError if kind else ConfigError)(f"{source}: {message}", field, source)
 
 
 def _table(source: str, value, path: str) -> Mapping:
     if not isinstance(value, Mapping):
         what = f"{path} must be a table [{path}]" if path else "the config must be a table of sections"
-        raise _fail(source, f"{what}, got {_show(value)}", kind=True)
+        raise _fail(source, f"{what}, got {_show(value)}", kind=True, field=path or None)
     return value
 
 
@@ -264,37 +288,58 @@ def _known(source: str, table: Mapping, path: str, known: Sequence[str]) -> None
     for key in table:
         if key not in known:
             where = f"in [{path}]" if path else "at the top level"
-            raise _fail(source, f"unknown key '{_join(path, str(key))}'; known {where}: {', '.join(known)}")
+            raise _fail(source, f"unknown key '{_join(path, str(key))}'; known {where}: {', '.join(known)}",
+                        field=_join(path, str(key)))
 
 
 def _header(source: str, top: Mapping) -> None:
     if "schema" in top and top["schema"] != SCHEMA:
         kind = not isinstance(top["schema"], str)
-        raise _fail(source, f"schema must be {SCHEMA!r}, got {_show(top['schema'])}", kind=kind)
+        raise _fail(source, f"schema must be {SCHEMA!r}, got {_show(top['schema'])}", kind=kind, field="schema")
     if "version" in top:
         v = top["version"]
         if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-            raise _fail(source, f"version must be an integer ({VERSION}), got {_show(v)}", kind=True)
+            raise _fail(source, f"version must be an integer ({VERSION}), got {_show(v)}", kind=True, field="version")
         if v != VERSION:
-            raise _fail(source, f"version {v} is not supported: this blur-env reads config version {VERSION}")
+            raise _fail(source, f"version {v} is not supported: this blur-env reads config version {VERSION}",
+                        field="version")
 
 
-def _build(source: str, where: str, renames: Sequence[tuple[str, str]], make: Callable, *args, **kwargs):
+def _build(source: str, where: str, owners: Sequence[tuple[str, str]], make: Callable, *args, **kwargs):
     """``make(*args, **kwargs)``, its errors re-raised as ConfigError naming ``source`` and the
-    key path: the class's field names (``GaussianKernel.sigma``) become the config's
-    (``camera.kernel.sigma``); a message naming none is prefixed with ``where``. A
-    :class:`~blur_env.validation.ModelWarning` of the part is renamed the same way."""
+    key path (:func:`_error`). A :class:`~blur_env.validation.ModelWarning` of the part names
+    ``source`` and the key path too (``owners`` with a "." appended, as the warning's text
+    spells the fields)."""
     try:
-        with model_context(source, renames):  # a ModelWarning names the file and the key path too
+        with model_context(source, [(f"{owner}.", f"{path}.") for owner, path in owners]):
             return make(*args, **kwargs)
     except (ValueError, TypeError) as exc:
-        message = str(exc)
-        renamed = message
-        for owner, path in renames:
-            renamed = renamed.replace(owner, path)
-        if renamed == message:
-            renamed = f"{where}: {message}"
-        raise _fail(source, renamed, kind=isinstance(exc, TypeError)) from None
+        raise _error(source, exc, owners, where) from None
+
+
+def _error(source: str, exc: BaseException, owners: Sequence[tuple[str, str]], where: str | None) -> ConfigError:
+    """The ConfigError of a part's error ``exc``: its ``field`` (``GaussianKernel.sigma``) as
+    the key path (``camera.kernel.sigma``) by the first ``(owner, key path)`` of ``owners``
+    that the field starts with; an error naming no field of the part is prefixed with
+    ``where`` (the table it came from; None: it names the parts itself)."""
+    field = field_of(exc)
+    path = _key_path(field, owners) if field is not None else None
+    if path is not None and isinstance(exc, InvalidValueError):
+        message = exc.relabel(path)
+    else:
+        message = str(exc) if where is None else f"{where}: {exc}"
+    return _fail(source, message, kind=isinstance(exc, TypeError), field=path or where)
+
+
+def _key_path(field: str, owners: Sequence[tuple[str, str]]) -> str | None:
+    """``field`` as a key path: ``Camera.kernel.sigma`` with the owner ``("Camera", "camera")``
+    is ``camera.kernel.sigma``, ``Camera.stray_light[1].peak`` is ``camera.stray_light[1].peak``;
+    None if no owner's name is the field or the start of its dotted (or indexed) name."""
+    for owner, path in owners:
+        rest = field[len(owner):]
+        if field.startswith(owner) and (not rest or rest[0] in ".["):
+            return path + rest
+    return None
 
 
 def _plant(source: str, value) -> Plant | list[Plant]:
@@ -331,14 +376,14 @@ def _one_plant(source: str, t: Mapping, path: str) -> Plant:
     missing = [m for m in ("A", "B", "C") if m not in t]
     if missing:
         raise _fail(source, f"{path} needs preset = 'fsm' or the matrices A, B and C (D, Bw optional); "
-                    f"missing {', '.join(missing)}")
-    return _build(source, path, [("Plant.", f"{path}.")], Plant, **{m: t[m] for m in given})
+                    f"missing {', '.join(missing)}", field=path)
+    return _build(source, path, [("Plant", path)], Plant, **{m: t[m] for m in given})
 
 
 def _timing(source: str, value) -> Timing:
     t = _table(source, value, "timing")
     _known(source, t, "timing", _TIMING)
-    return _build(source, "timing", [("Timing.", "timing.")], Timing, **t)
+    return _build(source, "timing", [("Timing", "timing")], Timing, **t)
 
 
 def _off(source: str, t: Mapping, path: str, key: str, what: str):
@@ -347,14 +392,14 @@ def _off(source: str, t: Mapping, path: str, key: str, what: str):
     if v is False:
         return None
     if v is True:
-        raise _fail(source, f"{path}.{key} must be {what}, got true", kind=True)
+        raise _fail(source, f"{path}.{key} must be {what}, got true", kind=True, field=f"{path}.{key}")
     return v
 
 
 def _gaussian(source: str, value, path: str, cls):
     t = _table(source, value, path)
     _known(source, t, path, _GAUSSIAN)
-    return _build(source, path, [(f"{cls.__name__}.", f"{path}.")], cls, **t)
+    return _build(source, path, [(cls.__name__, path)], cls, **t)
 
 
 def _camera(source: str, value) -> Camera:
@@ -372,17 +417,13 @@ def _camera(source: str, value) -> Camera:
     if "kernel" in t:
         fields["kernel"] = _gaussian(source, t["kernel"], "camera.kernel", GaussianKernel)
     if "stray_light" in t and "stray_light_pattern" in t:
-        raise _fail(source, "camera: give either stray_light (Gaussians) or stray_light_pattern, not both")
+        raise _fail(source, "camera: give either stray_light (Gaussians) or stray_light_pattern, not both",
+                    field="camera.stray_light_pattern")
     if "stray_light" in t:
         fields["stray_light"] = _stray(source, t["stray_light"])
-    renames = [("Camera.kernel.", "camera.kernel."), ("Camera.", "camera.")]
-    camera = _build(source, "camera", renames, Camera, **fields)
     if "stray_light_pattern" in t:
-        spec = _pattern_spec(source, t["stray_light_pattern"])
-        image = _pattern(source, spec, camera.shape)
-        camera = _build(source, "camera.stray_light_pattern", renames, dataclasses.replace, camera, stray_light=image)
-        _remember(camera.stray_light, spec)
-    return camera
+        fields["stray_light"] = _pattern(source, t["stray_light_pattern"])
+    return _build(source, "camera", [("Camera", "camera")], Camera, **fields)
 
 
 def _check_pixels(source: str, shape) -> None:
@@ -402,24 +443,28 @@ def _stray(source: str, value):
         return _gaussian(source, value, "camera.stray_light", StrayLight)
     if isinstance(value, list) and all(isinstance(v, Mapping) for v in value):
         if not value:
-            raise _fail(source, "camera.stray_light must not be empty (leave it out for no stray light)")
+            raise _fail(source, "camera.stray_light must not be empty (leave it out for no stray light)",
+                        field="camera.stray_light")
         return [_gaussian(source, v, f"camera.stray_light[{i}]", StrayLight) for i, v in enumerate(value)]
     raise _fail(source, "camera.stray_light must be a table [camera.stray_light] or an array of tables "
-                f"[[camera.stray_light]], got {_show(value)} (array stray light is Python-only)", kind=True)
+                f"[[camera.stray_light]], got {_show(value)} (array stray light is Python-only)", kind=True,
+                field="camera.stray_light")
 
 
 def _kind(source: str, t: Mapping, path: str, kinds: Mapping) -> str:
     """The table's required ``kind``, one of ``kinds``."""
     if "kind" not in t:
-        raise _fail(source, f"{path}.kind is required, one of {sorted(kinds)}")
+        raise _fail(source, f"{path}.kind is required, one of {sorted(kinds)}", field=f"{path}.kind")
     kind = t["kind"]
     if not isinstance(kind, str) or kind not in kinds:
         raise _fail(source, f"{path}.kind must be one of {sorted(kinds)}, got {_show(kind)}",
-                    kind=not isinstance(kind, str))
+                    kind=not isinstance(kind, str), field=f"{path}.kind")
     return kind
 
 
-def _pattern_spec(source: str, value) -> dict:
+def _pattern(source: str, value) -> StrayPattern:
+    """``[camera.stray_light_pattern]``: a :class:`~blur_env.stray.Ramp` or
+    :class:`~blur_env.stray.Ring` by its ``kind``."""
     path = "camera.stray_light_pattern"
     t = _table(source, value, path)
     kind = _kind(source, t, path, _PATTERNS)
@@ -427,20 +472,8 @@ def _pattern_spec(source: str, value) -> dict:
     missing = [k for k in _PATTERN_REQUIRED[kind] if k not in t]
     if missing:
         need = " and ".join(_PATTERN_REQUIRED[kind])
-        raise _fail(source, f"{path} of kind {kind!r} needs {need}; missing {', '.join(missing)}")
-    return dict(t)
-
-
-def _pattern(source: str, spec: Mapping, shape: tuple[int, int]) -> np.ndarray:
-    params = {k: v for k, v in spec.items() if k != "kind"}
-    make = ramp if spec["kind"] == "ramp" else ring
-    where = "camera.stray_light_pattern"
-    return _build(source, where, [(f"{spec['kind']}: ", f"{where}.")], make, shape, **params)
-
-
-def _remember(image: np.ndarray, spec: dict) -> None:
-    key = id(image)
-    _PATTERN_OF[key] = (weakref.ref(image, lambda _ref, key=key: _PATTERN_OF.pop(key, None)), dict(spec))
+        raise _fail(source, f"{path} of kind {kind!r} needs {need}; missing {', '.join(missing)}", field=path)
+    return _build(source, path, [(PATTERNS[kind].__name__, path)], StrayPattern.from_dict, t)
 
 
 def _disturbance(source: str, value):
@@ -448,7 +481,7 @@ def _disturbance(source: str, value):
     kind = _kind(source, t, "disturbance", _DISTURBANCES)
     cls = _DISTURBANCES[kind]
     _known(source, t, "disturbance", ("kind", *(f.name for f in dataclasses.fields(cls))))
-    return _build(source, "disturbance", [(f"{cls.__name__}.", "disturbance.")], make_disturbance, dict(t))
+    return _build(source, "disturbance", [(cls.__name__, "disturbance")], make_disturbance, dict(t))
 
 
 def _env(source: str, value) -> dict:
@@ -466,28 +499,18 @@ def _check_model(source: str, kwargs: dict, check_env: bool = True) -> None:
     the env itself."""
     plant, axes = kwargs["plant"], kwargs["axes"]
     if isinstance(plant, list) and isinstance(axes, int) and not isinstance(axes, bool) and len(plant) != axes:
-        raise _fail(source, f"plant.axis: got {len(plant)} [[plant.axis]] table(s) for env.axes = {axes}")
+        raise _fail(source, f"plant.axis: got {len(plant)} [[plant.axis]] table(s) for env.axes = {axes}",
+                    field="plant.axis")
     try:
         resolve_model(plant, kwargs["timing"], kwargs["camera"], axes)
-    except ValueError as exc:  # InvalidInputError too
-        message = str(exc)
-        for owner, path in (("Camera.kernel.", "camera.kernel."), ("Camera.", "camera."), ("Timing.", "timing.")):
-            message = message.replace(owner, path)
-        if message.startswith("axes"):
-            message = f"env.{message}"
-        raise _fail(source, message, kind=isinstance(exc, TypeError)) from None
+    except ValueError as exc:  # InvalidInputError too; its message names the parts, as the sections do
+        raise _error(source, exc, _MODEL_FIELDS, None) from None
     if not check_env:
         return
     try:
         TipTiltMirrorEnv(**kwargs)
     except ValueError as exc:
-        message = str(exc)
-        first = re.match(r"(?:the default )?(\w+)", message)
-        if first and first.group(1) in _ENV:
-            message = message.replace(first.group(1), f"env.{first.group(1)}", 1)
-        elif not (first and first.group(1) == "disturbance"):
-            message = f"env: {message}"
-        raise _fail(source, message, kind=isinstance(exc, TypeError)) from None
+        raise _error(source, exc, _ENV_FIELDS, "env") from None
 
 
 # writing ---------------------------------------------------------------------------------
@@ -514,10 +537,11 @@ def config_to_dict(**env_kwargs) -> dict:
     Raises:
         TypeError: an unknown keyword, or ``render_mode`` (a run-time choice, not a setup).
         InvalidInputError: a value of the wrong kind (a ``plant`` that is no Plant).
-        ValueError: a Camera whose stray light is an (H, W) array built in Python (arrays
-            are Python-only: TOML describes Gaussians and the patterns of
-            ``[camera.stray_light_pattern]``); ConfigError (a ValueError) when the result does
-            not load back, naming the key.
+        ValueError: a Camera whose stray light is an (H, W) array (arrays are Python-only:
+            TOML describes Gaussians and the patterns of ``[camera.stray_light_pattern]``,
+            which a Camera holds as :class:`~blur_env.stray.Ramp` or
+            :class:`~blur_env.stray.Ring` values); ConfigError (a ValueError) when the result
+            does not load back, naming the key.
     """
     for key in env_kwargs:
         if key == "render_mode":
@@ -605,20 +629,17 @@ def _camera_dict(camera) -> dict:
         out["stray_light"] = _gaussian_dict(stray)
     elif isinstance(stray, tuple):
         out["stray_light"] = [_gaussian_dict(s) for s in stray]
-    elif isinstance(stray, np.ndarray):
-        out["stray_light_pattern"] = _pattern_of(stray)
+    elif isinstance(stray, StrayPattern):
+        out["stray_light_pattern"] = stray.to_dict()
+    elif stray is not None:
+        raise InvalidValueError(
+            "config_to_dict: camera.stray_light is an (H, W) array, which has no TOML form (array stray light "
+            "is Python-only): describe it with StrayLight Gaussians ([[camera.stray_light]]) or a "
+            "blur_env.stray.Ramp or Ring ([camera.stray_light_pattern]), or keep the array in Python (a "
+            "Recording stores it as stray_light_image)",
+            "camera.stray_light",
+        )
     return out
-
-
-def _pattern_of(image: np.ndarray) -> dict:
-    entry = _PATTERN_OF.get(id(image))
-    if entry is not None and entry[0]() is image:
-        return dict(entry[1])
-    raise ValueError(
-        "config_to_dict: camera.stray_light is an (H, W) array, which has no TOML form (array stray light "
-        "is Python-only): describe it with [[camera.stray_light]] Gaussians or [camera.stray_light_pattern] "
-        "(ramp, ring), or keep the array in Python (a Recording stores it as stray_light_image)"
-    )
 
 
 def _disturbance_dict(spec) -> dict:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .validation import number, real_array
 
 __all__ = ["White", "Vibration", "BandLimited", "Drift", "Disturbance", "make_disturbance"]
@@ -63,20 +63,24 @@ class Vibration:
         f = np.atleast_1d(real_array("Vibration.frequencies", self.frequencies, finite=False))
         a = np.atleast_1d(real_array("Vibration.amplitudes", self.amplitudes, finite=False))
         if f.ndim != 1:
-            raise ValueError(
-                f"Vibration.frequencies must be a number or a 1-D sequence, got {self.frequencies!r}"
+            raise InvalidValueError(
+                f"Vibration.frequencies must be a number or a 1-D sequence, got {self.frequencies!r}",
+                "Vibration.frequencies",
             )
         if a.shape != f.shape:
-            raise ValueError(
-                f"Vibration.amplitudes must match frequencies: got {a.shape} and {f.shape}"
+            raise InvalidValueError(
+                f"Vibration.amplitudes must match frequencies: got {a.shape} and {f.shape}",
+                "Vibration.amplitudes",
             )
         if not (np.all(np.isfinite(f)) and np.all(f >= 0) and np.all(f <= _LIMIT)):
-            raise ValueError(
-                f"Vibration.frequencies must be finite, >= 0 and <= {_LIMIT:g}, got {f.tolist()}"
+            raise InvalidValueError(
+                f"Vibration.frequencies must be finite, >= 0 and <= {_LIMIT:g}, got {f.tolist()}",
+                "Vibration.frequencies",
             )
         if not (np.all(np.isfinite(a)) and np.all(np.abs(a) <= _LIMIT)):
-            raise ValueError(
-                f"Vibration.amplitudes must be finite and at most {_LIMIT:g} in magnitude, got {a.tolist()}"
+            raise InvalidValueError(
+                f"Vibration.amplitudes must be finite and at most {_LIMIT:g} in magnitude, got {a.tolist()}",
+                "Vibration.amplitudes",
             )
         object.__setattr__(self, "frequencies", tuple(f.tolist()))
         object.__setattr__(self, "amplitudes", tuple(a.tolist()))
@@ -159,7 +163,10 @@ class Drift:
         for name in ("offset", "amplitude"):
             v = number(f"Drift.{name}", getattr(self, name))
             if not abs(v) <= _LIMIT:
-                raise ValueError(f"Drift.{name} must be at most {_LIMIT:g} in magnitude, got {v!r}")
+                raise InvalidValueError(
+                    f"Drift.{name} must be at most {_LIMIT:g} in magnitude, got {v!r}",
+                    f"Drift.{name}",
+                )
             object.__setattr__(self, name, v)
         object.__setattr__(
             self, "frequency", number("Drift.frequency", self.frequency, nonnegative=True, limit=_LIMIT)
@@ -209,16 +216,18 @@ def make_disturbance(spec) -> Disturbance | None:
         params = dict(spec)
         kind = params.pop("kind", None)
         if kind is not None and not isinstance(kind, str):
-            raise InvalidInputError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}")
+            raise InvalidInputError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}", "disturbance")
         if kind not in kinds:
-            raise ValueError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}")
+            raise InvalidValueError(f"disturbance kind must be one of {sorted(kinds)}, got {kind!r}", "disturbance")
         known = [f.name for f in dataclasses.fields(kinds[kind])]
         unknown = [k for k in params if k not in known]
         if unknown:
-            raise ValueError(
-                f"disturbance {kind!r}: unknown key(s) {unknown!r}; known: {known} (and 'kind')"
+            raise InvalidValueError(
+                f"disturbance {kind!r}: unknown key(s) {unknown!r}; known: {known} (and 'kind')",
+                "disturbance",
             )
         return kinds[kind](**params)
     raise InvalidInputError(
-        f"disturbance must be None, White, Vibration, BandLimited, Drift or a dict, got {spec!r}"
+        f"disturbance must be None, White, Vibration, BandLimited, Drift or a dict, got {spec!r}",
+        "disturbance",
     )

@@ -14,10 +14,11 @@ from gymnasium.envs.registration import EnvSpec
 
 from .camera import Camera
 from .disturbance import make_disturbance
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, controllability_gramian, discretize, matrix_powers, stack_axes
+from .step_model import StepModel
 from .timing import Timing
 from .validation import integer, is_real, number, real_array
 
@@ -37,6 +38,7 @@ _STATE_LIMIT = 1e100  # |x_i(0)|
 _REWARD_SCALE_RANGE = (1e-50, 1e50)  # px
 _PENALTY_LIMIT = 1e100
 _SPREAD_LIMIT = 1e6  # init_spread: the draw is scaled to 0.9 of the room anyway
+_STATE = "options['state']"  # the field a given x(0) is checked as
 
 
 
@@ -64,7 +66,10 @@ class TipTiltMirrorEnv(gym.Env):
     ``y(k) = C x(k) + D u(k)`` is integrated if ``k`` is exposed, then
     ``x(k+1) = A x(k) + B u(k) + Bw w(k)`` (zero-order hold of the continuous plant).
     Frame ``j`` exposes ``k = s0 + j N + i, i < Ne`` and is delivered in the observation
-    of step ``s0 + j N + Ne - 1 + readout_steps``, never earlier.
+    of step ``s0 + j N + Ne - 1 + readout_steps``, never earlier. These equations, the
+    constants and the step's decisions (input, reward, exit, truncation, the frame cycle)
+    are ``env.step_model``, a frozen :class:`~blur_env.step_model.StepModel` that
+    :class:`~blur_env.vector.TipTiltMirrorVectorEnv` shares.
 
     ## Action Space
 
@@ -176,21 +181,20 @@ class TipTiltMirrorEnv(gym.Env):
     ``TypeError``) for a value of the wrong kind, ``ValueError`` for one out of range, each
     naming the field.
 
-    ## Example
-
-    >>> import gymnasium as gym
-    >>> import numpy as np
-    >>> import blur_env  # registers TipTiltMirror-v0
-    >>> env = gym.make("TipTiltMirror-v0")
-    >>> obs, info = env.reset(seed=0)
-    >>> sorted(obs)
-    ['exposing', 'frame_age', 'image', 'new_frame']
-    >>> obs["image"].shape, info["state"].shape
-    ((1, 1600), (2,))
-    >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
-    >>> info["state"].shape, info["step"], obs["new_frame"], terminated, truncated
-    ((2,), 1, 0, False, False)
-    >>> env.close()
+    Examples:
+        >>> import gymnasium as gym
+        >>> import numpy as np
+        >>> import blur_env  # registers TipTiltMirror-v0
+        >>> env = gym.make("TipTiltMirror-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> sorted(obs)
+        ['exposing', 'frame_age', 'image', 'new_frame']
+        >>> obs["image"].shape, info["state"].shape
+        ((1, 1600), (2,))
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
+        >>> info["state"].shape, info["step"], obs["new_frame"], terminated, truncated
+        ((2,), 1, 0, False, False)
+        >>> env.close()
 
     ## Rendering
 
@@ -237,81 +241,62 @@ class TipTiltMirrorEnv(gym.Env):
         self.disturbance = make_disturbance(disturbance)
         modes = self.metadata["render_modes"]
         if render_mode is not None and not isinstance(render_mode, str):
-            raise InvalidInputError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+            raise InvalidInputError(f"render_mode must be None or one of {modes}, got {render_mode!r}", "render_mode")
         if render_mode is not None and render_mode not in modes:
-            raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+            raise InvalidValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}", "render_mode")
         self.render_mode = render_mode
         self.max_frames = None if max_frames is None else integer("max_frames", max_frames, 1)
         self.reference = self._vector("reference", reference, 0.0, _OUTPUT_LIMIT)
         sx = float(self.camera.kernel.std[0])
-        self.reward_scale = sx if reward_scale is None else number(
-            "reward_scale", reward_scale, positive=True
-        )
+        reward_scale = sx if reward_scale is None else number("reward_scale", reward_scale, positive=True)
         lo, hi = _REWARD_SCALE_RANGE
-        if not lo <= self.reward_scale <= hi:  # 1 / scale^2 must be a finite, non-zero weight
-            raise ValueError(f"reward_scale must lie in [{lo:g}, {hi:g}] px, got {self.reward_scale!r}")
-        self.action_penalty = number("action_penalty", action_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
+        if not lo <= reward_scale <= hi:  # 1 / scale^2 must be a finite, non-zero weight
+            raise InvalidValueError(f"reward_scale must lie in [{lo:g}, {hi:g}] px, got {reward_scale!r}",
+                                    "reward_scale")
+        action_penalty = number("action_penalty", action_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
         self.init_spread = number("init_spread", init_spread, nonnegative=True, limit=_SPREAD_LIMIT)
-        self.control_steps = integer("control_steps", control_steps, 1, self.timing.frame_steps)
+        control_steps = integer("control_steps", control_steps, 1, self.timing.frame_steps)
         # render() shows the env after each step: a video of one picture per step plays in
         # real time at 1 / (Tf M) pictures per second (Gymnasium's RecordVideo reads this)
-        self.metadata = {**self.metadata, "render_fps": 1.0 / (self.timing.tf * self.control_steps)}
-        if isinstance(exit_penalty, str) and exit_penalty == "auto":
-            self._exit_auto = True
-            self.exit_penalty = 0.0  # set once the reward's worst step is known, below
-        elif isinstance(exit_penalty, str):
-            raise ValueError(f"exit_penalty must be 'auto' or a number >= 0, got {exit_penalty!r}")
-        else:
-            self._exit_auto = False
-            self.exit_penalty = number("exit_penalty", exit_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
+        self.metadata = {**self.metadata, "render_fps": 1.0 / (self.timing.tf * control_steps)}
+        if isinstance(exit_penalty, str) and exit_penalty != "auto":
+            raise InvalidValueError(f"exit_penalty must be 'auto' or a number >= 0, got {exit_penalty!r}",
+                                    "exit_penalty")
+        if not isinstance(exit_penalty, str):
+            exit_penalty = number("exit_penalty", exit_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
 
         self.discrete = [discretize(p, self.timing.tf) for p in self.plants]
         # one block-diagonal system over the axis-major state: one dot per matrix per step
         self.stacked = stack_axes(self.discrete)
-        st = self.stacked
-        self._A, self._B, self._Bw, self._C, self._D = st.A, st.B, st.Bw, st.C, st.D
         self._half_range = self._edge_distances()
         self._init_cov, self._free_response, self._checked = self._initial_distribution()
         self.action_scale = self._action_scale(action_scale)
         self._check_input_responses(action_scale is None)
-        nx = self.axes * self.n
-        self._nx = nx
-        # rows: [x(k+1); 0 (room for u(k+1)); 0 (room for w(k+1)); y(k)], so the leading part of
-        # each product is the next step's z without a copy
-        zeros = np.zeros((self.axes, self.axes))
-        zeros_x = np.zeros((self.axes, nx + 2 * self.axes))
-        self._M = np.block(
-            [
-                [self._A, self._B, self._Bw],
-                [zeros_x],
-                [zeros_x],
-                [self._C, np.diag(self._D), zeros],
-            ]
-        )
-        self._nz = nx + 2 * self.axes
-        self._z = np.zeros(nx + 2 * self.axes)  # [x(k); u(k); w(k)]
-        self._action_shape = (self.axes,) if self.axes > 1 else ()
         last_step = math.inf if self.max_frames is None else self.timing.frame_start(self.max_frames)
         #: agent steps (``step`` calls) per episode, ``ceil((s0 + max_frames N) / control_steps)``:
         #: the env truncates itself there (None: ``max_frames=None``, no truncation); ``spec``
         #: reports it as ``max_episode_steps``
-        self.episode_steps = None if self.max_frames is None else -(-last_step // self.control_steps)
-        t = self.timing
-        # leaving the sensor must never pay: the exit costs the worst on-sensor reward for
-        # every step left (the default episode's length when there is no truncation)
-        self._horizon = last_step if self.max_frames is not None else t.frame_start(30)
+        self.episode_steps = None if self.max_frames is None else -(-last_step // control_steps)
         lo_b, hi_b = self.camera.output_bounds(self.axes)
         far = np.maximum(np.abs(lo_b - self.reference), np.abs(hi_b - self.reference))
-        self.worst_step_reward = -(float(np.sum(far**2)) / self.reward_scale**2 + self.action_penalty * self.axes)
-        if self._exit_auto:
-            self.exit_penalty = -self.worst_step_reward
-        self._consts = (
-            nx, self._nz, self.axes, t.start_step, t.frame_steps, t.exposure_steps, last_step,
-            self.action_scale.tolist(), self.reference.tolist(), 1.0 / self.reward_scale**2,
-            self._output_bounds_flat(),
-            (self.control_steps, self.exit_penalty, self._horizon, t.start_step + t.exposure_steps - 1,
-             t.readout_steps),
+        #: the reward of the worst fast step on the sensor: the spot on the sensor corner
+        #: farthest from the reference, at full action
+        self.worst_step_reward = -(float(np.sum(far**2)) / reward_scale**2 + action_penalty * self.axes)
+        t, st = self.timing, self.stacked
+        self._step_model = StepModel(
+            A=st.A, B=st.B, Bw=st.Bw, C=st.C, D=st.D, start_step=t.start_step, frame_steps=t.frame_steps,
+            exposure_steps=t.exposure_steps, readout_steps=t.readout_steps, control_steps=control_steps,
+            action_scale=self.action_scale.tolist(), action_penalty=action_penalty,
+            reference=self.reference.tolist(), reward_scale=reward_scale,
+            output_low=lo_b.tolist(), output_high=hi_b.tolist(),
+            # leaving the sensor must never pay: the exit costs the worst on-sensor reward for
+            # every step left (the default episode's length when there is no truncation)
+            exit_penalty=-self.worst_step_reward if exit_penalty == "auto" else exit_penalty,
+            horizon=last_step if self.max_frames is not None else t.frame_start(30),
+            truncation_step=last_step,
         )
+        self._z = np.zeros(self._step_model.nz)  # [x(k); u(k); w(k)]
+        self._action_shape = (self.axes,) if self.axes > 1 else ()
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.axes,), dtype=np.float32)
         big = float(np.finfo(np.float32).max)  # finite bounds: the checkers warn on infinite ones
@@ -330,19 +315,41 @@ class TipTiltMirrorEnv(gym.Env):
         self._frame_path = None
         self._fig = None
 
+    # the step's constants: read-only, the step model's -------------------------------------
+    @property
+    def step_model(self) -> StepModel:
+        """The frozen :class:`~blur_env.step_model.StepModel` every step runs on (the matrices,
+        the frame cycle, the input scale, the reward, the sensor's bounds, the episode's end),
+        built once from the arguments; a :class:`~blur_env.vector.TipTiltMirrorVectorEnv`
+        over this env shares the same object."""
+        return self._step_model
+
+    @property
+    def reward_scale(self) -> float:
+        """The pointing error (px) that costs 1 per fast step (``step_model.reward_scale``)."""
+        return self._step_model.reward_scale
+
+    @property
+    def action_penalty(self) -> float:
+        """The weight of ``||a||^2`` in the reward (``step_model.action_penalty``)."""
+        return self._step_model.action_penalty
+
+    @property
+    def exit_penalty(self) -> float:
+        """The cost of leaving the sensor per fast step left (``step_model.exit_penalty``;
+        ``-worst_step_reward`` for ``"auto"``)."""
+        return self._step_model.exit_penalty
+
+    @property
+    def control_steps(self) -> int:
+        """Fast steps an action holds (``step_model.control_steps``)."""
+        return self._step_model.control_steps
+
     # construction helpers -------------------------------------------------------------
     def _max_age(self) -> int:
         """The largest ``frame_age``: before the first frame, or between two deliveries."""
         t = self.timing
         return max(t.start_step + t.exposure_steps + t.readout_steps, t.frame_steps + t.readout_steps) + 1
-
-    def _phase(self, k: int) -> tuple[float, int]:
-        """``frame_age`` and ``exposing`` for the observation after ``k`` fast steps."""
-        t = self.timing
-        f = self._frame_index
-        age = k - 1 - (t.start_step + f * t.frame_steps + t.exposure_steps - 1) if f >= 0 else k
-        i = k - t.start_step
-        return float(age), int(i >= 0 and i % t.frame_steps < t.exposure_steps)
 
     def _vector(self, name: str, value, default: float, limit: float) -> np.ndarray:
         if value is None:
@@ -351,15 +358,10 @@ class TipTiltMirrorEnv(gym.Env):
         if v.size == 1:
             v = np.repeat(v, self.axes)
         if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}")
+            raise InvalidValueError(f"{name} must be finite with {self.axes} value(s), got {value!r}", name)
         if np.any(np.abs(v) > limit):
-            raise ValueError(f"{name} must be at most {limit:g} in magnitude, got {value!r}")
+            raise InvalidValueError(f"{name} must be at most {limit:g} in magnitude, got {value!r}", name)
         return v
-
-    def _output_bounds_flat(self) -> tuple[float, ...]:
-        """(lo_u, hi_u[, lo_v, hi_v]) of the camera's output bounds, as Python floats."""
-        lo, hi = self.camera.output_bounds(self.axes)
-        return tuple(v for pair in zip(lo.tolist(), hi.tolist()) for v in pair)
 
     def _edge_distances(self) -> np.ndarray:
         """Per axis: how far the spot may move from rest and keep 3 sigma inside the sensor."""
@@ -372,7 +374,7 @@ class TipTiltMirrorEnv(gym.Env):
         if action_scale is not None:
             v = self._vector("action_scale", action_scale, 1.0, math.inf)
             if np.any(v <= 0):
-                raise ValueError(f"action_scale must be > 0, got {action_scale!r}")
+                raise InvalidValueError(f"action_scale must be > 0, got {action_scale!r}", "action_scale")
             return v
         scale = []
         for plant, dist in zip(self.plants, self._half_range):
@@ -450,18 +452,18 @@ class TipTiltMirrorEnv(gym.Env):
                         "the default action_scale (from the plant's gains; pass a smaller one)"
                         if default_scale else "action_scale"
                     )
-                    raise ValueError(
+                    raise InvalidValueError(
                         f"{which} {float(self.action_scale[a])!r} of axis {a}: full-scale input moves the "
                         f"plant's output by up to {reach:.3g} px within the first frame period; at most "
-                        f"{_OUTPUT_LIMIT:g} keeps the reward finite"
+                        f"{_OUTPUT_LIMIT:g} keeps the reward finite", "action_scale"
                     )
                 if bound > 0:
                     reach = bound * float(np.sum(np.abs(rows @ d.Bw[:, 0])))
                     if not reach <= _OUTPUT_LIMIT:
-                        raise ValueError(
+                        raise InvalidValueError(
                             f"disturbance {self.disturbance!r} moves the plant's output of axis {a} by up to "
                             f"{reach:.3g} px within the first frame period (|w| up to {bound:.3g}); at most "
-                            f"{_OUTPUT_LIMIT:g} keeps the reward finite"
+                            f"{_OUTPUT_LIMIT:g} keeps the reward finite", "disturbance"
                         )
 
     # gymnasium API ----------------------------------------------------------------------
@@ -486,11 +488,11 @@ class TipTiltMirrorEnv(gym.Env):
         super().reset(seed=seed)
         options = reset_options(options, "x0")
         if options.get("state") is not None:
-            x0 = self._check_state(options["state"])
+            x0 = self.check_state(options["state"])
         else:
-            x0 = self._draw_state()
-        self._z = np.zeros(self._nz)
-        self._z[: self._nx] = x0
+            x0 = self.draw_state()
+        self._z = np.zeros(self._step_model.nz)
+        self._z[: self._step_model.nx] = x0
         self._k = 0
         self._frame = np.zeros(self.camera.shape, dtype=np.float32)
         self._frame_index = -1
@@ -506,7 +508,7 @@ class TipTiltMirrorEnv(gym.Env):
         self._w_pos = 0
         info = {
             "state": x0.copy(),
-            "output": self._C @ x0,
+            "output": self._step_model.C @ x0,
             "input": np.zeros(self.axes),
             "frame_index": -1,
             "frame_ready": False,
@@ -517,43 +519,67 @@ class TipTiltMirrorEnv(gym.Env):
         return self._observation(False), info
 
     def _observation(self, new_frame: bool) -> dict:
-        age, exposing = self._phase(self._k)
+        """The observation after ``self._k`` fast steps (the frame cycle's phase from the step model)."""
+        age, exposing = self._step_model.phase(self._k, self._frame_index)
+        box = self._age_box
+        box[0] = age
         return {
             "image": self._frame.copy(),
             "new_frame": int(new_frame),
-            "frame_age": np.array([age], dtype=np.float32),
-            "exposing": exposing,
+            "frame_age": box.copy(),
+            "exposing": int(exposing),  # whether the next action shows in a frame
         }
 
-    def _check_state(self, value) -> np.ndarray:
-        """``options['state']`` as a flat float copy, or an error naming it."""
+    def check_state(self, value) -> np.ndarray:
+        """``options['state']`` checked (see Starting State): the batched env checks each row with it.
+
+        Args:
+            value: x(0), shape ``(axes * n,)``, axis-major.
+
+        Returns:
+            A flat float copy.
+
+        Raises:
+            InvalidInputError: not real numbers (strings, bools, complex numbers).
+            ValueError: the wrong shape, not finite, above 1e100 in magnitude, or a free
+                output beyond 1e100 px within the first frame period.
+        """
         nx = self.axes * self.n
-        x0 = real_array("options['state']", value, finite=False)
+        x0 = real_array(_STATE, value, finite=False)
         if x0.shape != (nx,):  # exactly: a (1, nx) or (axes, n) array is not silently flattened
-            raise ValueError(
+            raise InvalidValueError(
                 f"options['state'] must have shape ({nx},) (axes * n, axis-major), got shape "
-                f"{x0.shape}: {x0.tolist()}"
+                f"{x0.shape}: {x0.tolist()}", _STATE
             )
         if not np.all(np.isfinite(x0)):
-            raise ValueError(f"options['state'] must be finite, got {x0.tolist()}")
+            raise InvalidValueError(f"options['state'] must be finite, got {x0.tolist()}", _STATE)
         if np.max(np.abs(x0)) > _STATE_LIMIT:
-            raise ValueError(f"options['state'] must be at most {_STATE_LIMIT:g} in magnitude, got {x0.tolist()}")
+            raise InvalidValueError(
+                f"options['state'] must be at most {_STATE_LIMIT:g} in magnitude, got {x0.tolist()}", _STATE)
         with np.errstate(over="ignore", invalid="ignore"):
-            first = self._M[:, : self._nx] @ x0
+            first = self._step_model.M[:, :nx] @ x0
             peak = max(
                 float(np.max(np.abs(rows @ x0[a * self.n : (a + 1) * self.n]), initial=0.0))
                 for a, rows in enumerate(self._checked)
             )
         if not (np.all(np.isfinite(first)) and peak <= _OUTPUT_LIMIT):
-            raise ValueError(
+            raise InvalidValueError(
                 f"options['state'] {x0.tolist()} drives the plant's free output C A^k x(0) to "
-                f"{peak:.3g} px within the first frame period; at most {_OUTPUT_LIMIT:g} keeps the reward finite"
+                f"{peak:.3g} px within the first frame period; at most {_OUTPUT_LIMIT:g} keeps the reward finite",
+                _STATE,
             )
         return x0
 
-    def _draw_state(self, rng: np.random.Generator | None = None) -> np.ndarray:
-        """A random x(0) from ``rng`` (the env's ``np_random`` by default; the vector env
-        passes each sub-env's own)."""
+    def draw_state(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        """A random x(0), as ``reset()`` draws it (see Starting State).
+
+        Args:
+            rng: the stream to draw from: the env's ``np_random`` by default (the batched
+                env passes each sub-env's own).
+
+        Returns:
+            The state, shape ``(axes * n,)``, axis-major.
+        """
         rng = self.np_random if rng is None else rng
         parts = []
         for a, cov in enumerate(self._init_cov):
@@ -571,7 +597,7 @@ class TipTiltMirrorEnv(gym.Env):
         return np.concatenate(parts)
 
     def step(self, action):
-        """Apply u(k) = clip(action) * action_scale for fast step k.
+        """Apply u(k) = clip(action) * action_scale for fast step k (``control_steps`` of them).
 
         Args:
             action: (axes,) real numbers (a scalar too, for one axis), float32 or float64.
@@ -584,103 +610,82 @@ class TipTiltMirrorEnv(gym.Env):
             InvalidInputError: an action of the wrong kind (bool, complex, string, None).
             ValueError: an action of the wrong shape or not finite.
         """
-        # the hot path: one matmul [x(k+1); y(k)] = M [x(k); u(k); w(k)], the rest in Python
-        # floats, the constants unpacked once (attribute lookups cost as much as the math)
-        nx, nz, axes, s0, N, Ne, last, scales, ref, weight, bounds, (M, exit_cost, horizon, lag, _) = self._consts
-        pending = self._pending
-        if pending is None:
+        if self._pending is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        if type(action) is not np.ndarray:
-            # is_real: numpy would read True as full-scale 1.0 and "0.5" as 0.5
-            if not is_real(action):
-                raise InvalidInputError(
-                    f"action must be real numbers, an array of shape ({axes},), got {action!r}"
-                )
-            try:
-                action = np.asarray(action, dtype=np.float64)
-            except (TypeError, ValueError) as exc:  # ragged nesting
-                raise InvalidInputError(f"action must be an array of shape ({axes},), got {action!r}") from exc
-        elif action.dtype.kind not in "fiu":  # bool, complex, strings, objects
-            raise InvalidInputError(
-                f"action must be real numbers, got {action!r} of dtype {action.dtype}"
-            )
-        a = action
-        if a.shape != self._action_shape and a.shape != (axes,):
-            raise ValueError(f"action must have shape ({axes},), got {a.shape}")
-        vals = a.tolist()
-        if type(vals) is not list:
-            vals = [vals]
-        z = self._z
-        a_clipped = []
-        for m in range(axes):
-            v = vals[m]
-            if not -math.inf < v < math.inf:  # False for NaN too
-                raise ValueError(f"action must be finite, got {action!r}")
-            v = 1.0 if v > 1.0 else -1.0 if v < -1.0 else float(v)
-            a_clipped.append(v)
-            z[nx + m] = v * scales[m]
-        penalty = self.action_penalty * sum(v * v for v in a_clipped) if self.action_penalty else 0.0
+        model = self._step_model
+        # the hot path: one product [x(k+1); 0; 0; y(k)] = M [x(k); u(k); w(k)] per fast step,
+        # the rest in Python floats (the step model's decisions take numbers as they take arrays)
+        nx, nz, M = model.nx, model.nz, model.M
+        z = out = self._z
+        action_cost = model.inputs(self._action_values(action), z, nx)
         reward, new_frame, terminated = 0.0, False, False
         disturbed = self.disturbance is not None
-        A_, out = self._M, z
-        for s in range(M):  # the action holds for control_steps fast steps
+        pending, k = self._pending, self._k
+        for s in range(model.control_steps):  # the action holds for control_steps fast steps
             if disturbed:
-                z[nx + axes :] = self._next_w()
-            if s:  # the next substep starts from the new state, with the same input
+                z[nx + model.axes :] = self._next_w()
+            if s:  # the next fast step starts from the new state, with the same input
                 z[:nx] = out[:nx]
-            out = np.dot(A_, z)
+            out = M.dot(z)  # np.dot's product, without its dispatch (a third of its cost here)
             y = out[nz:]
-            k = self._k
-            i = k - s0
-            if i >= 0:
-                j, i = divmod(i, N)
-                if i < Ne:
-                    self._exposure[i] = y
-                    if i == Ne - 1:
-                        self._expose(j, k)
+            i, exposed = model.exposure(k)
+            if exposed:
+                self._exposure[i] = y
+                if model.closes(i):
+                    self._expose(model.frame_of(k), k)
             while pending and pending[0][0] <= k:
                 _, self._frame_index, self._frame, self._frame_path = pending.popleft()
                 new_frame = True
             self._k = k = k + 1
-            yl = y.tolist()
-            e = yl[0] - ref[0]
-            err2 = e * e
-            if axes == 2:
-                e = yl[1] - ref[1]
-                err2 += e * e
-            reward -= err2 * weight + penalty
-            terminated = not (bounds[0] <= yl[0] <= bounds[1])
-            if axes == 2:
-                terminated = terminated or not (bounds[2] <= yl[1] <= bounds[3])
-            if terminated:  # leaving never pays: the worst step's reward for every step left
-                reward -= exit_cost * max(horizon - k, 0)
+            cost, on_sensor = model.score(y.tolist(), action_cost)
+            reward -= cost
+            truncated = model.truncates(k)
+            if not on_sensor:  # leaving never pays: the worst step's reward for every step left
+                reward -= model.exit_cost(k)
+                terminated = True
                 break
-            if k >= last:
+            if truncated:
                 break
         self._z = out[:nz]  # [x(k+1); zeros]: the next step writes its u and w there
         if new_frame and self.render_mode == "human":
             self.render()
-        # the frame cycle's phase, inline (as _phase): the age of the shown frame, and whether
-        # the next step is exposed
-        f = self._frame_index
-        i = k - s0
-        age_box = self._age_box
-        age_box[0] = k - f * N - lag - 1 if f >= 0 else k
-        obs = {
-            "image": self._frame.copy(),
-            "new_frame": int(new_frame),
-            "frame_age": age_box.copy(),
-            "exposing": int(i >= 0 and i % N < Ne),
-        }
         info = {
             "state": out[:nx].copy(),
             "output": y,
-            "input": z[nx : nx + axes].copy(),  # u(k), after clipping and scaling
+            "input": z[nx : nx + model.axes].copy(),  # u(k), after clipping and scaling
             "frame_index": self._frame_index,
             "frame_ready": new_frame,
             "step": k,
         }
-        return obs, reward, terminated, k >= last, info
+        return self._observation(new_frame), reward, terminated, truncated, info
+
+    def _action_values(self, action) -> list:
+        """The action's values, one float per axis, or an error naming it (the checks the
+        step needs first; a bool, a complex number or a string is not an action)."""
+        axes = self.axes
+        if type(action) is not np.ndarray:
+            # is_real: numpy would read True as full-scale 1.0 and "0.5" as 0.5
+            if not is_real(action):
+                raise InvalidInputError(f"action must be real numbers, an array of shape ({axes},), got {action!r}",
+                                        "action")
+            try:
+                action = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError) as exc:  # ragged nesting
+                raise InvalidInputError(f"action must be an array of shape ({axes},), got {action!r}",
+                                        "action") from exc
+        elif action.dtype.kind not in "fiu":  # bool, complex, strings, objects
+            raise InvalidInputError(f"action must be real numbers, got {action!r} of dtype {action.dtype}", "action")
+        if action.shape != self._action_shape and action.shape != (axes,):
+            raise InvalidValueError(f"action must have shape ({axes},), got {action.shape}", "action")
+        if action.dtype.char not in "efd":  # integers, long doubles: Python floats below
+            action = action.astype(np.float64)
+        vals = action.tolist()
+        if type(vals) is not list:
+            vals = [vals]
+        for v in vals:
+            if not -math.inf < v < math.inf:  # False for NaN too
+                raise InvalidValueError(f"action must be finite, got {action!r}", "action")
+        return vals
 
     @property
     def frame_path(self) -> np.ndarray | None:
@@ -690,7 +695,7 @@ class TipTiltMirrorEnv(gym.Env):
     @property
     def state(self) -> np.ndarray:
         """The true state x(k), axis-major (a copy)."""
-        return self._z[: self._nx].copy()
+        return self._z[: self._step_model.nx].copy()
 
     @property
     def frame(self) -> np.ndarray | None:
@@ -730,7 +735,7 @@ class TipTiltMirrorEnv(gym.Env):
     def _expose(self, j: int, k: int) -> None:
         img = self.camera.capture(self._exposure, self.timing.tf, self.np_random)
         path = self.camera.positions(self._exposure)
-        self._pending.append((k + self.timing.readout_steps, j, img.astype(np.float32), path))
+        self._pending.append((self._step_model.delivery_step(k), j, img.astype(np.float32), path))
 
     def _next_w(self) -> np.ndarray:
         if self._w_pos >= len(self._w_block):
@@ -791,8 +796,9 @@ def reset_options(options, state: str) -> Mapping:
     if options is None:
         return {}
     if not isinstance(options, Mapping):
-        raise InvalidInputError(f"options must be None or a dict such as {{'state': {state}}}, got {options!r}")
+        raise InvalidInputError(f"options must be None or a dict such as {{'state': {state}}}, got {options!r}",
+                                "options")
     unknown = [k for k in options if k != "state"]
     if unknown:
-        raise ValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']")
+        raise InvalidValueError(f"reset options: unknown key(s) {unknown!r}; known: ['state']", "options")
     return options

@@ -381,7 +381,7 @@ def _version() -> str:
     try:
         return version("blur-env")
     except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
-        from . import __version__
+        from .version import __version__
 
         return __version__
 

@@ -27,7 +27,7 @@ from math import comb
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .validation import is_real, number, real_array
 
 #: The spot sizes (pixels, per axis) a kernel or stray light may have: beyond them the
@@ -74,33 +74,35 @@ def covariance(sigma, owner: str = "sigma") -> np.ndarray:
             another shape.
     """
     if not is_real(sigma):
-        raise InvalidInputError(f"{owner} must be a number, a pair or a 2x2 matrix, got {sigma!r}")
+        raise InvalidInputError(f"{owner} must be a number, a pair or a 2x2 matrix, got {sigma!r}", owner)
     s = real_array(owner, sigma, finite=False)
     if not np.all(np.isfinite(s)):
-        raise ValueError(f"{owner} must be finite, got {s.tolist()}")
+        raise InvalidValueError(f"{owner} must be finite, got {s.tolist()}", owner)
     # a spot size beyond these cannot be squared and inverted in floats (nor imaged)
     scale = np.sqrt(np.abs(np.diagonal(s))) if s.shape == (2, 2) else np.abs(s)
     if np.any(scale > SIGMA_LIMITS[1]) or np.any((scale < SIGMA_LIMITS[0]) & (scale > 0)):
-        raise ValueError(
-            f"{owner} must be between {SIGMA_LIMITS[0]:g} and {SIGMA_LIMITS[1]:g} pixels, got {s.tolist()}"
+        raise InvalidValueError(
+            f"{owner} must be between {SIGMA_LIMITS[0]:g} and {SIGMA_LIMITS[1]:g} pixels, got {s.tolist()}",
+            owner,
         )
     if s.ndim == 0:
         if s <= 0:
-            raise ValueError(f"{owner} must be > 0, got {float(s)}")
+            raise InvalidValueError(f"{owner} must be > 0, got {float(s)}", owner)
         cov = np.diag([float(s) ** 2, float(s) ** 2])
     elif s.shape == (2,):
         if np.any(s <= 0):
-            raise ValueError(f"{owner} must be > 0 on both axes, got {s.tolist()}")
+            raise InvalidValueError(f"{owner} must be > 0 on both axes, got {s.tolist()}", owner)
         cov = np.diag(s**2)
     elif s.shape == (2, 2):
         if not np.allclose(s, s.T, rtol=1e-12, atol=0.0):
-            raise ValueError(f"{owner} covariance must be symmetric, got {s.tolist()}")
+            raise InvalidValueError(f"{owner} covariance must be symmetric, got {s.tolist()}", owner)
         cov = 0.5 * (s + s.T)
         if np.any(np.linalg.eigvalsh(cov) <= 0):
-            raise ValueError(f"{owner} covariance must be positive definite, got {s.tolist()}")
+            raise InvalidValueError(f"{owner} covariance must be positive definite, got {s.tolist()}", owner)
     else:
-        raise ValueError(
-            f"{owner} must be a scalar, a pair (sx, sy) or a 2x2 covariance, got shape {s.shape}"
+        raise InvalidValueError(
+            f"{owner} must be a scalar, a pair (sx, sy) or a 2x2 covariance, got shape {s.shape}",
+            owner,
         )
     cov.setflags(write=False)
     return cov
@@ -108,10 +110,10 @@ def covariance(sigma, owner: str = "sigma") -> np.ndarray:
 
 def _center(value, owner: str) -> np.ndarray:
     if not is_real(value):
-        raise InvalidInputError(f"{owner} must be a pair (eta_x, eta_y) of real numbers, got {value!r}")
+        raise InvalidInputError(f"{owner} must be a pair (eta_x, eta_y) of real numbers, got {value!r}", owner)
     c = real_array(owner, value, finite=False).reshape(-1)
     if c.shape != (2,) or not np.all(np.isfinite(c)):
-        raise ValueError(f"{owner} must be a finite pair (eta_x, eta_y), got {value!r}")
+        raise InvalidValueError(f"{owner} must be a finite pair (eta_x, eta_y), got {value!r}", owner)
     c.setflags(write=False)
     return c
 
@@ -213,11 +215,11 @@ class StrayLight(_Gaussian):
 
 def _order(name: str, value) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise InvalidInputError(f"{name} must be an integer moment order, got {value!r}")
+        raise InvalidInputError(f"{name} must be an integer moment order, got {value!r}", name)
     if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
+        raise InvalidValueError(f"{name} must be >= 0, got {value}", name)
     if value > MAX_MOMENT_ORDER:
-        raise ValueError(f"{name} must be <= MAX_MOMENT_ORDER = {MAX_MOMENT_ORDER}, got {value}")
+        raise InvalidValueError(f"{name} must be <= MAX_MOMENT_ORDER = {MAX_MOMENT_ORDER}, got {value}", name)
     return int(value)
 
 
@@ -236,7 +238,7 @@ def _finite_moment(value: float, what: str) -> float:
 
 def _mode(mode) -> str:
     if mode not in SAMPLING_MODES:
-        raise ValueError(f"mode must be 'point' or 'integrated', got {mode!r}")
+        raise InvalidValueError(f"mode must be 'point' or 'integrated', got {mode!r}", "mode")
     return mode
 
 
@@ -310,7 +312,8 @@ def sampled_central_moment(kernel: GaussianKernel, r: int, s: int = 0, mode: str
 
     Args:
         kernel: the Gaussian kernel (its covariance; the centre and peak do not enter).
-        r, s: the orders along ``eta_x`` and ``eta_y``.
+        r: the order along ``eta_x``.
+        s: the order along ``eta_y``.
         mode: ``"point"`` or ``"integrated"``, as ``Camera.mode``.
 
     Returns:

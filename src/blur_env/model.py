@@ -6,7 +6,7 @@ import numbers
 from collections.abc import Sequence
 
 from .camera import Camera
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .plant import Plant
 from .timing import Timing
 
@@ -42,23 +42,26 @@ def resolve_model(
             the camera's limits (:meth:`Camera.check_exposure`).
     """
     if isinstance(axes, bool) or not isinstance(axes, numbers.Integral):
-        raise InvalidInputError(f"axes must be 1 or 2, got {axes!r}")
+        raise InvalidInputError(f"axes must be 1 or 2, got {axes!r}", "axes")
     if axes not in (1, 2):
-        raise ValueError(f"axes must be 1 or 2, got {axes!r}")
+        raise InvalidValueError(f"axes must be 1 or 2, got {axes!r}", "axes")
     axes = int(axes)
     timing = Timing() if timing is None else timing
     if not isinstance(timing, Timing):
-        raise InvalidInputError(f"timing must be a Timing, got {timing!r}")
+        raise InvalidInputError(f"timing must be a Timing, got {timing!r}", "timing")
     camera = Camera() if camera is None else camera
     if not isinstance(camera, Camera):
-        raise InvalidInputError(f"camera must be a Camera, got {camera!r}")
+        raise InvalidInputError(f"camera must be a Camera, got {camera!r}", "camera")
     if axes == 2 and camera.shape[0] < 2:
-        raise ValueError(f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor): {_TWO_AXES}")
+        raise InvalidValueError(
+            f"axes=2 needs a 2-D sensor, got camera.shape={camera.shape} (a row sensor): {_TWO_AXES}",
+            "axes",
+        )
     try:
         camera.check_exposure(timing.exposure_time)
     except ValueError as exc:
         te = timing.exposure_time
-        raise ValueError(f"camera with timing (Te = Timing.exposure_time = {te!r} s): {exc}") from None
+        raise InvalidValueError(f"camera with timing (Te = Timing.exposure_time = {te!r} s): {exc}", "camera") from None
     if plant is None:
         plants = [Plant.fsm()] * axes
     elif isinstance(plant, Plant):
@@ -66,10 +69,10 @@ def resolve_model(
     elif isinstance(plant, Sequence) and all(isinstance(p, Plant) for p in plant):
         plants = list(plant)
         if len(plants) != axes:
-            raise ValueError(f"plant: got {len(plants)} plants for axes={axes}")
+            raise InvalidValueError(f"plant: got {len(plants)} plants for axes={axes}", "plant")
     else:
-        raise InvalidInputError(f"plant must be a Plant or a sequence of Plants, got {plant!r}")
+        raise InvalidInputError(f"plant must be a Plant or a sequence of Plants, got {plant!r}", "plant")
     orders = [p.n for p in plants]
     if len(set(orders)) != 1:
-        raise ValueError(f"plant: every axis needs the same order n, got {orders}")
+        raise InvalidValueError(f"plant: every axis needs the same order n, got {orders}", "plant")
     return plants, timing, camera, axes

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import block_diag, expm
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 from .validation import integer, number, real_array, warn_model
 
 __all__ = [
@@ -41,14 +41,15 @@ def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.nda
         # a 1-D B/Bw is a column, a 1-D C a row: the natural reading for one input/output
         arr = arr.reshape(-1, 1) if shape[1] == 1 else arr.reshape(1, -1)
     if arr.ndim != 2:
-        raise ValueError(f"Plant.{name} must be 2-D, got shape {arr.shape}")
+        raise InvalidValueError(f"Plant.{name} must be 2-D, got shape {arr.shape}", f"Plant.{name}")
     for axis, want in enumerate(shape):
         if want is not None and arr.shape[axis] != want:
-            raise ValueError(
-                f"Plant.{name} has shape {arr.shape}, expected {tuple(s or '-' for s in shape)}"
+            raise InvalidValueError(
+                f"Plant.{name} has shape {arr.shape}, expected {tuple(s or '-' for s in shape)}",
+                f"Plant.{name}",
             )
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Plant.{name} must be finite, got {arr.tolist()}")
+        raise InvalidValueError(f"Plant.{name} must be finite, got {arr.tolist()}", f"Plant.{name}")
     return arr
 
 
@@ -102,11 +103,11 @@ class Plant:
         ValueError: a matrix is not finite or has the wrong shape (``A`` square, n >= 1).
 
     Warns:
-        ModelWarning (:class:`blur_env.validation.ModelWarning`): a plant that is legal but
-        useless as a mirror: ``C = 0`` (the spot never moves), ``B = 0`` (the inputs never
-        move the state), or an unstable ``A`` (an eigenvalue whose real part exceeds
-        1e-6 n max|a_ij|: marginal modes such as integrators and undamped oscillators are
-        not warned about). The message names the matrix and the value.
+        ModelWarning: (:class:`blur_env.validation.ModelWarning`) a plant that is legal but
+            useless as a mirror: ``C = 0`` (the spot never moves), ``B = 0`` (the inputs never
+            move the state), or an unstable ``A`` (an eigenvalue whose real part exceeds
+            1e-6 n max|a_ij|: marginal modes such as integrators and undamped oscillators are
+            not warned about). The message names the matrix and the value.
     """
 
     A: np.ndarray
@@ -119,7 +120,7 @@ class Plant:
         A = _as_matrix("A", self.A, (None, None))
         n = A.shape[0]
         if A.shape != (n, n) or n == 0:
-            raise ValueError(f"Plant.A must be square and at least 1 x 1, got shape {A.shape}")
+            raise InvalidValueError(f"Plant.A must be square and at least 1 x 1, got shape {A.shape}", "Plant.A")
         B = _as_matrix("B", self.B, (n, 1))
         C = _as_matrix("C", self.C, (1, n))
         D = _as_matrix("D", self.D, (1, 1))
@@ -203,7 +204,7 @@ def discretize(plant: Plant, tf: float) -> DiscretePlant:
             (a mode of A grows by more than the float range within one period ``tf``).
     """
     if not isinstance(plant, Plant):
-        raise InvalidInputError(f"discretize: plant must be a Plant, got {plant!r}")
+        raise InvalidInputError(f"discretize: plant must be a Plant, got {plant!r}", "discretize: plant")
     tf = number("discretize: tf", tf, positive=True)
     n = plant.n
     M = np.zeros((n + 2, n + 2))
@@ -243,7 +244,7 @@ def matrix_powers(A: np.ndarray, K: int) -> np.ndarray:
     """
     A = real_array("matrix_powers: A", A)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"matrix_powers: A must be square (n, n), got shape {A.shape}")
+        raise InvalidValueError(f"matrix_powers: A must be square (n, n), got shape {A.shape}", "matrix_powers: A")
     K = integer("matrix_powers: K", K, 1)
     n = A.shape[0]
     out = np.empty((K, n, n))
@@ -287,8 +288,9 @@ def controllability_gramian(A, B, steps: int) -> np.ndarray:
     if B.ndim == 1:
         B = B[:, None]
     if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
-        raise ValueError(
-            f"controllability_gramian: A must be (n, n) and B (n, m), got {A.shape} and {B.shape}"
+        raise InvalidValueError(
+            f"controllability_gramian: A must be (n, n) and B (n, m), got {A.shape} and {B.shape}",
+            "controllability_gramian: A",
         )
     steps = integer("controllability_gramian: steps", steps, 0)
     n = A.shape[0]
@@ -360,10 +362,11 @@ def stack_axes(discrete_plants) -> StackedPlant:
         parts = None
     if parts is None or not all(isinstance(d, DiscretePlant) for d in parts):
         raise InvalidInputError(
-            f"stack_axes: discrete_plants must be a sequence of DiscretePlant, got {discrete_plants!r}"
+            f"stack_axes: discrete_plants must be a sequence of DiscretePlant, got {discrete_plants!r}",
+            "stack_axes: discrete_plants",
         )
     if not parts:
-        raise ValueError("stack_axes: discrete_plants must not be empty")
+        raise InvalidValueError("stack_axes: discrete_plants must not be empty", "stack_axes: discrete_plants")
     periods = sorted({d.tf for d in parts})
     if len(periods) != 1:
         raise ValueError(f"stack_axes: every axis needs the same period tf, got {periods}")

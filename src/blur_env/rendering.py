@@ -296,6 +296,45 @@ def render(
     p = _check_positions(positions)
     kernel = _check_kernel(kernel)
     H, W = _check_shape(shape)
+    _check_options(kernel, mode, tangents, path_jacobian)
+    scale = _check_scale(kernel, tf, p.shape[-2])
+    radius = truncation_radius(p.shape[-2], tol)
+    T = _check_tangents(tangents, p, kernel, scale, path_jacobian, tf)
+    grad = T is not None or path_jacobian
+    sx, sy = kernel.std
+    # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
+    # nothing returned below is a view of them
+    cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
+    rows, pady = _axis_window(p[..., 1], sy, H, radius, "y")
+    if kernel.is_diagonal:
+        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad, "x")
+        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad, "y")
+        if H == 1 and not path_jacobian:
+            return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
+        # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
+        if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
+            return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
+        profiles, gx, gy = (ex, dex, ey, dey), None, None
+    else:
+        profiles = None
+        vals, gx, gy = _full_patches(kernel.cov_inv, p, cols, rows, grad)
+    scatter = _Scatter(cols, rows, padx, pady, (H, W))
+    if kernel.is_diagonal:
+        vals = _outer(ey, ex)
+    image = scale * scatter(vals)
+    if not grad:
+        return image
+    if path_jacobian:
+        if kernel.is_diagonal:
+            gx, gy = _outer(ey, dex), _outer(dey, ex)
+        jx = scatter(gx, per_step=True)
+        jy = scatter(gy, per_step=True)
+        return image, scale * np.stack([jx, jy], axis=-3)
+    return image, scale * scatter.many(_tangent_patches(T, profiles, gx, gy))
+
+
+def _check_options(kernel: GaussianKernel, mode, tangents, path_jacobian) -> None:
+    """``render``'s ``mode`` and ``path_jacobian``, checked (with the kernel they need)."""
     if not isinstance(mode, str):
         raise InvalidInputError(f"mode must be 'point' or 'integrated', got {mode!r}")
     if mode not in ("point", "integrated"):
@@ -309,77 +348,67 @@ def render(
         raise InvalidInputError(f"path_jacobian must be True or False, got {path_jacobian!r}")
     if tangents is not None and path_jacobian:
         raise ValueError("give either tangents or path_jacobian, not both")
-    scale = _check_scale(kernel, tf, p.shape[-2])
-    radius = truncation_radius(p.shape[-2], tol)
+
+
+def _check_tangents(tangents, p: np.ndarray, kernel: GaussianKernel, scale: float, path_jacobian, tf):
+    """``tangents`` as a float array (None stays None), with a Jacobian (or, for
+    ``path_jacobian``, the path Jacobian) that stays within the float range."""
     sx, sy = kernel.std
-    T = None
-    if tangents is not None:
-        T = _real_array("tangents", tangents)
-        if T.ndim != p.ndim + 1 or T.shape[:-1] != p.shape:
+    if tangents is None:
+        if path_jacobian and not math.isfinite(scale * 2.0 * max(1.0, 1.0 / min(sx, sy))):
+            raise ValueError(f"tf={tf!r} overflows the path Jacobian (kernel.peak * tf = {scale:g})")
+        return None
+    T = _real_array("tangents", tangents)
+    if T.ndim != p.ndim + 1 or T.shape[:-1] != p.shape:
+        raise ValueError(
+            f"tangents must have shape positions.shape + (P,) = {p.shape + ('P',)}, "
+            f"got {T.shape}"
+        )
+    if T.size:
+        top = float(np.max(np.abs(T)))
+        if not math.isfinite(top):
+            raise ValueError("tangents must be finite (a NaN or inf derivative was given)")
+        # |d Psi / d p| <= 1 / sigma per step (<= 1 integrated): J's entries stay below this
+        bound = scale * p.shape[-2] * 2.0 * top * max(1.0, 1.0 / min(sx, sy))
+        if not math.isfinite(bound):
             raise ValueError(
-                f"tangents must have shape positions.shape + (P,) = {p.shape + ('P',)}, "
-                f"got {T.shape}"
+                f"tangents up to {top:g} in magnitude overflow the Jacobian (with "
+                f"kernel.peak * tf = {scale:g} over Ne = {p.shape[-2]} steps)"
             )
-        if T.size:
-            top = float(np.max(np.abs(T)))
-            if not math.isfinite(top):
-                raise ValueError("tangents must be finite (a NaN or inf derivative was given)")
-            # |d Psi / d p| <= 1 / sigma per step (<= 1 integrated): J's entries stay below this
-            bound = scale * p.shape[-2] * 2.0 * top * max(1.0, 1.0 / min(sx, sy))
-            if not math.isfinite(bound):
-                raise ValueError(
-                    f"tangents up to {top:g} in magnitude overflow the Jacobian (with "
-                    f"kernel.peak * tf = {scale:g} over Ne = {p.shape[-2]} steps)"
-                )
-    elif path_jacobian and not math.isfinite(scale * 2.0 * max(1.0, 1.0 / min(sx, sy))):
-        raise ValueError(f"tf={tf!r} overflows the path Jacobian (kernel.peak * tf = {scale:g})")
-    grad = T is not None or path_jacobian
-    # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
-    # nothing returned below is a view of them
-    cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
-    rows, pady = _axis_window(p[..., 1], sy, H, radius, "y")
-    if kernel.is_diagonal:
-        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad, "x")
-        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad, "y")
-        if H == 1 and not path_jacobian:
-            return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
-        # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
-        if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
-            return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
-    else:
-        P = kernel.cov_inv
-        ddx = (cols - p[..., 0:1])[..., None, :]
-        ddy = (rows - p[..., 1:2])[..., :, None]
-        q = P[0, 0] * ddx * ddx + 2.0 * P[0, 1] * ddx * ddy + P[1, 1] * ddy * ddy
-        vals = np.exp(-0.5 * q)
-        if grad:
-            gx = vals * (P[0, 0] * ddx + P[0, 1] * ddy)  # d Psi / d p_x
-            gy = vals * (P[0, 1] * ddx + P[1, 1] * ddy)
-    scatter = _Scatter(cols, rows, padx, pady, (H, W))
-    if kernel.is_diagonal:
-        vals = _outer(ey, ex)
-    image = scale * scatter(vals)
+    return T
+
+
+def _full_patches(P: np.ndarray, p: np.ndarray, cols, rows, grad: bool):
+    """A full covariance's patches (..., Ne, wy, wx) around each step, and (``grad``) their
+    derivatives with respect to the step's position (None, None without)."""
+    ddx = (cols - p[..., 0:1])[..., None, :]
+    ddy = (rows - p[..., 1:2])[..., :, None]
+    q = P[0, 0] * ddx * ddx + 2.0 * P[0, 1] * ddx * ddy + P[1, 1] * ddy * ddy
+    vals = np.exp(-0.5 * q)
     if not grad:
-        return image
-    if path_jacobian:
-        if kernel.is_diagonal:
-            gx, gy = _outer(ey, dex), _outer(dey, ex)
-        jx = scatter(gx, per_step=True)
-        jy = scatter(gy, per_step=True)
-        return image, scale * np.stack([jx, jy], axis=-3)
+        return vals, None, None
+    gx = vals * (P[0, 0] * ddx + P[0, 1] * ddy)  # d Psi / d p_x
+    gy = vals * (P[0, 1] * ddx + P[1, 1] * ddy)
+    return vals, gx, gy
+
+
+def _tangent_patches(T: np.ndarray, profiles, gx, gy) -> np.ndarray:
+    """Per-step patches (..., P, Ne, wy, wx) of ``d image / d theta_k``: the separable
+    ``profiles`` (ex, dex, ey, dey) of a diagonal kernel, or a full one's ``gx, gy``."""
     Tx = np.moveaxis(T[..., 0, :], -1, -2)[..., :, :, None]  # (..., P, Ne, 1)
     Ty = np.moveaxis(T[..., 1, :], -1, -2)[..., :, :, None]
     moving_y = bool(np.any(Ty))  # with one axis the spot never moves along eta_y
-    if kernel.is_diagonal:
+    if profiles is not None:
+        ex, dex, ey, dey = profiles
         # J_k = sum_i ey_i (x) (dex_i Tx_ik) + dey_i (x) (ex_i Ty_ik): outer products per step
         w = _outer(ey[..., None, :, :], dex[..., None, :, :] * Tx)
         if moving_y:
             w += _outer(dey[..., None, :, :] * Ty, ex[..., None, :, :])
-    else:
-        w = gx[..., None, :, :, :] * Tx[..., None]
-        if moving_y:
-            w += gy[..., None, :, :, :] * Ty[..., None]
-    return image, scale * scatter.many(w)
+        return w
+    w = gx[..., None, :, :, :] * Tx[..., None]
+    if moving_y:
+        w += gy[..., None, :, :, :] * Ty[..., None]
+    return w
 
 
 def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):

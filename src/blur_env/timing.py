@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .errors import InvalidValueError
 from .validation import integer, number
 
 __all__ = ["Timing"]
@@ -31,8 +32,9 @@ def _fast_period(value) -> float:
     tf = number("Timing.tf", value, positive=True)
     lo, hi = _TF_RANGE
     if not lo <= tf <= hi:
-        raise ValueError(
-            f"Timing.tf must lie in [{lo:g}, {hi:g}] s (a fast period of 1 ns to 17 minutes), got {value!r}"
+        raise InvalidValueError(
+            f"Timing.tf must lie in [{lo:g}, {hi:g}] s (a fast period of 1 ns to 17 minutes), got {value!r}",
+            "Timing.tf",
         )
     return tf
 
@@ -69,18 +71,20 @@ class Timing:
         N = integer("Timing.frame_steps", self.frame_steps, 2, _MAX_FRAME_STEPS)
         Ne = integer("Timing.exposure_steps", self.exposure_steps, 1)
         if Ne >= N:
-            raise ValueError(
+            raise InvalidValueError(
                 f"Timing.exposure_steps must be < frame_steps (N > Ne >= 1), got "
-                f"exposure_steps={Ne}, frame_steps={N}"
+                f"exposure_steps={Ne}, frame_steps={N}",
+                "Timing.exposure_steps",
             )
         object.__setattr__(self, "frame_steps", N)
         object.__setattr__(self, "exposure_steps", Ne)
         object.__setattr__(self, "start_step", integer("Timing.start_step", self.start_step, 0))
         r = integer("Timing.readout_steps", self.readout_steps, 0)
         if r > _MAX_READOUT_PERIODS * N:
-            raise ValueError(
+            raise InvalidValueError(
                 f"Timing.readout_steps must be at most {_MAX_READOUT_PERIODS} frame periods "
-                f"({_MAX_READOUT_PERIODS} * frame_steps = {_MAX_READOUT_PERIODS * N} fast steps), got {r}"
+                f"({_MAX_READOUT_PERIODS} * frame_steps = {_MAX_READOUT_PERIODS * N} fast steps), got {r}",
+                "Timing.readout_steps",
             )
         object.__setattr__(self, "readout_steps", r)
 

@@ -4,7 +4,9 @@ The rule (see :mod:`blur_env.errors`): a value of the wrong *kind* (a string or 
 a number, a bool, a complex number, ``None`` in an array, a ragged nesting) raises
 :class:`~blur_env.errors.InvalidInputError`, both a ``ValueError`` and a ``TypeError``; a
 value of the right kind that is out of range (negative, zero, NaN, inf, too large, the
-wrong shape) raises ``ValueError``. Every message names the field and the value.
+wrong shape) raises :class:`~blur_env.errors.InvalidValueError`, a ``ValueError``. Every
+message names the field and the value, and every error carries the field as its ``field``
+attribute (the ``name`` the helper was given).
 
 A model that is legal but cannot work as meant (an output matrix ``C = 0``: the spot never
 moves; ``B = 0``: the actions do nothing; an unstable plant) is not refused but warned
@@ -22,9 +24,19 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, InvalidValueError
 
-__all__ = ["MAX_PIXELS", "ModelWarning", "model_context", "number", "integer", "real_array", "is_real", "warn_model"]
+__all__ = [
+    "MAX_PIXELS",
+    "ModelWarning",
+    "flag",
+    "integer",
+    "is_real",
+    "model_context",
+    "number",
+    "real_array",
+    "warn_model",
+]
 
 MAX_PIXELS = 2**26  # H W of a sensor or stray-light image: a float64 frame of 512 MiB
 
@@ -114,7 +126,7 @@ def number(
     """``value`` as a finite float.
 
     Args:
-        name: the field, as the message names it.
+        name: the field, as the message names it and as the error's ``field``.
         value: a real scalar (int or float of Python or numpy; not a bool, string or array).
         positive: require ``> 0``.
         nonnegative: require ``>= 0``.
@@ -125,50 +137,80 @@ def number(
 
     Raises:
         InvalidInputError: ``value`` is not a real scalar.
-        ValueError: it is NaN, infinite or out of range.
+        InvalidValueError: it is NaN, infinite or out of range.
     """
     if isinstance(value, (list, tuple)) or not is_real(value) or np.ndim(value) != 0:
-        raise InvalidInputError(f"{name} must be a real number, got {value!r}")
+        raise InvalidInputError(f"{name} must be a real number, got {value!r}", name)
     try:
         v = float(value)
     except OverflowError:  # an int beyond the float range
         v = math.inf
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a real number, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be a real number, got {value!r}", name) from exc
     if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise InvalidValueError(f"{name} must be finite, got {value!r}", name)
     v += 0.0  # -0.0 is 0.0: numpy's samplers reject a scale of -0.0
     if positive and not v > 0:
-        raise ValueError(f"{name} must be > 0 and finite, got {value!r}")
+        raise InvalidValueError(f"{name} must be > 0 and finite, got {value!r}", name)
     if nonnegative and v < 0:
-        raise ValueError(f"{name} must be >= 0 and finite, got {value!r}")
+        raise InvalidValueError(f"{name} must be >= 0 and finite, got {value!r}", name)
     if limit is not None and abs(v) > limit:
         what = f"<= {limit:g}" if positive or nonnegative else f"at most {limit:g} in magnitude"
-        raise ValueError(f"{name} must be {what}, got {value!r}")
+        raise InvalidValueError(f"{name} must be {what}, got {value!r}", name)
     return v
 
 
 def integer(name: str, value, minimum: int | None = None, maximum: int | None = None) -> int:
     """``value`` as an int.
 
+    Args:
+        name: the field, as the message names it and as the error's ``field``.
+        value: an integer of Python or numpy (not a bool, not a float however integral).
+        minimum: require ``>= minimum``.
+        maximum: require ``<= maximum``.
+
     Returns:
-        The int (any integral type is accepted, not a bool).
+        The int.
 
     Raises:
         InvalidInputError: ``value`` is not an integer (a float, a bool, a string).
-        ValueError: it is below ``minimum`` or above ``maximum``.
+        InvalidValueError: it is below ``minimum`` or above ``maximum``.
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise InvalidInputError(f"{name} must be an integer, got {value!r}")
+        raise InvalidInputError(f"{name} must be an integer, got {value!r}", name)
     if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+        raise InvalidValueError(f"{name} must be >= {minimum}, got {value}", name)
     if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be <= {maximum}, got {value}")
+        raise InvalidValueError(f"{name} must be <= {maximum}, got {value}", name)
     return int(value)
+
+
+def flag(name: str, value) -> bool:
+    """``value`` as a bool: only ``True`` or ``False`` (numpy's too), not 0, 1 or a string
+    (``"false"`` would be true).
+
+    Args:
+        name: the field, as the message names it and as the error's ``field``.
+        value: the switch.
+
+    Returns:
+        The bool.
+
+    Raises:
+        InvalidInputError: ``value`` is not a bool.
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{name} must be True or False, got {value!r}", name)
+    return bool(value)
 
 
 def real_array(name: str, value, *, finite: bool = True) -> np.ndarray:
     """``value`` as a new float array (never a view of the caller's).
+
+    Args:
+        name: the field, as the message names it and as the error's ``field``.
+        value: a real number or a (nested) array of them.
+        finite: refuse NaN and infinite elements.
 
     Returns:
         The float64 array, of ``value``'s shape.
@@ -176,16 +218,16 @@ def real_array(name: str, value, *, finite: bool = True) -> np.ndarray:
     Raises:
         InvalidInputError: ``value`` holds something that is not a real number (a bool,
             a complex number, a string, ``None``) or is ragged.
-        ValueError: ``finite`` and an element is NaN or infinite.
+        InvalidValueError: ``finite`` and an element is NaN or infinite.
     """
     if not is_real(value):
-        raise InvalidInputError(f"{name} must hold real numbers only, got {value!r}")
+        raise InvalidInputError(f"{name} must hold real numbers only, got {value!r}", name)
     try:
         arr = np.array(value, dtype=float)
     except OverflowError:  # ints beyond the float range
-        raise ValueError(f"{name} must be finite, got {value!r}") from None
+        raise InvalidValueError(f"{name} must be finite, got {value!r}", name) from None
     except (TypeError, ValueError) as exc:  # ragged nesting
-        raise InvalidInputError(f"{name} must be a regular array of real numbers, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be a regular array of real numbers, got {value!r}", name) from exc
     if finite and not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise InvalidValueError(f"{name} must be finite, got {value!r}", name)
     return arr

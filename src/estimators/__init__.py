@@ -1,47 +1,62 @@
 """Estimators of the fast-rate state from slow, motion-blurred frames.
 
-- :mod:`~estimators.core.lifting`: multi-rate lifting (eq. 7-9, 23-24).
-- :mod:`~estimators.core.observability`: Propositions 1 and 2.
-- :mod:`~estimators.core.base`: the interface every estimator shares.
-- :mod:`~estimators.moments.mbe`: MBE1, the Luenberger observer on the first moment (eq. 21).
-- :mod:`~estimators.moments.ekf`: MomentEKF, an extended Kalman filter on moments 1..p (filterpy).
-- :mod:`~estimators.core.streak`: the image predictor over a horizon, its Jacobian, the CRLB.
-- :mod:`~estimators.ibe.estimator`: IBE, Gauss-Newton on the whole streak (eq. 32).
-- :mod:`~estimators.core.calibration`: the kernel from still frames.
-- :mod:`~estimators.wrappers.single`: FastStateObservation, the Gymnasium wrapper.
-- :mod:`~estimators.core.disturbance_model`: DisturbanceModel, disturbance states that augment
-  any estimator's (tones, a bias, a band-limited term).
-- :mod:`~estimators.recording.archive`: Recording, camera logs on disk (docs/recording.md).
-- :mod:`~estimators.experiments`: the paper's experiments (compare, sweeps, recordings),
-  above the simulator and the estimators; :mod:`~estimators.cli`: the ``blur-env`` command.
-  Neither is imported here.
+The package is layered: each sub-package imports only those below it (and the simulator,
+:mod:`blur_env`, below them all), a contract ``lint-imports`` checks (pyproject.toml's
+``[tool.importlinter]``). Top to bottom:
+
+- :mod:`~estimators.cli`: the ``blur-env`` command.
+- :mod:`~estimators.experiments`: the paper's experiments (compare, sweeps, recordings,
+  the closed loop and training), reproducible from the command line and from Python.
+- :mod:`~estimators.control`: controllers (LQR on an estimator's state, baselines) behind
+  stable-baselines3's policy interface.
+- :mod:`~estimators.wrappers`: the Gymnasium wrappers, FastStateObservation on one env and
+  VectorFastStateObservation on a batch.
+- :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32), with its
+  start-up and background model; :mod:`~estimators.moments`: MBE1, the Luenberger observer
+  on the first moment (eq. 21), and MomentEKF, an extended Kalman filter on moments 1..p
+  (filterpy); :mod:`~estimators.recording`: Recording, camera logs on disk
+  (docs/recording.md). None of the three imports another.
+- :mod:`~estimators.core`: what every estimator builds on: the interface they share
+  (:mod:`~estimators.core.base`), multi-rate lifting (:mod:`~estimators.core.lifting`,
+  eq. 7-9, 23-24), Propositions 1 and 2 (:mod:`~estimators.core.observability`), the image
+  predictor over a horizon, its Jacobian and the CRLB (:mod:`~estimators.core.streak`), the
+  kernel from still frames (:mod:`~estimators.core.calibration`), disturbance models that
+  augment any estimator's state (:mod:`~estimators.core.disturbance_model`) and many
+  estimators' updates at once (:mod:`~estimators.core.batch`).
+
+The public names below come from ``core``, ``moments``, ``ibe``, ``wrappers`` and
+``recording``; ``control``, ``experiments`` and ``cli`` sit above them and none of their
+names is imported here.
 """
 
 from __future__ import annotations
 
 import importlib
 
-# Each public name and the module that defines it, imported on first use (PEP 562): the
+# Each public name and its home under estimators (the module that defines it, or the sub-package
+# that exports it), imported on first use (PEP 562) by name, not by an import statement: the
 # ``blur-env`` command imports :mod:`estimators.cli` for ``--help`` without the estimators,
 # the simulator or SciPy behind them.
 _HOMES = {
     "Correction": "core.base", "Diagnostics": "core.base", "Estimator": "core.base", "RunResult": "core.base",
+    "update_many": "core.batch",
     "calibrate_kernel": "core.calibration",
     "DisturbanceModel": "core.disturbance_model",
-    "MomentEKF": "moments.ekf",
-    "IBE": "ibe",
     "Lifted": "core.lifting", "fast_trajectory": "core.lifting", "lift": "core.lifting",
-    "MBE1": "moments.mbe", "mbe1_gain": "moments.mbe",
     "is_observable": "core.observability", "mbep_locally_observable": "core.observability",
     "mbep_sequence_locally_observable": "core.observability", "mbep_sequence_sufficient": "core.observability",
     "mbep_sufficient": "core.observability",
-    "Recording": "recording", "RecordingError": "recording",
     "cramer_rao_bound": "core.streak", "window_model": "core.streak",
-    "FastStateObservation": "wrappers",
+    "MBE1": "moments.mbe", "mbe1_gain": "moments.mbe", "MomentEKF": "moments.ekf",
+    "IBE": "ibe", "GaussNewtonSettings": "ibe", "StartupSettings": "ibe",
+    "Recording": "recording", "RecordingError": "recording",
+    "FastStateObservation": "wrappers", "VectorFastStateObservation": "wrappers",
 }
 
 __all__ = [
     "IBE",
+    "GaussNewtonSettings",
+    "StartupSettings",
     "MBE1",
     "MomentEKF",
     "is_observable",
@@ -52,6 +67,7 @@ __all__ = [
     "mbep_sufficient",
     "DisturbanceModel",
     "FastStateObservation",
+    "VectorFastStateObservation",
     "Recording",
     "RecordingError",
     "Correction",
@@ -63,6 +79,7 @@ __all__ = [
     "cramer_rao_bound",
     "fast_trajectory",
     "lift",
+    "update_many",
     "window_model",
 ]
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import pickle
 import re
 import threading
 import warnings
@@ -43,6 +45,8 @@ from blur_env.config import (
     dumps_toml,
     load_config,
 )
+from blur_env.errors import InvalidValueError
+from blur_env.stray import Ramp, StrayPattern
 from blur_env.validation import ModelWarning
 
 try:
@@ -147,15 +151,68 @@ def test_one_or_several_stray_lights():
 )
 def test_stray_light_patterns(spec, image):
     kwargs = config_from_dict({"camera": {"stray_light_pattern": spec}})
-    np.testing.assert_array_equal(kwargs["camera"].stray_light, image)
-    assert config_to_dict(camera=kwargs["camera"])["camera"]["stray_light_pattern"] == spec  # written back
+    camera = kwargs["camera"]
+    assert camera.stray_light == StrayPattern.from_dict(spec)  # the pattern, as a value
+    np.testing.assert_array_equal(camera.stray_image, image)  # rendered bit for bit as the function does
+    written = config_to_dict(camera=camera)["camera"]["stray_light_pattern"]
+    assert written == camera.stray_light.to_dict()  # every parameter, defaults too
+    assert all(written[k] == v for k, v in spec.items())
     _assert_same(kwargs, _through_toml(kwargs))
 
 
 def test_array_stray_light_is_python_only():
     cam = Camera(stray_light=np.full((1, 1600), 3.0))
-    with pytest.raises(ValueError, match="array stray light is Python-only"):
+    with pytest.raises(InvalidValueError, match="array stray light is Python-only") as info:
         config_to_dict(camera=cam)
+    assert info.value.field == "camera.stray_light" and "blur_env.stray.Ramp or Ring" in str(info.value)
+
+
+def test_a_pattern_is_written_back_by_value_not_by_identity():
+    """No registry of the arrays a load built: a pattern goes with the camera as a value. A
+    camera built in Python from a Ramp writes the same config as one loaded from it, a copy
+    made by dataclasses.replace too; an array equal to the pattern's image is an array,
+    Python-only, whether it came from a load or from ramp()."""
+    spec = {"kind": "ramp", "low": 10.0, "high": 50.0, "axis": 1}
+    loaded = config_from_dict({"camera": {"stray_light_pattern": spec}})["camera"]
+    built = Camera(stray_light=Ramp(10, 50))
+    replaced = dataclasses.replace(loaded, read_noise=2.0)
+    assert built == loaded and replaced.stray_light == built.stray_light
+    for camera in (loaded, built, replaced):
+        assert config_to_dict(camera=camera)["camera"]["stray_light_pattern"] == spec
+    for image in (np.array(loaded.stray_image), ramp((1, 1600), 10.0, 50.0)):
+        camera = Camera(stray_light=image)
+        assert camera != loaded and np.array_equal(camera.stray_image, loaded.stray_image)
+        with pytest.raises(ValueError, match="array stray light is Python-only"):
+            config_to_dict(camera=camera)
+    assert pickle.loads(pickle.dumps(loaded)) == loaded  # a value: it pickles (a process pool sends it)
+
+
+_PATTERN_PARAMS = {
+    "ramp": st.fixed_dictionaries(
+        {"low": st.floats(0, 1e6), "high": st.floats(0, 1e6)}, optional={"axis": st.sampled_from([0, 1])}),
+    "ring": st.fixed_dictionaries({
+        "center": st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)).map(list),
+        "radius": st.floats(0, 1e4), "width": st.floats(1e-3, 1e4), "peak": st.floats(1e-3, 1e6)}),
+}
+
+
+@settings(max_examples=60, deadline=None)
+@given(kind=st.sampled_from(sorted(_PATTERN_PARAMS)), data=st.data(),
+       shape=st.tuples(st.integers(1, 12), st.integers(1, 40)))
+def test_any_pattern_round_trips_through_toml_by_value(kind, data, shape):
+    """A pattern -> config dict -> TOML -> config -> pattern: equal, and the same image bits."""
+    spec = {"kind": kind, **data.draw(_PATTERN_PARAMS[kind])}
+    pattern = StrayPattern.from_dict(spec)
+    camera = Camera(shape=shape, kernel=GaussianKernel(1.0, 100.0, ((shape[1] - 1) / 2, (shape[0] - 1) / 2)),
+                    stray_light=pattern)
+    back = _through_toml({"camera": camera, "axes": 2 if shape[0] > 1 else 1})["camera"]
+    assert back == camera and back.stray_light == pattern and hash(back.stray_light) == hash(pattern)
+    assert np.array_equal(back.stray_image, pattern.image(shape))
+    assert np.array_equal(pattern.image(shape), (ramp if kind == "ramp" else ring)(shape, **spec_args(spec)))
+
+
+def spec_args(spec: dict) -> dict:
+    return {k: v for k, v in spec.items() if k != "kind"}
 
 
 def test_the_loaded_objects_are_those_the_env_takes():
@@ -421,7 +478,7 @@ def test_wrong_kinds(data, match):
         ({"camera": {"stray_light": {"peak": 1}, "stray_light_pattern": {"kind": "ramp", "low": 1, "high": 2}}},
          r"camera: give either stray_light \(Gaussians\) or stray_light_pattern, not both"),
         ({"camera": {"background": 1e14, "kernel": {"peak": 1e17}}},
-         r"camera with timing \(Te = timing.exposure_time = 0.1 s\): .* camera.kernel.peak"),
+         r"^setup.toml: camera with timing \(Te = Timing.exposure_time = 0.1 s\): .* Camera.kernel.peak"),
         ({"timing": {"exposure_steps": 400}}, r"timing.exposure_steps must be < frame_steps"),
         ({"timing": {"tf": 0}}, r"timing.tf must be > 0"),
         ({"timing": {"tf": 1e-300}}, r"^setup.toml: timing.tf must lie in \[1e-09, 1000\] s \(a fast period of 1 ns "
@@ -461,6 +518,67 @@ def test_wrong_kinds(data, match):
 @pytest.mark.filterwarnings("ignore::blur_env.validation.ModelWarning")  # an unstable axis on the way
 def test_values_out_of_range(data, match):
     _error(data, match=match)
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"camera": {"kernel": {"sigma": -3}}}, "camera.kernel.sigma"),
+        ({"camera": {"kernel": {"peak": "bright"}}}, "camera.kernel.peak"),
+        ({"camera": {"read_noise": -1}}, "camera.read_noise"),
+        ({"camera": {"bits": 40}}, "camera.bits"),
+        ({"camera": {"stray_light": [{"peak": 1}, {"sigma": 0}]}}, "camera.stray_light[1].sigma"),
+        ({"camera": {"stray_light_pattern": {"kind": "ring", "center": [0, 0], "radius": 1, "width": 0, "peak": 1}}},
+         "camera.stray_light_pattern.width"),
+        ({"camera": {"stray_light_pattern": {"kind": "ramp", "low": 1, "high": 2, "axis": 2}}},
+         "camera.stray_light_pattern.axis"),
+        ({"plant": {"axis": [{"preset": "fsm"}, {"A": [[1.0]], "B": [[1.0], [2.0]], "C": [[1.0]]}]}},
+         "plant.axis[1].B"),
+        ({"timing": {"tf": 0}}, "timing.tf"),
+        ({"timing": {"start_step": -1}}, "timing.start_step"),
+        ({"disturbance": {"kind": "white", "std": -1}}, "disturbance.std"),
+        ({"env": {"max_frames": 0}}, "env.max_frames"),
+        ({"env": {"init_spread": "wide"}}, "env.init_spread"),
+        ({"env": {"axes": 3}}, "env.axes"),
+        ({"camera": {"gain": True}}, "camera.gain"),
+        ({"version": 2}, "version"),
+    ],
+)
+def test_a_config_error_carries_its_key_path(data, field):
+    """The key path is the error's ``field`` (and the source its ``source``), the message
+    starts with it: from the part's own error's field (``GaussianKernel.sigma`` built from
+    ``[camera.kernel]``), not from its text."""
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(data, "setup.toml")
+    assert info.value.field == field and info.value.source == "setup.toml"
+    assert str(info.value).startswith(f"setup.toml: {field}"), str(info.value)
+
+
+def test_the_key_path_comes_from_the_field_not_from_the_text(monkeypatch):
+    """Only the field the error names is relabelled (other mentions in the text stay as the
+    part wrote them); an error naming no field is prefixed with its table, its text intact."""
+    import blur_env.config as config
+
+    def fails(error):
+        def make(**kwargs):
+            raise error
+        return make
+
+    error = InvalidValueError("Timing.tf must be below Timing.tf_max", "Timing.tf")
+    monkeypatch.setattr(config, "Timing", fails(error))
+    message = _error({"timing": {"tf": 1.0}}, match=r"^setup.toml: timing.tf must be below Timing.tf_max$")
+    monkeypatch.setattr(config, "Timing", fails(ValueError("Timing.tf is odd")))
+    assert _error({"timing": {"tf": 1.0}}) == "setup.toml: timing: Timing.tf is odd" != message
+    monkeypatch.setattr(config, "Timing", fails(InvalidInputError("Other.x must be a number", "Other.x")))
+    assert _error({"timing": {}}, kind=True) == "setup.toml: timing: Other.x must be a number"
+
+
+def test_config_errors_pickle_with_their_key_path():
+    with pytest.raises(ConfigError) as info:
+        config_from_dict({"camera": {"kernel": {"peak": "x"}}}, "a.toml")
+    back = pickle.loads(pickle.dumps(info.value))
+    assert type(back) is ConfigKindError and str(back) == str(info.value)
+    assert (back.field, back.source) == ("camera.kernel.peak", "a.toml")
 
 
 def test_the_whole_config_must_be_a_table():

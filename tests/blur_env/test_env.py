@@ -1024,7 +1024,7 @@ def test_env_uses_the_shared_helpers():
     st = stack_axes([discretize(p, SMALL.tf) for p in plants])
     for name in ("A", "B", "Bw", "C", "D"):
         np.testing.assert_array_equal(getattr(env.stacked, name), getattr(st, name))
-        np.testing.assert_array_equal(getattr(env, "_" + name), getattr(st, name))
+        np.testing.assert_array_equal(getattr(env.step_model, name), getattr(st, name))
     d = env.discrete[1]
     W = controllability_gramian(d.A, d.B, SMALL.frame_steps)
     s2 = (env.init_spread * env._half_range[1]) ** 2 / float((d.C @ W @ d.C.T)[0, 0])
@@ -1058,3 +1058,34 @@ def test_constructor_refuses_a_non_string_render_mode():
     # AttributeError, not ours; the constructor itself refuses it by the project's rule
     with pytest.raises(InvalidInputError, match="render_mode"):
         blur_env.TipTiltMirrorEnv(render_mode=1)
+
+
+@pytest.mark.parametrize(("call", "field"), [
+    (lambda: blur_env.TipTiltMirrorEnv(reference=[1.0, 2.0]), "reference"),
+    (lambda: blur_env.TipTiltMirrorEnv(reward_scale=1e60), "reward_scale"),
+    (lambda: blur_env.TipTiltMirrorEnv(exit_penalty="never"), "exit_penalty"),
+    (lambda: blur_env.TipTiltMirrorEnv(action_scale=-1.0), "action_scale"),
+    (lambda: blur_env.TipTiltMirrorEnv(action_scale=1e200), "action_scale"),
+    (lambda: blur_env.TipTiltMirrorEnv(disturbance=White(std=1e99)), "disturbance"),
+    (lambda: blur_env.TipTiltMirrorEnv(render_mode="ansi"), "render_mode"),
+    (lambda: blur_env.TipTiltMirrorEnv().reset(options={"state": [1e200, 0.0]}), "options['state']"),
+    (lambda: blur_env.TipTiltMirrorEnv().reset(options={"speed": 1}), "options"),
+    (lambda: blur_env.TipTiltMirrorEnv().reset(options=[1]), "options"),
+])
+def test_errors_carry_the_field_they_name(call, field):
+    """Every error names its field in the message and as ``field`` (a config reader turns it
+    into the key path: ``env.reference``)."""
+    with pytest.raises(ValueError) as info:
+        call()
+    assert info.value.field == field and field in str(info.value)
+
+
+@pytest.mark.parametrize(("action", "error"), [
+    (np.array([np.nan], np.float32), ValueError), (np.zeros(2), ValueError), (np.array([True]), InvalidInputError),
+    ("0.5", InvalidInputError), ([[0.1], [0.2, 0.3]], InvalidInputError)])
+def test_action_errors_carry_the_field(action, error):
+    env = blur_env.TipTiltMirrorEnv()
+    env.reset(seed=0)
+    with pytest.raises(error, match="action") as info:
+        env.step(action)
+    assert info.value.field == "action"

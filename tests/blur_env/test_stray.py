@@ -1,14 +1,20 @@
-"""Stray-light helpers (blur_env.stray): ramp and ring against their formulas, validation."""
+"""Stray-light patterns (blur_env.stray): ramp and ring against their formulas, validation; Ramp and Ring
+as values (equality, round trips, the images they build, a Camera holding them)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import blur_env
 from blur_env import Camera, GaussianKernel, InvalidInputError, StrayLight, ramp, ring
+from blur_env.errors import InvalidValueError
+from blur_env.stray import PATTERNS, Ramp, Ring, StrayPattern
 
 
 def test_helpers_are_exported():
@@ -163,3 +169,132 @@ def test_narrow_ring_is_exactly_zero_off_its_crest_without_warnings():
         warnings.simplefilter("error")
         img = ring((1, 10), (0.0, 0.0), 3.0, 1e-300, 5.0)
     np.testing.assert_array_equal(img[0], [0, 0, 0, 5.0, 0, 0, 0, 0, 0, 0])
+
+
+# the patterns as values --------------------------------------------------------------------
+
+RAMPS = st.builds(Ramp, low=st.floats(0, 1e6), high=st.floats(0, 1e6), axis=st.sampled_from([0, 1]))
+RINGS = st.builds(
+    Ring,
+    center=st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)),
+    radius=st.floats(0, 1e4),
+    width=st.floats(1e-3, 1e4),
+    peak=st.floats(1e-3, 1e6),
+)
+SHAPES = st.tuples(st.integers(1, 8), st.integers(1, 30))
+
+
+def test_the_patterns_are_the_kinds_of_a_config():
+    assert dict(PATTERNS) == {"ramp": Ramp, "ring": Ring}
+    assert all(cls.kind == kind and issubclass(cls, StrayPattern) for kind, cls in PATTERNS.items())
+    with pytest.raises(TypeError):
+        PATTERNS["blob"] = Ramp  # a constant, not a registry to add to
+
+
+@settings(max_examples=80, deadline=None)
+@given(pattern=st.one_of(RAMPS, RINGS), shape=SHAPES)
+def test_a_pattern_round_trips_by_value_and_builds_the_functions_image(pattern, shape):
+    d = pattern.to_dict()
+    assert d["kind"] == pattern.kind and list(d)[1:] == [f.name for f in dataclasses.fields(pattern)]
+    back = StrayPattern.from_dict(d)
+    assert back == pattern and hash(back) == hash(pattern) and back is not pattern
+    img = pattern.image(shape)
+    args = {k: v for k, v in d.items() if k != "kind"}
+    want = ramp(shape, **args) if pattern.kind == "ramp" else ring(shape, **args)
+    assert img.dtype == np.float64 and img.shape == shape and img.flags.writeable
+    assert np.array_equal(img, want) and np.array_equal(back.image(shape), img)  # the same bits
+
+
+def test_equal_parameters_are_equal_patterns_of_any_numeric_type():
+    assert Ramp(10, 50) == Ramp(10.0, 50.0, axis=1) == Ramp(np.float32(10), np.int64(50))
+    assert Ramp(10, 50) != Ramp(10, 50, axis=0) and Ramp(1, 2) != Ring((1, 2), 1, 1, 1)
+    assert Ring([3, 4], 1, 2, 5) == Ring(np.array([3.0, 4.0]), 1.0, 2.0, 5.0)
+    assert Ring((-0.0, 0.0), 0, 1, 1) == Ring((0.0, 0.0), 0, 1, 1)
+    assert len({Ramp(1, 2), Ramp(1.0, 2.0), Ring((0, 0), 1, 1, 1)}) == 2
+    assert Ring([3, 4], 1, 2, 5).center == (3.0, 4.0)
+
+
+def test_a_pattern_is_immutable():
+    r = Ramp(1, 2)
+    with pytest.raises(AttributeError):
+        r.low = 5.0
+
+
+def test_the_image_is_fresh_each_time():
+    r = Ring((4.0, 2.0), 2.0, 1.0, 9.0)
+    a = r.image((5, 9))
+    a[:] = -1.0
+    assert np.all(r.image((5, 9)) >= 0)
+
+
+@pytest.mark.parametrize(
+    ("make", "field", "error"),
+    [
+        (lambda: Ramp(-1, 2), "Ramp.low", InvalidValueError),
+        (lambda: Ramp(1, math.inf), "Ramp.high", InvalidValueError),
+        (lambda: Ramp("1", 2), "Ramp.low", InvalidInputError),
+        (lambda: Ramp(1, 2, axis=2), "Ramp.axis", InvalidValueError),
+        (lambda: Ramp(1, 2, axis=True), "Ramp.axis", InvalidInputError),
+        (lambda: Ring((1.0,), 1, 1, 1), "Ring.center", InvalidValueError),
+        (lambda: Ring((1.0, math.nan), 1, 1, 1), "Ring.center", InvalidValueError),
+        (lambda: Ring(("a", 1), 1, 1, 1), "Ring.center", InvalidInputError),
+        (lambda: Ring((0, 0), -1, 1, 1), "Ring.radius", InvalidValueError),
+        (lambda: Ring((0, 0), 1, 0, 1), "Ring.width", InvalidValueError),
+        (lambda: Ring((0, 0), 1, 1, 0), "Ring.peak", InvalidValueError),
+        (lambda: Ramp(1, 2).image((0, 3)), "Ramp.image: shape", InvalidValueError),
+        (lambda: Ring((0, 0), 1, 1, 1).image("ab"), "Ring.image: shape", InvalidInputError),
+        (lambda: ramp((2, 3), -1, 1), "ramp: low", InvalidValueError),
+        (lambda: ring((2, 3), (0, 0), 1, 1, 0), "ring: peak", InvalidValueError),
+        (lambda: ring((2, 3), (0, math.inf), 1, 1, 1), "ring: center", InvalidValueError),
+        (lambda: ramp((2.0, 3), 0, 1), "ramp: shape", InvalidInputError),
+    ],
+)
+def test_a_bad_parameter_is_refused_at_construction_naming_its_field(make, field, error):
+    with pytest.raises(error) as info:
+        make()
+    assert info.value.field == field and str(info.value).startswith(f"{field} must")
+
+
+@pytest.mark.parametrize(
+    ("data", "field", "match"),
+    [
+        ({"low": 1, "high": 2}, "kind", r"^kind is required, one of \['ramp', 'ring'\]$"),
+        ({"kind": "blob"}, "kind", r"^kind must be one of \['ramp', 'ring'\], got 'blob'$"),
+        ({"kind": 1}, "kind", r"^kind must be one of"),
+        ({"kind": "ramp", "low": 1, "high": 2, "radius": 3}, "radius",
+         r"^radius is no parameter of a ramp; known: kind, low, high, axis$"),
+        ({"kind": "ring", "center": [0, 0], "radius": 1}, "width",
+         r"^width is required for a ring; missing width, peak$"),
+        ({"kind": "ramp", "low": -1, "high": 2}, "Ramp.low", r"^Ramp.low must be >= 0"),
+    ],
+)
+def test_from_dict_refuses_a_bad_dict_naming_the_key(data, field, match):
+    with pytest.raises(ValueError, match=match) as info:
+        StrayPattern.from_dict(data)
+    assert info.value.field == field
+    assert isinstance(info.value, InvalidInputError) == (data.get("kind") == 1)
+
+
+def test_from_dict_needs_a_mapping():
+    with pytest.raises(InvalidInputError, match="must be a dict with a 'kind'"):
+        StrayPattern.from_dict([("kind", "ramp")])
+
+
+def test_a_camera_holds_a_pattern_as_its_value_and_renders_it():
+    shape = (16, 32)
+    kernel = GaussianKernel(2.0, center=(16.0, 8.0))
+    pattern = Ring((16.0, 8.0), 5.0, 1.0, 40.0)
+    cam = Camera(shape=shape, kernel=kernel, stray_light=pattern)
+    assert cam.stray_light is pattern  # kept, as a StrayLight is
+    np.testing.assert_array_equal(cam.stray_image, ring(shape, (16.0, 8.0), 5.0, 1.0, 40.0))
+    assert not cam.stray_image.flags.writeable
+    assert cam == Camera(shape=shape, kernel=kernel, stray_light=Ring([16, 8], 5, 1, 40))
+    assert cam != Camera(shape=shape, kernel=kernel, stray_light=pattern.image(shape))  # a value, not its array
+    assert cam != Camera(shape=shape, kernel=kernel, stray_light=Ring((16.0, 8.0), 5.0, 1.0, 41.0))
+    np.testing.assert_array_equal(cam.baseline, cam.background + pattern.image(shape))
+
+
+def test_a_camera_checks_a_patterns_image_as_an_arrays():
+    with pytest.raises(ValueError, match=r"Camera.stray_light array must be <= 1e\+15") as info:
+        Camera(stray_light=Ramp(0, 1e16))
+    assert info.value.field == "Camera.stray_light"

@@ -37,7 +37,7 @@ def test_leaving_the_sensor_never_returns_more_than_holding_still(kwargs, seed):
     rng = np.random.default_rng(seed)  # bang-bang at random: leaves or not, never better than the worst stay
     ret, left = episode_return(env, lambda k: rng.choice([-1.0, 1.0], axes).astype(np.float32), seed)
     if left:
-        assert ret <= env.worst_step_reward * env._horizon + 1e-6 * abs(ret)
+        assert ret <= env.worst_step_reward * env.step_model.horizon + 1e-6 * abs(ret)
 
 
 def test_the_exit_penalty_is_the_worst_step_for_every_step_left():
@@ -52,7 +52,7 @@ def test_the_exit_penalty_is_the_worst_step_for_every_step_left():
         k += 1
         if terminated:
             break
-    assert r <= worst * (env._horizon - k)
+    assert r <= worst * (env.step_model.horizon - k)
     assert TipTiltMirrorEnv(exit_penalty=0.0).exit_penalty == 0.0
     with pytest.raises(ValueError, match="exit_penalty"):
         TipTiltMirrorEnv(exit_penalty="never")

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from fractions import Fraction
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from blur_env.errors import InvalidInputError
-from blur_env.validation import ModelWarning, integer, is_real, model_context, number, real_array, warn_model
+from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.validation import ModelWarning, flag, integer, is_real, model_context, number, real_array, warn_model
 
 WRONG_KIND = ["1.5", b"1", True, np.True_, 1j, np.complex128(1.0), None, {}, [1.0], np.array([1.0]), object()]
 
@@ -94,6 +97,46 @@ def test_negative_zero_is_zero():
     v = number("std", -0.0, nonnegative=True)
     assert v == 0.0 and np.copysign(1.0, v) == 1.0
     np.random.default_rng(0).normal(0.0, v)  # numpy rejects a scale of -0.0
+
+
+# every helper's error carries its field ---------------------------------------------------
+
+FIELD_ERRORS = [
+    (lambda n: number(n, "1.5"), InvalidInputError),
+    (lambda n: number(n, [1.0]), InvalidInputError),
+    (lambda n: number(n, math.nan), InvalidValueError),
+    (lambda n: number(n, 0.0, positive=True), InvalidValueError),
+    (lambda n: number(n, -1.0, nonnegative=True), InvalidValueError),
+    (lambda n: number(n, 2.0, limit=1.0), InvalidValueError),
+    (lambda n: integer(n, 1.0), InvalidInputError),
+    (lambda n: integer(n, 0, 1), InvalidValueError),
+    (lambda n: integer(n, 10, 1, 9), InvalidValueError),
+    (lambda n: flag(n, 1), InvalidInputError),
+    (lambda n: flag(n, "false"), InvalidInputError),
+    (lambda n: real_array(n, [1, None]), InvalidInputError),
+    (lambda n: real_array(n, [[1, 2], [3]]), InvalidInputError),
+    (lambda n: real_array(n, [1.0, math.inf]), InvalidValueError),
+    (lambda n: real_array(n, [10**400]), InvalidValueError),
+]
+
+
+@pytest.mark.parametrize(("call", "error"), FIELD_ERRORS)
+@settings(max_examples=25)
+@given(name=st.text(st.characters(categories=["L", "N"], include_characters="._[]: '"), min_size=1, max_size=30))
+def test_every_helper_error_carries_its_field(call, error, name):
+    """The ``name`` a helper is given is the error's ``field``, whatever it is, and the
+    message starts with it: what a reader of a file relabels with its key path."""
+    with pytest.raises(error) as info:
+        call(name)
+    assert info.value.field == name and str(info.value).startswith(f"{name} ")
+    assert isinstance(info.value, ValueError) and isinstance(info.value, TypeError) == (error is InvalidInputError)
+    assert info.value.relabel("camera.x") == "camera.x" + str(info.value)[len(name):]
+
+
+def test_flag():
+    assert flag("strict", True) is True and flag("strict", np.False_) is False
+    with pytest.raises(InvalidInputError, match=r"^strict must be True or False, got 0$"):
+        flag("strict", 0)
 
 
 # ModelWarning and the context that names where a model comes from ---------------------------

@@ -227,57 +227,6 @@ def test_same_step_autoreset_restarts_at_once_and_keeps_the_last_observation():
     assert np.all(reward < 0) and np.all(obs["frame_age"] == 50)
     with pytest.raises(ValueError, match="autoreset_mode"):
         TipTiltMirrorVectorEnv(autoreset_mode="Disabled")
-@pytest.mark.slow
-
-
-def test_sb3_trains_on_the_adapter():
-    pytest.importorskip("stable_baselines3")
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecEnv
-
-    from blur_env.vector import SB3VecEnvAdapter
-
-    vec = TipTiltMirrorVectorEnv(num_envs=4, autoreset_mode="SameStep", max_frames=1, control_steps=20)
-    env = SB3VecEnvAdapter(vec)
-    assert isinstance(env, VecEnv) and env.num_envs == 4
-    env.seed(3)
-    obs = env.reset()
-    assert obs["image"].shape == (4, 1, 1600) and obs["image"].flags.writeable
-    obs, rewards, dones, infos = env.step(np.zeros((4, 1), np.float32))
-    assert rewards.dtype == np.float32 and dones.dtype == bool and len(infos) == 4
-    for _ in range(30):
-        obs, rewards, dones, infos = env.step(np.zeros((4, 1), np.float32))
-        if dones.any():
-            break
-    assert dones.all()  # the 1-frame episodes end together (20 fast steps an action)
-    assert all(i["TimeLimit.truncated"] and i["terminal_observation"]["frame_age"][0] > 0 for i in infos)
-    model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=64, n_epochs=1, seed=0, verbose=0)
-    model.learn(256)
-    assert model.num_timesteps >= 256
-    with pytest.raises(ValueError, match="SameStep"):
-        SB3VecEnvAdapter(TipTiltMirrorVectorEnv(num_envs=2))
-    with pytest.raises(InvalidInputError, match="VectorEnv"):
-        SB3VecEnvAdapter(gym.make("TipTiltMirror-v0"))
-
-
-def test_the_adapter_passes_sb3_reset_options_to_the_batch():
-    pytest.importorskip("stable_baselines3")
-    from blur_env.vector import SB3VecEnvAdapter
-
-    vec = TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep")
-    env = SB3VecEnvAdapter(vec)
-    x0 = np.array([0.5, -0.2])
-    env.set_options({"state": x0})  # one dict for all envs, as SB3 allows
-    env.reset()
-    np.testing.assert_array_equal(vec._Z[:, :2], np.tile(x0, (3, 1)))
-    env.reset()  # options apply to one reset, as in SB3
-    assert not np.allclose(vec._Z[:, :2], np.tile(x0, (3, 1)))
-    env.set_options([{"state": x0}, {"state": -x0}, {"state": 2 * x0}])
-    env.reset()
-    np.testing.assert_array_equal(vec._Z[:, :2], [x0, -x0, 2 * x0])
-    env.set_options([{"state": x0}, {}, {"state": x0}])
-    with pytest.raises(ValueError, match="same keys"):
-        env.reset()
 
 
 def test_a_bad_state_row_changes_nothing():
@@ -357,38 +306,6 @@ def test_a_forked_child_captures_on_threads_of_its_own():
     np.testing.assert_array_equal(here, there)
 
 
-def test_the_adapter_acts_on_the_whole_batch_or_says_it_cannot():
-    """SB3's per-env calls on one batch: for every env, or a clear error (never a silent reset
-    of all envs for ``indices=[0]``); ``env_is_wrapped`` sees the batch's vector wrappers;
-    a Dict-observation Gymnasium vector env's final observations reach SB3 as dicts."""
-    pytest.importorskip("stable_baselines3")
-    from gymnasium.vector import AutoresetMode
-    from gymnasium.wrappers.vector import RecordEpisodeStatistics
-
-    from blur_env.vector import SB3VecEnvAdapter
-
-    env = SB3VecEnvAdapter(RecordEpisodeStatistics(TipTiltMirrorVectorEnv(num_envs=3, autoreset_mode="SameStep")))
-    env.reset()
-    assert env.env_is_wrapped(RecordEpisodeStatistics) == [True] * 3
-    assert env.env_is_wrapped(TipTiltMirrorVectorEnv) == [True] * 3 and env.env_is_wrapped(gym.Wrapper) == [False] * 3
-    names = env.env_method("__str__", indices=[2, 0, 1])  # every env named: one call, its result for each
-    assert len(names) == 3 and len(set(names)) == 1
-    with pytest.raises(ValueError, match=r"env_method: indices=\[0\]"):
-        env.env_method("reset", indices=[0])
-    with pytest.raises(ValueError, match="set_attr"):
-        env.set_attr("foo", 1, indices=1)
-    env.set_attr("foo", 1)
-    assert env.get_attr("foo", indices=[1]) == [1]
-    sync = SB3VecEnvAdapter(gym.make_vec("TipTiltMirror-v0", num_envs=2, vectorization_mode="sync",
-                                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-                                         max_frames=1, control_steps=200))
-    sync.reset()
-    sync.step(np.zeros((2, 1), np.float32))
-    _, _, dones, infos = sync.step(np.zeros((2, 1), np.float32))
-    assert dones.all() and all(isinstance(i["terminal_observation"], dict) for i in infos)
-    assert infos[0]["terminal_observation"]["image"].shape == (1, 1600)
-
-
 def test_seed_arrays_and_huge_finite_actions():
     import warnings
 
@@ -432,3 +349,21 @@ def test_the_batch_matches_gymnasiums_sync_vector_env_step_for_step(mode):
             assert data_equivalence(a, b), name
         ends += int((got[2] | got[3]).sum())
     assert ends >= 6  # the envs' 2-frame episodes ended (or left the sensor) at least twice each
+
+
+def test_errors_carry_the_field_they_name():
+    vec = TipTiltMirrorVectorEnv(num_envs=2)
+    calls = {
+        "actions": lambda: vec.step(np.array([[0.0], [np.inf]])),
+        "seed": lambda: vec.reset(seed=[1]),
+        "options['state']": lambda: vec.reset(options={"state": np.zeros((3, 2))}),
+        "autoreset_mode": lambda: TipTiltMirrorVectorEnv(autoreset_mode="Later"),
+        "render_mode": lambda: TipTiltMirrorVectorEnv(render_mode=3),
+    }
+    vec.reset(seed=0)
+    for field, call in calls.items():
+        with pytest.raises(ValueError) as info:
+            call()
+        assert info.value.field == field and field in str(info.value), field
+    with pytest.raises(ValueError, match=r"env\(s\) \[1\]"):
+        vec.step(np.array([[0.0], [np.nan]]))

@@ -106,14 +106,14 @@ def test_train_says_what_algo_scenario_and_seed_are(capsys):
 
 def test_the_names_written_down_are_the_registries():
     from blur_env import cli as simulator_cli
-    from estimators.experiments import closed_loop, comparison, runner, sweeps, training, video
+    from estimators.experiments import closed_loop, comparison, runner, scenarios, sweeps, training, video
 
     assert cli.COMPARED == tuple(comparison.COMPARED)
     assert cli.ESTIMATORS == tuple(runner.ESTIMATORS)
     assert cli.SWEEPS == tuple(sweeps.SWEEPS)
     assert cli.SWEEP_ESTIMATORS == tuple(sweeps.SWEEP_ESTIMATORS)
     assert cli.QUICK_FRAMES == sweeps.QUICK_FRAMES
-    assert cli.SCENARIOS == tuple(closed_loop.SCENARIOS)
+    assert cli.SCENARIOS == tuple(scenarios.SCENARIOS) == tuple(scenarios.MODELS)
     assert cli.CONTROLLERS == tuple(closed_loop.CONTROLLERS)
     assert cli.ALGOS == tuple(training.ALGOS)
     assert cli.TRAIN_ESTIMATORS == tuple(training.TRAIN_ESTIMATORS)
@@ -151,16 +151,21 @@ def test_simulates_options_are_the_simulators():
 
 def test_the_package_imports_its_names_on_first_use():
     """``import estimators`` (which ``import estimators.cli`` runs) loads no estimator; each
-    public name is its module's own object once asked for."""
+    public name is its home's own object once asked for, defined in that home (the module, or
+    a module of that sub-package), and only then is its home loaded."""
     code = (
         "import importlib, sys\n"
         "import estimators\n"
         "assert 'blur_env' not in sys.modules and 'estimators.ibe.estimator' not in sys.modules\n"
+        "assert not [m for m in sys.modules if m.startswith('estimators.')], sorted(sys.modules)\n"
         "assert set(estimators.__all__) == set(estimators._HOMES) <= set(dir(estimators))\n"
         "from estimators import IBE\n"
         "assert IBE is importlib.import_module('estimators.ibe.estimator').IBE\n"
         "for name, home in estimators._HOMES.items():\n"
-        "    assert getattr(estimators, name) is getattr(importlib.import_module('estimators.' + home), name)\n"
+        "    value = getattr(estimators, name)\n"
+        "    assert value is getattr(importlib.import_module('estimators.' + home), name), name\n"
+        "    where = value.__module__\n"
+        "    assert where == 'estimators.' + home or where.startswith('estimators.' + home + '.'), (name, where)\n"
         "ns = {}\n"
         "exec('from estimators import *', ns)\n"
         "assert set(estimators.__all__) <= set(ns)\n"
@@ -174,3 +179,20 @@ def test_the_package_imports_its_names_on_first_use():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_the_package_names_its_layers_and_their_public_names():
+    """The package's docstring names every sub-package (the layers), and the public names
+    include the batch of updates and the batched wrapper; every home is a layer below the
+    applications (no name of control, experiments or the CLI is imported by the package)."""
+    import pkgutil
+
+    import estimators
+
+    layers = {m.name for m in pkgutil.iter_modules(estimators.__path__)}
+    assert layers == {"cli", "control", "core", "experiments", "ibe", "moments", "recording", "wrappers"}
+    missing = [name for name in sorted(layers) if f":mod:`~estimators.{name}`" not in estimators.__doc__]
+    assert missing == []
+    assert {"update_many", "VectorFastStateObservation", "FastStateObservation", "IBE"} <= set(estimators.__all__)
+    homes = {home.split(".")[0] for home in estimators._HOMES.values()}
+    assert homes == {"core", "moments", "ibe", "wrappers", "recording"}

@@ -22,9 +22,9 @@ def run(argv, capsys):
     code = cli.main(argv)
     out, err = capsys.readouterr()
     return code, out, err
+
+
 @pytest.mark.slow
-
-
 def test_compare_writes_json_and_figures(tmp_path, capsys):
     out = tmp_path / "cmp"
     code, stdout, err = run(["compare", "--frames", "5", "--seeds", "2", "--out", str(out), "--json", "--no-progress"],
@@ -107,9 +107,9 @@ def test_each_quick_sweep_writes_csv_config_and_figure(name, tmp_path, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["sweep"] == name and config["quick"] is True
     assert (out / f"sweep_{name}.png").read_bytes()[:4] == b"\x89PNG"
+
+
 @pytest.mark.slow
-
-
 def test_sweep_on_a_dask_cluster_matches_joblib(tmp_path, capsys):
     distributed = pytest.importorskip("distributed")
     argv = ["sweep", "stray-overlap", "--quick", "--seeds", "2", "--frames", "6", "--json", "--no-progress",
@@ -218,9 +218,9 @@ def test_the_module_runs_as_a_script():
 
 
 TWO_AXIS_TOML = os.path.join(ROOT, "examples", "configs", "two_axis.toml")
+
+
 @pytest.mark.slow
-
-
 def test_the_two_axis_example_runs_through_every_command(tmp_path, capsys):
     code, stdout, _ = run(["compare", "--config", TWO_AXIS_TOML, "--frames", "4", "--seeds", "2", "--out", "",
                            "--brief", "--no-progress"], capsys)
@@ -289,9 +289,9 @@ def test_a_closed_pipe_and_ctrl_c_are_no_traceback():
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
         assert proc.returncode == status and "Traceback" not in proc.stderr
+
+
 @pytest.mark.slow
-
-
 def test_control_writes_json_and_a_figure(tmp_path, capsys):
     out = tmp_path / "ctl"
     code, stdout, err = run(["control", "--frames", "4", "--seeds", "1", "--scenarios", "none,drift",

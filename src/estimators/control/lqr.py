@@ -104,7 +104,7 @@ class LQRPolicy(_LQR):
     start-up with a disturbance model can settle on wild tones that fit its frame (the
     disturbance states are weakly seen in one exposure) and look confident, and a lost
     track misfits its frame; acting on them drove the spot off the sensor in 12 of 30
-    vibration episodes (README, "Controllers"). Without a disturbance model the start-up
+    vibration episodes (docs/control.md). Without a disturbance model the start-up
     is well posed and the gate would only cost: the loop acts at once, on every update.
 
     Args:

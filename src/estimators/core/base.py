@@ -5,7 +5,8 @@ An estimator runs at the frame rate on arrays, with or without the env::
     est = IBE(plant=Plant.fsm(), timing=Timing(), camera=Camera())   # or IBE.from_env(env)
     est.reset(x0=guess)                  # a priori x(0,0); None: the estimator's own start-up
     x_post = est.update(image, inputs)   # frame j and the N physical inputs of period j
-    est.x_prior                          # a priori x(j+1, 0) = As x_post + Bs us(j)
+    est.x_prior, est.x_post              # the prior frame j was fused with, its posterior
+    est.x_next                           # a priori x(j+1, 0) = As x_post + Bs us(j)
     est.trajectory()                     # a posteriori x(j, k), k = 0..N
     est.propagate(inputs_next)           # causal x(j+1, k) from the inputs applied so far
 
@@ -17,7 +18,8 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from functools import cached_property
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -124,7 +126,7 @@ class Correction:
         P_post: its covariance (nx, nx), or None for an estimator without one.
         diagnostics: the update's :class:`Diagnostics` (``skipped=True``: the frame turned out
             to hold no information; the base then predicts only).
-        x_prior: the a priori x(j+1, 0) when it is not ``As x_post + Bs vec(us)`` (MBE1 sets
+        x_next: the a priori x(j+1, 0) when it is not ``As x_post + Bs vec(us)`` (MBE1 sets
             eq. 21 exactly); None: the base propagates.
         on_sensor: the subclass's verdict on whether x_post keeps the spot on the sensor
             over the exposure (None: the base checks).
@@ -133,7 +135,7 @@ class Correction:
     x_post: np.ndarray
     P_post: np.ndarray | None
     diagnostics: Diagnostics
-    x_prior: np.ndarray | None = None
+    x_next: np.ndarray | None = None
     on_sensor: bool | None = None
 
 
@@ -180,30 +182,51 @@ def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
     return gain
 
 
-class _CorrectRequest(NamedTuple):
+class CorrectRequest(NamedTuple):
     """A correction an update asks for, ``est._correct(Y, us)`` (``Y`` checked and masked):
-    the moment estimators yield it, so :func:`estimators.core.batch.update_many` can run many
-    estimators' corrections at once (their class's ``_correct_many``)."""
+    the solve request (the batching protocol of :func:`estimators.core.batch.update_many`)
+    that an estimator with a batched correction (``batched_correction = True``) yields, so
+    that many estimators' corrections run at once (their class's :meth:`Estimator.correct_many`)."""
 
     est: Estimator
     Y: np.ndarray
     us: np.ndarray
 
     def solve(self) -> Correction:
+        """The correction alone (what :func:`drive` calls)."""
         return self.est._correct(self.Y, self.us)
+
+    def batch_key(self) -> tuple | None:
+        """Requests with equal keys run as one batch: the estimator's declared
+        :attr:`Estimator.batch_model` (None: never batched)."""
+        model = self.est.batch_model
+        return None if model is None else ("correct",) + model
+
+    @classmethod
+    def solve_many(cls, requests: list) -> list:
+        """The corrections of like requests (equal :meth:`batch_key`) at once: the
+        estimators' class's :meth:`Estimator.correct_many` (an entry None: that request is
+        left to its own :meth:`solve`)."""
+        return type(requests[0].est).correct_many(requests)
 
 
 @dataclass
 class RunResult:
     """An estimator run over a recording (:meth:`Estimator.run`), J frames.
 
+    Row j holds what the estimator's attributes of the same names hold after
+    ``update(frame j)`` (zeros for a state None, NaN for a covariance None).
+
     Attributes:
         x_prior: (J, nx) the a priori x(j, 0) each frame was fused with (zeros, the prior
             mean, while a cold start has no prior yet).
         P_prior: (J, nx, nx) its covariance (None for an estimator without one; NaN while a
-            cold start has no prior: the start-up fits its first frame alone).
-        x_post: (J, nx) the a posteriori x(j, 0) (the a priori one for a skipped frame).
-        P_post: (J, nx, nx) its covariance (None likewise; NaN before the first spot).
+            cold start has no prior: the start-up fits its first frame alone; a filter that
+            holds its start-up covariance from the reset, MomentEKF, gives that one).
+        x_post: (J, nx) the a posteriori x(j, 0) (the a priori one for a skipped frame;
+            zeros while a cold start waits for a spot).
+        P_post: (J, nx, nx) its covariance (None likewise; NaN before the first spot, or
+            where the update gave none).
         trajectory: (J * N + 1, nx) the fast-rate states x(j, k), every period's from its
             a posteriori start; the last row is the a priori x(J, 0).
         diagnostics: the J updates' :class:`Diagnostics`.
@@ -220,16 +243,32 @@ class RunResult:
 class Estimator:
     """Base class: model parts, lifting, state bookkeeping, frame checks and validation.
 
-    Attributes (the names of filterpy's filters):
-        x_prior, P_prior: the a priori x(j+1, 0) for the next frame and its covariance.
-        x_post, P_post: the a posteriori x(j, 0) of the last frame (None after a
-            :meth:`predict` or before any update) and its covariance.
-        P: the current covariance: ``P_post`` after an update, ``P_prior`` otherwise.
+    Attributes (the names and meanings of filterpy's filters, ``filterpy.kalman``):
+        x_prior, P_prior: the prior of the current epoch. After ``update(frame j)``: the
+            a priori x(j, 0) frame j was fused with and its covariance (``x_prior`` None
+            for a cold start's frame, which had no prior; ``P_prior`` then what the reset
+            left, None or MomentEKF's P0); after :meth:`reset` or
+            :meth:`predict`: the prior of the coming frame, :attr:`x_next`/:attr:`P_next`.
+            ``RunResult.x_prior[j]``/``P_prior[j]`` are these after update j.
+        x_post, P_post: the a posteriori x(j, 0) of the last updated frame and its
+            covariance (``RunResult.x_post[j]``/``P_post[j]``); None before any update
+            (and while a cold start waits for a spot). :meth:`predict` keeps them.
+        x_next, P_next: the a priori x(j+1, 0) the next update fuses with (``As x_post +
+            Bs vec(us(j))``, MBE1's eq. 21) and its covariance (``As P_post As^T + Q``);
+            None while there is no prior.
+        P: the current covariance (filterpy's ``P``): ``P_post`` after an update (``P_next``
+            where the update gave none), ``P_next`` after a reset or a prediction.
+        P0, Q: the covariance a prior set without one starts from and the process noise
+            per frame period (None for an estimator without a covariance).
         frame: index of the last frame used (-1 before one); diagnostics: the last update's.
 
-    An estimator without a covariance of its own (MBE1 propagates one, see there) leaves
-    ``P_prior`` and ``P_post`` None. Subclasses implement :meth:`_correct` and may override
-    :meth:`_start` (a cold start without a prior) and the covariance hooks.
+    A subclass implements :meth:`_correct` (frame j against ``x_prior``/``P_prior``) and
+    declares in its constructor ``P0`` (usually :meth:`default_P0`) and ``Q`` (usually
+    :meth:`default_Q`) if it has a covariance; an estimator without one leaves them None,
+    and ``P_prior``/``P_post`` stay None. It may override :meth:`_start` (a cold start
+    without a prior) and the covariance hooks :meth:`_initial_cov` and
+    :meth:`_propagate_cov`. One whose corrections batch declares ``batched_correction =
+    True`` and implements :meth:`correct_many` and :meth:`_batch_constants`.
 
     Every frame is checked before it reaches the subclass: non-finite pixels, values no
     camera of the model can produce, and spikes no optics can (a pixel far above all its
@@ -245,6 +284,12 @@ class Estimator:
     (both a ``TypeError`` and a ``ValueError``); one out of range or of the wrong shape a
     ``ValueError``; both name the argument.
     """
+
+    #: The covariance (nx, nx) a prior set without one starts from (``reset(x0=...)``, a
+    #: start-up), unless ``reset`` was given its own; None: no covariance. Set by a subclass.
+    P0: np.ndarray | None = None
+    #: The process noise (nx, nx) per frame period of :meth:`_propagate_cov`; None: none.
+    Q: np.ndarray | None = None
 
     def __init__(
         self,
@@ -288,8 +333,12 @@ class Estimator:
         self._spike_bound = at_rest * -np.expm1(-0.5 / s**2) + SPIKE_NOISE_SIGMAS * np.sqrt(2.0) * sigma_top
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
+        self.x_next: np.ndarray | None = None
         self.P_prior: np.ndarray | None = None
         self.P_post: np.ndarray | None = None
+        self.P_next: np.ndarray | None = None
+        self._reset_P0: np.ndarray | None = None
+        self._fused = False  # the last call was an update that fused its frame (x_post is its)
         self.frame = -1
         self.diagnostics = Diagnostics()
         self._last_inputs: np.ndarray | None = None
@@ -310,8 +359,9 @@ class Estimator:
 
     @property
     def P(self) -> np.ndarray | None:
-        """The current covariance: ``P_post`` after an update, ``P_prior`` otherwise."""
-        return self.P_post if self.x_post is not None and self.P_post is not None else self.P_prior
+        """The current covariance (filterpy's ``P``): ``P_post`` after an update that fused
+        its frame (``P_next`` where it gave none), ``P_next`` after a reset or a prediction."""
+        return self.P_post if self._fused and self.P_post is not None else self.P_next
 
     @classmethod
     def from_env(cls, env, *, stray_light_known: bool = False, **kwargs):
@@ -350,13 +400,14 @@ class Estimator:
             ValueError: ``x0`` is not a finite (nx,) state or ``P0`` not a finite symmetric
                 positive semi-definite (nx, nx) matrix.
         """
-        self.x_prior = None if x0 is None else self.check_state("x0", x0)
-        self.x_post = None
+        self.x_next = None if x0 is None else self.check_state("x0", x0)
         self._reset_P0 = None if P0 is None else self._cov("P0", P0)
-        self.P_prior = self._reset_P0
-        if self.x_prior is not None and self.P_prior is None:
-            self.P_prior = self._initial_cov()
-        self.P_post = None
+        self.P_next = self._reset_P0
+        if self.x_next is not None and self.P_next is None:
+            self.P_next = self._initial_cov()
+        self.x_prior, self.P_prior = self.x_next, self.P_next  # the prior of the coming frame
+        self.x_post = self.P_post = None
+        self._fused = False
         self.frame = -1
         self.diagnostics = Diagnostics()
         self._last_inputs = None
@@ -364,6 +415,9 @@ class Estimator:
 
     def update(self, image, inputs) -> np.ndarray:
         """Use frame j; return the a posteriori x(j, 0) and keep the a priori x(j+1, 0).
+
+        Afterwards ``x_prior``/``P_prior`` are the prior frame j was fused with,
+        ``x_post``/``P_post`` its posterior and ``x_next``/``P_next`` the next frame's prior.
 
         Args:
             image: frame j, (H, W) counts of the camera's shape; NaN marks a pixel without
@@ -390,58 +444,73 @@ class Estimator:
         t0 = time.perf_counter()
         Y, masked, empty, signal = self._inspect_frame(Y)
         pixels = Y.size - masked
+        # the prior this frame is fused with: the correction reads x_prior/P_prior (a
+        # start-up or a restart replaces them while the update runs; afterwards they are
+        # what the frame had, RunResult's x_prior[j]/P_prior[j])
+        fused_with = self.x_prior, self.P_prior = self.x_next, self.P_next
+        start = None  # what the start-up found on this frame (None: no start-up ran)
         if self.x_prior is None and signal:
             try:
                 start = yield from self._start_steps(Y, us)
             except _NUMERICAL_FAILURES as exc:  # the start-up waits for the next frame
                 signal, empty = False, f"start-up failed ({type(exc).__name__}: {exc})"
             else:
-                self.x_prior = start
+                self.x_prior = self._start_state(start)
                 self.P_prior = self._initial_cov()
-        if self.x_prior is None:
-            if not signal:
-                # no prior and nothing to see: the start-up waits for a frame with a spot
-                # (it estimates that frame's own x(j, 0), so nothing needs propagating)
-                self.x_post = None
-                self.frame += 1
-                self.diagnostics = Diagnostics(
-                    skipped=True, reason=f"{empty or 'no spot in frame'}; start-up waits for one",
-                    seconds=time.perf_counter() - t0, pixels=pixels, masked=masked,
-                )
-                return np.zeros(self.nx)  # the prior mean
+        if self.x_prior is None and not signal:
+            # no prior and nothing to see: the start-up waits for a frame with a spot
+            # (it estimates that frame's own x(j, 0), so nothing needs propagating)
+            self.x_post = self.P_post = None
+            self._fused = False
+            self.frame += 1
+            self.diagnostics = Diagnostics(
+                skipped=True, reason=f"{empty or 'no spot in frame'}; start-up waits for one",
+                seconds=time.perf_counter() - t0, pixels=pixels, masked=masked,
+            )
+            return np.zeros(self.nx)  # the prior mean
         if signal:
-            corr = yield from self._safe_correct_steps(Y, us)
+            corr = yield from self._safe_correct_steps(Y, us, start)
             corr = self._check_divergence(corr, Y, us)
         else:
-            diag = Diagnostics(skipped=True, reason=empty or "no spot in frame")
-            corr = Correction(self.x_prior.copy(), None, diag)
+            corr = Correction(self.x_prior.copy(), None, Diagnostics(skipped=True, reason=empty or "no spot in frame"))
         diag = corr.diagnostics
         diag.pixels, diag.masked = pixels, masked
+        x_post = self._fuse(corr, us, fused_with)
+        diag.seconds = time.perf_counter() - t0
+        return x_post
+
+    def _fuse(self, corr: Correction, us: np.ndarray, fused_with: tuple) -> np.ndarray:
+        """Keep a correction (a skipped one: the prior is the posterior) and predict the
+        next frame's prior; ``x_prior``/``P_prior`` go back to ``fused_with``, what the
+        frame had. Returns a copy of the a posteriori x(j, 0)."""
+        diag = corr.diagnostics
         if diag.skipped:
             self._skip(us)
             x_post, P_post, x_next = self.x_prior.copy(), self.P_prior, None
         else:
-            x_post, P_post, x_next = corr.x_post, corr.P_post, corr.x_prior
+            x_post, P_post, x_next = corr.x_post, corr.P_post, corr.x_next
         self.x_post = x_post
         self.P_post = None if P_post is None else 0.5 * (P_post + P_post.T)
-        self.x_prior = self.lifted.next_start(x_post, us) if x_next is None else x_next
-        self.P_prior = self._propagate_cov(self.P_post if self.P_post is not None else self.P_prior, us)
+        self.x_next = self.lifted.next_start(x_post, us) if x_next is None else x_next
+        self.P_next = self._propagate_cov(self.P_post if self.P_post is not None else self.P_prior, us)
+        self.x_prior, self.P_prior = fused_with
+        self._fused = True
         self._after(us)
         self._last_inputs = us
         self.frame += 1
-        diag.seconds = time.perf_counter() - t0
         self.diagnostics = diag
         return x_post.copy()
 
-    def _safe_correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
+    def _safe_correct(self, Y: np.ndarray, us: np.ndarray, start=None) -> Correction:
         """The subclass's correction; a numerical failure inside it (the arguments were
-        checked before) makes the frame a prediction, with the failure as the reason."""
-        return drive(self._safe_correct_steps(Y, us))
+        checked before) makes the frame a prediction, with the failure as the reason.
+        ``start``: what the start-up returned on this very frame (None: none ran)."""
+        return drive(self._safe_correct_steps(Y, us, start))
 
-    def _safe_correct_steps(self, Y: np.ndarray, us: np.ndarray):
+    def _safe_correct_steps(self, Y: np.ndarray, us: np.ndarray, start=None):
         """:meth:`_safe_correct` as a generator of the correction's solves."""
         try:
-            return (yield from self._correct_steps(Y, us))
+            return (yield from self._correct_steps(Y, us, start))
         except _NUMERICAL_FAILURES as exc:
             return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason=f"update failed ({type(exc).__name__}: {exc}); predicted only"
@@ -473,14 +542,15 @@ class Estimator:
         self._off_sensor = 0
         self._reinitialize()
         try:
-            self.x_prior = self._start(Y, us)
+            start = self._start(Y, us)
+            self.x_prior = self._start_state(start)
         except _NUMERICAL_FAILURES as exc:
             diag = Diagnostics(skipped=True, reinitialized=True, reason=(
                 f"diverged ({why}); the start-up failed ({type(exc).__name__}: {exc}): predicted only"
             ))
             return Correction(self.x_prior.copy(), None, diag)
         self.P_prior = self._initial_cov()
-        fresh = self._safe_correct(Y, us)
+        fresh = self._safe_correct(Y, us, start)
         d = fresh.diagnostics
         if not (np.all(np.isfinite(fresh.x_post)) and (
             fresh.P_post is None or np.all(np.isfinite(fresh.P_post))
@@ -496,40 +566,45 @@ class Estimator:
 
         A frame can arrive before its period ends (``Ne + readout < N``): a causal user
         updates with the inputs known so far (zeros after them) and commits the full N once
-        the period is over. Only the a priori state moves: the correction used the exposed
+        the period is over. Only :attr:`x_next` moves: the correction used the exposed
         inputs, which were all known. While a cold start still waits for a spot there is no
-        estimate to move: returns None.
+        estimate to move: returns None; after a :meth:`predict` the period is past: returns
+        ``x_next`` as it is.
 
         Raises:
             RuntimeError: no update came before.
         """
         us = self._inputs(inputs)
-        if self.x_post is None:
+        if not self._fused:
             if self.frame < 0:
                 raise RuntimeError("commit_inputs() needs an update() first")
-            return None if self.x_prior is None else self.x_prior.copy()
+            return None if self.x_next is None else self.x_next.copy()
         self._last_inputs = us
-        self.x_prior = self.lifted.next_start(self.x_post, us)
+        self.x_next = self.lifted.next_start(self.x_post, us)
         self._commit(us)
-        return self.x_prior.copy()
+        return self.x_next.copy()
 
     def predict(self, inputs) -> np.ndarray:
         """Propagate the a priori x(j+1, 0) without a frame (a frame missed): returns it anew.
+
+        As filterpy's ``predict``: ``x_next``/``P_next`` move one period on and are the new
+        ``x_prior``/``P_prior`` (the prior of the coming frame); ``x_post``/``P_post`` keep
+        the last update's.
 
         Raises:
             RuntimeError: there is no prior yet (no ``reset(x0=...)`` and no update).
         """
         us = self._inputs(inputs)
-        if self.x_prior is None:
+        if self.x_next is None:
             raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
-        self.x_post = None
-        self.P_post = None
         self._skip(us)  # as in update(): before the prior moves on
-        self.x_prior = self.lifted.next_start(self.x_prior, us)
-        self.P_prior = self._propagate_cov(self.P_prior, us)
+        self.x_next = self.lifted.next_start(self.x_next, us)
+        self.P_next = self._propagate_cov(self.P_next, us)
+        self.x_prior, self.P_prior = self.x_next, self.P_next
+        self._fused = False
         self._after(us)
         self.frame += 1
-        return self.x_prior.copy()
+        return self.x_next.copy()
 
     def run(self, frames, inputs, *, x0=None, P0=None) -> RunResult:
         """Run over a recording from a reset, in the spirit of filterpy's ``batch_filter``.
@@ -539,7 +614,8 @@ class Estimator:
                 frame all NaN) is a missed frame: the estimator predicts through it (a cold
                 start goes on waiting for a spot).
             inputs: (J, N, axes) (or (J, N) with one axis): each period's inputs.
-            x0, P0: passed to :meth:`reset` (None: the estimator's start-up).
+            x0: the a priori x(0, 0), passed to :meth:`reset` (None: the estimator's start-up).
+            P0: its covariance, passed to :meth:`reset`.
 
         Returns:
             A :class:`RunResult` with the a priori and a posteriori states and covariances,
@@ -578,24 +654,26 @@ class Estimator:
         Pa, Pp = np.full((J, nx, nx), np.nan), np.full((J, nx, nx), np.nan)
         traj, diags = [], []
         for j, (Y, us) in enumerate(zip(images, U)):
+            xp[j] = self.update(Y, us)
+            if seq[j] is None:
+                self.diagnostics.reason = "frame missed; " + self.diagnostics.reason
+            # the attributes of the same names (RunResult: zeros / NaN for None)
             if self.x_prior is not None:
                 xa[j] = self.x_prior
             if self.P_prior is not None:
                 Pa[j] = self.P_prior
-            xp[j] = self.update(Y, us)
-            if seq[j] is None:
-                self.diagnostics.reason = "frame missed; " + self.diagnostics.reason
-            if self.P is not None and self.x_prior is not None:
-                Pp[j] = self.P
+            if self.P_post is not None:
+                Pp[j] = self.P_post
             traj.append(fast_trajectory(self.lifted, xp[j], self._inputs(us))[:-1])
             diags.append(self.diagnostics)
-        last = np.zeros(nx) if self.x_prior is None else self.x_prior
+        last = np.zeros(nx) if self.x_next is None else self.x_next
         trajectory = np.concatenate(traj + [last[None]]) if traj else last[None]
         has_cov = not np.all(np.isnan(Pp))
         return RunResult(xa, Pa if has_cov else None, xp, Pp if has_cov else None, trajectory, diags)
 
     def trajectory(self) -> np.ndarray:
-        """A posteriori fast-rate states x(j, k), k = 0..N, of the last updated period: (N+1, nx).
+        """A posteriori fast-rate states x(j, k), k = 0..N, of the last updated period: (N+1, nx)
+        (from ``x_post``; a :meth:`predict` since does not change it).
 
         Raises:
             RuntimeError: no update came before.
@@ -613,7 +691,7 @@ class Estimator:
         Raises:
             RuntimeError: there is no prior yet; ValueError: the inputs' shape or values.
         """
-        if self.x_prior is None:
+        if self.x_next is None:
             raise RuntimeError("propagate() needs a prior: call reset(x0=...) or update() first")
         u = _float_array("inputs", inputs)
         if u.ndim == 1 and self.axes == 1:
@@ -622,7 +700,7 @@ class Estimator:
             raise ValueError(f"inputs must have shape (k, axes={self.axes}), got {u.shape}")
         if not np.all(np.isfinite(u)) or np.abs(u).max(initial=0.0) > MAX_INPUT:
             raise ValueError(f"inputs must be finite and at most {MAX_INPUT:g} in magnitude")
-        return fast_trajectory(self.lifted, self.x_prior, u)[-1]
+        return fast_trajectory(self.lifted, self.x_next, u)[-1]
 
     def measure(self, Y) -> np.ndarray:
         """First moments (axes,) of the spot's light in frame ``Y`` about the kernel centre eta0.
@@ -650,9 +728,17 @@ class Estimator:
         return np.where((total > 0)[..., None], np.stack(m, axis=-1), np.nan)
 
     # subclass hooks --------------------------------------------------------------------------
-    def _start(self, Y: np.ndarray, us: np.ndarray) -> np.ndarray:
-        """A priori x(0, 0) without a prior: the rest state unless a subclass knows better."""
+    def _start(self, Y: np.ndarray, us: np.ndarray):
+        """The start-up without a prior, on the frame at hand: what it found, whose
+        :meth:`_start_state` is the a priori x(0, 0), and which the correction of the same
+        frame gets (:meth:`_correct_steps`'s ``start``). The rest state unless a subclass
+        knows better."""
         return np.zeros(self.nx)
+
+    def _start_state(self, start) -> np.ndarray:
+        """The a priori x(0, 0) of what :meth:`_start` returned (the state itself unless a
+        subclass's start-up returns more, as the IBE's fits)."""
+        return start
 
     def _start_steps(self, Y: np.ndarray, us: np.ndarray):
         """:meth:`_start` as a generator of its solves (see :meth:`_correct_steps`)."""
@@ -660,50 +746,70 @@ class Estimator:
         return self._start(Y, us)
 
     def _correct(self, Y: np.ndarray, us: np.ndarray) -> Correction:
-        """The correction step: frame j (masked pixels NaN) against ``x_prior``/``P_prior``."""
+        """The correction step: frame j (masked pixels NaN) against ``x_prior``/``P_prior``,
+        the prior it is fused with (a start-up's state on a cold start's frame)."""
         raise NotImplementedError
 
-    def _correct_steps(self, Y: np.ndarray, us: np.ndarray):
-        """:meth:`_correct` as a generator that yields the solves it needs (objects with a
-        ``solve()`` method, or lists of them, whose results are sent back). A class with a
-        batched correction (a static ``_correct_many(requests)``: the corrections of many
-        estimators of one :meth:`_batch_model` at once, None for one it leaves to its own
-        ``_correct``) yields its correction, :class:`_CorrectRequest`, unless a subclass
-        overrides ``_correct``; an estimator whose solves batch (the IBE) overrides this."""
-        owner = next((c for c in type(self).__mro__ if "_correct_many" in c.__dict__), None)
-        if owner is None or type(self)._correct is not owner._correct:
+    def _correct_steps(self, Y: np.ndarray, us: np.ndarray, start=None):
+        """:meth:`_correct` as a generator that yields the solves it needs (solve requests:
+        objects with ``solve()``, ``batch_key()`` and ``solve_many()``, or lists of them, whose
+        results are sent back). A class that declares ``batched_correction = True`` yields its
+        correction as a :class:`CorrectRequest`; any other runs ``_correct`` at once. An
+        estimator whose solves batch otherwise (the IBE) overrides this."""
+        if not self.batched_correction:
             yield from ()
             return self._correct(Y, us)
-        return (yield _CorrectRequest(self, Y, us))
+        return (yield CorrectRequest(self, Y, us))
 
-    def _batch_model(self) -> tuple | None:
-        """What the batched correction assumes equal across a batch beside the camera (its
-        model's constants), or None when this estimator's corrections are never batched.
-        Fixed at construction: computed once."""
+    # batched corrections (estimators.core.batch.update_many) ---------------------------------
+    #: Whether the corrections of many estimators of this class can run as one batch. A class
+    #: that declares it True implements :meth:`correct_many` and :meth:`_batch_constants`. A
+    #: subclass that brings its own ``_correct`` and declares neither ``batched_correction``
+    #: nor ``correct_many`` is not batched (it would otherwise inherit the batch of another
+    #: correction).
+    batched_correction: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        own = vars(cls)
+        if "_correct" in own and "correct_many" not in own and "batched_correction" not in own:
+            cls.batched_correction = False
+
+    @cached_property
+    def batch_model(self) -> tuple | None:
+        """What the corrections of a batch share: the class, the camera (the same object:
+        the frames' geometry, noise and known light) and the model's constants
+        (:meth:`_batch_constants`); None when this estimator's corrections are never batched.
+        Computed once, on first use (the model is fixed at construction)."""
+        if not self.batched_correction:
+            return None
+        constants = self._batch_constants()
+        return None if constants is None else (type(self), id(self.camera)) + constants
+
+    def _batch_constants(self) -> tuple | None:
+        """The constants of the model a batched correction assumes equal across a batch
+        beside the camera (hashable: arrays as bytes), or None: this one is never batched."""
         return None
 
-    def _batch_fingerprint(self) -> tuple | None:
-        """:meth:`_batch_model` with the class and the camera (the same object: the frames'
-        geometry, noise and known light)."""
-        model = self.__dict__.get("_model_constants", False)
-        if model is False:
-            model = self.__dict__["_model_constants"] = self._batch_model()
-        return None if model is None else (type(self), id(self.camera)) + model
+    @classmethod
+    def correct_many(cls, requests: list) -> list:
+        """:meth:`_correct` of many estimators of one :attr:`batch_model` at once, one
+        :class:`CorrectRequest` each: their corrections, an entry None where one is left to
+        its own ``_correct``. Implemented by a class with ``batched_correction = True``."""
+        raise NotImplementedError(f"{cls.__name__} declares no batched correction")
 
     def _initial_cov(self) -> np.ndarray | None:
         """Covariance of a prior set without one (``reset(x0=...)``, a start-up): the
-        ``P0`` given to ``reset``, else the constructor's."""
-        P0 = getattr(self, "_reset_P0", None)
-        if P0 is None:
-            P0 = getattr(self, "_P0", None)
+        ``P0`` given to ``reset``, else the declared :attr:`P0`."""
+        P0 = self._reset_P0 if self._reset_P0 is not None else self.P0
         return None if P0 is None else P0.copy()
 
     def _propagate_cov(self, P: np.ndarray | None, us: np.ndarray) -> np.ndarray | None:
-        """``P_prior = As P As^T + Q`` (None stays None)."""
+        """``P_next = As P As^T + Q`` with the declared :attr:`Q` (None stays None)."""
         if P is None:
             return None
         As = self.lifted.As
-        Q = getattr(self, "Q", None)
+        Q = self.Q
         Pn = As @ P @ As.T + (0.0 if Q is None else Q)
         return 0.5 * (Pn + Pn.T)
 
@@ -711,7 +817,7 @@ class Estimator:
         """A frame brought no information (before the prior moves on)."""
 
     def _after(self, us: np.ndarray) -> None:
-        """After every update and prediction, once ``x_prior``/``P_prior`` moved on."""
+        """After every update and prediction, once ``x_next``/``P_next`` moved on."""
 
     def _commit(self, us: np.ndarray) -> None:
         """The last period's inputs were completed (see :meth:`commit_inputs`)."""
@@ -811,17 +917,14 @@ class Estimator:
             return bool(lo[0] <= y.min() and y.max() <= hi[0])
         return bool((y.min(axis=0) >= lo).all() and (y.max(axis=0) <= hi).all())
 
-    @property
+    @cached_property
     def _baseline(self) -> np.ndarray | float:
         """The camera model's frame without a spot as the ADC delivers it (clipped at full
-        scale: a pixel the known light saturates reads full scale, and holds no spot)."""
-        base = self.__dict__.get("_baseline_cache")
-        if base is None:
-            base = self.camera.baseline
-            sat = self.camera.saturation
-            base = np.minimum(base, sat) if np.ndim(base) else min(base, sat)
-            self.__dict__["_baseline_cache"] = base
-        return base
+        scale: a pixel the known light saturates reads full scale, and holds no spot);
+        computed once (the camera is fixed at construction)."""
+        base = self.camera.baseline
+        sat = self.camera.saturation
+        return np.minimum(base, sat) if np.ndim(base) else min(base, sat)
 
     def _possible_range(self) -> tuple[float, float]:
         """The pixel values a camera of the model can deliver (see IMPOSSIBLE_PIXEL_FACTOR)."""

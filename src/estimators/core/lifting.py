@@ -37,10 +37,10 @@ class Lifted:
         Bs: (nx, axes*N) input-to-next-frame-start map.
         O: (axes, Ne, nx) exposed outputs from x(j,0): O[a, i] = C_a A_a^i in axis a's block.
         G: (axes, Ne, axes*N) exposed outputs from the inputs (lower-triangular Toeplitz, D on
-           the diagonal).
+            the diagonal).
         Cs: (axes, nx) = mean over the exposure of O; Ds: (axes, axes*N) likewise of G.
         Gc: (axes, Ne, Ne) the nonzero block of G per axis (only the first Ne inputs of a
-           period reach its exposure).
+            period reach its exposure).
     """
 
     A: np.ndarray

@@ -12,10 +12,18 @@ Modules, one step each:
 - :mod:`~estimators.experiments.sweeps`: ``blur-env sweep`` (Fig. 12-17 and the noise sweep
   against the Cramer-Rao bound), on joblib or a Dask cluster.
 - :mod:`~estimators.experiments.logs`: ``blur-env record`` and ``estimate`` (recordings).
+- :mod:`~estimators.experiments.scenarios`: the closed loop's disturbance scenarios and the
+  disturbance models the estimators get for them.
+- :mod:`~estimators.experiments.closed_loop`: ``blur-env control``, the controllers per scenario.
+- :mod:`~estimators.experiments.training`: ``blur-env train``, a stable-baselines3 agent on an
+  estimator's state; :mod:`~estimators.experiments.keep_best`: its evaluations (the ``[rl]`` extra).
+- :mod:`~estimators.experiments.parallel`: independent tasks on joblib or a Dask cluster.
+- :mod:`~estimators.experiments.video`: an episode as a video.
 - :mod:`~estimators.experiments.figures`: the figures (matplotlib, the ``[plot]`` extra).
 
-This package sits above both the simulator (:mod:`blur_env`) and the estimators; neither
-imports it.
+This package sits above the simulator (:mod:`blur_env`), the estimators, their wrappers
+and the controllers (:mod:`estimators.control`); only the command (:mod:`estimators.cli`)
+sits above it (pyproject.toml's ``[tool.importlinter]`` layers).
 """
 
 from .comparison import compare, compare_table
@@ -28,7 +36,6 @@ __all__ = [
     "ESTIMATORS",
     "Episode",
     "SWEEPS",
-
     "compare",
     "compare_table",
     "evaluate",
@@ -39,6 +46,4 @@ __all__ = [
     "steady_state",
     "sweep",
     "sweep_table",
-
-
 ]

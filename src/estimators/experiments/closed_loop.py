@@ -1,11 +1,7 @@
 """``blur-env control``: closed-loop pointing per controller and disturbance scenario.
 
-| scenario       | disturbance through the plant's input (``blur_env.TASKS`` where registered)      |
-|----------------|-----------------------------------------------------------------------------------|
-| `none`         | none: damping the initial ringing                                                 |
-| `vibration`    | tones at 5 and 12 Hz, above the camera's 1.25 Hz Nyquist rate (about 40, 20 px)   |
-| `drift`        | a DC offset (about 50 px) plus a 0.2 Hz swing (about 100 px)                      |
-| `band_limited` | low-pass noise, std 10 input units (about 20 px), cut-off 5 Hz                    |
+The scenarios (``none``, ``vibration``, ``drift``, ``band_limited``) and their disturbance
+models are :mod:`~estimators.experiments.scenarios`'s.
 
 | controller   | what                                                                               |
 |--------------|------------------------------------------------------------------------------------|
@@ -14,7 +10,7 @@
 | `ibe_lqr`    | the LQR on ``FastStateObservation(env, IBE.from_env(env))``                        |
 | `ekf_lqr`    | the LQR on the moment EKF's (MBE2's) fast-rate state                               |
 | `mbe1_lqr`   | the LQR on MBE1's                                                                  |
-| `ibe_lqr_d`  | the LQR on the IBE given the scenario's disturbance model (:data:`MODELS`), which  |
+| `ibe_lqr_d`  | the LQR on the IBE given the scenario's disturbance model (``MODELS``), which      |
 |              | cancels the estimated disturbance                                                  |
 | `ekf_lqr_d`  | the same on the moment EKF                                                         |
 | `frame_rate` | an integrator on the frame centroid, updated at the camera rate                    |
@@ -36,7 +32,6 @@ import gymnasium as gym
 import numpy as np
 
 import blur_env
-from blur_env import BandLimited
 
 from ..control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy
 from ..core.disturbance_model import DisturbanceModel
@@ -46,28 +41,11 @@ from ..moments.mbe import MBE1
 from .episode import setup_dict
 from .parallel import run_tasks
 from .runner import check_names
+from .scenarios import MODELS, SCENARIOS
 
 __all__ = ["CONTROLLERS", "SCENARIOS", "control_benchmark", "control_table", "make_policy", "run_loop"]
 
-SCENARIOS: dict[str, object] = {
-    "none": None,
-    "vibration": blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"],
-    "drift": blur_env.TASKS["TipTiltMirrorDrift-v0"]["disturbance"],
-    "band_limited": BandLimited(std=10.0, cutoff=5.0),
-}
 CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
-#: The disturbance model the ``_d`` controllers' estimators get per scenario (None: none).
-MODELS: dict[str, DisturbanceModel | None] = {
-    "none": None,
-    "vibration": DisturbanceModel(frequencies=(5.0, 12.0)),
-    # the swing's tone and the offset's bias: one frame cannot tell them apart (the IBE's
-    # start-up holds the slow tone and lets the bias take the constant input), the frames
-    # that follow can (the tone turns by 29 degrees a frame period)
-    "drift": DisturbanceModel(frequencies=(0.2,), bias=True),
-    # none: 5 Hz noise forgets itself in 32 ms, far less than a 400 ms frame period, so no
-    # estimate from the frames predicts it between them
-    "band_limited": None,
-}
 STEADY_FROM_FRAME = 3
 
 

@@ -37,7 +37,8 @@ def normalized_errors(true: np.ndarray, estimate: np.ndarray, guess: np.ndarray,
     estimator is normalized alike and e_i(0) of the guess itself is 1.
 
     Args:
-        true, estimate: (J N, nx) fast-rate states (further rows are ignored).
+        true: (J N, nx) the true fast-rate states (further rows are ignored).
+        estimate: (J N, nx) the estimated ones, likewise.
         guess: (N, nx) the initial guess's fast-rate states over period 0 (or more rows).
         N: fast steps per frame period.
         n: states per axis.

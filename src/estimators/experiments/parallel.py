@@ -127,7 +127,7 @@ def run_tasks(
         OSError: the scheduler cannot be reached within ``SCHEDULER_TIMEOUT`` seconds.
         SchedulerLost: the scheduler went away while the tasks ran.
         ValueError: ``n_jobs`` below 1.
-        Whatever a task raises.
+        Exception: whatever a task raises, as it raised it.
     """
     workers = effective_workers(n_jobs, len(tasks))
     bar = tqdm(total=len(tasks), desc=desc, unit="task", disable=not progress, leave=False)

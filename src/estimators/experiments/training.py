@@ -6,7 +6,7 @@ disturbance estimate too; ``estimator="ibe"`` or ``"mbe1"`` for the others), act
 ``control_steps`` fast steps (default 10: 1200 decisions per 12 s episode), on
 ``n_envs`` copies (default 16) with ``VecNormalize`` (observations and rewards): for ``n_envs > 1`` one
 batch (:func:`make_training_vec_env`, the batched env and wrapper through
-:class:`blur_env.vector.SB3VecEnvAdapter`), for one env SB3's ``DummyVecEnv``.
+:class:`blur_env.sb3.SB3VecEnvAdapter`), for one env SB3's ``DummyVecEnv``.
 ``gamma = 0.99`` at 10 ms per decision looks 1 s ahead, three of the mirror's 0.31 s
 oscillations. PPO's settings are :func:`algo_settings`: above all a small initial
 action spread, without which the default budget learns nothing. A ``{"plant",
@@ -34,8 +34,8 @@ from ..moments.ekf import MomentEKF
 from ..moments.mbe import MBE1
 from ..wrappers.single import FastStateObservation
 from ..wrappers.vector import VectorFastStateObservation
-from .closed_loop import MODELS, SCENARIOS
 from .runner import check_names
+from .scenarios import MODELS, SCENARIOS
 
 __all__ = ["ALGOS", "DEFAULT_ESTIMATOR", "DEFAULT_N_ENVS", "TrainedPolicy",
            "algo_settings", "estimator_observation", "make_estimator", "make_training_env",
@@ -47,8 +47,8 @@ DEFAULT_CONTROL_STEPS = 10
 DEFAULT_GAMMA = 0.99
 #: The training estimator and batch: the moment EKF on 16 envs trains 3.6x faster than the
 #: IBE on 4, its agents beat the baselines on the task as the IBE's do, and under stray light
-#: the model lacks they lose to no control where the IBE's at times leave the sensor (README,
-#: "The task"); 16 batched envs cost little more than 4 (one batched step each).
+#: the model lacks they lose to no control where the IBE's at times leave the sensor (docs/control.md,
+#: "An RL baseline"); 16 batched envs cost little more than 4 (one batched step each).
 DEFAULT_ESTIMATOR = "ekf"
 DEFAULT_N_ENVS = 16
 
@@ -105,60 +105,8 @@ def algo_settings(algo: str, n_envs: int, steps: int) -> dict:
     return {"buffer_size": min(steps, 200_000), "learning_starts": min(1000, steps // 2)}
 
 
-DEFAULT_STEPS = 40_000  # agent steps: about 20 s on 2 cores (the README gives the measured time)
+DEFAULT_STEPS = 40_000  # agent steps: about 20 s on 2 cores (docs/control.md gives the measured time)
 DEFAULT_EVAL_EVERY = 10_000  # agent steps between evaluations of the agent being trained
-EVAL_EPISODES = 2
-EVAL_SEED = 1000  # evaluation episodes' seeds: apart from the benchmark's (0, 1, 2, ...)
-
-
-def _episode_return(model, norm, env: gym.Env, seed: int) -> float:
-    """One deterministic episode of ``model`` on ``env``, observations normalized by ``norm``."""
-    obs, _ = env.reset(seed=seed)
-    total, done = 0.0, False
-    while not done:
-        action, _ = model.predict(norm.normalize_obs(np.asarray(obs, dtype=np.float32)[None]), deterministic=True)
-        obs, reward, terminated, truncated, _ = env.step(action[0])
-        total += float(reward)
-        done = terminated or truncated
-    return total
-
-
-def _keep_best_callback(out: str, every: int, make_env):
-    """An SB3 callback that evaluates the agent every ``every`` agent steps and at the end
-    (``EVAL_EPISODES`` episodes, seeds from ``EVAL_SEED``) and keeps the best one's model
-    and normalization statistics in ``out``: PPO can drift away from a controller it found."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class KeepBest(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.env = make_env()
-            self.best, self.best_step, self.history, self._last, self.seconds = -np.inf, 0, [], 0, 0.0
-
-        def _on_step(self) -> bool:
-            if every and self.num_timesteps - self._last >= every:
-                self._last = self.num_timesteps
-                self._evaluate()
-            return True
-
-        def _on_training_end(self) -> None:
-            if self.num_timesteps != self._last:  # the final agent competes too
-                self._evaluate()
-
-        def _evaluate(self) -> None:
-            t0 = time.perf_counter()
-            norm = self.model.get_vec_normalize_env()
-            score = float(np.mean([_episode_return(self.model, norm, self.env, EVAL_SEED + e)
-                                   for e in range(EVAL_EPISODES)]))
-            self.logger.record("eval/mean_return", score)
-            self.history.append([int(self.num_timesteps), round(score, 1)])
-            if score > self.best:
-                self.best, self.best_step = score, int(self.num_timesteps)
-                self.model.save(os.path.join(out, "model.zip"))
-                norm.save(os.path.join(out, "vecnormalize.pkl"))
-            self.seconds += time.perf_counter() - t0
-
-    return KeepBest()
 
 
 def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, scenario: str = "vibration",
@@ -169,7 +117,8 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
 
     With ``eval_every`` (agent steps; None or 0: off) the run directory keeps the agent
     that did best in evaluations every ``eval_every`` steps and at the end (the mean return
-    of ``EVAL_EPISODES`` episodes on seeds from ``EVAL_SEED``, apart from the benchmark's),
+    of :data:`~estimators.experiments.keep_best.EVAL_EPISODES` episodes on seeds from
+    :data:`~estimators.experiments.keep_best.EVAL_SEED`, apart from the benchmark's),
     not simply the last one; ``config.json`` records them (``evaluations``, ``kept_step``).
 
     Returns:
@@ -188,6 +137,8 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from .keep_best import KeepBest
+
     torch.set_num_threads(1)  # a tiny network: more threads only contend with the envs
     def make():
         return make_training_env(scenario, estimator, control_steps, max_frames)
@@ -195,7 +146,7 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
     if n_envs > 1:  # the batched env and wrapper, through the SB3 adapter
         from stable_baselines3.common.vec_env import VecMonitor
 
-        from blur_env.vector import SB3VecEnvAdapter
+        from blur_env.sb3 import SB3VecEnvAdapter
 
         batch = SB3VecEnvAdapter(make_training_vec_env(scenario, estimator, n_envs, control_steps, max_frames))
         batch.seed(seed)
@@ -208,7 +159,7 @@ def train(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train", *, 
     common = {"gamma": DEFAULT_GAMMA, "seed": seed, "verbose": 0, "tensorboard_log": os.path.join(out, "tb")}
     cls = PPO if algo == "ppo" else SAC
     model = cls(policy, venv, **algo_settings(algo, n_envs, steps), **common)
-    keep = _keep_best_callback(out, int(eval_every), make) if eval_every else None
+    keep = KeepBest(out, int(eval_every), make) if eval_every else None
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, progress_bar=progress, callback=keep)
     seconds = time.perf_counter() - t0 - (keep.seconds if keep is not None else 0.0)

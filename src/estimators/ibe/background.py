@@ -68,6 +68,12 @@ class SplineBackground:
         shape: (H, W) of the sensor.
         spacing: knot spacing in pixels (smoothness scale of what it can represent).
         max_per_axis: at most this many functions per axis (bounds the cost on large sensors).
+
+    Attributes (read-only arrays, shared by the estimators of one sensor):
+        Bx, By: the bases along x (W, nbx) and y (H, nby); BxT: ``Bx^T``, contiguous.
+        nbx, nby, nb: the functions per axis and in all (``nb = nbx nby``).
+        gram_unit: ``Phi^T Phi`` (nb, nb), the Gram of unit weights.
+        roughness: the second differences' penalty of the coefficient grid (nb, nb).
     """
 
     def __init__(self, shape: tuple[int, int], spacing: float, max_per_axis: int = 40):
@@ -79,7 +85,7 @@ class SplineBackground:
         self.By = bspline_basis(H, sy)  # (H, nby)
         self.nbx, self.nby = self.Bx.shape[1], self.By.shape[1]
         self.nb = self.nbx * self.nby
-        self._BxT = np.ascontiguousarray(self.Bx.T)
+        self.BxT = np.ascontiguousarray(self.Bx.T)
         # each column lies under at most four B-splines, so the Gram of a row is banded
         # (|a - b| < 4): its distinct entries a <= b are one product of the weights with the
         # basis pairs' products (W, P), BLAS at any batch size
@@ -90,7 +96,7 @@ class SplineBackground:
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
         self._xx = None  # column pair products (W, nbx^2) for the 2-D Gram, made once
-        self._gram_unit = self.gram(np.ones(self.shape))
+        self.gram_unit = self.gram(np.ones(self.shape))
         self.roughness = np.kron(np.eye(self.nby), _second_difference(self.nbx)) + np.kron(
             _second_difference(self.nby), np.eye(self.nbx)
         )
@@ -113,7 +119,7 @@ class SplineBackground:
     def image(self, c: np.ndarray) -> np.ndarray:
         """b = By C Bx^T: (H, W)."""
         C = np.asarray(c, dtype=float).reshape(self.nby, self.nbx)
-        return self.By @ C @ self._BxT
+        return self.By @ C @ self.BxT
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """Phi^T vec(X) = vec(By^T X Bx) for X (..., H, W): (..., nb)."""
@@ -126,7 +132,7 @@ class SplineBackground:
     def gram(self, w) -> np.ndarray:
         """Phi^T diag(w) Phi (nb, nb) for pixel weights w (H, W) (or a scalar)."""
         if np.ndim(w) == 0:
-            return float(w) * self._gram_unit
+            return float(w) * self.gram_unit
         w = np.asarray(w, dtype=float)
         if self.nby == 1:
             return self.row_grams(w.sum(axis=0) if w.shape[0] > 1 else w[0])

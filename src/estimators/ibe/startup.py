@@ -15,7 +15,9 @@ Per axis, from the frame's marginal profile ``p`` along it (background removed):
    background could explain is removed from it, so neither stray light nor an error of
    the background guess under a long, dim streak decides the ranking.
 
-The best few distinct candidates go on to Gauss-Newton.
+The best few distinct candidates go on to Gauss-Newton. :class:`CandidateSearch` holds an
+estimator's fixed designs and binned profile models and makes the candidates of a frame;
+its constants are a :class:`~estimators.ibe.settings.StartupSettings`.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtr
 
+from blur_env.kernel import sampled_central_moment
+
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
-           "distinct"]
+           "distinct", "CandidateSearch"]
 
 #: Damping of the mean constraint (:func:`mean_matched_states`) as a fraction of the path
 #: metric's largest eigenvalue: the mean is matched to ``|Cs|^2 / (|Cs|^2 + ridge)`` of the
@@ -207,3 +211,182 @@ def distinct(paths: np.ndarray, order: np.ndarray, separation: float, count: int
         d = np.sqrt(np.mean((cand - cand[k]) ** 2, axis=1))
         np.minimum(nearest, d, out=nearest)
     return picked
+
+
+class CandidateSearch:
+    """The cold start's candidate states of one IBE model (steps 1-3 of the module docstring):
+    the fixed designs and binned profile models, made once at the estimator's construction.
+
+    Args:
+        lifted: the lifted plant (the exposed outputs of a state).
+        camera: the estimator's camera (its kernel, noise and shape).
+        families: the state indices (per axis block, of ``lifted.n``) a candidate may move,
+            per family of candidates (the first: every free state; a second with a
+            disturbance model: the mirror's state alone).
+        background: the unknown background's basis, or None (scores remove what its smooth
+            fit could explain).
+        settings: the start-up's constants.
+        noise_std: the noise sigma at the background level (the lit regions' floor).
+    """
+
+    def __init__(self, lifted, camera, families: list[np.ndarray], background, settings, noise_std: float):
+        self.lifted, self.camera, self.settings = lifted, camera, settings
+        self.axes, self.nx = lifted.axes, lifted.nx
+        self.families = families
+        self.noise_std = noise_std
+        n = lifted.n
+        self.ridge: list[list[float]] = [[] for _ in families]
+        self.design: list[list[np.ndarray]] = [[] for _ in families]
+        for f, free in enumerate(families):
+            for a in range(self.axes):
+                O = lifted.O[a][:, a * n : (a + 1) * n][:, free]
+                self.ridge[f].append(mean_ridge(O))
+                design = np.zeros((settings.candidates, n))
+                design[:, free] = path_design(O, settings.candidates)
+                self.design[f].append(design)
+        one = camera.expected(np.zeros((1, self.axes)), lifted.timing.tf) - camera.baseline
+        light = float(np.sum(one))  # one step's light at rest
+        basis = [None, None] if background is None else [background.Bx, background.By]
+        self.binned = [
+            BinnedProfile(camera.shape[1 - a], settings.bin_sigmas * camera.kernel.std[a], camera.kernel.std[a],
+                          light, background=basis[a])
+            for a in range(self.axes)
+        ]
+
+    def families_of(self, S: np.ndarray, raw: np.ndarray, us) -> list[list[np.ndarray]]:
+        """Whole-state candidates per family, best first (:meth:`joint` of each axis's).
+
+        Args:
+            S: the frame's light less the background guess (H, W): its lit regions seed.
+            raw: the frame's light (H, W): what candidates are scored against.
+            us: the frame period's inputs (N, axes).
+        """
+        H, W = S.shape
+        # the marginal profile along each axis is the 1-D streak of that axis's path; the lit
+        # regions come from it less the background guess, the scores from it as it is
+        profiles = [((S.sum(axis=0), H) if a == 0 else (S.sum(axis=1), W),
+                     raw.sum(axis=0) if a == 0 else raw.sum(axis=1)) for a in range(self.axes)]
+        families = []
+        for f in range(len(self.families)):
+            per_axis = [self.axis_candidates(a, prof, summed, us, measured, family=f)
+                        for a, ((prof, summed), measured) in enumerate(profiles)]
+            families.append(self.joint(per_axis))
+        return families
+
+    def joint(self, per_axis: list[list[np.ndarray]]) -> list[np.ndarray]:
+        """Whole-state candidates from each axis's: one axis's as they are; two axes' combined
+        (the best ``joint_per_axis`` of each)."""
+        if self.axes == 1:
+            return list(per_axis[0])
+        n = self.lifted.n
+        top = self.settings.joint_per_axis
+        joint = []
+        for ca in per_axis[0][:top]:
+            for cb in per_axis[1][:top]:
+                x = ca.copy()
+                x[n:] = cb[n:]
+                joint.append(x)
+        return joint
+
+    def reversed(self, x: np.ndarray, us) -> np.ndarray:
+        """The state whose exposed path best runs that of ``x`` backwards (least squares)."""
+        L = self.lifted
+        y = L.exposure_outputs(x, us)[::-1] - L.input_outputs(us)  # (Ne, axes)
+        out = np.zeros(self.nx)
+        for a in range(self.axes):
+            sl = slice(a * L.n, (a + 1) * L.n)
+            out[sl] = np.linalg.lstsq(L.O[a][:, sl], y[:, a], rcond=None)[0]
+        return out
+
+    def rank_by_frame(self, joint, Y, us, background_image, valid, variance) -> list[np.ndarray]:
+        """Candidates ordered by their frame residual (one render for all of them).
+
+        Args:
+            joint: the candidates.
+            Y: the frame; valid: its pixels in the cost.
+            us: the frame period's inputs.
+            background_image: the unknown background's guess (H, W), or None.
+            variance: the pixel variance at a prediction (a function).
+        """
+        X = np.stack(joint)
+        y = self.lifted.exposure_outputs(X, us)  # (C, Ne, axes)
+        pred = self.camera.expected(y, self.lifted.timing.tf)
+        if background_image is not None:
+            pred = pred + background_image
+        r = np.where(valid, Y - pred, 0.0)
+        w = 1.0 / variance(pred)
+        score = 0.5 * np.sum(w * r * r, axis=(-2, -1))
+        return [joint[i] for i in np.argsort(score)]
+
+    def _regions(self, profile: np.ndarray, summed: int, sigma_k: float) -> list[tuple[int, int]]:
+        """The lit regions of a profile at rising thresholds: light the background guess
+        missed merges with the streak at a low one; the streak's bright turning points
+        stand alone at a high one."""
+        s = self.settings
+        floor = s.floor_sigmas * self.noise_std * np.sqrt(summed)
+        regions: list[tuple[int, int]] = []
+        for level in s.levels:
+            threshold = max(floor, level * float(profile.max()))
+            for r in bright_regions(profile, threshold, gap=s.region_gap * sigma_k):
+                if r not in regions and len(regions) < s.regions:
+                    regions.append(r)
+        return regions
+
+    def axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None,
+                        family: int = 0) -> list[np.ndarray]:
+        """States of axis ``a`` whose exposure path could have made the profile, best first.
+
+        ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
+        across the axis, ``measured`` the same without the guess (what candidates are scored
+        against); candidates from each lit region, over the free states of ``family``.
+        """
+        s = self.settings
+        L = self.lifted
+        n = L.n
+        sl = slice(a * n, (a + 1) * n)
+        O = L.O[a][:, sl].copy()  # (Ne, n)
+        O[:, np.setdiff1d(np.arange(n), self.families[family])] = 0.0  # held: zero in every candidate
+        c = L.input_outputs(us)[:, a]  # the inputs' part of the path
+        eta0 = float(self.camera.kernel.center[a])
+        sigma_k = float(self.camera.kernel.std[a])
+        # the kernel's variance along the axis as the camera samples it (integrated pixels add
+        # the unit box's 1/12)
+        order = (2, 0) if a == 0 else (0, 2)
+        var_k = sampled_central_moment(self.camera.kernel, *order, mode=self.camera.mode)
+        # each region seeds states with its light's mean path and, in case other light biases
+        # that mean, with means spread across the region
+        seeds = []
+        for lo, hi in self._regions(profile, summed, sigma_k):
+            margin = s.region_margin * sigma_k
+            mean, var = region_moments(profile, lo - margin, hi + margin, eta0, var_k)
+            spread = np.sqrt(var + mean**2) + s.spread_pad * sigma_k
+            seeds.append((mean, spread))
+            for m in np.linspace(lo, hi, s.means) - eta0:
+                seeds.append((float(m), spread))
+        design = self.design[family][a]
+        per = max(len(design) // len(seeds), 1)
+        X = np.concatenate([
+            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], self.ridge[family][a])
+            for k, (m, sp) in enumerate(seeds)
+        ])
+        binned = self.binned[a]
+        target = binned.bin(profile if measured is None else measured)
+        paths = X @ O.T + c  # (M, Ne)
+        score = binned.scores(paths + eta0, target)
+        # finer searches around the best few: the design's cloud shrunk about each of them
+        for frac in s.refine_scales:
+            best = distinct(paths, np.argsort(score), s.seed_separation * sigma_k, s.refine_seeds)
+            scale = frac * max(sp for _, sp in seeds)
+            per = max(len(design) // (s.refine_split * max(len(best), 1)), 1)
+            local = np.concatenate([X[i] + design[k * per % len(design):][:per] * scale for k, i in enumerate(best)])
+            local_paths = local @ O.T + c
+            X = np.concatenate([X, local])
+            paths = np.concatenate([paths, local_paths])
+            score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
+        picked = distinct(paths, np.argsort(score), s.pick_separation * sigma_k, s.per_axis)
+        out = []
+        for xa in (X[i] for i in picked):
+            x = np.zeros(self.nx)
+            x[sl] = xa
+            out.append(x)
+        return out

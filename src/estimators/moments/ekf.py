@@ -2,7 +2,7 @@
 
 State ``x(j, 0)`` at the frame rate, transition ``x(j+1, 0) = As x(j, 0) + Bs vec(us(j))``
 (filterpy's ``F = As``, ``B = Bs``): the correction is filterpy's ``update`` with the
-analytic Jacobian below; the covariance prediction ``P_prior = F P F^T + Q`` is the same
+analytic Jacobian below; the covariance prediction ``P_next = F P F^T + Q`` is the same
 equation as filterpy's ``predict``, evaluated by the estimator without its copies (the
 update's hot path), and the filter is left at the prior. Measurement: the image moments of orders 1..p of the
 background-subtracted frame (eq. 12; one axis ``m_1..m_p``, two axes every ``m_pq`` with
@@ -80,7 +80,11 @@ class MomentEKF(Estimator):
     """MBEp: an extended Kalman filter (``filterpy``) on the image moments of orders 1..p.
 
     Args:
-        plant, timing, camera, axes: the model (see :class:`~estimators.core.base.Estimator`).
+        plant: the mirror's plant, one for every axis or a list of one per axis (default
+            ``Plant.fsm()``; see :class:`~estimators.core.base.Estimator`).
+        timing: the multi-rate timing (default ``Timing()``).
+        camera: the camera model the estimator assumes (default ``Camera()``).
+        axes: 1 or 2, the mirror's axes.
         order: p, the highest moment order (2: the paper's MBE2).
         Q: (nx, nx) process noise of the frame-rate state (default: ``1e-4 P0``).
         R: measurement noise of the moments in pixel units about eta0: (M, M), (M,) a
@@ -88,12 +92,15 @@ class MomentEKF(Estimator):
         P0: (nx, nx) default a priori covariance of ``reset`` (see the module docstring).
         second_order: add :meth:`linearization_cov` to R in every update (default True):
             keeps a poor prior from an overconfident, overshooting first update.
+        disturbance: a :class:`~estimators.core.disturbance_model.DisturbanceModel` whose
+            states augment the mirror's (tones, a bias, a band-limited term), or None.
 
     Attributes:
-        ekf: the ``filterpy.kalman.ExtendedKalmanFilter`` (its ``x``, ``P`` the a priori
-            state and covariance between frames; read them, do not write them in place); ``P`` the covariance of the
-            latest a posteriori estimate (after ``predict`` without a frame, of the a priori
-            one); ``P_prior`` the covariance of ``x_prior``; ``orders`` the (p, q) measured.
+        ekf: the ``filterpy.kalman.ExtendedKalmanFilter``: between frames its ``x``, ``P``
+            are the next frame's prior, :attr:`x_next`/:attr:`P_next` (read them, do not
+            write them in place). ``x_prior``/``P_prior``, ``x_post``/``P_post`` and ``P``
+            are the base's (:class:`~estimators.core.base.Estimator`: filterpy's meanings).
+        orders: the (p, q) measured.
     """
 
     def __init__(
@@ -164,16 +171,13 @@ class MomentEKF(Estimator):
         self._base_sums = wy(base @ self._wx2T)
         self._ones_sums = wy(np.ones(cam.shape) @ self._wx2T)
 
-        self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
-        self._P0 = 0.5 * (self._P0 + self._P0.T)
-        if Q is None:
-            self.Q = self.default_Q(self._P0)
-        else:
-            self.Q = self._cov("Q", Q)
+        P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
+        self.P0 = 0.5 * (P0 + P0.T)
+        self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
         self.R = None if R is None else self._fixed_R(R)
 
         # per-axis length scales of the internal moment scaling (prior spread of the spot)
-        spread = np.sqrt(np.einsum("ain,nm,aim->a", lf.O, self._P0, lf.O) / lf.O.shape[1])
+        spread = np.sqrt(np.einsum("ain,nm,aim->a", lf.O, self.P0, lf.O) / lf.O.shape[1])
         ell = np.maximum(spread, kern.std[: self.axes])
         lx = ell[0]
         ly = ell[1] if self.axes == 2 else 1.0
@@ -219,10 +223,10 @@ class MomentEKF(Estimator):
     def reset(self, x0=None, P0=None) -> None:
         """A priori x(0, 0) and its covariance (default: the constructor's P0)."""
         super().reset(x0, P0)
-        if self.P_prior is None:
-            self.P_prior = self._P0.copy()
-        self.ekf.x = np.zeros(self.nx) if self.x_prior is None else self.x_prior.copy()
-        self.ekf.P = self.P_prior.copy()
+        if self.P_next is None:
+            self.P_next = self.P_prior = self.P0.copy()
+        self.ekf.x = np.zeros(self.nx) if self.x_next is None else self.x_next.copy()
+        self.ekf.P = self.P_next.copy()
 
     # model ---------------------------------------------------------------------------------
     def measure(self, Y) -> np.ndarray:
@@ -510,25 +514,27 @@ class MomentEKF(Estimator):
         ), on_sensor=on_sensor)
 
     def _propagate_cov(self, P, us):
-        """``P_prior = F P F^T + Q`` with ``F = As`` (filterpy's predict step; done here in one
+        """``P_next = F P F^T + Q`` with ``F = As`` (filterpy's predict step; done here in one
         product chain, as filterpy does it, without its copies of the state), and the filter
         left at the prior."""
         As = self.lifted.As
         Pn = As @ P @ As.T + self.Q
         Pn = 0.5 * (Pn + Pn.T)
-        self.ekf.x, self.ekf.P = self.x_prior, Pn
+        self.ekf.x, self.ekf.P = self.x_next, Pn
         return Pn
 
     # batched corrections (estimators.core.batch.update_many) ---------------------------------------
-    def _batch_model(self) -> tuple:
+    batched_correction = True
+
+    def _batch_constants(self) -> tuple:
         lf = self.lifted
         return (self.axes, self.nx, self.order, self.second_order, self._var_floor) + tuple(
             None if a is None else np.ascontiguousarray(a).tobytes()
             for a in (lf.O, lf.Gc, self._K, self._scale, self.R))
 
-    @staticmethod
-    def _correct_many(requests) -> list[Correction | None]:
-        """:meth:`_correct` of many filters of one model (:meth:`_batch_model`) at once:
+    @classmethod
+    def correct_many(cls, requests) -> list[Correction | None]:
+        """:meth:`_correct` of many filters of one :attr:`batch_model` at once:
         filterpy's ``update`` equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
         ``x = x + K y``, ``P = (I - K H) P (I - K H)^T + K R K^T``) on stacked arrays, each
         filter's ``ekf`` left as its own update leaves it. None where the frame is off the

@@ -26,7 +26,7 @@ order. With ``R`` the first moment's noise covariance under the camera's pixel v
 (w_b - m_b) var / (sum S)^2``), the Joseph form for any gain::
 
     P_post  = (I - Lpost Cs) P_prior (I - Lpost Cs)^T + Lpost R Lpost^T
-    P_prior = As P_post As^T + Q                               (Q = 1e-4 P0, P0 default_P0)
+    P_next  = As P_post As^T + Q                               (Q = 1e-4 P0, P0 default_P0)
 
 so ``P_prior``/``P_post`` say how far to trust MBE1, as MomentEKF's and IBE's do.
 """
@@ -151,10 +151,21 @@ class MBE1(Estimator):
     """First-moment Luenberger observer at the frame rate, eq. 21-25.
 
     Args:
-        plant, timing, camera, axes: the model (see :class:`~estimators.core.base.Estimator`).
+        plant: the mirror's plant, one for every axis or a list of one per axis (default
+            ``Plant.fsm()``; see :class:`~estimators.core.base.Estimator`).
+        timing: the multi-rate timing (default ``Timing()``).
+        camera: the camera model the estimator assumes (default ``Camera()``).
+        axes: 1 or 2, the mirror's axes.
         poles: eigenvalues of the error dynamics ``As - L Cs``; n per axis (used for every
             axis) or (axes, n). Default: every pole at :data:`DEFAULT_POLE` (0.5).
         L: the gain (nx, axes) of eq. 21 directly (overrides ``poles``).
+        P0: (nx, nx) covariance of ``reset(x0=...)`` without one (default
+            :meth:`~estimators.core.base.Estimator.default_P0`): where the fixed-gain error
+            covariance that MBE1 propagates starts.
+        Q: (nx, nx) process noise per frame period of that covariance (default ``1e-4 P0``).
+        disturbance: a :class:`~estimators.core.disturbance_model.DisturbanceModel` whose
+            states augment the mirror's (a bias or a band-limited term; one moment does not
+            observe a tone), or None.
 
     Attributes:
         L: the a priori gain of eq. 21; ``Lpost`` its a posteriori form (``As Lpost = L``).
@@ -205,8 +216,8 @@ class MBE1(Estimator):
             raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
         kern = self.camera.kernel
         self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
-        self._P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
-        self.Q = self.default_Q(self._P0) if Q is None else self._cov("Q", Q)
+        self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
+        self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
         H, W = self.camera.shape
         center = self.camera.kernel.center
         self._dx = np.arange(W, dtype=float) - center[0]
@@ -281,18 +292,20 @@ class MBE1(Estimator):
             x_post, P_post,
             Diagnostics(iterations=0, cost=float(resid @ resid), converged=True,
                         moment_residual=resid.copy()),
-            x_prior=x_next,
+            x_next=x_next,
         )
 
     # batched corrections (estimators.core.batch.update_many) ---------------------------------------
-    def _batch_model(self) -> tuple:
+    batched_correction = True
+
+    def _batch_constants(self) -> tuple:
         lf = self.lifted
         return (self.axes, self.nx) + tuple(
             np.ascontiguousarray(a).tobytes() for a in (self.L, self.Lpost, lf.As, lf.Bs, lf.Cs, lf.Ds))
 
-    @staticmethod
-    def _correct_many(requests) -> list[Correction | None]:
-        """:meth:`_correct` of many estimators of one model (:meth:`_batch_model`) at once,
+    @classmethod
+    def correct_many(cls, requests) -> list[Correction | None]:
+        """:meth:`_correct` of many estimators of one :attr:`batch_model` at once,
         the frames' moments and noise stacked; None where the frame holds no net light or the
         estimator has no covariance (its own ``_correct`` reports it)."""
         if any(r.est.P_prior is None for r in requests):
@@ -314,6 +327,6 @@ class MBE1(Estimator):
         return [
             Correction(x_post[b], P_post[b], Diagnostics(
                 iterations=0, cost=float(cost[b]), converged=True, moment_residual=resid[b].copy(),
-            ), x_prior=x_next[b]) if lit[b] else None
+            ), x_next=x_next[b]) if lit[b] else None
             for b in range(len(requests))
         ]

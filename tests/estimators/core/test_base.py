@@ -7,6 +7,7 @@ import pytest
 
 from blur_env import Camera, StrayLight
 from estimators import IBE, MBE1, MomentEKF
+from estimators.ibe import GaussNewtonSettings, StartupSettings
 
 U = np.zeros((400, 1))
 X0 = np.array([-4.52659295, 0.01730615])
@@ -23,7 +24,7 @@ def test_spotless_first_frame_waits_for_the_start_up():
     est = IBE(camera=cam)
     est.reset()
     x = est.update(np.full(cam.shape, cam.background), U)
-    assert est.diagnostics.skipped and est.x_prior is None
+    assert est.diagnostics.skipped and est.x_prior is None and est.x_next is None
     np.testing.assert_array_equal(x, np.zeros(2))
     est.update(frame(cam, X0, rng), U)
     est.update(frame(cam, est.lifted.next_start(X0, U), rng), U)
@@ -69,12 +70,12 @@ def test_huber_cost_is_the_huber_loss_of_the_residual():
 def test_off_sensor_estimate_is_flagged_or_reacquired():
     cam = Camera()
     img = frame(cam, X0, np.random.default_rng(4))
-    est = IBE(camera=cam, max_iter=5, reacquire=None)
+    est = IBE(camera=cam, solver=GaussNewtonSettings(max_iter=5), reacquire=None)
     est.reset(x0=[0.0, 4.5])  # a prior 4000 px off the sensor: no light, no gradient
     est.update(img, U)
     assert not est.diagnostics.converged
     assert "off the sensor" in est.diagnostics.reason
-    est = IBE(camera=cam, max_iter=5)  # by default the start-up runs again on the frame
+    est = IBE(camera=cam, solver=GaussNewtonSettings(max_iter=5))  # by default the start-up runs again on the frame
     est.reset(x0=[0.0, 4.5])
     x = est.update(img, U)
     assert est.diagnostics.extra["reacquired"] and "re-acquired" in est.diagnostics.reason
@@ -106,18 +107,18 @@ def test_bad_reset_raises(kwargs, error):
 
 
 @pytest.mark.parametrize(
-    "kwargs, error",
+    "make, error, field",
     [
-        ({"huber_delta": "a"}, TypeError),
-        ({"candidates": 0}, ValueError),
-        ({"hypotheses": -3}, ValueError),
-        ({"horizon": 1.5}, TypeError),
-        ({"stat_tol": -1.0}, ValueError),
+        (lambda: IBE(huber_delta="a"), TypeError, "huber_delta"),
+        (lambda: IBE(startup=StartupSettings(candidates=0)), ValueError, "candidates"),
+        (lambda: IBE(startup=StartupSettings(hypotheses=-3)), ValueError, "hypotheses"),
+        (lambda: IBE(horizon=1.5), TypeError, "horizon"),
+        (lambda: IBE(solver=GaussNewtonSettings(stat_tol=-1.0)), ValueError, "stat_tol"),
     ],
 )
-def test_bad_ibe_options_raise(kwargs, error):
-    with pytest.raises(error, match=next(iter(kwargs))):
-        IBE(**kwargs)
+def test_bad_ibe_options_raise(make, error, field):
+    with pytest.raises(error, match=field):
+        make()
 
 
 def test_numpy_integer_options_are_accepted():
@@ -156,7 +157,7 @@ def test_from_env_leaves_the_worlds_stray_light_out_of_the_model():
         for _ in range(8):
             est.update(cam.capture(est.lifted.exposure_outputs(x, U), 1e-3, rng), U)
             x = est.lifted.next_start(x, U)
-        errors[known] = np.linalg.norm(est.x_prior - x) / np.linalg.norm(X0)
+        errors[known] = np.linalg.norm(est.x_next - x) / np.linalg.norm(X0)
     assert errors[False] > 5 * errors[True]
 
 

@@ -1,5 +1,6 @@
 """Batched updates (:mod:`estimators.core.batch`): ``update_many`` gives every estimator what its
-own ``update`` gives, with the IBE's tracked fits solved as one batch."""
+own ``update`` gives, with the IBE's fits and the moment estimators' corrections served in
+batches by the solve requests' ``solve_many`` (the batching protocol)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from blur_env import Camera, GaussianKernel, Plant, Timing
 from blur_env.env import TipTiltMirrorEnv
 from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, DisturbanceModel, MomentEKF
-from estimators.core.batch import BatchGaussNewton, update_many
+from estimators.core.batch import update_many
+from estimators.ibe.solver import SolveRequest
 
 N_ENVS = 5
 
@@ -52,24 +54,27 @@ def _compare(make, frames, us, spy=None):
             # in units of the standard deviations (a weakly seen state's block is ill-conditioned:
             # its entries carry the rounding of the two solvers' sums, amplified)
             assert float(np.max(np.abs(b.P_post - e.P_post) / np.outer(sigma, sigma))) < 1e-7
-            np.testing.assert_allclose(b.x_prior, e.x_prior, rtol=1e-8, atol=1e-6 * float(sigma.max()))
+            np.testing.assert_allclose(b.x_next, e.x_next, rtol=1e-8, atol=1e-6 * float(sigma.max()))
     return worst
 
 
 @pytest.fixture
 def count_batched(monkeypatch):
-    """How many fits the batched solver delivered (None ones went to the per-env solver)."""
-    counts = {"fits": 0, "declined": 0, "kinds": set()}
-    run = BatchGaussNewton.run
+    """How many fits the IBE's batches delivered, how many had gross outliers dropped (and
+    were polished in the batch), and the kinds of batch: (frames, coarse, all tracked)."""
+    counts = {"fits": 0, "outliers": 0, "kinds": set()}
+    many = SolveRequest.solve_many.__func__
 
-    def spy(self):
-        fits = run(self)
+    def spy(cls, requests):
+        fits = many(cls, requests)
         counts["fits"] += sum(f is not None for f in fits)
-        counts["declined"] += sum(f is None for f in fits)
-        counts["kinds"].add((self.M.shape[1], self.coarse, bool(self.tracked.all())))
+        counts["outliers"] += sum(f.outliers > 0 for f in fits)
+        nx = requests[0].model.nx
+        tracked = all(r.info is not None and np.any(r.info[:nx, :nx]) for r in requests)
+        counts["kinds"].add((len(requests[0].window), bool(requests[0].coarse), tracked))
         return fits
 
-    monkeypatch.setattr(BatchGaussNewton, "run", spy)
+    monkeypatch.setattr(SolveRequest, "solve_many", classmethod(spy))
     return counts
 
 
@@ -113,11 +118,11 @@ def test_left_out_pixels_and_gross_outliers(count_batched):
         frames[j][1][0, 800] = np.nan  # no information
         frames[j][2] = frames[j][2].copy()
         # pairs of hot pixels (not lone spikes, which every estimator masks): gross outliers
-        # that Huber's loss drops, on the per-env solver
+        # that Huber's loss drops, in the batch as in a single fit
         frames[j][2][0, [300, 301, 900, 901]] += 400.0
     worst = _compare(lambda: IBE.from_env(env), frames, us)
     assert worst < 1e-6
-    assert count_batched["declined"] >= 1  # the frames with gross outliers went to the per-env solver
+    assert count_batched["outliers"] >= 1  # the frames with gross outliers were polished in their batch
 
 
 def test_a_two_axis_sensor_batched(count_batched):
@@ -167,13 +172,15 @@ def test_a_bad_frame_raises_after_the_others_are_updated():
 
 def test_a_failing_batch_falls_back_to_the_per_env_solver(monkeypatch):
     env, frames, us = _frames(4)
+    calls = []
 
-    def broken(self):
+    def broken(cls, requests):
+        calls.append(len(requests))
         raise np.linalg.LinAlgError("singular")
 
-    monkeypatch.setattr(BatchGaussNewton, "run", broken)
+    monkeypatch.setattr(SolveRequest, "solve_many", classmethod(broken))
     assert _compare(lambda: IBE.from_env(env), frames, us) == 0.0
-    assert batch.MIN_BATCH >= 2
+    assert calls and batch.MIN_BATCH >= 2
 
 
 @pytest.fixture
@@ -181,14 +188,14 @@ def count_corrections(monkeypatch):
     """How many moment corrections the batched path delivered, by class."""
     counts = {"MBE1": 0, "MomentEKF": 0}
     for cls in (MBE1, MomentEKF):
-        many = cls._correct_many
+        many = cls.correct_many.__func__
 
-        def spy(requests, many=many, name=cls.__name__):
-            out = many(requests)
+        def spy(klass, requests, many=many, name=cls.__name__):
+            out = many(klass, requests)
             counts[name] += sum(c is not None for c in out)
             return out
 
-        monkeypatch.setattr(cls, "_correct_many", staticmethod(spy))
+        monkeypatch.setattr(cls, "correct_many", classmethod(spy))
     return counts
 
 
@@ -268,14 +275,14 @@ def test_only_estimators_of_one_model_batch_together(count_corrections, monkeypa
     makers = [lambda: MBE1.from_env(env), lambda: MBE1.from_env(env, poles=[0.2, 0.3]),
               lambda: MBE1.from_env(env), lambda: MBE1.from_env(env, poles=[0.2, 0.3]), lambda: MBE1.from_env(other)]
     sizes = []
-    many = MBE1._correct_many
+    many = MBE1.correct_many.__func__
 
-    def spy(requests):
+    def spy(cls, requests):
         ests = [r.est for r in requests]
         sizes.append((len(ests), len({id(e.camera) for e in ests}), len({e.L.tobytes() for e in ests})))
-        return many(requests)
+        return many(cls, requests)
 
-    monkeypatch.setattr(MBE1, "_correct_many", staticmethod(spy))
+    monkeypatch.setattr(MBE1, "correct_many", classmethod(spy))
     own = [m() for m in makers]
     batched = [m() for m in makers]
     for Ys in frames:

@@ -42,7 +42,6 @@ CASES = st.one_of(
     st.tuples(st.just(MomentEKF), st.just("second_order"), numbers),
     st.tuples(st.just(IBE), st.just("horizon"), numbers),
     st.tuples(st.just(IBE), st.just("huber_delta"), numbers),
-    st.tuples(st.just(IBE), st.just("stat_tol"), numbers),
     st.tuples(st.just(IBE), st.just("reacquire"), numbers),
     st.tuples(st.just(IBE), st.just("background_drift"), numbers),
     st.tuples(st.just(IBE), st.just("weighting"), st.one_of(numbers, st.sampled_from(["camera", "x"]))),
@@ -75,6 +74,6 @@ def test_an_argument_is_named_or_the_results_are_finite(case):
         assert name in str(exc), (field, value, exc)
         return
     x = est.update(FRAME, U)
-    assert np.all(np.isfinite(x)) and np.all(np.isfinite(est.x_prior))
-    if est.P_prior is not None:
-        assert np.all(np.isfinite(est.P_prior))
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(est.x_next))
+    if est.P_next is not None:
+        assert np.all(np.isfinite(est.P_next))

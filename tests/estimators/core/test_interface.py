@@ -32,17 +32,30 @@ def test_filterpy_names_and_repr(cls):
     est.reset(x0=X0)
     assert est.x_post is None and est.P_post is None
     np.testing.assert_array_equal(est.x_prior, X0)
+    assert est.x_next is est.x_prior and est.P_next is est.P_prior  # the coming frame's prior
     assert est.P_prior.shape == (2, 2) and est.P is est.P_prior
+    P_reset = est.P_prior
     Y, us, _ = _recording(est, 1)
-    est.update(Y[0], us[0])
+    x_post = est.update(Y[0], us[0])
+    # filterpy's names: the prior the frame was fused with, its posterior, the next prior
+    np.testing.assert_array_equal(est.x_prior, X0)
+    assert est.P_prior is P_reset
+    np.testing.assert_array_equal(est.x_post, x_post)
     assert est.x_post.shape == (2,) and est.P_post.shape == (2, 2)
     assert np.trace(est.P_post) < np.trace(est.P_prior) * 1e3  # a covariance, not a stale P0
+    assert not np.array_equal(est.P_post, est.P_prior)
     assert est.P is est.P_post
-    # the a priori covariance is the a posteriori one propagated
+    # the next frame's prior is the a posteriori estimate propagated
     As = est.lifted.As
-    np.testing.assert_allclose(est.P_prior, As @ est.P_post @ As.T + est.Q, rtol=1e-9, atol=1e-18)
-    est.predict(us[0])
-    assert est.x_post is None and est.P is est.P_prior
+    np.testing.assert_allclose(est.x_next, est.lifted.next_start(x_post, us[0]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(est.P_next, As @ est.P_post @ As.T + est.Q, rtol=1e-9, atol=1e-18)
+    # predict() keeps the posterior (as filterpy's does); the prediction is the new prior
+    post, P_post, x_next, P_next = est.x_post, est.P_post, est.x_next, est.P_next
+    x = est.predict(us[0])
+    assert est.x_post is post and est.P_post is P_post
+    np.testing.assert_array_equal(x, est.lifted.next_start(x_next, us[0]))
+    np.testing.assert_allclose(est.P_next, As @ P_next @ As.T + est.Q, rtol=1e-9, atol=1e-18)
+    assert est.x_prior is est.x_next and est.P_prior is est.P_next and est.P is est.P_next
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
@@ -64,10 +77,11 @@ def test_run_is_the_update_loop(cls):
         if j == 2:
             ref.predict(us[j])
             continue
-        np.testing.assert_allclose(ref.x_prior, res.x_prior[j], rtol=1e-12)
+        np.testing.assert_allclose(ref.x_next, res.x_prior[j], rtol=1e-12)
         np.testing.assert_allclose(ref.update(Y[j], us[j]), res.x_post[j], rtol=1e-12)
+        np.testing.assert_allclose(ref.x_prior, res.x_prior[j], rtol=1e-12)
         np.testing.assert_allclose(ref.trajectory()[:-1], res.trajectory[j * 400 : (j + 1) * 400], rtol=1e-12)
-    np.testing.assert_allclose(res.trajectory[-1], ref.x_prior, rtol=1e-12)
+    np.testing.assert_allclose(res.trajectory[-1], ref.x_next, rtol=1e-12)
     assert np.max(np.abs(res.x_post[-1] - xs[-1])) < 0.25 * np.max(np.abs(xs[-1]))
 
 

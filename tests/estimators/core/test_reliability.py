@@ -13,6 +13,7 @@ import pytest
 from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
 from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, FastStateObservation, MomentEKF, calibrate_kernel, lift
+from estimators.ibe import StartupSettings
 
 ESTIMATORS = [MBE1, MomentEKF, IBE]
 Z = np.zeros(1, np.float32)
@@ -108,7 +109,7 @@ def test_divergence_is_noticed_and_the_estimator_restarts():
     assert seen[0][:2] == (False, False) and "off the sensor" in seen[0][2]
     assert seen[1][1] and "diverged" in seen[1][2] and seen[1][0]
     assert _Diverging.restarts == 1 and not seen[2][1]
-    assert np.all(np.isfinite(est.x_prior)) and np.all(np.abs(est.x_prior) < 10)
+    assert np.all(np.isfinite(est.x_next)) and np.all(np.abs(est.x_next) < 10)
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
@@ -123,7 +124,8 @@ def test_saturated_or_empty_frames_carry_no_position(cls, value):
     np.testing.assert_array_equal(x, prior)
     if P_prior is not None:  # a skipped frame is a prediction: no information comes in
         As = est.lifted.As
-        np.testing.assert_allclose(est.P_prior, As @ P_prior @ As.T + est.Q, rtol=1e-9)
+        np.testing.assert_allclose(est.P_next, As @ P_prior @ As.T + est.Q, rtol=1e-9)
+        assert est.P_prior is not None and np.array_equal(est.P_prior, P_prior)  # what it was fused with
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
@@ -155,7 +157,7 @@ def test_ibe_with_minus_inf_pixel_on_a_cold_start():
     Y = obs["image"].astype(float)
     Y[0, 10] = -np.inf
     est.update(Y, U)
-    assert est.diagnostics.masked == 1 and np.all(np.isfinite(est.x_prior))
+    assert est.diagnostics.masked == 1 and np.all(np.isfinite(est.x_next))
 
 
 # bad arguments: an error naming the field ---------------------------------------------------
@@ -183,8 +185,8 @@ BAD = [
     (lambda: MBE1(poles=[True, False]), InvalidInputError, "poles"),
     (lambda: MBE1(L=[1e300, 1e300]), ValueError, "unit circle"),
     (lambda: MomentEKF(order=55), ValueError, "order"),
-    (lambda: IBE(candidates=10**9), ValueError, "candidates"),
-    (lambda: IBE(hypotheses=10**4), ValueError, "hypotheses"),
+    (lambda: IBE(startup=StartupSettings(candidates=10**9)), ValueError, "candidates"),
+    (lambda: IBE(startup=StartupSettings(hypotheses=10**4)), ValueError, "hypotheses"),
     (lambda: IBE(horizon=10**4), ValueError, "horizon"),
     (lambda: MBE1.from_env(gym.make("TipTiltMirror-v0"), stray_light_known="no"), InvalidInputError,
      "stray_light_known"),
@@ -214,7 +216,7 @@ def test_a_reset_covariance_without_a_state_is_the_start_ups(cls):
         est = cls(camera=cam)
         est.reset(P0=P0)
         est.update(Y, U)
-        runs.append(est.P_prior.copy())
+        runs.append(est.P_next.copy())
     assert not np.allclose(runs[0], runs[1])
 
 

@@ -7,9 +7,9 @@ import pytest
 from estimators.experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table, run_loop
 
 SMALL = {"max_frames": 6}
+
+
 @pytest.mark.slow
-
-
 def test_every_controller_closes_the_loop_on_every_scenario():
     result = control_benchmark(seeds=1, env_kwargs=SMALL, n_jobs=2)
     assert set(result["scenarios"]) == set(SCENARIOS)
@@ -42,9 +42,9 @@ def test_an_episode_is_deterministic_and_reports_its_parts():
 def test_bad_arguments(bad, match):
     with pytest.raises(ValueError, match=match):
         control_benchmark(env_kwargs=SMALL, **bad)
+
+
 @pytest.mark.slow
-
-
 def test_a_disturbance_model_lets_the_ibe_loop_cancel_vibration_above_nyquist():
     """5 and 12 Hz tones, frames every 400 ms: the disturbance-aware IBE loop holds the spot
     to about a pixel, a camera-rate loop cannot follow at all; on the drift (DC plus a

@@ -13,9 +13,9 @@ from estimators.experiments.episode import paper_setup
 def defaults():
     """The default comparison: the paper's setup, 5 seeds, 30 frames (about 3 s)."""
     return compare()
+
+
 @pytest.mark.slow
-
-
 def test_layout(defaults):
     r = defaults.results
     assert set(r) == {"config", "estimators"}

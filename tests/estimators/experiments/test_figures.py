@@ -132,9 +132,9 @@ def test_fig11_says_which_state_is_the_rate_and_which_the_output(comparison):
     e1, e2 = fig.axes[:2]
     assert "$e_1$" in e1.get_title() and "the rate" in e1.get_title()
     assert "$e_2$" in e2.get_title() and "the output's state" in e2.get_title()
+
+
 @pytest.mark.slow
-
-
 def test_compare_figures_writes_three_pngs(comparison, tmp_path):
     import matplotlib.pyplot as plt
 

@@ -119,9 +119,9 @@ SCHEDULER_GOES_AWAY = textwrap.dedent("""
     sys.exit(cli.main(["sweep", "noise", "--quick", "--seeds", "200", "--frames", "4", "--no-progress",
                        "--out", sys.argv[1], "--scheduler", cluster.scheduler_address]))
 """)
+
+
 @pytest.mark.slow
-
-
 def test_a_scheduler_that_goes_away_mid_run_exits_2_with_a_message(tmp_path):
     """A real Dask scheduler (LocalCluster) closed while the sweep's 400 tasks run."""
     pytest.importorskip("distributed")

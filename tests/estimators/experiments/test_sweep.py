@@ -16,9 +16,9 @@ def _errors(result):
 @pytest.fixture(scope="module")
 def serial():
     return {name: sweep(name, TINY, seeds=3, quick=True, n_jobs=1) for name in SWEEPS}
+
+
 @pytest.mark.slow
-
-
 def test_every_sweep_runs_and_writes_its_columns(serial):
     for name, result in serial.items():
         values = SWEEPS[name].quick
@@ -48,9 +48,9 @@ def test_joblib_gives_the_serial_results(serial):
     parallel = sweep("stray-far", TINY, seeds=3, quick=True, n_jobs=2)
     assert _errors(parallel) == _errors(serial["stray-far"])
     assert parallel.config["backend"] == "joblib"
+
+
 @pytest.mark.slow
-
-
 def test_dask_cluster_gives_the_serial_results(serial):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:

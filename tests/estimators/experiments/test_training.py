@@ -20,17 +20,17 @@ def run_dir(tmp_path_factory):
     config = train("ppo", 256, str(out), scenario="vibration", estimator="ibe", n_envs=2, max_frames=2)
     assert config["policy"] == "MlpPolicy" and config["fps"] > 0 and config["estimator"] == "ibe"
     return out
+
+
 @pytest.mark.slow
-
-
 def test_a_run_directory_holds_the_model_its_statistics_and_logs(run_dir):
     assert {p.name for p in run_dir.iterdir()} >= {"model.zip", "vecnormalize.pkl", "config.json", "tb"}
     config = json.loads((run_dir / "config.json").read_text())
     assert config["scenario"] == "vibration" and config["control_steps"] == 10 and config["gamma"] == 0.99
     assert any((run_dir / "tb").iterdir())  # TensorBoard's event files
+
+
 @pytest.mark.slow
-
-
 def test_the_best_evaluated_agent_is_kept(tmp_path):
     config = train("ppo", 512, str(tmp_path), scenario="none", n_envs=2, max_frames=1, eval_every=128)
     steps = [step for step, _ in config["evaluations"]]
@@ -69,9 +69,9 @@ def test_the_training_env_passes_sb3s_checker():
     from stable_baselines3.common.env_checker import check_env
 
     check_env(make_training_env("drift", "ekf", max_frames=2), warn=True)
+
+
 @pytest.mark.slow
-
-
 def test_train_and_control_from_the_command_line(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # control writes ./control by default
     out = tmp_path / "agent"
@@ -83,14 +83,14 @@ def test_train_and_control_from_the_command_line(tmp_path, capsys, monkeypatch):
     data = json.loads(capsys.readouterr().out)
     assert "policy" in data["scenarios"]["none"]
     assert (tmp_path / "control" / "manifest.json").is_file()
+
+
 @pytest.mark.slow
-
-
 def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_path):
     """PPO on ``blur-env train``'s defaults (40 000 agent steps through the moment EKF, 16
     envs, seed 0, about 20 s), evaluated as ``blur-env control`` does (the vibration task,
     seeds 0 to 2): it never leaves the sensor and its mean RMS from frame 3 is below 0.8x no
-    control's and the camera loop's (README: 26.7 px against 42.6 and 57.7)."""
+    control's and the camera loop's (docs/control.md: 26.7 px against 42.6 and 57.7)."""
     from estimators.experiments.closed_loop import run_loop
     from estimators.experiments.training import DEFAULT_STEPS
 
@@ -101,3 +101,48 @@ def test_the_default_budget_learns_to_beat_no_control_and_the_camera_loop(tmp_pa
     assert not any(r["left_sensor"] for rs in runs.values() for r in rs)
     rms = {c: float(np.mean([r["rms_px_steady"] for r in rs])) for c, rs in runs.items()}
     assert rms["policy"] < 0.8 * min(rms["zero"], rms["frame_rate"]), rms
+
+
+def test_training_imports_without_sb3_and_its_evaluations_say_what_to_install():
+    """Without stable-baselines3 the training module still imports (its env builders need no
+    SB3); the evaluations' module, which imports SB3 at its top, says what to install."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "sys.modules['stable_baselines3'] = None  # as if not installed: importing it raises ImportError\n"
+        "import estimators.experiments.training\n"
+        "try:\n"
+        "    import estimators.experiments.keep_best\n"
+        "except ImportError as exc:\n"
+        "    print(exc)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "need stable-baselines3: pip install 'blur-env[rl]'" in proc.stdout
+
+
+def test_an_evaluation_episode_is_deterministic():
+    """The evaluations score an agent on fixed seeds: the same agent, statistics and seed give
+    the same return, the sum of the episode's rewards."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from estimators.experiments.keep_best import EVAL_SEED, episode_return
+
+    def make():
+        return make_training_env("vibration", "mbe1", max_frames=1)
+
+    norm = VecNormalize(DummyVecEnv([make]))
+    model = PPO("MlpPolicy", norm, n_steps=64, batch_size=64, seed=0, device="cpu")
+    env = make()
+    first = episode_return(model, norm, env, EVAL_SEED)
+    assert episode_return(model, norm, env, EVAL_SEED) == first and np.isfinite(first) and first < 0
+    obs, _ = env.reset(seed=EVAL_SEED)
+    total, done = 0.0, False
+    while not done:
+        action, _ = model.predict(norm.normalize_obs(np.asarray(obs, np.float32)[None]), deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(action[0])
+        total, done = total + float(reward), terminated or truncated
+    assert total == first

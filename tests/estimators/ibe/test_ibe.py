@@ -210,11 +210,36 @@ def test_nan_and_saturated_pixels_are_excluded(vec):
     "kwargs",
     [{"horizon": 0}, {"weighting": "cauchy"}, {"loss": "l1"}, {"huber_delta": -1.0},
      {"background": "poly"}, {"background_spacing": -1.0}, {"background_drift": -1.0},
-     {"max_iter": 0}],
+     {"solver": {"max_iter": 0}}, {"startup": 4}],
 )
 def test_bad_options_raise(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         IBE(**kwargs)
+
+
+def test_the_weighting_has_no_alias():
+    """``weighting="poisson"`` (once the camera's weights under another name) is refused,
+    naming the value and the accepted ones."""
+    with pytest.raises(ValueError, match="weighting must be 'camera' or 'uniform', got 'poisson'"):
+        IBE(weighting="poisson")
+
+
+@pytest.mark.parametrize("old, value", [("max_iter", 2), ("xtol", 0.5), ("ftol", 0.5), ("stat_tol", 0.5),
+                                        ("hypotheses", 2), ("candidates", 2)])
+def test_the_tuned_internals_are_settings_objects(old, value):
+    """The solver's and the start-up's numbers moved into their settings objects: the old flat
+    keyword is an unknown argument, and the settings object takes it."""
+    from estimators.ibe import GaussNewtonSettings, StartupSettings
+
+    with pytest.raises(TypeError, match=old):
+        IBE(**{old: value})
+    if old in ("hypotheses", "candidates"):
+        est = IBE(startup=StartupSettings(**{old: value}))
+        assert getattr(est.startup, old) == value and est.solver == GaussNewtonSettings()
+    else:
+        est = IBE(solver=GaussNewtonSettings(**{old: value}))
+        assert getattr(est.solver, old) == value and est.model.solver is est.solver
+        assert est.startup == StartupSettings()
 
 
 def test_bad_update_input_raises():
@@ -237,7 +262,7 @@ def test_robust_options_run_on_noisy_frames(vec):
     us = vec["inputs"][:, None]
     rng = np.random.default_rng(2)
     img = cam.capture(lift(Plant.fsm(), Timing()).exposure_outputs(vec["x0"], us), 1e-3, rng)
-    for est in (IBE(camera=cam, weighting="poisson"), IBE(camera=cam, loss="huber")):
+    for est in (IBE(camera=cam, weighting="camera"), IBE(camera=cam, loss="huber")):
         est.reset(x0=vec["x0"] * 0.7)
         x = est.update(img, us)
         assert np.linalg.norm(x - vec["x0"]) < 0.02 * np.linalg.norm(vec["x0"])
@@ -372,100 +397,11 @@ def test_cold_start_fit_reaches_the_minimum_near_the_truth():
     assert bad <= 1, bad
 
 
-# the Gauss-Newton helper (estimators.ibe.estimator._MapProblem / _GaussNewton) ----------------------------
-def _problem(loss: str, with_prior: bool, seed: int = 0):
-    """A one-frame MAP problem on the default camera (uniform weights: exact gradients)."""
-    from estimators.ibe.estimator import _Entry, _MapProblem
-
-    rng = np.random.default_rng(seed)
-    est = IBE(camera=Camera(), weighting="uniform", loss=loss, huber_delta=1.0)
-    us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
-    x_true = np.array([0.3, -0.05])
-    frame = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
-    nz = est.nx + est.nb
-    if with_prior:
-        A = rng.normal(size=(nz, nz))
-        info, zbar = A @ A.T / nz + np.eye(nz), rng.normal(0.0, 0.1, nz)
-    else:
-        info, zbar = None, None
-    problem = _MapProblem(est, [_Entry(frame, us, zbar, info)], zbar, info)
-    theta, c = x_true + np.array([0.02, 0.004]), rng.normal(0.0, 1.0, est.nb)
-    return est, problem, theta, c
-
-
-@pytest.mark.parametrize("loss", ["l2", "huber"])
-@pytest.mark.parametrize("with_prior", [False, True])
-def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior):
-    """``g = J^T W r - Lambda (z - zbar)`` is minus the gradient of the MAP cost (exact with
-    uniform weights, for Huber's loss too: ``W`` holds ``rho'(s) / s``)."""
-    est, p, theta, c = _problem(loss, with_prior)
-    nx = est.nx
-
-    def cost(z):
-        r, pred, _ = p.evaluate(z[:nx], z[nx:], False)
-        return p.data_cost(r, p.base_weights(pred)) + p.prior_cost(z[:nx], z[nx:])
-
-    r, pred, J = p.evaluate(theta, c, True)
-    wb = p.base_weights(pred)
-    H, g = p.normal_equations(r, p.irls_weights(r, wb), J, theta, c)
-    assert H.shape == (nx + est.nb,) * 2 and np.allclose(H, H.T)
-    z = np.concatenate([theta, c])
-    h = np.concatenate([1e-7 * np.ones(nx), 1e-4 * np.ones(est.nb)])
-    numeric = np.array([(cost(z + h[i] * e) - cost(z - h[i] * e)) / (2 * h[i]) for i, e in enumerate(np.eye(len(z)))])
-    np.testing.assert_allclose(-g, numeric, rtol=2e-4, atol=1e-6 * np.abs(numeric).max())
-    # the state's block alone is the joint system's leading block
-    Hx, gx = p.normal_equations(r, p.irls_weights(r, wb), J, theta, c, joint=False)
-    np.testing.assert_allclose(Hx, H[:nx, :nx], rtol=1e-12)
-    np.testing.assert_allclose(gx, g[:nx], rtol=1e-12)
-
-
-def test_gauss_newton_reaches_the_minimum_and_reports_the_hessian():
-    """From a start a few percent off, the solve converges where the gradient vanishes (to
-    the noise: a step below stat_tol standard deviations) and returns the joint Hessian."""
-    from estimators.ibe.estimator import _GaussNewton
-
-    est, p, theta, c = _problem("l2", True)
-    fit = _GaussNewton(p, theta, c, max_iter=30, xtol=0.0, ftol=0.0, stat_tol=1e-6).run()
-    assert fit.converged and fit.iterations <= 30 and fit.outliers == 0
-    r, pred, J = p.evaluate(fit.theta, fit.c, True)
-    H, g = p.normal_equations(r, p.irls_weights(r, p.base_weights(pred)), J, fit.theta, fit.c)
-    step = np.linalg.solve(H, g)
-    assert float(step @ H @ step) <= 1e-6  # within a thousandth of a standard deviation
-    assert fit.hessian.shape == H.shape
-    np.testing.assert_allclose(fit.hessian, H, rtol=1e-3)
-    assert fit.expected == 0.5 * est.camera.shape[1]
-
-
-def test_huber_drops_gross_outliers_and_polishes():
-    """Hot pixels far beyond HUBER_REJECT thresholds of a converged fit are left out (counted
-    in ``outliers``); the polished fit is the one without them."""
-    from estimators.ibe.estimator import _Entry, _GaussNewton, _MapProblem
-
-    rng = np.random.default_rng(3)
-    est = IBE(camera=Camera(), background=None)
-    us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
-    x_true = np.array([0.2, 0.03])
-    clean = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
-    dirty = clean.copy()
-    hot = np.array([780, 795, 810])
-    dirty[0, hot] += 1500.0  # below full scale (a saturated pixel is left out anyway)
-
-    def solve(frame):
-        p = _MapProblem(est, [_Entry(frame, us, None, None)], None, None)
-        return p, _GaussNewton(p, x_true * 1.02, None, max_iter=30, xtol=1e-10, ftol=1e-9, stat_tol=0.1).run()
-
-    p, fit = solve(dirty)
-    assert fit.converged and fit.outliers == len(hot)
-    assert not p.valid[0, 0, hot].any() and p.valid.sum() == p.valid.size - len(hot)  # (K, H, W)
-    _, ref = solve(np.where(np.isin(np.arange(clean.shape[1]), hot)[None], np.nan, dirty))
-    np.testing.assert_allclose(fit.theta, ref.theta, atol=0.05 * np.sqrt(np.diag(np.linalg.inv(ref.hessian))).max())
-
-
 def test_start_up_uses_the_sampled_kernel_variance(monkeypatch):
     """The start-up's region moments take the kernel's variance as the camera samples it
     (``blur_env.kernel.sampled_central_moment``: ``sigma^2 + 1/12`` for integrating pixels),
     the second moment along each axis."""
-    import estimators.ibe.estimator as ibe
+    import estimators.ibe.startup as ibe
     from blur_env.kernel import sampled_central_moment
 
     calls = []

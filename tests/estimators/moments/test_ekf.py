@@ -42,11 +42,11 @@ def _frames(est, x0, J, cam, rng, noisy=False, input_scale=20.0):
 
 
 def _run(est, x0, guess, J, cam, seed, **kw):
-    """Relative a priori errors ||x - x_prior|| / ||x0|| before each of J frames, and the last."""
+    """Relative a priori errors ||x - x_next|| / ||x0|| before each of J frames, and the last."""
     est.reset(x0=guess)
     errs = []
     for x_true, Y, us in _frames(est, x0, J, cam, np.random.default_rng(seed), **kw):
-        errs.append(np.linalg.norm(x_true - est.x_prior) / np.linalg.norm(x0))
+        errs.append(np.linalg.norm(x_true - est.x_next) / np.linalg.norm(x0))
         est.update(Y, us)
     return np.array(errs)
 
@@ -197,19 +197,22 @@ def test_diagnostics_and_covariance_bookkeeping():
     assert np.trace(est.P) < np.trace(P_prior)
     np.testing.assert_allclose(est.P, est.ekf.P_post, atol=1e-12 * np.abs(est.P).max())
     As = est.lifted.As
-    np.testing.assert_allclose(est.P_prior, As @ est.P @ As.T + est.Q, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(est.ekf.x, est.x_prior)
+    np.testing.assert_array_equal(est.P_prior, P_prior)  # the prior the frame was fused with
+    np.testing.assert_allclose(est.P_next, As @ est.P @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(est.ekf.x, est.x_next)  # the filter waits at the next prior
+    np.testing.assert_array_equal(est.ekf.P, est.P_next)
     # a frame missed: the covariance propagates through As, Q
-    before = est.P_prior.copy()
+    before = est.P_next.copy()
     est.predict(np.zeros((est.timing.frame_steps, 1)))
-    np.testing.assert_allclose(est.P_prior, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(est.P, est.P_prior)
+    np.testing.assert_allclose(est.P_next, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(est.P, est.P_next)
+    np.testing.assert_array_equal(est.ekf.P, est.P_next)
     # a frame without a spot: skipped, no information
-    before = est.P_prior.copy()
+    before = est.P_next.copy()
     est.update(np.full(cam.shape, cam.background), np.zeros((est.timing.frame_steps, 1)))
     assert est.diagnostics.skipped
     np.testing.assert_allclose(est.P, before)
-    np.testing.assert_allclose(est.P_prior, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(est.P_next, As @ before @ As.T + est.Q, rtol=1e-9, atol=1e-15)
 
 
 @pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")  # the plain EKF's blow-up
@@ -224,8 +227,8 @@ def test_second_order_term_keeps_a_poor_prior_from_diverging():
     est = MomentEKF(camera=cam, order=2)
     _run(est, X0, X0 * [1.3, 0.7], 10, cam, 1)
     us = np.zeros((est.timing.frame_steps, 1))
-    lin = est.linearization_cov(est.x_prior, us, est.P_prior)
-    first = est.linearization_cov(est.x_prior, us, est._P0)
+    lin = est.linearization_cov(est.x_next, us, est.P_next)
+    first = est.linearization_cov(est.x_next, us, est.P0)
     assert np.trace(lin) < 1e-6 * np.trace(first)
 
 

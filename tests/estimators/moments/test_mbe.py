@@ -36,9 +36,9 @@ def _frames(est, x0, J, cam, rng, input_scale=20.0):
 def _check_error_sequence(est, x0, guess, J, cam, rng, **kw):
     est.reset(x0=guess)
     E = est.lifted.As - est.L @ est.lifted.Cs
-    e0 = x0 - est.x_prior
+    e0 = x0 - est.x_next
     for j, (x_true, Y, us) in enumerate(_frames(est, x0, J, cam, rng, **kw)):
-        e = x_true - est.x_prior
+        e = x_true - est.x_next
         want = np.linalg.matrix_power(E, j) @ e0
         np.testing.assert_allclose(e, want, rtol=0, atol=1e-6 * np.abs(e0).max())
         est.update(Y, us)
@@ -64,7 +64,7 @@ def test_deadbeat_converges_in_n_frames():
     est.reset(x0=X0 * [1.3, 0.7])
     errs = []
     for x_true, Y, us in _frames(est, X0, 4, cam, np.random.default_rng(2)):
-        errs.append(np.linalg.norm(x_true - est.x_prior) / np.linalg.norm(X0))
+        errs.append(np.linalg.norm(x_true - est.x_next) / np.linalg.norm(X0))
         est.update(Y, us)
     assert errs[0] > 0.1 and errs[2] < 1e-6 and errs[3] < 1e-6
 
@@ -78,15 +78,16 @@ def test_given_gain_and_interface_bookkeeping():
     est.reset(x0=X0 * 1.2)
     rng = np.random.default_rng(4)
     (x_true, Y, us), = list(_frames(est, X0, 1, cam, rng))
-    prior = est.x_prior.copy()
+    prior = est.x_next.copy()
     x_post = est.update(Y, us)
+    np.testing.assert_array_equal(est.x_prior, prior)  # the prior the frame was fused with
     resid = est.diagnostics.moment_residual
     m1 = est.measure(Y)
     np.testing.assert_allclose(resid, m1 - est.predict_moment(prior, us), atol=1e-9)
     np.testing.assert_allclose(x_post, prior + est.Lpost @ resid, atol=1e-12)
     # eq. 21, and the base's propagation of the a posteriori estimate agree
     eq21 = est.lifted.next_start(prior, us) + est.L @ resid
-    np.testing.assert_allclose(est.x_prior, eq21, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(est.x_next, eq21, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(est.lifted.next_start(x_post, us), eq21, rtol=1e-9, atol=1e-9)
     d = est.diagnostics
     assert d.iterations == 0 and d.converged and not d.skipped

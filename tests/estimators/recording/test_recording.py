@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
-from blur_env import Camera, GaussianKernel, InvalidInputError, Plant, StrayLight, Timing, ramp
+from blur_env import Camera, GaussianKernel, InvalidInputError, Plant, Ramp, Ring, StrayLight, Timing, ramp
 from blur_env.config import config_from_dict, config_to_dict
 from estimators import IBE, MBE1, MomentEKF
 from estimators.recording.archive import SCHEMA, VERSION, Recording, RecordingError, RecordingKindError
@@ -254,6 +254,19 @@ def test_array_stray_light_is_stored_as_an_image(tmp_path):
     np.testing.assert_array_equal(arrays["stray_light_image"], image)
     assert "stray_light" not in json.loads(str(arrays["model"]))["camera"]
     assert Recording.load(path) == r
+
+
+@pytest.mark.parametrize("pattern", [Ramp(10.0, 40.0), Ring((800.0, 0.0), 300.0, 20.0, 50.0)])
+def test_a_stray_light_pattern_is_stored_by_value(tmp_path, pattern):
+    # a pattern is a value: the recording keeps its parameters (no image) and loads it back equal
+    cam = Camera(stray_light=pattern)
+    r = Recording(**_kw(camera=cam))
+    r.save(tmp_path / "p.npz")
+    arrays = _arrays(tmp_path / "p.npz")
+    assert "stray_light_image" not in arrays
+    back = Recording.load(tmp_path / "p.npz")
+    assert back == r and back.camera.stray_light == pattern
+    np.testing.assert_array_equal(back.camera.stray_light.image((1, 1600)), pattern.image((1, 1600)))
 
 
 def test_gaussian_stray_light_is_in_the_model(tmp_path):

@@ -20,15 +20,44 @@ CASES = {
     "IBE, read-out delay, late start": (
         lambda e: IBE.from_env(e), {"max_frames": 3, "timing": Timing(start_step=30, readout_steps=20)}, 1300),
 }
+#: Held actions (7 fast steps, not a divisor of the period: agent steps straddle the periods'
+#: ends) and a read-out delay (each frame used 130 steps after its exposure, its period's
+#: inputs committed later): the three estimators, through several episodes.
+HELD_AND_DELAYED = {"control_steps": 7, "max_frames": 3, "timing": Timing(start_step=30, readout_steps=130)}
+CASES.update({
+    f"{name}, held actions, read-out delay": (make, HELD_AND_DELAYED, 420)
+    for name, make in (("MBE1", lambda e: MBE1.from_env(e)), ("moment EKF", lambda e: MomentEKF.from_env(e)),
+                       ("IBE", lambda e: IBE.from_env(e)))
+})
+
+
+def _same_diagnostics(batched: dict, i: int, own: dict) -> None:
+    """Env i's batched ``info["estimator"]`` is the single wrapper's: every key, numbers up to
+    the batched fits' rounding (None is NaN where another env's number made the key's array
+    a float one, as Gymnasium batches infos)."""
+    assert {k for k in batched if not k.startswith("_")} == set(own)
+    for key, value in own.items():
+        assert batched[f"_{key}"][i], key
+        got = batched[key][i]
+        if value is None:
+            assert got is None or np.isnan(got), key
+        elif isinstance(value, (float, np.ndarray)):
+            np.testing.assert_allclose(got, value, rtol=1e-6, atol=1e-9, err_msg=key)
+        else:
+            assert got == value, key
 
 
 def _flat(obs):
     return np.concatenate([obs["plant"], obs["disturbance"]], axis=-1) if isinstance(obs, dict) else obs
 
 
-@pytest.mark.slow
+#: the one case the fast subset runs (under 2 s; the others take longer)
+FAST = "MBE1, held actions, read-out delay"
+
+
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == FAST else pytest.mark.slow)
+                                  for name in CASES])
 def test_every_env_gets_the_single_wrappers_estimate(name, mode):
     make, kwargs, steps = CASES[name]
     B = 3
@@ -68,12 +97,10 @@ def test_every_env_gets_the_single_wrappers_estimate(name, mode):
             assert info["estimate_frame"][i] == inf["estimate_frame"]
             used = max(used, inf["estimate_frame"])
             if "estimator" in info and info["_estimator"][i]:  # the single wrapper's diagnostics
-                diag, own = info["estimator"], inf["estimator"]
-                for key in ("iterations", "converged", "skipped", "reinitialized", "reason", "pixels"):
-                    assert diag[key][i] == own[key], key
+                _same_diagnostics(info["estimator"], i, inf["estimator"])
                 diagnosed += 1
     assert used >= 1 and diagnosed >= B
-    if kwargs.get("max_frames", 30) <= 2:
+    if kwargs.get("max_frames", 30) <= 3:
         assert ends > 0
 
 
@@ -81,7 +108,7 @@ def test_the_batched_wrapper_trains_with_sb3():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3 import PPO
 
-    from blur_env.vector import SB3VecEnvAdapter
+    from blur_env.sb3 import SB3VecEnvAdapter
 
     vec = TipTiltMirrorVectorEnv(num_envs=4, autoreset_mode="SameStep", max_frames=2, control_steps=10)
     env = SB3VecEnvAdapter(VectorFastStateObservation(vec, MBE1.from_env(vec.env)))
@@ -166,7 +193,8 @@ def test_a_bad_guess_is_refused_before_the_env_resets():
         wrapped.reset(options={"estimate": [[0.0, 0.0], [1e30, 0.0]]})
     with pytest.raises(InvalidInputError, match="estimate"):
         wrapped.reset(options={"estimate": [["0.5", 0.0], [0.0, 0.0]]})
-    assert np.all(vec._k == 10)  # the env was not reset
+    *_, info = wrapped.step(np.zeros((2, 1)))
+    assert np.all(info["step"] == 11)  # the env was not reset
     with pytest.raises(InvalidInputError, match="flatten"):
         VectorFastStateObservation(vec, MBE1.from_env(vec.env), flatten="yes")
 
@@ -178,7 +206,23 @@ def test_a_batchs_estimators_share_their_model_arrays():
     vec = TipTiltMirrorVectorEnv(num_envs=3)
     for estimator in (lambda: IBE.from_env(vec.env), IBE.from_env(vec.env)):
         a, b = VectorFastStateObservation(vec, estimator).estimators[:2]
-        assert a is not b and a.lifted is b.lifted and a._bg is b._bg
-        assert not (a.lifted.G.flags.writeable or a._bg.Bx.flags.writeable or a._bg._band_pairs.flags.writeable)
+        bg = a.model.background
+        assert a is not b and a.lifted is b.lifted and bg is b.model.background
+        assert not (a.lifted.G.flags.writeable or bg.Bx.flags.writeable)
     other = IBE.from_env(TipTiltMirrorVectorEnv(num_envs=1, timing=Timing(frame_steps=200, exposure_steps=50)).env)
     assert other.lifted is not a.lifted and other.lifted.G.shape != a.lifted.G.shape
+
+
+def test_every_estimator_is_checked_and_all_share_one_model():
+    """The batch propagates every env's estimate with one model: a factory whose estimators
+    differ (one with a disturbance model) is refused, and so is any estimator of the batch
+    that does not fit the env, not only the first."""
+    vec = TipTiltMirrorVectorEnv(num_envs=3)
+    made = iter([MomentEKF.from_env(vec.env), MomentEKF.from_env(vec.env, disturbance=DisturbanceModel(bias=True)),
+                 MomentEKF.from_env(vec.env)])
+    with pytest.raises(ValueError, match="same plant model"):
+        VectorFastStateObservation(vec, lambda: next(made))
+    other = gym.make("TipTiltMirror-v0", timing=Timing(frame_steps=200, exposure_steps=50))
+    made = iter([MBE1.from_env(vec.env), MBE1.from_env(vec.env), MBE1.from_env(other)])
+    with pytest.raises(ValueError, match="timing"):
+        VectorFastStateObservation(vec, lambda: next(made))

@@ -33,7 +33,7 @@ class SpyIBE(IBE):
 def test_causal_and_equal_to_array_interface(timing):
     env = gym.make("TipTiltMirror-v0", timing=timing, max_frames=6)
     base = env.unwrapped
-    est = SpyIBE.from_env(env, clock=lambda: base._k - 1)
+    est = SpyIBE.from_env(env, clock=lambda: base.fast_steps - 1)
     wrapped = FastStateObservation(env, est)
     obs, info = wrapped.reset(seed=4)
     delivered = {}
@@ -85,7 +85,7 @@ def test_matches_array_interface_exactly():
         period.append(info["input"])
         done = term or trunc
         if info["frame_ready"]:
-            images.append(wrapped.env.unwrapped._frame.copy())
+            images.append(wrapped.env.unwrapped.frame)
             posts.append(est.x_post.copy())
         if len(period) == 400:
             inputs.append(np.array(period))

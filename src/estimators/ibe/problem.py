@@ -1,0 +1,547 @@
+"""The IBE's MAP cost over a window of frames, and its Gauss-Newton pieces, for one fit or many.
+
+Over a window of K frames the cost of ``z = [theta, c]`` (the state at the window's first
+frame start and the background's coefficients) is::
+
+    1/2 (z - zbar)^T Lambda (z - zbar) + sum_m sum_eta rho( (Y_m - C_hat_m(theta) - b(c)) / sigma_m )
+
+(:mod:`estimators.ibe.estimator`). :class:`MapModel` holds what the cost needs of an
+estimator (its camera, lifted plant, background basis, weights and loss); a problem holds
+one solve's data: the frames, their valid pixels, the affine exposed outputs of the window
+and the prior. Two problems serve one protocol, the arithmetic the solver
+(:class:`~estimators.ibe.solver.GaussNewton`) calls with a leading env axis (``e``: the
+rows of the envs at hand):
+
+- :class:`WindowProblem`: one window (one env): its shortcuts (one frame, every pixel valid,
+  one weight for all) make a single fit fast;
+- :class:`BatchProblem`: B windows of one model and one length, stacked: the streaks and
+  Jacobians of all envs rendered together, the normal equations formed and solved as stacked
+  arrays.
+
+Every decision of a solve (which step, how far, when to stop) is the solver's, made once for
+both; the problems only compute. Each keeps its own order of operations, so that a fit is
+the same to the last bit whichever way it ran before (the batched sums round differently
+from the single ones: a batched fit is the single fit up to rounding).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from blur_env.camera import Camera
+from blur_env.noise import pixel_variance
+from blur_env.rendering import render
+
+from ..core.lifting import Lifted
+from ..core.streak import FAR_OFF_SENSOR, position_tangents, predict_frames, window_affine
+from .background import SplineBackground
+from .settings import GaussNewtonSettings
+
+__all__ = ["Entry", "MapModel", "WindowProblem", "BatchProblem", "scaled_solve", "huber_weights", "huber_rho"]
+
+#: Frames rendered per call of a batch: a few share a call's overhead; more make temporaries
+#: of over a megabyte, which the allocator maps afresh (page faults) and which spill out of
+#: the cache (measured at 256 envs: 4 gives about 1.2x the wrapper's rate of 8).
+RENDER_CHUNK = 4
+
+
+@dataclass
+class Entry:
+    """A frame of an IBE's window, with the prior the filter had when it arrived (its
+    arrival cost).
+
+    Attributes:
+        Y: the frame (H, W), masked pixels NaN.
+        us: the inputs of its period (N, axes).
+        zbar: the prior mean of ``z = [x, c]`` at its start, or None (no prior at all).
+        info: the prior information (nz, nz), or None.
+        cold: its prior is the start-up's (the cold prior of the background, the
+            disturbance model's, slow tones held), not a propagated one.
+    """
+
+    Y: np.ndarray
+    us: np.ndarray
+    zbar: np.ndarray | None
+    info: np.ndarray | None
+    cold: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class MapModel:
+    """What the MAP cost needs of an IBE: fixed at its construction, shared by its solves.
+
+    Attributes:
+        camera: the estimator's camera (its geometry, kernel, noise and known light).
+        lifted: the lifted plant (the exposed outputs of a window).
+        background: the unknown background's spline basis, or None.
+        weighting: ``"camera"`` (each pixel's variance at the prediction) or ``"uniform"``.
+        loss: ``"l2"`` or ``"huber"``; huber_delta: Huber's threshold in noise sigmas.
+        noise_std: the noise sigma at the background level (the uniform weight's).
+        var_floor: the pixel variance's floor (a noise-free camera's weights).
+        solver: the Gauss-Newton settings of every solve of this model.
+    """
+
+    camera: Camera
+    lifted: Lifted
+    background: SplineBackground | None
+    weighting: str
+    loss: str
+    huber_delta: float
+    noise_std: float
+    var_floor: float
+    solver: GaussNewtonSettings
+
+    # derived once (every solve reads them)
+    @cached_property
+    def nx(self) -> int:
+        """The state's dimension."""
+        return self.lifted.nx
+
+    @cached_property
+    def nb(self) -> int:
+        """The background's coefficients (0 without one)."""
+        return 0 if self.background is None else self.background.nb
+
+    @cached_property
+    def tf(self) -> float:
+        """The fast step (s)."""
+        return self.lifted.timing.tf
+
+    @cached_property
+    def spot_width(self) -> float:
+        """The smallest kernel sigma (px): the spot's width, the unit of a path's move."""
+        return float(np.min(self.camera.kernel.std))
+
+    @cached_property
+    def uniform_weight(self) -> float:
+        """The one pixel weight of ``weighting="uniform"``: the noise's at the background."""
+        return 1.0 / max(self.noise_std**2, self.var_floor)
+
+    def batch_key(self) -> tuple:
+        """What the solves of a batch share (:class:`BatchProblem` takes it from the first
+        request's model): the camera (the same object), the fast step, the shapes, the
+        background basis (its shape and functions per axis, which fix it), the weights, the
+        loss and the solver's settings."""
+        bg = self.background
+        return (id(self.camera), self.tf, self.nx, self.nb, self.weighting, self.loss, self.huber_delta,
+                self.var_floor, self.solver, None if bg is None else (bg.shape, bg.nbx, bg.nby))
+
+    def valid(self, frames: np.ndarray) -> np.ndarray:
+        """Pixels in the cost: finite and below the ADC's full scale (NaN compares False)."""
+        if self.camera.bits is not None:
+            return frames < self.camera.saturation
+        return np.isfinite(frames)
+
+    def variance(self, expected) -> np.ndarray:
+        """The camera's pixel variance at ``expected`` counts, floored."""
+        cam = self.camera
+        return pixel_variance(expected, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits,
+                              floor=self.var_floor)
+
+
+def huber_weights(r, wb, delta: float):
+    """Iteratively reweighted least squares under Huber's loss: ``W0 rho'(s) / s`` at the
+    standardized residual ``s = |r| sqrt(W0)``: ``W0`` within ``delta``, ``W0 delta / s``
+    beyond (an outlier's pull is bounded)."""
+    z = np.abs(r) * np.sqrt(wb)
+    return wb * np.where(z > delta, delta / np.maximum(z, 1e-300), 1.0)
+
+
+def huber_rho(r, wb, delta: float):
+    """Huber's ``rho(s)`` per pixel: ``s^2 / 2`` within ``delta``, ``delta s - delta^2 / 2``
+    beyond; ``s = |r| sqrt(W0)``."""
+    z = np.abs(r) * np.sqrt(wb)
+    return np.where(z <= delta, 0.5 * z * z, delta * z - 0.5 * delta * delta)
+
+
+def scaled_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``H^-1 g`` with Jacobi scaling ``D = sqrt(diag H)`` (least squares if singular)."""
+    D = np.sqrt(np.diag(H))
+    D[D == 0] = 1.0
+    Hs = H / np.outer(D, D)
+    try:
+        return np.linalg.solve(Hs, g / D) / D
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
+
+
+class _Problem:
+    """What both problems share: the model's constants and the prior's test."""
+
+    def __init__(self, model: MapModel):
+        self.model = model
+        self.camera, self.tf = model.camera, model.tf
+        self.nx, self.nb, self.bg = model.nx, model.nb, model.background
+        self.weighting, self.loss, self.delta = model.weighting, model.loss, model.huber_delta
+        self.w_uniform = model.uniform_weight
+        self.spot_width = model.spot_width
+
+    def irls_weights(self, r, wb):
+        """``W = W0 rho'(s) / s``: ``W0`` for l2, Huber's weights (:func:`huber_weights`)."""
+        if self.loss != "huber":
+            return wb
+        return huber_weights(r, wb, self.delta)
+
+
+class WindowProblem(_Problem):
+    """The MAP cost of one window (one env, ``e`` is always its one row) and its pieces.
+
+    Fixed over a solve: the window's frames ``Y`` (K, H, W) with their valid pixels (finite,
+    below full scale; left-out pixels count zero), the affine map of the exposed outputs
+    ``y = M theta + c_out`` (:func:`~estimators.core.streak.window_affine`) and its position
+    tangents, the background basis ``b(c)``, and the prior ``(zbar, Lambda)`` on
+    ``z = [theta, c]``. Huber's outlier rejection narrows the valid pixels (:meth:`drop`).
+    """
+
+    size = 1
+
+    def __init__(self, model: MapModel, window: list[Entry], zbar, info):
+        super().__init__(model)
+        # one frame (the tracked fit's window): the frame itself, no stacked copy
+        self.frames = window[0].Y[None] if len(window) == 1 else np.stack([e.Y for e in window])
+        self.valid = model.valid(self.frames)
+        self.all_valid = bool(self.valid.all())
+        self.Y = self.frames if self.all_valid else np.where(self.valid, self.frames, 0.0)
+        self.K = len(self.Y)
+        # one weight for every pixel: W is a scalar and the normal equations are plain products
+        self.scalar_w = self.weighting == "uniform" and self.loss == "l2" and self.all_valid
+        self.M, self.c_out = window_affine(model.lifted, window[0].us[None] if len(window) == 1 else
+                                           np.stack([e.us for e in window]))
+        self.T = position_tangents(self.M)
+        self.zbar, self.info = zbar, info
+        self.has_prior = info is not None and bool(info.any())
+        # a prior on the state (not only on the background): the solve starts near
+        self.tracked = [self.has_prior and bool(info[: self.nx, : self.nx].any())]
+
+    # the one window's arithmetic ----------------------------------------------------------
+    def residual(self, theta, c, jacobian: bool):
+        """Residual ``r = Y - C_hat(theta) - b(c)`` (zero on left-out pixels), the prediction
+        ``C_hat + b`` and, with ``jacobian``, ``J = d C_hat / d theta`` (K, nx, H, W) (else None)."""
+        out = predict_frames(self.camera, self.tf, self.M, self.c_out, theta, jacobian=jacobian, T=self.T)
+        pred, J = out if jacobian else (out, None)
+        if self.nb:
+            pred = pred + self.bg.image(c)[None]
+        r = self.Y - pred
+        if not self.all_valid:
+            r[~self.valid] = 0.0
+        return r, pred, J
+
+    def weights(self, pred):
+        """The pixels' inverse variances ``W0 = 1 / sigma^2``: the camera's noise at the
+        prediction (``weighting="camera"``) or one for all (``"uniform"``, a scalar when
+        every pixel is valid under the l2 loss); zero on left-out pixels."""
+        if self.scalar_w:
+            return self.w_uniform
+        w = np.full(pred.shape, self.w_uniform) if self.weighting == "uniform" else 1.0 / self.model.variance(pred)
+        return w if self.all_valid else np.where(self.valid, w, 0.0)
+
+    def cost(self, r, wb) -> float:
+        """``sum rho(s)``: ``s^2 / 2`` (l2), or Huber's (:func:`huber_rho`); ``s = |r| sqrt(W0)``."""
+        if self.loss == "huber":
+            return float(np.sum(huber_rho(r, wb, self.delta)))
+        if self.scalar_w:
+            rf = r.reshape(-1)
+            return 0.5 * wb * float(rf @ rf)
+        return float(0.5 * np.sum(wb * r * r))
+
+    def prior(self, theta, c) -> float:
+        """``(z - zbar)^T Lambda (z - zbar) / 2`` (zero without a prior)."""
+        if not self.has_prior:
+            return 0.0
+        d = np.concatenate([theta, c]) - self.zbar
+        return 0.5 * float(d @ self.info @ d)
+
+    def system(self, r, w, J, theta, c, joint: bool = True):
+        """The Gauss-Newton system ``H d = g`` over ``z = [theta, c]``::
+
+            H = J_z^T W J_z + Lambda,   g = J_z^T W r - Lambda (z - zbar)
+
+        ``J_z = [J, Phi]`` (``Phi`` the background basis, ``d b / d c``); only theta's block
+        (c held) unless ``joint`` or without a background.
+        """
+        nx, nb, K, bg = self.nx, self.nb, self.K, self.bg
+        Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
+        rf = r.reshape(-1)
+        if self.scalar_w:
+            Hxx, gx = (Jm @ Jm.T) * w, (Jm @ rf) * w
+        else:
+            Jw = Jm * w.reshape(-1)
+            Hxx, gx = Jw @ Jm.T, Jw @ rf
+        if not nb or not joint:
+            H, g = Hxx, gx
+        else:
+            # one projection for the state columns and the residual: Phi^T [W J; W r], the
+            # frames' pixels summed (the background is the same in every frame)
+            HW = r[0].size
+            both = np.empty((nx + 1, K, HW))
+            both[:nx] = (Jm if self.scalar_w else Jw).reshape(nx, K, HW)
+            both[nx] = r.reshape(K, HW) if self.scalar_w else (w * r).reshape(K, HW)
+            summed = both[:, 0] if K == 1 else both.sum(axis=1)
+            both = bg.project(summed.reshape((nx + 1,) + r.shape[1:]))
+            if self.scalar_w:
+                both *= w
+                Hcc = (w * K) * bg.gram_unit
+            else:
+                Hcc = bg.gram(w[0] if K == 1 else w.sum(axis=0))
+            H = np.empty((nx + nb, nx + nb))
+            H[:nx, :nx], H[:nx, nx:], H[nx:, :nx], H[nx:, nx:] = Hxx, both[:nx], both[:nx].T, Hcc
+            g = np.concatenate([gx, both[nx]])
+        if self.has_prior:
+            k = len(g)
+            H = H + self.info[:k, :k]
+            g = g - (self.info @ (np.concatenate([theta, c]) - self.zbar))[:k]
+        return H, g
+
+    def solve_step(self, H, g, k: int) -> tuple[np.ndarray, float]:
+        """The step (nx + nb,) of the first ``k`` unknowns (the rest held, zero padded) and its
+        squared length ``d^T H d`` in standard deviations (zero for a degenerate system)."""
+        Hk = H[:k, :k]
+        with np.errstate(over="ignore", invalid="ignore"):  # a degenerate system is caught below
+            step = scaled_solve(Hk, g[:k])
+            m2 = float(step @ Hk @ step)
+        if not (np.isfinite(step).all() and np.isfinite(m2)):  # a degenerate system: stay put
+            step, m2 = np.zeros(k), 0.0
+        pad = self.nx + self.nb - k
+        return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
+
+    # the solver's protocol (a leading axis of one env) --------------------------------------
+    def evaluate(self, e, theta, c, jacobian: bool):
+        """:meth:`residual` of the env's ``theta`` (1, nx), ``c`` (1, nb): (1, ...) each."""
+        r, pred, J = self.residual(theta[0], c[0], jacobian)
+        return r[None], pred[None], (None if J is None else J[None])
+
+    def base_weights(self, e, pred):
+        """:meth:`weights` (1, ...): (1,) holding the scalar one when it is one."""
+        w = self.weights(pred[0])
+        return np.array([w]) if self.scalar_w else w[None]
+
+    def data_cost(self, r, wb) -> np.ndarray:
+        """:meth:`cost` (1,)."""
+        return np.array([self.cost(r[0], wb[0])])
+
+    def prior_cost(self, e, theta, c) -> np.ndarray:
+        """:meth:`prior` (1,)."""
+        return np.array([self.prior(theta[0], c[0])])
+
+    def joint_first(self, joint: list[bool]) -> bool:
+        """Whether the direction's system is the joint one: when the step is (the env is
+        joint) or the solve is tracked (it is near and will need it); else the state's block
+        alone (no background projection far from the minimum)."""
+        return bool(joint[0] or self.tracked[0])
+
+    def normal_equations(self, e, r, w, J, theta, c, joint: bool):
+        """:meth:`system` (1, k, k), (1, k)."""
+        H, g = self.system(r[0], w[0], J[0], theta[0], c[0], joint)
+        return H[None], g[None]
+
+    def step(self, H, g, k: int):
+        """:meth:`solve_step` (1, nz), (1,)."""
+        step, m2 = self.solve_step(H[0], g[0], k)
+        return step[None], np.array([m2])
+
+    def steps(self, H, g, joint: list[bool]):
+        """The joint step where the env is joint (``joint``), else the state's."""
+        return self.step(H, g, len(g[0]) if joint[0] else self.nx)
+
+    def path_shift(self, e, step) -> np.ndarray:
+        """The largest move of the exposed path (px) the step of the state makes: (1,)."""
+        return np.array([float(np.abs(self.M @ step[0, : self.nx]).max())])
+
+    def images(self, e, theta, c) -> np.ndarray:
+        """Whether the trial is finite and its spot within the rendered range (beyond it the
+        cost is flat: "no rise" means nothing): (1,)."""
+        t = theta[0]
+        ok = bool(np.isfinite(t).all() and np.isfinite(c[0]).all()) and bool(
+            np.abs(self.M @ t + self.c_out).max() < FAR_OFF_SENSOR)
+        return np.array([ok])
+
+    def valid_at(self, e) -> np.ndarray:
+        """The valid pixels (1, K, H, W)."""
+        return self.valid[None]
+
+    def drop(self, e, pixels) -> None:
+        """Leave ``pixels`` (1, K, H, W) out of the cost from now on."""
+        self.valid = self.valid & ~pixels[0]
+        self.all_valid, self.scalar_w = False, False
+        self.Y = np.where(self.valid, self.frames, 0.0)
+
+    def expected(self, e) -> np.ndarray:
+        """The data cost at the truth on average: half a unit per valid pixel (1,)."""
+        n_valid = float(self.valid.size if self.all_valid else self.valid.sum())
+        return np.array([0.5 * max(n_valid, 1.0)])
+
+    def last_path(self, b: int, theta) -> np.ndarray:
+        """The exposed outputs (Ne, axes) of the window's newest frame."""
+        return self.M[-1] @ theta + self.c_out[-1]
+
+
+class BatchProblem(_Problem):
+    """The MAP costs of B windows of one :class:`MapModel` and one length K, stacked.
+
+    Each window has its frames, inputs (its own lifted plant's affine outputs) and prior
+    (or none). Arrays carry a leading env axis: frames ``Y`` (B, K, H, W), the affine
+    exposed outputs ``M`` (B, K, Ne, axes, nx) and ``c_out`` (B, K, Ne, axes), residuals and
+    weights (n, K, H, W), Jacobians ``J`` (n, K, nx, H, W), systems ``H`` (n, k, k).
+
+    Args:
+        model: the model of every window (the first request's: :meth:`MapModel.batch_key`).
+        windows: ``(window, lifted, zbar, info)`` per env.
+    """
+
+    def __init__(self, model: MapModel, windows: list[tuple]):
+        super().__init__(model)
+        self.size = B = len(windows)
+        nz = self.nx + self.nb
+        frames = np.stack([np.stack([e.Y for e in w]) for w, _, _, _ in windows])
+        self.valid = model.valid(frames)
+        self.Y = np.where(self.valid, frames, 0.0)
+        affine = [window_affine(lifted, np.stack([e.us for e in w])) for w, lifted, _, _ in windows]
+        self.M = np.stack([m for m, _ in affine])  # (B, K, Ne, axes, nx)
+        self.c_out = np.stack([c for _, c in affine])
+        self.T = self.M if self.M.shape[3] == 2 else np.concatenate([self.M, np.zeros_like(self.M)], axis=3)
+        self.zbar = np.stack([np.zeros(nz) if zbar is None else np.asarray(zbar, float) for _, _, zbar, _ in windows])
+        self.info = np.stack([np.zeros((nz, nz)) if info is None else np.asarray(info, float)
+                              for _, _, _, info in windows])
+        # a prior on the state (not only on the background)
+        self.tracked = np.any(self.info[:, : self.nx, : self.nx] != 0, axis=(1, 2))
+        self.n_valid = self.valid.reshape(B, -1).sum(axis=1)
+
+    def outputs(self, e, theta) -> np.ndarray:
+        """The exposed outputs (n, K, Ne, axes) of ``theta`` (n, nx)."""
+        return np.einsum("bkian,bn->bkia", self.M[e], theta) + self.c_out[e]
+
+    def evaluate(self, e, theta, c, jacobian: bool):
+        """Residuals (n, K, H, W), predictions and, with ``jacobian``, J (n, K, nx, H, W)."""
+        cam = self.camera
+        H, W = cam.shape
+        pos = np.clip(cam.positions(self.outputs(e, theta)), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)
+        n, K = len(e), self.M.shape[1]
+        pred = np.empty((n, K, H, W))
+        J = np.empty((n, K, self.nx, H, W)) if jacobian else None
+        chunk = max(1, RENDER_CHUNK // K)  # frames whose temporaries stay in the cache
+        for lo in range(0, n, chunk):
+            sl = slice(lo, lo + chunk)
+            if jacobian:
+                pred[sl], J[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, tangents=self.T[e[sl]],
+                                         mode=cam.mode, tol=1e-9)
+            else:
+                pred[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, mode=cam.mode, tol=1e-9)
+        pred += cam.baseline
+        if self.nb:
+            C = c.reshape(n, self.bg.nby, self.bg.nbx)
+            pred += (self.bg.By @ C @ self.bg.BxT)[:, None]
+        r = np.where(self.valid[e], self.Y[e] - pred, 0.0)
+        return r, pred, J
+
+    def base_weights(self, e, pred):
+        """The pixels' inverse variances (n, K, H, W), zero on left-out pixels."""
+        w = np.full(pred.shape, self.w_uniform) if self.weighting == "uniform" else 1.0 / self.model.variance(pred)
+        return np.where(self.valid[e], w, 0.0)
+
+    def data_cost(self, r, wb) -> np.ndarray:
+        """``sum rho(s)`` per env (n,)."""
+        n = len(r)
+        if self.loss == "huber":
+            return huber_rho(r, wb, self.delta).reshape(n, -1).sum(axis=1)
+        return 0.5 * (wb * r * r).reshape(n, -1).sum(axis=1)
+
+    def prior_cost(self, e, theta, c) -> np.ndarray:
+        """``(z - zbar)^T Lambda (z - zbar) / 2`` per env (n,)."""
+        d = np.concatenate([theta, c], axis=1) - self.zbar[e]
+        return 0.5 * np.einsum("bi,bij,bj->b", d, self.info[e], d)
+
+    def joint_first(self, joint: list[bool]) -> bool:
+        """The direction's system is the joint one for every env: its theta block is the
+        state's system (one system for the envs whether they step jointly or not)."""
+        return True
+
+    def normal_equations(self, e, r, w, J, theta, c, joint: bool):
+        """``H = J_z^T W J_z + Lambda``, ``g = J_z^T W r - Lambda (z - zbar)`` (joint), or
+        theta's block alone (c held); the K frames' pixels together."""
+        n, nx, nb = len(e), self.nx, self.nb
+        Jm = np.moveaxis(J, 2, 1).reshape(n, nx, -1)
+        Jw = Jm * w.reshape(n, 1, -1)
+        Hxx = Jw @ np.swapaxes(Jm, 1, 2)
+        gx = np.einsum("bip,bp->bi", Jw, r.reshape(n, -1))
+        if nb and joint:
+            both = self.bg.project(np.concatenate([(J * w[:, :, None]).sum(axis=1), (w * r).sum(axis=1)[:, None]],
+                                                  axis=1))  # (n, nx + 1, nb)
+            Hxc, gc = both[:, :nx], both[:, nx]
+            Hcc = self._gram(w.sum(axis=1))
+            H = np.concatenate([np.concatenate([Hxx, Hxc], axis=2),
+                                np.concatenate([np.swapaxes(Hxc, 1, 2), Hcc], axis=2)], axis=1)
+            g = np.concatenate([gx, gc], axis=1)
+        else:
+            H, g = Hxx, gx
+        k = g.shape[1]
+        info = self.info[e]
+        H = H + info[:, :k, :k]
+        dz = np.concatenate([theta, c], axis=1) - self.zbar[e]
+        g = g - np.einsum("bij,bj->bi", info, dz)[:, :k]
+        return H, g
+
+    def _gram(self, w) -> np.ndarray:
+        """``Phi^T diag(w) Phi`` per env (n, nb, nb) for weights (n, H, W)."""
+        bg = self.bg
+        if bg.nby == 1:
+            return bg.row_grams(w.sum(axis=1) if w.shape[1] > 1 else w[:, 0])
+        return np.stack([bg.gram(wi) for wi in w])
+
+    def step(self, H, g, k: int):
+        """Steps of the first k unknowns (zero padded to nz) and ``m^2 = d^T H d`` (zero for a
+        degenerate system; a singular one raises LinAlgError: the batch is left to the
+        single solves, which fall back to least squares)."""
+        n, nz = len(g), self.nx + self.nb
+        Hk, gk = H[:, :k, :k], g[:, :k]
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            D = np.sqrt(np.einsum("bii->bi", Hk))
+            D = np.where(D == 0, 1.0, D)
+            Hs = Hk / (D[:, :, None] * D[:, None, :])
+            step = np.linalg.solve(Hs, (gk / D)[..., None])[..., 0] / D
+            m2 = np.einsum("bi,bij,bj->b", step, Hk, step)
+        bad = ~(np.isfinite(step).all(axis=1) & np.isfinite(m2))
+        step[bad], m2[bad] = 0.0, 0.0
+        out = np.zeros((n, nz))
+        out[:, :k] = step
+        return out, m2
+
+    def steps(self, H, g, joint: list[bool]):
+        """The state's step of every env from the joint system's theta block, then the joint
+        step where the env is joint (``joint``)."""
+        step, m2 = self.step(H, g, self.nx)
+        je = np.asarray(joint, dtype=bool)
+        if self.nb and je.any():
+            step[je], m2[je] = self.step(H[je], g[je], self.nx + self.nb)
+        return step, m2
+
+    def path_shift(self, e, step) -> np.ndarray:
+        """The largest move of each exposed path (px) the steps of the state make: (n,)."""
+        return np.abs(self.outputs(e, step[:, : self.nx]) - self.c_out[e]).max(axis=(1, 2, 3))
+
+    def images(self, e, theta, c) -> np.ndarray:
+        """Whether each trial is finite and its spot within the rendered range: (n,)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            y = self.outputs(e, np.where(np.isfinite(theta), theta, 0.0))
+            return np.isfinite(theta).all(axis=1) & np.isfinite(c).all(axis=1) & (
+                np.abs(y).max(axis=(1, 2, 3)) < FAR_OFF_SENSOR)
+
+    def valid_at(self, e) -> np.ndarray:
+        """The valid pixels (n, K, H, W)."""
+        return self.valid[e]
+
+    def drop(self, e, pixels) -> None:
+        """Leave ``pixels`` (n, K, H, W) of envs ``e`` out of the cost from now on."""
+        self.valid[e] &= ~pixels
+        self.Y[e] = np.where(self.valid[e], self.Y[e], 0.0)
+        self.n_valid[e] = self.valid[e].reshape(len(e), -1).sum(axis=1)
+
+    def expected(self, e) -> np.ndarray:
+        """The data cost at the truth on average: half a unit per valid pixel (n,)."""
+        return 0.5 * np.maximum(self.n_valid[e], 1.0)
+
+    def last_path(self, b: int, theta) -> np.ndarray:
+        """The exposed outputs (Ne, axes) of env ``b``'s newest frame."""
+        return self.M[b, -1] @ theta + self.c_out[b, -1]

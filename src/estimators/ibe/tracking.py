@@ -1,0 +1,175 @@
+"""The IBE's tracking state: the window of frames, the track's cost record and its contests.
+
+An IBE tracks one fit from frame to frame (:class:`Tracking`). A single frame cannot tell
+a path from its reversal, and a track can be lost (its estimate leaves the sensor, or its
+cost stays far above what it was); then candidate fits compete on a two-frame fit
+(:class:`Contest`): the start-up's hypotheses after a cold start, or the track against
+fresh start-up fits (a re-acquisition). What the start-up found on its frame is a
+:class:`StartUp`.
+
+The state moves only through :class:`Tracking`'s methods, each saying what changes:
+
+- :meth:`Tracking.extend` a tracked frame joins the window (the oldest beyond the horizon
+  leave it, the window's start moving on with them), :meth:`Tracking.commit` the newest
+  frame's inputs are completed;
+- :meth:`Tracking.observe` records the track's cost on a frame and says whether it is
+  questioned (far above the track's reference on two frames in a row), and
+  :meth:`Tracking.heard` resets that count once a contest was considered;
+- :meth:`Tracking.begin` the window starts afresh at one frame (a start-up's or a contest's),
+  with a contest or none; :meth:`Tracking.conclude` a contest is decided;
+- :meth:`Tracking.rebase` the track's reference cost starts afresh;
+- :meth:`Tracking.break_window` a frame without light breaks the window (and any contest);
+  :meth:`Tracking.forget` divergence: everything goes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.lifting import Lifted
+from .problem import Entry
+from .solver import Fit
+
+__all__ = ["Contest", "StartUp", "Tracking", "COST_HISTORY", "REACQUIRE_MARGIN", "CONTEST_KINDS"]
+
+#: Recent frames whose median cost is the track's reference.
+COST_HISTORY = 8
+#: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
+REACQUIRE_MARGIN = 0.02
+#: What opens a contest: a cold start's hypotheses ("start-up", also after a track lost off
+#: the sensor) or a questioned track against fresh start-up fits ("re-acquisition").
+CONTEST_KINDS = ("start-up", "re-acquisition")
+
+
+@dataclass(frozen=True)
+class StartUp:
+    """What a cold start found on its frame: distinct single-frame fits, best first.
+
+    Attributes:
+        hypotheses: the fits (at least one); the first is the frame's estimate, the rest
+            (if any) compete with it on the next frame.
+    """
+
+    hypotheses: tuple[Fit, ...]
+
+    @property
+    def fit(self) -> Fit:
+        """The best fit: the frame's estimate."""
+        return self.hypotheses[0]
+
+
+@dataclass(frozen=True)
+class Contest:
+    """Fits of the window's first frame competing on the next frame's two-frame fit.
+
+    Attributes:
+        kind: one of :data:`CONTEST_KINDS`.
+        hypotheses: the competing fits (two or more); in a re-acquisition the first is the
+            track's own, which keeps a tie (:data:`REACQUIRE_MARGIN`).
+        track_cost: the track's cost (in units of the noise's) on the frame the contest
+            opened: a track that holds a re-acquisition keeps the lower of it and its
+            two-frame fit's as its reference.
+    """
+
+    kind: str
+    hypotheses: tuple[Fit, ...]
+    track_cost: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in CONTEST_KINDS:
+            raise ValueError(f"Contest.kind must be one of {CONTEST_KINDS}, got {self.kind!r}")
+        if len(self.hypotheses) < 2:
+            raise ValueError(f"Contest.hypotheses must hold two fits or more, got {len(self.hypotheses)}")
+
+
+@dataclass
+class Tracking:
+    """An IBE's tracking state (module docstring).
+
+    Attributes:
+        window: the frames of the current fit, oldest first (at most the horizon).
+        theta: the estimate of the window's first frame start (None before a fit).
+        contest: the contest the next frame decides, or None.
+        costs: the track's recent costs (data cost over its expectation): their median is
+            the track's reference, once a contest the track won set it (else the noise's, 1).
+        high: frames in a row whose cost was far above the reference.
+    """
+
+    window: list[Entry] = field(default_factory=list)
+    theta: np.ndarray | None = None
+    contest: Contest | None = None
+    costs: deque[float] = field(default_factory=lambda: deque(maxlen=COST_HISTORY))
+    high: int = 0
+
+    def reference(self) -> float:
+        """The track's reference cost: the median of its recent costs, at least the noise's."""
+        return max(float(np.median(self.costs)), 1.0) if self.costs else 1.0
+
+    def extend(self, entry: Entry, horizon: int, lifted: Lifted) -> None:
+        """A tracked frame joins the window; the oldest frames beyond ``horizon`` leave it."""
+        self.window.append(entry)
+        self.trim(horizon, lifted)
+
+    def trim(self, horizon: int, lifted: Lifted) -> None:
+        """Drop the oldest frames beyond ``horizon``; the window's start moves on with them."""
+        while len(self.window) > horizon:
+            self.theta = lifted.next_start(self.theta, self.window[0].us)
+            self.window.pop(0)
+
+    def commit(self, us: np.ndarray) -> None:
+        """The newest frame's inputs were completed."""
+        if self.window:
+            self.window[-1].us = us
+
+    def observe(self, q: float, reacquire: float | None) -> tuple[bool, float]:
+        """Record the track's cost ``q`` (in units of the noise's) on a frame.
+
+        A cost above ``reacquire`` times the reference is high (None: never); a frame that
+        is not high joins the record once there is one (a contest the track won starts it).
+
+        Returns:
+            ``(questioned, reference)``: whether the cost was high on two frames in a row,
+            and the reference it was judged against.
+        """
+        ref = self.reference()
+        high = reacquire is not None and q > reacquire * ref
+        self.high = self.high + 1 if high else 0
+        if self.costs and not high:
+            self.costs.append(q)
+        return self.high >= 2, ref
+
+    def heard(self) -> None:
+        """A questioned track was heard out (a contest considered): the count starts again."""
+        self.high = 0
+
+    def begin(self, entry: Entry, contest: Contest | None = None) -> None:
+        """The window starts afresh at ``entry`` (a start-up's frame, or a contest's), with
+        ``contest`` to decide on the next frame (or none)."""
+        self.window = [entry]
+        self.contest = contest
+
+    def conclude(self, window: list[Entry]) -> Contest:
+        """The contest is decided on ``window`` (its two frames): returns it, and no contest
+        is open any more."""
+        contest, self.contest = self.contest, None
+        self.window = window
+        return contest
+
+    def rebase(self, cost: float | None = None) -> None:
+        """The track's reference starts afresh: from ``cost``, or from the noise's (None)."""
+        self.costs.clear()
+        if cost is not None:
+            self.costs.append(cost)
+
+    def break_window(self) -> None:
+        """A frame without light breaks the window (the prior carries on); a contest ends undecided."""
+        self.window, self.contest = [], None
+
+    def forget(self) -> None:
+        """Divergence: the window, any contest and the track's cost record go."""
+        self.break_window()
+        self.costs.clear()
+        self.high = 0

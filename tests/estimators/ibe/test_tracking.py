@@ -1,0 +1,145 @@
+"""The IBE's tracking state (estimators.ibe.tracking): its transitions, and the estimator
+moving through them (a cold start's contest, a frame without light, divergence, a
+re-acquisition)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from blur_env import Camera, StrayLight
+from estimators import IBE
+from estimators.ibe.problem import Entry
+from estimators.ibe.solver import Fit
+from estimators.ibe.tracking import COST_HISTORY, Contest, StartUp, Tracking
+
+
+def _fit(x=0.0) -> Fit:
+    return Fit(theta=np.array([x, 0.0]), c=np.zeros(0), hessian=np.eye(2), data_cost=1.0, cost=1.0, expected=1.0,
+               iterations=1, converged=True, last_path=np.zeros((1, 1)))
+
+
+def _entry(k: int = 0) -> Entry:
+    return Entry(np.full((1, 4), float(k)), np.zeros((3, 1)), None, None)
+
+
+def test_a_contest_is_two_fits_or_more_of_a_known_kind():
+    Contest("start-up", (_fit(), _fit(1.0)))
+    with pytest.raises(ValueError, match="kind"):
+        Contest("revote", (_fit(), _fit(1.0)))
+    with pytest.raises(ValueError, match="two fits"):
+        Contest("re-acquisition", (_fit(),))
+    assert StartUp((_fit(2.0), _fit())).fit.theta[0] == 2.0
+
+
+def test_the_cost_record_questions_a_track_on_two_high_frames_in_a_row():
+    t = Tracking()
+    assert t.reference() == 1.0 and t.observe(4.0, 5.0) == (False, 1.0)
+    assert not t.costs  # no record until a contest the track won starts one
+    assert t.observe(6.0, 5.0) == (False, 1.0) and t.high == 1
+    assert t.observe(2.0, 5.0) == (False, 1.0) and t.high == 0  # not in a row
+    t.observe(6.0, 5.0)
+    assert t.observe(7.0, 5.0) == (True, 1.0) and t.high == 2
+    t.heard()
+    assert t.high == 0
+    assert t.observe(1e9, None) == (False, 1.0)  # no re-acquisition: never high
+    t.rebase(3.0)  # a track that held its contest: its own cost is the reference
+    assert list(t.costs) == [3.0] and t.reference() == 3.0
+    for q in (2.0, 4.0, 20.0):  # 20 is high (above 5 x 3): not recorded
+        t.observe(q, 5.0)
+    assert list(t.costs) == [3.0, 2.0, 4.0] and t.reference() == 3.0
+    for _ in range(COST_HISTORY + 2):
+        t.observe(1.5, 5.0)
+    assert len(t.costs) == COST_HISTORY
+    t.rebase()
+    assert not t.costs and t.reference() == 1.0
+
+
+def test_the_window_moves_on_beyond_the_horizon():
+    est = IBE()
+    t = Tracking()
+    t.begin(_entry(0))
+    t.theta = np.array([0.3, 0.01])
+    us = np.random.default_rng(0).normal(0, 5, (est.timing.frame_steps, 1))
+    t.window[0].us = us
+    t.extend(Entry(np.zeros((1, 4)), us, None, None), 2, est.lifted)
+    assert len(t.window) == 2 and t.theta[0] == 0.3
+    t.extend(_entry(2), 2, est.lifted)
+    assert len(t.window) == 2 and t.window[-1].Y[0, 0] == 2.0
+    np.testing.assert_array_equal(t.theta, est.lifted.next_start(np.array([0.3, 0.01]), us))
+    t.commit(np.ones((3, 1)))
+    np.testing.assert_array_equal(t.window[-1].us, np.ones((3, 1)))
+
+
+def test_a_contest_opens_and_concludes():
+    t = Tracking()
+    contest = Contest("re-acquisition", (_fit(), _fit(1.0)), track_cost=2.5)
+    t.begin(_entry(1), contest)
+    assert t.contest is contest and len(t.window) == 1
+    window = [t.window[0], _entry(2)]
+    assert t.conclude(window) is contest
+    assert t.contest is None and t.window == window
+
+
+def test_a_broken_window_and_divergence_forget_what_they_say():
+    t = Tracking()
+    t.begin(_entry(1), Contest("start-up", (_fit(), _fit(1.0))))
+    t.rebase(2.0)
+    t.high = 1
+    t.break_window()  # a frame without light: the window and any contest, not the record
+    assert t.window == [] and t.contest is None and list(t.costs) == [2.0] and t.high == 1
+    t.forget()  # divergence: everything
+    assert t.window == [] and t.contest is None and not t.costs and t.high == 0
+
+
+def _scene(est: IBE, frames: int, seed: int):
+    rng = np.random.default_rng(seed)
+    L = est.lifted
+    x = np.array([0.6, -0.05])
+    out = []
+    for _ in range(frames):
+        us = rng.normal(0.0, 10.0, (est.timing.frame_steps, 1))
+        out.append((est.camera.capture(L.exposure_outputs(x, us), est.timing.tf, rng), us))
+        x = L.next_start(x, us)
+    return out
+
+
+def test_a_cold_start_opens_a_contest_that_the_next_frame_decides():
+    """The start-up's hypotheses (the best fit and its time reversal at least) compete on the
+    second frame; a frame without light breaks the window; the track goes on."""
+    est = IBE(camera=Camera())
+    data = _scene(est, 4, seed=2)
+    est.update(*data[0])
+    t = est.tracking
+    assert t.contest is not None and t.contest.kind == "start-up" and len(t.contest.hypotheses) >= 2
+    assert len(t.window) == 1 and t.window[0].cold
+    assert est.diagnostics.reason == "start-up"
+    est.update(*data[1])
+    assert t.contest is None and len(t.window) == 1
+    assert est.diagnostics.extra["hypotheses"] >= 2
+    est.update(np.full(est.camera.shape, est.camera.background), data[2][1])
+    assert est.diagnostics.skipped and t.window == [] and t.contest is None
+    est.update(*data[3])
+    assert len(t.window) == 1 and not t.window[0].cold and t.contest is None
+    est.reset()
+    assert est.tracking is not t and est.tracking.window == []
+
+
+def test_a_track_questioned_twice_opens_a_re_acquisition_that_it_holds():
+    """A compact flash the model lacks on two frames raises the track's cost twice in a row:
+    the track and fresh start-up fits compete (``re-acquisition``); the track, right all
+    along, holds, and its own cost becomes its reference."""
+    est = IBE(camera=Camera())
+    data = _scene(est, 9, seed=1)
+    blob = StrayLight(peak=3000.0, center=(200.0, 0.0), sigma=15.0).image(est.camera.shape)
+    est.reset(x0=np.array([0.6, -0.05]))
+    kinds = []
+    for j, (Y, us) in enumerate(data):
+        if j in (5, 6):
+            Y = np.minimum(Y + blob, est.camera.saturation)
+        est.update(Y, us)
+        kinds.append(None if est.tracking.contest is None else est.tracking.contest.kind)
+    assert "re-acquisition" in kinds
+    opened = kinds.index("re-acquisition")
+    assert kinds[opened + 1] is None  # decided on the next frame
+    assert len(est.tracking.costs) >= 1  # the track held: its own cost is its reference now
