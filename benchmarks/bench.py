@@ -389,45 +389,15 @@ def _sb3_fps(make, steps: int, n_envs: int = 4) -> float:
 def _ppo_floor_fps(steps: int, n_envs: int) -> float:
     """PPO's own agent steps per second with ``blur-env train``'s settings on a VecEnv that
     does nothing (the task's spaces, 1200-step episodes): what no env can beat."""
+    from idle_vec_env import IdleVecEnv
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
     from estimators.experiments.training import DEFAULT_GAMMA, algo_settings, make_training_env
 
     single = make_training_env("vibration", "ekf")
-
-    class Idle(VecEnv):
-        def __init__(self):
-            super().__init__(n_envs, single.observation_space, single.action_space)
-            self.t = 0
-
-        def reset(self):
-            return np.zeros((n_envs,) + single.observation_space.shape, np.float32)
-
-        def step_async(self, actions):
-            pass
-
-        def step_wait(self):
-            self.t += 1
-            done = np.full(n_envs, self.t % 1200 == 0)
-            return self.reset(), np.zeros(n_envs, np.float32), done, [{} for _ in range(n_envs)]
-
-        def close(self):
-            pass
-
-        def get_attr(self, name, indices=None):
-            return [None] * n_envs
-
-        def set_attr(self, name, value, indices=None):
-            pass
-
-        def env_method(self, name, *args, indices=None, **kwargs):
-            return [None] * n_envs
-
-        def env_is_wrapped(self, wrapper_class, indices=None):
-            return [False] * n_envs
-
-    model = PPO("MlpPolicy", VecNormalize(Idle(), gamma=DEFAULT_GAMMA), gamma=DEFAULT_GAMMA, seed=0, verbose=0,
+    idle = IdleVecEnv(n_envs, single.observation_space, single.action_space)
+    model = PPO("MlpPolicy", VecNormalize(idle, gamma=DEFAULT_GAMMA), gamma=DEFAULT_GAMMA, seed=0, verbose=0,
                 device="cpu", **algo_settings("ppo", n_envs, steps))
     t = time.perf_counter()
     model.learn(total_timesteps=steps)

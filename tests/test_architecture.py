@@ -312,7 +312,30 @@ def test_no_module_imports_four_or_more_private_names_of_another():
 
 
 def test_no_class_is_defined_inside_a_function():
-    assert classes_in_functions(SRC) == []
+    # the package, and the scripts a user reads beside it
+    for root in (SRC, ROOT / "benchmarks", ROOT / "examples"):
+        assert classes_in_functions(root) == [], root.name
+
+
+def package_imports_from_inside(root: Path, package: str = ESTIMATORS) -> list[str]:
+    """Each import of the bare ``package`` by one of its own modules: the package's lazy
+    names (PEP 562, through strings) would hide a lower layer reaching a higher one from
+    import-linter, so the modules import what they use from where it is defined."""
+    return [f"{imp.importer}:{imp.line}: imports {imp.target}" for imp in imports(root)
+            if imp.target == package and imp.importer != package and _within(imp.importer, package)]
+
+
+def test_no_estimators_module_imports_the_bare_package():
+    assert package_imports_from_inside(SRC) == []
+
+
+def test_the_bare_package_check_sees_a_lazy_name_taken_from_the_container(tmp_path):
+    root = _tree(tmp_path, {
+        "estimators/__init__.py": "",
+        "estimators/core/__init__.py": "",
+        "estimators/core/base.py": "def f():\n    from estimators import FastStateObservation\n",
+    })
+    assert package_imports_from_inside(root) == ["estimators.core.base:2: imports estimators"]
 
 
 # --- each check fails on a bad tree -----------------------------------------------------------
