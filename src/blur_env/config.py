@@ -28,6 +28,7 @@ run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import numbers
@@ -308,10 +309,10 @@ def _header(source: str, top: Mapping) -> None:
 def _build(source: str, where: str, owners: Sequence[tuple[str, str]], make: Callable, *args, **kwargs):
     """``make(*args, **kwargs)``, its errors re-raised as ConfigError naming ``source`` and the
     key path (:func:`_error`). A :class:`~blur_env.validation.ModelWarning` of the part names
-    ``source`` and the key path too (``owners`` with a "." appended, as the warning's text
-    spells the fields)."""
+    ``source`` and the key path too: its field is mapped by :func:`_key_path`, as the errors'
+    are."""
     try:
-        with model_context(source, [(f"{owner}.", f"{path}.") for owner, path in owners]):
+        with model_context(source, functools.partial(_key_path, owners=owners)):
             return make(*args, **kwargs)
     except (ValueError, TypeError) as exc:
         raise _error(source, exc, owners, where) from None

@@ -1,12 +1,14 @@
 """Process disturbances w(k), entering the plant through Bw.
 
-Each disturbance is a small frozen dataclass with two pure functions:
+Each disturbance is a small frozen dataclass with pure functions:
 ``init(rng, axes, tf) -> state`` draws what is random per episode (phases,
 filter state) and ``sample(state, rng, steps) -> (w, state)`` returns the next
-``steps`` values, shape (steps, axes), in input units. The env draws one frame
-period at a time from its own ``np_random``. The deterministic ones (no draw after ``init``)
-also have ``sample_many(states, steps)``, many episodes' blocks at once, which the batched
-env uses. ``bound`` is what ``|w(k)|`` stays below
+``steps`` values, shape (steps, axes), in input units; ``sample_many(states, rngs, steps)``
+is ``sample`` of many episodes at once, each from its own generator, shape (n, steps, axes)
+(the deterministic ones, which draw nothing after ``init``, compute them in one go). Both
+envs draw one block, a frame period, at a time, when the last one is :func:`used_up`: the
+single env from its own ``np_random``, the batched env every due episode from its own
+stream in one ``sample_many`` call. ``bound`` is what ``|w(k)|`` stays below
 (the env checks that the plant's response to it keeps the outputs, and the reward, finite).
 """
 
@@ -20,14 +22,60 @@ import numpy as np
 from .errors import InvalidInputError, InvalidValueError
 from .validation import number, real_array
 
-__all__ = ["White", "Vibration", "BandLimited", "Drift", "Disturbance", "make_disturbance"]
+__all__ = ["White", "Vibration", "BandLimited", "Drift", "Disturbance", "make_disturbance", "used_up"]
 
 _LIMIT = 1e100  # largest std, amplitude or frequency: far beyond any mirror, still finite when squared
 _GAUSS_SIGMAS = 10.0  # a normal draw beyond 10 std has probability 1.5e-23: the bound of |w|
 
 
+def used_up(position, steps: int):
+    """Whether a block of ``steps`` values read up to ``position`` is used up, so that the next
+    ``w(k)`` starts a new block, drawn first (:meth:`~White.sample_many`): the one rule both
+    envs draw by. A new episode starts at ``position = steps``, so its first step draws.
+
+    Args:
+        position: the next row of the block to read, an int (one env) or an int array (a
+            batch, element by element).
+        steps: the block's length (a frame period's fast steps).
+
+    Returns:
+        A bool, or a bool array of ``position``'s shape.
+    """
+    return position >= steps
+
+
+def _check_many(states: list, rngs) -> None:
+    if len(rngs) != len(states):
+        raise InvalidValueError(f"sample_many: one generator per episode, got {len(rngs)} for {len(states)} episodes",
+                                "rngs")
+
+
+class _Sampler:
+    """What every disturbance class has: :meth:`sample_many` by :meth:`sample`, episode by
+    episode (a disturbance that draws nothing after ``init`` does it in one go instead)."""
+
+    def sample_many(self, states: list, rngs, steps: int):
+        """:meth:`sample` of many episodes at once, each from its own generator.
+
+        Args:
+            states: one episode's state (of ``init`` or ``sample``) per episode, at least one.
+            rngs: one ``numpy.random.Generator`` per episode, drawn from in the episodes' order.
+            steps: how many values each episode's block holds.
+
+        Returns:
+            ``(w, states)``: the blocks, (n, steps, axes), and the episodes' new states (the
+            given ones are not changed).
+
+        Raises:
+            InvalidValueError: not one generator per episode.
+        """
+        _check_many(states, rngs)
+        drawn = [self.sample(state, rng, steps) for state, rng in zip(states, rngs)]
+        return np.stack([w for w, _ in drawn]), [state for _, state in drawn]
+
+
 @dataclass(frozen=True)
-class White:
+class White(_Sampler):
     """White Gaussian disturbance, ``w(k) ~ N(0, std^2)`` per axis."""
 
     std: float = 1.0
@@ -48,7 +96,7 @@ class White:
 
 
 @dataclass(frozen=True)
-class Vibration:
+class Vibration(_Sampler):
     """Sum of sinusoids ``w(k) = sum_m a_m sin(2 pi f_m k Tf + phi_m)``, phases drawn per episode and axis.
 
     Args:
@@ -95,11 +143,13 @@ class Vibration:
         return {"k": 0, "phases": phases, "tf": tf}
 
     def sample(self, state, rng: np.random.Generator, steps: int):
-        w, (state,) = self.sample_many([state], steps)
+        w, (state,) = self.sample_many([state], [rng], steps)
         return w[0], state
 
-    def sample_many(self, states: list, steps: int):
-        """:meth:`sample` of many episodes at once, (n, steps, axes) (it draws nothing)."""
+    def sample_many(self, states: list, rngs, steps: int):
+        """:meth:`sample` of many episodes at once, (n, steps, axes), in one go: it draws
+        nothing (``rngs``, one per episode, is not drawn from)."""
+        _check_many(states, rngs)
         k = np.array([s["k"] for s in states])[:, None] + np.arange(steps)  # (n, steps)
         omega = 2 * np.pi * np.asarray(self.frequencies) * np.array([s["tf"] for s in states])[:, None]  # (n, m)
         phases = np.stack([s["phases"] for s in states])  # (n, m, axes)
@@ -109,7 +159,7 @@ class Vibration:
 
 
 @dataclass(frozen=True)
-class BandLimited:
+class BandLimited(_Sampler):
     """First-order low-pass filtered white noise with stationary standard deviation ``std``.
 
     ``w(k+1) = alpha w(k) + sqrt(1 - alpha^2) std e(k)``, ``alpha = exp(-2 pi f_c Tf)``,
@@ -145,7 +195,7 @@ class BandLimited:
 
 
 @dataclass(frozen=True)
-class Drift:
+class Drift(_Sampler):
     """A DC offset plus a slow swing, ``w(k) = offset + amplitude sin(2 pi f k Tf + phi)``,
     the phase drawn per episode and axis: thermal drift, a misaligned mount, gravity sag.
 
@@ -181,11 +231,13 @@ class Drift:
         return {"k": 0, "phases": rng.uniform(0.0, 2 * np.pi, size=axes), "tf": tf}
 
     def sample(self, state, rng: np.random.Generator, steps: int):
-        w, (state,) = self.sample_many([state], steps)
+        w, (state,) = self.sample_many([state], [rng], steps)
         return w[0], state
 
-    def sample_many(self, states: list, steps: int):
-        """:meth:`sample` of many episodes at once, (n, steps, axes) (it draws nothing)."""
+    def sample_many(self, states: list, rngs, steps: int):
+        """:meth:`sample` of many episodes at once, (n, steps, axes), in one go: it draws
+        nothing (``rngs``, one per episode, is not drawn from)."""
+        _check_many(states, rngs)
         k = np.array([s["k"] for s in states])[:, None] + np.arange(steps)  # (n, steps)
         rate = 2 * np.pi * self.frequency * np.array([s["tf"] for s in states])[:, None, None]
         arg = rate * k[:, :, None] + np.stack([s["phases"] for s in states])[:, None]

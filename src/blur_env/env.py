@@ -13,7 +13,7 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
 from .camera import Camera
-from .disturbance import make_disturbance
+from .disturbance import make_disturbance, used_up
 from .errors import InvalidInputError, InvalidValueError
 from .model import resolve_model
 from .picture import frame_picture
@@ -504,8 +504,8 @@ class TipTiltMirrorEnv(gym.Env):
             if self.disturbance is None
             else self.disturbance.init(self.np_random, self.axes, self.timing.tf)
         )
-        self._w_block = np.zeros((0, self.axes))
-        self._w_pos = 0
+        self._w_block = np.zeros((self.timing.frame_steps, self.axes))
+        self._w_pos = self.timing.frame_steps  # used up: the first step draws the first block
         info = {
             "state": x0.copy(),
             "output": self._step_model.C @ x0,
@@ -738,10 +738,12 @@ class TipTiltMirrorEnv(gym.Env):
         self._pending.append((self._step_model.delivery_step(k), j, img.astype(np.float32), path))
 
     def _next_w(self) -> np.ndarray:
-        if self._w_pos >= len(self._w_block):
-            self._w_block, self._dist_state = self.disturbance.sample(
-                self._dist_state, self.np_random, self.timing.frame_steps
-            )
+        """w(k): the disturbance block's next value, a block (a frame period) drawn from
+        ``np_random`` when the last is used up (the batched env's rule, :func:`used_up`)."""
+        N = len(self._w_block)
+        if used_up(self._w_pos, N):
+            blocks, (self._dist_state,) = self.disturbance.sample_many([self._dist_state], [self.np_random], N)
+            self._w_block = blocks[0]
             self._w_pos = 0
         w = self._w_block[self._w_pos]
         self._w_pos += 1

@@ -66,17 +66,17 @@ def _warn_useless(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) ->
     feedthrough = bool(D.any())
     if not C.any():
         how = "only the feedthrough D u moves it" if feedthrough else "every frame shows the spot at rest"
-        warn_model(f"Plant.C is zero, got C={C.tolist()}: the state never reaches the output, so the spot "
+        warn_model("Plant.C", f"is zero, got C={C.tolist()}: the state never reaches the output, so the spot "
                    f"never moves with the mirror ({how}) and there is nothing to estimate", stacklevel=4)
     if not B.any():
         how = "only the feedthrough D u responds to them" if feedthrough else "they do nothing at all"
-        warn_model(f"Plant.B is zero, got B={B.tolist()}: the inputs (the actions) never move the mirror's "
+        warn_model("Plant.B", f"is zero, got B={B.tolist()}: the inputs (the actions) never move the mirror's "
                    f"state ({how})", stacklevel=4)
     eig = np.linalg.eigvals(A)
     worst = eig[int(np.argmax(eig.real))]
     if worst.real > _UNSTABLE_TOLERANCE * A.shape[0] * float(np.abs(A).max()):  # n max|a_ij| >= |A|, no overflow
         value = f"{worst.real:.6g}" if worst.imag == 0 else f"{worst.real:.6g}{worst.imag:+.6g}j"
-        warn_model(f"Plant.A is unstable: its eigenvalue {value} has a positive real part (a mode that grows "
+        warn_model("Plant.A", f"is unstable: its eigenvalue {value} has a positive real part (a mode that grows "
                    f"e-fold every {1.0 / worst.real:.3g} s): an uncontrolled episode leaves "
                    "the sensor and the estimators' covariances grow without bound; "
                    f"A={A.tolist()}", stacklevel=4)

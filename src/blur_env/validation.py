@@ -20,7 +20,7 @@ import contextvars
 import math
 import numbers
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -50,52 +50,76 @@ class ModelWarning(RuntimeWarning):
 
         warnings.simplefilter("ignore", ModelWarning)
 
-    The message names the field and the value, as errors do.
+    The message names the field and the value, as errors do, and the warning carries the
+    field as its :attr:`field` attribute, as errors do (:mod:`blur_env.errors`).
+
+    Args:
+        message: what is useless and why, starting with the field.
+        field: the field the message names (``"Plant.A"``; ``"plant.axis[1].A"`` where the
+            model was read from a config), or None.
+
+    Attributes:
+        field: as given.
     """
 
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
-# (prefixes, renames) of the models being read (a config file, a recording): per thread
-# and task, unlike warnings.catch_warnings, so concurrent loads do not see each other's
-_CONTEXT: contextvars.ContextVar[tuple[tuple[str, ...], tuple[tuple[str, str], ...]]] = contextvars.ContextVar(
+
+# (prefixes, relabels) of the models being read (a config file, a recording): per thread
+# and task, unlike warnings.catch_warnings, so concurrent loads do not see each other's. A
+# relabel maps a field of a model's class ("Plant.A") to the name its reader knows it by
+# (a key path, "plant.axis[1].A"), or to None where the field is not one it renames.
+_Relabel = Callable[[str], str | None]
+_CONTEXT: contextvars.ContextVar[tuple[tuple[str, ...], tuple[_Relabel, ...]]] = contextvars.ContextVar(
     "blur_env_model_context", default=((), ())
 )
 
 
 @contextlib.contextmanager
-def model_context(prefix: str, renames: Sequence[tuple[str, str]] = ()) -> Iterator[None]:
+def model_context(prefix: str, relabel: Callable[[str], str | None] | None = None) -> Iterator[None]:
     """Within the block, :func:`warn_model` names where the model comes from, as errors do.
 
     A reader of files (a config, a recording) wraps the construction of the model's parts:
     a :class:`ModelWarning` then reads ``paper.toml: plant.C is zero, ...`` rather than
     ``Plant.C is zero, ...``. Blocks nest (a recording's model is a config): the outer
-    prefix comes first, the inner renames apply first.
+    prefix comes first, the inner relabel applies first.
 
     Args:
         prefix: what the message starts with (a file name, a key path).
-        renames: ``(class field, key path)`` pairs replaced in the message, e.g.
-            ``("Plant.", "plant.axis[1].")``.
+        relabel: maps a warning's field (``"Plant.A"``) to the name the reader knows it by
+            (``"plant.axis[1].A"``), or to None to keep it: the same mapping the reader
+            applies to its errors' fields (:attr:`blur_env.errors.InvalidValueError.field`).
+            None (the default): the fields keep their names.
     """
     prefixes, outer = _CONTEXT.get()
-    token = _CONTEXT.set(((*prefixes, prefix), (*renames, *outer)))
+    inner = () if relabel is None else (relabel,)
+    token = _CONTEXT.set(((*prefixes, prefix), (*inner, *outer)))
     try:
         yield
     finally:
         _CONTEXT.reset(token)
 
 
-def warn_model(message: str, stacklevel: int = 2) -> None:
-    """Issue a :class:`ModelWarning` with ``message`` (renamed and prefixed by the
-    enclosing :func:`model_context` blocks, if any).
+def warn_model(field: str, problem: str, stacklevel: int = 2) -> None:
+    """Issue a :class:`ModelWarning` about ``field``: the message is the field (relabelled by
+    the enclosing :func:`model_context` blocks, if any) followed by ``problem``, prefixed
+    by the blocks' prefixes; the warning's :attr:`~ModelWarning.field` is the relabelled
+    field.
 
     Args:
-        message: what is useless and why, naming the field and the value.
+        field: the field that is useless, as its class names it (``"Plant.C"``).
+        problem: what is wrong and why, naming the value, as the message continues after
+            the field (``"is zero, got C=[[0.0]]: ..."``).
         stacklevel: as :func:`warnings.warn`, counted from the caller of this function
             (2: the caller's caller, the code that built the model).
     """
-    prefixes, renames = _CONTEXT.get()
-    for owner, path in renames:
-        message = message.replace(owner, path)
-    warnings.warn(": ".join((*prefixes, message)), ModelWarning, stacklevel=stacklevel + 1)
+    prefixes, relabels = _CONTEXT.get()
+    for relabel in relabels:
+        field = relabel(field) or field
+    message = ": ".join((*prefixes, f"{field} {problem}"))
+    warnings.warn(ModelWarning(message, field), stacklevel=stacklevel + 1)
 
 
 def is_real(value) -> bool:

@@ -47,6 +47,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from .disturbance import used_up
 from .env import TipTiltMirrorEnv, reset_options, spec_with_length
 from .errors import InvalidInputError, InvalidValueError
 from .noise import apply_noise
@@ -501,8 +502,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         a quiet block: no exposure closes there)."""
         M = self._model.control_steps
         wq = self._w_pos[q]
-        if wq.max() >= self._model.frame_steps:
-            self._refill(q[wq >= self._model.frame_steps])
+        due = used_up(wq, self._model.frame_steps)
+        if due.any():
+            self._refill(q[due])
             wq = self._w_pos[q]
         steps = wq[:, None] + np.arange(M)
         return self._w[q[:, None], steps].reshape(len(q), -1)
@@ -511,7 +513,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         """w(k) of every active env: its disturbance block, drawn a frame period at a time."""
         model = self._model
         N, w_at = model.frame_steps, model.nx + model.axes
-        empty = (self._w_pos >= N) & active
+        empty = used_up(self._w_pos, N) & active
         if empty.any():
             self._refill(np.flatnonzero(empty))
         rows = np.arange(self.num_envs)
@@ -527,13 +529,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     def _refill(self, idx: np.ndarray) -> None:
         """Envs ``idx`` draw their next disturbance block (a frame period) from their own streams."""
         dist, N = self.env.disturbance, self._model.frame_steps
-        if hasattr(dist, "sample_many"):  # deterministic: every env's block in one call
-            self._w[idx], states = dist.sample_many([self._dist_state[i] for i in idx], N)
-            for i, st in zip(idx, states):
-                self._dist_state[i] = st
-        else:
-            for i in idx:
-                self._w[i], self._dist_state[i] = dist.sample(self._dist_state[i], self._rngs[i], N)
+        self._w[idx], states = dist.sample_many([self._dist_state[i] for i in idx], [self._rngs[i] for i in idx], N)
+        for i, st in zip(idx, states):
+            self._dist_state[i] = st
         self._w_pos[idx] = 0
 
     def _capture(self, envs: np.ndarray, frame: np.ndarray) -> None:

@@ -728,25 +728,26 @@ def test_the_deepest_part_of_the_schema_is_within_max_depth():
 
 
 @pytest.mark.parametrize(
-    ("text", "match"),
+    ("text", "key", "match"),
     [
-        ("[plant]\nA = [[-1.0]]\nB = [[1.0]]\nC = [[0.0]]\n", r"plant.C is zero, got C=\[\[0.0\]\]: the state never "
-                                                          r"reaches the output, so the spot never moves"),
-        ("[plant]\nA = [[-1.0]]\nB = [[0.0]]\nC = [[1.0]]\n", r"plant.B is zero, got B=\[\[0.0\]\]: the inputs "
-                                                          r"\(the actions\) never move the mirror's state"),
+        ("[plant]\nA = [[-1.0]]\nB = [[1.0]]\nC = [[0.0]]\n", "plant.C", r"plant.C is zero, got C=\[\[0.0\]\]: the "
+                                                          r"state never reaches the output, so the spot never moves"),
+        ("[plant]\nA = [[-1.0]]\nB = [[0.0]]\nC = [[1.0]]\n", "plant.B", r"plant.B is zero, got B=\[\[0.0\]\]: the "
+                                                          r"inputs \(the actions\) never move the mirror's state"),
         ("[[plant.axis]]\npreset = 'fsm'\n[[plant.axis]]\nA = [[0.0, -900.0], [1.0, 0.9]]\nB = [[1.0], [0.0]]\n"
          "C = [[0.0, 900.0]]\n[camera]\nshape = [32, 32]\n[camera.kernel]\ncenter = [16.0, 16.0]\nsigma = 3.0\n"
-         "[env]\naxes = 2\n", r"plant.axis\[1\].A is unstable: its eigenvalue 0.45\+29.9966j has a positive real "
-                              r"part"),
+         "[env]\naxes = 2\n", "plant.axis[1].A", r"plant.axis\[1\].A is unstable: its eigenvalue 0.45\+29.9966j has "
+                                                 r"a positive real part"),
     ],
     ids=["C = 0", "B = 0", "unstable axis 1"],
 )
-def test_a_legal_but_useless_plant_is_warned_about_naming_the_file_and_key(tmp_path, text, match):
+def test_a_legal_but_useless_plant_is_warned_about_naming_the_file_and_key(tmp_path, text, key, match):
     path = tmp_path / "setup.toml"
     path.write_text(text)
-    with pytest.warns(ModelWarning, match=rf"^{re.escape(str(path))}: {match}"):
+    with pytest.warns(ModelWarning, match=rf"^{re.escape(str(path))}: {match}") as record:
         kwargs = load_config(path)
     assert kwargs["plant"] is not None  # legal: loaded
+    assert [w.message.field for w in record] == [key]  # the key path as an attribute, as errors carry it
 
 
 def test_the_paper_config_warns_about_nothing():

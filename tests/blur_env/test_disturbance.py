@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blur_env import BandLimited, Drift, InvalidInputError, Vibration, White
-from blur_env.disturbance import make_disturbance
+from blur_env import BandLimited, Drift, InvalidInputError, InvalidValueError, Vibration, White
+from blur_env.disturbance import make_disturbance, used_up
+from blur_env.env import TipTiltMirrorEnv
+from blur_env.vector import TipTiltMirrorVectorEnv
 
 TF = 1e-3
 ALL = [
@@ -84,12 +86,83 @@ def test_sample_many_is_each_episode_sampled_alone(dist, axes):
     for i, s in enumerate(states):
         s["k"] = 400 * i + 7  # episodes at different points
     snapshot = [dict(s) for s in states]
-    many, after = dist.sample_many(states, 400)
+    many, after = dist.sample_many(states, [rng] * 5, 400)
     assert many.shape == (5, 400, axes)
     for s, w, a, snap in zip(states, many, after, snapshot):
         alone, a_alone = dist.sample(s, rng, 400)
         np.testing.assert_array_equal(w, alone)
         assert a["k"] == a_alone["k"] == snap["k"] + 400 and s["k"] == snap["k"]  # states not changed
+
+
+@pytest.mark.parametrize("dist", [*ALL, Drift(offset=2.0, amplitude=3.0, frequency=0.2)],
+                         ids=lambda d: type(d).__name__)
+def test_sample_many_draws_each_episode_from_its_own_generator(dist):
+    """Every kind has sample_many (the batched env calls it, whatever the kind): the random
+    ones draw episode i's block from rngs[i], as sample would, the same bits."""
+    axes, seeds = 2, [3, 9, 27]
+    states = [dist.init(np.random.default_rng(s), axes, TF) for s in seeds]
+    many, after = dist.sample_many(states, [np.random.default_rng(s + 1) for s in seeds], 250)
+    assert many.shape == (3, 250, axes) and len(after) == 3
+    for s, state, w, a in zip(seeds, states, many, after):
+        rng = np.random.default_rng(s + 1)
+        alone, a_alone = dist.sample(state, rng, 250)
+        np.testing.assert_array_equal(w, alone)
+        if isinstance(a, dict):  # the new states are sample's
+            assert a.keys() == a_alone.keys()
+            for key in a:
+                np.testing.assert_array_equal(a[key], a_alone[key])
+        else:
+            assert a == a_alone
+
+
+@pytest.mark.parametrize("dist", [*ALL, Drift()], ids=lambda d: type(d).__name__)
+def test_sample_many_wants_one_generator_per_episode(dist):
+    rng = np.random.default_rng(0)
+    states = [dist.init(rng, 1, TF) for _ in range(3)]
+    with pytest.raises(InvalidValueError, match="one generator per episode, got 2 for 3 episodes") as info:
+        dist.sample_many(states, [rng, rng], 10)
+    assert info.value.field == "rngs"
+
+
+def test_used_up_is_the_one_rule_both_envs_draw_by():
+    assert used_up(400, 400) and used_up(401, 400) and not used_up(399, 400) and not used_up(0, 400)
+    np.testing.assert_array_equal(used_up(np.array([0, 399, 400, 7]), 400), [False, False, True, False])
+
+
+def test_the_single_env_draws_a_block_where_it_is_used_up(monkeypatch):
+    """A new episode starts used up (the first step draws) and draws again exactly every
+    frame period, from the env's own generator."""
+    env = TipTiltMirrorEnv(disturbance=White(std=1.0), max_frames=3)
+    env.reset(seed=0)
+    calls = []
+    real = White.sample_many
+
+    def spy(self, states, rngs, steps):
+        calls.append((env.fast_steps, steps, rngs[0] is env.np_random))
+        return real(self, states, rngs, steps)
+
+    monkeypatch.setattr(White, "sample_many", spy)
+    N = env.timing.frame_steps
+    for _ in range(2 * N + 1):
+        env.step(np.zeros(env.action_space.shape))
+    assert calls == [(0, N, True), (N, N, True), (2 * N, N, True)]
+
+
+def test_the_batched_env_draws_every_kind_through_sample_many(monkeypatch):
+    """No kind is told apart by its attributes: every env's block comes from sample_many,
+    the due envs' together, each with its own stream."""
+    vec = TipTiltMirrorVectorEnv(num_envs=3, disturbance=BandLimited(std=1.0, cutoff=20.0))
+    vec.reset(seed=1)
+    calls = []
+    real = BandLimited.sample_many
+
+    def spy(self, states, rngs, steps):
+        calls.append((len(states), len({id(r) for r in rngs})))
+        return real(self, states, rngs, steps)
+
+    monkeypatch.setattr(BandLimited, "sample_many", spy)
+    vec.step(np.zeros(vec.action_space.shape))
+    assert calls == [(3, 3)]
 
 
 def test_vibration_formula():

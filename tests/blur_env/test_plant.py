@@ -404,9 +404,10 @@ def test_the_paper_mirror_and_marginal_modes_are_not_warned_about():
 def test_an_unstable_plant_is_warned_about_naming_the_eigenvalue(A, shown):
     n = len(A)
     with pytest.warns(ModelWarning, match=rf"^Plant.A is unstable: its eigenvalue {re.escape(shown)} has a positive "
-                                          r"real part \(a mode that grows e-fold every [\d.e+-]+ s\)"):
+                                          r"real part \(a mode that grows e-fold every [\d.e+-]+ s\)") as record:
         p = Plant(A=A, B=[1.0] + [0.0] * (n - 1), C=[0.0] * (n - 1) + [1.0])
     assert p.A.tolist() == A  # legal: built
+    assert [w.message.field for w in record] == ["Plant.A"]
 
 
 def test_a_zero_output_matrix_is_warned_about():
@@ -427,6 +428,13 @@ def test_the_warning_points_at_the_code_that_built_the_plant():
     with pytest.warns(ModelWarning) as record:
         Plant(A=[[1.0]], B=[1.0], C=[1.0])
     assert record[0].filename == __file__
+
+
+def test_each_model_warning_carries_the_matrix_it_names():
+    with pytest.warns(ModelWarning) as record:
+        Plant(A=[[1.0]], B=[0.0], C=[0.0])
+    assert [w.message.field for w in record] == ["Plant.C", "Plant.B", "Plant.A"]
+    assert all(str(w.message).startswith(w.message.field + " ") for w in record)
 
 
 def test_model_warnings_can_be_silenced_as_one_category():

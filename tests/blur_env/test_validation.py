@@ -143,7 +143,7 @@ def test_flag():
 
 
 def _a_constructor():
-    warn_model("Plant.C is zero")  # stacklevel 2: the line that called the constructor
+    warn_model("Plant.C", "is zero")  # stacklevel 2: the line that called the constructor
 
 
 def test_warn_model_issues_one_filterable_category():
@@ -151,21 +151,55 @@ def test_warn_model_issues_one_filterable_category():
     with pytest.warns(ModelWarning, match=r"^Plant.C is zero$") as record:
         _a_constructor()
     assert record[0].filename == __file__ and record[0].lineno != _a_constructor.__code__.co_firstlineno + 1
+    assert record[0].message.field == "Plant.C"  # the field as an attribute, as errors carry it
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.simplefilter("ignore", ModelWarning)
         _a_constructor()
 
 
-def test_model_context_renames_and_prefixes_and_nests():
+def _axis_1(field):
+    """A reader's relabel: the plant's fields as the keys of ``[[plant.axis]]`` number 1."""
+    return "plant.axis[1]" + field[len("Plant"):] if field.startswith("Plant.") else None
+
+
+def test_model_context_relabels_the_field_and_prefixes_and_nests():
     with model_context("rec.npz"):
-        with model_context("model", [("Plant.", "plant.axis[1].")]):
-            with pytest.warns(ModelWarning, match=r"^rec.npz: model: plant.axis\[1\].A is unstable$"):
-                warn_model("Plant.A is unstable")
-        with pytest.warns(ModelWarning, match=r"^rec.npz: Plant.B is zero$"):
-            warn_model("Plant.B is zero")
+        with model_context("model", _axis_1):
+            with pytest.warns(ModelWarning, match=r"^rec.npz: model: plant.axis\[1\].A is unstable$") as record:
+                warn_model("Plant.A", "is unstable")
+            assert record[0].message.field == "plant.axis[1].A"
+            with pytest.warns(ModelWarning, match=r"^rec.npz: model: Camera.gain is useless$") as record:
+                warn_model("Camera.gain", "is useless")  # a field the reader does not relabel keeps its name
+            assert record[0].message.field == "Camera.gain"
+        with pytest.warns(ModelWarning, match=r"^rec.npz: Plant.B is zero$") as record:
+            warn_model("Plant.B", "is zero")
+        assert record[0].message.field == "Plant.B"
     with pytest.warns(ModelWarning, match=r"^Plant.B is zero$"):
-        warn_model("Plant.B is zero")  # the context is gone
+        warn_model("Plant.B", "is zero")  # the context is gone
+
+
+def test_nested_relabels_apply_inner_first():
+    """A recording's model read from a config: the inner reader's key path, then the outer's."""
+    with model_context("rec.npz", lambda f: "model." + f if f.startswith("plant.") else None):
+        with model_context("setup.toml", _axis_1):
+            with pytest.warns(ModelWarning, match=r"^rec.npz: setup.toml: model.plant.axis\[1\].C is zero$") as rec:
+                warn_model("Plant.C", "is zero")
+    assert rec[0].message.field == "model.plant.axis[1].C"
+
+
+def test_the_message_is_not_rewritten_where_it_repeats_a_class_name():
+    """Only the field is relabelled: a value or an explanation that happens to spell the
+    class's name is the user's text and stays as it was (a string replace rewrote it)."""
+    with model_context("setup.toml", _axis_1):
+        with pytest.warns(ModelWarning, match=r"^setup.toml: plant.axis\[1\].A is unstable \(see Plant.A's docs\)$"):
+            warn_model("Plant.A", "is unstable (see Plant.A's docs)")
+
+
+def test_a_model_warning_is_a_warning_with_or_without_its_field():
+    assert ModelWarning("Plant.C is zero").field is None
+    w = ModelWarning("Plant.C is zero", "Plant.C")
+    assert (str(w), w.field) == ("Plant.C is zero", "Plant.C")
 
 
 def test_model_context_is_per_thread():
@@ -178,7 +212,7 @@ def test_model_context_is_per_thread():
         with model_context(name), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             barrier.wait()
-            warn_model("Plant.C is zero")
+            warn_model("Plant.C", "is zero")
         seen[name] = str(caught[0].message)
 
     barrier = threading.Barrier(2)
