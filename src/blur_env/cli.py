@@ -33,11 +33,13 @@ __all__ = [
     "PICTURE",
     "add_simulate_arguments",
     "check_distinct",
+    "check_out",
     "check_out_dir",
     "check_out_file",
     "excitation",
     "finish_outputs",
     "main",
+    "picture_path",
     "run_episode",
     "simulate_command",
     "simulate_kwargs",
@@ -262,11 +264,23 @@ def picture_path(args: argparse.Namespace) -> str | None:
     return os.path.join(args.out, args.picture) if args.out else None
 
 
-def _check_out(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
-    """The picture format (None for no picture), or an argparse error (exit 2) before the
-    run: a ``--picture`` that is no plain file name or whose suffix is no picture format,
-    an ``--out`` that cannot be a results directory, a picture target that is not a
-    writable regular file."""
+def check_out(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """Check ``simulate``'s ``--out`` and ``--picture`` before the run (this command's and
+    ``blur-env simulate``'s).
+
+    Args:
+        parser: the (sub)command's parser, whose ``error`` exits with status 2.
+        args: the parsed arguments, with ``out`` and ``picture``.
+
+    Returns:
+        The picture's format (its suffix, lower case), or None for no picture (``--out ''``).
+
+    Raises:
+        SystemExit: status 2 through ``parser.error``, naming the argument: a ``--picture``
+            that is no plain file name or whose suffix is no picture format, an ``--out``
+            that cannot be a results directory, a picture target that is not a writable
+            regular file.
+    """
     if not args.out:
         return None
     name = args.picture
@@ -462,7 +476,7 @@ def simulate_command(args: argparse.Namespace, parser: argparse.ArgumentParser, 
     Returns:
         The exit status: 0, or 1 when a file cannot be written after the run.
     """
-    fmt = _check_out(parser, args)
+    fmt = check_out(parser, args)
     code, written = run_simulate(args, fmt, env_kwargs)
     if code != 0:
         return code

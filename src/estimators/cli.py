@@ -594,7 +594,7 @@ def _simulate_outputs(args, sub) -> str | None:
     """Check ``simulate``'s outputs before the run; returns the picture's format."""
     from blur_env import cli as simulator_cli
 
-    fmt = simulator_cli._check_out(sub, args)
+    fmt = simulator_cli.check_out(sub, args)
     outputs = []
     if args.out:
         outputs = [("--out", args.out), ("--picture", simulator_cli.picture_path(args)),

@@ -437,3 +437,20 @@ def test_manifest_lists_every_file_with_its_sha256(tmp_path, capsys):
     (tmp_path / "simulate.png").write_bytes(data[:-1])  # a cut or changed file
     with pytest.raises(ValueError, match="'simulate.png' differs"):
         read_manifest(tmp_path)
+
+
+def test_check_out_is_the_public_check_both_commands_make(tmp_path, capsys):
+    """``check_out`` (blur_env.cli's, which ``blur-env simulate`` calls too): the picture's
+    format, None without --out, exit 2 naming --picture for a bad name."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="simulate")
+    parser.add_argument("--out")
+    parser.add_argument("--picture", default=cli.PICTURE)
+    assert "check_out" in cli.__all__
+    assert cli.check_out(parser, parser.parse_args(["--out", str(tmp_path / "run")])) == "png"
+    assert cli.check_out(parser, parser.parse_args(["--out", str(tmp_path), "--picture", "a.SVG"])) == "svg"
+    assert cli.check_out(parser, parser.parse_args(["--out", ""])) is None
+    with pytest.raises(SystemExit) as exited:
+        cli.check_out(parser, parser.parse_args(["--out", str(tmp_path), "--picture", "a.txt"]))
+    assert exited.value.code == 2 and "--picture 'a.txt'" in capsys.readouterr().err

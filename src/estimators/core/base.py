@@ -19,7 +19,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -33,7 +33,9 @@ from blur_env.timing import Timing
 from .disturbance_model import DisturbanceModel
 from .lifting import Lifted, fast_trajectory, lift
 
-__all__ = ["Estimator", "Diagnostics", "Correction", "RunResult", "DEFAULT_Q_FRACTION"]
+__all__ = [
+    "Estimator", "Diagnostics", "Correction", "RunResult", "BatchRequest", "CorrectRequest", "DEFAULT_Q_FRACTION",
+]
 
 #: Default process noise of the frame-rate state, as a fraction of the default (or given) P0:
 #: one percent of the prior standard deviation per frame period.
@@ -182,6 +184,31 @@ def _output_gain(A: np.ndarray, c: np.ndarray, steps: int) -> float:
     return gain
 
 
+@runtime_checkable
+class BatchRequest(Protocol):
+    """The batching protocol: what an update's generator (:meth:`Estimator.update_steps`)
+    yields, a solve request.
+
+    :func:`drive` needs only :meth:`solve`; :func:`estimators.core.batch.update_many` checks
+    every request's type against it (Python's structural check of a protocol: the class has
+    the three methods below) and refuses one that is not, with a TypeError naming its type.
+    The moment estimators' :class:`CorrectRequest` and the IBE's
+    :class:`estimators.ibe.solver.SolveRequest` are such requests.
+    """
+
+    def solve(self) -> Any:
+        """The solve alone (what :func:`drive` calls)."""
+
+    def batch_key(self) -> Any:
+        """A hashable key: requests of one type with equal keys may run as one batch
+        (None: this one never does)."""
+
+    @classmethod
+    def solve_many(cls, requests: list) -> list:
+        """The results of like requests (one type, equal keys) at once, an entry None where
+        a request is left to its own :meth:`solve`."""
+
+
 class CorrectRequest(NamedTuple):
     """A correction an update asks for, ``est._correct(Y, us)`` (``Y`` checked and masked):
     the solve request (the batching protocol of :func:`estimators.core.batch.update_many`)
@@ -219,10 +246,14 @@ class RunResult:
 
     Attributes:
         x_prior: (J, nx) the a priori x(j, 0) each frame was fused with (zeros, the prior
-            mean, while a cold start has no prior yet).
+            mean, while a cold start has no prior yet). On a divergence-restart frame
+            (``diagnostics[j].reinitialized``) it is the prediction the frame arrived with,
+            which the restart abandoned, not the start-up's state the frame was then fused
+            with (see :meth:`Estimator.update`).
         P_prior: (J, nx, nx) its covariance (None for an estimator without one; NaN while a
             cold start has no prior: the start-up fits its first frame alone; a filter that
-            holds its start-up covariance from the reset, MomentEKF, gives that one).
+            holds its start-up covariance from the reset, MomentEKF, gives that one; the
+            abandoned prediction's on a restart frame).
         x_post: (J, nx) the a posteriori x(j, 0) (the a priori one for a skipped frame;
             zeros while a cold start waits for a spot).
         P_post: (J, nx, nx) its covariance (None likewise; NaN before the first spot, or
@@ -247,7 +278,8 @@ class Estimator:
         x_prior, P_prior: the prior of the current epoch. After ``update(frame j)``: the
             a priori x(j, 0) frame j was fused with and its covariance (``x_prior`` None
             for a cold start's frame, which had no prior; ``P_prior`` then what the reset
-            left, None or MomentEKF's P0); after :meth:`reset` or
+            left, None or MomentEKF's P0; on a divergence restart the abandoned prediction,
+            see :meth:`update`); after :meth:`reset` or
             :meth:`predict`: the prior of the coming frame, :attr:`x_next`/:attr:`P_next`.
             ``RunResult.x_prior[j]``/``P_prior[j]`` are these after update j.
         x_post, P_post: the a posteriori x(j, 0) of the last updated frame and its
@@ -268,7 +300,8 @@ class Estimator:
     and ``P_prior``/``P_post`` stay None. It may override :meth:`_start` (a cold start
     without a prior) and the covariance hooks :meth:`_initial_cov` and
     :meth:`_propagate_cov`. One whose corrections batch declares ``batched_correction =
-    True`` and implements :meth:`correct_many` and :meth:`_batch_constants`.
+    True`` and implements :meth:`correct_many` and :meth:`_batch_constants` (a subclass of it
+    that brings its own ``_correct`` declares ``batched_correction`` again).
 
     Every frame is checked before it reaches the subclass: non-finite pixels, values no
     camera of the model can produce, and spikes no optics can (a pixel far above all its
@@ -419,6 +452,16 @@ class Estimator:
         Afterwards ``x_prior``/``P_prior`` are the prior frame j was fused with,
         ``x_post``/``P_post`` its posterior and ``x_next``/``P_next`` the next frame's prior.
 
+        One rule gives ``x_prior``/``P_prior`` on every frame: they are the prediction the
+        frame arrived with, ``x_next``/``P_next`` before the update. On an ordinary frame
+        that is the prior it was fused with. A frame fused with a start-up's state instead
+        keeps the prediction it arrived with: a cold start's (``x_prior`` None, ``P_prior``
+        what the reset left; ``RunResult.x_prior[j]`` zeros), and a divergence restart's
+        (``diagnostics.reinitialized``): there ``x_prior``/``P_prior`` (and
+        ``RunResult.x_prior[j]``/``P_prior[j]``) hold the prediction the divergence check
+        abandoned, not the start-up's state and covariance the frame was then fused with
+        (so ``x_post - x_prior`` shows the jump of the restart).
+
         Args:
             image: frame j, (H, W) counts of the camera's shape; NaN marks a pixel without
                 information (as do infinite and impossible values).
@@ -432,13 +475,29 @@ class Estimator:
             ValueError: the image's shape or the inputs' shape is wrong, or inputs not finite.
             InvalidInputError: the image is not a real numeric array.
         """
-        return drive(self._update_steps(image, inputs))
+        return drive(self.update_steps(image, inputs))
 
-    def _update_steps(self, image, inputs):
-        """:meth:`update` as a generator: it yields the solves its correction asks for
-        (:meth:`_correct_steps`) and returns the a posteriori x(j, 0). :meth:`update` serves
-        each solve at once (:func:`drive`); :func:`estimators.core.batch.update_many` serves many
-        estimators' solves in one batch."""
+    def update_steps(self, image, inputs):
+        """:meth:`update` as a generator, the estimator's side of the batching protocol.
+
+        Its first step checks the frame and the inputs (raising as :meth:`update` does);
+        then it yields the solves its correction (and start-up) asks for: a solve request,
+        an object with ``solve()``, ``batch_key()`` and the classmethod
+        ``solve_many(requests)`` (:class:`BatchRequest`), or a list of independent ones. It
+        is sent each one's result (a list for a list), or has the solve's exception thrown
+        into it, and returns the a posteriori x(j, 0) as :meth:`update` does, with the same
+        attributes afterwards.
+        :meth:`update` serves each solve at once (:func:`drive`);
+        :func:`estimators.core.batch.update_many` serves many estimators' solves in batches.
+
+        Args:
+            image: frame j, as :meth:`update` takes it.
+            inputs: the N physical inputs of period j, as :meth:`update` takes them.
+
+        Returns:
+            A generator whose return value (``StopIteration.value``) is the a posteriori
+            x(j, 0).
+        """
         Y = self._image(image)
         us = self._inputs(inputs)
         t0 = time.perf_counter()
@@ -762,18 +821,34 @@ class Estimator:
         return (yield CorrectRequest(self, Y, us))
 
     # batched corrections (estimators.core.batch.update_many) ---------------------------------
-    #: Whether the corrections of many estimators of this class can run as one batch. A class
-    #: that declares it True implements :meth:`correct_many` and :meth:`_batch_constants`. A
-    #: subclass that brings its own ``_correct`` and declares neither ``batched_correction``
-    #: nor ``correct_many`` is not batched (it would otherwise inherit the batch of another
-    #: correction).
+    #: Whether the corrections of many estimators of this class can run as one batch
+    #: (declared, never inferred). A class that declares it True implements
+    #: :meth:`correct_many` and :meth:`_batch_constants`. A subclass of a batched class that
+    #: brings its own ``_correct`` must declare it again in its own body: ``False`` (its
+    #: correction runs alone) or ``True`` (its :meth:`correct_many` does what its
+    #: ``_correct`` does); else the class is refused at its creation (see
+    #: :meth:`__init_subclass__`).
     batched_correction: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kwargs):
+        """Refuse a subclass of a batched class that overrides ``_correct`` without declaring
+        ``batched_correction`` in its own body: it would inherit a batched correction that is
+        not its own, and :func:`~estimators.core.batch.update_many` would give other results
+        than its ``update``.
+
+        Raises:
+            TypeError: such a subclass (the message names it and says what to declare).
+        """
         super().__init_subclass__(**kwargs)
         own = vars(cls)
-        if "_correct" in own and "correct_many" not in own and "batched_correction" not in own:
-            cls.batched_correction = False
+        if "_correct" in own and "batched_correction" not in own and cls.batched_correction:
+            declares = next(k for k in cls.__mro__ if "batched_correction" in vars(k))
+            raise TypeError(
+                f"{cls.__qualname__} overrides _correct of a batched estimator "
+                f"({declares.__qualname__} declares batched_correction = True): declare "
+                f"batched_correction = False in {cls.__qualname__}'s body (its correction then runs "
+                f"alone in update_many), or True with a correct_many that does what its _correct does"
+            )
 
     @cached_property
     def batch_model(self) -> tuple | None:
@@ -1127,7 +1202,7 @@ def _float_array(name: str, value) -> np.ndarray:
 
 
 def drive(steps):
-    """Run an update generator (:meth:`Estimator._update_steps`), serving each solve it
+    """Run an update generator (:meth:`Estimator.update_steps`), serving each solve it
     yields (or each of a list, in order) with its own ``solve()``; an exception from a solve
     is raised inside the generator, where the correction's own handling sees it. Returns
     the generator's value."""

@@ -2,16 +2,21 @@
 
 ``update_many(estimators, images, inputs)`` is ``[e.update(Y, u) for ...]`` with the same
 results, but the solves of estimators that share a model run as one batch. An update is a
-generator (:meth:`~estimators.core.base.Estimator._update_steps`) that yields the solves it
+generator (:meth:`~estimators.core.base.Estimator.update_steps`) that yields the solves it
 needs, one or a list of independent ones, and is sent their results; this module runs the
 updates in rounds: each round takes every estimator's next solves and serves them.
 
-A solve is a *solve request* (the batching protocol), an object with
+A solve is a *solve request* (the batching protocol,
+:class:`~estimators.core.base.BatchRequest`), an object with
 
 - ``solve()``: the solve alone (what :func:`~estimators.core.base.drive` calls);
 - ``batch_key()``: requests of one type with equal keys may run as one batch (None: never);
 - ``solve_many(requests)`` (a classmethod): the results of like requests at once, an entry
   None where a request is left to its own ``solve()``.
+
+Anything else an update yields is refused: a TypeError naming its type is raised inside
+that update (``isinstance(request, BatchRequest)``, checked by its type as it arrives), and
+:func:`update_many` raises it once the other estimators are updated.
 
 A round's requests are grouped by ``(type, batch_key())``, each group cut into even
 batches of :data:`MIN_BATCH` to :data:`MAX_BATCH` requests (the cuts do not depend on the
@@ -27,12 +32,13 @@ batch) are served so; this module knows neither.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
 from blur_env.threads import shared_pool, thread_count
 
-from .base import Estimator
+from .base import BatchRequest, Estimator
 
 __all__ = ["update_many", "MIN_BATCH", "MAX_BATCH"]
 
@@ -63,6 +69,8 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
             inputs are bad (the message starts with its place, ``update_many: estimator i:``);
             the others are updated all the same. Also for ``threads`` not
             ``"auto"`` or an integer in [1, 64] (before any update).
+        TypeError: likewise, for the first estimator whose update yields what is not a solve
+            request (module docstring).
     """
     threads = thread_count("threads", threads)
     if not (len(estimators) == len(images) == len(inputs)):
@@ -71,7 +79,7 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
     if len({id(e) for e in estimators}) != len(estimators):
         raise ValueError("update_many: an estimator appears twice (each updates once per frame)")
     n = len(estimators)
-    steps = [est._update_steps(Y, us) for est, Y, us in zip(estimators, images, inputs)]
+    steps = [est.update_steps(Y, us) for est, Y, us in zip(estimators, images, inputs)]
     results: list = [None] * n
     pending: dict[int, object] = {}
     error: BaseException | None = None
@@ -90,7 +98,11 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
                 except Exception:  # noqa: BLE001 (a class that takes other arguments: as it is)
                     error = bad
         else:
-            pending[i] = request
+            refused = _refused(request)
+            if refused is not None:  # raised inside its update, as a failed solve would be
+                advance(i, exc=refused)
+            else:
+                pending[i] = request
 
     for i in range(n):
         advance(i)
@@ -113,11 +125,29 @@ def update_many(estimators: Sequence[Estimator], images, inputs, *, threads: int
     return results
 
 
-def _batch_key(request) -> tuple | None:
-    """The group of a request: its type and its ``batch_key()`` (None: never batched, also
-    for an object without one, which only ``solve()`` serves)."""
-    batch_key = getattr(request, "batch_key", None)
-    key = None if batch_key is None else batch_key()
+def _refused(request) -> TypeError | None:
+    """A TypeError naming what an update yielded that is not a solve request
+    (:class:`~estimators.core.base.BatchRequest`, or a list of them); None when all are."""
+    for r in request if isinstance(request, list) else [request]:
+        if not _is_request_type(type(r)):
+            return TypeError(
+                f"an update yielded a {type(r).__qualname__}, not a solve request "
+                f"(estimators.core.base.BatchRequest: solve(), batch_key() and solve_many())"
+            )
+    return None
+
+
+@lru_cache(maxsize=256)
+def _is_request_type(kind: type) -> bool:
+    """Whether objects of type ``kind`` are solve requests: ``issubclass(kind, BatchRequest)``
+    (the protocol's members are methods, so the class decides; the structural check is
+    slow, about 10 us, and runs once per type)."""
+    return issubclass(kind, BatchRequest)
+
+
+def _batch_key(request: BatchRequest) -> tuple | None:
+    """The group of a request: its type and its ``batch_key()`` (None: never batched)."""
+    key = request.batch_key()
     return None if key is None else (type(request), key)
 
 

@@ -43,7 +43,8 @@ from .parallel import run_tasks
 from .runner import check_names
 from .scenarios import MODELS, SCENARIOS
 
-__all__ = ["CONTROLLERS", "SCENARIOS", "control_benchmark", "control_table", "make_policy", "run_loop"]
+# SCENARIOS and MODELS are estimators.experiments.scenarios' (this module only reads them)
+__all__ = ["CONTROLLERS", "control_benchmark", "control_table", "make_policy", "run_loop"]
 
 CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
 STEADY_FROM_FRAME = 3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from blur_env.env import TipTiltMirrorEnv
 from blur_env.errors import InvalidInputError
 
 from ..core.base import Estimator
@@ -11,13 +12,12 @@ from .bookkeeping import (
     EstimatorTrack,
     TrackArrays,
     TrackModel,
-    check_camera,
     check_estimator,
     reset_options,
     state_space,
 )
 
-__all__ = ["FastStateObservation", "check_camera"]
+__all__ = ["FastStateObservation"]
 
 
 class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -63,9 +63,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, estimator=estimator, strict=strict)
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
-        for name in ("timing", "camera", "axes", "control_steps"):
-            if getattr(base, name, None) is None:
-                raise InvalidInputError(f"FastStateObservation needs a TipTiltMirrorEnv, got {env!r}")
+        if not isinstance(base, TipTiltMirrorEnv):
+            raise InvalidInputError(f"FastStateObservation needs a TipTiltMirrorEnv (or a wrapper of one), got {env!r}")
         #: whether the estimator's camera model is the env's, stray light aside
         self.camera_matches = check_estimator(estimator, base, strict)
         self.estimator = estimator

@@ -162,8 +162,8 @@ def test_from_env_leaves_the_worlds_stray_light_out_of_the_model():
 
 
 class _Lost(IBE):
-    def _correct(self, Y, us):  # a solve that claims success far off the sensor
-        corr = super()._correct(Y, us)
+    def _correct_steps(self, Y, us, start=None):  # a solve that claims success far off the sensor
+        corr = yield from super()._correct_steps(Y, us, start)
         corr.x_post = corr.x_post + np.array([0.0, 10.0])
         corr.on_sensor = None  # the base checks the moved estimate
         return corr

@@ -90,7 +90,7 @@ def test_the_default_ibe_batched_equals_its_own_updates(count_batched):
 
 
 def test_a_disturbance_model_and_held_actions_batched(count_batched):
-    from estimators.experiments.closed_loop import MODELS, SCENARIOS
+    from estimators.experiments.scenarios import MODELS, SCENARIOS
 
     env, frames, us = _frames(5, disturbance=SCENARIOS["vibration"])
     worst = _compare(lambda: IBE.from_env(env, disturbance=MODELS["vibration"]), frames, us)
@@ -255,6 +255,8 @@ def test_frames_off_the_batched_path_and_subclasses_take_their_own_correction(co
     assert count_corrections["MBE1"] == 4 * N_ENVS - 2  # the masked pixel is fine, the empty frames skipped
 
     class Damped(MBE1):
+        batched_correction = False  # its own correction: MBE1's batch would not be it
+
         def _correct(self, Y, us):
             corr = super()._correct(Y, us)
             corr.x_post = 0.5 * corr.x_post
@@ -338,3 +340,70 @@ def test_a_frame_of_the_wrong_kind_is_named_by_its_estimator():
         update_many(ests, Ys, [us] * N_ENVS)
     assert isinstance(raised.value, TypeError) and isinstance(raised.value.__cause__, InvalidInputError)
     assert ests[2].frame == -1 and all(e.frame == 0 for i, e in enumerate(ests) if i != 2)
+
+
+class _OnlySolve:
+    """A solve without the rest of the batching protocol (no ``batch_key``, no ``solve_many``)."""
+
+    def __init__(self, solve):
+        self.solve = solve
+
+
+class _Alone:
+    """A solve request of the protocol that never batches (``batch_key()`` None)."""
+
+    def __init__(self, solve):
+        self._solve = solve
+
+    def solve(self):
+        return self._solve()
+
+    def batch_key(self):
+        return None
+
+    @classmethod
+    def solve_many(cls, requests):  # never called: no key, no batch
+        raise AssertionError("a request without a batch key was batched")
+
+
+class _YieldsOnlySolve(MBE1):
+    """MBE1 whose correction is asked for as an :class:`_OnlySolve`."""
+
+    batched_correction = False
+
+    def _correct_steps(self, Y, us, start=None):
+        return (yield _OnlySolve(lambda: self._correct(Y, us)))
+
+
+class _YieldsAlone(MBE1):
+    """MBE1 whose correction is asked for as an :class:`_Alone`."""
+
+    batched_correction = False
+
+    def _correct_steps(self, Y, us, start=None):
+        return (yield _Alone(lambda: self._correct(Y, us)))
+
+
+def test_a_yield_outside_the_protocol_is_refused_after_the_others_are_updated():
+    env, frames, us = _frames(1)
+    Ys = frames[0]
+    own = [MBE1.from_env(env) for _ in range(N_ENVS)]
+    ests = [MBE1.from_env(env) for _ in range(N_ENVS)]
+    ests[3] = _YieldsOnlySolve.from_env(env)
+    alone = _YieldsOnlySolve.from_env(env)
+    np.testing.assert_array_equal(alone.update(Ys[3], us), own[3].update(Ys[3], us))  # drive() needs only solve()
+    with pytest.raises(TypeError, match=r"update_many: estimator 3: an update yielded a _OnlySolve, not a solve "
+                                        r"request \(estimators.core.base.BatchRequest"):
+        update_many(ests, Ys, [us] * N_ENVS)
+    assert ests[3].frame == -1
+    for i in (0, 1, 2, 4):  # the others updated as their own updates do
+        np.testing.assert_array_equal(ests[i].x_post, own[i].update(Ys[i], us))
+
+
+def test_a_request_of_the_protocol_without_a_batch_key_is_solved_alone():
+    env, frames, us = _frames(2)
+    own = [MBE1.from_env(env) for _ in range(N_ENVS)]
+    ests = [_YieldsAlone.from_env(env) for _ in range(N_ENVS)]
+    for Ys in frames:
+        x_own = [e.update(Y, us) for e, Y in zip(own, Ys)]
+        np.testing.assert_array_equal(update_many(ests, Ys, [us] * N_ENVS), x_own)

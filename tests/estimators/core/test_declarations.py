@@ -94,11 +94,15 @@ def test_which_classes_batch_is_declared():
     assert MBE1.batched_correction and MomentEKF.batched_correction
     assert not Estimator.batched_correction and not IBE.batched_correction and not Centroid.batched_correction
 
-    class OwnCorrection(MBE1):  # brings its own correction: MBE1's batch would be wrong for it
+    class Alone(MBE1):  # its own correction, declared to run alone
+        batched_correction = False
+
         def _correct(self, Y, us):
             return super()._correct(Y, us)
 
-    class OwnBatch(MBE1):  # brings both: batched
+    class OwnBatch(MBE1):  # its own correction and batch, declared batched
+        batched_correction = True
+
         def _correct(self, Y, us):
             return super()._correct(Y, us)
 
@@ -106,17 +110,67 @@ def test_which_classes_batch_is_declared():
         def correct_many(cls, requests):
             return super().correct_many(requests)
 
-    class Declared(MBE1):  # says so itself
+    class Inherits(MBE1):  # changes nothing of the correction
+        pass
+
+    class OwnCov(Centroid):  # a class that was never batched needs no declaration
+        def _correct(self, Y, us):
+            return super()._correct(Y, us)
+
+    assert not Alone.batched_correction and Alone(camera=CAM).batch_model is None
+    assert OwnBatch.batched_correction and Inherits.batched_correction and Inherits(camera=CAM).batch_model
+    assert not OwnCov.batched_correction
+
+
+@pytest.mark.parametrize("parent", [MBE1, MomentEKF], ids=lambda c: c.__name__)
+def test_an_undeclared_correction_of_a_batched_class_is_refused_at_its_creation(parent):
+    """A subclass with its own ``_correct`` would inherit a batch that is not its correction
+    (update_many would give other results than its update): it must say which it is."""
+    with pytest.raises(TypeError, match=(
+        rf"Undeclared overrides _correct of a batched estimator \({parent.__name__} declares "
+        r"batched_correction = True\): declare batched_correction = False in .*Undeclared's body"
+    )):
+        class Undeclared(parent):
+            def _correct(self, Y, us):
+                return super()._correct(Y, us)
+
+    # a correct_many of its own is no declaration either
+    with pytest.raises(TypeError, match="OwnBatchUndeclared overrides _correct"):
+        class OwnBatchUndeclared(parent):
+            def _correct(self, Y, us):
+                return super()._correct(Y, us)
+
+            @classmethod
+            def correct_many(cls, requests):
+                return super().correct_many(requests)
+
+    class Declared(parent):  # the declaration is read down the hierarchy: a grandchild too
+        batched_correction = False
+
+        def _correct(self, Y, us):
+            return super()._correct(Y, us)
+
+    class Grandchild(Declared):
+        def _correct(self, Y, us):
+            return super()._correct(Y, us)
+
+    assert not Grandchild.batched_correction
+
+
+def test_an_undeclared_correction_names_the_class_that_declared_the_batch():
+    class Batched(MBE1):  # declares it again: the class a grandchild is told about
         batched_correction = True
 
         def _correct(self, Y, us):
             return super()._correct(Y, us)
 
-    class Inherits(MBE1):  # changes nothing of the correction
+    class Child(Batched):  # no _correct: inherits the declaration
         pass
 
-    assert not OwnCorrection.batched_correction and OwnCorrection(camera=CAM).batch_model is None
-    assert OwnBatch.batched_correction and Declared.batched_correction and Inherits.batched_correction
+    with pytest.raises(TypeError, match=r"\(.*Batched declares batched_correction = True\)"):
+        class Grandchild(Child):
+            def _correct(self, Y, us):
+                return super()._correct(Y, us)
 
 
 @pytest.mark.parametrize("cls", [MBE1, MomentEKF], ids=lambda c: c.__name__)
@@ -126,7 +180,7 @@ def test_a_batched_correction_is_a_request_with_its_batch_key(cls):
     for e in ests + [other]:
         e.reset(x0=X0)
     Y, us = _frame(ests[0], X0), U
-    steps = ests[0]._update_steps(Y, us)
+    steps = ests[0].update_steps(Y, us)
     request = next(steps)
     assert isinstance(request, CorrectRequest) and request.est is ests[0]
     # the batch model is computed once and keys requests of one model and camera alike
@@ -152,7 +206,7 @@ def test_an_estimator_that_does_not_batch_corrects_at_once():
     est = Centroid(camera=CAM)
     est.reset(x0=X0)
     assert est.batch_model is None
-    steps = est._update_steps(_frame(est, X0), U)
+    steps = est.update_steps(_frame(est, X0), U)
     with pytest.raises(StopIteration) as done:  # no request: the correction ran inside
         next(steps)
     assert done.value.value.shape == (2,) and not est.diagnostics.skipped

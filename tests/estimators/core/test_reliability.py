@@ -78,6 +78,8 @@ def test_moment_ekf_under_unknown_saturating_stray_light_stays_finite():
 class _Diverging(MomentEKF):
     """A correction that throws the estimate far off the sensor, as a diverged filter does."""
 
+    batched_correction = False  # its own correction, not MomentEKF's batch
+
     def _correct(self, Y, us):
         corr = super()._correct(Y, us)
         if not self.restarts:
@@ -110,6 +112,43 @@ def test_divergence_is_noticed_and_the_estimator_restarts():
     assert seen[1][1] and "diverged" in seen[1][2] and seen[1][0]
     assert _Diverging.restarts == 1 and not seen[2][1]
     assert np.all(np.isfinite(est.x_next)) and np.all(np.abs(est.x_next) < 10)
+
+
+class _DivergingOnce(_Diverging):
+    """The same, counting its own restarts (the class attribute above is another test's)."""
+
+    restarts = 0
+
+
+@pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")
+def test_a_restart_frame_keeps_the_prediction_it_arrived_with_as_its_prior():
+    """On a divergence restart, x_prior/P_prior (and RunResult's) are the prediction the frame
+    arrived with, which the restart abandoned; x_post is the start-up's fresh estimate."""
+    cam = Camera()
+    est = _DivergingOnce(camera=cam)
+    rng = np.random.default_rng(1)
+    x, frames = X0.copy(), []
+    for _ in range(3):
+        frames.append(_frame(cam, x, rng, est))
+        x = est.lifted.next_start(x, U)
+    est.reset(x0=X0)
+    arrived, seen = [], []
+    for Y in frames:
+        arrived.append((est.x_next.copy(), est.P_next.copy()))
+        est.update(Y, U)
+        seen.append((est.x_prior.copy(), est.P_prior.copy(), est.x_post.copy(), est.diagnostics.reinitialized))
+    assert [s[3] for s in seen] == [False, True, False]
+    for (x_arrived, P_arrived), (x_prior, P_prior, _, _) in zip(arrived, seen):
+        np.testing.assert_array_equal(x_prior, x_arrived)
+        np.testing.assert_array_equal(P_prior, P_arrived)
+    # the abandoned prediction puts the spot far off the sensor; the restarted estimate does not
+    assert np.abs(seen[1][0]).max() > 100.0 and np.abs(seen[1][2]).max() < 10.0
+    # RunResult's rows are the attributes after each update, the restart frame's included
+    _DivergingOnce.restarts = 0
+    res = _DivergingOnce(camera=cam).run(np.stack(frames), np.zeros((3, 400, 1)), x0=X0)
+    assert [d.reinitialized for d in res.diagnostics] == [False, True, False]
+    np.testing.assert_array_equal(res.x_prior, np.stack([s[0] for s in seen]))
+    np.testing.assert_array_equal(res.P_prior, np.stack([s[1] for s in seen]))
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from estimators.experiments.closed_loop import CONTROLLERS, SCENARIOS, control_benchmark, control_table, run_loop
+from estimators.experiments.closed_loop import CONTROLLERS, control_benchmark, control_table, run_loop
+from estimators.experiments.scenarios import SCENARIOS
 
 SMALL = {"max_frames": 6}
 

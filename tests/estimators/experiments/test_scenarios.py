@@ -5,14 +5,19 @@ import sys
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 from blur_env import BandLimited, Drift, Vibration
 from estimators.experiments import closed_loop, scenarios, training
 
 
 def test_control_and_training_read_the_same_scenarios():
-    assert closed_loop.SCENARIOS is scenarios.SCENARIOS and closed_loop.MODELS is scenarios.MODELS
     assert training.SCENARIOS is scenarios.SCENARIOS and training.MODELS is scenarios.MODELS
+    # the closed loop reads the one table (its names are the ones it knows) and does not
+    # re-export it: scenarios.py is where it is imported from
+    assert not {"SCENARIOS", "MODELS"} & set(closed_loop.__all__)
+    with pytest.raises(ValueError, match=f"known: {', '.join(scenarios.SCENARIOS)}$"):
+        closed_loop.control_benchmark(scenarios=["nope"], seeds=[0])
     assert list(scenarios.MODELS) == list(scenarios.SCENARIOS) == ["none", "vibration", "drift", "band_limited"]
 
 

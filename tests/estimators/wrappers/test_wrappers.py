@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 
 import blur_env  # noqa: F401
 from blur_env import Camera, StrayLight, Timing
+from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, FastStateObservation
 
 
@@ -119,6 +120,19 @@ def test_mismatched_estimator_raises():
         FastStateObservation(env, object())
 
 
+def test_an_env_that_is_not_the_mirror_is_refused_by_its_class():
+    est = MBE1.from_env(gym.make("TipTiltMirror-v0"))
+    with pytest.raises(InvalidInputError, match="FastStateObservation needs a TipTiltMirrorEnv .*CartPole"):
+        FastStateObservation(gym.make("CartPole-v1"), est)
+    # attributes of the same names do not make an env the mirror (the check is its class)
+    lookalike = gym.make("CartPole-v1")
+    mirror = gym.make("TipTiltMirror-v0").unwrapped
+    for name in ("timing", "camera", "axes", "control_steps", "plants"):
+        setattr(lookalike.unwrapped, name, getattr(mirror, name))
+    with pytest.raises(InvalidInputError, match="needs a TipTiltMirrorEnv"):
+        FastStateObservation(lookalike, est)
+
+
 @pytest.mark.parametrize("name", ["MBE1", "MomentEKF"])
 def test_moment_estimators_run_in_the_wrapper(name):
     import estimators
@@ -150,3 +164,11 @@ def test_camera_models_compare_by_value():
     assert not w.camera_matches
     with pytest.raises(ValueError, match="strict"):
         FastStateObservation(env, wrong, strict=True)
+
+
+def test_check_camera_is_the_bookkeepings_and_single_does_not_re_export_it():
+    import estimators.wrappers as wrappers
+    from estimators.wrappers import bookkeeping, single
+
+    assert wrappers.check_camera is bookkeeping.check_camera
+    assert single.__all__ == ["FastStateObservation"] and not hasattr(single, "check_camera")
