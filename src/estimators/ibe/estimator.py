@@ -25,7 +25,9 @@ the joint state ``z = [theta, c]`` of the mirror and an unknown static backgroun
 
 Gauss-Newton with a backtracking line search (Sec. IX-A, :mod:`estimators.ibe.solver`, on
 the cost of :mod:`estimators.ibe.problem`), analytic Jacobian through the renderer; it stops
-once a step is below ``stat_tol`` standard deviations of the estimate. ``P_post`` is the
+once a step is below ``solver.stat_tol`` standard deviations of the estimate (the
+estimator's :class:`~estimators.ibe.settings.GaussNewtonSettings`; the solver's module
+docstring lists its other stopping rules). ``P_post`` is the
 inverse of the Gauss-Newton Hessian at the solution (the Laplace approximation of the
 posterior), so with ``weighting="camera"`` it is the Cramer-Rao covariance under the
 camera's real noise. Saturated and NaN pixels are left out.
@@ -46,6 +48,8 @@ a candidate replaces the track only if it fits both frames better
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.linalg import block_diag
 
@@ -61,7 +65,7 @@ from .problem import Entry, MapModel
 from .settings import GaussNewtonSettings, StartupSettings
 from .solver import Fit, SolveRequest
 from .startup import CandidateSearch
-from .tracking import REACQUIRE_MARGIN, Contest, StartUp, Tracking
+from .tracking import Contest, ContestKind, StartUp, Tracking
 
 __all__ = ["IBE"]
 
@@ -133,11 +137,20 @@ class IBE(Estimator):
         startup: the cold start's hypotheses, candidates and search constants
             (:class:`~estimators.ibe.settings.StartupSettings`; None: its defaults).
 
+    The correction and the start-up are generators of their solves (so that many
+    estimators' fits run as one batch, :func:`estimators.core.batch.update_many`):
+    :meth:`_correct_steps` and :meth:`_start_steps` are the hooks a subclass overrides
+    (``yield from super()._correct_steps(Y, us, start)`` runs the IBE's own);
+    :meth:`_correct` and :meth:`_start` only drive them, and a subclass that overrides
+    either of those is refused at its creation (a TypeError naming the hook instead).
+
     Attributes:
         x_prior, P_prior: the prior the last updated frame was fused with; x_post, P_post:
             its a posteriori x(j, 0) and covariance; x_next, P_next: the a priori x(j+1, 0)
             of the next frame (see :class:`~estimators.core.base.Estimator`).
         background_image: the current estimate of the unknown background (H, W), or None.
+        tracking: the tracking state (:class:`~estimators.ibe.tracking.Tracking`: the
+            window, the track's cost record, an open contest), to read.
         model: the MAP cost's model (:class:`~estimators.ibe.problem.MapModel`), shared by
             the solves.
         solver, startup: the settings in use.
@@ -196,6 +209,22 @@ class IBE(Estimator):
         self._candidates = CandidateSearch(self.lifted, self.camera, self._families(), self._bg, self.startup,
                                            self.noise_std())
         self.reset()
+
+    def __init_subclass__(cls, **kwargs):
+        """Refuse a subclass that overrides :meth:`_correct` or :meth:`_start`: an update
+        runs the generators :meth:`_correct_steps` and :meth:`_start_steps`, which those
+        only drive, so such an override would be passed by.
+
+        Raises:
+            TypeError: such a subclass (the message names the hook to override instead).
+        """
+        super().__init_subclass__(**kwargs)
+        for driver, hook in (("_correct", "_correct_steps"), ("_start", "_start_steps")):
+            if driver in vars(cls):
+                raise TypeError(
+                    f"{cls.__qualname__} overrides IBE.{driver}, which only drives the generator {hook}: "
+                    f"override {hook} instead (yield from super().{hook}(...) runs the IBE's own)"
+                )
 
     def _choose(self, horizon, weighting, loss, background, use_prior, huber_delta, reacquire) -> None:
         """Check and keep the choices of the model and the robustness."""
@@ -319,19 +348,16 @@ class IBE(Estimator):
         return SolveRequest(self.model, window, theta0, c0, zbar, info, coarse)
 
     # the correction ------------------------------------------------------------------------
-    def _correct(self, Y, us):
-        return drive(self._correction_steps(Y, us))
+    def _correct(self, Y, us) -> Correction:
+        """The correction with each solve served at once (:meth:`_correct_steps` driven)."""
+        return drive(self._correct_steps(Y, us))
 
     def _correct_steps(self, Y, us, start: StartUp | None = None):
-        if type(self)._correct is not IBE._correct:  # a subclass's own correction runs as it is
-            return self._correct(Y, us)
-        return (yield from self._correction_steps(Y, us, start))
-
-    def _correction_steps(self, Y, us, start: StartUp | None = None):
         """The correction, a generator of its solves (:class:`~estimators.ibe.solver.SolveRequest`),
         so many estimators' fits can run as one batch (:mod:`estimators.core.batch`): the
         start-up's fits of this very frame (``start``), the second frame of a contest, or the
-        track."""
+        track. The hook a subclass overrides (class docstring). Returns the
+        :class:`~estimators.core.base.Correction`."""
         tracking = self._tracking
         if start is not None:
             return self._started(start, Y, us)
@@ -347,7 +373,8 @@ class IBE(Estimator):
         """The frame the start-up fitted: its best hypothesis is the estimate, the others
         (if any) compete with it on the next frame."""
         hyps = startup.hypotheses
-        contest = Contest("start-up", hyps) if len(hyps) > 1 else None
+        self._c_prior = startup.background  # the background's prior mean: the start-up's guess
+        contest = Contest(ContestKind.STARTUP, hyps) if len(hyps) > 1 else None
         zbar, info = self._cold_prior(self._c_prior)
         entry = Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info(), cold=True)
         self._tracking.begin(entry, contest)
@@ -454,8 +481,8 @@ class IBE(Estimator):
             return tracked
         tracking.rebase()
         hyps = hyps[: self.startup.hypotheses + 1]
-        contest = Contest("start-up" if lost else "re-acquisition", tuple(hyps),
-                          tracked.data_cost / tracked.expected) if len(hyps) > 1 else None
+        kind = ContestKind.STARTUP if lost else ContestKind.REACQUISITION
+        contest = Contest(kind, tuple(hyps), tracked.data_cost / tracked.expected) if len(hyps) > 1 else None
         cold = None if c0 is None else np.concatenate([np.zeros(self.nx), c0])
         tracking.begin(Entry(entry.Y, entry.us, cold, self._cold_info(), cold=True), contest)
         report = hyps[0]
@@ -491,55 +518,49 @@ class IBE(Estimator):
 
     def _decide(self, entry: Entry):
         """The second frame of a contest: every hypothesis refitted on both frames (a
-        generator of the solves)."""
+        generator of the solves), the winner by :meth:`~estimators.ibe.tracking.Contest.winner`."""
         tracking = self._tracking
-        hyps, kind = tracking.contest.hypotheses, tracking.contest.kind
+        contest = tracking.contest
+        hyps = contest.hypotheses
         first = tracking.window[0]
-        c_mean = entry.zbar[self.nx :] if self.nb else np.zeros(0)
-        zbar = np.concatenate([np.zeros(self.nx), c_mean]) if first.zbar is None else first.zbar
-        if first.zbar is None:
-            first.zbar = zbar
-        window = [first, entry]
-        fits = yield [self._request(window, h.theta, h.c, zbar, first.info) for h in hyps]
-        best = self._winner(fits, first, kind)
+        if first.zbar is None:  # no prior at all: the state's mean zero, the background's this frame's
+            c_mean = entry.zbar[self.nx :] if self.nb else np.zeros(0)
+            first = replace(first, zbar=np.concatenate([np.zeros(self.nx), c_mean]))
+        fits = yield [self._request([first, entry], h.theta, h.c, first.zbar, first.info) for h in hyps]
+        best = contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
         fit = fits[best]
-        contest = tracking.conclude(window)
+        window = [first, self._arrival(entry, hyps[best], first)]
+        tracking.conclude(window)
         diag = self._diag(fit, "")
         diag.extra["hypotheses"] = len(hyps)
-        if kind == "re-acquisition":
+        if contest.reacquisition:
             diag.extra["reacquired"] = best != 0
             diag.reason = "re-acquired: a start-up fit beat the track on two frames" if best else (
                 "the track held against the start-up fits on two frames"
             )
             # a track that held: its own cost, the lower of the contest's two fits of it
             tracking.rebase(min(contest.track_cost, fit.data_cost / fit.expected) if best == 0 else None)
-        # the arrival prior of the second frame: the winner's first-frame fit, propagated
-        win = hyps[best]
-        if win.hessian is not None:
-            P1 = self._F @ self._release(_inv_spd(win.hessian)) @ self._F.T + self._Qz
-            entry.zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
-            entry.info = self._information(P1)
         out = self._finish(fit, diag, window)
         tracking.trim(self.horizon, self.lifted)
         return out
 
-    def _winner(self, fits: list[Fit], first: Entry, kind: str) -> int:
-        """The contest's best two-frame fit (a fit that leaves the sensor on either frame
-        explains no light there; in a re-acquisition the track keeps a tie)."""
-        off = [
-            not (self._path_on_sensor(self.lifted.exposure_outputs(f.theta, first.us))
-                 and self._path_on_sensor(f.last_path))
-            for f in fits
-        ]
-        costs = np.array([np.inf if o and not all(off) else f.cost for f, o in zip(fits, off)])
-        if kind == "re-acquisition" and np.isfinite(costs[0]):
-            costs[0] -= REACQUIRE_MARGIN * abs(costs[0])  # the track keeps a tie
-        costs = np.where(np.isnan(costs), np.inf, costs)
-        return int(np.argmin(costs))
+    def _leaves_sensor(self, fit: Fit, first: Entry) -> bool:
+        """Whether a contest's two-frame fit puts the spot off the sensor on either frame."""
+        return not (self._path_on_sensor(self.lifted.exposure_outputs(fit.theta, first.us))
+                    and self._path_on_sensor(fit.last_path))
+
+    def _arrival(self, entry: Entry, win: Fit, first: Entry) -> Entry:
+        """The contest's second frame with its arrival prior: the winner's first-frame fit
+        propagated (as it was, for a fit without a Hessian)."""
+        if win.hessian is None:
+            return entry
+        P1 = self._F @ self._release(_inv_spd(win.hessian)) @ self._F.T + self._Qz
+        zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
+        return replace(entry, zbar=zbar, info=self._information(P1))
 
     def _finish(self, fit: Fit, diag: Diagnostics, window: list[Entry]):
         """Store the fit: the window start, background and a posteriori covariance."""
-        self._tracking.theta = fit.theta
+        self._tracking.fitted(fit.theta)
         K = len(window)
         x, Fw = self._window_map(fit.theta, window) if K > 1 else (fit.theta, None)
         Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
@@ -596,26 +617,20 @@ class IBE(Estimator):
         return robust_baseline(self._bg, S, var, valid, stiffness=self.startup.baseline_stiffness,
                                min_std=self.startup.baseline_min_std * self._step_peak)
 
-    def _start(self, Y, us):
+    def _start(self, Y, us) -> StartUp:
+        """The start-up with each solve served at once (:meth:`_start_steps` driven)."""
         return drive(self._start_steps(Y, us))
-
-    def _start_steps(self, Y, us):
-        """The start-up (a generator of its solves): returns its
-        :class:`~estimators.ibe.tracking.StartUp`, the fits the frame's correction reports."""
-        if type(self)._start is not IBE._start:  # a subclass's own start-up runs as it is
-            return self._start(Y, us)
-        return (yield from self._startup_steps(Y, us))
 
     def _start_state(self, start: StartUp) -> np.ndarray:
         """The a priori x(0, 0) of a start-up: its best fit's."""
         return start.fit.theta.copy()
 
-    def _startup_steps(self, Y, us):
+    def _start_steps(self, Y, us):
         """Cold start: the background, candidates from path moments, refined hypotheses (a
-        generator of its solves). Returns the :class:`~estimators.ibe.tracking.StartUp`."""
-        c0 = None
-        if self.nb:
-            self._c_prior = c0 = self._baseline_fit(Y)
+        generator of its solves; the hook a subclass overrides, class docstring). Returns
+        the :class:`~estimators.ibe.tracking.StartUp`: the fits the frame's correction
+        reports and the background guess they were fitted under."""
+        c0 = self._baseline_fit(Y) if self.nb else None
         fits = yield from self._startup_fits(Y, us, c0)
         sep = self._separation()
         keep: list[Fit] = []
@@ -624,7 +639,7 @@ class IBE(Estimator):
                 keep.append(f)
             if len(keep) >= self.startup.hypotheses:
                 break
-        return StartUp(tuple(keep))
+        return StartUp(tuple(keep), background=c0)
 
     def _separation(self) -> float:
         """The RMS distance (pixels) beyond which two exposure paths are distinct minima

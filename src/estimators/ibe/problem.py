@@ -19,9 +19,15 @@ rows of the envs at hand):
   arrays.
 
 Every decision of a solve (which step, how far, when to stop) is the solver's, made once for
-both; the problems only compute. Each keeps its own order of operations, so that a fit is
-the same to the last bit whichever way it ran before (the batched sums round differently
-from the single ones: a batched fit is the single fit up to rounding).
+both; the problems only compute. The rules the two share are written once, as vectorized
+functions both call with their env axis (one env: a row of one): the pixels' weights
+(:meth:`MapModel.weights`), the loss's cost (:meth:`_Problem.data_cost`), the expected cost
+(:func:`expected_cost`), a degenerate system's step (:func:`settled_steps`, after the Jacobi
+scaling of :func:`jacobi_scaled`), a trial's range (:func:`trials_in_range`) and what makes a
+prior one on the state (:func:`on_state`). The arithmetic around them keeps each problem's
+own order of operations, so that a fit is the same to the last bit whichever way it ran
+before (the batched sums round differently from the single ones: a batched fit is the
+single fit up to rounding).
 """
 
 from __future__ import annotations
@@ -40,7 +46,8 @@ from ..core.streak import FAR_OFF_SENSOR, position_tangents, predict_frames, win
 from .background import SplineBackground
 from .settings import GaussNewtonSettings
 
-__all__ = ["Entry", "MapModel", "WindowProblem", "BatchProblem", "scaled_solve", "huber_weights", "huber_rho"]
+__all__ = ["Entry", "MapModel", "WindowProblem", "BatchProblem", "scaled_solve", "jacobi_scaled", "settled_steps",
+           "trials_in_range", "expected_cost", "on_state", "huber_weights", "huber_rho"]
 
 #: Frames rendered per call of a batch: a few share a call's overhead; more make temporaries
 #: of over a megabyte, which the allocator maps afresh (page faults) and which spill out of
@@ -141,6 +148,17 @@ class MapModel:
         return pixel_variance(expected, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits,
                               floor=self.var_floor)
 
+    def weights(self, pred, valid=None) -> np.ndarray:
+        """The pixels' inverse variances ``W0 = 1 / sigma^2`` at the prediction ``pred`` (any
+        shape): the camera's noise there (``weighting="camera"``) or one for all
+        (``"uniform"``); zero where ``valid`` (``pred``'s shape) is False (None: every pixel
+        is valid)."""
+        if self.weighting == "uniform":
+            w = np.full(np.shape(pred), self.uniform_weight)
+        else:
+            w = 1.0 / self.variance(pred)
+        return w if valid is None else np.where(valid, w, 0.0)
+
 
 def huber_weights(r, wb, delta: float):
     """Iteratively reweighted least squares under Huber's loss: ``W0 rho'(s) / s`` at the
@@ -157,19 +175,66 @@ def huber_rho(r, wb, delta: float):
     return np.where(z <= delta, 0.5 * z * z, delta * z - 0.5 * delta * delta)
 
 
+def jacobi_scaled(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Systems ``H`` (..., k, k) scaled to a unit diagonal, ``D^-1 H D^-1`` with
+    ``D = sqrt(diag H)`` (1 where the diagonal is zero: an unknown nothing constrains):
+    returns ``(Hs, D)``."""
+    D = np.sqrt(np.einsum("...ii->...i", H))
+    D = np.where(D == 0, 1.0, D)
+    return H / (D[..., :, None] * D[..., None, :]), D
+
+
 def scaled_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """``H^-1 g`` with Jacobi scaling ``D = sqrt(diag H)`` (least squares if singular)."""
-    D = np.sqrt(np.diag(H))
-    D[D == 0] = 1.0
-    Hs = H / np.outer(D, D)
+    """``H^-1 g`` for one system with Jacobi scaling (:func:`jacobi_scaled`; least squares
+    if singular)."""
+    Hs, D = jacobi_scaled(H)
     try:
         return np.linalg.solve(Hs, g / D) / D
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(Hs, g / D, rcond=None)[0] / D
 
 
+def settled_steps(step: np.ndarray, m2: np.ndarray, nz: int) -> tuple[np.ndarray, np.ndarray]:
+    """The steps (n, k) of n systems in their first k unknowns, zero padded to (n, nz) (the
+    rest held), and their squared lengths ``m2`` (n,); a degenerate system's (a step or a
+    length that is not finite) is zero: the iterate stays put."""
+    bad = ~(np.isfinite(step).all(axis=1) & np.isfinite(m2))
+    if bad.any():
+        step, m2 = np.where(bad[:, None], 0.0, step), np.where(bad, 0.0, m2)
+    if step.shape[1] == nz:
+        return step, m2
+    out = np.zeros((len(step), nz))
+    out[:, : step.shape[1]] = step
+    return out, m2
+
+
+def trials_in_range(theta: np.ndarray, c: np.ndarray, outputs) -> np.ndarray:
+    """Whether each trial ``(theta, c)`` (n, nx), (n, nb) is finite and its spot within the
+    rendered range, every exposed output (``outputs(theta)``, (n, ...)) below
+    :data:`~estimators.core.streak.FAR_OFF_SENSOR` (beyond it the cost is flat: "no rise"
+    means nothing): (n,). A non-finite state's outputs are not computed (zero in its place)."""
+    finite_theta = np.isfinite(theta)
+    finite = finite_theta.all(axis=1) & np.isfinite(c).all(axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        y = outputs(theta if finite_theta.all() else np.where(finite_theta, theta, 0.0))
+        return finite & (np.abs(y).max(axis=tuple(range(1, y.ndim))) < FAR_OFF_SENSOR)
+
+
+def expected_cost(n_valid) -> np.ndarray:
+    """The data cost at the truth on average: half a unit per valid pixel (at least one
+    pixel's), for the counts ``n_valid`` (n,)."""
+    return 0.5 * np.maximum(n_valid, 1.0)
+
+
+def on_state(info: np.ndarray, nx: int) -> np.ndarray:
+    """Whether each prior information (..., nz, nz) bears on the state (its first ``nx``
+    unknowns), not only on the background: a tracked solve, which starts near."""
+    return np.any(info[..., :nx, :nx] != 0, axis=(-2, -1))
+
+
 class _Problem:
-    """What both problems share: the model's constants and the prior's test."""
+    """What both problems share: the model's constants and the rules of the loss (the
+    IRLS weights, the data cost), over each problem's per-env sums."""
 
     def __init__(self, model: MapModel):
         self.model = model
@@ -184,6 +249,21 @@ class _Problem:
         if self.loss != "huber":
             return wb
         return huber_weights(r, wb, self.delta)
+
+    def data_cost(self, r, wb) -> np.ndarray:
+        """``sum rho(s)`` per env (n,): Huber's (:func:`huber_rho`) or the l2 loss's
+        ``s^2 / 2``; ``s = |r| sqrt(W0)``."""
+        if self.loss == "huber":
+            return self._env_sums(huber_rho(r, wb, self.delta))
+        return 0.5 * self._weighted_squares(r, wb)
+
+    def _env_sums(self, x) -> np.ndarray:
+        """The sums of ``x`` (n, ...) over each env's pixels (n,)."""
+        raise NotImplementedError
+
+    def _weighted_squares(self, r, wb) -> np.ndarray:
+        """``sum W0 r^2`` over each env's pixels (n,)."""
+        raise NotImplementedError
 
 
 class WindowProblem(_Problem):
@@ -213,8 +293,7 @@ class WindowProblem(_Problem):
         self.T = position_tangents(self.M)
         self.zbar, self.info = zbar, info
         self.has_prior = info is not None and bool(info.any())
-        # a prior on the state (not only on the background): the solve starts near
-        self.tracked = [self.has_prior and bool(info[: self.nx, : self.nx].any())]
+        self.tracked = [self.has_prior and bool(on_state(info, self.nx))]
 
     # the one window's arithmetic ----------------------------------------------------------
     def residual(self, theta, c, jacobian: bool):
@@ -230,22 +309,16 @@ class WindowProblem(_Problem):
         return r, pred, J
 
     def weights(self, pred):
-        """The pixels' inverse variances ``W0 = 1 / sigma^2``: the camera's noise at the
-        prediction (``weighting="camera"``) or one for all (``"uniform"``, a scalar when
-        every pixel is valid under the l2 loss); zero on left-out pixels."""
+        """The pixels' inverse variances ``W0`` (:meth:`MapModel.weights`; a scalar, the
+        uniform one, when every pixel is valid under the l2 loss); zero on left-out pixels."""
         if self.scalar_w:
             return self.w_uniform
-        w = np.full(pred.shape, self.w_uniform) if self.weighting == "uniform" else 1.0 / self.model.variance(pred)
-        return w if self.all_valid else np.where(self.valid, w, 0.0)
+        return self.model.weights(pred, None if self.all_valid else self.valid)
 
     def cost(self, r, wb) -> float:
-        """``sum rho(s)``: ``s^2 / 2`` (l2), or Huber's (:func:`huber_rho`); ``s = |r| sqrt(W0)``."""
-        if self.loss == "huber":
-            return float(np.sum(huber_rho(r, wb, self.delta)))
-        if self.scalar_w:
-            rf = r.reshape(-1)
-            return 0.5 * wb * float(rf @ rf)
-        return float(0.5 * np.sum(wb * r * r))
+        """:meth:`data_cost` of the window's residual ``r`` and weights ``wb`` (a scalar
+        or r's shape)."""
+        return float(self.data_cost(r[None], np.array([wb]) if np.ndim(wb) == 0 else wb[None])[0])
 
     def prior(self, theta, c) -> float:
         """``(z - zbar)^T Lambda (z - zbar) / 2`` (zero without a prior)."""
@@ -299,13 +372,11 @@ class WindowProblem(_Problem):
         """The step (nx + nb,) of the first ``k`` unknowns (the rest held, zero padded) and its
         squared length ``d^T H d`` in standard deviations (zero for a degenerate system)."""
         Hk = H[:k, :k]
-        with np.errstate(over="ignore", invalid="ignore"):  # a degenerate system is caught below
+        with np.errstate(over="ignore", invalid="ignore"):  # a degenerate system: settled_steps
             step = scaled_solve(Hk, g[:k])
             m2 = float(step @ Hk @ step)
-        if not (np.isfinite(step).all() and np.isfinite(m2)):  # a degenerate system: stay put
-            step, m2 = np.zeros(k), 0.0
-        pad = self.nx + self.nb - k
-        return (np.concatenate([step, np.zeros(pad)]) if pad else step), m2
+        steps, m2s = settled_steps(step[None], np.array([m2]), self.nx + self.nb)
+        return steps[0], float(m2s[0])
 
     # the solver's protocol (a leading axis of one env) --------------------------------------
     def evaluate(self, e, theta, c, jacobian: bool):
@@ -318,9 +389,16 @@ class WindowProblem(_Problem):
         w = self.weights(pred[0])
         return np.array([w]) if self.scalar_w else w[None]
 
-    def data_cost(self, r, wb) -> np.ndarray:
-        """:meth:`cost` (1,)."""
-        return np.array([self.cost(r[0], wb[0])])
+    def _env_sums(self, x) -> np.ndarray:
+        """The sum of the one env's ``x`` (1, ...): (1,)."""
+        return np.array([float(np.sum(x[0]))])
+
+    def _weighted_squares(self, r, wb) -> np.ndarray:
+        """``sum W0 r^2`` (1,): a dot product under one weight for all."""
+        if self.scalar_w:
+            rf = r[0].reshape(-1)
+            return np.array([wb[0] * float(rf @ rf)])
+        return self._env_sums(wb * r * r)
 
     def prior_cost(self, e, theta, c) -> np.ndarray:
         """:meth:`prior` (1,)."""
@@ -351,12 +429,8 @@ class WindowProblem(_Problem):
         return np.array([float(np.abs(self.M @ step[0, : self.nx]).max())])
 
     def images(self, e, theta, c) -> np.ndarray:
-        """Whether the trial is finite and its spot within the rendered range (beyond it the
-        cost is flat: "no rise" means nothing): (1,)."""
-        t = theta[0]
-        ok = bool(np.isfinite(t).all() and np.isfinite(c[0]).all()) and bool(
-            np.abs(self.M @ t + self.c_out).max() < FAR_OFF_SENSOR)
-        return np.array([ok])
+        """:func:`trials_in_range` of the env's trial: (1,)."""
+        return trials_in_range(theta, c, lambda t: (self.M @ t[0] + self.c_out)[None])
 
     def valid_at(self, e) -> np.ndarray:
         """The valid pixels (1, K, H, W)."""
@@ -369,9 +443,8 @@ class WindowProblem(_Problem):
         self.Y = np.where(self.valid, self.frames, 0.0)
 
     def expected(self, e) -> np.ndarray:
-        """The data cost at the truth on average: half a unit per valid pixel (1,)."""
-        n_valid = float(self.valid.size if self.all_valid else self.valid.sum())
-        return np.array([0.5 * max(n_valid, 1.0)])
+        """:func:`expected_cost` of the window's valid pixels (1,)."""
+        return expected_cost(np.array([float(self.valid.size if self.all_valid else self.valid.sum())]))
 
     def last_path(self, b: int, theta) -> np.ndarray:
         """The exposed outputs (Ne, axes) of the window's newest frame."""
@@ -405,8 +478,7 @@ class BatchProblem(_Problem):
         self.zbar = np.stack([np.zeros(nz) if zbar is None else np.asarray(zbar, float) for _, _, zbar, _ in windows])
         self.info = np.stack([np.zeros((nz, nz)) if info is None else np.asarray(info, float)
                               for _, _, _, info in windows])
-        # a prior on the state (not only on the background)
-        self.tracked = np.any(self.info[:, : self.nx, : self.nx] != 0, axis=(1, 2))
+        self.tracked = on_state(self.info, self.nx)
         self.n_valid = self.valid.reshape(B, -1).sum(axis=1)
 
     def outputs(self, e, theta) -> np.ndarray:
@@ -437,16 +509,17 @@ class BatchProblem(_Problem):
         return r, pred, J
 
     def base_weights(self, e, pred):
-        """The pixels' inverse variances (n, K, H, W), zero on left-out pixels."""
-        w = np.full(pred.shape, self.w_uniform) if self.weighting == "uniform" else 1.0 / self.model.variance(pred)
-        return np.where(self.valid[e], w, 0.0)
+        """The pixels' inverse variances (n, K, H, W) (:meth:`MapModel.weights`), zero on
+        left-out pixels."""
+        return self.model.weights(pred, self.valid[e])
 
-    def data_cost(self, r, wb) -> np.ndarray:
-        """``sum rho(s)`` per env (n,)."""
-        n = len(r)
-        if self.loss == "huber":
-            return huber_rho(r, wb, self.delta).reshape(n, -1).sum(axis=1)
-        return 0.5 * (wb * r * r).reshape(n, -1).sum(axis=1)
+    def _env_sums(self, x) -> np.ndarray:
+        """The sums of ``x`` (n, ...) over each env's pixels (n,)."""
+        return x.reshape(len(x), -1).sum(axis=1)
+
+    def _weighted_squares(self, r, wb) -> np.ndarray:
+        """``sum W0 r^2`` per env (n,)."""
+        return self._env_sums(wb * r * r)
 
     def prior_cost(self, e, theta, c) -> np.ndarray:
         """``(z - zbar)^T Lambda (z - zbar) / 2`` per env (n,)."""
@@ -494,19 +567,12 @@ class BatchProblem(_Problem):
         """Steps of the first k unknowns (zero padded to nz) and ``m^2 = d^T H d`` (zero for a
         degenerate system; a singular one raises LinAlgError: the batch is left to the
         single solves, which fall back to least squares)."""
-        n, nz = len(g), self.nx + self.nb
         Hk, gk = H[:, :k, :k], g[:, :k]
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            D = np.sqrt(np.einsum("bii->bi", Hk))
-            D = np.where(D == 0, 1.0, D)
-            Hs = Hk / (D[:, :, None] * D[:, None, :])
+            Hs, D = jacobi_scaled(Hk)
             step = np.linalg.solve(Hs, (gk / D)[..., None])[..., 0] / D
             m2 = np.einsum("bi,bij,bj->b", step, Hk, step)
-        bad = ~(np.isfinite(step).all(axis=1) & np.isfinite(m2))
-        step[bad], m2[bad] = 0.0, 0.0
-        out = np.zeros((n, nz))
-        out[:, :k] = step
-        return out, m2
+        return settled_steps(step, m2, self.nx + self.nb)
 
     def steps(self, H, g, joint: list[bool]):
         """The state's step of every env from the joint system's theta block, then the joint
@@ -522,11 +588,8 @@ class BatchProblem(_Problem):
         return np.abs(self.outputs(e, step[:, : self.nx]) - self.c_out[e]).max(axis=(1, 2, 3))
 
     def images(self, e, theta, c) -> np.ndarray:
-        """Whether each trial is finite and its spot within the rendered range: (n,)."""
-        with np.errstate(over="ignore", invalid="ignore"):
-            y = self.outputs(e, np.where(np.isfinite(theta), theta, 0.0))
-            return np.isfinite(theta).all(axis=1) & np.isfinite(c).all(axis=1) & (
-                np.abs(y).max(axis=(1, 2, 3)) < FAR_OFF_SENSOR)
+        """:func:`trials_in_range` of each env's trial: (n,)."""
+        return trials_in_range(theta, c, lambda t: self.outputs(e, t))
 
     def valid_at(self, e) -> np.ndarray:
         """The valid pixels (n, K, H, W)."""
@@ -539,8 +602,8 @@ class BatchProblem(_Problem):
         self.n_valid[e] = self.valid[e].reshape(len(e), -1).sum(axis=1)
 
     def expected(self, e) -> np.ndarray:
-        """The data cost at the truth on average: half a unit per valid pixel (n,)."""
-        return 0.5 * np.maximum(self.n_valid[e], 1.0)
+        """:func:`expected_cost` of each env's valid pixels (n,)."""
+        return expected_cost(self.n_valid[e])
 
     def last_path(self, b: int, theta) -> np.ndarray:
         """The exposed outputs (Ne, axes) of env ``b``'s newest frame."""

@@ -3,20 +3,22 @@
 An IBE tracks one fit from frame to frame (:class:`Tracking`). A single frame cannot tell
 a path from its reversal, and a track can be lost (its estimate leaves the sensor, or its
 cost stays far above what it was); then candidate fits compete on a two-frame fit
-(:class:`Contest`): the start-up's hypotheses after a cold start, or the track against
-fresh start-up fits (a re-acquisition). What the start-up found on its frame is a
-:class:`StartUp`.
+(:class:`Contest`, of a :class:`ContestKind`): the start-up's hypotheses after a cold
+start, or the track against fresh start-up fits (a re-acquisition); :meth:`Contest.winner`
+is the rule that decides one. What the start-up found on its frame is a :class:`StartUp`.
 
 The state moves only through :class:`Tracking`'s methods, each saying what changes:
 
 - :meth:`Tracking.extend` a tracked frame joins the window (the oldest beyond the horizon
-  leave it, the window's start moving on with them), :meth:`Tracking.commit` the newest
-  frame's inputs are completed;
+  leave it, the window's start moving on with them, as with :meth:`Tracking.trim`),
+  :meth:`Tracking.commit` the newest frame's inputs are completed, :meth:`Tracking.fitted`
+  the window's fit gives its start's estimate;
 - :meth:`Tracking.observe` records the track's cost on a frame and says whether it is
   questioned (far above the track's reference on two frames in a row), and
   :meth:`Tracking.heard` resets that count once a contest was considered;
 - :meth:`Tracking.begin` the window starts afresh at one frame (a start-up's or a contest's),
-  with a contest or none; :meth:`Tracking.conclude` a contest is decided;
+  with a contest or none; :meth:`Tracking.conclude` a contest is decided, its two frames
+  (with their arrival priors) the window;
 - :meth:`Tracking.rebase` the track's reference cost starts afresh;
 - :meth:`Tracking.break_window` a frame without light breaks the window (and any contest);
   :meth:`Tracking.forget` divergence: everything goes.
@@ -25,35 +27,50 @@ The state moves only through :class:`Tracking`'s methods, each saying what chang
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
+
+from blur_env.errors import InvalidInputError
 
 from ..core.lifting import Lifted
 from .problem import Entry
 from .solver import Fit
 
-__all__ = ["Contest", "StartUp", "Tracking", "COST_HISTORY", "REACQUIRE_MARGIN", "CONTEST_KINDS"]
+__all__ = ["Contest", "ContestKind", "StartUp", "Tracking", "COST_HISTORY", "REACQUIRE_MARGIN"]
 
 #: Recent frames whose median cost is the track's reference.
 COST_HISTORY = 8
-#: A re-acquisition candidate must beat the track's two-frame cost by this fraction.
+#: A re-acquisition candidate must beat the track's two-frame cost by this fraction
+#: (:meth:`Contest.winner`).
 REACQUIRE_MARGIN = 0.02
-#: What opens a contest: a cold start's hypotheses ("start-up", also after a track lost off
-#: the sensor) or a questioned track against fresh start-up fits ("re-acquisition").
-CONTEST_KINDS = ("start-up", "re-acquisition")
+
+
+class ContestKind(Enum):
+    """What opened a contest."""
+
+    #: A cold start's hypotheses (also after a track lost off the sensor): the fits are equals.
+    STARTUP = "start-up"
+    #: A questioned track against fresh start-up fits: the track (the first fit) keeps a tie.
+    REACQUISITION = "re-acquisition"
 
 
 @dataclass(frozen=True)
 class StartUp:
-    """What a cold start found on its frame: distinct single-frame fits, best first.
+    """What a cold start found on its frame: distinct single-frame fits, best first, and the
+    background they were fitted under.
 
     Attributes:
         hypotheses: the fits (at least one); the first is the frame's estimate, the rest
             (if any) compete with it on the next frame.
+        background: the start-up's guess of the unknown background's coefficients under
+            the frame's light (nb,) (the cold prior's mean), or None without a background.
     """
 
     hypotheses: tuple[Fit, ...]
+    background: np.ndarray | None = None
 
     @property
     def fit(self) -> Fit:
@@ -66,23 +83,58 @@ class Contest:
     """Fits of the window's first frame competing on the next frame's two-frame fit.
 
     Attributes:
-        kind: one of :data:`CONTEST_KINDS`.
+        kind: what opened it (:class:`ContestKind`).
         hypotheses: the competing fits (two or more); in a re-acquisition the first is the
             track's own, which keeps a tie (:data:`REACQUIRE_MARGIN`).
         track_cost: the track's cost (in units of the noise's) on the frame the contest
             opened: a track that holds a re-acquisition keeps the lower of it and its
             two-frame fit's as its reference.
+
+    Raises:
+        InvalidInputError: ``kind`` not a :class:`ContestKind`.
+        ValueError: fewer than two hypotheses.
     """
 
-    kind: str
+    kind: ContestKind
     hypotheses: tuple[Fit, ...]
     track_cost: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.kind not in CONTEST_KINDS:
-            raise ValueError(f"Contest.kind must be one of {CONTEST_KINDS}, got {self.kind!r}")
+        if not isinstance(self.kind, ContestKind):
+            raise InvalidInputError(f"Contest.kind must be a ContestKind, got {self.kind!r}")
         if len(self.hypotheses) < 2:
             raise ValueError(f"Contest.hypotheses must hold two fits or more, got {len(self.hypotheses)}")
+
+    @property
+    def reacquisition(self) -> bool:
+        """Whether the track itself competes (its fit first), keeping a tie."""
+        return self.kind is ContestKind.REACQUISITION
+
+    def winner(self, costs: Sequence[float], off: Sequence[bool]) -> int:
+        """The index of the best of the hypotheses' two-frame fits.
+
+        The lowest cost wins among the fits on the sensor on both frames (a fit that leaves
+        it on either frame explains no light there; when every fit does, among all); in a
+        re-acquisition the track's cost (the first) counts :data:`REACQUIRE_MARGIN` of itself
+        lower, so the track keeps a tie; a NaN cost never wins (unless all are).
+
+        Args:
+            costs: the two-frame fits' costs (data and prior), one per hypothesis.
+            off: whether each fit leaves the sensor on either frame.
+
+        Raises:
+            ValueError: ``costs`` or ``off`` not one per hypothesis.
+        """
+        n = len(self.hypotheses)
+        if len(costs) != n or len(off) != n:
+            raise ValueError(f"Contest.winner needs one cost and one off flag per hypothesis ({n}), "
+                             f"got {len(costs)} and {len(off)}")
+        every_off = all(off)
+        scored = np.array([np.inf if o and not every_off else c for c, o in zip(costs, off)], dtype=float)
+        if self.reacquisition and np.isfinite(scored[0]):
+            scored[0] -= REACQUIRE_MARGIN * abs(scored[0])  # the track keeps a tie
+        scored = np.where(np.isnan(scored), np.inf, scored)
+        return int(np.argmin(scored))
 
 
 @dataclass
@@ -124,6 +176,10 @@ class Tracking:
         if self.window:
             self.window[-1].us = us
 
+    def fitted(self, theta: np.ndarray) -> None:
+        """The window's fit: ``theta`` is its first frame start's estimate from now on."""
+        self.theta = theta
+
     def observe(self, q: float, reacquire: float | None) -> tuple[bool, float]:
         """Record the track's cost ``q`` (in units of the noise's) on a frame.
 
@@ -152,8 +208,9 @@ class Tracking:
         self.contest = contest
 
     def conclude(self, window: list[Entry]) -> Contest:
-        """The contest is decided on ``window`` (its two frames): returns it, and no contest
-        is open any more."""
+        """The contest is decided on ``window``, its two frames with the arrival priors the
+        winner gives them (the window from now on): returns the contest, and no contest is
+        open any more."""
         contest, self.contest = self.contest, None
         self.window = window
         return contest

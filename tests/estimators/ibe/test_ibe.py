@@ -419,3 +419,48 @@ def test_start_up_uses_the_sampled_kernel_variance(monkeypatch):
     assert set(calls) == {(2, 0, "integrated"), (0, 2, "integrated")}
     assert sampled_central_moment(k, 2, 0, "integrated") == pytest.approx(4.0 + 1.0 / 12.0, rel=1e-12)
     assert sampled_central_moment(k, 0, 2, "point") == pytest.approx(9.0, rel=1e-12)
+
+
+class _Marked(IBE):
+    """Runs the IBE's own start-up and correction through the generator hooks, marking both."""
+
+    def _start_steps(self, Y, us):
+        start = yield from super()._start_steps(Y, us)
+        self.starts = getattr(self, "starts", 0) + 1
+        return start
+
+    def _correct_steps(self, Y, us, start=None):
+        corr = yield from super()._correct_steps(Y, us, start)
+        corr.diagnostics.extra["marked"] = True
+        return corr
+
+
+def test_a_subclass_overrides_the_generator_hooks_and_every_update_runs_them():
+    """The correction's and the start-up's generators are the hooks: ``update`` and a
+    batch (:func:`~estimators.core.batch.update_many`) run a subclass's, which, calling
+    the IBE's own, gives the IBE's estimates."""
+    from estimators.core.batch import update_many
+
+    cam = Camera()
+    plain, marked = IBE(camera=cam), _Marked(camera=cam)
+    batch = [_Marked(camera=cam) for _ in range(2)]
+    rng = np.random.default_rng(5)
+    x = np.array([0.6, -0.05])
+    for _ in range(3):
+        us = rng.normal(0.0, 10.0, (plain.timing.frame_steps, 1))
+        Y = cam.capture(plain.lifted.exposure_outputs(x, us), plain.timing.tf, rng)
+        want = plain.update(Y, us)
+        np.testing.assert_array_equal(marked.update(Y, us), want)
+        for got in update_many(batch, [Y, Y], [us, us]):
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+        assert marked.diagnostics.extra["marked"] and all(e.diagnostics.extra["marked"] for e in batch)
+        x = plain.lifted.next_start(x, us)
+    assert marked.starts == 1 and [e.starts for e in batch] == [1, 1]
+
+
+@pytest.mark.parametrize("driver", ["_correct", "_start"])
+def test_a_subclass_that_overrides_a_driver_is_refused_naming_the_hook(driver):
+    """``_correct`` and ``_start`` only drive the generators an update runs: an override of
+    either would be passed by, so the class is refused when it is made."""
+    with pytest.raises(TypeError, match=f"override {driver}_steps instead"):
+        type("Overriding", (IBE,), {driver: lambda self, Y, us: None})

@@ -6,12 +6,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from blur_env import Camera, StrayLight
+from blur_env.errors import InvalidInputError
 from estimators import IBE
 from estimators.ibe.problem import Entry
 from estimators.ibe.solver import Fit
-from estimators.ibe.tracking import COST_HISTORY, Contest, StartUp, Tracking
+from estimators.ibe.tracking import COST_HISTORY, REACQUIRE_MARGIN, Contest, ContestKind, StartUp, Tracking
+
+STARTUP, REACQUISITION = ContestKind.STARTUP, ContestKind.REACQUISITION
 
 
 def _fit(x=0.0) -> Fit:
@@ -24,12 +29,50 @@ def _entry(k: int = 0) -> Entry:
 
 
 def test_a_contest_is_two_fits_or_more_of_a_known_kind():
-    Contest("start-up", (_fit(), _fit(1.0)))
-    with pytest.raises(ValueError, match="kind"):
-        Contest("revote", (_fit(), _fit(1.0)))
+    assert not Contest(STARTUP, (_fit(), _fit(1.0))).reacquisition
+    assert Contest(REACQUISITION, (_fit(), _fit(1.0))).reacquisition
+    for kind in ("start-up", "revote", None):  # a kind is a ContestKind, not its name
+        with pytest.raises(InvalidInputError, match="kind"):
+            Contest(kind, (_fit(), _fit(1.0)))
     with pytest.raises(ValueError, match="two fits"):
-        Contest("re-acquisition", (_fit(),))
-    assert StartUp((_fit(2.0), _fit())).fit.theta[0] == 2.0
+        Contest(REACQUISITION, (_fit(),))
+    start = StartUp((_fit(2.0), _fit()))
+    assert start.fit.theta[0] == 2.0 and start.background is None
+
+
+def test_the_contest_winner_is_the_lowest_on_the_sensor_and_the_track_keeps_a_tie():
+    fits = (_fit(), _fit(1.0), _fit(2.0))
+    startup, reacq = Contest(STARTUP, fits), Contest(REACQUISITION, fits)
+    assert startup.winner([3.0, 1.0, 2.0], [False] * 3) == 1
+    assert startup.winner([3.0, 1.0, 2.0], [False, True, False]) == 2  # off the sensor: no light explained
+    assert startup.winner([3.0, 1.0, 2.0], [True] * 3) == 1  # all off: the lowest of all
+    assert startup.winner([np.nan, 1.0, 2.0], [False] * 3) == 1
+    tie = [1.0 + 0.5 * REACQUIRE_MARGIN, 1.0, 5.0]  # the track within the margin of a candidate
+    assert reacq.winner(tie, [False] * 3) == 0 and startup.winner(tie, [False] * 3) == 1
+    assert reacq.winner([1.0 + 2 * REACQUIRE_MARGIN, 1.0, 5.0], [False] * 3) == 1
+    assert reacq.winner([-1.0, -1.0 - 0.5 * REACQUIRE_MARGIN, 0.0], [False] * 3) == 0  # a negative cost too
+    with pytest.raises(ValueError, match="per hypothesis"):
+        startup.winner([1.0, 2.0], [False, False])
+
+
+@settings(max_examples=100, deadline=None)
+@given(costs=st.lists(st.floats(-1e6, 1e6) | st.just(float("nan")), min_size=2, max_size=5),
+       data=st.data(), reacquisition=st.booleans())
+def test_the_winner_is_on_the_sensor_and_beats_every_other_fit_there(costs, data, reacquisition):
+    """For any costs and sensor flags: the winner is on the sensor unless every fit is off;
+    no eligible fit costs less than it (the track, in a re-acquisition, by the margin)."""
+    off = data.draw(st.lists(st.booleans(), min_size=len(costs), max_size=len(costs)))
+    contest = Contest(REACQUISITION if reacquisition else STARTUP, tuple(_fit(i) for i in range(len(costs))))
+    best = contest.winner(costs, off)
+    eligible = [i for i in range(len(costs)) if not off[i]] or list(range(len(costs)))
+    assert best in eligible or all(np.isnan(costs[i]) for i in eligible)
+    if np.isnan(costs[best]):
+        assert all(np.isnan(costs[i]) for i in eligible)
+        return
+    score = list(costs)
+    if reacquisition and 0 in eligible:
+        score[0] = costs[0] - REACQUIRE_MARGIN * abs(costs[0])
+    assert all(score[best] <= score[i] for i in eligible if not np.isnan(score[i]))
 
 
 def test_the_cost_record_questions_a_track_on_two_high_frames_in_a_row():
@@ -59,9 +102,9 @@ def test_the_window_moves_on_beyond_the_horizon():
     est = IBE()
     t = Tracking()
     t.begin(_entry(0))
-    t.theta = np.array([0.3, 0.01])
+    t.fitted(np.array([0.3, 0.01]))
     us = np.random.default_rng(0).normal(0, 5, (est.timing.frame_steps, 1))
-    t.window[0].us = us
+    t.commit(us)
     t.extend(Entry(np.zeros((1, 4)), us, None, None), 2, est.lifted)
     assert len(t.window) == 2 and t.theta[0] == 0.3
     t.extend(_entry(2), 2, est.lifted)
@@ -73,7 +116,7 @@ def test_the_window_moves_on_beyond_the_horizon():
 
 def test_a_contest_opens_and_concludes():
     t = Tracking()
-    contest = Contest("re-acquisition", (_fit(), _fit(1.0)), track_cost=2.5)
+    contest = Contest(REACQUISITION, (_fit(), _fit(1.0)), track_cost=2.5)
     t.begin(_entry(1), contest)
     assert t.contest is contest and len(t.window) == 1
     window = [t.window[0], _entry(2)]
@@ -83,7 +126,7 @@ def test_a_contest_opens_and_concludes():
 
 def test_a_broken_window_and_divergence_forget_what_they_say():
     t = Tracking()
-    t.begin(_entry(1), Contest("start-up", (_fit(), _fit(1.0))))
+    t.begin(_entry(1), Contest(STARTUP, (_fit(), _fit(1.0))))
     t.rebase(2.0)
     t.high = 1
     t.break_window()  # a frame without light: the window and any contest, not the record
@@ -111,7 +154,7 @@ def test_a_cold_start_opens_a_contest_that_the_next_frame_decides():
     data = _scene(est, 4, seed=2)
     est.update(*data[0])
     t = est.tracking
-    assert t.contest is not None and t.contest.kind == "start-up" and len(t.contest.hypotheses) >= 2
+    assert t.contest is not None and t.contest.kind is STARTUP and len(t.contest.hypotheses) >= 2
     assert len(t.window) == 1 and t.window[0].cold
     assert est.diagnostics.reason == "start-up"
     est.update(*data[1])
@@ -139,7 +182,42 @@ def test_a_track_questioned_twice_opens_a_re_acquisition_that_it_holds():
             Y = np.minimum(Y + blob, est.camera.saturation)
         est.update(Y, us)
         kinds.append(None if est.tracking.contest is None else est.tracking.contest.kind)
-    assert "re-acquisition" in kinds
-    opened = kinds.index("re-acquisition")
+    assert REACQUISITION in kinds
+    opened = kinds.index(REACQUISITION)
     assert kinds[opened + 1] is None  # decided on the next frame
     assert len(est.tracking.costs) >= 1  # the track held: its own cost is its reference now
+
+
+def test_the_start_up_returns_its_background_guess_and_moves_no_state():
+    """The cold start's background guess travels in its StartUp, not through the estimator:
+    the start-up alone leaves the estimator as it was; the frame's correction takes the
+    guess as the cold prior's mean."""
+    est = IBE(camera=Camera())
+    Y, us = _scene(est, 1, seed=2)[0]
+    start = est._start(Y, us)
+    assert est.background_image is None and est.tracking.window == []
+    np.testing.assert_array_equal(start.background, est._baseline_fit(Y))
+    est.update(Y, us)
+    np.testing.assert_array_equal(est.tracking.window[0].zbar[est.nx :], start.background)
+    assert IBE(camera=Camera(), background=None)._start(Y, us).background is None
+
+
+def test_a_decided_contest_gives_its_window_new_entries_with_the_winners_arrival_prior():
+    """The contest's window is made of new entries (nothing outside Tracking changes those
+    in the window): a first frame without any prior gets the state's zero mean, the second
+    the winner's first-frame fit propagated."""
+    est = IBE(camera=Camera(), background=None, horizon=2)
+    data = _scene(est, 2, seed=2)
+    est.update(*data[0])
+    t = est.tracking
+    first = t.window[0]
+    hyps = t.contest.hypotheses
+    assert first.zbar is None  # no background, no disturbance model: no prior at all
+    est.update(*data[1])
+    assert t.contest is None and len(t.window) == 2
+    assert first.zbar is None and t.window[0] is not first  # the old entry is left as it was
+    np.testing.assert_array_equal(t.window[0].zbar, np.zeros(est.nx))
+    assert t.window[0].Y is first.Y and t.window[0].cold
+    arrivals = [est.lifted.next_start(h.theta, first.us) for h in hyps]
+    assert any(np.array_equal(t.window[1].zbar, a) for a in arrivals)
+    assert t.window[1].info is not None
