@@ -2,11 +2,15 @@
 
 State ``x(j, 0)`` at the frame rate, transition ``x(j+1, 0) = As x(j, 0) + Bs vec(us(j))``
 (filterpy's ``F = As``, ``B = Bs``): the correction is filterpy's ``update`` with the
-analytic Jacobian below; the covariance prediction ``P_next = F P F^T + Q`` is the same
-equation as filterpy's ``predict``, evaluated by the estimator without its copies (the
-update's hot path), and the filter is left at the prior. Measurement: the image moments of orders 1..p of the
-background-subtracted frame (eq. 12; one axis ``m_1..m_p``, two axes every ``m_pq`` with
-``1 <= p + q <= order``, in the order of :func:`blur_env.moments.moment_orders`).
+analytic Jacobian below, its equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
+``x = x + K y``, Joseph ``P = (I - K H) P (I - K H)^T + K R K^T``, SciPy's inverse) in
+filterpy's order of operations on stacked arrays, so that one frame and a batch of
+filters (:func:`estimators.core.batch.update_many`) run the same code; the covariance
+prediction ``P_next = F P F^T + Q`` is the same equation as filterpy's ``predict``. Both
+leave the filter object (:attr:`MomentEKF.ekf`) as filterpy's own calls would.
+Measurement: the image moments of orders 1..p of the background-subtracted frame (eq. 12;
+one axis ``m_1..m_p``, two axes every ``m_pq`` with ``1 <= p + q <= order``, in the order
+of :func:`blur_env.moments.moment_orders`).
 ``order=2`` is the paper's MBE2.
 
 Prediction, eq. 13-14 and 20, with the exposed outputs ``y(j, i) = O[i] x + G[i] vec(us)``::
@@ -57,11 +61,18 @@ alive against unmodelled disturbances without making a noiseless filter lazy).
 
 from __future__ import annotations
 
+import math
+import sys
+from typing import NamedTuple
+
 import numpy as np
+import scipy
 from filterpy.kalman import ExtendedKalmanFilter
+from filterpy.stats import logpdf
+from numpy.lib import NumpyVersion
+from scipy import linalg
 
 from blur_env.errors import InvalidInputError
-from blur_env.kernel import sampled_central_moment
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 
@@ -74,6 +85,8 @@ __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 MAX_ORDER = 8
 #: Per-pixel noise floor in the default R, relative to one fast step's peak ``a Tf``.
 R_FLOOR = 1e-6
+#: Whether ``scipy.linalg.inv`` inverts a stack of matrices in one call (SciPy 1.16).
+_SCIPY_BATCHES = NumpyVersion(scipy.__version__) >= "1.16.0"
 
 
 class MomentEKF(Estimator):
@@ -96,10 +109,19 @@ class MomentEKF(Estimator):
             states augment the mirror's (tones, a bias, a band-limited term), or None.
 
     Attributes:
-        ekf: the ``filterpy.kalman.ExtendedKalmanFilter``: between frames its ``x``, ``P``
-            are the next frame's prior, :attr:`x_next`/:attr:`P_next` (read them, do not
-            write them in place). ``x_prior``/``P_prior``, ``x_post``/``P_post`` and ``P``
-            are the base's (:class:`~estimators.core.base.Estimator`: filterpy's meanings).
+        ekf: the ``filterpy.kalman.ExtendedKalmanFilter``, its public attributes in
+            filterpy's meanings (read them, do not write them in place). After an update
+            (and after :meth:`predict`): ``x``, ``P`` and ``x_prior``, ``P_prior`` the next
+            frame's prior (:attr:`x_next`/:attr:`P_next`), as filterpy's ``predict`` leaves
+            them; ``x_post``, ``P_post`` the last frame's posterior; ``z``, ``y``, ``S``,
+            ``SI``, ``K`` that frame's measured moments, innovation, its covariance and
+            inverse, and the gain, in the filter's scaled moment units (moment ``pq``
+            divided by ``lx^p ly^q``; :class:`~estimators.core.base.Diagnostics` has the
+            innovation and S in pixel units); ``log_likelihood``, ``likelihood`` and
+            ``mahalanobis`` derived from ``y`` and ``S``. ``F``, ``B``, ``Q`` are the model's.
+            The estimator's own ``x_prior``/``P_prior``, ``x_post``/``P_post`` and ``P`` are
+            the base's (:class:`~estimators.core.base.Estimator`: the prior the frame was
+            fused with, its posterior).
         orders: the (p, q) measured.
     """
 
@@ -184,7 +206,8 @@ class MomentEKF(Estimator):
         self._scale = lx**self._pp * ly**self._qq  # z_scaled = z / scale
         self._scale2 = np.outer(self._scale, self._scale)
 
-        self.ekf = ExtendedKalmanFilter(dim_x=self.nx, dim_z=self.dim_z)
+        self._eye = np.eye(self.nx)  # filterpy's I of the Joseph form
+        self.ekf = _Filter(dim_x=self.nx, dim_z=self.dim_z)
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
         self.ekf.Q = self.Q.copy()
@@ -192,11 +215,6 @@ class MomentEKF(Estimator):
 
     def _repr_args(self) -> dict:
         return {"order": self.order, "second_order": self.second_order, "R": "camera" if self.R is None else "fixed"}
-
-    def _kernel_moment(self, r: int, s: int) -> float:
-        """Central moment E[X^r Y^s] of the kernel as the camera samples it
-        (:func:`blur_env.kernel.sampled_central_moment`)."""
-        return sampled_central_moment(self.camera.kernel, r, s, self.camera.mode)
 
     def _fixed_R(self, R) -> np.ndarray:
         M = self.dim_z
@@ -225,8 +243,7 @@ class MomentEKF(Estimator):
         super().reset(x0, P0)
         if self.P_next is None:
             self.P_next = self.P_prior = self.P0.copy()
-        self.ekf.x = np.zeros(self.nx) if self.x_next is None else self.x_next.copy()
-        self.ekf.P = self.P_next.copy()
+        self._hold_prior(np.zeros(self.nx) if self.x_next is None else self.x_next.copy(), self.P_next.copy())
 
     # model ---------------------------------------------------------------------------------
     def measure(self, Y) -> np.ndarray:
@@ -265,42 +282,35 @@ class MomentEKF(Estimator):
         """
         return self.lifted.exposure_outputs(np.asarray(x, dtype=float), us)
 
-    def _path(self, x, c, deriv: int = 0):
-        """Path moments mdelta[r, s] (K1, K1) and, up to ``deriv``, their x-derivatives.
+    def _state_outputs(self, X: np.ndarray) -> np.ndarray:
+        """The state's part of the exposed outputs, ``O[i] x`` (B, Ne, axes) for X (B, nx):
+        one matrix product per axis, whose entries for one state do not depend on the
+        others in the batch."""
+        if self.axes == 1:
+            return (X @ self._O0.T)[..., None]
+        return np.transpose(self.lifted.O @ X.T)  # (axes, Ne, B) -> (B, Ne, axes)
 
-        ``c`` (Ne, axes) is the inputs' part of the exposed outputs
-        (:meth:`Lifted.input_outputs`). Returns ``(md, d, dd)``: ``d`` (K1, K1, nx) and ``dd``
-        (K1, K1, nx, nx) or None.
+    def _path(self, X, c, deriv: int = 0):
+        """Path moments mdelta[r, s] (B, K1, K1) of two axes and, up to ``deriv``, their
+        x-derivatives, at states X (B, nx).
+
+        ``c`` (B, Ne, 2) is the inputs' part of the exposed outputs
+        (:meth:`Lifted.input_outputs`). Returns ``(md, d, dd)``: ``d`` (B, K1, K1, nx) and
+        ``dd`` (B, K1, K1, nx, nx) or None. (One axis needs none of this: :meth:`_predict`.)
         """
         lf = self.lifted
-        # (..., Ne, axes): the exposed outputs (x (..., nx): many envs at once with two axes)
-        y = ((lf.O @ x).T if x.ndim == 1 else np.einsum("ain,...n->...ia", lf.O, x)) + c
+        y = self._state_outputs(X) + c  # (B, Ne, 2) the exposed outputs
         lead, Ne = y.shape[:-2], y.shape[-2]
         K1 = self.order + 1
         k = np.arange(K1)
-        Pu = _powers(y[..., 0], K1)  # (..., K1, Ne), Pu[r] = yu^r
+        Pu = _powers(y[..., 0], K1)  # (B, K1, Ne), Pu[r] = yu^r
+        Pv = _powers(y[..., 1], K1)
 
         def lower(P):  # d(y^r)/dy = r y^(r-1), as rows r = 0..K1-1
             out = np.zeros_like(P)
             out[..., 1:, :] = k[1:, None] * P[..., :-1, :]
             return out
 
-        Ou = lf.O[0]  # (Ne, nx): d yu / dx at each exposed step
-        if self.axes == 1:
-            # yv = 0: only s = 0 survives, mdelta[r, 0] = mean_i yu^r and its derivatives
-            md = np.zeros((K1, K1))
-            md[:, 0] = Pu.sum(axis=1) / Ne
-            if deriv < 1:
-                return md, None, None
-            dPu = lower(Pu)
-            d = np.zeros((K1, K1, self.nx))
-            d[:, 0] = dPu @ Ou / Ne
-            if deriv < 2:
-                return md, d, None
-            dd = np.zeros((K1, K1, self.nx, self.nx))
-            dd[:, 0] = (lower(dPu) @ self._OO[0, 0].reshape(Ne, -1)).reshape(K1, self.nx, self.nx) / Ne
-            return md, d, dd
-        Pv = _powers(y[..., 1], K1)
         md = (Pu @ np.swapaxes(Pv, -1, -2)) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
@@ -310,8 +320,8 @@ class MomentEKF(Estimator):
             return (AB @ M.reshape(Ne, -1)).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
 
         dPu, dPv = lower(Pu), lower(Pv)
-        # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv
-        d = pair(dPu, Pv, Ou) + pair(Pu, dPv, lf.O[1])
+        # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv, dyu / dx = O[0, i]
+        d = pair(dPu, Pv, lf.O[0]) + pair(Pu, dPv, lf.O[1])
         if deriv < 2:
             return md, d, None
         cross = pair(dPu, dPv, self._OO[0, 1])
@@ -319,27 +329,28 @@ class MomentEKF(Estimator):
         dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
         return md, d, dd
 
-    def _predict(self, x, c, deriv: int = 0):
-        """``(h, dh/dx, d2h/dx2)`` at x, eq. 14 applied to :meth:`_path` (None beyond ``deriv``).
+    def _predict(self, X, c, deriv: int = 0):
+        """``(h, dh/dx, d2h/dx2)`` at states X (B, nx), eq. 14 applied to :meth:`_path`:
+        (B, M), (B, M, nx) and (B, M, nx, nx) (None beyond ``deriv``); ``c`` (B, Ne, axes)
+        the inputs' part of the exposed outputs.
 
         With one axis only the ``s = 0`` path moments are non-zero, so eq. 14 reduces to
         the matching columns of K, applied to the power sums directly.
         """
+        nx = self.nx
         if self.axes == 2:
-            md, d, dd = self._path(x, c, deriv)
-            K, nx = self._K, self.nx
+            md, d, dd = self._path(X, c, deriv)
+            K = self._K
             lead = md.shape[:-2]
             return (
-                K @ md.reshape(-1) if not lead else md.reshape(lead + (-1,)) @ K.T,
+                md.reshape(lead + (-1,)) @ K.T,
                 None if d is None else K @ d.reshape(lead + (-1, nx)),
                 None if dd is None else (K @ dd.reshape(lead + (K.shape[1], -1))).reshape(lead + (-1, nx, nx)),
             )
-        # (..., Ne) the exposed outputs (x (..., nx) and c (..., Ne, 1): many envs at once)
-        y = self._O0 @ x + c[:, 0] if x.ndim == 1 else x @ self._O0.T + c[..., 0]
+        y = self._state_outputs(X)[..., 0] + c[..., 0]  # (B, Ne) the exposed outputs
         # one product gives sum_i y^r, sum_i y^r O[i] and sum_i y^r O[i]^T O[i] for every r;
         # the derivatives r y^(r-1), r (r-1) y^(r-2) and 1/Ne are folded into K
         Q = _powers(y, self.order + 1) @ self._W1
-        nx = self.nx
         h = Q[..., 0] @ self._K1h.T
         if deriv < 1:
             return h, None, None
@@ -348,13 +359,18 @@ class MomentEKF(Estimator):
             return h, J, None
         return h, J, (self._K1dd @ Q[..., :-2, 1 + nx :]).reshape(h.shape + (nx, nx))
 
+    def _predict_one(self, x, us, deriv: int):
+        """:meth:`_predict` of one state (nx,) and one period's inputs (N, axes)."""
+        X = self.check_state("x", x)[None]
+        return [None if a is None else a[0] for a in self._predict(X, self.lifted.input_outputs(us)[None], deriv)]
+
     def h(self, x, us) -> np.ndarray:
         """Predicted moments about eta0 from the a priori x(j, 0), eq. 13-14.
 
         Returns:
             h(x) (M,), pixel units, in the order of :attr:`orders`.
         """
-        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us))[0]
+        return self._predict_one(x, us, 0)[0]
 
     def jacobian(self, x, us) -> np.ndarray:
         """The analytic Jacobian of :meth:`h` (eq. 39-41 with eq. 14).
@@ -362,7 +378,7 @@ class MomentEKF(Estimator):
         Returns:
             dh/dx (M, nx).
         """
-        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 1)[1]
+        return self._predict_one(x, us, 1)[1]
 
     def hessian(self, x, us) -> np.ndarray:
         """The analytic Hessians of :meth:`h` (the moments are polynomials in x).
@@ -370,7 +386,7 @@ class MomentEKF(Estimator):
         Returns:
             d^2 h / dx^2 (M, nx, nx).
         """
-        return self._predict(np.asarray(x, dtype=float), self.lifted.input_outputs(us), 2)[2]
+        return self._predict_one(x, us, 2)[2]
 
     def noise_cov(self, Y) -> np.ndarray:
         """R (M, M) of the moments (pixel units about eta0) of the measured frame ``Y``.
@@ -400,10 +416,8 @@ class MomentEKF(Estimator):
         hold no light and no variance; without net light z is NaN and R None."""
         cam = self.camera
         if self._affine_var and Y.min() >= 0.0:  # also False for NaN: no pixel masked
-            total, m, R = self._one_pass(Y, with_R)
-            if not total > 0:
-                return np.full(self.dim_z, np.nan), None
-            return m, R
+            m, R = self._one_pass(Y, with_R)
+            return m, R if np.isfinite(m[0]) else None
         finite = np.isfinite(Y)
         clean = bool(finite.all())
         Yc = Y if clean else np.where(finite, Y, 0.0)
@@ -424,18 +438,19 @@ class MomentEKF(Estimator):
         return m, self._moment_cov(m, self._wy2 @ (var @ self._wx2T), total)
 
     def _one_pass(self, Y: np.ndarray, with_R: bool = True):
-        """``(total, z, R)`` of frames (..., H, W) without masked or negative pixels, in one
-        pass: power sums of the frame give the light's (less the baseline's) and, the
-        variance being affine in the frame, the variance's too (R None unless ``with_R``;
-        z and R meaningless where the total light is not positive)."""
+        """``(z, R)`` of frames (..., H, W) without masked or negative pixels, in one pass:
+        power sums of the frame give the light's (less the baseline's) and, the variance
+        being affine in the frame, the variance's too (R None unless ``with_R``). Where a
+        frame holds no net light its z is NaN (:meth:`_moments`), and so is its R."""
         PY = Y @ self._wx2T  # (..., H, 2p+1)
         PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
         T = PY - self._base_sums
         total = T[..., 0, 0]
         with np.errstate(invalid="ignore", divide="ignore"):
             m = T[..., self._qq, self._pp] / np.asarray(total)[..., None]
+            m[~(total > 0)] = np.nan  # no net light: the moments are undefined (as :meth:`_moments`)
             R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
-        return total, m, R
+        return m, R
 
     def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
         """R from the moments, the variance's power sums ``V[q, p] = sum ey^q ex^p var`` and
@@ -461,67 +476,40 @@ class MomentEKF(Estimator):
 
     # filter hooks ------------------------------------------------------------------------------
     def _correct(self, Y, us) -> Correction:
-        scale = self._scale
-        ekf = self.ekf
-        x_prior = self.x_prior
-        # filterpy's update assigns new arrays, never writes into these: no copies needed
-        ekf.x = x_prior
-        ekf.P = self.P_prior
+        """The correction of one frame (masked pixels too): its moments, then
+        :meth:`_correct_stacked` on a batch of one."""
         m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
-        if not np.isfinite(m[0]):  # NaN throughout: the frame holds no net light
-            return Correction(x_prior.copy(), None, Diagnostics(
-                skipped=True, reason="no net light above the modelled background (moments undefined)"
-            ))
-        z = m / scale
-
-        # filterpy evaluates h and its Jacobian at its x, the prior: one path evaluation serves
-        # both, and the Hessian of the second-order term
-        c = self.lifted.input_outputs(us)
-        h0, H0, Hs = self._predict(x_prior, c, 2 if self.second_order else 1)
-        h0 = h0 / scale
-        H0 = H0 / scale[:, None]
-
-        def hx(x):
-            return h0 if x is ekf.x or np.array_equal(x, x_prior) else self._predict(x, c)[0] / scale
-
-        def HJ(x):
-            return H0 if x is ekf.x or np.array_equal(x, x_prior) else (
-                self._predict(x, c, 1)[1] / scale[:, None]
-            )
-
-        R = self.R if R_measured is None else R_measured
-        if self.second_order:
-            R = R + _quadratic_term_cov(Hs, self.P_prior)
         try:
-            ekf.update(z, HJ, hx, R=R / self._scale2)
+            corr = self._correct_stacked(
+                [self], m[None], None if R_measured is None else R_measured[None], self.lifted.input_outputs(us)[None]
+            )[0]
         except (ValueError, np.linalg.LinAlgError) as exc:  # a singular S
-            return Correction(x_prior.copy(), None, Diagnostics(
+            return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason=f"update failed: {exc}"
             ))
-        innov = ekf.y
-        nis = float(innov @ ekf.SI @ innov)
-        x_post = ekf.x  # a new array of filterpy's, not kept by it
-        ok = bool(np.isfinite(nis) and np.isfinite(x_post).all())
-        # the posterior's exposed outputs share the inputs' part c with the prior's
-        if not ok:
-            on_sensor = None
-        else:
-            y = (self._O0 @ x_post)[:, None] + c if self.axes == 1 else (self.lifted.O @ x_post).T + c
-            on_sensor = self._path_on_sensor(y)
-        return Correction(x_post, ekf.P.copy(), Diagnostics(
-            iterations=0, cost=nis, converged=ok, nis=nis, moment_residual=innov * scale,
-            innovation_cov=ekf.S * self._scale2,
-        ), on_sensor=on_sensor)
+        if corr is None:
+            return Correction(self.x_prior.copy(), None, Diagnostics(
+                skipped=True, reason="no net light above the modelled background (moments undefined)"
+            ))
+        return corr
 
     def _propagate_cov(self, P, us):
         """``P_next = F P F^T + Q`` with ``F = As`` (filterpy's predict step; done here in one
         product chain, as filterpy does it, without its copies of the state), and the filter
-        left at the prior."""
+        left at the prior, as filterpy's ``predict`` leaves it (``x``, ``P`` and
+        ``x_prior``, ``P_prior`` the next frame's prior)."""
         As = self.lifted.As
         Pn = As @ P @ As.T + self.Q
         Pn = 0.5 * (Pn + Pn.T)
-        self.ekf.x, self.ekf.P = self.x_next, Pn
+        self._hold_prior(self.x_next, Pn)
         return Pn
+
+    def _hold_prior(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Leave :attr:`ekf` at the prior x, P of the coming frame (filterpy's meaning of
+        ``x``, ``P``, ``x_prior``, ``P_prior`` after its ``predict``)."""
+        ekf = self.ekf
+        ekf.x, ekf.P = x, P
+        ekf.x_prior, ekf.P_prior = x.copy(), P.copy()
 
     # batched corrections (estimators.core.batch.update_many) ---------------------------------------
     batched_correction = True
@@ -534,62 +522,163 @@ class MomentEKF(Estimator):
 
     @classmethod
     def correct_many(cls, requests) -> list[Correction | None]:
-        """:meth:`_correct` of many filters of one :attr:`batch_model` at once:
-        filterpy's ``update`` equations (``S = H P H^T + R``, ``K = P H^T S^-1``,
-        ``x = x + K y``, ``P = (I - K H) P (I - K H)^T + K R K^T``) on stacked arrays, each
-        filter's ``ekf`` left as its own update leaves it. None where the frame is off the
-        one-pass path (masked or negative pixels) or holds no net light: its own ``_correct``
-        runs."""
+        """:meth:`_correct` of many filters of one :attr:`batch_model` at once
+        (:meth:`_correct_stacked`). None where the frame is off the one-pass path (masked or
+        negative pixels) or holds no net light: its own ``_correct`` runs."""
         e = requests[0].est
-        n, nx = len(requests), e.nx
-        Y = np.stack([r.Y for r in requests])
-        out: list[Correction | None] = [None] * n
+        out: list[Correction | None] = [None] * len(requests)
         if not e._affine_var:
             return out
+        Y = np.array([r.Y for r in requests])
         with np.errstate(invalid="ignore"):
             idx = np.flatnonzero(Y.min(axis=(1, 2)) >= 0.0)  # NaN: False
-        total, m, R = e._one_pass(Y[idx], with_R=e.R is None)
-        idx, m = idx[total > 0], m[total > 0]
         if not len(idx):
             return out
+        m, R = e._one_pass(Y[idx], with_R=e.R is None)
+        c = e.lifted.input_outputs(np.array([requests[i].us for i in idx]))
+        for i, corr in zip(idx, cls._correct_stacked([requests[i].est for i in idx], m, R, c)):
+            out[i] = corr
+        return out
+
+    @staticmethod
+    def _correct_stacked(
+        ests: list, m: np.ndarray, R_measured: np.ndarray | None, c: np.ndarray
+    ) -> list[Correction | None]:
+        """filterpy's EKF update (module docstring) of B filters of one :attr:`batch_model`,
+        each against its ``x_prior``/``P_prior``, on their frames' measured moments.
+
+        The one implementation of MomentEKF's correction: :meth:`_correct` runs it on a batch
+        of one, :meth:`correct_many` on many (every product a stacked matrix product whose
+        entries for one filter do not depend on the others). Each filter's :attr:`ekf` is
+        left as filterpy's ``update`` leaves it (:func:`_kalman_update`).
+
+        Args:
+            ests: the filters.
+            m: their frames' moments (B, M), pixel units about eta0; NaN rows: no net light.
+            R_measured: the moments' noise covariances (B, M, M), or None with a fixed ``R``.
+            c: the inputs' part of their exposed outputs (B, Ne, axes).
+
+        Returns:
+            One :class:`Correction` per filter; None where the frame holds no net light.
+
+        Raises:
+            numpy.linalg.LinAlgError: a singular innovation covariance S.
+        """
+        e = ests[0]
+        out: list[Correction | None] = [None] * len(ests)
+        lit = np.isfinite(m[:, 0])  # NaN throughout: the frame holds no net light
+        if np.count_nonzero(lit) == len(ests):
+            lit = range(len(ests))
+        else:
+            lit = np.flatnonzero(lit)
+            if not len(lit):
+                return out
+            ests, m, c = [ests[i] for i in lit], m[lit], c[lit]
+            R_measured = None if R_measured is None else R_measured[lit]
         scale, scale2 = e._scale, e._scale2
-        R = e.R if R is None else R[total > 0]
-        X = np.stack([requests[i].est.x_prior for i in idx])
-        P = np.stack([requests[i].est.P_prior for i in idx])
-        c = e.lifted.input_outputs(np.stack([requests[i].us for i in idx]))
+        X = np.array([f.x_prior for f in ests])
+        P = np.array([f.P_prior for f in ests])
         h, H, Hs = e._predict(X, c, 2 if e.second_order else 1)
-        h = h / scale
-        H = H / scale[:, None]
+        R = e.R if R_measured is None else R_measured
         if e.second_order:
             R = R + _quadratic_term_cov(Hs, P)
-        R = R / scale2
-        PHT = P @ np.swapaxes(H, -1, -2)
-        S = H @ PHT + R
-        SI = np.linalg.inv(S)
-        K = PHT @ SI
         z = m / scale
-        innov = z - h
-        x_post = X + (K @ innov[..., None])[..., 0]
-        I_KH = np.eye(nx) - K @ H
-        P_post = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
-        nis = np.einsum("bi,bij,bj->b", innov, SI, innov)
-        good = np.isfinite(nis) & np.isfinite(x_post).all(axis=1)
-        y = np.einsum("ain,bn->bia", e.lifted.O, x_post) + c  # (B, Ne, axes): the posteriors' paths
-        lo, hi = e._output_range
-        inside = np.all((y.min(axis=1) >= lo) & (y.max(axis=1) <= hi), axis=1)
-        for b, i in enumerate(idx):
-            est = requests[i].est
-            ekf = est.ekf
-            # the filter as filterpy's update leaves it
-            ekf.x, ekf.P, ekf.y, ekf.S, ekf.SI, ekf.K = x_post[b], P_post[b], innov[b], S[b], SI[b], K[b]
-            ekf.z, ekf.x_post, ekf.P_post = z[b].copy(), x_post[b].copy(), P_post[b].copy()
-            ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
+        up = _kalman_update(X, P, z, h / scale, H / scale[:, None], R / scale2, e._eye)
+        nis = (up.y[:, None, :] @ up.SI @ up.y[:, :, None])[:, 0, 0]
+        good = np.isfinite(nis) & np.isfinite(up.x).all(axis=1)
+        y = e._state_outputs(up.x) + c  # the posteriors' exposed outputs (they share the inputs' part)
+        for b, (i, f) in enumerate(zip(lit, ests)):
+            f._hold_update(up, z, b)
             ok = bool(good[b])
-            out[i] = Correction(x_post[b], P_post[b].copy(), Diagnostics(
-                iterations=0, cost=float(nis[b]), converged=ok, nis=float(nis[b]), moment_residual=innov[b] * scale,
-                innovation_cov=S[b] * scale2,
-            ), on_sensor=bool(inside[b]) if ok else None)
+            out[i] = Correction(up.x[b], up.P[b].copy(), Diagnostics(
+                iterations=0, cost=float(nis[b]), converged=ok, nis=float(nis[b]),
+                moment_residual=up.y[b] * scale, innovation_cov=up.S[b] * scale2,
+            ), on_sensor=f._path_on_sensor(y[b]) if ok else None)
         return out
+
+    def _hold_update(self, up: _Update, z: np.ndarray, b: int) -> None:
+        """Leave :attr:`ekf` as filterpy's ``update`` leaves it, with entry ``b`` of a
+        stacked update and its (scaled) measurements ``z``: its public attributes ``x``,
+        ``P`` (the posterior), ``x_post``, ``P_post`` (copies), ``z``, ``y``, ``S``, ``SI``
+        and ``K``, all in the filter's scaled moment units."""
+        ekf = self.ekf
+        ekf.x, ekf.P = up.x[b], up.P[b]
+        ekf.y, ekf.S, ekf.SI, ekf.K = up.y[b], up.S[b], up.SI[b], up.K[b]
+        ekf.z, ekf.x_post, ekf.P_post = z[b].copy(), up.x[b].copy(), up.P[b].copy()
+
+
+class _Filter(ExtendedKalmanFilter):
+    """filterpy's ``ExtendedKalmanFilter`` as :class:`MomentEKF` holds it.
+
+    The update runs on stacked arrays (:func:`_kalman_update`, filterpy's own equations)
+    and leaves its results under filterpy's public names; filterpy's ``update`` is not
+    called. So the three measures of the last innovation that filterpy derives from ``y``
+    and ``S`` (and caches in private fields its ``update`` resets) are derived here from
+    the public ``y``, ``S`` and ``SI`` on every read, with filterpy's formulas. Before the
+    first update they are filterpy's initial values.
+    """
+
+    def _updated(self) -> bool:
+        return bool(np.any(self.S))  # filterpy starts with S = 0
+
+    @property
+    def log_likelihood(self) -> float:
+        """Log-likelihood of the last innovation ``y`` under ``N(0, S)``, as filterpy's."""
+        if not self._updated():
+            return super().log_likelihood
+        return float(logpdf(x=self.y, cov=self.S))
+
+    @property
+    def likelihood(self) -> float:
+        """``exp(log_likelihood)``, at least ``sys.float_info.min``, as filterpy's."""
+        if not self._updated():
+            return super().likelihood
+        return max(math.exp(self.log_likelihood), sys.float_info.min)
+
+    @property
+    def mahalanobis(self) -> float:
+        """``sqrt(y^T SI y)``, the innovation's Mahalanobis distance, as filterpy's."""
+        if not self._updated():
+            return super().mahalanobis
+        return math.sqrt(float(self.y @ self.SI @ self.y))
+
+
+class _Update(NamedTuple):
+    """A stacked EKF update, filterpy's names (B, ...): posterior x, P; innovation y, its
+    covariance S and inverse SI; gain K."""
+
+    x: np.ndarray
+    P: np.ndarray
+    y: np.ndarray
+    S: np.ndarray
+    SI: np.ndarray
+    K: np.ndarray
+
+
+def _inv(S: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.inv`` (filterpy's inverse) of stacked matrices (B, M, M): one call
+    where SciPy takes a batch (1.16 and later), else one matrix at a time; the same bits
+    either way. Raises LinAlgError for a singular one, ValueError for a non-finite one."""
+    if _SCIPY_BATCHES:
+        return linalg.inv(S)
+    return np.array([linalg.inv(s) for s in S])
+
+
+def _kalman_update(X, P, z, h, H, R, eye) -> _Update:
+    """filterpy's ``ExtendedKalmanFilter.update`` on stacked arrays, in its order of
+    operations: ``S = H P H^T + R``, ``K = P H^T S^-1``, ``x = x + K (z - h)``, and the
+    Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``, for priors X (B, nx), P
+    (B, nx, nx), measurements z (B, M), predictions h (B, M), Jacobians H (B, M, nx),
+    noise R (B, M, M) or (M, M) and the identity ``eye`` (nx, nx)."""
+    PHT = P @ H.swapaxes(-1, -2)
+    S = H @ PHT + R
+    SI = _inv(S)
+    K = PHT @ SI
+    y = z - h
+    x = X + (K @ y[..., None])[..., 0]
+    I_KH = eye - K @ H
+    P_post = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
+    return _Update(x, P_post, y, S, SI, K)
 
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:

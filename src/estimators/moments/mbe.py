@@ -235,11 +235,15 @@ class MBE1(Estimator):
     def predict_moment(self, x, us) -> np.ndarray:
         """The predicted first moment about the kernel centre, eq. 23.
 
+        Args:
+            x: a priori x(j, 0), (nx,) or stacked (..., nx).
+            us: the period's inputs (N, axes), or stacked (..., N, axes) with ``x``.
+
         Returns:
-            ``m1hat - Psi1 = Cs x + Ds vec(us)``, (axes,) pixels.
+            ``m1hat - Psi1 = Cs x + Ds vec(us)``, (..., axes) pixels.
         """
-        v = np.swapaxes(np.asarray(us, dtype=float).reshape(-1, self.axes), 0, 1).reshape(-1)
-        return self.lifted.Cs @ np.asarray(x, dtype=float) + self.lifted.Ds @ v
+        lf = self.lifted
+        return np.asarray(x, dtype=float) @ lf.Cs.T + vec_inputs(us) @ lf.Ds.T
 
     def noise_cov(self, Y) -> np.ndarray:
         """Covariance of the measured first moments of frame ``Y`` (module docstring).
@@ -275,25 +279,13 @@ class MBE1(Estimator):
         return np.where(np.isfinite(m).all(axis=-1)[..., None, None], R, np.nan)  # NaN: no net light
 
     def _correct(self, Y, us) -> Correction:
-        m1 = self._first_moments(Y)
-        if not np.all(np.isfinite(m1)):
+        """The correction of one frame: :meth:`_correct_stacked` on a batch of one."""
+        corr = self._correct_stacked([self], Y[None], us[None])[0]
+        if corr is None:
             return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason="no net light above the modelled background (moment undefined)"
             ))
-        resid = m1 - self.predict_moment(self.x_prior, us)
-        x_post = self.x_prior + self.Lpost @ resid
-        # eq. 21 itself as the a priori state (exact even for a poorly conditioned As)
-        x_next = self.lifted.next_start(self.x_prior, us) + self.L @ resid
-        P_post = None
-        if self.P_prior is not None:
-            IKC = np.eye(self.nx) - self.Lpost @ self.lifted.Cs
-            P_post = IKC @ self.P_prior @ IKC.T + self.Lpost @ self._noise_cov(Y, m1) @ self.Lpost.T
-        return Correction(
-            x_post, P_post,
-            Diagnostics(iterations=0, cost=float(resid @ resid), converged=True,
-                        moment_residual=resid.copy()),
-            x_next=x_next,
-        )
+        return corr
 
     # batched corrections (estimators.core.batch.update_many) ---------------------------------------
     batched_correction = True
@@ -305,28 +297,50 @@ class MBE1(Estimator):
 
     @classmethod
     def correct_many(cls, requests) -> list[Correction | None]:
-        """:meth:`_correct` of many estimators of one :attr:`batch_model` at once,
-        the frames' moments and noise stacked; None where the frame holds no net light or the
-        estimator has no covariance (its own ``_correct`` reports it)."""
-        if any(r.est.P_prior is None for r in requests):
+        """:meth:`_correct` of many estimators of one :attr:`batch_model` at once
+        (:meth:`_correct_stacked`); None where the frame holds no net light or an estimator
+        has no covariance (its own ``_correct`` reports it)."""
+        ests = [r.est for r in requests]
+        if any(e.P_prior is None for e in ests):  # a batch has a covariance throughout, or none
             return [None] * len(requests)
-        e = requests[0].est
+        return cls._correct_stacked(ests, np.array([r.Y for r in requests]), np.array([r.us for r in requests]))
+
+    @staticmethod
+    def _correct_stacked(ests: list, Y: np.ndarray, us: np.ndarray) -> list[Correction | None]:
+        """The correction of eq. 21 and its Joseph covariance (module docstring) for B
+        estimators of one :attr:`batch_model`, each against its ``x_prior``/``P_prior``.
+
+        The one implementation of MBE1's correction: :meth:`_correct` runs it on a batch of
+        one, :meth:`correct_many` on many. Every product is a stacked matrix product over
+        the batch, whose entries for one estimator do not depend on the others.
+
+        Args:
+            ests: the estimators, all with ``P_prior`` set or all with None.
+            Y: their frames (B, H, W), checked and masked (masked pixels NaN).
+            us: their periods' inputs (B, N, axes).
+
+        Returns:
+            One :class:`Correction` per estimator (``x_next`` eq. 21 itself, exact even for a
+            poorly conditioned As; ``P_post`` None without ``P_prior``), None where the frame
+            holds no net light above the modelled background (the moment is undefined).
+        """
+        e = ests[0]
         lf = e.lifted
-        Y = np.stack([r.Y for r in requests])  # (B, H, W), masked pixels NaN
-        X = np.stack([r.est.x_prior for r in requests])
-        v = vec_inputs(np.stack([r.us for r in requests]))
+        X = np.array([est.x_prior for est in ests])  # (B, nx)
         m1 = e._first_moments(Y)
         lit = np.isfinite(m1).all(axis=1)
-        resid = m1 - (X @ lf.Cs.T + v @ lf.Ds.T)
+        resid = m1 - e.predict_moment(X, us)  # measured minus predicted, eq. 23
         x_post = X + resid @ e.Lpost.T
-        x_next = X @ lf.As.T + v @ lf.Bs.T + resid @ e.L.T
-        R = e._noise_cov(Y, m1)
-        IKC = np.eye(e.nx) - e.Lpost @ lf.Cs
-        P_post = IKC @ np.stack([r.est.P_prior for r in requests]) @ IKC.T + e.Lpost @ R @ e.Lpost.T
-        cost = np.einsum("ba,ba->b", resid, resid)
+        x_next = lf.next_start(X, us) + resid @ e.L.T  # eq. 21
+        P_post: list | np.ndarray = [None] * len(ests)
+        if e.P_prior is not None:
+            IKC = np.eye(e.nx) - e.Lpost @ lf.Cs
+            P = np.array([est.P_prior for est in ests])
+            P_post = IKC @ P @ IKC.T + e.Lpost @ e._noise_cov(Y, m1) @ e.Lpost.T
+        cost = (resid[:, None, :] @ resid[:, :, None])[:, 0, 0]
         return [
             Correction(x_post[b], P_post[b], Diagnostics(
                 iterations=0, cost=float(cost[b]), converged=True, moment_residual=resid[b].copy(),
             ), x_next=x_next[b]) if lit[b] else None
-            for b in range(len(requests))
+            for b in range(len(ests))
         ]

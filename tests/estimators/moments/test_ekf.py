@@ -271,3 +271,95 @@ def test_other_plant_order():
     x0 = np.array([1.0, -20.0, 100.0])
     errs = _run(est, x0, x0 * [1.2, 0.8, 1.2], 30, cam, 9, input_scale=0.5)
     assert errs[0] > 0.1 and errs[-1] < 1e-3
+
+
+def _one_update(axes=1, seed=11):
+    """A filter after one noisy update from a poor prior: (filter, frame, inputs, prior, P_prior)."""
+    cam = Camera() if axes == 1 else _camera_2d(read_noise=2.0, gain=4.0, background=20.0)
+    est = MomentEKF(camera=cam, order=2, axes=axes)
+    x0 = X0 if axes == 1 else X0_2D
+    est.reset(x0=x0 * 1.2)
+    (_, Y, us), = list(_frames(est, x0, 1, cam, np.random.default_rng(seed), noisy=True))
+    prior, P_prior = est.x_next.copy(), est.P_next.copy()
+    est.update(Y, us)
+    return est, Y, us, prior, P_prior
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_the_stacked_update_is_filterpys_update(axes):
+    """After an update the filter object holds what filterpy's own update gives from the
+    same prior, measurement, Jacobian and noise (in the filter's scaled units), and its
+    likelihoods are filterpy's from them."""
+    est, Y, us, prior, P_prior = _one_update(axes)
+    scale = est._scale
+    ref = ExtendedKalmanFilter(dim_x=est.nx, dim_z=est.dim_z)
+    ref.x, ref.P = prior.copy(), P_prior.copy()
+    R = est.noise_cov(Y) + est.linearization_cov(prior, us, P_prior)
+    H = est.jacobian(prior, us) / scale[:, None]
+    h = est.h(prior, us) / scale
+    ref.update(est.measure(Y) / scale, lambda x: H, lambda x: h, R=R / est._scale2)
+    ekf = est.ekf
+    for attr in ("x_post", "P_post", "y", "S", "SI", "K", "z"):
+        np.testing.assert_allclose(getattr(ekf, attr), getattr(ref, attr), rtol=1e-9, atol=1e-12, err_msg=attr)
+    for attr in ("log_likelihood", "likelihood", "mahalanobis"):
+        assert getattr(ekf, attr) == pytest.approx(getattr(ref, attr), rel=1e-9), attr
+    assert ekf.mahalanobis**2 == pytest.approx(est.diagnostics.nis, rel=1e-12)
+    # the estimator's names: the prior the frame was fused with, its posterior
+    np.testing.assert_array_equal(est.x_prior, prior)
+    np.testing.assert_array_equal(ekf.x_post, est.x_post)
+    np.testing.assert_allclose(ekf.P_post, est.P_post, rtol=1e-12, atol=1e-15 * np.abs(est.P_post).max())
+
+
+def test_the_filter_is_left_at_the_prior_as_filterpys_predict_leaves_it():
+    est = MomentEKF(camera=_noiseless())
+    ekf = est.ekf
+    assert ekf.log_likelihood == ExtendedKalmanFilter(dim_x=2, dim_z=2).log_likelihood  # before any update
+    np.testing.assert_array_equal(ekf.x_prior, ekf.x)
+    np.testing.assert_array_equal(ekf.P_prior, est.P0)
+    est, *_ = _one_update()
+    ekf = est.ekf
+    for got, want in ((ekf.x, est.x_next), (ekf.x_prior, est.x_next), (ekf.P, est.P_next), (ekf.P_prior, est.P_next)):
+        np.testing.assert_array_equal(got, want)
+    assert ekf.x_prior is not ekf.x and ekf.P_prior is not ekf.P  # copies, as filterpy's predict makes
+    est.predict(np.zeros((est.timing.frame_steps, 1)))
+    np.testing.assert_array_equal(ekf.x_prior, est.x_next)
+    np.testing.assert_array_equal(ekf.P_prior, est.P_next)
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_a_batch_of_corrections_is_each_filters_own(axes):
+    """The stacked correction of several filters, one of them on a frame without light,
+    gives each its own correction (None for the dark one) and leaves its filter object so."""
+    est, Y, us, prior, P_prior = _one_update(axes)
+    dark = np.full(est.camera.shape, est.camera.background, dtype=float)
+    frames = [Y, dark, Y * 1.01]
+    filters = []
+    for _ in frames:
+        f = MomentEKF(camera=est.camera, order=2, axes=axes)
+        f.x_prior, f.P_prior = prior.copy(), P_prior.copy()
+        filters.append(f)
+    own = [f._correct(f._inspect_frame(F)[0], us) for f, F in zip(filters, frames)]
+    own_y = [f.ekf.y.copy() for f in filters]
+    m, R = zip(*(f._moments_and_noise(f._inspect_frame(F)[0]) for f, F in zip(filters, frames)))
+    R = np.array([np.full((est.dim_z, est.dim_z), np.nan) if r is None else r for r in R])
+    c = est.lifted.input_outputs(np.array([us] * len(frames)))
+    got = MomentEKF._correct_stacked(filters, np.array(m), R, c)
+    assert got[1] is None and own[1].diagnostics.skipped
+    for b in (0, 2):
+        np.testing.assert_allclose(got[b].x_post, own[b].x_post, rtol=1e-9)
+        np.testing.assert_allclose(got[b].P_post, own[b].P_post, rtol=1e-9, atol=1e-15)
+        assert got[b].diagnostics.nis == pytest.approx(own[b].diagnostics.nis, rel=1e-9)
+        assert got[b].on_sensor == own[b].on_sensor
+        np.testing.assert_allclose(filters[b].ekf.y, own_y[b], rtol=1e-9)
+
+
+def test_the_inverse_of_old_scipy_is_the_same(monkeypatch):
+    """SciPy before 1.16 inverts one matrix at a time: the same bits as a batched call."""
+    from estimators.moments import ekf as module
+
+    S = np.random.default_rng(3).normal(size=(5, 3, 3)) + 4 * np.eye(3)
+    batched = module._inv(S)
+    monkeypatch.setattr(module, "_SCIPY_BATCHES", False)
+    np.testing.assert_array_equal(module._inv(S), batched)
+    for s, si in zip(S, batched):
+        np.testing.assert_allclose(s @ si, np.eye(3), atol=1e-12)

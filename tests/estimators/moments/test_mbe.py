@@ -178,3 +178,44 @@ def test_gain_places_the_characteristic_polynomial(seed, kind, a, b):
     L = mbe1_gain(As, Cs, poles)
     assert L.shape == (2, 1)
     np.testing.assert_allclose(np.poly(As - L @ Cs), np.real(np.poly(poles)), atol=1e-8)
+
+
+@SETTINGS
+@given(st.integers(0, 2**32 - 1), st.sampled_from([1, 2]))
+def test_predicted_moments_of_a_stack_are_each_states_own(seed, axes):
+    est = MBE1(camera=_noiseless() if axes == 1 else _camera_2d(), axes=axes)
+    rng = np.random.default_rng(seed)
+    X = rng.normal(scale=0.3, size=(4, est.nx))
+    U = rng.normal(scale=20.0, size=(4, est.timing.frame_steps, axes))
+    stacked = est.predict_moment(X, U)
+    assert stacked.shape == (4, axes)
+    for x, us, got in zip(X, U, stacked):
+        lf = est.lifted
+        want = lf.Cs @ x + lf.Ds @ np.swapaxes(us, 0, 1).reshape(-1)  # eq. 23
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_a_batch_of_corrections_is_each_estimators_own(axes):
+    """The stacked correction (eq. 21 and the Joseph covariance) of several estimators, one
+    on a frame without light, gives each its own correction and None for the dark one."""
+    cam = _noiseless() if axes == 1 else _camera_2d()
+    x0 = X0 if axes == 1 else np.array([0.12, 0.025, -0.1, 0.02])
+    ests = [MBE1(camera=cam, axes=axes, poles=[0.3, 0.5]) for _ in range(3)]
+    (_, Y, us), = list(_frames(ests[0], x0, 1, cam, np.random.default_rng(2)))
+    frames = np.array([Y, np.zeros(cam.shape), 1.01 * Y])
+    for k, e in enumerate(ests):
+        e.reset(x0=x0 * (1.1 + 0.1 * k))
+        e.x_prior, e.P_prior = e.x_next, e.P_next
+    got = MBE1._correct_stacked(ests, frames, np.array([us] * 3))
+    own = [e._correct(F, us) for e, F in zip(ests, frames)]
+    assert got[1] is None and own[1].diagnostics.skipped and own[1].P_post is None
+    for b in (0, 2):
+        for attr in ("x_post", "P_post", "x_next"):
+            np.testing.assert_allclose(getattr(got[b], attr), getattr(own[b], attr), rtol=1e-12, atol=1e-14,
+                                       err_msg=attr)
+        resid = got[b].diagnostics.moment_residual
+        np.testing.assert_allclose(resid, own[b].diagnostics.moment_residual, rtol=1e-12, atol=1e-12)
+        assert got[b].diagnostics.cost == pytest.approx(float(resid @ resid), rel=1e-12)
+        np.testing.assert_allclose(got[b].x_next, ests[b].lifted.next_start(ests[b].x_prior, us) + ests[b].L @ resid,
+                                   rtol=1e-12, atol=1e-12)  # eq. 21
