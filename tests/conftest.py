@@ -3,8 +3,14 @@ import os
 import stat
 from pathlib import Path
 
-import numpy as np
-import pytest
+# One BLAS thread per test process: with ``-n auto`` (pytest-xdist) each core runs a test,
+# and threaded BLAS on top would oversubscribe the cores. Set before the workers start, so
+# they inherit it; a value the user set wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
