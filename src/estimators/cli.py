@@ -119,7 +119,8 @@ def _names(choices, aliases: dict | None = None) -> Callable[[str], list[str]]:
         names = [t.strip() for t in text.split(",") if t.strip()]
         bad = [n for n in names if n not in choices and n not in aliases]
         if bad or not names:
-            raise argparse.ArgumentTypeError(f"must be a comma-separated list of {', '.join(choices)}, got {text!r}")
+            known = ", ".join([*choices, *aliases])
+            raise argparse.ArgumentTypeError(f"must be a comma-separated list of {known}, got {text!r}")
         out = [m for n in names for m in aliases.get(n, [n])]
         return list(dict.fromkeys(out))
 

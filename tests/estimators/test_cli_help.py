@@ -196,3 +196,14 @@ def test_the_package_names_its_layers_and_their_public_names():
     assert {"update_many", "VectorFastStateObservation", "FastStateObservation", "IBE"} <= set(estimators.__all__)
     homes = {home.split(".")[0] for home in estimators._HOMES.values()}
     assert homes == {"core", "moments", "ibe", "wrappers", "recording"}
+
+
+def test_a_bad_name_list_error_lists_the_aliases_too():
+    import argparse
+
+    from estimators.cli import _names
+
+    parse = _names(("mbe1", "ibe_post"), {"ibe": ["ibe_post"]})
+    assert parse("ibe,mbe1") == ["ibe_post", "mbe1"]
+    with pytest.raises(argparse.ArgumentTypeError, match=r"of mbe1, ibe_post, ibe, got 'foo'"):
+        parse("foo")

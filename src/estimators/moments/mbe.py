@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import place_poles
 
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.noise import pixel_variance
 
 from ..core.base import Correction, Diagnostics, Estimator, _float_array
@@ -206,7 +206,7 @@ class MBE1(Estimator):
                 raise ValueError(
                     f"poles must lie inside the unit circle (|p| < 1), got {np.asarray(poles).tolist()}"
                 )
-            self.L = mbe1_gain(lf.As, lf.Cs, poles)
+            self.L = self._gain(poles)
             self.poles = P
         if np.linalg.cond(lf.As) < 1e8:
             self.Lpost = np.linalg.solve(lf.As, self.L)
@@ -222,6 +222,22 @@ class MBE1(Estimator):
         center = self.camera.kernel.center
         self._dx = np.arange(W, dtype=float) - center[0]
         self._dy = np.arange(H, dtype=float) - center[1]
+
+    def _gain(self, poles) -> np.ndarray:
+        """:func:`mbe1_gain` of the lifted model; an unobservable model because of the
+        disturbance model is named as such (the frames' first moment cannot tell a tone
+        from the mirror's own motion)."""
+        lf = self.lifted
+        try:
+            return mbe1_gain(lf.As, lf.Cs, poles)
+        except ValueError as exc:
+            model = self.disturbance_model
+            if model is None or "not observable" not in str(exc):
+                raise
+            raise InvalidValueError(
+                f"disturbance: MBE1 cannot observe {model!r} from the first moment alone ({exc}); "
+                "use MomentEKF or IBE for tones, or a model MBE1 observes", "disturbance"
+            ) from exc
 
     def _repr_args(self) -> dict:
         poles = np.real_if_close(np.asarray(self.poles))

@@ -219,3 +219,15 @@ def test_a_batch_of_corrections_is_each_estimators_own(axes):
         assert got[b].diagnostics.cost == pytest.approx(float(resid @ resid), rel=1e-12)
         np.testing.assert_allclose(got[b].x_next, ests[b].lifted.next_start(ests[b].x_prior, us) + ests[b].L @ resid,
                                    rtol=1e-12, atol=1e-12)  # eq. 21
+
+
+def test_a_disturbance_model_mbe1_cannot_observe_is_named():
+    import gymnasium as gym
+
+    from blur_env import InvalidValueError
+    from estimators import DisturbanceModel
+
+    env = gym.make("TipTiltMirror-v0")
+    with pytest.raises(InvalidValueError, match=r"disturbance: MBE1 cannot observe .*frequencies=\(5\.0,\)") as info:
+        MBE1.from_env(env, disturbance=DisturbanceModel(frequencies=(5.0,)))
+    assert info.value.field == "disturbance"
