@@ -29,6 +29,7 @@ from blur_env.model import resolve_model
 from blur_env.noise import pixel_variance
 from blur_env.plant import Plant, controllability_gramian, discretize, matrix_powers
 from blur_env.timing import Timing
+from blur_env.validation import flag
 
 from .disturbance_model import DisturbanceModel
 from .lifting import Lifted, fast_trajectory, lift
@@ -1172,13 +1173,6 @@ def choice(name: str, value, options: tuple) -> Any:
     if value in options:
         return value
     raise ValueError(f"{name} must be {wanted}, got {value!r}")
-
-
-def flag(name: str, value) -> bool:
-    """``value`` as a bool: only True or False (numpy's too) are accepted."""
-    if not isinstance(value, (bool, np.bool_)):
-        raise InvalidInputError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
 
 
 def _brief(value) -> str:

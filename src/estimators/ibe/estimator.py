@@ -57,9 +57,9 @@ from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError
 from blur_env.plant import Plant
 from blur_env.timing import Timing
-from blur_env.validation import integer, number
+from blur_env.validation import flag, integer, number
 
-from ..core.base import Correction, Diagnostics, Estimator, choice, drive, flag
+from ..core.base import Correction, Diagnostics, Estimator, choice, drive
 from .background import SplineBackground, robust_baseline
 from .problem import Entry, MapModel
 from .settings import GaussNewtonSettings, StartupSettings

@@ -75,8 +75,9 @@ from scipy import linalg
 from blur_env.errors import InvalidInputError
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
+from blur_env.validation import flag
 
-from ..core.base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array, flag
+from ..core.base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 

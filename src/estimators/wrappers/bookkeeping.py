@@ -30,8 +30,9 @@ import numpy as np
 from gymnasium import spaces
 
 from blur_env.errors import InvalidInputError
+from blur_env.validation import flag
 
-from ..core.base import Estimator, flag
+from ..core.base import Estimator
 from ..core.lifting import fast_trajectory, held_input_map
 
 __all__ = [
