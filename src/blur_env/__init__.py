@@ -5,7 +5,8 @@ Modules, one concept each:
 - :mod:`~blur_env.plant`: the continuous LTI plant per axis, its ZOH discretization, the
   axes stacked into one block-diagonal model, the controllability Gramian.
 - :mod:`~blur_env.timing`: fast period, frame period N, exposure Ne, start, read-out delay.
-- :mod:`~blur_env.kernel`: the Gaussian image kernel (eq. 3) and stray light (eq. 34).
+- :mod:`~blur_env.kernel`: the spot kernels (``Kernel``: the Gaussian of eq. 3, ``SampledKernel``
+  a PSF table) and stray light (eq. 34).
 - :mod:`~blur_env.stray`: non-Gaussian stray-light patterns (``Ramp``, ``Ring``: values that
   build their image) for ``Camera``.
 - :mod:`~blur_env.rendering`: the discretized camera (eq. 10) and its Jacobian.
@@ -33,7 +34,7 @@ from .camera import Camera
 from .disturbance import BandLimited, Drift, Vibration, White
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError, InvalidValueError
-from .kernel import GaussianKernel, StrayLight
+from .kernel import GaussianKernel, Kernel, SampledKernel, StrayLight
 from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, discretize, stack_axes
 from .rendering import render, render_dense
@@ -52,11 +53,13 @@ __all__ = [
     "GaussianKernel",
     "InvalidInputError",
     "InvalidValueError",
+    "Kernel",
     "ModelWarning",
     "Plant",
     "Ramp",
     "RecordCameraVideo",
     "Ring",
+    "SampledKernel",
     "StackedPlant",
     "StepModel",
     "StrayLight",

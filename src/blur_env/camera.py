@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InvalidInputError, InvalidValueError
-from .kernel import GaussianKernel, StrayLight
+from .kernel import GaussianKernel, Kernel, SampledKernel, StrayLight
 from .noise import apply_noise
 from .rendering import render
 from .stray import StrayPattern
@@ -71,6 +71,26 @@ def _stray_light(value, shape: tuple[int, int]):
         return value, value
     image.setflags(write=False)
     return value, image
+
+
+def _check_kernel(kernel) -> None:
+    """``Camera.kernel``: a Kernel the renderer knows, with standard deviations (its second
+    moments about its centre) in ``_SIGMA_RANGE``."""
+    if isinstance(kernel, GaussianKernel):
+        _check_sigma(kernel, "Camera.kernel")
+        return
+    if not isinstance(kernel, SampledKernel):
+        raise InvalidInputError(
+            f"Camera.kernel must be a Kernel (GaussianKernel or SampledKernel), got {kernel!r}", "Camera.kernel"
+        )
+    lo, hi = _SIGMA_RANGE
+    std = kernel.std
+    if not (np.all(np.isfinite(std)) and np.all(std >= lo) and np.all(std <= hi)):
+        raise InvalidValueError(
+            f"Camera.kernel's standard deviations (its PSF's second moments about its centre) must lie in "
+            f"[{lo:g}, {hi:g}] pixels, got {std.tolist()} (SampledKernel.width {kernel.width.tolist()})",
+            "Camera.kernel.width",
+        )
 
 
 def _check_sigma(g, owner: str) -> None:
@@ -155,7 +175,9 @@ class Camera:
 
     Args:
         shape: sensor (H, W) in pixels; the paper's row sensor is (1, 1600).
-        kernel: the spot at rest (eq. 3); default: sigma 15 px, a = 30000 counts/s, centre (800, 0).
+        kernel: the spot at rest, a :class:`~blur_env.kernel.Kernel`: the Gaussian of eq. 3
+            (default: sigma 15 px, a = 30000 counts/s, centre (800, 0)) or a
+            :class:`~blur_env.kernel.SampledKernel` (a PSF table; both sampling modes).
         read_noise: Gaussian read-noise standard deviation in counts (0: off).
         gain: photo-electrons per count for Poisson shot noise (None: off).
         background: constant background / dark level in counts.
@@ -173,12 +195,14 @@ class Camera:
 
     Limits (so that every frame stays finite and its Poisson draw possible): at most 2^26
     pixels; the kernel's (and each stray light's) standard deviations within [1e-3, 1e6]
-    pixels; ``read_noise`` at most 1e15 counts; ``gain`` within [1e-12, 1e12]; a pixel's
-    expected counts ``background + max(Y_d)`` -- plus the spot's ``a Te``, checked by
-    :meth:`check_exposure`, which the env calls -- at most 1e15, and times ``gain`` at most
-    1e15 photo-electrons.
+    pixels (a sampled kernel's: its second moments about its centre); ``read_noise`` at
+    most 1e15 counts; ``gain`` within [1e-12, 1e12]; a pixel's expected counts
+    ``background + max(Y_d)`` -- plus the spot's ``a Te`` (``a`` the kernel's peak),
+    checked by :meth:`check_exposure`, which the env calls -- at most 1e15, and times
+    ``gain`` at most 1e15 photo-electrons.
 
-    Cameras compare by value (the kernel's and stray lights' fields, a pattern's
+    Cameras compare by value (the kernel's and stray lights' fields, a sampled kernel's table
+    elementwise, a pattern's
     parameters, the stray-light array elementwise) and are unhashable, like :class:`~blur_env.plant.Plant`.
 
     Raises:
@@ -191,7 +215,7 @@ class Camera:
     """
 
     shape: tuple[int, int] = (1, 1600)
-    kernel: GaussianKernel = field(default_factory=GaussianKernel)
+    kernel: Kernel = field(default_factory=GaussianKernel)
     read_noise: float = 5.0
     gain: float | None = 4.0
     background: float = 100.0
@@ -215,9 +239,7 @@ class Camera:
                 "Camera.shape",
             )
         object.__setattr__(self, "shape", (H, W))
-        if not isinstance(self.kernel, GaussianKernel):
-            raise InvalidInputError(f"Camera.kernel must be a GaussianKernel, got {self.kernel!r}", "Camera.kernel")
-        _check_sigma(self.kernel, "Camera.kernel")
+        _check_kernel(self.kernel)
         cx, cy = self.kernel.center
         if not (-0.5 <= cx <= W - 0.5 and -0.5 <= cy <= H - 0.5):
             raise InvalidValueError(
@@ -248,7 +270,7 @@ class Camera:
             raise InvalidInputError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}", "Camera.mode")
         if self.mode not in ("point", "integrated"):
             raise InvalidValueError(f"Camera.mode must be 'point' or 'integrated', got {self.mode!r}", "Camera.mode")
-        if self.mode == "integrated" and not self.kernel.is_diagonal:
+        if self.mode == "integrated" and isinstance(self.kernel, GaussianKernel) and not self.kernel.is_diagonal:
             raise InvalidValueError("Camera.mode='integrated' needs a diagonal kernel covariance", "Camera.mode")
         stray_light, stray = _stray_light(self.stray_light, (H, W))
         object.__setattr__(self, "stray_light", stray_light)
@@ -260,7 +282,7 @@ class Camera:
             return NotImplemented
         return (
             self.shape == other.shape
-            and _same_gaussian(self.kernel, other.kernel)
+            and _same_kernel(self.kernel, other.kernel)
             and (self.read_noise, self.gain, self.background, self.bits, self.mode)
             == (other.read_noise, other.gain, other.background, other.bits, other.mode)
             and _same_stray(self.stray_light, other.stray_light)
@@ -452,6 +474,13 @@ class Camera:
         margin = number("margin", margin, nonnegative=True, limit=_MAX_MARGIN)
         lo, hi = self.output_bounds(axes)
         return np.minimum(-lo, hi) - margin * self.kernel.std[:axes]
+
+
+def _same_kernel(a, b) -> bool:
+    """Kernels with the same fields: a SampledKernel compares by value (its table elementwise)."""
+    if isinstance(a, SampledKernel) or isinstance(b, SampledKernel):
+        return isinstance(a, SampledKernel) and isinstance(b, SampledKernel) and a == b
+    return _same_gaussian(a, b)
 
 
 def _same_gaussian(a, b) -> bool:

@@ -7,7 +7,9 @@
     text = dumps_toml(config_to_dict(**kwargs))            # the config it ran with, as TOML
 
 Sections ``[plant]`` (or ``[[plant.axis]]``), ``[timing]``, ``[camera]`` (with
-``[camera.kernel]``, ``[camera.stray_light]`` / ``[[camera.stray_light]]`` or
+``[camera.kernel]`` -- a Gaussian, or ``type = "sampled"``: a
+:class:`~blur_env.kernel.SampledKernel` whose table is inline (``psf``) or an ``.npy``
+file (``file``, relative to the config's folder) --, ``[camera.stray_light]`` / ``[[camera.stray_light]]`` or
 ``[camera.stray_light_pattern]``), ``[disturbance]`` and ``[env]``, each optional; the
 env's defaults fill in what is left out. TOML has no null: ``false`` stands for None where
 None means "off" (``camera.gain``, ``camera.bits``, ``env.max_frames``); elsewhere None is
@@ -48,8 +50,8 @@ from .camera import Camera
 from .disturbance import BandLimited, Drift, Vibration, White, make_disturbance
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError, InvalidValueError, field_of
-from .files import NotRegularFileError, open_regular
-from .kernel import GaussianKernel, StrayLight
+from .files import MAX_NPY_BYTES, NotRegularFileError, open_regular, read_npy
+from .kernel import MAX_PSF_SAMPLES, GaussianKernel, SampledKernel, StrayLight
 from .model import resolve_model
 from .plant import Plant
 from .stray import PATTERNS, StrayPattern
@@ -60,6 +62,7 @@ __all__ = [
     "MAX_CONFIG_BYTES",
     "MAX_CONFIG_PIXELS",
     "MAX_DEPTH",
+    "MAX_PSF_SAMPLES",
     "SCHEMA",
     "VERSION",
     "ConfigError",
@@ -97,6 +100,9 @@ _TOP = ("schema", "version", "plant", "timing", "camera", "disturbance", "env")
 _CAMERA = ("shape", "read_noise", "gain", "background", "bits", "mode", "kernel", "stray_light",
            "stray_light_pattern")
 _GAUSSIAN = ("sigma", "peak", "center")
+_KERNEL_TYPES = ("gaussian", "sampled")
+# a sampled kernel's keys: its table (inline or a file) and the SampledKernel's other fields
+_SAMPLED = ("type", "psf", "file", "oversampling", "flux", "center", "origin", "rtol", "width")
 _TIMING = tuple(f.name for f in dataclasses.fields(Timing))
 # the env's own keywords and defaults: render_mode is a run-time choice, not part of a setup
 _ENV_DEFAULTS = {
@@ -176,7 +182,7 @@ def load_config(path: str | os.PathLike) -> dict:
         ) from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{src}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    return config_from_dict(data, src)
+    return config_from_dict(data, src, folder=os.path.dirname(src) or os.curdir)
 
 
 def _read_config(src: str) -> bytes:
@@ -200,7 +206,9 @@ def _read_config(src: str) -> bytes:
     return data
 
 
-def config_from_dict(data: Mapping, source: str = "<dict>", *, check_env: bool = True) -> dict:
+def config_from_dict(
+    data: Mapping, source: str = "<dict>", *, check_env: bool = True, folder: str | os.PathLike | None = os.curdir
+) -> dict:
     """Check a parsed config (as ``tomllib`` gives it) and build the env's keyword arguments.
 
     Args:
@@ -210,6 +218,10 @@ def config_from_dict(data: Mapping, source: str = "<dict>", *, check_env: bool =
             action scale, disturbance responses and reward settings); False checks the
             model's parts and their fit only (what a recording's model, which runs no env,
             needs).
+        folder: where a relative ``camera.kernel.file`` lies (:func:`load_config` passes
+            the config's own folder; default the working directory); None refuses any
+            file reference (a config that came from another file, as a recording's model,
+            must not make the reader open files it names).
 
     Returns:
         Every keyword of ``TipTiltMirrorEnv`` but ``render_mode``: ``plant`` (a Plant, or a
@@ -230,13 +242,15 @@ def config_from_dict(data: Mapping, source: str = "<dict>", *, check_env: bool =
     """
     if not isinstance(source, str):
         raise InvalidInputError(f"config_from_dict: source must be a str, got {source!r}")
+    if folder is not None and not isinstance(folder, (str, os.PathLike)):
+        raise InvalidInputError(f"config_from_dict: folder must be a str, a path or None, got {folder!r}")
     top = _table(source, data, "")
     _check_depth(source, top)
     _known(source, top, "", _TOP)
     _header(source, top)
     plant = _plant(source, top["plant"]) if "plant" in top else Plant.fsm()
     timing = _timing(source, top["timing"]) if "timing" in top else Timing()
-    camera = _camera(source, top["camera"]) if "camera" in top else Camera()
+    camera = _camera(source, top["camera"], folder) if "camera" in top else Camera()
     disturbance = _disturbance(source, top["disturbance"]) if "disturbance" in top else None
     env = _env(source, top.get("env", {}))
     kwargs = {"plant": plant, "timing": timing, "camera": camera, **env, "disturbance": disturbance}
@@ -403,7 +417,89 @@ def _gaussian(source: str, value, path: str, cls):
     return _build(source, path, [(cls.__name__, path)], cls, **t)
 
 
-def _camera(source: str, value) -> Camera:
+def _kernel(source: str, value, folder: str | os.PathLike | None):
+    """``[camera.kernel]``: a :class:`GaussianKernel` (``type = "gaussian"``, the default)
+    or a :class:`~blur_env.kernel.SampledKernel` (``type = "sampled"``)."""
+    path = "camera.kernel"
+    t = _table(source, value, path)
+    kind = t.get("type", "gaussian")
+    if not isinstance(kind, str) or kind not in _KERNEL_TYPES:
+        raise _fail(source, f"{path}.type must be one of {list(_KERNEL_TYPES)}, got {_show(kind)}",
+                    kind=not isinstance(kind, str), field=f"{path}.type")
+    if kind == "sampled":
+        return _sampled(source, t, path, folder)
+    other = [k for k in t if k in _SAMPLED and k not in ("type", *_GAUSSIAN)]
+    if other:  # the likeliest slip: a sampled kernel's keys without its type
+        raise _fail(source, f"{path}.{other[0]} is a key of a sampled kernel: add type = \"sampled\" to "
+                    f"[{path}] (a Gaussian kernel has sigma, peak, center)", field=f"{path}.{other[0]}")
+    _known(source, t, path, ("type", *_GAUSSIAN))
+    fields = {k: v for k, v in t.items() if k != "type"}
+    return _gaussian(source, fields, path, GaussianKernel)
+
+
+def _sampled(source: str, t: Mapping, path: str, folder: str | os.PathLike | None):
+    """A ``type = "sampled"`` ``[camera.kernel]``: its table from ``psf`` (inline) or ``file``
+    (an ``.npy`` file read by :func:`blur_env.files.read_npy`), the other keys the fields of
+    :class:`~blur_env.kernel.SampledKernel`."""
+    _known(source, t, path, _SAMPLED)
+    given = [k for k in ("psf", "file") if k in t]
+    if len(given) != 1:
+        what = "both" if given else "neither"
+        raise _fail(source, f"{path} of type 'sampled' needs its table as either psf (an inline array of rows) or "
+                    f"file (an .npy file), got {what}", field=f"{path}.{'file' if given else 'psf'}")
+    fields = {k: t[k] for k in _SAMPLED[3:] if k in t}
+    owners = [("SampledKernel", path)]
+    if "file" in t:
+        fields["psf"] = _psf_file(source, t["file"], f"{path}.file", folder)
+        owners.insert(0, ("SampledKernel.psf", f"{path}.file"))  # the table's problems are the file's
+    else:
+        fields["psf"] = _psf_inline(source, t["psf"], f"{path}.psf")
+    try:
+        return _build(source, path, owners, SampledKernel, **fields)
+    except ConfigError as exc:
+        if exc.field != f"{path}.file":
+            raise
+        # the table's problem, said of the file it came from
+        raise type(exc)(f"{exc} (the table read from {t['file']!r})", exc.field, source) from None
+
+
+def _psf_inline(source: str, value, key: str):
+    """An inline table: an array of rows (or an array, from a recording), of a size the
+    kernel can factorize (:data:`MAX_PSF_SAMPLES`); its values are the kernel's to check."""
+    if isinstance(value, np.ndarray):
+        size = value.size
+    elif isinstance(value, list):
+        size = sum(len(row) if isinstance(row, list) else 1 for row in value)
+    else:
+        raise _fail(source, f"{key} must be an array of rows (a 2-D table of samples), got {_show(value)}",
+                    kind=True, field=key)
+    if size > MAX_PSF_SAMPLES:
+        raise _fail(source, f"{key} holds {size} samples, more than MAX_PSF_SAMPLES = {MAX_PSF_SAMPLES} (2048 x "
+                    "2048)", field=key)
+    return value
+
+
+def _psf_file(source: str, value, key: str, folder: str | os.PathLike | None) -> np.ndarray:
+    """The table of ``file``: a regular ``.npy`` file of integers or floats, at most
+    :data:`MAX_PSF_SAMPLES` of them, relative to ``folder`` (None: no file may be named)."""
+    if not isinstance(value, str) or not value:
+        raise _fail(source, f"{key} must be the name of an .npy file (a non-empty string), got {_show(value)}",
+                    kind=not isinstance(value, str), field=key)
+    if folder is None:
+        raise _fail(source, f"{key} = {value!r}: this config cannot name files (give the table inline as psf)",
+                    field=key)
+    full = os.path.join(os.fspath(folder), value)
+    try:
+        return read_npy(full, max_bytes=MAX_NPY_BYTES, field=key)
+    except NotRegularFileError as exc:
+        raise _fail(source, f"{key} = {value!r}: {full!r} is {exc.reason()}", field=key) from None
+    except OSError as exc:
+        raise _fail(source, f"{key} = {value!r}: cannot read {full!r}: {exc.strerror or exc}", field=key) from None
+    except InvalidValueError as exc:  # InvalidInputError too: not an array of numbers
+        raise _fail(source, f"{exc} ({full!r})", kind=isinstance(exc, TypeError), field=key) from None
+
+
+def _camera(source: str, value, folder: str | os.PathLike | None = os.curdir) -> Camera:
     t = _table(source, value, "camera")
     _known(source, t, "camera", _CAMERA)
     fields = {k: t[k] for k in ("read_noise", "background", "mode") if k in t}
@@ -416,7 +512,7 @@ def _camera(source: str, value) -> Camera:
     if "bits" in t:
         fields["bits"] = _off(source, t, "camera", "bits", "an integer (ADC bits) or false (no ADC)")
     if "kernel" in t:
-        fields["kernel"] = _gaussian(source, t["kernel"], "camera.kernel", GaussianKernel)
+        fields["kernel"] = _kernel(source, t["kernel"], folder)
     if "stray_light" in t and "stray_light_pattern" in t:
         raise _fail(source, "camera: give either stray_light (Gaussians) or stray_light_pattern, not both",
                     field="camera.stray_light_pattern")
@@ -613,6 +709,33 @@ def _gaussian_dict(g) -> dict:
     return {f.name: values[f.name] for f in dataclasses.fields(g)}  # the class's own order
 
 
+def _sampled_dict(k) -> dict:
+    """A SampledKernel as its ``[camera.kernel]`` table: ``type = "sampled"``, then its
+    fields in the class's order, the table inline (``origin`` left out when None)."""
+    values = {
+        "psf": _matrix(k.psf),
+        "oversampling": int(k.oversampling),
+        "flux": float(k.flux),
+        "center": [float(c) for c in k.center],
+        "origin": None if k.origin is None else [float(c) for c in k.origin],
+        "rtol": float(k.rtol),
+        # a scaled() copy's stretch; a table at its own scale (1, 1) leaves the key out
+        "width": None if np.all(np.asarray(k.width) == 1.0) else [float(s) for s in k.width],
+    }
+    fields = (f.name for f in dataclasses.fields(k) if values.get(f.name) is not None)
+    return {"type": "sampled", **{name: values[name] for name in fields}}
+
+
+def _kernel_dict(kernel) -> dict:
+    if isinstance(kernel, GaussianKernel):
+        return _gaussian_dict(kernel)  # no type key: the default, as before sampled kernels
+    if isinstance(kernel, SampledKernel):
+        return _sampled_dict(kernel)
+    raise InvalidValueError(
+        f"config_to_dict: camera.kernel is a {type(kernel).__name__}, which has no TOML form: a config describes "
+        "a GaussianKernel or a SampledKernel (make one from your kernel's table)", "camera.kernel")
+
+
 def _camera_dict(camera) -> dict:
     if not isinstance(camera, Camera):
         raise InvalidInputError(f"config_to_dict: camera must be a Camera, got {camera!r}")
@@ -623,7 +746,7 @@ def _camera_dict(camera) -> dict:
         "background": camera.background,
         "bits": False if camera.bits is None else camera.bits,
         "mode": camera.mode,
-        "kernel": _gaussian_dict(camera.kernel),
+        "kernel": _kernel_dict(camera.kernel),
     }
     stray = camera.stray_light
     if isinstance(stray, StrayLight):

@@ -43,10 +43,13 @@ import time
 from collections.abc import Callable, Iterable
 from typing import BinaryIO
 
-from .errors import InvalidInputError
+import numpy as np
+
+from .errors import InvalidInputError, InvalidValueError
 
 __all__ = [
     "MANIFEST",
+    "MAX_NPY_BYTES",
     "TEMPORARY_MAX_AGE",
     "atomic_write",
     "atomic_write_bytes",
@@ -58,6 +61,7 @@ __all__ = [
     "new_temporary",
     "open_regular",
     "read_manifest",
+    "read_npy",
     "remove_stale_temporaries",
     "resolved",
     "start_results",
@@ -65,6 +69,10 @@ __all__ = [
 ]
 
 MANIFEST = "manifest.json"
+#: The largest ``.npy`` file :func:`read_npy` reads by default, in bytes (32 MiB: a sampled
+#: PSF of 2048 x 2048 float64 samples; a measured PSF is far smaller).
+MAX_NPY_BYTES = 2**25
+_MAX_NPY_HEADER = 10_000  # an npy header's text: numpy's own default limit
 TEMPORARY_MAX_AGE = 86400.0  # s: a temporary without a process id is stale after a day
 _RANDOM = r"[a-z0-9_]{8}"  # tempfile's random part: 8 of these characters
 # a file name may hold any character but "/" and NUL: newlines too (DOTALL, \Z)
@@ -168,6 +176,71 @@ def open_regular(path: str | os.PathLike) -> BinaryIO:
         os.close(fd)
         raise NotRegularFileError(shown, kind, replaced=True)
     return os.fdopen(fd, "rb")
+
+
+def read_npy(path: str | os.PathLike, *, max_bytes: int = MAX_NPY_BYTES, field: str | None = None) -> np.ndarray:
+    """A real numeric array from an ``.npy`` file, read so that a hostile file cannot hurt.
+
+    The path must be a regular file (:func:`open_regular`: a FIFO, socket, device or
+    directory is refused unopened) of at most ``max_bytes`` (and its header); the header
+    (format 1.0, 2.0 or 3.0, at most 10 000 characters, numpy's own limit) must declare
+    integers or floats -- never Python objects, so nothing is unpickled -- whose byte count
+    is exactly what the file holds after it. Only then are the data read.
+
+    Args:
+        path: the ``.npy`` file.
+        max_bytes: the most data bytes the array may hold.
+        field: what the errors name as the field (a config's key path); None: the path.
+
+    Returns:
+        A new, writable float64 array of the declared shape.
+
+    Raises:
+        NotRegularFileError: ``path`` is no regular file (an OSError).
+        OSError: ``path`` cannot be opened or read (missing, unreadable).
+        InvalidInputError: the file is no ``.npy`` array, or holds another kind of data
+            (objects, strings, booleans, complex numbers).
+        InvalidValueError: it is larger than ``max_bytes``, or its header and its size
+            disagree (a truncated or padded file).
+    """
+    shown = os.fspath(path)
+    name = field or repr(shown)
+    with open_regular(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > max_bytes + _MAX_NPY_HEADER + 16:
+            raise InvalidValueError(f"{name}: the file is {size} bytes, more than max_bytes = {max_bytes} "
+                                    "(and an npy header)", field)
+        if f.read(6) != b"\x93NUMPY":
+            raise InvalidInputError(f"{name}: not a NumPy .npy array file ({shown!r})", field)
+        version = tuple(f.read(2))
+        readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+        if version not in readers and version != (3, 0):
+            raise InvalidValueError(f"{name}: an .npy array of format version {version}; this reader reads "
+                                    "1.0, 2.0 and 3.0", field)
+        try:  # 3.0 differs from 2.0 only in the header's encoding (UTF-8), which a numeric dtype never needs
+            shape, fortran, dtype = readers.get(version, np.lib.format.read_array_header_2_0)(
+                f, max_header_size=_MAX_NPY_HEADER)
+        except (ValueError, SyntaxError, TypeError, EOFError, OverflowError, MemoryError) as exc:
+            raise InvalidValueError(f"{name}: a broken .npy header: {exc}", field) from None
+        if dtype.hasobject or dtype.kind not in "fiu" or dtype.fields is not None or dtype.subdtype is not None:
+            raise InvalidInputError(f"{name}: the array must hold integers or floats, got dtype {dtype}", field)
+        count = 1
+        for d in shape:
+            count *= int(d)
+        nbytes = count * dtype.itemsize
+        left = size - f.tell()
+        if nbytes > max_bytes:
+            raise InvalidValueError(f"{name}: the array holds {nbytes} bytes, more than max_bytes = {max_bytes}",
+                                    field)
+        if nbytes != left:
+            raise InvalidValueError(f"{name}: its npy header declares {shape} of {dtype} ({nbytes} bytes) but the "
+                                    f"file holds {left} bytes of data (truncated or padded)", field)
+        data = f.read(nbytes)
+    if len(data) != nbytes:  # the file shrank while being read
+        raise InvalidValueError(f"{name}: the file ends after {len(data)} of {nbytes} bytes of data", field)
+    flat = np.frombuffer(data, dtype=dtype, count=count)
+    arr = flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
+    return np.array(arr, dtype=np.float64)
 
 
 def _refuse_non_regular(path: str | os.PathLike) -> None:

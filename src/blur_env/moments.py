@@ -31,7 +31,7 @@ from math import comb
 import numpy as np
 
 from .errors import InvalidInputError
-from .kernel import MAX_MOMENT_ORDER, GaussianKernel, sampled_central_moment, sampled_moment
+from .kernel import MAX_MOMENT_ORDER, Kernel, sampled_central_moment, sampled_moment
 from .validation import integer, real_array
 
 __all__ = [
@@ -192,11 +192,12 @@ def path_moment_vector(outputs, order: int) -> np.ndarray:
     return table.reshape(table.shape[:-2] + ((order + 1) ** 2,))
 
 
-def kernel_moment_function(kernel: GaussianKernel, mode: str = "point", about: str = "origin"):
+def kernel_moment_function(kernel: Kernel, mode: str = "point", about: str = "origin"):
     """The kernel moments ``(r, s) -> m^Psi_rs`` that eq. 14 needs, as the camera samples them.
 
     Args:
-        kernel: the Gaussian kernel.
+        kernel: any :class:`~blur_env.kernel.Kernel`: a GaussianKernel's moments in closed
+            form, a SampledKernel's the exact moments of its interpolated table (eq. 15).
         mode: the camera's sampling mode, ``"point"`` or ``"integrated"``.
         about: ``"origin"`` for image moments about the pixel origin (eq. 12 as it stands;
             :func:`blur_env.kernel.sampled_moment`), ``"center"`` for image moments in
@@ -206,12 +207,12 @@ def kernel_moment_function(kernel: GaussianKernel, mode: str = "point", about: s
         A function ``f(r, s) -> float``, to pass to :func:`moment_composition_matrix`.
 
     Raises:
-        TypeError: ``kernel`` is not a GaussianKernel, or ``mode`` or ``about`` not a string
+        TypeError: ``kernel`` is not a Kernel, or ``mode`` or ``about`` not a string
             (:class:`~blur_env.errors.InvalidInputError`).
         ValueError: ``mode`` or ``about`` is unknown.
     """
-    if not isinstance(kernel, GaussianKernel):
-        raise InvalidInputError(f"kernel must be a GaussianKernel, got {kernel!r}")
+    if not isinstance(kernel, Kernel):
+        raise InvalidInputError(f"kernel must be a Kernel (GaussianKernel, SampledKernel), got {kernel!r}", "kernel")
     if not isinstance(mode, str):
         raise InvalidInputError(f"mode must be 'point' or 'integrated', got {mode!r}")
     if not isinstance(about, str):
@@ -280,7 +281,7 @@ def moment_composition_matrix(orders, kernel_moment, order: int | None = None) -
 
 
 def combined_moment(
-    kernel: GaussianKernel, outputs, p: int, q: int = 0, mode: str = "point"
+    kernel: Kernel, outputs, p: int, q: int = 0, mode: str = "point"
 ) -> np.ndarray:
     """m^C_pq of the streak predicted by eq. 14 from kernel moments and path moments.
 

@@ -16,6 +16,13 @@ deviations of each spot, where ``radius`` makes the dropped tail smaller than
 (Ne (H + W) exponentials instead of Ne H W). A full covariance is evaluated on
 one small patch per step and scattered with ``bincount``.
 
+A :class:`~blur_env.kernel.SampledKernel` (a PSF table: R separable terms, each a cubic
+B-spline per axis) renders on the same assemblies with each step's R terms as R steps,
+over its finite support (no truncation radius); on a row sensor its R terms collapse into
+one spline per step (the row's y factors mix the x factors' coefficients). With
+``kernel_jacobian`` the renderer also returns d image / d (log f, log sx, log sy) of
+:meth:`~blur_env.kernel.Kernel.scaled`, for both kernels.
+
 Every function takes a leading batch shape ``...`` on ``positions``.
 """
 
@@ -29,7 +36,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from .errors import InvalidInputError
-from .kernel import GaussianKernel
+from .kernel import GaussianKernel, Kernel, SampledKernel
 from .validation import MAX_PIXELS, is_real, number
 
 __all__ = ["render", "render_dense", "truncation_radius"]
@@ -86,9 +93,10 @@ def _check_positions(positions) -> np.ndarray:
     return p
 
 
-def _check_kernel(kernel) -> GaussianKernel:
-    if not isinstance(kernel, GaussianKernel):
-        raise InvalidInputError(f"kernel must be a GaussianKernel, got {kernel!r}")
+def _check_kernel(kernel) -> Kernel:
+    if not isinstance(kernel, (GaussianKernel, SampledKernel)):
+        what = "a Kernel this renderer knows" if isinstance(kernel, Kernel) else "a Kernel"
+        raise InvalidInputError(f"kernel must be {what} (GaussianKernel or SampledKernel), got {kernel!r}")
     return kernel
 
 
@@ -111,12 +119,21 @@ def _check_shape(shape) -> tuple[int, int]:
     return H, W
 
 
-def _check_scale(kernel: GaussianKernel, tf, steps: int) -> float:
-    """``peak * tf``, with ``tf`` positive and a frame (at most ``steps`` times it) finite."""
+def _check_scale(kernel: Kernel, tf, steps: int) -> float:
+    """The profiles' factor: ``peak * tf`` (a Gaussian's profiles peak at 1; a sampled
+    kernel's ``amplitude * tf``), with ``tf`` positive and a frame (at most ``steps`` times
+    ``peak * tf``) finite."""
     tf = _scalar("tf", tf)
     if not tf > 0:
         raise ValueError(f"tf must be > 0 and finite, got {tf!r}")
     scale = kernel.peak * tf
+    if isinstance(kernel, SampledKernel):
+        if not math.isfinite(scale * max(steps, 1)):
+            raise ValueError(
+                f"tf={tf!r} overflows the frame: kernel.peak * tf * Ne = {kernel.peak:g} * {tf:g} * "
+                f"{steps} is beyond the float range"
+            )
+        return kernel._amplitude * tf
     if not math.isfinite(scale * max(steps, 1)):
         raise ValueError(
             f"tf={tf!r} overflows the frame: kernel.peak * tf * Ne = {kernel.peak:g} * {tf:g} * "
@@ -256,7 +273,7 @@ def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool, inplace: boo
 
 def render(
     positions,
-    kernel: GaussianKernel,
+    kernel: Kernel,
     shape: tuple[int, int],
     tf: float = 1.0,
     *,
@@ -264,13 +281,15 @@ def render(
     path_jacobian: bool = False,
     mode: str = "point",
     tol: float = 1e-11,
+    kernel_jacobian: bool = False,
 ):
-    """Render the streak of a path, eq. 10, optionally with its Jacobian.
+    """Render the streak of a path, eq. 10, optionally with its Jacobians.
 
     Args:
         positions: (..., Ne, 2) spot centres (eta_x, eta_y) at the exposed fast steps.
-        kernel: the Gaussian kernel; its ``peak`` and covariance are used (not its centre:
-            ``positions`` are absolute).
+        kernel: a :class:`~blur_env.kernel.GaussianKernel` (its ``peak`` and covariance are
+            used) or a :class:`~blur_env.kernel.SampledKernel` (its table, flux and width);
+            not its centre: ``positions`` are absolute.
         shape: sensor (H, W).
         tf: the fast period Tf that weights each step.
         tangents: optional (..., Ne, 2, P) derivatives of the positions with respect to P
@@ -278,16 +297,24 @@ def render(
         path_jacobian: return ``(image, J)`` with ``J`` (..., Ne, 2, H, W), the derivative with
             respect to every position (large: prefer ``tangents``).
         mode: ``"point"`` (sample at pixel centres) or ``"integrated"`` (over each pixel).
-        tol: dropped kernel tail per pixel, relative to ``peak * tf``; in (0, 1).
+        tol: a Gaussian's dropped kernel tail per pixel, relative to ``peak * tf``; in
+            (0, 1) (a sampled kernel is evaluated on its whole finite support).
+        kernel_jacobian: also return ``K`` (..., 3, H, W), the derivatives of the image with
+            respect to ``(log f, log sx, log sy)`` of ``kernel.scaled(f, (sx, sy))`` at
+            ``f = sx = sy = 1``: the image itself, then the width derivatives of the
+            optical PSF before pixel integration (exact in both modes: for a Gaussian
+            profile ``e``, ``x e'``-type terms in closed form; for a sampled one the
+            spline's derivative and, integrated, its values at the pixel edges).
 
     Returns:
-        image (..., H, W), or ``(image, J)`` when ``tangents`` or ``path_jacobian`` is given.
+        image (..., H, W); ``(image, J)`` with ``tangents`` or ``path_jacobian``;
+        ``(image, K)`` with ``kernel_jacobian`` alone; ``(image, J, K)`` with both.
 
     Raises:
         InvalidInputError: an argument of the wrong kind (``positions`` or ``tangents`` not
-            real numbers, ``kernel`` not a GaussianKernel, ``shape`` not a pair of integers,
-            ``tf`` or ``tol`` not a real number, ``mode`` not a string, ``path_jacobian``
-            not a bool).
+            real numbers, ``kernel`` not a GaussianKernel or SampledKernel, ``shape`` not a
+            pair of integers, ``tf`` or ``tol`` not a real number, ``mode`` not a string,
+            ``path_jacobian`` or ``kernel_jacobian`` not a bool).
         ValueError: an argument out of range: ``positions`` or ``tangents`` of the wrong
             shape or not finite, an empty ``shape`` or one of more than 2^26 pixels, ``tf``
             not positive, ``tol`` not in (0, 1), an unknown ``mode``, or a frame (or its
@@ -296,50 +323,314 @@ def render(
     p = _check_positions(positions)
     kernel = _check_kernel(kernel)
     H, W = _check_shape(shape)
-    _check_options(kernel, mode, tangents, path_jacobian)
+    _check_options(kernel, mode, tangents, path_jacobian, kernel_jacobian)
     scale = _check_scale(kernel, tf, p.shape[-2])
     radius = truncation_radius(p.shape[-2], tol)
     T = _check_tangents(tangents, p, kernel, scale, path_jacobian, tf)
+    kjac = bool(kernel_jacobian)
+    if isinstance(kernel, SampledKernel):
+        return _render_sampled(p, kernel, (H, W), scale, T, bool(path_jacobian), mode, kjac)
     grad = T is not None or path_jacobian
     sx, sy = kernel.std
     # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
     # nothing returned below is a view of them
     cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
     rows, pady = _axis_window(p[..., 1], sy, H, radius, "y")
+    K = None
     if kernel.is_diagonal:
-        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad, "x")
-        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad, "y")
+        ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad or kjac, "x")
+        ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad or kjac, "y")
+        if kjac:  # before the row sensor's assembly reuses ``cols``
+            kx = _log_width_profile(cols, p[..., 0], sx, mode, ex, dex)
+            ky = _log_width_profile(rows, p[..., 1], sy, mode, ey, dey)
+            K = _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, (H, W), scale, _unit_tangents(ex))
         if H == 1 and not path_jacobian:
-            return _render_row(ex, dex, ey, dey, cols, padx, W, scale, T)
+            return _with_k(_render_row(ex, dex, ey, dey, cols, padx, W, scale, T), K)
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
         if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
-            return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T)
+            return _with_k(_assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T), K)
         profiles, gx, gy = (ex, dex, ey, dey), None, None
     else:
         profiles = None
-        vals, gx, gy = _full_patches(kernel.cov_inv, p, cols, rows, grad)
+        vals, gx, gy = _full_patches(kernel.cov_inv, p, cols, rows, grad or kjac)
     scatter = _Scatter(cols, rows, padx, pady, (H, W))
     if kernel.is_diagonal:
         vals = _outer(ey, ex)
+    elif kjac:  # d exp(-q / 2) / d log s_x = exp(-q / 2) dx (P d)_x, and so for y
+        ddx = (cols - p[..., 0:1])[..., None, :]
+        ddy = (rows - p[..., 1:2])[..., :, None]
+        K = scale * scatter.many(np.stack([ddx * gx, ddy * gy], axis=-4))
     image = scale * scatter(vals)
     if not grad:
-        return image
+        return _with_k(image, K)
     if path_jacobian:
         if kernel.is_diagonal:
             gx, gy = _outer(ey, dex), _outer(dey, ex)
         jx = scatter(gx, per_step=True)
         jy = scatter(gy, per_step=True)
-        return image, scale * np.stack([jx, jy], axis=-3)
-    return image, scale * scatter.many(_tangent_patches(T, profiles, gx, gy))
+        return _with_k((image, scale * np.stack([jx, jy], axis=-3)), K)
+    return _with_k((image, scale * scatter.many(_tangent_patches(T, profiles, gx, gy))), K)
 
 
-def _check_options(kernel: GaussianKernel, mode, tangents, path_jacobian) -> None:
-    """``render``'s ``mode`` and ``path_jacobian``, checked (with the kernel they need)."""
+def _with_k(out, K):
+    """``render``'s result with the kernel Jacobian ``K`` (..., 2, H, W) (None: without):
+    ``K`` gains the image as its d / d log f."""
+    if K is None:
+        return out
+    image = out[0] if isinstance(out, tuple) else out
+    K = np.concatenate([image[..., None, :, :], K], axis=-3)
+    return (out[0], out[1], K) if isinstance(out, tuple) else (out, K)
+
+
+def _unit_tangents(ex: np.ndarray) -> np.ndarray:
+    """Per-step tangents (..., Ne, 2, 2) = identity: the profiles' own derivatives, one image
+    per axis (the kernel Jacobian's width parameters)."""
+    return np.broadcast_to(np.eye(2), ex.shape[:-1] + (2, 2))
+
+
+def _log_width_profile(idx: np.ndarray, p: np.ndarray, s: float, mode: str, v: np.ndarray, dv: np.ndarray):
+    """d profile / d log s of the Gaussian profile ``v`` (derivative ``dv`` with respect to
+    ``p``) at offsets ``d = idx - p``: ``d dv = (d / s)^2 v`` point-sampled; integrated over
+    ``[d - 1/2, d + 1/2]``, ``v - [u exp(-u^2 / 2 s^2)]`` between the pixel's edges
+    (``int (u/s)^2 e = [-u e] + int e``)."""
+    d = idx - p[..., None]
+    if mode == "point":
+        return d * dv
+    k = -0.5 / (s * s)
+    a, b = d - 0.5, d + 0.5
+    return v - (b * np.exp(b * b * k) - a * np.exp(a * a * k))
+
+
+def _tangent_images(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T) -> np.ndarray:
+    """``J`` (..., P, H, W) of separable per-step profiles and derivative profiles (any
+    derivative: positions, widths), by the frame's fastest assembly; ``cols`` is kept."""
+    H, W = shape
+    if H == 1:
+        return _render_row(ex, dex, ey, dey, cols.copy() if padx else cols, padx, W, scale, T)[1]
+    if cols.shape[-1] * rows.shape[-1] * 32 > H * W:
+        return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T)[1]
+    scatter = _Scatter(cols, rows, padx, pady, shape)
+    return scale * scatter.many(_tangent_patches(T, (ex, dex, ey, dey), None, None))
+
+
+def _table_window(p: np.ndarray, axis, origin: float, st: float, mode: str, size: int):
+    """Pixel indices (..., Ne, w) that cover a sampled factor's support around each step,
+    and the buffer padding (as :func:`_axis_window`). The support is ``t = origin + st x``
+    in (-2, n + 1) samples (x the pixel offset; half a pixel more integrated)."""
+    half = 0.5 if mode == "integrated" else 0.0
+    left = (origin + 2.0) / st + half
+    right = (axis.n + 1.0 - origin) / st + half
+    width = int(math.ceil(left + right)) + 2
+    if width >= size:
+        return np.broadcast_to(np.arange(size), p.shape + (size,)), 0
+    # clip before the cast: a finite but huge position must not overflow int64
+    start = np.floor(np.clip(p, -2.0 * width, size + 2.0 * width) - left).astype(np.int64)
+    np.clip(start, -width, size, out=start)
+    return start[..., None] + np.arange(width), width
+
+
+def _table_profiles(axis, idx: np.ndarray, p: np.ndarray, origin: float, st: float, mode: str,
+                    grad: bool, kgrad: bool):
+    """The R factors of each step on its window, (..., Ne R, w) (step-major, rank-minor),
+    with their derivatives with respect to the position (``grad``) and to the log width
+    (``kgrad``); None where not asked.
+
+    With ``x = idx - p`` and ``t = origin + st x`` (``st = o / s`` samples per pixel)::
+
+        point:       v = X(t)                      dv/dp = -st X'(t)       k = x dv/dp
+        integrated:  v = (S(t+) - S(t-)) / st      dv/dp = X(t-) - X(t+)
+                     k = v - ((x + 1/2) X(t+) - (x - 1/2) X(t-))         t+- = t +- st / 2
+
+    ``S`` the spline's antiderivative (exact), ``k`` = d v / d log s at s = 1.
+    """
+    x = idx - p[..., None]
+    lead = x.shape[:-2] + (x.shape[-2] * axis.R, x.shape[-1])
+    dv = k = None
+    if mode == "point":
+        t = origin + x * st
+        if grad or kgrad:
+            v, dv = axis.evaluate_many(t, "value", "slope")
+            dv *= -st
+            if kgrad:
+                k = x[..., None, :] * dv
+        else:
+            v = axis.evaluate(t)
+    else:
+        tp = origin + (x + 0.5) * st
+        tm = origin + (x - 0.5) * st
+        if grad or kgrad:
+            v, gp = axis.evaluate_many(tp, "integral", "value")
+            vm, gm = axis.evaluate_many(tm, "integral", "value")
+        else:
+            v, vm = axis.evaluate(tp, "integral"), axis.evaluate(tm, "integral")
+        v -= vm
+        v *= 1.0 / st
+        if grad or kgrad:
+            dv = gm - gp
+            if kgrad:
+                xe = x[..., None, :]
+                k = v - ((xe + 0.5) * gp - (xe - 0.5) * gm)
+    return tuple(None if a is None else a.reshape(lead) for a in (v, dv if grad else None, k))
+
+
+def _row_factor(axis, x: np.ndarray, origin: float, st: float, mode: str, slope: bool, log_width: bool):
+    """One spline per row of ``axis`` (S rows) at offsets ``x`` (S, w): its profile, and its
+    derivatives in the position and the log width (None where not asked), as
+    :func:`_table_profiles` computes them per rank."""
+    dv = k = None
+    if mode == "point":
+        t = origin + x * st
+        if not (slope or log_width):
+            return axis.evaluate_rows(t)[0], None, None
+        v, dv = axis.evaluate_rows(t, "value", "slope")
+        dv *= -st
+        if log_width:
+            k = x * dv
+        return v, dv, k
+    tp = origin + (x + 0.5) * st
+    tm = origin + (x - 0.5) * st
+    if slope or log_width:
+        v, gp = axis.evaluate_rows(tp, "integral", "value")
+        vm, gm = axis.evaluate_rows(tm, "integral", "value")
+    else:
+        (v,), (vm,) = axis.evaluate_rows(tp, "integral"), axis.evaluate_rows(tm, "integral")
+    v -= vm
+    v *= 1.0 / st
+    if slope or log_width:
+        dv = gm - gp
+        if log_width:
+            k = v - ((x + 0.5) * gp - (x - 0.5) * gm)
+    return v, dv, k
+
+
+def _sampled_row(p: np.ndarray, tab, st: tuple[float, float], mode: str, W: int, scale: float, T, kjac: bool):
+    """Row sensor (H = 1) of a sampled kernel: the sensor's one row weights each rank's x
+    factor by its y factor there, so a step is ONE spline, ``sum_r Y_r(row) X_r`` (its
+    coefficients mixed by one product), whatever the rank; then a Gaussian row's assembly
+    (``bincount``, and :func:`_banded_sum` for the derivatives)."""
+    batch, Ne, R = p.shape[:-2], p.shape[-2], tab.rank
+    B = int(np.prod(batch, dtype=np.int64))
+    S = B * Ne
+    ox, oy = float(tab.origin[0]), float(tab.origin[1])
+    moving_y = T is not None and bool(np.any(T[..., 1, :]))
+    zero = np.zeros(p.shape[:-1] + (1,), dtype=np.int64)
+    ey, dey, ky = _table_profiles(tab.y, zero, p[..., 1], oy, st[1], mode, moving_y, kjac)
+    cols, pad = _table_window(p[..., 0], tab.x, ox, st[0], mode, W)
+    x = (cols - p[..., 0][..., None]).reshape(S, -1)
+    integral = mode == "integrated"
+    ex, dex, kx = _row_factor(tab.x.combined(ey.reshape(S, R), integral), x, ox, st[0], mode, T is not None, kjac)
+    size = W + 2 * pad
+    idx = cols + pad
+    starts = idx[..., 0].reshape(B, Ne)
+    flat_idx = (idx.reshape(B, Ne, -1) + (np.arange(B) * size)[:, None, None]).reshape(-1)
+    flat = np.bincount(flat_idx, ex.reshape(-1), minlength=B * size)
+    image = scale * flat.reshape(batch + (1, size))[..., pad : pad + W]
+    w = x.shape[-1]
+    out = image
+    if T is not None:
+        nP = T.shape[-1]
+        terms = [(T[..., 0, :].reshape(B, Ne, nP), dex.reshape(B, Ne, w))]
+        if moving_y:
+            exy = _row_factor(tab.x.combined(dey.reshape(S, R), integral), x, ox, st[0], mode, False, False)[0]
+            terms.append((T[..., 1, :].reshape(B, Ne, nP), exy.reshape(B, Ne, w)))
+        J = np.empty(batch + (nP, 1, W))
+        _banded_sum(J.reshape(B, nP, W), terms, starts, pad)
+        J *= scale
+        out = (image, J)
+    if not kjac:
+        return out
+    eky = _row_factor(tab.x.combined(ky.reshape(S, R), integral), x, ox, st[0], mode, False, False)[0]
+    unit = np.broadcast_to(np.eye(2), (B, Ne, 2, 2))
+    K = np.empty(batch + (2, 1, W))
+    _banded_sum(K.reshape(B, 2, W), [(unit[..., 0], kx.reshape(B, Ne, w)), (unit[..., 1], eky.reshape(B, Ne, w))],
+                starts, pad)
+    K *= scale
+    return _with_k(out, K)
+
+
+def _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T):
+    """:func:`_assemble_dense` for a sampled kernel's R terms per step, skipping the
+    parameters a tangent axis never moves (with two axes, each state moves one: half the
+    products)."""
+    H, W = shape
+    Ex = _dense_profile(ex, cols, padx, W)
+    EyT = np.swapaxes(_dense_profile(ey, rows, pady, H), -1, -2)
+    image = scale * (EyT @ Ex)
+    if T is None:
+        return image
+    lead = tuple(range(T.ndim - 2))
+    J = np.zeros(image.shape[:-2] + (T.shape[-1], H, W))
+    ax = np.flatnonzero(np.any(T[..., 0, :], axis=lead))
+    ay = np.flatnonzero(np.any(T[..., 1, :], axis=lead))
+    if ax.size:
+        Tx = np.moveaxis(T[..., 0, :][..., ax], -1, -2)[..., :, :, None]  # (..., Px, Ne R, 1)
+        J[..., ax, :, :] = EyT[..., None, :, :] @ (_dense_profile(dex, cols, padx, W)[..., None, :, :] * Tx)
+    if ay.size:
+        Ty = np.moveaxis(T[..., 1, :][..., ay], -1, -2)[..., :, :, None]
+        dEy = _dense_profile(dey, rows, pady, H)
+        J[..., ay, :, :] += np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
+    J *= scale
+    return image, J
+
+
+def _render_sampled(p: np.ndarray, kernel: SampledKernel, shape: tuple[int, int], scale: float, T,
+                    path_jacobian: bool, mode: str, kjac: bool):
+    """:func:`render` of a SampledKernel: its R separable terms per step rendered as R steps
+    of Gaussian-like profiles (the row sensor's bincount, the dense BLAS product or the
+    patches), ``scale`` the amplitude times Tf."""
+    H, W = shape
+    tab = kernel._tables
+    R = tab.rank
+    grad = T is not None or path_jacobian
+    st_x, st_y = tab.o / float(kernel.width[0]), tab.o / float(kernel.width[1])
+    if H == 1 and not path_jacobian:
+        return _sampled_row(p, tab, (st_x, st_y), mode, W, scale, T, kjac)
+    ox, oy = float(tab.origin[0]), float(tab.origin[1])
+    cols, padx = _table_window(p[..., 0], tab.x, ox, st_x, mode, W)
+    rows, pady = _table_window(p[..., 1], tab.y, oy, st_y, mode, H)
+    dense = not path_jacobian and cols.shape[-1] * rows.shape[-1] * 32 > H * W
+    if dense:  # a window of half the sensor or more: the whole axis (no scatter into a dense profile)
+        if 2 * cols.shape[-1] >= W:
+            cols, padx = np.broadcast_to(np.arange(W), cols.shape[:-1] + (W,)), 0
+        if 2 * rows.shape[-1] >= H:
+            rows, pady = np.broadcast_to(np.arange(H), rows.shape[:-1] + (H,)), 0
+    ex, dex, kx = _table_profiles(tab.x, cols, p[..., 0], ox, st_x, mode, grad, kjac)
+    ey, dey, ky = _table_profiles(tab.y, rows, p[..., 1], oy, st_y, mode, grad, kjac)
+    if R > 1:  # each rank of a step is a step of its own (same window, same tangents)
+        cols, rows = np.repeat(cols, R, axis=-2), np.repeat(rows, R, axis=-2)
+        if T is not None:
+            T = np.repeat(T, R, axis=-3)
+    K = None
+    if kjac:
+        K = (_sampled_dense(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex))[1] if dense
+             else _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex)))
+    if path_jacobian:
+        scatter = _Scatter(cols, rows, padx, pady, shape)
+        image = scale * scatter(_outer(ey, ex))
+        J = scale * np.stack([scatter(_outer(ey, dex), per_step=True), scatter(_outer(dey, ex), per_step=True)],
+                             axis=-3)
+        if R > 1:  # (..., Ne R, 2, H, W): sum each step's ranks
+            J = J.reshape(p.shape[:-1] + (R, 2, H, W)).sum(axis=-4)
+        return _with_k((image, J), K)
+    if dense:
+        return _with_k(_sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T), K)
+    scatter = _Scatter(cols, rows, padx, pady, shape)
+    image = scale * scatter(_outer(ey, ex))
+    if T is None:
+        return _with_k(image, K)
+    return _with_k((image, scale * scatter.many(_tangent_patches(T, (ex, dex, ey, dey), None, None))), K)
+
+
+def _check_options(kernel: Kernel, mode, tangents, path_jacobian, kernel_jacobian=False) -> None:
+    """``render``'s ``mode``, ``path_jacobian`` and ``kernel_jacobian``, checked (with the
+    kernel they need)."""
     if not isinstance(mode, str):
         raise InvalidInputError(f"mode must be 'point' or 'integrated', got {mode!r}")
     if mode not in ("point", "integrated"):
         raise ValueError(f"mode must be 'point' or 'integrated', got {mode!r}")
-    if mode == "integrated" and not kernel.is_diagonal:
+    if not isinstance(kernel_jacobian, (bool, np.bool_)):
+        raise InvalidInputError(f"kernel_jacobian must be True or False, got {kernel_jacobian!r}")
+    if mode == "integrated" and isinstance(kernel, GaussianKernel) and not kernel.is_diagonal:
         raise ValueError(
             "mode='integrated' needs a diagonal kernel covariance (pixel integrals of a "
             "correlated Gaussian do not separate)"
@@ -350,12 +641,21 @@ def _check_options(kernel: GaussianKernel, mode, tangents, path_jacobian) -> Non
         raise ValueError("give either tangents or path_jacobian, not both")
 
 
-def _check_tangents(tangents, p: np.ndarray, kernel: GaussianKernel, scale: float, path_jacobian, tf):
+def _slope(kernel: Kernel) -> float:
+    """A bound on a step's profile and its slope per pixel, relative to the profiles' factor:
+    ``max(1, 1 / sigma)`` for a Gaussian (its profiles peak at 1)."""
+    if isinstance(kernel, SampledKernel):
+        tab = kernel._tables
+        return max(tab.peak_density, tab.slope / float(np.min(kernel.width)))
+    sx, sy = kernel.std
+    return max(1.0, 1.0 / min(sx, sy))
+
+
+def _check_tangents(tangents, p: np.ndarray, kernel: Kernel, scale: float, path_jacobian, tf):
     """``tangents`` as a float array (None stays None), with a Jacobian (or, for
     ``path_jacobian``, the path Jacobian) that stays within the float range."""
-    sx, sy = kernel.std
     if tangents is None:
-        if path_jacobian and not math.isfinite(scale * 2.0 * max(1.0, 1.0 / min(sx, sy))):
+        if path_jacobian and not math.isfinite(scale * 2.0 * _slope(kernel)):
             raise ValueError(f"tf={tf!r} overflows the path Jacobian (kernel.peak * tf = {scale:g})")
         return None
     T = _real_array("tangents", tangents)
@@ -369,7 +669,7 @@ def _check_tangents(tangents, p: np.ndarray, kernel: GaussianKernel, scale: floa
         if not math.isfinite(top):
             raise ValueError("tangents must be finite (a NaN or inf derivative was given)")
         # |d Psi / d p| <= 1 / sigma per step (<= 1 integrated): J's entries stay below this
-        bound = scale * p.shape[-2] * 2.0 * top * max(1.0, 1.0 / min(sx, sy))
+        bound = scale * p.shape[-2] * 2.0 * top * _slope(kernel)
         if not math.isfinite(bound):
             raise ValueError(
                 f"tangents up to {top:g} in magnitude overflow the Jacobian (with "
@@ -553,10 +853,12 @@ def render_dense(positions, kernel: GaussianKernel, shape: tuple[int, int], tf: 
     """Reference eq. 10: every kernel at every pixel (Ne H W exponentials). For tests and baselines.
 
     Raises:
-        InvalidInputError, ValueError: as :func:`render`.
+        InvalidInputError, ValueError: as :func:`render`; the kernel must be a
+            GaussianKernel (a SampledKernel's reference is :meth:`SampledKernel.intensity`).
     """
     p = _check_positions(positions)
-    kernel = _check_kernel(kernel)
+    if not isinstance(kernel, GaussianKernel):
+        raise InvalidInputError(f"render_dense: kernel must be a GaussianKernel, got {kernel!r}")
     H, W = _check_shape(shape)
     scale = _check_scale(kernel, tf, p.shape[-2])
     rr, cc = np.meshgrid(np.arange(H, dtype=float), np.arange(W, dtype=float), indexing="ij")

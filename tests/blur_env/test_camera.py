@@ -612,3 +612,16 @@ def test_a_large_sensor_without_stray_light_holds_no_image():
     assert peak < 10e6, peak
     assert cam.stray_image.shape == (8192, 8192) and not cam.stray_image.flags.writeable
     assert cam.stray_image[4095, 17] == 0.0 and cam.baseline == cam.background
+
+
+def test_camera_with_a_sampled_gaussian_frames_the_gaussians():
+    from blur_env import SampledKernel
+
+    for mode in ("point", "integrated"):
+        g = Camera(mode=mode, read_noise=0.0, gain=None, bits=None)
+        s = dataclasses.replace(g, kernel=SampledKernel.from_gaussian(g.kernel))
+        assert s != g and s == dataclasses.replace(g, kernel=SampledKernel.from_gaussian(g.kernel))
+        y = np.linspace(-20.0, 20.0, 50)[:, None]
+        a, b = g.expected(y, 1e-3), s.expected(y, 1e-3)
+        assert np.max(np.abs(a - b)) <= 1e-6 * (a.max() - 100.0)
+        assert np.allclose(s.room(1), g.room(1), rtol=1e-6)

@@ -24,6 +24,7 @@ from blur_env import (
     GaussianKernel,
     InvalidInputError,
     Plant,
+    SampledKernel,
     StrayLight,
     Timing,
     TipTiltMirrorEnv,
@@ -36,6 +37,7 @@ from blur_env.config import (
     MAX_CONFIG_BYTES,
     MAX_CONFIG_PIXELS,
     MAX_DEPTH,
+    MAX_PSF_SAMPLES,
     SCHEMA,
     VERSION,
     ConfigError,
@@ -46,6 +48,7 @@ from blur_env.config import (
     load_config,
 )
 from blur_env.errors import InvalidValueError
+from blur_env.files import MAX_NPY_BYTES
 from blur_env.stray import Ramp, StrayPattern
 from blur_env.validation import ModelWarning
 
@@ -785,3 +788,206 @@ def test_check_env_false_checks_the_model_but_builds_no_env(monkeypatch):
         config_from_dict({"env": {"axes": 2}}, check_env=False)
     with pytest.raises(AssertionError, match="the env was built"):
         config_from_dict({})
+
+
+# sampled kernels: [camera.kernel] type = "sampled" ----------------------------------------------
+
+
+def _two_gaussians(o: int = 2) -> np.ndarray:
+    """An asymmetric table (two offset Gaussians, o samples per pixel): a PSF no Gaussian is."""
+    d = np.arange(-8 * o, 8 * o + 1) / o
+    x, y = d[None, :], d[:, None]
+    return np.exp(-0.5 * ((x + 1.0) ** 2 + y**2) / 2.0) + 0.4 * np.exp(-0.5 * ((x - 2.5) ** 2 + (y - 1.0) ** 2))
+
+
+def _sampled_camera(**kernel) -> Camera:
+    fields = {"oversampling": 2, "flux": 2.0e5, "center": (16.0, 16.0), **kernel}
+    return Camera(shape=(32, 32), kernel=SampledKernel(fields.pop("psf", _two_gaussians()), **fields))
+
+
+def test_a_sampled_kernel_from_a_file_beside_the_config(tmp_path, monkeypatch):
+    folder = tmp_path / "lab"
+    folder.mkdir()
+    psf = _two_gaussians()
+    np.save(folder / "psf.npy", psf.astype(np.float32))  # any integer or float dtype
+    (folder / "setup.toml").write_text(
+        '[camera]\nshape = [32, 32]\n[camera.kernel]\ntype = "sampled"\nfile = "psf.npy"\noversampling = 2\n'
+        "flux = 2.0e5\ncenter = [16.0, 15.5]\norigin = [15.0, 16.0]\nrtol = 1e-4\n[env]\naxes = 2\n"
+    )
+    monkeypatch.chdir(tmp_path)  # the file is found beside the config, not in the working directory
+    kernel = load_config(Path("lab") / "setup.toml")["camera"].kernel
+    assert kernel == SampledKernel(psf.astype(np.float32).astype(np.float64), oversampling=2, flux=2.0e5,
+                                   center=(16.0, 15.5), origin=(15.0, 16.0), rtol=1e-4)
+
+
+def test_type_gaussian_is_the_default_and_a_gaussian_is_written_as_before():
+    given = config_from_dict({"camera": {"kernel": {"type": "gaussian", "sigma": 3.0, "center": [800.0, 0.0]}}})
+    assert given["camera"] == Camera(kernel=GaussianKernel(3.0))
+    assert config_to_dict(camera=Camera())["camera"]["kernel"] == {
+        "sigma": 15.0, "peak": 30000.0, "center": [800.0, 0.0]}  # no type key: files written before stay the same
+
+
+SAMPLED = {
+    "origin at the centroid": {},
+    "origin given": {"origin": (15.5, 17.0)},
+    "rtol and oversampling": {"rtol": 1e-5, "oversampling": 3},
+    "scaled": {"width": (1.1, 0.9), "flux": 1.5e5},
+}
+
+
+@pytest.mark.parametrize("kernel", SAMPLED.values(), ids=SAMPLED.keys())
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_a_sampled_kernel_round_trips_through_toml(kernel, mode):
+    camera = dataclasses.replace(_sampled_camera(**kernel), mode=mode)
+    kwargs = {"camera": camera, "axes": 2}
+    d = config_to_dict(**kwargs)
+    table = d["camera"]["kernel"]
+    assert list(table)[:2] == ["type", "psf"] and table["type"] == "sampled"
+    assert ("origin" in table) == ("origin" in kernel) and ("width" in table) == ("width" in kernel)
+    loaded = _through_toml(kwargs)
+    assert loaded["camera"] == camera and loaded["camera"].kernel == camera.kernel  # load(dump(x)) == x
+    np.testing.assert_array_equal(loaded["camera"].kernel.psf, camera.kernel.psf)
+    gym.make("TipTiltMirror-v0", **loaded).reset(seed=0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    h=st.integers(5, 15),
+    w=st.integers(5, 15),
+    spread=st.tuples(st.floats(1.0, 4.0), st.floats(1.0, 4.0)),
+    noise=st.lists(st.floats(0.0, 1.0), min_size=225, max_size=225),
+    scale=st.floats(1e-3, 1e6),
+    oversampling=st.integers(1, 4),
+    flux=st.floats(1e3, 1e5),
+    cx=st.floats(10.0, 22.0),
+    rtol=st.floats(1e-6, 0.5),
+)
+def test_any_sampled_kernel_round_trips_by_value(h, w, spread, noise, scale, oversampling, flux, cx, rtol):
+    # a blob of any size and scale over a noise floor of arbitrary values: every float must survive
+    y, x = np.arange(h)[:, None] - (h - 1) / 2, np.arange(w)[None, :] - (w - 1) / 2
+    blob = np.exp(-0.5 * ((x / spread[0]) ** 2 + (y / spread[1]) ** 2))
+    table = scale * (blob + 0.01 * np.array(noise[: h * w]).reshape(h, w))
+    camera = Camera(shape=(32, 32), kernel=SampledKernel(table, oversampling=oversampling, flux=flux,
+                                                         center=(cx, 16.0), rtol=rtol))
+    loaded = _through_toml({"camera": camera, "axes": 2})["camera"]
+    assert loaded == camera
+
+
+def test_the_sampled_example_is_the_table_beside_it():
+    kwargs = load_config(ROOT / "examples" / "configs" / "sampled_psf.toml")
+    kernel = kwargs["camera"].kernel
+    table = np.load(ROOT / "examples" / "configs" / "sampled_psf.npy")
+    assert isinstance(kernel, SampledKernel) and np.array_equal(kernel.psf, table)
+    assert kernel.oversampling == 2 and kernel.flux == 580000.0 and kernel.center.tolist() == [32.0, 32.0]
+    peak = kernel.peak * kwargs["timing"].exposure_time + kwargs["camera"].background
+    assert 2000.0 < peak < kwargs["camera"].saturation  # bright, and within the ADC
+
+
+@pytest.mark.parametrize(
+    ("kernel", "field", "match", "kind"),
+    [
+        ({"type": "airy"}, "camera.kernel.type", r"camera.kernel.type must be one of \['gaussian', 'sampled'\], "
+                                                 r"got 'airy'", False),
+        ({"type": 1}, "camera.kernel.type", r"camera.kernel.type must be one of", True),
+        ({"type": "sampled"}, "camera.kernel.psf", r"needs its table as either psf .* or file .*, got neither",
+         False),
+        ({"type": "sampled", "psf": [[1.0]], "file": "a.npy"}, "camera.kernel.file", r"got both", False),
+        ({"psf": [[1.0]]}, "camera.kernel.psf", r"camera.kernel.psf is a key of a sampled kernel: add type = "
+                                                r"\"sampled\"", False),
+        ({"type": "sampled", "psf": [[1.0]], "sigma": 3.0}, "camera.kernel.sigma",
+         r"unknown key 'camera.kernel.sigma'; known in \[camera.kernel\]: type, psf, file, oversampling", False),
+        ({"type": "sampled", "psf": [[1.0, -2.0]]}, "camera.kernel.psf",
+         r"camera.kernel.psf must be non-negative: 1 sample\(s\) are not, the first -2.0", False),
+        ({"type": "sampled", "psf": [[0.0, 0.0]]}, "camera.kernel.psf", r"camera.kernel.psf must not be all zero",
+         False),
+        ({"type": "sampled", "psf": [[1.0, 2.0], [3.0]]}, "camera.kernel.psf",
+         r"camera.kernel.psf must be a regular array", True),
+        ({"type": "sampled", "psf": [["a"]]}, "camera.kernel.psf", r"camera.kernel.psf", True),
+        ({"type": "sampled", "psf": "psf.npy"}, "camera.kernel.psf",
+         r"camera.kernel.psf must be an array of rows .*, got 'psf.npy'", True),
+        ({"type": "sampled", "psf": [[1.0]], "oversampling": 0}, "camera.kernel.oversampling",
+         r"camera.kernel.oversampling must be >= 1, got 0", False),
+        ({"type": "sampled", "psf": [[1.0]], "oversampling": 2.0}, "camera.kernel.oversampling",
+         r"camera.kernel.oversampling must be an integer", True),
+        ({"type": "sampled", "psf": [[1.0]], "flux": -1.0}, "camera.kernel.flux", r"camera.kernel.flux must be > 0",
+         False),
+        ({"type": "sampled", "psf": [[1.0]], "rtol": 2.0}, "camera.kernel.rtol", r"camera.kernel.rtol must be in "
+                                                                               r"\(0, 1\)", False),
+        ({"type": "sampled", "psf": [[1.0]], "origin": [5.0, 0.0]}, "camera.kernel.origin",
+         r"camera.kernel.origin must lie on the table", False),
+        ({"type": "sampled", "psf": [[1.0]], "center": [2000.0, 0.0]}, "camera.kernel.center",
+         r"camera.kernel.center .* off the sensor", False),
+        ({"type": "sampled", "file": 3}, "camera.kernel.file", r"camera.kernel.file must be the name of an .npy "
+                                                              r"file", True),
+        ({"type": "sampled", "file": ""}, "camera.kernel.file", r"camera.kernel.file must be the name", False),
+    ],
+)
+def test_sampled_kernel_errors_name_the_key(kernel, field, match, kind):
+    with pytest.raises(ConfigError) as info:
+        config_from_dict({"camera": {"kernel": kernel}}, "setup.toml")
+    assert info.value.field == field and re.search(match, str(info.value)), str(info.value)
+    assert str(info.value).startswith("setup.toml: ") and isinstance(info.value, ConfigKindError) == kind
+
+
+def test_an_inline_table_beyond_max_psf_samples_is_refused_before_it_is_read(monkeypatch):
+    import blur_env.config as config
+
+    monkeypatch.setattr(config, "MAX_PSF_SAMPLES", 15)
+    monkeypatch.setattr(config, "SampledKernel", lambda *a, **k: pytest.fail("the table was built"))
+    with pytest.raises(ConfigError, match=r"camera.kernel.psf holds 16 samples, more than MAX_PSF_SAMPLES = 15"):
+        config_from_dict({"camera": {"kernel": {"type": "sampled", "psf": [[1.0] * 4] * 4}}})
+    assert MAX_PSF_SAMPLES == 2**22
+
+
+def _file_error(tmp_path, name: str = "psf.npy", folder=None) -> ConfigError:
+    text = f'[camera]\nshape = [32, 32]\n[camera.kernel]\ntype = "sampled"\nfile = "{name}"\ncenter = [16.0, 16.0]\n'
+    (tmp_path / "setup.toml").write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(tmp_path / "setup.toml")
+    assert info.value.field == "camera.kernel.file" and str(info.value).startswith(f"{tmp_path / 'setup.toml'}: ")
+    return info.value
+
+
+def test_a_psf_file_that_is_missing_or_no_array_names_the_key_and_the_file(tmp_path):
+    exc = _file_error(tmp_path)
+    assert re.search(r"camera.kernel.file = 'psf.npy': cannot read '.*psf.npy': No such file", str(exc)), exc
+    np.save(tmp_path / "psf.npy", np.array(["a", "b"]))
+    exc = _file_error(tmp_path)
+    assert isinstance(exc, ConfigKindError) and "must hold integers or floats, got dtype <U1" in str(exc)
+    np.save(tmp_path / "psf.npy", np.array([[1.0, -1.0]]))
+    exc = _file_error(tmp_path)
+    assert re.search(r"camera.kernel.file must be non-negative: .* \(the table read from 'psf.npy'\)", str(exc))
+    (tmp_path / "psf.npy").write_bytes(b"\x93NUMPY\x01\x00" + b"\x00" * 4)
+    assert "broken .npy header" in str(_file_error(tmp_path))
+
+
+def test_a_psf_file_larger_than_the_limit_is_refused_unread(tmp_path, monkeypatch):
+    import blur_env.files as files
+
+    (tmp_path / "psf.npy").write_bytes(b"\0" * (MAX_NPY_BYTES + 2**16))
+    monkeypatch.setattr(files.np, "frombuffer", lambda *a, **k: pytest.fail("read the data"))
+    assert re.search(r"the file is \d+ bytes, more than max_bytes = 33554432", str(_file_error(tmp_path)))
+
+
+@pytest.mark.parametrize("kind", ["fifo", "fifo-link", "socket", "device", "directory"])
+def test_a_special_file_as_the_psf_is_refused_unopened(tmp_path, kind):
+    try:
+        special_file(kind, tmp_path / "psf.npy")
+    except PermissionError:
+        pytest.skip(f"cannot make a {kind} here")
+    text = '[camera]\nshape = [32, 32]\n[camera.kernel]\ntype = "sampled"\nfile = "psf.npy"\ncenter = [16.0, 16.0]\n'
+    (tmp_path / "setup.toml").write_text(text)
+    exc = _load_within(tmp_path / "setup.toml")  # a FIFO would block the open: it must not be opened
+    assert isinstance(exc, ConfigError) and exc.field == "camera.kernel.file", exc
+    assert "not a regular file" in str(exc), exc
+
+
+def test_a_config_without_a_folder_names_no_files(tmp_path):
+    np.save(tmp_path / "psf.npy", _two_gaussians())
+    data = {"camera": {"shape": [32, 32], "kernel": {"type": "sampled", "file": str(tmp_path / "psf.npy"),
+                                                     "center": [16.0, 16.0]}}, "env": {"axes": 2}}
+    assert isinstance(config_from_dict(data, folder=tmp_path)["camera"].kernel, SampledKernel)
+    with pytest.raises(ConfigError, match=r"camera.kernel.file = '.*psf.npy': this config cannot name files"):
+        config_from_dict(data, folder=None)
+    with pytest.raises(InvalidInputError, match=r"folder must be a str, a path or None"):
+        config_from_dict(data, folder=3)

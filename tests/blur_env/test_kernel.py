@@ -234,3 +234,20 @@ def test_kernel_moment_order_of_the_wrong_kind_is_invalid_input():
     for bad in (1.5, True, np.bool_(False), "2", None):
         with pytest.raises(InvalidInputError, match="integer"):
             GaussianKernel().moment(bad)
+
+
+def test_every_kernel_is_a_kernel_with_flux_and_moments():
+    from blur_env import Kernel, SampledKernel
+
+    g = GaussianKernel(((4.0, 1.0), (1.0, 2.0)), 50.0, (3.0, 4.0))
+    assert isinstance(g, Kernel)
+    assert g.flux == pytest.approx(2 * np.pi * 50.0 * np.sqrt(7.0), rel=1e-14)
+    assert g.moment(2, 1, "integrated") == sampled_moment(g, 2, 1, "integrated")
+    s = SampledKernel.from_gaussian(GaussianKernel(2.0, 50.0, (3.0, 4.0)), oversampling=8, radius=8.0)
+    assert isinstance(s, Kernel)
+    for mode in ("point", "integrated"):
+        assert sampled_moment(s, 2, 2, mode) == pytest.approx(sampled_moment(GaussianKernel(2.0, 50.0, (3.0, 4.0)),
+                                                                             2, 2, mode), rel=1e-6)
+    with pytest.raises(TypeError, match="Kernel") as info:
+        sampled_moment(object(), 1, 0)
+    assert info.value.field == "kernel"

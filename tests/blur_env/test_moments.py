@@ -417,3 +417,17 @@ def test_highest_orders_stay_finite_and_zero_sum_is_nan():
     from blur_env.moments import MAX_MOMENT_ORDER
 
     assert MAX_MOMENT_ORDER == 16
+
+
+def test_kernel_moment_function_of_a_sampled_kernel():
+    from blur_env import GaussianKernel, SampledKernel
+
+    g = GaussianKernel((2.0, 1.5), 100.0, (30.0, 20.0))
+    s = SampledKernel.from_gaussian(g, oversampling=8, radius=8.0, rtol=1e-9)
+    y = np.random.default_rng(0).normal(0.0, 3.0, (40, 2))
+    for mode in ("point", "integrated"):
+        for about in ("origin", "center"):
+            fg, fs = kernel_moment_function(g, mode, about), kernel_moment_function(s, mode, about)
+            for r, q in [(1, 0), (2, 0), (1, 1), (0, 3), (4, 0)]:
+                assert fs(r, q) == pytest.approx(fg(r, q), rel=1e-6, abs=1e-9)
+        assert combined_moment(s, y, 2, 1, mode) == pytest.approx(combined_moment(g, y, 2, 1, mode), rel=1e-6)

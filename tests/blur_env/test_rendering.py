@@ -511,3 +511,31 @@ def test_scratch_buffers_never_leak_into_results(shape):
             np.testing.assert_array_equal(im, im0)
             np.testing.assert_array_equal(J, J0)
     assert _scratch("test", (10**7,)).size == 10**7  # beyond the cap: a fresh array, not kept
+
+
+def test_kernel_jacobian_of_the_gaussian_is_the_derivative_in_its_scale():
+    """K = d image / d (log f, log sx, log sy) of kernel.scaled: full and diagonal covariances."""
+    for kern, shape, modes in [
+        (GaussianKernel((2.0, 3.0), 100.0, (20.0, 15.0)), (30, 40), ("point", "integrated")),
+        (GaussianKernel(((4.0, 1.0), (1.0, 2.0)), 100.0, (20.0, 15.0)), (30, 40), ("point",)),
+        (GaussianKernel(15.0, 100.0, (800.0, 0.0)), (1, 1600), ("point", "integrated")),
+    ]:
+        pos = kern.center + np.random.default_rng(0).normal(0.0, 1.0, (5, 2))
+        for mode in modes:
+            img, K = render(pos, kern, shape, 0.01, mode=mode, kernel_jacobian=True)
+            assert np.array_equal(img, render(pos, kern, shape, 0.01, mode=mode)) and np.array_equal(K[0], img)
+            h = 1e-5
+            for j, (f, s) in enumerate([((np.exp(h), 1.0), (1.0, 1.0)), ((1.0, 1.0), (np.exp(h), 1.0)),
+                                        ((1.0, 1.0), (1.0, np.exp(h)))]):
+                plus = render(pos, kern.scaled(f[0], s), shape, 0.01, mode=mode)
+                minus = render(pos, kern.scaled(1 / f[0], (1 / s[0], 1 / s[1])), shape, 0.01, mode=mode)
+                assert np.allclose(K[j], (plus - minus) / (2 * h), rtol=0, atol=1e-6 * np.max(np.abs(K[j])) + 1e-12)
+
+
+def test_kernel_jacobian_and_render_dense_arguments():
+    with pytest.raises(InvalidInputError, match="kernel_jacobian"):
+        render(np.zeros((1, 2)), GaussianKernel(1.0, 1.0, (0.0, 0.0)), (3, 3), kernel_jacobian="yes")
+    from blur_env import SampledKernel
+
+    with pytest.raises(InvalidInputError, match="GaussianKernel"):
+        render_dense(np.zeros((1, 2)), SampledKernel(np.ones((3, 3)), center=(0.0, 0.0)), (3, 3))

@@ -17,24 +17,28 @@ denominator of eq. 33.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 
 import blur_env  # noqa: F401  (registers the env)
-from blur_env import Camera, GaussianKernel, Plant, Timing
+from blur_env import Camera, GaussianKernel, Plant, SampledKernel, Timing
 from blur_env.cli import excitation
 from blur_env.config import config_to_dict
 from blur_env.plant import discretize, matrix_powers
 
 from ..core.lifting import fast_trajectory, lift
 
-__all__ = ["Episode", "START_FRACTION", "estimator_model", "paper_setup", "setup_dict", "simulate"]
+__all__ = ["Episode", "SETUP_PSF_SAMPLES", "START_FRACTION", "estimator_model", "paper_setup", "setup_dict", "simulate"]
 
 START_FRACTION = 0.25  # the initial ringing's peak output, as a fraction of the room to the edge
 PAPER_START_STEP = 1000  # Ta = 1 s at Tf = 1 ms
 PAPER_FRAMES = 30  # the paper's J
+#: The most samples of a sampled kernel's table that :func:`setup_dict` writes inline
+#: (2^14, e.g. 128 x 128: about 350 kB of JSON); a larger table is summarized.
+SETUP_PSF_SAMPLES = 2**14
 
 
 def paper_setup(axes: int = 1, frames: int = PAPER_FRAMES, **overrides) -> dict:
@@ -175,11 +179,23 @@ def _lifted(base):
 
 def setup_dict(env_kwargs: dict) -> dict:
     """The setup as a hardware config (:func:`blur_env.config.config_to_dict`), or a note
-    saying why it has none (an array of stray light is Python-only)."""
+    saying why it has none (an array of stray light is Python-only).
+
+    A sampled kernel's table of more than :data:`SETUP_PSF_SAMPLES` samples is summarized
+    (``camera.kernel.psf`` becomes ``{"shape": [h, w], "sha256": ...}`` of its float64
+    bytes, and a ``note`` says so): the setup goes into a recording's metadata and results'
+    JSON, which a table of 720 x 720 samples (11 MB of text) would swamp."""
     try:
-        return config_to_dict(**env_kwargs)
+        out = config_to_dict(**env_kwargs)
     except (ValueError, TypeError) as exc:
         return {"note": f"not expressible as a config: {exc}"}
+    kernel = env_kwargs.get("camera").kernel if env_kwargs.get("camera") is not None else None
+    if isinstance(kernel, SampledKernel) and kernel.psf.size > SETUP_PSF_SAMPLES:
+        table = np.ascontiguousarray(kernel.psf, dtype=np.float64)
+        out["camera"]["kernel"]["psf"] = {"shape": list(table.shape), "sha256": hashlib.sha256(table).hexdigest()}
+        out["note"] = (f"camera.kernel.psf: the sampled kernel's {table.shape[0]} x {table.shape[1]} table is "
+                       "summarized by its shape and the SHA-256 of its float64 bytes (too large to hold inline)")
+    return out
 
 
 def estimator_model(env_kwargs: dict, stray_light_known: bool = False) -> dict:

@@ -6,10 +6,14 @@ is (eq. 22-24, per axis)::
 
     m1hat(j) = Psi1 + Cs x(j, 0) + Ds vec(us(j))        Psi1 = (eta_x0[, eta_y0])
 
-``Psi1`` is the kernel's first moment (its centre), ``Cs = mean_i C A^i``. The measured
-``m1(j)`` is ``m10`` (and ``m01`` for two axes) of the background-subtracted frame (eq. 12).
-Like every estimator's, ``measure`` and ``predict_moment`` work about the kernel centre
-(``m1 - Psi1``), so the residual is the same either way.
+``Psi1`` is the kernel's first moment (its centroid: the centre ``eta0`` of a Gaussian or
+of a :class:`~blur_env.kernel.SampledKernel` whose ``origin`` is its centroid),
+``Cs = mean_i C A^i``. The measured ``m1(j)`` is ``m10`` (and ``m01`` for two axes) of the
+background-subtracted frame (eq. 12). Like every estimator's, ``measure`` and
+``predict_moment`` work about the kernel centre ``eta0`` (``m1 - eta0``, predicted as
+``(Psi1 - eta0) + Cs x + Ds vec(us)``, the kernel's first moments about its centre as the
+camera samples them, :func:`blur_env.moments.kernel_moment_function`; zero for a
+Gaussian), so the residual is the same either way.
 The paper's update, eq. 21::
 
     x(j+1, 0) = x(j, N) + L (m1(j) - m1hat(j)),       x(j, N) = As x(j, 0) + Bs vec(us(j))
@@ -37,6 +41,7 @@ import numpy as np
 from scipy.signal import place_poles
 
 from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.moments import kernel_moment_function
 from blur_env.noise import pixel_variance
 
 from ..core.base import Correction, Diagnostics, Estimator, _float_array
@@ -169,7 +174,8 @@ class MBE1(Estimator):
 
     Attributes:
         L: the a priori gain of eq. 21; ``Lpost`` its a posteriori form (``As Lpost = L``).
-        Psi1: (axes,) kernel first moments (eta_x0[, eta_y0]).
+        Psi1: (axes,) kernel first moments about the pixel origin (eta_x0[, eta_y0] for a
+            Gaussian).
     """
 
     def __init__(
@@ -216,6 +222,11 @@ class MBE1(Estimator):
             raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
         kern = self.camera.kernel
         self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
+        # Psi1 - eta0 as the camera samples the kernel: a sampled PSF's centroid need not sit
+        # at its centre (an origin at its peak); it is the moment that eq. 14 composes
+        about = kernel_moment_function(kern, self.camera.mode, about="center")
+        offset = np.array([about(1, 0), about(0, 1)])[: self.axes]
+        self._offset = offset if np.any(offset != 0.0) else None  # a Gaussian's: none at all
         self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
         H, W = self.camera.shape
@@ -256,10 +267,12 @@ class MBE1(Estimator):
             us: the period's inputs (N, axes), or stacked (..., N, axes) with ``x``.
 
         Returns:
-            ``m1hat - Psi1 = Cs x + Ds vec(us)``, (..., axes) pixels.
+            ``m1hat - eta0 = (Psi1 - eta0) + Cs x + Ds vec(us)``, (..., axes) pixels
+            (``Psi1 = eta0`` for a Gaussian kernel).
         """
         lf = self.lifted
-        return np.asarray(x, dtype=float) @ lf.Cs.T + vec_inputs(us) @ lf.Ds.T
+        m = np.asarray(x, dtype=float) @ lf.Cs.T + vec_inputs(us) @ lf.Ds.T
+        return m if self._offset is None else m + self._offset
 
     def noise_cov(self, Y) -> np.ndarray:
         """Covariance of the measured first moments of frame ``Y`` (module docstring).

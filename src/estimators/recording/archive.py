@@ -38,6 +38,7 @@ from blur_env.camera import Camera
 from blur_env.config import ConfigError, ConfigKindError, config_from_dict, config_to_dict
 from blur_env.errors import InvalidInputError
 from blur_env.files import NotRegularFileError, atomic_write, open_regular
+from blur_env.kernel import MAX_PSF_SAMPLES, SampledKernel
 from blur_env.model import resolve_model
 from blur_env.plant import Plant
 from blur_env.timing import Timing
@@ -72,7 +73,7 @@ MAX_JSON_DEPTH = 64
 MAX_STATE = 1e100
 
 _REQUIRED = ("schema", "version", "frames", "inputs", "model", "metadata")
-_OPTIONAL = ("states", "stray_light_image")
+_OPTIONAL = ("states", "stray_light_image", "kernel_psf")
 # the parts of a config that make up a recording's model: the rest (disturbance, reward,
 # episode length) describes a simulation, which belongs in the metadata
 _MODEL_KEYS = ("schema", "version", "plant", "timing", "camera", "env")
@@ -82,7 +83,7 @@ _DECODE_ERRORS = (
     OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, zlib.error, struct.error,
     tokenize.TokenError, SyntaxError, NotImplementedError, MemoryError, OverflowError, RecursionError,
 )
-_MAX_MEMBERS = 16  # a recording has 8 fields at most
+_MAX_MEMBERS = 16  # a recording has 9 fields at most
 _MAX_DIRECTORY_BYTES = 2**16  # its zip directory: 16 entries of short names take ~1 kB
 _MAX_JSON_BYTES = 4 * MAX_JSON_CHARS  # a 0-d unicode array stores 4 bytes a character
 _DEFLATE_RATIO = 1032  # deflate's largest expansion (258-byte matches of 2 bits each)
@@ -127,9 +128,13 @@ def _json_metadata(value) -> dict:
         raise TypeError(f"{type(v).__name__} is not JSON-able")
 
     try:
-        return json.loads(json.dumps(dict(value), default=plain, allow_nan=False))
+        text = json.dumps(dict(value), default=plain, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise RecordingError(f"metadata must be JSON-able (strict JSON: no NaN or inf): {exc}") from None
+    if len(text) > MAX_JSON_CHARS:  # what load reads: a recording that saves must load
+        raise RecordingError(f"metadata is {len(text)} characters as JSON, more than MAX_JSON_CHARS = "
+                             f"{MAX_JSON_CHARS}, which Recording.load reads (keep large data out of metadata)")
+    return json.loads(text)
 
 
 def _axes(n: int) -> str:
@@ -348,7 +353,8 @@ class Recording:
         old file or the complete new one (:func:`blur_env.files.atomic_write`).
 
         The name is used as given (no ``.npz`` is appended). An array stray light of the
-        camera is stored as ``stray_light_image`` (TOML has no form for it).
+        camera is stored as ``stray_light_image`` (TOML has no form for it), a sampled
+        kernel's table as ``kernel_psf`` (its other fields in the model).
 
         Raises:
             RecordingError: the camera cannot be written in the config schema.
@@ -363,6 +369,10 @@ class Recording:
             model = config_to_dict(plant=list(self.plants), timing=self.timing, camera=camera, axes=self.axes)
         except ValueError as exc:
             raise RecordingError(f"{os.fspath(path)}: model: {exc}") from None
+        psf = None
+        if isinstance(camera.kernel, SampledKernel):  # the table as an array, not as JSON text
+            psf = np.array(camera.kernel.psf, dtype=np.float64)
+            model["camera"]["kernel"].pop("psf")
         arrays = {
             "schema": np.array(SCHEMA),
             "version": np.array(VERSION, dtype=np.int64),
@@ -375,6 +385,8 @@ class Recording:
             arrays["states"] = self.states
         if stray_image is not None:
             arrays["stray_light_image"] = stray_image
+        if psf is not None:
+            arrays["kernel_psf"] = psf
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
@@ -745,8 +757,9 @@ def _json(key: str, text: str):
         raise RecordingError(f"field {key!r} is not valid JSON: {exc}") from None
 
 
-def _model(text: str) -> dict:
-    """The model's config (JSON in the TOML schema) as the env's keyword arguments."""
+def _model(text: str, psf: np.ndarray | None = None) -> dict:
+    """The model's config (JSON in the TOML schema) as the env's keyword arguments; ``psf``
+    (the field ``kernel_psf``) is the table of a sampled ``camera.kernel``."""
     model = _json("model", text)
     if not isinstance(model, dict):
         raise RecordingKindError(f"field 'model' must be a JSON object (a config), got {type(model).__name__}")
@@ -759,17 +772,48 @@ def _model(text: str) -> dict:
     missing = [k for k in ("plant", "timing", "camera") if k not in model]
     if missing:  # a recording's model is explicit: no defaults assumed for a real setup
         raise RecordingError(f"field 'model' lacks {', '.join(missing)}")
-    try:
-        return config_from_dict(model, "model", check_env=False)  # a recording runs no env
+    model = _with_psf(model, psf)
+    try:  # a recording runs no env, and its model names no files (folder=None)
+        return config_from_dict(model, "model", check_env=False, folder=None)
     except ConfigError as exc:
-        raise (RecordingKindError if isinstance(exc, ConfigKindError) else RecordingError)(str(exc)) from None
+        message = str(exc)
+        if exc.field is not None and exc.field.startswith("camera.kernel.psf"):  # the table is the member
+            message = f"field 'kernel_psf' ({exc.field}): {message.removeprefix('model: ')}"
+        raise (RecordingKindError if isinstance(exc, ConfigKindError) else RecordingError)(message) from None
+
+
+def _with_psf(model: dict, psf: np.ndarray | None) -> dict:
+    """``model`` with the member ``kernel_psf`` as its sampled kernel's table: a sampled
+    ``camera.kernel`` (``type = "sampled"``) needs the member, and holds no table (``psf``)
+    or file name (``file``) itself; any other kernel has no member."""
+    camera = model["camera"]
+    kernel = camera.get("kernel") if isinstance(camera, dict) else None
+    if not (isinstance(kernel, dict) and kernel.get("type") == "sampled"):
+        if psf is not None:
+            raise RecordingError("field 'kernel_psf' is given but the model's camera.kernel is no sampled kernel "
+                                 "(type = 'sampled'): a Gaussian kernel has no table")
+        return model
+    for key in ("psf", "file"):
+        if key in kernel:
+            raise RecordingError(f"field 'model' holds camera.kernel.{key}: a recording stores a sampled kernel's "
+                                 "table as the field 'kernel_psf', and names no files")
+    if psf is None:
+        raise RecordingError("field 'model' has a sampled camera.kernel (type = 'sampled') but the recording has no "
+                             "field 'kernel_psf' (its table)")
+    arr = _real("kernel_psf", psf, adopt=True)
+    if arr.ndim != 2:
+        raise RecordingError(f"field 'kernel_psf' must be a 2-D table (h, w) of samples, got shape {arr.shape}")
+    if arr.size > MAX_PSF_SAMPLES:
+        raise RecordingError(f"field 'kernel_psf' holds {arr.size} samples, more than MAX_PSF_SAMPLES = "
+                             f"{MAX_PSF_SAMPLES} (the kernel factorizes its table once)")
+    return {**model, "camera": {**camera, "kernel": {**kernel, "psf": arr}}}
 
 
 def _from_fields(out: dict) -> Recording:
     for key in ("frames", "inputs", "states"):  # float64 one at a time: each original goes at once
         if key in out and out[key].dtype.kind in "fiu" and out[key].dtype != np.float64:
             out[key] = out[key].astype(np.float64)
-    cfg = _model(_string("model", out["model"]))
+    cfg = _model(_string("model", out["model"]), out.get("kernel_psf"))
     metadata = _json("metadata", _string("metadata", out["metadata"]))
     if not isinstance(metadata, dict):
         raise RecordingKindError(f"field 'metadata' must be a JSON object, got {type(metadata).__name__}")

@@ -11,7 +11,18 @@ import numpy as np
 import pytest
 
 import blur_env  # noqa: F401  (registers TipTiltMirror-v0)
-from blur_env import Camera, GaussianKernel, InvalidInputError, Plant, Ramp, Ring, StrayLight, Timing, ramp
+from blur_env import (
+    Camera,
+    GaussianKernel,
+    InvalidInputError,
+    Plant,
+    Ramp,
+    Ring,
+    SampledKernel,
+    StrayLight,
+    Timing,
+    ramp,
+)
 from blur_env.config import config_from_dict, config_to_dict
 from estimators import IBE, MBE1, MomentEKF
 from estimators.recording.archive import SCHEMA, VERSION, Recording, RecordingError, RecordingKindError
@@ -506,3 +517,161 @@ def test_a_file_written_by_another_tool(tmp_path):
     rec = Recording.load(path)
     assert rec.plants == (Plant.fsm(),) and rec.camera == Camera() and rec.timing == Timing()
     assert rec.frames.dtype == np.float64 and rec.metadata == {"source": "lab camera 3"} and not rec.has_truth
+
+
+# a sampled kernel: its table is the member kernel_psf ---------------------------------------------
+
+
+def _asymmetric_table(o: int = 2) -> np.ndarray:
+    d = np.arange(-8 * o, 8 * o + 1) / o
+    x, y = d[None, :], d[:, None]
+    return np.exp(-0.5 * ((x + 1.0) ** 2 + y**2) / 2.0) + 0.4 * np.exp(-0.5 * ((x - 2.5) ** 2 + (y - 1.0) ** 2))
+
+
+SAMPLED_CAMERAS = {
+    "row, centroid origin": Camera(kernel=SampledKernel.from_gaussian(GaussianKernel(), oversampling=1)),
+    "2-D, asymmetric, origin given": Camera(shape=(32, 32), kernel=SampledKernel(
+        _asymmetric_table(), oversampling=2, flux=2.0e5, center=(16.0, 15.0), origin=(14.0, 17.5), rtol=1e-4)),
+    "2-D, integrated, scaled": Camera(shape=(32, 32), mode="integrated", kernel=SampledKernel(
+        _asymmetric_table(), oversampling=2, flux=2.0e5, center=(16.0, 16.0)).scaled(1.1, (0.95, 1.05))),
+}
+
+
+def _sampled_recording(camera: Camera) -> Recording:
+    axes = 1 if camera.shape[0] == 1 else 2
+    J = 2
+    return Recording(frames=np.full((J, *camera.shape), 100.0), inputs=np.zeros((J, 400, axes)), timing=Timing(),
+                     camera=camera, plants=(Plant.fsm(),) * axes, metadata={"kernel": "sampled"})
+
+
+@pytest.fixture()
+def sampled_saved(tmp_path):
+    path = tmp_path / "sampled.npz"
+    _sampled_recording(SAMPLED_CAMERAS["2-D, asymmetric, origin given"]).save(path)
+    return path
+
+
+@pytest.mark.parametrize("camera", SAMPLED_CAMERAS.values(), ids=SAMPLED_CAMERAS.keys())
+def test_a_sampled_kernel_is_saved_as_its_table_and_its_fields(tmp_path, camera):
+    r = _sampled_recording(camera)
+    r.save(tmp_path / "s.npz")
+    arrays = _arrays(tmp_path / "s.npz")
+    np.testing.assert_array_equal(arrays["kernel_psf"], camera.kernel.psf)
+    assert arrays["kernel_psf"].dtype == np.float64
+    table = json.loads(str(arrays["model"]))["camera"]["kernel"]
+    assert table["type"] == "sampled" and "psf" not in table and "file" not in table
+    assert table["oversampling"] == camera.kernel.oversampling and table["flux"] == camera.kernel.flux
+    back = Recording.load(tmp_path / "s.npz")
+    assert back == r and back.camera == camera and back.camera.kernel == camera.kernel
+    assert back.camera.kernel.rank == camera.kernel.rank
+
+
+def test_a_gaussian_recording_has_no_table(saved):
+    assert "kernel_psf" not in _arrays(saved)
+
+
+def test_estimators_run_on_a_saved_sampled_recording(tmp_path):
+    camera = Camera(shape=(32, 32), kernel=SampledKernel.from_gaussian(GaussianKernel(2.0, 30000.0, (16, 16))))
+    r = _record(seed=2, camera=camera, axes=2, max_frames=3)
+    r.save(tmp_path / "s.npz")
+    back = Recording.load(tmp_path / "s.npz")
+    assert back == r
+    for est in (MBE1, MomentEKF):
+        result = est(**back.model_kwargs()).run(back.frames, back.inputs)
+        assert np.isfinite(result.trajectory).all()
+
+
+@pytest.mark.parametrize(
+    ("changes", "match", "kind"),
+    [
+        ({"kernel_psf": None}, r"field 'model' has a sampled camera.kernel \(type = 'sampled'\) but the recording "
+                               r"has no field 'kernel_psf'", False),
+        ({"kernel_psf": np.zeros((3, 3, 3))}, r"field 'kernel_psf' must be a 2-D table \(h, w\) of samples, got "
+                                               r"shape \(3, 3, 3\)", False),
+        ({"kernel_psf": np.ones(5)}, r"field 'kernel_psf' must be a 2-D table", False),
+        ({"kernel_psf": np.ones((3, 3), complex)}, r"kernel_psf must hold real numbers, got dtype complex128", True),
+        ({"kernel_psf": np.ones((3, 3), bool)}, r"kernel_psf must hold real numbers, got dtype bool", True),
+        ({"kernel_psf": np.array([["a"]])}, r"kernel_psf must hold real numbers", True),
+        ({"kernel_psf": -np.ones((33, 33))}, r"field 'kernel_psf' \(camera.kernel.psf\): camera.kernel.psf must be "
+                                             r"non-negative: 1089 sample\(s\) are not", False),
+        ({"kernel_psf": np.full((33, 33), np.nan)}, r"field 'kernel_psf' \(camera.kernel.psf\): .*must be finite",
+         False),
+        ({"kernel_psf": np.zeros((33, 33))}, r"field 'kernel_psf' \(camera.kernel.psf\): .*must not be all zero",
+         False),
+        ({"kernel_psf": np.ones((4, 4))}, r"camera.kernel.origin must lie on the table", False),
+    ],
+)
+def test_bad_kernel_tables(sampled_saved, changes, match, kind):
+    _rewrite(sampled_saved, **changes)
+    _load_error(sampled_saved, match, kind)
+
+
+def _model_kernel(path, **changes) -> str:
+    model = json.loads(str(_arrays(path)["model"]))
+    model["camera"]["kernel"].update(changes)
+    return json.dumps(model)
+
+
+def test_the_model_holds_no_table_and_names_no_file(sampled_saved, tmp_path):
+    np.save(tmp_path / "psf.npy", _asymmetric_table())
+    for key, value in (("psf", [[1.0]]), ("file", str(tmp_path / "psf.npy"))):
+        model = _model_kernel(sampled_saved, **{key: value})
+        saved_model = str(_arrays(sampled_saved)["model"])
+        _rewrite(sampled_saved, model=np.array(model))
+        _load_error(sampled_saved, rf"field 'model' holds camera.kernel.{key}: a recording stores a sampled "
+                                   r"kernel's table as the field 'kernel_psf', and names no files")
+        _rewrite(sampled_saved, model=np.array(saved_model))
+    # without the member either, a file name is still refused, never opened
+    _rewrite(sampled_saved, kernel_psf=None, model=np.array(_model_kernel(sampled_saved, file="psf.npy")))
+    _load_error(sampled_saved, r"holds camera.kernel.file")
+
+
+def test_a_table_without_a_sampled_kernel_is_refused(saved):
+    _rewrite(saved, kernel_psf=np.ones((3, 3)))
+    _load_error(saved, r"field 'kernel_psf' is given but the model's camera.kernel is no sampled kernel")
+
+
+def test_a_table_beyond_max_psf_samples_is_refused_before_the_kernel_is_built(sampled_saved, monkeypatch):
+    import estimators.recording.archive as archive
+
+    monkeypatch.setattr(archive, "MAX_PSF_SAMPLES", 1000)
+    monkeypatch.setattr(archive, "config_from_dict", lambda *a, **k: pytest.fail("the kernel was built"))
+    _load_error(sampled_saved, r"field 'kernel_psf' holds 1089 samples, more than MAX_PSF_SAMPLES = 1000")
+
+
+def test_a_kernel_table_of_another_dtype_loads_as_float64(sampled_saved):
+    table = np.round(1000 * _asymmetric_table()).astype(np.uint16)
+    _rewrite(sampled_saved, kernel_psf=table)
+    kernel = Recording.load(sampled_saved).camera.kernel
+    assert kernel.psf.dtype == np.float64 and np.array_equal(kernel.psf, table)
+
+
+def test_metadata_beyond_what_load_reads_is_refused_at_construction():
+    from estimators.recording.archive import MAX_JSON_CHARS
+
+    with pytest.raises(RecordingError, match=r"metadata is \d+ characters as JSON, more than MAX_JSON_CHARS"):
+        Recording(**_kw(metadata={"x": "a" * MAX_JSON_CHARS}))
+
+
+def test_a_simulated_world_with_a_large_table_records_and_loads(tmp_path):
+    """blur-env record's recording: the world's setup in the metadata summarizes a table too
+    large for JSON (the 721 x 721 of the paper's Gaussian at 4 samples a pixel), and loads."""
+    import hashlib
+
+    from estimators.experiments.episode import SETUP_PSF_SAMPLES, paper_setup, setup_dict
+    from estimators.experiments.logs import record
+
+    kernel = SampledKernel.from_gaussian(GaussianKernel())
+    assert kernel.psf.size > SETUP_PSF_SAMPLES
+    kwargs = paper_setup(frames=2, camera=Camera(kernel=kernel))
+    setup = setup_dict(kwargs)
+    assert setup["camera"]["kernel"]["psf"] == {
+        "shape": [721, 721], "sha256": hashlib.sha256(np.ascontiguousarray(kernel.psf)).hexdigest()}
+    assert "summarized" in setup["note"]
+    r = record(kwargs, 0, config=setup)
+    r.save(tmp_path / "big.npz")
+    back = Recording.load(tmp_path / "big.npz")
+    assert back == r and back.camera.kernel == kernel
+    small = paper_setup(frames=2, camera=Camera(kernel=SampledKernel.from_gaussian(GaussianKernel(), oversampling=1,
+                                                                                  radius=2.0)))
+    assert np.array_equal(setup_dict(small)["camera"]["kernel"]["psf"], small["camera"].kernel.psf)  # inline

@@ -506,3 +506,40 @@ def test_runs_of_escaped_quotes_are_scanned_in_linear_time(tmp_path):
     path = _write(tmp_path, recording_bytes(metadata='"\\' * (MAX_JSON_CHARS // 2)))
     exc = _load_with_timeout(path)
     assert isinstance(exc, RecordingError) and "field 'metadata' is not valid JSON" in str(exc), exc
+
+
+# a sampled kernel's table (kernel_psf) is a member like the others --------------------------------
+
+SAMPLED_MODEL = json.dumps({**MODEL, "camera": {"shape": [1, 1600], "kernel": {
+    "type": "sampled", "oversampling": 1, "flux": 4.0e7, "center": [800.0, 0.0]}}})
+
+
+def test_an_honest_sampled_recording_loads(tmp_path):
+    d = np.arange(-45, 46)
+    table = np.exp(-0.5 * (d[None, :] ** 2 + d[:, None] ** 2) / 225.0)
+    path = _write(tmp_path, recording_bytes(model=SAMPLED_MODEL, kernel_psf=table))
+    kernel = Recording.load(path).camera.kernel
+    assert np.array_equal(kernel.psf, table) and kernel.flux == 4.0e7
+
+
+def test_a_kernel_table_bomb_is_refused_before_it_is_inflated(tmp_path):
+    """2 GiB of table in about 2 MB on disk: refused from the zip directory, in a child whose
+    peak memory stays small."""
+    path = _write(tmp_path, recording_bytes([zeros_member("kernel_psf.npy", (2**14, 2**14))], model=SAMPLED_MODEL))
+    assert path.stat().st_size < 4e6
+    outcome, peak = load_in_child("recording", path)
+    assert outcome.startswith(f"refused: {path}: field 'kernel_psf' declares {2**31 + 128} bytes, more than "
+                              f"max_bytes = {MAX_RECORDING_BYTES}"), outcome
+    assert peak < 500, peak
+
+
+def test_a_kernel_table_within_the_budget_but_beyond_max_psf_samples_is_refused(tmp_path):
+    """2^22 + 1 samples (32 MiB, within the 128 MiB budget): refused before the kernel factorizes it."""
+    path = _write(tmp_path, recording_bytes([zeros_member("kernel_psf.npy", (2049, 2049))], model=SAMPLED_MODEL))
+    _refused(path, r"field 'kernel_psf' holds 4198401 samples, more than MAX_PSF_SAMPLES = 4194304")
+
+
+def test_a_pickled_kernel_table_is_refused_unread(tmp_path):
+    data = npy_header((2, 2), "|O") + b"\x80\x04N." * 4
+    path = _write(tmp_path, recording_bytes([member("kernel_psf.npy", data)], model=SAMPLED_MODEL))
+    _refused(path, r"field 'kernel_psf' holds Python objects \(a pickle\), which a recording never does")
