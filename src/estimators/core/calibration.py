@@ -8,22 +8,41 @@ Levenberg-Marquardt on (log a, eta0, the Cholesky factor of Sigma) from moment e
 The fit runs on the frame scaled to a unit peak (the peak is scaled back at the end), so
 that frames of any brightness fit alike; NaN and inf pixels are ignored, as the
 estimators ignore them.
+
+- :func:`calibrate_kernel`: that Gaussian fit.
+- :func:`calibrate_psf`: a :class:`~blur_env.kernel.SampledKernel` (any PSF, e.g. a
+  diffraction pattern) by regularized linear least squares on the simulator's own image
+  model, super-resolved from frames at known sub-pixel offsets, with the posterior
+  uncertainty of every sample, of the flux and of the centre (:class:`PsfCalibration`;
+  docs/optics.md).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
+from scipy.linalg import cho_solve, lapack
 from scipy.optimize import least_squares
 
-from blur_env.errors import InvalidInputError
-from blur_env.kernel import GaussianKernel
-from blur_env.validation import number
+from blur_env.camera import Camera
+from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.kernel import (
+    MAX_OVERSAMPLING,
+    SAMPLING_MODES,
+    GaussianKernel,
+    SampledKernel,
+    _Axis,
+    _interpolating_coefficients,
+)
+from blur_env.noise import variance_coefficients
+from blur_env.validation import integer, number, real_array
 
 from .base import _float_array
 
-__all__ = ["calibrate_kernel"]
+__all__ = ["PsfCalibration", "calibrate_kernel", "calibrate_psf"]
 
 #: Samples a Gaussian's centre and spread need along each axis of the sensor.
 MIN_PIXELS_PER_AXIS = 3
@@ -223,3 +242,564 @@ def _fit(psi: np.ndarray, ok: np.ndarray, free: list, tied: bool) -> np.ndarray:
     p = p0.copy()
     p[free] = sol.x
     return p
+
+
+# --- sampled PSFs from still frames ---------------------------------------------------------------
+
+#: The largest PSF table calibrate_psf solves for (samples): its normal equations are dense
+#: (n x n), factored and inverted once; 65 x 65 samples take seconds and 140 MB. The default
+#: table (``size=None``) stays within 45 x 45 (about a second).
+MAX_PSF_UNKNOWNS = 65 * 65
+DEFAULT_MAX_PSF_UNKNOWNS = 45 * 45
+#: The default table's margin beyond the last pixel that stands out of the noise (pixels).
+PSF_MARGIN = 2.0
+#: A ring of pixels about the spot whose mean light stands out of the noise by this many of
+#: its standard deviations belongs to the spot (what the default ``size`` covers).
+PSF_SIGNAL_SIGMAS = 4.0
+#: The default strength alpha of the smoothness prior (``regularization=None``), relative to
+#: the data's information: pixel-integrated frames at known offsets (a super-resolved table,
+#: whose finest sub-pixel frequencies pixel integration barely passes) take 3e-3; the rest
+#: (point sampling, or one position at o = 1: well posed, the prior only damps the noise of
+#: the dark wings, and a stronger one blunts a sharp, undersampled core) 1e-4.
+DEFAULT_PSF_REGULARIZATION = {"integrated": 3e-3, "other": 1e-4}
+#: The kernel's table keeps the samples above this many of their standard deviations (the
+#: rest, noise in the dark wings, are 0). A trade: 1.5 keeps 7 % of the pure-noise samples,
+#: a pedestal of 0.13 std each (clipping at 0 would leave 0.4: the kernel's second moments
+#: inflate), and most of a diffraction PSF's faint wings (3 drops a tenth of an obstructed
+#: pupil's light and doubles the error of the frames it renders).
+DEFAULT_PSF_THRESHOLD = 1.5
+#: The largest oversampling calibrate_psf picks by itself (``oversampling=None``).
+MAX_DEFAULT_OVERSAMPLING = 4
+
+
+@dataclass(frozen=True, eq=False)
+class PsfCalibration:
+    """A PSF measured from still frames (:func:`calibrate_psf`), with its uncertainty.
+
+    Attributes:
+        kernel: the :class:`~blur_env.kernel.SampledKernel` to give a Camera: ``table``
+            with the samples below ``threshold`` standard deviations (noise in the dark
+            wings) set to 0, its ``flux`` the integral of that table (so that the kernel is
+            the spline through it: its core as fitted), its ``origin`` at that table's
+            centroid and its ``center`` where the fit put it: the kernel renders the fitted
+            frames and its centroid is its centre, the rest position as its own table
+            measures it (within ``center_std`` of ``center``).
+        table: (h, w) the estimated PSF at the table's samples, counts per second per
+            pixel area (Psi at the sample points; not clipped: unbiased where the prior does
+            not act).
+        std: (h, w) the standard deviation of each sample of ``table`` (the posterior's,
+            see :func:`calibrate_psf`).
+        flux: the integral of the estimated PSF ``table`` (counts per second): the light on
+            the table, unbiased (``kernel.flux`` leaves out the samples below the threshold).
+        flux_std: its standard deviation.
+        center: (2,) eta0, the measured rest position: the centroid of ``table``, pixels.
+        center_std: (2,) its standard deviation.
+        oversampling: samples per pixel.
+        regularization: the smoothness prior's strength used.
+        noise: ``(c0, c1)``: the pixel variance ``c0 + c1 E`` (counts^2, ``E`` the expected
+            counts) the fit weighted by: the camera's, or estimated from the frames.
+        chi2: the weighted residual sum of squares per degree of freedom (about 1 when the
+            noise model and the PSF's table describe the frames).
+        frames: how many frames were used.
+    """
+
+    kernel: SampledKernel
+    table: np.ndarray
+    std: np.ndarray
+    flux: float
+    flux_std: float
+    center: np.ndarray
+    center_std: np.ndarray
+    oversampling: int
+    regularization: float
+    noise: tuple
+    chi2: float
+    frames: int
+
+
+def _axis_operator(n: int, t: np.ndarray, oversampling: int, mode: str) -> np.ndarray:
+    """``A`` (..., P, n): the value at points ``t`` (..., P) (sample units) of the cubic spline
+    through ``n`` samples, per unit sample: ``spline(T)(t) = A @ T``.
+
+    The renderer's own interpolant (:class:`blur_env.kernel.SampledKernel`: B-spline
+    coefficients ``c = P^-1 T`` with zero coefficients beyond the table), applied to the
+    identity: one factor per sample. ``"integrated"``: the mean over the unit pixel centred
+    at ``t``, ``(F(t + o/2) - F(t - o/2)) / o`` with the spline's antiderivative ``F``.
+    """
+    coef = _interpolating_coefficients(np.eye(n)).T  # (n samples, n coefficients): row b is P^-1 e_b
+    axis = _Axis(coef)
+    if mode == "point":
+        A = axis.evaluate(t, "value")
+    else:
+        h = 0.5 * oversampling
+        A = (axis.evaluate(t + h, "integral") - axis.evaluate(t - h, "integral")) / oversampling
+    return np.swapaxes(A, -1, -2)
+
+
+def _axis_integrals(n: int, oversampling: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(i0, i1)`` (n,): the integral over the line (pixels) of each sample's cardinal spline,
+    and of its position in sample units (``int B3(t - k) dt = 1``, ``int t B3(t - k) dt = k``)."""
+    coef = _interpolating_coefficients(np.eye(n)).T
+    return coef.sum(axis=1) / oversampling, coef @ np.arange(n, dtype=float) / oversampling
+
+
+def calibrate_psf(
+    frames,
+    exposure_time: float,
+    background,
+    *,
+    offsets=None,
+    oversampling: int | None = None,
+    size=None,
+    regularization: float | None = None,
+    camera: Camera | None = None,
+    mode: str | None = None,
+    threshold: float = DEFAULT_PSF_THRESHOLD,
+    rtol: float = 1e-3,
+) -> PsfCalibration:
+    """A :class:`~blur_env.kernel.SampledKernel` from still frames of the spot, with its uncertainty.
+
+    The model is the simulator's own: frame ``j`` (the spot held still at ``rest + d_j``
+    for the exposure ``Te``) is, at pixel (row r, column c)::
+
+        Y_j[r, c] = background + Te (A_y(j) T A_x(j)^T)[r, c] + noise,   Var = c0 + c1 E
+
+    ``T`` (h, w) the PSF at the table's samples (``oversampling`` o per pixel, counts per
+    second per pixel area), ``A_x(j)`` (W, w) the renderer's interpolant of each sample
+    (cubic B-spline through the samples, zero coefficients beyond the table, exactly as
+    :class:`~blur_env.kernel.SampledKernel` renders it) at the pixels' offsets from the spot,
+    point-sampled or integrated over the pixel as ``mode`` says, ``E`` the expected counts.
+    ``T`` is the maximum a posteriori estimate under a Gaussian smoothness prior, a
+    Tikhonov term on the table's second differences weighted by the noise model::
+
+        min_T  sum_j || W_j^(1/2) (Y_j - background - Te A_y T A_x^T) ||^2
+               + alpha sum_k N_kk (L vec(T))_k^2
+
+    ``N = Te^2 sum_j (A_y (x) A_x)^T W_j (A_y (x) A_x)`` the data's information on the
+    samples (``W_j`` the inverse pixel variances), ``L`` the second differences along x and
+    along y, each weighted by the information on its middle sample ``k``: ``alpha`` is the
+    prior's weight on a sample's curvature relative to the data's weight on the sample,
+    whatever its brightness (the dark wings, whose samples are known to the read noise, are
+    smoothed as much as the shot-noise-limited core, in units of their own noise).
+    Constants and linear ramps are not penalized, so the prior keeps the flux and the
+    centroid where the information is uniform. Why this one: pixel integration passes
+    almost nothing of the finest frequencies of a super-resolved grid (at o = 2, none at
+    one cycle per pixel), and offsets that miss some sub-pixel phases leave combinations
+    of samples unobserved: a smoothness prior is the mildest that fills them in, and
+    ``regularization=None`` takes 3e-3 for pixel-integrated frames at offsets. Point
+    sampling at offsets, and one position (o = 1: the table is the mean frame, or a mild
+    deconvolution of it), are well posed where the offsets cover the phases and take 1e-4,
+    which only damps the dark wings' noise (a stronger prior blunts a sharp, undersampled
+    core: -4 % of an Airy core's flux at 3e-3). The weights use the camera's noise model (``camera``) at the fitted
+    expectation (refitted once), or, without a camera, an affine variance ``c0 + c1 E``
+    fitted to the residuals (two passes; it needs at least 2 frames). Saturated (with the
+    camera's ADC) and non-finite pixels are left out.
+
+    Uncertainty: the posterior covariance ``C = (N + alpha L^T diag(N_kk) L)^-1`` (``std``
+    its diagonal's root); the flux ``F = i_y^T T i_x`` (the spline's integral) and the centroid
+    are linear and ratio functions of ``T``, their variances ``g^T C g`` (the centroid's by
+    the delta method). Where the data determine the table, ``C ~ N^-1``; where only the
+    prior does, ``std`` is the prior's (large: honest, not a measurement).
+
+    The kernel's centre: the table's centroid (the interpolant's first moments) is put at
+    the measured rest position ``center``: ``origin`` is the centroid in sample units, so
+    the kernel renders exactly the fitted frames and its centroid is the rest position.
+
+    Args:
+        frames: (J, H, W) or (H, W) still frames (counts): the spot at rest, or at
+            ``offsets``; NaN and inf pixels are ignored.
+        exposure_time: Te (s): the table is per second.
+        background: counts subtracted: a number or an (H, W) array (stray light included).
+        offsets: None (every frame at the rest position), or (J, 2) (or (J, 1), along
+            eta_x) known offsets of each frame's spot from the rest position, pixels (the
+            mirror stepped by known angles). A row sensor (H = 1) takes offsets along eta_x
+            only.
+        oversampling: samples per pixel; None: 1 without offsets, with them the largest o
+            with ``o^2 <= J`` (2-D sensor) or ``o <= J`` (row sensor), at most 4. Without
+            offsets only 1 (one position cannot resolve the pixel).
+        size: the table's extent in pixels (a number, or a pair (x, y)); None: out to the
+            outermost one-pixel ring about the spot whose mean light stands out of its
+            noise by 4 standard deviations, plus 2 pixels, within the frame (and at most
+            45 x 45 samples).
+        regularization: alpha >= 0 (0: none, if the data determine every sample); None:
+            3e-3 for pixel-integrated frames at offsets, else 1e-4
+            (:data:`DEFAULT_PSF_REGULARIZATION`).
+        camera: the :class:`~blur_env.camera.Camera` that took the frames (its ``mode``,
+            ``read_noise``, ``gain`` and ``bits``; its kernel and background are not used).
+        mode: ``"point"`` or ``"integrated"``; None: the camera's, else ``"point"``.
+        threshold: the kernel's table keeps the samples of ``table`` above ``threshold``
+            times their ``std`` (0: only the positive ones).
+        rtol: the kernel's factorization accuracy (``SampledKernel.rtol``).
+
+    Returns:
+        The :class:`PsfCalibration` (``.kernel`` for a Camera). On a row sensor the table
+        has one row: the camera sees the PSF's row through the spot only, and the kernel's
+        ``flux`` is that of its one-row table (the renderer's convention), not the light's.
+
+    Raises:
+        InvalidInputError: an argument of the wrong kind (named).
+        InvalidValueError: an argument out of range (named): frames of the wrong shape,
+            offsets of another length, y offsets on a row sensor, an oversampling above 1
+            without offsets, a table of more than 65 x 65 samples, a mode other than the
+            camera's.
+        ValueError: no light above the background, no spot, frames that do not determine
+            the table (lower ``oversampling`` or ``size``, or raise ``regularization``), or
+            fewer than 2 frames to estimate the noise without a camera.
+    """
+    F = _frames(frames)
+    te = number("exposure_time", exposure_time, positive=True)
+    J, H, W = F.shape
+    data = _psf_data(F, background, camera, mode)
+    d, stepped = _psf_offsets(offsets, J, H)
+    o = _psf_oversampling(oversampling, stepped, J, H)
+    if regularization is None:
+        regularization = DEFAULT_PSF_REGULARIZATION["integrated" if stepped and data.mode == "integrated" else "other"]
+    alpha = number("regularization", regularization, nonnegative=True)
+    threshold = number("threshold", threshold, nonnegative=True)
+    if camera is None and J < 2:
+        raise InvalidValueError(
+            "frames: one frame cannot tell the noise from the PSF: give camera= (its noise model) or more frames",
+            "frames",
+        )
+    grid = _psf_grid(data, d, o, size)
+    design = _PsfDesign(grid, d, o, data.mode, (H, W))
+    estimate = data.coeffs is None
+    coeffs = (data.noise0**2, 0.0) if estimate else data.coeffs
+    expected = np.maximum(data.D, 0.0) + data.background  # the first weights: the frames' own counts
+    passes = 3 if estimate else 2
+    for k in range(passes):  # reweighted at the fitted expectation (and refitted noise)
+        last = k == passes - 1
+        fit = _psf_solve(design, data.D, _psf_weights(data, coeffs, expected), te, alpha, last or estimate)
+        if last:
+            break
+        expected = fit.model + data.background
+        if estimate:
+            coeffs = _psf_noise_fit(data, fit, expected)
+    return _psf_result(fit, design, grid, o, alpha, coeffs, J, rtol, threshold)
+
+
+@dataclass(frozen=True)
+class _PsfData:
+    D: np.ndarray  # (J, H, W) frames less the background, 0 where not ok
+    ok: np.ndarray  # (J, H, W) usable pixels
+    background: np.ndarray | float
+    mode: str
+    coeffs: tuple | None  # the camera's (c0, c1), None: estimate
+    noise0: float  # a robust first guess of the dark pixels' noise (counts)
+
+
+def _psf_data(F: np.ndarray, background, camera, mode) -> _PsfData:
+    """The frames less the background, the usable pixels, the sampling mode and noise model."""
+    J, H, W = F.shape
+    if isinstance(background, (list, tuple, np.ndarray)) and np.ndim(background) == 2:
+        bg = real_array("background", background)
+        if bg.shape != (H, W):
+            raise InvalidValueError(f"background must be a number or an (H, W) = {(H, W)} array, got shape "
+                                    f"{bg.shape}", "background")
+    else:
+        bg = number("background", background)
+    if camera is not None and not isinstance(camera, Camera):
+        raise InvalidInputError(f"camera must be None or a blur_env.Camera, got {camera!r}", "camera")
+    if mode is None:
+        mode = "point" if camera is None else camera.mode
+    if not isinstance(mode, str):
+        raise InvalidInputError(f"mode must be None, 'point' or 'integrated', got {mode!r}", "mode")
+    if mode not in SAMPLING_MODES:
+        raise InvalidValueError(f"mode must be 'point' or 'integrated', got {mode!r}", "mode")
+    if camera is not None and mode != camera.mode:
+        raise InvalidValueError(f"mode={mode!r} differs from the camera's mode {camera.mode!r}", "mode")
+    ok = np.isfinite(F)
+    coeffs = None
+    if camera is not None:
+        if camera.bits is not None:
+            ok &= F < camera.saturation  # a saturated pixel says only "at least this much"
+        coeffs = variance_coefficients(read_noise=camera.read_noise, gain=camera.gain, bits=camera.bits)
+        if coeffs == (0.0, 0.0):  # a noise-free camera: the residuals set the weights' scale
+            coeffs = None
+    with np.errstate(over="ignore", invalid="ignore"):
+        D = np.where(ok, F - bg, 0.0)
+    if not np.all(np.isfinite(D)):
+        raise ValueError(f"background={background!r} puts frames - background beyond the float range")
+    if not ok.any() or not float(np.max(D[ok])) > 0:
+        raise ValueError("frames hold no light above the background: nothing to calibrate")
+    mean = _mean_frame(np.where(ok, D, np.nan))
+    good = np.isfinite(mean)
+    top = float(np.max(mean[good]))
+    _check_spot(np.where(good, mean, 0.0) / top, good, top)
+    noise0 = _noise(np.where(good, mean, 0.0), good) * math.sqrt(J)
+    return _PsfData(D, ok, bg, mode, coeffs, max(noise0, 1e-12 * top))
+
+
+def _psf_offsets(offsets, J: int, H: int) -> tuple[np.ndarray, bool]:
+    """``(d, stepped)``: the (J, 2) offsets (zeros for None) and whether any was given."""
+    if offsets is None:
+        return np.zeros((J, 2)), False
+    d = real_array("offsets", offsets)
+    if d.ndim != 2 or d.shape[0] != J or d.shape[1] not in (1, 2):
+        raise InvalidValueError(f"offsets must have shape (J, 2) or (J, 1) with J = {J} frames, got {d.shape}",
+                                "offsets")
+    if d.shape[1] == 1:
+        d = np.concatenate([d, np.zeros((J, 1))], axis=1)
+    if H == 1 and np.any(d[:, 1] != 0):
+        raise InvalidValueError("offsets must be along eta_x only on a row sensor (H = 1): its one row sees no "
+                                f"other, got eta_y offsets {d[:, 1].tolist()}", "offsets")
+    if np.max(np.abs(d)) > 1e6:
+        raise InvalidValueError(f"offsets must be at most 1e6 pixels, got {float(np.max(np.abs(d)))!r}", "offsets")
+    return d, True
+
+
+def _psf_oversampling(oversampling, stepped: bool, J: int, H: int) -> int:
+    if oversampling is None:
+        if not stepped:
+            return 1
+        return max(1, min(MAX_DEFAULT_OVERSAMPLING, J if H == 1 else math.isqrt(J)))
+    o = integer("oversampling", oversampling, 1, MAX_OVERSAMPLING)
+    if o > 1 and not stepped:
+        raise InvalidValueError(
+            f"oversampling={o} needs offsets: frames at one position see the PSF only at the pixel grid",
+            "oversampling",
+        )
+    return o
+
+
+@dataclass(frozen=True)
+class _PsfGrid:
+    anchor: np.ndarray  # (2,) pixels: where sample (mx, my) sits at offset 0
+    half: tuple  # (mx, my): the middle sample's index per axis
+    shape: tuple  # (h, w) samples
+
+
+def _psf_grid(data: _PsfData, d: np.ndarray, o: int, size) -> _PsfGrid:
+    """The table's placement and extent (module constants)."""
+    J, H, W = data.D.shape
+    # the rest position, to a pixel: each frame's brightest (3-pixel smoothed) pixel less its offset
+    smooth = data.D.copy()
+    for axis in (1, 2) if H > 1 else (2,):
+        smooth = (np.roll(smooth, 1, axis) + smooth + np.roll(smooth, -1, axis)) / 3.0
+    flat = np.argmax(smooth.reshape(J, -1), axis=1)
+    rows, cols = np.divmod(flat, W)
+    anchor = np.array([np.median(cols - d[:, 0]), np.median(rows - d[:, 1])])
+    anchor = np.clip(np.rint(anchor), 0, [W - 1, H - 1])
+    room = np.array([min(anchor[0], W - 1 - anchor[0]), min(anchor[1], H - 1 - anchor[1])])
+    if size is None:
+        half = _default_half(data, anchor) + np.max(np.abs(d), axis=0)
+        half = np.minimum(half, room)
+    else:
+        half = _size("size", size) / 2.0
+    m = [int(math.ceil(h * o - 1e-9)) for h in half]
+    if H == 1:
+        m[1] = 0
+    if size is None:
+        while (2 * m[0] + 1) * (2 * m[1] + 1) > DEFAULT_MAX_PSF_UNKNOWNS:  # a second's solve
+            k = 0 if m[0] >= m[1] else 1
+            m[k] -= 1
+    n = (2 * m[0] + 1) * (2 * m[1] + 1)
+    if n > MAX_PSF_UNKNOWNS:
+        raise InvalidValueError(
+            f"size={size!r} at oversampling {o} asks for a table of {2 * m[1] + 1} x {2 * m[0] + 1} samples, "
+            f"more than {MAX_PSF_UNKNOWNS}: lower size or oversampling", "size")
+    if 2 * m[0] + 1 < 3 or (H > 1 and 2 * m[1] + 1 < 3):
+        raise InvalidValueError(f"size={size!r} gives a table of fewer than 3 samples per axis", "size")
+    return _PsfGrid(anchor, (m[0], m[1]), (2 * m[1] + 1, 2 * m[0] + 1))
+
+
+def _size(name: str, value) -> np.ndarray:
+    s = real_array(name, value)
+    if s.ndim == 0:
+        s = np.array([float(s), float(s)])
+    if s.shape != (2,) or not np.all(s > 0) or not np.all(s <= 1e4):
+        raise InvalidValueError(f"{name} must be a number or a pair (x, y) in (0, 1e4] pixels, got {value!r}", name)
+    return s
+
+
+def _default_half(data: _PsfData, anchor: np.ndarray) -> np.ndarray:
+    """Half-widths (x, y): the outermost one-pixel ring about the anchor whose mean light stands
+    out of its noise (PSF_SIGNAL_SIGMAS of the ring's mean; a ring averages many pixels, so
+    faint wings count and no single noisy pixel does), plus the margin."""
+    J, H, W = data.D.shape
+    count = data.ok.sum(axis=0)
+    rows, cols = np.mgrid[0:H, 0:W]
+    ring = np.floor(np.hypot(cols - anchor[0], rows - anchor[1]) + 0.5).astype(np.int64).ravel()
+    light = np.bincount(ring, data.D.sum(axis=0).ravel())
+    samples = np.bincount(ring, count.ravel().astype(float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = light / (data.noise0 * np.sqrt(samples))  # the ring's light over its noise (per frame)
+    lit = np.nonzero(np.nan_to_num(z) > PSF_SIGNAL_SIGMAS)[0]
+    radius = float(lit.max()) if lit.size else 0.0
+    return np.array([radius, radius if H > 1 else 0.0]) + PSF_MARGIN
+
+
+class _PsfDesign:
+    """The per-axis operators of every frame: ``E_j = Te A_y(j) T A_x(j)^T``."""
+
+    def __init__(self, grid: _PsfGrid, d: np.ndarray, o: int, mode: str, shape: tuple) -> None:
+        H, W = shape
+        mx, my = grid.half
+        h, w = grid.shape
+        # each pixel's position in the table's sample units, per frame (the spot at anchor + d_j)
+        tx = mx + o * (np.arange(W)[None, :] - grid.anchor[0] - d[:, :1])
+        ty = my + o * (np.arange(H)[None, :] - grid.anchor[1] - d[:, 1:])
+        self.Ax = _axis_operator(w, tx, o, mode)  # (J, W, w)
+        self.Ay = _axis_operator(h, ty, o, mode)  # (J, H, h)
+        self.shape = (h, w)
+        self.columns = np.flatnonzero(np.any(self.Ax != 0.0, axis=(0, 2)))  # the pixels any frame's table reaches
+
+    def model(self, T: np.ndarray) -> np.ndarray:
+        """(J, H, W): ``A_y(j) T A_x(j)^T`` (per second)."""
+        return self.Ay @ T @ np.swapaxes(self.Ax, -1, -2)
+
+    def normal(self, w: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, b)``: ``sum_j (A_y (x) A_x)^T W_j (A_y (x) A_x)`` (n, n) and its product
+        with the data (n,), from the per-axis operators (no n x pixels matrix)::
+
+            N[(a, b), (a', b')] = sum_j sum_r A_y[r, a] A_y[r, a'] G_jr[b, b'],
+            G_jr = A_x^T diag(W_j[r, :]) A_x        (one BLAS product per frame and row)
+        """
+        h, wd = self.shape
+        J, H, _ = self.Ay.shape
+        cols = self.columns
+        N4 = np.zeros((h * h, wd * wd))
+        for j in range(J):  # frames: the rows' (w, w) products, then one product over the rows
+            Ax = self.Ax[j][cols]  # (W', w): the columns the table reaches
+            G = np.matmul(np.swapaxes(Ax[None, :, :] * w[j][:, cols, None], -1, -2), Ax)  # (H, w, w)
+            My = (self.Ay[j][:, :, None] * self.Ay[j][:, None, :]).reshape(H, h * h)
+            N4 += My.T @ G.reshape(H, wd * wd)
+        N = N4.reshape(h, h, wd, wd).transpose(0, 2, 1, 3).reshape(h * wd, h * wd)
+        b = np.einsum("jra,jrc,jcb->ab", self.Ay, w * D, self.Ax).reshape(-1)
+        return N, b
+
+
+def _smoothness(h: int, w: int, info: np.ndarray) -> np.ndarray:
+    """``L^T diag(info at each difference's middle sample) L`` (n, n): the table's second
+    differences along x and along y, each weighted by the data's information ``info`` (n,) on
+    its middle sample (sparse, then dense)."""
+    n = h * w
+    idx = np.arange(n).reshape(h, w)
+    rows, cols, vals, mids = [], [], [], []
+    k = 0
+    for mid, lo, hi in ((idx[:, 1:-1], idx[:, :-2], idx[:, 2:]), (idx[1:-1, :], idx[:-2, :], idx[2:, :])):
+        m = mid.size
+        if m == 0:
+            continue
+        r = k + np.arange(m)
+        rows += [r, r, r]
+        cols += [lo.ravel(), mid.ravel(), hi.ravel()]
+        vals += [np.ones(m), -2.0 * np.ones(m), np.ones(m)]
+        mids.append(mid.ravel())
+        k += m
+    if k == 0:
+        return np.zeros((n, n))
+    L = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(k, n))
+    Wd = sparse.diags(info[np.concatenate(mids)])
+    return (L.T @ Wd @ L).toarray()
+
+
+@dataclass(frozen=True)
+class _PsfFit:
+    T: np.ndarray  # (h, w) counts/s per pixel area
+    C: np.ndarray | None  # (n, n) posterior covariance (None: not computed)
+    model: np.ndarray  # (J, H, W) expected counts above the background
+    w: np.ndarray  # (J, H, W) weights used
+    dof: float  # the regularized fit's effective parameters tr(C N)
+    chi2: float  # weighted residual sum of squares per degree of freedom
+
+
+def _psf_solve(design: _PsfDesign, D: np.ndarray, w: np.ndarray, te: float, alpha: float,
+               covariance: bool) -> _PsfFit:
+    """The MAP table under the weights ``w``; with ``covariance`` also its posterior covariance
+    (the inverse from the Cholesky factor, LAPACK's potri), else ``C`` is None."""
+    h, wd = design.shape
+    N, b = design.normal(w, D)
+    N *= te * te
+    b *= te
+    M = N.copy()
+    if alpha > 0:
+        info = np.diag(N)
+        M += alpha * _smoothness(h, wd, np.maximum(info, 1e-12 * float(np.max(info))))
+    factor, bad = lapack.dpotrf(M, lower=1)
+    if bad != 0 or not np.all(np.isfinite(np.diag(factor))):
+        raise ValueError(
+            f"calibrate_psf: the frames do not determine the {h} x {wd} table (its information matrix is "
+            "singular): lower oversampling or size, add frames at other offsets, or raise regularization"
+        )
+    T = cho_solve((factor, True), b, check_finite=False).reshape(h, wd)
+    model = te * design.model(T)
+    resid = (D - model) ** 2 * w
+    used = float(np.count_nonzero(w))
+    C, dof = None, float(h * wd)
+    if covariance:
+        inv, _ = lapack.dpotri(factor, lower=1)  # the lower triangle of M^-1
+        C = np.tril(inv) + np.tril(inv, -1).T
+        dof = float(np.sum(C * N))  # tr(C N): what the regularized fit spends of the data
+    chi2 = float(resid.sum()) / max(used - dof, 1.0)
+    return _PsfFit(T, C, model, w, dof, chi2)
+
+
+def _psf_weights(data: _PsfData, coeffs: tuple, expected: np.ndarray) -> np.ndarray:
+    """Inverse pixel variances ``1 / (c0 + c1 max(E, 0))`` (0 for unusable pixels)."""
+    c0, c1 = coeffs
+    var = c0 + c1 * np.maximum(expected, 0.0)
+    floor = 1e-300 if c0 > 0 else max(1e-12 * float(np.max(var)), 1e-300)
+    return np.where(data.ok, 1.0 / np.maximum(var, floor), 0.0)
+
+
+def _psf_noise_fit(data: _PsfData, fit: _PsfFit, expected: np.ndarray) -> tuple[float, float]:
+    """``(c0, c1)`` of the pixel variance ``c0 + c1 E`` from the residuals of ``fit``: least
+    squares of the squared residuals on ``(1, E)``, each scaled up by the share of the data
+    the fit spent (``used / (used - tr(C N))``), ``c1 >= 0``."""
+    ok = data.ok
+    r2 = ((data.D - fit.model) ** 2)[ok]
+    E = np.maximum(expected, 0.0)[ok]
+    used = float(ok.sum())
+    r2 = r2 * (used / max(used - fit.dof, 1.0))
+    X = np.stack([np.ones_like(E), E], axis=1)
+    (c0, c1), *_ = np.linalg.lstsq(X, r2, rcond=None)
+    if c1 < 0:
+        c0, c1 = float(np.mean(r2)), 0.0
+    c0 = max(float(c0), 1e-12 * max(float(np.mean(r2)), 1e-300))
+    return c0, float(c1)
+
+
+def _psf_result(fit: _PsfFit, design: _PsfDesign, grid: _PsfGrid, o: int, alpha: float, coeffs: tuple,
+                J: int, rtol: float, threshold: float) -> PsfCalibration:
+    h, w = design.shape
+    T, C = fit.T, fit.C
+    ix, kx = _axis_integrals(w, o)
+    iy, ky = _axis_integrals(h, o)
+    g = np.kron(iy, ix)
+    flux = float(g @ T.reshape(-1))
+    if not flux > 0:
+        raise ValueError(
+            f"calibrate_psf: the fitted PSF has no positive flux ({flux:g}): the frames do not show a spot"
+        )
+    flux_std = math.sqrt(max(float(g @ C @ g), 0.0))
+    # the centroid (sample units) of the unclipped table, and its variance by the delta method
+    gx, gy = np.kron(iy, kx), np.kron(ky, ix)
+    xs, ys = float(gx @ T.reshape(-1)) / flux, float(gy @ T.reshape(-1)) / flux
+    jx, jy = (gx - xs * g) / flux, (gy - ys * g) / flux
+    center_std = np.sqrt(np.maximum([float(jx @ C @ jx), float(jy @ C @ jy)], 0.0)) / o
+    std = np.sqrt(np.maximum(np.diag(C), 0.0)).reshape(h, w)
+    # the kernel's table: samples not significantly above 0 are noise (clipping only the
+    # negative ones would leave a pedestal of 0.4 std per noise sample, dimming the core)
+    psf = np.where(T > threshold * std, T, 0.0)
+    if not np.any(psf > 0):
+        raise ValueError(
+            "calibrate_psf: no sample of the fitted PSF stands above its noise: the frames do not show a spot"
+        )
+    mx, my = grid.half
+    # the rest position: the fitted table's centroid (unbiased, its std above)
+    center = np.array([grid.anchor[0] + (xs - mx) / o, grid.anchor[1] + (ys - my) / o])
+    # the kernel's origin: its own table's centroid, so that its centroid is its centre (within
+    # the noise of the samples the threshold drops, of center)
+    cf = float(iy @ psf @ ix)
+    origin = (float(iy @ psf @ kx) / cf, float(ky @ psf @ ix) / cf)
+    at = (grid.anchor[0] + (origin[0] - mx) / o, grid.anchor[1] + (origin[1] - my) / o)
+    if h == 1:  # a row sensor: the kernel's one row is the sensor's
+        origin, at, center[1], center_std[1] = (origin[0], 0.0), (at[0], grid.anchor[1]), grid.anchor[1], 0.0
+    # flux cf: the kernel is the spline through its table (the core's samples as fitted)
+    kernel = SampledKernel(psf=psf, oversampling=o, flux=cf, center=at, origin=origin, rtol=rtol)
+    for a in (T, std, center, center_std):
+        a.setflags(write=False)
+    return PsfCalibration(kernel=kernel, table=T, std=std, flux=flux, flux_std=flux_std, center=center,
+                          center_std=center_std, oversampling=o, regularization=alpha,
+                          noise=(float(coeffs[0]), float(coeffs[1])), chi2=fit.chi2, frames=J)
