@@ -14,7 +14,7 @@ stacked state, nx = 2 per axis, ``tol=1e-9``), each with and without ``kernel_ja
 
 ``--ibe`` adds the IBE's warm online update (its defaults) on frames of the experiments'
 episode (``estimators.experiments.episode``: the paper's row setup, and its 2-D one on
-128 x 128, sigma 3) with each camera kernel, medians over the frames.
+128 x 128, sigma 3) with each camera kernel, sampling in ``--mode``, medians over the frames.
 
 ``--profile`` prints the cProfile of the sampled kernels' image-plus-tangents calls.
 ``--threads N`` sets the BLAS threads before numpy loads (1 by default: the 2-D scene's
@@ -110,13 +110,15 @@ def calls(kernel, shape, pos, T, mode="point"):
     }
 
 
-def ibe_updates(frames: int = 8) -> None:
-    """Median IBE update time per kernel (the world rendered with that kernel, the IBE modelling it)."""
+def ibe_updates(frames: int = 8, mode: str = "point") -> None:
+    """Median IBE update time per kernel (the world rendered with that kernel, the IBE modelling it),
+    the camera sampling in ``mode``."""
     import dataclasses
 
     from estimators import IBE
     from estimators.experiments.episode import estimator_model, paper_setup, simulate
 
+    print(f"IBE updates, mode {mode}")
     print(f"{'scene':<10} {'kernel':<14} {'rank':>4} {'IBE update (ms)':>16} {'/ gaussian':>10}")
     for axes, name in ((1, "row"), (2, "128x128")):
         base = paper_setup(axes=axes, frames=frames)
@@ -126,7 +128,7 @@ def ibe_updates(frames: int = 8) -> None:
                    "airy-wide": airy_kernel(g, over, radius=6.0, rtol=1e-4)}
         ref = None
         for kname, kern in kernels.items():
-            kw = dict(base, camera=dataclasses.replace(base["camera"], kernel=kern))
+            kw = dict(base, camera=dataclasses.replace(base["camera"], kernel=kern, mode=mode))
             ep = simulate(kw, seed=1)
             est = IBE(**estimator_model(kw))
             est.reset(x0=ep.guess)
@@ -170,7 +172,7 @@ def main(argv=None) -> int:
                 print(f"--- profile: {name} {kname} image+tangents x {args.repeats}")
                 pstats.Stats(prof).sort_stats("tottime").print_stats(8)
     if args.ibe:
-        ibe_updates()
+        ibe_updates(mode=args.mode)
     return 0
 
 

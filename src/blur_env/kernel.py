@@ -58,6 +58,8 @@ __all__ = [
     "covariance",
     "gaussian_central_moment",
     "gaussian_raw_moment",
+    "row_central_moment",
+    "row_moment",
     "sampled_central_moment",
     "sampled_moment",
     "uniform_moment",
@@ -502,6 +504,99 @@ def sampled_moment(kernel: Kernel, p: int, q: int = 0, mode: str = "point") -> f
     return _finite_moment(m, f"the kernel's moment of order (p, q) = ({p}, {q}) about the pixel origin")
 
 
+def _row_x_moments(kernel: Kernel, dy: float, mode: str):
+    """``a -> E[X^a]``: the x moments about eta0_x of a one-row sensor's image of the kernel
+    at rest, its row ``dy`` from eta0_y, the pixel box included when integrated."""
+    if isinstance(kernel, GaussianKernel):
+        if kernel.is_diagonal:  # separable: every cut has the plane's x moments (bit for bit)
+            return lambda a: sampled_central_moment(kernel, a, 0, mode)
+        if mode == "integrated":
+            raise InvalidValueError(
+                "mode='integrated' needs a diagonal kernel covariance (the camera integrates only a separable "
+                "Gaussian over its pixels)", "mode"
+            )
+        # the cut of a correlated Gaussian at y = dy: N(Sxy / Syy dy, Sxx - Sxy^2 / Syy)
+        c = kernel.cov
+        mean = (float(c[0, 1] / c[1, 1] * dy), 0.0)
+        cond = np.diag([float(c[0, 0] - c[0, 1] ** 2 / c[1, 1]), 1.0])
+        return lambda a: gaussian_raw_moment(mean, cond, a, 0)
+    mu = kernel.cut_moments(dy, mode)
+    if mode == "point":
+        return lambda a: float(mu[a])
+    # the pixel box along x: E[(X + U)^a] = sum_b C(a, b) mu_b E[U^(a - b)]
+    return lambda a: float(sum(comb(a, b) * mu[b] * uniform_moment(a - b) for b in range(a + 1)))
+
+
+def row_central_moment(kernel: Kernel, r: int, s: int = 0, mode: str = "point", row: float = 0.0) -> float:
+    """Central moment (r, s) about eta0 of the kernel as a ONE-ROW sensor at ``y = row`` samples it.
+
+    A row sensor does not see the plane's marginal of a PSF but its cut along the row (at
+    ``dy = row - eta0_y``; integrated over the row's height in ``"integrated"`` mode), and
+    every pixel's ``y`` is ``row``::
+
+        m_rs = E_cut[X^r] dy^s        X along the row about eta0_x (+ the pixel box U, integrated)
+
+    For a separable kernel (a diagonal GaussianKernel) ``E_cut[X^r]`` is the plane's
+    ``sampled_central_moment(kernel, r, 0, mode)``, bit for bit; for a correlated Gaussian
+    the cut is ``N(Sxy dy / Syy, Sxx - Sxy^2 / Syy)`` (point mode only); for a
+    :class:`SampledKernel` :meth:`SampledKernel.cut_moments`. Eq. 14 composes these with the
+    path moments of a one-axis path (the spot moving along the row).
+
+    Args:
+        kernel: any :class:`Kernel`.
+        r: the order along ``eta_x``.
+        s: the order along ``eta_y`` (``dy^s``).
+        mode: ``"point"`` or ``"integrated"``, as ``Camera.mode``.
+        row: the sensor row's y coordinate (0 for a Camera of shape (1, W)).
+
+    Returns:
+        The moment in pixels^(r + s), 1 for ``r = s = 0``.
+
+    Raises:
+        TypeError: ``kernel`` is not a Kernel, an order is not an integer or ``row`` not a
+            real number (:class:`~blur_env.errors.InvalidInputError`).
+        ValueError: an order is negative or above ``MAX_MOMENT_ORDER`` (also ``r + s``),
+            ``mode`` is unknown (or integrated with a correlated Gaussian), ``row`` is not
+            finite, the row sees no light of the kernel, or the moment overflows.
+    """
+    kernel = _kernel(kernel)
+    r, s = _order("r", r), _order("s", s)
+    _total(r, s, "r + s")
+    dy = number("row", row) - float(kernel.center[1])
+    x = _row_x_moments(kernel, dy, _mode(mode))(r)
+    what = f"the kernel's row moment of order (r, s) = ({r}, {s})"
+    if s == 0:
+        return _finite_moment(x, what)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _finite_moment(x * dy**s, what)
+
+
+def row_moment(kernel: Kernel, p: int, q: int = 0, mode: str = "point", row: float = 0.0) -> float:
+    """Moment m^Psi_pq about the pixel origin as a one-row sensor at ``y = row`` samples it.
+
+    :func:`row_central_moment` shifted to ``(eta0_x, row)`` (every pixel's y is ``row``)::
+
+        m_pq = row^q sum_r C(p, r) eta0_x^(p - r) E_cut[X^r]
+
+    Returns:
+        The moment in pixels^(p + q) (1 for ``p = q = 0``).
+
+    Raises:
+        TypeError, ValueError: as :func:`row_central_moment`.
+    """
+    kernel = _kernel(kernel)
+    p, q = _order("p", p), _order("q", q)
+    _total(p, q, "p + q")
+    y = number("row", row)
+    x = _row_x_moments(kernel, y - float(kernel.center[1]), _mode(mode))
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            m = _shifted((kernel.center[0], y), lambda r, s: x(r) if s == 0 else 0.0, p, q)
+    except OverflowError:  # a float power beyond the range
+        m = float("inf")
+    return _finite_moment(m, f"the kernel's row moment of order (p, q) = ({p}, {q}) about the pixel origin")
+
+
 def _shifted(mean, central, p: int, q: int) -> float:
     """E[(mx + X)^p (my + Y)^q] from the central moments ``central(r, s)`` (binomial sums)."""
     mx, my = float(mean[0]), float(mean[1])
@@ -605,17 +700,6 @@ class _Axis:
         self.cum = np.cumsum(pad, axis=1).reshape(-1)
         self.offsets = (np.arange(R) * L).reshape(R, 1)
 
-    def _gather(self, base: np.ndarray, u: np.ndarray, kind: str) -> np.ndarray:
-        w = _bspline_weights(u, kind)
-        c = self.flat
-        out = c[base] * w[0]
-        out += c[base + 1] * w[1]
-        out += c[base + 2] * w[2]
-        out += c[base + 3] * w[3]
-        if kind == "integral":
-            out += self.cum[base - 1]
-        return out
-
     @property
     def blocks(self) -> np.ndarray:
         """(L - 3, 5, R): at index j the coefficients j .. j + 3 of every factor and the
@@ -666,7 +750,18 @@ class _Axis:
         base = i.astype(np.int64)
         base += (_LPAD - 1) + self.offsets
         u = tc - i
-        return [self._gather(base, u, kind) for kind in kinds or ("value",)]
+        c = self.flat
+        gathered = [c[base], c[base + 1], c[base + 2], c[base + 3]]  # once for every kind
+        out = []
+        for kind in kinds or ("value",):
+            w = _bspline_weights(u, kind)
+            v = gathered[0] * w[0]
+            for m in (1, 2, 3):
+                v += gathered[m] * w[m]
+            if kind == "integral":
+                v += self.cum[base - 1]
+            out.append(v)
+        return out
 
     def combined(self, weights: np.ndarray, integral: bool = False) -> _Axis:
         """The factors mixed per row: ``weights`` (S, R) -> S splines ``sum_r weights[s, r] X_r``
@@ -674,9 +769,17 @@ class _Axis:
         ``integral``: with the running sums an antiderivative needs."""
         out = object.__new__(_Axis)
         out.R, out.n, out.L = weights.shape[0], self.n, self.L
-        pad = weights @ self.flat.reshape(self.R, self.L)
-        out.flat = pad.reshape(-1)
-        out.cum = np.cumsum(pad, axis=1).reshape(-1) if integral else None
+        if integral:  # the running sums are linear in the coefficients too: one product for both
+            both = self.__dict__.get("_flat_cum")
+            if both is None:
+                both = self._flat_cum = np.concatenate([self.flat.reshape(self.R, self.L),
+                                                        self.cum.reshape(self.R, self.L)], axis=1)
+            mixed = weights @ both
+            out.flat = np.ascontiguousarray(mixed[:, : self.L]).reshape(-1)
+            out.cum = np.ascontiguousarray(mixed[:, self.L :]).reshape(-1)
+        else:
+            out.flat = (weights @ self.flat.reshape(self.R, self.L)).reshape(-1)
+            out.cum = None
         out.offsets = (np.arange(out.R) * self.L).reshape(out.R, 1)
         return out
 
@@ -748,7 +851,8 @@ class _SplineTables:
         self.origin.setflags(write=False)
         self.x, self.y = _Axis(cx), _Axis(cy)
         self.moments = self._moment_table(cx, cy, MAX_MOMENT_ORDER)
-        self.peak_density, self.slope = self._extremes()
+        self.peak_density, self.slope, self.low_density = self._extremes()
+        self._check_shape(self.low_density)
 
     def _moment_table(self, cx: np.ndarray, cy: np.ndarray, order: int) -> np.ndarray:
         """M[a, b] = int x^a y^b phi(x, y) dx dy (pixels, about the centre), a, b <= order.
@@ -770,15 +874,38 @@ class _SplineTables:
             return (c @ E) / self.o ** (np.arange(order + 1) + 1.0)
 
         mx, my = factor(cx, self.origin[0]), factor(cy, self.origin[1])
+        # each rank's x moments, kept for a one-row sensor's cut (SampledKernel.cut_moments)
+        self.x_moments = mx
+        self.x_moments.setflags(write=False)
         M = mx.T @ my  # (order + 1, order + 1): summed over the ranks
         M /= M[0, 0]
         M.setflags(write=False)
         return M
 
-    def _extremes(self) -> tuple[float, float]:
-        """The density's max (on a grid of quarter samples, or coarser for a large table) and a
-        bound on its slope per pixel (a B-spline's slope is at most its largest coefficient
-        difference; its value at most its largest coefficient)."""
+    def _check_shape(self, low: float) -> None:
+        """Refuse an interpolant whose second moments are not positive definite: it has no
+        spot size (``std``) and no camera can image it. A table too spiky for the cubic
+        spline gives one (a PSF narrower than about a sample: the spline through it rings
+        into negative lobes that cancel its spread; ``low`` the deepest, for the message)."""
+        M = self.moments
+        var = (float(M[2, 0]), float(M[0, 2]))
+        if var[0] > 0 and var[1] > 0 and var[0] * var[1] - float(M[1, 1]) ** 2 > 0:
+            return
+        raise InvalidValueError(
+            f"SampledKernel.psf is too spiky for its cubic B-spline interpolation: the spline through it "
+            f"rings into negative lobes (down to {-low / self.peak_density:.1%} of its peak) that leave its "
+            f"second moments (var_x {var[0]:.3g}, var_y {var[1]:.3g}, cov {float(M[1, 1]):.3g} pixels^2 about "
+            f"its origin) not positive definite, so the kernel has no spot size. The table undersamples its "
+            f"PSF (a spot narrower than about a sample, e.g. one bright sample among zeros): sample it finer "
+            f"(a larger oversampling, 2 samples or more per FWHM) or smooth it (e.g. convolve it with a "
+            f"Gaussian of one sample) before building the kernel",
+            "SampledKernel.psf",
+        )
+
+    def _extremes(self) -> tuple[float, float, float]:
+        """The density's max and min (on a grid of quarter samples, or coarser for a large
+        table) and a bound on its slope per pixel (a B-spline's slope is at most its largest
+        coefficient difference; its value at most its largest coefficient)."""
 
         def grid(axis: _Axis) -> np.ndarray:
             step = max(0.25, (axis.n + 3) / 1024.0)
@@ -786,12 +913,13 @@ class _SplineTables:
 
         X = self.x.evaluate(grid(self.x))  # (R, gx)
         Y = self.y.evaluate(grid(self.y))
-        peak = float(np.max(Y.T @ X))
+        density = Y.T @ X
+        peak, low = float(np.max(density)), float(np.min(density))
         cx = self.x.flat.reshape(self.x.R, -1)
         cy = self.y.flat.reshape(self.y.R, -1)
         slope_x = np.sum(np.max(np.abs(np.diff(cx, axis=1)), axis=1) * np.max(np.abs(cy), axis=1)) * self.o
         slope_y = np.sum(np.max(np.abs(cx), axis=1) * np.max(np.abs(np.diff(cy, axis=1)), axis=1)) * self.o
-        return peak, float(max(slope_x, slope_y))
+        return peak, float(max(slope_x, slope_y)), low
 
 
 def _psf_table(value) -> np.ndarray:
@@ -866,6 +994,14 @@ class SampledKernel(Kernel):
     spline's antiderivative). Its moments (eq. 15, :meth:`moment`), ``cov`` and ``std`` are
     the interpolant's, exactly.
 
+    Spiky tables: a cubic spline through non-negative samples undershoots between them, by
+    about 1 % of its peak or less for a well-sampled PSF (a Gaussian of 0.6 samples or wider:
+    0.05 %; an Airy pattern at 2 samples per lambda/D: 0.9 %, at 4: 0.01 %), by 4-13 % for
+    an undersampled one (a Gaussian of 0.4-0.5 samples, an Airy pattern at 1 sample per
+    lambda/D: 10 %, one bright sample among zeros: 13 %): :attr:`undershoot`. The lobes render as they are (a
+    camera's noise clips a frame at 0). A table whose interpolant's second moments are not
+    positive definite (a spike on a small table: no spot size, no ``std``) is refused.
+
     Args:
         psf: (h, w) finite, non-negative samples, not all zero, at most 2^22; any scale
             (normalized internally); stored as a read-only copy.
@@ -882,7 +1018,8 @@ class SampledKernel(Kernel):
     Raises:
         InvalidInputError: a field of the wrong kind (its ``field`` names it,
             ``SampledKernel.psf`` ...).
-        InvalidValueError: a field out of range.
+        InvalidValueError: a field out of range, or a ``psf`` too spiky for the spline (its
+            interpolant's second moments not positive definite; the message says what to do).
 
     SampledKernels compare by value (``psf`` elementwise) and are unhashable.
     """
@@ -929,6 +1066,13 @@ class SampledKernel(Kernel):
         return self._amplitude * self._tables.peak_density
 
     @property
+    def undershoot(self) -> float:
+        """The interpolant's deepest negative lobe relative to its peak (0 when it is
+        non-negative), on the grid :attr:`peak` is found on: about 0.01 or less for a
+        well-sampled table, 0.04-0.13 for a spiky, undersampled one."""
+        return max(0.0, -self._tables.low_density / self._tables.peak_density)
+
+    @property
     def rank(self) -> int:
         """R, the number of separable terms the renderer sums."""
         return self._tables.rank
@@ -964,6 +1108,53 @@ class SampledKernel(Kernel):
         """
         a, b = _order("a", a), _order("b", b)
         return float(self._tables.moments[a, b] * self.width[0] ** a * self.width[1] ** b)
+
+    def cut_moments(self, dy: float, mode: str = "point") -> np.ndarray:
+        """The normalized moments along x of the PSF's cut at the row offset ``dy`` from eta0.
+
+        What a one-row sensor sees of a non-separable PSF: not the plane's marginal but the
+        profile along its row, at ``y = eta0_y + dy`` (``"point"``), or integrated over the
+        row's height ``y - eta0_y in [dy - 1/2, dy + 1/2]`` (``"integrated"``; the pixel box
+        along x is :func:`row_central_moment`'s)::
+
+            g(x)  = sum_r w_r X_r(ox + o x / s_x)        w_r = Y_r(oy + o dy / s_y)  (point)
+            mu_a  = int x^a g / int g = s_x^a sum_r w_r m_ra / sum_r w_r m_r0
+
+        ``m_ra`` the rank-r factor's exact x moments (the spline's, as :meth:`moment`'s).
+
+        Args:
+            dy: the row's offset from the centre, ``row - eta0_y`` (pixels).
+            mode: ``"point"`` or ``"integrated"``.
+
+        Returns:
+            (MAX_MOMENT_ORDER + 1,) ``mu_a`` about the centre (pixels^a), ``mu_0 = 1``.
+
+        Raises:
+            InvalidInputError: ``dy`` is not a real number.
+            InvalidValueError: ``dy`` is not finite, or the row sees no light of the kernel
+                (its cut integrates to <= 0; ``field`` "row"); ValueError: a moment overflows.
+        """
+        dy = number("dy", dy)
+        tab = self._tables
+        st = tab.o / float(self.width[1])
+        t0 = tab.origin[1] + dy * st
+        if _mode(mode) == "point":
+            w = tab.y.evaluate(np.array([t0]))[:, 0]
+        else:
+            S = tab.y.evaluate(np.array([t0 + 0.5 * st, t0 - 0.5 * st]), "integral")
+            w = S[:, 0] - S[:, 1]
+        with np.errstate(over="ignore", invalid="ignore"):
+            g = w @ tab.x_moments  # (order + 1,)
+            mu = (g / g[0]) * float(self.width[0]) ** np.arange(g.size) if g[0] > 0 else None
+        if mu is None:
+            raise InvalidValueError(
+                f"row: the sensor row at dy = {dy:g} px from the kernel's centre sees no light of it (its cut "
+                f"integrates to {float(g[0]):g}): its moments along the row are undefined", "row"
+            )
+        if not np.all(np.isfinite(mu)):
+            raise ValueError(f"the moments of the kernel's cut at dy = {dy:g} px overflow the float range")
+        mu.setflags(write=False)
+        return mu
 
     def moment(self, p: int, q: int = 0, mode: str = "point") -> float:
         """Kernel moment m^Psi_pq (eq. 15) about the pixel origin, as ``mode`` samples it.

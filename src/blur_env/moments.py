@@ -31,8 +31,15 @@ from math import comb
 import numpy as np
 
 from .errors import InvalidInputError
-from .kernel import MAX_MOMENT_ORDER, Kernel, sampled_central_moment, sampled_moment
-from .validation import integer, real_array
+from .kernel import (
+    MAX_MOMENT_ORDER,
+    Kernel,
+    row_central_moment,
+    row_moment,
+    sampled_central_moment,
+    sampled_moment,
+)
+from .validation import integer, number, real_array
 
 __all__ = [
     "MAX_MOMENT_ORDER",
@@ -192,7 +199,7 @@ def path_moment_vector(outputs, order: int) -> np.ndarray:
     return table.reshape(table.shape[:-2] + ((order + 1) ** 2,))
 
 
-def kernel_moment_function(kernel: Kernel, mode: str = "point", about: str = "origin"):
+def kernel_moment_function(kernel: Kernel, mode: str = "point", about: str = "origin", row: float | None = None):
     """The kernel moments ``(r, s) -> m^Psi_rs`` that eq. 14 needs, as the camera samples them.
 
     Args:
@@ -202,14 +209,21 @@ def kernel_moment_function(kernel: Kernel, mode: str = "point", about: str = "or
         about: ``"origin"`` for image moments about the pixel origin (eq. 12 as it stands;
             :func:`blur_env.kernel.sampled_moment`), ``"center"`` for image moments in
             coordinates ``eta - eta0`` (:func:`blur_env.kernel.sampled_central_moment`).
+        row: None for a 2-D sensor (the plane's moments); for a ONE-ROW sensor the y
+            coordinate of its row (0 for a Camera of shape (1, W)): the moments of what
+            that row sees, the PSF's cut along it (:func:`blur_env.kernel.row_moment`,
+            :func:`blur_env.kernel.row_central_moment`). A non-separable PSF's cut has other
+            moments than its marginal; a diagonal Gaussian's ``(r, 0)`` are the plane's, bit
+            for bit.
 
     Returns:
         A function ``f(r, s) -> float``, to pass to :func:`moment_composition_matrix`.
 
     Raises:
-        TypeError: ``kernel`` is not a Kernel, or ``mode`` or ``about`` not a string
-            (:class:`~blur_env.errors.InvalidInputError`).
-        ValueError: ``mode`` or ``about`` is unknown.
+        TypeError: ``kernel`` is not a Kernel, ``mode`` or ``about`` not a string, or
+            ``row`` not a real number (:class:`~blur_env.errors.InvalidInputError`).
+        ValueError: ``mode`` or ``about`` is unknown, ``row`` not finite, or (with ``row``)
+            the row sees no light of the kernel.
     """
     if not isinstance(kernel, Kernel):
         raise InvalidInputError(f"kernel must be a Kernel (GaussianKernel, SampledKernel), got {kernel!r}", "kernel")
@@ -218,11 +232,17 @@ def kernel_moment_function(kernel: Kernel, mode: str = "point", about: str = "or
     if not isinstance(about, str):
         raise InvalidInputError(f"about must be 'origin' or 'center', got {about!r}")
     sampled_moment(kernel, 0, 0, mode)  # validates the mode
+    if about not in ("origin", "center"):
+        raise ValueError(f"about must be 'origin' or 'center', got {about!r}")
+    if row is not None:
+        y = number("row", row)
+        row_central_moment(kernel, 0, 0, mode, y)  # the row must see the kernel's light
+        if about == "origin":
+            return lambda r, s: row_moment(kernel, r, s, mode, y)
+        return lambda r, s: row_central_moment(kernel, r, s, mode, y)
     if about == "origin":
         return lambda r, s: sampled_moment(kernel, r, s, mode)
-    if about == "center":
-        return lambda r, s: sampled_central_moment(kernel, r, s, mode)
-    raise ValueError(f"about must be 'origin' or 'center', got {about!r}")
+    return lambda r, s: sampled_central_moment(kernel, r, s, mode)
 
 
 def moment_composition_matrix(orders, kernel_moment, order: int | None = None) -> np.ndarray:
@@ -281,12 +301,14 @@ def moment_composition_matrix(orders, kernel_moment, order: int | None = None) -
 
 
 def combined_moment(
-    kernel: Kernel, outputs, p: int, q: int = 0, mode: str = "point"
+    kernel: Kernel, outputs, p: int, q: int = 0, mode: str = "point", row: float | None = None
 ) -> np.ndarray:
     """m^C_pq of the streak predicted by eq. 14 from kernel moments and path moments.
 
     About the pixel origin, with the kernel moments of ``mode`` (the camera's sampling:
-    ``"point"`` or ``"integrated"``); ``outputs`` (..., Ne, axes).
+    ``"point"`` or ``"integrated"``); ``outputs`` (..., Ne, axes). ``row``: None for a 2-D
+    sensor, the row's y coordinate for a one-row sensor (its PSF cut's moments, see
+    :func:`kernel_moment_function`; the path then moves along the row only).
 
     Returns:
         The predicted image moment, shape ``...``.
@@ -298,7 +320,7 @@ def combined_moment(
     """
     p, q = _order("p", p), _order("q", q)
     _total(p, q)
-    K = moment_composition_matrix([(p, q)], kernel_moment_function(kernel, mode))
+    K = moment_composition_matrix([(p, q)], kernel_moment_function(kernel, mode, row=row))
     with np.errstate(over="ignore", invalid="ignore"):
         out = path_moment_vector(outputs, p + q) @ K[0]
     return _finite(out, f"the combined moment of order (p, q) = ({p}, {q})")

@@ -19,7 +19,8 @@ one small patch per step and scattered with ``bincount``.
 A :class:`~blur_env.kernel.SampledKernel` (a PSF table: R separable terms, each a cubic
 B-spline per axis) renders on the same assemblies with each step's R terms as R steps,
 over its finite support (no truncation radius); on a row sensor its R terms collapse into
-one spline per step (the row's y factors mix the x factors' coefficients). With
+one spline per step (the row's y factors mix the x factors' coefficients). Pixel integrals
+take the spline's antiderivative at each pixel edge, shared by the two pixels it separates. With
 ``kernel_jacobian`` the renderer also returns d image / d (log f, log sx, log sy) of
 :meth:`~blur_env.kernel.Kernel.scaled`, for both kernels.
 
@@ -441,7 +442,9 @@ def _table_profiles(axis, idx: np.ndarray, p: np.ndarray, origin: float, st: flo
         integrated:  v = (S(t+) - S(t-)) / st      dv/dp = X(t-) - X(t+)
                      k = v - ((x + 1/2) X(t+) - (x - 1/2) X(t-))         t+- = t +- st / 2
 
-    ``S`` the spline's antiderivative (exact), ``k`` = d v / d log s at s = 1.
+    ``S`` the spline's antiderivative (exact), ``k`` = d v / d log s at s = 1; a pixel's
+    ``t+`` is the next one's ``t-``, so integrated windows evaluate their w + 1 edges once
+    (:func:`_edge_profiles`).
     """
     x = idx - p[..., None]
     lead = x.shape[:-2] + (x.shape[-2] * axis.R, x.shape[-1])
@@ -456,21 +459,42 @@ def _table_profiles(axis, idx: np.ndarray, p: np.ndarray, origin: float, st: flo
         else:
             v = axis.evaluate(t)
     else:
-        tp = origin + (x + 0.5) * st
-        tm = origin + (x - 0.5) * st
-        if grad or kgrad:
-            v, gp = axis.evaluate_many(tp, "integral", "value")
-            vm, gm = axis.evaluate_many(tm, "integral", "value")
-        else:
-            v, vm = axis.evaluate(tp, "integral"), axis.evaluate(tm, "integral")
-        v -= vm
-        v *= 1.0 / st
-        if grad or kgrad:
-            dv = gm - gp
-            if kgrad:
-                xe = x[..., None, :]
-                k = v - ((xe + 0.5) * gp - (xe - 0.5) * gm)
+        v, dv, k = _edge_profiles(axis, x, origin, st, grad or kgrad, kgrad, axis.evaluate_many)
     return tuple(None if a is None else a.reshape(lead) for a in (v, dv if grad else None, k))
+
+
+def _edge_profiles(axis, x: np.ndarray, origin: float, st: float, slope: bool, log_width: bool, evaluate):
+    """Integrated profiles (..., R, w) of windows of CONSECUTIVE pixels at offsets ``x``
+    (..., w): pixel c's right edge is pixel c + 1's left one, so the spline (antiderivative
+    and value) is evaluated at the w + 1 edges once, not at 2 w points::
+
+        v = (S(t_{c+1}) - S(t_c)) / st     dv/dp = X(t_c) - X(t_{c+1})
+        k = v - (x_{c+1} X(t_{c+1}) - x_c X(t_c))            t_c = origin + st x_c
+
+    at the edges ``x_c`` (left) and ``x_{c+1}`` (right); ``evaluate`` is the axis' gather
+    (``evaluate_many`` per rank, ``evaluate_rows`` one spline per row)."""
+    w = x.shape[-1]
+    xe = np.empty(x.shape[:-1] + (w + 1,))
+    xe[..., :w] = x
+    xe[..., :w] -= 0.5
+    xe[..., w] = x[..., -1] + 0.5
+    te = xe * st
+    te += origin
+    if not slope:
+        (S,) = evaluate(te, "integral")
+        v = S[..., 1:] - S[..., :-1]
+        v *= 1.0 / st
+        return v, None, None
+    S, g = evaluate(te, "integral", "value")
+    v = S[..., 1:] - S[..., :-1]
+    v *= 1.0 / st
+    dv = g[..., :-1] - g[..., 1:]
+    k = None
+    if log_width:
+        xg = g * (xe[..., None, :] if g.ndim > xe.ndim else xe)
+        k = xg[..., :-1] - xg[..., 1:]
+        k += v
+    return v, dv, k
 
 
 def _row_factor(axis, x: np.ndarray, origin: float, st: float, mode: str, slope: bool, log_width: bool):
@@ -487,20 +511,7 @@ def _row_factor(axis, x: np.ndarray, origin: float, st: float, mode: str, slope:
         if log_width:
             k = x * dv
         return v, dv, k
-    tp = origin + (x + 0.5) * st
-    tm = origin + (x - 0.5) * st
-    if slope or log_width:
-        v, gp = axis.evaluate_rows(tp, "integral", "value")
-        vm, gm = axis.evaluate_rows(tm, "integral", "value")
-    else:
-        (v,), (vm,) = axis.evaluate_rows(tp, "integral"), axis.evaluate_rows(tm, "integral")
-    v -= vm
-    v *= 1.0 / st
-    if slope or log_width:
-        dv = gm - gp
-        if log_width:
-            k = v - ((x + 0.5) * gp - (x - 0.5) * gm)
-    return v, dv, k
+    return _edge_profiles(axis, x, origin, st, slope or log_width, log_width, axis.evaluate_rows)
 
 
 def _sampled_row(p: np.ndarray, tab, st: tuple[float, float], mode: str, W: int, scale: float, T, kjac: bool):
@@ -548,29 +559,52 @@ def _sampled_row(p: np.ndarray, tab, st: tuple[float, float], mode: str, W: int,
     return _with_k(out, K)
 
 
-def _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T):
+def _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T, kx=None, ky=None):
     """:func:`_assemble_dense` for a sampled kernel's R terms per step, skipping the
     parameters a tangent axis never moves (with two axes, each state moves one: half the
-    products)."""
+    products); with the log-width profiles ``kx``, ``ky`` also the kernel Jacobian's width
+    images ``Ey^T Kx`` and ``Ky^T Ex`` from the same dense profiles (no second image).
+
+    Returns:
+        ``(image, J, K)``, J None without ``T``, K (..., 2, H, W) None without ``kx``.
+    """
     H, W = shape
     Ex = _dense_profile(ex, cols, padx, W)
     EyT = np.swapaxes(_dense_profile(ey, rows, pady, H), -1, -2)
-    image = scale * (EyT @ Ex)
+    image = EyT @ Ex
+    image *= scale
+    J = K = None
+    if kx is not None:
+        K = np.empty(image.shape[:-2] + (2, H, W))
+        np.matmul(EyT, _dense_profile(kx, cols, padx, W), out=K[..., 0, :, :])
+        np.matmul(np.swapaxes(_dense_profile(ky, rows, pady, H), -1, -2), Ex, out=K[..., 1, :, :])
+        K *= scale
     if T is None:
-        return image
+        return image, J, K
     lead = tuple(range(T.ndim - 2))
-    J = np.zeros(image.shape[:-2] + (T.shape[-1], H, W))
+    nP = T.shape[-1]
     ax = np.flatnonzero(np.any(T[..., 0, :], axis=lead))
     ay = np.flatnonzero(np.any(T[..., 1, :], axis=lead))
+    J = np.empty(image.shape[:-2] + (nP, H, W))
     if ax.size:
-        Tx = np.moveaxis(T[..., 0, :][..., ax], -1, -2)[..., :, :, None]  # (..., Px, Ne R, 1)
-        J[..., ax, :, :] = EyT[..., None, :, :] @ (_dense_profile(dex, cols, padx, W)[..., None, :, :] * Tx)
+        Tx = np.swapaxes(T[..., 0, :][..., ax], -1, -2)[..., :, :, None]  # (..., Px, Ne R, 1)
+        jx = EyT[..., None, :, :] @ (_dense_profile(dex, cols, padx, W)[..., None, :, :] * Tx)
     if ay.size:
-        Ty = np.moveaxis(T[..., 1, :][..., ay], -1, -2)[..., :, :, None]
+        Ty = np.swapaxes(T[..., 1, :][..., ay], -1, -2)[..., :, :, None]
         dEy = _dense_profile(dey, rows, pady, H)
-        J[..., ay, :, :] += np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
+        jy = np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
+    if np.array_equal(np.concatenate([ax, ay]), np.arange(nP)):
+        # the x parameters, then the y ones (each moves one axis): two blocks, no zeros, no sum
+        J[..., : ax.size, :, :] = jx if ax.size else 0.0
+        J[..., ax.size :, :, :] = jy if ay.size else 0.0
+    else:
+        J.fill(0.0)
+        if ax.size:
+            J[..., ax, :, :] = jx
+        if ay.size:
+            J[..., ay, :, :] += jy
     J *= scale
-    return image, J
+    return image, J, K
 
 
 def _render_sampled(p: np.ndarray, kernel: SampledKernel, shape: tuple[int, int], scale: float, T,
@@ -597,13 +631,19 @@ def _render_sampled(p: np.ndarray, kernel: SampledKernel, shape: tuple[int, int]
     ex, dex, kx = _table_profiles(tab.x, cols, p[..., 0], ox, st_x, mode, grad, kjac)
     ey, dey, ky = _table_profiles(tab.y, rows, p[..., 1], oy, st_y, mode, grad, kjac)
     if R > 1:  # each rank of a step is a step of its own (same window, same tangents)
-        cols, rows = np.repeat(cols, R, axis=-2), np.repeat(rows, R, axis=-2)
+        if padx or not dense:  # a whole axis (no padding) needs no index per rank
+            cols = np.repeat(cols, R, axis=-2)
+        if pady or not dense:
+            rows = np.repeat(rows, R, axis=-2)
         if T is not None:
             T = np.repeat(T, R, axis=-3)
+    if dense:
+        image, J, K = _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T,
+                                     *((kx, ky) if kjac else ()))
+        return _with_k(image if J is None else (image, J), K)
     K = None
     if kjac:
-        K = (_sampled_dense(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex))[1] if dense
-             else _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex)))
+        K = _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex))
     if path_jacobian:
         scatter = _Scatter(cols, rows, padx, pady, shape)
         image = scale * scatter(_outer(ey, ex))
@@ -612,8 +652,6 @@ def _render_sampled(p: np.ndarray, kernel: SampledKernel, shape: tuple[int, int]
         if R > 1:  # (..., Ne R, 2, H, W): sum each step's ranks
             J = J.reshape(p.shape[:-1] + (R, 2, H, W)).sum(axis=-4)
         return _with_k((image, J), K)
-    if dense:
-        return _with_k(_sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T), K)
     scatter = _Scatter(cols, rows, padx, pady, shape)
     image = scale * scatter(_outer(ey, ex))
     if T is None:

@@ -15,7 +15,7 @@ from blur_env import (
     path_moment,
     render,
 )
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.kernel import gaussian_central_moment, sampled_central_moment, sampled_moment
 from blur_env.moments import (
     kernel_moment_function,
@@ -431,3 +431,56 @@ def test_kernel_moment_function_of_a_sampled_kernel():
             for r, q in [(1, 0), (2, 0), (1, 1), (0, 3), (4, 0)]:
                 assert fs(r, q) == pytest.approx(fg(r, q), rel=1e-6, abs=1e-9)
         assert combined_moment(s, y, 2, 1, mode) == pytest.approx(combined_moment(g, y, 2, 1, mode), rel=1e-6)
+
+
+@SETTINGS
+@given(
+    sx=st.floats(0.5, 40.0),
+    sy=st.floats(0.5, 40.0),
+    cx=st.floats(-50.0, 2000.0),
+    cy=st.floats(-3.0, 3.0),
+    row=st.floats(-2.0, 2.0),
+    mode=st.sampled_from(["point", "integrated"]),
+)
+def test_row_moments_of_a_separable_gaussian_are_the_planes_bit_for_bit(sx, sy, cx, cy, row, mode):
+    """A diagonal Gaussian is separable: the row's cut has the plane's x moments, exactly (the
+    moment estimators' fingerprint on a row sensor does not move)."""
+    k = GaussianKernel((sx, sy), 100.0, (cx, cy))
+    for about in ("origin", "center"):
+        plane, cut = kernel_moment_function(k, mode, about), kernel_moment_function(k, mode, about, row=row)
+        for r in range(7):
+            assert cut(r, 0) == plane(r, 0)
+    center = kernel_moment_function(k, mode, "center", row=row)
+    assert center(2, 1) == pytest.approx(center(2, 0) * (row - cy), rel=1e-12, abs=1e-300)
+    assert kernel_moment_function(k, mode, "origin", row=row)(0, 2) == pytest.approx(row * row, rel=1e-12)
+
+
+def test_row_moments_of_a_correlated_gaussian_are_its_cuts():
+    """Point-sampled on a row, a correlated Gaussian shows its conditional Gaussian along the
+    row: mean Sxy dy / Syy, variance Sxx - Sxy^2 / Syy (the plane's are off)."""
+    cov = [[9.0, 3.0], [3.0, 4.0]]
+    k = GaussianKernel(cov, 100.0, (60.0, 1.5))  # the row y = 0 is dy = -1.5 from the centre
+    img = render(np.array([[60.0, 1.5]]), k, (1, 120), 1.0, tol=1e-14)
+    f = kernel_moment_function(k, "point", "origin", row=0.0)
+    for p in (1, 2, 3, 4):
+        assert f(p, 0) == pytest.approx(image_moment(img, p), rel=1e-10)
+    c = kernel_moment_function(k, "point", "center", row=0.0)
+    assert c(1, 0) == pytest.approx(3.0 / 4.0 * -1.5, rel=1e-12)
+    assert c(2, 0) - c(1, 0) ** 2 == pytest.approx(9.0 - 9.0 / 4.0, rel=1e-12)
+    assert abs(kernel_moment_function(k, "point")(1, 0) - image_moment(img, 1)) > 1.0
+    with pytest.raises(InvalidValueError, match="diagonal") as info:
+        kernel_moment_function(k, "integrated", row=0.0)
+    assert info.value.field == "mode"
+
+
+def test_kernel_moment_function_refuses_a_bad_row():
+    k = GaussianKernel(2.0, 100.0, (30.0, 0.0))
+    with pytest.raises(InvalidInputError) as info:
+        kernel_moment_function(k, "point", row="0")
+    assert info.value.field == "row"
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(InvalidValueError) as info:
+            kernel_moment_function(k, "point", row=bad)
+        assert info.value.field == "row"
+    with pytest.raises(ValueError, match="about"):
+        kernel_moment_function(k, "point", about="middle", row=0.0)

@@ -10,8 +10,14 @@ from hypothesis import strategies as st
 
 import blur_env  # noqa: F401  (registers the env)
 from blur_env import Camera, GaussianKernel, InvalidInputError, InvalidValueError, Kernel, SampledKernel, render
-from blur_env.kernel import DEFAULT_FLUX, sampled_central_moment, sampled_moment
-from blur_env.moments import combined_moment, image_moment, kernel_moment_function
+from blur_env.kernel import DEFAULT_FLUX, row_central_moment, row_moment, sampled_central_moment, sampled_moment
+from blur_env.moments import (
+    combined_moment,
+    image_moment,
+    kernel_moment_function,
+    moment_composition_matrix,
+    path_moment_vector,
+)
 
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True, database=None)
 MODES = ("point", "integrated")
@@ -440,3 +446,109 @@ def test_cramer_rao_bound_with_a_sampled_gaussian_is_the_gaussians():
     a = cramer_rao_bound(lifted, Camera(kernel=g), theta, inputs)
     b = cramer_rao_bound(lifted, Camera(kernel=SampledKernel.from_gaussian(g)), theta, inputs)
     assert np.allclose(a, b, rtol=1e-3)
+
+
+# --- a one-row sensor sees the PSF's cut ---------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("cy", [0.0, 0.6, -1.3])
+def test_a_row_sensor_sees_the_psfs_cut(mode, cy):
+    """A 1-row camera images the non-separable PSF's cut along its row (at dy = -cy, integrated
+    over the row's height): the still frame's moments and eq. 14 of a streak along the row are
+    the row moments, not the plane's. (Orders up to 3: a cubic spline sampled at its knots
+    reproduces cubics; its 4th moment differs from its samples' by 1/30 sample^4.)"""
+    k = SampledKernel(_two_spots(), 1, 1e5, (40.0, cy))  # spots 2 px wide: no aliasing
+    img = render(np.array([[40.0, cy]]), k, (1, 80), 1.0, mode=mode)
+    for p in (1, 2, 3):
+        assert row_moment(k, p, 0, mode, 0.0) == pytest.approx(image_moment(img, p), rel=1e-10)
+    assert abs(sampled_moment(k, 1, 0, mode) - image_moment(img, 1)) > 0.02  # the plane's: off
+    mu = k.cut_moments(-cy, mode)
+    box = 0.0 if mode == "point" else 1.0 / 12.0
+    assert mu[0] == 1.0 and row_central_moment(k, 2, 0, mode, 0.0) == pytest.approx(mu[2] + box, rel=1e-14)
+    y = np.cumsum(np.random.default_rng(1).normal(0.0, 0.7, (25, 1)), axis=0)
+    streak = render(np.column_stack([40.0 + y[:, 0], np.full(25, cy)]), k, (1, 80), 1.0, mode=mode)
+    f = kernel_moment_function(k, mode, "origin", row=0.0)
+    for p in (1, 2, 3):
+        K = moment_composition_matrix([(p, 0)], f, p)
+        assert float(path_moment_vector(y, p) @ K[0]) == pytest.approx(image_moment(streak, p), rel=1e-10)
+        assert combined_moment(k, y, p, 0, mode, row=0.0) == pytest.approx(image_moment(streak, p), rel=1e-10)
+    center = kernel_moment_function(k, mode, "center", row=0.0)
+    assert center(1, 1) == pytest.approx(center(1, 0) * -cy, abs=1e-15)
+
+
+def test_row_moments_follow_the_width_and_refuse_a_dark_row():
+    k = SampledKernel(_two_spots(), 1, 1e5, (40.0, 0.0))
+    s = k.scaled(1.7, (1.5, 0.8))
+    img = render(np.array([[40.0, 0.0]]), s, (1, 80), 1.0, mode="integrated")
+    assert row_moment(s, 2, 0, "integrated") == pytest.approx(image_moment(img, 2), rel=1e-10)
+    assert s.cut_moments(0.0)[2] == pytest.approx(1.5**2 * k.scaled(1.0, (1.0, 0.8)).cut_moments(0.0)[2], rel=1e-12)
+    far = SampledKernel(_two_spots(), 1, 1e5, (40.0, 30.0))  # the table spans +-20 px: row 0 is dark
+    with pytest.raises(InvalidValueError, match="sees no light") as info:
+        kernel_moment_function(far, "point", row=0.0)
+    assert info.value.field == "row"
+    with pytest.raises(ValueError, match="sees no light"):
+        row_central_moment(far, 1, 0, "integrated", 0.0)
+
+
+# --- spiky tables ----------------------------------------------------------------------------
+
+
+def test_a_spiky_table_is_refused_at_construction_naming_the_psf():
+    """One bright sample on a 4 x 4 table: the spline through it rings into lobes that leave
+    its second moments negative (no std: Camera used to refuse a NaN). SampledKernel refuses
+    it, saying why and what to do; the same spike smoothed by one sample is a kernel."""
+    import warnings
+
+    from scipy.ndimage import gaussian_filter
+
+    spike = np.zeros((4, 4))
+    spike[1, 2] = 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning on the way
+        with pytest.raises(InvalidValueError, match="too spiky") as info:
+            SampledKernel(spike)
+    assert info.value.field == "SampledKernel.psf"
+    for words in ("negative lobes", "not positive definite", "sample it finer", "smooth it"):
+        assert words in str(info.value)
+    smooth = SampledKernel(gaussian_filter(np.pad(spike, 3), 1.0, mode="constant"), center=(8.0, 8.0))
+    assert np.all(np.isfinite(smooth.std)) and np.all(smooth.std > 0) and smooth.undershoot < 0.01
+    assert Camera(shape=(16, 16), kernel=smooth).kernel == smooth
+
+
+def test_undershoot_measures_the_splines_negative_lobes():
+    """A well-sampled table's spline barely undershoots; a spike's rings by 13 % (kept: its
+    second moments are positive) and renders those lobes as they are."""
+    g = SampledKernel.from_gaussian(GaussianKernel(2.0, 100.0, (20.0, 20.0)))
+    assert 0.0 <= g.undershoot < 1e-3
+    spike = np.zeros((9, 9))
+    spike[4, 4] = 1.0
+    k = SampledKernel(spike, center=(20.0, 20.0))
+    assert k.undershoot == pytest.approx(0.127, abs=0.005)
+    img = render(np.array([[20.5, 20.0]]), k, (40, 40), 1.0)
+    assert img.min() < 0 and np.all(k.std > 0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("shape", [(64, 64), (20, 24)])  # padded windows; windows that are the whole axis
+def test_dense_assembly_of_a_rank_r_kernel_is_the_scatters(mode, shape):
+    """The dense product's image, tangent images (parameters in x-then-y blocks, in any order,
+    or moving nothing) and kernel Jacobian equal the per-step scatter's (path_jacobian)."""
+    H, W = shape
+    k = SampledKernel(_two_spots(), 2, 1e5, (W / 2, H / 2))
+    assert k.rank > 1
+    pos = np.broadcast_to(k.center, (2, 6, 2)) + np.random.default_rng(3).normal(0.0, 1.5, (2, 6, 2))
+    img_s, P, K_s = render(pos, k, shape, 0.01, mode=mode, path_jacobian=True, kernel_jacobian=True)
+    rng = np.random.default_rng(4)
+    blocks = np.zeros(pos.shape + (4,))
+    blocks[..., 0, :2] = rng.normal(size=pos.shape[:-1] + (2,))
+    blocks[..., 1, 2:] = rng.normal(size=pos.shape[:-1] + (2,))
+    for T in (blocks, blocks[..., [2, 0, 3, 1]], np.concatenate([blocks, np.zeros(pos.shape + (1,))], -1),
+              rng.normal(size=pos.shape + (3,))):
+        img, J, K = render(pos, k, shape, 0.01, tangents=T, mode=mode, kernel_jacobian=True)
+        scale = np.max(np.abs(J))
+        assert np.allclose(np.einsum("...iak,...iahw->...khw", T, P), J, rtol=0, atol=1e-12 * scale)
+        assert np.allclose(img, img_s, rtol=0, atol=1e-12 * img.max())
+        assert np.allclose(K, K_s, rtol=0, atol=1e-12 * np.max(np.abs(K)))
+        img2, J2 = render(pos, k, shape, 0.01, tangents=T, mode=mode)
+        assert np.array_equal(img2, img) and np.array_equal(J2, J)

@@ -49,6 +49,9 @@ and orders >= 2 overshoot and diverge from priors that are tens of percent off. 
 generally, can still diverge from a far prior: one linearization per frame is all an EKF
 does; an estimate that leaves the sensor is then reported as not converged.) With
 ``Camera(mode="integrated")`` the kernel moments include the pixel box (variance + 1/12).
+On a one-row sensor (``camera.shape[0] == 1``) ``mPsi`` are the moments of the PSF's cut
+along the row (``kernel_moment_function(..., row=0.0)``), what the row sees of a
+non-separable PSF; a separable one's (a diagonal Gaussian's) are the plane's.
 
 Defaults of the covariances (``P0=None``, ``Q=None``), per axis: ``W = Bs_a Bs_a^T``, the
 state covariance one frame period of unit white input produces, scaled so that the output
@@ -149,8 +152,11 @@ class MomentEKF(Estimator):
 
         # eq. 14 as a constant matrix: h = K vec(mdelta), mdelta[r, s] for r, s <= order
         K1 = self.order + 1
+        # a one-row sensor (y = 0) sees the PSF's cut along its row: its moments, not the
+        # plane's (the same for a separable PSF, bit for bit for a diagonal Gaussian)
+        row = 0.0 if cam.shape[0] == 1 else None
         self._K = moment_composition_matrix(
-            self.orders, kernel_moment_function(kern, cam.mode, about="center"), self.order
+            self.orders, kernel_moment_function(kern, cam.mode, about="center", row=row), self.order
         )
         # a constant piece of the path moments: the outer products O_a[i]^T O_b[i] of the
         # output sensitivities

@@ -13,7 +13,9 @@ background-subtracted frame (eq. 12). Like every estimator's, ``measure`` and
 ``predict_moment`` work about the kernel centre ``eta0`` (``m1 - eta0``, predicted as
 ``(Psi1 - eta0) + Cs x + Ds vec(us)``, the kernel's first moments about its centre as the
 camera samples them, :func:`blur_env.moments.kernel_moment_function`; zero for a
-Gaussian), so the residual is the same either way.
+Gaussian), so the residual is the same either way. On a one-row sensor they are the
+moments of the PSF's cut along the row (``row=0.0``), what the row sees of a
+non-separable PSF.
 The paper's update, eq. 21::
 
     x(j+1, 0) = x(j, N) + L (m1(j) - m1hat(j)),       x(j, N) = As x(j, 0) + Bs vec(us(j))
@@ -221,10 +223,14 @@ class MBE1(Estimator):
         if not np.all(np.isfinite(self.L)) or not np.all(np.isfinite(self.Lpost)):
             raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
         kern = self.camera.kernel
-        self.Psi1 = np.array([kern.moment(1, 0), kern.moment(0, 1)])[: self.axes]
+        # a one-row sensor (y = 0) sees the PSF's cut along its row, whose moments are not
+        # the plane's unless the PSF is separable (a diagonal Gaussian's are, bit for bit)
+        row = 0.0 if self.camera.shape[0] == 1 else None
+        origin = kernel_moment_function(kern, "point", about="origin", row=row)
+        self.Psi1 = np.array([origin(1, 0), origin(0, 1)])[: self.axes]
         # Psi1 - eta0 as the camera samples the kernel: a sampled PSF's centroid need not sit
         # at its centre (an origin at its peak); it is the moment that eq. 14 composes
-        about = kernel_moment_function(kern, self.camera.mode, about="center")
+        about = kernel_moment_function(kern, self.camera.mode, about="center", row=row)
         offset = np.array([about(1, 0), about(0, 1)])[: self.axes]
         self._offset = offset if np.any(offset != 0.0) else None  # a Gaussian's: none at all
         self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)

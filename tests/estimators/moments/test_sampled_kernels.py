@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from blur_env import Camera, GaussianKernel, SampledKernel
+from blur_env import Camera, GaussianKernel, SampledKernel, render
 from blur_env.moments import kernel_moment_function
 from estimators import MBE1, MomentEKF
 from estimators.experiments.episode import paper_setup
@@ -98,3 +98,48 @@ def test_the_ekf_composes_a_sampled_kernels_moments():
         g = MomentEKF(camera=_camera(SQUARE, mode, 2), axes=2, order=3)
         s = MomentEKF(camera=_camera(SampledKernel.from_gaussian(SQUARE), mode, 2), axes=2, order=3)
         np.testing.assert_allclose(s._K, g._K, rtol=1e-3, atol=1e-3 * np.abs(g._K).max())
+
+
+def _non_separable_row_psf(sigma: float = 4.0) -> SampledKernel:
+    """Two Gaussians, the dim one offset along x AND y (2 samples per pixel): its cut along the
+    row through its centre is not its marginal, so a row sensor sees other moments than the
+    plane's (at sigma 4: the first 0.036 px right, the second 0.3 % larger)."""
+    o = 2
+    d = np.arange(-8 * sigma * o, 8 * sigma * o + 1) / o
+    x, y = d[None, :], d[:, None]
+    s2 = sigma * sigma
+    table = np.exp(-0.5 * ((x + 0.3 * sigma) ** 2 + y**2) / s2) + 0.5 * np.exp(
+        -((x - sigma) ** 2 + (y - 0.7 * sigma) ** 2) / s2
+    )
+    return SampledKernel(table, oversampling=o, flux=ROW.flux, center=(800.0, 0.0))
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_on_a_row_sensor_the_moment_estimators_see_the_psfs_cut(mode):
+    """A 1 x 1600 camera images the non-separable PSF's cut along its row: MBE1's and MomentEKF's
+    predicted moments of the spot at rest are the still frame's measured ones (the plane's
+    moments, which they composed before, are 0.036 px and 0.3 % off)."""
+    kern = _non_separable_row_psf()
+    cam = _camera(kern, mode, 1, read_noise=0.0, gain=None, bits=None)
+    still = render(np.repeat(kern.center[None], 400, axis=0), kern, cam.shape, 1e-3, mode=mode)
+    # the frame's moments about eta0 (eq. 12), from the light itself (the estimators' spike
+    # screen, which assumes a Gaussian's peak, is not under test here)
+    dx = np.arange(cam.shape[1]) - kern.center[0]
+    measured = [float(still[0] @ dx**p / still.sum()) for p in (1, 2)]
+    mbe1 = MBE1(camera=cam)
+    assert mbe1.predict_moment(np.zeros(2), np.zeros((400, 1)))[0] == pytest.approx(measured[0], abs=1e-9)
+    plane = kernel_moment_function(kern, mode, about="center")
+    assert abs(plane(1, 0) - measured[0]) > 0.03  # what the estimators composed before
+    ekf = MomentEKF(camera=cam, order=2)
+    np.testing.assert_allclose(ekf.h(np.zeros(2), np.zeros((400, 1))), measured, rtol=1e-9, atol=1e-9)
+    assert abs(plane(2, 0) - measured[1]) > 2e-3 * measured[1]
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_mbe2_is_exact_on_a_row_sensor_with_a_non_separable_psf(mode):
+    """Noiseless frames: MBE2 tracks the path exactly with the PSF's cut (1e-7 px, as with a
+    Gaussian); with the plane's moments its steady error was 0.03-0.06 px."""
+    noiseless = {"read_noise": 0.0, "gain": None, "bits": None}
+    for sigma in (4.0, 8.0):
+        err = _steady_error(_camera(_non_separable_row_psf(sigma), mode, 1, **noiseless), 1, "mbe2", 0)
+        assert np.all(np.isfinite(err)) and np.linalg.norm(err) < 1e-4, err
