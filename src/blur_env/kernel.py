@@ -62,6 +62,8 @@ __all__ = [
     "row_moment",
     "sampled_central_moment",
     "sampled_moment",
+    "spline_integrals",
+    "spline_operator",
     "uniform_moment",
 ]
 
@@ -1253,3 +1255,46 @@ class SampledKernel(Kernel):
         q = P[0, 0] * dx[None, :] ** 2 + 2.0 * P[0, 1] * dy[:, None] * dx[None, :] + P[1, 1] * dy[:, None] ** 2
         return cls(np.exp(-0.5 * q), oversampling=o, flux=kernel.flux, center=tuple(kernel.center.tolist()),
                    origin=(float(half[0]), float(half[1])), rtol=rtol)
+
+
+def spline_operator(n: int, t, oversampling: int = 1, mode: str = "point") -> np.ndarray:
+    """The linear map from a table axis's ``n`` samples to :class:`SampledKernel`'s interpolant.
+
+    The renderer's own cubic B-spline through the samples (coefficients ``c = P^-1 T``, zero
+    beyond the table), applied to the identity, so that ``spline(T)(t) = A @ T`` for any
+    samples ``T``: what a fit of a table to frames (``calibrate_psf``) needs to use exactly the
+    model the renderer renders. ``"integrated"``: the mean over the unit pixel centred at ``t``,
+    ``(F(t + o/2) - F(t - o/2)) / o`` with the spline's antiderivative ``F`` and ``o`` the
+    oversampling (samples per pixel).
+
+    Args:
+        n: the number of samples on the axis (>= 1).
+        t: (..., P) points in sample units (0 is the first sample).
+        oversampling: samples per pixel (>= 1).
+        mode: ``"point"`` or ``"integrated"``.
+
+    Returns:
+        ``A`` (..., P, n).
+    """
+    n = integer("spline_operator: n", n, minimum=1)
+    oversampling = integer("spline_operator: oversampling", oversampling, minimum=1)
+    _mode(mode)
+    t = real_array("spline_operator: t", t).astype(float)
+    axis = _Axis(_interpolating_coefficients(np.eye(n)).T)  # row b: the coefficients of sample b alone
+    if mode == "point":
+        A = axis.evaluate(t, "value")
+    else:
+        h = 0.5 * oversampling
+        A = (axis.evaluate(t + h, "integral") - axis.evaluate(t - h, "integral")) / oversampling
+    return np.swapaxes(A, -1, -2)
+
+
+def spline_integrals(n: int, oversampling: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``(i0, i1)`` (n,): the integral over the line (pixels) of each sample's cardinal spline
+    (:func:`spline_operator` at one sample), and of its position in sample units: with
+    ``int B3(t - k) dt = 1`` and ``int t B3(t - k) dt = k``, the flux and first moment of a
+    table axis are ``i0 @ T`` and ``i1 @ T``."""
+    n = integer("spline_integrals: n", n, minimum=1)
+    oversampling = integer("spline_integrals: oversampling", oversampling, minimum=1)
+    coef = _interpolating_coefficients(np.eye(n)).T
+    return coef.sum(axis=1) / oversampling, coef @ np.arange(n, dtype=float) / oversampling

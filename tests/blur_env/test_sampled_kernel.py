@@ -552,3 +552,26 @@ def test_dense_assembly_of_a_rank_r_kernel_is_the_scatters(mode, shape):
         assert np.allclose(K, K_s, rtol=0, atol=1e-12 * np.max(np.abs(K)))
         img2, J2 = render(pos, k, shape, 0.01, tangents=T, mode=mode)
         assert np.array_equal(img2, img) and np.array_equal(J2, J)
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_spline_operator_is_the_renderers_interpolant(mode):
+    """``spline_operator`` maps a table axis to what the renderer renders: a separable rank-1
+    table ``u v^T`` rendered at rest on a 2-D sensor is ``(A_y v)(A_x u)^T`` times flux."""
+    from blur_env.kernel import spline_integrals, spline_operator
+    from blur_env.rendering import render
+
+    rng = np.random.default_rng(3)
+    u, v = rng.uniform(0.1, 1.0, 9), rng.uniform(0.1, 1.0, 7)
+    o = 2
+    k = SampledKernel(np.outer(v, u), oversampling=o, flux=1000.0, center=(10.0, 8.0), origin=(4.0, 3.0), rtol=1e-9)
+    frame = render(np.array([[10.0, 8.0]]), k, (16, 20), 1.0, mode=mode)
+    tx = 4.0 + o * (np.arange(20) - 10.0)  # the pixel centres in the table's sample units
+    ty = 3.0 + o * (np.arange(16) - 8.0)
+    i0x, _ = spline_integrals(9, o)
+    i0y, _ = spline_integrals(7, o)
+    scale = 1000.0 / ((i0x @ u) * (i0y @ v))  # the table is normalized to the flux
+    expected = scale * np.outer(spline_operator(7, ty, o, mode) @ v, spline_operator(9, tx, o, mode) @ u)
+    np.testing.assert_allclose(frame, expected, rtol=1e-9, atol=1e-9 * expected.max())
+    with pytest.raises(ValueError, match="spline_operator: n"):
+        spline_operator(0, tx)
