@@ -86,6 +86,9 @@ class Diagnostics:
       (Huber's rho in place of the squares under ``loss="huber"``), and
       ``expected_chi_square`` its mean at the truth (about the number of pixels). IBE's
       ``cost`` is half of ``chi_square``.
+    - ``nuisance`` (IBE with its free kernel nuisance): the estimate of the kernel's log
+      brightness and log width scales, ``[log f, log s]`` or ``[log f, log sx, log sy]``
+      (``exp`` of it: the factors), and ``nuisance_cov`` its covariance.
 
     ``extra`` holds what is particular to one estimator (IBE: horizon, hypotheses, contest).
     """
@@ -104,6 +107,8 @@ class Diagnostics:
     innovation_cov: np.ndarray | None = None
     chi_square: float | None = None
     expected_chi_square: float | None = None
+    nuisance: np.ndarray | None = None
+    nuisance_cov: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def note(self, why: str) -> None:

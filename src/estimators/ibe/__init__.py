@@ -2,7 +2,8 @@
 
 - :mod:`.estimator`: :class:`~estimators.ibe.estimator.IBE`, the estimator.
 - :mod:`.settings`: its tuned internals, :class:`~estimators.ibe.settings.GaussNewtonSettings`
-  and :class:`~estimators.ibe.settings.StartupSettings`.
+  and :class:`~estimators.ibe.settings.StartupSettings`, and the free kernel nuisance's
+  :class:`~estimators.ibe.settings.NuisanceSettings`.
 - :mod:`.problem`: the MAP cost over a window of frames, for one fit or a batch.
 - :mod:`.solver`: the one Gauss-Newton solver of both, and the fits an update asks for.
 - :mod:`.tracking`: the tracking state (window, cost record, contests).
@@ -11,6 +12,6 @@
 """
 
 from .estimator import IBE
-from .settings import GaussNewtonSettings, StartupSettings
+from .settings import GaussNewtonSettings, NuisanceSettings, StartupSettings
 
-__all__ = ["IBE", "GaussNewtonSettings", "StartupSettings"]
+__all__ = ["IBE", "GaussNewtonSettings", "NuisanceSettings", "StartupSettings"]

@@ -2,19 +2,38 @@
 
 The paper's IBE minimizes ``||Y_j - C_hat(x(j, 0))||^2`` over one frame. This one is a
 maximum a posteriori (iterated Kalman) update whose measurement is the whole image, over
-the joint state ``z = [theta, c]`` of the mirror and an unknown static background::
+the joint state ``z = [theta, c, nu]`` of the mirror, an unknown static background and the
+kernel's free brightness and width::
 
     z_opt = argmin_z  1/2 (z - z_prior)^T P_prior^-1 (z - z_prior)
-                      + sum_m sum_eta rho( (Y_m - C_hat_m(theta) - b(c)) / sigma_m )
+                      + sum_m sum_eta rho( (Y_m - C_hat_m(theta; nu) - b(c)) / sigma_m )
 
 - ``theta = x(j-K+1, 0)``, the start of the oldest of the last ``horizon = K`` frames (the
   moving-horizon IBE the paper names as future work; ``K = 1``: one frame, the paper's);
-- ``C_hat_m`` renders the predicted streak (eq. 10) plus the camera's known background;
+- ``C_hat_m`` renders the predicted streak (eq. 10) plus the camera's known background, with
+  the camera's kernel scaled by the nuisance ``nu = [log f, log s]`` (brightness ``f``, one
+  isotropic width scale ``s``; ``[log f, log sx, log sy]`` on a 2-D sensor with two axes):
+  no lab knows its spot's brightness and width exactly, and a misfit of either put down to
+  the path is a large error. ``nu`` has a Gaussian prior (default: 0.2 on ``log f``, 0.1 on
+  each ``log s``, :class:`~estimators.ibe.settings.NuisanceSettings`) and is carried from
+  frame to frame beside the state with a small random walk. A cold start (and the first
+  frame after a reset) holds it at its carried estimate (one frame alone cannot tell a wider
+  spot from a longer path), the state's covariance carrying its uncertainty (Schmidt's
+  consider covariance); the start-up's two-frame contest frees it (unless the frame showed
+  stray light, which would trade with the brightness and width: then it stays held for
+  ``STRAY_SETTLE_FRAMES`` tracked frames, or the freed fit moves it beyond
+  ``PLAUSIBLE_SIGMAS``), and so do the tracked frames (``nuisance=None``: the kernel is
+  exact, as before);
 - ``b(c)`` is the unknown background (stray light of any shape, a wrong dark level): a
   smooth spline (:mod:`estimators.ibe.background`) on by default whenever the camera model has
   no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
   frame to frame (constant, with a small random-walk ``background_drift``) and identified
-  across frames;
+  across frames. Its cold prior (a start-up's) is loose (fixed in units of one fast step's
+  peak) about the guess of the background under the frame's light; with the
+  self-calibration on (``nuisance``), a cold start first fits its frame as a clean one, the
+  background at zero under a prior of a twentieth of the noise sigma, and with the loose
+  prior only if that fit leaves light unexplained (a clean first frame is not charged for
+  stray light it does not have);
 - ``sigma_m^2`` the camera's full pixel variance at the predicted image (read, shot and
   quantization noise, :func:`blur_env.noise.pixel_variance`): ``weighting="camera"``;
 - ``rho`` Huber's loss (default on a camera with noise: outlier pixels such as hot pixels
@@ -61,8 +80,8 @@ from blur_env.validation import flag, integer, number
 
 from ..core.base import Correction, Diagnostics, Estimator, choice, drive
 from .background import SplineBackground, robust_baseline
-from .problem import Entry, MapModel
-from .settings import GaussNewtonSettings, StartupSettings
+from .problem import Entry, MapModel, nuisance_kernel
+from .settings import GaussNewtonSettings, NuisanceSettings, StartupSettings
 from .solver import Fit, SolveRequest
 from .startup import CandidateSearch
 from .tracking import Contest, ContestKind, StartUp, Tracking
@@ -79,6 +98,25 @@ BACKGROUND_MAX_PER_AXIS_2D = 10
 #: units of one fast step's peak ``a Tf`` (weak: the start-up fit is rough under the streak).
 BACKGROUND_LEVEL_STD = 10.0
 BACKGROUND_ROUGHNESS_STD = 1.0
+#: With the self-calibration (``nuisance`` on), a cold start first fits its frame as a
+#: clean one, not charged for light it does not have: the unknown background at zero (the
+#: camera's own) under a prior of ``CLEAN_BACKGROUND_SIGMAS`` noise sigmas on its level and
+#: on its roughness (light that appears later is learnt at its random walk) ...
+CLEAN_BACKGROUND_SIGMAS = 0.05
+#: ... unless the best fit then leaves more than this many times what the noise explains
+#: (stray light): then the frame is fitted again with the loose prior above, about the guess.
+CLEAN_MISFIT = 2.0
+#: A cold start on a frame with stray light (the clean fit failed, the loose background
+#: explained it) holds the nuisance on this many tracked frames after it, while the carried
+#: background settles (free at once, the light would trade with the brightness and width).
+STRAY_SETTLE_FRAMES = 6
+#: A contest's fit that frees the nuisance and moves it beyond this many of its carried
+#: standard deviations is refitted with it held (no lab's kernel is that far off its model).
+PLAUSIBLE_SIGMAS = 3.0
+#: A misfit the loose background does not explain either, above this many times what the
+#: noise explains (a clean fit's is within a few hundredths of 1 on a sensor's pixels), is
+#: at the streak's scale: the kernel's, and a contest frees the nuisance on the frame.
+KERNEL_MISFIT = 1.3
 #: Default background random walk per frame, in noise standard deviations.
 BACKGROUND_DRIFT = 0.05
 #: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
@@ -136,6 +174,9 @@ class IBE(Estimator):
             (:class:`~estimators.ibe.settings.GaussNewtonSettings`; None: its defaults).
         startup: the cold start's hypotheses, candidates and search constants
             (:class:`~estimators.ibe.settings.StartupSettings`; None: its defaults).
+        nuisance: the kernel's free brightness and width: True (default) the defaults of
+            :class:`~estimators.ibe.settings.NuisanceSettings`, a ``NuisanceSettings``, or
+            None / False (off: the camera's kernel is exact).
 
     The correction and the start-up are generators of their solves (so that many
     estimators' fits run as one batch, :func:`estimators.core.batch.update_many`):
@@ -149,6 +190,9 @@ class IBE(Estimator):
             its a posteriori x(j, 0) and covariance; x_next, P_next: the a priori x(j+1, 0)
             of the next frame (see :class:`~estimators.core.base.Estimator`).
         background_image: the current estimate of the unknown background (H, W), or None.
+        kernel_estimate: the camera's kernel scaled by the current nuisance estimate.
+        nuisance_estimate: the nuisance's current (mean, covariance) in log units, or None.
+        nuisance: the nuisance's settings (None: off); nn: its components (0, 2 or 3).
         tracking: the tracking state (:class:`~estimators.ibe.tracking.Tracking`: the
             window, the track's cost record, an open contest), to read.
         model: the MAP cost's model (:class:`~estimators.ibe.problem.MapModel`), shared by
@@ -158,7 +202,7 @@ class IBE(Estimator):
     Raises:
         InvalidInputError: an option of the wrong type (a non-integer ``horizon``, a
             non-real number, a ``use_prior`` that is not a bool, a choice that is not a
-            string, ``solver`` or ``startup`` not a settings object), or a model that is not
+            string, ``solver``, ``startup`` or ``nuisance`` not a settings object), or a model that is not
             one (see :class:`~estimators.core.base.Estimator`).
         ValueError: an option out of range (``horizon`` below 1 or above 100, a
             ``huber_delta``, ``background_spacing`` or ``reacquire`` not positive,
@@ -192,6 +236,7 @@ class IBE(Estimator):
         # tuned internals
         solver: GaussNewtonSettings | None = None,
         startup: StartupSettings | None = None,
+        nuisance: NuisanceSettings | bool | None = True,
     ):
         super().__init__(plant, timing, camera, axes, disturbance=disturbance)
         self._choose(horizon, weighting, loss, background, use_prior, huber_delta, reacquire)
@@ -200,12 +245,17 @@ class IBE(Estimator):
         self._step_peak = self.camera.kernel.peak * self.timing.tf
         self._var_floor = VARIANCE_FLOOR * self._step_peak**2
         self._make_background(background, background_spacing, background_drift)
+        self._make_nuisance(nuisance)
         self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
-        self._Qz = block_diag(self.Q, self.background_drift**2 * np.eye(self.nb)) if self.nb else self.Q
-        self._F = block_diag(self.lifted.As, np.eye(self.nb)) if self.nb else self.lifted.As
+        # the secondary unknowns c = [background, nuisance] (nc of them): constant but for
+        # their random walks from frame to frame
+        walks = ([self.background_drift**2 * np.eye(self.nb)] if self.nb else []) + (
+            [np.diag(self.nuisance.walk_std(self.nn) ** 2)] if self.nn else [])
+        self._Qz = block_diag(self.Q, *walks) if self.nc else self.Q
+        self._F = block_diag(self.lifted.As, np.eye(self.nc)) if self.nc else self.lifted.As
         self.model = MapModel(self.camera, self.lifted, self._bg, self.weighting, self.loss, self.huber_delta,
-                              self.noise_std(), self._var_floor, self.solver)
+                              self.noise_std(), self._var_floor, self.solver, self.nn)
         self._candidates = CandidateSearch(self.lifted, self.camera, self._families(), self._bg, self.startup,
                                            self.noise_std())
         self.reset()
@@ -266,6 +316,26 @@ class IBE(Estimator):
         self._c_info0 = None if self._bg is None else self._bg.prior_information(
             BACKGROUND_LEVEL_STD * self._step_peak, BACKGROUND_ROUGHNESS_STD * self._step_peak
         )
+        # ... and a clean frame's (the self-calibration's: :meth:`_cold_fits`)
+        self._c_info_clean = None if self._bg is None else self._bg.prior_information(
+            CLEAN_BACKGROUND_SIGMAS * self.noise_std(), CLEAN_BACKGROUND_SIGMAS * self.noise_std()
+        )
+
+    def _make_nuisance(self, nuisance) -> None:
+        """The nuisance's settings (None: off), its components ``nn`` (an isotropic width on
+        a row sensor or with one axis, sx and sy on a 2-D sensor with two) and ``nc``, the
+        secondary unknowns with the background's."""
+        if nuisance is True:
+            nuisance = NuisanceSettings()
+        elif nuisance is False:
+            nuisance = None
+        elif nuisance is not None and not isinstance(nuisance, NuisanceSettings):
+            raise InvalidInputError(
+                f"nuisance must be a NuisanceSettings, True (its defaults) or None / False (off), got {nuisance!r}",
+                "nuisance")
+        self.nuisance = nuisance
+        self.nn = 0 if nuisance is None else (3 if self.axes == 2 and min(self.camera.shape) > 1 else 2)
+        self.nc = self.nb + self.nn
 
     def _families(self) -> list[np.ndarray]:
         """The state indices (of one axis's block) start-up candidates move: the states a
@@ -293,6 +363,32 @@ class IBE(Estimator):
         self._Pz_post: np.ndarray | None = None
         self._c_post: np.ndarray | None = None
         self._tracking = Tracking()
+        self._reset_nuisance()
+
+    def _reset_nuisance(self) -> None:
+        """The nuisance back at its prior: mean zero (the camera's kernel), its prior covariance;
+        no frames left to hold it on (:data:`STRAY_SETTLE_FRAMES`)."""
+        self._settle = 0
+        self._nu = np.zeros(self.nn)
+        self._nu_P = np.diag(self.nuisance.prior_std(self.nn) ** 2) if self.nn else np.zeros((0, 0))
+
+    @property
+    def kernel_estimate(self):
+        """The camera's kernel scaled by the current nuisance estimate
+        (:func:`~estimators.ibe.problem.nuisance_kernel`): brightness ``exp(log f)``, width
+        ``exp(log s)``; the camera's kernel itself without the nuisance."""
+        if not self.nn:
+            return self.camera.kernel
+        return nuisance_kernel(self.camera.kernel, self._nu)
+
+    @property
+    def nuisance_estimate(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The nuisance's current ``(mean, cov)`` in log units: ``[log f, log s]`` or
+        ``[log f, log sx, log sy]`` and its covariance (the last frame's posterior, or the
+        next frame's prior once it is predicted; the prior after a reset); None when off."""
+        if not self.nn:
+            return None
+        return self._nu.copy(), self._nu_P.copy()
 
     @property
     def tracking(self) -> Tracking:
@@ -306,7 +402,7 @@ class IBE(Estimator):
         c = self._c_post if self._c_post is not None else self._c_prior
         if self._bg is None or c is None:
             return None
-        return self._bg.image(c)
+        return self._bg.image(c[: self.nb])
 
     def _prior(self) -> tuple[np.ndarray, np.ndarray]:
         """The joint prior (mean, information) of the frame being corrected (``x_prior``)."""
@@ -314,11 +410,11 @@ class IBE(Estimator):
         if self._Pz_prior is None:  # background not seen yet: the state prior, c's cold prior
             P = self.P_prior
             info_x = _inv_spd(P) if (self.use_prior and P is not None) else np.zeros((nx, nx))
-            if not self.nb:
+            if not self.nc:
                 return self.x_prior.copy(), info_x
             c0 = self._c_prior
-            return np.concatenate([self.x_prior, c0]), block_diag(info_x, self._c_info0)
-        zbar = np.concatenate([self.x_prior, self._c_prior]) if self.nb else self.x_prior.copy()
+            return np.concatenate([self.x_prior, c0]), block_diag(info_x, *self._secondary_info(held=True))
+        zbar = np.concatenate([self.x_prior, self._c_prior]) if self.nc else self.x_prior.copy()
         return zbar, self._information(self._Pz_prior)
 
     def _information(self, P: np.ndarray) -> np.ndarray:
@@ -327,7 +423,7 @@ class IBE(Estimator):
         if self.use_prior:
             return _inv_spd(P)
         info = np.zeros_like(P)
-        if self.nb:
+        if self.nc:
             info[self.nx :, self.nx :] = _inv_spd(P[self.nx :, self.nx :])
         return info
 
@@ -337,9 +433,9 @@ class IBE(Estimator):
         for e in window[:-1]:
             x = self.lifted.next_start(x, e.us)
             Phi = self.lifted.As @ Phi
-        if not self.nb:
+        if not self.nc:
             return x, Phi
-        Fw = np.eye(self.nx + self.nb)
+        Fw = np.eye(self.nx + self.nc)
         Fw[: self.nx, : self.nx] = Phi
         return x, Fw
 
@@ -361,10 +457,17 @@ class IBE(Estimator):
         tracking = self._tracking
         if start is not None:
             return self._started(start, Y, us)
-        if self.nb and self._c_prior is None:
-            self._c_prior = self._baseline_fit(Y)
+        if self.nc and self._c_prior is None:
+            self._c_prior = self._cold_c(Y, clean=False)
         zbar, info = self._prior()
-        entry = Entry(Y, us, zbar, info)
+        # the first frame after a reset holds the nuisance as a cold start does (its state
+        # prior is no earlier frame's: alone it cannot tell a wider spot from a longer path)
+        # ... and so do the first frames after a cold start on stray light, until the
+        # background has been carried over a few of them (the light would trade with the
+        # spot's brightness and width)
+        held = bool(self.nn) and (self._Pz_prior is None or self._settle > 0)
+        self._settle = max(self._settle - 1, 0)
+        entry = Entry(Y, us, zbar, info, held=held)
         if tracking.contest is not None:
             return (yield from self._decide(entry))
         return (yield from self._track(entry))
@@ -374,9 +477,11 @@ class IBE(Estimator):
         (if any) compete with it on the next frame."""
         hyps = startup.hypotheses
         self._c_prior = startup.background  # the background's prior mean: the start-up's guess
+        self._settle = 0 if startup.explained else STRAY_SETTLE_FRAMES
         contest = Contest(ContestKind.STARTUP, hyps) if len(hyps) > 1 else None
-        zbar, info = self._cold_prior(self._c_prior)
-        entry = Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info(), cold=True)
+        zbar, info = self._cold_prior(self._c_prior, startup.clean)
+        entry = Entry(Y, us, zbar=zbar, info=info if info is not None else self._cold_info(startup.clean), cold=True,
+                      held=bool(self.nn), explained=startup.explained)
         self._tracking.begin(entry, contest)
         return self._finish(startup.fit, self._diag(startup.fit, "start-up"), [entry])
 
@@ -405,7 +510,7 @@ class IBE(Estimator):
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
         return self._finish(fit, diag, tracking.window)
 
-    def _cold_info(self) -> np.ndarray:
+    def _cold_info(self, clean: bool = False) -> np.ndarray:
         """Prior information with nothing known of the plant's state: the background's cold
         prior, and a disturbance model's prior (one frame cannot tell a bias or a slow tone
         from the mirror's own motion: the prior keeps them from absorbing it). Slow tones are
@@ -420,9 +525,57 @@ class IBE(Estimator):
             if len(h):
                 state[h, :] = state[:, h] = 0.0
                 state[h, h] = 1.0 / (self.startup.held_fraction**2 * np.diag(P0)[h])
-        if not self.nb:
+        if not self.nc:
             return state
-        return block_diag(state, self._c_info0)
+        return block_diag(state, *self._secondary_info(True, clean))
+
+    def _secondary_info(self, held: bool, clean: bool = False) -> list[np.ndarray]:
+        """The prior information blocks of the secondary unknowns: the background's cold
+        prior (``clean``: a clean frame's, :meth:`_cold_fits`) and the nuisance's carried one
+        (``held``: a cold start's, or the first frame's after a reset, which holds it at its
+        estimate, at ``startup.held_fraction`` of its standard deviation)."""
+        blocks = [self._c_info_clean if clean else self._c_info0] if self.nb else []
+        if self.nn:
+            info = _inv_spd(self._nu_P)
+            blocks.append(info / self.startup.held_fraction**2 if held else info)
+        return blocks
+
+    def _cold_fits(self, Y, us):
+        """The start-up's fits of a frame (:meth:`_startup_fits`), the secondary unknowns'
+        start they were fitted from and whether under the clean frame's background prior.
+
+        With the self-calibration (``nuisance`` on) and a background, first as a clean frame:
+        the background at zero (the camera's own) under the clean prior (a loose prior would
+        trade the streak's light for a background the frame does not have: a third to a half
+        of a single frame's efficiency, and a guess that climbs into a faint streak's tails
+        biases the fit); if the best fit then leaves more than ``CLEAN_MISFIT`` times what
+        the noise explains (stray light, which the clean prior cannot follow), again as
+        without it: the loose prior about the background's guess under the frame's light.
+
+        Whether the frame's light is the model's (``explained``: a contest's two-frame fit
+        frees the nuisance on it): the clean fit held, or the loose background did not
+        explain the misfit either (``KERNEL_MISFIT``: it is at the streak's scale, the
+        kernel's, not stray light's, which would trade with the spot's brightness and
+        width). A generator of the
+        solves; returns ``(c0, clean, explained, fits)``."""
+        clean = bool(self.nb) and self.nuisance is not None
+        c0 = self._cold_c(Y, clean)
+        fits = yield from self._startup_fits(Y, us, c0, clean)
+        if clean and fits[0].data_cost > CLEAN_MISFIT * fits[0].expected:
+            clean = False
+            c0 = self._cold_c(Y, clean)
+            fits = yield from self._startup_fits(Y, us, c0, clean)
+            return c0, False, fits[0].data_cost > KERNEL_MISFIT * fits[0].expected, fits
+        return c0, clean, True, fits
+
+    def _cold_c(self, Y, clean: bool) -> np.ndarray | None:
+        """The secondary unknowns' start on a frame without a propagated prior: the
+        background's (``clean``: zero; else the guess under the frame's light,
+        :meth:`_baseline_fit`) and the nuisance's carried estimate (None without either)."""
+        if not self.nc:
+            return None
+        bg = [] if not self.nb else [np.zeros(self.nb) if clean else self._baseline_fit(Y)]
+        return np.concatenate(bg + ([self._nu] if self.nn else []))
 
     @property
     def _held(self) -> np.ndarray:
@@ -436,9 +589,47 @@ class IBE(Estimator):
                 if 2 * np.pi * f * exposure < self.startup.slow_tone for q in (0, 1)]
         return self.disturbance_index.reshape(self.axes, -1)[:, held].ravel()
 
+    def _plausible(self, fit: Fit) -> bool:
+        """Whether a fit's nuisance is within ``PLAUSIBLE_SIGMAS`` of its carried estimate's
+        standard deviations (a fit beyond has put a wrong path down to the kernel)."""
+        d = fit.c[self.nb :] - self._nu
+        return bool(np.all(np.abs(d) <= PLAUSIBLE_SIGMAS * np.sqrt(np.diag(self._nu_P))))
+
+    def _freed(self, info: np.ndarray) -> np.ndarray:
+        """A held prior's information with the nuisance freed: its carried information."""
+        n = slice(self.nx + self.nb, self.nx + self.nc)
+        info = info.copy()
+        info[n, n] = _inv_spd(self._nu_P)
+        return info
+
+    def _covariance(self, hessian: np.ndarray, first: Entry) -> np.ndarray:
+        """The covariance of a fit of a window starting at ``first``: the inverse Hessian
+        (the Laplace approximation), or, where the fit held the nuisance (``first.held``),
+        Schmidt's consider covariance: with ``a = [theta, c]``, ``K = H_aa^-1 H_an`` and
+        the nuisance's carried covariance ``P_n``::
+
+            P_aa = H_aa^-1 + K P_n K^T,   P_an = -K P_n,   P_nn = P_n
+
+        The fit learnt nothing of the nuisance, but its estimate of the state is off by
+        ``-K (nu - nu_held)`` if the kernel is: the next frames, freeing the nuisance,
+        correct both (a state fitted with the kernel a little off is not reported sure)."""
+        if not (self.nn and first.held):
+            return _inv_spd(hessian)
+        a, n = slice(0, self.nx + self.nb), slice(self.nx + self.nb, self.nx + self.nc)
+        Paa = _inv_spd(hessian[a, a])
+        K = Paa @ hessian[a, n]
+        KP = K @ self._nu_P
+        Pz = np.empty_like(hessian)
+        Pz[a, a] = Paa + KP @ K.T
+        Pz[a, n] = -KP
+        Pz[n, a] = -KP.T
+        Pz[n, n] = self._nu_P
+        return 0.5 * (Pz + Pz.T)
+
     def _release(self, Pz: np.ndarray) -> np.ndarray:
         """``Pz`` of a fit that held :attr:`_held`: those states get their prior variance
-        back, uncorrelated (the fit learnt nothing of them; the next frames do)."""
+        back, uncorrelated (the fit learnt nothing of them; the next frames do). (A held
+        nuisance's uncertainty is in ``Pz`` already: :meth:`_covariance`.)"""
         h = self._held
         if not len(h):
             return Pz
@@ -448,13 +639,13 @@ class IBE(Estimator):
         Pz[h, h] = np.diag(P0)[h]
         return Pz
 
-    def _cold_prior(self, c0) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _cold_prior(self, c0, clean: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """``(zbar, info)`` of a start-up fit: the prior mean zero with :meth:`_cold_info`
         (None, None: no prior at all, without a background or disturbance model)."""
-        if not self.nb and self.disturbance_model is None:
+        if not self.nc and self.disturbance_model is None:
             return None, None
-        zbar = np.zeros(self.nx) if not self.nb else np.concatenate([np.zeros(self.nx), c0])
-        return zbar, self._cold_info()
+        zbar = np.zeros(self.nx) if not self.nc else np.concatenate([np.zeros(self.nx), c0])
+        return zbar, self._cold_info(clean)
 
     def _open_contest(self, entry: Entry, tracked: Fit, why: str, diag: Diagnostics, lost: bool):
         """The track may be lost: it and fresh start-up fits compete on this and the next frame.
@@ -466,9 +657,8 @@ class IBE(Estimator):
         tracking = self._tracking
         # the tracked fit's background may have soaked up the streak: a fresh guess of it, and
         # the contest (and whatever wins it) starts from the background's cold prior
-        c0 = self._baseline_fit(entry.Y) if self.nb else None
-        fresh = [f for f in (yield from self._startup_fits(entry.Y, entry.us, c0))
-                 if self._path_on_sensor(f.last_path)]
+        c0, clean, explained, fits = yield from self._cold_fits(entry.Y, entry.us)
+        fresh = [f for f in fits if self._path_on_sensor(f.last_path)]
         now = self._at_window_end(tracked)  # the contest's window is this frame alone
         hyps = self._distinct(fresh, entry.us, [] if lost else [now])
         tracking.heard()
@@ -484,7 +674,9 @@ class IBE(Estimator):
         kind = ContestKind.STARTUP if lost else ContestKind.REACQUISITION
         contest = Contest(kind, tuple(hyps), tracked.data_cost / tracked.expected) if len(hyps) > 1 else None
         cold = None if c0 is None else np.concatenate([np.zeros(self.nx), c0])
-        tracking.begin(Entry(entry.Y, entry.us, cold, self._cold_info(), cold=True), contest)
+        tracking.begin(Entry(entry.Y, entry.us, cold, self._cold_info(clean), cold=True, held=bool(self.nn),
+                             explained=explained), contest)
+        self._settle = 0 if explained else STRAY_SETTLE_FRAMES
         report = hyps[0]
         if lost:
             diag.iterations, diag.cost, diag.converged = report.iterations, report.data_cost, report.converged
@@ -524,12 +716,21 @@ class IBE(Estimator):
         hyps = contest.hypotheses
         first = tracking.window[0]
         if first.zbar is None:  # no prior at all: the state's mean zero, the background's this frame's
-            c_mean = entry.zbar[self.nx :] if self.nb else np.zeros(0)
+            c_mean = entry.zbar[self.nx :] if self.nc else np.zeros(0)
             first = replace(first, zbar=np.concatenate([np.zeros(self.nx), c_mean]))
+        held = first
+        # two frames tell the width: the nuisance is freed, where the frames show no light the
+        # model lacks (stray light would trade with the spot's brightness and width)
+        if first.held and first.explained and first.info is not None:
+            first = replace(first, info=self._freed(first.info), held=False)
         fits = yield [self._request([first, entry], h.theta, h.c, first.zbar, first.info) for h in hyps]
         best = contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
+        if first is not held and not self._plausible(fits[best]):  # no kernel a lab has: held again
+            first = held
+            fits = yield [self._request([first, entry], h.theta, h.c, first.zbar, first.info) for h in hyps]
+            best = contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
         fit = fits[best]
-        window = [first, self._arrival(entry, hyps[best], first)]
+        window = [first, self._arrival(entry, hyps[best], held)]
         tracking.conclude(window)
         diag = self._diag(fit, "")
         diag.extra["hypotheses"] = len(hyps)
@@ -554,7 +755,7 @@ class IBE(Estimator):
         propagated (as it was, for a fit without a Hessian)."""
         if win.hessian is None:
             return entry
-        P1 = self._F @ self._release(_inv_spd(win.hessian)) @ self._F.T + self._Qz
+        P1 = self._F @ self._release(self._covariance(win.hessian, first)) @ self._F.T + self._Qz
         zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
         return replace(entry, zbar=zbar, info=self._information(P1))
 
@@ -563,7 +764,7 @@ class IBE(Estimator):
         self._tracking.fitted(fit.theta)
         K = len(window)
         x, Fw = self._window_map(fit.theta, window) if K > 1 else (fit.theta, None)
-        Pz = None if fit.hessian is None else _inv_spd(fit.hessian)
+        Pz = None if fit.hessian is None else self._covariance(fit.hessian, window[0])
         if Pz is not None and np.all(np.isfinite(Pz)):
             if window[0].cold:
                 Pz = self._release(Pz)
@@ -572,8 +773,14 @@ class IBE(Estimator):
             self._Pz_post = 0.5 * (Pz + Pz.T)
         else:
             self._Pz_post = None
-        self._c_post = fit.c.copy() if self.nb else None
+        self._c_post = fit.c.copy() if self.nc else None
         P_post = None if self._Pz_post is None else self._Pz_post[: self.nx, : self.nx].copy()
+        if self.nn:
+            n = slice(self.nx + self.nb, self.nx + self.nc)
+            self._nu = fit.c[self.nb :].copy()
+            if self._Pz_post is not None:
+                self._nu_P = self._Pz_post[n, n].copy()
+            diag.nuisance, diag.nuisance_cov = self._nu.copy(), self._nu_P.copy()
         diag.extra["horizon"] = K
         diag.extra.setdefault("hypotheses", 1)
         return Correction(x, P_post, diag, on_sensor=self._path_on_sensor(fit.last_path))
@@ -596,14 +803,21 @@ class IBE(Estimator):
         if self._Pz_post is not None:
             Pz = self._F @ self._Pz_post @ self._F.T + self._Qz
             self._Pz_prior = 0.5 * (Pz + Pz.T)
-            self._c_prior = None if not self.nb else self._c_post.copy()
+            self._c_prior = None if not self.nc else self._c_post.copy()
+            if self.nn:
+                n = slice(self.nx + self.nb, self.nx + self.nc)
+                self._nu_P = self._Pz_prior[n, n].copy()
             return self._Pz_prior[: self.nx, : self.nx].copy()
+        if self.nn:
+            self._nu_P = self._nu_P + np.diag(self.nuisance.walk_std(self.nn) ** 2)
         self._Pz_prior = None  # the background not seen yet: the state alone
         return super()._propagate_cov(P, us)
 
     def _reinitialize(self) -> None:
+        # a divergence may come of a wild nuisance too: it starts again from its prior
         self._tracking.forget()
         self._Pz_prior = self._Pz_post = None
+        self._reset_nuisance()
 
     def _commit(self, us) -> None:
         self._tracking.commit(us)
@@ -630,8 +844,7 @@ class IBE(Estimator):
         generator of its solves; the hook a subclass overrides, class docstring). Returns
         the :class:`~estimators.ibe.tracking.StartUp`: the fits the frame's correction
         reports and the background guess they were fitted under."""
-        c0 = self._baseline_fit(Y) if self.nb else None
-        fits = yield from self._startup_fits(Y, us, c0)
+        c0, clean, explained, fits = yield from self._cold_fits(Y, us)
         sep = self._separation()
         keep: list[Fit] = []
         for f in fits:
@@ -639,7 +852,7 @@ class IBE(Estimator):
                 keep.append(f)
             if len(keep) >= self.startup.hypotheses:
                 break
-        return StartUp(tuple(keep), background=c0)
+        return StartUp(tuple(keep), background=c0, clean=clean, explained=explained)
 
     def _separation(self) -> float:
         """The RMS distance (pixels) beyond which two exposure paths are distinct minima
@@ -650,19 +863,19 @@ class IBE(Estimator):
         """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
-    def _startup_fits(self, Y, us, c0):
+    def _startup_fits(self, Y, us, c0, clean: bool = False):
         """Single-frame fits from moment-matched candidates, best first (on the sensor only);
         a generator of its solves."""
         raw = self.signal(Y)
-        S = raw - self._bg.image(c0) if self.nb else raw
+        S = raw - self._bg.image(c0[: self.nb]) if self.nb else raw
         families = self._candidates.families_of(S, raw, us)
         joint = families[0]
         window = [Entry(Y, us, None, None)]
-        cc = np.zeros(0) if not self.nb else c0
-        zbar, info = self._cold_prior(c0)
+        cc = np.zeros(0) if not self.nc else c0
+        zbar, info = self._cold_prior(c0, clean)
         # screen by one render each, refine the best few (more if those leave the sensor)
         if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
-            joint = self._candidates.rank_by_frame(joint, Y, us, self._bg.image(cc) if self.nb else None,
+            joint = self._candidates.rank_by_frame(joint, Y, us, self._bg.image(cc[: self.nb]) if self.nb else None,
                                                    self.model.valid(Y), self.model.variance)
         # the first ``refined`` candidates are always refined, and the other family's best
         # (the mirror's state alone): asked for at once

@@ -1,9 +1,16 @@
 """The IBE's MAP cost over a window of frames, and its Gauss-Newton pieces, for one fit or many.
 
-Over a window of K frames the cost of ``z = [theta, c]`` (the state at the window's first
-frame start and the background's coefficients) is::
+Over a window of K frames the cost of ``z = [theta, c, nu]`` (the state at the window's
+first frame start, the background's coefficients and the kernel's free nuisance, its log
+brightness and log width scales) is::
 
-    1/2 (z - zbar)^T Lambda (z - zbar) + sum_m sum_eta rho( (Y_m - C_hat_m(theta) - b(c)) / sigma_m )
+    1/2 (z - zbar)^T Lambda (z - zbar) + sum_m sum_eta rho( (Y_m - C_hat_m(theta; nu) - b(c)) / sigma_m )
+
+``C_hat_m(theta; nu)`` renders the streak with the camera's kernel scaled by
+``exp(nu)`` (:func:`nuisance_kernel`); its Jacobian's nuisance columns ``d C_hat / d nu``
+come from the renderer (:func:`nuisance_frames`). The solver sees ``z = [theta, c]`` with
+``c`` the secondary unknowns, the background's and the nuisance's together (``nb`` of them):
+far from the minimum the state moves alone, near it they all move.
 
 (:mod:`estimators.ibe.estimator`). :class:`MapModel` holds what the cost needs of an
 estimator (its camera, lifted plant, background basis, weights and loss); a problem holds
@@ -32,12 +39,14 @@ single fit up to rounding).
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
 from blur_env.camera import Camera
+from blur_env.kernel import GaussianKernel
 from blur_env.noise import pixel_variance
 from blur_env.rendering import render
 
@@ -46,13 +55,24 @@ from ..core.streak import FAR_OFF_SENSOR, position_tangents, predict_frames, win
 from .background import SplineBackground
 from .settings import GaussNewtonSettings
 
-__all__ = ["Entry", "MapModel", "WindowProblem", "BatchProblem", "scaled_solve", "jacobi_scaled", "settled_steps",
-           "trials_in_range", "expected_cost", "on_state", "huber_weights", "huber_rho"]
+__all__ = ["Entry", "MapModel", "nuisance_kernel", "nuisance_frames", "scaled_kernel", "assemble_system",
+           "WindowProblem", "BatchProblem", "scaled_solve", "jacobi_scaled", "settled_steps", "trials_in_range",
+           "expected_cost", "on_state", "huber_weights", "huber_rho"]
 
 #: Frames rendered per call of a batch: a few share a call's overhead; more make temporaries
 #: of over a megabyte, which the allocator maps afresh (page faults) and which spill out of
 #: the cache (measured at 256 envs: 4 gives about 1.2x the wrapper's rate of 8).
 RENDER_CHUNK = 4
+#: The nuisance's log scales are held within +-NUISANCE_LIMIT (a factor 3 of brightness or
+#: width): a trial beyond is out of range (its step shortened), and the kernel is never
+#: rendered beyond (a wild width would make every render cost the whole sensor).
+NUISANCE_LIMIT = float(np.log(3.0))
+#: The step in log width of the nuisance's finite-difference width column (used while the
+#: renderer has no ``kernel_jacobian``): a forward difference, accurate to about this
+#: fraction, which is far below what a Gauss-Newton direction needs.
+WIDTH_STEP = 1e-4
+#: Whether :func:`blur_env.rendering.render` returns the kernel's Jacobian itself.
+_RENDER_HAS_K = "kernel_jacobian" in inspect.signature(render).parameters
 
 
 @dataclass
@@ -63,10 +83,16 @@ class Entry:
     Attributes:
         Y: the frame (H, W), masked pixels NaN.
         us: the inputs of its period (N, axes).
-        zbar: the prior mean of ``z = [x, c]`` at its start, or None (no prior at all).
+        zbar: the prior mean of ``z = [x, c, nu]`` at its start, or None (no prior at all).
         info: the prior information (nz, nz), or None.
         cold: its prior is the start-up's (the cold prior of the background, the
-            disturbance model's, slow tones held), not a propagated one.
+            disturbance model's, slow tones held, the nuisance held), not a propagated one.
+        held: its prior holds the nuisance at its carried estimate (a cold start's, or the
+            first frame's after a reset): the fit's covariance is the consider covariance
+            (the nuisance's carried uncertainty in the state's).
+        explained: a cold entry whose frame's light is the model's (no stray light that
+            would trade with the spot's brightness and width): a contest's two-frame fit
+            frees the nuisance on it.
     """
 
     Y: np.ndarray
@@ -74,6 +100,8 @@ class Entry:
     zbar: np.ndarray | None
     info: np.ndarray | None
     cold: bool = False
+    held: bool = False
+    explained: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +117,9 @@ class MapModel:
         noise_std: the noise sigma at the background level (the uniform weight's).
         var_floor: the pixel variance's floor (a noise-free camera's weights).
         solver: the Gauss-Newton settings of every solve of this model.
+        nuisance: the kernel's free nuisance components ``nn``: 0 (none: the camera's
+            kernel as it is), 2 (``[log f, log s]``, one isotropic width scale) or 3
+            (``[log f, log sx, log sy]``).
     """
 
     camera: Camera
@@ -100,6 +131,7 @@ class MapModel:
     noise_std: float
     var_floor: float
     solver: GaussNewtonSettings
+    nuisance: int = 0
 
     # derived once (every solve reads them)
     @cached_property
@@ -108,9 +140,19 @@ class MapModel:
         return self.lifted.nx
 
     @cached_property
-    def nb(self) -> int:
+    def nbg(self) -> int:
         """The background's coefficients (0 without one)."""
         return 0 if self.background is None else self.background.nb
+
+    @cached_property
+    def nn(self) -> int:
+        """The nuisance's components (0 without one)."""
+        return int(self.nuisance)
+
+    @cached_property
+    def nb(self) -> int:
+        """The secondary unknowns ``c``: the background's coefficients and the nuisance."""
+        return self.nbg + self.nn
 
     @cached_property
     def tf(self) -> float:
@@ -131,10 +173,10 @@ class MapModel:
         """What the solves of a batch share (:class:`BatchProblem` takes it from the first
         request's model): the camera (the same object), the fast step, the shapes, the
         background basis (its shape and functions per axis, which fix it), the weights, the
-        loss and the solver's settings."""
+        loss, the solver's settings and the nuisance's components."""
         bg = self.background
         return (id(self.camera), self.tf, self.nx, self.nb, self.weighting, self.loss, self.huber_delta,
-                self.var_floor, self.solver, None if bg is None else (bg.shape, bg.nbx, bg.nby))
+                self.var_floor, self.solver, None if bg is None else (bg.shape, bg.nbx, bg.nby), self.nn)
 
     def valid(self, frames: np.ndarray) -> np.ndarray:
         """Pixels in the cost: finite and below the ADC's full scale (NaN compares False)."""
@@ -175,6 +217,88 @@ def huber_rho(r, wb, delta: float):
     return np.where(z <= delta, 0.5 * z * z, delta * z - 0.5 * delta * delta)
 
 
+def scaled_kernel(kernel, flux: float, width):
+    """``kernel.scaled(flux, width)`` (:meth:`blur_env.kernel.Kernel.scaled`: the brightness
+    times ``flux``, the PSF stretched by ``width``, a scalar or a pair (sx, sy)); for a
+    :class:`~blur_env.kernel.GaussianKernel` without ``scaled`` its covariance
+    ``S Sigma S`` (``S = diag(sx, sy)``) and peak ``flux a``."""
+    if hasattr(kernel, "scaled"):
+        return kernel.scaled(flux, width)
+    s = np.broadcast_to(np.asarray(width, dtype=float), (2,))
+    return GaussianKernel(kernel.cov * np.outer(s, s), kernel.peak * float(flux), kernel.center)
+
+
+def nuisance_kernel(kernel, nu):
+    """The kernel of the nuisance ``nu`` (nn,): ``kernel`` scaled by brightness ``exp(nu[0])``
+    and width ``exp(nu[1])`` (nn = 2, isotropic) or ``(exp(nu[1]), exp(nu[2]))`` (nn = 3),
+    each log scale clipped to +-:data:`NUISANCE_LIMIT`; ``kernel`` itself at ``nu = 0``."""
+    nu = np.clip(np.asarray(nu, dtype=float), -NUISANCE_LIMIT, NUISANCE_LIMIT)
+    if not nu.any():
+        return kernel
+    e = np.exp(nu)
+    return scaled_kernel(kernel, float(e[0]), float(e[1]) if len(nu) == 2 else (float(e[1]), float(e[2])))
+
+
+def nuisance_frames(camera: Camera, kernel, tf: float, pos, T, nn: int, jacobian: bool):
+    """Frames of ``kernel`` (the nuisance's: :func:`nuisance_kernel`) along the spot
+    positions ``pos`` (..., Ne, 2), the camera's known background added, and with
+    ``jacobian`` their derivative ``J`` (..., nx + nn, H, W): the state's columns through
+    the position tangents ``T`` (..., Ne, 2, nx), then the nuisance's ``d C_hat / d nu``.
+
+    The nuisance's columns: ``d/d log f`` is the streak itself (the image is linear in the
+    brightness) and ``d/d log s`` the renderer's kernel Jacobian ``K`` (the sum of its
+    ``log sx`` and ``log sy`` columns for one isotropic scale) where the renderer has it,
+    else a forward difference of :data:`WIDTH_STEP` in log width.
+
+    Returns:
+        ``(frames, J)``; ``J`` is None without ``jacobian``.
+    """
+    shape, mode = camera.shape, camera.mode
+    if not jacobian:
+        return render(pos, kernel, shape, tf, mode=mode, tol=1e-9) + camera.baseline, None
+    if _RENDER_HAS_K:
+        img, Jx, Kk = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9, kernel_jacobian=True)
+        Kn = Kk if nn == 3 else np.stack([Kk[..., 0, :, :], Kk[..., 1, :, :] + Kk[..., 2, :, :]], axis=-3)
+    else:
+        img, Jx = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9)
+        cols = [img]
+        h = WIDTH_STEP
+        for sx, sy in ([(h, h)] if nn == 2 else [(h, 0.0), (0.0, h)]):
+            wide = render(pos, scaled_kernel(kernel, 1.0, (np.exp(sx), np.exp(sy))), shape, tf, mode=mode, tol=1e-9)
+            cols.append((wide - img) / h)
+        Kn = np.stack(cols, axis=-3)
+    J = np.concatenate([Jx, Kn], axis=-3)
+    img += camera.baseline
+    return img, J
+
+
+def assemble_system(Haa, ga, Hac=None, gc=None, Hcc=None, *, nx: int):
+    """The Gauss-Newton system over ``z = [theta, c, nu]`` from its blocks: ``Haa`` (..., na,
+    na) and ``ga`` (..., na) over the image's own unknowns ``a = [theta, nu]`` (na = nx + nn),
+    ``Hac`` (..., na, nbg) and ``gc`` (..., nbg) their coupling to the background's ``c``,
+    ``Hcc`` (..., nbg, nbg) its Gram. Without the background blocks: ``(Haa, ga)``
+    (``a`` is ``z`` then)."""
+    if Hac is None:
+        return Haa, ga
+    na, nbg = ga.shape[-1], gc.shape[-1]
+    nz = na + nbg
+    H = np.empty(Haa.shape[:-2] + (nz, nz))
+    g = np.empty(ga.shape[:-1] + (nz,))
+    HacT = np.swapaxes(Hac, -1, -2)
+    if na == nx:  # no nuisance: [theta, c]
+        H[..., :nx, :nx], H[..., :nx, nx:], H[..., nx:, :nx], H[..., nx:, nx:] = Haa, Hac, HacT, Hcc
+        g[..., :nx], g[..., nx:] = ga, gc
+        return H, g
+    a = np.r_[0:nx, nx + nbg : nz]
+    c = slice(nx, nx + nbg)
+    H[..., a[:, None], a[None, :]] = Haa
+    H[..., a, c] = Hac
+    H[..., c, a] = HacT
+    H[..., c, c] = Hcc
+    g[..., a], g[..., c] = ga, gc
+    return H, g
+
+
 def jacobi_scaled(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Systems ``H`` (..., k, k) scaled to a unit diagonal, ``D^-1 H D^-1`` with
     ``D = sqrt(diag H)`` (1 where the diagonal is zero: an unknown nothing constrains):
@@ -208,13 +332,18 @@ def settled_steps(step: np.ndarray, m2: np.ndarray, nz: int) -> tuple[np.ndarray
     return out, m2
 
 
-def trials_in_range(theta: np.ndarray, c: np.ndarray, outputs) -> np.ndarray:
+def trials_in_range(theta: np.ndarray, c: np.ndarray, outputs, nn: int = 0) -> np.ndarray:
     """Whether each trial ``(theta, c)`` (n, nx), (n, nb) is finite and its spot within the
     rendered range, every exposed output (``outputs(theta)``, (n, ...)) below
     :data:`~estimators.core.streak.FAR_OFF_SENSOR` (beyond it the cost is flat: "no rise"
-    means nothing): (n,). A non-finite state's outputs are not computed (zero in its place)."""
+    means nothing), and its nuisance (the last ``nn`` of ``c``) within
+    +-:data:`NUISANCE_LIMIT`: (n,). A non-finite state's outputs are not computed (zero in
+    its place)."""
     finite_theta = np.isfinite(theta)
     finite = finite_theta.all(axis=1) & np.isfinite(c).all(axis=1)
+    if nn:
+        with np.errstate(invalid="ignore"):
+            finite &= (np.abs(c[:, c.shape[1] - nn :]) <= NUISANCE_LIMIT).all(axis=1)
     with np.errstate(over="ignore", invalid="ignore"):
         y = outputs(theta if finite_theta.all() else np.where(finite_theta, theta, 0.0))
         return finite & (np.abs(y).max(axis=tuple(range(1, y.ndim))) < FAR_OFF_SENSOR)
@@ -240,9 +369,19 @@ class _Problem:
         self.model = model
         self.camera, self.tf = model.camera, model.tf
         self.nx, self.nb, self.bg = model.nx, model.nb, model.background
+        self.nbg, self.nn = model.nbg, model.nn  # the background's and the nuisance's parts of nb
+        self._kernel_of: tuple[bytes, object] | None = None  # the last nuisance's kernel
         self.weighting, self.loss, self.delta = model.weighting, model.loss, model.huber_delta
         self.w_uniform = model.uniform_weight
         self.spot_width = model.spot_width
+
+    def kernel(self, nu):
+        """:func:`nuisance_kernel` of the nuisance ``nu`` (nn,), the last one's kept: a solve
+        renders many iterates with the nuisance unchanged (the state's steps alone)."""
+        key = np.asarray(nu, dtype=float).tobytes()
+        if self._kernel_of is None or self._kernel_of[0] != key:
+            self._kernel_of = (key, nuisance_kernel(self.camera.kernel, nu))
+        return self._kernel_of[1]
 
     def irls_weights(self, r, wb):
         """``W = W0 rho'(s) / s``: ``W0`` for l2, Huber's weights (:func:`huber_weights`)."""
@@ -297,12 +436,19 @@ class WindowProblem(_Problem):
 
     # the one window's arithmetic ----------------------------------------------------------
     def residual(self, theta, c, jacobian: bool):
-        """Residual ``r = Y - C_hat(theta) - b(c)`` (zero on left-out pixels), the prediction
-        ``C_hat + b`` and, with ``jacobian``, ``J = d C_hat / d theta`` (K, nx, H, W) (else None)."""
-        out = predict_frames(self.camera, self.tf, self.M, self.c_out, theta, jacobian=jacobian, T=self.T)
-        pred, J = out if jacobian else (out, None)
-        if self.nb:
-            pred = pred + self.bg.image(c)[None]
+        """Residual ``r = Y - C_hat(theta; nu) - b(c)`` (zero on left-out pixels), the
+        prediction ``C_hat + b`` and, with ``jacobian``, ``J = d C_hat / d [theta, nu]``
+        (K, nx + nn, H, W) (else None)."""
+        if self.nn:
+            cam = self.camera
+            H, W = cam.shape
+            pos = np.clip(cam.positions(self.M @ theta + self.c_out), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)
+            pred, J = nuisance_frames(cam, self.kernel(c[self.nbg :]), self.tf, pos, self.T, self.nn, jacobian)
+        else:
+            out = predict_frames(self.camera, self.tf, self.M, self.c_out, theta, jacobian=jacobian, T=self.T)
+            pred, J = out if jacobian else (out, None)
+        if self.nbg:
+            pred = pred + self.bg.image(c[: self.nbg])[None]
         r = self.Y - pred
         if not self.all_valid:
             r[~self.valid] = 0.0
@@ -328,40 +474,42 @@ class WindowProblem(_Problem):
         return 0.5 * float(d @ self.info @ d)
 
     def system(self, r, w, J, theta, c, joint: bool = True):
-        """The Gauss-Newton system ``H d = g`` over ``z = [theta, c]``::
+        """The Gauss-Newton system ``H d = g`` over ``z = [theta, c, nu]``::
 
             H = J_z^T W J_z + Lambda,   g = J_z^T W r - Lambda (z - zbar)
 
-        ``J_z = [J, Phi]`` (``Phi`` the background basis, ``d b / d c``); only theta's block
-        (c held) unless ``joint`` or without a background.
+        ``J_z = [J_theta, Phi, J_nu]`` (``Phi`` the background basis, ``d b / d c``; ``J``
+        holds ``J_theta`` and ``J_nu``), assembled by :func:`assemble_system`; only theta's
+        block (c and nu held) unless ``joint`` or without either.
         """
-        nx, nb, K, bg = self.nx, self.nb, self.K, self.bg
-        Jm = J[0].reshape(nx, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(nx, -1)
+        nx, nbg, K, bg = self.nx, self.nbg, self.K, self.bg
+        na = J.shape[1]  # the image's own unknowns: [theta, nu]
+        Jm = J[0].reshape(na, -1) if K == 1 else np.moveaxis(J, 1, 0).reshape(na, -1)
         rf = r.reshape(-1)
         if self.scalar_w:
-            Hxx, gx = (Jm @ Jm.T) * w, (Jm @ rf) * w
+            Haa, ga = (Jm @ Jm.T) * w, (Jm @ rf) * w
         else:
             Jw = Jm * w.reshape(-1)
-            Hxx, gx = Jw @ Jm.T, Jw @ rf
-        if not nb or not joint:
-            H, g = Hxx, gx
+            Haa, ga = Jw @ Jm.T, Jw @ rf
+        if not self.nb or not joint:
+            H, g = (Haa, ga) if na == nx else (Haa[:nx, :nx], ga[:nx])
+        elif not nbg:
+            H, g = Haa, ga
         else:
-            # one projection for the state columns and the residual: Phi^T [W J; W r], the
+            # one projection for the image's columns and the residual: Phi^T [W J; W r], the
             # frames' pixels summed (the background is the same in every frame)
             HW = r[0].size
-            both = np.empty((nx + 1, K, HW))
-            both[:nx] = (Jm if self.scalar_w else Jw).reshape(nx, K, HW)
-            both[nx] = r.reshape(K, HW) if self.scalar_w else (w * r).reshape(K, HW)
+            both = np.empty((na + 1, K, HW))
+            both[:na] = (Jm if self.scalar_w else Jw).reshape(na, K, HW)
+            both[na] = r.reshape(K, HW) if self.scalar_w else (w * r).reshape(K, HW)
             summed = both[:, 0] if K == 1 else both.sum(axis=1)
-            both = bg.project(summed.reshape((nx + 1,) + r.shape[1:]))
+            both = bg.project(summed.reshape((na + 1,) + r.shape[1:]))
             if self.scalar_w:
                 both *= w
                 Hcc = (w * K) * bg.gram_unit
             else:
                 Hcc = bg.gram(w[0] if K == 1 else w.sum(axis=0))
-            H = np.empty((nx + nb, nx + nb))
-            H[:nx, :nx], H[:nx, nx:], H[nx:, :nx], H[nx:, nx:] = Hxx, both[:nx], both[:nx].T, Hcc
-            g = np.concatenate([gx, both[nx]])
+            H, g = assemble_system(Haa, ga, both[:na], both[na], Hcc, nx=nx)
         if self.has_prior:
             k = len(g)
             H = H + self.info[:k, :k]
@@ -430,7 +578,7 @@ class WindowProblem(_Problem):
 
     def images(self, e, theta, c) -> np.ndarray:
         """:func:`trials_in_range` of the env's trial: (1,)."""
-        return trials_in_range(theta, c, lambda t: (self.M @ t[0] + self.c_out)[None])
+        return trials_in_range(theta, c, lambda t: (self.M @ t[0] + self.c_out)[None], self.nn)
 
     def valid_at(self, e) -> np.ndarray:
         """The valid pixels (1, K, H, W)."""
@@ -486,24 +634,31 @@ class BatchProblem(_Problem):
         return np.einsum("bkian,bn->bkia", self.M[e], theta) + self.c_out[e]
 
     def evaluate(self, e, theta, c, jacobian: bool):
-        """Residuals (n, K, H, W), predictions and, with ``jacobian``, J (n, K, nx, H, W)."""
+        """Residuals (n, K, H, W), predictions and, with ``jacobian``, J (n, K, nx + nn, H, W)."""
         cam = self.camera
         H, W = cam.shape
         pos = np.clip(cam.positions(self.outputs(e, theta)), -FAR_OFF_SENSOR, max(H, W) + FAR_OFF_SENSOR)
         n, K = len(e), self.M.shape[1]
         pred = np.empty((n, K, H, W))
-        J = np.empty((n, K, self.nx, H, W)) if jacobian else None
-        chunk = max(1, RENDER_CHUNK // K)  # frames whose temporaries stay in the cache
-        for lo in range(0, n, chunk):
-            sl = slice(lo, lo + chunk)
-            if jacobian:
-                pred[sl], J[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, tangents=self.T[e[sl]],
-                                         mode=cam.mode, tol=1e-9)
-            else:
-                pred[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, mode=cam.mode, tol=1e-9)
-        pred += cam.baseline
-        if self.nb:
-            C = c.reshape(n, self.bg.nby, self.bg.nbx)
+        J = np.empty((n, K, self.nx + self.nn, H, W)) if jacobian else None
+        if self.nn:  # each env's own kernel: its frames rendered together
+            for i in range(n):
+                pred[i], Ji = nuisance_frames(cam, nuisance_kernel(cam.kernel, c[i, self.nbg :]), self.tf, pos[i],
+                                              self.T[e[i]], self.nn, jacobian)
+                if jacobian:
+                    J[i] = Ji
+        else:
+            chunk = max(1, RENDER_CHUNK // K)  # frames whose temporaries stay in the cache
+            for lo in range(0, n, chunk):
+                sl = slice(lo, lo + chunk)
+                if jacobian:
+                    pred[sl], J[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, tangents=self.T[e[sl]],
+                                             mode=cam.mode, tol=1e-9)
+                else:
+                    pred[sl] = render(pos[sl], cam.kernel, cam.shape, self.tf, mode=cam.mode, tol=1e-9)
+            pred += cam.baseline
+        if self.nbg:
+            C = c[:, : self.nbg].reshape(n, self.bg.nby, self.bg.nbx)
             pred += (self.bg.By @ C @ self.bg.BxT)[:, None]
         r = np.where(self.valid[e], self.Y[e] - pred, 0.0)
         return r, pred, J
@@ -534,21 +689,19 @@ class BatchProblem(_Problem):
     def normal_equations(self, e, r, w, J, theta, c, joint: bool):
         """``H = J_z^T W J_z + Lambda``, ``g = J_z^T W r - Lambda (z - zbar)`` (joint), or
         theta's block alone (c held); the K frames' pixels together."""
-        n, nx, nb = len(e), self.nx, self.nb
-        Jm = np.moveaxis(J, 2, 1).reshape(n, nx, -1)
+        n, nx, na = len(e), self.nx, J.shape[2]  # na: the image's own unknowns [theta, nu]
+        Jm = np.moveaxis(J, 2, 1).reshape(n, na, -1)
         Jw = Jm * w.reshape(n, 1, -1)
-        Hxx = Jw @ np.swapaxes(Jm, 1, 2)
-        gx = np.einsum("bip,bp->bi", Jw, r.reshape(n, -1))
-        if nb and joint:
-            both = self.bg.project(np.concatenate([(J * w[:, :, None]).sum(axis=1), (w * r).sum(axis=1)[:, None]],
-                                                  axis=1))  # (n, nx + 1, nb)
-            Hxc, gc = both[:, :nx], both[:, nx]
-            Hcc = self._gram(w.sum(axis=1))
-            H = np.concatenate([np.concatenate([Hxx, Hxc], axis=2),
-                                np.concatenate([np.swapaxes(Hxc, 1, 2), Hcc], axis=2)], axis=1)
-            g = np.concatenate([gx, gc], axis=1)
+        Haa = Jw @ np.swapaxes(Jm, 1, 2)
+        ga = np.einsum("bip,bp->bi", Jw, r.reshape(n, -1))
+        if not self.nb or not joint:
+            H, g = (Haa, ga) if na == nx else (Haa[:, :nx, :nx], ga[:, :nx])
+        elif not self.nbg:
+            H, g = Haa, ga
         else:
-            H, g = Hxx, gx
+            both = self.bg.project(np.concatenate([(J * w[:, :, None]).sum(axis=1), (w * r).sum(axis=1)[:, None]],
+                                                  axis=1))  # (n, na + 1, nbg)
+            H, g = assemble_system(Haa, ga, both[:, :na], both[:, na], self._gram(w.sum(axis=1)), nx=nx)
         k = g.shape[1]
         info = self.info[e]
         H = H + info[:, :k, :k]
@@ -589,7 +742,7 @@ class BatchProblem(_Problem):
 
     def images(self, e, theta, c) -> np.ndarray:
         """:func:`trials_in_range` of each env's trial: (n,)."""
-        return trials_in_range(theta, c, lambda t: self.outputs(e, t))
+        return trials_in_range(theta, c, lambda t: self.outputs(e, t), self.nn)
 
     def valid_at(self, e) -> np.ndarray:
         """The valid pixels (n, K, H, W)."""

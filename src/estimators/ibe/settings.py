@@ -7,12 +7,17 @@ checked when the object is made::
 
     IBE(solver=GaussNewtonSettings(max_iter=50), startup=StartupSettings(hypotheses=6))
 
+The free nuisance of the spot's kernel is a third such object, :class:`NuisanceSettings`
+(``IBE(nuisance=NuisanceSettings(width_std=0.05))``; ``nuisance=None``: off).
+
 - :class:`GaussNewtonSettings`: the Gauss-Newton solver's stopping rules, step rules and
   Huber's outlier rejection (:mod:`estimators.ibe.solver`);
 - :class:`StartupSettings`: the cold start's hypotheses, candidates and the constants of
-  its candidate search (:mod:`estimators.ibe.startup`).
+  its candidate search (:mod:`estimators.ibe.startup`);
+- :class:`NuisanceSettings`: the prior and random walk of the kernel's free brightness and
+  width (:mod:`estimators.ibe.estimator`).
 
-Both are hashable (a batch of fits shares one solver's settings) and compare by value. A
+All are hashable (a batch of fits shares one solver's settings) and compare by value. A
 bad value raises at construction, naming the field and the value: a value of the wrong kind
 :class:`~blur_env.errors.InvalidInputError`, one out of range ``ValueError``.
 """
@@ -22,14 +27,20 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
+
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.validation import integer, number
 
-__all__ = ["GaussNewtonSettings", "StartupSettings", "MAX_HYPOTHESES", "MAX_CANDIDATES"]
+__all__ = ["GaussNewtonSettings", "StartupSettings", "NuisanceSettings", "MAX_HYPOTHESES", "MAX_CANDIDATES",
+           "MAX_NUISANCE_STD"]
 
 #: Largest start-up hypotheses and candidates (each costs memory and time linearly).
 MAX_HYPOTHESES = 100
 MAX_CANDIDATES = 100_000
+#: Largest prior standard deviation of a log scale of the kernel (a factor e^1 = 2.7 at one
+#: sigma: beyond it the camera model is not a model any more).
+MAX_NUISANCE_STD = 1.0
 
 
 def _check(owner: object, rules: dict) -> None:
@@ -237,3 +248,52 @@ class StartupSettings:
         if self.tries < self.refined:
             raise InvalidValueError(f"StartupSettings.tries must be >= refined ({self.refined}), got {self.tries}",
                                     "StartupSettings.tries")
+
+
+@dataclass(frozen=True)
+class NuisanceSettings:
+    """The kernel's free brightness and width: their prior and their random walk per frame.
+
+    The IBE renders the camera's kernel scaled, ``Psi'(eta) = f Psi(eta0 + (eta - eta0) / s)``
+    (:meth:`blur_env.kernel.Kernel.scaled`), and estimates ``nu = [log f, log s]`` (one
+    isotropic width scale on a row sensor or with one axis) or ``nu = [log f, log sx, log sy]``
+    (a 2-D sensor with two axes: the width and the ellipticity) jointly with the state. The
+    prior at a reset is ``nu ~ N(0, diag(flux_std^2, width_std^2, ...))``: a lab's
+    calibration of the spot's brightness within about 20 % and of its width within about
+    10 % (one sigma); from frame to frame ``nu`` is carried with the state (its posterior is
+    the next frame's prior) and walks by ``N(0, diag(flux_walk^2, width_walk^2, ...))``
+    per frame (a slow drift of the lamp or the focus). A cold start holds ``nu`` at its
+    carried estimate (one frame cannot tell a wider spot from a longer path); the start-up's
+    two-frame contest and the tracked frames free it (see
+    :class:`~estimators.ibe.estimator.IBE` for the exceptions: stray light, implausible fits).
+
+    Attributes:
+        flux_std: prior standard deviation of ``log f`` (default 0.2).
+        width_std: prior standard deviation of each ``log s`` (default 0.1).
+        flux_walk: random walk of ``log f`` per frame (default 1e-4: a drift of 1 % over
+            10 000 frames; a larger walk keeps the nuisance loose and costs the state: with
+            1e-3 a frame-alone IBE's efficiency falls from 0.85 to 0.34).
+        width_walk: random walk of each ``log s`` per frame (default 1e-4).
+    Raises:
+        InvalidInputError: a field of the wrong kind.
+        ValueError: a standard deviation not positive or above :data:`MAX_NUISANCE_STD`, a
+            walk negative or above it.
+    """
+
+    flux_std: float = 0.2
+    width_std: float = 0.1
+    flux_walk: float = 1e-4
+    width_walk: float = 1e-4
+
+    def __post_init__(self) -> None:
+        std = _real(positive=True, high=MAX_NUISANCE_STD)
+        walk = _real(low=0.0, high=MAX_NUISANCE_STD)
+        _check(self, {"flux_std": std, "width_std": std, "flux_walk": walk, "width_walk": walk})
+
+    def prior_std(self, n: int) -> np.ndarray:
+        """The prior standard deviations of ``nu`` with ``n`` (2 or 3) components."""
+        return np.array([self.flux_std] + [self.width_std] * (n - 1))
+
+    def walk_std(self, n: int) -> np.ndarray:
+        """The random walk's standard deviations per frame of ``nu`` with ``n`` components."""
+        return np.array([self.flux_walk] + [self.width_walk] * (n - 1))

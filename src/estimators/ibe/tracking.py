@@ -65,12 +65,20 @@ class StartUp:
     Attributes:
         hypotheses: the fits (at least one); the first is the frame's estimate, the rest
             (if any) compete with it on the next frame.
-        background: the start-up's guess of the unknown background's coefficients under
-            the frame's light (nb,) (the cold prior's mean), or None without a background.
+        background: the start-up's start of the secondary unknowns (the cold prior's mean):
+            the unknown background's coefficients (its guess under the frame's light, or
+            zero for a clean frame) and the nuisance's carried estimate (nb + nn,), or None
+            without either.
+        clean: the fits were made under the clean frame's background prior (the
+            self-calibration's, :meth:`~estimators.ibe.estimator.IBE._cold_fits`).
+        explained: the frame's light is the model's (no stray light that would trade with
+            the spot's brightness and width): the contest frees the nuisance.
     """
 
     hypotheses: tuple[Fit, ...]
     background: np.ndarray | None = None
+    clean: bool = False
+    explained: bool = True
 
     @property
     def fit(self) -> Fit:

@@ -188,9 +188,8 @@ class TrackModel:
         self.frame_steps = t.frame_steps
         #: the step an initial guess is set on (-1: at the reset, the frames start at step 0)
         self.start_step = t.start_step if t.start_step > 0 else -1
-        self.lifted = estimator.lifted
         self.nx, self.axes = estimator.nx, estimator.axes
-        self.AB = np.hstack([self.lifted.A, self.lifted.B])
+        self.follow(estimator.lifted)
         self.plain = estimator.disturbance_model is None
         self.plant_index, self.disturbance_index = estimator.plant_index, estimator.disturbance_index
         #: steps of inputs the log holds: from the start of the oldest period still needed (a
@@ -198,6 +197,15 @@ class TrackModel:
         #: through the agent step's last
         self.log_steps = t.frame_steps * (t.readout_steps // t.frame_steps + 3) + control_steps
         self.control_steps = control_steps
+
+    def follow(self, lifted) -> None:
+        """Propagate with ``lifted`` from now on (an estimator that re-identifies its plant
+        online, :class:`~estimators.sysid.adapt.Adaptive`, swaps its model between frames):
+        ``[A B]`` and the held-input maps are rebuilt when it is another model."""
+        if lifted is getattr(self, "lifted", None):
+            return
+        self.lifted = lifted
+        self.AB = np.hstack([lifted.A, lifted.B])
         self._held: dict[int, np.ndarray] = {}
         self._held_T: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -341,6 +349,7 @@ class EstimatorTrack:
             image: that frame (read only when one is delivered).
         """
         r, i, m = self.rows, self.index, self.model
+        m.follow(self.estimator.lifted)  # the estimator's model, should it have swapped it
         k0 = r.k.item(i)
         count = k_new - k0
         if count == 1:
@@ -442,7 +451,7 @@ class EstimatorTrack:
         else:
             r.commit[i] = -1
         if est.x_post is not None:  # re-propagated from x(j, 0) through the inputs since
-            x = fast_trajectory(m.lifted, x_post, self.inputs(start, k))[-1]
+            x = fast_trajectory(est.lifted, x_post, self.inputs(start, k))[-1]
         self.mark()
         return self.guard(x)
 
@@ -455,7 +464,7 @@ class EstimatorTrack:
         if x_next is None:
             return x
         start = self.model.timing.frame_start(self.commit_period + 1)
-        return self.guard(fast_trajectory(self.model.lifted, x_next, self.inputs(start, k))[-1])
+        return self.guard(fast_trajectory(self.estimator.lifted, x_next, self.inputs(start, k))[-1])
 
     def guard(self, x: np.ndarray) -> np.ndarray:
         """``x``, or where it is not finite or outside the float32 observation, zero: the

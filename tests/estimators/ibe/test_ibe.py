@@ -68,7 +68,10 @@ def test_error_covariance_near_cramer_rao_bound(vec):
     sigma = float(vec["read_noise"])
     cam = Camera(kernel=GaussianKernel(float(vec["sigma"]), float(vec["peak"]), vec["center"]),
                  read_noise=sigma, gain=None, background=0.0, bits=None)
-    est = IBE(camera=cam, horizon=1, background=None, use_prior=False)  # the paper's IBE
+    # the paper's IBE, its kernel exact (nuisance=None: with the free nuisance held on a
+    # frame after a reset, the reported covariance also carries the kernel's prior
+    # uncertainty, the consider covariance, far above this bound)
+    est = IBE(camera=cam, horizon=1, background=None, use_prior=False, nuisance=None)
     us = vec["inputs"][:, None]
     clean = vec["image"]
     rng = np.random.default_rng(7)
@@ -345,8 +348,10 @@ def _frames(est, n, seed, u_std=30.0):
 @pytest.mark.parametrize("horizon", [1, 3])
 def test_contest_reports_the_newest_frame_state(horizon):
     """A compact flash the model lacks on two frames opens a contest; whatever the horizon, the
-    estimate reported is x(j, 0) of the newest frame (not of the window's first)."""
-    est = IBE(horizon=horizon)
+    estimate reported is x(j, 0) of the newest frame (not of the window's first). The kernel
+    is exact (``nuisance=None``): the 0.2 px bound on every frame is an exact kernel's (a
+    free nuisance costs up to 0.26 px on the first free frame, before it is learnt)."""
+    est = IBE(horizon=horizon, nuisance=None)
     data = _frames(est, 10, seed=1)
     blob = StrayLight(peak=3000.0, center=(200.0, 0.0), sigma=15.0).image(est.camera.shape)
     est.reset(x0=np.zeros(est.nx))

@@ -17,30 +17,35 @@ from estimators.ibe.problem import BatchProblem, Entry, WindowProblem
 from estimators.ibe.solver import GaussNewton, SolveRequest
 
 
-def _problem(loss: str, with_prior: bool, seed: int = 0):
-    """A one-frame MAP problem on the default camera (uniform weights: exact gradients)."""
+def _problem(loss: str, with_prior: bool, seed: int = 0, nuisance=True):
+    """A one-frame MAP problem on the default camera (uniform weights: exact gradients), the
+    kernel's nuisance free (``nuisance``) or not; ``c`` holds the background's coefficients
+    and the nuisance (a few percent off the camera's kernel)."""
     rng = np.random.default_rng(seed)
-    est = IBE(camera=Camera(), weighting="uniform", loss=loss, huber_delta=1.0)
+    est = IBE(camera=Camera(), weighting="uniform", loss=loss, huber_delta=1.0, nuisance=nuisance)
     us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
     x_true = np.array([0.3, -0.05])
     frame = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
-    nz = est.nx + est.nb
+    nz = est.nx + est.nc
     if with_prior:
         A = rng.normal(size=(nz, nz))
         info, zbar = A @ A.T / nz + np.eye(nz), rng.normal(0.0, 0.1, nz)
     else:
         info, zbar = None, None
     problem = WindowProblem(est.model, [Entry(frame, us, zbar, info)], zbar, info)
-    theta, c = x_true + np.array([0.02, 0.004]), rng.normal(0.0, 1.0, est.nb)
+    theta = x_true + np.array([0.02, 0.004])
+    c = np.concatenate([rng.normal(0.0, 1.0, est.nb), rng.normal(0.0, 0.05, est.nn)])
     return est, problem, theta, c
 
 
+@pytest.mark.parametrize("nuisance", [True, None], ids=["nuisance", "exact kernel"])
 @pytest.mark.parametrize("loss", ["l2", "huber"])
 @pytest.mark.parametrize("with_prior", [False, True])
-def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior):
+def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior, nuisance):
     """``g = J^T W r - Lambda (z - zbar)`` is minus the gradient of the MAP cost (exact with
-    uniform weights, for Huber's loss too: ``W`` holds ``rho'(s) / s``)."""
-    est, p, theta, c = _problem(loss, with_prior)
+    uniform weights, for Huber's loss too: ``W`` holds ``rho'(s) / s``), over the state, the
+    background and the kernel's nuisance (its columns ``d C_hat / d [log f, log s]``)."""
+    est, p, theta, c = _problem(loss, with_prior, nuisance=nuisance)
     nx = est.nx
 
     def cost(z):
@@ -50,9 +55,9 @@ def test_normal_equations_gradient_is_minus_the_cost_slope(loss, with_prior):
     r, pred, J = p.residual(theta, c, True)
     wb = p.weights(pred)
     H, g = p.system(r, p.irls_weights(r, wb), J, theta, c)
-    assert H.shape == (nx + est.nb,) * 2 and np.allclose(H, H.T)
+    assert H.shape == (nx + est.nc,) * 2 and np.allclose(H, H.T)
     z = np.concatenate([theta, c])
-    h = np.concatenate([1e-7 * np.ones(nx), 1e-4 * np.ones(est.nb)])
+    h = np.concatenate([1e-7 * np.ones(nx), 1e-4 * np.ones(est.nb), 1e-6 * np.ones(est.nn)])
     numeric = np.array([(cost(z + h[i] * e) - cost(z - h[i] * e)) / (2 * h[i]) for i, e in enumerate(np.eye(len(z)))])
     np.testing.assert_allclose(-g, numeric, rtol=2e-4, atol=1e-6 * np.abs(numeric).max())
     # the state's block alone is the joint system's leading block, to the last bit
@@ -94,7 +99,7 @@ def test_the_settings_rule_the_solve():
 
 def _hot_frame(seed: int = 3):
     rng = np.random.default_rng(seed)
-    est = IBE(camera=Camera(), background=None)
+    est = IBE(camera=Camera(), background=None, nuisance=None)
     us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
     x_true = np.array([0.2, 0.03])
     clean = est.camera.capture(est.lifted.exposure_outputs(x_true, us), est.timing.tf, rng)
@@ -151,9 +156,9 @@ def _requests(est: IBE, seed: int, shift: float):
     x0 = np.array([0.6, -0.05]) * (1.0 + 0.2 * rng.uniform(-1.0, 1.0, 2))
     frames = [est.camera.capture(est.lifted.exposure_outputs(x, us), est.timing.tf, rng)
               for x in (x0, est.lifted.next_start(x0, us))]
-    c0 = est._baseline_fit(frames[0])
+    c0 = est._cold_c(frames[0], clean=False)  # the background's guess and the nuisance's prior mean
     cold_zbar, cold_info = est._cold_prior(c0)
-    tracked_info = block_diag(np.linalg.inv(est.P0), est._c_info0)
+    tracked_info = block_diag(np.linalg.inv(est.P0), *est._secondary_info(held=False))
     tracked_zbar = np.concatenate([x0, c0])
     one = [Entry(frames[0], us, None, None)]
     two = [Entry(frames[0], us, None, None), Entry(frames[1], us, None, None)]
@@ -166,9 +171,10 @@ def _requests(est: IBE, seed: int, shift: float):
     }
 
 
-@pytest.fixture(scope="module")
-def default_ibe():
-    return IBE(camera=Camera())
+@pytest.fixture(scope="module", params=[True, None], ids=["nuisance", "exact kernel"])
+def default_ibe(request):
+    """The default IBE, with its free kernel nuisance (the default) and without."""
+    return IBE(camera=Camera(), nuisance=request.param)
 
 
 @pytest.mark.parametrize("kind", ["tracked", "cold", "coarse", "two frames"])
@@ -230,8 +236,10 @@ def test_batch_keys_group_only_like_requests(default_ibe):
     assert r["tracked"].batch_key() != r["two frames"].batch_key()
     other = IBE(camera=default_ibe.camera, solver=GaussNewtonSettings(max_iter=10))
     assert r["tracked"]._replace(model=other.model).batch_key() != r["tracked"].batch_key()
-    same = IBE(camera=default_ibe.camera)
+    same = IBE(camera=default_ibe.camera, nuisance=default_ibe.nuisance)
     assert r["tracked"]._replace(model=same.model).batch_key() == r["tracked"].batch_key()
+    switched = IBE(camera=default_ibe.camera, nuisance=None if default_ibe.nuisance else True)
+    assert r["tracked"]._replace(model=switched.model).batch_key() != r["tracked"].batch_key()
 
 
 def test_the_batch_problem_computes_the_window_problems_pieces(default_ibe):

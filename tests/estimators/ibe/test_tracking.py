@@ -196,17 +196,23 @@ def test_the_start_up_returns_its_background_guess_and_moves_no_state():
     Y, us = _scene(est, 1, seed=2)[0]
     start = est._start(Y, us)
     assert est.background_image is None and est.tracking.window == []
-    np.testing.assert_array_equal(start.background, est._baseline_fit(Y))
+    # the secondary unknowns: the background (a clean frame's: zero, the camera's own; with
+    # the nuisance off, the guess under the frame's light) and the nuisance at its prior mean
+    np.testing.assert_array_equal(start.background[: est.nb], np.zeros(est.nb))
+    np.testing.assert_array_equal(start.background[est.nb :], np.zeros(est.nn))
+    off = IBE(camera=Camera(), nuisance=None)
+    np.testing.assert_array_equal(off._start(Y, us).background, off._baseline_fit(Y))
     est.update(Y, us)
     np.testing.assert_array_equal(est.tracking.window[0].zbar[est.nx :], start.background)
-    assert IBE(camera=Camera(), background=None)._start(Y, us).background is None
+    np.testing.assert_array_equal(IBE(camera=Camera(), background=None)._start(Y, us).background, np.zeros(2))
+    assert IBE(camera=Camera(), background=None, nuisance=None)._start(Y, us).background is None
 
 
 def test_a_decided_contest_gives_its_window_new_entries_with_the_winners_arrival_prior():
     """The contest's window is made of new entries (nothing outside Tracking changes those
     in the window): a first frame without any prior gets the state's zero mean, the second
     the winner's first-frame fit propagated."""
-    est = IBE(camera=Camera(), background=None, horizon=2)
+    est = IBE(camera=Camera(), background=None, horizon=2, nuisance=None)  # no prior at all
     data = _scene(est, 2, seed=2)
     est.update(*data[0])
     t = est.tracking

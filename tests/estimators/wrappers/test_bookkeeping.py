@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import blur_env  # noqa: F401
 from blur_env import Camera, GaussianKernel, InvalidInputError, Plant, Timing
-from estimators import MBE1, DisturbanceModel, MomentEKF
+from estimators import MBE1, DisturbanceModel, FastStateObservation, MomentEKF
 from estimators.core.lifting import fast_trajectory
 from estimators.wrappers.bookkeeping import (
     LIMIT,
@@ -286,3 +286,26 @@ def test_reset_options_split_the_guess_from_the_envs_options():
     assert guess == [0.1, 0.0] and rest == {"state": [0.2, 0.0]} and "estimate" in options  # not consumed
     with pytest.raises(InvalidInputError, match="options"):
         reset_options("estimate")
+
+
+def test_the_track_model_follows_an_estimator_that_swaps_its_plant():
+    """An estimator that re-identifies its plant online (sysid.Adaptive) swaps ``lifted``
+    between frames: the single wrapper then propagates with the new model, its held-input
+    maps rebuilt, not with the one it was built with."""
+    from estimators.wrappers.bookkeeping import TrackModel
+
+    est = MBE1(Plant.fsm(), Timing(), Camera())
+    stiffer = MBE1(Plant(A=[[0.0, -441.0], [1.0, -0.6]], B=[[1.0], [0.0]], C=[[0.0, 900.0]]), Timing(), Camera())
+    model = TrackModel(est, control_steps=1)
+    old = model.held_map(3).copy()
+    model.follow(est.lifted)  # the same model: nothing rebuilt
+    assert model.held_map(3) is model._held[3]
+    model.follow(stiffer.lifted)
+    assert model.lifted is stiffer.lifted
+    np.testing.assert_array_equal(model.AB, np.hstack([stiffer.lifted.A, stiffer.lifted.B]))
+    assert not np.allclose(model.held_map(3), old)
+    wrapper = FastStateObservation(gym.make("TipTiltMirror-v0", max_frames=3), est)
+    wrapper.reset(seed=0)
+    est.lifted = stiffer.lifted
+    wrapper.step(np.zeros(1, np.float32))
+    assert wrapper._track.model.lifted is stiffer.lifted
