@@ -25,9 +25,11 @@ import numpy as np
 
 from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError
+from blur_env.kernel import GaussianKernel
 from blur_env.model import resolve_model
 from blur_env.noise import pixel_variance
 from blur_env.plant import Plant, controllability_gramian, discretize, matrix_powers
+from blur_env.rendering import render
 from blur_env.timing import Timing
 from blur_env.validation import flag
 
@@ -277,6 +279,38 @@ class RunResult:
     diagnostics: list[Diagnostics]
 
 
+def spot_excess(camera: Camera, at_rest: float) -> float:
+    """The most a pixel of the spot at rest (``at_rest`` counts at its peak) stands above its
+    brightest neighbour: what a frame of the spot may show without a spike (a hot pixel, a
+    cosmic ray).
+
+    For a Gaussian of width s, ``at_rest (1 - exp(-1/2 s^2))`` (the peak pixel over the next);
+    for any other kernel, the largest such excess of the kernel rendered at rest on the
+    camera's geometry (a row: its two neighbours; a 2-D sensor: its four) over a 4 x 4 grid of
+    sub-pixel offsets -- a sharp PSF's core (an Airy pattern's) stands out more than a
+    Gaussian of its width, and the screen must not mask it.
+    """
+    kernel = camera.kernel
+    if isinstance(kernel, GaussianKernel):
+        s = float(np.min(kernel.std))
+        return at_rest * -np.expm1(-0.5 / s**2)
+    r = int(np.ceil(3.0 * float(np.max(kernel.std)))) + 3
+    n = 2 * r + 1
+    d = np.arange(4) / 4.0
+    row = camera.shape[0] == 1
+    dx, dy = np.meshgrid(d, [0.0] if row else d)
+    positions = np.stack([r + dx.ravel(), (np.full(dx.size, kernel.center[1]) if row else r + dy.ravel())], -1)
+    frames = render(positions[:, None, :], kernel, (1 if row else n, n), 1.0, mode=camera.mode)
+    nb = np.full(frames.shape, -np.inf)
+    nb[..., :, 1:] = frames[..., :, :-1]
+    np.maximum(nb[..., :, :-1], frames[..., :, 1:], out=nb[..., :, :-1])
+    if not row:
+        np.maximum(nb[..., 1:, :], frames[..., :-1, :], out=nb[..., 1:, :])
+        np.maximum(nb[..., :-1, :], frames[..., 1:, :], out=nb[..., :-1, :])
+    # 0.1 % over: a frame sums its steps in another order than this one image (rounding)
+    return 1.001 * at_rest / kernel.peak * float(np.max(frames - nb))
+
+
 class Estimator:
     """Base class: model parts, lifting, state bookkeeping, frame checks and validation.
 
@@ -368,8 +402,7 @@ class Estimator:
         at_rest = cam.kernel.peak * self.timing.tf * self.timing.exposure_steps
         top = min(float(np.max(cam.baseline)) + at_rest, sat)
         sigma_top = float(np.sqrt(pixel_variance(top, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits)))
-        s = float(np.min(cam.kernel.std))
-        self._spike_bound = at_rest * -np.expm1(-0.5 / s**2) + SPIKE_NOISE_SIGMAS * np.sqrt(2.0) * sigma_top
+        self._spike_bound = spot_excess(cam, at_rest) + SPIKE_NOISE_SIGMAS * np.sqrt(2.0) * sigma_top
         self.x_prior: np.ndarray | None = None
         self.x_post: np.ndarray | None = None
         self.x_next: np.ndarray | None = None

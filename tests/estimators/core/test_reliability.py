@@ -10,9 +10,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from blur_env import Camera, GaussianKernel, Plant, StrayLight, Timing
+from blur_env import Camera, GaussianKernel, Plant, SampledKernel, StrayLight, Timing
 from blur_env.errors import InvalidInputError
 from estimators import IBE, MBE1, FastStateObservation, MomentEKF, calibrate_kernel, lift
+from estimators.core.base import spot_excess
 from estimators.ibe import StartupSettings
 
 ESTIMATORS = [MBE1, MomentEKF, IBE]
@@ -332,6 +333,29 @@ def test_the_spot_itself_is_never_a_spike(sigma, shape):
             est.reset(x0=np.zeros(est.nx))
             est.update(Y, np.zeros((400, axes)))
             assert est.diagnostics.masked == 0, (sigma, shape, scale)
+
+
+@pytest.mark.parametrize("shape", [(1, 120), (40, 40)])
+def test_a_sharp_sampled_psf_at_rest_is_not_a_spike(shape):
+    """A PSF with a sharp core on wide wings (two Gaussians, 0.6 and 2 px) at rest: its
+    peak pixel stands above its neighbours by far more than a Gaussian of its width would,
+    and the spike screen (bounded by the kernel's own excess, core.base.spot_excess) must
+    not mask it."""
+    H, W = shape
+    y, x = np.mgrid[-24:25, -24:25] / 4.0
+    psf = np.exp(-(x**2 + y**2) / (2 * 0.6**2)) + 0.3 * np.exp(-((x - 2) ** 2 + y**2) / (2 * 2.0**2))
+    axes = 2 if H > 1 else 1
+    for shift in (0.0, 0.25, 0.5, 0.75):  # the core on a pixel, between pixels
+        kernel = SampledKernel(psf, oversampling=4, flux=3e5, center=(W / 2 + shift, (H - 1) / 2 + shift * (H > 1)))
+        cam = Camera(shape=shape, kernel=kernel, read_noise=0.0, gain=None, bits=None)
+        est = MBE1(camera=cam, axes=axes)
+        Y = cam.expected(est.lifted.exposure_outputs(np.zeros(est.nx), np.zeros((400, axes))), 1e-3)
+        est.reset(x0=np.zeros(est.nx))
+        est.update(Y, np.zeros((400, axes)))
+        assert est.diagnostics.masked == 0, shift
+    gaussian = GaussianKernel(sigma=float(np.min(kernel.std)), peak=kernel.peak, center=kernel.center)
+    at_rest = kernel.peak * 1e-3 * est.timing.exposure_steps
+    assert spot_excess(cam, at_rest) > spot_excess(Camera(shape=shape, kernel=gaussian), at_rest)
 
 
 @pytest.mark.slow
