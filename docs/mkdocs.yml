@@ -47,6 +47,8 @@ nav:
       - The command line: cli.md
       - Hardware configs: config.md
       - Recordings: recording.md
+      - Measured PSFs and optics: optics.md
+      - System identification: identify.md
       - Conventions: conventions.md
   - Results:
       - Reproducing the paper: paper.md
@@ -57,6 +59,7 @@ nav:
       - "blur_env: the env": api/blur_env/env.md
       - "blur_env: plant and timing": api/blur_env/plant.md
       - "blur_env: camera": api/blur_env/camera.md
+      - "blur_env: optics": api/blur_env/optics.md
       - "blur_env: disturbances": api/blur_env/disturbance.md
       - "blur_env: configs, files, videos": api/blur_env/files.md
       - "blur_env: errors and checks": api/blur_env/validation.md
@@ -66,6 +69,7 @@ nav:
       - "estimators.ibe": api/estimators/ibe.md
       - "estimators.wrappers": api/estimators/wrappers.md
       - "estimators.recording": api/estimators/recording.md
+      - "estimators.sysid": api/estimators/sysid.md
       - "estimators.control": api/estimators/control.md
       - "estimators.experiments": api/estimators/experiments.md
       - "estimators.cli": api/estimators/cli.md

@@ -430,7 +430,7 @@ BAD_ESTIMATORS = {
     f"{ESTIMATORS}/__init__.py": "import importlib\n\ndef __getattr__(name):\n"
                                  "    return importlib.import_module(f'.{name}', __name__)\n",
     **{f"{ESTIMATORS}/{name}/__init__.py": "" for name in
-       ("experiments", "control", "wrappers", "ibe", "moments", "recording", "core")},
+       ("experiments", "control", "wrappers", "sysid", "ibe", "moments", "recording", "core")},
     f"{ESTIMATORS}/cli.py": "from .experiments import runner\n",
     f"{ESTIMATORS}/experiments/runner.py": "from ..ibe import estimator\nimport blur_env\n",
     f"{ESTIMATORS}/ibe/estimator.py": "from ..core import base\n",

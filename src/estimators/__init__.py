@@ -11,6 +11,8 @@ The package is layered: each sub-package imports only those below it (and the si
   stable-baselines3's policy interface.
 - :mod:`~estimators.wrappers`: the Gymnasium wrappers, FastStateObservation on one env and
   VectorFastStateObservation on a batch.
+- :mod:`~estimators.sysid`: system identification from blur, ``identify`` (the plant and
+  kernel of a recording by maximum likelihood) and its excitation.
 - :mod:`~estimators.ibe`: IBE, Gauss-Newton on the whole streak (eq. 32), with its
   start-up and background model; :mod:`~estimators.moments`: MBE1, the Luenberger observer
   on the first moment (eq. 21), and MomentEKF, an extended Kalman filter on moments 1..p
@@ -20,12 +22,13 @@ The package is layered: each sub-package imports only those below it (and the si
   (:mod:`~estimators.core.base`), multi-rate lifting (:mod:`~estimators.core.lifting`,
   eq. 7-9, 23-24), Propositions 1 and 2 (:mod:`~estimators.core.observability`), the image
   predictor over a horizon, its Jacobian and the CRLB (:mod:`~estimators.core.streak`), the
-  kernel from still frames (:mod:`~estimators.core.calibration`), disturbance models that
-  augment any estimator's state (:mod:`~estimators.core.disturbance_model`) and many
-  estimators' updates at once (:mod:`~estimators.core.batch`).
+  kernel from still frames, Gaussian or a sampled PSF (:mod:`~estimators.core.calibration`),
+  disturbance models that augment any estimator's state
+  (:mod:`~estimators.core.disturbance_model`) and many estimators' updates at once
+  (:mod:`~estimators.core.batch`).
 
-The public names below come from ``core``, ``moments``, ``ibe``, ``wrappers`` and
-``recording``; ``control``, ``experiments`` and ``cli`` sit above them and none of their
+The public names below come from ``core``, ``moments``, ``ibe``, ``wrappers``,
+``recording`` and ``sysid``; ``control``, ``experiments`` and ``cli`` sit above them and none of their
 names is imported here.
 """
 
@@ -40,7 +43,7 @@ import importlib
 _HOMES = {
     "Correction": "core.base", "Diagnostics": "core.base", "Estimator": "core.base", "RunResult": "core.base",
     "update_many": "core.batch",
-    "calibrate_kernel": "core.calibration",
+    "calibrate_kernel": "core.calibration", "calibrate_psf": "core.calibration", "PsfCalibration": "core.calibration",
     "DisturbanceModel": "core.disturbance_model",
     "Lifted": "core.lifting", "fast_trajectory": "core.lifting", "lift": "core.lifting",
     "is_observable": "core.observability", "mbep_locally_observable": "core.observability",
@@ -48,15 +51,19 @@ _HOMES = {
     "mbep_sufficient": "core.observability",
     "cramer_rao_bound": "core.streak", "window_model": "core.streak",
     "MBE1": "moments.mbe", "mbe1_gain": "moments.mbe", "MomentEKF": "moments.ekf",
-    "IBE": "ibe", "GaussNewtonSettings": "ibe", "StartupSettings": "ibe",
+    "IBE": "ibe", "GaussNewtonSettings": "ibe", "StartupSettings": "ibe", "NuisanceSettings": "ibe",
     "Recording": "recording", "RecordingError": "recording",
     "FastStateObservation": "wrappers", "VectorFastStateObservation": "wrappers",
+    "identify": "sysid", "Identification": "sysid", "identification_excitation": "sysid",
+    "IdentificationWarning": "sysid", "IdentificationError": "sysid",
+    "Adaptive": "sysid", "AdaptationSettings": "sysid",
 }
 
 __all__ = [
     "IBE",
     "GaussNewtonSettings",
     "StartupSettings",
+    "NuisanceSettings",
     "MBE1",
     "MomentEKF",
     "is_observable",
@@ -76,11 +83,20 @@ __all__ = [
     "Estimator",
     "Lifted",
     "calibrate_kernel",
+    "calibrate_psf",
+    "PsfCalibration",
     "cramer_rao_bound",
     "fast_trajectory",
     "lift",
     "update_many",
     "window_model",
+    "identify",
+    "Identification",
+    "identification_excitation",
+    "IdentificationWarning",
+    "IdentificationError",
+    "Adaptive",
+    "AdaptationSettings",
 ]
 
 

@@ -1,12 +1,13 @@
 """blur-env: the tip-tilt mirror simulator and the paper's experiments.
 
   blur-env compare                  the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds (Fig. 9-11)
-  blur-env sweep NAME [--quick]     stray-far, stray-overlap or noise; joblib here or --scheduler tcp://HOST:8786
+  blur-env sweep NAME [--quick]     stray-far, stray-overlap, noise or mismatch; joblib here or --scheduler tcp://HOST:8786
   blur-env control                  closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
   blur-env train --steps 40000      PPO on the moment EKF's fast-rate state; control --policy evaluates it
   blur-env simulate                 one episode, its frames as a picture
   blur-env record --out run.npz     a recording from the simulator, truth included
-  blur-env estimate run.npz --out est.npz
+  blur-env estimate run.npz --out est.npz [--model model.toml]
+  blur-env identify run.npz --out model.toml   the plant and kernel from a recording's streaks
   blur-env config [--out rig.toml]  the setup as a TOML config to edit
 
 Every command that builds a world takes --config FILE.toml (docs/config.md).
@@ -17,12 +18,12 @@ Outputs, one rule for every command:
   writes nothing (train needs a directory). DIR/manifest.json is written last: the
   files with their sizes and sha256, the command line and the blur-env version; a
   directory without it, or whose files differ from it, is a cut run.
-  record and estimate write --out FILE (and estimate its --figure), config prints to
-  stdout unless --out FILE; parent directories are made.
+  record, estimate and identify write --out FILE (and estimate its --figure), config
+  prints to stdout unless --out FILE; parent directories are made.
   Every command ends with "wrote PATH, ..." (on stderr with --json: stdout is the JSON).
   Files are written atomically. A target that exists and is not a regular file (a FIFO,
   a device, a directory, also behind a symlink), an output that is one of the inputs
-  (the recording, --config, --policy) or another output: exit 2 before the run.
+  (the recording, --config, --model, --policy) or another output: exit 2 before the run.
 
 Exit status: 0; 2 for bad arguments or files, before anything runs (also when a Dask
 scheduler goes away mid-run: nothing is written then); 1 when the run fails or a file
@@ -47,8 +48,8 @@ __all__ = ["build_parser", "main", "subparsers"]
 # to the real ones.
 COMPARED = ("mbe1", "mbe2", "ibe_prior", "ibe_post", "ibe_plain")  # experiments.comparison.COMPARED
 ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame")  # experiments.runner.ESTIMATORS
-SWEEPS = ("stray-far", "stray-overlap", "noise")  # experiments.sweeps.SWEEPS
-SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame")  # experiments.sweeps
+SWEEPS = ("stray-far", "stray-overlap", "noise", "mismatch")  # experiments.sweeps.SWEEPS
+SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame", "ibe_fixed", "ibe_id")  # experiments.sweeps
 QUICK_FRAMES = 12  # experiments.sweeps.QUICK_FRAMES
 SCENARIOS = ("none", "vibration", "drift", "band_limited")  # experiments.scenarios.SCENARIOS
 CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
@@ -152,6 +153,8 @@ def _inputs(args: argparse.Namespace) -> list[tuple[str, str]]:
         inputs.append(("--config", args.config))
     if getattr(args, "file", None):
         inputs.append(("the recording", args.file))
+    if getattr(args, "model", None):
+        inputs.append(("--model", args.model))
     policy = getattr(args, "policy", None)
     if policy:
         folder = policy if os.path.isdir(policy) else os.path.dirname(policy) or "."
@@ -373,6 +376,12 @@ def _sweep(args, parser) -> int:
         args.out = f"sweep-{args.name}"
     kwargs = _setup(parser, args, QUICK_FRAMES if args.quick and args.frames is None and not args.config else None)
     _check_world(parser, kwargs, moved=True)
+    from .experiments.sweeps import check_sweep
+
+    try:  # the estimators the sweep runs, and a world the mismatch sweep can move
+        check_sweep(args.name, kwargs, args.estimators)
+    except ValueError as exc:
+        parser.error(str(exc))
     names = tuple(n.format(name=args.name) for n in OUTPUT_NAMES["sweep"])
     out = _results_dir(parser, args, names)
     from .experiments.figures import sweep_figure
@@ -532,20 +541,88 @@ def _estimate_outputs(args, parser) -> str | None:
     return figure or None
 
 
+def _load_recording(command: str, args):
+    """The recording of ``args.file``, or None after saying why (the caller exits 2)."""
+    from .recording.archive import Recording, RecordingError
+
+    try:
+        return Recording.load(args.file, max_bytes=args.max_mib * 2**20)
+    except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
+        hint = (f" (--max-mib {args.max_mib}: raise it to read a larger recording you trust)"
+                if "more than max_bytes" in str(exc) else "")
+        print(f"blur-env {command}: {exc}{hint}", file=sys.stderr)
+        return None
+
+
+def _model_file(parser: argparse.ArgumentParser, path: str) -> dict:
+    """``--model FILE.toml`` read as a config (exit 2 on a bad file): its plants and camera,
+    and its timing where the file gives one (``timing`` None where it has no ``[timing]``)."""
+    from blur_env.config import ConfigError, load_config
+
+    _check_input(parser, "--model", path)
+    try:
+        kwargs = load_config(path)
+    except ConfigError as exc:
+        parser.error(f"--model: {exc}")
+    plants, timing, camera, axes = _model_of(kwargs)
+    return {"plants": tuple(plants), "camera": camera, "axes": axes,
+            "timing": timing if _has_table(path, "timing") else None}
+
+
+def _has_table(path: str, name: str) -> bool:
+    """Whether the TOML file ``path`` (already read as a config) has the top-level ``name``."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    with open(path, "rb") as f:
+        return name in tomllib.load(f)
+
+
+def _with_model(rec, model: dict, path: str):
+    """``rec`` with the model file's plants and camera (its timing is the recording's own:
+    a different ``[timing]`` in the file is said and left out), or None after saying why
+    they do not fit it (the caller exits 2): another number of axes, another plant order,
+    another camera shape, or another output matrix ``C`` (the states' coordinates: the
+    estimate would not mean what the recording's states mean)."""
+    import dataclasses
+
+    import numpy as np
+
+    from .recording.archive import RecordingError
+
+    if model["axes"] != rec.axes:
+        print(f"blur-env estimate: --model {path!r} has env.axes = {model['axes']} but the recording has "
+              f"{rec.axes} axis(es)", file=sys.stderr)
+        return None
+    for a, (mine, theirs) in enumerate(zip(model["plants"], rec.plants)):
+        if mine.C.shape == theirs.C.shape and not np.allclose(mine.C, theirs.C, rtol=1e-12, atol=0.0):
+            print(f"blur-env estimate: --model {path!r}: axis {a}'s output matrix C = {mine.C.tolist()} is not the "
+                  f"recording's {theirs.C.tolist()}: its states are in other coordinates than the recording's "
+                  f"(blur-env identify keeps the recording's C)", file=sys.stderr)
+            return None
+    if model["timing"] is not None and model["timing"] != rec.timing:
+        print(f"blur-env estimate: warning: --model {path!r} has [timing] {model['timing']} but the recording's "
+              f"frames were taken with {rec.timing}: the recording's timing is used", file=sys.stderr)
+    try:
+        return dataclasses.replace(rec, plants=model["plants"], camera=model["camera"])
+    except (RecordingError, ValueError) as exc:
+        print(f"blur-env estimate: --model {path!r} does not fit the recording: {exc}", file=sys.stderr)
+        return None
+
+
 def _estimate(args, parser) -> int:
     figure = _estimate_outputs(args, parser)
+    model = _model_file(parser, args.model) if args.model else None
     import numpy as np
 
     from .experiments.figures import estimate_figure, have_matplotlib
     from .experiments.logs import estimate, save_estimate
-    from .recording.archive import Recording, RecordingError
 
-    try:
-        rec = Recording.load(args.file, max_bytes=args.max_mib * 2**20)
-    except (RecordingError, ValueError) as exc:  # InvalidInputError too: the file, not the code
-        hint = (f" (--max-mib {args.max_mib}: raise it to read a larger recording you trust)"
-                if "more than max_bytes" in str(exc) else "")
-        print(f"blur-env estimate: {exc}{hint}", file=sys.stderr)
+    rec = _load_recording("estimate", args)
+    if rec is not None and model is not None:
+        rec = _with_model(rec, model, args.model)
+    if rec is None:
         return 2
     result = estimate(rec, args.estimator, source=args.file)
     written = [args.out]
@@ -559,7 +636,8 @@ def _estimate(args, parser) -> int:
     except OSError as exc:
         return _write_fail("estimate", f"{exc.filename or args.out!r}", exc)
     skipped = int(np.sum(result["skipped"]))
-    print(f"{args.estimator} on {args.file}: {rec.n_frames} frames ({skipped} without an update), "
+    on_model = f" with the model of {args.model}" if args.model else ""
+    print(f"{args.estimator} on {args.file}{on_model}: {rec.n_frames} frames ({skipped} without an update), "
           f"trajectory of {len(result['trajectory'])} fast steps")
     if "steady_state" in result:
         ss = result["steady_state"]
@@ -568,6 +646,93 @@ def _estimate(args, parser) -> int:
               + ", ".join(f"{v:.4g}" for v in ss["rms_output"]))
     print("wrote " + ", ".join(written))
     return 0
+
+
+def _identifiable(rec) -> str | None:
+    """Why ``rec``'s model cannot be identified and written (None when it can), checked
+    before the fit: its camera as a config (an array of stray light has no TOML), every
+    axis's plant as the parametrization takes it (second order, resonant, observable)."""
+    from blur_env.config import config_to_dict
+
+    from .sysid.model import AxisModel
+
+    try:
+        config_to_dict(camera=rec.camera)
+    except ValueError as exc:
+        return f"the recording's camera cannot be written as a model config: {exc}"
+    try:
+        for a, plant in enumerate(rec.plants):
+            AxisModel.from_plant(plant, f"the recording's plant of axis {a}")
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def _identify(args, parser) -> int:
+    _check_input(parser, "the recording", args.file, must_exist=False)  # Recording.load names a missing one
+    _out_file(parser, args, "--out", args.out, (".toml",))
+    rec = _load_recording("identify", args)
+    if rec is None:
+        return 2
+    if args.frames is not None and args.frames > rec.n_frames:
+        print(f"blur-env identify: --frames {args.frames} is more than the recording's {rec.n_frames} frames",
+              file=sys.stderr)
+        return 2
+    problem = _identifiable(rec)
+    if problem is not None:
+        print(f"blur-env identify: {problem}", file=sys.stderr)
+        return 2
+    from .sysid import identify
+
+    t0 = time.perf_counter()
+    try:
+        result = identify(rec, frames=args.frames, kernel=None if args.kernel == "none" else args.kernel,
+                          process_noise=args.process_noise)
+    except ValueError as exc:  # the frames decide nothing (a degenerate Fisher information)
+        print(f"blur-env identify: {exc}", file=sys.stderr)
+        return 1
+    seconds = time.perf_counter() - t0
+    report = _report(args)
+    q = "given" if result.process_noise is None else f"{result.process_noise:.3g} x the IBE's Q"
+    print(f"identified from {result.frames} frames of {args.file} in {seconds:.1f} s ({result.iterations} "
+          f"iterations{'' if result.converged else ', NOT converged'}; chi2/dof {result.chi2_dof:.4g}, "
+          f"process noise {q}):", file=report)
+    std = result.std
+    for name, value in result.params.items():
+        print(f"  {name:<26} {value:.8g} +- {std[name]:.3g}", file=report)
+    if result.problems and not args.force:
+        print(f"blur-env identify: the fit is poor ({len(result.problems)} problem(s) above); nothing written "
+              f"(--force writes it anyway, the problems in its header)", file=sys.stderr)
+        return 1
+    try:
+        _make_parent(args.out)
+        result.to_toml(args.out)
+    except ValueError as exc:  # the model has no config (checked before the fit; a kernel that has none)
+        print(f"blur-env identify: the model cannot be written as a config: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        return _write_fail("identify", repr(args.out), exc)
+    if args.json:  # after the write: stdout's JSON describes a file that exists
+        print(_json({"names": list(result.names), "params": result.params, "std": std, "cov": result.cov,
+                     "frames": result.frames, "iterations": result.iterations, "converged": result.converged,
+                     "cost": result.cost, "chi2_dof": result.chi2_dof, "dof": result.dof,
+                     "process_noise": result.process_noise, "problems": list(result.problems),
+                     "seconds": round(seconds, 3)}))
+    print(f"wrote {args.out}", file=report)
+    return 0
+
+
+def _process_noise_arg(text: str) -> float | None:
+    """``--process-noise``: ``auto`` (None: chosen from the data) or a positive factor."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a positive number, got {text!r}")
+    return value
 
 
 def _config_command(args, parser) -> int:
@@ -720,15 +885,17 @@ def _add_compare(sub) -> None:
 
 
 def _add_sweep(sub) -> None:
-    sw = _sub(sub, "sweep", "steady-state errors over stray light or noise, many seeds, in parallel")
+    sw = _sub(sub, "sweep", "steady-state errors over stray light, noise or a model mismatch, many seeds, in parallel")
     sw.add_argument("name", choices=SWEEPS, help="the sweep: " + ", ".join(SWEEPS))
     _common(sw, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30; {QUICK_FRAMES} "
                 "with --quick)")
     _seed_options(sw, 10, "episodes per value")
     sw.add_argument("--quick", action="store_true", help="a small grid: well under a minute")
     sw.add_argument("--estimators", type=_names(SWEEP_ESTIMATORS), default=None,
-                    help=f"comma-separated, of {','.join(SWEEP_ESTIMATORS)} "
-                         "(default: all but ibe_frame; all for noise)")
+                    help=f"comma-separated, of {','.join(SWEEP_ESTIMATORS)}; ibe_fixed: the IBE with nuisance=None, "
+                         "ibe_id (mismatch only): the IBE on a model identified from the first frames (default: "
+                         "mbe1,mbe2,ibe,ibe_plain; and ibe_frame for noise; ibe,ibe_fixed,ibe_id,mbe2,mbe1 for "
+                         "mismatch)")
     _parallel_options(sw)
     sw.add_argument("--out", default=None, metavar="DIR",
                     help="results directory, made with its parents: results.csv, config.json, the figure and "
@@ -818,6 +985,35 @@ def _add_files(sub) -> None:
     est.add_argument("--figure", default=None, metavar="FILE.png",
                      help="png, pdf or svg; '' for none (default: --out with .png)")
     est.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
+                     help="the largest recording to read, MiB of its arrays as float64, checked before "
+                          f"reading (docs/recording.md) (default: {MAX_RECORDING_MIB})")
+    est.add_argument("--model", metavar="FILE.toml", default=None,
+                     help="a model (blur-env identify's --out, or any config): its plant and camera replace the "
+                          "recording's, the recording's timing stays (default: the recording's model)")
+
+    idn = _sub(sub, "identify", "the plant and kernel from a recording's streaks (maximum likelihood, "
+                                "docs/identify.md)")
+    idn.add_argument("file", metavar="RECORDING.npz", help="the recording (docs/recording.md): its model is the start")
+    idn.add_argument("--out", required=True, metavar="FILE.toml",
+                     help="the identified model to write, a config (required; its directory is made)")
+    idn.add_argument("--frames", type=_count(2, MAX_FRAMES), default=None,
+                     help="identify from the first N frames (default: all)")
+    idn.add_argument("--kernel", choices=("scale", "none"), default="scale",
+                     help="scale: the kernel's brightness and width are identified too (factors of the recording's "
+                          "kernel); none: the kernel is held as recorded")
+    idn.add_argument("--process-noise", type=_process_noise_arg, default=None, metavar="auto|Q",
+                     help="how tightly consecutive frames are tied: a factor of the IBE's Q per frame period, or "
+                          "auto, chosen from the frames by the evidence (about 1e-4 for a calibration without "
+                          "disturbance; under a disturbance, e.g. a white one, its own size, where 1e-4 would put "
+                          "it down to the plant) (default: auto)")
+    idn.add_argument("--force", action="store_true",
+                     help="write the model even when the fit is poor (chi2 per degree of freedom far above 1, a "
+                          "parameter at its bound or not determined, no convergence): the problems are printed and "
+                          "kept in its header; without it a poor fit exits 1 and writes nothing")
+    idn.add_argument("--json", action="store_true",
+                     help="print the parameters, standard deviations, covariance, chi2/dof and problems as JSON on "
+                          "stdout, after the model is written")
+    idn.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
                      help="the largest recording to read, MiB of its arrays as float64, checked before "
                           f"reading (docs/recording.md) (default: {MAX_RECORDING_MIB})")
 
@@ -951,7 +1147,8 @@ def _warning_printer(command: str, default: Callable) -> Callable:
 
 
 _COMMANDS = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-             "config": _config_command, "control": _control, "train": _train, "simulate": _simulate}
+             "identify": _identify, "config": _config_command, "control": _control, "train": _train,
+             "simulate": _simulate}
 
 
 def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:

@@ -190,12 +190,12 @@ def test_the_package_names_its_layers_and_their_public_names():
     import estimators
 
     layers = {m.name for m in pkgutil.iter_modules(estimators.__path__)}
-    assert layers == {"cli", "control", "core", "experiments", "ibe", "moments", "recording", "wrappers"}
+    assert layers == {"cli", "control", "core", "experiments", "ibe", "moments", "recording", "sysid", "wrappers"}
     missing = [name for name in sorted(layers) if f":mod:`~estimators.{name}`" not in estimators.__doc__]
     assert missing == []
     assert {"update_many", "VectorFastStateObservation", "FastStateObservation", "IBE"} <= set(estimators.__all__)
     homes = {home.split(".")[0] for home in estimators._HOMES.values()}
-    assert homes == {"core", "moments", "ibe", "wrappers", "recording"}
+    assert homes == {"core", "moments", "ibe", "wrappers", "recording", "sysid"}
 
 
 def test_a_bad_name_list_error_lists_the_aliases_too():

@@ -1,4 +1,5 @@
-"""The figures of ``compare``, ``sweep``, ``control`` and ``estimate`` (matplotlib, the ``[plot]`` extra).
+"""The figures of ``compare``, ``sweep``, ``control``, ``estimate`` and the diffraction benchmark
+(matplotlib, the ``[plot]`` extra).
 
 Each figure is built as a :class:`matplotlib.figure.Figure` by a ``_build_*`` function (no
 pyplot state, so the tests can read its lines), drawn off-screen (Agg) and written
@@ -31,7 +32,9 @@ import numpy as np
 
 from blur_env.files import atomic_write_bytes
 
-__all__ = ["compare_figures", "control_figure", "estimate_figure", "have_matplotlib", "sweep_figure"]
+__all__ = [
+    "compare_figures", "control_figure", "diffraction_figure", "estimate_figure", "have_matplotlib", "sweep_figure",
+]
 
 # one style per estimator: colour, dashes and marker, so that curves stay apart in print too
 STYLES = {
@@ -42,6 +45,8 @@ STYLES = {
     "ibe_plain": {"color": "tab:red", "ls": (0, (5, 1.5, 1, 1.5, 1, 1.5)), "marker": "D"},
     "ibe": {"color": "tab:blue", "ls": (0, (1, 1.5)), "marker": "v"},
     "ibe_frame": {"color": "tab:cyan", "ls": (0, (4, 1.5)), "marker": "P"},
+    "ibe_fixed": {"color": "tab:purple", "ls": "-.", "marker": "^"},
+    "ibe_id": {"color": "tab:brown", "ls": (0, (3, 1, 1, 1)), "marker": "*"},
 }
 TRUE = {"color": "black", "lw": 0.9, "zorder": 5}  # the truth: thin, dark, on top
 LEFT = {"color": "red", "marker": "X", "ls": "none", "ms": 8, "mec": "white", "mew": 0.6, "zorder": 6}
@@ -267,12 +272,14 @@ def _build_fig11(results: dict):
 def sweep_figure(result, out_dir: str) -> str:
     """The sweep's figure, ``out_dir/sweep_NAME.png``: steady-state e1, e2 (mean +- std over
     seeds, Fig. 14, 17) against the swept value; for the noise sweep each estimator's RMS
-    error and its efficiency against the one-frame Cramer-Rao bound (the table's ``eff``).
+    error and its efficiency against the one-frame Cramer-Rao bound (the table's ``eff``);
+    for the mismatch sweep each estimator's RMS error of every state per world (log axis).
 
     Returns:
         The path written.
     """
-    return _save(_build_sweep_figure(result), os.path.join(out_dir, f"sweep_{result.name}.png"))
+    build = _build_mismatch_figure if "worlds" in result.config else _build_sweep_figure
+    return _save(build(result), os.path.join(out_dir, f"sweep_{result.name}.png"))
 
 
 def _split_values(values: list) -> tuple[list, list]:
@@ -435,6 +442,170 @@ def _build_sweep_figure(result):
             "each frame's error in units of that frame's own one-frame Cramer-Rao bound"
             if len(panels) > 1 else "mean over seeds, bars +- 1 std (the table's)")
     fig.suptitle(f"blur-env sweep {result.name}, {seeds} seeds: {what}", fontsize=10)
+    return fig
+
+
+#: The mismatch sweep's estimators as its legend names them (the others: the runner's labels).
+MISMATCH_LABELS = {
+    "ibe": "IBE, self-calibrating (ibe)", "ibe_fixed": "IBE, kernel held: nuisance=None (ibe_fixed)",
+    "ibe_id": "IBE on the model identified from the first frames (ibe_id)",
+}
+
+
+def _estimator_label(name: str) -> str:
+    from .runner import ESTIMATORS
+
+    if name in MISMATCH_LABELS:
+        return MISMATCH_LABELS[name]
+    return f"{ESTIMATORS[name].label} ({name})" if name in ESTIMATORS else name
+
+
+def _world_groups(worlds: list[str]) -> list[float]:
+    """Where a new kind of world begins (exact | natural frequency | damping | flux | width):
+    the positions between them, for separators."""
+    kinds = [w.rstrip("+-%0123456789") for w in worlds]
+    return [i - 0.5 for i in range(1, len(kinds)) if kinds[i] != kinds[i - 1]]
+
+
+def _build_mismatch_figure(result):
+    """The mismatch sweep's figure: per state a panel of each estimator's RMS error of
+    x_i(j, 0) over the scored frames (pooled over seeds, the table's ``rmse_i``) per world,
+    on a log axis; the estimators side by side at each world, a dotted line at the default
+    IBE's error in the exact world."""
+    from matplotlib.transforms import offset_copy
+
+    rows, config = result.rows, result.config
+    worlds = list(dict.fromkeys(str(r["value"]) for r in rows))
+    names = list(dict.fromkeys(r["estimator"] for r in rows))
+    states = config.get("states") or []
+    keys = sorted({k for r in rows for k in r if k.startswith("rmse")}, key=lambda k: int(k[4:]))
+    width = max(8.0, 0.8 * len(worlds) + 2.5)
+    chars = int(width * 12)  # the text's width at fontsize 8 to 10
+    fig = _figure((width, 3.6 * len(keys) + 1.8))
+    axes = fig.subplots(len(keys), 1, squeeze=False)[:, 0]
+    for k, (key, ax) in enumerate(zip(keys, axes)):
+        for i, name in enumerate(names):
+            by_world = {str(r["value"]): r[key] for r in rows if r["estimator"] == name}
+            xs = [x for x, w in enumerate(worlds) if w in by_world]
+            ys = [by_world[worlds[x]] for x in xs]
+            dx = 8.0 * (i - (len(names) - 1) / 2)  # points: the estimators side by side at each world
+            style = {**_style(name, i), "ls": "none"}
+            ax.plot(xs, ys, ms=9 if style["marker"] == "*" else 6.5, mec="black", mew=0.5, alpha=0.9,
+                    label=_estimator_label(name) if k == 0 else None,
+                    transform=offset_copy(ax.transData, fig=fig, x=dx, units="points"), **style)
+            _include(ax, xs, ys, None)
+        ref = next((r[key] for r in rows if r["estimator"] == "ibe" and str(r["value"]) == "exact"), None)
+        if ref is not None:
+            ax.axhline(ref, color="tab:blue", ls=":", lw=1.0, zorder=0,
+                       label="the default IBE in the exact world" if k == 0 else None)
+        for x in _world_groups(worlds):
+            ax.axvline(x, color="0.8", lw=0.8, zorder=0)
+        ax.set_yscale("log")
+        ax.set_xlim(-0.6, len(worlds) - 0.4)
+        ax.set_xticks(range(len(worlds)), worlds, rotation=30 if len(worlds) > 6 else 0)
+        ax.grid(axis="y", which="major", color="0.9", lw=0.6)
+        state = states[k] if k < len(states) else key[4:]
+        ax.set_ylabel(f"RMS error of x{key[4:]}(j, 0)\n(state units, log axis)")
+        ax.set_title(f"state {key[4:]}: {state}", fontsize=10, loc="left")
+    first, last = config["steady_state_frames"]
+    axes[-1].set_xlabel(textwrap.fill(
+        "the world: omega the mirror's natural frequency, zeta its damping ratio, flux the spot's (same shape), "
+        "width the PSF's (same flux); every estimator gets the exact world's model", chars), fontsize=9)
+    fig.legend(fontsize=8, ncol=2 if width < 11 else 3, loc="outside lower center")
+    ident = config.get("identify_frames")
+    note = f"; ibe_id identifies its model on frames 0 .. {ident - 1}" if ident else ""
+    fig.suptitle(textwrap.fill(f"blur-env sweep {result.name}, {rows[0]['seeds']} seeds: RMS error over frames "
+                               f"{first} .. {last} of every seed (pooled){note}", chars), fontsize=10)
+    return fig
+
+
+# diffraction ------------------------------------------------------------------------------
+#: The diffraction benchmark's kernels: label and style (the reference first).
+DIFFRACTION_KERNELS = {
+    "world": ("Gaussian world, modelled exactly (the reference)", {"color": "black", "marker": "D"}),
+    "true": ("diffraction frames, the true PSF", {"color": "0.55", "marker": "o"}),
+    "gauss": ("diffraction frames, calibrate_kernel (Gaussian)", {"color": "tab:orange", "marker": "s"}),
+    "psf": ("diffraction frames, calibrate_psf (sampled PSF)", {"color": "tab:blue", "marker": "v"}),
+}
+
+
+def diffraction_figure(summary: dict, path: str, ratio_limit: float = 1.5, inside_limit: float = 0.85) -> str:
+    """``benchmarks/diffraction.py``'s figure: per pupil, the default IBE's RMS output error
+    (log axis) and the share of fast steps inside its 2-sigma band, with the Gaussian world's
+    (the reference) beside the calibrated Gaussian's and the calibrated sampled PSF's.
+
+    Args:
+        summary: ``{pupil: {"pooled": {kernel: {"rms", "inside", "ratio"}}, "seeds": {seed:
+            same}, "unreferenced": [seeds left out of the pooled figures]}}`` for the kernels
+            of :data:`DIFFRACTION_KERNELS`.
+        path: the file (.png, .pdf, .svg).
+        ratio_limit: the acceptance's line on the error: the sampled PSF's at most this many
+            times the Gaussian world's.
+        inside_limit: the acceptance's line on the band: at least this share of the fast
+            steps inside it.
+
+    Returns:
+        The path written.
+    """
+    return _save(_build_diffraction_figure(summary, ratio_limit, inside_limit), path)
+
+
+def _build_diffraction_figure(summary: dict, ratio_limit: float, inside_limit: float):
+    """The diffraction figure (see :func:`diffraction_figure`) as a Figure: pooled values as
+    large markers, each seed's as small ones beside them."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    pupils = list(summary)
+    kernels = [k for k in DIFFRACTION_KERNELS if all(k in summary[p]["pooled"] for p in pupils)]
+    fig = _figure((max(7.5, 2.4 * len(pupils) + 2.5), 7.6))
+    err_ax, in_ax = fig.subplots(2, 1, sharex=True)
+    step = 0.8 / len(kernels)
+    for i, k in enumerate(kernels):
+        label, style = DIFFRACTION_KERNELS[k]
+        dx = (i - (len(kernels) - 1) / 2) * step
+        for x, p in enumerate(pupils):
+            seeds = summary[p]["seeds"].values()
+            pooled = summary[p]["pooled"][k]
+            for ax, key, scale in ((err_ax, "rms", 1.0), (in_ax, "inside", 100.0)):
+                ys = [scale * s[k][key] for s in seeds]
+                ax.plot(np.full(len(ys), x + dx + 0.06), ys, ls="none", ms=3.5, alpha=0.6, mew=0,
+                        color=style["color"], marker=style["marker"])
+                ax.plot([x + dx], [scale * pooled[key]], ls="none", ms=8, mec="black", mew=0.6,
+                        label=label if (x == 0 and ax is err_ax) else None, **style)
+        if k != "world":  # the ratio to the reference, written beside the pooled marker
+            for x, p in enumerate(pupils):
+                ratio = summary[p]["pooled"][k]["ratio"]
+                err_ax.annotate(f"{ratio:.2f}x", (x + dx, summary[p]["pooled"][k]["rms"]), xytext=(0, 9),
+                                textcoords="offset points", fontsize=8, color=style["color"], ha="center")
+    for x, p in enumerate(pupils):
+        world = summary[p]["pooled"]["world"]["rms"]
+        err_ax.hlines(ratio_limit * world, x - 0.45, x + 0.45, color="tab:blue", ls="--", lw=0.9,
+                      label=f"{ratio_limit:g}x the Gaussian world's error" if x == 0 else None)
+    in_ax.axhline(100 * inside_limit, color="tab:blue", ls=":", lw=1.0,
+                  label=f"{100 * inside_limit:g} % of the fast steps inside")
+    err_ax.set_yscale("log")
+    err_ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    err_ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    err_ax.yaxis.set_minor_formatter(NullFormatter())
+    err_ax.set_ylabel("RMS output error (px, log axis)\nover the steady frames")
+    in_ax.set_ylabel("fast steps inside the\nIBE's 2-sigma band (%)")
+    in_ax.set_ylim(0, 102)
+    ticks = []
+    for p in pupils:  # a seed left out of the pooled figures says so under its pupil
+        left_out = ", ".join(map(str, summary[p].get("unreferenced", [])))
+        ticks.append(p + (f"\n(pooled without seed {left_out}:\nthe reference lost the spot)" if left_out else ""))
+    in_ax.set_xticks(range(len(pupils)), ticks)
+    in_ax.set_xlim(-0.6, len(pupils) - 0.4)
+    for ax in (err_ax, in_ax):
+        ax.grid(axis="y", color="0.9", lw=0.6)
+        for x in range(1, len(pupils)):
+            ax.axvline(x - 0.5, color="0.8", lw=0.8)
+    fig.legend(fontsize=8, ncol=2, loc="outside lower center")
+    n = len(next(iter(summary.values()))["seeds"])
+    fig.suptitle(textwrap.fill(f"The default IBE on diffraction frames, {n} seed{'s' if n > 1 else ''} "
+                               "(large: pooled over the seeds; "
+                               "small: each seed): the PSF calibrated from 8 still frames as a Gaussian or sampled, "
+                               "against the same trajectory in a Gaussian world it models exactly", 110), fontsize=10)
     return fig
 
 

@@ -263,7 +263,9 @@ def test_the_estimate_figure_draws_the_truth_on_top_and_the_exposures(axes, tmp_
         lines = _labelled(top)
         truth, est = lines["true (thin, on top)"], lines["ibe estimate"]
         assert truth.get_zorder() > est.get_zorder() and truth.get_linewidth() < est.get_linewidth()
-        assert top.get_ylabel() == f"output y{a} (px)" and low.get_ylabel() == f"y{a} error (px)"
+        # the error axis turns symlog, and says so on a second line, when a start-up transient dwarfs the rest
+        assert top.get_ylabel() == f"output y{a} (px)" and low.get_ylabel().split("\n")[0] == f"y{a} error (px)"
+        assert ("symlog" in low.get_ylabel()) == (low.get_yscale() == "symlog")
         spans = [p for p in top.patches if p.get_facecolor()[:3] != (1.0, 1.0, 1.0)]
         assert len(spans) == rec.n_frames  # one shaded exposure per frame, none beyond
         assert "estimate - true" in _labelled(low)

@@ -15,7 +15,8 @@ def _errors(result):
 
 @pytest.fixture(scope="module")
 def serial():
-    return {name: sweep(name, TINY, seeds=3, quick=True, n_jobs=1) for name in SWEEPS}
+    # the mismatch sweep (its own episodes, identification, scoring) is tested in test_mismatch.py
+    return {name: sweep(name, TINY, seeds=3, quick=True, n_jobs=1) for name in SWEEPS if name != "mismatch"}
 
 
 @pytest.mark.slow
@@ -74,3 +75,19 @@ def test_explicit_values_and_seeds():
     assert row["value"] == 4.0 and row["seeds"] == 1
     assert 0.3 < row["efficiency2"] < 3
     assert np.isfinite(row["e1_mean"])
+
+
+def test_the_held_kernel_ibe_is_the_ibe_with_nuisance_none_in_any_sweep():
+    from estimators.experiments.episode import estimator_model, simulate
+    from estimators.experiments.runner import evaluate
+    from estimators.experiments.sweeps import _world
+
+    r = sweep("noise", TINY, seeds=[1], values=[5.0], estimators=["ibe_fixed", "mbe1"], n_jobs=1)
+    assert [row["estimator"] for row in r.rows] == ["ibe_fixed", "mbe1"]
+    assert "nuisance=None" in r.config["estimators"]["ibe_fixed"]
+    world = _world("noise", 5.0, TINY)
+    held = evaluate(simulate(world, 1), ["ibe"], {**estimator_model(world), "nuisance": None})["ibe"]
+    e = held["post"]["e"][:, 3:].mean(axis=1)
+    assert (r.rows[0]["e1_mean"], r.rows[0]["e2_mean"]) == (float(e[0]), float(e[1]))
+    with pytest.raises(ValueError, match="ibe_id runs in the mismatch sweep only"):
+        sweep("stray-far", TINY, estimators=["ibe_id"], quick=True)

@@ -1,0 +1,27 @@
+"""System identification from blur: the plant and the kernel from a recording's streaks.
+
+- :mod:`.model`: the parametrization (per axis natural frequency, damping ratio, DC gain in
+  the nominal's coordinates) and the exact sensitivities of its lifted matrices.
+- :mod:`.identify`: :func:`~estimators.sysid.identify.identify`, maximum likelihood with
+  every frame's x(j, 0) by Levenberg-Marquardt on the block-arrow normal equations, the
+  process noise chosen by the evidence; a poor fit warns
+  (:class:`~estimators.sysid.identify.IdentificationWarning`), a degenerate one raises
+  :class:`~estimators.sysid.identify.IdentificationError`.
+- :mod:`.excitation`: :func:`~estimators.sysid.excitation.identification_excitation`, the
+  documented input for identification.
+- :mod:`.result`: :class:`~estimators.sysid.result.Identification`, the identified model,
+  its Fisher covariance and its TOML config.
+- :mod:`.adapt`: :class:`~estimators.sysid.adapt.Adaptive`, the IBE on a plant
+  re-identified online from its own recent frames (:class:`~estimators.sysid.adapt.AdaptationSettings`).
+
+The layer sits above the estimators and recordings (pyproject's import contract): it fits
+their image model, starts from the IBE's states and reads recordings.
+"""
+
+from .adapt import AdaptationSettings, Adaptive
+from .excitation import identification_excitation
+from .identify import IdentificationError, IdentificationWarning, identify
+from .result import Identification
+
+__all__ = ["AdaptationSettings", "Adaptive", "Identification", "IdentificationError", "IdentificationWarning",
+           "identification_excitation", "identify"]

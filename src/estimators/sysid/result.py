@@ -1,0 +1,141 @@
+"""What :func:`~estimators.sysid.identify.identify` returns: the identified model and its uncertainty.
+
+The model is written as a hardware config (:mod:`blur_env.config`): ``[[plant.axis]]``,
+``[timing]``, ``[camera]`` and ``[env]`` in the config's own schema, the parameters with their
+standard deviations as comments above them, so that ``blur-env compare --config model.toml``
+and ``blur-env estimate REC.npz --model model.toml`` read the same file.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from blur_env.camera import Camera
+from blur_env.config import config_to_dict, dumps_toml
+from blur_env.files import atomic_write_text
+from blur_env.plant import Plant
+from blur_env.timing import Timing
+
+__all__ = ["Identification"]
+
+
+@dataclass(frozen=True, eq=False)
+class Identification:
+    """An identified model: the plants and camera, the parameters and their Fisher covariance.
+
+    Attributes:
+        plants: one identified :class:`~blur_env.plant.Plant` per axis (the nominal's state
+            coordinates, :mod:`estimators.sysid.model`).
+        camera: the recording's camera with the identified kernel.
+        timing: the recording's timing.
+        axes: the mirror's axes.
+        names: the parameters' names, in the order of ``values`` and ``cov``:
+            ``axis{a}.natural_frequency`` (rad/s), ``axis{a}.damping`` (ratio),
+            ``axis{a}.gain`` (DC gain, pixels per unit input), and with the kernel
+            ``kernel.brightness`` (the peak factor f of ``kernel.scaled(f, s)`` on the
+            recording's kernel: the peak is f times the recording's, the flux f s times
+            it on a row sensor, f sx sy on a 2-D one) and ``kernel.width`` (s;
+            ``kernel.width_x``, ``kernel.width_y`` on a 2-D sensor).
+        values: (P,) the maximum-likelihood values.
+        cov: (P, P) their covariance, the inverse Fisher information with every frame's
+            state marginalized (the kernel factors by the delta method from their logs).
+        x0: (J, nx) every frame's x(j, 0) at the optimum.
+        cost: the negative log-likelihood at the optimum (up to its constant).
+        iterations: Levenberg-Marquardt iterations taken.
+        converged: whether the fit stopped on its tolerance (not on ``max_iter``).
+        frames: J, the frames used.
+        chi2_dof: the goodness of fit, the weighted residual ``chi2 = 2 cost`` (pixels
+            by their noise variance, continuity residuals by ``Q``) per degree of freedom
+            ``dof``: near 1 when the model fits the frames (NaN when ``dof <= 0``).
+        dof: the valid pixels plus the continuity residuals ``(J - 1) nx`` less the
+            unknowns ``J nx + P``.
+        tie_chi2: the continuity residuals' part of ``chi2`` per residual, ``e^T Q^-1 e /
+            ((J - 1) nx)``: at most about 1 when ``Q`` covers the recording's disturbance.
+        process_noise: the factor ``q`` of ``Q = q Q_ibe`` the fit used (chosen from the
+            data unless given; None where a matrix ``Q`` was given).
+        Q: (nx, nx) the process noise per frame period the fit used.
+        problems: what makes the fit poor, one sentence each (empty for a good fit;
+            :class:`~estimators.sysid.identify.IdentificationWarning` warned each).
+    """
+
+    plants: tuple[Plant, ...]
+    camera: Camera
+    timing: Timing
+    axes: int
+    names: tuple[str, ...]
+    values: np.ndarray
+    cov: np.ndarray
+    x0: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    frames: int
+    chi2_dof: float = float("nan")
+    dof: int = 0
+    tie_chi2: float = float("nan")
+    process_noise: float | None = None
+    Q: np.ndarray | None = None
+    problems: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "problems", tuple(str(p) for p in self.problems))
+        if self.Q is not None:
+            Q = np.array(self.Q, dtype=float)
+            Q.setflags(write=False)
+            object.__setattr__(self, "Q", Q)
+        for name in ("values", "cov", "x0"):
+            arr = np.array(getattr(self, name), dtype=float)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Parameter name -> identified value."""
+        return dict(zip(self.names, (float(v) for v in self.values)))
+
+    @property
+    def std(self) -> dict[str, float]:
+        """Parameter name -> standard deviation, ``sqrt(diag(cov))``."""
+        return dict(zip(self.names, (float(v) for v in np.sqrt(np.diag(self.cov)))))
+
+    def model_kwargs(self) -> dict:
+        """The model keywords shared by IBE, MBE1 and MomentEKF: ``IBE(**ident.model_kwargs())``.
+
+        Returns:
+            ``{"plant": list(plants), "timing": timing, "camera": camera, "axes": axes}``.
+        """
+        return {"plant": list(self.plants), "timing": self.timing, "camera": self.camera, "axes": self.axes}
+
+    def dumps(self) -> str:
+        """The identified model as a TOML config (:mod:`blur_env.config`'s schema), the
+        parameters and standard deviations as comments first.
+
+        Raises:
+            ValueError: the camera cannot be written as a config (an array of stray light).
+        """
+        width = max(len(n) for n in self.names)
+        q = "a given matrix" if self.process_noise is None else f"{self.process_noise:.3g} times the IBE's Q"
+        lines = [f"# identified by estimators.identify from {self.frames} frames "
+                 f"({self.iterations} iterations, {'converged' if self.converged else 'NOT converged'})",
+                 f"# goodness of fit: chi2 per degree of freedom {self.chi2_dof:.4g} ({self.dof} degrees of "
+                 f"freedom; near 1 when the model fits the frames); process noise {q}"]
+        lines += [f"# WARNING: {p}" for p in self.problems]
+        lines += ["# parameter = value +- standard deviation (Fisher information, states marginalized);",
+                  "# kernel.brightness is the peak factor f of the recording's kernel, kernel.width its width factor"]
+        std = self.std
+        lines += [f"#   {n:<{width}} = {v:.10g} +- {std[n]:.3g}" for n, v in self.params.items()]
+        body = dumps_toml(config_to_dict(plant=list(self.plants), timing=self.timing, camera=self.camera,
+                                         axes=self.axes))
+        return "\n".join(lines) + "\n" + body
+
+    def to_toml(self, path: str | os.PathLike) -> None:
+        """Write :meth:`dumps` to ``path`` atomically (:func:`blur_env.files.atomic_write_text`).
+
+        Raises:
+            ValueError: as :meth:`dumps`.
+            OSError: the file cannot be written (an existing one is left as it was).
+        """
+        atomic_write_text(path, self.dumps())
