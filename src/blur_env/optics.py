@@ -50,6 +50,7 @@ _INSTALL = 'pip install "blur-env[optics]"'
 _MAX_HALF = 1024  # the focal table's half-width in samples: at most 2049 x 2049
 _MAX_NOLL = 1000  # the highest Zernike mode (Noll index) a pupil may carry
 _MAX_PIXELS_IMAGE = 1 << 22  # focal points per propagation of pupil_image (pixels x supersampling^2)
+_MIN_PUPIL_SPAN = 0.5  # a Field pupil's light spans at least this share of its grid's unit (D)
 
 
 def _hcipy():
@@ -143,6 +144,7 @@ def _pupil_array(pupil):
             raise InvalidValueError(f"pupil must be a scalar Field on a 2-D grid, got one of shape "
                                     f"{np.shape(pupil)} on a {grid.ndim}-D grid", "pupil")
         values = np.asarray(pupil)
+        _check_units(grid, values)
     else:
         if isinstance(pupil, (str, bytes, dict, set)) or pupil is None:
             raise InvalidInputError(
@@ -166,6 +168,24 @@ def _pupil_array(pupil):
     if isinstance(pupil, hc.Field):
         return hc.Field(values, pupil.grid)
     return values
+
+
+def _check_units(grid, values: np.ndarray) -> None:
+    """A Field pupil's grid must be in units of the pupil diameter D (``make_pupil_grid(n,
+    1.0)`` or wider): the bounding box of its light (plus one sample) must span between
+    :data:`_MIN_PUPIL_SPAN` and 1 (a sample of slack for supersampled edges). A grid in metres
+    (an 8 m telescope's spans 8) would silently give a PSF at the wrong scale."""
+    lit = np.abs(values) > 0
+    if not lit.any():
+        return  # a dark pupil: refused later, naming the missing light
+    x, y = np.asarray(grid.x, dtype=float), np.asarray(grid.y, dtype=float)
+    step = float(np.max(grid.delta)) if grid.is_regular else 0.0
+    span = max(float(np.ptp(x[lit])), float(np.ptp(y[lit]))) + step
+    if not _MIN_PUPIL_SPAN <= span <= 1.0 + 2.0 * step + 1e-9:
+        raise InvalidValueError(
+            f"pupil must be a Field on a grid in units of the pupil diameter D (e.g. hcipy.make_pupil_grid(n, "
+            f"1.0)): its light spans {span:g} grid units, not about 1 (a grid in metres? divide its "
+            f"coordinates by D, e.g. hcipy.make_pupil_grid(n, 1.0) and the aperture of diameter 1)", "pupil")
 
 
 def _zernike(zernike) -> tuple:
@@ -240,7 +260,7 @@ def pupil_kernel(
             obstruction and spiders), an (n, n) real or complex array on
             ``hcipy.make_pupil_grid(n, 1.0)`` (amplitude and phase, n samples across the
             square of side D; row = y, column = x) or an HCIPy Field on a pupil grid in
-            units of D.
+            units of D (its light must span about 1 grid unit: a grid in metres is refused).
         obstruction: the central obstruction's diameter over D (``"obstructed"``), in [0, 1).
         spiders: the number of spiders (``"obstructed"``).
         spider_width: each spider's full width over D (``"obstructed"``), in [0, 1).
@@ -265,7 +285,8 @@ def pupil_kernel(
         ImportError: HCIPy is not installed (``pip install "blur-env[optics]"``).
         InvalidInputError: an argument of the wrong kind.
         InvalidValueError: an argument out of range (the field named), a pupil without
-            light, or a table wider than 2049 samples.
+            light, a Field pupil whose grid is not in units of D, or a table wider than
+            2049 samples.
     """
     spec = _pupil(pupil, obstruction, spiders, spider_width, zernike, pupil_samples)
     ppl = _resolution(pixels_per_lambda_d)
@@ -333,8 +354,15 @@ def pupil_image(
         positions: (..., Ne, 2) spot positions (eta_x, eta_y), pixels (as ``render``'s).
         shape: the sensor (H, W).
         tf: the weight of each step (the fast period, seconds).
-        pupil, obstruction, spiders, spider_width, zernike, pixels_per_lambda_d, flux,
-            center, pupil_samples: as :func:`pupil_kernel`.
+        pupil: as :func:`pupil_kernel`.
+        obstruction: as :func:`pupil_kernel`.
+        spiders: as :func:`pupil_kernel`.
+        spider_width: as :func:`pupil_kernel`.
+        zernike: as :func:`pupil_kernel`.
+        pixels_per_lambda_d: as :func:`pupil_kernel`.
+        flux: as :func:`pupil_kernel` (the light through the pupil, counts per second).
+        center: as :func:`pupil_kernel` (where the optical axis of the spot at rest lies).
+        pupil_samples: as :func:`pupil_kernel`.
         mode: ``"point"`` or ``"integrated"`` (``Camera.mode``).
         supersampling: sub-points per pixel and axis for ``"integrated"``.
 

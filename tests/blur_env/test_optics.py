@@ -129,6 +129,35 @@ def test_user_pupil_array_and_field_give_the_named_pupil():
     assert not np.allclose(pupil_kernel(stepped, center=CENTER, radius=4.0).psf, named.psf, atol=1e-3)
 
 
+@pytest.mark.parametrize("diameter", [8.0, 0.3, 2.0])
+def test_a_field_pupil_on_a_grid_not_in_units_of_d_is_refused(diameter):
+    """A Field's grid must be in units of the pupil diameter: an 8 m (or 0.3 m) telescope's
+    grid in metres would give a PSF 8 (0.3) times too narrow (wide), silently; a unit pupil on
+    a grid of twice the diameter would too. Zero padding (a grid wider than the pupil) is fine."""
+    grid = hcipy.make_pupil_grid(64, diameter)
+    field = hcipy.make_circular_aperture(diameter)(grid)
+    with pytest.raises(InvalidValueError, match="units of the pupil diameter") as err:
+        pupil_kernel(field, center=CENTER, radius=4.0)
+    assert err.value.field == "pupil"
+    if diameter == 2.0:  # the same grid holding a unit pupil: in units of D, zero padded
+        padded = pupil_kernel(hcipy.make_circular_aperture(1.0)(grid), center=CENTER, radius=4.0)
+        assert padded.psf.shape == (65, 65)
+    with pytest.raises(InvalidValueError, match="units of the pupil diameter"):
+        pupil_image(np.array([CENTER]), (8, 8), pupil=field, center=CENTER)
+
+
+def test_pupil_image_documents_each_argument():
+    """The strict docs build parses Google-style Args one name per entry: every parameter of
+    pupil_image has its own entry (a comma-separated group broke mkdocs --strict)."""
+    import inspect
+
+    doc = inspect.getdoc(pupil_image)
+    args = doc.split("Args:")[1].split("Returns:")[0]
+    entries = [line.split(":")[0].strip() for line in args.splitlines() if line.startswith("    ") and
+               not line.startswith("        ") and ":" in line]
+    assert entries == list(inspect.signature(pupil_image).parameters)
+
+
 def test_pupil_kernel_is_a_sampled_kernel_for_the_camera_and_env():
     kernel = pupil_kernel(pupil="obstructed", center=(16.0, 16.0), flux=2e6)
     assert isinstance(kernel, SampledKernel)

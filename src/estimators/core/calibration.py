@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 from scipy.linalg import cho_solve, lapack
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, nnls
 
 from blur_env.camera import Camera
 from blur_env.errors import InvalidInputError, InvalidValueError
@@ -34,11 +34,11 @@ from blur_env.kernel import (
     SAMPLING_MODES,
     GaussianKernel,
     SampledKernel,
-    _Axis,
-    _interpolating_coefficients,
+    spline_integrals,
+    spline_operator,
 )
 from blur_env.noise import variance_coefficients
-from blur_env.validation import integer, number, real_array
+from blur_env.validation import integer, number, real_array, warn_model
 
 from .base import _float_array
 
@@ -265,11 +265,27 @@ DEFAULT_PSF_REGULARIZATION = {"integrated": 3e-3, "other": 1e-4}
 #: The kernel's table keeps the samples above this many of their standard deviations (the
 #: rest, noise in the dark wings, are 0). A trade: 1.5 keeps 7 % of the pure-noise samples,
 #: a pedestal of 0.13 std each (clipping at 0 would leave 0.4: the kernel's second moments
-#: inflate), and most of a diffraction PSF's faint wings (3 drops a tenth of an obstructed
-#: pupil's light and doubles the error of the frames it renders).
+#: inflate), but drops the faint wings too: 7 % of the light of docs/optics.md's obstructed,
+#: aberrated pupil (1 drops 3 %, 0 adds 7 % of noise; 3 drops a tenth and doubles the error of
+#: the frames it renders). ``PsfCalibration.flux`` is the light, not ``kernel.flux``.
 DEFAULT_PSF_THRESHOLD = 1.5
 #: The largest oversampling calibrate_psf picks by itself (``oversampling=None``).
 MAX_DEFAULT_OVERSAMPLING = 4
+#: Offsets resolve an oversampling when the smallest singular value of their sub-pixel phase
+#: matrix (:func:`_phases_covered`) exceeds this share of its largest: only offsets that
+#: exactly repeat or line up fail (16 random ones at o = 4: above 1e-5 in 999 draws of 1000).
+PHASE_RANK_RTOL = 1e-6
+#: A table sample whose geometric coverage (its information at unit weights) is below this
+#: share of the median sample's is "unseen" (beyond the frames or under masked pixels) ...
+PSF_SEEN_SHARE = 0.5
+#: ... and its smoothness prior weighs at least this share of the least informed seen
+#: sample's information, so that the prior, not round-off, decides it (its std says so).
+PSF_PRIOR_FLOOR = 0.1
+#: The squared residuals of pixels that keep less than this share of their noise variance
+#: (high leverage: the table fits them almost exactly) are left out of the noise fit.
+MIN_RESIDUAL_SHARE = 0.1
+#: Iterations of the reweighted noise fit (``Var r^2 = 2 Var(r)^2``: weights from the last).
+NOISE_FIT_ITERATIONS = 8
 
 
 @dataclass(frozen=True, eq=False)
@@ -321,26 +337,18 @@ def _axis_operator(n: int, t: np.ndarray, oversampling: int, mode: str) -> np.nd
     """``A`` (..., P, n): the value at points ``t`` (..., P) (sample units) of the cubic spline
     through ``n`` samples, per unit sample: ``spline(T)(t) = A @ T``.
 
-    The renderer's own interpolant (:class:`blur_env.kernel.SampledKernel`: B-spline
-    coefficients ``c = P^-1 T`` with zero coefficients beyond the table), applied to the
-    identity: one factor per sample. ``"integrated"``: the mean over the unit pixel centred
-    at ``t``, ``(F(t + o/2) - F(t - o/2)) / o`` with the spline's antiderivative ``F``.
+    The renderer's own interpolant (:func:`blur_env.kernel.spline_operator`: B-spline
+    coefficients ``c = P^-1 T`` with zero coefficients beyond the table, as
+    :class:`~blur_env.kernel.SampledKernel` renders), point-sampled or, ``"integrated"``, the
+    mean over the unit pixel centred at ``t``.
     """
-    coef = _interpolating_coefficients(np.eye(n)).T  # (n samples, n coefficients): row b is P^-1 e_b
-    axis = _Axis(coef)
-    if mode == "point":
-        A = axis.evaluate(t, "value")
-    else:
-        h = 0.5 * oversampling
-        A = (axis.evaluate(t + h, "integral") - axis.evaluate(t - h, "integral")) / oversampling
-    return np.swapaxes(A, -1, -2)
+    return spline_operator(n, t, oversampling, mode)
 
 
 def _axis_integrals(n: int, oversampling: int) -> tuple[np.ndarray, np.ndarray]:
     """``(i0, i1)`` (n,): the integral over the line (pixels) of each sample's cardinal spline,
-    and of its position in sample units (``int B3(t - k) dt = 1``, ``int t B3(t - k) dt = k``)."""
-    coef = _interpolating_coefficients(np.eye(n)).T
-    return coef.sum(axis=1) / oversampling, coef @ np.arange(n, dtype=float) / oversampling
+    and of its position in sample units (:func:`blur_env.kernel.spline_integrals`)."""
+    return spline_integrals(n, oversampling)
 
 
 def calibrate_psf(
@@ -386,14 +394,29 @@ def calibrate_psf(
     almost nothing of the finest frequencies of a super-resolved grid (at o = 2, none at
     one cycle per pixel), and offsets that miss some sub-pixel phases leave combinations
     of samples unobserved: a smoothness prior is the mildest that fills them in, and
-    ``regularization=None`` takes 3e-3 for pixel-integrated frames at offsets. Point
-    sampling at offsets, and one position (o = 1: the table is the mean frame, or a mild
-    deconvolution of it), are well posed where the offsets cover the phases and take 1e-4,
-    which only damps the dark wings' noise (a stronger prior blunts a sharp, undersampled
-    core: -4 % of an Airy core's flux at 3e-3). The weights use the camera's noise model (``camera``) at the fitted
-    expectation (refitted once), or, without a camera, an affine variance ``c0 + c1 E``
-    fitted to the residuals (two passes; it needs at least 2 frames). Saturated (with the
-    camera's ADC) and non-finite pixels are left out.
+    ``regularization=None`` takes 3e-3 for a super-resolved (o > 1) table of
+    pixel-integrated frames. Point sampling at offsets, and o = 1 (one position: the table
+    is the mean frame, or a mild deconvolution of it), are well posed where the offsets
+    cover the phases and take 1e-4, which only damps the dark wings' noise (a stronger
+    prior blunts a sharp, undersampled core: -4 % of an Airy core's flux at 3e-3). Samples
+    the pixels do not see (under masked pixels) weigh their prior by a tenth of the least
+    informed seen sample's information (:data:`PSF_PRIOR_FLOOR`): the prior decides them,
+    and their ``std`` is large. The weights use the camera's noise model (``camera``) at the
+    fitted expectation (refitted once), or, without a camera, an affine variance
+    ``c0 + c1 E`` fitted to the residuals (two passes; it needs at least 2 frames): each
+    squared residual divided by its own expected share of the noise, ``1 - 2 h_i + g_i``
+    (``h_i`` the pixel's leverage ``w_i x_i^T C x_i``, ``g_i = w_i x_i^T C N C x_i``; ``1 - h_i``
+    without a prior), since the table's unknowns sit over the spot and absorb its pixels'
+    noise most, then ``(c0, c1) >= 0`` by non-negative least squares, reweighted by the
+    variance (``Var r^2 = 2 Var^2``). Saturated (with the camera's ADC) and non-finite pixels
+    are left out.
+
+    Offsets resolve oversampling o when they separate its aliases (:func:`_phases_covered`):
+    o distinct sub-pixel positions along a row, in 2-D o^2 or more that are not all on a
+    line nor too few distinct ones. The default
+    oversampling drops to what the offsets resolve, with a
+    :class:`~blur_env.validation.ModelWarning` on ``offsets`` (all zero: o = 1); an
+    explicit one they cannot resolve is refused.
 
     Uncertainty: the posterior covariance ``C = (N + alpha L^T diag(N_kk) L)^-1`` (``std``
     its diagonal's root); the flux ``F = i_y^T T i_x`` (the spline's integral) and the centroid
@@ -415,21 +438,22 @@ def calibrate_psf(
             mirror stepped by known angles). A row sensor (H = 1) takes offsets along eta_x
             only.
         oversampling: samples per pixel; None: 1 without offsets, with them the largest o
-            with ``o^2 <= J`` (2-D sensor) or ``o <= J`` (row sensor), at most 4. Without
-            offsets only 1 (one position cannot resolve the pixel).
-        size: the table's extent in pixels (a number, or a pair (x, y)); None: out to the
-            outermost one-pixel ring about the spot whose mean light stands out of its
-            noise by 4 standard deviations, plus 2 pixels, within the frame (and at most
-            45 x 45 samples).
+            with ``o^2 <= J`` (2-D sensor) or ``o <= J`` (row sensor), at most 4, that the
+            offsets resolve (a ModelWarning when they resolve less). Without offsets only 1
+            (one position cannot resolve the pixel).
+        size: the table's extent in pixels (a number, or a pair (x, y)), on the sensor
+            (every sample inside some frame); None: out to the outermost one-pixel ring
+            about the spot whose mean light stands out of its noise by 4 standard
+            deviations, plus 2 pixels, within the frame (and at most 45 x 45 samples).
         regularization: alpha >= 0 (0: none, if the data determine every sample); None:
-            3e-3 for pixel-integrated frames at offsets, else 1e-4
+            3e-3 for pixel-integrated frames at oversampling above 1, else 1e-4
             (:data:`DEFAULT_PSF_REGULARIZATION`).
         camera: the :class:`~blur_env.camera.Camera` that took the frames (its ``mode``,
             ``read_noise``, ``gain`` and ``bits``; its kernel and background are not used).
         mode: ``"point"`` or ``"integrated"``; None: the camera's, else ``"point"``.
         threshold: the kernel's table keeps the samples of ``table`` above ``threshold``
             times their ``std`` (0: only the positive ones).
-        rtol: the kernel's factorization accuracy (``SampledKernel.rtol``).
+        rtol: the kernel's factorization accuracy (``SampledKernel.rtol``), in (0, 1).
 
     Returns:
         The :class:`PsfCalibration` (``.kernel`` for a Camera). On a row sensor the table
@@ -438,10 +462,11 @@ def calibrate_psf(
 
     Raises:
         InvalidInputError: an argument of the wrong kind (named).
-        InvalidValueError: an argument out of range (named): frames of the wrong shape,
-            offsets of another length, y offsets on a row sensor, an oversampling above 1
-            without offsets, a table of more than 65 x 65 samples, a mode other than the
-            camera's.
+        InvalidValueError: an argument out of range (named), before any work: frames of the
+            wrong shape, offsets of another length, y offsets on a row sensor, an
+            oversampling above 1 without offsets or that the offsets do not resolve, a
+            table of more than 65 x 65 samples or one that reaches beyond the frames
+            (``size``), a mode other than the camera's, an rtol outside (0, 1).
         ValueError: no light above the background, no spot, frames that do not determine
             the table (lower ``oversampling`` or ``size``, or raise ``regularization``), or
             fewer than 2 frames to estimate the noise without a camera.
@@ -449,19 +474,25 @@ def calibrate_psf(
     F = _frames(frames)
     te = number("exposure_time", exposure_time, positive=True)
     J, H, W = F.shape
-    data = _psf_data(F, background, camera, mode)
+    # every argument is checked before any work
+    bg, mode = _psf_inputs(F, background, camera, mode)
     d, stepped = _psf_offsets(offsets, J, H)
-    o = _psf_oversampling(oversampling, stepped, J, H)
+    o = _psf_oversampling(oversampling, d, stepped, J, H)
+    half = None if size is None else _size("size", size) / 2.0
     if regularization is None:
-        regularization = DEFAULT_PSF_REGULARIZATION["integrated" if stepped and data.mode == "integrated" else "other"]
+        regularization = DEFAULT_PSF_REGULARIZATION["integrated" if o > 1 and mode == "integrated" else "other"]
     alpha = number("regularization", regularization, nonnegative=True)
     threshold = number("threshold", threshold, nonnegative=True)
+    rtol = number("rtol", rtol)
+    if not 0.0 < rtol < 1.0:
+        raise InvalidValueError(f"rtol must be in (0, 1) (SampledKernel.rtol), got {rtol!r}", "rtol")
     if camera is None and J < 2:
         raise InvalidValueError(
             "frames: one frame cannot tell the noise from the PSF: give camera= (its noise model) or more frames",
             "frames",
         )
-    grid = _psf_grid(data, d, o, size)
+    data = _psf_data(F, bg, camera, mode)
+    grid = _psf_grid(data, d, o, half, size)
     design = _PsfDesign(grid, d, o, data.mode, (H, W))
     estimate = data.coeffs is None
     coeffs = (data.noise0**2, 0.0) if estimate else data.coeffs
@@ -474,7 +505,7 @@ def calibrate_psf(
             break
         expected = fit.model + data.background
         if estimate:
-            coeffs = _psf_noise_fit(data, fit, expected)
+            coeffs = _psf_noise_fit(data, fit, expected, _residual_share(design, fit, te), coeffs)
     return _psf_result(fit, design, grid, o, alpha, coeffs, J, rtol, threshold)
 
 
@@ -488,8 +519,9 @@ class _PsfData:
     noise0: float  # a robust first guess of the dark pixels' noise (counts)
 
 
-def _psf_data(F: np.ndarray, background, camera, mode) -> _PsfData:
-    """The frames less the background, the usable pixels, the sampling mode and noise model."""
+def _psf_inputs(F: np.ndarray, background, camera, mode) -> tuple[np.ndarray | float, str]:
+    """``(background, mode)`` checked: a number or an (H, W) array, and the sampling mode
+    (the camera's when None); ``camera`` None or a Camera."""
     J, H, W = F.shape
     if isinstance(background, (list, tuple, np.ndarray)) and np.ndim(background) == 2:
         bg = real_array("background", background)
@@ -508,6 +540,13 @@ def _psf_data(F: np.ndarray, background, camera, mode) -> _PsfData:
         raise InvalidValueError(f"mode must be 'point' or 'integrated', got {mode!r}", "mode")
     if camera is not None and mode != camera.mode:
         raise InvalidValueError(f"mode={mode!r} differs from the camera's mode {camera.mode!r}", "mode")
+    return bg, mode
+
+
+def _psf_data(F: np.ndarray, bg: np.ndarray | float, camera, mode: str) -> _PsfData:
+    """The frames less the background, the usable pixels, the sampling mode and noise model
+    (the arguments checked by :func:`_psf_inputs`)."""
+    J, H, W = F.shape
     ok = np.isfinite(F)
     coeffs = None
     if camera is not None:
@@ -519,7 +558,7 @@ def _psf_data(F: np.ndarray, background, camera, mode) -> _PsfData:
     with np.errstate(over="ignore", invalid="ignore"):
         D = np.where(ok, F - bg, 0.0)
     if not np.all(np.isfinite(D)):
-        raise ValueError(f"background={background!r} puts frames - background beyond the float range")
+        raise ValueError(f"background={bg!r} puts frames - background beyond the float range")
     if not ok.any() or not float(np.max(D[ok])) > 0:
         raise ValueError("frames hold no light above the background: nothing to calibrate")
     mean = _mean_frame(np.where(ok, D, np.nan))
@@ -548,15 +587,63 @@ def _psf_offsets(offsets, J: int, H: int) -> tuple[np.ndarray, bool]:
     return d, True
 
 
-def _psf_oversampling(oversampling, stepped: bool, J: int, H: int) -> int:
+def _phases_covered(d: np.ndarray, o: int, H: int) -> bool:
+    """Whether frames at offsets ``d`` (J, 2) determine a table of ``o`` samples per pixel.
+
+    Sampling at the pixels aliases the table's frequencies ``f + p`` (cycles per pixel,
+    ``p = 0 .. o - 1`` per axis) onto ``f``; an offset ``d_j`` multiplies alias ``(p, q)``
+    by ``z_j^p w_j^q`` (``z_j = exp(2 pi i d_jx)``, ``w_j = exp(2 pi i d_jy)``, a common
+    factor aside). The frames separate the aliases when that (J, o^2) matrix (a row sensor:
+    (J, o), x only) has full rank: o distinct sub-pixel phases along a row; in 2-D at least
+    o^2 offsets that separate them (all zero, repeating too few positions, or stepping x and
+    y together do not). Its smallest singular value relative to the largest must exceed
+    :data:`PHASE_RANK_RTOL`.
+    """
+    p = np.arange(o, dtype=float)
+    if H == 1:
+        phase = d[:, :1] * p[None, :]
+    else:
+        P, Q = np.meshgrid(p, p, indexing="ij")
+        phase = d[:, :1] * P.reshape(1, -1) + d[:, 1:] * Q.reshape(1, -1)
+    V = np.exp(2j * np.pi * phase)
+    if V.shape[0] < V.shape[1]:
+        return False
+    sv = np.linalg.svd(V, compute_uv=False)
+    return bool(sv[-1] > PHASE_RANK_RTOL * sv[0])
+
+
+def _psf_oversampling(oversampling, d: np.ndarray, stepped: bool, J: int, H: int) -> int:
+    """The table's samples per pixel: checked (``oversampling``) or chosen (None), so that the
+    offsets resolve it (:func:`_phases_covered`; a ModelWarning when they cap the choice)."""
     if oversampling is None:
         if not stepped:
             return 1
-        return max(1, min(MAX_DEFAULT_OVERSAMPLING, J if H == 1 else math.isqrt(J)))
+        top = max(1, min(MAX_DEFAULT_OVERSAMPLING, J if H == 1 else math.isqrt(J)))
+        o = top
+        while o > 1 and not _phases_covered(d, o, H):
+            o -= 1
+        if o < top and not np.any(d):
+            warn_model("offsets", "are all zero: every frame is at the rest position, which cannot resolve the "
+                       "pixel, so the table has oversampling 1 (offsets=None says so without this warning; "
+                       "give the mirror's steps if the frames were taken at other positions)")
+        elif o < top:
+            warn_model("offsets", f"resolve only oversampling {o} (the {J} frames would give {top}): they miss "
+                       f"sub-pixel phases (too few distinct sub-pixel positions{'' if H == 1 else ', or on a line'}"
+                       "); step the mirror to other sub-pixel positions for a finer table")
+        return o
     o = integer("oversampling", oversampling, 1, MAX_OVERSAMPLING)
     if o > 1 and not stepped:
         raise InvalidValueError(
             f"oversampling={o} needs offsets: frames at one position see the PSF only at the pixel grid",
+            "oversampling",
+        )
+    if o > 1 and not _phases_covered(d, o, H):
+        need = f"{o} distinct sub-pixel positions along the row" if H == 1 else (
+            f"{o * o} offsets at distinct sub-pixel positions, not on a line")
+        raise InvalidValueError(
+            f"oversampling={o} needs offsets that cover its sub-pixel phases ({need}); the offsets given "
+            f"{'are all zero' if not np.any(d) else 'do not'}: lower oversampling or step the mirror to other "
+            "sub-pixel positions",
             "oversampling",
         )
     return o
@@ -569,8 +656,10 @@ class _PsfGrid:
     shape: tuple  # (h, w) samples
 
 
-def _psf_grid(data: _PsfData, d: np.ndarray, o: int, size) -> _PsfGrid:
-    """The table's placement and extent (module constants)."""
+def _psf_grid(data: _PsfData, d: np.ndarray, o: int, half, size) -> _PsfGrid:
+    """The table's placement and extent (module constants); ``half`` the checked ``size / 2``
+    (None: the default). Every sample lies on the sensor in some frame (an explicit ``size``
+    that reaches beyond the frames is refused: no pixel would see its outer samples)."""
     J, H, W = data.D.shape
     # the rest position, to a pixel: each frame's brightest (3-pixel smoothed) pixel less its offset
     smooth = data.D.copy()
@@ -580,12 +669,13 @@ def _psf_grid(data: _PsfData, d: np.ndarray, o: int, size) -> _PsfGrid:
     rows, cols = np.divmod(flat, W)
     anchor = np.array([np.median(cols - d[:, 0]), np.median(rows - d[:, 1])])
     anchor = np.clip(np.rint(anchor), 0, [W - 1, H - 1])
-    room = np.array([min(anchor[0], W - 1 - anchor[0]), min(anchor[1], H - 1 - anchor[1])])
-    if size is None:
+    # how far the table may reach from the anchor and still lie on the sensor (its edges at
+    # -1/2 and W - 1/2) in the frame that sees that side best
+    reach = np.minimum(anchor + np.max(d, axis=0), np.array([W - 1, H - 1]) - anchor - np.min(d, axis=0)) + 0.5
+    if half is None:
+        room = np.array([min(anchor[0], W - 1 - anchor[0]), min(anchor[1], H - 1 - anchor[1])])
         half = _default_half(data, anchor) + np.max(np.abs(d), axis=0)
-        half = np.minimum(half, room)
-    else:
-        half = _size("size", size) / 2.0
+        half = np.minimum(half, np.minimum(room, reach))
     m = [int(math.ceil(h * o - 1e-9)) for h in half]
     if H == 1:
         m[1] = 0
@@ -600,6 +690,16 @@ def _psf_grid(data: _PsfData, d: np.ndarray, o: int, size) -> _PsfGrid:
             f"more than {MAX_PSF_UNKNOWNS}: lower size or oversampling", "size")
     if 2 * m[0] + 1 < 3 or (H > 1 and 2 * m[1] + 1 < 3):
         raise InvalidValueError(f"size={size!r} gives a table of fewer than 3 samples per axis", "size")
+    beyond = np.array(m, dtype=float) / o > reach + 1e-9
+    if H == 1:
+        beyond[1] = False
+    if size is not None and np.any(beyond):
+        k = int(np.argmax(beyond))
+        raise InvalidValueError(
+            f"size={size!r} reaches {m[k] / o:g} px along {'xy'[k]} from the spot's rest position, near "
+            f"({anchor[0]:g}, {anchor[1]:g}), beyond the frames ({'W' if k == 0 else 'H'} = {(W, H)[k]} pixels, "
+            f"at the offsets given): no pixel sees the table's outer samples. Lower size to at most "
+            f"{2 * float(reach[k]):g} along {'xy'[k]}, or use frames with the spot farther from the edge", "size")
     return _PsfGrid(anchor, (m[0], m[1]), (2 * m[1] + 1, 2 * m[0] + 1))
 
 
@@ -668,11 +768,36 @@ class _PsfDesign:
         b = np.einsum("jra,jrc,jcb->ab", self.Ay, w * D, self.Ax).reshape(-1)
         return N, b
 
+    def coverage(self, ok: np.ndarray) -> np.ndarray:
+        """(n,): each sample's information at unit weights on the usable pixels ``ok``
+        (J, H, W), ``sum_j sum_(r, c) ok A_y[r, a]^2 A_x[c, b]^2``: how well the pixels see
+        it, whatever the noise (0 beyond the frames and under masked pixels)."""
+        return np.einsum("jra,jrc,jcb->ab", self.Ay**2, ok.astype(float), self.Ax**2).reshape(-1)
 
-def _smoothness(h: int, w: int, info: np.ndarray) -> np.ndarray:
-    """``L^T diag(info at each difference's middle sample) L`` (n, n): the table's second
-    differences along x and along y, each weighted by the data's information ``info`` (n,) on
-    its middle sample (sparse, then dense)."""
+    def leverage(self, w: np.ndarray, C: np.ndarray, scale: float) -> np.ndarray:
+        """(J, H, W): each pixel's leverage ``h_i = scale w_i x_i^T C x_i`` (the diagonal of
+        the hat matrix ``X C X^T W`` of the fit with covariance ``C``; ``x_i`` the pixel's
+        row of ``A_y (x) A_x``), contracted through the per-axis operators: per frame one
+        product ``A_y C`` (the rows the table reaches), then the rows' and columns' pairs."""
+        h, wd = self.shape
+        J, H, W = w.shape
+        C4 = C.reshape(h, wd * h * wd)
+        out = np.zeros((J, H, W))
+        for j in range(J):  # frames: one (rows x n) x (n x n) product each
+            rows = np.flatnonzero(np.any(self.Ay[j] != 0.0, axis=1))
+            cols = np.flatnonzero(np.any(self.Ax[j] != 0.0, axis=1))
+            Ay, Ax = self.Ay[j][rows], self.Ax[j][cols]  # (H', h), (W', w)
+            Q = (Ay @ C4).reshape(len(rows), wd, h, wd)  # [r, b, a', b']
+            G = np.einsum("rbad,ra->rbd", Q, Ay)  # (H', w, w): x_r^T C x_r per row, before the columns
+            quad = np.einsum("cb,rbc->rc", Ax, G @ Ax.T)  # (H', W')
+            out[j][np.ix_(rows, cols)] = quad
+        return scale * w * out
+
+
+def _smoothness(h: int, w: int, info: np.ndarray) -> sparse.csr_matrix:
+    """``L^T diag(info at each difference's middle sample) L`` (n, n, sparse): the table's
+    second differences along x and along y, each weighted by the data's information ``info``
+    (n,) on its middle sample."""
     n = h * w
     idx = np.arange(n).reshape(h, w)
     rows, cols, vals, mids = [], [], [], []
@@ -688,19 +813,34 @@ def _smoothness(h: int, w: int, info: np.ndarray) -> np.ndarray:
         mids.append(mid.ravel())
         k += m
     if k == 0:
-        return np.zeros((n, n))
+        return sparse.csr_matrix((n, n))
     L = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(k, n))
     Wd = sparse.diags(info[np.concatenate(mids)])
-    return (L.T @ Wd @ L).toarray()
+    return sparse.csr_matrix(L.T @ Wd @ L)
+
+
+def _prior_information(info: np.ndarray, coverage: np.ndarray) -> np.ndarray:
+    """The information each sample's smoothness prior is weighted by: the data's ``info``
+    (n,), floored for the samples the pixels do not see (``coverage`` below
+    :data:`PSF_SEEN_SHARE` of the median: beyond the frames, under masked pixels) at
+    :data:`PSF_PRIOR_FLOOR` of the least informed seen sample's (a bright core's: the floor
+    never binds on a seen sample), so that the prior decides them, with an honest, large
+    std, rather than round-off."""
+    seen = coverage >= PSF_SEEN_SHARE * float(np.median(coverage))
+    top = float(np.max(info))
+    least = float(np.min(info[seen])) if np.any(seen) else top
+    return np.maximum(info, max(PSF_PRIOR_FLOOR * least, 1e-12 * top))
 
 
 @dataclass(frozen=True)
 class _PsfFit:
     T: np.ndarray  # (h, w) counts/s per pixel area
     C: np.ndarray | None  # (n, n) posterior covariance (None: not computed)
+    NC: np.ndarray | None  # (n, n) N C, the data's share of the posterior precision times C (with C)
     model: np.ndarray  # (J, H, W) expected counts above the background
     w: np.ndarray  # (J, H, W) weights used
-    dof: float  # the regularized fit's effective parameters tr(C N)
+    prior: sparse.csr_matrix | None  # (n, n) the prior's precision alpha L^T diag L (None: alpha = 0)
+    dof: float  # what the fit spends of the data: 2 tr(C N) - tr(C N C N) (tr(C N) = n without a prior)
     chi2: float  # weighted residual sum of squares per degree of freedom
 
 
@@ -713,9 +853,10 @@ def _psf_solve(design: _PsfDesign, D: np.ndarray, w: np.ndarray, te: float, alph
     N *= te * te
     b *= te
     M = N.copy()
+    prior = None
     if alpha > 0:
-        info = np.diag(N)
-        M += alpha * _smoothness(h, wd, np.maximum(info, 1e-12 * float(np.max(info))))
+        prior = alpha * _smoothness(h, wd, _prior_information(np.diag(N), design.coverage(w > 0)))
+        M += prior.toarray()
     factor, bad = lapack.dpotrf(M, lower=1)
     if bad != 0 or not np.all(np.isfinite(np.diag(factor))):
         raise ValueError(
@@ -726,13 +867,16 @@ def _psf_solve(design: _PsfDesign, D: np.ndarray, w: np.ndarray, te: float, alph
     model = te * design.model(T)
     resid = (D - model) ** 2 * w
     used = float(np.count_nonzero(w))
-    C, dof = None, float(h * wd)
+    C, NC, dof = None, None, float(h * wd)
     if covariance:
         inv, _ = lapack.dpotri(factor, lower=1)  # the lower triangle of M^-1
         C = np.tril(inv) + np.tril(inv, -1).T
-        dof = float(np.sum(C * N))  # tr(C N): what the regularized fit spends of the data
+        # N C = I - P C (M C = I): a sparse product. What the fit spends of the data,
+        # sum_i (1 - E r_i^2 / Var_i) = 2 tr(C N) - tr(C N C N) (tr(C N) without a prior)
+        NC = np.eye(h * wd) if prior is None else np.eye(h * wd) - prior @ C
+        dof = 2.0 * float(np.trace(NC)) - float(np.sum(NC * NC.T))
     chi2 = float(resid.sum()) / max(used - dof, 1.0)
-    return _PsfFit(T, C, model, w, dof, chi2)
+    return _PsfFit(T, C, NC, model, w, prior, dof, chi2)
 
 
 def _psf_weights(data: _PsfData, coeffs: tuple, expected: np.ndarray) -> np.ndarray:
@@ -743,21 +887,51 @@ def _psf_weights(data: _PsfData, coeffs: tuple, expected: np.ndarray) -> np.ndar
     return np.where(data.ok, 1.0 / np.maximum(var, floor), 0.0)
 
 
-def _psf_noise_fit(data: _PsfData, fit: _PsfFit, expected: np.ndarray) -> tuple[float, float]:
-    """``(c0, c1)`` of the pixel variance ``c0 + c1 E`` from the residuals of ``fit``: least
-    squares of the squared residuals on ``(1, E)``, each scaled up by the share of the data
-    the fit spent (``used / (used - tr(C N))``), ``c1 >= 0``."""
-    ok = data.ok
-    r2 = ((data.D - fit.model) ** 2)[ok]
-    E = np.maximum(expected, 0.0)[ok]
-    used = float(ok.sum())
-    r2 = r2 * (used / max(used - fit.dof, 1.0))
+def _residual_share(design: _PsfDesign, fit: _PsfFit, te: float) -> np.ndarray:
+    """(J, H, W): ``E r_i^2 / Var_i`` of every pixel's residual in ``fit`` (weights ``W``
+    the inverse variances): ``1 - 2 h_i + g_i``, with the leverage ``h_i = w_i x_i^T C x_i``
+    (the hat matrix ``X C X^T W``'s diagonal) and ``g_i = w_i x_i^T C N C x_i``, both through
+    the per-axis operators (:meth:`_PsfDesign.leverage`). Without a prior ``C N C = C`` and
+    the share is ``1 - h_i``; the prior (precision ``P``) makes it smaller, as
+    ``C N C = C - C P C`` (``N C = I - P C``: a sparse product, then one dense one)."""
+    h = design.leverage(fit.w, fit.C, te * te)
+    if fit.prior is None:
+        return 1.0 - h
+    g = design.leverage(fit.w, fit.C @ fit.NC, te * te)
+    return 1.0 - 2.0 * h + g
+
+
+def _psf_noise_fit(data: _PsfData, fit: _PsfFit, expected: np.ndarray, share: np.ndarray,
+                   start: tuple) -> tuple[float, float]:
+    """``(c0, c1) >= 0`` of the pixel variance ``c0 + c1 E`` from the residuals of ``fit``.
+
+    Each squared residual is corrected by its own share of the noise, ``r_i^2 / s_i`` with
+    ``s_i = E r_i^2 / Var_i`` (:func:`_residual_share`: ``1 - h_ii`` for least squares,
+    ``h_ii`` the leverage; the unknowns sit over the spot, so its pixels' residuals shrink
+    most, the dark ones' barely: one global correction would put the core's missing
+    variance into ``c0``), pixels with ``s_i`` below :data:`MIN_RESIDUAL_SHARE` left out.
+    Then ``(c0, c1)`` by non-negative least squares of the corrected squares on ``(1, E)``
+    (a negative ``c0`` is not clipped with ``c1`` kept, but refitted on the boundary),
+    reweighted by ``1 / (c0 + c1 E)`` (the standard deviation of a squared Gaussian residual
+    is ``sqrt(2)`` times its variance) from ``start``, at most :data:`NOISE_FIT_ITERATIONS`
+    times.
+    """
+    keep = data.ok & (share > MIN_RESIDUAL_SHARE)
+    r2 = ((data.D - fit.model) ** 2)[keep] / share[keep]
+    E = np.maximum(expected, 0.0)[keep]
     X = np.stack([np.ones_like(E), E], axis=1)
-    (c0, c1), *_ = np.linalg.lstsq(X, r2, rcond=None)
-    if c1 < 0:
-        c0, c1 = float(np.mean(r2)), 0.0
-    c0 = max(float(c0), 1e-12 * max(float(np.mean(r2)), 1e-300))
-    return c0, float(c1)
+    scale = max(float(np.mean(r2)), 1e-300)
+    c = np.array([max(float(start[0]), 1e-12 * scale), max(float(start[1]), 0.0)])
+    for _ in range(NOISE_FIT_ITERATIONS):
+        var = np.maximum(X @ c, 1e-12 * scale)
+        s = 1.0 / var
+        c_new, _ = nnls(X * s[:, None], r2 * s)
+        if np.allclose(c_new, c, rtol=1e-6, atol=0.0):
+            c = c_new
+            break
+        c = c_new
+    c0 = max(float(c[0]), 1e-12 * scale)
+    return c0, float(c[1])
 
 
 def _psf_result(fit: _PsfFit, design: _PsfDesign, grid: _PsfGrid, o: int, alpha: float, coeffs: tuple,

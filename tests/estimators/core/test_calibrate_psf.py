@@ -1,5 +1,7 @@
 """calibrate_psf: a SampledKernel from still frames, super-resolved from known offsets, with its uncertainty."""
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -7,6 +9,7 @@ from hypothesis import strategies as st
 
 from blur_env import Camera, GaussianKernel, SampledKernel, render
 from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.validation import ModelWarning
 from estimators import PsfCalibration, calibrate_kernel, calibrate_psf
 from estimators.core.calibration import _axis_integrals
 
@@ -187,7 +190,10 @@ def test_noise_model_from_the_frames_without_a_camera():
     alone = calibrate_psf(frames, TE, camera.background, offsets=offsets, mode="integrated")
     assert with_camera.noise == (25.0, 0.25)
     c0, c1 = alone.noise
-    assert abs(c0 - 25.0) < 0.15 * 25.0 and abs(c1 - 0.25) < 0.15 * 0.25
+    # the variance at the background (most pixels) is well determined; c0 and c1 apart scatter
+    # by 15 % over noise realizations (few bright pixels set the slope)
+    assert abs(c0 + 100.0 * c1 - 50.0) < 0.05 * 50.0
+    assert abs(c0 - 25.0) < 0.25 * 25.0 and abs(c1 - 0.25) < 0.25 * 0.25
     np.testing.assert_allclose(alone.std, with_camera.std, rtol=0.15)
     np.testing.assert_allclose(alone.table, with_camera.table, atol=3 * float(np.max(with_camera.std)))
 
@@ -240,7 +246,7 @@ def frames8():
         ({"offsets": None, "oversampling": 2}, "oversampling"),
         ({"oversampling": 0}, "oversampling"),
         ({"oversampling": 1.5}, "oversampling"),
-        ({"size": 200.0, "oversampling": 4}, "size"),
+        ({"size": 200.0, "oversampling": 2}, "size"),
         ({"size": -1.0}, "size"),
         ({"regularization": -1.0}, "regularization"),
         ({"threshold": np.nan}, "threshold"),
@@ -293,3 +299,222 @@ def test_background_image_and_masked_pixels(frames8):
     np.testing.assert_allclose(masked.table, base.table, atol=2 * float(np.max(base.std)))
     assert masked.std[masked.table.shape[0] // 2, masked.table.shape[1] // 2] >= base.std[
         base.table.shape[0] // 2, base.table.shape[1] // 2]
+
+
+@pytest.mark.slow
+def test_noise_model_without_a_camera_is_unbiased_on_a_diffraction_sized_table(diffraction):
+    """Without a camera the pixel variance c0 + c1 E comes from the residuals. A 45 x 45 table's
+    unknowns sit over the spot, so its pixels' residuals shrink most: each squared residual is
+    corrected by its own share of the noise (leverage), not one global factor (which put the
+    core's missing variance into c0: c0 ~ 30, c1 ~ 0.2 on average here, down to 0.12, and the
+    noise at the core 0.7x the camera's), and (c0, c1) are fitted non-negative. Over noise
+    realizations the fitted noise averages to the camera's, the noise at the core matches it
+    in each, and the flux's and centre's normalized errors have an rms near 1."""
+    truth = diffraction["obstructed"]
+    camera = _camera(truth, bits=None)  # variance 25 + 0.25 E
+    offsets = np.random.default_rng(3).uniform(-0.5, 0.5, (8, 2))
+    core = camera.background + float(np.max(render((truth.center + offsets)[:, None, :], truth, SHAPE, TE,
+                                                       mode="integrated")))  # the brightest pixel's counts
+    noise, ratio, z_flux, z_center = [], [], [], []
+    for seed in range(8):
+        frames = _still(camera, offsets, seed)
+        cal = calibrate_psf(frames, TE, camera.background, offsets=offsets, mode="integrated")
+        assert cal.table.shape == (45, 45) and 0.95 < cal.chi2 < 1.05
+        noise.append(cal.noise)
+        ratio.append(np.sqrt((cal.noise[0] + cal.noise[1] * core) / (25.0 + 0.25 * core)))
+        true = _truth_at_samples(cal, truth)
+        ix, _ = _axis_integrals(cal.table.shape[1], cal.oversampling)
+        iy, _ = _axis_integrals(cal.table.shape[0], cal.oversampling)
+        z_flux.append((cal.flux - iy @ true @ ix) / cal.flux_std)
+        z_center.append((cal.center - truth.center) / cal.center_std)
+    c0, c1 = np.mean(noise, axis=0)
+    assert abs(c1 - 0.25) < 0.1 * 0.25, noise  # 0.239 (the old global correction: 0.205)
+    assert abs(c0 - 25.0) < 0.2 * 25.0, noise  # 27.4 (light beyond the table adds to it)
+    assert np.all(np.array(noise) >= 0.0)
+    assert abs(np.mean(ratio) - 1.0) < 0.05 and min(ratio) > 0.8, ratio  # the std at the core
+    assert 0.7 < float(np.sqrt(np.mean(np.square(z_flux)))) < 1.3
+    assert 0.7 < float(np.sqrt(np.mean(np.square(z_center)))) < 1.3
+
+
+def test_frames_at_offsets_given_without_them_get_a_refitted_noise_model():
+    """Frames taken at offsets but passed without: the table cannot fit them, the noise fit
+    absorbs the misfit. Least squares on (1, E) then gives c0 < 0; it is not clipped with c1
+    left as fitted (c0 ~ 1e-9, chi2 ~ 0.01 and a flux std 30x too large) but refitted: the
+    noise model describes the residuals (chi2 ~ 1) and both coefficients are >= 0."""
+    _, truth = _gaussian_truth()
+    camera = _camera(truth, bits=None)
+    offsets = np.random.default_rng(7).uniform(-0.5, 0.5, (8, 2))
+    frames = _still(camera, offsets, 7)
+    cal = calibrate_psf(frames, TE, camera.background, mode="integrated")
+    assert cal.noise[0] >= 0.0 and cal.noise[1] > 0.0
+    assert 0.9 < cal.chi2 < 1.1
+
+
+def test_a_table_that_reaches_beyond_the_frames_is_refused():
+    """A spot 5 px from the sensor's edge and size=20: the table's outer samples lie beyond
+    every frame, no pixel sees them, and their prior weighed nothing (flux 1.7e8 +- 6e9 for the
+    true 1.4e6, centre x = -4.95 for 5.0). Refused, naming size and the largest that fits; the
+    default size stays on the sensor and measures the spot."""
+    g = GaussianKernel(sigma=1.5, peak=1e5, center=(5.0, 16.0))
+    camera = _camera(SampledKernel.from_gaussian(g, oversampling=4))
+    offsets = np.random.default_rng(1).uniform(-0.5, 0.5, (8, 2))
+    frames = _still(camera, offsets, 1)
+    with pytest.raises(InvalidValueError, match=r"size=20 reaches 10 px along x.*at most 11") as err:
+        calibrate_psf(frames, TE, camera.background, offsets=offsets, camera=camera, size=20)
+    assert err.value.field == "size"
+    fits = calibrate_psf(frames, TE, camera.background, offsets=offsets, camera=camera, size=(11, 20))
+    default = calibrate_psf(frames, TE, camera.background, offsets=offsets, camera=camera)
+    for cal in (fits, default):
+        assert abs(cal.flux - g.flux) < 4 * cal.flux_std + 0.01 * g.flux
+        np.testing.assert_allclose(cal.center, g.center, atol=4 * float(np.max(cal.center_std)) + 0.01)
+    # frames all offset to one side: the default table stays where some frame sees it
+    shifted = np.full((8, 2), 3.0) + offsets
+    far = _still(camera, shifted, 2)
+    cal = calibrate_psf(far, TE, camera.background, offsets=shifted, camera=camera)
+    assert abs(cal.center[0] - 5.0) < 0.05 and np.all(np.isfinite(cal.std))
+
+
+def test_samples_under_masked_pixels_are_the_prior_s_with_a_large_std():
+    """A dead block over the spot's wing in every frame: its samples are seen by no pixel. Their
+    prior weighs a share of the least informed seen sample's information (not 1e-12 of the
+    largest), so the fit stays finite, the table within its reported std of the truth, and
+    those samples' std says that the data do not determine them."""
+    _, truth = _gaussian_truth(center=(15.3, 16.6))
+    camera = _camera(truth)
+    offsets = np.random.default_rng(1).uniform(-0.5, 0.5, (8, 2))
+    frames = _still(camera, offsets, 1)
+    frames[:, 10:23, 20:26] = np.nan  # x >= 19.5 px: the table's last 2.5 px on the right
+    cal = calibrate_psf(frames, TE, camera.background, offsets=offsets, camera=camera, size=14)
+    true = _truth_at_samples(cal, truth)
+    z = (cal.table - true) / cal.std
+    assert np.all(np.isfinite(z)) and np.max(np.abs(z)) < 4.0
+    h, w = cal.table.shape
+    x = cal.kernel.center[0] + (np.arange(w) - cal.kernel.resolved_origin[0]) / cal.oversampling
+    hidden, seen = cal.std[h // 2, x > 20.5], cal.std[h // 2, x < 18.0]
+    assert hidden.min() > 10 * seen.max()
+    assert abs(cal.flux - truth.flux) < 3 * cal.flux_std
+
+
+def test_offsets_that_do_not_cover_the_sub_pixel_phases():
+    """Offsets all zero (every frame at rest) or repeating two sub-pixel positions cannot
+    resolve a finer grid: the default oversampling drops to what they resolve, with a
+    ModelWarning on offsets that says so; an explicit oversampling they cannot resolve is
+    refused."""
+    _, truth = _gaussian_truth()
+    camera = _camera(truth)
+    zeros = np.zeros((8, 2))
+    frames = _still(camera, zeros, 4)
+    with pytest.warns(ModelWarning, match="offsets are all zero") as record:
+        cal = calibrate_psf(frames, TE, camera.background, offsets=zeros, camera=camera, size=10)
+    assert record[0].message.field == "offsets"
+    assert cal.oversampling == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same = calibrate_psf(frames, TE, camera.background, camera=camera, size=10)  # None: no warning
+    np.testing.assert_array_equal(cal.table, same.table)
+    # two positions on the diagonal: x and y phases move together, 3 of the 4 aliases at o = 2
+    diagonal = np.array([[0.0, 0.0], [0.5, 0.5]] * 4)
+    frames = _still(camera, diagonal, 5)
+    with pytest.warns(ModelWarning, match="resolve only oversampling 1"):
+        assert calibrate_psf(frames, TE, camera.background, offsets=diagonal, camera=camera,
+                             size=10).oversampling == 1
+    for d in (zeros, diagonal):
+        with pytest.raises(InvalidValueError, match="oversampling=2 needs offsets that cover") as err:
+            calibrate_psf(frames, TE, camera.background, offsets=d, camera=camera, oversampling=2)
+        assert err.value.field == "oversampling"
+    # the four half-pixel corners cover o = 2, a row sensor's 3 distinct phases o = 3 (not 4)
+    corners = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5]] * 2)
+    frames = _still(camera, corners, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert calibrate_psf(frames, TE, camera.background, offsets=corners, camera=camera,
+                             size=10).oversampling == 2
+    row = Camera(shape=(1, 200), kernel=GaussianKernel(sigma=3.0, peak=2e5, center=(100.3, 0.0)), mode="integrated",
+                 read_noise=5.0, gain=4.0, background=100.0, bits=None)
+    three = np.array([[0.0], [1 / 3], [2 / 3], [0.0], [1 / 3], [2 / 3]])
+    frames = row.capture(three[:, None, :], TE, np.random.default_rng(0))
+    with pytest.warns(ModelWarning, match="resolve only oversampling 3"):
+        assert calibrate_psf(frames, TE, 100.0, offsets=three, camera=row).oversampling == 3
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"rtol": 2.0}, "rtol"),
+        ({"rtol": "1e-3"}, "rtol"),
+        ({"size": 0.0}, "size"),
+        ({"size": (5.0, 5.0, 5.0)}, "size"),
+        ({"threshold": -1.0}, "threshold"),
+        ({"regularization": np.inf}, "regularization"),
+        ({"oversampling": 9}, "oversampling"),  # 8 frames cannot cover 81 phase pairs
+        ({"offsets": np.zeros((8, 2)), "oversampling": 2}, "oversampling"),
+        ({"background": np.zeros((2, 2))}, "background"),
+        ({"exposure_time": -1.0}, "exposure_time"),
+        ({"camera": None, "frames": "one"}, "frames"),
+    ],
+)
+def test_every_argument_is_checked_before_any_work(frames8, monkeypatch, kwargs, field):
+    """A bad argument is refused before the frames are read or the table is solved (rtol was
+    checked only after the solve, size after the frames' statistics)."""
+    import estimators.core.calibration as calibration
+
+    camera, frames, offsets = frames8
+
+    def no_work(*args, **kw):
+        raise AssertionError("calibrate_psf started working before checking its arguments")
+
+    monkeypatch.setattr(calibration, "_psf_data", no_work)
+    monkeypatch.setattr(calibration, "_psf_solve", no_work)
+    args = {"offsets": offsets, "camera": camera, "background": camera.background, "exposure_time": TE}
+    args.update(kwargs)
+    data = frames[:1] if args.pop("frames", None) == "one" else frames
+    background, te = args.pop("background"), args.pop("exposure_time")
+    if field == "frames":
+        args["offsets"] = offsets[:1]
+    with pytest.raises(ValueError) as err:
+        calibrate_psf(data, te, background, **args)
+    assert err.value.field == field
+
+
+def test_calibration_uses_only_public_spline_functions_of_the_kernel():
+    """calibrate_psf fits with the renderer's own interpolant through blur_env.kernel's public
+    spline_operator / spline_integrals, not its private classes."""
+    import estimators.core.calibration as calibration
+
+    private = [name for name, value in vars(calibration).items()
+               if getattr(value, "__module__", "") == "blur_env.kernel" and name.startswith("_")]
+    assert private == []
+
+
+@pytest.mark.parametrize("mode", ["point", "integrated"])
+def test_residual_share_matches_the_dense_hat_matrix(mode):
+    """The leverage h_i = w_i x_i^T C x_i and g_i = w_i x_i^T C N C x_i, contracted through the
+    per-axis operators, against the explicit pixels x samples design matrix: the noise fit's
+    correction E r_i^2 / Var_i = 1 - 2 h_i + g_i, and the fit's spent degrees of freedom."""
+    import estimators.core.calibration as calibration
+
+    _, truth = _gaussian_truth(sigma=1.2, center=(6.2, 5.7))
+    camera = Camera(shape=(12, 13), kernel=truth, mode=mode, read_noise=5.0, gain=4.0, background=100.0, bits=None)
+    offsets = np.random.default_rng(4).uniform(-0.5, 0.5, (4, 2))
+    frames = _still(camera, offsets, 4)
+    frames[1, 3, 4] = np.nan  # a masked pixel has no residual
+    J, H, W = frames.shape
+    bg, mode = calibration._psf_inputs(frames, camera.background, camera, None)
+    data = calibration._psf_data(frames, bg, camera, mode)
+    grid = calibration._psf_grid(data, offsets, 2, np.array([2.5, 2.5]), 5.0)
+    design = calibration._PsfDesign(grid, offsets, 2, mode, (H, W))
+    w = calibration._psf_weights(data, data.coeffs, np.maximum(data.D, 0.0) + bg)
+    fit = calibration._psf_solve(design, data.D, w, TE, 3e-3, True)
+    X = TE * np.einsum("jra,jcb->jrcab", design.Ay, design.Ax).reshape(J * H * W, -1)  # dense design
+    wv = w.reshape(-1)
+    N = X.T @ (wv[:, None] * X)
+    C = np.linalg.inv(N + fit.prior.toarray())
+    np.testing.assert_allclose(C, fit.C, rtol=1e-8, atol=1e-12 * float(np.max(np.abs(C))))
+    Hat = X @ C @ X.T * wv[None, :]  # the hat matrix X C X^T W
+    ok = wv > 0
+    # diag((I - Hat) W^-1 (I - Hat)^T) w: 1 - 2 Hat_ii + w_i sum_k Hat_ik^2 / w_k
+    share = 1.0 - 2.0 * np.diag(Hat) + wv * np.sum(Hat[:, ok] ** 2 / wv[None, ok], axis=1)
+    got = calibration._residual_share(design, fit, TE).reshape(-1)
+    np.testing.assert_allclose(got[ok], share[ok], rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(fit.dof, float(np.sum(1.0 - share[ok])), rtol=1e-8)
+    assert np.all((got[ok] > 0) & (got[ok] <= 1.0)) and np.min(got[ok]) < 0.9  # the spot's pixels absorb most
