@@ -22,8 +22,11 @@ kernel's free brightness and width::
   consider covariance); the start-up's two-frame contest frees it (unless the frame showed
   stray light, which would trade with the brightness and width: then it stays held for
   ``STRAY_SETTLE_FRAMES`` tracked frames, or the freed fit moves it beyond
-  ``PLAUSIBLE_SIGMAS``), and so do the tracked frames (``nuisance=None``: the kernel is
-  exact, as before);
+  ``PLAUSIBLE_SIGMAS``), and so do the tracked frames; while the freed estimate stays
+  within ``ANCHOR_SIGMAS`` of the model it is reported at the model, the state conditioned
+  on it (its information accumulating in the covariance: a slow streak cannot afford the
+  estimate's noise), beyond it free until a reset (``nuisance=None``: the kernel is exact,
+  as before);
 - ``b(c)`` is the unknown background (stray light of any shape, a wrong dark level): a
   smooth spline (:mod:`estimators.ibe.background`) on by default whenever the camera model has
   no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
@@ -117,6 +120,13 @@ PLAUSIBLE_SIGMAS = 3.0
 #: noise explains (a clean fit's is within a few hundredths of 1 on a sensor's pixels), is
 #: at the streak's scale: the kernel's, and a contest frees the nuisance on the frame.
 KERNEL_MISFIT = 1.3
+#: A freed nuisance whose estimate stays within this many of its posterior standard
+#: deviations of the camera's model (each component) is reported at the model, the state and
+#: background conditioned on it (:meth:`IBE._anchored`): its information still accumulates in
+#: the covariance, but a spot as modelled is not charged for the estimate's noise (on a slow
+#: streak 0.1 % of width trades with 0.4 px^2 of the path's spread). Beyond it (a kernel
+#: really off) the nuisance is free from then on, until a reset.
+ANCHOR_SIGMAS = 3.0
 #: Default background random walk per frame, in noise standard deviations.
 BACKGROUND_DRIFT = 0.05
 #: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
@@ -369,6 +379,7 @@ class IBE(Estimator):
         """The nuisance back at its prior: mean zero (the camera's kernel), its prior covariance;
         no frames left to hold it on (:data:`STRAY_SETTLE_FRAMES`)."""
         self._settle = 0
+        self._anchor = True  # the nuisance is reported at the model until the data move it off
         self._nu = np.zeros(self.nn)
         self._nu_P = np.diag(self.nuisance.prior_std(self.nn) ** 2) if self.nn else np.zeros((0, 0))
 
@@ -774,16 +785,46 @@ class IBE(Estimator):
         else:
             self._Pz_post = None
         self._c_post = fit.c.copy() if self.nc else None
+        if self.nn and self._Pz_post is not None and not window[0].held:
+            x = self._anchored(x)
         P_post = None if self._Pz_post is None else self._Pz_post[: self.nx, : self.nx].copy()
         if self.nn:
             n = slice(self.nx + self.nb, self.nx + self.nc)
-            self._nu = fit.c[self.nb :].copy()
+            self._nu = self._c_post[self.nb :].copy()
             if self._Pz_post is not None:
                 self._nu_P = self._Pz_post[n, n].copy()
             diag.nuisance, diag.nuisance_cov = self._nu.copy(), self._nu_P.copy()
         diag.extra["horizon"] = K
         diag.extra.setdefault("hypotheses", 1)
         return Correction(x, P_post, diag, on_sensor=self._path_on_sensor(fit.last_path))
+
+    def _anchored(self, x: np.ndarray) -> np.ndarray:
+        """The posterior mean of a fit that freed the nuisance, conditioned on the camera's
+        model ``nu = 0`` while the data do not refute it (each component of the estimate
+        within :data:`ANCHOR_SIGMAS` of its posterior standard deviation): with ``a = [x, c]``
+        and the posterior covariance ``P``::
+
+            a <- a + P_an P_nn^-1 (0 - nu_hat),   nu <- 0,   P unchanged
+
+        (the Gaussian posterior's conditional mean; the covariance keeps the marginal, so the
+        nuisance's information accumulates and a kernel really off is found a few frames
+        later). Once refuted (``_anchor`` False), the nuisance is free (its estimate kept)
+        until a reset: re-anchored every frame, the mean would lose each frame's evidence
+        (only the covariance keeps it), and a kernel off by less than the first freed
+        frames show would never be found. Updates ``_c_post`` and ``_anchor``; returns the
+        (window end's) state."""
+        if not self._anchor:
+            return x
+        a, n = slice(0, self.nx + self.nb), slice(self.nx + self.nb, self.nx + self.nc)
+        P = self._Pz_post
+        nu = self._c_post[self.nb :]
+        if np.any(np.abs(nu) > ANCHOR_SIGMAS * np.sqrt(np.diag(P[n, n]))):
+            self._anchor = False
+            return x
+        shift = P[a, n] @ np.linalg.solve(P[n, n], -nu)
+        self._c_post[: self.nb] += shift[self.nx :]
+        self._c_post[self.nb :] = 0.0
+        return x + shift[: self.nx]
 
     def _diag(self, fit: Fit, reason: str) -> Diagnostics:
         d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason,

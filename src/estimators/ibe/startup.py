@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtr
 
-from blur_env.kernel import sampled_central_moment
+from blur_env.moments import kernel_moment_function
 
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
            "distinct", "CandidateSearch"]
@@ -350,9 +350,11 @@ class CandidateSearch:
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
         # the kernel's variance along the axis as the camera samples it (integrated pixels add
-        # the unit box's 1/12)
+        # the unit box's 1/12); a row sensor sees the PSF's cut along its row, not its
+        # marginal (a non-separable PSF's differ; a diagonal Gaussian's are one, bit for bit)
         order = (2, 0) if a == 0 else (0, 2)
-        var_k = sampled_central_moment(self.camera.kernel, *order, mode=self.camera.mode)
+        row = 0.0 if self.camera.shape[0] == 1 else None
+        var_k = kernel_moment_function(self.camera.kernel, self.camera.mode, "center", row=row)(*order)
         # each region seeds states with its light's mean path and, in case other light biases
         # that mean, with means spread across the region
         seeds = []

@@ -404,24 +404,31 @@ def test_cold_start_fit_reaches_the_minimum_near_the_truth():
 
 def test_start_up_uses_the_sampled_kernel_variance(monkeypatch):
     """The start-up's region moments take the kernel's variance as the camera samples it
-    (``blur_env.kernel.sampled_central_moment``: ``sigma^2 + 1/12`` for integrating pixels),
-    the second moment along each axis."""
+    (``blur_env.moments.kernel_moment_function`` about the centre: ``sigma^2 + 1/12`` for
+    integrating pixels; a 2-D sensor's plane moments, ``row=None``), the second moment
+    along each axis."""
     import estimators.ibe.startup as ibe
     from blur_env.kernel import sampled_central_moment
+    from blur_env.moments import kernel_moment_function
 
     calls = []
 
-    def spy(kernel, r, s=0, mode="point"):
-        calls.append((r, s, mode))
-        return sampled_central_moment(kernel, r, s, mode)
+    def spy(kernel, mode="point", about="origin", row=None):
+        f = kernel_moment_function(kernel, mode, about, row=row)
 
-    monkeypatch.setattr(ibe, "sampled_central_moment", spy)
+        def moment(r, s):
+            calls.append((r, s, mode, about, row))
+            return f(r, s)
+
+        return moment
+
+    monkeypatch.setattr(ibe, "kernel_moment_function", spy)
     k = GaussianKernel((2.0, 3.0), 20000.0, (32.0, 30.0))
     cam = Camera(shape=(64, 64), kernel=k, mode="integrated")
     est = IBE(camera=cam, axes=2, timing=Timing(frame_steps=100, exposure_steps=40))
     us = np.random.default_rng(0).normal(0, 5, size=(100, 2))
     est.update(cam.expected(est.lifted.exposure_outputs(np.array([0.2, 0.0, -0.1, 0.0]), us), est.timing.tf), us)
-    assert set(calls) == {(2, 0, "integrated"), (0, 2, "integrated")}
+    assert set(calls) == {(2, 0, "integrated", "center", None), (0, 2, "integrated", "center", None)}
     assert sampled_central_moment(k, 2, 0, "integrated") == pytest.approx(4.0 + 1.0 / 12.0, rel=1e-12)
     assert sampled_central_moment(k, 0, 2, "point") == pytest.approx(9.0, rel=1e-12)
 

@@ -148,12 +148,10 @@ def _params(scenes, failing: dict) -> list:
 
 
 # measured with 6 seeds x 12 frames, frames 6-12 (see the module docstring)
-# all within 2x when written (the largest: stiff FSM, ring, 1.71x); with the kernel's free
-# nuisance on by default (issue 23) the blob of sigma 200 on the paper FSM measured 2.01x
-OVERLAP_FAILING: dict = {
-    ("paper FSM", "blob on path sigma 200"): "measured with the free kernel nuisance (issue 23): 0.299 vs clean "
-                                             "0.149 px (x2.01; worst seed 5: 0.415 px)",
-}
+# all within 2x when written (the largest: stiff FSM, ring, 1.71x); the kernel's free
+# nuisance (issue 23) holds them: it is held while stray light settles and reported at the
+# model while the data do not refute it
+OVERLAP_FAILING: dict = {}
 
 
 # criterion 1 ----------------------------------------------------------------------------------

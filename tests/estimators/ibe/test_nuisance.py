@@ -122,6 +122,26 @@ def test_the_first_frame_holds_the_nuisance_and_the_next_ones_free_it():
     assert k.peak == pytest.approx(np.exp(mean[0]) * est.camera.kernel.peak)
 
 
+def test_a_spot_as_modelled_keeps_the_nuisance_at_the_model():
+    """On a world whose kernel is the model's, the freed nuisance's estimate stays inside
+    ``ANCHOR_SIGMAS`` of zero: it is reported at the model (zero), the state conditioned on
+    it, while its variance shrinks (the information accumulates); a 10 % wider world leaves
+    the anchor at once and the estimate moves off zero."""
+    from estimators.ibe.estimator import ANCHOR_SIGMAS
+    est, wide = IBE(), IBE()
+    data = _frames(est, est.camera, 2, 8)
+    data_wide = _frames(wide, _world(wide.camera, 1.0, 1.1), 2, 8)
+    for (Y, us, _), (Yw, usw, _) in zip(data, data_wide):
+        est.update(Y, us)
+        wide.update(Yw, usw)
+    mean, cov = est.nuisance_estimate
+    np.testing.assert_array_equal(mean, 0.0)
+    assert np.all(np.diag(cov) < 0.01 * est.nuisance.prior_std(2) ** 2)
+    assert est._anchor
+    m, c = wide.nuisance_estimate
+    assert not wide._anchor and m[1] > ANCHOR_SIGMAS * np.sqrt(c[1, 1])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("flux, width", [(1.0, 1.1), (0.9, 1.0)])
 def test_the_nuisance_converges_to_the_truth_on_a_long_run(flux, width):

@@ -66,3 +66,30 @@ def test_binned_profile_bins_are_at_least_the_named_width():
     bp = su.BinnedProfile(100, 0.3, 1.0, 1.0)
     assert bp.width == su.MIN_BIN_WIDTH and bp.nbins == 100
     assert su.BinnedProfile(100, 2.5, 1.0, 1.0).nbins == 40
+
+
+def test_a_row_sensor_seeds_candidates_with_the_psf_cut_along_its_row(monkeypatch):
+    """A row sensor sees the PSF's cut along its row, not its marginal: for a PSF no
+    Gaussian is (two offset lobes, the second off the row) the candidate search's kernel
+    variance is the cut's (:func:`blur_env.kernel.row_central_moment`), which differs from
+    the plane's (:func:`blur_env.kernel.sampled_central_moment`)."""
+    from blur_env import Camera, SampledKernel
+    from blur_env.kernel import row_central_moment, sampled_central_moment
+    from estimators import IBE
+
+    d = np.arange(-40, 41) / 2.0
+    x, y = d[None, :], d[:, None]
+    psf = np.exp(-0.5 * (x**2 + y**2) / 16.0) + 0.5 * np.exp(-0.5 * ((x - 6.0) ** 2 / 9.0 + (y - 6.0) ** 2 / 4.0))
+    camera = Camera(shape=(1, 400), kernel=SampledKernel(psf, oversampling=2, flux=3.0e5, center=(200.0, 0.0)))
+    est = IBE(plant=[Plant.fsm()], camera=camera, axes=1, nuisance=None)
+    seen = []
+    real = su.region_moments
+    monkeypatch.setattr(su, "region_moments", lambda *a: seen.append(a[4]) or real(*a))
+    rng = np.random.default_rng(0)
+    us = rng.normal(0.0, 5.0, (est.timing.frame_steps, 1))
+    Y = camera.capture(est.lifted.exposure_outputs(np.zeros(est.nx), us), est.timing.tf, rng)
+    est.update(Y, us)
+    cut = row_central_moment(camera.kernel, 2, 0, mode=camera.mode, row=0.0)
+    plane = sampled_central_moment(camera.kernel, 2, 0, mode=camera.mode)
+    assert seen and abs(cut - plane) > 0.05 * plane
+    np.testing.assert_allclose(seen, cut)
