@@ -117,6 +117,8 @@ def _estimators(env: gym.Env) -> dict:
         "mbe1": MBE1.from_env(env),
         "ekf2": MomentEKF.from_env(env, order=2),
         "ibe": IBE.from_env(env),
+        # the IBE with its kernel held as modelled: the IBE before the self-calibration, bit for bit
+        "ibe_fixed": IBE.from_env(env, nuisance=None),
     }
 
 
