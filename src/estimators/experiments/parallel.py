@@ -85,13 +85,20 @@ def _lost_errors() -> tuple[type[BaseException], ...]:
 
 
 class _NoCancelledReconnect(logging.Filter):
-    """Drop the client's log of its own reconnection being cancelled (a traceback of
-    asyncio's CancelledError, logged when the client closes after its scheduler went
-    away): :class:`SchedulerLost` says what happened. Every other record passes."""
+    """Drop the client's tracebacks of its scheduler going away: its reconnection being
+    cancelled (asyncio's CancelledError, logged when the client closes) and a heartbeat
+    that found the connection closed (a CommClosedError or the stream's own error, logged
+    when the scheduler dies between two heartbeats, which a loaded machine makes likely):
+    :class:`SchedulerLost` says what happened. Every other record passes."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        return not isinstance(exc, asyncio.CancelledError)
+        if isinstance(exc, asyncio.CancelledError):
+            return False
+        from distributed.comm.core import CommClosedError
+
+        closed = isinstance(exc, (CommClosedError, ConnectionError)) or type(exc).__name__ == "StreamClosedError"
+        return not (closed and "heartbeat" in record.getMessage())
 
 
 def _on_dask(fn: Callable, tasks: Sequence[tuple], scheduler: str, bar) -> list:

@@ -139,3 +139,29 @@ def test_scheduler_lost_says_where():
     exc = parallel.SchedulerLost("tcp://h:8786", "CommClosedError")
     assert str(exc) == "the scheduler at tcp://h:8786 went away mid-run (CommClosedError)"
     assert exc.address == "tcp://h:8786"
+
+
+def test_the_client_log_filter_drops_only_the_schedulers_going_away():
+    """A heartbeat that finds the scheduler gone logs a traceback (distributed.client) before
+    the sweep says so itself: that record is dropped; other records, and other errors, pass."""
+    import asyncio
+    import logging
+    import sys
+
+    from distributed.comm.core import CommClosedError
+
+    from estimators.experiments.parallel import _NoCancelledReconnect
+
+    def record(msg, exc):
+        try:
+            raise exc
+        except BaseException:
+            info = sys.exc_info()
+        return logging.LogRecord("distributed.client", logging.ERROR, __file__, 1, msg, (), info)
+
+    quiet = _NoCancelledReconnect()
+    assert not quiet.filter(record("Failed to communicate with scheduler during heartbeat.", CommClosedError("x")))
+    assert not quiet.filter(record("reconnect", asyncio.CancelledError()))
+    assert quiet.filter(record("Failed to communicate with scheduler during heartbeat.", ValueError("a bug")))
+    assert quiet.filter(record("something else", CommClosedError("x")))
+    assert quiet.filter(logging.LogRecord("distributed.client", logging.INFO, __file__, 1, "hello", (), None))
