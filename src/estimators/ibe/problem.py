@@ -39,14 +39,12 @@ single fit up to rounding).
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
 from blur_env.camera import Camera
-from blur_env.kernel import GaussianKernel
 from blur_env.noise import pixel_variance
 from blur_env.rendering import render
 
@@ -67,12 +65,6 @@ RENDER_CHUNK = 4
 #: width): a trial beyond is out of range (its step shortened), and the kernel is never
 #: rendered beyond (a wild width would make every render cost the whole sensor).
 NUISANCE_LIMIT = float(np.log(3.0))
-#: The step in log width of the nuisance's finite-difference width column (used while the
-#: renderer has no ``kernel_jacobian``): a forward difference, accurate to about this
-#: fraction, which is far below what a Gauss-Newton direction needs.
-WIDTH_STEP = 1e-4
-#: Whether :func:`blur_env.rendering.render` returns the kernel's Jacobian itself.
-_RENDER_HAS_K = "kernel_jacobian" in inspect.signature(render).parameters
 
 
 @dataclass
@@ -219,13 +211,8 @@ def huber_rho(r, wb, delta: float):
 
 def scaled_kernel(kernel, flux: float, width):
     """``kernel.scaled(flux, width)`` (:meth:`blur_env.kernel.Kernel.scaled`: the brightness
-    times ``flux``, the PSF stretched by ``width``, a scalar or a pair (sx, sy)); for a
-    :class:`~blur_env.kernel.GaussianKernel` without ``scaled`` its covariance
-    ``S Sigma S`` (``S = diag(sx, sy)``) and peak ``flux a``."""
-    if hasattr(kernel, "scaled"):
-        return kernel.scaled(flux, width)
-    s = np.broadcast_to(np.asarray(width, dtype=float), (2,))
-    return GaussianKernel(kernel.cov * np.outer(s, s), kernel.peak * float(flux), kernel.center)
+    times ``flux``, the PSF stretched by ``width``, a scalar or a pair (sx, sy))."""
+    return kernel.scaled(flux, width)
 
 
 def nuisance_kernel(kernel, nu):
@@ -247,8 +234,7 @@ def nuisance_frames(camera: Camera, kernel, tf: float, pos, T, nn: int, jacobian
 
     The nuisance's columns: ``d/d log f`` is the streak itself (the image is linear in the
     brightness) and ``d/d log s`` the renderer's kernel Jacobian ``K`` (the sum of its
-    ``log sx`` and ``log sy`` columns for one isotropic scale) where the renderer has it,
-    else a forward difference of :data:`WIDTH_STEP` in log width.
+    ``log sx`` and ``log sy`` columns for one isotropic scale).
 
     Returns:
         ``(frames, J)``; ``J`` is None without ``jacobian``.
@@ -256,17 +242,8 @@ def nuisance_frames(camera: Camera, kernel, tf: float, pos, T, nn: int, jacobian
     shape, mode = camera.shape, camera.mode
     if not jacobian:
         return render(pos, kernel, shape, tf, mode=mode, tol=1e-9) + camera.baseline, None
-    if _RENDER_HAS_K:
-        img, Jx, Kk = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9, kernel_jacobian=True)
-        Kn = Kk if nn == 3 else np.stack([Kk[..., 0, :, :], Kk[..., 1, :, :] + Kk[..., 2, :, :]], axis=-3)
-    else:
-        img, Jx = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9)
-        cols = [img]
-        h = WIDTH_STEP
-        for sx, sy in ([(h, h)] if nn == 2 else [(h, 0.0), (0.0, h)]):
-            wide = render(pos, scaled_kernel(kernel, 1.0, (np.exp(sx), np.exp(sy))), shape, tf, mode=mode, tol=1e-9)
-            cols.append((wide - img) / h)
-        Kn = np.stack(cols, axis=-3)
+    img, Jx, Kk = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9, kernel_jacobian=True)
+    Kn = Kk if nn == 3 else np.stack([Kk[..., 0, :, :], Kk[..., 1, :, :] + Kk[..., 2, :, :]], axis=-3)
     J = np.concatenate([Jx, Kn], axis=-3)
     img += camera.baseline
     return img, J
