@@ -14,7 +14,14 @@ stacked state, nx = 2 per axis, ``tol=1e-9``), each with and without ``kernel_ja
 
 ``--ibe`` adds the IBE's warm online update (its defaults) on frames of the experiments'
 episode (``estimators.experiments.episode``: the paper's row setup, and its 2-D one on
-128 x 128, sigma 3) with each camera kernel, sampling in ``--mode``, medians over the frames.
+128 x 128, sigma 3) with each camera kernel, sampling in ``--mode``: the kernels' IBEs
+updated in turn on each frame index, over ``--passes`` passes of the episode, medians over
+the warm updates (after each pass's first frame).
+
+``--clock cpu`` (the default) times each call by its thread's CPU time
+(``time.thread_time``): on a shared machine with more runnable processes than cores a call
+waits for a core for whole time slices, which wall time (``--clock wall``) counts and CPU
+time does not (BLAS runs in the calling thread: ``--threads 1``).
 
 ``--profile`` prints the cProfile of the sampled kernels' image-plus-tangents calls.
 ``--threads N`` sets the BLAS threads before numpy loads (1 by default: the 2-D scene's
@@ -40,6 +47,7 @@ if __name__ == "__main__":
 import cProfile  # noqa: E402
 import pstats  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy.special import j1  # noqa: E402
@@ -48,6 +56,8 @@ from blur_env import GaussianKernel, SampledKernel, render  # noqa: E402
 
 STEPS = 10  # exposed steps per frame
 FRAMES = 3  # frames of the IBE's window in the tangent call
+#: The clock of every timing (``--clock``): the thread's CPU time or the wall's.
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.thread_time, "wall": time.perf_counter}
 
 
 def airy_kernel(like: GaussianKernel, oversampling: int, radius: float = 4.0, rtol: float = 1e-3) -> SampledKernel:
@@ -87,7 +97,7 @@ def scene(axes: int, seed: int = 0):
     return kernels, shape, pos, T
 
 
-def median_times(fns: dict, repeats: int) -> dict:
+def median_times(fns: dict, repeats: int, clock: Callable[[], float] = time.thread_time) -> dict:
     """Median seconds of each function, the calls interleaved round-robin (a loaded machine
     slows them all alike, so their ratios hold)."""
     for fn in fns.values():
@@ -95,9 +105,9 @@ def median_times(fns: dict, repeats: int) -> dict:
     ts = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t = time.perf_counter()
+            t = clock()
             fn()
-            ts[name].append(time.perf_counter() - t)
+            ts[name].append(clock() - t)
     return {name: float(np.median(v)) for name, v in ts.items()}
 
 
@@ -110,15 +120,17 @@ def calls(kernel, shape, pos, T, mode="point"):
     }
 
 
-def ibe_updates(frames: int = 8, mode: str = "point") -> None:
-    """Median IBE update time per kernel (the world rendered with that kernel, the IBE modelling it),
-    the camera sampling in ``mode``."""
+def ibe_updates(frames: int = 8, mode: str = "point", passes: int = 3,
+                clock: Callable[[], float] = time.thread_time) -> None:
+    """Median warm IBE update time per kernel (the world rendered with that kernel, the IBE
+    modelling it), the camera sampling in ``mode``; the kernels' estimators updated in turn on
+    each frame index (a load spike falls on all of them), ``passes`` times over the episode."""
     import dataclasses
 
     from estimators import IBE
     from estimators.experiments.episode import estimator_model, paper_setup, simulate
 
-    print(f"IBE updates, mode {mode}")
+    print(f"IBE updates, mode {mode}: {passes} passes of {frames} frames, the kernels in turn on each frame")
     print(f"{'scene':<10} {'kernel':<14} {'rank':>4} {'IBE update (ms)':>16} {'/ gaussian':>10}")
     for axes, name in ((1, "row"), (2, "128x128")):
         base = paper_setup(axes=axes, frames=frames)
@@ -126,19 +138,23 @@ def ibe_updates(frames: int = 8, mode: str = "point") -> None:
         over = 2 if float(g.std[0]) > 5 else 4
         kernels = {"gaussian": g, "from_gaussian": SampledKernel.from_gaussian(g), "airy": airy_kernel(g, over),
                    "airy-wide": airy_kernel(g, over, radius=6.0, rtol=1e-4)}
-        ref = None
+        runs = {}
         for kname, kern in kernels.items():
             kw = dict(base, camera=dataclasses.replace(base["camera"], kernel=kern, mode=mode))
-            ep = simulate(kw, seed=1)
-            est = IBE(**estimator_model(kw))
-            est.reset(x0=ep.guess)
-            ts = []
-            for f, u in zip(ep.frames, ep.inputs):
-                t = time.perf_counter()
-                est.update(f, u)
-                ts.append(time.perf_counter() - t)
-            t = float(np.median(ts[1:]))  # warm: after the first frame
-            ref = t if ref is None else ref
+            runs[kname] = (simulate(kw, seed=1), IBE(**estimator_model(kw)))
+        ts = {kname: [] for kname in kernels}
+        for _ in range(passes):
+            for ep, est in runs.values():
+                est.reset(x0=ep.guess)
+            for j in range(frames):
+                for kname, (ep, est) in runs.items():
+                    t = clock()
+                    est.update(ep.frames[j], ep.inputs[j])
+                    if j:  # warm: after the first frame
+                        ts[kname].append(clock() - t)
+        ref = float(np.median(ts["gaussian"]))
+        for kname, kern in kernels.items():
+            t = float(np.median(ts[kname]))
             print(f"{name:<10} {kname:<14} {getattr(kern, 'rank', '-')!s:>4} {t * 1e3:16.2f} {t / ref:10.2f}")
 
 
@@ -149,15 +165,20 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--mode", choices=("point", "integrated"), default="point")
     ap.add_argument("--ibe", action="store_true")
+    ap.add_argument("--passes", type=int, default=3, help="passes of the IBE's episode (--ibe)")
+    ap.add_argument("--clock", choices=tuple(CLOCKS), default="cpu")
     args = ap.parse_args(argv)
-    print(f"median of {args.repeats} calls; Ne = {STEPS}; tangent calls on a window of K = {FRAMES} frames; "
-          f"mode {args.mode}")
+    if args.repeats < 1 or args.passes < 1:
+        ap.error(f"--repeats and --passes must be >= 1, got {args.repeats} and {args.passes}")
+    clock = CLOCKS[args.clock]
+    print(f"median of {args.repeats} calls ({args.clock} time); Ne = {STEPS}; tangent calls on a window of "
+          f"K = {FRAMES} frames; mode {args.mode}")
     print(f"{'scene':<10} {'kernel':<14} {'rank':>4} {'call':<18} {'time (us)':>10} {'/ gaussian':>10}")
     for axes, name in ((1, "row"), (2, "64x64")):
         kernels, shape, pos, T = scene(axes)
         for cname in calls(kernels["gaussian"], shape, pos, T, args.mode):
             fns = {kname: calls(kern, shape, pos, T, args.mode)[cname] for kname, kern in kernels.items()}
-            times = median_times(fns, args.repeats)
+            times = median_times(fns, args.repeats, clock)
             for kname, t in times.items():
                 rank = getattr(kernels[kname], "rank", "-")
                 print(f"{name:<10} {kname:<14} {rank!s:>4} {cname:<18} {t * 1e6:10.1f} {t / times['gaussian']:10.2f}")
@@ -172,7 +193,7 @@ def main(argv=None) -> int:
                 print(f"--- profile: {name} {kname} image+tangents x {args.repeats}")
                 pstats.Stats(prof).sort_stats("tottime").print_stats(8)
     if args.ibe:
-        ibe_updates(mode=args.mode)
+        ibe_updates(mode=args.mode, passes=args.passes, clock=clock)
     return 0
 
 

@@ -291,15 +291,29 @@ class GaussianKernel(_Gaussian, Kernel):
         """
         f, sx, sy = _scale_factors(flux, width, "GaussianKernel.scaled")
         sigma = np.asarray(self.sigma, dtype=float)
+        peak = self.peak * f
         if sigma.ndim == 0 and sx == sy:
             new = float(sigma) * sx
+            cov = [new**2, new**2]  # covariance()'s squares of a scalar
         elif sigma.ndim == 0 or (sigma.shape == (2,) and self.is_diagonal):
             base = np.broadcast_to(sigma, (2,))
             new = (float(base[0]) * sx, float(base[1]) * sy)
+            cov = np.array(new) ** 2  # covariance()'s squares of a pair
         else:
             D = np.diag([sx, sy])
             new = D @ self.cov @ D
-        return GaussianKernel(sigma=new, peak=self.peak * f, center=self.center)
+            return GaussianKernel(sigma=new, peak=peak, center=self.center)
+        lo, hi = SIGMA_LIMITS
+        if not (math.isfinite(peak) and peak > 0 and all(lo <= v <= hi for v in np.broadcast_to(new, (2,)).tolist())):
+            return GaussianKernel(sigma=new, peak=peak, center=self.center)  # it raises, naming the field
+        # the constructor's fields from factors already checked (the IBE scales its kernel in
+        # every Gauss-Newton iteration that moves the nuisance: its checks were 60 % of a call)
+        out = object.__new__(GaussianKernel)
+        cov = np.diag(cov)
+        cov.setflags(write=False)
+        for name, value in (("sigma", new), ("peak", peak + 0.0), ("center", self.center), ("cov", cov)):
+            object.__setattr__(out, name, value)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -624,6 +638,12 @@ MAX_OVERSAMPLING = 64
 # function that reaches them is one of the zero pads.
 _LPAD, _RPAD = 5, 5
 
+#: Each kind of :meth:`_Axis.evaluate_many` as its power-basis tables (:meth:`_Axis.table`),
+#: highest power first (Horner's scheme in u), and the tables that are multiples of others.
+_HORNER = {"value": ("p3", "p2", "p1", "p0"), "slope": ("s2", "s1", "p1"),
+           "integral": ("h3", "h2", "h1", "p0", "i0")}
+_DERIVED = {"s1": ("p2", 2.0), "s2": ("p3", 3.0), "h1": ("p1", 0.5), "h2": ("p2", 1.0 / 3.0), "h3": ("p3", 0.25)}
+
 
 def _bspline_weights(u: np.ndarray, kind: str) -> tuple[np.ndarray, ...]:
     """The four weights of the coefficients ``k = i - 1 .. i + 2`` at ``t = i + u``, ``u`` in [0, 1).
@@ -688,7 +708,11 @@ class _Axis:
     """The factors of one axis of a rank-R PSF table: R cubic B-splines in sample units t.
 
     ``coef`` (R, n + pads): the coefficients padded with zeros, ``cum`` their running sums
-    (the antiderivative's fully covered part); evaluations gather 4 coefficients per point.
+    (the antiderivative's fully covered part). All factors at once (:meth:`evaluate_many`)
+    evaluate each knot interval's polynomial in ``u`` from power-basis tables
+    (:meth:`table`); one spline per row (:meth:`evaluate_rows`, the row sensor's mixed
+    factors, whose tables would be made anew for every call) weights its 4 coefficients
+    with the B-spline's weights at ``u``: the same cubic, to rounding.
     """
 
     def __init__(self, coef: np.ndarray) -> None:
@@ -702,22 +726,48 @@ class _Axis:
         self.cum = np.cumsum(pad, axis=1).reshape(-1)
         self.offsets = (np.arange(R) * L).reshape(R, 1)
 
-    @property
-    def blocks(self) -> np.ndarray:
-        """(L - 3, 5, R): at index j the coefficients j .. j + 3 of every factor and the
-        running sum before them, contiguous (one gather per point serves all R factors)."""
-        blocks = self.__dict__.get("_blocks")
-        if blocks is None:
-            pad = self.flat.reshape(self.R, self.L)
-            cum = self.cum.reshape(self.R, self.L)
-            J = self.L - 3
-            blocks = np.empty((J, 5, self.R))
-            for m in range(4):
-                blocks[:, m, :] = pad[:, m : m + J].T
-            blocks[0, 4, :] = 0.0
-            blocks[1:, 4, :] = cum[:, : J - 1].T
-            self._blocks = blocks
-        return blocks
+    def table(self, name: str) -> np.ndarray:
+        """A power-basis coefficient of every factor on every knot interval, flat (R J,):
+        at ``r J + q`` factor r's polynomial in ``u`` on ``t = i + u`` (``u`` in [0, 1), ``q``
+        the padded index of coefficient ``i - 1``, J = L - 3 intervals). From the four
+        coefficients ``c_0 .. c_3`` there (``c_q .. c_{q+3}``) and the running sum ``S_q``
+        before them::
+
+            X(i + u) = p0 + p1 u + p2 u^2 + p3 u^3             X'(i + u) = p1 + s1 u + s2 u^2
+            int_{-inf}^{i + u} X = i0 + p0 u + h1 u^2 + h2 u^3 + h3 u^4
+
+            p0 = (c0 + 4 c1 + c2) / 6    p1 = (c2 - c0) / 2    p2 = (c0 - 2 c1 + c2) / 2
+            p3 = (c3 - c0) / 6 + (c1 - c2) / 2    s1 = 2 p2    s2 = 3 p3
+            h1 = p1 / 2    h2 = p2 / 3    h3 = p3 / 4    i0 = S_q + (23 c0 + 12 c1 + c2) / 24
+
+        (the uniform cubic B-spline's weights expanded in ``u``; made on first use and kept).
+        """
+        tables = self.__dict__.setdefault("_tables", {})
+        tab = tables.get(name)
+        if tab is not None:
+            return tab
+        c = self.flat.reshape(self.R, self.L)
+        J = self.L - 3
+        c0, c1, c2, c3 = (c[:, m : m + J] for m in range(4))
+        if name == "p0":
+            tab = (c0 + 4.0 * c1 + c2) / 6.0
+        elif name == "p1":
+            tab = 0.5 * (c2 - c0)
+        elif name == "p2":
+            tab = 0.5 * (c0 - 2.0 * c1 + c2)
+        elif name == "p3":
+            tab = (c3 - c0) / 6.0 + 0.5 * (c1 - c2)
+        elif name in _DERIVED:
+            base, factor = _DERIVED[name]
+            tab = factor * self.table(base).reshape(self.R, J)
+        elif name == "i0":
+            before = np.zeros((self.R, J))
+            before[:, 1:] = self.cum.reshape(self.R, self.L)[:, : J - 1]
+            tab = before + (23.0 * c0 + 12.0 * c1 + c2) / 24.0
+        else:
+            raise ValueError(f"no spline table {name!r}")
+        tab = tables[name] = np.ascontiguousarray(tab).reshape(-1)
+        return tab
 
     def evaluate(self, t: np.ndarray, kind: str = "value") -> np.ndarray:
         """The R factors (..., R, w) at positions ``t`` (..., w): values, slopes (d/dt) or
@@ -725,23 +775,28 @@ class _Axis:
         return self.evaluate_many(t, kind)[0]
 
     def evaluate_many(self, t: np.ndarray, *kinds: str) -> list[np.ndarray]:
-        """:meth:`evaluate` for several kinds at once, sharing one gather of the coefficients."""
+        """:meth:`evaluate` for several kinds at once: each point's interval found once, each
+        power-basis coefficient (:meth:`table`) gathered once for all kinds and factors
+        (R-major, the output's own layout), and Horner's scheme in ``u``."""
         tc = np.clip(t, -3.0, self.n + 2.0)
         i = np.floor(tc)
-        u = tc - i
-        j = i.astype(np.int64)
-        j += _LPAD - 1  # the padded index of coefficient i - 1
-        g = self.blocks[j]  # (..., w, 5, R)
+        u = (tc - i)[..., None, :]  # (..., 1, w): the same for every factor
+        q = i.astype(np.int64)
+        q += _LPAD - 1  # the padded index of coefficient i - 1
+        J = self.L - 3
+        idx = q[..., None, :] + (np.arange(self.R) * J).reshape(self.R, 1)  # (..., R, w)
+        gathered: dict[str, np.ndarray] = {}
         out = []
         for kind in kinds:
-            w = _bspline_weights(u, kind)
-            if kind == "integral":
-                v = np.einsum("...wkr,...wk->...wr", g, np.stack(w + (np.ones_like(u),), axis=-1))
-            else:
-                v = np.einsum("...wkr,...wk->...wr", g[..., :4, :], np.stack(w, axis=-1))
-            # the contraction in its natural layout, then one transposing copy (2x faster than
-            # einsum writing (..., R, w) itself)
-            out.append(np.ascontiguousarray(np.swapaxes(v, -1, -2)))
+            names = _HORNER[kind]
+            v = self.table(names[0])[idx]
+            for name in names[1:]:
+                v *= u
+                c = gathered.get(name)
+                if c is None:
+                    c = gathered[name] = self.table(name)[idx]
+                v += c
+            out.append(v)
         return out
 
     def evaluate_rows(self, t: np.ndarray, *kinds: str) -> list[np.ndarray]:

@@ -341,15 +341,19 @@ def render(
     if kernel.is_diagonal:
         ex, dex = _axis_profile(cols, padx, p[..., 0], sx, mode, grad or kjac, "x")
         ey, dey = _axis_profile(rows, pady, p[..., 1], sy, mode, grad or kjac, "y")
-        if kjac:  # before the row sensor's assembly reuses ``cols``
-            kx = _log_width_profile(cols, p[..., 0], sx, mode, ex, dex)
-            ky = _log_width_profile(rows, p[..., 1], sy, mode, ey, dey)
-            K = _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, (H, W), scale, _unit_tangents(ex))
+        widths = None
+        if kjac:  # the width columns share the image's profiles and its assembly
+            widths = (_log_width_profile(cols, p[..., 0], sx, mode, ex, dex, "xk"),
+                      _log_width_profile(rows, p[..., 1], sy, mode, ey, dey, "yk"))
         if H == 1 and not path_jacobian:
-            return _with_k(_render_row(ex, dex, ey, dey, cols, padx, W, scale, T), K)
+            out = _render_row(ex, dex, ey, dey, cols, padx, W, scale, T, widths)
+            return _with_k(out[:2] if T is not None else out[0], out[2]) if kjac else out
         # a dense product Ey^T Ex (BLAS) beats scattering patches once patches cover the sensor
         if not path_jacobian and H > 1 and cols.shape[-1] * rows.shape[-1] * 32 > H * W:
-            return _with_k(_assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T), K)
+            out = _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, (H, W), scale, T, widths)
+            return _with_k(out[:2] if T is not None else out[0], out[2]) if kjac else out
+        if kjac:
+            K = _width_images(ex, ey, widths, cols, rows, padx, pady, (H, W), scale)
         profiles, gx, gy = (ex, dex, ey, dey), None, None
     else:
         profiles = None
@@ -389,29 +393,37 @@ def _unit_tangents(ex: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.eye(2), ex.shape[:-1] + (2, 2))
 
 
-def _log_width_profile(idx: np.ndarray, p: np.ndarray, s: float, mode: str, v: np.ndarray, dv: np.ndarray):
+def _log_width_profile(idx: np.ndarray, p: np.ndarray, s: float, mode: str, v: np.ndarray, dv: np.ndarray,
+                       key: str | None = None):
     """d profile / d log s of the Gaussian profile ``v`` (derivative ``dv`` with respect to
     ``p``) at offsets ``d = idx - p``: ``d dv = (d / s)^2 v`` point-sampled; integrated over
     ``[d - 1/2, d + 1/2]``, ``v - [u exp(-u^2 / 2 s^2)]`` between the pixel's edges
-    (``int (u/s)^2 e = [-u e] + int e``)."""
-    d = idx - p[..., None]
+    (``int (u/s)^2 e = [-u e] + int e``). ``key``: the scratch buffer of the point-sampled
+    result (:func:`_scratch`; a temporary of the call, summed into the width images)."""
+    d = np.subtract(idx, p[..., None], out=_scratch(key, idx.shape))
     if mode == "point":
-        return d * dv
+        return np.multiply(d, dv, out=d)
     k = -0.5 / (s * s)
     a, b = d - 0.5, d + 0.5
     return v - (b * np.exp(b * b * k) - a * np.exp(a * a * k))
 
 
-def _tangent_images(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T) -> np.ndarray:
-    """``J`` (..., P, H, W) of separable per-step profiles and derivative profiles (any
-    derivative: positions, widths), by the frame's fastest assembly; ``cols`` is kept."""
+def _width_images(ex, ey, widths, cols, rows, padx, pady, shape, scale) -> np.ndarray:
+    """The kernel Jacobian's width images (..., 2, H, W) of separable per-step profiles
+    ``ex``, ``ey`` and their log-width derivatives ``widths = (kx, ky)``::
+
+        K_sx = sum_i ey_i (x) kx_i,     K_sy = sum_i ky_i (x) ex_i
+
+    by the frame's fastest assembly (the image's own when it renders too: :func:`_render_row`,
+    :func:`_assemble_dense`); ``cols`` is kept."""
     H, W = shape
     if H == 1:
-        return _render_row(ex, dex, ey, dey, cols.copy() if padx else cols, padx, W, scale, T)[1]
+        return _render_row(ex, None, ey, None, cols.copy() if padx else cols, padx, W, scale, None, widths)[2]
     if cols.shape[-1] * rows.shape[-1] * 32 > H * W:
-        return _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T)[1]
+        return _assemble_dense(ex, None, ey, None, cols, rows, padx, pady, shape, scale, None, widths)[2]
+    kx, ky = widths
     scatter = _Scatter(cols, rows, padx, pady, shape)
-    return scale * scatter.many(_tangent_patches(T, (ex, dex, ey, dey), None, None))
+    return scale * scatter.many(np.stack([_outer(ey, kx), _outer(ky, ex)], axis=-4))
 
 
 def _table_window(p: np.ndarray, axis, origin: float, st: float, mode: str, size: int):
@@ -537,7 +549,7 @@ def _sampled_row(p: np.ndarray, tab, st: tuple[float, float], mode: str, W: int,
     flat = np.bincount(flat_idx, ex.reshape(-1), minlength=B * size)
     image = scale * flat.reshape(batch + (1, size))[..., pad : pad + W]
     w = x.shape[-1]
-    out = image
+    out, groups, K = image, [], None
     if T is not None:
         nP = T.shape[-1]
         terms = [(T[..., 0, :].reshape(B, Ne, nP), dex.reshape(B, Ne, w))]
@@ -545,18 +557,21 @@ def _sampled_row(p: np.ndarray, tab, st: tuple[float, float], mode: str, W: int,
             exy = _row_factor(tab.x.combined(dey.reshape(S, R), integral), x, ox, st[0], mode, False, False)[0]
             terms.append((T[..., 1, :].reshape(B, Ne, nP), exy.reshape(B, Ne, w)))
         J = np.empty(batch + (nP, 1, W))
-        _banded_sum(J.reshape(B, nP, W), terms, starts, pad)
-        J *= scale
+        groups.append((J.reshape(B, nP, W), terms))
         out = (image, J)
-    if not kjac:
-        return out
-    eky = _row_factor(tab.x.combined(ky.reshape(S, R), integral), x, ox, st[0], mode, False, False)[0]
-    unit = np.broadcast_to(np.eye(2), (B, Ne, 2, 2))
-    K = np.empty(batch + (2, 1, W))
-    _banded_sum(K.reshape(B, 2, W), [(unit[..., 0], kx.reshape(B, Ne, w)), (unit[..., 1], eky.reshape(B, Ne, w))],
-                starts, pad)
-    K *= scale
-    return _with_k(out, K)
+    if kjac:
+        unit = np.broadcast_to(np.eye(2), (B, Ne, 2, 2))
+        kterms = [(unit[..., 0], kx.reshape(B, Ne, w))]
+        if bool(np.any(ky)):  # zero on a row through the PSF's centre: no y width image to add
+            eky = _row_factor(tab.x.combined(ky.reshape(S, R), integral), x, ox, st[0], mode, False, False)[0]
+            kterms.append((unit[..., 1], eky.reshape(B, Ne, w)))
+        K = np.empty(batch + (2, 1, W))
+        groups.append((K.reshape(B, 2, W), kterms))
+    if groups:  # one band per frame for the Jacobian and the width images
+        _banded_sum(groups, starts, pad)
+    for G, _ in groups:
+        G *= scale
+    return _with_k(out, K) if kjac else out
 
 
 def _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T, kx=None, ky=None):
@@ -585,24 +600,24 @@ def _sampled_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T, kx
     nP = T.shape[-1]
     ax = np.flatnonzero(np.any(T[..., 0, :], axis=lead))
     ay = np.flatnonzero(np.any(T[..., 1, :], axis=lead))
-    J = np.empty(image.shape[:-2] + (nP, H, W))
+    # the x parameters, then the y ones (each moves one axis): two blocks of J, each the
+    # products written in place (no zeros, no sum); else the parameters scattered and summed
+    blocks = bool(np.array_equal(np.concatenate([ax, ay]), np.arange(nP)))
+    J = (np.empty if blocks else np.zeros)(image.shape[:-2] + (nP, H, W))
     if ax.size:
         Tx = np.swapaxes(T[..., 0, :][..., ax], -1, -2)[..., :, :, None]  # (..., Px, Ne R, 1)
-        jx = EyT[..., None, :, :] @ (_dense_profile(dex, cols, padx, W)[..., None, :, :] * Tx)
+        rhs = _dense_profile(dex, cols, padx, W)[..., None, :, :] * Tx
+        if blocks:
+            np.matmul(EyT[..., None, :, :], rhs, out=J[..., : ax.size, :, :])
+        else:
+            J[..., ax, :, :] = EyT[..., None, :, :] @ rhs
     if ay.size:
         Ty = np.swapaxes(T[..., 1, :][..., ay], -1, -2)[..., :, :, None]
-        dEy = _dense_profile(dey, rows, pady, H)
-        jy = np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
-    if np.array_equal(np.concatenate([ax, ay]), np.arange(nP)):
-        # the x parameters, then the y ones (each moves one axis): two blocks, no zeros, no sum
-        J[..., : ax.size, :, :] = jx if ax.size else 0.0
-        J[..., ax.size :, :, :] = jy if ay.size else 0.0
-    else:
-        J.fill(0.0)
-        if ax.size:
-            J[..., ax, :, :] = jx
-        if ay.size:
-            J[..., ay, :, :] += jy
+        lhs = np.swapaxes(_dense_profile(dey, rows, pady, H)[..., None, :, :] * Ty, -1, -2)
+        if blocks:
+            np.matmul(lhs, Ex[..., None, :, :], out=J[..., ax.size :, :, :])
+        else:
+            J[..., ay, :, :] += lhs @ Ex[..., None, :, :]
     J *= scale
     return image, J, K
 
@@ -643,7 +658,7 @@ def _render_sampled(p: np.ndarray, kernel: SampledKernel, shape: tuple[int, int]
         return _with_k(image if J is None else (image, J), K)
     K = None
     if kjac:
-        K = _tangent_images(ex, kx, ey, ky, cols, rows, padx, pady, shape, scale, _unit_tangents(ex))
+        K = _width_images(ex, ey, (kx, ky), cols, rows, padx, pady, shape, scale)
     if path_jacobian:
         scatter = _Scatter(cols, rows, padx, pady, shape)
         image = scale * scatter(_outer(ey, ex))
@@ -749,12 +764,18 @@ def _tangent_patches(T: np.ndarray, profiles, gx, gy) -> np.ndarray:
     return w
 
 
-def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
+def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T, widths=None):
     """Row sensor (H = 1): each step lights a run of columns, its row profile is one weight.
 
     The separable patches reduce to ``bincount`` over the column windows; the Jacobian's
     P images are one product per frame with the band of columns the path covers
-    (:func:`_banded_sum`). Few large temporaries: they dominate at this size.
+    (:func:`_banded_sum`). Few large temporaries: they dominate at this size. ``widths``:
+    the log-width profiles ``(kx, ky)`` of :func:`_log_width_profile`, whose two images
+    (the kernel Jacobian's width columns) share the Jacobian's bands.
+
+    Returns:
+        image; ``(image, J)`` with ``T``; ``(image, J, K)`` with ``widths`` (J None without
+        ``T``; K (..., 2, 1, W), d image / d (log sx, log sy)).
     """
     batch = ex.shape[:-2]
     B = int(np.prod(batch, dtype=np.int64))
@@ -773,29 +794,46 @@ def _render_row(ex, dex, ey, dey, cols, pad, W, scale, T):
     # a spot centred on the row (the usual row sensor) has cy = 1: skip the product
     weighted = ex if bool(np.all(cy == 1.0)) else np.multiply(ex, cy[..., None], out=_scratch("rowbuf", ex.shape))
     image = scale * accumulate(weighted)
-    if T is None:
+    if T is None and widths is None:
         return image
-    nP = T.shape[-1]
     Ne, w = ex.shape[-2:]
-    Ty = T[..., 1, :]
-    terms = [(T[..., 0, :] * cy[..., None], dex)]  # d/d theta_k = sum_i T_ik d profile_i / d p_i
-    if bool(np.any(Ty)):
-        terms.append((Ty * dey[..., 0][..., None], ex))
-    J = np.empty(batch + (nP, 1, W))
-    _banded_sum(J.reshape(B, nP, W), [(a.reshape(B, Ne, nP), v.reshape(B, Ne, w)) for a, v in terms],
-                starts.reshape(B, Ne), pad)
-    J *= scale
-    return image, J
+    groups, out = [], [image]
+
+    def group(nP, terms):  # the P images of per-step weights (..., Ne, P) of profiles
+        J = np.empty(batch + (nP, 1, W))
+        groups.append((J.reshape(B, nP, W), [(a.reshape(B, Ne, nP), v.reshape(B, Ne, w)) for a, v in terms]))
+        out.append(J)
+
+    if T is not None:
+        Ty = T[..., 1, :]
+        terms = [(T[..., 0, :] * cy[..., None], dex)]  # d/d theta_k = sum_i T_ik d profile_i / d p_i
+        if bool(np.any(Ty)):
+            terms.append((Ty * dey[..., 0][..., None], ex))
+        group(T.shape[-1], terms)
+    if widths is not None:  # d / d (log sx, log sy): unit tangents on the log-width profiles
+        kx, ky = widths
+        unit = _unit_tangents(ex)
+        terms = [(unit[..., 0, :] * cy[..., None], kx)]
+        a_y = unit[..., 1, :] * ky[..., 0][..., None]
+        if bool(np.any(a_y)):  # zero on a row through the spot's centre: nothing to add
+            terms.append((a_y, ex))
+        group(2, terms)
+    _banded_sum(groups, starts.reshape(B, Ne), pad)  # one band per frame for all
+    for J in out[1:]:
+        J *= scale
+    return tuple(out) if widths is None else (image, out[1] if T is not None else None, out[-1])
 
 
-def _banded_sum(out: np.ndarray, terms, starts: np.ndarray, pad: int) -> None:
-    """``out[b] (P, W) = sum over terms and steps i of A[b, i]^T V[b, i]``, each step's row
-    ``V[b, i]`` (w,) lying at padded columns ``starts[b, i] ..`` (``pad`` of them left of the
-    sensor): per frame, the windows written into the dense band of columns the path covers
-    and one product ``A^T D`` (BLAS) in place of a scatter per parameter."""
+def _banded_sum(groups, starts: np.ndarray, pad: int) -> None:
+    """For each ``(out, terms)`` of ``groups``: ``out[b] (P, W) = sum over terms and steps i
+    of A[b, i]^T V[b, i]``, each step's row ``V[b, i]`` (w,) lying at padded columns
+    ``starts[b, i] ..`` (``pad`` of them left of the sensor): per frame, the windows written
+    into the dense band of columns the path covers and one product ``A^T D`` (BLAS) in place
+    of a scatter per parameter. Every term's windows lie at the same columns, so the
+    groups share a frame's band index and its zeroing."""
     B, Ne = starts.shape
-    W = out.shape[-1]
-    w = terms[0][1].shape[-1]
+    W = groups[0][0].shape[-1]
+    w = groups[0][1][0][1].shape[-1]
     steps, cols = np.arange(Ne)[:, None], np.arange(w)
     for b in range(B):  # frames, not steps or pixels
         s = starts[b]
@@ -805,14 +843,15 @@ def _banded_sum(out: np.ndarray, terms, starts: np.ndarray, pad: int) -> None:
         # flat (a 2-D index costs 5x); the terms fill the same entries, so one zeroing serves all
         D = _scratch("band", (Ne * span,))
         D.fill(0.0)
-        band = None
-        for A, V in terms:
-            D[where] = V[b].reshape(-1)
-            band = A[b].T @ D.reshape(Ne, span) if band is None else band + A[b].T @ D.reshape(Ne, span)
         a, z = max(lo, pad), min(lo + span, pad + W)  # the band's part on the sensor
-        out[b] = 0.0
-        if z > a:
-            out[b, :, a - pad : z - pad] = band[:, a - lo : z - lo]
+        for out, terms in groups:
+            band = None
+            for A, V in terms:
+                D[where] = V[b].reshape(-1)
+                band = A[b].T @ D.reshape(Ne, span) if band is None else band + A[b].T @ D.reshape(Ne, span)
+            out[b] = 0.0
+            if z > a:
+                out[b, :, a - pad : z - pad] = band[:, a - lo : z - lo]
 
 
 def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -870,21 +909,35 @@ def _dense_profile(v, idx, pad, size):
     return out[..., pad : pad + size]
 
 
-def _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T):
-    """Separable frame ``Tf a Ey^T Ex`` and ``J_k = Ey^T (dEx Tx_k) + (dEy Ty_k)^T Ex``."""
+def _assemble_dense(ex, dex, ey, dey, cols, rows, padx, pady, shape, scale, T, widths=None):
+    """Separable frame ``Tf a Ey^T Ex`` and ``J_k = Ey^T (dEx Tx_k) + (dEy Ty_k)^T Ex``; with
+    the log-width profiles ``widths = (kx, ky)`` also the width images ``Ey^T Kx`` and
+    ``Ky^T Ex`` from the same dense profiles.
+
+    Returns:
+        image; ``(image, J)`` with ``T``; ``(image, J, K)`` with ``widths`` (J None without
+        ``T``).
+    """
     H, W = shape
     Ex = _dense_profile(ex, cols, padx, W)
     EyT = np.swapaxes(_dense_profile(ey, rows, pady, H), -1, -2)
     image = scale * (EyT @ Ex)
+    K = None
+    if widths is not None:
+        kx, ky = widths
+        K = np.empty(image.shape[:-2] + (2, H, W))
+        np.matmul(EyT, _dense_profile(kx, cols, padx, W), out=K[..., 0, :, :])
+        np.matmul(np.swapaxes(_dense_profile(ky, rows, pady, H), -1, -2), Ex, out=K[..., 1, :, :])
+        K *= scale
     if T is None:
-        return image
+        return image if widths is None else (image, None, K)
     dEx = _dense_profile(dex, cols, padx, W)
     dEy = _dense_profile(dey, rows, pady, H)
     Tx = np.moveaxis(T[..., 0, :], -1, -2)[..., :, :, None]  # (..., P, Ne, 1)
     Ty = np.moveaxis(T[..., 1, :], -1, -2)[..., :, :, None]
     J = EyT[..., None, :, :] @ (dEx[..., None, :, :] * Tx)
     J += np.swapaxes(dEy[..., None, :, :] * Ty, -1, -2) @ Ex[..., None, :, :]
-    return image, scale * J
+    return (image, scale * J) if widths is None else (image, scale * J, K)
 
 
 def render_dense(positions, kernel: GaussianKernel, shape: tuple[int, int], tf: float = 1.0):

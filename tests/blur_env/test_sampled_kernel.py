@@ -575,3 +575,108 @@ def test_spline_operator_is_the_renderers_interpolant(mode):
     np.testing.assert_allclose(frame, expected, rtol=1e-9, atol=1e-9 * expected.max())
     with pytest.raises(ValueError, match="spline_operator: n"):
         spline_operator(0, tx)
+
+
+# --- the factors' evaluation and the width images' fast paths ------------------------------
+
+
+def _bspline(t: np.ndarray) -> np.ndarray:
+    """The centred uniform cubic B-spline B3 (support |t| < 2), from its definition."""
+    a = np.abs(t)
+    return np.where(a < 1, 2 / 3 - a * a + a**3 / 2, np.where(a < 2, (2 - a) ** 3 / 6, 0.0))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**31 - 1), R=st.integers(1, 4), n=st.integers(1, 30))
+def test_factor_evaluation_is_the_bspline_sum(seed, R, n):
+    """The power-basis tables of every factor (``_Axis.evaluate_many``, all factors at once)
+    give the spline ``X_r(t) = sum_k c_rk B3(t - k)``, its slope and its antiderivative from
+    -inf, as the per-row evaluation with the B-spline weights does, on and beyond the support."""
+    from blur_env.kernel import _Axis
+
+    rng = np.random.default_rng(seed)
+    coef = rng.normal(size=(R, n))
+    axis = _Axis(coef)
+    t = rng.uniform(-6.0, n + 5.0, size=(2, 17))
+    t[0, :4] = [-3.0, n + 2.0, 0.0, float(n - 1)]  # the clip's ends and knots
+    value, slope, integral = axis.evaluate_many(t, "value", "slope", "integral")
+    assert value.shape == (2, R, 17)
+    k = np.arange(n)
+    direct = np.einsum("rk,awk->arw", coef, _bspline(t[..., None] - k))
+    top = np.max(np.abs(coef))
+    assert np.max(np.abs(value - direct)) <= 1e-13 * top
+    rows = np.broadcast_to(t[:, None, :], (2, R, 17)).reshape(2 * R, 17)
+    per_row = _Axis(np.tile(coef, (2, 1)))  # row s of ``rows`` with factor s mod R
+    for got, kind in ((value, "value"), (slope, "slope"), (integral, "integral")):
+        ref = per_row.evaluate_rows(rows, kind)[0].reshape(2, R, 17)
+        assert np.max(np.abs(got - ref)) <= 1e-13 * top * (n + 4)
+    h = 1e-6  # the slope is the value's derivative, the value the antiderivative's
+    inner = np.clip(t, -1.5, n + 0.5)
+    plus, minus = axis.evaluate(inner + h), axis.evaluate(inner - h)
+    assert np.allclose(axis.evaluate(inner, "slope"), (plus - minus) / (2 * h), atol=1e-6 * top)
+    up, down = axis.evaluate(inner + h, "integral"), axis.evaluate(inner - h, "integral")
+    assert np.allclose(axis.evaluate(inner), (up - down) / (2 * h), atol=1e-6 * top)
+    # nothing before the support, every coefficient's unit integral after it
+    low, high = (np.broadcast_to(m[:, None, :], integral.shape) for m in (t < -3.0, t >= n + 2.0))
+    total = np.broadcast_to(coef.sum(axis=1)[None, :, None], integral.shape)
+    assert np.all(integral[low] == 0.0)
+    assert np.allclose(integral[high], total[high], rtol=0, atol=1e-13 * top * (n + 4))
+
+
+@pytest.mark.parametrize("sampled", [False, True])
+@pytest.mark.parametrize("mode", MODES)
+def test_a_row_through_the_spot_has_no_y_width_image(mode, sampled):
+    """On a row sensor whose row is the spot's centre line (the usual row: every step at
+    eta_y = 0) the width images are the derivatives in the kernel's scales, with and without
+    tangents (they share the path Jacobian's bands), the y one exactly zero point-sampled
+    (the renderer leaves its band out)."""
+    g = GaussianKernel(15.0, 300.0, (800.0, 0.0))
+    kern = SampledKernel.from_gaussian(g, oversampling=2) if sampled else g
+    shape = (1, 1600)
+    pos = _path(g, 1, (2,), steps=8)
+    assert np.all(pos[..., 1] == 0.0)
+    T = np.random.default_rng(3).normal(size=pos.shape + (2,))
+    T[..., 1, :] = 0.0
+    img, J, K = render(pos, kern, shape, 0.01, tangents=T, mode=mode, kernel_jacobian=True)
+    img2, K2 = render(pos, kern, shape, 0.01, mode=mode, kernel_jacobian=True)
+    img3, J3 = render(pos, kern, shape, 0.01, tangents=T, mode=mode)
+    assert np.array_equal(img, img2) and np.array_equal(img, img3) and np.array_equal(J, J3)
+    assert np.array_equal(K, K2) and np.array_equal(K[:, 0], img)
+    if mode == "point":  # the profile's y derivative at its centre; a pixel's integral does change
+        assert not np.any(K[:, 2])
+    Jfd, Kfd = _finite_differences(pos, kern, shape, mode, T)
+    assert np.max(np.abs(J - Jfd)) <= 1e-6 * np.max(np.abs(J))
+    assert np.max(np.abs(K - Kfd)) <= 1e-6 * np.max(np.abs(K))
+
+
+@SETTINGS
+@given(
+    f=st.floats(0.2, 5.0),
+    sx=st.floats(0.3, 3.0),
+    sy=st.floats(0.3, 3.0),
+    form=st.sampled_from(["scalar", "pair", "int", "matrix"]),
+)
+def test_gaussian_scaled_is_the_constructors_kernel(f, sx, sy, form):
+    """``GaussianKernel.scaled`` (which skips the constructor's checks for factors already
+    checked) makes the kernel the constructor makes of its sigma and peak, every field equal
+    to the last bit, read-only like the constructor's."""
+    sigma = {"scalar": 2.5, "pair": (2.5, 1.5), "int": 3, "matrix": ((4.0, 1.0), (1.0, 2.0))}[form]
+    g = GaussianKernel(sigma, 30000.0, (10.0, 3.0))
+    for width in (sx, (sx, sy)):
+        s = g.scaled(f, width)
+        ref = GaussianKernel(sigma=s.sigma, peak=g.peak * f, center=g.center)
+        for name in ("peak", "center", "cov"):
+            a, b = np.asarray(getattr(s, name)), np.asarray(getattr(ref, name))
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
+        assert type(s.sigma) is type(ref.sigma) and np.array_equal(s.sigma, ref.sigma)
+        assert not s.cov.flags.writeable and not s.center.flags.writeable
+        assert np.array_equal(s.std, ref.std) and s.is_diagonal == ref.is_diagonal
+
+
+def test_gaussian_scaled_beyond_the_limits_names_the_field():
+    with pytest.raises(InvalidValueError, match="GaussianKernel.sigma") as err:
+        GaussianKernel(5e8).scaled(1.0, 10.0)  # sigma 5e9 px: beyond SIGMA_LIMITS
+    assert err.value.field == "GaussianKernel.sigma"
+    with pytest.raises(InvalidValueError, match="GaussianKernel.peak") as err:
+        GaussianKernel(2.0, 1e300).scaled(1e10)  # the peak overflows
+    assert err.value.field == "GaussianKernel.peak"

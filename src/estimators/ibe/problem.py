@@ -243,8 +243,9 @@ def nuisance_frames(camera: Camera, kernel, tf: float, pos, T, nn: int, jacobian
     if not jacobian:
         return render(pos, kernel, shape, tf, mode=mode, tol=1e-9) + camera.baseline, None
     img, Jx, Kk = render(pos, kernel, shape, tf, tangents=T, mode=mode, tol=1e-9, kernel_jacobian=True)
-    Kn = Kk if nn == 3 else np.stack([Kk[..., 0, :, :], Kk[..., 1, :, :] + Kk[..., 2, :, :]], axis=-3)
-    J = np.concatenate([Jx, Kn], axis=-3)
+    # one copy into J: the state's columns, then the nuisance's (one isotropic width: the sum)
+    J = np.concatenate([Jx, Kk] if nn == 3 else [Jx, Kk[..., :1, :, :], Kk[..., 1:2, :, :] + Kk[..., 2:3, :, :]],
+                       axis=-3)
     img += camera.baseline
     return img, J
 
@@ -266,13 +267,16 @@ def assemble_system(Haa, ga, Hac=None, gc=None, Hcc=None, *, nx: int):
         H[..., :nx, :nx], H[..., :nx, nx:], H[..., nx:, :nx], H[..., nx:, nx:] = Haa, Hac, HacT, Hcc
         g[..., :nx], g[..., nx:] = ga, gc
         return H, g
-    a = np.r_[0:nx, nx + nbg : nz]
-    c = slice(nx, nx + nbg)
-    H[..., a[:, None], a[None, :]] = Haa
-    H[..., a, c] = Hac
-    H[..., c, a] = HacT
+    # z = [theta, c, nu]: a's two parts (theta, nu) around c, block by block (slices, no
+    # fancy index: these systems are small and assembled every iteration)
+    t, n, c = slice(0, nx), slice(nx + nbg, nz), slice(nx, nx + nbg)
+    at, an = slice(0, nx), slice(nx, na)
+    for rows, ar in ((t, at), (n, an)):
+        H[..., rows, t], H[..., rows, n] = Haa[..., ar, at], Haa[..., ar, an]
+        H[..., rows, c], H[..., c, rows] = Hac[..., ar, :], HacT[..., :, ar]
+        g[..., rows] = ga[..., ar]
     H[..., c, c] = Hcc
-    g[..., a], g[..., c] = ga, gc
+    g[..., c] = gc
     return H, g
 
 

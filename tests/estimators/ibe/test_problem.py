@@ -143,3 +143,31 @@ def test_a_scalar_weight_costs_as_the_per_pixel_weights_do(scene):
     assert np.ndim(w) == 0
     full = est.model.weights(pred)
     assert one.cost(r, w) == pytest.approx(float(np.sum(0.5 * full * r * r)), rel=1e-12)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
+@given(nx=st.integers(1, 6), nbg=st.integers(1, 12), nn=st.sampled_from([0, 2, 3]), batch=st.sampled_from([(), (3,)]),
+       seed=st.integers(0, 2**31 - 1))
+def test_the_system_is_assembled_in_the_unknowns_order(nx, nbg, nn, batch, seed):
+    """``assemble_system`` puts the image's blocks (over ``a = [theta, nu]``), their coupling
+    to the background and its Gram where ``z = [theta, c, nu]`` has them: the blocks
+    scattered by the unknowns' indices, to the last bit."""
+    from estimators.ibe.problem import assemble_system
+
+    rng = np.random.default_rng(seed)
+    na = nx + nn
+    Haa, ga = rng.normal(size=batch + (na, na)), rng.normal(size=batch + (na,))
+    Hac, gc = rng.normal(size=batch + (na, nbg)), rng.normal(size=batch + (nbg,))
+    Hcc = rng.normal(size=batch + (nbg, nbg))
+    H, g = assemble_system(Haa, ga, Hac, gc, Hcc, nx=nx)
+    a = np.r_[0:nx, nx + nbg : nx + nbg + nn]  # theta, then nu after the background
+    c = np.arange(nx, nx + nbg)
+    ref = np.full(batch + (na + nbg, na + nbg), np.nan)
+    ref[..., a[:, None], a[None, :]] = Haa
+    ref[..., a[:, None], c[None, :]] = Hac
+    ref[..., c[:, None], a[None, :]] = np.swapaxes(Hac, -1, -2)
+    ref[..., c[:, None], c[None, :]] = Hcc
+    gref = np.empty(batch + (na + nbg,))
+    gref[..., a], gref[..., c] = ga, gc
+    assert H.tobytes() == ref.tobytes() and g.tobytes() == gref.tobytes()
+    assert assemble_system(Haa, ga, nx=nx) == (Haa, ga)  # no background: the image's system
