@@ -13,14 +13,20 @@ the runs' RMS.
 
 Columns: the default IBE (free nuisance) on the mis-scaled world, its ratio to its own error
 on the exact world (``/exact``) and to the error the IBE without the nuisance has on the
-exact world (``/exact off``: the kernel exact, today's IBE), the IBE without the nuisance on
+exact world (``/exact off``: the kernel exact, today's IBE), to the error of the default IBE
+told the world's kernel on the same frames (``/told``: what not knowing the kernel costs,
+the frames' own information set aside), the IBE without the nuisance on
 the mis-scaled world (``off``), MomentEKF(order=2) (``MBE2``) and the default IBE's ratio to
 it (below 1: the IBE ahead). Then the update times (median of the tracked frames, frame 3
 on) with the nuisance on and off (today's default IBE, the same code bit for bit) on the same
 frames of the exact world and of a 10 % wider one, the two updates of each frame run back to
 back (the machine's load falls on both alike), and their ratio.
 
-    python benchmarks/nuisance.py [--seeds 4] [--frames 20] [--quick] [--speed] [--profile]
+``--clock cpu`` times the updates by the thread's CPU time (``time.thread_time``; BLAS on
+one thread): on a shared machine with more runnable processes than cores an update waits for
+a core for whole time slices, which wall time (``--clock wall``, the default) counts.
+
+    python benchmarks/nuisance.py [--seeds 4] [--frames 20] [--quick] [--speed] [--profile] [--clock cpu]
 """
 
 from __future__ import annotations
@@ -96,32 +102,35 @@ def run(est, data) -> tuple[float, list[float]]:
     return float(np.sqrt(np.mean(sq))), secs
 
 
-def estimators(geo: Geometry, plant: Plant) -> dict:
-    kw = dict(plant=[plant] * geo.axes, timing=geo.timing, camera=geo.camera, axes=geo.axes)
+def estimators(geo: Geometry, plant: Plant, camera: Camera | None = None) -> dict:
+    """The default IBE, the IBE without the nuisance and MBE2 on ``camera`` (the geometry's)."""
+    kw = dict(plant=[plant] * geo.axes, timing=geo.timing, camera=camera or geo.camera, axes=geo.axes)
     return {"ibe": IBE(**kw), "off": IBE(**kw, nuisance=None), "mbe2": MomentEKF(order=2, **kw)}
 
 
 def table(seeds: range, n: int) -> list[str]:
     head = (f"{'geometry':11s} {'plant':6s} {'world':11s} {'IBE':>8s} {'/exact':>7s} {'/exact off':>10s} "
-            f"{'off':>8s} {'MBE2':>8s} {'IBE/MBE2':>9s}")
+            f"{'/told':>7s} {'off':>8s} {'MBE2':>8s} {'IBE/MBE2':>9s}")
     lines = [head]
     print(head, flush=True)
     for geo in GEOMETRIES:
         for pname, plant in PLANTS.items():
             ests = estimators(geo, plant)
-            err = {w: {k: [] for k in ests} for w in WORLDS}
+            err = {w: {k: [] for k in (*ests, "told")} for w in WORLDS}
             for w, (f, s) in WORLDS.items():
                 world = replace(geo.camera, kernel=scaled_kernel(geo.camera.kernel, f, s))
+                told = estimators(geo, plant, world)["ibe"]  # the default IBE told the world's kernel
                 for seed in seeds:
                     data = frames(geo, plant, world, seed, n, ests["ibe"].lifted)
-                    for k, est in ests.items():
+                    for k, est in (*ests.items(), ("told", told)):
                         err[w][k].append(run(est, data)[0])
             med = {w: {k: float(np.median(v)) for k, v in d.items()} for w, d in err.items()}
             exact, exact_off = med["exact"]["ibe"], med["exact"]["off"]
             for w in WORLDS:
                 m = med[w]
                 line = (f"{geo.name:11s} {pname:6s} {w:11s} {m['ibe']:8.4f} {m['ibe'] / exact:7.2f} "
-                        f"{m['ibe'] / exact_off:10.2f} {m['off']:8.4f} {m['mbe2']:8.4f} {m['ibe'] / m['mbe2']:9.3f}")
+                        f"{m['ibe'] / exact_off:10.2f} {m['ibe'] / m['told']:7.2f} {m['off']:8.4f} {m['mbe2']:8.4f} "
+                        f"{m['ibe'] / m['mbe2']:9.3f}")
                 lines.append(line)
                 print(line, flush=True)
     for geo in GEOMETRIES:
@@ -133,7 +142,7 @@ def table(seeds: range, n: int) -> list[str]:
     return lines
 
 
-def speed(geo: Geometry, plant: Plant, seeds: range, n: int, width: float = 1.1) -> str:
+def speed(geo: Geometry, plant: Plant, seeds: range, n: int, width: float = 1.1, clock=time.perf_counter) -> str:
     """Median update times (frame 3 on) of the IBE with the nuisance on and off on the same
     frames of a world ``width`` times wider than the model, each frame's two updates back to
     back."""
@@ -146,11 +155,11 @@ def speed(geo: Geometry, plant: Plant, seeds: range, n: int, width: float = 1.1)
         on.reset()
         off.reset()
         for j, (Y, us, _) in enumerate(data):
-            t0 = time.perf_counter()
+            t0 = clock()
             on.update(Y, us)
-            t1 = time.perf_counter()
+            t1 = clock()
             off.update(Y, us)
-            t2 = time.perf_counter()
+            t2 = clock()
             if j >= 3:
                 t_on.append(t1 - t0)
                 t_off.append(t2 - t1)
@@ -186,7 +195,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2 seeds, 12 frames")
     ap.add_argument("--profile", action="store_true", help="profile the row's tracked updates instead")
     ap.add_argument("--speed", action="store_true", help="the update times alone")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="the update times' clock")
     args = ap.parse_args()
+    clock = time.thread_time if args.clock == "cpu" else time.perf_counter
     if args.seeds < 1 or args.frames < 5:
         ap.error(f"--seeds must be >= 1 and --frames >= 5, got {args.seeds} and {args.frames}")
     if args.profile:
@@ -197,7 +208,7 @@ def main() -> None:
         for geo in GEOMETRIES:
             for plant in PLANTS.values():
                 for width in (1.0, 1.1):
-                    print(speed(geo, plant, seeds, n, width), flush=True)
+                    print(speed(geo, plant, seeds, n, width, clock), flush=True)
         return
     table(seeds, n)
 
