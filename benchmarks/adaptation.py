@@ -12,10 +12,12 @@ error (px) of the a posteriori fast-rate trajectory over every fast step, the me
 the seeds, for
 
 - ``IBE``: the default IBE on the nominal model (its nuisance tracks the kernel);
-- ``Adaptive``: :class:`estimators.Adaptive` with its defaults (a drift rate tracked), and
-  ``Adaptive (no rate)``, a plain random walk of the parameters (``rate_std=0``);
+- ``Adaptive``: :class:`estimators.Adaptive` with its defaults (the plant and the kernel
+  re-identified, a drift rate of both tracked), and ``Adaptive (no rate)``, a plain random
+  walk of the parameters (``rate_std=0, kernel_rate_std=0``), and ``Adaptive (plant
+  alone)``, the kernel left to the IBE's nuisance (``kernel=None``);
 - ``oracle``: the IBE on the true plant and kernel of every frame (its state carried from
-  frame to frame by :func:`estimators.sysid.adapt.carry_state`, the nuisance off, the
+  frame to frame by :meth:`estimators.IBE.take_over`, the nuisance off, the
   background's knots held where the nominal kernel puts them);
 - ``MBE2``: the moment EKF on the nominal model.
 """
@@ -40,7 +42,6 @@ from blur_env.plant import discretize  # noqa: E402
 from estimators import IBE, AdaptationSettings, Adaptive, MomentEKF  # noqa: E402
 from estimators.core.lifting import fast_trajectory, lift  # noqa: E402
 from estimators.experiments.episode import paper_setup, simulate  # noqa: E402
-from estimators.sysid.adapt import carry_state  # noqa: E402
 
 OMEGA, ZETA, GAIN = 20.0, 0.015, 2.25
 
@@ -85,7 +86,7 @@ def oracle_trajectory(world: dict) -> np.ndarray:
         new = IBE(plant=plant, timing=timing, camera=dataclasses.replace(camera, kernel=kernel), nuisance=None,
                   background_spacing=spacing)
         if est is not None:
-            carry_state(est, new)
+            new.take_over(est)
         est = new
         x = est.update(Y, us)
         rows.append(fast_trajectory(est.lifted, x, us)[:-1])
@@ -111,7 +112,9 @@ def estimators(world: dict) -> dict:
     return {
         "IBE": lambda: run(IBE(**model)),
         "Adaptive": lambda: run(Adaptive(**model)),
-        "Adaptive (no rate)": lambda: run(Adaptive(**model, adaptation=AdaptationSettings(rate_std=0.0))),
+        "Adaptive (no rate)": lambda: run(Adaptive(**model, adaptation=AdaptationSettings(rate_std=0.0,
+                                                                                         kernel_rate_std=0.0))),
+        "Adaptive (plant alone)": lambda: run(Adaptive(**model, adaptation=AdaptationSettings(kernel=None))),
         "oracle": lambda: oracle_trajectory(world),
         "MBE2": lambda: run(MomentEKF(**model, order=2)),
     }

@@ -70,16 +70,18 @@ a candidate replaces the track only if it fits both frames better
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import numpy as np
 from scipy.linalg import block_diag
 
 from blur_env.camera import Camera
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.kernel import Kernel
 from blur_env.plant import Plant
 from blur_env.timing import Timing
-from blur_env.validation import flag, integer, number
+from blur_env.validation import flag, integer, number, real_array
 
 from ..core.base import Correction, Diagnostics, Estimator, choice, drive
 from .background import SplineBackground, robust_baseline
@@ -120,12 +122,13 @@ PLAUSIBLE_SIGMAS = 3.0
 #: noise explains (a clean fit's is within a few hundredths of 1 on a sensor's pixels), is
 #: at the streak's scale: the kernel's, and a contest frees the nuisance on the frame.
 KERNEL_MISFIT = 1.3
-#: A freed nuisance whose estimate stays within this many of its posterior standard
-#: deviations of the camera's model (each component) is reported at the model, the state and
-#: background conditioned on it (:meth:`IBE._anchored`): its information still accumulates in
-#: the covariance, but a spot as modelled is not charged for the estimate's noise (on a slow
-#: streak 0.1 % of width trades with 0.4 px^2 of the path's spread). Beyond it (a kernel
-#: really off) the nuisance is free from then on, until a reset.
+#: A component of a freed nuisance whose estimate stays within this many of its posterior
+#: standard deviations of the camera's model is reported at the model, the state, background
+#: and other components conditioned on it (:meth:`IBE._anchored`): its information still
+#: accumulates in the covariance, but a spot as modelled in that respect is not charged for
+#: the estimate's noise (on a slow streak 0.1 % of width trades with 0.4 px^2 of the path's
+#: spread). Beyond it (that part of the kernel really off) the component is free from then
+#: on, until a reset.
 ANCHOR_SIGMAS = 3.0
 #: Default background random walk per frame, in noise standard deviations.
 BACKGROUND_DRIFT = 0.05
@@ -311,7 +314,7 @@ class IBE(Estimator):
             if spacing is not None:
                 raise ValueError("background_spacing needs background='spline' or 'auto'")
         else:
-            default = BACKGROUND_SPACING_SIGMAS * float(np.max(self.camera.kernel.std))
+            default = self.default_background_spacing(self.camera.kernel)
             spacing = default if spacing is None else number("background_spacing", spacing, positive=True)
             per_axis = BACKGROUND_MAX_PER_AXIS_1D if min(self.camera.shape) == 1 else BACKGROUND_MAX_PER_AXIS_2D
             self._bg = SplineBackground.shared(self.camera.shape, float(spacing), per_axis)
@@ -379,9 +382,106 @@ class IBE(Estimator):
         """The nuisance back at its prior: mean zero (the camera's kernel), its prior covariance;
         no frames left to hold it on (:data:`STRAY_SETTLE_FRAMES`)."""
         self._settle = 0
-        self._anchor = True  # the nuisance is reported at the model until the data move it off
+        # each component is reported at the model until the data move it off (_anchored)
+        self._anchor = np.ones(self.nn, dtype=bool)
         self._nu = np.zeros(self.nn)
         self._nu_P = np.diag(self.nuisance.prior_std(self.nn) ** 2) if self.nn else np.zeros((0, 0))
+
+    #: What an IBE carries from frame to frame (every other attribute is made from its model
+    #: and settings at construction): the base's state bookkeeping, then the joint prior and
+    #: posterior of the secondary unknowns, the background's and nuisance's estimates, the
+    #: nuisance's hold and anchor, and the tracking (:meth:`take_over` hands them over).
+    CARRIED = (
+        "x_prior", "P_prior", "x_post", "P_post", "x_next", "P_next", "_reset_P0", "_fused", "frame",
+        "diagnostics", "_last_inputs", "_off_sensor",
+        "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
+    )
+
+    def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:
+        """Go on where ``other`` stopped: this IBE takes (copies of) everything ``other``
+        carries from frame to frame (:attr:`CARRIED`): the prior of the coming frame
+        ``(x_next, P_next)`` and the last posterior, the joint covariance of the state, the
+        background's coefficients and the kernel's nuisance, the nuisance's hold and anchor,
+        the tracking (window, cost record, an open contest), the frame count and the last
+        diagnostics. Only the model changes: from the coming frame on, this IBE's plant,
+        process noise and camera predict and render (the prior it takes was propagated by
+        ``other``'s). An IBE that takes over from one of its own model and settings goes
+        on bit for bit as ``other`` would have (online re-identification,
+        :class:`~estimators.sysid.adapt.Adaptive`, swaps its model this way). ``other`` is
+        left as it was; the two share nothing mutable afterwards (the carried state is
+        copied as one whole, so what ``other``'s shares, e.g. ``_c_post`` is ``_c_prior``
+        after a skipped frame, this one's shares too).
+
+        A new calibration of the spot (``kernel_shift``: this IBE's camera kernel is
+        ``other``'s scaled by ``exp(kernel_shift)``, :meth:`blur_env.kernel.Kernel.scaled`)
+        re-expresses the carried nuisance about it, every mean of it (the estimate, the
+        priors and posteriors, the tracked window's, an open contest's)::
+
+            nu <- nu - kernel_shift        (the kernel rendered, camera's scaled by exp(nu), unchanged)
+
+        and anchors it there again: while the data cannot tell the nuisance from zero
+        (:data:`ANCHOR_SIGMAS`) the new kernel is the model, as a camera's kernel is.
+
+        Args:
+            other: the IBE to go on from: the same timing (the carried window's inputs
+                and the lifted blur are per its frame and exposure), axes, sensor shape,
+                state size, background functions (their count: the knots are uniform over
+                the sensor, so the same count is the same basis and the coefficients mean
+                the same light) and nuisance components (on in both or off in both).
+            kernel_shift: None (the same kernel), or ``(nn,)`` log factors
+                ``[log f, log s]`` (``[log f, log sx, log sy]``), as the nuisance's.
+
+        Raises:
+            InvalidInputError: ``other`` is not an IBE, or ``kernel_shift`` not real numbers.
+            InvalidValueError: the two differ in any of those (field ``"other"``; the
+                message names which), or ``kernel_shift`` is not ``nn`` finite numbers
+                (none without the nuisance; field ``"take_over: kernel_shift"``).
+        """
+        if not isinstance(other, IBE):
+            raise InvalidInputError(f"take_over: other must be an IBE, got {other!r}", "other")
+        if other.timing != self.timing:
+            raise InvalidValueError(f"take_over: other's timing {other.timing} differs from this IBE's "
+                                    f"{self.timing}", "other")
+        mine, theirs = (self.axes, self.camera.shape, self.nx, self.nb, self.nn), (
+            other.axes, other.camera.shape, other.nx, other.nb, other.nn)
+        if mine != theirs:
+            raise InvalidValueError(f"take_over: the IBEs' sizes differ: (axes, sensor shape, nx, nb, nn) = "
+                                    f"{theirs} (other) and {mine} (this one)", "other")
+        field = "take_over: kernel_shift"
+        shift = None if kernel_shift is None else real_array(field, kernel_shift)  # finite, or it raises
+        if shift is not None and shift.shape != (self.nn,):
+            raise InvalidValueError(f"{field} must be {self.nn} log factors (the nuisance's), got {kernel_shift!r}",
+                                    field)
+        carried = copy.deepcopy({name: getattr(other, name) for name in self.CARRIED})  # one memo: aliases kept
+        for name, value in carried.items():
+            setattr(self, name, value)
+        if shift is not None:
+            self._shift_nuisance(shift)
+
+    def _shift_nuisance(self, shift: np.ndarray) -> None:
+        """Every carried mean of the nuisance less ``shift`` (:meth:`take_over`), anchored again."""
+        self._nu = self._nu - shift
+        for name in ("_c_prior", "_c_post"):  # c = [background, nuisance]
+            c = getattr(self, name)
+            if c is not None:
+                setattr(self, name, np.concatenate([c[: self.nb], c[self.nb :] - shift]))
+        tracking = self._tracking
+        tracking.window = [e if e.zbar is None else replace(e, zbar=np.concatenate(
+            [e.zbar[: self.nx + self.nb], e.zbar[self.nx + self.nb :] - shift])) for e in tracking.window]
+        if tracking.contest is not None:
+            hyps = tuple(Fit(**{**h.__dict__, "c": np.concatenate([h.c[: self.nb], h.c[self.nb :] - shift])})
+                         for h in tracking.contest.hypotheses)
+            tracking.contest = replace(tracking.contest, hypotheses=hyps)
+        self._anchor = np.ones(self.nn, dtype=bool)  # every component at the new kernel's model
+
+    @staticmethod
+    def default_background_spacing(kernel: Kernel) -> float:
+        """The background's default knot spacing for ``kernel``, in pixels:
+        ``BACKGROUND_SPACING_SIGMAS * max(kernel.std)`` (the IBE's ``background_spacing``
+        when not given; an estimator that swaps IBEs of moving kernels,
+        :class:`~estimators.sysid.adapt.Adaptive`, keeps its nominal kernel's so that the
+        handed-over coefficients mean the same light)."""
+        return BACKGROUND_SPACING_SIGMAS * float(np.max(kernel.std))
 
     @property
     def kernel_estimate(self):
@@ -500,13 +600,9 @@ class IBE(Estimator):
         """The tracked fit of the window with ``entry`` (a generator of its solve); a track
         lost or questioned opens a contest."""
         tracking = self._tracking
-        tracking.extend(entry, self.horizon, self.lifted)
-        first = tracking.window[0]
-        if len(tracking.window) == 1:
-            theta0, c0 = entry.zbar[: self.nx], entry.zbar[self.nx :]
-        else:
-            theta0, c0 = tracking.theta, self._c_post
-        fit = yield self._request(list(tracking.window), theta0, c0, first.zbar, first.info)
+        free = self._frees_cold(tracking.window)
+        tracking.extend(entry, max(self.horizon, 2) if free else self.horizon, self.lifted)
+        fit = yield from self._window_fit(free)
         diag = self._diag(fit, "")
         lost = not self._path_on_sensor(fit.last_path)
         q = fit.data_cost / fit.expected
@@ -519,7 +615,43 @@ class IBE(Estimator):
         elif lost:
             diag.converged = False
             diag.reason = "the estimate puts the spot off the sensor (no light to fit there)"
-        return self._finish(fit, diag, tracking.window)
+        out = self._finish(fit, diag, tracking.window)
+        tracking.trim(self.horizon, self.lifted)
+        return out
+
+    def _frees_cold(self, window: list[Entry]) -> bool:
+        """Whether the next tracked frame refits the start-up's frame with it, the nuisance
+        freed: the window is a cold start's lone frame that held the nuisance on light the
+        model explains. One frame cannot tell a wider spot from a longer path, and the
+        next frame alone, under that frame's posterior linearized in the nuisance (the
+        consider covariance), settles a kernel 10 % off in a wrong, sure minimum (the
+        brightness a few percent off and the path with it for many frames); the two frames
+        together tell them apart, as a contest's do."""
+        if not self.nn or len(window) != 1:
+            return False
+        w = window[0]
+        return w.cold and w.held and w.explained and w.info is not None
+
+    def _window_fit(self, free: bool):
+        """The tracked window's fit (a generator of its solves); ``free``: its cold first
+        frame's nuisance freed (:meth:`_frees_cold`), held again where the fit's nuisance is
+        no kernel a lab has (:meth:`_plausible`)."""
+        tracking = self._tracking
+        held = tracking.window[0]
+        if free:
+            tracking.window[0] = replace(held, info=self._freed(held.info), held=False)
+        for _ in range(2):
+            first = tracking.window[0]
+            if len(tracking.window) == 1:
+                entry = tracking.window[0]
+                theta0, c0 = entry.zbar[: self.nx], entry.zbar[self.nx :]
+            else:
+                theta0, c0 = tracking.theta, self._c_post
+            fit = yield self._request(list(tracking.window), theta0, c0, first.zbar, first.info)
+            if not free or self._plausible(fit):
+                return fit
+            tracking.window[0], free = held, False
+        return fit
 
     def _cold_info(self, clean: bool = False) -> np.ndarray:
         """Prior information with nothing known of the plant's state: the background's cold
@@ -628,6 +760,8 @@ class IBE(Estimator):
             return _inv_spd(hessian)
         a, n = slice(0, self.nx + self.nb), slice(self.nx + self.nb, self.nx + self.nc)
         Paa = _inv_spd(hessian[a, a])
+        if not np.isfinite(Paa).all():  # no covariance (the callers' NaN), without a warning
+            return np.full(hessian.shape, np.nan)
         K = Paa @ hessian[a, n]
         KP = K @ self._nu_P
         Pz = np.empty_like(hessian)
@@ -800,30 +934,31 @@ class IBE(Estimator):
 
     def _anchored(self, x: np.ndarray) -> np.ndarray:
         """The posterior mean of a fit that freed the nuisance, conditioned on the camera's
-        model ``nu = 0`` while the data do not refute it (each component of the estimate
-        within :data:`ANCHOR_SIGMAS` of its posterior standard deviation): with ``a = [x, c]``
-        and the posterior covariance ``P``::
+        model ``nu_S = 0`` for the components ``S`` the data do not refute (each still
+        anchored and its estimate within :data:`ANCHOR_SIGMAS` of its posterior standard
+        deviation): with ``z = [x, c, nu]`` and the posterior covariance ``P``::
 
-            a <- a + P_an P_nn^-1 (0 - nu_hat),   nu <- 0,   P unchanged
+            z <- z + P_zS P_SS^-1 (0 - nu_S),   nu_S <- 0,   P unchanged
 
         (the Gaussian posterior's conditional mean; the covariance keeps the marginal, so the
         nuisance's information accumulates and a kernel really off is found a few frames
-        later). Once refuted (``_anchor`` False), the nuisance is free (its estimate kept)
-        until a reset: re-anchored every frame, the mean would lose each frame's evidence
-        (only the covariance keeps it), and a kernel off by less than the first freed
-        frames show would never be found. Updates ``_c_post`` and ``_anchor``; returns the
-        (window end's) state."""
-        if not self._anchor:
-            return x
-        a, n = slice(0, self.nx + self.nb), slice(self.nx + self.nb, self.nx + self.nc)
+        later). Per component: a spot only brighter than modelled frees the brightness and
+        keeps its width at the model's (free, the width's 0.1 % of noise would trade with a
+        slow streak's spread: 1.2x the error on the paper's row). Once refuted (``_anchor``
+        False), a component is free (its estimate kept) until a reset: re-anchored every
+        frame, the mean would lose each frame's evidence (only the covariance keeps it), and
+        a kernel off by less than the first freed frames show would never be found. Updates
+        ``_c_post`` and ``_anchor``; returns the (window end's) state."""
+        n = slice(self.nx + self.nb, self.nx + self.nc)
         P = self._Pz_post
         nu = self._c_post[self.nb :]
-        if np.any(np.abs(nu) > ANCHOR_SIGMAS * np.sqrt(np.diag(P[n, n]))):
-            self._anchor = False
+        self._anchor = self._anchor & (np.abs(nu) <= ANCHOR_SIGMAS * np.sqrt(np.diag(P[n, n])))
+        if not self._anchor.any():
             return x
-        shift = P[a, n] @ np.linalg.solve(P[n, n], -nu)
-        self._c_post[: self.nb] += shift[self.nx :]
-        self._c_post[self.nb :] = 0.0
+        S = self.nx + self.nb + np.flatnonzero(self._anchor)
+        shift = P[:, S] @ np.linalg.solve(P[np.ix_(S, S)], -nu[self._anchor])
+        self._c_post += shift[self.nx :]
+        self._c_post[S - self.nx] = 0.0
         return x + shift[: self.nx]
 
     def _diag(self, fit: Fit, reason: str) -> Diagnostics:

@@ -8,9 +8,11 @@ What a wrapper must decide for each env is written once here:
   after its delivery step, :meth:`TrackModel.use_step`), a period's inputs committed once
   it is over, the initial guess set at the start step;
 - the step-by-step causal propagation ``x_hat(k+1) = A x_hat(k) + B u(k)`` through a step
-  with an event, the update with the inputs of the period so far (after blind predictions
-  over frames never delivered), the re-propagation from the a posteriori x(j, 0) through the
-  inputs since, the commit (:meth:`EstimatorTrack.steps`);
+  with an event, with the estimator's current model (:class:`Propagation`: one that
+  re-identifies its plant online swaps it in an update), the update with the inputs of the
+  period so far (after blind predictions over frames never delivered), the re-propagation
+  from the a posteriori x(j, 0) through the inputs since, the commit
+  (:meth:`EstimatorTrack.steps`);
 - the guard on an estimate (never hand out one outside the float32 observation: restart the
   estimator) and the diagnostics a step's ``info`` carries (:meth:`EstimatorTrack.mark`).
 
@@ -33,11 +35,12 @@ from blur_env.errors import InvalidInputError
 from blur_env.validation import flag
 
 from ..core.base import Estimator
-from ..core.lifting import fast_trajectory, held_input_map
+from ..core.lifting import Lifted, fast_trajectory, held_input_map
 
 __all__ = [
     "LIMIT",
     "EstimatorTrack",
+    "Propagation",
     "TrackArrays",
     "TrackModel",
     "add_info",
@@ -174,46 +177,29 @@ def add_info(batch: dict[str, Any], one: dict[str, Any], i: int, num_envs: int) 
     return batch
 
 
-class TrackModel:
-    """What the tracks of one wrapper share: the estimator's timing and lifted model, the
-    observation's layout, the length of the input log and the held-input maps.
+class Propagation:
+    """The fast steps of one model: ``[A B]`` and the held-input maps, made once each.
+
+    A track propagates with its estimator's current model (:meth:`EstimatorTrack.follow`):
+    the tracks of estimators of one model share one ``Propagation``; an estimator that
+    re-identifies its plant online (:class:`~estimators.sysid.adapt.Adaptive`) swaps its
+    ``lifted`` between frames, and its track then gets the new model's.
 
     Args:
-        estimator: the (first) estimator: its ``timing``, ``lifted``, ``nx``, ``axes``.
-        control_steps: the fast steps one agent step holds its action for (the env's).
+        lifted: the estimator's lifted model (its ``A``, ``B``, ``nx``).
     """
 
-    def __init__(self, estimator: Estimator, control_steps: int):
-        t = self.timing = estimator.timing
-        self.frame_steps = t.frame_steps
-        #: the step an initial guess is set on (-1: at the reset, the frames start at step 0)
-        self.start_step = t.start_step if t.start_step > 0 else -1
-        self.nx, self.axes = estimator.nx, estimator.axes
-        self.follow(estimator.lifted)
-        self.plain = estimator.disturbance_model is None
-        self.plant_index, self.disturbance_index = estimator.plant_index, estimator.disturbance_index
-        #: steps of inputs the log holds: from the start of the oldest period still needed (a
-        #: frame's, until it is used after its exposure and read-out, or a pending commit's)
-        #: through the agent step's last
-        self.log_steps = t.frame_steps * (t.readout_steps // t.frame_steps + 3) + control_steps
-        self.control_steps = control_steps
-
-    def follow(self, lifted) -> None:
-        """Propagate with ``lifted`` from now on (an estimator that re-identifies its plant
-        online, :class:`~estimators.sysid.adapt.Adaptive`, swaps its model between frames):
-        ``[A B]`` and the held-input maps are rebuilt when it is another model."""
-        if lifted is getattr(self, "lifted", None):
-            return
+    def __init__(self, lifted: Lifted):
         self.lifted = lifted
+        self.nx = lifted.nx
         self.AB = np.hstack([lifted.A, lifted.B])
         self._held: dict[int, np.ndarray] = {}
         self._held_T: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def use_step(self, j: int) -> int:
-        """The step k on which frame j is used, x_hat(k) the first estimate to include it: the
-        one after its delivery step (the wrapper sees a frame only through the env's
-        observation of that step)."""
-        return self.timing.delivery_step(j) + 1
+    def describes(self, lifted: Lifted) -> bool:
+        """Whether ``lifted`` steps as this one does (the same object, or equal ``A`` and ``B``)."""
+        return lifted is self.lifted or (np.array_equal(lifted.A, self.lifted.A)
+                                         and np.array_equal(lifted.B, self.lifted.B))
 
     def held_map(self, count: int) -> np.ndarray:
         """``[A^M, sum_{i<M} A^i B]``: M fast steps under one held input (cached per M)."""
@@ -231,6 +217,39 @@ class TrackModel:
             T = self.held_map(count).T
             H = self._held_T[count] = (np.ascontiguousarray(T[: self.nx]), np.ascontiguousarray(T[self.nx :]))
         return H
+
+
+class TrackModel:
+    """What the tracks of one wrapper share: the estimator's timing, the observation's
+    layout, the length of the input log, and the propagation of the model the tracks start
+    on (each track then follows its own estimator's, :meth:`EstimatorTrack.follow`).
+
+    Args:
+        estimator: the (first) estimator: its ``timing``, ``lifted``, ``nx``, ``axes``.
+        control_steps: the fast steps one agent step holds its action for (the env's).
+    """
+
+    def __init__(self, estimator: Estimator, control_steps: int):
+        t = self.timing = estimator.timing
+        self.frame_steps = t.frame_steps
+        #: the step an initial guess is set on (-1: at the reset, the frames start at step 0)
+        self.start_step = t.start_step if t.start_step > 0 else -1
+        self.nx, self.axes = estimator.nx, estimator.axes
+        #: the propagation of the estimators' model at the start (the wrapper checks they share it)
+        self.propagation = Propagation(estimator.lifted)
+        self.plain = estimator.disturbance_model is None
+        self.plant_index, self.disturbance_index = estimator.plant_index, estimator.disturbance_index
+        #: steps of inputs the log holds: from the start of the oldest period still needed (a
+        #: frame's, until it is used after its exposure and read-out, or a pending commit's)
+        #: through the agent step's last
+        self.log_steps = t.frame_steps * (t.readout_steps // t.frame_steps + 3) + control_steps
+        self.control_steps = control_steps
+
+    def use_step(self, j: int) -> int:
+        """The step k on which frame j is used, x_hat(k) the first estimate to include it: the
+        one after its delivery step (the wrapper sees a frame only through the env's
+        observation of that step)."""
+        return self.timing.delivery_step(j) + 1
 
     def observation(self, x: np.ndarray, order: np.ndarray | None = None):
         """The observation of estimates ``x`` ((nx,) or (envs, nx)): float32, as
@@ -257,6 +276,8 @@ class TrackArrays:
         used: (envs,) the last frame each estimator used (-1 before one).
         touched: (envs,) whether an estimator updated or restarted since the last info.
         log: (envs, log_steps, axes) the inputs applied, a ring: u(k) at ``k % log_steps``.
+        moved: whether a track took another model's propagation since the wrapper last
+            grouped its envs by model (:meth:`EstimatorTrack.follow`).
     """
 
     def __init__(self, num_envs: int, model: TrackModel):
@@ -268,6 +289,7 @@ class TrackArrays:
         self.used = np.full(num_envs, -1, dtype=np.int64)
         self.touched = np.zeros(num_envs, dtype=bool)
         self.log = np.zeros((num_envs, model.log_steps, model.axes))
+        self.moved = False
 
     @property
     def x(self) -> np.ndarray:
@@ -281,7 +303,8 @@ class EstimatorTrack:
     estimate, the causal propagation and the diagnostics (module docstring).
 
     The track's state every step reads is its row ``index`` of ``rows``; the rest (the next
-    frame to use, the period a commit is pending for, the diagnostics) is its own.
+    frame to use, the period a commit is pending for, the diagnostics, the propagation of
+    its estimator's current model) is its own.
 
     Args:
         estimator: this env's estimator (its model the ``model``'s).
@@ -301,6 +324,9 @@ class EstimatorTrack:
         #: a restart's), without the wall time, which would make info non-deterministic
         self.diagnostics: dict = {}
         self.frame = -1  #: the last frame the estimator used (-1 before one), as rows.used[index]
+        #: the propagation of the estimator's model (the wrapper's shared one while it is that)
+        self.propagation = model.propagation
+        self._lifted = estimator.lifted  # the estimator's model the propagation was last checked against
         self._z = rows.xu[index]  # [x_hat(k); u]: this env's row, a view
         self._log = rows.log[index]
 
@@ -308,6 +334,24 @@ class EstimatorTrack:
     def x(self) -> np.ndarray:
         """(nx,) the estimate x_hat(k): a view of this env's row."""
         return self._z[: self.model.nx]
+
+    def follow(self) -> Propagation:
+        """The propagation of the estimator's current model: an estimator that re-identifies
+        its plant online (:class:`~estimators.sysid.adapt.Adaptive`) swaps its ``lifted``
+        in an update, and ``x_hat(k+1) = A x_hat(k) + B u(k)`` goes on with the new ``A``
+        and ``B`` from there (a new :class:`Propagation`, ``rows.moved`` set, where they are
+        not the current one's).
+
+        Returns:
+            The :class:`Propagation` of the estimator's ``lifted`` (this track's, kept).
+        """
+        lifted = self.estimator.lifted
+        if lifted is not self._lifted:
+            self._lifted = lifted
+            if not self.propagation.describes(lifted):
+                self.propagation = Propagation(lifted)
+                self.rows.moved = True
+        return self.propagation
 
     # the episode ---------------------------------------------------------------------------
     def check_guess(self, guess) -> np.ndarray:
@@ -334,6 +378,7 @@ class EstimatorTrack:
         self.next_frame, self.commit_period = 0, -1
         given = guess is not None and self.model.timing.start_step == 0
         self.estimator.reset(x0=self._z[: self.model.nx].copy() if given else None)
+        self.follow()
         self.mark()
 
     # a step --------------------------------------------------------------------------------
@@ -349,7 +394,7 @@ class EstimatorTrack:
             image: that frame (read only when one is delivered).
         """
         r, i, m = self.rows, self.index, self.model
-        m.follow(self.estimator.lifted)  # the estimator's model, should it have swapped it
+        prop = self.follow()  # the estimator's model, should it have swapped it
         k0 = r.k.item(i)
         count = k_new - k0
         if count == 1:
@@ -359,7 +404,7 @@ class EstimatorTrack:
         if count > 1 and frame is None and not inside(k0, count, r.commit[i], r.guess[i], m.start_step):
             z = self._z
             z[m.nx :] = u
-            z[: m.nx] = m.held_map(count).dot(z)
+            z[: m.nx] = prop.held_map(count).dot(z)
         else:
             self.steps(k0, count, u, frame, image)
         r.k[i] = k_new
@@ -380,7 +425,9 @@ class EstimatorTrack:
         """
         m, r, i = self.model, self.rows, self.index
         use = -1 if frame is None else m.use_step(frame)
-        nx, AB, start = m.nx, m.AB, m.start_step
+        # a batch's update (x_post given) has already run, and may have swapped the model:
+        # the steps before the frame's go on with the model they started on, as in one env
+        nx, AB, start = m.nx, (self.propagation if x_post is not None else self.follow()).AB, m.start_step
         commit = r.commit.item(i)  # read once: most calls are one step of no event
         z = self._z
         z[nx:] = u
@@ -392,6 +439,7 @@ class EstimatorTrack:
             if k == use:
                 z[:nx] = self.use_frame(frame, image, k, x, x_post)
                 commit = r.commit.item(i)  # the frame's period commits at its end, maybe in this step
+                AB = self.follow().AB  # the update may have swapped the estimator's model
             elif k == commit:
                 z[:nx] = self.commit(k, x)
                 commit = -1

@@ -10,7 +10,11 @@ estimate leaves the float32 range). The tracks keep what every step reads in sha
 (:class:`~estimators.wrappers.bookkeeping.TrackArrays`), so that what every env does on
 every step, propagating ``x_hat <- A^M x_hat + G_M u`` under the held input and logging the
 input, is one product and one write for the whole batch; only envs with an event in the
-step (a frame, a commit, the start step) take their track's step-by-step path. The
+step (a frame, a commit, the start step) take their track's step-by-step path. Each env
+propagates with its estimator's current model (an :class:`~estimators.sysid.adapt.Adaptive`
+swaps its plant in an update, :meth:`~estimators.wrappers.bookkeeping.EstimatorTrack.follow`):
+while the estimators share one model the product is the batch's one matrix product, and
+once theirs differ a batched product of each env's own maps. The
 estimators of the envs whose frames arrive in the same step update together
 (:func:`estimators.core.batch.update_many`: the moment estimators' corrections as stacked
 arrays, the IBEs' fits, tracked, start-up and contest, as vectorized Gauss-Newton solves, on
@@ -112,6 +116,8 @@ class VectorFastStateObservation(VectorWrapper):
         self._rows = rows = TrackArrays(self.num_envs, model)
         self._tracks = [EstimatorTrack(e, model, rows, i) for i, e in enumerate(ests)]
         self._envs = np.arange(self.num_envs)
+        self._groups: tuple[list, np.ndarray] | None = None  # the envs' models (:meth:`_models`)
+        self._stacks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._same_step = base.metadata.get("autoreset_mode") is AutoresetMode.SAME_STEP
         self._every = np.ones(self.num_envs, dtype=bool)  # the estimate's info mask, read-only as the env's
@@ -211,22 +217,53 @@ class VectorFastStateObservation(VectorWrapper):
         self._log_inputs(k0, count, u, M, least)
         event = rows & (frame_ready | inside(k0, count, r.commit, r.guess, self._model.start_step))
         any_event = bool(event.any())
-        if least == M and not any_event:  # the usual step: one held map for all envs
+        models, _ = self._models()
+        if least == M and not any_event and len(models) == 1:  # the usual step: one held map for all envs
             X = r.x
-            Ax, Bu = self._model.held_map_T(M)
+            Ax, Bu = models[0].held_map_T(M)
             np.add(X @ Ax, u @ Bu, out=X)
         else:
             X, plain = r.x, rows & ~event & (count > 0)
-            for c in np.unique(count[plain]):
+            for c in np.unique(count[plain]):  # the envs' step counts
                 sel = plain & (count == c)
-                Ax, Bu = self._model.held_map_T(int(c))
-                X[sel] = X[sel] @ Ax + u[sel] @ Bu
+                X[sel] = self._held(int(c), X[sel], u[sel], sel)
         if any_event:
             updated = self._batched_updates(event & frame_ready, k0, count, frame_index, images)
             for i in np.flatnonzero(event):
                 frame = int(frame_index[i]) if frame_ready[i] else None
                 self._tracks[i].steps(int(k0[i]), int(count[i]), u[i], frame, images[i], updated.get(i))
         r.k = np.where(rows, k_new, k0)
+
+    def _models(self) -> tuple[list, np.ndarray]:
+        """The distinct propagations of the envs' estimators' current models and each env's
+        index into them (regrouped only after a track took another model: ``rows.moved``)."""
+        r = self._rows
+        if self._groups is None or r.moved:
+            models, place, index = [], {}, []
+            for tr in self._tracks:  # envs, once per change of model, not per step
+                key = id(tr.propagation)
+                if key not in place:
+                    place[key] = len(models)
+                    models.append(tr.propagation)
+                index.append(place[key])
+            self._groups, self._stacks = (models, np.array(index)), {}
+            r.moved = False
+        return self._groups
+
+    def _held(self, count: int, X: np.ndarray, u: np.ndarray, sel: np.ndarray) -> np.ndarray:
+        """``X A^M.T + u G_M.T`` of the envs ``sel`` (rows ``X``, ``u``), each env's held-input
+        maps of ``count`` steps its own model's: one product when they share one model,
+        else a batched product of the envs' stacked maps (made once per model change)."""
+        models, index = self._models()
+        if len(models) == 1:
+            Ax, Bu = models[0].held_map_T(count)
+            return X @ Ax + u @ Bu
+        stack = self._stacks.get(count)
+        if stack is None:  # per model, then gathered per env
+            maps = [m.held_map_T(count) for m in models]
+            stack = self._stacks[count] = (np.stack([a for a, _ in maps])[index], np.stack([b for _, b in maps])[index])
+        Ax, Bu = stack[0][sel], stack[1][sel]
+        return np.matmul(X[:, None, :], Ax)[:, 0] + np.matmul(u[:, None, :], Bu)[:, 0]
 
     def _batched_updates(self, ready: np.ndarray, k0, count, frame_index, images) -> dict[int, np.ndarray]:
         """The estimators of envs whose frame arrives in this step, updated together

@@ -125,8 +125,9 @@ def test_the_first_frame_holds_the_nuisance_and_the_next_ones_free_it():
 def test_a_spot_as_modelled_keeps_the_nuisance_at_the_model():
     """On a world whose kernel is the model's, the freed nuisance's estimate stays inside
     ``ANCHOR_SIGMAS`` of zero: it is reported at the model (zero), the state conditioned on
-    it, while its variance shrinks (the information accumulates); a 10 % wider world leaves
-    the anchor at once and the estimate moves off zero."""
+    it, while its variance shrinks (the information accumulates); a 10 % wider world frees
+    the width at once, its estimate off zero, while the brightness, as modelled, stays
+    anchored at it (per component: free, the brightness would trade with the width)."""
     from estimators.ibe.estimator import ANCHOR_SIGMAS
     est, wide = IBE(), IBE()
     data = _frames(est, est.camera, 2, 8)
@@ -137,9 +138,64 @@ def test_a_spot_as_modelled_keeps_the_nuisance_at_the_model():
     mean, cov = est.nuisance_estimate
     np.testing.assert_array_equal(mean, 0.0)
     assert np.all(np.diag(cov) < 0.01 * est.nuisance.prior_std(2) ** 2)
-    assert est._anchor
+    assert est._anchor.all()
     m, c = wide.nuisance_estimate
-    assert not wide._anchor and m[1] > ANCHOR_SIGMAS * np.sqrt(c[1, 1])
+    assert not wide._anchor[1] and m[1] > ANCHOR_SIGMAS * np.sqrt(c[1, 1])
+    assert wide._anchor[0] and m[0] == 0.0
+
+
+def test_the_frame_after_a_cold_start_is_fitted_with_it_the_nuisance_freed():
+    """The start-up holds the nuisance on its frame; the next tracked frame refits both frames
+    together with it freed (a window of two; the frame alone, under the first's posterior
+    linearized in the nuisance, settled this scene at ``[log f, log s] = [-0.031, -0.089]``
+    against the truth ``[0, log 0.9 = -0.105]``, and its path 1.2 px off for frames on
+    end); then the window is one frame again."""
+    est = IBE()
+    data = _frames(est, _world(est.camera, 1.0, 0.9), 4, 3)
+    est.update(*data[0][:2])
+    assert est.diagnostics.extra["horizon"] == 1
+    x = est.update(*data[1][:2])
+    assert est.diagnostics.extra["horizon"] == 2
+    mean, cov = est.nuisance_estimate
+    np.testing.assert_allclose(mean, [0.0, np.log(0.9)], atol=0.006)
+    err = np.sqrt(np.mean((est.lifted.exposure_outputs(x, data[1][1]) - data[1][2]) ** 2))
+    assert err < 0.1, err
+    est.update(*data[2][:2])
+    assert est.diagnostics.extra["horizon"] == 1 and len(est.tracking.window) == 1
+
+
+def _paper_row_rms(est: IBE, data) -> float:
+    """RMS error (px) of the exposure paths of the estimated x(j, 0) from frame 3 on."""
+    est.reset()
+    sq = []
+    for j, (Y, us, y) in enumerate(data):
+        x = est.update(Y, us)
+        if j >= 3:
+            sq.append(np.mean((est.lifted.exposure_outputs(x, us) - y) ** 2))
+    return float(np.sqrt(np.mean(sq)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flux, width", [(0.9, 1.0), (1.1, 1.0), (1.0, 0.9), (1.0, 1.1)])
+def test_a_kernel_ten_percent_off_costs_little_against_the_exact_kernel(flux, width):
+    """The paper's row, a world whose spot is 10 % dimmer, brighter, narrower or wider than
+    the model: on the same frames (8 seeds x 20 frames, from frame 3 on), the default IBE on
+    the nominal camera is within 1.2x the error of the default IBE told the world's kernel
+    (medians over seeds; measured 1.01-1.14x; with the anchor all or nothing, the modelled
+    component freed with the other, 1.17-1.24x; before the two-frame refit after the
+    start-up, 1.21-1.35x and 1.90x for the narrower spot) and at most half
+    MomentEKF(order=2)'s (measured about a tenth)."""
+    from estimators import MomentEKF
+    nominal = IBE()
+    world = _world(nominal.camera, flux, width)
+    exact, mbe2 = IBE(camera=world), MomentEKF(order=2)
+    r = {"nominal": [], "exact": [], "mbe2": []}
+    for seed in range(8):
+        data = _frames(nominal, world, seed, 20)
+        for name, est in (("nominal", nominal), ("exact", exact), ("mbe2", mbe2)):
+            r[name].append(_paper_row_rms(est, data))
+    m = {k: float(np.median(v)) for k, v in r.items()}
+    assert m["nominal"] <= 1.2 * m["exact"] and m["nominal"] <= 0.5 * m["mbe2"], m
 
 
 @pytest.mark.slow
@@ -268,16 +324,18 @@ def test_a_cold_start_fits_light_under_the_streak_with_the_loose_prior():
 @pytest.mark.parametrize("read_fraction", [0.01, 0.05])
 def test_a_clean_first_frame_costs_what_a_known_background_costs(read_fraction):
     """Cold starts on one clean frame of the paper's scene, read noise 1 % and 5 % of the
-    streak's peak, 40 noise draws (the same for both): the default IBE's single-frame
+    streak's peak, 200 noise draws (the same for both): the default IBE's single-frame
     efficiency against the known-background Cramer-Rao bound, over the draws that land in
     the truth's basin (within 6 bound sigmas: one frame cannot always tell a path from its
-    reversal), is at least 0.9x that of the IBE told the background (``background=None``),
-    per state, with at most two draws more out of the basin (before the self-calibration:
-    0.45-0.6x at 1 %; at 5 % the fit was biased by 10-40 sigmas)."""
+    reversal), is at least 0.8 per state and at least 0.9x that of the IBE told the
+    background (``background=None``), with at most 5 % of the draws more out of the basin
+    (measured with 200 draws: 0.89 and 1.09 at 1 %, 0.88 and 1.07 at 5 %, 0 and 7 draws
+    out; before the self-calibration: 0.45-0.6x at 1 %; at 5 % the fit was biased by 10-40
+    sigmas)."""
     from estimators import cramer_rao_bound
 
     clean, cam, x0, us = _paper_scene(read_fraction)
-    noise = np.random.default_rng(7).normal(0.0, cam.read_noise, (40,) + clean.shape)
+    noise = np.random.default_rng(7).normal(0.0, cam.read_noise, (200,) + clean.shape)
     eff, out = {}, {}
     for name, kw in (("default", {}), ("known", {"background": None, "nuisance": None})):
         est = IBE(camera=cam, **kw)
@@ -289,4 +347,5 @@ def test_a_clean_first_frame_costs_what_a_known_background_costs(read_fraction):
         err = np.array(err)
         basin = np.all(np.abs(err) <= 6.0 * np.sqrt(bound), axis=1)
         eff[name], out[name] = bound / np.mean(np.square(err[basin]), axis=0), int((~basin).sum())
-    assert np.all(eff["default"] >= 0.9 * eff["known"]) and out["default"] <= out["known"] + 2, (eff, out)
+    assert np.all(eff["default"] >= 0.8) and np.all(eff["default"] >= 0.9 * eff["known"]), (eff, out)
+    assert out["default"] <= out["known"] + 10, (eff, out)

@@ -21,7 +21,7 @@ from estimators import IBE, AdaptationSettings, Adaptive, DisturbanceModel, Fast
 from estimators.core.lifting import lift
 from estimators.experiments.episode import paper_setup
 from estimators.experiments.logs import record
-from estimators.sysid.adapt import carry_state, fuse, model_noise
+from estimators.sysid.adapt import fuse, model_noise
 from estimators.sysid.model import AxisModel
 
 TRUTH = {"axis0.natural_frequency": 20.0, "axis0.damping": 0.015, "axis0.gain": 2.25}
@@ -70,14 +70,18 @@ def test_a_plant_5_percent_off_converges_to_the_truth(long_recording):
 
 @pytest.mark.slow
 def test_a_constant_exact_plant_is_not_made_worse(long_recording):
-    """Measured 1.06x the IBE's error on the exact plant over frames 3-79 (the first window's
-    fit comes after frame 19)."""
+    """Measured 1.12x the IBE's error on the exact plant and kernel over frames 3-79 (the
+    first window's fit comes after frame 19): the tracked kernel's estimate (to 0.1 %, its
+    drift rate from few windows) costs a little where the nominal kernel is exact; 1.06x with
+    the plant alone re-identified (``kernel=None``)."""
     rec = long_recording
-    est = Adaptive(**rec.model_kwargs())
-    e_ad = output_errors(rec, est.run(rec.frames, rec.inputs))[3:]
-    e_ibe = output_errors(rec, IBE(**rec.model_kwargs()).run(rec.frames, rec.inputs))[3:]
-    assert est.adaptations >= 5
-    assert np.sqrt(np.mean(e_ad**2)) <= 1.1 * np.sqrt(np.mean(e_ibe**2))
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    e_ibe = rms(output_errors(rec, IBE(**rec.model_kwargs()).run(rec.frames, rec.inputs))[3:])
+    for kernel, bound in (("scale", 1.15), (None, 1.1)):
+        est = Adaptive(**rec.model_kwargs(), adaptation=AdaptationSettings(kernel=kernel))
+        e_ad = rms(output_errors(rec, est.run(rec.frames, rec.inputs))[3:])
+        assert est.adaptations >= 5
+        assert e_ad <= bound * e_ibe, (kernel, e_ad / e_ibe)
 
 
 def test_through_fast_state_observation_on_the_env():
@@ -111,26 +115,6 @@ def test_determinism(long_recording):
     assert np.array_equal(runs[0].trajectory, runs[1].trajectory)
     assert np.array_equal(runs[0].P_post, runs[1].P_post)
     assert np.array_equal(runs[0].diagnostics[-1].extra["plant"], runs[1].diagnostics[-1].extra["plant"])
-
-
-def test_carry_state_hands_over_exactly(long_recording):
-    """An IBE swapped for a new one of the same model every 5 frames gives the same
-    estimates bit for bit as one that ran through: nothing it carries is lost."""
-    rec = long_recording
-    frames, inputs = rec.frames[:24], rec.inputs[:24]
-    through = IBE(**rec.model_kwargs())
-    a = [through.update(Y, u) for Y, u in zip(frames, inputs)]
-    est, b = IBE(**rec.model_kwargs()), []
-    for j, (Y, u) in enumerate(zip(frames, inputs)):
-        if j and j % 5 == 0:
-            new = IBE(**rec.model_kwargs())
-            carry_state(est, new)
-            est = new
-        b.append(est.update(Y, u))
-    assert np.array_equal(np.array(a), np.array(b))
-    assert np.array_equal(through.P_next, est.P_next)
-    with pytest.raises(ValueError, match="sizes differ"):
-        carry_state(est, IBE(**rec.model_kwargs(), nuisance=None))
 
 
 def test_a_window_without_the_spot_is_refused_and_the_model_kept(long_recording):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -140,10 +142,11 @@ def test_held_maps_are_the_steps_one_by_one():
     ref = x
     for _ in range(7):
         ref = A @ ref + B @ u
-    np.testing.assert_allclose(model.held_map(7) @ np.concatenate([x, u]), ref, rtol=1e-12)
-    Ax, Bu = model.held_map_T(7)
+    prop = model.propagation
+    np.testing.assert_allclose(prop.held_map(7) @ np.concatenate([x, u]), ref, rtol=1e-12)
+    Ax, Bu = prop.held_map_T(7)
     np.testing.assert_allclose(x @ Ax + u @ Bu, ref, rtol=1e-12)
-    assert model.held_map(7) is model.held_map(7)  # cached
+    assert prop.held_map(7) is prop.held_map(7)  # cached
     assert model.log_steps == est.timing.frame_steps * 3 + 7
     assert model.use_step(2) == est.timing.delivery_step(2) + 1
 
@@ -218,7 +221,7 @@ def test_an_initial_guess_is_the_estimate_and_the_estimators_x0_at_the_start_ste
     x = guess
     for _ in range(40):
         obs, *_, info = env.step(np.zeros(1, np.float32))
-        x = track.model.AB @ np.concatenate([x, info["input"]])
+        x = track.propagation.AB @ np.concatenate([x, info["input"]])
         track.advance_to(info["step"], info["input"], None, obs["image"])
     np.testing.assert_allclose(est.x_next, x, rtol=1e-12)
     track.reset()
@@ -288,24 +291,31 @@ def test_reset_options_split_the_guess_from_the_envs_options():
         reset_options("estimate")
 
 
-def test_the_track_model_follows_an_estimator_that_swaps_its_plant():
+def test_a_track_follows_an_estimator_that_swaps_its_plant():
     """An estimator that re-identifies its plant online (sysid.Adaptive) swaps ``lifted``
-    between frames: the single wrapper then propagates with the new model, its held-input
-    maps rebuilt, not with the one it was built with."""
-    from estimators.wrappers.bookkeeping import TrackModel
+    between frames: its track then propagates with the new model, its held-input maps
+    made anew, not with the one it was built with; a model of the same A and B keeps the
+    propagation (the vector wrapper's envs stay one batch)."""
+    from estimators.wrappers.bookkeeping import Propagation
 
-    est = MBE1(Plant.fsm(), Timing(), Camera())
-    stiffer = MBE1(Plant(A=[[0.0, -441.0], [1.0, -0.6]], B=[[1.0], [0.0]], C=[[0.0, 900.0]]), Timing(), Camera())
-    model = TrackModel(est, control_steps=1)
-    old = model.held_map(3).copy()
-    model.follow(est.lifted)  # the same model: nothing rebuilt
-    assert model.held_map(3) is model._held[3]
-    model.follow(stiffer.lifted)
-    assert model.lifted is stiffer.lifted
-    np.testing.assert_array_equal(model.AB, np.hstack([stiffer.lifted.A, stiffer.lifted.B]))
-    assert not np.allclose(model.held_map(3), old)
-    wrapper = FastStateObservation(gym.make("TipTiltMirror-v0", max_frames=3), est)
-    wrapper.reset(seed=0)
+    env = gym.make("TipTiltMirror-v0", max_frames=3)
+    est = MBE1.from_env(env)
+    stiffer = MBE1(Plant(A=[[0.0, -441.0], [1.0, -0.6]], B=[[1.0], [0.0]], C=[[0.0, 900.0]]), est.timing,
+                   est.camera)
+    track = _track(env, est)
+    prop = track.propagation
+    old = prop.held_map(3).copy()
+    assert track.follow() is prop and not track.rows.moved  # the same model: nothing made
+    est.lifted = copy.deepcopy(est.lifted)  # another object of the same A and B
+    assert track.follow() is prop and not track.rows.moved
     est.lifted = stiffer.lifted
+    new = track.follow()
+    assert isinstance(new, Propagation) and new is not prop and new.lifted is stiffer.lifted and track.rows.moved
+    np.testing.assert_array_equal(new.AB, np.hstack([stiffer.lifted.A, stiffer.lifted.B]))
+    assert not np.allclose(new.held_map(3), old)
+    assert track.model.propagation is prop  # the wrapper's start model is kept for the others
+    wrapper = FastStateObservation(gym.make("TipTiltMirror-v0", max_frames=3), MBE1.from_env(env))
+    wrapper.reset(seed=0)
+    wrapper.estimator.lifted = stiffer.lifted
     wrapper.step(np.zeros(1, np.float32))
-    assert wrapper._track.model.lifted is stiffer.lifted
+    assert wrapper._track.propagation.lifted is stiffer.lifted
