@@ -198,18 +198,31 @@ def acceptance(summary: dict) -> list[str]:
             if not (s["pooled"]["psf"]["ratio"] <= RATIO_LIMIT and s["pooled"]["psf"]["inside"] >= INSIDE_LIMIT)]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def pupil_arguments(doc: str, frames: int, what: str) -> argparse.ArgumentParser:
+    """The pupil benchmarks' shared options: ``--seeds``, ``--frames`` (default ``frames``
+    per ``what``), ``--pupils`` and ``--json``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3, help="seeds per pupil (default 3)")
-    parser.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")
+    parser.add_argument("--frames", type=int, default=frames, help=f"frames per {what} (default {frames})")
     parser.add_argument("--pupils", default=",".join(PUPILS), help=f"comma-separated, of {','.join(PUPILS)}")
-    parser.add_argument("--figure", default=None, help="write the figure here (.png, .pdf, .svg)")
-    parser.add_argument("--json", default=None, help="write the per-seed and pooled figures here")
-    args = parser.parse_args(argv)
-    pupils = [p.strip() for p in args.pupils.split(",") if p.strip()]
+    parser.add_argument("--json", default=None, help="write the per-seed figures here")
+    return parser
+
+
+def parse_pupils(parser: argparse.ArgumentParser, text: str) -> list[str]:
+    """``--pupils``' names, each one of :data:`PUPILS` (else the parser's error, exit 2)."""
+    pupils = [p.strip() for p in text.split(",") if p.strip()]
     unknown = [p for p in pupils if p not in PUPILS]
     if unknown or not pupils:
         parser.error(f"--pupils: unknown {unknown}; known: {', '.join(PUPILS)}")
+    return pupils
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = pupil_arguments(__doc__, 30, "episode")
+    parser.add_argument("--figure", default=None, help="write the figure here (.png, .pdf, .svg)")
+    args = parser.parse_args(argv)
+    pupils = parse_pupils(parser, args.pupils)
     if args.seeds < 1 or args.frames < STEADY_FROM + 1:
         parser.error(f"--seeds must be >= 1 and --frames >= {STEADY_FROM + 1}")
     t0 = time.perf_counter()

@@ -27,6 +27,7 @@ __all__ = [
     "StackedPlant",
     "controllability_gramian",
     "discretize",
+    "is_unstable",
     "matrix_powers",
     "stack_axes",
 ]
@@ -60,6 +61,28 @@ def _as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.nda
 _UNSTABLE_TOLERANCE = 1e-6
 
 
+def is_unstable(A) -> bool:
+    """Whether the continuous state matrix ``A`` has an unstable mode: an eigenvalue whose
+    real part exceeds ``1e-6 n max|a_ij|`` (``n max|a_ij| >= |A|``, a bound that cannot
+    overflow). Marginal modes (integrators, undamped oscillators) are not unstable: rounding
+    puts them up to ~sqrt(eps) |A| off the imaginary axis, never 1e-6 |A|.
+
+    Args:
+        A: (n, n) the continuous state matrix.
+
+    Returns:
+        True when ``max Re(eig A) > 1e-6 n max|a_ij|`` (the threshold :class:`Plant` warns at).
+    """
+    A = np.asarray(A, dtype=float)
+    return _worst_unstable(A, np.linalg.eigvals(A)) is not None
+
+
+def _worst_unstable(A: np.ndarray, eig: np.ndarray):
+    """The eigenvalue of largest real part when it is unstable (:func:`is_unstable`), else None."""
+    worst = eig[int(np.argmax(eig.real))]
+    return worst if worst.real > _UNSTABLE_TOLERANCE * A.shape[0] * float(np.abs(A).max()) else None
+
+
 def _warn_useless(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> None:
     """Warn (:class:`~blur_env.validation.ModelWarning`) about a plant that is legal but does
     not work as a mirror: one that nothing moves, that moves nothing, or that runs away."""
@@ -72,9 +95,8 @@ def _warn_useless(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) ->
         how = "only the feedthrough D u responds to them" if feedthrough else "they do nothing at all"
         warn_model("Plant.B", f"is zero, got B={B.tolist()}: the inputs (the actions) never move the mirror's "
                    f"state ({how})", stacklevel=4)
-    eig = np.linalg.eigvals(A)
-    worst = eig[int(np.argmax(eig.real))]
-    if worst.real > _UNSTABLE_TOLERANCE * A.shape[0] * float(np.abs(A).max()):  # n max|a_ij| >= |A|, no overflow
+    worst = _worst_unstable(A, np.linalg.eigvals(A))
+    if worst is not None:  # is_unstable's threshold
         value = f"{worst.real:.6g}" if worst.imag == 0 else f"{worst.real:.6g}{worst.imag:+.6g}j"
         warn_model("Plant.A", f"is unstable: its eigenvalue {value} has a positive real part (a mode that grows "
                    f"e-fold every {1.0 / worst.real:.3g} s): an uncontrolled episode leaves "

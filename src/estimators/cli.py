@@ -64,6 +64,7 @@ VIDEO_SUFFIXES = (".gif", ".mp4")  # experiments.video.VIDEO_SUFFIXES
 SIMULATE_MAX_FRAMES = 10_000  # blur_env.cli.MAX_FRAMES
 PICTURE = "simulate.png"  # blur_env.cli.PICTURE
 MAX_RECORDING_MIB = 128  # estimators.recording.archive.MAX_RECORDING_BYTES / 2**20
+RECORD_EXCITATIONS = ("env", "identification")  # record --excitation
 
 # The files each results directory gets (besides manifest.json), checked before the run:
 # none may exist as something other than a regular file. The test of each command holds
@@ -502,6 +503,50 @@ def _recording_bytes(kwargs: dict) -> int:
     return 8 * (J * H * W + J * N * axes + (J * N + 1) * axes * plants[0].n)
 
 
+def _record_actions(parser: argparse.ArgumentParser, args: argparse.Namespace,
+                    kwargs: dict) -> tuple[object, dict | None]:
+    """``record``'s actions and the options that shaped them: ``(None, None)`` for the env's
+    documented excitation, else the identification excitation's
+    (:func:`estimators.sysid.identification_excitation` on the world's plant, within the
+    actuator's limits ``|u| <= action_scale`` and with the spot's nominal output within
+    ``--fraction`` of the sensor's room) as the env's normalized actions
+    ``clip(u / action_scale, -1, 1)`` (the limit binds up to rounding: the clip keeps the
+    quotient in the env's box), with the effective ``{"lines", "fraction"}`` (defaults
+    included); bad values exit 2 here, before the run."""
+    if args.excitation != "identification":
+        given = [name for name, value in (("--lines", args.lines), ("--fraction", args.fraction)) if value is not None]
+        if given:
+            verb = "shape" if len(given) > 1 else "shapes"
+            parser.error(f"{' and '.join(given)} {verb} the identification input: give --excitation identification")
+        return None, None
+    if args.fraction is not None and not 0.0 < args.fraction <= 1.0:
+        parser.error(f"--fraction must be in (0, 1], got {args.fraction!r}")
+    import inspect
+
+    import gymnasium as gym
+    import numpy as np
+
+    from blur_env.errors import InvalidValueError
+
+    from .experiments.episode import PAPER_FRAMES
+    from .sysid.excitation import identification_excitation
+
+    env = gym.make("TipTiltMirror-v0", **kwargs)
+    base = env.unwrapped
+    env.close()
+    scale = np.broadcast_to(np.asarray(base.action_scale, dtype=float), (base.axes,))
+    defaults = inspect.signature(identification_excitation).parameters
+    options = {name: defaults[name].default if value is None else value
+               for name, value in (("lines", args.lines), ("fraction", args.fraction))}
+    try:
+        u = identification_excitation(list(base.plants), scale, timing=base.timing, camera=base.camera,
+                                      axes=base.axes, frames=base.max_frames or PAPER_FRAMES, **options)
+    except InvalidValueError as exc:  # e.g. more lines than the record's harmonics: names the field
+        option = {"identification_excitation: lines": "--lines"}.get(exc.field, "--excitation identification")
+        parser.error(f"{option}: {exc}")
+    return np.clip(u / scale, -1.0, 1.0), options
+
+
 def _record(args, parser) -> int:
     _out_file(parser, args, "--out", args.out, (".npz",))
     kwargs = _setup(parser, args)
@@ -511,11 +556,13 @@ def _record(args, parser) -> int:
         parser.error(f"the recording would hold {size / 2**20:.0f} MiB of arrays, more than --max-mib {args.max_mib}"
                      f" (what estimate reads by default): record fewer --frames, or pass --max-mib "
                      f"{-(-size // 2**20)} here and to estimate")
+    actions, options = _record_actions(parser, args, kwargs)
     from .experiments.episode import setup_dict
     from .experiments.logs import record
 
     try:
-        rec = record(kwargs, args.seed, config=setup_dict(kwargs))
+        rec = record(kwargs, args.seed, config=setup_dict(kwargs), actions=actions,
+                     excitation=None if actions is None else args.excitation, excitation_options=options)
     except ValueError as exc:
         print(f"blur-env record: {exc}", file=sys.stderr)
         return 1
@@ -525,7 +572,7 @@ def _record(args, parser) -> int:
     except OSError as exc:
         return _write_fail("record", repr(args.out), exc)
     print(f"recorded {rec.n_frames} frames of {rec.camera.shape[0]} x {rec.camera.shape[1]} px, "
-          f"{rec.inputs.shape[1]} inputs per frame, truth included")
+          f"{rec.inputs.shape[1]} inputs per frame ({args.excitation} excitation), truth included")
     print(f"wrote {args.out}")
     return 0
 
@@ -648,13 +695,14 @@ def _estimate(args, parser) -> int:
     return 0
 
 
-def _identifiable(rec) -> str | None:
+def _identifiable(rec, args) -> str | None:
     """Why ``rec``'s model cannot be identified and written (None when it can), checked
     before the fit: its camera as a config (an array of stray light has no TOML), every
-    axis's plant as the parametrization takes it (second order, resonant, observable)."""
+    axis's plant as ``--plant`` and ``--lag``'s parametrization takes it (second order,
+    resonant, observable; canonical: observable; a lag: a third-order mirror behind a lag)."""
     from blur_env.config import config_to_dict
 
-    from .sysid.model import AxisModel
+    from .sysid.model import parametrization
 
     try:
         config_to_dict(camera=rec.camera)
@@ -662,13 +710,30 @@ def _identifiable(rec) -> str | None:
         return f"the recording's camera cannot be written as a model config: {exc}"
     try:
         for a, plant in enumerate(rec.plants):
-            AxisModel.from_plant(plant, f"the recording's plant of axis {a}")
+            parametrization(plant, args.plant, args.lag, f"the recording's plant of axis {a}")
     except ValueError as exc:
         return str(exc)
     return None
 
 
+def _finite_or_null(data):
+    """``data`` with every non-finite float (a repeated pole's std, ``chi2/dof`` without
+    degrees of freedom) as None: JSON has no NaN (``json.dumps`` would write a bare ``NaN``)."""
+    import numpy as np
+
+    if isinstance(data, dict):
+        return {k: _finite_or_null(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple, np.ndarray)):
+        return [_finite_or_null(v) for v in (data.tolist() if isinstance(data, np.ndarray) else data)]
+    if isinstance(data, (float, np.floating)) and not np.isfinite(data):
+        return None
+    return data
+
+
 def _identify(args, parser) -> int:
+    if args.lag and args.plant != "second_order":
+        parser.error(f"--lag identifies the mirror behind a lag (--plant second_order), got --plant {args.plant} "
+                     f"(a canonical plant of order 3 holds a lag already)")
     _check_input(parser, "the recording", args.file, must_exist=False)  # Recording.load names a missing one
     _out_file(parser, args, "--out", args.out, (".toml",))
     rec = _load_recording("identify", args)
@@ -678,7 +743,7 @@ def _identify(args, parser) -> int:
         print(f"blur-env identify: --frames {args.frames} is more than the recording's {rec.n_frames} frames",
               file=sys.stderr)
         return 2
-    problem = _identifiable(rec)
+    problem = _identifiable(rec, args)
     if problem is not None:
         print(f"blur-env identify: {problem}", file=sys.stderr)
         return 2
@@ -687,7 +752,7 @@ def _identify(args, parser) -> int:
     t0 = time.perf_counter()
     try:
         result = identify(rec, frames=args.frames, kernel=None if args.kernel == "none" else args.kernel,
-                          process_noise=args.process_noise)
+                          process_noise=args.process_noise, plant=args.plant, lag=args.lag)
     except ValueError as exc:  # the frames decide nothing (a degenerate Fisher information)
         print(f"blur-env identify: {exc}", file=sys.stderr)
         return 1
@@ -700,6 +765,15 @@ def _identify(args, parser) -> int:
     std = result.std
     for name, value in result.params.items():
         print(f"  {name:<26} {value:.8g} +- {std[name]:.3g}", file=report)
+    if result.derived_names:
+        print("derived from them:", file=report)
+        for name, value in result.derived.items():
+            print(f"  {name:<26} {value:.8g} +- {result.derived_std[name]:.3g}", file=report)
+    psf = result.psf  # --kernel sampled: the table from the streaks, held in the fit above
+    if psf is not None:
+        print(f"sampled PSF {psf.table.shape[0]}x{psf.table.shape[1]} (oversampling {psf.oversampling}, "
+              f"{result.rounds_kept} round(s) kept): light {psf.flux:.6g} +- {psf.flux_std:.3g} counts/s, "
+              f"chi2/dof {psf.chi2:.4g}", file=report)
     if result.problems and not args.force:
         print(f"blur-env identify: the fit is poor ({len(result.problems)} problem(s) above); nothing written "
               f"(--force writes it anyway, the problems in its header)", file=sys.stderr)
@@ -712,12 +786,19 @@ def _identify(args, parser) -> int:
         return 1
     except OSError as exc:
         return _write_fail("identify", repr(args.out), exc)
-    if args.json:  # after the write: stdout's JSON describes a file that exists
-        print(_json({"names": list(result.names), "params": result.params, "std": std, "cov": result.cov,
-                     "frames": result.frames, "iterations": result.iterations, "converged": result.converged,
-                     "cost": result.cost, "chi2_dof": result.chi2_dof, "dof": result.dof,
-                     "process_noise": result.process_noise, "problems": list(result.problems),
-                     "seconds": round(seconds, 3)}))
+    if args.json:  # after the write: stdout's JSON describes a file that exists (valid JSON: NaN as null)
+        print(_json(_finite_or_null({
+            "names": list(result.names), "params": result.params, "std": std, "cov": result.cov,
+            "frames": result.frames, "iterations": result.iterations, "converged": result.converged,
+            "cost": result.cost, "chi2_dof": result.chi2_dof, "dof": result.dof,
+            "process_noise": result.process_noise, "problems": list(result.problems),
+            "parametrization": result.parametrization, "derived": result.derived,
+            "derived_std": result.derived_std, "derived_cov": result.derived_cov,
+            "psf": None if psf is None else {
+                "shape": list(psf.table.shape), "oversampling": psf.oversampling, "flux": psf.flux,
+                "flux_std": psf.flux_std, "center": psf.center, "center_std": psf.center_std, "chi2": psf.chi2,
+                "rounds_kept": result.rounds_kept},
+            "seconds": round(seconds, 3)})))
     print(f"wrote {args.out}", file=report)
     return 0
 
@@ -976,6 +1057,18 @@ def _add_files(sub) -> None:
     rec.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
                      help="the largest recording to make, MiB of its arrays as float64, checked before the run: "
                           f"what estimate reads by default (default: {MAX_RECORDING_MIB})")
+    rec.add_argument("--excitation", choices=RECORD_EXCITATIONS, default="env",
+                     help="the inputs: env, the documented 1 Hz and 7 Hz sines (default); identification, the "
+                          "input for blur-env identify (docs/identify.md): a low-crest multisine on the record's "
+                          "harmonics around the plant's resonance, within the actuator's limits (|action| <= 1) "
+                          "with the spot's nominal path within --fraction of the sensor's room")
+    rec.add_argument("--lines", type=_count(1, 1000), default=None,
+                     help="--excitation identification: the multisine's sines, on distinct harmonics below the "
+                          "Nyquist frequency (default 12)")
+    rec.add_argument("--fraction", type=float, default=None,
+                     help="--excitation identification: the share of the sensor's room (to the edge, less 3 kernel "
+                          "sigmas) the nominal path may use, in (0, 1] (default 0.5; the rest is left for the "
+                          "mirror's own motion and the model's error)")
 
     est = _sub(sub, "estimate", "run an estimator on a recording: the fast-rate trajectory and covariances")
     est.add_argument("file", metavar="RECORDING.npz", help="the recording (docs/recording.md)")
@@ -998,9 +1091,19 @@ def _add_files(sub) -> None:
                      help="the identified model to write, a config (required; its directory is made)")
     idn.add_argument("--frames", type=_count(2, MAX_FRAMES), default=None,
                      help="identify from the first N frames (default: all)")
-    idn.add_argument("--kernel", choices=("scale", "none"), default="scale",
+    idn.add_argument("--plant", choices=("second_order", "canonical"), default="second_order",
+                     help="second_order: per axis the natural frequency, damping ratio and DC gain of a second-order "
+                          "nominal; canonical: per axis the observable canonical form's 2n coefficients a0..a(n-1), "
+                          "b0..b(n-1) of a nominal of any order n, with the natural frequency, damping, pole rates "
+                          "and DC gain derived from them (default: second_order)")
+    idn.add_argument("--lag", action="store_true",
+                     help="the mirror behind a first-order actuator lag p/(s+p): natural frequency, damping, DC gain "
+                          "and the lag's rate p (rad/s); the recording's plant must be third order, a mirror behind "
+                          "a lag (docs/identify.md); only with --plant second_order")
+    idn.add_argument("--kernel", choices=("scale", "sampled", "none"), default="scale",
                      help="scale: the kernel's brightness and width are identified too (factors of the recording's "
-                          "kernel); none: the kernel is held as recorded")
+                          "kernel); sampled: then a sampled PSF from the streaks, the plant refitted with it "
+                          "(written inline in the TOML); none: the kernel is held as recorded")
     idn.add_argument("--process-noise", type=_process_noise_arg, default=None, metavar="auto|Q",
                      help="how tightly consecutive frames are tied: a factor of the IBE's Q per frame period, or "
                           "auto, chosen from the frames by the evidence (about 1e-4 for a calibration without "

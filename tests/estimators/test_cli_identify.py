@@ -82,6 +82,50 @@ def test_identify_json_and_frames(recording, tmp_path, capsys):
     assert err.splitlines()[-1] == f"wrote {model}"
 
 
+def _strict_json(text: str):
+    """json.loads refusing NaN and Infinity (Python's default reads them: other parsers do not)."""
+    def refuse(name):
+        raise AssertionError(f"not JSON: {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_the_json_is_valid_with_a_repeated_poles_nan(recording, tmp_path, capsys, monkeypatch):
+    """A derived figure without a std (a repeated pole's NaN) is null in --json (a bare NaN is
+    not JSON), nan in the report and the TOML header; --json gives derived_cov too."""
+    import estimators.sysid as sysid
+    from estimators.sysid.result import Identification
+
+    rec = Recording.load(recording)
+    cov = np.diag([1e-4, 1e-6, 1e-6, 1e-6])
+    derived_cov = np.array([[np.nan, np.nan, np.nan], [np.nan, np.nan, np.nan], [np.nan, np.nan, 1e-6]])
+    result = Identification(
+        plants=rec.plants, camera=rec.camera, timing=rec.timing, axes=1,
+        names=("axis0.a0", "axis0.a1", "axis0.b0", "axis0.b1"), values=np.array([400.0, 40.0, 900.0, 0.0]),
+        cov=cov, x0=np.zeros((3, 2)), cost=1.0, iterations=2, converged=True, frames=3, chi2_dof=float("nan"),
+        parametrization="canonical", derived_names=("axis0.rate1", "axis0.rate2", "axis0.gain"),
+        derived_values=np.array([20.0, 20.0, 2.25]), derived_cov=derived_cov)
+    monkeypatch.setattr(sysid, "identify", lambda *a, **k: result)
+    model = tmp_path / "m.toml"
+    code, out, err = run(["identify", str(recording), "--out", str(model), "--json", "--frames", "3",
+                          "--plant", "canonical"], capsys)
+    assert code == 0, err
+    data = _strict_json(out)
+    assert data["derived_std"] == {"axis0.rate1": None, "axis0.rate2": None, "axis0.gain": pytest.approx(1e-3)}
+    assert data["derived_cov"][2] == [None, None, pytest.approx(1e-6)] and data["chi2_dof"] is None
+    assert np.array_equal(data["cov"], cov) and "+- nan" in err and "+- nan" in model.read_text()
+
+
+def test_the_json_of_a_real_fit_is_strict(recording, tmp_path, capsys):
+    model = tmp_path / "m.toml"
+    code, out, err = run(["identify", str(recording), "--out", str(model), "--frames", "3", "--json",
+                          "--plant", "canonical", "--force"], capsys)
+    assert code == 0, err
+    data = _strict_json(out)
+    k = len(data["derived"])
+    assert k == 3 and len(data["derived_cov"]) == k and all(len(row) == k for row in data["derived_cov"])
+    assert data["derived_std"]["axis0.gain"] == pytest.approx(data["derived_cov"][2][2] ** 0.5)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "model.npz"], "--out"),
     (["--frames", "1"], "--frames"),
@@ -260,3 +304,76 @@ def test_a_poor_fit_writes_nothing_unless_forced(recording, tmp_path, capsys):
     code, out, err = run(["identify", blank, "--out", str(model), "--force"], capsys)
     assert code == 0 and out.splitlines()[-1] == f"wrote {model}"
     assert "# WARNING:" in model.read_text()
+
+
+@pytest.fixture(scope="module")
+def lag_recording(tmp_path_factory):
+    """A recording of the paper's mirror behind a 50 /s actuator lag whose model is off (the
+    mirror 5 % stiffer, the lag 7 % faster)."""
+    from estimators.experiments.episode import paper_setup
+    from estimators.experiments.logs import record
+
+    def plant(w, z, p):
+        return Plant(A=[[0.0, -w * w, 2.25 * w * w / 900.0], [1.0, -2 * z * w, 0.0], [0.0, 0.0, -p]],
+                     B=[[0.0], [0.0], [p]], C=[[0.0, 900.0, 0.0]])
+
+    rec = record(paper_setup(plant=plant(20.0, 0.015, 50.0), frames=6), 4)
+    path = tmp_path_factory.mktemp("lag") / "lag.npz"
+    dataclasses.replace(rec, plants=(plant(21.0, 0.015, 53.5),)).save(path)
+    return path
+
+
+def test_identify_a_canonical_plant_and_a_lag_and_estimate_on_them(recording, lag_recording, tmp_path, capsys):
+    """--plant canonical (the coefficients, the derived figures) on the second-order recording,
+    --lag and --plant canonical on the lag recording; each model reloads in estimate --model."""
+    for rec, options, names in (
+        (recording, ["--plant", "canonical"], ["axis0.a0", "axis0.a1", "axis0.b0", "axis0.b1"]),
+        (lag_recording, ["--lag"], ["axis0.natural_frequency", "axis0.damping", "axis0.gain", "axis0.lag_rate"]),
+        (lag_recording, ["--plant", "canonical"], [f"axis0.{c}{k}" for c in "ab" for k in range(3)]),
+    ):
+        model = tmp_path / f"{rec.stem}{''.join(options)}.toml"
+        code, out, err = run(["identify", str(rec), "--out", str(model), "--json", *options], capsys)
+        assert code == 0, err
+        data = json.loads(out)
+        assert data["names"][: len(names)] == names, options
+        derived = set(data["derived"])
+        if "--lag" in options:
+            assert data["parametrization"] == "lag" and derived == set()
+            assert abs(data["params"]["axis0.lag_rate"] - 50.0) < 3 * data["std"]["axis0.lag_rate"]
+        else:
+            assert data["parametrization"] == "canonical" and "derived from them:" in err
+            assert {"axis0.natural_frequency", "axis0.damping", "axis0.gain"} <= derived
+            assert abs(data["derived"]["axis0.natural_frequency"] - 20.0) < 3 * data["derived_std"][
+                "axis0.natural_frequency"]
+        kwargs = load_config(model)
+        assert kwargs["plant"][0].n == Recording.load(rec).plants[0].n
+        est = tmp_path / f"{model.stem}.npz"
+        code, out, err = run(["estimate", str(rec), "--out", str(est), "--figure", "", "--model", str(model)], capsys)
+        assert code == 0 and "with the model of" in out, err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--plant", "cubic"], "--plant"),
+    (["--plant", "canonical", "--lag"], "--lag"),
+])
+def test_bad_plant_options_exit_2_before_the_work(argv, message, recording, tmp_path, capsys, no_identify,
+                                                  monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["identify", str(recording), "--out", "m.toml", *argv])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_lag_on_a_second_order_recording_exits_2_before_the_fit(recording, lag_recording, tmp_path, capsys,
+                                                                  no_identify):
+    code, _, err = run(["identify", str(recording), "--out", str(tmp_path / "m.toml"), "--lag"], capsys)
+    assert code == 2 and "mirror behind a first-order lag" in err and "order 2" in err
+    code, _, err = run(["identify", str(lag_recording), "--out", str(tmp_path / "m.toml")], capsys)
+    assert code == 2 and "second-order plants, got order 3" in err and "lag=True" in err
+    assert not (tmp_path / "m.toml").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["identify", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for option in ("--plant", "canonical", "--lag", "p/(s+p)"):
+        assert option in text, option

@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.linalg import cho_solve, lapack
 from scipy.optimize import least_squares, nnls
 
@@ -290,7 +290,8 @@ NOISE_FIT_ITERATIONS = 8
 
 @dataclass(frozen=True, eq=False)
 class PsfCalibration:
-    """A PSF measured from still frames (:func:`calibrate_psf`), with its uncertainty.
+    """A PSF measured from still frames (:func:`calibrate_psf`) or from streaks along known
+    paths (:func:`estimators.sysid.psf.psf_from_streaks`), with its uncertainty.
 
     Attributes:
         kernel: the :class:`~blur_env.kernel.SampledKernel` to give a Camera: ``table``
@@ -478,7 +479,7 @@ def calibrate_psf(
     bg, mode = _psf_inputs(F, background, camera, mode)
     d, stepped = _psf_offsets(offsets, J, H)
     o = _psf_oversampling(oversampling, d, stepped, J, H)
-    half = None if size is None else _size("size", size) / 2.0
+    half = None if size is None else psf_size("size", size) / 2.0
     if regularization is None:
         regularization = DEFAULT_PSF_REGULARIZATION["integrated" if o > 1 and mode == "integrated" else "other"]
     alpha = number("regularization", regularization, nonnegative=True)
@@ -650,13 +651,16 @@ def _psf_oversampling(oversampling, d: np.ndarray, stepped: bool, J: int, H: int
 
 
 @dataclass(frozen=True)
-class _PsfGrid:
+class PsfGrid:
+    """Where a PSF table sits: shared by :func:`calibrate_psf` and the table from streaks
+    (:func:`estimators.sysid.psf.psf_from_streaks`)."""
+
     anchor: np.ndarray  # (2,) pixels: where sample (mx, my) sits at offset 0
     half: tuple  # (mx, my): the middle sample's index per axis
     shape: tuple  # (h, w) samples
 
 
-def _psf_grid(data: _PsfData, d: np.ndarray, o: int, half, size) -> _PsfGrid:
+def _psf_grid(data: _PsfData, d: np.ndarray, o: int, half, size) -> PsfGrid:
     """The table's placement and extent (module constants); ``half`` the checked ``size / 2``
     (None: the default). Every sample lies on the sensor in some frame (an explicit ``size``
     that reaches beyond the frames is refused: no pixel would see its outer samples)."""
@@ -700,10 +704,12 @@ def _psf_grid(data: _PsfData, d: np.ndarray, o: int, half, size) -> _PsfGrid:
             f"({anchor[0]:g}, {anchor[1]:g}), beyond the frames ({'W' if k == 0 else 'H'} = {(W, H)[k]} pixels, "
             f"at the offsets given): no pixel sees the table's outer samples. Lower size to at most "
             f"{2 * float(reach[k]):g} along {'xy'[k]}, or use frames with the spot farther from the edge", "size")
-    return _PsfGrid(anchor, (m[0], m[1]), (2 * m[1] + 1, 2 * m[0] + 1))
+    return PsfGrid(anchor, (m[0], m[1]), (2 * m[1] + 1, 2 * m[0] + 1))
 
 
-def _size(name: str, value) -> np.ndarray:
+def psf_size(name: str, value) -> np.ndarray:
+    """A table's extent ``value`` (a number or a pair (x, y) of pixels) as (2,), checked
+    (InvalidValueError naming ``name``); shared with :func:`estimators.sysid.psf.psf_from_streaks`."""
     s = real_array(name, value)
     if s.ndim == 0:
         s = np.array([float(s), float(s)])
@@ -732,7 +738,7 @@ def _default_half(data: _PsfData, anchor: np.ndarray) -> np.ndarray:
 class _PsfDesign:
     """The per-axis operators of every frame: ``E_j = Te A_y(j) T A_x(j)^T``."""
 
-    def __init__(self, grid: _PsfGrid, d: np.ndarray, o: int, mode: str, shape: tuple) -> None:
+    def __init__(self, grid: PsfGrid, d: np.ndarray, o: int, mode: str, shape: tuple) -> None:
         H, W = shape
         mx, my = grid.half
         h, w = grid.shape
@@ -934,8 +940,17 @@ def _psf_noise_fit(data: _PsfData, fit: _PsfFit, expected: np.ndarray, share: np
     return c0, float(c[1])
 
 
-def _psf_result(fit: _PsfFit, design: _PsfDesign, grid: _PsfGrid, o: int, alpha: float, coeffs: tuple,
-                J: int, rtol: float, threshold: float) -> PsfCalibration:
+def _psf_result(fit: _PsfFit, design: _PsfDesign, grid: PsfGrid, o: int, alpha: float, coeffs: tuple,
+                J: int, rtol: float, threshold: float, *, connected: bool = False) -> PsfCalibration:
+    """The :class:`PsfCalibration` of ``fit``: the kernel's table keeps the samples above
+    ``threshold`` std; with ``connected`` only those joined to the brightest kept one through
+    kept samples with gaps of at most two samples between them (the kept mask grown by one
+    sample along each axis, then its 4-connected component). An isolated noise sample in the dark wings
+    (1.5 std keeps 7 % of them; a large default extent holds many) would widen the kernel:
+    on a 2-D Gaussian of std 1.5 px, 29 x 29 samples, the kernel's std came out 3.1 px, and
+    1.5-1.6 px with them dropped. A single sample below the threshold does not cut a ring
+    or a wing off (on a row, without the bridge, one does: the IBE's error on the
+    identified model of a 15 px Gaussian tripled)."""
     h, w = design.shape
     T, C = fit.T, fit.C
     ix, kx = _axis_integrals(w, o)
@@ -955,7 +970,12 @@ def _psf_result(fit: _PsfFit, design: _PsfDesign, grid: _PsfGrid, o: int, alpha:
     std = np.sqrt(np.maximum(np.diag(C), 0.0)).reshape(h, w)
     # the kernel's table: samples not significantly above 0 are noise (clipping only the
     # negative ones would leave a pedestal of 0.4 std per noise sample, dimming the core)
-    psf = np.where(T > threshold * std, T, 0.0)
+    keep = T > threshold * std
+    if connected and np.any(keep):  # the component of the brightest kept sample, gaps of 1-2 samples bridged
+        cross = ndimage.generate_binary_structure(2, 1)
+        labels, _ = ndimage.label(ndimage.binary_dilation(keep, cross), structure=cross)
+        keep &= labels == labels.flat[int(np.argmax(np.where(keep, T, -np.inf)))]
+    psf = np.where(keep, T, 0.0)
     if not np.any(psf > 0):
         raise ValueError(
             "calibrate_psf: no sample of the fitted PSF stands above its noise: the frames do not show a spot"

@@ -28,6 +28,7 @@ from blur_env import Camera, GaussianKernel, Plant, SampledKernel, Timing
 from blur_env.cli import excitation
 from blur_env.config import config_to_dict
 from blur_env.plant import discretize, matrix_powers
+from blur_env.validation import real_array
 
 from ..core.lifting import fast_trajectory, lift
 
@@ -110,8 +111,8 @@ def _start_state(env: gym.Env, seed: int) -> np.ndarray:
 START = ("paper", "env")
 
 
-def simulate(env_kwargs: dict, seed: int, start: str = "paper") -> Episode:
-    """Run one episode of ``env_kwargs`` under the documented excitation and start.
+def simulate(env_kwargs: dict, seed: int, start: str = "paper", actions: np.ndarray | None = None) -> Episode:
+    """Run one episode of ``env_kwargs`` under the documented excitation (or ``actions``) and start.
 
     Args:
         env_kwargs: the env's arguments (the world); ``control_steps`` must be 1 (the
@@ -120,14 +121,20 @@ def simulate(env_kwargs: dict, seed: int, start: str = "paper") -> Episode:
         start: ``"paper"``, the experiments' start (the env's seeded draw rescaled to a free
             output of a quarter of the room, :data:`START_FRACTION`), or ``"env"``, the env's
             own seeded start (``env.reset(seed=seed)``, as ``blur-env simulate`` runs it).
+        actions: the env's normalized actions of fast steps 0, 1, ... (K, axes), at least
+            the episode's ``start_step + J N`` of them, each in [-1, 1] (e.g. an
+            identification input, :func:`estimators.sysid.identification_excitation`, over
+            the env's ``action_scale``); None: ``blur_env.cli.excitation``.
 
     Returns:
         The :class:`Episode`; the frames whose period the episode completed (all J unless
         the spot left the sensor).
 
     Raises:
+        InvalidInputError: ``actions`` not real numbers (field ``"simulate: actions"``).
         ValueError: no frame was delivered (the spot left the sensor first), ``control_steps``
-            not 1, an unknown ``start``, or a bad argument of the env (its own message).
+            not 1, an unknown ``start``, ``actions`` too few, of the wrong shape, not finite or
+            outside [-1, 1], or a bad argument of the env (its own message).
     """
     if start not in START:
         raise ValueError(f"simulate: start must be one of {', '.join(START)}, got {start!r}")
@@ -141,7 +148,7 @@ def simulate(env_kwargs: dict, seed: int, start: str = "paper") -> Episode:
         _, info = env.reset(seed=seed, options=options)
         tf, axes = base.timing.tf, base.axes
         total = base.timing.start_step + (base.max_frames or PAPER_FRAMES) * base.timing.frame_steps
-        actions = excitation(np.arange(total), tf, axes)
+        actions = excitation(np.arange(total), tf, axes) if actions is None else _actions(actions, total, axes)
         states, inputs, frames = [np.asarray(info["state"], float)], [], []
         terminated = False
         for k in range(total):
@@ -171,6 +178,17 @@ def simulate(env_kwargs: dict, seed: int, start: str = "paper") -> Episode:
         terminated=bool(terminated),
         env_kwargs=dict(env_kwargs),
     )
+
+
+def _actions(actions: np.ndarray, total: int, axes: int) -> np.ndarray:
+    """``simulate``'s ``actions`` checked: (>= total, axes) finite normalized actions in [-1, 1]."""
+    a = real_array("simulate: actions", actions, finite=False)  # finiteness below, without the array's repr
+    if a.ndim != 2 or a.shape[1] != axes or len(a) < total:
+        raise ValueError(f"simulate: actions must be ({total} or more, {axes}) normalized actions, got shape {a.shape}")
+    a = a[:total]
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0):
+        raise ValueError("simulate: actions must be finite and within the env's [-1, 1]")
+    return a.astype(np.float32)
 
 
 def _lifted(base):

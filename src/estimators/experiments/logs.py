@@ -13,6 +13,7 @@ import io
 
 import numpy as np
 
+from blur_env.errors import InvalidValueError
 from blur_env.files import atomic_write_bytes
 from blur_env.plant import matrix_powers
 
@@ -26,12 +27,43 @@ __all__ = ["ESTIMATE_KEYS", "estimate", "record", "save_estimate"]
 ESTIMATE_KEYS = ("trajectory", "trajectory_cov", "x_prior", "P_prior", "x_post", "P_post", "cost", "skipped")
 
 
-def record(env_kwargs: dict, seed: int, config: dict | None = None) -> Recording:
+def record(env_kwargs: dict, seed: int, config: dict | None = None, actions: np.ndarray | None = None,
+           excitation: str | None = None, excitation_options: dict | None = None) -> Recording:
     """One simulated episode as a recording: the world's frames, the estimators' model
-    (the world's stray light left out, as an unknown), and the truth."""
-    episode = simulate(env_kwargs, seed)
+    (the world's stray light left out, as an unknown), and the truth.
+
+    Args:
+        env_kwargs: the world (``gym.make("TipTiltMirror-v0", **env_kwargs)``).
+        seed: the episode's seed.
+        config: the world as a config dict, kept as ``metadata["world"]``.
+        actions: None, the documented excitation; else :func:`.episode.simulate`'s
+            normalized actions, given with their name ``excitation``.
+        excitation: the name of ``actions`` (``metadata["excitation"]``; e.g.
+            ``"identification"``): given with ``actions`` and only with them.
+        excitation_options: what shaped ``actions`` (``metadata["excitation_options"]``,
+            e.g. ``{"lines": 12, "fraction": 0.5}``); only with ``excitation``.
+
+    Returns:
+        The recording.
+
+    Raises:
+        InvalidValueError: ``actions`` without ``excitation`` or the reverse, or
+            ``excitation_options`` without them.
+    """
+    if (actions is None) != (excitation is None):
+        given, missing = ("actions", "excitation") if excitation is None else ("excitation", "actions")
+        raise InvalidValueError(f"record: {given} given without {missing}: give the actions and the excitation "
+                                "that names them, both or neither", f"record: {missing}")
+    if excitation_options is not None and excitation is None:
+        raise InvalidValueError("record: excitation_options without an excitation they shaped",
+                                "record: excitation_options")
+    episode = simulate(env_kwargs, seed, actions=actions)
     model = estimator_model(env_kwargs)
     metadata = {"source": "blur-env record", "seed": int(seed), "terminated": episode.terminated}
+    if excitation is not None:
+        metadata["excitation"] = str(excitation)
+        if excitation_options is not None:
+            metadata["excitation_options"] = dict(excitation_options)
     if config is not None:
         metadata["world"] = config
     return Recording(

@@ -1,7 +1,9 @@
 """System identification from blur: the plant and the kernel from a recording's streaks.
 
-- :mod:`.model`: the parametrization (per axis natural frequency, damping ratio, DC gain in
-  the nominal's coordinates) and the exact sensitivities of its lifted matrices.
+- :mod:`.model`: the parametrizations of an axis in the nominal's coordinates (natural
+  frequency, damping ratio and DC gain; with an actuator lag's rate; or the observable
+  canonical form's coefficients of any order) and the exact sensitivities of their lifted
+  matrices.
 - :mod:`.identify`: :func:`~estimators.sysid.identify.identify`, maximum likelihood with
   every frame's x(j, 0) by Levenberg-Marquardt on the block-arrow normal equations, the
   process noise chosen by the evidence; a poor fit warns

@@ -1,10 +1,13 @@
 """System identification from blur: maximum likelihood of the plant and kernel from whole streaks.
 
 The unknowns are every frame's start ``x_j = x(j, 0)`` (``j < J``) and the parameters
-``theta``: per axis the natural frequency, damping ratio and DC gain
-(:mod:`estimators.sysid.model`), and the kernel's log brightness ``log f`` and log width
-``log s`` (one isotropic width on a one-row sensor, ``log sx, log sy`` on a 2-D one) of
-``kernel.scaled(f, s)``. The cost is the negative log-likelihood of the IBE's own model::
+``theta``: per axis the natural frequency, damping ratio and DC gain (with ``lag=True`` also
+an actuator lag's rate; with ``plant="canonical"`` instead the observable canonical form's
+``2 n`` coefficients of a plant of any order: :mod:`estimators.sysid.model`, whose
+:class:`~estimators.sysid.model.Parametrization` is all this module uses), and the kernel's
+log brightness ``log f`` and log width ``log s`` (one isotropic width on a one-row sensor,
+``log sx, log sy`` on a 2-D one) of ``kernel.scaled(f, s)``. The cost is the negative
+log-likelihood of the IBE's own model::
 
     L = 1/2 sum_j sum_pix (Y_j - C_hat(x_j, u_j; theta))^2 / var_j
       + 1/2 sum_{j<J-1} e_j^T Q^-1 e_j          e_j = x_{j+1} - As(theta) x_j - Bs(theta) u_j
@@ -44,9 +47,11 @@ is near 1 when the model fits the frames. :func:`identify` warns
 (:class:`IdentificationWarning`) when it is above :data:`CHI2_LIMIT`, when the continuity
 residuals alone are far beyond their process noise (their chi-square's probability below
 :data:`TIE_P_VALUE`: a given ``q`` too small for a disturbed recording), when a natural
-frequency or damping ratio ran to its bound 0 (below :data:`BOUND_FRACTION` of the
-nominal's), when a parameter is not determined (a relative standard deviation above
-:data:`UNDETERMINED`, the damping ratio's above 1), and when the fit did not converge; it
+frequency, damping ratio or lag rate ran to its bound 0 (below :data:`BOUND_FRACTION` of the
+nominal's), when a parameter is not determined (a standard deviation above :data:`UNDETERMINED`
+times its magnitude, the damping ratio's above its value, a canonical coefficient's magnitude
+:meth:`~estimators.sysid.model.CanonicalModel.scales`), when an axis's identified plant is
+unstable while its nominal is stable, and when the fit did not converge; it
 raises :class:`IdentificationError` when the Fisher information is singular or degenerate
 (the condition number of the parameters' correlation matrix above :data:`MAX_CONDITION`:
 a spot that never moves).
@@ -86,16 +91,17 @@ from blur_env.validation import ModelWarning, integer, number
 
 from ..core.streak import FAR_OFF_SENSOR
 from ..recording.archive import Recording
-from .model import PLANT_PARAMETERS, AxisModel, axis_sensitivity
+from .model import PARAMETRIZATIONS, Parametrization, axis_sensitivity, parametrization
 from .result import Identification
 
 __all__ = ["identify", "IdentificationError", "IdentificationWarning", "PLANTS", "KERNELS", "PROCESS_NOISE_GRID",
            "CHI2_LIMIT", "BOUND_FRACTION", "UNDETERMINED", "MAX_CONDITION", "TIE_P_VALUE"]
 
-#: The plant parametrizations :func:`identify` knows.
-PLANTS = ("second_order",)
-#: The kernel parametrizations: the recording's kernel scaled in brightness and width, or fixed.
-KERNELS = ("scale", None)
+#: The plant parametrizations :func:`identify` knows (:mod:`estimators.sysid.model`).
+PLANTS = PARAMETRIZATIONS
+#: The kernel parametrizations: the recording's kernel scaled in brightness and width, a
+#: sampled PSF from the streaks (:mod:`estimators.sysid.psf`), or fixed.
+KERNELS = ("scale", "sampled", None)
 #: The process noise's factors (times the IBE's ``Q``) whose evidence is compared when
 #: ``process_noise`` is not given, loose to tight (the continuation's order).
 PROCESS_NOISE_GRID = tuple(10.0**k for k in range(0, -5, -1))
@@ -147,7 +153,7 @@ def _kernel_names(camera: Camera) -> tuple[str, ...]:
 class _Problem:
     """The cost, residuals and normal equations of one recording (the module's equations)."""
 
-    def __init__(self, rec: Recording, J: int, models: list[AxisModel], kernel: str | None, Q: np.ndarray):
+    def __init__(self, rec: Recording, J: int, models: list[Parametrization], kernel: str | None, Q: np.ndarray):
         self.timing, self.camera, self.axes = rec.timing, rec.camera, rec.axes
         self.models = models
         self.n = models[0].nominal.n
@@ -162,7 +168,9 @@ class _Problem:
         self.n_valid = int(np.count_nonzero(valid))
         self.Y0 = np.where(valid, self.Y, 0.0)
         self.kernel_names = _kernel_names(self.camera) if kernel is not None else ()
-        self.n_plant = len(PLANT_PARAMETERS) * self.axes
+        self.p = models[0].size  # every axis's parametrization is of one kind and order
+        self.kind = models[0].kind
+        self.n_plant = self.p * self.axes
         self.n_theta = self.n_plant + len(self.kernel_names)
         L = np.linalg.cholesky(Q)
         self.Q = Q
@@ -171,7 +179,7 @@ class _Problem:
 
     # the model --------------------------------------------------------------------------
     def plant_theta(self, theta: np.ndarray) -> list[np.ndarray]:
-        p = len(PLANT_PARAMETERS)
+        p = self.p
         return [theta[a * p : (a + 1) * p] for a in range(self.axes)]
 
     def kernel_of(self, theta: np.ndarray):
@@ -183,10 +191,12 @@ class _Problem:
         return base.scaled(math.exp(logs[0]), width)
 
     def admissible(self, theta: np.ndarray) -> bool:
-        """Parameters the model can use: positive natural frequencies and damping ratios, a
-        kernel within the camera's limits (a step beyond is refused like a cost increase)."""
-        for t in self.plant_theta(theta):
-            if not (np.all(np.isfinite(t)) and t[0] > 0 and t[1] > 0):
+        """Parameters the model can use: every axis's as its parametrization admits them
+        (positive natural frequencies, damping ratios and lag rates; a canonical plant that
+        stays finite over a frame), a kernel within the camera's limits (a step beyond is
+        refused like a cost increase)."""
+        for model, t in zip(self.models, self.plant_theta(theta)):
+            if not model.admissible(t):
                 return False
         if self.kernel_names:
             try:
@@ -203,7 +213,7 @@ class _Problem:
         T = np.zeros((J, Ne, 2, self.nx + self.n_plant)) if jacobian else None
         D = np.zeros((max(J - 1, 0), self.nx, self.n_plant)) if jacobian else None
         F = np.zeros((self.nx, self.nx))
-        p = len(PLANT_PARAMETERS)
+        p = self.p
         for a, (model, t) in enumerate(zip(self.models, self.plant_theta(theta))):  # axes, not steps
             sens = axis_sensitivity(model, t, self.timing)
             lf = sens.lifted
@@ -365,9 +375,13 @@ def _check(recording, frames, plant, kernel, lag, max_iter) -> tuple[int, int]:
         raise InvalidValueError(f"identify: plant must be one of {', '.join(PLANTS)}, got {plant!r}",
                                 "identify: plant")
     if kernel not in KERNELS:
-        raise InvalidValueError(f"identify: kernel must be 'scale' or None, got {kernel!r}", "identify: kernel")
-    if lag is not False:
-        raise InvalidValueError(f"identify: lag must be False (an actuator lag is not identified yet), got {lag!r}",
+        raise InvalidValueError(f"identify: kernel must be 'scale', 'sampled' or None, got {kernel!r}",
+                                "identify: kernel")
+    if not isinstance(lag, (bool, np.bool_)):
+        raise InvalidInputError(f"identify: lag must be True or False, got {lag!r}", "identify: lag")
+    if lag and plant != "second_order":
+        raise InvalidValueError(f"identify: lag=True identifies the mirror behind a lag (plant='second_order'), "
+                                f"got plant={plant!r} (a canonical plant of order 3 holds a lag already)",
                                 "identify: lag")
     return J, integer("identify: max_iter", max_iter, 1, 10_000)
 
@@ -391,11 +405,23 @@ def identify(
             (:class:`~estimators.recording.archive.Recording`).
         frames: use the first ``frames`` frames (at least 2; None: all).
         plant: ``"second_order"``: per axis the natural frequency, damping ratio and DC gain
-            in the nominal's coordinates (:mod:`estimators.sysid.model`).
+            in the nominal's coordinates (:mod:`estimators.sysid.model`); ``"canonical"``:
+            per axis the observable canonical form's ``2 n`` coefficients ``a_0 .. a_{n-1}``,
+            ``b_0 .. b_{n-1}`` of a nominal of any order ``n`` (observable from its output),
+            with the physical figures derived from them
+            (:attr:`~estimators.sysid.result.Identification.derived`).
         kernel: ``"scale"``: the recording's kernel scaled in brightness and width
             (``kernel.scaled(f, s)``; one width on a one-row sensor, two on a 2-D one);
-            None: the kernel is held as recorded.
-        lag: an actuator lag (not identified yet: only False).
+            ``"sampled"``: the scale fit, then a :class:`~blur_env.kernel.SampledKernel`
+            from the streaks at its paths and the plant and states refitted with it held,
+            once or twice (:func:`~estimators.sysid.psf.identify_sampled`; the result's
+            ``psf`` its uncertainty); None: the kernel is held as recorded.
+        lag: the mirror behind a first-order actuator lag ``k p / (s + p)``: per axis the
+            mirror's natural frequency, damping ratio, the DC gain and the lag's rate ``p``
+            (rad/s, ``axis{a}.lag_rate``). The nominal must be third order, a mirror behind a
+            lag (:class:`~estimators.sysid.model.LagModel`); a second-order nominal is
+            refused (a lag state would change the state count, and with it every frame's
+            ``x(j, 0)`` and the recording's states). Only with ``plant="second_order"``.
         process_noise: the covariance ``Q`` per frame period that ties consecutive frames.
             None (default): ``q`` times the IBE's default ``Q`` of the nominal model, ``q``
             chosen from the data by the evidence over :data:`PROCESS_NOISE_GRID` (the
@@ -418,19 +444,38 @@ def identify(
 
     Warns:
         IdentificationWarning: a poor fit (``chi2 / dof`` above :data:`CHI2_LIMIT`, a
-            parameter at its bound or undetermined, no convergence), one warning per problem.
+            parameter at its bound or undetermined, no convergence, an identified plant
+            unstable while its nominal is stable, derived figures of repeated poles without a
+            standard deviation), one warning per problem. An unstable identified plant is
+            said once, by this warning (not also by the
+            :class:`~blur_env.validation.ModelWarning` of its
+            :class:`~blur_env.plant.Plant`).
 
     Raises:
         InvalidInputError: an argument of the wrong kind.
         InvalidValueError: an argument out of range, or a nominal plant the parametrization
-            cannot take (:meth:`~estimators.sysid.model.AxisModel.from_plant`).
+            cannot take (:func:`~estimators.sysid.model.parametrization`: the field
+            ``recording.plants[a]``).
         IdentificationError: (a ValueError) the Fisher information is singular or
             degenerate (the frames do not determine the parameters: a spot that never
             moves, a sensor it never reaches).
+        ValueError: with ``kernel="sampled"``, the streaks at the identified paths do not
+            determine the table or show no spot
+            (:func:`~estimators.sysid.psf.psf_from_streaks`).
     """
     J, max_iter = _check(recording, frames, plant, kernel, lag, max_iter)
     tol = number("identify: tol", tol, positive=True)
-    models = [AxisModel.from_plant(p, f"recording.plants[{a}]") for a, p in enumerate(recording.plants)]
+    if kernel == "sampled":  # the scale fit and the table from the streaks, alternated (sysid.psf)
+        from .psf import identify_sampled
+
+        result = identify_sampled(identify, recording, frames=J, plant=plant, lag=lag, process_noise=process_noise,
+                                  x0=x0, max_iter=max_iter, tol=tol)
+        for problem in result.problems:
+            warnings.warn(IdentificationWarning(f"identify: {problem}", "identify"), stacklevel=2)
+        return result
+    period = recording.timing.frame_steps * recording.timing.tf
+    models = [parametrization(p, plant, bool(lag), f"recording.plants[{a}]", period)
+              for a, p in enumerate(recording.plants)]
     nominal_Q, X = _start(recording, J, x0)
     Q = _process_noise(process_noise, nominal_Q)
     theta = None
@@ -447,13 +492,13 @@ def identify(
                 theta, X, record = _levenberg_marquardt(prob, theta, X, max_iter, tol)
                 iterations += record["iterations"]
             fit = (prob, theta, X, dict(record, iterations=iterations))
-    result = _result(recording, *fit, nominal_Q)
+        result = _result(recording, *fit, nominal_Q)  # its plants' ModelWarning: said among the problems
     for problem in result.problems:
         warnings.warn(IdentificationWarning(f"identify: {problem}", "identify"), stacklevel=2)
     return result
 
 
-def _theta0(models: list[AxisModel], prob: _Problem) -> np.ndarray:
+def _theta0(models: list[Parametrization], prob: _Problem) -> np.ndarray:
     """The nominal's parameters: every axis's, the kernel's factors 1 (logs 0)."""
     return np.concatenate([m.theta0 for m in models] + [np.zeros(len(prob.kernel_names))])
 
@@ -576,8 +621,8 @@ def _levenberg_marquardt(prob: _Problem, theta, X, max_iter: int, tol: float):
 
 def _result(rec: Recording, prob: _Problem, theta, X, record, nominal_Q) -> Identification:
     names, values, scale = [], [], []
-    for a, t in enumerate(prob.plant_theta(theta)):
-        for name, v in zip(PLANT_PARAMETERS, t):
+    for a, (model, t) in enumerate(zip(prob.models, prob.plant_theta(theta))):
+        for name, v in zip(model.names, t):
             names.append(f"axis{a}.{name}")
             values.append(float(v))
             scale.append(1.0)
@@ -596,8 +641,10 @@ def _result(rec: Recording, prob: _Problem, theta, X, record, nominal_Q) -> Iden
     q = float(ratio[0, 0]) if np.allclose(ratio, ratio[0, 0] * np.eye(len(ratio)), rtol=1e-9) else None
     plants = tuple(m.plant(t) for m, t in zip(prob.models, prob.plant_theta(theta)))
     camera = dataclasses.replace(rec.camera, kernel=prob.kernel_of(theta))
-    nominal = np.concatenate([m.theta0 for m in prob.models])
-    problems = _problems(names, np.array(values), cov, nominal, chi2_dof, bool(record["converged"]))
+    checks = _checks(prob, theta, np.array(values))
+    problems = _problems(names, np.array(values), cov, checks, chi2_dof, bool(record["converged"]))
+    derived = _derived(prob, theta, cov)
+    problems += _no_std_problems(derived)
     if ties and record["tie"] > chi2_distribution.isf(TIE_P_VALUE, ties):
         problems.insert(1 if chi2_dof > CHI2_LIMIT else 0,
                         f"the continuity residuals x(j+1, 0) - As x(j, 0) - Bs u(j) are {tie_dof:.3g} times their "
@@ -609,8 +656,53 @@ def _result(rec: Recording, prob: _Problem, theta, X, record, nominal_Q) -> Iden
         values=np.array(values), cov=cov, x0=X, cost=float(record["cost"]),
         iterations=int(record["iterations"]), converged=bool(record["converged"]), frames=prob.J,
         chi2_dof=float(chi2_dof), dof=int(dof), tie_chi2=float(tie_dof), process_noise=q, Q=prob.Q,
-        problems=tuple(problems),
+        problems=tuple(problems), parametrization=prob.kind, **derived,
     )
+
+
+def _derived(prob: _Problem, theta: np.ndarray, cov: np.ndarray) -> dict:
+    """The physical figures derived from every axis's parameters (``axis{a}.<name>``, the
+    parametrization's :meth:`~estimators.sysid.model.Parametrization.derived`) and their
+    covariance by the delta method, ``G cov G^T``."""
+    names, values, rows = [], [], []
+    p = prob.p
+    for a, (model, t) in enumerate(zip(prob.models, prob.plant_theta(theta))):
+        dn, dv, dj = model.derived(t)
+        names += [f"axis{a}.{n}" for n in dn]
+        values += [float(v) for v in dv]
+        G = np.zeros((len(dn), cov.shape[0]))
+        G[:, a * p:(a + 1) * p] = dj
+        rows.append(G)
+    G = np.vstack(rows)
+    return {"derived_names": tuple(names), "derived_values": np.array(values), "derived_cov": G @ cov @ G.T}
+
+
+def _no_std_problems(derived: dict) -> list[str]:
+    """The problem of derived figures without a standard deviation (a repeated pole's: NaN
+    rows of :meth:`~estimators.sysid.model.CanonicalModel.derived`), none when every one has it."""
+    no_std = [n for n, v in zip(derived["derived_names"], np.diag(derived["derived_cov"])) if not np.isfinite(v)]
+    if not no_std:
+        return []
+    return [f"{', '.join(no_std)}: repeated poles: their figures have no delta-method std (NaN)"]
+
+
+def _checks(prob: _Problem, theta: np.ndarray, values: np.ndarray) -> dict:
+    """Per parameter the nominal value, whether it is bounded below by 0 and the standard
+    deviation above which it is undetermined (the parametrization's
+    :meth:`~estimators.sysid.model.Parametrization.std_limits`; a kernel factor's
+    :data:`UNDETERMINED` times its value), and the axes whose identified plant is unstable."""
+    nominal, bounded, limits, reasons, unstable = [], [], [], [], []
+    for a, (model, t) in enumerate(zip(prob.models, prob.plant_theta(theta))):
+        nominal += list(model.theta0)
+        bounded += [i in model.bounded for i in range(model.size)]
+        limits += list(model.std_limits(t, UNDETERMINED))
+        reasons += [model.limit_reason(i, UNDETERMINED) for i in range(model.size)]
+        if model.unstable(t):
+            unstable.append((a, np.linalg.eigvals(model.matrices(t)[0])))
+    k = len(prob.kernel_names)
+    return {"nominal": np.array(nominal + [1.0] * k), "bounded": np.array(bounded + [False] * k, dtype=bool),
+            "limits": np.array(limits + list(UNDETERMINED * np.abs(values[prob.n_plant:]))), "unstable": unstable,
+            "reasons": reasons + [f"{UNDETERMINED:g} times its value"] * k}
 
 
 def _degenerate(names: list[str], cov: np.ndarray) -> None:
@@ -632,25 +724,30 @@ def _degenerate(names: list[str], cov: np.ndarray) -> None:
         )
 
 
-def _problems(names, values, cov, nominal, chi2_dof: float, converged: bool) -> list[str]:
-    """What makes a fit poor (module docstring), one sentence each."""
+def _problems(names, values, cov, checks: dict, chi2_dof: float, converged: bool) -> list[str]:
+    """What makes a fit poor (module docstring), one sentence each; ``checks`` is
+    :func:`_checks`'s."""
     out = []
     if chi2_dof > CHI2_LIMIT:
         out.append(f"the model does not fit the frames: chi2 per degree of freedom {chi2_dof:.4g}, above "
                    f"{CHI2_LIMIT:g} (1 when it fits; a kernel of another shape, light the camera model does not "
                    f"have, a disturbance the process noise does not cover?)")
+    for a, poles in checks["unstable"]:
+        worst = poles[int(np.argmax(poles.real))]
+        out.append(f"axis {a}'s identified plant is unstable (its pole {worst:.4g} has a positive real part) while "
+                   f"the nominal is stable: the frames do not pin its poles down (fewer parameters, more frames?)")
     std = np.sqrt(np.diag(cov))
+    nominal = checks["nominal"]
     for i, name in enumerate(names):
-        kind = name.split(".", 1)[1]
-        if i < len(nominal) and kind in ("natural_frequency", "damping") and values[i] < BOUND_FRACTION * nominal[i]:
+        if checks["bounded"][i] and values[i] < BOUND_FRACTION * nominal[i]:
             out.append(f"{name} = {values[i]:.3g} {NOT_SHOWN[1]} ({values[i] / nominal[i]:.2g} times the "
                        f"nominal's {nominal[i]:.4g}): the fit ran to the edge of the admissible plants; the "
                        f"frames do not show this plant")
             continue
-        limit = 1.0 if kind == "damping" else UNDETERMINED
-        if std[i] > limit * abs(values[i]):
-            out.append(f"{name} = {values[i]:.4g} +- {std[i]:.3g} {NOT_SHOWN[0]} (relative "
-                       f"standard deviation {std[i] / max(abs(values[i]), 1e-300):.3g}, above {limit:g})")
+        limit = checks["limits"][i]
+        if std[i] > limit:
+            out.append(f"{name} = {values[i]:.4g} +- {std[i]:.3g} {NOT_SHOWN[0]} (standard deviation above "
+                       f"{limit:.3g}: {checks['reasons'][i]})")
     if not converged:
         out.append("the fit did not converge within max_iter iterations per stage")
     return out

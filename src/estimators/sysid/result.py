@@ -15,9 +15,12 @@ import numpy as np
 
 from blur_env.camera import Camera
 from blur_env.config import config_to_dict, dumps_toml
+from blur_env.errors import InvalidValueError
 from blur_env.files import atomic_write_text
 from blur_env.plant import Plant
 from blur_env.timing import Timing
+
+from ..core.calibration import PsfCalibration
 
 __all__ = ["Identification"]
 
@@ -32,9 +35,11 @@ class Identification:
         camera: the recording's camera with the identified kernel.
         timing: the recording's timing.
         axes: the mirror's axes.
-        names: the parameters' names, in the order of ``values`` and ``cov``:
-            ``axis{a}.natural_frequency`` (rad/s), ``axis{a}.damping`` (ratio),
-            ``axis{a}.gain`` (DC gain, pixels per unit input), and with the kernel
+        names: the parameters' names, in the order of ``values`` and ``cov``: per axis
+            (:attr:`parametrization`) ``axis{a}.natural_frequency`` (rad/s),
+            ``axis{a}.damping`` (ratio), ``axis{a}.gain`` (DC gain, pixels per unit input),
+            with a lag ``axis{a}.lag_rate`` (p, rad/s), or the canonical coefficients
+            ``axis{a}.a0 .. a{n-1}``, ``axis{a}.b0 .. b{n-1}``; and with the kernel
             ``kernel.brightness`` (the peak factor f of ``kernel.scaled(f, s)`` on the
             recording's kernel: the peak is f times the recording's, the flux f s times
             it on a row sensor, f sx sy on a 2-D one) and ``kernel.width`` (s;
@@ -59,6 +64,24 @@ class Identification:
         Q: (nx, nx) the process noise per frame period the fit used.
         problems: what makes the fit poor, one sentence each (empty for a good fit;
             :class:`~estimators.sysid.identify.IdentificationWarning` warned each).
+        parametrization: the plant's parametrization: ``"second_order"``, ``"lag"`` (the
+            mirror behind a lag) or ``"canonical"`` (:mod:`estimators.sysid.model`).
+        derived_names: the physical figures derived from the parameters, where they exist
+            (the canonical form's per axis: ``axis{a}.natural_frequency``, ``.damping`` of
+            each complex pole pair, ``.rate`` of each real pole, ``.gain`` the DC gain;
+            :meth:`~estimators.sysid.model.CanonicalModel.derived`); empty when the
+            parameters are physical themselves.
+        derived_values: (k,) their values (required with ``derived_names``; None without).
+        derived_cov: (k, k) their covariance by the delta method from ``cov`` (required
+            with ``derived_names``; NaN in the rows of a repeated pole's figures, which have
+            no delta-method std).
+        psf: with ``kernel="sampled"``, the :class:`~estimators.core.calibration.PsfCalibration`
+            of the camera's :class:`~blur_env.kernel.SampledKernel` from the streaks (every
+            sample's std, the flux's and the centre's; the table is held in ``cov``'s fit);
+            None otherwise.
+        rounds_kept: with ``kernel="sampled"``, the rounds (table, then plant and states)
+            whose refit was kept (:func:`~estimators.sysid.psf.identify_sampled`); None
+            otherwise.
     """
 
     plants: tuple[Plant, ...]
@@ -79,14 +102,36 @@ class Identification:
     process_noise: float | None = None
     Q: np.ndarray | None = None
     problems: tuple[str, ...] = ()
+    parametrization: str = "second_order"
+    derived_names: tuple[str, ...] = ()
+    derived_values: np.ndarray | None = None
+    derived_cov: np.ndarray | None = None
+    psf: PsfCalibration | None = None
+    rounds_kept: int | None = None
 
     def __post_init__(self) -> None:
+        """Freeze the arrays; check the derived figures' values and covariance against their names.
+
+        Raises:
+            InvalidValueError: ``derived_values`` or ``derived_cov`` missing or not of shape
+                ``(k,)``, ``(k, k)`` for the ``k`` :attr:`derived_names` (field the attribute).
+        """
         object.__setattr__(self, "problems", tuple(str(p) for p in self.problems))
         if self.Q is not None:
             Q = np.array(self.Q, dtype=float)
             Q.setflags(write=False)
             object.__setattr__(self, "Q", Q)
-        for name in ("values", "cov", "x0"):
+        object.__setattr__(self, "derived_names", tuple(str(n) for n in self.derived_names))
+        k = len(self.derived_names)
+        for name, shape in (("derived_values", (k,)), ("derived_cov", (k, k))):
+            value = getattr(self, name)
+            if value is None and k == 0:  # no derived figures: empty arrays
+                object.__setattr__(self, name, np.zeros(shape))
+            elif value is None or np.shape(value) != shape:
+                got = "None" if value is None else f"shape {np.shape(value)}"
+                raise InvalidValueError(f"Identification.{name} must have shape {shape} for the {k} derived_names "
+                                        f"{list(self.derived_names)}, got {got}", f"Identification.{name}")
+        for name in ("values", "cov", "x0", "derived_values", "derived_cov"):
             arr = np.array(getattr(self, name), dtype=float)
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -101,11 +146,26 @@ class Identification:
         """Parameter name -> standard deviation, ``sqrt(diag(cov))``."""
         return dict(zip(self.names, (float(v) for v in np.sqrt(np.diag(self.cov)))))
 
+    @property
+    def derived(self) -> dict[str, float]:
+        """Derived figure name -> value (:attr:`derived_names`)."""
+        return dict(zip(self.derived_names, (float(v) for v in self.derived_values)))
+
+    @property
+    def derived_std(self) -> dict[str, float]:
+        """Derived figure name -> standard deviation, ``sqrt(diag(derived_cov))``."""
+        return dict(zip(self.derived_names, (float(v) for v in np.sqrt(np.diag(self.derived_cov)))))
+
     def model_kwargs(self) -> dict:
         """The model keywords shared by IBE, MBE1 and MomentEKF: ``IBE(**ident.model_kwargs())``.
 
         Returns:
-            ``{"plant": list(plants), "timing": timing, "camera": camera, "axes": axes}``.
+            ``{"plant": list(plants), "timing": timing, "camera": camera, "axes": axes}``
+            (the plants of the nominal's order and state count, its ``C`` and ``D``: the
+            output ``C x`` means what it means on the nominal, and every frame's x(j, 0) is in
+            :attr:`x0`; the other states are the nominal's only where the parametrization
+            keeps them, :mod:`estimators.sysid.model`: a canonical fit of a mirror behind a
+            lag gives the right output but not the mirror's rate nor the actuator state).
         """
         return {"plant": list(self.plants), "timing": self.timing, "camera": self.camera, "axes": self.axes}
 
@@ -118,7 +178,7 @@ class Identification:
         """
         width = max(len(n) for n in self.names)
         q = "a given matrix" if self.process_noise is None else f"{self.process_noise:.3g} times the IBE's Q"
-        lines = [f"# identified by estimators.identify from {self.frames} frames "
+        lines = [f"# identified by estimators.identify (plant {self.parametrization!r}) from {self.frames} frames "
                  f"({self.iterations} iterations, {'converged' if self.converged else 'NOT converged'})",
                  f"# goodness of fit: chi2 per degree of freedom {self.chi2_dof:.4g} ({self.dof} degrees of "
                  f"freedom; near 1 when the model fits the frames); process noise {q}"]
@@ -127,6 +187,19 @@ class Identification:
                   "# kernel.brightness is the peak factor f of the recording's kernel, kernel.width its width factor"]
         std = self.std
         lines += [f"#   {n:<{width}} = {v:.10g} +- {std[n]:.3g}" for n, v in self.params.items()]
+        if self.derived_names:
+            dstd = self.derived_std
+            dwidth = max(len(n) for n in self.derived_names)
+            lines += ["# derived from them (delta method):"]
+            lines += [f"#   {n:<{dwidth}} = {v:.10g} +- {dstd[n]:.3g}" for n, v in self.derived.items()]
+        if self.psf is not None:  # kernel="sampled": the table's uncertainty (held in the plant's fit)
+            p = self.psf
+            lines += [f"# kernel: a sampled PSF from the streaks ({p.table.shape[0]} x {p.table.shape[1]} samples, "
+                      f"oversampling {p.oversampling}, chi2 per degree of freedom {p.chi2:.4g}, rounds kept "
+                      f"{self.rounds_kept}), held in the fit "
+                      f"above; its light {p.flux:.8g} +- {p.flux_std:.3g} counts/s, centre "
+                      f"({p.center[0]:.6g}, {p.center[1]:.6g}) +- ({p.center_std[0]:.2g}, {p.center_std[1]:.2g}) "
+                      f"px, largest sample std {float(p.std.max()):.3g}"]
         body = dumps_toml(config_to_dict(plant=list(self.plants), timing=self.timing, camera=self.camera,
                                          axes=self.axes))
         return "\n".join(lines) + "\n" + body

@@ -121,8 +121,9 @@ def test_bad_arguments_are_refused_naming_them():
         identify(nominal.frames)
     assert exc.value.field == "identify: recording"
     for kwargs, field in [({"frames": 1}, "identify: frames"), ({"frames": 4}, "identify: frames"),
-                          ({"plant": "canonical"}, "identify: plant"), ({"kernel": "sampled"}, "identify: kernel"),
-                          ({"lag": True}, "identify: lag"), ({"process_noise": -1.0}, "identify: process_noise"),
+                          ({"plant": "cubic"}, "identify: plant"), ({"kernel": "gaussian"}, "identify: kernel"),
+                          ({"lag": "yes"}, "identify: lag"), ({"lag": True, "plant": "canonical"}, "identify: lag"),
+                          ({"lag": True}, "recording.plants[0]"), ({"process_noise": -1.0}, "identify: process_noise"),
                           ({"process_noise": np.eye(3)}, "identify: process_noise"),
                           ({"x0": np.zeros((2, 2))}, "identify: x0"), ({"max_iter": 0}, "identify: max_iter")]:
         with pytest.raises((InvalidValueError, InvalidInputError)) as exc:

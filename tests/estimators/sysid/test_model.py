@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from sysid_worlds import assert_sensitivities
 
 from blur_env import Plant, Timing
 from blur_env.errors import InvalidInputError, InvalidValueError
@@ -53,18 +54,8 @@ def test_the_parameters_are_what_they_say(fw, fz, g):
 def test_the_sensitivities_are_central_differences_of_the_lifted_matrices(plant):
     model = AxisModel.from_plant(plant)
     theta = model.theta0 * np.array([1.03, 1.4, 0.9])
+    assert_sensitivities(model, theta, TIMING)
     sens = axis_sensitivity(model, theta, TIMING)
-    for p in range(3):
-        h = 1e-6 * abs(theta[p])
-        step = np.zeros(3)
-        step[p] = h
-        hi = lift(discretize(model.plant(theta + step), TIMING.tf), TIMING, 1)
-        lo = lift(discretize(model.plant(theta - step), TIMING.tf), TIMING, 1)
-        for name, exact in (("As", sens.dAs[p]), ("Bs", sens.dBs[p]), ("O", sens.dO[p]), ("Gc", sens.dGc[p])):
-            fd = (getattr(hi, name) - getattr(lo, name)) / (2 * h)
-            fd = fd[0] if name in ("O", "Gc") else fd
-            scale = max(np.abs(exact).max(), np.abs(fd).max(), 1e-300)
-            assert np.abs(fd - exact).max() <= 1e-6 * scale, (p, name)
     assert sens.lifted is lift(discretize(model.plant(theta), TIMING.tf), TIMING, 1)
 
 
