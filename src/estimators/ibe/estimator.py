@@ -643,8 +643,7 @@ class IBE(Estimator):
         for _ in range(2):
             first = tracking.window[0]
             if len(tracking.window) == 1:
-                entry = tracking.window[0]
-                theta0, c0 = entry.zbar[: self.nx], entry.zbar[self.nx :]
+                theta0, c0 = first.zbar[: self.nx], first.zbar[self.nx :]
             else:
                 theta0, c0 = tracking.theta, self._c_post
             fit = yield self._request(list(tracking.window), theta0, c0, first.zbar, first.info)
