@@ -8,7 +8,8 @@ Modules, one concept each:
 - :mod:`~blur_env.kernel`: the spot kernels (``Kernel``: the Gaussian of eq. 3, ``SampledKernel``
   a PSF table) and stray light (eq. 34).
 - :mod:`~blur_env.stray`: non-Gaussian stray-light patterns (``Ramp``, ``Ring``: values that
-  build their image) for ``Camera``.
+  build their image) for ``Camera``, and light that changes while the camera runs
+  (``Changing``: a moving centre, a gain profile ``Switching``, ``Linear`` or ``Table``).
 - :mod:`~blur_env.rendering`: the discretized camera (eq. 10) and its Jacobian.
 - :mod:`~blur_env.moments`: image, path and kernel moments (eq. 12-14).
 - :mod:`~blur_env.noise`, :mod:`~blur_env.camera`: the sensor.
@@ -39,7 +40,7 @@ from .moments import combined_moment, image_moment, image_moments, path_moment
 from .plant import DiscretePlant, Plant, StackedPlant, controllability_gramian, discretize, stack_axes
 from .rendering import render, render_dense
 from .step_model import StepModel
-from .stray import Ramp, Ring, StrayPattern, ramp, ring
+from .stray import Changing, Linear, Profile, Ramp, Ring, StrayPattern, Switching, Table, ramp, ring
 from .timing import Timing
 from .validation import ModelWarning
 from .version import __version__ as __version__
@@ -48,14 +49,17 @@ from .video import RecordCameraVideo, video_frame
 __all__ = [
     "BandLimited",
     "Camera",
+    "Changing",
     "DiscretePlant",
     "Drift",
     "GaussianKernel",
     "InvalidInputError",
     "InvalidValueError",
     "Kernel",
+    "Linear",
     "ModelWarning",
     "Plant",
+    "Profile",
     "Ramp",
     "RecordCameraVideo",
     "Ring",
@@ -64,6 +68,8 @@ __all__ = [
     "StepModel",
     "StrayLight",
     "StrayPattern",
+    "Switching",
+    "Table",
     "Timing",
     "TipTiltMirrorEnv",
     "Vibration",

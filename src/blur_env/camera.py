@@ -3,9 +3,11 @@
 A frame is the expected image (eq. 10 plus background plus stray light, eq. 34)
 with the noise of :mod:`blur_env.noise` applied. The stray light ``Y_d`` is one Gaussian
 :class:`StrayLight`, several (their images add), a pattern of :mod:`blur_env.stray` (a
-:class:`~blur_env.stray.Ramp`, a :class:`~blur_env.stray.Ring`) or any static (H, W) array
-of counts per frame. The spot of output ``y`` (pixels,
-one value per axis) sits at ``eta0 + y``; with one axis the motion is along ``eta_x``.
+:class:`~blur_env.stray.Ramp`, a :class:`~blur_env.stray.Ring`), any static (H, W) array
+of counts per frame, or a :class:`~blur_env.stray.Changing` light that moves and changes
+from frame to frame (:meth:`Camera.expected` takes the frame's index and first fast step). The
+spot of output ``y`` (pixels, one value per axis) sits at ``eta0 + y``; with one axis the
+motion is along ``eta_x``.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from .errors import InvalidInputError, InvalidValueError
 from .kernel import GaussianKernel, Kernel, SampledKernel, StrayLight
 from .noise import apply_noise
 from .rendering import render
-from .stray import StrayPattern
+from .stray import Changing, StrayPattern
 from .validation import MAX_PIXELS, integer, number, real_array
 
 __all__ = ["Camera"]
@@ -34,7 +36,7 @@ _MAX_MARGIN = 1e6  # kernel sigmas: Camera.room's margin (beyond it no sensor ha
 
 _STRAY_KINDS = (
     "None, a StrayLight, a non-empty list/tuple of StrayLight, a stray-light pattern (blur_env.stray.Ramp, "
-    "Ring) or an (H, W) array of counts per frame"
+    "Ring), a blur_env.stray.Changing (light that moves or changes) or an (H, W) array of counts per frame"
 )
 
 
@@ -44,6 +46,8 @@ def _stray_light(value, shape: tuple[int, int]):
     is the read-only (H, W) Y_d (for None, zeros that take no memory: a broadcast view)."""
     if value is None:  # zeros that take no memory: a 2^26-pixel sensor would otherwise hold 512 MiB of them
         return value, np.broadcast_to(np.zeros(()), shape)
+    if isinstance(value, Changing):
+        return value, _changing_image(value, shape)
     if isinstance(value, StrayPattern):  # the value is kept (a config writes it back); its image checked as an array's
         return value, _stray_array(value.image(shape), shape)
     if isinstance(value, StrayLight):
@@ -71,6 +75,39 @@ def _stray_light(value, shape: tuple[int, int]):
         return value, value
     image.setflags(write=False)
     return value, image
+
+
+def _changing_image(value: Changing, shape: tuple[int, int]) -> np.ndarray:
+    """A Changing's checks (its Gaussians' sizes, its peak bound within the count limit) and
+    its read-only image at t = 0."""
+    light = value.light
+    if isinstance(light, StrayLight):
+        _check_stray(light, "Camera.stray_light.light")
+    elif isinstance(light, tuple):
+        for i, v in enumerate(light):
+            _check_stray(v, f"Camera.stray_light.light[{i}]")
+    bound = value.peak_bound()
+    if not bound <= _MAX_COUNTS:
+        raise InvalidValueError(
+            f"Camera.stray_light's largest value (its peak times the profile's max_gain) must be at most "
+            f"{_MAX_COUNTS:g} counts per frame, got {bound:g}",
+            "Camera.stray_light",
+        )
+    image = value.image(shape, 0.0)
+    image.setflags(write=False)
+    return image
+
+
+def _stray_top(value, image: np.ndarray, shape: tuple[int, int]) -> float:
+    """The largest stray light any frame can hold: the image's maximum for a static light; for
+    a Changing, the profile's max_gain times its still light's maximum on the sensor, or its
+    :meth:`~blur_env.stray.Changing.peak_bound` if it moves (it may pass any pixel)."""
+    if not isinstance(value, Changing):
+        return float(np.max(image))
+    if value.moves:
+        return value.peak_bound()
+    gain = 1.0 if value.profile is None else value.profile.max_gain
+    return float(np.max(Changing(value.light).image(shape, 0.0))) * gain
 
 
 def _check_kernel(kernel) -> None:
@@ -190,7 +227,12 @@ class Camera:
             frame -- the unit of ``StrayLight.peak``: the value at ``[r, c]`` is added to
             pixel (row r, column c) of every frame, whatever the exposure (stored as a
             read-only float copy; :func:`~blur_env.stray.ramp` and
-            :func:`~blur_env.stray.ring` build such arrays).
+            :func:`~blur_env.stray.ring` build such arrays); or a
+            :class:`~blur_env.stray.Changing` (any of the non-array forms with a velocity and
+            a gain profile over frames or fast steps): then :attr:`stray_changes` is True and
+            each frame's light is :meth:`stray_frame` of its index (:meth:`expected`'s
+            ``frame`` and ``first_step``), its largest value
+            :meth:`~blur_env.stray.Changing.peak_bound` in the count limits below.
         mode: ``"point"`` (eq. 10 sampled at pixel centres) or ``"integrated"`` (over pixels).
 
     Limits (so that every frame stays finite and its Poisson draw possible): at most 2^26
@@ -275,6 +317,7 @@ class Camera:
         stray_light, stray = _stray_light(self.stray_light, (H, W))
         object.__setattr__(self, "stray_light", stray_light)
         object.__setattr__(self, "_stray", stray)
+        object.__setattr__(self, "_stray_top", _stray_top(stray_light, stray, (H, W)))
         self.check_exposure(0.0)  # the baseline alone
 
     def __eq__(self, other) -> bool:
@@ -302,7 +345,7 @@ class Camera:
             ValueError: a limit is exceeded, naming the fields that make up the pixel.
         """
         te = number("exposure_time", exposure_time, nonnegative=True)
-        base = self.background + float(np.max(self._stray))
+        base = self.background + self._stray_top
         top = base + self.kernel.peak * te
         parts = f"Camera.background + max(stray light) = {base:g}"
         if te > 0:
@@ -323,13 +366,59 @@ class Camera:
     @property
     def stray_image(self) -> np.ndarray:
         """Y_d at every pixel, (H, W) read-only counts per frame: the sum of the stray light's
-        images, or its array (zeros without stray light)."""
+        images, or its array (zeros without stray light). A :class:`~blur_env.stray.Changing`
+        light's at ``t = 0`` (``Changing.image(shape, 0)``); a frame's is :meth:`stray_frame`."""
         return self._stray
 
     @property
     def baseline(self) -> np.ndarray | float:
-        """The expected frame without a spot: the background, plus the stray light if any."""
+        """The expected frame without a spot: the background, plus the stray light if any (a
+        changing light's at ``t = 0``, as :attr:`stray_image`)."""
         return self.background if self.stray_light is None else self.background + self._stray
+
+    @property
+    def stray_changes(self) -> bool:
+        """Whether the stray light changes with time (a :class:`~blur_env.stray.Changing`);
+        False for every static form and for none."""
+        return isinstance(self.stray_light, Changing)
+
+    def stray_frame(self, frame: int = 0, first_step: int = 0, steps: int = 1) -> np.ndarray:
+        """Frame ``frame``'s stray light, (H, W) counts per frame.
+
+        A static light's is :attr:`stray_image` (the same read-only array, whatever the
+        frame); a :class:`~blur_env.stray.Changing` light's is
+        ``Changing.frame_image(shape, frame, first_step, steps)`` (a fresh array): the light
+        at ``t = frame`` (unit ``"frame"``) or its mean over the fast steps ``first_step ..
+        first_step + steps - 1`` of the frame's exposure (unit ``"step"``).
+
+        Args:
+            frame: the frame index j (>= 0).
+            first_step: the first fast step of its exposure (>= 0).
+            steps: the exposure's fast steps Ne (>= 1).
+
+        Raises:
+            InvalidInputError: an argument that is not an integer.
+            ValueError: an argument out of range.
+        """
+        frame = integer("Camera.stray_frame: frame", frame, 0)
+        first_step = integer("Camera.stray_frame: first_step", first_step, 0)
+        steps = integer("Camera.stray_frame: steps", steps, 1)
+        if not isinstance(self.stray_light, Changing):
+            return self._stray
+        return self.stray_light.frame_image(self.shape, frame, first_step, steps)
+
+    def _frame_light(self, batch: tuple[int, ...], frame, first_step, steps: int) -> np.ndarray:
+        """The changing light of each frame of a batch: (*batch, H, W), one
+        :meth:`~blur_env.stray.Changing.frame_image` per distinct frame (and, for unit
+        ``"step"``, first step) of ``frame`` and ``first_step`` broadcast over ``batch``."""
+        f = _frame_indices("frame", frame, batch)
+        k = _frame_indices("first_step", first_step, batch)
+        light = self.stray_light
+        if light.unit == "frame":  # the first step does not matter: one image per frame
+            k = np.zeros_like(k)
+        pairs, inverse = np.unique(np.stack([f.ravel(), k.ravel()], axis=1), axis=0, return_inverse=True)
+        images = np.stack([light.frame_image(self.shape, int(j), int(k0), steps) for j, k0 in pairs])
+        return images[inverse.reshape(-1)].reshape(batch + self.shape)
 
     def _outputs(self, outputs) -> np.ndarray:
         """``outputs`` (..., axes) as floats, axes 1 or 2, or an error naming them."""
@@ -353,17 +442,31 @@ class Camera:
         pos[..., : y.shape[-1]] += y
         return pos
 
-    def expected(self, outputs, tf: float) -> np.ndarray:
+    def expected(self, outputs, tf: float, *, frame=0, first_step=0) -> np.ndarray:
         """Noise-free frame (counts): background + eq. 10 of the exposed outputs + stray light.
+
+        The stray light is the frame's (:meth:`stray_frame` with ``steps = Ne``, the outputs'
+        second-last axis): for a static light the same every frame, bit for bit what it was
+        before frames were counted; for a :class:`~blur_env.stray.Changing` light that of
+        frame ``frame`` whose exposure starts at fast step ``first_step``.
+
+        Args:
+            outputs: the exposed outputs (..., Ne, axes).
+            tf: the fast period in seconds (> 0).
+            frame: the frame index j: an int or an integer array broadcast over the leading
+                batch dimensions ``...`` of ``outputs`` (>= 0).
+            first_step: the first fast step of the exposure, as ``frame`` (>= 0).
 
         Returns:
             (..., H, W) counts.
 
         Raises:
-            InvalidInputError: ``outputs`` or ``tf`` not real numbers.
+            InvalidInputError: ``outputs`` or ``tf`` not real numbers, ``frame`` or
+                ``first_step`` not integers.
             ValueError: outputs of the wrong shape or not finite, ``tf`` not positive, or so
                 long that a pixel's expected counts ``background + max(Y_d) + a tf Ne`` pass
-                1e15 (or, with shot noise, ``gain`` times them 1e15 electrons).
+                1e15 (or, with shot noise, ``gain`` times them 1e15 electrons); ``frame`` or
+                ``first_step`` negative or not broadcastable to the batch.
         """
         tf = number("Camera: tf", tf, positive=True)
         y = self._outputs(outputs)
@@ -380,15 +483,21 @@ class Camera:
                 "Camera: outputs",
             )
         self._check_tf(tf, y.shape[-2])
+        batch = y.shape[:-2]
+        if not isinstance(self.stray_light, Changing):  # checked all the same: a wrong index is a bug
+            _frame_indices("frame", frame, batch)
+            _frame_indices("first_step", first_step, batch)
         pos = np.broadcast_to(self.kernel.center, y.shape[:-1] + (2,)).copy()
         pos[..., : y.shape[-1]] += y
         streak = render(pos, self.kernel, self.shape, tf, mode=self.mode)
+        if isinstance(self.stray_light, Changing):
+            return streak + (self.background + self._frame_light(batch, frame, first_step, y.shape[-2]))
         return streak + self.baseline
 
     def _check_tf(self, tf: float, steps: int) -> None:
         """A frame of ``steps`` fast periods ``tf`` must keep a pixel within the count limits."""
         te = tf * steps
-        base = self.background + float(np.max(self._stray))
+        base = self.background + self._stray_top
         top = base + self.kernel.peak * te
         parts = (
             f"Camera.background + max(stray light) = {base:g} plus Camera.kernel.peak * tf * Ne = "
@@ -407,8 +516,17 @@ class Camera:
                 "Camera: tf",
             )
 
-    def capture(self, outputs, tf: float, rng: np.random.Generator) -> np.ndarray:
-        """A noisy frame of the exposed outputs (..., Ne, axes).
+    def capture(self, outputs, tf: float, rng: np.random.Generator, *, frame=0, first_step=0) -> np.ndarray:
+        """A noisy frame of the exposed outputs (..., Ne, axes): :meth:`expected` with the
+        noise of :func:`~blur_env.noise.apply_noise` drawn from ``rng``.
+
+        Args:
+            outputs: the exposed outputs (..., Ne, axes).
+            tf: the fast period in seconds (> 0).
+            rng: the noise's generator.
+            frame: the frame index j (an int or an integer array over the batch), as
+                :meth:`expected`.
+            first_step: the first fast step of the exposure, as :meth:`expected`.
 
         Returns:
             (..., H, W) counts (float64).
@@ -423,8 +541,8 @@ class Camera:
                 "Camera.capture: rng",
             )
         return apply_noise(
-            self.expected(outputs, tf), rng, read_noise=self.read_noise, gain=self.gain,
-            bits=self.bits,
+            self.expected(outputs, tf, frame=frame, first_step=first_step), rng, read_noise=self.read_noise,
+            gain=self.gain, bits=self.bits,
         )
 
     def output_bounds(self, axes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -476,6 +594,26 @@ class Camera:
         return np.minimum(-lo, hi) - margin * self.kernel.std[:axes]
 
 
+def _frame_indices(name: str, value, batch: tuple[int, ...]) -> np.ndarray:
+    """``Camera: frame`` (or ``first_step``): non-negative integers broadcast to ``batch``."""
+    field = f"Camera: {name}"
+    if isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{field} must be an integer or an integer array, got {value!r}", field)
+    arr = np.asarray(value) if isinstance(value, (numbers.Integral, np.ndarray, list, tuple)) else None
+    if arr is None or arr.dtype.kind not in "iu":
+        raise InvalidInputError(f"{field} must be an integer or an integer array, got {value!r}", field)
+    if arr.size and arr.min() < 0:
+        raise InvalidValueError(f"{field} must be >= 0, got {value!r}", field)
+    if arr.size and arr.max() > 2**53:  # a time the light's float t holds exactly
+        raise InvalidValueError(f"{field} must be at most 2^53, got {value!r}", field)
+    try:
+        return np.broadcast_to(arr, batch).astype(np.int64)
+    except ValueError:
+        raise InvalidValueError(
+            f"{field} of shape {arr.shape} must broadcast over the outputs' batch dimensions {batch}", field
+        ) from None
+
+
 def _same_kernel(a, b) -> bool:
     """Kernels with the same fields: a SampledKernel compares by value (its table elementwise)."""
     if isinstance(a, SampledKernel) or isinstance(b, SampledKernel):
@@ -496,6 +634,8 @@ def _same_gaussian(a, b) -> bool:
 def _same_stray(a, b) -> bool:
     if a is None or b is None:
         return a is b
+    if isinstance(a, Changing) or isinstance(b, Changing):  # by value: light, velocity, profile, unit
+        return isinstance(a, Changing) and isinstance(b, Changing) and a == b
     if isinstance(a, StrayPattern) or isinstance(b, StrayPattern):
         # patterns compare by their parameters (a Ramp is never its image array)
         return isinstance(a, StrayPattern) and isinstance(b, StrayPattern) and a == b

@@ -9,8 +9,9 @@
 Sections ``[plant]`` (or ``[[plant.axis]]``), ``[timing]``, ``[camera]`` (with
 ``[camera.kernel]`` -- a Gaussian, or ``type = "sampled"``: a
 :class:`~blur_env.kernel.SampledKernel` whose table is inline (``psf``) or an ``.npy``
-file (``file``, relative to the config's folder) --, ``[camera.stray_light]`` / ``[[camera.stray_light]]`` or
-``[camera.stray_light_pattern]``), ``[disturbance]`` and ``[env]``, each optional; the
+file (``file``, relative to the config's folder) --, ``[camera.stray_light]`` / ``[[camera.stray_light]]``,
+``[camera.stray_light_pattern]`` or ``[camera.stray_light_changing]``: a
+:class:`~blur_env.stray.Changing` light), ``[disturbance]`` and ``[env]``, each optional; the
 env's defaults fill in what is left out. TOML has no null: ``false`` stands for None where
 None means "off" (``camera.gain``, ``camera.bits``, ``env.max_frames``); elsewhere None is
 the default and the key is left out.
@@ -54,7 +55,7 @@ from .files import MAX_NPY_BYTES, NotRegularFileError, open_regular, read_npy
 from .kernel import MAX_PSF_SAMPLES, GaussianKernel, SampledKernel, StrayLight
 from .model import resolve_model
 from .plant import Plant
-from .stray import PATTERNS, StrayPattern
+from .stray import PATTERNS, Changing, StrayPattern
 from .timing import Timing
 from .validation import ModelWarning, model_context
 
@@ -98,7 +99,9 @@ _PATTERN_REQUIRED = {
 }
 _TOP = ("schema", "version", "plant", "timing", "camera", "disturbance", "env")
 _CAMERA = ("shape", "read_noise", "gain", "background", "bits", "mode", "kernel", "stray_light",
-           "stray_light_pattern")
+           "stray_light_pattern", "stray_light_changing")
+_STRAY_KEYS = ("stray_light", "stray_light_pattern", "stray_light_changing")  # one of them at most
+_CHANGING = ("light", "velocity", "profile", "unit")
 _GAUSSIAN = ("sigma", "peak", "center")
 _KERNEL_TYPES = ("gaussian", "sampled")
 # a sampled kernel's keys: its table (inline or a file) and the SampledKernel's other fields
@@ -513,14 +516,23 @@ def _camera(source: str, value, folder: str | os.PathLike | None = os.curdir) ->
         fields["bits"] = _off(source, t, "camera", "bits", "an integer (ADC bits) or false (no ADC)")
     if "kernel" in t:
         fields["kernel"] = _kernel(source, t["kernel"], folder)
-    if "stray_light" in t and "stray_light_pattern" in t:
+    given = [k for k in _STRAY_KEYS if k in t]
+    if given[:2] == ["stray_light", "stray_light_pattern"]:
         raise _fail(source, "camera: give either stray_light (Gaussians) or stray_light_pattern, not both",
                     field="camera.stray_light_pattern")
+    if len(given) > 1:  # a changing light holds its own light: no static one beside it
+        raise _fail(source, f"camera: give {given[0]} or stray_light_changing (its light as its own "
+                    "[camera.stray_light_changing.light]), not both", field="camera.stray_light_changing")
     if "stray_light" in t:
         fields["stray_light"] = _stray(source, t["stray_light"])
     if "stray_light_pattern" in t:
         fields["stray_light"] = _pattern(source, t["stray_light_pattern"])
-    return _build(source, "camera", [("Camera", "camera")], Camera, **fields)
+    owners = [("Camera", "camera")]
+    if "stray_light_changing" in t:
+        fields["stray_light"] = _changing(source, t["stray_light_changing"])
+        # the camera's checks of the Changing's light (Camera.stray_light.light.sigma) name its table
+        owners.insert(0, ("Camera.stray_light", "camera.stray_light_changing"))
+    return _build(source, "camera", owners, Camera, **fields)
 
 
 def _check_pixels(source: str, shape) -> None:
@@ -571,6 +583,20 @@ def _pattern(source: str, value) -> StrayPattern:
         need = " and ".join(_PATTERN_REQUIRED[kind])
         raise _fail(source, f"{path} of kind {kind!r} needs {need}; missing {', '.join(missing)}", field=path)
     return _build(source, path, [(PATTERNS[kind].__name__, path)], StrayPattern.from_dict, t)
+
+
+def _changing(source: str, value) -> Changing:
+    """``[camera.stray_light_changing]``: a :class:`~blur_env.stray.Changing` (its ``light``
+    a table with a ``kind`` or an array of Gaussian tables, ``velocity``, ``profile``, ``unit``)."""
+    path = "camera.stray_light_changing"
+    t = _table(source, value, path)
+    _known(source, t, path, _CHANGING)
+    if "light" not in t:
+        raise _fail(source, f"{path}.light is required: [{path}.light] with a kind (gaussian, ramp, ring) or "
+                    f"[[{path}.light]] Gaussians", field=f"{path}.light")
+    if "profile" in t:
+        _table(source, t["profile"], f"{path}.profile")
+    return _build(source, path, [("Changing", path)], Changing.from_dict, t)
 
 
 def _disturbance(source: str, value):
@@ -755,6 +781,8 @@ def _camera_dict(camera) -> dict:
         out["stray_light"] = [_gaussian_dict(s) for s in stray]
     elif isinstance(stray, StrayPattern):
         out["stray_light_pattern"] = stray.to_dict()
+    elif isinstance(stray, Changing):
+        out["stray_light_changing"] = stray.to_dict()
     elif stray is not None:
         raise InvalidValueError(
             "config_to_dict: camera.stray_light is an (H, W) array, which has no TOML form (array stray light "

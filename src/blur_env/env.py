@@ -181,6 +181,14 @@ class TipTiltMirrorEnv(gym.Env):
     ``TypeError``) for a value of the wrong kind, ``ValueError`` for one out of range, each
     naming the field.
 
+    A camera whose stray light changes (``Camera(stray_light=blur_env.Changing(...))``,
+    ``camera.stray_changes``) gives frame ``j`` the light of that frame: the env passes each
+    frame's index ``j`` and its exposure's first fast step ``s0 + jN`` to
+    :meth:`Camera.capture` (``frame=``, ``first_step=``), so a light of unit ``"frame"`` is
+    ``Changing.image(shape, j)`` over the whole exposure and one of unit ``"step"`` its mean
+    over fast steps ``s0 + jN .. s0 + jN + Ne - 1``; ``j`` restarts at 0 with every
+    ``reset()``. A static light is the same in every frame, as before.
+
     Examples:
         >>> import gymnasium as gym
         >>> import numpy as np
@@ -211,7 +219,9 @@ class TipTiltMirrorEnv(gym.Env):
     ## Version History
 
     - v0: initial release; the exit penalty, ``frame_age``, ``exposing`` and
-      ``control_steps`` came before the first published results.
+      ``control_steps`` came before the first published results. Stray light that changes
+      while the camera runs (``blur_env.Changing``) came later: it adds a camera, and
+      changes no frame of a static light (the frames are bit for bit those before it).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 1000}  # per instance: 1 / (Tf M)
@@ -733,7 +743,9 @@ class TipTiltMirrorEnv(gym.Env):
         self.__dict__["_spec"] = spec_with_length(value, getattr(self, "episode_steps", None))
 
     def _expose(self, j: int, k: int) -> None:
-        img = self.camera.capture(self._exposure, self.timing.tf, self.np_random)
+        # frame j's light (a changing stray light's at j, or over its exposure's fast steps)
+        img = self.camera.capture(self._exposure, self.timing.tf, self.np_random, frame=j,
+                                  first_step=self._step_model.exposure_start(j))
         path = self.camera.positions(self._exposure)
         self._pending.append((self._step_model.delivery_step(k), j, img.astype(np.float32), path))
 

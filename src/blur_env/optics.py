@@ -440,4 +440,4 @@ def still_frames(camera, offsets, exposure_time: float, rng: np.random.Generator
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a numpy.random.Generator, got {rng!r}", "rng")
     camera.check_exposure(te)
-    return camera.capture(d[:, None, :], te, rng)  # one "step" of length Te per frame
+    return camera.capture(d[:, None, :], te, rng, frame=np.arange(len(d)))  # one "step" of length Te per frame j

@@ -296,6 +296,12 @@ class StepModel:
         """The frame ``j`` whose period holds fast step ``k >= start_step``: ``(k - start_step) div frame_steps``."""
         return (k - self.start_step) // self.frame_steps
 
+    def exposure_start(self, j):
+        """The first exposed fast step of frame ``j``: ``start_step + j frame_steps`` (an int or
+        an int array); its exposure is fast steps ``exposure_start(j) .. + exposure_steps - 1``
+        and closes at ``exposure_start(j) + exposure_steps - 1``."""
+        return self.start_step + j * self.frame_steps
+
     def next_close(self, k):
         """The first fast step at or after ``k`` whose exposure closes (an int or an int array)."""
         first = self.first_close

@@ -10,7 +10,9 @@ the M-step map. Per-env Python work happens only where each env's own random str
 drawn (an exposure's noise, a disturbance block every frame period, a reset), so the same
 seeds give the same flags and frames as the single env, env by env (with an ADC, count for
 count), and its trajectories and rewards to rounding (one product for the batch, not one
-per env).
+per env). A camera whose stray light changes (:class:`~blur_env.stray.Changing`) gives each
+env's frame the light of that env's own frame index and exposure start, as the single env
+does: envs that restarted at different times see different frames' light on the same step.
 
 Sub-env ``i`` seeded ``s`` (``reset(seed=s0)`` seeds env ``i`` with ``s0 + i``, as
 Gymnasium's sync vector env does) draws exactly what ``TipTiltMirror-v0`` reset with seed
@@ -544,10 +546,15 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         cam, tf = self.env.camera, self.env.timing.tf
         exposure = self._exposure[envs]
         paths = cam.positions(exposure)
+        # each env's own frame index and exposure start (envs reset at different times): a
+        # changing stray light is each env's own frame's, as in the single env
+        first = self._model.exposure_start(frame)
 
         def frames(lo: int, hi: int) -> np.ndarray:
-            expected = np.concatenate([cam.expected(exposure[a : min(a + CAPTURE_CHUNK, hi)], tf)
-                                       for a in range(lo, hi, CAPTURE_CHUNK)])
+            expected = np.concatenate([
+                cam.expected(exposure[a:b], tf, frame=frame[a:b], first_step=first[a:b])
+                for a, b in ((a, min(a + CAPTURE_CHUNK, hi)) for a in range(lo, hi, CAPTURE_CHUNK))
+            ])
             return apply_noise(expected, [self._rngs[i] for i in envs[lo:hi]], read_noise=cam.read_noise,
                                gain=cam.gain, bits=cam.bits)
 

@@ -625,3 +625,143 @@ def test_camera_with_a_sampled_gaussian_frames_the_gaussians():
         a, b = g.expected(y, 1e-3), s.expected(y, 1e-3)
         assert np.max(np.abs(a - b)) <= 1e-6 * (a.max() - 100.0)
         assert np.allclose(s.room(1), g.room(1), rtol=1e-6)
+
+
+# stray light that changes from frame to frame (blur_env.stray.Changing) ----------------------
+
+from blur_env import Changing, Linear, Switching, Table  # noqa: E402
+from blur_env.noise import apply_noise  # noqa: E402
+from blur_env.stray import Ramp, Ring  # noqa: E402
+
+_SQUARE = {"shape": (12, 40), "kernel": GaussianKernel(2.0, 30000.0, (20.0, 6.0))}
+_MOVING = Changing(StrayLight(300.0, (5.0, 6.0), (6.0, 3.0)), velocity=(4.0, 0.5), profile=Switching(3.0))
+
+
+@pytest.mark.parametrize("light, changes", [
+    (None, False), (StrayLight(), False), ([StrayLight(), StrayLight(5.0)], False), (Ramp(1.0, 2.0), False),
+    (Ring((1.0, 0.0), 2.0, 1.0, 3.0), False), (np.ones((1, 1600)), False),
+    (Changing(StrayLight()), True), (Changing(Ramp(1.0, 2.0), profile=Linear(3.0)), True),
+])
+def test_stray_changes_only_for_a_changing_light(light, changes):
+    assert Camera(stray_light=light).stray_changes is changes
+
+
+def test_a_changing_cameras_stray_image_and_baseline_are_at_t_zero():
+    cam = Camera(**_SQUARE, stray_light=_MOVING)
+    assert cam.stray_light is _MOVING
+    np.testing.assert_array_equal(cam.stray_image, _MOVING.image(cam.shape, 0))
+    assert not cam.stray_image.flags.writeable
+    np.testing.assert_array_equal(cam.baseline, cam.background + _MOVING.image(cam.shape, 0))
+    np.testing.assert_array_equal(cam.stray_frame(), _MOVING.image(cam.shape, 0))
+    np.testing.assert_array_equal(cam.stray_frame(4, 99, 7), _MOVING.frame_image(cam.shape, 4, 99, 7))
+
+
+def test_a_static_lights_frames_are_bit_for_bit_those_of_old():
+    cam = Camera(**_SQUARE, stray_light=[StrayLight(50.0, (3.0, 3.0), 5.0), StrayLight(9.0, (30.0, 1.0), 2.0)])
+    y = np.random.default_rng(0).normal(0.0, 3.0, (4, 6, 2))
+    want = render(cam.positions(y), cam.kernel, cam.shape, 1e-3) + cam.baseline
+    for kw in ({}, {"frame": 7}, {"frame": np.arange(4), "first_step": np.arange(4) * 10}):
+        np.testing.assert_array_equal(cam.expected(y, 1e-3, **kw), want)
+        np.testing.assert_array_equal(cam.capture(y, 1e-3, np.random.default_rng(5), **kw),
+                                      apply_noise(want, np.random.default_rng(5), read_noise=cam.read_noise,
+                                                  gain=cam.gain, bits=cam.bits))
+    assert cam.stray_frame(9, 3, 2) is cam.stray_image
+
+
+@pytest.mark.parametrize("unit", ["frame", "step"])
+def test_a_frames_light_is_that_of_its_index_and_exposure(unit):
+    light = dataclasses.replace(_MOVING, unit=unit)
+    cam = _noiseless(**_SQUARE, stray_light=light)
+    y = np.random.default_rng(1).normal(0.0, 2.0, (6, 2))
+    streak = render(cam.positions(y), cam.kernel, cam.shape, 1e-3)
+    for j, k0 in ((0, 0), (1, 13), (5, 400), (7, 10**6)):
+        light_j = light.frame_image(cam.shape, j, k0, 6)
+        np.testing.assert_array_equal(cam.expected(y, 1e-3, frame=j, first_step=k0), streak + (0.0 + light_j))
+        np.testing.assert_array_equal(cam.stray_frame(j, k0, 6), light_j)
+    # frame 1 of a Switching(3) light is on, frame 2 off (unit "frame"): what the frame shows
+    if unit == "frame":
+        assert np.max(cam.expected(y, 1e-3, frame=2) - streak) == 0.0
+        assert np.max(cam.expected(y, 1e-3, frame=1) - streak) > 100.0
+
+
+def test_frame_indices_broadcast_over_the_batch():
+    cam = Camera(**_SQUARE, stray_light=dataclasses.replace(_MOVING, unit="step"))
+    y = np.random.default_rng(2).normal(0.0, 2.0, (2, 3, 5, 2))
+    frame = np.array([[0, 1, 2], [3, 1, 0]])
+    first = np.array([[0], [40]])  # broadcast along the last batch axis
+    out = cam.expected(y, 1e-3, frame=frame, first_step=first)
+    assert out.shape == (2, 3) + cam.shape
+    for a in range(2):
+        for b in range(3):
+            np.testing.assert_array_equal(out[a, b], cam.expected(y[a, b], 1e-3, frame=int(frame[a, b]),
+                                                                  first_step=int(first[a, 0])))
+    rng1, rng2 = np.random.default_rng(3), np.random.default_rng(3)
+    np.testing.assert_array_equal(cam.capture(y, 1e-3, rng1, frame=frame, first_step=first),
+                                  apply_noise(out, rng2, read_noise=cam.read_noise, gain=cam.gain, bits=cam.bits))
+
+
+@pytest.mark.parametrize("kw, field, error", [
+    ({"frame": -1}, "Camera: frame", ValueError),
+    ({"frame": 1.0}, "Camera: frame", InvalidInputError),
+    ({"frame": True}, "Camera: frame", InvalidInputError),
+    ({"frame": "3"}, "Camera: frame", InvalidInputError),
+    ({"frame": np.array([0.5, 1.0])}, "Camera: frame", InvalidInputError),
+    ({"frame": np.arange(3)}, "Camera: frame", ValueError),  # the batch is (2,)
+    ({"first_step": -4}, "Camera: first_step", ValueError),
+    ({"first_step": np.array([2**63 + 5, 0], dtype=np.uint64)}, "Camera: first_step", ValueError),
+    ({"first_step": [1, 2, 3]}, "Camera: first_step", ValueError),
+])
+@pytest.mark.parametrize("light", [None, _MOVING])
+def test_bad_frame_indices_are_refused_naming_them(kw, field, error, light):
+    cam = Camera(**_SQUARE, stray_light=light)
+    with pytest.raises(error) as info:
+        cam.expected(np.zeros((2, 4, 2)), 1e-3, **kw)
+    assert info.value.field == field
+    with pytest.raises(error):
+        cam.capture(np.zeros((2, 4, 2)), 1e-3, np.random.default_rng(0), **kw)
+
+
+def test_stray_frame_refuses_bad_arguments():
+    cam = Camera(stray_light=_MOVING)
+    for args, field in (((-1,), "frame"), ((0, -1), "first_step"), ((0, 0, 0), "steps"), ((1.5,), "frame")):
+        with pytest.raises(ValueError) as info:
+            cam.stray_frame(*args)
+        assert info.value.field == f"Camera.stray_frame: {field}"
+
+
+def test_count_limits_use_the_profiles_max_gain_and_the_moving_peak():
+    light = StrayLight(1e13, (800.0, 0.0), 50.0)
+    Camera(stray_light=Changing(light, profile=Linear(3.0, high=90.0)), gain=None)  # 9e14 + 100: within 1e15
+    with pytest.raises(ValueError, match=r"at most 1e\+15") as info:
+        Camera(stray_light=Changing(light, profile=Linear(3.0, high=200.0)), gain=None)  # 2e15: the bound itself
+    assert info.value.field == "Camera.stray_light"
+    with pytest.raises(ValueError, match="expected counts"):  # frame 0 is dark: the gain's largest value counts
+        Camera(stray_light=Changing(light, profile=Table([0.0, 99.0])), gain=None).check_exposure(1e9)
+    Camera(stray_light=Changing(light, profile=Table([0.0, 1.0])), gain=None).check_exposure(1e9)  # 4e13
+    with pytest.raises(ValueError, match="photo-electrons"):  # 4 e/count times 9e14
+        Camera(stray_light=Changing(light, profile=Linear(3.0, high=90.0)))
+    # a far static light counts its value on the sensor; a moving one may reach the sensor
+    far = StrayLight(6e14, (-4000.0, 0.0), 10.0)
+    Camera(stray_light=[far, far], gain=None)  # 0 on the sensor
+    with pytest.raises(ValueError, match=r"largest value .* at most 1e\+15"):
+        Camera(stray_light=Changing((far, far), velocity=(1.0, 0.0)), gain=None)  # 1.2e15
+    with pytest.raises(ValueError, match="photo-electrons"):
+        Camera(stray_light=Changing(StrayLight(1e12, sigma=5.0), velocity=(3.0, 0.0),
+                                    profile=Switching(4.0, low=2.0)), gain=1e3)
+
+
+def test_a_changing_cameras_gaussians_are_checked_as_a_static_ones():
+    with pytest.raises(ValueError) as info:
+        Camera(stray_light=Changing(StrayLight(5.0, sigma=1e-5)))
+    assert info.value.field == "Camera.stray_light.light.sigma"
+    with pytest.raises(ValueError) as info:
+        Camera(stray_light=Changing((StrayLight(5.0), StrayLight(2e15))))
+    assert info.value.field == "Camera.stray_light.light[1].peak"
+
+
+def test_cameras_with_changing_light_compare_by_value():
+    a = Camera(stray_light=Changing(StrayLight(10.0, (3.0, 0.0), 4.0), velocity=(1.0, 0.0)))
+    b = Camera(stray_light=Changing(StrayLight(10.0, [3, 0], 4), velocity=[1, 0]))
+    assert a == b and a != Camera(stray_light=StrayLight(10.0, (3.0, 0.0), 4.0))
+    assert a != dataclasses.replace(b, stray_light=Changing(StrayLight(10.0, (3.0, 0.0), 4.0), velocity=(2.0, 0.0)))
+    assert dataclasses.replace(a, read_noise=1.0).stray_light == a.stray_light

@@ -412,7 +412,7 @@ def test_unknown_key_lists_the_known_ones():
     message = _error({"camera": {"kernal": {}}})
     assert message == (
         "setup.toml: unknown key 'camera.kernal'; known in [camera]: shape, read_noise, gain, background, bits, "
-        "mode, kernel, stray_light, stray_light_pattern"
+        "mode, kernel, stray_light, stray_light_pattern, stray_light_changing"
     )
 
 
@@ -991,3 +991,111 @@ def test_a_config_without_a_folder_names_no_files(tmp_path):
         config_from_dict(data, folder=None)
     with pytest.raises(InvalidInputError, match=r"folder must be a str, a path or None"):
         config_from_dict(data, folder=3)
+
+
+# stray light that changes: [camera.stray_light_changing] ------------------------------------------
+
+from blur_env import Changing, Linear, Switching, Table  # noqa: E402
+from blur_env.stray import Ring  # noqa: E402
+
+CHANGING = [
+    Changing(StrayLight(300.0, (100.0, 0.0), 150.0), velocity=(50.0, 0.0), profile=Switching(3.0, low=0.1)),
+    Changing((StrayLight(30.0, (1.0, 0.0), [10.0, 3.0]), StrayLight(20.0, (5.0, 0.0), [[100.0, 2.0], [2.0, 50.0]])),
+             velocity=(-0.5, 0.0), unit="step", profile=Table([0.0, 1.0, 2.5])),
+    Changing(Ramp(10.0, 50.0), profile=Linear(12.0, start=2.0, low=0.5, high=1.5)),
+    Changing(Ring((10.0, 0.0), 5.0, 2.0, 40.0), velocity=(1.0, 0.25), unit="step"),
+    Changing(StrayLight(5.0)),
+]
+
+
+@pytest.mark.parametrize("light", CHANGING, ids=["switching", "gaussians-table", "ramp-linear", "ring", "plain"])
+def test_a_changing_light_round_trips_through_toml(light, tmp_path):
+    kwargs = {"camera": Camera(stray_light=light)}
+    data = config_to_dict(**kwargs)
+    assert data["camera"]["stray_light_changing"] == light.to_dict()
+    assert "stray_light" not in data["camera"] and "stray_light_pattern" not in data["camera"]
+    path = tmp_path / "changing.toml"
+    path.write_text(dumps_toml(data))
+    back = load_config(path)
+    assert back["camera"] == kwargs["camera"] and back["camera"].stray_changes
+    assert back["camera"].stray_light == light
+    # the env it builds shows the frames' changing light
+    env = TipTiltMirrorEnv(**back)
+    env.reset(seed=0)
+
+
+def test_the_documented_changing_light_loads():
+    text = """
+[camera.stray_light_changing]
+velocity = [50.0, 0.0]        # px per frame
+unit = "frame"
+
+[camera.stray_light_changing.light]
+kind = "gaussian"
+peak = 300.0
+center = [0.0, 0.0]
+sigma = 150.0
+
+[camera.stray_light_changing.profile]
+kind = "switching"
+period = 3.0
+on = 1.0
+"""
+    import tomllib
+
+    kwargs = config_from_dict(tomllib.loads(text), "doc.toml")
+    light = kwargs["camera"].stray_light
+    assert light == Changing(StrayLight(300.0, (0.0, 0.0), 150.0), velocity=(50.0, 0.0),
+                             profile=Switching(3.0, on=1.0))
+    several = {"camera": {"stray_light_changing": {
+        "light": [{"kind": "gaussian", "peak": 10.0}, {"kind": "gaussian", "peak": 5.0, "center": [3, 0]}]}}}
+    assert config_from_dict(several, "s.toml")["camera"].stray_light.light[1].peak == 5.0
+
+
+_CHG = "camera.stray_light_changing"
+
+
+@pytest.mark.parametrize(
+    ("changing", "match", "kind"),
+    [
+        ({}, rf"{_CHG}.light is required", False),
+        ({"light": {"kind": "gaussian"}, "speed": 1}, rf"unknown key '{_CHG}.speed'; known in \[{_CHG}\]: light, "
+         "velocity, profile, unit", False),
+        ({"light": {"peak": 1.0}}, rf"{_CHG}.light.kind is required", False),
+        ({"light": {"kind": "blob"}}, rf"{_CHG}.light.kind must be one of \['gaussian', 'ramp', 'ring'\]", False),
+        ({"light": {"kind": "gaussian", "peak": -1.0}}, rf"{_CHG}.light.peak must be > 0", False),
+        ({"light": {"kind": "gaussian", "sigma": 1e-9}}, rf"{_CHG}.light.sigma must give a finite", False),
+        ({"light": [{"kind": "gaussian", "peak": 1.0}, {"kind": "gaussian", "peak": 2e15}]},
+         rf"{_CHG}.light\[1\].peak must be at most 1e\+15", False),
+        ({"light": [{"kind": "ring", "center": [0, 0], "radius": 1, "width": 1, "peak": 1}]},
+         rf"{_CHG}.light\[0\].kind must be 'gaussian' in a list", False),
+        ({"light": {"kind": "ramp", "low": 1, "high": 2}, "velocity": [1.0, 0.0]},
+         rf"{_CHG}.velocity must be \(0, 0\) for a Ramp", False),
+        ({"light": {"kind": "gaussian"}, "velocity": [1.0]}, rf"{_CHG}.velocity must be a finite pair", False),
+        ({"light": {"kind": "gaussian"}, "velocity": "fast"}, rf"{_CHG}.velocity must be a pair", True),
+        ({"light": {"kind": "gaussian"}, "unit": "hour"}, rf"{_CHG}.unit must be one of \['frame', 'step'\]", False),
+        ({"light": {"kind": "gaussian"}, "unit": 3}, rf"{_CHG}.unit must be one of", True),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "switching", "period": -1.0}},
+         rf"{_CHG}.profile.period must be > 0", False),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "switching", "period": 2.0, "on": 3.0}},
+         rf"{_CHG}.profile.on must be at most", False),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "table", "values": []}},
+         rf"{_CHG}.profile.values must not be empty", False),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "table", "values": [1.0, -1.0]}},
+         rf"{_CHG}.profile.values must be finite and >= 0", False),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "tabel"}}, rf"{_CHG}.profile.kind must be one of", False),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "linear", "duration": 2, "slope": 1}},
+         rf"{_CHG}.profile.slope is no parameter of a linear", False),
+        ({"light": {"kind": "gaussian"}, "profile": 3}, rf"{_CHG}.profile must be a table", True),
+        ({"light": {"kind": "gaussian", "peak": 1e14}, "profile": {"kind": "linear", "duration": 1, "high": 20}},
+         rf"{_CHG}'s largest value .* must be at most 1e\+15", False),
+    ],
+)
+def test_a_bad_changing_light_names_its_key_path(changing, match, kind):
+    _error({"camera": {"stray_light_changing": changing}}, match=match, kind=kind)
+
+
+def test_a_changing_light_with_a_static_one_is_refused():
+    for other in ({"stray_light": {"peak": 1.0}}, {"stray_light_pattern": {"kind": "ramp", "low": 1, "high": 2}}):
+        _error({"camera": {**other, "stray_light_changing": {"light": {"kind": "gaussian"}}}},
+               match=r"camera: give stray_light(_pattern)? or stray_light_changing .*not both")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 
@@ -1089,3 +1090,83 @@ def test_action_errors_carry_the_field(action, error):
     with pytest.raises(error, match="action") as info:
         env.step(action)
     assert info.value.field == "action"
+
+
+# --- stray light that changes while the camera runs ----------------------------------------------
+
+from blur_env import Changing, Linear, StrayLight, Switching, Table  # noqa: E402
+from blur_env.stray import Ring  # noqa: E402
+
+
+def _frames_of(env, n_steps, seed, state, reset_every=None):
+    """Every delivered frame (float64) with its index, stepping zero actions; reset with the
+    same state every ``reset_every`` steps (the frame index restarts at 0)."""
+    env.reset(seed=seed, options={"state": state})
+    got = []
+    for k in range(n_steps):
+        if reset_every and k and k % reset_every == 0:
+            env.reset(options={"state": state})
+        obs, _, term, trunc, info = env.step(np.zeros(env.unwrapped.axes, dtype=np.float32))
+        assert not term and not trunc
+        if info["frame_ready"]:
+            got.append((info["frame_index"], obs["image"].astype(float)))
+    return got
+
+
+@pytest.mark.parametrize("light", [StrayLight(80.0, (300.0, 0.0), 60.0), Ring((900.0, 0.0), 200.0, 30.0, 50.0),
+                                   blur_env.stray.Ramp(10.0, 40.0)])
+def test_a_still_steady_changing_light_gives_the_static_lights_frames_bit_for_bit(light):
+    timing = Timing(frame_steps=10, exposure_steps=4, start_step=3, readout_steps=2)
+    still = [make(timing=timing, camera=Camera(stray_light=c), max_frames=5)
+             for c in (light, Changing(light), Changing(light, unit="step"))]
+    runs = [_frames_of(env, 60, seed=3, state=[0.01, 0.002], reset_every=25) for env in still]
+    assert len(runs[0]) >= 5
+    for other in runs[1:]:
+        assert [j for j, _ in other] == [j for j, _ in runs[0]]
+        for (_, a), (_, b) in zip(runs[0], other):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("light", [
+    Changing(StrayLight(300.0, (100.0, 0.0), 150.0), velocity=(50.0, 0.0)),  # a drifting reflection
+    Changing(StrayLight(200.0, (1600.0, 0.0), 100.0), profile=Linear(12.0)),  # brightening from the edge
+    Changing(StrayLight(300.0, (1400.0, 0.0), 80.0), profile=Switching(3.0)),  # far light switching
+    Changing(StrayLight(300.0, (100.0, 0.0), 40.0), velocity=(3.0, 0.0), profile=Table([0.5, 2.0, 1.0]),
+             unit="step"),  # smeared during each exposure
+    Changing(Ring((800.0, 0.0), 300.0, 20.0, 60.0), velocity=(-1.5, 0.0), unit="step"),
+], ids=["drift", "brighten", "switch", "step-table", "step-ring"])
+def test_each_frame_shows_the_light_of_its_index_and_exposure(light):
+    timing = Timing(frame_steps=10, exposure_steps=4, start_step=3, readout_steps=2)
+    cam = noiseless()
+    lit = make(timing=timing, camera=dataclasses.replace(cam, stray_light=light), max_frames=None)
+    dark = make(timing=timing, camera=cam, max_frames=None)
+    state = [0.01, 0.002]
+    a = _frames_of(lit, 80, seed=1, state=state, reset_every=47)
+    b = _frames_of(dark, 80, seed=1, state=state, reset_every=47)
+    assert [j for j, _ in a] == [j for j, _ in b] and [j for j, _ in a].count(0) == 2  # restarted at 0
+    for (j, frame), (_, plain) in zip(a, b):
+        want = light.frame_image(cam.shape, j, timing.frame_start(j), timing.exposure_steps)
+        np.testing.assert_allclose(frame - plain, want, rtol=0, atol=1e-4 * (1.0 + np.abs(plain).max()))
+    # the light differs between frames
+    assert not np.allclose(a[1][1] - b[1][1], a[2][1] - b[2][1])
+
+
+def test_the_step_model_knows_each_frames_exposure_start():
+    timing = Timing(frame_steps=7, exposure_steps=6, start_step=5)
+    model = make(timing=timing).unwrapped._step_model
+    for j in range(5):
+        assert model.exposure_start(j) == timing.frame_start(j)
+        assert model.frame_of(model.exposure_start(j)) == j
+        k_close = model.exposure_start(j) + timing.exposure_steps - 1
+        assert model.closes(model.exposure(k_close)[0]) and model.frame_of(k_close) == j
+    np.testing.assert_array_equal(model.exposure_start(np.arange(4)), [timing.frame_start(j) for j in range(4)])
+
+
+def test_a_changing_light_passes_the_envs_count_check():
+    # 1e15 - 1000 counts at the gain's largest (frame 0 is dark): the camera takes it, the spot's a Te = 3000 not
+    light = Changing(StrayLight(1e14, (800.0, 0.0), 50.0), profile=Linear(3.0, high=(1e15 - 1100.0) / 1e14))
+    camera = Camera(stray_light=light, gain=None, bits=None)
+    assert camera.stray_image.max() == 0.0
+    with pytest.raises(ValueError, match="expected counts"):
+        make(camera=camera)
+    make(camera=dataclasses.replace(camera, stray_light=Changing(light.light, profile=Linear(3.0, high=9.0))))

@@ -298,3 +298,320 @@ def test_a_camera_checks_a_patterns_image_as_an_arrays():
     with pytest.raises(ValueError, match=r"Camera.stray_light array must be <= 1e\+15") as info:
         Camera(stray_light=Ramp(0, 1e16))
     assert info.value.field == "Camera.stray_light"
+
+
+# time-varying stray light: Changing and its profiles ----------------------------------------
+
+import pickle  # noqa: E402
+import warnings  # noqa: E402
+
+from blur_env import Changing, Linear, Profile, Switching, Table  # noqa: E402
+from blur_env.stray import PROFILES  # noqa: E402
+
+DIAGONAL = StrayLight(80.0, (20.0, 6.0), (9.0, 4.0))
+CORRELATED = StrayLight(50.0, (30.0, 3.0), [[64.0, 12.0], [12.0, 9.0]])
+RING = Ring((25.0, 5.0), 6.0, 2.0, 30.0)
+RAMP = Ramp(5.0, 40.0)
+
+LIGHTS = st.sampled_from([DIAGONAL, CORRELATED, (DIAGONAL, CORRELATED), RING, RAMP,
+                          StrayLight(5.0, (-400.0, 2.0), 3.0)])  # the last far off the sensor
+PROFILE_ST = st.one_of(
+    st.none(),
+    st.builds(Switching, st.floats(0.5, 9.0), phase=st.floats(-5.0, 5.0), low=st.floats(0.0, 2.0)),
+    st.builds(Linear, st.floats(0.5, 20.0), low=st.floats(0.0, 2.0), high=st.floats(0.0, 3.0),
+              start=st.floats(-5.0, 10.0)),
+    st.builds(Table, st.lists(st.floats(0.0, 5.0), min_size=1, max_size=8)),
+)
+TIMES = st.floats(-50.0, 500.0, allow_nan=False)
+
+
+def test_changing_and_its_profiles_are_exported():
+    for name in ("Changing", "Switching", "Linear", "Table", "Profile"):
+        assert getattr(blur_env, name) is getattr(blur_env.stray, name) and name in blur_env.__all__
+    assert dict(PROFILES) == {"switching": Switching, "linear": Linear, "table": Table}
+
+
+@settings(max_examples=60, deadline=None)
+@given(light=LIGHTS, t=TIMES, unit=st.sampled_from(["frame", "step"]), shape=st.sampled_from([(1, 50), (9, 40)]),
+       k0=st.integers(0, 10**6), steps=st.integers(1, 30))
+def test_a_still_steady_changing_is_its_static_light_bit_for_bit(light, t, unit, shape, k0, steps):
+    static = Camera(shape=shape, kernel=GaussianKernel(2.0, center=(20.0, 0.0)), stray_light=light).stray_image
+    c = Changing(light, unit=unit)
+    np.testing.assert_array_equal(c.image(shape, t), static)
+    np.testing.assert_array_equal(c.frame_image(shape, 3, k0, steps), static)
+
+
+@settings(max_examples=60, deadline=None)
+@given(light=LIGHTS, profile=PROFILE_ST, t=TIMES, vx=st.floats(-30.0, 30.0), vy=st.floats(-3.0, 3.0))
+def test_the_image_at_t_is_the_moved_light_times_the_gain(light, profile, t, vx, vy):
+    shape = (9, 40)
+    if isinstance(light, Ramp):
+        vx = vy = 0.0
+    c = Changing(light, velocity=(vx, vy), profile=profile)
+    g = 1.0 if profile is None else float(profile.gain(t))
+    lights = light if isinstance(light, tuple) else (light,)
+    want = np.zeros(shape)
+    for s in lights:
+        if isinstance(s, StrayLight):
+            moved = StrayLight(s.peak, (s.center[0] + vx * t, s.center[1] + vy * t), s.sigma)
+            with np.errstate(under="ignore", over="ignore"):
+                want += moved.image(shape)
+        elif isinstance(s, Ring):
+            want += ring(shape, (s.center[0] + vx * t, s.center[1] + vy * t), s.radius, s.width, s.peak)
+        else:
+            want += s.image(shape)
+    np.testing.assert_allclose(c.image(shape, t), g * want, rtol=1e-12, atol=1e-300)
+    assert np.max(c.image(shape, t)) <= c.peak_bound() * (1 + 1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(light=LIGHTS, profile=PROFILE_ST, v=st.tuples(st.floats(-20.0, 20.0), st.floats(-2.0, 2.0)),
+       k0=st.integers(0, 300), steps=st.integers(1, 40), shape=st.sampled_from([(1, 60), (7, 45)]))
+def test_a_step_frame_is_the_mean_of_the_images_at_its_steps(light, profile, v, k0, steps, shape):
+    if isinstance(light, Ramp):
+        v = (0.0, 0.0)
+    c = Changing(light, velocity=v, profile=profile, unit="step")
+    want = np.mean([c.image(shape, k) for k in range(k0, k0 + steps)], axis=0)
+    got = c.frame_image(shape, 5, k0, steps)
+    scale = max(c.peak_bound(), 1e-300)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * scale)
+    # unit "frame": the light at t = j, whatever the exposure
+    f = Changing(light, velocity=v, profile=profile, unit="frame")
+    np.testing.assert_array_equal(f.frame_image(shape, 5, k0, steps), f.image(shape, 5))
+
+
+def test_a_large_sensors_step_mean_is_summed_in_bounded_chunks(monkeypatch):
+    # a chunk smaller than the exposure: the chunked sum equals the one-stack sum
+    import blur_env.stray as stray
+
+    shape = (12, 30)
+    for light in (CORRELATED, RING):
+        c = Changing(light, velocity=(1.5, 0.25), profile=Linear(10.0), unit="step")
+        whole = c.frame_image(shape, 0, 3, 17)
+        monkeypatch.setattr(stray, "_CHUNK_ELEMENTS", 2 * 12 * 30)  # 2 steps a chunk
+        np.testing.assert_allclose(c.frame_image(shape, 0, 3, 17), whole, rtol=1e-13, atol=1e-14)
+        monkeypatch.undo()
+
+
+@pytest.mark.parametrize("light", [StrayLight(40.0, (900.0, 1.0), (2.0, 1.5)),
+                                   StrayLight(40.0, (900.0, 2.0), [[4.0, 1.0], [1.0, 2.0]]),
+                                   Ring((900.0, 2.0), 3.0, 0.5, 20.0), Ring((2500.0, 2.0), 600.0, 0.5, 20.0)])
+def test_a_narrow_lights_step_mean_on_a_wide_sensor_is_exact(light):
+    # only the pixels near the swept path are computed: the rest is exactly 0 anyway
+    shape = (5, 2000)
+    c = Changing(light, velocity=(3.0, 0.05), profile=Switching(7.0), unit="step")
+    got = c.frame_image(shape, 0, 4, 30)
+    want = np.mean([c.image(shape, k) for k in range(4, 34)], axis=0)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13)
+    assert np.count_nonzero(got) < got.size and got.max() > 0
+
+
+def test_a_moving_reflection_smears_along_its_path():
+    shape = (1, 400)
+    light = StrayLight(100.0, (50.0, 0.0), 5.0)
+    smear = Changing(light, velocity=(2.0, 0.0), unit="step").frame_image(shape, 0, 0, 100)
+    # the mean of a 5 px blob swept over 200 px: flat ~ peak sqrt(2 pi) 5 / 200 on its path
+    assert smear[0, 150] == pytest.approx(100.0 * math.sqrt(2 * math.pi) * 5.0 / 200.0, rel=1e-3)
+    assert smear.max() < 0.2 * light.peak and smear[0, 0] < 1e-10 and smear[0, 300] < 1e-10
+    # the light's total is kept: the mean of images of equal sums
+    assert smear.sum() == pytest.approx(light.image(shape).sum(), rel=1e-9)
+
+
+@pytest.mark.parametrize("light", [StrayLight(40.0, (10.0, 2.0), 3.0), CORRELATED, RING,
+                                   (DIAGONAL, StrayLight(4.0, (1.0, 1.0), [[4.0, 3.9], [3.9, 4.0]]))])
+@pytest.mark.parametrize("unit", ["frame", "step"])
+def test_a_light_moved_off_the_sensor_is_exactly_zero_without_warnings(light, unit):
+    shape = (6, 40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for v in ((1e5, 0.0), (-3e5, 7e4), (1e300, -1e300), (1e306, 1e306)):
+            c = Changing(light, velocity=v, unit=unit)
+            for t in (10.0, 1e3, 1e9):
+                img = c.image(shape, t)
+                assert np.all(img == 0.0), (v, t)
+            frame = c.frame_image(shape, 10, 10**6, 25)
+            assert np.all(frame == 0.0) and not np.any(np.isnan(frame))
+
+
+def test_a_light_partly_on_the_sensor_is_not_cut():
+    # 60 sigmas off: 0 by underflow; the guard (64 sigmas) leaves such a light to the formula
+    shape = (1, 20)
+    c = Changing(StrayLight(1e15, (0.0, 0.0), 1.0), velocity=(-37.0, 0.0))
+    img = c.image(shape, 1.0)  # centre 37 px (sigmas) off: exp(-37^2 / 2) * 1e15 is tiny but not 0
+    assert 0 < img[0, 0] == pytest.approx(1e15 * math.exp(-0.5 * 37.0**2), rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "profile, t, want",
+    [
+        (Switching(4.0), [0, 1, 1.999, 2, 3.5, 4, 6, -1, -2.5], [1, 1, 1, 0, 0, 1, 0, 0, 1]),
+        (Switching(3.0, on=1.0, phase=1.0, low=0.25), [0, 1, 1.5, 2, 4, 5], [0.25, 1, 1, 0.25, 1, 0.25]),
+        (Switching(2.0, on=2.0), [0, 0.5, 1.99, 7], [1, 1, 1, 1]),
+        (Switching(2.0, on=0.0, low=0.5), [0, 1, 3], [0.5, 0.5, 0.5]),
+        (Linear(12.0), [-3, 0, 3, 6, 12, 100], [0, 0, 0.25, 0.5, 1, 1]),
+        (Linear(4.0, low=2.0, high=0.0, start=10.0), [0, 10, 11, 14, 20], [2, 2, 1.5, 0, 0]),
+        (Table([0.0, 1.0, 3.0]), [-1, 0, 0.99, 1, 1.5, 2, 2.5, 100], [0, 0, 0, 1, 1, 3, 3, 3]),
+    ],
+)
+def test_profiles_follow_their_formulas(profile, t, want):
+    got = profile.gain(np.array(t, dtype=float))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert profile.gain(t[0]).shape == ()
+    assert profile.max_gain == pytest.approx(max(want) if not isinstance(profile, Table) else max(profile.values))
+
+
+def test_max_gain_is_the_largest_value_the_profile_takes():
+    assert Switching(2.0, low=0.5).max_gain == 1.0
+    assert Switching(2.0, low=3.0).max_gain == 3.0
+    assert Switching(2.0, on=2.0, low=3.0).max_gain == 1.0  # never off
+    assert Switching(2.0, on=0.0, low=0.5).max_gain == 0.5  # never on
+    assert Linear(3.0, low=4.0, high=1.0).max_gain == 4.0
+    assert Table([0.0, 7.0, 2.0]).max_gain == 7.0
+
+
+@settings(max_examples=80, deadline=None)
+@given(period=st.floats(0.1, 1e3), frac=st.floats(0.0, 1.0), phase=st.floats(-1e3, 1e3),
+       cycles=st.integers(0, 1000))
+def test_switchings_mean_over_a_period_is_on_over_period(period, frac, phase, cycles):
+    on = frac * period
+    M = 4000  # a uniform grid of M points over one period, starting anywhere
+    t = phase + cycles * period + (np.arange(M) + 0.5) * period / M
+    mean = Switching(period, on=on, phase=phase).gain(t).mean()
+    assert abs(mean - on / period) <= 2.0 / M + 1e-9
+    # integer periods seen per frame: exactly on / period
+    P = max(1, round(period))
+    n_on = min(P, round(frac * P))
+    frames = np.arange(cycles, cycles + P)
+    assert Switching(float(P), on=float(n_on)).gain(frames).mean() == pytest.approx(n_on / P, abs=1e-15)
+
+
+def test_peak_bound_is_the_max_gain_times_the_largest_value():
+    assert Changing(DIAGONAL, velocity=(3.0, 0.0)).peak_bound() == 80.0
+    assert Changing((DIAGONAL, CORRELATED), profile=Linear(5.0, high=2.0)).peak_bound() == 260.0
+    assert Changing(RING, profile=Switching(2.0, low=1.5)).peak_bound() == 45.0
+    assert Changing(RAMP, profile=Table([0.5, 2.0])).peak_bound() == 80.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(light=LIGHTS, profile=PROFILE_ST, v=st.tuples(st.floats(-40.0, 40.0), st.floats(-4.0, 4.0)),
+       t=st.lists(TIMES, min_size=1, max_size=5))
+def test_a_moving_light_never_passes_its_peak_bound(light, profile, v, t):
+    if isinstance(light, Ramp):
+        v = (0.0, 0.0)
+    c = Changing(light, velocity=v, profile=profile)
+    top = max(float(np.max(c.image((9, 40), s))) for s in t)
+    assert top <= c.peak_bound() * (1 + 1e-12)
+
+
+@pytest.mark.parametrize(
+    "make, field, error",
+    [
+        (lambda: Switching(-1.0), "Switching.period", InvalidValueError),
+        (lambda: Switching(0.0), "Switching.period", InvalidValueError),
+        (lambda: Switching(2.0, on=3.0), "Switching.on", InvalidValueError),
+        (lambda: Switching(2.0, on=-1.0), "Switching.on", InvalidValueError),
+        (lambda: Switching(2.0, phase=math.nan), "Switching.phase", InvalidValueError),
+        (lambda: Switching(2.0, low=-0.5), "Switching.low", InvalidValueError),
+        (lambda: Switching("2"), "Switching.period", InvalidInputError),
+        (lambda: Linear(0.0), "Linear.duration", InvalidValueError),
+        (lambda: Linear(2.0, high=math.inf), "Linear.high", InvalidValueError),
+        (lambda: Linear(2.0, low=-1.0), "Linear.low", InvalidValueError),
+        (lambda: Linear(2.0, start=math.nan), "Linear.start", InvalidValueError),
+        (lambda: Table([]), "Table.values", InvalidValueError),
+        (lambda: Table([1.0, -2.0]), "Table.values", InvalidValueError),
+        (lambda: Table([1.0, math.nan]), "Table.values", InvalidValueError),
+        (lambda: Table([[1.0, 2.0]]), "Table.values", InvalidValueError),
+        (lambda: Table("12"), "Table.values", InvalidInputError),
+        (lambda: Table([True, 1.0]), "Table.values", InvalidInputError),
+        (lambda: Changing(DIAGONAL, unit="hour"), "Changing.unit", InvalidValueError),
+        (lambda: Changing(DIAGONAL, unit=1), "Changing.unit", InvalidInputError),
+        (lambda: Changing(RAMP, velocity=(1.0, 0.0)), "Changing.velocity", InvalidValueError),
+        (lambda: Changing(DIAGONAL, velocity=(math.nan, 0.0)), "Changing.velocity", InvalidValueError),
+        (lambda: Changing(DIAGONAL, velocity=(1.0, 2.0, 3.0)), "Changing.velocity", InvalidValueError),
+        (lambda: Changing(DIAGONAL, velocity="fast"), "Changing.velocity", InvalidInputError),
+        (lambda: Changing(np.ones((1, 5))), "Changing.light", InvalidInputError),
+        (lambda: Changing([[1.0, 2.0]]), "Changing.light", InvalidInputError),
+        (lambda: Changing(Changing(DIAGONAL)), "Changing.light", InvalidInputError),
+        (lambda: Changing(()), "Changing.light", InvalidValueError),
+        (lambda: Changing([DIAGONAL, RING]), "Changing.light[1]", InvalidInputError),
+        (lambda: Changing(None), "Changing.light", InvalidInputError),
+        (lambda: Changing(DIAGONAL, profile={"kind": "switching", "period": 2.0}), "Changing.profile",
+         InvalidInputError),
+        (lambda: Changing(DIAGONAL).image((1, 5), math.nan), "Changing.image: t", InvalidValueError),
+        (lambda: Changing(DIAGONAL).image((0, 5), 1.0), "Changing.image: shape", InvalidValueError),
+        (lambda: Changing(DIAGONAL).frame_image((1, 5), -1, 0, 3), "Changing.frame_image: frame", InvalidValueError),
+        (lambda: Changing(DIAGONAL).frame_image((1, 5), 0, 1.0, 3), "Changing.frame_image: first_step",
+         InvalidInputError),
+        (lambda: Changing(DIAGONAL).frame_image((1, 5), 0, 0, 0), "Changing.frame_image: steps", InvalidValueError),
+    ],
+)
+def test_bad_changing_light_is_refused_naming_its_field(make, field, error):
+    with pytest.raises(error) as info:
+        make()
+    assert info.value.field == field and str(info.value).startswith(field), str(info.value)
+
+
+def test_a_changing_is_a_value():
+    a = Changing([DIAGONAL, CORRELATED], velocity=(1, 2), profile=Table([1, 2]), unit="step")
+    b = Changing((StrayLight(80.0, [20, 6], (9.0, 4.0)), StrayLight(50.0, (30.0, 3.0), CORRELATED.cov)),
+                 velocity=(1.0, 2.0), profile=Table((1.0, 2.0)), unit="step")
+    assert isinstance(a.light, tuple) and a.velocity == (1.0, 2.0) and a.profile.values == (1.0, 2.0)
+    assert a == b and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != dataclasses.replace(b, unit="frame") and a != dataclasses.replace(b, velocity=(1.0, 2.5))
+    assert a != dataclasses.replace(b, profile=None) and a != Changing(DIAGONAL) and a != DIAGONAL
+    assert pickle.loads(pickle.dumps(a)) == a
+    assert Switching(4.0) == Switching(4.0, on=2.0) and Switching(4.0).on == 2.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.unit = "frame"  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("changing", [
+    Changing(DIAGONAL, velocity=(50.0, 0.0), profile=Switching(3.0)),
+    Changing((DIAGONAL, CORRELATED), velocity=(-1.0, 0.5), profile=Table([0.0, 1.0, 2.5]), unit="step"),
+    Changing(RAMP, profile=Linear(12.0, low=0.5, high=2.0, start=3.0)),
+    Changing(RING, velocity=(0.25, 0.0)),
+])
+def test_a_changing_round_trips_through_its_dict(changing):
+    d = changing.to_dict()
+    assert list(d)[0] == "light" and d["unit"] == changing.unit
+    assert Changing.from_dict(d) == changing
+    if changing.profile is not None:
+        assert Profile.from_dict(d["profile"]) == changing.profile and d["profile"]["kind"] == changing.profile.kind
+
+
+@pytest.mark.parametrize(
+    ("data", "field", "error"),
+    [
+        ({"velocity": [1.0, 0.0]}, "Changing.light", InvalidValueError),
+        ({"light": {"peak": 1.0}}, "Changing.light.kind", InvalidValueError),
+        ({"light": {"kind": 3}}, "Changing.light.kind", InvalidInputError),
+        ({"light": {"kind": "gaussian", "peak": -1.0}}, "Changing.light.peak", InvalidValueError),
+        ({"light": {"kind": "gaussian", "radius": 1.0}}, "Changing.light.radius", InvalidValueError),
+        ({"light": {"kind": "ring", "center": [0, 0], "radius": 1}}, "Changing.light.width", InvalidValueError),
+        ({"light": [{"kind": "ramp", "low": 1, "high": 2}]}, "Changing.light[0].kind", InvalidValueError),
+        ({"light": []}, "Changing.light", InvalidValueError),
+        ({"light": "blob"}, "Changing.light", InvalidInputError),
+        ({"light": {"kind": "gaussian"}, "speed": 3}, "Changing.speed", InvalidValueError),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "switching"}}, "Changing.profile.period",
+         InvalidValueError),
+        ({"light": {"kind": "gaussian"}, "profile": {"kind": "linear", "duration": -1}}, "Changing.profile.duration",
+         InvalidValueError),
+        ({"light": {"kind": "gaussian"}, "profile": {"period": 1}}, "Changing.profile.kind", InvalidValueError),
+        ({"light": {"kind": "gaussian"}, "profile": 3}, "Changing.profile", InvalidInputError),
+        ({"light": {"kind": "ramp", "low": 1, "high": 2}, "velocity": [1, 0]}, "Changing.velocity",
+         InvalidValueError),
+    ],
+)
+def test_changing_from_dict_refuses_a_bad_dict_naming_the_field(data, field, error):
+    with pytest.raises(error) as info:
+        Changing.from_dict(data)
+    assert info.value.field == field and str(info.value).startswith(field), str(info.value)
+
+
+def test_from_dict_of_a_profile_names_the_key():
+    with pytest.raises(InvalidValueError, match=r"^kind must be one of \['linear', 'switching', 'table'\]"):
+        Profile.from_dict({"kind": "ramp"})
+    with pytest.raises(InvalidValueError, match=r"^values is required for a table"):
+        Profile.from_dict({"kind": "table"})
+    with pytest.raises(InvalidInputError, match="must be a dict"):
+        Changing.from_dict([("light", {})])

@@ -367,3 +367,69 @@ def test_errors_carry_the_field_they_name():
         assert info.value.field == field and field in str(info.value), field
     with pytest.raises(ValueError, match=r"env\(s\) \[1\]"):
         vec.step(np.array([[0.0], [np.nan]]))
+
+
+# --- stray light that changes: each env's own frame's light ------------------------------------
+
+from blur_env import Changing, Linear, StrayLight, Switching, Table  # noqa: E402
+from blur_env.stray import Ring  # noqa: E402
+
+CHANGING_SETUPS = {
+    # restarts at different times (vibration pushes some envs off): per-env frame indices
+    "drifting reflection, restarts": {
+        "camera": Camera(stray_light=Changing(StrayLight(300.0, (100.0, 0.0), 150.0), velocity=(50.0, 0.0),
+                                              profile=Switching(3.0))),
+        "disturbance": VIBRATION, "control_steps": 7, "max_frames": 3},
+    "smeared per step, row sensor": {
+        "camera": Camera(stray_light=Changing(StrayLight(200.0, (100.0, 0.0), 40.0), velocity=(5.0, 0.0),
+                                              profile=Linear(150.0), unit="step")),
+        "max_frames": 2},
+    "two axes, correlated blob and ring, per step": {
+        "axes": 2, "max_frames": 4,
+        "camera": Camera(shape=(48, 48), kernel=GaussianKernel(3.0, 30000.0, (24.0, 24.0)),
+                         stray_light=Changing((StrayLight(60.0, (5.0, 40.0), [[30.0, 10.0], [10.0, 20.0]]),
+                                               StrayLight(20.0, (40.0, 5.0), 4.0)), velocity=(0.4, -0.3),
+                                              profile=Table([1.0, 0.0, 2.0]), unit="step")),
+        "timing": Timing(frame_steps=40, exposure_steps=10, start_step=5, readout_steps=50)},
+    "two axes, ring per frame": {
+        "axes": 2, "max_frames": 3, "disturbance": Drift(offset=2.0, amplitude=3.0),
+        "camera": Camera(shape=(48, 48), kernel=GaussianKernel(3.0, 30000.0, (24.0, 24.0)),
+                         stray_light=Changing(Ring((10.0, 10.0), 8.0, 2.0, 40.0), velocity=(3.0, 2.0))),
+        "timing": Timing(frame_steps=40, exposure_steps=10)},
+}
+
+
+@pytest.mark.parametrize("name", list(CHANGING_SETUPS))
+def test_the_batch_equals_the_single_env_with_a_changing_light(name):
+    counts = _run_both(CHANGING_SETUPS[name], 900 if "row" in name else 400)
+    assert counts["frames"] > 0
+    if "restarts" in name:
+        assert counts["restarts"] > 0
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_envs_at_different_frames_each_get_their_own_frames_light(threads):
+    """Envs reset at different times are at different frames: each captured frame is the
+    single env's capture of its own frame index and exposure start, in chunks and threads."""
+    import copy
+
+    from blur_env.vector import THREADED_CAPTURE_MIN
+
+    light = Changing(StrayLight(300.0, (100.0, 0.0), 150.0), velocity=(50.0, 0.0), profile=Switching(3.0, low=0.2),
+                     unit="step")
+    n = THREADED_CAPTURE_MIN + 3
+    vec = TipTiltMirrorVectorEnv(num_envs=n, capture_threads=threads, camera=Camera(stray_light=light))
+    vec.reset(seed=3)
+    rng = np.random.default_rng(0)
+    exposure = rng.normal(0.0, 30.0, vec._exposure.shape)
+    vec._exposure[:] = exposure
+    frame = rng.integers(0, 6, n)
+    vec._k[:] = vec._model.exposure_start(frame) + vec._model.exposure_steps - 1  # each closing its frame
+    streams = copy.deepcopy(vec._rngs)
+    vec._capture(np.arange(n), frame)
+    cam, tf, timing = vec.env.camera, vec.env.timing, vec.env.timing
+    for i in range(n):
+        want = cam.capture(exposure[i], tf.tf, streams[i], frame=int(frame[i]),
+                           first_step=timing.frame_start(int(frame[i])))
+        np.testing.assert_array_equal(vec._pend_img[i, 0], want.astype(np.float32))
+    assert len(set(frame.tolist())) > 1
