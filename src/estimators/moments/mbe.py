@@ -22,9 +22,32 @@ The paper's update, eq. 21::
 
 so that the a priori error obeys ``e(j+1) = (As - L Cs) e(j)`` (eq. 25). On the shared
 interface the a posteriori estimate of period ``j`` is ``x(j, 0) + Lpost (m1 - m1hat)``
-with ``As Lpost = L``: propagating it gives eq. 21 exactly. (``As`` of a zero-order-hold
-plant, ``expm(A Tf)^N``, is always invertible; for an ill-conditioned ``As`` the minimum-norm
-``Lpost`` is used and the a priori state is still set to eq. 21 exactly.)
+with ``As Lpost = L``: propagating it gives eq. 21 exactly.
+
+The gain, stable by construction (:func:`observer_gains`, :meth:`MBE1._default_gain`):
+
+- ``Lpost`` is never ``As^-1 L`` of an ill-conditioned ``As``. A zero-order-hold ``As =
+  expm(A Tf)^N`` is invertible, but a fast mode makes it nearly singular (a 50 /s actuator
+  lag: an eigenvalue ``exp(-50 Ts) = 2e-9``), and placing that mode at 0.5 asks for a
+  gain that ``As^-1`` multiplies by 5e8 (6.9e6 per pixel of innovation: the estimate
+  diverged to 1e7-1e11 px). A pole equal to an eigenvalue of ``As`` keeps its mode where
+  it is, without gain: the placement works on the other modes' invariant subspace (an
+  ordered Schur form) and inverts only their block; poles that would place a mode so
+  fast that the block is ill-conditioned are refused, naming ``poles``.
+- Default (no ``poles``, no ``L``): the paper's MBE1, every pole at 0.5, where every mode
+  of ``As`` is slower than 0.5 and that placement's steady error at the camera's noise is
+  within :data:`PLACEMENT_MARGIN` of the steady-state Kalman gain's (the paper's
+  setups: a factor 2.6-3.5). Elsewhere the steady-state Kalman gain of the frame-rate
+  first-moment system from ``Q`` and the moment noise ``R`` of the model's frame at rest
+  (``design`` says which): a mode already faster than 0.5, or one the frame-rate moment
+  barely sees (a lightly damped mirror ringing at a multiple of half the frame rate, where
+  ``As`` is nearly a multiple of the identity and the placement's gain amplifies a dim
+  frame's ~100 px moment noise 20-fold: the dim row's divergence), or a moment so noisy
+  that pulling the error in by half per frame costs more than it gains.
+- Where no stable first-moment observer exists (a mode with ``|lambda| >= 1`` that the
+  first moment does not see: a tone at a multiple of half the frame rate, an undamped
+  mirror ringing once per frame period) MBE1 refuses at construction, naming ``plant``
+  (or ``disturbance``).
 
 Covariance: a fixed gain is not optimal, but its error covariance is still exact to first
 order. With ``R`` the first moment's noise covariance under the camera's pixel variance
@@ -39,22 +62,38 @@ so ``P_prior``/``P_post`` say how far to trust MBE1, as MomentEKF's and IBE's do
 
 from __future__ import annotations
 
+import warnings
+from functools import cached_property
+
 import numpy as np
+from scipy.linalg import LinAlgWarning, schur, solve_discrete_are, solve_discrete_lyapunov
 from scipy.signal import place_poles
 
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.moments import kernel_moment_function
 from blur_env.noise import pixel_variance
+from blur_env.plant import matrix_powers
 
 from ..core.base import Correction, Diagnostics, Estimator, _float_array
 from ..core.lifting import vec_inputs
 
-__all__ = ["MBE1", "mbe1_gain", "DEFAULT_POLE"]
+__all__ = [
+    "MBE1", "mbe1_gain", "observer_gains", "DEFAULT_POLE", "ILL_CONDITIONED", "KEEP_TOLERANCE", "PLACEMENT_MARGIN",
+]
 
 #: Default pole of every mode of the error dynamics ``As - L Cs``: the error shrinks by about
 #: half per frame. Deadbeat (0) reacts fully to every noisy moment; 0.5 is a moderate,
 #: noise-tolerant transient (the paper's MBEs also show a transient over several frames).
 DEFAULT_POLE = 0.5
+#: A pole within this distance of an eigenvalue of ``As`` keeps that mode where it is (no gain):
+#: a mode that makes ``As`` ill-conditioned (``|lambda|`` below about 1e-8) is kept by a pole at 0.
+KEEP_TOLERANCE = 1e-8
+#: A block of ``As`` to invert (the placed modes', or ``As`` for a given ``L``) at or above
+#: this condition number is refused: ``As^-1 L`` would amplify the moment's noise by it.
+ILL_CONDITIONED = 1e8
+#: The default gain is the paper's placement while its steady error is within this factor
+#: of the steady-state Kalman gain's (:meth:`MBE1._default_gain`), else that Kalman gain.
+PLACEMENT_MARGIN = 10.0
 
 
 def _as_poles(poles, axes: int, n: int) -> np.ndarray:
@@ -101,19 +140,75 @@ def _ackermann(A: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
     return phi @ np.linalg.solve(O, e_n)
 
 
-def mbe1_gain(As, Cs, poles) -> np.ndarray:
-    """MBE1 gain L (nx, axes) placing the eigenvalues of ``As - L Cs`` at ``poles``.
+def _matched(poles: np.ndarray, eigs: np.ndarray) -> np.ndarray:
+    """Which ``poles`` are eigenvalues of the block (within :data:`KEEP_TOLERANCE`), each
+    eigenvalue matched at most once: those modes are kept where they are (bool (n,))."""
+    kept = np.zeros(len(poles), dtype=bool)
+    free = list(range(len(eigs)))
+    for i, p in enumerate(poles):
+        if free:
+            d = np.abs(eigs[free] - p)
+            k = int(np.argmin(d))
+            if d[k] <= KEEP_TOLERANCE:
+                kept[i] = True
+                free.pop(k)
+    return kept
+
+
+def _placed_block(A_a: np.ndarray, c_a: np.ndarray, keep: np.ndarray, axis: int):
+    """``(U1, T11, c1)``: the modes of ``A_a`` to place, apart from those kept.
+
+    Without a kept mode, ``U1 = I`` and the block is ``A_a`` itself (eq. 21 as the paper
+    places it). Otherwise an ordered real Schur form ``A_a = U T U^T`` puts the placed
+    modes first; ``U1`` (n, k) spans their invariant subspace and ``T11`` (k, k) is ``A_a``
+    on it, so a gain ``U1 l1`` moves only them (the kept modes' block ``T22`` is untouched).
+    """
+    n = A_a.shape[0]
+    if keep.size == 0:
+        return np.eye(n), A_a, c_a
+    tol = KEEP_TOLERANCE
+
+    def placed(re, im):  # scipy hands real and imaginary parts
+        return bool(np.all(np.abs(keep - complex(re, im)) > tol))
+
+    T, Z, k = schur(A_a, output="real", sort=placed)
+    if k != n - keep.size:  # a conjugate pair split between kept and placed
+        raise ValueError(
+            f"poles of axis {axis}: a complex pair of As must be kept or placed together, got kept "
+            f"{keep.tolist()}"
+        )
+    return Z[:, :k], T[:k, :k], c_a @ Z[:, :k]
+
+
+def observer_gains(As, Cs, poles) -> tuple[np.ndarray, np.ndarray]:
+    """MBE1's gains ``(L, Lpost)``, (nx, axes) each, placing the eigenvalues of ``As - L Cs``
+    at ``poles``, with ``As Lpost = L`` computed without inverting ``As``.
 
     Args:
         As: (nx, nx) lifted transition, block diagonal over the axes (``Lifted.As``).
         Cs: (axes, nx) lifted first-moment output (``Lifted.Cs``), axis ``a`` reading block ``a``.
         poles: n = nx / axes poles used for every axis, or (axes, n), one row per axis.
-            Real, or complex in conjugate pairs.
+            Real, or complex in conjugate pairs. A pole equal to an eigenvalue of the axis'
+            block (within :data:`KEEP_TOLERANCE`) keeps that mode where it is.
 
-    Each axis block is designed on the dual pair ``(As_a^T, Cs_a^T)`` with
-    ``scipy.signal.place_poles``; a set with a repeated pole (which ``place_poles`` cannot
-    place with one output) uses Ackermann's formula instead. Raises ValueError if a pair
-    ``(As_a, Cs_a)`` is not observable or the poles are malformed.
+    Returns:
+        ``L``, the a priori gain of eq. 21, and ``Lpost``, its a posteriori form: the
+        estimate of period j is ``x(j, 0) + Lpost (m1 - m1hat)`` and ``L = As Lpost``
+        (eq. 21 then reads ``x(j+1, 0) = As x_post + Bs us``).
+
+    The placed modes (all of them when none is kept) form a block ``T11`` of ``As`` on
+    their invariant subspace ``U1`` (:func:`_placed_block`). Each axis is designed on the
+    dual pair ``(T11^T, (c U1)^T)`` with ``scipy.signal.place_poles`` (Ackermann's formula
+    for a repeated pole, which ``place_poles`` cannot place with one output), giving
+    ``l1``; then ``L = U1 l1`` and ``Lpost = U1 T11^-1 l1``. A kept mode takes no gain, so
+    a mode of ``As`` near zero (a fast actuator lag: ``exp(-50 Ts) = 2e-9``) never enters
+    ``T11^-1``: ``Lpost`` stays as small as ``L``.
+
+    Raises:
+        ValueError: a pair ``(T11, c U1)`` not observable (its poles cannot be placed),
+            malformed poles, a non-finite gain, or a placed block so ill-conditioned
+            (``cond(T11) >= ILL_CONDITIONED``: a mode placed far slower than it decays on
+            its own) that ``Lpost`` would amplify the moment's noise by the condition number.
     """
     As = np.asarray(As, dtype=float)
     Cs = np.atleast_2d(np.asarray(Cs, dtype=float))
@@ -124,34 +219,77 @@ def mbe1_gain(As, Cs, poles) -> np.ndarray:
         raise ValueError(f"Cs must have shape (axes, {As.shape[0]}), got {Cs.shape}")
     n = nx // axes
     P = _as_poles(poles, axes, n)
-    L = np.zeros((nx, axes))
+    blocks = []  # per axis (U1, T11, l1)
     for a in range(axes):
         blk = slice(a * n, (a + 1) * n)
         A_a = As[blk, blk]
-        c_a = Cs[a, blk]
-        O = np.vstack([c_a @ np.linalg.matrix_power(A_a, k) for k in range(n)])
-        s = np.linalg.svd(O, compute_uv=False)
-        if s[-1] <= 1e-12 * max(s[0], 1e-300):
-            raise ValueError(
-                f"(As, Cs) of axis {a} is not observable: its poles cannot be placed"
-            )
         p_a = P[a]
-        if np.all(np.abs(p_a.imag) == 0):
-            p_a = p_a.real
-        gaps = np.abs(p_a[:, None] - p_a[None, :])[~np.eye(n, dtype=bool)]
-        repeated = gaps.size > 0 and float(np.min(gaps)) < 1e-9 * max(
-            1.0, float(np.max(np.abs(p_a)))
+        kept = _matched(p_a, np.linalg.eigvals(A_a))
+        U1, T11, c1 = _placed_block(A_a, Cs[a, blk], p_a[kept], a)
+        blocks.append((U1, T11, _place(T11, c1, p_a[~kept], P[a], a)))
+    # all axes at once: U1 and T11 block diagonal (As itself when no mode is kept)
+    sizes = np.cumsum([0] + [len(b[2]) for b in blocks])
+    U1 = np.zeros((nx, sizes[-1]))
+    T11 = np.zeros((sizes[-1], sizes[-1]))
+    l1 = np.zeros((sizes[-1], axes))
+    for a, (u, t, g) in enumerate(blocks):
+        part = slice(sizes[a], sizes[a + 1])
+        U1[a * n:(a + 1) * n, part], T11[part, part], l1[part, a] = u, t, g
+    L = U1 @ l1
+    Lpost = U1 @ np.linalg.solve(T11, l1) if sizes[-1] else np.zeros((nx, axes))
+    return L, Lpost
+
+
+def _place(T11: np.ndarray, c1: np.ndarray, p: np.ndarray, asked: np.ndarray, a: int) -> np.ndarray:
+    """``l1`` placing the eigenvalues of ``T11 - l1 c1`` at ``p`` (see
+    :func:`observer_gains`; ``asked``: the axis' poles as given, for the messages)."""
+    k = T11.shape[0]
+    if k == 0:
+        return np.zeros(0)
+    O = np.vstack([c1 @ np.linalg.matrix_power(T11, i) for i in range(k)])
+    s = np.linalg.svd(O, compute_uv=False)
+    if s[-1] <= 1e-12 * max(s[0], 1e-300):
+        raise ValueError(f"(As, Cs) of axis {a} is not observable: its poles cannot be placed")
+    if np.all(np.abs(p.imag) == 0):
+        p = p.real
+    gaps = np.abs(p[:, None] - p[None, :])[~np.eye(k, dtype=bool)]
+    repeated = gaps.size > 0 and float(np.min(gaps)) < 1e-9 * max(1.0, float(np.max(np.abs(p))))
+    with np.errstate(all="ignore"):  # absurd poles overflow: caught as a non-finite gain
+        if repeated:
+            l1 = _ackermann(T11, c1, p)
+        else:
+            l1 = place_poles(T11.T, c1[:, None], p).gain_matrix[0]
+    if not np.all(np.isfinite(l1)):
+        raise ValueError(f"poles {asked.tolist()} of axis {a} give a non-finite gain L")
+    cond = float(np.linalg.cond(T11))
+    if not cond < ILL_CONDITIONED:
+        ev = np.linalg.eigvals(T11)
+        small = ev[np.argmin(np.abs(ev))]
+        raise ValueError(
+            f"poles {np.real_if_close(asked).tolist()} of axis {a}: they place the mode of As at "
+            f"{small:.3g}, which decays faster than its pole, and the placed block is ill-conditioned "
+            f"(cond {cond:.3g}), so the a posteriori gain As^-1 L would amplify the moment's noise by it; "
+            "keep that mode (give its eigenvalue, or 0, as its pole) or leave poles=None (MBE1 then "
+            "chooses a gain for the plant)"
         )
-        with np.errstate(all="ignore"):  # absurd poles overflow: caught as a non-finite gain
-            if repeated:
-                l_a = _ackermann(A_a, c_a, p_a)
-            else:
-                res = place_poles(A_a.T, c_a[:, None], p_a)
-                l_a = res.gain_matrix[0]
-        if not np.all(np.isfinite(l_a)):
-            raise ValueError(f"poles {P[a].tolist()} of axis {a} give a non-finite gain L")
-        L[blk, a] = l_a
-    return L
+    return l1
+
+
+def mbe1_gain(As, Cs, poles) -> np.ndarray:
+    """MBE1's a priori gain L (nx, axes): the first of :func:`observer_gains`.
+
+    Args:
+        As: (nx, nx) lifted transition, block diagonal over the axes (``Lifted.As``).
+        Cs: (axes, nx) lifted first-moment output (``Lifted.Cs``).
+        poles: n poles per axis, or (axes, n) (:func:`observer_gains`).
+
+    Returns:
+        L (nx, axes) with ``eig(As - L Cs) = poles``.
+
+    Raises:
+        ValueError: see :func:`observer_gains`.
+    """
+    return observer_gains(As, Cs, poles)[0]
 
 
 class MBE1(Estimator):
@@ -164,8 +302,11 @@ class MBE1(Estimator):
         camera: the camera model the estimator assumes (default ``Camera()``).
         axes: 1 or 2, the mirror's axes.
         poles: eigenvalues of the error dynamics ``As - L Cs``; n per axis (used for every
-            axis) or (axes, n). Default: every pole at :data:`DEFAULT_POLE` (0.5).
-        L: the gain (nx, axes) of eq. 21 directly (overrides ``poles``).
+            axis) or (axes, n); a pole equal to an eigenvalue of ``As`` keeps that mode.
+            Default: every pole at :data:`DEFAULT_POLE` (0.5) where that design applies,
+            else the steady-state Kalman gain (module docstring, ``design``).
+        L: the gain (nx, axes) of eq. 21 directly (not with ``poles``; refused for an
+            ill-conditioned ``As``, whose ``As^-1 L`` is undefined).
         P0: (nx, nx) covariance of ``reset(x0=...)`` without one (default
             :meth:`~estimators.core.base.Estimator.default_P0`): where the fixed-gain error
             covariance that MBE1 propagates starts.
@@ -176,8 +317,17 @@ class MBE1(Estimator):
 
     Attributes:
         L: the a priori gain of eq. 21; ``Lpost`` its a posteriori form (``As Lpost = L``).
+        design: ``"poles"`` (placed), ``"kalman"`` (the default's steady-state Kalman gain)
+            or ``"L"`` (given).
+        poles: the poles placed ((axes, n)), or the eigenvalues of ``As - L Cs``.
         Psi1: (axes,) kernel first moments about the pixel origin (eta_x0[, eta_y0] for a
             Gaussian).
+
+    Raises:
+        ValueError: malformed ``poles`` or ``L`` (named), poles outside the unit circle or
+            that cannot be placed (a mode the moment does not see, an ill-conditioned block).
+        InvalidValueError: no stable first-moment observer of the model exists (field
+            ``plant``, or ``disturbance`` for a disturbance model's tone).
     """
 
     def __init__(
@@ -186,42 +336,6 @@ class MBE1(Estimator):
     ):
         super().__init__(plant, timing, camera, axes, disturbance=disturbance)
         lf = self.lifted
-        if L is not None:
-            if poles is not None:
-                raise ValueError("give either L or poles, not both")
-            G = _float_array("L", L)
-            if G.ndim == 1 and self.axes == 1:
-                G = G[:, None]
-            if G.shape != (self.nx, self.axes):
-                raise ValueError(
-                    f"L must have shape (nx, axes) = ({self.nx}, {self.axes}), got {np.shape(L)}"
-                )
-            if not np.all(np.isfinite(G)):
-                raise ValueError("L must be finite")
-            self.L = G.copy()
-            with np.errstate(all="ignore"):
-                self.poles = np.linalg.eigvals(lf.As - self.L @ lf.Cs)
-                if not np.all(np.abs(self.poles) < 1.0):
-                    raise ValueError(
-                        f"L gives error dynamics As - L Cs with poles {self.poles.tolist()}: they "
-                        f"must lie inside the unit circle"
-                    )
-        else:
-            if poles is None:
-                poles = np.full(lf.n, DEFAULT_POLE)
-            P = _as_poles(poles, self.axes, lf.n)
-            if np.any(np.abs(P) >= 1.0):  # the observer's error must shrink
-                raise ValueError(
-                    f"poles must lie inside the unit circle (|p| < 1), got {np.asarray(poles).tolist()}"
-                )
-            self.L = self._gain(poles)
-            self.poles = P
-        if np.linalg.cond(lf.As) < 1e8:
-            self.Lpost = np.linalg.solve(lf.As, self.L)
-        else:
-            self.Lpost = np.linalg.lstsq(lf.As, self.L, rcond=None)[0]
-        if not np.all(np.isfinite(self.L)) or not np.all(np.isfinite(self.Lpost)):
-            raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
         kern = self.camera.kernel
         # a one-row sensor (y = 0) sees the PSF's cut along its row, whose moments are not
         # the plane's unless the PSF is separable (a diagonal Gaussian's are, bit for bit)
@@ -239,14 +353,222 @@ class MBE1(Estimator):
         center = self.camera.kernel.center
         self._dx = np.arange(W, dtype=float) - center[0]
         self._dy = np.arange(H, dtype=float) - center[1]
+        if L is not None:
+            if poles is not None:
+                raise ValueError("give either L or poles, not both")
+            self.L, self.Lpost = self._given_gain(L)
+            self.design, self.poles = "L", np.linalg.eigvals(self.error_matrix)
+        elif poles is not None:
+            P = _as_poles(poles, self.axes, lf.n)
+            if np.any(np.abs(P) >= 1.0):  # the observer's error must shrink
+                raise ValueError(
+                    f"poles must lie inside the unit circle (|p| < 1), got {np.asarray(poles).tolist()}"
+                )
+            self.L, self.Lpost = self._gain(poles)
+            self.design, self.poles = "poles", P
+        else:
+            self.L, self.Lpost, self.design = self._default_gain()
+            self.poles = self.paper_poles() if self.design == "poles" else np.linalg.eigvals(self.error_matrix)
+        if not np.all(np.isfinite(self.L)) or not np.all(np.isfinite(self.Lpost)):
+            raise ValueError(f"poles {np.asarray(poles).tolist()} give a non-finite gain L")
 
-    def _gain(self, poles) -> np.ndarray:
-        """:func:`mbe1_gain` of the lifted model; an unobservable model because of the
+    def _given_gain(self, L) -> tuple[np.ndarray, np.ndarray]:
+        """``(L, Lpost)`` of a gain given directly: checked, stable, ``Lpost = As^-1 L``."""
+        lf = self.lifted
+        G = _float_array("L", L)
+        if G.ndim == 1 and self.axes == 1:
+            G = G[:, None]
+        if G.shape != (self.nx, self.axes):
+            raise ValueError(
+                f"L must have shape (nx, axes) = ({self.nx}, {self.axes}), got {np.shape(L)}"
+            )
+        if not np.all(np.isfinite(G)):
+            raise ValueError("L must be finite")
+        with np.errstate(all="ignore"):
+            poles = np.linalg.eigvals(lf.As - G @ lf.Cs)
+            if not np.all(np.abs(poles) < 1.0):
+                raise ValueError(
+                    f"L gives error dynamics As - L Cs with poles {poles.tolist()}: they "
+                    f"must lie inside the unit circle"
+                )
+        cond = float(np.linalg.cond(lf.As))
+        if not cond < ILL_CONDITIONED:
+            raise ValueError(
+                f"L: As is ill-conditioned (cond {cond:.3g}), so the a posteriori gain As^-1 L cannot be "
+                "formed without amplifying the moment's noise by it; give poles instead (a mode of As "
+                "that decays faster than its pole is then kept, without gain)"
+            )
+        return G.copy(), np.linalg.solve(lf.As, G)
+
+    def paper_poles(self) -> np.ndarray:
+        """The paper's poles for this plant, (axes, n): :data:`DEFAULT_POLE` for every mode
+        of ``As`` slower than it (``|lambda| > 0.5``), each faster mode's own eigenvalue (kept
+        where it is: moving it to 0.5 would slow it down, through a gain ``As^-1 L`` that
+        grows as ``1 / |lambda|``). On the paper's mirror both modes (``|lambda| = 0.89``)
+        are placed at 0.5, the paper's MBE1 and the default; ``poles=est.paper_poles()``
+        places them on any plant."""
+        n = self.lifted.n
+        out = np.empty((self.axes, n), dtype=complex)
+        for a in range(self.axes):
+            blk = slice(a * n, (a + 1) * n)
+            ev = np.linalg.eigvals(self.lifted.As[blk, blk])
+            out[a] = np.where(np.abs(ev) > DEFAULT_POLE, DEFAULT_POLE, ev)
+        return out
+
+    def _default_gain(self) -> tuple[np.ndarray, np.ndarray, str]:
+        """``(L, Lpost, design)`` without poles or L.
+
+        The paper's MBE1, every pole at :data:`DEFAULT_POLE` (``"poles"``), where that
+        design applies: every mode of ``As`` is slower than the pole (none would be slowed
+        down), the first moment observes them all, and the placement's steady error at the
+        camera's noise is within :data:`PLACEMENT_MARGIN` times that of the best fixed gain,
+        the steady-state Kalman gain of the frame-rate first-moment system
+        (:meth:`steady_output_error` of both). Elsewhere that Kalman gain (``"kalman"``,
+        :meth:`kalman_gain`), stable whenever any first-moment observer is.
+
+        The margin is met by 2.6-3.5 on the paper's setups (one and two axes, read noise
+        1-50 counts, Ne = 50-399); it fails where the placement pulls a mode that the
+        frame-rate moment barely sees (a lightly damped mirror ringing near a multiple of
+        half the frame rate: ``As`` nearly a multiple of the identity) by an enormous gain,
+        or where a dim frame's moment is so noisy that moving the error by half per frame
+        costs more than it gains (14-47 on the paper's mirror with Ne = 12 and a peak of
+        3000-10000 counts/s).
+
+        Raises:
+            InvalidValueError: no stable first-moment observer exists (field ``plant``; or
+                ``disturbance`` when a disturbance model is given).
+        """
+        poles = self.paper_poles()
+        R = self.nominal_noise_cov()
+        placed, why = None, []
+        if np.all(poles == DEFAULT_POLE):  # no mode is faster than the pole: the paper's design
+            try:
+                placed = observer_gains(self.lifted.As, self.lifted.Cs, poles)
+            except ValueError as exc:
+                if "not observable" not in str(exc) and "ill-conditioned" not in str(exc):
+                    raise
+                why.append(str(exc))
+        try:
+            kalman = self.kalman_gain(R)
+        except ValueError as exc:
+            if placed is not None:  # the placement is stable: keep it
+                return placed[0], placed[1], "poles"
+            self._refuse("; ".join(why + [str(exc)]))
+        if placed is not None:
+            if np.all(self.steady_output_error(*placed, R=R)
+                      <= PLACEMENT_MARGIN * self.steady_output_error(*kalman, R=R)):
+                return placed[0], placed[1], "poles"
+        return kalman[0], kalman[1], "kalman"
+
+    def _refuse(self, why: str):
+        """Raise: no stable first-moment observer of this model exists."""
+        model = self.disturbance_model
+        if model is not None:
+            raise InvalidValueError(
+                f"disturbance: MBE1 cannot observe {model!r} from the first moment alone ({why}); "
+                "use MomentEKF or IBE for tones, or a model MBE1 observes", "disturbance"
+            )
+        ev = np.linalg.eigvals(self.lifted.As)
+        slow = np.real_if_close(np.round(ev[np.abs(ev) >= 1.0 - 1e-9], 6)).tolist()
+        raise InvalidValueError(
+            f"plant: no stable first-moment observer exists: a mode of As that does not decay (|lambda| >= 1: "
+            f"{slow}) is not observable from the frame-rate first moment ({why}); use MomentEKF or IBE, or "
+            "another frame period", "plant",
+        )
+
+    def nominal_noise_cov(self) -> np.ndarray:
+        """R (axes, axes): the first moment's noise covariance on the model's noise-free
+        frame of the spot at rest (:meth:`noise_cov` of ``camera.expected``), pixels^2."""
+        lf, tm = self.lifted, self.timing
+        outputs = lf.exposure_outputs(np.zeros(self.nx), np.zeros((tm.frame_steps, self.axes)))
+        return self._noise_cov(self.camera.expected(outputs, tm.tf)[None])[0]
+
+    def steady_output_error(self, L=None, Lpost=None, R=None) -> np.ndarray:
+        """(axes,) RMS steady-state error of the a posteriori path over a frame period
+        (``y(j, k) = C A^k x(j, 0)``, k < N) of a fixed gain, pixels.
+
+        The a priori error ``P- = F P- F^T + Q + L R L^T`` (``F = As - L Cs``, a discrete
+        Lyapunov equation), the a posteriori one its Joseph form ``(I - Lpost Cs) P-
+        (I - Lpost Cs)^T + Lpost R Lpost^T``; the path's variance is
+        ``mean_k C A^k P+ (C A^k)^T`` per axis.
+
+        Args:
+            L: the a priori gain (default: MBE1's own).
+            Lpost: its a posteriori form (default: MBE1's own).
+            R: the moment noise (default :meth:`nominal_noise_cov`).
+
+        Returns:
+            (axes,) pixels (zeros where ``R`` is undefined; inf where it overflows).
+        """
+        lf = self.lifted
+        L = self.L if L is None else L
+        Lpost = self.Lpost if Lpost is None else Lpost
+        R = self.nominal_noise_cov() if R is None else R
+        if not np.all(np.isfinite(R)):
+            return np.zeros(self.axes)
+        F = lf.As - L @ lf.Cs
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            # a placement's huge gain makes the equation ill-conditioned: its error is huge either way
+            warnings.simplefilter("ignore", LinAlgWarning)
+            Pm = solve_discrete_lyapunov(F, self.Q + L @ R @ L.T)
+            IKC = np.eye(self.nx) - Lpost @ lf.Cs
+            Pp = IKC @ Pm @ IKC.T + Lpost @ R @ Lpost.T
+            n = lf.n
+            out = np.empty(self.axes)
+            for a, rows in enumerate(self._period_rows):
+                blk = slice(a * n, (a + 1) * n)
+                out[a] = np.sqrt(np.mean(np.einsum("ki,ij,kj->k", rows, Pp[blk, blk], rows)))
+        return np.where(np.isfinite(out), out, np.inf)
+
+    @cached_property
+    def _period_rows(self) -> list[np.ndarray]:
+        """Per axis (N, n): ``C A^k``, k < N, the free output over a frame period."""
+        N = self.timing.frame_steps
+        return [np.einsum("j,kji->ki", d.C[0], matrix_powers(d.A, N)) for d in self._discrete]
+
+    def kalman_gain(self, R=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(L, Lpost)`` of the steady-state Kalman filter of the frame-rate first-moment
+        system ``x(j+1, 0) = As x(j, 0) + w``, ``m1 = Cs x + v`` (``cov w = Q``, ``cov v = R``).
+
+        ``P`` solves the discrete algebraic Riccati equation (the a priori covariance),
+        ``Lpost = P Cs^T (Cs P Cs^T + R)^-1`` and ``L = As Lpost``: no inverse of ``As``.
+
+        Args:
+            R: the moment noise (default :meth:`nominal_noise_cov`).
+
+        Returns:
+            ``(L, Lpost)``, (nx, axes) each, with ``As - L Cs`` of spectral radius < 1.
+
+        Raises:
+            ValueError: no stabilizing solution (the pair ``(As, Cs)`` not detectable), or
+                ``R`` undefined.
+        """
+        lf = self.lifted
+        R = self.nominal_noise_cov() if R is None else np.asarray(R, dtype=float)
+        if not np.all(np.isfinite(R)):
+            raise ValueError("the moment noise R is undefined: the model's frame at rest holds no net light")
+        try:
+            with np.errstate(all="ignore"):
+                P = solve_discrete_are(lf.As.T, lf.Cs.T, self.Q, R)
+                S = lf.Cs @ P @ lf.Cs.T + R
+                Lpost = np.linalg.solve(S.T, (P @ lf.Cs.T).T).T
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise ValueError(f"the Riccati equation has no stabilizing solution: {exc}") from exc
+        L = lf.As @ Lpost
+        with np.errstate(all="ignore"):
+            radius = float(np.max(np.abs(np.linalg.eigvals(lf.As - L @ lf.Cs)))) if np.all(np.isfinite(L)) else np.inf
+        if not radius < 1.0:
+            raise ValueError(f"the Kalman gain's error dynamics have spectral radius {radius:.6g} >= 1 "
+                             "(the pair (As, Cs) is not detectable)")
+        return L, Lpost
+
+    def _gain(self, poles) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`observer_gains` of the lifted model; an unobservable model because of the
         disturbance model is named as such (the frames' first moment cannot tell a tone
         from the mirror's own motion)."""
         lf = self.lifted
         try:
-            return mbe1_gain(lf.As, lf.Cs, poles)
+            return observer_gains(lf.As, lf.Cs, poles)
         except ValueError as exc:
             model = self.disturbance_model
             if model is None or "not observable" not in str(exc):
@@ -258,7 +580,8 @@ class MBE1(Estimator):
 
     def _repr_args(self) -> dict:
         poles = np.real_if_close(np.asarray(self.poles))
-        return {"poles": np.round(poles, 6).tolist()}
+        args = {"poles": np.round(poles, 6).tolist()}
+        return args if self.design == "poles" else {"design": self.design, **args}
 
     @property
     def error_matrix(self) -> np.ndarray:
