@@ -52,6 +52,7 @@ nav:
       - Conventions: conventions.md
   - Results:
       - Reproducing the paper: paper.md
+      - Stray light that changes: stray-motion.md
       - Benchmarks: benchmarks.md
       - Limits: limits.md
   - API reference:

@@ -1,7 +1,7 @@
 """blur-env: the tip-tilt mirror simulator and the paper's experiments.
 
   blur-env compare                  the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds (Fig. 9-11)
-  blur-env sweep NAME [--quick]     stray-far, stray-overlap, noise or mismatch; joblib here or --scheduler tcp://HOST:8786
+  blur-env sweep NAME [--quick]     stray-far, stray-overlap, noise, mismatch or stray-motion; joblib or --scheduler
   blur-env control                  closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
   blur-env train --steps 40000      PPO on the moment EKF's fast-rate state; control --policy evaluates it
   blur-env simulate                 one episode, its frames as a picture
@@ -48,7 +48,7 @@ __all__ = ["build_parser", "main", "subparsers"]
 # to the real ones.
 COMPARED = ("mbe1", "mbe2", "ibe_prior", "ibe_post", "ibe_plain")  # experiments.comparison.COMPARED
 ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame")  # experiments.runner.ESTIMATORS
-SWEEPS = ("stray-far", "stray-overlap", "noise", "mismatch")  # experiments.sweeps.SWEEPS
+SWEEPS = ("stray-far", "stray-overlap", "noise", "mismatch", "stray-motion")  # experiments.sweeps.SWEEPS
 SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame", "ibe_fixed", "ibe_id")  # experiments.sweeps
 QUICK_FRAMES = 12  # experiments.sweeps.QUICK_FRAMES
 SCENARIOS = ("none", "vibration", "drift", "band_limited")  # experiments.scenarios.SCENARIOS
@@ -966,8 +966,11 @@ def _add_compare(sub) -> None:
 
 
 def _add_sweep(sub) -> None:
-    sw = _sub(sub, "sweep", "steady-state errors over stray light, noise or a model mismatch, many seeds, in parallel")
-    sw.add_argument("name", choices=SWEEPS, help="the sweep: " + ", ".join(SWEEPS))
+    sw = _sub(sub, "sweep", "steady-state errors over stray light (static or changing), noise or a model mismatch, "
+                            "many seeds, in parallel")
+    sw.add_argument("name", choices=SWEEPS, help="the sweep: " + ", ".join(SWEEPS) + " (stray-motion: light that "
+                                                 "drifts, switches or brightens while the camera runs, scored from "
+                                                 "frame 6, so at least 7 frames)")
     _common(sw, f"frames per episode, 1 .. {MAX_FRAMES} (default: the config's, else 30; {QUICK_FRAMES} "
                 "with --quick)")
     _seed_options(sw, 10, "episodes per value")

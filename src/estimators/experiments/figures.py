@@ -273,12 +273,15 @@ def sweep_figure(result, out_dir: str) -> str:
     """The sweep's figure, ``out_dir/sweep_NAME.png``: steady-state e1, e2 (mean +- std over
     seeds, Fig. 14, 17) against the swept value; for the noise sweep each estimator's RMS
     error and its efficiency against the one-frame Cramer-Rao bound (the table's ``eff``);
-    for the mismatch sweep each estimator's RMS error of every state per world (log axis).
+    for the mismatch sweep each estimator's RMS error of every state per world (log axis);
+    for the stray-motion sweep each estimator's error ratio to its clean scene per family
+    (:func:`_build_stray_motion_figure`).
 
     Returns:
         The path written.
     """
-    build = _build_mismatch_figure if "worlds" in result.config else _build_sweep_figure
+    build = (_build_mismatch_figure if "worlds" in result.config
+             else _build_stray_motion_figure if "families" in result.config else _build_sweep_figure)
     return _save(build(result), os.path.join(out_dir, f"sweep_{result.name}.png"))
 
 
@@ -516,6 +519,64 @@ def _build_mismatch_figure(result):
     note = f"; ibe_id identifies its model on frames 0 .. {ident - 1}" if ident else ""
     fig.suptitle(textwrap.fill(f"blur-env sweep {result.name}, {rows[0]['seeds']} seeds: RMS error over frames "
                                f"{first} .. {last} of every seed (pooled){note}", chars), fontsize=10)
+    return fig
+
+
+def _build_stray_motion_figure(result):
+    """The stray-motion sweep's figure: a row per state, a column per family (drift speed,
+    frames between switches, ramp time); in each panel every estimator's ``clean_ratio_i``
+    (its RMS error of x_i(j, 0) over the scored frames, pooled over the seeds, over its own
+    in the clean scene of the same seeds) against the family's parameter, log y, with lines
+    at 1 (the clean error) and at the target ratio (``config["target_ratio"]``, 2x)."""
+    from .runner import ESTIMATORS
+
+    rows, config = result.rows, result.config
+    families = [f for f in config["families"] if any(r.get("family") == f for r in rows)]
+    names = list(dict.fromkeys(r["estimator"] for r in rows))
+    states = config.get("states") or []
+    keys = sorted({k for r in rows for k in r if k.startswith("clean_ratio")}, key=lambda k: int(k[11:]))
+    target = float(config.get("target_ratio", 2.0))
+    fig = _figure((5.2 * max(1, len(families)), 3.9 * len(keys) + 1.6))
+    axes = fig.subplots(len(keys), max(1, len(families)), squeeze=False)
+    first, last = config["steady_state_frames"]
+    for k, key in enumerate(keys):
+        for c, family in enumerate(families):
+            ax = axes[k, c]
+            xs = sorted({r["parameter"] for r in rows if r.get("family") == family})
+            for i, name in enumerate(names):
+                by = {r["parameter"]: r[key] for r in rows if r.get("family") == family and r["estimator"] == name}
+                ys = [by.get(x, np.nan) for x in xs]
+                style = _style(name, i)
+                label = f"{ESTIMATORS[name].label} ({name})" if name in ESTIMATORS else _estimator_label(name)
+                ax.plot(xs, ys, ms=5.5, lw=1.4, alpha=0.9, label=label, **style)
+            ax.axhline(target, color="black", ls="--", lw=1.0, zorder=0,
+                       label=f"{target:g}x: the target (the clean error times {target:g})")
+            ax.axhline(1.0, color="0.55", ls=":", lw=1.0, zorder=0, label="1: the clean error")
+            note = _set_xscale(ax, xs) if xs else ""
+            if xs:
+                ax.set_xticks(xs, [f"{x:g}" for x in xs])
+                ax.minorticks_off()
+            ax.set_yscale("log")
+            ax.grid(axis="y", which="major", color="0.9", lw=0.6)
+            light, what = config["families"][family]["light"], config["families"][family]["parameter"]
+            ax.set_xlabel(f"{family}: {what}{note}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel(f"RMS error of x{key[11:]}(j, 0), frames {first} .. {last},\n"
+                              "over the clean scene's (log axis)", fontsize=9)
+            state = states[int(key[11:]) - 1] if int(key[11:]) <= len(states) else f"x{key[11:]}"
+            title = ([textwrap.fill(light, 60)] if k == 0 else []) + [textwrap.fill(f"state {key[11:]}: {state}", 60)]
+            ax.set_title("\n".join(title), fontsize=8.5, loc="left")
+    handles, labels = [], []
+    for ax in fig.axes:  # the estimators and the two lines: one legend, outside the panels
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            if label not in labels:
+                handles.append(h)
+                labels.append(label)
+    fig.legend(handles, labels, fontsize=8, ncol=min(len(labels), 3), loc="outside lower center")
+    fig.suptitle(textwrap.fill(
+        f"blur-env sweep {result.name}, {rows[0]['seeds']} seeds: each estimator's RMS error over frames {first} .. "
+        f"{last} (pooled over the seeds) in units of its own error in the clean scene (the same seeds, no stray "
+        "light); the estimators are told nothing of the light", 150), fontsize=10)
     return fig
 
 

@@ -9,6 +9,9 @@
 |                 |                           | ``StrayLight(333, (850, 0), 200)`` on the streak's path    |
 | `noise`         | read noise (counts)       | the camera's read noise; shot noise at its gain kept       |
 | `mismatch`      | a world (``omega+5%``)    | the plant or the spot off the estimators' model (below)    |
+| `stray-motion`  | ``clean`` or a change     | stray light that changes while the camera runs (below):    |
+|                 | (``drift:50``,            | a drifting reflection, far light switching on and off,     |
+|                 | ``switch:3``, ``ramp:12``)| edge light brightening                                     |
 
 Each (value, seed) is one task: one episode (:func:`.episode.simulate`) and every
 estimator on it (:func:`.runner.evaluate`); tasks run on joblib (this machine's cores) or
@@ -41,6 +44,29 @@ MBE1. All are scored on the same frames, after the identification's and the iden
 IBE's start-up (``steady_state_frames`` in the config): eq. 33's ``e_i`` (normalized by the
 common initial guess's error), the RMS error of x_i(j, 0) pooled over the seeds
 (``rmse_i``) and its ratio to the default IBE's in the exact world (``exact_ratio_i``).
+
+The ``stray-motion`` sweep puts stray light that changes while the camera runs into the
+world (a :class:`blur_env.Changing` light, per frame j: constant over each exposure), the
+estimators told nothing of it (:func:`.episode.estimator_model` leaves the world's light
+out). Three families (:data:`MOTION_FAMILIES`, :func:`motion_light`), each value
+``FAMILY:PARAMETER``, and ``clean`` (no stray light, the reference):
+
+- ``drift:v``: a reflection, ``StrayLight(500, sigma 150)`` (a third of the default
+  camera's streak, about 1500 counts at its peak over frames 6 .. 29), whose centre moves
+  ``v`` px per frame along x, ``eta_x(j) = eta_x0 + v (j - j_mid)``: it passes the spot's
+  rest centre ``eta_x0`` (``kernel.center``) at ``j_mid``, the middle of the scored frames,
+  so it crosses the streak's path while they are scored (``v = 0``: it stands there);
+- ``switch:h``: ``StrayLight(1500, (0, 0), sigma 90)`` at the sensor's corner, far from the
+  path (as bright as the streak), on for frames ``0 .. h - 1``, off for the next ``h``, and
+  so on (``Switching(period=2 h, on=h)``);
+- ``ramp:T``: ``StrayLight(500, (0, 0), sigma 600)`` from the sensor's edge over the path,
+  dark until frame 6, then brightening linearly to its peak at frame ``6 + T``
+  (``Linear(duration=T, start=6)``) and staying there.
+
+Every estimator is scored on frames :data:`MOTION_FROM` (6) .. J - 1 (after every start-up):
+eq. 33's ``e_i``, the RMS error of x_i(j, 0) pooled over the seeds (``rmse_i``) and its
+ratio to the same estimator's in the clean scene of the same seeds (``clean_ratio_i``; the
+figure draws it against each family's parameter with the 2x line, :data:`MOTION_TARGET`).
 """
 
 from __future__ import annotations
@@ -52,7 +78,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from blur_env import StrayLight
+from blur_env import Camera, Changing, Linear, StrayLight, Switching
 from blur_env.model import resolve_model
 
 from ..core.lifting import fast_trajectory, lift
@@ -67,8 +93,9 @@ from .parallel import run_tasks
 from .runner import ESTIMATORS, check_names, evaluate
 
 __all__ = [
-    "CSV_COLUMNS", "IDENTIFY_FRAMES", "MISMATCH_ESTIMATORS", "MISMATCH_WORLDS", "SWEEPS", "SWEEP_ESTIMATORS",
-    "SWEEP_ONLY", "Sweep", "SweepResult", "check_sweep", "mismatch_frames", "mismatch_world", "sweep", "sweep_table",
+    "CSV_COLUMNS", "IDENTIFY_FRAMES", "MISMATCH_ESTIMATORS", "MISMATCH_WORLDS", "MOTION_FAMILIES", "MOTION_FROM",
+    "MOTION_TARGET", "SWEEPS", "SWEEP_ESTIMATORS", "SWEEP_ONLY", "Sweep", "SweepResult", "check_sweep",
+    "mismatch_frames", "mismatch_world", "motion_case", "motion_light", "stray_motion_world", "sweep", "sweep_table",
 ]
 
 SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame", "ibe_fixed", "ibe_id")
@@ -189,6 +216,136 @@ def mismatch_frames(J: int) -> tuple[int, int]:
     return n, min(n + STEADY_FROM, J - 1)
 
 
+#: The stray-motion sweep's first scored frame: every estimator's start-up is over, and the
+#: changing light is scored on what follows.
+MOTION_FROM = 6
+#: The error ratio to the clean scene that the figure marks (the default IBE's target).
+MOTION_TARGET = 2.0
+#: The stray-motion sweep's families: name -> (the light, its parameter), for tables and figures.
+MOTION_FAMILIES: dict[str, tuple[str, str]] = {
+    "drift": ("a reflection drifting across the streak's path (peak 500, sigma 150 px)", "speed v (px/frame)"),
+    "switch": ("light far from the path switching on and off (peak 1500 at (0, 0), sigma 90 px)",
+               "frames between switches h (on h, off h)"),
+    "ramp": ("light brightening from the sensor's edge over the path (peak 500 at (0, 0), sigma 600 px)",
+             "ramp time T (frames from frame 6 to the peak)"),
+}
+REFLECTION = (500.0, 150.0)  # peak (a third of the streak's ~1500 counts), sigma (px)
+FAR_LIGHT = (1500.0, 90.0)  # at the sensor's corner (0, 0): the stray-far sweep's light at its brightest
+EDGE_LIGHT = (500.0, 600.0)  # at (0, 0): the stray-overlap sweep's light at sigma_d = 600, over the path
+
+
+def motion_case(value: str) -> tuple[str, float | None]:
+    """A stray-motion value as ``(family, parameter)``: ``"clean"`` -> ``("clean", None)``,
+    ``"drift:50"`` -> ``("drift", 50.0)``.
+
+    Raises:
+        ValueError: (naming ``values``) not ``clean`` nor ``FAMILY:NUMBER`` with a family of
+            :data:`MOTION_FAMILIES`; a speed that is negative or not finite, a switching
+            interval that is not a whole number of frames >= 1, a ramp time not > 0.
+    """
+    text = str(value).strip()
+    if text == "clean":
+        return "clean", None
+    family, sep, number = text.partition(":")
+    if not sep or family not in MOTION_FAMILIES:
+        raise ValueError(f"values: unknown stray-motion case {value!r}; give clean or FAMILY:NUMBER, FAMILY one of "
+                         f"{', '.join(MOTION_FAMILIES)} (e.g. drift:50, switch:3, ramp:12)")
+    try:
+        p = float(number)
+    except ValueError:
+        raise ValueError(f"values: {value!r}: the {family} parameter must be a number, got {number!r}") from None
+    if not np.isfinite(p):
+        raise ValueError(f"values: {value!r}: the {family} parameter must be finite")
+    if family == "drift" and p < 0:
+        raise ValueError(f"values: {value!r}: the drift speed must be >= 0 px/frame (it moves towards +x)")
+    if family == "switch" and (p < 1 or p != int(p)):
+        raise ValueError(f"values: {value!r}: the frames between switches must be a whole number >= 1")
+    if family == "ramp" and p <= 0:
+        raise ValueError(f"values: {value!r}: the ramp time must be > 0 frames")
+    return family, p
+
+
+def motion_light(camera: Camera, value: str, frames: int) -> Changing | None:
+    """The stray light of a stray-motion value on ``camera`` for an episode of ``frames`` frames.
+
+    - ``drift:v``: ``Changing(StrayLight(500, (x0 - v j_mid, y0), 150), velocity=(v, 0))``,
+      ``(x0, y0)`` the kernel's rest centre and ``j_mid = (MOTION_FROM + frames - 1) / 2``:
+      the centre at frame j is ``(x0 + v (j - j_mid), y0)``;
+    - ``switch:h``: ``Changing(StrayLight(1500, (0, 0), 90), profile=Switching(2 h, on=h))``:
+      on at frames j with ``j mod 2h < h``;
+    - ``ramp:T``: ``Changing(StrayLight(500, (0, 0), 600), profile=Linear(T, start=6))``:
+      ``g(j) = clip((j - 6) / T, 0, 1)``;
+    - ``clean``: None.
+
+    Every one in frame units (the light constant over an exposure, changed between frames).
+
+    Returns:
+        A :class:`blur_env.Changing`, or None for ``clean``.
+
+    Raises:
+        ValueError: a value :func:`motion_case` refuses.
+    """
+    family, p = motion_case(value)
+    if family == "clean":
+        return None
+    if family == "drift":
+        x0, y0 = (float(c) for c in camera.kernel.center)
+        mid = (MOTION_FROM + frames - 1) / 2
+        light = StrayLight(peak=REFLECTION[0], center=(x0 - p * mid, y0), sigma=REFLECTION[1])
+        return Changing(light, velocity=(p, 0.0), unit="frame")
+    if family == "switch":
+        light = StrayLight(peak=FAR_LIGHT[0], center=(0.0, 0.0), sigma=FAR_LIGHT[1])
+        return Changing(light, profile=Switching(period=2.0 * p, on=p), unit="frame")
+    light = StrayLight(peak=EDGE_LIGHT[0], center=(0.0, 0.0), sigma=EDGE_LIGHT[1])
+    return Changing(light, profile=Linear(duration=p, start=float(MOTION_FROM)), unit="frame")
+
+
+def stray_motion_world(env_kwargs: dict, value: str) -> dict:
+    """The world of a stray-motion value: ``env_kwargs`` with its camera's stray light
+    replaced by :func:`motion_light` (a new dict; ``env_kwargs`` is not changed).
+
+    Raises:
+        ValueError: a value :func:`motion_case` refuses.
+    """
+    camera = env_kwargs.get("camera") or Camera()
+    frames = int(env_kwargs.get("max_frames") or PAPER_FRAMES)
+    return {**env_kwargs, "camera": dataclasses.replace(camera, stray_light=motion_light(camera, value, frames))}
+
+
+def _motion_description(value, env_kwargs: dict) -> str:
+    """What the light of a stray-motion value is, in words (config.json's ``lights``)."""
+    family, p = motion_case(value)
+    if family == "clean":
+        return "no stray light: the reference of every clean_ratio"
+    if family == "drift":
+        frames = int(env_kwargs.get("max_frames") or PAPER_FRAMES)
+        return (f"{MOTION_FAMILIES[family][0]}: its centre moves {p:g} px/frame along x, over the spot's rest centre "
+                f"at frame {(MOTION_FROM + frames - 1) / 2:g}")
+    if family == "switch":
+        return f"{MOTION_FAMILIES[family][0]}: on {p:g} frames, off {p:g} frames, on from frame 0"
+    return f"{MOTION_FAMILIES[family][0]}: dark until frame {MOTION_FROM}, at its peak from frame {MOTION_FROM + p:g}"
+
+
+def _motion_light_config(value, env_kwargs: dict) -> dict:
+    """config.json's ``lights[value]``: the light in words and as a config's
+    ``[camera.stray_light_changing]`` table (:meth:`blur_env.Changing.to_dict`; None: clean)."""
+    light = stray_motion_world(env_kwargs, value)["camera"].stray_light
+    return {"description": _motion_description(value, env_kwargs),
+            "stray_light_changing": None if light is None else light.to_dict()}
+
+
+def motion_frames(J: int) -> int:
+    """The stray-motion sweep's first scored frame, :data:`MOTION_FROM`, checked against J.
+
+    Raises:
+        ValueError: (naming ``max_frames``) J <= MOTION_FROM: no frame to score.
+    """
+    if J <= MOTION_FROM:
+        raise ValueError(f"max_frames: the stray-motion sweep scores frames {MOTION_FROM} .. J - 1, which needs at "
+                         f"least {MOTION_FROM + 1} frames, got {J}")
+    return MOTION_FROM
+
+
 @dataclass(frozen=True)
 class Sweep:
     """One sweep: its values (``quick``: the small grid), what a value changes (``camera``:
@@ -213,7 +370,15 @@ SWEEPS: dict[str, Sweep] = {
                       "the world (the estimators' model: the exact one)",
                       tuple((k, f"{_WHAT[w][0]} x{c:g}{_WHAT[w][1]}" if w in _WHAT else "the estimators' model")
                             for k, (w, c) in MISMATCH_WORLDS.items()), mismatch_world),
+    "stray-motion": Sweep(
+        ("clean", "drift:0", "drift:10", "drift:25", "drift:50", "drift:100", "switch:1", "switch:2", "switch:3",
+         "switch:6", "switch:12", "ramp:3", "ramp:6", "ramp:12", "ramp:24"),
+        ("clean", "drift:50", "switch:3", "ramp:12"), None,
+        "the stray light's change: drift speed (px/frame), frames between switches, ramp time (frames)",
+        (("clean", "no stray light: the reference of every ratio"),), stray_motion_world),
 }
+#: The first scored frame of the sweeps that do not score from :data:`.metrics.STEADY_FROM`.
+SCORED_FROM = {"stray-motion": MOTION_FROM}
 
 
 @dataclass
@@ -272,8 +437,8 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
 
     Returns:
         ``{estimator: {"e": (n,) steady-state eq. 33 errors, "seconds": s, and for the
-        noise and mismatch sweeps "sq_err": (n,) summed squared errors of x(j, 0) over the
-        steady (scored) frames, "count": frames times axes; for the noise sweep "crlb": (n,)
+        noise, mismatch and stray-motion sweeps "sq_err": (n,) summed squared errors of
+        x(j, 0) over the steady (scored) frames, "count": frames times axes; for the noise sweep "crlb": (n,)
         summed bound diagonals; for ``ibe_id`` "identify_seconds"}}``.
     """
     if name == "mismatch":
@@ -284,7 +449,7 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
     runs = _evaluate(episode, estimators, model)
     out = {}
     N, J = episode.inputs.shape[1], episode.n_frames
-    first, last = steady_frames(J)
+    first, last = steady_frames(J, SCORED_FROM.get(name, STEADY_FROM))
     steady = range(first, last + 1)
     truth = episode.states[::N][:J]
     bound = None
@@ -295,13 +460,14 @@ def run_task(name: str, value, seed: int, env_kwargs: dict, estimators: Sequence
         ])
     n = len(truth[0]) // model["axes"]
     for est, r in runs.items():
-        row = {"e": steady_state(r["post"]["e"]), "seconds": r["seconds_per_update"]}
-        if bound is not None:
+        row = {"e": steady_state(r["post"]["e"], first), "seconds": r["seconds_per_update"]}
+        if name in ("noise", "stray-motion"):
             err = (r["post"]["starts"][list(steady)] - truth[list(steady)]) ** 2
             row["sq_err"] = err.reshape(len(err), -1, n).sum(axis=(0, 1))
+            row["count"] = len(err) * model["axes"]
+        if bound is not None:
             row["crlb"] = bound.reshape(len(bound), -1, n).sum(axis=(0, 1))
             row["sq_ratio"] = (err / bound).reshape(len(err), -1, n).sum(axis=(0, 1))
-            row["count"] = len(err) * model["axes"]
         out[est] = row
     return out
 
@@ -366,8 +532,9 @@ def check_sweep(name: str, env_kwargs: dict, estimators: Iterable[str] | None = 
 
     Raises:
         ValueError: an unknown sweep or estimator, an estimator another sweep only runs
-            (``ibe_id``), or a world the mismatch sweep cannot move (fewer than 4 frames,
-            a plant that is not a resonant second-order axis).
+            (``ibe_id``), a world the mismatch sweep cannot move (fewer than 4 frames,
+            a plant that is not a resonant second-order axis), or fewer than 7 frames for
+            the stray-motion sweep (it scores frames 6 .. J - 1).
     """
     if name not in SWEEPS:
         raise ValueError(f"sweep: unknown sweep {name!r}; known: {', '.join(SWEEPS)}")
@@ -380,6 +547,10 @@ def check_sweep(name: str, env_kwargs: dict, estimators: Iterable[str] | None = 
     if name == "mismatch":
         mismatch_frames(int(env_kwargs.get("max_frames") or PAPER_FRAMES))
         mismatch_world(env_kwargs, "omega+5%")  # a plant it cannot move is refused here, not in a worker
+    if name == "stray-motion":
+        motion_frames(int(env_kwargs.get("max_frames") or PAPER_FRAMES))
+        for family in ("drift:50", "switch:3", "ramp:12"):  # a camera that refuses the light, here
+            stray_motion_world(env_kwargs, family)
     return names
 
 
@@ -402,6 +573,66 @@ def _exact_ratios(rows: list[dict]) -> None:
         while f"rmse{k}" in r:
             r[f"exact_ratio{k}"] = r[f"rmse{k}"] / ref[f"rmse{k}"] if ref[f"rmse{k}"] > 0 else float("nan")
             k += 1
+
+
+def _clean_ratios(rows: list[dict]) -> None:
+    """The stray-motion sweep's rows completed: ``family``, ``parameter`` (the value's, not
+    for ``clean``) and ``clean_ratio_i``, each row's ``rmse_i`` over the same estimator's in
+    the clean scene (the same seeds)."""
+    clean = {r["estimator"]: r for r in rows if str(r["value"]) == "clean"}
+    for r in rows:
+        family, p = motion_case(r["value"])
+        r["family"] = family
+        if p is not None:
+            r["parameter"] = p
+        ref = clean[r["estimator"]]
+        k = 1
+        while f"rmse{k}" in r:
+            r[f"clean_ratio{k}"] = r[f"rmse{k}"] / ref[f"rmse{k}"] if ref[f"rmse{k}"] > 0 else float("nan")
+            k += 1
+
+
+def _value_row(name: str, value, est: str, per_seed: list[dict]) -> dict:
+    """The row of one (value, estimator) from its tasks' results (one per seed)."""
+    e = np.array([r[est]["e"] for r in per_seed])  # (seeds, n)
+    row: dict = {"sweep": name, "estimator": est, "value": value, "seeds": len(per_seed)}
+    for k in range(e.shape[1]):
+        row[f"e{k + 1}_mean"] = float(np.mean(e[:, k]))
+        row[f"e{k + 1}_std"] = float(np.std(e[:, k]))
+    row["seconds_per_update"] = float(np.mean([r[est]["seconds"] for r in per_seed]))
+    if "sq_err" in per_seed[0][est]:
+        _pooled_rmse(row, per_seed, est)
+    if name == "noise":
+        count = sum(r[est]["count"] for r in per_seed)
+        bound = np.sum([r[est]["crlb"] for r in per_seed], axis=0)
+        ratio = np.sum([r[est]["sq_ratio"] for r in per_seed], axis=0)
+        for k in range(len(bound)):
+            row[f"crlb{k + 1}"] = float(np.sqrt(bound[k] / count))
+            row[f"efficiency{k + 1}"] = float(np.sqrt(ratio[k] / count))
+    if "identify_seconds" in per_seed[0][est]:
+        row["identify_seconds"] = float(np.mean([r[est]["identify_seconds"] for r in per_seed]))
+    return row
+
+
+def _sweep_config(name: str, grid: list, names: list[str], env_kwargs: dict) -> dict:
+    """What config.json says of the mismatch and the stray-motion sweeps beyond the others."""
+    extra: dict = {}
+    J = env_kwargs.get("max_frames") or PAPER_FRAMES
+    if name == "mismatch":
+        n_id, first = mismatch_frames(J)
+        cases = dict(SWEEPS[name].cases)
+        extra["steady_state_frames"] = [first, J - 1]
+        extra["identify_frames"] = n_id if "ibe_id" in names else None
+        extra["worlds"] = {v: cases[v] for v in grid if v in cases}
+        extra["model"] = "every estimator gets the nominal model: the exact world's"
+    if name == "stray-motion":
+        extra["families"] = {f: {"light": light, "parameter": what} for f, (light, what) in MOTION_FAMILIES.items()}
+        extra["lights"] = {v: _motion_light_config(v, env_kwargs) for v in grid}
+        extra["model"] = "every estimator gets the world without its stray light: it is told nothing of it"
+        extra["reference"] = ("clean_ratio_i: rmse_i over the same estimator's rmse_i in the clean scene "
+                              "(no stray light, the same seeds)")
+        extra["target_ratio"] = MOTION_TARGET
+    return extra
 
 
 def sweep(
@@ -437,8 +668,9 @@ def sweep(
 
     Raises:
         ValueError: an unknown sweep or estimator, an estimator the sweep does not run, no
-            seed or a negative one, or a world the mismatch sweep cannot use
-            (:func:`check_sweep`).
+            seed or a negative one, a world the mismatch sweep cannot use
+            (:func:`check_sweep`), or for the stray-motion sweep a value :func:`motion_case`
+            refuses (its grid gets ``clean``, the reference of the ratios, first if missing).
     """
     if name not in SWEEPS:
         raise ValueError(f"sweep: unknown sweep {name!r}; known: {', '.join(SWEEPS)}")
@@ -450,45 +682,30 @@ def sweep(
     if not seed_list or min(seed_list) < 0:
         raise ValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}")
     grid = list(values) if values is not None else list(spec.quick if quick else spec.values)
+    if name == "stray-motion":
+        grid = [str(v).strip() for v in grid]
+        for v in grid:
+            motion_case(v)
+        if "clean" not in grid:  # the reference of every ratio runs on the same seeds
+            grid.insert(0, "clean")
     tasks = [(name, v, s, env_kwargs, names) for v in grid for s in seed_list]
     results = run_tasks(run_task, tasks, n_jobs, scheduler, progress, desc="sweep")
     rows = []
     for i, v in enumerate(grid):
         per_seed = results[i * len(seed_list):(i + 1) * len(seed_list)]
-        for est in names:
-            e = np.array([r[est]["e"] for r in per_seed])  # (seeds, n)
-            row: dict = {"sweep": name, "estimator": est, "value": v, "seeds": len(seed_list)}
-            for k in range(e.shape[1]):
-                row[f"e{k + 1}_mean"] = float(np.mean(e[:, k]))
-                row[f"e{k + 1}_std"] = float(np.std(e[:, k]))
-            row["seconds_per_update"] = float(np.mean([r[est]["seconds"] for r in per_seed]))
-            if "sq_err" in per_seed[0][est]:
-                _pooled_rmse(row, per_seed, est)
-            if name == "noise":
-                count = sum(r[est]["count"] for r in per_seed)
-                bound = np.sum([r[est]["crlb"] for r in per_seed], axis=0)
-                ratio = np.sum([r[est]["sq_ratio"] for r in per_seed], axis=0)
-                for k in range(len(bound)):
-                    row[f"crlb{k + 1}"] = float(np.sqrt(bound[k] / count))
-                    row[f"efficiency{k + 1}"] = float(np.sqrt(ratio[k] / count))
-            if "identify_seconds" in per_seed[0][est]:
-                row["identify_seconds"] = float(np.mean([r[est]["identify_seconds"] for r in per_seed]))
-            rows.append(row)
+        rows.extend(_value_row(name, v, est, per_seed) for est in names)
     if name == "mismatch":
         _exact_ratios(rows)
+    if name == "stray-motion":
+        _clean_ratios(rows)
     J = env_kwargs.get("max_frames") or PAPER_FRAMES
     extra = {
         "sweep": name, "values": [str(v) for v in grid], "value": spec.label, "quick": bool(quick),
         "backend": "dask" if scheduler else ("serial" if n_jobs == 1 else "joblib"),
-        "steady_state_frames": list(steady_frames(J)),
+        "steady_state_frames": list(steady_frames(J, SCORED_FROM.get(name, STEADY_FROM))),
         "states": state_names(estimator_model(env_kwargs)["plant"]),
+        **_sweep_config(name, grid, names, env_kwargs),
     }
-    if name == "mismatch":
-        n_id, first = mismatch_frames(J)
-        extra["steady_state_frames"] = [first, J - 1]
-        extra["identify_frames"] = n_id if "ibe_id" in names else None
-        extra["worlds"] = {v: dict(spec.cases)[v] for v in grid if v in dict(spec.cases)}
-        extra["model"] = "every estimator gets the nominal model: the exact world's"
     config = describe_config(env_kwargs, seed_list, extra)
     descriptions = {**config["estimators"], **{k: v[2] for k, v in VARIANTS.items()}, "ibe_id": IDENTIFIED_DESCRIPTION}
     config["estimators"] = {k: v for k, v in descriptions.items() if k in names}
@@ -498,25 +715,32 @@ def sweep(
 def sweep_table(result: SweepResult) -> str:
     """The printed table: steady-state e1, e2 (mean +- std over seeds) per value and estimator;
     for the noise sweep the RMS errors, bounds and efficiencies, for the mismatch sweep the
-    RMS errors and their ratios to the default IBE's in the exact world."""
+    RMS errors and their ratios to the default IBE's in the exact world, for the
+    stray-motion sweep the RMS errors and their ratios to the same estimator's in the clean
+    scene."""
     rows = result.rows
     states = sorted({k[:-5] for r in rows for k in r if k.endswith("_mean")}, key=_column_order)
     noise = any("crlb1" in r for r in rows)
-    ratios = any("exact_ratio1" in r for r in rows)
+    ratio, over, w, note = next(
+        ((key, over, w, note) for key, over, w, note in (
+            ("exact_ratio", "ibe", 8, "x_i/ibe: rmse_i over the default IBE's in the exact world"),
+            ("clean_ratio", "clean", 10, "x_i/clean: rmse_i over the same estimator's in the clean scene (no stray "
+                                         "light, the same seeds)"))
+         if any(f"{key}1" in r for r in rows)), (None, "", 0, ""))
     rmse = any("rmse1" in r for r in rows) and not noise
     width = max(8, *(len(str(r["value"])) for r in rows))
     head = f"{'value':>{width}s} {'estimator':10s}" + "".join(f"{s + ' mean +- std':>22s}" for s in states)
     if noise:
         head += "".join(f"{f'rmse{k + 1}':>10s}{f'crlb{k + 1}':>10s}{f'eff{k + 1}':>7s}" for k in range(len(states)))
     if rmse:
-        head += "".join(f"{f'rmse{k + 1}':>10s}" + (f"{f'x{k + 1}/ibe':>8s}" if ratios else "")
+        head += "".join(f"{f'rmse{k + 1}':>10s}" + (f"{f'x{k + 1}/{over}':>{w}s}" if ratio else "")
                         for k in range(len(states)))
     head += f"{'ms/update':>11s}"
     first, last = result.config["steady_state_frames"]
     lines = [f"sweep {result.name}: {result.config['value']}, {rows[0]['seeds']} seeds, "
              f"steady state = frames {first} .. {last}", head]
-    if ratios:
-        lines.insert(1, "x_i/ibe: rmse_i over the default IBE's in the exact world")
+    if ratio:
+        lines.insert(1, note)
     for r in rows:
         line = f"{r['value']!s:>{width}s} {r['estimator']:10s}" + "".join(
             f"{r[s + '_mean']:>12.4f} +-{r[s + '_std']:<8.4f}" for s in states
@@ -527,7 +751,7 @@ def sweep_table(result: SweepResult) -> str:
                 for k in range(len(states))
             )
         if rmse:
-            line += "".join(f"{r[f'rmse{k + 1}']:>10.3g}" + (f"{r[f'exact_ratio{k + 1}']:>8.3g}" if ratios else "")
+            line += "".join(f"{r[f'rmse{k + 1}']:>10.3g}" + (f"{r[f'{ratio}{k + 1}']:>{w}.3g}" if ratio else "")
                             for k in range(len(states)))
         lines.append(line + f"{1e3 * r['seconds_per_update']:>11.2f}")
     return "\n".join(lines)
