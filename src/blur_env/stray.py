@@ -790,8 +790,8 @@ class Changing:
 
     At time ``t`` (in ``unit``: frames or fast steps) the light is the static ``light`` with
     every centre moved by ``velocity * t`` (each StrayLight's of a tuple, a Ring's), times the
-    profile's gain, in counts per frame like :attr:`StrayLight.peak
-    <blur_env.kernel.StrayLight>`::
+    profile's gain, in counts per frame like
+    :attr:`StrayLight.peak <blur_env.kernel.StrayLight>`::
 
         Y_d(eta, t) = g(t) * light(eta - v t)            (g = 1 without a profile)
 

@@ -24,7 +24,7 @@ from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from blur_env.camera import Camera
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.kernel import GaussianKernel
 from blur_env.model import resolve_model
 from blur_env.noise import pixel_variance
@@ -38,6 +38,7 @@ from .lifting import Lifted, fast_trajectory, lift
 
 __all__ = [
     "Estimator", "Diagnostics", "Correction", "RunResult", "BatchRequest", "CorrectRequest", "DEFAULT_Q_FRACTION",
+    "check_known_light",
 ]
 
 #: Default process noise of the frame-rate state, as a fraction of the default (or given) P0:
@@ -63,6 +64,25 @@ SATURATED_FRACTION = 0.5
 #: Frames in a row whose estimate puts the spot off the sensor (while the frame shows one)
 #: before the estimator declares divergence and starts again from its start-up.
 DIVERGED_FRAMES = 2
+
+
+def check_known_light(camera: Camera) -> None:
+    """Refuse an estimator's camera model whose stray light changes while the camera runs.
+
+    An estimator treats its camera's stray light as known, static background; light that
+    changes (``camera.stray_changes``) cannot be that. The estimator is given the camera
+    without it (``from_env`` does so by default), and an IBE's unknown background follows it.
+
+    Raises:
+        InvalidValueError: the camera's stray light changes (field ``"camera.stray_light"``).
+    """
+    if getattr(camera, "stray_changes", False):
+        raise InvalidValueError(
+            "camera.stray_light changes while the camera runs: an estimator's camera model takes only static "
+            "stray light as known background; pass the camera without it (dataclasses.replace(camera, "
+            "stray_light=None), as from_env does by default) and the IBE's unknown background follows the light",
+            "camera.stray_light",
+        )
 
 
 @dataclass
@@ -92,7 +112,10 @@ class Diagnostics:
       brightness and log width scales, ``[log f, log s]`` or ``[log f, log sx, log sy]``
       (``exp`` of it: the factors), and ``nuisance_cov`` its covariance.
 
-    ``extra`` holds what is particular to one estimator (IBE: horizon, hypotheses, contest).
+    ``extra`` holds what is particular to one estimator (IBE: horizon, hypotheses, contest;
+    with its unknown background ``background_changed``, whether the frame's innovation test
+    said the light changed, and ``background_inflation``, the largest factor a background
+    coefficient's random walk was widened by on it, 1.0 for none).
     """
 
     iterations: int = 0
@@ -376,6 +399,7 @@ class Estimator:
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
         )
+        check_known_light(self.camera)
         # a disturbance model appends its states to every axis' plant (disturbance_model.py)
         if disturbance is not None and not isinstance(disturbance, DisturbanceModel):
             raise InvalidInputError(f"disturbance must be None or a DisturbanceModel, got {disturbance!r}")

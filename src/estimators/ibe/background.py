@@ -1,4 +1,4 @@
-"""Unknown static background (stray light of any shape) as a smooth tensor-product spline.
+"""Unknown background (stray light of any shape) as a smooth tensor-product spline.
 
 The background image is ``b(eta) = sum_ab C[a, b] By_a(eta_y) Bx_b(eta_x)``: uniform cubic
 B-splines along each sensor axis (one constant function along an axis of one pixel, so a
@@ -16,6 +16,11 @@ with ``D`` second differences of the coefficient grid (roughness) and a weak rid
 not; the streak moves from frame to frame while stray light stays, so an estimator that
 carries the posterior of ``c`` across frames identifies it everywhere.
 
+Light may also change while the camera runs (a reflection that drifts, a lamp switched on):
+:func:`light_change` tests a carried background against a new frame's far pixels (the
+background's normalized innovation) and, where the frame says the light changed, says by
+how much to widen each coefficient's prior.
+
 The products an estimator needs keep the separable structure (no (H W) x nb dense basis):
 :meth:`SplineBackground.image`, :meth:`project` (``Phi^T X`` = ``By^T X Bx``) and
 :meth:`gram` (``Phi^T diag(w) Phi``).
@@ -25,10 +30,12 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage, stats
 
-__all__ = ["SplineBackground", "bspline_basis", "robust_baseline"]
+__all__ = ["LightChange", "SplineBackground", "bspline_basis", "light_change", "robust_baseline"]
 
 
 def _cubic_bspline(t: np.ndarray) -> np.ndarray:
@@ -199,3 +206,154 @@ def robust_baseline(
         c = np.linalg.solve(H / np.outer(D, D), g / D) / D
         v = np.where(S - background.image(c) > k * sd, 0.0, w0)
     return c
+
+
+#: The relative eigenvalue below which a direction of the background's innovation covariance
+#: counts as unseen by the frame's far pixels (no degree of freedom of the test).
+INNOVATION_RANK_TOL = 1e-9
+#: A coefficient counts as seen by the test when its far pixels hold at least this share of
+#: the weight its valid pixels do (:func:`light_change`).
+SEEN_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class LightChange:
+    """The outcome of :func:`light_change` on one frame.
+
+    Attributes:
+        statistic: the background's normalized innovation squared ``T`` (chi-square with
+            ``dof`` degrees of freedom while the light is steady).
+        dof: the directions of the background the frame's far pixels see.
+        threshold: the chi-square quantile ``T`` must pass for ``changed`` (the test's
+            false-alarm rate).
+        changed: the frame says the light changed (``T > threshold``).
+        extra_variance: (nb,) the variance to add to each coefficient's prior (zeros
+            unless ``changed``): the covariance matching of the frame's change.
+    """
+
+    statistic: float
+    dof: int
+    threshold: float
+    changed: bool
+    extra_variance: np.ndarray
+
+
+def _extend_hidden(values: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``values`` (ny, nx) on a coefficient grid with each connected part of its unseen
+    entries (8-connected) given the largest value of the seen entries within half the part's
+    extent (grid steps, rounded up) of it: the change seen about a hidden region, not the
+    largest seen anywhere.
+    Unchanged where every entry or none is seen.
+
+    Args:
+        values: (ny, nx) the values (only the seen ones are read).
+        seen: (ny, nx) bool, the entries that are known.
+
+    Returns:
+        (ny, nx) the values, the unseen ones filled.
+    """
+    if seen.all() or not seen.any():
+        return values
+    box = np.ones((3, 3), dtype=bool)
+    labels, parts = ndimage.label(~seen, structure=box)
+    out = values.astype(float).copy()
+    for part, where in enumerate(ndimage.find_objects(labels), start=1):  # a few hidden regions
+        mask = labels == part
+        # the seen entries within half the region's extent of it (light as wide as the
+        # region may lie under it and show only about it)
+        reach = max(-(-(s.stop - s.start) // 2) for s in where)
+        border = ndimage.binary_dilation(mask, structure=box, iterations=reach) & seen
+        out[mask] = values[border].max()
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_threshold(alpha: float, dof: int) -> float:
+    return float(stats.chi2.isf(alpha, dof))
+
+
+def light_change(
+    background: SplineBackground,
+    residual: np.ndarray,
+    weights: np.ndarray,
+    far: np.ndarray,
+    P: np.ndarray,
+    info: np.ndarray,
+    alpha: float,
+    huber_delta: float | None = None,
+) -> LightChange:
+    """The innovation test of a carried background on a new frame, and how much to widen it.
+
+    The frame's residual at its prediction (the prior's streak and background),
+    ``r = Y - C_hat(theta_prior) - b(c_prior)``, is taken where the predicted streak is weak
+    (``far``: most of the sensor), where it is the background's change and the noise:
+    ``r = Phi d + e``, ``d = c - c_prior ~ N(0, P)`` while the light is steady (``P`` the
+    carried prior covariance of ``c``, its random walk included), ``e ~ N(0, W^-1)``. Its
+    projection ``g = Phi^T W r`` has covariance ``S = G + G P G`` with ``G = Phi^T W Phi``
+    (the Gram of the far pixels' weights ``W``), so the background's normalized innovation
+
+        T = g^T S^+ g  ~  chi^2(dof),      dof = rank S
+
+    and the light changed where ``T > chi^2_{1 - alpha}(dof)``. (With ``huber_delta`` each
+    pixel's standardized residual is clipped at it first: a hot pixel does not fire it.)
+
+    On a change the prior is widened by covariance matching, per coefficient: the frame's
+    own estimate of the change under the smooth prior ``info`` (the cold start's),
+    ``d_hat = (G + info)^-1 g``, against its spread while steady, ``V = A S A^T`` with
+    ``A = (G + info)^-1``::
+
+        q_a = max(0, d_hat_a^2 - V_aa)
+
+    where a coefficient is seen (its far pixels hold ``SEEN_FRACTION`` of its valid pixels'
+    weight); each hidden region (the unseen ones under the streak) takes the largest ``q``
+    seen within half its extent of it, :func:`_extend_hidden` (what the change seen about it implies,
+    not the largest change anywhere: light switched far away does not loosen the background
+    under the streak, which would then trade with the spot), and then every coefficient the
+    largest of its neighbours' on the coefficient grid.
+
+    Args:
+        background: the spline basis.
+        residual: (H, W) the frame's residual at the prediction (zero on left-out pixels).
+        weights: (H, W) the pixels' inverse variances (zero on left-out pixels).
+        far: (H, W) bool, the pixels where the predicted streak is weak.
+        P: (nb, nb) the background's prior covariance.
+        info: (nb, nb) the smooth prior's information of the change's estimate.
+        alpha: the false-alarm rate, in (0, 1).
+        huber_delta: the clip of the standardized residuals (None: none).
+
+    Returns:
+        The :class:`LightChange`.
+    """
+    w = np.where(far, weights, 0.0)
+    sw = np.sqrt(w)
+    s = residual * sw
+    if huber_delta is not None:
+        s = np.clip(s, -huber_delta, huber_delta)
+    g = background.project(sw * s)
+    G = background.gram(w)
+    S = G + G @ P @ G
+    S = 0.5 * (S + S.T)
+    vals, vecs = np.linalg.eigh(S)
+    top = float(vals[-1]) if len(vals) else 0.0
+    keep = vals > INNOVATION_RANK_TOL * top if top > 0 else np.zeros(len(vals), dtype=bool)
+    dof = int(keep.sum())
+    none = np.zeros(background.nb)
+    if not dof:
+        return LightChange(0.0, 0, np.inf, False, none)
+    proj = vecs[:, keep].T @ g
+    T = float(np.sum(proj * proj / vals[keep]))
+    threshold = _chi2_threshold(float(alpha), dof)
+    if not T > threshold:
+        return LightChange(T, dof, threshold, False, none)
+    A = np.linalg.inv(G + info)
+    d = A @ g
+    V = np.einsum("ij,jk,ik->i", A, S, A)
+    excess = np.maximum(d * d - V, 0.0)
+    # coefficients the far pixels hardly see (under the streak) changed as the seen ones
+    # about them did (the streak's own pixels and the state's prior, which is not widened,
+    # pin them in the refit)
+    grid = (background.nby, background.nbx)
+    seen = (background.project(w) >= SEEN_FRACTION * background.project(weights)).reshape(grid)
+    excess = _extend_hidden(excess.reshape(grid), seen)
+    q = ndimage.maximum_filter(excess, size=3, mode="nearest").ravel()
+    return LightChange(T, dof, threshold, True, q)

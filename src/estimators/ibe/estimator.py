@@ -31,8 +31,11 @@ kernel's free brightness and width::
   smooth spline (:mod:`estimators.ibe.background`) on by default whenever the camera model has
   no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
   frame to frame (constant, with a small random-walk ``background_drift``) and identified
-  across frames. Its cold prior (a start-up's) is loose (fixed in units of one fast step's
-  peak) about the guess of the background under the frame's light; with the
+  across frames; light that changes while the camera runs (a reflection that drifts, a lamp
+  switched) is found by a per-frame innovation test on the background's far pixels, which
+  widens the background's prior by what they show and refits the frame
+  (``background_test``, :meth:`IBE._follow_light`). Its cold prior (a start-up's) is loose
+  (fixed in units of one fast step's peak) about the guess of the background under the frame's light; with the
   self-calibration on (``nuisance``), a cold start first fits its frame as a clean one, the
   background at zero under a prior of a twentieth of the noise sigma, and with the loose
   prior only if that fit leaves light unexplained (a clean first frame is not charged for
@@ -72,8 +75,10 @@ from __future__ import annotations
 
 import copy
 from dataclasses import replace
+from functools import cached_property
 
 import numpy as np
+from scipy import ndimage
 from scipy.linalg import block_diag
 
 from blur_env.camera import Camera
@@ -84,11 +89,12 @@ from blur_env.timing import Timing
 from blur_env.validation import flag, integer, number, real_array
 
 from ..core.base import Correction, Diagnostics, Estimator, choice, drive
-from .background import SplineBackground, robust_baseline
-from .problem import Entry, MapModel, nuisance_kernel
+from .background import SplineBackground, light_change, robust_baseline
+from .problem import Entry, MapModel, WindowProblem, nuisance_kernel
 from .settings import GaussNewtonSettings, NuisanceSettings, StartupSettings
 from .solver import Fit, SolveRequest
-from .startup import CandidateSearch
+from .startup import CandidateSearch, fast_projector, prior_kept
+from .static_light import MARGIN_SIGMAS, StaticLight, streak_free_weights
 from .tracking import Contest, ContestKind, StartUp, Tracking
 
 __all__ = ["IBE"]
@@ -111,10 +117,28 @@ CLEAN_BACKGROUND_SIGMAS = 0.05
 #: ... unless the best fit then leaves more than this many times what the noise explains
 #: (stray light): then the frame is fitted again with the loose prior above, about the guess.
 CLEAN_MISFIT = 2.0
+#: A clean start-up fit that leaves more than this many standard deviations of the noise's
+#: cost above what the noise explains (``expected + 3 sqrt(expected)``: the data cost of
+#: ``2 expected`` pixels is half a chi-square, of variance ``expected``; 1.11x on the
+#: paper's 1600-pixel row) may have missed the streak: its candidates
+#: are made again scored on the frame as it is, nothing put down to a smooth background (a
+#: streak drawn over most of the sensor is light a smooth background would explain, and
+#: its candidates ranked after removing that lose the path: measured on the mirror behind
+#: a 50 /s lag, a fit at 2x the noise's cost with the spot 670 px RMS off its path), and
+#: the search is widened: ``WIDE_CANDIDATES`` times the design's states and
+#: ``WIDE_REFINED`` times the refined ones (a stiff mirror behind a lag rings through the
+#: exposure: the default design's cloud is too thin about its path, 1.15-1.6x the noise's
+#: cost).
+STREAK_SIGMAS = 3.0
+WIDE_CANDIDATES = 8
+WIDE_REFINED = 2
 #: A cold start on a frame with stray light (the clean fit failed, the loose background
 #: explained it) holds the nuisance on this many tracked frames after it, while the carried
 #: background settles (free at once, the light would trade with the brightness and width).
 STRAY_SETTLE_FRAMES = 6
+#: A static map merged into the background (:meth:`IBE._merge_static`) holds the nuisance,
+#: started again, on this many tracked frames after it.
+MERGE_SETTLE_FRAMES = 0
 #: A contest's fit that frees the nuisance and moves it beyond this many of its carried
 #: standard deviations is refitted with it held (no lab's kernel is that far off its model).
 PLAUSIBLE_SIGMAS = 3.0
@@ -132,6 +156,19 @@ KERNEL_MISFIT = 1.3
 ANCHOR_SIGMAS = 3.0
 #: Default background random walk per frame, in noise standard deviations.
 BACKGROUND_DRIFT = 0.05
+#: Default false-alarm rate per frame of the innovation test on the background
+#: (:func:`~estimators.ibe.background.light_change`): a frame whose far pixels say the light
+#: changed widens the background's prior by what they show (``background_test``).
+LIGHT_CHANGE_ALPHA = 1e-6
+#: The test's far pixels: those farther than ``FAR_MARGIN_SIGMAS`` kernel sigmas, plus as
+#: many standard deviations of the prior's path, from every pixel where the prior's streak
+#: is above ``STREAK_WEAK_SIGMAS`` noise sigmas.
+STREAK_WEAK_SIGMAS = 0.1
+FAR_MARGIN_SIGMAS = 3.0
+FIT_MARGIN_SIGMAS = 8.0
+#: ... or, where the steady fit leaves more than this many times what the noise explains,
+#: only those of the prior's streak (the fit may have gone to the new light).
+LIGHT_MISFIT = 4.0
 #: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
 VARIANCE_FLOOR = 1e-12
 #: Largest window (each frame costs memory and time linearly).
@@ -162,6 +199,9 @@ class IBE(Estimator):
             sigmas).
         background_drift: its random walk per frame in counts (default a twentieth of the
             noise sigma at the background level).
+        background_test: the false-alarm rate per frame of the innovation test on the
+            background that lets it follow stray light that changes (default ``1e-6``; None:
+            off, the background a constant with its random walk; :meth:`_follow_light`).
         disturbance: a :class:`~estimators.core.disturbance_model.DisturbanceModel` whose
             states augment the mirror's (tones, a bias), or None.
         horizon: K >= 1 frames in the cost (default 1; the start-up always fits two).
@@ -222,7 +262,8 @@ class IBE(Estimator):
             ``background_drift`` negative), an unknown ``weighting``, ``loss`` or
             ``background`` (the message names the accepted values), ``background_spacing``
             without a background, or ``Q`` / ``P0`` not a finite symmetric positive
-            semi-definite (nx, nx) matrix.
+            semi-definite (nx, nx) matrix, a ``background_test`` not in (0, 1), or a camera
+            whose stray light changes (:func:`~estimators.core.base.check_known_light`).
     """
 
     def __init__(
@@ -236,6 +277,7 @@ class IBE(Estimator):
         background: str | None = "auto",
         background_spacing: float | None = None,
         background_drift: float | None = None,
+        background_test: float | None = LIGHT_CHANGE_ALPHA,
         disturbance=None,
         horizon: int = 1,
         Q=None,
@@ -257,7 +299,7 @@ class IBE(Estimator):
         self.startup = _settings("startup", startup, StartupSettings)
         self._step_peak = self.camera.kernel.peak * self.timing.tf
         self._var_floor = VARIANCE_FLOOR * self._step_peak**2
-        self._make_background(background, background_spacing, background_drift)
+        self._make_background(background, background_spacing, background_drift, background_test)
         self._make_nuisance(nuisance)
         self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
@@ -307,8 +349,9 @@ class IBE(Estimator):
         self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True,
                                                                limit=MAX_REACQUIRE)
 
-    def _make_background(self, background, spacing, drift) -> None:
-        """The unknown background's basis (``_bg``, None without one), random walk and cold prior."""
+    def _make_background(self, background, spacing, drift, test=None) -> None:
+        """The unknown background's basis (``_bg``, None without one), random walk, the
+        innovation test's false-alarm rate (``background_test``) and cold prior."""
         if background is None:
             self._bg = None
             if spacing is not None:
@@ -325,6 +368,14 @@ class IBE(Estimator):
         if drift > MAX_BACKGROUND_DRIFT:
             raise ValueError(f"background_drift must be <= {MAX_BACKGROUND_DRIFT:g}, got {drift!r}")
         self.background_drift = float(drift)
+        if test is not None:
+            test = number("background_test", test, positive=True)
+            if test >= 1.0:
+                raise InvalidValueError(f"background_test must be a false-alarm rate in (0, 1), got {test!r}",
+                                        "background_test")
+        self.background_test = test
+        self._light = (False, 1.0)  # the latest frame's (changed, inflation): diagnostics
+        self._last_lit = None  # (tracking, frame, pixels near its fitted streak): _follow_light
         # the background's cold-start prior information
         self._c_info0 = None if self._bg is None else self._bg.prior_information(
             BACKGROUND_LEVEL_STD * self._step_peak, BACKGROUND_ROUGHNESS_STD * self._step_peak
@@ -377,6 +428,7 @@ class IBE(Estimator):
         self._c_post: np.ndarray | None = None
         self._tracking = Tracking()
         self._reset_nuisance()
+        self._static = self._new_static()  # the compact static light's map, empty
 
     def _reset_nuisance(self) -> None:
         """The nuisance back at its prior: mean zero (the camera's kernel), its prior covariance;
@@ -390,11 +442,14 @@ class IBE(Estimator):
     #: What an IBE carries from frame to frame (every other attribute is made from its model
     #: and settings at construction): the base's state bookkeeping, then the joint prior and
     #: posterior of the secondary unknowns, the background's and nuisance's estimates, the
-    #: nuisance's hold and anchor, and the tracking (:meth:`take_over` hands them over).
+    #: nuisance's hold and anchor, the tracking and the compact static light's map (whose
+    #: merge also swaps the background's basis, model and priors: :meth:`_merge_static`;
+    #: :meth:`take_over` hands them over).
     CARRIED = (
         "x_prior", "P_prior", "x_post", "P_post", "x_next", "P_next", "_reset_P0", "_fused", "frame",
         "diagnostics", "_last_inputs", "_off_sensor",
         "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
+        "_static", "_last_lit",
     )
 
     def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:
@@ -442,6 +497,7 @@ class IBE(Estimator):
         if other.timing != self.timing:
             raise InvalidValueError(f"take_over: other's timing {other.timing} differs from this IBE's "
                                     f"{self.timing}", "other")
+        self._match_static(other)  # the fine background of a merged static map, or the coarse one
         mine, theirs = (self.axes, self.camera.shape, self.nx, self.nb, self.nn), (
             other.axes, other.camera.shape, other.nx, other.nb, other.nn)
         if mine != theirs:
@@ -567,7 +623,7 @@ class IBE(Estimator):
         :class:`~estimators.core.base.Correction`."""
         tracking = self._tracking
         if start is not None:
-            return self._started(start, Y, us)
+            return self._static_report(self._started(start, Y, us))
         if self.nc and self._c_prior is None:
             self._c_prior = self._cold_c(Y, clean=False)
         zbar, info = self._prior()
@@ -580,8 +636,11 @@ class IBE(Estimator):
         self._settle = max(self._settle - 1, 0)
         entry = Entry(Y, us, zbar, info, held=held)
         if tracking.contest is not None:
-            return (yield from self._decide(entry))
-        return (yield from self._track(entry))
+            out = yield from self._decide(entry)
+        else:
+            out = yield from self._track(entry)
+        self._learn_static(Y, us, out)
+        return self._static_report(out)
 
     def _started(self, startup: StartUp, Y, us) -> Correction:
         """The frame the start-up fitted: its best hypothesis is the estimate, the others
@@ -603,6 +662,7 @@ class IBE(Estimator):
         free = self._frees_cold(tracking.window)
         tracking.extend(entry, max(self.horizon, 2) if free else self.horizon, self.lifted)
         fit = yield from self._window_fit(free)
+        fit = yield from self._follow_light(fit, entry)
         diag = self._diag(fit, "")
         lost = not self._path_on_sensor(fit.last_path)
         q = fit.data_cost / fit.expected
@@ -648,9 +708,9 @@ class IBE(Estimator):
                 theta0, c0 = tracking.theta, self._c_post
             fit = yield self._request(list(tracking.window), theta0, c0, first.zbar, first.info)
             if not free or self._plausible(fit):
-                return fit
+                return self._weak_at_prior(fit, first)
             tracking.window[0], free = held, False
-        return fit
+        return self._weak_at_prior(fit, first)
 
     def _cold_info(self, clean: bool = False) -> np.ndarray:
         """Prior information with nothing known of the plant's state: the background's cold
@@ -694,6 +754,11 @@ class IBE(Estimator):
         the noise explains (stray light, which the clean prior cannot follow), again as
         without it: the loose prior about the background's guess under the frame's light.
 
+        A clean fit that leaves ``STREAK_SIGMAS`` above what the noise explains, but at most
+        ``CLEAN_MISFIT`` times it (beyond, stray light: the loose prior's turn), is searched
+        again, wider and scored on the frame as it is (:meth:`_wide_search`); the fits of
+        both searches, best first.
+
         Whether the frame's light is the model's (``explained``: a contest's two-frame fit
         frees the nuisance on it): the clean fit held, or the loose background did not
         explain the misfit either (``KERNEL_MISFIT``: it is at the streak's scale, the
@@ -703,6 +768,11 @@ class IBE(Estimator):
         clean = bool(self.nb) and self.nuisance is not None
         c0 = self._cold_c(Y, clean)
         fits = yield from self._startup_fits(Y, us, c0, clean)
+        misfit = fits[0].data_cost
+        if clean and fits[0].expected + STREAK_SIGMAS * np.sqrt(fits[0].expected) < misfit <= (
+                CLEAN_MISFIT * fits[0].expected):
+            # candidates scored on the frame as it is (the clean prior's own view of it)
+            fits = sorted(fits + (yield from self._startup_fits(Y, us, c0, clean, wide=True)), key=lambda f: f.cost)
         if clean and fits[0].data_cost > CLEAN_MISFIT * fits[0].expected:
             clean = False
             c0 = self._cold_c(Y, clean)
@@ -965,6 +1035,9 @@ class IBE(Estimator):
                         chi_square=2.0 * fit.data_cost, expected_chi_square=2.0 * fit.expected)
         d.extra["prior_cost"] = fit.cost - fit.data_cost
         d.extra["outliers"] = fit.outliers
+        if self.nb:  # the frame's innovation test on the background (:meth:`_follow_light`)
+            d.extra["background_changed"], d.extra["background_inflation"] = self._light
+            self._light = (False, 1.0)
         return d
 
     def _skip(self, us) -> None:
@@ -996,6 +1069,87 @@ class IBE(Estimator):
 
     def _commit(self, us) -> None:
         self._tracking.commit(us)
+
+    def _follow_light(self, fit: Fit, entry: Entry):
+        """The innovation test of the carried background on the tracked frame ``entry``, and
+        the frame refitted under a widened prior where the test says the light changed (a
+        generator of the refit's solves; returns the fit to report).
+
+        The test (:func:`~estimators.ibe.background.light_change`) reads the frame's
+        residual at the prior's background ``b(c_prior)`` in its far pixels: those beyond
+        ``FAR_MARGIN_SIGMAS`` kernel sigmas (and, about the prior's streak, as many standard
+        deviations of the prior's path) of every pixel where the prior's streak or the
+        fit's passes ``STREAK_WEAK_SIGMAS`` noise sigmas. There the residual is the
+        background's change and the noise whatever the streak did (the fit's streak is where
+        the frame put it, when the prior's path is off: unmodelled motion fires no alarm).
+        A change widens only the background's block of the frame's prior covariance,
+        coefficient by coefficient, by what the far pixels show: the state's prior and its
+        correlations stay (the light's change is taken by the background, which the far
+        pixels pin), and so do the means. The frame is then fitted alone under that prior
+        (a window of several frames would hold one background for two lights), from the
+        prior's mean and from the first fit's, the lower cost kept. Sets ``_light``
+        ``(changed, inflation)`` for the diagnostics, ``inflation`` the largest factor a
+        coefficient's random-walk standard deviation was widened by (relative to the
+        default drift when ``background_drift`` is zero)."""
+        self._light = (False, 1.0)
+        tracking = self._tracking
+        if not self.nb or self.background_test is None or self._Pz_prior is None or entry.zbar is None:
+            return fit
+        nx, nb, P = self.nx, self.nb, self._Pz_prior
+        problem = WindowProblem(self.model, [entry], None, None)
+        x_fit, _ = self._window_map(fit.theta, tracking.window)
+        r, pred, _ = problem.residual(entry.zbar[:nx], entry.zbar[nx:], jacobian=False)
+        _, pred_fit, _ = problem.residual(x_fit, fit.c, jacobian=False)
+        # the margins: the spot's size, and about the prior's streak the prior's uncertainty
+        # of its path (per axis)
+        M = problem.M[0]  # (Ne, axes, nx)
+        path_var = np.einsum("kan,nm,kam->ka", M, P[:nx, :nx], M).max(axis=0)
+        spot = float(np.max(self.camera.kernel.std))
+        weak = STREAK_WEAK_SIGMAS * self.noise_std()
+        near = self._near(pred[0] - self.camera.baseline - self._bg.image(entry.zbar[nx : nx + nb]) > weak,
+                          FAR_MARGIN_SIGMAS * (np.sqrt(np.maximum(path_var, 0.0)) + spot))
+        lit = self._near(pred_fit[0] - self.camera.baseline - self._bg.image(fit.c[:nb]) > weak,
+                         FIT_MARGIN_SIGMAS * np.full(len(path_var), spot))
+        # ... and about the last frame's: where the streak just was, a background that took
+        # some of its light (motion the model lacks) shows it as the streak moves on
+        last = self._last_lit
+        self._last_lit = (tracking, self.frame + 1, lit)
+        if last is not None and last[0] is tracking and last[1] == self.frame:
+            near = near | last[2]
+        both = near | lit
+        valid = problem.valid[0]
+        cb = slice(nx, nx + nb)
+        w = self.model.weights(pred[0], valid)
+        delta = self.huber_delta if self.loss == "huber" else None
+        out = light_change(self._bg, r[0], w, valid & ~both, P[cb, cb], self._c_info0, self.background_test, delta)
+        if not out.changed and fit.data_cost > LIGHT_MISFIT * fit.expected:
+            # the fit may have gone to new light near the path (its streak's margin hides
+            # it): the far pixels of the prior's streak alone, the frame misfit as it is
+            out = light_change(self._bg, r[0], w, valid & ~near, P[cb, cb], self._c_info0, self.background_test,
+                               delta)
+        if not out.changed:
+            return fit
+        Pz = P.copy()
+        idx = np.arange(nx, nx + nb)
+        Pz[idx, idx] += out.extra_variance
+        self._Pz_prior = Pz
+        widened = replace(entry, info=self._information(Pz))
+        tracking.window = [widened]
+        starts = [(entry.zbar[:nx], entry.zbar[nx:]), (x_fit, fit.c)]
+        fits = yield [self._request([widened], t, c, widened.zbar, widened.info) for t, c in starts]
+        walk = self.background_drift if self.background_drift > 0 else BACKGROUND_DRIFT * self.noise_std()
+        self._light = (True, float(np.sqrt(1.0 + out.extra_variance.max() / walk**2)))
+        fit = min(fits, key=lambda f: f.cost if np.isfinite(f.cost) else np.inf)
+        return self._weak_at_prior(fit, widened)
+
+    def _near(self, lit: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """The pixels within ``margin`` (pixels per axis: x, then y if given) of a lit one:
+        a box dilation of ``lit`` (H, W)."""
+        H, W = self.camera.shape
+        rx = int(np.ceil(margin[0]))
+        ry = int(np.ceil(margin[1])) if len(margin) > 1 else rx
+        size = (1 if H == 1 else 2 * min(ry, H) + 1, 2 * min(rx, W) + 1)
+        return ndimage.maximum_filter(lit, size=size, mode="constant", cval=False)
 
     # cold start ----------------------------------------------------------------------------
     def _baseline_fit(self, Y) -> np.ndarray:
@@ -1029,6 +1183,35 @@ class IBE(Estimator):
                 break
         return StartUp(tuple(keep), background=c0, clean=clean, explained=explained)
 
+    def _weak_at_prior(self, fit: Fit, first: Entry) -> Fit:
+        """A tracked fit whose fast modes (the plant forgets them within a frame: an
+        actuator lag, :func:`~estimators.ibe.startup.fast_projector`) the frame informs
+        weakly (under ``WEAK_INFORMATION`` times the prior), those modes kept at the prior
+        (:func:`~estimators.ibe.startup.prior_kept`, the consider update): their value at a
+        frame start is the inputs' and the process noise's, and where the truth is calmer
+        than the default ``Q`` a frame moves them by its noise alone (measured on the mirror
+        behind a 100 /s lag, a truth without process noise: the actuator's RMS error 1.28x
+        MomentEKF's, kept 0.11x). The fit as it is without a state prior (a cold start's,
+        ``use_prior=False``) or fast modes; the paper's mirror has none."""
+        E = self._fast_modes
+        if E is None or first.cold or not self.use_prior or fit.hessian is None:
+            return fit
+        theta, c, hessian, kept = prior_kept(fit.theta, fit.c, fit.hessian, first.zbar, first.info, E)
+        if not kept:
+            return fit
+        return replace(fit, theta=theta, c=c, hessian=hessian)
+
+    @cached_property
+    def _wide_search(self) -> CandidateSearch:
+        """The widened start-up search (:data:`STREAK_SIGMAS`), made when first needed."""
+        settings = replace(self.startup, candidates=WIDE_CANDIDATES * self.startup.candidates)
+        return CandidateSearch(self.lifted, self.camera, self._families(), self._bg, settings, self.noise_std())
+
+    @cached_property
+    def _fast_modes(self) -> np.ndarray | None:
+        """The projector onto the modes of ``As`` a frame forgets (None: none)."""
+        return fast_projector(self.lifted.As)
+
     def _separation(self) -> float:
         """The RMS distance (pixels) beyond which two exposure paths are distinct minima
         (``hypothesis_separation`` of the spot size)."""
@@ -1038,12 +1221,15 @@ class IBE(Estimator):
         """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
-    def _startup_fits(self, Y, us, c0, clean: bool = False):
+    def _startup_fits(self, Y, us, c0, clean: bool = False, wide: bool = False):
         """Single-frame fits from moment-matched candidates, best first (on the sensor only);
-        a generator of its solves."""
+        a generator of its solves. ``wide``: the widened search of :data:`STREAK_SIGMAS`, its
+        candidates scored on the frame as it is
+        (:meth:`~estimators.ibe.startup.BinnedProfile.scores`)."""
         raw = self.signal(Y)
         S = raw - self._bg.image(c0[: self.nb]) if self.nb else raw
-        families = self._candidates.families_of(S, raw, us)
+        search = self._wide_search if wide else self._candidates
+        families = search.families_of(S, raw, us, smooth=not wide)
         joint = families[0]
         window = [Entry(Y, us, None, None)]
         cc = np.zeros(0) if not self.nc else c0
@@ -1056,6 +1242,8 @@ class IBE(Estimator):
         # (the mirror's state alone): asked for at once
         fits, first = [], None
         refined, tries = self.startup.refined, self.startup.tries
+        if wide:
+            refined, tries = WIDE_REFINED * refined, WIDE_REFINED * tries
         extra = [fam[0] for fam in families[1:] if fam]
         solved = yield [self._request(window, x, cc, zbar, info, coarse=True) for x in joint[:refined] + extra]
         solved, alone = solved[: len(solved) - len(extra)], solved[len(solved) - len(extra) :]
@@ -1083,6 +1271,119 @@ class IBE(Estimator):
         if self._path_on_sensor(best.last_path) or not self._path_on_sensor(fits[0].last_path):
             fits[0] = best
         return fits
+
+    # compact static light (:mod:`estimators.ibe.static_light`) -----------------------------
+    def _new_static(self) -> StaticLight | None:
+        """An empty static map (None without the unknown background: the camera's light is
+        then exact); an IBE that had merged one goes back to its coarse background (a reset)."""
+        saved = getattr(self, "_coarse", None)
+        if saved is not None:
+            (self._bg, self.nb, self.nc, self._c_info0, self._c_info_clean, self._Qz, self._F, self.model,
+             self._candidates) = saved
+            self._coarse = None
+        if self._bg is None:
+            return None
+        return StaticLight(self._bg, self._step_peak, self.noise_std())
+
+    def _learn_static(self, Y: np.ndarray, us, out: Correction) -> None:
+        """Feed the static map one corrected frame: the frame ``Y`` less the fit's prediction
+        of it (streak, camera background and coarse background), on the pixels the fitted
+        streak leaves dark (:func:`~estimators.ibe.static_light.streak_free_weights`); once
+        the map shows compact light, merge it (:meth:`_merge_static`).
+
+        Only a settled fit teaches it: none while a contest is open (the track is in
+        question), none of a fit off the sensor or without a covariance."""
+        st = self._static
+        if (st is None or st.merged or self._tracking.contest is not None or not out.on_sensor
+                or self._c_post is None or self._Pz_post is None):
+            return
+        problem = WindowProblem(self.model, [Entry(Y, us, None, None)], None, None)
+        _, pred, _ = problem.residual(out.x_post, self._c_post, jacobian=False)
+        streak = pred[0] - self.camera.baseline - self._bg.image(self._c_post[: self.nb])
+        valid = problem.valid[0]
+        sy, sx = (float(v) for v in np.broadcast_to(self.camera.kernel.std, (2,))[::-1])
+        w = streak_free_weights(streak, self.model.variance(pred[0]), valid, (MARGIN_SIGMAS * sy, MARGIN_SIGMAS * sx))
+        st.observe(np.where(valid, Y - pred[0], 0.0), w)
+        if st.engaged:
+            self._merge_static()
+
+    def _merge_static(self) -> None:
+        """The IBE's background becomes the map's fine one, the coarse estimate and the map
+        together: with the refinement ``T`` (:func:`~estimators.ibe.static_light.refinement`)
+        and ``A = diag(I, T, I)`` over ``z = [x, c, nu]``::
+
+            c_fine = T c + M,   P_z <- A P_z A^T + diag(0, P_M, 0)
+
+        (the map is the light the coarse fit left: independent of it). From the next frame
+        on the fine background is carried as the coarse one was, its random walk per
+        coefficient ``background_drift``; a cold prior (a contest's) keeps the coarse one's
+        curvature (its roughness std times ``roughness_scale``). The window restarts at the
+        next frame (its entries hold the coarse priors)."""
+        st = self._static
+        fine, T = st.basis, st.refinement
+        nx, nb = self.nx, self.nb
+        A = block_diag(np.eye(nx), T, np.eye(self.nn))
+        Pz = A @ self._Pz_post @ A.T
+        f = slice(nx, nx + fine.nb)
+        Pz[f, f] += st.covariance
+        c = np.concatenate([T @ self._c_post[:nb] + st.coefficients, self._c_post[nb:]])
+        if self.nn:  # the kernel's nuisance was fitted under light the model lacked: it starts again
+            self._reset_nuisance()
+            n = slice(nx + fine.nb, nx + fine.nb + self.nn)
+            c[fine.nb :] = self._nu
+            Pz[n, :] = Pz[:, n] = 0.0
+            Pz[n, n] = self._nu_P
+            self._settle = MERGE_SETTLE_FRAMES
+        self._use_background(st)
+        self._c_post, self._Pz_post = c, 0.5 * (Pz + Pz.T)
+        self._tracking.break_window()
+        st.merged = True
+
+    def _match_static(self, other: IBE) -> None:
+        """Before a take-over: this IBE's background of the kind ``other``'s is (the coarse
+        one, or the fine one a merged static map left), so that the coefficients it takes fit
+        (a sensor of another shape is refused by the take-over itself)."""
+        mine = self._static is not None and self._static.merged
+        theirs = other._static is not None and other._static.merged
+        if mine and not theirs:
+            self._static = self._new_static()  # back to the coarse background
+        elif theirs and not mine and self._bg is not None and self._bg.shape == other._bg.shape:
+            self._use_background(other._static)
+
+    def _use_background(self, static: StaticLight) -> None:
+        """Put the fine background of ``static`` in the coarse one's place: its size, cold
+        priors (roughness std times ``static.roughness_scale``: the coarse one's curvature),
+        random walk (the coarse one's, ``T diag(drift^2) T^T``), the MAP model and the
+        start-up's search (the coarse ones kept for a reset, :meth:`_new_static`)."""
+        bg, roughness_scale = static.basis, static.roughness_scale
+        self._coarse = (self._bg, self.nb, self.nc, self._c_info0, self._c_info_clean, self._Qz, self._F,
+                        self.model, self._candidates)
+        nx, n = self.nx, slice(self.nx + self.nb, self.nx + self.nc)
+        Qn = self._Qz[n, n]
+        self._bg, self.nb = bg, bg.nb
+        self.nc = self.nb + self.nn
+        self._c_info0 = bg.prior_information(BACKGROUND_LEVEL_STD * self._step_peak,
+                                             BACKGROUND_ROUGHNESS_STD * self._step_peak * roughness_scale)
+        clean = CLEAN_BACKGROUND_SIGMAS * self.noise_std()
+        self._c_info_clean = bg.prior_information(clean, clean * roughness_scale)
+        # the light changes as smoothly as before: the coarse walk in the fine basis (compact
+        # light is static; a walk per fine coefficient would let the streak trade with it)
+        T = static.refinement
+        self._Qz = block_diag(self._Qz[:nx, :nx], self.background_drift**2 * (T @ T.T), Qn)
+        self._F = block_diag(self.lifted.As, np.eye(self.nc))
+        self.model = replace(self.model, background=bg)
+        self._candidates = CandidateSearch(self.lifted, self.camera, self._families(), bg, self.startup,
+                                           self.noise_std())
+
+
+    def _static_report(self, out: Correction) -> Correction:
+        """The correction with the compact static light's norm in its diagnostics
+        (``"static_map"``, counts; 0.0: none held)."""
+        st = self._static
+        if st is not None:
+            c = None if self._c_post is None else self._c_post[: self.nb]
+            out.diagnostics.extra["static_map"] = st.norm(c)
+        return out
 
 
 def _settings(name: str, value, cls: type):

@@ -17,7 +17,13 @@ Per axis, from the frame's marginal profile ``p`` along it (background removed):
 
 The best few distinct candidates go on to Gauss-Newton. :class:`CandidateSearch` holds an
 estimator's fixed designs and binned profile models and makes the candidates of a frame;
-its constants are a :class:`~estimators.ibe.settings.StartupSettings`.
+its constants are a :class:`~estimators.ibe.settings.StartupSettings`. (A clean frame whose
+best fit still leaves light unexplained is searched again wider, scored on the frame as it
+is: a streak drawn over most of the sensor is light a smooth background would explain.)
+
+Weakly observable states: a mode of the plant a frame forgets (an actuator lag) and that
+the frame informs weakly is kept at the prior (:func:`fast_projector`, :func:`prior_kept`,
+the consider update), not moved by the frame's noise.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from scipy.special import ndtr
 from blur_env.moments import kernel_moment_function
 
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
-           "distinct", "CandidateSearch"]
+           "distinct", "CandidateSearch", "fast_projector", "prior_kept"]
 
 #: Damping of the mean constraint (:func:`mean_matched_states`) as a fraction of the path
 #: metric's largest eigenvalue: the mean is matched to ``|Cs|^2 / (|Cs|^2 + ridge)`` of the
@@ -55,6 +61,20 @@ SMOOTHER_JITTER = 1e-9
 #: of the order (the distinct best lie among the best few hundred; the rest is not scanned).
 DISTINCT_POOL = 50
 DISTINCT_POOL_MIN = 200
+#: A mode of the frame-to-frame map ``As`` whose eigenvalue is below this in magnitude is
+#: forgotten within a frame (an actuator lag of 50 /s keeps ``exp(-20)`` of itself over the
+#: paper's 0.4 s frame period): its value at a frame start is the inputs' and the process
+#: noise's, so no frame's evidence on it accumulates (:func:`fast_projector`).
+FAST_MODE = 0.05
+#: A fast mode the frame informs less than this many times its prior's information is
+#: kept at its prior (:func:`prior_kept`). Its prior is the inputs' drive and the process
+#: noise ``Q``, and the default ``Q`` (``1e-4 P0``) is a convention, not a measured
+#: disturbance: where the truth is calmer than it, the frame's noise is all a move of the
+#: mode carries (a frame that informs it ``r`` times its prior moves it by ``r / (1 + r)``
+#: of its innovation). Measured ratios of the actuator behind a 20-200 /s lag: 0.05-0.7 (a
+#: stiff mirror's: 0.8-2.7); MomentEKF's own: at most 0.04, so on a truth that follows ``Q``
+#: the kept mode is within 2 % of its error.
+WEAK_INFORMATION = 10.0
 
 
 def bright_regions(profile: np.ndarray, threshold: float, gap: float) -> list[tuple[int, int]]:
@@ -155,7 +175,7 @@ class BinnedProfile:
         # (I - S) r with S the stiff penalized smoother of the background basis ``(size, nb)``
         # binned (a guess of the background under a streak errs, a smoother of it does not)
         self.keep = None
-        self._KP = None
+        self._KP: dict[bool, np.ndarray] = {}  # the scores' kernels, with and without the smoother
         if background is not None and background.shape[1] > 1:
             Bb = np.stack([self.bin(col) for col in np.asarray(background, dtype=float).T], axis=1)
             G = Bb.T @ Bb
@@ -183,13 +203,17 @@ class BinnedProfile:
         """Binned profiles (M, nbins) of paths ``positions`` (M, Ne) in pixel coordinates."""
         return self._histogram(positions)[:, 1:-1] @ self.K
 
-    def scores(self, positions: np.ndarray, measured_bins: np.ndarray) -> np.ndarray:
-        """Sum of squared binned residuals of each path (lower is better)."""
-        if self._KP is None:
-            KP = self.K if self.keep is None else self.K @ self.keep.T
-            self._KP = np.vstack([np.zeros(self.nbins), KP, np.zeros(self.nbins)])  # off-sensor rows
-        t = measured_bins if self.keep is None else self.keep @ measured_bins
-        r = self._histogram(positions) @ self._KP - t[None, :]
+    def scores(self, positions: np.ndarray, measured_bins: np.ndarray, smooth: bool = True) -> np.ndarray:
+        """Sum of squared binned residuals of each path (lower is better); ``smooth`` False:
+        the residual as it is, nothing put down to a smooth background (a clean frame's:
+        a long streak's slowly varying light is what a smooth background would explain)."""
+        keep = self.keep if smooth else None
+        KP = self._KP.get(keep is None)
+        if KP is None:
+            KP = self.K if keep is None else self.K @ keep.T
+            KP = self._KP[keep is None] = np.vstack([np.zeros(self.nbins), KP, np.zeros(self.nbins)])  # off-sensor rows
+        t = measured_bins if keep is None else keep @ measured_bins
+        r = self._histogram(positions) @ KP - t[None, :]
         return np.einsum("mb,mb->m", r, r)
 
 
@@ -253,13 +277,15 @@ class CandidateSearch:
             for a in range(self.axes)
         ]
 
-    def families_of(self, S: np.ndarray, raw: np.ndarray, us) -> list[list[np.ndarray]]:
+    def families_of(self, S: np.ndarray, raw: np.ndarray, us, smooth: bool = True) -> list[list[np.ndarray]]:
         """Whole-state candidates per family, best first (:meth:`joint` of each axis's).
 
         Args:
             S: the frame's light less the background guess (H, W): its lit regions seed.
             raw: the frame's light (H, W): what candidates are scored against.
             us: the frame period's inputs (N, axes).
+            smooth: score after removing what a smooth background explains (False: the
+                residual as it is, :meth:`BinnedProfile.scores`).
         """
         H, W = S.shape
         # the marginal profile along each axis is the 1-D streak of that axis's path; the lit
@@ -268,7 +294,7 @@ class CandidateSearch:
                      raw.sum(axis=0) if a == 0 else raw.sum(axis=1)) for a in range(self.axes)]
         families = []
         for f in range(len(self.families)):
-            per_axis = [self.axis_candidates(a, prof, summed, us, measured, family=f)
+            per_axis = [self.axis_candidates(a, prof, summed, us, measured, family=f, smooth=smooth)
                         for a, ((prof, summed), measured) in enumerate(profiles)]
             families.append(self.joint(per_axis))
         return families
@@ -333,12 +359,13 @@ class CandidateSearch:
         return regions
 
     def axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None,
-                        family: int = 0) -> list[np.ndarray]:
+                        family: int = 0, smooth: bool = True) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path could have made the profile, best first.
 
         ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
         across the axis, ``measured`` the same without the guess (what candidates are scored
-        against); candidates from each lit region, over the free states of ``family``.
+        against); candidates from each lit region, over the free states of ``family``;
+        ``smooth``: see :meth:`BinnedProfile.scores`.
         """
         s = self.settings
         L = self.lifted
@@ -374,7 +401,7 @@ class CandidateSearch:
         binned = self.binned[a]
         target = binned.bin(profile if measured is None else measured)
         paths = X @ O.T + c  # (M, Ne)
-        score = binned.scores(paths + eta0, target)
+        score = binned.scores(paths + eta0, target, smooth)
         # finer searches around the best few: the design's cloud shrunk about each of them
         for frac in s.refine_scales:
             best = distinct(paths, np.argsort(score), s.seed_separation * sigma_k, s.refine_seeds)
@@ -384,7 +411,7 @@ class CandidateSearch:
             local_paths = local @ O.T + c
             X = np.concatenate([X, local])
             paths = np.concatenate([paths, local_paths])
-            score = np.concatenate([score, binned.scores(local_paths + eta0, target)])
+            score = np.concatenate([score, binned.scores(local_paths + eta0, target, smooth)])
         picked = distinct(paths, np.argsort(score), s.pick_separation * sigma_k, s.per_axis)
         out = []
         for xa in (X[i] for i in picked):
@@ -392,3 +419,99 @@ class CandidateSearch:
             x[sl] = xa
             out.append(x)
         return out
+
+
+def fast_projector(As: np.ndarray, threshold: float = FAST_MODE) -> np.ndarray | None:
+    """The oblique projector ``E`` onto the modes of the frame-to-frame map ``As`` that a
+    frame forgets (eigenvalues below ``threshold`` in magnitude), along the others.
+
+    With ``As = V diag(mu) V^-1`` and ``F`` the fast modes' columns::
+
+        E = V[:, F] (V^-1)[F, :]        (E^2 = E, As E = E As)
+
+    (a complex pair is fast or slow together, so ``E`` is real).
+
+    Args:
+        As: (nx, nx) the lifted plant's state map over one frame period.
+        threshold: the largest eigenvalue magnitude of a fast mode.
+
+    Returns:
+        ``E`` (nx, nx), or None where no mode is fast (or ``As`` has no eigenbasis to
+        split it by: a defective map).
+    """
+    mu, V = np.linalg.eig(As)
+    fast = np.abs(mu) < threshold
+    if not fast.any():
+        return None
+    if np.linalg.cond(V) > 1e8:  # a defective map: no modal split to trust
+        return None
+    E = V[:, fast] @ np.linalg.inv(V)[fast, :]
+    return np.real(E)
+
+
+def prior_kept(theta: np.ndarray, c: np.ndarray, hessian: np.ndarray, zbar: np.ndarray, info: np.ndarray,
+               E: np.ndarray, weak: float = WEAK_INFORMATION):
+    """A fit whose fast modes the frame hardly informs, those modes kept at the prior
+    (Schmidt's consider update of them; the other unknowns' estimate is the fit's).
+
+    With ``z = [x, c]``, the fit's posterior ``(z_hat, P = H^-1)``, the prior
+    ``(zbar, P0 = Lambda^-1)`` and ``E`` the projector onto the fast modes (in ``z``: zero
+    on ``c``), the frame's information on the fast modes relative to the prior's is the
+    generalized eigenvalues ``lambda`` of ``(E P0 E^T, E P E^T)``: ``1 + lambda`` is the
+    variance ratio prior / posterior per fast direction. Where every one is below ``weak``::
+
+        z' = z_hat - E (z_hat - zbar),     P' = P - E P E^T + E P0 E^T
+
+    (the consider filter: the gain rows of the fast modes zeroed; the other rows, and so the
+    other unknowns' estimate, are the full update's; ``P' >= P``).
+
+    Args:
+        theta: the fit's state.
+        c: the fit's secondary unknowns.
+        hessian: the fit's Hessian over ``[theta, c]`` (the posterior information).
+        zbar: the prior's mean over ``[x, c]``.
+        info: the prior's information over ``[x, c]``.
+        E: the state's fast projector (nx, nx), :func:`fast_projector`.
+        weak: the information ratio below which a fast mode is kept at its prior.
+
+    Returns:
+        ``(theta, c, hessian, kept)``: unchanged with ``kept`` False where the prior does not
+        constrain the state (no information), the frame informs a fast mode at least
+        ``weak`` of its prior, or a matrix is not invertible.
+    """
+    nx = len(theta)
+    if hessian is None or info is None or zbar is None:
+        return theta, c, hessian, False
+    with np.errstate(all="ignore"):
+        try:
+            P = np.linalg.inv(hessian)
+            P0 = np.linalg.inv(info)[:nx, :nx]
+        except np.linalg.LinAlgError:
+            return theta, c, hessian, False
+    if not (np.isfinite(P).all() and np.isfinite(P0).all()):
+        return theta, c, hessian, False
+    # the fast subspace's prior and posterior covariances, in a basis of it
+    basis = np.linalg.svd(E)[0][:, : int(round(np.trace(E)))]  # (nx, f) spans E's range
+    Lf = np.linalg.pinv(E @ basis) @ E  # coordinates of E x in the basis: E x = (E basis) Lf x
+    prior_f = Lf @ P0 @ Lf.T
+    post_f = Lf @ P[:nx, :nx] @ Lf.T
+    try:
+        ratio = np.linalg.eigvals(np.linalg.solve(post_f, prior_f)).real  # 1 + lambda
+    except np.linalg.LinAlgError:
+        return theta, c, hessian, False
+    if not np.all(ratio - 1.0 < weak):
+        return theta, c, hessian, False
+    Ez = np.zeros_like(P)
+    Ez[:nx, :nx] = E
+    z = np.concatenate([theta, c]) - Ez[:, :nx] @ (theta - zbar[:nx])
+    P1 = P - Ez @ P @ Ez.T
+    P1[:nx, :nx] += E @ P0 @ E.T
+    P1 = 0.5 * (P1 + P1.T)
+    with np.errstate(all="ignore"):
+        try:
+            H1 = np.linalg.inv(P1)
+        except np.linalg.LinAlgError:
+            return theta, c, hessian, False
+    if not np.isfinite(H1).all():
+        return theta, c, hessian, False
+    return z[:nx], z[nx:], 0.5 * (H1 + H1.T), True

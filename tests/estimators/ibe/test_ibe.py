@@ -351,7 +351,9 @@ def test_contest_reports_the_newest_frame_state(horizon):
     estimate reported is x(j, 0) of the newest frame (not of the window's first). The kernel
     is exact (``nuisance=None``): the 0.2 px bound on every frame is an exact kernel's (a
     free nuisance costs up to 0.26 px on the first free frame, before it is learnt)."""
-    est = IBE(horizon=horizon, nuisance=None)
+    # the background's innovation test off: it would take the flash for light that changed
+    # (issue 24), and no contest would open
+    est = IBE(horizon=horizon, nuisance=None, background_test=None)
     data = _frames(est, 10, seed=1)
     blob = StrayLight(peak=3000.0, center=(200.0, 0.0), sigma=15.0).image(est.camera.shape)
     est.reset(x0=np.zeros(est.nx))

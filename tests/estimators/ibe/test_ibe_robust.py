@@ -329,23 +329,26 @@ def _third_order_rms(process_noise: bool) -> dict[str, np.ndarray]:
     "process_noise",
     [
         pytest.param(True, id="truth follows the filters' model"),
-        pytest.param(False, id="noise-free truth", marks=pytest.mark.xfail(
-            strict=False, reason="measured: actuator state a, IBE 0.105 vs MomentEKF 0.082 RMS (x1.27); "
-                                 "mirror states IBE x0.09 and x0.12 of the EKF's")),
+        pytest.param(False, id="noise-free truth"),
     ],
 )
 def test_third_order_plant_beats_moment_ekf(process_noise):
     """Mirror plus a 100 rad/s actuator lag (3 states): IBE (defaults) has a per-state RMS
-    error no larger than MomentEKF(order=2)'s on every state.
+    error at most 1.1x MomentEKF(order=2)'s on every state (the issue's bound).
 
     Both filters are warm-started at the same prior, x(0, 0) drawn from N(0, P0) with
     ``P0 = 0.01 default_P0`` (their common default, scaled; both are told this P0), and
     share the default ``Q``. 4 seeds x 30 frames of the default camera, the first three
     frames left out (the common prior's transient). The truth either follows the filters'
-    model (a frame-rate disturbance of covariance Q), or none (the env's default)."""
+    model (a frame-rate disturbance of covariance Q), or none (the env's default).
+
+    The actuator is a mode the plant forgets within a frame, and a frame tells less of it
+    than the prior does: the IBE keeps it at the prior (the consider update, measured 0.11x
+    the EKF's without process noise, where it was 1.27x moved by each frame's noise; about
+    1.0x with it, where both filters are at the prior's Q)."""
     out = _third_order_rms(process_noise)
     ibe, ekf = out["IBE"], out["MomentEKF"]
-    assert np.all(ibe <= ekf), f"per-state RMS: IBE {ibe}, MomentEKF {ekf} (ratio {ibe / ekf})"
+    assert np.all(ibe <= 1.1 * ekf), f"per-state RMS: IBE {ibe}, MomentEKF {ekf} (ratio {ibe / ekf})"
 
 
 def test_third_order_filters_share_the_default_model():

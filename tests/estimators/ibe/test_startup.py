@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from blur_env import Plant, Timing
 from estimators import lift
@@ -93,3 +95,104 @@ def test_a_row_sensor_seeds_candidates_with_the_psf_cut_along_its_row(monkeypatc
     plane = sampled_central_moment(camera.kernel, 2, 0, mode=camera.mode)
     assert seen and abs(cut - plane) > 0.05 * plane
     np.testing.assert_allclose(seen, cut)
+
+
+# weakly informed fast modes (the consider update) ------------------------------------------
+def _lag_plant(rate: float) -> Plant:
+    """The paper FSM behind a first-order actuator lag at ``rate`` /s (three states)."""
+    return Plant(A=[[0.0, -400.0, 1.0], [1.0, -0.6, 0.0], [0.0, 0.0, -rate]], B=[[0.0], [0.0], [rate]],
+                 C=[[0.0, 900.0, 0.0]])
+
+
+def test_fast_projector_splits_the_modes_a_frame_forgets():
+    """``E`` is the oblique projector onto the modes of ``As`` below FAST_MODE: ``E^2 = E``,
+    it commutes with ``As``, its rank is the number of such modes, and ``As E`` is that
+    small; the paper FSM (a lightly damped mirror, ``|mu| = 0.89``) has none."""
+    As = lift(_lag_plant(50.0), Timing()).As
+    E = su.fast_projector(As)
+    assert E is not None
+    np.testing.assert_allclose(E @ E, E, atol=1e-9)
+    np.testing.assert_allclose(As @ E, E @ As, atol=1e-9)
+    assert round(np.trace(E)) == 1
+    assert np.linalg.norm(As @ E) < su.FAST_MODE * np.linalg.norm(E)
+    assert su.fast_projector(lift(Plant.fsm(), Timing()).As) is None
+
+
+def _spd(rng, n: int, scale: float = 1.0) -> np.ndarray:
+    M = rng.normal(size=(n, n))
+    return scale * (M @ M.T + 0.1 * np.eye(n))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_prior_kept_is_the_consider_update(seed):
+    """Where the frame informs the fast mode less than its prior does, ``prior_kept`` keeps
+    the fast coordinate at the prior (``E z' = E zbar``), leaves the others at the fit's
+    (``(I - E)(z' - z) = 0``, the secondary unknowns too) and gives ``P' = P - E P E^T + E P0
+    E^T``, never surer than the fit (``P' >= P``)."""
+    rng = np.random.default_rng(seed)
+    As = lift(_lag_plant(50.0), Timing()).As
+    E = su.fast_projector(As)
+    nx, nc = 3, 2
+    slow = np.eye(nx) - E
+    # the prior: the fast and the slow coordinates independent (in coordinates xi = T^-1 x,
+    # T = [a basis of the slow modes, the fast one]), the secondary unknowns correlated
+    T = np.column_stack([np.linalg.svd(slow)[0][:, :2], np.linalg.svd(E)[0][:, :1]])
+    Pxi = np.zeros((nx, nx))
+    Pxi[:2, :2] = _spd(rng, 2)
+    Pxi[2, 2] = rng.uniform(0.5, 2.0)
+    P0 = _spd(rng, nx + nc, 0.1)
+    P0[:nx, :nx] = T @ Pxi @ T.T
+    P0[:nx, nx:] = 0.0
+    P0[nx:, :nx] = 0.0
+    # a frame that tells the slow coordinates a lot and the fast one less than its prior
+    Ti = np.linalg.inv(T)
+    J = np.zeros((nx + nc, nx + nc))
+    J[:nx, :nx] = 50.0 * Ti[:2].T @ Ti[:2] + rng.uniform(0.0, 0.9) / Pxi[2, 2] * np.outer(Ti[2], Ti[2])
+    J[nx:, nx:] = np.eye(nc)
+    R = np.hstack([rng.normal(size=(2, 2)) @ Ti[:2], rng.normal(size=(2, nc))])
+    J += R.T @ R  # light the frame shares between the slow coordinates and the background
+    info = np.linalg.inv(P0)
+    H = info + J
+    zbar = rng.normal(size=nx + nc)
+    z = rng.normal(size=nx + nc)
+    theta, c, H1, kept = su.prior_kept(z[:nx], z[nx:], H, zbar, info, E)
+    assert kept
+    np.testing.assert_allclose(E @ theta, E @ zbar[:nx], atol=1e-9)
+    np.testing.assert_allclose(slow @ (theta - z[:nx]), 0.0, atol=1e-9)
+    np.testing.assert_allclose(c, z[nx:], atol=1e-12)
+    P, P1 = np.linalg.inv(H), np.linalg.inv(H1)
+    Ez = np.zeros_like(P)
+    Ez[:nx, :nx] = E
+    expected = P - Ez @ P @ Ez.T + Ez @ P0 @ Ez.T
+    np.testing.assert_allclose(P1, 0.5 * (expected + expected.T), rtol=1e-7, atol=1e-9)
+    assert np.linalg.eigvalsh(P1 - P).min() > -1e-9
+
+
+def test_prior_kept_leaves_a_fit_that_informs_the_fast_mode():
+    """A frame that tells the fast mode more than the prior does (the ratio at or above
+    WEAK_INFORMATION) keeps its fit; so does one without a prior (a cold start's)."""
+    rng = np.random.default_rng(1)
+    E = su.fast_projector(lift(_lag_plant(50.0), Timing()).As)
+    P0 = _spd(rng, 3)
+    info = np.linalg.inv(P0)
+    H = info + 10.0 * info  # the frame: ten times the prior's information in every direction
+    z, zbar = rng.normal(size=3), rng.normal(size=3)
+    theta, c, H1, kept = su.prior_kept(z, np.zeros(0), H, zbar, info, E)
+    assert not kept and theta is z and H1 is H
+    assert not su.prior_kept(z, np.zeros(0), H, None, None, E)[3]
+
+
+def test_binned_scores_without_the_smoother_are_the_plain_residual():
+    """``scores(..., smooth=False)`` of a profile model with a background basis is the score
+    of the same model without one (nothing put down to a smooth background), and differs
+    from the smoothed score."""
+    rng = np.random.default_rng(3)
+    size = 400
+    basis = np.stack([np.ones(size), np.linspace(-1, 1, size), np.linspace(-1, 1, size) ** 2], axis=1)
+    with_bg = su.BinnedProfile(size, 20.0, 10.0, 5.0, background=basis)
+    plain = su.BinnedProfile(size, 20.0, 10.0, 5.0)
+    positions = rng.uniform(50, 350, size=(6, 30))
+    measured = plain.predict(positions[:1])[0] + rng.normal(0, 1, plain.nbins)
+    np.testing.assert_allclose(with_bg.scores(positions, measured, smooth=False), plain.scores(positions, measured))
+    assert not np.allclose(with_bg.scores(positions, measured), plain.scores(positions, measured))

@@ -75,8 +75,11 @@ def test_an_ibe_of_its_own_model_goes_on_bit_for_bit(recordings, world, swaps):
 
 
 #: What an update may leave changed that is no per-frame state: caches of the model (the
-#: solver's model, the start-up's search with its lazily built tables, the baseline level).
-MODEL_CACHES = {"_baseline", "_candidates", "model"}
+#: solver's model, the start-up's search with its lazily built tables, the baseline level,
+#: the plant's fast modes) and what take_over rebuilds from ``other``'s background kind once
+#: the compact-light map has switched it to its fine basis (the basis and its priors).
+MODEL_CACHES = {"_baseline", "_candidates", "model", "_fast_modes",
+                "_bg", "nb", "nc", "_c_info0", "_c_info_clean", "_Qz", "_F", "_coarse"}
 
 
 def _pickled(value) -> bytes:

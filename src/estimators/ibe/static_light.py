@@ -1,0 +1,355 @@
+"""Compact static stray light, told from the spot by what stays still across frames.
+
+The IBE's unknown background (:mod:`estimators.ibe.background`) is a smooth spline with knots
+every four kernel sigmas: it cannot hold a blob of light one to four kernel sigmas wide, and
+one frame cannot tell such a blob on the path from the spot dwelling there. The frames can: the
+light stays while the streak moves. This module keeps a second, fine-scale estimate of the
+static light, the *static map*
+
+    m(eta) = sum_ab M[a, b] By_a(eta_y) Bx_b(eta_x)      (cubic B-splines, knots a kernel sigma apart)
+
+identified only from the pixels the predicted streak leaves dark. On frame ``j`` the IBE's
+fit leaves the residual light ``o_j = Y_j - C_hat_j - b(c_j)`` (the frame less the fitted
+streak, the camera's known background and the coarse background). Each pixel gets the weight
+
+    w_j(eta) = [S_j(eta) < STREAK_FREE_SIGMAS sigma_j(eta)] / sigma_j(eta)^2
+
+(``S_j`` the fitted streak's expected counts, ``sigma_j^2`` the pixel variance, zero for an
+invalid pixel, :func:`streak_free_weights`): pixels under the predicted streak never inform
+the map, so a spot cannot become background, however long it dwells. The frames'
+information is accumulated (the information-weighted mean of every frame's light, with its
+covariance, :func:`map_solve`)::
+
+    G = sum_j Phi^T W_j Phi,   g = sum_j Phi^T W_j o_j,
+    M = (G + Lambda)^-1 g,     P_M = (G + Lambda)^-1
+
+with the P-spline prior ``Lambda = R / r^2 + I / l^2`` of :class:`SplineBackground` (``R``
+the second differences: where no frame saw a pixel, the map is interpolated smoothly from its
+neighbours, never shaped like a spot). A frame whose light disagrees with the map of the
+frames before (:func:`inconsistency`: light that moved or went, e.g. a spot the fit missed)
+starts it again.
+
+The map *engages* only once the residuals show compact light, on at least ``MIN_FRAMES``
+frames: the chi-square it explains beyond the noise's (:func:`explained_sigmas` above
+``DETECT_Z``) and in one place (the scan statistic :func:`compact_sigmas` above
+``COMPACT_Z``), :func:`detects`. Until then it changes nothing: a scene without compact light
+keeps its results bit for bit. On engaging, the IBE *merges* it: its background becomes the
+map's fine spline, carried in the joint state as the coarse one was, started at the coarse
+estimate refined (:func:`refinement`) plus the map, with the two covariances
+(``IBE._merge_static``): from then on the frames' pixels under the streak inform the light
+too, through the joint fit, as the coarse background's always did. A reset goes back to the
+coarse background.
+
+The functions are pure; :class:`StaticLight` holds one estimator's accumulated information.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from .background import SplineBackground
+
+__all__ = ["StaticLight", "streak_free_weights", "map_solve", "detects", "explained_sigmas", "compact_sigmas",
+           "inconsistency", "refinement", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
+           "CONSISTENT_Z", "MIN_FRAMES", "SPACING_FRACTION", "MARGIN_SIGMAS"]
+
+#: A pixel informs the map only where the fitted streak's expected counts are below this many
+#: noise sigmas (about 3.3 kernel sigmas from the path of a streak 30 sigmas bright) ...
+STREAK_FREE_SIGMAS = 0.3
+#: ... and no pixel within this many kernel sigmas has them above it (none: a margin of one
+#: sigma cost the blobs' detection more than it kept out).
+MARGIN_SIGMAS = 0.0
+#: The map engages on light seen on at least this many frames in a row ...
+MIN_FRAMES = 2
+#: ... when the chi-square it explains passes what noise explains by this many of its
+#: standard deviations (scenes without compact light stay below 2.5, with one exception
+#: measured: see the docs' table) ...
+DETECT_Z = 8.0
+#: ... and the light is in one place: the scan statistic over windows of
+#: ``2 COMPACT_RADIUS + 1`` coefficients per axis above this (scenes without compact light
+#: stay below 5).
+COMPACT_Z = 5.5
+COMPACT_RADIUS = 2
+#: A frame whose light disagrees with the map by this many (:func:`inconsistency`) starts it
+#: again.
+CONSISTENT_Z = 6.0
+#: The map's knot spacing as a fraction of the coarse background's (4 kernel sigmas by
+#: default: the map's knots are one kernel sigma apart; a cubic B-spline then follows a
+#: Gaussian blob of 1.5 kernel sigmas to about 1 % of its peak).
+SPACING_FRACTION = 0.25
+#: Most functions per axis: a row sensor's map is a banded 1-D spline (cheap at hundreds); a
+#: 2-D sensor's has the square of it in its dense solve.
+MAX_PER_AXIS_1D = 400
+MAX_PER_AXIS_2D = 24
+#: The prior of the map's coefficients: the std of their level and second differences, in
+#: units of one fast step's peak (weak: a pixel seen on one frame outweighs it many times).
+LEVEL_STD = 10.0
+ROUGHNESS_STD = 1.0
+
+
+def streak_free_weights(streak: np.ndarray, var: np.ndarray, valid: np.ndarray, margin: tuple[float, float],
+                        threshold: float = STREAK_FREE_SIGMAS) -> np.ndarray:
+    """The pixels' weights in the map: ``1 / sigma^2`` where the streak is negligible, else 0.
+
+    ``w = [valid] [no pixel within the margin has S >= threshold sigma] / sigma^2`` (``S`` the
+    streak's expected counts, the background excluded; ``sigma^2 = var``): the streak's
+    pixels and a margin about them (a path a little off, or a spot's tails a little unlike
+    the kernel's, leave light there that moves with the streak).
+
+    Args:
+        streak: the fitted streak's expected counts (H, W), without any background.
+        var: the pixel variance (H, W), positive.
+        valid: the pixels in the cost (H, W) bool.
+        margin: the margin (pixels) along y and x.
+        threshold: the streak's counts, in noise sigmas, below which a pixel counts.
+
+    Returns:
+        (H, W) weights, zero under the streak, within its margin and on invalid pixels.
+    """
+    lit = streak >= threshold * np.sqrt(var)
+    H, W = lit.shape
+    size = tuple(1 if n == 1 else 2 * int(np.ceil(m)) + 1 for n, m in zip((H, W), margin, strict=True))
+    near = ndimage.maximum_filter(lit, size=size, mode="constant", cval=False)
+    return np.where(valid & ~near, 1.0 / var, 0.0)
+
+
+def map_solve(G: np.ndarray, g: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The map's coefficients and their covariance from accumulated information.
+
+    ``M = (G + Lambda)^-1 g``, ``P = (G + Lambda)^-1`` (Cholesky of the Jacobi-scaled system:
+    unseen coefficients have only the prior's information, orders below the seen ones').
+
+    Args:
+        G: the accumulated information ``sum_j Phi^T W_j Phi`` (nb, nb).
+        g: ``sum_j Phi^T W_j o_j`` (nb,).
+        prior: ``Lambda`` (nb, nb), positive definite.
+
+    Returns:
+        ``(M, P)``: (nb,) and (nb, nb).
+    """
+    H = G + prior
+    d = np.sqrt(np.diag(H))
+    Hs = H / np.outer(d, d)
+    L = np.linalg.cholesky(Hs)
+    Linv = np.linalg.solve(L, np.eye(len(d)))
+    Ps = Linv.T @ Linv
+    P = Ps / np.outer(d, d)
+    return P @ g, 0.5 * (P + P.T)
+
+
+def detects(M: np.ndarray, P: np.ndarray, G: np.ndarray, grid: tuple[int, int], threshold: float = DETECT_Z,
+            compact: float = COMPACT_Z) -> bool:
+    """Whether the residuals show compact light: the map explains more than noise does, and
+    it does so in one place (:func:`explained_sigmas` above ``threshold`` and
+    :func:`compact_sigmas` above ``compact``).
+
+    Args:
+        M: the map's coefficients (nb,).
+        P: their covariance ``(G + Lambda)^-1`` (nb, nb).
+        G: the accumulated information (nb, nb).
+        grid: the coefficients' grid ``(nby, nbx)``.
+        threshold: the threshold of :func:`explained_sigmas`.
+        compact: the threshold of :func:`compact_sigmas`.
+
+    Returns:
+        True when both pass.
+    """
+    return bool(compact_sigmas(M, P, grid) > compact and explained_sigmas(M, P, G) > threshold)
+
+
+def compact_sigmas(M: np.ndarray, P: np.ndarray, grid: tuple[int, int], radius: int = COMPACT_RADIUS) -> float:
+    """A scan statistic of light in one place: with ``z_k = M_k / sqrt(P_kk)`` and its
+    positive part ``z_k^+`` (light only adds), the sum ``S`` of ``(z_k^+)^2`` over each
+    window of ``(2 radius + 1)`` coefficients per axis (``n`` of them within the grid),
+    standardized by its mean ``n / 2`` and variance ``5 n / 4`` under noise alone, the
+    largest over the windows::
+
+        max_windows (S - n / 2) / sqrt(5 n / 4)
+
+    (a faint excess spread over the whole sensor, e.g. a pixel variance a little off, adds
+    to :func:`explained_sigmas` but not here).
+
+    Args:
+        M: the map's coefficients (nb,).
+        P: their covariance (nb, nb).
+        grid: the coefficients' grid ``(nby, nbx)``.
+        radius: the window's half width in coefficients.
+
+    Returns:
+        The statistic.
+    """
+    nby, nbx = grid
+    z = M / np.sqrt(np.maximum(np.diag(P), 1e-300))
+    zp = np.maximum(z, 0.0).reshape(nby, nbx) ** 2
+    size = (1 if nby == 1 else 2 * radius + 1, 2 * radius + 1)
+    k = np.ones(size)
+    S = ndimage.correlate(zp, k, mode="constant")
+    n = ndimage.correlate(np.ones_like(zp), k, mode="constant")
+    return float(np.max((S - 0.5 * n) / np.sqrt(1.25 * n)))
+
+
+def inconsistency(Gj: np.ndarray, gj: np.ndarray, M: np.ndarray, P: np.ndarray) -> float:
+    """How far a frame's light disagrees with the map of the frames before, in standard
+    deviations of a chi-square: with the frame's information ``G_j`` and projection ``g_j``,
+    its innovation ``d = g_j - G_j M`` has the covariance ``S = G_j + G_j P G_j`` (the
+    frame's noise and the map's error), so over the ``n`` coefficients the frame sees::
+
+        (d^T S^-1 d - n) / sqrt(2 n)
+
+    (about 0 for light that stayed, large for light that moved or went).
+
+    Args:
+        Gj: the frame's information (nb, nb).
+        gj: the frame's projection (nb,).
+        M: the map of the frames before.
+        P: its covariance.
+
+    Returns:
+        The statistic (0.0 when the frame sees no coefficient).
+    """
+    seen = np.flatnonzero(np.diag(Gj) > 1e-9 * np.max(np.diag(Gj), initial=0.0))
+    n = len(seen)
+    if n == 0:
+        return 0.0
+    G = Gj[np.ix_(seen, seen)]
+    d = gj[seen] - Gj[seen] @ M
+    S = G + G @ P[np.ix_(seen, seen)] @ G
+    s = np.sqrt(np.diag(S))
+    chi = float(d / s @ np.linalg.lstsq(S / np.outer(s, s), d / s, rcond=None)[0])
+    return (chi - n) / np.sqrt(2.0 * n)
+
+
+def explained_sigmas(M: np.ndarray, P: np.ndarray, G: np.ndarray) -> float:
+    """``t`` of :func:`detects`: the map's explained chi-square less its effective degrees of
+    freedom, in standard deviations of a chi-square of that many."""
+    H_M = np.linalg.solve(P, M)  # g = (G + Lambda) M
+    dof = float(np.sum(P * G.T))  # tr(P G)
+    if dof <= 0.0:
+        return 0.0
+    return (float(M @ H_M) - dof) / np.sqrt(2.0 * dof)
+
+
+def refinement(coarse: SplineBackground, fine: SplineBackground) -> np.ndarray:
+    """The fine basis's coefficients of each coarse function, least squares over the pixels.
+
+    ``T = T_y (x) T_x`` (row-major ``vec``, as the bases' coefficients), with per axis
+    ``T_x = (Bxf^T Bxf)^-1 Bxf^T Bxc``: ``Phi_f T c ~ Phi_c c`` for every coarse ``c``
+    (a cubic spline of spacing ``h`` on knots ``h / 4`` apart: to rounding where the knots
+    nest, to a small fraction of its curvature elsewhere).
+
+    Args:
+        coarse: one basis of the sensor.
+        fine: another basis of the same sensor.
+
+    Returns:
+        ``T`` (fine.nb, coarse.nb).
+
+    Raises:
+        ValueError: the bases are of different sensors.
+    """
+    if coarse.shape != fine.shape:
+        raise ValueError(f"refinement: the bases' sensors differ: {coarse.shape} and {fine.shape}")
+    Tx = np.linalg.lstsq(fine.Bx, coarse.Bx, rcond=None)[0]
+    Ty = np.linalg.lstsq(fine.By, coarse.By, rcond=None)[0]
+    return np.kron(Ty, Tx)
+
+
+def spacing_of(basis: SplineBackground) -> float:
+    """The knot spacing (pixels) of a basis: the larger of its axes' (an axis of one function
+    has none; a sensor of one pixel has 1)."""
+    h = [size / (n - 3) for size, n in zip(basis.shape, (basis.nby, basis.nbx), strict=True) if n > 3]
+    return max(h) if h else 1.0
+
+
+class StaticLight:
+    """One estimator's static map: its basis, prior and accumulated information.
+
+    Args:
+        coarse: the IBE's (coarse) unknown background basis; the map's knots are
+            ``SPACING_FRACTION`` of its spacing apart (:func:`spacing_of`).
+        step_peak: one fast step's peak ``a Tf`` (counts): the prior's unit.
+        noise_std: the noise sigma at the background level (the detection's unit).
+
+    Attributes:
+        basis: the map's fine :class:`~estimators.ibe.background.SplineBackground` (shared).
+        coarse: the coarse basis; refinement: ``T`` of :func:`refinement` (made at the merge).
+        roughness_scale: ``(h_fine / h_coarse)^2``: a fine prior on the second differences
+            this many times the coarse one's is the same curvature.
+        G, g: the accumulated information and projection; frames: the frames it holds.
+        coefficients: the map's current ``M`` (nb,); covariance: ``P_M`` (None before the
+            first frame); engaged: the residuals showed compact light; merged: the IBE now
+            carries the light in its joint (fine) background.
+    """
+
+    def __init__(self, coarse: SplineBackground, step_peak: float, noise_std: float):
+        per_axis = MAX_PER_AXIS_1D if min(coarse.shape) == 1 else MAX_PER_AXIS_2D
+        spacing = SPACING_FRACTION * spacing_of(coarse)
+        self.coarse = coarse
+        self.basis = SplineBackground.shared(coarse.shape, float(spacing), per_axis)
+        self.roughness_scale = (spacing_of(self.basis) / spacing_of(coarse)) ** 2
+        self.prior = self.basis.prior_information(LEVEL_STD * step_peak, ROUGHNESS_STD * step_peak)
+        self.noise_std = float(noise_std)
+        nb = self.basis.nb
+        self.G = np.zeros((nb, nb))
+        self.g = np.zeros(nb)
+        self.frames = 0
+        self.coefficients = np.zeros(nb)
+        self.covariance: np.ndarray | None = None
+        self.engaged = False
+        self.merged = False
+        self._image: np.ndarray | None = None
+
+    def observe(self, light: np.ndarray, weights: np.ndarray) -> None:
+        """Take in one frame: its residual light ``o`` (H, W) and weights ``w`` (H, W)
+        (:func:`streak_free_weights`); re-solve the map and test it (:func:`detects`).
+
+        A frame whose light disagrees with the map of the frames before
+        (:func:`inconsistency` above ``CONSISTENT_Z``) starts the map again from it alone:
+        light that did not stay is no static light (a spot the fit missed moves with the
+        mirror). The map engages once it holds at least ``MIN_FRAMES`` frames.
+
+        Raises:
+            ValueError: ``light`` or ``weights`` not of the sensor's shape.
+        """
+        if np.shape(light) != self.basis.shape or np.shape(weights) != self.basis.shape:
+            raise ValueError(f"StaticLight.observe: light {np.shape(light)} and weights {np.shape(weights)} "
+                             f"must be the sensor's {self.basis.shape}")
+        if not np.any(weights > 0):
+            return
+        light = np.where(weights > 0, light, 0.0)  # a masked pixel's NaN never reaches the sums
+        Gj, gj = self.basis.gram(weights), self.basis.project(weights * light)
+        if self.covariance is not None and inconsistency(Gj, gj, self.coefficients, self.covariance) > CONSISTENT_Z:
+            self.G, self.g, self.frames = np.zeros_like(self.G), np.zeros_like(self.g), 0
+        self.G = self.G + Gj
+        self.g = self.g + gj
+        self.frames += 1
+        self.coefficients, self.covariance = map_solve(self.G, self.g, self.prior)
+        self._image = self.basis.image(self.coefficients)
+        if not self.engaged and self.frames >= MIN_FRAMES:
+            self.engaged = detects(self.coefficients, self.covariance, self.G, (self.basis.nby, self.basis.nbx))
+
+    @property
+    def refinement(self) -> np.ndarray:
+        """``T`` (nb_fine, nb_coarse) of :func:`refinement` (made on first use)."""
+        if getattr(self, "_T", None) is None:
+            self._T = refinement(self.coarse, self.basis)
+        return self._T
+
+    def compact(self, fine_c: np.ndarray) -> np.ndarray:
+        """The compact part of a fine background ``Phi_f c``: the image less its least-squares
+        fit by the coarse basis (H, W), counts."""
+        X = self.basis.image(fine_c)
+        B = self.coarse
+        if getattr(self, "_pinv", None) is None:
+            self._pinv = (np.linalg.pinv(B.By), np.linalg.pinv(B.Bx))
+        Py, Px = self._pinv
+        return X - B.By @ (Py @ X @ Px.T) @ B.BxT
+
+    def norm(self, fine_c: np.ndarray | None = None) -> float:
+        """The compact static light's norm ``||m||_2`` over the pixels (counts): the engaged
+        map's, or once merged the compact part of the IBE's fine background ``fine_c``
+        (:meth:`compact`); 0.0 when none is held."""
+        if self.merged and fine_c is not None:
+            return float(np.sqrt(np.sum(self.compact(fine_c) ** 2)))
+        return float(np.sqrt(np.sum(self._image**2))) if self.engaged and self._image is not None else 0.0
