@@ -756,8 +756,8 @@ class IBE(Estimator):
 
         A clean fit that leaves ``STREAK_SIGMAS`` above what the noise explains, but at most
         ``CLEAN_MISFIT`` times it (beyond, stray light: the loose prior's turn), is searched
-        again, wider and scored on the frame as it is (:meth:`_wide_search`); the fits of
-        both searches, best first.
+        again, wider and scored on the frame as it is (:meth:`_wide_search`); its best fit
+        joins the first search's if it beats their best.
 
         Whether the frame's light is the model's (``explained``: a contest's two-frame fit
         frees the nuisance on it): the clean fit held, or the loose background did not
@@ -771,8 +771,16 @@ class IBE(Estimator):
         misfit = fits[0].data_cost
         if clean and fits[0].expected + STREAK_SIGMAS * np.sqrt(fits[0].expected) < misfit <= (
                 CLEAN_MISFIT * fits[0].expected):
-            # candidates scored on the frame as it is (the clean prior's own view of it)
-            fits = sorted(fits + (yield from self._startup_fits(Y, us, c0, clean, wide=True)), key=lambda f: f.cost)
+            # candidates scored on the frame as it is (the clean prior's own view of it); only
+            # its best fit joins, and only if it beats the first search's: a kernel the model
+            # has only roughly (a calibrated PSF) leaves a misfit here too, and the wide
+            # search's many near-equal fits would crowd the first search's hypotheses out of
+            # the contest that decides between them (measured: an obstructed pupil's frames
+            # lost for 26 frames)
+            wide = yield from self._startup_fits(Y, us, c0, clean, wide=True)
+            best = min(wide, key=lambda f: f.cost, default=None)
+            if best is not None and best.cost < fits[0].cost:
+                fits = sorted(fits + [best], key=lambda f: f.cost)
         if clean and fits[0].data_cost > CLEAN_MISFIT * fits[0].expected:
             clean = False
             c0 = self._cold_c(Y, clean)
