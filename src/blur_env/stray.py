@@ -99,6 +99,16 @@ def _pair(name: str, value) -> tuple[float, float]:
     return float(c[0]) + 0.0, float(c[1]) + 0.0
 
 
+def _fields_dict(value) -> dict:
+    """``{"kind": value.kind, <field>: <value>, ...}`` of a pattern or profile (a dataclass),
+    in its fields' order, tuples as lists: the plain form a config's TOML table holds."""
+    out: dict = {"kind": value.kind}
+    for f in dataclasses.fields(value):
+        field = getattr(value, f.name)
+        out[f.name] = list(field) if isinstance(field, tuple) else field
+    return out
+
+
 def _ramp_image(H: int, W: int, low: float, high: float, axis: int) -> np.ndarray:
     n = (H, W)[axis]
     t = np.arange(n, dtype=float) / (n - 1) if n > 1 else np.zeros(1)
@@ -201,11 +211,7 @@ class StrayPattern:
             ``{"kind": ..., <parameter>: <value>, ...}`` with every parameter, in the
             class's order.
         """
-        out: dict = {"kind": self.kind}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]  (every pattern is a dataclass)
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
+        return _fields_dict(self)
 
     @staticmethod
     def from_dict(data: Mapping) -> StrayPattern:
@@ -381,11 +387,7 @@ class Profile:
         Returns:
             ``{"kind": ..., <parameter>: <value>, ...}`` with every parameter (tuples as lists).
         """
-        out: dict = {"kind": self.kind}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]  (every profile is a dataclass)
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
+        return _fields_dict(self)
 
     @staticmethod
     def from_dict(data: Mapping) -> Profile:
