@@ -115,7 +115,10 @@ class Diagnostics:
     ``extra`` holds what is particular to one estimator (IBE: horizon, hypotheses, contest;
     with its unknown background ``background_changed``, whether the frame's innovation test
     said the light changed, and ``background_inflation``, the largest factor a background
-    coefficient's random walk was widened by on it, 1.0 for none).
+    coefficient's random walk was widened by on it, 1.0 for none; ``background_carried``,
+    whether the frame's background prior was carried on the light's motion; ``static_map``,
+    the norm of the compact static light map, and ``static_refit`` on the frame it was
+    swapped in).
     """
 
     iterations: int = 0

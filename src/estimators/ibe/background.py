@@ -19,7 +19,8 @@ carries the posterior of ``c`` across frames identifies it everywhere.
 Light may also change while the camera runs (a reflection that drifts, a lamp switched on):
 :func:`light_change` tests a carried background against a new frame's far pixels (the
 background's normalized innovation) and, where the frame says the light changed, says by
-how much to widen each coefficient's prior.
+how much to widen each coefficient's prior; :func:`predict_light` carries a light that
+drifts or ramps on with its motion (the shift between frames' backgrounds, and a trend).
 
 The products an estimator needs keep the separable structure (no (H W) x nb dense basis):
 :meth:`SplineBackground.image`, :meth:`project` (``Phi^T X`` = ``By^T X Bx``) and
@@ -35,7 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage, stats
 
-__all__ = ["LightChange", "SplineBackground", "bspline_basis", "light_change", "robust_baseline"]
+__all__ = [
+    "LightChange", "LightForecast", "SplineBackground", "bspline_basis", "light_change", "light_shift",
+    "predict_light", "robust_baseline",
+]
 
 
 def _cubic_bspline(t: np.ndarray) -> np.ndarray:
@@ -357,3 +361,120 @@ def light_change(
     excess = _extend_hidden(excess.reshape(grid), seen)
     q = ndimage.maximum_filter(excess, size=3, mode="nearest").ravel()
     return LightChange(T, dof, threshold, True, q)
+
+
+
+#: The share of the carried background's change over one frame that a prediction must beat:
+#: :func:`predict_light` moves the light only where its motion, fitted on the frames before,
+#: predicted the latest frame's background with at most this share of the squared change.
+PREDICTION_SHARE = 0.5
+
+
+def _peak_offset(corr: np.ndarray, axis: int, at: tuple[int, ...]) -> float:
+    """The sub-pixel offset of a correlation's peak along ``axis`` (a parabola through the
+    peak and its two neighbours; 0 on an axis under three samples or a flat top)."""
+    n = corr.shape[axis]
+    if n < 3:
+        return 0.0
+    i = at[axis]
+    lo, hi = list(at), list(at)
+    lo[axis], hi[axis] = (i - 1) % n, (i + 1) % n
+    a, b, c = corr[tuple(lo)], corr[at], corr[tuple(hi)]
+    den = a - 2.0 * b + c
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+
+
+def light_shift(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """The displacement (y, x) in pixels that best carries the image ``before`` onto ``after``.
+
+    The lag of the peak of their cross-correlation (zero-padded, so nothing wraps round),
+    refined to a sub-pixel by a parabola through the peak and its neighbours per axis.
+
+    Args:
+        before: (H, W) a frame's background image.
+        after: (H, W) the next frame's.
+
+    Returns:
+        (2,) the shift ``s`` with ``after(p) ~ before(p - s)``.
+    """
+    H, W = before.shape
+    size = (2 * H if H > 1 else 1, 2 * W)
+    corr = np.fft.irfft2(np.fft.rfft2(after, size) * np.conj(np.fft.rfft2(before, size)), size)
+    at = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    shift = np.array([at[0] + _peak_offset(corr, 0, at), at[1] + _peak_offset(corr, 1, at)], dtype=float)
+    # a circular lag beyond half the padded length is a negative one
+    return np.where(shift > np.array(size) / 2, shift - np.array(size), shift)
+
+
+def _shifted(image: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """``image(p - shift)``, cubic-spline interpolated, the edges held beyond the sensor."""
+    s = (0.0 if image.shape[0] == 1 else float(shift[0]), float(shift[1]))
+    return ndimage.shift(image, s, order=3, mode="nearest")
+
+
+def _extrapolated(before: np.ndarray, after: np.ndarray, trend: bool) -> np.ndarray:
+    """The next image of a light moving (and, with ``trend``, brightening) as it did from
+    ``before`` to ``after``: with ``S`` the shift of :func:`light_shift`, ``S after``; with
+    ``trend`` and ``r = after - S before`` what the shift leaves, ``S after + S r`` (exact
+    for a shape that drifts at a constant velocity and brightens linearly,
+    ``b_t(p) = (g0 + g1 t) B(p - v t)``, but doubling the images' errors)."""
+    shift = light_shift(before, after)
+    return _shifted(2.0 * after - _shifted(before, shift) if trend else after, shift)
+
+
+@dataclass(frozen=True)
+class LightForecast:
+    """The outcome of :func:`predict_light`.
+
+    Attributes:
+        mean: (nb,) the next frame's predicted background coefficients.
+        extra_variance: (nb,) the variance to add to each coefficient's prior: the squared
+            miss of the same prediction on the latest frame, the largest of each
+            coefficient's neighbours' on the coefficient grid.
+        trend: whether the forecast carries a brightening (else the shift alone).
+    """
+
+    mean: np.ndarray
+    extra_variance: np.ndarray
+    trend: bool
+
+
+def _to_coefficients(background: SplineBackground, image: np.ndarray) -> np.ndarray:
+    """The least-squares spline of an image, ``(Phi^T Phi)^-1 Phi^T vec(image)``."""
+    G = background.gram_unit
+    ridge = BASELINE_RIDGE * float(np.trace(G)) / background.nb
+    return np.linalg.solve(G + ridge * np.eye(background.nb), background.project(image))
+
+
+def predict_light(background: SplineBackground, history: tuple[np.ndarray, ...]) -> LightForecast | None:
+    """The next frame's background from the last three frames' (``history``, coefficients,
+    oldest first), for a light that moves as one shape does steadily.
+
+    Each model, the shift alone and the shift with a brightening (:func:`_extrapolated`),
+    predicts the latest frame's background from the two frames before; the one that missed
+    it least is kept where it missed by at most ``PREDICTION_SHARE`` of the squared change
+    over the frame (images summed over the sensor), and carries the latest on. None
+    otherwise (the light switched, stopped, or its change is noise). The forecast's
+    variance is covariance matching of its miss ``m`` (coefficients): ``q_a = m_a^2``, the
+    largest of the neighbours' on the grid.
+
+    A light that drifts or ramps is then carried with its motion, and the frame's innovation
+    test (:func:`light_change`) sees only what the motion did not predict.
+
+    Args:
+        background: the spline basis.
+        history: three (nb,) coefficient vectors of successive frames, oldest first.
+
+    Returns:
+        The :class:`LightForecast`, or None.
+    """
+    b0, b1, b2 = (background.image(c) for c in history[-3:])
+    change = b2 - b1
+    misses = [b2 - _extrapolated(b0, b1, trend) for trend in (False, True)]
+    cost = [float(np.sum(m * m)) for m in misses]
+    trend = cost[1] < cost[0]
+    if not min(cost) <= PREDICTION_SHARE * float(np.sum(change * change)):
+        return None
+    miss = _to_coefficients(background, misses[trend]).reshape(background.nby, background.nbx)
+    q = ndimage.maximum_filter(miss * miss, size=3, mode="nearest").ravel()
+    return LightForecast(_to_coefficients(background, _extrapolated(b1, b2, trend)), q, bool(trend))

@@ -89,12 +89,12 @@ from blur_env.timing import Timing
 from blur_env.validation import flag, integer, number, real_array
 
 from ..core.base import Correction, Diagnostics, Estimator, choice, drive
-from .background import SplineBackground, light_change, robust_baseline
+from .background import SplineBackground, light_change, predict_light, robust_baseline
 from .problem import Entry, MapModel, WindowProblem, nuisance_kernel
 from .settings import GaussNewtonSettings, NuisanceSettings, StartupSettings
 from .solver import Fit, SolveRequest
-from .startup import CandidateSearch, fast_projector, prior_kept
-from .static_light import MARGIN_SIGMAS, StaticLight, streak_free_weights
+from .startup import SHELL_FIT_NEAR, SHELL_PICKS, CandidateSearch, fast_projector, prior_kept
+from .static_light import MARGIN_SIGMAS, StaticLight, settled, streak_free_weights
 from .tracking import Contest, ContestKind, StartUp, Tracking
 
 __all__ = ["IBE"]
@@ -169,6 +169,9 @@ FIT_MARGIN_SIGMAS = 8.0
 #: ... or, where the steady fit leaves more than this many times what the noise explains,
 #: only those of the prior's streak (the fit may have gone to the new light).
 LIGHT_MISFIT = 4.0
+#: A light the test saw change within this many frames is carried with its motion
+#: (:meth:`_carry_light`, :func:`~estimators.ibe.background.predict_light`).
+LIGHT_MEMORY_FRAMES = 3
 #: Variance floor relative to (a Tf)^2, one fast step's peak: a noise-free camera's weights.
 VARIANCE_FLOOR = 1e-12
 #: Largest window (each frame costs memory and time linearly).
@@ -376,6 +379,9 @@ class IBE(Estimator):
         self.background_test = test
         self._light = (False, 1.0)  # the latest frame's (changed, inflation): diagnostics
         self._last_lit = None  # (tracking, frame, pixels near its fitted streak): _follow_light
+        self._light_fired = None  # (tracking, frame) of the test's latest alarm: _carry_light
+        self._light_history = None  # (tracking, basis, frame, last backgrounds): _carry_light
+        self._light_carried = False  # the coming frame's background prior carried on its motion
         # the background's cold-start prior information
         self._c_info0 = None if self._bg is None else self._bg.prior_information(
             BACKGROUND_LEVEL_STD * self._step_peak, BACKGROUND_ROUGHNESS_STD * self._step_peak
@@ -449,7 +455,7 @@ class IBE(Estimator):
         "x_prior", "P_prior", "x_post", "P_post", "x_next", "P_next", "_reset_P0", "_fused", "frame",
         "diagnostics", "_last_inputs", "_off_sensor",
         "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
-        "_static", "_last_lit",
+        "_static", "_last_lit", "_light_fired", "_light_history",
     )
 
     def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:
@@ -639,7 +645,7 @@ class IBE(Estimator):
             out = yield from self._decide(entry)
         else:
             out = yield from self._track(entry)
-        self._learn_static(Y, us, out)
+        out = yield from self._learn_static(Y, us, out)
         return self._static_report(out)
 
     def _started(self, startup: StartUp, Y, us) -> Correction:
@@ -708,9 +714,50 @@ class IBE(Estimator):
                 theta0, c0 = tracking.theta, self._c_post
             fit = yield self._request(list(tracking.window), theta0, c0, first.zbar, first.info)
             if not free or self._plausible(fit):
+                fit = yield from self._cold_refit(fit, first)
                 return self._weak_at_prior(fit, first)
             tracking.window[0], free = held, False
         return self._weak_at_prior(fit, first)
+
+    def _cold_refit(self, fit: Fit, first: Entry):
+        """A frame fitted alone (``use_prior=False``, a window of one frame) of a plant with
+        modes a frame forgets (:attr:`_fast_modes`) whose fit leaves more than
+        ``STREAK_SIGMAS`` above what the noise explains is fitted again, under the
+        same prior, from the start-up's candidates of the frame, the moment shell's on a
+        plant of third order or more, and the fit's own path reversed; the lowest cost of
+        them all is the frame's (a generator of the solves).
+
+        Without the state's prior a frame's fit starts from the last frame's propagated,
+        and a mode the plant forgets within a frame (an actuator lag) starts it wherever the
+        inputs drove the last frame's error: on a short streak, whose direction a frame tells
+        weakly, the fit then settles far off (measured, the mirror behind a 50 /s lag, frames
+        alone: 5 of 120 frames 13-92 standard deviations off, their paths 10-143 px, at
+        costs up to 8.9x the true minimum's, each on one frame only, so no contest). A fit the
+        noise explains is kept: a short streak's path and its reversal fit one frame alike,
+        and its lowest-cost fit is the wrong one about as often as not (measured, every frame
+        refitted so: 19 of the 120 frames off, not 3); the last frame's propagated start,
+        where it leaves no misfit, is the better guess. With the prior (the default) the
+        track is the prior's business, and nothing changes; nor on a plant without fast
+        modes (the paper's mirror: there the last frame's start is good, and a misfit is
+        light the model lacks, whose refits pick wrong minima: measured, the frame-alone
+        efficiency on the paper's mirror fell from above 0.9 to 0.012)."""
+        window = self._tracking.window
+        if self.use_prior or self._fast_modes is None or len(window) != 1 or not (
+                fit.data_cost > fit.expected + STREAK_SIGMAS * np.sqrt(max(fit.expected, 0.0))):
+            return fit
+        Y, us = first.Y, first.us
+        raw = self.signal(Y)
+        S = raw - self._bg.image(fit.c[: self.nb]) if self.nb else raw
+        starts = self._candidates.families_of(S, raw, us)[0][: self.startup.refined]
+        if self.plant_order >= 3:
+            shell = self._candidates.families_of(S, raw, us, shell=True)[0]
+            shell = self._candidates.rank_by_frame(shell, Y, us, self._bg.image(fit.c[: self.nb]) if self.nb else None,
+                                                   self.model.valid(Y), self.model.variance)
+            starts += shell[:SHELL_PICKS]
+        starts.append(self._candidates.reversed(fit.theta, us))
+        fits = yield [self._request(list(window), x, fit.c, first.zbar, first.info) for x in starts]
+        fits = [f for f in fits if self._path_on_sensor(f.last_path) and np.isfinite(f.cost)]
+        return min([fit] + fits, key=lambda f: f.cost if np.isfinite(f.cost) else np.inf)
 
     def _cold_info(self, clean: bool = False) -> np.ndarray:
         """Prior information with nothing known of the plant's state: the background's cold
@@ -767,7 +814,7 @@ class IBE(Estimator):
         solves; returns ``(c0, clean, explained, fits)``."""
         clean = bool(self.nb) and self.nuisance is not None
         c0 = self._cold_c(Y, clean)
-        fits = yield from self._startup_fits(Y, us, c0, clean)
+        fits = yield from self._cold_search(Y, us, c0, clean)
         misfit = fits[0].data_cost
         if clean and fits[0].expected + STREAK_SIGMAS * np.sqrt(fits[0].expected) < misfit <= (
                 CLEAN_MISFIT * fits[0].expected):
@@ -784,9 +831,42 @@ class IBE(Estimator):
         if clean and fits[0].data_cost > CLEAN_MISFIT * fits[0].expected:
             clean = False
             c0 = self._cold_c(Y, clean)
-            fits = yield from self._startup_fits(Y, us, c0, clean)
+            fits = yield from self._cold_search(Y, us, c0, clean)
             return c0, False, fits[0].data_cost > KERNEL_MISFIT * fits[0].expected, fits
         return c0, clean, True, fits
+
+    def _cold_search(self, Y, us, c0, clean: bool):
+        """The start-up's fits of a frame under one background prior (a generator of the
+        solves): the mean-matched design's (:meth:`_startup_fits`), joined by the moment
+        shell's best fit (:func:`~estimators.ibe.startup.moment_shell`) where that is a
+        minimum of its own (its path apart from every fit's) and beats them all. A mirror
+        that rings through the exposure (stiff, behind a lag) draws a streak whose paths of
+        the frame's mean and spread lie on a thin shell the design's cloud barely meets
+        (measured: a mirror 3x the paper's natural frequency behind a 50 /s lag, 6 of 10
+        cold starts in minima 50-700 px RMS off the path). A second-order plant's shell is
+        two points a radius, on the line of states the design covers with all of its own:
+        its search is the design's alone (the paper's mirror, with or without a disturbance
+        model, bit for bit as before); where the design found the shell's best minimum too,
+        nothing changes either."""
+        fits = yield from self._startup_fits(Y, us, c0, clean)
+        if self.plant_order < 3:
+            return fits
+        shell = yield from self._startup_fits(Y, us, c0, clean, shell=True)
+        shell = sorted((f for f in shell if self._path_on_sensor(f.last_path)), key=lambda f: f.cost)
+        if not shell or shell[0].cost >= fits[0].cost:
+            return fits
+        y = self.lifted.exposure_outputs(shell[0].theta, us)
+        if any(self._path_distance(y, f.theta, us) <= self._separation() for f in fits):
+            return fits  # the design's minimum (a fit of it a little further converged)
+        # the shell's fits, best first, then the design's: each a minimum of its own (one
+        # frame of a ringing path may fit a wrong one a little better than the true one,
+        # whose fit must then be among the hypotheses the next frame decides between)
+        joined: list = []
+        for f in shell + fits:
+            y = self.lifted.exposure_outputs(f.theta, us)
+            if all(self._path_distance(y, k.theta, us) > self._separation() for k in joined):
+                joined.append(f)
+        return joined
 
     def _cold_c(self, Y, clean: bool) -> np.ndarray | None:
         """The secondary unknowns' start on a frame without a propagated prior: the
@@ -1045,6 +1125,7 @@ class IBE(Estimator):
         d.extra["outliers"] = fit.outliers
         if self.nb:  # the frame's innovation test on the background (:meth:`_follow_light`)
             d.extra["background_changed"], d.extra["background_inflation"] = self._light
+            d.extra["background_carried"] = self._light_carried
             self._light = (False, 1.0)
         return d
 
@@ -1056,10 +1137,12 @@ class IBE(Estimator):
 
     def _propagate_cov(self, P, us):
         """Propagate the a posteriori covariance (and background) to the next frame's prior."""
+        self._light_carried = False
         if self._Pz_post is not None:
             Pz = self._F @ self._Pz_post @ self._F.T + self._Qz
             self._Pz_prior = 0.5 * (Pz + Pz.T)
             self._c_prior = None if not self.nc else self._c_post.copy()
+            self._carry_light()
             if self.nn:
                 n = slice(self.nx + self.nb, self.nx + self.nc)
                 self._nu_P = self._Pz_prior[n, n].copy()
@@ -1141,6 +1224,7 @@ class IBE(Estimator):
         idx = np.arange(nx, nx + nb)
         Pz[idx, idx] += out.extra_variance
         self._Pz_prior = Pz
+        self._light_fired = (tracking, self.frame + 1)
         widened = replace(entry, info=self._information(Pz))
         tracking.window = [widened]
         starts = [(entry.zbar[:nx], entry.zbar[nx:]), (x_fit, fit.c)]
@@ -1149,6 +1233,40 @@ class IBE(Estimator):
         self._light = (True, float(np.sqrt(1.0 + out.extra_variance.max() / walk**2)))
         fit = min(fits, key=lambda f: f.cost if np.isfinite(f.cost) else np.inf)
         return self._weak_at_prior(fit, widened)
+
+    def _carry_light(self) -> None:
+        """The background's prior mean of the next frame, for a light that changes: the
+        frame's posterior carried on as the light moved and brightened over the last frames
+        (:func:`~estimators.ibe.background.predict_light`), where the innovation test fired
+        within :data:`LIGHT_MEMORY_FRAMES` frames on this track and the last three frames'
+        backgrounds say the light moves as one shape does steadily. The background's prior
+        covariance takes the forecast's variance on top of its random walk (the same
+        forecast's miss on this frame), and the test widens it further where the frame says
+        the forecast missed. A light
+        that never changed is never carried: the background stays a constant with its
+        random walk, bit for bit. Records this frame's background (``_light_history``, on
+        the track and basis it was fitted on), sets ``_c_prior`` and ``_light_carried``
+        (``diagnostics.extra["background_carried"]`` of the coming frame)."""
+        if not self.nb or self._c_post is None:
+            return
+        tracking, frame, c = self._tracking, self.frame + 1, self._c_post[: self.nb]
+        past = self._light_history
+        kept = past[3] if past is not None and past[0] is tracking and past[1] is self._bg and (
+            past[2] == frame - 1) else ()
+        history = (*kept[-2:], c.copy())
+        self._light_history = (tracking, self._bg, frame, history)
+        fired = self._light_fired
+        if len(history) < 3 or fired is None or fired[0] is not tracking or frame - fired[1] >= LIGHT_MEMORY_FRAMES:
+            return
+        forecast = predict_light(self._bg, history)
+        if forecast is not None:
+            self._c_prior[: self.nb] = forecast.mean
+            self._light_carried = True
+            idx = np.arange(self.nx, self.nx + self.nb)
+            self._Pz_prior[idx, idx] += forecast.extra_variance
+            # a light carried on its motion is still changing: the test may stay quiet while
+            # the motion predicts it, and the carrying with it
+            self._light_fired = (tracking, frame)
 
     def _near(self, lit: np.ndarray, margin: np.ndarray) -> np.ndarray:
         """The pixels within ``margin`` (pixels per axis: x, then y if given) of a lit one:
@@ -1229,21 +1347,22 @@ class IBE(Estimator):
         """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
-    def _startup_fits(self, Y, us, c0, clean: bool = False, wide: bool = False):
+    def _startup_fits(self, Y, us, c0, clean: bool = False, wide: bool = False, shell: bool = False):
         """Single-frame fits from moment-matched candidates, best first (on the sensor only);
         a generator of its solves. ``wide``: the widened search of :data:`STREAK_SIGMAS`, its
         candidates scored on the frame as it is
-        (:meth:`~estimators.ibe.startup.BinnedProfile.scores`)."""
+        (:meth:`~estimators.ibe.startup.BinnedProfile.scores`); ``shell``: the candidates of
+        the moment shell (:func:`~estimators.ibe.startup.moment_shell`)."""
         raw = self.signal(Y)
         S = raw - self._bg.image(c0[: self.nb]) if self.nb else raw
         search = self._wide_search if wide else self._candidates
-        families = search.families_of(S, raw, us, smooth=not wide)
+        families = search.families_of(S, raw, us, smooth=not wide, shell=shell)
         joint = families[0]
         window = [Entry(Y, us, None, None)]
         cc = np.zeros(0) if not self.nc else c0
         zbar, info = self._cold_prior(c0, clean)
         # screen by one render each, refine the best few (more if those leave the sensor)
-        if self.axes == 2:  # the axes' candidates combined: ranked by the frame itself
+        if self.axes == 2 or shell:  # the axes' candidates combined, or the shell's: ranked by the frame itself
             joint = self._candidates.rank_by_frame(joint, Y, us, self._bg.image(cc[: self.nb]) if self.nb else None,
                                                    self.model.valid(Y), self.model.variance)
         # the first ``refined`` candidates are always refined, and the other family's best
@@ -1252,11 +1371,15 @@ class IBE(Estimator):
         refined, tries = self.startup.refined, self.startup.tries
         if wide:
             refined, tries = WIDE_REFINED * refined, WIDE_REFINED * tries
+        # the frame's best few of the shell's picks are each fitted to SHELL_FIT_NEAR
+        coarse = SHELL_FIT_NEAR if shell else True
+        if shell:
+            refined = tries = SHELL_PICKS
         extra = [fam[0] for fam in families[1:] if fam]
-        solved = yield [self._request(window, x, cc, zbar, info, coarse=True) for x in joint[:refined] + extra]
+        solved = yield [self._request(window, x, cc, zbar, info, coarse=coarse) for x in joint[:refined] + extra]
         solved, alone = solved[: len(solved) - len(extra)], solved[len(solved) - len(extra) :]
         for k, x in enumerate(joint):
-            f = solved[k] if k < len(solved) else (yield self._request(window, x, cc, zbar, info, coarse=True))
+            f = solved[k] if k < len(solved) else (yield self._request(window, x, cc, zbar, info, coarse=coarse))
             first = first or f
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
@@ -1269,7 +1392,7 @@ class IBE(Estimator):
         # too: one frame cannot tell them apart, the next frame must be given the choice
         rev = self._candidates.reversed(fits[0].theta, us)
         if self._path_distance(self.lifted.exposure_outputs(rev, us), fits[0].theta, us) > self._separation():
-            f = yield self._request(window, rev, cc, zbar, info, coarse=True)
+            f = yield self._request(window, rev, cc, zbar, info, coarse=coarse)
             if self._path_on_sensor(f.last_path):
                 fits.append(f)
                 fits.sort(key=lambda f: f.cost)
@@ -1293,18 +1416,24 @@ class IBE(Estimator):
             return None
         return StaticLight(self._bg, self._step_peak, self.noise_std())
 
-    def _learn_static(self, Y: np.ndarray, us, out: Correction) -> None:
+    def _learn_static(self, Y: np.ndarray, us, out: Correction):
         """Feed the static map one corrected frame: the frame ``Y`` less the fit's prediction
         of it (streak, camera background and coarse background), on the pixels the fitted
         streak leaves dark (:func:`~estimators.ibe.static_light.streak_free_weights`); once
-        the map shows compact light, merge it (:meth:`_merge_static`).
+        the map shows compact light, merge it (:meth:`_merge_static`) and fit the frame
+        again under the fine background (:meth:`_refit_static`) where its state agrees with
+        its prior (:func:`~estimators.ibe.static_light.settled`).
 
         Only a settled fit teaches it: none while a contest is open (the track is in
-        question), none of a fit off the sensor or without a covariance."""
+        question), none of a fit off the sensor or without a covariance. A generator of the
+        refit's solve; returns the frame's correction (the refit's, if any)."""
         st = self._static
-        if (st is None or st.merged or self._tracking.contest is not None or not out.on_sensor
+        # light the test saw changing within the last frames moves: it is not static light
+        fired = self._light_fired
+        moving = fired is not None and fired[0] is self._tracking and self.frame + 1 - fired[1] < LIGHT_MEMORY_FRAMES
+        if (st is None or st.merged or moving or self._tracking.contest is not None or not out.on_sensor
                 or self._c_post is None or self._Pz_post is None):
-            return
+            return out
         problem = WindowProblem(self.model, [Entry(Y, us, None, None)], None, None)
         _, pred, _ = problem.residual(out.x_post, self._c_post, jacobian=False)
         streak = pred[0] - self.camera.baseline - self._bg.image(self._c_post[: self.nb])
@@ -1312,8 +1441,69 @@ class IBE(Estimator):
         sy, sx = (float(v) for v in np.broadcast_to(self.camera.kernel.std, (2,))[::-1])
         w = streak_free_weights(streak, self.model.variance(pred[0]), valid, (MARGIN_SIGMAS * sy, MARGIN_SIGMAS * sx))
         st.observe(np.where(valid, Y - pred[0], 0.0), w)
-        if st.engaged:
-            self._merge_static()
+        if not st.engaged:
+            return out
+        # a frame whose state the prior disagrees with (a track still settling) is not refitted: its
+        # prior would pull the refit, the fine background's freedom following, into another minimum
+        refit = (self._Pz_prior is not None and self._c_prior is not None and bool(self._tracking.window)
+                 and settled(out.x_post - self.x_prior, self.P_prior))
+        nb = self.nb
+        start = self._window_map(self._tracking.theta, self._tracking.window)[0] if refit else None
+        self._merge_static()
+        if refit:
+            out = yield from self._refit_static(Y, us, out, nb, start)
+        return out
+
+    def _refit_static(self, Y: np.ndarray, us, out: Correction, nb: int, start: np.ndarray):
+        """Fit the frame that merged the static map again, under the fine background: the
+        coarse fit of it blamed the compact light on the path (the map shows it only once
+        a few frames have), and the next frames would start from that. Its prior is the
+        frame's own (coarse, ``nb`` coefficients) in the fine basis, as the merge's (the fit
+        starts at the coarse fit's: the frame's start ``start`` and the merged background)::
+
+            c_fine = T c + M_-j,   P_z <- A P_z A^T + diag(0, P_M,-j, 0)
+
+        with the map of the frames before this one (``M_-j``, ``P_M,-j``:
+        :meth:`~estimators.ibe.static_light.StaticLight.before_last`; this frame's pixels
+        then count once) and the nuisance at its restarted prior. A refit whose spot leaves
+        the sensor, without a covariance, or that explains the frame worse than the coarse fit
+        did (its data cost higher: another minimum) is dropped (the merge's posterior kept);
+        ``diagnostics.extra["static_refit"]`` says which (True: the refit's). A generator of
+        the solve; returns the correction."""
+        st = self._static
+        nx, fine, T = self.nx, st.basis, st.refinement
+        M, P_M = st.before_last()
+        A = block_diag(np.eye(nx), T, np.eye(self.nn))
+        Pz = A @ self._Pz_prior @ A.T
+        f = slice(nx, nx + fine.nb)
+        Pz[f, f] += P_M
+        c = np.concatenate([T @ self._c_prior[:nb] + M, self._nu]) if self.nn else T @ self._c_prior[:nb] + M
+        if self.nn:
+            n = slice(nx + fine.nb, nx + self.nc)
+            Pz[n, :] = Pz[:, n] = 0.0
+            Pz[n, n] = self._nu_P
+        merged = (self._c_post, self._Pz_post, self._tracking.theta, self._nu, self._nu_P, self._anchor)
+        self._c_prior, self._Pz_prior = c, 0.5 * (Pz + Pz.T)
+        zbar, info = self._prior()
+        entry = Entry(Y, us, zbar, info)
+        self._tracking.extend(entry, self.horizon, self.lifted)
+        # from the coarse fit's estimate (the merge's): the prior mean is a frame behind, and
+        # on a track still settling the fine background's freedom can hold it in another minimum
+        fit = yield self._request([entry], start, self._c_post, zbar, info)
+        fit = self._weak_at_prior(fit, entry)
+        diag = self._diag(fit, out.diagnostics.reason)
+        diag.extra = {**out.diagnostics.extra, "prior_cost": diag.extra["prior_cost"],
+                      "outliers": diag.extra["outliers"]}
+        refit = self._finish(fit, diag, self._tracking.window)
+        # the fine background holds the coarse one: a refit that explains the frame worse
+        # found another minimum
+        if not refit.on_sensor or self._Pz_post is None or fit.data_cost > out.diagnostics.cost:
+            (self._c_post, self._Pz_post, self._tracking.theta, self._nu, self._nu_P, self._anchor) = merged
+            self._tracking.break_window()
+            out.diagnostics.extra["static_refit"] = False
+            return out
+        refit.diagnostics.extra["static_refit"] = True
+        return refit
 
     def _merge_static(self) -> None:
         """The IBE's background becomes the map's fine one, the coarse estimate and the map

@@ -25,7 +25,8 @@ step in standard deviations of the estimate, ``m = sqrt(d^T H d)``. A fit stops 
 Under Huber's loss a converged fit is searched once for gross outliers (beyond
 ``huber_reject`` thresholds; when they are at most ``huber_reject_max`` of the pixels they
 are dropped) and polished by a second descent. ``coarse``: stop as soon as a step is within
-``near`` standard deviations (enough for the start-up to rank and seed from). The numbers
+``near`` standard deviations (enough for the start-up to rank and seed from), or within a
+radius of its own. The numbers
 are a :class:`~estimators.ibe.settings.GaussNewtonSettings`.
 
 A :class:`SolveRequest` is what an IBE's update asks for (the batching protocol of
@@ -148,14 +149,17 @@ class GaussNewton:
         problem: a :class:`~estimators.ibe.problem.WindowProblem` (B = 1) or
             :class:`~estimators.ibe.problem.BatchProblem`.
         settings: the tolerances and step rules.
-        coarse: stop as soon as a step is within ``settings.near`` standard deviations.
+        coarse: stop as soon as a step is within ``settings.near`` standard deviations (a
+            number: within that many, instead; False: descend to the end).
     """
 
-    def __init__(self, problem, settings: GaussNewtonSettings, *, coarse: bool = False):
+    def __init__(self, problem, settings: GaussNewtonSettings, *, coarse: bool | float = False):
         self.p, self.s, self.coarse = problem, settings, bool(coarse)
         self.shift_ok = settings.trusted_shift * problem.spot_width
-        # the squared step lengths of the rules: below the noise, trusted, near
-        self._stat2, self._trusted2, self._near2 = settings.stat_tol**2, settings.trusted**2, settings.near**2
+        # the squared step lengths of the rules: below the noise, trusted, near (a coarse
+        # solve's own radius, where it is given one: the solve stops there)
+        near = settings.near if isinstance(coarse, bool) else float(coarse)
+        self._stat2, self._trusted2, self._near2 = settings.stat_tol**2, settings.trusted**2, near**2
         B, nz = problem.size, problem.nx + problem.nb
         self.tracked = [bool(t) for t in problem.tracked]  # a prior on the state: the joint system at once
         self.joint = [False] * B  # the env steps jointly (state and background)
@@ -521,7 +525,8 @@ class SolveRequest(NamedTuple):
         theta0, c0: the start (nx,), (nb,).
         zbar, info: the prior on ``z = [theta, c]`` (None or zero: none).
         coarse: stop as soon as the state is within ``near`` standard deviations of the
-            minimum (enough for the start-up to rank and seed from).
+            minimum (enough for the start-up to rank and seed from); a number: within that
+            many standard deviations, instead.
     """
 
     model: MapModel
@@ -530,7 +535,7 @@ class SolveRequest(NamedTuple):
     c0: np.ndarray | None
     zbar: np.ndarray | None
     info: np.ndarray | None
-    coarse: bool = False
+    coarse: bool | float = False
 
     def solve(self) -> Fit:
         """The fit alone (a batch of one)."""
@@ -539,8 +544,9 @@ class SolveRequest(NamedTuple):
 
     def batch_key(self) -> tuple:
         """Requests with equal keys run as one batch: one model (:meth:`MapModel.batch_key`),
-        one window length and one kind (coarse or not)."""
-        return self.model.batch_key() + (len(self.window), bool(self.coarse))
+        one window length and one kind (coarse or not, and a coarse solve's radius)."""
+        kind = bool(self.coarse) if isinstance(self.coarse, bool) else ("radius", float(self.coarse))
+        return self.model.batch_key() + (len(self.window), kind)
 
     @classmethod
     def solve_many(cls, requests: list[SolveRequest]) -> list[Fit]:

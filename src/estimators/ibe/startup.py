@@ -15,7 +15,11 @@ Per axis, from the frame's marginal profile ``p`` along it (background removed):
    background could explain is removed from it, so neither stray light nor an error of
    the background guess under a long, dim streak decides the ranking.
 
-The best few distinct candidates go on to Gauss-Newton. :class:`CandidateSearch` holds an
+The best few distinct candidates go on to Gauss-Newton. A second family, the moment shell
+(:func:`moment_shell`), matches the path's variance as well as its mean, from the moments of
+the whole lit extent: on a plant that rings through the exposure (a stiff mirror behind a
+lag) the paths of one mean and spread lie on a thin shell the design's cloud barely meets,
+and the streak's brightest regions are its turning points, not its mean. :class:`CandidateSearch` holds an
 estimator's fixed designs and binned profile models and makes the candidates of a frame;
 its constants are a :class:`~estimators.ibe.settings.StartupSettings`. (A clean frame whose
 best fit still leaves light unexplained is searched again wider, scored on the frame as it
@@ -34,7 +38,8 @@ from scipy.special import ndtr
 from blur_env.moments import kernel_moment_function
 
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
-           "distinct", "CandidateSearch", "fast_projector", "prior_kept"]
+           "distinct", "CandidateSearch", "fast_projector", "prior_kept", "moment_shell", "shell_directions",
+           "descend", "path_moves"]
 
 #: Damping of the mean constraint (:func:`mean_matched_states`) as a fraction of the path
 #: metric's largest eigenvalue: the mean is matched to ``|Cs|^2 / (|Cs|^2 + ridge)`` of the
@@ -75,6 +80,61 @@ FAST_MODE = 0.05
 #: stiff mirror's: 0.8-2.7); MomentEKF's own: at most 0.04, so on a truth that follows ``Q``
 #: the kept mode is within 2 % of its error.
 WEAK_INFORMATION = 10.0
+#: The moment shell's points (:func:`moment_shell`) are this many kernel sigmas apart (RMS
+#: path) along the shell and across its radii: a path's binned score tells paths a kernel
+#: width apart, and Gauss-Newton converges from one.
+SHELL_SPACING = 1.0
+#: ... with at least ``SHELL_DIRECTIONS`` and at most ``SHELL_MAX_DIRECTIONS`` directions a
+#: radius (:func:`shell_directions`; a sphere, four or more states an axis, has the least)
+#: ...
+SHELL_DIRECTIONS = 64
+SHELL_MAX_DIRECTIONS = 512
+#: ... and radii from ``SHELL_LOW`` to ``SHELL_HIGH`` times the path's measured standard
+#: deviation (the background's guess and the noise bias the measured spread by some
+#: percent, and a path that leaves the sensor shows less of it), at least 3, at most
+#: ``SHELL_MAX_RADII``.
+SHELL_LOW = 0.8
+SHELL_HIGH = 1.25
+SHELL_MAX_RADII = 12
+#: The shell's candidates kept per axis, paths at least ``SHELL_PICK_SEPARATION`` kernel
+#: sigmas apart (RMS), best by the binned score: ranked again by the frame itself (one render
+#: each, :meth:`CandidateSearch.rank_by_frame`), the first ``SHELL_PICKS`` go on to a
+#: Gauss-Newton fit each (to ``SHELL_FIT_NEAR``). Many paths of one mean and spread light the sensor alike (the
+#: occupancy of a ringing path hardly depends on the phase its turning points are reached
+#: at): the binned score, two kernel sigmas a bin, ranks a path 5 px off behind ones 55 px
+#: off, the frame does not (measured on a mirror 4x the paper's frequency behind a lag).
+SHELL_KEPT = 32
+SHELL_PICK_SEPARATION = 1.0
+SHELL_PICKS = 8
+#: On a 2-D sensor the best ``SHELL_JOINT`` of each axis are combined (ranked by the frame).
+SHELL_JOINT = 6
+#: The shell's picks are fitted coarsely, but to within this many standard deviations, not
+#: the solver's ``near`` (10): a bright streak's standard deviations are a few pixels of
+#: path, where a ringing path's cost is far from its quadratic model (measured: a pick 11 px
+#: off stopped within 10 at 80 above the minimum it goes on to, ranked behind a wrong one;
+#: fitted to the end, each pick costs 5x as much).
+SHELL_FIT_NEAR = 3.0
+#: Before the picks, the best ``SHELL_SEEDS`` shell points at least a kernel sigma apart each
+#: descend the binned score (:func:`descend`): ``SHELL_MOVES`` fixed directions in the path
+#: metric, at each of ``SHELL_SCALES`` kernel sigmas (RMS path) ``SHELL_ROUNDS`` times. Paths
+#: of one mean and spread light the sensor alike (the occupancy of a ringing path hardly
+#: depends on the phase its turning points are reached at), so a shell point a kernel width
+#: off the true path scores worse than paths far off at minima of their own (measured, a
+#: stiff mirror behind a lag: points 11 px off ranked 55th-150th); each basin settled, the
+#: true path's is the deepest (the same mirror: first on 6 of 7 frames, its path 2-13 px
+#: off).
+SHELL_SEEDS = 128
+SHELL_MOVES = 8
+SHELL_SCALES = (2.0, 1.0, 0.5, 0.25)
+SHELL_ROUNDS = 2
+#: A state direction whose change of the path's spread is below this fraction of the largest
+#: is left out of the shell (no frame sees it: its value is the prior's business).
+SHELL_RANK = 1e-6
+#: The shell's mean is matched exactly, up to this relative ridge (numerical only: where the
+#: mean hardly depends on the state the variance's constraint bounds the shell, unlike the
+#: design's cloud, whose move onto the mean :data:`MEAN_RIDGE_FRACTION` damps; that damping
+#: would put a stiff mirror's shell 20 px RMS off its path).
+SHELL_RIDGE = 1e-9
 
 
 def bright_regions(profile: np.ndarray, threshold: float, gap: float) -> list[tuple[int, int]]:
@@ -129,6 +189,121 @@ def mean_ridge(O: np.ndarray) -> float:
         The ridge (path units squared).
     """
     return MEAN_RIDGE_FRACTION * float(np.linalg.eigvalsh(O.T @ O / len(O))[-1])
+
+
+def shell_directions(dim: int, count: int = SHELL_DIRECTIONS, seed: int = DESIGN_SEED) -> np.ndarray:
+    """Fixed unit directions in ``dim`` dimensions: ``+-1`` in one, ``count`` evenly spaced
+    on the circle in two, ``count`` drawn once (the fixed ``seed``) on the sphere beyond.
+
+    Returns:
+        The directions (m, dim); one empty row where ``dim`` is 0.
+    """
+    if dim == 0:
+        return np.zeros((1, 0))
+    if dim == 1:
+        return np.array([[1.0], [-1.0]])
+    if dim == 2:
+        t = 2.0 * np.pi * np.arange(count) / count
+        return np.stack([np.cos(t), np.sin(t)], axis=1)
+    z = np.random.default_rng(seed).normal(size=(count, dim))  # a fixed design, not a run-time draw
+    return z / np.linalg.norm(z, axis=1, keepdims=True)
+
+
+def moment_shell(O: np.ndarray, c: np.ndarray, mean: float, var: float, spacing: float,
+                 ridge: float | None = None) -> np.ndarray:
+    """States x (M, n) whose exposed path ``p = O x + c`` (Ne,) has the mean ``mean`` and
+    the variance ``f^2 var``, ``f`` from ``SHELL_LOW`` to ``SHELL_HIGH``: the paths one
+    frame's first two moments allow (eq. 14 with the kernel's moments removed, as
+    :func:`region_moments`), about ``spacing`` apart (RMS path).
+
+    With ``Cs = mean(O)``, the centred map ``Oc = O - 1 Cs^T`` and ``cc = c - mean(c)``,
+    the mean's constraint is the plane ``x = x_m + N z`` (``N`` an orthonormal basis of
+    ``Cs``'s null space, ``x_m = Cs (mean - mean(c)) / (|Cs|^2 + ridge)``, the ridge tiny),
+    on which the variance is ``|A z + b|^2`` with ``A = Oc N / sqrt(Ne)`` and
+    ``b = (Oc x_m + cc) / sqrt(Ne)``.
+    With ``A = U S W^T`` and ``z* = -W S^-1 U^T b`` (the least spread, ``v0``)::
+
+        z = z* + W S^-1 u r,     var(z) = v0 + r^2,     r = sqrt(max(f^2 var - v0, 0))
+
+    for the unit directions ``u`` of :func:`shell_directions` (directions whose singular
+    value is below ``SHELL_RANK`` of the largest are left out: no path sees them). Two
+    directions ``u, u'`` at one ``r`` are paths ``r |u - u'|`` apart (RMS): on a circle,
+    ``2 pi r / spacing`` directions are ``spacing`` apart.
+
+    Args:
+        O: (Ne, n) the exposed path's map of the state.
+        c: (Ne,) the inputs' part of the path.
+        mean: the path's mean to match.
+        var: its variance to match (>= 0).
+        spacing: the points' distance (RMS path, pixels) along and across the shell.
+        ridge: the mean's damping, path units squared (default ``SHELL_RIDGE`` times the
+            path metric's largest eigenvalue).
+
+    Returns:
+        The states (M, n): each radius's points, one radius after another.
+    """
+    Ne, n = O.shape
+    cs = O.mean(axis=0)
+    if ridge is None:
+        ridge = SHELL_RIDGE / MEAN_RIDGE_FRACTION * mean_ridge(O)
+    xm = cs * (mean - c.mean()) / (cs @ cs + ridge)
+    N = np.linalg.svd(cs[None, :])[2][1:].T if cs @ cs > 0 else np.eye(n)  # (n, n - 1)
+    Oc = O - cs
+    A = Oc @ N / np.sqrt(Ne)
+    b = (Oc @ xm + c - c.mean()) / np.sqrt(Ne)
+    U, sv, Wt = np.linalg.svd(A, full_matrices=False)
+    seen = sv > SHELL_RANK * (sv[0] if sv.size else 0.0)
+    U, sv, Wt = U[:, seen], sv[seen], Wt[seen]
+    zs = -Wt.T @ ((U.T @ b) / sv)
+    v0 = float(np.sum((A @ zs + b) ** 2))
+    std = np.sqrt(max(var, 0.0))
+    count = int(np.clip(np.ceil((SHELL_HIGH - SHELL_LOW) * std / spacing) + 1, 3, SHELL_MAX_RADII))
+    X = []
+    for f in np.linspace(SHELL_LOW, SHELL_HIGH, count):
+        r = np.sqrt(max(f * f * var - v0, 0.0))
+        u = shell_directions(int(seen.sum()), int(np.clip(np.ceil(2.0 * np.pi * r / spacing), SHELL_DIRECTIONS,
+                                                          SHELL_MAX_DIRECTIONS)))
+        X.append(xm + (zs + (u * (r / sv)) @ Wt) @ N.T)
+    return np.concatenate(X)
+
+
+def descend(X: np.ndarray, score, moves: np.ndarray, scales, rounds: int = SHELL_ROUNDS):
+    """Each of the states ``X`` (M, n) moved downhill on ``score`` (a vectorized function of
+    states (K, n) to (K,)): at each scale in ``scales`` ``rounds`` times, every state tries
+    ``X + scale moves[k]`` for each fixed move (m, n) and keeps the best if it is lower.
+
+    Returns:
+        ``(X, scores)``: the moved states and their scores (the input is not changed).
+    """
+    X = np.array(X, dtype=float)
+    value = score(X)
+    M, n = X.shape
+    m = len(moves)
+    for scale in scales:
+        for _ in range(rounds):
+            trial = (X[:, None, :] + scale * moves[None]).reshape(M * m, n)
+            tv = score(trial).reshape(M, m)
+            k = np.argmin(tv, axis=1)
+            best = tv[np.arange(M), k]
+            better = best < value
+            X[better] = trial.reshape(M, m, n)[better, k[better]]
+            value[better] = best[better]
+    return X, value
+
+
+def path_moves(O: np.ndarray, count: int = SHELL_MOVES, seed: int = DESIGN_SEED) -> np.ndarray:
+    """Fixed state moves (count, n) of unit RMS path: ``dx = R^-T u`` with ``R R^T`` the
+    path metric ``O^T O / Ne`` (ridged as :func:`path_design`'s) and ``u`` fixed unit
+    directions (a state column ``O`` does not see moves not at all)."""
+    n = O.shape[1]
+    seen = np.flatnonzero(np.any(O != 0.0, axis=0))
+    gram = O[:, seen].T @ O[:, seen] / len(O)
+    R = np.linalg.cholesky(gram + DESIGN_JITTER * np.trace(gram) * np.eye(len(seen)))
+    u = np.random.default_rng(seed).normal(size=(count, len(seen)))  # a fixed design
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    moves = np.zeros((count, n))
+    moves[:, seen] = np.linalg.solve(R.T, u.T).T
+    return moves
 
 
 def path_design(O: np.ndarray, count: int, seed: int = DESIGN_SEED) -> np.ndarray:
@@ -189,31 +364,45 @@ class BinnedProfile:
         """A profile (size,) summed into the bins."""
         return np.bincount(self._pixel_bin, profile, minlength=self.nbins)
 
-    def _histogram(self, positions: np.ndarray) -> np.ndarray:
-        """Steps per bin (M, nbins + 2), the first and last columns off the sensor."""
+    def _histogram(self, positions: np.ndarray, linear: bool = False) -> np.ndarray:
+        """Steps per bin (M, nbins + 2), the first and last columns off the sensor; ``linear``:
+        each step shared between the two bins whose centres it lies between, in proportion
+        to its nearness (cloud in cell: the blurred profile of a step between two centres is
+        interpolated, an error second order in the bin width, not first: a path's score no
+        longer jumps as its steps cross bin edges)."""
         M, Ne = positions.shape
         nb2 = self.nbins + 2
         # positions beyond the sensor clipped to a bin's width or two off it: the edge columns
-        b = np.floor((np.clip(positions, -2.0 * self.width, self.size + self.width) - self._edges0) / self.width)
-        b = np.clip(b.astype(np.int64) + 1, 0, nb2 - 1)
-        b += (np.arange(M) * nb2)[:, None]
-        return np.bincount(b.ravel(), minlength=M * nb2).reshape(M, nb2).astype(float)
+        u = (np.clip(positions, -2.0 * self.width, self.size + self.width) - self._edges0) / self.width
+        rows = (np.arange(M) * nb2)[:, None]
+        if not linear:
+            b = np.clip(np.floor(u).astype(np.int64) + 1, 0, nb2 - 1) + rows
+            return np.bincount(b.ravel(), minlength=M * nb2).reshape(M, nb2).astype(float)
+        u = u - 0.5  # in bin centres: bin k's centre at k
+        lo = np.floor(u)
+        w = u - lo
+        lo = lo.astype(np.int64) + 1
+        H = np.bincount((np.clip(lo, 0, nb2 - 1) + rows).ravel(), (1.0 - w).ravel(), minlength=M * nb2)
+        H += np.bincount((np.clip(lo + 1, 0, nb2 - 1) + rows).ravel(), w.ravel(), minlength=M * nb2)
+        return H.reshape(M, nb2)
 
     def predict(self, positions: np.ndarray) -> np.ndarray:
         """Binned profiles (M, nbins) of paths ``positions`` (M, Ne) in pixel coordinates."""
         return self._histogram(positions)[:, 1:-1] @ self.K
 
-    def scores(self, positions: np.ndarray, measured_bins: np.ndarray, smooth: bool = True) -> np.ndarray:
+    def scores(self, positions: np.ndarray, measured_bins: np.ndarray, smooth: bool = True,
+               linear: bool = False) -> np.ndarray:
         """Sum of squared binned residuals of each path (lower is better); ``smooth`` False:
         the residual as it is, nothing put down to a smooth background (a clean frame's:
-        a long streak's slowly varying light is what a smooth background would explain)."""
+        a long streak's slowly varying light is what a smooth background would explain);
+        ``linear``: the steps shared between bins (:meth:`_histogram`)."""
         keep = self.keep if smooth else None
         KP = self._KP.get(keep is None)
         if KP is None:
             KP = self.K if keep is None else self.K @ keep.T
             KP = self._KP[keep is None] = np.vstack([np.zeros(self.nbins), KP, np.zeros(self.nbins)])  # off-sensor rows
         t = measured_bins if keep is None else keep @ measured_bins
-        r = self._histogram(positions) @ KP - t[None, :]
+        r = self._histogram(positions, linear) @ KP - t[None, :]
         return np.einsum("mb,mb->m", r, r)
 
 
@@ -277,7 +466,8 @@ class CandidateSearch:
             for a in range(self.axes)
         ]
 
-    def families_of(self, S: np.ndarray, raw: np.ndarray, us, smooth: bool = True) -> list[list[np.ndarray]]:
+    def families_of(self, S: np.ndarray, raw: np.ndarray, us, smooth: bool = True,
+                    shell: bool = False) -> list[list[np.ndarray]]:
         """Whole-state candidates per family, best first (:meth:`joint` of each axis's).
 
         Args:
@@ -286,6 +476,7 @@ class CandidateSearch:
             us: the frame period's inputs (N, axes).
             smooth: score after removing what a smooth background explains (False: the
                 residual as it is, :meth:`BinnedProfile.scores`).
+            shell: the moment shell's candidates (:meth:`axis_candidates`).
         """
         H, W = S.shape
         # the marginal profile along each axis is the 1-D streak of that axis's path; the lit
@@ -294,18 +485,18 @@ class CandidateSearch:
                      raw.sum(axis=0) if a == 0 else raw.sum(axis=1)) for a in range(self.axes)]
         families = []
         for f in range(len(self.families)):
-            per_axis = [self.axis_candidates(a, prof, summed, us, measured, family=f, smooth=smooth)
+            per_axis = [self.axis_candidates(a, prof, summed, us, measured, family=f, smooth=smooth, shell=shell)
                         for a, ((prof, summed), measured) in enumerate(profiles)]
-            families.append(self.joint(per_axis))
+            families.append(self.joint(per_axis, SHELL_JOINT if shell else None))
         return families
 
-    def joint(self, per_axis: list[list[np.ndarray]]) -> list[np.ndarray]:
+    def joint(self, per_axis: list[list[np.ndarray]], top: int | None = None) -> list[np.ndarray]:
         """Whole-state candidates from each axis's: one axis's as they are; two axes' combined
-        (the best ``joint_per_axis`` of each)."""
+        (the best ``top`` of each, default ``joint_per_axis``)."""
         if self.axes == 1:
             return list(per_axis[0])
         n = self.lifted.n
-        top = self.settings.joint_per_axis
+        top = self.settings.joint_per_axis if top is None else top
         joint = []
         for ca in per_axis[0][:top]:
             for cb in per_axis[1][:top]:
@@ -358,14 +549,45 @@ class CandidateSearch:
                     regions.append(r)
         return regions
 
+    def _seeds(self, a: int, profile: np.ndarray, summed: int, shell: bool) -> list[tuple[float, float, float]]:
+        """The candidates' seeds ``(mean, var, spread)`` of axis ``a``'s profile: each lit
+        region's light's mean path and variance, and the spread its candidates take about the
+        mean; in case other light biases that mean, means spread across the region too (the
+        design's seeds), or (``shell``) the whole lit extent's moments first: a path that
+        rings through the exposure lights its turning points brightest, each a region of its
+        own, while its mean and spread are the whole streak's."""
+        s = self.settings
+        eta0 = float(self.camera.kernel.center[a])
+        sigma_k = float(self.camera.kernel.std[a])
+        # the kernel's variance along the axis as the camera samples it (integrated pixels add
+        # the unit box's 1/12); a row sensor sees the PSF's cut along its row, not its
+        # marginal (a non-separable PSF's differ; a diagonal Gaussian's are one, bit for bit)
+        order = (2, 0) if a == 0 else (0, 2)
+        row = 0.0 if self.camera.shape[0] == 1 else None
+        var_k = kernel_moment_function(self.camera.kernel, self.camera.mode, "center", row=row)(*order)
+        regions = self._regions(profile, summed, sigma_k)
+        whole = (min(lo for lo, _ in regions), max(hi for _, hi in regions))
+        if shell and whole not in regions:
+            regions = [whole] + regions
+        seeds = []
+        margin = s.region_margin * sigma_k
+        for lo, hi in regions:
+            mean, var = region_moments(profile, lo - margin, hi + margin, eta0, var_k)
+            spread = np.sqrt(var + mean**2) + s.spread_pad * sigma_k
+            seeds.append((mean, var, spread))
+            if not shell:
+                seeds += [(float(m), var, spread) for m in np.linspace(lo, hi, s.means) - eta0]
+        return seeds
+
     def axis_candidates(self, a: int, profile: np.ndarray, summed: int, us, measured=None,
-                        family: int = 0, smooth: bool = True) -> list[np.ndarray]:
+                        family: int = 0, smooth: bool = True, shell: bool = False) -> list[np.ndarray]:
         """States of axis ``a`` whose exposure path could have made the profile, best first.
 
         ``profile`` is the frame (background guess removed) summed over ``summed`` pixels
         across the axis, ``measured`` the same without the guess (what candidates are scored
         against); candidates from each lit region, over the free states of ``family``;
-        ``smooth``: see :meth:`BinnedProfile.scores`.
+        ``smooth``: see :meth:`BinnedProfile.scores`; ``shell``: the moment shell's
+        candidates (:func:`moment_shell`) instead of the mean-matched design's.
         """
         s = self.settings
         L = self.lifted
@@ -376,36 +598,29 @@ class CandidateSearch:
         c = L.input_outputs(us)[:, a]  # the inputs' part of the path
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
-        # the kernel's variance along the axis as the camera samples it (integrated pixels add
-        # the unit box's 1/12); a row sensor sees the PSF's cut along its row, not its
-        # marginal (a non-separable PSF's differ; a diagonal Gaussian's are one, bit for bit)
-        order = (2, 0) if a == 0 else (0, 2)
-        row = 0.0 if self.camera.shape[0] == 1 else None
-        var_k = kernel_moment_function(self.camera.kernel, self.camera.mode, "center", row=row)(*order)
-        # each region seeds states with its light's mean path and, in case other light biases
-        # that mean, with means spread across the region
-        seeds = []
-        for lo, hi in self._regions(profile, summed, sigma_k):
-            margin = s.region_margin * sigma_k
-            mean, var = region_moments(profile, lo - margin, hi + margin, eta0, var_k)
-            spread = np.sqrt(var + mean**2) + s.spread_pad * sigma_k
-            seeds.append((mean, spread))
-            for m in np.linspace(lo, hi, s.means) - eta0:
-                seeds.append((float(m), spread))
+        seeds = self._seeds(a, profile, summed, shell)
         design = self.design[family][a]
-        per = max(len(design) // len(seeds), 1)
-        X = np.concatenate([
-            mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], self.ridge[family][a])
-            for k, (m, sp) in enumerate(seeds)
-        ])
+        ridge = self.ridge[family][a]
+        if shell:
+            X = np.concatenate([moment_shell(O, c, m, v, SHELL_SPACING * sigma_k) for m, v, _ in seeds])
+        else:
+            per = max(len(design) // len(seeds), 1)
+            X = np.concatenate([mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], ridge)
+                                for k, (m, _, sp) in enumerate(seeds)])
         binned = self.binned[a]
         target = binned.bin(profile if measured is None else measured)
         paths = X @ O.T + c  # (M, Ne)
-        score = binned.scores(paths + eta0, target, smooth)
+        score = binned.scores(paths + eta0, target, smooth, linear=shell)
+        if shell:  # its best distinct points settled in their basins of the score, then picked
+            seeds = distinct(paths, np.argsort(score), sigma_k, SHELL_SEEDS)
+            X, score = descend(X[seeds], lambda Z: binned.scores(Z @ O.T + c + eta0, target, smooth, linear=True),
+                               path_moves(O), [f * sigma_k for f in SHELL_SCALES])
+            picked = distinct(X @ O.T + c, np.argsort(score), SHELL_PICK_SEPARATION * sigma_k, SHELL_KEPT)
+            return [self._whole(a, X[i]) for i in picked]
         # finer searches around the best few: the design's cloud shrunk about each of them
         for frac in s.refine_scales:
             best = distinct(paths, np.argsort(score), s.seed_separation * sigma_k, s.refine_seeds)
-            scale = frac * max(sp for _, sp in seeds)
+            scale = frac * max(sp for _, _, sp in seeds)
             per = max(len(design) // (s.refine_split * max(len(best), 1)), 1)
             local = np.concatenate([X[i] + design[k * per % len(design):][:per] * scale for k, i in enumerate(best)])
             local_paths = local @ O.T + c
@@ -413,12 +628,13 @@ class CandidateSearch:
             paths = np.concatenate([paths, local_paths])
             score = np.concatenate([score, binned.scores(local_paths + eta0, target, smooth)])
         picked = distinct(paths, np.argsort(score), s.pick_separation * sigma_k, s.per_axis)
-        out = []
-        for xa in (X[i] for i in picked):
-            x = np.zeros(self.nx)
-            x[sl] = xa
-            out.append(x)
-        return out
+        return [self._whole(a, X[i]) for i in picked]
+
+    def _whole(self, a: int, xa: np.ndarray) -> np.ndarray:
+        """The whole state (nx,) with axis ``a``'s block ``xa`` and zero elsewhere."""
+        x = np.zeros(self.nx)
+        x[a * self.lifted.n : (a + 1) * self.lifted.n] = xa
+        return x
 
 
 def fast_projector(As: np.ndarray, threshold: float = FAST_MODE) -> np.ndarray | None:

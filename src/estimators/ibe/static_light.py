@@ -36,7 +36,9 @@ frames: the chi-square it explains beyond the noise's (:func:`explained_sigmas` 
 keeps its results bit for bit. On engaging, the IBE *merges* it: its background becomes the
 map's fine spline, carried in the joint state as the coarse one was, started at the coarse
 estimate refined (:func:`refinement`) plus the map, with the two covariances
-(``IBE._merge_static``): from then on the frames' pixels under the streak inform the light
+(``IBE._merge_static``), and the frame that merged it is fitted again under it from its own
+prior (``IBE._refit_static``: the coarse fit blamed the light on the path) where the track has
+settled (:func:`settled`): from then on the frames' pixels under the streak inform the light
 too, through the joint fit, as the coarse background's always did. A reset goes back to the
 coarse background.
 
@@ -47,12 +49,13 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
+from scipy.stats import chi2
 
 from .background import SplineBackground
 
 __all__ = ["StaticLight", "streak_free_weights", "map_solve", "detects", "explained_sigmas", "compact_sigmas",
-           "inconsistency", "refinement", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
-           "CONSISTENT_Z", "MIN_FRAMES", "SPACING_FRACTION", "MARGIN_SIGMAS"]
+           "inconsistency", "refinement", "settled", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
+           "CONSISTENT_Z", "MIN_FRAMES", "SPACING_FRACTION", "MARGIN_SIGMAS", "SETTLED_ALPHA"]
 
 #: A pixel informs the map only where the fitted streak's expected counts are below this many
 #: noise sigmas (about 3.3 kernel sigmas from the path of a streak 30 sigmas bright) ...
@@ -63,17 +66,23 @@ MARGIN_SIGMAS = 0.0
 #: The map engages on light seen on at least this many frames in a row ...
 MIN_FRAMES = 2
 #: ... when the chi-square it explains passes what noise explains by this many of its
-#: standard deviations (scenes without compact light stay below 2.5, with one exception
-#: measured: see the docs' table) ...
-DETECT_Z = 8.0
+#: standard deviations ...
+DETECT_Z = 6.0
 #: ... and the light is in one place: the scan statistic over windows of
-#: ``2 COMPACT_RADIUS + 1`` coefficients per axis above this (scenes without compact light
-#: stay below 5).
-COMPACT_Z = 5.5
+#: ``2 COMPACT_RADIUS + 1`` coefficients per axis above this. Measured on scenes without
+#: compact light (the fingerprint's, the stray-overlap sweep, the mismatch and noise sweeps'
+#: quick grids, 4 seeds), where one statistic is high the other is low: the explained at
+#: most 2.8 where the scan passes 2, the scan at most 4.1 where the explained passes 2 (the
+#: explained alone reaches 13.7, the scan alone 10.8). 8 and 5.5 engaged a blob of 3 kernel
+#: sigmas on a read-noise camera 1-3 frames later (1.6-2x the light-known error from frame 6).
+COMPACT_Z = 4.5
 COMPACT_RADIUS = 2
 #: A frame whose light disagrees with the map by this many (:func:`inconsistency`) starts it
 #: again.
 CONSISTENT_Z = 6.0
+#: A merge's frame is fitted again under the fine background only where its state passes
+#: the chi-square test of its prior at this false-alarm probability (:func:`settled`).
+SETTLED_ALPHA = 1e-6
 #: The map's knot spacing as a fraction of the coarse background's (4 kernel sigmas by
 #: default: the map's knots are one kernel sigma apart; a cubic B-spline then follows a
 #: Gaussian blob of 1.5 kernel sigmas to about 1 % of its peak).
@@ -168,7 +177,10 @@ def compact_sigmas(M: np.ndarray, P: np.ndarray, grid: tuple[int, int], radius: 
         max_windows (S - n / 2) / sqrt(5 n / 4)
 
     (a faint excess spread over the whole sensor, e.g. a pixel variance a little off, adds
-    to :func:`explained_sigmas` but not here).
+    to :func:`explained_sigmas` but not here). Only the positive part: both signs (a coarse
+    spline that took a blob overshoots about it) engaged a blob of 3 kernel sigmas on the
+    stiff mirror three frames earlier, but also one scene of the mismatch sweep without any
+    stray light.
 
     Args:
         M: the map's coefficients (nb,).
@@ -218,6 +230,30 @@ def inconsistency(Gj: np.ndarray, gj: np.ndarray, M: np.ndarray, P: np.ndarray) 
     s = np.sqrt(np.diag(S))
     chi = float(d / s @ np.linalg.lstsq(S / np.outer(s, s), d / s, rcond=None)[0])
     return (chi - n) / np.sqrt(2.0 * n)
+
+
+def settled(dx: np.ndarray, P: np.ndarray | None, alpha: float = SETTLED_ALPHA) -> bool:
+    """Whether a fit's state agrees with its prior: ``dx = x_fit - x_prior`` passes the
+    chi-square test of the prior covariance ``P``::
+
+        dx^T P^-1 dx <= chi2_n.isf(alpha)      (n = len(dx))
+
+    (a track still settling after a cold start disagrees by hundreds of sigmas; measured at
+    the merges of compact blobs on settled tracks: at most 5 of a bound of 27.6 for n = 2).
+
+    Args:
+        dx: the fit's state less the prior mean (n,).
+        P: the prior covariance (n, n), or None (no state prior: nothing to disagree with).
+        alpha: the test's false-alarm probability, in (0, 1).
+
+    Returns:
+        True when the test passes (or ``P`` is None).
+    """
+    if P is None:
+        return True
+    dx = np.asarray(dx, dtype=float)
+    d2 = float(dx @ np.linalg.lstsq(P, dx, rcond=None)[0])
+    return d2 <= float(chi2.isf(alpha, len(dx)))
 
 
 def explained_sigmas(M: np.ndarray, P: np.ndarray, G: np.ndarray) -> float:
@@ -299,6 +335,7 @@ class StaticLight:
         self.engaged = False
         self.merged = False
         self._image: np.ndarray | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def observe(self, light: np.ndarray, weights: np.ndarray) -> None:
         """Take in one frame: its residual light ``o`` (H, W) and weights ``w`` (H, W)
@@ -324,10 +361,21 @@ class StaticLight:
         self.G = self.G + Gj
         self.g = self.g + gj
         self.frames += 1
+        self._last = (Gj, gj)
         self.coefficients, self.covariance = map_solve(self.G, self.g, self.prior)
         self._image = self.basis.image(self.coefficients)
         if not self.engaged and self.frames >= MIN_FRAMES:
             self.engaged = detects(self.coefficients, self.covariance, self.G, (self.basis.nby, self.basis.nbx))
+
+    def before_last(self) -> tuple[np.ndarray, np.ndarray]:
+        """The map of the frames before the last one taken in, ``(M, P_M)`` of
+        :func:`map_solve` on ``G - G_j``, ``g - g_j``: the prior of a refit of that frame
+        (which must not count its own pixels twice); the prior's alone when it is the
+        only one."""
+        if self._last is None:
+            return map_solve(self.G, self.g, self.prior)
+        Gj, gj = self._last
+        return map_solve(self.G - Gj, self.g - gj, self.prior)
 
     @property
     def refinement(self) -> np.ndarray:

@@ -17,6 +17,7 @@ Run from the repository root::
 
     python tests/estimators/ibe/compact_blob_table.py --seeds 6            # the acceptance scenes
     python tests/estimators/ibe/compact_blob_table.py --seeds 6 --extra    # and the harder ones
+    python tests/estimators/ibe/compact_blob_table.py --seeds 6 --first-seed 6   # seeds 6-11
 
 Exit status 2 on a bad argument (named), 0 otherwise (the table is a measurement, not a test:
 ``test_compact_blobs.py`` asserts).
@@ -157,12 +158,16 @@ def scenes(extra: bool) -> dict[str, Scene]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=6, help="seeds 0..N-1 (default 6)")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0; e.g. 6: held out)")
     parser.add_argument("--extra", action="store_true", help="also the harder scenes")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be at least 1, got {args.seeds}")
-    seeds = range(args.seeds)
-    print(f"RMS output error (px) from frame {FROM_FRAME} on, {args.seeds} seeds pooled; ratios to the light known")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed must be at least 0, got {args.first_seed}")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    print(f"RMS output error (px) from frame {FROM_FRAME} on, seeds {seeds.start}-{seeds.stop - 1} pooled; "
+          "ratios to the light known")
     print("| scene | known | before | after | before/known | after/known |")
     print("|---|---|---|---|---|---|")
     t0 = time.perf_counter()

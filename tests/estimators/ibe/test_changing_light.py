@@ -19,12 +19,12 @@ import pytest
 
 from blur_env import Camera, Changing, StrayLight
 from estimators import IBE, MBE1, MomentEKF
-from estimators.ibe.background import SplineBackground, light_change
+from estimators.ibe.background import SplineBackground, light_change, light_shift, predict_light
 
 sys.path.insert(0, str(Path(__file__).parent))
 from changing_light_table import pooled_rms, scene_run  # noqa: E402
 
-SEEDS = range(6)
+SEEDS = range(12)
 
 
 @pytest.fixture(scope="module")
@@ -33,19 +33,22 @@ def clean_rms() -> float:
 
 
 ACCEPTANCE = [
-    pytest.param("drift 50 px/frame, sigma 150", marks=pytest.mark.xfail(
-        strict=False, reason="2.87x the clean error (69x before; 3.4x over 12 seeds): a start-up contest's "
-                             "two frames hold one background while the light moves (seeds 6, 11); seed 3 "
-                             "starts 1388 px off")),
-    pytest.param("edge brightening over 12 frames"),
-    pytest.param("far switching every 3 frames"),  # 1.83x (12 seeds: 1.62x; 0.83x before)
+    # 12 seeds: 1.81x with the light carried on its motion (4.96x without, 2.6-41x before)
+    pytest.param("drift 50 px/frame, sigma 150"),
+    pytest.param("edge brightening over 12 frames"),  # 1.60x
+    pytest.param("far switching every 3 frames"),  # 1.70x
+    # held-out-like: a slow wide drift (1.96x), a dimming (1.79x), a brightening over 24 frames (1.61x)
+    pytest.param("drift 10 px/frame, sigma 300"),
+    pytest.param("edge dimming over 6 frames"),
+    pytest.param("edge brightening over 24 frames"),
 ]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", ACCEPTANCE)
 def test_changing_light_within_twice_the_clean_error(scene, clean_rms):
-    """The issue's three scenes: the default IBE within 2x its clean error from frame 6 on."""
+    """The issue's three scenes and three like them: the default IBE within 2x its clean
+    error from frame 6 on, 12 seeds."""
     err, fires = pooled_rms(scene, SEEDS)
     assert fires > 0
     assert err <= 2.0 * clean_rms, f"{scene}: {err:.4f} px vs clean {clean_rms:.4f} px (x{err / clean_rms:.2f})"
@@ -70,6 +73,28 @@ def test_the_diagnostics_report_the_change():
 
 
 @pytest.mark.slow
+def test_the_drift_fails_without_carrying_the_light(clean_rms, monkeypatch):
+    """The drifting reflection with the light's motion not carried (the test's widening
+    alone, the IBE of the last session) is over 2x its clean error on these 12 seeds
+    (measured 4.96x): the carrying is what meets the bound."""
+    import estimators.ibe.estimator as module
+
+    monkeypatch.setattr(module, "predict_light", lambda background, history: None)
+    err, _ = pooled_rms("drift 50 px/frame, sigma 150", SEEDS)
+    assert err > 2.0 * clean_rms, (err, clean_rms)
+
+
+def test_a_drifting_light_is_carried_and_reported():
+    """On the drifting reflection the background's prior is carried on the light's motion
+    from the third changing frame on, and the diagnostics say so; the clean scene never is."""
+    _, diags = scene_run("drift 50 px/frame, sigma 150", 2, frames=10)
+    carried = [d.extra["background_carried"] for d in diags]
+    assert not any(carried[:3]) and sum(carried[3:]) >= 5, carried
+    _, clean = scene_run("clean", 2, frames=10)
+    assert not any(d.extra["background_carried"] for d in clean)
+
+
+@pytest.mark.slow
 def test_no_alarm_on_static_light_over_200_frames():
     """Static light (far 20 % and a blob on the path) and the clean scene, 4 seeds x 200
     frames: the test, at its false-alarm rate of 1e-6 a frame, never fires (800 frames:
@@ -88,6 +113,7 @@ def test_no_alarm_on_static_light_over_200_frames():
             us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
             est.update(world.capture(L.exposure_outputs(x, us), est.timing.tf, rng), us)
             fired += bool(est.diagnostics.extra.get("background_changed"))
+            fired += bool(est.diagnostics.extra.get("background_carried"))
             x = L.next_start(x, us)
         rng_states.append(fired)
     assert sum(rng_states) == 0, rng_states
@@ -166,6 +192,40 @@ def test_a_hidden_region_takes_the_change_seen_about_it():
     out = _extend_hidden(near, seen)
     assert np.all(out[0, 12:18] == 9.0) and np.array_equal(out[seen], near[seen])
     assert np.array_equal(_extend_hidden(far, np.ones_like(seen)), far)
+
+
+def _spline(bg, image):
+    return np.linalg.solve(bg.gram_unit, bg.project(image))
+
+
+@pytest.mark.parametrize("shape, shift", [((1, 800), (0.0, 37.3)), ((1, 800), (0.0, -90.0)),
+                                          ((64, 80), (-4.6, 7.2)), ((64, 80), (9.0, -3.5))])
+def test_the_light_shift_is_the_displacement(shape, shift):
+    """A Gaussian light moved by ``shift``: the cross-correlation's peak finds it to a tenth
+    of a pixel (on a row, y is 0)."""
+    H, W = shape
+    yy, xx = np.mgrid[:H, :W].astype(float)
+    blob = lambda cy, cx: 300.0 * np.exp(-0.5 * ((yy - cy) ** 2 + (xx - cx) ** 2) / (0.1 * W) ** 2)  # noqa: E731
+    cy, cx = (0.0 if H == 1 else H / 2), W / 2
+    found = light_shift(blob(cy, cx), blob(cy + shift[0], cx + shift[1]))
+    np.testing.assert_allclose(found, shift, atol=0.1)
+
+
+def test_the_forecast_carries_a_drift_and_a_ramp():
+    """A light drifting at a constant velocity and one brightening linearly: the forecast
+    from three frames misses the fourth by under 5 % of the frame's change, its standard
+    deviation under 10 % of it; a light switched on (nothing, then on, on) gets no forecast."""
+    bg = SplineBackground((1, 1600), 60.0)
+    x = np.arange(1600.0)[None]
+    for frames in ([333 * np.exp(-0.5 * ((x - 400 - 50 * j) / 150) ** 2) for j in range(4)],
+                   [333 * j / 12 * np.exp(-0.5 * (x / 350) ** 2) for j in range(1, 5)]):
+        cs = [_spline(bg, f) for f in frames]
+        out = predict_light(bg, tuple(cs[:3]))
+        change = np.abs(bg.image(cs[3]) - bg.image(cs[2])).max()
+        assert out is not None and np.abs(bg.image(out.mean) - bg.image(cs[3])).max() < 0.05 * change
+        assert np.sqrt(out.extra_variance.max()) < 0.1 * change
+    on = _spline(bg, 200 * np.exp(-0.5 * (x / 90) ** 2))
+    assert predict_light(bg, (0 * on, on, on)) is None
 
 
 def test_nothing_seen_never_fires():

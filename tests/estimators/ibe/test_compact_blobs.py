@@ -31,6 +31,7 @@ from estimators.ibe.static_light import (
     inconsistency,
     map_solve,
     refinement,
+    settled,
     spacing_of,
     streak_free_weights,
 )
@@ -166,6 +167,42 @@ def test_map_solve_is_the_information_weighted_mean():
                                atol=1e-8)
 
 
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), frames=st.integers(1, 4))
+def test_before_last_is_the_map_of_the_frames_before(seed, frames):
+    """``before_last()`` (a refit's prior) is, to rounding, the map of a second StaticLight
+    fed every frame but the last; with one frame, the prior's alone (M = 0, P = Lambda^-1)."""
+    rng = np.random.default_rng(seed)
+    a, b = StaticLight(COARSE, 30.0, 10.0), StaticLight(COARSE, 30.0, 10.0)
+    for j in range(frames):
+        o, w = _blob_row(peak=20.0) + rng.normal(0.0, 10.0, (1, 1600)), _mask(rng)
+        a.observe(o, w)
+        if j < frames - 1:
+            b.observe(o, w)
+    M, P = a.before_last()
+    M0, P0 = (b.coefficients, b.covariance) if frames > 1 else (np.zeros_like(M), np.linalg.inv(a.prior))
+    np.testing.assert_allclose(P, P0, rtol=1e-6, atol=1e-9 * np.max(np.abs(P0)))
+    np.testing.assert_allclose(M, M0, rtol=1e-6, atol=1e-6 * max(np.max(np.abs(M0)), 1.0))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4), scale=st.floats(0.2, 3.0))
+def test_settled_is_the_chi_square_test_of_the_prior(seed, n, scale):
+    """``settled(dx, P)`` is ``dx^T P^-1 dx <= chi2_n.isf(1e-6)``: a step along any direction
+    ``scale`` times the bound's Mahalanobis radius passes exactly when ``scale <= 1``; no
+    prior (None) always passes."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + 0.1 * np.eye(n)
+    u = rng.normal(size=n)
+    u *= np.sqrt(chi2.isf(1e-6, n) / float(u @ np.linalg.solve(P, u)))  # on the bound
+    if abs(scale - 1.0) > 1e-6:
+        assert settled(scale * u, P) == (scale < 1.0)
+    assert settled(1e6 * u, None)
+
+
 # ---------------------------------------------------------------------------------------------
 # the IBE with it (known trajectories, read-noise camera)
 # ---------------------------------------------------------------------------------------------
@@ -259,6 +296,38 @@ def test_take_over_from_a_merged_ibe_goes_on_bit_for_bit():
         np.testing.assert_array_equal(a.P_post, b.P_post)
 
 
+def test_the_merging_frame_is_refitted_and_batches_as_alone():
+    """The frame that merges the map is fitted again under the fine background (its
+    ``static_refit`` diagnostic True, on no other frame); three IBEs updated together
+    (``update_many``, their solves batched, the refit's among them) give what each gives
+    alone, to rounding."""
+    from estimators.core.batch import update_many
+
+    light = StrayLight(peak=300.0, center=(850.0, 0.0), sigma=30.0)
+    world = Camera(**READ, stray_light=light)
+    alone = [IBE(camera=Camera(**READ)) for _ in range(3)]
+    together = [IBE(camera=Camera(**READ)) for _ in range(3)]
+    rng = np.random.default_rng(11)
+    L, tf = alone[0].lifted, alone[0].timing.tf
+    xs = [np.zeros(2) for _ in range(3)]
+    for e in alone + together:
+        e.reset(x0=np.zeros(2))
+    refits = [[] for _ in range(3)]
+    for _ in range(10):
+        us = [rng.normal(0.0, 20.0, (alone[0].timing.frame_steps, 1)) for _ in range(3)]
+        Ys = [world.capture(L.exposure_outputs(x, u), tf, rng) for x, u in zip(xs, us, strict=True)]
+        single = [e.update(Y, u) for e, Y, u in zip(alone, Ys, us, strict=True)]
+        batched = update_many(together, Ys, us)
+        for i in range(3):
+            np.testing.assert_allclose(batched[i], single[i], rtol=1e-7, atol=1e-9)
+            refits[i].append(alone[i].diagnostics.extra.get("static_refit"))
+            assert together[i].diagnostics.extra.get("static_refit") == refits[i][-1]
+        xs = [L.next_start(x, u) for x, u in zip(xs, us, strict=True)]
+    for i in range(3):
+        assert alone[i]._static.merged
+        assert refits[i].count(True) == 1 and refits[i].count(False) == 0, refits[i]
+
+
 def test_clean_frames_keep_the_ibe_bit_for_bit():
     """Without compact light the map never engages and the IBE is the IBE without it, bit for
     bit (the fingerprint's promise, on a scene of its own)."""
@@ -278,15 +347,10 @@ def test_clean_frames_keep_the_ibe_bit_for_bit():
 
 SEEDS = range(6)
 TARGET = 1.5
-#: measured with 6 seeds x 12 frames, frames 6-12, when written (after / known; before / known)
-ACCEPTANCE_FAILING: dict = {
-    ("paper FSM", "read noise", 3.0): "1.57x (before: 4.67x): the blob stays under the streak on the early "
-                                      "frames of some seeds, the map merges at frames 2-6",
-    ("stiff FSM", "default", 2.0): "1.92x (before: 15.1x): one seed merges at frame 6, its next two frames "
-                                   "carry the bias of the frames before",
-    ("stiff FSM", "read noise", 3.0): "1.98x (before: 3.48x): the coarse background absorbs most of a wide "
-                                      "blob, the residual shows it late (merges at frames 2-7)",
-}
+#: checks the estimator does not pass yet, each with its figure (after / known) when written:
+#: none since the refit at the merge and the earlier detection (6 seeds, frames 6-12: 1.07-1.28x;
+#: before them 1.07-1.98x, three of eight over the target)
+ACCEPTANCE_FAILING: dict = {}
 ACCEPTANCE = [(plant, cam, w) for plant in ("paper FSM", "stiff FSM") for cam in ("default", "read noise")
               for w in (2.0, 3.0)]
 
@@ -318,3 +382,28 @@ def test_compact_blob_costs_a_fraction_of_what_it_did(plant, cam):
     scene = Scene(plant, cam, blob(2.0))
     before, after = pooled(scene, SEEDS, "before"), pooled(scene, SEEDS, "after")
     assert after <= 0.25 * before, f"{after:.4f} px vs {before:.4f} px without the map"
+
+
+#: held-out seeds (the acceptance's are 0-5): what the refit and the earlier detection must hold
+#: beyond the scenes they were measured on
+HELD_OUT = range(6, 12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("plant", "cam", "width"), [
+    pytest.param("stiff FSM", "default", 2.0, id="stiff FSM-default-2 sigma"),
+    pytest.param("stiff FSM", "read noise", 2.0, id="stiff FSM-read noise-2 sigma"),
+    pytest.param("stiff FSM", "default", 3.0, id="stiff FSM-default-3 sigma", marks=pytest.mark.xfail(
+        strict=False, reason="1.67x (before: 1.66x): seeds 6 and 11 show the blob only from frames 7-8 (the "
+                             "coarse background takes most of it; its residual's positive part stays low)")),
+    pytest.param("stiff FSM", "read noise", 3.0, id="stiff FSM-read noise-3 sigma", marks=pytest.mark.xfail(
+        strict=False, reason="1.60x (before: 2.36x): as the default camera's, the blob shows late")),
+])
+def test_compact_blob_on_held_out_seeds(plant, cam, width):
+    """Seeds 6-11: the default IBE within 1.5x the light known from frame 6 on (measured when
+    written: 1.37x and 1.08x; before the refit and the earlier detection 1.59x and 1.16x; the
+    refit without the settled-track test 2.7x on the read-noise scene, a cold start's
+    unsettled frame refitted into another minimum)."""
+    scene = Scene(plant, cam, blob(width))
+    known, after = pooled(scene, HELD_OUT, "known"), pooled(scene, HELD_OUT, "after")
+    assert after <= TARGET * known, f"{after:.4f} px vs {known:.4f} px known (x{after / known:.2f})"

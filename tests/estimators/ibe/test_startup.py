@@ -7,9 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blur_env import Plant, Timing
-from estimators import lift
+from blur_env import Camera, Plant, Timing
+from estimators import IBE, lift
+from estimators.ibe import GaussNewtonSettings
 from estimators.ibe import startup as su
+from estimators.ibe.problem import Entry, WindowProblem
+from estimators.ibe.solver import GaussNewton, SolveRequest
 
 
 @pytest.fixture(scope="module")
@@ -196,3 +199,108 @@ def test_binned_scores_without_the_smoother_are_the_plain_residual():
     measured = plain.predict(positions[:1])[0] + rng.normal(0, 1, plain.nbins)
     np.testing.assert_allclose(with_bg.scores(positions, measured, smooth=False), plain.scores(positions, measured))
     assert not np.allclose(with_bg.scores(positions, measured), plain.scores(positions, measured))
+
+
+def _lag_map():
+    """A stiff mirror (3x the paper's frequency) behind a 50 /s lag: the exposed-output map
+    of its three states, (Ne, 3), and the inputs' part of a path."""
+    plant = Plant(A=[[0.0, -3600.0, 1.0], [1.0, -1.8, 0.0], [0.0, 0.0, -50.0]], B=[[0.0], [0.0], [50.0]],
+                  C=[[0.0, 900.0, 0.0]])
+    lifted = lift(plant, Timing())
+    us = np.random.default_rng(3).normal(0.0, 20.0, (Timing().frame_steps, 1))
+    return lifted.O[0][:, :3], lifted.input_outputs(us)[:, 0]
+
+
+LAG_MAP = _lag_map()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-300.0, 300.0), st.floats(5.0, 500.0))
+def test_moment_shell_states_have_the_asked_mean_and_spread(mean, std):
+    """Every shell state's path ``O x + c`` has the asked mean, and its standard deviation
+    is ``f std`` for ``f`` on the radii's grid from SHELL_LOW to SHELL_HIGH (or the least a
+    path of that mean can have, where that is more): the set the frame's first two moments
+    allow."""
+    O, c = LAG_MAP
+    spacing = 15.0
+    P = su.moment_shell(O, c, mean, std**2, spacing) @ O.T + c
+    np.testing.assert_allclose(P.mean(axis=1), mean, atol=1e-6 * (abs(mean) + std))
+    least = float((su.moment_shell(O, c, mean, 0.0, spacing) @ O.T + c).std(axis=1).max())
+    count = int(np.clip(np.ceil((su.SHELL_HIGH - su.SHELL_LOW) * std / spacing) + 1, 3, su.SHELL_MAX_RADII))
+    want = np.maximum(np.linspace(su.SHELL_LOW, su.SHELL_HIGH, count) * std, least)
+    got = P.std(axis=1)
+    nearest = np.min(np.abs(got[:, None] - want[None, :]), axis=1)
+    assert nearest.max() <= 1e-6 * want.max()
+    assert got.max() == pytest.approx(want.max(), rel=1e-6)
+
+
+def test_moment_shell_points_are_the_named_spacing_apart_along_the_circle():
+    """Three states an axis: each radius's points lie on a circle in the mean's plane,
+    neighbours ``2 pi r / count`` apart in RMS path (``r`` the radius's spread above the
+    least), ``count`` at least ``2 pi r / spacing`` (within the named bounds)."""
+    O, c = LAG_MAP
+    X = su.moment_shell(O, c, 10.0, 200.0**2, spacing=15.0)
+    P = X @ O.T + c
+    s = np.round(P.std(axis=1), 6)
+    for level in np.unique(s):
+        ring = P[s == level]
+        step = np.sqrt(np.mean((ring[1:] - ring[:-1]) ** 2, axis=1))
+        assert np.ptp(step) < 1e-6 * step.max()  # evenly spaced
+        assert step.max() <= 15.0 * (1 + 1e-9) or len(ring) == su.SHELL_MAX_DIRECTIONS
+
+
+def test_descend_never_raises_a_score_and_finds_a_quadratic_minimum():
+    """:func:`descend` keeps a move only where it lowers the score: on a quadratic bowl
+    every state ends lower than it began, and near the minimum at the finest scale."""
+    rng = np.random.default_rng(0)
+    target = np.array([1.0, -2.0, 0.5])
+    X0 = target + rng.normal(0.0, 3.0, (20, 3))
+
+    def score(X):
+        return np.sum((X - target) ** 2, axis=1)
+
+    moves = np.vstack([np.eye(3), -np.eye(3)])
+    X, value = su.descend(X0, score, moves, [2.0, 1.0, 0.5, 0.25, 0.125], rounds=20)
+    assert np.all(value <= score(X0))
+    np.testing.assert_allclose(value, score(X))
+    assert np.max(np.abs(X - target)) <= 0.125
+
+
+def test_linear_histogram_keeps_every_step_and_matches_bin_centres():
+    """The shared (cloud-in-cell) histogram puts each step's unit weight in the bins, split
+    by nearness: a step at a bin centre is that bin's alone (as the plain histogram's), one
+    between two centres shares itself linearly."""
+    b = su.BinnedProfile(100, 10.0, 3.0, 1.0)
+    centres = -0.5 + 10.0 * (np.arange(b.nbins) + 0.5)
+    at = centres[[2, 5, 5, 7]][None, :]
+    np.testing.assert_allclose(b._histogram(at, linear=True), b._histogram(at))
+    mid = np.array([[centres[3] + 2.5]])  # a quarter of the way from bin 3 to bin 4
+    h = b._histogram(mid, linear=True)[0, 1:-1]
+    np.testing.assert_allclose(h[[3, 4]], [0.75, 0.25])
+    paths = np.random.default_rng(1).uniform(0.0, 99.0, (5, 40))
+    np.testing.assert_allclose(b._histogram(paths, linear=True).sum(axis=1), 40.0)
+
+
+def test_a_coarse_solve_with_a_radius_of_its_own_stops_within_it():
+    """The shell's fits (``coarse=SHELL_FIT_NEAR``): ``coarse`` a number, the solve stops
+    within that many standard deviations (the state's steps alone, as a coarse one): it
+    iterates at least as long as the coarse solve (``near``, 10) and its cost lies between
+    that one's and the fine one's (which moves the background too); its requests batch
+    apart from plain coarse ones (a radius of 1 is not ``True``)."""
+    rng = np.random.default_rng(0)
+    est = IBE(camera=Camera(), weighting="uniform")
+    us = rng.normal(0.0, 20.0, (est.timing.frame_steps, 1))
+    theta = np.array([0.3, -0.05])
+    frame = est.camera.capture(est.lifted.exposure_outputs(theta, us), est.timing.tf, rng)
+    p = WindowProblem(est.model, [Entry(frame, us, None, None)], None, None)
+    c = np.concatenate([rng.normal(0.0, 1.0, est.nb), rng.normal(0.0, 0.05, est.nn)])
+    far = theta + np.array([0.22, 0.004])
+    fine = GaussNewton(p, GaussNewtonSettings()).run([far], [c])[0]
+    coarse = GaussNewton(p, GaussNewtonSettings(), coarse=True).run([far], [c])[0]
+    tight = GaussNewton(p, GaussNewtonSettings(), coarse=0.5).run([far], [c])[0]
+    assert tight.converged and tight.iterations >= coarse.iterations
+    assert fine.cost - 1e-9 <= tight.cost <= coarse.cost + 1e-9
+    np.testing.assert_array_equal(tight.c, c)
+    window = [Entry(np.zeros(est.camera.shape), np.zeros((est.timing.frame_steps, 1)), None, None)]
+    keys = {SolveRequest(est.model, window, far, c, None, None, k).batch_key() for k in (True, 1.0, 3.0, False)}
+    assert len(keys) == 4
