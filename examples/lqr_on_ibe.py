@@ -41,7 +41,7 @@ def main():
     tones = DisturbanceModel(frequencies=(5.0, 12.0))
     for name, policy in [
         ("no control", ZeroPolicy(env)),
-        ("camera-rate integrator", FrameRatePolicy(env)),
+        ("tuned camera loop (tones notched)", FrameRatePolicy(env, tones)),
         ("LQR on the IBE", LQRPolicy(env, IBE.from_env(env))),
         ("LQR on the IBE with the tones modelled", LQRPolicy(env, IBE.from_env(env, disturbance=tones))),
     ]:

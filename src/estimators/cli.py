@@ -3,6 +3,7 @@
   blur-env compare                  the paper's Sec. IX-C: MBE1, MBE2, IBE on 5 seeds (Fig. 9-11)
   blur-env sweep NAME [--quick]     stray-far, stray-overlap, noise, mismatch or stray-motion; joblib or --scheduler
   blur-env control                  closed-loop pointing: LQR on IBE/EKF/MBE1, the oracle, a camera loop
+  blur-env analyze                  the loops' sensitivities, disturbance rejection and margins
   blur-env train --steps 40000      PPO on the moment EKF's fast-rate state; control --policy evaluates it
   blur-env simulate                 one episode, its frames as a picture
   blur-env record --out run.npz     a recording from the simulator, truth included
@@ -13,7 +14,7 @@
 Every command that builds a world takes --config FILE.toml (docs/config.md).
 
 Outputs, one rule for every command:
-  compare, sweep, control, train and simulate write their results into the directory
+  compare, sweep, control, analyze, train and simulate write their results into the directory
   --out DIR (default ./COMMAND; sweep: ./sweep-NAME), made with its parents. --out ''
   writes nothing (train needs a directory). DIR/manifest.json is written last: the
   files with their sizes and sha256, the command line and the blur-env version; a
@@ -52,7 +53,9 @@ SWEEPS = ("stray-far", "stray-overlap", "noise", "mismatch", "stray-motion")  # 
 SWEEP_ESTIMATORS = ("mbe1", "mbe2", "ibe", "ibe_plain", "ibe_frame", "ibe_fixed", "ibe_id")  # experiments.sweeps
 QUICK_FRAMES = 12  # experiments.sweeps.QUICK_FRAMES
 SCENARIOS = ("none", "vibration", "drift", "band_limited")  # experiments.scenarios.SCENARIOS
-CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
+CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d",
+               "integrator", "ekf_classical")  # experiments.closed_loop.CONTROLLERS
+ANALYZED = tuple(c for c in CONTROLLERS if c != "zero")  # the loops analyze takes (zero has none)
 ALGOS = ("ppo", "sac")  # experiments.training
 TRAIN_ESTIMATORS = ("ibe", "ekf", "mbe1")
 DEFAULT_STEPS = 40_000
@@ -73,6 +76,7 @@ OUTPUT_NAMES = {
     "compare": ("results.json", "fig9_output.png", "fig10_cost.png", "fig11_errors.png"),
     "sweep": ("results.csv", "config.json", "sweep_{name}.png"),
     "control": ("results.json", "control.png"),
+    "analyze": ("results.json", "analyze.png"),
     "train": ("model.zip", "vecnormalize.pkl", "config.json"),  # and the directory tb/
 }
 POLICY_FILES = ("model.zip", "vecnormalize.pkl", "config.json")  # what control --policy reads
@@ -441,6 +445,72 @@ def _control(args, parser) -> int:
         return _nothing_written(args)
     return _write_results("control", args, {"results.json": _json(result) + "\n"},
                           lambda d: [control_figure(result, d)])
+
+
+# analyze -----------------------------------------------------------------------------------
+def _analyze(args, parser) -> int:
+    kwargs = {} if not args.config else _setup(parser, args)
+    if kwargs:
+        _check_world(parser, kwargs)
+    axes = _model_of(kwargs)[3] if kwargs else 1
+    if args.axis >= axes:
+        parser.error(f"--axis {args.axis}: the world has {axes} axis(es), so --axis must be below {axes}")
+    out = _results_dir(parser, args, OUTPUT_NAMES["analyze"])
+    import gymnasium as gym
+
+    import blur_env  # noqa: F401  (registers the tasks)
+
+    from .control.analysis import analysis_figure, loop_analysis
+    from .experiments.closed_loop import make_policy
+    from .experiments.scenarios import MODELS, SCENARIOS
+
+    t0 = time.perf_counter()
+    analyses, refused = [], {}
+    try:
+        env = gym.make("TipTiltMirror-v0", **{**kwargs, "disturbance": SCENARIOS[args.scenario]})
+    except ValueError as exc:
+        return _run_failed("analyze", args, exc)
+    for name in args.controllers:
+        # a loop without a linear model (an estimator whose model the centroid does not
+        # detect) or a design that misses its margins is reported, not fatal to the others
+        try:
+            analyses.append(loop_analysis(env, make_policy(name, env, MODELS[args.scenario]), axis=args.axis))
+        except ValueError as exc:
+            refused[name] = str(exc)
+    if not analyses:
+        print(f"blur-env analyze: no loop could be analyzed: {refused}", file=sys.stderr)
+        return 1
+    model = MODELS[args.scenario]
+    tones = tuple(model.frequencies) if model is not None else ()
+    result = {
+        "config": {"scenario": args.scenario, "disturbance": repr(SCENARIOS[args.scenario]),
+                   "disturbance_model": repr(model), "axis": args.axis, "controllers": list(args.controllers),
+                   "seconds": round(time.perf_counter() - t0, 3)},
+        "loops": {a.name: a.to_dict() for a in analyses},
+        "not_analyzed": refused,
+    }
+    report = _report(args)
+    print(f"{'loop':15s}{'GM dB':>8s}{'PM deg':>8s}{'delay s':>9s}{'|S| min':>9s}{'|S| max':>9s}  stable, model",
+          file=report)
+
+    def fmt(v, spec):
+        return "inf" if v is None else format(v, spec)
+
+    for a in analyses:
+        m = a.margins.to_dict()
+        print(f"{a.name:15s}{fmt(m['gain_margin_db'], '.1f'):>8s}{fmt(m['phase_margin_deg'], '.0f'):>8s}"
+              f"{fmt(m['delay_margin_s'], '.3f'):>9s}{a.rejection.min():>9.3f}{a.rejection.max():>9.2f}  "
+              f"{a.stable}, {'exact' if a.exact else 'linearized'}", file=report)
+    for name, why in refused.items():
+        print(f"{name:15s}not analyzed: {why}", file=report)
+    if args.json:
+        print(_json(result))
+    if out is None:
+        return _nothing_written(args)
+    title = f"disturbance rejection at the fast rate, scenario {args.scenario}, axis {args.axis}"
+    return _write_results("analyze", args, {"results.json": _json(result) + "\n"},
+                          lambda d: [analysis_figure(analyses, os.path.join(d, "analyze.png"), tones_hz=tones,
+                                                     title=title)])
 
 
 # train -------------------------------------------------------------------------------------
@@ -1003,6 +1073,20 @@ def _add_control(sub) -> None:
     _output_options(ctl, "control", "results.json, the figure")
 
 
+def _add_analyze(sub) -> None:
+    ana = _sub(sub, "analyze", "the loops' sensitivities, disturbance rejection and margins (python-control)")
+    _config_option(ana)
+    ana.add_argument("--scenario", choices=SCENARIOS, default="vibration",
+                     help="the disturbance whose model the loops get (the tones notched or estimated)")
+    ana.add_argument("--controllers", type=_names(ANALYZED), default=list(ANALYZED),
+                     help=f"comma-separated, of {','.join(ANALYZED)} (default: all)")
+    ana.add_argument("--axis", type=_count(0, 1), default=0, help="the axis analyzed, 0 or 1")
+    ana.add_argument("--out", default="analyze", metavar="DIR",
+                     help="results directory, made with its parents: results.json, the figure and manifest.json; "
+                          "'' writes nothing")
+    ana.add_argument("--json", action="store_true", help="print the results as JSON on stdout (the table on stderr)")
+
+
 def _add_train(sub) -> None:
     trn = _sub(sub, "train", "train a stable-baselines3 agent on an estimator's fast-rate state")
     trn.add_argument("--algo", choices=ALGOS, default="ppo", help="the algorithm: " + ", ".join(ALGOS))
@@ -1148,7 +1232,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="blur-env", description=__doc__, formatter_class=_HelpFormatter)
     parser.add_argument("--version", action=_VersionAction, help="print blur-env's version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_compare, _add_sweep, _add_control, _add_train, _add_simulate, _add_files):
+    for add in (_add_compare, _add_sweep, _add_control, _add_analyze, _add_train, _add_simulate, _add_files):
         add(sub)
     return parser
 
@@ -1253,8 +1337,8 @@ def _warning_printer(command: str, default: Callable) -> Callable:
 
 
 _COMMANDS = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-             "identify": _identify, "config": _config_command, "control": _control, "train": _train,
-             "simulate": _simulate}
+             "identify": _identify, "config": _config_command, "control": _control, "analyze": _analyze,
+             "train": _train, "simulate": _simulate}
 
 
 def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:

@@ -1,13 +1,26 @@
-"""Baselines: no control, and the plain camera loop (an integrator on the frame centroid)."""
+"""Baselines: no control, and camera loops on the frame centroid.
+
+:class:`CentroidPolicy` is the camera loop's machinery (the centroid of each frame, a
+discrete controller per axis updated on it, its command held between frames); its
+controllers are :class:`IntegratorPolicy`'s plain integrator (``integrator`` in
+``blur-env control``) and the tuned :class:`~estimators.control.classical.FrameRatePolicy`
+(``frame_rate``).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import control
 import gymnasium as gym
 import numpy as np
 
+from blur_env.errors import InvalidValueError
+from blur_env.validation import number
+
 from .policy import Policy
 
-__all__ = ["FrameRatePolicy", "ZeroPolicy"]
+__all__ = ["CentroidPolicy", "IntegratorPolicy", "ZeroPolicy"]
 
 
 class ZeroPolicy(Policy):
@@ -22,33 +35,48 @@ class ZeroPolicy(Policy):
         return self._zero
 
 
-class FrameRatePolicy(Policy):
-    """What a plain camera loop does: an integrator on the image centroid, updated once per frame.
+class CentroidPolicy(Policy):
+    """A camera loop: a discrete controller per axis on the frame centroid, updated once per frame.
 
     On each new frame, ``m = sum eta (Y - b)+ / sum (Y - b)+ - eta0`` (the centroid of the
-    light above the known background ``b``, in px from the rest position) and
-    ``u <- u - g m / G0`` with ``G0`` the plant's DC gain per axis and ``g`` the loop gain per
-    frame; ``u`` is held between frames. The default ``g = 0.2`` removes a constant offset in about
-    ten frames; at 0.5 the steps of ``u`` ring the paper's lightly damped mirror (3.2 Hz, damping
-    0.015) so hard that the loop is worse than none.
+    light above the known background ``b``, in px from the rest position) and per axis
+    ``c = Cc xc + Dc m``, ``xc <- Ac xc + Bc m`` (the controller at the frame period, from
+    the centroid to the normalized action); ``c`` is held between frames (and through a
+    frame without light).
+
+    Args:
+        env: the env.
+        controllers: one SISO ``control.StateSpace`` per axis, ``dt`` the frame period.
+
+    Raises:
+        InvalidValueError: not one SISO controller per axis at the frame period (field
+            ``controllers``).
     """
 
-    name = "frame_rate"
+    name = "centroid"
 
-    def __init__(self, env: gym.Env, gain: float = 0.2):
+    def __init__(self, env: gym.Env, controllers: Sequence[control.StateSpace]):
         base = env.unwrapped
-        self.gain = float(gain)
         self.axes = base.axes
+        controllers = list(controllers)
+        Ts = base.timing.frame_period
+        if len(controllers) != self.axes or any(
+                not isinstance(c, control.StateSpace) or c.ninputs != 1 or c.noutputs != 1
+                or not np.isclose(float(c.dt), Ts, rtol=1e-9) for c in controllers):
+            raise InvalidValueError(
+                f"controllers must be {self.axes} SISO control.StateSpace systems with dt = {Ts!r} (the frame "
+                f"period), got {controllers!r}", "controllers")
+        self.controllers = tuple(controllers)
+        self._ss = [tuple(np.asarray(m, float) for m in control.ssdata(c)) for c in controllers]
         self._center = np.asarray(base.camera.kernel.center, float)[: self.axes]
         self._background = np.asarray(base.camera.baseline, float)
-        self._dc = np.array([p.dc_gain() for p in base.plants])
-        self._scale = np.asarray(base.action_scale, float)
         H, W = base.camera.shape
         self._cols, self._rows = np.arange(W, dtype=float), np.arange(H, dtype=float)
         self.reset()
 
     def reset(self) -> None:
-        self.u = np.zeros(self.axes)
+        self._xc = [np.zeros(A.shape[0]) for A, *_ in self._ss]
+        self.c = np.zeros(self.axes)
 
     def centroid(self, image: np.ndarray) -> np.ndarray | None:
         """The light's centroid minus eta0 (axes,), or None for a frame without light."""
@@ -63,5 +91,42 @@ class FrameRatePolicy(Policy):
         if obs["new_frame"]:
             m = self.centroid(obs["image"])
             if m is not None:
-                self.u = self.u - self.gain * m / self._dc
-        return self.u / self._scale
+                for a, (A, B, C, D) in enumerate(self._ss):
+                    self.c[a] = float(C[0] @ self._xc[a]) + float(D[0, 0]) * m[a]
+                    self._xc[a] = A @ self._xc[a] + B[:, 0] * m[a]
+        return self.c
+
+
+class IntegratorPolicy(CentroidPolicy):
+    """The plain camera loop: an integrator on the centroid, ``u <- u - g m / G0`` per frame.
+
+    ``G0`` the plant's DC gain per axis, ``g`` the loop gain per frame, ``u`` the physical
+    input held between frames (``c = u / action_scale``): ``-K(z) = -(g / (G0 s)) z / (z - 1)``.
+    The default ``g = 0.2`` removes a constant offset in about ten frames; its loop on the
+    paper's lightly damped mirror (3.2 Hz, damping 0.015, seen by the frames at its 0.68 Hz
+    alias) has a gain margin of 5.5 dB, below the tuned loop's 6 dB, and rings
+    (``blur-env analyze``); it is worse than no control on three of ``blur-env control``'s
+    four scenarios: a strawman beside the tuned ``frame_rate``.
+
+    Args:
+        env: the env.
+        gain: ``g``, the loop gain per frame (> 0).
+
+    Raises:
+        InvalidValueError: ``gain`` not positive and finite; a plant of zero or infinite DC gain.
+    """
+
+    name = "integrator"
+
+    def __init__(self, env: gym.Env, gain: float = 0.2):
+        base = env.unwrapped
+        self.gain = number("gain", gain, positive=True)
+        dc = np.array([p.dc_gain() for p in base.plants], float)
+        if not np.all(np.isfinite(dc) & (dc != 0)):
+            raise InvalidValueError(f"plant: the integrator needs a finite, nonzero DC gain, got {dc.tolist()}",
+                                    "plant")
+        scale = np.broadcast_to(np.asarray(base.action_scale, float), (base.axes,))
+        Ts = base.timing.frame_period
+        # c(j) = xc - k m, xc <- xc - k m (xc = c(j - 1)), k = g / (G0 s)
+        ks = self.gain / (dc * scale)
+        super().__init__(env, [control.ss([[1.0]], [[-k]], [[1.0]], [[-k]], Ts) for k in ks])

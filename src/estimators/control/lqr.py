@@ -9,6 +9,12 @@ the gain minimizes ``sum_k x^T Q x + u^T R u``:
 ``P`` from ``scipy.linalg.solve_discrete_are``. The weights follow the env's reward:
 ``Q = C^T C / sigma^2`` (pointing error in spot radii) and ``R = rho / action_scale^2`` per
 axis (``rho`` per unit of normalized action squared).
+
+The actuator's limit: the env clips the normalized action to ``[-1, 1]``. With
+``saturation="antiwindup"`` (the default) both policies add the model-recovery anti-windup
+of :mod:`~estimators.control.constrained`, which equals the plain law while nothing
+saturates and keeps the clipped loop out of the limit cycle the plain ``sat(-K x)`` falls
+into; ``saturation=None`` is the plain law, clipped.
 """
 
 from __future__ import annotations
@@ -18,19 +24,26 @@ import numpy as np
 from gymnasium import spaces
 from scipy.linalg import solve_discrete_are
 
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.plant import discretize, stack_axes
 from blur_env.validation import integer, number
 
 from ..core.base import Estimator
 from ..wrappers.single import FastStateObservation
+from .constrained import LEVEL_STEP, antiwindup_ladder, antiwindup_rung, antiwindup_step, demand_cutoff, held_model
 from .policy import Policy
 
-__all__ = ["LQRPolicy", "OracleLQR", "TrueStateObservation", "dlqr", "pointing_weights"]
+__all__ = ["SATURATION", "LQRPolicy", "OracleLQR", "TrueStateObservation", "dlqr", "pointing_weights"]
 
 # normalized action^2 per (spot radius)^2 of error: at 1e-4 the loop saturates the actuator
 # most of the time under the vibration task (and cancels nothing); 1e-2 leaves it room
 DEFAULT_RHO = 1e-2
+#: the ways a policy handles the actuator's limit (``saturation=``), the default first; None:
+#: the plain law, clipped by the env
+SATURATION = ("antiwindup", None)
+#: the anti-windup's xi counts as recovered (is set to zero) once the plain law's response to
+#: it, |K xi|, is below this share of full scale
+_XI_RESOLUTION = 1e-9
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -57,6 +70,20 @@ def pointing_weights(env: gym.Env, rho: float = DEFAULT_RHO) -> tuple[np.ndarray
     return A, B, Q, R
 
 
+def check_saturation(saturation) -> str | None:
+    """``saturation`` checked: one of :data:`SATURATION`.
+
+    Raises:
+        InvalidInputError: not a string or None.
+        InvalidValueError: a string that is not a known option.
+    """
+    if saturation is not None and not isinstance(saturation, str):
+        raise InvalidInputError(f"saturation must be 'antiwindup' or None, got {saturation!r}", "saturation")
+    if saturation not in SATURATION:
+        raise InvalidValueError(f"saturation must be 'antiwindup' or None, got {saturation!r}", "saturation")
+    return saturation
+
+
 class _LQR(Policy):
     """``a = (-K x - G w_hat) / action_scale`` on the state the wrapped env observes.
 
@@ -64,9 +91,17 @@ class _LQR(Policy):
     :class:`~estimators.DisturbanceModel`: the observation ``{"plant": x, "disturbance": d}``)
     the estimated disturbance input ``w_hat = h^T d`` per axis is cancelled through the
     input: ``G = (B^T B)^-1 B^T Bw`` per axis (1 when it enters where the input does).
+
+    With ``saturation="antiwindup"`` the law is the anti-windup's
+    (:mod:`~estimators.control.constrained`): ``u_lin = -K (x - xi) - G w_hat``,
+    ``u = sat(u_lin - K_aw xi)``, ``xi <- A_M xi + B_M (u - u_lin)``, with ``K_aw`` per
+    axis the rung of the gain ladder the high-passed demand's running median :attr:`level`
+    picks (:attr:`rung`); ``xi``, the level and the rung are zero at :meth:`reset`. The same
+    as the plain law while nothing saturates.
     """
 
-    def __init__(self, env: gym.Env, rho: float = DEFAULT_RHO):
+    def __init__(self, env: gym.Env, rho: float = DEFAULT_RHO, saturation: str | None = "antiwindup"):
+        self.saturation = check_saturation(saturation)
         A, B, Q, R = pointing_weights(env, rho)
         self.K = dlqr(A, B, Q, R)
         self.nx = A.shape[0]
@@ -75,14 +110,87 @@ class _LQR(Policy):
         self._G = np.array([float(np.linalg.lstsq(np.asarray(p.B, float), np.asarray(p.Bw, float), rcond=None)[0][0, 0])
                             for p in base.plants])
         self._h = None
+        if self.saturation == "antiwindup":
+            # per axis (the stacked model is block diagonal over them; equal axes share the cache)
+            n, axes = base.n, base.axes
+            ladders, cutoffs = [], []
+            for a in range(axes):
+                block = slice(a * n, (a + 1) * n)
+                model = (A[block, block], B[block, a:a + 1], Q[block, block], R[a:a + 1, a:a + 1])
+                ladders.append(antiwindup_ladder(*model))
+                cutoffs.append(demand_cutoff(*model))
+            # the demand's high-pass per action: y <- alpha (y + u - u_prev) (backward Euler)
+            self._hp_alpha = 1.0 / (1.0 + np.array(cutoffs) * base.control_steps)
+            rungs = max(len(f) for _, f, _ in ladders)
+            # padded with each axis's last rung (jump-free, forcing inf)
+            self._aw_gains = np.stack([np.concatenate([g[:, 0], np.repeat(g[-1:, 0], rungs - len(g), 0)])
+                                       for g, _, _ in ladders])  # (axes, rungs, n)
+            for a in range(axes):  # rung 0 is the plain law: the stacked design's own rows
+                self._aw_gains[a, 0] = self.K[a, a * n:(a + 1) * n]
+            self._aw_forcing = np.stack([np.concatenate([f, np.full(rungs - len(f), np.inf)]) for _, f, _ in ladders])
+            #: the factor on R of each axis's lowest anti-windup gain (constrained.antiwindup_gain)
+            self.rho_aw_factor = np.array([c[-1] for _, _, c in ladders])
+            self._A_M, self._B_M = held_model(A, B, base.control_steps)
+        self._axes, self._zero = np.arange(len(self._scale)), np.zeros(len(self._scale))
+        self._scale_min = float(np.min(self._scale))
+        self.xi = np.zeros(self.nx)
+        #: per axis, the running median of |u_lin| / action_scale and the anti-windup's rung
+        self.level = np.zeros(len(self._scale))
+        self.rung = np.zeros(len(self._scale), dtype=int)
+        self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
+
+    @property
+    def K_aw(self) -> np.ndarray:
+        """The anti-windup loop's gain now (axes, nx): each axis's rung, block diagonal."""
+        n = self.nx // len(self._scale)
+        K = np.zeros_like(self.K)
+        for a, r in enumerate(self.rung):
+            K[a, a * n:(a + 1) * n] = self._aw_gains[a, r]
+        return K
+
+    def reset(self) -> None:
+        """Forget the anti-windup's state (``xi = 0``, the demand's level and rung zero)."""
+        self.xi = np.zeros(self.nx)
+        self.level = np.zeros(len(self._scale))
+        self.rung = np.zeros(len(self._scale), dtype=int)
+        self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
 
     def act(self, obs) -> np.ndarray:
         if isinstance(obs, dict):
             x = np.asarray(obs["plant"], dtype=float)
             d = np.asarray(obs["disturbance"], dtype=float).reshape(len(self._scale), -1)
-            w = d @ self._h
-            return (-(self.K @ x) - self._G * w) / self._scale
-        return -(self.K @ np.asarray(obs, dtype=float)) / self._scale
+            feedforward = self._G * (d @ self._h)
+        else:
+            x = np.asarray(obs, dtype=float)
+            feedforward = None
+        if self.saturation is None:
+            u = -(self.K @ x)
+        else:
+            u = -(self.K @ (x - self.xi))
+        if feedforward is not None:
+            u = u - feedforward
+        if self.saturation is not None:
+            u, self.xi = self._antiwindup(u)
+        return u / self._scale
+
+    def _antiwindup(self, u_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The anti-windup's action and next ``xi`` for the linear law's ``u_lin``, the rung
+        from the demand's running median (:func:`~estimators.control.constrained.antiwindup_rung`)."""
+        demand = u_lin / self._scale
+        self._hp = self._hp_alpha * (self._hp + demand - self._last)
+        self._last = demand
+        level = self.level + LEVEL_STEP * np.sign(np.abs(self._hp) - self.level)
+        self.level = level = np.maximum(level, 0.0)
+        if not self.xi.any():
+            feedback = self._zero  # the rung only matters once something was clipped
+        else:
+            self.rung = antiwindup_rung(self._aw_forcing, level)
+            gains = self._aw_gains[self._axes, self.rung]  # (axes, n)
+            feedback = (gains * self.xi.reshape(len(level), -1)).sum(axis=1)
+        command, xi = antiwindup_step(u_lin, self.xi, feedback, self._A_M, self._B_M, self._scale)
+        if xi.any() and np.max(np.abs(self.K @ xi)) <= _XI_RESOLUTION * self._scale_min:
+            xi = np.zeros_like(xi)  # recovered: below what moves the law, and the plain law's bits again
+        return command, xi
 
 
 #: The trust gate's defaults: frames before the loop closes (a start-up's hypotheses are
@@ -114,15 +222,22 @@ class LQRPolicy(_LQR):
         gate: the trust gate on or off (None: on with a disturbance model).
         settle_frames: with the gate, frames the estimator uses before the loop closes.
         max_misfit: with the gate, the largest misfit acted on.
+        saturation: how the loop handles the actuator's limit: ``"antiwindup"`` (the
+            default: the model-recovery anti-windup of
+            :mod:`~estimators.control.constrained`, the plain law while nothing saturates;
+            its state is zeroed while the gate holds the loop open) or None (the plain law,
+            clipped: it can lock into a saturated limit cycle).
 
     Raises:
         ValueError: ``settle_frames`` negative, or ``max_misfit`` not positive.
-        InvalidInputError: ``gate`` not a bool or None.
+        InvalidInputError: ``gate`` not a bool or None, ``saturation`` not a string or None.
+        InvalidValueError: ``saturation`` not one of :data:`SATURATION`.
     """
 
     def __init__(self, env: gym.Env, estimator: Estimator, rho: float = DEFAULT_RHO, name: str = "lqr", *,
-                 gate: bool | None = None, settle_frames: int = SETTLE_FRAMES, max_misfit: float = MAX_MISFIT):
-        super().__init__(env, rho)
+                 gate: bool | None = None, settle_frames: int = SETTLE_FRAMES, max_misfit: float = MAX_MISFIT,
+                 saturation: str | None = "antiwindup"):
+        super().__init__(env, rho, saturation)
         self.estimator = estimator
         self.name = name
         if gate is None:
@@ -156,6 +271,7 @@ class LQRPolicy(_LQR):
 
     def act(self, obs) -> np.ndarray:
         if not self.trusted():
+            self.xi[:] = 0.0  # the loop is open: nothing of the saturation's to recover
             return np.zeros(len(self._scale))
         return super().act(obs)
 
@@ -174,7 +290,29 @@ class TrueStateObservation(gym.ObservationWrapper):
 
 
 class OracleLQR(_LQR):
-    """LQR on the true state: the bound no estimator-based loop beats (without preview)."""
+    """The fast-rate LQR on the true plant state ``x(k)`` (``TrueStateObservation``).
+
+    What it bounds: linear state feedback ``u = -K x`` with this ``K`` and perfect state
+    knowledge, i.e. what any estimator feeding the same law (``LQRPolicy`` without a
+    disturbance model) can at best reach. It is no bound for loops that know the
+    disturbance: it sees only the plant's state, not the disturbance's, so it rejects a tone
+    only through the loop's sensitivity at its frequency, where a ``_d`` loop
+    (``LQRPolicy`` on an estimator with a :class:`~estimators.DisturbanceModel`) cancels the
+    estimated tone through the input and beats it (single tones of 17 to 47 Hz at half the
+    full-scale input: 0.07 to 0.5 px from frame 3 against 0.67 to 0.73). Without preview of
+    the disturbance, and with the actuator's limit handled as ``saturation`` says (the
+    default anti-windup: the same law while nothing saturates; with ``saturation=None`` the
+    clipped law, which a tone can lock into a limit cycle).
+
+    Args:
+        env: the env (for its model and action scale).
+        rho: the action weight (module docstring).
+        saturation: ``"antiwindup"`` (the default) or None, as for :class:`LQRPolicy`.
+
+    Raises:
+        InvalidInputError: ``saturation`` not a string or None.
+        InvalidValueError: ``saturation`` not one of :data:`SATURATION`.
+    """
 
     name = "oracle_lqr"
 

@@ -6,14 +6,19 @@ models are :mod:`~estimators.experiments.scenarios`'s.
 | controller   | what                                                                               |
 |--------------|------------------------------------------------------------------------------------|
 | `zero`       | no control                                                                         |
-| `oracle_lqr` | the fast-rate LQR on the true state (no real loop has it: a bound)                 |
+| `oracle_lqr` | the fast-rate LQR on the true state: a bound for linear state feedback (not for the |
+|              | `_d` loops, which cancel the disturbance through the input)                        |
 | `ibe_lqr`    | the LQR on ``FastStateObservation(env, IBE.from_env(env))``                        |
 | `ekf_lqr`    | the LQR on the moment EKF's (MBE2's) fast-rate state                               |
 | `mbe1_lqr`   | the LQR on MBE1's                                                                  |
 | `ibe_lqr_d`  | the LQR on the IBE given the scenario's disturbance model (``MODELS``), which      |
 |              | cancels the estimated disturbance                                                  |
 | `ekf_lqr_d`  | the same on the moment EKF                                                         |
-| `frame_rate` | an integrator on the frame centroid, updated at the camera rate                    |
+| `frame_rate` | the tuned camera loop (``FrameRatePolicy``: an integrator with lead and notches at |
+|              | the scenario's tones' aliases, 45 degree / 6 dB margins) on the frame centroid     |
+| `integrator` | the plain camera loop: an integrator of gain 0.2 per frame on the centroid         |
+| `ekf_classical` | the same classical design at the fast rate on the moment EKF's estimated output |
+|              | (``FastClassicalPolicy``; the EKF given the scenario's disturbance model)          |
 
 Each (scenario, controller, seed) is one episode of ``TipTiltMirror-v0`` (30 frames, the
 seed's initial ringing): its RMS pointing error ``sqrt(mean ||y - y_ref||^2)`` in px over
@@ -33,7 +38,7 @@ import numpy as np
 
 import blur_env
 
-from ..control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy
+from ..control import FastClassicalPolicy, FrameRatePolicy, IntegratorPolicy, LQRPolicy, OracleLQR, ZeroPolicy
 from ..core.disturbance_model import DisturbanceModel
 from ..ibe.estimator import IBE
 from ..moments.ekf import MomentEKF
@@ -46,7 +51,8 @@ from .scenarios import MODELS, SCENARIOS
 # SCENARIOS and MODELS are estimators.experiments.scenarios' (this module only reads them)
 __all__ = ["CONTROLLERS", "control_benchmark", "control_table", "make_policy", "run_loop"]
 
-CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d")
+CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d",
+               "integrator", "ekf_classical")
 STEADY_FROM_FRAME = 3
 
 
@@ -63,7 +69,11 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
     if name == "oracle_lqr":
         return OracleLQR(env)
     if name == "frame_rate":
-        return FrameRatePolicy(env)
+        return FrameRatePolicy(env, model)
+    if name == "integrator":
+        return IntegratorPolicy(env)
+    if name == "ekf_classical":
+        return FastClassicalPolicy(env, MomentEKF.from_env(env, order=2, disturbance=model), name=name)
     estimators = {
         "ibe_lqr": lambda: IBE.from_env(env),
         "ekf_lqr": lambda: MomentEKF.from_env(env, order=2),

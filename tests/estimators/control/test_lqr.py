@@ -6,7 +6,15 @@ import pytest
 
 import blur_env  # noqa: F401
 from estimators import IBE, DisturbanceModel
-from estimators.control import FrameRatePolicy, LQRPolicy, OracleLQR, ZeroPolicy, dlqr, pointing_weights
+from estimators.control import (
+    FrameRatePolicy,
+    IntegratorPolicy,
+    LQRPolicy,
+    OracleLQR,
+    ZeroPolicy,
+    dlqr,
+    pointing_weights,
+)
 
 
 def riccati_by_iteration(A, B, Q, R, steps=20000):
@@ -51,9 +59,9 @@ def test_every_policy_speaks_sb3s_predict(make):
         obs, *_ = loop.step(action)
 
 
-def test_the_frame_rate_loop_measures_the_centroid_and_integrates_it():
+def test_the_plain_camera_loop_measures_the_centroid_and_integrates_it():
     env = gym.make("TipTiltMirror-v0")
-    policy = FrameRatePolicy(env, gain=0.5)
+    policy = IntegratorPolicy(env, gain=0.5)
     cam = env.unwrapped.camera
     y = np.full((100, 1), 40.0)  # the spot 40 px right of eta0 during the exposure
     image = cam.expected(y, 1e-3)
@@ -65,7 +73,7 @@ def test_the_frame_rate_loop_measures_the_centroid_and_integrates_it():
     np.testing.assert_allclose(u * env.unwrapped.plants[0].dc_gain(), [-20.0])  # half the offset, back
     assert policy.centroid(np.full(cam.shape, cam.background)) is None
     policy.reset()
-    np.testing.assert_allclose(policy.u, 0.0)
+    np.testing.assert_allclose(policy.c, 0.0)
 
 
 def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
