@@ -1428,10 +1428,9 @@ class IBE(Estimator):
         question), none of a fit off the sensor or without a covariance. A generator of the
         refit's solve; returns the frame's correction (the refit's, if any)."""
         st = self._static
-        # light the test saw changing within the last frames moves: it is not static light
-        fired = self._light_fired
-        moving = fired is not None and fired[0] is self._tracking and self.frame + 1 - fired[1] < LIGHT_MEMORY_FRAMES
-        if (st is None or st.merged or moving or self._tracking.contest is not None or not out.on_sensor
+        # light carried on its motion into this frame moves: it is not static light (an alarm
+        # alone is not enough: a static blob the start-up misread fires the light test too)
+        if (st is None or st.merged or self._light_carried or self._tracking.contest is not None or not out.on_sensor
                 or self._c_post is None or self._Pz_post is None):
             return out
         problem = WindowProblem(self.model, [Entry(Y, us, None, None)], None, None)
