@@ -455,7 +455,7 @@ class IBE(Estimator):
         "x_prior", "P_prior", "x_post", "P_post", "x_next", "P_next", "_reset_P0", "_fused", "frame",
         "diagnostics", "_last_inputs", "_off_sensor",
         "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
-        "_static", "_last_lit", "_light_fired", "_light_history",
+        "_static", "_last_lit", "_light_fired", "_light_history", "_light_carried",
     )
 
     def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:

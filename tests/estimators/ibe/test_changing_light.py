@@ -309,3 +309,33 @@ def test_batched_updates_follow_the_light_as_single_ones():
             np.testing.assert_allclose(out[i], single[i].update(Ys[i], Us[i]), rtol=1e-9, atol=1e-9)
             fired += bool(batched[i].diagnostics.extra["background_changed"])
     assert fired > 0
+
+
+def test_take_over_while_the_light_is_carried_goes_on_bit_for_bit():
+    """An IBE that takes over mid-drift, while the background is carried on the light's
+    motion, goes on bit for bit as the one it took over from (the forecast's history, its
+    alarm and the carried flag are part of :attr:`IBE.CARRIED`)."""
+    world = Camera(stray_light=Changing(StrayLight(peak=333.0, center=(400.0, 0.0), sigma=150.0),
+                                        velocity=(50.0, 0.0)))
+    a, ref = IBE(), IBE()
+    for e in (a, ref):
+        e.reset(x0=np.zeros(e.nx))
+    rng, L = np.random.default_rng(3), a.lifted
+    x, frames = np.zeros(a.nx), []
+    for j in range(12):
+        us = rng.normal(0.0, 20.0, (400, 1))
+        frames.append((world.capture(L.exposure_outputs(x, us), 1e-3, rng, frame=j), us))
+        x = L.next_start(x, us)
+    handed = None
+    for j, (Y, us) in enumerate(frames):
+        expected = ref.update(Y, us)
+        if handed is None and j >= 4 and ref.diagnostics.extra["background_carried"]:
+            a.update(Y, us)
+            handed = IBE()
+            handed.take_over(a)
+            continue
+        got = (handed or a).update(Y, us)
+        np.testing.assert_array_equal(got, expected)
+        if handed is not None:
+            assert handed.diagnostics.extra["background_carried"] == ref.diagnostics.extra["background_carried"]
+    assert handed is not None, "the light was never carried"
