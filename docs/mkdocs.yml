@@ -47,6 +47,7 @@ nav:
       - The command line: cli.md
       - Hardware configs: config.md
       - Recordings: recording.md
+      - Saving and loading: persist.md
       - Measured PSFs and optics: optics.md
       - System identification: identify.md
       - Conventions: conventions.md

@@ -32,7 +32,7 @@ Modules, one concept each:
 from gymnasium.envs.registration import register, registry
 
 from .camera import Camera
-from .disturbance import BandLimited, Drift, Vibration, White
+from .disturbance import BandLimited, Drift, SweptVibration, Vibration, White
 from .env import TipTiltMirrorEnv
 from .errors import InvalidInputError, InvalidValueError
 from .kernel import GaussianKernel, Kernel, SampledKernel, StrayLight
@@ -68,6 +68,7 @@ __all__ = [
     "StepModel",
     "StrayLight",
     "StrayPattern",
+    "SweptVibration",
     "Switching",
     "Table",
     "Timing",
@@ -97,8 +98,19 @@ TASKS = {
     # a DC offset of about 50 px plus a 0.2 Hz swing of about 100 px
     "TipTiltMirrorDrift-v0": {"disturbance": Drift(offset=22.0, amplitude=44.0, frequency=0.2)},
 }
-REWARD_THRESHOLD = -12000.0  # an RMS pointing error of one spot radius over the 12 000-step episode
 EPISODE_STEPS = 12000  # the default episode: 30 frames of N = 400, in fast steps
+#: Each task's ``reward_threshold``: the return (at most 12 000, one per fast step) that
+#: "solves" it. Each lies between doing nothing, which never reaches it, and the oracle LQR
+#: on the true state, which reaches it on every seed measured (docs/task.md gives the
+#: table: seeds 0-59, and 600 seeds of doing nothing on the undisturbed task, whose best is
+#: 10 863). 11 400 is a constant error of 3.4 px (0.23 spot radius) over the episode,
+#: 10 000 one of 6.7 px: the disturbed tasks' lower bar leaves room for acting every 10 fast
+#: steps (the state ids), where a held-input LQR's worst of 60 seeds is 10 580.
+REWARD_THRESHOLDS = {
+    "TipTiltMirror-v0": 11400.0,
+    "TipTiltMirrorVibration-v0": 10000.0,
+    "TipTiltMirrorDrift-v0": 10000.0,
+}
 
 for _id, _kwargs in TASKS.items():
     if _id not in registry:
@@ -110,5 +122,5 @@ for _id, _kwargs in TASKS.items():
         register(
             id=_id, entry_point="blur_env.env:TipTiltMirrorEnv",
             vector_entry_point="blur_env.vector:TipTiltMirrorVectorEnv", kwargs=_kwargs,
-            reward_threshold=REWARD_THRESHOLD, max_episode_steps=None,
+            reward_threshold=REWARD_THRESHOLDS[_id], max_episode_steps=None,
         )

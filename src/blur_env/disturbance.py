@@ -22,7 +22,7 @@ import numpy as np
 from .errors import InvalidInputError, InvalidValueError
 from .validation import number, real_array
 
-__all__ = ["White", "Vibration", "BandLimited", "Drift", "Disturbance", "make_disturbance", "used_up"]
+__all__ = ["White", "Vibration", "SweptVibration", "BandLimited", "Drift", "Disturbance", "make_disturbance", "used_up"]
 
 _LIMIT = 1e100  # largest std, amplitude or frequency: far beyond any mirror, still finite when squared
 _GAUSS_SIGMAS = 10.0  # a normal draw beyond 10 std has probability 1.5e-23: the bound of |w|
@@ -159,6 +159,51 @@ class Vibration(_Sampler):
 
 
 @dataclass(frozen=True)
+class SweptVibration(Vibration):
+    """Tones whose frequencies move linearly in time (a mount's vibration drifting as it warms):
+
+        w(k) = sum_m a_m sin(2 pi (f_m t + s_m t^2 / 2) + phi_m),   t = k Tf,
+
+    the instantaneous frequency of tone m ``f_m + s_m t`` (``s_m = 0``: a :class:`Vibration`'s
+    tone, the same values to rounding).
+
+    Args:
+        frequencies: f_m in Hz at the episode's start.
+        amplitudes: a_m in input units (one per frequency).
+        sweeps: s_m in Hz per second (one per frequency, either sign).
+
+    Raises:
+        InvalidValueError: a field of :class:`Vibration` out of range, or ``sweeps`` not one
+            finite number per frequency (field ``"SweptVibration.sweeps"``).
+    """
+
+    sweeps: tuple = (0.0,)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        s = np.atleast_1d(real_array("SweptVibration.sweeps", self.sweeps, finite=False))
+        if s.shape != (len(self.frequencies),) or not np.all(np.isfinite(s)) or np.any(np.abs(s) > _LIMIT):
+            raise InvalidValueError(
+                f"SweptVibration.sweeps must be one finite number (Hz/s, at most {_LIMIT:g} in magnitude) per "
+                f"frequency ({len(self.frequencies)}), got {self.sweeps!r}", "SweptVibration.sweeps",
+            )
+        object.__setattr__(self, "sweeps", tuple(s.tolist()))
+
+    def sample_many(self, states: list, rngs, steps: int):
+        """:meth:`sample` of many episodes at once, (n, steps, axes), in one go: it draws
+        nothing (``rngs``, one per episode, is not drawn from)."""
+        _check_many(states, rngs)
+        k = np.array([s["k"] for s in states])[:, None] + np.arange(steps)  # (n, steps)
+        t = k * np.array([s["tf"] for s in states])[:, None]  # (n, steps) in s
+        f, sw = np.asarray(self.frequencies), np.asarray(self.sweeps)
+        cycles = t[:, :, None] * f + 0.5 * t[:, :, None] ** 2 * sw  # (n, steps, m)
+        phases = np.stack([s["phases"] for s in states])  # (n, m, axes)
+        arg = 2 * np.pi * cycles[..., None] + phases[:, None]
+        w = np.einsum("m,nkma->nka", np.asarray(self.amplitudes), np.sin(arg))
+        return w, [{**s, "k": s["k"] + steps} for s in states]
+
+
+@dataclass(frozen=True)
 class BandLimited(_Sampler):
     """First-order low-pass filtered white noise with stationary standard deviation ``std``.
 
@@ -248,10 +293,12 @@ Disturbance = White | Vibration | BandLimited | Drift
 
 
 def make_disturbance(spec) -> Disturbance | None:
-    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"band_limited"|"drift", ...}``.
+    """Accept None, a disturbance object or a dict ``{"kind": "white"|"vibration"|"swept_vibration"|
+    "band_limited"|"drift", ...}``.
 
     The dict's other keys are the fields of the kind's class (``std``; ``frequencies``,
-    ``amplitudes``; ``std``, ``cutoff``; ``offset``, ``amplitude``, ``frequency``); the dict
+    ``amplitudes``; the same and ``sweeps``; ``std``, ``cutoff``; ``offset``, ``amplitude``,
+    ``frequency``); the dict
     is not changed.
 
     Returns:
@@ -264,7 +311,8 @@ def make_disturbance(spec) -> Disturbance | None:
     if spec is None or isinstance(spec, (White, Vibration, BandLimited, Drift)):
         return spec
     if isinstance(spec, dict):
-        kinds = {"white": White, "vibration": Vibration, "band_limited": BandLimited, "drift": Drift}
+        kinds = {"white": White, "vibration": Vibration, "swept_vibration": SweptVibration,
+                 "band_limited": BandLimited, "drift": Drift}
         params = dict(spec)
         kind = params.pop("kind", None)
         if kind is not None and not isinstance(kind, str):

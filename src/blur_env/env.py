@@ -18,7 +18,7 @@ from .errors import InvalidInputError, InvalidValueError
 from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, controllability_gramian, discretize, matrix_powers, stack_axes
-from .step_model import StepModel
+from .step_model import EXIT_PENALTY_LIMIT, StepModel
 from .timing import Timing
 from .validation import integer, is_real, number, real_array
 
@@ -116,18 +116,33 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Rewards
 
-    ``r = -||y(k) - y_ref||^2 / reward_scale^2 - action_penalty * ||a||^2``, with ``y`` the
-    spot displacement per axis in pixels, ``y_ref`` the reference (default 0: the rest
-    position) and ``reward_scale`` the kernel's sigma along ``eta_x`` by default (so -1
-    means one spot radius of pointing error). With ``control_steps = M`` an action holds
-    for M fast steps and ``step`` returns the sum of their rewards.
+    ``r = 1 / (1 + c)`` per fast step, with the cost ``c = ||y(k) - y_ref||^2 /
+    reward_scale^2 + action_penalty * ||a||^2``, ``y`` the spot displacement per axis in
+    pixels, ``y_ref`` the reference (default 0: the rest position) and ``reward_scale`` the
+    kernel's sigma along ``eta_x`` by default (15 px): 1 on the reference, 1/2 at one spot
+    radius of error, 0.1 at three. With ``control_steps = M`` an action holds for M fast
+    steps and ``step`` returns the sum of their rewards, so an episode's return is the sum
+    over its fast steps whatever M: at most 12 000 in the default 30 frames.
 
     Range: every step on the sensor earns between ``worst_step_reward`` (the spot on the
-    sensor corner farthest from ``y_ref``, at full action) and 0. Leaving the sensor costs
-    ``exit_penalty`` (default: ``-worst_step_reward``) for every fast step left until the
-    truncation (the default episode's length when there is none), so leaving never returns
-    more than any way of staying. ``reward_threshold`` of the registration: ``-12000``, an
-    RMS error of one spot radius over the default 12 000-step episode.
+    sensor corner farthest from ``y_ref``, at full action: 3.5e-4 on the row) and 1. The
+    step on which the spot leaves the sensor earns its own reward less ``exit_penalty``
+    (default 0, at most 100) and ends the episode, which forfeits every step left.
+
+    Leaving never pays: take any policy and any episode in which it leaves after fast step
+    ``T``; its return is the sum of its rewards up to ``T`` less ``exit_penalty``. Any way
+    of staying on the sensor from that same state on (the same actions up to ``T``, then
+    anything that keeps the spot on) earns those same rewards up to ``T`` and then more than
+    0 on every step, so it returns more. No transition is large: a fast step on the sensor
+    earns a reward in (0, 1], the exit's step one in ``[-exit_penalty, 1]``, so no single
+    transition is more than 100 times the largest of any step on the sensor (with the
+    default, none is larger at all), where the reward before (Version History) charged an
+    exit ``-worst_step_reward`` for every step left, up to 12 000 times the worst step.
+
+    ``reward_threshold`` of each registration (``blur_env.REWARD_THRESHOLDS``): 11 400 for
+    ``TipTiltMirror-v0`` (a constant 3.4 px error over the episode), 10 000 for the
+    disturbed variants (6.7 px). Doing nothing never reaches it and the oracle LQR on the
+    true state reaches it on every seed measured (docs/task.md).
 
     ## Starting State
 
@@ -143,9 +158,10 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Episode End
 
-    Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor (with the exit
-    penalty above). Truncated after ``s0 + max_frames * N`` fast steps (30 frames, the
-    paper's J, by default; 12 000 steps), which is ``episode_steps =
+    Terminated when the spot centre ``eta0 + y(k)`` leaves the sensor: the episode forfeits
+    the steps left (and pays ``exit_penalty`` once, 0 by default). Truncated after
+    ``s0 + max_frames * N`` fast steps (30 frames, the paper's J, by default; 12 000
+    steps), which is ``episode_steps =
     ceil((s0 + max_frames N) / control_steps)`` agent steps (1200 with ``control_steps=10``).
     The env's own arguments decide the episode: no registered id has a time limit
     (``max_episode_steps=None``, so ``gym.make`` adds no ``TimeLimit`` that would override
@@ -166,12 +182,12 @@ class TipTiltMirrorEnv(gym.Env):
     | `render_mode`    | None, `"rgb_array"`, `"human"`             | None             | what `render()` does        |
     | `max_frames`     | int >= 1, None                             | 30               | None: no truncation         |
     | `reference`      | float or (axes,) floats, at most 1e100     | 0.0              | y_ref of the reward (px)    |
-    | `reward_scale`   | float in [1e-50, 1e50], None               | kernel sigma_x   | px of error for reward -1   |
+    | `reward_scale`   | float in [1e-50, 1e50], None               | kernel sigma_x   | px of error for reward 1/2  |
     | `action_penalty` | float in [0, 1e100]                        | 0.0              | weight of ``||a||^2``       |
     | `action_scale`   | float > 0 or (axes,) of them, None         | see Action Space | input u per unit action     |
     | `init_spread`    | float in [0, 1e6]                          | 0.25             | see Starting State          |
     | `control_steps`  | int in [1, N]                              | 1                | fast steps an action holds  |
-    | `exit_penalty`   | `"auto"`, float in [0, 1e100]              | `"auto"`         | see Rewards                 |
+    | `exit_penalty`   | `"auto"` (0), float in [0, 100]            | `"auto"`         | see Rewards                 |
 
     The response to full-scale input (``action_scale``) and to the disturbance's bound
     (10 std of ``White``/``BandLimited``, the summed amplitudes of ``Vibration``) must each
@@ -222,6 +238,17 @@ class TipTiltMirrorEnv(gym.Env):
       ``control_steps`` came before the first published results. Stray light that changes
       while the camera runs (``blur_env.Changing``) came later: it adds a camera, and
       changes no frame of a static light (the frames are bit for bit those before it).
+    - v0, reward: the reward was ``-c``, the cost above, and leaving the sensor
+      cost ``-worst_step_reward`` for every step left (``exit_penalty``'s old meaning, up
+      to 1e100). That exit was one transition of about -3.4e7, 12 000 times the worst step
+      on the sensor: it wrecked value targets and reward normalization, and SB3's default
+      PPO learned nothing (71 px against 75 with no control). The reward is now
+      ``1 / (1 + c)`` in (0, 1], the same order of the outcomes step by step (a smaller
+      cost, a larger reward), leaving forfeits the rest instead of paying for it, and
+      ``exit_penalty`` is a one-time cost in [0, 100] (default 0). The single
+      ``reward_threshold`` of -12 000, met by doing nothing on some seeds and missed by the
+      oracle LQR on a quarter, is one per id. Frames, states and ``info`` are bit for bit
+      those before; only rewards changed.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 1000}  # per instance: 1 / (Tf M)
@@ -270,10 +297,10 @@ class TipTiltMirrorEnv(gym.Env):
         # real time at 1 / (Tf M) pictures per second (Gymnasium's RecordVideo reads this)
         self.metadata = {**self.metadata, "render_fps": 1.0 / (self.timing.tf * control_steps)}
         if isinstance(exit_penalty, str) and exit_penalty != "auto":
-            raise InvalidValueError(f"exit_penalty must be 'auto' or a number >= 0, got {exit_penalty!r}",
-                                    "exit_penalty")
+            raise InvalidValueError(f"exit_penalty must be 'auto' or a number in [0, {EXIT_PENALTY_LIMIT:g}], "
+                                    f"got {exit_penalty!r}", "exit_penalty")
         if not isinstance(exit_penalty, str):
-            exit_penalty = number("exit_penalty", exit_penalty, nonnegative=True, limit=_PENALTY_LIMIT)
+            exit_penalty = number("exit_penalty", exit_penalty, nonnegative=True, limit=EXIT_PENALTY_LIMIT)
 
         self.discrete = [discretize(p, self.timing.tf) for p in self.plants]
         # one block-diagonal system over the axis-major state: one dot per matrix per step
@@ -290,8 +317,9 @@ class TipTiltMirrorEnv(gym.Env):
         lo_b, hi_b = self.camera.output_bounds(self.axes)
         far = np.maximum(np.abs(lo_b - self.reference), np.abs(hi_b - self.reference))
         #: the reward of the worst fast step on the sensor: the spot on the sensor corner
-        #: farthest from the reference, at full action
-        self.worst_step_reward = -(float(np.sum(far**2)) / reward_scale**2 + action_penalty * self.axes)
+        #: farthest from the reference, at full action (every step on the sensor earns more
+        #: than 0 and at most 1)
+        self.worst_step_reward = 1.0 / (1.0 + (float(np.sum(far**2)) / reward_scale**2 + action_penalty * self.axes))
         t, st = self.timing, self.stacked
         self._step_model = StepModel(
             A=st.A, B=st.B, Bw=st.Bw, C=st.C, D=st.D, start_step=t.start_step, frame_steps=t.frame_steps,
@@ -299,10 +327,9 @@ class TipTiltMirrorEnv(gym.Env):
             action_scale=self.action_scale.tolist(), action_penalty=action_penalty,
             reference=self.reference.tolist(), reward_scale=reward_scale,
             output_low=lo_b.tolist(), output_high=hi_b.tolist(),
-            # leaving the sensor must never pay: the exit costs the worst on-sensor reward for
-            # every step left (the default episode's length when there is no truncation)
-            exit_penalty=-self.worst_step_reward if exit_penalty == "auto" else exit_penalty,
-            horizon=last_step if self.max_frames is not None else t.frame_start(30),
+            # leaving the sensor never pays without a penalty: it forfeits the steps left,
+            # each worth more than 0 ("auto": none)
+            exit_penalty=0.0 if exit_penalty == "auto" else exit_penalty,
             truncation_step=last_step,
         )
         self._z = np.zeros(self._step_model.nz)  # [x(k); u(k); w(k)]
@@ -336,7 +363,8 @@ class TipTiltMirrorEnv(gym.Env):
 
     @property
     def reward_scale(self) -> float:
-        """The pointing error (px) that costs 1 per fast step (``step_model.reward_scale``)."""
+        """The pointing error (px) whose cost is 1, a fast step's reward 1/2
+        (``step_model.reward_scale``)."""
         return self._step_model.reward_scale
 
     @property
@@ -346,8 +374,8 @@ class TipTiltMirrorEnv(gym.Env):
 
     @property
     def exit_penalty(self) -> float:
-        """The cost of leaving the sensor per fast step left (``step_model.exit_penalty``;
-        ``-worst_step_reward`` for ``"auto"``)."""
+        """What the exit's transition costs once, beside the steps it forfeits
+        (``step_model.exit_penalty``; 0 for ``"auto"``)."""
         return self._step_model.exit_penalty
 
     @property
@@ -647,10 +675,10 @@ class TipTiltMirrorEnv(gym.Env):
                 _, self._frame_index, self._frame, self._frame_path = pending.popleft()
                 new_frame = True
             self._k = k = k + 1
-            cost, on_sensor = model.score(y.tolist(), action_cost)
-            reward -= cost
+            r, on_sensor = model.score(y.tolist(), action_cost)
+            reward += r
             truncated = model.truncates(k)
-            if not on_sensor:  # leaving never pays: the worst step's reward for every step left
+            if not on_sensor:  # leaving forfeits the steps left, each worth more than 0
                 reward -= model.exit_cost(k)
                 terminated = True
                 break

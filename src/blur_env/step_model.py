@@ -26,9 +26,12 @@ import numpy as np
 from .errors import InvalidInputError, InvalidValueError
 from .validation import integer, number, real_array
 
-__all__ = ["StepModel"]
+__all__ = ["EXIT_PENALTY_LIMIT", "StepModel"]
 
 _ARRAYS = ("A", "B", "Bw", "C", "D")
+#: The largest ``exit_penalty``: the exit's transition then costs at most 100 times the best
+#: step's reward (1), and no reward is more than 100 times larger in magnitude than a step's
+EXIT_PENALTY_LIMIT = 100.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,13 +55,15 @@ class StepModel:
 
     Reward of fast step ``k``, ``a`` clipped::
 
-        r(k) = -(sum_m (y_m(k) - reference_m)^2 * reward_weight + action_penalty * sum_m a_m^2)
+        c(k) = sum_m (y_m(k) - reference_m)^2 * reward_weight + action_penalty * sum_m a_m^2
+        r(k) = 1 / (1 + c(k))                          (in (0, 1]; 1: on the reference, at rest)
 
     with ``reward_weight = 1 / reward_scale^2``; an agent step sums the rewards of its
     fast steps. Termination: the spot centre leaves the sensor, some ``y_m(k)`` outside
-    ``[output_low_m, output_high_m]`` (NaN: outside); that step also costs
-    ``exit_penalty * max(horizon - (k + 1), 0)``, the worst step's reward for every step
-    left. Truncation: once ``k + 1 >= truncation_step`` (``math.inf``: never).
+    ``[output_low_m, output_high_m]`` (NaN: outside); that step's reward is its own
+    ``r(k)`` less ``exit_penalty`` (0 by default), and the episode forfeits every step
+    left, each of which would have earned more than 0. Truncation: once
+    ``k + 1 >= truncation_step`` (``math.inf``: never).
 
     Attributes:
         A, B, Bw, C, D: the stacked discrete matrices, (nx, nx), (nx, axes), (nx, axes),
@@ -69,10 +74,10 @@ class StepModel:
         action_scale: the physical input per unit action, one per axis.
         action_penalty: the weight of ``||a||^2`` in the reward.
         reference: ``y_ref`` of the reward (px), one per axis.
-        reward_scale: the pointing error (px) that costs 1 per fast step.
+        reward_scale: the pointing error (px) whose cost ``c`` is 1 (reward 1/2).
         output_low, output_high: the outputs that keep the spot centre on the sensor (px).
-        exit_penalty: the cost of leaving the sensor per step left.
-        horizon: the fast step the exit penalty counts to.
+        exit_penalty: what the exit's transition costs once, beside the rest it forfeits
+            (``0 <= exit_penalty <= 100``: at most 100 times the best step's reward).
         truncation_step: the fast steps an episode lasts (``math.inf``: no truncation).
         axes, nx, nz, first_close, M, reward_weight: derived (``nz = nx + 2 axes``, the
             length of ``[x; u; w]``; ``first_close = start_step + exposure_steps - 1``, the
@@ -82,7 +87,8 @@ class StepModel:
         InvalidInputError: a field of the wrong kind (matrices not real numbers, a step
             count not an integer).
         ValueError: a field out of range (matrices of mismatched shapes or not finite,
-            per-axis tuples of the wrong length, negative weights).
+            per-axis tuples of the wrong length, negative weights, an exit penalty above
+            100).
 
     Two models are equal when every field is (arrays element by element); a model is
     hashable, and pickles (a process pool sends it) as the fields it was built from.
@@ -105,7 +111,6 @@ class StepModel:
     output_low: tuple[float, ...]
     output_high: tuple[float, ...]
     exit_penalty: float
-    horizon: int
     truncation_step: float
     axes: int = field(init=False)
     nx: int = field(init=False)
@@ -120,7 +125,8 @@ class StepModel:
         for name in ("action_scale", "reference", "output_low", "output_high"):
             self._set(name, self._per_axis(name, getattr(self, name)))
         self._set("action_penalty", number("StepModel.action_penalty", self.action_penalty, nonnegative=True))
-        self._set("exit_penalty", number("StepModel.exit_penalty", self.exit_penalty, nonnegative=True))
+        self._set("exit_penalty", number("StepModel.exit_penalty", self.exit_penalty, nonnegative=True,
+                                         limit=EXIT_PENALTY_LIMIT))
         self._set("reward_scale", number("StepModel.reward_scale", self.reward_scale, positive=True))
         try:
             weight = 1.0 / self.reward_scale**2
@@ -177,12 +183,11 @@ class StepModel:
         Ne = integer("StepModel.exposure_steps", self.exposure_steps, 1, N - 1)
         r = integer("StepModel.readout_steps", self.readout_steps, 0)
         M = integer("StepModel.control_steps", self.control_steps, 1, N)
-        horizon = integer("StepModel.horizon", self.horizon, 0)
         end = self.truncation_step
         if not (isinstance(end, float) and end == math.inf):  # an integer, or math.inf: never
             end = integer("StepModel.truncation_step", end, 1)
         for name, v in zip(("start_step", "frame_steps", "exposure_steps", "readout_steps", "control_steps",
-                            "horizon", "truncation_step"), (s0, N, Ne, r, M, horizon, end)):
+                            "truncation_step"), (s0, N, Ne, r, M, end)):
             self._set(name, v)
         self._set("first_close", s0 + Ne - 1)
 
@@ -239,17 +244,17 @@ class StepModel:
         return penalty * squares if penalty else 0.0
 
     def score(self, y, action_cost):
-        """A fast step's cost (its negated reward) and whether the spot stays on the sensor.
+        """A fast step's reward and whether the spot stays on the sensor.
 
         Args:
             y: the output per axis (axis first): ``axes`` floats, or an (axes, ...) array.
             action_cost: :meth:`inputs`' cost of the held action (a float or an array).
 
         Returns:
-            ``(cost, on_sensor)``: ``sum_m (y_m - reference_m)^2 * reward_weight +
-            action_cost``, summed axis by axis, and whether every ``y_m`` lies in
-            ``[output_low_m, output_high_m]`` (NaN: no); numbers, or arrays of ``y``'s
-            trailing shape.
+            ``(reward, on_sensor)``: ``1 / (1 + c)`` with the cost ``c = sum_m (y_m -
+            reference_m)^2 * reward_weight + action_cost``, summed axis by axis (NaN where a
+            ``y_m`` is NaN), and whether every ``y_m`` lies in ``[output_low_m,
+            output_high_m]`` (NaN: no); numbers, or arrays of ``y``'s trailing shape.
         """
         ref, lo, hi = self.reference, self.output_low, self.output_high
         v = y[0]
@@ -262,13 +267,15 @@ class StepModel:
                 e = v - ref[m]
                 err2 = err2 + e * e
                 inside = inside & (lo[m] <= v) & (v <= hi[m])
-        return err2 * self.reward_weight + action_cost, inside
+        # bounded in (0, 1]: an exit that forfeits the steps left then never pays, with no
+        # transition that dwarfs the others (a cost of 1e300 gives 1e-300, an inf cost 0)
+        return 1.0 / (1.0 + (err2 * self.reward_weight + action_cost)), inside
 
     def exit_cost(self, k):
-        """What leaving the sensor costs after ``k`` fast steps: ``exit_penalty *
-        max(horizon - k, 0)`` (``k`` an int or an int array)."""
-        left = self.horizon - k
-        return self.exit_penalty * (left * (left > 0))
+        """What the exit's transition costs beside its step's reward: ``exit_penalty``,
+        whatever the fast steps ``k`` taken (an int or an int array; the steps left are
+        forfeited, not charged)."""
+        return self.exit_penalty + 0 * k
 
     def truncates(self, k):
         """Whether the episode is truncated after ``k`` fast steps (an int or an int array)."""

@@ -354,19 +354,19 @@ class TipTiltMirrorVectorEnv(VectorEnv):
             if delivered.any():
                 totals.new_frame |= self._deliver(delivered)
             self._next_delivery = int(self._pend_step.min())
-        cost, on_sensor = model.score(y.T, action_cost)
+        r, on_sensor = model.score(y.T, action_cost)
         if all_active:
             k += 1
-            totals.reward -= cost
+            totals.reward += r
             Z[:] = out[:, :nz]
             totals.y[:] = y
         else:
             k[active] += 1
-            totals.reward[active] -= cost[active]
+            totals.reward[active] += r[active]
             Z[active] = out[active, :nz]
             totals.y[active] = y[active]
         exit_now = active & ~on_sensor
-        if exit_now.any():  # leaving never pays: the worst step's reward for every step left
+        if exit_now.any():  # leaving forfeits the steps left, each worth more than 0
             totals.reward[exit_now] -= model.exit_cost(k[exit_now])
             totals.terminated |= exit_now
         totals.truncated |= active & model.truncates(k)
@@ -475,18 +475,18 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         X = out[:, M * nx - nx : M * nx]
         Y = out[:, M * nx :].reshape(len(q), M, axes)
         pen = action_cost[q, None] if np.ndim(action_cost) else action_cost
-        cost, on_sensor = model.score(Y.transpose(2, 0, 1), pen)  # (len(q), M) each
+        gain, on_sensor = model.score(Y.transpose(2, 0, 1), pen)  # (len(q), M) each
         stays = on_sensor.all(axis=1)
         if not stays.all():  # some spot leaves inside (rare)
-            q, X, Y, cost = q[stays], X[stays], Y[stays], cost[stays]
+            q, X, Y, gain = q[stays], X[stays], Y[stays], gain[stays]
         k = self._k[q]
         i, exposed = model.exposure(k[:, None] + np.arange(M))
         if exposed.any():
             r, c = np.nonzero(exposed)
             self._exposure[q[r], i[r, c]] = Y[r, c]
         # the single env's running sum, step by step (a cumulative sum keeps its order and
-        # so its rounding; negating it is exact)
-        totals.reward[q] = -np.add.accumulate(cost, axis=1)[:, -1]
+        # so its rounding)
+        totals.reward[q] = np.add.accumulate(gain, axis=1)[:, -1]
         self._Z[q] = 0.0
         self._Z[q, :nx] = X
         self._k[q] = k + M

@@ -35,6 +35,7 @@ names is imported here.
 from __future__ import annotations
 
 import importlib
+import sys
 
 # Each public name and its home under estimators (the module that defines it, or the sub-package
 # that exports it), imported on first use (PEP 562) by name, not by an import statement: the
@@ -57,6 +58,7 @@ _HOMES = {
     "identify": "sysid", "Identification": "sysid", "identification_excitation": "sysid",
     "IdentificationWarning": "sysid", "IdentificationError": "sysid",
     "Adaptive": "sysid", "AdaptationSettings": "sysid",
+    "save": "core.persist", "load": "core.persist", "StateFileError": "core.persist",
 }
 
 __all__ = [
@@ -97,6 +99,9 @@ __all__ = [
     "IdentificationError",
     "Adaptive",
     "AdaptationSettings",
+    "save",
+    "load",
+    "StateFileError",
 ]
 
 
@@ -112,3 +117,11 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
+
+
+# The Gymnasium ids with the estimator's fast-rate state built in (TipTiltMirrorVibrationState-v0,
+# ...: estimators.wrappers.registration, which registers them as it loads), wherever Gymnasium is
+# loaded already: gym.make("estimators:<id>") and the RL Zoo's --gym-packages load it first. The
+# ``blur-env`` command's --help loads neither (and so none of the estimators above).
+if "gymnasium" in sys.modules:
+    importlib.import_module(".wrappers.registration", __name__)

@@ -9,6 +9,7 @@
   blur-env record --out run.npz     a recording from the simulator, truth included
   blur-env estimate run.npz --out est.npz [--model model.toml]
   blur-env identify run.npz --out model.toml   the plant and kernel from a recording's streaks
+  blur-env tones run.npz --out tones.json     the disturbance's tones, their frequencies and amplitudes
   blur-env config [--out rig.toml]  the setup as a TOML config to edit
 
 Every command that builds a world takes --config FILE.toml (docs/config.md).
@@ -514,15 +515,56 @@ def _analyze(args, parser) -> int:
 
 
 # train -------------------------------------------------------------------------------------
-def _train(args, parser) -> int:
-    if not args.out:
-        parser.error("--out '': train needs a directory for its agent (model.zip, vecnormalize.pkl, config.json)")
-    _results_dir(parser, args, OUTPUT_NAMES["train"])
+TRAIN_SEEDS_NAMES = ("results.json", "learning_curve.png")  # train --seeds K, beside the runs' seed-S/
+DEFAULT_EVAL_SEEDS = 10  # experiments.training.DEFAULT_EVAL_SEEDS
+STATE_SCENARIOS = ("none", "vibration", "drift")  # experiments.training.STATE_IDS: the registered state ids
+
+
+def _check_run_dir(parser: argparse.ArgumentParser, out: str, option: str = "--out") -> None:
+    """A run directory's files and its TensorBoard directory ``tb/``: none of them something
+    else than they must be (exit 2)."""
+    from blur_env.cli import check_out_dir
     from blur_env.files import existing_kind
 
-    tb = existing_kind(os.path.join(args.out, "tb"))
+    check_out_dir(parser, option, out, OUTPUT_NAMES["train"])
+    tb = existing_kind(os.path.join(out, "tb"))
     if tb not in (None, "a directory"):  # TensorBoard's log directory
-        parser.error(f"--out {args.out!r}: {os.path.join(args.out, 'tb')!r} exists and is {tb}, not a directory")
+        parser.error(f"{option} {out!r}: {os.path.join(out, 'tb')!r} exists and is {tb}, not a directory")
+
+
+def _check_train(args, parser) -> None:
+    """train's arguments that depend on each other, before the run (exit 2)."""
+    if not args.out:
+        parser.error("--out '': train needs a directory for its agent (model.zip, vecnormalize.pkl, config.json)")
+    if args.defaults:
+        if args.scenario not in STATE_SCENARIOS:
+            parser.error(f"--defaults trains on a registered state id; --scenario {args.scenario!r} has none "
+                         f"(those with one: {', '.join(STATE_SCENARIOS)})")
+        for option, value, default in (("--estimator", args.estimator, DEFAULT_ESTIMATOR),
+                                       ("--control-steps", args.control_steps, DEFAULT_CONTROL_STEPS)):
+            if value is not None and value != default:
+                parser.error(f"--defaults trains on the registered state id (the moment EKF, {DEFAULT_CONTROL_STEPS} "
+                             f"fast steps per action): {option} {value} contradicts it")
+    if args.seeds is None:
+        for option, value in (("--eval-seeds", args.eval_seeds), ("--jobs", args.jobs)):
+            if value is not None:
+                parser.error(f"{option} needs --seeds K (the held-out evaluation of K training seeds)")
+        return
+    if args.eval_every == 0:
+        parser.error("--eval-every 0 with --seeds: the learning curve needs evaluations (>= 1 agent step apart)")
+    if args.frames < 2:
+        parser.error(f"--frames {args.frames} with --seeds: the tuned frame_rate baseline's design needs >= 2 frames")
+    if args.seed + args.seeds - 1 + (args.n_envs or DEFAULT_N_ENVS) > 1000:
+        parser.error(f"--seed {args.seed} --seeds {args.seeds}: the training envs' seeds must stay below 1000, "
+                     "apart from the evaluation seeds")
+
+
+def _train(args, parser) -> int:
+    _check_train(args, parser)
+    if args.seeds is not None:
+        return _train_seeds(args, parser)
+    _results_dir(parser, args, OUTPUT_NAMES["train"])
+    _check_run_dir(parser, args.out)
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
@@ -536,9 +578,11 @@ def _train(args, parser) -> int:
         start_results(args.out)
     except OSError as exc:
         return _write_fail("train", repr(args.out), exc)
-    config = train(args.algo, args.steps, args.out, scenario=args.scenario, estimator=args.estimator,
-                   n_envs=args.n_envs, control_steps=args.control_steps, seed=args.seed,
-                   progress=not args.no_progress, max_frames=args.frames, eval_every=args.eval_every)
+    config = train(args.algo, args.steps, args.out, scenario=args.scenario,
+                   estimator=args.estimator or DEFAULT_ESTIMATOR, n_envs=args.n_envs,
+                   control_steps=args.control_steps or DEFAULT_CONTROL_STEPS, seed=args.seed,
+                   progress=not args.no_progress, max_frames=args.frames, eval_every=args.eval_every,
+                   defaults=args.defaults)
     print(f"trained {args.algo} for {args.steps} agent steps in {config['seconds']:.1f} s ({config['fps']:.0f} "
           f"steps/s) on {args.scenario} through {args.estimator}")
     if config.get("evaluations"):
@@ -549,6 +593,52 @@ def _train(args, parser) -> int:
     names = [*OUTPUT_NAMES["train"], "tb"]
     written = [os.path.join(args.out, n) for n in names if os.path.exists(os.path.join(args.out, n))]
     try:
+        finish_outputs(args.out, written, args.command_line)
+    except OSError as exc:
+        return _write_fail("train", f"into {args.out!r}", exc)
+    return 0
+
+
+def _train_seeds(args, parser) -> int:
+    """``train --seeds K``: K runs in ``--out``/seed-S, scored on held-out seeds beside the
+    baselines; results.json, learning_curve.png and the manifest."""
+    _results_dir(parser, args, TRAIN_SEEDS_NAMES)
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    for s in seeds:
+        _check_run_dir(parser, os.path.join(args.out, f"seed-{s}"), f"--out's seed-{s}")
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    from blur_env.cli import finish_outputs
+    from blur_env.files import atomic_write_text, start_results
+
+    from .experiments.figures import have_matplotlib
+    from .experiments.training import learning_curve_figure, train_seeds, train_table
+
+    try:
+        start_results(args.out)
+    except OSError as exc:
+        return _write_fail("train", repr(args.out), exc)
+    try:
+        result = train_seeds(args.algo, args.steps, args.out, seeds=seeds,
+                             eval_seeds=DEFAULT_EVAL_SEEDS if args.eval_seeds is None else args.eval_seeds,
+                             scenario=args.scenario, estimator=args.estimator or DEFAULT_ESTIMATOR,
+                             n_envs=args.n_envs, control_steps=args.control_steps or DEFAULT_CONTROL_STEPS,
+                             max_frames=args.frames, eval_every=args.eval_every, defaults=args.defaults,
+                             n_jobs=args.jobs or 1, progress=not args.no_progress)
+    except ValueError as exc:
+        return _run_failed("train", args, exc)
+    print(train_table(result))
+    written = [os.path.join(args.out, f"seed-{s}") for s in seeds]
+    try:
+        path = os.path.join(args.out, TRAIN_SEEDS_NAMES[0])
+        atomic_write_text(path, _json(result) + "\n")
+        written.insert(0, path)
+        if have_matplotlib():
+            written.insert(1, learning_curve_figure(result, os.path.join(args.out, TRAIN_SEEDS_NAMES[1])))
+        else:
+            print("blur-env train: no figure: matplotlib is missing (pip install 'blur-env[plot]')", file=sys.stderr)
         finish_outputs(args.out, written, args.command_line)
     except OSError as exc:
         return _write_fail("train", f"into {args.out!r}", exc)
@@ -886,6 +976,91 @@ def _process_noise_arg(text: str) -> float | None:
     return value
 
 
+# tones -------------------------------------------------------------------------------------
+def _positive_hz(text: str) -> float:
+    """``--fmin``/``--fmax``: a finite frequency > 0 in Hz."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a frequency > 0 in Hz, got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    """``--false-alarm``: a probability in (0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (0 < value < 1):
+        raise argparse.ArgumentTypeError(f"must be a probability in (0, 1), got {text!r}")
+    return value
+
+
+def _tones(args, parser) -> int:
+    if args.fmax is not None and not args.fmin < args.fmax:
+        parser.error(f"--fmin {args.fmin:g} must be below --fmax {args.fmax:g}")
+    _check_input(parser, "the recording", args.file, must_exist=False)  # Recording.load names a missing one
+    _out_file(parser, args, "--out", args.out, (".json",))
+    if args.figure:
+        _out_file(parser, args, "--figure", args.figure, FIGURE_SUFFIXES, others=[("--out", args.out)])
+    rec = _load_recording("tones", args)
+    if rec is None:
+        return 2
+    nyquist = 0.5 / rec.timing.tf
+    for option, value in (("--fmin", args.fmin), ("--fmax", args.fmax)):
+        if value is not None and value >= nyquist:
+            print(f"blur-env tones: {option} {value:g} is not below the fast rate's Nyquist frequency {nyquist:g} Hz "
+                  f"of {args.file}", file=sys.stderr)
+            return 2
+    from blur_env.files import atomic_write_bytes
+
+    from .experiments.figures import have_matplotlib
+    from .sysid import identify_tones
+
+    t0 = time.perf_counter()
+    try:
+        result = identify_tones(rec, max_tones=args.max_tones, fmin=args.fmin, fmax=args.fmax,
+                                false_alarm=args.false_alarm)
+    except ValueError as exc:  # too few usable frames
+        print(f"blur-env tones: {exc}", file=sys.stderr)
+        return 1
+    seconds = time.perf_counter() - t0
+    report = _report(args)
+    print(f"{result.n_tones} tone(s) in {args.file} ({result.frames_used} of {rec.n_frames} frames used, "
+          f"chi2/dof {result.chi2_dof:.4g}, {seconds:.1f} s):", file=report)
+    for i, (f, s) in enumerate(zip(result.frequencies, result.frequency_std)):
+        amps = ", ".join(f"{a:.4g}" for a in result.amplitudes[i])
+        print(f"  {f:.6g} +- {s:.2g} Hz  amplitude {amps} (input units)  false alarm {result.false_alarm[i]:.2g}  "
+              f"alias margin {result.alias_margin[i]:.3g}" + (" (the aliases f +- n/Ts fit nearly as well)"
+                                                             if result.alias_margin[i] < 10 else ""), file=report)
+    print("  bias " + ", ".join(f"{b:.4g} +- {s:.2g}" for b, s in zip(result.bias, result.bias_std))
+          + " (input units); centroid residual " + ", ".join(f"{r:.3g}" for r in result.residual_std)
+          + " px against the noise " + ", ".join(f"{r:.3g}" for r in result.centroid_noise) + " px", file=report)
+    model = result.model()
+    data = _finite_or_null({**result.to_dict(), "recording": args.file, "seconds": round(seconds, 3),
+                            "model": {"frequencies": list(model.frequencies), "bias": model.bias,
+                                      "frequency_std": list(result.frequency_std)},
+                            "options": {"max_tones": args.max_tones, "fmin": args.fmin, "fmax": args.fmax,
+                                        "false_alarm": args.false_alarm}})
+    written = [args.out]
+    try:
+        _make_parent(args.out)
+        atomic_write_bytes(args.out, (_json(data) + "\n").encode())
+        if args.figure and have_matplotlib():
+            _make_parent(args.figure)
+            result.figure(args.figure)
+            written.append(args.figure)
+    except OSError as exc:
+        return _write_fail("tones", f"{exc.filename or args.out!r}", exc)
+    if args.json:
+        print(_json(data))
+    print("wrote " + ", ".join(written), file=report)
+    return 0
+
+
 def _config_command(args, parser) -> int:
     if args.out:
         _out_file(parser, args, "--out", args.out, (".toml",))
@@ -1094,13 +1269,28 @@ def _add_train(sub) -> None:
                      help=f"agent steps (default {DEFAULT_STEPS}: about 20 s on 2 cores)")
     trn.add_argument("--scenario", choices=SCENARIOS, default="vibration",
                      help="the disturbance trained on: " + ", ".join(SCENARIOS))
-    trn.add_argument("--estimator", choices=TRAIN_ESTIMATORS, default=DEFAULT_ESTIMATOR,
+    trn.add_argument("--estimator", choices=TRAIN_ESTIMATORS, default=None,
                      help=f"the agent's observation (default {DEFAULT_ESTIMATOR}: the moment EKF on 16 envs trains "
                           "3.6x faster than ibe on 4)")
-    trn.add_argument("--n-envs", type=_count(1, 256), default=DEFAULT_N_ENVS, help="parallel envs, batched")
-    trn.add_argument("--control-steps", type=_count(1, 400), default=DEFAULT_CONTROL_STEPS,
-                     help="fast steps per agent action")
+    trn.add_argument("--n-envs", type=_count(1, 256), default=None,
+                     help=f"parallel envs, batched (default {DEFAULT_N_ENVS}; 1 with --defaults, SB3's)")
+    trn.add_argument("--control-steps", type=_count(1, 400), default=None,
+                     help=f"fast steps per agent action (default {DEFAULT_CONTROL_STEPS})")
     trn.add_argument("--seed", type=_count(0), default=0, help="the training seed, >= 0")
+    trn.add_argument("--defaults", action="store_true",
+                     help="SB3's default hyperparameters (PPO('MlpPolicy', env)) on the scenario's registered state "
+                          "id (TipTiltMirror[Vibration|Drift]State-v0), no normalization; default: the tuned ones "
+                          "(estimators.experiments.training.algo_settings) with VecNormalize")
+    trn.add_argument("--seeds", type=_count(1, 100), default=None, metavar="K",
+                     help="train K seeds (--seed .. --seed + K - 1) into --out/seed-S, score each agent and the "
+                          "baselines (zero, the tuned frame_rate loop) on held-out seeds, and write results.json "
+                          "(mean, IQM, stratified-bootstrap 95%% CIs) and learning_curve.png (default: one run "
+                          "into --out)")
+    trn.add_argument("--eval-seeds", type=_count(1, 1000), default=None, metavar="N",
+                     help=f"with --seeds: held-out episodes per agent, seeds 2000 .. 2000 + N - 1 "
+                          f"(default {DEFAULT_EVAL_SEEDS})")
+    trn.add_argument("--jobs", type=_count(1, 256), default=None,
+                     help="with --seeds: workers for the held-out episodes (default 1)")
     trn.add_argument("--frames", type=_count(1, MAX_FRAMES), default=30, help="frames per training episode")
     trn.add_argument("--out", default="train", metavar="DIR",
                      help="run directory, made with its parents: model.zip, vecnormalize.pkl, config.json, tb/ "
@@ -1204,6 +1394,25 @@ def _add_files(sub) -> None:
                      help="print the parameters, standard deviations, covariance, chi2/dof and problems as JSON on "
                           "stdout, after the model is written")
     idn.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
+                     help="the largest recording to read, MiB of its arrays as float64, checked before "
+                          f"reading (docs/recording.md) (default: {MAX_RECORDING_MIB})")
+
+    ton = _sub(sub, "tones", "the disturbance's tones in a recording: how many, their frequencies with standard "
+                             "errors, amplitudes, a bias (docs/identify.md)")
+    ton.add_argument("file", metavar="RECORDING.npz", help="the recording (docs/recording.md): its model is assumed")
+    ton.add_argument("--out", required=True, metavar="FILE.json",
+                     help="the tones found and their disturbance model, JSON (required; its directory is made)")
+    ton.add_argument("--figure", default=None, metavar="FILE.png",
+                     help="the periodogram, its threshold and the tones found (default: none)")
+    ton.add_argument("--max-tones", type=_count(0, 16), default=4, help="the most tones to look for, 0 .. 16")
+    ton.add_argument("--fmin", type=_positive_hz, default=1.0, help="the band's lower end, Hz")
+    ton.add_argument("--fmax", type=_positive_hz, default=None,
+                     help="the band's upper end, Hz, below the fast rate's Nyquist frequency (default: 50 Hz, at "
+                          "most 0.45 of the fast rate)")
+    ton.add_argument("--false-alarm", type=_probability, default=1e-3,
+                     help="the probability that noise alone makes a tone")
+    ton.add_argument("--json", action="store_true", help="print the JSON on stdout too, after the file is written")
+    ton.add_argument("--max-mib", type=_count(1, 2**20), default=MAX_RECORDING_MIB, metavar="MIB",
                      help="the largest recording to read, MiB of its arrays as float64, checked before "
                           f"reading (docs/recording.md) (default: {MAX_RECORDING_MIB})")
 
@@ -1337,8 +1546,8 @@ def _warning_printer(command: str, default: Callable) -> Callable:
 
 
 _COMMANDS = {"compare": _compare, "sweep": _sweep, "record": _record, "estimate": _estimate,
-             "identify": _identify, "config": _config_command, "control": _control, "analyze": _analyze,
-             "train": _train, "simulate": _simulate}
+             "identify": _identify, "tones": _tones, "config": _config_command, "control": _control,
+             "analyze": _analyze, "train": _train, "simulate": _simulate}
 
 
 def _dispatch(args: argparse.Namespace, sub: argparse.ArgumentParser) -> int:

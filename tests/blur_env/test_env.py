@@ -758,13 +758,15 @@ def test_bad_component_types_raise():
 # --- reward --------------------------------------------------------------------------------------
 
 
-def test_reward_is_scaled_pointing_error():
+def test_reward_is_one_over_one_plus_the_scaled_pointing_error():
     env = make(timing=SMALL, action_penalty=0.5, reference=3.0)
     env.reset(seed=0, options={"state": [0.0, 0.01]})  # y = 9 px
     _, r, _, _, info = env.step(np.array([0.4], dtype=np.float32))
     y = info["output"][0]
     assert y == pytest.approx(9.0)
-    assert r == pytest.approx(-((y - 3.0) ** 2) / 15.0**2 - 0.5 * 0.4**2, rel=1e-6)
+    assert r == pytest.approx(1.0 / (1.0 + (y - 3.0) ** 2 / 15.0**2 + 0.5 * 0.4**2), rel=1e-6)
+    env.reset(seed=0, options={"state": [0.0, 0.001]})  # y = 0.9 px: nearer, more reward
+    assert r < env.step(np.zeros(1, dtype=np.float32))[1] <= 1.0
 
 
 def test_step_before_reset_raises():
@@ -856,7 +858,7 @@ def test_reward_scale_at_the_limits_gives_finite_rewards(scale):
     env = blur_env.TipTiltMirrorEnv(timing=SMALL, reward_scale=scale)
     env.reset(seed=0, options={"state": [0.0, 0.5]})  # y = 450 px
     _, r, _, _, _ = env.step(np.zeros(1))
-    assert np.isfinite(r) and r < 0
+    assert 0.0 <= r <= 1.0  # about 0 and 1
 
 
 @pytest.mark.parametrize(
@@ -878,6 +880,10 @@ def test_reward_scale_at_the_limits_gives_finite_rewards(scale):
         ({"action_scale": 1e300}, ValueError, "action_scale"),
         ({"action_penalty": 1e300}, ValueError, "action_penalty"),
         ({"action_penalty": "0"}, InvalidInputError, "action_penalty"),
+        ({"exit_penalty": 100.5}, ValueError, "exit_penalty"),
+        ({"exit_penalty": -1.0}, ValueError, "exit_penalty"),
+        ({"exit_penalty": "0"}, ValueError, "exit_penalty"),
+        ({"exit_penalty": True}, InvalidInputError, "exit_penalty"),
         ({"init_spread": 1e300}, ValueError, "init_spread"),
         ({"init_spread": np.True_}, InvalidInputError, "init_spread"),
         ({"max_frames": True}, InvalidInputError, "max_frames"),

@@ -25,7 +25,7 @@ SMALL = Timing(frame_steps=40, exposure_steps=10, start_step=5, readout_steps=50
 TWO_AXES = {"axes": 2, "camera": SQUARE, "timing": SMALL, "reference": (1.0, -2.0), "action_penalty": 0.5}
 FIELDS = ("A", "B", "Bw", "C", "D", "start_step", "frame_steps", "exposure_steps", "readout_steps",
           "control_steps", "action_scale", "action_penalty", "reference", "reward_scale", "output_low",
-          "output_high", "exit_penalty", "horizon", "truncation_step")
+          "output_high", "exit_penalty", "truncation_step")
 
 
 def _model(**kw) -> StepModel:
@@ -56,14 +56,14 @@ def test_the_model_holds_the_envs_constants():
     np.testing.assert_array_equal(m.M[m.nx : m.nz], 0.0)  # room for u(k+1), w(k+1)
     assert (m.start_step, m.frame_steps, m.exposure_steps, m.readout_steps) == (5, 40, 10, 50)
     assert m.control_steps == env.control_steps == 10
-    assert m.truncation_step == m.horizon == t.frame_start(3)
+    assert m.truncation_step == t.frame_start(3)
     assert m.reward_weight == 1.0 / env.reward_scale**2 and m.reference == (1.0, -2.0)
-    assert m.exit_penalty == env.exit_penalty == -env.worst_step_reward
+    assert m.exit_penalty == env.exit_penalty == 0.0  # "auto": leaving forfeits the rest, nothing more
     lo, hi = env.camera.output_bounds(2)
     assert m.output_low == tuple(lo) and m.output_high == tuple(hi)
     assert m.action_scale == tuple(env.action_scale)
     endless = _model(max_frames=None)
-    assert endless.truncation_step == math.inf and endless.horizon == Timing().frame_start(30)
+    assert endless.truncation_step == math.inf
     with pytest.raises(AttributeError):  # the env's step constants read the model's
         env.action_penalty = 1.0
 
@@ -112,6 +112,8 @@ def test_a_model_rebuilt_from_its_fields_is_equal_and_checked():
     ({"reward_scale": 1e-200}, ValueError, r"StepModel\.reward_scale must give a finite"),
     ({"reward_scale": 1e200}, ValueError, r"StepModel\.reward_scale must give a finite"),
     ({"action_penalty": -1.0}, ValueError, r"StepModel\.action_penalty must be >= 0"),
+    ({"exit_penalty": -1.0}, ValueError, r"StepModel\.exit_penalty must be >= 0"),
+    ({"exit_penalty": 100.5}, ValueError, r"StepModel\.exit_penalty must be <= 100"),
     ({"output_low": (2000.0,)}, ValueError, r"StepModel\.output_low must not exceed"),
 ])
 def test_bad_fields_are_refused_naming_them(change, error, match):
@@ -162,7 +164,7 @@ def test_the_frame_cycle_follows_the_timing(name, k):
     age, exposing = m.phase(k, j if j >= 0 else -1)
     assert exposing == exposed
     assert age == (k if j < 0 else k - 1 - (t.frame_start(j) + t.exposure_steps - 1))
-    assert m.exit_cost(k) == m.exit_penalty * max(m.horizon - k, 0)
+    assert m.exit_cost(k) == m.exit_penalty  # once, whatever the steps left
     assert m.truncates(k) == (k >= m.truncation_step)
 
 
@@ -178,7 +180,7 @@ def test_the_reward_and_input_decisions_agree_for_numbers_and_batches(name, rows
     A = np.array([[r[2]] * m.axes for r in rows])
     U = np.empty_like(A)
     costs = m.inputs(A.T, U.T)
-    cost, inside = m.score(Y.T, costs)
+    reward, inside = m.score(Y.T, costs)
     for b in range(len(rows)):
         u = [0.0] * m.axes
         c = m.inputs(A[b].tolist(), u)
@@ -187,9 +189,10 @@ def test_the_reward_and_input_decisions_agree_for_numbers_and_batches(name, rows
         np.testing.assert_array_equal(u, clipped * np.array(m.action_scale))
         assert c == pytest.approx(m.action_penalty * float(np.sum(clipped**2)), rel=1e-15)
         cb, ib = m.score(Y[b].tolist(), c)
-        assert (cb, ib) == (cost[b], inside[b])
+        assert (cb, ib) == (reward[b], inside[b])
         err2 = float(np.sum((Y[b] - np.array(m.reference)) ** 2))
-        assert cb == pytest.approx(err2 * m.reward_weight + c, rel=1e-12)
+        assert cb == pytest.approx(1.0 / (1.0 + err2 * m.reward_weight + c), rel=1e-12)
+        assert 0.0 < cb <= 1.0
         assert ib == bool(np.all((np.array(m.output_low) <= Y[b]) & (Y[b] <= np.array(m.output_high))))
 
 

@@ -34,25 +34,23 @@ def test_leaving_the_sensor_never_returns_more_than_holding_still(kwargs, seed):
         ret, left = episode_return(env, lambda k, p=push: np.full(axes, p, np.float32), seed)
         assert left  # full action drives the spot off the sensor
         assert ret < still
-    rng = np.random.default_rng(seed)  # bang-bang at random: leaves or not, never better than the worst stay
+    rng = np.random.default_rng(seed)  # bang-bang at random: leaves or not, each step earns at most 1
     ret, left = episode_return(env, lambda k: rng.choice([-1.0, 1.0], axes).astype(np.float32), seed)
     if left:
-        assert ret <= env.worst_step_reward * env.step_model.horizon + 1e-6 * abs(ret)
+        assert ret <= env.fast_steps < env.step_model.truncation_step
 
 
-def test_the_exit_penalty_is_the_worst_step_for_every_step_left():
+def test_the_exit_forfeits_the_steps_left_in_one_bounded_transition():
     env = TipTiltMirrorEnv(max_frames=2)
     env.reset(seed=0)
     worst = env.worst_step_reward
     lo, hi = env.camera.output_bounds(1)
-    assert worst == pytest.approx(-max(abs(lo[0]), abs(hi[0])) ** 2 / env.reward_scale**2)
-    k = 0
+    assert worst == pytest.approx(1.0 / (1.0 + max(abs(lo[0]), abs(hi[0])) ** 2 / env.reward_scale**2))
     while True:
         _, r, terminated, truncated, info = env.step(np.ones(1, np.float32))
-        k += 1
         if terminated:
             break
-    assert r <= worst * (env.step_model.horizon - k)
+    assert 0.0 < r <= 1.0 and env.exit_penalty == 0.0  # "auto": its step's own reward, nothing more
     assert TipTiltMirrorEnv(exit_penalty=0.0).exit_penalty == 0.0
     with pytest.raises(ValueError, match="exit_penalty"):
         TipTiltMirrorEnv(exit_penalty="never")
@@ -100,7 +98,7 @@ def test_control_steps_hold_the_action_and_sum_the_rewards():
 @pytest.mark.parametrize("task", list(blur_env.TASKS))
 def test_registered_tasks(task):
     env = gym.make(task)
-    assert env.spec.reward_threshold == blur_env.REWARD_THRESHOLD
+    assert env.spec.reward_threshold == blur_env.REWARD_THRESHOLDS[task]
     # every id: the env's own 30 frames (the variants' comparable length), no TimeLimit
     assert env.spec.max_episode_steps == blur_env.EPISODE_STEPS == env.unwrapped.episode_steps
     assert gym.spec(task).max_episode_steps is None

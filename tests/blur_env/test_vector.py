@@ -224,7 +224,7 @@ def test_same_step_autoreset_restarts_at_once_and_keeps_the_last_observation():
     assert np.all(obs["frame_age"] == 0) and all(final["frame_age"] > 0 for final in info["final_obs"])
     assert info["_final_obs"].all()
     obs, reward, *_ = vec.step(np.zeros((3, 1)))  # the new episodes run: no step of reward 0
-    assert np.all(reward < 0) and np.all(obs["frame_age"] == 50)
+    assert np.all(reward > 0) and np.all(obs["frame_age"] == 50)
     with pytest.raises(ValueError, match="autoreset_mode"):
         TipTiltMirrorVectorEnv(autoreset_mode="Disabled")
 

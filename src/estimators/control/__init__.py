@@ -17,6 +17,9 @@ and ``policy.wrap(env)`` giving the env whose observations the policy reads.
   frame-rate plant, the loop over a frame period, estimators linearized).
 - :mod:`~estimators.control.analysis`: :func:`loop_analysis`, sensitivities, disturbance
   rejection and margins of a loop (``blur-env analyze``).
+- :mod:`~estimators.control.supervisor`: :class:`Supervisor`, a mode ladder over any loop
+  (full, feedforward off, gain reduced, zero) that backs off when the frames say the loop
+  makes the pointing worse or its model stops explaining them (the estimator loops' default).
 """
 
 from .analysis import LoopAnalysis, loop_analysis
@@ -43,6 +46,7 @@ from .constrained import (
 )
 from .lqr import SATURATION, LQRPolicy, OracleLQR, TrueStateObservation, dlqr, pointing_weights
 from .policy import Policy
+from .supervisor import MODES, Supervisor, SupervisorSettings, exposure_error
 
 __all__ = [
     "SATURATION",
@@ -54,8 +58,11 @@ __all__ = [
     "IntegratorPolicy",
     "LoopAnalysis",
     "LQRPolicy",
+    "MODES",
     "OracleLQR",
     "Policy",
+    "Supervisor",
+    "SupervisorSettings",
     "TrueStateObservation",
     "ZeroPolicy",
     "antiwindup_gain",
@@ -67,6 +74,7 @@ __all__ = [
     "design_fast_rate",
     "design_frame_rate",
     "dlqr",
+    "exposure_error",
     "held_model",
     "jump_band",
     "jump_forcing",

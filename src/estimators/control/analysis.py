@@ -23,7 +23,11 @@ and returns a :class:`LoopAnalysis` of one axis, from the linear models of
 The oracle LQR (the true state, no camera) is an LTI loop at the fast rate, broken at the
 plant's input. For the moment EKF and the IBE the estimator is linearized
 (:func:`~estimators.control.loop_model.linear_estimator`: an approximation); MBE1's loop is
-exact. :func:`measured_rejection` runs the env's closed loop on one tone to check it.
+exact. An estimator whose model the centroid cannot detect (a disturbance model with a tone
+at a multiple of the frame rate: the ``_d`` loops on the vibration task) has no such model and
+is refused (``ValueError``): reading the exposure's path instead
+(``linear_estimator(..., measurement="path")``) gives these loops a linear model, but one the
+env contradicts by 2x to 40x. :func:`measured_rejection` runs the env's closed loop on one tone to check it.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from .classical import FastClassicalPolicy, LoopMargins, loop_margins
 from .loop_model import PeriodicLoop, disturbance_plant, linear_estimator, periodic_loop
 from .lqr import LQRPolicy, OracleLQR
 from .policy import Policy
+from .supervisor import Supervisor
 
 __all__ = ["LoopAnalysis", "camera_loop", "loop_analysis", "measured_rejection", "periodic_rejection"]
 
@@ -217,7 +222,9 @@ def loop_analysis(env: gym.Env, controller: Policy, *, axis: int = 0, frequencie
             ``FrameRatePolicy``, ``IntegratorPolicy``), an
             :class:`~estimators.control.lqr.LQRPolicy`, a
             :class:`~estimators.control.classical.FastClassicalPolicy` or an
-            :class:`~estimators.control.lqr.OracleLQR`.
+            :class:`~estimators.control.lqr.OracleLQR`; a
+            :class:`~estimators.control.supervisor.Supervisor` is analyzed as the loop it
+            supervises (its full mode).
         axis: which axis.
         frequencies: the fast-rate frequencies in Hz (default: 400 log-spaced from 0.01 Hz to
             the fast Nyquist rate).
@@ -231,6 +238,9 @@ def loop_analysis(env: gym.Env, controller: Policy, *, axis: int = 0, frequencie
     base = env.unwrapped
     axis = integer("axis", axis, 0, base.axes - 1)
     f = _frequencies(env, frequencies)
+    if isinstance(controller, Supervisor):
+        # its top mode is the loop it supervises; the mode ladder is a switch outside an LTI model
+        controller = controller.policy
     if isinstance(controller, ZeroPolicy):
         raise InvalidInputError("controller: zero has no loop to analyze", "controller")
     if isinstance(controller, OracleLQR):
@@ -242,9 +252,12 @@ def loop_analysis(env: gym.Env, controller: Policy, *, axis: int = 0, frequencie
     elif isinstance(controller, (LQRPolicy, FastClassicalPolicy)):
         lin = linear_estimator(controller.estimator, axis)
         exact = lin.exact
+        reads = ("the frame's centroid" if lin.path is None else
+                 f"the exposure's path (its mean and {(lin.path.k - 1) // 2} harmonics, each step's position seen "
+                 "with the noise that gives their mean the centroid's: the streak's shape the centroid does not see)")
         note = (f"{lin.name} in the loop with its own gain (exact)" if exact else
-                f"{lin.name} linearized at the spot at rest: the steady-state Kalman gain of its model on the "
-                "frame's centroid (an approximation: its covariance, start-up, gate and nonlinear fit are left out)")
+                f"{lin.name} linearized at the spot at rest: the steady-state Kalman gain of its model on {reads} "
+                "(an approximation: its covariance, start-up, gate and nonlinear fit are left out)")
         if isinstance(controller, LQRPolicy):
             loop = periodic_loop(env, axis=axis, estimator=lin, gain=_lqr_gain(controller, axis, scale, lin))
         else:

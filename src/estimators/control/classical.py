@@ -27,18 +27,29 @@ loop has no DC action (offsets and that tone cannot be told apart from the frame
 the camera's band, and every tone at the fast rate, are left to the loop (a notch there would
 stop it rejecting them).
 
-**The tuning**: ``k, z1, p1, z2, p2`` maximize the closed loop's decay rate ``-ln(rho) / dt``
-(``rho`` the spectral radius of the closed loop: its slowest mode, so both the integrator's
-bandwidth and the damping of the mirror's resonance, which the frames see aliased) subject to a
-phase margin of at least ``min_phase_margin`` (45 degrees) at every gain crossover and a gain
-margin of at least ``min_gain_margin_db`` (6 dB) at every phase crossover, both ways (a loop
-that a gain change of 6 dB up or down destabilizes is refused), from a fixed set of starts by
-Nelder-Mead on a dense frequency grid. The design found is then verified with
-``control.stability_margins`` and the closed loop's poles (``control.feedback``); a design that
-does not meet them raises :class:`DesignError` with what it reached. Its RMS output under white
-noise at the plant's input, over the open loop's, is reported with it (``parameters
-["white_noise_rms_ratio"]``: :func:`~estimators.control.loop_model.white_noise_rms` of the camera
-loop). A design is kept per model (plant, timing, notches, margins): a process designs each once.
+**The tuning**: at the camera rate ``k, z1, p1, z2, p2`` minimize the loop's predicted
+mean-square pointing error over an episode (frames :data:`DESIGN_FROM_FRAME` to the env's
+``max_frames``) under the disturbance it faces, from the env's random start
+(:class:`~estimators.control.loop_model.FrameEpisodeCost`: the periodic loop through the
+exposure, the read-out and the hold, with the disturbance's second-order statistics as
+states, :func:`~estimators.control.loop_model.disturbance_states`; the disturbance is the
+env's own by default, its spectrum as an engineer measures it on the bench, or given). The
+tuning thus weighs what the loop can do against what the disturbance is: where the camera can
+do little (noise far above its Nyquist rate) it backs off to a low gain (starts at a
+hundredth and a thousandth of the usual gain are among its starts) rather than add to the
+error. At the fast rate they maximize the closed loop's decay rate ``-ln(rho) / dt`` (``rho``
+the spectral radius of the closed loop: its slowest mode). Both subject to a phase margin of
+at least ``min_phase_margin`` (45 degrees) at every gain crossover and a gain margin of at
+least ``min_gain_margin_db`` (6 dB) at every phase crossover, both ways (a loop that a gain
+change of 6 dB up or down destabilizes is refused), by Nelder-Mead from a fixed set of starts
+(a short search from each, the best two refined) on a dense frequency grid. The design found
+is then verified with ``control.stability_margins`` and the closed loop's poles
+(``control.feedback``); a design that does not meet them raises :class:`DesignError` with what
+it reached. Its RMS output under white noise at the plant's input, over the open loop's, is
+reported with it (``parameters["white_noise_rms_ratio"]``), and at the camera rate the
+predicted RMS error with and without the loop (``"predicted_rms_px"``,
+``"predicted_rms_px_no_control"``). A design is kept per model (plant, timing, notches,
+margins, disturbance, window, start): a process designs each once.
 """
 
 from __future__ import annotations
@@ -52,14 +63,22 @@ import numpy as np
 from scipy.linalg import LinAlgWarning, solve_discrete_lyapunov
 from scipy.optimize import minimize
 
-from blur_env.errors import InvalidInputError
-from blur_env.validation import number
+from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.validation import integer, number
 
 from ..core.base import Estimator
 from ..core.disturbance_model import DisturbanceModel
 from ..wrappers.single import FastStateObservation
 from .baselines import CentroidPolicy
-from .loop_model import disturbance_plant, fast_plant, frame_plant, periodic_loop, white_noise_rms
+from .loop_model import (
+    FrameEpisodeCost,
+    disturbance_plant,
+    disturbance_states,
+    fast_plant,
+    frame_plant,
+    periodic_loop,
+    white_noise_rms,
+)
 from .policy import Policy
 
 __all__ = [
@@ -93,6 +112,14 @@ _STARTS = {
     "fast": ((-3.5, 1e-3, 3e-2, 5e-3, 1e-1), (-3.0, 2e-3, 6e-2, 1e-2, 2e-1), (-4.0, 5e-4, 1e-2, 3e-3, 5e-2),
              (-2.5, 1e-3, 1e-1, 1e-2, 3e-1)),
 }
+#: the starts added where the design weighs a disturbance: a loop of a hundredth and a
+#: thousandth of the plain starts' gain, so the tuning can back off where the camera can
+#: do little against it
+_BACK_OFF_STARTS = {"frame": ((-3.0, 0.5, 0.5, 0.5, 0.5), (-2.0, -0.2, 0.6, -0.03, 0.4)), "fast": ()}
+#: the tuning's search: this many Nelder-Mead iterations from every start, then the best
+#: _REFINED of them run to convergence (at most 500 more)
+_ROUGH_ITERATIONS = 150
+_REFINED = 2
 #: Closed-loop poles within this distance of a notch's pole are the notch's own (the loop
 #: leaves them where the notch put them): the decay rate the tuning maximizes leaves them out.
 _NOTCH_POLE_DISTANCE = 0.05
@@ -269,11 +296,21 @@ class ClassicalDesign:
 class _Tuner:
     """The tuning's objective on a fixed plant and notches (module docstring)."""
 
-    def __init__(self, plant: control.StateSpace, notches: tuple[float, ...], min_pm: float, min_gm_db: float):
+    def __init__(self, plant: control.StateSpace, notches: tuple[float, ...], min_pm: float, min_gm_db: float,
+                 objective=None):
         self.plant, self.dt = plant, float(plant.dt)
         self.notches = notches
         self.nnum, self.nden, self.dc = _notch_polys(notches, self.dt, NOTCH_RADIUS)
         self.notch_poles = np.roots(self.nden) if len(self.nden) > 1 else np.zeros(0)
+        # the fixed factors of K's numerator (z, the notches) and denominator (z - 1, the
+        # notches), the DC notch's (z - 1) cancelled against the integrator's once here
+        num, den = np.convolve([1.0, 0.0], self.nnum), np.convolve([1.0, -1.0], self.nden)
+        for _ in range(self.dc):
+            num, den = np.polydiv(num, [1.0, -1.0])[0], np.polydiv(den, [1.0, -1.0])[0]
+        self.nnum_z, self.nden_int = num, den
+        self.objective = objective
+        if objective is not None:  # the loop's mean-square error over the open loop's
+            self.J0 = objective(np.zeros(2), np.array([1.0, 0.0]))  # K = 0
         nyq = np.pi / self.dt
         self.w = np.geomspace(nyq * 1e-5, nyq * (1 - 1e-9), _GRID)
         self.z = np.exp(1j * self.w * self.dt)
@@ -289,11 +326,10 @@ class _Tuner:
         k = self.k0 * 10.0 ** theta[0]
         z1, p1, z2, p2 = np.tanh(theta[1:])
         g = k * (1 - p1) * (1 - p2) / ((1 - z1) * (1 - z2))
-        num = g * np.polymul(np.polymul([1.0, 0.0], [1.0, -z1]), np.polymul([1.0, -z2], self.nnum))
-        den = np.polymul(np.polymul([1.0, -1.0], [1.0, -p1]), np.polymul([1.0, -p2], self.nden))
-        for _ in range(self.dc):  # the DC notch's (z - 1) against the integrator's
-            num, _r = np.polydiv(num, [1.0, -1.0])
-            den, _r = np.polydiv(den, [1.0, -1.0])
+        # np.convolve, not np.polymul: the same product without polymul's zero trimming,
+        # which was half the tuning's time
+        num = g * np.convolve(np.convolve([1.0, -z1], [1.0, -z2]), self.nnum_z)
+        den = np.convolve(np.convolve([1.0, -p1], [1.0, -p2]), self.nden_int)
         return num, den, k, (float(z1), float(z2)), (float(p1), float(p2))
 
     def radius(self, num: np.ndarray, den: np.ndarray) -> float:
@@ -319,17 +355,22 @@ class _Tuner:
         penalty = max(0.0, self.min_pm + 2.0 - pm) / 10.0 + 5.0 * max(0.0, np.log(self.min_gm) + 0.02 - gm)
         if not rho < 1.0:  # unstable: the way back is towards a smaller spectral radius
             return 10.0 + rho + penalty
-        return np.log(rho) + penalty  # -(the decay per design period)
+        if self.objective is None:
+            return np.log(rho) + penalty  # -(the decay per design period)
+        J = self.objective(num, den)
+        if not np.isfinite(J):
+            return 10.0 + penalty
+        return float(np.log(J / self.J0)) + penalty  # the predicted mean-square error, relative
 
 
 _DESIGNS: dict = {}
 
 
-def _controller_ss(num: np.ndarray, den: np.ndarray, dt: float) -> control.StateSpace:
+def _canonical(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``-num/den`` (the map from the measurement to the action) in controllable canonical
-    form, without python-control's conversion. The gain sits in ``B``: a slow controller mode
-    (the integrator) is then excited as little as the
-    loop's gain says, and the loop's covariance stays well scaled at low gain."""
+    form, ``(A, B, C, D)``, without python-control's conversion. The gain sits in ``B``: a
+    slow controller mode (the integrator) is then excited as little as the loop's gain says,
+    and the loop's covariance stays well scaled at low gain."""
     den = np.asarray(den, float)
     num = -np.asarray(num, float) / den[0]
     den = den / den[0]
@@ -343,7 +384,12 @@ def _controller_ss(num: np.ndarray, den: np.ndarray, dt: float) -> control.State
     scale = float(np.max(np.abs(C))) or 1.0
     B = np.zeros((n, 1))
     B[0, 0] = scale
-    return control.ss(A, B, (C / scale)[None], [[D]], dt)
+    return A, B, (C / scale)[None], np.array([[D]])
+
+
+def _controller_ss(num: np.ndarray, den: np.ndarray, dt: float) -> control.StateSpace:
+    """:func:`_canonical` as a ``control.StateSpace`` at ``dt``."""
+    return control.ss(*_canonical(num, den), dt)
 
 
 def _open_rms(env: gym.Env, axis: int) -> float:
@@ -392,18 +438,28 @@ def _fast_rms_ratio(env: gym.Env, axis: int):
 
 
 def _design(plant: control.StateSpace, notches: tuple[float, ...], rate: str, min_pm: float, min_gm_db: float,
-            rms_ratio, key_extra: tuple) -> ClassicalDesign:
+            rms_ratio, key_extra: tuple, objective=None) -> ClassicalDesign:
     key = (rate, notches, min_pm, min_gm_db, float(plant.dt), key_extra,
            tuple(np.asarray(m, float).tobytes() for m in control.ssdata(plant)))
     hit = _DESIGNS.get(key)
     if hit is not None:
         return hit
-    tuner = _Tuner(plant, notches, min_pm, min_gm_db)
+    tuner = _Tuner(plant, notches, min_pm, min_gm_db, objective)
+    starts = [np.array([st[0], *_start_point(st[1:])]) for st in _STARTS[rate]]
+    if objective is not None:
+        # a short search from every start, then the best few refined: most of a long
+        # search's gain for half its evaluations (the starts' basins separate early)
+        starts += [np.array([st[0], *_start_point(st[1:])]) for st in _BACK_OFF_STARTS[rate]]
+        rough = sorted((minimize(tuner.cost, x0, method="Nelder-Mead",
+                                 options={"maxiter": _ROUGH_ITERATIONS, "xatol": 1e-4, "fatol": 1e-5})
+                        for x0 in starts), key=lambda r: r.fun)
+        starts = [r.x for r in rough[:_REFINED]]
+    # the decay rate's search runs every start to the end: a deeper search of it finds faster
+    # fast-rate loops that meet the margins on the linear model yet, acting on an estimate
+    # that jumps at each frame, drive the spot off the sensor (the EKF's, on the drift)
     best = None
-    for start in _STARTS[rate]:
-        theta0 = np.array([start[0], *_start_point(start[1:])])
-        res = minimize(tuner.cost, theta0, method="Nelder-Mead",
-                       options={"maxiter": 500, "xatol": 1e-6, "fatol": 1e-9})
+    for x0 in starts:
+        res = minimize(tuner.cost, x0, method="Nelder-Mead", options={"maxiter": 500, "xatol": 1e-6, "fatol": 1e-9})
         if best is None or res.fun < best.fun:
             best = res
     num, den, k, zeros, poles = tuner.polys(best.x)
@@ -417,14 +473,40 @@ def _design(plant: control.StateSpace, notches: tuple[float, ...], rate: str, mi
             f"{margins.phase_margin_deg:.1f} degrees, "
             f"gain margin {margins.gain_margin_db:.1f} dB, stable={margins.stable}")
     rho = tuner.radius(num, den)
+    parameters = {"min_phase_margin_deg": min_pm, "min_gain_margin_db": min_gm_db,
+                  "white_noise_rms_ratio": float(rms_ratio(num, den))}
+    if objective is not None:
+        parameters["predicted_rms_px"] = float(np.sqrt(objective(num, den)))
+        parameters["predicted_rms_px_no_control"] = float(np.sqrt(tuner.J0))
     out = ClassicalDesign(controller=K, plant=plant, margins=margins, gain=float(k), zeros=zeros, poles=poles,
                           notches=notches, rate=rate, decay_rate=float(-np.log(rho) / tuner.dt),
-                          parameters={"min_phase_margin_deg": min_pm, "min_gain_margin_db": min_gm_db,
-                                      "white_noise_rms_ratio": float(rms_ratio(num, den))})
+                          parameters=parameters)
     if len(_DESIGNS) >= 64:
         _DESIGNS.pop(next(iter(_DESIGNS)))
     _DESIGNS[key] = out
     return out
+
+
+def _frame_episode_objective(env: gym.Env, axis: int, disturbance, frames: int, from_frame: int):
+    """``(num, den) -> J``: the camera loop's expected mean-square error (px^2) over frames
+    ``from_frame .. frames - 1`` of an episode from the env's random start, under
+    ``disturbance`` (:func:`~estimators.control.loop_model.episode_mean_square`)."""
+    base = env.unwrapped
+    cost = FrameEpisodeCost(env, axis, disturbance_states(disturbance, base.timing.tf), _start_covariance(env, axis),
+                            frames, from_frame)
+
+    def objective(num, den):
+        return cost(*_canonical(num, den))
+
+    return objective
+
+
+def _start_covariance(env: gym.Env, axis: int) -> np.ndarray:
+    """The second moment of the env's random ``x(0)`` of one axis (its draw before the
+    scaling that keeps a rare large start on the sensor)."""
+    base = env.unwrapped
+    cov = getattr(base, "_init_cov", None)
+    return np.zeros((base.n, base.n)) if cov is None else np.asarray(cov[axis], float)
 
 
 def _model_key(env: gym.Env, axis: int) -> tuple:
@@ -441,31 +523,67 @@ def _check_margins(min_phase_margin, min_gain_margin_db) -> tuple[float, float]:
     return pm, gm
 
 
+#: the design's default episode window: the frames it weighs start here (the loop first acts
+#: on frame 0's read-out; ``blur-env control``'s steady-state RMS starts at frame 3 too)
+DESIGN_FROM_FRAME = 3
+
+
+def _episode(env: gym.Env, disturbance, frames, from_frame) -> tuple:
+    """The design's disturbance and window checked: ``(disturbance, frames, from_frame)``."""
+    base = env.unwrapped
+    if isinstance(disturbance, str):
+        if disturbance != "env":
+            raise InvalidValueError(f"disturbance must be 'env', None or a blur_env disturbance, got "
+                                    f"{disturbance!r}", "disturbance")
+        disturbance = base.disturbance
+    disturbance_states(disturbance, base.timing.tf)  # the kind checked here, before any work
+    frames = integer("frames", base.max_frames or 30 if frames is None else frames, 2)
+    from_frame = integer("from_frame", min(DESIGN_FROM_FRAME, frames - 1) if from_frame is None else from_frame, 0,
+                         frames - 1)
+    return disturbance, frames, from_frame
+
+
 def design_frame_rate(env: gym.Env, model: DisturbanceModel | None = None, axis: int = 0, *,
+                      disturbance="env", frames: int | None = None, from_frame: int | None = None,
                       min_phase_margin: float = MIN_PHASE_MARGIN,
                       min_gain_margin_db: float = MIN_GAIN_MARGIN_DB) -> ClassicalDesign:
     """The camera-rate design on ``M(z)`` (:func:`~estimators.control.loop_model.frame_plant`).
 
+    The tuning minimizes the loop's predicted mean-square error over an episode under the
+    disturbance it faces (the module docstring), within the margins.
+
     Args:
-        env: the env (plant, timing with its exposure and read-out delay, action scale).
+        env: the env (plant, timing with its exposure and read-out delay, action scale,
+            the random start's spread).
         model: the disturbance's known structure: its tones above the camera's Nyquist rate
             are notched at their aliases (None: no notch).
         axis: which axis.
+        disturbance: the disturbance whose second-order statistics the design weighs (its
+            spectrum, as an engineer measures it on the bench before designing): ``"env"``
+            (the default: the env's own), None (none: the start's ringing alone) or a
+            ``blur_env`` ``White``, ``Vibration``, ``BandLimited`` or ``Drift``.
+        frames: the episode's frames the error is predicted over (None: the env's
+            ``max_frames``, 30 without one).
+        from_frame: the first frame weighed (None: :data:`DESIGN_FROM_FRAME`).
         min_phase_margin: the phase margin to meet (degrees, below 90).
         min_gain_margin_db: the gain margin to meet (dB).
 
     Raises:
         DesignError: no design of the structure meets the margins.
         InvalidInputError, ValueError: a margin not a positive number (the phase's below 90),
-            ``model`` not a DisturbanceModel, ``axis`` not an axis.
+            ``model`` not a DisturbanceModel, ``disturbance`` not one of those, ``axis`` not
+            an axis, ``frames`` below 2 or ``from_frame`` not below it.
     """
     pm, gm = _check_margins(min_phase_margin, min_gain_margin_db)
     if model is not None and not isinstance(model, DisturbanceModel):
         raise InvalidInputError(f"model must be a DisturbanceModel or None, got {model!r}", "model")
+    disturbance, frames, from_frame = _episode(env, disturbance, frames, from_frame)
     plant = frame_plant(env, axis)
     dt = float(plant.dt)
-    return _design(plant, notch_frequencies(model, dt), "frame", pm, gm, _frame_rms_ratio(env, axis),
-                   _model_key(env, axis))
+    key = (*_model_key(env, axis), repr(disturbance), frames, from_frame,
+           _start_covariance(env, axis).tobytes())
+    return _design(plant, notch_frequencies(model, dt), "frame", pm, gm, _frame_rms_ratio(env, axis), key,
+                   _frame_episode_objective(env, axis, disturbance, frames, from_frame))
 
 
 def design_fast_rate(env: gym.Env, axis: int = 0, *, min_phase_margin: float = MIN_PHASE_MARGIN,
@@ -491,6 +609,10 @@ class FrameRatePolicy(CentroidPolicy):
     Args:
         env: the env.
         model: the disturbance model whose tones are notched (None: none).
+        disturbance: the disturbance the design weighs (:func:`design_frame_rate`; ``"env"``:
+            the env's own).
+        frames: the episode's frames the design weighs (None: the env's).
+        from_frame: the first of them (None: :data:`DESIGN_FROM_FRAME`).
         min_phase_margin: the phase margin the design meets (degrees).
         min_gain_margin_db: the gain margin the design meets (dB).
 
@@ -503,9 +625,11 @@ class FrameRatePolicy(CentroidPolicy):
 
     name = "frame_rate"
 
-    def __init__(self, env: gym.Env, model: DisturbanceModel | None = None, *,
+    def __init__(self, env: gym.Env, model: DisturbanceModel | None = None, *, disturbance="env",
+                 frames: int | None = None, from_frame: int | None = None,
                  min_phase_margin: float = MIN_PHASE_MARGIN, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB):
-        self.designs = tuple(design_frame_rate(env, model, a, min_phase_margin=min_phase_margin,
+        self.designs = tuple(design_frame_rate(env, model, a, disturbance=disturbance, frames=frames,
+                                               from_frame=from_frame, min_phase_margin=min_phase_margin,
                                                min_gain_margin_db=min_gain_margin_db)
                              for a in range(env.unwrapped.axes))
         super().__init__(env, [d.state_space() for d in self.designs])

@@ -55,6 +55,7 @@ import gymnasium as gym
 import numpy as np
 from scipy.linalg import LinAlgWarning, solve_discrete_are, solve_discrete_lyapunov
 
+from blur_env.disturbance import BandLimited, Drift, Vibration, White
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.plant import discretize, matrix_powers
 from blur_env.validation import integer
@@ -63,12 +64,19 @@ from ..core.base import Estimator
 from ..core.lifting import lift
 
 __all__ = [
+    "MEASUREMENTS",
+    "DisturbanceStates",
+    "FrameEpisodeCost",
     "LinearEstimator",
+    "PathFeatures",
     "PeriodicLoop",
     "command_delay",
+    "disturbance_states",
+    "episode_mean_square",
     "fast_plant",
     "frame_plant",
     "linear_estimator",
+    "path_features",
     "periodic_loop",
     "steady_kalman_gain",
 ]
@@ -233,10 +241,65 @@ class LinearEstimator:
     plant_states: int
     exact: bool
     name: str
+    #: what the update reads: None, the frame's centroid (``Lpost`` (n,)); else the exposure's
+    #: path as :class:`PathFeatures` (``Lpost`` (n, K))
+    path: PathFeatures | None = None
 
     @property
     def n(self) -> int:
         return self.A.shape[0]
+
+
+#: the exposure path's features: its mean and its first PATH_HARMONICS harmonics over the exposure
+PATH_HARMONICS = 2
+
+
+@dataclass(frozen=True, eq=False)
+class PathFeatures:
+    """The exposure's path ``y(j, i)``, ``i < Ne``, as the least-squares coefficients
+    ``z = Sinv s`` of ``K = 1 + 2 h`` basis functions (the mean and ``h`` harmonics of the
+    exposure), ``s = sum_i G^(Ne-1-i) c y(j, i)`` accumulated by a time-invariant map during
+    the exposure (``s <- G s + c y``: a constant and ``h`` rotations by ``2 pi k / Ne``), so a
+    period's step maps stay equal over runs. ``basis`` (Ne, K): ``Psi(i) = (G^(Ne-1-i) c)^T``,
+    ``Sinv = (Psi^T Psi)^-1``; the first coefficient is the path's mean, the centroid.
+
+    Attributes:
+        G: (K, K); c: (K,); Sinv: (K, K); basis: (Ne, K).
+    """
+
+    G: np.ndarray
+    c: np.ndarray
+    Sinv: np.ndarray
+    basis: np.ndarray
+
+    @property
+    def k(self) -> int:
+        return self.G.shape[0]
+
+
+def path_features(exposure_steps: int, harmonics: int = PATH_HARMONICS) -> PathFeatures:
+    """:class:`PathFeatures` of an exposure of ``exposure_steps`` fast steps.
+
+    Raises:
+        InvalidValueError: more harmonics than the exposure resolves (``2 h + 1 > Ne``).
+    """
+    ne = integer("exposure_steps", exposure_steps, 1)
+    h = integer("harmonics", harmonics, 0)
+    if 2 * h + 1 > ne:
+        raise InvalidValueError(f"harmonics: an exposure of {ne} steps resolves at most {(ne - 1) // 2}, got {h}",
+                                "harmonics")
+    K = 1 + 2 * h
+    G, c = np.zeros((K, K)), np.zeros(K)
+    G[0, 0], c[0] = 1.0, 1.0
+    for k in range(1, h + 1):
+        t = 2 * np.pi * k / ne
+        G[2 * k - 1:2 * k + 1, 2 * k - 1:2 * k + 1] = [[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]]
+        c[2 * k - 1] = 1.0
+    rows, v = np.empty((ne, K)), c.copy()
+    for i in range(ne - 1, -1, -1):  # Psi(i) = (G^(Ne-1-i) c)^T
+        rows[i] = v
+        v = G @ v
+    return PathFeatures(G=G, c=c, Sinv=np.linalg.inv(rows.T @ rows), basis=rows)
 
 
 def _centroid_variance(estimator: Estimator, axis: int) -> float:
@@ -267,39 +330,67 @@ def _centroid_variance(estimator: Estimator, axis: int) -> float:
     return var
 
 
-def linear_estimator(estimator: Estimator, axis: int = 0) -> LinearEstimator:
+#: what :func:`linear_estimator`'s update reads (``measurement=``), the default first
+MEASUREMENTS = ("centroid", "path")
+
+
+def linear_estimator(estimator: Estimator, axis: int = 0, measurement: str = "centroid") -> LinearEstimator:
     """The estimator of one axis as a :class:`LinearEstimator` (module docstring).
+
+    With ``measurement="path"`` the update reads the exposure's path (:class:`PathFeatures`:
+    its mean and first harmonics over the exposure, ``z = H x(j, 0) + v``, ``H = Sinv Psi^T
+    O`` with ``O`` the estimator's own lifted exposure outputs), each exposure step's position
+    seen with white noise of variance ``Ne var_c`` (``var_c`` the centroid's: the path's mean
+    has the centroid's noise), ``cov v = Ne var_c Sinv``: the streak's shape, which the IBE
+    fits and the centroid averages away, so a model with a tone at a multiple of the frame
+    rate (two states every frame's centroid sees alike) has a steady-state gain. An
+    assumption, and not a good one: linearized at the spot at rest the image sees only the
+    path's mean (module docstring), the shape's information grows with the streak, and
+    against the env the disturbance-aware loops it models miss by 2x to 40x (a tone off
+    their model: the moment EKF's at 8 Hz 1.37 predicted against 2.82 measured, the IBE's 4.1
+    against 174; ``docs/control.md``), so :func:`~estimators.control.analysis.loop_analysis`
+    does not use it.
 
     Args:
         estimator: an :class:`~estimators.core.base.Estimator` (MBE1: its own gain; any other
             the steady-state Kalman gain of its lifted model with its ``Q``).
         axis: which axis.
+        measurement: ``"centroid"`` (the default) or ``"path"`` (MBE1 reads the centroid
+            whatever it is).
 
     Raises:
         InvalidInputError: ``estimator`` is not an Estimator.
-        ValueError: no steady-state gain (its model not detectable from the centroid: the
-            linearization at rest sees only the exposure's mean output, where the estimator
-            itself also reads the streak's shape).
+        InvalidValueError: ``measurement`` not one of :data:`MEASUREMENTS`.
+        ValueError: no steady-state gain (the model not detectable from what it reads).
     """
     from ..moments.mbe import MBE1
 
     if not isinstance(estimator, Estimator):
         raise InvalidInputError(f"linear_estimator: estimator must be an Estimator, got {estimator!r}", "estimator")
+    if measurement not in MEASUREMENTS:
+        raise InvalidValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}", "measurement")
     a = integer("axis", axis, 0, estimator.axes - 1)
     lf = estimator.lifted
     n = lf.n
     blk = slice(a * n, (a + 1) * n)
+    path = None
     if isinstance(estimator, MBE1):
         Lpost, exact = np.asarray(estimator.Lpost)[blk, a], True
     else:
         Q = np.asarray(estimator.Q if estimator.Q is not None else estimator.default_Q(estimator.P0))[blk, blk]
-        R = np.array([[_centroid_variance(estimator, a)]])
-        Lpost = steady_kalman_gain(np.asarray(lf.As)[blk, blk], np.asarray(lf.Cs)[a:a + 1, blk], Q, R)[:, 0]
+        var = _centroid_variance(estimator, a)
+        As = np.asarray(lf.As)[blk, blk]
         exact = False
+        if measurement == "centroid":
+            Lpost = steady_kalman_gain(As, np.asarray(lf.Cs)[a:a + 1, blk], Q, np.array([[var]]))[:, 0]
+        else:
+            path = path_features(lf.timing.exposure_steps)
+            H = path.Sinv @ path.basis.T @ np.asarray(lf.O)[a][:, blk]
+            Lpost = steady_kalman_gain(As, H, Q, lf.timing.exposure_steps * var * path.Sinv)
     d = estimator._discrete[a]
     return LinearEstimator(A=np.asarray(d.A), B=np.asarray(d.B)[:, 0], C=np.asarray(d.C)[0], D=float(d.D[0, 0]),
                            Lpost=np.asarray(Lpost, float), plant_states=estimator.plant_order, exact=exact,
-                           name=type(estimator).__name__)
+                           name=type(estimator).__name__, path=path)
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,6 +425,8 @@ class PeriodicLoop:
     event: int
     dt: float
     N: int
+    #: the event's step map before the update (``Phi[event] = E_closed @ event_step``)
+    event_step: np.ndarray | None = None
 
     def _dense(self, arr: np.ndarray) -> np.ndarray:
         return np.repeat(arr, [b - a for a, b in self.runs], axis=0)
@@ -387,6 +480,52 @@ def _check_controller(name: str, sys: control.StateSpace, dt: float) -> control.
     if not np.isclose(float(sys.dt), dt, rtol=1e-9):
         raise InvalidValueError(f"{name} must be discrete with dt = {dt!r}, got dt = {sys.dt!r}", name)
     return sys
+
+
+def _accumulate(M: np.ndarray, rows: slice, h: np.ndarray, Ne: int, path: PathFeatures | None) -> None:
+    """An exposed step's accumulation of the output ``h z`` into the block ``rows`` of ``M``:
+    the mean (``m += y / Ne``) or the path's features (``s <- G s + c y``)."""
+    if path is None:
+        M[rows.start, :] += h / Ne
+    else:
+        M[rows, rows] = path.G
+        M[rows, :] += np.outer(path.c, h)
+
+
+def _estimator_update(E: np.ndarray, v_row: np.ndarray, sl: dict, gain: np.ndarray, path: PathFeatures | None):
+    """The estimator's correction at the event, ``x_hat += gain (z - z_hat)``, broken at the
+    centroid (the features' mean, read from ``v``) in ``E`` and ``v_row``."""
+    xh = sl["xh"]
+    if path is None:
+        E[xh, sl["mh"].start] -= gain
+        v_row[xh] = gain
+        return
+    others = np.eye(path.k)
+    others[0, 0] = 0.0
+    E[xh, sl["m"]] += gain @ others @ path.Sinv
+    E[xh, sl["mh"]] -= gain @ path.Sinv
+    v_row[xh] = gain[:, 0]
+
+
+def _period_start(nz: int, sl: dict, q: int, path: PathFeatures | None, estimated: bool):
+    """The period's first map (shift the centroid registers, clear the accumulators) and
+    ``Hm``, what the update reads of them: the centroid of frame ``j - q``, or (an estimator
+    reading the path, ``q = 0``) the mean of this period's features."""
+    start = np.eye(nz)
+    Hm = np.zeros(nz)
+    regs = list(range(sl["m"].start, sl["m"].stop))
+    if path is None:
+        start[regs[0], regs[0]] = 0.0
+        for lag in range(1, len(regs)):
+            start[regs[lag], :] = 0.0
+            start[regs[lag], regs[lag - 1]] = 1.0
+        Hm[regs[q]] = 1.0
+    else:
+        start[sl["m"], sl["m"]] = 0.0
+        Hm[sl["m"]] = path.Sinv[0]
+    if estimated:
+        start[sl["mh"], sl["mh"]] = 0.0
+    return start, Hm
 
 
 def periodic_loop(env: gym.Env, *, axis: int = 0, frame_controller: control.StateSpace | None = None,
@@ -444,7 +583,8 @@ def periodic_loop(env: gym.Env, *, axis: int = 0, frame_controller: control.Stat
         nm = est.n
         ctl = None if fast_controller is None else _check_controller("fast_controller", fast_controller, tm.tf)
         nc = 0 if ctl is None else ctl.nstates
-        sl, nz = _blocks({"x": n, "m": 1, "xh": nm, "mh": 1, "xc": nc})
+        K = 1 if est.path is None else est.path.k  # what the update reads: the centroid or the path's features
+        sl, nz = _blocks({"x": n, "m": K, "xh": nm, "mh": K, "xc": nc})
         Hu = np.zeros(nz)
         if ctl is None:
             g = np.asarray(gain, float).reshape(-1)
@@ -479,24 +619,15 @@ def periodic_loop(env: gym.Env, *, axis: int = 0, frame_controller: control.Stat
     gw = np.zeros(nz)
     gw[sl["x"]] = Bw[:, 0]
     exposed = step.copy()
-    m0 = sl["m"].start  # the current period's accumulator
-    exposed[m0, :] += Hy / Ne
+    path = None if estimator is None else estimator.path
+    _accumulate(exposed, sl["m"], Hy, Ne, path)
     if estimator is not None:
         yhat = np.zeros(nz)
         yhat[sl["xh"]] = estimator.C
         yhat = yhat + estimator.D * Hu
-        exposed[sl["mh"].start, :] += yhat / Ne
+        _accumulate(exposed, sl["mh"], yhat, Ne, path)
     # the period's start: shift the centroid registers, clear the accumulators
-    start = I.copy()
-    regs = list(range(sl["m"].start, sl["m"].stop))
-    start[regs[0], regs[0]] = 0.0
-    for lag in range(1, len(regs)):
-        start[regs[lag], :] = 0.0
-        start[regs[lag], regs[lag - 1]] = 1.0
-    if estimator is not None:
-        start[sl["mh"].start, sl["mh"].start] = 0.0
-    Hm = np.zeros(nz)
-    Hm[regs[q]] = 1.0  # the centroid delivered at the event: frame j - q's
+    start, Hm = _period_start(nz, sl, q, path, estimator is not None)
     # the update at the event, as z -> E z + v_row v (v the centroid it reads)
     E = I.copy()
     v_row = np.zeros(nz)
@@ -510,10 +641,8 @@ def periodic_loop(env: gym.Env, *, axis: int = 0, frame_controller: control.Stat
         v_row[xc] = B_c[:, 0]
         v_row[c] = D_c[0, 0]
     else:
-        gain_vec = matrix_powers(estimator.A, event + 2)[event + 1] @ estimator.Lpost
-        xh = sl["xh"]
-        E[xh, sl["mh"].start] -= gain_vec
-        v_row[xh] = gain_vec
+        gain = matrix_powers(estimator.A, event + 2)[event + 1] @ estimator.Lpost
+        _estimator_update(E, v_row, sl, gain, path)
     closed_E = E + np.outer(v_row, Hm)
     cuts = sorted({c for c in (0, 1, Ne, event, event + 1, N) if 0 <= c <= N})
     runs = tuple((a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a)
@@ -526,13 +655,14 @@ def periodic_loop(env: gym.Env, *, axis: int = 0, frame_controller: control.Stat
         Mo = M
         g = gw
         if a == event:
+            event_step = M
             M, Mo, g = closed_E @ M, E @ M, closed_E @ gw
         maps.append(M)
         opens.append(Mo)
         gws.append(g)
         hys.append(h)
     return PeriodicLoop(runs=runs, run_Phi=np.array(maps), run_Phi_open=np.array(opens), run_Gw=np.array(gws),
-                        run_Hy=np.array(hys), Gv=v_row, Hm=Hm, event=event, dt=tm.tf, N=N)
+                        run_Hy=np.array(hys), Gv=v_row, Hm=Hm, event=event, dt=tm.tf, N=N, event_step=event_step)
 
 
 def _compose(first: tuple, then: tuple) -> tuple:
@@ -587,3 +717,227 @@ def white_noise_rms(loop: PeriodicLoop) -> float:
     # rounding on a mode near the unit circle can leave a tiny negative or no number at all:
     # no variance the loop can be trusted with
     return float(np.sqrt(var)) if np.isfinite(var) and var > 0 else float("inf")
+
+
+@dataclass(frozen=True, eq=False)
+class DisturbanceStates:
+    """A disturbance of the env as a linear system at the fast rate driven by white noise.
+
+    ``d(k+1) = A d(k) + B e(k)``, ``w(k) = C d(k) + white e'(k)`` (``e``, ``e'`` unit white
+    noise), ``d(0)`` of second moment ``P0``: its second-order statistics, all a linear
+    loop's mean-square error depends on (:func:`disturbance_states`).
+
+    Attributes:
+        A: (nd, nd); B: (nd,); C: (nd,); P0: (nd, nd); white: the white part's standard deviation.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    P0: np.ndarray
+    white: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+
+def disturbance_states(disturbance, tf: float) -> DisturbanceStates:
+    """The env's disturbance (``blur_env``'s ``White``, ``Vibration``, ``BandLimited``, ``Drift``
+    or None) as :class:`DisturbanceStates` at the fast period ``tf``.
+
+    - ``White(std)``: no state, ``white = std``;
+    - ``BandLimited(std, f_c)``: ``d(k+1) = alpha d(k) + sqrt(1 - alpha^2) std e(k)``,
+      ``alpha = exp(-2 pi f_c tf)``, ``P0 = std^2`` (stationary, as the env starts it);
+    - a tone ``a sin(omega k + phi)`` (``Vibration``'s, ``Drift``'s swing), ``phi`` uniform:
+      ``d = a (sin, cos)`` turned by ``omega = 2 pi f tf`` each step, ``P0 = a^2 / 2 I``;
+    - ``Drift``'s offset: a constant state of second moment ``offset^2``.
+
+    Raises:
+        InvalidInputError: not one of those.
+    """
+    blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def tone(f: float, a: float) -> None:
+        c, s = np.cos(2 * np.pi * f * tf), np.sin(2 * np.pi * f * tf)
+        blocks.append((np.array([[c, s], [-s, c]]), np.zeros(2), np.array([1.0, 0.0]), 0.5 * a * a * np.eye(2)))
+
+    white = 0.0
+    if disturbance is None:
+        pass
+    elif isinstance(disturbance, White):
+        white = float(disturbance.std)
+    elif isinstance(disturbance, BandLimited):
+        alpha = float(np.exp(-2 * np.pi * disturbance.cutoff * tf))
+        std = float(disturbance.std)
+        blocks.append((np.array([[alpha]]), np.array([np.sqrt(1 - alpha * alpha) * std]), np.ones(1),
+                       np.array([[std * std]])))
+    elif isinstance(disturbance, Vibration):
+        for f, a in zip(disturbance.frequencies, disturbance.amplitudes):
+            tone(float(f), float(a))
+    elif isinstance(disturbance, Drift):
+        blocks.append((np.ones((1, 1)), np.zeros(1), np.ones(1), np.array([[float(disturbance.offset) ** 2]])))
+        tone(float(disturbance.frequency), float(disturbance.amplitude))
+    else:
+        raise InvalidInputError(f"disturbance must be a blur_env White, Vibration, BandLimited, Drift or None, "
+                                f"got {disturbance!r}", "disturbance")
+    nd = sum(b[0].shape[0] for b in blocks)
+    A, P0 = np.zeros((nd, nd)), np.zeros((nd, nd))
+    B, C = np.zeros(nd), np.zeros(nd)
+    at = 0
+    for Ab, Bb, Cb, Pb in blocks:
+        k = Ab.shape[0]
+        A[at:at + k, at:at + k], P0[at:at + k, at:at + k] = Ab, Pb
+        B[at:at + k], C[at:at + k] = Bb, Cb
+        at += k
+    return DisturbanceStates(A, B, C, P0, white)
+
+
+def _period_stretch(loop: PeriodicLoop, dist: DisturbanceStates) -> tuple:
+    """The loop with the disturbance's states appended, over one period, as a stretch
+    ``(Phi, S, W, c)`` of :func:`_compose` (from the period's start)."""
+    nz, nd = loop.run_Phi.shape[1], dist.n
+    total = None
+    for (a, b), Phi, g, h in zip(loop.runs, loop.run_Phi, loop.run_Gw, loop.run_Hy):
+        M = np.zeros((nz + nd, nz + nd))
+        M[:nz, :nz], M[:nz, nz:], M[nz:, nz:] = Phi, np.outer(g, dist.C), dist.A
+        noise = np.concatenate([g * dist.white, np.zeros(nd)])
+        S = np.outer(noise, noise)
+        S[nz:, nz:] += np.outer(dist.B, dist.B)
+        H = np.concatenate([h, np.zeros(nd)])
+        run = _power((M, S, np.outer(H, H), 0.0), b - a)
+        total = run if total is None else _compose(total, run)
+    return total
+
+
+def _window(stretch: tuple, P0: np.ndarray, frames: int, from_frame: int, N: int) -> float:
+    """The mean-square output over periods ``from_frame .. frames - 1`` of the period's stretch
+    from the second moment ``P0`` (:func:`episode_mean_square`)."""
+    Phi, S, W, c = stretch
+    P, summed = P0, np.zeros_like(P0)
+    PhiT = Phi.T
+    for j in range(frames):
+        if j >= from_frame:
+            summed += P
+        if j + 1 < frames:
+            P = Phi @ P @ PhiT + S
+    with np.errstate(all="ignore"):  # an unstable loop's moments overflow: inf, not a warning
+        J = (float(np.sum(W * summed)) + (frames - from_frame) * c) / ((frames - from_frame) * N)
+    return J if np.isfinite(J) else float("inf")
+
+
+class FrameEpisodeCost:
+    """:func:`episode_mean_square` of the camera loop as a function of its frame controller,
+    for a tuning that evaluates it thousands of times.
+
+    Only the update at the frame's delivery depends on the controller ``(Ac, Bc, Cc, Dc)``
+    (from the centroid to the held command): the rest of the period, the plant, the
+    exposure's accumulator, the held command and the disturbance's states, is computed once
+    as two stretches (before and after the update); a controller adds its states, the update
+    ``xc <- Ac xc + Bc m``, ``c = Cc xc + Dc m`` between them and the episode's recursion.
+
+    Args:
+        env: the env; axis: which axis.
+        disturbance: :class:`DisturbanceStates`.
+        x0_cov: the start's second moment (n, n).
+        frames, from_frame: the window (:func:`episode_mean_square`).
+    """
+
+    def __init__(self, env: gym.Env, axis: int, disturbance: DisturbanceStates, x0_cov: np.ndarray, frames: int,
+                 from_frame: int):
+        self.frames = integer("frames", frames, 1)
+        self.from_frame = integer("from_frame", from_frame, 0, frames - 1)
+        base = env.unwrapped
+        Ts = base.timing.frame_period
+        loop = periodic_loop(env, axis=axis, frame_controller=control.ss([[0.0]], [[0.0]], [[0.0]], [[0.0]], Ts))
+        n = np.asarray(x0_cov).shape[0]
+        q, _ = command_delay(base.timing)
+        nz, nd = loop.run_Phi.shape[1], disturbance.n
+        xc = n + q + 1  # periodic_loop's blocks: x, the centroid registers, xc (one state here), c
+        keep = np.array([i for i in range(nz + nd) if i != xc])
+        pre = post = None
+        gw = loop.run_Gw[-1] if loop.runs[-1][0] != loop.event else loop.run_Gw[0]
+        for (a, b), Phi, h in zip(loop.runs, loop.run_Phi, loop.run_Hy):
+            if a == loop.event:
+                Phi = loop.event_step
+            M = np.zeros((nz + nd, nz + nd))
+            M[:nz, :nz], M[:nz, nz:], M[nz:, nz:] = Phi, np.outer(gw, disturbance.C), disturbance.A
+            noise = np.concatenate([gw * disturbance.white, np.zeros(nd)])
+            S = np.outer(noise, noise)
+            S[nz:, nz:] += np.outer(disturbance.B, disturbance.B)
+            H = np.concatenate([h, np.zeros(nd)])
+            unit = tuple(m[np.ix_(keep, keep)] for m in (M, S, np.outer(H, H))) + (0.0,)
+            run = _power(unit, b - a)
+            if a <= loop.event:
+                pre = run if pre is None else _compose(pre, run)
+            else:
+                post = run if post is None else _compose(post, run)
+        self._pre, self._post = pre, post
+        self._nv = len(keep)
+        self._m = n + q  # the register the update reads: frame j - q's centroid
+        self._c = n + q + 1  # the held command, after xc's removal
+        self._P0 = np.zeros((self._nv, self._nv))
+        self._P0[:n, :n] = x0_cov
+        self._P0[nz - 1:, nz - 1:] = disturbance.P0
+        self.N = loop.N
+
+    def __call__(self, Ac: np.ndarray, Bc: np.ndarray, Cc: np.ndarray, Dc: np.ndarray) -> float:
+        """``J`` for the controller (its state-space matrices at the frame period)."""
+        Ac = np.atleast_2d(Ac)
+        nv, nc = self._nv, Ac.shape[0]
+        nt = nv + nc
+
+        def embed(stretch):
+            Phi, S, W, c = stretch
+            P2, S2, W2 = np.eye(nt), np.zeros((nt, nt)), np.zeros((nt, nt))
+            P2[:nv, :nv], S2[:nv, :nv], W2[:nv, :nv] = Phi, S, W
+            return P2, S2, W2, c
+
+        E = np.eye(nt)
+        E[nv:, :] = 0.0
+        E[nv:, nv:] = Ac
+        E[nv:, self._m] = np.asarray(Bc, float).reshape(-1)
+        E[self._c, :] = 0.0
+        E[self._c, nv:] = np.asarray(Cc, float).reshape(-1)
+        E[self._c, self._m] = float(np.asarray(Dc).reshape(-1)[0])
+        zero = np.zeros((nt, nt))
+        period = embed(self._pre)
+        period = _compose(period, (E, zero, zero, 0.0))
+        if self._post is not None:
+            period = _compose(period, embed(self._post))
+        P0 = np.zeros((nt, nt))
+        P0[:nv, :nv] = self._P0
+        return _window(period, P0, self.frames, self.from_frame, self.N)
+
+
+def episode_mean_square(loop: PeriodicLoop, x0_cov: np.ndarray, disturbance: DisturbanceStates, frames: int,
+                        from_frame: int = 0) -> float:
+    """The expected mean-square output (px^2) of the loop over the fast steps of frame
+    periods ``from_frame .. frames - 1`` of an episode, from ``x(0)`` of second moment
+    ``x0_cov`` (the env's random start), the loop's other states at zero and the
+    disturbance's (:func:`disturbance_states`) at their own ``P0``.
+
+    With ``z`` the loop's state and ``d`` the disturbance's, ``[z; d]`` follows the periodic
+    maps ``[[Phi_i, Gw_i C], [0, A]]`` with noise ``[Gw_i white; B]``; the second moment
+    ``P(j)`` at the period starts obeys ``P(j+1) = Phi P(j) Phi^T + S`` over a period (a
+    stretch of :func:`_compose`), and period ``j`` adds ``trace(W P(j)) + c`` to the summed
+    output variance::
+
+        J = sum_{j = from_frame}^{frames - 1} (trace(W P(j)) + c) / ((frames - from_frame) N)
+
+    Exact in expectation for the linear loop (the centroid linear in the path: a spot on
+    the sensor, the actuator unclipped). The steps before the first frame period's start
+    (``start_step``) are left out.
+
+    Returns:
+        ``J`` (inf where it is not finite).
+    """
+    frames = integer("frames", frames, 1)
+    from_frame = integer("from_frame", from_frame, 0, frames - 1)
+    stretch = _period_stretch(loop, disturbance)
+    nz = loop.run_Phi.shape[1]
+    n = x0_cov.shape[0]
+    P = np.zeros_like(stretch[0])
+    P[:n, :n] = x0_cov
+    P[nz:, nz:] = disturbance.P0
+    return _window(stretch, P, frames, from_frame, loop.N)

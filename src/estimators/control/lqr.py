@@ -44,6 +44,20 @@ SATURATION = ("antiwindup", None)
 #: the anti-windup's xi counts as recovered (is set to zero) once the plain law's response to
 #: it, |K xi|, is below this share of full scale
 _XI_RESOLUTION = 1e-9
+#: the share of recent actions (a running mean moved by CLIPPING_STEP per action, about the
+#: last 0.4 s at the fast rate) clipped on an axis from which the saturation counts as
+#: persistent (a lock clips most steps: about 120 actions in): only then, or when the demand
+#: itself reaches the limit (DEMAND_AT_LIMIT), does the anti-windup step down the gain ladder.
+#: A short clip (a start-up's, an estimate's jump at a frame) is recovered fastest by the plain
+#: law, which a low rung would leave ringing at the mirror's resonance for seconds (the
+#: disturbance-cancelling IBE loop on the vibration task: 2.6 px on seed 1 against 1.2)
+PERSISTENT_CLIPPING = 0.25
+CLIPPING_STEP = 0.0025
+#: the demand's tone amplitude (``sqrt(2)`` times its running median, over full scale) from
+#: which a clip counts as structural (every peak of the demand reaches the limit) rather than
+#: a transient's: the ladder is used at once
+DEMAND_AT_LIMIT = 0.8
+_LEVEL_AT_LIMIT = DEMAND_AT_LIMIT / np.sqrt(2.0)  # the running median of |demand| a sine of that amplitude has
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -103,9 +117,17 @@ class _LQR(Policy):
     def __init__(self, env: gym.Env, rho: float = DEFAULT_RHO, saturation: str | None = "antiwindup"):
         self.saturation = check_saturation(saturation)
         A, B, Q, R = pointing_weights(env, rho)
+        base = env.unwrapped
+        steps = int(base.control_steps)
+        if steps > 1:
+            # an action holds for M fast steps: the fast-rate gain held that long over-drives
+            # the mirror (and can diverge), so the law is the LQR of the model sampled at the
+            # action rate, x(k+M) = A^M x(k) + sum_i A^i B u, with the cost of M fast steps
+            A, B = held_model(A, B, steps)
+            Q, R = steps * Q, steps * R
+            steps = 1
         self.K = dlqr(A, B, Q, R)
         self.nx = A.shape[0]
-        base = env.unwrapped
         self._scale = np.asarray(base.action_scale, float)
         self._G = np.array([float(np.linalg.lstsq(np.asarray(p.B, float), np.asarray(p.Bw, float), rcond=None)[0][0, 0])
                             for p in base.plants])
@@ -120,7 +142,7 @@ class _LQR(Policy):
                 ladders.append(antiwindup_ladder(*model))
                 cutoffs.append(demand_cutoff(*model))
             # the demand's high-pass per action: y <- alpha (y + u - u_prev) (backward Euler)
-            self._hp_alpha = 1.0 / (1.0 + np.array(cutoffs) * base.control_steps)
+            self._hp_alpha = 1.0 / (1.0 + np.array(cutoffs) * steps)
             rungs = max(len(f) for _, f, _ in ladders)
             # padded with each axis's last rung (jump-free, forcing inf)
             self._aw_gains = np.stack([np.concatenate([g[:, 0], np.repeat(g[-1:, 0], rungs - len(g), 0)])
@@ -130,14 +152,20 @@ class _LQR(Policy):
             self._aw_forcing = np.stack([np.concatenate([f, np.full(rungs - len(f), np.inf)]) for _, f, _ in ladders])
             #: the factor on R of each axis's lowest anti-windup gain (constrained.antiwindup_gain)
             self.rho_aw_factor = np.array([c[-1] for _, _, c in ladders])
-            self._A_M, self._B_M = held_model(A, B, base.control_steps)
+            self._A_M, self._B_M = held_model(A, B, steps)
         self._axes, self._zero = np.arange(len(self._scale)), np.zeros(len(self._scale))
+        self._rung0 = np.zeros(len(self._scale), dtype=int)
         self._scale_min = float(np.min(self._scale))
         self.xi = np.zeros(self.nx)
         #: per axis, the running median of |u_lin| / action_scale and the anti-windup's rung
         self.level = np.zeros(len(self._scale))
         self.rung = np.zeros(len(self._scale), dtype=int)
         self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
+        #: per axis, the running share of clipped actions and whether the saturation has been
+        #: persistent since xi last recovered (the ladder is used only then)
+        self.clipping = np.zeros(len(self._scale))
+        self.engaged = np.zeros(len(self._scale), dtype=bool)
+        self._clipping_any = False
 
     @property
     def K_aw(self) -> np.ndarray:
@@ -154,6 +182,9 @@ class _LQR(Policy):
         self.level = np.zeros(len(self._scale))
         self.rung = np.zeros(len(self._scale), dtype=int)
         self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
+        self.clipping = np.zeros(len(self._scale))
+        self.engaged = np.zeros(len(self._scale), dtype=bool)
+        self._clipping_any = False
 
     def act(self, obs) -> np.ndarray:
         if isinstance(obs, dict):
@@ -163,33 +194,59 @@ class _LQR(Policy):
         else:
             x = np.asarray(obs, dtype=float)
             feedforward = None
-        if self.saturation is None:
-            u = -(self.K @ x)
-        else:
-            u = -(self.K @ (x - self.xi))
+        u = -(self.K @ x)  # the plain law
         if feedforward is not None:
             u = u - feedforward
         if self.saturation is not None:
-            u, self.xi = self._antiwindup(u)
+            # u_lin = -K (x - xi) - G w_hat; off the ladder the plain law's own bits are applied
+            u_lin = u + self.K @ self.xi if self.xi.any() else u
+            u, self.xi = self._antiwindup(u_lin, u)
         return u / self._scale
 
-    def _antiwindup(self, u_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _antiwindup(self, u_lin: np.ndarray, plain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The anti-windup's action and next ``xi`` for the linear law's ``u_lin``, the rung
-        from the demand's running median (:func:`~estimators.control.constrained.antiwindup_rung`)."""
+        from the demand's running median (:func:`~estimators.control.constrained.antiwindup_rung`)
+        while the saturation is persistent (:data:`PERSISTENT_CLIPPING`), else rung 0: the
+        plain law ``plain = -K x - G w_hat`` (``u_lin - K xi``; given, its own bits are the
+        action, so a loop the ladder never engages acts as the plain clipped law bit for bit).
+
+        Every fast step runs this on a few numbers, so it keeps to few numpy calls: at rest
+        (``xi = 0``) and within the limit it only tracks the demand's level."""
         demand = u_lin / self._scale
-        self._hp = self._hp_alpha * (self._hp + demand - self._last)
-        self._last = demand
-        level = self.level + LEVEL_STEP * np.sign(np.abs(self._hp) - self.level)
-        self.level = level = np.maximum(level, 0.0)
-        if not self.xi.any():
-            feedback = self._zero  # the rung only matters once something was clipped
+        hp = self._hp_alpha * (self._hp + demand - self._last)
+        self._hp, self._last = hp, demand
+        level = self.level
+        self.level = level = np.maximum(level + LEVEL_STEP * np.sign(np.abs(hp) - level), 0.0)
+        xi = self.xi
+        clipped = np.abs(u_lin) > self._scale
+        if not xi.any():
+            if not clipped.any():  # the plain law's command, nothing to recover
+                if self._clipping_any:
+                    self.clipping = self.clipping * (1.0 - CLIPPING_STEP)
+                    self._clipping_any = bool(self.clipping.any())
+                return u_lin, xi
+            feedback = self._zero
         else:
-            self.rung = antiwindup_rung(self._aw_forcing, level)
-            gains = self._aw_gains[self._axes, self.rung]  # (axes, n)
-            feedback = (gains * self.xi.reshape(len(level), -1)).sum(axis=1)
-        command, xi = antiwindup_step(u_lin, self.xi, feedback, self._A_M, self._B_M, self._scale)
+            # rung 0 (K_aw = K) is the plain clipped law; lower rungs only while the
+            # saturation is persistent
+            if self.engaged.any():
+                self.rung = np.where(self.engaged, antiwindup_rung(self._aw_forcing, level), 0)
+                gains = self._aw_gains[self._axes, self.rung]  # (axes, n)
+            else:
+                self.rung = self._rung0
+                gains = self._aw_gains[:, 0]
+            feedback = (gains * xi.reshape(len(level), -1)).sum(axis=1)
+            clipped = np.abs(u_lin - feedback) > self._scale
+        command, xi = antiwindup_step(u_lin, xi, feedback, self._A_M, self._B_M, self._scale)
+        if plain is not None:  # rung 0 (K_aw = K): the plain law, in its own bits
+            command = np.where(self.rung == 0, plain, command) if self.engaged.any() else plain
+        if clipped.any() or self._clipping_any:
+            self.clipping = self.clipping + CLIPPING_STEP * (clipped - self.clipping)
+            self._clipping_any = True
+            self.engaged |= (self.clipping > PERSISTENT_CLIPPING) | (level >= _LEVEL_AT_LIMIT)
         if xi.any() and np.max(np.abs(self.K @ xi)) <= _XI_RESOLUTION * self._scale_min:
             xi = np.zeros_like(xi)  # recovered: below what moves the law, and the plain law's bits again
+            self.engaged[:] = False
         return command, xi
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 
@@ -31,3 +33,25 @@ class Policy:
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
         """``(action, None)``: the action for ``obs``, float32 in [-1, 1] (SB3's signature)."""
         return np.clip(np.asarray(self.act(obs), dtype=np.float32), -1.0, 1.0), None
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Save this controller, its configuration and state (its estimator's, its
+        anti-windup's; mid-episode included), to the state file ``path``:
+        :func:`estimators.core.persist.save` (docs/persist.md). A loop saved mid-episode
+        saves the policy with its wrapped env and the pending observation in one file,
+        ``estimators.save((policy, wrapped, obs), path)``."""
+        from ..core.persist import save
+
+        save(self, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, **kwargs) -> Policy:
+        """The controller saved in ``path`` (:func:`estimators.core.persist.load`, ``kwargs``
+        its options), going on bit for bit as the saved one would.
+
+        Raises:
+            StateFileError: not a state file of a ``cls`` (``field`` names what is wrong).
+        """
+        from ..core.persist import load
+
+        return load(path, expect=cls, **kwargs)

@@ -16,6 +16,7 @@ States are axis-major, the layout of the env's ``info["state"]``; inputs are (N,
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -61,6 +62,9 @@ OUTPUT_GAIN_RANGE = (1e-30, 1e30)
 SPIKE_NOISE_SIGMAS = 10.0
 #: A frame whose informative pixels are more than this fraction saturated carries no position.
 SATURATED_FRACTION = 0.5
+#: The largest change of a tone's frequency estimate one frame makes, in cycles per frame
+#: period (a phase correction beyond half a cycle is ambiguous).
+MAX_FREQUENCY_STEP = 0.25
 #: Frames in a row whose estimate puts the spot off the sensor (while the frame shows one)
 #: before the estimator declares divergence and starts again from its start-up.
 DIVERGED_FRAMES = 2
@@ -413,6 +417,7 @@ class Estimator:
             self.plants = [disturbance.augment(p) for p in self.plants]
         self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
         self.lifted: Lifted = lift(self._discrete, self.timing, self.axes)
+        self._init_tones()
         for a in range(self.axes):
             check_output_gain(a, float(np.abs(self.lifted.O[a]).max()), self.plants[a].C)
         self._output_range = self.camera.output_bounds(self.axes)
@@ -511,6 +516,7 @@ class Estimator:
         self.diagnostics = Diagnostics()
         self._last_inputs = None
         self._off_sensor = 0
+        self._reset_tones()
 
     def update(self, image, inputs) -> np.ndarray:
         """Use frame j; return the a posteriori x(j, 0) and keep the a priori x(j+1, 0).
@@ -616,8 +622,12 @@ class Estimator:
             x_post, P_post, x_next = corr.x_post, corr.P_post, corr.x_next
         self.x_post = x_post
         self.P_post = None if P_post is None else 0.5 * (P_post + P_post.T)
+        if self.tone_frequencies is not None and self._correct_tones(fused_with) and x_next is not None:
+            x_next = None  # the correction's own prediction was the old model's
         self.x_next = self.lifted.next_start(x_post, us) if x_next is None else x_next
         self.P_next = self._propagate_cov(self.P_post if self.P_post is not None else self.P_prior, us)
+        if self.tone_frequencies is not None:
+            self._predict_tones(x_post)
         self.x_prior, self.P_prior = fused_with
         self._fused = True
         self._after(us)
@@ -723,8 +733,10 @@ class Estimator:
         if self.x_next is None:
             raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
         self._skip(us)  # as in update(): before the prior moves on
-        self.x_next = self.lifted.next_start(self.x_next, us)
+        x_from, self.x_next = self.x_next, self.lifted.next_start(self.x_next, us)
         self.P_next = self._propagate_cov(self.P_next, us)
+        if self.tone_frequencies is not None:
+            self._predict_tones(x_from)
         self.x_prior, self.P_prior = self.x_next, self.P_next
         self._fused = False
         self._after(us)
@@ -1045,6 +1057,170 @@ class Estimator:
         d = np.asarray(x, float)[self.disturbance_index].reshape(self.axes, -1)
         return d @ model.h
 
+    # tones that move (disturbance_model.py) -------------------------------------------------
+    #
+    # With a model that tracks its tones' frequencies (``frequency_std`` > 0) the estimator
+    # carries, beside its state, the frequencies ``f`` (per axis and tone, Hz) with their
+    # covariance ``P_ff`` and the cross-covariance ``C = Cov(x_next, f)`` of the coming
+    # prior: an extended Kalman filter on [x, f] whose frequency part lives outside the
+    # subclass's correction. A frame's correction depends on ``x`` alone, so, for the joint
+    # Gaussian prior, the frequencies' posterior follows from the state's (x_prior, P_prior
+    # -> x_post, P_post) exactly:
+    #
+    #     L = C^T P_prior^-1,   f <- f + L (x_post - x_prior),
+    #     P_ff <- P_ff - L (P_prior - P_post) L^T,   C <- P_post L^T.
+    #
+    # The prediction linearizes the lifted transition in f about the estimate,
+    # ``x_next = As(f) x + Bs us`` with ``J = [dAs/df_k x]`` (Bs does not move with f):
+    #
+    #     P_next += J P_ff J^T + As C J^T + J C^T As^T,   C <- As C + J P_ff,
+    #     P_ff += (frequency_drift f0)^2 Ts,
+    #
+    # so the tone states' process noise is the phase diffusion their frequency's uncertainty
+    # makes (about (A 2 pi sigma_f Ts)^2 per frame along the tone's phase), falling as the
+    # estimate converges. The model (plants, discretization, lifting) is re-made at the
+    # estimate when it moved (:meth:`retune`).
+
+    #: A re-lift once the model's frequencies are this far (phase over one frame period, rad)
+    #: from the estimate: below, the lifted model's error is far below a frame's noise.
+    RETUNE_PHASE = 1e-3
+
+    def _init_tones(self) -> None:
+        """The frequency tracking's constants (nothing without a model that tracks them)."""
+        model = self.disturbance_model
+        self.tone_frequencies: np.ndarray | None = None  # (axes, tones) Hz, the estimate
+        self.tone_frequency_cov: np.ndarray | None = None  # (axes*tones, axes*tones)
+        self._tone_cross: np.ndarray | None = None  # (nx, axes*tones): Cov(x_next, f)
+        self._tone_lifted: np.ndarray | None = None  # (axes, tones): the frequencies ``lifted`` has
+        if model is None or not model.tracks_frequencies:
+            return
+        Ts = self.timing.tf * self.timing.frame_steps
+        model.check_frame_period(Ts)
+        m = len(model.frequencies)
+        self._tone_f0 = np.tile(np.asarray(model.frequencies, float), (self.axes, 1))
+        self._tone_var0 = np.diag(np.tile(model.frequency_prior_std, self.axes) ** 2)
+        self._tone_walk = np.diag((model.frequency_drift * self._tone_f0.reshape(-1)) ** 2 * Ts)
+        self._tone_lifted = self._tone_f0.copy()  # the frequencies the lifted model has
+        self._tone_dAs = self._tone_jacobians()
+        self.tone_frequencies = self._tone_f0.copy()
+        self.tone_frequency_cov = self._tone_var0.copy()
+        self._tone_cross = np.zeros((self.lifted.nx, self.axes * m))
+
+    def _reset_tones(self) -> None:
+        """The frequencies back at their prior (the model's), uncorrelated with the state."""
+        if self.tone_frequencies is None:
+            return
+        self.tone_frequencies = self._tone_f0.copy()
+        self.tone_frequency_cov = self._tone_var0.copy()
+        self._tone_cross = np.zeros_like(self._tone_cross)
+        if not np.array_equal(self._tone_lifted, self._tone_f0):
+            self.retune(self._tone_f0)
+
+    def _tone_jacobians(self) -> np.ndarray:
+        """``dAs/df_k`` (axes*tones, nx, nx) at the lifted model's frequencies: per axis and
+        tone the Frechet derivative of ``As = expm(A_c Ts)`` along ``dA_c/df`` (the tone's
+        generator, :meth:`~estimators.core.disturbance_model.DisturbanceModel.tone_generator`)."""
+        from scipy.linalg import expm_frechet
+
+        model = self.disturbance_model
+        m, n, p = len(model.frequencies), self.lifted.n, self.plant_order
+        Ts = self.timing.tf * self.timing.frame_steps
+        out = np.zeros((self.axes * m, self.lifted.nx, self.lifted.nx))
+        for a in range(self.axes):
+            Ac = np.asarray(self.plants[a].A, float)  # augmented at the lifted model's frequencies
+            blk = slice(a * n, (a + 1) * n)
+            for i in range(m):
+                G = np.zeros((n, n))
+                G[p:, p:] = model.tone_generator(i)
+                out[a * m + i, blk, blk] = expm_frechet(Ac * Ts, G * Ts, compute_expm=False)
+        return out
+
+    def retune(self, frequencies) -> None:
+        """Re-make the model with the tones at ``frequencies`` (Hz, (axes, tones) or one row
+        for every axis): the augmented plants, their discretization and the lifting (the
+        wrappers' fast propagation follows ``lifted``), and what the subclass built on them
+        (:meth:`_relifted`). The estimate and covariances are kept (the tone states mean
+        the same at any frequency).
+
+        Raises:
+            RuntimeError: the estimator tracks no frequencies.
+            InvalidValueError: not one finite frequency > 0 per axis and tone (field
+                ``"frequencies"``).
+        """
+        if self.tone_frequencies is None:
+            raise RuntimeError("retune() needs a disturbance model with tones and a frequency_std > 0")
+        f = np.asarray(frequencies, dtype=float)
+        shape = self._tone_f0.shape
+        if f.ndim == 1 and f.shape == shape[1:]:
+            f = np.tile(f, (shape[0], 1))
+        if f.shape != shape or not np.all(np.isfinite(f)) or np.any(f <= 0):
+            raise InvalidValueError(f"retune: frequencies must be {shape} finite numbers > 0 Hz, got {frequencies!r}",
+                                    "frequencies")
+        model = self.disturbance_model
+        self.plants = [model.augment(p, f[a]) for a, p in enumerate(self._plain_plants)]
+        self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
+        # not cached: an estimate's frequencies are its own (they would evict shared lifts)
+        self.lifted = lift(self._discrete, self.timing, self.axes, cache=False)
+        self._tone_lifted = f.copy()
+        self._tone_dAs = self._tone_jacobians()
+        self._relifted()
+
+    def _relifted(self) -> None:
+        """The lifted model changed (:meth:`retune`): a subclass re-makes what it built on it."""
+
+    def _add_prior_cov(self, dP: np.ndarray) -> None:
+        """Add ``dP`` to the coming frame's prior covariance ``P_next`` (a subclass that
+        keeps a joint covariance of more unknowns adds it there too)."""
+        if self.P_next is not None:
+            P = self.P_next + dP
+            self.P_next = 0.5 * (P + P.T)
+
+    def _correct_tones(self, fused_with: tuple) -> bool:
+        """The frequencies' posterior from the state's (the section's comment), and the model
+        re-made where it moved by more than :attr:`RETUNE_PHASE`. Returns whether it was."""
+        C = self._tone_cross
+        if self.x_prior is not fused_with[0]:  # a start-up's (or a restart's) prior: no correlation
+            C = np.zeros_like(C)
+            if fused_with[0] is not None:  # a restart: the frequencies may be what diverged
+                self.tone_frequencies = self._tone_f0.copy()
+                self.tone_frequency_cov = self._tone_var0.copy()
+        P, P_post = self.P_prior, self.P_post
+        if P is not None and P_post is not None and C.any():
+            try:
+                Lt = np.linalg.solve(P, C)  # (nx, nf) = P^-1 C
+            except np.linalg.LinAlgError:
+                Lt = np.linalg.lstsq(P, C, rcond=None)[0]
+            df = Lt.T @ (self.x_post - self.x_prior)
+            Pff = self.tone_frequency_cov - Lt.T @ (P - P_post) @ Lt
+            if np.all(np.isfinite(df)) and np.all(np.isfinite(Pff)):
+                Ts = self.timing.tf * self.timing.frame_steps
+                # one frame tells a frequency only within half a cycle per frame period
+                df = np.clip(df, -MAX_FREQUENCY_STEP / Ts, MAX_FREQUENCY_STEP / Ts)
+                f = np.maximum(self.tone_frequencies.reshape(-1) + df, 0.5 * self._tone_f0.reshape(-1))
+                self.tone_frequencies = f.reshape(self._tone_f0.shape)
+                self.tone_frequency_cov = _floor_cov(Pff, self._tone_var0)
+                C = P_post @ Lt
+        self._tone_cross = C
+        Ts = self.timing.tf * self.timing.frame_steps
+        moved = 2 * np.pi * np.abs(self.tone_frequencies - self._tone_lifted) * Ts
+        if np.max(moved) > self.RETUNE_PHASE:
+            self.retune(self.tone_frequencies)
+            return True
+        return False
+
+    def _predict_tones(self, x_from: np.ndarray) -> None:
+        """The frequencies' part of the prediction from ``x_from`` (the section's comment):
+        the coming prior's covariance, its cross-covariance with the frequencies, and the
+        frequencies' random walk."""
+        J = np.einsum("kij,j->ik", self._tone_dAs, np.asarray(x_from, float))  # (nx, nf)
+        Pff, C, As = self.tone_frequency_cov, self._tone_cross, self.lifted.As
+        AC = As @ C
+        JP = J @ Pff
+        if self.P_next is not None:
+            self._add_prior_cov(JP @ J.T + AC @ J.T + J @ AC.T)
+        self._tone_cross = AC + JP
+        self.tone_frequency_cov = Pff + self._tone_walk
+
     # frames --------------------------------------------------------------------------------
     def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:
         """Whether the spot of x(j, 0) stays on the sensor over the exposure (a sanity check:
@@ -1227,6 +1403,36 @@ class Estimator:
                 f"covariance of this sensor, got {M.tolist()}"
             )
         return 0.5 * (M + M.T)
+
+    # saving ----------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Save this estimator, its configuration and state (mid-run included), to the state
+        file ``path``: :func:`estimators.core.persist.save` (docs/persist.md)."""
+        from .persist import save
+
+        save(self, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, **kwargs) -> Estimator:
+        """The estimator saved in ``path`` (:func:`estimators.core.persist.load`, ``kwargs``
+        its options), going on bit for bit as the saved one would.
+
+        Raises:
+            StateFileError: not a state file of a ``cls`` (``field`` names what is wrong).
+        """
+        from .persist import load
+
+        return load(path, expect=cls, **kwargs)
+
+
+def _floor_cov(P: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """``P`` symmetric, its eigenvalues within [1e-12, 1] of the largest of ``prior``'s (a
+    frequency's variance never falls below numerical zero nor rises above its prior's)."""
+    P = 0.5 * (P + P.T)
+    w, V = np.linalg.eigh(P)
+    top = float(np.max(np.diag(prior)))
+    w = np.clip(w, 1e-12 * top, top)
+    return (V * w) @ V.T
 
 
 def choice(name: str, value, options: tuple) -> Any:

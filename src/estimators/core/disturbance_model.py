@@ -14,6 +14,16 @@ estimator's process noise ``Q`` lets it drift), ``-2 pi f_c`` for a band-limited
 so every estimator, its lifting, its image model and its start-up work on it unchanged;
 the estimator's prior gives the disturbance states a standard deviation ``std`` (input
 units). The estimate's disturbance part is what a controller cancels.
+
+Tones that move. No mount's vibration sits at a frequency known to 0.1 %: with
+``frequency_std`` (a fraction of each tone's frequency; default None, exact: see
+:data:`DEFAULT_FREQUENCY_STD`) an estimator also estimates each tone's frequency online (per
+axis), with the Gaussian prior ``f_m ~ N(f_m0, (frequency_std f_m0)^2)`` and a random walk
+of ``frequency_drift f_m0`` per square root of a second (the frequency's own process noise).
+The estimator's model is the plant augmented at the current estimate (:meth:`DisturbanceModel.augment` with
+``frequencies``), re-lifted when it moves; :mod:`estimators.core.base` keeps the frequencies'
+covariance and their cross-covariance with the state (``Estimator`` "tones that move").
+``frequency_std=None`` or ``0``: the frequencies are exact, the old model bit for bit.
 """
 
 from __future__ import annotations
@@ -24,12 +34,29 @@ import numpy as np
 from scipy.linalg import block_diag
 
 from blur_env import Plant
-from blur_env.errors import InvalidInputError
+from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.validation import number, real_array
 
-__all__ = ["DisturbanceModel"]
+__all__ = ["DEFAULT_FREQUENCY_DRIFT", "DEFAULT_FREQUENCY_STD", "MAX_PHASE_CYCLES", "DisturbanceModel"]
 
 _MAX_TONES = 16
+#: The default prior of each tone's frequency: None, the frequencies exact (the fixed model).
+#: Tracking (``frequency_std`` > 0, e.g. 0.03 for a mount known to a few percent) is opt-in
+#: for now: open loop it finds the 12 Hz tone of the vibration task 3 % off within 0.01 Hz
+#: in 5 frames, but in the disturbance-aware loop the frequency estimate drifts once the
+#: loop cancels the tones (the residual streak is shorter than the kernel and shows no
+#: phase, and the plant states' corrections are put down to the frequency): exact tones
+#: went from 0.67 to 84 px (docs/estimators.md, "Tones that move").
+DEFAULT_FREQUENCY_STD = None
+#: The default random walk of each tone's frequency, as a fraction of it per square root of
+#: a second: 0.1 %/sqrt(s), i.e. about 0.35 % over a 12 s episode at one sigma: a tone that
+#: drifts a few percent per episode is followed, and exact tones pay little for it.
+DEFAULT_FREQUENCY_DRIFT = 1e-3
+#: The largest prior standard deviation of a tone's phase step over one frame period, in
+#: cycles: ``frequency_std f Ts <= 0.5``. Frames see a tone only once per frame period Ts, so
+#: a frequency error ``df`` is told from ``df + k / Ts`` only while ``|df Ts| < 0.5``; a
+#: prior wider than that would put its own one-sigma error beyond what the frames can tell.
+MAX_PHASE_CYCLES = 0.5
 
 
 @dataclass(frozen=True)
@@ -45,11 +72,23 @@ class DisturbanceModel:
         rate: how fast the disturbance states wander, in input units per second: their
             process noise per frame period Ts is ``(rate Ts)^2`` (None: the estimator's
             default, ``1e-4`` of their prior variance). A drifting bias needs it.
+        frequency_std: the prior standard deviation of each tone's frequency as a fraction
+            of it (e.g. 0.03 for a few percent): the estimators then track the tones'
+            frequencies online. None (default, :data:`DEFAULT_FREQUENCY_STD`) or 0: the
+            frequencies are exact (the fixed model). An estimator refuses a prior whose
+            one-sigma phase step per frame period exceeds half a cycle
+            (:data:`MAX_PHASE_CYCLES`, :meth:`check_frame_period`).
+        frequency_drift: the random walk of each tone's frequency, as a fraction of it per
+            square root of a second (default :data:`DEFAULT_FREQUENCY_DRIFT`): its variance
+            grows by ``(frequency_drift f)^2 Ts`` per frame period. Only with
+            ``frequency_std``; 0: a constant (unknown) frequency.
 
     Raises:
         InvalidInputError: a field of the wrong kind.
         ValueError: a negative or non-finite frequency, more than 16 tones, a cut-off or
-            std not positive, or a model without any state.
+            std not positive, or a model without any state; ``frequency_std`` or
+            ``frequency_drift`` negative, non-finite or above 1 (InvalidValueError naming
+            the field).
     """
 
     frequencies: tuple = ()
@@ -57,6 +96,8 @@ class DisturbanceModel:
     cutoff: float | None = None
     std: float | None = None
     rate: float | None = None
+    frequency_std: float | None = DEFAULT_FREQUENCY_STD
+    frequency_drift: float = DEFAULT_FREQUENCY_DRIFT
 
     def __post_init__(self) -> None:
         f = np.atleast_1d(real_array("DisturbanceModel.frequencies", self.frequencies, finite=False)).astype(float)
@@ -75,6 +116,11 @@ class DisturbanceModel:
             object.__setattr__(self, "std", number("DisturbanceModel.std", self.std, positive=True, limit=1e12))
         if self.rate is not None:
             object.__setattr__(self, "rate", number("DisturbanceModel.rate", self.rate, positive=True, limit=1e12))
+        if self.frequency_std is not None:
+            object.__setattr__(self, "frequency_std", number(
+                "DisturbanceModel.frequency_std", self.frequency_std, nonnegative=True, limit=1.0))
+        object.__setattr__(self, "frequency_drift", number(
+            "DisturbanceModel.frequency_drift", self.frequency_drift, nonnegative=True, limit=1.0))
         if self.n_states == 0:
             raise ValueError(
                 "DisturbanceModel: give frequencies, bias=True or a cutoff (a model without states)"
@@ -109,17 +155,61 @@ class DisturbanceModel:
             parts.append(1.0)
         return np.array(parts)
 
-    def dynamics(self) -> np.ndarray:
-        """``A_d`` (m, m), continuous time (the module docstring)."""
-        blocks = [np.array([[0.0, 2 * np.pi * f], [-2 * np.pi * f, 0.0]]) for f in self.frequencies]
+    @property
+    def tracks_frequencies(self) -> bool:
+        """Whether an estimator estimates the tones' frequencies (tones and a ``frequency_std`` > 0)."""
+        return bool(self.frequencies) and bool(self.frequency_std)
+
+    @property
+    def frequency_prior_std(self) -> np.ndarray:
+        """The prior standard deviation of each tone's frequency in Hz, ``frequency_std f_m``
+        (zeros for exact frequencies), (tones,)."""
+        return (self.frequency_std or 0.0) * np.asarray(self.frequencies, float)
+
+    def check_frame_period(self, frame_period: float) -> None:
+        """Refuse a frequency prior the frames cannot resolve at this frame period ``Ts``:
+        ``frequency_std f_m Ts <= MAX_PHASE_CYCLES`` for every tone (:data:`MAX_PHASE_CYCLES`).
+
+        Raises:
+            InvalidValueError: a tone whose prior is too wide (field
+                ``"DisturbanceModel.frequency_std"``; the message names the tone and the
+                largest ``frequency_std`` it allows).
+        """
+        cycles = self.frequency_prior_std * frame_period
+        if np.any(cycles > MAX_PHASE_CYCLES):
+            m = int(np.argmax(cycles))
+            f = self.frequencies[m]
+            raise InvalidValueError(
+                f"DisturbanceModel.frequency_std={self.frequency_std!r}: the {f:g} Hz tone's prior moves its phase "
+                f"by {cycles[m]:.3g} cycles (one sigma) per {frame_period:g} s frame period, beyond the "
+                f"{MAX_PHASE_CYCLES:g} the frames can tell apart (a frequency error df looks like df + k/Ts); "
+                f"give at most {MAX_PHASE_CYCLES / (f * frame_period):.3g}, or a camera of a shorter frame period",
+                "DisturbanceModel.frequency_std")
+
+    def dynamics(self, frequencies=None) -> np.ndarray:
+        """``A_d`` (m, m), continuous time (the module docstring), at ``frequencies`` (Hz, one
+        per tone; None: the model's own)."""
+        freqs = self.frequencies if frequencies is None else np.asarray(frequencies, float).reshape(-1)
+        if len(freqs) != len(self.frequencies):
+            raise InvalidValueError(f"DisturbanceModel.dynamics: frequencies must be {len(self.frequencies)} "
+                                    f"numbers (one per tone), got {frequencies!r}", "frequencies")
+        blocks = [np.array([[0.0, 2 * np.pi * f], [-2 * np.pi * f, 0.0]]) for f in freqs]
         if self.bias:
             blocks.append(np.zeros((1, 1)))
         if self.cutoff is not None:
             blocks.append(np.array([[-2 * np.pi * self.cutoff]]))
         return block_diag(*blocks)
 
-    def augment(self, plant: Plant) -> Plant:
-        """The plant with the disturbance states appended (the module docstring).
+    def tone_generator(self, m: int) -> np.ndarray:
+        """``dA_d / df_m`` (states, states): how the continuous dynamics move with tone m's
+        frequency (``2 pi [[0, 1], [-1, 0]]`` in its block)."""
+        G = np.zeros((self.n_states, self.n_states))
+        G[2 * m, 2 * m + 1], G[2 * m + 1, 2 * m] = 2 * np.pi, -2 * np.pi
+        return G
+
+    def augment(self, plant: Plant, frequencies=None) -> Plant:
+        """The plant with the disturbance states appended (the module docstring), the tones
+        at ``frequencies`` (Hz, one per tone; None: the model's own).
 
         Raises:
             InvalidInputError: ``plant`` is not a Plant.
@@ -128,7 +218,7 @@ class DisturbanceModel:
             raise InvalidInputError(f"DisturbanceModel.augment: plant must be a Plant, got {plant!r}")
         A, B, C, D, Bw = (np.asarray(m, float) for m in (plant.A, plant.B, plant.C, plant.D, plant.Bw))
         n, m = A.shape[0], self.n_states
-        Aa = np.block([[A, Bw @ self.h[None]], [np.zeros((m, n)), self.dynamics()]])
+        Aa = np.block([[A, Bw @ self.h[None]], [np.zeros((m, n)), self.dynamics(frequencies)]])
         zeros = np.zeros((m, 1))
         return Plant(A=Aa, B=np.vstack([B, zeros]), C=np.hstack([C, np.zeros((1, m))]), D=D,
                      Bw=np.vstack([Bw, zeros]))

@@ -106,8 +106,14 @@ def vec_inputs(inputs) -> np.ndarray:
     return np.swapaxes(u, -1, -2).reshape(u.shape[:-2] + (-1,))
 
 
-def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) -> Lifted:
+def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1, *, cache: bool = True) -> Lifted:
     """Lift continuous or discrete plants (one, or one per axis) over ``timing``.
+
+    Args:
+        plants, timing, axes: the model.
+        cache: share the lift with callers of an equal model (default); False: a lift of its
+            own, kept out of the shared cache (an estimator that re-lifts at its tones'
+            current frequencies would only evict the shared lifts).
 
     Returns:
         The :class:`Lifted` matrices of the axis-major system: read-only arrays, one object
@@ -135,6 +141,8 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1) ->
     n = disc[0].n
     if any(d.n != n for d in disc):
         raise ValueError(f"plants: every axis needs the same order, got {[d.n for d in disc]}")
+    if not cache:
+        return _lift(disc, timing, axes)
     key = (timing, axes, tuple((m.shape, m.tobytes()) for d in disc for m in map(np.asarray, (d.A, d.B, d.C, d.D))))
     out = _LIFTED.get(key)
     if out is None:

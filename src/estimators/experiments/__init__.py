@@ -16,7 +16,10 @@ Modules, one step each:
   disturbance models the estimators get for them.
 - :mod:`~estimators.experiments.closed_loop`: ``blur-env control``, the controllers per scenario.
 - :mod:`~estimators.experiments.training`: ``blur-env train``, a stable-baselines3 agent on an
-  estimator's state; :mod:`~estimators.experiments.keep_best`: its evaluations (the ``[rl]`` extra).
+  estimator's state; :mod:`~estimators.experiments.keep_best`: its evaluations (the ``[rl]`` extra);
+  :mod:`~estimators.experiments.agents`: the agents' envs and a saved agent as a controller;
+  :mod:`~estimators.experiments.aggregate`: statistics across training seeds (mean, IQM,
+  stratified-bootstrap intervals).
 - :mod:`~estimators.experiments.parallel`: independent tasks on joblib or a Dask cluster.
 - :mod:`~estimators.experiments.video`: an episode as a video.
 - :mod:`~estimators.experiments.figures`: the figures (matplotlib, the ``[plot]`` extra).

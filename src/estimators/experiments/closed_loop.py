@@ -39,6 +39,7 @@ import numpy as np
 import blur_env
 
 from ..control import FastClassicalPolicy, FrameRatePolicy, IntegratorPolicy, LQRPolicy, OracleLQR, ZeroPolicy
+from ..control.supervisor import Supervisor
 from ..core.disturbance_model import DisturbanceModel
 from ..ibe.estimator import IBE
 from ..moments.ekf import MomentEKF
@@ -61,7 +62,7 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
     in ``policy_dir`` by ``blur-env train``) for ``env``; the ``_d`` ones' estimators get the
     disturbance ``model``."""
     if name == "policy":
-        from .training import TrainedPolicy
+        from .agents import TrainedPolicy
 
         return TrainedPolicy(env, policy_dir)
     if name == "zero":
@@ -73,7 +74,10 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
     if name == "integrator":
         return IntegratorPolicy(env)
     if name == "ekf_classical":
-        return FastClassicalPolicy(env, MomentEKF.from_env(env, order=2, disturbance=model), name=name)
+        # the estimator loops run under the supervisor (estimators.control.supervisor): it
+        # backs a loop off when its frames say it makes the pointing worse
+        return Supervisor(FastClassicalPolicy(env, MomentEKF.from_env(env, order=2, disturbance=model), name=name),
+                          env)
     estimators = {
         "ibe_lqr": lambda: IBE.from_env(env),
         "ekf_lqr": lambda: MomentEKF.from_env(env, order=2),
@@ -82,7 +86,7 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
         "ekf_lqr_d": lambda: MomentEKF.from_env(env, order=2, disturbance=model),
     }
     if name in estimators:
-        return LQRPolicy(env, estimators[name](), name=name)
+        return Supervisor(LQRPolicy(env, estimators[name](), name=name), env)
     raise ValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 

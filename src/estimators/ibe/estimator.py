@@ -435,6 +435,7 @@ class IBE(Estimator):
         self._tracking = Tracking()
         self._reset_nuisance()
         self._static = self._new_static()  # the compact static light's map, empty
+        self._relifted()  # a coarse model the reset restored was made at its own frequencies
 
     def _reset_nuisance(self) -> None:
         """The nuisance back at its prior: mean zero (the camera's kernel), its prior covariance;
@@ -456,6 +457,7 @@ class IBE(Estimator):
         "diagnostics", "_last_inputs", "_off_sensor",
         "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
         "_static", "_last_lit", "_light_fired", "_light_history", "_light_carried",
+        "tone_frequencies", "tone_frequency_cov", "_tone_cross", "_tone_lifted",
     )
 
     def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:
@@ -514,9 +516,16 @@ class IBE(Estimator):
         if shift is not None and shift.shape != (self.nn,):
             raise InvalidValueError(f"{field} must be {self.nn} log factors (the nuisance's), got {kernel_shift!r}",
                                     field)
+        if (self.tone_frequencies is None) != (other.tone_frequencies is None) or (
+                self.tone_frequencies is not None and self.tone_frequencies.shape != other.tone_frequencies.shape):
+            raise InvalidValueError("take_over: one IBE tracks its tones' frequencies and the other does not (or "
+                                    "not as many): give both the same DisturbanceModel tones and frequency_std",
+                                    "other")
         carried = copy.deepcopy({name: getattr(other, name) for name in self.CARRIED})  # one memo: aliases kept
         for name, value in carried.items():
             setattr(self, name, value)
+        if self.tone_frequencies is not None:  # the model at the frequencies other's had
+            self.retune(self._tone_lifted)
         if shift is not None:
             self._shift_nuisance(shift)
 
@@ -1160,6 +1169,28 @@ class IBE(Estimator):
 
     def _commit(self, us) -> None:
         self._tracking.commit(us)
+
+    # tones that move (:mod:`estimators.core.base`) -------------------------------------------
+    def _relifted(self) -> None:
+        """The model's tones moved (:meth:`~estimators.core.base.Estimator.retune`): the MAP
+        model and the joint transition ``F`` follow the new lifting (the start-up's
+        candidate search keeps the one it was made with: it only seeds the fits, which the
+        MAP model refines)."""
+        if getattr(self, "model", None) is None or self.model.lifted is self.lifted:
+            return
+        self.model = replace(self.model, lifted=self.lifted)
+        F = np.array(self._F, dtype=float, copy=True)
+        F[: self.nx, : self.nx] = self.lifted.As
+        self._F = F
+        self.__dict__.pop("_fast_modes", None)
+
+    def _add_prior_cov(self, dP) -> None:
+        """The frequencies' part of the prior covariance, in the joint one too (the state's block)."""
+        super()._add_prior_cov(dP)
+        if self._Pz_prior is not None:
+            Pz = self._Pz_prior.copy()
+            Pz[: self.nx, : self.nx] += dP
+            self._Pz_prior = 0.5 * (Pz + Pz.T)
 
     def _follow_light(self, fit: Fit, entry: Entry):
         """The innovation test of the carried background on the tracked frame ``entry``, and

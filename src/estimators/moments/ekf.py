@@ -511,6 +511,24 @@ class MomentEKF(Estimator):
         self._hold_prior(self.x_next, Pn)
         return Pn
 
+    def _relifted(self) -> None:
+        """The model's tones moved (:meth:`~estimators.core.base.Estimator.retune`): the
+        constants made of the lifting and the filter's ``F``, ``B`` follow it."""
+        lf = self.lifted
+        self._OO = np.einsum("ain,bim->abinm", lf.O, lf.O)
+        if self.axes == 1:
+            Ne = lf.O.shape[1]
+            self._O0 = np.ascontiguousarray(lf.O[0])
+            self._W1 = np.hstack([np.ones((Ne, 1)), self._O0, self._OO[0, 0].reshape(Ne, -1)])
+        self.ekf.F = lf.As.copy()
+        self.ekf.B = lf.Bs.copy()
+
+    def _add_prior_cov(self, dP) -> None:
+        """The frequencies' part of the prior covariance, the filter left at the new prior."""
+        super()._add_prior_cov(dP)
+        if self.x_next is not None and self.P_next is not None:
+            self._hold_prior(self.x_next, self.P_next)
+
     def _hold_prior(self, x: np.ndarray, P: np.ndarray) -> None:
         """Leave :attr:`ekf` at the prior x, P of the coming frame (filterpy's meaning of
         ``x``, ``P``, ``x_prior``, ``P_prior`` after its ``predict``)."""

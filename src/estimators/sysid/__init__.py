@@ -13,6 +13,10 @@
   documented input for identification.
 - :mod:`.result`: :class:`~estimators.sysid.result.Identification`, the identified model,
   its Fisher covariance and its TOML config.
+- :mod:`.tones`: :func:`~estimators.sysid.tones.identify_tones`, the disturbance's tones in a
+  recording (how many, their frequencies with standard errors, amplitudes, phases, a bias)
+  from the frames' centroids, spreads and third moments, :class:`~estimators.sysid.tones.ToneIdentification`
+  and its :meth:`~estimators.sysid.tones.ToneIdentification.model`.
 - :mod:`.adapt`: :class:`~estimators.sysid.adapt.Adaptive`, the IBE on a plant
   re-identified online from its own recent frames (:class:`~estimators.sysid.adapt.AdaptationSettings`).
 
@@ -24,6 +28,7 @@ from .adapt import AdaptationSettings, Adaptive
 from .excitation import identification_excitation
 from .identify import IdentificationError, IdentificationWarning, identify
 from .result import Identification
+from .tones import ToneIdentification, identify_tones
 
 __all__ = ["AdaptationSettings", "Adaptive", "Identification", "IdentificationError", "IdentificationWarning",
-           "identification_excitation", "identify"]
+           "ToneIdentification", "identification_excitation", "identify", "identify_tones"]

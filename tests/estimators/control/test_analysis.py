@@ -28,9 +28,15 @@ from estimators.control.analysis import measured_rejection
 TOLERANCE = 0.08
 
 
+def _quiet_camera_loop(env):
+    return FrameRatePolicy(env, disturbance=None)
+
+
 @pytest.mark.parametrize(("make", "frequency", "amplitude"), [
-    (FrameRatePolicy, 0.3, 40.0),       # in the camera's band: amplified by the loop's waterbed
-    (FrameRatePolicy, 3.18, 4.0),       # the mirror's resonance, damped through its alias
+    # the same controller in the analysis and the episode: the camera loop designed for the
+    # start's ringing alone (by default it weighs the env's disturbance, here the probing tone)
+    (_quiet_camera_loop, 0.3, 40.0),    # in the camera's band: amplified by the loop's waterbed
+    (_quiet_camera_loop, 3.18, 4.0),    # the mirror's resonance, damped through its alias
     (IntegratorPolicy, 2.9, 10.0),      # the plain integrator rings the mirror
     (lambda env: LQRPolicy(env, MBE1.from_env(env)), 0.05, 4.0),  # MBE1 in the loop (exact): amplified 7x
 ])

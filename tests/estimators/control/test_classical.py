@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import blur_env  # noqa: F401  (registers the tasks)
-from blur_env import Timing
+from blur_env import BandLimited, Drift, Plant, Timing, Vibration
 from blur_env.errors import InvalidInputError, InvalidValueError
 from estimators import DisturbanceModel, MomentEKF
 from estimators.control import (
@@ -66,10 +66,19 @@ def test_the_fast_rate_design_meets_its_margins():
     assert d.margins.crossover_hz[0] > 3.2  # above the mirror's resonance
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::RuntimeWarning")
 def test_a_design_that_cannot_meet_the_margins_is_refused():
+    """A mirror that rings up (a mode growing e-fold every 2 s) needs gain a camera loop
+    cannot give within the margins; on a stable mirror the camera loop, which weighs the
+    error it leaves, backs off to a gain that meets even 89 degrees and 40 dB."""
+    unstable = Plant(A=np.array([[0.0, -400.0], [1.0, 1.0]]), B=np.array([[1.0], [0.0]]),
+                     C=np.array([[0.0, 900.0]]), D=np.zeros((1, 1)), Bw=np.array([[1.0], [0.0]]))
+    with pytest.raises(DesignError, match="meets 45 degrees"):
+        design_frame_rate(gym.make("TipTiltMirror-v0", plant=unstable))
     env = gym.make("TipTiltMirror-v0")
-    with pytest.raises(DesignError, match="meets 89 degrees"):
-        design_frame_rate(env, min_phase_margin=89.0, min_gain_margin_db=40.0)
+    timid = design_frame_rate(env, min_phase_margin=89.0, min_gain_margin_db=40.0)
+    assert timid.margins.meets(89.0, 40.0)
+    assert timid.parameters["predicted_rms_px"] <= timid.parameters["predicted_rms_px_no_control"]
     with pytest.raises(ValueError, match="min_phase_margin"):
         design_frame_rate(env, min_phase_margin=95.0)
     with pytest.raises(InvalidInputError):
@@ -124,3 +133,64 @@ def test_fast_classical_policy_acts_on_the_estimators_output():
         assert np.all(np.isfinite(action))
     with pytest.raises(InvalidInputError):
         FastClassicalPolicy(env, "ekf")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("disturbance", [
+    BandLimited(std=10.0, cutoff=1.0), BandLimited(std=10.0, cutoff=10.0),
+    Vibration(frequencies=(7.0,), amplitudes=(20.0,)), Drift(offset=20.0, amplitude=40.0, frequency=0.1),
+])
+def test_the_frame_rate_design_weighs_the_disturbance_it_faces(disturbance):
+    """Held-out disturbances (not the scenarios'): the tuned loop's predicted RMS error over an
+    episode is below no control's, and tuned for this disturbance it beats the design tuned
+    for the start's ringing alone on it, to the 1 % a local search leaves (its own objective)."""
+    env = gym.make("TipTiltMirror-v0", disturbance=disturbance)
+    d = design_frame_rate(env)
+    p = d.parameters
+    assert d.margins.meets(45.0, 6.0)
+    assert p["predicted_rms_px"] < 0.95 * p["predicted_rms_px_no_control"]
+    quiet = design_frame_rate(env, disturbance=None)
+    from estimators.control.classical import _frame_episode_objective
+
+    objective = _frame_episode_objective(env, 0, disturbance, 30, 3)
+    tf = [np.asarray(v[0][0], float) for v in control.tfdata(quiet.controller)[:2]]
+    assert p["predicted_rms_px"] <= 1.01 * np.sqrt(objective(*tf))  # a local search: to 1 %
+
+
+def test_bad_design_windows_and_disturbances_are_refused_naming_the_field():
+    env = gym.make("TipTiltMirror-v0")
+    with pytest.raises(InvalidValueError, match="disturbance"):
+        design_frame_rate(env, disturbance="wind")
+    with pytest.raises(InvalidInputError, match="disturbance"):
+        design_frame_rate(env, disturbance=3.0)
+    with pytest.raises(ValueError, match="frames"):
+        design_frame_rate(env, frames=1)
+    with pytest.raises(ValueError, match="from_frame"):
+        design_frame_rate(env, frames=5, from_frame=5)
+
+
+@pytest.mark.slow
+def test_the_tuned_camera_loop_beats_no_control_on_held_out_band_limited_noise():
+    """Band-limited noise at 2 Hz (not a scenario's): the camera loop, designed for it, beats
+    no control on the mean of 4 seeds, as its prediction says."""
+    from estimators.control import ZeroPolicy
+
+    dist = BandLimited(std=10.0, cutoff=2.0)
+
+    def rms(make, seed):
+        env = gym.make("TipTiltMirror-v0", disturbance=dist, max_frames=20)
+        policy = make(env)
+        policy.reset()
+        obs, _ = env.reset(seed=seed)
+        errors, done = [], False
+        while not done:
+            action, _ = policy.predict(obs)
+            obs, _, term, trunc, info = env.step(action)
+            assert not term
+            errors.append(float(info["output"][0] ** 2))
+            done = trunc
+        return np.sqrt(np.mean(errors[env.unwrapped.timing.frame_start(3):]))
+
+    zero = np.mean([rms(ZeroPolicy, s) for s in range(4)])
+    loop = np.mean([rms(FrameRatePolicy, s) for s in range(4)])
+    assert loop < 0.95 * zero, (loop, zero)

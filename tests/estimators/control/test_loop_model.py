@@ -116,10 +116,35 @@ def test_linear_estimator_mbe1_is_exact_and_the_others_a_kalman_gain():
 
 
 def test_a_tone_at_a_multiple_of_the_frame_rate_is_not_detectable_from_the_centroid():
+    """Its two states look alike in every frame's centroid; the exposure's path (its mean and
+    harmonics) tells them apart."""
     env = _env()
     est = MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(frequencies=(5.0,)))  # 2 cycles a frame
     with pytest.raises(ValueError, match="not detectable from the frame centroid"):
         linear_estimator(est)
+    lin = linear_estimator(est, measurement="path")
+    assert lin.path is not None and lin.Lpost.shape == (est.lifted.n, lin.path.k)
+    with pytest.raises(InvalidValueError) as exc:
+        linear_estimator(est, measurement="streak")
+    assert exc.value.field == "measurement"
+
+
+def test_the_path_features_are_the_least_squares_coefficients_of_the_exposures_path():
+    """s = sum_i G^(Ne-1-i) c y_i accumulated step by step, z = Sinv s: a path in the basis
+    comes back as its coefficients, the first the path's mean (the centroid)."""
+    from estimators.control.loop_model import path_features
+
+    f = path_features(100)
+    rng = np.random.default_rng(0)
+    coef = rng.normal(size=f.k)
+    y = f.basis @ coef
+    s = np.zeros(f.k)
+    for yi in y:
+        s = f.G @ s + f.c * yi
+    np.testing.assert_allclose(f.Sinv @ s, coef, atol=1e-10)
+    assert (f.Sinv @ s)[0] == pytest.approx(y.mean())
+    with pytest.raises(InvalidValueError):
+        path_features(4, harmonics=2)
 
 
 def test_steady_kalman_gain_refuses_an_undetectable_model():

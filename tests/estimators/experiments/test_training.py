@@ -138,7 +138,7 @@ def test_an_evaluation_episode_is_deterministic():
     model = PPO("MlpPolicy", norm, n_steps=64, batch_size=64, seed=0, device="cpu")
     env = make()
     first = episode_return(model, norm, env, EVAL_SEED)
-    assert episode_return(model, norm, env, EVAL_SEED) == first and np.isfinite(first) and first < 0
+    assert episode_return(model, norm, env, EVAL_SEED) == first and np.isfinite(first) and first > 0
     obs, _ = env.reset(seed=EVAL_SEED)
     total, done = 0.0, False
     while not done:
@@ -146,3 +146,165 @@ def test_an_evaluation_episode_is_deterministic():
         obs, reward, terminated, truncated, _ = env.step(action[0])
         total, done = total + float(reward), terminated or truncated
     assert total == first
+
+
+# SB3's defaults on the registered state ids, the learning curve, K training seeds -----------------
+@pytest.fixture(scope="module")
+def seeds_result(tmp_path_factory):
+    """Two training seeds of SB3's default PPO at a tiny budget (one rollout of 2048 agent
+    steps each, 2-frame episodes), scored on two held-out seeds."""
+    from estimators.experiments.training import train_seeds
+
+    out = tmp_path_factory.mktemp("seeds")
+    result = train_seeds("ppo", 64, str(out), seeds=2, eval_seeds=2, max_frames=2, eval_every=1024, defaults=True,
+                         reps=300)
+    return out, result
+
+
+@pytest.mark.slow
+def test_defaults_train_sb3s_default_ppo_on_the_state_id(seeds_result):
+    from stable_baselines3 import PPO
+
+    out, result = seeds_result
+    config = json.loads((out / "seed-0" / "config.json").read_text())
+    assert config["hyperparameters"] == "sb3_defaults" and config["env_id"] == "TipTiltMirrorVibrationState-v0"
+    assert (config["n_envs"], config["gamma"], config["steps_taken"]) == (1, 0.99, 2048)  # one default rollout
+    model = PPO.load(out / "seed-0" / "model.zip", device="cpu")
+    default = PPO("MlpPolicy", "Pendulum-v1", device="cpu")
+    for name in ("learning_rate", "n_steps", "batch_size", "n_epochs", "gae_lambda", "ent_coef", "vf_coef",
+                 "max_grad_norm"):
+        assert getattr(model, name) == getattr(default, name), name
+    assert float(model.policy.log_std.detach().mean()) == pytest.approx(0.0, abs=0.1)  # SB3's log_std_init 0
+
+
+@pytest.mark.slow
+def test_k_seeds_are_scored_on_held_out_seeds_beside_the_baselines(seeds_result):
+    from estimators.experiments.closed_loop import run_loop
+    from estimators.experiments.keep_best import eval_seeds
+    from estimators.experiments.training import HELD_OUT_SEED
+
+    out, result = seeds_result
+    assert result["config"]["training_seeds"] == [0, 1]
+    held = result["config"]["held_out_seeds"]
+    assert held == [HELD_OUT_SEED, HELD_OUT_SEED + 1] and not set(held) & set(eval_seeds())
+    # each number is the benchmark's own episode (run_loop), so it reproduces
+    again = run_loop("policy", "vibration", held[1], {"max_frames": 2}, str(out / "seed-1"))
+    assert result["runs"][1]["held_out"]["rms_px"][1] == again["rms_px"]
+    zero = run_loop("zero", "vibration", held[0], {"max_frames": 2})
+    assert result["baselines"]["zero"]["held_out"]["rms_px"][0] == zero["rms_px"]
+    scores = np.array([r["held_out"]["rms_px"] for r in result["runs"]])
+    agg = result["aggregate"]
+    assert agg["mean"] == pytest.approx(scores.mean()) and agg["mean_ci"][0] <= agg["mean"] <= agg["mean_ci"][1]
+    for name in ("zero", "frame_rate"):
+        against = result["against"][name]
+        base = result["baselines"][name]["held_out"]["rms_px"]
+        assert against["difference"]["mean"] == pytest.approx(scores.mean() - np.mean(base))
+    expected = result["left_sensor"] == 0 and all(a["better"] for a in result["against"].values())
+    assert result["beats_baselines"] == expected
+
+
+@pytest.mark.slow
+def test_the_learning_curve_has_every_runs_evaluations(seeds_result):
+    _, result = seeds_result
+    curve = result["learning_curve"]
+    assert curve["steps"] == [1024, 2048]  # every 1024 agent steps, the end included
+    assert len(curve["mean"]) == len(curve["ci"]) == len(curve["per_run"]) == 2
+    for mean, (low, high), runs in zip(curve["mean"], curve["ci"], curve["per_run"]):
+        assert low <= mean <= high and len(runs) == 2 and mean == pytest.approx(np.mean(runs))
+    assert set(curve["baselines"]) == {"zero", "frame_rate"} and all(v > 0 for v in curve["baselines"].values())
+
+
+@pytest.mark.slow
+def test_the_learning_curve_figure_is_written(seeds_result, tmp_path):
+    from estimators.experiments.training import learning_curve_figure, train_table
+
+    pytest.importorskip("matplotlib")
+    _, result = seeds_result
+    path = learning_curve_figure(result, str(tmp_path / "curve.png"))
+    assert (tmp_path / "curve.png").stat().st_size > 10_000 and path.endswith("curve.png")
+    table = train_table(result)
+    assert "IQM" in table and "frame_rate" in table and "95 % CI" in table
+
+
+def test_bad_seeds_are_refused_naming_the_field(tmp_path):
+    from blur_env.errors import InvalidValueError
+    from estimators.experiments.training import train_seeds
+
+    for kwargs, field in [({"seeds": 0}, "seeds"), ({"seeds": [1, 1]}, "seeds"), ({"eval_seeds": [-1]}, "eval_seeds"),
+                          ({"eval_seeds": [1000]}, "eval_seeds"), ({"eval_every": 0}, "eval_every"),
+                          ({"max_frames": 1}, "max_frames")]:
+        with pytest.raises(InvalidValueError) as err:
+            train_seeds("ppo", 64, str(tmp_path), **kwargs)
+        assert err.value.field == field
+    assert not any(tmp_path.iterdir())  # refused before any run
+    with pytest.raises(ValueError, match="no registered state id"):
+        train("ppo", 64, str(tmp_path / "b"), scenario="band_limited", defaults=True)
+
+
+def test_a_state_id_agent_sees_in_the_benchmark_what_it_saw_in_training():
+    """TrainedPolicy rebuilds a state-id run's observation on the benchmark's fast-step env
+    (state_observation) and scales its action to the task's full scale (action_fraction): the
+    same vector the registered id gives at the same step."""
+    from estimators.experiments.scenarios import SCENARIOS
+    from estimators.experiments.training import STATE_IDS, action_fraction, state_observation
+
+    for scenario, env_id in STATE_IDS.items():
+        fraction = np.float32(action_fraction(scenario)[0])
+        registered = gym.make(env_id, max_frames=2)
+        fast = state_observation(gym.make("TipTiltMirror-v0", disturbance=SCENARIOS[scenario], max_frames=2))
+        a, _ = registered.reset(seed=3)
+        b, _ = fast.reset(seed=3)
+        assert registered.observation_space == fast.observation_space
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+        for _ in range(30):  # 30 agent steps = 300 fast steps, the action held
+            action = np.array([0.2], np.float32)
+            a, *_ = registered.step(action)
+            for _ in range(10):
+                b, *_ = fast.step(action * fraction)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_train_seeds_from_the_command_line(tmp_path, capsys):
+    from blur_env.files import read_manifest
+
+    out = tmp_path / "seeds"
+    assert cli.main(["train", "--seeds", "2", "--steps", "64", "--n-envs", "1", "--frames", "2", "--scenario", "none",
+                     "--eval-every", "64", "--eval-seeds", "1", "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "IQM" in text and "beats every baseline" in text
+    data = json.loads((out / "results.json").read_text())
+    assert data["config"]["training_seeds"] == [0, 1] and data["config"]["hyperparameters"] == "tuned"
+    listed = {f["path"] for f in read_manifest(out)["files"]}
+    assert {"results.json", "learning_curve.png", "seed-0/model.zip", "seed-1/config.json"} <= listed
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--defaults", "--scenario", "band_limited"], "has none"),
+    (["--defaults", "--estimator", "ibe"], "--estimator ibe contradicts it"),
+    (["--defaults", "--control-steps", "5"], "--control-steps 5 contradicts it"),
+    (["--eval-seeds", "3"], "--eval-seeds needs --seeds K"),
+    (["--seeds", "2", "--eval-every", "0"], "the learning curve needs evaluations"),
+    (["--seeds", "0"], "must be >= 1"),
+    (["--seeds", "3", "--seed", "990"], "must stay below 1000"),
+    (["--seeds", "2", "--frames", "1"], "needs >= 2 frames"),
+])
+def test_bad_train_arguments_exit_2_before_the_run(argv, message, tmp_path, capsys, monkeypatch):
+    from estimators.experiments import training
+
+    def ran(*args, **kwargs):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(training, "train", ran)
+    monkeypatch.setattr(training, "train_seeds", ran)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["train", *argv, "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_the_command_line_knows_trainings_defaults():
+    from estimators.experiments import training
+
+    assert cli.DEFAULT_EVAL_SEEDS == training.DEFAULT_EVAL_SEEDS
+    assert cli.STATE_SCENARIOS == tuple(training.STATE_IDS)

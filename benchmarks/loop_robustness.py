@@ -1,0 +1,190 @@
+"""Closed loops on scenes nobody registered: does any loop make the pointing worse, or leave?
+
+A table over scenes x seeds x loops of ``TipTiltMirror-v0`` episodes (30 frames): the RMS
+pointing error from frame 3 on (px), its ratio to no control on the same seed, the episodes
+whose spot left the sensor and, for a supervised loop
+(:class:`~estimators.control.supervisor.Supervisor`), how many frames it spent below its
+top mode and its switches. The estimators are always built from the NOMINAL model (the
+paper's mirror, camera and the scene's disturbance model); the world can differ from it.
+
+Scenes (``--scenes``, default all):
+
+- ``none``, ``vibration``, ``drift``, ``band_limited``: ``blur-env control``'s registered ones;
+- ``tone+0.5%`` ... ``tone-3%``: the vibration task's tones 0.5, 2, 3 % off the model's, either sign;
+- ``tone_drift5%``: the 5 Hz tone drifting linearly by 5 % over the episode (12 Hz exact);
+- ``rate3``, ``rate30``, ``rate300``: the exact vibration task with the model's documented
+  ``DisturbanceModel(rate=...)`` option (the disturbance states wander);
+- ``band1Hz``, ``band5Hz``: band-limited noise (std 10 input units) at a 1 and 5 Hz cut-off;
+- ``stiff2%``, ``flux+10%``, ``wide10%``: the vibration task in a world off the model (the
+  mirror 2 % stiffer, the spot 10 % brighter, the spot 10 % wider);
+- ``stray``: the vibration task under stray light the model lacks (a ramp of 0 to 400
+  counts and a blob of 3000 counts, sigma 40 px, 500 px from the rest position);
+- ``sat23Hz``: a 23 Hz tone at 90 % of the actuator's full scale (the model knows the tone).
+
+Usage::
+
+    python benchmarks/loop_robustness.py --seeds 6 [--loops ibe_lqr_d,zero] [--scenes ...]
+        [--supervisor on|off] [--jobs 2] [--json out.json]
+
+``--supervisor off`` runs the loops without the default supervisor (the loops as they were
+before it); ``on`` (the default) as ``blur-env control`` builds them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from blur_env import BandLimited, Vibration
+from blur_env.stray import Ramp
+from estimators.control.supervisor import Supervisor
+from estimators.core.disturbance_model import DisturbanceModel
+from estimators.experiments.closed_loop import STEADY_FROM_FRAME, make_policy
+from estimators.experiments.parallel import run_tasks
+from estimators.experiments.scenarios import MODELS, SCENARIOS
+
+LOOPS = ("zero", "frame_rate", "ibe_lqr", "ibe_lqr_d", "ekf_lqr_d", "mbe1_lqr", "ekf_classical", "oracle_lqr")
+VIB = SCENARIOS["vibration"]
+VIB_MODEL = MODELS["vibration"]
+
+
+@dataclass(frozen=True)
+class DriftingTone(Vibration):
+    """:class:`~blur_env.Vibration` whose first tone's frequency moves linearly by ``drift``
+    (a fraction) over ``span`` seconds: ``f_0(t) = f_0 (1 + drift t / span)``, its phase the
+    integral ``2 pi f_0 (t + drift t^2 / (2 span))``."""
+
+    drift: float = 0.05
+    span: float = 12.0
+
+    def sample_many(self, states: list, rngs, steps: int):
+        w, new = super().sample_many(states, rngs, steps)
+        f0, a0 = self.frequencies[0], self.amplitudes[0]
+        for n, s in enumerate(states):
+            t = ((s["k"] + np.arange(steps)) * s["tf"])[:, None]  # (steps, 1)
+            fixed = 2 * np.pi * f0 * t + s["phases"][0][None, :]  # (steps, axes)
+            moving = fixed + 2 * np.pi * f0 * self.drift * t**2 / (2 * self.span)
+            w[n] += a0 * (np.sin(moving) - np.sin(fixed))
+        return w, new
+
+
+def _tones(factor: float) -> Vibration:
+    return Vibration(frequencies=tuple(f * factor for f in VIB.frequencies), amplitudes=VIB.amplitudes)
+
+
+def scenes() -> dict:
+    """Scene name -> (world env kwargs, disturbance model the estimators get)."""
+    nominal = gym.make("TipTiltMirror-v0").unwrapped
+    cam, plant = nominal.camera, nominal.plants[0]
+    out = {name: ({"disturbance": SCENARIOS[name]}, MODELS[name]) for name in SCENARIOS}
+    for pct in (0.5, 2.0, 3.0):
+        for sign, tag in ((1, "+"), (-1, "-")):
+            out[f"tone{tag}{pct:g}%"] = ({"disturbance": _tones(1 + sign * pct / 100)}, VIB_MODEL)
+    out["tone_drift5%"] = ({"disturbance": DriftingTone(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes)},
+                           VIB_MODEL)
+    for rate in (3.0, 30.0, 300.0):
+        out[f"rate{rate:g}"] = ({"disturbance": VIB}, DisturbanceModel(frequencies=VIB_MODEL.frequencies, rate=rate))
+    for cutoff in (1.0, 5.0):
+        out[f"band{cutoff:g}Hz"] = ({"disturbance": BandLimited(std=10.0, cutoff=cutoff)}, None)
+    A = np.array(plant.A, float)
+    A[0, 1] *= 1.02  # the spring term: omega^2 2 % larger
+    out["stiff2%"] = ({"disturbance": VIB, "plant": dataclasses.replace(plant, A=A)}, VIB_MODEL)
+    k = cam.kernel
+    out["flux+10%"] = ({"disturbance": VIB, "camera": dataclasses.replace(
+        cam, kernel=dataclasses.replace(k, peak=k.peak * 1.1))}, VIB_MODEL)
+    out["wide10%"] = ({"disturbance": VIB, "camera": dataclasses.replace(
+        cam, kernel=dataclasses.replace(k, sigma=np.asarray(k.sigma, float) * 1.1))}, VIB_MODEL)
+    H, W = cam.shape
+    x = np.arange(W, dtype=float)[None, :].repeat(H, axis=0)
+    c = float(np.asarray(k.center, float)[0])
+    light = Ramp(low=0.0, high=400.0).image(cam.shape) + 3000.0 * np.exp(-0.5 * ((x - c - 500.0) / 40.0) ** 2)
+    out["stray"] = ({"disturbance": VIB, "camera": dataclasses.replace(cam, stray_light=np.asarray(light, float))},
+                    VIB_MODEL)
+    scale = float(np.asarray(nominal.action_scale, float)[0])
+    out["sat23Hz"] = ({"disturbance": Vibration(frequencies=(23.0,), amplitudes=(0.9 * scale,))},
+                      DisturbanceModel(frequencies=(23.0,)))
+    return out
+
+
+def episode(loop: str, scene: str, seed: int, supervised: bool) -> dict:
+    """One episode: the loop built on the nominal env, run in the scene's world."""
+    world_kwargs, model = scenes()[scene]
+    nominal_kwargs = {"disturbance": world_kwargs["disturbance"]}
+    nominal = gym.make("TipTiltMirror-v0", **nominal_kwargs)
+    world = gym.make("TipTiltMirror-v0", **world_kwargs)
+    policy = make_policy(loop, nominal, model)
+    if not supervised and isinstance(policy, Supervisor):
+        policy = policy.policy
+    env = policy.wrap(world)
+    policy.reset()
+    obs, info = env.reset(seed=seed)
+    base = world.unwrapped
+    ref = np.asarray(base.reference, float)
+    errors, terminated, truncated = [], False, False
+    while not (terminated or truncated):
+        action, _ = policy.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        errors.append(float(np.sum((np.asarray(info["output"], float) - ref) ** 2)))
+    env.close()
+    start = base.timing.frame_start(STEADY_FROM_FRAME)
+    e = np.asarray(errors)
+    out = {"rms": float(np.sqrt(e[start:].mean())) if len(e) > start else float(np.sqrt(e.mean())),
+           "left": bool(terminated)}
+    if isinstance(policy, Supervisor):
+        summary = policy.summary()
+        out["below_top"] = int(sum(v for m, v in summary["frames"].items() if m != policy.ladder[0]))
+        out["switches"] = [[int(f), m, r] for f, m, r in summary["switches"]]
+    print(f"{scene} {loop} seed {seed}: {out['rms']:.2f} px, left {out['left']}, below top {out.get('below_top', '-')}",
+          file=sys.stderr, flush=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--loops", default=",".join(LOOPS))
+    parser.add_argument("--scenes", default=None)
+    parser.add_argument("--supervisor", choices=("on", "off"), default="on")
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    known = scenes()
+    loops = [s for s in args.loops.split(",") if s]
+    chosen = list(known) if args.scenes is None else [s for s in args.scenes.split(",") if s]
+    bad = [s for s in loops if s not in LOOPS] + [s for s in chosen if s not in known]
+    if bad or args.seeds < 1 or args.jobs < 1:
+        parser.error(f"unknown loop/scene {bad} (loops: {', '.join(LOOPS)}; scenes: {', '.join(known)}), "
+                     f"or --seeds/--jobs below 1")
+    if "zero" not in loops:
+        loops = ["zero", *loops]
+    supervised = args.supervisor == "on"
+    tasks = [(lp, sc, s, supervised) for sc in chosen for lp in loops for s in range(args.seeds)]
+    results = run_tasks(episode, tasks, args.jobs)
+    table: dict = {}
+    for (lp, sc, _seed, _), r in zip(tasks, results):
+        table.setdefault(sc, {}).setdefault(lp, []).append(r)
+    print(f"loop robustness, supervisor {args.supervisor}, {args.seeds} seeds: RMS px from frame {STEADY_FROM_FRAME}"
+          f" (mean), ratio to zero per seed (max), episodes left, frames below the top mode (supervised)")
+    print(f"{'scene':14s}{'loop':15s}{'rms px':>9s}{'ratio':>8s}{'max':>7s}{'left':>6s}{'below':>7s}")
+    for sc, rows in table.items():
+        zero = np.array([r["rms"] for r in rows["zero"]])
+        for lp, runs in rows.items():
+            rms = np.array([r["rms"] for r in runs])
+            ratio = rms / zero
+            below = sum(r.get("below_top", 0) for r in runs) if any("below_top" in r for r in runs) else None
+            print(f"{sc:14s}{lp:15s}{rms.mean():9.2f}{ratio.mean():8.2f}{ratio.max():7.2f}"
+                  f"{sum(r['left'] for r in runs):6d}{'-' if below is None else below:>7}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"supervisor": args.supervisor, "seeds": args.seeds, "table": table}, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

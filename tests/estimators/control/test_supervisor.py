@@ -1,0 +1,299 @@
+"""The supervisor: its evidence (the streak's moments), its mode ladder and its loops."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import blur_env
+from blur_env.errors import InvalidInputError, InvalidValueError
+from blur_env.stray import Ramp
+from estimators.control import (
+    LQRPolicy,
+    Policy,
+    Supervisor,
+    SupervisorSettings,
+    TrueStateObservation,
+    ZeroPolicy,
+    exposure_error,
+)
+from estimators.experiments.closed_loop import make_policy
+from estimators.experiments.scenarios import MODELS, SCENARIOS
+from estimators.moments.ekf import MomentEKF
+
+VIB = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
+_VIB_ENV = gym.make("TipTiltMirror-v0", disturbance=VIB)
+
+
+class _Amplifier(Policy):
+    """A loop that makes things worse: positive velocity feedback on the true state (the
+    mirror's damping turned negative, about x1.6 in amplitude per frame period)."""
+
+    name = "amplifier"
+
+    def __init__(self, env: gym.Env, gain: float = 3.0):
+        self._scale = float(np.asarray(env.unwrapped.action_scale, float)[0])
+        self.gain = gain
+
+    def wrap(self, env: gym.Env) -> gym.Env:
+        return TrueStateObservation(env)
+
+    def act(self, obs) -> np.ndarray:
+        return np.array([self.gain * float(obs[0]) / self._scale])
+
+
+def _episode(policy: Policy, env: gym.Env, seed: int):
+    loop = policy.wrap(env)
+    policy.reset()
+    obs, info = loop.reset(seed=seed)
+    base = env.unwrapped
+    N, E = base.timing.frame_steps, base.timing.exposure_steps
+    ys, infos, terminated, truncated = [], [], False, False
+    while not (terminated or truncated):
+        action, _ = policy.predict(obs)
+        obs, _, terminated, truncated, info = loop.step(action)
+        ys.append(np.asarray(info["output"], float) - base.reference)
+        infos.append(info)
+    y = np.array(ys)
+    exposure = [float(np.sqrt(np.mean(np.sum(y[j * N:j * N + E] ** 2, axis=1)))) for j in range(len(y) // N)]
+    return exposure, terminated, infos
+
+
+def _supervisor(env=None, **settings) -> Supervisor:
+    env = gym.make("TipTiltMirror-v0") if env is None else env
+    return Supervisor(ZeroPolicy(env), env, SupervisorSettings(**settings))
+
+
+# --- the evidence ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("camera", ["default", "stray"])
+def test_exposure_error_matches_the_true_exposure_rms(camera):
+    kwargs = {"disturbance": VIB}
+    if camera == "stray":  # a ramp and a bright blob the supervisor is not told of
+        cam = gym.make("TipTiltMirror-v0").unwrapped.camera
+        x = np.arange(cam.shape[1], dtype=float)[None, :]
+        # a blob brighter than the streak's peak, 500 px off: the streak is told from it
+        light = Ramp(low=0.0, high=400.0).image(cam.shape) + 3000.0 * np.exp(-0.5 * ((x - 1300.0) / 40.0) ** 2)
+        kwargs["camera"] = dataclasses.replace(cam, stray_light=light)
+    env = gym.make("TipTiltMirror-v0", **kwargs)
+    sup = Supervisor(ZeroPolicy(env), env)
+    truth, _, _ = _episode(sup, env, seed=0)
+    measured = np.array([h["error_px"] for h in sup.history])
+    # the streak's moments give the RMS over the exposure within a px or 2 %
+    assert np.all(np.abs(measured - truth[:len(measured)]) <= np.maximum(1.0, 0.02 * np.asarray(truth)))
+
+
+def test_exposure_error_of_a_frame_without_light_is_none():
+    env = gym.make("TipTiltMirror-v0").unwrapped
+    cam = env.camera
+    image = np.full(cam.shape, 100.0) + np.random.default_rng(0).normal(0.0, 5.0, cam.shape)
+    assert exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0])) is None
+
+
+def test_exposure_error_of_a_static_spot_is_its_offset():
+    env = gym.make("TipTiltMirror-v0").unwrapped
+    x = np.arange(1600, dtype=float)[None, :]
+    image = 100.0 + 3000.0 * np.exp(-0.5 * ((x - 830.0) / 15.0) ** 2)
+    e, reach, mu = exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0]))
+    assert e == pytest.approx(30.0, abs=0.05) and reach == pytest.approx(30.0, abs=0.5)
+    assert mu[0] == pytest.approx(30.0, abs=0.05)
+    assert env.reference[0] == 0.0
+
+
+# --- the ladder on constructed evidence -----------------------------------------------------
+
+
+def _feed(sup: Supervisor, errors, misfit=1.0, mode=None, start=0):
+    for j, e in enumerate(errors, start):
+        sup.observe(j, None if e is None else (e, e), misfit, sup.mode if mode is None else mode)
+    return sup.mode
+
+
+def test_a_loop_whose_frames_are_small_is_never_touched():
+    sup = _supervisor()
+    assert _feed(sup, [60.0, 50.0] + [1.0] * 28, misfit=1.0, mode=None) == "full"
+    assert sup.summary()["switches"] == []
+
+
+def test_a_loop_worse_than_zero_goes_to_zero():
+    sup = _supervisor()
+    _feed(sup, [50.0, 50.0], mode="zero")  # the trust gate held the loop open
+    _feed(sup, [90.0, 95.0], start=2)
+    assert sup.mode == "full"  # not yet window frames
+    _feed(sup, [100.0], start=4)
+    assert sup.mode == "zero" and sup.reason == "worse than zero"
+
+
+def test_growth_trials_zero_and_stays_there_when_zero_is_better():
+    sup = _supervisor()
+    _feed(sup, [20.0, 40.0, 30.0, 60.0])  # rising and falling: noise, not growth
+    assert sup.mode == "full"
+    _feed(sup, [90.0, 140.0], start=4)  # 30, 60, 90, 140: rising each frame, 1.67x a frame
+    assert sup.mode == "zero" and sup.reason == "trial down: growth"
+    _feed(sup, [70.0, 60.0], start=6)
+    assert sup.mode == "zero" and sup.reason.startswith("trial down: full")
+
+
+def test_a_trial_down_that_finds_the_loop_better_goes_back_and_is_not_repeated_at_once():
+    sup = _supervisor()
+    _feed(sup, [40.0, 45.0, 50.0], misfit=5.0)
+    assert sup.mode == "zero" and sup.reason == "trial down: misfit"  # no open-loop level yet: zero first
+    _feed(sup, [90.0, 95.0], misfit=5.0, start=3)
+    assert sup.mode == "full" and sup.reason == "trial down: the loop is not worse"
+    _feed(sup, [48.0, 50.0, 47.0], misfit=5.0, start=5)
+    assert sup.mode == "full"  # vetted for `memory` frames
+
+
+def test_a_well_fitting_model_is_not_tried_down():
+    sup = _supervisor()
+    assert _feed(sup, [40.0] * 10, misfit=1.0) == "full"
+
+
+def test_without_a_misfit_only_a_large_error_is_tried_down():
+    sup = _supervisor()
+    assert _feed(sup, [40.0] * 10, misfit=None) == "full"  # below blind_suspect (4 spot radii)
+    assert _feed(sup, [70.0] * 3, misfit=None, start=10) == "zero"
+
+
+def test_a_trial_down_to_a_better_mode_with_the_open_loop_known_tries_the_next_mode():
+    sup = Supervisor(LQRPolicy(_VIB_ENV, MomentEKF.from_env(_VIB_ENV, order=2, disturbance=MODELS["vibration"])),
+                     _VIB_ENV)
+    _feed(sup, [60.0, 60.0], mode="zero")
+    _feed(sup, [50.0, 50.0, 50.0], misfit=4.0, start=2)
+    assert sup.mode == "no_feedforward" and sup.reason == "trial down: misfit"
+    _feed(sup, [20.0, 20.0], misfit=4.0, start=5)
+    assert sup.mode == "no_feedforward" and sup.reason.startswith("trial down: full")
+
+
+def test_danger_opens_the_loop_at_once():
+    sup = _supervisor()
+    sup.observe(0, (5.0, 650.0), 1.0, "full")  # the streak reaches 650 of the 800 px of room
+    assert sup.mode == "zero" and sup.reason.startswith("danger")
+    sup2 = _supervisor()
+    sup2.observe(0, None, 1.0, "full")
+    assert sup2.mode == "zero" and sup2.reason == "danger: no light"
+
+
+def test_probing_up_after_the_hold_and_a_failed_try_doubles_it():
+    sup = _supervisor(hold=2)
+    sup.observe(0, None, 1.0, "full")  # -> zero
+    _feed(sup, [30.0, 30.0], start=1)
+    assert sup.mode == "reduced" and sup.reason == "trial up"
+    _feed(sup, [60.0, 60.0], start=3)
+    assert sup.mode == "zero" and sup.reason.startswith("trial up: reduced")
+    assert sup._hold == 4
+    _feed(sup, [30.0] * 3, start=5)
+    assert sup.mode == "zero"
+    _feed(sup, [30.0], start=8)
+    assert sup.mode == "reduced"
+    _feed(sup, [10.0, 10.0], start=9)
+    assert sup.mode == "reduced" and sup.reason == "trial up: reduced kept"
+
+
+def test_the_ladder_has_no_feedforward_only_where_the_loop_cancels_a_disturbance():
+    env = gym.make("TipTiltMirror-v0", disturbance=VIB)
+    plain = Supervisor(LQRPolicy(env, MomentEKF.from_env(env, order=2)), env)
+    aware = Supervisor(LQRPolicy(env, MomentEKF.from_env(env, order=2, disturbance=MODELS["vibration"])), env)
+    assert plain.ladder == ("full", "reduced", "zero")
+    assert aware.ladder == ("full", "no_feedforward", "reduced", "zero")
+
+
+def test_an_estimate_beyond_the_room_opens_the_loop_at_that_step():
+    est = MomentEKF.from_env(_VIB_ENV, order=2, disturbance=MODELS["vibration"])
+    sup = Supervisor(LQRPolicy(_VIB_ENV, est, gate=False), _VIB_ENV)
+    d = np.zeros(est.disturbance_model.n_states)
+    near = {"plant": np.array([0.0, 0.1]), "disturbance": d}  # C x = 90 px: acted on
+    assert np.any(sup.act(near) != 0.0) and sup.mode == "full"
+    far = {"plant": np.array([0.0, 0.7]), "disturbance": d}  # 630 px of the 800 px of room
+    assert np.all(sup.act(far) == 0.0)
+    assert sup.mode == "zero" and sup.reason == "danger: the estimate leaves the room"
+
+
+# --- bad settings ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("field,value,error", [
+    ("window", 0, InvalidValueError), ("window", 2.0, InvalidInputError), ("worse", 1.0, InvalidValueError),
+    ("growth", 0.9, InvalidValueError), ("suspect", 0.0, InvalidValueError), ("max_misfit", -1.0, InvalidValueError),
+    ("danger", 1.0, InvalidValueError), ("trial", 0, InvalidValueError), ("hold", 0, InvalidValueError),
+    ("memory", 0, InvalidValueError), ("zero_share", 1.5, InvalidValueError), ("gain_scale", 0.0, InvalidValueError),
+    ("threshold", float("nan"), InvalidValueError), ("worse", "2", InvalidInputError),
+])
+def test_bad_settings_raise_naming_the_field(field, value, error):
+    with pytest.raises(error) as info:
+        SupervisorSettings(**{field: value})
+    assert info.value.field == f"SupervisorSettings.{field}"
+
+
+def test_bad_arguments_raise_naming_the_field():
+    env = gym.make("TipTiltMirror-v0")
+    with pytest.raises(InvalidInputError) as info:
+        Supervisor("lqr", env)
+    assert info.value.field == "policy"
+    with pytest.raises(InvalidInputError) as info:
+        Supervisor(ZeroPolicy(env), env, {"window": 3})
+    assert info.value.field == "settings"
+    with pytest.raises(InvalidInputError) as info:
+        Supervisor(ZeroPolicy(env), env, feedforward=1)
+    assert info.value.field == "feedforward"
+    with pytest.raises(InvalidValueError) as info:
+        _supervisor().observe(0, (1.0, 1.0), None, "no_feedforward")  # not on a plain loop's ladder
+    assert info.value.field == "mode"
+
+
+# --- closed loops ---------------------------------------------------------------------------
+
+
+def test_a_loop_that_amplifies_is_backed_off_within_a_few_frames_and_never_leaves():
+    env = gym.make("TipTiltMirror-v0")
+    truth, left, _ = _episode(_Amplifier(env), env, seed=0)
+    assert left  # unsupervised, the loop drives the spot off the sensor
+    sup = Supervisor(_Amplifier(env), env)
+    truth_sup, left_sup, infos = _episode(sup, env, seed=0)
+    assert not left_sup
+    first_down = next(h["frame"] for h in sup.history if h["mode"] != "full")
+    doubled = next(j for j, e in enumerate(truth) if e > 2 * truth[0])
+    assert first_down <= doubled + 2  # within 3 frames of the error doubling,
+    assert first_down < len(truth) - 1  # and frames before the unsupervised loop left
+    assert infos[-1]["supervisor"]["mode"] in sup.ladder
+    # once backed off, the amplifying top mode is not given the loop for long again
+    assert sum(h["mode"] == "full" for h in sup.history if h["frame"] > first_down) <= 4
+    with pytest.raises(InvalidValueError) as info:
+        SupervisorSettings(hold=8, max_hold=4)
+    assert info.value.field == "SupervisorSettings.max_hold"
+
+
+def test_make_policy_supervises_the_estimator_loops():
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
+    for name in ("ekf_lqr_d", "mbe1_lqr"):
+        assert isinstance(make_policy(name, env, MODELS["vibration"]), Supervisor)
+    for name in ("zero", "oracle_lqr"):
+        assert not isinstance(make_policy(name, env, MODELS["vibration"]), Supervisor)
+
+
+@pytest.mark.slow
+def test_make_policy_supervises_the_classical_loop_on_the_estimator_not_the_camera_loop():
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])  # (designs take seconds)
+    assert isinstance(make_policy("ekf_classical", env, MODELS["vibration"]), Supervisor)
+    assert not isinstance(make_policy("frame_rate", env, MODELS["vibration"]), Supervisor)
+
+
+def test_an_exact_loop_on_the_registered_task_is_not_backed_off_ekf():
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
+    sup = make_policy("ekf_lqr_d", env, MODELS["vibration"])
+    _episode(sup, env, seed=0)
+    assert sup.summary()["switches"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("name", ["ibe_lqr_d", "ekf_lqr_d"])
+def test_an_exact_loop_on_the_registered_task_is_never_backed_off(name, seed):
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
+    sup = make_policy(name, env, MODELS["vibration"])
+    _, left, _ = _episode(sup, env, seed=seed)
+    assert not left and sup.summary()["switches"] == []
