@@ -837,10 +837,12 @@ class FrameEpisodeCost:
     ``xc <- Ac xc + Bc m``, ``c = Cc xc + Dc m`` between them and the episode's recursion.
 
     Args:
-        env: the env; axis: which axis.
+        env: the env.
+        axis: which axis.
         disturbance: :class:`DisturbanceStates`.
         x0_cov: the start's second moment (n, n).
-        frames, from_frame: the window (:func:`episode_mean_square`).
+        frames: the window's last frame (:func:`episode_mean_square`).
+        from_frame: the window's first frame.
     """
 
     def __init__(self, env: gym.Env, axis: int, disturbance: DisturbanceStates, x0_cov: np.ndarray, frames: int,

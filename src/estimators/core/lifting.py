@@ -110,7 +110,9 @@ def lift(plants: Plant | DiscretePlant | list, timing: Timing, axes: int = 1, *,
     """Lift continuous or discrete plants (one, or one per axis) over ``timing``.
 
     Args:
-        plants, timing, axes: the model.
+        plants: the plant (one, or one per axis).
+        timing: the frame timing.
+        axes: the number of axes.
         cache: share the lift with callers of an equal model (default); False: a lift of its
             own, kept out of the shared cache (an estimator that re-lifts at its tones'
             current frequencies would only evict the shared lifts).

@@ -225,8 +225,15 @@ def train_seeds(algo: str = "ppo", steps: int = DEFAULT_STEPS, out: str = "train
     on those seeds.
 
     Args:
-        algo, steps, scenario, estimator, n_envs, control_steps, max_frames, eval_every,
-            defaults: as :func:`train` (``eval_every`` >= 1: the curve's points).
+        algo: as :func:`train`.
+        steps: as :func:`train`.
+        scenario: as :func:`train`.
+        estimator: as :func:`train`.
+        n_envs: as :func:`train`.
+        control_steps: as :func:`train`.
+        max_frames: as :func:`train`.
+        eval_every: as :func:`train` (>= 1: the curve's points).
+        defaults: as :func:`train`.
         out: the directory of the runs (``out/seed-s``).
         seeds: the training seeds, or their count ``K`` (seeds 0 .. K-1).
         eval_seeds: the held-out seeds, or their count (from :data:`HELD_OUT_SEED`).
@@ -300,7 +307,10 @@ def evaluate_runs(run_dirs: Sequence[str], scenario: str, *, eval_seeds: int | S
         max_frames: frames per episode.
         curves: each run's ``config["curve"]`` (``train(..., curve=True)``), for the learning
             curve; None: none.
-        n_jobs, progress, reps, bootstrap_seed: as :func:`train_seeds`.
+        n_jobs: as :func:`train_seeds`.
+        progress: as :func:`train_seeds`.
+        reps: as :func:`train_seeds`.
+        bootstrap_seed: as :func:`train_seeds`.
 
     Returns:
         ``{"config": {"held_out_seeds", "curve_seeds", "baselines", "score", "reps",

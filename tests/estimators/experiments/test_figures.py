@@ -38,10 +38,24 @@ def sweeps():
 
 @pytest.fixture(scope="module")
 def control():
-    """Drift under MBE1's loop leaves the sensor on these seeds (two before frame 3, one
-    after); no control on no disturbance does not."""
-    return control_benchmark(["none", "drift"], ["zero", "mbe1_lqr"], seeds=3, env_kwargs={"max_frames": 6},
-                             n_jobs=1)
+    """Drift under MBE1's loop without its supervisor leaves the sensor on these seeds (two
+    before frame 3, one after); no control on no disturbance does not. (The supervised loop
+    of ``blur-env control`` stays on: the figure needs exits to draw.)"""
+    from estimators.control import LQRPolicy
+    from estimators.experiments import closed_loop
+    from estimators.moments.mbe import MBE1
+
+    plain = closed_loop.make_policy
+
+    def unsupervised(name, env, model=None, policy_dir=None):
+        if name == "mbe1_lqr":
+            return LQRPolicy(env, MBE1.from_env(env), name=name)
+        return plain(name, env, model, policy_dir)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(closed_loop, "make_policy", unsupervised)
+        return control_benchmark(["none", "drift"], ["zero", "mbe1_lqr"], seeds=3, env_kwargs={"max_frames": 6},
+                                 n_jobs=1)
 
 
 def _labelled(ax) -> dict:

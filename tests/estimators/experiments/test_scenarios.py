@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from blur_env import BandLimited, Drift, Vibration
-from estimators.experiments import closed_loop, scenarios, training
+from estimators.experiments import agents, closed_loop, scenarios, training
 
 
 def test_control_and_training_read_the_same_scenarios():
-    assert training.SCENARIOS is scenarios.SCENARIOS and training.MODELS is scenarios.MODELS
+    assert training.SCENARIOS is scenarios.SCENARIOS
+    assert agents.SCENARIOS is scenarios.SCENARIOS and agents.MODELS is scenarios.MODELS
     # the closed loop reads the one table (its names are the ones it knows) and does not
     # re-export it: scenarios.py is where it is imported from
     assert not {"SCENARIOS", "MODELS"} & set(closed_loop.__all__)
