@@ -209,7 +209,8 @@ def test_second_order_figures_are_the_axis_models_for_any_plant(w, zeta, seed):
     model = CanonicalModel.from_plant(plant)
     names, values, jac = model.derived(model.theta0)
     assert names == ("natural_frequency", "damping", "gain") and np.all(np.isfinite(jac))
-    assert np.allclose(values, [w, zeta, 1.0], rtol=1e-7)
+    # the random coordinates cost digits in proportion to their condition number (50 gave 9e-8)
+    assert np.allclose(values, [w, zeta, 1.0], rtol=1e-8 * max(10.0, np.linalg.cond(T)))
     assert np.allclose(values, AxisModel.from_plant(plant).theta0, rtol=1e-12)
 
 
