@@ -19,7 +19,12 @@ Scenes (``--scenes``, default all):
   mirror 2 % stiffer, the spot 10 % brighter, the spot 10 % wider);
 - ``stray``: the vibration task under stray light the model lacks (a ramp of 0 to 400
   counts and a blob of 3000 counts, sigma 40 px, 500 px from the rest position);
-- ``sat23Hz``: a 23 Hz tone at 90 % of the actuator's full scale (the model knows the tone).
+- ``sat23Hz``: a 23 Hz tone at 90 % of the actuator's full scale (the model knows the tone);
+- ``tone+1%``, ``tone-1%``: the vibration task's tones 1 % off;
+- ``stray_moving``: a stray blob (1500 counts, sigma 40 px) in a glow (150 counts, sigma
+  400 px) that sweep across the sensor at 40 px a frame, through the streak's place;
+- ``bright+50%``: the spot 1.5 times brighter; ``soft5%``: the mirror 5 % softer;
+- ``step``: the vibration task plus a step of 60 input units (about 135 px at rest) at 4 s.
 
 Usage::
 
@@ -33,7 +38,9 @@ before it); ``on`` (the default) as ``blur-env control`` builds them.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
+import functools
 import json
 import sys
 from dataclasses import dataclass
@@ -42,10 +49,11 @@ import gymnasium as gym
 import numpy as np
 
 from blur_env import BandLimited, Vibration
-from blur_env.stray import Ramp
+from blur_env.kernel import StrayLight
+from blur_env.stray import Changing, Ramp
 from estimators.control.supervisor import Supervisor
 from estimators.core.disturbance_model import DisturbanceModel
-from estimators.experiments.closed_loop import STEADY_FROM_FRAME, make_policy
+from estimators.experiments.closed_loop import STEADY_FROM_FRAME, make_policy, run_episode
 from estimators.experiments.parallel import run_tasks
 from estimators.experiments.scenarios import MODELS, SCENARIOS
 
@@ -74,6 +82,21 @@ class DriftingTone(Vibration):
         return w, new
 
 
+@dataclass(frozen=True)
+class SteppedVibration(Vibration):
+    """:class:`~blur_env.Vibration` plus a step of ``step`` input units from ``at`` seconds on."""
+
+    step: float = 60.0
+    at: float = 4.0
+
+    def sample_many(self, states: list, rngs, steps: int):
+        w, new = super().sample_many(states, rngs, steps)
+        for n, s in enumerate(states):
+            t = (s["k"] + np.arange(steps)) * s["tf"]
+            w[n] += np.where(t >= self.at, self.step, 0.0)[:, None]
+        return w, new
+
+
 def _tones(factor: float) -> Vibration:
     return Vibration(frequencies=tuple(f * factor for f in VIB.frequencies), amplitudes=VIB.amplitudes)
 
@@ -83,7 +106,7 @@ def scenes() -> dict:
     nominal = gym.make("TipTiltMirror-v0").unwrapped
     cam, plant = nominal.camera, nominal.plants[0]
     out = {name: ({"disturbance": SCENARIOS[name]}, MODELS[name]) for name in SCENARIOS}
-    for pct in (0.5, 2.0, 3.0):
+    for pct in (0.5, 1.0, 2.0, 3.0):
         for sign, tag in ((1, "+"), (-1, "-")):
             out[f"tone{tag}{pct:g}%"] = ({"disturbance": _tones(1 + sign * pct / 100)}, VIB_MODEL)
     out["tone_drift5%"] = ({"disturbance": DriftingTone(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes)},
@@ -109,33 +132,39 @@ def scenes() -> dict:
     scale = float(np.asarray(nominal.action_scale, float)[0])
     out["sat23Hz"] = ({"disturbance": Vibration(frequencies=(23.0,), amplitudes=(0.9 * scale,))},
                       DisturbanceModel(frequencies=(23.0,)))
+    moving = Changing(light=(StrayLight(peak=1500.0, center=(c - 600.0, 0.0), sigma=40.0),
+                             StrayLight(peak=150.0, center=(c - 600.0, 0.0), sigma=400.0)), velocity=(40.0, 0.0))
+    out["stray_moving"] = ({"disturbance": VIB, "camera": dataclasses.replace(cam, stray_light=moving)}, VIB_MODEL)
+    out["bright+50%"] = ({"disturbance": VIB, "camera": dataclasses.replace(
+        cam, kernel=dataclasses.replace(k, peak=k.peak * 1.5))}, VIB_MODEL)
+    A = np.array(plant.A, float)
+    A[0, 1] *= 0.95
+    out["soft5%"] = ({"disturbance": VIB, "plant": dataclasses.replace(plant, A=A)}, VIB_MODEL)
+    out["step"] = ({"disturbance": SteppedVibration(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes)},
+                   VIB_MODEL)
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _designed(loop: str, scene: str):
+    """The loop designed on the scene's nominal env, once per worker (the camera loop's
+    design takes seconds; every episode gets a fresh copy of it)."""
+    world_kwargs, model = scenes()[scene]
+    nominal = gym.make("TipTiltMirror-v0", disturbance=world_kwargs["disturbance"])
+    return make_policy(loop, nominal, model)
 
 
 def episode(loop: str, scene: str, seed: int, supervised: bool) -> dict:
     """One episode: the loop built on the nominal env, run in the scene's world."""
-    world_kwargs, model = scenes()[scene]
-    nominal_kwargs = {"disturbance": world_kwargs["disturbance"]}
-    nominal = gym.make("TipTiltMirror-v0", **nominal_kwargs)
+    world_kwargs, _ = scenes()[scene]
     world = gym.make("TipTiltMirror-v0", **world_kwargs)
-    policy = make_policy(loop, nominal, model)
+    policy = copy.deepcopy(_designed(loop, scene))
     if not supervised and isinstance(policy, Supervisor):
         policy = policy.policy
-    env = policy.wrap(world)
-    policy.reset()
-    obs, info = env.reset(seed=seed)
-    base = world.unwrapped
-    ref = np.asarray(base.reference, float)
-    errors, terminated, truncated = [], False, False
-    while not (terminated or truncated):
-        action, _ = policy.predict(obs)
-        obs, _, terminated, truncated, info = env.step(action)
-        errors.append(float(np.sum((np.asarray(info["output"], float) - ref) ** 2)))
-    env.close()
-    start = base.timing.frame_start(STEADY_FROM_FRAME)
-    e = np.asarray(errors)
+    ep = run_episode(policy, world, seed)
+    e, start = ep["errors"], ep["start"]
     out = {"rms": float(np.sqrt(e[start:].mean())) if len(e) > start else float(np.sqrt(e.mean())),
-           "left": bool(terminated)}
+           "left": ep["left_sensor"]}
     if isinstance(policy, Supervisor):
         summary = policy.summary()
         out["below_top"] = int(sum(v for m, v in summary["frames"].items() if m != policy.ladder[0]))

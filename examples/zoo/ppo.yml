@@ -6,7 +6,8 @@
 #       --conf-file examples/zoo/ppo.yml
 #
 # SB3's default PPO: no hyperparameter is changed; n_timesteps (30 000 agent steps, 15 rollouts
-# of 2048) is the budget measured on held-out seeds in docs/control.md, "An RL baseline".
+# of 2048) is the budget measured on held-out seeds in docs/task.md (3 seeds: 38.7 px from frame 3
+# against 53.7 with no control and 45.1 for the tuned camera loop, no exit).
 TipTiltMirrorVibrationState-v0: &defaults
   n_envs: 1
   n_timesteps: !!float 3e4

@@ -103,11 +103,11 @@ EPISODE_STEPS = 12000  # the default episode: 30 frames of N = 400, in fast step
 #: "solves" it. Each lies between doing nothing, which never reaches it, and the oracle LQR
 #: on the true state, which reaches it on every seed measured (docs/task.md gives the
 #: table: seeds 0-59, and 600 seeds of doing nothing on the undisturbed task, whose best is
-#: 10 863). 11 400 is a constant error of 3.4 px (0.23 spot radius) over the episode,
-#: 10 000 one of 6.7 px: the disturbed tasks' lower bar leaves room for acting every 10 fast
-#: steps (the state ids), where a held-input LQR's worst of 60 seeds is 10 580.
+#: 11 426: a seed with little ringing left). With the reward's sharp half at one spot radius
+#: and its wide half at 189 px (the env card), 11 500 is a constant error of 4.5 px over the
+#: episode and 10 000 one of 10.5 px.
 REWARD_THRESHOLDS = {
-    "TipTiltMirror-v0": 11400.0,
+    "TipTiltMirror-v0": 11500.0,
     "TipTiltMirrorVibration-v0": 10000.0,
     "TipTiltMirrorDrift-v0": 10000.0,
 }

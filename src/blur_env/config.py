@@ -230,8 +230,8 @@ def config_from_dict(
         Every keyword of ``TipTiltMirrorEnv`` but ``render_mode``: ``plant`` (a Plant, or a
         list of them from ``[[plant.axis]]``; default ``Plant.fsm()``), ``timing`` (Timing),
         ``camera`` (Camera), ``axes``, ``disturbance`` (None or White/Vibration/BandLimited),
-        ``max_frames``, ``reference``, ``reward_scale``, ``action_penalty``, ``action_scale``
-        and ``init_spread`` (the env's defaults where the config is silent).
+        ``max_frames``, ``reference``, ``reward_scale``, ``reward_width``, ``action_penalty``,
+        ``action_scale`` and ``init_spread`` (the env's defaults where the config is silent).
 
     Raises:
         ConfigError: tables or arrays nested deeper than :data:`MAX_DEPTH` levels, an

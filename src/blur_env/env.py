@@ -18,7 +18,7 @@ from .errors import InvalidInputError, InvalidValueError
 from .model import resolve_model
 from .picture import frame_picture
 from .plant import Plant, controllability_gramian, discretize, matrix_powers, stack_axes
-from .step_model import EXIT_PENALTY_LIMIT, StepModel
+from .step_model import COST_SCALE_LIMIT, EXIT_PENALTY_LIMIT, StepModel
 from .timing import Timing
 from .validation import integer, is_real, number, real_array
 
@@ -37,6 +37,9 @@ _GROWTH_LIMIT = 1e50
 _STATE_LIMIT = 1e100  # |x_i(0)|
 _REWARD_SCALE_RANGE = (1e-50, 1e50)  # px
 _PENALTY_LIMIT = 1e100
+#: The default ``reward_width`` as a share of the room to the sensor edge (less 3 sigma, the
+#: nearest axis' ``_edge_distances``): a step earns 1/2 at this error, 1/17 at the edge
+_REWARD_WIDTH_ROOM = 0.25
 _SPREAD_LIMIT = 1e6  # init_spread: the draw is scaled to 0.9 of the room anyway
 _STATE = "options['state']"  # the field a given x(0) is checked as
 
@@ -116,33 +119,44 @@ class TipTiltMirrorEnv(gym.Env):
 
     ## Rewards
 
-    ``r = 1 / (1 + c)`` per fast step, with the cost ``c = ||y(k) - y_ref||^2 /
-    reward_scale^2 + action_penalty * ||a||^2``, ``y`` the spot displacement per axis in
-    pixels, ``y_ref`` the reference (default 0: the rest position) and ``reward_scale`` the
-    kernel's sigma along ``eta_x`` by default (15 px): 1 on the reference, 1/2 at one spot
-    radius of error, 0.1 at three. With ``control_steps = M`` an action holds for M fast
-    steps and ``step`` returns the sum of their rewards, so an episode's return is the sum
-    over its fast steps whatever M: at most 12 000 in the default 30 frames.
+    ``r = (1 / (1 + c) + 1 / (1 + c / c0)) / 2`` per fast step, with the cost ``c =
+    ||y(k) - y_ref||^2 / reward_scale^2 + action_penalty * ||a||^2``, ``y`` the spot
+    displacement per axis in pixels, ``y_ref`` the reference (default 0: the rest position),
+    ``reward_scale`` the kernel's sigma along ``eta_x`` by default (15 px, the spot radius:
+    the weights the LQR loops use) and ``c0 = (reward_width / reward_scale)^2``
+    (``step_model.cost_scale``). The sharp half turns at one spot radius and pays for holding
+    the spot on its reference; the wide half turns at ``reward_width``, by default a quarter
+    of the room from rest to the nearest sensor edge less 3 sigma (189 px on the row), and
+    still falls over the hundreds of px a poor loop wanders, where the sharp half alone pays
+    the same ~0 for 50 px as for 500. So: 1 on the reference, 0.75 at 15 px, 0.51 at 50 px,
+    0.40 at 100 px, 0.14 at 300 px, 0.063 at 500 px, 0.026 at the edge; ``reward_width =
+    reward_scale`` is the sharp ``1 / (1 + c)`` alone. With ``control_steps = M`` an action
+    holds for M fast steps and ``step`` returns the sum of their rewards, so an episode's
+    return is the sum over its fast steps whatever M: at most 12 000 in the default 30 frames.
 
     Range: every step on the sensor earns between ``worst_step_reward`` (the spot on the
-    sensor corner farthest from ``y_ref``, at full action: 3.5e-4 on the row) and 1. The
-    step on which the spot leaves the sensor earns its own reward less ``exit_penalty``
-    (default 0, at most 100) and ends the episode, which forfeits every step left.
+    sensor corner farthest from ``y_ref``, at full action: 0.026 on the row) and 1. The step
+    on which the spot leaves the sensor earns its own reward (about the worst step's: the spot
+    is at an edge) less ``exit_penalty`` (default 0, at most 100) and ends the episode, which
+    forfeits every step left.
 
     Leaving never pays: take any policy and any episode in which it leaves after fast step
     ``T``; its return is the sum of its rewards up to ``T`` less ``exit_penalty``. Any way
     of staying on the sensor from that same state on (the same actions up to ``T``, then
     anything that keeps the spot on) earns those same rewards up to ``T`` and then more than
     0 on every step, so it returns more. No transition is large: a fast step on the sensor
-    earns a reward in (0, 1], the exit's step one in ``[-exit_penalty, 1]``, so no single
-    transition is more than 100 times the largest of any step on the sensor (with the
-    default, none is larger at all), where the reward before (Version History) charged an
-    exit ``-worst_step_reward`` for every step left, up to 12 000 times the worst step.
+    earns a reward in ``[worst_step_reward, 1]``, the exit's step one in ``[-exit_penalty,
+    1]``; with the default ``exit_penalty`` the exit's step is about the worst step on the
+    sensor (the spot just past an edge; on the registered ids, where ``y_ref`` is the
+    sensor's centre, at most 1.001 times it, measured), where the reward before (Version
+    History) charged an exit ``-worst_step_reward`` for every step left, up to 12 000 times
+    the worst step.
 
-    ``reward_threshold`` of each registration (``blur_env.REWARD_THRESHOLDS``): 11 400 for
-    ``TipTiltMirror-v0`` (a constant 3.4 px error over the episode), 10 000 for the
-    disturbed variants (6.7 px). Doing nothing never reaches it and the oracle LQR on the
-    true state reaches it on every seed measured (docs/task.md).
+    ``reward_threshold`` of each registration (``blur_env.REWARD_THRESHOLDS``): 11 500 for
+    ``TipTiltMirror-v0`` (a constant 4.5 px error over the episode), 10 000 for the disturbed
+    variants (10.5 px). Doing nothing never reaches it (seeds 0-59; on the undisturbed task
+    600 seeds, best 11 426) and the oracle LQR on the true state reaches it on every seed
+    measured (docs/task.md).
 
     ## Starting State
 
@@ -182,12 +196,13 @@ class TipTiltMirrorEnv(gym.Env):
     | `render_mode`    | None, `"rgb_array"`, `"human"`             | None             | what `render()` does        |
     | `max_frames`     | int >= 1, None                             | 30               | None: no truncation         |
     | `reference`      | float or (axes,) floats, at most 1e100     | 0.0              | y_ref of the reward (px)    |
-    | `reward_scale`   | float in [1e-50, 1e50], None               | kernel sigma_x   | px of error for reward 1/2  |
+    | `reward_scale`   | float in [1e-50, 1e50], None               | kernel sigma_x   | px of error for cost 1      |
     | `action_penalty` | float in [0, 1e100]                        | 0.0              | weight of ``||a||^2``       |
     | `action_scale`   | float > 0 or (axes,) of them, None         | see Action Space | input u per unit action     |
     | `init_spread`    | float in [0, 1e6]                          | 0.25             | see Starting State          |
     | `control_steps`  | int in [1, N]                              | 1                | fast steps an action holds  |
     | `exit_penalty`   | `"auto"` (0), float in [0, 100]            | `"auto"`         | see Rewards                 |
+    | `reward_width`   | float, reward_scale to 1e50 reward_scale, None | room / 4     | px: the wide half at 1/2    |
 
     The response to full-scale input (``action_scale``) and to the disturbance's bound
     (10 std of ``White``/``BandLimited``, the summed amplitudes of ``Vibration``) must each
@@ -249,6 +264,18 @@ class TipTiltMirrorEnv(gym.Env):
       ``reward_threshold`` of -12 000, met by doing nothing on some seeds and missed by the
       oracle LQR on a quarter, is one per id. Frames, states and ``info`` are bit for bit
       those before; only rewards changed.
+    - v0, reward width: ``1 / (1 + c)`` turned at one spot radius (15 px) and paid about 0
+      for any error past 50 px, so a spot 50 px off earned what one 500 px off did: SB3's
+      default PPO raised its return while its RMS error stayed near 80 px, and 5 of 18
+      held-out episodes left the sensor. The reward is now the mean of that sharp half and a
+      wide one, ``1 / (1 + c / c0)``, ``c0`` from ``reward_width`` (default a quarter of the
+      room to the edge, 189 px on the row): the same order of outcomes step by step, bounded
+      in (0, 1] as before, with slope over the tens to hundreds of px a loop sees;
+      ``reward_width = reward_scale`` is the reward before, bit for bit. The wide half alone
+      was measured too and rejected: doing nothing on ``TipTiltMirror-v0`` then returns up
+      to 11 977 (a seed with little ringing), more than the oracle LQR on 5 % of seeds, so no
+      threshold could part them. The thresholds were measured again. Frames, states and
+      ``info`` are bit for bit those before; only rewards changed.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 1000}  # per instance: 1 / (Tf M)
@@ -269,6 +296,7 @@ class TipTiltMirrorEnv(gym.Env):
         init_spread: float = 0.25,
         control_steps: int = 1,
         exit_penalty: float | str = "auto",
+        reward_width: float | None = None,
     ):
         self.plants, self.timing, self.camera, self.axes = resolve_model(
             plant, timing, camera, axes
@@ -306,6 +334,7 @@ class TipTiltMirrorEnv(gym.Env):
         # one block-diagonal system over the axis-major state: one dot per matrix per step
         self.stacked = stack_axes(self.discrete)
         self._half_range = self._edge_distances()
+        cost_scale = self._cost_scale(reward_width, reward_scale)
         self._init_cov, self._free_response, self._checked = self._initial_distribution()
         self.action_scale = self._action_scale(action_scale)
         self._check_input_responses(action_scale is None)
@@ -319,13 +348,14 @@ class TipTiltMirrorEnv(gym.Env):
         #: the reward of the worst fast step on the sensor: the spot on the sensor corner
         #: farthest from the reference, at full action (every step on the sensor earns more
         #: than 0 and at most 1)
-        self.worst_step_reward = 1.0 / (1.0 + (float(np.sum(far**2)) / reward_scale**2 + action_penalty * self.axes))
+        worst_cost = float(np.sum(far**2)) / reward_scale**2 + action_penalty * self.axes
+        self.worst_step_reward = 0.5 / (1.0 + worst_cost) + 0.5 / (1.0 + worst_cost / cost_scale)
         t, st = self.timing, self.stacked
         self._step_model = StepModel(
             A=st.A, B=st.B, Bw=st.Bw, C=st.C, D=st.D, start_step=t.start_step, frame_steps=t.frame_steps,
             exposure_steps=t.exposure_steps, readout_steps=t.readout_steps, control_steps=control_steps,
             action_scale=self.action_scale.tolist(), action_penalty=action_penalty,
-            reference=self.reference.tolist(), reward_scale=reward_scale,
+            reference=self.reference.tolist(), reward_scale=reward_scale, cost_scale=cost_scale,
             output_low=lo_b.tolist(), output_high=hi_b.tolist(),
             # leaving the sensor never pays without a penalty: it forfeits the steps left,
             # each worth more than 0 ("auto": none)
@@ -363,7 +393,7 @@ class TipTiltMirrorEnv(gym.Env):
 
     @property
     def reward_scale(self) -> float:
-        """The pointing error (px) whose cost is 1, a fast step's reward 1/2
+        """The pointing error (px) whose cost is 1, the reward's sharp half at 1/2
         (``step_model.reward_scale``)."""
         return self._step_model.reward_scale
 
@@ -407,6 +437,25 @@ class TipTiltMirrorEnv(gym.Env):
         d = self.camera.room(self.axes, _SPOT_MARGIN_SIGMAS)
         # a sensor narrower than the margin still needs a usable range
         return np.where(d > 0, d, np.maximum(full, 0.5))
+
+    def _cost_scale(self, reward_width, reward_scale: float) -> float:
+        """``c0 = (reward_width / reward_scale)^2``, ``reward_width`` checked (default: the
+        share ``_REWARD_WIDTH_ROOM`` of the nearest axis' room, ``c0`` then clipped to [1, 1e100])."""
+        if reward_width is None:
+            width = float(np.min(self._half_range)) * _REWARD_WIDTH_ROOM
+            return min(max((width / reward_scale) ** 2, 1.0), COST_SCALE_LIMIT)
+        reward_width = number("reward_width", reward_width, positive=True)
+        c0 = (reward_width / reward_scale) ** 2
+        if not 1.0 <= c0 <= COST_SCALE_LIMIT:  # c / c0 finite for every finite cost; c0 >= 1 keeps it so
+            raise InvalidValueError(f"reward_width must lie in [reward_scale, 1e50 reward_scale] = [{reward_scale:g}, "
+                                    f"{reward_scale * 1e50:g}] px, got {reward_width!r}", "reward_width")
+        return c0
+
+    @property
+    def reward_width(self) -> float:
+        """The pointing error (px) at which the reward's wide half is 1/2 (without an action
+        penalty): ``reward_scale * sqrt(step_model.cost_scale)``."""
+        return self._step_model.reward_scale * math.sqrt(self._step_model.cost_scale)
 
     def _action_scale(self, action_scale) -> np.ndarray:
         if action_scale is not None:

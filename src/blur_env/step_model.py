@@ -26,12 +26,15 @@ import numpy as np
 from .errors import InvalidInputError, InvalidValueError
 from .validation import integer, number, real_array
 
-__all__ = ["EXIT_PENALTY_LIMIT", "StepModel"]
+__all__ = ["COST_SCALE_LIMIT", "EXIT_PENALTY_LIMIT", "StepModel"]
 
 _ARRAYS = ("A", "B", "Bw", "C", "D")
 #: The largest ``exit_penalty``: the exit's transition then costs at most 100 times the best
 #: step's reward (1), and no reward is more than 100 times larger in magnitude than a step's
 EXIT_PENALTY_LIMIT = 100.0
+#: The largest ``cost_scale``: ``c / c0`` then stays finite for every finite cost the env
+#: allows (at most 1.6e301), so every step on the sensor earns more than 0
+COST_SCALE_LIMIT = 1e100
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,9 +59,11 @@ class StepModel:
     Reward of fast step ``k``, ``a`` clipped::
 
         c(k) = sum_m (y_m(k) - reference_m)^2 * reward_weight + action_penalty * sum_m a_m^2
-        r(k) = 1 / (1 + c(k))                          (in (0, 1]; 1: on the reference, at rest)
+        r(k) = (1 / (1 + c(k)) + 1 / (1 + c(k) / cost_scale)) / 2    (in (0, 1]; 1: on the reference, at rest)
 
-    with ``reward_weight = 1 / reward_scale^2``; an agent step sums the rewards of its
+    with ``reward_weight = 1 / reward_scale^2`` and ``cost_scale`` (``c0 >= 1``) the cost at
+    which the wide half has fallen to 1/2 (the sharp half turns at ``c = 1``, one
+    ``reward_scale``); an agent step sums the rewards of its
     fast steps. Termination: the spot centre leaves the sensor, some ``y_m(k)`` outside
     ``[output_low_m, output_high_m]`` (NaN: outside); that step's reward is its own
     ``r(k)`` less ``exit_penalty`` (0 by default), and the episode forfeits every step
@@ -74,7 +79,10 @@ class StepModel:
         action_scale: the physical input per unit action, one per axis.
         action_penalty: the weight of ``||a||^2`` in the reward.
         reference: ``y_ref`` of the reward (px), one per axis.
-        reward_scale: the pointing error (px) whose cost ``c`` is 1 (reward 1/2).
+        reward_scale: the pointing error (px) whose cost ``c`` is 1.
+        cost_scale: ``c0``, the cost at which the reward's wide half has fallen to 1/2, in
+            [1, 1e100] (at the error ``reward_scale * sqrt(c0)`` px; 1: the two halves are
+            one, ``1 / (1 + c)``).
         output_low, output_high: the outputs that keep the spot centre on the sensor (px).
         exit_penalty: what the exit's transition costs once, beside the rest it forfeits
             (``0 <= exit_penalty <= 100``: at most 100 times the best step's reward).
@@ -88,7 +96,7 @@ class StepModel:
             count not an integer).
         ValueError: a field out of range (matrices of mismatched shapes or not finite,
             per-axis tuples of the wrong length, negative weights, an exit penalty above
-            100).
+            100, a cost scale outside [1, 1e100]).
 
     Two models are equal when every field is (arrays element by element); a model is
     hashable, and pickles (a process pool sends it) as the fields it was built from.
@@ -108,6 +116,7 @@ class StepModel:
     action_penalty: float
     reference: tuple[float, ...]
     reward_scale: float
+    cost_scale: float
     output_low: tuple[float, ...]
     output_high: tuple[float, ...]
     exit_penalty: float
@@ -128,6 +137,11 @@ class StepModel:
         self._set("exit_penalty", number("StepModel.exit_penalty", self.exit_penalty, nonnegative=True,
                                          limit=EXIT_PENALTY_LIMIT))
         self._set("reward_scale", number("StepModel.reward_scale", self.reward_scale, positive=True))
+        c0 = number("StepModel.cost_scale", self.cost_scale, positive=True, limit=COST_SCALE_LIMIT)
+        if c0 < 1.0:  # below 1 a finite cost could overflow c / c0 to inf: a step on the sensor earning 0
+            raise InvalidValueError(f"StepModel.cost_scale must be >= 1, got {self.cost_scale!r}",
+                                    "StepModel.cost_scale")
+        self._set("cost_scale", c0)
         try:
             weight = 1.0 / self.reward_scale**2
         except (OverflowError, ZeroDivisionError):  # Python floats raise where numpy's give inf, 0
@@ -251,8 +265,9 @@ class StepModel:
             action_cost: :meth:`inputs`' cost of the held action (a float or an array).
 
         Returns:
-            ``(reward, on_sensor)``: ``1 / (1 + c)`` with the cost ``c = sum_m (y_m -
-            reference_m)^2 * reward_weight + action_cost``, summed axis by axis (NaN where a
+            ``(reward, on_sensor)``: ``(1 / (1 + c) + 1 / (1 + c / cost_scale)) / 2`` with the
+            cost ``c = sum_m (y_m - reference_m)^2 * reward_weight + action_cost``, summed axis
+            by axis (NaN where a
             ``y_m`` is NaN), and whether every ``y_m`` lies in ``[output_low_m,
             output_high_m]`` (NaN: no); numbers, or arrays of ``y``'s trailing shape.
         """
@@ -268,8 +283,14 @@ class StepModel:
                 err2 = err2 + e * e
                 inside = inside & (lo[m] <= v) & (v <= hi[m])
         # bounded in (0, 1]: an exit that forfeits the steps left then never pays, with no
-        # transition that dwarfs the others (a cost of 1e300 gives 1e-300, an inf cost 0)
-        return 1.0 / (1.0 + (err2 * self.reward_weight + action_cost)), inside
+        # transition that dwarfs the others (a cost of 1e300 gives about 5e-301 (1 + c0), an inf cost 0).
+        # Two halves: the sharp one pays for holding the spot within its radius (so doing
+        # nothing, which leaves a small ringing, scores clearly below a loop that removes
+        # it); the wide one, turning at sqrt(c0) radii, still falls over the hundreds of px
+        # a poor loop wanders, where the sharp half alone pays the same ~0 for 50 px as for
+        # 500 (the return then ranks loops far closer to how their RMS error does)
+        c = err2 * self.reward_weight + action_cost
+        return 0.5 / (1.0 + c) + 0.5 / (1.0 + c / self.cost_scale), inside
 
     def exit_cost(self, k):
         """What the exit's transition costs beside its step's reward: ``exit_penalty``,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import dataclasses
 import math
 import numbers
 import warnings
@@ -29,12 +30,15 @@ from .errors import InvalidInputError, InvalidValueError
 __all__ = [
     "MAX_PIXELS",
     "ModelWarning",
+    "check_fields",
+    "count_rule",
     "flag",
     "integer",
     "is_real",
     "model_context",
     "number",
     "real_array",
+    "real_rule",
     "warn_model",
 ]
 
@@ -207,6 +211,52 @@ def integer(name: str, value, minimum: int | None = None, maximum: int | None = 
     if maximum is not None and value > maximum:
         raise InvalidValueError(f"{name} must be <= {maximum}, got {value}", name)
     return int(value)
+
+
+def check_fields(owner: object, rules: dict[str, Callable[[str, object], object]]) -> None:
+    """Check and normalize every field of a frozen dataclass ``owner`` in place.
+
+    Args:
+        owner: the dataclass instance (its ``__post_init__`` calls this).
+        rules: a rule per field, ``(name, value) -> value``, that raises naming ``name``
+            (``"Class.field"``): :func:`count_rule`, :func:`real_rule` or the caller's own.
+
+    Raises:
+        KeyError: a field without a rule (a bug of the caller, not of its user).
+        InvalidInputError: a field of the wrong kind (raised by its rule).
+        InvalidValueError: a field out of range (raised by its rule).
+    """
+    cls = type(owner).__name__
+    for f in dataclasses.fields(owner):
+        object.__setattr__(owner, f.name, rules[f.name](f"{cls}.{f.name}", getattr(owner, f.name)))
+
+
+def count_rule(low: int = 1, high: int | None = None) -> Callable[[str, object], int]:
+    """A rule for :func:`check_fields`: an integer in ``[low, high]`` (:func:`integer`)."""
+    return lambda name, v: integer(name, v, low, high)
+
+
+def real_rule(*, positive: bool = False, low: float | None = None, high: float | None = None,
+              above: float | None = None, below: float | None = None) -> Callable[[str, object], float]:
+    """A rule for :func:`check_fields`: a finite real (:func:`number`), positive (``> 0``)
+    if asked, ``>= low``, ``<= high``, ``> above`` and ``< below`` where given.
+
+    Returns:
+        ``rule(name, value) -> float``, raising :class:`~blur_env.errors.InvalidInputError`
+        for a value that is no real number and :class:`~blur_env.errors.InvalidValueError`
+        (naming ``name``) for one out of range.
+    """
+
+    def rule(name: str, v) -> float:
+        x = number(name, v, positive=positive)
+        for bound, bad, what in ((low, low is not None and x < low, ">="), (high, high is not None and x > high, "<="),
+                                 (above, above is not None and not x > above, ">"),
+                                 (below, below is not None and not x < below, "<")):
+            if bad:
+                raise InvalidValueError(f"{name} must be {what} {bound:g}, got {v!r}", name)
+        return x
+
+    return rule
 
 
 def flag(name: str, value) -> bool:

@@ -198,7 +198,8 @@ def _setup(parser: argparse.ArgumentParser, args: argparse.Namespace, default_fr
             parser.error(f"--axes {args.axes} contradicts the config's env.axes = {kwargs.get('axes', 1)}")
     else:
         kwargs = paper_setup(axes=getattr(args, "axes", None) or 1)
-    frames = args.frames if args.frames is not None else default_frames
+    frames = getattr(args, "frames", None)  # analyze has no --frames
+    frames = frames if frames is not None else default_frames
     if frames is not None:
         kwargs["max_frames"] = frames
     return kwargs
@@ -963,40 +964,40 @@ def _identify(args, parser) -> int:
     return 0
 
 
+def _real(accept: Callable[[float], bool], what: str) -> Callable[[str], float]:
+    """An argparse type: a number that ``accept`` takes, else "must be ``what``, got TEXT"
+    (text that is no number is NaN, which no bound takes; argparse names the option)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _finite_positive(value: float) -> bool:
+    """``0 < value < inf`` (False for NaN)."""
+    return 0 < value < float("inf")
+
+
+_positive_factor = _real(_finite_positive, "'auto' or a positive number")
+
+
 def _process_noise_arg(text: str) -> float | None:
     """``--process-noise``: ``auto`` (None: chosen from the data) or a positive factor."""
-    if text == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a positive number, got {text!r}")
-    return value
+    return None if text == "auto" else _positive_factor(text)
 
 
 # tones -------------------------------------------------------------------------------------
-def _positive_hz(text: str) -> float:
-    """``--fmin``/``--fmax``: a finite frequency > 0 in Hz."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a frequency > 0 in Hz, got {text!r}")
-    return value
-
-
-def _probability(text: str) -> float:
-    """``--false-alarm``: a probability in (0, 1)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (0 < value < 1):
-        raise argparse.ArgumentTypeError(f"must be a probability in (0, 1), got {text!r}")
-    return value
+#: ``--fmin``/``--fmax``: a finite frequency > 0 in Hz
+_positive_hz = _real(_finite_positive, "a frequency > 0 in Hz")
+#: ``--false-alarm``: a probability in (0, 1)
+_probability = _real(lambda value: 0 < value < 1, "a probability in (0, 1)")
 
 
 def _tones(args, parser) -> int:

@@ -122,10 +122,11 @@ def test_defaults_are_the_envs():
     kwargs = config_from_dict({})
     assert list(kwargs) == ["plant", "timing", "camera", "axes", "disturbance", "max_frames", "reference",
                             "reward_scale", "action_penalty", "action_scale", "init_spread", "control_steps",
-                            "exit_penalty"]
+                            "exit_penalty", "reward_width"]
     assert kwargs["plant"] == Plant.fsm() and kwargs["timing"] == Timing() and kwargs["camera"] == Camera()
     assert kwargs["axes"] == 1 and kwargs["disturbance"] is None and kwargs["max_frames"] == 30
     assert kwargs["reference"] is None and kwargs["reward_scale"] is None and kwargs["action_scale"] is None
+    assert kwargs["reward_width"] is None
     assert kwargs["action_penalty"] == 0.0 and kwargs["init_spread"] == 0.25
 
 

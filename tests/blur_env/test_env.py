@@ -758,13 +758,15 @@ def test_bad_component_types_raise():
 # --- reward --------------------------------------------------------------------------------------
 
 
-def test_reward_is_one_over_one_plus_the_scaled_pointing_error():
+def test_reward_is_the_mean_of_a_sharp_and_a_wide_half_of_the_scaled_pointing_error():
     env = make(timing=SMALL, action_penalty=0.5, reference=3.0)
     env.reset(seed=0, options={"state": [0.0, 0.01]})  # y = 9 px
     _, r, _, _, info = env.step(np.array([0.4], dtype=np.float32))
     y = info["output"][0]
     assert y == pytest.approx(9.0)
-    assert r == pytest.approx(1.0 / (1.0 + (y - 3.0) ** 2 / 15.0**2 + 0.5 * 0.4**2), rel=1e-6)
+    c0 = (env.unwrapped.reward_width / 15.0) ** 2  # the cost at which the wide half has fallen to 1/2
+    c = (y - 3.0) ** 2 / 15.0**2 + 0.5 * 0.4**2
+    assert r == pytest.approx(0.5 / (1.0 + c) + 0.5 / (1.0 + c / c0), rel=1e-6)
     env.reset(seed=0, options={"state": [0.0, 0.001]})  # y = 0.9 px: nearer, more reward
     assert r < env.step(np.zeros(1, dtype=np.float32))[1] <= 1.0
 

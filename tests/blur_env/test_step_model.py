@@ -24,7 +24,7 @@ SQUARE = Camera(shape=(48, 48), kernel=GaussianKernel(3.0, 30000.0, (24.0, 24.0)
 SMALL = Timing(frame_steps=40, exposure_steps=10, start_step=5, readout_steps=50)
 TWO_AXES = {"axes": 2, "camera": SQUARE, "timing": SMALL, "reference": (1.0, -2.0), "action_penalty": 0.5}
 FIELDS = ("A", "B", "Bw", "C", "D", "start_step", "frame_steps", "exposure_steps", "readout_steps",
-          "control_steps", "action_scale", "action_penalty", "reference", "reward_scale", "output_low",
+          "control_steps", "action_scale", "action_penalty", "reference", "reward_scale", "cost_scale", "output_low",
           "output_high", "exit_penalty", "truncation_step")
 
 
@@ -112,6 +112,10 @@ def test_a_model_rebuilt_from_its_fields_is_equal_and_checked():
     ({"reward_scale": 1e-200}, ValueError, r"StepModel\.reward_scale must give a finite"),
     ({"reward_scale": 1e200}, ValueError, r"StepModel\.reward_scale must give a finite"),
     ({"action_penalty": -1.0}, ValueError, r"StepModel\.action_penalty must be >= 0"),
+    ({"cost_scale": 0.5}, ValueError, r"StepModel\.cost_scale must be >= 1"),
+    ({"cost_scale": 1e101}, ValueError, r"StepModel\.cost_scale must be <= 1e\+100"),
+    ({"cost_scale": math.nan}, ValueError, r"StepModel\.cost_scale must be finite"),
+    ({"cost_scale": "1"}, InvalidInputError, r"StepModel\.cost_scale must be a real number"),
     ({"exit_penalty": -1.0}, ValueError, r"StepModel\.exit_penalty must be >= 0"),
     ({"exit_penalty": 100.5}, ValueError, r"StepModel\.exit_penalty must be <= 100"),
     ({"output_low": (2000.0,)}, ValueError, r"StepModel\.output_low must not exceed"),
@@ -191,7 +195,8 @@ def test_the_reward_and_input_decisions_agree_for_numbers_and_batches(name, rows
         cb, ib = m.score(Y[b].tolist(), c)
         assert (cb, ib) == (reward[b], inside[b])
         err2 = float(np.sum((Y[b] - np.array(m.reference)) ** 2))
-        assert cb == pytest.approx(1.0 / (1.0 + err2 * m.reward_weight + c), rel=1e-12)
+        cost = err2 * m.reward_weight + c
+        assert cb == pytest.approx(0.5 / (1.0 + cost) + 0.5 / (1.0 + cost / m.cost_scale), rel=1e-12)
         assert 0.0 < cb <= 1.0
         assert ib == bool(np.all((np.array(m.output_low) <= Y[b]) & (Y[b] <= np.array(m.output_high))))
 

@@ -45,7 +45,8 @@ def test_the_exit_forfeits_the_steps_left_in_one_bounded_transition():
     env.reset(seed=0)
     worst = env.worst_step_reward
     lo, hi = env.camera.output_bounds(1)
-    assert worst == pytest.approx(1.0 / (1.0 + max(abs(lo[0]), abs(hi[0])) ** 2 / env.reward_scale**2))
+    c = max(abs(lo[0]), abs(hi[0])) ** 2 / env.reward_scale**2  # the reward's two halves (the env card)
+    assert worst == pytest.approx(0.5 / (1.0 + c) + 0.5 / (1.0 + c / env.step_model.cost_scale))
     while True:
         _, r, terminated, truncated, info = env.step(np.ones(1, np.float32))
         if terminated:

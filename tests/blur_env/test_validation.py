@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from fractions import Fraction
@@ -12,7 +13,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blur_env.errors import InvalidInputError, InvalidValueError
-from blur_env.validation import ModelWarning, flag, integer, is_real, model_context, number, real_array, warn_model
+from blur_env.validation import (
+    ModelWarning,
+    check_fields,
+    count_rule,
+    flag,
+    integer,
+    is_real,
+    model_context,
+    number,
+    real_array,
+    real_rule,
+    warn_model,
+)
 
 WRONG_KIND = ["1.5", b"1", True, np.True_, 1j, np.complex128(1.0), None, {}, [1.0], np.array([1.0]), object()]
 
@@ -222,3 +235,57 @@ def test_model_context_is_per_thread():
     for t in threads:
         t.join(10)
     assert seen == {"a.toml": "a.toml: Plant.C is zero", "b.toml": "b.toml: Plant.C is zero"}
+
+
+# --- the dataclass field rules ---------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Settings:
+    count: int = 2
+    weight: float = 0.5
+
+
+def _checked(**kwargs) -> _Settings:
+    s = _Settings(**kwargs)
+    check_fields(s, {"count": count_rule(1, 5), "weight": real_rule(above=0.0, below=1.0)})
+    return s
+
+
+def test_check_fields_normalizes_each_field_in_place():
+    s = _checked(count=np.int64(3), weight=np.float32(0.25))
+    assert (s.count, s.weight) == (3, 0.25) and type(s.count) is int and type(s.weight) is float
+
+
+@pytest.mark.parametrize(("kwargs", "field", "kind"), [
+    ({"count": 0}, "_Settings.count", InvalidValueError), ({"count": 6}, "_Settings.count", InvalidValueError),
+    ({"count": 1.5}, "_Settings.count", InvalidInputError), ({"weight": 0.0}, "_Settings.weight", InvalidValueError),
+    ({"weight": 1.0}, "_Settings.weight", InvalidValueError),
+    ({"weight": float("nan")}, "_Settings.weight", ValueError),
+    ({"weight": "x"}, "_Settings.weight", InvalidInputError),
+])
+def test_check_fields_refuses_a_field_naming_it(kwargs, field, kind):
+    with pytest.raises(kind, match=field.replace(".", r"\.")) as exc:
+        _checked(**kwargs)
+    assert exc.value.field == field
+
+
+def test_a_field_without_a_rule_is_a_bug_of_the_caller():
+    with pytest.raises(KeyError):
+        check_fields(_Settings(), {"count": count_rule()})
+
+
+@given(st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6))
+def test_real_rule_bounds_are_inclusive_or_strict_as_named(x):
+    inclusive, strict = real_rule(low=-1.0, high=1.0), real_rule(above=-1.0, below=1.0)
+    ok = -1.0 <= x <= 1.0
+    if ok:
+        assert inclusive("x", x) == x
+    else:
+        with pytest.raises(InvalidValueError):
+            inclusive("x", x)
+    if -1.0 < x < 1.0:
+        assert strict("x", x) == x
+    else:
+        with pytest.raises(InvalidValueError):
+            strict("x", x)

@@ -50,3 +50,12 @@ def test_bad_arguments_exit_2_naming_them(argv, names, capsys, tmp_path):
     assert exc.value.code == 2
     assert names in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_analyze_takes_a_config(tmp_path, capsys):
+    """``--config`` sets the world (analyze has no ``--frames``: the config's own stays)."""
+    config = tmp_path / "rig.toml"
+    assert cli.main(["config", "--out", str(config)]) == 0
+    capsys.readouterr()
+    assert cli.main(["analyze", "--config", str(config), "--controllers", "integrator", "--out", "", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["loops"]["integrator"]["stable"]

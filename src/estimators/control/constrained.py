@@ -39,7 +39,12 @@ tone that can lock ``K``, :func:`demand_cutoff`, since a drift cannot; moved by
 ``LEVEL_STEP`` per action, so a start-up's or a frame correction's short spike barely moves
 it): the first rung
 whose weakest locking tone exceeds ``FORCING_MARGIN`` times the amplitude ``sqrt(2) m``
-(:func:`antiwindup_rung`). Without a tone the anti-windup is then the high-gain clipped
+(:func:`antiwindup_rung`). Where the loop knows the tones it cancels (its disturbance
+model's), a rung counts only the forcing at them (``antiwindup_ladder(..., tones=)``): the
+jump band shrinks toward the mirror's resonance as the weight grows, so a 23 Hz tone of full
+scale takes ``2^7 R`` (a clip's ``xi`` recovered in about 10 ms) where no tone at all could
+lock only the last rung (85 ms: a disturbance-cancelling loop whose demand's peaks just clip
+left each clip ringing, 3.7x its unsaturated error). Without a tone the anti-windup is then the high-gain clipped
 law, which recovers from a large start fastest (and has no limit cycle of its own: its loop
 never crosses the negative real axis); under a tone it is low-gain enough not to lock. The
 stricter circle criterion (:func:`circle_margin`: for a stable plant, global stability for
@@ -52,11 +57,13 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import solve_discrete_are
 
 __all__ = [
     "FORCING_MARGIN",
     "LEVEL_STEP",
+    "TONE_BAND",
     "antiwindup_gain",
     "antiwindup_ladder",
     "antiwindup_rung",
@@ -67,6 +74,7 @@ __all__ = [
     "jump_band",
     "jump_forcing",
     "saturation_gain",
+    "tone_bands",
 ]
 
 #: frequencies (rad per step) of the circle criterion's grid, log spaced up to Nyquist;
@@ -77,6 +85,9 @@ _LADDER_RATIO = 2.0
 _LADDER_STEPS = 41
 #: a rung is used while its weakest locking forcing is this many times the demand's amplitude
 FORCING_MARGIN = 2.0
+#: a known tone's forcing is checked on the frequencies within this factor of it
+#: (:func:`tone_bands`)
+TONE_BAND = 1.25
 #: the running median of |u_lin| / u_max moves this much per action toward it (a short spike
 #: of the demand, a frame's correction, barely moves it; a tone of full scale in 0.07 s)
 LEVEL_STEP = 0.01
@@ -165,7 +176,27 @@ def jump_band(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> tuple[float, float
     return float(w[falls].min()), float(w[falls].max())
 
 
-def jump_forcing(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> float:
+def tone_bands(tones: ArrayLike) -> np.ndarray:
+    """The grid's frequencies a forcing at ``tones`` (rad per step) is checked on: within a
+    factor :data:`TONE_BAND` of each (the describing function is an approximation, and a
+    tone's model frequency a few percent off the world's).
+
+    Args:
+        tones: the tones' frequencies ``w`` in rad per step (any shape).
+
+    Returns:
+        (bands, 2): ``[w / TONE_BAND, w * TONE_BAND]`` per tone.
+
+    Raises:
+        ValueError: a tone not in ``(0, pi]``.
+    """
+    w = np.atleast_1d(np.asarray(tones, float)).reshape(-1)
+    if not np.all((w > 0) & (w <= np.pi)):
+        raise ValueError(f"tones must be frequencies in (0, pi] rad per step, got {tones!r}")
+    return np.stack([w / TONE_BAND, w * TONE_BAND], axis=1)
+
+
+def jump_forcing(A: np.ndarray, B: np.ndarray, K: np.ndarray, tones: ArrayLike | None = None) -> float:
     """The weakest tone that can lock the clipped loop: the smallest forcing amplitude, over
     ``u_max``, with more than one forced response by the describing function.
 
@@ -177,12 +208,20 @@ def jump_forcing(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> float:
         A: as for :func:`jump_band`.
         B: as for :func:`jump_band`.
         K: as for :func:`jump_band`.
+        tones: None (every frequency), or the frequencies (rad per step) the forcing is known
+            to have (the tones a disturbance-cancelling loop cancels): the minimum is then
+            over :func:`tone_bands` only (a rung whose jump band misses them cannot be locked
+            by them).
 
     Returns:
-        That amplitude over ``u_max`` (inf: no jump at any forcing).
+        That amplitude over ``u_max`` (inf: no jump at any forcing, or at those tones).
     """
-    _, g, F = _describing(A, B, K)
+    w, g, F = _describing(A, B, K)
     below = F < np.maximum.accumulate(F, axis=1) * (1.0 - 1e-12)  # after a fall: the valley's side
+    if tones is not None:
+        bands = tone_bands(tones)
+        near = np.any((w[:, None] >= bands[:, 0]) & (w[:, None] <= bands[:, 1]), axis=1)
+        below &= near[:, None, None]
     if not below.any():
         return float("inf")
     valley = np.where(below, F, np.inf).min(axis=1)  # (F, m)
@@ -238,40 +277,47 @@ def antiwindup_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) 
 
 
 def antiwindup_ladder(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, tones: ArrayLike | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rungs the anti-windup picks its gain from: the LQRs of ``(A, B, Q, 2^i R)`` from
     the plain LQR (``i = 0``) to :func:`antiwindup_gain`'s, each with the weakest forcing
     that can lock it (:func:`jump_forcing`; inf for the last).
 
+    The jump band of a rung shrinks toward the mirror's resonance as its weight grows (for
+    the paper's mirror the plain LQR jumps from 3.2 to 51 Hz, ``2^5 R`` to 22 Hz, ``2^10 R``
+    to 9 Hz), so where the forcing's tones are known (``tones``: a disturbance-cancelling
+    loop's model) a rung counts only the forcing at them: a 23 Hz tone cannot lock ``2^7 R``
+    (10 ms to recover a clip's ``xi``), where the rung that no tone can lock takes 85 ms.
+
     Args:
         A: as for :func:`antiwindup_gain`.
         B: as for :func:`antiwindup_gain`.
         Q: as for :func:`antiwindup_gain`.
         R: as for :func:`antiwindup_gain`.
+        tones: None, or the forcing's frequencies in rad per step (:func:`jump_forcing`).
 
     Returns:
-        ``(gains, forcing, factors)``: (r, m, n), (r,) increasing (over ``u_max``), (r,).
+        ``(gains, forcing, factors)``: (r, m, n), (r,) non-decreasing (over ``u_max``; inf for
+        the last, and for every rung the tones cannot lock), (r,).
 
     Raises:
-        ValueError: no factor on the ladder has a stabilizing Riccati solution.
+        ValueError: no factor on the ladder has a stabilizing Riccati solution, or a tone
+            not in ``(0, pi]``.
     """
     gains, forcing, factors, _ = _antiwindup_ladder(_key(A, B, Q, R))
+    if tones is not None:
+        forcing = _tone_forcing(_key(A, B, Q, R), tuple(np.sort(tone_bands(tones)[:, 0] * TONE_BAND).tolist()))
     return gains.copy(), forcing.copy(), factors.copy()
 
 
 def demand_cutoff(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
     """Where the demand's level starts to count: half the lowest tone that can lock the plain
-    LQR (:func:`jump_band`), in rad per step; 0 where it never jumps.
+    LQR (:func:`jump_band`) of the model and weights ``(A, B, Q, R)`` (those of
+    :func:`antiwindup_ladder`, whose cached design it is part of), in rad per step; 0 where
+    it never jumps.
 
     Slower demand (a drift, a DC offset) cannot lock it, so the level the rung follows is
     the demand high-passed at this frequency (``LQRPolicy``).
-
-    Args:
-        A: as for :func:`antiwindup_gain`.
-        B: as for :func:`antiwindup_gain`.
-        Q: as for :func:`antiwindup_gain`.
-        R: as for :func:`antiwindup_gain`.
 
     Returns:
         The cut-off in rad per step.
@@ -315,11 +361,22 @@ def _antiwindup_ladder(key: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
             raise ValueError("antiwindup_gain: the Riccati equation has no stabilizing solution for any action weight")
     rungs = [i for i in range(last) if _ladder_gain(A, B, Q, R, i) is not None] + [last]
     gains = np.stack([_ladder_gain(A, B, Q, R, i) for i in rungs])
-    forcing = np.array([jump_forcing(A, B, K) for K in gains[:-1]] + [np.inf])
-    forcing = np.minimum.accumulate(forcing[::-1])[::-1]  # a rung no safer than a later one counts as the later's
     band = jump_band(A, B, gains[0])
     cutoff = 0.0 if band is None else 0.5 * band[0]
-    return gains, forcing, _LADDER_RATIO ** np.array(rungs, float), cutoff
+    return gains, _rung_forcing(A, B, gains, None), _LADDER_RATIO ** np.array(rungs, float), cutoff
+
+
+def _rung_forcing(A, B, gains: np.ndarray, tones) -> np.ndarray:
+    """Each rung's :func:`jump_forcing` (at ``tones``), the last inf; a rung no safer than a
+    later one counts as the later's."""
+    forcing = np.array([jump_forcing(A, B, K, tones) for K in gains[:-1]] + [np.inf])
+    return np.minimum.accumulate(forcing[::-1])[::-1]
+
+
+@lru_cache(maxsize=64)
+def _tone_forcing(key: tuple, tones: tuple) -> np.ndarray:
+    A, B = (np.frombuffer(data, dtype=float).reshape(shape) for shape, data in key[:2])
+    return _rung_forcing(A, B, _antiwindup_ladder(key)[0], np.array(tones))
 
 
 def antiwindup_rung(forcing: np.ndarray, level: np.ndarray) -> np.ndarray:

@@ -793,19 +793,29 @@ def disturbance_states(disturbance, tf: float) -> DisturbanceStates:
     return DisturbanceStates(A, B, C, P0, white)
 
 
+def _with_disturbance(Phi: np.ndarray, g: np.ndarray, h: np.ndarray,
+                      dist: DisturbanceStates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One fast step of the loop ``z <- Phi z + g w``, ``y = h z`` with the disturbance's
+    states ``d`` appended (``w = C d + white e``, ``d <- A d + B e'``): the step map
+    ``M = [[Phi, g C], [0, A]]``, the noise's second moment ``S`` (``g white`` on ``z``'s
+    rows, ``B B^T`` on ``d``'s) and the output's weight ``W = H H^T``, ``H = [h, 0]``
+    (the unit of :func:`_power`)."""
+    nz, nd = Phi.shape[0], dist.n
+    M = np.zeros((nz + nd, nz + nd))
+    M[:nz, :nz], M[:nz, nz:], M[nz:, nz:] = Phi, np.outer(g, dist.C), dist.A
+    noise = np.concatenate([g * dist.white, np.zeros(nd)])
+    S = np.outer(noise, noise)
+    S[nz:, nz:] += np.outer(dist.B, dist.B)
+    H = np.concatenate([h, np.zeros(nd)])
+    return M, S, np.outer(H, H)
+
+
 def _period_stretch(loop: PeriodicLoop, dist: DisturbanceStates) -> tuple:
     """The loop with the disturbance's states appended, over one period, as a stretch
     ``(Phi, S, W, c)`` of :func:`_compose` (from the period's start)."""
-    nz, nd = loop.run_Phi.shape[1], dist.n
     total = None
     for (a, b), Phi, g, h in zip(loop.runs, loop.run_Phi, loop.run_Gw, loop.run_Hy):
-        M = np.zeros((nz + nd, nz + nd))
-        M[:nz, :nz], M[:nz, nz:], M[nz:, nz:] = Phi, np.outer(g, dist.C), dist.A
-        noise = np.concatenate([g * dist.white, np.zeros(nd)])
-        S = np.outer(noise, noise)
-        S[nz:, nz:] += np.outer(dist.B, dist.B)
-        H = np.concatenate([h, np.zeros(nd)])
-        run = _power((M, S, np.outer(H, H), 0.0), b - a)
+        run = _power((*_with_disturbance(Phi, g, h, dist), 0.0), b - a)
         total = run if total is None else _compose(total, run)
     return total
 
@@ -862,13 +872,7 @@ class FrameEpisodeCost:
         for (a, b), Phi, h in zip(loop.runs, loop.run_Phi, loop.run_Hy):
             if a == loop.event:
                 Phi = loop.event_step
-            M = np.zeros((nz + nd, nz + nd))
-            M[:nz, :nz], M[:nz, nz:], M[nz:, nz:] = Phi, np.outer(gw, disturbance.C), disturbance.A
-            noise = np.concatenate([gw * disturbance.white, np.zeros(nd)])
-            S = np.outer(noise, noise)
-            S[nz:, nz:] += np.outer(disturbance.B, disturbance.B)
-            H = np.concatenate([h, np.zeros(nd)])
-            unit = tuple(m[np.ix_(keep, keep)] for m in (M, S, np.outer(H, H))) + (0.0,)
+            unit = tuple(m[np.ix_(keep, keep)] for m in _with_disturbance(Phi, gw, h, disturbance)) + (0.0,)
             run = _power(unit, b - a)
             if a <= loop.event:
                 pre = run if pre is None else _compose(pre, run)

@@ -75,7 +75,12 @@ def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarr
 
 
 def pointing_weights(env: gym.Env, rho: float = DEFAULT_RHO) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(A, B, Q, R)`` of the env's fast model with the reward's weights (module docstring)."""
+    """``(A, B, Q, R)`` of the env's fast model with the reward's weights (module docstring).
+
+    Raises:
+        InvalidValueError: ``rho`` not finite and > 0 (``field`` ``"rho"``).
+    """
+    rho = number("rho", rho, positive=True)  # else dlqr fails later without naming it
     base = env.unwrapped
     st = stack_axes([discretize(p, base.timing.tf) for p in base.plants])
     A, B, C = np.asarray(st.A), np.asarray(st.B), np.asarray(st.C)
@@ -135,12 +140,13 @@ class _LQR(Policy):
         if self.saturation == "antiwindup":
             # per axis (the stacked model is block diagonal over them; equal axes share the cache)
             n, axes = base.n, base.axes
-            ladders, cutoffs = [], []
+            ladders, cutoffs, self._aw_models = [], [], []
             for a in range(axes):
                 block = slice(a * n, (a + 1) * n)
                 model = (A[block, block], B[block, a:a + 1], Q[block, block], R[a:a + 1, a:a + 1])
                 ladders.append(antiwindup_ladder(*model))
                 cutoffs.append(demand_cutoff(*model))
+                self._aw_models.append(model)
             # the demand's high-pass per action: y <- alpha (y + u - u_prev) (backward Euler)
             self._hp_alpha = 1.0 / (1.0 + np.array(cutoffs) * steps)
             rungs = max(len(f) for _, f, _ in ladders)
@@ -153,19 +159,12 @@ class _LQR(Policy):
             #: the factor on R of each axis's lowest anti-windup gain (constrained.antiwindup_gain)
             self.rho_aw_factor = np.array([c[-1] for _, _, c in ladders])
             self._A_M, self._B_M = held_model(A, B, steps)
+        self._action_dt = float(base.timing.tf) * int(base.control_steps)
         self._axes, self._zero = np.arange(len(self._scale)), np.zeros(len(self._scale))
         self._rung0 = np.zeros(len(self._scale), dtype=int)
         self._scale_min = float(np.min(self._scale))
-        self.xi = np.zeros(self.nx)
-        #: per axis, the running median of |u_lin| / action_scale and the anti-windup's rung
-        self.level = np.zeros(len(self._scale))
-        self.rung = np.zeros(len(self._scale), dtype=int)
-        self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
-        #: per axis, the running share of clipped actions and whether the saturation has been
-        #: persistent since xi last recovered (the ladder is used only then)
-        self.clipping = np.zeros(len(self._scale))
-        self.engaged = np.zeros(len(self._scale), dtype=bool)
-        self._clipping_any = False
+        # this class's reset, not a subclass's: LQRPolicy sets its estimator after this
+        _LQR.reset(self)
 
     @property
     def K_aw(self) -> np.ndarray:
@@ -179,9 +178,12 @@ class _LQR(Policy):
     def reset(self) -> None:
         """Forget the anti-windup's state (``xi = 0``, the demand's level and rung zero)."""
         self.xi = np.zeros(self.nx)
+        #: per axis, the running median of |u_lin| / action_scale and the anti-windup's rung
         self.level = np.zeros(len(self._scale))
         self.rung = np.zeros(len(self._scale), dtype=int)
         self._hp, self._last = np.zeros(len(self._scale)), np.zeros(len(self._scale))
+        #: per axis, the running share of clipped actions and whether the saturation has been
+        #: persistent since xi last recovered (the ladder is used only then)
         self.clipping = np.zeros(len(self._scale))
         self.engaged = np.zeros(len(self._scale), dtype=bool)
         self._clipping_any = False
@@ -190,7 +192,7 @@ class _LQR(Policy):
         if isinstance(obs, dict):
             x = np.asarray(obs["plant"], dtype=float)
             d = np.asarray(obs["disturbance"], dtype=float).reshape(len(self._scale), -1)
-            feedforward = self._G * (d @ self._h)
+            feedforward = self._G * self._disturbance_input(d)
         else:
             x = np.asarray(obs, dtype=float)
             feedforward = None
@@ -202,6 +204,24 @@ class _LQR(Policy):
             u_lin = u + self.K @ self.xi if self.xi.any() else u
             u, self.xi = self._antiwindup(u_lin, u)
         return u / self._scale
+
+    def _forcing_at_tones(self, frequencies) -> None:
+        """Count each rung's weakest locking forcing at the tones the loop cancels only
+        (:func:`~estimators.control.constrained.antiwindup_ladder`'s ``tones``): ``frequencies``
+        in Hz, at the action rate (aliased there). A tone's demand then steps down only to
+        the first rung it cannot lock, not to the one no tone can (a 23 Hz tone: 10 ms to
+        recover a clip rather than 85)."""
+        w = np.abs(np.angle(np.exp(2j * np.pi * np.asarray(frequencies, float) * self._action_dt)))
+        w = w[w > 0]  # a tone on a multiple of the action rate is a constant to the law
+        if self.saturation != "antiwindup" or not w.size:
+            return
+        rungs = self._aw_forcing.shape[1]
+        self._aw_forcing = np.stack([np.concatenate([f, np.full(rungs - len(f), np.inf)])
+                                     for f in (antiwindup_ladder(*m, tones=w)[1] for m in self._aw_models)])
+
+    def _disturbance_input(self, d: np.ndarray) -> np.ndarray:
+        """The disturbance input the feedforward cancels per axis, ``h^T d`` (``d`` (axes, states))."""
+        return d @ self._h
 
     def _antiwindup(self, u_lin: np.ndarray, plain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The anti-windup's action and next ``xi`` for the linear law's ``u_lin``, the rung
@@ -300,12 +320,14 @@ class LQRPolicy(_LQR):
         if gate is None:
             gate = estimator.disturbance_model is not None
         if not isinstance(gate, (bool, np.bool_)):
-            raise InvalidInputError(f"gate must be True, False or None, got {gate!r}")
+            raise InvalidInputError(f"gate must be True, False or None, got {gate!r}", "gate")
         self.gate = bool(gate)
         self.settle_frames = integer("settle_frames", settle_frames, 0)
         self.max_misfit = number("max_misfit", max_misfit, positive=True)
         if estimator.disturbance_model is not None:
             self._h = estimator.disturbance_model.h
+            # the demand's tones are the model's: a rung counts the forcing at them only
+            self._forcing_at_tones(estimator.disturbance_model.frequencies)
 
     def wrap(self, env: gym.Env) -> gym.Env:
         return FastStateObservation(env, self.estimator)
@@ -325,6 +347,19 @@ class LQRPolicy(_LQR):
         if d.chi_square is not None and d.expected_chi_square:
             return d.chi_square <= self.max_misfit * d.expected_chi_square
         return True
+
+    def _disturbance_input(self, d: np.ndarray) -> np.ndarray:
+        """``h^T d`` per axis, each tone's in-phase state weighted by the estimator's
+        :attr:`~estimators.core.base.Estimator.tone_gain` where it tracks its tones'
+        frequencies: ``E[cos(delta)]`` of the tone's phase error over the coming frame
+        period, the share of an uncertain tone that cancelling removes on average rather
+        than doubling it (the plain ``h^T d`` where the frequencies are exact)."""
+        gain = getattr(self.estimator, "tone_gain", None)
+        if gain is None:
+            return d @ self._h
+        weights = np.tile(self._h, (d.shape[0], 1))
+        weights[:, 0:2 * gain.shape[1]:2] *= gain
+        return (d * weights).sum(axis=1)
 
     def act(self, obs) -> np.ndarray:
         if not self.trusted():

@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
-import os
-
 import gymnasium as gym
 import numpy as np
+
+from ..core.persist import Persistent
 
 __all__ = ["Policy"]
 
 
-class Policy:
+class Policy(Persistent):
     """A controller: ``predict(obs) -> (action, state)`` like a stable-baselines3 model.
 
     Subclasses implement :meth:`act`; :meth:`wrap` gives the env whose observations the
     policy reads (the raw env by default), :meth:`reset` clears its memory between episodes.
     A trained SB3 model is used through the same calls (``model.predict``).
+
+    ``save``/``load`` (:class:`~estimators.core.persist.Persistent`) keep the controller, its
+    configuration and state (its estimator's, its anti-windup's; mid-episode included). A
+    loop saved mid-episode saves the policy with its wrapped env and the pending observation
+    in one file, ``estimators.save((policy, wrapped, obs), path)``.
     """
 
     name = "policy"
@@ -33,25 +38,3 @@ class Policy:
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
         """``(action, None)``: the action for ``obs``, float32 in [-1, 1] (SB3's signature)."""
         return np.clip(np.asarray(self.act(obs), dtype=np.float32), -1.0, 1.0), None
-
-    def save(self, path: str | os.PathLike) -> None:
-        """Save this controller, its configuration and state (its estimator's, its
-        anti-windup's; mid-episode included), to the state file ``path``:
-        :func:`estimators.core.persist.save` (docs/persist.md). A loop saved mid-episode
-        saves the policy with its wrapped env and the pending observation in one file,
-        ``estimators.save((policy, wrapped, obs), path)``."""
-        from ..core.persist import save
-
-        save(self, path)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, **kwargs) -> Policy:
-        """The controller saved in ``path`` (:func:`estimators.core.persist.load`, ``kwargs``
-        its options), going on bit for bit as the saved one would.
-
-        Raises:
-            StateFileError: not a state file of a ``cls`` (``field`` names what is wrong).
-        """
-        from ..core.persist import load
-
-        return load(path, expect=cls, **kwargs)

@@ -21,24 +21,42 @@ over the exposure (:func:`exposure_error`),
 kernel's, ``r_a`` the reference): the RMS pointing error over the exposure, with the
 background taken robustly from the frame (its median and MAD, then a line through the
 streak's flanks, so read noise, an offset or a ramp of stray light do not bias it; the
-brightest connected run of light is the streak, so a stray blob away from it is left out).
-Beside it the wrapped estimator's misfit (IBE: ``chi_square / expected_chi_square``;
+streak is the run of light nearest the last frame's whose light matches the spot's flux
+over an exposure, so a stray blob of other brightness is left out, even where the streak
+passes it). Beside it the wrapped estimator's misfit (IBE: ``chi_square / expected_chi_square``;
 moment EKF: ``nis / M``; a re-initialization counts as a misfit) says whether the model
-still explains the frames.
+still explains the frames, and the plant alone gives a counterfactual: had the actuator
+been held at zero from the start, the (linear) world would have shown ``y_0 = y - y_u``,
+``y_u`` the nominal plant's response to the inputs applied so far (``x_u(k + 1) = A x_u(k)
++ B u(k)``, ``y_u = C x_u + D u``). The frame gives ``y_0``'s mean over the exposure
+exactly and its spread to within the unknown order of the path, so
+
+    e_0,j^2 >= sum_a (mu_a - mean(y_u,a) - r_a)^2 + (s_a - std(y_u,a))^2
+
+(``s_a^2 = max(s_a^2 - k_a^2, 0)`` the path's variance): the *floor*, a lower bound on
+what no control would have shown on frame ``j``, whatever the disturbance.
 
 The rules, each frame (a frame counts for the mode that held over its whole exposure, the
 frames before the wrapped loop first acts, its trust gate's start-up, for ``zero``; a
 mode's *level* is the median of its last ``window`` frames, a trial's the geometric mean of
 its frames):
 
+0. ``floor``: a mode whose RMS error over its last ``window`` frames is at most ``floor``
+   times the RMS of their floors is not worse than no control: it is never stepped down
+   from (rules 2-4); rules 2 and 4, whose trials cost the loop a transient each way, need
+   the error above ``worse`` times the floor.
 1. ``danger``: no light on the sensor, or the streak reaches ``danger`` of the room from
-   the reference to the sensor's edge: ``zero`` at once; and at every fast step, for a
-   loop on an estimator's state, an estimate whose pointing ``C x_hat`` lies beyond
-   ``danger`` of the room: ``zero`` at that step (a full-scale input moves the spot most of
-   the room within one frame period: the next frame would come too late).
+   the reference to the sensor's edge, or the estimate the loop is about to act on
+   disagrees with the frame (its pointing ``C x_hat`` beyond two of the path's standard
+   deviations and ``mismatch`` spot radii from the streak's mean: a loop on a wrong
+   estimate drives the spot off the sensor within a frame period): ``zero`` at once, and
+   no trial up while the estimate disagreed with any of the last ``trial`` frames; and at
+   every fast step, for a loop on an estimator's state, an estimate whose pointing lies
+   beyond ``danger`` of the room: ``zero`` at that step (a full-scale input moves the spot
+   most of the room within one frame period: the next frame would come too late).
 2. ``growth``: the error grew every frame over the last ``growth_frames`` frames, by
-   ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged against what the loop would have
-   reached had it gone on growing.
+   ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged
+   against what the loop would have reached had it gone on growing.
 3. ``worse``: the mode's level is large (as in 4) and exceeds ``worse`` times the level a
    lower mode had in the last ``memory`` frames: down to the best of them.
 4. ``trial down``: the level is above ``suspect`` spot radii and above ``zero_share`` of the
@@ -48,9 +66,10 @@ its frames):
    the loop stays down if it was ``worse`` times the trial's error, else it resumes and is
    not tried again for ``memory`` frames.
 5. ``trial up``: after ``hold`` frames below the top, the next mode up is tried for
-   ``trial`` frames and kept unless its error is ``worse`` times the lower one's (the same
-   hysteresis as on the way down: modes the frames cannot tell apart give the loop back);
-   a failed try doubles the hold (up to ``max_hold``).
+   ``trial`` frames and kept where its error is at most the lower one's or at most
+   ``floor`` times its frames' floors (a loop that the frames cannot tell from no control
+   is not worth the transients of its trials); a failed try doubles the hold (up to
+   ``max_hold``).
 
 A loop whose model holds (its misfit near 1 and its error below ``suspect``) is never
 touched: the supervisor costs it nothing; leaving ``zero`` resets the wrapped policy's
@@ -67,7 +86,8 @@ import numpy as np
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.moments import kernel_moment_function
 from blur_env.plant import discretize, stack_axes
-from blur_env.validation import integer, number
+from blur_env.rendering import render
+from blur_env.validation import check_fields, count_rule, real_rule
 
 from .policy import Policy
 
@@ -77,6 +97,10 @@ __all__ = ["MODES", "Supervisor", "SupervisorSettings", "exposure_error", "strea
 MODES = ("full", "no_feedforward", "reduced", "zero")
 _MAD_TO_STD = 1.4826  # the MAD of a normal sample over its standard deviation
 _BACKGROUND_PASSES = 4  # refits of the profile's background line without the light above it
+#: a run of light is taken for the streak only within this factor of the spot's expected
+#: light (a world 50 % brighter or a streak partly off the sensor still passes; a stray blob
+#: of 2.7 times the light does not)
+LIGHT_RATIO = 2.5
 
 
 @dataclass(frozen=True)
@@ -104,6 +128,11 @@ class SupervisorSettings:
             measured level, where one was measured (in (0, 1)).
         gain_scale: the action's factor in the ``reduced`` mode (in (0, 1)).
         threshold: the streak's detection threshold in robust noise sigmas of the profile.
+        floor: a mode is never stepped down from while its error over its last ``window``
+            frames is at most ``floor`` times the open loop's counterfactual floor over the
+            same frames (rule 0 of the module docstring; >= 1).
+        mismatch: the spot radii by which the estimated pointing may lie beyond the
+            frame's streak before the estimate is taken to disagree with the frame (rule 1).
 
     Raises:
         InvalidInputError: a field that is not a number (an integer where one is asked).
@@ -125,34 +154,29 @@ class SupervisorSettings:
     zero_share: float = 0.5
     gain_scale: float = 0.5
     threshold: float = 5.0
+    floor: float = 1.1
+    mismatch: float = 4.0
 
     def __post_init__(self) -> None:
-        for name, minimum in (("window", 1), ("growth_frames", 1), ("trial", 1), ("hold", 1), ("max_hold", 1),
-                              ("memory", 1)):
-            object.__setattr__(self, name, integer(f"SupervisorSettings.{name}", getattr(self, name), minimum))
-        for name in ("worse", "growth", "suspect", "blind_suspect", "max_misfit", "danger", "gain_scale", "zero_share",
-                     "threshold"):
-            object.__setattr__(self, name, number(f"SupervisorSettings.{name}", getattr(self, name), positive=True))
-        for name in ("worse", "growth"):
-            if not getattr(self, name) > 1.0:
-                _raise_range(name, getattr(self, name), "> 1")
-        for name in ("danger", "gain_scale", "zero_share"):
-            if not getattr(self, name) < 1.0:
-                _raise_range(name, getattr(self, name), "in (0, 1)")
+        positive, share = real_rule(positive=True), real_rule(positive=True, below=1.0)
+        check_fields(self, {
+            "window": count_rule(1), "worse": real_rule(above=1.0), "growth": real_rule(above=1.0),
+            "growth_frames": count_rule(1), "suspect": positive, "blind_suspect": positive, "max_misfit": positive,
+            "danger": share, "trial": count_rule(1), "hold": count_rule(1), "max_hold": count_rule(1),
+            "memory": count_rule(1), "zero_share": share, "gain_scale": share, "threshold": positive,
+            "floor": real_rule(low=1.0), "mismatch": positive,
+        })
         if self.max_hold < self.hold:
-            _raise_range("max_hold", self.max_hold, f">= hold ({self.hold})")
+            raise InvalidValueError(f"SupervisorSettings.max_hold must be >= hold ({self.hold}), got {self.max_hold!r}",
+                                    "SupervisorSettings.max_hold")
 
     def to_dict(self) -> dict:
         """The settings as a plain dict (for a manifest)."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _raise_range(name: str, value, what: str) -> None:
-    raise InvalidValueError(f"SupervisorSettings.{name} must be {what}, got {value!r}", f"SupervisorSettings.{name}")
-
-
 def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
-                           near: float | None = None) -> tuple | None:
+                           near: float | None = None, light: float | None = None) -> tuple | None:
     """The light's mean and variance along a 1-D profile, its background removed robustly.
 
     Light is what stands ``threshold`` noise sigmas above a line fitted to the profile's
@@ -161,10 +185,14 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
     differences (``1.4826 / sqrt 2`` of it: the streak and the background's slope hardly
     move it); gaps shorter than ``margin`` are joined; the streak is
     the run nearest ``near`` (the last frame's streak: a static stray blob elsewhere is left
-    out), or the one with the most light. Its window, widened by ``margin`` each side, is measured
-    after subtracting the line through the medians of the two flanks of width ``margin``
-    (a constant where only one flank lies on the sensor), so an offset or a ramp of stray
-    light does not bias the moments:
+    out), or the one with the most light; with ``light`` (the streak's expected light: the
+    spot's flux over the exposure, whatever its path) only among the runs whose light above
+    the line lies within a factor :data:`LIGHT_RATIO` of it, where one does (a stray blob of
+    other brightness is never taken for the streak, even where the streak passes near it).
+    Its window, widened by ``margin`` each side, is measured after subtracting the line
+    through the medians of the two flanks of width ``margin`` (a constant where only one
+    flank lies on the sensor), so an offset or a ramp of stray light does not bias the
+    moments:
 
         mu = sum_i x_i p_i / sum_i p_i,    s^2 = sum_i (x_i - mu)^2 p_i / sum_i p_i
 
@@ -173,6 +201,7 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
         threshold: the detection threshold in sigmas.
         margin: the streak window's widening and the flanks' width, in pixels.
         near: where the streak is expected, in pixel coordinates (None: anywhere).
+        light: the streak's expected light in counts (None: any).
 
     Returns:
         ``(mu, s2, light)`` in pixel coordinates, or None when no pixel holds light.
@@ -196,6 +225,12 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
     breaks = np.flatnonzero(np.diff(idx) > gap)
     starts = np.concatenate([[idx[0]], idx[breaks + 1]])
     ends = np.concatenate([idx[breaks], [idx[-1]]])
+    if light is not None and starts.size > 1:
+        excess = np.concatenate([[0.0], np.cumsum(p - (coef[0] * xs + coef[1]))])
+        runs = excess[ends + 1] - excess[starts]
+        fits = (runs > light / LIGHT_RATIO) & (runs < light * LIGHT_RATIO)
+        if fits.any() and not fits.all():
+            starts, ends = starts[fits], ends[fits]
     if near is None:
         cum = np.concatenate([[0.0], np.cumsum(p - np.median(p))])
         best = int(np.argmax(cum[ends + 1] - cum[starts]))
@@ -222,7 +257,8 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
 
 
 def exposure_error(image: np.ndarray, center: np.ndarray, reference: np.ndarray, kernel_var: np.ndarray,
-                   threshold: float = 5.0, near: np.ndarray | None = None) -> tuple[float, float] | None:
+                   threshold: float = 5.0, near: np.ndarray | None = None,
+                   light: float | None = None) -> tuple | None:
     """The RMS pointing error over a frame's exposure from the streak's moments (no model).
 
     Per axis the streak's profile (the frame summed over the other axis) gives the mean
@@ -242,28 +278,31 @@ def exposure_error(image: np.ndarray, center: np.ndarray, reference: np.ndarray,
         threshold: the detection threshold in robust sigmas.
         near: where the streak is expected per axis, px from the centre (None: the light
             with the most counts is the streak).
+        light: the streak's expected light in counts (:func:`streak_profile_moments`).
 
     Returns:
-        ``(e, reach, mu)`` in px (``mu`` the streak's mean per axis, px from the centre),
-        or None for a frame without light.
+        ``(e, reach, mu, spread)`` in px (``mu`` the streak's mean per axis, px from the
+        centre; ``spread`` the path's standard deviation per axis, the square root of
+        ``max(s_a^2 - k_a^2, 0)``), or None for a frame without light.
     """
     Y = np.asarray(image, float)
     axes = len(center)
-    e2, reach, means = 0.0, 0.0, np.zeros(axes)
+    e2, reach, means, spreads = 0.0, 0.0, np.zeros(axes), np.zeros(axes)
     for a in range(axes):
         profile = np.nansum(Y, axis=0 if a == 0 else 1)
         margin = 3.0 * float(np.sqrt(kernel_var[a]))
         hint = None if near is None else float(near[a]) + float(center[a])
-        got = streak_profile_moments(profile, threshold, margin, hint)
+        got = streak_profile_moments(profile, threshold, margin, hint, light)
         if got is None:
             return None
         mu, s2, _ = got
         means[a] = mu - float(center[a])
         offset = means[a] - float(reference[a])
         spread = max(s2 - float(kernel_var[a]), 0.0)
+        spreads[a] = np.sqrt(spread)
         e2 += offset * offset + spread
         reach = max(reach, abs(offset) + float(np.sqrt(2.0 * spread)))
-    return float(np.sqrt(e2)), reach, means
+    return float(np.sqrt(e2)), reach, means, spreads
 
 
 class _FrameTap(gym.Wrapper):
@@ -283,6 +322,7 @@ class _FrameTap(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         sup = self._supervisor
+        sup._advance(np.asarray(info["input"], float), int(info["step"]))
         sup._next_step = int(info["step"])
         if info["frame_ready"]:
             sup._pending = (int(info["frame_index"]), np.asarray(obs["image"]).copy())
@@ -364,10 +404,16 @@ class Supervisor(Policy):
         self._room = float(np.min(np.minimum(target, edges - target)))
         self._radius = float(base.reward_scale)
         self._timing = base.timing
+        # the streak's light: the spot's flux over an exposure, wherever its path runs
+        E = base.timing.exposure_steps
+        at = np.broadcast_to(np.asarray(cam.kernel.center, float), (E, 2)).copy()
+        at[:, : self.axes] += self._reference
+        self._light = float(np.sum(render(at, cam.kernel, cam.shape, base.timing.tf, mode=cam.mode)))
+        # the nominal plant at the fast rate: the response to the inputs applied so far
+        plant = stack_axes([discretize(p, base.timing.tf) for p in base.plants])
+        self._plant = tuple(np.asarray(m, float) for m in (plant.A, plant.B, plant.C, plant.D))
         # the estimated pointing C x_hat of a loop on an estimator's state (its observation)
-        self._C = None
-        if est is not None:
-            self._C = np.asarray(stack_axes([discretize(p, base.timing.tf) for p in base.plants]).C, float)
+        self._C = None if est is None else self._plant[2]
         self._n_actions = self.axes
         self._start()
 
@@ -385,7 +431,7 @@ class Supervisor(Policy):
         if self._pending is not None:
             j, image = self._pending
             self._pending = None
-            self._on_frame(j, image)
+            self._on_frame(j, image, obs)
         mode = self.mode
         # until the wrapped loop first acts (its trust gate's start-up frames) the frames
         # show the open loop: they count for zero; later gate openings are the loop's own
@@ -410,12 +456,61 @@ class Supervisor(Policy):
         u = np.asarray(self.policy.act(obs), float)
         return u * self.settings.gain_scale if mode == "reduced" else u
 
+    def _pointing(self, obs) -> np.ndarray | None:
+        """The estimated pointing ``C x_hat`` per axis (px) of an estimator loop's observation
+        (None: not a plant state)."""
+        x = np.asarray(obs["plant"] if isinstance(obs, dict) else obs, float)
+        return self._C @ x if x.shape == (self._C.shape[1],) else None
+
     def _estimate_away(self, obs) -> bool:
         """Whether the estimated pointing ``C x_hat`` is beyond ``danger`` of the room."""
-        x = np.asarray(obs["plant"] if isinstance(obs, dict) else obs, float)
-        if x.shape != (self._C.shape[1],):
-            return False
-        return bool(np.max(np.abs(self._C @ x - self._reference)) > self.settings.danger * self._room)
+        y = self._pointing(obs)
+        return y is not None and bool(np.max(np.abs(y - self._reference)) > self.settings.danger * self._room)
+
+    def _agrees(self, obs, got) -> bool | None:
+        """Whether the estimate the loop is about to act on agrees with the frame: per axis
+        ``|C x_hat - mu_a| <= 2 s_a + mismatch r`` (the path's end lies within two of its
+        standard deviations of its mean: a ramp's within sqrt 3, a tone's within sqrt 2;
+        ``r`` the spot radius). None: no estimate, or one the loop does not act on (its
+        trust gate holds it)."""
+        if self._C is None or obs is None or not bool(getattr(self.policy, "trusted", lambda: True)()):
+            return None
+        y = self._pointing(obs)
+        if y is None:
+            return None
+        slack = 2.0 * got[3] + self.settings.mismatch * self._radius
+        return bool(np.all(np.abs(y - got[2]) <= slack))
+
+    def _advance(self, u: np.ndarray, step: int) -> None:
+        """The nominal plant's response to the inputs applied so far, ``y_u(k) = C x_u(k) +
+        D u(k)``, ``x_u(k + 1) = A x_u(k) + B u(k)`` from ``x_u(0) = 0``, one row per fast
+        step up to ``step`` (an action held over ``control_steps`` fast steps)."""
+        A, B, C, D = self._plant
+        u = u.reshape(-1)[: B.shape[1]]
+        for _ in range(step - self._next_step):
+            self._forced.append(C @ self._xu + D @ u)
+            self._xu = A @ self._xu + B @ u
+
+    def _zero_floor(self, j: int, got) -> float | None:
+        """A lower bound on the open loop's RMS error over frame ``j``'s exposure.
+
+        Had the actuator been held at zero from the start, the world (linear, near the
+        nominal plant) would have shown ``y_0(k) = y(k) - y_u(k)`` (:meth:`_advance`). Over
+        the exposure ``y_0``'s mean is the streak's less ``y_u``'s, and its standard deviation
+        at least ``|s_a - std(y_u)|`` (the triangle inequality; the streak does not tell the
+        path's order), so
+
+            e_0^2 >= sum_a (mu_a - mean(y_u,a) - r_a)^2 + (s_a - std(y_u,a))^2
+
+        None: the exposure's inputs are not all known.
+        """
+        k0, E = self._timing.frame_start(j), self._timing.exposure_steps
+        if len(self._forced) < k0 + E:
+            return None
+        yu = np.array(self._forced[k0:k0 + E])[:, : self.axes]
+        offset = got[2] - yu.mean(axis=0) - self._reference
+        spread = got[3] - yu.std(axis=0)
+        return float(np.sqrt(np.sum(offset**2 + spread**2)))
 
     # --- the ladder ----------------------------------------------------------------------
     def _start(self) -> None:
@@ -432,6 +527,10 @@ class Supervisor(Policy):
         self._frames_seen = 0
         self._near = self._reference.copy()
         self._next_step = 0
+        self._xu = np.zeros(self._plant[0].shape[0])
+        self._forced: list[np.ndarray] = []
+        self._floors: dict[int, float] = {}
+        self._consistent: list[bool | None] = []
         self._acted = False
         self._applied, self._changed_at = "zero", 0
 
@@ -453,17 +552,20 @@ class Supervisor(Policy):
             return None
         return float(np.median(vals[-s.window:])) if vals else None
 
-    def _on_frame(self, j: int, image: np.ndarray) -> None:
+    def _on_frame(self, j: int, image: np.ndarray, obs=None) -> None:
         s = self.settings
         self._frames_seen = j + 1
-        got = exposure_error(image, self._center, self._reference, self._kernel_var, s.threshold, self._near)
+        got = exposure_error(image, self._center, self._reference, self._kernel_var, s.threshold, self._near,
+                             self._light)
         # the next frame's streak is looked for near this one's (the reference at first)
         self._near = self._reference.copy() if got is None else got[2]
+        floor = None if got is None else self._zero_floor(j, got)
         self.observe(j, got, _misfit(self.estimator), self._applied,
-                     clean=self._changed_at <= self._timing.frame_start(j))
+                     clean=self._changed_at <= self._timing.frame_start(j), floor=floor,
+                     consistent=None if got is None else self._agrees(obs, got))
 
     def observe(self, frame: int, measured: tuple[float, float] | None, misfit: float | None, mode: str, *,
-                clean: bool = True) -> str:
+                clean: bool = True, floor: float | None = None, consistent: bool | None = None) -> str:
         """Take one frame's evidence and decide the mode (the rules of the module docstring).
 
         :meth:`act` calls it on each frame the env delivers, with :func:`exposure_error` of
@@ -478,6 +580,10 @@ class Supervisor(Policy):
                 wrapped policy held the actuator at zero itself, e.g. its trust gate).
             clean: whether that mode held over the whole exposure (else the error is not
                 attributed to a mode).
+            floor: the open loop's counterfactual floor on the frame (:meth:`_zero_floor`;
+                None: unknown).
+            consistent: whether the estimate the loop acts on agrees with the frame
+                (:meth:`_agrees`; None: not asked).
 
         Returns:
             The mode in force from now on.
@@ -491,17 +597,22 @@ class Supervisor(Policy):
         e = None if measured is None else float(measured[0])
         if e is not None and clean:
             self._records[mode].append((frame, e))
-        self._decide(frame, measured, mode if clean else None)
+        if floor is not None:
+            self._floors[frame] = float(floor)
+        self._decide(frame, measured, mode if clean else None, consistent)
         self.history.append({"frame": frame, "error_px": e, "misfit": misfit, "mode": self.mode,
-                             "reason": self.reason})
+                             "reason": self.reason, "zero_floor": floor, "consistent": consistent})
         return self.mode
 
-    def _decide(self, j: int, got, measured: str | None) -> None:
+    def _decide(self, j: int, got, measured: str | None, consistent: bool | None = None) -> None:
         s = self.settings
-        if got is None or got[1] > s.danger * self._room:
+        self._consistent.append(consistent)
+        if got is None or got[1] > s.danger * self._room or consistent is False:
             self._trial = None
             self._hold = s.hold
-            self._go("zero", "danger: no light" if got is None else "danger: near the sensor's edge", j)
+            why = ("no light" if got is None else "near the sensor's edge" if got[1] > s.danger * self._room
+                   else "the estimate disagrees with the frame")
+            self._go("zero", f"danger: {why}", j)
             return
         if self._trial is not None:
             self._judge_trial(j)
@@ -509,7 +620,9 @@ class Supervisor(Policy):
         rung = self.ladder.index(self.mode)
         if self.mode != "zero" and measured == self.mode and self._step_down(j, rung):
             return
-        if rung > 0 and j + 1 - self._entered[self.mode] >= self._hold:
+        agreed = self._consistent[-s.trial:]
+        if rung > 0 and j + 1 - self._entered[self.mode] >= self._hold and False not in agreed:
+            # (an estimate that disagreed with any of the last ``trial`` frames is not tried)
             before = [e for _, e in self._records[self.mode]][-self.settings.window:]
             self._start_trial(self.ladder[rung - 1], "trial up", float(np.median(before)) if before else np.inf, j)
 
@@ -533,10 +646,31 @@ class Supervisor(Policy):
         zero = [e for _, e in self._records["zero"]][-s.window:]
         return not zero or error > s.zero_share * float(np.median(zero))
 
+    def _above_floor(self, factor: float, since: int | None = None) -> bool:
+        """Whether the mode's last ``window`` frames (its frames from ``since`` on, if given)
+        could be worse than the open loop's: their RMS error above ``factor`` times the RMS
+        of the open loop's counterfactual floor over the same frames (True where a floor is
+        unknown)."""
+        s = self.settings
+        recs = [(f, e) for f, e in self._records[self.mode] if f >= self._entered[self.mode]][-s.window:]
+        if since is not None:
+            recs = [(f, e) for f, e in self._records[self.mode] if f >= since]
+        floors = [self._floors.get(f) for f, _ in recs]
+        if not recs or None in floors:
+            return True
+        return float(np.sum(np.square([e for _, e in recs]))) > factor**2 * float(np.sum(np.square(floors)))
+
     def _step_down(self, j: int, rung: int) -> bool:
         s = self.settings
+        if not self._above_floor(s.floor):
+            # the frames bound what the open loop would have shown over them from below:
+            # a loop at or under that floor is not worse than it, whatever the noise
+            return False
         level = self._level(self.mode, j, since=self._entered[self.mode])
-        if self._amplifies(j):
+        # a trial costs the loop a transient each way: only where the floor leaves room for
+        # the loop being ``worse`` than the open loop
+        tries = self._above_floor(s.worse)
+        if tries and self._amplifies(j):
             # against what the loop would reach by the trial's end if it went on growing
             self._start_trial("zero", "trial down: growth", self._records[self.mode][-1][1] * s.growth ** s.trial, j)
             return True
@@ -551,7 +685,7 @@ class Supervisor(Policy):
                 return True
         misfit = self._misfit_high()
         radii = s.blind_suspect if misfit is None else s.suspect
-        if misfit is not False and self._large(level, radii) and j - self._vetted >= s.memory:
+        if tries and misfit is not False and self._large(level, radii) and j - self._vetted >= s.memory:
             # against the open loop first; once its level is known (and this mode is not
             # worse than it), against the next mode down
             target = "zero" if "zero" not in lower else self.ladder[rung + 1]
@@ -587,9 +721,10 @@ class Supervisor(Policy):
             else:
                 self._vetted = j
                 self._go(source, "trial down: the loop is not worse", j)
-        elif trial_level > s.worse * source_level:
-            # the hysteresis of the way down: a mode is left for a lower one only on
-            # ``worse`` times its error, and given back the loop unless it is as much worse
+        elif trial_level > source_level and self._above_floor(s.floor, since):
+            # a mode is given back only where its frames show it no worse than the mode below
+            # or than the open loop's floor (a loop at zero's level is not worth the
+            # transients of its trials)
             self._hold = min(2 * self._hold, s.max_hold)
             self._go(source, f"trial up: {target} {trial_level:.3g} px against {source_level:.3g}", j)
         else:

@@ -16,7 +16,6 @@ States are axis-major, the layout of the env's ``info["state"]``; inputs are (N,
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -36,6 +35,7 @@ from blur_env.validation import flag
 
 from .disturbance_model import DisturbanceModel
 from .lifting import Lifted, fast_trajectory, lift
+from .persist import Persistent
 
 __all__ = [
     "Estimator", "Diagnostics", "Correction", "RunResult", "BatchRequest", "CorrectRequest", "DEFAULT_Q_FRACTION",
@@ -341,8 +341,9 @@ def spot_excess(camera: Camera, at_rest: float) -> float:
     return 1.001 * at_rest / kernel.peak * float(np.max(frames - nb))
 
 
-class Estimator:
-    """Base class: model parts, lifting, state bookkeeping, frame checks and validation.
+class Estimator(Persistent):
+    """Base class: model parts, lifting, state bookkeeping, frame checks and validation;
+    ``save``/``load`` to a state file (:class:`~estimators.core.persist.Persistent`).
 
     Attributes (the names and meanings of filterpy's filters, ``filterpy.kalman``):
         x_prior, P_prior: the prior of the current epoch. After ``update(frame j)``: the
@@ -622,12 +623,12 @@ class Estimator:
             x_post, P_post, x_next = corr.x_post, corr.P_post, corr.x_next
         self.x_post = x_post
         self.P_post = None if P_post is None else 0.5 * (P_post + P_post.T)
-        if self.tone_frequencies is not None and self._correct_tones(fused_with) and x_next is not None:
+        if self.tone_frequencies is not None and self._correct_tones(fused_with, us) and x_next is not None:
             x_next = None  # the correction's own prediction was the old model's
         self.x_next = self.lifted.next_start(x_post, us) if x_next is None else x_next
         self.P_next = self._propagate_cov(self.P_post if self.P_post is not None else self.P_prior, us)
         if self.tone_frequencies is not None:
-            self._predict_tones(x_post)
+            self._predict_tones(x_post, self.P_post if self.P_post is not None else self.P_prior)
         self.x_prior, self.P_prior = fused_with
         self._fused = True
         self._after(us)
@@ -733,10 +734,11 @@ class Estimator:
         if self.x_next is None:
             raise RuntimeError("predict() needs a prior: call reset(x0=...) or update() first")
         self._skip(us)  # as in update(): before the prior moves on
-        x_from, self.x_next = self.x_next, self.lifted.next_start(self.x_next, us)
+        x_from, P_from = self.x_next, self.P_next
+        self.x_next = self.lifted.next_start(self.x_next, us)
         self.P_next = self._propagate_cov(self.P_next, us)
         if self.tone_frequencies is not None:
-            self._predict_tones(x_from)
+            self._predict_tones(x_from, P_from)
         self.x_prior, self.P_prior = self.x_next, self.P_next
         self._fused = False
         self._after(us)
@@ -1060,80 +1062,79 @@ class Estimator:
     # tones that move (disturbance_model.py) -------------------------------------------------
     #
     # With a model that tracks its tones' frequencies (``frequency_std`` > 0) the estimator
-    # carries, beside its state, the frequencies ``f`` (per axis and tone, Hz) with their
-    # covariance ``P_ff`` and the cross-covariance ``C = Cov(x_next, f)`` of the coming
-    # prior: an extended Kalman filter on [x, f] whose frequency part lives outside the
-    # subclass's correction. A frame's correction depends on ``x`` alone, so, for the joint
-    # Gaussian prior, the frequencies' posterior follows from the state's (x_prior, P_prior
-    # -> x_post, P_post) exactly:
+    # carries, beside its state, the frequencies ``f`` (per axis and tone, Hz) and their
+    # variances ``P_ff`` (a diagonal matrix): a phase lock whose phase detector is the
+    # estimator's own correction of each tone's (in phase, quadrature) pair. Two facts shape it:
     #
-    #     L = C^T P_prior^-1,   f <- f + L (x_post - x_prior),
-    #     P_ff <- P_ff - L (P_prior - P_post) L^T,   C <- P_post L^T.
+    # - an image is time-reversal symmetric: a frame tells the part of a tone's motion odd
+    #   about the exposure's centre only by its size, never its sign, so a fit may take the
+    #   streak's mirror reading. Only the part the exposure's mean position sees is signed
+    #   (:meth:`_even_phase_step`: the correction projected on it, read as a phase step);
+    # - once the loop cancels a tone, the leftover streak is shorter than the kernel and the
+    #   frames hardly see the tone's phase at all: any phase diffusion then lets the phase
+    #   wander unseen (exact tones: 0.5 px -> 100 px), and corrections read as frequency
+    #   error walk the frequency off (the joint extended Kalman filter this replaced).
     #
-    # The prediction linearizes the lifted transition in f about the estimate,
-    # ``x_next = As(f) x + Bs us`` with ``J = [dAs/df_k x]`` (Bs does not move with f):
+    # So a frame moves the frequencies, and the coming prior's tone phases diffuse, only
+    # where it told the sign of its leftover motion (:meth:`_signed_frame`: the loop acted
+    # over the exposure and the leftover path spreads beyond SIGNED_STREAK kernel widths);
+    # otherwise the model is the rigid one at the current estimate. Per signed frame and
+    # tone (:func:`~estimators.core.disturbance_model.phase_lock_update`):
     #
-    #     P_next += J P_ff J^T + As C J^T + J C^T As^T,   C <- As C + J P_ff,
-    #     P_ff += (frequency_drift f0)^2 Ts,
+    #     nu = f_model + dphi / (2 pi Ts) - f,  S = P_ff + (var(dphi) + PHASE_NOISE^2) / (2 pi Ts)^2,
+    #     f <- f + (P_ff / S) nu,  P_ff <- (1 - P_ff / S) P_ff      (held where |nu| > PHASE_LOCK_GATE sqrt(S))
     #
-    # so the tone states' process noise is the phase diffusion their frequency's uncertainty
-    # makes (about (A 2 pi sigma_f Ts)^2 per frame along the tone's phase), falling as the
-    # estimate converges. The model (plants, discretization, lifting) is re-made at the
-    # estimate when it moved (:meth:`retune`).
+    # and the prediction after it adds the phase diffusion ``(2 pi Ts)^2 P_ff`` along each
+    # tone's phase direction to ``P_next``; ``P_ff`` grows by ``(frequency_drift f0)^2 Ts``
+    # per period. The model (plants, discretization, lifting) is re-made at the estimate
+    # when it moved (:meth:`retune`). :attr:`tone_gain` is what a controller should cancel
+    # of each tone, ``E[cos(delta)] = exp(-var(phi)/2)`` over the period the estimate is used
+    # in, so an uncertain phase is not cancelled into a doubled tone (``LQRPolicy``).
 
     #: A re-lift once the model's frequencies are this far (phase over one frame period, rad)
     #: from the estimate: below, the lifted model's error is far below a frame's noise.
     RETUNE_PHASE = 1e-3
+    #: A frame's phase step beyond this many sigmas of the frequency's prediction leaves
+    #: the frequency where it was (an outlier: the fit took another reading of the streak).
+    PHASE_LOCK_GATE = 3.0
+    #: The phase error (rad, one sigma) of a frame's fit beyond what its covariance says
+    #: (the Laplace approximation at the fit's optimum does not see its other readings):
+    #: a floor on each phase step's noise, so no single frame pins a frequency.
+    PHASE_NOISE = 0.2
+    #: A frame tells the sign of its leftover motion once its exposed path spreads (RMS)
+    #: more than this many kernel widths.
+    SIGNED_STREAK = 1.0
 
     def _init_tones(self) -> None:
         """The frequency tracking's constants (nothing without a model that tracks them)."""
         model = self.disturbance_model
         self.tone_frequencies: np.ndarray | None = None  # (axes, tones) Hz, the estimate
-        self.tone_frequency_cov: np.ndarray | None = None  # (axes*tones, axes*tones)
-        self._tone_cross: np.ndarray | None = None  # (nx, axes*tones): Cov(x_next, f)
+        self.tone_frequency_cov: np.ndarray | None = None  # (axes*tones, axes*tones), diagonal
+        self._tone_signed = False  # whether the last frame told the sign of its leftover motion
         self._tone_lifted: np.ndarray | None = None  # (axes, tones): the frequencies ``lifted`` has
+        #: per axis and tone the share of its estimate a controller should cancel (the
+        #: section's comment); None without frequency tracking
+        self.tone_gain: np.ndarray | None = None
         if model is None or not model.tracks_frequencies:
             return
         Ts = self.timing.tf * self.timing.frame_steps
         model.check_frame_period(Ts)
-        m = len(model.frequencies)
         self._tone_f0 = np.tile(np.asarray(model.frequencies, float), (self.axes, 1))
         self._tone_var0 = np.diag(np.tile(model.frequency_prior_std, self.axes) ** 2)
         self._tone_walk = np.diag((model.frequency_drift * self._tone_f0.reshape(-1)) ** 2 * Ts)
         self._tone_lifted = self._tone_f0.copy()  # the frequencies the lifted model has
-        self._tone_dAs = self._tone_jacobians()
-        self.tone_frequencies = self._tone_f0.copy()
-        self.tone_frequency_cov = self._tone_var0.copy()
-        self._tone_cross = np.zeros((self.lifted.nx, self.axes * m))
+        self._reset_tones()
 
     def _reset_tones(self) -> None:
         """The frequencies back at their prior (the model's), uncorrelated with the state."""
-        if self.tone_frequencies is None:
+        if self._tone_lifted is None:
             return
         self.tone_frequencies = self._tone_f0.copy()
         self.tone_frequency_cov = self._tone_var0.copy()
-        self._tone_cross = np.zeros_like(self._tone_cross)
+        self._tone_signed = False  # whether the last frame told the sign of its leftover motion
+        self.tone_gain = np.ones_like(self._tone_f0)
         if not np.array_equal(self._tone_lifted, self._tone_f0):
             self.retune(self._tone_f0)
-
-    def _tone_jacobians(self) -> np.ndarray:
-        """``dAs/df_k`` (axes*tones, nx, nx) at the lifted model's frequencies: per axis and
-        tone the Frechet derivative of ``As = expm(A_c Ts)`` along ``dA_c/df`` (the tone's
-        generator, :meth:`~estimators.core.disturbance_model.DisturbanceModel.tone_generator`)."""
-        from scipy.linalg import expm_frechet
-
-        model = self.disturbance_model
-        m, n, p = len(model.frequencies), self.lifted.n, self.plant_order
-        Ts = self.timing.tf * self.timing.frame_steps
-        out = np.zeros((self.axes * m, self.lifted.nx, self.lifted.nx))
-        for a in range(self.axes):
-            Ac = np.asarray(self.plants[a].A, float)  # augmented at the lifted model's frequencies
-            blk = slice(a * n, (a + 1) * n)
-            for i in range(m):
-                G = np.zeros((n, n))
-                G[p:, p:] = model.tone_generator(i)
-                out[a * m + i, blk, blk] = expm_frechet(Ac * Ts, G * Ts, compute_expm=False)
-        return out
 
     def retune(self, frequencies) -> None:
         """Re-make the model with the tones at ``frequencies`` (Hz, (axes, tones) or one row
@@ -1162,7 +1163,6 @@ class Estimator:
         # not cached: an estimate's frequencies are its own (they would evict shared lifts)
         self.lifted = lift(self._discrete, self.timing, self.axes, cache=False)
         self._tone_lifted = f.copy()
-        self._tone_dAs = self._tone_jacobians()
         self._relifted()
 
     def _relifted(self) -> None:
@@ -1175,32 +1175,40 @@ class Estimator:
             P = self.P_next + dP
             self.P_next = 0.5 * (P + P.T)
 
-    def _correct_tones(self, fused_with: tuple) -> bool:
-        """The frequencies' posterior from the state's (the section's comment), and the model
-        re-made where it moved by more than :attr:`RETUNE_PHASE`. Returns whether it was."""
-        C = self._tone_cross
-        if self.x_prior is not fused_with[0]:  # a start-up's (or a restart's) prior: no correlation
-            C = np.zeros_like(C)
-            if fused_with[0] is not None:  # a restart: the frequencies may be what diverged
-                self.tone_frequencies = self._tone_f0.copy()
-                self.tone_frequency_cov = self._tone_var0.copy()
+    def tone_phases(self, x, P) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each tone's phase, squared amplitude and phase variance in state ``x`` of
+        covariance ``P`` (:func:`~estimators.core.disturbance_model.tone_phases`), each
+        (axes, tones)."""
+        from .disturbance_model import tone_phases
+
+        idx = self.disturbance_index.reshape(self.axes, -1)
+        d = np.asarray(x, float)[idx]
+        Pd = np.asarray(P, float)[idx[:, :, None], idx[:, None, :]]
+        return tone_phases(d, Pd, len(self.disturbance_model.frequencies))
+
+    def _correct_tones(self, fused_with: tuple, us: np.ndarray) -> bool:
+        """The frequencies' posterior from the frame's correction of each tone's phase (the
+        section's comment), and the model re-made where it moved by more than
+        :attr:`RETUNE_PHASE`. Returns whether it was."""
+        from .disturbance_model import phase_lock_update
+
         P, P_post = self.P_prior, self.P_post
-        if P is not None and P_post is not None and C.any():
-            try:
-                Lt = np.linalg.solve(P, C)  # (nx, nf) = P^-1 C
-            except np.linalg.LinAlgError:
-                Lt = np.linalg.lstsq(P, C, rcond=None)[0]
-            df = Lt.T @ (self.x_post - self.x_prior)
-            Pff = self.tone_frequency_cov - Lt.T @ (P - P_post) @ Lt
-            if np.all(np.isfinite(df)) and np.all(np.isfinite(Pff)):
-                Ts = self.timing.tf * self.timing.frame_steps
-                # one frame tells a frequency only within half a cycle per frame period
-                df = np.clip(df, -MAX_FREQUENCY_STEP / Ts, MAX_FREQUENCY_STEP / Ts)
-                f = np.maximum(self.tone_frequencies.reshape(-1) + df, 0.5 * self._tone_f0.reshape(-1))
-                self.tone_frequencies = f.reshape(self._tone_f0.shape)
-                self.tone_frequency_cov = _floor_cov(Pff, self._tone_var0)
-                C = P_post @ Lt
-        self._tone_cross = C
+        start = self.x_prior is not fused_with[0]  # a start-up's (or a restart's) prior: no phase to compare
+        if start and fused_with[0] is not None:  # a restart: the frequencies may be what diverged
+            self.tone_frequencies = self._tone_f0.copy()
+            self.tone_frequency_cov = self._tone_var0.copy()
+        self._tone_signed = P_post is not None and self._signed_frame(us)
+        if not start and P is not None and self._tone_signed:
+            dphi, var = self._even_phase_step(P, P_post)
+            Ts = self.timing.tf * self.timing.frame_steps
+            f, Pff, _ = phase_lock_update(dphi, self.tone_frequencies.reshape(-1), self._tone_lifted.reshape(-1),
+                                          np.diag(self.tone_frequency_cov), var + self.PHASE_NOISE ** 2, Ts,
+                                          self.PHASE_LOCK_GATE)
+            # one frame tells a frequency only within half a cycle per frame period
+            step = MAX_FREQUENCY_STEP / Ts
+            f = np.clip(f, self.tone_frequencies.reshape(-1) - step, self.tone_frequencies.reshape(-1) + step)
+            self.tone_frequencies = np.maximum(f, 0.5 * self._tone_f0.reshape(-1)).reshape(self._tone_f0.shape)
+            self.tone_frequency_cov = np.diag(np.maximum(Pff, 1e-12 * np.diag(self._tone_var0)))
         Ts = self.timing.tf * self.timing.frame_steps
         moved = 2 * np.pi * np.abs(self.tone_frequencies - self._tone_lifted) * Ts
         if np.max(moved) > self.RETUNE_PHASE:
@@ -1208,18 +1216,76 @@ class Estimator:
             return True
         return False
 
-    def _predict_tones(self, x_from: np.ndarray) -> None:
-        """The frequencies' part of the prediction from ``x_from`` (the section's comment):
-        the coming prior's covariance, its cross-covariance with the frequencies, and the
-        frequencies' random walk."""
-        J = np.einsum("kij,j->ik", self._tone_dAs, np.asarray(x_from, float))  # (nx, nf)
-        Pff, C, As = self.tone_frequency_cov, self._tone_cross, self.lifted.As
-        AC = As @ C
-        JP = J @ Pff
-        if self.P_next is not None:
-            self._add_prior_cov(JP @ J.T + AC @ J.T + J @ AC.T)
-        self._tone_cross = AC + JP
-        self.tone_frequency_cov = Pff + self._tone_walk
+    def _even_phase_step(self, P: np.ndarray, P_post: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each tone's phase step that the frame's correction shows in the exposure's mean
+        position, and its variance (per axis and tone, flat). The exposure's mean output
+        sees the tone's pair through ``g`` (the exposure's mean of the lifted output map);
+        the phase moves the pair along ``tau = (Q, -I)``, so
+
+            dphi = g^T (d_post - d_prior) / (g^T tau),   var = g^T (P_prior + P_post) g / (g^T tau)^2
+
+        The mean is the streak's signed moment: the fit's time-reversed reading (which
+        flips the pair's part odd about the exposure's centre) leaves it as it is."""
+        idx = self.disturbance_index.reshape(self.axes, -1)
+        m = self._tone_f0.shape[1]
+        O = np.asarray(self.lifted.O, float)  # (axes, Ne, nx)
+        rows = np.stack([idx[:, 0:2 * m:2], idx[:, 1:2 * m:2]], axis=-1)  # (axes, tones, 2)
+        g = O.mean(axis=1)[np.arange(self.axes)[:, None, None], rows]  # (axes, tones, 2)
+        x0, x1 = np.asarray(self.x_prior, float)[rows], np.asarray(self.x_post, float)[rows]
+        tau = np.stack([x0[..., 1], -x0[..., 0]], axis=-1)
+        gt = np.sum(g * tau, axis=-1)
+        Pg = (P + P_post)[rows[..., :, None], rows[..., None, :]]  # (axes, tones, 2, 2)
+        gPg = np.einsum("atk,atkl,atl->at", g, Pg, g)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dphi = np.where(gt != 0, np.sum(g * (x1 - x0), axis=-1) / np.where(gt != 0, gt, 1.0), 0.0)
+            var = np.where(gt != 0, gPg / np.where(gt != 0, gt * gt, 1.0), np.inf)
+        return dphi.reshape(-1), var.reshape(-1)
+
+    def _signed_frame(self, us: np.ndarray) -> bool:
+        """Whether the frame told the sign of its leftover motion (the section's comment):
+        the loop acted over its exposure (the input is no mirror image of itself: without
+        one the frame cannot tell a tone from its time-reversed reading) and the posterior's
+        exposed path spreads more than :attr:`SIGNED_STREAK` kernel widths (a shorter
+        streak shows its length, not its direction)."""
+        Ne = self.timing.exposure_steps
+        u = np.asarray(us, float).reshape(-1, self.axes)[:Ne]
+        if not np.any(u):
+            return False
+        y = self.lifted.exposure_outputs(self.x_post, us)  # (Ne, axes)
+        spread = np.sqrt(np.sum(np.var(y, axis=0)))
+        width = float(np.sqrt(np.sum(self.camera.kernel.std[: self.axes] ** 2)))
+        return bool(spread > self.SIGNED_STREAK * width)
+
+    def _predict_tones(self, x_from: np.ndarray, P_from: np.ndarray | None) -> None:
+        """The frequencies' part of the prediction from ``x_from`` (covariance ``P_from``) to
+        the coming prior ``x_next`` (the section's comment): the phase diffusion added to
+        ``P_next`` along each tone's phase and the frequencies' random walk;
+        :attr:`tone_gain` for the period on from ``x_from``."""
+        from .disturbance_model import phase_diffusion
+
+        Ts = self.timing.tf * self.timing.frame_steps
+        Pff = np.diag(self.tone_frequency_cov)
+        if P_from is not None:
+            # the estimate from x(j, 0) is used from the frame's delivery (after its exposure)
+            # until the next one's: the mean of E[cos(delta(t))] over that stretch
+            _, _, var = self.tone_phases(x_from, P_from)
+            t = self.timing.tf * self.timing.exposure_steps + np.linspace(0.0, Ts, 5)[:, None]
+            var_t = var.reshape(-1) + phase_diffusion(Pff, t)
+            self.tone_gain = np.exp(-0.5 * np.maximum(var_t, 0.0)).mean(axis=0).reshape(self._tone_f0.shape)
+        # the phase diffuses only after a frame that told its sign: once the loop cancels the
+        # tones the frames are blind to it, and a diffusing phase would wander off unseen
+        dvar = phase_diffusion(Pff, Ts) if self._tone_signed else np.zeros_like(Pff)
+        if self.P_next is not None and self.x_next is not None and np.any(dvar > 0):
+            idx = self.disturbance_index.reshape(self.axes, -1)
+            m = self._tone_f0.shape[1]
+            d = np.asarray(self.x_next, float)[idx]
+            I, Q = d[:, 0:2 * m:2].reshape(-1), d[:, 1:2 * m:2].reshape(-1)
+            rows = np.stack([idx[:, 0:2 * m:2].reshape(-1), idx[:, 1:2 * m:2].reshape(-1)], axis=1)  # (nf, 2)
+            tau = np.stack([Q, -I], axis=1)  # d(I, Q)/d phi per tone
+            dP = np.zeros_like(self.P_next)
+            dP[rows[:, :, None], rows[:, None, :]] = tau[:, :, None] * tau[:, None, :] * dvar[:, None, None]
+            self._add_prior_cov(dP)
+        self.tone_frequency_cov = self.tone_frequency_cov + self._tone_walk
 
     # frames --------------------------------------------------------------------------------
     def _stays_on_sensor(self, x: np.ndarray, us: np.ndarray) -> bool:
@@ -1403,36 +1469,6 @@ class Estimator:
                 f"covariance of this sensor, got {M.tolist()}"
             )
         return 0.5 * (M + M.T)
-
-    # saving ----------------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> None:
-        """Save this estimator, its configuration and state (mid-run included), to the state
-        file ``path``: :func:`estimators.core.persist.save` (docs/persist.md)."""
-        from .persist import save
-
-        save(self, path)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, **kwargs) -> Estimator:
-        """The estimator saved in ``path`` (:func:`estimators.core.persist.load`, ``kwargs``
-        its options), going on bit for bit as the saved one would.
-
-        Raises:
-            StateFileError: not a state file of a ``cls`` (``field`` names what is wrong).
-        """
-        from .persist import load
-
-        return load(path, expect=cls, **kwargs)
-
-
-def _floor_cov(P: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """``P`` symmetric, its eigenvalues within [1e-12, 1] of the largest of ``prior``'s (a
-    frequency's variance never falls below numerical zero nor rises above its prior's)."""
-    P = 0.5 * (P + P.T)
-    w, V = np.linalg.eigh(P)
-    top = float(np.max(np.diag(prior)))
-    w = np.clip(w, 1e-12 * top, top)
-    return (V * w) @ V.T
 
 
 def choice(name: str, value, options: tuple) -> Any:

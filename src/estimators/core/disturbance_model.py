@@ -21,8 +21,8 @@ Tones that move. No mount's vibration sits at a frequency known to 0.1 %: with
 axis), with the Gaussian prior ``f_m ~ N(f_m0, (frequency_std f_m0)^2)`` and a random walk
 of ``frequency_drift f_m0`` per square root of a second (the frequency's own process noise).
 The estimator's model is the plant augmented at the current estimate (:meth:`DisturbanceModel.augment` with
-``frequencies``), re-lifted when it moves; :mod:`estimators.core.base` keeps the frequencies'
-covariance and their cross-covariance with the state (``Estimator`` "tones that move").
+``frequencies``), re-lifted when it moves; :mod:`estimators.core.base` ("tones that move")
+runs the phase lock (:func:`tone_phases`, :func:`phase_lock_update`, :func:`phase_diffusion`).
 ``frequency_std=None`` or ``0``: the frequencies are exact, the old model bit for bit.
 """
 
@@ -37,21 +37,23 @@ from blur_env import Plant
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.validation import number, real_array
 
-__all__ = ["DEFAULT_FREQUENCY_DRIFT", "DEFAULT_FREQUENCY_STD", "MAX_PHASE_CYCLES", "DisturbanceModel"]
+__all__ = ["DEFAULT_FREQUENCY_DRIFT", "DEFAULT_FREQUENCY_STD", "MAX_PHASE_CYCLES", "DisturbanceModel",
+           "phase_diffusion", "phase_lock_update", "tone_phases"]
 
 _MAX_TONES = 16
 #: The default prior of each tone's frequency: None, the frequencies exact (the fixed model).
-#: Tracking (``frequency_std`` > 0, e.g. 0.03 for a mount known to a few percent) is opt-in
-#: for now: open loop it finds the 12 Hz tone of the vibration task 3 % off within 0.01 Hz
-#: in 5 frames, but in the disturbance-aware loop the frequency estimate drifts once the
-#: loop cancels the tones (the residual streak is shorter than the kernel and shows no
-#: phase, and the plant states' corrections are put down to the frequency): exact tones
-#: went from 0.67 to 84 px (docs/estimators.md, "Tones that move").
+#: Tracking (``frequency_std`` > 0, e.g. 0.03 for a mount known to a few percent) is opt-in:
+#: in the disturbance-aware IBE loop (``ibe_lqr_d``, seeds 0-2) it keeps exact tones where
+#: the fixed model has them (1.2, 0.96, 2.18 px against 0.99, 0.95, 1.72) and moves the
+#: frequencies the right way once the loop acts (12.0 -> 12.35 Hz over an episode for a
+#: world at 12.36), but too slowly: on tones 2-3 % off it is no better than the fixed model
+#: (12 Hz +3 %: 68-100 px against 67-90; 5 Hz +2 %: 29-102 against 48-57), both about 1-2x
+#: no control (docs/estimators.md, "Tones that move").
 DEFAULT_FREQUENCY_STD = None
 #: The default random walk of each tone's frequency, as a fraction of it per square root of
-#: a second: 0.1 %/sqrt(s), i.e. about 0.35 % over a 12 s episode at one sigma: a tone that
-#: drifts a few percent per episode is followed, and exact tones pay little for it.
-DEFAULT_FREQUENCY_DRIFT = 1e-3
+#: a second: 0.02 %/sqrt(s), about 0.07 % over a 12 s episode at one sigma (the setting the
+#: phase lock was measured at; its variance is also the phase diffusion a signed frame opens).
+DEFAULT_FREQUENCY_DRIFT = 2e-4
 #: The largest prior standard deviation of a tone's phase step over one frame period, in
 #: cycles: ``frequency_std f Ts <= 0.5``. Frames see a tone only once per frame period Ts, so
 #: a frequency error ``df`` is told from ``df + k / Ts`` only while ``|df Ts| < 0.5``; a
@@ -222,3 +224,66 @@ class DisturbanceModel:
         zeros = np.zeros((m, 1))
         return Plant(A=Aa, B=np.vstack([B, zeros]), C=np.hstack([C, np.zeros((1, m))]), D=D,
                      Bw=np.vstack([Bw, zeros]))
+
+
+# the phase lock's math (pure functions; :mod:`estimators.core.base` "tones that move") ----------
+
+def tone_phases(d: np.ndarray, P: np.ndarray, tones: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each tone's phase, squared amplitude and phase variance from its (in phase,
+    quadrature) pair ``(I, Q) = A (cos phi, -sin phi)`` (the oscillator of
+    :meth:`DisturbanceModel.dynamics` turns ``phi`` forward at ``2 pi f``):
+
+        phi = -atan2(Q, I),   A^2 = I^2 + Q^2,
+        var(phi) = tau^T P_pair tau / A^4,   tau = d(I, Q)/d phi = (Q, -I)
+
+    Args:
+        d: the disturbance states per axis (axes, states), the tone pairs first.
+        P: their covariance per axis (axes, states, states).
+        tones: how many tones (the first ``2 tones`` states).
+
+    Returns:
+        ``(phi, A^2, var(phi))``, each (axes, tones); ``var`` is inf where ``A`` is 0.
+    """
+    d = np.asarray(d, float)
+    I, Q = d[:, 0:2 * tones:2], d[:, 1:2 * tones:2]
+    k = np.arange(tones)
+    Pii, Pqq, Piq = P[:, 2 * k, 2 * k], P[:, 2 * k + 1, 2 * k + 1], P[:, 2 * k, 2 * k + 1]
+    a2 = I * I + Q * Q
+    tangential = Q * Q * Pii - 2.0 * I * Q * Piq + I * I * Pqq
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = np.where(a2 > 0, np.maximum(tangential, 0.0) / np.where(a2 > 0, a2 * a2, 1.0), np.inf)
+    return -np.arctan2(Q, I), a2, var
+
+
+def phase_lock_update(dphi: np.ndarray, frequency: np.ndarray, model_frequency: np.ndarray, freq_var: np.ndarray,
+                      phase_var: np.ndarray, period: float, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's correction of a tone's phase read as its frequency (per tone: a scalar
+    Kalman filter on the frequency whose measurement is the phase's correction). The prior
+    turned the phase on by ``w f_model`` (``w = 2 pi period``), so the frame's correction
+    ``dphi`` measures the frequency as ``f_model + dphi / w`` with the variance
+    ``phase_var / w^2`` (``phase_var``: of the correction, the two posteriors' phases):
+
+        nu = f_model + dphi / w - f,   S = var(f) + phase_var / w^2,   K = var(f) / S,
+        f <- f + K nu,   var(f) <- (1 - K) var(f)
+
+    A correction beyond ``gate`` sigmas (``|nu| > gate sqrt(S)``) is not the tone moving
+    but the fit taking the streak's mirror image (an image is time-reversal symmetric):
+    it leaves the frequency and its variance where they were.
+
+    Returns:
+        ``(frequency, var(f), accepted)`` after the frame, each shaped as ``dphi``.
+    """
+    w = 2.0 * np.pi * period
+    nu = model_frequency + dphi / w - frequency
+    S = freq_var + phase_var / (w * w)
+    with np.errstate(invalid="ignore"):
+        accepted = np.isfinite(nu) & np.isfinite(S) & (np.abs(nu) <= gate * np.sqrt(S))
+        K = np.where(accepted, freq_var / np.where(accepted, S, 1.0), 0.0)
+    return frequency + K * np.where(accepted, nu, 0.0), (1.0 - K) * freq_var, accepted
+
+
+def phase_diffusion(freq_var: np.ndarray, horizon) -> np.ndarray:
+    """The variance a tone's phase gains over ``horizon`` seconds from its frequency's
+    uncertainty: ``(2 pi horizon)^2 var(f)`` (broadcast)."""
+    w = 2.0 * np.pi * np.asarray(horizon, float)
+    return w * w * freq_var

@@ -63,7 +63,7 @@ import types
 import warnings
 import zipfile
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -75,6 +75,7 @@ __all__ = [
     "ALLOWED_PACKAGES",
     "FORMAT",
     "MAX_STATE_BYTES",
+    "Persistent",
     "StateFileError",
     "StateVersionWarning",
     "VERSION",
@@ -987,7 +988,8 @@ def loads(data: bytes, *, env=None, expect: type | None = None, max_bytes: int =
 
 def _expected(obj, expect):
     if expect is not None and not isinstance(obj, expect):
-        raise _bad("class", f"the file holds a {_class_path(type(obj))}, not a {expect.__qualname__}")
+        raise _bad("class", f"the file holds an object of class {_class_path(type(obj))}, not of "
+                            f"{_class_path(expect)} or a subclass")
     return obj
 
 
@@ -1016,3 +1018,43 @@ def load(path: str | os.PathLike, *, env=None, expect: type | None = None, max_b
     with open_regular(path) as f:
         obj = _read_archive(f, max_bytes, env, shown)
     return _expected(obj, expect)
+
+
+_P = TypeVar("_P", bound="Persistent")
+
+
+class Persistent:
+    """The ``save``/``load`` methods of the classes a user saves (``Estimator``, ``Policy``):
+    ``obj.save(path)`` is :func:`save`, ``Cls.load(path)`` is :func:`load` with
+    ``expect=Cls``."""
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Save this object, its configuration and state (mid-run included), to the state
+        file ``path``: :func:`estimators.core.persist.save` (docs/persist.md).
+
+        Args:
+            path: the state file (written atomically).
+
+        Raises:
+            InvalidInputError: something in the object cannot be saved (``field``: its
+                attribute path).
+            OSError: ``path`` cannot be written, or exists and is not a regular file.
+        """
+        save(self, path)
+
+    @classmethod
+    def load(cls: type[_P], path: str | os.PathLike, **kwargs) -> _P:
+        """The object saved in ``path`` (:func:`estimators.core.persist.load`, ``kwargs``
+        its options such as ``env=``), going on bit for bit as the saved one would.
+
+        Args:
+            path: the state file.
+            **kwargs: :func:`load`'s options (``env``, ``max_bytes``).
+
+        Returns:
+            The saved object, an instance of ``cls``.
+
+        Raises:
+            StateFileError: not a state file of a ``cls`` (``field`` names what is wrong).
+        """
+        return load(path, expect=cls, **kwargs)

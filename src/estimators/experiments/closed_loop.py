@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 import blur_env
+from blur_env.errors import InvalidValueError
 
 from ..control import FastClassicalPolicy, FrameRatePolicy, IntegratorPolicy, LQRPolicy, OracleLQR, ZeroPolicy
 from ..control.supervisor import Supervisor
@@ -87,18 +88,18 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
     }
     if name in estimators:
         return Supervisor(LQRPolicy(env, estimators[name](), name=name), env)
-    raise ValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+    raise InvalidValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}", "controllers")
 
 
-def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict, policy_dir: str | None = None) -> dict:
-    """One closed-loop episode.
+def run_episode(policy, env: gym.Env, seed: int) -> dict:
+    """One episode of ``policy`` on ``env`` (reset with ``seed``), through ``policy.wrap``.
 
     Returns:
-        ``rms_px`` (whole episode), ``rms_px_steady`` (from frame 3 on; None if the episode
-        ended before), ``effort`` (RMS normalized action), ``left_sensor`` and ``steps``.
+        ``errors`` (the squared pointing error per fast step, px^2, summed over the axes),
+        ``actions`` (steps, axes: the normalized actions), ``left_sensor`` (the episode ended
+        on the spot leaving) and ``start`` (the first fast step of frame 3, where the steady
+        figures start).
     """
-    env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": SCENARIOS[scenario]})
-    policy = make_policy(controller, env, MODELS[scenario], policy_dir)
     loop = policy.wrap(env)
     policy.reset()
     obs, info = loop.reset(seed=seed)
@@ -110,15 +111,28 @@ def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict, policy
         action, _ = policy.predict(obs)
         obs, _, terminated, truncated, info = loop.step(action)
         errors.append(float(np.sum((np.asarray(info["output"], float) - ref) ** 2)))
-        actions.append(float(np.sum(np.asarray(action, float) ** 2)))
+        actions.append(np.asarray(action, float))
     loop.close()
-    start = base.timing.frame_start(STEADY_FROM_FRAME)
-    e = np.asarray(errors)
+    return {"errors": np.asarray(errors), "actions": np.asarray(actions).reshape(len(actions), -1),
+            "left_sensor": bool(terminated), "start": base.timing.frame_start(STEADY_FROM_FRAME)}
+
+
+def run_loop(controller: str, scenario: str, seed: int, env_kwargs: dict, policy_dir: str | None = None) -> dict:
+    """One closed-loop episode.
+
+    Returns:
+        ``rms_px`` (whole episode), ``rms_px_steady`` (from frame 3 on; None if the episode
+        ended before), ``effort`` (RMS normalized action), ``left_sensor`` and ``steps``.
+    """
+    env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": SCENARIOS[scenario]})
+    ep = run_episode(make_policy(controller, env, MODELS[scenario], policy_dir), env, seed)
+    e, start = ep["errors"], ep["start"]
+    effort = [float(np.sum(a ** 2)) for a in ep["actions"]]
     return {
         "rms_px": float(np.sqrt(e.mean())),
         "rms_px_steady": float(np.sqrt(e[start:].mean())) if len(e) > start else None,
-        "effort": float(np.sqrt(np.mean(actions))),
-        "left_sensor": bool(terminated),
+        "effort": float(np.sqrt(np.mean(effort))),
+        "left_sensor": ep["left_sensor"],
         "steps": len(e),
     }
 
@@ -152,11 +166,12 @@ def control_benchmark(
     if policy is not None:
         if not os.path.isfile(os.path.join(policy if os.path.isdir(policy) else os.path.dirname(policy),
                                            "config.json")):
-            raise ValueError(f"policy: {policy!r} is not a blur-env train directory (no config.json beside model.zip)")
+            raise InvalidValueError(
+                f"policy: {policy!r} is not a blur-env train directory (no config.json beside model.zip)", "policy")
         controllers = [*controllers, "policy"]
     seed_list = list(range(int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
     if not seed_list or min(seed_list) < 0:
-        raise ValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}")
+        raise InvalidValueError(f"seeds: need at least one seed, all >= 0, got {seeds!r}", "seeds")
     env_kwargs = {} if env_kwargs is None else dict(env_kwargs)
     tasks = [(c, sc, s, env_kwargs, policy) for sc in scenarios for c in controllers for s in seed_list]
     results = run_tasks(run_loop, tasks, n_jobs, scheduler, progress, desc="control")

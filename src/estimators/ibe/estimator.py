@@ -457,7 +457,7 @@ class IBE(Estimator):
         "diagnostics", "_last_inputs", "_off_sensor",
         "_c_prior", "_c_post", "_Pz_prior", "_Pz_post", "_nu", "_nu_P", "_settle", "_anchor", "_tracking",
         "_static", "_last_lit", "_light_fired", "_light_history", "_light_carried",
-        "tone_frequencies", "tone_frequency_cov", "_tone_cross", "_tone_lifted",
+        "tone_frequencies", "tone_frequency_cov", "_tone_signed", "_tone_lifted", "tone_gain",
     )
 
     def take_over(self, other: IBE, kernel_shift: np.ndarray | list[float] | None = None) -> None:

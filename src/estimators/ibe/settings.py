@@ -24,13 +24,12 @@ bad value raises at construction, naming the field and the value: a value of the
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from blur_env.errors import InvalidInputError, InvalidValueError
-from blur_env.validation import integer, number
+from blur_env.validation import check_fields, count_rule, real_rule
 
 __all__ = ["GaussNewtonSettings", "StartupSettings", "NuisanceSettings", "MAX_HYPOTHESES", "MAX_CANDIDATES",
            "MAX_NUISANCE_STD"]
@@ -43,32 +42,8 @@ MAX_CANDIDATES = 100_000
 MAX_NUISANCE_STD = 1.0
 
 
-def _check(owner: object, rules: dict) -> None:
-    """Check and normalize the fields of a frozen dataclass ``owner``: ``rules`` maps a field
-    to a function ``(name, value) -> value`` that raises naming ``name``."""
-    cls = type(owner).__name__
-    for f in dataclasses.fields(owner):
-        value = rules[f.name](f"{cls}.{f.name}", getattr(owner, f.name))
-        object.__setattr__(owner, f.name, value)
-
-
-def _count(low: int = 1, high: int | None = None):
-    """A rule: an integer in ``[low, high]``."""
-    return lambda name, v: integer(name, v, low, high)
-
-
-def _real(*, positive: bool = False, low: float | None = None, high: float | None = None):
-    """A rule: a finite real, positive (``> 0``) or at least ``low``, and at most ``high``."""
-
-    def rule(name: str, v) -> float:
-        x = number(name, v, positive=positive)
-        if low is not None and x < low:
-            raise InvalidValueError(f"{name} must be >= {low:g}, got {v!r}", name)
-        if high is not None and x > high:
-            raise InvalidValueError(f"{name} must be <= {high:g}, got {v!r}", name)
-        return x
-
-    return rule
+# the shared field checks (one wording with every other settings class)
+_check, _count, _real = check_fields, count_rule, real_rule
 
 
 def _reals(*, empty: bool, high: float | None = None):

@@ -128,5 +128,16 @@ def test_the_estimate_loop_acts_only_on_an_update_it_can_trust():
                                                ({"gate": "yes"}, "gate")])
 def test_bad_trust_settings_raise_naming_them(kwargs, match):
     env = gym.make("TipTiltMirror-v0")
-    with pytest.raises((ValueError, TypeError), match=match):
+    with pytest.raises((ValueError, TypeError), match=match) as exc:
         LQRPolicy(env, IBE.from_env(env), **kwargs)
+    assert exc.value.field == match
+
+
+@pytest.mark.parametrize("rho", [0.0, -1.0, float("nan"), float("inf")])
+def test_a_bad_control_weight_is_refused_naming_rho(rho):
+    """Else the Riccati solver fails later with a message that does not name the weight."""
+    env = gym.make("TipTiltMirror-v0")
+    for make in (lambda: OracleLQR(env, rho=rho), lambda: LQRPolicy(env, IBE.from_env(env), rho=rho)):
+        with pytest.raises(ValueError, match="rho") as exc:
+            make()
+        assert exc.value.field == "rho"

@@ -11,18 +11,7 @@ from blur_env import Timing, Vibration
 from blur_env.errors import InvalidInputError, InvalidValueError
 from estimators import IBE, DisturbanceModel
 from estimators.control import LQRPolicy, OracleLQR, dlqr, pointing_weights
-from estimators.control.constrained import (
-    antiwindup_gain,
-    antiwindup_ladder,
-    antiwindup_rung,
-    antiwindup_step,
-    circle_margin,
-    demand_cutoff,
-    held_model,
-    jump_band,
-    jump_forcing,
-    saturation_gain,
-)
+from estimators.control import constrained as cs
 from estimators.experiments.episode import paper_setup
 
 
@@ -127,15 +116,15 @@ def test_the_unconstrained_loop_is_recovered_exactly(v0, p0, steps):
     env = gym.make("TipTiltMirror-v0")
     A, B, Q, R = pointing_weights(env)
     K = dlqr(A, B, Q, R)
-    K_aw, _ = antiwindup_gain(A, B, Q, R)
-    A_M, B_M = held_model(A, B, steps)
+    K_aw, _ = cs.antiwindup_gain(A, B, Q, R)
+    A_M, B_M = cs.held_model(A, B, steps)
     limit = np.asarray(env.unwrapped.action_scale, float)
     x = np.array([v0, p0])
     xi = np.zeros(2)
     linear = x.copy()
     for _ in range(60):
         u_lin = -(K @ (x - xi))
-        command, xi_next = antiwindup_step(u_lin, xi, K_aw @ xi, A_M, B_M, limit)
+        command, xi_next = cs.antiwindup_step(u_lin, xi, K_aw @ xi, A_M, B_M, limit)
         np.testing.assert_array_equal(command, u_lin - K_aw @ xi)
         xi = xi_next
         x = A_M @ x + B_M @ np.clip(command, -limit, limit)  # what the env applies
@@ -149,10 +138,10 @@ def test_the_circle_criterion_is_positive_realness_on_the_unit_circle():
     part is at z = -1); the mirror's LQR fails it by far."""
     a = 0.5
     for k, sign in ((1.4, 1), (1.6, -1)):
-        assert np.sign(circle_margin(np.array([[a]]), np.array([[1.0]]), np.array([[k]]))) == sign
+        assert np.sign(cs.circle_margin(np.array([[a]]), np.array([[1.0]]), np.array([[k]]))) == sign
     env = gym.make("TipTiltMirror-v0")
     A, B, Q, R = pointing_weights(env)
-    assert circle_margin(A, B, dlqr(A, B, Q, R)) < -1000
+    assert cs.circle_margin(A, B, dlqr(A, B, Q, R)) < -1000
 
 
 def test_the_describing_function_finds_the_jump_and_the_antiwindup_gain_has_none():
@@ -162,15 +151,15 @@ def test_the_describing_function_finds_the_jump_and_the_antiwindup_gain_has_none
     ``Re g`` stays above -1/2 (``F(a)`` then grows)."""
     env = gym.make("TipTiltMirror-v0")
     A, B, Q, R = pointing_weights(env)
-    low, high = np.array(jump_band(A, B, dlqr(A, B, Q, R))) / (2 * np.pi * env.unwrapped.timing.tf)
+    low, high = np.array(cs.jump_band(A, B, dlqr(A, B, Q, R))) / (2 * np.pi * env.unwrapped.timing.tf)
     assert low < 8.0 and 40.0 < high < 60.0
-    K_aw, factor = antiwindup_gain(A, B, Q, R)
-    assert jump_band(A, B, K_aw) is None and factor > 1
-    assert jump_band(A, B, dlqr(A, B, Q, R * factor / 2)) is not None
+    K_aw, factor = cs.antiwindup_gain(A, B, Q, R)
+    assert cs.jump_band(A, B, K_aw) is None and factor > 1
+    assert cs.jump_band(A, B, dlqr(A, B, Q, R * factor / 2)) is not None
     assert np.max(np.abs(np.linalg.eigvals(A - B @ K_aw))) < 1
-    assert jump_band(np.array([[0.5]]), np.array([[1.0]]), np.array([[0.2]])) is None
-    np.testing.assert_allclose(saturation_gain(np.array([0.5, 1.0])), 1.0)
-    np.testing.assert_allclose(saturation_gain(np.array([1e6])), 4 / (np.pi * 1e6), rtol=1e-6)
+    assert cs.jump_band(np.array([[0.5]]), np.array([[1.0]]), np.array([[0.2]])) is None
+    np.testing.assert_allclose(cs.saturation_gain(np.array([0.5, 1.0])), 1.0)
+    np.testing.assert_allclose(cs.saturation_gain(np.array([1e6])), 4 / (np.pi * 1e6), rtol=1e-6)
 
 
 def test_the_rung_follows_the_demand_a_tone_would_lock_it_at():
@@ -179,13 +168,13 @@ def test_the_rung_follows_the_demand_a_tone_would_lock_it_at():
     the policy climbs it as a tone's demand grows and stays at rung 0 without one."""
     env = gym.make("TipTiltMirror-v0")
     A, B, Q, R = pointing_weights(env)
-    gains, forcing, factors = antiwindup_ladder(A, B, Q, R)
+    gains, forcing, factors = cs.antiwindup_ladder(A, B, Q, R)
     np.testing.assert_allclose(gains[0], dlqr(A, B, Q, R))
     assert factors[0] == 1 and np.isinf(forcing[-1]) and np.all(np.diff(forcing) > 0)
-    assert 0.1 < jump_forcing(A, B, gains[0]) == forcing[0] < 0.3  # a tone of 0.17 of full scale can lock the LQR
-    assert jump_forcing(A, B, gains[-1]) == np.inf
-    np.testing.assert_array_equal(antiwindup_rung(forcing[None], np.array([0.0])), [0])
-    np.testing.assert_array_equal(antiwindup_rung(forcing[None], np.array([5.0])), [len(forcing) - 1])
+    assert 0.1 < cs.jump_forcing(A, B, gains[0]) == forcing[0] < 0.3  # a tone of 0.17 of full scale can lock the LQR
+    assert cs.jump_forcing(A, B, gains[-1]) == np.inf
+    np.testing.assert_array_equal(cs.antiwindup_rung(forcing[None], np.array([0.0])), [0])
+    np.testing.assert_array_equal(cs.antiwindup_rung(forcing[None], np.array([5.0])), [len(forcing) - 1])
     two = gym.make("TipTiltMirror-v0", **paper_setup(axes=2))
     policy = OracleLQR(two)
     np.testing.assert_allclose(policy.K_aw, policy.K, rtol=0, atol=1e-6)  # rung 0 before any demand
@@ -197,7 +186,7 @@ def test_the_rung_follows_the_demand_a_tone_would_lock_it_at():
     assert np.all(tone.rung == len(tone._aw_forcing[0]) - 1) and tone.level[0] > 0.5
     assert np.all(quiet.rung == 0) and quiet.level[0] < 0.05
     A1, B1, _, _ = pointing_weights(env)
-    assert jump_band(A1, B1, tone.K_aw) is None
+    assert cs.jump_band(A1, B1, tone.K_aw) is None
 
 
 def test_the_level_counts_tones_that_can_lock_and_not_a_drift():
@@ -206,7 +195,7 @@ def test_the_level_counts_tones_that_can_lock_and_not_a_drift():
     zero, a 12 Hz tone of the same amplitude brings it to its median (0.8 sin(pi/4))."""
     env = gym.make("TipTiltMirror-v0")
     A, B, Q, R = pointing_weights(env)
-    cutoff_hz = demand_cutoff(A, B, Q, R) / (2 * np.pi * env.unwrapped.timing.tf)
+    cutoff_hz = cs.demand_cutoff(A, B, Q, R) / (2 * np.pi * env.unwrapped.timing.tf)
     assert 1.0 < cutoff_hz < 2.0
     scale = env.unwrapped.action_scale
     k = np.arange(3000)
@@ -240,3 +229,92 @@ def test_bad_saturation_options_raise_naming_the_field(value, error):
         with pytest.raises(error, match="saturation") as info:
             make()
         assert info.value.field == "saturation"
+
+
+def _saturation_table():
+    """``saturation_table.py`` beside this file (a script, not a package module)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("saturation_table", Path(__file__).with_name("saturation_table.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_saturation_table_measures_each_loop_against_its_unsaturated_reference():
+    """The table's ratio ``(rms / r) / (rms_ref / r_ref)``: the oracle on a 23 Hz tone at full
+    scale is within 2x its reference (a tone of half the scale, which does not clip); its
+    plain clipped law, measured the same way, is the limit cycle (many times it)."""
+    table = _saturation_table()
+    ref = table.reference("oracle_lqr", 23.0, 0, 6)
+    assert ref["clean"] and ref["relative"] == table.REFERENCE_SCALES[0] and ref["limited"] == 0.0
+    full = table.episode("oracle_lqr", 23.0, 1.0, 0, 6)
+    assert full["limited"] > 0.1 and not full["left_sensor"]  # it does saturate
+    out = table.table([23.0], [1.0], [0], ["oracle_lqr"], frames=6)
+    (row,) = out["rows"]
+    assert row["worst_ratio"] == pytest.approx((full["rms_px"] / 1.0) / ref["per_amplitude"])
+    assert row["worst_ratio"] < table.WITHIN and row["clean_references"] and row["left"] == 0
+    env = tone_env(23.0, 1.0, frames=6)
+    plain, _ = episode(OracleLQR(env, saturation=None), env, 0)
+    assert plain / ref["per_amplitude"] > 5 * table.WITHIN
+    with pytest.raises(SystemExit):
+        table.main(["--tones", "23", "--amplitudes", "5"])  # beyond 4x full scale: refused before any episode
+
+
+def test_a_rung_counts_only_the_forcing_at_the_known_tones():
+    """With the forcing's tones known, a rung whose jump band (by the describing function)
+    misses every tone's band cannot be locked by them (forcing inf); the others' forcing is at
+    least the any-frequency one. The gains and factors are the ladder's own either way."""
+    env = gym.make("TipTiltMirror-v0")
+    A, B, Q, R = pointing_weights(env)
+    gains, forcing, factors = cs.antiwindup_ladder(A, B, Q, R)
+    tf = env.unwrapped.timing.tf
+    for tones_hz in ((23.0,), (39.0,), (9.0, 31.0)):
+        w = 2 * np.pi * np.array(tones_hz) * tf
+        g, f, c = cs.antiwindup_ladder(A, B, Q, R, tones=w)
+        np.testing.assert_array_equal(g, gains)
+        np.testing.assert_array_equal(c, factors)
+        assert np.all(f >= forcing) and np.all(f[1:] >= f[:-1]) and np.isinf(f[-1])
+        assert np.isfinite(f[0])  # the plain LQR jumps from 3.2 to 51 Hz: these tones can lock it
+        bands = cs.tone_bands(w)
+        for i, K in enumerate(g[:-1]):
+            band = cs.jump_band(A, B, K)
+            if band is None or all(band[1] < lo or band[0] > hi for lo, hi in bands):
+                assert np.isinf(cs.jump_forcing(A, B, K, w)), (tones_hz, i)
+            else:
+                assert cs.jump_forcing(A, B, K, w) >= cs.jump_forcing(A, B, K)
+        assert np.any(np.isinf(f[:-1])), tones_hz  # a rung below the jump-free one is safe at them
+    # the higher the tone, the sooner the ladder is safe from it
+    first = [int(np.argmax(np.isinf(cs.antiwindup_ladder(A, B, Q, R, tones=[2 * np.pi * hz * tf])[1])))
+             for hz in (9.0, 23.0, 47.0)]
+    assert first[0] > first[1] > first[2] > 0
+    for bad in (0.0, -1.0, 4.0):
+        with pytest.raises(ValueError, match="tones"):
+            cs.tone_bands([bad])
+
+
+def test_a_tone_cancelling_loop_counts_the_rungs_forcing_at_its_tones():
+    """The LQR on an estimator with tones takes its ladder's forcing at them (at the action
+    rate); the oracle, which knows no tones, at every frequency."""
+    env = tone_env(31.0, 1.0, frames=2)
+    A, B, Q, R = pointing_weights(env)
+    w = 2 * np.pi * 31.0 * env.unwrapped.timing.tf
+    _, at_tone, _ = cs.antiwindup_ladder(A, B, Q, R, tones=[w])
+    _, anywhere, _ = cs.antiwindup_ladder(A, B, Q, R)
+    np.testing.assert_array_equal(OracleLQR(env)._aw_forcing[0, :len(anywhere)], anywhere)
+    policy = LQRPolicy(env, IBE.from_env(env, disturbance=DisturbanceModel(frequencies=(31.0,))))
+    np.testing.assert_array_equal(policy._aw_forcing[0, :len(at_tone)], at_tone)
+
+
+def test_the_ibe_loop_cancelling_a_full_scale_tone_stays_within_2x_its_unsaturated_error():
+    """A 31 Hz tone of full scale, which the IBE loop cancels with no headroom: its demand's
+    peaks clip, and each clip's ``xi`` is recovered by the first rung the tone cannot lock
+    (10 ms) rather than the last (85 ms: 4.7x the unsaturated error on this seed)."""
+    model = DisturbanceModel(frequencies=(31.0,))
+    half = tone_env(31.0, 0.5, frames=12)
+    reference, limited = episode(LQRPolicy(half, IBE.from_env(half, disturbance=model)), half, 1)
+    assert limited == 0.0
+    env = tone_env(31.0, 1.0, frames=12)
+    rms, _ = episode(LQRPolicy(env, IBE.from_env(env, disturbance=model)), env, 1)
+    assert rms < 2 * reference / 0.5, (rms, reference)

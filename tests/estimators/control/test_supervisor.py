@@ -87,6 +87,25 @@ def test_exposure_error_matches_the_true_exposure_rms(camera):
     assert np.all(np.abs(measured - truth[:len(measured)]) <= np.maximum(1.0, 0.02 * np.asarray(truth)))
 
 
+def test_the_streak_is_told_from_a_blob_of_other_light_even_where_it_passes_it():
+    from estimators.control.supervisor import streak_profile_moments
+
+    x = np.arange(1600, dtype=float)
+    streak = 3000.0 * np.exp(-0.5 * ((x - 700.0) / 15.0) ** 2)  # light 3000 sqrt(2 pi) 15
+    blob = 3000.0 * np.exp(-0.5 * ((x - 1000.0) / 40.0) ** 2)  # 2.7 times the light
+    profile = 100.0 + streak + blob + np.random.default_rng(1).normal(0.0, 5.0, x.size)
+    light = 3000.0 * np.sqrt(2 * np.pi) * 15.0
+    # asked for near the blob (the last frame's streak passed it), the light picks the streak
+    mu, s2, got = streak_profile_moments(profile, 5.0, 45.0, near=1000.0, light=light)
+    assert mu == pytest.approx(700.0, abs=0.2) and np.sqrt(s2) == pytest.approx(15.0, rel=0.03)
+    assert got == pytest.approx(light, rel=0.02)
+    # without the light the nearest run wins: the blob
+    assert streak_profile_moments(profile, 5.0, 45.0, near=1000.0)[0] == pytest.approx(1000.0, abs=1.0)
+    # a lone run is the streak whatever its light (the streak half off the sensor, a brighter world)
+    alone = 100.0 + 2.0 * streak + np.random.default_rng(2).normal(0.0, 5.0, x.size)
+    assert streak_profile_moments(alone, 5.0, 45.0, near=1000.0, light=light / 3)[0] == pytest.approx(700.0, abs=0.2)
+
+
 def test_exposure_error_of_a_frame_without_light_is_none():
     env = gym.make("TipTiltMirror-v0").unwrapped
     cam = env.camera
@@ -98,7 +117,7 @@ def test_exposure_error_of_a_static_spot_is_its_offset():
     env = gym.make("TipTiltMirror-v0").unwrapped
     x = np.arange(1600, dtype=float)[None, :]
     image = 100.0 + 3000.0 * np.exp(-0.5 * ((x - 830.0) / 15.0) ** 2)
-    e, reach, mu = exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0]))
+    e, reach, mu, _ = exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0]))
     assert e == pytest.approx(30.0, abs=0.05) and reach == pytest.approx(30.0, abs=0.5)
     assert mu[0] == pytest.approx(30.0, abs=0.05)
     assert env.reference[0] == 0.0
@@ -111,6 +130,71 @@ def _feed(sup: Supervisor, errors, misfit=1.0, mode=None, start=0):
     for j, e in enumerate(errors, start):
         sup.observe(j, None if e is None else (e, e), misfit, sup.mode if mode is None else mode)
     return sup.mode
+
+
+def test_a_loop_at_or_under_the_open_loops_floor_is_never_stepped_down():
+    sup = _supervisor()
+    _feed(sup, [50.0, 50.0], mode="zero")
+    # worse than the open loop's measured level and misfitting, but no worse than what the
+    # open loop would have shown on the same frames: left alone
+    for j, e in enumerate([90.0, 95.0, 100.0, 120.0, 150.0, 200.0], 2):
+        sup.observe(j, (e, e), 5.0, sup.mode, floor=e / 1.05)
+    assert sup.mode == "full" and sup.summary()["switches"] == []
+    # between floor and worse times the floor: a direct step down (the lower mode measured
+    # better), but no trial, whose transients cost the loop
+    sup = _supervisor()
+    for j, e in enumerate([40.0, 45.0, 50.0, 48.0, 52.0], 0):
+        sup.observe(j, (e, e), 5.0, sup.mode, floor=e / 1.3)
+    assert sup.mode == "full"
+    for j, e in enumerate([40.0, 45.0, 50.0], 5):
+        sup.observe(j, (e, e), 5.0, sup.mode, floor=e / 2.0)  # now twice its floor: tried
+    assert sup.mode == "zero" and sup.reason == "trial down: misfit"
+
+
+def test_an_estimate_that_disagrees_with_the_frame_opens_the_loop_until_it_agrees():
+    sup = _supervisor(hold=2)
+    sup.observe(0, (30.0, 30.0), 1.0, "full", consistent=False)
+    assert sup.mode == "zero" and sup.reason == "danger: the estimate disagrees with the frame"
+    _feed(sup, [30.0, 30.0], start=1)  # consistent unknown (None): held, then tried after the hold
+    assert sup.mode == "reduced" and sup.reason == "trial up"
+    sup = _supervisor(hold=2)
+    sup.observe(0, (30.0, 30.0), 1.0, "full", consistent=False)
+    for j in range(1, 6):  # disagreeing every frame: never tried up
+        sup.observe(j, (30.0, 30.0), 1.0, sup.mode, consistent=False)
+    assert sup.mode == "zero"
+    sup.observe(6, (30.0, 30.0), 1.0, sup.mode, consistent=True)
+    assert sup.mode == "zero"  # the last `trial` frames must all agree
+    sup.observe(7, (30.0, 30.0), 1.0, sup.mode, consistent=True)
+    assert sup.mode == "reduced"
+
+
+def test_a_trial_up_that_is_not_better_than_the_mode_below_nor_under_the_floor_is_given_back():
+    sup = _supervisor(hold=2)
+    sup.observe(0, None, 1.0, "full")  # -> zero
+    _feed(sup, [30.0, 30.0], start=1)
+    assert sup.mode == "reduced"
+    for j in (3, 4):  # 10 % worse than zero's frames, 1.2 times its floor: back to zero
+        sup.observe(j, (33.0, 33.0), 1.0, sup.mode, floor=27.5)
+    assert sup.mode == "zero" and sup.reason.startswith("trial up: reduced")
+    sup = _supervisor(hold=2)
+    sup.observe(0, None, 1.0, "full")
+    _feed(sup, [30.0, 30.0], start=1)
+    for j in (3, 4):  # as much worse, but under its floor: kept
+        sup.observe(j, (33.0, 33.0), 1.0, sup.mode, floor=32.0)
+    assert sup.mode == "reduced" and sup.reason == "trial up: reduced kept"
+
+
+def test_the_floor_bounds_the_open_loop_from_below_on_every_frame():
+    off = blur_env.Vibration(frequencies=tuple(1.02 * f for f in VIB.frequencies), amplitudes=VIB.amplitudes)
+    env = gym.make("TipTiltMirror-v0", disturbance=off)  # tones 2 % off the model: the loop acts, imperfectly
+    zero, _, _ = _episode(ZeroPolicy(env), env, seed=3)
+    sup = make_policy("ekf_lqr_d", env, MODELS["vibration"])
+    _episode(sup, env, seed=3)
+    floors = np.array([h["zero_floor"] for h in sup.history])
+    # the same seed's uncontrolled episode: the floor never above it (the streak's moments
+    # measure within a px or 2 %), and not vacuous either
+    assert np.all(floors <= np.maximum(1.05 * np.asarray(zero[:len(floors)]), np.asarray(zero[:len(floors)]) + 1.5))
+    assert np.mean(floors) > 0.3 * np.mean(zero)
 
 
 def test_a_loop_whose_frames_are_small_is_never_touched():
@@ -222,6 +306,7 @@ def test_an_estimate_beyond_the_room_opens_the_loop_at_that_step():
     ("danger", 1.0, InvalidValueError), ("trial", 0, InvalidValueError), ("hold", 0, InvalidValueError),
     ("memory", 0, InvalidValueError), ("zero_share", 1.5, InvalidValueError), ("gain_scale", 0.0, InvalidValueError),
     ("threshold", float("nan"), InvalidValueError), ("worse", "2", InvalidInputError),
+    ("floor", 0.99, InvalidValueError), ("mismatch", 0.0, InvalidValueError), ("floor", None, InvalidInputError),
 ])
 def test_bad_settings_raise_naming_the_field(field, value, error):
     with pytest.raises(error) as info:
@@ -267,6 +352,24 @@ def test_a_loop_that_amplifies_is_backed_off_within_a_few_frames_and_never_leave
     assert info.value.field == "SupervisorSettings.max_hold"
 
 
+def test_a_loop_on_a_wrong_estimate_under_stray_light_never_leaves():
+    # MBE1 reads the stray light as the spot: unsupervised its first action drives the spot
+    # off the sensor before the next frame; the supervisor sees the estimate disagree with
+    # the first frame and holds the actuator at zero
+    cam = gym.make("TipTiltMirror-v0").unwrapped.camera
+    x = np.arange(cam.shape[1], dtype=float)[None, :]
+    light = Ramp(low=0.0, high=400.0).image(cam.shape) + 3000.0 * np.exp(-0.5 * ((x - 1300.0) / 40.0) ** 2)
+    world = gym.make("TipTiltMirror-v0", disturbance=VIB, camera=dataclasses.replace(cam, stray_light=light))
+    nominal = gym.make("TipTiltMirror-v0", disturbance=VIB)
+    _, left, _ = _episode(make_policy("mbe1_lqr", nominal, MODELS["vibration"]).policy, world, seed=0)
+    assert left
+    sup = make_policy("mbe1_lqr", nominal, MODELS["vibration"])
+    truth, left, _ = _episode(sup, world, seed=0)
+    zero, _, _ = _episode(ZeroPolicy(world), world, seed=0)
+    assert not left and sup.history[0]["reason"] == "danger: the estimate disagrees with the frame"
+    assert np.sqrt(np.mean(np.square(truth[3:]))) <= 1.1 * np.sqrt(np.mean(np.square(zero[3:])))
+
+
 def test_make_policy_supervises_the_estimator_loops():
     env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
     for name in ("ekf_lqr_d", "mbe1_lqr"):
@@ -292,8 +395,15 @@ def test_an_exact_loop_on_the_registered_task_is_not_backed_off_ekf():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("name", ["ibe_lqr_d", "ekf_lqr_d"])
-def test_an_exact_loop_on_the_registered_task_is_never_backed_off(name, seed):
+def test_an_exact_loop_on_the_registered_task_is_never_backed_off_where_it_works(name, seed):
     env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
     sup = make_policy(name, env, MODELS["vibration"])
-    _, left, _ = _episode(sup, env, seed=seed)
-    assert not left and sup.summary()["switches"] == []
+    truth, left, _ = _episode(sup, env, seed=seed)
+    alone, _, _ = _episode(make_policy(name, env, MODELS["vibration"]).policy, env, seed=seed)
+    zero, _, _ = _episode(ZeroPolicy(env), env, seed=seed)
+    rms = {k: float(np.sqrt(np.mean(np.square(v[3:])))) for k, v in (("sup", truth), ("alone", alone), ("zero", zero))}
+    assert not left and rms["sup"] <= 1.1 * rms["alone"]  # never worse than the loop alone
+    if rms["alone"] <= 0.2 * rms["zero"]:  # where the loop works, the supervisor costs nothing
+        assert sup.summary()["switches"] == []
+    else:  # (ekf_lqr_d seed 3 locks at 106 px from a 280 px start; backed off, 75 px)
+        assert rms["sup"] <= max(rms["alone"], 1.1 * rms["zero"])

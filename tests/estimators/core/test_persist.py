@@ -262,6 +262,8 @@ def go_on(path, name: str, axes: int, scenario: str, seed: int, actions, steps: 
 def _loop_split(name, axes, scenario, tmp_path, seed=3):
     N = 400
     steps, k = 6 * N, 3 * N + 7  # saved mid-period, after three frames
+    if scenario == "saturating":  # later in the period, where the anti-windup is recovering a clip
+        k = 3 * N + 110
     expected = run_loop(name, axes, scenario, seed, steps)
     loop, actions = run_loop(name, axes, scenario, seed, steps, until=k)
     path = _saved(loop, tmp_path, f"{name}.npz")
@@ -357,6 +359,21 @@ def test_a_policy_and_its_wrapper_share_their_estimator_after_loading(tmp_path):
     assert np.shares_memory(loaded_wrapper._x, loaded_wrapper._track.x)
     assert loaded_wrapper.env is env and loaded_wrapper.unwrapped is env.unwrapped
     assert type(LQRPolicy.load(_saved(policy, tmp_path, "p.npz"))) is LQRPolicy
+
+
+def test_estimators_and_controllers_check_the_class_they_load(tmp_path):
+    """``Estimator`` and ``Policy`` share one ``save``/``load`` (``persist.Persistent``): each
+    class's ``load`` takes its own kind, a subclass's ``load`` only that subclass, and refuses
+    the other's file naming the field ``class``."""
+    env = gym.make("TipTiltMirror-v0", max_frames=3)
+    est_file, policy_file = _saved(MBE1.from_env(env), tmp_path, "e.npz"), _saved(ZeroPolicy(env), tmp_path, "p.npz")
+    assert type(Estimator.load(est_file)) is MBE1 and type(MBE1.load(est_file)) is MBE1
+    assert type(Policy.load(policy_file)) is ZeroPolicy and type(persist.Persistent.load(policy_file)) is ZeroPolicy
+    for cls, path, held in ((Policy, est_file, "MBE1"), (Estimator, policy_file, "ZeroPolicy"),
+                            (MomentEKF, est_file, "MBE1"), (LQRPolicy, policy_file, "ZeroPolicy")):
+        with pytest.raises(persist.StateFileError) as err:
+            cls.load(path)
+        assert err.value.field == "class" and held in str(err.value) and cls.__qualname__ in str(err.value)
 
 
 # the format -----------------------------------------------------------------------------------

@@ -3,12 +3,20 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import blur_env  # noqa: F401  (registers the envs)
 from blur_env import Vibration
 from blur_env.errors import InvalidValueError
 from estimators import IBE, MomentEKF
-from estimators.core.disturbance_model import MAX_PHASE_CYCLES, DisturbanceModel
+from estimators.core.disturbance_model import (
+    MAX_PHASE_CYCLES,
+    DisturbanceModel,
+    phase_diffusion,
+    phase_lock_update,
+    tone_phases,
+)
 
 TONES = (5.0, 12.0)
 
@@ -17,16 +25,25 @@ def _env(freqs=TONES, frames=30):
     return gym.make("TipTiltMirror-v0", disturbance=Vibration(tuple(freqs), (26.0, 117.0)), max_frames=frames)
 
 
-def _frames(env, count, seed=0):
-    """``count`` frames of an open-loop episode (zero input) and the input of each period."""
+def _frames(env, count, seed=0, us=None):
+    """``count`` frames of an episode under the input ``us`` of each period (None: zero, open
+    loop) and that input."""
     env.reset(seed=seed)
     base = env.unwrapped
+    us = np.zeros((base.timing.frame_steps, base.axes)) if us is None else np.asarray(us, float)
     out = []
     for _ in range(count):
-        for _ in range(base.timing.frame_steps):
-            obs, *_ = env.step(np.zeros(base.axes))
+        for k in range(base.timing.frame_steps):
+            obs, *_ = env.step(us[k] / np.asarray(base.action_scale, float))
         out.append(obs["image"] if isinstance(obs, dict) else obs)
-    return out, np.zeros((base.timing.frame_steps, base.axes))
+    return out, us
+
+
+def _tone_input(env, f=8.0, amplitude=30.0):
+    """A known input over a frame period: a tone of its own (the loop acting), (N, axes)."""
+    base = env.unwrapped
+    t = np.arange(base.timing.frame_steps) * base.timing.tf
+    return np.repeat((amplitude * np.sin(2 * np.pi * f * t))[:, None], base.axes, axis=1)
 
 
 # the model ---------------------------------------------------------------------------------
@@ -99,40 +116,154 @@ def test_retune_is_the_model_made_at_those_frequencies():
         fresh.retune(f)
 
 
-def test_the_jacobian_is_the_derivative_of_the_lifted_transition():
-    env = _env()
-    est = MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03))
-    h = 1e-5
-    for k, (a, i) in enumerate([(0, 0), (0, 1)]):
-        f = np.array([list(TONES)])
-        f[a, i] += h
-        est.retune(f)
-        up = np.array(est.lifted.As)
-        f[a, i] -= 2 * h
-        est.retune(f)
-        down = np.array(est.lifted.As)
-        est.retune([TONES])
-        np.testing.assert_allclose(est._tone_dAs[k], (up - down) / (2 * h), rtol=1e-5, atol=1e-6 * np.abs(up).max())
+# the phase lock's math ----------------------------------------------------------------------
+def test_tone_phases_of_a_phasor():
+    # (I, Q) = A (cos phi, -sin phi) moves by tau dphi (tau = (Q, -I)): a covariance
+    # s^2 tau tau^T is a phase variance s^2
+    A, phi, s = 3.0, 0.7, 0.1
+    d = np.array([[A * np.cos(phi), -A * np.sin(phi), 0.5]])
+    tau = np.array([d[0, 1], -d[0, 0]])
+    P = np.zeros((1, 3, 3))
+    P[0, :2, :2] = s**2 * np.outer(tau, tau)
+    P[0, 2, 2] = 9.0  # another state's variance does not enter
+    got_phi, a2, var = tone_phases(d, P, 1)
+    assert got_phi[0, 0] == pytest.approx(phi) and a2[0, 0] == pytest.approx(A * A)
+    assert var[0, 0] == pytest.approx(s**2)
+    assert np.isinf(tone_phases(np.zeros((1, 2)), np.eye(2)[None], 1)[2][0, 0])  # no amplitude, no phase
 
 
-def test_the_ibe_finds_a_tone_off_its_model_open_loop():
-    # the world's tones 3 % above the model's: from the frames alone (no loop) the IBE's
-    # estimate of the 12 Hz tone lands within 0.05 Hz of it; the 5 Hz one (2 cycles a frame
-    # period: the frames see it at one phase) moves the right way, but overshoots (5.31 Hz
-    # at frame 8 for 5.15: a known limit, docs/estimators.md "Tones that move")
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(1e-4, 1.0), st.floats(1e-4, 4.0), st.floats(0.05, 1.0))
+def test_phase_lock_update_is_a_scalar_kalman_step(dphi, freq_var, phase_var, period):
+    # nu = f_model + dphi / w - f, S = var(f) + phase_var / w^2: f moves by var(f)/S nu and
+    # its variance shrinks by the same factor; a step beyond the gate changes nothing
+    f, fm = np.array([12.0]), np.array([12.01])
+    w = 2 * np.pi * period
+    nu = fm + dphi / w - f
+    S = freq_var + phase_var / w**2
+    new_f, new_var, ok = phase_lock_update(np.array([dphi]), f, fm, np.array([freq_var]), np.array([phase_var]),
+                                           period, 3.0)
+    if abs(nu[0]) <= 3.0 * np.sqrt(S):
+        assert ok[0]
+        np.testing.assert_allclose(new_f, f + freq_var / S * nu, rtol=1e-12)
+        np.testing.assert_allclose(new_var, (1 - freq_var / S) * freq_var, rtol=1e-12)
+        assert 0 <= new_var[0] <= freq_var
+    else:
+        assert not ok[0] and new_f[0] == f[0] and new_var[0] == freq_var
+
+
+def test_phase_lock_reads_a_phase_step_as_its_frequency():
+    # a tone 0.3 Hz above the model turns 2 pi 0.3 Ts further per period: with a wide prior
+    # and a sharp phase one step finds it
+    Ts, df = 0.4, 0.3
+    f, var, ok = phase_lock_update(np.array([2 * np.pi * df * Ts]), np.array([12.0]), np.array([12.0]),
+                                   np.array([0.36**2]), np.array([1e-6]), Ts, 3.0)
+    assert ok[0] and f[0] == pytest.approx(12.3, abs=1e-4) and var[0] < 1e-5
+    assert phase_diffusion(np.array([0.01**2]), Ts)[0] == pytest.approx((2 * np.pi * Ts * 0.01) ** 2)
+
+
+# the estimators' phase lock --------------------------------------------------------------
+def test_open_loop_frames_hold_the_frequencies():
+    # without input a frame cannot tell a tone from its time-reversed reading: the frames of
+    # an open loop leave the frequencies at their prior and add no phase diffusion (the
+    # prior is the rigid model's at the prior frequencies)
     world = np.array(TONES) * 1.03
-    env = _env(world, frames=9)
-    frames, us = _frames(env, 8)
-    est = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03))
+    env = _env(world, frames=6)
+    frames, us = _frames(env, 5)
+    model = DisturbanceModel(frequencies=TONES, frequency_std=0.03)
+    est = IBE.from_env(env, disturbance=model)
+    fixed = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES))
     for Y in frames:
         est.update(Y, us)
-    f = est.tone_frequencies[0]
-    assert abs(f[1] - world[1]) < 0.05
-    assert TONES[0] < f[0] < TONES[0] + 0.5
-    # the model follows the estimate (re-lifted), and the frequencies' covariance shrank
+        fixed.update(Y, us)
+        assert not est._tone_signed
+    np.testing.assert_array_equal(est.tone_frequencies, [TONES])
+    np.testing.assert_array_equal(est.lifted.As, fixed.lifted.As)
+    np.testing.assert_allclose(est.x_next, fixed.x_next, rtol=1e-9, atol=1e-9 * np.abs(fixed.x_next).max())
+
+
+def test_a_frame_under_input_moves_the_frequencies():
+    # the loop acting (a known input over the exposure) and a long leftover streak: the
+    # frame is signed and the phase lock moves the frequencies; the model follows (re-lifted)
+    world = np.array(TONES) * 1.03
+    env = _env(world, frames=6)
+    frames, us = _frames(env, 5, us=_tone_input(_env()))
+    est = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03))
+    signed = []
+    for Y in frames:
+        est.update(Y, us)
+        signed.append(est._tone_signed)
+    assert all(signed)
+    assert not np.array_equal(est.tone_frequencies, [TONES])
+    assert np.all(np.diag(est.tone_frequency_cov) < np.diag(est._tone_var0))
     assert np.max(np.abs(est._tone_lifted - est.tone_frequencies)) * 2 * np.pi * 0.4 <= est.RETUNE_PHASE
-    assert np.all(np.sqrt(np.diag(est.tone_frequency_cov)) < 0.2 * np.array([0.15, 0.36]))
     assert est.model.lifted is est.lifted and np.array_equal(est._F[: est.nx, : est.nx], est.lifted.As)
+
+
+def _tracking_ekf_after_two_frames():
+    """A moment EKF tracking the task's tones (3 % prior) after two open-loop frames, and the
+    period's inputs."""
+    env = _env(frames=3)
+    frames, us = _frames(env, 2)
+    est = MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03))
+    for Y in frames:
+        est.update(Y, us)
+    return est, us
+
+
+def test_predict_adds_phase_diffusion_only_after_a_signed_frame():
+    # a missed frame after an unsigned (open-loop) one: the rigid model's P_next; after a
+    # signed one: plus (2 pi Ts)^2 P_ff along each tone's phase direction tau = (Q, -I)
+    est, us = _tracking_ekf_after_two_frames()
+    assert not est._tone_signed
+    P, Pff = est.P_next.copy(), est.tone_frequency_cov.copy()
+    est.predict(us)
+    As = est.lifted.As
+    expected = As @ P @ As.T + est.Q
+    np.testing.assert_allclose(est.P_next, 0.5 * (expected + expected.T), rtol=1e-10,
+                               atol=1e-10 * np.abs(expected).max())
+    np.testing.assert_allclose(est.tone_frequency_cov, Pff + est._tone_walk, rtol=1e-12)
+    est._tone_signed = True
+    P, Pff = est.P_next.copy(), np.diag(est.tone_frequency_cov)
+    est.predict(us)
+    plain = As @ P @ As.T + est.Q
+    idx = est.disturbance_index
+    d = est.x_next[idx]
+    dP = np.zeros_like(plain)
+    for k in range(len(TONES)):
+        tau = np.array([d[2 * k + 1], -d[2 * k]])
+        rows = idx[[2 * k, 2 * k + 1]]
+        dP[np.ix_(rows, rows)] = np.outer(tau, tau) * (2 * np.pi * 0.4) ** 2 * Pff[k]
+    expected = plain + dP
+    np.testing.assert_allclose(est.P_next, 0.5 * (expected + expected.T), rtol=1e-9,
+                               atol=1e-10 * np.abs(expected).max())
+    np.testing.assert_array_equal(est.ekf.P, est.P_next)  # the filter left at the new prior
+
+
+def test_tone_gain_is_the_mean_cosine_of_the_phase_error():
+    # exp(-var(phi)/2) over the coming period: 1 for a sharp phase and frequency, below 1 and
+    # falling as the frequency's variance grows
+    est, us = _tracking_ekf_after_two_frames()
+    g = est.tone_gain.copy()
+    assert g.shape == (1, 2) and np.all((g > 0) & (g <= 1))
+    est.tone_frequency_cov = 4 * est.tone_frequency_cov
+    est.predict(us)
+    assert np.all(est.tone_gain < g)
+
+
+def test_the_lqr_cancels_each_tone_by_its_gain():
+    # LQRPolicy's feedforward: h^T d with each tone's in-phase state weighted by the
+    # estimator's tone_gain; the plain h^T d for exact frequencies
+    from estimators.control.lqr import LQRPolicy
+
+    env = _env(frames=3)
+    tracked = LQRPolicy(env, MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(
+        frequencies=TONES, frequency_std=0.03)))
+    fixed = LQRPolicy(env, MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(frequencies=TONES)))
+    d = np.array([[2.0, 5.0, -3.0, 7.0]])
+    assert fixed._disturbance_input(d)[0] == 2.0 - 3.0
+    tracked.estimator.tone_gain = np.array([[0.5, 0.25]])
+    assert tracked._disturbance_input(d)[0] == pytest.approx(0.5 * 2.0 - 0.25 * 3.0)
 
 
 def test_take_over_carries_the_frequencies():
@@ -163,30 +294,10 @@ def test_the_wrapper_propagates_with_the_current_frequencies():
     wrapped = FastStateObservation(env, est)
     wrapped.reset(seed=0)
     base = env.unwrapped
-    for _ in range(4 * base.timing.frame_steps // base.control_steps):
-        wrapped.step(np.zeros(base.axes))
+    u = _tone_input(env)  # the loop acting: frames that tell the sign of their motion
+    for k in range(4 * base.timing.frame_steps // base.control_steps):
+        wrapped.step(u[(k * base.control_steps) % len(u)] / np.asarray(base.action_scale, float))
     assert est.frame >= 2 and not np.array_equal(est.tone_frequencies, [TONES])
     prop = wrapped._track.propagation
     assert not np.array_equal(est.lifted.A, nominal)
     np.testing.assert_array_equal(prop.AB, np.hstack([est.lifted.A, est.lifted.B]))
-
-
-def test_predict_adds_the_frequencies_phase_diffusion():
-    # a missed frame: P_next = As P As^T + Q + J P_ff J^T + As C J^T + J C^T As^T, with
-    # J = [dAs/df_k x], and C <- As C + J P_ff, P_ff grows by its random walk
-    env = _env(frames=3)
-    frames, us = _frames(env, 2)
-    est = MomentEKF.from_env(env, order=2, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03))
-    for Y in frames:
-        est.update(Y, us)
-    x, P, C, Pff = est.x_next.copy(), est.P_next.copy(), est._tone_cross.copy(), est.tone_frequency_cov.copy()
-    est.predict(us)
-    As = est.lifted.As
-    J = np.einsum("kij,j->ik", est._tone_dAs, x)
-    AC = As @ C
-    expected = As @ P @ As.T + est.Q + J @ Pff @ J.T + AC @ J.T + J @ AC.T
-    tol = 1e-10 * np.abs(expected).max()
-    np.testing.assert_allclose(est.P_next, 0.5 * (expected + expected.T), rtol=1e-10, atol=tol)
-    np.testing.assert_allclose(est._tone_cross, AC + J @ Pff, rtol=1e-12)
-    assert np.all(np.diag(est.tone_frequency_cov) > np.diag(Pff))
-    np.testing.assert_array_equal(est.ekf.P, est.P_next)  # the filter left at the new prior

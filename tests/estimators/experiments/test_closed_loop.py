@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from estimators.experiments.closed_loop import CONTROLLERS, control_benchmark, control_table, run_loop
+from estimators.experiments.closed_loop import CONTROLLERS, control_benchmark, control_table, make_policy, run_loop
 from estimators.experiments.scenarios import SCENARIOS
 
 SMALL = {"max_frames": 6}
@@ -43,6 +43,14 @@ def test_an_episode_is_deterministic_and_reports_its_parts():
 def test_bad_arguments(bad, match):
     with pytest.raises(ValueError, match=match):
         control_benchmark(env_kwargs=SMALL, **bad)
+
+
+def test_an_unknown_controller_is_refused_naming_the_field():
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match="unknown controller 'pid'") as exc:
+        make_policy("pid", gym.make("TipTiltMirror-v0"))
+    assert exc.value.field == "controllers"
 
 
 @pytest.mark.slow

@@ -17,9 +17,11 @@ from blur_env import BandLimited, Drift, InvalidInputError, InvalidValueError, T
 from estimators import DisturbanceModel, FastStateObservation, MomentEKF
 from estimators.wrappers import registration
 from estimators.wrappers.registration import (
+    ACTION_FRACTION,
     CONTROL_STEPS,
     OBSERVATION_LIMIT,
     STATE_IDS,
+    STATE_REWARD_THRESHOLDS,
     NormalizedStateObservation,
     disturbance_model,
     make_state_env,
@@ -35,7 +37,10 @@ def test_every_task_has_a_state_id_with_its_threshold():
     assert STATE_IDS == NAMES  # the names other tools (Zoo files, scripts) use
     for sid, task in STATE_IDS.items():
         spec = gym.spec(sid)
-        assert spec.reward_threshold == gym.spec(task).reward_threshold == blur_env.REWARD_THRESHOLDS[task]
+        # its own: the oracle acting every 10 fast steps at 0.3 of full scale reaches less than
+        # the task's at the fast rate, and doing nothing never reaches either
+        assert spec.reward_threshold == STATE_REWARD_THRESHOLDS[sid]
+        assert 0 < spec.reward_threshold <= gym.spec(task).reward_threshold == blur_env.REWARD_THRESHOLDS[task]
         assert spec.kwargs == {"task": task} and spec.max_episode_steps is None
     assert state_id("TipTiltMirrorDrift-v0") == "TipTiltMirrorDriftState-v0"
     with pytest.raises(InvalidValueError, match="task must be one of") as info:
@@ -66,7 +71,7 @@ def test_the_state_env_is_the_task_through_the_ekf(sid):
     task = NAMES[sid]
     assert isinstance(base, TipTiltMirrorEnv) and base.control_steps == CONTROL_STEPS
     assert env.spec.id == sid and env.spec.max_episode_steps == base.episode_steps == 80
-    assert env.spec.reward_threshold == gym.spec(task).reward_threshold
+    assert env.spec.reward_threshold == STATE_REWARD_THRESHOLDS[sid]
     assert base.disturbance == blur_env.TASKS[task].get("disturbance")
     fast = env.get_wrapper_attr("estimator")
     assert isinstance(fast, MomentEKF) and fast.disturbance_model == disturbance_model(base.disturbance)
@@ -103,22 +108,18 @@ def test_the_observation_is_the_estimate_in_prior_standard_deviations():
         NormalizedStateObservation(base)
 
 
-def test_the_rewards_and_the_episode_are_the_tasks():
+def test_the_rewards_and_the_episode_are_the_tasks(lockstep):
     """The state id steps the task's env: the same seed and actions, the same rewards bit for bit."""
     env = gym.make("TipTiltMirrorDriftState-v0", max_frames=2)
-    plain = gym.make("TipTiltMirrorDrift-v0", max_frames=2, control_steps=CONTROL_STEPS)
-    np.testing.assert_array_equal(env.unwrapped.action_scale, plain.unwrapped.action_scale)
-    env.reset(seed=5)
-    plain.reset(seed=5)
-    rng = np.random.default_rng(0)
-    done = False
-    while not done:
-        a = rng.uniform(-0.05, 0.05, 1).astype(np.float32)
-        _, r, terminated, truncated, info = env.step(a)
-        _, r0, terminated0, truncated0, info0 = plain.step(a)
+    task = gym.make("TipTiltMirrorDrift-v0", max_frames=2, control_steps=CONTROL_STEPS)
+    # the state id's full scale is ACTION_FRACTION of the task's (its action a is the task's 0.3 a)
+    assert ACTION_FRACTION == 0.3
+    np.testing.assert_allclose(env.unwrapped.action_scale, ACTION_FRACTION * task.unwrapped.action_scale, rtol=1e-15)
+    plain = gym.make("TipTiltMirrorDrift-v0", max_frames=2, control_steps=CONTROL_STEPS,
+                     action_scale=env.unwrapped.action_scale)
+    for (_, r, terminated, truncated, info), (_, r0, terminated0, truncated0, info0) in lockstep(env, plain, seed=5):
         assert (r, terminated, truncated) == (r0, terminated0, truncated0)
         np.testing.assert_array_equal(info["state"], info0["state"])
-        done = terminated or truncated
     assert truncated and info["step"] == 800
 
 
@@ -161,7 +162,7 @@ def test_import_estimators_registers_the_ids_where_gymnasium_is_loaded():
                "    print(gym.spec(sid).reward_threshold)\n")
     first, *thresholds = out.split("\n")[:4]
     assert first == "TipTiltMirrorVibrationState-v0 (6,)"
-    assert [float(v) for v in thresholds] == [blur_env.REWARD_THRESHOLDS[t] for t in NAMES.values()]
+    assert [float(v) for v in thresholds] == [STATE_REWARD_THRESHOLDS[sid] for sid in NAMES]
     # the package alone loads neither gymnasium nor the simulator (blur-env --help), so its
     # ids then come with the module that registers them
     out = _run("import sys\n"
@@ -177,3 +178,39 @@ def test_registering_twice_changes_nothing():
     before = {sid: gym.spec(sid) for sid in STATE_IDS}
     registration.register_state_envs()
     assert {sid: gym.spec(sid) for sid in STATE_IDS} == before
+
+
+def _return(env, policy, seed):
+    """One episode's return and whether it left the sensor (the policy's own wrapper)."""
+    loop = policy.wrap(env) if policy is not None else env
+    if policy is not None:
+        policy.reset()
+    obs, _ = loop.reset(seed=seed)
+    total, done = 0.0, False
+    while not done:
+        action = policy.predict(obs)[0] if policy is not None else np.zeros(1, np.float32)
+        obs, r, terminated, truncated, _ = loop.step(action)
+        total, done = total + r, terminated or truncated
+    return total, terminated
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [*NAMES.values(), *NAMES])
+def test_doing_nothing_misses_every_threshold_and_the_oracle_reaches_it(name):
+    """Seeds apart from the 60 that set the thresholds (docs/task.md): zero action stays below
+    each id's threshold, ``OracleLQR`` on the true state, acting as the id acts, reaches it."""
+    from estimators.control import OracleLQR
+
+    threshold = gym.spec(name).reward_threshold
+    task = NAMES.get(name, name)
+    if name in NAMES:  # the state id's dynamics: every 10 fast steps, 0.3 of full scale
+        scale = ACTION_FRACTION * gym.make(task, max_frames=1).unwrapped.action_scale
+        make = lambda: gym.make(task, control_steps=CONTROL_STEPS, action_scale=scale)  # noqa: E731
+    else:
+        make = lambda: gym.make(task)  # noqa: E731
+    for seed in (70, 71):
+        zero, left = _return(make(), None, seed)
+        assert not left and zero < threshold
+        env = make()
+        oracle, left = _return(env, OracleLQR(env), seed)
+        assert not left and oracle >= threshold > zero

@@ -13,27 +13,16 @@ from estimators import IBE, DisturbanceModel, FastStateObservation, MomentEKF
 @pytest.mark.parametrize("make", [lambda env: IBE.from_env(env),
                                   lambda env: MomentEKF.from_env(env, disturbance=DisturbanceModel(bias=True))],
                          ids=["ibe", "ekf with a bias"])
-def test_held_actions_give_the_estimate_of_stepping_one_by_one(M, make):
+def test_held_actions_give_the_estimate_of_stepping_one_by_one(M, make, lockstep):
     timing = Timing(readout_steps=13, start_step=50)
     fine = gym.make("TipTiltMirror-v0", max_frames=4, timing=timing, disturbance={"kind": "white", "std": 0.5})
     coarse = gym.make("TipTiltMirror-v0", max_frames=4, timing=timing, disturbance={"kind": "white", "std": 0.5},
                       control_steps=M)
     a, b = FastStateObservation(fine, make(fine)), FastStateObservation(coarse, make(coarse))
-    a.reset(seed=3)
-    b.reset(seed=3)
-    rng = np.random.default_rng(0)
-    done = False
-    while not done:
-        action = rng.uniform(-0.05, 0.05, 1).astype(np.float32)
-        for _ in range(M):
-            xa, _, ta, tra, ia = a.step(action)
-            if ta or tra:
-                break
-        xb, _, tb, trb, ib = b.step(action)
+    for (xa, _, _, _, ia), (xb, _, _, _, ib) in lockstep(a, b, seed=3, repeat=M):
         assert ib["step"] == ia["step"]
         xa_flat = np.concatenate([xa["plant"], xa["disturbance"]]) if isinstance(xa, dict) else xa
         xb_flat = np.concatenate([xb["plant"], xb["disturbance"]]) if isinstance(xb, dict) else xb
         np.testing.assert_allclose(xb_flat, xa_flat, rtol=1e-5, atol=1e-6)
         assert ib["estimate_frame"] == ia["estimate_frame"]
-        done = tb or trb
     assert ib["estimate_frame"] == 3
