@@ -560,25 +560,35 @@ def _check_train(args, parser) -> None:
                      "apart from the evaluation seeds")
 
 
+def _start_training(args, parser) -> int | None:
+    """Refuse a missing stable-baselines3 (exit 2), then open ``--out``; the exit status of a
+    failed open, else None."""
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    from blur_env.files import start_results
+
+    try:
+        start_results(args.out)
+    except OSError as exc:
+        return _write_fail("train", repr(args.out), exc)
+    return None
+
+
 def _train(args, parser) -> int:
     _check_train(args, parser)
     if args.seeds is not None:
         return _train_seeds(args, parser)
     _results_dir(parser, args, OUTPUT_NAMES["train"])
     _check_run_dir(parser, args.out)
-    try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    failed = _start_training(args, parser)
+    if failed is not None:
+        return failed
     from blur_env.cli import finish_outputs
-    from blur_env.files import start_results
 
     from .experiments.training import train
 
-    try:
-        start_results(args.out)
-    except OSError as exc:
-        return _write_fail("train", repr(args.out), exc)
     config = train(args.algo, args.steps, args.out, scenario=args.scenario,
                    estimator=args.estimator or DEFAULT_ESTIMATOR, n_envs=args.n_envs,
                    control_steps=args.control_steps or DEFAULT_CONTROL_STEPS, seed=args.seed,
@@ -607,20 +617,15 @@ def _train_seeds(args, parser) -> int:
     seeds = list(range(args.seed, args.seed + args.seeds))
     for s in seeds:
         _check_run_dir(parser, os.path.join(args.out, f"seed-{s}"), f"--out's seed-{s}")
-    try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        parser.error("train needs stable-baselines3: pip install 'blur-env[rl]' (with the CPU build of torch)")
+    failed = _start_training(args, parser)
+    if failed is not None:
+        return failed
     from blur_env.cli import finish_outputs
-    from blur_env.files import atomic_write_text, start_results
+    from blur_env.files import atomic_write_text
 
     from .experiments.figures import have_matplotlib
     from .experiments.training import learning_curve_figure, train_seeds, train_table
 
-    try:
-        start_results(args.out)
-    except OSError as exc:
-        return _write_fail("train", repr(args.out), exc)
     try:
         result = train_seeds(args.algo, args.steps, args.out, seeds=seeds,
                              eval_seeds=DEFAULT_EVAL_SEEDS if args.eval_seeds is None else args.eval_seeds,
