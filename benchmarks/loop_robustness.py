@@ -26,6 +26,22 @@ Scenes (``--scenes``, default all):
 - ``bright+50%``: the spot 1.5 times brighter; ``soft5%``: the mirror 5 % softer;
 - ``step``: the vibration task plus a step of 60 input units (about 135 px at rest) at 4 s.
 
+Harder scenes for the supervisor (``estimators.control.supervisor``) and the camera loop's
+streak measurement, all on the vibration task:
+
+- ``stray_moving10``, ``stray_moving120``: ``stray_moving``'s blob and glow at 10 px a frame
+  (from 150 px left of the rest position: over the streak from frame 15 on) and at 120 px a
+  frame (from 700 px left: across the streak around frame 6, off the sensor by frame 13);
+- ``stray_switch``: a blob of 2000 counts (sigma 30 px) 150 px right of the rest position,
+  on for 6 frames of every 12 from frame 8;
+- ``stray_brighten``: a blob (sigma 40 px) 250 px left of the rest position in a glow,
+  brightening from dark to 3000 counts over the episode;
+- ``stray_on_streak``: a static blob of 600 counts (sigma 25 px) at the rest position,
+  under the streak of a loop that holds the spot there;
+- ``step-90@2s``: a step of -90 input units (about 200 px) at 2 s;
+- ``bias_ramp``: an input bias growing linearly from 0 to 80 units (about 180 px) over the
+  episode.
+
 Usage::
 
     python benchmarks/loop_robustness.py --seeds 6 [--loops ibe_lqr_d,zero] [--scenes ...]
@@ -41,7 +57,9 @@ import argparse
 import copy
 import dataclasses
 import functools
+import importlib
 import json
+import os
 import sys
 from dataclasses import dataclass
 
@@ -50,7 +68,7 @@ import numpy as np
 
 from blur_env import BandLimited, Vibration
 from blur_env.kernel import StrayLight
-from blur_env.stray import Changing, Ramp
+from blur_env.stray import Changing, Linear, Ramp, Switching
 from estimators.control.supervisor import Supervisor
 from estimators.core.disturbance_model import DisturbanceModel
 from estimators.experiments.closed_loop import STEADY_FROM_FRAME, make_policy, run_episode
@@ -84,16 +102,18 @@ class DriftingTone(Vibration):
 
 @dataclass(frozen=True)
 class SteppedVibration(Vibration):
-    """:class:`~blur_env.Vibration` plus a step of ``step`` input units from ``at`` seconds on."""
+    """:class:`~blur_env.Vibration` plus a step of ``step`` input units from ``at`` seconds on
+    and a ramp of ``slope`` input units a second from the start."""
 
     step: float = 60.0
     at: float = 4.0
+    slope: float = 0.0
 
     def sample_many(self, states: list, rngs, steps: int):
         w, new = super().sample_many(states, rngs, steps)
         for n, s in enumerate(states):
             t = (s["k"] + np.arange(steps)) * s["tf"]
-            w[n] += np.where(t >= self.at, self.step, 0.0)[:, None]
+            w[n] += (np.where(t >= self.at, self.step, 0.0) + self.slope * t)[:, None]
         return w, new
 
 
@@ -142,6 +162,33 @@ def scenes() -> dict:
     out["soft5%"] = ({"disturbance": VIB, "plant": dataclasses.replace(plant, A=A)}, VIB_MODEL)
     out["step"] = ({"disturbance": SteppedVibration(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes)},
                    VIB_MODEL)
+    out.update(_hard_scenes(cam, c))
+    return out
+
+
+def _hard_scenes(cam, c: float) -> dict:
+    """The supervisor's harder scenes (module docstring), on the camera ``cam`` whose spot
+    rests at column ``c``."""
+    def blob_in_glow(at: float, peak: float = 1500.0) -> tuple:
+        return (StrayLight(peak=peak, center=(at, 0.0), sigma=40.0), StrayLight(peak=150.0, center=(at, 0.0),
+                                                                                   sigma=400.0))
+
+    def stray(light) -> dict:
+        return {"disturbance": VIB, "camera": dataclasses.replace(cam, stray_light=light)}
+
+    out = {
+        "stray_moving10": (stray(Changing(light=blob_in_glow(c - 150.0), velocity=(10.0, 0.0))), VIB_MODEL),
+        "stray_moving120": (stray(Changing(light=blob_in_glow(c - 700.0), velocity=(120.0, 0.0))), VIB_MODEL),
+        "stray_switch": (stray(Changing(light=StrayLight(peak=2000.0, center=(c + 150.0, 0.0), sigma=30.0),
+                                        profile=Switching(period=12.0, on=6.0, phase=8.0))), VIB_MODEL),
+        "stray_brighten": (stray(Changing(light=blob_in_glow(c - 250.0, 3000.0), profile=Linear(duration=30.0))),
+                           VIB_MODEL),
+        "stray_on_streak": (stray(StrayLight(peak=600.0, center=(c, 0.0), sigma=25.0)), VIB_MODEL),
+    }
+    out["step-90@2s"] = ({"disturbance": SteppedVibration(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes,
+                                                          step=-90.0, at=2.0)}, VIB_MODEL)
+    out["bias_ramp"] = ({"disturbance": SteppedVibration(frequencies=VIB.frequencies, amplitudes=VIB.amplitudes,
+                                                         step=0.0, slope=80.0 / 12.0)}, VIB_MODEL)
     return out
 
 
@@ -194,7 +241,14 @@ def main(argv: list[str] | None = None) -> int:
         loops = ["zero", *loops]
     supervised = args.supervisor == "on"
     tasks = [(lp, sc, s, supervised) for sc in chosen for lp in loops for s in range(args.seeds)]
-    results = run_tasks(episode, tasks, args.jobs)
+    run = episode
+    if __name__ == "__main__" and args.jobs > 1:
+        # the workers import this file as a module (a function of __main__ does not travel)
+        here = os.path.dirname(os.path.abspath(__file__))
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
+        sys.path.insert(0, here)
+        run = importlib.import_module("loop_robustness").episode
+    results = run_tasks(run, tasks, args.jobs)
     table: dict = {}
     for (lp, sc, _seed, _), r in zip(tasks, results):
         table.setdefault(sc, {}).setdefault(lp, []).append(r)

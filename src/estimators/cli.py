@@ -459,10 +459,11 @@ def _analyze(args, parser) -> int:
         parser.error(f"--axis {args.axis}: the world has {axes} axis(es), so --axis must be below {axes}")
     out = _results_dir(parser, args, OUTPUT_NAMES["analyze"])
     import gymnasium as gym
+    import numpy as np
 
     import blur_env  # noqa: F401  (registers the tasks)
 
-    from .control.analysis import analysis_figure, loop_analysis
+    from .control.analysis import analysis_figure, loop_analysis, measured_curve
     from .experiments.closed_loop import make_policy
     from .experiments.scenarios import MODELS, SCENARIOS
 
@@ -479,17 +480,19 @@ def _analyze(args, parser) -> int:
             analyses.append(loop_analysis(env, make_policy(name, env, MODELS[args.scenario]), axis=args.axis))
         except ValueError as exc:
             refused[name] = str(exc)
-    if not analyses:
-        print(f"blur-env analyze: no loop could be analyzed: {refused}", file=sys.stderr)
-        return 1
     model = MODELS[args.scenario]
     tones = tuple(model.frequencies) if model is not None else ()
+    measured = _measure_refused(args, kwargs, refused, tones, measured_curve, make_policy, MODELS[args.scenario])
+    if not analyses and not measured:
+        print(f"blur-env analyze: no loop could be analyzed: {refused}", file=sys.stderr)
+        return 1
     result = {
         "config": {"scenario": args.scenario, "disturbance": repr(SCENARIOS[args.scenario]),
                    "disturbance_model": repr(model), "axis": args.axis, "controllers": list(args.controllers),
                    "seconds": round(time.perf_counter() - t0, 3)},
         "loops": {a.name: a.to_dict() for a in analyses},
         "not_analyzed": refused,
+        "measured": {m.name: m.to_dict() for m in measured},
     }
     report = _report(args)
     print(f"{'loop':15s}{'GM dB':>8s}{'PM deg':>8s}{'delay s':>9s}{'|S| min':>9s}{'|S| max':>9s}  stable, model",
@@ -503,6 +506,12 @@ def _analyze(args, parser) -> int:
         print(f"{a.name:15s}{fmt(m['gain_margin_db'], '.1f'):>8s}{fmt(m['phase_margin_deg'], '.0f'):>8s}"
               f"{fmt(m['delay_margin_s'], '.3f'):>9s}{a.rejection.min():>9.3f}{a.rejection.max():>9.2f}  "
               f"{a.stable}, {'exact' if a.exact else 'linearized'}", file=report)
+    for m in measured:
+        r = m.rejection[np.isfinite(m.rejection)]
+        lo, hi = (f"{r.min():>9.3f}", f"{r.max():>9.2f}") if r.size else (f"{'-':>9s}", f"{'-':>9s}")
+        left = f", left the sensor at {int(np.sum(m.left))} tone(s)" if np.any(m.left) else ""
+        print(f"{m.name:15s}{'-':>8s}{'-':>8s}{'-':>9s}{lo}{hi}  measured in the env at {m.frequencies_hz.size} "
+              f"tones{left} (no linear model)", file=report)
     for name, why in refused.items():
         print(f"{name:15s}not analyzed: {why}", file=report)
     if args.json:
@@ -512,7 +521,25 @@ def _analyze(args, parser) -> int:
     title = f"disturbance rejection at the fast rate, scenario {args.scenario}, axis {args.axis}"
     return _write_results("analyze", args, {"results.json": _json(result) + "\n"},
                           lambda d: [analysis_figure(analyses, os.path.join(d, "analyze.png"), tones_hz=tones,
-                                                     title=title)])
+                                                     title=title, measured=measured,
+                                                     nyquist_hz=0.5 / env.unwrapped.timing.frame_period)])
+
+
+def _measure_refused(args, kwargs, refused: dict, tones: tuple, measured_curve, make_policy, model) -> list:
+    """The loops analyze could not model, measured in the env tone by tone (``--measure K``:
+    ``K`` log-spaced tones from 0.5 to 50 Hz and the scenario's own tones)."""
+    import numpy as np
+
+    if not refused or args.measure == 0:
+        return []
+    freqs = np.unique(np.round(np.concatenate([np.geomspace(0.5, 50.0, args.measure), tones]), 6))
+    measured = []
+    for name in refused:
+        try:
+            measured.append(measured_curve(kwargs, lambda env, n=name: make_policy(n, env, model), freqs, name=name))
+        except ValueError as exc:
+            refused[name] += f"; not measured either: {exc}"
+    return measured
 
 
 # train -------------------------------------------------------------------------------------
@@ -1262,6 +1289,9 @@ def _add_analyze(sub) -> None:
     ana.add_argument("--controllers", type=_names(ANALYZED), default=list(ANALYZED),
                      help=f"comma-separated, of {','.join(ANALYZED)} (default: all)")
     ana.add_argument("--axis", type=_count(0, 1), default=0, help="the axis analyzed, 0 or 1")
+    ana.add_argument("--measure", type=_count(0, 40), default=8, metavar="K",
+                     help="a loop without a linear model is measured in the env instead, at K tones from 0.5 to 50 "
+                          "Hz and the scenario's own (one tone at a time; 0: not measured; default 8)")
     ana.add_argument("--out", default="analyze", metavar="DIR",
                      help="results directory, made with its parents: results.json, the figure and manifest.json; "
                           "'' writes nothing")

@@ -13,7 +13,8 @@ from estimators import cli
 
 def test_analyze_writes_results_figure_and_manifest(tmp_path, capsys):
     out = tmp_path / "an"
-    argv = ["analyze", "--scenario", "vibration", "--controllers", "integrator,ekf_lqr_d", "--out", str(out)]
+    argv = ["analyze", "--scenario", "vibration", "--controllers", "integrator,ekf_lqr_d", "--measure", "2",
+            "--out", str(out)]
     assert cli.main(argv) == 0
     text = capsys.readouterr().out
     assert "integrator" in text and "not analyzed" in text  # the 5 Hz tone: not LTI-analyzable from centroids
@@ -25,6 +26,12 @@ def test_analyze_writes_results_figure_and_manifest(tmp_path, capsys):
     assert loop["nyquist_hz"] == pytest.approx(1.25)
     assert len(loop["frequencies_hz"]) == len(loop["rejection"]) == len(loop["complementary"])
     assert "ekf_lqr_d" in result["not_analyzed"]
+    # ... and measured in the env instead: 0.5 and 50 Hz and the scenario's 5 and 12 Hz tones
+    measured = result["measured"]["ekf_lqr_d"]
+    assert measured["frequencies_hz"] == [0.5, 5.0, 12.0, 50.0]
+    assert all(r is None or r > 0 for r in measured["rejection"])
+    assert measured["rejection"][2] < 0.5  # its own 12 Hz tone: rejected
+    assert "measured in the env" in text
     manifest = read_manifest(str(out))
     assert {f["path"] if isinstance(f, dict) else f for f in manifest["files"]} >= {"results.json", "analyze.png"}
     assert (out / "analyze.png").stat().st_size > 10_000

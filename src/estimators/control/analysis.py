@@ -27,7 +27,9 @@ exact. An estimator whose model the centroid cannot detect (a disturbance model 
 at a multiple of the frame rate: the ``_d`` loops on the vibration task) has no such model and
 is refused (``ValueError``): reading the exposure's path instead
 (``linear_estimator(..., measurement="path")``) gives these loops a linear model, but one the
-env contradicts by 2x to 40x. :func:`measured_rejection` runs the env's closed loop on one tone to check it.
+env contradicts by 2x to 40x. :func:`measured_rejection` runs the env's closed loop on one tone to check it,
+and :func:`measured_curve` tone by tone over a band: what ``blur-env analyze`` reports for the loops it cannot
+model (a :class:`MeasuredRejection`).
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ from .lqr import LQRPolicy, OracleLQR
 from .policy import Policy
 from .supervisor import Supervisor
 
-__all__ = ["LoopAnalysis", "camera_loop", "loop_analysis", "measured_rejection", "periodic_rejection"]
+__all__ = ["LoopAnalysis", "MeasuredRejection", "camera_loop", "loop_analysis", "measured_curve", "measured_rejection",
+           "periodic_rejection"]
 
 _FAST_POINTS = 400  # frequencies of the fast-rate curves (log-spaced)
 _FRAME_POINTS = 300  # of the camera-rate curves
@@ -278,6 +281,38 @@ def loop_analysis(env: gym.Env, controller: Policy, *, axis: int = 0, frequencie
                         T_frame, margins, 0.5 / Ts, float(np.max(np.abs(poles))), exact, note)
 
 
+def _episode_rms(env_kwargs: dict, make_controller, tone: Vibration, frames: int, from_frame: int,
+                 seed: int) -> tuple[float, float]:
+    """RMS output (px) of the closed loop and of no control from ``from_frame`` on, the same
+    seed (the same tone phase and camera noise draws), from the rest state; the closed loop's
+    is inf where its spot left the sensor."""
+    rms = []
+    for controlled in (True, False):
+        env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": tone, "max_frames": frames})
+        policy = make_controller(env) if controlled else ZeroPolicy(env)
+        loop = policy.wrap(env)
+        policy.reset()
+        nx = env.unwrapped.axes * env.unwrapped.n
+        obs, _ = loop.reset(seed=seed, options={"state": np.zeros(nx)})
+        ys, done, left = [], False, False
+        while not done:
+            action, _ = policy.predict(obs)
+            obs, _, term, trunc, info = loop.step(action)
+            ys.append(float(np.sum(np.asarray(info["output"], float) ** 2)))
+            left, done = bool(term), bool(term or trunc)
+        loop.close()
+        start = env.unwrapped.timing.frame_start(from_frame)
+        rms.append(np.inf if left else float(np.sqrt(np.mean(ys[start:]))))
+    return rms[0], rms[1]
+
+
+def _measured_args(frames, from_frame, frequency, amplitude) -> tuple[int, int, float, float]:
+    frames = integer("frames", frames, 2)
+    from_frame = integer("from_frame", from_frame, 0, frames - 1)
+    return frames, from_frame, number("frequency", frequency, positive=True), number("amplitude", amplitude,
+                                                                                      positive=True)
+
+
 def measured_rejection(env_kwargs: dict, make_controller, frequency: float, amplitude: float, *,
                        frames: int = 80, from_frame: int = 40, seed: int = 0) -> float:
     """The env's closed loop on one tone: ``RMS(y closed) / RMS(y open)`` from ``from_frame`` on.
@@ -298,38 +333,99 @@ def measured_rejection(env_kwargs: dict, make_controller, frequency: float, ampl
     Raises:
         ValueError: ``from_frame`` not below ``frames``, or an episode left the sensor.
     """
-    frames = integer("frames", frames, 2)
-    from_frame = integer("from_frame", from_frame, 0, frames - 1)
-    f = number("frequency", frequency, positive=True)
-    a = number("amplitude", amplitude, positive=True)
-    rms = []
-    for controlled in (True, False):
-        env = gym.make("TipTiltMirror-v0", **{**env_kwargs, "disturbance": Vibration(frequencies=(f,), amplitudes=(a,)),
-                                              "max_frames": frames})
-        policy = make_controller(env) if controlled else ZeroPolicy(env)
-        loop = policy.wrap(env)
-        policy.reset()
-        nx = env.unwrapped.axes * env.unwrapped.n
-        obs, _ = loop.reset(seed=seed, options={"state": np.zeros(nx)})
-        ys, done = [], False
-        while not done:
-            action, _ = policy.predict(obs)
-            obs, _, term, trunc, info = loop.step(action)
-            if term:
-                raise ValueError(f"measured_rejection: the spot left the sensor at {f:g} Hz (amplitude {a:g})")
-            ys.append(float(np.sum(np.asarray(info["output"], float) ** 2)))
-            done = trunc
-        loop.close()
-        start = env.unwrapped.timing.frame_start(from_frame)
-        rms.append(np.sqrt(np.mean(ys[start:])))
-    return float(rms[0] / rms[1])
+    frames, from_frame, f, a = _measured_args(frames, from_frame, frequency, amplitude)
+    closed, open_ = _episode_rms(env_kwargs, make_controller, Vibration(frequencies=(f,), amplitudes=(a,)), frames,
+                                 from_frame, seed)
+    if not np.isfinite(closed):
+        raise ValueError(f"measured_rejection: the spot left the sensor at {f:g} Hz (amplitude {a:g})")
+    return float(closed / open_)
 
 
-def analysis_figure(analyses: list[LoopAnalysis], path: str, *, tones_hz: tuple = (), title: str = "") -> str:
+@dataclass(frozen=True, eq=False)
+class MeasuredRejection:
+    """A loop's disturbance rejection measured in the env, tone by tone (:func:`measured_curve`):
+    what a loop without a linear model (a nonlinear estimator whose linearization the frames
+    contradict) is judged by.
+
+    Attributes:
+        name: the controller's name.
+        frequencies_hz: (F,) the tones.
+        rejection: (F,) ``RMS(y closed) / RMS(y open)`` per tone; inf where the spot left the
+            sensor.
+        output_px: the open loop's steady RMS output each tone was scaled to (px).
+        note: how it was measured.
+    """
+
+    name: str
+    frequencies_hz: np.ndarray
+    rejection: np.ndarray
+    output_px: float
+    note: str
+
+    @property
+    def left(self) -> np.ndarray:
+        """(F,) the tones at which the closed loop's spot left the sensor."""
+        return ~np.isfinite(self.rejection)
+
+    def to_dict(self) -> dict:
+        """JSON-ready (a tone the spot left the sensor at is ``null``)."""
+        return {"name": self.name, "frequencies_hz": self.frequencies_hz.tolist(),
+                "rejection": [float(r) if np.isfinite(r) else None for r in self.rejection],
+                "output_px": self.output_px, "note": self.note}
+
+
+def measured_curve(env_kwargs: dict, make_controller, frequencies, *, output_px: float = 10.0, frames: int = 50,
+                   from_frame: int = 25, seed: int = 0, name: str | None = None) -> MeasuredRejection:
+    """The closed loop's rejection measured in the env at each of ``frequencies``
+    (:func:`measured_rejection` per tone). Each tone's amplitude is the one whose steady open-loop
+    output has the RMS ``output_px``: ``a = sqrt(2) output_px / |P(f)|`` with ``P`` the plant from
+    the disturbance input (:func:`~estimators.control.loop_model.disturbance_plant`), so every
+    tone draws a streak of the same size whatever the mirror's resonance does to it.
+
+    Args:
+        env_kwargs: ``gym.make`` arguments of ``TipTiltMirror-v0`` (``disturbance`` and
+            ``max_frames`` are set here).
+        make_controller: ``env -> policy``.
+        frequencies: the tones in Hz (each > 0).
+        output_px: the open loop's RMS output per tone (px, > 0).
+        frames: each episode's length.
+        from_frame: the first frame of the window.
+        seed: the episodes' seed.
+        name: the loop's name (default: the policy's).
+
+    Raises:
+        InvalidValueError: bad ``frequencies``, ``output_px``, ``frames`` or ``from_frame``.
+    """
+    f = np.atleast_1d(np.asarray(frequencies, float))
+    if f.ndim != 1 or f.size == 0 or not np.all(np.isfinite(f) & (f > 0)):
+        raise InvalidValueError(f"frequencies must be one or more finite frequencies > 0 Hz, got {frequencies!r}",
+                                "frequencies")
+    px = number("output_px", output_px, positive=True)
+    env = gym.make("TipTiltMirror-v0", **env_kwargs)
+    P = disturbance_plant(env, 0)
+    gain = np.abs(np.asarray(P(np.exp(2j * np.pi * f * env.unwrapped.timing.tf))).ravel())
+    name = name or getattr(make_controller(env), "name", "loop")
+    env.close()
+    ratios = []
+    for fk, gk in zip(f, gain):
+        frames_, from_, fk, a = _measured_args(frames, from_frame, fk, np.sqrt(2.0) * px / gk)
+        closed, open_ = _episode_rms(env_kwargs, make_controller, Vibration(frequencies=(fk,), amplitudes=(a,)),
+                                     frames_, from_, seed)
+        ratios.append(closed / open_)
+    note = (f"measured in the env: one tone at a time, scaled to {px:g} px RMS open loop, from the rest state, "
+            f"frames {from_frame}-{frames - 1} of {frames}, seed {seed}")
+    return MeasuredRejection(name, f, np.asarray(ratios, float), px, note)
+
+
+def analysis_figure(analyses: list[LoopAnalysis], path: str, *, tones_hz: tuple = (), title: str = "",
+                    measured: tuple = (), nyquist_hz: float | None = None) -> str:
     """The loops' figure at ``path`` (PNG, PDF or SVG by its suffix): the disturbance rejection
     ``|S(f)|`` at the fast rate beside the camera's Nyquist rate (a vertical line) and the
     known tones (dotted), and ``|S|``, ``|T|`` at the camera with each loop's margins in the
-    legend. matplotlib (the ``[plot]`` extra) is imported here.
+    legend; the :class:`MeasuredRejection` of ``measured`` (loops without a linear model) as
+    markers on the rejection panel, a tone the spot left the sensor at drawn at the top edge.
+    matplotlib (the ``[plot]`` extra) is imported here. ``nyquist_hz``: the camera's Nyquist
+    rate (default: the first analysis's).
 
     Returns:
         ``path``.
@@ -359,7 +455,15 @@ def analysis_figure(analyses: list[LoopAnalysis], path: str, *, tones_hz: tuple 
         if a.structure == "camera":
             left.semilogy(a.frame_frequencies_hz, np.maximum(a.S, 1e-3), color=c, label=a.name)
             right.semilogy(a.frame_frequencies_hz, np.maximum(a.T, 1e-3), color=c, label=a.name)
-    nyq = analyses[0].nyquist_hz if analyses else 0.0
+    top_edge = 1e2
+    for i, m in enumerate(measured, start=len(analyses)):
+        r = np.where(np.isfinite(m.rejection), np.maximum(m.rejection, 1e-3), top_edge)
+        top.loglog(m.frequencies_hz, r, color=colors[i % 10], ls="--", marker="o", ms=5,
+                   label=f"{m.name}: measured in the env (no linear model)")
+        if np.any(m.left):
+            top.plot(m.frequencies_hz[m.left], np.full(int(np.sum(m.left)), top_edge), ls="none", marker="x", ms=9,
+                     color=colors[i % 10], label=f"{m.name}: the spot left the sensor")
+    nyq = nyquist_hz if nyquist_hz is not None else (analyses[0].nyquist_hz if analyses else 0.5)
     for ax in (top, left, right):
         ax.axhline(1.0, color="0.5", lw=0.8)
         ax.grid(True, which="both", alpha=0.3)

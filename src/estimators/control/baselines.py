@@ -19,6 +19,7 @@ from blur_env.errors import InvalidValueError
 from blur_env.validation import number
 
 from .policy import Policy
+from .supervisor import StreakTracker
 
 __all__ = ["CentroidPolicy", "IntegratorPolicy", "ZeroPolicy"]
 
@@ -38,11 +39,16 @@ class ZeroPolicy(Policy):
 class CentroidPolicy(Policy):
     """A camera loop: a discrete controller per axis on the frame centroid, updated once per frame.
 
-    On each new frame, ``m = sum eta (Y - b)+ / sum (Y - b)+ - eta0`` (the centroid of the
-    light above the known background ``b``, in px from the rest position) and per axis
-    ``c = Cc xc + Dc m``, ``xc <- Ac xc + Bc m`` (the controller at the frame period, from
-    the centroid to the normalized action); ``c`` is held between frames (and through a
-    frame without light).
+    On each new frame, ``m = sum eta w / sum w - eta0`` (the centroid of the streak's light
+    ``w`` above its flanks, in px from the rest position: the streak as the supervisor
+    finds it, :class:`~estimators.control.supervisor.StreakTracker`, the run of light of the
+    spot's flux near the last frame's streak, so stray light elsewhere on the sensor, a
+    glow, a ramp or a blob, does not pull the centroid) and per axis ``c = Cc xc + Dc m``,
+    ``xc <- Ac xc + Bc m`` (the controller at the frame period, from the centroid to the
+    normalized action); ``c`` is held between frames, and through a frame without light or
+    whose streak cannot be told apart from other light (stray light on it: its centroid
+    would be the blend's; so where stray light stays within a streak's length of the spot
+    for many frames the loop holds its last command over them).
 
     Args:
         env: the env.
@@ -68,24 +74,19 @@ class CentroidPolicy(Policy):
                 f"period), got {controllers!r}", "controllers")
         self.controllers = tuple(controllers)
         self._ss = [tuple(np.asarray(m, float) for m in control.ssdata(c)) for c in controllers]
-        self._center = np.asarray(base.camera.kernel.center, float)[: self.axes]
-        self._background = np.asarray(base.camera.baseline, float)
-        H, W = base.camera.shape
-        self._cols, self._rows = np.arange(W, dtype=float), np.arange(H, dtype=float)
+        self.streak = StreakTracker(env)
         self.reset()
 
     def reset(self) -> None:
         self._xc = [np.zeros(A.shape[0]) for A, *_ in self._ss]
         self.c = np.zeros(self.axes)
+        self.streak.reset()
 
     def centroid(self, image: np.ndarray) -> np.ndarray | None:
-        """The light's centroid minus eta0 (axes,), or None for a frame without light."""
-        w = np.clip(np.asarray(image, float) - self._background, 0.0, None)
-        total = w.sum()
-        if not total > 0:
-            return None
-        eta = [w.sum(axis=0) @ self._cols / total, w.sum(axis=1) @ self._rows / total]
-        return np.array(eta[: self.axes]) - self._center
+        """The streak's centroid minus eta0 (axes,), or None for a frame without light or
+        with an unclear streak (:class:`~estimators.control.supervisor.StreakTracker`)."""
+        got, unclear = self.streak.measure(image)
+        return None if got is None or unclear else np.asarray(got[2], float)
 
     def act(self, obs) -> np.ndarray:
         if obs["new_frame"]:

@@ -9,8 +9,13 @@ of modes, the wrapped loop's own first::
 cancels an estimated disturbance: an LQR on an estimator with a
 :class:`~estimators.DisturbanceModel`) hands it the observation with the disturbance
 states zeroed, so ``u = -K x`` without ``- G w_hat``; ``reduced`` scales its action by
-``gain_scale`` (and keeps the feedforward off); ``zero`` holds the actuator at zero (the
-mirror rings as without control, the reference every loop must beat).
+``gain_scale`` (and keeps the feedforward off); ``zero`` gives the mirror back to no
+control, the reference every loop must beat: it *unwinds* what the loop's own inputs still
+do to the mirror, ``a = -K_u x_u`` (:func:`unwind_gain`: an LQR on the nominal plant's
+response ``x_u`` to the inputs applied so far, below), so the pointing goes to what no
+control shows, ``y -> y_0``, instead of ringing on with what the loop put in (the paper's
+mirror is damped by 0.015; ``unwind=False``: the actuator held at zero), and holds exactly
+zero where the loop's inputs left nothing.
 
 The evidence, once per frame, needs no model: the streak's moments give the pointing
 over the exposure (:func:`exposure_error`),
@@ -23,7 +28,11 @@ background taken robustly from the frame (its median and MAD, then a line throug
 streak's flanks, so read noise, an offset or a ramp of stray light do not bias it; the
 streak is the run of light nearest the last frame's whose light matches the spot's flux
 over an exposure, so a stray blob of other brightness is left out, even where the streak
-passes it). Beside it the wrapped estimator's misfit (IBE: ``chi_square / expected_chi_square``;
+passes it; a glow of stray light under both is taken apart by a grey opening). A streak
+whose light is not the spot's flux (learned from the clear frames, :class:`StreakTracker`:
+stray light on it, or part of it off the sensor) is *unclear*: its error counts for no mode
+and moves neither the flux nor the place the next streak is looked for. Beside it the
+wrapped estimator's misfit (IBE: ``chi_square / expected_chi_square``;
 moment EKF: ``nis / M``; a re-initialization counts as a misfit) says whether the model
 still explains the frames, and the plant alone gives a counterfactual: had the actuator
 been held at zero from the start, the (linear) world would have shown ``y_0 = y - y_u``,
@@ -51,14 +60,24 @@ its frames):
    deviations and ``mismatch`` spot radii from the streak's mean: a loop on a wrong
    estimate drives the spot off the sensor within a frame period): ``zero`` at once, and
    no trial up while the estimate disagreed with any of the last ``trial`` frames; and at
-   every fast step, for a loop on an estimator's state, an estimate whose pointing lies
-   beyond ``danger`` of the room: ``zero`` at that step (a full-scale input moves the spot
-   most of the room within one frame period: the next frame would come too late).
+   every fast step, for a loop on an estimator's state, ``zero`` at that step (a full-scale
+   input moves the spot most of the room within one frame period: the next frame would come
+   too late) where the estimate's pointing lies beyond ``danger`` of the room, or the
+   open-loop pointing it implies, ``C x_hat - y_u``, beyond ``implied`` times the largest
+   reach the open loop showed (on the frames under no input of the loop's) plus
+   ``mismatch`` spot radii, or, until a frame under the loop's own action has confirmed it
+   (clear, agreeing with its estimate, within ``floor`` of the floor) and while its model
+   misfits the latest frame (or it reports no misfit), the loop's own response ``|y_u|``
+   plus that reach exceeds ``danger`` of the room (a first estimate can take the streak the
+   wrong way: a streak reads the same run either way).
 2. ``growth``: the error grew every frame over the last ``growth_frames`` frames, by
    ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged
    against what the loop would have reached had it gone on growing.
 3. ``worse``: the mode's level is large (as in 4) and exceeds ``worse`` times the level a
-   lower mode had in the last ``memory`` frames: down to the best of them.
+   lower mode had in the last ``memory`` frames: down to the best of them. ``drift``: the
+   CUSUM ``S <- max(0, S + ln(e_j / (floor f_j)))`` of the mode's frames against their
+   floors ``f_j`` exceeds ``drift`` (a loop a little worse than the open loop frame after
+   frame): a trial of ``zero``, which it stays in unless the loop was within ``floor`` of it.
 4. ``trial down``: the level is above ``suspect`` spot radii and above ``zero_share`` of the
    open loop's last level while the misfit (mean over ``window`` frames) is above
    ``max_misfit`` (a loop that reports no misfit: above ``blind_suspect`` spot radii):
@@ -69,7 +88,9 @@ its frames):
    ``trial`` frames and kept where its error is at most the lower one's or at most
    ``floor`` times its frames' floors (a loop that the frames cannot tell from no control
    is not worth the transients of its trials); a failed try doubles the hold (up to
-   ``max_hold``).
+   ``max_hold``). No trial up starts while any of the last ``trial`` frames was unclear or
+   the mean misfit of the last ``window`` frames is above ``resume_misfit`` (a model that
+   does not explain the frames gives an estimate no loop should be handed back).
 
 A loop whose model holds (its misfit near 1 and its error below ``suspect``) is never
 touched: the supervisor costs it nothing; leaving ``zero`` resets the wrapped policy's
@@ -82,25 +103,40 @@ from dataclasses import dataclass, fields
 
 import gymnasium as gym
 import numpy as np
+from scipy.linalg import solve_discrete_are
+from scipy.ndimage import grey_opening, median_filter
 
 from blur_env.errors import InvalidInputError, InvalidValueError
 from blur_env.moments import kernel_moment_function
 from blur_env.plant import discretize, stack_axes
 from blur_env.rendering import render
-from blur_env.validation import check_fields, count_rule, real_rule
+from blur_env.validation import check_fields, count_rule, flag, real_rule
 
 from .policy import Policy
 
-__all__ = ["MODES", "Supervisor", "SupervisorSettings", "exposure_error", "streak_profile_moments"]
+__all__ = ["MODES", "StreakTracker", "Supervisor", "SupervisorSettings", "exposure_error", "streak_profile_moments",
+           "unwind_gain"]
 
 #: the ladder, top first (a policy without a disturbance feedforward skips ``no_feedforward``)
 MODES = ("full", "no_feedforward", "reduced", "zero")
 _MAD_TO_STD = 1.4826  # the MAD of a normal sample over its standard deviation
 _BACKGROUND_PASSES = 4  # refits of the profile's background line without the light above it
+#: the width, in streak margins (3 kernel sigmas), of the opening that takes a wide hump of
+#: stray light for background (:func:`streak_profile_moments`): 360 px on the paper's camera,
+#: wider than an open loop's streak
+_OPENING = 8.0
 #: a run of light is taken for the streak only within this factor of the spot's expected
 #: light (a world 50 % brighter or a streak partly off the sensor still passes; a stray blob
 #: of 2.7 times the light does not)
 LIGHT_RATIO = 2.5
+#: a streak whose light is outside this factor of the spot's flux (learned from the clear
+#: frames, the median of the last _FLUX_FRAMES) is unclear: stray light merged with it or
+#: part of it off the sensor (a blob of the streak's light on it doubles it)
+FLUX_BAND = 1.6
+_FLUX_FRAMES = 10
+#: the unwinding LQR's weight of the normalized action against the pointing in units of the
+#: room (:func:`unwind_gain`)
+UNWIND_WEIGHT = 0.2
 
 
 @dataclass(frozen=True)
@@ -133,6 +169,19 @@ class SupervisorSettings:
             same frames (rule 0 of the module docstring; >= 1).
         mismatch: the spot radii by which the estimated pointing may lie beyond the
             frame's streak before the estimate is taken to disagree with the frame (rule 1).
+        unwind: whether the ``zero`` mode takes back what the loop's own inputs still do
+            to the mirror (``a = -K x_u``, the module docstring's unwinding) rather than
+            hold the actuator at zero while the mirror rings on with them.
+        resume_misfit: a trial up needs the mean misfit of the last ``window`` frames at
+            most this (a model that does not explain the frames gives an estimate no loop
+            should be handed back; a loop that reports no misfit is not held by it).
+        implied: at every fast step, an estimate whose implied open-loop pointing
+            ``C x_hat - y_u`` lies beyond this factor of the largest reach the open loop
+            showed on its frames (plus ``mismatch`` spot radii) opens the loop at once
+            (rule 1; >= 1).
+        drift: the CUSUM of ``ln(e_j / (floor f_j))`` over the mode's frames (``f_j`` the
+            open loop's floor) above which the mode is tried against ``zero`` and left unless
+            it was within ``floor`` of it (rule 3b: a slow drift away).
 
     Raises:
         InvalidInputError: a field that is not a number (an integer where one is asked).
@@ -156,6 +205,10 @@ class SupervisorSettings:
     threshold: float = 5.0
     floor: float = 1.1
     mismatch: float = 4.0
+    unwind: bool = True
+    resume_misfit: float = 3.0
+    implied: float = 3.0
+    drift: float = 1.5
 
     def __post_init__(self) -> None:
         positive, share = real_rule(positive=True), real_rule(positive=True, below=1.0)
@@ -164,7 +217,8 @@ class SupervisorSettings:
             "growth_frames": count_rule(1), "suspect": positive, "blind_suspect": positive, "max_misfit": positive,
             "danger": share, "trial": count_rule(1), "hold": count_rule(1), "max_hold": count_rule(1),
             "memory": count_rule(1), "zero_share": share, "gain_scale": share, "threshold": positive,
-            "floor": real_rule(low=1.0), "mismatch": positive,
+            "floor": real_rule(low=1.0), "mismatch": positive, "unwind": flag,
+            "resume_misfit": positive, "implied": real_rule(low=1.0), "drift": positive,
         })
         if self.max_hold < self.hold:
             raise InvalidValueError(f"SupervisorSettings.max_hold must be >= hold ({self.hold}), got {self.max_hold!r}",
@@ -176,7 +230,8 @@ class SupervisorSettings:
 
 
 def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
-                           near: float | None = None, light: float | None = None) -> tuple | None:
+                           near: float | None = None, light: float | None = None, *,
+                           opening: bool = False) -> tuple | None:
     """The light's mean and variance along a 1-D profile, its background removed robustly.
 
     Light is what stands ``threshold`` noise sigmas above a line fitted to the profile's
@@ -202,6 +257,11 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
         margin: the streak window's widening and the flanks' width, in pixels.
         near: where the streak is expected, in pixel coordinates (None: anywhere).
         light: the streak's expected light in counts (None: any).
+        opening: whether a hump of light wider than ``_OPENING`` margins (a glow of stray
+            light) is taken for background before the runs are found (its grey opening):
+            it takes a streak apart from a glow under it, but eats the middle of a streak
+            wider than that (:func:`exposure_error` asks for it only where the plain
+            search finds no run of the spot's light).
 
     Returns:
         ``(mu, s2, light)`` in pixel coordinates, or None when no pixel holds light.
@@ -218,6 +278,17 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
         if not (~above).sum() >= 2 or np.array_equal(dark, ~above):
             break
         dark = ~above
+    excess = p - (coef[0] * xs + coef[1])
+    if opening:
+        # a hump of stray light wider than any streak (a glow) is background too: the
+        # opening (a grey erosion, then a dilation) over _OPENING margins of the residual,
+        # after a short median against the noise's extremes, keeps what is wider than the
+        # window and removes the rest (a streak, a compact blob), so the glow does not join
+        # them into one run (it would also eat the middle of a streak wider than the window)
+        width = min(max(int(_OPENING * margin), 3), L)
+        excess = excess - np.maximum(grey_opening(median_filter(excess, size=min(5, L), mode="nearest"),
+                                                  size=width, mode="nearest"), 0.0)
+        above = excess > threshold * noise
     if not above.any():
         return None
     idx = np.flatnonzero(above)
@@ -226,8 +297,8 @@ def streak_profile_moments(profile: np.ndarray, threshold: float, margin: float,
     starts = np.concatenate([[idx[0]], idx[breaks + 1]])
     ends = np.concatenate([idx[breaks], [idx[-1]]])
     if light is not None and starts.size > 1:
-        excess = np.concatenate([[0.0], np.cumsum(p - (coef[0] * xs + coef[1]))])
-        runs = excess[ends + 1] - excess[starts]
+        cum = np.concatenate([[0.0], np.cumsum(excess)])
+        runs = cum[ends + 1] - cum[starts]
         fits = (runs > light / LIGHT_RATIO) & (runs < light * LIGHT_RATIO)
         if fits.any() and not fits.all():
             starts, ends = starts[fits], ends[fits]
@@ -278,31 +349,138 @@ def exposure_error(image: np.ndarray, center: np.ndarray, reference: np.ndarray,
         threshold: the detection threshold in robust sigmas.
         near: where the streak is expected per axis, px from the centre (None: the light
             with the most counts is the streak).
-        light: the streak's expected light in counts (:func:`streak_profile_moments`).
+        light: the streak's expected light in counts (:func:`streak_profile_moments`);
+            where the run found is not within :data:`FLUX_BAND` of it, the search is made
+            again with the ``opening`` (a glow under the streak), and its run kept where
+            that one is.
 
     Returns:
-        ``(e, reach, mu, spread)`` in px (``mu`` the streak's mean per axis, px from the
-        centre; ``spread`` the path's standard deviation per axis, the square root of
-        ``max(s_a^2 - k_a^2, 0)``), or None for a frame without light.
+        ``(e, reach, mu, spread, light)`` in px (``mu`` the streak's mean per axis, px from
+        the centre; ``spread`` the path's standard deviation per axis, the square root of
+        ``max(s_a^2 - k_a^2, 0)``) and counts (``light`` the streak's light per axis, above
+        its flanks), or None for a frame without light.
     """
     Y = np.asarray(image, float)
     axes = len(center)
-    e2, reach, means, spreads = 0.0, 0.0, np.zeros(axes), np.zeros(axes)
+    e2, reach, means, spreads, lights = 0.0, 0.0, np.zeros(axes), np.zeros(axes), np.zeros(axes)
     for a in range(axes):
         profile = np.nansum(Y, axis=0 if a == 0 else 1)
         margin = 3.0 * float(np.sqrt(kernel_var[a]))
         hint = None if near is None else float(near[a]) + float(center[a])
         got = streak_profile_moments(profile, threshold, margin, hint, light)
+        if light is not None and (got is None or not abs(np.log(max(got[2], 1e-300) / light)) <= np.log(FLUX_BAND)):
+            # not the spot's light: stray light joined to it (a glow under both), or a
+            # streak among humps of light; taken apart by the opening where that finds it
+            apart = streak_profile_moments(profile, threshold, margin, hint, light, opening=True)
+            if apart is not None and abs(np.log(apart[2] / light)) <= np.log(FLUX_BAND):
+                got = apart
         if got is None:
             return None
-        mu, s2, _ = got
+        mu, s2, lights[a] = got
         means[a] = mu - float(center[a])
         offset = means[a] - float(reference[a])
         spread = max(s2 - float(kernel_var[a]), 0.0)
         spreads[a] = np.sqrt(spread)
         e2 += offset * offset + spread
         reach = max(reach, abs(offset) + float(np.sqrt(2.0 * spread)))
-    return float(np.sqrt(e2)), reach, means, spreads
+    return float(np.sqrt(e2)), reach, means, spreads, lights
+
+
+class StreakTracker:
+    """The streak from frame to frame: :func:`exposure_error` near the last clear frame's
+    streak, with the spot's flux learned from the clear frames.
+
+    A frame's streak is *unclear* where its light lies outside :data:`FLUX_BAND` of the
+    flux (stray light merged with it, or part of it off the sensor): it says nothing
+    sure of the pointing, and neither moves the place the next streak is looked for
+    (the last clear streak's; the reference at first and after a frame without light)
+    nor the flux (the median light of the last ``_FLUX_FRAMES`` clear frames, the spot's
+    nominal flux over an exposure at first, so a brighter world is learned).
+
+    Args:
+        env: the env (the camera's kernel and sensor, the reference, the timing).
+        threshold: the detection threshold in robust noise sigmas.
+
+    Attributes:
+        center, reference: the kernel's centre and the reference per axis (px).
+        kernel_var: the kernel's variance per axis as the camera samples it (px^2).
+        light: the spot's nominal light over an exposure (counts).
+        flux: the light learned so far (counts).
+    """
+
+    def __init__(self, env: gym.Env, threshold: float = 5.0):
+        base = env.unwrapped
+        cam = base.camera
+        self.axes, self.threshold = base.axes, float(threshold)
+        H, _ = cam.shape
+        kmom = kernel_moment_function(cam.kernel, cam.mode, "center", 0.0 if H == 1 else None)
+        kvar = [kmom(2, 0) - kmom(1, 0) ** 2, kmom(0, 2) - kmom(0, 1) ** 2]
+        self.kernel_var = np.array(kvar[: self.axes], float)
+        self.center = np.asarray(cam.kernel.center, float)[: self.axes]
+        self.reference = np.broadcast_to(np.asarray(base.reference, float), (self.axes,)).copy()
+        # the streak's light: the spot's flux over an exposure, wherever its path runs
+        E = base.timing.exposure_steps
+        at = np.broadcast_to(np.asarray(cam.kernel.center, float), (E, 2)).copy()
+        at[:, : self.axes] += self.reference
+        self.light = float(np.sum(render(at, cam.kernel, cam.shape, base.timing.tf, mode=cam.mode)))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: the streak looked for at the reference, the nominal flux."""
+        self._near = self.reference.copy()
+        self.flux, self._lights = self.light, []
+
+    def measure(self, image: np.ndarray) -> tuple[tuple | None, bool]:
+        """The frame's :func:`exposure_error` and whether it is unclear (the class docstring).
+
+        Returns:
+            ``(got, unclear)``: ``got`` None for a frame without light (``unclear`` False).
+        """
+        got = exposure_error(image, self.center, self.reference, self.kernel_var, self.threshold, self._near,
+                             self.flux)
+        if got is None:
+            self._near = self.reference.copy()
+            return None, False
+        unclear = not bool(np.all(np.abs(np.log(np.maximum(got[4], 1e-300) / self.flux)) <= np.log(FLUX_BAND)))
+        if not unclear:
+            self._near = got[2]
+            self._lights.append(float(np.mean(got[4])))
+            self.flux = float(np.median(self._lights[-_FLUX_FRAMES:]))
+        return got, unclear
+
+
+def unwind_gain(A: np.ndarray, B: np.ndarray, C: np.ndarray, scale: np.ndarray, room: float) -> np.ndarray:
+    """The gain that takes back a loop's own input response: ``a = -K x_u`` minimizes
+
+        sum_k |C x_u(k)|^2 / room^2 + UNWIND_WEIGHT |a(k)|^2,    x_u(k + 1) = A x_u(k) + B diag(scale) a(k)
+
+    (the discrete LQR, ``K = (R + B_n' P B_n)^-1 B_n' P A`` with ``P`` the Riccati equation's
+    solution, ``B_n = B diag(scale)``, ``R = UNWIND_WEIGHT I``). ``x_u`` is the nominal plant's
+    response to the inputs applied so far, so in a world near the nominal plant the pointing
+    goes to what no control shows, ``y -> y_0``, instead of ringing on with what the loop put
+    into the mirror (the paper's mirror is damped by 0.015: a ring the loop pumped up
+    outlasts the episode). On the paper's mirror it takes back a 500 px offset within about
+    80 ms at up to 0.9 of full scale.
+
+    Args:
+        A: the nominal plant's state matrix at the fast rate (all axes stacked).
+        B: its input matrix.
+        C: its output matrix.
+        scale: the action scale per axis (input per unit action).
+        room: the room from the reference to the sensor's edge (px).
+
+    Returns:
+        ``K`` (axes, states); zeros where the Riccati equation has no stabilizing solution
+        (a plant the unwinding cannot steer: the mode then holds the actuator at zero).
+    """
+    Bn = np.asarray(B, float) * np.asarray(scale, float)[None, :]
+    Q = np.asarray(C, float).T @ np.asarray(C, float) / room**2
+    R = UNWIND_WEIGHT * np.eye(Bn.shape[1])
+    try:
+        P = solve_discrete_are(np.asarray(A, float), Bn, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return np.zeros((Bn.shape[1], Bn.shape[0]))
+    return np.linalg.solve(R + Bn.T @ P @ Bn, Bn.T @ P @ np.asarray(A, float))
 
 
 class _FrameTap(gym.Wrapper):
@@ -394,24 +572,19 @@ class Supervisor(Policy):
         cam = base.camera
         self.axes = base.axes
         H, W = cam.shape
-        kmom = kernel_moment_function(cam.kernel, cam.mode, "center", 0.0 if H == 1 else None)
-        kvar = [kmom(2, 0) - kmom(1, 0) ** 2, kmom(0, 2) - kmom(0, 1) ** 2]
-        self._kernel_var = np.array(kvar[: self.axes], float)
-        self._center = np.asarray(cam.kernel.center, float)[: self.axes]
-        self._reference = np.broadcast_to(np.asarray(base.reference, float), (self.axes,)).copy()
+        self.streak = StreakTracker(env, settings.threshold)
+        self._center, self._reference = self.streak.center, self.streak.reference
         edges = np.array([W - 1.0, H - 1.0])[: self.axes]
         target = self._center + self._reference
         self._room = float(np.min(np.minimum(target, edges - target)))
         self._radius = float(base.reward_scale)
         self._timing = base.timing
-        # the streak's light: the spot's flux over an exposure, wherever its path runs
-        E = base.timing.exposure_steps
-        at = np.broadcast_to(np.asarray(cam.kernel.center, float), (E, 2)).copy()
-        at[:, : self.axes] += self._reference
-        self._light = float(np.sum(render(at, cam.kernel, cam.shape, base.timing.tf, mode=cam.mode)))
         # the nominal plant at the fast rate: the response to the inputs applied so far
         plant = stack_axes([discretize(p, base.timing.tf) for p in base.plants])
         self._plant = tuple(np.asarray(m, float) for m in (plant.A, plant.B, plant.C, plant.D))
+        # the zero mode's unwinding gain on the loop's own input response x_u
+        scale = np.broadcast_to(np.asarray(base.action_scale, float), (self.axes,))
+        self._unwind_gain = unwind_gain(*self._plant[:3], scale, self._room)
         # the estimated pointing C x_hat of a loop on an estimator's state (its observation)
         self._C = None if est is None else self._plant[2]
         self._n_actions = self.axes
@@ -441,20 +614,41 @@ class Supervisor(Policy):
         if applied != self._applied:
             self._applied, self._changed_at = applied, self._next_step
         if mode == "zero":
-            return np.zeros(self._n_actions)
-        if self._C is not None and self._estimate_away(obs):
+            return self._unwinding()
+        away = None if self._C is None else self._estimate_away(obs)
+        if not away and not self._confirmed and self._open > 0 and self._unsure():
+            # until a frame under the loop's own action has shown it right, a loop whose
+            # model misfits the frames (or reports no misfit) may not put into the mirror
+            # more than the room the open loop leaves (a first estimate can have the streak's
+            # direction wrong: a streak reads the same either way)
+            push = float(np.max(np.abs(self._plant[2] @ self._xu)))
+            if self._open + push > self.settings.danger * self._room:
+                away = "a loop not yet confirmed by a frame could push the spot off"
+        if away:
             # the loop would act on an estimate that puts the spot beyond what the frames
             # allow: open it now, not a frame period later (a full-scale input moves the spot
             # most of the room within one)
-            self._go("zero", "danger: the estimate leaves the room", self._frames_seen - 1)
+            self._go("zero", f"danger: {away}", self._frames_seen - 1)
             self._hold = self.settings.hold
             self._trial = None
             self._applied, self._changed_at = "zero", self._next_step
-            return np.zeros(self._n_actions)
+            return self._unwinding()
         if mode != "full" and isinstance(obs, dict) and "no_feedforward" in self.ladder:
             obs = {**obs, "disturbance": np.zeros_like(np.asarray(obs["disturbance"]))}
         u = np.asarray(self.policy.act(obs), float)
         return u * self.settings.gain_scale if mode == "reduced" else u
+
+    def _unwinding(self) -> np.ndarray:
+        """The ``zero`` mode's action: ``a = -K x_u`` within full scale (:func:`unwind_gain`),
+        exactly zero where the loop's inputs left nothing (``x_u = 0``) or ``unwind`` is off."""
+        if not self.settings.unwind or not np.any(self._xu):
+            return np.zeros(self._n_actions)
+        return np.clip(-(self._unwind_gain @ self._xu), -1.0, 1.0)
+
+    def _unsure(self) -> bool:
+        """Whether the latest frame's misfit is unknown or above ``max_misfit``."""
+        last = self._misfits[-1] if self._misfits else None
+        return last is None or not last <= self.settings.max_misfit
 
     def _pointing(self, obs) -> np.ndarray | None:
         """The estimated pointing ``C x_hat`` per axis (px) of an estimator loop's observation
@@ -462,10 +656,40 @@ class Supervisor(Policy):
         x = np.asarray(obs["plant"] if isinstance(obs, dict) else obs, float)
         return self._C @ x if x.shape == (self._C.shape[1],) else None
 
-    def _estimate_away(self, obs) -> bool:
-        """Whether the estimated pointing ``C x_hat`` is beyond ``danger`` of the room."""
+    def _estimate_away(self, obs) -> str | None:
+        """Why the estimate the loop acts on is beyond what the frames allow, or None: its
+        pointing ``C x_hat`` beyond ``danger`` of the room, or the open-loop pointing it
+        implies, ``C x_hat - y_u`` (the loop's own part taken off), beyond ``implied`` times
+        the largest reach the open loop showed on its frames (:meth:`_open_reach`) plus
+        ``mismatch`` spot radii (a loop on such an estimate pumps
+        the mirror)."""
         y = self._pointing(obs)
-        return y is not None and bool(np.max(np.abs(y - self._reference)) > self.settings.danger * self._room)
+        if y is None:
+            return None
+        s = self.settings
+        if np.max(np.abs(y - self._reference)) > s.danger * self._room:
+            return "the estimate leaves the room"
+        if self._open > 0:
+            implied = y - (self._plant[2] @ self._xu)[: self.axes] - self._reference
+            if np.max(np.abs(implied)) > s.implied * self._open + s.mismatch * self._radius:
+                return "the estimate implies a pointing no control showed"
+        return None
+
+    def _open_reach(self, j: int, got) -> float | None:
+        """How far the open loop's pointing reached over frame ``j``'s exposure, where the
+        frame shows the open loop (the loop's own response ``y_u`` within a spot radius over
+        the exposure): ``max_a |mu_a - mean(y_u,a) - r_a| + sqrt 2 (s_a + std(y_u,a))`` (an
+        upper bound: its mean exactly, its spread at most the streak's plus the loop's; a
+        tone's peak is sqrt 2 of its RMS). None: not such a frame, or the exposure's inputs
+        not all known."""
+        k0, E = self._timing.frame_start(j), self._timing.exposure_steps
+        if len(self._forced) < k0 + E:
+            return None
+        yu = np.array(self._forced[k0:k0 + E])[:, : self.axes]
+        if not np.max(np.abs(yu)) <= self._radius:
+            return None
+        offset = np.abs(got[2] - yu.mean(axis=0) - self._reference)
+        return float(np.max(offset + np.sqrt(2.0) * (got[3] + yu.std(axis=0))))
 
     def _agrees(self, obs, got) -> bool | None:
         """Whether the estimate the loop is about to act on agrees with the frame: per axis
@@ -525,12 +749,16 @@ class Supervisor(Policy):
         self._hold = self.settings.hold
         self._pending = None
         self._frames_seen = 0
-        self._near = self._reference.copy()
+        self.streak.reset()
         self._next_step = 0
         self._xu = np.zeros(self._plant[0].shape[0])
         self._forced: list[np.ndarray] = []
         self._floors: dict[int, float] = {}
         self._consistent: list[bool | None] = []
+        self._unclear: list[bool] = []
+        self._open = 0.0  # the largest reach the open loop showed (_open_reach)
+        self._confirmed = False  # whether a frame under the loop's action has shown it right
+        self._cusum, self._trial_factor = 0.0, self.settings.worse  # _drifts; the trial's judgment
         self._acted = False
         self._applied, self._changed_at = "zero", 0
 
@@ -539,6 +767,8 @@ class Supervisor(Policy):
             return
         if self.mode == "zero":
             self.policy.reset()  # leaving the open loop: the policy's memory of it is stale
+            self._confirmed = False  # and what it will do is to be shown again
+        self._cusum = 0.0
         self.mode, self.reason = mode, reason
         self._entered[mode] = j + 1
 
@@ -555,17 +785,24 @@ class Supervisor(Policy):
     def _on_frame(self, j: int, image: np.ndarray, obs=None) -> None:
         s = self.settings
         self._frames_seen = j + 1
-        got = exposure_error(image, self._center, self._reference, self._kernel_var, s.threshold, self._near,
-                             self._light)
-        # the next frame's streak is looked for near this one's (the reference at first)
-        self._near = self._reference.copy() if got is None else got[2]
-        floor = None if got is None else self._zero_floor(j, got)
-        self.observe(j, got, _misfit(self.estimator), self._applied,
-                     clean=self._changed_at <= self._timing.frame_start(j), floor=floor,
-                     consistent=None if got is None else self._agrees(obs, got))
+        got, unclear = self.streak.measure(image)
+        reach = None if got is None or unclear else self._open_reach(j, got)
+        if reach is not None:
+            self._open = max(self._open, reach)
+        floor = None if got is None or unclear else self._zero_floor(j, got)
+        clean = self._changed_at <= self._timing.frame_start(j)
+        consistent = None if got is None else self._agrees(obs, got)
+        if (floor is not None and clean and self._applied != "zero" and reach is None and consistent is not False
+                and got[0] <= s.floor * floor):
+            # a clear frame under the loop's own action (its response beyond a spot radius)
+            # that agrees with its estimate and is no worse than the open loop's floor
+            self._confirmed = True
+        self.observe(j, got, _misfit(self.estimator), self._applied, clean=clean, floor=floor,
+                     consistent=consistent, unclear=unclear)
 
     def observe(self, frame: int, measured: tuple[float, float] | None, misfit: float | None, mode: str, *,
-                clean: bool = True, floor: float | None = None, consistent: bool | None = None) -> str:
+                clean: bool = True, floor: float | None = None, consistent: bool | None = None,
+                unclear: bool = False) -> str:
         """Take one frame's evidence and decide the mode (the rules of the module docstring).
 
         :meth:`act` calls it on each frame the env delivers, with :func:`exposure_error` of
@@ -584,6 +821,10 @@ class Supervisor(Policy):
                 None: unknown).
             consistent: whether the estimate the loop acts on agrees with the frame
                 (:meth:`_agrees`; None: not asked).
+            unclear: whether the streak could not be told apart from other light (its light
+                not the spot's): its error is attributed to no mode, and no trial up starts
+                while any of the last ``trial`` frames was unclear (rule 1's danger still
+                holds).
 
         Returns:
             The mode in force from now on.
@@ -595,13 +836,15 @@ class Supervisor(Policy):
             raise InvalidValueError(f"mode must be one of {self.ladder}, got {mode!r}", "mode")
         self._misfits.append(misfit)
         e = None if measured is None else float(measured[0])
-        if e is not None and clean:
+        self._unclear.append(bool(unclear))
+        if e is not None and clean and not unclear:
             self._records[mode].append((frame, e))
         if floor is not None:
             self._floors[frame] = float(floor)
-        self._decide(frame, measured, mode if clean else None, consistent)
+        self._decide(frame, measured, mode if clean and not unclear else None, consistent)
         self.history.append({"frame": frame, "error_px": e, "misfit": misfit, "mode": self.mode,
-                             "reason": self.reason, "zero_floor": floor, "consistent": consistent})
+                             "reason": self.reason, "zero_floor": floor, "consistent": consistent,
+                             "unclear": bool(unclear)})
         return self.mode
 
     def _decide(self, j: int, got, measured: str | None, consistent: bool | None = None) -> None:
@@ -621,8 +864,10 @@ class Supervisor(Policy):
         if self.mode != "zero" and measured == self.mode and self._step_down(j, rung):
             return
         agreed = self._consistent[-s.trial:]
-        if rung > 0 and j + 1 - self._entered[self.mode] >= self._hold and False not in agreed:
-            # (an estimate that disagreed with any of the last ``trial`` frames is not tried)
+        if (rung > 0 and j + 1 - self._entered[self.mode] >= self._hold and False not in agreed
+                and not any(self._unclear[-s.trial:]) and self._misfit_high(s.resume_misfit) is not True):
+            # (an estimate that disagreed with any of the last ``trial`` frames is not tried,
+            # nor one the frames cannot judge, nor one whose model misfits them)
             before = [e for _, e in self._records[self.mode]][-self.settings.window:]
             self._start_trial(self.ladder[rung - 1], "trial up", float(np.median(before)) if before else np.inf, j)
 
@@ -662,6 +907,14 @@ class Supervisor(Policy):
 
     def _step_down(self, j: int, rung: int) -> bool:
         s = self.settings
+        if self._drifts(j) and j - self._vetted >= s.memory:
+            # the loop's frames have stayed above the open loop's floor, frame after frame:
+            # against the open loop, kept down unless the loop was within ``floor`` of it
+            recent = [e for f, e in self._records[self.mode] if f >= self._entered[self.mode]][-s.window:]
+            if self._large(float(np.sqrt(np.mean(np.square(recent))))):
+                self._start_trial("zero", "trial down: drift", float(np.sqrt(np.mean(np.square(recent)))), j,
+                                  s.floor)
+                return True
         if not self._above_floor(s.floor):
             # the frames bound what the open loop would have shown over them from below:
             # a loop at or under that floor is not worse than it, whatever the noise
@@ -693,18 +946,30 @@ class Supervisor(Policy):
             return True
         return False
 
-    def _start_trial(self, target: str, reason: str, source_level: float, j: int) -> None:
+    def _drifts(self, j: int) -> bool:
+        """The CUSUM of the mode's frames against the open loop's floor: on each of its clean
+        frames ``S <- max(0, S + ln(e_j / (floor f_j)))`` (``f_j`` the frame's floor), True
+        once ``S`` exceeds ``drift`` (a loop a little worse than the open loop each frame, as
+        a slow drift away, adds up where no single frame shows it)."""
+        f, recs = self._floors.get(j), self._records[self.mode]
+        if f is not None and f > 0 and recs and recs[-1][0] == j:
+            self._cusum = max(0.0, self._cusum + float(np.log(max(recs[-1][1], 1e-12) / (self.settings.floor * f))))
+        return self._cusum > self.settings.drift
+
+    def _start_trial(self, target: str, reason: str, source_level: float, j: int, factor: float | None = None) -> None:
         self._trial = (self.mode, target, j + 1, source_level)
+        self._trial_factor = self.settings.worse if factor is None else factor
         self._go(target, reason, j)
 
-    def _misfit_high(self) -> bool | None:
-        """Whether the mean misfit of the last ``window`` frames is above ``max_misfit``
-        (None: the loop reports none, the error alone decides, at ``blind_suspect``)."""
+    def _misfit_high(self, limit: float | None = None) -> bool | None:
+        """Whether the mean misfit of the last ``window`` frames is above ``limit`` (default
+        ``max_misfit``; None: the loop reports none, the error alone decides, at
+        ``blind_suspect``)."""
         recent = self._misfits[-self.settings.window:]
         known = [m for m in recent if m is not None]
         if not known:
             return None
-        return float(np.mean(np.minimum(known, 1e6))) > self.settings.max_misfit
+        return float(np.mean(np.minimum(known, 1e6))) > (self.settings.max_misfit if limit is None else limit)
 
     def _judge_trial(self, j: int) -> None:
         s = self.settings
@@ -716,7 +981,7 @@ class Supervisor(Policy):
         trial_level = float(np.exp(np.mean(np.log(np.maximum(vals, 1e-9)))))
         down = self.ladder.index(target) > self.ladder.index(source)
         if down:
-            if source_level > s.worse * trial_level:
+            if source_level > self._trial_factor * trial_level:
                 self.reason = f"trial down: {source} {source_level:.3g} px against {trial_level:.3g}"
             else:
                 self._vetted = j

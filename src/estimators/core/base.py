@@ -1157,13 +1157,25 @@ class Estimator(Persistent):
         if f.shape != shape or not np.all(np.isfinite(f)) or np.any(f <= 0):
             raise InvalidValueError(f"retune: frequencies must be {shape} finite numbers > 0 Hz, got {frequencies!r}",
                                     "frequencies")
-        model = self.disturbance_model
-        self.plants = [model.augment(p, f[a]) for a, p in enumerate(self._plain_plants)]
-        self._discrete = [discretize(p, self.timing.tf) for p in self.plants]
-        # not cached: an estimate's frequencies are its own (they would evict shared lifts)
-        self.lifted = lift(self._discrete, self.timing, self.axes, cache=False)
+        self.plants, self._discrete, self.lifted = self._lifted_at(f)
         self._tone_lifted = f.copy()
         self._relifted()
+
+    def _lifted_at(self, f: np.ndarray) -> tuple[list, list, Lifted]:
+        """The augmented plants, their discretization and the lifting with the tones at ``f``
+        (Hz, (axes, tones)), the estimator left as it is (:meth:`retune`; a search over
+        frequencies fits at several)."""
+        model = self.disturbance_model
+        plants = [model.augment(p, f[a]) for a, p in enumerate(self._plain_plants)]
+        discrete = [discretize(p, self.timing.tf) for p in plants]
+        # not cached: an estimate's frequencies are its own (they would evict shared lifts)
+        return plants, discrete, lift(discrete, self.timing, self.axes, cache=False)
+
+    def _locks_phase(self) -> bool:
+        """Whether a frame's correction moves the frequencies through the phase lock (the
+        section's comment); a subclass that finds them otherwise (the IBE's profile search
+        over its window) says False, and the lock only re-lifts where they moved."""
+        return True
 
     def _relifted(self) -> None:
         """The lifted model changed (:meth:`retune`): a subclass re-makes what it built on it."""
@@ -1198,7 +1210,7 @@ class Estimator(Persistent):
             self.tone_frequencies = self._tone_f0.copy()
             self.tone_frequency_cov = self._tone_var0.copy()
         self._tone_signed = P_post is not None and self._signed_frame(us)
-        if not start and P is not None and self._tone_signed:
+        if not start and P is not None and self._tone_signed and self._locks_phase():
             dphi, var = self._even_phase_step(P, P_post)
             Ts = self.timing.tf * self.timing.frame_steps
             f, Pff, _ = phase_lock_update(dphi, self.tone_frequencies.reshape(-1), self._tone_lifted.reshape(-1),

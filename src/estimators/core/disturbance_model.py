@@ -48,7 +48,14 @@ _MAX_TONES = 16
 #: frequencies the right way once the loop acts (12.0 -> 12.35 Hz over an episode for a
 #: world at 12.36), but too slowly: on tones 2-3 % off it is no better than the fixed model
 #: (12 Hz +3 %: 68-100 px against 67-90; 5 Hz +2 %: 29-102 against 48-57), both about 1-2x
-#: no control (docs/estimators.md, "Tones that move").
+#: no control (docs/estimators.md, "Tones that move"). Traced per frame
+#: (tests/estimators/control/off_tone_table.py ``--trace``), the one-frame IBE fit does not
+#: correct a tone's phase at all: a 12 Hz phase error from the start-up stays (-1.39 rad over
+#: 10 frames, the world's 12 Hz at the model's) and one from a 3 % frequency error walks 0.9 rad per frame,
+#: so the lock reads wrapped corrections and moves the frequencies the wrong way (12 -> 11.84
+#: Hz for a world at 12.36). The frames hold the phases (``--information``: 3 frames bound
+#: them to 0.01-0.17 rad under full cancellation, one frame not at all), so the default stays
+#: fixed until a fit over several frames tracks them (docs/control.md, "Tones off the model").
 DEFAULT_FREQUENCY_STD = None
 #: The default random walk of each tone's frequency, as a fraction of it per square root of
 #: a second: 0.02 %/sqrt(s), about 0.07 % over a 12 s episode at one sigma (the setting the
@@ -287,3 +294,4 @@ def phase_diffusion(freq_var: np.ndarray, horizon) -> np.ndarray:
     uncertainty: ``(2 pi horizon)^2 var(f)`` (broadcast)."""
     w = 2.0 * np.pi * np.asarray(horizon, float)
     return w * w * freq_var
+

@@ -234,4 +234,11 @@ def control_table(result: dict) -> str:
             steady = "-" if r["rms_px_steady"] is None else f"{r['rms_px_steady']:.2f}"
             lines.append(f"{sc:14s}{c:12s}{r['rms_px']:>10.2f}{r['rms_px_std']:>9.2f}{steady:>10s}"
                          f"{r['effort']:>9.3f}{r['left_sensor']:>6d}")
+    for sc, rows in result["scenarios"].items():
+        # a disturbance that carries the uncontrolled spot off the sensor does not fit this
+        # world (a registered scenario on a smaller sensor): say so, or every loop looks broken
+        zero = rows.get("zero")
+        if zero is not None and zero["left_sensor"]:
+            lines.append(f"warning: with no control the spot left the sensor in {sc!r} on {zero['left_sensor']} of "
+                         f"{zero['seeds']} seeds: this scenario's disturbance does not fit this world's sensor")
     return "\n".join(lines)

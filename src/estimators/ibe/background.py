@@ -35,10 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage, stats
+from scipy.linalg.lapack import dpbtrf, dpbtrs, dtrtri
 
 __all__ = [
-    "LightChange", "LightForecast", "SplineBackground", "bspline_basis", "light_change", "light_shift",
-    "predict_light", "robust_baseline",
+    "BlockCholesky", "BlockTridiagonal", "LightChange", "LightForecast", "SplineBackground", "block_size",
+    "bspline_basis", "light_change", "light_shift", "predict_light", "robust_baseline",
 ]
 
 
@@ -70,6 +71,251 @@ def _second_difference(n: int) -> np.ndarray:
         return np.zeros((n, n))
     D = np.diff(np.eye(n), n=2, axis=0)
     return D.T @ D
+
+
+#: The number of blocks :func:`block_size` aims at: a handful of dense block operations (each
+#: a BLAS call on an s x s block) cost less than one dense solve of the whole system, and
+#: fewer, larger blocks keep the Python overhead of the block recurrences small.
+BLOCKS = 8
+#: The largest matrix :func:`block_size` keeps as one block.
+ONE_BLOCK = 160
+
+
+def block_size(n: int, band: int) -> int:
+    """The block size of a symmetric (n, n) matrix whose nonzeros lie within ``band`` of the
+    diagonal: at least ``band`` (then the matrix is block tridiagonal), and about
+    ``n / BLOCKS``; the whole matrix, one block, up to ``ONE_BLOCK`` (a dense factorization
+    of so few unknowns costs less than the block recurrences' calls)."""
+    if n <= ONE_BLOCK:
+        return max(int(n), 1)
+    return max(int(band), -(-int(n) // BLOCKS), 1)
+
+
+@dataclass(frozen=True, eq=False)
+class BlockTridiagonal:
+    """A symmetric (n, n) matrix held as its block-tridiagonal part: with blocks of ``s``
+    (``m = ceil(n / s)`` of them, the last padded beyond n), the diagonal blocks ``diag``
+    (m, s, s) and those above them ``upper`` (m - 1, s, s), ``upper[i] = A[block i, block
+    i + 1]`` (those below are their transposes). A matrix whose nonzeros lie within s of the
+    diagonal (a spline's Gram, its roughness prior) is exactly this; its inverse has more,
+    and :meth:`BlockCholesky.selected_inverse` gives the inverse's entries in this pattern.
+
+    Attributes:
+        diag: (m, s, s); upper: (m - 1, s, s); n: the matrix's size (``m s - n`` padding).
+        band: the half bandwidth of its nonzeros, at most s (None: s): its factor's.
+    """
+
+    diag: np.ndarray
+    upper: np.ndarray
+    n: int
+    band: int | None = None
+
+    @property
+    def s(self) -> int:
+        """The block size."""
+        return self.diag.shape[-1]
+
+    @classmethod
+    def zeros(cls, n: int, s: int, band: int | None = None) -> BlockTridiagonal:
+        """The zero matrix (n, n) in blocks of s (of the half bandwidth ``band``)."""
+        m = -(-n // s)
+        return cls(np.zeros((m, s, s)), np.zeros((max(m - 1, 0), s, s)), n, band)
+
+    @classmethod
+    def from_dense(cls, A: np.ndarray, s: int, band: int | None = None) -> BlockTridiagonal:
+        """The block-tridiagonal part of a dense symmetric ``A`` (n, n) in blocks of s (the
+        whole of it when its nonzeros lie within s of the diagonal; ``band``: within that)."""
+        n = A.shape[0]
+        out = cls.zeros(n, s, band)
+        m = len(out.diag)
+        pad = np.zeros((m * s, m * s))
+        pad[:n, :n] = A
+        for i in range(m):
+            out.diag[i] = pad[i * s : (i + 1) * s, i * s : (i + 1) * s]
+            if i + 1 < m:
+                out.upper[i] = pad[i * s : (i + 1) * s, (i + 1) * s : (i + 2) * s]
+        return out
+
+    def to_dense(self) -> np.ndarray:
+        """The matrix (n, n), zero beyond the block-tridiagonal pattern."""
+        m, s = self.diag.shape[:2]
+        A = np.zeros((m * s, m * s))
+        for i in range(m):
+            A[i * s : (i + 1) * s, i * s : (i + 1) * s] = self.diag[i]
+            if i + 1 < m:
+                A[i * s : (i + 1) * s, (i + 1) * s : (i + 2) * s] = self.upper[i]
+                A[(i + 1) * s : (i + 2) * s, i * s : (i + 1) * s] = self.upper[i].T
+        return A[: self.n, : self.n]
+
+    def _wider(self, other: BlockTridiagonal) -> int | None:
+        """The half bandwidth of a sum with ``other``."""
+        return None if self.band is None or other.band is None else max(self.band, other.band)
+
+    def __add__(self, other: BlockTridiagonal) -> BlockTridiagonal:
+        return BlockTridiagonal(self.diag + other.diag, self.upper + other.upper, self.n, self._wider(other))
+
+    def __sub__(self, other: BlockTridiagonal) -> BlockTridiagonal:
+        return BlockTridiagonal(self.diag - other.diag, self.upper - other.upper, self.n, self._wider(other))
+
+    def _blocks(self, x: np.ndarray) -> np.ndarray:
+        """``x`` (n,) zero padded and cut into the blocks (m, s)."""
+        m, s = self.diag.shape[:2]
+        xb = np.zeros(m * s)
+        xb[: self.n] = x
+        return xb.reshape(m, s)
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """``A x`` (n,) for x (n,)."""
+        xb = self._blocks(x)
+        y = np.einsum("bij,bj->bi", self.diag, xb)
+        if len(self.upper):
+            y[:-1] += np.einsum("bij,bj->bi", self.upper, xb[1:])
+            y[1:] += np.einsum("bji,bj->bi", self.upper, xb[:-1])
+        return y.reshape(-1)[: self.n]
+
+    def diagonal(self) -> np.ndarray:
+        """The diagonal (n,)."""
+        return np.einsum("bii->bi", self.diag).reshape(-1)[: self.n]
+
+    def trace_product(self, other: BlockTridiagonal) -> float:
+        """``tr(A B)`` for symmetric A, B of one pattern (B's nonzeros within it): the sum of
+        their entries' products over the blocks (each block above the diagonal twice)."""
+        return float(np.sum(self.diag * other.diag) + 2.0 * np.sum(self.upper * other.upper))
+
+    def restricted(self, keep: np.ndarray, fill: float = 0.0) -> BlockTridiagonal:
+        """The matrix with the rows and columns outside ``keep`` (n,) bool zero, their
+        diagonal ``fill``: with ``fill = 1`` it acts as ``A[keep][:, keep]`` on the kept
+        entries and leaves the others alone (for x zero outside ``keep``,
+        ``x^T A^-1 x`` is the restriction's)."""
+        k = self._blocks(keep.astype(float))
+        diag = self.diag * k[:, :, None] * k[:, None, :]
+        if fill:
+            idx = np.arange(self.s)
+            diag[:, idx, idx] += fill * (1.0 - k)
+        upper = self.upper * k[:-1, :, None] * k[1:, None, :]
+        return BlockTridiagonal(diag, upper, self.n, self.band)
+
+    def cholesky(self) -> BlockCholesky:
+        """The Jacobi-scaled Cholesky factor (:class:`BlockCholesky`, of :attr:`band`).
+
+        Raises:
+            LinAlgError: the matrix is not positive definite.
+        """
+        return BlockCholesky(self, self.band)
+
+
+def _triangular_inverse(U: np.ndarray) -> np.ndarray:
+    """The inverse of an upper triangular, nonsingular ``U`` (LAPACK ``dtrtri``)."""
+    inv, info = dtrtri(U, lower=0)
+    if info != 0:
+        raise np.linalg.LinAlgError("BlockCholesky: a singular block")
+    return inv
+
+
+@functools.lru_cache(maxsize=32)
+def _band_layout(n: int, s: int, band: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where LAPACK's upper band storage ``ab`` (band + 1, n), ``ab[band + i - j, j] = A[i, j]``
+    for ``0 <= j - i <= band``, finds its entries in a :class:`BlockTridiagonal`'s blocks of s
+    (its ``diag`` and ``upper`` raveled one after the other): (flat positions in ``ab``, flat
+    positions in the blocks, and the rows ``i`` of the entries). Made once per shape."""
+    j = np.repeat(np.arange(n), band + 1)
+    k = np.tile(np.arange(band, -1, -1), n)  # ab's row band - k holds the diagonal k
+    i = j - k
+    ok = i >= 0
+    i, j, k = i[ok], j[ok], k[ok]
+    bi, bj = i // s, j // s
+    m = -(-n // s)
+    in_diag = (bi * s + i % s) * s + j % s
+    in_upper = m * s * s + (bi * s + i % s) * s + j % s
+    src = np.where(bi == bj, in_diag, in_upper)
+    dst = (band - k) * n + j
+    for v in (dst, src, i):
+        v.setflags(write=False)
+    return dst, src, i
+
+
+class BlockCholesky:
+    """The Cholesky factor of a positive definite :class:`BlockTridiagonal` ``A`` whose
+    nonzeros lie within ``band`` of the diagonal (at most its block size), Jacobi scaled
+    (``A_s = D^-1 A D^-1``, ``D = sqrt(diag A)``: unknowns of very different weights, e.g.
+    unseen coefficients with only a weak prior's, keep their precision): ``A_s = U^T U``
+    in LAPACK's band storage (``dpbtrf``: ``n band^2`` work for the dense ``n^3 / 3``),
+    solved by ``dpbtrs``; the selected inverse reads ``U`` as blocks (block bidiagonal:
+    diagonal blocks ``U_i``, upper triangular, and those above them ``E_i``).
+
+    Args:
+        A: the matrix; band: its half bandwidth (None: its block size).
+
+    Raises:
+        LinAlgError: ``A`` is not positive definite.
+    """
+
+    def __init__(self, A: BlockTridiagonal, band: int | None = None):
+        m, s = A.diag.shape[:2]
+        n = A.n
+        u = min(s if band is None else int(band), max(n - 1, 0))
+        self.n, self.m, self.s, self.band = n, m, s, u
+        dst, src, rows = _band_layout(n, s, u)
+        ab = np.zeros((u + 1, n))
+        ab.reshape(-1)[dst] = np.concatenate([A.diag.reshape(-1), A.upper.reshape(-1)])[src]
+        d = ab[u].copy()
+        if not (np.all(d > 0) and np.all(np.isfinite(d))):
+            raise np.linalg.LinAlgError("BlockCholesky: a diagonal entry is not positive")
+        self.d = d = np.sqrt(d)
+        ab.reshape(-1)[dst] /= d[rows] * d[dst % n]
+        c, info = dpbtrf(ab, lower=0, overwrite_ab=1)
+        if info != 0:
+            raise np.linalg.LinAlgError("BlockCholesky: the matrix is not positive definite")
+        self.ab = c  # the scaled factor U in band storage
+
+    def min_pivot(self) -> float:
+        """The smallest squared pivot of the scaled factor (at most 1; about the reciprocal
+        of the scaled matrix's condition, within a factor of its size)."""
+        return float(np.min(self.ab[self.band]) ** 2)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``A^-1 b`` (n,) for b (n,)."""
+        x, info = dpbtrs(self.ab, np.asarray(b, dtype=float) / self.d, lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"BlockCholesky.solve: LAPACK info {info}")
+        return x / self.d
+
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """``U`` as blocks of s: its diagonal blocks (m, s, s) (the padding an identity) and
+        those above them (m - 1, s, s)."""
+        m, s, n = self.m, self.s, self.n
+        dst, src, _ = _band_layout(n, s, self.band)
+        flat = np.zeros(m * s * s + max(m - 1, 0) * s * s)
+        flat[src] = self.ab.reshape(-1)[dst]
+        U = flat[: m * s * s].reshape(m, s, s)
+        pad = np.arange(n - (m - 1) * s, s)
+        U[-1, pad, pad] = 1.0
+        return U, flat[m * s * s :].reshape(max(m - 1, 0), s, s)
+
+    def selected_inverse(self) -> BlockTridiagonal:
+        """The entries of ``A^-1`` in ``A``'s block-tridiagonal pattern (Takahashi's
+        recurrence from the last block: with ``F_i = U_i^-1 E_i``::
+
+            S_{m-1} = U^-1 U^-T,  S_{i,i+1} = -F_i S_{i+1},  S_i = U_i^-1 U_i^-T + F_i S_{i+1} F_i^T
+
+        in the scaled unknowns, then unscaled): the diagonal of a covariance, and the traces
+        with matrices of the pattern, without the dense inverse."""
+        m, s = self.m, self.s
+        U, E = self._blocks()
+        diag, upper = np.empty((m, s, s)), np.empty((max(m - 1, 0), s, s))
+        Uinv = _triangular_inverse(U[m - 1])
+        diag[m - 1] = Uinv @ Uinv.T
+        for i in range(m - 2, -1, -1):
+            Uinv = _triangular_inverse(U[i])
+            F = Uinv @ E[i]
+            upper[i] = -F @ diag[i + 1]
+            S = Uinv @ Uinv.T - upper[i] @ F.T
+            diag[i] = 0.5 * (S + S.T)
+        d = np.ones(m * s)
+        d[: self.n] = self.d
+        d = d.reshape(m, s)
+        return BlockTridiagonal(diag / (d[:, :, None] * d[:, None, :]), upper / (d[:-1, :, None] * d[1:, None, :]),
+                                self.n)
 
 
 class SplineBackground:
@@ -106,6 +352,11 @@ class SplineBackground:
         self._band_pairs = self.Bx[:, self._band_a] * self.Bx[:, self._band_b]  # (W, P)
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
+        # ... and of the pairs that overlap along y (a <= a' < a + 4), for the Gram's band
+        ya, yb = np.triu_indices(self.nby)
+        yband = yb - ya < 4
+        self._ypairs = (ya[yband], yb[yband])
+        self._yband = self.By[:, self._ypairs[0]] * self.By[:, self._ypairs[1]]  # (H, Py)
         self._xx = None  # column pair products (W, nbx^2) for the 2-D Gram, made once
         self.gram_unit = self.gram(np.ones(self.shape))
         self.roughness = np.kron(np.eye(self.nby), _second_difference(self.nbx)) + np.kron(
@@ -163,6 +414,65 @@ class SplineBackground:
         G[..., self._band_a, self._band_b] = vals
         G[..., self._band_b, self._band_a] = vals
         return G
+
+    @property
+    def band(self) -> int:
+        """The half bandwidth of the Gram and the prior over ``c = vec(C)`` (row-major): four
+        B-splines overlap along each axis, so ``(a, b)`` and ``(a', b')`` couple only within
+        ``|a - a'| <= 3`` and ``|b - b'| <= 3``: ``3 nbx + 3`` (3 on a row sensor)."""
+        return 3 * self.nbx + 3 if self.nby > 1 else 3
+
+    def gram_blocks(self, w: np.ndarray, s: int) -> BlockTridiagonal:
+        """``Phi^T diag(w) Phi`` (:meth:`gram`) for pixel weights w (H, W) as a
+        :class:`BlockTridiagonal` in blocks of ``s >= band`` (the whole of it), from its
+        band alone: with the products of the basis pairs that overlap along each axis,
+        ``G[(a, b), (a', b')] = sum_r By[r, a] By[r, a'] sum_col w[r, col] Bx[col, b] Bx[col, b']``
+        (``w`` times the x pairs' products, then the y pairs' products: ``H W P_x + P_y H P_x``
+        work for the dense Gram's ``nb^2 H``; the same sums in the same order as :meth:`gram`).
+
+        Raises:
+            ValueError: ``s`` below :attr:`band`.
+        """
+        if s < self.band:
+            raise ValueError(f"gram_blocks: block size {s} below the band {self.band}")
+        layout = self._block_layout(s)
+        w = np.asarray(w, dtype=float)
+        T = w @ self._band_pairs  # (H, Px): per row, the x pairs
+        V = T[0] if self.nby == 1 else (self._yband.T @ T).reshape(-1)  # (Py Px,)
+        out = BlockTridiagonal.zeros(self.nb, s, self.band)
+        out.diag.reshape(-1)[layout[0]] = V[layout[1]]
+        out.upper.reshape(-1)[layout[2]] = V[layout[3]]
+        return out
+
+    def _block_layout(self, s: int) -> tuple[np.ndarray, ...]:
+        """Where :meth:`gram_blocks`' band values go in blocks of s: (flat positions in the
+        diagonal blocks, their values' indices, the same for the blocks above), made once
+        per block size."""
+        cache = self.__dict__.setdefault("_layouts", {})
+        if s in cache:
+            return cache[s]
+        nbx = self.nbx
+        ay, by = ((np.zeros(1, int), np.zeros(1, int)) if self.nby == 1 else self._ypairs)
+        ax, bx = self._band_a, self._band_b
+        Px = len(ax)
+        k = np.arange(len(ay) * Px)
+        a, a2 = ay[k // Px], by[k // Px]
+        b, b2 = ax[k % Px], bx[k % Px]
+        # each value is four entries (both orders along each axis), some of them one
+        rows = np.concatenate([a * nbx + b, a * nbx + b2, a2 * nbx + b2, a2 * nbx + b])
+        cols = np.concatenate([a2 * nbx + b2, a2 * nbx + b, a * nbx + b, a * nbx + b2])
+        src = np.tile(k, 4)
+        _, first = np.unique(rows * self.nb + cols, return_index=True)
+        rows, cols, src = rows[first], cols[first], src[first]
+        bi, bj = rows // s, cols // s
+        d = bi == bj
+        u = bj == bi + 1
+        layout = ((bi[d] * s + rows[d] % s) * s + cols[d] % s, src[d],
+                  (bi[u] * s + rows[u] % s) * s + cols[u] % s, src[u])
+        for v in layout:
+            v.setflags(write=False)
+        cache[s] = layout
+        return layout
 
     def prior_information(self, level_std: float, roughness_std: float) -> np.ndarray:
         """Lambda_c = roughness / roughness_std^2 + I / level_std^2 (see the module docstring)."""

@@ -62,7 +62,10 @@ Cold start (no prior): the background under the frame's light is guessed first
 regions (:mod:`estimators.ibe.startup`) are ranked against the binned profile, the best few
 and the best one's time reversal are refined coarsely, the best to the end, and the
 distinct ones are kept as hypotheses until a two-frame fit picks one (a single frame
-cannot tell a path from its reversal). A tracked fit is re-examined only when it is really
+cannot tell a path from its reversal); the two-frame fits are carried only until one wins
+beyond doubt (:meth:`IBE._contest_fits`: a winner that explains both frames as the noise
+does), and a clean prior that cannot explain the frame is given up after its coarse fits
+(:data:`CLEAN_HOPELESS`). A tracked fit is re-examined only when it is really
 lost: when its estimate leaves the sensor (the start-up replaces it at once), or when its
 cost exceeds ``reacquire`` times the track's reference on two frames in a row (the
 reference is what the noise explains until a contest the track won makes it the track's
@@ -95,7 +98,7 @@ from .settings import GaussNewtonSettings, NuisanceSettings, StartupSettings
 from .solver import Fit, SolveRequest
 from .startup import SHELL_FIT_NEAR, SHELL_PICKS, CandidateSearch, fast_projector, prior_kept
 from .static_light import MARGIN_SIGMAS, StaticLight, settled, streak_free_weights
-from .tracking import Contest, ContestKind, StartUp, Tracking
+from .tracking import CONTEST_ROUND, Contest, ContestKind, StartUp, Tracking
 
 __all__ = ["IBE"]
 
@@ -117,6 +120,14 @@ CLEAN_BACKGROUND_SIGMAS = 0.05
 #: ... unless the best fit then leaves more than this many times what the noise explains
 #: (stray light): then the frame is fitted again with the loose prior above, about the guess.
 CLEAN_MISFIT = 2.0
+#: ... and where the best coarse fit under the clean prior leaves more than this many times
+#: what the noise explains, the clean search stops there (no reversal, no fit to the end): a
+#: coarse fit is within ``near`` standard deviations of its minimum (a cost ``near^2 / 2``,
+#: 50, above it) and the clean prior pins the background, so no fit of it gets within
+#: ``CLEAN_MISFIT`` (measured, the robustness scenes' stray light: 5.3x-156x; clean frames
+#: of the paper's mirror 0.98x-1.0x); a second-order plant only (a ringing plant's design
+#: search may miss a streak its moment shell then finds).
+CLEAN_HOPELESS = 10.0
 #: A clean start-up fit that leaves more than this many standard deviations of the noise's
 #: cost above what the noise explains (``expected + 3 sqrt(expected)``: the data cost of
 #: ``2 expected`` pixels is half a chi-square, of variance ``expected``; 1.11x on the
@@ -677,6 +688,7 @@ class IBE(Estimator):
         free = self._frees_cold(tracking.window)
         tracking.extend(entry, max(self.horizon, 2) if free else self.horizon, self.lifted)
         fit = yield from self._window_fit(free)
+        fit = yield from self._profile_tones(fit)
         fit = yield from self._follow_light(fit, entry)
         diag = self._diag(fit, "")
         lost = not self._path_on_sensor(fit.last_path)
@@ -857,9 +869,9 @@ class IBE(Estimator):
         its search is the design's alone (the paper's mirror, with or without a disturbance
         model, bit for bit as before); where the design found the shell's best minimum too,
         nothing changes either."""
-        fits = yield from self._startup_fits(Y, us, c0, clean)
         if self.plant_order < 3:
-            return fits
+            return (yield from self._startup_fits(Y, us, c0, clean, hopeless=CLEAN_HOPELESS if clean else None))
+        fits = yield from self._startup_fits(Y, us, c0, clean)
         shell = yield from self._startup_fits(Y, us, c0, clean, shell=True)
         shell = sorted((f for f in shell if self._path_on_sensor(f.last_path)), key=lambda f: f.cost)
         if not shell or shell[0].cost >= fits[0].cost:
@@ -1020,8 +1032,9 @@ class IBE(Estimator):
         return Fit(**{**fit.__dict__, "theta": x, "hessian": hessian})
 
     def _decide(self, entry: Entry):
-        """The second frame of a contest: every hypothesis refitted on both frames (a
-        generator of the solves), the winner by :meth:`~estimators.ibe.tracking.Contest.winner`."""
+        """The second frame of a contest: the hypotheses refitted on both frames until one
+        wins beyond doubt (:meth:`_contest_fits`, a generator of the solves), the winner by
+        :meth:`~estimators.ibe.tracking.Contest.winner`."""
         tracking = self._tracking
         contest = tracking.contest
         hyps = contest.hypotheses
@@ -1034,12 +1047,10 @@ class IBE(Estimator):
         # model lacks (stray light would trade with the spot's brightness and width)
         if first.held and first.explained and first.info is not None:
             first = replace(first, info=self._freed(first.info), held=False)
-        fits = yield [self._request([first, entry], h.theta, h.c, first.zbar, first.info) for h in hyps]
-        best = contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
+        fits, best = yield from self._contest_fits(contest, first, entry)
         if first is not held and not self._plausible(fits[best]):  # no kernel a lab has: held again
             first = held
-            fits = yield [self._request([first, entry], h.theta, h.c, first.zbar, first.info) for h in hyps]
-            best = contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
+            fits, best = yield from self._contest_fits(contest, first, entry)
         fit = fits[best]
         window = [first, self._arrival(entry, hyps[best], held)]
         tracking.conclude(window)
@@ -1055,6 +1066,49 @@ class IBE(Estimator):
         out = self._finish(fit, diag, window)
         tracking.trim(self.horizon, self.lifted)
         return out
+
+    def _contest_fits(self, contest: Contest, first: Entry, entry: Entry):
+        """The hypotheses' two-frame fits of ``[first, entry]`` and the winner's index (a
+        generator of the solves), in rounds that stop once the contest is decided beyond
+        doubt (:meth:`~estimators.ibe.tracking.Contest.settled`: a winner that explains both
+        frames as the noise does, whose rivals could at best tie): every fit capped at
+        :data:`~estimators.ibe.tracking.CONTEST_ROUND` iterations; then the leader carried to
+        its end; then the others. A fit that ended within its first round is the uncapped
+        solve's, bit for bit; one carried on starts where its round left it (a warm start).
+        Where no hypothesis explains even its own frame
+        (:meth:`~estimators.ibe.tracking.Contest.may_settle`: light the model lacks), every
+        fit goes to its end at once, as before. On the row and the fast camera the losers'
+        fits took most of a contest's iterations, 2-20 each, to end 11x-30x above the winner
+        or tied with it."""
+        window = [first, entry]
+        if not contest.may_settle():
+            fits = yield [self._capped(window, h, self.solver.max_iter) for h in contest.hypotheses]
+            return fits, contest.winner([f.cost for f in fits], [self._leaves_sensor(f, first) for f in fits])
+        fits = list((yield [self._capped(window, h, CONTEST_ROUND) for h in contest.hypotheses]))
+        off = [self._leaves_sensor(f, first) for f in fits]
+        best = contest.settled(fits, off)
+        lead = contest.winner([f.cost for f in fits], off)
+        for group in ([lead], [i for i in range(len(fits)) if i != lead]):
+            if best is not None:
+                return fits, best
+            rest = [i for i in group if not fits[i].converged]
+            if rest:
+                more = yield [self._capped(window, fits[i], self.solver.max_iter) for i in rest]
+                for i, f in zip(rest, more):
+                    fits[i] = replace(f, iterations=f.iterations + fits[i].iterations)
+                    off[i] = self._leaves_sensor(fits[i], first)
+            best = contest.settled(fits, off)
+        return fits, best if best is not None else contest.winner([f.cost for f in fits], off)
+
+    def _capped(self, window: list[Entry], start, iterations: int) -> SolveRequest:
+        """A contest's fit of ``window`` from ``start`` (a fit: its state and secondary
+        unknowns) under the window's first prior, at most ``iterations`` Gauss-Newton
+        iterations (the solver's ``max_iter``: the estimator's own request)."""
+        first = window[0]
+        if iterations >= self.solver.max_iter:
+            return self._request(window, start.theta, start.c, first.zbar, first.info)
+        model = replace(self.model, solver=replace(self.solver, max_iter=iterations))
+        return SolveRequest(model, window, start.theta, start.c, first.zbar, first.info)
 
     def _leaves_sensor(self, fit: Fit, first: Entry) -> bool:
         """Whether a contest's two-frame fit puts the spot off the sensor on either frame."""
@@ -1184,6 +1238,137 @@ class IBE(Estimator):
         self._F = F
         self.__dict__.pop("_fast_modes", None)
 
+    #: The window (frames) the frequencies' fit needs; an IBE of a shorter ``horizon``
+    #: tracks them by the phase lock (:mod:`estimators.core.base`).
+    PROFILE_FRAMES = 3
+    #: The finite-difference step of the window's prediction in each frequency, in its
+    #: prior's standard deviations.
+    PROFILE_DELTA = 0.05
+    #: The largest move of a frequency per frame, in its prior's standard deviations.
+    PROFILE_REACH = 1.0
+    #: How far (prior standard deviations) the fit may take a frequency from the model's.
+    PROFILE_BOUND = 3.0
+    #: Gauss-Newton steps of the frequencies per frame (each re-lifts and refits the window).
+    PROFILE_ITERATIONS = 1
+    #: The shares of a step tried in turn until the window's refit costs no more than its
+    #: fit at the old frequencies (none: the frequencies stay).
+    PROFILE_SHARES = (1.0, 0.5)
+
+    def _locks_phase(self) -> bool:
+        return not self._profiles_tones()
+
+    def _profiles_tones(self) -> bool:
+        """Whether the frequencies are fitted over the window (:meth:`_profile_tones`): a
+        model that tracks them and a window of at least :attr:`PROFILE_FRAMES` frames."""
+        return self.tone_frequencies is not None and self.horizon >= self.PROFILE_FRAMES
+
+    def _profile_tones(self, fit: Fit):
+        """The tones' frequencies as parameters of the window's fit (a generator of the
+        solves; returns the window's fit at the new frequencies).
+
+        One exposure tells a tone's phase hardly at all once the loop cancels it, a window of
+        three frames pins it (CRB 0.01-0.17 rad), and over the window a frequency error
+        ``df`` slips the phase ``2 pi df Ts`` per frame: the window's cost, minimized over the
+        state at each frequency, is the frequencies' profile likelihood. Its Gauss-Newton step
+        at the fit ``theta`` (:meth:`_frequency_step`: ``df`` of covariance ``V``) is read as a
+        measurement of ``f`` and fused, per tone, with the estimate carried (variance ``P``,
+        the model's prior at first, ``frequency_drift``'s walk between frames)::
+
+            R = K (V + s^2),   s = PHASE_NOISE / (2 pi (K - 1) Ts),   G = P / (P + R),
+            f <- f + G df,   P <- (1 - G) P
+
+        (``K`` frames share each frame: its information counted once; ``s``: the phase error
+        of a fit beyond its covariance, the phase lock's floor, over the window's span), by at
+        most :attr:`PROFILE_REACH` prior sigmas a frame and within :attr:`PROFILE_BOUND` of
+        the model's. The model is re-made there (:meth:`retune`) and the window fitted again
+        from ``theta``; a refit that costs more than the fit at the old frequencies tries the
+        next share of the step (:attr:`PROFILE_SHARES`), and none kept leaves them (and ``P``)
+        as they were; :attr:`PROFILE_ITERATIONS` times. (Fits of the window at probe frequencies
+        ``f +- h`` instead, a parabola through their costs, failed: each probe's fit of long
+        streaks settles in its own local minimum, thousands of cost units apart, and the
+        probes' costs show those, not the profile.) A window shorter than
+        :attr:`PROFILE_FRAMES` leaves ``fit`` as it is."""
+        window = self._tracking.window
+        if not self._profiles_tones() or len(window) < self.PROFILE_FRAMES:
+            return fit
+        first, shape = window[0], self._tone_f0.shape
+        f0 = self._tone_f0.reshape(-1)
+        sigma = np.sqrt(np.diag(self._tone_var0))
+        Ts = self.timing.tf * self.timing.frame_steps
+        floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
+        for _ in range(self.PROFILE_ITERATIONS):
+            f = self.tone_frequencies.reshape(-1)
+            df, V = self._frequency_step(fit, window, f)
+            # the window's reading as a measurement of f (K windows share each frame), fused
+            # with the estimate carried (a Kalman step per tone)
+            Pp = np.diag(self.tone_frequency_cov)
+            Vd = np.diag(V)
+            R = len(window) * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
+            gain = Pp / (Pp + R)
+            reach = self.PROFILE_REACH * sigma
+            df = np.clip(gain * df, -reach, reach)
+            moved = False
+            for share in self.PROFILE_SHARES:  # backtracking: a step the window's cost refutes is halved
+                f_new = np.clip(f + share * df, f0 - self.PROFILE_BOUND * sigma, f0 + self.PROFILE_BOUND * sigma)
+                if np.array_equal(f_new, f):
+                    break
+                self.retune(f_new.reshape(shape))
+                refit = yield self._request(list(window), fit.theta, fit.c, first.zbar, first.info)
+                if refit.cost <= fit.cost:
+                    fit, moved = refit, True
+                    break
+            if moved:
+                self.tone_frequencies = f_new.reshape(shape)
+                self.tone_frequency_cov = np.diag(np.maximum((1.0 - gain) * Pp, 1e-12 * sigma ** 2))
+            elif not np.array_equal(self._tone_lifted.reshape(-1), f):
+                self.retune(self.tone_frequencies)
+            if not moved:
+                break
+        return fit
+
+    def _frequency_step(self, fit: Fit, window: list[Entry], f) -> tuple[np.ndarray, np.ndarray]:
+        """The window's Gauss-Newton step ``df`` of the frequencies ``f`` (flat, Hz) on its
+        MAP cost with the state free, and its covariance. With ``J_t`` the prediction's
+        Jacobian in the state (:meth:`~estimators.ibe.problem.WindowProblem.residual`),
+        ``J_f`` its central difference in each frequency (the window re-lifted at
+        ``f_i +- delta_i``, the fit's state held), ``W`` the pixels' weights and ``r`` the
+        residual::
+
+            H = [[H_tt, J_t^T W J_f], [J_f^T W J_t, J_f^T W J_f]],   g = [g_t, J_f^T W r],
+            [d_t, df] = H^-1 g
+
+        (``H_tt, g_t`` the state's own system with its prior, the background held); the
+        covariance is the f block of ``H^-1``, the inverse of the profile's curvature (zero
+        step and infinite variance where ``H`` is singular)."""
+        first, shape = window[0], self._tone_f0.shape
+        problem = WindowProblem(self.model, list(window), first.zbar, first.info)
+        r, pred, J = problem.residual(fit.theta, fit.c, True)
+        w = problem.weights(pred)
+        Htt, gt = problem.system(r, w, J, fit.theta, fit.c, joint=False)
+        Htt, gt = Htt[: self.nx, : self.nx], gt[: self.nx]
+        Jt = np.moveaxis(J, 1, 0)[: self.nx].reshape(self.nx, -1)
+        delta = self.PROFILE_DELTA * np.sqrt(np.diag(self._tone_var0))
+        Jf = np.empty((f.size, r.size))
+        for i in range(f.size):
+            preds = []
+            for side in (1.0, -1.0):
+                g = f.copy()
+                g[i] += side * delta[i]
+                model = replace(self.model, lifted=self._lifted_at(g.reshape(shape))[2])
+                preds.append(WindowProblem(model, list(window), first.zbar, first.info).residual(
+                    fit.theta, fit.c, False)[1])
+            Jf[i] = ((preds[0] - preds[1]) / (2.0 * delta[i])).reshape(-1)
+        wf = np.broadcast_to(w, r.shape).reshape(-1)
+        Jfw = Jf * wf
+        Hff = Jfw @ Jf.T
+        gf = Jfw @ r.reshape(-1)
+        H = np.block([[Htt, Jt @ Jfw.T], [Jfw @ Jt.T, Hff]])
+        Hinv = _inv_spd(H)
+        step = Hinv @ np.concatenate([gt, gf])
+        if not np.all(np.isfinite(step)):  # a singular window (no light): the frequencies stay
+            return np.zeros_like(f), np.diag(np.full(f.size, np.inf))
+        return step[self.nx :], Hinv[self.nx :, self.nx :]
+
     def _add_prior_cov(self, dP) -> None:
         """The frequencies' part of the prior covariance, in the joint one too (the state's block)."""
         super()._add_prior_cov(dP)
@@ -1220,7 +1405,7 @@ class IBE(Estimator):
         nx, nb, P = self.nx, self.nb, self._Pz_prior
         problem = WindowProblem(self.model, [entry], None, None)
         x_fit, _ = self._window_map(fit.theta, tracking.window)
-        r, pred, _ = problem.residual(entry.zbar[:nx], entry.zbar[nx:], jacobian=False)
+        r, pred = self._at_prior(problem, fit, entry)
         _, pred_fit, _ = problem.residual(x_fit, fit.c, jacobian=False)
         # the margins: the spot's size, and about the prior's streak the prior's uncertainty
         # of its path (per axis)
@@ -1264,6 +1449,18 @@ class IBE(Estimator):
         self._light = (True, float(np.sqrt(1.0 + out.extra_variance.max() / walk**2)))
         fit = min(fits, key=lambda f: f.cost if np.isfinite(f.cost) else np.inf)
         return self._weak_at_prior(fit, widened)
+
+    def _at_prior(self, problem: WindowProblem, fit: Fit, entry: Entry) -> tuple[np.ndarray, np.ndarray]:
+        """The residual and prediction (1, H, W) of the frame ``entry`` (``problem``'s) at its
+        prior mean: the tracked fit's own first render where its solve started there on this
+        frame alone (the same render, bit for bit: the image does not depend on whether its
+        Jacobian was taken), else rendered."""
+        nx, start = self.nx, fit.start
+        if (start is not None and len(self._tracking.window) == 1 and start[2].shape[0] == 1
+                and np.array_equal(start[0], entry.zbar[:nx]) and np.array_equal(start[1], entry.zbar[nx:])):
+            return problem.residual_of(start[2]), start[2]
+        r, pred, _ = problem.residual(entry.zbar[:nx], entry.zbar[nx:], jacobian=False)
+        return r, pred
 
     def _carry_light(self) -> None:
         """The background's prior mean of the next frame, for a light that changes: the
@@ -1378,12 +1575,15 @@ class IBE(Estimator):
         """RMS distance (pixels) between the exposed outputs ``y`` and those of ``theta``."""
         return float(np.sqrt(np.mean((y - self.lifted.exposure_outputs(theta, us)) ** 2)))
 
-    def _startup_fits(self, Y, us, c0, clean: bool = False, wide: bool = False, shell: bool = False):
+    def _startup_fits(self, Y, us, c0, clean: bool = False, wide: bool = False, shell: bool = False,
+                      hopeless: float | None = None):
         """Single-frame fits from moment-matched candidates, best first (on the sensor only);
         a generator of its solves. ``wide``: the widened search of :data:`STREAK_SIGMAS`, its
         candidates scored on the frame as it is
         (:meth:`~estimators.ibe.startup.BinnedProfile.scores`); ``shell``: the candidates of
-        the moment shell (:func:`~estimators.ibe.startup.moment_shell`)."""
+        the moment shell (:func:`~estimators.ibe.startup.moment_shell`); ``hopeless``: the
+        coarse fits as they are where the best leaves more than this many times what the
+        noise explains (:data:`CLEAN_HOPELESS`)."""
         raw = self.signal(Y)
         S = raw - self._bg.image(c0[: self.nb]) if self.nb else raw
         search = self._wide_search if wide else self._candidates
@@ -1419,6 +1619,8 @@ class IBE(Estimator):
         fits += [f for f in alone if self._path_on_sensor(f.last_path)]
         fits = fits or [first]
         fits.sort(key=lambda f: f.cost)
+        if hopeless is not None and fits[0].data_cost > hopeless * fits[0].expected:
+            return fits  # this prior cannot explain the frame: nothing of it to refine
         # the best fit's reversal (every axis's path run backwards) is always a hypothesis
         # too: one frame cannot tell them apart, the next frame must be given the choice
         rev = self._candidates.reversed(fits[0].theta, us)

@@ -430,10 +430,15 @@ class WindowProblem(_Problem):
             pred, J = out if jacobian else (out, None)
         if self.nbg:
             pred = pred + self.bg.image(c[: self.nbg])[None]
+        return self.residual_of(pred), pred, J
+
+    def residual_of(self, pred) -> np.ndarray:
+        """The residual ``Y - pred`` of a prediction ``pred`` (K, H, W) (:meth:`residual`'s),
+        zero on left-out pixels."""
         r = self.Y - pred
         if not self.all_valid:
             r[~self.valid] = 0.0
-        return r, pred, J
+        return r
 
     def weights(self, pred):
         """The pixels' inverse variances ``W0`` (:meth:`MapModel.weights`; a scalar, the

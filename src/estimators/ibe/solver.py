@@ -63,6 +63,11 @@ class Fit:
         converged: whether a stopping rule other than ``max_iter`` ended it.
         last_path: the exposed outputs (Ne, axes) of the window's newest frame.
         outliers: gross outlier pixels left out (Huber's loss).
+        start: ``(theta0, c0, pred0)``: where a single fit started and its prediction there
+            (K, H, W), the first linearization's render (read only: a caller that needs the
+            frame at the start, e.g. the light test at the prior mean, renders it no more);
+            None for a batch's fits (a row of the batch's renders would keep all of them
+            alive as long as one fit is kept).
     """
 
     theta: np.ndarray
@@ -75,6 +80,7 @@ class Fit:
     converged: bool
     last_path: np.ndarray
     outliers: int = 0
+    start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _rows(x, idx: list[int]):
@@ -185,6 +191,8 @@ class GaussNewton:
         every = list(range(B))
         self.theta = np.array(theta0, dtype=float).reshape(B, p.nx)
         self.c = np.zeros((B, 0)) if p.nb == 0 else np.array(c0, dtype=float).reshape(B, p.nb)
+        theta0, c0 = self.theta.copy(), self.c.copy()  # the iterates move in place
+        self._start_pred = None
         converged = self._descend(every)
         outliers = [0] * B
         if p.loss == "huber":
@@ -197,7 +205,8 @@ class GaussNewton:
         # each fit's arrays are rows of the solver's (views: nothing writes them any more)
         return [Fit(theta=self.theta[b], c=self.c[b], hessian=self.hessian[b],
                     data_cost=dcost[b], cost=cost[b], expected=expected[b], iterations=self.iterations[b],
-                    converged=converged[b], last_path=p.last_path(b, self.theta[b]), outliers=outliers[b])
+                    converged=converged[b], last_path=p.last_path(b, self.theta[b]), outliers=outliers[b],
+                    start=None if B > 1 else (theta0[b], c0[b], self._start_pred[b]))
                 for b in every]
 
     # the descent ---------------------------------------------------------------------------
@@ -205,6 +214,8 @@ class GaussNewton:
         """One Gauss-Newton descent of ``envs`` from their iterates (the stopping rules in
         the module docstring); leaves their joint Hessian. Returns whether each converged."""
         self._linearize(envs)
+        if self._start_pred is None:  # the start's render (a single fit's: its array is not written again)
+            self._start_pred = self.pred
         for b in envs:  # far from the minimum the state moves alone (a prior can be far off)
             self.joint[b] = self.has_prev[b] = False
         e = envs

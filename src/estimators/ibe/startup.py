@@ -38,8 +38,8 @@ from scipy.special import ndtr
 from blur_env.moments import kernel_moment_function
 
 __all__ = ["bright_regions", "region_moments", "mean_matched_states", "mean_ridge", "path_design", "BinnedProfile",
-           "distinct", "CandidateSearch", "fast_projector", "prior_kept", "moment_shell", "shell_directions",
-           "descend", "path_moves"]
+           "distinct", "path_coordinates", "CandidateSearch", "fast_projector", "prior_kept", "moment_shell",
+           "shell_directions", "descend", "path_moves"]
 
 #: Damping of the mean constraint (:func:`mean_matched_states`) as a fraction of the path
 #: metric's largest eigenvalue: the mean is matched to ``|Cs|^2 / (|Cs|^2 + ridge)`` of the
@@ -164,21 +164,51 @@ def region_moments(profile: np.ndarray, lo: float, hi: float, origin: float, ker
     return mean - origin, max(var, 0.0)
 
 
-def mean_matched_states(O: np.ndarray, c: np.ndarray, mean: float, spread: float, design: np.ndarray,
+def mean_matched_states(O: np.ndarray, c: np.ndarray, mean, spread, design: np.ndarray,
                         ridge: float | None = None):
     """States x (M, n) whose exposed path ``O x + c`` averages ``mean``, spread by ``design``.
 
     ``design`` (M, n) is a fixed cloud in the path metric (unit RMS path); it is scaled by
-    ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint. Where the mean
-    hardly depends on the state (an exposure over a whole oscillation period averages it
-    away) the move is damped (``ridge``, default :func:`mean_ridge`), not blown up.
+    ``spread`` and moved along ``Cs = mean(O)`` onto the mean constraint::
+
+        x = s v + Cs (m - mean(c) - s v . Cs) / (|Cs|^2 + ridge)
+
+    Where the mean hardly depends on the state (an exposure over a whole oscillation period
+    averages it away) the move is damped (``ridge``, default :func:`mean_ridge`), not blown up.
+
+    Args:
+        O: (Ne, n) the exposed path's map of the state.
+        c: (Ne,) the inputs' part.
+        mean: the mean ``m``: a number, or one per design row (M,) (many seeds' clouds at once).
+        spread: the scale ``s``: a number, or one per design row (M,).
+        design: (M, n) the cloud ``v``.
+        ridge: the mean's damping (path units squared).
+
+    Returns:
+        The states (M, n).
     """
-    X = design * spread
+    spread = np.asarray(spread, dtype=float)
+    X = design * (spread[:, None] if spread.ndim else spread)
     cs = O.mean(axis=0)
     if ridge is None:
         ridge = mean_ridge(O)
     X = X + np.outer((mean - c.mean() - X @ cs) / (cs @ cs + ridge), cs)
     return X
+
+
+def path_coordinates(O: np.ndarray) -> np.ndarray:
+    """The map ``T`` (n, k) of states to coordinates whose RMS distance over their ``k``
+    components is the RMS distance of the exposed paths ``O x`` (Ne,) over the exposure:
+    ``T = R^T sqrt(k / Ne)``, ``O = Q R`` (thin QR, ``Q`` orthonormal: ``|O dx| = |R dx|``).
+    :func:`distinct` of ``X T`` (M, k) picks what it picks of the paths ``X O^T + c`` (M, Ne),
+    the inputs' part ``c`` shared, at ``k / Ne`` of the work (the paths' distances up to
+    rounding).
+
+    Returns:
+        ``T`` (n, k), ``k = min(Ne, n)``.
+    """
+    R = np.linalg.qr(O, mode="r")  # (k, n)
+    return R.T * np.sqrt(R.shape[0] / O.shape[0])
 
 
 def mean_ridge(O: np.ndarray) -> float:
@@ -408,21 +438,23 @@ class BinnedProfile:
 
 def distinct(paths: np.ndarray, order: np.ndarray, separation: float, count: int) -> list[int]:
     """The first ``count`` indices in ``order`` whose paths (M, Ne) are more than
-    ``separation`` apart (RMS) from every one picked before (greedy, one vector pass a pick)."""
+    ``separation`` apart (RMS) from every one picked before (greedy, one vector pass a pick
+    over the paths not yet within the separation of a pick). ``paths`` may be any
+    coordinates whose RMS distance is the paths' (:func:`path_coordinates`: a few per path,
+    not ``Ne``)."""
     top = np.asarray(order[: max(DISTINCT_POOL * count, DISTINCT_POOL_MIN)])
     cand = paths[top]
-    nearest = np.full(len(top), np.inf)  # RMS distance to the closest pick so far
     picked: list[int] = []
-    free = np.ones(len(top), dtype=bool)
-    while len(picked) < count:
-        ok = np.flatnonzero(free & (nearest > separation))
-        if ok.size == 0:
-            break
-        k = int(ok[0])
+    # the pool's positions still apart from every pick, in order: a path once within the
+    # separation of a pick never is apart again, so only these are measured from the next
+    eligible = np.arange(len(top))
+    sep2 = separation * separation * cand.shape[1]  # RMS > separation, as a sum of squares
+    while len(picked) < count and eligible.size:
+        k = int(eligible[0])
         picked.append(int(top[k]))
-        free[k] = False
-        d = np.sqrt(np.mean((cand - cand[k]) ** 2, axis=1))
-        np.minimum(nearest, d, out=nearest)
+        rest = eligible[1:]
+        d = cand[rest] - cand[k]
+        eligible = rest[np.einsum("ij,ij->i", d, d) > sep2]  # NaN: never apart
     return picked
 
 
@@ -457,6 +489,11 @@ class CandidateSearch:
                 design = np.zeros((settings.candidates, n))
                 design[:, free] = path_design(O, settings.candidates)
                 self.design[f].append(design)
+        # the kernel's variance along each axis as the camera samples it (integrated pixels
+        # add the unit box's 1/12); a row sensor sees the PSF's cut along its row, not its
+        # marginal (a non-separable PSF's differ; a diagonal Gaussian's are one, bit for bit)
+        moment = kernel_moment_function(camera.kernel, camera.mode, "center", row=0.0 if camera.shape[0] == 1 else None)
+        self._kernel_var = [moment(*((2, 0) if a == 0 else (0, 2))) for a in range(self.axes)]
         one = camera.expected(np.zeros((1, self.axes)), lifted.timing.tf) - camera.baseline
         light = float(np.sum(one))  # one step's light at rest
         basis = [None, None] if background is None else [background.Bx, background.By]
@@ -559,12 +596,7 @@ class CandidateSearch:
         s = self.settings
         eta0 = float(self.camera.kernel.center[a])
         sigma_k = float(self.camera.kernel.std[a])
-        # the kernel's variance along the axis as the camera samples it (integrated pixels add
-        # the unit box's 1/12); a row sensor sees the PSF's cut along its row, not its
-        # marginal (a non-separable PSF's differ; a diagonal Gaussian's are one, bit for bit)
-        order = (2, 0) if a == 0 else (0, 2)
-        row = 0.0 if self.camera.shape[0] == 1 else None
-        var_k = kernel_moment_function(self.camera.kernel, self.camera.mode, "center", row=row)(*order)
+        var_k = self._kernel_var[a]  # the kernel's variance along the axis, as sampled
         regions = self._regions(profile, summed, sigma_k)
         whole = (min(lo for lo, _ in regions), max(hi for _, hi in regions))
         if shell and whole not in regions:
@@ -603,31 +635,31 @@ class CandidateSearch:
         ridge = self.ridge[family][a]
         if shell:
             X = np.concatenate([moment_shell(O, c, m, v, SHELL_SPACING * sigma_k) for m, v, _ in seeds])
-        else:
+        else:  # each seed's share of the design, all seeds' clouds at once
             per = max(len(design) // len(seeds), 1)
-            X = np.concatenate([mean_matched_states(O, c, m, sp, design[k * per % len(design):][:per], ridge)
-                                for k, (m, _, sp) in enumerate(seeds)])
+            blocks = [design[k * per % len(design):][:per] for k in range(len(seeds))]
+            sizes = [len(b) for b in blocks]
+            X = mean_matched_states(O, c, np.repeat([m for m, _, _ in seeds], sizes),
+                                    np.repeat([sp for _, _, sp in seeds], sizes), np.concatenate(blocks), ridge)
         binned = self.binned[a]
         target = binned.bin(profile if measured is None else measured)
-        paths = X @ O.T + c  # (M, Ne)
-        score = binned.scores(paths + eta0, target, smooth, linear=shell)
+        T = path_coordinates(O)  # distinct paths told apart in the path's own few coordinates
+        score = binned.scores(X @ O.T + c + eta0, target, smooth, linear=shell)
         if shell:  # its best distinct points settled in their basins of the score, then picked
-            seeds = distinct(paths, np.argsort(score), sigma_k, SHELL_SEEDS)
+            seeds = distinct(X @ T, np.argsort(score), sigma_k, SHELL_SEEDS)
             X, score = descend(X[seeds], lambda Z: binned.scores(Z @ O.T + c + eta0, target, smooth, linear=True),
                                path_moves(O), [f * sigma_k for f in SHELL_SCALES])
-            picked = distinct(X @ O.T + c, np.argsort(score), SHELL_PICK_SEPARATION * sigma_k, SHELL_KEPT)
+            picked = distinct(X @ T, np.argsort(score), SHELL_PICK_SEPARATION * sigma_k, SHELL_KEPT)
             return [self._whole(a, X[i]) for i in picked]
         # finer searches around the best few: the design's cloud shrunk about each of them
         for frac in s.refine_scales:
-            best = distinct(paths, np.argsort(score), s.seed_separation * sigma_k, s.refine_seeds)
+            best = distinct(X @ T, np.argsort(score), s.seed_separation * sigma_k, s.refine_seeds)
             scale = frac * max(sp for _, _, sp in seeds)
             per = max(len(design) // (s.refine_split * max(len(best), 1)), 1)
             local = np.concatenate([X[i] + design[k * per % len(design):][:per] * scale for k, i in enumerate(best)])
-            local_paths = local @ O.T + c
             X = np.concatenate([X, local])
-            paths = np.concatenate([paths, local_paths])
-            score = np.concatenate([score, binned.scores(local_paths + eta0, target, smooth)])
-        picked = distinct(paths, np.argsort(score), s.pick_separation * sigma_k, s.per_axis)
+            score = np.concatenate([score, binned.scores(local @ O.T + c + eta0, target, smooth)])
+        picked = distinct(X @ T, np.argsort(score), s.pick_separation * sigma_k, s.per_axis)
         return [self._whole(a, X[i]) for i in picked]
 
     def _whole(self, a: int, xa: np.ndarray) -> np.ndarray:

@@ -51,7 +51,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.stats import chi2
 
-from .background import SplineBackground
+from .background import BlockCholesky, BlockTridiagonal, SplineBackground, block_size
 
 __all__ = ["StaticLight", "streak_free_weights", "map_solve", "detects", "explained_sigmas", "compact_sigmas",
            "inconsistency", "refinement", "settled", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
@@ -83,6 +83,14 @@ CONSISTENT_Z = 6.0
 #: A merge's frame is fitted again under the fine background only where its state passes
 #: the chi-square test of its prior at this false-alarm probability (:func:`settled`).
 SETTLED_ALPHA = 1e-6
+#: The smallest squared pivot of the Jacobi-scaled Gram of a frame's seen coefficients for
+#: :func:`banded_inconsistency` (about the reciprocal of its condition number): below it
+#: the frame barely tells some of them apart, and the dense :func:`inconsistency` is used.
+BANDED_MIN_PIVOT = 1e-8
+#: The ridge (relative to the diagonal) that makes a nearly singular Gram's Cholesky
+#: factor give its pseudo-inverse's quadratic form (:func:`banded_inconsistency`): above
+#: the rounding of a Cholesky factorization of a few hundred unknowns (``n eps``).
+PSEUDO_RIDGE = 1e-12
 #: The map's knot spacing as a fraction of the coarse background's (4 kernel sigmas by
 #: default: the map's knots are one kernel sigma apart; a cubic B-spline then follows a
 #: Gaussian blob of 1.5 kernel sigmas to about 1 % of its peak).
@@ -191,8 +199,12 @@ def compact_sigmas(M: np.ndarray, P: np.ndarray, grid: tuple[int, int], radius: 
     Returns:
         The statistic.
     """
+    return _scan(M / np.sqrt(np.maximum(np.diag(P), 1e-300)), grid, radius)
+
+
+def _scan(z: np.ndarray, grid: tuple[int, int], radius: int = COMPACT_RADIUS) -> float:
+    """:func:`compact_sigmas` of the standardized coefficients ``z = M / sqrt(diag P)``."""
     nby, nbx = grid
-    z = M / np.sqrt(np.maximum(np.diag(P), 1e-300))
     zp = np.maximum(z, 0.0).reshape(nby, nbx) ** 2
     size = (1 if nby == 1 else 2 * radius + 1, 2 * radius + 1)
     k = np.ones(size)
@@ -220,7 +232,7 @@ def inconsistency(Gj: np.ndarray, gj: np.ndarray, M: np.ndarray, P: np.ndarray) 
     Returns:
         The statistic (0.0 when the frame sees no coefficient).
     """
-    seen = np.flatnonzero(np.diag(Gj) > 1e-9 * np.max(np.diag(Gj), initial=0.0))
+    seen = np.flatnonzero(_seen(np.diag(Gj)))
     n = len(seen)
     if n == 0:
         return 0.0
@@ -230,6 +242,73 @@ def inconsistency(Gj: np.ndarray, gj: np.ndarray, M: np.ndarray, P: np.ndarray) 
     s = np.sqrt(np.diag(S))
     chi = float(d / s @ np.linalg.lstsq(S / np.outer(s, s), d / s, rcond=None)[0])
     return (chi - n) / np.sqrt(2.0 * n)
+
+
+def _seen(diag: np.ndarray) -> np.ndarray:
+    """The coefficients a frame sees: its Gram's diagonal above ``1e-9`` of its largest."""
+    return diag > 1e-9 * np.max(diag, initial=0.0)
+
+
+def banded_inconsistency(Gj: BlockTridiagonal, gj: np.ndarray, M: np.ndarray,
+                         H: BlockTridiagonal) -> tuple[float | None, BlockCholesky | None]:
+    """:func:`inconsistency` from the map's information ``H = G + Lambda`` (the inverse of
+    its covariance ``P``), both Grams banded (:class:`~estimators.ibe.background.BlockTridiagonal`).
+    With ``G_s`` the frame's Gram on the ``n`` coefficients it sees (zero elsewhere, as the
+    innovation ``d``), ``S = G_s + G_s P G_s = G_s P (H + G_s)``, so (Woodbury)::
+
+        d^T S^-1 d = d^T G_s^-1 d - d^T (H + G_s)^-1 d
+
+    two block Cholesky solves (``n s^2`` work, where forming ``S`` and its least-squares
+    solve take ``n^3``; equal to rounding while ``G_s`` is well conditioned).
+    ``d`` lies in the range of ``G_s`` (the frame's light and the map's seen through the
+    same pixels), so ``G_s^-1`` may be its pseudo-inverse.
+
+    Args:
+        Gj: the frame's information; gj: its projection (nb,).
+        M: the map of the frames before; H: its information ``G + Lambda``.
+
+    Returns:
+        ``(statistic, factor)``: the statistic (a nearly singular ``G_s``'s pseudo-inverse:
+        :func:`_pseudo_factor`), None where no factor is found (then :func:`inconsistency`,
+        whose least squares takes a pseudo-inverse, is the one to use); ``factor`` the Cholesky
+        factor of ``H + Gj`` (the map's information with the frame) where ``G_s`` is all of
+        ``Gj``, else None.
+    """
+    seen = _seen(Gj.diagonal())
+    n = int(seen.sum())
+    if n == 0:
+        return 0.0, None
+    d = np.where(seen, gj - Gj.matvec(M), 0.0)
+    within = _pseudo_factor(Gj.restricted(seen, fill=1.0))  # the unseen decoupled (d is zero there)
+    if within is None:
+        return None, None
+    Gs = Gj.restricted(seen)
+    whole = np.array_equal(Gs.diag, Gj.diag) and np.array_equal(Gs.upper, Gj.upper)
+    both = (H + Gs).cholesky()
+    chi = float(d @ within.solve(d)) - float(d @ both.solve(d))
+    return (chi - n) / np.sqrt(2.0 * n), both if whole else None
+
+
+def _pseudo_factor(G: BlockTridiagonal) -> BlockCholesky | None:
+    """A factor whose solves give ``d^T G^+ d`` for ``d`` in the range of the positive
+    semi-definite ``G``: ``G``'s own Cholesky where ``G`` is well conditioned (its smallest
+    scaled pivot at least ``BANDED_MIN_PIVOT``), else that of ``G + eps diag(G)`` with
+    ``eps = PSEUDO_RIDGE`` (a frame that leaves a corner's coefficients more than its pixels
+    there: ``d^T (G + eps D)^-1 d`` is ``d^T G^+ d`` to ``eps`` over its smallest nonzero
+    scaled eigenvalue, as the least squares' pseudo-inverse); None where even that fails."""
+    try:
+        factor = G.cholesky()
+        if factor.min_pivot() >= BANDED_MIN_PIVOT:
+            return factor
+    except np.linalg.LinAlgError:
+        pass
+    idx = np.arange(G.s)
+    diag = G.diag.copy()
+    diag[:, idx, idx] *= 1.0 + PSEUDO_RIDGE
+    try:
+        return BlockTridiagonal(diag, G.upper, G.n, G.band).cholesky()
+    except np.linalg.LinAlgError:
+        return None
 
 
 def settled(dx: np.ndarray, P: np.ndarray | None, alpha: float = SETTLED_ALPHA) -> bool:
@@ -260,10 +339,15 @@ def explained_sigmas(M: np.ndarray, P: np.ndarray, G: np.ndarray) -> float:
     """``t`` of :func:`detects`: the map's explained chi-square less its effective degrees of
     freedom, in standard deviations of a chi-square of that many."""
     H_M = np.linalg.solve(P, M)  # g = (G + Lambda) M
-    dof = float(np.sum(P * G.T))  # tr(P G)
+    return _explained(float(M @ H_M), float(np.sum(P * G.T)))  # tr(P G)
+
+
+def _explained(chi: float, dof: float) -> float:
+    """:func:`explained_sigmas` of the map's explained chi-square ``chi = M^T (G + Lambda) M``
+    and its degrees of freedom ``dof = tr(P G)``."""
     if dof <= 0.0:
         return 0.0
-    return (float(M @ H_M) - dof) / np.sqrt(2.0 * dof)
+    return (chi - dof) / np.sqrt(2.0 * dof)
 
 
 def refinement(coarse: SplineBackground, fine: SplineBackground) -> np.ndarray:
@@ -316,6 +400,15 @@ class StaticLight:
         coefficients: the map's current ``M`` (nb,); covariance: ``P_M`` (None before the
             first frame); engaged: the residuals showed compact light; merged: the IBE now
             carries the light in its joint (fine) background.
+
+    The Grams and the map's information ``G + Lambda`` are banded (a coefficient couples
+    only with those whose B-splines overlap its own), so they are held block tridiagonal
+    (:class:`~estimators.ibe.background.BlockTridiagonal`) and each frame costs block
+    Cholesky solves (``nb s^2`` work, ``s`` about the band) instead of the dense ``nb^3``:
+    the map from one factorization, the test of the next frame
+    (:func:`banded_inconsistency`) reusing it for the frame's, the detection's variances
+    and trace from its selected inverse; the dense covariance is made only when read (the
+    merge's).
     """
 
     def __init__(self, coarse: SplineBackground, step_peak: float, noise_std: float):
@@ -327,15 +420,33 @@ class StaticLight:
         self.prior = self.basis.prior_information(LEVEL_STD * step_peak, ROUGHNESS_STD * step_peak)
         self.noise_std = float(noise_std)
         nb = self.basis.nb
-        self.G = np.zeros((nb, nb))
+        self._s = block_size(nb, self.basis.band)
+        self._prior = BlockTridiagonal.from_dense(self.prior, self._s, self.basis.band)
+        self._G = BlockTridiagonal.zeros(nb, self._s, self.basis.band)  # the frames' information
+        self._H = self._prior  # ... with the prior's: the map's information
         self.g = np.zeros(nb)
         self.frames = 0
         self.coefficients = np.zeros(nb)
-        self.covariance: np.ndarray | None = None
+        self._solved = False  # a frame was taken in: the map has a covariance
+        self._covariance: np.ndarray | None = None  # the dense one, made when read
         self.engaged = False
         self.merged = False
-        self._image: np.ndarray | None = None
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last: tuple[BlockTridiagonal, np.ndarray] | None = None
+
+    @property
+    def G(self) -> np.ndarray:
+        """The accumulated information ``sum_j Phi^T W_j Phi`` (nb, nb)."""
+        return self._G.to_dense()
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """The map's covariance ``P_M = (G + Lambda)^-1`` (:func:`map_solve`), None before the
+        first frame."""
+        if not self._solved:
+            return None
+        if self._covariance is None:
+            self._covariance = map_solve(self.G, self.g, self.prior)[1]
+        return self._covariance
 
     def observe(self, light: np.ndarray, weights: np.ndarray) -> None:
         """Take in one frame: its residual light ``o`` (H, W) and weights ``w`` (H, W)
@@ -355,17 +466,30 @@ class StaticLight:
         if not np.any(weights > 0):
             return
         light = np.where(weights > 0, light, 0.0)  # a masked pixel's NaN never reaches the sums
-        Gj, gj = self.basis.gram(weights), self.basis.project(weights * light)
-        if self.covariance is not None and inconsistency(Gj, gj, self.coefficients, self.covariance) > CONSISTENT_Z:
-            self.G, self.g, self.frames = np.zeros_like(self.G), np.zeros_like(self.g), 0
-        self.G = self.G + Gj
+        Gj, gj = self.basis.gram_blocks(weights, self._s), self.basis.project(weights * light)
+        factor = None  # of the map's information with this frame's
+        if self._solved:
+            z, factor = banded_inconsistency(Gj, gj, self.coefficients, self._H)
+            if z is None:  # the frame barely tells some coefficients apart: the least squares
+                z = inconsistency(Gj.to_dense(), gj, self.coefficients, self.covariance)
+            if z > CONSISTENT_Z:  # light that did not stay: the map starts again
+                self._G, self._H = BlockTridiagonal.zeros(self.basis.nb, self._s, self.basis.band), self._prior
+                self.g, self.frames, factor = np.zeros_like(self.g), 0, None
+        self._G = self._G + Gj
+        self._H = self._H + Gj
         self.g = self.g + gj
         self.frames += 1
         self._last = (Gj, gj)
-        self.coefficients, self.covariance = map_solve(self.G, self.g, self.prior)
-        self._image = self.basis.image(self.coefficients)
+        factor = self._H.cholesky() if factor is None else factor
+        self.coefficients = factor.solve(self.g)
+        self._solved, self._covariance = True, None
         if not self.engaged and self.frames >= MIN_FRAMES:
-            self.engaged = detects(self.coefficients, self.covariance, self.G, (self.basis.nby, self.basis.nbx))
+            # :func:`detects` on the selected inverse: diag P and tr(P G), and M^T H M
+            P = factor.selected_inverse()
+            M = self.coefficients
+            z = M / np.sqrt(np.maximum(P.diagonal(), 1e-300))
+            self.engaged = bool(_scan(z, (self.basis.nby, self.basis.nbx)) > COMPACT_Z
+                                and _explained(float(M @ self._H.matvec(M)), self._G.trace_product(P)) > DETECT_Z)
 
     def before_last(self) -> tuple[np.ndarray, np.ndarray]:
         """The map of the frames before the last one taken in, ``(M, P_M)`` of
@@ -375,7 +499,7 @@ class StaticLight:
         if self._last is None:
             return map_solve(self.G, self.g, self.prior)
         Gj, gj = self._last
-        return map_solve(self.G - Gj, self.g - gj, self.prior)
+        return map_solve((self._G - Gj).to_dense(), self.g - gj, self.prior)
 
     @property
     def refinement(self) -> np.ndarray:
@@ -400,4 +524,6 @@ class StaticLight:
         (:meth:`compact`); 0.0 when none is held."""
         if self.merged and fine_c is not None:
             return float(np.sqrt(np.sum(self.compact(fine_c) ** 2)))
-        return float(np.sqrt(np.sum(self._image**2))) if self.engaged and self._image is not None else 0.0
+        if not (self.engaged and self._solved):
+            return 0.0
+        return float(np.sqrt(np.sum(self.basis.image(self.coefficients) ** 2)))

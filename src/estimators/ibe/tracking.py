@@ -5,7 +5,9 @@ a path from its reversal, and a track can be lost (its estimate leaves the senso
 cost stays far above what it was); then candidate fits compete on a two-frame fit
 (:class:`Contest`, of a :class:`ContestKind`): the start-up's hypotheses after a cold
 start, or the track against fresh start-up fits (a re-acquisition); :meth:`Contest.winner`
-is the rule that decides one. What the start-up found on its frame is a :class:`StartUp`.
+is the rule that decides one, and :meth:`Contest.settled` says when it is decided before the
+rivals' fits end (a winner that explains both frames as the noise does). What the start-up
+found on its frame is a :class:`StartUp`.
 
 The state moves only through :class:`Tracking`'s methods, each saying what changes:
 
@@ -39,13 +41,28 @@ from ..core.lifting import Lifted
 from .problem import Entry
 from .solver import Fit
 
-__all__ = ["Contest", "ContestKind", "StartUp", "Tracking", "COST_HISTORY", "REACQUIRE_MARGIN"]
+__all__ = ["Contest", "ContestKind", "StartUp", "Tracking", "COST_HISTORY", "REACQUIRE_MARGIN", "CONTEST_ROUND",
+           "CONTEST_SIGMAS", "explains"]
 
 #: Recent frames whose median cost is the track's reference.
 COST_HISTORY = 8
 #: A re-acquisition candidate must beat the track's two-frame cost by this fraction
 #: (:meth:`Contest.winner`).
 REACQUIRE_MARGIN = 0.02
+#: A contest's first round fits every hypothesis's two frames with at most this many
+#: Gauss-Newton iterations (:meth:`Contest.settled`); a fit that converged within them is the
+#: fit to the end, bit for bit (the cap is the solver's only difference).
+CONTEST_ROUND = 1
+#: A contest is decided once its leading fit converged and explains both frames as the noise
+#: does: its data cost within this many of the noise's standard deviations of what the noise
+#: explains (``expected + CONTEST_SIGMAS sqrt(expected)``; a data cost of ``2 expected``
+#: pixels is half a chi-square, of variance ``expected``). No rival can then fit the frames
+#: better by more than the noise tells (the truth's own cost is ``expected +- sqrt(expected)``):
+#: at best it ties, and a tie is the noise's to decide either way. Measured on the contests of
+#: the row, the 128 x 128 sensor, the fast camera and stray light (4 seeds each, 6 frames):
+#: the losers' fits took 2-20 iterations each to end 11x-30x above the winner, or at its
+#: cost within 4 (a tie: the same minimum reached from another start).
+CONTEST_SIGMAS = 3.0
 
 
 class ContestKind(Enum):
@@ -133,6 +150,11 @@ class Contest:
         Raises:
             ValueError: ``costs`` or ``off`` not one per hypothesis.
         """
+        return int(np.argmin(self._scored(costs, off)))
+
+    def _scored(self, costs: Sequence[float], off: Sequence[bool]) -> np.ndarray:
+        """The costs :meth:`winner` compares: infinite off the sensor (unless every fit is
+        off) and for NaN, the track's (a re-acquisition's first) less the margin."""
         n = len(self.hypotheses)
         if len(costs) != n or len(off) != n:
             raise ValueError(f"Contest.winner needs one cost and one off flag per hypothesis ({n}), "
@@ -141,8 +163,40 @@ class Contest:
         scored = np.array([np.inf if o and not every_off else c for c, o in zip(costs, off)], dtype=float)
         if self.reacquisition and np.isfinite(scored[0]):
             scored[0] -= REACQUIRE_MARGIN * abs(scored[0])  # the track keeps a tie
-        scored = np.where(np.isnan(scored), np.inf, scored)
-        return int(np.argmin(scored))
+        return np.where(np.isnan(scored), np.inf, scored)
+
+    def settled(self, fits: Sequence[Fit], off: Sequence[bool], sigmas: float = CONTEST_SIGMAS) -> int | None:
+        """The winner of the hypotheses' two-frame fits so far (:meth:`winner` of their
+        costs) if it is decided beyond doubt, else None: the winner converged, stays on the
+        sensor and explains both frames as the noise does (data cost at most
+        ``expected + sigmas sqrt(expected)``, :data:`CONTEST_SIGMAS`): the rivals' fits
+        need not be carried to their ends (each could at best tie with it).
+
+        Args:
+            fits: the hypotheses' two-frame fits (one per hypothesis), ended or not.
+            off: whether each fit leaves the sensor on either frame.
+            sigmas: the noise's standard deviations a decided winner's data cost may lie
+                above what the noise explains.
+
+        Raises:
+            ValueError: ``fits`` or ``off`` not one per hypothesis.
+        """
+        best = self.winner([f.cost for f in fits], off)
+        w = fits[best]
+        return best if (w.converged and not off[best] and explains(w, sigmas)) else None
+
+    def may_settle(self, sigmas: float = CONTEST_SIGMAS) -> bool:
+        """Whether a hypothesis explains its own frame as the noise does (:func:`explains`):
+        else no two-frame fit will (the frames hold light the model lacks) and the contest
+        cannot be settled early (:meth:`settled`)."""
+        return any(explains(h, sigmas) for h in self.hypotheses)
+
+
+def explains(fit: Fit, sigmas: float = CONTEST_SIGMAS) -> bool:
+    """Whether a fit explains its frames as the noise does: its data cost at most
+    ``expected + sigmas sqrt(expected)`` (a data cost of ``2 expected`` pixels is half a
+    chi-square, of variance ``expected``; :data:`CONTEST_SIGMAS`)."""
+    return bool(fit.data_cost <= fit.expected + sigmas * np.sqrt(max(fit.expected, 0.0)))
 
 
 @dataclass

@@ -175,6 +175,11 @@ class MomentEKF(Estimator):
         self._qq = np.array([q for _, q in self.orders])
         self._pab = self._pp[:, None] + self._pp[None, :]
         self._qab = self._qq[:, None] + self._qq[None, :]
+        # the same entries as flat indices into power sums V[..., q, p] of q, p <= 2 order
+        # (one ``take`` each on the hot path, not a two-array fancy index)
+        n2 = 2 * self.order + 1
+        self._ia = self._qq * n2 + self._pp
+        self._iab = self._qab * n2 + self._pab
         self._var_floor = (R_FLOOR * kern.peak * self.timing.tf) ** 2
 
         # pixel coordinates about eta0 and their powers, for the measured moments
@@ -318,7 +323,7 @@ class MomentEKF(Estimator):
             out[..., 1:, :] = k[1:, None] * P[..., :-1, :]
             return out
 
-        md = (Pu @ np.swapaxes(Pv, -1, -2)) / Ne  # mdelta[r, s]
+        md = (Pu @ Pv.swapaxes(-1, -2)) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
 
@@ -332,7 +337,7 @@ class MomentEKF(Estimator):
         if deriv < 2:
             return md, d, None
         cross = pair(dPu, dPv, self._OO[0, 1])
-        dd = pair(lower(dPu), Pv, self._OO[0, 0]) + cross + np.swapaxes(cross, -1, -2)
+        dd = pair(lower(dPu), Pv, self._OO[0, 0]) + cross + cross.swapaxes(-1, -2)
         dd = dd + pair(Pu, lower(dPv), self._OO[1, 1])
         return md, d, dd
 
@@ -453,19 +458,27 @@ class MomentEKF(Estimator):
         PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
         T = PY - self._base_sums
         total = T[..., 0, 0]
+        Ta = T.reshape(T.shape[:-2] + (-1,)).take(self._ia, axis=-1)
+        lit = total > 0
+        if lit.all():  # the usual frame: no NaN to make, no floating-point state to switch
+            m = Ta / np.asarray(total)[..., None]
+            R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
+            return m, R
         with np.errstate(invalid="ignore", divide="ignore"):
-            m = T[..., self._qq, self._pp] / np.asarray(total)[..., None]
-            m[~(total > 0)] = np.nan  # no net light: the moments are undefined (as :meth:`_moments`)
+            m = Ta / np.asarray(total)[..., None]
+            m[~lit] = np.nan  # no net light: the moments are undefined (as :meth:`_moments`)
             R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
         return m, R
 
     def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
         """R from the moments, the variance's power sums ``V[q, p] = sum ey^q ex^p var`` and
         the total light (module docstring)."""
-        Vab = V[..., self._qab, self._pab]
-        Va = V[..., self._qq, self._pp]
-        mVa = m[..., :, None] * Va[..., None, :]
-        Rm = Vab - mVa - np.swapaxes(mVa, -1, -2) + (m[..., :, None] * m[..., None, :]) * V[..., 0, 0, None, None]
+        Vf = V.reshape(V.shape[:-2] + (-1,))
+        Vab = Vf.take(self._iab, axis=-1)
+        Va = Vf.take(self._ia, axis=-1)
+        mc = m[..., :, None]
+        mVa = mc * Va[..., None, :]
+        Rm = Vab - mVa - mVa.swapaxes(-1, -2) + (mc * m[..., None, :]) * Vf[..., 0, None, None]
         Rm /= np.asarray(total**2)[..., None, None]
         return Rm
 
@@ -723,4 +736,4 @@ def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
     # tr(A B) = sum of A * B^T: one product of the flattened matrices (symmetric: the
     # Hessians are, and so is P)
     A = HP.reshape(lead + (M, -1))
-    return 0.5 * (A @ np.swapaxes(np.swapaxes(HP, -1, -2).reshape(lead + (M, -1)), -1, -2))
+    return 0.5 * (A @ HP.swapaxes(-1, -2).reshape(lead + (M, -1)).swapaxes(-1, -2))

@@ -384,8 +384,8 @@ class EstimatorTrack:
     # a step --------------------------------------------------------------------------------
     def advance_to(self, k_new: int, u, frame: int | None, image) -> None:
         """The env's fast steps up to ``k_new`` (more than one with ``control_steps > 1``)
-        under the held input ``u``: logged, then one product ``[A^M G_M] [x_hat; u]`` when
-        nothing happens inside, else :meth:`steps`.
+        under the held input ``u``: logged, then one product ``[A^M G_M] [x_hat; u]`` (one
+        step: ``[A B] [x_hat; u]``) when nothing happens inside, else :meth:`steps`.
 
         Args:
             k_new: the step the env is at now.
@@ -399,6 +399,13 @@ class EstimatorTrack:
         count = k_new - k0
         if count == 1:
             self._log[k0 % m.log_steps] = u
+            if frame is None and k_new != r.commit.item(i) and not (k_new == m.start_step and r.guess.item(i)):
+                # the usual step, no event in it: :meth:`steps`' one product, without its loop
+                z = self._z
+                z[m.nx :] = u
+                z[: m.nx] = prop.AB.dot(z)
+                r.k[i] = k_new
+                return
         else:
             self._log[np.arange(k0, k_new) % m.log_steps] = u
         if count > 1 and frame is None and not inside(k0, count, r.commit[i], r.guess[i], m.start_step):

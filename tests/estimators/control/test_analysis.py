@@ -20,7 +20,7 @@ from estimators.control import (
     ZeroPolicy,
     loop_analysis,
 )
-from estimators.control.analysis import measured_rejection
+from estimators.control.analysis import measured_curve, measured_rejection
 
 #: The model against the env: the centroid of a noisy frame and the float32 action differ
 #: from the linear model's by far less than this (measured: within 4 %), over a 25-frame
@@ -87,3 +87,28 @@ def test_refusals_name_the_field():
     assert exc.value.field == "frequencies"
     with pytest.raises(ValueError):
         loop_analysis(env, IntegratorPolicy(env), axis=1)
+
+
+def test_a_measured_curve_matches_the_linear_loop_where_one_exists():
+    # the quiet camera loop is exact: its measured curve, tone by tone at 10 px RMS open
+    # loop, must agree with its analysis (0.3 Hz: amplified by the waterbed; 3.18 Hz: the
+    # mirror's resonance)
+    env = gym.make("TipTiltMirror-v0")
+    freqs = [0.3, 3.18]
+    predicted = loop_analysis(env, _quiet_camera_loop(env), frequencies=freqs).rejection
+    m = measured_curve({}, _quiet_camera_loop, freqs, frames=50, from_frame=25)
+    assert m.frequencies_hz.tolist() == freqs and not m.left.any()
+    np.testing.assert_allclose(m.rejection, predicted, rtol=TOLERANCE)
+    d = json.loads(json.dumps(m.to_dict()))
+    assert d["name"] == "frame_rate" and d["output_px"] == 10.0 and len(d["rejection"]) == 2
+
+
+@pytest.mark.parametrize(("kwargs", "field"), [
+    ({"frequencies": []}, "frequencies"), ({"frequencies": [-1.0]}, "frequencies"),
+    ({"frequencies": [1.0], "output_px": 0.0}, "output_px"),
+    ({"frequencies": [1.0], "frames": 10, "from_frame": 10}, "from_frame"),
+])
+def test_measured_curve_refuses_bad_input_naming_the_field(kwargs, field):
+    with pytest.raises(ValueError) as err:
+        measured_curve({}, ZeroPolicy, **kwargs)
+    assert field in str(err.value)

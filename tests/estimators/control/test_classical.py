@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import control
@@ -194,3 +195,31 @@ def test_the_tuned_camera_loop_beats_no_control_on_held_out_band_limited_noise()
     zero = np.mean([rms(ZeroPolicy, s) for s in range(4)])
     loop = np.mean([rms(FrameRatePolicy, s) for s in range(4)])
     assert loop < 0.95 * zero, (loop, zero)
+
+
+@pytest.mark.slow
+def test_the_tuned_camera_loop_beats_no_control_under_stray_light_it_is_not_told_of():
+    """A ramp of stray light (0 to 400 counts) and a blob of 2.7 times the streak's light in a
+    glow, 500 px from the rest position, on the vibration task: the camera loop measures the
+    streak, not the light's centroid (which the blob pulls hundreds of px: 6.8 times no
+    control before), and beats no control on the mean of 3 seeds, never leaving the sensor.
+    (Where stray light lies within a streak's length of it, the frames are unclear and the
+    loop holds its command: :class:`~estimators.control.baselines.CentroidPolicy`.)"""
+    from blur_env.kernel import StrayLight
+    from blur_env.stray import Ramp
+    from estimators.control import ZeroPolicy
+    from estimators.experiments.closed_loop import run_episode
+
+    vib = blur_env.TASKS["TipTiltMirrorVibration-v0"]["disturbance"]
+    cam = gym.make("TipTiltMirror-v0").unwrapped.camera
+    light = (Ramp(low=0.0, high=400.0).image(cam.shape) + StrayLight(peak=3000.0, center=(1300.0, 0.0), sigma=40.0)
+             .image(cam.shape) + StrayLight(peak=150.0, center=(1300.0, 0.0), sigma=400.0).image(cam.shape))
+    env = gym.make("TipTiltMirror-v0", disturbance=vib, camera=dataclasses.replace(cam, stray_light=light))
+    rms = {"zero": [], "loop": []}
+    for seed in range(3):
+        for key, policy in (("zero", ZeroPolicy(env)), ("loop", FrameRatePolicy(env, DisturbanceModel(
+                frequencies=vib.frequencies)))):
+            ep = run_episode(policy, env, seed)
+            assert not ep["left_sensor"], (key, seed)
+            rms[key].append(float(np.sqrt(ep["errors"][ep["start"]:].mean())))
+    assert np.mean(rms["loop"]) < np.mean(rms["zero"]), rms

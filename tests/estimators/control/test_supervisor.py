@@ -117,9 +117,10 @@ def test_exposure_error_of_a_static_spot_is_its_offset():
     env = gym.make("TipTiltMirror-v0").unwrapped
     x = np.arange(1600, dtype=float)[None, :]
     image = 100.0 + 3000.0 * np.exp(-0.5 * ((x - 830.0) / 15.0) ** 2)
-    e, reach, mu, _ = exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0]))
+    e, reach, mu, _, light = exposure_error(image, np.array([800.0]), np.zeros(1), np.array([225.0]))
     assert e == pytest.approx(30.0, abs=0.05) and reach == pytest.approx(30.0, abs=0.5)
     assert mu[0] == pytest.approx(30.0, abs=0.05)
+    assert light[0] == pytest.approx(3000.0 * np.sqrt(2 * np.pi) * 15.0, rel=1e-3)  # the spot's light above its flanks
     assert env.reference[0] == 0.0
 
 
@@ -148,7 +149,8 @@ def test_a_loop_at_or_under_the_open_loops_floor_is_never_stepped_down():
     assert sup.mode == "full"
     for j, e in enumerate([40.0, 45.0, 50.0], 5):
         sup.observe(j, (e, e), 5.0, sup.mode, floor=e / 2.0)  # now twice its floor: tried
-    assert sup.mode == "zero" and sup.reason == "trial down: misfit"
+    # (by the CUSUM of its frames against their floors, before the misfit rule's window fills)
+    assert sup.mode == "zero" and sup.reason in ("trial down: misfit", "trial down: drift")
 
 
 def test_an_estimate_that_disagrees_with_the_frame_opens_the_loop_until_it_agrees():

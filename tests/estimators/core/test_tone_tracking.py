@@ -301,3 +301,47 @@ def test_the_wrapper_propagates_with_the_current_frequencies():
     prop = wrapped._track.propagation
     assert not np.array_equal(est.lifted.A, nominal)
     np.testing.assert_array_equal(prop.AB, np.hstack([est.lifted.A, est.lifted.B]))
+
+
+# the IBE's window fit of the frequencies ---------------------------------------------------
+def test_the_window_fit_replaces_the_phase_lock_only_from_three_frames():
+    env = _env(frames=3)
+    model = DisturbanceModel(frequencies=TONES, frequency_std=0.03)
+    assert IBE.from_env(env, disturbance=model)._locks_phase()  # horizon 1: the phase lock
+    assert IBE.from_env(env, disturbance=model, horizon=2)._locks_phase()
+    assert not IBE.from_env(env, disturbance=model, horizon=3)._locks_phase()
+    assert not IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES), horizon=3)._profiles_tones()
+
+
+@pytest.mark.parametrize("world", [(5.0, 12.0 * 1.03), TONES, (5.0 * 0.98, 12.0)])
+def test_a_window_of_three_frames_finds_the_frequencies(world):
+    # the loop acting (a known input) on tones off the model (or not): the window's fit
+    # moves the frequencies to the world's within a few frames, the model re-lifted there
+    env = _env(world, frames=7)
+    frames, us = _frames(env, 6, us=_tone_input(_env()))
+    est = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03), horizon=3)
+    for Y in frames:
+        est.update(Y, us)
+    np.testing.assert_allclose(est.tone_frequencies[0], world, atol=0.05)
+    assert np.all(np.diag(est.tone_frequency_cov) < np.diag(est._tone_var0))
+    np.testing.assert_array_equal(est._tone_lifted, est.tone_frequencies)
+    assert est.model.lifted is est.lifted and np.array_equal(est._F[: est.nx, : est.nx], est.lifted.As)
+
+
+def test_a_step_the_window_refutes_is_not_taken(monkeypatch):
+    # a frequency step that raises the window's cost, halved too: the frequencies and the
+    # model stay where they were
+    env = _env(frames=7)
+    frames, us = _frames(env, 5, us=_tone_input(_env()))
+    est = IBE.from_env(env, disturbance=DisturbanceModel(frequencies=TONES, frequency_std=0.03), horizon=3)
+    sigma = np.sqrt(np.diag(est._tone_var0))
+    steps, retuned = [], []
+    monkeypatch.setattr(IBE, "_frequency_step",
+                        lambda self, fit, window, f: steps.append(f) or (3.0 * sigma, np.diag(1e-6 * sigma)))
+    retune = IBE.retune
+    monkeypatch.setattr(IBE, "retune", lambda self, f: retuned.append(np.array(f)) or retune(self, f))
+    for Y in frames:
+        est.update(Y, us)
+    assert len(steps) >= 3 and len(retuned) >= 3 * len(steps)  # each step tried, halved, undone
+    np.testing.assert_array_equal(est.tone_frequencies, [TONES])
+    np.testing.assert_array_equal(est._tone_lifted, [TONES])

@@ -80,3 +80,17 @@ def test_the_disturbance_aware_loop_holds_the_spot_where_a_start_up_misleads(see
     camera = run_loop("frame_rate", "vibration", seed, {"max_frames": 8})
     assert not loop["left_sensor"] and loop["steps"] == 8 * 400
     assert loop["rms_px_steady"] < min(5.0, 0.2 * camera["rms_px_steady"])
+
+
+def test_the_table_warns_where_no_control_leaves_the_sensor():
+    # the registered vibration (12 Hz, 117 input units) swings the spot far beyond a 200 px
+    # row: no loop can be judged there, and the table says so rather than list exits
+    from blur_env import Camera, GaussianKernel
+
+    small = {"max_frames": 6, "camera": Camera(shape=(1, 200), kernel=GaussianKernel(center=(100.0, 0.0)))}
+    result = control_benchmark(["vibration", "none"], ["zero"], 1, small)
+    assert result["scenarios"]["vibration"]["zero"]["left_sensor"] == 1
+    assert result["scenarios"]["none"]["zero"]["left_sensor"] == 0
+    table = control_table(result)
+    assert "warning: with no control the spot left the sensor in 'vibration' on 1 of 1 seeds" in table
+    assert "'none'" not in table

@@ -14,7 +14,16 @@ from blur_env.errors import InvalidInputError
 from estimators import IBE
 from estimators.ibe.problem import Entry
 from estimators.ibe.solver import Fit
-from estimators.ibe.tracking import COST_HISTORY, REACQUIRE_MARGIN, Contest, ContestKind, StartUp, Tracking
+from estimators.ibe.tracking import (
+    CONTEST_SIGMAS,
+    COST_HISTORY,
+    REACQUIRE_MARGIN,
+    Contest,
+    ContestKind,
+    StartUp,
+    Tracking,
+    explains,
+)
 
 STARTUP, REACQUISITION = ContestKind.STARTUP, ContestKind.REACQUISITION
 
@@ -73,6 +82,56 @@ def test_the_winner_is_on_the_sensor_and_beats_every_other_fit_there(costs, data
     if reacquisition and 0 in eligible:
         score[0] = costs[0] - REACQUIRE_MARGIN * abs(costs[0])
     assert all(score[best] <= score[i] for i in eligible if not np.isnan(score[i]))
+
+
+def _fitted(cost: float, converged: bool = True, expected: float = 100.0) -> Fit:
+    return Fit(theta=np.zeros(2), c=np.zeros(0), hessian=np.eye(2), data_cost=cost, cost=cost, expected=expected,
+               iterations=1, converged=converged, last_path=np.zeros((1, 1)))
+
+
+def test_a_contest_is_settled_by_a_converged_winner_on_the_sensor_that_the_noise_explains():
+    """Decided beyond doubt: the winner of the costs so far converged, is on the sensor and
+    its data cost is within CONTEST_SIGMAS noise deviations of what the noise explains
+    (expected 100: at most 100 + 3 x 10)."""
+    edge = 100.0 + CONTEST_SIGMAS * 10.0
+    contest = Contest(STARTUP, (_fit(), _fit(1.0), _fit(2.0)))
+    on = [False] * 3
+    assert contest.settled([_fitted(edge), _fitted(5000.0, False), _fitted(9000.0, False)], on) == 0
+    above = [_fitted(edge + 0.5), _fitted(5000.0, False), _fitted(9000.0)]
+    assert contest.settled(above, on) is None  # above the noise's band
+    assert contest.settled([_fitted(120.0, False), _fitted(5000.0), _fitted(9000.0)], on) is None  # not ended
+    assert contest.settled([_fitted(500.0), _fitted(110.0), _fitted(9000.0, False)], on) == 1
+    # the lowest leaves the sensor: the winner is the next, and it is not explained
+    assert contest.settled([_fitted(110.0), _fitted(500.0), _fitted(9000.0)], [True, False, False]) is None
+    # a re-acquisition: the track keeps its tie (the margin) and so wins, explained
+    reacq = Contest(REACQUISITION, (_fit(), _fit(1.0)))
+    assert reacq.settled([_fitted(110.0 * (1 + 0.5 * REACQUIRE_MARGIN)), _fitted(110.0)], [False] * 2) == 0
+    with pytest.raises(ValueError, match="per hypothesis"):
+        contest.settled([_fitted(1.0)] * 2, [False] * 2)
+
+
+def test_a_contest_may_settle_only_if_a_hypothesis_explains_its_own_frame():
+    """A hypothesis (a single frame's fit) within the noise's band makes a contest that may
+    be decided in its first round; none (light the model lacks): every fit to its end."""
+    edge = 100.0 + CONTEST_SIGMAS * 10.0
+    assert explains(_fitted(edge)) and not explains(_fitted(edge + 1e-6))
+    assert Contest(STARTUP, (_fitted(5 * edge), _fitted(edge))).may_settle()
+    assert not Contest(REACQUISITION, (_fitted(5 * edge), _fitted(2 * edge))).may_settle()
+
+
+@settings(max_examples=100, deadline=None)
+@given(costs=st.lists(st.floats(0.0, 1e4), min_size=2, max_size=5), data=st.data(), reacquisition=st.booleans())
+def test_a_settled_contest_is_won_by_its_winner(costs, data, reacquisition):
+    """For any fits: ``settled`` is the index ``winner`` picks exactly where that fit
+    converged, is on the sensor and lies within the noise's band; else None."""
+    n = len(costs)
+    off = data.draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    converged = data.draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    fits = [_fitted(c, v) for c, v in zip(costs, converged)]
+    contest = Contest(REACQUISITION if reacquisition else STARTUP, tuple(_fit(i) for i in range(n)))
+    w = contest.winner(costs, off)
+    decided = converged[w] and not off[w] and costs[w] <= 100.0 + CONTEST_SIGMAS * 10.0
+    assert contest.settled(fits, off) == (w if decided else None)
 
 
 def test_the_cost_record_questions_a_track_on_two_high_frames_in_a_row():

@@ -363,3 +363,20 @@ def test_the_inverse_of_old_scipy_is_the_same(monkeypatch):
     np.testing.assert_array_equal(module._inv(S), batched)
     for s, si in zip(S, batched):
         np.testing.assert_allclose(s @ si, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_one_pass_moments_of_a_stack_are_each_frames_own(axes):
+    """The one-pass moments and noise of a stack holding a frame without net light: each lit
+    frame's are its own (one frame alone, and the masked-pixel path's moments to rounding),
+    the dark frame's NaN."""
+    est, Y, us, _, _ = _one_update(axes)
+    dark = np.full(est.camera.shape, est.camera.background, dtype=float)
+    m, R = est._one_pass(np.array([Y, dark, Y * 1.01]))
+    assert np.isnan(m[1]).all() and np.isnan(R[1]).all()
+    for b, F in ((0, Y), (2, Y * 1.01)):
+        m1, R1 = est._one_pass(F)
+        np.testing.assert_allclose(m[b], m1, rtol=1e-12)
+        np.testing.assert_allclose(R[b], R1, rtol=1e-12, atol=1e-15 * np.abs(R1).max())
+        np.testing.assert_allclose(m1, est._moments(est._power_sums(est.signal(F))), rtol=1e-9)
+        assert np.isfinite(R1).all() and np.allclose(R1, R1.T)

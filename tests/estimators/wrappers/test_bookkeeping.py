@@ -319,3 +319,31 @@ def test_a_track_follows_an_estimator_that_swaps_its_plant():
     wrapper.estimator.lifted = stiffer.lifted
     wrapper.step(np.zeros(1, np.float32))
     assert wrapper._track.propagation.lifted is stiffer.lifted
+
+
+def test_a_step_without_events_is_the_step_by_step_path_bit_for_bit():
+    """``advance_to``'s one-step shortcut (no frame, commit or guess in the step) gives the
+    estimate :meth:`EstimatorTrack.steps` gives, bit for bit, on every step of an episode
+    with a start step that sets a guess, frames and commits."""
+    env = gym.make("TipTiltMirror-v0", timing=Timing(start_step=37), max_frames=5)
+    fast, slow = (_track(env, MBE1.from_env(env)) for _ in range(2))
+    env.reset(seed=4)
+    guess = np.full(fast.estimator.nx, 0.05)
+    fast.reset(guess)
+    slow.reset(guess)
+    seen = []
+
+    class Both:
+        def advance_to(self, k_new, u, frame, image):
+            fast.advance_to(k_new, u, frame, image)
+            k0 = slow.rows.k.item(0)  # the step-by-step path on every step
+            slow._log[np.arange(k0, k_new) % slow.model.log_steps] = u
+            slow.steps(k0, k_new - k0, u, frame, image)
+            slow.rows.k[0] = k_new
+            np.testing.assert_array_equal(fast.x, slow.x)
+            seen.append((k_new, frame is not None))
+
+    _drive(env, Both(), np.random.default_rng(1))
+    assert (37, False) in seen and sum(f for _, f in seen) >= 4  # the guess's step and the frames ran
+    assert fast.estimator.frame == slow.estimator.frame >= 3
+    np.testing.assert_array_equal(fast.estimator.x_post, slow.estimator.x_post)
