@@ -28,8 +28,9 @@ kernel's free brightness and width::
   estimate's noise), beyond it free until a reset (``nuisance=None``: the kernel is exact,
   as before);
 - ``b(c)`` is the unknown background (stray light of any shape, a wrong dark level): a
-  smooth spline (:mod:`estimators.ibe.background`) on by default whenever the camera model has
-  no stray light. Light stays where it is while the streak moves, so ``c`` is carried from
+  smooth spline (:mod:`estimators.ibe.background`) on by default, beside whatever stray light
+  the camera model knows (a known light is never exact: the spline takes up the difference).
+  Light stays where it is while the streak moves, so ``c`` is carried from
   frame to frame (constant, with a small random-walk ``background_drift``) and identified
   across frames; light that changes while the camera runs (a reflection that drifts, a lamp
   switched) is found by a per-frame innovation test on the background's far pixels, which
@@ -206,9 +207,9 @@ class IBE(Estimator):
         camera: the estimator's camera model (its stray light, if any, is known background).
         axes: 1 (tip) or 2 (tip and tilt).
 
-        background: the unknown background: ``"auto"`` (default: the spline background
-            when the camera model has no stray light), ``"spline"``, or None (the camera's
-            background is exact).
+        background: the unknown background: ``"auto"`` (default: the spline background,
+            beside the camera model's own stray light where it has one; the same as
+            ``"spline"``), ``"spline"``, or None (the camera's background is exact).
         background_spacing: knot spacing of the background in pixels (default four kernel
             sigmas).
         background_drift: its random walk per frame in counts (default a twentieth of the
@@ -313,7 +314,7 @@ class IBE(Estimator):
         self.startup = _settings("startup", startup, StartupSettings)
         self._step_peak = self.camera.kernel.peak * self.timing.tf
         self._var_floor = VARIANCE_FLOOR * self._step_peak**2
-        self._make_background(background, background_spacing, background_drift, background_test)
+        self._make_background(self.background, background_spacing, background_drift, background_test)
         self._make_nuisance(nuisance)
         self.P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.Q = self.default_Q(self.P0) if Q is None else self._cov("Q", Q)
@@ -355,9 +356,9 @@ class IBE(Estimator):
             loss = "huber" if noisy else "l2"
         self.loss = loss
         background = choice("background", background, ("auto", "spline", None))
-        if background == "auto":
-            background = "spline" if self.camera.stray_light is None else None
-        self.background = background
+        # "auto" is the spline on every camera: a camera model that knows its stray light knows
+        # it only roughly, and every result of the IBE was measured with the spline on
+        self.background = "spline" if background == "auto" else background
         self.use_prior = flag("use_prior", use_prior)
         self.huber_delta = number("huber_delta", huber_delta, positive=True, limit=MAX_HUBER_DELTA)
         self.reacquire = None if reacquire is None else number("reacquire", reacquire, positive=True,

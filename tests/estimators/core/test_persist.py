@@ -169,6 +169,18 @@ def test_an_estimator_loads_before_its_first_frame_and_after_a_reset(tmp_path):
         same(est.update(Y, us), fresh.update(Y, us), "x_post")
 
 
+def test_an_ibe_whose_camera_knows_its_stray_light_keeps_its_background_across_a_load(tmp_path):
+    # the default background ("auto") is the spline on every camera, the one that knows some stray
+    # light included: what the settings report is what is built, so the loaded IBE is the same one
+    cam = Camera(stray_light=StrayLight(peak=200.0, center=(300.0, 0.0), sigma=150.0))
+    est = IBE(camera=cam)
+    assert est.background == "spline" and est.nb > 0
+    est.reset(x0=np.zeros(est.nx))
+    fresh = estimators.load(_saved(est, tmp_path))
+    assert fresh.background == "spline" and fresh.nb == est.nb
+    assert IBE(camera=cam, background=None).nb == 0
+
+
 def _saved(obj, tmp_path, name="state.npz") -> Path:
     path = tmp_path / name
     estimators.save(obj, path)
