@@ -66,7 +66,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
 import blur_env  # noqa: E402
-from blur_env import Camera, GaussianKernel, StrayLight, render, render_dense  # noqa: E402
+from blur_env import Camera, GaussianKernel, StrayLight, compiled, render, render_dense  # noqa: E402
 from blur_env.vector import TipTiltMirrorVectorEnv  # noqa: E402
 from estimators import IBE  # noqa: E402
 
@@ -234,7 +234,18 @@ def bench_render(repeats: int) -> None:
     fast = median_time(lambda: render(pos, k, (1, 1600), 1e-3), repeats)
     dense = median_time(lambda: render_dense(pos, k, (1, 1600), 1e-3), max(5, repeats // 10))
     print(f"frame 1x1600 Ne=100 fast {fast * 1e6:8.0f} us   dense {dense * 1e6:8.0f} us   "
-          f"speed-up {dense / fast:.1f}x")
+          f"speed-up {dense / fast:.1f}x   ({_path_name()})")
+    if compiled.enabled():  # the numpy path in the same run, and a batch of 256 frames both ways
+        batch = np.stack([pos + [rng.uniform(-100, 100), 0.0] for _ in range(256)])
+        on = median_time(lambda: render(batch, k, (1, 1600), 1e-3), max(3, repeats // 10))
+        previous = compiled.set_enabled(False)
+        try:
+            one = median_time(lambda: render(pos, k, (1, 1600), 1e-3), repeats)
+            off = median_time(lambda: render(batch, k, (1, 1600), 1e-3), max(3, repeats // 10))
+        finally:
+            compiled.set_enabled(previous)
+        print(f"frame 1x1600 Ne=100 numpy path {one * 1e6:8.0f} us ({one / fast:.1f}x the compiled); 256 frames "
+              f"compiled {on * 1e3:.1f} ms, numpy {off * 1e3:.1f} ms ({off / on:.1f}x)")
     row("one frame render, 1 x 1600, Ne = 100", f"{fast * 1e6:.0f} us",
         f"dense eq. 10: {dense * 1e3:.1f} ms ({dense / fast:.0f}x slower)", "(the unit of the rows below)", None)
     k2 = GaussianKernel(3.0, 30000.0, (64, 64))
@@ -638,6 +649,11 @@ def bench_sb3(rounds: int, steps: int) -> None:
               f"at {np.median(np.array(pend) / np.array(idle)):.2f}x of it")
 
 
+def _path_name() -> str:
+    """Which row renderer runs: the compiled kernel (numba) or numpy."""
+    return "compiled row kernel" if compiled.enabled() else "numpy path"
+
+
 def _vector_rate(vec, steps: int) -> float:
     """Env fast steps per second of a vector env (all its envs), zero actions."""
     vec.reset(seed=0)
@@ -657,7 +673,7 @@ def bench_vector(rounds: int, steps: int) -> None:
     from blur_env.vector import TipTiltMirrorVectorEnv
 
     for n in (64, 256):
-        ours, cart, one = [], [], []
+        ours, cart, one, plain = [], [], [], []
         for _ in range(rounds):
             cart.append(_vector_rate(gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point"),
                                      steps))
@@ -665,9 +681,21 @@ def bench_vector(rounds: int, steps: int) -> None:
                                                   vectorization_mode="vector_entry_point"), steps))
             one.append(_vector_rate(gym.make_vec("TipTiltMirror-v0", num_envs=n,
                                                  vectorization_mode="vector_entry_point", capture_threads=1), steps))
+            if compiled.enabled():  # the numpy path in the same round
+                previous = compiled.set_enabled(False)
+                try:
+                    plain.append(_vector_rate(gym.make_vec("TipTiltMirror-v0", num_envs=n,
+                                                           vectorization_mode="vector_entry_point"), steps))
+                finally:
+                    compiled.set_enabled(previous)
         threads = TipTiltMirrorVectorEnv(1).capture_threads
         print(f"vector env {n:3d} envs  capture_threads=1   fast steps/s {np.median(one):9.0f}   "
-              f"ratio {float(np.median(np.array(one) / np.array(cart))):.2f}   (the default below: {threads} threads)")
+              f"ratio {float(np.median(np.array(one) / np.array(cart))):.2f}   (the default below: {threads} threads, "
+              f"{_path_name()})")
+        if plain:
+            print(f"vector env {n:3d} envs  numpy path          fast steps/s {np.median(plain):9.0f}   "
+                  f"ratio {float(np.median(np.array(plain) / np.array(cart))):.2f}   "
+                  f"(the compiled kernel {float(np.median(np.array(ours) / np.array(plain))):.2f}x it)")
         ratio = float(np.median(np.array(ours) / np.array(cart)))
         rate = float(np.median(ours))
         target = ("   target >= 0.7x: " + _met(ratio >= 0.7) + ", >= 2e6 steps/s: " + _met(rate >= 2e6)

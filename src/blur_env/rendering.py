@@ -24,6 +24,12 @@ take the spline's antiderivative at each pixel edge, shared by the two pixels it
 ``kernel_jacobian`` the renderer also returns d image / d (log f, log sx, log sy) of
 :meth:`~blur_env.kernel.Kernel.scaled`, for both kernels.
 
+A row frame's image alone (a Gaussian of diagonal covariance on an H = 1 sensor: the env's
+capture) takes a batch of frames a block at a time, so a batch of hundreds keeps its
+temporaries in the cache; where numba is installed, :mod:`blur_env.compiled` forms and
+adds the point-sampled profiles without them, with the same operations in the same order
+(the same frames, bit for bit).
+
 Every function takes a leading batch shape ``...`` on ``positions``.
 """
 
@@ -36,6 +42,7 @@ import threading
 import numpy as np
 from scipy.special import ndtr
 
+from . import compiled
 from .errors import InvalidInputError
 from .kernel import GaussianKernel, Kernel, SampledKernel
 from .validation import MAX_PIXELS, is_real, number
@@ -172,15 +179,24 @@ def _axis_window(p: np.ndarray, s: float, size: int, radius: float, key: str | N
     representable (their values are ~0 there); a window wider than the sensor is the sensor.
     ``key`` names the scratch buffer the indices go to (:func:`_scratch`; None: a new array).
     """
+    start, width = _window_start(p, s, size, radius)
+    if start is None:
+        return np.broadcast_to(np.arange(size), p.shape + (size,)), 0
+    idx = _scratch(key and key + "idx", p.shape + (width,), np.int64)
+    return np.add(start[..., None], np.arange(width), out=idx), width
+
+
+def _window_start(p: np.ndarray, s: float, size: int, radius: float):
+    """Each step's first window pixel (..., Ne) and the window's width (:func:`_axis_window`);
+    ``(None, size)`` where the window is the whole sensor."""
     half = int(math.ceil(radius * s)) + 1
     width = 2 * half + 1
     if width >= size:
-        return np.broadcast_to(np.arange(size), p.shape + (size,)), 0
+        return None, size
     # clip before the cast: a finite but huge position must not overflow int64
     start = np.floor(np.clip(p, -2.0 * width, size + 2.0 * width)).astype(np.int64) - half
     np.clip(start, -width, size, out=start)
-    idx = _scratch(key and key + "idx", p.shape + (width,), np.int64)
-    return np.add(start[..., None], np.arange(width), out=idx), width
+    return start, width
 
 
 #: Block length of the factorized Gaussian profile (:func:`_gaussian_window`), and the
@@ -220,30 +236,46 @@ def _gaussian_window(idx: np.ndarray, p: np.ndarray, s: float, grad: bool, key: 
     if width < _FACTORIZED_MIN:  # a narrow kernel: few exponentials to save, and the factors'
         # exponents (up to half / s^2 per pixel of shift) would cost precision
         return _profile_values(idx - p[..., None], s, "point", grad, inplace=True)
+    hi, lo, g, far, e = _gaussian_factors(idx[..., 0], width, p, s)
+    n_hi = hi.shape[-1]
+    name = key and key + "v"
+    full = np.multiply(hi[..., :, None], lo[..., None, :], out=_scratch(name and name + "4", e.shape + (n_hi, _BLOCK)))
+    v = np.multiply(full.reshape(e.shape + (n_hi * _BLOCK,))[..., :width], g, out=_scratch(name, e.shape + (width,)))
+    if far is not None:
+        v[far] = _far_values(idx[far], p[far], s)
+    if not grad:
+        return v, None
+    dv = np.add(np.arange(width) - width // 2, e[..., None], out=_scratch(name and name + "d", e.shape + (width,)))
+    dv *= 1.0 / (s * s)
+    dv *= v
+    return v, dv
+
+
+def _gaussian_factors(start: np.ndarray, width: int, p: np.ndarray, s: float):
+    """The factor tables of :func:`_gaussian_window` for windows of ``width`` pixels starting
+    at ``start`` (..., Ne): ``(hi, lo, g, far, e)`` with the step's value at window pixel
+    ``j = B a + b`` equal to ``(hi[..., a] * lo[..., b]) * g[j]``, except the far-off steps
+    (``far``, a mask, None if there are none; their ``e`` more than a pixel), which
+    :func:`_far_values` evaluates directly; ``e`` the steps' shifts."""
     half = width // 2
     c = 1.0 / (s * s)
-    e = idx[..., 0] + half - p  # (..., Ne)
+    e = start + half - p  # (..., Ne)
     far = np.abs(e) > 1.0
     any_far = bool(far.any())
     n_hi = -(-width // _BLOCK)
     m = np.arange(width) - half
-    t = -c * (np.clip(e, -1.0, 1.0) if any_far else e)  # far steps are redone below
+    t = -c * (np.clip(e, -1.0, 1.0) if any_far else e)  # far steps are redone directly
     hi = np.multiply.outer(t, _BLOCK * np.arange(n_hi) - half)
     hi -= (0.5 * c) * (e * e)[..., None]
     np.exp(hi, out=hi)
     lo = np.exp(np.multiply.outer(t, np.arange(_BLOCK)))
-    name = key and key + "v"
-    full = np.multiply(hi[..., :, None], lo[..., None, :], out=_scratch(name and name + "4", e.shape + (n_hi, _BLOCK)))
-    v = np.multiply(full.reshape(e.shape + (n_hi * _BLOCK,))[..., :width], np.exp((-0.5 * c) * (m * m)),
-                    out=_scratch(name, e.shape + (width,)))
-    if any_far:
-        v[far] = np.exp((-0.5 * c) * (idx[far] - p[far][:, None]) ** 2)
-    if not grad:
-        return v, None
-    dv = np.add(m, e[..., None], out=_scratch(name and name + "d", e.shape + (width,)))
-    dv *= c
-    dv *= v
-    return v, dv
+    return hi, lo, np.exp((-0.5 * c) * (m * m)), (far if any_far else None), e
+
+
+def _far_values(idx: np.ndarray, p: np.ndarray, s: float) -> np.ndarray:
+    """``exp(-d^2 / 2 s^2)`` at ``d = idx - p`` of the far-off steps' windows (F, w), directly."""
+    c = 1.0 / (s * s)
+    return np.exp((-0.5 * c) * (idx - p[:, None]) ** 2)
 
 
 def _profile_values(d: np.ndarray, s: float, mode: str, grad: bool, inplace: bool = False):
@@ -333,6 +365,8 @@ def render(
         return _render_sampled(p, kernel, (H, W), scale, T, bool(path_jacobian), mode, kjac)
     grad = T is not None or path_jacobian
     sx, sy = kernel.std
+    if H == 1 and kernel.is_diagonal and not (grad or kjac):  # a row frame alone: the env's capture
+        return _row_image(p, sx, sy, W, radius, mode, scale)
     # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
     # nothing returned below is a view of them
     cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
@@ -375,6 +409,65 @@ def render(
         jy = scatter(gy, per_step=True)
         return _with_k((image, scale * np.stack([jx, jy], axis=-3)), K)
     return _with_k((image, scale * scatter.many(_tangent_patches(T, profiles, gx, gy))), K)
+
+
+#: Profile values (or factor-table entries) a row render forms per block of frames: a batch
+#: is rendered a block at a time, so its temporaries stay within the cache (and the scratch
+#: buffers) whatever its size (one block of 256 frames of 100 steps takes 1.4x the time).
+_ROW_BLOCK_ELEMENTS = 1 << 17
+
+
+def _row_image(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode: str, scale: float) -> np.ndarray:
+    """The image alone of a diagonal Gaussian on a row sensor (H = 1), (..., 1, W): the
+    frames a block at a time (:data:`_ROW_BLOCK_ELEMENTS`), each block by the compiled
+    kernel where it applies (:mod:`blur_env.compiled`: point sampling of a factorized
+    window) or by :func:`_render_row`; every frame's values are its own, whatever the block."""
+    batch, Ne = p.shape[:-2], p.shape[-2]
+    width = 2 * (int(math.ceil(radius * sx)) + 1) + 1  # :func:`_window_start`'s
+    fast = mode == "point" and _FACTORIZED_MIN <= width < W and compiled.enabled()
+    per = max(1, _ROW_BLOCK_ELEMENTS // max(1, Ne * (2 * _BLOCK if fast else min(width, W))))
+    B = math.prod(batch)
+    if B <= per:
+        return _row_block(p, sx, sy, W, radius, mode, scale, fast)
+    flat = p.reshape((B,) + p.shape[-2:])
+    out = np.empty((B, 1, W))
+    for a in range(0, B, per):
+        out[a : a + per] = _row_block(flat[a : a + per], sx, sy, W, radius, mode, scale, fast)
+    return out.reshape(batch + (1, W))
+
+
+def _row_block(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode: str, scale: float,
+               fast: bool) -> np.ndarray:
+    """:func:`_row_image` of one block of frames (..., Ne, 2)."""
+    rows, pady = _axis_window(p[..., 1], sy, 1, radius, "y")
+    ey, _ = _axis_profile(rows, pady, p[..., 1], sy, mode, False, "y")
+    if fast:
+        return _row_compiled(p[..., 0], ey[..., 0], sx, W, radius, scale)
+    cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
+    ex, _ = _axis_profile(cols, padx, p[..., 0], sx, mode, False, "x")
+    return _render_row(ex, None, ey, None, cols, padx, W, scale, None)
+
+
+def _row_compiled(px: np.ndarray, cy: np.ndarray, sx: float, W: int, radius: float, scale: float) -> np.ndarray:
+    """The compiled row streak (:func:`blur_env.compiled.row_streak`) from the factor tables
+    of :func:`_gaussian_factors`: :func:`_render_row`'s image bit for bit, without the
+    profile values (their products are formed and added in the kernel, in the same order)."""
+    start, width = _window_start(px, sx, W, radius)
+    hi, lo, g, far, _ = _gaussian_factors(start, width, px, sx)
+    lead = start.shape
+    rows = np.full(lead, -1, dtype=np.int64)
+    if far is None:
+        vfar = np.zeros((1, width))
+    else:
+        rows[far] = np.arange(int(far.sum()))
+        vfar = _far_values(start[far][:, None] + np.arange(width), px[far], sx)
+    Ne = lead[-1]
+    S = math.prod(lead[:-1])
+    out = compiled.row_streak()(
+        start.reshape(S, Ne), hi.reshape(S, Ne, hi.shape[-1]), lo.reshape(S, Ne, _BLOCK), g, rows.reshape(S, Ne), vfar,
+        np.ascontiguousarray(cy).reshape(S, Ne), not bool(np.all(cy == 1.0)), W)
+    out *= scale
+    return out.reshape(lead[:-1] + (1, W))
 
 
 def _with_k(out, K):

@@ -62,9 +62,8 @@ __all__ = ["MAX_ENVS", "TipTiltMirrorVectorEnv"]
 
 #: The largest batch (memory grows linearly: two frames per env, ~13 kB on the row sensor).
 MAX_ENVS = 1_000_000
-#: Frames rendered per call in :meth:`TipTiltMirrorVectorEnv._capture`: a few streaks per
-#: call share its overhead (four take about 0.65x the time of one call each; their
-#: temporaries, in the renderer's scratch buffers, stay within the cache).
+#: The threads' parts of a capture (:meth:`TipTiltMirrorVectorEnv._capture`) are whole
+#: multiples of this many frames.
 CAPTURE_CHUNK = 4
 #: Fewest frames a capture splits across threads (below this the pool's overhead wins).
 THREADED_CAPTURE_MIN = 4 * CAPTURE_CHUNK
@@ -270,12 +269,15 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         totals = _StepTotals(np.zeros(B), np.zeros(B, dtype=bool), np.zeros(B, dtype=bool),
                              np.zeros(B, dtype=bool), y)
         self._advance(live, u, action_cost, totals)
-        self._elapsed[live] += 1
+        if any_restart:
+            self._elapsed[live] += 1
+        else:  # every env stepped: no mask to gather by
+            self._elapsed += 1
         if self.max_episode_steps is not None:
             totals.truncated |= live & (self._elapsed >= self.max_episode_steps)
         done = totals.terminated | totals.truncated
         obs = self._observation(totals.new_frame)
-        info = self._info(totals.y, np.where(live[:, None], u, 0.0), totals.new_frame)
+        info = self._info(totals.y, np.where(live[:, None], u, 0.0) if any_restart else u, totals.new_frame)
         if self.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP and done.any():
             obs = self._restart_now(done, obs, info, totals.new_frame)
         else:
@@ -539,9 +541,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     def _capture(self, envs: np.ndarray, frame: np.ndarray) -> None:
         """The exposures of ``envs`` just closed: their noisy frames, read out r steps later.
 
-        Each env's frame is the single env's (``Camera.capture``): its streak rendered with
-        a few others' in one call (:data:`CAPTURE_CHUNK`; the values are the same, each
-        streak's are computed alone), then its own noise drawn from its own stream.
+        Each env's frame is the single env's (``Camera.capture``): the streaks rendered in
+        one call per thread (the renderer takes a batch's frames a block at a time; each
+        streak's values are computed alone), then each env's noise drawn from its own stream.
         """
         cam, tf = self.env.camera, self.env.timing.tf
         exposure = self._exposure[envs]
@@ -551,10 +553,7 @@ class TipTiltMirrorVectorEnv(VectorEnv):
         first = self._model.exposure_start(frame)
 
         def frames(lo: int, hi: int) -> np.ndarray:
-            expected = np.concatenate([
-                cam.expected(exposure[a:b], tf, frame=frame[a:b], first_step=first[a:b])
-                for a, b in ((a, min(a + CAPTURE_CHUNK, hi)) for a in range(lo, hi, CAPTURE_CHUNK))
-            ])
+            expected = cam.expected(exposure[lo:hi], tf, frame=frame[lo:hi], first_step=first[lo:hi])
             return apply_noise(expected, [self._rngs[i] for i in envs[lo:hi]], read_noise=cam.read_noise,
                                gain=cam.gain, bits=cam.bits)
 
@@ -604,8 +603,9 @@ class TipTiltMirrorVectorEnv(VectorEnv):
     def _info(self, y: np.ndarray, u: np.ndarray, new_frame: np.ndarray) -> dict:
         info = {
             "state": self._Z[:, : self._model.nx].copy(),
-            "output": np.array(y, dtype=float),
-            "input": np.array(u, dtype=float),
+            # y and u are the call's own fresh arrays (nothing of the batch's state): no copy
+            "output": np.asarray(y, dtype=float),
+            "input": np.asarray(u, dtype=float),
             "frame_index": self._frame_index.copy(),
             "frame_ready": new_frame.copy(),
             "step": self._k.copy(),

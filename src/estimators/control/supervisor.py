@@ -74,7 +74,12 @@ its frames):
    ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged
    against what the loop would have reached had it gone on growing.
 3. ``worse``: the mode's level is large (as in 4) and exceeds ``worse`` times the level a
-   lower mode had in the last ``memory`` frames: down to the best of them. ``drift``: the
+   lower mode had in the last ``memory`` frames, and, where both modes' frames have their
+   floors, so does its error in units of them (``RMS(e) / RMS(f)`` over those frames): down
+   to the best of them. (A lower mode's level was measured on other frames, under another
+   stretch of the disturbance: a band-limited noise's envelope changes within a few frames;
+   the floor is loose under the loop's own response: each alone backs off loops that are no
+   worse than the lower mode.) ``drift``: the
    CUSUM ``S <- max(0, S + ln(e_j / (floor f_j)))`` of the mode's frames against their
    floors ``f_j`` exceeds ``drift`` (a loop a little worse than the open loop frame after
    frame): a trial of ``zero``, which it stays in unless the loop was within ``floor`` of it.
@@ -782,6 +787,17 @@ class Supervisor(Policy):
             return None
         return float(np.median(vals[-s.window:])) if vals else None
 
+    def _relative(self, mode: str, j: int, since: int | None = None) -> float | None:
+        """``mode``'s error on the frames of its :meth:`_level` in units of their floors,
+        ``RMS(e) / RMS(f)`` (None: a floor unknown, or no such frames)."""
+        s = self.settings
+        first = (j - s.memory) if since is None else since
+        recs = [(f, e) for f, e in self._records[mode] if f >= first][-s.window:]
+        floors = [self._floors.get(f) for f, _ in recs]
+        if not recs or None in floors or not sum(floors) > 0:
+            return None
+        return float(np.sqrt(np.sum(np.square([e for _, e in recs])) / np.sum(np.square(floors))))
+
     def _on_frame(self, j: int, image: np.ndarray, obs=None) -> None:
         s = self.settings
         self._frames_seen = j + 1
@@ -932,8 +948,16 @@ class Supervisor(Policy):
         lower = {m: self._level(m, j) for m in self.ladder[rung + 1:]}
         lower = {m: v for m, v in lower.items() if v is not None}
         if lower and self._large(level):  # an error below suspect is fine whatever did better
-            best = min(lower, key=lower.get)
-            if level > s.worse * lower[best]:
+            # a lower mode's frames are other frames than this one's, under another stretch of
+            # the disturbance (a band-limited noise's envelope changes within a few frames):
+            # where both modes have their frames' floors, it must be worse in units of them
+            # too (the floor is loose under the loop's own response, the px level under a
+            # changing disturbance: each alone backs off loops that are not worse)
+            mine = self._relative(self.mode, j, since=self._entered[self.mode])
+            worse = [m for m, v in lower.items() if level > s.worse * v
+                     and (mine is None or (r := self._relative(m, j)) is None or mine > s.worse * r)]
+            if worse:
+                best = min(worse, key=lower.get)
                 self._go(best, f"worse than {best}", j)
                 return True
         misfit = self._misfit_high()

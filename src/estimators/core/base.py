@@ -1222,11 +1222,17 @@ class Estimator(Persistent):
             self.tone_frequencies = np.maximum(f, 0.5 * self._tone_f0.reshape(-1)).reshape(self._tone_f0.shape)
             self.tone_frequency_cov = np.diag(np.maximum(Pff, 1e-12 * np.diag(self._tone_var0)))
         Ts = self.timing.tf * self.timing.frame_steps
-        moved = 2 * np.pi * np.abs(self.tone_frequencies - self._tone_lifted) * Ts
+        target = self._tone_model_frequencies()
+        moved = 2 * np.pi * np.abs(target - self._tone_lifted) * Ts
         if np.max(moved) > self.RETUNE_PHASE:
-            self.retune(self.tone_frequencies)
+            self.retune(target)
             return True
         return False
+
+    def _tone_model_frequencies(self) -> np.ndarray:
+        """The frequencies the model is lifted at when the tones are retuned: the estimate
+        (the IBE's window fit lifts only its significant part)."""
+        return self.tone_frequencies
 
     def _even_phase_step(self, P: np.ndarray, P_post: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each tone's phase step that the frame's correction shows in the exposure's mean

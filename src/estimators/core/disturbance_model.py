@@ -54,8 +54,14 @@ _MAX_TONES = 16
 #: 10 frames, the world's 12 Hz at the model's) and one from a 3 % frequency error walks 0.9 rad per frame,
 #: so the lock reads wrapped corrections and moves the frequencies the wrong way (12 -> 11.84
 #: Hz for a world at 12.36). The frames hold the phases (``--information``: 3 frames bound
-#: them to 0.01-0.17 rad under full cancellation, one frame not at all), so the default stays
-#: fixed until a fit over several frames tracks them (docs/control.md, "Tones off the model").
+#: them to 0.01-0.17 rad under full cancellation, one frame not at all). The IBE's window fit
+#: (``IBE(horizon >= 3)``) tracks tones off the model (12 Hz +3 %: 0.11-0.34x no control against
+#: 0.87-1.43x fixed); on exact tones its estimate wanders 0.005-0.012 Hz and a window loop
+#: 0.08 % off runs at 4.3 px against 0.48, so it lifts the model at an estimate only once that
+#: lies a sigma off the model's (``IBE.PROFILE_SIGNIFICANCE``). ``blur-env control``'s
+#: ``ibe_lqr_d`` runs it (``estimators.experiments.closed_loop.tracking_ibe``: 3 %, a window of
+#: 3); the model's own default stays exact, since the moment EKF and a one-frame IBE have only
+#: the phase lock (docs/control.md, "Tones off the model").
 DEFAULT_FREQUENCY_STD = None
 #: The default random walk of each tone's frequency, as a fraction of it per square root of
 #: a second: 0.02 %/sqrt(s), about 0.07 % over a 12 s episode at one sigma (the setting the

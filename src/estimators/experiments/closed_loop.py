@@ -12,7 +12,8 @@ models are :mod:`~estimators.experiments.scenarios`'s.
 | `ekf_lqr`    | the LQR on the moment EKF's (MBE2's) fast-rate state                               |
 | `mbe1_lqr`   | the LQR on MBE1's                                                                  |
 | `ibe_lqr_d`  | the LQR on the IBE given the scenario's disturbance model (``MODELS``), which      |
-|              | cancels the estimated disturbance                                                  |
+|              | cancels the estimated disturbance; where the model has tones, their frequencies    |
+|              | are fitted too (``TRACKED_FREQUENCY_STD`` over a window of ``TRACKING_HORIZON``)    |
 | `ekf_lqr_d`  | the same on the moment EKF                                                         |
 | `frame_rate` | the tuned camera loop (``FrameRatePolicy``: an integrator with lead and notches at |
 |              | the scenario's tones' aliases, 45 degree / 6 dB margins) on the frame centroid     |
@@ -30,6 +31,7 @@ a band), not its amplitudes or phases, and estimate it with the state.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Iterable, Sequence
 
@@ -41,7 +43,7 @@ from blur_env.errors import InvalidValueError
 
 from ..control import FastClassicalPolicy, FrameRatePolicy, IntegratorPolicy, LQRPolicy, OracleLQR, ZeroPolicy
 from ..control.supervisor import Supervisor
-from ..core.disturbance_model import DisturbanceModel
+from ..core.disturbance_model import MAX_PHASE_CYCLES, DisturbanceModel
 from ..ibe.estimator import IBE
 from ..moments.ekf import MomentEKF
 from ..moments.mbe import MBE1
@@ -51,11 +53,20 @@ from .runner import check_names
 from .scenarios import MODELS, SCENARIOS
 
 # SCENARIOS and MODELS are estimators.experiments.scenarios' (this module only reads them)
-__all__ = ["CONTROLLERS", "control_benchmark", "control_table", "make_policy", "run_loop"]
+__all__ = ["CONTROLLERS", "control_benchmark", "control_table", "make_policy", "run_loop", "tracking_ibe"]
 
 CONTROLLERS = ("zero", "oracle_lqr", "ibe_lqr", "ekf_lqr", "mbe1_lqr", "frame_rate", "ibe_lqr_d", "ekf_lqr_d",
                "integrator", "ekf_classical")
 STEADY_FROM_FRAME = 3
+#: ``ibe_lqr_d``'s prior on its tones' frequencies (a fraction of each, one sigma) where the
+#: scenario's model leaves them exact: no mount's vibration is known to 0.1 %, and a loop on a
+#: tone 0.25 % off its model's frequency was worse than no control. The frequencies are fitted
+#: over a window of :data:`TRACKING_HORIZON` frames (one frame does not hold a tone's phase);
+#: measured on the scenarios' exact tones and on tones 2-3 % off (docs/control.md, "Tones off
+#: the model").
+TRACKED_FREQUENCY_STD = 0.03
+#: the IBE's window (frames) when it fits the tones' frequencies
+TRACKING_HORIZON = 3
 
 
 def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, policy_dir: str | None = None):
@@ -83,12 +94,27 @@ def make_policy(name: str, env: gym.Env, model: DisturbanceModel | None = None, 
         "ibe_lqr": lambda: IBE.from_env(env),
         "ekf_lqr": lambda: MomentEKF.from_env(env, order=2),
         "mbe1_lqr": lambda: MBE1.from_env(env),
-        "ibe_lqr_d": lambda: IBE.from_env(env, disturbance=model),
+        "ibe_lqr_d": lambda: tracking_ibe(env, model),
         "ekf_lqr_d": lambda: MomentEKF.from_env(env, order=2, disturbance=model),
     }
     if name in estimators:
         return Supervisor(LQRPolicy(env, estimators[name](), name=name), env)
     raise InvalidValueError(f"controllers: unknown controller {name!r}; known: {', '.join(CONTROLLERS)}", "controllers")
+
+
+def tracking_ibe(env: gym.Env, model: DisturbanceModel | None) -> IBE:
+    """``ibe_lqr_d``'s IBE: given ``model``, and where it has tones whose frequencies it takes
+    as exact (``frequency_std`` None), with a prior of :data:`TRACKED_FREQUENCY_STD` on them,
+    fitted over a window of :data:`TRACKING_HORIZON` frames."""
+    if model is None or not model.frequencies or model.frequency_std is not None:
+        return IBE.from_env(env, disturbance=model)
+    # within what the frames resolve: a one-sigma phase step of at most MAX_PHASE_CYCLES per
+    # frame period (3 % holds tones up to 41.7 Hz at 400 ms frames; a faster one narrows it)
+    timing = env.unwrapped.timing
+    period = timing.tf * timing.frame_steps
+    std = min(TRACKED_FREQUENCY_STD, MAX_PHASE_CYCLES / (max(model.frequencies) * period))
+    tracked = dataclasses.replace(model, frequency_std=std)
+    return IBE.from_env(env, disturbance=tracked, horizon=TRACKING_HORIZON)
 
 
 def run_episode(policy, env: gym.Env, seed: int) -> dict:

@@ -586,6 +586,54 @@ def _chi2_threshold(alpha: float, dof: int) -> float:
     return float(stats.chi2.isf(alpha, dof))
 
 
+#: The light test tries the Cholesky path (:func:`_full_rank_statistic`) from this many seen
+#: coefficients on: below, the eigen-decomposition costs no more than the factor's calls
+#: (measured on the default row's 30 coefficients: no gain; on the 128 x 128 sensor's 100:
+#: the test 1.25 -> 0.99 ms).
+CHOLESKY_MIN_UNKNOWNS = 50
+#: How far (relative) the statistic of :func:`_full_rank_statistic` must lie from its
+#: threshold for its decision to stand: the eigen-decomposition's and the Cholesky factor's
+#: quadratic forms agree to rounding (``n eps`` times the condition), far below this.
+DECISION_MARGIN = 1e-8
+
+
+def _full_rank_statistic(S: np.ndarray, g: np.ndarray, alpha: float) -> tuple[float, int, float] | None:
+    """:func:`light_change`'s ``(T, dof, threshold)`` without the eigen-decomposition, where
+    ``S`` is provably of full rank under ``INNOVATION_RANK_TOL`` (a factor 2 to spare): with
+    the Jacobi-scaled Cholesky factor ``D^-1 S D^-1 = L L^T``, the smallest eigenvalue is at least
+    ``1 / tr(S^-1)`` (``tr(S^-1) = ||L^-1 D^-1||_F^2``) and the largest at most ``tr(S)``;
+    where their ratio passes the tolerance every direction counts (``dof = n``) and
+    ``T = g^T S^-1 g = ||L^-1 D^-1 g||^2``. The same decision as the eigenvalues' (``T``
+    equal to rounding): None where the bounds cannot tell the rank, the factor fails, or
+    ``T`` lies within ``DECISION_MARGIN`` of the threshold (the eigen-decomposition then
+    decides, as it always did)."""
+    n = len(g)
+    if n == 0:
+        return None
+    d = np.sqrt(np.diag(S))
+    if not (np.all(d > 0) and np.all(np.isfinite(d))):
+        return None
+    try:
+        L = np.linalg.cholesky(S / np.outer(d, d))
+    except np.linalg.LinAlgError:
+        return None
+    Linv, info = dtrtri(L, lower=1)
+    if info != 0:
+        return None
+    with np.errstate(all="ignore"):
+        LD = Linv / d[None, :]  # L^-1 D^-1: S^-1 = LD^T LD
+        lam_min = 1.0 / float(np.sum(LD * LD))
+        # twice the tolerance: far beyond the eigenvalues' rounding (n eps of the largest)
+        if not (np.isfinite(lam_min) and lam_min > 2.0 * INNOVATION_RANK_TOL * float(np.sum(d * d))):
+            return None
+        v = LD @ g
+        T = float(v @ v)
+    threshold = _chi2_threshold(alpha, n)
+    if not np.isfinite(T) or abs(T - threshold) <= DECISION_MARGIN * threshold:
+        return None
+    return T, n, threshold
+
+
 def light_change(
     background: SplineBackground,
     residual: np.ndarray,
@@ -647,16 +695,27 @@ def light_change(
     G = background.gram(w)
     S = G + G @ P @ G
     S = 0.5 * (S + S.T)
-    vals, vecs = np.linalg.eigh(S)
-    top = float(vals[-1]) if len(vals) else 0.0
-    keep = vals > INNOVATION_RANK_TOL * top if top > 0 else np.zeros(len(vals), dtype=bool)
-    dof = int(keep.sum())
     none = np.zeros(background.nb)
-    if not dof:
-        return LightChange(0.0, 0, np.inf, False, none)
-    proj = vecs[:, keep].T @ g
-    T = float(np.sum(proj * proj / vals[keep]))
-    threshold = _chi2_threshold(float(alpha), dof)
+    # a coefficient no far pixel sees has an exactly zero row in G, S and g: an exact null
+    # direction of S, which the eigenvalues' tolerance always drops; the rest is S's block
+    seen = np.any(G != 0.0, axis=1)
+    full = None
+    n_seen = int(seen.sum())
+    if n_seen >= CHOLESKY_MIN_UNKNOWNS:
+        full = _full_rank_statistic(S if n_seen == len(seen) else S[np.ix_(seen, seen)],
+                                    g if n_seen == len(seen) else g[seen], float(alpha))
+    if full is not None:
+        T, dof, threshold = full
+    else:
+        vals, vecs = np.linalg.eigh(S)
+        top = float(vals[-1]) if len(vals) else 0.0
+        keep = vals > INNOVATION_RANK_TOL * top if top > 0 else np.zeros(len(vals), dtype=bool)
+        dof = int(keep.sum())
+        if not dof:
+            return LightChange(0.0, 0, np.inf, False, none)
+        proj = vecs[:, keep].T @ g
+        T = float(np.sum(proj * proj / vals[keep]))
+        threshold = _chi2_threshold(float(alpha), dof)
     if not T > threshold:
         return LightChange(T, dof, threshold, False, none)
     A = np.linalg.inv(G + info)

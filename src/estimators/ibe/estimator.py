@@ -1254,6 +1254,20 @@ class IBE(Estimator):
     #: The shares of a step tried in turn until the window's refit costs no more than its
     #: fit at the old frequencies (none: the frequencies stay).
     PROFILE_SHARES = (1.0, 0.5)
+    #: A window whose prior costs more than this many times its frames' data cost does not
+    #: read the frequencies: the estimate carried into it and its frames disagree, and the
+    #: fit's state is a compromise of the two that neither the frequencies nor the state
+    #: explain (measured, exact tones, vibration seed 5: the window after the start-up's,
+    #: its prior 4.9 x the noise's cost against 1.7 for its frames, stepped 12 Hz by -0.28 Hz
+    #: where its frames alone read +0.54; the loop then ran at 20 px against 1.4 at the
+    #: model's frequencies).
+    PROFILE_PRIOR_CONFLICT = 2.0
+    #: The model is lifted at a tone's estimated frequency only once the estimate lies more
+    #: than this many of its standard deviations off the model's, at the model's own before
+    #: (:meth:`_significant`): on exact tones the estimate wanders 0.005-0.012 Hz about 12 Hz,
+    #: and a window loop lifted 0.08 % off ran at 4.3 px against 0.48 px at the model's
+    #: frequency (vibration, seed 0), while the estimate goes on gathering the frames' evidence.
+    PROFILE_SIGNIFICANCE = 1.0
 
     def _locks_phase(self) -> bool:
         return not self._profiles_tones()
@@ -1280,9 +1294,13 @@ class IBE(Estimator):
 
         (``K`` frames share each frame: its information counted once; ``s``: the phase error
         of a fit beyond its covariance, the phase lock's floor, over the window's span), by at
-        most :attr:`PROFILE_REACH` prior sigmas a frame and within :attr:`PROFILE_BOUND` of
-        the model's. The model is re-made there (:meth:`retune`) and the window fitted again
-        from ``theta``; a refit that costs more than the fit at the old frequencies tries the
+        most :attr:`PROFILE_REACH` prior sigmas a frame and
+        within :attr:`PROFILE_BOUND` of the model's. A window whose prior term costs more than
+        :attr:`PROFILE_PRIOR_CONFLICT` times its data term does not move them: its frames and
+        the estimate carried into it disagree, and its step reads the disagreement. The
+        model is re-made at the estimate where it is significant (:meth:`_significant`; at the
+        model's own frequency elsewhere, :meth:`retune`) and the window fitted again from ``theta``; a
+        refit that costs more than the fit at the old frequencies tries the
         next share of the step (:attr:`PROFILE_SHARES`), and none kept leaves them (and ``P``)
         as they were; :attr:`PROFILE_ITERATIONS` times. (Fits of the window at probe frequencies
         ``f +- h`` instead, a parabola through their costs, failed: each probe's fit of long
@@ -1297,35 +1315,54 @@ class IBE(Estimator):
         sigma = np.sqrt(np.diag(self._tone_var0))
         Ts = self.timing.tf * self.timing.frame_steps
         floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
+        if fit.cost - fit.data_cost > self.PROFILE_PRIOR_CONFLICT * fit.data_cost:
+            return fit
         for _ in range(self.PROFILE_ITERATIONS):
-            f = self.tone_frequencies.reshape(-1)
-            df, V = self._frequency_step(fit, window, f)
-            # the window's reading as a measurement of f (K windows share each frame), fused
-            # with the estimate carried (a Kalman step per tone)
+            f, f_lift = self.tone_frequencies.reshape(-1), self._tone_lifted.reshape(-1).copy()
+            df, V = self._frequency_step(fit, window, f_lift)
             Pp = np.diag(self.tone_frequency_cov)
             Vd = np.diag(V)
             R = len(window) * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
             gain = Pp / (Pp + R)
-            reach = self.PROFILE_REACH * sigma
-            df = np.clip(gain * df, -reach, reach)
+            step = np.clip(gain * (f_lift + df - f), -self.PROFILE_REACH * sigma, self.PROFILE_REACH * sigma)
+            P_new = np.maximum((1.0 - gain) * Pp, 1e-12 * sigma ** 2)
             moved = False
             for share in self.PROFILE_SHARES:  # backtracking: a step the window's cost refutes is halved
-                f_new = np.clip(f + share * df, f0 - self.PROFILE_BOUND * sigma, f0 + self.PROFILE_BOUND * sigma)
+                f_new = np.clip(f + share * step, f0 - self.PROFILE_BOUND * sigma, f0 + self.PROFILE_BOUND * sigma)
                 if np.array_equal(f_new, f):
                     break
-                self.retune(f_new.reshape(shape))
+                target = self._significant(f_new, P_new)
+                if np.array_equal(target, f_lift):  # the model stays where it is: nothing to refute
+                    moved = True
+                    break
+                self.retune(target.reshape(shape))
                 refit = yield self._request(list(window), fit.theta, fit.c, first.zbar, first.info)
                 if refit.cost <= fit.cost:
                     fit, moved = refit, True
                     break
             if moved:
                 self.tone_frequencies = f_new.reshape(shape)
-                self.tone_frequency_cov = np.diag(np.maximum((1.0 - gain) * Pp, 1e-12 * sigma ** 2))
-            elif not np.array_equal(self._tone_lifted.reshape(-1), f):
-                self.retune(self.tone_frequencies)
+                self.tone_frequency_cov = np.diag(P_new)
+            elif not np.array_equal(self._tone_lifted.reshape(-1), f_lift):
+                self.retune(f_lift.reshape(shape))
             if not moved:
                 break
         return fit
+
+    def _significant(self, f: np.ndarray, var: np.ndarray) -> np.ndarray:
+        """The frequencies the model is lifted at: the estimate ``f`` (flat, Hz) where it lies
+        more than :attr:`PROFILE_SIGNIFICANCE` standard deviations (``sqrt(var)``) off the
+        model's ``f_0``, ``f_0`` elsewhere: ``where(|f - f_0| > k sqrt(var), f, f_0)``."""
+        f0 = self._tone_f0.reshape(-1)
+        return np.where(np.abs(f - f0) > self.PROFILE_SIGNIFICANCE * np.sqrt(var), f, f0)
+
+    def _tone_model_frequencies(self) -> np.ndarray:
+        """The frequencies to lift the model at: with the window's fit, the significant part
+        of the estimate (:meth:`_significant`); else the base's (the estimate)."""
+        if not self._profiles_tones():
+            return super()._tone_model_frequencies()
+        return self._significant(self.tone_frequencies.reshape(-1),
+                                 np.diag(self.tone_frequency_cov)).reshape(self._tone_f0.shape)
 
     def _frequency_step(self, fit: Fit, window: list[Entry], f) -> tuple[np.ndarray, np.ndarray]:
         """The window's Gauss-Newton step ``df`` of the frequencies ``f`` (flat, Hz) on its

@@ -39,6 +39,7 @@ single fit up to rounding).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -65,6 +66,31 @@ RENDER_CHUNK = 4
 #: width): a trial beyond is out of range (its step shortened), and the kernel is never
 #: rendered beyond (a wild width would make every render cost the whole sensor).
 NUISANCE_LIMIT = float(np.log(3.0))
+
+
+#: Per thread, the last one-frame window's affine map, the last nuisance kernel and the last
+#: prediction rendered without its Jacobian (:func:`_one_frame_affine`, :meth:`_Problem.kernel`,
+#: :meth:`WindowProblem.residual`): an update with the unknown background builds several
+#: problems of its one frame (the fit's, the light test's, the static map's), which would
+#: otherwise make each anew (without a background there is one: nothing is kept). Per
+#: thread: estimators updated on threads of their own share nothing.
+_LAST = threading.local()
+
+
+def _one_frame_affine(lifted: Lifted, us: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``window_affine(lifted, us[None])`` and its position tangents (read only), the last
+    ones kept per thread and given again for the same plant (the same object) and equal
+    inputs: the same arrays, bit for bit, as made anew."""
+    us = np.asarray(us, dtype=float)
+    last = getattr(_LAST, "affine", None)
+    if last is not None and last[0] is lifted and last[1].shape == us.shape and np.array_equal(last[1], us):
+        return last[2], last[3], last[4]
+    M, c_out = window_affine(lifted, us[None])
+    T = position_tangents(M)
+    for v in (M, c_out, T):
+        v.setflags(write=False)
+    _LAST.affine = (lifted, us.copy(), M, c_out, T)
+    return M, c_out, T
 
 
 @dataclass
@@ -357,11 +383,19 @@ class _Problem:
         self.spot_width = model.spot_width
 
     def kernel(self, nu):
-        """:func:`nuisance_kernel` of the nuisance ``nu`` (nn,), the last one's kept: a solve
-        renders many iterates with the nuisance unchanged (the state's steps alone)."""
+        """:func:`nuisance_kernel` of the nuisance ``nu`` (nn,), the last one's kept (per
+        problem, and per thread across problems of one camera kernel): a solve renders many
+        iterates with the nuisance unchanged (the state's steps alone), and the problems of
+        one update render the same nuisance again."""
         key = np.asarray(nu, dtype=float).tobytes()
         if self._kernel_of is None or self._kernel_of[0] != key:
-            self._kernel_of = (key, nuisance_kernel(self.camera.kernel, nu))
+            base = self.camera.kernel
+            last = getattr(_LAST, "kernel", None)
+            if last is not None and last[0] is base and last[1] == key:
+                self._kernel_of = (key, last[2])
+            else:
+                self._kernel_of = (key, nuisance_kernel(base, nu))
+                _LAST.kernel = (base, key, self._kernel_of[1])
         return self._kernel_of[1]
 
     def irls_weights(self, r, wb):
@@ -408,9 +442,11 @@ class WindowProblem(_Problem):
         self.K = len(self.Y)
         # one weight for every pixel: W is a scalar and the normal equations are plain products
         self.scalar_w = self.weighting == "uniform" and self.loss == "l2" and self.all_valid
-        self.M, self.c_out = window_affine(model.lifted, window[0].us[None] if len(window) == 1 else
-                                           np.stack([e.us for e in window]))
-        self.T = position_tangents(self.M)
+        if len(window) == 1 and model.nbg:  # the background's tests build more problems of the frame
+            self.M, self.c_out, self.T = _one_frame_affine(model.lifted, window[0].us)
+        else:
+            self.M, self.c_out = window_affine(model.lifted, np.stack([e.us for e in window]))
+            self.T = position_tangents(self.M)
         self.zbar, self.info = zbar, info
         self.has_prior = info is not None and bool(info.any())
         self.tracked = [self.has_prior and bool(on_state(info, self.nx))]
@@ -419,7 +455,25 @@ class WindowProblem(_Problem):
     def residual(self, theta, c, jacobian: bool):
         """Residual ``r = Y - C_hat(theta; nu) - b(c)`` (zero on left-out pixels), the
         prediction ``C_hat + b`` and, with ``jacobian``, ``J = d C_hat / d [theta, nu]``
-        (K, nx + nn, H, W) (else None)."""
+        (K, nx + nn, H, W) (else None). A one-frame prediction with the unknown background,
+        without the Jacobian, equal in every input to the last one of this thread (the model,
+        the affine map's arrays, the bytes of ``theta`` and ``c``) is that one's copy, not
+        rendered again."""
+        if not jacobian and self.K == 1 and self.nbg:  # the background's tests render the fit again
+            key = (np.asarray(theta, dtype=float).tobytes(), np.asarray(c, dtype=float).tobytes())
+            last = getattr(_LAST, "render", None)
+            if (last is not None and last[0] is self.model and last[1] is self.M and last[2] is self.c_out
+                    and last[3] == key):
+                pred = last[4].copy()
+                return self.residual_of(pred), pred, None
+            pred, _ = self._render(theta, c, False)
+            _LAST.render = (self.model, self.M, self.c_out, key, pred.copy())
+            return self.residual_of(pred), pred, None
+        pred, J = self._render(theta, c, jacobian)
+        return self.residual_of(pred), pred, J
+
+    def _render(self, theta, c, jacobian: bool):
+        """The prediction ``C_hat + b`` and, with ``jacobian``, ``J`` (else None)."""
         if self.nn:
             cam = self.camera
             H, W = cam.shape
@@ -430,7 +484,7 @@ class WindowProblem(_Problem):
             pred, J = out if jacobian else (out, None)
         if self.nbg:
             pred = pred + self.bg.image(c[: self.nbg])[None]
-        return self.residual_of(pred), pred, J
+        return pred, J
 
     def residual_of(self, pred) -> np.ndarray:
         """The residual ``Y - pred`` of a prediction ``pred`` (K, H, W) (:meth:`residual`'s),

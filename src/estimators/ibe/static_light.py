@@ -47,6 +47,8 @@ The functions are pure; :class:`StaticLight` holds one estimator's accumulated i
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import ndimage
 from scipy.stats import chi2
@@ -54,7 +56,8 @@ from scipy.stats import chi2
 from .background import BlockCholesky, BlockTridiagonal, SplineBackground, block_size
 
 __all__ = ["StaticLight", "streak_free_weights", "map_solve", "detects", "explained_sigmas", "compact_sigmas",
-           "inconsistency", "refinement", "settled", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
+           "inconsistency", "inverse_diagonal_floor",
+           "refinement", "settled", "spacing_of", "STREAK_FREE_SIGMAS", "DETECT_Z", "COMPACT_Z",
            "CONSISTENT_Z", "MIN_FRAMES", "SPACING_FRACTION", "MARGIN_SIGMAS", "SETTLED_ALPHA"]
 
 #: A pixel informs the map only where the fitted streak's expected counts are below this many
@@ -213,6 +216,115 @@ def _scan(z: np.ndarray, grid: tuple[int, int], radius: int = COMPACT_RADIUS) ->
     return float(np.max((S - 0.5 * n) / np.sqrt(1.25 * n)))
 
 
+#: The neighbourhood (coefficients per side, per axis) of :func:`inverse_diagonal_floor`'s
+#: windows: on a row 3 (7 unknowns per window), on a 2-D grid 1 (3 x 3). The inverse of a
+#: banded information decays fast off its diagonal, so these already give the variances to
+#: a few percent (measured on the default row and 128 x 128 sensors: the scan statistic of
+#: the floors within 0.01 of the exact one on the row, within a factor 1.5 on the square).
+FLOOR_RADIUS_1D = 3
+FLOOR_RADIUS_2D = 1
+#: How far (relative) below its threshold an upper bound must stay to decide a test without
+#: the exact statistic: the scan of :func:`inverse_diagonal_floor`'s floors below
+#: ``COMPACT_Z`` (no selected inverse), the first term of :func:`banded_inconsistency` below
+#: ``CONSISTENT_Z`` (no second factorization). Far above the rounding of either.
+SCAN_BOUND_MARGIN = 1e-6
+
+
+@functools.lru_cache(maxsize=32)
+def _window_layout(grid: tuple[int, int], radius: int, s: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where each coefficient's window (the ``(2 radius + 1)`` coefficients per axis about it
+    on the grid, shifted inward at the edges so that every window has one size ``k``) finds
+    its entries in a :class:`~estimators.ibe.background.BlockTridiagonal` of blocks ``s``
+    (``diag`` and ``upper`` raveled one after the other): the flat positions (n, k, k) and
+    each coefficient's place in its window (n,). None where a window's pair lies beyond the
+    block-tridiagonal pattern (a block size below the windows' reach). Made once per shape."""
+    nby, nbx = grid
+    n = nby * nbx
+    m = -(-n // s)
+
+    def axis(size: int, r: int) -> np.ndarray:
+        width = min(size, 2 * r + 1)
+        start = np.clip(np.arange(size) - r, 0, size - width)
+        return start[:, None] + np.arange(width)[None, :]  # (size, width)
+
+    ry = 0 if nby == 1 else radius
+    ys, xs = axis(nby, ry), axis(nbx, radius)
+    a, b = np.divmod(np.arange(n), nbx)
+    win = (ys[a][:, :, None] * nbx + xs[b][:, None, :]).reshape(n, -1)  # (n, k) flat indices
+    pos = np.argmax(win == np.arange(n)[:, None], axis=1)
+    i, j = win[:, :, None], win[:, None, :]
+    bi, bj = i // s, j // s
+    if np.any(np.abs(bi - bj) > 1):
+        return None
+    lo_i, lo_j = np.minimum(i, j), np.maximum(i, j)  # symmetric: read the entry above the diagonal
+    bl, bh = lo_i // s, lo_j // s
+    flat = np.where(bl == bh, (bl * s + lo_i % s) * s + lo_j % s, m * s * s + (bl * s + lo_i % s) * s + lo_j % s)
+    for v in (flat, pos):
+        v.setflags(write=False)
+    return flat, pos
+
+
+def inverse_diagonal_floor(H: BlockTridiagonal, grid: tuple[int, int], which: np.ndarray | None = None
+                           ) -> np.ndarray | None:
+    """A lower bound of each diagonal entry of ``H^-1`` for a positive definite ``H`` (a
+    :class:`~estimators.ibe.background.BlockTridiagonal` over the coefficient ``grid``),
+    without the selected inverse: for any principal submatrix ``H_SS`` with ``i`` in ``S``,
+    ``(H^-1)_ii >= ((H_SS)^-1)_ii`` (the inverse's ``S`` block is the inverse of a Schur
+    complement, ``H_SS`` less a positive semi-definite matrix). ``S`` is the coefficient's
+    neighbourhood on the grid (``FLOOR_RADIUS_1D`` / ``FLOOR_RADIUS_2D`` per side); the
+    small systems are solved at once, Jacobi scaled.
+
+    Args:
+        H: the information, block tridiagonal.
+        grid: the coefficients' grid ``(nby, nbx)`` (row-major, as ``H``'s unknowns).
+        which: the coefficients (indices) whose floors are wanted (None: all).
+
+    Returns:
+        The floors ((n,), or of ``which``), or None where the windows do not fit the block
+        pattern or a window's solve fails (then the selected inverse is the one to use).
+    """
+    layout = _window_layout(grid, FLOOR_RADIUS_1D if grid[0] == 1 else FLOOR_RADIUS_2D, H.s)
+    if layout is None:
+        return None
+    flat, pos = layout
+    if which is not None:
+        flat, pos = flat[which], pos[which]
+    n = len(pos)
+    if n == 0:
+        return np.zeros(0)
+    Hw = np.concatenate([H.diag.reshape(-1), H.upper.reshape(-1)])[flat]  # (n, k, k)
+    k = Hw.shape[-1]
+    d = np.sqrt(Hw.reshape(n, -1)[:, :: k + 1])  # each window's diagonal
+    with np.errstate(all="ignore"):
+        Hs = Hw / (d[:, :, None] * d[:, None, :])
+        e = np.zeros((n, k, 1))
+        e[np.arange(n), pos, 0] = 1.0
+        try:
+            x = np.linalg.solve(Hs, e)[:, :, 0]
+        except np.linalg.LinAlgError:
+            return None
+        floor = x[np.arange(n), pos] / d[np.arange(n), pos] ** 2
+    if not np.all(np.isfinite(floor)) or np.any(floor <= 0.0):
+        return None
+    return floor
+
+
+def _cannot_engage(M: np.ndarray, H: BlockTridiagonal, grid: tuple[int, int]) -> bool:
+    """Whether :func:`detects` is False whatever the exact variances: the scan statistic
+    (:func:`compact_sigmas`) grows with each ``z_k^+ = max(M_k, 0) / sqrt(P_kk)``, so with
+    the floors of :func:`inverse_diagonal_floor` in place of ``P_kk`` it bounds the exact one
+    from above; where the bound stays ``SCAN_BOUND_MARGIN`` below ``COMPACT_Z`` the scan, and
+    with it the detection, fails (the same decision as the selected inverse's, without it).
+    Only the positive coefficients' floors are needed: the others' ``z_k^+`` is zero."""
+    up = np.flatnonzero(M > 0.0)
+    floor = inverse_diagonal_floor(H, grid, up)
+    if floor is None:
+        return False
+    z = np.zeros(len(M))
+    z[up] = M[up] / np.sqrt(np.maximum(floor, 1e-300))
+    return _scan(z, grid) <= COMPACT_Z - SCAN_BOUND_MARGIN * (1.0 + COMPACT_Z)
+
+
 def inconsistency(Gj: np.ndarray, gj: np.ndarray, M: np.ndarray, P: np.ndarray) -> float:
     """How far a frame's light disagrees with the map of the frames before, in standard
     deviations of a chi-square: with the frame's information ``G_j`` and projection ``g_j``,
@@ -249,8 +361,8 @@ def _seen(diag: np.ndarray) -> np.ndarray:
     return diag > 1e-9 * np.max(diag, initial=0.0)
 
 
-def banded_inconsistency(Gj: BlockTridiagonal, gj: np.ndarray, M: np.ndarray,
-                         H: BlockTridiagonal) -> tuple[float | None, BlockCholesky | None]:
+def banded_inconsistency(Gj: BlockTridiagonal, gj: np.ndarray, M: np.ndarray, H: BlockTridiagonal,
+                         below: float | None = None) -> tuple[float | None, BlockCholesky | None]:
     """:func:`inconsistency` from the map's information ``H = G + Lambda`` (the inverse of
     its covariance ``P``), both Grams banded (:class:`~estimators.ibe.background.BlockTridiagonal`).
     With ``G_s`` the frame's Gram on the ``n`` coefficients it sees (zero elsewhere, as the
@@ -263,12 +375,19 @@ def banded_inconsistency(Gj: BlockTridiagonal, gj: np.ndarray, M: np.ndarray,
     ``d`` lies in the range of ``G_s`` (the frame's light and the map's seen through the
     same pixels), so ``G_s^-1`` may be its pseudo-inverse.
 
+    The second term is never negative, so the first alone bounds the statistic from above:
+    with ``below`` (a threshold, e.g. ``CONSISTENT_Z``) a frame whose bound stays
+    ``SCAN_BOUND_MARGIN`` below it is consistent whatever the second term, and the bound is
+    returned without the second factorization (a frame of steady light, the usual one).
+
     Args:
         Gj: the frame's information; gj: its projection (nb,).
         M: the map of the frames before; H: its information ``G + Lambda``.
+        below: the threshold under which the statistic need not be exact (None: always exact).
 
     Returns:
-        ``(statistic, factor)``: the statistic (a nearly singular ``G_s``'s pseudo-inverse:
+        ``(statistic, factor)``: the statistic (with ``below``: an upper bound of it where
+        that is below ``below``; a nearly singular ``G_s``'s pseudo-inverse:
         :func:`_pseudo_factor`), None where no factor is found (then :func:`inconsistency`,
         whose least squares takes a pseudo-inverse, is the one to use); ``factor`` the Cholesky
         factor of ``H + Gj`` (the map's information with the frame) where ``G_s`` is all of
@@ -282,10 +401,15 @@ def banded_inconsistency(Gj: BlockTridiagonal, gj: np.ndarray, M: np.ndarray,
     within = _pseudo_factor(Gj.restricted(seen, fill=1.0))  # the unseen decoupled (d is zero there)
     if within is None:
         return None, None
+    first = float(d @ within.solve(d))
+    if below is not None:
+        bound = (first - n) / np.sqrt(2.0 * n)
+        if bound <= below - SCAN_BOUND_MARGIN * (1.0 + abs(below)):
+            return bound, None
     Gs = Gj.restricted(seen)
     whole = np.array_equal(Gs.diag, Gj.diag) and np.array_equal(Gs.upper, Gj.upper)
     both = (H + Gs).cholesky()
-    chi = float(d @ within.solve(d)) - float(d @ both.solve(d))
+    chi = first - float(d @ both.solve(d))
     return (chi - n) / np.sqrt(2.0 * n), both if whole else None
 
 
@@ -406,9 +530,10 @@ class StaticLight:
     (:class:`~estimators.ibe.background.BlockTridiagonal`) and each frame costs block
     Cholesky solves (``nb s^2`` work, ``s`` about the band) instead of the dense ``nb^3``:
     the map from one factorization, the test of the next frame
-    (:func:`banded_inconsistency`) reusing it for the frame's, the detection's variances
-    and trace from its selected inverse; the dense covariance is made only when read (the
-    merge's).
+    (:func:`banded_inconsistency`) reusing it for the frame's (and deciding a steady frame
+    from its first factor alone, an upper bound), the detection's variances and trace from
+    its selected inverse where the variances' floors (:func:`inverse_diagonal_floor`) leave
+    the detection possible; the dense covariance is made only when read (the merge's).
     """
 
     def __init__(self, coarse: SplineBackground, step_peak: float, noise_std: float):
@@ -469,7 +594,7 @@ class StaticLight:
         Gj, gj = self.basis.gram_blocks(weights, self._s), self.basis.project(weights * light)
         factor = None  # of the map's information with this frame's
         if self._solved:
-            z, factor = banded_inconsistency(Gj, gj, self.coefficients, self._H)
+            z, factor = banded_inconsistency(Gj, gj, self.coefficients, self._H, below=CONSISTENT_Z)
             if z is None:  # the frame barely tells some coefficients apart: the least squares
                 z = inconsistency(Gj.to_dense(), gj, self.coefficients, self.covariance)
             if z > CONSISTENT_Z:  # light that did not stay: the map starts again
@@ -483,12 +608,15 @@ class StaticLight:
         factor = self._H.cholesky() if factor is None else factor
         self.coefficients = factor.solve(self.g)
         self._solved, self._covariance = True, None
-        if not self.engaged and self.frames >= MIN_FRAMES:
-            # :func:`detects` on the selected inverse: diag P and tr(P G), and M^T H M
+        grid = (self.basis.nby, self.basis.nbx)
+        if not self.engaged and self.frames >= MIN_FRAMES and not _cannot_engage(self.coefficients, self._H, grid):
+            # :func:`detects` on the selected inverse: diag P and tr(P G), and M^T H M (only
+            # where the variances' floors leave the scan able to pass: the usual frame's map
+            # is noise, and its floors decide it)
             P = factor.selected_inverse()
             M = self.coefficients
             z = M / np.sqrt(np.maximum(P.diagonal(), 1e-300))
-            self.engaged = bool(_scan(z, (self.basis.nby, self.basis.nbx)) > COMPACT_Z
+            self.engaged = bool(_scan(z, grid) > COMPACT_Z
                                 and _explained(float(M @ self._H.matvec(M)), self._G.trace_product(P)) > DETECT_Z)
 
     def before_last(self) -> tuple[np.ndarray, np.ndarray]:

@@ -204,6 +204,7 @@ class MomentEKF(Estimator):
         wy = (lambda S: S) if self._row else (lambda S: self._wy2 @ S)
         self._base_sums = wy(base @ self._wx2T)
         self._ones_sums = wy(np.ones(cam.shape) @ self._wx2T)
+        self._var0_sums = self._var_c0 * self._ones_sums  # the variance's constant part, summed
 
         P0 = self.default_P0() if P0 is None else self._cov("P0", P0)
         self.P0 = 0.5 * (P0 + P0.T)
@@ -299,7 +300,7 @@ class MomentEKF(Estimator):
         one matrix product per axis, whose entries for one state do not depend on the
         others in the batch."""
         if self.axes == 1:
-            return (X @ self._O0.T)[..., None]
+            return _mm(X, self._O0.T)[..., None]
         return np.transpose(self.lifted.O @ X.T)  # (axes, Ne, B) -> (B, Ne, axes)
 
     def _path(self, X, c, deriv: int = 0):
@@ -323,13 +324,15 @@ class MomentEKF(Estimator):
             out[..., 1:, :] = k[1:, None] * P[..., :-1, :]
             return out
 
-        md = (Pu @ Pv.swapaxes(-1, -2)) / Ne  # mdelta[r, s]
+        one = lead == (1,)  # one filter's update: its products as 2-D ones (_mm)
+        md = (_mm(Pu[0], Pv[0].T)[None] if one else Pu @ Pv.swapaxes(-1, -2)) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
 
         def pair(A, B, M):  # sum_i A[r, i] B[s, i] M[i, ...] / Ne as one matrix product
             AB = (A[..., :, None, :] * B[..., None, :, :]).reshape(lead + (K1 * K1, Ne))
-            return (AB @ M.reshape(Ne, -1)).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
+            M2 = M.reshape(Ne, -1)
+            return (_mm(AB[0], M2)[None] if one else AB @ M2).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
 
         dPu, dPv = lower(Pu), lower(Pv)
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv, dyu / dx = O[0, i]
@@ -354,22 +357,28 @@ class MomentEKF(Estimator):
             md, d, dd = self._path(X, c, deriv)
             K = self._K
             lead = md.shape[:-2]
+
+            def apply(a, shape):  # K @ a for a (B, K1, K1, ...), as a 2-D product for one filter (_mm)
+                return _mm(K, a[0].reshape(shape))[None] if lead == (1,) else K @ a.reshape(lead + shape)
+
             return (
-                md.reshape(lead + (-1,)) @ K.T,
-                None if d is None else K @ d.reshape(lead + (-1, nx)),
-                None if dd is None else (K @ dd.reshape(lead + (K.shape[1], -1))).reshape(lead + (-1, nx, nx)),
+                _mm(md.reshape(lead + (-1,)), K.T),
+                None if d is None else apply(d, (-1, nx)),
+                None if dd is None else apply(dd, (K.shape[1], -1)).reshape(lead + (-1, nx, nx)),
             )
-        y = self._state_outputs(X)[..., 0] + c[..., 0]  # (B, Ne) the exposed outputs
+        y = _mm(X, self._O0.T) + c[..., 0]  # (B, Ne) the exposed outputs (:meth:`_state_outputs`' product)
         # one product gives sum_i y^r, sum_i y^r O[i] and sum_i y^r O[i]^T O[i] for every r;
         # the derivatives r y^(r-1), r (r-1) y^(r-2) and 1/Ne are folded into K
-        Q = _powers(y, self.order + 1) @ self._W1
-        h = Q[..., 0] @ self._K1h.T
+        one = y.ndim == 2 and len(y) == 1  # one filter's update: its products as 2-D ones (_mm)
+        Q = _mm(_powers(y[0], self.order + 1), self._W1)[None] if one else _powers(y, self.order + 1) @ self._W1
+        h = _mm(Q[..., 0], self._K1h.T)
         if deriv < 1:
             return h, None, None
-        J = self._K1d @ Q[..., :-1, 1 : 1 + nx]
+        J = _mm(self._K1d, Q[0, :-1, 1 : 1 + nx])[None] if one else self._K1d @ Q[..., :-1, 1 : 1 + nx]
         if deriv < 2:
             return h, J, None
-        return h, J, (self._K1dd @ Q[..., :-2, 1 + nx :]).reshape(h.shape + (nx, nx))
+        Hs = _mm(self._K1dd, Q[0, :-2, 1 + nx :])[None] if one else self._K1dd @ Q[..., :-2, 1 + nx :]
+        return h, J, Hs.reshape(h.shape + (nx, nx))
 
     def _predict_one(self, x, us, deriv: int):
         """:meth:`_predict` of one state (nx,) and one period's inputs (N, axes)."""
@@ -429,7 +438,7 @@ class MomentEKF(Estimator):
         cam = self.camera
         if self._affine_var and Y.min() >= 0.0:  # also False for NaN: no pixel masked
             m, R = self._one_pass(Y, with_R)
-            return m, R if np.isfinite(m[0]) else None
+            return m, R if math.isfinite(m[0]) else None
         finite = np.isfinite(Y)
         clean = bool(finite.all())
         Yc = Y if clean else np.where(finite, Y, 0.0)
@@ -454,20 +463,22 @@ class MomentEKF(Estimator):
         power sums of the frame give the light's (less the baseline's) and, the variance
         being affine in the frame, the variance's too (R None unless ``with_R``). Where a
         frame holds no net light its z is NaN (:meth:`_moments`), and so is its R."""
-        PY = Y @ self._wx2T  # (..., H, 2p+1)
-        PY = PY if self._row else self._wy2 @ PY  # a row at eta_y0: the y powers are 1, 0, ..
+        PY = _mm(Y, self._wx2T)  # (..., H, 2p+1)
+        PY = PY if self._row else _mm(self._wy2, PY)  # a row at eta_y0: the y powers are 1, 0, ..
         T = PY - self._base_sums
         total = T[..., 0, 0]
         Ta = T.reshape(T.shape[:-2] + (-1,)).take(self._ia, axis=-1)
         lit = total > 0
-        if lit.all():  # the usual frame: no NaN to make, no floating-point state to switch
+        # the usual frame: no NaN to make, no floating-point state to switch (one frame's
+        # ``lit`` is a NumPy bool: its truth, without the cost of an array reduction)
+        if lit if T.ndim == 2 else lit.all():
             m = Ta / np.asarray(total)[..., None]
-            R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
+            R = self._moment_cov(m, self._var_c1 * PY + self._var0_sums, total) if with_R else None
             return m, R
         with np.errstate(invalid="ignore", divide="ignore"):
             m = Ta / np.asarray(total)[..., None]
             m[~lit] = np.nan  # no net light: the moments are undefined (as :meth:`_moments`)
-            R = self._moment_cov(m, self._var_c1 * PY + self._var_c0 * self._ones_sums, total) if with_R else None
+            R = self._moment_cov(m, self._var_c1 * PY + self._var0_sums, total) if with_R else None
         return m, R
 
     def _moment_cov(self, m: np.ndarray, V: np.ndarray, total: float) -> np.ndarray:
@@ -519,7 +530,7 @@ class MomentEKF(Estimator):
         left at the prior, as filterpy's ``predict`` leaves it (``x``, ``P`` and
         ``x_prior``, ``P_prior`` the next frame's prior)."""
         As = self.lifted.As
-        Pn = As @ P @ As.T + self.Q
+        Pn = _mm(_mm(As, P), As.T) + self.Q
         Pn = 0.5 * (Pn + Pn.T)
         self._hold_prior(self.x_next, Pn)
         return Pn
@@ -622,15 +633,19 @@ class MomentEKF(Estimator):
             R = R + _quadratic_term_cov(Hs, P)
         z = m / scale
         up = _kalman_update(X, P, z, h / scale, H / scale[:, None], R / scale2, e._eye)
-        nis = (up.y[:, None, :] @ up.SI @ up.y[:, :, None])[:, 0, 0]
+        if len(up.y) == 1:  # one filter: the same products as 2-D ones (_mm)
+            nis = _mm(_mm(up.y[:, :], up.SI[0]), up.y[0][:, None])[:, 0]
+        else:
+            nis = (up.y[:, None, :] @ up.SI @ up.y[:, :, None])[:, 0, 0]
         good = np.isfinite(nis) & np.isfinite(up.x).all(axis=1)
         y = e._state_outputs(up.x) + c  # the posteriors' exposed outputs (they share the inputs' part)
+        # the diagnostics in pixel units, each one product for the whole batch
+        residual, S_px, nis_list, good_list = up.y * scale, up.S * scale2, nis.tolist(), good.tolist()
         for b, (i, f) in enumerate(zip(lit, ests)):
             f._hold_update(up, z, b)
-            ok = bool(good[b])
+            ok, q = good_list[b], nis_list[b]
             out[i] = Correction(up.x[b], up.P[b].copy(), Diagnostics(
-                iterations=0, cost=float(nis[b]), converged=ok, nis=float(nis[b]),
-                moment_residual=up.y[b] * scale, innovation_cov=up.S[b] * scale2,
+                iterations=0, cost=q, converged=ok, nis=q, moment_residual=residual[b], innovation_cov=S_px[b],
             ), on_sensor=f._path_on_sensor(y[b]) if ok else None)
         return out
 
@@ -698,6 +713,11 @@ def _inv(S: np.ndarray) -> np.ndarray:
     where SciPy takes a batch (1.16 and later), else one matrix at a time; the same bits
     either way. Raises LinAlgError for a singular one, ValueError for a non-finite one."""
     if _SCIPY_BATCHES:
+        # SciPy's own finiteness check (``asarray_chkfinite``) costs more than inverting a
+        # small S: one ufunc scan here, and a non-finite S goes to the checked call, which
+        # raises its ValueError. The inversion is the same call either way.
+        if np.isfinite(S).all():
+            return linalg.inv(S, check_finite=False)
         return linalg.inv(S)
     return np.array([linalg.inv(s) for s in S])
 
@@ -707,16 +727,33 @@ def _kalman_update(X, P, z, h, H, R, eye) -> _Update:
     operations: ``S = H P H^T + R``, ``K = P H^T S^-1``, ``x = x + K (z - h)``, and the
     Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``, for priors X (B, nx), P
     (B, nx, nx), measurements z (B, M), predictions h (B, M), Jacobians H (B, M, nx),
-    noise R (B, M, M) or (M, M) and the identity ``eye`` (nx, nx)."""
-    PHT = P @ H.swapaxes(-1, -2)
-    S = H @ PHT + R
+    noise R (B, M, M) or (M, M) and the identity ``eye`` (nx, nx).
+
+    A batch of one (one filter's :meth:`MomentEKF.update`) runs the same products on its
+    2-D matrices (:func:`_mm`: ``ndarray.dot``, the same BLAS calls and bits as the stacked
+    ``matmul``, at a fraction of its set-up cost on matrices this small)."""
+    one = len(X) == 1
+    if one:  # the batch axis off (R may be the fixed (M, M) one already)
+        X, P, z, h, H = X[0], P[0], z[0], h[0], H[0]
+        R = R if R.ndim == 2 else R[0]
+    PHT = _mm(P, H.swapaxes(-1, -2))
+    S = _mm(H, PHT) + R
     SI = _inv(S)
-    K = PHT @ SI
+    K = _mm(PHT, SI)
     y = z - h
-    x = X + (K @ y[..., None])[..., 0]
-    I_KH = eye - K @ H
-    P_post = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
+    x = X + _mm(K, y[..., None])[..., 0]
+    I_KH = eye - _mm(K, H)
+    P_post = _mm(_mm(I_KH, P), I_KH.swapaxes(-1, -2)) + _mm(_mm(K, R), K.swapaxes(-1, -2))
+    if one:
+        return _Update(x[None], P_post[None], y[None], S[None], SI[None], K[None])
     return _Update(x, P_post, y, S, SI, K)
+
+
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b``; for two 2-D operands ``ndarray.dot``: the same BLAS call, so the same bits,
+    without the set-up of a broadcasting ``matmul``, which costs a few times the product of
+    matrices as small as a filter's."""
+    return a.dot(b) if a.ndim == 2 and b.ndim == 2 else a @ b
 
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:
@@ -736,4 +773,7 @@ def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
     # tr(A B) = sum of A * B^T: one product of the flattened matrices (symmetric: the
     # Hessians are, and so is P)
     A = HP.reshape(lead + (M, -1))
-    return 0.5 * (A @ HP.swapaxes(-1, -2).reshape(lead + (M, -1)).swapaxes(-1, -2))
+    AT = HP.swapaxes(-1, -2).reshape(lead + (M, -1)).swapaxes(-1, -2)
+    if lead == (1,):  # one filter: the product as a 2-D one (_mm)
+        return 0.5 * _mm(A[0], AT[0])[None]
+    return 0.5 * (A @ AT)

@@ -329,6 +329,11 @@ class EstimatorTrack:
         self._lifted = estimator.lifted  # the estimator's model the propagation was last checked against
         self._z = rows.xu[index]  # [x_hat(k); u]: this env's row, a view
         self._log = rows.log[index]
+        # the model's numbers every step reads, as plain attributes (fixed with the model)
+        self._nx, self._log_steps, self._start_step = model.nx, model.log_steps, model.start_step
+        # the row's two parts as views made once: writing into a whole view (``v[...] = ``)
+        # skips the slicing a ``z[:nx] = `` does on every step
+        self._zx, self._zu = self._z[: model.nx], self._z[model.nx :]
 
     @property
     def x(self) -> np.ndarray:
@@ -393,20 +398,21 @@ class EstimatorTrack:
             frame: the frame the env delivered in them (None: none).
             image: that frame (read only when one is delivered).
         """
-        r, i, m = self.rows, self.index, self.model
-        prop = self.follow()  # the estimator's model, should it have swapped it
+        r, i = self.rows, self.index
+        # the estimator's model, should it have swapped it (:meth:`follow`; most steps it has not)
+        prop = self.propagation if self.estimator.lifted is self._lifted else self.follow()
         k0 = r.k.item(i)
         count = k_new - k0
         if count == 1:
-            self._log[k0 % m.log_steps] = u
-            if frame is None and k_new != r.commit.item(i) and not (k_new == m.start_step and r.guess.item(i)):
+            self._log[k0 % self._log_steps] = u
+            if frame is None and k_new != r.commit.item(i) and not (k_new == self._start_step and r.guess.item(i)):
                 # the usual step, no event in it: :meth:`steps`' one product, without its loop
-                z = self._z
-                z[m.nx :] = u
-                z[: m.nx] = prop.AB.dot(z)
+                self._zu[...] = u
+                self._zx[...] = prop.AB.dot(self._z)
                 r.k[i] = k_new
                 return
-        else:
+        m = self.model
+        if count != 1:
             self._log[np.arange(k0, k_new) % m.log_steps] = u
         if count > 1 and frame is None and not inside(k0, count, r.commit[i], r.guess[i], m.start_step):
             z = self._z

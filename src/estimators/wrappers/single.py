@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 from blur_env.env import TipTiltMirrorEnv
 from blur_env.errors import InvalidInputError
@@ -73,6 +74,7 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # the bookkeeping (estimators.wrappers.bookkeeping): this env's track, a batch of one
         self._track = EstimatorTrack(estimator, model, TrackArrays(1, model), 0)
         self._x = self._track.x  # the estimate: a view of the track's row, never replaced
+        self._plain = model.plain  # no disturbance model: the observation is the state alone
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset the env and the estimator; ``options["estimate"]``: the initial guess of x(0).
@@ -106,7 +108,8 @@ class FastStateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._observation(), reward, terminated, truncated, self._info(info)
 
     def _observation(self):
-        return self._track.model.observation(self._x)
+        # a plain state is the float32 copy of the estimate (TrackModel.observation's first case)
+        return self._x.astype(np.float32) if self._plain else self._track.model.observation(self._x)
 
     def _info(self, info: dict) -> dict:
         # the env's info is a new dict every step: extended in place

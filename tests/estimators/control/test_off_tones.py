@@ -3,7 +3,9 @@ disturbance-aware IBE loop against no control on scenes of this file's own (not 
 examples), and what bounds it (``off_tone_table.py``: its trace and the frames' information).
 
 The acceptance (tones 2-3 % off, either sign: the default ``ibe_lqr_d`` at most 0.2x no control
-on every seed) is not met; its test is a strict xfail, so it reports when a change meets it.
+on every seed) is not met; its test is a strict xfail, so it reports when a change meets it. The
+default loop fits its tones' frequencies over a window of 3 frames (0.67x here, against 1.21x
+with the frequencies exact); docs/control.md, "Tones off the model".
 """
 
 from __future__ import annotations
@@ -91,24 +93,42 @@ def test_the_trace_reads_the_estimates_tones_against_the_worlds():
     amplitude = np.array([r["amplitude_ratio"] for r in late])
     assert phase.shape == (len(late), 1, 2) and np.all(np.abs(phase) < 0.3)
     assert np.all(np.abs(amplitude - 1.0) < 0.3)
-    assert all(r["frequencies"] is None for r in rows)  # the default model: exact frequencies
+    # the default loop fits the frequencies (a 3 % prior over a window of 3 frames): on exact
+    # tones its estimate stays within 0.05 Hz of them
+    f = np.array([r["frequencies"] for r in rows], float)
+    assert f.shape == (len(rows), 1, 2) and np.all(np.abs(f - [5.0, 12.0]) < 0.05)
 
 
 @pytest.mark.slow
-def test_the_window_fit_of_the_frequencies_holds_tones_off_its_model():
-    # the opt-in: a frequency prior (3 %) and a window of 3 frames, the frequencies fitted over
-    # it (IBE._profile_tones); measured 0.24x no control where the default loop is 1.21x (its
-    # start-up frames, before the supervisor trusts the loop again, are most of what is left)
+def test_the_default_loop_fits_the_frequencies_of_tones_off_its_model():
+    # the default ibe_lqr_d fits its tones' frequencies (a 3 % prior, a window of 3 frames,
+    # IBE._profile_tones): better than no control where the exact-frequency loop was 1.21x
+    # (measured 0.67x on this scene; 0.24x with the model lifted at every estimate, which
+    # holds the scenarios' exact tones worse: vibration 1.58 px against 0.71, seeds 0-5)
     table = _table()
     zero = table.episode("zero", WORLD, MODEL, SEED)["rms_px_steady"]
-    model = DisturbanceModel(frequencies=(5.0, 12.0), frequency_std=0.03)
-    loop = table.episode("ibe_lqr_d", WORLD, model, SEED, horizon=3)
-    assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.4 * zero
+    loop = table.episode("ibe_lqr_d", WORLD, MODEL, SEED)
+    assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.75 * zero
+    exact = DisturbanceModel(frequencies=(5.0, 12.0), frequency_std=None)
+    fixed = table.episode("ibe_lqr_d", WORLD, exact, SEED, horizon=1)  # the frequencies exact: 1.21x
+    assert fixed["rms_px_steady"] > zero
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 25 item 1 not met: the default ibe_lqr_d loses a tone's phase "
-                                       "2-3 % off its model (about 1x no control)")
+def test_the_window_fit_of_the_frequencies_keeps_exact_tones():
+    # the opt-in on exact tones of another amplitude: at most 0.05x no control (measured
+    # 0.025x; the fixed model's loop 0.05x bound above)
+    table = _table()
+    zero = table.episode("zero", EXACT, MODEL, SEED)["rms_px_steady"]
+    model = DisturbanceModel(frequencies=(5.0, 12.0), frequency_std=0.03)
+    loop = table.episode("ibe_lqr_d", EXACT, model, SEED, horizon=3)
+    assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.05 * zero
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="not met: the default ibe_lqr_d fits its tones' frequencies over a window "
+                                       "of 3 frames but lifts its model at an estimate only once it lies a sigma off "
+                                       "the model's: 0.67x no control here (the exact-frequency loop 1.21x)")
 def test_the_default_loop_holds_tones_2_to_3_percent_off_its_model_within_a_fifth_of_no_control():
     table = _table()
     zero = table.episode("zero", WORLD, MODEL, SEED)["rms_px_steady"]

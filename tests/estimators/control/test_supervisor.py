@@ -20,7 +20,7 @@ from estimators.control import (
     ZeroPolicy,
     exposure_error,
 )
-from estimators.experiments.closed_loop import make_policy
+from estimators.experiments.closed_loop import make_policy, run_episode
 from estimators.experiments.scenarios import MODELS, SCENARIOS
 from estimators.moments.ekf import MomentEKF
 
@@ -212,6 +212,39 @@ def test_a_loop_worse_than_zero_goes_to_zero():
     assert sup.mode == "full"  # not yet window frames
     _feed(sup, [100.0], start=4)
     assert sup.mode == "zero" and sup.reason == "worse than zero"
+
+
+def test_a_lower_modes_level_on_other_frames_is_compared_in_units_of_the_floor():
+    # the open loop measured small on frames 0-1; the disturbance then grows (a band-limited
+    # noise's envelope): the loop at 1.2 times the floor of its own frames is not worse than
+    # no control, though three times the open loop's old level
+    sup = _supervisor()
+    for j in (0, 1):
+        sup.observe(j, (20.0, 20.0), 1.0, "zero", floor=20.0)
+    for j in (2, 3, 4, 5):
+        sup.observe(j, (60.0, 60.0), 1.0, sup.mode, floor=50.0)
+    assert sup.mode == "full" and sup.summary()["switches"] == []
+    # worse in units of the floor too (the open loop's frames at theirs): worse than zero
+    sup.observe(6, (100.0, 100.0), 1.0, sup.mode, floor=50.0)
+    assert sup.mode == "zero" and sup.reason == "worse than zero"
+    # without the frames' floors the levels alone decide, as before (1.5 x 20 px)
+    sup = _supervisor()
+    _feed(sup, [20.0, 20.0], mode="zero")
+    _feed(sup, [60.0, 60.0, 60.0], start=2)
+    assert sup.mode == "zero" and sup.reason == "worse than zero"
+
+
+@pytest.mark.parametrize(("name", "seed"), [("ekf_classical", 2)])
+def test_a_supervised_loop_on_band_limited_noise_is_not_worse_than_no_control(name, seed):
+    # the loop halves the pointing error while the noise's envelope swells (frames 15-19); the
+    # open loop's level measured ten frames before, under a calmer stretch, must not send it
+    # to zero, where it would stay
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["band_limited"])
+    zero = run_episode(ZeroPolicy(env), env, seed)
+    loop = run_episode(make_policy(name, env, MODELS["band_limited"]), env, seed)
+    start = zero["start"]
+    assert not loop["left_sensor"]
+    assert np.sqrt(loop["errors"][start:].mean()) <= np.sqrt(zero["errors"][start:].mean())
 
 
 def test_growth_trials_zero_and_stays_there_when_zero_is_better():

@@ -324,7 +324,12 @@ def test_a_window_of_three_frames_finds_the_frequencies(world):
         est.update(Y, us)
     np.testing.assert_allclose(est.tone_frequencies[0], world, atol=0.05)
     assert np.all(np.diag(est.tone_frequency_cov) < np.diag(est._tone_var0))
-    np.testing.assert_array_equal(est._tone_lifted, est.tone_frequencies)
+    # the model is lifted at the estimate where it lies more than a sigma off the model's
+    # frequency, at the model's own elsewhere (IBE._significant)
+    np.testing.assert_array_equal(est._tone_lifted, est._tone_model_frequencies())
+    sigma = np.sqrt(np.diag(est.tone_frequency_cov))
+    off = np.abs(est.tone_frequencies - est._tone_f0) > est.PROFILE_SIGNIFICANCE * sigma
+    np.testing.assert_array_equal(est._tone_lifted, np.where(off, est.tone_frequencies, est._tone_f0))
     assert est.model.lifted is est.lifted and np.array_equal(est._F[: est.nx, : est.nx], est.lifted.As)
 
 

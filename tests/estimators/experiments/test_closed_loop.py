@@ -94,3 +94,26 @@ def test_the_table_warns_where_no_control_leaves_the_sensor():
     table = control_table(result)
     assert "warning: with no control the spot left the sensor in 'vibration' on 1 of 1 seeds" in table
     assert "'none'" not in table
+
+
+def test_the_disturbance_aware_ibe_fits_its_tones_frequencies_within_what_the_frames_resolve():
+    import gymnasium as gym
+
+    import blur_env  # noqa: F401  (registers the env)
+    from blur_env import Vibration
+    from estimators.core.disturbance_model import MAX_PHASE_CYCLES, DisturbanceModel
+    from estimators.experiments.closed_loop import TRACKED_FREQUENCY_STD, TRACKING_HORIZON, tracking_ibe
+
+    env = gym.make("TipTiltMirror-v0", disturbance=SCENARIOS["vibration"])
+    period = env.unwrapped.timing.tf * env.unwrapped.timing.frame_steps
+    est = tracking_ibe(env, DisturbanceModel(frequencies=(5.0, 12.0)))
+    assert est.horizon == TRACKING_HORIZON and est.disturbance_model.frequency_std == TRACKED_FREQUENCY_STD
+    assert make_policy("ibe_lqr_d", env, DisturbanceModel(frequencies=(5.0, 12.0))).estimator.horizon == 3
+    # a fast tone: the prior narrowed to the widest the frames still tell apart, not refused
+    fast = tracking_ibe(gym.make("TipTiltMirror-v0", disturbance=Vibration((47.0,), (10.0,))),
+                        DisturbanceModel(frequencies=(47.0,)))
+    assert fast.disturbance_model.frequency_std == pytest.approx(MAX_PHASE_CYCLES / (47.0 * period))
+    # no tones, or a prior the user chose: the model as it is, one frame
+    for model in (None, DisturbanceModel(bias=True), DisturbanceModel(frequencies=(5.0,), frequency_std=0.01)):
+        plain = tracking_ibe(env, model)
+        assert plain.horizon == 1 and (model is None or plain.disturbance_model == model)

@@ -365,6 +365,86 @@ def test_the_inverse_of_old_scipy_is_the_same(monkeypatch):
         np.testing.assert_allclose(s @ si, np.eye(3), atol=1e-12)
 
 
+def test_the_inverse_is_scipys_checked_one_bit_for_bit():
+    """The inverse scans S for finiteness itself and calls SciPy unchecked: the same bits as
+    ``scipy.linalg.inv`` on finite S (huge entries too), and SciPy's ValueError for a NaN or
+    an infinite entry."""
+    from scipy import linalg
+
+    from estimators.moments import ekf as module
+
+    S = np.random.default_rng(4).normal(size=(6, 2, 2)) + 3 * np.eye(2)
+    np.testing.assert_array_equal(module._inv(S), linalg.inv(S))
+    huge = np.array([[[1.5e308, 1e300], [1e300, 1.5e308]]])  # finite, near the float range
+    np.testing.assert_array_equal(module._inv(huge), linalg.inv(huge))
+    for bad in (np.nan, np.inf):
+        S_bad = S.copy()
+        S_bad[2, 0, 1] = bad
+        with pytest.raises(ValueError, match="infs or NaNs"):
+            module._inv(S_bad)
+
+
+@pytest.mark.parametrize("axes, order, second_order, R", [
+    (1, 1, True, None), (1, 2, True, None), (1, 3, False, None), (1, 2, False, 0.05), (2, 2, True, None),
+])
+def test_one_filters_2d_products_are_the_stacked_matmuls_bit_for_bit(axes, order, second_order, R, monkeypatch):
+    """One filter's update takes its products as 2-D ones (``_mm``: ``ndarray.dot``) where a
+    batch takes stacked ``matmul``s: the same BLAS calls, so over a run of frames the
+    estimates, covariances, gains and NIS are those of ``matmul`` everywhere, bit for bit."""
+    from estimators.moments import ekf as module
+
+    cam = Camera() if axes == 1 else Camera(shape=(48, 48), kernel=GaussianKernel((2.5, 3.0), 30000.0, (24, 24)))
+    rng = np.random.default_rng(7)
+    us = rng.normal(0, 20, size=(400, axes))
+    x = np.array([1.1, 0.3] * axes) / axes
+    frames = [cam.capture(MomentEKF(camera=cam, axes=axes).lifted.exposure_outputs(x, us), 1e-3, rng)
+              for _ in range(4)]
+
+    def run():
+        f = MomentEKF(camera=cam, axes=axes, order=order, second_order=second_order, R=R)
+        f.reset(x0=x * 1.05)
+        out = []
+        for Y in frames:
+            out += [f.update(Y, us), f.P_post.copy(), f.ekf.K.copy(), np.array([f.diagnostics.nis]), f.P_next.copy()]
+        return out
+
+    dotted = run()
+    monkeypatch.setattr(module, "_mm", np.matmul)
+    for a, b in zip(dotted, run()):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_non_finite_posterior_is_not_converged_and_not_checked_on_the_sensor(monkeypatch):
+    """A posterior with a NaN is reported as not converged, with no on-sensor verdict, while
+    the other filters of its batch are unaffected (their diagnostics are taken per filter
+    from batch-wide arrays)."""
+    from estimators.moments import ekf as module
+
+    cam = Camera()
+    filters, frames, us = [], [], np.zeros((400, 1))
+    for seed in range(3):
+        f = MomentEKF(camera=cam, order=2)
+        x = np.array([1.0 + 0.1 * seed, 0.2])
+        frames.append(f._inspect_frame(cam.capture(f.lifted.exposure_outputs(x, us), 1e-3,
+                                                   np.random.default_rng(seed)).astype(float))[0])
+        f.reset(x0=x * 1.01)
+        f.x_prior, f.P_prior = f.x_next, f.P_next
+        filters.append(f)
+    m, R = zip(*(f._moments_and_noise(F) for f, F in zip(filters, frames)))
+    c = filters[0].lifted.input_outputs(np.array([us] * 3))
+    real = module._kalman_update
+
+    def one_nan(*args):
+        up = real(*args)
+        up.x[1, 0] = np.nan
+        return up
+
+    monkeypatch.setattr(module, "_kalman_update", one_nan)
+    got = MomentEKF._correct_stacked(filters, np.array(m), np.array(R), c)
+    assert not got[1].diagnostics.converged and got[1].on_sensor is None
+    assert all(got[b].diagnostics.converged and got[b].on_sensor for b in (0, 2))
+
+
 @pytest.mark.parametrize("axes", [1, 2])
 def test_one_pass_moments_of_a_stack_are_each_frames_own(axes):
     """The one-pass moments and noise of a stack holding a frame without net light: each lit
