@@ -9,7 +9,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from sysid_worlds import assert_sensitivities, lag_plant
 
@@ -198,6 +198,8 @@ def test_second_order_figures_at_any_damping(zeta):
 
 @settings(max_examples=50, deadline=None)
 @given(st.floats(0.1, 1000.0), st.floats(1e-3, 5.0), st.integers(0, 2**32 - 1))
+@example(264.0, 3.0, 279)  # a stiff overdamped plant in coordinates of condition number 1825
+@example(1000.0, 5.0, 279)
 def test_second_order_figures_are_the_axis_models_for_any_plant(w, zeta, seed):
     """Any resonant or overdamped second-order plant in random coordinates: the canonical
     model's derived figures are the AxisModel's parameters, their Jacobian finite."""
@@ -209,8 +211,13 @@ def test_second_order_figures_are_the_axis_models_for_any_plant(w, zeta, seed):
     model = CanonicalModel.from_plant(plant)
     names, values, jac = model.derived(model.theta0)
     assert names == ("natural_frequency", "damping", "gain") and np.all(np.isfinite(jac))
-    # the random coordinates cost digits in proportion to their condition number (50 gave 9e-8)
-    assert np.allclose(values, [w, zeta, 1.0], rtol=1e-8 * max(10.0, np.linalg.cond(T)))
+    # the random coordinates cost digits: A formed in them carries rounding of eps cond(T)^2 ||A||,
+    # which moves the slowest pole |lambda_min| (w, or w (zeta - sqrt(zeta^2 - 1)) overdamped) by
+    # that over it (a stiff plant in cond(T) = 1825 lost 7.6e-5 at w = 264, zeta = 3; 3000 random
+    # plants came within 0.35 of 1e-12 times this bound)
+    slowest = w * (zeta - np.sqrt(zeta * zeta - 1.0)) if zeta > 1.0 else w
+    bound = np.linalg.cond(T) ** 2 * max(w * w, 2.0 * zeta * w, 1.0) / slowest
+    assert np.allclose(values, [w, zeta, 1.0], rtol=max(1e-10, 1e-11 * bound))
     assert np.allclose(values, AxisModel.from_plant(plant).theta0, rtol=1e-12)
 
 
