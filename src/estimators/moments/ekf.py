@@ -324,15 +324,13 @@ class MomentEKF(Estimator):
             out[..., 1:, :] = k[1:, None] * P[..., :-1, :]
             return out
 
-        one = lead == (1,)  # one filter's update: its products as 2-D ones (_mm)
-        md = (_mm(Pu[0], Pv[0].T)[None] if one else Pu @ Pv.swapaxes(-1, -2)) / Ne  # mdelta[r, s]
+        md = _mm(Pu, Pv.swapaxes(-1, -2)) / Ne  # mdelta[r, s]
         if deriv < 1:
             return md, None, None
 
         def pair(A, B, M):  # sum_i A[r, i] B[s, i] M[i, ...] / Ne as one matrix product
             AB = (A[..., :, None, :] * B[..., None, :, :]).reshape(lead + (K1 * K1, Ne))
-            M2 = M.reshape(Ne, -1)
-            return (_mm(AB[0], M2)[None] if one else AB @ M2).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
+            return _mm(AB, M.reshape(Ne, -1)).reshape(lead + (K1, K1) + M.shape[1:]) / Ne
 
         dPu, dPv = lower(Pu), lower(Pv)
         # d(yu^r yv^s) = r yu^(r-1) yv^s dyu + s yu^r yv^(s-1) dyv, dyu / dx = O[0, i]
@@ -357,28 +355,22 @@ class MomentEKF(Estimator):
             md, d, dd = self._path(X, c, deriv)
             K = self._K
             lead = md.shape[:-2]
-
-            def apply(a, shape):  # K @ a for a (B, K1, K1, ...), as a 2-D product for one filter (_mm)
-                return _mm(K, a[0].reshape(shape))[None] if lead == (1,) else K @ a.reshape(lead + shape)
-
             return (
                 _mm(md.reshape(lead + (-1,)), K.T),
-                None if d is None else apply(d, (-1, nx)),
-                None if dd is None else apply(dd, (K.shape[1], -1)).reshape(lead + (-1, nx, nx)),
+                None if d is None else _mm(K, d.reshape(lead + (-1, nx))),
+                None if dd is None else _mm(K, dd.reshape(lead + (K.shape[1], -1))).reshape(lead + (-1, nx, nx)),
             )
         y = _mm(X, self._O0.T) + c[..., 0]  # (B, Ne) the exposed outputs (:meth:`_state_outputs`' product)
         # one product gives sum_i y^r, sum_i y^r O[i] and sum_i y^r O[i]^T O[i] for every r;
         # the derivatives r y^(r-1), r (r-1) y^(r-2) and 1/Ne are folded into K
-        one = y.ndim == 2 and len(y) == 1  # one filter's update: its products as 2-D ones (_mm)
-        Q = _mm(_powers(y[0], self.order + 1), self._W1)[None] if one else _powers(y, self.order + 1) @ self._W1
+        Q = _mm(_powers(y, self.order + 1), self._W1)
         h = _mm(Q[..., 0], self._K1h.T)
         if deriv < 1:
             return h, None, None
-        J = _mm(self._K1d, Q[0, :-1, 1 : 1 + nx])[None] if one else self._K1d @ Q[..., :-1, 1 : 1 + nx]
+        J = _mm(self._K1d, Q[..., :-1, 1 : 1 + nx])
         if deriv < 2:
             return h, J, None
-        Hs = _mm(self._K1dd, Q[0, :-2, 1 + nx :])[None] if one else self._K1dd @ Q[..., :-2, 1 + nx :]
-        return h, J, Hs.reshape(h.shape + (nx, nx))
+        return h, J, _mm(self._K1dd, Q[..., :-2, 1 + nx :]).reshape(h.shape + (nx, nx))
 
     def _predict_one(self, x, us, deriv: int):
         """:meth:`_predict` of one state (nx,) and one period's inputs (N, axes)."""
@@ -633,10 +625,7 @@ class MomentEKF(Estimator):
             R = R + _quadratic_term_cov(Hs, P)
         z = m / scale
         up = _kalman_update(X, P, z, h / scale, H / scale[:, None], R / scale2, e._eye)
-        if len(up.y) == 1:  # one filter: the same products as 2-D ones (_mm)
-            nis = _mm(_mm(up.y[:, :], up.SI[0]), up.y[0][:, None])[:, 0]
-        else:
-            nis = (up.y[:, None, :] @ up.SI @ up.y[:, :, None])[:, 0, 0]
+        nis = _mm(_mm(up.y[:, None, :], up.SI), up.y[:, :, None])[:, 0, 0]
         good = np.isfinite(nis) & np.isfinite(up.x).all(axis=1)
         y = e._state_outputs(up.x) + c  # the posteriors' exposed outputs (they share the inputs' part)
         # the diagnostics in pixel units, each one product for the whole batch
@@ -750,10 +739,16 @@ def _kalman_update(X, P, z, h, H, R, eye) -> _Update:
 
 
 def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b``; for two 2-D operands ``ndarray.dot``: the same BLAS call, so the same bits,
-    without the set-up of a broadcasting ``matmul``, which costs a few times the product of
-    matrices as small as a filter's."""
-    return a.dot(b) if a.ndim == 2 and b.ndim == 2 else a @ b
+    """``a @ b``; for 2-D operands, or one filter's (a leading batch of one on a 3-D operand),
+    ``ndarray.dot`` on the 2-D matrices: the same BLAS call, so the same bits, without the
+    set-up of a broadcasting ``matmul``, which costs a few times the product of matrices as
+    small as a filter's."""
+    one_a = a.ndim == 3 and len(a) == 1
+    one_b = b.ndim == 3 and len(b) == 1
+    if (a.ndim == 2 or one_a) and (b.ndim == 2 or one_b):
+        out = (a[0] if one_a else a).dot(b[0] if one_b else b)
+        return out[None] if one_a or one_b else out
+    return a @ b
 
 
 def _powers(y: np.ndarray, K1: int) -> np.ndarray:
@@ -773,7 +768,4 @@ def _quadratic_term_cov(Hs: np.ndarray, P: np.ndarray) -> np.ndarray:
     # tr(A B) = sum of A * B^T: one product of the flattened matrices (symmetric: the
     # Hessians are, and so is P)
     A = HP.reshape(lead + (M, -1))
-    AT = HP.swapaxes(-1, -2).reshape(lead + (M, -1)).swapaxes(-1, -2)
-    if lead == (1,):  # one filter: the product as a 2-D one (_mm)
-        return 0.5 * _mm(A[0], AT[0])[None]
-    return 0.5 * (A @ AT)
+    return 0.5 * _mm(A, HP.swapaxes(-1, -2).reshape(lead + (M, -1)).swapaxes(-1, -2))
