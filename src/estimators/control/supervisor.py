@@ -792,11 +792,18 @@ class Supervisor(Policy):
         ``RMS(e) / RMS(f)`` (None: a floor unknown, or no such frames)."""
         s = self.settings
         first = (j - s.memory) if since is None else since
-        recs = [(f, e) for f, e in self._records[mode] if f >= first][-s.window:]
-        floors = [self._floors.get(f) for f, _ in recs]
-        if not recs or None in floors or not sum(floors) > 0:
+        sums = self._floor_sums([(f, e) for f, e in self._records[mode] if f >= first][-s.window:])
+        if sums is None or not sums[1] > 0:
             return None
-        return float(np.sqrt(np.sum(np.square([e for _, e in recs])) / np.sum(np.square(floors))))
+        return float(np.sqrt(sums[0] / sums[1]))
+
+    def _floor_sums(self, recs: list) -> tuple[float, float] | None:
+        """``(sum e^2, sum f^2)`` of frames ``recs`` (``(frame, error)`` pairs) and their floors
+        ``f`` (None: no frames, or a floor unknown)."""
+        floors = [self._floors.get(f) for f, _ in recs]
+        if not recs or None in floors:
+            return None
+        return float(np.sum(np.square([e for _, e in recs]))), float(np.sum(np.square(floors)))
 
     def _on_frame(self, j: int, image: np.ndarray, obs=None) -> None:
         s = self.settings
@@ -916,10 +923,8 @@ class Supervisor(Policy):
         recs = [(f, e) for f, e in self._records[self.mode] if f >= self._entered[self.mode]][-s.window:]
         if since is not None:
             recs = [(f, e) for f, e in self._records[self.mode] if f >= since]
-        floors = [self._floors.get(f) for f, _ in recs]
-        if not recs or None in floors:
-            return True
-        return float(np.sum(np.square([e for _, e in recs]))) > factor**2 * float(np.sum(np.square(floors)))
+        sums = self._floor_sums(recs)
+        return True if sums is None else sums[0] > factor**2 * sums[1]
 
     def _step_down(self, j: int, rung: int) -> bool:
         s = self.settings
