@@ -55,11 +55,15 @@ its frames):
    from (rules 2-4); rules 2 and 4, whose trials cost the loop a transient each way, need
    the error above ``worse`` times the floor.
 1. ``danger``: no light on the sensor, or the streak reaches ``danger`` of the room from
-   the reference to the sensor's edge, or the estimate the loop is about to act on
+   the reference to the sensor's edge on a frame worse than ``floor`` times its floor (a
+   frame within it shows the disturbance's own reach, which no control shows as well), or
+   the estimate the loop is about to act on
    disagrees with the frame (its pointing ``C x_hat`` beyond two of the path's standard
    deviations and ``mismatch`` spot radii from the streak's mean: a loop on a wrong
-   estimate drives the spot off the sensor within a frame period): ``zero`` at once, and
-   no trial up while the estimate disagreed with any of the last ``trial`` frames; and at
+   estimate drives the spot off the sensor within a frame period): ``zero`` at once, held
+   for ``hold`` frames (``trial`` where the frame was within ``floor`` of its floor and its
+   misfit at most ``max_misfit``: the loop had not made it), and no trial up while the
+   estimate disagreed with any of the last ``trial`` frames; and at
    every fast step, for a loop on an estimator's state, ``zero`` at that step (a full-scale
    input moves the spot most of the room within one frame period: the next frame would come
    too late) where the estimate's pointing lies beyond ``danger`` of the room, or the
@@ -88,14 +92,17 @@ its frames):
    ``max_misfit`` (a loop that reports no misfit: above ``blind_suspect`` spot radii):
    ``zero`` for ``trial`` frames (once the open loop's level is known, the next mode down);
    the loop stays down if it was ``worse`` times the trial's error, else it resumes and is
-   not tried again for ``memory`` frames.
+   not tried again for ``memory`` frames (``window`` frames where it was within ``worse``
+   of the trial's error: two frames under another stretch of the disturbance are weak
+   evidence either way).
 5. ``trial up``: after ``hold`` frames below the top, the next mode up is tried for
    ``trial`` frames and kept where its error is at most the lower one's or at most
    ``floor`` times its frames' floors (a loop that the frames cannot tell from no control
    is not worth the transients of its trials); a failed try doubles the hold (up to
-   ``max_hold``). No trial up starts while any of the last ``trial`` frames was unclear or
-   the mean misfit of the last ``window`` frames is above ``resume_misfit`` (a model that
-   does not explain the frames gives an estimate no loop should be handed back).
+   ``max_hold``), a kept one tries the next mode up after ``trial`` frames. No trial up
+   starts while any of the last ``trial`` frames was unclear or the mean misfit of the
+   last ``window`` frames is above ``resume_misfit`` (a model that does not explain the
+   frames gives an estimate no loop should be handed back).
 
 A loop whose model holds (its misfit near 1 and its error below ``suspect``) is never
 touched: the supervisor costs it nothing; leaving ``zero`` resets the wrapped policy's
@@ -751,6 +758,7 @@ class Supervisor(Policy):
         self._entered[self.mode] = 0
         self._trial = None  # (from mode, to mode, the frame from which it is judged, from's level)
         self._vetted = -10**9  # the frame a trial down last cleared the loop
+        self._vetted_for = self.settings.memory  # ... and the frames it cleared it for (_cleared)
         self._hold = self.settings.hold
         self._pending = None
         self._frames_seen = 0
@@ -873,10 +881,18 @@ class Supervisor(Policy):
     def _decide(self, j: int, got, measured: str | None, consistent: bool | None = None) -> None:
         s = self.settings
         self._consistent.append(consistent)
-        if got is None or got[1] > s.danger * self._room or consistent is False:
+        as_open = got is not None and self._as_open_loop(j, got)
+        edge = got is not None and got[1] > s.danger * self._room and not as_open
+        if got is None or edge or consistent is False:
             self._trial = None
-            self._hold = s.hold
-            why = ("no light" if got is None else "near the sensor's edge" if got[1] > s.danger * self._room
+            # a frame that showed the open loop, and that the model explained, was not the
+            # loop's doing: its estimate is tried again once it agreed with ``trial`` frames
+            # (the hold keeps a loop that made the danger itself, or whose estimator has not
+            # settled, from trying at once: measured, a moment EKF at misfit 4.5 on such a
+            # frame, tried 2 frames later, kicked the mirror and misfit 4-14 from then on)
+            explained = self._misfits[-1] is not None and self._misfits[-1] <= s.max_misfit
+            self._hold = s.trial if as_open and explained else s.hold
+            why = ("no light" if got is None else "near the sensor's edge" if edge
                    else "the estimate disagrees with the frame")
             self._go("zero", f"danger: {why}", j)
             return
@@ -893,6 +909,17 @@ class Supervisor(Policy):
             # nor one the frames cannot judge, nor one whose model misfits them)
             before = [e for _, e in self._records[self.mode]][-self.settings.window:]
             self._start_trial(self.ladder[rung - 1], "trial up", float(np.median(before)) if before else np.inf, j)
+
+    def _as_open_loop(self, j: int, got) -> bool:
+        """Whether frame ``j``'s error is within ``floor`` of its open-loop floor (rule 0's
+        test, on the one frame): a streak that reaches near the sensor's edge so is the
+        disturbance's own reach, which no control shows as well (the floor bounds the open
+        loop's error from below), and opening the loop takes none of it back (measured, a
+        tone near full scale: the open loop's first frames reach 0.8 of the room, and the
+        loop held open on them, then climbing back a rung at a time, ran frames 1-5 at the
+        open loop's 260-410 px where its lowest rung, tried at frame 5, reached 0.35)."""
+        f = self._floors.get(j)
+        return f is not None and f > 0 and float(got[0]) <= self.settings.floor * f
 
     def _amplifies(self, j: int) -> bool:
         s = self.settings
@@ -928,7 +955,7 @@ class Supervisor(Policy):
 
     def _step_down(self, j: int, rung: int) -> bool:
         s = self.settings
-        if self._drifts(j) and j - self._vetted >= s.memory:
+        if self._drifts(j) and self._cleared(j):
             # the loop's frames have stayed above the open loop's floor, frame after frame:
             # against the open loop, kept down unless the loop was within ``floor`` of it
             recent = [e for f, e in self._records[self.mode] if f >= self._entered[self.mode]][-s.window:]
@@ -967,13 +994,18 @@ class Supervisor(Policy):
                 return True
         misfit = self._misfit_high()
         radii = s.blind_suspect if misfit is None else s.suspect
-        if tries and misfit is not False and self._large(level, radii) and j - self._vetted >= s.memory:
+        if tries and misfit is not False and self._large(level, radii) and self._cleared(j):
             # against the open loop first; once its level is known (and this mode is not
             # worse than it), against the next mode down
             target = "zero" if "zero" not in lower else self.ladder[rung + 1]
             self._start_trial(target, "trial down: misfit", level, j)
             return True
         return False
+
+    def _cleared(self, j: int) -> bool:
+        """Whether the loop may be tried down again: the frames the last trial down cleared it
+        for (``memory``, or ``window`` after a verdict within ``worse``) have passed."""
+        return j - self._vetted >= self._vetted_for
 
     def _drifts(self, j: int) -> bool:
         """The CUSUM of the mode's frames against the open loop's floor: on each of its clean
@@ -1014,6 +1046,12 @@ class Supervisor(Policy):
                 self.reason = f"trial down: {source} {source_level:.3g} px against {trial_level:.3g}"
             else:
                 self._vetted = j
+                # clearly better (by ``worse``): not tried again for ``memory`` frames; within
+                # ``worse`` of the trial, whose frames came under another stretch of the
+                # disturbance, only for ``window`` frames (measured, tones 3 % off: a loop at
+                # 0.92x the trial's two frames went on at 2-5x its frames' floors for the ten
+                # frames the verdict bought it, 1.4x no control over the episode)
+                self._vetted_for = s.memory if source_level * s.worse <= trial_level else s.window
                 self._go(source, "trial down: the loop is not worse", j)
         elif trial_level > source_level and self._above_floor(s.floor, since):
             # a mode is given back only where its frames show it no worse than the mode below
@@ -1022,7 +1060,9 @@ class Supervisor(Policy):
             self._hold = min(2 * self._hold, s.max_hold)
             self._go(source, f"trial up: {target} {trial_level:.3g} px against {source_level:.3g}", j)
         else:
-            self._hold = s.hold
+            # the rung held: the next one up is tried as soon as the rules allow (a hold
+            # between rungs that are each kept only delays the loop's return)
+            self._hold = s.trial
             self.reason = f"trial up: {target} kept"
 
     def summary(self) -> dict:

@@ -47,7 +47,10 @@ kernel's free brightness and width::
   and cosmic-ray hits count linearly, not squared) or the l2 loss;
 - the prior ``(z_prior, P_prior)`` propagates the last a posteriori estimate:
   ``x_next = As x_post + Bs us``, ``P_next = F P_post F^T + Q`` (``use_prior=False``:
-  the state part is dropped, the frame alone decides, as in the paper).
+  the state part is dropped, the frame alone decides, as in the paper); over a window of
+  ``K > 1`` frames it is the window's first frame's *arrival* prior, handed on by the frame
+  that left the window: that frame's MAP update linearized at the window's fit, propagated
+  (``IBE._passed``: one chain of priors through all the frames).
 
 Gauss-Newton with a backtracking line search (Sec. IX-A, :mod:`estimators.ibe.solver`, on
 the cost of :mod:`estimators.ibe.problem`), analytic Jacobian through the renderer; it stops
@@ -661,7 +664,7 @@ class IBE(Estimator):
         # spot's brightness and width)
         held = bool(self.nn) and (self._Pz_prior is None or self._settle > 0)
         self._settle = max(self._settle - 1, 0)
-        entry = Entry(Y, us, zbar, info, held=held)
+        entry = Entry(Y, us, zbar, info, held=held, extra=self._prior_extra(), carried=self._light_carried)
         if tracking.contest is not None:
             out = yield from self._decide(entry)
         else:
@@ -687,7 +690,10 @@ class IBE(Estimator):
         lost or questioned opens a contest."""
         tracking = self._tracking
         free = self._frees_cold(tracking.window)
-        tracking.extend(entry, max(self.horizon, 2) if free else self.horizon, self.lifted)
+        K = max(self.horizon, 2) if free else self.horizon
+        if K > 1 and len(tracking.window) >= K:  # the oldest frame leaves: the next one's arrival
+            tracking.window[1] = self._passed(tracking.window[0], tracking.window[1])
+        tracking.extend(entry, K, self.lifted)
         fit = yield from self._window_fit(free)
         fit = yield from self._profile_tones(fit)
         fit = yield from self._follow_light(fit, entry)
@@ -1125,9 +1131,67 @@ class IBE(Estimator):
         zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
         return replace(entry, zbar=zbar, info=self._information(P1))
 
+    def _prior_extra(self) -> np.ndarray | None:
+        """The covariance the coming frame's prior took on beyond the last fit's propagation
+        (:attr:`Entry.extra <estimators.ibe.problem.Entry>`): ``P_prior - (F P_post F^T + Q)``
+        (None without a prior or a posterior, or with a window of one frame: no frame passes
+        its prior on)."""
+        if self.horizon == 1 or not self.use_prior or self._Pz_post is None or self._Pz_prior is None:
+            return None
+        plain = self._F @ self._Pz_post @ self._F.T + self._Qz
+        extra = self._Pz_prior - 0.5 * (plain + plain.T)
+        return extra if np.any(extra) else None
+
+    def _passed(self, first: Entry, nxt: Entry) -> Entry:
+        """The frame ``nxt`` with its arrival prior once the window's oldest frame ``first``
+        leaves it: ``first``'s MAP update under its own arrival prior, linearized at the
+        window's fit ``z* = [theta, c]`` (the smoothed estimate of its start), propagated::
+
+            H = J^T W J + Lambda,   g = J^T W r - Lambda (z* - zbar),   z = z* + H^-1 g,
+            zbar_next = [As x + Bs us, c],   P_next = F P F^T + Q + extra
+
+        (``P`` the fit's covariance of ``H``, :meth:`_covariance`; ``extra`` what ``nxt``'s own
+        prior took on beyond its propagation, :meth:`_prior_extra`; anchored nuisance
+        components conditioned on the model, as :meth:`_anchored`; fast modes the frame informs
+        weakly kept at the prior, as :meth:`_weak_at_prior`). Each frame's arrival is
+        then made from the one before, one chain through all the frames: the prior each
+        frame arrived with came from the fit ``K`` frames earlier, and the window's fits ran
+        as ``K`` interleaved chains, each with its own error (measured, a horizon of three
+        on a 23 Hz tone: period-three RMS errors of 0.09, 2.66, 1.61 px). ``nxt`` keeps its
+        own prior without a window fit, a prior of ``first``, the state's prior
+        (``use_prior=False``), or where its background was carried on the light's motion."""
+        tracking = self._tracking
+        if (not self.use_prior or tracking.theta is None or tracking.c is None or first.zbar is None
+                or first.info is None or nxt.carried or nxt.zbar is None):
+            return nxt
+        nx = self.nx
+        problem = WindowProblem(self.model, [first], first.zbar, first.info)
+        r, pred, J = problem.residual(tracking.theta, tracking.c, True)
+        w = problem.irls_weights(r, problem.weights(pred))
+        H, g = problem.system(r, w, J, tracking.theta, tracking.c, joint=True)
+        step = np.linalg.lstsq(H, g, rcond=None)[0] if H.size else g
+        z = np.concatenate([tracking.theta, tracking.c]) + step
+        if self._fast_modes is not None and not first.cold:  # as the window's fits (:meth:`_weak_at_prior`)
+            theta, c, H, _ = prior_kept(z[:nx], z[nx:], H, first.zbar, first.info, self._fast_modes)
+            z = np.concatenate([theta, c])
+        Pz = self._covariance(H, first)
+        if not (np.all(np.isfinite(Pz)) and np.all(np.isfinite(z))):
+            return nxt
+        if first.cold:
+            Pz = self._release(Pz)
+        if self.nn and not first.held and self._anchor.any():
+            S = nx + self.nb + np.flatnonzero(self._anchor)
+            z = z + Pz[:, S] @ np.linalg.solve(Pz[np.ix_(S, S)], -z[S])
+            z[S] = 0.0
+        P1 = self._F @ Pz @ self._F.T + self._Qz
+        if nxt.extra is not None:
+            P1 = P1 + nxt.extra
+        zbar = np.concatenate([self.lifted.next_start(z[:nx], first.us), z[nx:]])
+        return replace(nxt, zbar=zbar, info=self._information(0.5 * (P1 + P1.T)))
+
     def _finish(self, fit: Fit, diag: Diagnostics, window: list[Entry]):
         """Store the fit: the window start, background and a posteriori covariance."""
-        self._tracking.fitted(fit.theta)
+        self._tracking.fitted(fit.theta, fit.c)
         K = len(window)
         x, Fw = self._window_map(fit.theta, window) if K > 1 else (fit.theta, None)
         Pz = None if fit.hessian is None else self._covariance(fit.hessian, window[0])

@@ -111,6 +111,11 @@ class Entry:
         explained: a cold entry whose frame's light is the model's (no stray light that
             would trade with the spot's brightness and width): a contest's two-frame fit
             frees the nuisance on it.
+        extra: the covariance its prior took on beyond the propagation ``F P_post F^T + Q``
+            of the last fit (a tone's phase diffusion), or None: the arrival prior the
+            window's smoothing gives the frame keeps it (``IBE._passed``).
+        carried: its background's prior mean was carried on the light's motion (a
+            forecast no propagation of an earlier frame's holds): it keeps its own prior.
     """
 
     Y: np.ndarray
@@ -120,6 +125,8 @@ class Entry:
     cold: bool = False
     held: bool = False
     explained: bool = True
+    extra: np.ndarray | None = None
+    carried: bool = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -206,6 +206,8 @@ class Tracking:
     Attributes:
         window: the frames of the current fit, oldest first (at most the horizon).
         theta: the estimate of the window's first frame start (None before a fit).
+        c: the secondary unknowns of the window's fit (None before a fit): with ``theta``
+            the point the window's oldest frame is linearized at when it leaves.
         contest: the contest the next frame decides, or None.
         costs: the track's recent costs (data cost over its expectation): their median is
             the track's reference, once a contest the track won set it (else the noise's, 1).
@@ -214,6 +216,7 @@ class Tracking:
 
     window: list[Entry] = field(default_factory=list)
     theta: np.ndarray | None = None
+    c: np.ndarray | None = None
     contest: Contest | None = None
     costs: deque[float] = field(default_factory=lambda: deque(maxlen=COST_HISTORY))
     high: int = 0
@@ -238,9 +241,10 @@ class Tracking:
         if self.window:
             self.window[-1].us = us
 
-    def fitted(self, theta: np.ndarray) -> None:
-        """The window's fit: ``theta`` is its first frame start's estimate from now on."""
-        self.theta = theta
+    def fitted(self, theta: np.ndarray, c: np.ndarray | None = None) -> None:
+        """The window's fit: ``theta`` is its first frame start's estimate from now on, ``c``
+        its secondary unknowns."""
+        self.theta, self.c = theta, c
 
     def observe(self, q: float, reacquire: float | None) -> tuple[bool, float]:
         """Record the track's cost ``q`` (in units of the noise's) on a frame.

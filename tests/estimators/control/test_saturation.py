@@ -318,3 +318,16 @@ def test_the_ibe_loop_cancelling_a_full_scale_tone_stays_within_2x_its_unsaturat
     env = tone_env(31.0, 1.0, frames=12)
     rms, _ = episode(LQRPolicy(env, IBE.from_env(env, disturbance=model)), env, 1)
     assert rms < 2 * reference / 0.5, (rms, reference)
+
+
+@pytest.mark.slow
+def test_the_default_tracking_loop_on_a_full_scale_23_hz_tone_has_no_period_three_pattern():
+    """``make_policy("ibe_lqr_d")`` (its IBE fits a window of 3 frames) on a 23 Hz tone of full
+    scale, seed 1: each window's arrival prior comes of one chain through the frames (its
+    frame's own prior, the fit 3 frames earlier's, made 3 interleaved chains: RMS errors of
+    0.09, 2.66, 1.61 px frame after frame, 1.28 px over the episode); 0.18 px now."""
+    from estimators.experiments.closed_loop import make_policy
+
+    env = tone_env(23.0, 1.0, frames=30)
+    rms, _ = episode(make_policy("ibe_lqr_d", env, DisturbanceModel(frequencies=(23.0,))), env, 1)
+    assert rms < 0.6, rms

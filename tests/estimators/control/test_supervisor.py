@@ -267,6 +267,21 @@ def test_a_trial_down_that_finds_the_loop_better_goes_back_and_is_not_repeated_a
     assert sup.mode == "full"  # vetted for `memory` frames
 
 
+def test_a_trial_down_that_finds_the_loop_barely_better_may_be_repeated_after_a_window():
+    # the loop's 45 px against the trial's 50: within `worse`, two frames under another
+    # stretch of the disturbance; the loop is cleared for `window` frames only
+    sup = _supervisor()
+    _feed(sup, [40.0, 45.0, 50.0], misfit=5.0)
+    assert sup.mode == "zero" and sup.reason == "trial down: misfit"
+    _feed(sup, [50.0, 50.0], misfit=5.0, start=3)
+    assert sup.mode == "full" and sup.reason == "trial down: the loop is not worse"
+    w = sup.settings.window
+    _feed(sup, [48.0] * (w - 1), misfit=5.0, start=5)
+    assert sup.mode == "full"
+    _feed(sup, [48.0], misfit=5.0, start=5 + w - 1)  # (the open loop's level known: the next mode down)
+    assert sup.mode == sup.ladder[1] and sup.reason == "trial down: misfit"
+
+
 def test_a_well_fitting_model_is_not_tried_down():
     sup = _supervisor()
     assert _feed(sup, [40.0] * 10, misfit=1.0) == "full"
@@ -295,6 +310,43 @@ def test_danger_opens_the_loop_at_once():
     sup2 = _supervisor()
     sup2.observe(0, None, 1.0, "full")
     assert sup2.mode == "zero" and sup2.reason == "danger: no light"
+
+
+def test_a_streak_near_the_edge_that_shows_the_open_loop_leaves_the_loop_closed():
+    # the disturbance itself reaches 650 of the 800 px of room: the frame's error is its
+    # floor (what no control shows), and opening the loop would take none of it back
+    sup = _supervisor()
+    sup.observe(0, (300.0, 650.0), 1.0, "full", floor=300.0)
+    assert sup.mode == "full" and sup.reason == "start"
+    # ... but a loop worse than that floor near the edge is opened at once
+    sup.observe(1, (400.0, 650.0), 1.0, "full", floor=300.0)
+    assert sup.mode == "zero" and sup.reason == "danger: near the sensor's edge"
+    assert sup._hold == sup.settings.hold
+    # (an unknown floor is no evidence: opened too)
+    sup2 = _supervisor()
+    sup2.observe(0, (300.0, 650.0), 1.0, "full")
+    assert sup2.mode == "zero"
+
+
+def test_a_danger_on_a_frame_of_the_open_loop_tries_the_loop_again_once_it_agrees():
+    # the start-up's first estimate disagreed with a frame the loop did not act on: it is
+    # tried again as soon as `trial` frames agree, not after the whole hold
+    sup = _supervisor(hold=4)
+    sup.observe(0, (300.0, 300.0), 4.5, "full", floor=300.0, consistent=False)
+    assert sup.mode == "zero" and sup._hold == 4  # a model that misfits the frame: the whole hold
+    sup = _supervisor(hold=4)
+    sup.observe(0, (300.0, 300.0), 1.0, "full", floor=300.0, consistent=False)
+    assert sup.mode == "zero" and sup._hold == sup.settings.trial
+    sup.observe(1, (300.0, 300.0), 1.0, sup.mode, floor=300.0, consistent=True)
+    assert sup.mode == "zero"
+    sup.observe(2, (300.0, 300.0), 1.0, sup.mode, floor=300.0, consistent=True)
+    assert sup.mode == "reduced" and sup.reason == "trial up"
+    # each rung kept: the next one is tried at once
+    for j in (3, 4):
+        sup.observe(j, (5.0, 5.0), 1.0, sup.mode, floor=250.0, consistent=True)
+    assert sup.mode == "reduced" and sup.reason == "trial up: reduced kept"
+    sup.observe(5, (5.0, 5.0), 1.0, sup.mode, floor=250.0, consistent=True)
+    assert sup.mode == sup.ladder[sup.ladder.index("reduced") - 1] and sup.reason == "trial up"
 
 
 def test_probing_up_after_the_hold_and_a_failed_try_doubles_it():

@@ -286,3 +286,32 @@ def test_a_decided_contest_gives_its_window_new_entries_with_the_winners_arrival
     arrivals = [est.lifted.next_start(h.theta, first.us) for h in hyps]
     assert any(np.array_equal(t.window[1].zbar, a) for a in arrivals)
     assert t.window[1].info is not None
+
+
+def test_a_frame_leaving_the_window_hands_the_next_one_its_arrival_prior_one_chain():
+    """Once the window is full, the frame that leaves it passes its arrival prior on: its
+    MAP update linearized at the window's fit (one Gauss-Newton step from it), propagated:
+    ``z = z* + H^-1 g``, ``zbar_next = [As x + Bs us]``, ``P_next = As H^-1 As^T + Q``; so
+    every window's prior comes of one chain through all the frames (the frame's own prior,
+    the fit ``K`` frames before's, would make ``K`` interleaved chains)."""
+    from estimators.ibe.problem import WindowProblem
+
+    est = IBE(camera=Camera(), background=None, horizon=3, nuisance=None)
+    data = _scene(est, 7, seed=4)
+    for d in data[:4]:
+        est.update(*d)
+    t = est.tracking
+    for d in data[4:]:
+        assert len(t.window) == 3
+        first, nxt, theta = t.window[0], t.window[1], t.theta.copy()
+        problem = WindowProblem(est.model, [first], first.zbar, first.info)
+        r, pred, J = problem.residual(theta, np.zeros(0), True)
+        H, g = problem.system(r, problem.irls_weights(r, problem.weights(pred)), J, theta, np.zeros(0))
+        x = theta + np.linalg.solve(H, g)
+        P = est.lifted.As @ np.linalg.inv(H) @ est.lifted.As.T + est.Q
+        est.update(*d)
+        new = t.window[0]
+        assert new.Y is nxt.Y and new is not nxt and nxt.zbar is not None  # the old entry is left as it was
+        np.testing.assert_allclose(new.zbar, est.lifted.next_start(x, first.us), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(np.linalg.inv(new.info), P, rtol=1e-6, atol=1e-9)
+        assert not np.allclose(new.zbar, nxt.zbar)  # not the prior it arrived with
