@@ -1128,8 +1128,7 @@ class IBE(Estimator):
         if win.hessian is None:
             return entry
         P1 = self._F @ self._release(self._covariance(win.hessian, first)) @ self._F.T + self._Qz
-        zbar = np.concatenate([self.lifted.next_start(win.theta, first.us), win.c])
-        return replace(entry, zbar=zbar, info=self._information(P1))
+        return self._arriving(entry, np.concatenate([win.theta, win.c]), P1, first.us)
 
     def _prior_extra(self) -> np.ndarray | None:
         """The covariance the coming frame's prior took on beyond the last fit's propagation
@@ -1138,9 +1137,22 @@ class IBE(Estimator):
         its prior on)."""
         if self.horizon == 1 or not self.use_prior or self._Pz_post is None or self._Pz_prior is None:
             return None
-        plain = self._F @ self._Pz_post @ self._F.T + self._Qz
-        extra = self._Pz_prior - 0.5 * (plain + plain.T)
+        extra = self._Pz_prior - self._propagated(self._Pz_post)
         return extra if np.any(extra) else None
+
+    def _propagated(self, Pz: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+        """A joint covariance one frame on, symmetrized: ``F P F^T + Q`` (plus ``extra``)."""
+        P = self._F @ Pz @ self._F.T + self._Qz
+        if extra is not None:
+            P = P + extra
+        return 0.5 * (P + P.T)
+
+    def _arriving(self, nxt: Entry, z: np.ndarray, P: np.ndarray, us: np.ndarray) -> Entry:
+        """``nxt`` with the arrival prior of ``z = [x, c]`` at the frame before it (inputs
+        ``us``) moved on to it, of covariance ``P`` there: ``zbar = [As x + Bs us, c]``."""
+        nx = self.nx
+        return replace(nxt, zbar=np.concatenate([self.lifted.next_start(z[:nx], us), z[nx:]]),
+                       info=self._information(P))
 
     def _passed(self, first: Entry, nxt: Entry) -> Entry:
         """The frame ``nxt`` with its arrival prior once the window's oldest frame ``first``
@@ -1169,7 +1181,7 @@ class IBE(Estimator):
         r, pred, J = problem.residual(tracking.theta, tracking.c, True)
         w = problem.irls_weights(r, problem.weights(pred))
         H, g = problem.system(r, w, J, tracking.theta, tracking.c, joint=True)
-        step = np.linalg.lstsq(H, g, rcond=None)[0] if H.size else g
+        step = np.linalg.lstsq(H, g, rcond=None)[0]
         z = np.concatenate([tracking.theta, tracking.c]) + step
         if self._fast_modes is not None and not first.cold:  # as the window's fits (:meth:`_weak_at_prior`)
             theta, c, H, _ = prior_kept(z[:nx], z[nx:], H, first.zbar, first.info, self._fast_modes)
@@ -1180,14 +1192,8 @@ class IBE(Estimator):
         if first.cold:
             Pz = self._release(Pz)
         if self.nn and not first.held and self._anchor.any():
-            S = nx + self.nb + np.flatnonzero(self._anchor)
-            z = z + Pz[:, S] @ np.linalg.solve(Pz[np.ix_(S, S)], -z[S])
-            z[S] = 0.0
-        P1 = self._F @ Pz @ self._F.T + self._Qz
-        if nxt.extra is not None:
-            P1 = P1 + nxt.extra
-        zbar = np.concatenate([self.lifted.next_start(z[:nx], first.us), z[nx:]])
-        return replace(nxt, zbar=zbar, info=self._information(0.5 * (P1 + P1.T)))
+            z = _conditioned(z, Pz, nx + self.nb + np.flatnonzero(self._anchor))
+        return self._arriving(nxt, z, self._propagated(Pz, nxt.extra), first.us)
 
     def _finish(self, fit: Fit, diag: Diagnostics, window: list[Entry]):
         """Store the fit: the window start, background and a posteriori covariance."""
@@ -1240,11 +1246,9 @@ class IBE(Estimator):
         self._anchor = self._anchor & (np.abs(nu) <= ANCHOR_SIGMAS * np.sqrt(np.diag(P[n, n])))
         if not self._anchor.any():
             return x
-        S = self.nx + self.nb + np.flatnonzero(self._anchor)
-        shift = P[:, S] @ np.linalg.solve(P[np.ix_(S, S)], -nu[self._anchor])
-        self._c_post += shift[self.nx :]
-        self._c_post[S - self.nx] = 0.0
-        return x + shift[: self.nx]
+        z = _conditioned(np.concatenate([x, self._c_post]), P, self.nx + self.nb + np.flatnonzero(self._anchor))
+        self._c_post = z[self.nx :]
+        return z[: self.nx]
 
     def _diag(self, fit: Fit, reason: str) -> Diagnostics:
         d = Diagnostics(iterations=fit.iterations, cost=fit.data_cost, converged=fit.converged, reason=reason,
@@ -1267,8 +1271,7 @@ class IBE(Estimator):
         """Propagate the a posteriori covariance (and background) to the next frame's prior."""
         self._light_carried = False
         if self._Pz_post is not None:
-            Pz = self._F @ self._Pz_post @ self._F.T + self._Qz
-            self._Pz_prior = 0.5 * (Pz + Pz.T)
+            self._Pz_prior = self._propagated(self._Pz_post)
             self._c_prior = None if not self.nc else self._c_post.copy()
             self._carry_light()
             if self.nn:
@@ -1925,6 +1928,16 @@ def _settings(name: str, value, cls: type):
     if not isinstance(value, cls):
         raise InvalidInputError(f"{name} must be a {cls.__name__} (or None: the defaults), got {value!r}")
     return value
+
+
+def _conditioned(z: np.ndarray, P: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The Gaussian ``(z, P)``'s mean conditioned on ``z_S = 0``::
+
+        z <- z + P_zS P_SS^-1 (0 - z_S),   z_S <- 0
+    """
+    z = z + P[:, S] @ np.linalg.solve(P[np.ix_(S, S)], -z[S])
+    z[S] = 0.0
+    return z
 
 
 def _inv_spd(M: np.ndarray) -> np.ndarray:
