@@ -14,7 +14,11 @@ Scenes (``--scenes``, default all):
 - ``tone_drift5%``: the 5 Hz tone drifting linearly by 5 % over the episode (12 Hz exact);
 - ``rate3``, ``rate30``, ``rate300``: the exact vibration task with the model's documented
   ``DisturbanceModel(rate=...)`` option (the disturbance states wander);
-- ``band1Hz``, ``band5Hz``: band-limited noise (std 10 input units) at a 1 and 5 Hz cut-off;
+- ``band1Hz``, ``band5Hz``: band-limited noise (std 10 input units) at a 1 and 5 Hz cut-off,
+  the model the loops get the one ``blur-env control`` gives them
+  (:func:`~estimators.experiments.scenarios.implied_model`: the band's state at 1 Hz; none
+  at 5 Hz, beyond the frames' Nyquist rate); ``band1Hz_unmodelled``: the 1 Hz band with no
+  model at all;
 - ``stiff2%``, ``flux+10%``, ``wide10%``: the vibration task in a world off the model (the
   mirror 2 % stiffer, the spot 10 % brighter, the spot 10 % wider);
 - ``stray``: the vibration task under stray light the model lacks (a ramp of 0 to 400
@@ -73,7 +77,7 @@ from estimators.control.supervisor import Supervisor
 from estimators.core.disturbance_model import DisturbanceModel
 from estimators.experiments.closed_loop import STEADY_FROM_FRAME, make_policy, run_episode
 from estimators.experiments.parallel import run_tasks
-from estimators.experiments.scenarios import MODELS, SCENARIOS
+from estimators.experiments.scenarios import MODELS, SCENARIOS, implied_model
 
 LOOPS = ("zero", "frame_rate", "ibe_lqr", "ibe_lqr_d", "ekf_lqr_d", "mbe1_lqr", "ekf_classical", "oracle_lqr")
 VIB = SCENARIOS["vibration"]
@@ -134,7 +138,9 @@ def scenes() -> dict:
     for rate in (3.0, 30.0, 300.0):
         out[f"rate{rate:g}"] = ({"disturbance": VIB}, DisturbanceModel(frequencies=VIB_MODEL.frequencies, rate=rate))
     for cutoff in (1.0, 5.0):
-        out[f"band{cutoff:g}Hz"] = ({"disturbance": BandLimited(std=10.0, cutoff=cutoff)}, None)
+        band = BandLimited(std=10.0, cutoff=cutoff)
+        out[f"band{cutoff:g}Hz"] = ({"disturbance": band}, implied_model(band))
+    out["band1Hz_unmodelled"] = ({"disturbance": BandLimited(std=10.0, cutoff=1.0)}, None)
     A = np.array(plant.A, float)
     A[0, 1] *= 1.02  # the spring term: omega^2 2 % larger
     out["stiff2%"] = ({"disturbance": VIB, "plant": dataclasses.replace(plant, A=A)}, VIB_MODEL)

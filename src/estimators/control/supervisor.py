@@ -641,7 +641,11 @@ class Supervisor(Policy):
             # allow: open it now, not a frame period later (a full-scale input moves the spot
             # most of the room within one)
             self._go("zero", f"danger: {away}", self._frames_seen - 1)
-            self._hold = self.settings.hold
+            # a danger the loop did not make (it would only now act on the estimate), and
+            # one this check repeats at every step: the loop is tried again from the next
+            # frame on that passes a trial up's guards (the last ``trial`` frames agreeing
+            # with the estimate, its misfit below ``resume_misfit``), not after ``hold``
+            self._hold = 1
             self._trial = None
             self._applied, self._changed_at = "zero", self._next_step
             return self._unwinding()

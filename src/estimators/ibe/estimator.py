@@ -1335,6 +1335,26 @@ class IBE(Estimator):
     #: and a window loop lifted 0.08 % off ran at 4.3 px against 0.48 px at the model's
     #: frequency (vibration, seed 0), while the estimate goes on gathering the frames' evidence.
     PROFILE_SIGNIFICANCE = 1.0
+    #: A track's window that reads the frequencies before they are acquired scans them
+    #: (:meth:`_acquire_tones`) where its frames' data cost exceeds this many times what the
+    #: noise explains (measured on the first windows of the vibration task's loop: exact
+    #: tones 0.995-0.999, seeds 0-2; tones 2-3 % off 1.13-5.1).
+    SCAN_MISFIT = 1.1
+    #: The scan's candidates, in prior standard deviations about the model's frequency.
+    SCAN_GRID = tuple(np.arange(-3.0, 3.01, 0.5).round(1).tolist())
+    #: The scan's spacing (prior sigmas): the largest standard deviation of a point it keeps.
+    SCAN_STEP = 0.5
+    #: The scan's beam: the lowest candidates of a round that scan the tones not moved yet.
+    SCAN_BEAM = 3
+    #: The scan's frequencies are kept where they explain the window (:meth:`_scan_explains`):
+    #: its data cost at most this many times the noise's ...
+    SCAN_EXPLAINED = 1.5
+    #: ... and this share of the excess over it gone.
+    SCAN_SHARE = 0.75
+    #: Gauss-Newton steps of the frequencies that refine the scan's best point (:meth:`_refine_scan`).
+    SCAN_REFINE = 2
+    #: The scans a track tries before it leaves the frequencies to the steps (:meth:`_acquire_tones`).
+    SCAN_TRIES = 3
 
     def _locks_phase(self) -> bool:
         return not self._profiles_tones()
@@ -1384,6 +1404,8 @@ class IBE(Estimator):
         floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
         if fit.cost - fit.data_cost > self.PROFILE_PRIOR_CONFLICT * fit.data_cost:
             return fit
+        if not self._tracking.scanned:
+            fit = yield from self._acquire_tones(fit, window)
         for _ in range(self.PROFILE_ITERATIONS):
             f, f_lift = self.tone_frequencies.reshape(-1), self._tone_lifted.reshape(-1).copy()
             df, V = self._frequency_step(fit, window, f_lift)
@@ -1415,6 +1437,146 @@ class IBE(Estimator):
             if not moved:
                 break
         return fit
+
+    def _acquire_tones(self, fit: Fit, window: list[Entry]):
+        """A track's windows that read the frequencies until they are acquired (a generator
+        of the solves; returns the window's fit): a window its frequencies fit as the noise
+        does (data cost at most :attr:`SCAN_MISFIT` times the noise's) acquires them as they
+        are; one they misfit is scanned (:meth:`_scan_tones`), a kept scan acquires them, and
+        after :attr:`SCAN_TRIES` scans the track stops trying (a first window can hold a
+        start-up that no frequency explains: measured, tones 2.4 and 2.8 % off, 233 px off
+        at the start, 20 x the noise's cost before and after the first window's scan, the
+        second window's scan kept)."""
+        tracking = self._tracking
+        if fit.data_cost <= self.SCAN_MISFIT * fit.expected:
+            tracking.scanned = True
+            return fit
+        tracking.scans += 1
+        scanned = yield from self._scan_tones(fit, window)
+        tracking.scanned = scanned is not fit or tracking.scans >= self.SCAN_TRIES
+        return scanned
+
+    def _scan_tones(self, fit: Fit, window: list[Entry]):
+        """A window that reads the frequencies before they are acquired, where its frames
+        misfit (:meth:`_acquire_tones`), scans them over their prior (a generator of the
+        solves; returns the window's fit at the frequencies kept).
+
+        The profile is no parabola over the prior: a tone 3 % off slips its phase by a
+        radian a frame, the window's fit at the model's frequency is a compromise of the
+        frames, and its Gauss-Newton step (:meth:`_frequency_step`) may point either way
+        (measured: 12 Hz tones 3 % above the model's, seed 1, stepped from 12 to 11.64 Hz,
+        the window's cost 9 600 against 5 100 at the true 12.36 Hz and 10 200 at 12). The
+        window is fitted again with one tone at ``f_0 + k sigma`` for each ``k`` of
+        :attr:`SCAN_GRID`, the others held, each from the fit it moves away from: a beam
+        search. The :attr:`SCAN_BEAM` lowest candidates that cost less than the point they
+        moved from each scan the tones not moved yet, until none is left or none improves;
+        one tone's scan alone can mislead while the other is off (5.13 and 11.72 Hz against
+        a model at 5 and 12: 5 Hz alone reads 4.62 Hz, 4 770 against 5 370 for 12 Hz at
+        11.64). The lowest cost found, refined within its grid cell (:meth:`_refine_scan`),
+        is kept where it explains the window (:meth:`_scan_explains`; else the fit and the
+        frequencies stay). A kept point is the window's measurement of the frequencies, of
+        variance ``R = K (V + s^2)`` as the steps read one (:meth:`_profile_tones`), fused
+        with the prior, ``P R / (P + R)``, at most ``(SCAN_STEP sigma)^2``; the model is
+        lifted there, and the Gauss-Newton steps go on from it (measured: 1 % off, seed 0,
+        the scan found 12.118 Hz of 12.12; given the grid's variance instead, which the
+        significance test weighs the estimate's 0.118 Hz offset against, the loop ran at
+        39 px, no control's level, and at 1.2 px with the reading's)."""
+        shape, first = self._tone_f0.shape, window[0]
+        f0 = self._tone_f0.reshape(-1)
+        sigma = np.sqrt(np.diag(self._tone_var0))
+        at = self._tone_lifted.reshape(-1).copy()
+        seen = {at.tobytes()}
+        # (frequencies, tones moved, the fit it starts from, the cost to beat: None, the
+        # reference's): the current frequencies' refit first, the reference
+        candidates = [(at, (), fit, None)] + self._scan_moves(at, (), fit, None, f0, sigma, seen)
+        best, ref = None, None
+        while candidates:
+            fits = yield [SolveRequest(replace(self.model, lifted=self._lifted_at(g.reshape(shape))[2]), list(window),
+                                       start.theta, start.c, first.zbar, first.info) for g, _, start, _ in candidates]
+            costs = [r.cost if np.isfinite(r.cost) else np.inf for r in fits]
+            ref = costs[0] if ref is None else ref
+            beam = []
+            for n in np.argsort(costs, kind="stable"):
+                g, moved, _, beat = candidates[n]
+                if best is None or costs[n] < best[0]:
+                    best = (costs[n], g, moved, fits[n])
+                if moved and len(beam) < self.SCAN_BEAM and costs[n] < (ref if beat is None else beat):
+                    beam.append((g, moved, fits[n], costs[n]))
+            candidates = [c for b in beam for c in self._scan_moves(*b, f0, sigma, seen)]
+        cost, at, moved, scanned = best
+        if not moved:
+            return fit
+        lifted = self._tone_lifted.copy()
+        scanned, at, R = yield from self._refine_scan(scanned, window, at)
+        if not self._scan_explains(scanned, fit.data_cost):
+            self.retune(lifted)
+            return fit
+        # the scan's point read as the window's measurement of the frequencies, fused with
+        # what they were known to (the prior, at first): ``P R / (P + R)``, at most the
+        # grid's spacing where the window cannot tell them (a singular reading)
+        P = np.diag(self.tone_frequency_cov)
+        var = np.minimum(P * R / (P + R), (self.SCAN_STEP * sigma) ** 2)
+        # the model stays lifted where the scan left it: the steps below re-lift as they read it
+        self.tone_frequencies = at.reshape(shape)
+        self.tone_frequency_cov = np.diag(var)
+        return scanned
+
+    def _refine_scan(self, scanned: Fit, window: list[Entry], at: np.ndarray):
+        """The scan's best point ``at`` (flat, Hz) refined within its grid cell (a generator
+        of the solves; returns the fit, the frequencies, the model lifted at them, and the
+        window's reading of them, the variance ``R`` of :meth:`_profile_tones`): up to
+        :attr:`SCAN_REFINE` Gauss-Newton steps of the frequencies (:meth:`_frequency_step`),
+        each at most half the grid's spacing a tone, kept while the refit costs less (a tone
+        between two grid points leaves the window misfit by the grid's error: measured,
+        tones 2 % off, 1.56 x the noise's cost at the nearest point)."""
+        shape, first = self._tone_f0.shape, window[0]
+        half = 0.5 * self.SCAN_STEP * np.sqrt(np.diag(self._tone_var0))
+        Ts = self.timing.tf * self.timing.frame_steps
+        floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
+        self.retune(at.reshape(shape))
+        for i in range(self.SCAN_REFINE + 1):
+            df, V = self._frequency_step(scanned, window, at)
+            g = at + np.clip(df, -half, half)
+            if i == self.SCAN_REFINE or not np.any(g != at):
+                break
+            self.retune(g.reshape(shape))
+            refit = yield self._request(list(window), scanned.theta, scanned.c, first.zbar, first.info)
+            if not refit.cost < scanned.cost:
+                self.retune(at.reshape(shape))
+                df, V = self._frequency_step(scanned, window, at)
+                break
+            scanned, at = refit, g
+        Vd = np.diag(V)
+        return scanned, at, len(window) * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
+
+    def _scan_explains(self, scanned: Fit, before: float) -> bool:
+        """Whether the scan's frequencies explain the window: its refit's data cost at most
+        :attr:`SCAN_EXPLAINED` times what the noise explains, and at least
+        :attr:`SCAN_SHARE` of the excess of the data cost ``before`` (the fit at the current
+        frequencies) gone. A window that misfits for another reason (a spot wider or a
+        mirror softer than the model's) finds frequencies that take some of its misfit, not
+        all (measured on the vibration task, seeds 0-2: a spot 10 % wider went from 20 and
+        28 to 4.7 and 3.8 x the noise's cost, a mirror 5 % softer to 1.4-2.8 x; tones 2-3 %
+        off, refined, to 0.97-1.43 x, 95-100 % of the excess gone)."""
+        e = max(scanned.expected, 1.0)
+        return bool(scanned.data_cost <= self.SCAN_EXPLAINED * e
+                    and before - scanned.data_cost >= self.SCAN_SHARE * (before - e))
+
+    def _scan_moves(self, at, moved, start: Fit, beat, f0, sigma, seen: set) -> list:
+        """The scan's candidates from the frequencies ``at`` (flat, Hz; tones ``moved``
+        already, fitted by ``start`` at the cost ``beat``): each other tone at each point of
+        :attr:`SCAN_GRID` (``f_0 + k sigma``), those ``seen`` left out (and added to it)."""
+        out = []
+        for i in range(at.size):
+            if i in moved:
+                continue
+            for k in self.SCAN_GRID:
+                g = at.copy()
+                g[i] = f0[i] + k * sigma[i]
+                if g.tobytes() not in seen:
+                    seen.add(g.tobytes())
+                    out.append((g, (*moved, i), start, beat))
+        return out
 
     def _significant(self, f: np.ndarray, var: np.ndarray) -> np.ndarray:
         """The frequencies the model is lifted at: the estimate ``f`` (flat, Hz) where it lies

@@ -212,6 +212,10 @@ class Tracking:
         costs: the track's recent costs (data cost over its expectation): their median is
             the track's reference, once a contest the track won set it (else the noise's, 1).
         high: frames in a row whose cost was far above the reference.
+        scanned: whether the track's tones' frequencies are acquired: a window that reads
+            them fitted its frames as the noise does, or a scan of them over their prior
+            was kept (the IBE's acquisition; a divergence acquires them again).
+        scans: the scans the track tried.
     """
 
     window: list[Entry] = field(default_factory=list)
@@ -220,6 +224,8 @@ class Tracking:
     contest: Contest | None = None
     costs: deque[float] = field(default_factory=lambda: deque(maxlen=COST_HISTORY))
     high: int = 0
+    scanned: bool = False
+    scans: int = 0
 
     def reference(self) -> float:
         """The track's reference cost: the median of its recent costs, at least the noise's."""
@@ -296,3 +302,4 @@ class Tracking:
         self.break_window()
         self.costs.clear()
         self.high = 0
+        self.scanned, self.scans = False, 0

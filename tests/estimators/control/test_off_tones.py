@@ -2,10 +2,12 @@
 disturbance-aware IBE loop against no control on scenes of this file's own (not the table's
 examples), and what bounds it (``off_tone_table.py``: its trace and the frames' information).
 
+The default loop fits its tones' frequencies over a window of 3 frames, its first windows
+scanning them over their prior (``IBE._scan_tones``); docs/control.md, "Tones off the model".
 The acceptance (tones 2-3 % off, either sign: the default ``ibe_lqr_d`` at most 0.2x no control
-on every seed) is not met; its test is a strict xfail, so it reports when a change meets it. The
-default loop fits its tones' frequencies over a window of 3 frames (0.97x here, 0.48-0.56x on
-seeds 20-22, against 1.21x with the frequencies exact); docs/control.md, "Tones off the model".
+on every seed) is met on this file's seeds 20-23 and not on seed 24 (a start-up whose first
+window no frequency explains); that seed's test is a strict xfail, so it reports when a change
+meets it.
 """
 
 from __future__ import annotations
@@ -102,13 +104,11 @@ def test_the_trace_reads_the_estimates_tones_against_the_worlds():
 @pytest.mark.slow
 def test_the_default_loop_fits_the_frequencies_of_tones_off_its_model():
     # the default ibe_lqr_d fits its tones' frequencies (a 3 % prior, a window of 3 frames,
-    # IBE._profile_tones): better than no control where the exact-frequency loop was 1.21x
-    # (seed 23; with the model lifted at every estimate 0.24x, which holds the scenarios'
-    # exact tones worse: vibration 1.58 px against 0.71, seeds 0-5)
-    # over seeds 20-23 (a window's arrival prior of one chain through the frames,
-    # IBE._passed): 0.56, 0.48, 0.49, 0.97x no control, mean 0.63 (each window's own
-    # arrival, 3 interleaved chains: 0.56, 0.57, 0.49, 0.67; on seeds 24-26 0.80, 0.67, 0.50
-    # against 0.81, 1.18, 0.50)
+    # IBE._profile_tones; its first windows scan them, IBE._scan_tones): at most 0.2x no
+    # control on each of seeds 20-23 (measured 0.015, 0.018, 0.020, 0.047; without the scan
+    # and the supervisor's shorter hold after a danger it did not make, 0.56, 0.48, 0.49,
+    # 0.97; with the scan and the hold of 4 frames, 0.56, 0.018, 0.49, 0.047), where the
+    # exact-frequency loop is 1.21x (seed 23)
     table = _table()
     ratios = []
     for seed in range(20, 24):
@@ -116,7 +116,7 @@ def test_the_default_loop_fits_the_frequencies_of_tones_off_its_model():
         loop = table.episode("ibe_lqr_d", WORLD, MODEL, seed)
         assert not loop["left_sensor"]
         ratios.append(loop["rms_px_steady"] / zero)
-    assert np.mean(ratios) <= 0.75 and max(ratios) <= 1.1, ratios
+    assert max(ratios) <= 0.2, ratios
     zero = table.episode("zero", WORLD, MODEL, SEED)["rms_px_steady"]
     exact = DisturbanceModel(frequencies=(5.0, 12.0), frequency_std=None)
     fixed = table.episode("ibe_lqr_d", WORLD, exact, SEED, horizon=1)  # the frequencies exact: 1.21x
@@ -135,11 +135,11 @@ def test_the_window_fit_of_the_frequencies_keeps_exact_tones():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met: the default ibe_lqr_d fits its tones' frequencies over a window "
-                                       "of 3 frames but lifts its model at an estimate only once it lies a sigma off "
-                                       "the model's: 0.97x no control here (the exact-frequency loop 1.21x)")
+@pytest.mark.xfail(strict=True, reason="not met on every seed: seed 24 starts 233 px off, its first window misfits "
+                                       "20x the noise at any frequency, the second window's scan finds them, and the "
+                                       "loop is tried only at frame 5: 0.63x no control")
 def test_the_default_loop_holds_tones_2_to_3_percent_off_its_model_within_a_fifth_of_no_control():
     table = _table()
-    zero = table.episode("zero", WORLD, MODEL, SEED)["rms_px_steady"]
-    loop = table.episode("ibe_lqr_d", WORLD, MODEL, SEED)
+    zero = table.episode("zero", WORLD, MODEL, 24)["rms_px_steady"]
+    loop = table.episode("ibe_lqr_d", WORLD, MODEL, 24)
     assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.2 * zero

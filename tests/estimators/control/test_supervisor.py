@@ -382,6 +382,17 @@ def test_an_estimate_beyond_the_room_opens_the_loop_at_that_step():
     far = {"plant": np.array([0.0, 0.7]), "disturbance": d}  # 630 px of the 800 px of room
     assert np.all(sup.act(far) == 0.0)
     assert sup.mode == "zero" and sup.reason == "danger: the estimate leaves the room"
+    # a danger of the estimate the loop was about to act on, not of a frame the loop made:
+    # the next frame that agrees with the estimate, and that its model explains, tries the
+    # loop again (the check repeats at every step), not the whole hold
+    assert sup._hold == 1 < sup.settings.hold
+    sup.observe(0, (300.0, 300.0), 1.0, "zero", floor=300.0, consistent=True)
+    assert sup.mode == "reduced" and sup.reason == "trial up"
+    # ... but not one whose model misfits the frames
+    sup = Supervisor(LQRPolicy(_VIB_ENV, est, gate=False), _VIB_ENV)
+    sup.act(far)
+    sup.observe(0, (300.0, 300.0), 5.0, "zero", floor=300.0, consistent=True)
+    assert sup.mode == "zero"
 
 
 # --- bad settings ---------------------------------------------------------------------------
