@@ -1503,7 +1503,7 @@ class IBE(Estimator):
                 if moved and len(beam) < self.SCAN_BEAM and costs[n] < (ref if beat is None else beat):
                     beam.append((g, moved, fits[n], costs[n]))
             candidates = [c for b in beam for c in self._scan_moves(*b, f0, sigma, seen)]
-        cost, at, moved, scanned = best
+        _, at, moved, scanned = best
         if not moved:
             return fit
         lifted = self._tone_lifted.copy()
@@ -1541,9 +1541,8 @@ class IBE(Estimator):
                 break
             self.retune(g.reshape(shape))
             refit = yield self._request(list(window), scanned.theta, scanned.c, first.zbar, first.info)
-            if not refit.cost < scanned.cost:
+            if not refit.cost < scanned.cost:  # ``V`` is the reading at ``at`` already
                 self.retune(at.reshape(shape))
-                df, V = self._frequency_step(scanned, window, at)
                 break
             scanned, at = refit, g
         Vd = np.diag(V)
