@@ -73,7 +73,9 @@ its frames):
    (clear, agreeing with its estimate, within ``floor`` of the floor) and while its model
    misfits the latest frame (or it reports no misfit), the loop's own response ``|y_u|``
    plus that reach exceeds ``danger`` of the room (a first estimate can take the streak the
-   wrong way: a streak reads the same run either way).
+   wrong way: a streak reads the same run either way); such a step's ``zero`` is held for
+   one frame, not ``hold`` (the loop had not acted on that estimate, and the checks repeat
+   at every step): the next frame that passes a trial up's guards tries the loop again.
 2. ``growth``: the error grew every frame over the last ``growth_frames`` frames, by
    ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged
    against what the loop would have reached had it gone on growing.
