@@ -1400,8 +1400,6 @@ class IBE(Estimator):
         first, shape = window[0], self._tone_f0.shape
         f0 = self._tone_f0.reshape(-1)
         sigma = np.sqrt(np.diag(self._tone_var0))
-        Ts = self.timing.tf * self.timing.frame_steps
-        floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
         if fit.cost - fit.data_cost > self.PROFILE_PRIOR_CONFLICT * fit.data_cost:
             return fit
         if not self._tracking.scanned:
@@ -1410,8 +1408,7 @@ class IBE(Estimator):
             f, f_lift = self.tone_frequencies.reshape(-1), self._tone_lifted.reshape(-1).copy()
             df, V = self._frequency_step(fit, window, f_lift)
             Pp = np.diag(self.tone_frequency_cov)
-            Vd = np.diag(V)
-            R = len(window) * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
+            R = self._reading_variance(V, len(window))
             gain = Pp / (Pp + R)
             step = np.clip(gain * (f_lift + df - f), -self.PROFILE_REACH * sigma, self.PROFILE_REACH * sigma)
             P_new = np.maximum((1.0 - gain) * Pp, 1e-12 * sigma ** 2)
@@ -1491,8 +1488,8 @@ class IBE(Estimator):
         candidates = [(at, (), fit, None)] + self._scan_moves(at, (), fit, None, f0, sigma, seen)
         best, ref = None, None
         while candidates:
-            fits = yield [SolveRequest(replace(self.model, lifted=self._lifted_at(g.reshape(shape))[2]), list(window),
-                                       start.theta, start.c, first.zbar, first.info) for g, _, start, _ in candidates]
+            fits = yield [SolveRequest(self._model_at(g), list(window), start.theta, start.c, first.zbar, first.info)
+                          for g, _, start, _ in candidates]
             costs = [r.cost if np.isfinite(r.cost) else np.inf for r in fits]
             ref = costs[0] if ref is None else ref
             beam = []
@@ -1531,8 +1528,6 @@ class IBE(Estimator):
         tones 2 % off, 1.56 x the noise's cost at the nearest point)."""
         shape, first = self._tone_f0.shape, window[0]
         half = 0.5 * self.SCAN_STEP * np.sqrt(np.diag(self._tone_var0))
-        Ts = self.timing.tf * self.timing.frame_steps
-        floor = self.PHASE_NOISE / (2.0 * np.pi * (len(window) - 1) * Ts)
         self.retune(at.reshape(shape))
         for i in range(self.SCAN_REFINE + 1):
             df, V = self._frequency_step(scanned, window, at)
@@ -1545,8 +1540,25 @@ class IBE(Estimator):
                 self.retune(at.reshape(shape))
                 break
             scanned, at = refit, g
+        return scanned, at, self._reading_variance(V, len(window))
+
+    def _reading_variance(self, V: np.ndarray, K: int) -> np.ndarray:
+        """The variance of a window's reading of each frequency (flat), its step's covariance
+        ``V`` (:meth:`_frequency_step`) over a window of ``K`` frames::
+
+            R = K (V_ii + s^2),   s = PHASE_NOISE / (2 pi (K - 1) Ts)
+
+        (``K`` windows share each frame: its information counted once; ``s`` the phase lock's
+        floor over the window's span; infinite where the window does not read a frequency)."""
+        Ts = self.timing.tf * self.timing.frame_steps
+        floor = self.PHASE_NOISE / (2.0 * np.pi * (K - 1) * Ts)
         Vd = np.diag(V)
-        return scanned, at, len(window) * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
+        return K * (np.where(np.isfinite(Vd) & (Vd > 0), Vd, np.inf) + floor ** 2)
+
+    def _model_at(self, f: np.ndarray) -> MapModel:
+        """The MAP model with the tones at ``f`` (flat, Hz), the estimator left as it is (a
+        search over frequencies fits at several; :meth:`retune` moves the estimator's own)."""
+        return replace(self.model, lifted=self._lifted_at(f.reshape(self._tone_f0.shape))[2])
 
     def _scan_explains(self, scanned: Fit, before: float) -> bool:
         """Whether the scan's frequencies explain the window: its refit's data cost at most
@@ -1606,7 +1618,7 @@ class IBE(Estimator):
         (``H_tt, g_t`` the state's own system with its prior, the background held); the
         covariance is the f block of ``H^-1``, the inverse of the profile's curvature (zero
         step and infinite variance where ``H`` is singular)."""
-        first, shape = window[0], self._tone_f0.shape
+        first = window[0]
         problem = WindowProblem(self.model, list(window), first.zbar, first.info)
         r, pred, J = problem.residual(fit.theta, fit.c, True)
         w = problem.weights(pred)
@@ -1620,7 +1632,7 @@ class IBE(Estimator):
             for side in (1.0, -1.0):
                 g = f.copy()
                 g[i] += side * delta[i]
-                model = replace(self.model, lifted=self._lifted_at(g.reshape(shape))[2])
+                model = self._model_at(g)
                 preds.append(WindowProblem(model, list(window), first.zbar, first.info).residual(
                     fit.theta, fit.c, False)[1])
             Jf[i] = ((preds[0] - preds[1]) / (2.0 * delta[i])).reshape(-1)
