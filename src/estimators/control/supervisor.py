@@ -59,11 +59,15 @@ its frames):
    frame within it shows the disturbance's own reach, which no control shows as well), or
    the estimate the loop is about to act on
    disagrees with the frame (its pointing ``C x_hat`` beyond two of the path's standard
-   deviations and ``mismatch`` spot radii from the streak's mean: a loop on a wrong
-   estimate drives the spot off the sensor within a frame period): ``zero`` at once, held
-   for ``hold`` frames (``trial`` where the frame was within ``floor`` of its floor and its
-   misfit at most ``max_misfit``: the loop had not made it), and no trial up while the
-   estimate disagreed with any of the last ``trial`` frames; and at
+   deviations and ``mismatch`` spot radii from the streak's mean, and unless the
+   estimator's model explains the frame, misfit at most ``max_misfit``, with a fitted path
+   over the exposure of the streak's mean and spread within ``mismatch`` spot radii; an
+   unclear streak's moments need not be the path's and judge no estimate whose model
+   explains the frame: a loop
+   on a wrong estimate drives the spot off the sensor within a frame period): ``zero`` at
+   once, held for ``hold`` frames (``trial`` where the frame was within ``floor`` of its
+   floor and its misfit at most ``max_misfit``: the loop had not made it), and no trial up
+   while the estimate disagreed with any of the last ``trial`` frames; and at
    every fast step, for a loop on an estimator's state, ``zero`` at that step (a full-scale
    input moves the spot most of the room within one frame period: the next frame would come
    too late) where the estimate's pointing lies beyond ``danger`` of the room, or the
@@ -76,6 +80,10 @@ its frames):
    wrong way: a streak reads the same run either way); such a step's ``zero`` is held for
    one frame, not ``hold`` (the loop had not acted on that estimate, and the checks repeat
    at every step): the next frame that passes a trial up's guards tries the loop again.
+   A danger of the estimate (it disagrees with the frame, or a step's check) says nothing
+   of the mode: the first trial up after it goes back to the mode it opened, not one rung
+   (rule 5); no light, or a streak near the edge, which the loop may have made, climb back
+   a rung per trial.
 2. ``growth``: the error grew every frame over the last ``growth_frames`` frames, by
    ``growth`` a frame on average, and is large (as in 4): a trial of ``zero``, judged
    against what the loop would have reached had it gone on growing.
@@ -97,7 +105,8 @@ its frames):
    not tried again for ``memory`` frames (``window`` frames where it was within ``worse``
    of the trial's error: two frames under another stretch of the disturbance are weak
    evidence either way).
-5. ``trial up``: after ``hold`` frames below the top, the next mode up is tried for
+5. ``trial up``: after ``hold`` frames below the top, the next mode up (after a danger
+   of the estimate, the mode it opened: rule 1) is tried for
    ``trial`` frames and kept where its error is at most the lower one's or at most
    ``floor`` times its frames' floors (a loop that the frames cannot tell from no control
    is not worth the transients of its trials); a failed try doubles the hold (up to
@@ -642,6 +651,7 @@ class Supervisor(Policy):
             # the loop would act on an estimate that puts the spot beyond what the frames
             # allow: open it now, not a frame period later (a full-scale input moves the spot
             # most of the room within one)
+            self._opened_by_danger()
             self._go("zero", f"danger: {away}", self._frames_seen - 1)
             # a danger the loop did not make (it would only now act on the estimate), and
             # one this check repeats at every step: the loop is tried again from the next
@@ -655,6 +665,17 @@ class Supervisor(Policy):
             obs = {**obs, "disturbance": np.zeros_like(np.asarray(obs["disturbance"]))}
         u = np.asarray(self.policy.act(obs), float)
         return u * self.settings.gain_scale if mode == "reduced" else u
+
+    def _opened_by_danger(self) -> None:
+        """A danger of the estimate opens the loop (rule 1: it disagrees with the frame, or a
+        step's check): the first trial up goes back to the mode it opened (such a danger says
+        the estimate was suspect, not that the mode was worse than the ones below it; a
+        streak near the edge or no light, which the loop may have made, climb back a rung
+        per trial; measured, a 9 Hz tone at full scale, a start-up's danger at frame 1:
+        climbing back a rung per trial ran frames 4-7 at 20-200 px in ``reduced``, where the
+        unsupervised loop ran at 0.1-0.5 px from frame 2)."""
+        if self.mode != "zero":
+            self._resume = self.mode
 
     def _unwinding(self) -> np.ndarray:
         """The ``zero`` mode's action: ``a = -K x_u`` within full scale (:func:`unwind_gain`),
@@ -713,15 +734,43 @@ class Supervisor(Policy):
         """Whether the estimate the loop is about to act on agrees with the frame: per axis
         ``|C x_hat - mu_a| <= 2 s_a + mismatch r`` (the path's end lies within two of its
         standard deviations of its mean: a ramp's within sqrt 3, a tone's within sqrt 2;
-        ``r`` the spot radius). None: no estimate, or one the loop does not act on (its
+        ``r`` the spot radius), or the estimator's model explains the frame (its misfit at
+        most ``max_misfit``) and its path over the exposure
+        (:meth:`~estimators.core.base.Estimator.exposure_path`) has the streak's mean and
+        spread, each within ``mismatch r`` (a path the loop drove through part of a fast
+        tone's cycle ends where its mean does not say: measured, a 23 Hz tone at full scale,
+        the streak's mean 377 px and spread 162, the estimate's path 376 and 162, its end at
+        -4 px, the truth's -4). None: no estimate, or one the loop does not act on (its
         trust gate holds it)."""
         if self._C is None or obs is None or not bool(getattr(self.policy, "trusted", lambda: True)()):
             return None
         y = self._pointing(obs)
         if y is None:
             return None
-        slack = 2.0 * got[3] + self.settings.mismatch * self._radius
-        return bool(np.all(np.abs(y - got[2]) <= slack))
+        tol = self.settings.mismatch * self._radius
+        mu, sd = np.asarray(got[2], float), np.asarray(got[3], float)
+        if np.all(np.abs(y - mu) <= 2.0 * sd + tol):
+            return True
+        # the fitted path is evidence only where its model explains the frame (a moment
+        # filter's path has the streak's moments whatever its misfit)
+        misfit = _misfit(self.estimator)
+        if misfit is None or not misfit <= self.settings.max_misfit:
+            return False
+        path = self._estimated_path()
+        return bool(path is not None and np.all(np.abs(path.mean(axis=0) - mu) <= tol)
+                    and np.all(np.abs(path.std(axis=0) - sd) <= tol))
+
+    def _estimated_path(self) -> np.ndarray | None:
+        """The wrapped estimator's pointing over the last frame's exposure (Ne, axes), or None
+        (no estimator, or none updated yet)."""
+        path = getattr(self.estimator, "exposure_path", None)
+        if path is None:
+            return None
+        try:
+            out = np.asarray(path(), float)
+        except RuntimeError:  # not updated yet
+            return None
+        return out if out.ndim == 2 and out.shape[1] == self.axes else None
 
     def _advance(self, u: np.ndarray, step: int) -> None:
         """The nominal plant's response to the inputs applied so far, ``y_u(k) = C x_u(k) +
@@ -766,6 +815,9 @@ class Supervisor(Policy):
         self._vetted = -10**9  # the frame a trial down last cleared the loop
         self._vetted_for = self.settings.memory  # ... and the frames it cleared it for (_cleared)
         self._hold = self.settings.hold
+        #: the mode a danger opened the loop from (a trial up goes back to it): None where
+        #: the loop came down by its own error
+        self._resume: str | None = None
         self._pending = None
         self._frames_seen = 0
         self.streak.reset()
@@ -828,7 +880,14 @@ class Supervisor(Policy):
             self._open = max(self._open, reach)
         floor = None if got is None or unclear else self._zero_floor(j, got)
         clean = self._changed_at <= self._timing.frame_start(j)
-        consistent = None if got is None else self._agrees(obs, got)
+        # an unclear streak's moments need not be the path's (part of it off the sensor, too
+        # faint where the spot ran fast, or stray light on it): they cannot overrule an
+        # estimator whose model explains the frame (measured: a 9 Hz tone at full scale, the
+        # streak's mean 631 px where the fitted path's, its end right to 1 px, was 466), but
+        # still catch one whose model does not (a moment filter misled by a blob on the streak)
+        misfit = _misfit(self.estimator)
+        explained = misfit is not None and misfit <= s.max_misfit
+        consistent = None if got is None or (unclear and explained) else self._agrees(obs, got)
         if (floor is not None and clean and self._applied != "zero" and reach is None and consistent is not False
                 and got[0] <= s.floor * floor):
             # a clear frame under the loop's own action (its response beyond a spot radius)
@@ -900,6 +959,8 @@ class Supervisor(Policy):
             self._hold = s.trial if as_open and explained else s.hold
             why = ("no light" if got is None else "near the sensor's edge" if edge
                    else "the estimate disagrees with the frame")
+            if got is not None and not edge:  # the estimate's danger, not the loop's own
+                self._opened_by_danger()
             self._go("zero", f"danger: {why}", j)
             return
         if self._trial is not None:
@@ -914,7 +975,9 @@ class Supervisor(Policy):
             # (an estimate that disagreed with any of the last ``trial`` frames is not tried,
             # nor one the frames cannot judge, nor one whose model misfits them)
             before = [e for _, e in self._records[self.mode]][-self.settings.window:]
-            self._start_trial(self.ladder[rung - 1], "trial up", float(np.median(before)) if before else np.inf, j)
+            target = self.ladder[rung - 1] if self._resume is None or self.mode != "zero" else self._resume
+            self._resume = None
+            self._start_trial(target, "trial up", float(np.median(before)) if before else np.inf, j)
 
     def _as_open_loop(self, j: int, got) -> bool:
         """Whether frame ``j``'s error is within ``floor`` of its open-loop floor (rule 0's

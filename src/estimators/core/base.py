@@ -821,6 +821,19 @@ class Estimator(Persistent):
             raise RuntimeError("trajectory() needs an update() first")
         return fast_trajectory(self.lifted, self.x_post, self._last_inputs)
 
+    def exposure_path(self) -> np.ndarray:
+        """The a posteriori pointing over the last updated frame's exposure, ``y(j, i) = O_i
+        x_post + G_i vec(us)`` for ``i < Ne``: (Ne, axes) px about eta0 (what the frame's
+        fit says the spot did while the frame was exposed; a :meth:`predict` since does not
+        change it).
+
+        Raises:
+            RuntimeError: no update came before.
+        """
+        if self.x_post is None or self._last_inputs is None:
+            raise RuntimeError("exposure_path() needs an update() first")
+        return self.lifted.exposure_outputs(self.x_post, self._last_inputs)
+
     def propagate(self, inputs) -> np.ndarray:
         """Causal estimate x(j+1, k) from the a priori x(j+1, 0) and the k inputs applied since.
 

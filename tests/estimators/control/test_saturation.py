@@ -331,3 +331,18 @@ def test_the_default_tracking_loop_on_a_full_scale_23_hz_tone_has_no_period_thre
     env = tone_env(23.0, 1.0, frames=30)
     rms, _ = episode(make_policy("ibe_lqr_d", env, DisturbanceModel(frequencies=(23.0,))), env, 1)
     assert rms < 0.6, rms
+
+
+@pytest.mark.slow
+def test_the_default_tracking_loop_on_a_full_scale_23_hz_tone_is_not_opened_by_its_own_right_estimate():
+    """``make_policy("ibe_lqr_d")`` on a 23 Hz tone of full scale, seed 3: at frame 1 the loop
+    had driven the spot through part of the tone's cycle (the streak's mean 377 px, spread
+    162), so the estimate's end (-14 px; the truth -4) lay beyond two spreads of the mean, and
+    the supervisor opened the loop and climbed back a rung per trial: 30.9 px over the
+    episode, 126x its unsaturated seeds' share. The estimate's fitted path has the streak's
+    moments (376 and 162 px): it agrees, and the loop runs at 0.075 px."""
+    from estimators.experiments.closed_loop import make_policy
+
+    env = tone_env(23.0, 1.0, frames=30)
+    rms, _ = episode(make_policy("ibe_lqr_d", env, DisturbanceModel(frequencies=(23.0,))), env, 3)
+    assert rms < 0.6, rms

@@ -158,7 +158,8 @@ def test_an_estimate_that_disagrees_with_the_frame_opens_the_loop_until_it_agree
     sup.observe(0, (30.0, 30.0), 1.0, "full", consistent=False)
     assert sup.mode == "zero" and sup.reason == "danger: the estimate disagrees with the frame"
     _feed(sup, [30.0, 30.0], start=1)  # consistent unknown (None): held, then tried after the hold
-    assert sup.mode == "reduced" and sup.reason == "trial up"
+    # the estimate's danger said nothing of the mode: its trial goes back to the one it opened
+    assert sup.mode == "full" and sup.reason == "trial up"
     sup = _supervisor(hold=2)
     sup.observe(0, (30.0, 30.0), 1.0, "full", consistent=False)
     for j in range(1, 6):  # disagreeing every frame: never tried up
@@ -167,7 +168,27 @@ def test_an_estimate_that_disagrees_with_the_frame_opens_the_loop_until_it_agree
     sup.observe(6, (30.0, 30.0), 1.0, sup.mode, consistent=True)
     assert sup.mode == "zero"  # the last `trial` frames must all agree
     sup.observe(7, (30.0, 30.0), 1.0, sup.mode, consistent=True)
-    assert sup.mode == "reduced"
+    assert sup.mode == "full"
+
+
+def test_a_danger_of_the_estimate_resumes_its_mode_once_and_then_climbs_a_rung_at_a_time():
+    sup = _supervisor(hold=2)
+    sup.observe(0, (30.0, 30.0), 1.0, "full", floor=30.0, consistent=False)
+    assert sup.mode == "zero" and sup._resume == "full"
+    for j in (1, 2):
+        sup.observe(j, (30.0, 30.0), 1.0, sup.mode, floor=30.0, consistent=True)
+    assert sup.mode == "full" and sup.reason == "trial up" and sup._resume is None
+    for j in (3, 4):  # worse than zero's frames, twice their floor: given back
+        sup.observe(j, (60.0, 60.0), 1.0, sup.mode, floor=30.0, consistent=True)
+    assert sup.mode == "zero" and sup.reason.startswith("trial up: full")
+    for j in range(5, 11):
+        sup.observe(j, (30.0, 30.0), 1.0, sup.mode, floor=30.0, consistent=True)
+    assert sup.mode == "reduced" and sup.reason.startswith("trial up")  # the resume is spent: a rung
+    # a streak near the edge (the loop's own doing) or no light resumes nothing
+    for got in (None, (300.0, 650.0)):
+        sup = _supervisor(hold=2)
+        sup.observe(0, got, 1.0, "full")
+        assert sup.mode == "zero" and sup._resume is None
 
 
 def test_a_trial_up_that_is_not_better_than_the_mode_below_nor_under_the_floor_is_given_back():
@@ -340,13 +361,10 @@ def test_a_danger_on_a_frame_of_the_open_loop_tries_the_loop_again_once_it_agree
     sup.observe(1, (300.0, 300.0), 1.0, sup.mode, floor=300.0, consistent=True)
     assert sup.mode == "zero"
     sup.observe(2, (300.0, 300.0), 1.0, sup.mode, floor=300.0, consistent=True)
-    assert sup.mode == "reduced" and sup.reason == "trial up"
-    # each rung kept: the next one is tried at once
+    assert sup.mode == "full" and sup.reason == "trial up"
     for j in (3, 4):
         sup.observe(j, (5.0, 5.0), 1.0, sup.mode, floor=250.0, consistent=True)
-    assert sup.mode == "reduced" and sup.reason == "trial up: reduced kept"
-    sup.observe(5, (5.0, 5.0), 1.0, sup.mode, floor=250.0, consistent=True)
-    assert sup.mode == sup.ladder[sup.ladder.index("reduced") - 1] and sup.reason == "trial up"
+    assert sup.mode == "full" and sup.reason == "trial up: full kept"
 
 
 def test_probing_up_after_the_hold_and_a_failed_try_doubles_it():
@@ -384,10 +402,10 @@ def test_an_estimate_beyond_the_room_opens_the_loop_at_that_step():
     assert sup.mode == "zero" and sup.reason == "danger: the estimate leaves the room"
     # a danger of the estimate the loop was about to act on, not of a frame the loop made:
     # the next frame that agrees with the estimate, and that its model explains, tries the
-    # loop again (the check repeats at every step), not the whole hold
+    # loop again (the check repeats at every step), not the whole hold, in the mode it opened
     assert sup._hold == 1 < sup.settings.hold
     sup.observe(0, (300.0, 300.0), 1.0, "zero", floor=300.0, consistent=True)
-    assert sup.mode == "reduced" and sup.reason == "trial up"
+    assert sup.mode == "full" and sup.reason == "trial up"
     # ... but not one whose model misfits the frames
     sup = Supervisor(LQRPolicy(_VIB_ENV, est, gate=False), _VIB_ENV)
     sup.act(far)
@@ -466,6 +484,73 @@ def test_a_loop_on_a_wrong_estimate_under_stray_light_never_leaves():
     zero, _, _ = _episode(ZeroPolicy(world), world, seed=0)
     assert not left and sup.history[0]["reason"] == "danger: the estimate disagrees with the frame"
     assert np.sqrt(np.mean(np.square(truth[3:]))) <= 1.1 * np.sqrt(np.mean(np.square(zero[3:])))
+
+
+class _PathEstimator:
+    """An estimator stand-in whose last frame's fitted path over the exposure and misfit
+    (chi-square over its expectation) are given."""
+
+    def __init__(self, path, misfit: float = 1.0):
+        self.path = None if path is None else np.asarray(path, float)
+        self.frame = 0
+        self.diagnostics = dataclasses.make_dataclass("D", ["reinitialized", "chi_square", "expected_chi_square"])(
+            False, misfit, 1.0)
+
+    def exposure_path(self):
+        if self.path is None:
+            raise RuntimeError("exposure_path() needs an update() first")
+        return self.path
+
+
+class _OnEstimate(ZeroPolicy):
+    def __init__(self, env, estimator):
+        super().__init__(env)
+        self.estimator = estimator
+
+
+@pytest.mark.parametrize("path, agrees", [
+    # a path that dwelt at 450 px and ran to -4 px in the exposure's last 15 ms (the loop
+    # driving it through part of a fast tone's cycle): its end lies far beyond two of its
+    # standard deviations from its mean
+    (np.concatenate([np.full(85, 450.0), np.linspace(450.0, -4.0, 16)[1:]])[:, None], None),
+    (None, False),  # no fitted path: the end alone decides
+])
+def test_an_estimate_whose_fitted_path_has_the_streaks_moments_agrees_with_it(path, agrees):
+    env = gym.make("TipTiltMirror-v0")
+    if path is not None:  # the streak's moments are the path's own
+        got = (0.0, 0.0, path.mean(axis=0), path.std(axis=0))
+    else:
+        got = (0.0, 0.0, np.array([400.0]), np.array([150.0]))
+    sup = Supervisor(_OnEstimate(env, _PathEstimator(path)), env)
+    obs = np.array([0.0, -4.0 / sup._C[0, 1]])  # C x_hat = -4 px
+    assert abs(float(sup._pointing(obs)[0]) + 4.0) < 1e-9
+    assert abs(-4.0 - float(got[2][0])) > 2 * float(got[3][0]) + sup.settings.mismatch * sup._radius
+    assert sup._agrees(obs, got) is (True if agrees is None else agrees)
+    if path is not None:
+        # ... but not where its model misfits the frame (a moment filter's path has the
+        # streak's moments whatever its misfit)
+        sup.estimator.diagnostics.chi_square = 2 * sup.settings.max_misfit
+        assert sup._agrees(obs, got) is False
+        # nor a path whose mean is off the streak's by more than the mismatch
+        sup.estimator.diagnostics.chi_square = 1.0
+        sup.estimator.path = path + 3 * sup.settings.mismatch * sup._radius
+        assert sup._agrees(obs, got) is False
+
+
+@pytest.mark.parametrize("misfit, unclear, consistent", [
+    (1.0, True, None),  # an unclear streak cannot overrule a model that explains the frame
+    (5.0, True, False),  # ... but still catches one that does not
+    (1.0, False, False),  # a clear streak judges every estimate
+])
+def test_an_unclear_streak_judges_only_an_estimate_whose_model_misfits(misfit, unclear, consistent):
+    env = gym.make("TipTiltMirror-v0")
+    sup = Supervisor(_OnEstimate(env, _PathEstimator(None, misfit)), env)
+    far = np.array([0.0, 600.0 / sup._C[0, 1]])  # C x_hat = 600 px; the streak's at 0 +- 1
+    seen = []
+    sup.observe = lambda j, got, m, mode, **kw: seen.append(kw["consistent"])
+    sup.streak.measure = lambda image: ((30.0, 30.0, np.array([0.0]), np.array([1.0]), 1.0), unclear)
+    sup._on_frame(0, np.zeros((1, 1)), far)
+    assert seen == [consistent]
 
 
 def test_make_policy_supervises_the_estimator_loops():

@@ -111,6 +111,24 @@ def test_attributes_are_the_run_result_for_any_recording(kinds, warm, cls):
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
+def test_the_exposure_path_is_the_posterior_trajectorys_pointing_over_the_exposure(cls):
+    frames, us = _recording(["spot", "spot"])
+    est = cls(camera=CAM)
+    with pytest.raises(RuntimeError, match="exposure_path"):
+        est.exposure_path()
+    est.reset(x0=X0 * 1.05)
+    est.update(frames[0], us[0])
+    path = est.exposure_path()
+    Ne = est.timing.exposure_steps
+    # y(j, i) = C x(j, i) over the exposure's steps: the fast trajectory's outputs
+    C = np.asarray(est.lifted.O, float)[:, 0, :]  # the output map of the exposure's first step
+    assert path.shape == (Ne, est.axes)
+    np.testing.assert_allclose(path, est.trajectory()[:Ne] @ C.T, rtol=1e-9, atol=1e-9)
+    est.predict(us[1])
+    np.testing.assert_array_equal(est.exposure_path(), path)  # still the last updated frame's
+
+
+@pytest.mark.parametrize("cls", ESTIMATORS, ids=lambda c: c.__name__)
 def test_predict_keeps_the_posterior_and_makes_the_prediction_the_prior(cls):
     frames, us = _recording(["spot", "spot"])
     est = cls(camera=CAM)
