@@ -672,7 +672,7 @@ class Supervisor(Policy):
         the estimate was suspect, not that the mode was worse than the ones below it; a
         streak near the edge or no light, which the loop may have made, climb back a rung
         per trial; measured, a 9 Hz tone at full scale, a start-up's danger at frame 1:
-        climbing back a rung per trial ran frames 4-7 at 20-200 px in ``reduced``, where the
+        climbing back a rung per trial ran frames 5-7 at 19-32 px in ``reduced``, where the
         unsupervised loop ran at 0.1-0.5 px from frame 2)."""
         if self.mode != "zero":
             self._resume = self.mode
