@@ -730,12 +730,12 @@ class Supervisor(Policy):
         offset = np.abs(got[2] - yu.mean(axis=0) - self._reference)
         return float(np.max(offset + np.sqrt(2.0) * (got[3] + yu.std(axis=0))))
 
-    def _agrees(self, obs, got) -> bool | None:
+    def _agrees(self, obs, got, misfit: float | None) -> bool | None:
         """Whether the estimate the loop is about to act on agrees with the frame: per axis
         ``|C x_hat - mu_a| <= 2 s_a + mismatch r`` (the path's end lies within two of its
         standard deviations of its mean: a ramp's within sqrt 3, a tone's within sqrt 2;
-        ``r`` the spot radius), or the estimator's model explains the frame (its misfit at
-        most ``max_misfit``) and its path over the exposure
+        ``r`` the spot radius), or the estimator's model explains the frame (its ``misfit``
+        at most ``max_misfit``) and its path over the exposure
         (:meth:`~estimators.core.base.Estimator.exposure_path`) has the streak's mean and
         spread, each within ``mismatch r`` (a path the loop drove through part of a fast
         tone's cycle ends where its mean does not say: measured, a 23 Hz tone at full scale,
@@ -753,7 +753,6 @@ class Supervisor(Policy):
             return True
         # the fitted path is evidence only where its model explains the frame (a moment
         # filter's path has the streak's moments whatever its misfit)
-        misfit = _misfit(self.estimator)
         if misfit is None or not misfit <= self.settings.max_misfit:
             return False
         path = self._estimated_path()
@@ -887,13 +886,13 @@ class Supervisor(Policy):
         # still catch one whose model does not (a moment filter misled by a blob on the streak)
         misfit = _misfit(self.estimator)
         explained = misfit is not None and misfit <= s.max_misfit
-        consistent = None if got is None or (unclear and explained) else self._agrees(obs, got)
+        consistent = None if got is None or (unclear and explained) else self._agrees(obs, got, misfit)
         if (floor is not None and clean and self._applied != "zero" and reach is None and consistent is not False
                 and got[0] <= s.floor * floor):
             # a clear frame under the loop's own action (its response beyond a spot radius)
             # that agrees with its estimate and is no worse than the open loop's floor
             self._confirmed = True
-        self.observe(j, got, _misfit(self.estimator), self._applied, clean=clean, floor=floor,
+        self.observe(j, got, misfit, self._applied, clean=clean, floor=floor,
                      consistent=consistent, unclear=unclear)
 
     def observe(self, frame: int, measured: tuple[float, float] | None, misfit: float | None, mode: str, *,

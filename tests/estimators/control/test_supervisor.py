@@ -525,16 +525,16 @@ def test_an_estimate_whose_fitted_path_has_the_streaks_moments_agrees_with_it(pa
     obs = np.array([0.0, -4.0 / sup._C[0, 1]])  # C x_hat = -4 px
     assert abs(float(sup._pointing(obs)[0]) + 4.0) < 1e-9
     assert abs(-4.0 - float(got[2][0])) > 2 * float(got[3][0]) + sup.settings.mismatch * sup._radius
-    assert sup._agrees(obs, got) is (True if agrees is None else agrees)
+    assert sup._agrees(obs, got, sup.estimator.diagnostics.chi_square) is (True if agrees is None else agrees)
     if path is not None:
         # ... but not where its model misfits the frame (a moment filter's path has the
         # streak's moments whatever its misfit)
         sup.estimator.diagnostics.chi_square = 2 * sup.settings.max_misfit
-        assert sup._agrees(obs, got) is False
+        assert sup._agrees(obs, got, sup.estimator.diagnostics.chi_square) is False
         # nor a path whose mean is off the streak's by more than the mismatch
         sup.estimator.diagnostics.chi_square = 1.0
         sup.estimator.path = path + 3 * sup.settings.mismatch * sup._radius
-        assert sup._agrees(obs, got) is False
+        assert sup._agrees(obs, got, sup.estimator.diagnostics.chi_square) is False
 
 
 @pytest.mark.parametrize("misfit, unclear, consistent", [
