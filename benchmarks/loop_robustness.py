@@ -4,8 +4,9 @@ A table over scenes x seeds x loops of ``TipTiltMirror-v0`` episodes (30 frames)
 pointing error from frame 3 on (px), its ratio to no control on the same seed, the episodes
 whose spot left the sensor and, for a supervised loop
 (:class:`~estimators.control.supervisor.Supervisor`), how many frames it spent below its
-top mode and its switches. The estimators are always built from the NOMINAL model (the
-paper's mirror, camera and the scene's disturbance model); the world can differ from it.
+top mode, its switches and the steps a step's check opened it at (``step_openings``, in the
+JSON). The estimators are always built from the NOMINAL model (the paper's mirror, camera
+and the scene's disturbance model); the world can differ from it.
 
 Scenes (``--scenes``, default all):
 
@@ -222,6 +223,7 @@ def episode(loop: str, scene: str, seed: int, supervised: bool) -> dict:
         summary = policy.summary()
         out["below_top"] = int(sum(v for m, v in summary["frames"].items() if m != policy.ladder[0]))
         out["switches"] = [[int(f), m, r] for f, m, r in summary["switches"]]
+        out["step_openings"] = [[int(f), int(k), r] for f, k, r in summary["step_openings"]]
     print(f"{scene} {loop} seed {seed}: {out['rms']:.2f} px, left {out['left']}, below top {out.get('below_top', '-')}",
           file=sys.stderr, flush=True)
     return out

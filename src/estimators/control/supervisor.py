@@ -73,9 +73,12 @@ its frames):
    too late) where the estimate's pointing lies beyond ``danger`` of the room, or the
    open-loop pointing it implies, ``C x_hat - y_u``, beyond ``implied`` times the largest
    reach the open loop showed (on the frames under no input of the loop's) plus
-   ``mismatch`` spot radii, or, until a frame under the loop's own action has confirmed it
-   (clear, agreeing with its estimate, within ``floor`` of the floor) and while its model
-   misfits the latest frame (or it reports no misfit), the loop's own response ``|y_u|``
+   ``mismatch`` spot radii (until a frame under the loop's own action has confirmed the
+   estimate, and again whenever its model misfits the latest frame or reports no misfit: a
+   tone near the mirror's resonance rings up beyond what the first frames showed), or,
+   until a frame under the loop's own action has confirmed it (clear, agreeing with its
+   estimate, within ``floor`` of the floor) and while its model misfits the latest frame
+   (or it reports no misfit), the loop's own response ``|y_u|``
    plus that reach exceeds ``danger`` of the room (a first estimate can take the streak the
    wrong way: a streak reads the same run either way); such a step's ``zero`` is held for
    one frame, not ``hold`` (the loop had not acted on that estimate, and the checks repeat
@@ -653,6 +656,7 @@ class Supervisor(Policy):
             # most of the room within one)
             self._opened_by_danger()
             self._go("zero", f"danger: {away}", self._frames_seen - 1)
+            self.step_openings.append((self._frames_seen - 1, self._next_step, away))
             # a danger the loop did not make (it would only now act on the estimate), and
             # one this check repeats at every step: the loop is tried again from the next
             # frame on that passes a trial up's guards (the last ``trial`` frames agreeing
@@ -701,14 +705,21 @@ class Supervisor(Policy):
         implies, ``C x_hat - y_u`` (the loop's own part taken off), beyond ``implied`` times
         the largest reach the open loop showed on its frames (:meth:`_open_reach`) plus
         ``mismatch`` spot radii (a loop on such an estimate pumps
-        the mirror)."""
+        the mirror), the latter until a frame under the loop's own action has confirmed
+        the estimate and whenever its model misfits the latest frame or reports no misfit."""
         y = self._pointing(obs)
         if y is None:
             return None
         s = self.settings
         if np.max(np.abs(y - self._reference)) > s.danger * self._room:
             return "the estimate leaves the room"
-        if self._open > 0:
+        # an estimate a frame under the loop's own action has confirmed, and whose model
+        # explains the latest frame, is not held to the open loop's first frames: a tone near
+        # the mirror's resonance builds its ring up over seconds, beyond 3x what they showed
+        # (measured: tones 2.5 % below 3 and 31 Hz, seed 2, the estimate right to the tones'
+        # phase and amplitude implied 386 px against a bound of 385 at frame 2; opened at that
+        # step, the loop ran frames 2-4 at 112-280 px, and 47, 1.0 and 1.0 px without it)
+        if self._open > 0 and not (self._confirmed and not self._unsure()):
             implied = y - (self._plant[2] @ self._xu)[: self.axes] - self._reference
             if np.max(np.abs(implied)) > s.implied * self._open + s.mismatch * self._radius:
                 return "the estimate implies a pointing no control showed"
@@ -806,6 +817,10 @@ class Supervisor(Policy):
     def _start(self) -> None:
         self.mode, self.reason = self.ladder[0], "start"
         self.history: list[dict] = []
+        #: the steps a step's check opened the loop at, ``(frame, step, why)`` (``frame``: the
+        #: last frame seen, -1 before the first): :attr:`history` has one entry a frame, and a
+        #: loop tried again from the next frame shows in it in its own mode only
+        self.step_openings: list[tuple[int, int, str]] = []
         self._records: dict[str, list[tuple[int, float]]] = {m: [] for m in self.ladder}
         self._misfits: list[float | None] = []
         self._entered = {m: -1 for m in self.ladder}
@@ -1134,8 +1149,10 @@ class Supervisor(Policy):
             self.reason = f"trial up: {target} kept"
 
     def summary(self) -> dict:
-        """The episode's modes: frames per mode (after each frame's decision) and the
-        switches (``[(frame, mode, reason), ...]``)."""
+        """The episode's modes: frames per mode (after each frame's decision), the
+        switches (``[(frame, mode, reason), ...]``) and the steps a step's check opened the
+        loop at (``step_openings``, :attr:`step_openings`: such an opening between two frames
+        that the next frame's trial takes back shows in neither of the others)."""
         counts = {m: 0 for m in self.ladder}
         switches = []
         last = self.ladder[0]
@@ -1144,4 +1161,4 @@ class Supervisor(Policy):
             if h["mode"] != last:
                 switches.append((h["frame"], h["mode"], h["reason"]))
                 last = h["mode"]
-        return {"frames": counts, "switches": switches}
+        return {"frames": counts, "switches": switches, "step_openings": list(self.step_openings)}

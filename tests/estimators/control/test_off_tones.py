@@ -143,3 +143,16 @@ def test_the_default_loop_holds_tones_2_to_3_percent_off_its_model_within_a_fift
     zero = table.episode("zero", WORLD, MODEL, 24)["rms_px_steady"]
     loop = table.episode("ibe_lqr_d", WORLD, MODEL, 24)
     assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.2 * zero
+
+
+@pytest.mark.slow
+def test_a_tone_near_the_resonance_is_not_opened_for_the_ring_it_builds_up():
+    """Tones 2.5 % below 3 and 31 Hz (the 3 Hz one beside the mirror's 3.2 Hz resonance,
+    whose ring builds up over seconds beyond what the first open-loop frames showed), seed 2:
+    the supervised loop on its confirmed estimate holds them (measured 2.1 px from frame 3;
+    73 px, 0.26x no control, where the estimate's implied open-loop pointing opened it)."""
+    table = _table()
+    world, f = table.SCENES["3_31Hz-2.5%"]
+    zero = table.episode("zero", world, DisturbanceModel(frequencies=f), 2)["rms_px_steady"]
+    loop = table.episode("ibe_lqr_d", world, DisturbanceModel(frequencies=f), 2)
+    assert not loop["left_sensor"] and loop["rms_px_steady"] <= 0.05 * zero

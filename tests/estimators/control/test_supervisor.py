@@ -400,17 +400,43 @@ def test_an_estimate_beyond_the_room_opens_the_loop_at_that_step():
     far = {"plant": np.array([0.0, 0.7]), "disturbance": d}  # 630 px of the 800 px of room
     assert np.all(sup.act(far) == 0.0)
     assert sup.mode == "zero" and sup.reason == "danger: the estimate leaves the room"
+    # recorded with its step (no frame seen yet)
+    assert sup.summary()["step_openings"] == [(-1, 0, "the estimate leaves the room")]
     # a danger of the estimate the loop was about to act on, not of a frame the loop made:
     # the next frame that agrees with the estimate, and that its model explains, tries the
     # loop again (the check repeats at every step), not the whole hold, in the mode it opened
     assert sup._hold == 1 < sup.settings.hold
     sup.observe(0, (300.0, 300.0), 1.0, "zero", floor=300.0, consistent=True)
     assert sup.mode == "full" and sup.reason == "trial up"
+    # the frame's history shows the mode tried again only; the summary keeps the opening
+    assert sup.history[-1]["mode"] == "full" and len(sup.summary()["step_openings"]) == 1
     # ... but not one whose model misfits the frames
     sup = Supervisor(LQRPolicy(_VIB_ENV, est, gate=False), _VIB_ENV)
     sup.act(far)
     sup.observe(0, (300.0, 300.0), 5.0, "zero", floor=300.0, consistent=True)
     assert sup.mode == "zero"
+
+
+@pytest.mark.parametrize("confirmed,misfit,opens", [
+    (False, 1.0, True),   # no frame under the loop has shown the estimate right yet
+    (True, 1.0, False),   # shown right and explaining the latest frame: a ring that builds up
+    (True, 5.0, True),    # shown right once, but its model no longer explains the frames
+    (True, None, True),   # no misfit to go by
+])
+def test_an_estimate_implying_more_than_the_open_loop_showed_opens_the_loop_unless_confirmed(confirmed, misfit, opens):
+    est = MomentEKF.from_env(_VIB_ENV, order=2, disturbance=MODELS["vibration"])
+    sup = Supervisor(LQRPolicy(_VIB_ENV, est, gate=False), _VIB_ENV)
+    sup._open = 50.0  # the largest reach the open loop's frames showed, px
+    sup._confirmed, sup._misfits = confirmed, [misfit]
+    d = np.zeros(est.disturbance_model.n_states)
+    # C x = 360 px: within 3/4 of the 799 px room, beyond 3 x 50 + 4 spot radii (210 px)
+    obs = {"plant": np.array([0.0, 0.4]), "disturbance": d}
+    u = sup.act(obs)
+    if opens:
+        assert np.all(u == 0.0) and sup.mode == "zero"
+        assert sup.reason == "danger: the estimate implies a pointing no control showed"
+    else:
+        assert np.any(u != 0.0) and sup.mode == "full"
 
 
 # --- bad settings ---------------------------------------------------------------------------
