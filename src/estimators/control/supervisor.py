@@ -113,7 +113,10 @@ its frames):
    ``trial`` frames and kept where its error is at most the lower one's or at most
    ``floor`` times its frames' floors (a loop that the frames cannot tell from no control
    is not worth the transients of its trials); a failed try doubles the hold (up to
-   ``max_hold``), a kept one tries the next mode up after ``trial`` frames. No trial up
+   ``max_hold``), a kept one tries the next mode up after ``trial`` frames; a trial is
+   given back at once, the hold doubled, on a frame under it whose misfit exceeds
+   ``resume_misfit`` or whose error, large, exceeds ``worse^2`` times the lower mode's level
+   (a trial that ruins one frame need not ruin the next). No trial up
    starts while any of the last ``trial`` frames was unclear or the mean misfit of the
    last ``window`` frames is above ``resume_misfit`` (a model that does not explain the
    frames gives an estimate no loop should be handed back).
@@ -1115,11 +1118,32 @@ class Supervisor(Policy):
             return None
         return float(np.mean(np.minimum(known, 1e6))) > (self.settings.max_misfit if limit is None else limit)
 
+    def _fails_early(self, vals: list[float], source_level: float) -> str | None:
+        """Why a trial up fails before its ``trial`` frames are in (rule 5), or None: the
+        latest frame's misfit above ``resume_misfit`` (the guard a trial up starts under
+        no longer holds), or its error, large, above ``worse^2`` times the lower mode's level
+        (measured under a stray blob moving 40 px a frame through the streak's place, seed
+        1: the model's misfit 24.5 on the trial's first frame, its error 362 px on the
+        second against 32 px in ``zero``, before a step's check opened the loop)."""
+        s = self.settings
+        misfit = self._misfits[-1] if self._misfits else None
+        if misfit is not None and misfit > s.resume_misfit:
+            return f"its model misfits the frame ({misfit:.3g})"
+        if vals and vals[-1] > s.worse ** 2 * source_level and self._large(vals[-1]):
+            return f"{vals[-1]:.3g} px against {source_level:.3g}"
+        return None
+
     def _judge_trial(self, j: int) -> None:
         s = self.settings
         source, target, since, source_level = self._trial
         vals = [e for f, e in self._records[target] if f >= since]
         if len(vals) < s.trial:
+            up = self.ladder.index(target) < self.ladder.index(source)
+            why = self._fails_early(vals, source_level) if up else None
+            if why is not None:
+                self._trial = None
+                self._hold = min(2 * self._hold, s.max_hold)
+                self._go(source, f"trial up: {target} given back at once, {why}", j)
             return
         self._trial = None
         trial_level = float(np.exp(np.mean(np.log(np.maximum(vals, 1e-9)))))

@@ -383,6 +383,25 @@ def test_probing_up_after_the_hold_and_a_failed_try_doubles_it():
     assert sup.mode == "reduced" and sup.reason == "trial up: reduced kept"
 
 
+@pytest.mark.parametrize("error,misfit,given_back", [
+    (300.0, 1.0, True),   # ten times the lower mode's level on the trial's first frame
+    (35.0, 10.0, True),   # its model no longer explains the frames
+    (60.0, 1.0, False),   # worse, within worse^2 of the lower mode: judged on its two frames
+    (35.0, 2.5, False),   # a misfit within resume_misfit
+])
+def test_a_trial_up_that_ruins_its_first_frame_is_given_back_at_once(error, misfit, given_back):
+    sup = _supervisor(hold=2)
+    sup.observe(0, None, 1.0, "full")  # -> zero
+    _feed(sup, [30.0, 30.0], start=1)
+    assert sup.mode == "reduced" and sup.reason == "trial up" and sup._hold == 2
+    _feed(sup, [error], misfit=misfit, start=3)
+    if given_back:
+        assert sup.mode == "zero" and sup.reason.startswith("trial up: reduced given back at once")
+        assert sup._hold == 4 and sup._trial is None
+    else:
+        assert sup.mode == "reduced" and sup._trial is not None
+
+
 def test_the_ladder_has_no_feedforward_only_where_the_loop_cancels_a_disturbance():
     env = gym.make("TipTiltMirror-v0", disturbance=VIB)
     plain = Supervisor(LQRPolicy(env, MomentEKF.from_env(env, order=2)), env)

@@ -226,3 +226,21 @@ def test_a_loop_a_little_worse_than_the_open_loop_frame_after_frame_is_caught_by
     for j in range(frames, frames + 2):
         sup2.observe(j, (37.0, 37.0), 1.0, "zero", floor=37.0)
     assert sup2.mode == "full" and sup2.reason == "trial down: the loop is not worse"
+
+
+@pytest.mark.slow
+def test_a_trial_up_that_ruins_its_first_frames_under_moving_light_is_given_back_at_once():
+    # the blob in its glow crossing the streak's place at 40 px a frame (``loop_robustness``'s
+    # ``stray_moving``), seed 1: the IBE loop tried again at frame 21 misfits its next frame
+    # 24.5x the noise; given back then, 53 px from frame 3 (1.54x no control), where it ran on
+    # to 362 px and 68 px (1.98x) before a step's check opened it
+    cam = gym.make("TipTiltMirror-v0").unwrapped.camera
+    light = Changing(light=_blob_in_glow(800.0 - 600.0), velocity=(40.0, 0.0))
+    env = gym.make("TipTiltMirror-v0", disturbance=VIB, camera=dataclasses.replace(cam, stray_light=light))
+    zero = run_episode(ZeroPolicy(env), env, 1)
+    policy = make_policy("ibe_lqr_d", env, MODELS["vibration"])
+    loop = run_episode(policy, env, 1)
+    assert not loop["left_sensor"]
+    assert any("given back at once" in r for _, _, r in policy.summary()["switches"])
+    start = zero["start"]
+    assert np.sqrt(loop["errors"][start:].mean()) <= 1.75 * np.sqrt(zero["errors"][start:].mean())
