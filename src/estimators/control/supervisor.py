@@ -719,9 +719,10 @@ class Supervisor(Policy):
         # an estimate a frame under the loop's own action has confirmed, and whose model
         # explains the latest frame, is not held to the open loop's first frames: a tone near
         # the mirror's resonance builds its ring up over seconds, beyond 3x what they showed
-        # (measured: tones 2.5 % below 3 and 31 Hz, seed 2, the estimate right to the tones'
-        # phase and amplitude implied 386 px against a bound of 385 at frame 2; opened at that
-        # step, the loop ran frames 2-4 at 112-280 px, and 47, 1.0 and 1.0 px without it)
+        # (measured: tones 2.5 % below 3 and 31 Hz, seed 2, an estimate its frames had
+        # confirmed, the tones' phases within 0.3 rad over that frame and 0.07 rad from the
+        # next on, implied 386 px against a bound of 385 at frame 2; opened at that step, the
+        # loop ran frames 2-4 at 112-280 px, and 47, 1.0 and 1.0 px without it)
         if self._open > 0 and not (self._confirmed and not self._unsure()):
             implied = y - (self._plant[2] @ self._xu)[: self.axes] - self._reference
             if np.max(np.abs(implied)) > s.implied * self._open + s.mismatch * self._radius:
