@@ -1134,21 +1134,24 @@ class Supervisor(Policy):
             return f"{vals[-1]:.3g} px against {source_level:.3g}"
         return None
 
+    def _give_back(self, source: str, reason: str, j: int) -> None:
+        """A failed trial up: back to ``source``, the hold doubled (up to ``max_hold``)."""
+        self._hold = min(2 * self._hold, self.settings.max_hold)
+        self._go(source, reason, j)
+
     def _judge_trial(self, j: int) -> None:
         s = self.settings
         source, target, since, source_level = self._trial
         vals = [e for f, e in self._records[target] if f >= since]
+        down = self.ladder.index(target) > self.ladder.index(source)
         if len(vals) < s.trial:
-            up = self.ladder.index(target) < self.ladder.index(source)
-            why = self._fails_early(vals, source_level) if up else None
+            why = None if down else self._fails_early(vals, source_level)
             if why is not None:
                 self._trial = None
-                self._hold = min(2 * self._hold, s.max_hold)
-                self._go(source, f"trial up: {target} given back at once, {why}", j)
+                self._give_back(source, f"trial up: {target} given back at once, {why}", j)
             return
         self._trial = None
         trial_level = float(np.exp(np.mean(np.log(np.maximum(vals, 1e-9)))))
-        down = self.ladder.index(target) > self.ladder.index(source)
         if down:
             if source_level > self._trial_factor * trial_level:
                 self.reason = f"trial down: {source} {source_level:.3g} px against {trial_level:.3g}"
@@ -1165,8 +1168,7 @@ class Supervisor(Policy):
             # a mode is given back only where its frames show it no worse than the mode below
             # or than the open loop's floor (a loop at zero's level is not worth the
             # transients of its trials)
-            self._hold = min(2 * self._hold, s.max_hold)
-            self._go(source, f"trial up: {target} {trial_level:.3g} px against {source_level:.3g}", j)
+            self._give_back(source, f"trial up: {target} {trial_level:.3g} px against {source_level:.3g}", j)
         else:
             # the rung held: the next one up is tried as soon as the rules allow (a hold
             # between rungs that are each kept only delays the loop's return)
