@@ -246,6 +246,19 @@ def bench_render(repeats: int) -> None:
             compiled.set_enabled(previous)
         print(f"frame 1x1600 Ne=100 numpy path {one * 1e6:8.0f} us ({one / fast:.1f}x the compiled); 256 frames "
               f"compiled {on * 1e3:.1f} ms, numpy {off * 1e3:.1f} ms ({off / on:.1f}x)")
+        # with its Jacobians, as the IBE's Gauss-Newton iteration renders it: two state
+        # tangents and the kernel's brightness and widths (the free nuisance)
+        T = np.zeros((100, 2, 2))
+        T[:, 0, 0], T[:, 0, 1] = 1.0, np.linspace(0.0, 0.1, 100)
+        jac = dict(tangents=T, kernel_jacobian=True, tol=1e-9)
+        j_on = median_time(lambda: render(pos, k, (1, 1600), 1e-3, **jac), repeats)
+        previous = compiled.set_enabled(False)
+        try:
+            j_off = median_time(lambda: render(pos, k, (1, 1600), 1e-3, **jac), repeats)
+        finally:
+            compiled.set_enabled(previous)
+        print(f"frame 1x1600 Ne=100 with its Jacobians (2 tangents, the kernel's 3): compiled {j_on * 1e6:6.0f} us "
+              f"({j_on / fast:.1f}x the image alone), numpy path {j_off * 1e6:6.0f} us ({j_off / j_on:.1f}x)")
     row("one frame render, 1 x 1600, Ne = 100", f"{fast * 1e6:.0f} us",
         f"dense eq. 10: {dense * 1e3:.1f} ms ({dense / fast:.0f}x slower)", "(the unit of the rows below)", None)
     k2 = GaussianKernel(3.0, 30000.0, (64, 64))

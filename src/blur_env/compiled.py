@@ -1,14 +1,23 @@
-"""Optional compiled kernels (numba): the row sensor's streak without its temporaries.
+"""Optional compiled kernels (numba): the row sensor's streak, and its Jacobians, without
+their temporaries.
 
 The renderer's numpy path forms every exposed step's profile on its window of pixels as an
 array and sums the windows with ``bincount``: a batch of 256 row frames of 100 steps holds
-six million profile values, written once and read back once. The kernel here takes the
+six million profile values, written once and read back once. The kernels here take the
 same small per-step factor tables (:func:`blur_env.rendering.render`'s factorized Gaussian:
-a block table and an offset table per step, one window table shared by all) and forms each
+a block table and an offset table per step, one window table shared by all) and form each
 value as the numpy path does, ``(hi * lo) * g`` (times the row's weight where it is not 1),
 adding it into its pixel in step order: the same floating-point operations in the same
 order, so the frame is bit for bit the numpy path's (no fast-math, no contraction into
 fused multiply-adds, which numba does not do by default), with no array of profile values.
+Each step's window is summed through a slice that starts on the sensor, so the pixel loops
+index from zero up and vectorize.
+
+:func:`row_streak_jacobian` does the same for a frame with its Jacobians (the Gauss-Newton
+iteration's render: the state's tangents and the kernel's brightness and widths), forming
+each value's derivatives from it as the numpy path does and adding every image in one pass
+over the windows; the frame is bit for bit the numpy path's, the Jacobians equal to it to
+rounding (the numpy path sums their steps in a BLAS product's order).
 
 The kernels are used when numba is importable (``pip install blur-env[fast]``) and
 :func:`enabled`; ``BLUR_ENV_COMPILED=0`` in the environment, or :func:`set_enabled`
@@ -93,6 +102,111 @@ def row_streak() -> Callable:
     return kernel
 
 
+def row_streak_jacobian() -> Callable:
+    """The compiled row streak with its Jacobians (compiled on first use)::
+
+        image, J, K = row_streak_jacobian(start, hi, lo, g, far, vfar, e, px, c, cy, use_cy,
+                                          Ax, Ay, ky, widths, W)
+
+    The tables and ``cy`` as :func:`row_streak`'s (the image is its frame bit for bit); ``e``
+    (S, Ne) each step's shift (the window's middle less the position), ``px`` (S, Ne) the
+    positions along the row and ``c = 1 / sigma_x^2``, from which each window value's
+    derivative ``dv = ((j - w // 2 + e) c) v`` and log-width derivative ``kx = (col - px) dv``
+    are formed as :func:`blur_env.rendering._gaussian_window` and
+    ``_log_width_profile`` form them. ``Ax``, ``Ay`` (S, Ne, P): the per-step weights of
+    ``dv`` and ``v`` in the P Jacobian images; ``ky`` (S, Ne): the weight of ``v`` in the
+    log-sigma_y image (the log-sigma_x one weighs ``kx`` by ``cy``); the width images only
+    where ``widths``. Returns ``image`` (S, W), ``J`` (S, P, W), ``K`` (S, 2, W) (zeros
+    without ``widths``), unscaled, each column's terms added in step order from 0 (the
+    Jacobians equal the numpy path's to rounding: it sums the steps in BLAS's order).
+    """
+    kernel = _KERNELS.get("row_streak_jacobian")
+    if kernel is None:
+        with _LOCK:
+            kernel = _KERNELS.get("row_streak_jacobian")
+            if kernel is None:
+                kernel = _KERNELS["row_streak_jacobian"] = _compile_row_streak_jacobian()
+    return kernel
+
+
+def _compile_window_helpers() -> tuple[Callable, ...]:
+    """The Jacobian kernel's per-step pieces: a window's values and derivatives, and the
+    accumulation of two weighted rows into an image's slice."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def window(hi, lo, g, vf, far, j0, n, shift, c, half, v, dv):  # pragma: no cover - compiled
+        """One step's values ``v`` and derivatives ``dv`` over its n pixels from j0."""
+        if far:
+            for j in range(n):
+                v[j] = vf[j0 + j]
+        else:
+            for j in range(n):
+                q = j + j0
+                v[j] = hi[q // BLOCK] * lo[q % BLOCK] * g[q]
+        for j in range(n):
+            dv[j] = (((j + j0) - half) + shift) * c * v[j]
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def add(out, a, x, n):  # pragma: no cover - compiled
+        """``out[j] += a x[j]`` over n pixels (slices from zero up: the loop vectorizes)."""
+        for j in range(n):
+            out[j] += a * x[j]
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def add2(out, a, x, b, y, n):  # pragma: no cover - compiled
+        """``out[j] += a x[j] + b y[j]`` over n pixels."""
+        for j in range(n):
+            out[j] += a * x[j] + b * y[j]
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def add_widths(k0, k1, wx, wy, v, dv, first, pos, n):  # pragma: no cover - compiled
+        """The width images' terms over n pixels from column ``first``: ``wx kx`` with
+        ``kx = (col - pos) dv`` (d / d log sigma_x) and ``wy v`` (d / d log sigma_y)."""
+        for j in range(n):
+            k0[j] += wx * (((first + j) - pos) * dv[j])
+            k1[j] += wy * v[j]
+
+    return window, add, add2, add_widths
+
+
+def _compile_row_streak_jacobian() -> Callable:
+    import numba
+    import numpy as np
+
+    window, add, add2, add_widths = _compile_window_helpers()
+
+    @numba.njit(cache=True, nogil=True)
+    def kernel(start, hi, lo, g, far, vfar, e, px, c, cy, use_cy, Ax, Ay, ky, widths, W):  # pragma: no cover
+        S, Ne = start.shape
+        w = g.shape[0]
+        P = Ax.shape[2]
+        image = np.zeros((S, W))
+        J = np.zeros((S, P, W))
+        K = np.zeros((S, 2, W))
+        v, dv = np.empty(w), np.empty(w)
+        for b in range(S):
+            for i in range(Ne):
+                s0 = start[b, i]
+                j0 = max(0, -s0)
+                n = min(w, W - s0) - j0  # the window's pixels on the sensor, from j0
+                if n <= 0:
+                    continue
+                lo_c = s0 + j0  # its first column: every sum below runs over a slice from it
+                f = far[b, i]
+                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, e[b, i], c, w // 2, v, dv)
+                # the image's term as the numpy path's (v times a row weight of 1 is v)
+                add(image[b, lo_c : lo_c + n], cy[b, i] if use_cy else 1.0, v, n)
+                for k in range(P):
+                    add2(J[b, k, lo_c : lo_c + n], Ax[b, i, k], dv, Ay[b, i, k], v, n)
+                if widths:
+                    add_widths(K[b, 0, lo_c : lo_c + n], K[b, 1, lo_c : lo_c + n], cy[b, i], ky[b, i], v, dv, lo_c,
+                               px[b, i], n)
+        return image, J, K
+
+    return kernel
+
+
 def _compile_row_streak() -> Callable:
     import numba
     import numpy as np
@@ -106,21 +220,29 @@ def _compile_row_streak() -> Callable:
             for i in range(Ne):
                 s0 = start[b, i]
                 j0 = max(0, -s0)
-                j1 = min(w, W - s0)
+                n = min(w, W - s0) - j0  # the window's pixels on the sensor, from j0
+                if n <= 0:
+                    continue
+                # a slice from the first column on the sensor: its indices are known
+                # non-negative (no wraparound test per pixel), so the loops vectorize
+                o = out[b, s0 + j0 : s0 + j0 + n]
                 f = far[b, i]
                 weight = cy[b, i]
                 if f >= 0:
-                    for j in range(j0, j1):
-                        v = vfar[f, j]
+                    vf = vfar[f, j0 : j0 + n]
+                    for j in range(n):
+                        v = vf[j]
                         if use_cy:
                             v = v * weight
-                        out[b, s0 + j] += v
+                        o[j] += v
                 else:
-                    for j in range(j0, j1):
-                        v = hi[b, i, j // BLOCK] * lo[b, i, j % BLOCK] * g[j]
+                    hb, lb = hi[b, i], lo[b, i]
+                    for j in range(n):
+                        q = j + j0
+                        v = hb[q // BLOCK] * lb[q % BLOCK] * g[q]
                         if use_cy:
                             v = v * weight
-                        out[b, s0 + j] += v
+                        o[j] += v
         return out
 
     return kernel

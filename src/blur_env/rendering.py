@@ -367,6 +367,10 @@ def render(
     sx, sy = kernel.std
     if H == 1 and kernel.is_diagonal and not (grad or kjac):  # a row frame alone: the env's capture
         return _row_image(p, sx, sy, W, radius, mode, scale)
+    if H == 1 and kernel.is_diagonal and not path_jacobian and _row_fast(sx, W, radius, mode):
+        # a row frame with its Jacobians: the compiled kernel forms the profiles' values and
+        # derivatives and sums every image in one pass over the windows
+        return _row_jacobian_compiled(p, sx, sy, W, radius, mode, scale, T, kjac)
     # the windows and profiles are temporaries of this call (scratch buffers "x", "y"):
     # nothing returned below is a view of them
     cols, padx = _axis_window(p[..., 0], sx, W, radius, "x")
@@ -424,7 +428,7 @@ def _row_image(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode:
     window) or by :func:`_render_row`; every frame's values are its own, whatever the block."""
     batch, Ne = p.shape[:-2], p.shape[-2]
     width = 2 * (int(math.ceil(radius * sx)) + 1) + 1  # :func:`_window_start`'s
-    fast = mode == "point" and _FACTORIZED_MIN <= width < W and compiled.enabled()
+    fast = _row_fast(sx, W, radius, mode)
     per = max(1, _ROW_BLOCK_ELEMENTS // max(1, Ne * (2 * _BLOCK if fast else min(width, W))))
     B = math.prod(batch)
     if B <= per:
@@ -434,6 +438,57 @@ def _row_image(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode:
     for a in range(0, B, per):
         out[a : a + per] = _row_block(flat[a : a + per], sx, sy, W, radius, mode, scale, fast)
     return out.reshape(batch + (1, W))
+
+
+def _row_fast(sx: float, W: int, radius: float, mode: str) -> bool:
+    """Whether a row frame's windows go to the compiled kernels (:mod:`blur_env.compiled`):
+    point sampling of windows the factorized profile covers (:func:`_gaussian_window`),
+    narrower than the row, and the kernels on."""
+    width = 2 * (int(math.ceil(radius * sx)) + 1) + 1  # :func:`_window_start`'s
+    return mode == "point" and _FACTORIZED_MIN <= width < W and compiled.enabled()
+
+
+def _row_jacobian_compiled(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode: str, scale: float,
+                           T: np.ndarray | None, kjac: bool):
+    """:func:`render`'s row frame with its Jacobians by the compiled kernel
+    (:func:`blur_env.compiled.row_streak_jacobian`): the image bit for bit the numpy path's
+    (:func:`_render_row`), the state's Jacobian ``J`` (from the tangents ``T``) and the kernel
+    Jacobian's width images equal to it to rounding. The same returns as :func:`render`'s."""
+    batch, Ne = p.shape[:-2], p.shape[-2]
+    S = math.prod(batch)
+    px = p[..., 0]
+    start, width = _window_start(px, sx, W, radius)
+    hi, lo, g, far, e = _gaussian_factors(start, width, px, sx)
+    rows = np.full(start.shape, -1, dtype=np.int64)
+    if far is None:
+        vfar = np.zeros((1, width))
+    else:
+        rows[far] = np.arange(int(far.sum()))
+        vfar = _far_values(start[far][:, None] + np.arange(width), px[far], sx)
+    # the row's one pixel: the y profile, its derivative and log-width derivative per step
+    ridx, pady = _axis_window(p[..., 1], sy, 1, radius)
+    ey, dey = _axis_profile(ridx, pady, p[..., 1], sy, mode, True)
+    cy, dy = ey[..., 0], dey[..., 0]
+    ky = _log_width_profile(ridx, p[..., 1], sy, mode, ey, dey)[..., 0] if kjac else np.zeros(start.shape)
+    nP = 0 if T is None else T.shape[-1]
+    Ax = np.zeros(start.shape + (0,)) if T is None else T[..., 0, :] * cy[..., None]
+    Ay = np.zeros(start.shape + (0,)) if T is None else T[..., 1, :] * dy[..., None]
+    def flat(a, *tail):  # (S, Ne, ...) contiguous, as the kernel takes it
+        return np.ascontiguousarray(a).reshape((S, Ne) + tail)
+
+    image, J, K = compiled.row_streak_jacobian()(
+        flat(start), flat(hi, hi.shape[-1]), flat(lo, _BLOCK), g, flat(rows), vfar, flat(e), flat(px), 1.0 / (sx * sx),
+        flat(cy), not bool(np.all(cy == 1.0)), flat(Ax, nP), flat(Ay, nP), flat(ky), kjac, W)
+    image *= scale
+    image = image.reshape(batch + (1, W))
+    out = image
+    if T is not None:
+        J *= scale
+        out = (image, J.reshape(batch + (nP, 1, W)))
+    if not kjac:
+        return out
+    K *= scale
+    return _with_k(out, K.reshape(batch + (2, 1, W)))
 
 
 def _row_block(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode: str, scale: float,
@@ -925,6 +980,10 @@ def _banded_sum(groups, starts: np.ndarray, pad: int) -> None:
     of a scatter per parameter. Every term's windows lie at the same columns, so the
     groups share a frame's band index and its zeroing."""
     B, Ne = starts.shape
+    if Ne == 0:  # no exposed step: nothing lit, nothing moves
+        for out, _ in groups:
+            out[...] = 0.0
+        return
     W = groups[0][0].shape[-1]
     w = groups[0][1][0][1].shape[-1]
     steps, cols = np.arange(Ne)[:, None], np.arange(w)
