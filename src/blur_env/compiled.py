@@ -93,13 +93,7 @@ def row_streak() -> Callable:
     where ``use_cy``. Returns ``out`` (S, W): each frame's sum of its steps' windows, the
     columns off the sensor dropped, added in step order from 0.
     """
-    kernel = _KERNELS.get("row_streak")
-    if kernel is None:
-        with _LOCK:
-            kernel = _KERNELS.get("row_streak")
-            if kernel is None:
-                kernel = _KERNELS["row_streak"] = _compile_row_streak()
-    return kernel
+    return _compiled("row_streak", _compile_row_streak)
 
 
 def row_streak_jacobian() -> Callable:
@@ -120,12 +114,18 @@ def row_streak_jacobian() -> Callable:
     without ``widths``), unscaled, each column's terms added in step order from 0 (the
     Jacobians equal the numpy path's to rounding: it sums the steps in BLAS's order).
     """
-    kernel = _KERNELS.get("row_streak_jacobian")
+    return _compiled("row_streak_jacobian", _compile_row_streak_jacobian)
+
+
+def _compiled(name: str, compile_kernel: Callable[[], Callable]) -> Callable:
+    """The kernel ``name``, compiled by ``compile_kernel`` on first use (once, whatever the
+    threads asking: the check is repeated under the lock)."""
+    kernel = _KERNELS.get(name)
     if kernel is None:
         with _LOCK:
-            kernel = _KERNELS.get("row_streak_jacobian")
+            kernel = _KERNELS.get(name)
             if kernel is None:
-                kernel = _KERNELS["row_streak_jacobian"] = _compile_row_streak_jacobian()
+                kernel = _KERNELS[name] = compile_kernel()
     return kernel
 
 

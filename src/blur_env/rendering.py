@@ -448,6 +448,16 @@ def _row_fast(sx: float, W: int, radius: float, mode: str) -> bool:
     return mode == "point" and _FACTORIZED_MIN <= width < W and compiled.enabled()
 
 
+def _far_table(start: np.ndarray, width: int, px: np.ndarray, sx: float, far: np.ndarray | None):
+    """The compiled kernels' far-off steps (:func:`_gaussian_factors`' ``far``): each step's
+    row of the direct values (-1 for a factorized step) and those rows (F, width)."""
+    rows = np.full(start.shape, -1, dtype=np.int64)
+    if far is None:
+        return rows, np.zeros((1, width))
+    rows[far] = np.arange(int(far.sum()))
+    return rows, _far_values(start[far][:, None] + np.arange(width), px[far], sx)
+
+
 def _row_jacobian_compiled(p: np.ndarray, sx: float, sy: float, W: int, radius: float, mode: str, scale: float,
                            T: np.ndarray | None, kjac: bool):
     """:func:`render`'s row frame with its Jacobians by the compiled kernel
@@ -459,12 +469,7 @@ def _row_jacobian_compiled(p: np.ndarray, sx: float, sy: float, W: int, radius: 
     px = p[..., 0]
     start, width = _window_start(px, sx, W, radius)
     hi, lo, g, far, e = _gaussian_factors(start, width, px, sx)
-    rows = np.full(start.shape, -1, dtype=np.int64)
-    if far is None:
-        vfar = np.zeros((1, width))
-    else:
-        rows[far] = np.arange(int(far.sum()))
-        vfar = _far_values(start[far][:, None] + np.arange(width), px[far], sx)
+    rows, vfar = _far_table(start, width, px, sx, far)
     # the row's one pixel: the y profile, its derivative and log-width derivative per step
     ridx, pady = _axis_window(p[..., 1], sy, 1, radius)
     ey, dey = _axis_profile(ridx, pady, p[..., 1], sy, mode, True)
@@ -473,6 +478,7 @@ def _row_jacobian_compiled(p: np.ndarray, sx: float, sy: float, W: int, radius: 
     nP = 0 if T is None else T.shape[-1]
     Ax = np.zeros(start.shape + (0,)) if T is None else T[..., 0, :] * cy[..., None]
     Ay = np.zeros(start.shape + (0,)) if T is None else T[..., 1, :] * dy[..., None]
+
     def flat(a, *tail):  # (S, Ne, ...) contiguous, as the kernel takes it
         return np.ascontiguousarray(a).reshape((S, Ne) + tail)
 
@@ -510,12 +516,7 @@ def _row_compiled(px: np.ndarray, cy: np.ndarray, sx: float, W: int, radius: flo
     start, width = _window_start(px, sx, W, radius)
     hi, lo, g, far, _ = _gaussian_factors(start, width, px, sx)
     lead = start.shape
-    rows = np.full(lead, -1, dtype=np.int64)
-    if far is None:
-        vfar = np.zeros((1, width))
-    else:
-        rows[far] = np.arange(int(far.sum()))
-        vfar = _far_values(start[far][:, None] + np.arange(width), px[far], sx)
+    rows, vfar = _far_table(start, width, px, sx, far)
     Ne = lead[-1]
     S = math.prod(lead[:-1])
     out = compiled.row_streak()(
