@@ -15,26 +15,6 @@ from estimators import IBE, DisturbanceModel
 needs_numba = pytest.mark.skipif(not compiled.available(), reason="numba not installed (the 'fast' extra)")
 
 
-def _episode(env, seed: int, frames: int):
-    """(image, the period's inputs) pairs of an episode under small random actions."""
-    rng = np.random.default_rng(seed)
-    base = env.unwrapped
-    N = base.timing.frame_steps
-    env.reset(seed=seed)
-    out, us, img = [], [], None
-    while len(out) < frames:
-        obs, _, term, trunc, info = env.step(np.clip(rng.normal(0.0, 0.06, base.axes), -1, 1).astype(np.float32))
-        us.append(np.asarray(info["input"], dtype=float))
-        if info["frame_ready"]:
-            img = np.asarray(obs["image"], dtype=float)
-        if len(us) == N:
-            if img is not None:
-                out.append((img, np.array(us)))
-            us, img = [], None
-        assert not (term or trunc)
-    return out
-
-
 def _run(env, seq, flag: bool, **kwargs) -> tuple[np.ndarray, list[int]]:
     """The a posteriori states and each update's iterations, the kernels on (``flag``) or off."""
     previous = compiled.set_enabled(flag)
@@ -53,9 +33,9 @@ def _run(env, seq, flag: bool, **kwargs) -> tuple[np.ndarray, list[int]]:
 @pytest.mark.parametrize("seed", [0, 3])
 @pytest.mark.parametrize("kwargs", [{}, {"disturbance": DisturbanceModel(frequencies=(5.0, 12.0))}],
                          ids=["default", "disturbance model"])
-def test_the_ibe_on_the_compiled_kernels_equals_the_numpy_path_to_rounding(seed, kwargs):
+def test_the_ibe_on_the_compiled_kernels_equals_the_numpy_path_to_rounding(seed, kwargs, episode_frames):
     env = gym.make("TipTiltMirror-v0")
-    seq = _episode(env, seed, 8)
+    seq = episode_frames(env, seed, 8)
     on, its_on = _run(env, seq, True, **kwargs)
     off, its_off = _run(env, seq, False, **kwargs)
     assert its_on == its_off  # the same solves: no decision moved

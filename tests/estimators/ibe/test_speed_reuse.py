@@ -14,32 +14,11 @@ from estimators import IBE
 from estimators.ibe.problem import Entry, WindowProblem
 from estimators.ibe.solver import SolveRequest
 
-
-def _frames(env, seed: int, count: int):
-    """(image, the period's inputs) pairs of an episode under small random actions."""
-    rng = np.random.default_rng(seed)
-    base = env.unwrapped
-    N = base.timing.frame_steps
-    env.reset(seed=seed)
-    out, us, img = [], [], None
-    while len(out) < count:
-        obs, _, term, trunc, info = env.step(np.clip(rng.normal(0.0, 0.06, base.axes), -1, 1).astype(np.float32))
-        us.append(np.asarray(info["input"], dtype=float))
-        if info["frame_ready"]:
-            img = np.asarray(obs["image"], dtype=float)
-        if len(us) == N:
-            if img is not None:
-                out.append((img, np.array(us)))
-            us, img = [], None
-        assert not (term or trunc)
-    return out
-
-
 SQUARE = dict(camera=Camera(shape=(48, 48), kernel=GaussianKernel(2.0, 30000.0, (24, 24))), axes=2)
 
 
 @pytest.mark.parametrize("kwargs", [{}, SQUARE])
-def test_the_light_test_reads_the_prior_frame_from_the_fit_bit_for_bit(kwargs, monkeypatch):
+def test_the_light_test_reads_the_prior_frame_from_the_fit_bit_for_bit(kwargs, monkeypatch, episode_frames):
     """On a tracked default IBE, every frame whose fit started at its prior mean reuses the
     fit's first render: the residual and prediction are those a fresh render gives, bit for
     bit; and the reuse happens (not a test that cannot fail)."""
@@ -58,17 +37,17 @@ def test_the_light_test_reads_the_prior_frame_from_the_fit_bit_for_bit(kwargs, m
         return r, pred
 
     monkeypatch.setattr(IBE, "_at_prior", checked)
-    for img, us in _frames(env, 3, 8):
+    for img, us in episode_frames(env, 3, 8):
         est.update(img, us)
     assert reused and sum(reused) >= len(reused) // 2
 
 
-def test_a_fit_keeps_its_start_and_the_render_there():
+def test_a_fit_keeps_its_start_and_the_render_there(episode_frames):
     """``Fit.start`` is a single solve's start and the problem's prediction there, bit for
     bit; a batch's fits keep none (the light test renders theirs)."""
     env = gym.make("TipTiltMirror-v0")
     est = IBE.from_env(env)
-    frames = _frames(env, 5, 3)
+    frames = episode_frames(env, 5, 3)
     for img, us in frames[:2]:
         est.update(img, us)
     img, us = frames[2]
