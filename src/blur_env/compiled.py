@@ -130,13 +130,21 @@ def _compiled(name: str, compile_kernel: Callable[[], Callable]) -> Callable:
 
 
 def _compile_window_helpers() -> tuple[Callable, ...]:
-    """The Jacobian kernel's per-step pieces: a window's values and derivatives, and the
-    accumulation of two weighted rows into an image's slice."""
+    """The row kernels' per-step pieces: a window's span on the sensor, its values and
+    derivatives, and the accumulation of weighted rows into an image's slice."""
     import numba
 
     @numba.njit(cache=True, nogil=True, inline="always")
-    def window(hi, lo, g, vf, far, j0, n, shift, c, half, v, dv):  # pragma: no cover - compiled
-        """One step's values ``v`` and derivatives ``dv`` over its n pixels from j0."""
+    def span(s0, w, W):  # pragma: no cover - compiled
+        """A window of w pixels from column s0: its first pixel on the sensor j0 and how many
+        of its pixels lie there (<= 0: none)."""
+        j0 = max(0, -s0)
+        return j0, min(w, W - s0) - j0
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def window(hi, lo, g, vf, far, j0, n, v):  # pragma: no cover - compiled
+        """One step's values ``v`` over its n pixels from j0: a far-off step's direct ones
+        ``vf``, else the factor tables' ``(hi * lo) * g``."""
         if far:
             for j in range(n):
                 v[j] = vf[j0 + j]
@@ -144,6 +152,10 @@ def _compile_window_helpers() -> tuple[Callable, ...]:
             for j in range(n):
                 q = j + j0
                 v[j] = hi[q // BLOCK] * lo[q % BLOCK] * g[q]
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def slopes(j0, n, shift, c, half, v, dv):  # pragma: no cover - compiled
+        """The values' derivatives ``dv = ((j - half + shift) c) v`` over n pixels from j0."""
         for j in range(n):
             dv[j] = (((j + j0) - half) + shift) * c * v[j]
 
@@ -167,14 +179,14 @@ def _compile_window_helpers() -> tuple[Callable, ...]:
             k0[j] += wx * (((first + j) - pos) * dv[j])
             k1[j] += wy * v[j]
 
-    return window, add, add2, add_widths
+    return span, window, slopes, add, add2, add_widths
 
 
 def _compile_row_streak_jacobian() -> Callable:
     import numba
     import numpy as np
 
-    window, add, add2, add_widths = _compile_window_helpers()
+    span, window, slopes, add, add2, add_widths = _compile_window_helpers()
 
     @numba.njit(cache=True, nogil=True)
     def kernel(start, hi, lo, g, far, vfar, e, px, c, cy, use_cy, Ax, Ay, ky, widths, W):  # pragma: no cover
@@ -188,13 +200,13 @@ def _compile_row_streak_jacobian() -> Callable:
         for b in range(S):
             for i in range(Ne):
                 s0 = start[b, i]
-                j0 = max(0, -s0)
-                n = min(w, W - s0) - j0  # the window's pixels on the sensor, from j0
+                j0, n = span(s0, w, W)
                 if n <= 0:
                     continue
                 lo_c = s0 + j0  # its first column: every sum below runs over a slice from it
                 f = far[b, i]
-                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, e[b, i], c, w // 2, v, dv)
+                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, v)
+                slopes(j0, n, e[b, i], c, w // 2, v, dv)
                 # the image's term as the numpy path's (v times a row weight of 1 is v)
                 add(image[b, lo_c : lo_c + n], cy[b, i] if use_cy else 1.0, v, n)
                 for k in range(P):
@@ -211,38 +223,26 @@ def _compile_row_streak() -> Callable:
     import numba
     import numpy as np
 
+    span, window, _, add, _, _ = _compile_window_helpers()
+
     @numba.njit(cache=True, nogil=True)
     def kernel(start, hi, lo, g, far, vfar, cy, use_cy, W):  # pragma: no cover - compiled
         S, Ne = start.shape
         w = g.shape[0]
         out = np.zeros((S, W))
+        v = np.empty(w)
         for b in range(S):
             for i in range(Ne):
                 s0 = start[b, i]
-                j0 = max(0, -s0)
-                n = min(w, W - s0) - j0  # the window's pixels on the sensor, from j0
+                j0, n = span(s0, w, W)
                 if n <= 0:
                     continue
-                # a slice from the first column on the sensor: its indices are known
-                # non-negative (no wraparound test per pixel), so the loops vectorize
-                o = out[b, s0 + j0 : s0 + j0 + n]
                 f = far[b, i]
-                weight = cy[b, i]
-                if f >= 0:
-                    vf = vfar[f, j0 : j0 + n]
-                    for j in range(n):
-                        v = vf[j]
-                        if use_cy:
-                            v = v * weight
-                        o[j] += v
-                else:
-                    hb, lb = hi[b, i], lo[b, i]
-                    for j in range(n):
-                        q = j + j0
-                        v = hb[q // BLOCK] * lb[q % BLOCK] * g[q]
-                        if use_cy:
-                            v = v * weight
-                        o[j] += v
+                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, v)
+                # a slice from the first column on the sensor: its indices are known
+                # non-negative (no wraparound test per pixel), so the loop vectorizes; the
+                # value times a row weight of 1 is the value (the numpy path skips it)
+                add(out[b, s0 + j0 : s0 + j0 + n], cy[b, i] if use_cy else 1.0, v, n)
         return out
 
     return kernel
