@@ -21,8 +21,10 @@ rounding (the numpy path sums their steps in a BLAS product's order).
 
 The kernels are used when numba is importable (``pip install blur-env[fast]``) and
 :func:`enabled`; ``BLUR_ENV_COMPILED=0`` in the environment, or :func:`set_enabled`
-``(False)``, forces the numpy path. numba is imported, and the kernel compiled (cached on
-disk), on the first render that can use it, never at ``import blur_env``.
+``(False)``, forces the numpy path, here and in the other layers' kernels that
+:func:`lazy_kernel` keeps (:mod:`estimators.moments.compiled`, the moment EKF's
+correction). numba is imported, and a kernel compiled (cached on disk), on its first use,
+never at ``import blur_env``.
 """
 
 from __future__ import annotations
@@ -33,11 +35,8 @@ from collections.abc import Callable
 
 from .errors import InvalidInputError
 
-__all__ = ["available", "enabled", "set_enabled"]
+__all__ = ["available", "enabled", "lazy_kernel", "set_enabled"]
 
-#: Block length of the factorized profile (``blur_env.rendering._BLOCK``; a constant here so
-#: that the compiled division by it is a shift).
-BLOCK = 16
 
 _STATE = {"enabled": os.environ.get("BLUR_ENV_COMPILED", "1") != "0", "available": None}
 _LOCK = threading.Lock()
@@ -87,13 +86,13 @@ def row_streak() -> Callable:
         out = row_streak(start, hi, lo, g, far, vfar, cy, use_cy, W)
 
     ``start`` (S, Ne) int64: each step's first window column (may lie off the sensor);
-    ``hi`` (S, Ne, nb), ``lo`` (S, Ne, BLOCK): the factor tables; ``g`` (w,): the window
+    ``hi`` (S, Ne, nb), ``lo`` (S, Ne, 16): the factor tables; ``g`` (w,): the window
     table; ``far`` (S, Ne) int64: the row of ``vfar`` (F, w) holding a far-off step's direct
     values, -1 for the factorized steps; ``cy`` (S, Ne): the row's weight of each step, used
     where ``use_cy``. Returns ``out`` (S, W): each frame's sum of its steps' windows, the
     columns off the sensor dropped, added in step order from 0.
     """
-    return _compiled("row_streak", _compile_row_streak)
+    return lazy_kernel("row_streak", lambda: _numba_module("blur_env._numba_rows").row_streak)
 
 
 def row_streak_jacobian() -> Callable:
@@ -114,12 +113,14 @@ def row_streak_jacobian() -> Callable:
     without ``widths``), unscaled, each column's terms added in step order from 0 (the
     Jacobians equal the numpy path's to rounding: it sums the steps in BLAS's order).
     """
-    return _compiled("row_streak_jacobian", _compile_row_streak_jacobian)
+    return lazy_kernel("row_streak_jacobian", lambda: _numba_module("blur_env._numba_rows").row_streak_jacobian)
 
 
-def _compiled(name: str, compile_kernel: Callable[[], Callable]) -> Callable:
+def lazy_kernel(name: str, compile_kernel: Callable[[], Callable]) -> Callable:
     """The kernel ``name``, compiled by ``compile_kernel`` on first use (once, whatever the
-    threads asking: the check is repeated under the lock)."""
+    threads asking: the check is repeated under the lock). Other layers' kernels
+    (:mod:`estimators.moments.compiled`) are kept here too, under their own names; the
+    caller checks :func:`enabled` first (this imports numba through ``compile_kernel``)."""
     kernel = _KERNELS.get(name)
     if kernel is None:
         with _LOCK:
@@ -129,120 +130,8 @@ def _compiled(name: str, compile_kernel: Callable[[], Callable]) -> Callable:
     return kernel
 
 
-def _compile_window_helpers() -> tuple[Callable, ...]:
-    """The row kernels' per-step pieces: a window's span on the sensor, its values and
-    derivatives, and the accumulation of weighted rows into an image's slice."""
-    import numba
+def _numba_module(name: str):
+    """The module of numba kernels ``name``, imported on first use (it imports numba)."""
+    import importlib
 
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def span(s0, w, W):  # pragma: no cover - compiled
-        """A window of w pixels from column s0: its first pixel on the sensor j0 and how many
-        of its pixels lie there (<= 0: none)."""
-        j0 = max(0, -s0)
-        return j0, min(w, W - s0) - j0
-
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def window(hi, lo, g, vf, far, j0, n, v):  # pragma: no cover - compiled
-        """One step's values ``v`` over its n pixels from j0: a far-off step's direct ones
-        ``vf``, else the factor tables' ``(hi * lo) * g``."""
-        if far:
-            for j in range(n):
-                v[j] = vf[j0 + j]
-        else:
-            for j in range(n):
-                q = j + j0
-                v[j] = hi[q // BLOCK] * lo[q % BLOCK] * g[q]
-
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def slopes(j0, n, shift, c, half, v, dv):  # pragma: no cover - compiled
-        """The values' derivatives ``dv = ((j - half + shift) c) v`` over n pixels from j0."""
-        for j in range(n):
-            dv[j] = (((j + j0) - half) + shift) * c * v[j]
-
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def add(out, a, x, n):  # pragma: no cover - compiled
-        """``out[j] += a x[j]`` over n pixels (slices from zero up: the loop vectorizes)."""
-        for j in range(n):
-            out[j] += a * x[j]
-
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def add2(out, a, x, b, y, n):  # pragma: no cover - compiled
-        """``out[j] += a x[j] + b y[j]`` over n pixels."""
-        for j in range(n):
-            out[j] += a * x[j] + b * y[j]
-
-    @numba.njit(cache=True, nogil=True, inline="always")
-    def add_widths(k0, k1, wx, wy, v, dv, first, pos, n):  # pragma: no cover - compiled
-        """The width images' terms over n pixels from column ``first``: ``wx kx`` with
-        ``kx = (col - pos) dv`` (d / d log sigma_x) and ``wy v`` (d / d log sigma_y)."""
-        for j in range(n):
-            k0[j] += wx * (((first + j) - pos) * dv[j])
-            k1[j] += wy * v[j]
-
-    return span, window, slopes, add, add2, add_widths
-
-
-def _compile_row_streak_jacobian() -> Callable:
-    import numba
-    import numpy as np
-
-    span, window, slopes, add, add2, add_widths = _compile_window_helpers()
-
-    @numba.njit(cache=True, nogil=True)
-    def kernel(start, hi, lo, g, far, vfar, e, px, c, cy, use_cy, Ax, Ay, ky, widths, W):  # pragma: no cover
-        S, Ne = start.shape
-        w = g.shape[0]
-        P = Ax.shape[2]
-        image = np.zeros((S, W))
-        J = np.zeros((S, P, W))
-        K = np.zeros((S, 2, W))
-        v, dv = np.empty(w), np.empty(w)
-        for b in range(S):
-            for i in range(Ne):
-                s0 = start[b, i]
-                j0, n = span(s0, w, W)
-                if n <= 0:
-                    continue
-                lo_c = s0 + j0  # its first column: every sum below runs over a slice from it
-                f = far[b, i]
-                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, v)
-                slopes(j0, n, e[b, i], c, w // 2, v, dv)
-                # the image's term as the numpy path's (v times a row weight of 1 is v)
-                add(image[b, lo_c : lo_c + n], cy[b, i] if use_cy else 1.0, v, n)
-                for k in range(P):
-                    add2(J[b, k, lo_c : lo_c + n], Ax[b, i, k], dv, Ay[b, i, k], v, n)
-                if widths:
-                    add_widths(K[b, 0, lo_c : lo_c + n], K[b, 1, lo_c : lo_c + n], cy[b, i], ky[b, i], v, dv, lo_c,
-                               px[b, i], n)
-        return image, J, K
-
-    return kernel
-
-
-def _compile_row_streak() -> Callable:
-    import numba
-    import numpy as np
-
-    span, window, _, add, _, _ = _compile_window_helpers()
-
-    @numba.njit(cache=True, nogil=True)
-    def kernel(start, hi, lo, g, far, vfar, cy, use_cy, W):  # pragma: no cover - compiled
-        S, Ne = start.shape
-        w = g.shape[0]
-        out = np.zeros((S, W))
-        v = np.empty(w)
-        for b in range(S):
-            for i in range(Ne):
-                s0 = start[b, i]
-                j0, n = span(s0, w, W)
-                if n <= 0:
-                    continue
-                f = far[b, i]
-                window(hi[b, i], lo[b, i], g, vfar[max(f, 0)], f >= 0, j0, n, v)
-                # a slice from the first column on the sensor: its indices are known
-                # non-negative (no wraparound test per pixel), so the loop vectorizes; the
-                # value times a row weight of 1 is the value (the numpy path skips it)
-                add(out[b, s0 + j0 : s0 + j0 + n], cy[b, i] if use_cy else 1.0, v, n)
-        return out
-
-    return kernel
+    return importlib.import_module(name)

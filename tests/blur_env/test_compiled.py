@@ -227,3 +227,10 @@ def test_empty_paths_give_empty_frames_on_both_paths(flag, shape):
     assert image.shape == img.shape == shape[:-2] + (1, W)
     assert J.shape == shape[:-2] + (2, 1, W) and K.shape == shape[:-2] + (3, 1, W)
     assert not image.any() and not img.any() and not J.any() and not K.any()
+
+
+def test_the_kernels_block_length_is_the_renderers():
+    pytest.importorskip("numba")
+    from blur_env import _numba_rows, rendering
+
+    assert _numba_rows.BLOCK == rendering._BLOCK
