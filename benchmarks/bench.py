@@ -554,14 +554,27 @@ def bench_ekf(repeats: int) -> None:
         ref.x, ref.P = prior.copy(), P.copy()
         ref.update(z, lambda _: H, lambda _: h, R=R)
 
-    ours, fp = [], []
+    def numpy_update():
+        previous = compiled.set_enabled(False)
+        try:
+            est.update(img, us)
+        finally:
+            compiled.set_enabled(previous)
+
+    ours, fp, plain = [], [], []
     for _ in range(5):  # interleaved rounds: the machine drifts
         ours.append(median_time(lambda: est.update(img, us), max(4, repeats // 5)))
         fp.append(median_time(filterpy_update, max(4, repeats // 5)))
+        if compiled.enabled():  # the numpy path's update in the same round
+            plain.append(median_time(numpy_update, max(4, repeats // 5)))
     t, f = float(np.median(ours)), float(np.median(fp))
     print(f"MomentEKF order 2  update {t * 1e6:8.0f} us   filterpy's update alone {f * 1e6:6.0f} us   "
           f"ratio {t / f:.1f}x   target <= 60 us {'met' if t <= 60e-6 else 'NOT met'}, "
-          f"<= 3x filterpy's (60 / 20 us) {'met' if t <= 3 * f else 'NOT met'}")
+          f"<= 3x filterpy's (60 / 20 us) {'met' if t <= 3 * f else 'NOT met'}   ({_path_name()})")
+    if plain:
+        p = float(np.median(plain))
+        print(f"MomentEKF order 2  update on the numpy path {p * 1e6:6.0f} us ({p / f:.1f}x filterpy's, "
+              f"{p / t:.1f}x the compiled)")
     row("MomentEKF update", f"{t * 1e6:.0f} us", f"filterpy's update alone {f * 1e6:.0f} us: {t / f:.1f}x",
         "<= 60 us (against filterpy's 20 us there: <= 3x filterpy's)", t <= 60e-6 and t <= 3 * f,
         f"60 us {_met(t <= 60e-6)}, 3x {_met(t <= 3 * f)}")

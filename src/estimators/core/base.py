@@ -167,9 +167,13 @@ class Correction:
         diagnostics: the update's :class:`Diagnostics` (``skipped=True``: the frame turned out
             to hold no information; the base then predicts only).
         x_next: the a priori x(j+1, 0) when it is not ``As x_post + Bs vec(us)`` (MBE1 sets
-            eq. 21 exactly); None: the base propagates.
+            eq. 21 exactly), or that product where the correction computed it (the moment
+            EKF's compiled kernel); None: the base propagates.
         on_sensor: the subclass's verdict on whether x_post keeps the spot on the sensor
             over the exposure (None: the base checks).
+
+    Both ``x_next`` and ``on_sensor`` are made from ``x_post``: code that moves
+    ``x_post`` afterwards sets them to None, so that the base derives them anew.
     """
 
     x_post: np.ndarray

@@ -75,12 +75,14 @@ from filterpy.stats import logpdf
 from numpy.lib import NumpyVersion
 from scipy import linalg
 
+from blur_env import compiled
 from blur_env.errors import InvalidInputError
 from blur_env.moments import kernel_moment_function, moment_composition_matrix, moment_orders
 from blur_env.noise import pixel_variance, variance_coefficients
 from blur_env.validation import flag
 
 from ..core.base import DEFAULT_Q_FRACTION, Correction, Diagnostics, Estimator, _float_array
+from .compiled import DIVERGED, NO_LIGHT, ON_SENSOR, row_correction, row_layout
 
 __all__ = ["MomentEKF", "DEFAULT_Q_FRACTION", "R_FLOOR"]
 
@@ -220,6 +222,12 @@ class MomentEKF(Estimator):
         self._scale2 = np.outer(self._scale, self._scale)
 
         self._eye = np.eye(self.nx)  # filterpy's I of the Joseph form
+        # the compiled correction's constants (estimators.moments.compiled)
+        self._R_fixed = np.zeros((0, 0)) if self.R is None else self.R
+        self._row_range = tuple(float(b[0]) for b in self._output_range)
+        self._row_layout = row_layout(self.dim_z, self.nx)
+        self._row_fields = [self._row_layout[k] for k in (
+            "z", "x", "P_post", "y", "S", "SI", "K", "nis", "residual", "S_px", "x_next")]
         self.ekf = _Filter(dim_x=self.nx, dim_z=self.dim_z)
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
@@ -501,11 +509,18 @@ class MomentEKF(Estimator):
     def _correct(self, Y, us) -> Correction:
         """The correction of one frame (masked pixels too): its moments, then
         :meth:`_correct_stacked` on a batch of one."""
+        fast = self._correct_compiled([self], Y[None], us[None]) if self._compiles else None
+        if fast is not None:
+            corr = fast[0]
+            if corr is None:
+                return Correction(self.x_prior.copy(), None, Diagnostics(
+                    skipped=True, reason="no net light above the modelled background (moments undefined)"
+                ))
+            return corr
+        c = self.lifted.input_outputs(us)[None]
         m, R_measured = self._moments_and_noise(Y, with_R=self.R is None)
         try:
-            corr = self._correct_stacked(
-                [self], m[None], None if R_measured is None else R_measured[None], self.lifted.input_outputs(us)[None]
-            )[0]
+            corr = self._correct_stacked([self], m[None], None if R_measured is None else R_measured[None], c)[0]
         except (ValueError, np.linalg.LinAlgError) as exc:  # a singular S
             return Correction(self.x_prior.copy(), None, Diagnostics(
                 skipped=True, reason=f"update failed: {exc}"
@@ -575,9 +590,13 @@ class MomentEKF(Estimator):
             idx = np.flatnonzero(Y.min(axis=(1, 2)) >= 0.0)  # NaN: False
         if not len(idx):
             return out
-        m, R = e._one_pass(Y[idx], with_R=e.R is None)
-        c = e.lifted.input_outputs(np.array([requests[i].us for i in idx]))
-        for i, corr in zip(idx, cls._correct_stacked([requests[i].est for i in idx], m, R, c)):
+        ests = [requests[i].est for i in idx]
+        U = np.array([requests[i].us for i in idx])
+        corrs = cls._correct_compiled(ests, Y[idx], U) if e._compiles else None
+        if corrs is None:
+            m, R = e._one_pass(Y[idx], with_R=e.R is None)
+            corrs = cls._correct_stacked(ests, m, R, e.lifted.input_outputs(U))
+        for i, corr in zip(idx, corrs):
             out[i] = corr
         return out
 
@@ -628,25 +647,76 @@ class MomentEKF(Estimator):
         nis = _mm(_mm(up.y[:, None, :], up.SI), up.y[:, :, None])[:, 0, 0]
         good = np.isfinite(nis) & np.isfinite(up.x).all(axis=1)
         y = e._state_outputs(up.x) + c  # the posteriors' exposed outputs (they share the inputs' part)
-        # the diagnostics in pixel units, each one product for the whole batch
         residual, S_px, nis_list, good_list = up.y * scale, up.S * scale2, nis.tolist(), good.tolist()
         for b, (i, f) in enumerate(zip(lit, ests)):
-            f._hold_update(up, z, b)
-            ok, q = good_list[b], nis_list[b]
-            out[i] = Correction(up.x[b], up.P[b].copy(), Diagnostics(
-                iterations=0, cost=q, converged=ok, nis=q, moment_residual=residual[b], innovation_cov=S_px[b],
-            ), on_sensor=f._path_on_sensor(y[b]) if ok else None)
+            ok = good_list[b]
+            out[i] = _correction(f, _Update(*(a[b] for a in up)), z[b], nis_list[b], ok,
+                                 f._path_on_sensor(y[b]) if ok else None, residual[b], S_px[b], None)
         return out
 
-    def _hold_update(self, up: _Update, z: np.ndarray, b: int) -> None:
-        """Leave :attr:`ekf` as filterpy's ``update`` leaves it, with entry ``b`` of a
-        stacked update and its (scaled) measurements ``z``: its public attributes ``x``,
-        ``P`` (the posterior), ``x_post``, ``P_post`` (copies), ``z``, ``y``, ``S``, ``SI``
-        and ``K``, all in the filter's scaled moment units."""
+    @property
+    def _compiles(self) -> bool:
+        """Whether this filter's one-pass corrections run compiled
+        (:mod:`estimators.moments.compiled`): one axis on a one-row sensor, a variance
+        affine in the frame, numba importable and the kernels on."""
+        return self.axes == 1 and self._row and self._affine_var and compiled.enabled()
+
+    @staticmethod
+    def _correct_compiled(ests: list, Y: np.ndarray, U: np.ndarray) -> list[Correction | None] | None:
+        """:meth:`_correct_stacked` of filters of one :attr:`batch_model` on their frames
+        (B, 1, W) and periods' inputs U (B, N, 1), with their moments and the next frame's
+        prior, by the compiled kernel
+        (:func:`estimators.moments.compiled.row_correction`): the same equations, equal to
+        rounding. None where a frame has a negative or masked pixel (the general moments),
+        or an innovation covariance is singular or not finite: the caller runs the numpy
+        path, which raises as filterpy's update would."""
+        e, B = ests[0], len(ests)
+        X = e.x_prior[None] if B == 1 else np.array([f.x_prior for f in ests])
+        P = e.P_prior[None] if B == 1 else np.array([f.P_prior for f in ests])
+        lo, hi = e._row_range
+        lf = e.lifted  # (it follows a retune)
+        out_rows = np.empty((B, e._row_layout["length"][0]))
+        row_correction()(
+            Y, e._wx2, e._base_sums[0], e._var_c1, e._var0_sums[0], e._ia, e._iab, e.R is None, e._R_fixed,
+            X, P, U, lf.Gc[0], lf.As, lf.Bs, e._O0, e._W1, e._K1h, e._K1d, e._K1dd, e.second_order, e._scale,
+            lo, hi, out_rows,
+        )
+        statuses = out_rows[:, 0].tolist()
+        if max(statuses) > ON_SENSOR:  # S singular or not finite, or a masked pixel: the numpy path
+            return None
+        out: list[Correction | None] = [None] * B
+        fields = e._row_fields
+        for i, status in enumerate(statuses):
+            if status == NO_LIGHT:
+                continue
+            r = out_rows[i]
+            z, x, P_post, y, S, SI, K, nis, residual, S_px, x_next = (r[a:b].reshape(shape) for a, b, shape in fields)
+            ok = status != DIVERGED
+            out[i] = _correction(ests[i], _Update(x, P_post, y, S, SI, K), z, float(nis), ok,
+                                 status == ON_SENSOR if ok else None, residual, S_px, x_next if ok else None)
+        return out
+
+    def _hold_update(self, up: _Update, z: np.ndarray) -> None:
+        """Leave :attr:`ekf` as filterpy's ``update`` leaves it, with this filter's update
+        ``up`` and (scaled) measurements ``z``: its public attributes ``x``, ``P`` (the
+        posterior), ``x_post``, ``P_post`` (copies), ``z``, ``y``, ``S``, ``SI`` and ``K``, all
+        in the filter's scaled moment units."""
         ekf = self.ekf
-        ekf.x, ekf.P = up.x[b], up.P[b]
-        ekf.y, ekf.S, ekf.SI, ekf.K = up.y[b], up.S[b], up.SI[b], up.K[b]
-        ekf.z, ekf.x_post, ekf.P_post = z[b].copy(), up.x[b].copy(), up.P[b].copy()
+        ekf.x, ekf.P, ekf.y, ekf.S, ekf.SI, ekf.K = up
+        ekf.z, ekf.x_post, ekf.P_post = z.copy(), up.x.copy(), up.P.copy()
+
+
+def _correction(f: MomentEKF, up: _Update, z: np.ndarray, q: float, ok: bool, on_sensor: bool | None,
+                residual: np.ndarray, S_px: np.ndarray, x_next: np.ndarray | None) -> Correction:
+    """One filter's :class:`Correction` from its update ``up`` (one filter's arrays) and
+    scaled measurements ``z``, its :attr:`MomentEKF.ekf` left as filterpy's ``update``
+    leaves it; the diagnostics carry ``y^T S^-1 y`` (``q``), the innovation ``residual`` and
+    ``S_px`` in pixel units; ``x_next`` the next prior ``As x_post + Bs vec(us)`` where it
+    was computed with the update (None: the base computes it)."""
+    f._hold_update(up, z)
+    return Correction(up.x, up.P.copy(), Diagnostics(
+        iterations=0, cost=q, converged=ok, nis=q, moment_residual=residual, innovation_cov=S_px,
+    ), x_next=x_next, on_sensor=on_sensor)
 
 
 class _Filter(ExtendedKalmanFilter):

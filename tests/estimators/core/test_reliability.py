@@ -86,6 +86,7 @@ class _Diverging(MomentEKF):
         if not self.restarts:
             corr.x_post = corr.x_post + np.array([1e3, 1e5])
             corr.on_sensor = None  # the base checks the moved estimate
+            corr.x_next = None  # and propagates it
         return corr
 
     restarts = 0
