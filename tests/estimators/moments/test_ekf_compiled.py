@@ -177,21 +177,9 @@ def test_a_non_finite_innovation_covariance_goes_to_the_numpy_path_and_fails_as_
 
 @needs_numba
 @pytest.mark.parametrize("seed", [0, 4])
-def test_the_moment_ekf_tracks_an_env_episode_the_same_compiled_and_on_numpy(seed):
+def test_the_moment_ekf_tracks_an_env_episode_the_same_compiled_and_on_numpy(seed, episode_frames):
     env = gym.make("TipTiltMirror-v0")
-    base = env.unwrapped
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    frames, us, img = [], [], None
-    while len(frames) < 10:
-        obs, *_, info = env.step(np.clip(rng.normal(0.0, 0.06, 1), -1, 1).astype(np.float32))
-        us.append(np.asarray(info["input"], dtype=float))
-        if info["frame_ready"]:
-            img = np.asarray(obs["image"], dtype=float)
-        if len(us) == base.timing.frame_steps:
-            if img is not None:
-                frames.append((img, np.array(us)))
-            us, img = [], None
+    frames = episode_frames(env, seed, 10)
     on, _ = _run(lambda: MomentEKF.from_env(env), frames, True)
     off, _ = _run(lambda: MomentEKF.from_env(env), frames, False)
     _assert_rows_close(on, off)
