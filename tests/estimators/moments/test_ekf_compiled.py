@@ -1,9 +1,9 @@
 """The moment EKF's compiled row correction (``estimators.moments.compiled``, the ``fast``
 extra) against its numpy path: the same filterpy update to rounding, frame by frame and
-over tracked episodes, on every case the kernel serves (orders 1-4, the measured and a
-fixed R, with and without the second-order term, a disturbance model, batches with frames
-without light), and the numpy path on the frames it does not (masked or negative pixels, a
-non-finite innovation covariance)."""
+over tracked episodes, on every case the kernel serves (orders 1-4 and 8, the measured and
+a fixed R, with and without the second-order term, a disturbance model, known stray light,
+a pixel-integrated camera, batches with frames without light), and the numpy path on the
+frames it does not (masked or negative pixels, a non-finite innovation covariance)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import linalg
 
-from blur_env import Camera, GaussianKernel, compiled
+from blur_env import Camera, GaussianKernel, StrayLight, compiled
 from estimators import DisturbanceModel, MomentEKF, update_many
 from estimators.moments import compiled as ekf_compiled
 
@@ -71,6 +71,11 @@ CASES = {
     "first order (no second-order term)": dict(order=2, second_order=False),
     "fixed R": dict(order=2, R=np.diag([0.05, 40.0])),
     "disturbance model": dict(order=2, disturbance=DisturbanceModel(frequencies=(5.0, 12.0))),
+    "order 8 (the highest)": dict(order=8),
+    "known stray light": dict(order=2, camera=dict(stray_light=StrayLight(peak=300.0, center=(700.0, 0.0),
+                                                                          sigma=200.0))),
+    "pixel-integrated camera": dict(order=2, camera=dict(mode="integrated")),
+    "no ADC (negative pixels: some frames on the numpy path)": dict(order=2, camera=dict(bits=None)),
 }
 
 
@@ -78,10 +83,11 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_compiled_correction_equals_the_numpy_path_to_rounding(case, seed):
-    kw = CASES[case]
+    kw = dict(CASES[case])
+    camera = Camera(read_noise=5.0, **kw.pop("camera", {}))
 
     def make():
-        return MomentEKF(camera=Camera(read_noise=5.0), **kw)
+        return MomentEKF(camera=camera, **kw)
 
     est = make()
     assert est._compiles or not compiled.enabled()
