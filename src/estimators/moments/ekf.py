@@ -507,8 +507,8 @@ class MomentEKF(Estimator):
 
     # filter hooks ------------------------------------------------------------------------------
     def _correct(self, Y, us) -> Correction:
-        """The correction of one frame (masked pixels too): its moments, then
-        :meth:`_correct_stacked` on a batch of one."""
+        """The correction of one frame (masked pixels too): :meth:`_correct_compiled` on a
+        batch of one where it applies, else its moments, then :meth:`_correct_stacked`."""
         fast = self._correct_compiled([self], Y[None], us[None]) if self._compiles else None
         if fast is not None:
             corr = fast[0]
@@ -579,8 +579,9 @@ class MomentEKF(Estimator):
     @classmethod
     def correct_many(cls, requests) -> list[Correction | None]:
         """:meth:`_correct` of many filters of one :attr:`batch_model` at once
-        (:meth:`_correct_stacked`). None where the frame is off the one-pass path (masked or
-        negative pixels) or holds no net light: its own ``_correct`` runs."""
+        (:meth:`_correct_compiled` where it applies, else :meth:`_correct_stacked`). None
+        where the frame is off the one-pass path (masked or negative pixels) or holds no net
+        light: its own ``_correct`` runs."""
         e = requests[0].est
         out: list[Correction | None] = [None] * len(requests)
         if not e._affine_var:
@@ -607,10 +608,12 @@ class MomentEKF(Estimator):
         """filterpy's EKF update (module docstring) of B filters of one :attr:`batch_model`,
         each against its ``x_prior``/``P_prior``, on their frames' measured moments.
 
-        The one implementation of MomentEKF's correction: :meth:`_correct` runs it on a batch
-        of one, :meth:`correct_many` on many (every product a stacked matrix product whose
-        entries for one filter do not depend on the others). Each filter's :attr:`ekf` is
-        left as filterpy's ``update`` leaves it (:func:`_kalman_update`).
+        The numpy implementation of MomentEKF's correction, the reference: :meth:`_correct`
+        runs it on a batch of one, :meth:`correct_many` on many (every product a stacked
+        matrix product whose entries for one filter do not depend on the others), wherever
+        the compiled kernel (:meth:`_correct_compiled`, the same equations) does not apply.
+        Each filter's :attr:`ekf` is left as filterpy's ``update`` leaves it
+        (:func:`_kalman_update`).
 
         Args:
             ests: the filters.
