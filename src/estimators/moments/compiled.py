@@ -56,8 +56,8 @@ def row_correction() -> Callable:
     prediction tables; ``scale`` (M,) the moments' scales; ``lo``, ``hi`` the outputs the
     sensor holds.
 
-    Writes each frame's results into its row of ``out`` (B, :func:`row_layout` ``(M, nx)``'s
-    length), so that nothing but that one array crosses back into Python: its status
+    Writes each frame's results into its row of ``out`` (B, the length :func:`row_layout`
+    gives), so that nothing but that one array crosses back into Python: its status
     (:data:`NO_LIGHT` .. :data:`OFF_PATH`; the rest zeros where the frame holds no light, is
     off the path or has an S not finite) and, in the scaled units, the measured moments
     ``z``, the posterior ``x``, ``P_post``, the innovation ``y``, ``S``, ``SI``, the gain
@@ -67,9 +67,9 @@ def row_correction() -> Callable:
     return compiled.lazy_kernel("moment_ekf_row_correction", _load)
 
 
-def row_layout(M: int, nx: int) -> dict[str, tuple[int, int, tuple[int, ...]]]:
+def row_layout(M: int, nx: int) -> tuple[dict[str, tuple[int, int, tuple[int, ...]]], int]:
     """Where :func:`row_correction` writes each result in a row of ``out``: name ->
-    ``(start, stop, shape)``, in the kernel's order; ``"length"`` the row's length."""
+    ``(start, stop, shape)`` in the kernel's order, and the row's length."""
     fields = [("status", ()), ("z", (M,)), ("x", (nx,)), ("P_post", (nx, nx)), ("y", (M,)), ("S", (M, M)),
               ("SI", (M, M)), ("K", (nx, M)), ("nis", ()), ("residual", (M,)), ("S_px", (M, M)), ("x_next", (nx,))]
     out, o = {}, 0
@@ -77,8 +77,7 @@ def row_layout(M: int, nx: int) -> dict[str, tuple[int, int, tuple[int, ...]]]:
         n = int(np.prod(shape, dtype=int))
         out[name] = (o, o + n, shape)
         o += n
-    out["length"] = (o, o, ())
-    return out
+    return out, o
 
 
 def _load() -> Callable:

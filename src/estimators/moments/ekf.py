@@ -225,9 +225,8 @@ class MomentEKF(Estimator):
         # the compiled correction's constants (estimators.moments.compiled)
         self._R_fixed = np.zeros((0, 0)) if self.R is None else self.R
         self._row_range = tuple(float(b[0]) for b in self._output_range)
-        self._row_layout = row_layout(self.dim_z, self.nx)
-        self._row_fields = [self._row_layout[k] for k in (
-            "z", "x", "P_post", "y", "S", "SI", "K", "nis", "residual", "S_px", "x_next")]
+        fields, self._row_length = row_layout(self.dim_z, self.nx)
+        self._row_fields = [span for name, span in fields.items() if name != "status"]  # the kernel's order
         self.ekf = _Filter(dim_x=self.nx, dim_z=self.dim_z)
         self.ekf.F = lf.As.copy()
         self.ekf.B = lf.Bs.copy()
@@ -678,7 +677,7 @@ class MomentEKF(Estimator):
         P = e.P_prior[None] if B == 1 else np.array([f.P_prior for f in ests])
         lo, hi = e._row_range
         lf = e.lifted  # (it follows a retune)
-        out_rows = np.empty((B, e._row_layout["length"][0]))
+        out_rows = np.empty((B, e._row_length))
         row_correction()(
             Y, e._wx2, e._base_sums[0], e._var_c1, e._var0_sums[0], e._ia, e._iab, e.R is None, e._R_fixed,
             X, P, U, lf.Gc[0], lf.As, lf.Bs, e._O0, e._W1, e._K1h, e._K1d, e._K1dd, e.second_order, e._scale,
