@@ -24,18 +24,25 @@ drifts or ramps on with its motion (the shift between frames' backgrounds, and a
 
 The products an estimator needs keep the separable structure (no (H W) x nb dense basis):
 :meth:`SplineBackground.image`, :meth:`project` (``Phi^T X`` = ``By^T X Bx``) and
-:meth:`gram` (``Phi^T diag(w) Phi``).
+:meth:`gram` (``Phi^T diag(w) Phi``). A row sensor's basis is applied through its nonzeros
+(each pixel lies under four B-splines: ``4 W`` work per product, ``10 W`` per Gram, where the
+dense products take ``nb W`` and ``4 nb W``): by a compiled kernel where numba is installed
+(:mod:`blur_env.compiled`; ``BLUR_ENV_COMPILED=0`` switches it off), and on the numpy path
+from :data:`LOCAL_MIN_FUNCTIONS` functions on (the static-light map's long basis).
 """
 
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage, stats
 from scipy.linalg.lapack import dpbtrf, dpbtrs, dtrtri
+
+from blur_env import compiled
 
 __all__ = [
     "BlockCholesky", "BlockTridiagonal", "LightChange", "LightForecast", "SplineBackground", "block_size",
@@ -318,6 +325,77 @@ class BlockCholesky:
                                 self.n)
 
 
+#: A row basis of at least this many functions is applied through its nonzeros
+#: (:class:`_LocalBasis`): below it the dense products are one BLAS call that costs less
+#: than the gather and the scatter (a 1600-pixel row's projection: 7 us dense against 17 us
+#: with 40 functions, 77 us against 17 us with 400).
+LOCAL_MIN_FUNCTIONS = 64
+
+
+def _kernel(name: str):
+    """The compiled row product ``name`` of :mod:`estimators.ibe._numba_background` (numba
+    imported, and the kernel compiled or read from its cache, on first use)."""
+    return compiled.lazy_kernel(f"ibe_row_{name}", lambda: getattr(
+        importlib.import_module("estimators.ibe._numba_background"), name))
+
+
+class _LocalBasis:
+    """A row's cubic B-spline basis ``B`` (W, nb) held by its nonzeros: pixel ``p`` lies under
+    the ``k = min(4, nb)`` consecutive functions ``idx[p] = first[p] + (0 .. k - 1)``, their
+    values ``vals`` (W, k); the products of their pairs ``i <= j``, ``pair_vals`` (W, k (k + 1)
+    / 2), sit at ``pair_pos`` in the Gram's band list ``(band_a, band_b)``. The products
+    cost ``W k`` work (the dense ones' ``W nb``), summed pixel by pixel in order.
+
+    Raises:
+        ValueError: a pixel under more than ``k`` consecutive functions (beyond rounding).
+    """
+
+    def __init__(self, B: np.ndarray, band_a: np.ndarray, band_b: np.ndarray):
+        W, nb = B.shape
+        k = min(4, nb)
+        # each pixel's k consecutive functions of the largest sum (a pixel on a knot may hold a
+        # fifth function's value of 1e-48: rounding, dropped)
+        cs = np.concatenate([np.zeros((W, 1)), np.cumsum(np.abs(B), axis=1)], axis=1)
+        first = np.argmax(cs[:, k:] - cs[:, :-k], axis=1)
+        self.idx = first[:, None] + np.arange(k)
+        self.vals = np.take_along_axis(B, self.idx, axis=1)
+        if np.any(np.abs(B).sum(axis=1) - np.abs(self.vals).sum(axis=1) > 1e-12 * np.abs(B).max()):
+            raise ValueError(f"_LocalBasis: a pixel lies under more than {k} consecutive functions")
+        i, j = np.triu_indices(k)
+        self.pair_vals = self.vals[:, i] * self.vals[:, j]
+        keys = band_a * nb + band_b  # ascending: the band list is row-major
+        self.pair_pos = np.searchsorted(keys, self.idx[:, i] * nb + self.idx[:, j])
+        self.nb, self.npairs = nb, len(keys)
+
+    def combine(self, C: np.ndarray) -> np.ndarray:
+        """``C @ B^T``: (..., W) for coefficients C (..., nb)."""
+        if compiled.enabled():
+            Cf = np.ascontiguousarray(C, dtype=float).reshape(-1, C.shape[-1])
+            return _kernel("gather")(Cf, self.idx, self.vals).reshape(C.shape[:-1] + (len(self.idx),))
+        return np.einsum("...pk,pk->...p", C[..., self.idx], self.vals)
+
+    @staticmethod
+    def _scatter(x: np.ndarray, pos: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
+        """``out[..., pos[p, j]] += x[..., p] vals[p, j]`` over every pixel p and j, in pixel
+        order (the compiled kernel's sums are ``bincount``'s, bit for bit): (..., n)."""
+        lead = x.shape[:-1]
+        xf = np.ascontiguousarray(x, dtype=float).reshape(-1, x.shape[-1])
+        if compiled.enabled():
+            return _kernel("scatter")(xf, pos, vals, n).reshape(lead + (n,))
+        m = len(xf)
+        where = pos.reshape(-1) if m == 1 else (np.arange(m)[:, None] * n + pos.reshape(1, -1)).reshape(-1)
+        out = np.bincount(where, (xf[:, :, None] * vals).reshape(-1), minlength=m * n)
+        return out.reshape(lead + (n,))
+
+    def project(self, x: np.ndarray) -> np.ndarray:
+        """``x @ B``: (..., nb) for x (..., W)."""
+        return self._scatter(x, self.idx, self.vals, self.nb)
+
+    def band(self, w: np.ndarray) -> np.ndarray:
+        """The band of ``B^T diag(w) B`` at the band list's pairs: (..., P) for w (..., W)."""
+        return self._scatter(w, self.pair_pos, self.pair_vals, self.npairs)
+
+
 class SplineBackground:
     """A smooth background on a sensor of ``shape``: basis, products and prior.
 
@@ -349,7 +427,11 @@ class SplineBackground:
         a, b = np.triu_indices(self.nbx)
         band = b - a < 4
         self._band_a, self._band_b = a[band], b[band]
-        self._band_pairs = self.Bx[:, self._band_a] * self.Bx[:, self._band_b]  # (W, P)
+        # a row's basis is applied through its nonzeros (:meth:`_row`): a long row's dense
+        # pairs' products would be megabytes, most of each product zeros
+        self._local = _LocalBasis(self.Bx, self._band_a, self._band_b) if self.nby == 1 else None
+        long_row = self._local is not None and self.nbx >= LOCAL_MIN_FUNCTIONS
+        self._band_pairs = None if long_row else self.Bx[:, self._band_a] * self.Bx[:, self._band_b]  # (W, P)
         # products of basis pairs along y, for the separable Gram: (H, nby * nby)
         self._yy = (self.By[:, :, None] * self.By[:, None, :]).reshape(H, -1)
         # ... and of the pairs that overlap along y (a <= a' < a + 4), for the Gram's band
@@ -363,8 +445,8 @@ class SplineBackground:
             _second_difference(self.nby), np.eye(self.nbx)
         )
 
-        for v in vars(self).values():  # shared by estimators (:meth:`shared`): never written
-            if isinstance(v, np.ndarray):
+        for v in (*vars(self).values(), *(() if self._local is None else vars(self._local).values())):
+            if isinstance(v, np.ndarray):  # shared by estimators (:meth:`shared`): never written
                 v.setflags(write=False)
 
     @classmethod
@@ -381,13 +463,18 @@ class SplineBackground:
     def image(self, c: np.ndarray) -> np.ndarray:
         """b = By C Bx^T: (H, W)."""
         C = np.asarray(c, dtype=float).reshape(self.nby, self.nbx)
+        local = self._row()
+        if local is not None:
+            return local.combine(C)
         return self.By @ C @ self.BxT
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """Phi^T vec(X) = vec(By^T X Bx) for X (..., H, W): (..., nb)."""
         X = np.asarray(X, dtype=float)
         if self.nby == 1:
-            return (X.sum(axis=-2) if X.shape[-2] > 1 else X[..., 0, :]) @ self.Bx
+            row = X.sum(axis=-2) if X.shape[-2] > 1 else X[..., 0, :]
+            local = self._row()
+            return row @ self.Bx if local is None else local.project(row)
         out = (self.By.T @ X) @ self.Bx  # (..., nby, nbx)
         return out.reshape(X.shape[:-2] + (self.nb,))
 
@@ -409,11 +496,24 @@ class SplineBackground:
 
     def row_grams(self, w: np.ndarray) -> np.ndarray:
         """``Bx^T diag(w) Bx`` for column weights w (..., W): (..., nbx, nbx), banded."""
-        vals = w @ self._band_pairs
+        vals = self._band_values(w)
         G = np.zeros(w.shape[:-1] + (self.nbx, self.nbx))
         G[..., self._band_a, self._band_b] = vals
         G[..., self._band_b, self._band_a] = vals
         return G
+
+    def _band_values(self, w: np.ndarray) -> np.ndarray:
+        """``sum_col w[..., col] Bx[col, a] Bx[col, b]`` for the pairs ``(a, b)`` of the Gram's
+        band (``_band_a``, ``_band_b``): (..., P) for w (..., W)."""
+        local = self._row()
+        return w @ self._band_pairs if local is None else local.band(w)
+
+    def _row(self) -> _LocalBasis | None:
+        """The row basis by its nonzeros where its products use it: compiled (faster at any
+        size), or on a long row (at least :data:`LOCAL_MIN_FUNCTIONS`); None: the dense ones."""
+        if self._local is None or (self._band_pairs is not None and not compiled.enabled()):
+            return None
+        return self._local
 
     @property
     def band(self) -> int:
@@ -437,7 +537,7 @@ class SplineBackground:
             raise ValueError(f"gram_blocks: block size {s} below the band {self.band}")
         layout = self._block_layout(s)
         w = np.asarray(w, dtype=float)
-        T = w @ self._band_pairs  # (H, Px): per row, the x pairs
+        T = self._band_values(w)  # (H, Px): per row, the x pairs
         V = T[0] if self.nby == 1 else (self._yband.T @ T).reshape(-1)  # (Py Px,)
         out = BlockTridiagonal.zeros(self.nb, s, self.band)
         out.diag.reshape(-1)[layout[0]] = V[layout[1]]
