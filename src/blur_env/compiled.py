@@ -23,8 +23,9 @@ The kernels are used when numba is importable (``pip install blur-env[fast]``) a
 :func:`enabled`; ``BLUR_ENV_COMPILED=0`` in the environment, or :func:`set_enabled`
 ``(False)``, forces the numpy path, here and in the other layers' kernels that
 :func:`lazy_kernel` keeps (:mod:`estimators.moments.compiled`, the moment EKF's
-correction; the IBE's row background products, :mod:`estimators.ibe.background`). numba is imported, and a kernel compiled (cached on disk), on its first use,
-never at ``import blur_env``.
+correction; the IBE's row background products, :mod:`estimators.ibe.background`). numba is
+imported, and a kernel compiled (cached on disk), on its first use, never at
+``import blur_env``.
 """
 
 from __future__ import annotations
