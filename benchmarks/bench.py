@@ -69,6 +69,7 @@ import blur_env  # noqa: E402
 from blur_env import Camera, GaussianKernel, StrayLight, compiled, render, render_dense  # noqa: E402
 from blur_env.vector import TipTiltMirrorVectorEnv  # noqa: E402
 from estimators import IBE  # noqa: E402
+from estimators.experiments.episode import frame_periods  # noqa: E402
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -381,24 +382,7 @@ def env_frames(env, seed: int, frames: int) -> list[tuple[np.ndarray, np.ndarray
 
     Small random actions; the episode's own frames (its camera, noise and stray light).
     """
-    rng = np.random.default_rng(1000 + seed)
-    base = env.unwrapped
-    N, axes = base.timing.frame_steps, base.axes
-    env.reset(seed=seed)
-    seq, us, img = [], [], None
-    while len(seq) < frames:
-        a = np.clip(rng.normal(0.0, ACTION_STD, axes), -1.0, 1.0).astype(np.float32)
-        obs, _, term, trunc, info = env.step(a)
-        us.append(np.asarray(info["input"], dtype=float))
-        if info["frame_ready"]:
-            img = np.asarray(obs["image"], dtype=float)
-        if len(us) == N:
-            if img is not None:
-                seq.append((img, np.array(us)))
-            us, img = [], None
-        if term or trunc:
-            break
-    return seq
+    return frame_periods(env, seed, frames, np.random.default_rng(1000 + seed), ACTION_STD)
 
 
 def _contest(est) -> bool:

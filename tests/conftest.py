@@ -12,6 +12,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from estimators.experiments.episode import frame_periods  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: Test data kept in the repository (see ``tests/data/README.md``).
@@ -60,22 +62,10 @@ def device_node(tmp_path):
 
 def random_episode(env, seed: int, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """``count`` (image, the period's inputs) pairs of an episode from ``env.reset(seed=seed)``
-    under small random actions (its own camera's frames and noise)."""
-    rng = np.random.default_rng(seed)
-    base = env.unwrapped
-    N = base.timing.frame_steps
-    env.reset(seed=seed)
-    out, us, img = [], [], None
-    while len(out) < count:
-        obs, _, term, trunc, info = env.step(np.clip(rng.normal(0.0, 0.06, base.axes), -1, 1).astype(np.float32))
-        us.append(np.asarray(info["input"], dtype=float))
-        if info["frame_ready"]:
-            img = np.asarray(obs["image"], dtype=float)
-        if len(us) == N:
-            if img is not None:
-                out.append((img, np.array(us)))
-            us, img = [], None
-        assert not (term or trunc)
+    under small random actions (:func:`estimators.experiments.episode.frame_periods`, its
+    draws from ``default_rng(seed)``); the episode must not end first."""
+    out = frame_periods(env, seed, count, np.random.default_rng(seed))
+    assert len(out) == count, f"the episode ended after {len(out)} of {count} frames"
     return out
 
 

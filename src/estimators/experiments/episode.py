@@ -32,7 +32,8 @@ from blur_env.validation import real_array
 
 from ..core.lifting import fast_trajectory, lift
 
-__all__ = ["Episode", "SETUP_PSF_SAMPLES", "START_FRACTION", "estimator_model", "paper_setup", "setup_dict", "simulate"]
+__all__ = ["Episode", "SETUP_PSF_SAMPLES", "START_FRACTION", "estimator_model", "frame_periods", "paper_setup",
+           "setup_dict", "simulate"]
 
 START_FRACTION = 0.25  # the initial ringing's peak output, as a fraction of the room to the edge
 PAPER_START_STEP = 1000  # Ta = 1 s at Tf = 1 ms
@@ -178,6 +179,39 @@ def simulate(env_kwargs: dict, seed: int, start: str = "paper", actions: np.ndar
         terminated=bool(terminated),
         env_kwargs=dict(env_kwargs),
     )
+
+
+def frame_periods(env: gym.Env, seed: int, count: int, rng: np.random.Generator,
+                  action_std: float = 0.06) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``count`` pairs ``(image, inputs)`` of an episode of ``env`` (any
+    ``TipTiltMirror-v0``, wrappers included) from ``env.reset(seed=seed)``: each frame period's
+    delivered image (H, W) and its N applied inputs (N, axes), under random normalized actions
+    ``N(0, action_std)`` clipped to [-1, 1] drawn from ``rng`` (its own camera's frames, noise
+    and stray light: what an estimator runs on, on arrays, without the env). A period without a
+    frame is left out; the episode's end (the spot off the sensor) ends the list early.
+
+    Raises:
+        ValueError: ``count`` below 1 or ``action_std`` negative.
+    """
+    if int(count) < 1 or not action_std >= 0:
+        raise ValueError(f"frame_periods: count must be >= 1 and action_std >= 0, got {count!r}, {action_std!r}")
+    base = env.unwrapped
+    N, axes = base.timing.frame_steps, base.axes
+    env.reset(seed=seed)
+    out, us, img = [], [], None
+    while len(out) < count:
+        a = np.clip(rng.normal(0.0, action_std, axes), -1.0, 1.0).astype(np.float32)
+        obs, _, term, trunc, info = env.step(a)
+        us.append(np.asarray(info["input"], dtype=float))
+        if info["frame_ready"]:
+            img = np.asarray(obs["image"], dtype=float)
+        if len(us) == N:
+            if img is not None:
+                out.append((img, np.array(us)))
+            us, img = [], None
+        if term or trunc:
+            break
+    return out
 
 
 def _actions(actions: np.ndarray, total: int, axes: int) -> np.ndarray:

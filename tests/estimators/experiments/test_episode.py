@@ -58,3 +58,33 @@ def test_an_episode_whose_spot_leaves_at_once_is_refused():
     kw = paper_setup(frames=2, timing=Timing(start_step=0), action_scale=1e4)
     with pytest.raises(ValueError, match="left the sensor"):
         simulate(kw, 0)
+
+
+def test_frame_periods_pairs_each_delivered_frame_with_its_period_s_inputs():
+    """:func:`frame_periods`: ``count`` pairs of an (H, W) image and its N inputs (N, axes),
+    the same for the same seed and generator, another generator's actions another episode."""
+    import gymnasium as gym
+
+    from estimators.experiments.episode import frame_periods
+
+    env = gym.make("TipTiltMirror-v0")
+    base = env.unwrapped
+    a = frame_periods(env, 3, 4, np.random.default_rng(7))
+    b = frame_periods(env, 3, 4, np.random.default_rng(7))
+    c = frame_periods(env, 3, 4, np.random.default_rng(8))
+    assert len(a) == 4
+    for (img, us), (img2, us2) in zip(a, b):
+        assert img.shape == base.camera.shape and us.shape == (base.timing.frame_steps, base.axes)
+        np.testing.assert_array_equal(img, img2)
+        np.testing.assert_array_equal(us, us2)
+    assert not np.array_equal(a[0][1], c[0][1])
+
+
+@pytest.mark.parametrize("count, std", [(0, 0.06), (2, -0.1), (2, float("nan"))])
+def test_frame_periods_refuses_a_bad_count_or_spread(count, std):
+    import gymnasium as gym
+
+    from estimators.experiments.episode import frame_periods
+
+    with pytest.raises(ValueError, match="frame_periods"):
+        frame_periods(gym.make("TipTiltMirror-v0"), 0, count, np.random.default_rng(0), std)
